@@ -1,0 +1,56 @@
+"""One episode on the twin as arrays, with the time convention of the trajectory CSV.
+
+Control instants t_k = k·T_c, k = 0 … N. ``X[k]`` is the state at t_k, ``U[k]`` the
+voltages applied from t_k to t_{k+1} (k < N), ``F_g[k]`` and ``theta_ref[k]`` at t_k.
+Metrics are over k = 1 … N, the states the actions produced (design page §6).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.dynamics import T_CONTROL
+from model.metrics import EpisodeMetrics, episode_metrics
+from model.reference import Reference
+from model.simulate import Simulator
+
+
+@dataclass(frozen=True)
+class Episode:
+    t: np.ndarray
+    """Control instants, shape (N + 1,) [s]."""
+    X: np.ndarray
+    """States at t, shape (N + 1, nx) (SI units, see model.names.STATES)."""
+    U: np.ndarray
+    """Voltages applied from t_k to t_{k+1}, shape (N, nu) [V]."""
+    F_g: np.ndarray
+    """Grasp force at t, shape (N + 1,) [N]."""
+    theta_ref: np.ndarray
+    """Jaw reference at t, shape (N + 1,) [rad]."""
+    F_ref: float
+    """Force to hold [N]."""
+    survived: bool
+    """False if |F_g − F_ref| left the force band before the end."""
+
+    @property
+    def steps(self) -> int:
+        return self.U.shape[0]
+
+    def metrics(self) -> EpisodeMetrics:
+        return episode_metrics(self.F_g[1:], self.X[1:, 4], self.theta_ref[1:], self.F_ref, self.survived)
+
+
+def run_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.ndarray,
+                  force_band: float = 2.5) -> Episode:
+    """Apply the voltage sequence ``U`` (N, 2) [V] from ``x0``; stop early if the grasp is lost."""
+    U = np.atleast_2d(np.asarray(U, dtype=float))
+    X = sim.rollout(x0, U)
+    F_g = sim.outputs(X)[:, 2]
+    F_ref = sim.model.params.F_ref
+    lost = np.flatnonzero(np.abs(F_g[1:] - F_ref) > force_band)
+    n = U.shape[0] if lost.size == 0 else int(lost[0]) + 1
+    t = np.arange(n + 1) * T_CONTROL
+    return Episode(t=t, X=X[: n + 1], U=U[:n], F_g=F_g[: n + 1], theta_ref=reference(t), F_ref=F_ref,
+                   survived=lost.size == 0)

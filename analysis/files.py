@@ -1,0 +1,86 @@
+"""Files of an episode: ``trajectory.csv``, ``metrics.json``, and voltage CSVs to replay.
+
+``trajectory.csv`` has the header of ``model.names.TRAJECTORY_COLUMNS`` and one row per
+control instant t_k, k = 0 … N: the state, F_g and θ_ref at t_k and the voltages applied
+from t_k to t_k + 1 ms. The last row (k = N) has no voltages after it: its V_1 and V_2
+cells are empty.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.names import INPUT_NAMES, TRAJECTORY_COLUMNS
+
+from .episode import Episode
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w", newline="") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def trajectory_rows(ep: Episode) -> list[list[str]]:
+    rows = []
+    for k in range(ep.steps + 1):
+        u = [repr(float(v)) for v in ep.U[k]] if k < ep.steps else ["", ""]
+        rows.append([repr(float(ep.t[k]))] + [repr(float(v)) for v in ep.X[k]] + u
+                    + [repr(float(ep.F_g[k])), repr(float(ep.theta_ref[k]))])
+    return rows
+
+
+def write_episode(ep: Episode, out: str | Path, extra: dict[str, Any] | None = None) -> dict[str, Path]:
+    """Write ``trajectory.csv`` and ``metrics.json`` (metrics plus ``extra``) into ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([name for name, _ in TRAJECTORY_COLUMNS])
+    w.writerows(trajectory_rows(ep))
+    _atomic_text(out / "trajectory.csv", buf.getvalue())
+    metrics = ep.metrics().to_dict() | (extra or {})
+    _atomic_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    return {"trajectory": out / "trajectory.csv", "metrics": out / "metrics.json"}
+
+
+def read_voltages_csv(path: str | Path) -> np.ndarray:
+    """Voltages (N, 2) [V] from a CSV with header ``V_1,V_2`` and one row per control step.
+
+    Refuses a missing header, a non-numeric or non-finite cell (naming row and column);
+    values beyond ±v_max are legal and saturate in the actuator model.
+    """
+    path = Path(path)
+    with path.open(newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None or [h.strip() for h in header] != list(INPUT_NAMES):
+            raise ValueError(f"{path}: header must be {','.join(INPUT_NAMES)}, got {header!r}")
+        rows = []
+        for lineno, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            if len(row) != 2:
+                raise ValueError(f"{path}, line {lineno}: need 2 voltages [V], got {len(row)} cells")
+            vals = []
+            for name, cell in zip(INPUT_NAMES, row):
+                try:
+                    v = float(cell)
+                except ValueError:
+                    raise ValueError(f"{path}, line {lineno}: {name} = {cell!r} is not a number [V]") from None
+                if not np.isfinite(v):
+                    raise ValueError(f"{path}, line {lineno}: {name} = {cell!r} is not finite [V]")
+                vals.append(v)
+            rows.append(vals)
+    if not rows:
+        raise ValueError(f"{path}: no voltage rows after the header")
+    return np.array(rows)

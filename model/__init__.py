@@ -1,0 +1,23 @@
+"""The grasp digital twin: parameters, the symbolic model, and everything derived from it.
+
+Layout, as the data flows: ``params`` → ``dynamics`` (the one symbolic definition) →
+``equilibrium``, ``linearize``, ``kernels``/``build`` (generated code) → ``simulate``
+(backends) → ``env`` (Gymnasium). ``names``, ``reference`` and ``metrics`` are shared by
+every higher package.
+"""
+
+from .dynamics import DT_SUBSTEP, FRICTION_LAWS, SUBSTEPS, T_CONTROL, GraspModel, ModelOptions, coulomb_quanta
+from .equilibrium import Equilibrium, equilibrium
+from .linearize import linearize, modes
+from .metrics import EpisodeMetrics, episode_metrics
+from .names import INPUTS, OUTPUTS, STATE_NAMES, STATES, TRAJECTORY_COLUMNS
+from .params import GraspParams, ParameterError
+from .reference import Reference, reference_from_seed, sample_reference
+from .simulate import BACKENDS, SimulationDiverged, Simulator, make_simulator
+
+__all__ = [
+    "DT_SUBSTEP", "FRICTION_LAWS", "SUBSTEPS", "T_CONTROL", "GraspModel", "ModelOptions", "coulomb_quanta",
+    "Equilibrium", "equilibrium", "linearize", "modes", "EpisodeMetrics", "episode_metrics", "INPUTS",
+    "OUTPUTS", "STATE_NAMES", "STATES", "TRAJECTORY_COLUMNS", "GraspParams", "ParameterError", "Reference",
+    "reference_from_seed", "sample_reference", "BACKENDS", "SimulationDiverged", "Simulator", "make_simulator",
+]

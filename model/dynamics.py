@@ -1,0 +1,238 @@
+"""The physics, defined once, symbolically in CasADi.
+
+State x = [θ_m1, ω_m1, θ_m2, ω_m2, θ_g, ω_g, I_1, I_2] (rad, rad/s, A), input u = [V_1, V_2]
+(V). The mechanics is the paper's coupled form A·z = b(x, u) with
+
+    z = [dω_g/dt, dω_m1/dt, dω_m2/dt, F_s1, F_s2, F_g]       (rad/s², rad/s², rad/s², N, N, N)
+
+    J_G·dω_g/dt − r_p·F_s1 + r_p·F_s2        = −b_g·ω_g − τ_f,g
+    J_m·dω_mi/dt + r_s/(τ·η)·F_si            = k_t·I_i − b_m·ω_mi − τ_f,mi      (i = 1, 2)
+    F_s1                                     = k_w·(r_s·θ_m1/τ − r_p·θ_g)
+    F_s2                                     = k_w·(r_s·θ_m2/τ + r_p·θ_g)
+    F_g − r_p/(2·r_tip)·(F_s1 + F_s2)        = 0
+
+and the electrical rows L·dI_i/dt = sat(V_i) − k_v·ω_mi − R·I_i, sat(V) = clip(V, ±V_max).
+A is constant and invertible (index 1), so z = A⁻¹·b(x, u) and ẋ = f(x, u) is an ODE.
+
+Friction laws (:class:`ModelOptions.friction`), for each Coulomb torque τ_f:
+
+* ``"sign"`` (default, the paper): τ_f = τ_c·sign(ω), sign(0) = 0.
+* ``"stick-slip"``: τ_f = clip(τ_ext + J·ω/t_s, ±τ_c), where τ_ext is the rest of the
+  torque on that inertia (its acceleration with τ_f = 0, times J). Where the clip is
+  inactive the velocity decays as ω/t_s, so with t_s equal to the Euler substep the body
+  stops exactly and stays stuck while |τ_ext| ≤ τ_c (Karnopp-style stiction, no chatter);
+  where it is active it equals τ_c·sign(τ_ext + J·ω/t_s), i.e. the sign law whenever the
+  velocity does not reach zero within t_s.
+* ``"viscous"``: Coulomb terms left out (used for linearisation, where sign() has no
+  derivative).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from .names import INPUTS, OUTPUTS, STATES
+from .params import GraspParams
+
+FrictionLaw = Literal["sign", "stick-slip", "viscous"]
+FRICTION_LAWS: tuple[str, ...] = ("sign", "stick-slip", "viscous")
+
+#: Reference plant: explicit Euler substep [s] and substeps per control step (1 kHz).
+DT_SUBSTEP = 2e-6
+SUBSTEPS = 500
+T_CONTROL = DT_SUBSTEP * SUBSTEPS
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """Structural options of the model (what equations, not which numbers)."""
+
+    friction: FrictionLaw = "sign"
+    """Coulomb friction law: "sign" (the paper), "stick-slip" or "viscous" (no Coulomb)."""
+    stick_time: float = DT_SUBSTEP
+    """Stick-slip law only: time constant t_s in which a sticking velocity is stopped [s]."""
+
+    def __post_init__(self) -> None:
+        if self.friction not in FRICTION_LAWS:
+            raise ValueError(f"friction law must be one of {FRICTION_LAWS}, got {self.friction!r}")
+        if not self.stick_time > 0:
+            raise ValueError(f"stick_time must be > 0 [s], got {self.stick_time!r}")
+
+    def key(self) -> str:
+        return f"{self.friction}-{self.stick_time!r}"
+
+
+class GraspModel:
+    """The symbolic model: CasADi expressions and Functions derived from one definition.
+
+    Attributes are CasADi ``SX`` symbols/expressions; Functions:
+    ``ode(x, u) -> ẋ``, ``algebraic(x, u) -> z``, ``outputs(x) -> [F_s1, F_s2, F_g]``,
+    ``substep(x, u) -> x + Δt·f(x, u)``.
+    """
+
+    def __init__(self, params: GraspParams | None = None, options: ModelOptions | None = None) -> None:
+        self.params = params if params is not None else GraspParams()
+        self.options = options if options is not None else ModelOptions()
+        p = self.params
+        self.nx, self.nu = len(STATES), len(INPUTS)
+        self.x = ca.SX.sym("x", self.nx)
+        self.u = ca.SX.sym("u", self.nu)
+        th_m1, w_m1, th_m2, w_m2, th_g, w_g, i1, i2 = ca.vertsplit(self.x)
+        v = ca.fmin(ca.fmax(self.u, -p.V_max), p.V_max)  # actuator saturation (physics)
+
+        c_s = p.r_s / (p.gear_ratio * p.eta)
+        g = p.r_p / (2.0 * p.r_tip)
+        # A·z = b, z = [dω_g, dω_m1, dω_m2, F_s1, F_s2, F_g]
+        self.A = ca.DM([
+            [p.J_G, 0, 0, -p.r_p, p.r_p, 0],
+            [0, p.J_m, 0, c_s, 0, 0],
+            [0, 0, p.J_m, 0, c_s, 0],
+            [0, 0, 0, 1, 0, 0],
+            [0, 0, 0, 0, 1, 0],
+            [0, 0, 0, -g, -g, 1],
+        ])
+        self.inertias = ca.DM([p.J_G, p.J_m, p.J_m])
+        self.velocities = ca.vertcat(w_g, w_m1, w_m2)
+        tau_c = ca.DM([p.tau_c_g, p.tau_c_m, p.tau_c_m])
+
+        def b(tau_f: ca.SX) -> ca.SX:
+            return ca.vertcat(
+                -p.b_g * w_g - tau_f[0],
+                p.k_t * i1 - p.b_m * w_m1 - tau_f[1],
+                p.k_t * i2 - p.b_m * w_m2 - tau_f[2],
+                p.k_w * (p.r_s * th_m1 / p.gear_ratio - p.r_p * th_g),
+                p.k_w * (p.r_s * th_m2 / p.gear_ratio + p.r_p * th_g),
+                0,
+            )
+
+        A_sx = ca.sparsify(ca.SX(self.A))
+        # The model is affine in (x, v, τ_f): write it once with the friction torque as a
+        # symbol, then substitute the friction law.
+        tau_sym = ca.SX.sym("tau_f", 3)
+        v_sym = ca.SX.sym("v", self.nu)
+        z_of = ca.simplify(ca.solve(A_sx, b(tau_sym)))
+        xdot_of = ca.vertcat(
+            w_m1, z_of[1], w_m2, z_of[2], w_g, z_of[0],
+            (v_sym[0] - p.k_v * w_m1 - p.R * i1) / p.L,
+            (v_sym[1] - p.k_v * w_m2 - p.R * i2) / p.L,
+        )
+
+        law = self.options.friction
+        # τ_f = scale ∘ shape(x): the scale is folded into the substep's constants.
+        scale = tau_c if law == "sign" else ca.DM.ones(3)
+        if law == "sign":
+            shape = ca.sign(self.velocities)
+            tau_f = tau_c * shape
+        elif law == "viscous":
+            shape = tau_f = ca.SX.zeros(3)
+        else:  # stick-slip: the torque that would stop the body within t_s, at most τ_c
+            acc_free = ca.substitute(z_of[:3], tau_sym, ca.SX.zeros(3))
+            want = self.inertias * acc_free + self.inertias * self.velocities / self.options.stick_time
+            want = _fold_affine(want, self.x, "stick-slip friction")
+            shape = tau_f = ca.fmin(ca.fmax(want, -tau_c), tau_c)
+        self.friction_torque = tau_f
+        subs = lambda e: ca.substitute(ca.substitute(e, tau_sym, tau_f), v_sym, v)  # noqa: E731
+        self.z = subs(z_of)
+        self.xdot = subs(xdot_of)
+        self.y = self.z[3:6]
+
+        self.ode = ca.Function("grasp_ode", [self.x, self.u], [self.xdot], ["x", "u"], ["xdot"])
+        self.algebraic = ca.Function("grasp_z", [self.x, self.u], [self.z], ["x", "u"], ["z"])
+        # F_s and F_g depend on positions alone (rows 4–6 of A·z = b hold no accelerations).
+        y_of_x = ca.substitute(self.y, self.u, ca.SX.zeros(self.nu))
+        if ca.depends_on(y_of_x, self.velocities):
+            raise AssertionError("tendon forces must not depend on velocities")
+        self.outputs = ca.Function("grasp_outputs", [self.x], [y_of_x], ["x"], ["y"])
+        # Euler substep x + Δt·f, written as M·x + N·v + G·τ_f with the constant matrices
+        # evaluated once (exact: the map is affine in x, v, τ_f); the C and Numba kernels
+        # are emitted from this form, and the tests hold it against x + Δt·ode(x, u).
+        # ``saturate`` runs once per control step, ``substep_saturated`` in the inner loop.
+        shape_sym = ca.SX.sym("phi", 3)
+        euler = ca.substitute(self.x + DT_SUBSTEP * xdot_of, tau_sym, scale * shape_sym)
+        # Two association orders of the same sums: a balanced tree (short dependency chain,
+        # for one trajectory, which is latency-bound) and a running sum (FMA chains, fewest
+        # operations, for a vectorised batch, which is throughput-bound).
+        affine_in = ca.vertcat(self.x, v_sym, shape_sym)
+        self.saturate = ca.Function("grasp_saturate", [self.u], [v], ["u"], ["v"])
+        for attr, tree in (("substep_saturated", True), ("substep_saturated_serial", False)):
+            folded = _fold_affine(euler, affine_in, "Euler substep", tree=tree)
+            setattr(self, attr, ca.Function(attr, [self.x, v_sym], [ca.substitute(folded, shape_sym, shape)],
+                                            ["x", "v"], ["x_next"]))
+        self.substep = ca.Function(
+            "grasp_substep", [self.x, self.u], [self.substep_saturated(self.x, v)], ["x", "u"], ["x_next"])
+        self.substep_direct = ca.Function(
+            "grasp_substep_direct", [self.x, self.u], [self.x + DT_SUBSTEP * self.xdot], ["x", "u"], ["x_next"])
+
+    def __reduce__(self):
+        return (GraspModel, (self.params, self.options))
+
+    def key(self) -> str:
+        """Identifies the equations and numbers, for caches of derived artifacts."""
+        return f"{self.params.digest()}-{self.options.key()}"
+
+    @cached_property
+    def control_step(self) -> ca.Function:
+        """One control period in the CasADi VM: SUBSTEPS Euler substeps, u held (the slow reference)."""
+        folded = self.substep_direct.fold(SUBSTEPS)
+        x = ca.MX.sym("x", self.nx)
+        u = ca.MX.sym("u", self.nu)
+        return ca.Function("grasp_control_step", [x, u], [folded(x, ca.repmat(u, 1, SUBSTEPS))],
+                           ["x", "u"], ["x_next"])
+
+    def grasp_force(self, x: np.ndarray) -> float:
+        """F_g at state x [N]."""
+        return float(self.outputs(np.asarray(x, dtype=float))[2])
+
+
+def _fold_affine(expr: ca.SX, syms: ca.SX, what: str, tree: bool = True) -> ca.SX:
+    """``expr`` rewritten as J·syms + c with J, c numeric; refuses an expression that is not affine.
+
+    Each row is summed as a balanced tree: the same operations as a running sum, but a
+    dependency chain of log2(terms) additions, which is what bounds one trajectory's speed.
+    """
+    jac = ca.jacobian(expr, syms)
+    if ca.depends_on(jac, syms):
+        raise ValueError(f"{what} is not affine in its arguments; cannot fold it")
+    J = np.array(ca.evalf(jac))
+    c = np.array(ca.evalf(ca.substitute(expr, syms, ca.DM.zeros(syms.shape)))).ravel()
+    rows = []
+    for i in range(J.shape[0]):
+        terms = [syms[j] if J[i, j] == 1.0 else J[i, j] * syms[j] for j in np.flatnonzero(J[i])]
+        if c[i] != 0.0:
+            terms.append(ca.SX(c[i]))
+        rows.append((_tree_sum(terms) if tree else _running_sum(terms)) if terms else ca.SX(0.0))
+    return ca.vertcat(*rows)
+
+
+def _running_sum(terms: list) -> ca.SX:
+    total = terms[0]
+    for term in terms[1:]:
+        total = total + term
+    return total
+
+
+def _tree_sum(terms: list) -> ca.SX:
+    while len(terms) > 1:
+        terms = [terms[k] + terms[k + 1] if k + 1 < len(terms) else terms[k] for k in range(0, len(terms), 2)]
+    return terms[0]
+
+
+def coulomb_quanta(params: GraspParams) -> np.ndarray:
+    """Velocity jump of one Euler substep of Coulomb friction, τ_c·Δt/J, per state [rad/s].
+
+    Zero for positions and currents; the unit two backends may legitimately differ by
+    where a velocity chatters around zero (design page §3).
+    """
+    q = np.zeros(len(STATES))
+    q[1] = q[3] = params.tau_c_m * DT_SUBSTEP / params.J_m
+    q[5] = params.tau_c_g * DT_SUBSTEP / params.J_G
+    return q
+
+
+__all__ = ["GraspModel", "ModelOptions", "FrictionLaw", "FRICTION_LAWS", "DT_SUBSTEP", "SUBSTEPS",
+           "T_CONTROL", "coulomb_quanta", "OUTPUTS"]

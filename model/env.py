@@ -1,0 +1,229 @@
+"""``GraspForce-v0``: hold a grasp force while the jaw tracks a multi-harmonic reference.
+
+## Description
+
+Two DC motors pull an antagonistic pair of elastic tendons over the pulley of one jaw
+(the digital twin of :mod:`model.dynamics`). The agent sets both motor voltages once per
+millisecond; the plant integrates 500 explicit-Euler substeps of 2 µs with the voltages
+held. The grasp force F_g must stay at F_ref while the jaw angle θ_g follows θ_ref(t), a
+reference drawn from the paper's multi-harmonic family (:mod:`model.reference`).
+
+## Action space
+
+``Box(-V_max, V_max, (2,), float32)`` in volts (V_max = 24 V by default). Learners that
+want [−1, 1] wrap the env in ``gymnasium.wrappers.RescaleAction``.
+
+| index | action | unit |
+|---|---|---|
+| 0 | V_1, motor 1 voltage | V |
+| 1 | V_2, motor 2 voltage | V |
+
+A finite action outside the box is saturated at ±V_max by the actuator model (the one
+clip in the physics); a NaN or infinite action raises ``ValueError`` and leaves the
+state untouched.
+
+## Observation space
+
+``Box(low, high, (n,), float32)``, bounded by the physical limits of ``model.names``.
+Variant ``"full"`` (default, n = 12):
+
+| index | observation | unit |
+|---|---|---|
+| 0 | θ_m1, motor 1 angle | rad |
+| 1 | ω_m1, motor 1 velocity | rad/s |
+| 2 | θ_m2, motor 2 angle | rad |
+| 3 | ω_m2, motor 2 velocity | rad/s |
+| 4 | θ_g, jaw angle | rad |
+| 5 | ω_g, jaw velocity | rad/s |
+| 6 | I_1, motor 1 current | A |
+| 7 | I_2, motor 2 current | A |
+| 8 | F_g − F_ref, grasp-force error | N |
+| 9 | θ_ref(t), jaw reference | rad |
+| 10 | θ_g − θ_ref, tracking error | rad |
+| 11 | dθ_ref/dt, reference rate | rad/s |
+
+Variant ``"proximal"`` (n = 9) drops what needs a distal sensor (θ_g, ω_g, θ_g − θ_ref):
+θ_m1, ω_m1, θ_m2, ω_m2, I_1, I_2, F_g − F_ref, θ_ref, dθ_ref/dt. (F_g is a function of
+the motor angles alone in this model.)
+
+## Reward
+
+    r_t = −(λ_F·|F_g − F_ref| + λ_θ·|θ_g − θ_ref|)
+
+evaluated after the action, at t + 1 ms; λ_F = 0.005 /N and λ_θ = 1 /rad by default.
+
+## Starting state
+
+The static equilibrium that holds F_ref at θ_g = θ_ref(0) (zero velocities, holding
+currents), with a fresh reference drawn from ``np_random`` (or given as
+``options={"reference": Reference}``).
+
+## Episode end
+
+Terminated when |F_g − F_ref| > 2.5 N (grasp lost); truncated after 3000 steps (3 s).
+
+## Info
+
+``F_g`` [N], ``theta_ref`` [rad], ``force_err`` = F_g − F_ref [N], ``angle_err`` =
+θ_g − θ_ref [rad] and ``t`` [s], at reset and at every step.
+
+## Version history
+
+* v0: first release.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from .dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw, ModelOptions
+from .equilibrium import equilibrium
+from .names import OUTPUTS, STATES
+from .params import GraspParams
+from .reference import Reference, sample_reference
+from .simulate import BACKENDS, make_simulator
+
+ObservationVariant = Literal["full", "proximal"]
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Settings of ``GraspForce-v0`` (the parameters of the plant are a separate record)."""
+
+    lambda_F: float = 0.005
+    """Force weight of the reward [1/N]."""
+    lambda_theta: float = 1.0
+    """Angle weight of the reward [1/rad]."""
+    observation: ObservationVariant = "full"
+    """Observation variant: "full" or "proximal" (no jaw angle or velocity)."""
+    max_steps: int = 3000
+    """Episode length before truncation [control steps of 1 ms]."""
+    force_band: float = 2.5
+    """Termination when |F_g − F_ref| exceeds it [N]."""
+    friction: FrictionLaw = "sign"
+    """Coulomb friction law of the plant (see model.dynamics)."""
+    backend: str = "c"
+    """Simulator backend: "c" (fast), "numba" or "casadi"."""
+
+    def __post_init__(self) -> None:
+        for name in ("lambda_F", "lambda_theta"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be finite and ≥ 0, got {getattr(self, name)!r}")
+        if self.observation not in ("full", "proximal"):
+            raise ValueError(f"observation must be 'full' or 'proximal', got {self.observation!r}")
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise ValueError(f"max_steps must be an integer ≥ 1 [control steps], got {self.max_steps!r}")
+        if not self.force_band > 0:
+            raise ValueError(f"force_band must be > 0 [N], got {self.force_band!r}")
+        if self.friction not in FRICTION_LAWS:
+            raise ValueError(f"friction must be one of {FRICTION_LAWS}, got {self.friction!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {tuple(BACKENDS)}, got {self.backend!r}")
+
+
+_THETA_REF_BOUND = np.pi  # rad; the family reaches at most 2·Σ|A_k| ≈ 0.44 rad
+_RATE_BOUND = 50.0  # rad/s; the family reaches at most ≈ 2.2 rad/s
+_F_BOUND = next(s.bound for s in OUTPUTS if s.name == "F_g")
+_THETA_G_BOUND = next(s.bound for s in STATES if s.name == "theta_g")
+
+
+def observation_labels(variant: ObservationVariant) -> list[tuple[str, str]]:
+    """(name, unit) of each observation entry."""
+    full = [(s.name, s.unit) for s in STATES] + [
+        ("force_err", "N"), ("theta_ref", "rad"), ("angle_err", "rad"), ("theta_ref_rate", "rad/s")]
+    if variant == "full":
+        return full
+    return [lab for lab in full if lab[0] not in ("theta_g", "omega_g", "angle_err")]
+
+
+def _bounds(variant: ObservationVariant) -> np.ndarray:
+    by_name = {s.name: s.bound for s in STATES} | {
+        "force_err": _F_BOUND, "theta_ref": _THETA_REF_BOUND,
+        "angle_err": _THETA_G_BOUND + _THETA_REF_BOUND, "theta_ref_rate": _RATE_BOUND}
+    return np.array([by_name[n] for n, _ in observation_labels(variant)])
+
+
+class GraspForceEnv(gym.Env):
+    __doc__ = __doc__
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, params: GraspParams | dict | None = None, render_mode: str | None = None,
+                 **settings: Any) -> None:
+        if render_mode is not None:
+            raise ValueError(f"GraspForce-v0 has no render modes, got render_mode={render_mode!r}")
+        self.params = GraspParams(**params) if isinstance(params, dict) else (params or GraspParams())
+        self.config = replace(EnvConfig(), **settings)
+        self.sim = make_simulator(self.config.backend, self.params, ModelOptions(friction=self.config.friction))
+        vmax = np.float32(self.params.V_max)
+        self.action_space = spaces.Box(-vmax, vmax, shape=(2,), dtype=np.float32)
+        high = _bounds(self.config.observation).astype(np.float32)
+        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
+        self._keep = np.array([n in dict(observation_labels(self.config.observation))
+                               for n, _ in observation_labels("full")])
+        self.reference: Reference | None = None
+        self.x = np.zeros(self.sim.nx)
+        self.steps = 0
+
+    # --- helpers --------------------------------------------------------------------------
+    def _signals(self) -> tuple[np.ndarray, dict[str, float]]:
+        assert self.reference is not None
+        t = self.steps * T_CONTROL
+        F_g = float(self.sim.outputs(self.x)[2])
+        ref = float(self.reference(t))
+        info = {"F_g": F_g, "theta_ref": ref, "force_err": F_g - self.params.F_ref,
+                "angle_err": float(self.x[4]) - ref, "t": t}
+        full = np.concatenate([self.x, [info["force_err"], ref, info["angle_err"],
+                                        float(self.reference.rate(t))]])
+        return full[self._keep].astype(np.float32), info
+
+    # --- Gymnasium API --------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = set(options) - {"reference"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: 'reference'")
+        ref = options.get("reference")
+        if ref is not None and not isinstance(ref, Reference):
+            raise TypeError(f"options['reference'] must be a model.reference.Reference, got {type(ref).__name__}")
+        self.reference = ref if ref is not None else sample_reference(self.np_random)
+        self.x = equilibrium(self.params, theta_g=float(self.reference(0.0))).x
+        self.steps = 0
+        return self._signals()
+
+    def step(self, action):
+        if self.reference is None:
+            raise RuntimeError("call reset() before step()")
+        u = np.asarray(action, dtype=np.float64)
+        if u.shape != (2,):
+            raise ValueError(f"action must be [V_1, V_2] in volts, shape (2,), got shape {u.shape}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"action must be finite voltages [V], got {u.tolist()}")
+        self.x = self.sim.step(self.x, u)  # saturation at ±V_max happens in the model
+        self.steps += 1
+        obs, info = self._signals()
+        reward = -(self.config.lambda_F * abs(info["force_err"]) + self.config.lambda_theta * abs(info["angle_err"]))
+        terminated = abs(info["force_err"]) > self.config.force_band
+        truncated = (not terminated) and self.steps >= self.config.max_steps
+        return obs, float(reward), bool(terminated), bool(truncated), info
+
+    def settings(self) -> dict[str, Any]:
+        """Everything that defines this env, for dataset metadata and model cards."""
+        return {"params": self.params.to_dict(), "config": asdict(self.config)}
+
+
+ENV_ID = "GraspForce-v0"
+
+
+def register_envs() -> None:
+    """Register ``GraspForce-v0`` (idempotent); also Gymnasium's plugin hook for this package."""
+    if ENV_ID not in gym.registry:
+        gym.register(id=ENV_ID, entry_point="model.env:GraspForceEnv")
+
+
+register_envs()

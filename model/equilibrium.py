@@ -1,0 +1,75 @@
+"""Static equilibrium: the state and voltages that hold a grasp force at a jaw angle.
+
+At rest (all velocities zero, sign(0) = 0) friction exerts no torque, so the holding state
+solves f(x, u) = 0 with θ_g and F_g prescribed. The unknowns w = [θ_m1, θ_m2, I_1, I_2,
+V_1, V_2] satisfy the five non-trivial rows of ẋ = f(x, u) = 0 (both motor accelerations,
+the jaw acceleration and both current rates) and F_g(x) = F. A CasADi Newton rootfinder
+solves them on the symbolic model; the model is linear at rest, so one step converges.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from .dynamics import GraspModel, ModelOptions
+from .names import STATE_NAMES
+from .params import GraspParams
+
+
+@dataclass(frozen=True)
+class Equilibrium:
+    x: np.ndarray
+    """Holding state [θ_m1, ω_m1, θ_m2, ω_m2, θ_g, ω_g, I_1, I_2] (rad, rad/s, A)."""
+    u: np.ndarray
+    """Holding voltages [V_1, V_2] [V]."""
+    tensions: np.ndarray
+    """Tendon tensions [F_s1, F_s2] [N]."""
+    force: float
+    """Grasp force F_g [N]."""
+
+    def __getattr__(self, name: str) -> float:
+        if name in STATE_NAMES:
+            return float(self.x[STATE_NAMES.index(name)])
+        raise AttributeError(name)
+
+
+@lru_cache(maxsize=16)
+def _model(params: GraspParams) -> GraspModel:
+    return GraspModel(params, ModelOptions(friction="sign"))
+
+
+@lru_cache(maxsize=16)
+def _solver(params: GraspParams) -> ca.Function:
+    model = _model(params)
+    w = ca.SX.sym("w", 6)
+    theta_g, force = ca.SX.sym("theta_g"), ca.SX.sym("F")
+    x = ca.vertcat(w[0], 0, w[1], 0, theta_g, 0, w[2], w[3])
+    u = w[4:6]
+    xdot = model.ode(x, u)
+    residual = ca.vertcat(xdot[1], xdot[3], xdot[5], xdot[6], xdot[7], model.outputs(x)[2] - force)
+    g = ca.Function("g", [w, ca.vertcat(theta_g, force)], [residual])
+    return ca.rootfinder("equilibrium", "newton", g, {"abstol": 1e-12, "max_iter": 20})
+
+
+def equilibrium(params: GraspParams | None = None, theta_g: float = 0.0, force: float | None = None) -> Equilibrium:
+    """The rest state holding ``force`` [N] (default F_ref) at jaw angle ``theta_g`` [rad]."""
+    p = params if params is not None else GraspParams()
+    F = p.F_ref if force is None else float(force)
+    if not np.isfinite(theta_g) or not np.isfinite(F):
+        raise ValueError(f"equilibrium needs finite theta_g [rad] and force [N], got {theta_g!r}, {F!r}")
+    # Initial guess from the design page's closed form; Newton refines it on the model.
+    Fs = F * p.r_tip / p.r_p
+    th = p.gear_ratio / p.r_s * (Fs / p.k_w)
+    i0 = p.r_s * Fs / (p.gear_ratio * p.eta * p.k_t)
+    guess = [th, th, i0, i0, p.R * i0, p.R * i0]
+    w = np.asarray(_solver(p)(guess, [theta_g, F]), dtype=float).ravel()
+    x = np.array([w[0], 0.0, w[1], 0.0, theta_g, 0.0, w[2], w[3]])
+    u = w[4:6].copy()
+    if np.any(np.abs(u) > p.V_max):
+        raise ValueError(f"holding F_g = {F} N at theta_g = {theta_g} rad needs {u} V, beyond V_max = {p.V_max} V")
+    y = np.asarray(_model(p).outputs(x), dtype=float).ravel()
+    return Equilibrium(x=x, u=u, tensions=y[:2], force=float(y[2]))

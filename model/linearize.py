@@ -1,0 +1,82 @@
+"""Linearisation of the symbolic model into a python-control ``StateSpace``.
+
+The Jacobians are exact (CasADi's algorithmic differentiation of :class:`GraspModel`'s
+ODE). The Coulomb terms are left out: sign() has no derivative at zero and a zero one
+elsewhere, so the linear model is that of the ``"viscous"`` friction option. Outputs are
+y = [F_g, θ_g] (N, rad).
+
+What the linearisation shows (design page §2): F_s1 + F_s2 ∝ θ_m1 + θ_m2, so the grasp
+force is set by the common mode of the motor angles, and the jaw by the differential
+mode; :func:`modal_split` gives that change of coordinates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import control
+import numpy as np
+
+from .dynamics import GraspModel, ModelOptions
+from .equilibrium import equilibrium
+from .names import INPUTS, STATES
+from .params import GraspParams
+
+LINEAR_OUTPUTS = (("F_g", "N"), ("theta_g", "rad"))
+
+
+def jacobians(model: GraspModel, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(A, B, C, D) of ẋ = f(x, u), y = [F_g, θ_g] at (x, u), from the symbolic model."""
+    A = ca.Function("A", [model.x, model.u], [ca.jacobian(model.xdot, model.x)])
+    B = ca.Function("B", [model.x, model.u], [ca.jacobian(model.xdot, model.u)])
+    y = ca.vertcat(model.y[2], model.x[4])
+    C = ca.Function("C", [model.x, model.u], [ca.jacobian(y, model.x)])
+    D = ca.Function("D", [model.x, model.u], [ca.jacobian(y, model.u)])
+    return tuple(np.array(F(x, u), dtype=float) for F in (A, B, C, D))
+
+
+def linearize(params: GraspParams | None = None, x: np.ndarray | None = None, u: np.ndarray | None = None,
+              theta_g: float = 0.0) -> control.StateSpace:
+    """Linear model at (x, u); by default at the equilibrium holding F_ref at ``theta_g`` [rad].
+
+    Coulomb friction is excluded (the ``"viscous"`` model), so the result is the same on
+    either side of a velocity's zero. Saturation is inactive at any |u| < V_max.
+    """
+    p = params if params is not None else GraspParams()
+    if x is None or u is None:
+        eq = equilibrium(p, theta_g=theta_g)
+        x = eq.x if x is None else x
+        u = eq.u if u is None else u
+    model = GraspModel(p, ModelOptions(friction="viscous"))
+    A, B, C, D = jacobians(model, np.asarray(x, float), np.asarray(u, float))
+    return control.ss(A, B, C, D, states=[s.name for s in STATES], inputs=[s.name for s in INPUTS],
+                      outputs=[n for n, _ in LINEAR_OUTPUTS], name="grasp_twin")
+
+
+@dataclass(frozen=True)
+class Mode:
+    eigenvalue: complex
+    """Pole [1/s]."""
+    frequency: float
+    """Natural frequency |λ| [rad/s]."""
+    damping: float
+    """Damping ratio −Re(λ)/|λ| (1 for a real stable pole, NaN at λ = 0) [–]."""
+
+
+def modes(sys: control.StateSpace) -> list[Mode]:
+    """Eigenvalues with natural frequency and damping, fastest first."""
+    lam = np.linalg.eigvals(sys.A)
+    lam = lam[np.argsort(-np.abs(lam), kind="stable")]
+    tiny = 1e-9 * float(np.max(np.abs(lam)))  # round-off of a structural zero eigenvalue
+    out = []
+    for z in lam:
+        z = complex(0.0) if abs(z) < tiny else z
+        wn = float(abs(z))
+        out.append(Mode(complex(z), wn, float(-z.real / wn) if wn > 0 else float("nan")))
+    return out
+
+
+def modal_split() -> np.ndarray:
+    """T with [θ_c, θ_d] = T·[θ_m1, θ_m2]: common mode (→ F_g) and differential mode (→ θ_g)."""
+    return np.array([[0.5, 0.5], [0.5, -0.5]])

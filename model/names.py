@@ -1,0 +1,72 @@
+"""State, input and output names with units, as data.
+
+Everything that labels a signal (CSV headers, plot axes, ``info`` keys, python-control
+signal names, the observation table) reads these tuples, so a name is spelled once.
+The bounds are physical plausibility limits: a state outside them means the simulation
+has diverged (see :class:`model.simulate.SimulationDiverged`), and the observation
+space of the environment is built from them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Signal:
+    name: str
+    """Identifier used in code, CSV headers and ``info`` dicts."""
+    unit: str
+    """SI unit, as printed in tables and plot labels."""
+    description: str
+    """One line of meaning."""
+    bound: float
+    """Physical plausibility bound: |value| beyond it is divergence, not physics [unit]."""
+
+    @property
+    def label(self) -> str:
+        return f"{self.name} [{self.unit}]"
+
+
+STATES: tuple[Signal, ...] = (
+    Signal("theta_m1", "rad", "motor 1 angle (motor side of the gearbox)", 2.0e3),
+    Signal("omega_m1", "rad/s", "motor 1 angular velocity", 2.0e3),
+    Signal("theta_m2", "rad", "motor 2 angle (motor side of the gearbox)", 2.0e3),
+    Signal("omega_m2", "rad/s", "motor 2 angular velocity", 2.0e3),
+    Signal("theta_g", "rad", "jaw angle", 3.2),
+    Signal("omega_g", "rad/s", "jaw angular velocity", 1.0e4),
+    Signal("I_1", "A", "motor 1 armature current", 20.0),
+    Signal("I_2", "A", "motor 2 armature current", 20.0),
+)
+
+INPUTS: tuple[Signal, ...] = (
+    Signal("V_1", "V", "motor 1 voltage, saturated at ±V_max", 24.0),
+    Signal("V_2", "V", "motor 2 voltage, saturated at ±V_max", 24.0),
+)
+
+OUTPUTS: tuple[Signal, ...] = (
+    Signal("F_s1", "N", "tendon 1 tension", 1.0e4),
+    Signal("F_s2", "N", "tendon 2 tension", 1.0e4),
+    Signal("F_g", "N", "grasp force at the jaw tip", 1.0e4),
+)
+
+STATE_NAMES: tuple[str, ...] = tuple(s.name for s in STATES)
+INPUT_NAMES: tuple[str, ...] = tuple(s.name for s in INPUTS)
+OUTPUT_NAMES: tuple[str, ...] = tuple(s.name for s in OUTPUTS)
+
+#: Columns of ``trajectory.csv``: time, state at t, voltages applied from t to t + T_c,
+#: grasp force and jaw reference at t.
+TRAJECTORY_COLUMNS: tuple[tuple[str, str], ...] = (
+    (("t", "s"),)
+    + tuple((s.name, s.unit) for s in STATES)
+    + tuple((s.name, s.unit) for s in INPUTS)
+    + (("F_g", "N"), ("theta_ref", "rad"))
+)
+
+
+def state_index(name: str) -> int:
+    """Index of a state by name; raises KeyError naming the valid ones."""
+    try:
+        return STATE_NAMES.index(name)
+    except ValueError:
+        raise KeyError(f"unknown state {name!r}; states are {', '.join(STATE_NAMES)}") from None
