@@ -130,7 +130,10 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
     if controller == "hold":
         U = np.tile(eq.u, (steps, 1))
     elif controller.startswith("open-loop:"):
-        U = read_voltages_csv(controller.split(":", 1)[1])
+        try:
+            U = read_voltages_csv(controller.split(":", 1)[1])
+        except (ValueError, OSError) as exc:
+            raise typer.BadParameter(str(exc), param_hint="--controller") from None
         if U.shape[0] < steps:
             raise typer.BadParameter(f"the CSV has {U.shape[0]} rows, fewer than --steps {steps}",
                                      param_hint="--controller")

@@ -142,6 +142,10 @@ class GraspModel:
         self.y = self.z[3:6]
 
         self.ode = ca.Function("grasp_ode", [self.x, self.u], [self.xdot], ["x", "u"], ["xdot"])
+        # The same ODE with the voltage already applied (no saturation): what to solve for a
+        # voltage, e.g. at equilibrium, where a saturated input would make the Jacobian singular.
+        self.ode_applied = ca.Function("grasp_ode_applied", [self.x, v_sym],
+                                       [ca.substitute(xdot_of, tau_sym, tau_f)], ["x", "v"], ["xdot"])
         self.algebraic = ca.Function("grasp_z", [self.x, self.u], [self.z], ["x", "u"], ["z"])
         # F_s and F_g depend on positions alone (rows 4–6 of A·z = b hold no accelerations).
         y_of_x = ca.substitute(self.y, self.u, ca.SX.zeros(self.nu))

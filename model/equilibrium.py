@@ -49,7 +49,7 @@ def _solver(params: GraspParams) -> ca.Function:
     theta_g, force = ca.SX.sym("theta_g"), ca.SX.sym("F")
     x = ca.vertcat(w[0], 0, w[1], 0, theta_g, 0, w[2], w[3])
     u = w[4:6]
-    xdot = model.ode(x, u)
+    xdot = model.ode_applied(x, u)  # solve for the voltage itself; check V_max after
     residual = ca.vertcat(xdot[1], xdot[3], xdot[5], xdot[6], xdot[7], model.outputs(x)[2] - force)
     g = ca.Function("g", [w, ca.vertcat(theta_g, force)], [residual])
     return ca.rootfinder("equilibrium", "newton", g, {"abstol": 1e-12, "max_iter": 20})

@@ -1,0 +1,85 @@
+"""Each grasp command in a smoke run, with assertions on what it writes."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
+from model import TRAJECTORY_COLUMNS, GraspParams, equilibrium, make_simulator, reference_from_seed
+
+runner = CliRunner()
+
+
+def _ok(args):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    return res.output
+
+
+def test_params_json_is_name_to_si_value():
+    out = json.loads(_ok(["params", "--json"]))
+    assert out["R"] == 8.1 and out["k_w"] == pytest.approx(GraspParams().k_w)
+    assert "k_v" in _ok(["params"])
+
+
+def test_params_file_errors_are_reported(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("R = -1\n")
+    res = runner.invoke(app, ["params", "--params", str(f)])
+    assert res.exit_code != 0 and "'R' must be > 0" in res.output
+
+
+def test_simulate_hold_writes_csv_metrics_and_plot(tmp_path):
+    out = json.loads(_ok(["simulate", "--controller", "hold", "--seed", "3", "--steps", "50", "--out",
+                          str(tmp_path), "--json"]))
+    rows = list(csv.reader((tmp_path / "trajectory.csv").open()))
+    assert rows[0] == [n for n, _ in TRAJECTORY_COLUMNS]
+    assert len(rows) == 52 and rows[-1][9:11] == ["", ""]  # N + 1 instants; no voltage after the last
+    eq = equilibrium(theta_g=float(reference_from_seed(3)(0.0)))
+    assert [float(v) for v in rows[1][1:9]] == pytest.approx(eq.x) and float(rows[1][9]) == pytest.approx(eq.u[0])
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["steps"] == 50 and metrics["survived"] and metrics == out["metrics"] | {
+        k: metrics[k] for k in ("controller", "seed", "friction", "reference")}
+    assert (tmp_path / "episode.png").stat().st_size > 10_000
+
+
+def test_simulate_open_loop_replays_the_csv(tmp_path):
+    U = 3.0 + np.random.default_rng(0).normal(0, 1, (30, 2))
+    f = tmp_path / "u.csv"
+    f.write_text("V_1,V_2\n" + "\n".join(f"{float(a)!r},{float(b)!r}" for a, b in U) + "\n")
+    _ok(["simulate", "--controller", f"open-loop:{f}", "--seed", "1", "--steps", "30", "--out", str(tmp_path / "r")])
+    rows = np.array([[float(v) for v in r[:9]] for r in list(csv.reader((tmp_path / "r" / "trajectory.csv").open()))[1:]])
+    x0 = equilibrium(theta_g=float(reference_from_seed(1)(0.0))).x
+    assert np.array_equal(rows[:, 1:9], make_simulator("c").rollout(x0, U))
+    f.write_text("V_1,V_2\n3.0,abc\n")
+    res = runner.invoke(app, ["simulate", "--controller", f"open-loop:{f}", "--steps", "1", "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "V_2 = 'abc' is not a number" in res.output
+
+
+def test_linearize_json_has_the_modes():
+    out = json.loads(_ok(["linearize", "--theta", "0.1", "--json"]))
+    assert np.array(out["A"]).shape == (8, 8) and out["outputs"] == ["F_g", "theta_g"]
+    lam = sorted(m["eigenvalue"][0] for m in out["modes"])
+    assert lam[0] == pytest.approx(-9441, rel=1e-3) and out["modes"][-1]["damping"] is None
+    assert "Coulomb" in _ok(["linearize"])
+
+
+def test_codegen_writes_sources(tmp_path):
+    _ok(["codegen", "--out", str(tmp_path)])
+    assert {p.name for p in tmp_path.iterdir()} == {"grasp_twin.c", "grasp_twin.h", "example.c", "Makefile"}
+
+
+def test_bench_sim_json_reports_ratios_against_numba():
+    out = json.loads(_ok(["bench", "sim", "--steps", "20", "--batch", "20", "--repeats", "3", "--json"]))
+    assert set(out["per_step_us"]) >= {"numba", "c", "c_batch", "casadi"}
+    assert set(out["ratio_vs_numba"]) >= {"c", "c_batch"}
+    us = out["per_step_us"]
+    assert out["ratio_vs_numba"]["c_batch"] == pytest.approx(us["numba"] / us["c_batch"])
+
+
+def test_demo_writes_its_run_folder(tmp_path):
+    out = _ok(["demo", "--out", str(tmp_path), "--steps", "100"])
+    assert "Modes" in out and (tmp_path / "trajectory.csv").exists() and (tmp_path / "episode.png").exists()

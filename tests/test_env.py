@@ -1,0 +1,135 @@
+"""GraspForce-v0 against Gymnasium's conformance suite and the design page §5."""
+
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from model.env import ENV_ID, GraspForceEnv, observation_labels
+from model.equilibrium import equilibrium
+from model.reference import reference_from_seed
+
+
+@pytest.fixture
+def env():
+    return GraspForceEnv()
+
+
+def test_check_env_with_warnings_as_errors_save_the_normalisation_advice():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # The env keeps volts; RescaleAction gives learners [−1, 1] (see its docstring).
+        warnings.filterwarnings("ignore", message=".*recommend using a symmetric and normalized space.*")
+        check_env(gym.make(ENV_ID).unwrapped)  # made, so that it has a spec
+        check_env(gym.make(ENV_ID, observation="proximal").unwrapped)
+
+
+def test_registered_with_a_string_entry_point():
+    spec = gym.spec(ENV_ID)
+    assert spec.entry_point == "model.env:GraspForceEnv"
+    e = gym.make(ENV_ID, lambda_F=0.01, max_steps=5)
+    assert e.unwrapped.config.lambda_F == 0.01
+
+
+def test_same_seed_same_episode_step_for_step():
+    a, b = GraspForceEnv(), GraspForceEnv()
+    oa, _ = a.reset(seed=11)
+    ob, _ = b.reset(seed=11)
+    assert np.array_equal(oa, ob)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        act = rng.uniform(-4, 4, 2).astype(np.float32) + 3.0
+        ra, rb = a.step(act), b.step(act)
+        assert np.array_equal(ra[0], rb[0]) and ra[1:4] == rb[1:4] and ra[4] == rb[4]
+    oc, _ = a.reset(seed=12)
+    assert not np.array_equal(oc, oa)
+
+
+def test_reset_is_the_equilibrium_at_the_references_start(env):
+    obs, info = env.reset(seed=5)
+    ref = env.reference
+    eq = equilibrium(theta_g=float(ref(0.0)))
+    assert np.array_equal(env.x, eq.x)
+    assert info["theta_ref"] == ref(0.0) and info["force_err"] == pytest.approx(0.0, abs=1e-12)
+    assert obs[9] == np.float32(ref(0.0)) and obs[11] == np.float32(ref.rate(0.0))
+    given = reference_from_seed(99)
+    env.reset(options={"reference": given})
+    assert env.reference is given
+
+
+def test_reward_is_the_design_page_equation():
+    env = GraspForceEnv(lambda_F=0.02, lambda_theta=2.0)
+    env.reset(seed=1)
+    _, r, _, _, info = env.step(np.array([5.0, 1.0], np.float32))
+    assert r == pytest.approx(-(0.02 * abs(info["force_err"]) + 2.0 * abs(info["angle_err"])), rel=1e-12)
+    assert info["t"] == pytest.approx(1e-3) and info["theta_ref"] == pytest.approx(env.reference(1e-3))
+    assert info["F_g"] == pytest.approx(env.sim.outputs(env.x)[2])
+
+
+def test_losing_the_grasp_terminates_and_the_clock_truncates():
+    env = GraspForceEnv()
+    env.reset(seed=2)
+    for k in range(200):
+        _, _, term, trunc, info = env.step(np.array([24.0, 24.0], np.float32))  # squeeze: force rises
+        if term:
+            break
+    assert term and not trunc and info["force_err"] > 2.5
+    short = GraspForceEnv(max_steps=3)
+    short.reset(seed=2)
+    outs = [short.step(np.array(short.sim.model.params.V_max * 0 + equilibrium().u, np.float32)) for _ in range(3)]
+    assert [o[3] for o in outs] == [False, False, True] and not any(o[2] for o in outs)
+
+
+def test_bad_actions(env):
+    env.reset(seed=3)
+    x = env.x.copy()
+    for bad in ([np.nan, 3.0], [3.0, np.inf]):
+        with pytest.raises(ValueError, match=r"finite voltages \[V\]"):
+            env.step(np.array(bad, np.float32))
+        assert np.array_equal(env.x, x) and env.steps == 0  # state untouched
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(3, np.float32))
+    # a finite action beyond the box saturates at ±V_max in the actuator model
+    a, b = GraspForceEnv(), GraspForceEnv()
+    a.reset(seed=3)
+    b.reset(seed=3)
+    assert np.array_equal(a.step(np.array([100.0, -100.0]))[0], b.step(np.array([24.0, -24.0]))[0])
+
+
+def test_pickle_round_trip_continues_identically(env):
+    env.reset(seed=4)
+    env.step(np.array([3.5, 2.5], np.float32))
+    clone = pickle.loads(pickle.dumps(env))
+    for _ in range(5):
+        act = np.array([3.2, 2.8], np.float32)
+        assert np.array_equal(env.step(act)[0], clone.step(act)[0])
+    assert np.array_equal(env.np_random.random(3), clone.np_random.random(3))
+
+
+def test_observation_variants_and_spaces():
+    full, prox = GraspForceEnv(), GraspForceEnv(observation="proximal")
+    assert full.observation_space.shape == (12,) and prox.observation_space.shape == (9,)
+    names = [n for n, _ in observation_labels("proximal")]
+    assert "theta_g" not in names and "omega_g" not in names and "angle_err" not in names
+    assert np.all(np.isfinite(full.observation_space.high)) and full.action_space.high[0] == 24.0
+    of, _ = full.reset(seed=6)
+    op, _ = prox.reset(seed=6)
+    keep = [n for n, _ in observation_labels("full")]
+    assert np.array_equal(op, of[[keep.index(n) for n in names]])
+
+
+def test_info_keys_are_the_same_at_reset_and_step(env):
+    _, i0 = env.reset(seed=0)
+    i1 = env.step(np.zeros(2, np.float32))[4]
+    assert set(i0) == set(i1) == {"F_g", "theta_ref", "force_err", "angle_err", "t"}
+
+
+@pytest.mark.parametrize("kwargs, match", [({"lambda_F": -1.0}, "lambda_F"), ({"observation": "x"}, "observation"),
+                                           ({"max_steps": 0}, "max_steps"), ({"backend": "gpu"}, "backend"),
+                                           ({"friction": "tanh"}, "friction"), ({"params": {"R": -1.0}}, "'R'")])
+def test_bad_settings_are_refused(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        GraspForceEnv(**kwargs)
