@@ -7,6 +7,7 @@ every higher package.
 """
 
 from .dynamics import DT_SUBSTEP, FRICTION_LAWS, SUBSTEPS, T_CONTROL, GraspModel, ModelOptions, coulomb_quanta
+from .env import ENV_ID, EnvConfig, GraspForceEnv, register_envs  # importing model registers GraspForce-v0
 from .equilibrium import Equilibrium, equilibrium
 from .linearize import linearize, modes
 from .metrics import EpisodeMetrics, episode_metrics
@@ -17,7 +18,7 @@ from .simulate import BACKENDS, SimulationDiverged, Simulator, make_simulator
 
 __all__ = [
     "DT_SUBSTEP", "FRICTION_LAWS", "SUBSTEPS", "T_CONTROL", "GraspModel", "ModelOptions", "coulomb_quanta",
-    "Equilibrium", "equilibrium", "linearize", "modes", "EpisodeMetrics", "episode_metrics", "INPUTS",
+    "ENV_ID", "EnvConfig", "GraspForceEnv", "register_envs", "Equilibrium", "equilibrium", "linearize", "modes", "EpisodeMetrics", "episode_metrics", "INPUTS",
     "OUTPUTS", "STATE_NAMES", "STATES", "TRAJECTORY_COLUMNS", "GraspParams", "ParameterError", "Reference",
     "reference_from_seed", "sample_reference", "BACKENDS", "SimulationDiverged", "Simulator", "make_simulator",
 ]

@@ -221,7 +221,8 @@ ENV_ID = "GraspForce-v0"
 
 
 def register_envs() -> None:
-    """Register ``GraspForce-v0`` (idempotent); also Gymnasium's plugin hook for this package."""
+    """Register ``GraspForce-v0`` (idempotent). Importing ``model`` does it; so does
+    ``gymnasium.make("model.env:GraspForce-v0")``, which imports this module first."""
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="model.env:GraspForceEnv")
 

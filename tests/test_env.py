@@ -133,3 +133,12 @@ def test_info_keys_are_the_same_at_reset_and_step(env):
 def test_bad_settings_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         GraspForceEnv(**kwargs)
+
+
+def test_made_by_module_path_without_a_prior_import():
+    import subprocess
+    import sys
+
+    code = "import gymnasium as g; e = g.make('model.env:GraspForce-v0'); print(type(e.unwrapped).__name__)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "GraspForceEnv"
