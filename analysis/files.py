@@ -20,7 +20,7 @@ import numpy as np
 
 from model.names import INPUT_NAMES, TRAJECTORY_COLUMNS
 
-from .episode import Episode
+from model.episode import Episode
 
 
 def _atomic_text(path: Path, text: str) -> None:

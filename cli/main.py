@@ -119,7 +119,8 @@ def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equili
 
 # --- simulate ---------------------------------------------------------------------------
 def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: str) -> dict[str, Any]:
-    from analysis import plot_episode, read_voltages_csv, run_open_loop, write_episode
+    from analysis import plot_episode, read_voltages_csv, write_episode
+    from model.episode import run_open_loop
     from model.dynamics import ModelOptions
     from model.equilibrium import equilibrium
     from model.reference import reference_from_seed

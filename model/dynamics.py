@@ -152,6 +152,7 @@ class GraspModel:
         if ca.depends_on(y_of_x, self.velocities):
             raise AssertionError("tendon forces must not depend on velocities")
         self.outputs = ca.Function("grasp_outputs", [self.x], [y_of_x], ["x"], ["y"])
+        self.grasp_force_fn = ca.Function("grasp_force", [self.x], [y_of_x[2]], ["x"], ["F_g"])
         # Euler substep x + Δt·f, written as M·x + N·v + G·τ_f with the constant matrices
         # evaluated once (exact: the map is affine in x, v, τ_f); the C and Numba kernels
         # are emitted from this form, and the tests hold it against x + Δt·ode(x, u).

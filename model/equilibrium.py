@@ -5,6 +5,11 @@ solves f(x, u) = 0 with θ_g and F_g prescribed. The unknowns w = [θ_m1, θ_m2,
 V_1, V_2] satisfy the five non-trivial rows of ẋ = f(x, u) = 0 (both motor accelerations,
 the jaw acceleration and both current rates) and F_g(x) = F. A CasADi Newton rootfinder
 solves them on the symbolic model; the model is linear at rest, so one step converges.
+
+The same solve with the jaw sliding at ω_g (the motors at ±τ·r_p·ω_g/r_s, which keeps
+θ_m1 + θ_m2 and so F_g constant) gives the quasi-steady state of a moving jaw: zero
+accelerations with viscous and Coulomb friction at those velocities. It is the
+feedforward of the classical controllers (:func:`steady_motion`).
 """
 
 from __future__ import annotations
@@ -46,30 +51,41 @@ def _model(params: GraspParams) -> GraspModel:
 def _solver(params: GraspParams) -> ca.Function:
     model = _model(params)
     w = ca.SX.sym("w", 6)
-    theta_g, force = ca.SX.sym("theta_g"), ca.SX.sym("F")
-    x = ca.vertcat(w[0], 0, w[1], 0, theta_g, 0, w[2], w[3])
+    theta_g, force, omega_g = ca.SX.sym("theta_g"), ca.SX.sym("F"), ca.SX.sym("omega_g")
+    omega_m = params.gear_ratio * params.r_p / params.r_s * omega_g
+    x = ca.vertcat(w[0], omega_m, w[1], -omega_m, theta_g, omega_g, w[2], w[3])
     u = w[4:6]
     xdot = model.ode_applied(x, u)  # solve for the voltage itself; check V_max after
     residual = ca.vertcat(xdot[1], xdot[3], xdot[5], xdot[6], xdot[7], model.outputs(x)[2] - force)
-    g = ca.Function("g", [w, ca.vertcat(theta_g, force)], [residual])
+    g = ca.Function("g", [w, ca.vertcat(theta_g, force, omega_g)], [residual])
     return ca.rootfinder("equilibrium", "newton", g, {"abstol": 1e-12, "max_iter": 20})
 
 
 def equilibrium(params: GraspParams | None = None, theta_g: float = 0.0, force: float | None = None) -> Equilibrium:
     """The rest state holding ``force`` [N] (default F_ref) at jaw angle ``theta_g`` [rad]."""
+    return steady_motion(params, theta_g, 0.0, force)
+
+
+def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega_g: float = 0.0,
+                  force: float | None = None) -> Equilibrium:
+    """Quasi-steady state holding ``force`` [N] with the jaw at ``theta_g`` [rad] sliding at
+    ``omega_g`` [rad/s]: zero accelerations, friction included (``omega_g = 0`` is rest)."""
     p = params if params is not None else GraspParams()
     F = p.F_ref if force is None else float(force)
-    if not np.isfinite(theta_g) or not np.isfinite(F):
-        raise ValueError(f"equilibrium needs finite theta_g [rad] and force [N], got {theta_g!r}, {F!r}")
+    if not (np.isfinite(theta_g) and np.isfinite(F) and np.isfinite(omega_g)):
+        raise ValueError(f"equilibrium needs finite theta_g [rad], omega_g [rad/s] and force [N], "
+                         f"got {theta_g!r}, {omega_g!r}, {F!r}")
     # Initial guess from the design page's closed form; Newton refines it on the model.
     Fs = F * p.r_tip / p.r_p
     th = p.gear_ratio / p.r_s * (Fs / p.k_w)
     i0 = p.r_s * Fs / (p.gear_ratio * p.eta * p.k_t)
     guess = [th, th, i0, i0, p.R * i0, p.R * i0]
-    w = np.asarray(_solver(p)(guess, [theta_g, F]), dtype=float).ravel()
-    x = np.array([w[0], 0.0, w[1], 0.0, theta_g, 0.0, w[2], w[3]])
+    w = np.asarray(_solver(p)(guess, [theta_g, F, omega_g]), dtype=float).ravel()
+    omega_m = p.gear_ratio * p.r_p / p.r_s * omega_g
+    x = np.array([w[0], omega_m, w[1], -omega_m, theta_g, omega_g, w[2], w[3]])
     u = w[4:6].copy()
     if np.any(np.abs(u) > p.V_max):
-        raise ValueError(f"holding F_g = {F} N at theta_g = {theta_g} rad needs {u} V, beyond V_max = {p.V_max} V")
+        raise ValueError(f"holding F_g = {F} N at theta_g = {theta_g} rad, omega_g = {omega_g} rad/s needs {u} V, "
+                         f"beyond V_max = {p.V_max} V")
     y = np.asarray(_model(p).outputs(x), dtype=float).ravel()
     return Equilibrium(x=x, u=u, tensions=y[:2], force=float(y[2]))

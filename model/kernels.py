@@ -18,7 +18,9 @@ from __future__ import annotations
 
 from .dynamics import DT_SUBSTEP, SUBSTEPS, GraspModel
 from .emit import emit
-from .names import STATES
+from .names import STATE_NAMES, STATES
+
+_THETA_G = STATE_NAMES.index("theta_g")
 
 
 def _indent(lines: list[str], n: int) -> str:
@@ -39,6 +41,8 @@ def c_source(model: GraspModel) -> str:
     subb, nwb = emit(model.substep_saturated_serial, "c", lambda a, i: f"s[{i}][b]" if a == 0 else f"v[{i}][b]",
                      lambda a, i: f"t[{i}][b]")
     outl, nwo = emit(model.outputs, "c", lambda a, i: f"x[{i}]", lambda a, i: f"y[{i}]")
+    # Grasp force of lane b of the block's new state, for the cost.
+    fgl, nwf = emit(model.grasp_force_fn, "c", lambda a, i: f"t[{i}][b]", lambda a, i: "fg", prefix="f")
     decl = lambda n, w="w": "double " + ", ".join(f"{w}{i}" for i in range(n)) + ";"  # noqa: E731
     svars = ", ".join(f"s{i} = x0[{i}]" for i in range(nx))
     nvars = ", ".join(f"n{i}" for i in range(nx))
@@ -119,6 +123,49 @@ int grasp_step_batch(int n, const double *X0, const double *U, double *X1, int *
     return bad_count;
 }}
 
+/* Cost of n voltage sequences U[n][H][GRASP_NU] from the same x0: the sum over every substep of
+ * w_theta·|theta_g − ref| + w_F·|F_g − F_ref|, ref[H·GRASP_SUBSTEPS] the reference at each
+ * substep's end. Non-finite final states give cost = +inf and are counted in the return value. */
+int grasp_cost_batch(int n, int H, const double *x0, const double *U, const double *ref,
+                     double w_theta, double w_F, double F_ref, double *cost) {{
+    int bad_count = 0;
+    for (int j0 = 0; j0 < n; j0 += GRASP_BLOCK) {{
+        double s[GRASP_NX][GRASP_BLOCK], v[GRASP_NU][GRASP_BLOCK], t[GRASP_NX][GRASP_BLOCK], acc[GRASP_BLOCK];
+        for (int b = 0; b < GRASP_BLOCK; ++b) {{
+            for (int i = 0; i < GRASP_NX; ++i) s[i][b] = x0[i];
+            acc[b] = 0.0;
+        }}
+        for (int h = 0; h < H; ++h) {{
+            for (int b = 0; b < GRASP_BLOCK; ++b) {{
+                int j = ((j0 + b < n) ? j0 + b : n - 1) * H + h;
+                {decl(nws, "q")}
+{_indent(satb, 16)}
+            }}
+            for (int k = 0; k < GRASP_SUBSTEPS; ++k) {{
+                const double r = ref[h * GRASP_SUBSTEPS + k];
+                for (int b = 0; b < GRASP_BLOCK; ++b) {{
+                    {decl(nwb)}
+                    {decl(nwf, "f")}
+                    double fg;
+{_indent(subb, 20)}
+{_indent(fgl, 20)}
+                    acc[b] += w_theta * fabs(t[{_THETA_G}][b] - r) + w_F * fabs(fg - F_ref);
+                }}
+                for (int i = 0; i < GRASP_NX; ++i)
+                    for (int b = 0; b < GRASP_BLOCK; ++b) s[i][b] = t[i][b];
+            }}
+        }}
+        for (int b = 0; b < GRASP_BLOCK && j0 + b < n; ++b) {{
+            double xb[GRASP_NX];
+            for (int i = 0; i < GRASP_NX; ++i) xb[i] = s[i][b];
+            int bad = grasp_check(xb) != 0;
+            cost[j0 + b] = bad ? INFINITY : acc[b];
+            bad_count += bad;
+        }}
+    }}
+    return bad_count;
+}}
+
 void grasp_outputs(const double *x, double *y) {{
     {decl(nwo)}
 {_indent(outl, 4)}
@@ -145,6 +192,9 @@ int grasp_control_step(const double *x, const double *u, double *x_next);
 int grasp_rollout(const double *x0, const double *U, int n, double *X);
 /* n trajectories, one control step each; status[j] as grasp_control_step's. Returns how many diverged. */
 int grasp_step_batch(int n, const double *X, const double *U, double *X_next, int *status);
+/* Cost of n voltage sequences over H control steps (see grasp_twin.c). Returns how many diverged. */
+int grasp_cost_batch(int n, int H, const double *x0, const double *U, const double *ref,
+                     double w_theta, double w_F, double F_ref, double *cost);
 /* y = [F_s1, F_s2, F_g] at x. */
 void grasp_outputs(const double *x, double *y);
 
@@ -158,6 +208,9 @@ def numba_source(model: GraspModel) -> str:
     sub, _ = emit(model.substep_saturated, "py", lambda a, i: f"s{i}" if a == 0 else f"v{i}",
                   lambda a, i: f"n{i}")
     outl, _ = emit(model.outputs, "py", lambda a, i: f"x[{i}]", lambda a, i: f"y[{i}]")
+    satj, _ = emit(model.saturate, "py", lambda a, i: f"U[j, h, {i}]", lambda a, i: f"v{i}", prefix="q")
+    fgl, _ = emit(model.grasp_force_fn, "py", lambda a, i: f"s{i}", lambda a, i: "fg", prefix="f")
+    load_x0 = "\n".join(f"        s{i} = x0[{i}]" for i in range(nx))
     load = "\n".join(f"    s{i} = x[{i}]" for i in range(nx))
     copy_back = "\n".join(f"        s{i} = n{i}" for i in range(nx))
     store = "\n".join(f"    out[{i}] = s{i}" for i in range(nx))
@@ -189,6 +242,21 @@ def rollout(x0, U, X):
 def step_batch(X, U, out):
     for j in range(X.shape[0]):
         control_step(X[j], U[j], out[j])
+
+
+@njit(fastmath=True, cache=True)
+def cost_batch(x0, U, ref, w_theta, w_F, F_ref, cost):
+    for j in range(U.shape[0]):
+{load_x0}
+        acc = 0.0
+        for h in range(U.shape[1]):
+{_indent(satj, 12)}
+            for k in range(SUBSTEPS):
+{_indent(sub, 16)}
+{_indent([f"s{i} = n{i}" for i in range(nx)], 16)}
+{_indent(fgl, 16)}
+                acc += w_theta * abs(s{_THETA_G} - ref[h * SUBSTEPS + k]) + w_F * abs(fg - F_ref)
+        cost[j] = acc
 
 
 @njit(fastmath=True, cache=True)
@@ -257,6 +325,30 @@ static PyObject *py_step_batch(PyObject *self, PyObject *const *a, Py_ssize_t n)
     return PyLong_FromLong(r);
 }
 
+static PyObject *py_cost_batch(PyObject *self, PyObject *const *a, Py_ssize_t n) {
+    (void)self;
+    Py_buffer x, u, r, c;
+    if (n != 7) { PyErr_SetString(PyExc_TypeError, "cost_batch(x0, U, ref, w_theta, w_F, F_ref, cost)"); return NULL; }
+    double w_theta = PyFloat_AsDouble(a[3]), w_F = PyFloat_AsDouble(a[4]), F_ref = PyFloat_AsDouble(a[5]);
+    if (PyErr_Occurred()) return NULL;
+    if (arg(a[0], &x, GRASP_NX, 0, "x0") < 0) return NULL;
+    if (arg(a[6], &c, 0, 1, "cost") < 0) { PyBuffer_Release(&x); return NULL; }
+    Py_ssize_t m = c.len / 8;
+    if (arg(a[1], &u, 0, 0, "U") < 0) { PyBuffer_Release(&x); PyBuffer_Release(&c); return NULL; }
+    Py_ssize_t H = m > 0 ? u.len / (8 * GRASP_NU * m) : 0;
+    if (H < 1 || u.len != 8 * GRASP_NU * m * H) {
+        PyErr_SetString(PyExc_ValueError, "U must hold len(cost) x H x GRASP_NU values");
+        PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
+    }
+    if (arg(a[2], &r, H * GRASP_SUBSTEPS, 0, "ref") < 0) {
+        PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
+    }
+    int bad = grasp_cost_batch((int)m, (int)H, (const double *)x.buf, (const double *)u.buf, (const double *)r.buf,
+                               w_theta, w_F, F_ref, (double *)c.buf);
+    PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&r); PyBuffer_Release(&c);
+    return PyLong_FromLong(bad);
+}
+
 static PyObject *py_outputs(PyObject *self, PyObject *const *a, Py_ssize_t n) {
     (void)self;
     Py_buffer x, y;
@@ -272,6 +364,8 @@ static PyMethodDef methods[] = {
     {"step", (PyCFunction)(void (*)(void))py_step, METH_FASTCALL, "step(x, u, out) -> status"},
     {"rollout", (PyCFunction)(void (*)(void))py_rollout, METH_FASTCALL, "rollout(x0, U, X) -> status"},
     {"step_batch", (PyCFunction)(void (*)(void))py_step_batch, METH_FASTCALL, "step_batch(X, U, out, status) -> n_bad"},
+    {"cost_batch", (PyCFunction)(void (*)(void))py_cost_batch, METH_FASTCALL,
+     "cost_batch(x0, U, ref, w_theta, w_F, F_ref, cost) -> n_bad"},
     {"outputs", (PyCFunction)(void (*)(void))py_outputs, METH_FASTCALL, "outputs(x, y)"},
     {NULL, NULL, 0, NULL},
 };

@@ -127,6 +127,38 @@ class Simulator:
             raise self._diverged(X[j], U[j], 0, trajectory=j)
         return out
 
+    def horizon_cost(self, x0: np.ndarray, U: np.ndarray, ref: np.ndarray, w_theta: float, w_F: float) -> np.ndarray:
+        """Cost of n voltage sequences U (n, H, nu) [V] from x0, summed over every substep:
+
+            J = Σ_h Σ_j  w_θ·|θ_g(t_hj) − ref[h·SUBSTEPS + j]| + w_F·|F_g(t_hj) − F_ref|
+
+        with ref [rad] the reference at each substep's end, shape (H·SUBSTEPS,). This is the
+        receding-horizon oracle's objective (the paper's eq. for J(V)).
+        """
+        x0 = self._check_state(x0, "x0")
+        U = self._check_u(U, "U")
+        if U.ndim != 3:
+            raise ValueError(f"U must have shape (n, H, {self.nu}), got {U.shape}")
+        ref = np.ascontiguousarray(ref, dtype=np.float64)
+        if ref.shape != (U.shape[1] * SUBSTEPS,) or not np.all(np.isfinite(ref)):
+            raise ValueError(f"ref must hold {U.shape[1] * SUBSTEPS} finite angles [rad], got shape {ref.shape}")
+        cost = np.empty(U.shape[0])
+        self._horizon_cost(x0, U, ref, float(w_theta), float(w_F), cost)
+        if not np.all(np.isfinite(cost)):
+            j = int(np.argmin(np.isfinite(cost)))
+            raise self._diverged(x0, U[j, 0], 0, trajectory=j)
+        return cost
+
+    def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost) -> None:
+        F_ref = self.model.params.F_ref
+        for j in range(U.shape[0]):
+            x, acc = x0, 0.0
+            for h in range(U.shape[1]):
+                for k in range(SUBSTEPS):
+                    x = np.asarray(self.model.substep(x, U[j, h]), dtype=float).ravel()
+                    acc += w_theta * abs(x[4] - ref[h * SUBSTEPS + k]) + w_F * abs(self.model.grasp_force(x) - F_ref)
+            cost[j] = acc
+
     def outputs(self, x: np.ndarray) -> np.ndarray:
         """[F_s1, F_s2, F_g] at x [N] (rows for a batch)."""
         x = np.asarray(x, dtype=float)
@@ -185,6 +217,9 @@ class NumbaSimulator(Simulator):
         self._mod.step_batch(X, U, out)
         return out
 
+    def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost) -> None:
+        self._mod.cost_batch(x0, U, ref, w_theta, w_F, self.model.params.F_ref, cost)
+
 
 class CSimulator(Simulator):
     """Generated C as a CPython extension; ``step_batch`` is vectorised across trajectories."""
@@ -210,6 +245,9 @@ class CSimulator(Simulator):
         out = np.empty_like(X)
         self._ext.step_batch(X, U, out, np.zeros(X.shape[0], dtype=np.intc))
         return out
+
+    def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost) -> None:
+        self._ext.cost_batch(x0, U, ref, w_theta, w_F, self.model.params.F_ref, cost)
 
     def outputs(self, x: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float64)

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.dynamics import T_CONTROL
-from model.metrics import EpisodeMetrics, episode_metrics
-from model.reference import Reference
-from model.simulate import Simulator
+from .dynamics import T_CONTROL
+from .metrics import EpisodeMetrics, episode_metrics
+from .reference import Reference
+from .simulate import Simulator
 
 
 @dataclass(frozen=True)

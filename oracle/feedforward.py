@@ -1,0 +1,40 @@
+"""Reference feedforward from the model: the quasi-steady state of a jaw sliding along θ_ref.
+
+For the jaw at θ_g moving at ω_g with F_g = F_ref, :func:`model.equilibrium.steady_motion`
+gives the state and voltages with zero accelerations, viscous and Coulomb friction
+included. Those are affine in (θ_g, ω_g) on each side of ω_g = 0, with a Coulomb step at
+zero:  x_ff = x_0 + a·θ_g + b·ω_g + c·sign(ω_g)  (and the same for u_ff). The four
+vectors are read off five solves of the model at construction; :meth:`at` then costs a
+few multiply-adds per control step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from model.equilibrium import steady_motion
+from model.params import GraspParams
+from model.reference import Reference
+
+
+class Feedforward:
+    def __init__(self, params: GraspParams) -> None:
+        def xu(theta: float, omega: float) -> np.ndarray:
+            e = steady_motion(params, theta_g=theta, omega_g=omega)
+            return np.concatenate([e.x, e.u])
+
+        base = xu(0.0, 0.0)
+        self._x0 = base
+        self._a = xu(1.0, 0.0) - base
+        self._b = xu(0.0, 2.0) - xu(0.0, 1.0)
+        self._c = xu(0.0, 1.0) - base - self._b
+        self.nx = len(base) - 2
+
+    def at(self, theta_g: float, omega_g: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x_ff, u_ff) for the jaw at ``theta_g`` [rad] sliding at ``omega_g`` [rad/s]."""
+        v = self._x0 + self._a * theta_g + self._b * omega_g + self._c * np.sign(omega_g)
+        return v[: self.nx], v[self.nx:]
+
+    def along(self, reference: Reference, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x_ff, u_ff) on the reference at time t [s]."""
+        return self.at(float(reference(t)), float(reference.rate(t)))
