@@ -32,6 +32,46 @@ def plot_episode(episodes: Episode | Mapping[str, Episode], path: str | Path, ti
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_evaluation(result: dict, path: str | Path) -> Path:
+    """Per-reference angle error [% of stroke] and largest force error [N] of an evaluation."""
+    rows = result["per_reference"]
+    seeds = [r["seed"] for r in rows]
+    fig, (ax_a, ax_f) = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax_a.bar(range(len(rows)), [r["angle_err_pct"] or 0.0 for r in rows])
+    ax_f.bar(range(len(rows)), [r["force_err_max_N"] for r in rows], color="C1")
+    for ax, lab in ((ax_a, "angle error [% of stroke]"), (ax_f, "max |F_g − F_ref| [N]")):
+        ax.set_xticks(range(len(rows)), [str(s) for s in seeds], fontsize=7)
+        ax.set_xlabel("reference seed")
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3, axis="y")
+    fig.suptitle(f"{result['controller']}, {result['steps']} steps per reference")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_front(x: list[float], y: list[float], labels: list[str], xlabel: str, ylabel: str, path: str | Path,
+               highlight: int | None = None, logx: bool = True, logy: bool = True) -> Path:
+    """A labelled curve (a Pareto front or a sweep), one point highlighted."""
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    ax.plot(x, y, "o-")
+    for xi, yi, lab in zip(x, y, labels):
+        ax.annotate(lab, (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    if highlight is not None:
+        ax.plot([x[highlight]], [y[highlight]], "r*", ms=14, label="knee")
+        ax.legend()
+    ax.set_xscale("log" if logx else "linear")
+    ax.set_yscale("log" if logy else "linear")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

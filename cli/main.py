@@ -118,19 +118,45 @@ def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equili
 
 
 # --- simulate ---------------------------------------------------------------------------
-def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: str) -> dict[str, Any]:
+SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Controller setting NAME=VALUE (repeatable).")]
+ControllerOpt = Annotated[str, typer.Option(
+    help="hold | open-loop:FILE.csv (header V_1,V_2, one row per step) | pid | lqr | cmaes | mpc")]
+
+
+def _settings(pairs: list[str] | None) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for pair in pairs or []:
+        name, sep, value = pair.partition("=")
+        if not sep:
+            raise typer.BadParameter(f"expected NAME=VALUE, got {pair!r}", param_hint="--set")
+        try:
+            out[name] = json.loads(value)
+        except json.JSONDecodeError:
+            out[name] = value
+    return out
+
+
+def _spec(controller: str, pairs: list[str] | None):
+    from oracle.registry import ControllerSpec
+
+    try:
+        return ControllerSpec(controller, _settings(pairs))
+    except (ValueError, TypeError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--controller/--set") from None
+
+
+def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: str,
+              settings: list[str] | None = None) -> dict[str, Any]:
     from analysis import plot_episode, read_voltages_csv, write_episode
-    from model.episode import run_open_loop
     from model.dynamics import ModelOptions
+    from model.episode import run_open_loop
     from model.equilibrium import equilibrium
     from model.reference import reference_from_seed
     from model.simulate import make_simulator
 
     ref = reference_from_seed(seed)
-    eq = equilibrium(p, theta_g=float(ref(0.0)))
-    if controller == "hold":
-        U = np.tile(eq.u, (steps, 1))
-    elif controller.startswith("open-loop:"):
+    extra: dict[str, Any] = {"controller": controller, "seed": seed, "friction": friction, "reference": ref.to_dict()}
+    if controller.startswith("open-loop:"):
         try:
             U = read_voltages_csv(controller.split(":", 1)[1])
         except (ValueError, OSError) as exc:
@@ -138,31 +164,36 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
         if U.shape[0] < steps:
             raise typer.BadParameter(f"the CSV has {U.shape[0]} rows, fewer than --steps {steps}",
                                      param_hint="--controller")
-        U = U[:steps]
+        eq = equilibrium(p, theta_g=float(ref(0.0)))
+        sim = make_simulator("c", p, ModelOptions(friction=friction))  # type: ignore[arg-type]
+        ep = run_open_loop(sim, ref, eq.x, U[:steps])
     else:
-        raise typer.BadParameter(f"unknown controller {controller!r}; use hold or open-loop:FILE.csv",
-                                 param_hint="--controller")
-    sim = make_simulator("c", p, ModelOptions(friction=friction))  # type: ignore[arg-type]
-    ep = run_open_loop(sim, ref, eq.x, U)
-    extra = {"controller": controller, "seed": seed, "friction": friction, "reference": ref.to_dict()}
+        from oracle.harness import run_closed_loop
+        from oracle.registry import make_controller
+
+        spec = _spec(controller, settings)
+        res = run_closed_loop(make_controller(spec, p, friction), ref, steps, p, friction)
+        ep = res.episode
+        extra |= res.compute_stats() | {"settings": spec.settings}
     files = write_episode(ep, out, extra)
     files["plot"] = plot_episode(ep, out / "episode.png", title=f"{controller}, seed {seed}")
-    return {"metrics": ep.metrics().to_dict(), "files": {k: str(v) for k, v in files.items()}}
+    return {"metrics": ep.metrics().to_dict() | {k: v for k, v in extra.items() if k.startswith("compute")},
+            "files": {k: str(v) for k, v in files.items()}}
 
 
 @app.command()
 def simulate(
-    controller: Annotated[str, typer.Option(help="hold | open-loop:FILE.csv (header V_1,V_2, one row per step)")]
-    = "hold",
+    controller: ControllerOpt = "hold",
     seed: Annotated[int, typer.Option(help="Seed of the reference.")] = 0,
     steps: Annotated[int, typer.Option(min=1, help="Control steps of 1 ms.")] = 3000,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/simulate"),
     friction: Annotated[str, typer.Option(help="sign | stick-slip | viscous")] = "sign",
+    settings: SetOpt = None,
     params_file: ParamsOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run a controller from the equilibrium at the reference's start; write CSV, metrics and a plot."""
-    res = _simulate(controller, seed, steps, out, _params(params_file), friction)
+    res = _simulate(controller, seed, steps, out, _params(params_file), friction, settings)
     if as_json:
         _emit_json(res)
         return
@@ -171,13 +202,164 @@ def simulate(
 
 
 def _print_metrics(m: dict[str, Any], title: str) -> None:
+    _print_table({"": m}, title)
+
+
+def _print_table(rows: dict[str, dict[str, Any]], title: str) -> None:
+    """One row per controller: metrics of an episode, or mean/worst of an evaluation."""
     table = Table(title=title)
-    for col in ("force err mean [%]", "force err max [N]", "angle err [%]", "angle err [rad]", "survived"):
+    cols = ("controller", "force err mean [%]", "force err max [N]", "angle err [%]", "angle err [rad]",
+            "survived", "compute median [ms]", "compute p99 [ms]")
+    for col in cols:
         table.add_column(col, justify="right")
-    pct = "–" if m["angle_err_pct"] is None else f"{m['angle_err_pct']:.3g}"
-    table.add_row(f"{m['force_err_mean_pct']:.3g}", f"{m['force_err_max_N']:.3g}", pct,
-                  f"{m['angle_err_mean_rad']:.3g}", str(m["survived"]))
+
+    def cell(v: Any, fmt: str = ".3g") -> str:
+        if v is None:
+            return "–"
+        if isinstance(v, dict) and "mean" in v:
+            return f"{v['mean']:{fmt}} / {v['worst']:{fmt}}"
+        if isinstance(v, dict):
+            return f"{v['count']}/{v['of']}"
+        return f"{v:{fmt}}" if isinstance(v, float) else str(v)
+
+    for name, m in rows.items():
+        ms = [m.get(k) for k in ("compute_median_s", "compute_p99_s")]
+        table.add_row(name, *(cell(m[k]) for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct",
+                                                    "angle_err_mean_rad", "survived")),
+                      *("–" if v is None else f"{1e3 * v:.3g}" for v in ms))
     console.print(table)
+
+
+# --- evaluate and sweeps -----------------------------------------------------------------
+WorkersOpt = Annotated[int | None, typer.Option(help="Local worker processes (default: all cores).")]
+RayOpt = Annotated[str | None, typer.Option("--ray", help="Run on Ray: 'local' or a cluster address.")]
+sweep_app = typer.Typer(no_args_is_help=True, help="Studies of the CMA-ES oracle (JSON + PNG under a run folder).")
+app.add_typer(sweep_app, name="sweep")
+
+
+def _progress_run(total: int, label: str, fn):
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task(label, total=total)
+        return fn(lambda: bar.update(task, advance=1))
+
+
+def _seeds(text: str) -> list[int]:
+    from oracle.evaluate import parse_seeds
+
+    try:
+        return parse_seeds(text)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--seeds") from None
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=2, default=_jsonable) + "\n")
+
+
+@app.command()
+def evaluate(
+    controller: Annotated[str, typer.Option(help="pid | lqr | cmaes | mpc | hold")] = "pid",
+    seeds: Annotated[str, typer.Option(help="References: A:B (seeds A … B−1) or a,b,c; the default set is held out "
+                                            "from data collection, which draws seeds from 0.")] = "1000:1020",
+    steps: Annotated[int, typer.Option(min=1)] = 3000,
+    out: Annotated[Path | None, typer.Option(help="Run folder (default runs/evaluate/CONTROLLER).")] = None,
+    friction: Annotated[str, typer.Option(help="sign | stick-slip")] = "sign",
+    settings: SetOpt = None,
+    workers: WorkersOpt = None,
+    ray_address: RayOpt = None,
+    params_file: ParamsOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """The metrics over many references (mean and worst) and the controller's compute per step."""
+    from analysis import plot_evaluation
+    from oracle.evaluate import evaluate as run_evaluation
+
+    spec, seed_list, p = _spec(controller, settings), _seeds(seeds), _params(params_file)
+    res = _progress_run(len(seed_list), f"evaluating {controller}", lambda tick: run_evaluation(
+        spec, seed_list, steps, p, friction, workers, ray_address, progress=tick))
+    folder = out or Path("runs/evaluate") / controller
+    _write_json(folder / "evaluation.json", res)
+    plot_evaluation(res, folder / "evaluation.png")
+    if as_json:
+        _emit_json(res)
+        return
+    _print_table({controller: res["table"]}, f"{controller} on {len(seed_list)} references of {steps} steps "
+                                             "(mean / worst)")
+    console.print(f"wrote {folder / 'evaluation.json'}, {folder / 'evaluation.png'}")
+
+
+def _log_range(text: str) -> list[float]:
+    try:
+        lo, hi, n = text.split(":")
+        return [float(v) for v in np.logspace(np.log10(float(lo)), np.log10(float(hi)), int(n))]
+    except ValueError:
+        raise typer.BadParameter(f"expected LO:HI:N, got {text!r}", param_hint="--weights") from None
+
+
+@sweep_app.command("pareto")
+def sweep_pareto(
+    weights: Annotated[str, typer.Option(help="w_F range LO:HI:N, log-spaced [1/N].")] = "1e-4:1:9",
+    seeds: Annotated[str, typer.Option(help="References: A:B or a,b,c.")] = "0:2",
+    steps: Annotated[int, typer.Option(min=1)] = 1000,
+    out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/sweep/pareto"),
+    settings: SetOpt = None,
+    workers: WorkersOpt = None,
+    ray_address: RayOpt = None,
+) -> None:
+    """Episode-level Pareto analysis of the CMA-ES oracle: w_F swept with w_θ fixed; the knee."""
+    from analysis import plot_front
+    from oracle import sweeps
+
+    ws, seed_list, base = _log_range(weights), _seeds(seeds), _settings(settings)
+    res = _progress_run(len(ws) * len(seed_list), "pareto sweep", lambda tick: sweeps.pareto(
+        ws, seed_list, steps, None, base, workers, ray_address, progress=tick))
+    _write_json(out / "pareto.json", res)
+    front = res["front"]
+    plot_front([r["angle_err_sum_rad"] for r in front], [r["force_err_sum_N"] for r in front],
+               [f"{r['w_F']:.0e}" for r in front], "cumulative |θ_g − θ_ref| [rad·steps]",
+               "cumulative |F_g − F_ref| [N·steps]", out / "pareto.png",
+               highlight=[r["w_F"] for r in front].index(res["knee"]["w_F"]))
+    table = Table(title=f"Pareto front (w_θ = {res['w_theta']}); knee at w_F = {res['knee']['w_F']:.3g}")
+    for col in ("w_F [1/N]", "Σ angle err [rad]", "Σ force err [N]", "angle err [%]", "force err max [N]"):
+        table.add_column(col, justify="right")
+    for r in front:
+        table.add_row(*(f"{r[k]:.3g}" for k in ("w_F", "angle_err_sum_rad", "force_err_sum_N", "angle_err_pct",
+                                                 "force_err_max_N")))
+    console.print(table)
+    console.print(f"wrote {out / 'pareto.json'}, {out / 'pareto.png'}")
+
+
+@sweep_app.command("horizon")
+def sweep_horizon(
+    horizons: Annotated[str, typer.Option(help="H values: A:B (A … B−1) or a,b,c.")] = "1:11",
+    seeds: Annotated[str, typer.Option(help="References: A:B or a,b,c.")] = "0:2",
+    steps: Annotated[int, typer.Option(min=1)] = 1000,
+    out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/sweep/horizon"),
+    settings: SetOpt = None,
+    workers: WorkersOpt = None,
+    ray_address: RayOpt = None,
+) -> None:
+    """CMA-ES error and compute per step against the horizon H."""
+    from analysis import plot_front
+    from oracle import sweeps
+
+    hs, seed_list, base = _seeds(horizons), _seeds(seeds), _settings(settings)
+    res = _progress_run(len(hs) * len(seed_list), "horizon sweep", lambda tick: sweeps.horizon(
+        hs, seed_list, steps, None, base, workers, ray_address, progress=tick))
+    _write_json(out / "horizon.json", res)
+    rows = res["rows"]
+    plot_front([r["horizon"] for r in rows], [r["angle_err_pct"] for r in rows], [f"{1e3 * r['compute_median_s']:.1f} ms"
+               for r in rows], "horizon H [control steps]", "angle error [% of stroke]", out / "horizon.png",
+               logx=False)
+    table = Table(title="CMA-ES against the horizon")
+    for col in ("H", "angle err [%]", "force err mean [%]", "force err max [N]", "compute median [ms]"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(str(r["horizon"]), f"{r['angle_err_pct']:.3g}", f"{r['force_err_mean_pct']:.3g}",
+                      f"{r['force_err_max_N']:.3g}", f"{1e3 * r['compute_median_s']:.3g}")
+    console.print(table)
+    console.print(f"wrote {out / 'horizon.json'}, {out / 'horizon.png'}")
 
 
 # --- codegen ----------------------------------------------------------------------------
@@ -225,14 +407,27 @@ def bench_sim_cmd(
 # --- demo -------------------------------------------------------------------------------
 @app.command()
 def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
-         steps: Annotated[int, typer.Option(min=1)] = 1000, seed: int = 0) -> None:
-    """Parameters, the linearisation summary and a short simulated episode with its plot."""
+         steps: Annotated[int, typer.Option(min=1, help="Control steps of the controller comparison.")] = 300,
+         seed: int = 0) -> None:
+    """Parameters, the linearisation, and every controller on one short reference, plotted together."""
+    from analysis import plot_episode
+    from oracle.harness import run_closed_loop
+    from oracle.registry import ControllerSpec, make_controller
+    from model.reference import reference_from_seed
+
     p = _params(None)
     params(None, False)
     _print_modes(_linear_summary(p, 0.0))
-    res = _simulate("hold", seed, steps, out, p, "sign")
-    _print_metrics(res["metrics"], title=f"holding voltages, open loop, {steps} ms, reference seed {seed}")
-    console.print("wrote " + ", ".join(res["files"].values()))
+    ref = reference_from_seed(seed)
+    episodes, rows = {}, {}
+    for name in ("hold", "pid", "lqr", "mpc", "cmaes"):
+        with console.status(f"running {name} for {steps} ms"):
+            res = run_closed_loop(make_controller(ControllerSpec(name), p), ref, steps, p)
+        episodes[name], rows[name] = res.episode, res.summary()
+    _print_table(rows, f"every controller on reference {seed}, {steps} ms")
+    path = plot_episode(episodes, out / "controllers.png", title=f"reference {seed}")
+    _write_json(out / "controllers.json", rows)
+    console.print(f"wrote {path}, {out / 'controllers.json'}")
 
 
 if __name__ == "__main__":

@@ -25,6 +25,9 @@ Friction laws (:class:`ModelOptions.friction`), for each Coulomb torque τ_f:
   velocity does not reach zero within t_s.
 * ``"viscous"``: Coulomb terms left out (used for linearisation, where sign() has no
   derivative).
+* ``"tanh"``: τ_f = τ_c·tanh(ω/ε), a smooth law whose derivative sees that friction
+  resists a start from rest; used for the gradient MPC's sensitivities, too stiff to
+  simulate with the 2 µs explicit step (see ``ModelOptions.smoothing``).
 """
 
 from __future__ import annotations
@@ -39,8 +42,8 @@ import numpy as np
 from .names import INPUTS, OUTPUTS, STATES
 from .params import GraspParams
 
-FrictionLaw = Literal["sign", "stick-slip", "viscous"]
-FRICTION_LAWS: tuple[str, ...] = ("sign", "stick-slip", "viscous")
+FrictionLaw = Literal["sign", "stick-slip", "viscous", "tanh"]
+FRICTION_LAWS: tuple[str, ...] = ("sign", "stick-slip", "viscous", "tanh")
 
 #: Reference plant: explicit Euler substep [s] and substeps per control step (1 kHz).
 DT_SUBSTEP = 2e-6
@@ -56,15 +59,21 @@ class ModelOptions:
     """Coulomb friction law: "sign" (the paper), "stick-slip" or "viscous" (no Coulomb)."""
     stick_time: float = DT_SUBSTEP
     """Stick-slip law only: time constant t_s in which a sticking velocity is stopped [s]."""
+    smoothing: float = 0.1
+    """tanh law only: velocity ε of τ_c·tanh(ω/ε) [rad/s]. It adds a stiffness τ_c/(ε·J)
+    (1.4e6 1/s on the jaw at the defaults), too stiff for the 2 µs explicit plant: the
+    law is for derivatives (the gradient MPC's sensitivities), not for simulation."""
 
     def __post_init__(self) -> None:
         if self.friction not in FRICTION_LAWS:
             raise ValueError(f"friction law must be one of {FRICTION_LAWS}, got {self.friction!r}")
         if not self.stick_time > 0:
             raise ValueError(f"stick_time must be > 0 [s], got {self.stick_time!r}")
+        if not self.smoothing > 0:
+            raise ValueError(f"smoothing must be > 0 [rad/s], got {self.smoothing!r}")
 
     def key(self) -> str:
-        return f"{self.friction}-{self.stick_time!r}"
+        return f"{self.friction}-{self.stick_time!r}-{self.smoothing!r}"
 
 
 class GraspModel:
@@ -124,9 +133,12 @@ class GraspModel:
 
         law = self.options.friction
         # τ_f = scale ∘ shape(x): the scale is folded into the substep's constants.
-        scale = tau_c if law == "sign" else ca.DM.ones(3)
+        scale = tau_c if law in ("sign", "tanh") else ca.DM.ones(3)
         if law == "sign":
             shape = ca.sign(self.velocities)
+            tau_f = tau_c * shape
+        elif law == "tanh":
+            shape = ca.tanh(self.velocities / self.options.smoothing)
             tau_f = tau_c * shape
         elif law == "viscous":
             shape = tau_f = ca.SX.zeros(3)

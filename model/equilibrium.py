@@ -56,7 +56,11 @@ def _solver(params: GraspParams) -> ca.Function:
     x = ca.vertcat(w[0], omega_m, w[1], -omega_m, theta_g, omega_g, w[2], w[3])
     u = w[4:6]
     xdot = model.ode_applied(x, u)  # solve for the voltage itself; check V_max after
-    residual = ca.vertcat(xdot[1], xdot[3], xdot[5], xdot[6], xdot[7], model.outputs(x)[2] - force)
+    # rows scaled to torques [N·m], voltages [V] and force [N], so that one absolute
+    # tolerance means the same everywhere (the jaw's acceleration row alone is ~1e7 rad/s²)
+    p = params
+    residual = ca.vertcat(p.J_m * xdot[1], p.J_m * xdot[3], p.J_G * xdot[5], p.L * xdot[6], p.L * xdot[7],
+                          model.outputs(x)[2] - force)
     g = ca.Function("g", [w, ca.vertcat(theta_g, force, omega_g)], [residual])
     return ca.rootfinder("equilibrium", "newton", g, {"abstol": 1e-12, "max_iter": 20})
 
@@ -78,8 +82,9 @@ def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega
     # Initial guess from the design page's closed form; Newton refines it on the model.
     Fs = F * p.r_tip / p.r_p
     th = p.gear_ratio / p.r_s * (Fs / p.k_w)
+    dth = p.gear_ratio * p.r_p / p.r_s * theta_g
     i0 = p.r_s * Fs / (p.gear_ratio * p.eta * p.k_t)
-    guess = [th, th, i0, i0, p.R * i0, p.R * i0]
+    guess = [th + dth, th - dth, i0, i0, p.R * i0, p.R * i0]
     w = np.asarray(_solver(p)(guess, [theta_g, F, omega_g]), dtype=float).ravel()
     omega_m = p.gear_ratio * p.r_p / p.r_s * omega_g
     x = np.array([w[0], omega_m, w[1], -omega_m, theta_g, omega_g, w[2], w[3]])

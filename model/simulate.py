@@ -58,6 +58,9 @@ class Simulator:
     def __init__(self, model: GraspModel | None = None) -> None:
         self.model = model if model is not None else GraspModel()
         self.nx, self.nu = self.model.nx, self.model.nu
+        if self.model.options.friction == "tanh":
+            raise ValueError("the tanh friction law is for derivatives: its stiffness τ_c/(ε·J) makes the 2 µs "
+                             "explicit Euler plant unstable; simulate with 'sign' or 'stick-slip'")
 
     def __reduce__(self):
         return (type(self), (self.model,))

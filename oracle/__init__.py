@@ -1,5 +1,19 @@
-"""Controllers that solve the force-and-motion task on the twin: receding-horizon CMA-ES,
-gradient MPC and classical baselines, and the closed-loop harness they share.
+"""Controllers that solve the force-and-motion task on the twin, and the harness they share.
 
-Not built yet: this package is the subject of the project's oracle issue.
+``harness`` (closed loop, timing) → controllers: ``cmaes`` (the paper's receding-horizon
+CMA-ES oracle), ``mpc`` (gradient MPC), ``pid`` (decoupled common/differential PID) and
+``lqr`` (LQR with integral action) → ``registry`` (by name) → ``evaluate`` (many
+references, local cores or Ray) → ``sweeps`` (Pareto front, horizon).
 """
+
+from .cmaes import CMAESOracle, CMAESSettings
+from .evaluate import evaluate
+from .harness import ClosedLoopResult, Controller, HoldController, run_closed_loop
+from .lqr import LQRIntegral, LQRSettings
+from .mpc import GradientMPC, MPCSettings
+from .pid import DecoupledPID, PIDSettings
+from .registry import CONTROLLERS, ControllerSpec, make_controller
+
+__all__ = ["CMAESOracle", "CMAESSettings", "evaluate", "ClosedLoopResult", "Controller", "HoldController",
+           "run_closed_loop", "LQRIntegral", "LQRSettings", "GradientMPC", "MPCSettings", "DecoupledPID",
+           "PIDSettings", "CONTROLLERS", "ControllerSpec", "make_controller"]

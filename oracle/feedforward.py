@@ -25,7 +25,7 @@ class Feedforward:
 
         base = xu(0.0, 0.0)
         self._x0 = base
-        self._a = xu(1.0, 0.0) - base
+        self._a = (xu(0.1, 0.0) - base) / 0.1
         self._b = xu(0.0, 2.0) - xu(0.0, 1.0)
         self._c = xu(0.0, 1.0) - base - self._b
         self.nx = len(base) - 2

@@ -42,7 +42,7 @@ def test_simulate_hold_writes_csv_metrics_and_plot(tmp_path):
     assert [float(v) for v in rows[1][1:9]] == pytest.approx(eq.x) and float(rows[1][9]) == pytest.approx(eq.u[0])
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["steps"] == 50 and metrics["survived"] and metrics == out["metrics"] | {
-        k: metrics[k] for k in ("controller", "seed", "friction", "reference")}
+        k: metrics[k] for k in ("controller", "seed", "friction", "reference", "settings")}
     assert (tmp_path / "episode.png").stat().st_size > 10_000
 
 
@@ -81,5 +81,36 @@ def test_bench_sim_json_reports_ratios_against_numba():
 
 
 def test_demo_writes_its_run_folder(tmp_path):
-    out = _ok(["demo", "--out", str(tmp_path), "--steps", "100"])
-    assert "Modes" in out and (tmp_path / "trajectory.csv").exists() and (tmp_path / "episode.png").exists()
+    out = _ok(["demo", "--out", str(tmp_path), "--steps", "30"])
+    assert "Modes" in out and (tmp_path / "controllers.png").stat().st_size > 10_000
+    rows = json.loads((tmp_path / "controllers.json").read_text())
+    assert set(rows) == {"hold", "pid", "lqr", "mpc", "cmaes"} and all(r["steps"] == 30 for r in rows.values())
+
+
+def test_simulate_a_controller_records_its_compute_time(tmp_path):
+    out = json.loads(_ok(["simulate", "--controller", "lqr", "--steps", "40", "--out", str(tmp_path), "--json"]))
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert 0 < m["compute_median_s"] <= m["compute_p99_s"] and out["metrics"]["compute_p99_s"] == m["compute_p99_s"]
+    res = runner.invoke(app, ["simulate", "--controller", "cmaes", "--set", "horizn=3", "--steps", "2",
+                              "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "unknown setting" in res.output
+
+
+def test_evaluate_writes_the_table(tmp_path):
+    out = json.loads(_ok(["evaluate", "--controller", "pid", "--seeds", "0:2", "--steps", "30", "--workers", "1",
+                          "--out", str(tmp_path), "--json"]))
+    assert [r["seed"] for r in out["per_reference"]] == [0, 1] and out["table"]["survived"] == {"count": 2, "of": 2}
+    assert json.loads((tmp_path / "evaluation.json").read_text())["table"] == out["table"]
+    assert (tmp_path / "evaluation.png").exists()
+
+
+def test_sweeps_write_json_and_png(tmp_path):
+    small = ["--set", "popsize=6", "--set", "generations=3", "--set", "horizon=2"]
+    _ok(["sweep", "pareto", "--weights", "1e-3:1e-1:3", "--seeds", "0:1", "--steps", "5", "--workers", "1",
+         "--out", str(tmp_path / "p"), *small])
+    res = json.loads((tmp_path / "p" / "pareto.json").read_text())
+    assert [r["w_F"] for r in res["front"]] == pytest.approx([1e-3, 1e-2, 1e-1]) and res["knee"] in res["front"]
+    _ok(["sweep", "horizon", "--horizons", "1,3", "--seeds", "0:1", "--steps", "5", "--workers", "1",
+         "--out", str(tmp_path / "h"), "--set", "popsize=6", "--set", "generations=3"])
+    rows = json.loads((tmp_path / "h" / "horizon.json").read_text())["rows"]
+    assert [r["horizon"] for r in rows] == [1, 3] and (tmp_path / "h" / "horizon.png").exists()

@@ -129,7 +129,7 @@ def test_info_keys_are_the_same_at_reset_and_step(env):
 
 @pytest.mark.parametrize("kwargs, match", [({"lambda_F": -1.0}, "lambda_F"), ({"observation": "x"}, "observation"),
                                            ({"max_steps": 0}, "max_steps"), ({"backend": "gpu"}, "backend"),
-                                           ({"friction": "tanh"}, "friction"), ({"params": {"R": -1.0}}, "'R'")])
+                                           ({"friction": "coulomb"}, "friction"), ({"params": {"R": -1.0}}, "'R'")])
 def test_bad_settings_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         GraspForceEnv(**kwargs)

@@ -97,4 +97,4 @@ def test_model_key_and_size_come_from_the_model(model):
 
 def test_bad_friction_law_is_refused():
     with pytest.raises(ValueError, match="friction law"):
-        ModelOptions(friction="tanh")  # type: ignore[arg-type]
+        ModelOptions(friction="coulomb")  # type: ignore[arg-type]

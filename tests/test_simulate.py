@@ -139,3 +139,8 @@ def test_simulators_pickle(sims, moving_case):
     for sim in sims.values():
         clone = pickle.loads(pickle.dumps(sim))
         assert np.array_equal(clone.rollout(x0, U[:5]), sim.rollout(x0, U[:5]))
+
+
+def test_the_smoothed_law_is_refused_for_simulation():
+    with pytest.raises(ValueError, match="tanh friction law is for derivatives"):
+        make_simulator("c", options=ModelOptions(friction="tanh"))

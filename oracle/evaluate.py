@@ -1,0 +1,131 @@
+"""A controller over many seeded references: per-reference metrics and the table over them.
+
+Episodes run on all local cores by default (a process pool), or on a Ray cluster
+(``ray_address``: ``"local"`` starts one here, anything else is passed to ``ray.init``).
+Each episode depends only on its seed, the controller spec and the parameters, so the
+results are the same whichever way they run; they come back ordered by seed.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from typing import Any
+
+import numpy as np
+
+from model.params import GraspParams
+from model.reference import reference_from_seed
+
+from .harness import ClosedLoopResult, run_closed_loop
+from .registry import ControllerSpec, make_controller
+
+ERROR_KEYS = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_err_mean_rad")
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    spec: ControllerSpec
+    seed: int
+    steps: int
+    params: dict[str, float]
+    friction: str = "sign"
+
+
+def run_task(task: EpisodeTask) -> dict[str, Any]:
+    """One episode; returns its metrics, the controller's per-step compute times and the seed."""
+    return _summarise(task, run_episode(task))
+
+
+def run_episode(task: EpisodeTask) -> ClosedLoopResult:
+    params = GraspParams(**task.params)
+    controller = make_controller(task.spec, params, task.friction)
+    return run_closed_loop(controller, reference_from_seed(task.seed), task.steps, params, task.friction)
+
+
+def _summarise(task: EpisodeTask, res: ClosedLoopResult) -> dict[str, Any]:
+    return {"seed": task.seed, **res.summary(), "compute_s": res.compute_s.tolist()}
+
+
+def default_workers() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def run_tasks(tasks: Sequence[EpisodeTask], workers: int | None = None, ray_address: str | None = None,
+              progress: Callable[[], None] | None = None) -> list[dict[str, Any]]:
+    """Run the tasks serially, on a local process pool, or on Ray; results in task order."""
+    if ray_address is not None:
+        import ray
+
+        started = not ray.is_initialized()
+        if started:
+            ray.init(address=None if ray_address == "local" else ray_address, include_dashboard=False,
+                     log_to_driver=False)
+        try:
+            remote = ray.remote(run_task)
+            refs = [remote.remote(t) for t in tasks]
+            out = []
+            for r in refs:
+                out.append(ray.get(r))
+                if progress:
+                    progress()
+            return out
+        finally:
+            if started:
+                ray.shutdown()
+    workers = default_workers() if workers is None else workers
+    if workers <= 1 or len(tasks) <= 1:
+        out = []
+        for t in tasks:
+            out.append(run_task(t))
+            if progress:
+                progress()
+        return out
+    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=get_context("spawn")) as pool:
+        out = []
+        for r in pool.map(run_task, tasks):
+            out.append(r)
+            if progress:
+                progress()
+        return out
+
+
+def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Mean and worst of each error over the references, survival, and pooled compute per step."""
+    table: dict[str, Any] = {"references": len(results)}
+    for key in ERROR_KEYS:
+        vals = np.array([r[key] for r in results if r[key] is not None], dtype=float)
+        table[key] = {"mean": float(vals.mean()), "worst": float(vals.max())}
+    table["survived"] = {"count": int(sum(r["survived"] for r in results)), "of": len(results)}
+    times = np.concatenate([np.asarray(r["compute_s"]) for r in results])
+    table["compute_median_s"] = float(np.median(times))
+    table["compute_p99_s"] = float(np.percentile(times, 99))
+    return table
+
+
+def evaluate(spec: ControllerSpec, seeds: Sequence[int], steps: int, params: GraspParams | None = None,
+             friction: str = "sign", workers: int | None = None, ray_address: str | None = None,
+             progress: Callable[[], None] | None = None) -> dict[str, Any]:
+    """``{"controller", "settings", "steps", "friction", "per_reference": […], "table": {…}}``."""
+    p = params if params is not None else GraspParams()
+    tasks = [EpisodeTask(spec, int(s), steps, p.to_dict(), friction) for s in seeds]
+    results = run_tasks(tasks, workers, ray_address, progress)
+    per_ref = [{k: v for k, v in r.items() if k != "compute_s"} for r in results]
+    return {"controller": spec.name, "settings": spec.settings, "steps": steps, "friction": friction,
+            "per_reference": per_ref, "table": aggregate(results)}
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"A:B"`` → A … B−1, or a comma-separated list."""
+    try:
+        if ":" in text:
+            a, b = (int(v) for v in text.split(":"))
+            if b <= a:
+                raise ValueError
+            return list(range(a, b))
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"seeds must be 'A:B' with B > A, or a list 'a,b,c'; got {text!r}") from None

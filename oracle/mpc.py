@@ -1,0 +1,127 @@
+"""Gradient MPC: Gauss-Newton on the exact plant with sensitivities from the symbolic model.
+
+The same horizon, bounds and objective family as the CMA-ES oracle, in a smooth form: the
+squares of the same weighted errors, sampled at the end of each control step,
+
+    J(V) = Σ_{h=1}^{H} (w_θ·(θ_g,h − θ_ref,h))² + (w_F·(F_g,h − F_ref))² + ρ·Σ_h ‖V_h − V_{h−1}‖²,
+
+with |V_i| ≤ V_max. Each control step runs a few Gauss-Newton iterations:
+
+1. the nominal trajectory of the current plan from the exact reference plant (the
+   generated C rollout, sign friction: no model error in the prediction of the errors);
+2. the sensitivities ∂y_h/∂V_j from the model linearised at the current state with the
+   Coulomb terms smoothed (friction law ``"tanh"``), discretised exactly over 1 ms
+   (matrix exponential): the model is linear apart from friction, so this is the exact
+   derivative of a smoothed plant, and the smoothing is what lets a gradient see that a
+   jaw at rest resists being moved (sign() has derivative 0, so with it the linear model
+   believes the jaw moves freely);
+3. the condensed least-squares step (2H unknowns, closed form), clipped to the bounds.
+
+Warm start: the previous plan shifted by one step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+
+from model.dynamics import T_CONTROL, GraspModel, ModelOptions
+from model.equilibrium import equilibrium
+from model.params import GraspParams
+from model.reference import Reference
+from model.simulate import make_simulator
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    horizon: int = 5
+    """H, control steps planned ahead [–]."""
+    w_theta: float = 1.0
+    """Angle weight [1/rad] (squared in the objective)."""
+    w_F: float = 0.01
+    """Force weight [1/N] (squared in the objective)."""
+    rate_weight: float = 1e-8
+    """ρ, weight of voltage changes between steps [1/V²]: regularises the least squares."""
+    iterations: int = 2
+    """Gauss-Newton iterations per control step [–]."""
+    smoothing: float = 1e-3
+    """ε of the tanh friction in the sensitivity model [rad/s]. Small ε makes a jaw at rest
+    look stiff to the linear model, so the step pushes through stiction; on references
+    0 and 1 (1.5 s) ε = 0.1 gave 5.7–9.3 % angle error, 0.02 about 1 %, 0.001 0.2–0.3 %."""
+    friction: str = "sign"
+    """Friction law of the plant model that predicts the nominal trajectory."""
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.iterations < 1:
+            raise ValueError("horizon and iterations must be ≥ 1")
+        if not (self.smoothing > 0 and self.rate_weight >= 0):
+            raise ValueError("smoothing must be > 0 [rad/s] and rate_weight ≥ 0 [1/V²]")
+
+
+class GradientMPC:
+    name = "mpc"
+
+    def __init__(self, params: GraspParams, settings: MPCSettings | None = None) -> None:
+        self.params = params
+        self.settings = s = settings or MPCSettings()
+        self.sim = make_simulator("c", params, ModelOptions(friction=s.friction))  # type: ignore[arg-type]
+        smooth = GraspModel(params, ModelOptions(friction="tanh", smoothing=s.smoothing))
+        self._jac = ca.Function("AB", [smooth.x, smooth.u],
+                                [ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)])
+        self.nx, self.nu = smooth.nx, smooth.nu
+        y = ca.vertcat(smooth.y[2], smooth.x[4])  # F_g, θ_g: linear in x
+        self._C = np.array(ca.evalf(ca.jacobian(y, smooth.x)))
+        self._W = np.array([s.w_F, s.w_theta])
+        H, nu = s.horizon, self.nu
+        # first differences of the plan, V_h − V_{h−1} (V_{−1} is the last applied voltage)
+        D = np.eye(H * nu) - np.eye(H * nu, k=-nu)
+        self._reg = s.rate_weight * D.T @ D
+        self._D = D
+        self.reference: Reference | None = None
+        self.plan = np.zeros((H, nu))
+        self._last = np.zeros(nu)
+
+    def reset(self, reference: Reference, x0: np.ndarray) -> None:
+        self.reference = reference
+        u0 = equilibrium(self.params, theta_g=float(x0[4])).u
+        self.plan = np.tile(u0, (self.settings.horizon, 1))
+        self._last = u0.copy()
+
+    def _discrete(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        A, B = (np.asarray(m) for m in self._jac(x, u))
+        n, m = self.nx, self.nu
+        aug = np.zeros((n + m, n + m))
+        aug[:n, :n], aug[:n, n:] = A, B
+        E = scipy.linalg.expm(aug * T_CONTROL)
+        return E[:n, :n], E[:n, n:]
+
+    def act(self, x: np.ndarray, k: int) -> np.ndarray:
+        assert self.reference is not None, "reset() first"
+        s, H, nu, vmax = self.settings, self.settings.horizon, self.nu, self.params.V_max
+        t = (k + np.arange(1, H + 1)) * T_CONTROL
+        target = np.stack([np.full(H, self.params.F_ref), self.reference(t)], axis=1)  # (H, 2): F_g, θ_g
+        Phi, Gam = self._discrete(x, self.plan[0])
+        # condensed sensitivity S[h, j] = C·Φ^(h−j)·Γ, weighted: rows (h, output), columns (j, input)
+        CPhi = [self._C]
+        for _ in range(H - 1):
+            CPhi.append(CPhi[-1] @ Phi)
+        S = np.zeros((H, 2, H, nu))
+        for h in range(H):
+            for j in range(h + 1):
+                S[h, :, j, :] = CPhi[h - j] @ Gam
+        S = (S * self._W[None, :, None, None]).reshape(2 * H, H * nu)
+        lhs = S.T @ S + self._reg
+        U = self.plan.copy()
+        for _ in range(s.iterations):
+            X = self.sim.rollout(x, U)
+            y = X[1:] @ self._C.T
+            r = ((y - target) * self._W).ravel()
+            dU_prev = self._D @ U.ravel() - np.concatenate([self._last, np.zeros((H - 1) * nu)])
+            step = np.linalg.solve(lhs, -(S.T @ r + s.rate_weight * self._D.T @ dU_prev))
+            U = np.clip(U + step.reshape(H, nu), -vmax, vmax)
+        self.plan = np.vstack([U[1:], U[-1:]])
+        self._last = U[0].copy()
+        return U[0]

@@ -1,0 +1,96 @@
+"""Decoupled PID: common mode → grasp force, differential mode → jaw angle.
+
+The design page shows F_g = r_p/(2·r_tip)·k_w·r_s·(θ_m1 + θ_m2)/τ: the force is set by the
+motors' common mode θ_c = (θ_m1 + θ_m2)/2 alone, while the differential mode
+θ_d = (θ_m1 − θ_m2)/2 turns the jaw. So:
+
+* common mode: PID on θ_c around the angle that holds F_ref (a force loop, measured at the
+  motors: no distal sensor);
+* differential mode: PID on θ_d around the motor differential that puts the jaw on a
+  target θ_g*, and an outer integral loop on the jaw error that corrects θ_g*
+  (θ_g* = θ_ref + K_o·∫(θ_ref − θ_g) dt);
+* feedforward: the model's quasi-steady state of the jaw sliding along the reference
+  (:class:`oracle.feedforward.Feedforward`) gives the target angles and velocities, the
+  holding, back-EMF and Coulomb-friction voltages;
+* V_1 = V_c + V_d, V_2 = V_c − V_d, saturated at ±V_max; anti-windup by conditional
+  integration (an integrator stops while the voltage is saturated in its direction).
+
+Gains are not tuned by hand: each inner loop places the poles of its reduced model
+(:func:`oracle.linear.motor_modes`) at (s + ω)(s² + 2ζω·s + ω²), and the outer loop's
+integral gain is its crossover, a fifth of the inner bandwidth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.dynamics import T_CONTROL
+from model.params import GraspParams
+from model.reference import Reference
+
+from .feedforward import Feedforward
+from .linear import motor_modes
+
+
+@dataclass(frozen=True)
+class PIDSettings:
+    bandwidth_common: float = 2 * np.pi * 40
+    """Closed-loop bandwidth ω of the common-mode (force) loop [rad/s]; well below the
+    1 kHz sampling (ω·T_c ≈ 0.25) and the jaw resonance (2.1e3 rad/s)."""
+    bandwidth_differential: float = 2 * np.pi * 80
+    """Closed-loop bandwidth ω of the differential-mode (jaw) inner loop [rad/s]."""
+    damping: float = 0.9
+    """Damping ratio ζ of each inner loop's complex pole pair [–]."""
+    outer_ratio: float = 0.2
+    """Outer jaw loop crossover as a fraction of the differential bandwidth [–]."""
+
+
+
+class DecoupledPID:
+    name = "pid"
+
+    def __init__(self, params: GraspParams, settings: PIDSettings | None = None) -> None:
+        self.params = params
+        self.settings = s = settings or PIDSettings()
+        common, diff, self.jaw_gain = motor_modes(params)
+        self.gains_c = common.pid_gains(s.bandwidth_common, s.damping)
+        self.gains_d = diff.pid_gains(s.bandwidth_differential, s.damping)
+        self.k_outer = s.outer_ratio * s.bandwidth_differential
+        self.ff = Feedforward(params)
+        self.reference: Reference | None = None
+        self._z = np.zeros(3)  # integrators: common, differential, outer jaw
+
+    def reset(self, reference: Reference, x0: np.ndarray) -> None:
+        self.reference = reference
+        self._z = np.zeros(3)
+
+    def act(self, x: np.ndarray, k: int) -> np.ndarray:
+        assert self.reference is not None, "reset() first"
+        t = k * T_CONTROL
+        ref, rate = float(self.reference(t)), float(self.reference.rate(t))
+        e_jaw = ref - x[4]
+        target = ref + self.k_outer * self._z[2]
+        x_ff, u_ff = self.ff.at(target, rate)
+        # modal coordinates: c = (1 + 2)/2, d = (1 − 2)/2
+        e_c = 0.5 * ((x_ff[0] - x[0]) + (x_ff[2] - x[2]))
+        e_d = 0.5 * ((x_ff[0] - x[0]) - (x_ff[2] - x[2]))
+        de_c = 0.5 * ((x_ff[1] - x[1]) + (x_ff[3] - x[3]))
+        de_d = 0.5 * ((x_ff[1] - x[1]) - (x_ff[3] - x[3]))
+        kp, ki, kd = self.gains_c
+        v_c = 0.5 * (u_ff[0] + u_ff[1]) + kp * e_c + ki * self._z[0] + kd * de_c
+        kp, ki, kd = self.gains_d
+        v_d = 0.5 * (u_ff[0] - u_ff[1]) + kp * e_d + ki * self._z[1] + kd * de_d
+        u = np.array([v_c + v_d, v_c - v_d])
+        vmax = self.params.V_max
+        sat = np.abs(u) >= vmax
+        # conditional integration: freeze an integrator whose error pushes a saturated voltage further
+        push_c = np.any(sat & (np.sign(u) == np.sign(e_c)))
+        push_d = np.any(sat & (np.sign(u) * np.array([1, -1]) == np.sign(e_d)))
+        if not push_c:
+            self._z[0] += T_CONTROL * e_c
+        if not push_d:
+            self._z[1] += T_CONTROL * e_d
+            self._z[2] += T_CONTROL * e_jaw
+        return np.clip(u, -vmax, vmax)

@@ -1,0 +1,51 @@
+"""Controllers by name, built from a picklable spec (what parallel workers receive)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from model.params import GraspParams
+
+from .cmaes import CMAESOracle, CMAESSettings
+from .harness import Controller, HoldController
+from .lqr import LQRIntegral, LQRSettings
+from .mpc import GradientMPC, MPCSettings
+from .pid import DecoupledPID, PIDSettings
+
+CONTROLLERS: dict[str, tuple[type | None, type]] = {
+    "hold": (None, HoldController),
+    "pid": (PIDSettings, DecoupledPID),
+    "lqr": (LQRSettings, LQRIntegral),
+    "cmaes": (CMAESSettings, CMAESOracle),
+    "mpc": (MPCSettings, GradientMPC),
+}
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    name: str
+    """One of CONTROLLERS."""
+    settings: dict[str, Any] = field(default_factory=dict)
+    """Overrides of the controller's settings dataclass fields."""
+
+    def __post_init__(self) -> None:
+        if self.name not in CONTROLLERS:
+            raise ValueError(f"unknown controller {self.name!r}; choose one of {', '.join(CONTROLLERS)}")
+        cls = CONTROLLERS[self.name][0]
+        known = {f.name for f in dataclasses.fields(cls)} if cls else set()
+        unknown = set(self.settings) - known
+        if unknown:
+            raise ValueError(f"{self.name}: unknown setting(s) {sorted(unknown)}; known: {sorted(known)}")
+
+
+def make_controller(spec: ControllerSpec, params: GraspParams, friction: str = "sign") -> Controller:
+    """Build the controller; planners that carry a model plan with the plant's friction law."""
+    settings_cls, cls = CONTROLLERS[spec.name]
+    if settings_cls is None:
+        return cls(params)
+    overrides = dict(spec.settings)
+    if "friction" in {f.name for f in dataclasses.fields(settings_cls)}:
+        overrides.setdefault("friction", friction)
+    return cls(params, settings_cls(**overrides))

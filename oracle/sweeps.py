@@ -1,0 +1,73 @@
+"""Studies of the CMA-ES oracle: the force-weight Pareto front and the horizon.
+
+* :func:`pareto` sweeps w_F on a log range with w_θ fixed; each weight runs full episodes
+  and records the cumulative tracking and force errors. The knee is the point of the
+  front farthest from the chord joining its ends, in log-log axes normalised to [0, 1]
+  (the "kneedle" criterion), i.e. where a further cut in one error starts to cost the
+  other disproportionately.
+* :func:`horizon` runs H = 1 … 10 and records errors and compute per step against H.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from model.params import GraspParams
+
+from .evaluate import EpisodeTask, run_tasks
+from .registry import ControllerSpec
+
+
+def knee(x: np.ndarray, y: np.ndarray) -> int:
+    """Index of the knee of a front (x rising, y falling), by distance from the end chord in log-log."""
+    lx, ly = np.log10(np.asarray(x, float)), np.log10(np.asarray(y, float))
+    lx = (lx - lx.min()) / (np.ptp(lx) or 1.0)
+    ly = (ly - ly.min()) / (np.ptp(ly) or 1.0)
+    p0, p1 = np.array([lx[0], ly[0]]), np.array([lx[-1], ly[-1]])
+    d = p1 - p0
+    dist = np.abs(d[0] * (ly - p0[1]) - d[1] * (lx - p0[0])) / (np.hypot(*d) or 1.0)
+    return int(np.argmax(dist))
+
+
+def _grid(name: str, values: Sequence[Any], base: dict[str, Any], seeds: Sequence[int], steps: int,
+          params: GraspParams, workers: int | None, ray_address: str | None,
+          progress: Callable[[], None] | None) -> list[list[dict[str, Any]]]:
+    tasks = [EpisodeTask(ControllerSpec("cmaes", {**base, name: v}), s, steps, params.to_dict())
+             for v in values for s in seeds]
+    flat = run_tasks(tasks, workers, ray_address, progress)
+    return [flat[i * len(seeds):(i + 1) * len(seeds)] for i in range(len(values))]
+
+
+def pareto(weights: Sequence[float], seeds: Sequence[int], steps: int, params: GraspParams | None = None,
+           base: dict[str, Any] | None = None, workers: int | None = None, ray_address: str | None = None,
+           progress: Callable[[], None] | None = None) -> dict[str, Any]:
+    p = params if params is not None else GraspParams()
+    runs = _grid("w_F", [float(w) for w in weights], base or {}, seeds, steps, p, workers, ray_address, progress)
+    rows = []
+    for w, rs in zip(weights, runs):
+        rows.append({"w_F": float(w),
+                     "angle_err_sum_rad": float(np.mean([r["angle_err_mean_rad"] * r["steps"] for r in rs])),
+                     "force_err_sum_N": float(np.mean([r["force_err_mean_pct"] * p.F_ref / 100 * r["steps"]
+                                                       for r in rs])),
+                     "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
+                     "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs]))})
+    i = knee(np.array([r["angle_err_sum_rad"] for r in rows]), np.array([r["force_err_sum_N"] for r in rows]))
+    return {"w_theta": (base or {}).get("w_theta", 1.0), "seeds": list(seeds), "steps": steps, "front": rows,
+            "knee": rows[i]}
+
+
+def horizon(horizons: Sequence[int], seeds: Sequence[int], steps: int, params: GraspParams | None = None,
+            base: dict[str, Any] | None = None, workers: int | None = None, ray_address: str | None = None,
+            progress: Callable[[], None] | None = None) -> dict[str, Any]:
+    p = params if params is not None else GraspParams()
+    runs = _grid("horizon", [int(h) for h in horizons], base or {}, seeds, steps, p, workers, ray_address, progress)
+    rows = [{"horizon": int(h),
+             "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
+             "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rs])),
+             "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs])),
+             "compute_median_s": float(np.median([r["compute_median_s"] for r in rs]))}
+            for h, rs in zip(horizons, runs)]
+    return {"seeds": list(seeds), "steps": steps, "rows": rows}
