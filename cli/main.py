@@ -404,6 +404,31 @@ def bench_sim_cmd(
     console.print(table)
 
 
+@bench_app.command("controllers")
+def bench_controllers_cmd(
+    steps: Annotated[int, typer.Option(min=5, help="Control steps on the reference.")] = 200,
+    seed: Annotated[int, typer.Option(help="Seed of the reference.")] = 1000,
+    as_json: JsonOpt = False,
+) -> None:
+    """Each controller's compute per step on one reference, all in this process; ratios to CMA-ES."""
+    from analysis.bench import bench_controllers
+
+    with Progress(console=console, transient=True, disable=as_json) as bar:
+        task = bar.add_task("benchmarking", total=4)
+        res = bench_controllers(steps, seed, progress=lambda n: bar.update(task, advance=1,
+                                                                           description=f"running {n}"))
+    if as_json:
+        _emit_json(res)
+        return
+    table = Table(title=f"compute per control step, {steps} steps of reference {seed}, one process")
+    for col in ("controller", "median [ms]", "p99 [ms]", "CMA-ES median / this", "angle err [%]", "force max [N]"):
+        table.add_column(col, justify="right")
+    for name, r in res["controllers"].items():
+        table.add_row(name, f"{1e3 * r['compute_median_s']:.3g}", f"{1e3 * r['compute_p99_s']:.3g}",
+                      f"{res['cmaes_over'][name]:.3g}", f"{r['angle_err_pct']:.3g}", f"{r['force_err_max_N']:.3g}")
+    console.print(table)
+
+
 # --- demo -------------------------------------------------------------------------------
 @app.command()
 def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),

@@ -114,3 +114,10 @@ def test_sweeps_write_json_and_png(tmp_path):
          "--out", str(tmp_path / "h"), "--set", "popsize=6", "--set", "generations=3"])
     rows = json.loads((tmp_path / "h" / "horizon.json").read_text())["rows"]
     assert [r["horizon"] for r in rows] == [1, 3] and (tmp_path / "h" / "horizon.png").exists()
+
+
+def test_bench_controllers_reports_ratios_to_cmaes():
+    out = json.loads(_ok(["bench", "controllers", "--steps", "5", "--json"]))
+    assert set(out["controllers"]) == {"cmaes", "mpc", "lqr", "pid"} and out["cmaes_over"]["cmaes"] == 1.0
+    c = out["controllers"]
+    assert out["cmaes_over"]["mpc"] == pytest.approx(c["cmaes"]["compute_median_s"] / c["mpc"]["compute_median_s"])
