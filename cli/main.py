@@ -120,7 +120,7 @@ def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equili
 # --- simulate ---------------------------------------------------------------------------
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Controller setting NAME=VALUE (repeatable).")]
 ControllerOpt = Annotated[str, typer.Option(
-    help="hold | open-loop:FILE.csv (header V_1,V_2, one row per step) | pid | lqr | cmaes | mpc")]
+    help="hold | open-loop:FILE.csv (header V_1,V_2, one row per step) | pid | lqr | cmaes | mpc | policy[:PATH]")]
 
 
 def _settings(pairs: list[str] | None) -> dict[str, Any]:
@@ -139,8 +139,11 @@ def _settings(pairs: list[str] | None) -> dict[str, Any]:
 def _spec(controller: str, pairs: list[str] | None):
     from oracle.registry import ControllerSpec
 
+    settings = _settings(pairs)
+    if controller.startswith("policy:"):  # policy:PATH, an exported policy folder; plain "policy" is the shipped one
+        controller, settings["path"] = "policy", controller.split(":", 1)[1]
     try:
-        return ControllerSpec(controller, _settings(pairs))
+        return ControllerSpec(controller, settings)
     except (ValueError, TypeError) as exc:
         raise typer.BadParameter(str(exc), param_hint="--controller/--set") from None
 
@@ -259,7 +262,7 @@ def _write_json(path: Path, obj: Any) -> None:
 
 @app.command()
 def evaluate(
-    controller: Annotated[str, typer.Option(help="pid | lqr | cmaes | mpc | hold")] = "pid",
+    controller: Annotated[str, typer.Option(help="pid | lqr | cmaes | mpc | hold | policy[:PATH]")] = "pid",
     seeds: Annotated[str, typer.Option(help="References: A:B (seeds A … B−1) or a,b,c; the default set is held out "
                                             "from data collection, which draws seeds from 0.")] = "1000:1020",
     steps: Annotated[int, typer.Option(min=1)] = 3000,
@@ -278,7 +281,7 @@ def evaluate(
     spec, seed_list, p = _spec(controller, settings), _seeds(seeds), _params(params_file)
     res = _progress_run(len(seed_list), f"evaluating {controller}", lambda tick: run_evaluation(
         spec, seed_list, steps, p, friction, workers, ray_address, progress=tick))
-    folder = out or Path("runs/evaluate") / controller
+    folder = out or Path("runs/evaluate") / spec.name
     _write_json(folder / "evaluation.json", res)
     plot_evaluation(res, folder / "evaluation.png")
     if as_json:
@@ -454,6 +457,8 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
     _write_json(out / "controllers.json", rows)
     console.print(f"wrote {path}, {out / 'controllers.json'}")
 
+
+from . import learn  # noqa: E402,F401  (registers collect, train, export, bench policy)
 
 if __name__ == "__main__":
     app()

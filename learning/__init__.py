@@ -1,4 +1,6 @@
-"""Learned controllers: the oracle dataset (Minari), offline IQL, online TD3, the exported policy.
+"""Learned controllers: the oracle dataset (Minari), offline IQL and online TD3 (d3rlpy),
+the exported policy (TorchScript, ONNX) and its controller for the harness.
 
-Not built yet: this package is the subject of the project's learning issue.
+``collect`` → ``offline`` (IQL) → ``online`` (TD3) → ``export`` → ``policy``; ``bench``
+times an exported policy.
 """

@@ -141,6 +141,25 @@ def observation_labels(variant: ObservationVariant) -> list[tuple[str, str]]:
     return [lab for lab in full if lab[0] not in ("theta_g", "omega_g", "angle_err")]
 
 
+def observation_mask(variant: ObservationVariant) -> np.ndarray:
+    """Which entries of the full observation a variant keeps."""
+    keep = dict(observation_labels(variant))
+    return np.array([n in keep for n, _ in observation_labels("full")])
+
+
+def observe(x: np.ndarray, F_g: float, k: int, reference: Reference, F_ref: float,
+            mask: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+    """The observation and info at control step k (t = k·T_c) of state x with grasp force F_g [N].
+
+    One definition for the env and for anything that runs a policy outside it.
+    """
+    t = k * T_CONTROL
+    ref = float(reference(t))
+    info = {"F_g": F_g, "theta_ref": ref, "force_err": F_g - F_ref, "angle_err": float(x[4]) - ref, "t": t}
+    full = np.concatenate([x, [info["force_err"], ref, info["angle_err"], float(reference.rate(t))]])
+    return full[mask].astype(np.float32), info
+
+
 def _bounds(variant: ObservationVariant) -> np.ndarray:
     by_name = {s.name: s.bound for s in STATES} | {
         "force_err": _F_BOUND, "theta_ref": _THETA_REF_BOUND,
@@ -163,8 +182,7 @@ class GraspForceEnv(gym.Env):
         self.action_space = spaces.Box(-vmax, vmax, shape=(2,), dtype=np.float32)
         high = _bounds(self.config.observation).astype(np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
-        self._keep = np.array([n in dict(observation_labels(self.config.observation))
-                               for n, _ in observation_labels("full")])
+        self._keep = observation_mask(self.config.observation)
         self.reference: Reference | None = None
         self.x = np.zeros(self.sim.nx)
         self.steps = 0
@@ -172,14 +190,8 @@ class GraspForceEnv(gym.Env):
     # --- helpers --------------------------------------------------------------------------
     def _signals(self) -> tuple[np.ndarray, dict[str, float]]:
         assert self.reference is not None
-        t = self.steps * T_CONTROL
-        F_g = float(self.sim.outputs(self.x)[2])
-        ref = float(self.reference(t))
-        info = {"F_g": F_g, "theta_ref": ref, "force_err": F_g - self.params.F_ref,
-                "angle_err": float(self.x[4]) - ref, "t": t}
-        full = np.concatenate([self.x, [info["force_err"], ref, info["angle_err"],
-                                        float(self.reference.rate(t))]])
-        return full[self._keep].astype(np.float32), info
+        return observe(self.x, float(self.sim.outputs(self.x)[2]), self.steps, self.reference, self.params.F_ref,
+                       self._keep)
 
     # --- Gymnasium API --------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):

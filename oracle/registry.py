@@ -1,8 +1,14 @@
-"""Controllers by name, built from a picklable spec (what parallel workers receive)."""
+"""Controllers by name, built from a picklable spec (what parallel workers receive).
+
+The oracles and baselines live here; a controller from a higher package (the learned
+policy) is named by a ``"module:Class"`` entry point, imported only when it is built, so
+this package never imports the higher one (as Gymnasium's registry does for envs).
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +27,21 @@ CONTROLLERS: dict[str, tuple[type | None, type]] = {
     "cmaes": (CMAESSettings, CMAESOracle),
     "mpc": (MPCSettings, GradientMPC),
 }
+ENTRY_POINTS: dict[str, tuple[str, str]] = {
+    "policy": ("learning.policy:PolicySettings", "learning.policy:PolicyController"),
+}
+
+
+def _load(ref: str) -> type:
+    module, _, name = ref.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _classes(name: str) -> tuple[type | None, type]:
+    if name in CONTROLLERS:
+        return CONTROLLERS[name]
+    settings_ref, cls_ref = ENTRY_POINTS[name]
+    return _load(settings_ref), _load(cls_ref)
 
 
 @dataclass(frozen=True)
@@ -31,9 +52,10 @@ class ControllerSpec:
     """Overrides of the controller's settings dataclass fields."""
 
     def __post_init__(self) -> None:
-        if self.name not in CONTROLLERS:
-            raise ValueError(f"unknown controller {self.name!r}; choose one of {', '.join(CONTROLLERS)}")
-        cls = CONTROLLERS[self.name][0]
+        if self.name not in CONTROLLERS and self.name not in ENTRY_POINTS:
+            raise ValueError(f"unknown controller {self.name!r}; choose one of "
+                             f"{', '.join([*CONTROLLERS, *ENTRY_POINTS])}")
+        cls = _classes(self.name)[0]
         known = {f.name for f in dataclasses.fields(cls)} if cls else set()
         unknown = set(self.settings) - known
         if unknown:
@@ -42,7 +64,7 @@ class ControllerSpec:
 
 def make_controller(spec: ControllerSpec, params: GraspParams, friction: str = "sign") -> Controller:
     """Build the controller; planners that carry a model plan with the plant's friction law."""
-    settings_cls, cls = CONTROLLERS[spec.name]
+    settings_cls, cls = _classes(spec.name)
     if settings_cls is None:
         return cls(params)
     overrides = dict(spec.settings)

@@ -1,0 +1,195 @@
+"""Oracle episodes in ``GraspForce-v0``, recorded into a Minari dataset, resumably.
+
+Each episode is one unit of work: reference seed s → the env reset with that reference,
+the oracle acting on the env's state every step, and the whole episode (observations,
+actions, rewards, terminations, truncations, infos) written atomically to
+``<work>/episode_<s>.npz``. A restart with the same command skips the episodes already on
+disk, so a kill loses at most the episodes in flight and never leaves a partial file.
+When every episode is there, the Minari dataset is built from them in seed order, so it
+is the same whether the collection ran at once or in pieces, serially, on local cores or
+on Ray.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.env import ENV_ID, GraspForceEnv
+from model.params import GraspParams
+from model.reference import reference_from_seed
+from oracle.registry import ControllerSpec, make_controller
+
+INFO_KEYS = ("F_g", "theta_ref", "force_err", "angle_err", "t")
+
+
+def datasets_root() -> Path:
+    """Where Minari keeps datasets: ``$MINARI_DATASETS_PATH``, default ``./datasets`` (git-ignored)."""
+    root = Path(os.environ.setdefault("MINARI_DATASETS_PATH", str(Path("datasets").resolve())))
+    root.mkdir(parents=True, exist_ok=True)
+    return root
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    oracle: str = "mpc"
+    """Expert: "mpc" (real time) or "cmaes" (the paper's oracle, ~30 ms a step)."""
+    oracle_settings: dict[str, Any] = field(default_factory=dict)
+    """Overrides of the oracle's settings."""
+    episodes: int = 10
+    """Number of episodes (one reference each) [–]."""
+    first_seed: int = 0
+    """Reference seeds are first_seed … first_seed + episodes − 1 (evaluation uses 1000+)."""
+    max_steps: int = 3000
+    """Episode length [control steps of 1 ms]."""
+    params: dict[str, float] = field(default_factory=lambda: GraspParams().to_dict())
+    """Plant parameters (SI)."""
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.first_seed, self.first_seed + self.episodes))
+
+
+def record_episode(cfg: CollectConfig, seed: int) -> dict[str, np.ndarray]:
+    """One oracle episode in the env, as arrays (observations have one more row than actions)."""
+    params = GraspParams(**cfg.params)
+    env = GraspForceEnv(params, max_steps=cfg.max_steps)
+    ref = reference_from_seed(seed)
+    oracle = make_controller(ControllerSpec(cfg.oracle, cfg.oracle_settings), params)
+    obs, info = env.reset(seed=seed, options={"reference": ref})
+    oracle.reset(ref, env.x.copy())
+    O, A, R, TE, TR = [obs], [], [], [], []
+    infos = {k: [info[k]] for k in INFO_KEYS}
+    for k in range(cfg.max_steps):
+        a = np.asarray(oracle.act(env.x.copy(), k), dtype=np.float32)
+        obs, r, term, trunc, info = env.step(a)
+        O.append(obs)
+        A.append(a)
+        R.append(r)
+        TE.append(term)
+        TR.append(trunc)
+        for key in INFO_KEYS:
+            infos[key].append(info[key])
+        if term or trunc:
+            break
+    out = {"observations": np.array(O, np.float32), "actions": np.array(A, np.float32),
+           "rewards": np.array(R, np.float64), "terminations": np.array(TE, bool),
+           "truncations": np.array(TR, bool), "seed": np.array(seed)}
+    out |= {f"info_{k}": np.array(v, np.float64) for k, v in infos.items()}
+    return out
+
+
+def _episode_path(work: Path, seed: int) -> Path:
+    return work / f"episode_{seed:06d}.npz"
+
+
+def _save_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
+    os.close(fd)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _collect_one(args: tuple[CollectConfig, int, str]) -> tuple[int, float]:
+    cfg, seed, work = args
+    t0 = time.perf_counter()
+    _save_atomic(_episode_path(Path(work), seed), record_episode(cfg, seed))
+    return seed, time.perf_counter() - t0
+
+
+def collect_episodes(cfg: CollectConfig, work: Path, workers: int = 1, ray_address: str | None = None,
+                     progress: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Record the missing episodes into ``work``; returns counts and throughput."""
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    todo = [s for s in cfg.seeds if not _episode_path(work, s).exists()]
+    t0 = time.perf_counter()
+    jobs = [(cfg, s, str(work)) for s in todo]
+    if ray_address is not None:
+        import ray
+
+        started = not ray.is_initialized()
+        if started:
+            ray.init(address=None if ray_address == "local" else ray_address, include_dashboard=False,
+                     log_to_driver=False)
+        try:
+            remote = ray.remote(_collect_one)
+            for ref in [remote.remote(j) for j in jobs]:
+                ray.get(ref)
+                if progress:
+                    progress()
+        finally:
+            if started:
+                ray.shutdown()
+    elif workers > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
+            for _ in pool.map(_collect_one, jobs):
+                if progress:
+                    progress()
+    else:
+        for j in jobs:
+            _collect_one(j)
+            if progress:
+                progress()
+    wall = time.perf_counter() - t0
+    steps = sum(int(np.load(_episode_path(work, s))["actions"].shape[0]) for s in todo)
+    return {"recorded": len(todo), "skipped": len(cfg.seeds) - len(todo), "transitions": steps,
+            "wall_s": wall, "transitions_per_s": steps / wall if wall > 0 and steps else None}
+
+
+def load_episodes(work: Path, seeds: Sequence[int]) -> list[dict[str, np.ndarray]]:
+    missing = [s for s in seeds if not _episode_path(work, s).exists()]
+    if missing:
+        raise FileNotFoundError(f"{work}: episodes of seeds {missing[:5]}{'…' if len(missing) > 5 else ''} "
+                                "are not recorded yet; run the collection again to finish it")
+    return [dict(np.load(_episode_path(work, s))) for s in seeds]
+
+
+def code_version() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def build_dataset(dataset_id: str, cfg: CollectConfig, work: Path):
+    """The Minari dataset of every recorded episode, in seed order (replaces an older build)."""
+    import minari
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+
+    datasets_root()
+    episodes = load_episodes(work, cfg.seeds)
+    buffers = []
+    for i, ep in enumerate(episodes):
+        buffers.append(EpisodeBuffer(
+            id=i, seed=int(ep["seed"]), observations=ep["observations"], actions=ep["actions"],
+            rewards=ep["rewards"], terminations=ep["terminations"], truncations=ep["truncations"],
+            infos={k: ep[f"info_{k}"] for k in INFO_KEYS}))
+    if dataset_id in minari.list_local_datasets():
+        minari.delete_dataset(dataset_id)
+    import gymnasium as gym
+
+    env = gym.make(ENV_ID, params=cfg.params, max_steps=cfg.max_steps)  # a spec that recovers this env
+    settings = make_controller(ControllerSpec(cfg.oracle, cfg.oracle_settings), GraspParams(**cfg.params))
+    oracle_settings = asdict(settings.settings) if hasattr(settings, "settings") else {}
+    description = json.dumps({"oracle": cfg.oracle, "oracle_settings": oracle_settings, "params": cfg.params,
+                              "seeds": [cfg.first_seed, cfg.first_seed + cfg.episodes], "max_steps": cfg.max_steps,
+                              "env": env.unwrapped.settings()["config"], "code_version": code_version()})
+    return minari.create_dataset_from_buffers(
+        dataset_id=dataset_id, buffer=buffers, env=env,
+        algorithm_name=f"{cfg.oracle} oracle (grasp-twin)", author="grasp-twin",
+        code_permalink="https://example.invalid/grasp-twin", description=description,
+        action_space=env.action_space, observation_space=env.observation_space)

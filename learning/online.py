@@ -1,0 +1,209 @@
+"""Online TD3 fine-tuning (d3rlpy), initialised from the offline IQL model, resumable.
+
+Transfer (``shared/notes/ecosystem.md``): d3rlpy refuses ``copy_policy_from`` between
+IQL's ``NormalPolicy`` and TD3's ``DeterministicPolicy``, but the modules match by name:
+IQL ``policy._encoder`` ↔ TD3 ``policy._encoder``, IQL ``policy._mu`` ↔ TD3 ``policy._fc``
+(both squash with tanh, so the greedy actions are equal); the twin Q functions have equal
+state dicts. The target policy and target Q functions are copied too (d3rlpy's
+``copy_q_function_from`` leaves the targets alone), and the scalers are IQL's.
+:func:`verify_transfer` checks greedy actions and Q-values are equal after the copy.
+
+The online loop is ours, so that it can resume exactly: the replay buffer starts with the
+offline dataset and grows by the online episodes; exploration is Gaussian noise in volts
+from the run's own generator; after each episode the learner and the buffer (pickled
+whole: weights, optimiser moments, counters, transitions), the random states and the
+evaluation history are checkpointed atomically, and a restart continues from the next
+episode. (Reloading weights alone into a fresh learner and rebuilding the buffer did not
+reproduce the run bit for bit; the whole objects do.) Every ``eval_every`` steps the
+greedy policy runs on held-out references and the best model is kept.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.env import GraspForceEnv
+from model.params import GraspParams
+from model.reference import reference_from_seed
+
+from .offline import _rng_state, _set_rng_state, quiet_d3rlpy
+
+ONLINE_SEED_BASE = 10_000  # online episodes' references; collection uses 0…, evaluation 1000…
+SELECTION_SEEDS = (900, 901, 902)  # model selection during fine-tuning, held out from both
+
+
+@dataclass(frozen=True)
+class TD3Settings:
+    steps: int = 200_000
+    """Environment steps (the paper: 2·10⁵) [–]."""
+    batch_size: int = 1024
+    """Transitions per update (the paper: 1024) [–]."""
+    learning_rate: float = 3e-4
+    """Actor and critic learning rate (the paper: 3·10⁻⁴)."""
+    target_noise: float = 0.2
+    """Target-policy smoothing σ, in the normalised action space [–]."""
+    target_clip: float = 0.5
+    """Clip of the target smoothing noise, normalised [–]."""
+    exploration_std: float = 0.05
+    """Exploration noise on the actor's voltages [V]."""
+    episode_steps: int = 3000
+    """Length of an online episode [control steps]."""
+    warmup: int = 0
+    """Online steps before updates start (the buffer already holds the offline data) [–]."""
+    eval_every: int = 10_000
+    """Steps between evaluations on the selection references [–]."""
+    eval_steps: int = 1000
+    """Length of an evaluation episode [control steps]."""
+    seed: int = 0
+    """Seed of the run's generators."""
+
+
+def make_td3(iql, settings: TD3Settings, env: GraspForceEnv):
+    import d3rlpy
+    from d3rlpy.models.encoders import VectorEncoderFactory
+
+    hidden = [m.out_features for m in iql.impl.modules.policy._encoder._layers if hasattr(m, "out_features")]
+    enc = VectorEncoderFactory(hidden_units=hidden)
+    td3 = d3rlpy.algos.TD3Config(
+        batch_size=settings.batch_size, gamma=iql.config.gamma, actor_learning_rate=settings.learning_rate,
+        critic_learning_rate=settings.learning_rate, target_smoothing_sigma=settings.target_noise,
+        target_smoothing_clip=settings.target_clip, observation_scaler=iql.observation_scaler,
+        action_scaler=iql.action_scaler, actor_encoder_factory=enc, critic_encoder_factory=enc,
+    ).create(device="cpu:0")
+    td3.build_with_env(env)
+    return td3
+
+
+def transfer(iql, td3) -> None:
+    """Copy IQL's actor and critics (and their targets) into TD3."""
+    src, dst = iql.impl.modules, td3.impl.modules
+    for pol in (dst.policy, dst.targ_policy):
+        pol._encoder.load_state_dict(src.policy._encoder.state_dict())
+        pol._fc.load_state_dict(src.policy._mu.state_dict())
+    dst.q_funcs.load_state_dict(src.q_funcs.state_dict())
+    dst.targ_q_funcs.load_state_dict(src.targ_q_funcs.state_dict())
+
+
+def verify_transfer(iql, td3, observations: np.ndarray) -> dict[str, float]:
+    """Greedy actions and Q-values of both models on ``observations``; raises if they differ."""
+    a_iql, a_td3 = iql.predict(observations), td3.predict(observations)
+    q_iql, q_td3 = iql.predict_value(observations, a_iql), td3.predict_value(observations, a_iql)
+    da, dq = float(np.abs(a_iql - a_td3).max()), float(np.abs(q_iql - q_td3).max())
+    if da > 1e-5 or dq > 1e-4:
+        raise AssertionError(f"transfer changed the model: |Δa| = {da} V, |ΔQ| = {dq}")
+    return {"max_action_diff_V": da, "max_q_diff": dq}
+
+
+def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspParams, seeds: Sequence[int],
+                   steps: int) -> dict[str, Any]:
+    """Greedy episodes on the given references: mean return and the design page's metrics."""
+    from model.metrics import episode_metrics
+
+    returns, rows = [], []
+    for s in seeds:
+        env = GraspForceEnv(params, max_steps=steps)
+        obs, _ = env.reset(seed=s, options={"reference": reference_from_seed(s)})
+        F, th, ref, ret, alive = [], [], [], 0.0, True
+        for _ in range(steps):
+            obs, r, term, trunc, info = env.step(predict(obs[None])[0])
+            ret += r
+            F.append(info["F_g"])
+            th.append(env.x[4])
+            ref.append(info["theta_ref"])
+            if term or trunc:
+                alive = not term
+                break
+        returns.append(ret)
+        rows.append(episode_metrics(F, th, ref, params.F_ref, alive).to_dict())
+    return {"mean_return": float(np.mean(returns)), "episodes": rows}
+
+
+def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, out: Path,
+              params: GraspParams | None = None, stop_after_episodes: int | None = None,
+              progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Fine-tune online into ``out`` (resuming from ``out/checkpoint.pt`` if present)."""
+    import d3rlpy
+    import torch
+    from d3rlpy.dataset import InfiniteBuffer, ReplayBuffer
+
+    from .offline import make_mdp, to_mdp_arrays
+
+    quiet_d3rlpy()
+    p = params if params is not None else GraspParams()
+    env = GraspForceEnv(p, max_steps=settings.episode_steps)
+    d3rlpy.seed(settings.seed)
+    torch.set_num_threads(1)
+    td3 = make_td3(iql, settings, env)
+    transfer(iql, td3)
+    obs_check = to_mdp_arrays(offline_episodes)["observations"][:256]
+    transfer_check = verify_transfer(iql, td3, obs_check)
+    rng = np.random.default_rng(settings.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "settings.json").write_text(json.dumps(asdict(settings), indent=2))
+    state = {"step": 0, "episode": 0, "evals": [], "best": None}
+    buffer = ReplayBuffer(InfiniteBuffer(), episodes=make_mdp(to_mdp_arrays(offline_episodes)).episodes)
+    ckpt = out / "checkpoint.pt"
+    if ckpt.exists():
+        # the learner and the buffer are restored whole (pickled): weights, optimiser moments,
+        # counters and every transition, so the continuation is the uninterrupted run's
+        payload = torch.load(ckpt, weights_only=False)
+        td3, buffer, state = payload["algo"], payload["buffer"], payload["state"]
+        _set_rng_state(payload["rng"])
+        rng.bit_generator.state = payload["explore_rng"]
+    t0, steps_here, episodes_here = time.perf_counter(), 0, 0
+    while state["step"] < settings.steps:
+        seed = ONLINE_SEED_BASE + state["episode"]
+        obs, _ = env.reset(seed=seed, options={"reference": reference_from_seed(seed)})
+        prev = obs
+        while True:
+            a = td3.predict(obs[None])[0] + rng.normal(0.0, settings.exploration_std, 2).astype(np.float32)
+            obs, r, term, trunc, _ = env.step(a)
+            buffer.append(prev, a, np.array([r], np.float32))
+            prev = obs
+            state["step"] += 1
+            steps_here += 1
+            if state["step"] > settings.warmup:
+                td3.update(buffer.sample_transition_batch(settings.batch_size))
+            if state["step"] % settings.eval_every == 0:
+                ev = rollout_policy(td3.predict, p, SELECTION_SEEDS, settings.eval_steps)
+                state["evals"].append({"step": state["step"], "mean_return": ev["mean_return"]})
+                if state["best"] is None or ev["mean_return"] > state["best"]["mean_return"]:
+                    state["best"] = {"step": state["step"], "mean_return": ev["mean_return"]}
+                    td3.save(str(out / "best.d3"))
+            if term or trunc or state["step"] >= settings.steps:
+                buffer.clip_episode(bool(term))
+                break
+        state["episode"] += 1
+        episodes_here += 1
+        _save_td3(td3, buffer, ckpt, state, rng)
+        if progress:
+            progress(state["step"])
+        if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
+            break
+    if state["best"] is None:  # no evaluation fell inside the run: the last model is the best known
+        td3.save(str(out / "best.d3"))
+    wall = time.perf_counter() - t0
+    return {"steps": state["step"], "steps_this_run": steps_here, "wall_s": wall,
+            "env_steps_per_s": steps_here / wall if wall > 0 else None, "evals": state["evals"], "best": state["best"],
+            "transfer": transfer_check, "algo": td3}
+
+
+def _save_td3(td3, buffer, path: Path, state, rng) -> None:
+    import os
+    import tempfile
+
+    import torch
+
+    payload = {"algo": td3, "buffer": buffer, "rng": _rng_state(), "explore_rng": rng.bit_generator.state,
+               "state": state}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="checkpoint", suffix=".tmp")
+    os.close(fd)
+    torch.save(payload, tmp)
+    os.replace(tmp, path)

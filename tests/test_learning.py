@@ -1,0 +1,114 @@
+"""The learning pipeline end to end at a tiny scale, and its resumability."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("d3rlpy")
+pytest.importorskip("minari")
+
+from cli.main import app  # noqa: E402
+from learning.collect import CollectConfig, build_dataset, collect_episodes, load_episodes  # noqa: E402
+from learning.offline import (IQLSettings, check_alignment, episodes_from_minari, make_mdp,  # noqa: E402
+                              to_mdp_arrays, train_iql)
+from learning.online import TD3Settings, train_td3  # noqa: E402
+
+runner = CliRunner()
+
+
+@pytest.fixture(autouse=True)
+def _minari_home(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+
+
+def _ok(args):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output + repr(res.exception)
+    return res.output
+
+
+def _cfg(n=3, steps=40):
+    return CollectConfig(oracle="pid", episodes=n, max_steps=steps)
+
+
+def test_pipeline_end_to_end_from_the_cli(tmp_path):
+    out = json.loads(_ok(["collect", "--oracle", "mpc", "--episodes", "2", "--steps", "60", "--out", "grasp/t-v0",
+                          "--workers", "1", "--json"]))
+    assert out["episodes"] == 2 and out["total_steps"] == 120 and out["transitions_per_s"] > 0
+    iql_dir, td3_dir, pol = tmp_path / "iql", tmp_path / "td3", tmp_path / "policy"
+    _ok(["train", "iql", "--dataset", "grasp/t-v0", "--updates", "40", "--out", str(iql_dir),
+         "--set", "batch_size=32", "--set", "checkpoint_every=20"])
+    assert json.loads((iql_dir / "result.json").read_text())["updates"] == 40
+    _ok(["train", "td3", "--init", str(iql_dir), "--steps", "60", "--out", str(td3_dir), "--set", "batch_size=64",
+         "--set", "episode_steps=30", "--set", "eval_every=30", "--set", "eval_steps=20"])
+    res = json.loads((td3_dir / "result.json").read_text())
+    assert res["steps"] == 60 and res["transfer"] == {"max_action_diff_V": 0.0, "max_q_diff": 0.0}
+    assert [e["step"] for e in res["evals"]] == [30, 60]
+    _ok(["export", "--run", str(td3_dir), "--out", str(pol), "--eval-seeds", "1000:1001", "--eval-steps", "20"])
+    card = json.loads((pol / "card.json").read_text())
+    # the paper's policy: ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
+    assert card["parameters"] == 12 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 == 69634
+    assert card["fp32_bytes"] == 4 * 69634
+    assert card["export_check"]["torchscript_max_diff_V"] < 1e-4 and card["export_check"]["onnx_max_diff_V"] < 1e-4
+    assert card["evaluation"]["table"]["references"] == 1 and card["stage"] == "td3"
+    ev = json.loads(_ok(["evaluate", "--controller", f"policy:{pol}", "--seeds", "1000:1001", "--steps", "20",
+                         "--workers", "1", "--out", str(tmp_path / "ev"), "--json"]))
+    assert ev["per_reference"][0]["steps"] <= 20
+    bench = json.loads(_ok(["bench", "policy", "--path", str(pol), "--calls", "200", "--json"]))
+    assert set(bench["runtimes"]) == {"torchscript", "onnxruntime"} and bench["parameters"] == 69634
+
+
+def test_conversion_is_aligned_on_episodes_of_different_lengths(tmp_path):
+    cfg = _cfg(3, 40)
+    collect_episodes(cfg, tmp_path / "w")
+    eps = load_episodes(tmp_path / "w", cfg.seeds)
+    eps[1] = {k: (v[:11] if k == "observations" else v[:10]) if k in ("observations", "actions", "rewards",
+              "terminations", "truncations") else v for k, v in eps[1].items()}  # cut short: neither flag set
+    eps[1]["terminations"] = eps[1]["terminations"].copy()
+    eps[1]["terminations"][-1] = True
+    eps[1]["truncations"] = np.zeros(10, bool)
+    arrays = to_mdp_arrays(eps)
+    mdp = make_mdp(arrays)
+    check_alignment(eps, mdp)
+    assert [len(e.actions) for e in mdp.episodes] == [40, 10, 40]
+    assert mdp.episodes[1].terminated and not mdp.episodes[0].terminated
+
+
+def test_interrupted_collection_ends_equal_to_an_uninterrupted_one(tmp_path):
+    cfg = _cfg(3, 30)
+    collect_episodes(cfg, tmp_path / "a")
+    whole = build_dataset("grasp/a-v0", cfg, tmp_path / "a")
+    # "killed" after one episode, with a half-written file left by the episode in flight
+    collect_episodes(_cfg(1, 30), tmp_path / "b")
+    (tmp_path / "b" / "episode_000001.npz0123.tmp.npz").write_bytes(b"partial")
+    again = collect_episodes(cfg, tmp_path / "b")
+    assert again["recorded"] == 2 and again["skipped"] == 1
+    resumed = build_dataset("grasp/b-v0", cfg, tmp_path / "b")
+    for ea, eb in zip(episodes_from_minari(whole), episodes_from_minari(resumed)):
+        for k in ea:
+            assert np.array_equal(ea[k], eb[k]), k
+
+
+def test_interrupted_training_ends_equal_to_an_uninterrupted_run(tmp_path):
+    import torch
+
+    cfg = _cfg(2, 40)
+    collect_episodes(cfg, tmp_path / "w")
+    eps = load_episodes(tmp_path / "w", cfg.seeds)
+    s = IQLSettings(updates=30, checkpoint_every=10, batch_size=16)
+    full = train_iql(eps, s, tmp_path / "iql_a")
+    train_iql(eps, s, tmp_path / "iql_b", stop_after=15)  # stops between checkpoints
+    resumed = train_iql(eps, s, tmp_path / "iql_b")
+    sa, sb = (r["algo"].impl.modules.policy.state_dict() for r in (full, resumed))
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    t = TD3Settings(steps=45, batch_size=32, episode_steps=15, eval_every=10**9)
+    a = train_td3(full["algo"], eps, t, tmp_path / "td3_a")
+    train_td3(full["algo"], eps, t, tmp_path / "td3_b", stop_after_episodes=1)
+    b = train_td3(full["algo"], eps, t, tmp_path / "td3_b")
+    qa, qb = (r["algo"].impl.modules.q_funcs.state_dict() for r in (a, b))
+    pa, pb = (r["algo"].impl.modules.policy.state_dict() for r in (a, b))
+    assert all(torch.equal(qa[k], qb[k]) for k in qa) and all(torch.equal(pa[k], pb[k]) for k in pa)
+    assert os.path.exists(tmp_path / "td3_b" / "best.d3")
