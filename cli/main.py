@@ -292,6 +292,26 @@ def evaluate(
     console.print(f"wrote {folder / 'evaluation.json'}, {folder / 'evaluation.png'}")
 
 
+@app.command()
+def compare(files: Annotated[list[Path], typer.Argument(help="evaluation.json files of `grasp evaluate`.")],
+            as_json: JsonOpt = False) -> None:
+    """One table of several evaluations (e.g. the policy next to the oracles and baselines)."""
+    rows, meta = {}, set()
+    for f in files:
+        res = json.loads(f.read_text())
+        label = res["controller"] + (f" {res['settings']}" if res.get("settings") else "")
+        rows[label] = res["table"]
+        meta.add((res["steps"], res["friction"], tuple(r["seed"] for r in res["per_reference"])))
+    if len(meta) != 1:
+        raise typer.BadParameter("the evaluations ran on different references, lengths or friction laws")
+    steps, friction, seeds = meta.pop()
+    if as_json:
+        _emit_json(rows)
+        return
+    _print_table(rows, f"{len(seeds)} references (seeds {seeds[0]}…{seeds[-1]}), {steps} steps, {friction} friction; "
+                       "mean / worst")
+
+
 def _log_range(text: str) -> list[float]:
     try:
         lo, hi, n = text.split(":")
@@ -324,11 +344,12 @@ def sweep_pareto(
                "cumulative |F_g − F_ref| [N·steps]", out / "pareto.png",
                highlight=[r["w_F"] for r in front].index(res["knee"]["w_F"]))
     table = Table(title=f"Pareto front (w_θ = {res['w_theta']}); knee at w_F = {res['knee']['w_F']:.3g}")
-    for col in ("w_F [1/N]", "Σ angle err [rad]", "Σ force err [N]", "angle err [%]", "force err max [N]"):
+    for col in ("w_F [1/N]", "Σ angle err [rad]", "Σ force err [N]", "angle err [%]", "force err max [N]",
+                "survived"):
         table.add_column(col, justify="right")
     for r in front:
         table.add_row(*(f"{r[k]:.3g}" for k in ("w_F", "angle_err_sum_rad", "force_err_sum_N", "angle_err_pct",
-                                                 "force_err_max_N")))
+                                                 "force_err_max_N", "survived")))
     console.print(table)
     console.print(f"wrote {out / 'pareto.json'}, {out / 'pareto.png'}")
 

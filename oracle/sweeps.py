@@ -53,10 +53,14 @@ def pareto(weights: Sequence[float], seeds: Sequence[int], steps: int, params: G
                      "force_err_sum_N": float(np.mean([r["force_err_mean_pct"] * p.F_ref / 100 * r["steps"]
                                                        for r in rs])),
                      "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
-                     "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs]))})
-    i = knee(np.array([r["angle_err_sum_rad"] for r in rows]), np.array([r["force_err_sum_N"] for r in rows]))
+                     "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs])),
+                     "survived": float(np.mean([r["survived"] for r in rs]))})
+    # a weight that loses the grasp ends its episodes early: its sums are over fewer steps, so
+    # the knee is sought among the weights whose episodes all ran to the end
+    alive = [r for r in rows if r["survived"] == 1.0] or rows
+    i = knee(np.array([r["angle_err_sum_rad"] for r in alive]), np.array([r["force_err_sum_N"] for r in alive]))
     return {"w_theta": (base or {}).get("w_theta", 1.0), "seeds": list(seeds), "steps": steps, "front": rows,
-            "knee": rows[i]}
+            "knee": alive[i]}
 
 
 def horizon(horizons: Sequence[int], seeds: Sequence[int], steps: int, params: GraspParams | None = None,

@@ -121,3 +121,17 @@ def test_bench_controllers_reports_ratios_to_cmaes():
     assert set(out["controllers"]) == {"cmaes", "mpc", "lqr", "pid"} and out["cmaes_over"]["cmaes"] == 1.0
     c = out["controllers"]
     assert out["cmaes_over"]["mpc"] == pytest.approx(c["cmaes"]["compute_median_s"] / c["mpc"]["compute_median_s"])
+
+
+def test_compare_puts_evaluations_in_one_table(tmp_path):
+    for name in ("pid", "lqr"):
+        _ok(["evaluate", "--controller", name, "--seeds", "0:2", "--steps", "20", "--workers", "1",
+             "--out", str(tmp_path / name)])
+    rows = json.loads(_ok(["compare", str(tmp_path / "pid" / "evaluation.json"),
+                           str(tmp_path / "lqr" / "evaluation.json"), "--json"]))
+    assert set(rows) == {"pid", "lqr"} and rows["pid"]["references"] == 2
+    _ok(["evaluate", "--controller", "pid", "--seeds", "0:3", "--steps", "20", "--workers", "1",
+         "--out", str(tmp_path / "other")])
+    res = runner.invoke(app, ["compare", str(tmp_path / "pid" / "evaluation.json"),
+                              str(tmp_path / "other" / "evaluation.json")])
+    assert res.exit_code == 2 and "different references" in res.output
