@@ -38,14 +38,13 @@ def collect(
 ) -> None:
     """Record oracle episodes in GraspForce-v0 into a Minari dataset; rerun the same command to resume."""
     from learning.collect import CollectConfig, build_dataset, collect_episodes, datasets_root
-    from oracle.evaluate import default_workers
 
     cfg = CollectConfig(oracle=oracle, oracle_settings=_settings(settings), episodes=episodes, first_seed=first_seed,
                         max_steps=steps)
     work = datasets_root() / "_episodes" / out.replace("/", "__")
     bar, task = _bar(episodes, f"collecting {oracle} episodes")
     with bar:
-        stats = collect_episodes(cfg, work, workers or default_workers(), ray_address,
+        stats = collect_episodes(cfg, work, workers, ray_address,
                                  progress=lambda: bar.update(task, advance=1))
     ds = build_dataset(out, cfg, work)
     res = stats | {"dataset": out, "episodes": ds.total_episodes, "total_steps": ds.total_steps,

@@ -27,6 +27,7 @@ import numpy as np
 from model.env import ENV_ID, GraspForceEnv
 from model.params import GraspParams
 from model.reference import reference_from_seed
+from oracle.parallel import parallel_map
 from oracle.registry import ControllerSpec, make_controller
 
 INFO_KEYS = ("F_g", "theta_ref", "force_err", "angle_err", "t")
@@ -106,43 +107,14 @@ def _collect_one(args: tuple[CollectConfig, int, str]) -> tuple[int, float]:
     return seed, time.perf_counter() - t0
 
 
-def collect_episodes(cfg: CollectConfig, work: Path, workers: int = 1, ray_address: str | None = None,
+def collect_episodes(cfg: CollectConfig, work: Path, workers: int | None = 1, ray_address: str | None = None,
                      progress: Callable[[], None] | None = None) -> dict[str, Any]:
     """Record the missing episodes into ``work``; returns counts and throughput."""
     work.mkdir(parents=True, exist_ok=True)
     (work / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
     todo = [s for s in cfg.seeds if not _episode_path(work, s).exists()]
     t0 = time.perf_counter()
-    jobs = [(cfg, s, str(work)) for s in todo]
-    if ray_address is not None:
-        import ray
-
-        started = not ray.is_initialized()
-        if started:
-            ray.init(address=None if ray_address == "local" else ray_address, include_dashboard=False,
-                     log_to_driver=False)
-        try:
-            remote = ray.remote(_collect_one)
-            for ref in [remote.remote(j) for j in jobs]:
-                ray.get(ref)
-                if progress:
-                    progress()
-        finally:
-            if started:
-                ray.shutdown()
-    elif workers > 1 and len(jobs) > 1:
-        from concurrent.futures import ProcessPoolExecutor
-        from multiprocessing import get_context
-
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
-            for _ in pool.map(_collect_one, jobs):
-                if progress:
-                    progress()
-    else:
-        for j in jobs:
-            _collect_one(j)
-            if progress:
-                progress()
+    parallel_map(_collect_one, [(cfg, s, str(work)) for s in todo], workers, ray_address, progress)
     wall = time.perf_counter() - t0
     steps = sum(int(np.load(_episode_path(work, s))["actions"].shape[0]) for s in todo)
     return {"recorded": len(todo), "skipped": len(cfg.seeds) - len(todo), "transitions": steps,

@@ -8,11 +8,8 @@ results are the same whichever way they run; they come back ordered by seed.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
@@ -21,6 +18,7 @@ from model.params import GraspParams
 from model.reference import reference_from_seed
 
 from .harness import ClosedLoopResult, run_closed_loop
+from .parallel import parallel_map
 from .registry import ControllerSpec, make_controller
 
 ERROR_KEYS = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_err_mean_rad")
@@ -50,47 +48,10 @@ def _summarise(task: EpisodeTask, res: ClosedLoopResult) -> dict[str, Any]:
     return {"seed": task.seed, **res.summary(), "compute_s": res.compute_s.tolist()}
 
 
-def default_workers() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
 def run_tasks(tasks: Sequence[EpisodeTask], workers: int | None = None, ray_address: str | None = None,
               progress: Callable[[], None] | None = None) -> list[dict[str, Any]]:
     """Run the tasks serially, on a local process pool, or on Ray; results in task order."""
-    if ray_address is not None:
-        import ray
-
-        started = not ray.is_initialized()
-        if started:
-            ray.init(address=None if ray_address == "local" else ray_address, include_dashboard=False,
-                     log_to_driver=False)
-        try:
-            remote = ray.remote(run_task)
-            refs = [remote.remote(t) for t in tasks]
-            out = []
-            for r in refs:
-                out.append(ray.get(r))
-                if progress:
-                    progress()
-            return out
-        finally:
-            if started:
-                ray.shutdown()
-    workers = default_workers() if workers is None else workers
-    if workers <= 1 or len(tasks) <= 1:
-        out = []
-        for t in tasks:
-            out.append(run_task(t))
-            if progress:
-                progress()
-        return out
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=get_context("spawn")) as pool:
-        out = []
-        for r in pool.map(run_task, tasks):
-            out.append(r)
-            if progress:
-                progress()
-        return out
+    return parallel_map(run_task, tasks, workers, ray_address, progress)
 
 
 def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
