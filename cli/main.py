@@ -467,9 +467,12 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
     p = _params(None)
     params(None, False)
     _print_modes(_linear_summary(p, 0.0))
+    from learning.policy import SHIPPED
+
     ref = reference_from_seed(seed)
     episodes, rows = {}, {}
-    for name in ("hold", "pid", "lqr", "mpc", "cmaes"):
+    names = ("hold", "pid", "lqr", "mpc", "cmaes") + (("policy",) if (SHIPPED / "policy.pt").exists() else ())
+    for name in names:
         with console.status(f"running {name} for {steps} ms"):
             res = run_closed_loop(make_controller(ControllerSpec(name), p), ref, steps, p)
         episodes[name], rows[name] = res.episode, res.summary()

@@ -19,6 +19,7 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -60,12 +61,20 @@ class CollectConfig:
         return list(range(self.first_seed, self.first_seed + self.episodes))
 
 
+@lru_cache(maxsize=4)
+def _env_and_oracle(key: str):
+    """The env and the oracle of a configuration, built once per process (a build takes seconds)."""
+    cfg = json.loads(key)
+    params = GraspParams(**cfg["params"])
+    env = GraspForceEnv(params, max_steps=cfg["max_steps"])
+    return env, make_controller(ControllerSpec(cfg["oracle"], cfg["oracle_settings"]), params)
+
+
 def record_episode(cfg: CollectConfig, seed: int) -> dict[str, np.ndarray]:
     """One oracle episode in the env, as arrays (observations have one more row than actions)."""
-    params = GraspParams(**cfg.params)
-    env = GraspForceEnv(params, max_steps=cfg.max_steps)
+    key = json.dumps({k: v for k, v in asdict(cfg).items() if k not in ("episodes", "first_seed")}, sort_keys=True)
+    env, oracle = _env_and_oracle(key)  # both are reset below: nothing carries over between episodes
     ref = reference_from_seed(seed)
-    oracle = make_controller(ControllerSpec(cfg.oracle, cfg.oracle_settings), params)
     obs, info = env.reset(seed=seed, options={"reference": ref})
     oracle.reset(ref, env.x.copy())
     O, A, R, TE, TR = [obs], [], [], [], []

@@ -112,3 +112,17 @@ def test_interrupted_training_ends_equal_to_an_uninterrupted_run(tmp_path):
     pa, pb = (r["algo"].impl.modules.policy.state_dict() for r in (a, b))
     assert all(torch.equal(qa[k], qb[k]) for k in qa) and all(torch.equal(pa[k], pb[k]) for k in pa)
     assert os.path.exists(tmp_path / "td3_b" / "best.d3")
+
+
+def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
+    from learning.policy import SHIPPED
+
+    if not (SHIPPED / "policy.pt").exists():
+        pytest.skip("no shipped policy in this checkout")
+    card = json.loads((SHIPPED / "card.json").read_text())
+    assert card["parameters"] <= 71_000 and card["export_check"]["onnx_max_diff_V"] < 1e-4
+    ev = json.loads(_ok(["evaluate", "--controller", "policy", "--seeds", "1000:1001", "--steps", "300",
+                         "--workers", "1", "--out", str(tmp_path), "--json"]))
+    m = ev["per_reference"][0]
+    # the paper's fine-tuned TD3 (design page §6) as the bar, on a short held-out episode
+    assert m["survived"] and m["force_err_max_N"] < 0.37 and m["angle_err_pct"] < 5.16
