@@ -6,16 +6,24 @@ otherwise tables go to the terminal with rich.
 
 from __future__ import annotations
 
-import json
-import math
-from pathlib import Path
-from typing import Annotated, Any
+import os
 
-import numpy as np
-import typer
-from rich.console import Console
-from rich.progress import Progress
-from rich.table import Table
+# The controllers' matrices are 10×10: BLAS threads only add latency (OpenBLAS's thread
+# wake-ups gave the MPC a p99 of 8 ms instead of 0.4 ms) and fight the episode-level
+# parallelism. Set before NumPy loads; worker processes inherit it.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import json  # noqa: E402
+import math  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Annotated, Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.progress import Progress  # noqa: E402
+from rich.table import Table  # noqa: E402
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Digital twin of a tendon-driven surgical grasper: simulate, linearise, generate code.")

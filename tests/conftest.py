@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 os.environ["GRASP_CACHE_DIR"] = tempfile.mkdtemp(prefix="grasp-cache-")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI does: small matrices, parallel episodes
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 from model import GraspModel, ModelOptions, equilibrium, make_simulator  # noqa: E402
