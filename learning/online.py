@@ -107,6 +107,8 @@ def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspPar
     from model.metrics import episode_metrics
 
     returns, rows = [], []
+    # a lost grasp ends an episode early, and a shorter episode has a smaller (negative) return:
+    # "survived" travels with the return so that selection can rule such a policy out
     for s in seeds:
         env = GraspForceEnv(params, max_steps=steps)
         obs, _ = env.reset(seed=s, options={"reference": reference_from_seed(s)})
@@ -122,7 +124,8 @@ def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspPar
                 break
         returns.append(ret)
         rows.append(episode_metrics(F, th, ref, params.F_ref, alive).to_dict())
-    return {"mean_return": float(np.mean(returns)), "episodes": rows}
+    return {"mean_return": float(np.mean(returns)), "all_survived": all(r["survived"] for r in rows),
+            "episodes": rows}
 
 
 def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, out: Path,
@@ -158,6 +161,11 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
         _set_rng_state(payload["rng"])
         rng.bit_generator.state = payload["explore_rng"]
     t0, steps_here, episodes_here = time.perf_counter(), 0, 0
+    if state["step"] == 0:  # the transferred policy is the first candidate for "best"
+        ev = rollout_policy(td3.predict, p, SELECTION_SEEDS, settings.eval_steps)
+        state["evals"].append({"step": 0, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]})
+        state["best"] = state["evals"][-1]
+        td3.save(str(out / "best.d3"))
     while state["step"] < settings.steps:
         seed = ONLINE_SEED_BASE + state["episode"]
         obs, _ = env.reset(seed=seed, options={"reference": reference_from_seed(seed)})
@@ -173,9 +181,10 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
                 td3.update(buffer.sample_transition_batch(settings.batch_size))
             if state["step"] % settings.eval_every == 0:
                 ev = rollout_policy(td3.predict, p, SELECTION_SEEDS, settings.eval_steps)
-                state["evals"].append({"step": state["step"], "mean_return": ev["mean_return"]})
-                if state["best"] is None or ev["mean_return"] > state["best"]["mean_return"]:
-                    state["best"] = {"step": state["step"], "mean_return": ev["mean_return"]}
+                state["evals"].append({"step": state["step"], "mean_return": ev["mean_return"],
+                                       "all_survived": ev["all_survived"]})
+                if _better(state["evals"][-1], state["best"]):
+                    state["best"] = state["evals"][-1]
                     td3.save(str(out / "best.d3"))
             if term or trunc or state["step"] >= settings.steps:
                 buffer.clip_episode(bool(term))
@@ -187,12 +196,15 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
             progress(state["step"])
         if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
             break
-    if state["best"] is None:  # no evaluation fell inside the run: the last model is the best known
-        td3.save(str(out / "best.d3"))
     wall = time.perf_counter() - t0
     return {"steps": state["step"], "steps_this_run": steps_here, "wall_s": wall,
             "env_steps_per_s": steps_here / wall if wall > 0 else None, "evals": state["evals"], "best": state["best"],
             "transfer": transfer_check, "algo": td3}
+
+
+def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Keeping the grasp on every selection reference comes first, then the return."""
+    return (a["all_survived"], a["mean_return"]) > (b["all_survived"], b["mean_return"])
 
 
 def _save_td3(td3, buffer, path: Path, state, rng) -> None:

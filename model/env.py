@@ -60,7 +60,9 @@ currents), with a fresh reference drawn from ``np_random`` (or given as
 
 ## Episode end
 
-Terminated when |F_g − F_ref| > 2.5 N (grasp lost); truncated after 3000 steps (3 s).
+Terminated when |F_g − F_ref| > 2.5 N (grasp lost) or |θ_g| > 1.5 rad (the jaw at its
+mechanical stop, an addition to the paper: see ``EnvConfig.jaw_limit``); truncated after
+3000 steps (3 s).
 
 ## Info
 
@@ -105,6 +107,11 @@ class EnvConfig:
     """Episode length before truncation [control steps of 1 ms]."""
     force_band: float = 2.5
     """Termination when |F_g − F_ref| exceeds it [N]."""
+    jaw_limit: float = 1.5
+    """Termination when |θ_g| exceeds it: the jaw's mechanical stop [rad]. Not in the paper,
+    whose only end is the force band; but the differential mode leaves the force alone, so
+    an exploring policy can spin the jaw with the grasp "held" until the state leaves its
+    physical bounds. The references stay within ±0.45 rad."""
     friction: FrictionLaw = "sign"
     """Coulomb friction law of the plant (see model.dynamics)."""
     backend: str = "c"
@@ -120,6 +127,8 @@ class EnvConfig:
             raise ValueError(f"max_steps must be an integer ≥ 1 [control steps], got {self.max_steps!r}")
         if not self.force_band > 0:
             raise ValueError(f"force_band must be > 0 [N], got {self.force_band!r}")
+        if not 0 < self.jaw_limit < _THETA_G_BOUND:
+            raise ValueError(f"jaw_limit must be in (0, {_THETA_G_BOUND}) [rad], got {self.jaw_limit!r}")
         if self.friction not in FRICTION_LAWS:
             raise ValueError(f"friction must be one of {FRICTION_LAWS}, got {self.friction!r}")
         if self.backend not in BACKENDS:
@@ -220,7 +229,7 @@ class GraspForceEnv(gym.Env):
         self.steps += 1
         obs, info = self._signals()
         reward = -(self.config.lambda_F * abs(info["force_err"]) + self.config.lambda_theta * abs(info["angle_err"]))
-        terminated = abs(info["force_err"]) > self.config.force_band
+        terminated = abs(info["force_err"]) > self.config.force_band or abs(self.x[4]) > self.config.jaw_limit
         truncated = (not terminated) and self.steps >= self.config.max_steps
         return obs, float(reward), bool(terminated), bool(truncated), info
 

@@ -142,3 +142,13 @@ def test_made_by_module_path_without_a_prior_import():
     code = "import gymnasium as g; e = g.make('model.env:GraspForce-v0'); print(type(e.unwrapped).__name__)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "GraspForceEnv"
+
+
+def test_the_jaw_stop_terminates():
+    env = GraspForceEnv()
+    env.reset(seed=0)
+    for _ in range(2000):  # the differential mode spins the jaw while the force stays in its band
+        _, _, term, _, info = env.step(np.array([24.0, -24.0], np.float32))
+        if term:
+            break
+    assert term and abs(env.x[4]) > 1.5 and abs(info["force_err"]) < 2.5

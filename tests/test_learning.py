@@ -46,7 +46,8 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
          "--set", "episode_steps=30", "--set", "eval_every=30", "--set", "eval_steps=20"])
     res = json.loads((td3_dir / "result.json").read_text())
     assert res["steps"] == 60 and res["transfer"] == {"max_action_diff_V": 0.0, "max_q_diff": 0.0}
-    assert [e["step"] for e in res["evals"]] == [30, 60]
+    assert [e["step"] for e in res["evals"]] == [0, 30, 60]  # the transferred policy is evaluated first
+    assert res["best"] in res["evals"]
     _ok(["export", "--run", str(td3_dir), "--out", str(pol), "--eval-seeds", "1000:1001", "--eval-steps", "20"])
     card = json.loads((pol / "card.json").read_text())
     # the paper's policy: ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
@@ -126,3 +127,12 @@ def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
     m = ev["per_reference"][0]
     # the paper's fine-tuned TD3 (design page §6) as the bar, on a short held-out episode
     assert m["survived"] and m["force_err_max_N"] < 0.37 and m["angle_err_pct"] < 5.16
+
+
+def test_selection_prefers_keeping_the_grasp_over_a_short_episodes_return():
+    from learning.online import _better
+
+    lost_early = {"mean_return": -0.1, "all_survived": False}
+    held = {"mean_return": -1.5, "all_survived": True}
+    assert _better(held, lost_early) and not _better(lost_early, held)
+    assert _better({"mean_return": -1.0, "all_survived": True}, held)
