@@ -144,3 +144,25 @@ def test_simulators_pickle(sims, moving_case):
 def test_the_smoothed_law_is_refused_for_simulation():
     with pytest.raises(ValueError, match="tanh friction law is for derivatives"):
         make_simulator("c", options=ModelOptions(friction="tanh"))
+
+
+def test_horizon_cost_agrees_across_backends_and_with_its_definition(sims, moving_case):
+    # the CMA-ES objective: Σ over every substep of w_θ·|θ_g − ref| + w_F·|F_g − F_ref|
+    x0, U = moving_case
+    rng = np.random.default_rng(3)
+    cand = U[:3][None] + rng.normal(0, 0.2, (4, 3, 2))  # 4 candidates, H = 3, still sliding
+    ref = 0.5 + 0.01 * np.sin(np.arange(1500) * 1e-3)
+    costs = {b: s.horizon_cost(x0, cand[:2] if b == "casadi" else cand, ref, 1.0, 0.01) for b, s in sims.items()}
+    assert costs["c"] == pytest.approx(costs["numba"], rel=1e-9)
+    assert costs["c"][:2] == pytest.approx(costs["casadi"], rel=1e-9)
+    # by hand from the reference substep, for the first candidate
+    m, x, total = sims["c"].model, x0.copy(), 0.0
+    step = m.substep_direct.mapaccum(500)
+    for h in range(3):
+        traj = np.asarray(step(x, ca.repmat(ca.DM(cand[0, h]), 1, 500)))
+        F = np.asarray(m.outputs(traj))[2]
+        total += np.sum(np.abs(traj[4] - ref[h * 500:(h + 1) * 500]) + 0.01 * np.abs(F - m.params.F_ref))
+        x = traj[:, -1]
+    assert costs["c"][0] == pytest.approx(total, rel=1e-9)
+    with pytest.raises(ValueError, match="ref must hold 1500"):
+        sims["c"].horizon_cost(x0, cand, ref[:10], 1.0, 0.01)
