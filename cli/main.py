@@ -16,6 +16,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import json  # noqa: E402
 import math  # noqa: E402
+import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Annotated, Any  # noqa: E402
 
@@ -29,7 +30,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Digital twin of a tendon-driven surgical grasper: simulate, linearise, generate code.")
 bench_app = typer.Typer(no_args_is_help=True, help="Speed benchmarks (ratios against a baseline in the same run).")
 app.add_typer(bench_app, name="bench")
-console = Console()
+console = Console(width=None if sys.stdout.isatty() else 150)  # tables stay readable when piped to a file
 
 ParamsOpt = Annotated[Path | None, typer.Option("--params", help="TOML file of parameters (SI units).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]

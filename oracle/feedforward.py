@@ -6,19 +6,30 @@ included. Those are affine in (θ_g, ω_g) on each side of ω_g = 0, with a Coul
 zero:  x_ff = x_0 + a·θ_g + b·ω_g + c·sign(ω_g)  (and the same for u_ff). The four
 vectors are read off five solves of the model at construction; :meth:`at` then costs a
 few multiply-adds per control step.
+
+The Coulomb step is spread over a velocity band: sign(ω_g) becomes clip(ω_g/w, −1, 1). On
+this plant the natural w is one Coulomb quantum of the jaw, τ_c,g·Δt/J_G ≈ 0.29 rad/s: the
+explicit-Euler sign law dithers the jaw's velocity by that much around zero, so its mean
+friction torque is a saturated-linear function of the velocity within one quantum. A
+step at the reference's reversal instead kicks the motors through the whole stiction
+band at once and the jaw overshoots; with the band, PID tracked references 0–3 to 0.28 %
+of stroke instead of 0.75 %, LQR to 0.20 % instead of 0.62 %.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from model.dynamics import coulomb_quanta
 from model.equilibrium import steady_motion
 from model.params import GraspParams
 from model.reference import Reference
 
 
 class Feedforward:
-    def __init__(self, params: GraspParams) -> None:
+    def __init__(self, params: GraspParams, friction_band: float | None = None) -> None:
+        # friction_band [rad/s]: None → one Coulomb quantum of the jaw; 0 → a plain sign()
+        self.friction_band = coulomb_quanta(params)[5] if friction_band is None else friction_band
         def xu(theta: float, omega: float) -> np.ndarray:
             e = steady_motion(params, theta_g=theta, omega_g=omega)
             return np.concatenate([e.x, e.u])
@@ -32,7 +43,9 @@ class Feedforward:
 
     def at(self, theta_g: float, omega_g: float) -> tuple[np.ndarray, np.ndarray]:
         """(x_ff, u_ff) for the jaw at ``theta_g`` [rad] sliding at ``omega_g`` [rad/s]."""
-        v = self._x0 + self._a * theta_g + self._b * omega_g + self._c * np.sign(omega_g)
+        w = self.friction_band
+        s = np.sign(omega_g) if w <= 0 else float(np.clip(omega_g / w, -1.0, 1.0))
+        v = self._x0 + self._a * theta_g + self._b * omega_g + self._c * s
         return v[: self.nx], v[self.nx:]
 
     def along(self, reference: Reference, t: float) -> tuple[np.ndarray, np.ndarray]:

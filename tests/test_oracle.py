@@ -61,7 +61,7 @@ def test_harness_metrics_on_a_hand_computed_case():
 
 
 def test_feedforward_is_the_models_quasi_steady_motion():
-    ff = Feedforward(P)
+    ff = Feedforward(P, friction_band=0.0)
     m = GraspModel()
     for theta, omega in [(0.1, 0.5), (-0.2, -1.3), (0.05, 0.0)]:
         x, u = ff.at(theta, omega)
@@ -69,6 +69,14 @@ def test_feedforward_is_the_models_quasi_steady_motion():
         assert x == pytest.approx(e.x, rel=1e-9, abs=1e-9) and u == pytest.approx(e.u, rel=1e-9)
         acc = np.asarray(m.ode(x, u)).ravel()[[1, 3, 5]]
         assert np.abs(acc).max() < 1e-5  # rad/s², against terms of ~1e7
+    # with the default band of one jaw quantum (≈ 0.29 rad/s) the Coulomb terms ramp in
+    banded = Feedforward(P)
+    assert banded.friction_band == pytest.approx(P.tau_c_g * 2e-6 / P.J_G)
+    assert banded.at(0.1, 0.5)[1] == pytest.approx(ff.at(0.1, 0.5)[1])  # beyond the band: the same
+    w = banded.friction_band / 2
+    coulomb_step = ff.at(0.0, 1e-12)[1] - ff.at(0.0, 0.0)[1]  # the voltage jump at ω_g = 0⁺
+    assert np.all(np.abs(coulomb_step) > 1e-3)
+    assert banded.at(0.1, w)[1] == pytest.approx(ff.at(0.1, w)[1] - 0.5 * coulomb_step, rel=1e-9)
 
 
 def test_control_step_matrices_are_the_plants_linear_part():
