@@ -382,9 +382,9 @@ def sweep_horizon(
         hs, seed_list, steps, None, base, workers, ray_address, progress=tick))
     _write_json(out / "horizon.json", res)
     rows = res["rows"]
-    plot_front([r["horizon"] for r in rows], [r["angle_err_pct"] for r in rows], [f"{1e3 * r['compute_median_s']:.1f} ms"
-               for r in rows], "horizon H [control steps]", "angle error [% of stroke]", out / "horizon.png",
-               logx=False)
+    labels = [f"{1e3 * r['compute_median_s']:.1f} ms" for r in rows]
+    plot_front([r["horizon"] for r in rows], [r["angle_err_pct"] for r in rows], labels, "horizon H [control steps]",
+               "angle error [% of stroke]", out / "horizon.png", logx=False)
     table = Table(title="CMA-ES against the horizon")
     for col in ("H", "angle err [%]", "force err mean [%]", "force err max [N]", "compute median [ms]"):
         table.add_column(col, justify="right")

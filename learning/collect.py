@@ -77,7 +77,7 @@ def record_episode(cfg: CollectConfig, seed: int) -> dict[str, np.ndarray]:
     ref = reference_from_seed(seed)
     obs, info = env.reset(seed=seed, options={"reference": ref})
     oracle.reset(ref, env.x.copy())
-    O, A, R, TE, TR = [obs], [], [], [], []
+    O, A, R, TE, TR = [obs], [], [], [], []  # noqa: E741 (observations, actions, rewards, flags)
     infos = {k: [info[k]] for k in INFO_KEYS}
     for k in range(cfg.max_steps):
         a = np.asarray(oracle.act(env.x.copy(), k), dtype=np.float32)

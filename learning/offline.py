@@ -73,9 +73,9 @@ class IQLSettings:
 def episodes_from_minari(dataset) -> list[dict[str, np.ndarray]]:
     out = []
     for ep in dataset.iterate_episodes():
-        out.append({"observations": np.asarray(ep.observations, np.float32), "actions": np.asarray(ep.actions, np.float32),
-                    "rewards": np.asarray(ep.rewards, np.float32), "terminations": np.asarray(ep.terminations, bool),
-                    "truncations": np.asarray(ep.truncations, bool)})
+        out.append({"observations": np.asarray(ep.observations, np.float32),
+                    "actions": np.asarray(ep.actions, np.float32), "rewards": np.asarray(ep.rewards, np.float32),
+                    "terminations": np.asarray(ep.terminations, bool), "truncations": np.asarray(ep.truncations, bool)})
     return out
 
 

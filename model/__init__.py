@@ -19,7 +19,9 @@ from .simulate import BACKENDS, SimulationDiverged, Simulator, make_simulator
 
 __all__ = [
     "DT_SUBSTEP", "FRICTION_LAWS", "SUBSTEPS", "T_CONTROL", "GraspModel", "ModelOptions", "coulomb_quanta",
-    "Episode", "run_open_loop", "ENV_ID", "EnvConfig", "GraspForceEnv", "register_envs", "Equilibrium", "equilibrium", "steady_motion", "linearize", "modes", "EpisodeMetrics", "episode_metrics", "INPUTS",
+    "Episode", "run_open_loop", "ENV_ID", "EnvConfig", "GraspForceEnv", "register_envs", "Equilibrium",
+    "equilibrium", "steady_motion", "linearize", "modes", "EpisodeMetrics", "episode_metrics", "INPUTS",
     "OUTPUTS", "STATE_NAMES", "STATES", "TRAJECTORY_COLUMNS", "GraspParams", "ParameterError", "Reference",
-    "reference_from_seed", "sample_reference", "BACKENDS", "SimulationDiverged", "Simulator", "make_simulator",
+    "reference_from_seed", "sample_reference", "BACKENDS", "SimulationDiverged", "Simulator",
+    "make_simulator",
 ]

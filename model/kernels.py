@@ -203,7 +203,7 @@ void grasp_outputs(const double *x, double *y);
 
 
 def numba_source(model: GraspModel) -> str:
-    nx, nu = model.nx, model.nu
+    nx = model.nx
     sat, _ = emit(model.saturate, "py", lambda a, i: f"u[{i}]", lambda a, i: f"v{i}", prefix="q")
     sub, _ = emit(model.substep_saturated, "py", lambda a, i: f"s{i}" if a == 0 else f"v{i}",
                   lambda a, i: f"n{i}")
