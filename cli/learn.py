@@ -96,7 +96,7 @@ def train_iql_cmd(
 
 def load_iql(folder: Path):
     """The IQL learner of a run folder (rebuilt on its dataset, weights from the checkpoint)."""
-    from learning.offline import IQLSettings, load_checkpoint, make_iql, make_mdp, to_mdp_arrays
+    from learning.offline import V_MAX_DEFAULT, IQLSettings, load_checkpoint, make_iql, make_mdp, to_mdp_arrays
 
     s = json.loads((folder / "settings.json").read_text())
     s["hidden"] = tuple(s["hidden"])
@@ -104,7 +104,7 @@ def load_iql(folder: Path):
     dataset = json.loads((folder / "dataset.json").read_text())["dataset"]
     eps = _load_episodes(dataset)
     arrays = to_mdp_arrays(eps)
-    algo = make_iql(settings, arrays["observations"], 24.0)
+    algo = make_iql(settings, arrays["observations"], V_MAX_DEFAULT)  # as train_iql scaled the actions
     algo.build_with_dataset(make_mdp(arrays))
     load_checkpoint(algo, folder / "checkpoint.pt")
     return algo, eps, dataset, settings

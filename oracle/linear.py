@@ -59,7 +59,8 @@ class MotorMode:
 
 def motor_modes(params: GraspParams) -> tuple[MotorMode, MotorMode, float]:
     """(common mode, differential mode, jaw gain θ_g/θ_d) from the linearisation at rest."""
-    A, B = linearize(params).A, linearize(params).B
+    sys = linearize(params)
+    A, B = sys.A, sys.B
     i_per_w = -A[6, 1] / A[6, 6]  # quasi-static current per unit velocity (back-EMF)
     i_per_v = -B[6, 0] / A[6, 6]  # … and per volt
     b = A[1, 1] + A[1, 6] * i_per_w
