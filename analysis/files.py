@@ -11,8 +11,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -20,14 +18,8 @@ import numpy as np
 
 from model.names import INPUT_NAMES, TRAJECTORY_COLUMNS
 
+from model.atomic import write_text_atomic
 from model.episode import Episode
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w", newline="") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 def trajectory_rows(ep: Episode) -> list[list[str]]:
@@ -47,9 +39,9 @@ def write_episode(ep: Episode, out: str | Path, extra: dict[str, Any] | None = N
     w = csv.writer(buf, lineterminator="\n")
     w.writerow([name for name, _ in TRAJECTORY_COLUMNS])
     w.writerows(trajectory_rows(ep))
-    _atomic_text(out / "trajectory.csv", buf.getvalue())
+    write_text_atomic(out / "trajectory.csv", buf.getvalue())
     metrics = ep.metrics().to_dict() | (extra or {})
-    _atomic_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return {"trajectory": out / "trajectory.csv", "metrics": out / "metrics.json"}
 
 

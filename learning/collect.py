@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -25,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from model.atomic import atomic_path
 from model.env import ENV_ID, GraspForceEnv
 from model.params import GraspParams
 from model.reference import reference_from_seed
@@ -103,10 +103,8 @@ def _episode_path(work: Path, seed: int) -> Path:
 
 
 def _save_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
-    os.close(fd)
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".tmp.npz") as tmp:  # np.savez keeps a name ending in .npz
+        np.savez(tmp, **arrays)
 
 
 def _collect_one(args: tuple[CollectConfig, int, str]) -> tuple[int, float]:

@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import random
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -35,6 +33,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from model.atomic import atomic_path
 
 V_MAX_DEFAULT = 24.0
 
@@ -161,10 +161,8 @@ def save_checkpoint(algo, folder: Path, step: int, extra: dict[str, Any] | None 
     algo.impl.save_model(buf)  # the Learnable API wants a path; its impl takes a file
     payload = {"model": buf.getvalue(), "step": step, "rng": _rng_state(), "extra": extra or {}}
     folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="checkpoint", suffix=".tmp")
-    os.close(fd)
-    torch.save(payload, tmp)
-    os.replace(tmp, folder / "checkpoint.pt")
+    with atomic_path(folder / "checkpoint.pt") as tmp:
+        torch.save(payload, tmp)
     return folder / "checkpoint.pt"
 
 

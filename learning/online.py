@@ -208,14 +208,11 @@ def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
 
 
 def _save_td3(td3, buffer, path: Path, state, rng) -> None:
-    import os
-    import tempfile
-
     import torch
+
+    from model.atomic import atomic_path
 
     payload = {"algo": td3, "buffer": buffer, "rng": _rng_state(), "explore_rng": rng.bit_generator.state,
                "state": state}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="checkpoint", suffix=".tmp")
-    os.close(fd)
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)

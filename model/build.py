@@ -18,10 +18,10 @@ import subprocess
 import sys
 import sysconfig
 from importlib.machinery import ExtensionFileLoader
-import tempfile
 from pathlib import Path
 from types import ModuleType
 
+from .atomic import atomic_path, write_text_atomic
 from .dynamics import GraspModel
 from .kernels import c_extension_source, c_header, c_source, numba_source
 
@@ -57,19 +57,12 @@ def _digest(*parts: str) -> str:
     return h.hexdigest()[:16]
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-
-
 def write_c_sources(model: GraspModel, out: Path) -> list[Path]:
     """Write ``grasp_twin.c`` and ``grasp_twin.h`` into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     files = [(out / "grasp_twin.c", c_source(model)), (out / "grasp_twin.h", c_header(model, BLOCK))]
     for path, text in files:
-        _write_atomic(path, text)
+        write_text_atomic(path, text)
     return [p for p, _ in files]
 
 
@@ -82,15 +75,12 @@ def build_c(model: GraspModel) -> ModuleType:
     lib = folder / ("grasp_twin_ext" + sysconfig.get_config_var("EXT_SUFFIX"))
     if not lib.exists():
         write_c_sources(model, folder)
-        _write_atomic(folder / "grasp_twin_ext.c", ext)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix="grasp_twin_ext", suffix=".so.tmp")
-        os.close(fd)
-        cmd = ["gcc", *C_FLAGS, f"-I{include}", str(folder / "grasp_twin_ext.c"), "-o", tmp, "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            os.unlink(tmp)
-            raise RuntimeError(f"compiling the generated simulator failed ({' '.join(cmd)}):\n{proc.stderr}")
-        os.replace(tmp, lib)
+        write_text_atomic(folder / "grasp_twin_ext.c", ext)
+        with atomic_path(lib) as tmp:
+            cmd = ["gcc", *C_FLAGS, f"-I{include}", str(folder / "grasp_twin_ext.c"), "-o", str(tmp), "-lm"]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"compiling the generated simulator failed ({' '.join(cmd)}):\n{proc.stderr}")
     loader = ExtensionFileLoader("grasp_twin_ext", str(lib))
     spec = importlib.util.spec_from_file_location("grasp_twin_ext", lib, loader=loader)
     assert spec is not None
@@ -110,7 +100,7 @@ def load_numba(model: GraspModel) -> ModuleType:
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{name}.py"
     if not path.exists():
-        _write_atomic(path, src)
+        write_text_atomic(path, src)
     spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
