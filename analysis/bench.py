@@ -14,9 +14,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from model.dynamics import SUBSTEPS, GraspModel, ModelOptions
-from model.equilibrium import equilibrium
-from model.simulate import make_simulator
+from grasp_twin.model.dynamics import SUBSTEPS, GraspModel, ModelOptions
+from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.simulate import make_simulator
 
 
 def _median_time(fn: Callable[[], object], per: int, repeats: int) -> float:
@@ -78,10 +78,10 @@ def bench_controllers(steps: int = 200, seed: int = 1000, names: tuple[str, ...]
 
     Ratios are the CMA-ES oracle's median compute over each controller's (higher: cheaper).
     """
-    from model.params import GraspParams
-    from model.reference import reference_from_seed
-    from oracle.harness import run_closed_loop
-    from oracle.registry import ControllerSpec, make_controller
+    from grasp_twin.model.params import GraspParams
+    from grasp_twin.model.reference import reference_from_seed
+    from grasp_twin.oracle.harness import run_closed_loop
+    from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
     p = GraspParams()
     ref = reference_from_seed(seed)

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from model.names import INPUT_NAMES, TRAJECTORY_COLUMNS
+from grasp_twin.model.names import INPUT_NAMES, TRAJECTORY_COLUMNS
 
-from model.atomic import write_text_atomic
-from model.episode import Episode
+from grasp_twin.model.atomic import write_text_atomic
+from grasp_twin.model.episode import Episode
 
 
 def trajectory_rows(ep: Episode) -> list[list[str]]:

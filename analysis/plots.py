@@ -10,7 +10,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only; no display on servers or in CI
 import matplotlib.pyplot as plt  # noqa: E402
 
-from model.episode import Episode  # noqa: E402
+from grasp_twin.model.episode import Episode  # noqa: E402
 
 
 def plot_episode(episodes: Episode | Mapping[str, Episode], path: str | Path, title: str = "") -> Path:

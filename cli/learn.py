@@ -37,7 +37,7 @@ def collect(
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Record oracle episodes in GraspForce-v0 into a Minari dataset; rerun the same command to resume."""
-    from learning.collect import CollectConfig, build_dataset, collect_episodes, datasets_root
+    from grasp_twin.learning.collect import CollectConfig, build_dataset, collect_episodes, datasets_root
 
     cfg = CollectConfig(oracle=oracle, oracle_settings=_settings(settings), episodes=episodes, first_seed=first_seed,
                         max_steps=steps)
@@ -60,8 +60,8 @@ def collect(
 def _load_episodes(dataset_id: str):
     import minari
 
-    from learning.collect import datasets_root
-    from learning.offline import episodes_from_minari
+    from grasp_twin.learning.collect import datasets_root
+    from grasp_twin.learning.offline import episodes_from_minari
 
     datasets_root()
     return episodes_from_minari(minari.load_dataset(dataset_id))
@@ -75,7 +75,7 @@ def train_iql_cmd(
     settings: SetOpt = None,
 ) -> None:
     """Offline IQL on the dataset; checkpoints every K updates; rerun to resume."""
-    from learning.offline import IQLSettings, train_iql
+    from grasp_twin.learning.offline import IQLSettings, train_iql
 
     overrides = _settings(settings) | ({"updates": updates} if updates else {})
     if "hidden" in overrides:
@@ -96,7 +96,7 @@ def train_iql_cmd(
 
 def load_iql(folder: Path):
     """The IQL learner of a run folder (rebuilt on its dataset, weights from the checkpoint)."""
-    from learning.offline import V_MAX_DEFAULT, IQLSettings, load_checkpoint, make_iql, make_mdp, to_mdp_arrays
+    from grasp_twin.learning.offline import V_MAX_DEFAULT, IQLSettings, load_checkpoint, make_iql, make_mdp, to_mdp_arrays
 
     s = json.loads((folder / "settings.json").read_text())
     s["hidden"] = tuple(s["hidden"])
@@ -118,7 +118,7 @@ def train_td3_cmd(
     settings: SetOpt = None,
 ) -> None:
     """Online TD3 from the IQL model (actor, critics, targets, scalers); rerun to resume."""
-    from learning.online import TD3Settings, train_td3
+    from grasp_twin.learning.online import TD3Settings, train_td3
 
     iql, eps, dataset, iql_settings = load_iql(init)
     s = TD3Settings(**(_settings(settings) | ({"steps": steps} if steps else {})))
@@ -145,11 +145,11 @@ def export_cmd(
     """TorchScript + ONNX of the actor with its scalers, checked equal to the model, and a card."""
     import d3rlpy
 
-    from learning.collect import code_version
-    from learning.export import export_policy
-    from learning.offline import quiet_d3rlpy, to_mdp_arrays
-    from oracle.evaluate import evaluate, parse_seeds
-    from oracle.registry import ControllerSpec
+    from grasp_twin.learning.collect import code_version
+    from grasp_twin.learning.export import export_policy
+    from grasp_twin.learning.offline import quiet_d3rlpy, to_mdp_arrays
+    from grasp_twin.oracle.evaluate import evaluate, parse_seeds
+    from grasp_twin.oracle.registry import ControllerSpec
 
     quiet_d3rlpy()
     if (run / "best.d3").exists():
@@ -184,8 +184,8 @@ def bench_policy_cmd(
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Inference latency per step (p50, p99), batch 1, one thread, for each runtime."""
-    from learning.bench import bench_policy
-    from learning.policy import SHIPPED
+    from grasp_twin.learning.bench import bench_policy
+    from grasp_twin.learning.policy import SHIPPED
 
     res = bench_policy(path or SHIPPED, calls)
     if as_json:

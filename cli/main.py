@@ -37,7 +37,7 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of a t
 
 
 def _params(path: Path | None):
-    from model.params import GraspParams, ParameterError
+    from grasp_twin.model.params import GraspParams, ParameterError
 
     if path is None:
         return GraspParams()
@@ -65,7 +65,7 @@ def _jsonable(o: Any) -> Any:
 @app.command()
 def params(params_file: ParamsOpt = None, as_json: JsonOpt = False) -> None:
     """The parameter table with units and sources, and the derived quantities."""
-    from model.params import GraspParams
+    from grasp_twin.model.params import GraspParams
 
     p = _params(params_file)
     if as_json:
@@ -83,8 +83,8 @@ def params(params_file: ParamsOpt = None, as_json: JsonOpt = False) -> None:
 
 # --- linearize --------------------------------------------------------------------------
 def _linear_summary(p, theta: float) -> dict[str, Any]:
-    from model.equilibrium import equilibrium
-    from model.linearize import linearize, modes
+    from grasp_twin.model.equilibrium import equilibrium
+    from grasp_twin.model.linearize import linearize, modes
 
     eq = equilibrium(p, theta_g=theta)
     sys = linearize(p, eq.x, eq.u)
@@ -146,7 +146,7 @@ def _settings(pairs: list[str] | None) -> dict[str, Any]:
 
 
 def _spec(controller: str, pairs: list[str] | None):
-    from oracle.registry import ControllerSpec
+    from grasp_twin.oracle.registry import ControllerSpec
 
     settings = _settings(pairs)
     if controller.startswith("policy:"):  # policy:PATH, an exported policy folder; plain "policy" is the shipped one
@@ -159,12 +159,12 @@ def _spec(controller: str, pairs: list[str] | None):
 
 def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: str,
               settings: list[str] | None = None) -> dict[str, Any]:
-    from analysis import plot_episode, read_voltages_csv, write_episode
-    from model.dynamics import ModelOptions
-    from model.episode import run_open_loop
-    from model.equilibrium import equilibrium
-    from model.reference import reference_from_seed
-    from model.simulate import make_simulator
+    from grasp_twin.analysis import plot_episode, read_voltages_csv, write_episode
+    from grasp_twin.model.dynamics import ModelOptions
+    from grasp_twin.model.episode import run_open_loop
+    from grasp_twin.model.equilibrium import equilibrium
+    from grasp_twin.model.reference import reference_from_seed
+    from grasp_twin.model.simulate import make_simulator
 
     ref = reference_from_seed(seed)
     extra: dict[str, Any] = {"controller": controller, "seed": seed, "friction": friction, "reference": ref.to_dict()}
@@ -180,8 +180,8 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
         sim = make_simulator("c", p, ModelOptions(friction=friction))  # type: ignore[arg-type]
         ep = run_open_loop(sim, ref, eq.x, U[:steps])
     else:
-        from oracle.harness import run_closed_loop
-        from oracle.registry import make_controller
+        from grasp_twin.oracle.harness import run_closed_loop
+        from grasp_twin.oracle.registry import make_controller
 
         spec = _spec(controller, settings)
         res = run_closed_loop(make_controller(spec, p, friction), ref, steps, p, friction)
@@ -256,7 +256,7 @@ def _progress_run(total: int, label: str, fn):
 
 
 def _seeds(text: str) -> list[int]:
-    from oracle.evaluate import parse_seeds
+    from grasp_twin.oracle.evaluate import parse_seeds
 
     try:
         return parse_seeds(text)
@@ -284,8 +284,8 @@ def evaluate(
     as_json: JsonOpt = False,
 ) -> None:
     """The metrics over many references (mean and worst) and the controller's compute per step."""
-    from analysis import plot_evaluation
-    from oracle.evaluate import evaluate as run_evaluation
+    from grasp_twin.analysis import plot_evaluation
+    from grasp_twin.oracle.evaluate import evaluate as run_evaluation
 
     spec, seed_list, p = _spec(controller, settings), _seeds(seeds), _params(params_file)
     res = _progress_run(len(seed_list), f"evaluating {controller}", lambda tick: run_evaluation(
@@ -340,8 +340,8 @@ def sweep_pareto(
     ray_address: RayOpt = None,
 ) -> None:
     """Episode-level Pareto analysis of the CMA-ES oracle: w_F swept with w_θ fixed; the knee."""
-    from analysis import plot_front
-    from oracle import sweeps
+    from grasp_twin.analysis import plot_front
+    from grasp_twin.oracle import sweeps
 
     ws, seed_list, base = _log_range(weights), _seeds(seeds), _settings(settings)
     res = _progress_run(len(ws) * len(seed_list), "pareto sweep", lambda tick: sweeps.pareto(
@@ -374,8 +374,8 @@ def sweep_horizon(
     ray_address: RayOpt = None,
 ) -> None:
     """CMA-ES error and compute per step against the horizon H."""
-    from analysis import plot_front
-    from oracle import sweeps
+    from grasp_twin.analysis import plot_front
+    from grasp_twin.oracle import sweeps
 
     hs, seed_list, base = _seeds(horizons), _seeds(seeds), _settings(settings)
     res = _progress_run(len(hs) * len(seed_list), "horizon sweep", lambda tick: sweeps.horizon(
@@ -401,8 +401,8 @@ def codegen(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("ru
             friction: Annotated[str, typer.Option(help="sign | stick-slip | viscous")] = "sign",
             params_file: ParamsOpt = None) -> None:
     """Standalone C (sources, header, example, Makefile) of the control step and the outputs."""
-    from model.dynamics import GraspModel, ModelOptions
-    from model.export import export_standalone
+    from grasp_twin.model.dynamics import GraspModel, ModelOptions
+    from grasp_twin.model.export import export_standalone
 
     files = export_standalone(GraspModel(_params(params_file), ModelOptions(friction=friction)), out)  # type: ignore[arg-type]
     console.print("wrote " + ", ".join(str(f) for f in files) + f"\nbuild with: make -C {out}")
@@ -417,7 +417,7 @@ def bench_sim_cmd(
     as_json: JsonOpt = False,
 ) -> None:
     """Each backend's time per control step and its speed ratio to Numba, from one run."""
-    from analysis.bench import bench_sim
+    from grasp_twin.analysis.bench import bench_sim
 
     with Progress(console=console, transient=True, disable=as_json) as bar:
         task = bar.add_task("benchmarking", total=3)
@@ -444,7 +444,7 @@ def bench_controllers_cmd(
     as_json: JsonOpt = False,
 ) -> None:
     """Each controller's compute per step on one reference, all in this process; ratios to CMA-ES."""
-    from analysis.bench import bench_controllers
+    from grasp_twin.analysis.bench import bench_controllers
 
     with Progress(console=console, transient=True, disable=as_json) as bar:
         task = bar.add_task("benchmarking", total=4)
@@ -468,15 +468,15 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
          steps: Annotated[int, typer.Option(min=1, help="Control steps of the controller comparison.")] = 300,
          seed: int = 0) -> None:
     """Parameters, the linearisation, and every controller on one short reference, plotted together."""
-    from analysis import plot_episode
-    from oracle.harness import run_closed_loop
-    from oracle.registry import ControllerSpec, make_controller
-    from model.reference import reference_from_seed
+    from grasp_twin.analysis import plot_episode
+    from grasp_twin.oracle.harness import run_closed_loop
+    from grasp_twin.oracle.registry import ControllerSpec, make_controller
+    from grasp_twin.model.reference import reference_from_seed
 
     p = _params(None)
     params(None, False)
     _print_modes(_linear_summary(p, 0.0))
-    from learning.policy import SHIPPED
+    from grasp_twin.learning.policy import SHIPPED
 
     ref = reference_from_seed(seed)
     episodes, rows = {}, {}

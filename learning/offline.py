@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from model.atomic import atomic_path
+from grasp_twin.model.atomic import atomic_path
 
 V_MAX_DEFAULT = 24.0
 

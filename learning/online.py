@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from model.env import GraspForceEnv
-from model.params import GraspParams
-from model.reference import reference_from_seed
+from grasp_twin.model.env import GraspForceEnv
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import reference_from_seed
 
 from .offline import _rng_state, _set_rng_state, quiet_d3rlpy
 
@@ -104,7 +104,7 @@ def verify_transfer(iql, td3, observations: np.ndarray) -> dict[str, float]:
 def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspParams, seeds: Sequence[int],
                    steps: int) -> dict[str, Any]:
     """Greedy episodes on the given references: mean return and the design page's metrics."""
-    from model.metrics import episode_metrics
+    from grasp_twin.model.metrics import episode_metrics
 
     returns, rows = [], []
     # a lost grasp ends an episode early, and a shorter episode has a smaller (negative) return:
@@ -210,7 +210,7 @@ def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
 def _save_td3(td3, buffer, path: Path, state, rng) -> None:
     import torch
 
-    from model.atomic import atomic_path
+    from grasp_twin.model.atomic import atomic_path
 
     payload = {"algo": td3, "buffer": buffer, "rng": _rng_state(), "explore_rng": rng.bit_generator.state,
                "state": state}

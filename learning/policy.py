@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from model.env import observation_mask, observe
-from model.params import GraspParams
-from model.reference import Reference
+from grasp_twin.model.env import observation_mask, observe
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import Reference
 
 SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-td3"
 
@@ -49,7 +49,7 @@ class PolicyController:
         self._F = None
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None:
-        from model.simulate import make_simulator
+        from grasp_twin.model.simulate import make_simulator
 
         self.reference = reference
         if self._F is None:

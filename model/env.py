@@ -243,9 +243,9 @@ ENV_ID = "GraspForce-v0"
 
 def register_envs() -> None:
     """Register ``GraspForce-v0`` (idempotent). Importing ``model`` does it; so does
-    ``gymnasium.make("model.env:GraspForce-v0")``, which imports this module first."""
+    ``gymnasium.make("grasp_twin.model.env:GraspForce-v0")``, which imports this module first."""
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="model.env:GraspForceEnv")
+        gym.register(id=ENV_ID, entry_point="grasp_twin.model.env:GraspForceEnv")
 
 
 register_envs()

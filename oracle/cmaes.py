@@ -21,11 +21,11 @@ from dataclasses import dataclass
 import cma
 import numpy as np
 
-from model.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
-from model.equilibrium import equilibrium
-from model.params import GraspParams
-from model.reference import Reference
-from model.simulate import make_simulator
+from grasp_twin.model.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
+from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import Reference
+from grasp_twin.model.simulate import make_simulator
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from model.params import GraspParams
-from model.reference import reference_from_seed
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import reference_from_seed
 
 from .harness import ClosedLoopResult, run_closed_loop
 from .parallel import parallel_map

@@ -20,10 +20,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.dynamics import coulomb_quanta
-from model.equilibrium import steady_motion
-from model.params import GraspParams
-from model.reference import Reference
+from grasp_twin.model.dynamics import coulomb_quanta
+from grasp_twin.model.equilibrium import steady_motion
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import Reference
 
 
 class Feedforward:

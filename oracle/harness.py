@@ -16,12 +16,12 @@ from typing import Protocol
 
 import numpy as np
 
-from model.episode import Episode
-from model.dynamics import T_CONTROL, ModelOptions
-from model.equilibrium import equilibrium
-from model.params import GraspParams
-from model.reference import Reference
-from model.simulate import Simulator, make_simulator
+from grasp_twin.model.episode import Episode
+from grasp_twin.model.dynamics import T_CONTROL, ModelOptions
+from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import Reference
+from grasp_twin.model.simulate import Simulator, make_simulator
 
 
 class Controller(Protocol):

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from model.dynamics import SUBSTEPS, GraspModel, ModelOptions
-from model.linearize import linearize
-from model.params import GraspParams
+from grasp_twin.model.dynamics import SUBSTEPS, GraspModel, ModelOptions
+from grasp_twin.model.linearize import linearize
+from grasp_twin.model.params import GraspParams
 
 
 def control_step_matrices(params: GraspParams) -> tuple[np.ndarray, np.ndarray]:

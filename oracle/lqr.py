@@ -19,10 +19,10 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
-from model.dynamics import T_CONTROL
-from model.linearize import linearize
-from model.params import GraspParams
-from model.reference import Reference
+from grasp_twin.model.dynamics import T_CONTROL
+from grasp_twin.model.linearize import linearize
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import Reference
 
 from .feedforward import Feedforward
 from .linear import control_step_matrices

@@ -28,11 +28,11 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from model.dynamics import T_CONTROL, GraspModel, ModelOptions
-from model.equilibrium import equilibrium
-from model.params import GraspParams
-from model.reference import Reference
-from model.simulate import make_simulator
+from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import Reference
+from grasp_twin.model.simulate import make_simulator
 
 
 @dataclass(frozen=True)

@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.dynamics import T_CONTROL
-from model.params import GraspParams
-from model.reference import Reference
+from grasp_twin.model.dynamics import T_CONTROL
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import Reference
 
 from .feedforward import Feedforward
 from .linear import motor_modes

@@ -12,7 +12,7 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
-from model.params import GraspParams
+from grasp_twin.model.params import GraspParams
 
 from .cmaes import CMAESOracle, CMAESSettings
 from .harness import Controller, HoldController
@@ -28,7 +28,7 @@ CONTROLLERS: dict[str, tuple[type | None, type]] = {
     "mpc": (MPCSettings, GradientMPC),
 }
 ENTRY_POINTS: dict[str, tuple[str, str]] = {
-    "policy": ("learning.policy:PolicySettings", "learning.policy:PolicyController"),
+    "policy": ("grasp_twin.learning.policy:PolicySettings", "grasp_twin.learning.policy:PolicyController"),
 }
 
 

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from model.params import GraspParams
+from grasp_twin.model.params import GraspParams
 
 from .evaluate import EpisodeTask, run_tasks
 from .registry import ControllerSpec

@@ -13,7 +13,7 @@ os.environ["GRASP_CACHE_DIR"] = tempfile.mkdtemp(prefix="grasp-cache-")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI does: small matrices, parallel episodes
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from model import GraspModel, ModelOptions, equilibrium, make_simulator  # noqa: E402
+from grasp_twin.model import GraspModel, ModelOptions, equilibrium, make_simulator  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -6,8 +6,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from model import GraspModel, equilibrium, make_simulator
-from model.export import export_standalone
+from grasp_twin.model import GraspModel, equilibrium, make_simulator
+from grasp_twin.model.export import export_standalone
 
 
 @pytest.mark.skipif(shutil.which("make") is None or shutil.which("gcc") is None, reason="needs make and gcc")

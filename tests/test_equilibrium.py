@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from model import GraspModel, GraspParams, equilibrium
+from grasp_twin.model import GraspModel, GraspParams, equilibrium
 
 
 def test_holding_state_matches_design_page(eq):

@@ -2,8 +2,8 @@
 
 import pytest
 
-from oracle.evaluate import aggregate, evaluate, parse_seeds
-from oracle.registry import ControllerSpec
+from grasp_twin.oracle.evaluate import aggregate, evaluate, parse_seeds
+from grasp_twin.oracle.registry import ControllerSpec
 
 SPEC = ControllerSpec("pid")
 

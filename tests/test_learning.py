@@ -10,11 +10,11 @@ from typer.testing import CliRunner
 pytest.importorskip("d3rlpy")
 pytest.importorskip("minari")
 
-from cli.main import app  # noqa: E402
-from learning.collect import CollectConfig, build_dataset, collect_episodes, load_episodes  # noqa: E402
-from learning.offline import (IQLSettings, check_alignment, episodes_from_minari, make_mdp,  # noqa: E402
+from grasp_twin.cli.main import app  # noqa: E402
+from grasp_twin.learning.collect import CollectConfig, build_dataset, collect_episodes, load_episodes  # noqa: E402
+from grasp_twin.learning.offline import (IQLSettings, check_alignment, episodes_from_minari, make_mdp,  # noqa: E402
                               to_mdp_arrays, train_iql)
-from learning.online import TD3Settings, train_td3  # noqa: E402
+from grasp_twin.learning.online import TD3Settings, train_td3  # noqa: E402
 
 runner = CliRunner()
 
@@ -116,7 +116,7 @@ def test_interrupted_training_ends_equal_to_an_uninterrupted_run(tmp_path):
 
 
 def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
-    from learning.policy import SHIPPED
+    from grasp_twin.learning.policy import SHIPPED
 
     if not (SHIPPED / "policy.pt").exists():
         pytest.skip("no shipped policy in this checkout")
@@ -130,7 +130,7 @@ def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
 
 
 def test_selection_prefers_keeping_the_grasp_over_a_short_episodes_return():
-    from learning.online import _better
+    from grasp_twin.learning.online import _better
 
     lost_early = {"mean_return": -0.1, "all_survived": False}
     held = {"mean_return": -1.5, "all_survived": True}

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from model import GraspModel, ModelOptions, equilibrium, linearize, modes
+from grasp_twin.model import GraspModel, ModelOptions, equilibrium, linearize, modes
 
 
 def test_jacobians_match_finite_differences_of_the_symbolic_model():

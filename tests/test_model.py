@@ -4,8 +4,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from model import GraspModel, GraspParams, ModelOptions
-from model.dynamics import DT_SUBSTEP
+from grasp_twin.model import GraspModel, GraspParams, ModelOptions
+from grasp_twin.model.dynamics import DT_SUBSTEP
 
 
 def _random_states(n, seed=0):

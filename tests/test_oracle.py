@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 
-from model import GraspModel, GraspParams, ModelOptions, equilibrium, make_simulator, steady_motion
-from model.reference import Reference, reference_from_seed
-from oracle.cmaes import CMAESOracle, CMAESSettings
-from oracle.feedforward import Feedforward
-from oracle.harness import run_closed_loop
-from oracle.linear import control_step_matrices, motor_modes
-from oracle.lqr import LQRIntegral
-from oracle.registry import ControllerSpec, make_controller
-from oracle.sweeps import knee
+from grasp_twin.model import GraspModel, GraspParams, ModelOptions, equilibrium, make_simulator, steady_motion
+from grasp_twin.model.reference import Reference, reference_from_seed
+from grasp_twin.oracle.cmaes import CMAESOracle, CMAESSettings
+from grasp_twin.oracle.feedforward import Feedforward
+from grasp_twin.oracle.harness import run_closed_loop
+from grasp_twin.oracle.linear import control_step_matrices, motor_modes
+from grasp_twin.oracle.lqr import LQRIntegral
+from grasp_twin.oracle.registry import ControllerSpec, make_controller
+from grasp_twin.oracle.sweeps import knee
 
 P = GraspParams()
 

@@ -2,7 +2,7 @@ import dataclasses
 
 import pytest
 
-from model.params import GraspParams, ParameterError
+from grasp_twin.model.params import GraspParams, ParameterError
 
 
 def test_derived_quantities_match_design_page():

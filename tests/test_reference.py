@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from model.reference import reference_from_seed, sample_reference
+from grasp_twin.model.reference import reference_from_seed, sample_reference
 
 
 def test_reproducible_from_seed():

@@ -4,8 +4,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from model import GraspModel, GraspParams, ModelOptions, SimulationDiverged, coulomb_quanta, make_simulator
-from model.build import build_c, cache_root
+from grasp_twin.model import GraspModel, GraspParams, ModelOptions, SimulationDiverged, coulomb_quanta, make_simulator
+from grasp_twin.model.build import build_c, cache_root
 
 
 def _rel(a, b):
