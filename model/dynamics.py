@@ -39,7 +39,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .names import INPUTS, OUTPUTS, STATES
+from .names import INPUTS, OUTPUTS, STATES, Signal
 from .params import GraspParams
 
 FrictionLaw = Literal["sign", "stick-slip", "viscous", "tanh"]
@@ -88,7 +88,12 @@ class GraspModel:
         self.params = params if params is not None else GraspParams()
         self.options = options if options is not None else ModelOptions()
         p = self.params
-        self.nx, self.nu = len(STATES), len(INPUTS)
+        #: The model's states, inputs and outputs, in vector order (options may add states:
+        #: address them by name through :meth:`index`, never by position).
+        self.states: tuple[Signal, ...] = STATES
+        self.inputs: tuple[Signal, ...] = INPUTS
+        self.state_names: tuple[str, ...] = tuple(s.name for s in self.states)
+        self.nx, self.nu = len(self.states), len(self.inputs)
         self.x = ca.SX.sym("x", self.nx)
         self.u = ca.SX.sym("u", self.nu)
         th_m1, w_m1, th_m2, w_m2, th_g, w_g, i1, i2 = ca.vertsplit(self.x)
@@ -187,6 +192,17 @@ class GraspModel:
 
     def __reduce__(self):
         return (GraspModel, (self.params, self.options))
+
+    def index(self, name: str) -> int:
+        """Position of a state in x; KeyError naming the valid states."""
+        try:
+            return self.state_names.index(name)
+        except ValueError:
+            raise KeyError(f"unknown state {name!r}; this model's states are {', '.join(self.state_names)}") from None
+
+    def bounds(self) -> np.ndarray:
+        """Physical plausibility bound of each state, in vector order [state units]."""
+        return np.array([s.bound for s in self.states])
 
     def key(self) -> str:
         """Identifies the equations and numbers, for caches of derived artifacts."""
