@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from grasp_twin.model.estimator import MeasuredState
+from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.atomic import atomic_path
 from grasp_twin.model.env import ENV_ID, GraspForceEnv
 from grasp_twin.model.params import GraspParams
@@ -76,12 +78,17 @@ def record_episode(cfg: CollectConfig, seed: int) -> dict[str, np.ndarray]:
     env, oracle = _env_and_oracle(key)  # both are reset below: nothing carries over between episodes
     ref = reference_from_seed(seed)
     obs, info = env.reset(seed=seed, options={"reference": ref})
-    oracle.reset(ref, env.x.copy())
+    # the oracle sees what the env's sensors measure, through the full-state estimator, never env.x
+    assert env.measurement is not None
+    est = MeasuredState(STATE_NAMES, env.measurement.names)
+    x_hat = est.reset(env.measurement)
+    oracle.reset(ref, x_hat.copy())
     O, A, R, TE, TR = [obs], [], [], [], []  # noqa: E741 (observations, actions, rewards, flags)
     infos = {k: [info[k]] for k in INFO_KEYS}
     for k in range(cfg.max_steps):
-        a = np.asarray(oracle.act(env.x.copy(), k), dtype=np.float32)
+        a = np.asarray(oracle.act(x_hat, k), dtype=np.float32)
         obs, r, term, trunc, info = env.step(a)
+        x_hat = est.update(env.measurement, a.astype(float))
         O.append(obs)
         A.append(a)
         R.append(r)

@@ -117,7 +117,7 @@ def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspPar
             obs, r, term, trunc, info = env.step(predict(obs[None])[0])
             ret += r
             F.append(info["F_g"])
-            th.append(env.x[4])
+            th.append(env.x[env.sim.model.index("theta_g")])  # the truth, for the metrics
             ref.append(info["theta_ref"])
             if term or trunc:
                 alive = not term

@@ -1,7 +1,8 @@
 """An exported policy as a controller of the closed-loop harness.
 
-It builds the env's observation from the plant state with :func:`model.env.observe` (one
-definition), runs the TorchScript actor on one thread, and returns volts. ``SHIPPED`` is
+It is given the harness's state estimate (never the plant's state), maps it through its
+design model's measurement function to the channels the env observes, builds the env's
+observation from them with :func:`model.env.observe` (one definition), runs the TorchScript actor on one thread, and returns volts. ``SHIPPED`` is
 the policy committed with the repository, used when ``--controller policy`` has no path.
 """
 
@@ -16,6 +17,7 @@ import numpy as np
 from grasp_twin.model.env import observation_mask, observe
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
+from grasp_twin.model.sensors import IdealSensors
 
 SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-td3"
 
@@ -46,17 +48,19 @@ class PolicyController:
         self._torch = torch
         self._mask = observation_mask(card.get("observation", "full"))
         self.reference: Reference | None = None
-        self._F = None
+        self._sensors: IdealSensors | None = None
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None:
-        from grasp_twin.model.simulate import make_simulator
+        from grasp_twin.model.dynamics import GraspModel
 
+        if self._sensors is None:
+            self._sensors = IdealSensors(GraspModel(self.params))
+        self._sensors.measure(x0)  # checks the state's shape
         self.reference = reference
-        if self._F is None:
-            self._F = make_simulator("c", self.params)
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray:
-        assert self.reference is not None, "reset() first"
-        obs, _ = observe(x, float(self._F.outputs(x)[2]), k, self.reference, self.params.F_ref, self._mask)
+        if self.reference is None or self._sensors is None:
+            raise RuntimeError(f"controller {self.name!r}: call reset(reference, x0) before act(x, k)")
+        obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask)
         with self._torch.no_grad():
             return self._net(self._torch.from_numpy(obs[None])).numpy()[0].astype(float)

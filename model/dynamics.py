@@ -39,7 +39,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .names import INPUTS, OUTPUTS, STATES, Signal
+from .names import CURRENT_FILTER_STATES, DISTAL, INPUTS, MEASUREMENTS, OUTPUTS, STATES, Signal
 from .params import GraspParams
 
 FrictionLaw = Literal["sign", "stick-slip", "viscous", "tanh"]
@@ -59,6 +59,11 @@ class ModelOptions:
     """Coulomb friction law: "sign" (the paper), "stick-slip" or "viscous" (no Coulomb)."""
     stick_time: float = DT_SUBSTEP
     """Stick-slip law only: time constant t_s in which a sticking velocity is stopped [s]."""
+    current_filter: float | None = None
+    """Time constant τ_f of the current sensors' first-order low-pass filter [s], or None for
+    none. When set, the model gains the states I_f1, I_f2 (dI_f/dt = (I − I_f)/τ_f) and the
+    current channels of the measurement read them instead of I. It must exceed the Euler
+    substep, which it would otherwise make unstable."""
     smoothing: float = 0.1
     """tanh law only: velocity ε of τ_c·tanh(ω/ε) [rad/s]. It adds a stiffness τ_c/(ε·J)
     (1.4e6 1/s on the jaw at the defaults), too stiff for the 2 µs explicit plant: the
@@ -71,9 +76,14 @@ class ModelOptions:
             raise ValueError(f"stick_time must be > 0 [s], got {self.stick_time!r}")
         if not self.smoothing > 0:
             raise ValueError(f"smoothing must be > 0 [rad/s], got {self.smoothing!r}")
+        if self.current_filter is not None and not (np.isfinite(self.current_filter)
+                                                    and self.current_filter > DT_SUBSTEP):
+            raise ValueError(f"current_filter must be None or a time constant > {DT_SUBSTEP:g} s (the Euler "
+                             f"substep) [s], got {self.current_filter!r}")
 
     def key(self) -> str:
-        return f"{self.friction}-{self.stick_time!r}-{self.smoothing!r}"
+        base = f"{self.friction}-{self.stick_time!r}-{self.smoothing!r}"
+        return base if self.current_filter is None else f"{base}-if{self.current_filter!r}"
 
 
 class GraspModel:
@@ -90,13 +100,16 @@ class GraspModel:
         p = self.params
         #: The model's states, inputs and outputs, in vector order (options may add states:
         #: address them by name through :meth:`index`, never by position).
-        self.states: tuple[Signal, ...] = STATES
+        self.states: tuple[Signal, ...] = STATES + (CURRENT_FILTER_STATES if self.options.current_filter else ())
         self.inputs: tuple[Signal, ...] = INPUTS
         self.state_names: tuple[str, ...] = tuple(s.name for s in self.states)
         self.nx, self.nu = len(self.states), len(self.inputs)
         self.x = ca.SX.sym("x", self.nx)
         self.u = ca.SX.sym("u", self.nu)
-        th_m1, w_m1, th_m2, w_m2, th_g, w_g, i1, i2 = ca.vertsplit(self.x)
+        self.named = dict(zip(self.state_names, ca.vertsplit(self.x)))
+        named = self.named
+        th_m1, w_m1, th_m2, w_m2 = named["theta_m1"], named["omega_m1"], named["theta_m2"], named["omega_m2"]
+        th_g, w_g, i1, i2 = named["theta_g"], named["omega_g"], named["I_1"], named["I_2"]
         v = ca.fmin(ca.fmax(self.u, -p.V_max), p.V_max)  # actuator saturation (physics)
 
         c_s = p.r_s / (p.gear_ratio * p.eta)
@@ -130,11 +143,16 @@ class GraspModel:
         tau_sym = ca.SX.sym("tau_f", 3)
         v_sym = ca.SX.sym("v", self.nu)
         z_of = ca.simplify(ca.solve(A_sx, b(tau_sym)))
-        xdot_of = ca.vertcat(
-            w_m1, z_of[1], w_m2, z_of[2], w_g, z_of[0],
-            (v_sym[0] - p.k_v * w_m1 - p.R * i1) / p.L,
-            (v_sym[1] - p.k_v * w_m2 - p.R * i2) / p.L,
-        )
+        rates = {
+            "theta_m1": w_m1, "omega_m1": z_of[1], "theta_m2": w_m2, "omega_m2": z_of[2],
+            "theta_g": w_g, "omega_g": z_of[0],
+            "I_1": (v_sym[0] - p.k_v * w_m1 - p.R * i1) / p.L,
+            "I_2": (v_sym[1] - p.k_v * w_m2 - p.R * i2) / p.L,
+        }
+        if self.options.current_filter is not None:
+            tf = self.options.current_filter
+            rates |= {"I_f1": (i1 - named["I_f1"]) / tf, "I_f2": (i2 - named["I_f2"]) / tf}
+        xdot_of = ca.vertcat(*(rates[n] for n in self.state_names))
 
         law = self.options.friction
         # τ_f = scale ∘ shape(x): the scale is folded into the substep's constants.
@@ -190,6 +208,27 @@ class GraspModel:
         self.substep_direct = ca.Function(
             "grasp_substep_direct", [self.x, self.u], [self.x + DT_SUBSTEP * self.xdot], ["x", "u"], ["x_next"])
 
+        # Measurement map y = h(x): the one place every consumer (sensors, estimators, the env's
+        # observation) reads measurements from. The current channels read the sensor filter's
+        # states when the model has them.
+        filt = self.options.current_filter is not None
+        channel = {
+            "theta_m1": th_m1, "theta_m2": th_m2, "omega_m1": w_m1, "omega_m2": w_m2,
+            "I_1": named["I_f1"] if filt else i1, "I_2": named["I_f2"] if filt else i2,
+            "theta_g": th_g, "omega_g": w_g, "F_g": y_of_x[2],
+        }
+        self.measurements: tuple[Signal, ...] = MEASUREMENTS
+        self.measurement_names: tuple[str, ...] = tuple(m.name for m in MEASUREMENTS)
+        h = ca.vertcat(*(channel[n] for n in self.measurement_names))
+        self.measure = ca.Function("grasp_measure", [self.x], [h], ["x"], ["y"])
+        # h is linear here (F_g is linear in the positions): y = C_y·x, evaluated in NumPy at
+        # ~1 µs a step where a CasADi call costs ~10 µs. Refused (None) if an option makes it nonlinear.
+        jac_h = ca.jacobian(h, self.x)
+        self.measure_matrix: np.ndarray | None = (
+            None if ca.depends_on(jac_h, self.x) or ca.depends_on(ca.substitute(h, self.x, ca.SX.zeros(self.nx)),
+                                                                  self.x)
+            else np.array(ca.evalf(jac_h)))
+
     def __reduce__(self):
         return (GraspModel, (self.params, self.options))
 
@@ -199,6 +238,22 @@ class GraspModel:
             return self.state_names.index(name)
         except ValueError:
             raise KeyError(f"unknown state {name!r}; this model's states are {', '.join(self.state_names)}") from None
+
+    def measurement_index(self, name: str) -> int:
+        """Position of a measurement channel in y = h(x); KeyError naming the valid channels."""
+        try:
+            return self.measurement_names.index(name)
+        except ValueError:
+            raise KeyError(f"unknown measurement {name!r}; channels are {', '.join(self.measurement_names)}") from None
+
+    def is_distal(self, channel: str) -> bool:
+        """Whether a measurement channel needs a sensor at the jaw (θ_g, ω_g, F_g)."""
+        self.measurement_index(channel)
+        return channel in DISTAL
+
+    def coulomb_quanta(self) -> np.ndarray:
+        """:func:`coulomb_quanta` in this model's state order [rad/s]."""
+        return coulomb_quanta(self.params, self.state_names)
 
     def bounds(self) -> np.ndarray:
         """Physical plausibility bound of each state, in vector order [state units]."""
@@ -255,16 +310,15 @@ def _tree_sum(terms: list) -> ca.SX:
     return terms[0]
 
 
-def coulomb_quanta(params: GraspParams) -> np.ndarray:
-    """Velocity jump of one Euler substep of Coulomb friction, τ_c·Δt/J, per state [rad/s].
+def coulomb_quanta(params: GraspParams, states: tuple[str, ...] = tuple(s.name for s in STATES)) -> np.ndarray:
+    """Velocity jump of one Euler substep of Coulomb friction, τ_c·Δt/J, per state of ``states`` [rad/s].
 
     Zero for positions and currents; the unit two backends may legitimately differ by
     where a velocity chatters around zero (design page §3).
     """
-    q = np.zeros(len(STATES))
-    q[1] = q[3] = params.tau_c_m * DT_SUBSTEP / params.J_m
-    q[5] = params.tau_c_g * DT_SUBSTEP / params.J_G
-    return q
+    motor, jaw = params.tau_c_m * DT_SUBSTEP / params.J_m, params.tau_c_g * DT_SUBSTEP / params.J_G
+    per_name = {"omega_m1": motor, "omega_m2": motor, "omega_g": jaw}
+    return np.array([per_name.get(n, 0.0) for n in states])
 
 
 __all__ = ["GraspModel", "ModelOptions", "FrictionLaw", "FRICTION_LAWS", "DT_SUBSTEP", "SUBSTEPS",

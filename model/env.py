@@ -88,6 +88,7 @@ from .equilibrium import equilibrium
 from .names import OUTPUTS, STATES
 from .params import GraspParams
 from .reference import Reference, sample_reference
+from .sensors import IdealSensors, Measurement
 from .simulate import BACKENDS, make_simulator
 
 ObservationVariant = Literal["full", "proximal"]
@@ -135,6 +136,7 @@ class EnvConfig:
             raise ValueError(f"backend must be one of {tuple(BACKENDS)}, got {self.backend!r}")
 
 
+_STATE_ENTRIES = tuple(s.name for s in STATES)  # the first entries of the full observation, measured by name
 _THETA_REF_BOUND = np.pi  # rad; the family reaches at most 2·Σ|A_k| ≈ 0.44 rad
 _RATE_BOUND = 50.0  # rad/s; the family reaches at most ≈ 2.2 rad/s
 _F_BOUND = next(s.bound for s in OUTPUTS if s.name == "F_g")
@@ -156,16 +158,20 @@ def observation_mask(variant: ObservationVariant) -> np.ndarray:
     return np.array([n in keep for n, _ in observation_labels("full")])
 
 
-def observe(x: np.ndarray, F_g: float, k: int, reference: Reference, F_ref: float,
+def observe(y: Measurement, k: int, reference: Reference, F_ref: float,
             mask: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
-    """The observation and info at control step k (t = k·T_c) of state x with grasp force F_g [N].
+    """The observation and info at control step k (t = k·T_c) from the measurement y.
 
-    One definition for the env and for anything that runs a policy outside it.
+    Every entry is read from a measured channel by name (the sensors' ``Measurement``), so
+    the observation never touches the plant's state. One definition for the env and for
+    anything that runs a policy outside it.
     """
     t = k * T_CONTROL
     ref = float(reference(t))
-    info = {"F_g": F_g, "theta_ref": ref, "force_err": F_g - F_ref, "angle_err": float(x[4]) - ref, "t": t}
-    full = np.concatenate([x, [info["force_err"], ref, info["angle_err"], float(reference.rate(t))]])
+    F_g = y["F_g"]
+    info = {"F_g": F_g, "theta_ref": ref, "force_err": F_g - F_ref, "angle_err": y["theta_g"] - ref, "t": t}
+    full = np.array([y[n] for n in _STATE_ENTRIES]
+                    + [info["force_err"], ref, info["angle_err"], float(reference.rate(t))])
     return full[mask].astype(np.float32), info
 
 
@@ -184,9 +190,14 @@ class GraspForceEnv(gym.Env):
                  **settings: Any) -> None:
         if render_mode is not None:
             raise ValueError(f"GraspForce-v0 has no render modes, got render_mode={render_mode!r}")
-        self.params = GraspParams(**params) if isinstance(params, dict) else (params or GraspParams())
+        self.params = _as_params(params, "params") if params is not None else GraspParams()
         self.config = replace(EnvConfig(), **settings)
-        self.sim = make_simulator(self.config.backend, self.params, ModelOptions(friction=self.config.friction))
+        self.options = ModelOptions(friction=self.config.friction)
+        self.sim = make_simulator(self.config.backend, self.params, self.options)
+        self.plant_params = self.params  # of the current episode: options={"params": …} at reset
+        self._sensors = IdealSensors(self.sim.model)
+        self.measurement: Measurement | None = None
+        self._ended = False
         vmax = np.float32(self.params.V_max)
         self.action_space = spaces.Box(-vmax, vmax, shape=(2,), dtype=np.float32)
         high = _bounds(self.config.observation).astype(np.float32)
@@ -199,27 +210,38 @@ class GraspForceEnv(gym.Env):
     # --- helpers --------------------------------------------------------------------------
     def _signals(self) -> tuple[np.ndarray, dict[str, float]]:
         assert self.reference is not None
-        return observe(self.x, float(self.sim.outputs(self.x)[2]), self.steps, self.reference, self.params.F_ref,
-                       self._keep)
+        self.measurement = self._sensors.measure(self.x)
+        return observe(self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep)
+
+    def _use_plant(self, params: GraspParams) -> None:
+        if params != self.sim.model.params:
+            self.sim = _simulator_for(self.sim, params, self.config.backend, self.options)
+            self._sensors = IdealSensors(self.sim.model)
+        self.plant_params = params
 
     # --- Gymnasium API --------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         options = options or {}
-        unknown = set(options) - {"reference"}
+        unknown = set(options) - {"reference", "params"}
         if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: 'reference'")
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: 'reference', 'params'")
         ref = options.get("reference")
         if ref is not None and not isinstance(ref, Reference):
             raise TypeError(f"options['reference'] must be a model.reference.Reference, got {type(ref).__name__}")
+        plant = options.get("params")
+        self._use_plant(_as_params(plant, "options['params']") if plant is not None else self.params)
         self.reference = ref if ref is not None else sample_reference(self.np_random)
-        self.x = equilibrium(self.params, theta_g=float(self.reference(0.0))).x
+        self.x = equilibrium(self.plant_params, theta_g=float(self.reference(0.0)), options=self.options).x
         self.steps = 0
+        self._ended = False
         return self._signals()
 
     def step(self, action):
         if self.reference is None:
             raise RuntimeError("call reset() before step()")
+        if self._ended:
+            raise RuntimeError("the episode has ended (terminated or truncated): call reset() before step()")
         u = np.asarray(action, dtype=np.float64)
         if u.shape != (2,):
             raise ValueError(f"action must be [V_1, V_2] in volts, shape (2,), got shape {u.shape}")
@@ -229,13 +251,28 @@ class GraspForceEnv(gym.Env):
         self.steps += 1
         obs, info = self._signals()
         reward = -(self.config.lambda_F * abs(info["force_err"]) + self.config.lambda_theta * abs(info["angle_err"]))
-        terminated = abs(info["force_err"]) > self.config.force_band or abs(self.x[4]) > self.config.jaw_limit
+        terminated = (abs(info["force_err"]) > self.config.force_band
+                      or abs(self.x[self.sim.model.index("theta_g")]) > self.config.jaw_limit)
         truncated = (not terminated) and self.steps >= self.config.max_steps
+        self._ended = terminated or truncated
         return obs, float(reward), bool(terminated), bool(truncated), info
 
     def settings(self) -> dict[str, Any]:
         """Everything that defines this env, for dataset metadata and model cards."""
         return {"params": self.params.to_dict(), "config": asdict(self.config)}
+
+
+def _as_params(p: Any, what: str) -> GraspParams:
+    if isinstance(p, GraspParams):
+        return p
+    if isinstance(p, dict):
+        return GraspParams(**p)
+    raise TypeError(f"{what} must be a GraspParams or a dict of its fields, got {type(p).__name__}")
+
+
+def _simulator_for(sim, params: GraspParams, backend: str, options: ModelOptions):
+    """A simulator of the same structure with other parameters."""
+    return make_simulator(backend, params, options)
 
 
 ENV_ID = "GraspForce-v0"

@@ -7,11 +7,12 @@ Metrics are over k = 1 … N, the states the actions produced (design page §6).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from .dynamics import T_CONTROL
+from .names import STATE_NAMES
 from .metrics import EpisodeMetrics, episode_metrics
 from .reference import Reference
 from .simulate import Simulator
@@ -22,7 +23,7 @@ class Episode:
     t: np.ndarray
     """Control instants, shape (N + 1,) [s]."""
     X: np.ndarray
-    """States at t, shape (N + 1, nx) (SI units, see model.names.STATES)."""
+    """States at t, shape (N + 1, nx), columns named by ``state_names`` (SI units)."""
     U: np.ndarray
     """Voltages applied from t_k to t_{k+1}, shape (N, nu) [V]."""
     F_g: np.ndarray
@@ -33,13 +34,26 @@ class Episode:
     """Force to hold [N]."""
     survived: bool
     """False if |F_g − F_ref| left the force band before the end."""
+    state_names: tuple[str, ...] = STATE_NAMES
+    """Names of the columns of X (the plant's states)."""
+    setup: dict = field(default_factory=dict)
+    """What ran: the true plant, the sensors, the estimator, the controller and the model it was
+    designed on (plain data, written into the metrics file)."""
+
+    def state(self, name: str) -> np.ndarray:
+        """One state's trajectory by name, shape (N + 1,)."""
+        try:
+            return self.X[:, self.state_names.index(name)]
+        except ValueError:
+            raise KeyError(f"unknown state {name!r}; states are {', '.join(self.state_names)}") from None
 
     @property
     def steps(self) -> int:
         return self.U.shape[0]
 
     def metrics(self) -> EpisodeMetrics:
-        return episode_metrics(self.F_g[1:], self.X[1:, 4], self.theta_ref[1:], self.F_ref, self.survived)
+        return episode_metrics(self.F_g[1:], self.state("theta_g")[1:], self.theta_ref[1:], self.F_ref,
+                               self.survived)
 
 
 def run_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.ndarray,
@@ -53,4 +67,6 @@ def run_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.nd
     n = U.shape[0] if lost.size == 0 else int(lost[0]) + 1
     t = np.arange(n + 1) * T_CONTROL
     return Episode(t=t, X=X[: n + 1], U=U[:n], F_g=F_g[: n + 1], theta_ref=reference(t), F_ref=F_ref,
-                   survived=lost.size == 0)
+                   survived=lost.size == 0, state_names=sim.model.state_names,
+                   setup={"plant": {"params": sim.model.params.to_dict(), "options": asdict(sim.model.options)},
+                          "controller": {"name": "open-loop"}})

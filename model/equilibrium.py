@@ -14,7 +14,7 @@ feedforward of the classical controllers (:func:`steady_motion`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import casadi as ca
@@ -28,69 +28,104 @@ from .params import GraspParams
 @dataclass(frozen=True)
 class Equilibrium:
     x: np.ndarray
-    """Holding state [θ_m1, ω_m1, θ_m2, ω_m2, θ_g, ω_g, I_1, I_2] (rad, rad/s, A)."""
+    """Holding state, in the model's state order (``state_names``) [SI units]."""
     u: np.ndarray
     """Holding voltages [V_1, V_2] [V]."""
     tensions: np.ndarray
     """Tendon tensions [F_s1, F_s2] [N]."""
     force: float
     """Grasp force F_g [N]."""
+    state_names: tuple[str, ...] = STATE_NAMES
+    """Names of the entries of x."""
 
     def __getattr__(self, name: str) -> float:
-        if name in STATE_NAMES:
-            return float(self.x[STATE_NAMES.index(name)])
+        names = object.__getattribute__(self, "state_names")
+        if name in names:
+            return float(self.x[names.index(name)])
         raise AttributeError(name)
 
 
-@lru_cache(maxsize=16)
-def _model(params: GraspParams) -> GraspModel:
-    return GraspModel(params, ModelOptions(friction="sign"))
+# States set by the operating point rather than solved for: the jaw angle and every velocity.
+# Their own rate rows are kinematic (θ̇ = ω) and hold by construction, so they are not residuals.
+_KINEMATIC = {"theta_m1": "omega_m1", "theta_m2": "omega_m2", "theta_g": "omega_g"}
 
 
 @lru_cache(maxsize=16)
-def _solver(params: GraspParams) -> ca.Function:
-    model = _model(params)
-    w = ca.SX.sym("w", 6)
+def _model(params: GraspParams, options: ModelOptions) -> GraspModel:
+    return GraspModel(params, options)
+
+
+def _options(options: ModelOptions | None) -> ModelOptions:
+    # At rest the friction law does not matter (sign(0) = 0, a stuck body needs no torque);
+    # moving, the sign law gives the sliding friction. Other structural options are kept.
+    base = options if options is not None else ModelOptions()
+    return replace(base, friction="sign")
+
+
+@lru_cache(maxsize=16)
+def _solver(params: GraspParams, options: ModelOptions) -> tuple[ca.Function, tuple[str, ...]]:
+    model = _model(params, options)
+    names = model.state_names
+    unknown = tuple(n for n in names if n != "theta_g" and not n.startswith("omega_"))
+    w = ca.SX.sym("w", len(unknown) + model.nu)
     theta_g, force, omega_g = ca.SX.sym("theta_g"), ca.SX.sym("F"), ca.SX.sym("omega_g")
     omega_m = params.gear_ratio * params.r_p / params.r_s * omega_g
-    x = ca.vertcat(w[0], omega_m, w[1], -omega_m, theta_g, omega_g, w[2], w[3])
-    u = w[4:6]
+    given = {"theta_g": theta_g, "omega_g": omega_g, "omega_m1": omega_m, "omega_m2": -omega_m}
+    values = given | {n: w[k] for k, n in enumerate(unknown)}
+    x = ca.vertcat(*(values[n] for n in names))
+    u = w[len(unknown):]
     xdot = model.ode_applied(x, u)  # solve for the voltage itself; check V_max after
-    # rows scaled to torques [N·m], voltages [V] and force [N], so that one absolute
-    # tolerance means the same everywhere (the jaw's acceleration row alone is ~1e7 rad/s²)
+    # rows scaled to torques [N·m], voltages [V], currents [A] and force [N], so that one
+    # absolute tolerance means the same everywhere (the jaw's acceleration row alone is ~1e7 rad/s²)
     p = params
-    residual = ca.vertcat(p.J_m * xdot[1], p.J_m * xdot[3], p.J_G * xdot[5], p.L * xdot[6], p.L * xdot[7],
-                          model.outputs(x)[2] - force)
+    scale = {"omega_m1": p.J_m, "omega_m2": p.J_m, "omega_g": p.J_G, "I_1": p.L, "I_2": p.L}
+    if options.current_filter is not None:
+        scale |= {"I_f1": options.current_filter, "I_f2": options.current_filter}
+    rows = [n for n in names if n not in _KINEMATIC]
+    missing = set(rows) - set(scale)
+    if missing:
+        raise NotImplementedError(f"equilibrium: no residual scale for the state(s) {sorted(missing)}")
+    residual = ca.vertcat(*(scale[n] * xdot[names.index(n)] for n in rows), model.outputs(x)[2] - force)
     g = ca.Function("g", [w, ca.vertcat(theta_g, force, omega_g)], [residual])
-    return ca.rootfinder("equilibrium", "newton", g, {"abstol": 1e-12, "max_iter": 20})
+    return ca.rootfinder("equilibrium", "newton", g, {"abstol": 1e-12, "max_iter": 20}), unknown
 
 
-def equilibrium(params: GraspParams | None = None, theta_g: float = 0.0, force: float | None = None) -> Equilibrium:
+def equilibrium(params: GraspParams | None = None, theta_g: float = 0.0, force: float | None = None,
+                options: ModelOptions | None = None) -> Equilibrium:
     """The rest state holding ``force`` [N] (default F_ref) at jaw angle ``theta_g`` [rad]."""
-    return steady_motion(params, theta_g, 0.0, force)
+    return steady_motion(params, theta_g, 0.0, force, options)
 
 
 def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega_g: float = 0.0,
-                  force: float | None = None) -> Equilibrium:
+                  force: float | None = None, options: ModelOptions | None = None) -> Equilibrium:
     """Quasi-steady state holding ``force`` [N] with the jaw at ``theta_g`` [rad] sliding at
-    ``omega_g`` [rad/s]: zero accelerations, friction included (``omega_g = 0`` is rest)."""
+    ``omega_g`` [rad/s]: zero accelerations, friction included (``omega_g = 0`` is rest).
+
+    ``options`` are the model's structural options (states they add are solved for too).
+    """
     p = params if params is not None else GraspParams()
+    opts = _options(options)
     F = p.F_ref if force is None else float(force)
     if not (np.isfinite(theta_g) and np.isfinite(F) and np.isfinite(omega_g)):
         raise ValueError(f"equilibrium needs finite theta_g [rad], omega_g [rad/s] and force [N], "
                          f"got {theta_g!r}, {omega_g!r}, {F!r}")
+    solver, unknown = _solver(p, opts)
+    model = _model(p, opts)
     # Initial guess from the design page's closed form; Newton refines it on the model.
     Fs = F * p.r_tip / p.r_p
     th = p.gear_ratio / p.r_s * (Fs / p.k_w)
     dth = p.gear_ratio * p.r_p / p.r_s * theta_g
     i0 = p.r_s * Fs / (p.gear_ratio * p.eta * p.k_t)
-    guess = [th + dth, th - dth, i0, i0, p.R * i0, p.R * i0]
-    w = np.asarray(_solver(p)(guess, [theta_g, F, omega_g]), dtype=float).ravel()
+    start = {"theta_m1": th + dth, "theta_m2": th - dth}
+    guess = [start.get(n, i0) for n in unknown] + [p.R * i0, p.R * i0]
+    w = np.asarray(solver(guess, [theta_g, F, omega_g]), dtype=float).ravel()
     omega_m = p.gear_ratio * p.r_p / p.r_s * omega_g
-    x = np.array([w[0], omega_m, w[1], -omega_m, theta_g, omega_g, w[2], w[3]])
-    u = w[4:6].copy()
+    values = {"theta_g": theta_g, "omega_g": omega_g, "omega_m1": omega_m, "omega_m2": -omega_m}
+    values |= {n: w[k] for k, n in enumerate(unknown)}
+    x = np.array([values[n] for n in model.state_names])
+    u = w[len(unknown):].copy()
     if np.any(np.abs(u) > p.V_max):
         raise ValueError(f"holding F_g = {F} N at theta_g = {theta_g} rad, omega_g = {omega_g} rad/s needs {u} V, "
                          f"beyond V_max = {p.V_max} V")
-    y = np.asarray(_model(p).outputs(x), dtype=float).ravel()
-    return Equilibrium(x=x, u=u, tensions=y[:2], force=float(y[2]))
+    y = np.asarray(model.outputs(x), dtype=float).ravel()
+    return Equilibrium(x=x, u=u, tensions=y[:2], force=float(y[2]), state_names=model.state_names)

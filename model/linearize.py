@@ -12,7 +12,7 @@ mode; :func:`modal_split` gives that change of coordinates.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import control
@@ -20,7 +20,7 @@ import numpy as np
 
 from .dynamics import GraspModel, ModelOptions
 from .equilibrium import equilibrium
-from .names import INPUTS, STATES
+from .names import INPUTS
 from .params import GraspParams
 
 LINEAR_OUTPUTS = (("F_g", "N"), ("theta_g", "rad"))
@@ -30,14 +30,14 @@ def jacobians(model: GraspModel, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarr
     """(A, B, C, D) of ẋ = f(x, u), y = [F_g, θ_g] at (x, u), from the symbolic model."""
     A = ca.Function("A", [model.x, model.u], [ca.jacobian(model.xdot, model.x)])
     B = ca.Function("B", [model.x, model.u], [ca.jacobian(model.xdot, model.u)])
-    y = ca.vertcat(model.y[2], model.x[4])
+    y = ca.vertcat(model.y[2], model.named["theta_g"])
     C = ca.Function("C", [model.x, model.u], [ca.jacobian(y, model.x)])
     D = ca.Function("D", [model.x, model.u], [ca.jacobian(y, model.u)])
     return tuple(np.array(F(x, u), dtype=float) for F in (A, B, C, D))
 
 
 def linearize(params: GraspParams | None = None, x: np.ndarray | None = None, u: np.ndarray | None = None,
-              theta_g: float = 0.0) -> control.StateSpace:
+              theta_g: float = 0.0, options: ModelOptions | None = None) -> control.StateSpace:
     """Linear model at (x, u); by default at the equilibrium holding F_ref at ``theta_g`` [rad].
 
     Coulomb friction is excluded (the ``"viscous"`` model), so the result is the same on
@@ -45,12 +45,12 @@ def linearize(params: GraspParams | None = None, x: np.ndarray | None = None, u:
     """
     p = params if params is not None else GraspParams()
     if x is None or u is None:
-        eq = equilibrium(p, theta_g=theta_g)
+        eq = equilibrium(p, theta_g=theta_g, options=options)
         x = eq.x if x is None else x
         u = eq.u if u is None else u
-    model = GraspModel(p, ModelOptions(friction="viscous"))
+    model = GraspModel(p, replace(options or ModelOptions(), friction="viscous"))
     A, B, C, D = jacobians(model, np.asarray(x, float), np.asarray(u, float))
-    return control.ss(A, B, C, D, states=[s.name for s in STATES], inputs=[s.name for s in INPUTS],
+    return control.ss(A, B, C, D, states=list(model.state_names), inputs=[s.name for s in INPUTS],
                       outputs=[n for n, _ in LINEAR_OUTPUTS], name="grasp_twin")
 
 

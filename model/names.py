@@ -50,6 +50,30 @@ OUTPUTS: tuple[Signal, ...] = (
     Signal("F_g", "N", "grasp force at the jaw tip", 1.0e4),
 )
 
+#: States an option adds (appended after STATES, in this order, when the option is on).
+CURRENT_FILTER_STATES: tuple[Signal, ...] = (
+    Signal("I_f1", "A", "motor 1 current after the current sensor's low-pass filter", 20.0),
+    Signal("I_f2", "A", "motor 2 current after the current sensor's low-pass filter", 20.0),
+)
+
+#: Measurement channels y = h(x), in the order of ``GraspModel.measure``. Proximal channels
+#: are measured at the motors (encoders, current sensors); distal ones need a sensor at the
+#: jaw or a model of the transmission — a sensorless controller must not read them.
+MEASUREMENTS: tuple[Signal, ...] = (
+    Signal("theta_m1", "rad", "motor 1 encoder angle", 2.0e3),
+    Signal("theta_m2", "rad", "motor 2 encoder angle", 2.0e3),
+    Signal("omega_m1", "rad/s", "motor 1 velocity", 2.0e3),
+    Signal("omega_m2", "rad/s", "motor 2 velocity", 2.0e3),
+    Signal("I_1", "A", "motor 1 current sensor", 20.0),
+    Signal("I_2", "A", "motor 2 current sensor", 20.0),
+    Signal("theta_g", "rad", "jaw angle (distal)", 3.2),
+    Signal("omega_g", "rad/s", "jaw velocity (distal)", 1.0e4),
+    Signal("F_g", "N", "grasp force at the jaw tip (distal)", 1.0e4),
+)
+MEASUREMENT_NAMES: tuple[str, ...] = tuple(s.name for s in MEASUREMENTS)
+DISTAL: frozenset[str] = frozenset({"theta_g", "omega_g", "F_g"})
+PROXIMAL_MEASUREMENTS: tuple[str, ...] = tuple(n for n in MEASUREMENT_NAMES if n not in DISTAL)
+
 STATE_NAMES: tuple[str, ...] = tuple(s.name for s in STATES)
 INPUT_NAMES: tuple[str, ...] = tuple(s.name for s in INPUTS)
 OUTPUT_NAMES: tuple[str, ...] = tuple(s.name for s in OUTPUTS)

@@ -31,6 +31,19 @@ class Reference:
     offset: float
     """θ_0 = −Σ A_k [rad]."""
 
+    def __post_init__(self) -> None:
+        if self.family not in ("sin", "cos"):
+            raise ValueError(f"reference family must be 'sin' or 'cos', got {self.family!r}")
+        for name, unit in (("amplitudes", "rad"), ("frequencies", "Hz")):
+            vals = getattr(self, name)
+            if len(vals) != 3 or not all(np.isfinite(v) for v in vals):
+                raise ValueError(f"reference {name} must be 3 finite values [{unit}], got {vals!r}")
+        if any(f <= 0 for f in self.frequencies):
+            raise ValueError(f"reference frequencies must be > 0 [Hz], got {self.frequencies!r}")
+        for name in ("phase", "offset"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"reference {name} must be finite [rad], got {getattr(self, name)!r}")
+
     def __call__(self, t: float | np.ndarray) -> np.ndarray:
         """θ_ref at time(s) t [s] → [rad]."""
         t = np.asarray(t, dtype=float)

@@ -23,9 +23,12 @@ import numpy as np
 
 from grasp_twin.model.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
 from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.simulate import make_simulator
+
+from .harness import NotReset, check_state
 
 
 @dataclass(frozen=True)
@@ -71,8 +74,10 @@ class CMAESOracle:
         self._offsets = np.arange(1, s.horizon * SUBSTEPS + 1) * DT_SUBSTEP
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None:
+        x0 = check_state(self.name, x0)
         self.reference = reference
-        self.plan = np.tile(equilibrium(self.params, theta_g=float(x0[4])).u, (self.settings.horizon, 1))
+        theta_g = float(x0[STATE_NAMES.index("theta_g")])
+        self.plan = np.tile(equilibrium(self.params, theta_g=theta_g).u, (self.settings.horizon, 1))
         self.rng = np.random.default_rng(self.settings.seed)
         self.evaluations = 0
 
@@ -80,7 +85,8 @@ class CMAESOracle:
         return self.rng.standard_normal(shape)
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray:
-        assert self.reference is not None, "reset() first"
+        if self.reference is None:
+            raise NotReset(self.name)
         s, vmax, H = self.settings, self.params.V_max, self.settings.horizon
         ref = self.reference(k * T_CONTROL + self._offsets)
         es = cma.CMAEvolutionStrategy(np.clip(self.plan.ravel(), -vmax, vmax), s.sigma0, {

@@ -29,7 +29,8 @@ from grasp_twin.model.reference import Reference
 class Feedforward:
     def __init__(self, params: GraspParams, friction_band: float | None = None) -> None:
         # friction_band [rad/s]: None → one Coulomb quantum of the jaw; 0 → a plain sign()
-        self.friction_band = coulomb_quanta(params)[5] if friction_band is None else friction_band
+        jaw_quantum = float(coulomb_quanta(params, ("omega_g",))[0])
+        self.friction_band = jaw_quantum if friction_band is None else friction_band
         def xu(theta: float, omega: float) -> np.ndarray:
             e = steady_motion(params, theta_g=theta, omega_g=omega)
             return np.concatenate([e.x, e.u])

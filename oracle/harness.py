@@ -1,31 +1,43 @@
-"""The closed-loop harness every controller runs in.
+"""The closed-loop harness every controller runs in: plant → sensors → estimator → controller.
 
-A controller is anything with ``reset(reference, x0)`` and ``act(x, k) -> [V_1, V_2]``:
-``x`` is the plant state at t_k = k·T_c (the controller picks what it measures from it),
-the voltages are held from t_k to t_{k+1}. The harness runs it on the reference plant (the
-C backend: 500 Euler substeps of 2 µs per 1 ms step) from the equilibrium at the
-reference's start, stops when the grasp is lost (|F_g − F_ref| > band), and times the
-controller's own compute for each step.
+A controller is anything with ``reset(reference, x0)`` and ``act(x, k) -> [V_1, V_2]``,
+where ``x`` is the *estimator's* state of the controller's own model (its
+``state_names``, the nominal states by default) at t_k = k·T_c; the voltages are held
+from t_k to t_{k+1}. The harness never hands a controller the plant's state: each step it
+integrates the true plant (:class:`model.plant.Plant`, the C backend: 500 Euler substeps of
+2 µs per 1 ms step), samples the sensors (:mod:`model.sensors`), and passes the
+measurement through the estimator (:mod:`model.estimator`; by default the measured-state
+estimator of full-state sensing). Episodes start from the plant's equilibrium at the
+reference's start, stop when the grasp is lost (|F_g − F_ref| > band), and the
+controller's own compute is timed for each step.
+
+"Designed on one model, run on another" is the controller built with its parameters
+(``make_controller(spec, design_params)``) and the harness given another ``plant``.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Protocol
 
 import numpy as np
 
-from grasp_twin.model.episode import Episode
 from grasp_twin.model.dynamics import T_CONTROL, ModelOptions
+from grasp_twin.model.episode import Episode
 from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.estimator import Estimator, MeasuredState
+from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.plant import Plant
 from grasp_twin.model.reference import Reference
+from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.simulate import Simulator, make_simulator
 
 
 class Controller(Protocol):
     name: str
+    """Registry name."""
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None: ...
 
@@ -35,7 +47,7 @@ class Controller(Protocol):
 @dataclass(frozen=True)
 class ClosedLoopResult:
     episode: Episode
-    """States, voltages, F_g and θ_ref at every control instant."""
+    """True states, applied voltages, F_g and θ_ref at every control instant, and the setup."""
     compute_s: np.ndarray
     """Wall-clock time of each ``act`` call [s]."""
 
@@ -48,33 +60,85 @@ class ClosedLoopResult:
         return self.episode.metrics().to_dict() | self.compute_stats()
 
 
+def describe_controller(controller: Controller) -> dict:
+    """The controller's name, settings and the model it was designed on, as plain data."""
+    out: dict = {"name": controller.name}
+    settings = getattr(controller, "settings", None)
+    if settings is not None:
+        out["settings"] = asdict(settings)
+    params = getattr(controller, "params", None)
+    if isinstance(params, GraspParams):
+        out["design_params"] = params.to_dict()
+    return out
+
+
 def run_closed_loop(controller: Controller, reference: Reference, steps: int, params: GraspParams | None = None,
-                    friction: str = "sign", force_band: float = 2.5, sim: Simulator | None = None) -> ClosedLoopResult:
-    """Run ``controller`` for ``steps`` control steps on the reference plant."""
-    p = params if params is not None else GraspParams()
+                    friction: str = "sign", force_band: float = 2.5, sim: Simulator | None = None, *,
+                    plant: Plant | None = None, sensors: SensorSpec | None = None,
+                    estimator: Estimator | None = None, sensor_seed: int = 0) -> ClosedLoopResult:
+    """Run ``controller`` for ``steps`` control steps on the plant.
+
+    The plant is ``plant``, or else the parameters ``params`` with the friction law
+    ``friction``; ``sim`` (optional) is a simulator of that plant. The sensors default to
+    ideal full-state sensing and the estimator to :class:`MeasuredState` of the
+    controller's model; the sensors' generator is seeded with ``sensor_seed``.
+    """
+    if plant is None:
+        plant = Plant(params if params is not None else GraspParams(),
+                      ModelOptions(friction=friction))  # type: ignore[arg-type]
+    p = plant.params
+    plant_model = plant.model()
     if sim is None:
-        sim = make_simulator("c", p, ModelOptions(friction=friction))  # type: ignore[arg-type]
-    x = equilibrium(p, theta_g=float(reference(0.0))).x
-    controller.reset(reference, x.copy())
+        sim = make_simulator("c", model=plant_model)
+    elif sim.model.key() != plant_model.key():
+        raise ValueError("the simulator given is not of the plant given")
+    sens = (sensors or SensorSpec()).build(plant_model)
+    sens.reset(np.random.default_rng(sensor_seed))
+    est = estimator if estimator is not None else MeasuredState(
+        tuple(getattr(controller, "state_names", STATE_NAMES)), sens.channels)
+    x = equilibrium(p, theta_g=float(reference(0.0)), options=plant.options).x
+    x_hat = est.reset(sens.measure(x))
+    controller.reset(reference, x_hat.copy())
     X, U, F, dts = [x], [], [float(sim.outputs(x)[2])], []
     survived = True
     for k in range(steps):
         t0 = time.perf_counter()
-        u = np.asarray(controller.act(x.copy(), k), dtype=float)
+        u = np.asarray(controller.act(x_hat, k), dtype=float)
         dts.append(time.perf_counter() - t0)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             raise ValueError(f"controller {controller.name!r} returned {u!r} at step {k}; need 2 finite voltages [V]")
+        applied = np.clip(u, -p.V_max, p.V_max)  # logged as applied; the model saturates the same way
         x = sim.step(x, u)
         X.append(x)
-        U.append(np.clip(u, -p.V_max, p.V_max))  # logged as applied; the model saturates the same way
+        U.append(applied)
         F.append(float(sim.outputs(x)[2]))
         if abs(F[-1] - p.F_ref) > force_band:
             survived = False
             break
+        x_hat = est.update(sens.measure(x), applied)
     t = np.arange(len(X)) * T_CONTROL
+    setup = {"plant": plant.describe(), "sensors": sens.describe(),
+             "estimator": est.describe() if hasattr(est, "describe") else {"name": est.name},
+             "controller": describe_controller(controller)}
     ep = Episode(t=t, X=np.array(X), U=np.array(U), F_g=np.array(F), theta_ref=reference(t), F_ref=p.F_ref,
-                 survived=survived)
+                 survived=survived, state_names=plant_model.state_names, setup=setup)
     return ClosedLoopResult(ep, np.array(dts))
+
+
+class NotReset(RuntimeError):
+    """``act`` called before ``reset``."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(f"controller {name!r}: call reset(reference, x0) before act(x, k)")
+
+
+def check_state(name: str, x0: np.ndarray, n: int = len(STATE_NAMES)) -> np.ndarray:
+    """A controller's state argument as a float vector of its model's n states, or a clear error."""
+    x = np.asarray(x0, dtype=float)
+    if x.shape != (n,) or not np.all(np.isfinite(x)):
+        raise ValueError(f"controller {name!r}: the state must be {n} finite values "
+                         f"({', '.join(STATE_NAMES)}), got shape {x.shape}")
+    return x
 
 
 class HoldController:
@@ -87,7 +151,11 @@ class HoldController:
         self._u = np.zeros(2)
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None:
-        self._u = equilibrium(self.params, theta_g=float(x0[4])).u
+        x0 = check_state(self.name, x0)
+        self._u = equilibrium(self.params, theta_g=float(x0[STATE_NAMES.index("theta_g")])).u
+        self._ready = True
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray:
-        return self._u
+        if not getattr(self, "_ready", False):
+            raise NotReset(self.name)
+        return self._u.copy()

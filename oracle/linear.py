@@ -60,13 +60,23 @@ class MotorMode:
 def motor_modes(params: GraspParams) -> tuple[MotorMode, MotorMode, float]:
     """(common mode, differential mode, jaw gain θ_g/θ_d) from the linearisation at rest."""
     sys = linearize(params)
-    A, B = sys.A, sys.B
-    i_per_w = -A[6, 1] / A[6, 6]  # quasi-static current per unit velocity (back-EMF)
-    i_per_v = -B[6, 0] / A[6, 6]  # … and per volt
-    b = A[1, 1] + A[1, 6] * i_per_w
-    g = A[1, 6] * i_per_v
-    # jaw row at rest: 0 = A50·θ_m1 + A52·θ_m2 + A54·θ_g  →  θ_g = jaw_gain·θ_d for θ_m1 = −θ_m2 = θ_d
-    jaw_gain = -(A[5, 0] - A[5, 2]) / A[5, 4]
-    common = MotorMode(a=A[1, 0], b=b, g=g)
-    differential = MotorMode(a=A[1, 0] + A[1, 4] * jaw_gain, b=b, g=g)
+    A, B = _named(sys.A, sys.state_labels, sys.state_labels), _named(sys.B, sys.state_labels, sys.input_labels)
+    i_per_w = -A["I_1", "omega_m1"] / A["I_1", "I_1"]  # quasi-static current per unit velocity (back-EMF)
+    i_per_v = -B["I_1", "V_1"] / A["I_1", "I_1"]  # … and per volt
+    b = A["omega_m1", "omega_m1"] + A["omega_m1", "I_1"] * i_per_w
+    g = A["omega_m1", "I_1"] * i_per_v
+    # jaw row at rest: 0 = a_1·θ_m1 + a_2·θ_m2 + a_g·θ_g  →  θ_g = jaw_gain·θ_d for θ_m1 = −θ_m2 = θ_d
+    jaw_gain = -(A["omega_g", "theta_m1"] - A["omega_g", "theta_m2"]) / A["omega_g", "theta_g"]
+    common = MotorMode(a=A["omega_m1", "theta_m1"], b=b, g=g)
+    differential = MotorMode(a=A["omega_m1", "theta_m1"] + A["omega_m1", "theta_g"] * jaw_gain, b=b, g=g)
     return common, differential, jaw_gain
+
+
+class _named:
+    """A matrix addressed by (row name, column name), as python-control labels its signals."""
+
+    def __init__(self, M: np.ndarray, rows: list[str], cols: list[str]) -> None:
+        self.M, self.rows, self.cols = np.asarray(M), list(rows), list(cols)
+
+    def __getitem__(self, key: tuple[str, str]) -> float:
+        return float(self.M[self.rows.index(key[0]), self.cols.index(key[1])])

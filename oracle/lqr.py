@@ -25,6 +25,7 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 
 from .feedforward import Feedforward
+from .harness import NotReset, check_state
 from .linear import control_step_matrices
 
 
@@ -64,11 +65,13 @@ class LQRIntegral:
         self._z = np.zeros(2)
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None:
+        check_state(self.name, x0)
         self.reference = reference
         self._z = np.zeros(2)
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray:
-        assert self.reference is not None, "reset() first"
+        if self.reference is None:
+            raise NotReset(self.name)
         t = k * T_CONTROL
         ref = float(self.reference(t))
         x_ff, u_ff = self.ff.at(ref, float(self.reference.rate(t)))

@@ -30,9 +30,12 @@ import scipy.linalg
 
 from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.simulate import make_simulator
+
+from .harness import NotReset, check_state
 
 
 @dataclass(frozen=True)
@@ -72,7 +75,7 @@ class GradientMPC:
         self._jac = ca.Function("AB", [smooth.x, smooth.u],
                                 [ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)])
         self.nx, self.nu = smooth.nx, smooth.nu
-        y = ca.vertcat(smooth.y[2], smooth.x[4])  # F_g, θ_g: linear in x
+        y = ca.vertcat(smooth.y[2], smooth.named["theta_g"])  # F_g, θ_g: linear in x
         self._C = np.array(ca.evalf(ca.jacobian(y, smooth.x)))
         self._W = np.array([s.w_F, s.w_theta])
         H, nu = s.horizon, self.nu
@@ -85,8 +88,9 @@ class GradientMPC:
         self._last = np.zeros(nu)
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None:
+        x0 = check_state(self.name, x0)
         self.reference = reference
-        u0 = equilibrium(self.params, theta_g=float(x0[4])).u
+        u0 = equilibrium(self.params, theta_g=float(x0[STATE_NAMES.index("theta_g")])).u
         self.plan = np.tile(u0, (self.settings.horizon, 1))
         self._last = u0.copy()
 
@@ -99,7 +103,8 @@ class GradientMPC:
         return E[:n, :n], E[:n, n:]
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray:
-        assert self.reference is not None, "reset() first"
+        if self.reference is None:
+            raise NotReset(self.name)
         s, H, nu, vmax = self.settings, self.settings.horizon, self.nu, self.params.V_max
         t = (k + np.arange(1, H + 1)) * T_CONTROL
         target = np.stack([np.full(H, self.params.F_ref), self.reference(t)], axis=1)  # (H, 2): F_g, θ_g

@@ -30,8 +30,14 @@ from grasp_twin.model.dynamics import T_CONTROL
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 
+from grasp_twin.model.names import STATE_NAMES
+
 from .feedforward import Feedforward
+from .harness import NotReset, check_state
 from .linear import motor_modes
+
+_TH1, _W1, _TH2, _W2, _THG = (STATE_NAMES.index(n) for n in ("theta_m1", "omega_m1", "theta_m2", "omega_m2",
+                                                              "theta_g"))
 
 
 @dataclass(frozen=True)
@@ -63,21 +69,24 @@ class DecoupledPID:
         self._z = np.zeros(3)  # integrators: common, differential, outer jaw
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None:
+        check_state(self.name, x0)
         self.reference = reference
         self._z = np.zeros(3)
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray:
-        assert self.reference is not None, "reset() first"
+        if self.reference is None:
+            raise NotReset(self.name)
         t = k * T_CONTROL
         ref, rate = float(self.reference(t)), float(self.reference.rate(t))
-        e_jaw = ref - x[4]
+        e_jaw = ref - x[_THG]
         target = ref + self.k_outer * self._z[2]
         x_ff, u_ff = self.ff.at(target, rate)
         # modal coordinates: c = (1 + 2)/2, d = (1 − 2)/2
-        e_c = 0.5 * ((x_ff[0] - x[0]) + (x_ff[2] - x[2]))
-        e_d = 0.5 * ((x_ff[0] - x[0]) - (x_ff[2] - x[2]))
-        de_c = 0.5 * ((x_ff[1] - x[1]) + (x_ff[3] - x[3]))
-        de_d = 0.5 * ((x_ff[1] - x[1]) - (x_ff[3] - x[3]))
+        e = x_ff - x
+        e_c = 0.5 * (e[_TH1] + e[_TH2])
+        e_d = 0.5 * (e[_TH1] - e[_TH2])
+        de_c = 0.5 * (e[_W1] + e[_W2])
+        de_d = 0.5 * (e[_W1] - e[_W2])
         kp, ki, kd = self.gains_c
         v_c = 0.5 * (u_ff[0] + u_ff[1]) + kp * e_c + ki * self._z[0] + kd * de_c
         kp, ki, kd = self.gains_d
