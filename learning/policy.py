@@ -18,6 +18,7 @@ from grasp_twin.model.env import observation_mask, observe
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.sensors import IdealSensors
+from grasp_twin.oracle.harness import check_state
 
 SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-td3"
 
@@ -55,7 +56,7 @@ class PolicyController:
 
         if self._sensors is None:
             self._sensors = IdealSensors(GraspModel(self.params))
-        self._sensors.measure(x0)  # checks the state's shape
+        check_state(self.name, x0)
         self.reference = reference
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray:

@@ -9,12 +9,15 @@ results are the same whichever way they run; they come back ordered by seed.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
+from grasp_twin.model.dynamics import ModelOptions
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.plant import Plant
+from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.reference import reference_from_seed
 
 from .harness import ClosedLoopResult, run_closed_loop
@@ -27,10 +30,19 @@ ERROR_KEYS = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_e
 @dataclass(frozen=True)
 class EpisodeTask:
     spec: ControllerSpec
+    """The controller and its settings."""
     seed: int
+    """Seed of the reference."""
     steps: int
+    """Control steps of 1 ms."""
     params: dict[str, float]
+    """Parameters the controller is designed on (the plant's too unless ``plant_params`` is given)."""
     friction: str = "sign"
+    """Friction law of the plant and of the planners' models."""
+    plant_params: dict[str, float] | None = None
+    """Parameters of the true plant, if they differ from the controller's."""
+    sensors: SensorSpec = SensorSpec()
+    """The sensors between the plant and the controller."""
 
 
 def run_task(task: EpisodeTask) -> dict[str, Any]:
@@ -39,9 +51,12 @@ def run_task(task: EpisodeTask) -> dict[str, Any]:
 
 
 def run_episode(task: EpisodeTask) -> ClosedLoopResult:
-    params = GraspParams(**task.params)
-    controller = make_controller(task.spec, params, task.friction)
-    return run_closed_loop(controller, reference_from_seed(task.seed), task.steps, params, task.friction)
+    design = GraspParams(**task.params)
+    controller = make_controller(task.spec, design, task.friction)
+    plant = Plant(GraspParams(**task.plant_params) if task.plant_params is not None else design,
+                  ModelOptions(friction=task.friction))  # type: ignore[arg-type]
+    return run_closed_loop(controller, reference_from_seed(task.seed), task.steps, plant=plant,
+                           sensors=task.sensors)
 
 
 def _summarise(task: EpisodeTask, res: ClosedLoopResult) -> dict[str, Any]:
@@ -69,14 +84,22 @@ def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 def evaluate(spec: ControllerSpec, seeds: Sequence[int], steps: int, params: GraspParams | None = None,
              friction: str = "sign", workers: int | None = None, ray_address: str | None = None,
-             progress: Callable[[], None] | None = None) -> dict[str, Any]:
-    """``{"controller", "settings", "steps", "friction", "per_reference": […], "table": {…}}``."""
+             progress: Callable[[], None] | None = None, plant_params: GraspParams | None = None,
+             sensors: SensorSpec | None = None) -> dict[str, Any]:
+    """``{"controller", "settings", "steps", "friction", "design_params", "plant_params", "sensors",
+    "per_reference": […], "table": {…}}``.
+
+    The controller is designed on ``params``; the plant is ``plant_params`` (default: the same).
+    """
     p = params if params is not None else GraspParams()
-    tasks = [EpisodeTask(spec, int(s), steps, p.to_dict(), friction) for s in seeds]
+    plant = plant_params.to_dict() if plant_params is not None else None
+    sens = sensors if sensors is not None else SensorSpec()
+    tasks = [EpisodeTask(spec, int(s), steps, p.to_dict(), friction, plant, sens) for s in seeds]
     results = run_tasks(tasks, workers, ray_address, progress)
     per_ref = [{k: v for k, v in r.items() if k != "compute_s"} for r in results]
     return {"controller": spec.name, "settings": spec.settings, "steps": steps, "friction": friction,
-            "per_reference": per_ref, "table": aggregate(results)}
+            "design_params": p.to_dict(), "plant_params": plant if plant is not None else p.to_dict(),
+            "sensors": asdict(sens), "per_reference": per_ref, "table": aggregate(results)}
 
 
 def parse_seeds(text: str) -> list[int]:

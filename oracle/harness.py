@@ -23,7 +23,7 @@ from typing import Protocol
 
 import numpy as np
 
-from grasp_twin.model.dynamics import T_CONTROL, ModelOptions
+from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.episode import Episode
 from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.estimator import Estimator, MeasuredState
@@ -31,8 +31,14 @@ from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.plant import Plant
 from grasp_twin.model.reference import Reference
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.sensors import Sensors, SensorSpec
 from grasp_twin.model.simulate import Simulator, make_simulator
+
+
+class SensorFactory(Protocol):
+    """Anything that builds a sensor model for a plant's model (``SensorSpec`` is one)."""
+
+    def build(self, plant_model: GraspModel) -> Sensors: ...
 
 
 class Controller(Protocol):
@@ -74,7 +80,7 @@ def describe_controller(controller: Controller) -> dict:
 
 def run_closed_loop(controller: Controller, reference: Reference, steps: int, params: GraspParams | None = None,
                     friction: str = "sign", force_band: float = 2.5, sim: Simulator | None = None, *,
-                    plant: Plant | None = None, sensors: SensorSpec | None = None,
+                    plant: Plant | None = None, sensors: SensorSpec | SensorFactory | None = None,
                     estimator: Estimator | None = None, sensor_seed: int = 0) -> ClosedLoopResult:
     """Run ``controller`` for ``steps`` control steps on the plant.
 

@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 
 from grasp_twin.model.env import ENV_ID, GraspForceEnv, observation_labels
 from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 
 
@@ -152,3 +153,39 @@ def test_the_jaw_stop_terminates():
         if term:
             break
     assert term and abs(env.x[4]) > 1.5 and abs(info["force_err"]) < 2.5
+
+
+def test_step_after_the_episode_ended_raises():
+    env = GraspForceEnv(max_steps=3)
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, trunc, _ = env.step(env.action_space.sample() * 0)
+    assert trunc
+    with pytest.raises(RuntimeError, match="the episode has ended"):
+        env.step(np.zeros(2, np.float32))
+    env.reset(seed=1)  # a reset starts a new one
+    env.step(np.zeros(2, np.float32))
+
+
+def test_an_unknown_reference_family_is_refused():
+    from grasp_twin.model.reference import Reference
+
+    with pytest.raises(ValueError, match="reference family must be 'sin' or 'cos', got 'tan'"):
+        Reference("tan", (0.1, 0.02, 0.01), (0.5, 1.0, 1.5), 0.0, -0.13)
+    with pytest.raises(ValueError, match=r"frequencies must be > 0 \[Hz\]"):
+        Reference("sin", (0.1, 0.02, 0.01), (0.0, 1.0, 1.5), 0.0, -0.13)
+
+
+def test_per_episode_parameters_at_reset():
+    env = GraspForceEnv()
+    nominal, _ = env.reset(seed=3)
+    weak = GraspParams().replace(k_v=0.0438 * 0.95)
+    obs, _ = env.reset(seed=3, options={"params": weak})
+    assert env.plant_params == weak
+    # same reference, other plant: the holding currents differ (I = τ_load / k_t)
+    i1 = [n for n, _ in observation_labels("full")].index("I_1")
+    assert obs[i1] == pytest.approx(nominal[i1] / 0.95, rel=1e-5)
+    again, _ = env.reset(seed=3)  # a reset without the option is the env's own plant again
+    np.testing.assert_array_equal(again, nominal)
+    with pytest.raises(TypeError, match=r"options\['params'\] must be a GraspParams or a dict"):
+        env.reset(options={"params": 3})
