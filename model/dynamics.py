@@ -39,7 +39,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from .names import CURRENT_FILTER_STATES, DISTAL, INPUTS, MEASUREMENTS, OUTPUTS, STATES, Signal
+from .names import CURRENT_FILTER_STATES, DISTAL, INPUTS, MEASUREMENTS, OUTPUT, OUTPUTS, STATES, Signal
 from .params import GraspParams
 
 FrictionLaw = Literal["sign", "stick-slip", "viscous", "tanh"]
@@ -174,7 +174,8 @@ class GraspModel:
         subs = lambda e: ca.substitute(ca.substitute(e, tau_sym, tau_f), v_sym, v)  # noqa: E731
         self.z = subs(z_of)
         self.xdot = subs(xdot_of)
-        self.y = self.z[3:6]
+        self.y = self.z[3:6]  # [F_s1, F_s2, F_g], the last three unknowns of A·z = b
+        self.named_outputs = dict(zip((s.name for s in OUTPUTS), ca.vertsplit(self.y)))
 
         self.ode = ca.Function("grasp_ode", [self.x, self.u], [self.xdot], ["x", "u"], ["xdot"])
         # The same ODE with the voltage already applied (no saturation): what to solve for a
@@ -187,7 +188,7 @@ class GraspModel:
         if ca.depends_on(y_of_x, self.velocities):
             raise AssertionError("tendon forces must not depend on velocities")
         self.outputs = ca.Function("grasp_outputs", [self.x], [y_of_x], ["x"], ["y"])
-        self.grasp_force_fn = ca.Function("grasp_force", [self.x], [y_of_x[2]], ["x"], ["F_g"])
+        self.grasp_force_fn = ca.Function("grasp_force", [self.x], [y_of_x[OUTPUT["F_g"]]], ["x"], ["F_g"])
         # Euler substep x + Δt·f, written as M·x + N·v + G·τ_f with the constant matrices
         # evaluated once (exact: the map is affine in x, v, τ_f); the C and Numba kernels
         # are emitted from this form, and the tests hold it against x + Δt·ode(x, u).
@@ -215,7 +216,7 @@ class GraspModel:
         channel = {
             "theta_m1": th_m1, "theta_m2": th_m2, "omega_m1": w_m1, "omega_m2": w_m2,
             "I_1": named["I_f1"] if filt else i1, "I_2": named["I_f2"] if filt else i2,
-            "theta_g": th_g, "omega_g": w_g, "F_g": y_of_x[2],
+            "theta_g": th_g, "omega_g": w_g, "F_g": y_of_x[OUTPUT["F_g"]],
         }
         self.measurements: tuple[Signal, ...] = MEASUREMENTS
         self.measurement_names: tuple[str, ...] = tuple(m.name for m in MEASUREMENTS)
@@ -274,7 +275,7 @@ class GraspModel:
 
     def grasp_force(self, x: np.ndarray) -> float:
         """F_g at state x [N]."""
-        return float(self.outputs(np.asarray(x, dtype=float))[2])
+        return float(self.outputs(np.asarray(x, dtype=float))[OUTPUT["F_g"]])
 
 
 def _fold_affine(expr: ca.SX, syms: ca.SX, what: str, tree: bool = True) -> ca.SX:

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .dynamics import T_CONTROL
-from .names import STATE_NAMES
+from .names import OUTPUT, STATE_NAMES
 from .metrics import EpisodeMetrics, episode_metrics
 from .reference import Reference
 from .simulate import Simulator
@@ -61,7 +61,7 @@ def run_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.nd
     """Apply the voltage sequence ``U`` (N, 2) [V] from ``x0``; stop early if the grasp is lost."""
     U = np.atleast_2d(np.asarray(U, dtype=float))
     X = sim.rollout(x0, U)
-    F_g = sim.outputs(X)[:, 2]
+    F_g = sim.outputs(X)[:, OUTPUT["F_g"]]
     F_ref = sim.model.params.F_ref
     lost = np.flatnonzero(np.abs(F_g[1:] - F_ref) > force_band)
     n = U.shape[0] if lost.size == 0 else int(lost[0]) + 1

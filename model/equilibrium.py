@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 
 from .dynamics import GraspModel, ModelOptions
-from .names import STATE_NAMES
+from .names import OUTPUT, STATE_NAMES
 from .params import GraspParams
 
 
@@ -85,7 +85,7 @@ def _solver(params: GraspParams, options: ModelOptions) -> tuple[ca.Function, tu
     missing = set(rows) - set(scale)
     if missing:
         raise NotImplementedError(f"equilibrium: no residual scale for the state(s) {sorted(missing)}")
-    residual = ca.vertcat(*(scale[n] * xdot[names.index(n)] for n in rows), model.outputs(x)[2] - force)
+    residual = ca.vertcat(*(scale[n] * xdot[names.index(n)] for n in rows), model.outputs(x)[OUTPUT["F_g"]] - force)
     g = ca.Function("g", [w, ca.vertcat(theta_g, force, omega_g)], [residual])
     return ca.rootfinder("equilibrium", "newton", g, {"abstol": 1e-12, "max_iter": 20}), unknown
 
@@ -128,4 +128,5 @@ def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega
         raise ValueError(f"holding F_g = {F} N at theta_g = {theta_g} rad, omega_g = {omega_g} rad/s needs {u} V, "
                          f"beyond V_max = {p.V_max} V")
     y = np.asarray(model.outputs(x), dtype=float).ravel()
-    return Equilibrium(x=x, u=u, tensions=y[:2], force=float(y[2]), state_names=model.state_names)
+    return Equilibrium(x=x, u=u, tensions=y[[OUTPUT["F_s1"], OUTPUT["F_s2"]]], force=float(y[OUTPUT["F_g"]]),
+                       state_names=model.state_names)

@@ -30,7 +30,7 @@ def jacobians(model: GraspModel, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarr
     """(A, B, C, D) of ẋ = f(x, u), y = [F_g, θ_g] at (x, u), from the symbolic model."""
     A = ca.Function("A", [model.x, model.u], [ca.jacobian(model.xdot, model.x)])
     B = ca.Function("B", [model.x, model.u], [ca.jacobian(model.xdot, model.u)])
-    y = ca.vertcat(model.y[2], model.named["theta_g"])
+    y = ca.vertcat(model.named_outputs["F_g"], model.named["theta_g"])
     C = ca.Function("C", [model.x, model.u], [ca.jacobian(y, model.x)])
     D = ca.Function("D", [model.x, model.u], [ca.jacobian(y, model.u)])
     return tuple(np.array(F(x, u), dtype=float) for F in (A, B, C, D))

@@ -75,6 +75,8 @@ DISTAL: frozenset[str] = frozenset({"theta_g", "omega_g", "F_g"})
 PROXIMAL_MEASUREMENTS: tuple[str, ...] = tuple(n for n in MEASUREMENT_NAMES if n not in DISTAL)
 
 STATE_NAMES: tuple[str, ...] = tuple(s.name for s in STATES)
+#: Position of each output of ``GraspModel.outputs`` (y = [F_s1, F_s2, F_g]), by name.
+OUTPUT = {s.name: i for i, s in enumerate(OUTPUTS)}
 INPUT_NAMES: tuple[str, ...] = tuple(s.name for s in INPUTS)
 OUTPUT_NAMES: tuple[str, ...] = tuple(s.name for s in OUTPUTS)
 

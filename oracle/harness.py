@@ -27,7 +27,7 @@ from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.episode import Episode
 from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.estimator import Estimator, MeasuredState
-from grasp_twin.model.names import STATE_NAMES
+from grasp_twin.model.names import OUTPUT, STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.plant import Plant
 from grasp_twin.model.reference import Reference
@@ -105,7 +105,8 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
     x = equilibrium(p, theta_g=float(reference(0.0)), options=plant.options).x
     x_hat = est.reset(sens.measure(x))
     controller.reset(reference, x_hat.copy())
-    X, U, F, dts = [x], [], [float(sim.outputs(x)[2])], []
+    F_G = OUTPUT["F_g"]
+    X, U, F, dts = [x], [], [float(sim.outputs(x)[F_G])], []
     survived = True
     for k in range(steps):
         t0 = time.perf_counter()
@@ -117,7 +118,7 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
         x = sim.step(x, u)
         X.append(x)
         U.append(applied)
-        F.append(float(sim.outputs(x)[2]))
+        F.append(float(sim.outputs(x)[F_G]))
         if abs(F[-1] - p.F_ref) > force_band:
             survived = False
             break

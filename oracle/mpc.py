@@ -75,7 +75,7 @@ class GradientMPC:
         self._jac = ca.Function("AB", [smooth.x, smooth.u],
                                 [ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)])
         self.nx, self.nu = smooth.nx, smooth.nu
-        y = ca.vertcat(smooth.y[2], smooth.named["theta_g"])  # F_g, θ_g: linear in x
+        y = ca.vertcat(smooth.named_outputs["F_g"], smooth.named["theta_g"])  # F_g, θ_g: linear in x
         self._C = np.array(ca.evalf(ca.jacobian(y, smooth.x)))
         self._W = np.array([s.w_F, s.w_theta])
         H, nu = s.horizon, self.nu
