@@ -28,7 +28,7 @@ from grasp_twin.model.atomic import atomic_path
 from grasp_twin.model.env import ENV_ID, GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
-from grasp_twin.oracle.parallel import parallel_map
+from grasp_twin.model.parallel import parallel_map
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
 INFO_KEYS = ("F_g", "theta_ref", "force_err", "angle_err", "t")

@@ -1,7 +1,9 @@
 """One map over independent jobs: serially, on a local process pool, or on a Ray cluster.
 
 The results come back in the jobs' order whichever way they ran, so a computation whose
-jobs depend only on their own inputs gives the same answer in all three.
+jobs depend only on their own inputs gives the same answer in all three. It lives in
+``model`` (it knows nothing of the twin) so that the oracles and the learning pipeline
+both use it without either importing the other.
 """
 
 from __future__ import annotations
@@ -23,6 +25,11 @@ def parallel_map(fn: Callable[[T], Any], jobs: Sequence[T], workers: int | None 
                  ray_address: str | None = None, progress: Callable[[], None] | None = None) -> list[Any]:
     """``[fn(j) for j in jobs]``; ``workers`` local processes (default: all cores), or Ray when
     ``ray_address`` is given (``"local"`` starts a local instance, else ``ray.init(address)``)."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be an integer ≥ 1 [processes], got {workers!r}")
+    if ray_address is not None and not ray_address.strip():
+        raise ValueError("ray_address must be 'local' or a cluster address, got an empty string")
+
     def tick(results):
         for r in results:
             if progress:
