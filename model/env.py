@@ -88,6 +88,7 @@ from .equilibrium import equilibrium
 from .names import OUTPUTS, STATES
 from .params import GraspParams
 from .reference import Reference, sample_reference
+from .settings import SettingError, validate
 from .simulate import BACKENDS, make_simulator
 
 ObservationVariant = Literal["full", "proximal"]
@@ -118,21 +119,22 @@ class EnvConfig:
     """Simulator backend: "c" (fast), "numba" or "casadi"."""
 
     def __post_init__(self) -> None:
-        for name in ("lambda_F", "lambda_theta"):
-            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ValueError(f"{name} must be finite and ≥ 0, got {getattr(self, name)!r}")
-        if self.observation not in ("full", "proximal"):
-            raise ValueError(f"observation must be 'full' or 'proximal', got {self.observation!r}")
-        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
-            raise ValueError(f"max_steps must be an integer ≥ 1 [control steps], got {self.max_steps!r}")
+        validate(self)  # types from the annotations (finite floats, integers, the Literal choices)
+        for name, unit in (("lambda_F", "1/N"), ("lambda_theta", "1/rad")):
+            if not getattr(self, name) >= 0:
+                raise SettingError(f"EnvConfig.{name} must be ≥ 0 [{unit}], got {getattr(self, name)!r}")
+        if not self.max_steps >= 1:
+            raise SettingError(f"EnvConfig.max_steps must be ≥ 1 [control steps], got {self.max_steps!r}")
         if not self.force_band > 0:
-            raise ValueError(f"force_band must be > 0 [N], got {self.force_band!r}")
+            raise SettingError(f"EnvConfig.force_band must be > 0 [N], got {self.force_band!r}")
         if not 0 < self.jaw_limit < _THETA_G_BOUND:
-            raise ValueError(f"jaw_limit must be in (0, {_THETA_G_BOUND}) [rad], got {self.jaw_limit!r}")
-        if self.friction not in FRICTION_LAWS:
-            raise ValueError(f"friction must be one of {FRICTION_LAWS}, got {self.friction!r}")
+            raise SettingError(f"EnvConfig.jaw_limit must be in (0, {_THETA_G_BOUND:g}) [rad], got {self.jaw_limit!r}")
+        if self.friction == "tanh":  # in FrictionLaw for the MPC's derivatives; the plant cannot run it
+            raise SettingError("EnvConfig.friction 'tanh' is not simulable (a smoothed law for derivatives only); "
+                               f"choose one of {', '.join(repr(f) for f in FRICTION_LAWS if f != 'tanh')}")
         if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {tuple(BACKENDS)}, got {self.backend!r}")
+            raise SettingError(f"EnvConfig.backend must be one of {', '.join(map(repr, BACKENDS))}, "
+                               f"got {self.backend!r}")
 
 
 _THETA_REF_BOUND = np.pi  # rad; the family reaches at most 2·Σ|A_k| ≈ 0.44 rad

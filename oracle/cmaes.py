@@ -25,36 +25,39 @@ from grasp_twin.model.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOpti
 from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
+from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.simulate import make_simulator
+
+from .friction import SimulableFriction
 
 
 @dataclass(frozen=True)
 class CMAESSettings:
-    horizon: int = 5
-    """H, control steps planned ahead (the paper found no gain beyond 5) [–]."""
-    w_theta: float = 1.0
+    horizon: int = setting(5, "control steps", min=1, min_inclusive=True)
+    """H, control steps planned ahead (the paper found no gain beyond 5) [control steps]."""
+    w_theta: float = setting(1.0, "1/rad", min=0.0, min_inclusive=True)
     """Angle weight per substep [1/rad]."""
-    w_F: float = 0.01
+    w_F: float = setting(0.01, "1/N", min=0.0, min_inclusive=True)
     """Force weight per substep [1/N]."""
-    popsize: int = 10
-    """Candidates per generation (pycma's default for 2H = 10 is 10) [–]."""
-    generations: int = 40
-    """Most generations per control step [–]."""
-    sigma0: float = 1.0
+    popsize: int = setting(10, "candidates", min=2, min_inclusive=True)
+    """Candidates per generation (pycma's default for 2H = 10 is 10; a covariance needs ≥ 2) [candidates]."""
+    generations: int = setting(40, "generations", min=1, min_inclusive=True)
+    """Most generations per control step [generations]."""
+    sigma0: float = setting(1.0, "V", min=0.0)
     """Initial step size of the search [V]."""
-    tolfun: float = 1e-6
-    """Stop when the cost's spread over recent generations falls below this [cost units]."""
-    seed: int = 0
-    """Seed of the oracle's own random generator."""
-    friction: str = "sign"
-    """Friction law of the model the oracle plans on (the plant's, by default)."""
+    tolfun: float = setting(1e-6, "cost units", min=0.0, min_inclusive=True)
+    """Stop when the cost's spread over recent generations falls below this; 0 runs every
+    generation [cost units]."""
+    seed: int = setting(0, "–", min=0, min_inclusive=True)
+    """Seed of the oracle's own random generator (NumPy takes seeds ≥ 0) [–]."""
+    friction: SimulableFriction = "sign"
+    """Friction law of the model the oracle plans on (the plant's, by default): "sign",
+    "stick-slip" or "viscous"."""
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "popsize", "generations"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)!r}")
-        if not (self.sigma0 > 0 and self.w_theta >= 0 and self.w_F >= 0):
-            raise ValueError("sigma0 must be > 0 [V] and the weights ≥ 0")
+        validate(self)
+        if self.w_theta == 0 and self.w_F == 0:
+            raise SettingError("CMAESSettings: w_theta [1/rad] and w_F [1/N] are both 0: the cost is constant")
 
 
 class CMAESOracle:

@@ -23,6 +23,7 @@ from grasp_twin.model.dynamics import T_CONTROL
 from grasp_twin.model.linearize import linearize
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
+from grasp_twin.model.settings import setting, validate
 
 from .feedforward import Feedforward
 from .linear import control_step_matrices
@@ -30,14 +31,17 @@ from .linear import control_step_matrices
 
 @dataclass(frozen=True)
 class LQRSettings:
-    force_tol: float = 0.01
+    force_tol: float = setting(0.01, "N", min=0.0)
     """Bryson scale of the grasp-force error [N]."""
-    angle_tol: float = 1e-3
+    angle_tol: float = setting(1e-3, "rad", min=0.0)
     """Bryson scale of the jaw-angle error [rad]."""
-    integral_time: float = 0.005
+    integral_time: float = setting(0.005, "s", min=0.0)
     """Time over which a tolerated error may persist before its integral weighs as much [s]."""
-    voltage_tol: float = 5.0
+    voltage_tol: float = setting(5.0, "V", min=0.0)
     """Bryson scale of the voltage deviation from the feedforward [V]."""
+
+    def __post_init__(self) -> None:
+        validate(self)  # Bryson's rule divides by each scale: all must be > 0
 
 
 class LQRIntegral:

@@ -32,33 +32,36 @@ from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
+from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.simulate import make_simulator
+
+from .friction import SimulableFriction
 
 
 @dataclass(frozen=True)
 class MPCSettings:
-    horizon: int = 5
-    """H, control steps planned ahead [–]."""
-    w_theta: float = 1.0
+    horizon: int = setting(5, "control steps", min=1, min_inclusive=True)
+    """H, control steps planned ahead [control steps]."""
+    w_theta: float = setting(1.0, "1/rad", min=0.0, min_inclusive=True)
     """Angle weight [1/rad] (squared in the objective)."""
-    w_F: float = 0.01
+    w_F: float = setting(0.01, "1/N", min=0.0, min_inclusive=True)
     """Force weight [1/N] (squared in the objective)."""
-    rate_weight: float = 1e-8
+    rate_weight: float = setting(1e-8, "1/V²", min=0.0, min_inclusive=True)
     """ρ, weight of voltage changes between steps [1/V²]: regularises the least squares."""
-    iterations: int = 2
-    """Gauss-Newton iterations per control step [–]."""
-    smoothing: float = 1e-3
+    iterations: int = setting(2, "iterations", min=1, min_inclusive=True)
+    """Gauss-Newton iterations per control step [iterations]."""
+    smoothing: float = setting(1e-3, "rad/s", min=0.0)
     """ε of the tanh friction in the sensitivity model [rad/s]. Small ε makes a jaw at rest
     look stiff to the linear model, so the step pushes through stiction; on references
     0 and 1 (1.5 s) ε = 0.1 gave 5.7–9.3 % angle error, 0.02 about 1 %, 0.001 0.2–0.3 %."""
-    friction: str = "sign"
-    """Friction law of the plant model that predicts the nominal trajectory."""
+    friction: SimulableFriction = "sign"
+    """Friction law of the plant model that predicts the nominal trajectory: "sign",
+    "stick-slip" or "viscous"."""
 
     def __post_init__(self) -> None:
-        if self.horizon < 1 or self.iterations < 1:
-            raise ValueError("horizon and iterations must be ≥ 1")
-        if not (self.smoothing > 0 and self.rate_weight >= 0):
-            raise ValueError("smoothing must be > 0 [rad/s] and rate_weight ≥ 0 [1/V²]")
+        validate(self)
+        if self.w_theta == 0 and self.w_F == 0:
+            raise SettingError("MPCSettings: w_theta [1/rad] and w_F [1/N] are both 0: the objective has no target")
 
 
 class GradientMPC:

@@ -29,23 +29,31 @@ import numpy as np
 from grasp_twin.model.dynamics import T_CONTROL
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
+from grasp_twin.model.settings import setting, validate
 
 from .feedforward import Feedforward
 from .linear import motor_modes
 
 
+_NYQUIST = np.pi / T_CONTROL  # rad/s: a loop of the 1 kHz controller cannot be faster
+
+
 @dataclass(frozen=True)
 class PIDSettings:
-    bandwidth_common: float = 2 * np.pi * 40
+    bandwidth_common: float = setting(2 * np.pi * 40, "rad/s", min=0.0, max=_NYQUIST, max_inclusive=False)
     """Closed-loop bandwidth ω of the common-mode (force) loop [rad/s]; well below the
-    1 kHz sampling (ω·T_c ≈ 0.25) and the jaw resonance (2.1e3 rad/s)."""
-    bandwidth_differential: float = 2 * np.pi * 80
-    """Closed-loop bandwidth ω of the differential-mode (jaw) inner loop [rad/s]."""
-    damping: float = 0.9
+    1 kHz sampling (ω·T_c ≈ 0.25) and the jaw resonance (2.1e3 rad/s); below the Nyquist
+    frequency π/T_c ≈ 3142 rad/s."""
+    bandwidth_differential: float = setting(2 * np.pi * 80, "rad/s", min=0.0, max=_NYQUIST, max_inclusive=False)
+    """Closed-loop bandwidth ω of the differential-mode (jaw) inner loop [rad/s], below π/T_c."""
+    damping: float = setting(0.9, "–", min=0.0)
     """Damping ratio ζ of each inner loop's complex pole pair [–]."""
-    outer_ratio: float = 0.2
-    """Outer jaw loop crossover as a fraction of the differential bandwidth [–]."""
+    outer_ratio: float = setting(0.2, "–", min=0.0, min_inclusive=True, max=1.0)
+    """Outer jaw loop crossover as a fraction of the differential bandwidth, at most the
+    inner loop's own; 0 turns the outer loop off [–]."""
 
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 class DecoupledPID:

@@ -1,0 +1,16 @@
+"""The friction laws a plant can be simulated with.
+
+``model.dynamics`` also defines ``"tanh"``, a smoothed Coulomb law for derivatives only
+(the gradient MPC's sensitivity model): its stiffness τ_c/(ε·J) makes the 2 µs explicit
+Euler plant unstable, so the simulators refuse it and so does every setting that names the
+law of a simulated plant.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+SimulableFriction = Literal["sign", "stick-slip", "viscous"]
+SIMULABLE_FRICTION: tuple[str, ...] = get_args(SimulableFriction)
+
+__all__ = ["SimulableFriction", "SIMULABLE_FRICTION"]
