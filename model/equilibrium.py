@@ -25,6 +25,15 @@ from .names import STATE_NAMES
 from .params import GraspParams
 
 
+class NoEquilibrium(ValueError):
+    """No state holds the force at the jaw angle (and velocity) within the voltage limit.
+
+    The holding voltage grows with F_ref (about R·I per motor, I ∝ F_ref) and falls with
+    nothing the controller can change, so a parameter set with F_ref too high for V_max (or
+    V_max too low for F_ref) has no starting state: the message names both and the need.
+    """
+
+
 @dataclass(frozen=True)
 class Equilibrium:
     x: np.ndarray
@@ -85,12 +94,20 @@ def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega
     dth = p.gear_ratio * p.r_p / p.r_s * theta_g
     i0 = p.r_s * Fs / (p.gear_ratio * p.eta * p.k_t)
     guess = [th + dth, th - dth, i0, i0, p.R * i0, p.R * i0]
-    w = np.asarray(_solver(p)(guess, [theta_g, F, omega_g]), dtype=float).ravel()
+    where = f"θ_g = {theta_g:g} rad" + (f", ω_g = {omega_g:g} rad/s" if omega_g else "")
+    force_name = "F_ref" if force is None else "F_g"
+    try:
+        w = np.asarray(_solver(p)(guess, [theta_g, F, omega_g]), dtype=float).ravel()
+    except RuntimeError as exc:  # CasADi's Newton did not converge: no usable holding state
+        raise NoEquilibrium(f"no equilibrium holds {force_name} = {F:g} N at {where} with these parameters "
+                            f"(the rootfinder failed: {str(exc).splitlines()[-1]})") from None
     omega_m = p.gear_ratio * p.r_p / p.r_s * omega_g
     x = np.array([w[0], omega_m, w[1], -omega_m, theta_g, omega_g, w[2], w[3]])
     u = w[4:6].copy()
+    if not np.all(np.isfinite(w)):
+        raise NoEquilibrium(f"no equilibrium holds {force_name} = {F:g} N at {where}: the solve gave {w.tolist()}")
     if np.any(np.abs(u) > p.V_max):
-        raise ValueError(f"holding F_g = {F} N at theta_g = {theta_g} rad, omega_g = {omega_g} rad/s needs {u} V, "
-                         f"beyond V_max = {p.V_max} V")
+        raise NoEquilibrium(f"no equilibrium holds {force_name} = {F:g} N at {where} within V_max = {p.V_max:g} V "
+                            f"(needs {np.abs(u).max():.4g} V)" + ("" if omega_g else ": lower F_ref [N] or raise V_max [V]"))
     y = np.asarray(_model(p).outputs(x), dtype=float).ravel()
     return Equilibrium(x=x, u=u, tensions=y[:2], force=float(y[2]))

@@ -8,29 +8,44 @@ results are the same whichever way they run; they come back ordered by seed.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.settings import validate
 
 from .harness import ClosedLoopResult, run_closed_loop
-from .parallel import parallel_map
+from grasp_twin.model.parallel import parallel_map
+from .friction import SimulableFriction
 from .registry import ControllerSpec, make_controller
 
 ERROR_KEYS = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_err_mean_rad")
+
+#: Fewest control steps an evaluation runs: the angle error is normalised by the reference's
+#: stroke over the episode's steps (model.metrics), and one step has no stroke.
+MIN_EVAL_STEPS = 2
 
 
 @dataclass(frozen=True)
 class EpisodeTask:
     spec: ControllerSpec
-    seed: int
-    steps: int
+    """The controller, by name and settings."""
+    seed: int = field(metadata={"unit": "–", "min": 0, "min_inclusive": True})
+    """Seed of the reference (``model.reference.reference_from_seed``; NumPy takes seeds ≥ 0) [–]."""
+    steps: int = field(metadata={"unit": "control steps", "min": 1, "min_inclusive": True})
+    """Episode length [control steps of 1 ms]."""
     params: dict[str, float]
-    friction: str = "sign"
+    """``GraspParams.to_dict()`` of the plant (a dict: what a worker process receives)."""
+    friction: SimulableFriction = "sign"
+    """Friction law of the plant."""
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 def run_task(task: EpisodeTask) -> dict[str, Any]:
@@ -56,10 +71,14 @@ def run_tasks(tasks: Sequence[EpisodeTask], workers: int | None = None, ray_addr
 
 def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Mean and worst of each error over the references, survival, and pooled compute per step."""
+    if not results:
+        raise ValueError("aggregate needs at least one reference's results")
     table: dict[str, Any] = {"references": len(results)}
     for key in ERROR_KEYS:
         vals = np.array([r[key] for r in results if r[key] is not None], dtype=float)
-        table[key] = {"mean": float(vals.mean()), "worst": float(vals.max())}
+        # angle_err_pct is None for an episode whose reference did not move (no stroke)
+        table[key] = ({"mean": float(vals.mean()), "worst": float(vals.max())} if vals.size
+                      else {"mean": None, "worst": None})
     table["survived"] = {"count": int(sum(r["survived"] for r in results)), "of": len(results)}
     times = np.concatenate([np.asarray(r["compute_s"]) for r in results])
     table["compute_median_s"] = float(np.median(times))
@@ -71,6 +90,10 @@ def evaluate(spec: ControllerSpec, seeds: Sequence[int], steps: int, params: Gra
              friction: str = "sign", workers: int | None = None, ray_address: str | None = None,
              progress: Callable[[], None] | None = None) -> dict[str, Any]:
     """``{"controller", "settings", "steps", "friction", "per_reference": […], "table": {…}}``."""
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < MIN_EVAL_STEPS:
+        raise ValueError(f"an evaluation needs steps ≥ {MIN_EVAL_STEPS} [control steps] (the angle error is a share "
+                         f"of the reference's stroke over the steps), got {steps!r}")
+    check_seeds(seeds)
     p = params if params is not None else GraspParams()
     tasks = [EpisodeTask(spec, int(s), steps, p.to_dict(), friction) for s in seeds]
     results = run_tasks(tasks, workers, ray_address, progress)
@@ -79,14 +102,39 @@ def evaluate(spec: ControllerSpec, seeds: Sequence[int], steps: int, params: Gra
             "per_reference": per_ref, "table": aggregate(results)}
 
 
-def parse_seeds(text: str) -> list[int]:
-    """``"A:B"`` → A … B−1, or a comma-separated list."""
+def check_seeds(seeds: Sequence[int], what: str = "seeds") -> None:
+    """Refuse an empty, negative or repeated seed list (a repeat would count one reference twice)."""
+    seeds = list(seeds)
+    if not seeds:
+        raise ValueError(f"{what}: need at least one")
+    bad = [s for s in seeds if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0]
+    if bad:
+        raise ValueError(f"{what} must be integers ≥ 0, got {bad[0]!r}")
+    repeated = sorted(s for s, n in Counter(seeds).items() if n > 1)
+    if repeated:
+        raise ValueError(f"{what} must not repeat (each would count twice): {', '.join(map(str, repeated))}")
+
+
+def parse_ints(text: str, what: str = "seeds", minimum: int = 0) -> list[int]:
+    """``"A:B"`` → A … B−1 (B > A), or a comma-separated list ``"a,b,c"``; all ≥ ``minimum``, none repeated."""
     try:
-        if ":" in text:
-            a, b = (int(v) for v in text.split(":"))
-            if b <= a:
-                raise ValueError
-            return list(range(a, b))
-        return [int(v) for v in text.split(",")]
+        bounds = [int(v) for v in text.split(":")] if ":" in text else None
+        values = [int(v) for v in text.split(",")] if bounds is None else []
+        if bounds is not None and len(bounds) != 2:
+            raise ValueError
     except ValueError:
-        raise ValueError(f"seeds must be 'A:B' with B > A, or a list 'a,b,c'; got {text!r}") from None
+        raise ValueError(f"{what} must be 'A:B' (A … B−1) or a list 'a,b,c' of integers; got {text!r}") from None
+    if bounds is not None:
+        if bounds[1] <= bounds[0]:
+            raise ValueError(f"{what} range {text!r} is empty or reversed: 'A:B' gives A … B−1 and needs B > A")
+        values = list(range(*bounds))
+    low = [v for v in values if v < minimum]
+    if low:
+        raise ValueError(f"{what} must be ≥ {minimum}, got {low[0]} (in {text!r})")
+    check_seeds(values, what)
+    return values
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"A:B"`` → A … B−1, or a comma-separated list; seeds ≥ 0 and none repeated."""
+    return parse_ints(text, "seeds", 0)

@@ -17,8 +17,12 @@ import numpy as np
 
 from grasp_twin.model.params import GraspParams
 
-from .evaluate import EpisodeTask, run_tasks
+from .cmaes import CMAESSettings
+from .evaluate import MIN_EVAL_STEPS, EpisodeTask, check_seeds, run_tasks
 from .registry import ControllerSpec
+
+#: A knee is an interior point of the front: it needs both ends and one between.
+MIN_FRONT_POINTS = 3
 
 
 def knee(x: np.ndarray, y: np.ndarray) -> int:
@@ -35,6 +39,11 @@ def knee(x: np.ndarray, y: np.ndarray) -> int:
 def _grid(name: str, values: Sequence[Any], base: dict[str, Any], seeds: Sequence[int], steps: int,
           params: GraspParams, workers: int | None, ray_address: str | None,
           progress: Callable[[], None] | None) -> list[list[dict[str, Any]]]:
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < MIN_EVAL_STEPS:
+        raise ValueError(f"a sweep needs steps ≥ {MIN_EVAL_STEPS} [control steps], got {steps!r}")
+    check_seeds(seeds)
+    for v in values:  # every grid point's settings, checked before any episode runs
+        CMAESSettings(**{**base, name: v})
     tasks = [EpisodeTask(ControllerSpec("cmaes", {**base, name: v}), s, steps, params.to_dict())
              for v in values for s in seeds]
     flat = run_tasks(tasks, workers, ray_address, progress)
@@ -44,6 +53,10 @@ def _grid(name: str, values: Sequence[Any], base: dict[str, Any], seeds: Sequenc
 def pareto(weights: Sequence[float], seeds: Sequence[int], steps: int, params: GraspParams | None = None,
            base: dict[str, Any] | None = None, workers: int | None = None, ray_address: str | None = None,
            progress: Callable[[], None] | None = None) -> dict[str, Any]:
+    w = np.asarray(weights, dtype=float)
+    if w.size < MIN_FRONT_POINTS or not (np.all(np.isfinite(w)) and np.all(w > 0) and np.all(np.diff(w) > 0)):
+        raise ValueError(f"pareto needs ≥ {MIN_FRONT_POINTS} finite weights w_F > 0 [1/N] in increasing order, "
+                         f"got {list(weights)!r}")
     p = params if params is not None else GraspParams()
     runs = _grid("w_F", [float(w) for w in weights], base or {}, seeds, steps, p, workers, ray_address, progress)
     rows = []
@@ -66,8 +79,11 @@ def pareto(weights: Sequence[float], seeds: Sequence[int], steps: int, params: G
 def horizon(horizons: Sequence[int], seeds: Sequence[int], steps: int, params: GraspParams | None = None,
             base: dict[str, Any] | None = None, workers: int | None = None, ray_address: str | None = None,
             progress: Callable[[], None] | None = None) -> dict[str, Any]:
+    hs = list(horizons)
+    if not hs or len(set(hs)) != len(hs):
+        raise ValueError(f"horizon needs distinct horizons H ≥ 1 [control steps], got {hs!r}")
     p = params if params is not None else GraspParams()
-    runs = _grid("horizon", [int(h) for h in horizons], base or {}, seeds, steps, p, workers, ray_address, progress)
+    runs = _grid("horizon", hs, base or {}, seeds, steps, p, workers, ray_address, progress)
     rows = [{"horizon": int(h),
              "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
              "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rs])),
