@@ -12,7 +12,11 @@ import typer
 from rich.progress import Progress
 from rich.table import Table
 
-from .main import RayOpt, _emit_json, _settings, app, bench_app, console
+from .common import RayOpt, bench_app, console
+from .common import emit_json as _emit_json
+from .common import raw_settings as _settings
+
+app = typer.Typer()  # this module's commands; grasp_twin.cli.app merges them into `grasp`
 
 train_app = typer.Typer(no_args_is_help=True, help="Offline IQL, then online TD3 (resumable from checkpoints).")
 app.add_typer(train_app, name="train")

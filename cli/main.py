@@ -1,78 +1,45 @@
-"""``grasp``: the command line on top of model → analysis.
+"""``grasp`` commands on the twin, the oracles and the baselines: params, linearize, simulate,
+evaluate, compare, sweeps, codegen, bench sim / controllers, demo.
 
 Every command that computes figures can print them as JSON (``--json``) for scripts;
-otherwise tables go to the terminal with rich.
+otherwise tables go to the terminal with rich, each column with its unit. The commands are
+registered on :data:`commands`; :mod:`grasp_twin.cli.app` merges them with the learning
+commands into ``grasp``. Every input is checked (:mod:`grasp_twin.cli.common`) before the
+command simulates anything.
 """
 
 from __future__ import annotations
 
-import os
+import math
+from pathlib import Path
+from typing import Annotated, Any
 
-# The controllers' matrices are 10×10: BLAS threads only add latency (OpenBLAS's thread
-# wake-ups gave the MPC a p99 of 8 ms instead of 0.4 ms) and fight the episode-level
-# parallelism. Set before NumPy loads; worker processes inherit it.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import numpy as np
+import typer
+from rich.progress import Progress
 
-import json  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Annotated, Any  # noqa: E402
+from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
-import numpy as np  # noqa: E402
-import typer  # noqa: E402
-from rich.console import Console  # noqa: E402
-from rich.progress import Progress  # noqa: E402
-from rich.table import Table  # noqa: E402
+from .common import (FrictionOpt, JsonOpt, ParamsOpt, RayOpt, SeedOpt, SetOpt, WorkersOpt, at_least, bench_app,
+                     check_equilibria, check_out_dir, check_plant, console, emit_json, fail, load_params,
+                     plant_errors, read_json, reference_starts, typed_settings, unit_table, write_json)
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="Digital twin of a tendon-driven surgical grasper: simulate, linearise, generate code.")
-bench_app = typer.Typer(no_args_is_help=True, help="Speed benchmarks (ratios against a baseline in the same run).")
-app.add_typer(bench_app, name="bench")
-console = Console(width=None if sys.stdout.isatty() else 150)  # tables stay readable when piped to a file
-
-ParamsOpt = Annotated[Path | None, typer.Option("--params", help="TOML file of parameters (SI units).")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
-
-
-def _params(path: Path | None):
-    from grasp_twin.model.params import GraspParams, ParameterError
-
-    if path is None:
-        return GraspParams()
-    try:
-        return GraspParams.from_toml(path)
-    except (ParameterError, OSError) as exc:
-        raise typer.BadParameter(str(exc), param_hint="--params") from None
-
-
-def _emit_json(obj: Any) -> None:
-    typer.echo(json.dumps(obj, indent=2, default=_jsonable))
-
-
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, complex):
-        return [o.real, o.imag]
-    raise TypeError(type(o).__name__)
+commands = typer.Typer()
+"""This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
 
 
 # --- params -----------------------------------------------------------------------------
-@app.command()
+@commands.command()
 def params(params_file: ParamsOpt = None, as_json: JsonOpt = False) -> None:
     """The parameter table with units and sources, and the derived quantities."""
     from grasp_twin.model.params import GraspParams
 
-    p = _params(params_file)
+    p = load_params(params_file)
     if as_json:
-        _emit_json(p.to_dict() | {name: getattr(p, name) for name in GraspParams.DERIVED})
+        emit_json(p.to_dict() | {name: getattr(p, name) for name in GraspParams.DERIVED})
         return
-    table = Table(title="Grasp twin parameters (SI)")
-    for col in ("name", "value", "unit", "source"):
+    table = unit_table("Grasp twin parameters (SI)", [], label="name")
+    for col in ("value", "unit", "source"):  # the unit of each row's value is in its own column
         table.add_column(col)
     for name, unit, source in GraspParams.table():
         table.add_row(name, f"{getattr(p, name):.6g}", unit, source)
@@ -82,11 +49,17 @@ def params(params_file: ParamsOpt = None, as_json: JsonOpt = False) -> None:
 
 
 # --- linearize --------------------------------------------------------------------------
+def _jaw_stop() -> float:
+    """|θ_g| of the jaw's mechanical stop [rad] (``EnvConfig.jaw_limit``, where episodes end)."""
+    from grasp_twin.model.env import EnvConfig
+
+    return EnvConfig().jaw_limit
+
+
 def _linear_summary(p, theta: float) -> dict[str, Any]:
-    from grasp_twin.model.equilibrium import equilibrium
     from grasp_twin.model.linearize import linearize, modes
 
-    eq = equilibrium(p, theta_g=theta)
+    eq = check_equilibria(p, [theta])
     sys = linearize(p, eq.x, eq.u)
     return {
         "theta_g": theta,
@@ -100,9 +73,8 @@ def _linear_summary(p, theta: float) -> dict[str, Any]:
 
 
 def _print_modes(summary: dict[str, Any]) -> None:
-    table = Table(title=f"Modes at the equilibrium, θ_g = {summary['theta_g']:g} rad (Coulomb terms excluded)")
-    for col in ("eigenvalue [1/s]", "ω_n [rad/s]", "ζ"):
-        table.add_column(col, justify="right")
+    table = unit_table(f"Modes at the equilibrium, θ_g = {summary['theta_g']:g} rad (Coulomb terms excluded)",
+                       [("eigenvalue", "1/s"), ("ω_n", "rad/s"), ("ζ", "–")])
     for m in summary["modes"]:
         re, im = m["eigenvalue"]
         table.add_row(f"{re:.4g} {'+' if im >= 0 else '-'} {abs(im):.4g}j", f"{m['frequency_rad_s']:.4g}",
@@ -110,13 +82,16 @@ def _print_modes(summary: dict[str, Any]) -> None:
     console.print(table)
 
 
-@app.command()
+@commands.command()
 def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equilibrium [rad].")] = 0.0,
               params_file: ParamsOpt = None, as_json: JsonOpt = False) -> None:
     """A, B, C, D and the eigenvalues (damping, frequency) at the equilibrium holding F_ref."""
-    summary = _linear_summary(_params(params_file), theta)
+    stop = _jaw_stop()
+    if not abs(theta) <= stop:  # also NaN
+        fail(f"θ_g = {theta:g} rad is beyond the jaw's mechanical stop (|θ_g| ≤ {stop:g} rad)", "--theta")
+    summary = _linear_summary(load_params(params_file), theta)
     if as_json:
-        _emit_json(summary)
+        emit_json(summary)
         return
     np.set_printoptions(precision=4, linewidth=140)
     for key in ("A", "B", "C", "D"):
@@ -127,34 +102,33 @@ def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equili
 
 
 # --- simulate ---------------------------------------------------------------------------
-SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Controller setting NAME=VALUE (repeatable).")]
 ControllerOpt = Annotated[str, typer.Option(
     help="hold | open-loop:FILE.csv (header V_1,V_2, one row per step) | pid | lqr | cmaes | mpc | policy[:PATH]")]
 
 
-def _settings(pairs: list[str] | None) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for pair in pairs or []:
-        name, sep, value = pair.partition("=")
-        if not sep:
-            raise typer.BadParameter(f"expected NAME=VALUE, got {pair!r}", param_hint="--set")
-        try:
-            out[name] = json.loads(value)
-        except json.JSONDecodeError:
-            out[name] = value
-    return out
+def controller_spec(controller: str, pairs: list[str] | None, friction: str = "sign"):
+    """The controller named on the command line with its ``--set`` values, parsed by the type
+    of its settings record and checked by building that record (nothing runs yet)."""
+    from grasp_twin.oracle.registry import CONTROLLERS, ENTRY_POINTS, ControllerSpec, _classes
 
-
-def _spec(controller: str, pairs: list[str] | None):
-    from grasp_twin.oracle.registry import ControllerSpec
-
-    settings = _settings(pairs)
+    name, fixed = controller, {}
     if controller.startswith("policy:"):  # policy:PATH, an exported policy folder; plain "policy" is the shipped one
-        controller, settings["path"] = "policy", controller.split(":", 1)[1]
-    try:
-        return ControllerSpec(controller, settings)
-    except (ValueError, TypeError) as exc:
-        raise typer.BadParameter(str(exc), param_hint="--controller/--set") from None
+        name, path = "policy", controller.split(":", 1)[1]
+        if not path:
+            fail("policy:PATH needs a path", "--controller")
+        fixed["path"] = path
+    if name not in CONTROLLERS and name not in ENTRY_POINTS:
+        fail(f"unknown controller {name!r}; choose one of {', '.join([*CONTROLLERS, *ENTRY_POINTS])}, "
+             "or open-loop:FILE.csv for simulate", "--controller")
+    cls = _classes(name)[0]
+    if cls is None:
+        if pairs:
+            fail(f"{name} has no settings", "--set")
+        return ControllerSpec(name)
+    if "friction" in cls.__dataclass_fields__:  # planners plan with the plant's law unless told otherwise
+        fixed.setdefault("friction", friction)
+    settings = typed_settings(cls, pairs, fixed)
+    return ControllerSpec(name, {k: v for k, v in fixed.items() if k == "path"} | settings)
 
 
 def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: str,
@@ -165,88 +139,92 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
     from grasp_twin.model.equilibrium import equilibrium
     from grasp_twin.model.reference import reference_from_seed
     from grasp_twin.model.simulate import make_simulator
+    from grasp_twin.oracle.harness import run_closed_loop
+    from grasp_twin.oracle.registry import make_controller
 
     ref = reference_from_seed(seed)
     extra: dict[str, Any] = {"controller": controller, "seed": seed, "friction": friction, "reference": ref.to_dict()}
+    # every input checked before the run: controller and settings, the plant, the output folder
     if controller.startswith("open-loop:"):
         try:
             U = read_voltages_csv(controller.split(":", 1)[1])
         except (ValueError, OSError) as exc:
-            raise typer.BadParameter(str(exc), param_hint="--controller") from None
+            fail(str(exc), "--controller")
         if U.shape[0] < steps:
-            raise typer.BadParameter(f"the CSV has {U.shape[0]} rows, fewer than --steps {steps}",
-                                     param_hint="--controller")
-        eq = equilibrium(p, theta_g=float(ref(0.0)))
-        sim = make_simulator("c", p, ModelOptions(friction=friction))  # type: ignore[arg-type]
-        ep = run_open_loop(sim, ref, eq.x, U[:steps])
+            fail(f"the CSV has {U.shape[0]} rows, fewer than --steps {steps}", "--controller")
+        spec = None
     else:
-        from grasp_twin.oracle.harness import run_closed_loop
-        from grasp_twin.oracle.registry import make_controller
-
-        spec = _spec(controller, settings)
-        res = run_closed_loop(make_controller(spec, p, friction), ref, steps, p, friction)
-        ep = res.episode
-        extra |= res.compute_stats() | {"settings": spec.settings}
+        spec = controller_spec(controller, settings, friction)
+    check_plant(p, [float(ref(0.0))])
+    check_out_dir(out)
+    with plant_errors():
+        if spec is None:
+            sim = make_simulator("c", p, ModelOptions(friction=friction))  # type: ignore[arg-type]
+            ep = run_open_loop(sim, ref, equilibrium(p, theta_g=float(ref(0.0))).x, U[:steps])
+        else:
+            res = run_closed_loop(make_controller(spec, p, friction), ref, steps, p, friction)
+            ep = res.episode
+            extra |= res.compute_stats() | {"settings": spec.settings}
     files = write_episode(ep, out, extra)
     files["plot"] = plot_episode(ep, out / "episode.png", title=f"{controller}, seed {seed}")
     return {"metrics": ep.metrics().to_dict() | {k: v for k, v in extra.items() if k.startswith("compute")},
             "files": {k: str(v) for k, v in files.items()}}
 
 
-@app.command()
+@commands.command()
 def simulate(
     controller: ControllerOpt = "hold",
-    seed: Annotated[int, typer.Option(help="Seed of the reference.")] = 0,
-    steps: Annotated[int, typer.Option(min=1, help="Control steps of 1 ms.")] = 3000,
+    seed: SeedOpt = 0,
+    steps: Annotated[int, typer.Option(callback=at_least(1, "control steps"), help="Control steps of 1 ms.")] = 3000,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/simulate"),
-    friction: Annotated[str, typer.Option(help="sign | stick-slip | viscous")] = "sign",
+    friction: FrictionOpt = "sign",
     settings: SetOpt = None,
     params_file: ParamsOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run a controller from the equilibrium at the reference's start; write CSV, metrics and a plot."""
-    res = _simulate(controller, seed, steps, out, _params(params_file), friction, settings)
+    res = _simulate(controller, seed, steps, out, load_params(params_file), friction, settings)
     if as_json:
-        _emit_json(res)
+        emit_json(res)
         return
-    _print_metrics(res["metrics"], title=f"{controller}, seed {seed}")
+    _print_table({controller: res["metrics"]}, title=f"{controller}, seed {seed}")
     console.print("wrote " + ", ".join(res["files"].values()))
 
 
-def _print_metrics(m: dict[str, Any], title: str) -> None:
-    _print_table({"": m}, title)
+METRIC_COLUMNS = (("force err mean", "% of F_ref"), ("force err max", "N"), ("angle err", "% of stroke"),
+                  ("angle err mean", "rad"), ("survived", "episodes"), ("compute median", "ms"),
+                  ("compute p99", "ms"))
 
 
 def _print_table(rows: dict[str, dict[str, Any]], title: str) -> None:
-    """One row per controller: metrics of an episode, or mean/worst of an evaluation."""
-    table = Table(title=title)
-    cols = ("controller", "force err mean [%]", "force err max [N]", "angle err [%]", "angle err [rad]",
-            "survived", "compute median [ms]", "compute p99 [ms]")
-    for col in cols:
-        table.add_column(col, justify="right")
+    """One row per controller: metrics of an episode, or mean / worst of an evaluation."""
+    table = unit_table(title, METRIC_COLUMNS, label="controller")
 
-    def cell(v: Any, fmt: str = ".3g") -> str:
+    def cell(v: Any, scale: float = 1.0) -> str:
         if v is None:
             return "–"
+        if isinstance(v, bool):  # one episode
+            return f"{int(v)}/1"
         if isinstance(v, dict) and "mean" in v:
-            return f"{v['mean']:{fmt}} / {v['worst']:{fmt}}"
+            return "–" if v["mean"] is None else f"{scale * v['mean']:.3g} / {scale * v['worst']:.3g}"
         if isinstance(v, dict):
             return f"{v['count']}/{v['of']}"
-        return f"{v:{fmt}}" if isinstance(v, float) else str(v)
+        return f"{scale * v:.3g}" if isinstance(v, float) else str(v)
 
     for name, m in rows.items():
-        ms = [m.get(k) for k in ("compute_median_s", "compute_p99_s")]
-        table.add_row(name, *(cell(m[k]) for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct",
-                                                    "angle_err_mean_rad", "survived")),
-                      *("–" if v is None else f"{1e3 * v:.3g}" for v in ms))
+        table.add_row(name, *(cell(m.get(k)) for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct",
+                                                       "angle_err_mean_rad", "survived")),
+                      *(cell(m.get(k), 1e3) for k in ("compute_median_s", "compute_p99_s")))
     console.print(table)
 
 
-# --- evaluate and sweeps -----------------------------------------------------------------
-WorkersOpt = Annotated[int | None, typer.Option(help="Local worker processes (default: all cores).")]
-RayOpt = Annotated[str | None, typer.Option("--ray", help="Run on Ray: 'local' or a cluster address.")]
+# --- evaluate, compare and sweeps ---------------------------------------------------------
 sweep_app = typer.Typer(no_args_is_help=True, help="Studies of the CMA-ES oracle (JSON + PNG under a run folder).")
-app.add_typer(sweep_app, name="sweep")
+commands.add_typer(sweep_app, name="sweep")
+EVAL_STEPS_HELP = (f"Control steps of 1 ms per reference (≥ {MIN_EVAL_STEPS}: the angle error is a share of the "
+                   "stroke).")
+EVAL_STEPS_CHECK = at_least(MIN_EVAL_STEPS, "control steps", " (the angle error is a share of the reference's stroke "
+                            "over the steps, and one step has no stroke)")
 
 
 def _progress_run(total: int, label: str, fn):
@@ -255,28 +233,27 @@ def _progress_run(total: int, label: str, fn):
         return fn(lambda: bar.update(task, advance=1))
 
 
-def _seeds(text: str) -> list[int]:
-    from grasp_twin.oracle.evaluate import parse_seeds
+def _ints(text: str, where: str, what: str, minimum: int) -> list[int]:
+    from grasp_twin.oracle.evaluate import parse_ints
 
     try:
-        return parse_seeds(text)
+        return parse_ints(text, what, minimum)
     except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--seeds") from None
+        fail(str(exc), where)
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=2, default=_jsonable) + "\n")
+def _seeds(text: str) -> list[int]:
+    return _ints(text, "--seeds", "seeds", 0)
 
 
-@app.command()
+@commands.command()
 def evaluate(
     controller: Annotated[str, typer.Option(help="pid | lqr | cmaes | mpc | hold | policy[:PATH]")] = "pid",
     seeds: Annotated[str, typer.Option(help="References: A:B (seeds A … B−1) or a,b,c; the default set is held out "
                                             "from data collection, which draws seeds from 0.")] = "1000:1020",
-    steps: Annotated[int, typer.Option(min=1)] = 3000,
+    steps: Annotated[int, typer.Option(callback=EVAL_STEPS_CHECK, help=EVAL_STEPS_HELP)] = 3000,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/evaluate/CONTROLLER).")] = None,
-    friction: Annotated[str, typer.Option(help="sign | stick-slip")] = "sign",
+    friction: FrictionOpt = "sign",
     settings: SetOpt = None,
     workers: WorkersOpt = None,
     ray_address: RayOpt = None,
@@ -287,53 +264,95 @@ def evaluate(
     from grasp_twin.analysis import plot_evaluation
     from grasp_twin.oracle.evaluate import evaluate as run_evaluation
 
-    spec, seed_list, p = _spec(controller, settings), _seeds(seeds), _params(params_file)
-    res = _progress_run(len(seed_list), f"evaluating {controller}", lambda tick: run_evaluation(
-        spec, seed_list, steps, p, friction, workers, ray_address, progress=tick))
-    folder = out or Path("runs/evaluate") / spec.name
-    _write_json(folder / "evaluation.json", res)
+    spec, seed_list, p = controller_spec(controller, settings, friction), _seeds(seeds), load_params(params_file)
+    check_plant(p, reference_starts(seed_list))
+    folder = check_out_dir(out or Path("runs/evaluate") / spec.name)
+    with plant_errors():
+        res = _progress_run(len(seed_list), f"evaluating {controller}", lambda tick: run_evaluation(
+            spec, seed_list, steps, p, friction, workers, ray_address, progress=tick))
+    write_json(folder / "evaluation.json", res)
     plot_evaluation(res, folder / "evaluation.png")
     if as_json:
-        _emit_json(res)
+        emit_json(res)
         return
     _print_table({controller: res["table"]}, f"{controller} on {len(seed_list)} references of {steps} steps "
                                              "(mean / worst)")
     console.print(f"wrote {folder / 'evaluation.json'}, {folder / 'evaluation.png'}")
 
 
-@app.command()
+EVALUATION_KEYS = ("controller", "steps", "friction", "per_reference", "table")
+
+
+def _read_evaluation(path: Path) -> dict[str, Any]:
+    from grasp_twin.oracle.evaluate import ERROR_KEYS
+
+    res = read_json(path, "FILES", "an evaluation.json of `grasp evaluate`")
+    missing = [k for k in EVALUATION_KEYS if not isinstance(res, dict) or k not in res]
+    if not missing:
+        per_ref, table = res["per_reference"], res["table"]
+        if not (isinstance(per_ref, list) and per_ref and all(isinstance(r, dict) and "seed" in r for r in per_ref)):
+            missing.append("per_reference[].seed")
+        if not isinstance(table, dict) or any(k not in table for k in ERROR_KEYS):
+            missing.append("table." + "/".join(ERROR_KEYS))
+    if missing:
+        fail(f"{path} is not an evaluation of `grasp evaluate` (no {', '.join(missing)})", "FILES")
+    return res
+
+
+@commands.command()
 def compare(files: Annotated[list[Path], typer.Argument(help="evaluation.json files of `grasp evaluate`.")],
             as_json: JsonOpt = False) -> None:
     """One table of several evaluations (e.g. the policy next to the oracles and baselines)."""
     rows, meta = {}, set()
     for f in files:
-        res = json.loads(f.read_text())
+        res = _read_evaluation(f)
         label = res["controller"] + (f" {res['settings']}" if res.get("settings") else "")
         rows[label] = res["table"]
         meta.add((res["steps"], res["friction"], tuple(r["seed"] for r in res["per_reference"])))
     if len(meta) != 1:
-        raise typer.BadParameter("the evaluations ran on different references, lengths or friction laws")
+        fail("the evaluations ran on different references, lengths or friction laws", "FILES")
     steps, friction, seeds = meta.pop()
     if as_json:
-        _emit_json(rows)
+        emit_json(rows)
         return
     _print_table(rows, f"{len(seeds)} references (seeds {seeds[0]}…{seeds[-1]}), {steps} steps, {friction} friction; "
                        "mean / worst")
 
 
 def _log_range(text: str) -> list[float]:
+    """``LO:HI:N`` → N log-spaced weights from LO to HI, with 0 < LO < HI and N ≥ 3 (a knee needs one inside)."""
+    from grasp_twin.oracle.sweeps import MIN_FRONT_POINTS
+
+    where = f"--weights {text}"
     try:
-        lo, hi, n = text.split(":")
-        return [float(v) for v in np.logspace(np.log10(float(lo)), np.log10(float(hi)), int(n))]
+        lo_s, hi_s, n_s = text.split(":")
+        lo, hi, n = float(lo_s), float(hi_s), int(n_s)
     except ValueError:
-        raise typer.BadParameter(f"expected LO:HI:N, got {text!r}", param_hint="--weights") from None
+        fail("expected LO:HI:N (two weights [1/N] and an integer count)", where)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo > 0 and hi > 0):
+        fail(f"w_F is log-spaced: LO and HI must be finite and > 0 [1/N], got {lo:g} and {hi:g}", where)
+    if not hi > lo:
+        fail(f"the range is reversed or empty: LO = {lo:g} must be below HI = {hi:g} [1/N]", where)
+    if n < MIN_FRONT_POINTS:
+        fail(f"N must be ≥ {MIN_FRONT_POINTS} (the knee is a point between the ends), got {n}", where)
+    return [float(v) for v in np.logspace(np.log10(lo), np.log10(hi), n)]
+
+
+def _sweep_base(pairs: list[str] | None, swept: str) -> dict[str, Any]:
+    from grasp_twin.oracle.cmaes import CMAESSettings
+
+    base = typed_settings(CMAESSettings, pairs)
+    if swept in base:
+        fail(f"{swept} is what this sweep varies; it cannot also be set", "--set")
+    return base
 
 
 @sweep_app.command("pareto")
 def sweep_pareto(
-    weights: Annotated[str, typer.Option(help="w_F range LO:HI:N, log-spaced [1/N].")] = "1e-4:1:9",
+    weights: Annotated[str, typer.Option(
+        help="w_F range LO:HI:N, log-spaced, 0 < LO < HI [1/N], N ≥ 3.")] = "1e-4:1:9",
     seeds: Annotated[str, typer.Option(help="References: A:B or a,b,c.")] = "0:2",
-    steps: Annotated[int, typer.Option(min=1)] = 1000,
+    steps: Annotated[int, typer.Option(callback=EVAL_STEPS_CHECK, help=EVAL_STEPS_HELP)] = 1000,
     out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/sweep/pareto"),
     settings: SetOpt = None,
     workers: WorkersOpt = None,
@@ -343,19 +362,19 @@ def sweep_pareto(
     from grasp_twin.analysis import plot_front
     from grasp_twin.oracle import sweeps
 
-    ws, seed_list, base = _log_range(weights), _seeds(seeds), _settings(settings)
+    ws, seed_list, base = _log_range(weights), _seeds(seeds), _sweep_base(settings, "w_F")
+    check_out_dir(out)
     res = _progress_run(len(ws) * len(seed_list), "pareto sweep", lambda tick: sweeps.pareto(
         ws, seed_list, steps, None, base, workers, ray_address, progress=tick))
-    _write_json(out / "pareto.json", res)
+    write_json(out / "pareto.json", res)
     front = res["front"]
     plot_front([r["angle_err_sum_rad"] for r in front], [r["force_err_sum_N"] for r in front],
                [f"{r['w_F']:.0e}" for r in front], "cumulative |θ_g − θ_ref| [rad·steps]",
                "cumulative |F_g − F_ref| [N·steps]", out / "pareto.png",
                highlight=[r["w_F"] for r in front].index(res["knee"]["w_F"]))
-    table = Table(title=f"Pareto front (w_θ = {res['w_theta']}); knee at w_F = {res['knee']['w_F']:.3g}")
-    for col in ("w_F [1/N]", "Σ angle err [rad]", "Σ force err [N]", "angle err [%]", "force err max [N]",
-                "survived"):
-        table.add_column(col, justify="right")
+    table = unit_table(f"Pareto front (w_θ = {res['w_theta']} 1/rad); knee at w_F = {res['knee']['w_F']:.3g} 1/N",
+                       [("Σ angle err", "rad·steps"), ("Σ force err", "N·steps"), ("angle err", "% of stroke"),
+                        ("force err max", "N"), ("survived", "share")], label="w_F [1/N]")
     for r in front:
         table.add_row(*(f"{r[k]:.3g}" for k in ("w_F", "angle_err_sum_rad", "force_err_sum_N", "angle_err_pct",
                                                  "force_err_max_N", "survived")))
@@ -365,9 +384,9 @@ def sweep_pareto(
 
 @sweep_app.command("horizon")
 def sweep_horizon(
-    horizons: Annotated[str, typer.Option(help="H values: A:B (A … B−1) or a,b,c.")] = "1:11",
+    horizons: Annotated[str, typer.Option(help="H values ≥ 1 [control steps]: A:B (A … B−1) or a,b,c.")] = "1:11",
     seeds: Annotated[str, typer.Option(help="References: A:B or a,b,c.")] = "0:2",
-    steps: Annotated[int, typer.Option(min=1)] = 1000,
+    steps: Annotated[int, typer.Option(callback=EVAL_STEPS_CHECK, help=EVAL_STEPS_HELP)] = 1000,
     out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/sweep/horizon"),
     settings: SetOpt = None,
     workers: WorkersOpt = None,
@@ -377,17 +396,19 @@ def sweep_horizon(
     from grasp_twin.analysis import plot_front
     from grasp_twin.oracle import sweeps
 
-    hs, seed_list, base = _seeds(horizons), _seeds(seeds), _settings(settings)
+    hs = _ints(horizons, "--horizons", "horizons", 1)
+    seed_list, base = _seeds(seeds), _sweep_base(settings, "horizon")
+    check_out_dir(out)
     res = _progress_run(len(hs) * len(seed_list), "horizon sweep", lambda tick: sweeps.horizon(
         hs, seed_list, steps, None, base, workers, ray_address, progress=tick))
-    _write_json(out / "horizon.json", res)
+    write_json(out / "horizon.json", res)
     rows = res["rows"]
     labels = [f"{1e3 * r['compute_median_s']:.1f} ms" for r in rows]
     plot_front([r["horizon"] for r in rows], [r["angle_err_pct"] for r in rows], labels, "horizon H [control steps]",
                "angle error [% of stroke]", out / "horizon.png", logx=False)
-    table = Table(title="CMA-ES against the horizon")
-    for col in ("H", "angle err [%]", "force err mean [%]", "force err max [N]", "compute median [ms]"):
-        table.add_column(col, justify="right")
+    table = unit_table("CMA-ES against the horizon", [("angle err", "% of stroke"), ("force err mean", "% of F_ref"),
+                                                      ("force err max", "N"), ("compute median", "ms")],
+                       label="H [control steps]")
     for r in rows:
         table.add_row(str(r["horizon"]), f"{r['angle_err_pct']:.3g}", f"{r['force_err_mean_pct']:.3g}",
                       f"{r['force_err_max_N']:.3g}", f"{1e3 * r['compute_median_s']:.3g}")
@@ -396,24 +417,28 @@ def sweep_horizon(
 
 
 # --- codegen ----------------------------------------------------------------------------
-@app.command()
+@commands.command()
 def codegen(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/codegen"),
-            friction: Annotated[str, typer.Option(help="sign | stick-slip | viscous")] = "sign",
+            friction: FrictionOpt = "sign",
             params_file: ParamsOpt = None) -> None:
     """Standalone C (sources, header, example, Makefile) of the control step and the outputs."""
     from grasp_twin.model.dynamics import GraspModel, ModelOptions
     from grasp_twin.model.export import export_standalone
 
-    files = export_standalone(GraspModel(_params(params_file), ModelOptions(friction=friction)), out)  # type: ignore[arg-type]
+    p = load_params(params_file)
+    check_out_dir(out)
+    files = export_standalone(GraspModel(p, ModelOptions(friction=friction)), out)  # type: ignore[arg-type]
     console.print("wrote " + ", ".join(str(f) for f in files) + f"\nbuild with: make -C {out}")
 
 
 # --- bench ------------------------------------------------------------------------------
 @bench_app.command("sim")
 def bench_sim_cmd(
-    steps: Annotated[int, typer.Option(min=10, help="Control steps per timed run.")] = 1000,
-    batch: Annotated[int, typer.Option(min=1, help="Trajectories per batched call.")] = 64,
-    repeats: Annotated[int, typer.Option(min=3, help="Timed runs; medians are reported.")] = 15,
+    steps: Annotated[int, typer.Option(callback=at_least(10, "control steps"),
+                                       help="Control steps per timed run.")] = 1000,
+    batch: Annotated[int, typer.Option(callback=at_least(1, "trajectories"),
+                                       help="Trajectories per batched call.")] = 64,
+    repeats: Annotated[int, typer.Option(callback=at_least(3, "runs"), help="Timed runs; medians are reported.")] = 15,
     as_json: JsonOpt = False,
 ) -> None:
     """Each backend's time per control step and its speed ratio to Numba, from one run."""
@@ -424,11 +449,11 @@ def bench_sim_cmd(
         res = bench_sim(steps=steps, batch=batch, repeats=repeats,
                         progress=lambda name: bar.update(task, advance=1, description=f"benchmarking {name}"))
     if as_json:
-        _emit_json(res)
+        emit_json(res)
         return
-    table = Table(title=f"µs per control step (500 substeps), median of {repeats}; × Numba = speed ratio")
-    for col in ("backend", "µs / step", "ns / substep", "× Numba"):
-        table.add_column(col, justify="right")
+    table = unit_table(f"time per control step (500 substeps), median of {repeats}; speed ratio = Numba's time / this",
+                       [("per control step", "µs"), ("per substep", "ns"), ("speed ratio to Numba", "–")],
+                       label="backend")
     for name, us in res["per_step_us"].items():
         label = {"numba": "numba (baseline)", "c_batch": f"c, batch {batch} (per trajectory)",
                  "numba_batch": f"numba, batch {batch} (per trajectory)"}.get(name, name)
@@ -439,45 +464,48 @@ def bench_sim_cmd(
 
 @bench_app.command("controllers")
 def bench_controllers_cmd(
-    steps: Annotated[int, typer.Option(min=5, help="Control steps on the reference.")] = 200,
-    seed: Annotated[int, typer.Option(help="Seed of the reference.")] = 1000,
+    steps: Annotated[int, typer.Option(callback=at_least(5, "control steps"),
+                                       help="Control steps on the reference.")] = 200,
+    seed: SeedOpt = 1000,
     as_json: JsonOpt = False,
 ) -> None:
     """Each controller's compute per step on one reference, all in this process; ratios to CMA-ES."""
-    from grasp_twin.analysis.bench import bench_controllers
+    from grasp_twin.oracle.bench import bench_controllers
 
     with Progress(console=console, transient=True, disable=as_json) as bar:
         task = bar.add_task("benchmarking", total=4)
         res = bench_controllers(steps, seed, progress=lambda n: bar.update(task, advance=1,
                                                                            description=f"running {n}"))
     if as_json:
-        _emit_json(res)
+        emit_json(res)
         return
-    table = Table(title=f"compute per control step, {steps} steps of reference {seed}, one process")
-    for col in ("controller", "median [ms]", "p99 [ms]", "CMA-ES median / this", "angle err [%]", "force max [N]"):
-        table.add_column(col, justify="right")
+    table = unit_table(f"compute per control step, {steps} steps of reference {seed}, one process",
+                       [("median", "ms"), ("p99", "ms"), ("CMA-ES median / this", "–"), ("angle err", "% of stroke"),
+                        ("force err max", "N")], label="controller")
     for name, r in res["controllers"].items():
+        angle = "–" if r["angle_err_pct"] is None else f"{r['angle_err_pct']:.3g}"
         table.add_row(name, f"{1e3 * r['compute_median_s']:.3g}", f"{1e3 * r['compute_p99_s']:.3g}",
-                      f"{res['cmaes_over'][name]:.3g}", f"{r['angle_err_pct']:.3g}", f"{r['force_err_max_N']:.3g}")
+                      f"{res['cmaes_over'][name]:.3g}", angle, f"{r['force_err_max_N']:.3g}")
     console.print(table)
 
 
 # --- demo -------------------------------------------------------------------------------
-@app.command()
+@commands.command()
 def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
-         steps: Annotated[int, typer.Option(min=1, help="Control steps of the controller comparison.")] = 300,
-         seed: int = 0) -> None:
+         steps: Annotated[int, typer.Option(callback=at_least(1, "control steps"),
+                                             help="Control steps of the controller comparison.")] = 300,
+         seed: SeedOpt = 0) -> None:
     """Parameters, the linearisation, and every controller on one short reference, plotted together."""
     from grasp_twin.analysis import plot_episode
+    from grasp_twin.learning.policy import SHIPPED
+    from grasp_twin.model.reference import reference_from_seed
     from grasp_twin.oracle.harness import run_closed_loop
     from grasp_twin.oracle.registry import ControllerSpec, make_controller
-    from grasp_twin.model.reference import reference_from_seed
 
-    p = _params(None)
+    check_out_dir(out)
+    p = load_params(None)
     params(None, False)
     _print_modes(_linear_summary(p, 0.0))
-    from grasp_twin.learning.policy import SHIPPED
-
     ref = reference_from_seed(seed)
     episodes, rows = {}, {}
     names = ("hold", "pid", "lqr", "mpc", "cmaes") + (("policy",) if (SHIPPED / "policy.pt").exists() else ())
@@ -487,11 +515,15 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
         episodes[name], rows[name] = res.episode, res.summary()
     _print_table(rows, f"every controller on reference {seed}, {steps} ms")
     path = plot_episode(episodes, out / "controllers.png", title=f"reference {seed}")
-    _write_json(out / "controllers.json", rows)
+    write_json(out / "controllers.json", rows)
     console.print(f"wrote {path}, {out / 'controllers.json'}")
 
 
-from . import learn  # noqa: E402,F401  (registers collect, train, export, bench policy)
+def __getattr__(name: str):
+    # ``grasp_twin.cli.main:app`` was the entry point before the commands were split from the app;
+    # resolved lazily so that this module never imports the app module that imports it.
+    if name == "app":
+        from .app import app
 
-if __name__ == "__main__":
-    app()
+        return app
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

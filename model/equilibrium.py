@@ -107,7 +107,8 @@ def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega
     if not np.all(np.isfinite(w)):
         raise NoEquilibrium(f"no equilibrium holds {force_name} = {F:g} N at {where}: the solve gave {w.tolist()}")
     if np.any(np.abs(u) > p.V_max):
+        hint = "" if omega_g else ": lower F_ref [N] or raise V_max [V]"
         raise NoEquilibrium(f"no equilibrium holds {force_name} = {F:g} N at {where} within V_max = {p.V_max:g} V "
-                            f"(needs {np.abs(u).max():.4g} V)" + ("" if omega_g else ": lower F_ref [N] or raise V_max [V]"))
+                            f"(needs {np.abs(u).max():.4g} V){hint}")
     y = np.asarray(_model(p).outputs(x), dtype=float).ravel()
     return Equilibrium(x=x, u=u, tensions=y[:2], force=float(y[2]))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from grasp_twin.cli.main import app
+from grasp_twin.cli.app import app
 from grasp_twin.model import TRAJECTORY_COLUMNS, GraspParams, equilibrium, make_simulator, reference_from_seed
 
 runner = CliRunner()

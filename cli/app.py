@@ -1,0 +1,23 @@
+"""``grasp``: the command line, assembled from its command modules.
+
+``main`` (the twin, oracles, baselines, studies, benchmarks) and ``learn`` (datasets,
+training, export, policy benchmark) each register their commands on their own Typer and
+import only :mod:`grasp_twin.cli.common`; this module merges them, so no command module
+imports another.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from . import learn, main
+from .common import bench_app
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Digital twin of a tendon-driven surgical grasper: simulate, linearise, generate code.")
+app.add_typer(main.commands)
+app.add_typer(learn.app)
+app.add_typer(bench_app, name="bench")
+
+if __name__ == "__main__":
+    app()

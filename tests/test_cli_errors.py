@@ -1,0 +1,160 @@
+"""Every bad input to a `grasp` command: exit status 2, one line naming the problem, no traceback,
+and found before any simulation starts (the work functions are replaced by ones that fail)."""
+
+from __future__ import annotations
+
+import importlib
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from grasp_twin.cli.app import app
+from grasp_twin.cli.common import unit_table
+from grasp_twin.model.simulate import SimulationDiverged
+
+runner = CliRunner()
+# by module path: ``grasp_twin.oracle.evaluate`` as an attribute is the function the package re-exports
+harness, evaluate_mod, sweeps_mod = (importlib.import_module(f"grasp_twin.oracle.{m}")
+                                     for m in ("harness", "evaluate", "sweeps"))
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Any episode that starts fails the test: the error must come first."""
+    def started(*args, **kwargs):
+        raise AssertionError("the work started before the bad input was refused")
+
+    monkeypatch.setattr(harness, "run_closed_loop", started)
+    monkeypatch.setattr(evaluate_mod, "run_tasks", started)
+    monkeypatch.setattr(sweeps_mod, "run_tasks", started)
+
+
+@pytest.fixture
+def files(tmp_path):
+    (tmp_path / "high_force.toml").write_text("F_ref = 500.0\n")
+    (tmp_path / "low_voltage.toml").write_text("V_max = 1.0\n")
+    (tmp_path / "stiff.toml").write_text("L = 1e-6\n")  # electrical pole −R/L = −8.1e6 1/s: Euler at 2 µs blows up
+    (tmp_path / "not_json.json").write_text("pid was good\n")
+    (tmp_path / "not_eval.json").write_text(json.dumps({"controller": "pid", "steps": 30}))
+    (tmp_path / "a_file").write_text("")
+    return tmp_path
+
+
+def _refused(args, message, cwd=None):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2, res.output
+    assert message in res.output, res.output
+    assert "Traceback" not in res.output
+    lines = [ln for ln in res.output.splitlines() if ln.startswith("Error:")]
+    assert len(lines) == 1, res.output  # one line names the problem
+    return res.output
+
+
+SIM = ["simulate", "--steps", "2"]
+EVAL = ["evaluate", "--seeds", "0:2", "--steps", "5", "--workers", "1"]
+
+CASES = [
+    # --set values parsed by the settings record's field type, then range-checked
+    (SIM + ["--controller", "mpc", "--set", "horizon=abc"], "MPCSettings.horizon must be an integer [control steps], "
+                                                            "got 'abc'"),
+    (SIM + ["--controller", "mpc", "--set", "horizon=0"], "MPCSettings.horizon must be ≥ 1 [control steps], got 0"),
+    (SIM + ["--controller", "cmaes", "--set", "horizon=2.5"], "CMAESSettings.horizon must be an integer [control "
+                                                              "steps], got float 2.5"),
+    (SIM + ["--controller", "cmaes", "--set", "sigma0=NaN"], "CMAESSettings.sigma0 must be finite [V], got nan"),
+    (SIM + ["--controller", "lqr", "--set", "voltage_tol=0"], "LQRSettings.voltage_tol must be > 0 [V], got 0.0"),
+    (SIM + ["--controller", "pid", "--set", "bandwith_common=10"], "unknown setting 'bandwith_common'"),
+    (SIM + ["--controller", "pid", "--set", "damping"], "expected NAME=VALUE, got 'damping'"),
+    (SIM + ["--controller", "hold", "--set", "horizon=3"], "hold has no settings"),
+    (SIM + ["--controller", "lqg"], "unknown controller 'lqg'"),
+    (EVAL + ["--controller", "cmaes", "--set", "friction=tanh"], "CMAESSettings.friction must be one of 'sign', "
+                                                                 "'stick-slip', 'viscous', got 'tanh'"),
+    # friction laws: only those the plant can be simulated with
+    (SIM + ["--friction", "coulomb"], "'coulomb' is not a friction law of the plant; choose one of sign, stick-slip"),
+    (SIM + ["--friction", "tanh"], "'tanh' is not a friction law of the plant (a smoothed law for derivatives only"),
+    (EVAL + ["--friction", "tanh"], "not simulable"),
+    (["codegen", "--friction", "coulomb"], "choose one of sign, stick-slip, viscous"),
+    # seeds, workers, steps
+    (SIM + ["--seed", "-1"], "--seed: must be ≥ 0 [–] (NumPy takes seeds ≥ 0), got -1"),
+    (["bench", "controllers", "--seed", "-2"], "--seed: must be ≥ 0"),
+    (EVAL[:-4] + ["--seeds", "-1:2", "--steps", "5"], "seeds must be ≥ 0, got -1"),
+    (EVAL[:-4] + ["--seeds", "1,1,1", "--steps", "5"], "seeds must not repeat (each would count twice): 1"),
+    (EVAL[:-4] + ["--seeds", "5:2", "--steps", "5"], "seeds range '5:2' is empty or reversed"),
+    (EVAL[:-4] + ["--seeds", "a,b", "--steps", "5"], "seeds must be 'A:B' (A … B−1) or a list"),
+    (EVAL[:-2] + ["--workers", "0"], "--workers: must be ≥ 1 [processes], got 0"),
+    (["evaluate", "--seeds", "0:2", "--steps", "1"], "--steps: must be ≥ 2 [control steps] (the angle error is a "
+                                                     "share of the reference's stroke"),
+    (["sweep", "horizon", "--steps", "1"], "--steps: must be ≥ 2 [control steps]"),
+    (SIM[:1] + ["--steps", "0"], "--steps: must be ≥ 1 [control steps], got 0"),
+    # sweep ranges
+    (["sweep", "pareto", "--weights", "1:1e-4:5"], "the range is reversed or empty: LO = 1 must be below "
+                                                   "HI = 0.0001 [1/N]"),
+    (["sweep", "pareto", "--weights", "0:1:3"], "LO and HI must be finite and > 0 [1/N], got 0 and 1"),
+    (["sweep", "pareto", "--weights", "1e-3:1:2"], "N must be ≥ 3 (the knee is a point between the ends), got 2"),
+    (["sweep", "pareto", "--weights", "1e-3:1"], "expected LO:HI:N"),
+    (["sweep", "pareto", "--set", "w_F=0.1"], "w_F is what this sweep varies"),
+    (["sweep", "horizon", "--horizons", "5:2"], "horizons range '5:2' is empty or reversed"),
+    (["sweep", "horizon", "--horizons", "0:3"], "horizons must be ≥ 1, got 0 (in '0:3')"),
+    (["sweep", "horizon", "--horizons", "2,2"], "horizons must not repeat"),
+    (["sweep", "horizon", "--set", "popsize=1"], "CMAESSettings.popsize must be ≥ 2 [candidates], got 1"),
+    # the jaw's mechanical stop
+    (["linearize", "--theta", "2"], "--theta: θ_g = 2 rad is beyond the jaw's mechanical stop (|θ_g| ≤ 1.5 rad)"),
+    (["linearize", "--theta", "-1.6"], "beyond the jaw's mechanical stop"),
+]
+
+
+@pytest.mark.parametrize("args, message", CASES, ids=[" ".join(a) for a, _ in CASES])
+def test_bad_input_is_refused_before_the_work(args, message, no_work, tmp_path):
+    _refused(args + (["--out", str(tmp_path / "out")] if args[0] in ("simulate", "evaluate", "sweep") else []),
+             message)
+
+
+FILE_CASES = [
+    # parameter files whose episode cannot start, or whose plant cannot be simulated
+    (SIM + ["--params", "{d}/high_force.toml"], "--params: no equilibrium holds F_ref = 500 N at θ_g = "),
+    (SIM + ["--params", "{d}/high_force.toml"], "within V_max = 24 V (needs 120.3 V)"),
+    (SIM + ["--params", "{d}/low_voltage.toml"], "within V_max = 1 V (needs 3.024 V)"),
+    (EVAL + ["--params", "{d}/low_voltage.toml"], "no equilibrium holds F_ref = 12.57 N"),
+    (["linearize", "--params", "{d}/high_force.toml"], "no equilibrium holds F_ref = 500 N at θ_g = 0 rad"),
+    (SIM + ["--params", "{d}/stiff.toml"], "the 2 µs explicit-Euler plant is unstable with these parameters"),
+    (EVAL + ["--params", "{d}/stiff.toml"], "|1 + λ·Δt| = 15.2 > 1"),
+    (SIM + ["--params", "{d}/missing.toml"], "--params: cannot read"),
+    # compare: missing, not JSON, not an evaluation
+    (["compare", "{d}/missing.json"], "cannot read {d}/missing.json: No such file or directory"),
+    (["compare", "{d}/not_json.json"], "{d}/not_json.json is not an evaluation.json of `grasp evaluate`: not valid "
+                                       "JSON"),
+    (["compare", "{d}/not_eval.json"], "{d}/not_eval.json is not an evaluation of `grasp evaluate` (no friction, "
+                                       "per_reference, table)"),
+    # an output folder that cannot be written is found before the run
+    (SIM + ["--out", "{d}/a_file/sub"], "--out: cannot write to {d}/a_file/sub"),
+    (SIM + ["--out", "{d}/a_file"], "--out: {d}/a_file exists and is not a folder"),
+    (EVAL + ["--out", "{d}/a_file/sub"], "--out: cannot write to"),
+    (["sweep", "pareto", "--out", "{d}/a_file/sub"], "--out: cannot write to"),
+    (["codegen", "--out", "{d}/a_file/sub"], "--out: cannot write to"),
+    (["demo", "--out", "{d}/a_file/sub"], "--out: cannot write to"),
+]
+
+
+@pytest.mark.parametrize("args, message", FILE_CASES, ids=[" ".join(a) for a, _ in FILE_CASES])
+def test_bad_files_are_refused_before_the_work(args, message, no_work, files):
+    d = str(files)
+    args = [a.format(d=d) for a in args]
+    if "--out" not in args and args[0] in ("simulate", "evaluate"):
+        args += ["--out", d + "/out"]
+    _refused(args, message.format(d=d))
+
+
+def test_a_simulation_that_diverges_is_one_line_naming_state_step_and_bound(monkeypatch, tmp_path):
+    def diverges(*args, **kwargs):
+        raise SimulationDiverged("I_1", 59.85, 3, 8)
+
+    monkeypatch.setattr(harness, "run_closed_loop", diverges)
+    _refused(["simulate", "--controller", "pid", "--steps", "5", "--out", str(tmp_path)],
+             "--params: the simulation diverged: I_1 = 59.85 at control step 3, substep 8 (|I_1| bound 20 A)")
+
+
+def test_every_table_column_of_numbers_names_its_unit():
+    with pytest.raises(ValueError, match="needs a unit"):
+        unit_table("t", [("force err", "N"), ("survived", "")], label="controller")
+    assert [c.header for c in unit_table("t", [("force err", "N")], label="controller").columns] == [
+        "controller", "force err [N]"]
