@@ -46,7 +46,14 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of a t
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Setting NAME=VALUE (repeatable).")]
 WorkersOpt = Annotated[int | None, typer.Option(callback=at_least(1, "processes"),
                                                 help="Local worker processes (default: all cores).")]
-RayOpt = Annotated[str | None, typer.Option("--ray", help="Run on Ray: 'local' or a cluster address.")]
+def _ray_address(value: str | None) -> str | None:
+    if value is not None and not value.strip():
+        fail("give 'local' or a cluster address, got an empty string", "--ray")
+    return value
+
+
+RayOpt = Annotated[str | None, typer.Option("--ray", callback=_ray_address,
+                                            help="Run on Ray: 'local' or a cluster address.")]
 SeedOpt = Annotated[int, typer.Option(callback=at_least(0, "–", " (NumPy takes seeds ≥ 0)"),
                                       help="Seed of the reference (≥ 0).")]
 

@@ -116,6 +116,9 @@ def controller_spec(controller: str, pairs: list[str] | None, friction: str = "s
         name, path = "policy", controller.split(":", 1)[1]
         if not path:
             fail("policy:PATH needs a path", "--controller")
+        if not Path(path).exists():
+            fail(f"no exported policy at {path} (a folder with policy.pt and card.json, or a policy.pt)",
+                 "--controller")
         fixed["path"] = path
     if name not in CONTROLLERS and name not in ENTRY_POINTS:
         fail(f"unknown controller {name!r}; choose one of {', '.join([*CONTROLLERS, *ENTRY_POINTS])}, "

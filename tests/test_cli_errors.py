@@ -67,6 +67,8 @@ CASES = [
     (SIM + ["--controller", "pid", "--set", "damping"], "expected NAME=VALUE, got 'damping'"),
     (SIM + ["--controller", "hold", "--set", "horizon=3"], "hold has no settings"),
     (SIM + ["--controller", "lqg"], "unknown controller 'lqg'"),
+    (EVAL + ["--controller", "policy:/nonexistent/policy"], "no exported policy at /nonexistent/policy"),
+    (EVAL + ["--ray", ""], "--ray: give 'local' or a cluster address"),
     (EVAL + ["--controller", "cmaes", "--set", "friction=tanh"], "CMAESSettings.friction must be one of 'sign', "
                                                                  "'stick-slip', 'viscous', got 'tanh'"),
     # friction laws: only those the plant can be simulated with
