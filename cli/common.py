@@ -20,6 +20,7 @@ import click
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 console = Console(width=None if sys.stdout.isatty() else 150)  # tables stay readable when piped to a file
@@ -98,11 +99,11 @@ def unit_table(title: str, columns: Sequence[tuple[str, str]], label: str | None
     first column of row names (controller, backend), the one column without a unit."""
     table = Table(title=title)
     if label is not None:
-        table.add_column(label)
+        table.add_column(escape(label))
     for name, unit in columns:
         if not unit:
             raise ValueError(f"table column {name!r} needs a unit ('–' for a pure number)")
-        table.add_column(f"{name} [{unit}]", justify="right")
+        table.add_column(escape(f"{name} [{unit}]"), justify="right")  # unescaped, rich reads "[ms]" as a style
     return table
 
 

@@ -156,7 +156,21 @@ def test_a_simulation_that_diverges_is_one_line_naming_state_step_and_bound(monk
 
 
 def test_every_table_column_of_numbers_names_its_unit():
+    from rich.console import Console
+
     with pytest.raises(ValueError, match="needs a unit"):
         unit_table("t", [("force err", "N"), ("survived", "")], label="controller")
-    assert [c.header for c in unit_table("t", [("force err", "N")], label="controller").columns] == [
-        "controller", "force err [N]"]
+    console = Console(record=True, width=200)
+    console.print(unit_table("t", [("force err", "N"), ("compute median", "ms"), ("angle", "rad")], label="name"))
+    text = console.export_text()  # a bracketed lower-case word is rich markup unless escaped: it vanished before
+    assert "compute median [ms]" in text and "angle [rad]" in text and "force err [N]" in text
+
+
+def test_printed_tables_show_their_units(tmp_path, monkeypatch):
+    from grasp_twin.cli.common import console
+
+    monkeypatch.setattr(console, "width", 400)  # no header wrapped over two lines
+    res = runner.invoke(app, ["simulate", "--controller", "lqr", "--steps", "5", "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    for header in ("force err max [N]", "survived [episodes]", "compute median [ms]", "compute p99 [ms]"):
+        assert header in res.output
