@@ -1,7 +1,7 @@
 """Files of an episode: ``trajectory.csv``, ``metrics.json``, and voltage CSVs to replay.
 
-``trajectory.csv`` has the header of ``model.names.TRAJECTORY_COLUMNS`` and one row per
-control instant t_k, k = 0 … N: the state, F_g and θ_ref at t_k and the voltages applied
+``trajectory.csv`` has the header of ``model.names.trajectory_columns`` for the episode's
+plant states (``TRAJECTORY_COLUMNS`` for the paper's eight) and one row per control instant t_k, k = 0 … N: the state, F_g and θ_ref at t_k and the voltages applied
 from t_k to t_k + 1 ms. The last row (k = N) has no voltages after it: its V_1 and V_2
 cells are empty.
 """
@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.names import INPUT_NAMES, TRAJECTORY_COLUMNS
+from grasp_twin.model.names import CURRENT_FILTER_STATES, INPUT_NAMES, STATES, trajectory_columns
 
 from grasp_twin.model.atomic import write_text_atomic
 from grasp_twin.model.episode import Episode
@@ -37,12 +37,17 @@ def write_episode(ep: Episode, out: str | Path, extra: dict[str, Any] | None = N
     out.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow([name for name, _ in TRAJECTORY_COLUMNS])
+    w.writerow([name for name, _ in trajectory_columns(_signals(ep.state_names))])
     w.writerows(trajectory_rows(ep))
     write_text_atomic(out / "trajectory.csv", buf.getvalue())
-    metrics = ep.metrics().to_dict() | (extra or {})
+    metrics = ep.metrics().to_dict() | (extra or {}) | ({"setup": ep.setup} if ep.setup else {})
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return {"trajectory": out / "trajectory.csv", "metrics": out / "metrics.json"}
+
+
+def _signals(names: tuple[str, ...]):
+    known = {s.name: s for s in STATES + CURRENT_FILTER_STATES}
+    return tuple(known[n] for n in names)
 
 
 def read_voltages_csv(path: str | Path) -> np.ndarray:

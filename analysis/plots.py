@@ -21,7 +21,7 @@ def plot_episode(episodes: Episode | Mapping[str, Episode], path: str | Path, ti
     ax_a.plot(first.t, first.theta_ref, "k--", lw=1.2, label="θ_ref")
     ax_f.axhline(first.F_ref, color="k", ls="--", lw=1.2, label="F_ref")
     for label, ep in eps.items():
-        ax_a.plot(ep.t, ep.X[:, 4], lw=1.0, label=f"θ_g {label}".strip())
+        ax_a.plot(ep.t, ep.state("theta_g"), lw=1.0, label=f"θ_g {label}".strip())
         ax_f.plot(ep.t, ep.F_g, lw=1.0, label=f"F_g {label}".strip())
     ax_a.set_ylabel("jaw angle [rad]")
     ax_f.set_ylabel("grasp force [N]")

@@ -43,6 +43,12 @@ def at_least(minimum: int, unit: str, why: str = "") -> Callable[[click.Context,
 
 
 ParamsOpt = Annotated[Path | None, typer.Option("--params", help="TOML file of parameters (SI units).")]
+PlantParamsOpt = Annotated[Path | None, typer.Option(
+    "--plant-params", help="TOML file of the true plant's parameters (SI units) when they differ from the model "
+                           "the controller is designed on (--params, which is also the plant's by default).")]
+PlantOptionOpt = Annotated[list[str] | None, typer.Option(
+    "--plant-option", help="Structural option of the plant NAME=VALUE (repeatable), e.g. current_filter=2e-5 "
+                           "(the current sensors' low-pass time constant [s]); the friction law is --friction.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Setting NAME=VALUE (repeatable).")]
 WorkersOpt = Annotated[int | None, typer.Option(callback=at_least(1, "processes"),
@@ -157,6 +163,25 @@ def typed_settings(cls: type, pairs: list[str] | None, fixed: dict[str, Any] | N
 
 
 # --- the plant --------------------------------------------------------------------------
+def plant_options(friction: str, pairs: list[str] | None) -> dict[str, Any]:
+    """``--plant-option`` pairs as ``ModelOptions`` fields (the friction law comes from ``--friction``)."""
+    from grasp_twin.model.dynamics import ModelOptions
+
+    if any(p.partition("=")[0].strip() == "friction" for p in pairs or []):
+        fail("the plant's friction law is set with --friction, not --plant-option", "--plant-option")
+    return typed_settings(ModelOptions, pairs, fixed={"friction": friction}, where="--plant-option")
+
+
+def load_plant(design, path: Path | None, friction: str, pairs: list[str] | None):
+    """The true plant: ``--plant-params`` (else the design parameters) with the structural options."""
+    from grasp_twin.model.dynamics import ModelOptions
+    from grasp_twin.model.plant import Plant
+
+    params = design if path is None else load_params(path, "--plant-params")
+    return Plant(params, ModelOptions(friction=friction, **plant_options(friction, pairs)))  # type: ignore[arg-type]
+
+
+
 def load_params(path: Path | None, where: str = "--params"):
     from grasp_twin.model.params import GraspParams, ParameterError
 

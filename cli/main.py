@@ -20,8 +20,8 @@ from rich.progress import Progress
 
 from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
-from .common import (FrictionOpt, JsonOpt, ParamsOpt, RayOpt, SeedOpt, SetOpt, WorkersOpt, at_least, bench_app,
-                     check_equilibria, check_out_dir, check_plant, console, emit_json, fail, load_params,
+from .common import (FrictionOpt, JsonOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt, RayOpt, SeedOpt, SetOpt, WorkersOpt, at_least, bench_app,
+                     check_equilibria, check_out_dir, check_plant, console, emit_json, fail, load_params, load_plant,
                      plant_errors, read_json, reference_starts, typed_settings, unit_table, write_json)
 
 commands = typer.Typer()
@@ -135,11 +135,13 @@ def controller_spec(controller: str, pairs: list[str] | None, friction: str = "s
 
 
 def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: str,
-              settings: list[str] | None = None) -> dict[str, Any]:
+              settings: list[str] | None = None, plant=None) -> dict[str, Any]:
+    """``p``: the parameters the controller is designed on; ``plant``: the true plant (default: p)."""
     from grasp_twin.analysis import plot_episode, read_voltages_csv, write_episode
     from grasp_twin.model.dynamics import ModelOptions
     from grasp_twin.model.episode import run_open_loop
     from grasp_twin.model.equilibrium import equilibrium
+    from grasp_twin.model.plant import Plant
     from grasp_twin.model.reference import reference_from_seed
     from grasp_twin.model.simulate import make_simulator
     from grasp_twin.oracle.harness import run_closed_loop
@@ -158,14 +160,19 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
         spec = None
     else:
         spec = controller_spec(controller, settings, friction)
+    if plant is None:
+        plant = Plant(p, ModelOptions(friction=friction))  # type: ignore[arg-type]
     check_plant(p, [float(ref(0.0))])
+    if plant.params != p:
+        check_plant(plant.params, [float(ref(0.0))], "--plant-params")
     check_out_dir(out)
     with plant_errors():
         if spec is None:
-            sim = make_simulator("c", p, ModelOptions(friction=friction))  # type: ignore[arg-type]
-            ep = run_open_loop(sim, ref, equilibrium(p, theta_g=float(ref(0.0))).x, U[:steps])
+            sim = make_simulator("c", model=plant.model())
+            x0 = equilibrium(plant.params, theta_g=float(ref(0.0)), options=plant.options).x
+            ep = run_open_loop(sim, ref, x0, U[:steps])
         else:
-            res = run_closed_loop(make_controller(spec, p, friction), ref, steps, p, friction)
+            res = run_closed_loop(make_controller(spec, p, friction), ref, steps, plant=plant)
             ep = res.episode
             extra |= res.compute_stats() | {"settings": spec.settings}
     files = write_episode(ep, out, extra)
@@ -183,10 +190,17 @@ def simulate(
     friction: FrictionOpt = "sign",
     settings: SetOpt = None,
     params_file: ParamsOpt = None,
+    plant_params_file: PlantParamsOpt = None,
+    plant_option: PlantOptionOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Run a controller from the equilibrium at the reference's start; write CSV, metrics and a plot."""
-    res = _simulate(controller, seed, steps, out, load_params(params_file), friction, settings)
+    """Run a controller from the plant's equilibrium at the reference's start; write CSV, metrics and a plot.
+
+    The controller is designed on --params; the plant is --plant-params (default: the same).
+    """
+    p = load_params(params_file)
+    plant = load_plant(p, plant_params_file, friction, plant_option)
+    res = _simulate(controller, seed, steps, out, p, friction, settings, plant)
     if as_json:
         emit_json(res)
         return
@@ -261,18 +275,27 @@ def evaluate(
     workers: WorkersOpt = None,
     ray_address: RayOpt = None,
     params_file: ParamsOpt = None,
+    plant_params_file: PlantParamsOpt = None,
+    plant_option: PlantOptionOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """The metrics over many references (mean and worst) and the controller's compute per step."""
+    """The metrics over many references (mean and worst) and the controller's compute per step.
+
+    The controller is designed on --params; the plant is --plant-params (default: the same).
+    """
     from grasp_twin.analysis import plot_evaluation
     from grasp_twin.oracle.evaluate import evaluate as run_evaluation
 
     spec, seed_list, p = controller_spec(controller, settings, friction), _seeds(seeds), load_params(params_file)
+    plant = load_plant(p, plant_params_file, friction, plant_option)
     check_plant(p, reference_starts(seed_list))
+    if plant.params != p:
+        check_plant(plant.params, reference_starts(seed_list), "--plant-params")
     folder = check_out_dir(out or Path("runs/evaluate") / spec.name)
     with plant_errors():
         res = _progress_run(len(seed_list), f"evaluating {controller}", lambda tick: run_evaluation(
-            spec, seed_list, steps, p, friction, workers, ray_address, progress=tick))
+            spec, seed_list, steps, p, friction, workers, ray_address, progress=tick,
+            plant_params=plant.params if plant.params != p else None, plant_options=plant.options))
     write_json(folder / "evaluation.json", res)
     plot_evaluation(res, folder / "evaluation.png")
     if as_json:

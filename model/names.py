@@ -80,14 +80,15 @@ OUTPUT = {s.name: i for i, s in enumerate(OUTPUTS)}
 INPUT_NAMES: tuple[str, ...] = tuple(s.name for s in INPUTS)
 OUTPUT_NAMES: tuple[str, ...] = tuple(s.name for s in OUTPUTS)
 
-#: Columns of ``trajectory.csv``: time, state at t, voltages applied from t to t + T_c,
-#: grasp force and jaw reference at t.
-TRAJECTORY_COLUMNS: tuple[tuple[str, str], ...] = (
-    (("t", "s"),)
-    + tuple((s.name, s.unit) for s in STATES)
-    + tuple((s.name, s.unit) for s in INPUTS)
-    + (("F_g", "N"), ("theta_ref", "rad"))
-)
+def trajectory_columns(states: tuple[Signal, ...] = STATES) -> tuple[tuple[str, str], ...]:
+    """Columns of ``trajectory.csv``: time, state at t (the plant's states, in order), voltages
+    applied from t to t + T_c, grasp force and jaw reference at t."""
+    return ((("t", "s"),) + tuple((s.name, s.unit) for s in states) + tuple((s.name, s.unit) for s in INPUTS)
+            + (("F_g", "N"), ("theta_ref", "rad")))
+
+
+#: The columns for the paper's eight states (a model with added states has more: see trajectory_columns).
+TRAJECTORY_COLUMNS: tuple[tuple[str, str], ...] = trajectory_columns()
 
 
 def state_index(name: str) -> int:

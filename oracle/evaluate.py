@@ -51,6 +51,8 @@ class EpisodeTask:
     """``GraspParams.to_dict()`` of the true plant, if it differs from the controller's model."""
     sensors: SensorSpec = SensorSpec()
     """The sensors between the plant and the controller."""
+    plant_options: dict[str, Any] = field(default_factory=dict)
+    """Structural options of the plant besides the friction law (``ModelOptions`` fields)."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -65,7 +67,7 @@ def run_episode(task: EpisodeTask) -> ClosedLoopResult:
     design = GraspParams(**task.params)
     controller = make_controller(task.spec, design, task.friction)
     plant = Plant(GraspParams(**task.plant_params) if task.plant_params is not None else design,
-                  ModelOptions(friction=task.friction))  # type: ignore[arg-type]
+                  ModelOptions(friction=task.friction, **task.plant_options))  # type: ignore[arg-type]
     return run_closed_loop(controller, reference_from_seed(task.seed), task.steps, plant=plant,
                            sensors=task.sensors)
 
@@ -100,11 +102,12 @@ def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
 def evaluate(spec: ControllerSpec, seeds: Sequence[int], steps: int, params: GraspParams | None = None,
              friction: str = "sign", workers: int | None = None, ray_address: str | None = None,
              progress: Callable[[], None] | None = None, plant_params: GraspParams | None = None,
-             sensors: SensorSpec | None = None) -> dict[str, Any]:
+             sensors: SensorSpec | None = None, plant_options: ModelOptions | None = None) -> dict[str, Any]:
     """``{"controller", "settings", "steps", "friction", "design_params", "plant_params", "sensors",
     "per_reference": […], "table": {…}}``.
 
-    The controller is designed on ``params``; the plant is ``plant_params`` (default: the same).
+    The controller is designed on ``params``; the plant is ``plant_params`` (default: the same)
+    with the structural ``plant_options`` (their friction law must be ``friction``).
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < MIN_EVAL_STEPS:
         raise ValueError(f"an evaluation needs steps ≥ {MIN_EVAL_STEPS} [control steps] (the angle error is a share "
@@ -113,12 +116,16 @@ def evaluate(spec: ControllerSpec, seeds: Sequence[int], steps: int, params: Gra
     p = params if params is not None else GraspParams()
     plant = plant_params.to_dict() if plant_params is not None else None
     sens = sensors if sensors is not None else SensorSpec()
-    tasks = [EpisodeTask(spec, int(s), steps, p.to_dict(), friction, plant, sens) for s in seeds]
+    opts = {k: v for k, v in asdict(plant_options).items() if k != "friction"} if plant_options is not None else {}
+    if plant_options is not None and plant_options.friction != friction:
+        raise ValueError(f"plant_options.friction {plant_options.friction!r} differs from friction {friction!r}")
+    tasks = [EpisodeTask(spec, int(s), steps, p.to_dict(), friction, plant, sens, opts) for s in seeds]
     results = run_tasks(tasks, workers, ray_address, progress)
     per_ref = [{k: v for k, v in r.items() if k != "compute_s"} for r in results]
     return {"controller": spec.name, "settings": spec.settings, "steps": steps, "friction": friction,
             "design_params": p.to_dict(), "plant_params": plant if plant is not None else p.to_dict(),
-            "sensors": asdict(sens), "per_reference": per_ref, "table": aggregate(results)}
+            "plant_options": {"friction": friction, **opts}, "sensors": asdict(sens), "per_reference": per_ref,
+            "table": aggregate(results)}
 
 
 def check_seeds(seeds: Sequence[int], what: str = "seeds") -> None:

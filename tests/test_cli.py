@@ -42,7 +42,11 @@ def test_simulate_hold_writes_csv_metrics_and_plot(tmp_path):
     assert [float(v) for v in rows[1][1:9]] == pytest.approx(eq.x) and float(rows[1][9]) == pytest.approx(eq.u[0])
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["steps"] == 50 and metrics["survived"] and metrics == out["metrics"] | {
-        k: metrics[k] for k in ("controller", "seed", "friction", "reference", "settings")}
+        k: metrics[k] for k in ("controller", "seed", "friction", "reference", "settings", "setup")}
+    setup = metrics["setup"]  # what ran: the plant, the sensors, the estimator, the controller
+    assert setup["plant"]["params"] == GraspParams().to_dict() and setup["plant"]["options"]["friction"] == "sign"
+    assert setup["sensors"]["name"] == "ideal" and setup["estimator"]["name"] == "measured-state"
+    assert setup["controller"]["name"] == "hold" and setup["controller"]["design_params"] == GraspParams().to_dict()
     assert (tmp_path / "episode.png").stat().st_size > 10_000
 
 
@@ -135,3 +139,27 @@ def test_compare_puts_evaluations_in_one_table(tmp_path):
     res = runner.invoke(app, ["compare", str(tmp_path / "pid" / "evaluation.json"),
                               str(tmp_path / "other" / "evaluation.json")])
     assert res.exit_code == 2 and "different references" in res.output
+
+
+def test_lqr_designed_on_the_defaults_evaluated_on_a_plant_with_kv_5_percent_lower(tmp_path):
+    # the issue's case: --params is the controller's model, --plant-params the true plant
+    (tmp_path / "plant.toml").write_text(f"k_v = {0.95 * 0.0438!r}\n")
+    args = ["evaluate", "--controller", "lqr", "--seeds", "1000:1002", "--steps", "300", "--workers", "1",
+            "--out", str(tmp_path / "mismatch"), "--json"]
+    out = json.loads(_ok(args + ["--plant-params", str(tmp_path / "plant.toml")]))
+    assert out["design_params"]["k_v"] == 0.0438
+    assert out["plant_params"]["k_v"] == pytest.approx(0.95 * 0.0438, rel=1e-12)
+    assert out["table"]["survived"] == {"count": 2, "of": 2}
+    nominal = json.loads(_ok(args[:-3] + ["--out", str(tmp_path / "nominal"), "--json"]))
+    assert nominal["plant_params"]["k_v"] == 0.0438
+    assert out["table"]["angle_err_pct"]["mean"] != nominal["table"]["angle_err_pct"]["mean"]
+
+
+def test_simulate_on_a_plant_with_an_extra_state(tmp_path):
+    # the current sensors' filter adds two states: the CSV, the harness and the estimator follow
+    out = json.loads(_ok(["simulate", "--controller", "pid", "--steps", "50", "--out", str(tmp_path),
+                          "--plant-option", "current_filter=2e-5", "--json"]))
+    header = next(csv.reader((tmp_path / "trajectory.csv").open()))
+    assert header[1:11] == ["theta_m1", "omega_m1", "theta_m2", "omega_m2", "theta_g", "omega_g", "I_1", "I_2",
+                            "I_f1", "I_f2"]
+    assert out["metrics"]["survived"]

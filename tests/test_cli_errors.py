@@ -174,3 +174,18 @@ def test_printed_tables_show_their_units(tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     for header in ("force err max [N]", "survived [episodes]", "compute median [ms]", "compute p99 [ms]"):
         assert header in res.output
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--plant-option", "friction=sign"], "the plant's friction law is set with --friction"),
+    (["--plant-option", "current_filter=1e-7"], "current_filter must be None or a time constant > 2e-06 s"),
+    (["--plant-option", "current_filter=abc"], "ModelOptions.current_filter must be a real number"),
+    (["--plant-option", "spring=1"], "ModelOptions: unknown setting 'spring'"),
+])
+def test_bad_plant_options_are_refused(no_work, extra, message):
+    _refused(SIM + ["--controller", "pid"] + extra, message)
+    _refused(EVAL + ["--controller", "pid"] + extra, message)
+
+
+def test_a_plant_parameter_file_without_equilibrium_is_refused(no_work, files):
+    _refused(EVAL + ["--controller", "lqr", "--plant-params", str(files / "high_force.toml")], "--plant-params")
