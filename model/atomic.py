@@ -1,17 +1,32 @@
 """Files written whole or not at all: a temporary file beside the target, renamed onto it.
 
 Every artifact that a crash, a kill or a concurrent writer must never leave half-written
-(generated code and libraries, episode files, checkpoints, trajectory CSVs) goes through
-:func:`atomic_path`; ``os.replace`` is atomic within one file system.
+(generated code and libraries, episode files, checkpoints, exports, trajectory CSVs, JSON
+and TOML) goes through :func:`atomic_path`; ``os.replace`` is atomic within one file
+system. The file gets the permissions an ordinary ``open(path, "w")`` would give,
+0666 less the process's umask (``tempfile.mkstemp`` alone makes it 0600).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
+
+_UMASK_LOCK = threading.Lock()
+
+
+def _umask() -> int:
+    # os.umask only reads by writing; the lock keeps threads of this process from seeing the 0 in between
+    with _UMASK_LOCK:
+        mask = os.umask(0)
+        os.umask(mask)
+    return mask
 
 
 @contextmanager
@@ -21,6 +36,7 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=suffix)
     os.close(fd)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())
         yield Path(tmp)
         os.replace(tmp, path)
     except BaseException:
@@ -32,3 +48,8 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
 def write_text_atomic(path: str | Path, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text, newline="")
+
+
+def write_json_atomic(path: str | Path, obj: Any, **dump_kwargs: Any) -> None:
+    """``obj`` as indented JSON (a trailing newline), written atomically."""
+    write_text_atomic(path, json.dumps(obj, indent=2, **dump_kwargs) + "\n")
