@@ -12,8 +12,8 @@ on Ray.
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import os
 import subprocess
 import time
 from collections.abc import Callable, Sequence
@@ -25,40 +25,65 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.atomic import atomic_path
-from grasp_twin.model.env import ENV_ID, GraspForceEnv
+from grasp_twin.model.env import ENV_ID, EnvConfig, GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.settings import setting, validate
 from grasp_twin.oracle.parallel import parallel_map
-from grasp_twin.oracle.registry import ControllerSpec, make_controller
+from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, make_controller
+
+from .datasets import (ENTRY_POINT, DatasetError, check_identity, collection_lock, dataset_exists,  # noqa: F401
+                       datasets_root, episodes_folder, load_minari, publish_dataset)
 
 INFO_KEYS = ("F_g", "theta_ref", "force_err", "angle_err", "t")
-
-
-def datasets_root() -> Path:
-    """Where Minari keeps datasets: ``$MINARI_DATASETS_PATH``, default ``./datasets`` (git-ignored)."""
-    root = Path(os.environ.setdefault("MINARI_DATASETS_PATH", str(Path("datasets").resolve())))
-    root.mkdir(parents=True, exist_ok=True)
-    return root
 
 
 @dataclass(frozen=True)
 class CollectConfig:
     oracle: str = "mpc"
-    """Expert: "mpc" (real time) or "cmaes" (the paper's oracle, ~30 ms a step)."""
+    """Expert: "mpc" (real time) or "cmaes" (the paper's oracle, ~30 ms a step), or any other
+    controller of the registry."""
     oracle_settings: dict[str, Any] = field(default_factory=dict)
-    """Overrides of the oracle's settings."""
-    episodes: int = 10
+    """Overrides of the oracle's settings (checked against its settings record)."""
+    episodes: int = setting(10, "episodes", min=1, min_inclusive=True)
     """Number of episodes (one reference each) [–]."""
-    first_seed: int = 0
+    first_seed: int = setting(0, "seed", min=0, min_inclusive=True)
     """Reference seeds are first_seed … first_seed + episodes − 1 (evaluation uses 1000+)."""
-    max_steps: int = 3000
+    max_steps: int = setting(3000, "control steps", min=1, min_inclusive=True)
     """Episode length [control steps of 1 ms]."""
     params: dict[str, float] = field(default_factory=lambda: GraspParams().to_dict())
     """Plant parameters (SI)."""
 
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.oracle not in CONTROLLERS:
+            raise DatasetError(f"unknown oracle {self.oracle!r}; choose one of {', '.join(CONTROLLERS)}")
+        ControllerSpec(self.oracle, self.oracle_settings)  # unknown setting names
+        settings_cls = CONTROLLERS[self.oracle][0]
+        if settings_cls is not None:
+            settings_cls(**self.oracle_settings)  # types and ranges
+        GraspParams(**self.params)
+
     @property
     def seeds(self) -> list[int]:
         return list(range(self.first_seed, self.first_seed + self.episodes))
+
+    def resolved_oracle_settings(self) -> dict[str, Any]:
+        """Every setting of the oracle as it runs: the defaults with the overrides (and the plant's friction law)."""
+        settings_cls = CONTROLLERS[self.oracle][0]
+        if settings_cls is None:
+            return {}
+        overrides = dict(self.oracle_settings)
+        if "friction" in {f.name for f in dataclasses.fields(settings_cls)}:
+            overrides.setdefault("friction", EnvConfig().friction)
+        return json.loads(json.dumps(asdict(settings_cls(**overrides)), default=str))
+
+    def identity(self) -> dict[str, Any]:
+        """What makes two collections' episodes the same kind of data (all but the episode count)."""
+        return {"env_id": ENV_ID, "entry_point": ENTRY_POINT,
+                "env_config": json.loads(json.dumps(asdict(EnvConfig(max_steps=self.max_steps)))),
+                "params": GraspParams(**self.params).to_dict(), "oracle": self.oracle,
+                "oracle_settings": self.resolved_oracle_settings(), "first_seed": self.first_seed}
 
 
 @lru_cache(maxsize=4)
@@ -114,11 +139,8 @@ def _collect_one(args: tuple[CollectConfig, int, str]) -> tuple[int, float]:
     return seed, time.perf_counter() - t0
 
 
-def collect_episodes(cfg: CollectConfig, work: Path, workers: int | None = 1, ray_address: str | None = None,
-                     progress: Callable[[], None] | None = None) -> dict[str, Any]:
-    """Record the missing episodes into ``work``; returns counts and throughput."""
-    work.mkdir(parents=True, exist_ok=True)
-    (work / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+def _record_missing(cfg: CollectConfig, work: Path, workers: int | None, ray_address: str | None,
+                    progress: Callable[[], None] | None) -> dict[str, Any]:
     todo = [s for s in cfg.seeds if not _episode_path(work, s).exists()]
     t0 = time.perf_counter()
     parallel_map(_collect_one, [(cfg, s, str(work)) for s in todo], workers, ray_address, progress)
@@ -126,6 +148,30 @@ def collect_episodes(cfg: CollectConfig, work: Path, workers: int | None = 1, ra
     steps = sum(int(np.load(_episode_path(work, s))["actions"].shape[0]) for s in todo)
     return {"recorded": len(todo), "skipped": len(cfg.seeds) - len(todo), "transitions": steps,
             "wall_s": wall, "transitions_per_s": steps / wall if wall > 0 and steps else None}
+
+
+def collect_episodes(cfg: CollectConfig, work: Path, workers: int | None = 1, ray_address: str | None = None,
+                     progress: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Record the missing episodes into ``work``; returns counts and throughput.
+
+    Refused (:class:`DatasetError`) if ``work`` holds episodes of another configuration
+    (:meth:`CollectConfig.identity`) or another process is collecting into it."""
+    with collection_lock(work):
+        check_identity(work, cfg.identity())
+        return _record_missing(cfg, work, workers, ray_address, progress)
+
+
+def collect_dataset(dataset_id: str, cfg: CollectConfig, workers: int | None = 1, ray_address: str | None = None,
+                    progress: Callable[[], None] | None = None) -> tuple[dict[str, Any], Any]:
+    """Record the missing episodes of ``dataset_id`` and (re)build its Minari dataset, under one lock.
+
+    Refused before any episode runs if the id is malformed, another process collects into
+    it, or its episodes were recorded with another configuration."""
+    work = episodes_folder(dataset_id)
+    with collection_lock(work):
+        check_identity(work, cfg.identity())
+        stats = _record_missing(cfg, work, workers, ray_address, progress)
+        return stats, _build(dataset_id, cfg, work)
 
 
 def load_episodes(work: Path, seeds: Sequence[int]) -> list[dict[str, np.ndarray]]:
@@ -146,10 +192,16 @@ def code_version() -> str:
 
 def build_dataset(dataset_id: str, cfg: CollectConfig, work: Path):
     """The Minari dataset of every recorded episode, in seed order (replaces an older build)."""
+    with collection_lock(work):
+        check_identity(work, cfg.identity())
+        return _build(dataset_id, cfg, work)
+
+
+def _build(dataset_id: str, cfg: CollectConfig, work: Path):
+    import gymnasium as gym
     import minari
     from minari.data_collector.episode_buffer import EpisodeBuffer
 
-    datasets_root()
     episodes = load_episodes(work, cfg.seeds)
     buffers = []
     for i, ep in enumerate(episodes):
@@ -157,18 +209,11 @@ def build_dataset(dataset_id: str, cfg: CollectConfig, work: Path):
             id=i, seed=int(ep["seed"]), observations=ep["observations"], actions=ep["actions"],
             rewards=ep["rewards"], terminations=ep["terminations"], truncations=ep["truncations"],
             infos={k: ep[f"info_{k}"] for k in INFO_KEYS}))
-    if dataset_id in minari.list_local_datasets():
-        minari.delete_dataset(dataset_id)
-    import gymnasium as gym
-
     env = gym.make(ENV_ID, params=cfg.params, max_steps=cfg.max_steps)  # a spec that recovers this env
-    settings = make_controller(ControllerSpec(cfg.oracle, cfg.oracle_settings), GraspParams(**cfg.params))
-    oracle_settings = asdict(settings.settings) if hasattr(settings, "settings") else {}
-    description = json.dumps({"oracle": cfg.oracle, "oracle_settings": oracle_settings, "params": cfg.params,
-                              "seeds": [cfg.first_seed, cfg.first_seed + cfg.episodes], "max_steps": cfg.max_steps,
-                              "env": env.unwrapped.settings()["config"], "code_version": code_version()})
-    return minari.create_dataset_from_buffers(
+    description = json.dumps(cfg.identity() | {"seeds": [cfg.first_seed, cfg.first_seed + cfg.episodes],
+                                               "max_steps": cfg.max_steps, "code_version": code_version()})
+    return publish_dataset(dataset_id, lambda: minari.create_dataset_from_buffers(
         dataset_id=dataset_id, buffer=buffers, env=env,
         algorithm_name=f"{cfg.oracle} oracle (grasp-twin)", author="grasp-twin",
         code_permalink="https://example.invalid/grasp-twin", description=description,
-        action_space=env.action_space, observation_space=env.observation_space)
+        action_space=env.action_space, observation_space=env.observation_space))
