@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -21,19 +20,29 @@ def _latency(fn, x, calls: int) -> dict[str, float]:
 
 
 def bench_policy(folder: Path, calls: int = 5000) -> dict:
+    """p50 and p99 latency [ms] of one call per runtime; the parameter count is the network's own.
+
+    Raises :class:`learning.policy.PolicyError` for a folder without a valid policy, or without its ONNX file.
+    """
     import onnxruntime as ort
     import torch
 
-    torch.set_num_threads(1)
-    card = json.loads((folder / "card.json").read_text())
-    ts = torch.jit.load(str(folder / "policy.pt")).eval()
-    n_obs = int(ts.mean.shape[0])
+    from .policy import PolicyError, load_policy
+
+    policy = load_policy(folder)
+    onnx = Path(folder) / "policy.onnx"
+    if not onnx.is_file():
+        raise PolicyError(f"no ONNX policy at {onnx}")
+    ts, n_obs = policy.net, policy.observations
     x = np.zeros((1, n_obs), np.float32)
     xt = torch.from_numpy(x)
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
-    sess = ort.InferenceSession(str(folder / "policy.onnx"), opts, providers=["CPUExecutionProvider"])
+    try:
+        sess = ort.InferenceSession(str(onnx), opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # noqa: BLE001 (onnxruntime raises its own error types for a bad file)
+        raise PolicyError(f"{onnx} is not an ONNX policy ({type(exc).__name__})") from None
 
     def torchscript(_):
         with torch.no_grad():
@@ -41,5 +50,5 @@ def bench_policy(folder: Path, calls: int = 5000) -> dict:
 
     runtimes = {"torchscript": _latency(torchscript, x, calls),
                 "onnxruntime": _latency(lambda v: sess.run(None, {"observation": v}), x, calls)}
-    return {"parameters": card["parameters"], "fp32_bytes": card["fp32_bytes"], "calls": calls, "threads": 1,
+    return {"parameters": policy.parameters, "fp32_bytes": 4 * policy.parameters, "calls": calls, "threads": 1,
             "runtimes": runtimes}

@@ -6,16 +6,20 @@ and the min-max unscaling to [−V_max, V_max]. It is built here from the actor'
 layers, so both formats hold exactly the trained weights and scalers; TorchScript by
 tracing, ONNX with torch's legacy (TorchScript-based) exporter, since d3rlpy's
 ``save_policy("x.onnx")`` fails on torch 2.13. :func:`export_policy` checks both against
-``algo.predict`` on a batch of observations and writes a JSON card beside them.
+``algo.predict`` on a batch of observations and writes a JSON card beside them;
+:func:`export_with_card` does it for a run folder and adds the held-out evaluation to the
+card. Every file is written atomically (a failed check replaces nothing), and the card's
+parameter count is counted on the exported network.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from grasp_twin.model.atomic import atomic_path, write_json_atomic
 
 
 def _actor_module(algo):
@@ -44,10 +48,9 @@ def _actor_module(algo):
     return Actor().eval()
 
 
-def parameter_count(algo) -> int:
-    pol = algo.impl.modules.policy
-    head = pol._fc if hasattr(pol, "_fc") else pol._mu
-    return sum(p.numel() for m in (pol._encoder, head) for p in m.parameters())
+def parameter_count(module) -> int:
+    """Trainable parameters of a network (the exported actor: encoder and head) [–]."""
+    return sum(int(p.numel()) for p in module.parameters())
 
 
 def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any]) -> dict[str, Any]:
@@ -58,23 +61,63 @@ def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any
     out.mkdir(parents=True, exist_ok=True)
     actor = _actor_module(algo)
     example = torch.as_tensor(observations[:8], dtype=torch.float32)
-    with torch.no_grad():
-        scripted = torch.jit.trace(actor, example)
-    scripted.save(str(out / "policy.pt"))
-    torch.onnx.export(actor, (example,), str(out / "policy.onnx"), input_names=["observation"],
-                      output_names=["voltage"], dynamic_axes={"observation": {0: "batch"}, "voltage": {0: "batch"}},
-                      dynamo=False)
     obs = np.asarray(observations, np.float32)
     want = algo.predict(obs)
-    got_ts = torch.jit.load(str(out / "policy.pt"))(torch.as_tensor(obs)).detach().numpy()
-    sess = ort.InferenceSession(str(out / "policy.onnx"), providers=["CPUExecutionProvider"])
-    got_onnx = sess.run(None, {"observation": obs})[0]
-    checks = {"torchscript_max_diff_V": float(np.abs(got_ts - want).max()),
-              "onnx_max_diff_V": float(np.abs(got_onnx - want).max()), "checked_observations": int(len(obs))}
-    if max(checks["torchscript_max_diff_V"], checks["onnx_max_diff_V"]) > 1e-4:
-        raise AssertionError(f"exported policy differs from the trained model: {checks}")
-    n = parameter_count(algo)
-    card = card | {"parameters": n, "fp32_bytes": 4 * n, "export_check": checks,
-                   "files": {"torchscript": "policy.pt", "onnx": "policy.onnx"}}
-    (out / "card.json").write_text(json.dumps(card, indent=2, default=str) + "\n")
+    with atomic_path(out / "policy.pt", suffix=".pt") as pt, atomic_path(out / "policy.onnx", suffix=".onnx") as onnx:
+        with torch.no_grad():
+            scripted = torch.jit.trace(actor, example)
+        scripted.save(str(pt))
+        torch.onnx.export(actor, (example,), str(onnx), input_names=["observation"], output_names=["voltage"],
+                          dynamic_axes={"observation": {0: "batch"}, "voltage": {0: "batch"}}, dynamo=False)
+        loaded = torch.jit.load(str(pt))
+        got_ts = loaded(torch.as_tensor(obs)).detach().numpy()
+        sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
+        got_onnx = sess.run(None, {"observation": obs})[0]
+        checks = {"torchscript_max_diff_V": float(np.abs(got_ts - want).max()),
+                  "onnx_max_diff_V": float(np.abs(got_onnx - want).max()), "checked_observations": int(len(obs))}
+        if max(checks["torchscript_max_diff_V"], checks["onnx_max_diff_V"]) > 1e-4:
+            raise AssertionError(f"exported policy differs from the trained model: {checks}")
+        n = parameter_count(loaded)
+    card = card | {"parameters": n, "fp32_bytes": 4 * n, "observation_size": int(obs.shape[1]),
+                   "export_check": checks, "files": {"torchscript": "policy.pt", "onnx": "policy.onnx"}}
+    write_json_atomic(out / "card.json", card, default=str)
+    return card
+
+
+def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:1020", eval_steps: int = 3000,
+                     workers: int | None = None, progress=None) -> dict[str, Any]:
+    """Export a run's policy (a TD3 run's best model, an IQL run's checkpoint) into ``out``,
+    checked on up to 1024 of its dataset's observations, with a card that names the run,
+    its dataset and settings, and the policy's metrics on the held-out references ``eval_seeds``.
+
+    Raises :class:`learning.runs.RunError` / :class:`learning.datasets.DatasetError` for a
+    run or dataset that cannot be used, ``ValueError`` for bad seeds, before anything is written.
+    """
+    import json
+
+    from grasp_twin.oracle.evaluate import evaluate, parse_seeds
+    from grasp_twin.oracle.registry import ControllerSpec
+
+    from .collect import code_version
+    from .datasets import load_episodes_of
+    from .offline import to_mdp_arrays
+    from .runs import load_run
+
+    seeds = parse_seeds(eval_seeds)
+    run = load_run(run_folder)
+    episodes, dataset = load_episodes_of(run.dataset["id"]) if run.dataset.get("id") else (None, None)
+    if episodes is None:
+        raise ValueError(f"{run.folder}: the run names no dataset to check the export on")
+    obs = to_mdp_arrays(episodes)["observations"]
+    idx = np.random.default_rng(0).choice(len(obs), size=min(1024, len(obs)), replace=False)
+    result = run.folder / "result.json"
+    card = {"stage": run.kind, "run": str(run.folder), "dataset": run.dataset["id"],
+            "dataset_at_export": dataset, "training": run.record,
+            "result": json.loads(result.read_text()) if result.exists() else None, "commit": code_version(),
+            "observation": "full", "action": "volts [V_1, V_2], saturated at ±V_max"}
+    card = export_policy(run.algo, out, obs[np.sort(idx)], card)
+    ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers,
+                  progress=progress)
+    card["evaluation"] = {"seeds": eval_seeds, "steps": eval_steps, "table": ev["table"]}
+    write_json_atomic(out / "card.json", card, default=str)
     return card

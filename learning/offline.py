@@ -15,16 +15,16 @@ against the plant's fast dynamics (electrical 0.1 ms, motors 5 ms, the jaw's rin
 dense (every step), so nothing delayed needs a longer horizon. γ = 0.999 (1 s) would make
 the targets ten times larger and slower to learn for no signal the task needs.
 
-Resuming: every ``checkpoint_every`` updates the model (weights and optimiser states),
-the update count and the random states (NumPy's global generator, which d3rlpy samples
-batches with, and torch's) are written atomically; a restart loads them and continues,
-so an interrupted run ends equal to an uninterrupted one.
+Resuming: every ``checkpoint_every`` updates the model (weights and optimiser states,
+with its configuration and scalers: :mod:`learning.runs`), the update count and the random
+states (NumPy's global generator, which d3rlpy samples batches with, and torch's) are
+written atomically; a restart loads them and continues, so an interrupted run ends equal
+to an uninterrupted one. ``run.json`` records the settings and the dataset's identity; a
+restart with other settings or another dataset is refused.
 """
 
 from __future__ import annotations
 
-import io
-import json
 import random
 import time
 from collections.abc import Callable
@@ -34,7 +34,10 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.atomic import atomic_path
+from grasp_twin.model.settings import SettingError, setting, validate
+
+from .datasets import episodes_digest
+from .runs import check_record, load_learner, save_learner
 
 V_MAX_DEFAULT = 24.0
 
@@ -50,24 +53,33 @@ def quiet_d3rlpy() -> None:
 
 @dataclass(frozen=True)
 class IQLSettings:
-    updates: int = 1_000_000
+    updates: int = setting(1_000_000, "updates", min=1, min_inclusive=True)
     """Gradient updates (the paper: 10⁶) [–]."""
-    batch_size: int = 256
+    batch_size: int = setting(256, "transitions", min=1, min_inclusive=True)
     """Transitions per update (the paper: 256) [–]."""
-    learning_rate: float = 3e-4
+    learning_rate: float = setting(3e-4, "–", min=0.0)
     """Actor and critic learning rate (the paper: 3·10⁻⁴)."""
-    expectile: float = 0.7
-    """IQL expectile τ (the paper: 0.7) [–]."""
-    temperature: float = 3.0
+    expectile: float = setting(0.7, "–", min=0.0, max=1.0, max_inclusive=False)
+    """IQL expectile τ, in (0, 1) (the paper: 0.7) [–]."""
+    temperature: float = setting(3.0, "–", min=0.0)
     """IQL advantage temperature β (the paper: 3.0) [–]."""
-    gamma: float = 0.99
-    """Discount per 1 ms step (see the module docstring) [–]."""
+    gamma: float = setting(0.99, "–", min=0.0, max=1.0, max_inclusive=False)
+    """Discount per 1 ms step, in (0, 1) (see the module docstring) [–]."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layers of actor and critics: ≈ 70k actor parameters, as the paper's 71k."""
-    checkpoint_every: int = 5000
+    checkpoint_every: int = setting(5000, "updates", min=1, min_inclusive=True)
     """Updates between checkpoints [–]."""
-    seed: int = 0
+    seed: int = setting(0, "–", min=0, min_inclusive=True)
     """Seed of NumPy's, torch's and Python's generators for this run."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+        hidden = self.hidden
+        if not isinstance(hidden, (tuple, list)) or not hidden or not all(
+                isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):
+            raise SettingError(f"IQLSettings.hidden must be a non-empty list of layer widths ≥ 1 [units], "
+                               f"got {hidden!r}")
+        object.__setattr__(self, "hidden", tuple(hidden))
 
 
 def episodes_from_minari(dataset) -> list[dict[str, np.ndarray]]:
@@ -140,46 +152,54 @@ def make_iql(settings: IQLSettings, observations: np.ndarray, v_max: float):
 
 
 def _rng_state() -> dict[str, Any]:
+    """NumPy's, torch's and Python's generator states as tensors and plain values (a weights-only file)."""
     import torch
 
-    return {"numpy": np.random.get_state(), "torch": torch.get_rng_state(), "python": random.getstate()}
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"numpy": [kind, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)],
+            "torch": torch.get_rng_state(), "python": random.getstate()}
 
 
 def _set_rng_state(state: dict[str, Any]) -> None:
     import torch
 
-    np.random.set_state(state["numpy"])
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.int64).astype(np.uint32), pos, has_gauss, cached))
     torch.set_rng_state(state["torch"])
-    random.setstate(state["python"])
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
 
 
 def save_checkpoint(algo, folder: Path, step: int, extra: dict[str, Any] | None = None) -> Path:
-    """``folder/checkpoint.pt``: model and optimiser states, update count, random states (atomic)."""
-    import torch
-
-    buf = io.BytesIO()
-    algo.impl.save_model(buf)  # the Learnable API wants a path; its impl takes a file
-    payload = {"model": buf.getvalue(), "step": step, "rng": _rng_state(), "extra": extra or {}}
-    folder.mkdir(parents=True, exist_ok=True)
-    with atomic_path(folder / "checkpoint.pt") as tmp:
-        torch.save(payload, tmp)
-    return folder / "checkpoint.pt"
+    """``folder/checkpoint.pt``: the learner (configuration, scalers, module and optimiser states),
+    the update count and the random states, atomically, in a weights-only file."""
+    return save_learner(algo, folder / "checkpoint.pt", step=step, rng=_rng_state(), extra=extra or {})
 
 
-def load_checkpoint(algo, path: Path) -> tuple[int, dict[str, Any]]:
-    import torch
-
-    payload = torch.load(path, weights_only=False)
-    algo.impl.load_model(io.BytesIO(payload["model"]))
+def load_checkpoint(path: Path, restore_rng: bool = True) -> tuple[Any, int, dict[str, Any]]:
+    """The learner of a checkpoint, its update count and extras; restores the random states."""
+    algo, payload = load_learner(path)
     algo.set_grad_step(payload["step"])
-    _set_rng_state(payload["rng"])
-    return payload["step"], payload["extra"]
+    if restore_rng:
+        _set_rng_state(payload["rng"])
+    return algo, payload["step"], payload["extra"]
+
+
+def dataset_record(episodes: list[dict[str, np.ndarray]], dataset_id: str | None) -> dict[str, Any]:
+    """The identity of a dataset as run records keep it (see :func:`learning.datasets.load_episodes_of`)."""
+    return {"id": dataset_id, "episodes": len(episodes), "transitions": int(sum(len(e["actions"]) for e in episodes)),
+            "digest": episodes_digest(episodes)}
 
 
 def train_iql(episodes: list[dict[str, np.ndarray]], settings: IQLSettings, out: Path, v_max: float = V_MAX_DEFAULT,
-              stop_after: int | None = None, progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+              stop_after: int | None = None, progress: Callable[[int], None] | None = None,
+              dataset_id: str | None = None) -> dict[str, Any]:
     """Train (or resume) IQL into ``out``; ``stop_after`` ends early after that many updates this
-    call (to interrupt deliberately). Returns throughput and the final losses."""
+    call (to interrupt deliberately). Returns throughput and the final losses.
+
+    A resume (``out/checkpoint.pt`` present) must have the settings, ``v_max`` and dataset
+    of ``out/run.json``; :class:`learning.runs.RunError` otherwise.
+    """
     import d3rlpy
     import torch
 
@@ -187,22 +207,25 @@ def train_iql(episodes: list[dict[str, np.ndarray]], settings: IQLSettings, out:
     arrays = to_mdp_arrays(episodes)
     mdp = make_mdp(arrays)
     check_alignment(episodes, mdp)
+    ckpt = out / "checkpoint.pt"
+    record = {"kind": "iql", "settings": asdict(settings), "v_max": v_max,
+              "dataset": dataset_record(episodes, dataset_id)}
+    check_record(out, record, resuming=ckpt.exists())
     d3rlpy.seed(settings.seed)
     torch.set_num_threads(1)  # bitwise-reproducible updates on the CPU
-    algo = make_iql(settings, arrays["observations"], v_max)
-    algo.build_with_dataset(mdp)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "settings.json").write_text(json.dumps(asdict(settings), indent=2))
     step = 0
-    if (out / "checkpoint.pt").exists():
-        step, _ = load_checkpoint(algo, out / "checkpoint.pt")
+    if ckpt.exists():
+        algo, step, _ = load_checkpoint(ckpt)
+    else:
+        algo = make_iql(settings, arrays["observations"], v_max)
+        algo.build_with_dataset(mdp)
     t0, done_here, losses = time.perf_counter(), 0, {}
     while step < settings.updates:
         losses = algo.update(mdp.sample_transition_batch(settings.batch_size))
         step += 1
         done_here += 1
         if step % settings.checkpoint_every == 0 or step == settings.updates:
-            save_checkpoint(algo, out, step, {"losses": losses})
+            save_checkpoint(algo, out, step, {"losses": {k: float(v) for k, v in losses.items()}})
             if progress:
                 progress(step)
         if stop_after is not None and done_here >= stop_after:

@@ -14,13 +14,16 @@ from the run's own generator; after each episode the learner and the buffer (pic
 whole: weights, optimiser moments, counters, transitions), the random states and the
 evaluation history are checkpointed atomically, and a restart continues from the next
 episode. (Reloading weights alone into a fresh learner and rebuilding the buffer did not
-reproduce the run bit for bit; the whole objects do.) Every ``eval_every`` steps the
-greedy policy runs on held-out references and the best model is kept.
+reproduce the run bit for bit; the whole objects do. That checkpoint is a pickle: a run
+folder you resume is trusted input, see :mod:`learning.runs`.) Every ``eval_every`` steps
+the greedy policy runs on held-out references and the best model is kept in ``best.pt``
+(a weights-only learner file, what :func:`learning.runs.load_run` and export read).
+``run.json`` records the settings, the offline dataset's identity and the IQL run; a
+restart with other settings or data is refused.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -32,8 +35,10 @@ import numpy as np
 from grasp_twin.model.env import GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.settings import setting, validate
 
-from .offline import _rng_state, _set_rng_state, quiet_d3rlpy
+from .offline import _rng_state, _set_rng_state, dataset_record, quiet_d3rlpy
+from .runs import check_record, save_learner
 
 ONLINE_SEED_BASE = 10_000  # online episodes' references; collection uses 0…, evaluation 1000…
 SELECTION_SEEDS = (900, 901, 902)  # model selection during fine-tuning, held out from both
@@ -41,28 +46,31 @@ SELECTION_SEEDS = (900, 901, 902)  # model selection during fine-tuning, held ou
 
 @dataclass(frozen=True)
 class TD3Settings:
-    steps: int = 200_000
+    steps: int = setting(200_000, "env steps", min=1, min_inclusive=True)
     """Environment steps (the paper: 2·10⁵) [–]."""
-    batch_size: int = 1024
+    batch_size: int = setting(1024, "transitions", min=1, min_inclusive=True)
     """Transitions per update (the paper: 1024) [–]."""
-    learning_rate: float = 3e-4
+    learning_rate: float = setting(3e-4, "–", min=0.0)
     """Actor and critic learning rate (the paper: 3·10⁻⁴)."""
-    target_noise: float = 0.2
+    target_noise: float = setting(0.2, "normalised action", min=0.0, min_inclusive=True)
     """Target-policy smoothing σ, in the normalised action space [–]."""
-    target_clip: float = 0.5
+    target_clip: float = setting(0.5, "normalised action", min=0.0, min_inclusive=True)
     """Clip of the target smoothing noise, normalised [–]."""
-    exploration_std: float = 0.05
+    exploration_std: float = setting(0.05, "V", min=0.0, min_inclusive=True)
     """Exploration noise on the actor's voltages [V]."""
-    episode_steps: int = 3000
+    episode_steps: int = setting(3000, "control steps", min=1, min_inclusive=True)
     """Length of an online episode [control steps]."""
-    warmup: int = 0
+    warmup: int = setting(0, "env steps", min=0, min_inclusive=True)
     """Online steps before updates start (the buffer already holds the offline data) [–]."""
-    eval_every: int = 10_000
+    eval_every: int = setting(10_000, "env steps", min=1, min_inclusive=True)
     """Steps between evaluations on the selection references [–]."""
-    eval_steps: int = 1000
+    eval_steps: int = setting(1000, "control steps", min=1, min_inclusive=True)
     """Length of an evaluation episode [control steps]."""
-    seed: int = 0
+    seed: int = setting(0, "–", min=0, min_inclusive=True)
     """Seed of the run's generators."""
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 def make_td3(iql, settings: TD3Settings, env: GraspForceEnv):
@@ -92,13 +100,27 @@ def transfer(iql, td3) -> None:
 
 
 def verify_transfer(iql, td3, observations: np.ndarray) -> dict[str, float]:
-    """Greedy actions and Q-values of both models on ``observations``; raises if they differ."""
+    """Greedy actions and Q-values of both models on ``observations``, and the same for the
+    targets (TD3's target actor against IQL's actor, TD3's target critics against IQL's
+    target critics, each critic on its own); raises if any differ."""
+    import torch
+
     a_iql, a_td3 = iql.predict(observations), td3.predict(observations)
     q_iql, q_td3 = iql.predict_value(observations, a_iql), td3.predict_value(observations, a_iql)
-    da, dq = float(np.abs(a_iql - a_td3).max()), float(np.abs(q_iql - q_td3).max())
-    if da > 1e-5 or dq > 1e-4:
-        raise AssertionError(f"transfer changed the model: |Δa| = {da} V, |ΔQ| = {dq}")
-    return {"max_action_diff_V": da, "max_q_diff": dq}
+    src, dst = iql.impl.modules, td3.impl.modules
+    with torch.no_grad():
+        x = iql.observation_scaler.transform(torch.as_tensor(observations, dtype=torch.float32))
+        a = iql.action_scaler.transform(torch.as_tensor(a_iql, dtype=torch.float32))
+        ta_iql, ta_td3 = src.policy(x).squashed_mu, dst.targ_policy(x).squashed_mu
+        tq_iql = torch.stack([q(x, a).q_value for q in src.targ_q_funcs])
+        tq_td3 = torch.stack([q(x, a).q_value for q in dst.targ_q_funcs])
+    diffs = {"max_action_diff_V": float(np.abs(a_iql - a_td3).max()), "max_q_diff": float(np.abs(q_iql - q_td3).max()),
+             "max_target_action_diff": float((ta_iql - ta_td3).abs().max()),
+             "max_target_q_diff": float((tq_iql - tq_td3).abs().max())}
+    if diffs["max_action_diff_V"] > 1e-5 or diffs["max_target_action_diff"] > 1e-6 or max(
+            diffs["max_q_diff"], diffs["max_target_q_diff"]) > 1e-4:
+        raise AssertionError(f"transfer changed the model: {diffs} (action in V, target action normalised)")
+    return diffs
 
 
 def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspParams, seeds: Sequence[int],
@@ -117,7 +139,7 @@ def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspPar
             obs, r, term, trunc, info = env.step(predict(obs[None])[0])
             ret += r
             F.append(info["F_g"])
-            th.append(env.x[4])
+            th.append(info["theta_ref"] + info["angle_err"])  # θ_g, without a state index
             ref.append(info["theta_ref"])
             if term or trunc:
                 alive = not term
@@ -130,8 +152,13 @@ def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspPar
 
 def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, out: Path,
               params: GraspParams | None = None, stop_after_episodes: int | None = None,
-              progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Fine-tune online into ``out`` (resuming from ``out/checkpoint.pt`` if present)."""
+              progress: Callable[[int], None] | None = None, dataset_id: str | None = None,
+              init: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Fine-tune online into ``out`` (resuming from ``out/checkpoint.pt`` if present).
+
+    ``init`` describes the IQL run for the record (its folder and settings). A resume must
+    have the settings, plant, dataset and ``init`` of ``out/run.json``; ``RunError`` otherwise.
+    """
     import d3rlpy
     import torch
     from d3rlpy.dataset import InfiniteBuffer, ReplayBuffer
@@ -148,14 +175,16 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
     obs_check = to_mdp_arrays(offline_episodes)["observations"][:256]
     transfer_check = verify_transfer(iql, td3, obs_check)
     rng = np.random.default_rng(settings.seed)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "settings.json").write_text(json.dumps(asdict(settings), indent=2))
+    ckpt = out / "checkpoint.pt"
+    record = {"kind": "td3", "settings": asdict(settings), "params": p.to_dict(),
+              "dataset": dataset_record(offline_episodes, dataset_id), "init": init}
+    check_record(out, record, resuming=ckpt.exists())
     state = {"step": 0, "episode": 0, "evals": [], "best": None}
     buffer = ReplayBuffer(InfiniteBuffer(), episodes=make_mdp(to_mdp_arrays(offline_episodes)).episodes)
-    ckpt = out / "checkpoint.pt"
     if ckpt.exists():
         # the learner and the buffer are restored whole (pickled): weights, optimiser moments,
-        # counters and every transition, so the continuation is the uninterrupted run's
+        # counters and every transition, so the continuation is the uninterrupted run's.
+        # A pickle: the run folder being resumed is trusted input (learning.runs)
         payload = torch.load(ckpt, weights_only=False)
         td3, buffer, state = payload["algo"], payload["buffer"], payload["state"]
         _set_rng_state(payload["rng"])
@@ -165,7 +194,7 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
         ev = rollout_policy(td3.predict, p, SELECTION_SEEDS, settings.eval_steps)
         state["evals"].append({"step": 0, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]})
         state["best"] = state["evals"][-1]
-        td3.save(str(out / "best.d3"))
+        save_learner(td3, out / "best.pt", evaluation=state["best"])
     while state["step"] < settings.steps:
         seed = ONLINE_SEED_BASE + state["episode"]
         obs, _ = env.reset(seed=seed, options={"reference": reference_from_seed(seed)})
@@ -185,7 +214,7 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
                                        "all_survived": ev["all_survived"]})
                 if _better(state["evals"][-1], state["best"]):
                     state["best"] = state["evals"][-1]
-                    td3.save(str(out / "best.d3"))
+                    save_learner(td3, out / "best.pt", evaluation=state["best"])
             if term or trunc or state["step"] >= settings.steps:
                 buffer.clip_episode(bool(term))
                 break

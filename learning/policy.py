@@ -3,27 +3,117 @@
 It builds the env's observation from the plant state with :func:`model.env.observe` (one
 definition), runs the TorchScript actor on one thread, and returns volts. ``SHIPPED`` is
 the policy committed with the repository, used when ``--controller policy`` has no path.
+
+:func:`load_policy` checks a policy before anything runs: the file is TorchScript, the
+card (``card.json``, optional) is JSON, and the network matches the card: its input size
+is the observation variant's, its parameter count (counted on the loaded network) the
+card's, and it maps one observation to two finite voltages. ``PolicySettings`` runs the
+check when it is built, so ``--controller policy:PATH`` is refused before an episode starts.
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
+from typing import Any, get_args
 
 import numpy as np
 
-from grasp_twin.model.env import observation_mask, observe
+from grasp_twin.model.env import ObservationVariant, observation_labels, observation_mask, observe
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
+from grasp_twin.model.settings import validate
 
 SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-td3"
+
+
+class PolicyError(ValueError):
+    """A policy file or card that is missing, unreadable, or does not match the network."""
+
+
+@dataclass(frozen=True)
+class LoadedPolicy:
+    net: Any
+    """The TorchScript actor: observations [physical units] → volts."""
+    card: dict[str, Any]
+    """The card (empty when the folder has none)."""
+    observations: int
+    """Input size of the network [entries]."""
+    parameters: int
+    """Trainable parameters counted on the network [–]."""
+
+
+def _files(path: Path) -> tuple[Path, Path]:
+    if path.is_dir():
+        return path / "policy.pt", path / "card.json"
+    return path, path.parent / "card.json"
+
+
+def load_policy(path: str | Path) -> LoadedPolicy:
+    """The policy at ``path`` (a folder with ``policy.pt`` and ``card.json``, or the ``.pt`` itself), checked."""
+    import torch
+
+    path = Path(path)
+    pt, card_file = _files(path)
+    if not pt.is_file():
+        raise PolicyError(f"no TorchScript policy at {pt}" + ("" if path.exists() else f" ({path} does not exist)"))
+    card: dict[str, Any] = {}
+    if card_file.exists():
+        try:
+            card = json.loads(card_file.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise PolicyError(f"{card_file} is not a JSON card ({exc})") from None
+        if not isinstance(card, dict):
+            raise PolicyError(f"{card_file} is not a JSON object")
+    torch.set_num_threads(1)
+    try:
+        net = torch.jit.load(str(pt)).eval()
+    except Exception as exc:  # noqa: BLE001 (torch raises RuntimeError, ValueError, … for a bad file)
+        raise PolicyError(f"{pt} is not a TorchScript policy ({type(exc).__name__})") from None
+    variant = card.get("observation", "full")
+    if variant not in get_args(ObservationVariant):
+        raise PolicyError(f"{card_file}: unknown observation variant {variant!r}; "
+                          f"known: {', '.join(get_args(ObservationVariant))}")
+    expected = int(observation_mask(variant).sum())
+    n_obs = int(net.mean.shape[0]) if hasattr(net, "mean") else None
+    if n_obs != expected:
+        raise PolicyError(f"{pt} takes {n_obs} observations, but the card's variant {variant!r} has {expected} "
+                          f"({', '.join(n for n, _ in observation_labels(variant))})")
+    if "observation_size" in card and card["observation_size"] != n_obs:
+        raise PolicyError(f"{card_file} gives {card['observation_size']} observations, the network in {pt} "
+                          f"takes {n_obs}")
+    n_par = sum(int(p.numel()) for p in net.parameters())
+    if "parameters" in card and card["parameters"] != n_par:
+        raise PolicyError(f"{card_file} gives {card['parameters']} parameters, the network in {pt} has {n_par}")
+    with torch.no_grad():
+        out = net(torch.zeros(1, n_obs))
+    if tuple(out.shape) != (1, 2) or not torch.isfinite(out).all():
+        raise PolicyError(f"{pt} maps one observation to {tuple(out.shape)} outputs, not two finite voltages")
+    return LoadedPolicy(net, card, n_obs, n_par)
+
+
+@lru_cache(maxsize=8)
+def _checked(path: str, stamp: tuple) -> None:
+    load_policy(path)
+
+
+def check_policy(path: str | Path) -> None:
+    """:func:`load_policy`'s checks, once per file version (settings are built in every worker)."""
+    pt, card = _files(Path(path))
+    stamp = tuple((f.stat().st_mtime_ns, f.stat().st_size) if f.exists() else None for f in (pt, card))
+    _checked(str(path), stamp)
 
 
 @dataclass(frozen=True)
 class PolicySettings:
     path: str = str(SHIPPED)
     """Folder with ``policy.pt`` and ``card.json`` (or the ``policy.pt`` file itself)."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+        check_policy(self.path)
 
 
 class PolicyController:
@@ -34,17 +124,11 @@ class PolicyController:
 
         self.params = params
         self.settings = settings or PolicySettings()
-        path = Path(self.settings.path)
-        folder = path if path.is_dir() else path.parent
-        pt = folder / "policy.pt" if path.is_dir() else path
-        if not pt.exists():
-            raise FileNotFoundError(f"no TorchScript policy at {pt}")
-        card = json.loads((folder / "card.json").read_text()) if (folder / "card.json").exists() else {}
-        self.card = card
-        torch.set_num_threads(1)
-        self._net = torch.jit.load(str(pt)).eval()
+        policy = load_policy(self.settings.path)
+        self.card = policy.card
+        self._net = policy.net
         self._torch = torch
-        self._mask = observation_mask(card.get("observation", "full"))
+        self._mask = observation_mask(self.card.get("observation", "full"))
         self.reference: Reference | None = None
         self._F = None
 

@@ -1,0 +1,148 @@
+"""Trained runs on disk: self-contained learners in a safe format, run records, and loading.
+
+A learner file (IQL's ``checkpoint.pt``, TD3's ``best.pt``) holds d3rlpy's configuration
+as JSON text (hyper-parameters, network sizes, and the fitted observation and action
+scalers) and the modules' state dicts as plain tensors; it is read with
+``torch.load(weights_only=True)``, which unpickles no arbitrary object. So a trained
+policy depends on nothing outside its file: adding episodes to the dataset later does not
+change its actions (the scalers used to be recomputed from the dataset at load).
+
+``run.json`` records what a run was trained with: the kind (``"iql"``/``"td3"``), the
+settings, and the dataset's identity (id, episode and transition counts, a SHA-256 of
+the episodes). A resumed run must match it; :func:`check_record` refuses otherwise.
+
+Trust: TD3's resume checkpoint (``td3/checkpoint.pt``) is a pickle of d3rlpy's learner
+and replay buffer, the one thing that restores the run bit for bit, and d3rlpy's own
+``.d3`` files are pickles too. Loading those runs code from the file: treat run folders
+you resume as trusted input. :func:`load_run` reads only the safe formats.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from grasp_twin.model.atomic import atomic_path, write_json_atomic
+
+from .datasets import describe_difference
+
+FORMAT = 2  # learner files of format 1 were whole pickles
+
+
+class RunError(ValueError):
+    """A run folder that is missing, of the wrong kind, corrupt, or does not match what is asked of it."""
+
+
+def save_learner(algo, path: Path, **extra: Any) -> Path:
+    """``path``: the learner's configuration (JSON text) and module states (tensors), atomically."""
+    import torch
+    from d3rlpy.base import LearnableConfigWithShape
+
+    config = LearnableConfigWithShape(observation_shape=algo.impl.observation_shape,
+                                      action_size=algo.impl.action_size, config=algo.config).serialize()
+    buf = io.BytesIO()
+    algo.impl.save_model(buf)
+    buf.seek(0)
+    modules = torch.load(buf, weights_only=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        torch.save({"format": FORMAT, "config": config, "modules": modules, **extra}, tmp)
+    return path
+
+
+def load_learner(path: Path) -> tuple[Any, dict[str, Any]]:
+    """The d3rlpy learner of a file from :func:`save_learner`, and the file's other entries."""
+    import torch
+    from d3rlpy.base import LearnableConfigWithShape
+
+    from .offline import quiet_d3rlpy
+
+    quiet_d3rlpy()
+    if not path.is_file():
+        raise RunError(f"no learner file at {path}")
+    try:
+        payload = torch.load(path, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 (any unreadable file: corrupt, truncated, or an older pickle)
+        raise RunError(f"{path} is not a learner file of this version ({type(exc).__name__}); "
+                       "an older run must be trained again") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise RunError(f"{path} is not a learner file of format {FORMAT}")
+    algo = LearnableConfigWithShape.deserialize(payload["config"]).create(device="cpu:0")
+    buf = io.BytesIO()
+    torch.save(payload["modules"], buf)  # plain tensors, re-read by d3rlpy's own loader
+    buf.seek(0)
+    algo.impl.load_model(buf)
+    return algo, {k: v for k, v in payload.items() if k not in ("format", "config", "modules")}
+
+
+# --- run records ------------------------------------------------------------------------
+def check_record(folder: Path, record: dict[str, Any], resuming: bool) -> None:
+    """Write ``folder/run.json``, or, when ``resuming``, refuse a record that differs from the stored one."""
+    file = folder / "run.json"
+    if resuming:
+        if not file.exists():
+            raise RunError(f"{folder} holds a checkpoint without run.json (an older run); use a new run folder")
+        stored = json.loads(file.read_text())
+        if stored != json.loads(json.dumps(record)):
+            raise RunError(f"{folder} was trained with other settings or data "
+                           f"({describe_difference(stored, record)}); use a new run folder, or the same "
+                           "settings and dataset to resume")
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(file, record)
+
+
+def read_record(folder: Path) -> dict[str, Any]:
+    if not folder.exists():
+        raise RunError(f"no run folder at {folder}")
+    if not folder.is_dir():
+        raise RunError(f"{folder} is a file, not a run folder")
+    file = folder / "run.json"
+    if not file.exists():
+        raise RunError(f"{folder} is not a training run (no run.json); give a folder written by "
+                       "`grasp train iql` or `grasp train td3`")
+    try:
+        record = json.loads(file.read_text())
+    except json.JSONDecodeError as exc:
+        raise RunError(f"{file} is not JSON ({exc.msg} at line {exc.lineno})") from None
+    if record.get("kind") not in ("iql", "td3"):
+        raise RunError(f"{file}: unknown run kind {record.get('kind')!r}")
+    return record
+
+
+@dataclass(frozen=True)
+class Run:
+    """A trained run loaded from its folder."""
+
+    folder: Path
+    kind: str
+    """"iql" (its final checkpoint) or "td3" (its best model)."""
+    algo: Any
+    """The d3rlpy learner, scalers included."""
+    record: dict[str, Any]
+    """``run.json``: settings and the dataset's identity (and, for TD3, the IQL run it started from)."""
+
+    @property
+    def dataset(self) -> dict[str, Any]:
+        return self.record["dataset"]
+
+
+def load_run(folder: str | Path, kind: str | None = None) -> Run:
+    """The learner of a run folder, from its own files only (:class:`RunError` if there is none).
+
+    IQL runs give the model of ``checkpoint.pt``; TD3 runs the best model, ``best.pt``.
+    ``kind`` ("iql" or "td3") refuses a run of the other kind. Reads no pickle (see the
+    module docstring).
+    """
+    folder = Path(folder)
+    record = read_record(folder)
+    if kind is not None and record["kind"] != kind:
+        raise RunError(f"{folder} is a {record['kind'].upper()} run, not an {kind.upper()} run")
+    file = folder / ("checkpoint.pt" if record["kind"] == "iql" else "best.pt")
+    if not file.exists():
+        raise RunError(f"{folder}: the run has no {file.name} yet (stopped before its first checkpoint?)")
+    algo, _ = load_learner(file)
+    return Run(folder, record["kind"], algo, record)
