@@ -60,6 +60,8 @@ class ControllerSpec:
         unknown = set(self.settings) - known
         if unknown:
             raise ValueError(f"{self.name}: unknown setting(s) {sorted(unknown)}; known: {sorted(known)}")
+        if cls:
+            cls(**self.settings)  # types, ranges, and a policy's files: refused before any episode runs
 
 
 def make_controller(spec: ControllerSpec, params: GraspParams, friction: str = "sign") -> Controller:
