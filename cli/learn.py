@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, NoReturn
 
-import numpy as np
 import typer
 from rich.progress import Progress
 from rich.table import Table
 
-from .main import RayOpt, _emit_json, _settings, app, bench_app, console
+from .main import RayOpt, _emit_json, app, bench_app, console
 
 train_app = typer.Typer(no_args_is_help=True, help="Offline IQL, then online TD3 (resumable from checkpoints).")
 app.add_typer(train_app, name="train")
@@ -24,29 +21,74 @@ def _bar(total: int, label: str):
     return bar, bar.add_task(label, total=total)
 
 
+def _fail(message: str, option: str | None = None) -> NoReturn:
+    """A user error: one line naming the problem, exit status 2."""
+    text = " ".join(str(message).split())
+    typer.echo(f"Error: {option + ': ' if option else ''}{text}", err=True)
+    raise typer.Exit(2)
+
+
+def _overrides(cls: type, pairs: list[str] | None) -> dict[str, Any]:
+    """``--set NAME=VALUE`` pairs as the field types of the settings record ``cls``."""
+    from grasp_twin.model.settings import parse_value
+
+    out: dict[str, Any] = {}
+    for pair in pairs or []:
+        name, sep, value = pair.partition("=")
+        if not sep:
+            _fail(f"expected NAME=VALUE, got {pair!r}", "--set")
+        try:
+            out[name] = parse_value(cls, name, value)
+        except ValueError as exc:
+            _fail(str(exc), "--set")
+    return out
+
+
+def _make(cls: type, overrides: dict[str, Any], option: str = "--set"):
+    try:
+        return cls(**overrides)
+    except (ValueError, TypeError) as exc:
+        _fail(str(exc), option)
+
+
 @app.command()
 def collect(
     oracle: Annotated[str, typer.Option(help="mpc | cmaes")] = "mpc",
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes, one reference each.")] = 10,
+    episodes: Annotated[int, typer.Option(help="Episodes, one reference each.")] = 10,
     out: Annotated[str, typer.Option(help="Minari dataset id, e.g. grasp/mpc-v0.")] = "grasp/mpc-v0",
-    steps: Annotated[int, typer.Option(min=1, help="Steps per episode.")] = 3000,
+    steps: Annotated[int, typer.Option(help="Steps per episode.")] = 3000,
     first_seed: Annotated[int, typer.Option(help="Reference seeds start here (evaluation uses 1000+).")] = 0,
-    workers: Annotated[int | None, typer.Option(help="Local worker processes (default: all cores).")] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="Local worker processes (default: all cores).")] = None,
     ray_address: RayOpt = None,
     settings: SetOpt = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
-    """Record oracle episodes in GraspForce-v0 into a Minari dataset; rerun the same command to resume."""
-    from grasp_twin.learning.collect import CollectConfig, build_dataset, collect_episodes, datasets_root
+    """Record oracle episodes in GraspForce-v0 into a Minari dataset; rerun the same command to resume.
 
-    cfg = CollectConfig(oracle=oracle, oracle_settings=_settings(settings), episodes=episodes, first_seed=first_seed,
-                        max_steps=steps)
-    work = datasets_root() / "_episodes" / out.replace("/", "__")
+    Refused (exit 2) for a malformed id, an id being collected by another process, or an id
+    whose episodes were recorded with other settings."""
+    from grasp_twin.learning.collect import CollectConfig, collect_dataset
+    from grasp_twin.learning.datasets import DatasetError, check_dataset_id, datasets_root
+    from grasp_twin.oracle.registry import CONTROLLERS
+
+    try:
+        check_dataset_id(out)
+    except DatasetError as exc:
+        _fail(str(exc), "--out")
+    if oracle not in CONTROLLERS:
+        _fail(f"unknown oracle {oracle!r}; choose one of {', '.join(CONTROLLERS)}", "--oracle")
+    settings_cls = CONTROLLERS[oracle][0]
+    if settings and not settings_cls:
+        _fail(f"the {oracle} oracle has no settings", "--set")
+    oracle_settings = _overrides(settings_cls, settings) if settings_cls else {}
+    cfg = _make(CollectConfig, {"oracle": oracle, "oracle_settings": oracle_settings, "episodes": episodes,
+                                "first_seed": first_seed, "max_steps": steps}, "--episodes/--steps/--first-seed/--set")
     bar, task = _bar(episodes, f"collecting {oracle} episodes")
-    with bar:
-        stats = collect_episodes(cfg, work, workers, ray_address,
-                                 progress=lambda: bar.update(task, advance=1))
-    ds = build_dataset(out, cfg, work)
+    try:
+        with bar:
+            stats, ds = collect_dataset(out, cfg, workers, ray_address, progress=lambda: bar.update(task, advance=1))
+    except DatasetError as exc:
+        _fail(str(exc), "--out")
     res = stats | {"dataset": out, "episodes": ds.total_episodes, "total_steps": ds.total_steps,
                    "path": str(datasets_root() / out)}
     if as_json:
@@ -57,14 +99,19 @@ def collect(
                   + (f", {stats['transitions_per_s']:.0f} transitions/s" if stats["transitions_per_s"] else ""))
 
 
-def _load_episodes(dataset_id: str):
-    import minari
+def _dataset(dataset_id: str, option: str):
+    """The episodes and identity of a dataset, or a one-line refusal."""
+    from grasp_twin.learning.datasets import DatasetError, load_episodes_of
 
-    from grasp_twin.learning.collect import datasets_root
-    from grasp_twin.learning.offline import episodes_from_minari
+    try:
+        return load_episodes_of(dataset_id)
+    except DatasetError as exc:
+        _fail(str(exc), option)
 
-    datasets_root()
-    return episodes_from_minari(minari.load_dataset(dataset_id))
+
+def _run_folder(folder: Path, option: str) -> None:
+    if folder.exists() and not folder.is_dir():
+        _fail(f"{folder} is a file, not a run folder", option)
 
 
 @train_app.command("iql")
@@ -74,40 +121,26 @@ def train_iql_cmd(
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/iql/DATASET).")] = None,
     settings: SetOpt = None,
 ) -> None:
-    """Offline IQL on the dataset; checkpoints every K updates; rerun to resume."""
+    """Offline IQL on the dataset; checkpoints every K updates; rerun to resume (same settings and dataset)."""
     from grasp_twin.learning.offline import IQLSettings, train_iql
+    from grasp_twin.learning.runs import RunError
+    from grasp_twin.model.atomic import write_json_atomic
 
-    overrides = _settings(settings) | ({"updates": updates} if updates else {})
-    if "hidden" in overrides:
-        overrides["hidden"] = tuple(overrides["hidden"])
-    s = IQLSettings(**overrides)
+    overrides = _overrides(IQLSettings, settings) | ({"updates": updates} if updates is not None else {})
+    s = _make(IQLSettings, overrides, "--updates/--set")
     folder = out or Path("runs/iql") / dataset.replace("/", "__")
-    eps = _load_episodes(dataset)
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "dataset.json").write_text(json.dumps({"dataset": dataset}))
+    _run_folder(folder, "--out")
+    eps, ident = _dataset(dataset, "--dataset")
     bar, task = _bar(s.updates, "IQL updates")
-    with bar:
-        res = train_iql(eps, s, folder, progress=lambda n: bar.update(task, completed=n))
+    try:
+        with bar:
+            res = train_iql(eps, s, folder, progress=lambda n: bar.update(task, completed=n), dataset_id=ident["id"])
+    except RunError as exc:
+        _fail(str(exc), "--out")
     res.pop("algo")
-    (folder / "result.json").write_text(json.dumps(res, indent=2))
+    write_json_atomic(folder / "result.json", res)
     console.print(f"IQL: {res['updates']} updates ({res['updates_this_run']} now, "
                   f"{res['updates_per_s'] or 0:.0f} updates/s) on {res['transitions']} transitions → {folder}")
-
-
-def load_iql(folder: Path):
-    """The IQL learner of a run folder (rebuilt on its dataset, weights from the checkpoint)."""
-    from grasp_twin.learning.offline import V_MAX_DEFAULT, IQLSettings, load_checkpoint, make_iql, make_mdp, to_mdp_arrays
-
-    s = json.loads((folder / "settings.json").read_text())
-    s["hidden"] = tuple(s["hidden"])
-    settings = IQLSettings(**s)
-    dataset = json.loads((folder / "dataset.json").read_text())["dataset"]
-    eps = _load_episodes(dataset)
-    arrays = to_mdp_arrays(eps)
-    algo = make_iql(settings, arrays["observations"], V_MAX_DEFAULT)  # as train_iql scaled the actions
-    algo.build_with_dataset(make_mdp(arrays))
-    load_checkpoint(algo, folder / "checkpoint.pt")
-    return algo, eps, dataset, settings
 
 
 @train_app.command("td3")
@@ -117,63 +150,61 @@ def train_td3_cmd(
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/td3/<IQL folder name>).")] = None,
     settings: SetOpt = None,
 ) -> None:
-    """Online TD3 from the IQL model (actor, critics, targets, scalers); rerun to resume."""
+    """Online TD3 from the IQL model (actor, critics, targets, scalers); rerun to resume (same settings)."""
     from grasp_twin.learning.online import TD3Settings, train_td3
+    from grasp_twin.learning.runs import RunError, load_run
+    from grasp_twin.model.atomic import write_json_atomic
 
-    iql, eps, dataset, iql_settings = load_iql(init)
-    s = TD3Settings(**(_settings(settings) | ({"steps": steps} if steps else {})))
+    s = _make(TD3Settings, _overrides(TD3Settings, settings) | ({"steps": steps} if steps is not None else {}),
+              "--steps/--set")
+    try:
+        iql = load_run(init, kind="iql")
+    except RunError as exc:
+        _fail(str(exc), "--init")
     folder = out or Path("runs/td3") / init.name
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "init.json").write_text(json.dumps({"iql": str(init), "dataset": dataset,
-                                                  "iql_settings": asdict(iql_settings)}, indent=2))
+    _run_folder(folder, "--out")
+    eps, ident = _dataset(iql.dataset["id"], "--init (its dataset)")
     bar, task = _bar(s.steps, "TD3 env steps")
-    with bar:
-        res = train_td3(iql, eps, s, folder, progress=lambda n: bar.update(task, completed=n))
+    try:
+        with bar:
+            res = train_td3(iql.algo, eps, s, folder, progress=lambda n: bar.update(task, completed=n),
+                            dataset_id=ident["id"], init={"iql_run": str(init.resolve()), "iql_record": iql.record})
+    except RunError as exc:
+        _fail(str(exc), "--out")
     res.pop("algo")
-    (folder / "result.json").write_text(json.dumps(res, indent=2, default=str))
+    write_json_atomic(folder / "result.json", res, default=str)
     console.print(f"TD3: {res['steps']} env steps ({res['env_steps_per_s'] or 0:.0f}/s); transfer check "
                   f"{res['transfer']}; best {res['best']} → {folder}")
 
 
 @app.command("export")
 def export_cmd(
-    run: Annotated[Path, typer.Option(help="TD3 run folder (best.d3) or IQL run folder (checkpoint.pt).")],
+    run: Annotated[Path, typer.Option(help="TD3 run folder (best.pt) or IQL run folder (checkpoint.pt).")],
     out: Annotated[Path, typer.Option(help="Policy folder.")] = Path("policies/grasp-td3"),
     eval_seeds: Annotated[str, typer.Option(help="Held-out references for the card's metrics.")] = "1000:1020",
     eval_steps: Annotated[int, typer.Option(min=1)] = 3000,
 ) -> None:
     """TorchScript + ONNX of the actor with its scalers, checked equal to the model, and a card."""
-    import d3rlpy
+    from grasp_twin.learning.datasets import DatasetError
+    from grasp_twin.learning.export import export_with_card
+    from grasp_twin.learning.runs import RunError, read_record
+    from grasp_twin.oracle.evaluate import parse_seeds
 
-    from grasp_twin.learning.collect import code_version
-    from grasp_twin.learning.export import export_policy
-    from grasp_twin.learning.offline import quiet_d3rlpy, to_mdp_arrays
-    from grasp_twin.oracle.evaluate import evaluate, parse_seeds
-    from grasp_twin.oracle.registry import ControllerSpec
-
-    quiet_d3rlpy()
-    if (run / "best.d3").exists():
-        init = json.loads((run / "init.json").read_text())
-        _, eps, dataset, _ = load_iql(Path(init["iql"]))
-        algo = d3rlpy.load_learnable(str(run / "best.d3"))
-        stage = "td3"
-        training = {"td3": json.loads((run / "settings.json").read_text()),
-                    "td3_result": json.loads((run / "result.json").read_text()) if (run / "result.json").exists()
-                    else None, "iql": init["iql_settings"]}
-    else:
-        algo, eps, dataset, iql_settings = load_iql(run)
-        stage = "iql"
-        training = {"iql": asdict(iql_settings)}
-    obs = to_mdp_arrays(eps)["observations"]
-    idx = np.random.default_rng(0).choice(len(obs), size=min(1024, len(obs)), replace=False)
-    card = {"stage": stage, "dataset": dataset, "training": training, "commit": code_version(),
-            "observation": "full", "action": "volts [V_1, V_2], saturated at ±V_max"}
-    card = export_policy(algo, out, obs[np.sort(idx)], card)
-    seeds = parse_seeds(eval_seeds)
-    ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=None)
-    card["evaluation"] = {"seeds": eval_seeds, "steps": eval_steps, "table": ev["table"]}
-    (out / "card.json").write_text(json.dumps(card, indent=2, default=str) + "\n")
-    console.print(f"exported {card['parameters']} parameters ({card['fp32_bytes'] / 1024:.0f} KB FP32) to {out}; "
+    try:
+        parse_seeds(eval_seeds)
+    except ValueError as exc:
+        _fail(str(exc), "--eval-seeds")
+    try:
+        read_record(run)
+    except RunError as exc:
+        _fail(str(exc), "--run")
+    if out.exists() and not out.is_dir():
+        _fail(f"{out} is a file, not a policy folder", "--out")
+    try:
+        card = export_with_card(run, out, eval_seeds, eval_steps)
+    except (RunError, DatasetError) as exc:
+        _fail(str(exc), "--run")
+    console.print(f"exported {card['parameters']} parameters ({card['fp32_bytes'] / 1024:.0f} KiB FP32) to {out}; "
                   f"export check {card['export_check']}")
 
 
@@ -185,13 +216,17 @@ def bench_policy_cmd(
 ) -> None:
     """Inference latency per step (p50, p99), batch 1, one thread, for each runtime."""
     from grasp_twin.learning.bench import bench_policy
-    from grasp_twin.learning.policy import SHIPPED
+    from grasp_twin.learning.policy import SHIPPED, PolicyError
 
-    res = bench_policy(path or SHIPPED, calls)
+    try:
+        res = bench_policy(path or SHIPPED, calls)
+    except PolicyError as exc:
+        _fail(str(exc), "--path")
     if as_json:
         _emit_json(res)
         return
-    table = Table(title=f"policy inference, batch 1, one thread, {calls} calls ({res['parameters']} parameters)")
+    table = Table(title=f"policy inference latency [ms per call], batch 1, one thread, {calls} calls; "
+                        f"{res['parameters']} parameters ({res['fp32_bytes'] / 1024:.0f} KiB FP32)")
     for col in ("runtime", "p50 [ms]", "p99 [ms]"):
         table.add_column(col, justify="right")
     for name, r in res["runtimes"].items():

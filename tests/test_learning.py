@@ -45,11 +45,15 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
     _ok(["train", "td3", "--init", str(iql_dir), "--steps", "60", "--out", str(td3_dir), "--set", "batch_size=64",
          "--set", "episode_steps=30", "--set", "eval_every=30", "--set", "eval_steps=20"])
     res = json.loads((td3_dir / "result.json").read_text())
-    assert res["steps"] == 60 and res["transfer"] == {"max_action_diff_V": 0.0, "max_q_diff": 0.0}
+    assert res["steps"] == 60 and res["transfer"] == {"max_action_diff_V": 0.0, "max_q_diff": 0.0,
+                                                      "max_target_action_diff": 0.0, "max_target_q_diff": 0.0}
     assert [e["step"] for e in res["evals"]] == [0, 30, 60]  # the transferred policy is evaluated first
     assert res["best"] in res["evals"]
     _ok(["export", "--run", str(td3_dir), "--out", str(pol), "--eval-seeds", "1000:1001", "--eval-steps", "20"])
     card = json.loads((pol / "card.json").read_text())
+    import torch
+
+    assert sum(p.numel() for p in torch.jit.load(str(pol / "policy.pt")).parameters()) == card["parameters"]
     # the paper's policy: ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
     assert card["parameters"] == 12 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 == 69634
     assert card["fp32_bytes"] == 4 * 69634
@@ -112,7 +116,7 @@ def test_interrupted_training_ends_equal_to_an_uninterrupted_run(tmp_path):
     qa, qb = (r["algo"].impl.modules.q_funcs.state_dict() for r in (a, b))
     pa, pb = (r["algo"].impl.modules.policy.state_dict() for r in (a, b))
     assert all(torch.equal(qa[k], qb[k]) for k in qa) and all(torch.equal(pa[k], pb[k]) for k in pa)
-    assert os.path.exists(tmp_path / "td3_b" / "best.d3")
+    assert os.path.exists(tmp_path / "td3_b" / "best.pt")
 
 
 def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
@@ -120,8 +124,14 @@ def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
 
     if not (SHIPPED / "policy.pt").exists():
         pytest.skip("no shipped policy in this checkout")
+    import torch
+
     card = json.loads((SHIPPED / "card.json").read_text())
-    assert card["parameters"] <= 71_000 and card["export_check"]["onnx_max_diff_V"] < 1e-4
+    net = torch.jit.load(str(SHIPPED / "policy.pt"))
+    counted = sum(p.numel() for p in net.parameters())  # on the network, not the card's own claim
+    # the paper's policy has ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
+    assert counted == card["parameters"] == 12 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 <= 71_000
+    assert card["export_check"]["onnx_max_diff_V"] < 1e-4
     ev = json.loads(_ok(["evaluate", "--controller", "policy", "--seeds", "1000:1001", "--steps", "300",
                          "--workers", "1", "--out", str(tmp_path), "--json"]))
     m = ev["per_reference"][0]
