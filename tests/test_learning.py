@@ -27,7 +27,7 @@ def _minari_home(tmp_path, monkeypatch):
 def _ok(args):
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output + repr(res.exception)
-    return res.output
+    return res.stdout  # warnings on stderr stay out of the JSON
 
 
 def _cfg(n=3, steps=40):
