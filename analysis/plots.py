@@ -10,6 +10,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only; no display on servers or in CI
 import matplotlib.pyplot as plt  # noqa: E402
 
+from grasp_twin.model.atomic import atomic_path  # noqa: E402
 from grasp_twin.model.episode import Episode  # noqa: E402
 
 
@@ -74,6 +75,7 @@ def plot_front(x: list[float], y: list[float], labels: list[str], xlabel: str, y
 def _save(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    with atomic_path(path, suffix=path.suffix) as tmp:  # the suffix names the format
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
     return path

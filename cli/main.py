@@ -266,7 +266,9 @@ def _seeds(text: str) -> list[int]:
 
 def _write_json(path: Path, obj: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=2, default=_jsonable) + "\n")
+    from grasp_twin.model.atomic import write_json_atomic
+
+    write_json_atomic(path, obj, default=_jsonable)
 
 
 @app.command()

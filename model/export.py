@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .atomic import write_text_atomic
 from .build import write_c_sources
 from .dynamics import GraspModel
 from .equilibrium import equilibrium
@@ -69,6 +70,6 @@ def export_standalone(model: GraspModel, out: str | Path) -> list[Path]:
     """Write grasp_twin.c/.h, example.c and a Makefile into ``out``; returns the paths."""
     out = Path(out)
     files = write_c_sources(model, out)
-    (out / "example.c").write_text(_example(model))
-    (out / "Makefile").write_text(MAKEFILE)
+    write_text_atomic(out / "example.c", _example(model))
+    write_text_atomic(out / "Makefile", MAKEFILE)
     return files + [out / "example.c", out / "Makefile"]

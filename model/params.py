@@ -180,7 +180,9 @@ class GraspParams:
             raise ParameterError(f"{exc} ({where})") from None
 
     def to_toml(self, path: str | Path) -> None:
-        Path(path).write_text(tomli_w.dumps(self.to_dict()))
+        from .atomic import write_text_atomic
+
+        write_text_atomic(path, tomli_w.dumps(self.to_dict()))
 
 
 def _where(path: Path, text: str, key: str) -> str:
