@@ -158,6 +158,7 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
 
     ``init`` describes the IQL run for the record (its folder and settings). A resume must
     have the settings, plant, dataset and ``init`` of ``out/run.json``; ``RunError`` otherwise.
+    The resume checkpoint is a pickle (learner and replay buffer): ``out`` is trusted input.
     """
     import d3rlpy
     import torch

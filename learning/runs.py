@@ -12,9 +12,9 @@ settings, and the dataset's identity (id, episode and transition counts, a SHA-2
 the episodes). A resumed run must match it; :func:`check_record` refuses otherwise.
 
 Trust: TD3's resume checkpoint (``td3/checkpoint.pt``) is a pickle of d3rlpy's learner
-and replay buffer, the one thing that restores the run bit for bit, and d3rlpy's own
-``.d3`` files are pickles too. Loading those runs code from the file: treat run folders
-you resume as trusted input. :func:`load_run` reads only the safe formats.
+and replay buffer, the one thing that restores the run bit for bit (d3rlpy's own ``.d3``
+files, not written here, are pickles too). Loading a pickle runs code from the file:
+treat run folders you resume as trusted input. :func:`load_run` reads only the safe formats.
 """
 
 from __future__ import annotations

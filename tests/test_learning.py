@@ -57,7 +57,17 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
     # the paper's policy: ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
     assert card["parameters"] == 12 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 == 69634
     assert card["fp32_bytes"] == 4 * 69634
-    assert card["export_check"]["torchscript_max_diff_V"] < 1e-4 and card["export_check"]["onnx_max_diff_V"] < 1e-4
+    # the exported files against the trained model, here, not the card's own export check
+    import onnxruntime as ort
+
+    from grasp_twin.learning.datasets import load_episodes_of
+    from grasp_twin.learning.runs import load_run
+
+    obs = np.concatenate([e["observations"] for e in load_episodes_of("grasp/t-v0")[0]])
+    want = load_run(td3_dir).algo.predict(obs)
+    got_ts = torch.jit.load(str(pol / "policy.pt"))(torch.from_numpy(obs)).detach().numpy()
+    got_onnx = ort.InferenceSession(str(pol / "policy.onnx")).run(None, {"observation": obs})[0]
+    assert np.abs(got_ts - want).max() < 1e-5 and np.abs(got_onnx - want).max() < 1e-4
     assert card["evaluation"]["table"]["references"] == 1 and card["stage"] == "td3"
     ev = json.loads(_ok(["evaluate", "--controller", f"policy:{pol}", "--seeds", "1000:1001", "--steps", "20",
                          "--workers", "1", "--out", str(tmp_path / "ev"), "--json"]))
@@ -131,7 +141,12 @@ def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
     counted = sum(p.numel() for p in net.parameters())  # on the network, not the card's own claim
     # the paper's policy has ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
     assert counted == card["parameters"] == 12 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 <= 71_000
-    assert card["export_check"]["onnx_max_diff_V"] < 1e-4
+    import onnxruntime as ort
+
+    obs = np.random.default_rng(0).normal(net.mean.numpy(), net.std.numpy(), (256, 12)).astype(np.float32)
+    got_ts = net(torch.from_numpy(obs)).detach().numpy()
+    got_onnx = ort.InferenceSession(str(SHIPPED / "policy.onnx")).run(None, {"observation": obs})[0]
+    assert np.abs(got_onnx - got_ts).max() < 1e-4 and np.abs(got_ts).max() <= 24.0  # the two formats agree
     ev = json.loads(_ok(["evaluate", "--controller", "policy", "--seeds", "1000:1001", "--steps", "300",
                          "--workers", "1", "--out", str(tmp_path), "--json"]))
     m = ev["per_reference"][0]
