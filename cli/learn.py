@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated, Any, NoReturn
 
@@ -109,9 +110,16 @@ def _dataset(dataset_id: str, option: str):
         _fail(str(exc), option)
 
 
-def _run_folder(folder: Path, option: str) -> None:
+def _writable(folder: Path, option: str) -> None:
+    """An output folder that can be written, or a refusal before the work starts."""
     if folder.exists() and not folder.is_dir():
-        _fail(f"{folder} is a file, not a run folder", option)
+        _fail(f"{folder} is a file, not a folder", option)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _fail(f"cannot create {folder} ({exc.strerror})", option)
+    if not os.access(folder, os.W_OK | os.X_OK):
+        _fail(f"{folder} is not writable", option)
 
 
 @train_app.command("iql")
@@ -129,8 +137,8 @@ def train_iql_cmd(
     overrides = _overrides(IQLSettings, settings) | ({"updates": updates} if updates is not None else {})
     s = _make(IQLSettings, overrides, "--updates/--set")
     folder = out or Path("runs/iql") / dataset.replace("/", "__")
-    _run_folder(folder, "--out")
     eps, ident = _dataset(dataset, "--dataset")
+    _writable(folder, "--out")
     bar, task = _bar(s.updates, "IQL updates")
     try:
         with bar:
@@ -162,8 +170,8 @@ def train_td3_cmd(
     except RunError as exc:
         _fail(str(exc), "--init")
     folder = out or Path("runs/td3") / init.name
-    _run_folder(folder, "--out")
     eps, ident = _dataset(iql.dataset["id"], "--init (its dataset)")
+    _writable(folder, "--out")
     bar, task = _bar(s.steps, "TD3 env steps")
     try:
         with bar:
@@ -198,8 +206,7 @@ def export_cmd(
         read_record(run)
     except RunError as exc:
         _fail(str(exc), "--run")
-    if out.exists() and not out.is_dir():
-        _fail(f"{out} is a file, not a policy folder", "--out")
+    _writable(out, "--out")
     try:
         card = export_with_card(run, out, eval_seeds, eval_steps)
     except (RunError, DatasetError) as exc:

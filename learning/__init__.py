@@ -2,5 +2,7 @@
 the exported policy (TorchScript, ONNX) and its controller for the harness.
 
 ``collect`` → ``offline`` (IQL) → ``online`` (TD3) → ``export`` → ``policy``; ``bench``
-times an exported policy.
+times an exported policy. ``datasets`` checks dataset ids, records and locks collections
+and loads datasets with their identity; ``runs`` saves and loads trained runs (learner
+files without pickles, ``run.json`` records, :func:`runs.load_run`).
 """

@@ -196,3 +196,12 @@ def test_a_second_collection_on_one_id_is_refused_while_the_first_runs(tmp_path)
     res = _collect("grasp/l-v0", "--episodes", "3")
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["episodes"] == 3
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_before_training(tmp_path):
+    assert _collect("grasp/w-v0").exit_code == 0
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    iql = ["train", "iql", "--dataset", "grasp/w-v0", "--updates", "2", "--set", "batch_size=4"]
+    _one_line(_refused([*iql, "--out", str(blocker)], "--out", "is a file, not a folder"))
+    _refused([*iql, "--out", str(blocker / "sub")], "cannot create", "Not a directory")
