@@ -8,6 +8,11 @@ disk, so a kill loses at most the episodes in flight and never leaves a partial 
 When every episode is there, the Minari dataset is built from them in seed order, so it
 is the same whether the collection ran at once or in pieces, serially, on local cores or
 on Ray.
+
+A rerun must have the same :meth:`CollectConfig.identity` (everything but the episode
+count) as the episodes on disk, and only one process collects into an id at a time
+(:mod:`learning.datasets`): :func:`collect_dataset` holds the lock from the first episode
+to the built dataset.
 """
 
 from __future__ import annotations
