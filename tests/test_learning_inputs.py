@@ -205,3 +205,20 @@ def test_an_output_folder_that_cannot_be_written_is_refused_before_training(tmp_
     iql = ["train", "iql", "--dataset", "grasp/w-v0", "--updates", "2", "--set", "batch_size=4"]
     _one_line(_refused([*iql, "--out", str(blocker)], "--out", "is a file, not a folder"))
     _refused([*iql, "--out", str(blocker / "sub")], "cannot create", "Not a directory")
+
+
+def test_two_collections_started_together_end_with_one_intact_dataset(tmp_path):
+    import minari
+
+    cmd = [sys.executable, "-c", "from grasp_twin.cli.main import app; app()", "collect", "--oracle", "pid", "--episodes", "8", "--steps",
+           "300", "--workers", "1", "--out", "grasp/race-v0", "--json"]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+             for _ in range(2)]
+    results = [(p.wait(timeout=120), *p.communicate()) for p in procs]
+    codes = sorted(r[0] for r in results)
+    assert codes in ([0, 0], [0, 2]), results  # both in turn, or one refused; neither crashed
+    for code, _, err in results:
+        if code == 2:
+            assert "being collected by another process" in err
+    ds = minari.load_dataset("grasp/race-v0")
+    assert ds.total_episodes == 8 and ds.total_steps == 8 * 300
