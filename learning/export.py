@@ -74,7 +74,7 @@ def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any
         sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
         got_onnx = sess.run(None, {"observation": obs})[0]
         checks = {"torchscript_max_diff_V": float(np.abs(got_ts - want).max()),
-                  "onnx_max_diff_V": float(np.abs(got_onnx - want).max()), "checked_observations": int(len(obs))}
+                  "onnx_max_diff_V": float(np.abs(got_onnx - want).max()), "checked_observations": len(obs)}
         if max(checks["torchscript_max_diff_V"], checks["onnx_max_diff_V"]) > 1e-4:
             raise AssertionError(f"exported policy differs from the trained model: {checks}")
         n = parameter_count(loaded)

@@ -181,6 +181,6 @@ def test_a_failed_build_leaves_the_previous_dataset_in_place():
         mp.setattr(minari, "create_dataset_from_buffers", broken)
         with pytest.raises(RuntimeError, match="disk full"):
             _collect("grasp/keep-v0", 2, 10)
-    eps, ident = load_episodes_of("grasp/keep-v0")
+    _, ident = load_episodes_of("grasp/keep-v0")
     assert ident["episodes"] == 1
     assert list(minari.list_local_datasets()) == ["grasp/keep-v0"]  # no staging folder is listed
