@@ -210,8 +210,8 @@ def test_an_output_folder_that_cannot_be_written_is_refused_before_training(tmp_
 def test_two_collections_started_together_end_with_one_intact_dataset(tmp_path):
     import minari
 
-    cmd = [sys.executable, "-c", "from grasp_twin.cli.main import app; app()", "collect", "--oracle", "pid", "--episodes", "8", "--steps",
-           "300", "--workers", "1", "--out", "grasp/race-v0", "--json"]
+    cmd = [sys.executable, "-c", "from grasp_twin.cli.main import app; app()", "collect", "--oracle", "pid",
+           "--episodes", "8", "--steps", "300", "--workers", "1", "--out", "grasp/race-v0", "--json"]
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
              for _ in range(2)]
     results = [(p.wait(timeout=120), *p.communicate()) for p in procs]
