@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Annotated, Any, NoReturn
 
 import typer
+from rich.markup import escape
 from rich.progress import Progress
 from rich.table import Table
 
@@ -232,10 +233,11 @@ def bench_policy_cmd(
     if as_json:
         _emit_json(res)
         return
-    table = Table(title=f"policy inference latency [ms per call], batch 1, one thread, {calls} calls; "
-                        f"{res['parameters']} parameters ({res['fp32_bytes'] / 1024:.0f} KiB FP32)")
+    # escaped: rich reads "[ms]" as a style tag and drops it, which hid the units before
+    table = Table(title=escape(f"policy inference latency per call [ms], batch 1, one thread, {calls} calls; "
+                               f"{res['parameters']} parameters ({res['fp32_bytes'] / 1024:.0f} KiB in FP32)"))
     for col in ("runtime", "p50 [ms]", "p99 [ms]"):
-        table.add_column(col, justify="right")
+        table.add_column(escape(col), justify="right")
     for name, r in res["runtimes"].items():
         table.add_row(name, f"{r['p50_ms']:.4f}", f"{r['p99_ms']:.4f}")
     console.print(table)

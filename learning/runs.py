@@ -85,10 +85,10 @@ def check_record(folder: Path, record: dict[str, Any], resuming: bool) -> None:
     if resuming:
         if not file.exists():
             raise RunError(f"{folder} holds a checkpoint without run.json (an older run); use a new run folder")
-        stored = json.loads(file.read_text())
-        if stored != json.loads(json.dumps(record)):
+        stored, now = json.loads(file.read_text()), json.loads(json.dumps(record))  # tuples as JSON lists
+        if stored != now:
             raise RunError(f"{folder} was trained with other settings or data "
-                           f"({describe_difference(stored, record)}); use a new run folder, or the same "
+                           f"({describe_difference(stored, now)}); use a new run folder, or the same "
                            "settings and dataset to resume")
         return
     folder.mkdir(parents=True, exist_ok=True)

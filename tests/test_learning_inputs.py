@@ -222,3 +222,13 @@ def test_two_collections_started_together_end_with_one_intact_dataset(tmp_path):
             assert "being collected by another process" in err
     ds = minari.load_dataset("grasp/race-v0")
     assert ds.total_episodes == 8 and ds.total_steps == 8 * 300
+
+
+def test_the_bench_policy_table_names_its_units():
+    if not (SHIPPED / "policy.pt").exists():
+        pytest.skip("no shipped policy in this checkout")
+    res = runner.invoke(app, ["bench", "policy", "--calls", "100"])
+    assert res.exit_code == 0, res.output
+    flat = " ".join(res.stdout.split())
+    assert "p50 [ms]" in flat and "p99 [ms]" in flat and "latency per call [ms]" in flat
+    assert "69634 parameters" in flat
