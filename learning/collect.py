@@ -83,6 +83,10 @@ class CollectConfig:
             overrides.setdefault("friction", EnvConfig().friction)
         return json.loads(json.dumps(asdict(settings_cls(**overrides)), default=str))
 
+    def legacy_config(self) -> dict[str, Any]:
+        """The ``config.json`` an older version wrote for this configuration (less the episode count)."""
+        return {k: v for k, v in asdict(self).items() if k != "episodes"}
+
     def identity(self) -> dict[str, Any]:
         """What makes two collections' episodes the same kind of data (all but the episode count)."""
         return {"env_id": ENV_ID, "entry_point": ENTRY_POINT,
@@ -162,7 +166,7 @@ def collect_episodes(cfg: CollectConfig, work: Path, workers: int | None = 1, ra
     Refused (:class:`DatasetError`) if ``work`` holds episodes of another configuration
     (:meth:`CollectConfig.identity`) or another process is collecting into it."""
     with collection_lock(work):
-        check_identity(work, cfg.identity())
+        check_identity(work, cfg.identity(), cfg.legacy_config())
         return _record_missing(cfg, work, workers, ray_address, progress)
 
 
@@ -174,7 +178,7 @@ def collect_dataset(dataset_id: str, cfg: CollectConfig, workers: int | None = 1
     it, or its episodes were recorded with another configuration."""
     work = episodes_folder(dataset_id)
     with collection_lock(work):
-        check_identity(work, cfg.identity())
+        check_identity(work, cfg.identity(), cfg.legacy_config())
         stats = _record_missing(cfg, work, workers, ray_address, progress)
         return stats, _build(dataset_id, cfg, work)
 
@@ -198,7 +202,7 @@ def code_version() -> str:
 def build_dataset(dataset_id: str, cfg: CollectConfig, work: Path):
     """The Minari dataset of every recorded episode, in seed order (replaces an older build)."""
     with collection_lock(work):
-        check_identity(work, cfg.identity())
+        check_identity(work, cfg.identity(), cfg.legacy_config())
         return _build(dataset_id, cfg, work)
 
 

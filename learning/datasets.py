@@ -81,9 +81,19 @@ def dataset_exists(dataset_id: str) -> bool:
 
 
 # --- the collection's identity and lock -------------------------------------------------
-def check_identity(work: Path, identity: dict[str, Any]) -> None:
-    """Record ``identity`` in ``work/collection.json``, or refuse if the folder holds another one."""
+def check_identity(work: Path, identity: dict[str, Any], legacy: dict[str, Any] | None = None) -> None:
+    """Record ``identity`` in ``work/collection.json``, or refuse if the folder holds another one.
+
+    A folder of an older version has ``config.json`` instead (the raw configuration, without
+    the episode count): if it equals ``legacy``, the collection is adopted and resumes."""
     file = work / "collection.json"
+    old = work / "config.json"
+    if not file.exists() and old.exists() and legacy is not None:
+        recorded = {k: v for k, v in json.loads(old.read_text()).items() if k != "episodes"}
+        if recorded != json.loads(json.dumps(legacy)):
+            raise DatasetError(f"{work.name} was collected with other settings "
+                               f"({describe_difference(recorded, legacy)}); use a new dataset id")
+        write_json_atomic(file, identity)
     if file.exists():
         stored = json.loads(file.read_text())
         if stored != identity:

@@ -184,3 +184,20 @@ def test_a_failed_build_leaves_the_previous_dataset_in_place():
     _, ident = load_episodes_of("grasp/keep-v0")
     assert ident["episodes"] == 1
     assert list(minari.list_local_datasets()) == ["grasp/keep-v0"]  # no staging folder is listed
+
+
+def test_a_collection_of_an_older_version_resumes_with_its_settings_and_refuses_others(tmp_path):
+    from dataclasses import asdict
+
+    from grasp_twin.learning.collect import collect_episodes
+    from grasp_twin.learning.datasets import DatasetError
+
+    cfg = CollectConfig(oracle="pid", episodes=2, max_steps=10)
+    work = tmp_path / "old"
+    collect_episodes(CollectConfig(oracle="pid", episodes=1, max_steps=10), work)
+    (work / "collection.json").unlink()  # as the older version left it: config.json only
+    (work / "config.json").write_text(json.dumps(asdict(cfg)))
+    with pytest.raises(DatasetError, match="max_steps: recorded 10, now 11"):
+        collect_episodes(CollectConfig(oracle="pid", episodes=2, max_steps=11), work)
+    assert collect_episodes(cfg, work)["recorded"] == 1
+    assert json.loads((work / "collection.json").read_text()) == cfg.identity()
