@@ -10,12 +10,12 @@ state dicts. The target policy and target Q functions are copied too (d3rlpy's
 
 The online loop is ours, so that it can resume exactly: the replay buffer starts with the
 offline dataset and grows by the online episodes; exploration is Gaussian noise in volts
-from the run's own generator; after each episode the learner and the buffer (pickled
-whole: weights, optimiser moments, counters, transitions), the random states and the
-evaluation history are checkpointed atomically, and a restart continues from the next
-episode. (Reloading weights alone into a fresh learner and rebuilding the buffer did not
-reproduce the run bit for bit; the whole objects do. That checkpoint is a pickle: a run
-folder you resume is trusted input, see :mod:`learning.runs`.) Every ``eval_every`` steps
+from the run's own generator; after each episode the learner (weights, optimiser moments,
+update count), the online episodes as arrays, the random states and the evaluation
+history are checkpointed atomically in a weights-only file, and a restart rebuilds the
+buffer (offline episodes, then the online ones in order) and continues from the next
+episode, bit for bit (tested; the update count matters: TD3 updates its actor every
+second update). Every ``eval_every`` steps
 the greedy policy runs on held-out references and the best model is kept in ``best.pt``
 (a weights-only learner file, what :func:`learning.runs.load_run` and export read).
 ``run.json`` records the settings, the offline dataset's identity and the IQL run; a
@@ -38,7 +38,7 @@ from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import setting, validate
 
 from .offline import _rng_state, _set_rng_state, dataset_record, quiet_d3rlpy
-from .runs import check_record, save_learner
+from .runs import check_record, load_learner, save_learner
 
 ONLINE_SEED_BASE = 10_000  # online episodes' references; collection uses 0…, evaluation 1000…
 SELECTION_SEEDS = (900, 901, 902)  # model selection during fine-tuning, held out from both
@@ -158,7 +158,6 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
 
     ``init`` describes the IQL run for the record (its folder and settings). A resume must
     have the settings, plant, dataset and ``init`` of ``out/run.json``; ``RunError`` otherwise.
-    The resume checkpoint is a pickle (learner and replay buffer): ``out`` is trusted input.
     """
     import d3rlpy
     import torch
@@ -182,14 +181,9 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
     check_record(out, record, resuming=ckpt.exists())
     state = {"step": 0, "episode": 0, "evals": [], "best": None}
     buffer = ReplayBuffer(InfiniteBuffer(), episodes=make_mdp(to_mdp_arrays(offline_episodes)).episodes)
+    n_offline = len(buffer.episodes)
     if ckpt.exists():
-        # the learner and the buffer are restored whole (pickled): weights, optimiser moments,
-        # counters and every transition, so the continuation is the uninterrupted run's.
-        # A pickle: the run folder being resumed is trusted input (learning.runs)
-        payload = torch.load(ckpt, weights_only=False)
-        td3, buffer, state = payload["algo"], payload["buffer"], payload["state"]
-        _set_rng_state(payload["rng"])
-        rng.bit_generator.state = payload["explore_rng"]
+        td3, buffer, state = _load_td3(ckpt, buffer, rng)
     t0, steps_here, episodes_here = time.perf_counter(), 0, 0
     if state["step"] == 0:  # the transferred policy is the first candidate for "best"
         ev = rollout_policy(td3.predict, p, SELECTION_SEEDS, settings.eval_steps)
@@ -221,7 +215,7 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
                 break
         state["episode"] += 1
         episodes_here += 1
-        _save_td3(td3, buffer, ckpt, state, rng)
+        _save_td3(td3, buffer, n_offline, ckpt, state, rng)
         if progress:
             progress(state["step"])
         if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
@@ -237,12 +231,35 @@ def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return (a["all_survived"], a["mean_return"]) > (b["all_survived"], b["mean_return"])
 
 
-def _save_td3(td3, buffer, path: Path, state, rng) -> None:
+def _save_td3(td3, buffer, n_offline: int, path: Path, state: dict[str, Any], rng: np.random.Generator) -> None:
+    """The learner (weights, optimiser moments, update count), the online episodes of the
+    buffer as arrays, the random states and the run's state, atomically, in a weights-only file."""
     import torch
 
-    from grasp_twin.model.atomic import atomic_path
+    online = [{"observations": torch.from_numpy(np.asarray(e.observations)),
+               "actions": torch.from_numpy(np.asarray(e.actions)), "rewards": torch.from_numpy(np.asarray(e.rewards)),
+               "terminated": bool(e.terminated)} for e in buffer.episodes[n_offline:]]
+    bits = rng.bit_generator.state
+    explore = {"bit_generator": bits["bit_generator"], "state": str(bits["state"]["state"]),
+               "inc": str(bits["state"]["inc"]), "has_uint32": int(bits["has_uint32"]),
+               "uinteger": int(bits["uinteger"])}  # 128-bit integers as text
+    save_learner(td3, path, grad_step=int(td3.grad_step), online=online, rng=_rng_state(), explore_rng=explore,
+                 state=state)
 
-    payload = {"algo": td3, "buffer": buffer, "rng": _rng_state(), "explore_rng": rng.bit_generator.state,
-               "state": state}
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+
+def _load_td3(path: Path, offline_buffer, rng: np.random.Generator):
+    """The learner, the buffer (offline episodes, then the online ones in their order) and the
+    run's state of a checkpoint; restores every random state."""
+    from d3rlpy.dataset import Episode, InfiniteBuffer, ReplayBuffer
+
+    td3, payload = load_learner(path)
+    td3.set_grad_step(payload["grad_step"])
+    online = [Episode(observations=e["observations"].numpy(), actions=e["actions"].numpy(),
+                      rewards=e["rewards"].numpy(), terminated=e["terminated"]) for e in payload["online"]]
+    buffer = ReplayBuffer(InfiniteBuffer(), episodes=list(offline_buffer.episodes) + online)
+    _set_rng_state(payload["rng"])
+    ex = payload["explore_rng"]
+    rng.bit_generator.state = {"bit_generator": ex["bit_generator"],
+                               "state": {"state": int(ex["state"]), "inc": int(ex["inc"])},
+                               "has_uint32": ex["has_uint32"], "uinteger": ex["uinteger"]}
+    return td3, buffer, payload["state"]

@@ -11,10 +11,11 @@ change its actions (the scalers used to be recomputed from the dataset at load).
 settings, and the dataset's identity (id, episode and transition counts, a SHA-256 of
 the episodes). A resumed run must match it; :func:`check_record` refuses otherwise.
 
-Trust: TD3's resume checkpoint (``td3/checkpoint.pt``) is a pickle of d3rlpy's learner
-and replay buffer, the one thing that restores the run bit for bit (d3rlpy's own ``.d3``
-files, not written here, are pickles too). Loading a pickle runs code from the file:
-treat run folders you resume as trusted input. :func:`load_run` reads only the safe formats.
+TD3's resume checkpoint is such a file too, with the online episodes as tensors. Every
+file of a run folder is read as JSON or with ``weights_only=True`` (which admits tensors,
+numbers, strings and plain containers, and refuses any other object), so loading a run
+runs no code from it. (d3rlpy's own ``.d3`` files, which this package neither writes nor
+reads, are full pickles: load those only from a source you trust.)
 """
 
 from __future__ import annotations

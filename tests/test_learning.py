@@ -123,9 +123,11 @@ def test_interrupted_training_ends_equal_to_an_uninterrupted_run(tmp_path):
     a = train_td3(full["algo"], eps, t, tmp_path / "td3_a")
     train_td3(full["algo"], eps, t, tmp_path / "td3_b", stop_after_episodes=1)
     b = train_td3(full["algo"], eps, t, tmp_path / "td3_b")
-    qa, qb = (r["algo"].impl.modules.q_funcs.state_dict() for r in (a, b))
-    pa, pb = (r["algo"].impl.modules.policy.state_dict() for r in (a, b))
-    assert all(torch.equal(qa[k], qb[k]) for k in qa) and all(torch.equal(pa[k], pb[k]) for k in pa)
+    for part in ("q_funcs", "policy", "targ_q_funcs", "targ_policy"):
+        sa, sb = (getattr(r["algo"].impl.modules, part).state_dict() for r in (a, b))
+        assert all(torch.equal(sa[k], sb[k]) for k in sa), part
+    assert a["algo"].grad_step == b["algo"].grad_step == 45
+    torch.load(tmp_path / "td3_b" / "checkpoint.pt", weights_only=True)  # no pickled objects
     assert os.path.exists(tmp_path / "td3_b" / "best.pt")
 
 
