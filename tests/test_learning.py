@@ -27,7 +27,7 @@ def _minari_home(tmp_path, monkeypatch):
 def _ok(args):
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output + repr(res.exception)
-    return res.output
+    return res.stdout  # warnings on stderr stay out of the JSON
 
 
 def _cfg(n=3, steps=40):
@@ -45,15 +45,29 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
     _ok(["train", "td3", "--init", str(iql_dir), "--steps", "60", "--out", str(td3_dir), "--set", "batch_size=64",
          "--set", "episode_steps=30", "--set", "eval_every=30", "--set", "eval_steps=20"])
     res = json.loads((td3_dir / "result.json").read_text())
-    assert res["steps"] == 60 and res["transfer"] == {"max_action_diff_V": 0.0, "max_q_diff": 0.0}
+    assert res["steps"] == 60 and res["transfer"] == {"max_action_diff_V": 0.0, "max_q_diff": 0.0,
+                                                      "max_target_action_diff": 0.0, "max_target_q_diff": 0.0}
     assert [e["step"] for e in res["evals"]] == [0, 30, 60]  # the transferred policy is evaluated first
     assert res["best"] in res["evals"]
     _ok(["export", "--run", str(td3_dir), "--out", str(pol), "--eval-seeds", "1000:1001", "--eval-steps", "20"])
     card = json.loads((pol / "card.json").read_text())
+    import torch
+
+    assert sum(p.numel() for p in torch.jit.load(str(pol / "policy.pt")).parameters()) == card["parameters"]
     # the paper's policy: ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
     assert card["parameters"] == 12 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 == 69634
     assert card["fp32_bytes"] == 4 * 69634
-    assert card["export_check"]["torchscript_max_diff_V"] < 1e-4 and card["export_check"]["onnx_max_diff_V"] < 1e-4
+    # the exported files against the trained model, here, not the card's own export check
+    import onnxruntime as ort
+
+    from grasp_twin.learning.datasets import load_episodes_of
+    from grasp_twin.learning.runs import load_run
+
+    obs = np.concatenate([e["observations"] for e in load_episodes_of("grasp/t-v0")[0]])
+    want = load_run(td3_dir).algo.predict(obs)
+    got_ts = torch.jit.load(str(pol / "policy.pt"))(torch.from_numpy(obs)).detach().numpy()
+    got_onnx = ort.InferenceSession(str(pol / "policy.onnx")).run(None, {"observation": obs})[0]
+    assert np.abs(got_ts - want).max() < 1e-5 and np.abs(got_onnx - want).max() < 1e-4
     assert card["evaluation"]["table"]["references"] == 1 and card["stage"] == "td3"
     ev = json.loads(_ok(["evaluate", "--controller", f"policy:{pol}", "--seeds", "1000:1001", "--steps", "20",
                          "--workers", "1", "--out", str(tmp_path / "ev"), "--json"]))
@@ -109,10 +123,12 @@ def test_interrupted_training_ends_equal_to_an_uninterrupted_run(tmp_path):
     a = train_td3(full["algo"], eps, t, tmp_path / "td3_a")
     train_td3(full["algo"], eps, t, tmp_path / "td3_b", stop_after_episodes=1)
     b = train_td3(full["algo"], eps, t, tmp_path / "td3_b")
-    qa, qb = (r["algo"].impl.modules.q_funcs.state_dict() for r in (a, b))
-    pa, pb = (r["algo"].impl.modules.policy.state_dict() for r in (a, b))
-    assert all(torch.equal(qa[k], qb[k]) for k in qa) and all(torch.equal(pa[k], pb[k]) for k in pa)
-    assert os.path.exists(tmp_path / "td3_b" / "best.d3")
+    for part in ("q_funcs", "policy", "targ_q_funcs", "targ_policy"):
+        sa, sb = (getattr(r["algo"].impl.modules, part).state_dict() for r in (a, b))
+        assert all(torch.equal(sa[k], sb[k]) for k in sa), part
+    assert a["algo"].grad_step == b["algo"].grad_step == 45
+    torch.load(tmp_path / "td3_b" / "checkpoint.pt", weights_only=True)  # no pickled objects
+    assert os.path.exists(tmp_path / "td3_b" / "best.pt")
 
 
 def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
@@ -120,8 +136,19 @@ def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
 
     if not (SHIPPED / "policy.pt").exists():
         pytest.skip("no shipped policy in this checkout")
+    import torch
+
     card = json.loads((SHIPPED / "card.json").read_text())
-    assert card["parameters"] <= 71_000 and card["export_check"]["onnx_max_diff_V"] < 1e-4
+    net = torch.jit.load(str(SHIPPED / "policy.pt"))
+    counted = sum(p.numel() for p in net.parameters())  # on the network, not the card's own claim
+    # the paper's policy has ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
+    assert counted == card["parameters"] == 12 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 <= 71_000
+    import onnxruntime as ort
+
+    obs = np.random.default_rng(0).normal(net.mean.numpy(), net.std.numpy(), (256, 12)).astype(np.float32)
+    got_ts = net(torch.from_numpy(obs)).detach().numpy()
+    got_onnx = ort.InferenceSession(str(SHIPPED / "policy.onnx")).run(None, {"observation": obs})[0]
+    assert np.abs(got_onnx - got_ts).max() < 1e-4 and np.abs(got_ts).max() <= 24.0  # the two formats agree
     ev = json.loads(_ok(["evaluate", "--controller", "policy", "--seeds", "1000:1001", "--steps", "300",
                          "--workers", "1", "--out", str(tmp_path), "--json"]))
     m = ev["per_reference"][0]
