@@ -29,3 +29,16 @@ def test_import_grasp_twin_registers_the_env(tmp_path):
                 "print(before, 'GraspForce-v0' in g.registry)", tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["False", "True"]
+
+
+def test_the_command_line_runs_blas_single_threaded(tmp_path):
+    # NumPy is loaded by `import grasp_twin` before the CLI can set OPENBLAS_NUM_THREADS: the CLI
+    # resizes the pools itself (threads gave the MPC's 10×10 solves a p99 of 8 ms instead of 0.4 ms)
+    import os
+
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    code = ("import grasp_twin.cli.app; from threadpoolctl import threadpool_info; "
+            "print(sorted({i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'}))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[1]"
