@@ -24,6 +24,10 @@ state untouched.
 
 ## Observation space
 
+Every entry is read by name from the sensors' measurement (:mod:`model.sensors`, ideal
+sensors here) and the reference; the env never builds an observation from the plant's
+state.
+
 ``Box(low, high, (n,), float32)``, bounded by the physical limits of ``model.names``.
 Variant ``"full"`` (default, n = 12):
 
@@ -54,15 +58,18 @@ evaluated after the action, at t + 1 ms; λ_F = 0.005 /N and λ_θ = 1 /rad by d
 
 ## Starting state
 
-The static equilibrium that holds F_ref at θ_g = θ_ref(0) (zero velocities, holding
-currents), with a fresh reference drawn from ``np_random`` (or given as
-``options={"reference": Reference}``).
+The static equilibrium of the episode's plant that holds F_ref at θ_g = θ_ref(0) (zero
+velocities, holding currents), with a fresh reference drawn from ``np_random`` (or given
+as ``options={"reference": Reference}``). ``options={"params": GraspParams | dict}`` runs
+this episode on a plant with those parameters (domain randomisation, mismatch studies);
+a reset without it returns to the env's own parameters. The action space stays the
+env's: a plant with another V_max saturates at its own.
 
 ## Episode end
 
 Terminated when |F_g − F_ref| > 2.5 N (grasp lost) or |θ_g| > 1.5 rad (the jaw at its
 mechanical stop, an addition to the paper: see ``EnvConfig.jaw_limit``); truncated after
-3000 steps (3 s).
+3000 steps (3 s). ``step`` after the episode ended raises ``RuntimeError`` (reset first).
 
 ## Info
 
