@@ -34,7 +34,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Literal
+from typing import Any, Literal, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -96,62 +96,15 @@ class GraspModel:
         self.nx, self.nu = len(self.states), len(self.inputs)
         self.x = ca.SX.sym("x", self.nx)
         self.u = ca.SX.sym("u", self.nu)
-        th_m1, w_m1, th_m2, w_m2, th_g, w_g, i1, i2 = ca.vertsplit(self.x)
         v = ca.fmin(ca.fmax(self.u, -p.V_max), p.V_max)  # actuator saturation (physics)
-
-        c_s = p.r_s / (p.gear_ratio * p.eta)
-        g = p.r_p / (2.0 * p.r_tip)
-        # A·z = b, z = [dω_g, dω_m1, dω_m2, F_s1, F_s2, F_g]
-        self.A = ca.DM([
-            [p.J_G, 0, 0, -p.r_p, p.r_p, 0],
-            [0, p.J_m, 0, c_s, 0, 0],
-            [0, 0, p.J_m, 0, c_s, 0],
-            [0, 0, 0, 1, 0, 0],
-            [0, 0, 0, 0, 1, 0],
-            [0, 0, 0, -g, -g, 1],
-        ])
-        self.inertias = ca.DM([p.J_G, p.J_m, p.J_m])
-        self.velocities = ca.vertcat(w_g, w_m1, w_m2)
-        tau_c = ca.DM([p.tau_c_g, p.tau_c_m, p.tau_c_m])
-
-        def b(tau_f: ca.SX) -> ca.SX:
-            return ca.vertcat(
-                -p.b_g * w_g - tau_f[0],
-                p.k_t * i1 - p.b_m * w_m1 - tau_f[1],
-                p.k_t * i2 - p.b_m * w_m2 - tau_f[2],
-                p.k_w * (p.r_s * th_m1 / p.gear_ratio - p.r_p * th_g),
-                p.k_w * (p.r_s * th_m2 / p.gear_ratio + p.r_p * th_g),
-                0,
-            )
-
-        A_sx = ca.sparsify(ca.SX(self.A))
-        # The model is affine in (x, v, τ_f): write it once with the friction torque as a
-        # symbol, then substitute the friction law.
         tau_sym = ca.SX.sym("tau_f", 3)
         v_sym = ca.SX.sym("v", self.nu)
-        z_of = ca.simplify(ca.solve(A_sx, b(tau_sym)))
-        xdot_of = ca.vertcat(
-            w_m1, z_of[1], w_m2, z_of[2], w_g, z_of[0],
-            (v_sym[0] - p.k_v * w_m1 - p.R * i1) / p.L,
-            (v_sym[1] - p.k_v * w_m2 - p.R * i2) / p.L,
-        )
-
-        law = self.options.friction
-        # τ_f = scale ∘ shape(x): the scale is folded into the substep's constants.
-        scale = tau_c if law in ("sign", "tanh") else ca.DM.ones(3)
-        if law == "sign":
-            shape = ca.sign(self.velocities)
-            tau_f = tau_c * shape
-        elif law == "tanh":
-            shape = ca.tanh(self.velocities / self.options.smoothing)
-            tau_f = tau_c * shape
-        elif law == "viscous":
-            shape = tau_f = ca.SX.zeros(3)
-        else:  # stick-slip: the torque that would stop the body within t_s, at most τ_c
-            acc_free = ca.substitute(z_of[:3], tau_sym, ca.SX.zeros(3))
-            want = self.inertias * acc_free + self.inertias * self.velocities / self.options.stick_time
-            want = _fold_affine(want, self.x, "stick-slip friction")
-            shape = tau_f = ca.fmin(ca.fmax(want, -tau_c), tau_c)
+        eqs = _equations(p, self.x, v_sym, tau_sym)
+        self.A = ca.DM(eqs.A_rows)
+        self.inertias, self.velocities = ca.DM(eqs.inertias), eqs.velocities
+        z_of, xdot_of = eqs.z_of, eqs.xdot_of
+        scale, shape, tau_f = _friction(self.options, eqs, tau_sym,
+                                        lambda e: _fold_affine(e, self.x, "stick-slip friction"), lambda e: e)
         self.friction_torque = tau_f
         subs = lambda e: ca.substitute(ca.substitute(e, tau_sym, tau_f), v_sym, v)  # noqa: E731
         self.z = subs(z_of)
@@ -220,6 +173,87 @@ class GraspModel:
     def grasp_force(self, x: np.ndarray) -> float:
         """F_g at state x [N]."""
         return float(self.outputs(np.asarray(x, dtype=float))[2])
+
+
+class _Equations(NamedTuple):
+    A_rows: list
+    """A of A·z = b, row by row (numbers, or symbols of the parameters)."""
+    inertias: list
+    """[J_G, J_m, J_m], the inertias of the three velocities [kg·m²]."""
+    tau_c: list
+    """[τ_c,g, τ_c,m, τ_c,m], the Coulomb torques on them [N·m]."""
+    velocities: ca.SX
+    """[ω_g, ω_m1, ω_m2] as entries of x [rad/s]."""
+    z_of: ca.SX
+    """z = A⁻¹·b(x, τ_f), τ_f a symbol."""
+    xdot_of: ca.SX
+    """ẋ(x, v, τ_f), v the applied (saturated) voltage and τ_f symbols."""
+
+
+def _equations(p: Any, x: ca.SX, v: ca.SX, tau: ca.SX) -> _Equations:
+    """The coupled form A·z = b(x, τ_f) and the electrical rows, written once.
+
+    ``p`` is a :class:`GraspParams` (numbers: the model's constants are folded) or an object
+    with the same attributes as CasADi symbols (the kernels' runtime coefficients,
+    :mod:`model.coefficients`); both take the same lines below.
+    """
+    th_m1, w_m1, th_m2, w_m2, th_g, w_g, i1, i2 = ca.vertsplit(x)
+    c_s = p.r_s / (p.gear_ratio * p.eta)
+    g = p.r_p / (2.0 * p.r_tip)
+    # A·z = b, z = [dω_g, dω_m1, dω_m2, F_s1, F_s2, F_g]
+    A_rows = [
+        [p.J_G, 0, 0, -p.r_p, p.r_p, 0],
+        [0, p.J_m, 0, c_s, 0, 0],
+        [0, 0, p.J_m, 0, c_s, 0],
+        [0, 0, 0, 1, 0, 0],
+        [0, 0, 0, 0, 1, 0],
+        [0, 0, 0, -g, -g, 1],
+    ]
+    b = ca.vertcat(
+        -p.b_g * w_g - tau[0],
+        p.k_t * i1 - p.b_m * w_m1 - tau[1],
+        p.k_t * i2 - p.b_m * w_m2 - tau[2],
+        p.k_w * (p.r_s * th_m1 / p.gear_ratio - p.r_p * th_g),
+        p.k_w * (p.r_s * th_m2 / p.gear_ratio + p.r_p * th_g),
+        0,
+    )
+    if isinstance(p, GraspParams):
+        A_sx = ca.sparsify(ca.SX(ca.DM(A_rows)))
+    else:  # symbolic entries; the zeros stay structural zeros
+        A_sx = ca.sparsify(ca.blockcat([[ca.SX(e) for e in row] for row in A_rows]))
+    # The model is affine in (x, v, τ_f): written with the friction torque as a symbol,
+    # the friction law is substituted afterwards.
+    z_of = ca.simplify(ca.solve(A_sx, b))
+    xdot_of = ca.vertcat(
+        w_m1, z_of[1], w_m2, z_of[2], w_g, z_of[0],
+        (v[0] - p.k_v * w_m1 - p.R * i1) / p.L,
+        (v[1] - p.k_v * w_m2 - p.R * i2) / p.L,
+    )
+    return _Equations(A_rows, [p.J_G, p.J_m, p.J_m], [p.tau_c_g, p.tau_c_m, p.tau_c_m],
+                      ca.vertcat(w_g, w_m1, w_m2), z_of, xdot_of)
+
+
+def _friction(options: ModelOptions, eqs: _Equations, tau: ca.SX, fold, bound) -> tuple:
+    """(scale, shape, τ_f) of the friction law, τ_f = scale ∘ shape(x); the scale is folded
+    into the substep's constants. ``fold`` writes the stick-slip law's affine torque with
+    numeric or runtime coefficients, ``bound`` its clip limits ±τ_c likewise."""
+    law = options.friction
+    tau_c = ca.vertcat(*eqs.tau_c)
+    scale = tau_c if law in ("sign", "tanh") else ca.DM.ones(3)
+    if law == "sign":
+        shape = ca.sign(eqs.velocities)
+        tau_f = tau_c * shape
+    elif law == "tanh":
+        shape = ca.tanh(eqs.velocities / options.smoothing)
+        tau_f = tau_c * shape
+    elif law == "viscous":
+        shape = tau_f = ca.SX.zeros(3)
+    else:  # stick-slip: the torque that would stop the body within t_s, at most τ_c
+        inertias = ca.vertcat(*eqs.inertias)
+        acc_free = ca.substitute(eqs.z_of[:3], tau, ca.SX.zeros(3))
+        want = fold(inertias * acc_free + inertias * eqs.velocities / options.stick_time)
+        shape = tau_f = ca.fmin(ca.fmax(want, bound(-tau_c)), bound(tau_c))
+    return scale, shape, tau_f
 
 
 def _fold_affine(expr: ca.SX, syms: ca.SX, what: str, tree: bool = True) -> ca.SX:
