@@ -41,11 +41,12 @@ def bench_sim(steps: int = 1000, batch: int = 64, repeats: int = 15, friction: s
     UB = eq.u + rng.normal(0.0, 1.0, (batch, 2))
     per: dict[str, float] = {}
 
+    # The kernels take the plant as data (the coefficient vector, or the model for casadi).
     def single(sim):
-        def run():
+        def run(c=sim._current):
             x = eq.x
             for k in range(steps):
-                x = sim._step(x, U[k])
+                x = sim._step(x, U[k], c)
         return run
 
     for name in ("numba", "c"):
@@ -53,13 +54,13 @@ def bench_sim(steps: int = 1000, batch: int = 64, repeats: int = 15, friction: s
             progress(name)
         sim = sims[name]
         per[name] = _median_time(single(sim), steps, repeats)
-        per[f"{name}_rollout"] = _median_time(lambda s=sim: s._rollout(eq.x, U), steps, repeats)
-        per[f"{name}_batch"] = _median_time(lambda s=sim: s._step_batch(X0, UB), batch, repeats)
+        per[f"{name}_rollout"] = _median_time(lambda s=sim: s._rollout(eq.x, U, s._current), steps, repeats)
+        per[f"{name}_batch"] = _median_time(lambda s=sim: s._step_batch(X0, UB, s._current), batch, repeats)
     if progress:
         progress("casadi")
     n_vm = max(steps // 20, 10)
     sim = sims["casadi"]
-    per["casadi"] = _median_time(lambda: sim._rollout(eq.x, U[:n_vm]), n_vm, max(repeats // 5, 3))
+    per["casadi"] = _median_time(lambda: sim._rollout(eq.x, U[:n_vm], sim._current), n_vm, max(repeats // 5, 3))
     per["c_batch"] = per.pop("c_batch")
     us = {k: v * 1e6 for k, v in per.items()}
     base = us["numba"]

@@ -1,11 +1,15 @@
-"""Compile-once cache for the generated simulators.
+"""Compile-once cache for the generated simulators, checked on every load.
 
-Each build lives in its own folder under the cache root (``$GRASP_CACHE_DIR``, default
-``~/.cache/grasp-twin``), named by the model key (parameter digest and options) and a
-hash of the generated source, the compiler flags and the CPU: a different model or
-parameter set never overwrites another build's files, and a second process loads the
-existing library without rebuilding. Files are written to a temporary name and renamed,
-so a crash or a concurrent build never leaves a half-written library behind.
+The generated code takes the plant as data (:mod:`model.coefficients`), so a build depends
+on the model's structure (:class:`ModelOptions`) alone: every parameter set of one
+structure shares one library. Each build lives in its own folder under the cache root
+(``$GRASP_CACHE_DIR``, default ``~/.cache/grasp-twin``), named by the options and a build
+key, a hash of the generated source, the compiler flags and the CPU. The key is embedded
+in what is built (``BUILD_KEY`` in the C extension and in the generated Numba module) and
+checked before a cached file is used: a stale, foreign, edited or garbage file is
+rebuilt, never loaded. Files are written to a temporary name and renamed
+(:mod:`model.atomic`), so a crash or a concurrent build never leaves a half-written
+library behind.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ from pathlib import Path
 from types import ModuleType
 
 from .atomic import atomic_path, write_text_atomic
-from .dynamics import GraspModel
+from .coefficients import kernel_forms
+from .dynamics import GraspModel, ModelOptions
 from .kernels import c_extension_source, c_header, c_source, numba_source
 
 # The kernel itself is C99 and warning-free under -Wall -Wextra -Werror (tests compile it
@@ -57,53 +62,90 @@ def _digest(*parts: str) -> str:
     return h.hexdigest()[:16]
 
 
-def write_c_sources(model: GraspModel, out: Path) -> list[Path]:
-    """Write ``grasp_twin.c`` and ``grasp_twin.h`` into ``out``."""
+def _options(of: GraspModel | ModelOptions | None) -> ModelOptions:
+    if of is None:
+        return ModelOptions()
+    return of.options if isinstance(of, GraspModel) else of
+
+
+def write_c_sources(of: GraspModel | ModelOptions | None, out: Path) -> list[Path]:
+    """Write ``grasp_twin.c`` and ``grasp_twin.h`` of the model's structure into ``out``."""
+    forms = kernel_forms(_options(of))
     out.mkdir(parents=True, exist_ok=True)
-    files = [(out / "grasp_twin.c", c_source(model)), (out / "grasp_twin.h", c_header(model, BLOCK))]
+    files = [(out / "grasp_twin.c", c_source(forms)), (out / "grasp_twin.h", c_header(forms, BLOCK))]
     for path, text in files:
         write_text_atomic(path, text)
     return [p for p, _ in files]
 
 
-def build_c(model: GraspModel) -> ModuleType:
-    """The compiled CPython module of the generated simulator, compiling it on first use."""
-    src, hdr, ext = c_source(model), c_header(model, BLOCK), c_extension_source()
+#: Extension modules loaded in this process, by library path (a path is loaded once).
+_LOADED: dict[str, ModuleType] = {}
+
+
+def _holds_key(path: Path, key: str) -> bool:
+    """Whether the file at ``path`` is the build with this key (checked without loading it)."""
+    try:
+        return key.encode() in path.read_bytes()
+    except OSError:
+        return False
+
+
+def build_c(of: GraspModel | ModelOptions | None = None) -> ModuleType:
+    """The compiled CPython module of the generated simulator of a structure (a model's
+    options), compiling it on first use, or when the cached library is not this build."""
+    options = _options(of)
+    forms = kernel_forms(options)
+    src, hdr = c_source(forms), c_header(forms, BLOCK)
     include = sysconfig.get_paths()["include"]
-    key = _digest(src, hdr, ext, " ".join(C_FLAGS), include, _cpu_tag())
-    folder = cache_root() / f"c-{model.key()}-{key}"
+    key = _digest(src, hdr, c_extension_source(""), " ".join(C_FLAGS), include, _cpu_tag())
+    folder = cache_root() / f"c-{options.key()}-{key}"
     lib = folder / ("grasp_twin_ext" + sysconfig.get_config_var("EXT_SUFFIX"))
-    if not lib.exists():
-        write_c_sources(model, folder)
-        write_text_atomic(folder / "grasp_twin_ext.c", ext)
+    if not _holds_key(lib, key):  # missing, stale, foreign or garbage: (re)build it
+        write_c_sources(options, folder)
+        write_text_atomic(folder / "grasp_twin_ext.c", c_extension_source(key))
         with atomic_path(lib) as tmp:
             cmd = ["gcc", *C_FLAGS, f"-I{include}", str(folder / "grasp_twin_ext.c"), "-o", str(tmp), "-lm"]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 raise RuntimeError(f"compiling the generated simulator failed ({' '.join(cmd)}):\n{proc.stderr}")
-    loader = ExtensionFileLoader("grasp_twin_ext", str(lib))
-    spec = importlib.util.spec_from_file_location("grasp_twin_ext", lib, loader=loader)
-    assert spec is not None
-    module = importlib.util.module_from_spec(spec)
-    loader.exec_module(module)
+    module = _LOADED.get(str(lib))
+    if module is None:
+        loader = ExtensionFileLoader("grasp_twin_ext", str(lib))
+        spec = importlib.util.spec_from_file_location("grasp_twin_ext", lib, loader=loader)
+        assert spec is not None
+        module = importlib.util.module_from_spec(spec)
+        loader.exec_module(module)
+    if getattr(module, "BUILD_KEY", None) != key:
+        raise RuntimeError(f"{lib} holds build {getattr(module, 'BUILD_KEY', None)!r}, not {key!r}; remove it")
+    _LOADED[str(lib)] = module
     return module
 
 
-def load_numba(model: GraspModel) -> ModuleType:
-    """The generated Numba module for ``model`` (source cached on disk so njit can cache too)."""
-    src = numba_source(model)
-    key = _digest(src, _cpu_tag())
-    name = f"grasp_numba_{key}"
-    if name in sys.modules:
-        return sys.modules[name]
-    folder = cache_root() / f"numba-{model.key()}-{key}"
+def load_numba(of: GraspModel | ModelOptions | None = None) -> ModuleType:
+    """The generated Numba module of a structure (source cached on disk so njit can cache
+    too); a cached file that is not exactly this build's source is rewritten first."""
+    forms = kernel_forms(_options(of))
+    key = _digest(numba_source(forms, ""), _cpu_tag())
+    src = numba_source(forms, key)
+    folder = cache_root() / f"numba-{_options(of).key()}-{key}"
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{name}.py"
-    if not path.exists():
+    path = folder / f"grasp_numba_{key}.py"
+    # one module name per file: a module is never imported twice under one name (Numba's
+    # dispatchers do not survive being dropped and re-created in one process)
+    name = f"grasp_numba_{key}_{_digest(str(path.resolve()))[:8]}"
+    try:
+        current = path.read_text()
+    except (OSError, UnicodeDecodeError):
+        current = None
+    if current != src:  # missing, stale, foreign or edited
         write_text_atomic(path, src)
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    sys.modules[name] = module
+    module = sys.modules.get(name)
+    if module is None:
+        spec = importlib.util.spec_from_file_location(name, path)
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        sys.modules[name] = module
+    if getattr(module, "BUILD_KEY", None) != key:
+        raise RuntimeError(f"{path} holds build {getattr(module, 'BUILD_KEY', None)!r}, not {key!r}")
     return module

@@ -1,22 +1,30 @@
 """Source code of the fast simulators, written from the symbolic model.
 
+The plant is data: every function takes the runtime coefficient vector ``c``
+(:mod:`model.coefficients`, ``GRASP_NC`` doubles computed from the parameters by
+``grasp_coefficients``), so one build serves every parameter set of its structure.
+
 :func:`c_source` is a self-contained C99 translation unit (only ``<math.h>``):
 
-* ``grasp_control_step(x, u, x_next)`` — one control period, ``GRASP_SUBSTEPS`` Euler
+* ``grasp_coefficients(p, c)`` — the coefficients of the parameters p[GRASP_NP];
+* ``grasp_control_step(c, x, u, x_next)`` — one control period, ``GRASP_SUBSTEPS`` Euler
   substeps with u held, state kept in registers;
-* ``grasp_rollout(x0, U, n, X)`` — n control steps, every state written;
-* ``grasp_step_batch(n, X, U, X_next, status)`` — n independent trajectories, laid out as
-  struct-of-arrays in blocks of ``GRASP_BLOCK`` so the compiler vectorises across them;
-* ``grasp_outputs(x, y)`` — tendon tensions and grasp force.
+* ``grasp_rollout(c, x0, U, n, X)`` — n control steps, every state written;
+* ``grasp_step_batch(c, c_stride, n, X, U, X_next, status)`` — n independent trajectories,
+  laid out as struct-of-arrays in blocks of ``GRASP_BLOCK`` so the compiler vectorises
+  across them; one plant (c_stride 0) or one per trajectory (c_stride GRASP_NC);
+* ``grasp_cost_batch(c, ...)`` — the receding-horizon cost of n voltage sequences;
+* ``grasp_outputs(c, x, y)`` — tendon tensions and grasp force.
 
-Each returns 0, or ``1 + step·GRASP_NX + i`` for the first state i that left its
+Each step returns 0, or ``1 + step·GRASP_NX + i`` for the first state i that left its
 physical bound (or became non-finite) at the end of control step ``step``.
 :func:`numba_source` is the same loop as Python for ``numba.njit(fastmath=True)``.
 """
 
 from __future__ import annotations
 
-from .dynamics import DT_SUBSTEP, SUBSTEPS, GraspModel
+from .coefficients import PARAM_NAMES, KernelForms
+from .dynamics import DT_SUBSTEP, SUBSTEPS
 from .emit import emit
 from .names import STATE_NAMES, STATES
 
@@ -27,22 +35,56 @@ def _indent(lines: list[str], n: int) -> str:
     return "\n".join(" " * n + line for line in lines)
 
 
-def c_source(model: GraspModel) -> str:
-    nx, nu = model.nx, model.nu
-    # One substep, reading scalars s<i>, u<i> and writing n<i>.
-    # The voltage saturation, once per control step.
-    sat, nws = emit(model.saturate, "c", lambda a, i: f"u[{i}]", lambda a, i: f"v{i}", prefix="q")
-    satb, _ = emit(model.saturate, "c", lambda a, i: f"U[j * GRASP_NU + {i}]", lambda a, i: f"v[{i}][b]",
-                   prefix="q")
+class _Refs:
+    """Input references of emitted code, recording which coefficients it reads."""
+
+    def __init__(self, *args: str) -> None:
+        self.args = args  # per argument: a format with {i}; "k{i}" for the coefficients
+        self.used: set[int] = set()
+
+    def __call__(self, a: int, i: int) -> str:
+        if self.args[a] == "k{i}":
+            self.used.add(i)
+        return self.args[a].format(i=i)
+
+
+def _loads(used: set[int], src: str, lang: str = "c") -> str:
+    """Local copies of the coefficients the code reads (unused ones would be warnings)."""
+    if not used:
+        return ""
+    if lang == "c":
+        return "const double " + ", ".join(f"k{i} = {src}[{i}]" for i in sorted(used)) + ";"
+    return "; ".join(f"k{i} = {src}[{i}]" for i in sorted(used))
+
+
+def _structure(forms: KernelForms) -> str:
+    o = forms.options
+    return f"friction {o.friction}, stick_time {o.stick_time!r}, smoothing {o.smoothing!r}"
+
+
+def c_source(forms: KernelForms) -> str:
+    nx, nu = len(STATES), 2
+    # Saturation, once per control step: one trajectory, and lane b of a block.
+    r_sat = _Refs("u[{i}]", "k{i}")
+    sat, nws = emit(forms.saturate, "c", r_sat, lambda a, i: f"v{i}", prefix="q")
+    r_satb = _Refs("U[j * GRASP_NU + {i}]", "k{i}")
+    satb, _ = emit(forms.saturate, "c", r_satb, lambda a, i: f"v[{i}][b]", prefix="q")
+    satp, _ = emit(forms.saturate, "c", _Refs("U[j * GRASP_NU + {i}]", "kk[{i}][b]"),
+                   lambda a, i: f"v[{i}][b]", prefix="q")
     # One substep, reading scalars s<i>, v<i> (saturated voltages) and writing n<i>.
-    sub, nw = emit(model.substep_saturated, "c", lambda a, i: f"s{i}" if a == 0 else f"v{i}",
-                   lambda a, i: f"n{i}")
-    # The same substep on lane b of a block.
-    subb, nwb = emit(model.substep_saturated_serial, "c", lambda a, i: f"s[{i}][b]" if a == 0 else f"v[{i}][b]",
-                     lambda a, i: f"t[{i}][b]")
-    outl, nwo = emit(model.outputs, "c", lambda a, i: f"x[{i}]", lambda a, i: f"y[{i}]")
+    r_sub = _Refs("s{i}", "v{i}", "k{i}")
+    sub, nw = emit(forms.substep, "c", r_sub, lambda a, i: f"n{i}")
+    # The same substep on lane b of a block: one plant (k<i>), or one per lane (kk[i][b]).
+    r_subb = _Refs("s[{i}][b]", "v[{i}][b]", "k{i}")
+    subb, nwb = emit(forms.substep_serial, "c", r_subb, lambda a, i: f"t[{i}][b]")
+    subp, _ = emit(forms.substep_serial, "c", _Refs("s[{i}][b]", "v[{i}][b]", "kk[{i}][b]"),
+                   lambda a, i: f"t[{i}][b]")
+    r_out = _Refs("x[{i}]", "k{i}")
+    outl, nwo = emit(forms.outputs, "c", r_out, lambda a, i: f"y[{i}]")
     # Grasp force of lane b of the block's new state, for the cost.
-    fgl, nwf = emit(model.grasp_force_fn, "c", lambda a, i: f"t[{i}][b]", lambda a, i: "fg", prefix="f")
+    r_fg = _Refs("t[{i}][b]", "k{i}")
+    fgl, nwf = emit(forms.grasp_force, "c", r_fg, lambda a, i: "fg", prefix="f")
+    coef, nwc = emit(forms.coefficients, "c", lambda a, i: f"p[{i}]", lambda a, i: f"c[{i}]", prefix="r")
     decl = lambda n, w="w": "double " + ", ".join(f"{w}{i}" for i in range(n)) + ";"  # noqa: E731
     svars = ", ".join(f"s{i} = x0[{i}]" for i in range(nx))
     nvars = ", ".join(f"n{i}" for i in range(nx))
@@ -51,9 +93,11 @@ def c_source(model: GraspModel) -> str:
     store = " ".join(f"x1[{i}] = s{i};" for i in range(nx))
     bounds = ", ".join(f"{s.bound:.17g}" for s in STATES)
     names = ", ".join(s.name for s in STATES)
-    return f"""/* Generated by model.kernels from the CasADi model {model.key()}. Do not edit.
+    cost_used = r_satb.used | r_subb.used | r_fg.used
+    return f"""/* Generated by model.kernels from the CasADi model ({_structure(forms)}). Do not edit.
  * State x = [{names}] (SI units), input u = [V_1, V_2] [V].
- * One control step = {SUBSTEPS} explicit Euler substeps of {DT_SUBSTEP!r} s, u held. */
+ * One control step = {SUBSTEPS} explicit Euler substeps of {DT_SUBSTEP!r} s, u held.
+ * The plant is the coefficient vector c[GRASP_NC] (see grasp_twin.h). */
 #include <math.h>
 #include "grasp_twin.h"
 
@@ -66,7 +110,13 @@ static int grasp_check(const double *x) {{
     return 0;
 }}
 
-int grasp_control_step(const double *x0, const double *u, double *x1) {{
+void grasp_coefficients(const double *p, double *c) {{
+    {decl(nwc, "r")}
+{_indent(coef, 4)}
+}}
+
+int grasp_control_step(const double *c, const double *x0, const double *u, double *x1) {{
+    {_loads(r_sat.used | r_sub.used, "c")}
     double {svars};
     double {vvars};
     double {nvars};
@@ -81,16 +131,18 @@ int grasp_control_step(const double *x0, const double *u, double *x1) {{
     return grasp_check(x1);
 }}
 
-int grasp_rollout(const double *x0, const double *U, int n, double *X) {{
+int grasp_rollout(const double *c, const double *x0, const double *U, int n, double *X) {{
     for (int i = 0; i < GRASP_NX; ++i) X[i] = x0[i];
     for (int k = 0; k < n; ++k) {{
-        int bad = grasp_control_step(X + k * GRASP_NX, U + k * GRASP_NU, X + (k + 1) * GRASP_NX);
+        int bad = grasp_control_step(c, X + k * GRASP_NX, U + k * GRASP_NU, X + (k + 1) * GRASP_NX);
         if (bad) return k * GRASP_NX + bad;
     }}
     return 0;
 }}
 
-static void grasp_block(double s[GRASP_NX][GRASP_BLOCK], const double v[GRASP_NU][GRASP_BLOCK]) {{
+/* One plant for the whole block: its coefficients are scalars (broadcast). */
+static void grasp_block(const double *c, double s[GRASP_NX][GRASP_BLOCK], const double v[GRASP_NU][GRASP_BLOCK]) {{
+    {_loads(r_subb.used, "c")}
     double t[GRASP_NX][GRASP_BLOCK];
     for (int k = 0; k < GRASP_SUBSTEPS; ++k) {{
         for (int b = 0; b < GRASP_BLOCK; ++b) {{
@@ -102,17 +154,39 @@ static void grasp_block(double s[GRASP_NX][GRASP_BLOCK], const double v[GRASP_NU
     }}
 }}
 
-int grasp_step_batch(int n, const double *X0, const double *U, double *X1, int *status) {{
+/* One plant per lane: coefficients laid out like the states, kk[coefficient][lane]. */
+static void grasp_block_plants(const double kk[GRASP_NC][GRASP_BLOCK], double s[GRASP_NX][GRASP_BLOCK],
+                               const double v[GRASP_NU][GRASP_BLOCK]) {{
+    double t[GRASP_NX][GRASP_BLOCK];
+    for (int k = 0; k < GRASP_SUBSTEPS; ++k) {{
+        for (int b = 0; b < GRASP_BLOCK; ++b) {{
+            {decl(nwb)}
+{_indent(subp, 12)}
+        }}
+        for (int i = 0; i < GRASP_NX; ++i)
+            for (int b = 0; b < GRASP_BLOCK; ++b) s[i][b] = t[i][b];
+    }}
+}}
+
+int grasp_step_batch(const double *c, int c_stride, int n, const double *X0, const double *U, double *X1,
+                     int *status) {{
     int bad_count = 0;
+    {_loads(r_satb.used, "c")}
     for (int j0 = 0; j0 < n; j0 += GRASP_BLOCK) {{
-        double s[GRASP_NX][GRASP_BLOCK], v[GRASP_NU][GRASP_BLOCK];
+        double s[GRASP_NX][GRASP_BLOCK], v[GRASP_NU][GRASP_BLOCK], kk[GRASP_NC][GRASP_BLOCK];
         for (int b = 0; b < GRASP_BLOCK; ++b) {{
             int j = (j0 + b < n) ? j0 + b : n - 1; /* pad the last block with a copy */
             {decl(nws, "q")}
             for (int i = 0; i < GRASP_NX; ++i) s[i][b] = X0[j * GRASP_NX + i];
-{_indent(satb, 12)}
+            if (c_stride == 0) {{
+{_indent(satb, 16)}
+            }} else {{
+                for (int i = 0; i < GRASP_NC; ++i) kk[i][b] = c[j * c_stride + i];
+{_indent(satp, 16)}
+            }}
         }}
-        grasp_block(s, v);
+        if (c_stride == 0) grasp_block(c, s, v);
+        else grasp_block_plants(kk, s, v);
         for (int b = 0; b < GRASP_BLOCK && j0 + b < n; ++b) {{
             int j = j0 + b;
             for (int i = 0; i < GRASP_NX; ++i) X1[j * GRASP_NX + i] = s[i][b];
@@ -125,9 +199,12 @@ int grasp_step_batch(int n, const double *X0, const double *U, double *X1, int *
 
 /* Cost of n voltage sequences U[n][H][GRASP_NU] from the same x0: the sum over every substep of
  * w_theta·|theta_g − ref| + w_F·|F_g − F_ref|, ref[H·GRASP_SUBSTEPS] the reference at each
- * substep's end. Non-finite final states give cost = +inf and are counted in the return value. */
-int grasp_cost_batch(int n, int H, const double *x0, const double *U, const double *ref,
-                     double w_theta, double w_F, double F_ref, double *cost) {{
+ * substep's end, F_ref = c[GRASP_C_F_REF]. Non-finite final states give cost = +inf and are
+ * counted in the return value. */
+int grasp_cost_batch(const double *c, int n, int H, const double *x0, const double *U, const double *ref,
+                     double w_theta, double w_F, double *cost) {{
+    {_loads(cost_used, "c")}
+    const double F_ref = c[GRASP_C_F_REF];
     int bad_count = 0;
     for (int j0 = 0; j0 < n; j0 += GRASP_BLOCK) {{
         double s[GRASP_NX][GRASP_BLOCK], v[GRASP_NU][GRASP_BLOCK], t[GRASP_NX][GRASP_BLOCK], acc[GRASP_BLOCK];
@@ -166,63 +243,86 @@ int grasp_cost_batch(int n, int H, const double *x0, const double *U, const doub
     return bad_count;
 }}
 
-void grasp_outputs(const double *x, double *y) {{
+void grasp_outputs(const double *c, const double *x, double *y) {{
+    {_loads(r_out.used, "c")}
     {decl(nwo)}
 {_indent(outl, 4)}
 }}
 """
 
 
-def c_header(model: GraspModel, block: int = 8) -> str:
-    ny = model.outputs.size1_out(0)
-    return f"""/* Generated by model.kernels from the CasADi model {model.key()}. Do not edit. */
+def c_header(forms: KernelForms, block: int = 8) -> str:
+    ny = forms.outputs.size1_out(0)
+    coef_doc = "\n".join(f" *   c[{k:2d}]  {name}" for k, name in enumerate(forms.names))
+    param_doc = ", ".join(PARAM_NAMES)
+    return f"""/* Generated by model.kernels from the CasADi model ({_structure(forms)}). Do not edit. */
 #ifndef GRASP_TWIN_H
 #define GRASP_TWIN_H
 
-#define GRASP_NX {model.nx}        /* states: {', '.join(s.name for s in STATES)} */
-#define GRASP_NU {model.nu}        /* inputs: V_1, V_2 [V] */
+#define GRASP_NX {len(STATES)}        /* states: {', '.join(s.name for s in STATES)} */
+#define GRASP_NU 2        /* inputs: V_1, V_2 [V] */
 #define GRASP_NY {ny}        /* outputs: F_s1, F_s2, F_g [N] */
+#define GRASP_NP {forms.np}       /* physical parameters, SI units: {param_doc} */
+#define GRASP_NC {forms.nc}       /* runtime coefficients of the plant (below) */
+#define GRASP_C_F_REF {forms.f_ref}  /* index of F_ref [N] in c */
 #define GRASP_SUBSTEPS {SUBSTEPS}  /* Euler substeps per control step */
 #define GRASP_DT {DT_SUBSTEP!r}  /* substep [s] */
 #define GRASP_BLOCK {block}      /* trajectories per vectorised block */
 
+/* The plant as data: c[GRASP_NC], the parameter-dependent entries of the folded Euler substep
+ * x+ = M·x + N·v + G·phi(x) + c0 and of the outputs, the saturation and F_ref:
+{coef_doc}
+ * Fill it with grasp_coefficients from the GRASP_NP physical parameters. */
+void grasp_coefficients(const double *p, double *c);
 /* One control step (1 ms): x_next from x and u held. Returns 0, or 1 + index of a diverged state. */
-int grasp_control_step(const double *x, const double *u, double *x_next);
+int grasp_control_step(const double *c, const double *x, const double *u, double *x_next);
 /* n control steps from x0 with U[n][GRASP_NU]; X[n + 1][GRASP_NX]. Returns 0 or 1 + step*GRASP_NX + state. */
-int grasp_rollout(const double *x0, const double *U, int n, double *X);
-/* n trajectories, one control step each; status[j] as grasp_control_step's. Returns how many diverged. */
-int grasp_step_batch(int n, const double *X, const double *U, double *X_next, int *status);
+int grasp_rollout(const double *c, const double *x0, const double *U, int n, double *X);
+/* n trajectories, one control step each; status[j] as grasp_control_step's. Returns how many diverged.
+ * c_stride 0: one plant c[GRASP_NC] for all; c_stride GRASP_NC: c[n][GRASP_NC], one per trajectory. */
+int grasp_step_batch(const double *c, int c_stride, int n, const double *X, const double *U, double *X_next,
+                     int *status);
 /* Cost of n voltage sequences over H control steps (see grasp_twin.c). Returns how many diverged. */
-int grasp_cost_batch(int n, int H, const double *x0, const double *U, const double *ref,
-                     double w_theta, double w_F, double F_ref, double *cost);
+int grasp_cost_batch(const double *c, int n, int H, const double *x0, const double *U, const double *ref,
+                     double w_theta, double w_F, double *cost);
 /* y = [F_s1, F_s2, F_g] at x. */
-void grasp_outputs(const double *x, double *y);
+void grasp_outputs(const double *c, const double *x, double *y);
 
 #endif
 """
 
 
-def numba_source(model: GraspModel) -> str:
-    nx = model.nx
-    sat, _ = emit(model.saturate, "py", lambda a, i: f"u[{i}]", lambda a, i: f"v{i}", prefix="q")
-    sub, _ = emit(model.substep_saturated, "py", lambda a, i: f"s{i}" if a == 0 else f"v{i}",
-                  lambda a, i: f"n{i}")
-    outl, _ = emit(model.outputs, "py", lambda a, i: f"x[{i}]", lambda a, i: f"y[{i}]")
-    satj, _ = emit(model.saturate, "py", lambda a, i: f"U[j, h, {i}]", lambda a, i: f"v{i}", prefix="q")
-    fgl, _ = emit(model.grasp_force_fn, "py", lambda a, i: f"s{i}", lambda a, i: "fg", prefix="f")
+def numba_source(forms: KernelForms, build_key: str) -> str:
+    nx = len(STATES)
+    r_sat = _Refs("u[{i}]", "k{i}")
+    sat, _ = emit(forms.saturate, "py", r_sat, lambda a, i: f"v{i}", prefix="q")
+    r_sub = _Refs("s{i}", "v{i}", "k{i}")
+    sub, _ = emit(forms.substep, "py", r_sub, lambda a, i: f"n{i}")
+    r_out = _Refs("x[{i}]", "k{i}")
+    outl, _ = emit(forms.outputs, "py", r_out, lambda a, i: f"y[{i}]")
+    r_satj = _Refs("U[j, h, {i}]", "k{i}")
+    satj, _ = emit(forms.saturate, "py", r_satj, lambda a, i: f"v{i}", prefix="q")
+    r_fg = _Refs("s{i}", "k{i}")
+    fgl, _ = emit(forms.grasp_force, "py", r_fg, lambda a, i: "fg", prefix="f")
     load_x0 = "\n".join(f"        s{i} = x0[{i}]" for i in range(nx))
     load = "\n".join(f"    s{i} = x[{i}]" for i in range(nx))
     copy_back = "\n".join(f"        s{i} = n{i}" for i in range(nx))
     store = "\n".join(f"    out[{i}] = s{i}" for i in range(nx))
-    return f'''"""Generated by model.kernels from the CasADi model {model.key()}. Do not edit."""
+    return f'''"""Generated by model.kernels from the CasADi model ({_structure(forms)}). Do not edit.
+
+Every function takes the plant as its first argument, the coefficient vector c (model.coefficients).
+"""
 import numpy as np
 from numba import njit
 
+BUILD_KEY = "{build_key}"
+NC = {forms.nc}
 SUBSTEPS = {SUBSTEPS}
 
 
 @njit(fastmath=True, cache=True)
-def control_step(x, u, out):
+def control_step(c, x, u, out):
+    {_loads(r_sat.used | r_sub.used, "c", "py")}
 {load}
 {_indent(sat, 4)}
     for _k in range(SUBSTEPS):
@@ -232,20 +332,28 @@ def control_step(x, u, out):
 
 
 @njit(fastmath=True, cache=True)
-def rollout(x0, U, X):
+def rollout(c, x0, U, X):
     X[0, :] = x0
     for k in range(U.shape[0]):
-        control_step(X[k], U[k], X[k + 1])
+        control_step(c, X[k], U[k], X[k + 1])
 
 
 @njit(fastmath=True, cache=True)
-def step_batch(X, U, out):
+def step_batch(c, X, U, out):
     for j in range(X.shape[0]):
-        control_step(X[j], U[j], out[j])
+        control_step(c, X[j], U[j], out[j])
 
 
 @njit(fastmath=True, cache=True)
-def cost_batch(x0, U, ref, w_theta, w_F, F_ref, cost):
+def step_batch_plants(C, X, U, out):
+    for j in range(X.shape[0]):
+        control_step(C[j], X[j], U[j], out[j])
+
+
+@njit(fastmath=True, cache=True)
+def cost_batch(c, x0, U, ref, w_theta, w_F, cost):
+    {_loads(r_satj.used | r_sub.used | r_fg.used, "c", "py")}
+    F_ref = c[{forms.f_ref}]
     for j in range(U.shape[0]):
 {load_x0}
         acc = 0.0
@@ -260,17 +368,23 @@ def cost_batch(x0, U, ref, w_theta, w_F, F_ref, cost):
 
 
 @njit(fastmath=True, cache=True)
-def outputs(x, y):
+def outputs(c, x, y):
+    {_loads(r_out.used, "c", "py")}
 {_indent(outl, 4)}
 '''
 
 
-def c_extension_source() -> str:
-    """A CPython module around ``grasp_twin.c``: calling it costs ~0.1 µs, where ctypes costs µs."""
+def c_extension_source(build_key: str) -> str:
+    """A CPython module around ``grasp_twin.c``: calling it costs ~0.1 µs, where ctypes costs µs.
+
+    ``build_key`` is embedded as the module's ``BUILD_KEY``, compared on load (model.build).
+    """
     return r"""/* Generated by model.kernels: CPython binding of grasp_twin.c. Do not edit. */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include "grasp_twin.c"
+
+#define GRASP_BUILD_KEY "@BUILD_KEY@"
 
 static int arg(PyObject *o, Py_buffer *b, Py_ssize_t n_doubles, int writable, const char *name) {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
@@ -285,93 +399,124 @@ static int arg(PyObject *o, Py_buffer *b, Py_ssize_t n_doubles, int writable, co
 
 static PyObject *py_step(PyObject *self, PyObject *const *a, Py_ssize_t n) {
     (void)self;
-    Py_buffer x, u, o;
-    if (n != 3) { PyErr_SetString(PyExc_TypeError, "step(x, u, out)"); return NULL; }
-    if (arg(a[0], &x, GRASP_NX, 0, "x") < 0) return NULL;
-    if (arg(a[1], &u, GRASP_NU, 0, "u") < 0) { PyBuffer_Release(&x); return NULL; }
-    if (arg(a[2], &o, GRASP_NX, 1, "out") < 0) { PyBuffer_Release(&x); PyBuffer_Release(&u); return NULL; }
-    int r = grasp_control_step((const double *)x.buf, (const double *)u.buf, (double *)o.buf);
-    PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&o);
+    Py_buffer c, x, u, o;
+    if (n != 4) { PyErr_SetString(PyExc_TypeError, "step(c, x, u, out)"); return NULL; }
+    if (arg(a[0], &c, GRASP_NC, 0, "c") < 0) return NULL;
+    if (arg(a[1], &x, GRASP_NX, 0, "x") < 0) { PyBuffer_Release(&c); return NULL; }
+    if (arg(a[2], &u, GRASP_NU, 0, "u") < 0) { PyBuffer_Release(&c); PyBuffer_Release(&x); return NULL; }
+    if (arg(a[3], &o, GRASP_NX, 1, "out") < 0) {
+        PyBuffer_Release(&c); PyBuffer_Release(&x); PyBuffer_Release(&u); return NULL;
+    }
+    int r = grasp_control_step((const double *)c.buf, (const double *)x.buf, (const double *)u.buf, (double *)o.buf);
+    PyBuffer_Release(&c); PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&o);
     return PyLong_FromLong(r);
 }
 
 static PyObject *py_rollout(PyObject *self, PyObject *const *a, Py_ssize_t n) {
     (void)self;
-    Py_buffer x, u, o;
-    if (n != 3) { PyErr_SetString(PyExc_TypeError, "rollout(x0, U, X)"); return NULL; }
-    if (arg(a[0], &x, GRASP_NX, 0, "x0") < 0) return NULL;
-    if (arg(a[1], &u, 0, 0, "U") < 0) { PyBuffer_Release(&x); return NULL; }
+    Py_buffer c, x, u, o;
+    if (n != 4) { PyErr_SetString(PyExc_TypeError, "rollout(c, x0, U, X)"); return NULL; }
+    if (arg(a[0], &c, GRASP_NC, 0, "c") < 0) return NULL;
+    if (arg(a[1], &x, GRASP_NX, 0, "x0") < 0) { PyBuffer_Release(&c); return NULL; }
+    if (arg(a[2], &u, 0, 0, "U") < 0) { PyBuffer_Release(&c); PyBuffer_Release(&x); return NULL; }
     Py_ssize_t steps = u.len / (8 * GRASP_NU);
-    if (arg(a[2], &o, (steps + 1) * GRASP_NX, 1, "X") < 0) { PyBuffer_Release(&x); PyBuffer_Release(&u); return NULL; }
-    int r = grasp_rollout((const double *)x.buf, (const double *)u.buf, (int)steps, (double *)o.buf);
-    PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&o);
+    if (arg(a[3], &o, (steps + 1) * GRASP_NX, 1, "X") < 0) {
+        PyBuffer_Release(&c); PyBuffer_Release(&x); PyBuffer_Release(&u); return NULL;
+    }
+    int r = grasp_rollout((const double *)c.buf, (const double *)x.buf, (const double *)u.buf, (int)steps,
+                          (double *)o.buf);
+    PyBuffer_Release(&c); PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&o);
     return PyLong_FromLong(r);
 }
 
+/* c holds GRASP_NC values (one plant for all) or len(X) x GRASP_NC (one per trajectory). */
 static PyObject *py_step_batch(PyObject *self, PyObject *const *a, Py_ssize_t n) {
     (void)self;
-    Py_buffer x, u, o, s;
-    if (n != 4) { PyErr_SetString(PyExc_TypeError, "step_batch(X, U, out, status)"); return NULL; }
-    if (arg(a[0], &x, 0, 0, "X") < 0) return NULL;
+    Py_buffer c, x, u, o, s;
+    if (n != 5) { PyErr_SetString(PyExc_TypeError, "step_batch(c, X, U, out, status)"); return NULL; }
+    if (arg(a[1], &x, 0, 0, "X") < 0) return NULL;
     Py_ssize_t m = x.len / (8 * GRASP_NX);
-    if (arg(a[1], &u, m * GRASP_NU, 0, "U") < 0) { PyBuffer_Release(&x); return NULL; }
-    if (arg(a[2], &o, m * GRASP_NX, 1, "out") < 0) { PyBuffer_Release(&x); PyBuffer_Release(&u); return NULL; }
-    if (PyObject_GetBuffer(a[3], &s, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0 || s.len < m * (Py_ssize_t)sizeof(int)) {
-        if (!PyErr_Occurred()) { PyBuffer_Release(&s); PyErr_SetString(PyExc_ValueError, "status: need an intc buffer"); }
-        PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&o); return NULL;
+    if (arg(a[0], &c, GRASP_NC, 0, "c") < 0) { PyBuffer_Release(&x); return NULL; }
+    int stride = c.len == 8 * GRASP_NC ? 0 : GRASP_NC;
+    if (stride && c.len != 8 * GRASP_NC * m) {
+        PyBuffer_Release(&x); PyBuffer_Release(&c);
+        PyErr_Format(PyExc_ValueError, "c: need %d coefficients, or %zd rows of %d (one per trajectory)",
+                     GRASP_NC, m, GRASP_NC);
+        return NULL;
     }
-    int r = grasp_step_batch((int)m, (const double *)x.buf, (const double *)u.buf, (double *)o.buf, (int *)s.buf);
-    PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&o); PyBuffer_Release(&s);
+    if (arg(a[2], &u, m * GRASP_NU, 0, "U") < 0) { PyBuffer_Release(&x); PyBuffer_Release(&c); return NULL; }
+    if (arg(a[3], &o, m * GRASP_NX, 1, "out") < 0) {
+        PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
+    }
+    if (PyObject_GetBuffer(a[4], &s, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0 || s.len < m * (Py_ssize_t)sizeof(int)) {
+        if (!PyErr_Occurred()) { PyBuffer_Release(&s); PyErr_SetString(PyExc_ValueError, "status: need an intc buffer"); }
+        PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); PyBuffer_Release(&o); return NULL;
+    }
+    int r = grasp_step_batch((const double *)c.buf, stride, (int)m, (const double *)x.buf, (const double *)u.buf,
+                             (double *)o.buf, (int *)s.buf);
+    PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); PyBuffer_Release(&o); PyBuffer_Release(&s);
     return PyLong_FromLong(r);
 }
 
 static PyObject *py_cost_batch(PyObject *self, PyObject *const *a, Py_ssize_t n) {
     (void)self;
-    Py_buffer x, u, r, c;
-    if (n != 7) { PyErr_SetString(PyExc_TypeError, "cost_batch(x0, U, ref, w_theta, w_F, F_ref, cost)"); return NULL; }
-    double w_theta = PyFloat_AsDouble(a[3]), w_F = PyFloat_AsDouble(a[4]), F_ref = PyFloat_AsDouble(a[5]);
+    Py_buffer k, x, u, r, c;
+    if (n != 7) { PyErr_SetString(PyExc_TypeError, "cost_batch(c, x0, U, ref, w_theta, w_F, cost)"); return NULL; }
+    double w_theta = PyFloat_AsDouble(a[4]), w_F = PyFloat_AsDouble(a[5]);
     if (PyErr_Occurred()) return NULL;
-    if (arg(a[0], &x, GRASP_NX, 0, "x0") < 0) return NULL;
-    if (arg(a[6], &c, 0, 1, "cost") < 0) { PyBuffer_Release(&x); return NULL; }
+    if (arg(a[0], &k, GRASP_NC, 0, "c") < 0) return NULL;
+    if (arg(a[1], &x, GRASP_NX, 0, "x0") < 0) { PyBuffer_Release(&k); return NULL; }
+    if (arg(a[6], &c, 0, 1, "cost") < 0) { PyBuffer_Release(&k); PyBuffer_Release(&x); return NULL; }
     Py_ssize_t m = c.len / 8;
-    if (arg(a[1], &u, 0, 0, "U") < 0) { PyBuffer_Release(&x); PyBuffer_Release(&c); return NULL; }
+    if (arg(a[2], &u, 0, 0, "U") < 0) { PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&c); return NULL; }
     Py_ssize_t H = m > 0 ? u.len / (8 * GRASP_NU * m) : 0;
     if (H < 1 || u.len != 8 * GRASP_NU * m * H) {
         PyErr_SetString(PyExc_ValueError, "U must hold len(cost) x H x GRASP_NU values");
-        PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
+        PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
     }
-    if (arg(a[2], &r, H * GRASP_SUBSTEPS, 0, "ref") < 0) {
-        PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
+    if (arg(a[3], &r, H * GRASP_SUBSTEPS, 0, "ref") < 0) {
+        PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
     }
-    int bad = grasp_cost_batch((int)m, (int)H, (const double *)x.buf, (const double *)u.buf, (const double *)r.buf,
-                               w_theta, w_F, F_ref, (double *)c.buf);
-    PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&r); PyBuffer_Release(&c);
+    int bad = grasp_cost_batch((const double *)k.buf, (int)m, (int)H, (const double *)x.buf, (const double *)u.buf,
+                               (const double *)r.buf, w_theta, w_F, (double *)c.buf);
+    PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&r); PyBuffer_Release(&c);
     return PyLong_FromLong(bad);
 }
 
 static PyObject *py_outputs(PyObject *self, PyObject *const *a, Py_ssize_t n) {
     (void)self;
-    Py_buffer x, y;
-    if (n != 2) { PyErr_SetString(PyExc_TypeError, "outputs(x, y)"); return NULL; }
-    if (arg(a[0], &x, GRASP_NX, 0, "x") < 0) return NULL;
-    if (arg(a[1], &y, GRASP_NY, 1, "y") < 0) { PyBuffer_Release(&x); return NULL; }
-    grasp_outputs((const double *)x.buf, (double *)y.buf);
-    PyBuffer_Release(&x); PyBuffer_Release(&y);
+    Py_buffer c, x, y;
+    if (n != 3) { PyErr_SetString(PyExc_TypeError, "outputs(c, x, y)"); return NULL; }
+    if (arg(a[0], &c, GRASP_NC, 0, "c") < 0) return NULL;
+    if (arg(a[1], &x, GRASP_NX, 0, "x") < 0) { PyBuffer_Release(&c); return NULL; }
+    if (arg(a[2], &y, GRASP_NY, 1, "y") < 0) { PyBuffer_Release(&c); PyBuffer_Release(&x); return NULL; }
+    grasp_outputs((const double *)c.buf, (const double *)x.buf, (double *)y.buf);
+    PyBuffer_Release(&c); PyBuffer_Release(&x); PyBuffer_Release(&y);
     Py_RETURN_NONE;
 }
 
 static PyMethodDef methods[] = {
-    {"step", (PyCFunction)(void (*)(void))py_step, METH_FASTCALL, "step(x, u, out) -> status"},
-    {"rollout", (PyCFunction)(void (*)(void))py_rollout, METH_FASTCALL, "rollout(x0, U, X) -> status"},
-    {"step_batch", (PyCFunction)(void (*)(void))py_step_batch, METH_FASTCALL, "step_batch(X, U, out, status) -> n_bad"},
+    {"step", (PyCFunction)(void (*)(void))py_step, METH_FASTCALL, "step(c, x, u, out) -> status"},
+    {"rollout", (PyCFunction)(void (*)(void))py_rollout, METH_FASTCALL, "rollout(c, x0, U, X) -> status"},
+    {"step_batch", (PyCFunction)(void (*)(void))py_step_batch, METH_FASTCALL,
+     "step_batch(c, X, U, out, status) -> n_bad"},
     {"cost_batch", (PyCFunction)(void (*)(void))py_cost_batch, METH_FASTCALL,
-     "cost_batch(x0, U, ref, w_theta, w_F, F_ref, cost) -> n_bad"},
-    {"outputs", (PyCFunction)(void (*)(void))py_outputs, METH_FASTCALL, "outputs(x, y)"},
+     "cost_batch(c, x0, U, ref, w_theta, w_F, cost) -> n_bad"},
+    {"outputs", (PyCFunction)(void (*)(void))py_outputs, METH_FASTCALL, "outputs(c, x, y)"},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef moduledef = {PyModuleDef_HEAD_INIT, "grasp_twin_ext", NULL, -1, methods,
                                        NULL, NULL, NULL, NULL};
 
-PyMODINIT_FUNC PyInit_grasp_twin_ext(void) { return PyModule_Create(&moduledef); }
-"""
+PyMODINIT_FUNC PyInit_grasp_twin_ext(void) {
+    PyObject *m = PyModule_Create(&moduledef);
+    if (m == NULL) return NULL;
+    if (PyModule_AddStringConstant(m, "BUILD_KEY", GRASP_BUILD_KEY) < 0
+        || PyModule_AddIntConstant(m, "NC", GRASP_NC) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
+""".replace("@BUILD_KEY@", build_key)

@@ -9,6 +9,18 @@ voltage held):
 * ``"c"`` — the substep emitted as C, inlined into loops over substeps and over a batch,
   compiled with ``-O3 -march=native`` into the build cache (:mod:`model.build`).
 
+The plant is data, not code: a simulator is built for a structure (the model's
+:class:`ModelOptions`, which the generated code is compiled for) and holds one parameter
+set, changed without a compile:
+
+* ``sim.set_params(p)`` makes ``p`` the plant of every later call (it costs one
+  evaluation of the kernel coefficients, ~30 µs; the env sets its per-episode plant so);
+* ``params=`` on ``step``, ``rollout``, ``step_batch``, ``horizon_cost`` and ``outputs``
+  runs one call on another plant without changing the held one;
+* ``step_batch(X, U, params=[p_0, …, p_{n-1}])`` gives each trajectory its own plant; for
+  repeated calls on the same plants, ``plants = sim.plants([...])`` computes their
+  coefficients once and ``params=plants`` reuses them.
+
 Every backend refuses non-finite voltages (``ValueError``) and raises
 :class:`SimulationDiverged`, naming the state, control step and substep, when a state
 becomes non-finite or leaves its physical bound (``model.names.STATES``).
@@ -16,11 +28,13 @@ becomes non-finite or leaves its physical bound (``model.names.STATES``).
 
 from __future__ import annotations
 
-from typing import ClassVar
+from collections.abc import Sequence
+from typing import Any, ClassVar
 
 import numpy as np
 
 from .build import build_c, load_numba
+from .coefficients import kernel_forms
 from .dynamics import SUBSTEPS, GraspModel, ModelOptions
 from .names import INPUTS, STATES
 from .params import GraspParams
@@ -50,20 +64,108 @@ def _first_bad(x: np.ndarray) -> int | None:
 _BOUNDS = _bounds()
 
 
+class Plants:
+    """The plants of a batch, one per trajectory, with their kernel coefficients computed
+    once (``Simulator.plants``); pass as ``step_batch(..., params=plants)``."""
+
+    def __init__(self, params: Sequence[GraspParams], coefficients: np.ndarray) -> None:
+        self.params = tuple(params)
+        self.coefficients = coefficients
+        """(n, nc) kernel coefficients, row j those of ``params[j]``."""
+
+    def __len__(self) -> int:
+        return len(self.params)
+
+
+def _simulable(model: GraspModel | None) -> ModelOptions:
+    options = model.options if model is not None else ModelOptions()
+    if options.friction == "tanh":
+        raise ValueError("the tanh friction law is for derivatives: its stiffness τ_c/(ε·J) makes the 2 µs "
+                         "explicit Euler plant unstable; simulate with 'sign' or 'stick-slip'")
+    return options
+
+
+def _as_params(p: Any, what: str = "params") -> GraspParams:
+    if not isinstance(p, GraspParams):
+        raise TypeError(f"{what} must be a GraspParams, got {type(p).__name__}")
+    return p
+
+
 class Simulator:
-    """Common interface: ``step``, ``rollout``, ``step_batch``, ``outputs``."""
+    """Common interface: ``step``, ``rollout``, ``step_batch``, ``horizon_cost``, ``outputs``,
+    ``set_params``, ``plants``.
+
+    ``model`` gives the structure (its options) and, unless ``params`` is given, the plant.
+    """
 
     name: ClassVar[str]
 
-    def __init__(self, model: GraspModel | None = None) -> None:
-        self.model = model if model is not None else GraspModel()
-        self.nx, self.nu = self.model.nx, self.model.nu
-        if self.model.options.friction == "tanh":
-            raise ValueError("the tanh friction law is for derivatives: its stiffness τ_c/(ε·J) makes the 2 µs "
-                             "explicit Euler plant unstable; simulate with 'sign' or 'stick-slip'")
+    def __init__(self, model: GraspModel | None = None, params: GraspParams | None = None) -> None:
+        model = model if model is not None else GraspModel()
+        self.options: ModelOptions = _simulable(model)
+        self.nx, self.nu = model.nx, model.nu
+        self._forms = kernel_forms(self.options)
+        self._models: dict[GraspParams, GraspModel] = {model.params: model}
+        self.set_params(params if params is not None else model.params)
 
     def __reduce__(self):
-        return (type(self), (self.model,))
+        return (_rebuild, (type(self), self.options, self.params))
+
+    # --- the plant --------------------------------------------------------------------
+    def set_params(self, params: GraspParams) -> None:
+        """Make ``params`` the plant of every later call (no compile)."""
+        self.params = _as_params(params)
+        self._current = self._handle(self.params)
+
+    @property
+    def model(self) -> GraspModel:
+        """The symbolic model of the plant held now (built on first use, ~10 ms)."""
+        return self._model_of(self.params)
+
+    def plants(self, params: Sequence[GraspParams]) -> Plants:
+        """Per-trajectory plants for ``step_batch``, their coefficients computed once."""
+        params = [_as_params(p, f"params[{j}]") for j, p in enumerate(params)]
+        if not params:
+            raise ValueError("plants: need at least one GraspParams")
+        return Plants(params, self._forms.of_many(params))
+
+    def _model_of(self, params: GraspParams) -> GraspModel:
+        model = self._models.get(params)
+        if model is None:
+            if len(self._models) >= 64:  # a bounded cache: randomised plants are many
+                self._models.pop(next(iter(self._models)))
+            model = self._models[params] = GraspModel(params, self.options)
+        return model
+
+    def _handle(self, params: GraspParams) -> Any:
+        """What the backend's kernels take for one plant (the coefficient vector)."""
+        return self._forms.of(params)
+
+    def _handles(self, plants: Plants) -> Any:
+        """... and for one plant per trajectory (the (n, nc) coefficient rows)."""
+        return plants.coefficients
+
+    def _single(self, params: GraspParams | None) -> Any:
+        return self._current if params is None else self._handle(_as_params(params))
+
+    def _batch(self, params: Any, n: int) -> Any:
+        if params is None:
+            return self._current
+        if isinstance(params, GraspParams):
+            return self._handle(params)
+        if not isinstance(params, Plants):
+            params = self.plants(params)
+        if len(params) != n:
+            raise ValueError(f"params: {len(params)} plants for {n} trajectories")
+        return self._handles(params)
+
+    @staticmethod
+    def _params_at(params: Any, j: int, default: GraspParams) -> GraspParams:
+        if params is None:
+            return default
+        if isinstance(params, GraspParams):
+            return params
+        return params.params[j] if isinstance(params, Plants) else params[j]
 
     # --- input checks -------------------------------------------------------------------
     def _check_state(self, x: np.ndarray, what: str = "x") -> np.ndarray:
@@ -87,11 +189,13 @@ class Simulator:
             raise ValueError(f"{what}: voltage {INPUTS[i].name} = {u[np.nonzero(bad)][0]!r} is not finite [V]")
         return u
 
-    def _diverged(self, x_prev: np.ndarray, u: np.ndarray, step: int, trajectory: int | None = None):
+    def _diverged(self, x_prev: np.ndarray, u: np.ndarray, step: int, trajectory: int | None = None,
+                  params: GraspParams | None = None):
         """Replay the failing control step substep by substep to name where it went wrong."""
+        model = self._model_of(params if params is not None else self.params)
         x = np.array(x_prev, dtype=float)
         for j in range(SUBSTEPS):
-            x = np.asarray(self.model.substep(x, u), dtype=float).ravel()
+            x = np.asarray(model.substep(x, u), dtype=float).ravel()
             i = _first_bad(x)
             if i is not None:
                 return SimulationDiverged(STATES[i].name, float(x[i]), step, j + 1, trajectory)
@@ -100,43 +204,50 @@ class Simulator:
         return SimulationDiverged(STATES[i or 0].name, float(x[i or 0]), step, None, trajectory)
 
     # --- the interface ------------------------------------------------------------------
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """State one control period after x, with u [V] held."""
+    def step(self, x: np.ndarray, u: np.ndarray, params: GraspParams | None = None) -> np.ndarray:
+        """State one control period after x, with u [V] held (on ``params``, default the held plant)."""
         x, u = self._check_state(x), self._check_u(u)
-        out = self._step(x, u)
+        out = self._step(x, u, self._single(params))
         if _first_bad(out) is not None:
-            raise self._diverged(x, u, 0)
+            raise self._diverged(x, u, 0, params=params)
         return out
 
-    def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+    def rollout(self, x0: np.ndarray, U: np.ndarray, params: GraspParams | None = None) -> np.ndarray:
         """States at every control instant, shape (len(U) + 1, nx), from x0 under U (n, nu) [V]."""
         x0, U = self._check_state(x0, "x0"), self._check_u(np.atleast_2d(U), "U")
-        X = self._rollout(x0, U)
+        X = self._rollout(x0, U, self._single(params))
         ok = np.all(np.abs(X) <= _BOUNDS, axis=1)
         if not ok.all():
             k = int(np.argmin(ok))
-            raise self._diverged(X[k - 1], U[k - 1], k - 1)
+            raise self._diverged(X[k - 1], U[k - 1], k - 1, params=params)
         return X
 
-    def step_batch(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """One control step of many trajectories: X (n, nx), U (n, nu) -> (n, nx)."""
+    def step_batch(self, X: np.ndarray, U: np.ndarray,
+                   params: GraspParams | Sequence[GraspParams] | Plants | None = None) -> np.ndarray:
+        """One control step of many trajectories: X (n, nx), U (n, nu) -> (n, nx).
+
+        ``params``: None (the held plant), one GraspParams for all, or one per trajectory
+        (a sequence of n GraspParams, or ``Plants`` from :meth:`plants`).
+        """
         X, U = self._check_state(np.atleast_2d(X), "X"), self._check_u(np.atleast_2d(U), "U")
         if X.shape[0] != U.shape[0]:
             raise ValueError(f"X has {X.shape[0]} states but U has {U.shape[0]} voltage pairs")
-        out = self._step_batch(X, U)
+        out = self._step_batch(X, U, self._batch(params, X.shape[0]))
         ok = np.all(np.abs(out) <= _BOUNDS, axis=1)
         if not ok.all():
             j = int(np.argmin(ok))
-            raise self._diverged(X[j], U[j], 0, trajectory=j)
+            raise self._diverged(X[j], U[j], 0, trajectory=j, params=self._params_at(params, j, self.params))
         return out
 
-    def horizon_cost(self, x0: np.ndarray, U: np.ndarray, ref: np.ndarray, w_theta: float, w_F: float) -> np.ndarray:
+    def horizon_cost(self, x0: np.ndarray, U: np.ndarray, ref: np.ndarray, w_theta: float, w_F: float,
+                     params: GraspParams | None = None) -> np.ndarray:
         """Cost of n voltage sequences U (n, H, nu) [V] from x0, summed over every substep:
 
             J = Σ_h Σ_j  w_θ·|θ_g(t_hj) − ref[h·SUBSTEPS + j]| + w_F·|F_g(t_hj) − F_ref|
 
-        with ref [rad] the reference at each substep's end, shape (H·SUBSTEPS,). This is the
-        receding-horizon oracle's objective (the paper's eq. for J(V)).
+        with ref [rad] the reference at each substep's end, shape (H·SUBSTEPS,), and F_ref
+        that of the plant. This is the receding-horizon oracle's objective (the paper's eq.
+        for J(V)).
         """
         x0 = self._check_state(x0, "x0")
         U = self._check_u(U, "U")
@@ -146,53 +257,67 @@ class Simulator:
         if ref.shape != (U.shape[1] * SUBSTEPS,) or not np.all(np.isfinite(ref)):
             raise ValueError(f"ref must hold {U.shape[1] * SUBSTEPS} finite angles [rad], got shape {ref.shape}")
         cost = np.empty(U.shape[0])
-        self._horizon_cost(x0, U, ref, float(w_theta), float(w_F), cost)
+        self._horizon_cost(x0, U, ref, float(w_theta), float(w_F), cost, self._single(params))
         if not np.all(np.isfinite(cost)):
             j = int(np.argmin(np.isfinite(cost)))
-            raise self._diverged(x0, U[j, 0], 0, trajectory=j)
+            raise self._diverged(x0, U[j, 0], 0, trajectory=j, params=params)
         return cost
 
-    def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost) -> None:
-        F_ref = self.model.params.F_ref
-        for j in range(U.shape[0]):
-            x, acc = x0, 0.0
-            for h in range(U.shape[1]):
-                for k in range(SUBSTEPS):
-                    x = np.asarray(self.model.substep(x, U[j, h]), dtype=float).ravel()
-                    acc += w_theta * abs(x[4] - ref[h * SUBSTEPS + k]) + w_F * abs(self.model.grasp_force(x) - F_ref)
-            cost[j] = acc
-
-    def outputs(self, x: np.ndarray) -> np.ndarray:
+    def outputs(self, x: np.ndarray, params: GraspParams | None = None) -> np.ndarray:
         """[F_s1, F_s2, F_g] at x [N] (rows for a batch)."""
+        model = self._model_of(_as_params(params) if params is not None else self.params)
         x = np.asarray(x, dtype=float)
-        y = np.asarray(self.model.outputs(x.reshape(-1, self.nx).T)).T
+        y = np.asarray(model.outputs(x.reshape(-1, self.nx).T)).T
         return y.reshape(x.shape[:-1] + (3,))
 
-    # --- backend hooks (inputs already checked) -----------------------------------------
-    def _step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    # --- backend hooks (inputs already checked; ``plant`` from _single / _batch) ----------
+    def _step(self, x: np.ndarray, u: np.ndarray, plant: Any) -> np.ndarray:
         raise NotImplementedError
 
-    def _rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+    def _rollout(self, x0: np.ndarray, U: np.ndarray, plant: Any) -> np.ndarray:
         X = np.empty((U.shape[0] + 1, self.nx))
         X[0] = x0
         for k in range(U.shape[0]):
-            X[k + 1] = self._step(X[k], U[k])
+            X[k + 1] = self._step(X[k], U[k], plant)
             if _first_bad(X[k + 1]) is not None:
                 X[k + 2:] = np.nan
                 break
         return X
 
-    def _step_batch(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        return np.stack([self._step(x, u) for x, u in zip(X, U)])
+    def _step_batch(self, X: np.ndarray, U: np.ndarray, plant: Any) -> np.ndarray:
+        plants = plant if isinstance(plant, list) else [plant] * X.shape[0]
+        return np.stack([self._step(x, u, p) for x, u, p in zip(X, U, plants)])
+
+    def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost, plant) -> None:
+        model: GraspModel = plant
+        F_ref, th = model.params.F_ref, model.index("theta_g")
+        for j in range(U.shape[0]):
+            x, acc = x0, 0.0
+            for h in range(U.shape[1]):
+                for k in range(SUBSTEPS):
+                    x = np.asarray(model.substep(x, U[j, h]), dtype=float).ravel()
+                    acc += w_theta * abs(x[th] - ref[h * SUBSTEPS + k]) + w_F * abs(model.grasp_force(x) - F_ref)
+            cost[j] = acc
+
+
+def _rebuild(cls: type[Simulator], options: ModelOptions, params: GraspParams) -> Simulator:
+    return cls(GraspModel(params, options))
 
 
 class CasadiSimulator(Simulator):
-    """CasADi VM on ``substep.fold(SUBSTEPS)``: the slow reference."""
+    """CasADi VM on ``substep.fold(SUBSTEPS)`` of the symbolic model of each plant: the slow
+    reference (its plant is the GraspModel itself, not the kernels' coefficients)."""
 
     name = "casadi"
 
-    def _step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return np.asarray(self.model.control_step(x, u), dtype=float).ravel()
+    def _handle(self, params: GraspParams) -> GraspModel:
+        return self._model_of(params)
+
+    def _handles(self, plants: Plants) -> list[GraspModel]:
+        return [self._model_of(p) for p in plants.params]
+
+    def _step(self, x: np.ndarray, u: np.ndarray, plant: GraspModel) -> np.ndarray:
+        return np.asarray(plant.control_step(x, u), dtype=float).ravel()
 
 
 class NumbaSimulator(Simulator):
@@ -200,28 +325,31 @@ class NumbaSimulator(Simulator):
 
     name = "numba"
 
-    def __init__(self, model: GraspModel | None = None) -> None:
-        super().__init__(model)
-        self._mod = load_numba(self.model)
-        self._mod.control_step(np.zeros(self.nx), np.zeros(self.nu), np.empty(self.nx))  # JIT now
+    def __init__(self, model: GraspModel | None = None, params: GraspParams | None = None) -> None:
+        self._mod = load_numba(_simulable(model))
+        super().__init__(model, params)
+        self._mod.control_step(self._current, np.zeros(self.nx), np.zeros(self.nu), np.empty(self.nx))  # JIT now
 
-    def _step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def _step(self, x: np.ndarray, u: np.ndarray, plant: np.ndarray) -> np.ndarray:
         out = np.empty(self.nx)
-        self._mod.control_step(x, u, out)
+        self._mod.control_step(plant, x, u, out)
         return out
 
-    def _rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+    def _rollout(self, x0: np.ndarray, U: np.ndarray, plant: np.ndarray) -> np.ndarray:
         X = np.empty((U.shape[0] + 1, self.nx))
-        self._mod.rollout(x0, U, X)
+        self._mod.rollout(plant, x0, U, X)
         return X
 
-    def _step_batch(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    def _step_batch(self, X: np.ndarray, U: np.ndarray, plant: np.ndarray) -> np.ndarray:
         out = np.empty_like(X)
-        self._mod.step_batch(X, U, out)
+        if plant.ndim == 1:
+            self._mod.step_batch(plant, X, U, out)
+        else:
+            self._mod.step_batch_plants(plant, X, U, out)
         return out
 
-    def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost) -> None:
-        self._mod.cost_batch(x0, U, ref, w_theta, w_F, self.model.params.F_ref, cost)
+    def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost, plant) -> None:
+        self._mod.cost_batch(plant, x0, U, ref, w_theta, w_F, cost)
 
 
 class CSimulator(Simulator):
@@ -229,36 +357,36 @@ class CSimulator(Simulator):
 
     name = "c"
 
-    def __init__(self, model: GraspModel | None = None) -> None:
-        super().__init__(model)
-        self._ext = build_c(self.model)
+    def __init__(self, model: GraspModel | None = None, params: GraspParams | None = None) -> None:
+        self._ext = build_c(_simulable(model))
         self.library_path = self._ext.__file__
+        super().__init__(model, params)
 
-    def _step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def _step(self, x: np.ndarray, u: np.ndarray, plant: np.ndarray) -> np.ndarray:
         out = np.empty(self.nx)
-        self._ext.step(x, u, out)
+        self._ext.step(plant, x, u, out)
         return out
 
-    def _rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+    def _rollout(self, x0: np.ndarray, U: np.ndarray, plant: np.ndarray) -> np.ndarray:
         X = np.full((U.shape[0] + 1, self.nx), np.nan)
-        self._ext.rollout(x0, U, X)
+        self._ext.rollout(plant, x0, U, X)
         return X
 
-    def _step_batch(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    def _step_batch(self, X: np.ndarray, U: np.ndarray, plant: np.ndarray) -> np.ndarray:
         out = np.empty_like(X)
-        self._ext.step_batch(X, U, out, np.zeros(X.shape[0], dtype=np.intc))
+        self._ext.step_batch(plant, X, U, out, np.zeros(X.shape[0], dtype=np.intc))
         return out
 
-    def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost) -> None:
-        self._ext.cost_batch(x0, U, ref, w_theta, w_F, self.model.params.F_ref, cost)
+    def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost, plant) -> None:
+        self._ext.cost_batch(plant, x0, U, ref, w_theta, w_F, cost)
 
-    def outputs(self, x: np.ndarray) -> np.ndarray:
+    def outputs(self, x: np.ndarray, params: GraspParams | None = None) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float64)
         if x.ndim == 1:
             y = np.empty(3)
-            self._ext.outputs(x, y)
+            self._ext.outputs(self._single(params), x, y)
             return y
-        return super().outputs(x)
+        return super().outputs(x, params)
 
 
 BACKENDS: dict[str, type[Simulator]] = {
@@ -267,7 +395,8 @@ BACKENDS: dict[str, type[Simulator]] = {
 
 def make_simulator(backend: str = "c", params: GraspParams | None = None,
                    options: ModelOptions | None = None, model: GraspModel | None = None) -> Simulator:
-    """A simulator of ``model`` (or of a model built from params and options)."""
+    """A simulator of ``model`` (or of a model built from params and options); its plant
+    changes later with ``set_params`` at no compile."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     if model is None:

@@ -119,17 +119,18 @@ def test_outputs_agree_with_the_symbolic_model(sims, moving_case):
     assert _rel(sims["casadi"].outputs(X), ref) == 0.0
 
 
-def test_build_cache_is_keyed_and_reused(tmp_path, monkeypatch):
+def test_build_cache_is_keyed_by_structure_and_reused(tmp_path, monkeypatch):
     monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path))
     m = GraspModel()
     lib = build_c(m).__file__
     mtime = (tmp_path / lib).stat().st_mtime_ns
     assert build_c(m).__file__ == lib and (tmp_path / lib).stat().st_mtime_ns == mtime  # loaded, not rebuilt
+    # another parameter set is data for the same library; another friction law is another build
     other = build_c(GraspModel(GraspParams(R=8.2))).__file__
     stick = build_c(GraspModel(options=ModelOptions(friction="stick-slip"))).__file__
-    assert len({lib, other, stick}) == 3
-    assert cache_root() == tmp_path and all(str(tmp_path) in p for p in (lib, other, stick))
-    assert not list(tmp_path.rglob("*.tmp"))
+    assert other == lib and (tmp_path / lib).stat().st_mtime_ns == mtime and stick != lib
+    assert cache_root() == tmp_path and all(str(tmp_path) in p for p in (lib, stick))
+    assert len(list(tmp_path.glob("c-*"))) == 2 and not list(tmp_path.rglob("*.tmp"))
 
 
 def test_simulators_pickle(sims, moving_case):
@@ -139,6 +140,11 @@ def test_simulators_pickle(sims, moving_case):
     for sim in sims.values():
         clone = pickle.loads(pickle.dumps(sim))
         assert np.array_equal(clone.rollout(x0, U[:5]), sim.rollout(x0, U[:5]))
+    # the plant travels with it
+    c = make_simulator("c")
+    c.set_params(GraspParams(R=8.5))
+    clone = pickle.loads(pickle.dumps(c))
+    assert clone.params == GraspParams(R=8.5) and np.array_equal(clone.rollout(x0, U[:5]), c.rollout(x0, U[:5]))
 
 
 def test_the_smoothed_law_is_refused_for_simulation():

@@ -1,0 +1,75 @@
+"""Build-cache integrity: a cached library or generated module is used only if it is the
+build made for this model (its embedded key); anything else is rebuilt, never loaded."""
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from grasp_twin.model import ModelOptions, make_simulator
+from grasp_twin.model.build import _holds_key, build_c, load_numba
+
+
+def test_a_foreign_or_garbage_library_is_rebuilt_not_loaded(tmp_path, monkeypatch, sims, moving_case):
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "a"))
+    ext = build_c(ModelOptions())
+    lib, key = ext.__file__, ext.BUILD_KEY
+    stick = build_c(ModelOptions(friction="stick-slip"))
+    assert stick.BUILD_KEY != key and _holds_key(lib_path := Path(lib), key)
+    # another build's library put in its place (renamed onto it, as a writer would: this
+    # process has the library mapped, and overwriting a mapped file in place corrupts it)
+    shutil.copyfile(stick.__file__, lib + ".foreign")
+    os.replace(lib + ".foreign", lib)
+    assert not _holds_key(lib_path, key)
+    again = build_c(ModelOptions())
+    assert again.__file__ == lib and again.BUILD_KEY == key and _holds_key(lib_path, key)
+    # a garbage file where the library should be, in a cache this process never loaded from
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "b"))
+    fresh = lib.replace(str(tmp_path / "a"), str(tmp_path / "b"))
+    Path(fresh).parent.mkdir(parents=True)
+    Path(fresh).write_bytes(b"\x7fELF not really a library")
+    built = build_c(ModelOptions())
+    assert built.__file__ == fresh and built.BUILD_KEY == key and _holds_key(Path(fresh), key)
+    sim = make_simulator("c")
+    assert sim.library_path == fresh
+    x0, U = moving_case  # no velocity crosses zero: the backends agree to round-off
+    X, ref = sim.rollout(x0, U[:5]), sims["casadi"].rollout(x0, U[:5])
+    assert np.max(np.abs(X - ref) / np.abs(ref)) < 1e-6
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_an_edited_numba_module_is_rewritten_before_it_is_imported(tmp_path, monkeypatch):
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "a"))
+    mod = load_numba(ModelOptions())
+    path = Path(mod.__file__)
+    src = path.read_text()
+    assert f'BUILD_KEY = "{mod.BUILD_KEY}"' in src and str(tmp_path / "a") in str(path)
+    # in a cache this process never loaded from: an edit that would silently change the
+    # physics (10 substeps per control step) and a foreign module (another structure's)
+    other = Path(load_numba(ModelOptions(friction="stick-slip")).__file__)
+    for root, text in (("b", src.replace("SUBSTEPS = 500", "SUBSTEPS = 10")), ("c", other.read_text())):
+        monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / root))
+        there = Path(str(path).replace(str(tmp_path / "a"), str(tmp_path / root)))
+        there.parent.mkdir(parents=True)
+        there.write_text(text)
+        again = load_numba(ModelOptions())
+        assert again.__file__ == str(there) and there.read_text() == src, root
+        assert again.SUBSTEPS == 500 and again.BUILD_KEY == mod.BUILD_KEY and again is not mod
+    # edited after it was loaded: the file is restored on the next load
+    path.write_text(src.replace("SUBSTEPS = 500", "SUBSTEPS = 10"))
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "a"))
+    assert load_numba(ModelOptions()) is mod and path.read_text() == src
+
+
+@pytest.mark.parametrize("what", ["c", "numba"])
+def test_a_new_plant_builds_nothing(tmp_path, monkeypatch, what):
+    from grasp_twin.model import GraspParams
+
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path))
+    make_simulator(what)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    sim = make_simulator(what, params=GraspParams(R=7.0, b_m=0.0))
+    sim.set_params(GraspParams(k_v=0.04))
+    assert sorted(p.name for p in tmp_path.iterdir()) == before and len(before) == 1
