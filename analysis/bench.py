@@ -4,7 +4,9 @@ Every figure is the median over repeats of one control step (500 substeps) on th
 voltage sequence from the equilibrium. "single" is one Python call per control step (as
 an environment steps); "rollout" is the kernel's own loop over control steps, which
 shows the kernel without the call; "batch" is one call for many trajectories, reported
-per trajectory.
+per trajectory; "c_batch_plants" is the same batch with a plant per trajectory (64
+parameter sets, R and k_v spread by ±5 %). The kernels take the plant as data (its
+coefficient vector, :mod:`model.coefficients`), the Numba baseline too.
 """
 
 from __future__ import annotations
@@ -62,6 +64,10 @@ def bench_sim(steps: int = 1000, batch: int = 64, repeats: int = 15, friction: s
     sim = sims["casadi"]
     per["casadi"] = _median_time(lambda: sim._rollout(eq.x, U[:n_vm], sim._current), n_vm, max(repeats // 5, 3))
     per["c_batch"] = per.pop("c_batch")
+    plants = sims["c"].plants([model.params.replace(R=model.params.R * (0.95 + 0.1 * j / batch),
+                                                    k_v=model.params.k_v * (1.05 - 0.1 * j / batch))
+                               for j in range(batch)])
+    per["c_batch_plants"] = _median_time(lambda: sims["c"]._step_batch(X0, UB, plants.coefficients), batch, repeats)
     us = {k: v * 1e6 for k, v in per.items()}
     base = us["numba"]
     return {

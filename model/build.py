@@ -18,6 +18,7 @@ import hashlib
 import importlib.util
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -137,7 +138,8 @@ def load_numba(of: GraspModel | ModelOptions | None = None) -> ModuleType:
         current = path.read_text()
     except (OSError, UnicodeDecodeError):
         current = None
-    if current != src:  # missing, stale, foreign or edited
+    if current != src:  # missing, stale, foreign or edited; so is what Numba cached from it
+        shutil.rmtree(folder / "__pycache__", ignore_errors=True)
         write_text_atomic(path, src)
     module = sys.modules.get(name)
     if module is None:

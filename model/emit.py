@@ -58,13 +58,23 @@ _PY_ONLY = {
     ca.OP_IF_ELSE_ZERO: "({b} if {a} != 0.0 else 0.0)",
 }
 _OP_NAMES = {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_")}
+# k·s where s = sign(·) ∈ {−1, 0, 1}, written as a choice between k, −k and 0 (equal for a
+# finite k). A compiler cannot do this itself for a runtime k without assuming finite math
+# (k·0 is NaN for an infinite k), and the multiply sits on the latency chain of a trajectory.
+_SIGN_SCALE = {
+    "c": "(({s} > 0.0) ? {k} : (({s} < 0.0) ? -{k} : 0.0))",
+    "py": "({k} if {s} > 0.0 else (-{k} if {s} < 0.0 else 0.0))",
+}
 
 
-def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w") -> tuple[list[str], int]:
+def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w",
+         sign_select: bool = False) -> tuple[list[str], int]:
     """Statements evaluating ``f`` and the number of work scalars ``{prefix}0..`` they use.
 
     ``lang`` is "c" or "py". Inputs are read through ``in_ref`` and results written to
     ``out_ref`` targets; constants are printed with 17 significant digits (exact doubles).
+    ``sign_select`` writes k·sign(·) as a choice (``_SIGN_SCALE``): shorter latency for one
+    trajectory; a vectorised batch is faster with the multiply (a blend costs more there).
     """
     if not f.is_a("SXFunction"):
         raise TypeError(f"emit needs an SX Function, got {f.class_name()}")
@@ -72,6 +82,7 @@ def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w"
     end = ";" if lang == "c" else ""
     lines: list[str] = []
     n_work = 0
+    signs: set[int] = set()  # work scalars that hold a sign() now
     for k in range(f.n_instructions()):
         op = f.instruction_id(k)
         i_in, i_out = f.instruction_input(k), f.instruction_output(k)
@@ -88,6 +99,9 @@ def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w"
                 rhs += ".0"
         elif op == ca.OP_ASSIGN:
             rhs = f"{prefix}{i_in[0]}"
+        elif sign_select and op == ca.OP_MUL and (i_in[0] in signs) != (i_in[1] in signs):
+            s_, k_ = (i_in[0], i_in[1]) if i_in[0] in signs else (i_in[1], i_in[0])
+            rhs = _SIGN_SCALE[lang].format(s=f"{prefix}{s_}", k=f"{prefix}{k_}")
         elif op in ops:
             a = f"{prefix}{i_in[0]}"
             b = f"{prefix}{i_in[1]}" if len(i_in) > 1 else ""
@@ -95,4 +109,8 @@ def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w"
         else:
             raise NotImplementedError(f"emit: CasADi operation {_OP_NAMES.get(op, op)} is not supported")
         lines.append(f"{prefix}{w} = {rhs}{end}")
+        if op == ca.OP_SIGN:
+            signs.add(w)
+        else:
+            signs.discard(w)
     return lines, n_work

@@ -73,7 +73,7 @@ def c_source(forms: KernelForms) -> str:
                    lambda a, i: f"v[{i}][b]", prefix="q")
     # One substep, reading scalars s<i>, v<i> (saturated voltages) and writing n<i>.
     r_sub = _Refs("s{i}", "v{i}", "k{i}")
-    sub, nw = emit(forms.substep, "c", r_sub, lambda a, i: f"n{i}")
+    sub, nw = emit(forms.substep, "c", r_sub, lambda a, i: f"n{i}", sign_select=True)
     # The same substep on lane b of a block: one plant (k<i>), or one per lane (kk[i][b]).
     r_subb = _Refs("s[{i}][b]", "v[{i}][b]", "k{i}")
     subb, nwb = emit(forms.substep_serial, "c", r_subb, lambda a, i: f"t[{i}][b]")
@@ -297,7 +297,7 @@ def numba_source(forms: KernelForms, build_key: str) -> str:
     r_sat = _Refs("u[{i}]", "k{i}")
     sat, _ = emit(forms.saturate, "py", r_sat, lambda a, i: f"v{i}", prefix="q")
     r_sub = _Refs("s{i}", "v{i}", "k{i}")
-    sub, _ = emit(forms.substep, "py", r_sub, lambda a, i: f"n{i}")
+    sub, _ = emit(forms.substep, "py", r_sub, lambda a, i: f"n{i}", sign_select=True)
     r_out = _Refs("x[{i}]", "k{i}")
     outl, _ = emit(forms.outputs, "py", r_out, lambda a, i: f"y[{i}]")
     r_satj = _Refs("U[j, h, {i}]", "k{i}")

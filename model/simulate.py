@@ -207,7 +207,7 @@ class Simulator:
     def step(self, x: np.ndarray, u: np.ndarray, params: GraspParams | None = None) -> np.ndarray:
         """State one control period after x, with u [V] held (on ``params``, default the held plant)."""
         x, u = self._check_state(x), self._check_u(u)
-        out = self._step(x, u, self._single(params))
+        out = self._step(x, u, self._current if params is None else self._single(params))
         if _first_bad(out) is not None:
             raise self._diverged(x, u, 0, params=params)
         return out
@@ -350,6 +350,14 @@ class NumbaSimulator(Simulator):
 
     def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost, plant) -> None:
         self._mod.cost_batch(plant, x0, U, ref, w_theta, w_F, cost)
+
+    def outputs(self, x: np.ndarray, params: GraspParams | None = None) -> np.ndarray:
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        if x.ndim == 1:
+            y = np.empty(3)
+            self._mod.outputs(self._single(params), x, y)
+            return y
+        return super().outputs(x, params)
 
 
 class CSimulator(Simulator):

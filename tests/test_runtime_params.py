@@ -138,6 +138,7 @@ def test_horizon_cost_and_outputs_follow_the_plant(sims, moving_case):
     assert not costs["c"] == pytest.approx(sims["c"].horizon_cost(x0, cand, ref, 1.0, 0.01), rel=1e-3)
     y = GraspModel(p).outputs(x0)
     assert _rel(sims["c"].outputs(x0, params=p), np.asarray(y).ravel()) < 1e-13
+    assert _rel(sims["numba"].outputs(x0, params=p), np.asarray(y).ravel()) < 1e-13
     assert _rel(sims["casadi"].outputs(x0, params=p), np.asarray(y).ravel()) < 1e-13
 
 
