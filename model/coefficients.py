@@ -26,8 +26,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from .dynamics import DT_SUBSTEP, ModelOptions, _equations, _friction, _running_sum, _tree_sum
-from .names import STATE_NAMES
+from .dynamics import DT_SUBSTEP, GraspModel, ModelOptions, _equations, _friction, _running_sum, _tree_sum
 from .params import GraspParams
 
 #: The order of :func:`params_vector` (GraspParams' fields).
@@ -70,7 +69,7 @@ class _Coefficients:
         self.p = p
         self.exprs: list[ca.SX] = []
         self.syms: list[ca.SX] = []
-        self.names: list[str] = []
+        self.names: list[list[str]] = []  # every place each coefficient stands
 
     def term(self, e: ca.SX, name: str) -> ca.SX | float:
         """A float where ``e`` does not depend on p, else the coefficient symbol standing for it."""
@@ -80,10 +79,12 @@ class _Coefficients:
             return 0.0
         for k, known in enumerate(self.exprs):
             if ca.is_equal(e, known, 64):
+                if name not in self.names[k]:
+                    self.names[k].append(name)
                 return self.syms[k]
         self.exprs.append(e)
         self.syms.append(ca.SX.sym(f"c{len(self.syms)}"))
-        self.names.append(name)
+        self.names.append([name])
         return self.syms[-1]
 
     def vector(self, es: ca.SX, names: list[str]) -> ca.SX:
@@ -123,34 +124,42 @@ class KernelForms:
     ``substep(x, v, c) -> x⁺`` (balanced-tree sums, for one latency-bound trajectory) and
     ``substep_serial`` (running sums, for a throughput-bound batch); ``outputs(x, c) ->
     [F_s1, F_s2, F_g]``; ``grasp_force(x, c) -> F_g``. ``names[k]`` says what c[k] is,
-    ``f_ref`` is the index of F_ref in c.
+    ``f_ref`` is the index of F_ref in c; ``states``, ``nx``, ``nu`` the structure's sizes.
     """
 
     def __init__(self, options: ModelOptions) -> None:
         self.options = options
         p_sym = ca.SX.sym("p", len(PARAM_NAMES))
         p = _SymbolicParams(p_sym)
-        nx, nu = len(STATE_NAMES), 2
-        x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
-        v_sym, tau_sym, shape_sym = ca.SX.sym("v", nu), ca.SX.sym("tau_f", 3), ca.SX.sym("phi", 3)
+        model = GraspModel(options=options)  # the structure's states and inputs (options may add states)
+        self.states, self.nx, self.nu = model.states, model.nx, model.nu
+        x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
+        v_sym, tau_sym, shape_sym = ca.SX.sym("v", self.nu), ca.SX.sym("tau_f", 3), ca.SX.sym("phi", 3)
         reg = _Coefficients(p_sym)
         vel_names = ["omega_g", "omega_m1", "omega_m2"]
         eqs = _equations(p, x, v_sym, tau_sym)
-        xn = list(STATE_NAMES)
-        stick = lambda e: reg.fold(e, x, [f"stick torque {n}" for n in vel_names], xn, "stick-slip friction")[1]  # noqa: E731
-        bound = lambda e: reg.vector(e, [f"clip {n}" for n in vel_names])  # noqa: E731
+        xn = list(model.state_names)
+        stick_rows = [f"stick torque {n}" for n in vel_names]
+        stick = lambda e: reg.fold(e, x, stick_rows, xn, "stick-slip friction")[1]  # noqa: E731
+        sides = iter(("lower", "upper"))  # _friction clips at bound(−τ_c), then at bound(τ_c)
+
+        def bound(e: ca.SX) -> ca.SX:
+            side = next(sides)
+            return reg.vector(e, [f"stick clip {side} {n}" for n in vel_names])
+
         scale, shape, _ = _friction(options, eqs, tau_sym, stick, bound)
         lo = ca.SX(reg.term(-p.V_max, "-V_max"))
         hi = ca.SX(reg.term(p.V_max, "V_max"))
         v = ca.fmin(ca.fmax(u, lo), hi)
         euler = ca.substitute(x + DT_SUBSTEP * eqs.xdot_of, tau_sym, scale * shape_sym)
         tree, serial = reg.fold(euler, ca.vertcat(x, v_sym, shape_sym), [f"{n}+" for n in xn],
-                                xn + ["V_1", "V_2"] + [f"phi {n}" for n in vel_names], "Euler substep")
+                                xn + [s.name for s in model.inputs] + [f"phi {n}" for n in vel_names],
+                                "Euler substep")
         y_of_x = ca.substitute(eqs.z_of[3:6], tau_sym, ca.SX.zeros(3))
         y, _ = reg.fold(y_of_x, x, ["F_s1", "F_s2", "F_g"], xn, "outputs")
         f_ref = reg.term(p.F_ref, "F_ref")
         c = ca.vertcat(*reg.syms)
-        self.names: tuple[str, ...] = tuple(reg.names)
+        self.names: tuple[str, ...] = tuple("; ".join(uses) for uses in reg.names)
         self.nc, self.np = len(reg.syms), len(PARAM_NAMES)
         self.f_ref = next(k for k, s in enumerate(reg.syms) if ca.is_equal(s, f_ref))
         self.coefficients = ca.Function("grasp_coefficients", [p_sym], [ca.vertcat(*reg.exprs)], ["p"], ["c"])

@@ -161,6 +161,13 @@ class GraspModel:
         """Identifies the equations and numbers, for caches of derived artifacts."""
         return f"{self.params.digest()}-{self.options.key()}"
 
+    def kernel_coefficients(self) -> np.ndarray:
+        """The plant as the generated kernels take it: the coefficient vector of these
+        parameters for this structure (:mod:`model.coefficients`; no compile)."""
+        from .coefficients import kernel_coefficients  # built on this module
+
+        return kernel_coefficients(self.params, self.options)
+
     @cached_property
     def control_step(self) -> ca.Function:
         """One control period in the CasADi VM: SUBSTEPS Euler substeps, u held (the slow reference)."""

@@ -72,15 +72,23 @@ def test_coefficient_pattern_is_structural_and_has_no_dead_entries():
     c0, c1 = kernel_coefficients(zero), kernel_coefficients(GraspParams())
     assert c0.shape == c1.shape
     changed = {forms.names[k] for k in np.flatnonzero(c0 != c1)}
-    assert changed == {"omega_m1+: d/d omega_m1", "omega_m1+: d/d phi omega_m1"}  # b_m's and τ_c,m's entries
-    assert c0[forms.names.index("omega_m1+: d/d phi omega_m1")] == 0.0
+    # b_m's and τ_c,m's entries (each shared by both motors)
+    damping = "omega_m1+: d/d omega_m1; omega_m2+: d/d omega_m2"
+    coulomb = "omega_m1+: d/d phi omega_m1; omega_m2+: d/d phi omega_m2"
+    assert changed == {damping, coulomb}
+    assert c0[forms.names.index(coulomb)] == 0.0 and c0[forms.names.index(damping)] == pytest.approx(1.0)
     # and the vector is the parameters' function, in PARAM_NAMES order
     assert PARAM_NAMES == tuple(GraspParams().to_dict())
     assert np.array_equal(forms.of_many([zero, GraspParams()]), np.stack([c0, c1]))
+    assert np.array_equal(GraspModel(zero).kernel_coefficients(), c0)
     assert params_vector(zero)[PARAM_NAMES.index("b_m")] == 0.0
 
 
 def test_the_stick_slip_law_carries_its_own_coefficients():
     sign, stick = kernel_forms(ModelOptions()), kernel_forms(ModelOptions(friction="stick-slip"))
-    assert {"clip omega_g", "clip omega_m1"} <= set(stick.names) and "clip omega_g" not in sign.names
+    clips = {"stick clip lower omega_g", "stick clip upper omega_g"}
+    assert clips <= set(stick.names) and not clips & set(sign.names)
     assert any(n.startswith("stick torque omega_g") for n in stick.names)
+    c = kernel_coefficients(GraspParams(), ModelOptions(friction="stick-slip"))
+    assert c[stick.names.index("stick clip upper omega_g")] == GraspParams().tau_c_g
+    assert c[stick.names.index("stick clip lower omega_g")] == -GraspParams().tau_c_g
