@@ -240,14 +240,14 @@ class Simulator:
         return out
 
     def horizon_cost(self, x0: np.ndarray, U: np.ndarray, ref: np.ndarray, w_theta: float, w_F: float,
-                     params: GraspParams | None = None) -> np.ndarray:
+                     params: GraspParams | Sequence[GraspParams] | Plants | None = None) -> np.ndarray:
         """Cost of n voltage sequences U (n, H, nu) [V] from x0, summed over every substep:
 
             J = Σ_h Σ_j  w_θ·|θ_g(t_hj) − ref[h·SUBSTEPS + j]| + w_F·|F_g(t_hj) − F_ref|
 
         with ref [rad] the reference at each substep's end, shape (H·SUBSTEPS,), and F_ref
         that of the plant. This is the receding-horizon oracle's objective (the paper's eq.
-        for J(V)).
+        for J(V)). ``params`` as in :meth:`step_batch` (a plant per sequence allowed).
         """
         x0 = self._check_state(x0, "x0")
         U = self._check_u(U, "U")
@@ -257,10 +257,10 @@ class Simulator:
         if ref.shape != (U.shape[1] * SUBSTEPS,) or not np.all(np.isfinite(ref)):
             raise ValueError(f"ref must hold {U.shape[1] * SUBSTEPS} finite angles [rad], got shape {ref.shape}")
         cost = np.empty(U.shape[0])
-        self._horizon_cost(x0, U, ref, float(w_theta), float(w_F), cost, self._single(params))
+        self._horizon_cost(x0, U, ref, float(w_theta), float(w_F), cost, self._batch(params, U.shape[0]))
         if not np.all(np.isfinite(cost)):
             j = int(np.argmin(np.isfinite(cost)))
-            raise self._diverged(x0, U[j, 0], 0, trajectory=j, params=params)
+            raise self._diverged(x0, U[j, 0], 0, trajectory=j, params=self._params_at(params, j, self.params))
         return cost
 
     def outputs(self, x: np.ndarray, params: GraspParams | None = None) -> np.ndarray:
@@ -289,9 +289,9 @@ class Simulator:
         return np.stack([self._step(x, u, p) for x, u, p in zip(X, U, plants)])
 
     def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost, plant) -> None:
-        model: GraspModel = plant
-        F_ref, th = model.params.F_ref, model.index("theta_g")
         for j in range(U.shape[0]):
+            model: GraspModel = plant[j] if isinstance(plant, list) else plant
+            F_ref, th = model.params.F_ref, model.index("theta_g")
             x, acc = x0, 0.0
             for h in range(U.shape[1]):
                 for k in range(SUBSTEPS):
@@ -349,7 +349,10 @@ class NumbaSimulator(Simulator):
         return out
 
     def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost, plant) -> None:
-        self._mod.cost_batch(plant, x0, U, ref, w_theta, w_F, cost)
+        if plant.ndim == 1:
+            self._mod.cost_batch(plant, x0, U, ref, w_theta, w_F, cost)
+        else:
+            self._mod.cost_batch_plants(plant, x0, U, ref, w_theta, w_F, cost)
 
     def outputs(self, x: np.ndarray, params: GraspParams | None = None) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float64)

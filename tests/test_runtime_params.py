@@ -154,3 +154,20 @@ def test_set_params_is_cheap_enough_for_a_reset():
     per = (time.perf_counter() - t0) / len(plants)
     assert per < 2e-3, f"set_params took {per * 1e3:.2f} ms"
     assert sim.params == plants[-1] and not sim._models.get(plants[-1])
+
+
+def test_horizon_cost_with_a_plant_per_sequence_equals_one_plant_calls(sims, moving_case, plants):
+    # 18 sequences (a block of 16 plus a tail), plants cycling; each equals its one-plant call
+    x0, U = moving_case
+    rng = np.random.default_rng(4)
+    cand = U[:2][None] + rng.normal(0, 0.2, (18, 2, 2))
+    ref = 0.5 + 0.01 * np.sin(np.arange(1000) * 1e-3)
+    per = [plants[j % len(plants)] for j in range(18)]
+    for backend in ("c", "numba"):
+        sim = sims[backend]
+        mixed = sim.horizon_cost(x0, cand, ref, 1.0, 0.01, params=per)
+        one = np.array([sim.horizon_cost(x0, cand[j:j + 1], ref, 1.0, 0.01, params=per[j])[0] for j in range(18)])
+        assert mixed == pytest.approx(one, rel=1e-12), backend
+        assert np.array_equal(sim.horizon_cost(x0, cand, ref, 1.0, 0.01, params=sim.plants(per)), mixed)
+    ref_cost = sims["casadi"].horizon_cost(x0, cand[:4], ref, 1.0, 0.01, params=per[:4])
+    assert sims["c"].horizon_cost(x0, cand[:4], ref, 1.0, 0.01, params=per[:4]) == pytest.approx(ref_cost, rel=1e-9)
