@@ -82,7 +82,7 @@ def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w"
     end = ";" if lang == "c" else ""
     lines: list[str] = []
     n_work = 0
-    signs: set[int] = set()  # work scalars that hold a sign() now
+    signs: dict[int, int | None] = {}  # work scalars holding a sign() now -> its argument's, while held
     for k in range(f.n_instructions()):
         op = f.instruction_id(k)
         i_in, i_out = f.instruction_input(k), f.instruction_output(k)
@@ -101,7 +101,9 @@ def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w"
             rhs = f"{prefix}{i_in[0]}"
         elif sign_select and op == ca.OP_MUL and (i_in[0] in signs) != (i_in[1] in signs):
             s_, k_ = (i_in[0], i_in[1]) if i_in[0] in signs else (i_in[1], i_in[0])
-            rhs = _SIGN_SCALE[lang].format(s=f"{prefix}{s_}", k=f"{prefix}{k_}")
+            # compare the sign's argument itself where it is still held (one step less)
+            src = signs[s_] if signs[s_] is not None else s_
+            rhs = _SIGN_SCALE[lang].format(s=f"{prefix}{src}", k=f"{prefix}{k_}")
         elif op in ops:
             a = f"{prefix}{i_in[0]}"
             b = f"{prefix}{i_in[1]}" if len(i_in) > 1 else ""
@@ -109,8 +111,10 @@ def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w"
         else:
             raise NotImplementedError(f"emit: CasADi operation {_OP_NAMES.get(op, op)} is not supported")
         lines.append(f"{prefix}{w} = {rhs}{end}")
+        for held, src in list(signs.items()):
+            if src == w:
+                signs[held] = None  # the argument is overwritten: compare the sign value
+        signs.pop(w, None)
         if op == ca.OP_SIGN:
-            signs.add(w)
-        else:
-            signs.discard(w)
+            signs[w] = i_in[0] if i_in[0] != w else None
     return lines, n_work
