@@ -124,8 +124,9 @@ class GraspModel:
         self.outputs = ca.Function("grasp_outputs", [self.x], [y_of_x], ["x"], ["y"])
         self.grasp_force_fn = ca.Function("grasp_force", [self.x], [y_of_x[2]], ["x"], ["F_g"])
         # Euler substep x + Δt·f, written as M·x + N·v + G·τ_f with the constant matrices
-        # evaluated once (exact: the map is affine in x, v, τ_f); the C and Numba kernels
-        # are emitted from this form, and the tests hold it against x + Δt·ode(x, u).
+        # evaluated once (exact: the map is affine in x, v, τ_f); the tests hold it against
+        # x + Δt·ode(x, u). The C and Numba kernels are emitted from the same form with the
+        # parameter-dependent entries as runtime data (model/coefficients.py).
         # ``saturate`` runs once per control step, ``substep_saturated`` in the inner loop.
         shape_sym = ca.SX.sym("phi", 3)
         euler = ca.substitute(self.x + DT_SUBSTEP * xdot_of, tau_sym, scale * shape_sym)
