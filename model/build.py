@@ -91,6 +91,25 @@ def _holds_key(path: Path, key: str) -> bool:
         return False
 
 
+def _compile(options: ModelOptions, folder: Path, lib: Path, key: str, include: str) -> None:
+    write_c_sources(options, folder)
+    write_text_atomic(folder / "grasp_twin_ext.c", c_extension_source(key))
+    with atomic_path(lib) as tmp:
+        cmd = ["gcc", *C_FLAGS, f"-I{include}", str(folder / "grasp_twin_ext.c"), "-o", str(tmp), "-lm"]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"compiling the generated simulator failed ({' '.join(cmd)}):\n{proc.stderr}")
+
+
+def _load_extension(lib: Path) -> ModuleType:
+    loader = ExtensionFileLoader("grasp_twin_ext", str(lib))
+    spec = importlib.util.spec_from_file_location("grasp_twin_ext", lib, loader=loader)
+    assert spec is not None
+    module = importlib.util.module_from_spec(spec)
+    loader.exec_module(module)
+    return module
+
+
 def build_c(of: GraspModel | ModelOptions | None = None) -> ModuleType:
     """The compiled CPython module of the generated simulator of a structure (a model's
     options), compiling it on first use, or when the cached library is not this build."""
@@ -102,20 +121,14 @@ def build_c(of: GraspModel | ModelOptions | None = None) -> ModuleType:
     folder = cache_root() / f"c-{options.key()}-{key}"
     lib = folder / ("grasp_twin_ext" + sysconfig.get_config_var("EXT_SUFFIX"))
     if not _holds_key(lib, key):  # missing, stale, foreign or garbage: (re)build it
-        write_c_sources(options, folder)
-        write_text_atomic(folder / "grasp_twin_ext.c", c_extension_source(key))
-        with atomic_path(lib) as tmp:
-            cmd = ["gcc", *C_FLAGS, f"-I{include}", str(folder / "grasp_twin_ext.c"), "-o", str(tmp), "-lm"]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise RuntimeError(f"compiling the generated simulator failed ({' '.join(cmd)}):\n{proc.stderr}")
+        _compile(options, folder, lib, key, include)
     module = _LOADED.get(str(lib))
     if module is None:
-        loader = ExtensionFileLoader("grasp_twin_ext", str(lib))
-        spec = importlib.util.spec_from_file_location("grasp_twin_ext", lib, loader=loader)
-        assert spec is not None
-        module = importlib.util.module_from_spec(spec)
-        loader.exec_module(module)
+        try:
+            module = _load_extension(lib)
+        except ImportError:  # holds the key but does not load (a damaged file): rebuild once
+            _compile(options, folder, lib, key, include)
+            module = _load_extension(lib)
     if getattr(module, "BUILD_KEY", None) != key:
         raise RuntimeError(f"{lib} holds build {getattr(module, 'BUILD_KEY', None)!r}, not {key!r}; remove it")
     _LOADED[str(lib)] = module

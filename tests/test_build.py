@@ -32,6 +32,13 @@ def test_a_foreign_or_garbage_library_is_rebuilt_not_loaded(tmp_path, monkeypatc
     Path(fresh).write_bytes(b"\x7fELF not really a library")
     built = build_c(ModelOptions())
     assert built.__file__ == fresh and built.BUILD_KEY == key and _holds_key(Path(fresh), key)
+    # a damaged file that still holds the key (it passes the byte check, fails to load): rebuilt
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "c"))
+    damaged = Path(lib.replace(str(tmp_path / "a"), str(tmp_path / "c")))
+    damaged.parent.mkdir(parents=True)
+    damaged.write_bytes(b"\x7fELF truncated " + key.encode())
+    assert build_c(ModelOptions()).BUILD_KEY == key and damaged.stat().st_size > 10_000
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "b"))
     sim = make_simulator("c")
     assert sim.library_path == fresh
     x0, U = moving_case  # no velocity crosses zero: the backends agree to round-off
