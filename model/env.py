@@ -205,6 +205,7 @@ class GraspForceEnv(gym.Env):
         self.sim = make_simulator(self.config.backend, self.params, self.options)
         self.plant_params = self.params  # of the current episode: options={"params": …} at reset
         self._sensors = IdealSensors(self.sim.model)
+        self._theta_g = self.sim.model.index("theta_g")
         self.measurement: Measurement | None = None
         self._ended = False
         vmax = np.float32(self.params.V_max)
@@ -223,9 +224,9 @@ class GraspForceEnv(gym.Env):
         return observe(self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep)
 
     def _use_plant(self, params: GraspParams) -> None:
-        if params != self.sim.model.params:
-            self.sim = _simulator_for(self.sim, params, self.config.backend, self.options)
-            self._sensors = IdealSensors(self.sim.model)
+        if params != self.plant_params:
+            self.sim.set_params(params)  # runtime coefficients: no compile
+            self._sensors = IdealSensors(self.sim.model)  # h(x) depends on the parameters (F_g)
         self.plant_params = params
 
     # --- Gymnasium API --------------------------------------------------------------------
@@ -261,7 +262,7 @@ class GraspForceEnv(gym.Env):
         obs, info = self._signals()
         reward = -(self.config.lambda_F * abs(info["force_err"]) + self.config.lambda_theta * abs(info["angle_err"]))
         terminated = (abs(info["force_err"]) > self.config.force_band
-                      or abs(self.x[self.sim.model.index("theta_g")]) > self.config.jaw_limit)
+                      or abs(self.x[self._theta_g]) > self.config.jaw_limit)
         truncated = (not terminated) and self.steps >= self.config.max_steps
         self._ended = terminated or truncated
         return obs, float(reward), bool(terminated), bool(truncated), info
@@ -277,11 +278,6 @@ def _as_params(p: Any, what: str) -> GraspParams:
     if isinstance(p, dict):
         return GraspParams(**p)
     raise TypeError(f"{what} must be a GraspParams or a dict of its fields, got {type(p).__name__}")
-
-
-def _simulator_for(sim, params: GraspParams, backend: str, options: ModelOptions):
-    """A simulator of the same structure with other parameters."""
-    return make_simulator(backend, params, options)
 
 
 ENV_ID = "GraspForce-v0"

@@ -189,3 +189,15 @@ def test_per_episode_parameters_at_reset():
     np.testing.assert_array_equal(again, nominal)
     with pytest.raises(TypeError, match=r"options\['params'\] must be a GraspParams or a dict"):
         env.reset(options={"params": 3})
+
+
+def test_per_episode_parameters_need_no_new_build():
+    env = GraspForceEnv()
+    sim, ext = env.sim, env.sim._ext
+    for k in range(3):
+        plant = GraspParams().replace(R=8.1 * (1 + 0.05 * k))
+        env.reset(seed=k, options={"params": plant})
+        env.step(np.zeros(2, np.float32))
+        assert env.sim.params == plant
+    # the same simulator and compiled module for every plant of the structure (runtime coefficients)
+    assert env.sim is sim and env.sim._ext is ext

@@ -112,7 +112,7 @@ def test_filtered_current_channel_lags_the_current():
     # dI_f/dt = (I − I_f)/τ_f: after a voltage step the measured current trails the true one
     from grasp_twin.model.simulate import make_simulator
 
-    options = ModelOptions(current_filter=1e-4)
+    options = ModelOptions(current_filter=2e-3)  # slow against the 1 ms step, so it visibly lags
     sim = make_simulator("casadi", options=options)
     x = equilibrium(options=options).x
     x1 = sim.step(x, equilibrium().u + [2.0, 2.0])
