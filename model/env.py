@@ -125,6 +125,10 @@ class EnvConfig:
     """Coulomb friction law of the plant (see model.dynamics)."""
     backend: str = "c"
     """Simulator backend: "c" (fast), "numba" or "casadi"."""
+    current_filter: float | None = None
+    """Time constant of the plant's current-sensor low-pass filter [s], or None (see
+    ``ModelOptions.current_filter``: two more plant states; the current entries of the
+    observation then read the filtered currents)."""
 
     def __post_init__(self) -> None:
         validate(self)  # types from the annotations (finite floats, integers, the Literal choices)
@@ -201,7 +205,7 @@ class GraspForceEnv(gym.Env):
             raise ValueError(f"GraspForce-v0 has no render modes, got render_mode={render_mode!r}")
         self.params = _as_params(params, "params") if params is not None else GraspParams()
         self.config = replace(EnvConfig(), **settings)
-        self.options = ModelOptions(friction=self.config.friction)
+        self.options = ModelOptions(friction=self.config.friction, current_filter=self.config.current_filter)
         self.sim = make_simulator(self.config.backend, self.params, self.options)
         self.plant_params = self.params  # of the current episode: options={"params": …} at reset
         self._sensors = IdealSensors(self.sim.model)

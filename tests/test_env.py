@@ -201,3 +201,18 @@ def test_per_episode_parameters_need_no_new_build():
         assert env.sim.params == plant
     # the same simulator and compiled module for every plant of the structure (runtime coefficients)
     assert env.sim is sim and env.sim._ext is ext
+
+
+def test_a_plant_with_an_extra_state_option_runs_in_the_env():
+    env = GraspForceEnv(current_filter=1e-3, max_steps=20)
+    obs, _ = env.reset(seed=0)
+    assert env.x.shape == (10,) and obs.shape == env.observation_space.shape == (12,)
+    labels = [n for n, _ in observation_labels("full")]
+    u = equilibrium(theta_g=float(env.reference(0.0))).u + 2.0
+    i1 = labels.index("I_1")
+    obs1, *_ = env.step(u.astype(np.float32))
+    # the observed current is the filter's state, which trails the armature current
+    assert obs1[i1] == pytest.approx(env.x[env.sim.model.index("I_f1")], rel=1e-6)
+    assert obs1[i1] != pytest.approx(env.x[env.sim.model.index("I_1")], rel=1e-3)
+    with pytest.raises(ValueError, match="current_filter"):
+        GraspForceEnv(current_filter=1e-9)
