@@ -142,7 +142,10 @@ def test_cmaes_leaves_numpys_global_generator_alone():
 def test_knee_of_a_synthetic_front():
     x = np.logspace(0, 4, 9)
     y = np.where(np.arange(9) <= 4, 1e4 / x**0.1, 1e4 / x[4] ** 0.1 / (x / x[4]) ** 3)  # bends at index 4
-    assert knee(x[::-1], y[::-1]) in (3, 4, 5)
+    # two power laws (slopes −0.1 and −3.1 in log-log) meeting at index 4: the bend is exactly there
+    assert knee(x, y) == 4
+    assert knee(x[::-1], y[::-1]) == 4  # either order of the front
+    assert knee(x, 1e4 / x) in range(9)  # a straight front has no knee but still names a point
 
 
 def test_bad_specs_are_refused():
