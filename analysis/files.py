@@ -1,8 +1,9 @@
 """Files of an episode: ``trajectory.csv``, ``metrics.json``, and voltage CSVs to replay.
 
 ``trajectory.csv`` has the header of ``model.names.trajectory_columns`` for the episode's
-plant states (``TRAJECTORY_COLUMNS`` for the paper's eight) and one row per control instant t_k, k = 0 … N: the state, F_g and θ_ref at t_k and the voltages applied
-from t_k to t_k + 1 ms. The last row (k = N) has no voltages after it: its V_1 and V_2
+plant states (``TRAJECTORY_COLUMNS`` for the paper's eight) and one row per control
+instant t_k, k = 0 … N: the state, F_g and θ_ref at t_k and the voltages applied from t_k
+to t_k + 1 ms. The last row (k = N) has no voltages after it: its V_1 and V_2
 cells are empty.
 """
 

@@ -20,9 +20,10 @@ from rich.progress import Progress
 
 from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
-from .common import (FrictionOpt, JsonOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt, RayOpt, SeedOpt, SetOpt, WorkersOpt, at_least, bench_app,
-                     check_equilibria, check_out_dir, check_plant, console, emit_json, fail, load_params, load_plant,
-                     plant_errors, read_json, reference_starts, typed_settings, unit_table, write_json)
+from .common import (FrictionOpt, JsonOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt, RayOpt, SeedOpt, SetOpt,
+                     WorkersOpt, at_least, bench_app, check_equilibria, check_out_dir, check_plant, console, emit_json,
+                     fail, load_params, load_plant, plant_errors, read_json, reference_starts, typed_settings,
+                     unit_table, write_json)
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
@@ -127,7 +128,7 @@ def controller_spec(controller: str, pairs: list[str] | None, friction: str = "s
         return ControllerSpec(name)
     if "friction" in cls.__dataclass_fields__:  # planners plan with the plant's law unless told otherwise
         fixed.setdefault("friction", friction)
-    settings = typed_settings(cls, pairs, fixed)
+    settings = typed_settings(cls, pairs, fixed, where="--controller" if "path" in fixed and not pairs else "--set")
     return ControllerSpec(name, {k: v for k, v in fixed.items() if k == "path"} | settings)
 
 

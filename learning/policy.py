@@ -2,8 +2,9 @@
 
 It is given the harness's state estimate (never the plant's state), maps it through its
 design model's measurement function to the channels the env observes, builds the env's
-observation from them with :func:`model.env.observe` (one definition), runs the TorchScript actor on one thread, and returns volts. ``SHIPPED`` is
-the policy committed with the repository, used when ``--controller policy`` has no path.
+observation from them with :func:`model.env.observe` (one definition), runs the
+TorchScript actor on one thread, and returns volts. ``SHIPPED`` is the policy committed
+with the repository, used when ``--controller policy`` has no path.
 
 :func:`load_policy` checks a policy before anything runs: the file is TorchScript, the
 card (``card.json``, optional) is JSON, and the network matches the card: its input size

@@ -20,7 +20,7 @@ pattern or a different library.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from functools import lru_cache
 
 import casadi as ca

@@ -426,7 +426,8 @@ static int arg(PyObject *o, Py_buffer *b, Py_ssize_t n_doubles, int writable, co
     if (PyObject_GetBuffer(o, b, flags) < 0) return -1;
     if (b->format == NULL || b->format[0] != 'd' || b->format[1] != 0 || b->len < n_doubles * 8) {
         PyBuffer_Release(b);
-        PyErr_Format(PyExc_ValueError, "%s: need a C-contiguous float64 buffer of at least %zd values", name, n_doubles);
+        PyErr_Format(PyExc_ValueError, "%s: need a C-contiguous float64 buffer of at least %zd values",
+                     name, n_doubles);
         return -1;
     }
     return 0;
@@ -484,7 +485,9 @@ static PyObject *py_step_batch(PyObject *self, PyObject *const *a, Py_ssize_t n)
         PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
     }
     if (PyObject_GetBuffer(a[4], &s, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0 || s.len < m * (Py_ssize_t)sizeof(int)) {
-        if (!PyErr_Occurred()) { PyBuffer_Release(&s); PyErr_SetString(PyExc_ValueError, "status: need an intc buffer"); }
+        if (!PyErr_Occurred()) {
+            PyBuffer_Release(&s); PyErr_SetString(PyExc_ValueError, "status: need an intc buffer");
+        }
         PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); PyBuffer_Release(&o); return NULL;
     }
     int r = grasp_step_batch((const double *)c.buf, stride, (int)m, (const double *)x.buf, (const double *)u.buf,
@@ -519,8 +522,8 @@ static PyObject *py_cost_batch(PyObject *self, PyObject *const *a, Py_ssize_t n)
     if (arg(a[3], &r, H * GRASP_SUBSTEPS, 0, "ref") < 0) {
         PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
     }
-    int bad = grasp_cost_batch((const double *)k.buf, stride, (int)m, (int)H, (const double *)x.buf, (const double *)u.buf,
-                               (const double *)r.buf, w_theta, w_F, (double *)c.buf);
+    int bad = grasp_cost_batch((const double *)k.buf, stride, (int)m, (int)H, (const double *)x.buf,
+                               (const double *)u.buf, (const double *)r.buf, w_theta, w_F, (double *)c.buf);
     PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&r); PyBuffer_Release(&c);
     return PyLong_FromLong(bad);
 }

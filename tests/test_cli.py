@@ -55,7 +55,8 @@ def test_simulate_open_loop_replays_the_csv(tmp_path):
     f = tmp_path / "u.csv"
     f.write_text("V_1,V_2\n" + "\n".join(f"{float(a)!r},{float(b)!r}" for a, b in U) + "\n")
     _ok(["simulate", "--controller", f"open-loop:{f}", "--seed", "1", "--steps", "30", "--out", str(tmp_path / "r")])
-    rows = np.array([[float(v) for v in r[:9]] for r in list(csv.reader((tmp_path / "r" / "trajectory.csv").open()))[1:]])
+    table = list(csv.reader((tmp_path / "r" / "trajectory.csv").open()))[1:]
+    rows = np.array([[float(v) for v in r[:9]] for r in table])
     x0 = equilibrium(theta_g=float(reference_from_seed(1)(0.0))).x
     assert np.array_equal(rows[:, 1:9], make_simulator("c").rollout(x0, U))
     f.write_text("V_1,V_2\n3.0,abc\n")

@@ -87,7 +87,8 @@ def test_divergence_names_state_and_step(eq):
     U = np.tile(eq.u + [0.5, 0.0], (5, 1))
     for name in ("casadi", "numba", "c"):
         sim = make_simulator(name, model=m)
-        with pytest.raises(SimulationDiverged, match=r"I_1 = .* at control step 0, substep \d+ \(\|I_1\| bound 20 A\)") as err:
+        message = r"I_1 = .* at control step 0, substep \d+ \(\|I_1\| bound 20 A\)"
+        with pytest.raises(SimulationDiverged, match=message) as err:
             sim.rollout(eq.x, U)
         assert err.value.state == "I_1" and 0 < err.value.substep < 20, name
         # in a batch, the diverging trajectory is named (the first one rests exactly at x = 0, u = 0)
