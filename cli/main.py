@@ -480,7 +480,10 @@ def bench_sim_cmd(
                        label="backend")
     for name, us in res["per_step_us"].items():
         label = {"numba": "numba (baseline)", "c_batch": f"c, batch {batch} (per trajectory)",
-                 "numba_batch": f"numba, batch {batch} (per trajectory)"}.get(name, name)
+                 "numba_batch": f"numba, batch {batch} (per trajectory)",
+                 "c_batch_plants": f"c, batch {batch}, a plant per trajectory",
+                 "numba_rollout": "numba, kernel loop over steps", "c_rollout": "c, kernel loop over steps",
+                 "c": "c, one call per step", "casadi": "casadi VM"}.get(name, name)
         ratio = 1.0 if name == "numba" else res["ratio_vs_numba"][name]
         table.add_row(label, f"{us:.3f}", f"{res['ns_per_substep'][name]:.2f}", f"{ratio:.2f}")
     console.print(table)
