@@ -62,7 +62,9 @@ The static equilibrium of the episode's plant that holds F_ref at θ_g = θ_ref(
 velocities, holding currents), with a fresh reference drawn from ``np_random`` (or given
 as ``options={"reference": Reference}``). ``options={"params": GraspParams | dict}`` runs
 this episode on a plant with those parameters (domain randomisation, mismatch studies);
-a reset without it returns to the env's own parameters. The action space stays the
+a reset without it returns to the env's own parameters. ``EnvConfig(plant_spread=s)`` draws a new
+plant per reset instead, from ``np_random``, around ``plant_preset`` (``model.randomize``;
+the drawn parameters are ``env.plant_params``, the law is in ``settings()``). The action space stays the
 env's: a plant with another V_max saturates at its own.
 
 ## Episode end
@@ -90,13 +92,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw, ModelOptions
+from .dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw
 from .equilibrium import equilibrium
 from .names import OUTPUTS, STATES
 from .params import GraspParams
+from .presets import preset
+from .randomize import PlantDistribution
 from .reference import Reference, sample_reference
 from .sensors import IdealSensors, Measurement
-from .settings import SettingError, validate
+from .settings import SettingError, setting, validate
 from .simulate import BACKENDS, make_simulator
 
 ObservationVariant = Literal["full", "proximal"]
@@ -129,6 +133,14 @@ class EnvConfig:
     """Time constant of the plant's current-sensor low-pass filter [s], or None (see
     ``ModelOptions.current_filter``: two more plant states; the current entries of the
     observation then read the filtered currents)."""
+    plant_preset: str = "paper"
+    """Nominal plant (``model.presets.PRESETS``): its parameters, unless the env is given
+    ``params``, and its structural options besides ``friction`` and ``current_filter``."""
+    plant_spread: float | None = setting(None, "–", min=0.0, min_inclusive=True)
+    """Randomised plants: each reset draws a plant from ``np_random`` out of
+    ``PlantDistribution(plant_preset, spread_scale=plant_spread)`` (``model.randomize``: every
+    parameter within its stated uncertainty × this scale), with no compile; None: the nominal
+    plant every episode. ``reset(options={"params": …})`` still overrides the draw [–]."""
 
     def __post_init__(self) -> None:
         validate(self)  # types from the annotations (finite floats, integers, the Literal choices)
@@ -144,6 +156,7 @@ class EnvConfig:
         if self.friction == "tanh":  # in FrictionLaw for the MPC's derivatives; the plant cannot run it
             raise SettingError("EnvConfig.friction 'tanh' is not simulable (a smoothed law for derivatives only); "
                                f"choose one of {', '.join(repr(f) for f in FRICTION_LAWS if f != 'tanh')}")
+        preset(self.plant_preset)  # a ValueError naming the known presets
         if self.backend not in BACKENDS:
             raise SettingError(f"EnvConfig.backend must be one of {', '.join(map(repr, BACKENDS))}, "
                                f"got {self.backend!r}")
@@ -203,9 +216,11 @@ class GraspForceEnv(gym.Env):
                  **settings: Any) -> None:
         if render_mode is not None:
             raise ValueError(f"GraspForce-v0 has no render modes, got render_mode={render_mode!r}")
-        self.params = _as_params(params, "params") if params is not None else GraspParams()
         self.config = replace(EnvConfig(), **settings)
-        self.options = ModelOptions(friction=self.config.friction, current_filter=self.config.current_filter)
+        nominal, structure = preset(self.config.plant_preset)
+        self.params = _as_params(params, "params") if params is not None else nominal
+        self.options = replace(structure, friction=self.config.friction, current_filter=self.config.current_filter)
+        self.plants = self._distribution(params is not None)
         self.sim = make_simulator(self.config.backend, self.params, self.options)
         self.plant_params = self.params  # of the current episode: options={"params": …} at reset
         self._sensors = IdealSensors(self.sim.model)
@@ -227,6 +242,15 @@ class GraspForceEnv(gym.Env):
         self.measurement = self._sensors.measure(self.x)
         return observe(self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep)
 
+    def _distribution(self, own_params: bool) -> PlantDistribution | None:
+        """The randomised plants of ``plant_spread``, drawn around the preset (so not with own params)."""
+        if self.config.plant_spread is None:
+            return None
+        if own_params:
+            raise ValueError("randomised plants are drawn around EnvConfig.plant_preset: give either params or "
+                             "plant_spread, not both")
+        return PlantDistribution(self.config.plant_preset, spread_scale=self.config.plant_spread)
+
     def _use_plant(self, params: GraspParams) -> None:
         if params != self.plant_params:
             self.sim.set_params(params)  # runtime coefficients: no compile
@@ -244,7 +268,12 @@ class GraspForceEnv(gym.Env):
         if ref is not None and not isinstance(ref, Reference):
             raise TypeError(f"options['reference'] must be a model.reference.Reference, got {type(ref).__name__}")
         plant = options.get("params")
-        self._use_plant(_as_params(plant, "options['params']") if plant is not None else self.params)
+        if plant is not None:
+            self._use_plant(_as_params(plant, "options['params']"))
+        elif self.plants is not None:  # a new plant every episode, from the env's generator
+            self._use_plant(self.plants.sample(self.np_random).params)
+        else:
+            self._use_plant(self.params)
         self.reference = ref if ref is not None else sample_reference(self.np_random)
         self.x = equilibrium(self.plant_params, theta_g=float(self.reference(0.0)), options=self.options).x
         self.steps = 0
@@ -273,7 +302,10 @@ class GraspForceEnv(gym.Env):
 
     def settings(self) -> dict[str, Any]:
         """Everything that defines this env, for dataset metadata and model cards."""
-        return {"params": self.params.to_dict(), "config": asdict(self.config)}
+        out = {"params": self.params.to_dict(), "config": asdict(self.config)}
+        if self.plants is not None:  # the episodes' plants are drawn: record the law they come from
+            out["plant_distribution"] = self.plants.describe()
+        return out
 
 
 def _as_params(p: Any, what: str) -> GraspParams:
