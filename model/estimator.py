@@ -12,10 +12,13 @@ the EKF/MHE of the sensorless work).
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 
+from .dynamics import GraspModel
 from .sensors import Measurement
 
 
@@ -58,4 +61,32 @@ class MeasuredState:
         return {"name": self.name, "states": list(self.state_names)}
 
 
-__all__ = ["Estimator", "MeasuredState"]
+EstimatorBuilder = Callable[..., Estimator]
+"""``builder(model, channels, **settings)``: an estimator of ``model``'s states (the controller's
+model) from the measured ``channels``."""
+
+ESTIMATORS: dict[str, EstimatorBuilder] = {
+    "measured": lambda model, channels: MeasuredState(model.state_names, channels),
+}
+"""Estimators by name; the command line's ``--estimator`` choices are these (and "none")."""
+
+
+@dataclass(frozen=True)
+class EstimatorSpec:
+    """Which estimator, by name and settings: a picklable description, built per episode."""
+
+    name: str = "measured"
+    """A key of :data:`ESTIMATORS`."""
+    settings: dict[str, Any] = field(default_factory=dict)
+    """Keyword settings of its builder."""
+
+    def __post_init__(self) -> None:
+        if self.name not in ESTIMATORS:
+            raise ValueError(f"unknown estimator {self.name!r}; known: {', '.join(ESTIMATORS)}")
+
+    def build(self, model: GraspModel, channels: tuple[str, ...]) -> Estimator:
+        """The estimator of ``model``'s states (the controller's model) from the sensors' ``channels``."""
+        return ESTIMATORS[self.name](model, tuple(channels), **self.settings)
+
+
+__all__ = ["ESTIMATORS", "Estimator", "EstimatorBuilder", "EstimatorSpec", "MeasuredState"]

@@ -1,23 +1,30 @@
-"""A controller over many seeded references: per-reference metrics and the table over them.
+"""A controller over many seeded references (and plants): per-episode metrics and the tables over them.
 
 Episodes run on all local cores by default (a process pool), or on a Ray cluster
 (``ray_address``: ``"local"`` starts one here, anything else is passed to ``ray.init``).
 Each episode depends only on its seed, the controller spec and the parameters, so the
 results are the same whichever way they run; they come back ordered by seed.
+
+With a plant distribution (:class:`model.randomize.PlantDistribution`), every reference runs
+on each of K randomised plants, plant k being ``distribution.samples(plant_seed, K)[k]``;
+the controller is still designed on the nominal ``params``. The results hold a row per
+(plant, reference), the table over all of them, and a table per plant.
 """
 
 from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from grasp_twin.model.dynamics import ModelOptions
+from grasp_twin.model.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.plant import Plant
+from grasp_twin.model.randomize import PlantDistribution
 from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import validate
@@ -53,6 +60,11 @@ class EpisodeTask:
     """The sensors between the plant and the controller."""
     plant_options: dict[str, Any] = field(default_factory=dict)
     """Structural options of the plant besides the friction law (``ModelOptions`` fields)."""
+    plant: int | None = None
+    """Index k of the randomised plant ``plant_params`` were drawn as, for the results; None if not drawn."""
+    estimator: EstimatorSpec | None = None
+    """The estimator between the sensors and the controller; None: the controller reads the
+    measured channels named like its states (``MeasuredState``)."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -68,12 +80,17 @@ def run_episode(task: EpisodeTask) -> ClosedLoopResult:
     controller = make_controller(task.spec, design, task.friction)
     plant = Plant(GraspParams(**task.plant_params) if task.plant_params is not None else design,
                   ModelOptions(friction=task.friction, **task.plant_options))  # type: ignore[arg-type]
+    estimator = None
+    if task.estimator is not None:  # of the controller's model (designed on the nominal parameters)
+        model = Plant(design, ModelOptions(friction=task.friction)).model()  # type: ignore[arg-type]
+        estimator = task.estimator.build(model, task.sensors.build(plant.model()).channels)
     return run_closed_loop(controller, reference_from_seed(task.seed), task.steps, plant=plant,
-                           sensors=task.sensors)
+                           sensors=task.sensors, estimator=estimator)
 
 
 def _summarise(task: EpisodeTask, res: ClosedLoopResult) -> dict[str, Any]:
-    return {"seed": task.seed, **res.summary(), "compute_s": res.compute_s.tolist()}
+    plant = {} if task.plant is None else {"plant": task.plant}
+    return {**plant, "seed": task.seed, **res.summary(), "compute_s": res.compute_s.tolist()}
 
 
 def run_tasks(tasks: Sequence[EpisodeTask], workers: int | None = None, ray_address: str | None = None,
@@ -102,30 +119,57 @@ def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
 def evaluate(spec: ControllerSpec, seeds: Sequence[int], steps: int, params: GraspParams | None = None,
              friction: str = "sign", workers: int | None = None, ray_address: str | None = None,
              progress: Callable[[], None] | None = None, plant_params: GraspParams | None = None,
-             sensors: SensorSpec | None = None, plant_options: ModelOptions | None = None) -> dict[str, Any]:
-    """``{"controller", "settings", "steps", "friction", "design_params", "plant_params", "sensors",
-    "per_reference": […], "table": {…}}``.
+             sensors: SensorSpec | None = None, plant_options: ModelOptions | None = None,
+             plants: PlantDistribution | None = None, plant_seed: int = 0, n_plants: int = 1,
+             estimator: EstimatorSpec | None = None) -> dict[str, Any]:
+    """``{"controller", "settings", "steps", "friction", "design_params", "plant_params", "plant_options",
+    "sensors", "estimator", "plants", "per_reference": […], "table": {…}}`` (and ``"per_plant": […]``
+    with ``plants``).
 
     The controller is designed on ``params``; the plant is ``plant_params`` (default: the same)
-    with the structural ``plant_options`` (their friction law must be ``friction``).
+    with the structural ``plant_options`` (their friction law must be ``friction``). With
+    ``plants``, every reference runs on each of the ``n_plants`` plants drawn from it with
+    ``plant_seed`` (then ``plant_params`` must be None; ``plant_options`` default to the
+    distribution's preset's, with ``friction``); ``per_reference`` rows then carry ``"plant": k``.
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < MIN_EVAL_STEPS:
         raise ValueError(f"an evaluation needs steps ≥ {MIN_EVAL_STEPS} [control steps] (the angle error is a share "
                          f"of the reference's stroke over the steps), got {steps!r}")
     check_seeds(seeds)
     p = params if params is not None else GraspParams()
-    plant = plant_params.to_dict() if plant_params is not None else None
     sens = sensors if sensors is not None else SensorSpec()
+    if plants is not None:
+        if plant_params is not None:
+            raise ValueError("give either plant_params or a plant distribution, not both")
+        if plant_options is None:
+            plant_options = replace(plants.nominal.options, friction=friction)  # type: ignore[arg-type]
     opts = {k: v for k, v in asdict(plant_options).items() if k != "friction"} if plant_options is not None else {}
     if plant_options is not None and plant_options.friction != friction:
         raise ValueError(f"plant_options.friction {plant_options.friction!r} differs from friction {friction!r}")
-    tasks = [EpisodeTask(spec, int(s), steps, p.to_dict(), friction, plant, sens, opts) for s in seeds]
+    if plants is None:
+        drawn: list[dict[str, float] | None] = [plant_params.to_dict() if plant_params is not None else None]
+        index: list[int | None] = [None]
+    else:
+        drawn = [pl.params.to_dict() for pl in plants.samples(plant_seed, n_plants)]
+        index = list(range(n_plants))
+    tasks = [EpisodeTask(spec, int(s), steps, p.to_dict(), friction, d, sens, opts, k, estimator)
+             for k, d in zip(index, drawn) for s in seeds]
     results = run_tasks(tasks, workers, ray_address, progress)
     per_ref = [{k: v for k, v in r.items() if k != "compute_s"} for r in results]
-    return {"controller": spec.name, "settings": spec.settings, "steps": steps, "friction": friction,
-            "design_params": p.to_dict(), "plant_params": plant if plant is not None else p.to_dict(),
-            "plant_options": {"friction": friction, **opts}, "sensors": asdict(sens), "per_reference": per_ref,
-            "table": aggregate(results)}
+    out = {"controller": spec.name, "settings": spec.settings, "steps": steps, "friction": friction,
+           "design_params": p.to_dict(), "plant_options": {"friction": friction, **opts}, "sensors": asdict(sens),
+           "estimator": asdict(estimator) if estimator is not None else None}
+    if plants is None:
+        out |= {"plant_params": drawn[0] if drawn[0] is not None else p.to_dict(), "plants": None}
+    else:
+        n = len(seeds)
+        out |= {"plant_params": None,
+                "plants": {"distribution": plants.describe(), "seed": plant_seed, "count": n_plants,
+                           "generators": [[plant_seed, k] for k in index],  # plant k: default_rng((seed, k))
+                           "params": drawn},
+                "per_plant": [{"plant": k, "params": drawn[k], "table": aggregate(results[k * n:(k + 1) * n])}
+                              for k in range(n_plants)]}
+    return out | {"per_reference": per_ref, "table": aggregate(results)}
 
 
 def check_seeds(seeds: Sequence[int], what: str = "seeds") -> None:

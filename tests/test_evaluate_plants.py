@@ -1,0 +1,70 @@
+"""Evaluation over randomised plants × references: a row per pair, on the plant drawn for it."""
+
+from __future__ import annotations
+
+import pytest
+
+from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.randomize import PlantDistribution
+from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.oracle.evaluate import EpisodeTask, aggregate, evaluate, run_episode
+from grasp_twin.oracle.registry import ControllerSpec
+
+SPEC = ControllerSpec("hold")
+
+
+@pytest.fixture(scope="module")
+def two_by_two():
+    return evaluate(SPEC, [3, 4], 40, workers=1, plants=PlantDistribution(spread_scale=2.0), plant_seed=9,
+                    n_plants=2)
+
+
+def test_two_plants_by_two_references_give_four_rows_on_the_right_plants(two_by_two):
+    res = two_by_two
+    d = PlantDistribution(spread_scale=2.0)
+    expected = [p.params.to_dict() for p in d.samples(9, 2)]
+    assert res["plants"]["params"] == expected and expected[0] != expected[1]
+    assert res["plants"]["seed"] == 9 and res["plants"]["count"] == 2
+    assert res["plants"]["distribution"] == d.describe()
+    assert [(r["plant"], r["seed"]) for r in res["per_reference"]] == [(0, 3), (0, 4), (1, 3), (1, 4)]
+    assert res["table"]["references"] == 4
+    assert [(pp["plant"], pp["params"], pp["table"]["references"]) for pp in res["per_plant"]] == [
+        (0, expected[0], 2), (1, expected[1], 2)]
+    # the controller is designed on the nominal model; each row ran on its own plant: the same
+    # row again, run alone on that plant's parameters, gives the same metrics
+    task = EpisodeTask(SPEC, 4, 40, GraspParams().to_dict(), plant_params=expected[1])
+    alone = run_episode(task).summary()
+    row = res["per_reference"][3]
+    assert row["force_err_max_N"] == pytest.approx(alone["force_err_max_N"], rel=1e-12)
+    assert row["angle_err_mean_rad"] == pytest.approx(alone["angle_err_mean_rad"], rel=1e-12)
+
+
+def test_a_mismatched_plant_shows_in_the_force_error(two_by_two):
+    # hold runs the nominal holding voltages: on the nominal plant the force stays at F_ref, on a
+    # drawn one (other R, k_v, eta, …) it settles elsewhere
+    nominal = evaluate(SPEC, [3, 4], 40, workers=1)
+    assert nominal["plants"] is None and "per_plant" not in nominal
+    assert nominal["table"]["force_err_max_N"]["worst"] < 1e-3
+    assert two_by_two["table"]["force_err_max_N"]["worst"] > 10 * nominal["table"]["force_err_max_N"]["worst"]
+
+
+def test_the_per_plant_table_is_the_aggregate_of_its_rows(two_by_two):
+    rows = [r for r in two_by_two["per_reference"] if r["plant"] == 1]
+    table = aggregate([r | {"compute_s": [0.0]} for r in rows])
+    for key in ("force_err_mean_pct", "force_err_max_N", "angle_err_mean_rad"):
+        assert two_by_two["per_plant"][1]["table"][key] == table[key]
+
+
+def test_plants_and_plant_params_together_are_refused():
+    with pytest.raises(ValueError, match="either plant_params or a plant distribution"):
+        evaluate(SPEC, [3], 10, workers=1, plants=PlantDistribution(), plant_params=GraspParams())
+
+
+def test_the_estimator_travels_with_the_task_and_proximal_sensing_needs_a_model_based_one():
+    res = evaluate(SPEC, [3], 10, workers=1, estimator=EstimatorSpec("measured"))
+    assert res["estimator"] == {"name": "measured", "settings": {}}
+    with pytest.raises(ValueError, match="a model-based estimator is needed"):
+        evaluate(SPEC, [3], 10, workers=1, sensors=SensorSpec(channels="proximal"), estimator=EstimatorSpec())
+    with pytest.raises(ValueError, match="unknown estimator 'kalman'; known: measured"):
+        EstimatorSpec("kalman")
