@@ -9,6 +9,7 @@ run before a command simulates anything, so a bad option costs no waiting.
 from __future__ import annotations
 
 import json
+from dataclasses import asdict, dataclass
 import sys
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
@@ -283,3 +284,143 @@ def friction_choice(value: str) -> str:
 
 FrictionOpt = Annotated[str, typer.Option(callback=friction_choice, help="Plant friction: sign | stick-slip | viscous")]
 
+
+
+# --- the closed loop's parts: plant preset, randomised plants, sensors, estimator ----------
+PlantPresetOpt = Annotated[str | None, typer.Option(
+    "--plant", help="Plant preset of model.presets (default 'paper', the paper's model): the true plant's "
+                    "parameters and structural options; the controller is still designed on --params.")]
+PlantsOpt = Annotated[int | None, typer.Option(
+    "--plants", callback=at_least(1, "plants"),
+    help="K randomised plants around --plant, each parameter within its stated uncertainty (model.randomize).")]
+PlantSeedOpt = Annotated[int, typer.Option("--plant-seed", callback=at_least(0, "–", " (NumPy takes seeds ≥ 0)"),
+                                           help="Seed of the randomised plants (plant k: default_rng((S, k))).")]
+PlantSpreadOpt = Annotated[float | None, typer.Option(
+    "--plant-spread", help="Scale of every parameter's spread for --plants (default 1: the stated uncertainty).")]
+SensorsOpt = Annotated[str, typer.Option("--sensors", help="Sensor model of model.sensors (ideal, …).")]
+ObservationOpt = Annotated[str, typer.Option(
+    "--observation", help="full | proximal (the sensors measure only the motor-side channels).")]
+EstimatorOpt = Annotated[str, typer.Option(
+    "--estimator", help="none (the controller reads the measured channels named like its states) or an estimator "
+                        "of model.estimator (measured, …).")]
+
+OBSERVATION_CHANNELS = {"full": "all", "proximal": "proximal"}
+"""``--observation`` → the sensors' channel set (``model.sensors.channels_of``)."""
+
+
+def sensor_choices() -> tuple[str, ...]:
+    """The sensor models the library has: its ``SENSOR_MODELS`` registry, else the choices of ``SensorSpec.name``."""
+    import typing
+
+    from grasp_twin.model import sensors
+
+    registry = getattr(sensors, "SENSOR_MODELS", None)
+    if registry:
+        return tuple(registry)
+    return tuple(typing.get_args(typing.get_type_hints(sensors.SensorSpec)["name"]))
+
+
+def estimator_choices() -> tuple[str, ...]:
+    from grasp_twin.model.estimator import ESTIMATORS
+
+    return ("none", *ESTIMATORS)
+
+
+@dataclass(frozen=True)
+class LoopParts:
+    """What a closed-loop command runs on, every part checked: the plants, the sensors, the estimator."""
+
+    preset: str
+    """The plant preset's name."""
+    plants: list
+    """The true plants (one, or the K randomised ones), ``model.plant.Plant``."""
+    distribution: Any
+    """The ``PlantDistribution`` of ``--plants``, or None."""
+    plant_seed: int | None
+    """``--plant-seed`` with ``--plants``, else None."""
+    sensors: Any
+    """``model.sensors.SensorSpec``."""
+    estimator: Any
+    """``model.estimator.EstimatorSpec``, or None for ``--estimator none``."""
+
+    def describe(self) -> dict[str, Any]:
+        """The preset, the distribution, the plant seeds and each plant's parameters, as plain data."""
+        out: dict[str, Any] = {"preset": self.preset, "sensors": asdict(self.sensors),
+                               "estimator": asdict(self.estimator) if self.estimator is not None else None}
+        if self.distribution is None:
+            return out | {"distribution": None, "params": self.plants[0].params.to_dict()}
+        return out | {"distribution": self.distribution.describe(), "seed": self.plant_seed,
+                      "generators": [[self.plant_seed, k] for k in range(len(self.plants))],
+                      "params": [p.params.to_dict() for p in self.plants]}
+
+
+def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file: Path | None, preset: str | None,
+               n_plants: int | None, plant_seed: int, spread: float | None, sensors: str, observation: str,
+               estimator: str, thetas: Sequence[float]) -> LoopParts:
+    """The plants, sensors and estimator of the command line, each refused in one line if wrong (no work yet).
+
+    The true plant is ``--plant-params`` or the ``--plant`` preset (default: the design parameters
+    ``design`` with the paper's options); ``--plants K`` draws K plants around the preset. Every
+    plant must hold F_ref at each start θ_g in ``thetas`` and be stable at the Euler substep.
+    """
+    from dataclasses import replace
+
+    from grasp_twin.model.dynamics import ModelOptions
+    from grasp_twin.model.estimator import ESTIMATORS, EstimatorSpec, MeasuredState
+    from grasp_twin.model.plant import Plant
+    from grasp_twin.model.presets import PRESETS
+    from grasp_twin.model.randomize import NoPlant, PlantDistribution
+    from grasp_twin.model.sensors import SensorSpec
+
+    if preset is not None and preset not in PRESETS:
+        fail(f"unknown plant preset {preset!r}; choose one of {', '.join(PRESETS)}", "--plant")
+    if plant_params_file is not None and (preset is not None or n_plants is not None):
+        fail("give either --plant-params (one plant of your own) or --plant/--plants (presets), not both",
+             "--plant-params")
+    if spread is not None and n_plants is None:
+        fail("scales the spreads of --plants K; give --plants too", "--plant-spread")
+    if spread is not None and not (np.isfinite(spread) and spread >= 0):
+        fail(f"must be a finite scale ≥ 0 [–], got {spread}", "--plant-spread")
+    if sensors not in sensor_choices():
+        fail(f"unknown sensor model {sensors!r}; choose one of {', '.join(sensor_choices())}", "--sensors")
+    if observation not in OBSERVATION_CHANNELS:
+        fail(f"unknown observation {observation!r}; choose one of {', '.join(OBSERVATION_CHANNELS)}", "--observation")
+    if estimator not in estimator_choices():
+        fail(f"unknown estimator {estimator!r}; choose one of {', '.join(estimator_choices())}", "--estimator")
+    try:
+        sensor_spec = SensorSpec(name=sensors, channels=OBSERVATION_CHANNELS[observation])  # type: ignore[arg-type]
+    except ValueError as exc:
+        fail(str(exc), f"--sensors {sensors} --observation {observation}")
+    name = preset or "paper"
+    extra = plant_options(friction, pairs)
+    if plant_params_file is not None or preset is None:
+        base = load_plant(design, plant_params_file, friction, pairs)  # the design parameters unless given
+    else:
+        params, structure = PRESETS[name]
+        base = Plant(params, replace(structure, friction=friction, **extra))  # type: ignore[arg-type]
+    distribution = None
+    plants = [base]
+    if n_plants is not None:
+        try:
+            distribution = PlantDistribution(name, spread_scale=1.0 if spread is None else spread)
+            plants = [Plant(p.params, base.options) for p in distribution.samples(plant_seed, n_plants)]
+        except NoPlant as exc:
+            fail(str(exc), "--plants")
+    for k, plant in enumerate(plants):
+        if plant.params != design:
+            where = "--plant-params" if plant_params_file else (f"--plants (plant {k})" if distribution else "--plant")
+            check_plant(plant.params, thetas, where)
+    # the estimator against the controller's model and the channels the sensors measure
+    est_spec = None if estimator == "none" else EstimatorSpec(estimator)
+    channels = sensor_spec.build(plants[0].model()).channels
+    design_model = Plant(design, ModelOptions(friction=friction)).model()  # type: ignore[arg-type]
+    try:
+        if est_spec is None:
+            MeasuredState(design_model.state_names, channels)
+        else:
+            est_spec.build(design_model, channels)
+    except ValueError as exc:
+        model_based = [e for e in ESTIMATORS if e != "measured"]
+        hint = f"; choose a model-based one ({', '.join(model_based)})" if model_based else " (none exists yet)"
+        fail(f"{exc}{hint}", f"--observation {observation} --estimator {estimator}")
+    return LoopParts(name, plants, distribution, plant_seed if distribution else None, sensor_spec, est_spec)

@@ -20,9 +20,10 @@ from rich.progress import Progress
 
 from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
-from .common import (FrictionOpt, JsonOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt, RayOpt, SeedOpt, SetOpt,
+from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt,
+                     PlantPresetOpt, PlantSeedOpt, PlantsOpt, PlantSpreadOpt, RayOpt, SeedOpt, SensorsOpt, SetOpt,
                      WorkersOpt, at_least, bench_app, check_equilibria, check_out_dir, check_plant, console, emit_json,
-                     fail, load_params, load_plant, plant_errors, read_json, reference_starts, typed_settings,
+                     fail, load_params, loop_parts, plant_errors, read_json, reference_starts, typed_settings,
                      unit_table, write_json)
 
 commands = typer.Typer()
@@ -133,8 +134,10 @@ def controller_spec(controller: str, pairs: list[str] | None, friction: str = "s
 
 
 def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: str,
-              settings: list[str] | None = None, plant=None) -> dict[str, Any]:
-    """``p``: the parameters the controller is designed on; ``plant``: the true plant (default: p)."""
+              settings: list[str] | None = None, plant=None, sensors=None, estimator=None,
+              plant_info: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``p``: the parameters the controller is designed on; ``plant``: the true plant (default: p);
+    ``sensors``/``estimator``: ``SensorSpec``/``EstimatorSpec`` (default: ideal, the measured state)."""
     from grasp_twin.analysis import plot_episode, read_voltages_csv, write_episode
     from grasp_twin.model.dynamics import ModelOptions
     from grasp_twin.model.episode import run_open_loop
@@ -147,6 +150,8 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
 
     ref = reference_from_seed(seed)
     extra: dict[str, Any] = {"controller": controller, "seed": seed, "friction": friction, "reference": ref.to_dict()}
+    if plant_info is not None:
+        extra["plant"] = plant_info
     # every input checked before the run: controller and settings, the plant, the output folder
     if controller.startswith("open-loop:"):
         try:
@@ -170,7 +175,12 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
             x0 = equilibrium(plant.params, theta_g=float(ref(0.0)), options=plant.options).x
             ep = run_open_loop(sim, ref, x0, U[:steps])
         else:
-            res = run_closed_loop(make_controller(spec, p, friction), ref, steps, plant=plant)
+            est = None
+            if estimator is not None:  # of the controller's model, from the channels the sensors measure
+                model = Plant(p, ModelOptions(friction=friction)).model()  # type: ignore[arg-type]
+                est = estimator.build(model, sensors.build(plant.model()).channels)
+            res = run_closed_loop(make_controller(spec, p, friction), ref, steps, plant=plant, sensors=sensors,
+                                  estimator=est)
             ep = res.episode
             extra |= res.compute_stats() | {"settings": spec.settings}
     files = write_episode(ep, out, extra)
@@ -190,20 +200,43 @@ def simulate(
     params_file: ParamsOpt = None,
     plant_params_file: PlantParamsOpt = None,
     plant_option: PlantOptionOpt = None,
+    plant_preset: PlantPresetOpt = None,
+    plants: PlantsOpt = None,
+    plant_seed: PlantSeedOpt = 0,
+    plant_spread: PlantSpreadOpt = None,
+    sensors: SensorsOpt = "ideal",
+    observation: ObservationOpt = "full",
+    estimator: EstimatorOpt = "none",
     as_json: JsonOpt = False,
 ) -> None:
     """Run a controller from the plant's equilibrium at the reference's start; write CSV, metrics and a plot.
 
-    The controller is designed on --params; the plant is --plant-params (default: the same).
+    The controller is designed on --params; the plant is --plant-params or the --plant preset
+    (default: the same as --params). With --plants K, one run per randomised plant, in OUT/plant-k.
     """
+    from grasp_twin.model.reference import reference_from_seed
+
     p = load_params(params_file)
-    plant = load_plant(p, plant_params_file, friction, plant_option)
-    res = _simulate(controller, seed, steps, out, p, friction, settings, plant)
+    parts = loop_parts(p, friction, plant_option, plant_params_file, plant_preset, plants, plant_seed, plant_spread,
+                       sensors, observation, estimator, [float(reference_from_seed(seed)(0.0))])
+    info = parts.describe()
+    runs = {}
+    for k, plant in enumerate(parts.plants):
+        # the metrics name the plant when it is not the default (--params): a preset or a drawn one
+        here = (info | {"params": plant.params.to_dict()} | ({"index": k} if parts.distribution else {})
+                if plant_preset is not None or plants is not None else None)
+        folder = out / f"plant-{k}" if parts.distribution else out
+        runs[f"plant {k}" if parts.distribution else controller] = _simulate(
+            controller, seed, steps, folder, p, friction, settings, plant, parts.sensors, parts.estimator, here)
+    if parts.distribution is None:
+        res = runs[controller] | ({"plant": info} if plant_preset is not None else {})
+    else:
+        res = {"plants": info, "runs": runs}
     if as_json:
         emit_json(res)
         return
-    _print_table({controller: res["metrics"]}, title=f"{controller}, seed {seed}")
-    console.print("wrote " + ", ".join(res["files"].values()))
+    _print_table({k: r["metrics"] for k, r in runs.items()}, title=f"{controller}, seed {seed}")
+    console.print("wrote " + ", ".join(v for r in runs.values() for v in r["files"].values()))
 
 
 METRIC_COLUMNS = (("force err mean", "% of F_ref"), ("force err max", "N"), ("angle err", "% of stroke"),
@@ -275,32 +308,45 @@ def evaluate(
     params_file: ParamsOpt = None,
     plant_params_file: PlantParamsOpt = None,
     plant_option: PlantOptionOpt = None,
+    plant_preset: PlantPresetOpt = None,
+    plants: PlantsOpt = None,
+    plant_seed: PlantSeedOpt = 0,
+    plant_spread: PlantSpreadOpt = None,
+    sensors: SensorsOpt = "ideal",
+    observation: ObservationOpt = "full",
+    estimator: EstimatorOpt = "none",
     as_json: JsonOpt = False,
 ) -> None:
     """The metrics over many references (mean and worst) and the controller's compute per step.
 
-    The controller is designed on --params; the plant is --plant-params (default: the same).
+    The controller is designed on --params; the plant is --plant-params or the --plant preset
+    (default: the same as --params); --plants K runs every reference on K randomised plants.
     """
     from grasp_twin.analysis import plot_evaluation
     from grasp_twin.oracle.evaluate import evaluate as run_evaluation
 
     spec, seed_list, p = controller_spec(controller, settings, friction), _seeds(seeds), load_params(params_file)
-    plant = load_plant(p, plant_params_file, friction, plant_option)
-    check_plant(p, reference_starts(seed_list))
-    if plant.params != p:
-        check_plant(plant.params, reference_starts(seed_list), "--plant-params")
+    starts = reference_starts(seed_list)
+    check_plant(p, starts)
+    parts = loop_parts(p, friction, plant_option, plant_params_file, plant_preset, plants, plant_seed, plant_spread,
+                       sensors, observation, estimator, starts)
     folder = check_out_dir(out or Path("runs/evaluate") / spec.name)
+    plant, dist = parts.plants[0], parts.distribution
     with plant_errors():
-        res = _progress_run(len(seed_list), f"evaluating {controller}", lambda tick: run_evaluation(
+        res = _progress_run(len(seed_list) * len(parts.plants), f"evaluating {controller}", lambda tick: run_evaluation(
             spec, seed_list, steps, p, friction, workers, ray_address, progress=tick,
-            plant_params=plant.params if plant.params != p else None, plant_options=plant.options))
+            plant_params=plant.params if dist is None and plant.params != p else None, plant_options=plant.options,
+            sensors=parts.sensors, estimator=parts.estimator, plants=dist, plant_seed=plant_seed,
+            n_plants=len(parts.plants)))
+    res["plant_preset"] = parts.preset
     write_json(folder / "evaluation.json", res)
     plot_evaluation(res, folder / "evaluation.png")
     if as_json:
         emit_json(res)
         return
-    _print_table({controller: res["table"]}, f"{controller} on {len(seed_list)} references of {steps} steps "
-                                             "(mean / worst)")
+    rows = {controller: res["table"]} | {f"  plant {pp['plant']}": pp["table"] for pp in res.get("per_plant", [])}
+    on = f" × {len(parts.plants)} plants ({parts.preset}, seed {plant_seed})" if dist is not None else ""
+    _print_table(rows, f"{controller} on {len(seed_list)} references{on} of {steps} steps (mean / worst)")
     console.print(f"wrote {folder / 'evaluation.json'}, {folder / 'evaluation.png'}")
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from grasp_twin.model.env import GraspForceEnv
 from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.params import GraspParams
@@ -17,7 +16,7 @@ def test_each_reset_draws_a_new_plant_without_a_new_build():
     sim, ext = env.sim, env.sim._ext
     drawn = []
     for k in range(3):
-        obs, _ = env.reset(seed=k) if k == 0 else env.reset()
+        env.reset(seed=k) if k == 0 else env.reset()
         drawn.append(env.plant_params)
         assert env.sim.params == env.plant_params  # the simulator runs the drawn plant
         # the episode starts at the drawn plant's own equilibrium

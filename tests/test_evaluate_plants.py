@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 from grasp_twin.model.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.randomize import PlantDistribution

@@ -7,7 +7,6 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 import pytest
-
 from grasp_twin.model import presets
 from grasp_twin.model.dynamics import ModelOptions
 from grasp_twin.model.equilibrium import equilibrium

@@ -1,0 +1,106 @@
+"""`--plant`, `--plants K --plant-seed S`, `--sensors`, `--observation`, `--estimator` on simulate and
+evaluate: the runs they give, the choices read from the library, and every bad value in one line."""
+
+from __future__ import annotations
+
+import importlib
+import json
+
+import pytest
+from grasp_twin.cli.app import app
+from grasp_twin.cli.common import estimator_choices, sensor_choices
+from grasp_twin.model import estimator as estimator_mod
+from grasp_twin.model import presets
+from grasp_twin.model import sensors as sensors_mod
+from grasp_twin.model.dynamics import ModelOptions
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.randomize import PlantDistribution
+from typer.testing import CliRunner
+
+runner = CliRunner()
+harness, evaluate_mod = (importlib.import_module(f"grasp_twin.oracle.{m}") for m in ("harness", "evaluate"))
+SIM = ["simulate", "--controller", "pid", "--steps", "2"]
+EVAL = ["evaluate", "--controller", "pid", "--seeds", "0:2", "--steps", "5", "--workers", "1"]
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    def started(*args, **kwargs):
+        raise AssertionError("the work started before the bad input was refused")
+
+    monkeypatch.setattr(harness, "run_closed_loop", started)
+    monkeypatch.setattr(evaluate_mod, "run_tasks", started)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--plant", "nope"], "Error: --plant: unknown plant preset 'nope'; choose one of paper"),
+    (["--plants", "0"], "Error: --plants: must be ≥ 1 [plants], got 0"),
+    (["--plants", "2", "--plant-seed", "-1"], "Error: --plant-seed: must be ≥ 0 [–]"),
+    (["--plant-spread", "2"], "Error: --plant-spread: scales the spreads of --plants K; give --plants too"),
+    (["--plants", "2", "--plant-spread", "-1"], "Error: --plant-spread: must be a finite scale ≥ 0 [–], got -1.0"),
+    (["--plants", "2", "--plant-spread", "nan"], "Error: --plant-spread: must be a finite scale ≥ 0 [–], got nan"),
+    (["--plant-params", "x.toml", "--plants", "2"], "Error: --plant-params: give either --plant-params"),
+    (["--plant-params", "x.toml", "--plant", "paper"], "Error: --plant-params: give either --plant-params"),
+    (["--sensors", "noisy"], "Error: --sensors: unknown sensor model 'noisy'; choose one of ideal"),
+    (["--observation", "distal"], "Error: --observation: unknown observation 'distal'; choose one of full, proximal"),
+    (["--estimator", "kalman"], "Error: --estimator: unknown estimator 'kalman'; choose one of none, measured"),
+    (["--observation", "proximal"], ("Error: --observation proximal --estimator none: the controller's model has "
+                                     "the state(s) theta_g, omega_g, which the sensors do not measure")),
+    (["--observation", "proximal", "--estimator", "measured"], "a model-based estimator is needed"),
+])
+@pytest.mark.parametrize("command", [SIM, EVAL], ids=["simulate", "evaluate"])
+def test_bad_plant_sensor_and_estimator_values_are_refused_in_one_line(no_work, tmp_path, command, extra, message):
+    res = runner.invoke(app, command + ["--out", str(tmp_path / "o")] + extra)
+    assert res.exit_code == 2, res.output
+    assert message in res.output
+    assert "Traceback" not in res.output
+    assert len([ln for ln in res.output.splitlines() if ln.startswith("Error:")]) == 1
+
+
+def test_a_preset_whose_draws_hold_no_force_is_refused_in_one_line(no_work, tmp_path, monkeypatch):
+    monkeypatch.setitem(presets.PRESETS, "weak", (GraspParams(V_max=1.0), ModelOptions()))
+    res = runner.invoke(app, EVAL + ["--out", str(tmp_path), "--plant", "weak", "--plants", "2"])
+    assert res.exit_code == 2 and "Error: --plants: no plant drawn around preset 'weak'" in res.output
+
+
+def test_the_choices_are_read_from_the_library(monkeypatch):
+    assert sensor_choices() == ("ideal",) and estimator_choices() == ("none", "measured")
+    monkeypatch.setattr(sensors_mod, "SENSOR_MODELS", {"ideal": None, "realistic": None}, raising=False)
+    monkeypatch.setitem(estimator_mod.ESTIMATORS, "ekf", lambda model, channels: None)
+    assert sensor_choices() == ("ideal", "realistic") and estimator_choices() == ("none", "measured", "ekf")
+
+
+def test_evaluate_over_two_plants_names_the_preset_the_distribution_the_seeds_and_each_plant(tmp_path):
+    res = runner.invoke(app, ["evaluate", "--controller", "hold", "--seeds", "3:5", "--steps", "20", "--workers", "1",
+                              "--plants", "2", "--plant-seed", "7", "--out", str(tmp_path), "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads((tmp_path / "evaluation.json").read_text())
+    expected = [p.params.to_dict() for p in PlantDistribution().samples(7, 2)]
+    assert out["plant_preset"] == "paper" and out["plants"]["distribution"]["preset"] == "paper"
+    assert out["plants"]["seed"] == 7 and out["plants"]["generators"] == [[7, 0], [7, 1]]
+    assert out["plants"]["params"] == expected
+    assert [(r["plant"], r["seed"]) for r in out["per_reference"]] == [(0, 3), (0, 4), (1, 3), (1, 4)]
+    assert out["sensors"] == {"name": "ideal", "channels": "all"} and out["estimator"] is None
+
+
+def test_a_preset_added_to_the_registry_is_a_plant_of_the_command_line(tmp_path, monkeypatch):
+    mine = GraspParams(R=9.0)
+    monkeypatch.setitem(presets.PRESETS, "mine", (mine, ModelOptions()))
+    res = runner.invoke(app, ["evaluate", "--controller", "hold", "--seeds", "3", "--steps", "20", "--workers", "1",
+                              "--plant", "mine", "--estimator", "measured", "--out", str(tmp_path), "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads((tmp_path / "evaluation.json").read_text())
+    assert out["plant_preset"] == "mine" and out["plant_params"] == mine.to_dict() and out["plants"] is None
+    assert out["design_params"] == GraspParams().to_dict()
+    assert out["estimator"] == {"name": "measured", "settings": {}}
+
+
+def test_simulate_over_two_plants_runs_one_episode_on_each(tmp_path):
+    res = runner.invoke(app, ["simulate", "--controller", "hold", "--steps", "10", "--plants", "2", "--plant-seed", "4",
+                              "--out", str(tmp_path), "--json"])
+    assert res.exit_code == 0, res.output
+    expected = [p.params.to_dict() for p in PlantDistribution().samples(4, 2)]
+    for k in range(2):
+        metrics = json.loads((tmp_path / f"plant-{k}" / "metrics.json").read_text())
+        assert metrics["plant"]["params"] == expected[k] and metrics["plant"]["index"] == k
+        assert metrics["setup"]["plant"]["params"] == expected[k]  # what the harness actually ran
