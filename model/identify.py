@@ -166,7 +166,7 @@ def read_log(path: str | Path, min_rows: int = 20) -> ProximalLog:
         k = int(bad[0])
         raise LogError(f"{path}, line {k + 3}: t steps by {dt[k]:.6g} s from the line before; the model's "
                        f"control period is T_c = {T_CONTROL:g} s")
-    get = lambda *names: data[:, [LOG_COLUMNS.index(n) for n in names]]  # noqa: E731
+    get = lambda *names: data[:, [LOG_COLUMNS.index(n) for n in names]]
     return ProximalLog(t=t, theta=get("theta_m1", "theta_m2"), omega=get("omega_m1", "omega_m2"),
                        current=get("I_1", "I_2"), V=get(*INPUT_NAMES)[:-1], source=str(path))
 
@@ -429,10 +429,10 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
         rms = np.sqrt((r**2).sum(axis=(0, 1)) / win.mask.sum())
         floor = 1e-15 * np.maximum(np.abs(win.C[win.mask > 0]).max(axis=0), 1.0)
         sigma = np.maximum(sigma * rms, floor)
-    r, Jr, rr, _ = _reduced(win, c0, q, f, sigma)
+    r, Jr, _, _ = _reduced(win, c0, q, f, sigma)
     dof = max(n_data - n_unknown, 1)
     s2 = float(r.ravel() @ r.ravel()) / dof
-    U_, S, Vt = np.linalg.svd(Jr, full_matrices=False)
+    _, S, Vt = np.linalg.svd(Jr, full_matrices=False)
     keep = S > s.null_tol * S[0]
     cov = (Vt[keep].T / S[keep] ** 2) @ Vt[keep] * s2
     null = Vt[~keep]
@@ -456,12 +456,13 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
         params = nominal.replace(**changes)
     except ValueError as exc:
         raise LogError(f"{log.source}: the fit left the parameters' admissible range: {exc}") from None
+    sens = _sensitivity(win, c0, params, sigma)
     report = {
         "log": log.source, "rows": int(log.t.size), "data": counts, "iterations": iters,
         "residual_rms": {name: {"value": float(sigma[k]), "unit": unit} for k, (name, unit) in enumerate(CHANNELS)},
         "residual_variance": s2,
-        "identifiability": _identifiability(fit, S, Vt, keep, cov, s),
-        "sensitivity": _sensitivity(win, c0, params, sigma),
+        "identifiability": _identifiability(fit, S, Vt, keep, cov, s, sens["not_seen"]),
+        "sensitivity": sens,
         "settings": asdict(s), "fit": list(fit), "confidence": s.confidence,
         "formulation": "output-error multiple shooting on the proximal common mode (motor sums), "
                        "friction signs from the log; jaw parameters do not enter it",
@@ -469,7 +470,7 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
     return Identification(tuple(estimates), params, cov, report)
 
 
-def _identifiability(fit, S, Vt, keep, cov, s: IdentifySettings) -> dict[str, Any]:
+def _identifiability(fit, S, Vt, keep, cov, s: IdentifySettings, not_seen: list[str]) -> dict[str, Any]:
     rel = S / S[0]
     out: dict[str, Any] = {"singular_values": S.tolist(), "relative": rel.tolist(),
                            "condition": float(S[0] / S[keep][-1]), "unidentifiable": [], "correlated": []}
@@ -478,8 +479,13 @@ def _identifiability(fit, S, Vt, keep, cov, s: IdentifySettings) -> dict[str, An
         names = [fit[i] for i in np.flatnonzero(np.abs(v) > 0.05)]
         direction = {fit[i]: round(float(v[i]), 4) for i in np.flatnonzero(np.abs(v) > 0.05)}
         prod = set(names) <= set(STIFFNESS_FIELDS) and len(names) > 1
-        why = ("they enter only through k_w = E·A·α/L_w: only their product is identifiable" if prod else
-               "the log leaves this combination of relative changes undetermined")
+        if set(names) <= set(not_seen):
+            why = ("not in the proximal common mode: jaw-side terms act only through the unmeasured jaw state, "
+                   "which this formulation does not estimate")
+        elif prod:
+            why = "they enter only through k_w = E·A·α/L_w: only their product is identifiable"
+        else:
+            why = "the log leaves this combination of relative changes undetermined"
         out["unidentifiable"].append({"parameters": names, "direction": direction,
                                       "relative_singular_value": float(rel[k]), "why": why})
     sd = np.sqrt(np.diag(cov))
@@ -519,7 +525,7 @@ def _sensitivity(win: _Windows, c0: np.ndarray, params: GraspParams, sigma: np.n
 
 def table(result: Identification) -> str:
     """The estimates as a small Markdown table (value, confidence interval, factor of nominal)."""
-    level = int(round(100 * result.report["confidence"]))
+    level = round(100 * result.report["confidence"])
     lines = [f"| parameter | unit | nominal | estimate | {level} % interval | factor |", "|---|---|---|---|---|---|"]
     for e in result.estimates:
         ci = f"{e.low:.4g} … {e.high:.4g}" if e.identifiable else "not identifiable"
@@ -535,5 +541,18 @@ def table(result: Identification) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["identify", "read_log", "table", "common_mode_step", "IdentifySettings", "Identification", "Estimate",
-           "ProximalLog", "LogError", "DEFAULT_FIT", "PROXIMAL_COLUMNS", "LOG_COLUMNS", "CHANNELS"]
+__all__ = [
+    "CHANNELS",
+    "DEFAULT_FIT",
+    "LOG_COLUMNS",
+    "PROXIMAL_COLUMNS",
+    "Estimate",
+    "Identification",
+    "IdentifySettings",
+    "LogError",
+    "ProximalLog",
+    "common_mode_step",
+    "identify",
+    "read_log",
+    "table",
+]

@@ -9,13 +9,20 @@ import dataclasses
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from grasp_twin.analysis.files import write_episode
 from grasp_twin.cli.app import app
 from grasp_twin.model.equilibrium import equilibrium
-from grasp_twin.model.identify import (IdentifySettings, LogError, ProximalLog, _common_projection, common_mode_step,
-                                       identify, read_log, table)
+from grasp_twin.model.identify import (
+    DEFAULT_FIT,
+    IdentifySettings,
+    LogError,
+    ProximalLog,
+    _common_projection,
+    common_mode_step,
+    identify,
+    read_log,
+    table,
+)
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.plant import Plant
@@ -23,6 +30,7 @@ from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.simulate import make_simulator
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.lqr import LQRIntegral
+from typer.testing import CliRunner
 
 NOMINAL = GraspParams()
 # the mismatched plant of the brief: motor Coulomb +30 %, tendon stiffness −10 % (through E), motor viscous ×2
@@ -130,6 +138,12 @@ def test_the_report_flags_e_and_alpha_and_what_the_log_does_not_see(logged):
     assert {"b_g", "tau_c_g", "J_g"} <= set(sens["not_seen"])
     assert any({"E", "alpha"} <= set(g) for g in sens["inseparable_groups"])
     assert "not identifiable" in table(res)
+    # fitting the jaw's Coulomb friction: refused as unidentifiable, with the reason, the rest still fitted
+    res = identify(read_log(logged), NOMINAL, fit=("tau_c_m", "b_m", "E", "tau_c_g"))
+    (u,) = res.report["identifiability"]["unidentifiable"]
+    assert u["parameters"] == ["tau_c_g"] and "jaw" in u["why"]
+    assert not res.estimate("tau_c_g").identifiable and res.params.tau_c_g == NOMINAL.tau_c_g
+    assert res.estimate("E").factor == pytest.approx(0.9, rel=1e-7)
 
 
 def test_a_log_without_motion_is_refused(tmp_path):
@@ -191,7 +205,8 @@ def test_bad_options_are_refused_in_one_line(logged, tmp_path, args, message):
 
 # --- the closing figure ---------------------------------------------------------------------
 def lqr_before_after(design: GraspParams, plant: GraspParams, seeds=(0, 1), steps: int = 1500,
-                     log_steps: int = 2000, noise_seed: int | None = None) -> dict:
+                     log_steps: int = 2000, noise_seed: int | None = None,
+                     fit: tuple[str, ...] = DEFAULT_FIT) -> dict:
     """The LQR's force error on ``plant`` when designed on ``design``, then when re-designed on
     the parameters identified from a log (the design's LQR + chirp) of that plant; with
     ``noise_seed``, the log carries the sensor noise of :func:`_noisy`. Any GraspParams."""
@@ -199,14 +214,14 @@ def lqr_before_after(design: GraspParams, plant: GraspParams, seeds=(0, 1), step
         return run_closed_loop(LQRIntegral(p), reference_from_seed(seed), steps, plant=Plant(plant)).episode.metrics()
 
     ep = run_closed_loop(Chirped(LQRIntegral(design)), reference_from_seed(3), log_steps, plant=Plant(plant)).episode
-    col = lambda *names: np.stack([ep.state(n) for n in names], axis=1)  # noqa: E731
+    col = lambda *names: np.stack([ep.state(n) for n in names], axis=1)
     log = ProximalLog(t=ep.t, theta=col("theta_m1", "theta_m2"), omega=col("omega_m1", "omega_m2"),
                       current=col("I_1", "I_2"), V=ep.U, source="lqr+chirp")
-    fit = identify(log if noise_seed is None else _noisy(log, noise_seed), design)
+    result = identify(log if noise_seed is None else _noisy(log, noise_seed), design, fit)
     before = [run(design, s) for s in seeds]
-    after = [run(fit.params, s) for s in seeds]
-    mean = lambda ms, k: float(np.mean([getattr(m, k) for m in ms]))  # noqa: E731
-    return {"identified": fit, **{f"{w}_{k}": mean(ms, k) for w, ms in (("before", before), ("after", after))
+    after = [run(result.params, s) for s in seeds]
+    mean = lambda ms, k: float(np.mean([getattr(m, k) for m in ms]))
+    return {"identified": result, **{f"{w}_{k}": mean(ms, k) for w, ms in (("before", before), ("after", after))
                                   for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_mean_rad")}}
 
 
