@@ -362,7 +362,8 @@ class Estimate:
 class Identification:
     estimates: tuple[Estimate, ...]
     params: GraspParams
-    """The nominal parameters with the identifiable estimates in place."""
+    """The nominal parameters with the fitted values in place (for an unidentifiable field, the
+    minimum-norm value: E·alpha of a product-only pair is right, an unseen field stays nominal)."""
     covariance: np.ndarray
     """Covariance of the relative factors q (NaN rows/columns where unidentifiable) [–]."""
     report: dict[str, Any]
@@ -452,6 +453,9 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
             changes[name] = value
         else:
             estimates.append(Estimate(name, GraspParams.unit(name), nom, value, None, None, None, False))
+            # Gauss–Newton never steps along a null direction, so this keeps what the log does
+            # determine: a product-only pair (E, alpha) keeps its product, an unseen field its nominal
+            changes[name] = value
     try:
         params = nominal.replace(**changes)
     except ValueError as exc:

@@ -133,6 +133,7 @@ def test_the_report_flags_e_and_alpha_and_what_the_log_does_not_see(logged):
     assert res.estimate("tau_c_m").identifiable
     # their product still is the plant's: k_w recovered
     assert res.estimate("E").factor * res.estimate("alpha").factor == pytest.approx(0.9, rel=1e-7)
+    assert res.params.k_w == pytest.approx(TRUE.k_w, rel=1e-7)
     # the jaw's friction and inertia do not enter the proximal common mode
     sens = res.report["sensitivity"]
     assert {"b_g", "tau_c_g", "J_g"} <= set(sens["not_seen"])
@@ -142,7 +143,7 @@ def test_the_report_flags_e_and_alpha_and_what_the_log_does_not_see(logged):
     res = identify(read_log(logged), NOMINAL, fit=("tau_c_m", "b_m", "E", "tau_c_g"))
     (u,) = res.report["identifiability"]["unidentifiable"]
     assert u["parameters"] == ["tau_c_g"] and "jaw" in u["why"]
-    assert not res.estimate("tau_c_g").identifiable and res.params.tau_c_g == NOMINAL.tau_c_g
+    assert not res.estimate("tau_c_g").identifiable and res.params.tau_c_g == pytest.approx(NOMINAL.tau_c_g, rel=1e-12)
     assert res.estimate("E").factor == pytest.approx(0.9, rel=1e-7)
 
 
