@@ -34,6 +34,9 @@ unknowns of output-error multiple shooting are q and the initial common-mode sta
 window of consecutive usable intervals; Gauss–Newton eliminates the window states by a QR
 projection per window and solves the reduced problem for q by SVD.
 
+The velocity channel is compared as the state ω(t_k); a log whose velocities are differenced
+encoder angles should set ``fit_velocity=False`` (they then give the friction signs only).
+
 Confidence intervals come from the Gauss–Newton covariance σ̂²·(J_rᵀJ_r)⁻¹ of the reduced
 (projected) Jacobian J_r, residuals weighted per channel by their own RMS (re-estimated
 once). Identifiability: the singular values of J_r and the directions of the small ones
@@ -96,6 +99,10 @@ class IdentifySettings:
     direction the log cannot determine [–]."""
     correlation_flag: float = setting(0.95, "–", min=0.0, max=1.0)
     """|correlation| of two estimates above which the report flags the pair [–]."""
+    fit_velocity: bool = setting(True)
+    """Compare the velocity channel too. Turn off for a log whose velocities are differenced
+    encoder angles (a mean over the interval before t_k, not ω(t_k)): they then only give the
+    friction signs, and the angles and currents carry the fit."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -262,6 +269,8 @@ class _Windows:
     """[v_c, φ_c, 1] of each interval, (n_w, W, 3), zero-padded."""
     mask: np.ndarray
     """1 where an instant belongs to its window, (n_w, W + 1)."""
+    channel: np.ndarray
+    """1 for a channel the fit compares, 0 for one it does not, (3,)."""
 
 
 def _usable(log: ProximalLog, band: float) -> np.ndarray:
@@ -298,7 +307,8 @@ def _windows(log: ProximalLog, s: IdentifySettings) -> tuple[_Windows, dict[str,
         U[i, :length] = u[a: a + length]
         mask[i, : length + 1] = 1.0
     counts = {"intervals": int(n), "usable": int(ok.sum()), "in_windows": int(sum(lengths)), "windows": nw}
-    return _Windows(np.array(starts, dtype=int), np.array(lengths, dtype=int), C, U, mask), counts
+    channel = np.array([1.0, 1.0 if s.fit_velocity else 0.0, 1.0])
+    return _Windows(np.array(starts, dtype=int), np.array(lengths, dtype=int), C, U, mask, channel), counts
 
 
 def _propagate(win: _Windows, c0: np.ndarray, Phi: np.ndarray, dPhi: np.ndarray):
@@ -325,7 +335,7 @@ def _reduced(win: _Windows, c0: np.ndarray, q: np.ndarray, f: ca.Function, sigma
     and what is needed to recover the window-state step."""
     Phi, dPhi = (np.asarray(a, dtype=float) for a in f(q))
     C, Sq, Sc = _propagate(win, c0, Phi, dPhi)
-    m = win.mask[:, :, None]
+    m = win.mask[:, :, None] * win.channel
     r = (m * (C - win.C) / sigma).reshape(len(c0), -1)  # (n_w, (W+1)·3)
     Jq = (m[..., None] * Sq / sigma[:, None]).reshape(len(c0), -1, Sq.shape[-1])
     Jc = (m[..., None] * Sc / sigma[:, None] * sigma[None, :]).reshape(len(c0), -1, 3)  # c0 scaled by σ
@@ -413,7 +423,7 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
     f = common_mode_step(nominal, fit)
     win, counts = _windows(log, s)
     n_unknown = len(fit) + 3 * counts["windows"]
-    n_data = 3 * (counts["in_windows"] + counts["windows"])
+    n_data = int(win.channel.sum()) * (counts["in_windows"] + counts["windows"]) if counts["windows"] else 0
     if counts["windows"] == 0 or n_data < 2 * n_unknown + 10:
         raise LogError(f"{log.source}: only {counts['usable']} of {counts['intervals']} intervals have both motors "
                        f"moving faster than {s.omega_band:g} rad/s without reversing ({counts['windows']} windows "
@@ -429,7 +439,7 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
         r = _reduced(win, c0, q, f, sigma)[0].reshape(len(c0), -1, 3)
         rms = np.sqrt((r**2).sum(axis=(0, 1)) / win.mask.sum())
         floor = 1e-15 * np.maximum(np.abs(win.C[win.mask > 0]).max(axis=0), 1.0)
-        sigma = np.maximum(sigma * rms, floor)
+        sigma = np.where(win.channel > 0, np.maximum(sigma * rms, floor), sigma)
     r, Jr, _, _ = _reduced(win, c0, q, f, sigma)
     dof = max(n_data - n_unknown, 1)
     s2 = float(r.ravel() @ r.ravel()) / dof
@@ -463,7 +473,8 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
     sens = _sensitivity(win, c0, params, sigma)
     report = {
         "log": log.source, "rows": int(log.t.size), "data": counts, "iterations": iters,
-        "residual_rms": {name: {"value": float(sigma[k]), "unit": unit} for k, (name, unit) in enumerate(CHANNELS)},
+        "residual_rms": {name: {"value": float(sigma[k]) if win.channel[k] else None, "unit": unit}
+                         for k, (name, unit) in enumerate(CHANNELS)},
         "residual_variance": s2,
         "identifiability": _identifiability(fit, S, Vt, keep, cov, s, sens["not_seen"]),
         "sensitivity": sens,

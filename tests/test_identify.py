@@ -124,6 +124,25 @@ def test_a_noisy_log_gives_them_within_the_stated_intervals(logged):
     assert 0.6 < float(np.sqrt(np.mean(np.square(z)))) < 1.4
 
 
+def test_a_log_of_encoder_counts_with_differenced_velocities(logged):
+    # realism notes §4: 4000 counts per motor turn, current noise σ ≈ 1.2 mA with a 0.19 mA LSB;
+    # the velocity is the encoder difference over the interval before t_k (not the state ω(t_k)),
+    # so it gives the friction signs only (fit_velocity off) and a band above its 1.57 rad/s quantum
+    log = read_log(logged)
+    count, lsb = 2 * np.pi / 4000, 1.9e-4
+    rng = np.random.default_rng(0)
+    theta = np.round(log.theta / count) * count
+    omega = np.vstack([log.omega[:1], np.diff(theta, axis=0) / 1e-3])
+    current = np.round((log.current + rng.normal(0, 1.2e-3, log.current.shape)) / lsb) * lsb
+    coarse = dataclasses.replace(log, theta=theta, omega=omega, current=current)
+    res = identify(coarse, NOMINAL, settings=IdentifySettings(omega_band=2.0, fit_velocity=False, confidence=0.99))
+    assert res.report["residual_rms"]["omega_c"]["value"] is None
+    for name in FACTORS:
+        e = res.estimate(name)
+        assert e.low < getattr(TRUE, name) < e.high, (name, e)
+    assert res.params.k_w == pytest.approx(TRUE.k_w, rel=1e-3)  # the stiffness stays sharp; friction widens
+
+
 def test_the_report_flags_e_and_alpha_and_what_the_log_does_not_see(logged):
     res = identify(read_log(logged), NOMINAL, fit=("tau_c_m", "b_m", "E", "alpha"))
     (u,) = res.report["identifiability"]["unidentifiable"]
