@@ -383,8 +383,13 @@ class Identification:
         return next(e for e in self.estimates if e.name == name)
 
     def to_dict(self) -> dict[str, Any]:
+        finite = lambda m: [[float(v) if np.isfinite(v) else None for v in row] for row in m]
+        sd = np.sqrt(np.abs(np.diag(self.covariance)))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = self.covariance / np.outer(sd, sd)
         return {"estimates": {e.name: asdict(e) | {"factor": e.factor} for e in self.estimates},
-                "params": self.params.to_dict(), "covariance_factors": self.covariance.tolist(), **self.report}
+                "params": self.params.to_dict(), "covariance_factors": finite(self.covariance),
+                "correlation": finite(corr), **self.report}
 
 
 def _gauss_newton(win, c0, q, f, sigma, s: IdentifySettings):

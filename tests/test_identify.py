@@ -185,6 +185,12 @@ def test_grasp_identify_writes_estimates_report_and_params(logged, tmp_path):
     data = json.loads((tmp_path / "id" / "identify.json").read_text())
     assert data["estimates"]["E"]["factor"] == pytest.approx(0.9, rel=1e-6)
     p = GraspParams.from_toml(tmp_path / "id" / "params.toml")
+    assert data["correlation"][0][0] == pytest.approx(1.0)
+    r = runner.invoke(app, ["identify", "--log", str(logged), "--out", str(tmp_path / "id2"), "--fit", "E,alpha"])
+    assert r.exit_code == 0 and "only their product is identifiable" in r.output
+    strict = json.loads((tmp_path / "id2" / "identify.json").read_text(),
+                        parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))  # no NaN: null where undetermined
+    assert strict["estimates"]["E"]["low"] is None and strict["covariance_factors"][0][0] is None
     assert p.E == pytest.approx(TRUE.E, rel=1e-6) and p.b_m == pytest.approx(TRUE.b_m, rel=1e-6)
     assert p.alpha == NOMINAL.alpha  # not fitted: nominal kept
     assert "| tau_c_m |" in (tmp_path / "id" / "identify.md").read_text()
