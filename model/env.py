@@ -24,9 +24,11 @@ state untouched.
 
 ## Observation space
 
-Every entry is read by name from the sensors' measurement (:mod:`model.sensors`, ideal
-sensors here) and the reference; the env never builds an observation from the plant's
-state.
+Every entry is read by name from the sensors' measurement (:mod:`model.sensors`; ideal
+by default, ``sensors=SensorSpec("realistic", …)`` for encoder counts, current noise and
+a one-sample delay) and the reference; the env never builds an observation from the
+plant's state. The sensors' generator is drawn from ``np_random`` at each reset (after
+the reference; ideal sensors draw nothing), so a seed fixes the measurement sequence too.
 
 ``Box(low, high, (n,), float32)``, bounded by the physical limits of ``model.names``.
 Variant ``"full"`` (default, n = 12):
@@ -46,9 +48,23 @@ Variant ``"full"`` (default, n = 12):
 | 10 | θ_g − θ_ref, tracking error | rad |
 | 11 | dθ_ref/dt, reference rate | rad/s |
 
-Variant ``"proximal"`` (n = 9) drops what needs a distal sensor (θ_g, ω_g, θ_g − θ_ref):
-θ_m1, ω_m1, θ_m2, ω_m2, I_1, I_2, F_g − F_ref, θ_ref, dθ_ref/dt. (F_g is a function of
-the motor angles alone in this model.)
+Variant ``"proximal"`` (n = 8) keeps what is measured at the motors and the reference,
+and nothing that needs a distal sensor or a model of the transmission (no θ_g, ω_g, F_g
+or error of either):
+
+| index | observation | unit |
+|---|---|---|
+| 0 | θ_m1, motor 1 angle | rad |
+| 1 | ω_m1, motor 1 velocity | rad/s |
+| 2 | θ_m2, motor 2 angle | rad |
+| 3 | ω_m2, motor 2 velocity | rad/s |
+| 4 | I_1, motor 1 current | A |
+| 5 | I_2, motor 2 current | A |
+| 6 | θ_ref(t), jaw reference | rad |
+| 7 | dθ_ref/dt, reference rate | rad/s |
+
+It runs on sensors of any channel set; ``"full"`` needs the distal channels
+(``SensorSpec(channels="all")``).
 
 ## Reward
 
@@ -74,7 +90,8 @@ mechanical stop, an addition to the paper: see ``EnvConfig.jaw_limit``); truncat
 ## Info
 
 ``F_g`` [N], ``theta_ref`` [rad], ``force_err`` = F_g − F_ref [N], ``angle_err`` =
-θ_g − θ_ref [rad] and ``t`` [s], at reset and at every step.
+θ_g − θ_ref [rad] and ``t`` [s], at reset and at every step: the TRUE plant's values
+(for metrics and the reward), never the measured ones.
 
 ## Version history
 
@@ -95,7 +112,7 @@ from .equilibrium import equilibrium
 from .names import OUTPUTS, STATES
 from .params import GraspParams
 from .reference import Reference, sample_reference
-from .sensors import IdealSensors, Measurement
+from .sensors import IdealSensors, Measurement, SensorSpec
 from .settings import SettingError, validate
 from .simulate import BACKENDS, make_simulator
 
@@ -111,7 +128,11 @@ class EnvConfig:
     lambda_theta: float = 1.0
     """Angle weight of the reward [1/rad]."""
     observation: ObservationVariant = "full"
-    """Observation variant: "full" or "proximal" (no jaw angle or velocity)."""
+    """Observation variant: "full" or "proximal" (motor side and reference only: no jaw angle,
+    jaw velocity, force or force error)."""
+    sensors: SensorSpec = SensorSpec()
+    """The sensors the observation is read from (``SensorSpec``: preset "ideal" or "realistic",
+    channels "all" or "proximal"); the reward and ``info`` use the true plant."""
     max_steps: int = 3000
     """Episode length before truncation [control steps of 1 ms]."""
     force_band: float = 2.5
@@ -144,12 +165,19 @@ class EnvConfig:
         if self.friction == "tanh":  # in FrictionLaw for the MPC's derivatives; the plant cannot run it
             raise SettingError("EnvConfig.friction 'tanh' is not simulable (a smoothed law for derivatives only); "
                                f"choose one of {', '.join(repr(f) for f in FRICTION_LAWS if f != 'tanh')}")
+        if not isinstance(self.sensors, SensorSpec):
+            raise SettingError(f"EnvConfig.sensors must be a SensorSpec, got {type(self.sensors).__name__}")
+        if self.observation == "full" and self.sensors.channels != "all":
+            raise SettingError(f"EnvConfig: the 'full' observation reads the distal channels, which sensors with "
+                               f"channels={self.sensors.channels!r} do not measure; use observation='proximal'")
         if self.backend not in BACKENDS:
             raise SettingError(f"EnvConfig.backend must be one of {', '.join(map(repr, BACKENDS))}, "
                                f"got {self.backend!r}")
 
 
 _STATE_ENTRIES = tuple(s.name for s in STATES)  # the first entries of the full observation, measured by name
+#: What the proximal variant keeps: the motor side's channels and the reference.
+_PROXIMAL_ENTRIES = ("theta_m1", "omega_m1", "theta_m2", "omega_m2", "I_1", "I_2", "theta_ref", "theta_ref_rate")
 _THETA_REF_BOUND = np.pi  # rad; the family reaches at most 2·Σ|A_k| ≈ 0.44 rad
 _RATE_BOUND = 50.0  # rad/s; the family reaches at most ≈ 2.2 rad/s
 _F_BOUND = next(s.bound for s in OUTPUTS if s.name == "F_g")
@@ -162,7 +190,7 @@ def observation_labels(variant: ObservationVariant) -> list[tuple[str, str]]:
         ("force_err", "N"), ("theta_ref", "rad"), ("angle_err", "rad"), ("theta_ref_rate", "rad/s")]
     if variant == "full":
         return full
-    return [lab for lab in full if lab[0] not in ("theta_g", "omega_g", "angle_err")]
+    return [lab for lab in full if lab[0] in _PROXIMAL_ENTRIES]
 
 
 def observation_mask(variant: ObservationVariant) -> np.ndarray:
@@ -171,21 +199,39 @@ def observation_mask(variant: ObservationVariant) -> np.ndarray:
     return np.array([n in keep for n, _ in observation_labels("full")])
 
 
+_FULL_NAMES = tuple(n for n, _ in observation_labels("full"))
+
+
 def observe(y: Measurement, k: int, reference: Reference, F_ref: float,
             mask: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
-    """The observation and info at control step k (t = k·T_c) from the measurement y.
+    """The observation at control step k (t = k·T_c) from the measurement y, and the
+    signals it was made of (measured: ``F_g``, ``force_err``, ``angle_err`` where the
+    variant reads them, and ``theta_ref``, ``t``).
 
     Every entry is read from a measured channel by name (the sensors' ``Measurement``), so
-    the observation never touches the plant's state. One definition for the env and for
-    anything that runs a policy outside it.
+    the observation never touches the plant's state, and a variant reads only the
+    channels it keeps (the proximal one runs on proximal sensors). One definition for the
+    env and for anything that runs a policy outside it.
     """
     t = k * T_CONTROL
     ref = float(reference(t))
-    F_g = y["F_g"]
-    info = {"F_g": F_g, "theta_ref": ref, "force_err": F_g - F_ref, "angle_err": y["theta_g"] - ref, "t": t}
-    full = np.array([y[n] for n in _STATE_ENTRIES]
-                    + [info["force_err"], ref, info["angle_err"], float(reference.rate(t))])
-    return full[mask].astype(np.float32), info
+    signals: dict[str, float] = {"theta_ref": ref, "t": t}
+    keep = [n for n, m in zip(_FULL_NAMES, mask) if m]
+    values = []
+    for name in keep:
+        if name == "force_err":
+            signals["F_g"] = y["F_g"]
+            signals["force_err"] = value = signals["F_g"] - F_ref
+        elif name == "angle_err":
+            signals["angle_err"] = value = y["theta_g"] - ref
+        elif name == "theta_ref":
+            value = ref
+        elif name == "theta_ref_rate":
+            value = float(reference.rate(t))
+        else:
+            value = y[name]
+        values.append(value)
+    return np.array(values, dtype=np.float32), signals
 
 
 def _bounds(variant: ObservationVariant) -> np.ndarray:
@@ -208,7 +254,8 @@ class GraspForceEnv(gym.Env):
         self.options = ModelOptions(friction=self.config.friction, current_filter=self.config.current_filter)
         self.sim = make_simulator(self.config.backend, self.params, self.options)
         self.plant_params = self.params  # of the current episode: options={"params": …} at reset
-        self._sensors = IdealSensors(self.sim.model)
+        self._sensors = self.config.sensors.build(self.sim.model)
+        self._truth = IdealSensors(self.sim.model)  # h(x) exactly: info and reward
         self._theta_g = self.sim.model.index("theta_g")
         self.measurement: Measurement | None = None
         self._ended = False
@@ -225,12 +272,21 @@ class GraspForceEnv(gym.Env):
     def _signals(self) -> tuple[np.ndarray, dict[str, float]]:
         assert self.reference is not None
         self.measurement = self._sensors.measure(self.x)
-        return observe(self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep)
+        obs, _ = observe(self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep)
+        truth = self._truth.measure(self.x)
+        t = self.steps * T_CONTROL
+        ref = float(self.reference(t))
+        F_g = truth["F_g"]
+        info = {"F_g": F_g, "theta_ref": ref, "force_err": F_g - self.plant_params.F_ref,
+                "angle_err": truth["theta_g"] - ref, "t": t}
+        return obs, info
 
     def _use_plant(self, params: GraspParams) -> None:
         if params != self.plant_params:
             self.sim.set_params(params)  # runtime coefficients: no compile
-            self._sensors = IdealSensors(self.sim.model)  # h(x) depends on the parameters (F_g)
+            # h(x) depends on the parameters (F_g)
+            self._sensors = self.config.sensors.build(self.sim.model)
+            self._truth = IdealSensors(self.sim.model)
         self.plant_params = params
 
     # --- Gymnasium API --------------------------------------------------------------------
@@ -247,6 +303,8 @@ class GraspForceEnv(gym.Env):
         self._use_plant(_as_params(plant, "options['params']") if plant is not None else self.params)
         self.reference = ref if ref is not None else sample_reference(self.np_random)
         self.x = equilibrium(self.plant_params, theta_g=float(self.reference(0.0)), options=self.options).x
+        if self.config.sensors.name != "ideal":  # after the reference: an ideal env's draws are as before
+            self._sensors.reset(np.random.default_rng(self.np_random.integers(2**63)))
         self.steps = 0
         self._ended = False
         return self._signals()

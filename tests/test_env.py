@@ -112,9 +112,9 @@ def test_pickle_round_trip_continues_identically(env):
 
 def test_observation_variants_and_spaces():
     full, prox = GraspForceEnv(), GraspForceEnv(observation="proximal")
-    assert full.observation_space.shape == (12,) and prox.observation_space.shape == (9,)
+    assert full.observation_space.shape == (12,) and prox.observation_space.shape == (8,)
     names = [n for n, _ in observation_labels("proximal")]
-    assert "theta_g" not in names and "omega_g" not in names and "angle_err" not in names
+    assert not {"theta_g", "omega_g", "angle_err", "force_err", "F_g"} & set(names)  # nothing distal
     assert np.all(np.isfinite(full.observation_space.high)) and full.action_space.high[0] == 24.0
     of, _ = full.reset(seed=6)
     op, _ = prox.reset(seed=6)

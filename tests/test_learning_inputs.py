@@ -114,7 +114,7 @@ def test_policy_controller_refuses_missing_corrupt_and_mismatched_policies(tmp_p
     _card(policy_copy, parameters=123)  # a card that claims another network than the file holds
     _refused([*ev, "--controller", f"policy:{policy_copy}"], "gives 123 parameters", "has 69634")
     _card(policy_copy, parameters=69634, observation="proximal")
-    _refused([*ev, "--controller", f"policy:{policy_copy}"], "takes 12 observations", "has 9")
+    _refused([*ev, "--controller", f"policy:{policy_copy}"], "takes 12 observations", "has 8")
     (policy_copy / "card.json").write_text("{not json")
     _refused([*ev, "--controller", f"policy:{policy_copy}"], "is not a JSON card")
     (policy_copy / "card.json").unlink()
