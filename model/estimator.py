@@ -6,17 +6,22 @@ the *controller's* model, in that model's state order. The plant may have other 
 
 :class:`MeasuredState` is the estimator of full-state sensing: every state of the
 controller's model is read from the measured channel of the same name. It refuses
-sensors that do not measure them (proximal-only sensing needs a model-based estimator,
-the EKF/MHE of the sensorless work).
+sensors that do not measure them (proximal-only sensing needs a model-based estimator).
+:class:`model.ekf.EKF` is that estimator: an extended Kalman filter on the controller's
+model. :class:`EstimatorSpec` is the picklable description of either, built per run for
+the controller's model and the sensors.
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+from dataclasses import dataclass
+from typing import Literal, Protocol
 
 import numpy as np
 
-from .sensors import Measurement
+from .dynamics import GraspModel
+from .sensors import IdealSensors, Measurement, NoiseModel
+from .settings import setting, validate
 
 
 class Estimator(Protocol):
@@ -58,4 +63,46 @@ class MeasuredState:
         return {"name": self.name, "states": list(self.state_names)}
 
 
-__all__ = ["Estimator", "MeasuredState"]
+@dataclass(frozen=True)
+class EstimatorSpec:
+    """Which estimator, with its settings: a picklable description, built per run
+    (``build(design_model, sensors)``) for the controller's model and the sensors' channels."""
+
+    name: Literal["measured", "ekf"] = "measured"
+    """"measured": the measured channels named like the states (full-state sensing);
+    "ekf": the extended Kalman filter of :mod:`model.ekf` (any channels, proximal-only included)."""
+    prediction: Literal["plant", "linear"] = "plant"
+    """EKF: the mean's prediction, "plant" (the exact C step of the design model) or
+    "linear" (the step of the smoothed model linearised at the estimate)."""
+    smoothing: float = setting(0.1, "rad/s", min=0.0)
+    """EKF: ε of the tanh friction of the Jacobians, τ_c·tanh(ω/ε) [rad/s]."""
+    torque_noise_jaw: float = setting(3e-4, "N·m", min=0.0)
+    """EKF: standard deviation of an unmodelled torque on the jaw, held over a step [N·m]
+    (a tenth of its Coulomb torque τ_c,g = 3e-3 N·m)."""
+    torque_noise_motor: float = setting(5e-5, "N·m", min=0.0)
+    """EKF: the same on each motor [N·m] (a tenth of τ_c,m = 5e-4 N·m)."""
+    voltage_noise: float = setting(0.05, "V", min=0.0, min_inclusive=True)
+    """EKF: standard deviation of a voltage error on each motor, held over a step [V]."""
+    initial_theta_g_std: float = setting(0.03, "rad", min=0.0)
+    """EKF: standard deviation of the starting jaw angle [rad]; the jaw's Coulomb friction
+    lets it rest anywhere in a band of ±τ_c,g/(2·k_w·r_p²) ≈ ±0.033 rad at the defaults."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    def build(self, design_model: GraspModel, sensors: IdealSensors) -> "Estimator":
+        """The estimator for a controller designed on ``design_model`` reading ``sensors``
+        (a built sensor model: its channels and, for the EKF, its noise model)."""
+        state_names = design_model.state_names
+        if self.name == "measured":
+            return MeasuredState(state_names, sensors.channels)
+        from .ekf import EKF
+
+        noise = sensors.noise_model() if hasattr(sensors, "noise_model") else NoiseModel(
+            {c: 0.0 for c in sensors.channels}, 0, ())
+        return EKF(design_model, sensors.channels, noise, smoothing=self.smoothing, prediction=self.prediction,
+                   torque_noise_jaw=self.torque_noise_jaw, torque_noise_motor=self.torque_noise_motor,
+                   voltage_noise=self.voltage_noise, initial_theta_g_std=self.initial_theta_g_std)
+
+
+__all__ = ["Estimator", "MeasuredState", "EstimatorSpec"]

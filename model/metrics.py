@@ -56,3 +56,21 @@ def episode_metrics(F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray,
         survived=bool(survived),
         steps=int(F_g.size),
     )
+
+
+def estimator_errors(theta_g: np.ndarray, theta_g_hat: np.ndarray, F_g: np.ndarray,
+                     F_g_hat: np.ndarray) -> dict[str, float]:
+    """An estimator's errors against the true plant over the same steps (t = 1 … T):
+
+    * est_theta_g_err_mean_rad / _max_rad = mean / max |θ̂_g − θ_g|   [rad]
+    * est_F_g_err_mean_N / _max_N         = mean / max |F̂_g − F_g|   [N]
+
+    F̂_g is the distal force of the estimator's model at its estimate, F_g the plant's.
+    """
+    arrays = [np.asarray(a, dtype=float).ravel() for a in (theta_g, theta_g_hat, F_g, F_g_hat)]
+    if len({a.size for a in arrays}) != 1 or arrays[0].size == 0:
+        raise ValueError(f"estimator errors need equal, non-empty arrays; got sizes {[a.size for a in arrays]}")
+    da = np.abs(arrays[1] - arrays[0])
+    df = np.abs(arrays[3] - arrays[2])
+    return {"est_theta_g_err_mean_rad": float(da.mean()), "est_theta_g_err_max_rad": float(da.max()),
+            "est_F_g_err_mean_N": float(df.mean()), "est_F_g_err_max_N": float(df.max())}

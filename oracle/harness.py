@@ -13,6 +13,11 @@ controller's own compute is timed for each step.
 
 "Designed on one model, run on another" is the controller built with its parameters
 (``make_controller(spec, design_params)``) and the harness given another ``plant``.
+
+The estimate x̂_k is recorded beside the true x_k; where the estimator is model-based
+(it has a ``model``, as the EKF), the summary carries its errors against the true plant
+over k = 1 … N (:func:`model.metrics.estimator_errors`): the jaw angle and the distal
+force, F̂_g being F_g of the estimator's model at x̂.
 """
 
 from __future__ import annotations
@@ -26,7 +31,8 @@ import numpy as np
 from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.episode import Episode
 from grasp_twin.model.equilibrium import equilibrium
-from grasp_twin.model.estimator import Estimator, MeasuredState
+from grasp_twin.model.estimator import Estimator, EstimatorSpec, MeasuredState
+from grasp_twin.model.metrics import estimator_errors
 from grasp_twin.model.names import OUTPUT, STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.plant import Plant
@@ -56,14 +62,28 @@ class ClosedLoopResult:
     """True states, applied voltages, F_g and θ_ref at every control instant, and the setup."""
     compute_s: np.ndarray
     """Wall-clock time of each ``act`` call [s]."""
+    X_hat: np.ndarray | None = None
+    """The estimator's state at every control instant, shape (N + 1, n̂), columns named by
+    ``estimate_names`` (the controller model's states) [SI units]."""
+    estimate_names: tuple[str, ...] = ()
+    """Names of the columns of ``X_hat``."""
+    F_g_hat: np.ndarray | None = None
+    """F_g of the estimator's model at x̂, shape (N + 1,) [N]; None where the estimator has no model."""
 
     def compute_stats(self) -> dict[str, float]:
         """Median and 99th percentile of the controller's compute per step [s]."""
         return {"compute_median_s": float(np.median(self.compute_s)),
                 "compute_p99_s": float(np.percentile(self.compute_s, 99))}
 
+    def estimator_stats(self) -> dict[str, float]:
+        """The estimate's jaw-angle and distal-force errors over k = 1 … N (empty without a model-based estimator)."""
+        if self.X_hat is None or self.F_g_hat is None:
+            return {}
+        th = self.X_hat[1:, self.estimate_names.index("theta_g")]
+        return estimator_errors(self.episode.state("theta_g")[1:], th, self.episode.F_g[1:], self.F_g_hat[1:])
+
     def summary(self) -> dict:
-        return self.episode.metrics().to_dict() | self.compute_stats()
+        return self.episode.metrics().to_dict() | self.compute_stats() | self.estimator_stats()
 
 
 def describe_controller(controller: Controller) -> dict:
@@ -81,13 +101,15 @@ def describe_controller(controller: Controller) -> dict:
 def run_closed_loop(controller: Controller, reference: Reference, steps: int, params: GraspParams | None = None,
                     friction: str = "sign", force_band: float = 2.5, sim: Simulator | None = None, *,
                     plant: Plant | None = None, sensors: SensorSpec | SensorFactory | None = None,
-                    estimator: Estimator | None = None, sensor_seed: int = 0) -> ClosedLoopResult:
+                    estimator: Estimator | EstimatorSpec | None = None, sensor_seed: int = 0) -> ClosedLoopResult:
     """Run ``controller`` for ``steps`` control steps on the plant.
 
     The plant is ``plant``, or else the parameters ``params`` with the friction law
     ``friction``; ``sim`` (optional) is a simulator of that plant. The sensors default to
     ideal full-state sensing and the estimator to :class:`MeasuredState` of the
-    controller's model; the sensors' generator is seeded with ``sensor_seed``.
+    controller's model; an :class:`EstimatorSpec` is built for the controller's model
+    (its ``params``, the paper's structure) and the sensors. The sensors' generator is
+    seeded with ``sensor_seed``.
     """
     if plant is None:
         plant = Plant(params if params is not None else GraspParams(),
@@ -100,10 +122,17 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
         raise ValueError("the simulator given is not of the plant given")
     sens = (sensors or SensorSpec()).build(plant_model)
     sens.reset(np.random.default_rng(sensor_seed))
-    est = estimator if estimator is not None else MeasuredState(
-        tuple(getattr(controller, "state_names", STATE_NAMES)), sens.channels)
+    state_names = tuple(getattr(controller, "state_names", STATE_NAMES))
+    if isinstance(estimator, EstimatorSpec):
+        design = Plant(getattr(controller, "params", None) or GraspParams()).model()
+        if design.state_names != state_names:
+            raise ValueError(f"controller {controller.name!r} has the states {state_names}; the estimator's model "
+                             f"has {design.state_names}")
+        estimator = estimator.build(design, sens)
+    est = estimator if estimator is not None else MeasuredState(state_names, sens.channels)
     x = equilibrium(p, theta_g=float(reference(0.0)), options=plant.options).x
     x_hat = est.reset(sens.measure(x))
+    X_hat = [x_hat.copy()]
     controller.reset(reference, x_hat.copy())
     F_G = OUTPUT["F_g"]
     X, U, F, dts = [x], [], [float(sim.outputs(x)[F_G])], []
@@ -119,17 +148,22 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
         X.append(x)
         U.append(applied)
         F.append(float(sim.outputs(x)[F_G]))
+        x_hat = est.update(sens.measure(x), applied)
+        X_hat.append(x_hat.copy())
         if abs(F[-1] - p.F_ref) > force_band:
             survived = False
             break
-        x_hat = est.update(sens.measure(x), applied)
     t = np.arange(len(X)) * T_CONTROL
     setup = {"plant": plant.describe(), "sensors": sens.describe(),
              "estimator": est.describe() if hasattr(est, "describe") else {"name": est.name},
              "controller": describe_controller(controller)}
     ep = Episode(t=t, X=np.array(X), U=np.array(U), F_g=np.array(F), theta_ref=reference(t), F_ref=p.F_ref,
                  survived=survived, state_names=plant_model.state_names, setup=setup)
-    return ClosedLoopResult(ep, np.array(dts))
+    est_model = getattr(est, "model", None)
+    X_hat_arr = np.array(X_hat)
+    F_hat = (np.asarray(est_model.outputs.map(len(X_hat))(X_hat_arr.T), dtype=float)[OUTPUT["F_g"]]
+             if isinstance(est_model, GraspModel) else None)
+    return ClosedLoopResult(ep, np.array(dts), X_hat_arr, tuple(getattr(est, "state_names", state_names)), F_hat)
 
 
 class NotReset(RuntimeError):

@@ -1,0 +1,139 @@
+"""The EKF: its Jacobians and discretisation against the model, and closed loops through it on proximal sensors."""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from grasp_twin.model import GraspParams, equilibrium, reference_from_seed
+from grasp_twin.model.dynamics import T_CONTROL, GraspModel
+from grasp_twin.model.ekf import EKF
+from grasp_twin.model.estimator import EstimatorSpec, MeasuredState
+from grasp_twin.model.plant import Plant
+from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.oracle.harness import run_closed_loop
+from grasp_twin.oracle.registry import ControllerSpec, make_controller
+
+MODEL = Plant().model()
+PROXIMAL = SensorSpec("realistic", "proximal")
+
+
+def _ekf(sensors: SensorSpec = PROXIMAL, **settings) -> EKF:
+    ekf = EstimatorSpec("ekf", **settings).build(MODEL, sensors.build(MODEL))
+    assert isinstance(ekf, EKF)
+    return ekf
+
+
+def _moving_state() -> np.ndarray:
+    x = equilibrium(theta_g=0.05).x.copy()
+    for name, v in (("omega_m1", 3.0), ("omega_m2", -2.0), ("omega_g", 0.07)):  # velocities near ε: tanh curves
+        x[MODEL.index(name)] = v
+    return x
+
+
+def test_jacobians_match_finite_differences_of_the_smoothed_model():
+    ekf = _ekf()
+    smooth = GraspModel(GraspParams(), replace(MODEL.options, friction="tanh", smoothing=0.1))
+    x, u = _moving_state(), np.array([3.5, 2.0])
+    f, A, B = (np.asarray(m) for m in ekf._f(x, u))
+    np.testing.assert_allclose(f.ravel(), np.asarray(smooth.ode(x, u)).ravel(), rtol=1e-12, atol=1e-9)
+    ode = lambda xx, uu: np.asarray(smooth.ode(xx, uu), dtype=float).ravel()  # noqa: E731
+    scale = np.maximum(np.abs(x), 1.0)
+    for j in range(MODEL.nx):
+        h = 1e-6 * scale[j]
+        e = np.zeros(MODEL.nx)
+        e[j] = h
+        fd = (ode(x + e, u) - ode(x - e, u)) / (2 * h)
+        np.testing.assert_allclose(A[:, j], fd, rtol=1e-5, atol=1e-6 * np.max(np.abs(fd)) + 1e-9)
+    for j in range(MODEL.nu):
+        e = np.zeros(MODEL.nu)
+        e[j] = 1e-6
+        np.testing.assert_allclose(B[:, j], (ode(x, u + e) - ode(x, u - e)) / 2e-6, rtol=1e-6, atol=1e-9)
+    # the measurement Jacobian: h is linear, so H is the model's measure matrix on the used rows
+    h, H = (np.asarray(m) for m in ekf._h(x))
+    rows = [MODEL.measurement_index(c) for c in ekf.used]
+    np.testing.assert_allclose(H, MODEL.measure_matrix[rows], rtol=1e-14, atol=0)
+
+
+def test_discretisation_is_the_zero_order_hold_of_the_linearisation():
+    ekf = _ekf()
+    x, u = _moving_state(), np.array([3.5, 2.0])
+    Phi, Gam, Gw, dx = ekf.discretise(x, u)
+    f, A, B = (np.asarray(m) for m in ekf._f(x, u))
+    Ad, BGd, *_ = scipy.signal.cont2discrete((A, np.hstack([B, ekf._G]), np.eye(MODEL.nx), 0), T_CONTROL, "zoh")
+    np.testing.assert_allclose(Phi, Ad, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(np.hstack([Gam, Gw]), BGd, rtol=1e-7, atol=1e-9 * np.abs(BGd).max())
+    # Ψ·f: the affine step of the linearisation, ∫₀^T e^{Aτ}dτ·f(x, u)
+    psi = scipy.signal.cont2discrete((A, f.reshape(-1, 1), np.eye(MODEL.nx), 0), T_CONTROL, "zoh")[1]
+    np.testing.assert_allclose(dx, psi.ravel(), rtol=1e-7, atol=1e-9 * np.abs(psi).max())
+
+
+def test_the_start_is_the_rest_state_of_the_measured_motors():
+    # at rest the tendon torques on the jaw balance: the jaw angle follows from the motor angles alone
+    ekf = _ekf(SensorSpec("realistic", "proximal", encoder_counts=0, current_noise=0.0, current_lsb=0.0))
+    sens = SensorSpec("ideal", "proximal").build(MODEL)
+    for theta_g in (-0.2, 0.0, 0.13):
+        x0 = equilibrium(theta_g=theta_g).x
+        np.testing.assert_allclose(ekf.reset(sens.measure(x0)), x0, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("controller", ["lqr", "pid"])
+def test_lqr_and_pid_through_the_ekf_on_proximal_realistic_sensors_keep_the_grasp(controller):
+    p = GraspParams()
+    ref = reference_from_seed(1)
+    res = run_closed_loop(make_controller(ControllerSpec(controller), p), ref, 400, p, sensors=PROXIMAL,
+                          estimator=EstimatorSpec("ekf"), sensor_seed=1)
+    m = res.summary()
+    assert m["survived"]
+    # measured (seed 1, 400 steps, nominal plant): mean jaw error 0.72 mrad (LQR) / 0.75 mrad (PID),
+    # max 8.2 / 5.8 mrad; distal force error mean 8e-5 N, max 3.2e-4 N (a quarter of a count is 9e-5 N)
+    assert m["est_theta_g_err_mean_rad"] < 3e-3 and m["est_theta_g_err_max_rad"] < 0.03
+    assert m["est_F_g_err_mean_N"] < 1e-3 and m["est_F_g_err_max_N"] < 5e-3
+    assert m["force_err_max_N"] < 0.1 and m["angle_err_mean_rad"] < 5e-3  # ideal sensors: 0.07 mrad (LQR)
+    assert res.X_hat.shape == res.episode.X.shape and res.estimate_names == MODEL.state_names
+    assert res.episode.setup["estimator"]["name"] == "ekf"
+    assert res.episode.setup["estimator"]["channels_used"] == ["theta_m1", "theta_m2", "I_1", "I_2"]
+    # the same sensor seed, the same run
+    again = run_closed_loop(make_controller(ControllerSpec(controller), p), ref, 50, p, sensors=PROXIMAL,
+                            estimator=EstimatorSpec("ekf"), sensor_seed=1)
+    np.testing.assert_array_equal(again.X_hat, res.X_hat[:51])
+
+
+def test_estimator_spec_builds_either_and_only_a_model_based_one_reports_errors():
+    spec = EstimatorSpec("ekf", smoothing=0.05)
+    assert pickle.loads(pickle.dumps(spec)) == spec
+    assert isinstance(EstimatorSpec().build(MODEL, SensorSpec().build(MODEL)), MeasuredState)
+    p = GraspParams()
+    plain = run_closed_loop(make_controller(ControllerSpec("lqr"), p), reference_from_seed(0), 5, p)
+    assert not any(k.startswith("est_") for k in plain.summary())
+    with pytest.raises(ValueError, match="EstimatorSpec.smoothing must be > 0"):
+        EstimatorSpec("ekf", smoothing=0.0)
+
+
+def test_the_delay_is_undone_by_rolling_the_filter_forward():
+    # exact sensors one sample late: the EKF's estimate is the state now, not the one measured
+    p = GraspParams()
+    late = SensorSpec("realistic", "proximal", encoder_counts=0, current_noise=0.0, current_lsb=0.0,
+                      velocity="ideal")
+    res = run_closed_loop(make_controller(ControllerSpec("lqr"), p), reference_from_seed(2), 200, p, sensors=late,
+                          estimator=EstimatorSpec("ekf"))
+    X, X_hat = res.episode.X, res.X_hat
+    i = MODEL.index("theta_m1")
+    err_now = np.abs(X_hat[1:, i] - X[1:, i]).max()  # measured 7e-13 rad
+    err_late = np.abs(X[:-1, i] - X[1:, i]).max()  # reading the late sample as the state: 0.12 rad
+    assert err_now < 1e-8 < 0.1 < err_late
+    assert res.summary()["est_theta_g_err_max_rad"] < 1e-8  # exact sensors, the exact model: the jaw too
+
+
+def test_estimator_errors_are_mean_and_max_of_the_absolute_differences():
+    from grasp_twin.model.metrics import estimator_errors
+
+    e = estimator_errors([0.0, 0.1, 0.2], [0.0, 0.13, 0.19], [12.0, 12.5, 13.0], [12.2, 12.5, 12.6])
+    assert e == pytest.approx({"est_theta_g_err_mean_rad": 0.04 / 3, "est_theta_g_err_max_rad": 0.03,
+                               "est_F_g_err_mean_N": 0.2, "est_F_g_err_max_N": 0.4})
+    with pytest.raises(ValueError, match="equal, non-empty arrays"):
+        estimator_errors([0.0], [0.0, 1.0], [1.0], [1.0])
