@@ -47,8 +47,8 @@ class EKF:
     name = "ekf"
 
     def __init__(self, model: GraspModel, channels: tuple[str, ...], noise: NoiseModel, *,
-                 smoothing: float = 0.1, prediction: str = "plant", torque_noise_jaw: float = 3e-4,
-                 torque_noise_motor: float = 5e-5, voltage_noise: float = 0.05,
+                 smoothing: float = 1.0, prediction: str = "plant", torque_noise_jaw: float = 3e-4,
+                 torque_noise_motor: float = 5e-4, voltage_noise: float = 0.05,
                  initial_theta_g_std: float = 0.03) -> None:
         if prediction not in ("plant", "linear"):
             raise ValueError(f"prediction must be 'plant' or 'linear', got {prediction!r}")

@@ -74,13 +74,16 @@ class EstimatorSpec:
     prediction: Literal["plant", "linear"] = "plant"
     """EKF: the mean's prediction, "plant" (the exact C step of the design model) or
     "linear" (the step of the smoothed model linearised at the estimate)."""
-    smoothing: float = setting(0.1, "rad/s", min=0.0)
-    """EKF: ε of the tanh friction of the Jacobians, τ_c·tanh(ω/ε) [rad/s]."""
+    smoothing: float = setting(1.0, "rad/s", min=0.0)
+    """EKF: ε of the tanh friction of the Jacobians, τ_c·tanh(ω/ε) [rad/s]. Chosen on LQR runs
+    (nominal plant, realistic proximal sensors, references 1000–1009, 1 s): 1 rad/s halved the
+    mean jaw-angle error of 0.1 rad/s; 0.01 doubled it."""
     torque_noise_jaw: float = setting(3e-4, "N·m", min=0.0)
     """EKF: standard deviation of an unmodelled torque on the jaw, held over a step [N·m]
     (a tenth of its Coulomb torque τ_c,g = 3e-3 N·m)."""
-    torque_noise_motor: float = setting(5e-5, "N·m", min=0.0)
-    """EKF: the same on each motor [N·m] (a tenth of τ_c,m = 5e-4 N·m)."""
+    torque_noise_motor: float = setting(5e-4, "N·m", min=0.0)
+    """EKF: the same on each motor [N·m] (its Coulomb torque τ_c,m = 5e-4 N·m, whose direction
+    the estimate cannot know near a reversal; a tenth of it gave twice the jaw-angle error)."""
     voltage_noise: float = setting(0.05, "V", min=0.0, min_inclusive=True)
     """EKF: standard deviation of a voltage error on each motor, held over a step [V]."""
     initial_theta_g_std: float = setting(0.03, "rad", min=0.0)

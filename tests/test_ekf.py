@@ -37,11 +37,11 @@ def _moving_state() -> np.ndarray:
 
 def test_jacobians_match_finite_differences_of_the_smoothed_model():
     ekf = _ekf()
-    smooth = GraspModel(GraspParams(), replace(MODEL.options, friction="tanh", smoothing=0.1))
+    smooth = GraspModel(GraspParams(), replace(MODEL.options, friction="tanh", smoothing=ekf.settings["smoothing"]))
     x, u = _moving_state(), np.array([3.5, 2.0])
     f, A, B = (np.asarray(m) for m in ekf._f(x, u))
     np.testing.assert_allclose(f.ravel(), np.asarray(smooth.ode(x, u)).ravel(), rtol=1e-12, atol=1e-9)
-    ode = lambda xx, uu: np.asarray(smooth.ode(xx, uu), dtype=float).ravel()  # noqa: E731
+    ode = lambda xx, uu: np.asarray(smooth.ode(xx, uu), dtype=float).ravel()
     scale = np.maximum(np.abs(x), 1.0)
     for j in range(MODEL.nx):
         h = 1e-6 * scale[j]
@@ -89,9 +89,9 @@ def test_lqr_and_pid_through_the_ekf_on_proximal_realistic_sensors_keep_the_gras
                           estimator=EstimatorSpec("ekf"), sensor_seed=1)
     m = res.summary()
     assert m["survived"]
-    # measured (seed 1, 400 steps, nominal plant): mean jaw error 0.72 mrad (LQR) / 0.75 mrad (PID),
-    # max 8.2 / 5.8 mrad; distal force error mean 8e-5 N, max 3.2e-4 N (a quarter of a count is 9e-5 N)
-    assert m["est_theta_g_err_mean_rad"] < 3e-3 and m["est_theta_g_err_max_rad"] < 0.03
+    # measured (seed 1, 400 steps, nominal plant): mean jaw error 0.10 mrad (LQR) / 0.09 mrad (PID),
+    # max 5.6 / 4.3 mrad; distal force error mean 1.4e-4 N, max 4.6e-4 N (one encoder count is 3.8e-4 N)
+    assert m["est_theta_g_err_mean_rad"] < 1e-3 and m["est_theta_g_err_max_rad"] < 0.02
     assert m["est_F_g_err_mean_N"] < 1e-3 and m["est_F_g_err_max_N"] < 5e-3
     assert m["force_err_max_N"] < 0.1 and m["angle_err_mean_rad"] < 5e-3  # ideal sensors: 0.07 mrad (LQR)
     assert res.X_hat.shape == res.episode.X.shape and res.estimate_names == MODEL.state_names
@@ -125,7 +125,7 @@ def test_the_delay_is_undone_by_rolling_the_filter_forward():
     i = MODEL.index("theta_m1")
     err_now = np.abs(X_hat[1:, i] - X[1:, i]).max()  # measured 7e-13 rad
     err_late = np.abs(X[:-1, i] - X[1:, i]).max()  # reading the late sample as the state: 0.12 rad
-    assert err_now < 1e-8 < 0.1 < err_late
+    assert err_now < 1e-8 and err_late > 0.1
     assert res.summary()["est_theta_g_err_max_rad"] < 1e-8  # exact sensors, the exact model: the jaw too
 
 
