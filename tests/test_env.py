@@ -9,6 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from grasp_twin.model.env import ENV_ID, GraspForceEnv, observation_labels
+from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
@@ -26,6 +27,8 @@ def test_check_env_with_warnings_as_errors_save_the_normalisation_advice():
         warnings.filterwarnings("ignore", message=".*recommend using a symmetric and normalized space.*")
         check_env(gym.make(ENV_ID).unwrapped)  # made, so that it has a spec
         check_env(gym.make(ENV_ID, observation="proximal").unwrapped)
+        # noisy, quantised and delayed sensors: the seed still fixes every observation
+        check_env(gym.make(ENV_ID, observation="proximal", sensors=SensorSpec("realistic", "proximal")).unwrapped)
 
 
 def test_registered_with_a_string_entry_point():
