@@ -412,13 +412,13 @@ def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file
             check_plant(plant.params, thetas, where)
     # the estimator against the controller's model and the channels the sensors measure
     est_spec = None if estimator == "none" else EstimatorSpec(estimator)
-    channels = sensor_spec.build(plants[0].model()).channels
+    built_sensors = sensor_spec.build(plants[0].model())
     design_model = Plant(design, ModelOptions(friction=friction)).model()  # type: ignore[arg-type]
     try:
         if est_spec is None:
-            MeasuredState(design_model.state_names, channels)
+            MeasuredState(design_model.state_names, built_sensors.channels)
         else:
-            est_spec.build(design_model, channels)
+            est_spec.build(design_model, built_sensors)
     except ValueError as exc:
         model_based = [e for e in ESTIMATORS if e != "measured"]
         hint = f"; choose a model-based one ({', '.join(model_based)})" if model_based else " (none exists yet)"

@@ -80,12 +80,10 @@ def run_episode(task: EpisodeTask) -> ClosedLoopResult:
     controller = make_controller(task.spec, design, task.friction)
     plant = Plant(GraspParams(**task.plant_params) if task.plant_params is not None else design,
                   ModelOptions(friction=task.friction, **task.plant_options))  # type: ignore[arg-type]
-    estimator = None
-    if task.estimator is not None:  # of the controller's model (designed on the nominal parameters)
-        model = Plant(design, ModelOptions(friction=task.friction)).model()  # type: ignore[arg-type]
-        estimator = task.estimator.build(model, task.sensors.build(plant.model()).channels)
+    # the estimator is built by the harness for the controller's model (the nominal parameters) and the
+    # sensors; the sensors' noise is seeded by the reference, so every run of a task measures the same
     return run_closed_loop(controller, reference_from_seed(task.seed), task.steps, plant=plant,
-                           sensors=task.sensors, estimator=estimator)
+                           sensors=task.sensors, estimator=task.estimator, sensor_seed=task.seed)
 
 
 def _summarise(task: EpisodeTask, res: ClosedLoopResult) -> dict[str, Any]:

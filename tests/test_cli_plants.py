@@ -15,6 +15,7 @@ from grasp_twin.model import sensors as sensors_mod
 from grasp_twin.model.dynamics import ModelOptions
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.randomize import PlantDistribution
+from grasp_twin.model.sensors import SensorSpec
 from typer.testing import CliRunner
 
 runner = CliRunner()
@@ -63,11 +64,12 @@ def test_a_preset_whose_draws_hold_no_force_is_refused_in_one_line(no_work, tmp_
     assert res.exit_code == 2 and "Error: --plants: no plant drawn around preset 'weak'" in res.output
 
 
-def test_the_choices_are_read_from_the_library(monkeypatch):
-    assert sensor_choices() == ("ideal",) and estimator_choices() == ("none", "measured")
-    monkeypatch.setattr(sensors_mod, "SENSOR_MODELS", {"ideal": None, "realistic": None}, raising=False)
-    monkeypatch.setitem(estimator_mod.ESTIMATORS, "ekf", lambda model, channels: None)
-    assert sensor_choices() == ("ideal", "realistic") and estimator_choices() == ("none", "measured", "ekf")
+def test_the_choices_are_read_from_the_library():
+    # the command line offers what the library defines: the sensor presets and the estimators
+    from typing import get_args, get_type_hints
+
+    assert sensor_choices() == get_args(get_type_hints(SensorSpec)["name"]) == ("ideal", "realistic")
+    assert estimator_choices() == ("none", *estimator_mod.ESTIMATORS) == ("none", "measured", "ekf")
 
 
 def test_evaluate_over_two_plants_names_the_preset_the_distribution_the_seeds_and_each_plant(tmp_path):
@@ -80,7 +82,7 @@ def test_evaluate_over_two_plants_names_the_preset_the_distribution_the_seeds_an
     assert out["plants"]["seed"] == 7 and out["plants"]["generators"] == [[7, 0], [7, 1]]
     assert out["plants"]["params"] == expected
     assert [(r["plant"], r["seed"]) for r in out["per_reference"]] == [(0, 3), (0, 4), (1, 3), (1, 4)]
-    assert out["sensors"] == {"name": "ideal", "channels": "all"} and out["estimator"] is None
+    assert (out["sensors"]["name"], out["sensors"]["channels"]) == ("ideal", "all") and out["estimator"] is None
 
 
 def test_a_preset_added_to_the_registry_is_a_plant_of_the_command_line(tmp_path, monkeypatch):
@@ -92,7 +94,7 @@ def test_a_preset_added_to_the_registry_is_a_plant_of_the_command_line(tmp_path,
     out = json.loads((tmp_path / "evaluation.json").read_text())
     assert out["plant_preset"] == "mine" and out["plant_params"] == mine.to_dict() and out["plants"] is None
     assert out["design_params"] == GraspParams().to_dict()
-    assert out["estimator"] == {"name": "measured", "settings": {}}
+    assert out["estimator"]["name"] == "measured"
 
 
 def test_simulate_over_two_plants_runs_one_episode_on_each(tmp_path):

@@ -9,6 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from grasp_twin.model.env import ENV_ID, GraspForceEnv, observation_labels
+from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
@@ -26,6 +27,8 @@ def test_check_env_with_warnings_as_errors_save_the_normalisation_advice():
         warnings.filterwarnings("ignore", message=".*recommend using a symmetric and normalized space.*")
         check_env(gym.make(ENV_ID).unwrapped)  # made, so that it has a spec
         check_env(gym.make(ENV_ID, observation="proximal").unwrapped)
+        # noisy, quantised and delayed sensors: the seed still fixes every observation
+        check_env(gym.make(ENV_ID, observation="proximal", sensors=SensorSpec("realistic", "proximal")).unwrapped)
 
 
 def test_registered_with_a_string_entry_point():
@@ -112,9 +115,9 @@ def test_pickle_round_trip_continues_identically(env):
 
 def test_observation_variants_and_spaces():
     full, prox = GraspForceEnv(), GraspForceEnv(observation="proximal")
-    assert full.observation_space.shape == (12,) and prox.observation_space.shape == (9,)
+    assert full.observation_space.shape == (12,) and prox.observation_space.shape == (8,)
     names = [n for n, _ in observation_labels("proximal")]
-    assert "theta_g" not in names and "omega_g" not in names and "angle_err" not in names
+    assert not {"theta_g", "omega_g", "angle_err", "force_err", "F_g"} & set(names)  # nothing distal
     assert np.all(np.isfinite(full.observation_space.high)) and full.action_space.high[0] == 24.0
     of, _ = full.reset(seed=6)
     op, _ = prox.reset(seed=6)

@@ -62,8 +62,8 @@ def test_plants_and_plant_params_together_are_refused():
 
 def test_the_estimator_travels_with_the_task_and_proximal_sensing_needs_a_model_based_one():
     res = evaluate(SPEC, [3], 10, workers=1, estimator=EstimatorSpec("measured"))
-    assert res["estimator"] == {"name": "measured", "settings": {}}
+    assert res["estimator"]["name"] == "measured"
     with pytest.raises(ValueError, match="a model-based estimator is needed"):
         evaluate(SPEC, [3], 10, workers=1, sensors=SensorSpec(channels="proximal"), estimator=EstimatorSpec())
-    with pytest.raises(ValueError, match="unknown estimator 'kalman'; known: measured"):
+    with pytest.raises(ValueError, match="EstimatorSpec.name must be one of 'measured', 'ekf', got 'kalman'"):
         EstimatorSpec("kalman")
