@@ -26,7 +26,8 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from .dynamics import DT_SUBSTEP, GraspModel, ModelOptions, _equations, _friction, _running_sum, _tree_sum
+from .dynamics import (DT_SUBSTEP, GraspModel, ModelOptions, _closure, _equations, _extra_symbols, _friction,
+                       _running_sum, _tree_sum)
 from .params import GraspParams
 
 #: The order of :func:`params_vector` (GraspParams' fields).
@@ -59,6 +60,7 @@ def _identically_zero(e: ca.SX, p: ca.SX) -> bool:
     f = ca.Function("entry", [p], [e])
     rng = np.random.default_rng(0)
     nominal = params_vector(GraspParams())
+    nominal = np.where(nominal == 0.0, 0.01, nominal)  # a default of 0 (T0, asym_*) must not test as zero
     return all(float(f(nominal * rng.uniform(0.5, 1.0, nominal.size))) == 0.0 for _ in range(3))
 
 
@@ -137,10 +139,23 @@ class KernelForms:
         v_sym, tau_sym, shape_sym = ca.SX.sym("v", self.nu), ca.SX.sym("tau_f", 3), ca.SX.sym("phi", 3)
         reg = _Coefficients(p_sym)
         vel_names = ["omega_g", "omega_m1", "omega_m2"]
-        eqs = _equations(p, x, v_sym, tau_sym, model.state_names, options)
+        extra = _extra_symbols(options)
+        eqs = _equations(p, x, v_sym, tau_sym, model.state_names, options, extra)
+        ex = eqs.extra
         xn = list(model.state_names)
+        xe, xen = ca.vertcat(x, ex.syms), xn + ex.names()
+        # The nonlinear tensions: max(0, ·) of a fold of x with runtime coefficients, in either
+        # association order; g and q̇ from them with their own coefficients (E, 1/b).
+        T_rows = [f"{n} (before max(0, ·))" if ex.clip else n for n in ex.T_names]
+        T_tree, T_serial = reg.fold(ex.T_pre, x, T_rows, xn, "tensions") if ex.T.numel() else (ex.T, ex.T)
+        if ex.clip:
+            T_tree = ca.vertcat(*(ca.fmax(0, T_tree[i]) for i in range(T_tree.numel())))
+            T_serial = ca.vertcat(*(ca.fmax(0, T_serial[i]) for i in range(T_serial.numel())))
+        E = [ca.SX(reg.term(e, f"E = exp(mu*Phi) node {i + 1}")) for i, e in enumerate(ex.node_E)]
+        inv_b = [ca.SX(reg.term(e, f"1/b node {i + 1}")) for i, e in enumerate(ex.node_inv_b)]
+        close_tree, close_serial = _closure(ex, T_tree, E, inv_b), _closure(ex, T_serial, E, inv_b)
         stick_rows = [f"stick torque {n}" for n in vel_names]
-        stick = lambda e: reg.fold(e, x, stick_rows, xn, "stick-slip friction")[1]  # noqa: E731
+        stick = lambda e: reg.fold(e, xe, stick_rows, xen, "stick-slip friction")[1]  # noqa: E731
         sides = iter(("lower", "upper"))  # _friction clips at bound(−τ_c), then at bound(τ_c)
 
         def bound(e: ca.SX) -> ca.SX:
@@ -152,11 +167,12 @@ class KernelForms:
         hi = ca.SX(reg.term(p.V_max, "V_max"))
         v = ca.fmin(ca.fmax(u, lo), hi)
         euler = ca.substitute(x + DT_SUBSTEP * eqs.xdot_of, tau_sym, scale * shape_sym)
-        tree, serial = reg.fold(euler, ca.vertcat(x, v_sym, shape_sym), [f"{n}+" for n in xn],
-                                xn + [s.name for s in model.inputs] + [f"phi {n}" for n in vel_names],
+        tree, serial = reg.fold(euler, ca.vertcat(x, v_sym, shape_sym, ex.syms), [f"{n}+" for n in xn],
+                                xn + [s.name for s in model.inputs] + [f"phi {n}" for n in vel_names] + ex.names(),
                                 "Euler substep")
         y_of_x = ca.substitute(eqs.z_of[3:6], tau_sym, ca.SX.zeros(3))
-        y, _ = reg.fold(y_of_x, x, ["F_s1", "F_s2", "F_g"], xn, "outputs")
+        y, _ = reg.fold(y_of_x, xe, ["F_s1", "F_s2", "F_g"], xen, "outputs")
+        y = close_tree(y)
         f_ref = reg.term(p.F_ref, "F_ref")
         c = ca.vertcat(*reg.syms)
         self.names: tuple[str, ...] = tuple("; ".join(uses) for uses in reg.names)
@@ -164,8 +180,8 @@ class KernelForms:
         self.f_ref = next(k for k, s in enumerate(reg.syms) if ca.is_equal(s, f_ref))
         self.coefficients = ca.Function("grasp_coefficients", [p_sym], [ca.vertcat(*reg.exprs)], ["p"], ["c"])
         self.saturate = ca.Function("grasp_saturate", [u, c], [v], ["u", "c"], ["v"])
-        for attr, folded in (("substep", tree), ("substep_serial", serial)):
-            setattr(self, attr, ca.Function(attr, [x, v_sym, c], [ca.substitute(folded, shape_sym, shape)],
+        for attr, folded, close in (("substep", tree, close_tree), ("substep_serial", serial, close_serial)):
+            setattr(self, attr, ca.Function(attr, [x, v_sym, c], [close(ca.substitute(folded, shape_sym, shape))],
                                             ["x", "v", "c"], ["x_next"]))
         self.outputs = ca.Function("grasp_outputs", [x, c], [y], ["x", "c"], ["y"])
         self.grasp_force = ca.Function("grasp_force", [x, c], [y[2]], ["x", "c"], ["F_g"])

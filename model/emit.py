@@ -24,6 +24,7 @@ _BINARY = {
 }
 _C_ONLY = {
     ca.OP_NEG: "(-{a})",
+    ca.OP_INV: "(1.0 / {a})",
     ca.OP_SQ: "({a} * {a})",
     ca.OP_TWICE: "({a} + {a})",
     ca.OP_SIGN: "(({a} > 0.0) ? 1.0 : (({a} < 0.0) ? -1.0 : 0.0))",
@@ -42,6 +43,7 @@ _C_ONLY = {
 }
 _PY_ONLY = {
     ca.OP_NEG: "(-{a})",
+    ca.OP_INV: "(1.0 / {a})",
     ca.OP_SQ: "({a} * {a})",
     ca.OP_TWICE: "({a} + {a})",
     ca.OP_SIGN: "np.sign({a})",

@@ -10,6 +10,13 @@ The same solve with the jaw sliding at ω_g (the motors at ±τ·r_p·ω_g/r_s, 
 θ_m1 + θ_m2 and so F_g constant) gives the quasi-steady state of a moving jaw: zero
 accelerations with viscous and Coulomb friction at those velocities. It is the
 feedforward of the classical controllers (:func:`steady_motion`).
+
+Transmission options: with friction nodes (``ModelOptions.tendon_friction``) a node at
+rest can sit anywhere in its stick band (q̇ = 0 for e^(−μΦ) ≤ T_d/T_p ≤ e^(μΦ)), so its
+rate row is no equation; the solve takes the symmetric state T_p = T_d instead (also for
+:func:`steady_motion`, where a sliding node would carry the band's difference: there it is
+the friction-free feedforward). Slack and the pre-tension T0 move the motor angles; the
+directional gearbox at rest (sign(0) = 0) transmits with the mean factor (1/η + η_b)/2.
 """
 
 from __future__ import annotations
@@ -91,10 +98,20 @@ def _solver(params: GraspParams, options: ModelOptions) -> tuple[ca.Function, tu
     if options.current_filter is not None:
         scale |= {"I_f1": options.current_filter, "I_f2": options.current_filter}
     rows = [n for n in names if n not in _KINEMATIC]
+    # A friction node in stick may rest anywhere in its band (q̇ = 0 there: a singular row); the
+    # equilibrium takes the symmetric state T_p = T_d [N], the one a node slid into from either side
+    # would leave at zero friction.
+    if options.tendon_friction:
+        T = model.tensions(x)
+        node_row = {"q_1": T[0] - T[2], "q_2": T[1] - T[3]}
+        scale |= {"q_1": 1.0, "q_2": 1.0}
+    else:
+        node_row = {}
     missing = set(rows) - set(scale)
     if missing:
         raise NotImplementedError(f"equilibrium: no residual scale for the state(s) {sorted(missing)}")
-    residual = ca.vertcat(*(scale[n] * xdot[names.index(n)] for n in rows), model.outputs(x)[OUTPUT["F_g"]] - force)
+    residual = ca.vertcat(*(node_row[n] if n in node_row else scale[n] * xdot[names.index(n)] for n in rows),
+                          model.outputs(x)[OUTPUT["F_g"]] - force)
     g = ca.Function("g", [w, ca.vertcat(theta_g, force, omega_g)], [residual])
     return ca.rootfinder("equilibrium", "newton", g, {"abstol": 1e-12, "max_iter": 20}), unknown
 
@@ -122,10 +139,14 @@ def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega
     model = _model(p, opts)
     # Initial guess from the design page's closed form; Newton refines it on the model.
     Fs = F * p.r_tip / p.r_p
-    th = p.gear_ratio / p.r_s * (Fs / p.k_w)
+    stretch = (Fs - (p.T0 if opts.nonlinear_tensions else 0.0)) / p.k_w  # T0 only with slack / nodes
+    th = p.gear_ratio / p.r_s * stretch
     dth = p.gear_ratio * p.r_p / p.r_s * theta_g
     i0 = p.r_s * Fs / (p.gear_ratio * p.eta * p.k_t)
     start = {"theta_m1": th + dth, "theta_m2": th - dth}
+    if opts.tendon_friction:  # the node where both segments carry Fs: y_i + (Fs − T0)/k_d
+        s_d = stretch * (1.0 - p.node_split)
+        start |= {"q_1": p.r_p * theta_g + s_d, "q_2": -p.r_p * theta_g + s_d}
     guess = [start.get(n, i0) for n in unknown] + [p.R * i0, p.R * i0]
     where = f"θ_g = {theta_g:g} rad" + (f", ω_g = {omega_g:g} rad/s" if omega_g else "")
     force_name = "F_ref" if force is None else "F_g"

@@ -56,6 +56,14 @@ CURRENT_FILTER_STATES: tuple[Signal, ...] = (
     Signal("I_f2", "A", "motor 2 current after the current sensor's low-pass filter", 20.0),
 )
 
+#: States of the tendon-path friction option (``ModelOptions.tendon_friction``): the position
+#: of each tendon's massless friction node along the tendon (realism.md §2), appended after
+#: any current-filter states.
+FRICTION_NODE_STATES: tuple[Signal, ...] = (
+    Signal("q_1", "m", "tendon 1 friction node position (proximal displacement frame)", 0.5),
+    Signal("q_2", "m", "tendon 2 friction node position (proximal displacement frame)", 0.5),
+)
+
 #: Measurement channels y = h(x), in the order of ``GraspModel.measure``. Proximal channels
 #: are measured at the motors (encoders, current sensors); distal ones need a sensor at the
 #: jaw or a model of the transmission — a sensorless controller must not read them.

@@ -23,9 +23,9 @@ import tomli_w
 
 
 def _param(default: float, unit: str, source: str, *, min_: float = 0.0, strict: bool = True,
-           max_: float | None = None) -> Any:
+           max_: float | None = None, max_strict: bool = False) -> Any:
     return field(default=default, metadata={"unit": unit, "source": source, "min": min_,
-                                            "strict": strict, "max": max_})
+                                            "strict": strict, "max": max_, "max_strict": max_strict})
 
 
 class ParameterError(ValueError):
@@ -82,6 +82,41 @@ class GraspParams:
     F_ref: float = _param(12.57, "N", "the paper")
     """Grasp force to hold [N]."""
 
+    # --- transmission realism: read only where a ModelOptions switch turns the effect on ---
+    T0: float = _param(0.0, "N", "est.: the encoder zero is taken at the unloaded tendon; a pre-tension "
+                       "only moves that zero unless a tendon slackens (low)", strict=False)
+    """Pre-tension: tendon tension at θ_m = 0, θ_g = 0 (slack and friction-node options) [N]."""
+    mu_t: float = _param(0.016, "–", "effective value chosen so that μΦ = 0.05 at Φ = π, the low end that the "
+                         "published grip-torque estimation error suggests (O'Neill et al., RA-L 3(4) 2018; "
+                         "realism.md §2; sliding contact alone would give 0.04–0.3) (low)", strict=False)
+    """Tendon-path friction coefficient μ of the capstan law (friction-node option) [–]."""
+    wrap_angle: float = _param(math.pi, "rad", "low end of π–2π for an EndoWrist-like path (realism.md §2) (low)",
+                               strict=False)
+    """Total wrap angle Φ of each tendon's path; E = exp(μ·Φ) (friction-node option) [rad]."""
+    node_split: float = _param(0.5, "–", "the prototype's s = 0.5 (realism.md §2) (low)", max_=1.0,
+                               max_strict=True)
+    """Fraction s of the tendon length before the friction node: k_p = k_w/s, k_d = k_w/(1 − s) [–]."""
+    node_time: float = _param(50e-6, "s", "inside the stable band 20–200 µs (realism.md §2); not physical (med)",
+                              min_=1e-6)
+    """Friction node time constant b/(k_p + E·k_d) that sets its damping b; explicit Euler at
+    Δt = 2 µs needs > Δt/2 = 1 µs, and above ~200 µs the node lags the plant [s]."""
+    asym_k_w: float = _param(0.0, "–", "manufacturing tolerance of a few % (realism.md §3) (low)",
+                             min_=-0.5, max_=0.5, max_strict=True)
+    """Per-side deviation δ of the tendon stiffness: k_w,1 = k_w·(1 + δ), k_w,2 = k_w·(1 − δ) (asymmetry option) [–]."""
+    asym_r_s: float = _param(0.0, "–", "manufacturing tolerance of a few % (realism.md §3) (low)",
+                             min_=-0.5, max_=0.5, max_strict=True)
+    """Per-side deviation δ of the spool radius: r_s,1 = r_s·(1 + δ), r_s,2 = r_s·(1 − δ) (asymmetry option) [–]."""
+    asym_k_v: float = _param(0.0, "–", "motor constant tolerance of a few % (realism.md §3) (low)",
+                             min_=-0.5, max_=0.5, max_strict=True)
+    """Per-side deviation δ of the motor constant k_v = k_t: side 1 ×(1 + δ), side 2 ×(1 − δ) (asymmetry option) [–]."""
+    asym_R: float = _param(0.0, "–", "winding resistance tolerance of a few % (realism.md §3) (low)",
+                           min_=-0.5, max_=0.5, max_strict=True)
+    """Per-side deviation δ of the armature resistance: side 1 ×(1 + δ), side 2 ×(1 − δ) (asymmetry option) [–]."""
+    eta_b: float = _param(0.60, "–", "est.: back-driven efficiency below the forward η, as for planetary "
+                          "gearheads (realism.md §3) (low)", max_=1.0)
+    """Back-driven gearbox efficiency η_b, used when the tendon drives the motor (directional
+    gearbox option); forward drive keeps η [–]."""
+
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
@@ -95,8 +130,10 @@ class GraspParams:
             if (strict and not value > lo) or (not strict and not value >= lo):
                 rel = ">" if strict else "≥"
                 raise ParameterError(f"parameter {f.name!r} must be {rel} {lo:g} [{unit}], got {value!r}")
-            if hi is not None and value > hi:
-                raise ParameterError(f"parameter {f.name!r} must be ≤ {hi:g} [{unit}], got {value!r}")
+            hi_strict = f.metadata.get("max_strict", False)
+            if hi is not None and (value >= hi if hi_strict else value > hi):
+                rel = "<" if hi_strict else "≤"
+                raise ParameterError(f"parameter {f.name!r} must be {rel} {hi:g} [{unit}], got {value!r}")
             object.__setattr__(self, f.name, float(value))
 
     # --- derived quantities -------------------------------------------------------------
@@ -130,8 +167,14 @@ class GraspParams:
         """Jaw-side inertia with half of each tendon's mass, J_g + m_w·r_p² [kg·m²]."""
         return self.J_g + self.m_w * self.r_p**2
 
-    DERIVED = ("k_t", "A_w", "k_w", "m_w", "J_m", "J_G")
-    DERIVED_UNITS = {"k_t": "N·m/A", "A_w": "m²", "k_w": "N/m", "m_w": "kg", "J_m": "kg·m²", "J_G": "kg·m²"}
+    @property
+    def mu_phi(self) -> float:
+        """Capstan exponent μ·Φ of each tendon's path [–]."""
+        return self.mu_t * self.wrap_angle
+
+    DERIVED = ("k_t", "A_w", "k_w", "m_w", "J_m", "J_G", "mu_phi")
+    DERIVED_UNITS = {"k_t": "N·m/A", "A_w": "m²", "k_w": "N/m", "m_w": "kg", "J_m": "kg·m²", "J_G": "kg·m²",
+                     "mu_phi": "–"}
 
     # --- I/O ----------------------------------------------------------------------------
     def to_dict(self) -> dict[str, float]:

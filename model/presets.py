@@ -1,0 +1,39 @@
+"""Named plants: the paper's model and a realistic transmission, as (parameters, options).
+
+* ``paper`` (the default): the paper's model as the design page writes it — linear
+  tendons, symmetric sides, the gearbox dividing by η in both directions. Every figure
+  of the project so far is of this plant.
+* ``realistic``: every transmission option on (realism.md §2–3): a friction node per
+  tendon with slack, per-side asymmetry of a few %, the directional gearbox. The
+  capstan exponent is μΦ = 0.016·π ≈ 0.050: the low end of the notes' range, which the
+  published grip-torque estimation error (4.42 mN·m RMSE, O'Neill et al., RA-L 3(4):3027,
+  2018) suggests, the sliding-contact figures (μ 0.04–0.3 over Φ = π–2π) being far above
+  what such an estimate could reach. At the holding tension T ≈ 78.6 N that is a stick
+  band ΔT = 2·T·sinh(μΦ) ≈ 7.9 N, i.e. ≈ 1.3 rad of motor travel and a jaw-referred
+  backlash ΔT/(k_p·r_p) ≈ 0.14 rad ≈ 8° (realism.md §2 table; ``grasp hysteresis``
+  measures it). The asymmetry is a fixed draw of +3 % stiffness, −2 % spool radius,
+  +2 % motor constant and −3 % resistance on side 1 (the opposite on side 2); randomised
+  plants around a preset are drawn elsewhere.
+"""
+
+from __future__ import annotations
+
+from .dynamics import ModelOptions
+from .params import GraspParams
+from .plant import Plant
+
+PRESETS: tuple[str, ...] = ("paper", "realistic")
+
+
+def preset(name: str) -> Plant:
+    """The plant of a named preset; ValueError naming the presets for an unknown name."""
+    if name == "paper":
+        return Plant(GraspParams(), ModelOptions())
+    if name == "realistic":
+        params = GraspParams(asym_k_w=0.03, asym_r_s=-0.02, asym_k_v=0.02, asym_R=-0.03)
+        options = ModelOptions(tendon_slack=True, tendon_friction=True, asymmetry=True, gearbox="directional")
+        return Plant(params, options)
+    raise ValueError(f"unknown plant preset {name!r}; choose one of {', '.join(PRESETS)}")
+
+
+__all__ = ["PRESETS", "preset"]
