@@ -72,6 +72,23 @@ def plot_front(x: list[float], y: list[float], labels: list[str], xlabel: str, y
     return _save(fig, path)
 
 
+def plot_hysteresis(sweep, path: str | Path, title: str = "") -> Path:
+    """Distal grasp force [N] against motor angle [rad] of a clamped-jaw sweep
+    (:class:`grasp_twin.model.hysteresis.Sweep`), winding up and releasing in two colours."""
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for mask, label, colour in ((sweep.rising, "winding up", "C0"), (~sweep.rising, "releasing", "C3")):
+        ax.plot(sweep.motor_angle[mask], sweep.force[mask], ".", ms=1.5, color=colour, label=label)
+    ax.set_xlabel("motor angle θ_m − θ_m,rest [rad]")
+    ax.set_ylabel("grasp force F_g [N]")
+    ax.set_title((title + "\n" if title else "") + f"loop width {sweep.loop_width_N:.3g} N (2·T·sinh(μΦ) = "
+                 f"{sweep.expected_loop_width_N:.3g} N), backlash {sweep.backlash_jaw_rad:.3g} rad at the jaw",
+                 fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8, markerscale=6)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _save(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

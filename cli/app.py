@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import typer
 
-from . import learn, main
+from . import learn, main, realism
 from .common import bench_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Digital twin of a tendon-driven surgical grasper: simulate, linearise, generate code.")
 app.add_typer(main.commands)
 app.add_typer(learn.app)
+app.add_typer(realism.commands)
 app.add_typer(bench_app, name="bench")
 
 if __name__ == "__main__":

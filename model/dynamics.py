@@ -28,6 +28,16 @@ Friction laws (:class:`ModelOptions.friction`), for each Coulomb torque τ_f:
 * ``"tanh"``: τ_f = τ_c·tanh(ω/ε), a smooth law whose derivative sees that friction
   resists a start from rest; used for the gradient MPC's sensitivities, too stiff to
   simulate with the 2 µs explicit step (see ``ModelOptions.smoothing``).
+
+Transmission realism (realism.md §2–3), structural options that are all off by default
+(the paper's model, as above): ``tendon_slack`` (F_si = max(0, T0 + k_w·Δℓ_i)),
+``tendon_friction`` (a massless capstan friction node per tendon, states q_1, q_2 [m]:
+T_p,i = max(0, T0 + k_p·(u_i − q_i)) loads motor i, T_d,i = max(0, T0 + k_d·(q_i − y_i))
+acts on the jaw and sets F_g, q̇_i = [(T_p − E·T_d)⁺ − (T_d − E·T_p)⁺]/b, E = e^(μΦ)),
+``asymmetry`` (per-side k_w, r_s, k_v, R) and ``gearbox="directional"`` (η forward, η_b
+back-driven). The tensions they make nonlinear are symbols T of A·z = b, substituted
+afterwards, so the Euler substep stays affine in (x, v, φ) with φ extended by T, the
+gearbox's sign(ω)·|T| and q̇ (:mod:`model.coefficients` folds the same form).
 """
 
 from __future__ import annotations
@@ -39,7 +49,8 @@ from typing import Any, Literal, NamedTuple
 import casadi as ca
 import numpy as np
 
-from .names import CURRENT_FILTER_STATES, DISTAL, FRICTION_NODE_STATES, INPUTS, MEASUREMENTS, OUTPUT, OUTPUTS, STATES, Signal
+from .names import (CURRENT_FILTER_STATES, DISTAL, FRICTION_NODE_STATES, INPUTS, MEASUREMENTS, OUTPUT, OUTPUTS,
+                    STATES, Signal)
 from .params import GraspParams
 
 FrictionLaw = Literal["sign", "stick-slip", "viscous", "tanh"]
@@ -558,5 +569,5 @@ def coulomb_quanta(params: GraspParams, states: tuple[str, ...] = tuple(s.name f
     return np.array([per_name.get(n, 0.0) for n in states])
 
 
-__all__ = ["GraspModel", "ModelOptions", "FrictionLaw", "FRICTION_LAWS", "DT_SUBSTEP", "SUBSTEPS",
+__all__ = ["GraspModel", "ModelOptions", "FrictionLaw", "FRICTION_LAWS", "GearboxLaw", "GEARBOX_LAWS", "node_rate", "DT_SUBSTEP", "SUBSTEPS",
            "T_CONTROL", "coulomb_quanta", "OUTPUTS"]

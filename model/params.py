@@ -102,16 +102,20 @@ class GraspParams:
     Δt = 2 µs needs > Δt/2 = 1 µs, and above ~200 µs the node lags the plant [s]."""
     asym_k_w: float = _param(0.0, "–", "manufacturing tolerance of a few % (realism.md §3) (low)",
                              min_=-0.5, max_=0.5, max_strict=True)
-    """Per-side deviation δ of the tendon stiffness: k_w,1 = k_w·(1 + δ), k_w,2 = k_w·(1 − δ) (asymmetry option) [–]."""
+    """Per-side deviation δ of the tendon stiffness: k_w,1 = k_w·(1 + δ), k_w,2 = k_w·(1 − δ)
+    (asymmetry option) [–]."""
     asym_r_s: float = _param(0.0, "–", "manufacturing tolerance of a few % (realism.md §3) (low)",
                              min_=-0.5, max_=0.5, max_strict=True)
-    """Per-side deviation δ of the spool radius: r_s,1 = r_s·(1 + δ), r_s,2 = r_s·(1 − δ) (asymmetry option) [–]."""
+    """Per-side deviation δ of the spool radius: r_s,1 = r_s·(1 + δ), r_s,2 = r_s·(1 − δ)
+    (asymmetry option) [–]."""
     asym_k_v: float = _param(0.0, "–", "motor constant tolerance of a few % (realism.md §3) (low)",
                              min_=-0.5, max_=0.5, max_strict=True)
-    """Per-side deviation δ of the motor constant k_v = k_t: side 1 ×(1 + δ), side 2 ×(1 − δ) (asymmetry option) [–]."""
+    """Per-side deviation δ of the motor constant k_v = k_t: side 1 ×(1 + δ), side 2 ×(1 − δ)
+    (asymmetry option) [–]."""
     asym_R: float = _param(0.0, "–", "winding resistance tolerance of a few % (realism.md §3) (low)",
                            min_=-0.5, max_=0.5, max_strict=True)
-    """Per-side deviation δ of the armature resistance: side 1 ×(1 + δ), side 2 ×(1 − δ) (asymmetry option) [–]."""
+    """Per-side deviation δ of the armature resistance: side 1 ×(1 + δ), side 2 ×(1 − δ)
+    (asymmetry option) [–]."""
     eta_b: float = _param(0.60, "–", "est.: back-driven efficiency below the forward η, as for planetary "
                           "gearheads (realism.md §3) (low)", max_=1.0)
     """Back-driven gearbox efficiency η_b, used when the tendon drives the motor (directional
