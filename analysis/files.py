@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.names import CURRENT_FILTER_STATES, INPUT_NAMES, STATES, trajectory_columns
+from grasp_twin.model.names import INPUT_NAMES, OPTION_STATES, STATES, trajectory_columns
 
 from grasp_twin.model.atomic import write_text_atomic
 from grasp_twin.model.episode import Episode
@@ -47,7 +47,7 @@ def write_episode(ep: Episode, out: str | Path, extra: dict[str, Any] | None = N
 
 
 def _signals(names: tuple[str, ...]):
-    known = {s.name: s for s in STATES + CURRENT_FILTER_STATES}
+    known = {s.name: s for s in STATES + OPTION_STATES}
     return tuple(known[n] for n in names)
 
 

@@ -13,6 +13,12 @@ position rows) stay compile-time constants. The generated kernels read the vecto
 data, so a new :class:`GraspParams` costs one evaluation of :attr:`KernelForms.coefficients`
 (µs), no compile.
 
+With the transmission options (slack, friction nodes, directional gearbox) φ gains the
+tensions T = max(0, T_pre(x)) (T_pre folded with runtime coefficients like the substep),
+the gearbox's sign(ω)·|T| and the nodes' drives D(T) (with E = e^(μΦ) a coefficient): the
+nonlinear part is emitted before the affine fold, the way the stick-slip law folds an
+affine torque and then clips it.
+
 The sparsity pattern comes from the symbolic Jacobian, so it is structural: a parameter
 that happens to be zero (b_m = 0, τ_c = 0) gives a zero coefficient, never a different
 pattern or a different library.
@@ -145,15 +151,15 @@ class KernelForms:
         xn = list(model.state_names)
         xe, xen = ca.vertcat(x, ex.syms), xn + ex.names()
         # The nonlinear tensions: max(0, ·) of a fold of x with runtime coefficients, in either
-        # association order; g and q̇ from them with their own coefficients (E, 1/b).
+        # association order; g and the node drives from them (E a coefficient of its own; 1/b is in
+        # the substep's fold).
         T_rows = [f"{n} (before max(0, ·))" if ex.clip else n for n in ex.T_names]
         T_tree, T_serial = reg.fold(ex.T_pre, x, T_rows, xn, "tensions") if ex.T.numel() else (ex.T, ex.T)
         if ex.clip:
             T_tree = ca.vertcat(*(ca.fmax(0, T_tree[i]) for i in range(T_tree.numel())))
             T_serial = ca.vertcat(*(ca.fmax(0, T_serial[i]) for i in range(T_serial.numel())))
         E = [ca.SX(reg.term(e, f"E = exp(mu*Phi) node {i + 1}")) for i, e in enumerate(ex.node_E)]
-        inv_b = [ca.SX(reg.term(e, f"1/b node {i + 1}")) for i, e in enumerate(ex.node_inv_b)]
-        close_tree, close_serial = _closure(ex, T_tree, E, inv_b), _closure(ex, T_serial, E, inv_b)
+        close_tree, close_serial = _closure(ex, T_tree, E), _closure(ex, T_serial, E)
         stick_rows = [f"stick torque {n}" for n in vel_names]
         stick = lambda e: reg.fold(e, xe, stick_rows, xen, "stick-slip friction")[1]  # noqa: E731
         sides = iter(("lower", "upper"))  # _friction clips at bound(−τ_c), then at bound(τ_c)

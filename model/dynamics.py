@@ -37,7 +37,7 @@ acts on the jaw and sets F_g, q̇_i = [(T_p − E·T_d)⁺ − (T_d − E·T_p)�
 ``asymmetry`` (per-side k_w, r_s, k_v, R) and ``gearbox="directional"`` (η forward, η_b
 back-driven). The tensions they make nonlinear are symbols T of A·z = b, substituted
 afterwards, so the Euler substep stays affine in (x, v, φ) with φ extended by T, the
-gearbox's sign(ω)·|T| and q̇ (:mod:`model.coefficients` folds the same form).
+gearbox's sign(ω)·|T| and the nodes' drives D = b·q̇ (:mod:`model.coefficients` folds the same form).
 """
 
 from __future__ import annotations
@@ -165,7 +165,7 @@ class GraspModel:
         z_of, xdot_of = eqs.z_of, eqs.xdot_of
         # The nonlinear tensions (slack, friction nodes) as functions of x; ``close`` puts them in.
         T_of_x = ca.fmax(0, ex.T_pre) if ex.clip else ex.T_pre
-        close = _closure(ex, T_of_x, ex.node_E, ex.node_inv_b)
+        close = _closure(ex, T_of_x, ex.node_E)
         scale, shape, tau_f = _friction(self.options, eqs, tau_sym,
                                         lambda e: _fold_affine(e, ca.vertcat(self.x, ex.syms), "stick-slip friction"),
                                         lambda e: e)
@@ -328,11 +328,12 @@ class _Extra(NamedTuple):
     g_of: ca.SX
     """g as a function of x and T."""
     qd: ca.SX
-    """Friction node rates q̇_i [m/s]."""
+    """Friction nodes' drives D_i = (T_p − E·T_d)⁺ − (T_d − E·T_p)⁺ [N]; q̇_i = D_i/b_i (the 1/b_i
+    is folded into the substep's coefficients, one multiply less on the latency chain)."""
     node_E: list
     """Friction nodes: E_i = exp(μ·Φ) [–] ..."""
     node_inv_b: list
-    """... and 1/b_i [m/(N·s)]; q̇_i = node_rate(T_p,i, T_d,i, E_i, 1/b_i)."""
+    """... and 1/b_i [m/(N·s)]."""
 
     @property
     def syms(self) -> ca.SX:
@@ -340,13 +341,18 @@ class _Extra(NamedTuple):
 
     def names(self) -> list[str]:
         return (list(self.T_names) + [f"g {i}" for i in (1, 2)][:self.g.numel()]
-                + [f"qdot {i}" for i in (1, 2)][:self.qd.numel()])
+                + [f"node drive {i}" for i in (1, 2)][:self.qd.numel()])
+
+
+def node_drive(T_p, T_d, E):
+    """Friction node drive D = (T_p − E·T_d)⁺ − (T_d − E·T_p)⁺ [N] (realism.md §2): zero while
+    e^(−μΦ) ≤ T_d/T_p ≤ e^(μΦ) (stick); its sign is that of T_p − T_d, so (T_p − T_d)·D ≥ 0."""
+    return ca.fmax(0, T_p - E * T_d) - ca.fmax(0, T_d - E * T_p)
 
 
 def node_rate(T_p, T_d, E, inv_b):
-    """Friction node velocity q̇ = [(T_p − E·T_d)⁺ − (T_d − E·T_p)⁺]/b [m/s] (realism.md §2):
-    zero while e^(−μΦ) ≤ T_d/T_p ≤ e^(μΦ) (stick), and (T_p − T_d)·q̇ ≥ 0 always."""
-    return (ca.fmax(0, T_p - E * T_d) - ca.fmax(0, T_d - E * T_p)) * inv_b
+    """Friction node velocity q̇ = D/b [m/s], D = :func:`node_drive`."""
+    return node_drive(T_p, T_d, E) * inv_b
 
 
 def _extra_sizes(options: ModelOptions) -> tuple[int, int, int]:
@@ -473,16 +479,16 @@ def _equations(p: Any, x: ca.SX, v: ca.SX, tau: ca.SX, state_names: tuple[str, .
         tf = options.current_filter
         rates |= {"I_f1": (i1 - named["I_f1"]) / tf, "I_f2": (i2 - named["I_f2"]) / tf}
     if options.tendon_friction:
-        rates |= {"q_1": qd[0], "q_2": qd[1]}
+        rates |= {"q_1": qd[0] * inv_b[0], "q_2": qd[1] * inv_b[1]}
     xdot_of = ca.vertcat(*(rates[n] for n in state_names))
     extra_ = _Extra(T, T_names, T_pre, options.nonlinear_tensions, g, g_of, qd, E_node, inv_b)
     return _Equations(A_rows, [p.J_G, p.J_m, p.J_m], [p.tau_c_g, p.tau_c_m, p.tau_c_m],
                       ca.vertcat(w_g, w_m1, w_m2), z_of, xdot_of, extra_)
 
 
-def _closure(extra: _Extra, T_value: ca.SX, E: list, inv_b: list):
-    """Substitutes the nonlinear terms of ``extra``: q̇ and g as functions of T, then T by
-    ``T_value`` (an expression of x); E, 1/b as numbers or runtime coefficients."""
+def _closure(extra: _Extra, T_value: ca.SX, E: list):
+    """Substitutes the nonlinear terms of ``extra``: the node drives and g as functions of T,
+    then T by ``T_value`` (an expression of x); E as numbers or runtime coefficients."""
     T = extra.T
     inner_syms, inner = [], []
     if extra.g.numel():
@@ -490,7 +496,7 @@ def _closure(extra: _Extra, T_value: ca.SX, E: list, inv_b: list):
         inner.append(extra.g_of)
     if extra.qd.numel():
         inner_syms.append(extra.qd)
-        inner.append(ca.vertcat(*(node_rate(T[i], T[2 + i], E[i], inv_b[i]) for i in range(2))))
+        inner.append(ca.vertcat(*(node_drive(T[i], T[2 + i], E[i]) for i in range(2))))
 
     def close(e: ca.SX) -> ca.SX:
         if T.numel() == 0:
@@ -569,5 +575,5 @@ def coulomb_quanta(params: GraspParams, states: tuple[str, ...] = tuple(s.name f
     return np.array([per_name.get(n, 0.0) for n in states])
 
 
-__all__ = ["GraspModel", "ModelOptions", "FrictionLaw", "FRICTION_LAWS", "GearboxLaw", "GEARBOX_LAWS", "node_rate", "DT_SUBSTEP", "SUBSTEPS",
+__all__ = ["GraspModel", "ModelOptions", "FrictionLaw", "FRICTION_LAWS", "GearboxLaw", "GEARBOX_LAWS", "node_rate", "node_drive", "DT_SUBSTEP", "SUBSTEPS",
            "T_CONTROL", "coulomb_quanta", "OUTPUTS"]

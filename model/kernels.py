@@ -56,7 +56,12 @@ def _loads(used: set[int], src: str, lang: str = "c") -> str:
 
 def _structure(forms: KernelForms) -> str:
     o = forms.options
-    return f"friction {o.friction}, stick_time {o.stick_time!r}, smoothing {o.smoothing!r}"
+    base = f"friction {o.friction}, stick_time {o.stick_time!r}, smoothing {o.smoothing!r}"
+    # the realism options are named only when on: the paper's source (and build key) is unchanged
+    extra = [name for name, on in (("tendon slack", o.tendon_slack), ("friction nodes", o.tendon_friction),
+                                   ("asymmetry", o.asymmetry), ("directional gearbox", o.gearbox != "symmetric"))
+             if on]
+    return base + "".join(f", {e}" for e in extra)
 
 
 def _theta_g(forms: KernelForms) -> int:

@@ -64,6 +64,9 @@ FRICTION_NODE_STATES: tuple[Signal, ...] = (
     Signal("q_2", "m", "tendon 2 friction node position (proximal displacement frame)", 0.5),
 )
 
+#: Every state an option can add, for whatever labels states by name (CSV readers and writers).
+OPTION_STATES: tuple[Signal, ...] = CURRENT_FILTER_STATES + FRICTION_NODE_STATES
+
 #: Measurement channels y = h(x), in the order of ``GraspModel.measure``. Proximal channels
 #: are measured at the motors (encoders, current sensors); distal ones need a sensor at the
 #: jaw or a model of the transmission — a sensorless controller must not read them.

@@ -36,7 +36,7 @@ import numpy as np
 from .build import build_c, load_numba
 from .coefficients import kernel_forms
 from .dynamics import SUBSTEPS, GraspModel, ModelOptions
-from .names import CURRENT_FILTER_STATES, FRICTION_NODE_STATES, INPUTS, STATES
+from .names import INPUTS, OPTION_STATES, STATES
 from .params import GraspParams
 
 
@@ -46,7 +46,7 @@ class SimulationDiverged(RuntimeError):
     def __init__(self, state: str, value: float, step: int, substep: int | None, trajectory: int | None = None,
                  bound: float | None = None, unit: str | None = None):
         self.state, self.value, self.step, self.substep, self.trajectory = state, value, step, substep, trajectory
-        sig = next((s for s in STATES + CURRENT_FILTER_STATES + FRICTION_NODE_STATES if s.name == state), None)
+        sig = next((s for s in STATES + OPTION_STATES if s.name == state), None)
         self.bound = bound if bound is not None else (sig.bound if sig else float("nan"))
         self.unit = unit if unit is not None else (sig.unit if sig else "")
         where = f"control step {step}" + (f", substep {substep}" if substep is not None else "")

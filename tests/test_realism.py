@@ -35,8 +35,10 @@ def _plants():
     return out
 
 
-def _rel(a, b):
-    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-12)))
+def _rel(a, b, floor=1e-6):
+    """Largest relative difference; values below ``floor`` (a stuck jaw's 1e-17 rad and 1e-15 rad/s
+    of round-off) count absolutely."""
+    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), floor)))
 
 
 def _hand_ode(p, o, x, v):
@@ -106,7 +108,8 @@ def _moving(p, o, steps):
     return x0, U
 
 
-@pytest.mark.parametrize("options", [ALL_ON, SLACK], ids=lambda o: o.key())
+@pytest.mark.parametrize("options", [ALL_ON, SLACK, ModelOptions(friction="stick-slip", tendon_friction=True)],
+                         ids=lambda o: o.key())
 def test_every_backend_matches_the_reference_with_the_options(options):
     plants = _plants()
     c, ref = make_simulator("c", options=options), make_simulator("casadi", options=options)
@@ -247,3 +250,26 @@ def test_hysteresis_command_writes_the_loop_and_refuses_bad_input(tmp_path):
                         (["--period", "0"], "--period")):
         res = runner.invoke(app, ["hysteresis", "--out", str(tmp_path), *args])
         assert res.exit_code == 2 and where in res.output and len(res.output.strip().splitlines()) == 1
+
+
+def test_presets_and_the_new_parameters_refuse_what_they_cannot_be():
+    from grasp_twin.model.params import ParameterError
+
+    real = preset("realistic")
+    o = real.options
+    assert o.tendon_friction and o.tendon_slack and o.asymmetry and o.gearbox == "directional"
+    assert real.params.mu_phi == pytest.approx(0.05, rel=0.01)  # the README's μΦ and its backlash
+    with pytest.raises(ValueError, match="paper, realistic"):
+        preset("lab")
+    for bad, what in (({"node_split": 1.0}, "< 1"), ({"node_time": 1e-6}, "> 1e-06"), ({"asym_R": -0.5}, "> -0.5"),
+                      ({"eta_b": 1.5}, "≤ 1"), ({"T0": -1.0}, "≥ 0")):
+        with pytest.raises(ParameterError, match=what):
+            GraspParams(**bad)
+    with pytest.raises(ValueError, match="gearbox"):
+        ModelOptions(gearbox="lossless")
+    # every new field carries a source with a confidence word, as the randomised plants read it
+    new = {"T0", "mu_t", "wrap_angle", "node_split", "node_time", "asym_k_w", "asym_r_s", "asym_k_v", "asym_R", "eta_b"}
+    table = {name: source for name, _, source in GraspParams.table()}
+    assert new <= set(table)
+    for name in new:
+        assert any(table[name].endswith(f"({w})") for w in ("low", "med", "high")), name
