@@ -273,3 +273,17 @@ def test_presets_and_the_new_parameters_refuse_what_they_cannot_be():
     assert new <= set(table)
     for name in new:
         assert any(table[name].endswith(f"({w})") for w in ("low", "med", "high")), name
+
+
+def test_linearisation_with_slack_or_equal_sides_is_the_papers():
+    # at rest both tendons are taut, so slack changes nothing to first order; asymmetry with
+    # zero deviations and a directional gearbox with η_b = 1/η are the paper's model exactly
+    paper = linearize()
+    for options, params in ((SLACK, GraspParams()), (ModelOptions(asymmetry=True), GraspParams()),
+                            (ModelOptions(gearbox="directional"), GraspParams(eta=1.0, eta_b=1.0))):
+        base = paper if params == GraspParams() else linearize(params)
+        sys = linearize(params, options=options)
+        assert np.allclose(sys.A, base.A, rtol=1e-12, atol=1e-9) and np.allclose(sys.B, base.B, rtol=1e-12)
+    # with the deviations on, the two sides' modes separate: the electrical poles −R_i/L differ
+    lam = np.sort(np.linalg.eigvals(linearize(GraspParams(asym_R=0.05), options=ModelOptions(asymmetry=True)).A).real)
+    assert lam[0] < np.sort(np.linalg.eigvals(paper.A).real)[0]
