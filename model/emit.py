@@ -85,7 +85,6 @@ def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w"
     lines: list[str] = []
     n_work = 0
     signs: dict[int, int | None] = {}  # work scalars holding a sign() now -> its argument's, while held
-    zeros: set[int] = set()  # work scalars holding the constant 0 now
     for k in range(f.n_instructions()):
         op = f.instruction_id(k)
         i_in, i_out = f.instruction_input(k), f.instruction_output(k)
@@ -107,13 +106,6 @@ def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w"
             # compare the sign's argument itself where it is still held (one step less)
             src = signs[s_] if signs[s_] is not None else s_
             rhs = _SIGN_SCALE[lang].format(s=f"{prefix}{src}", k=f"{prefix}{k_}")
-        elif op == ca.OP_FMAX and lang == "c" and (i_in[0] in zeros) != (i_in[1] in zeros):
-            # max(0, a), the tension clip: written against the literal so that gcc emits one maxsd
-            # (the ternary against a variable holding 0 became a compare and a blend on the chain).
-            # A NaN argument gives 0 here; the states it was computed from still hold the NaN, so
-            # the divergence check still sees it.
-            a = f"{prefix}{i_in[1] if i_in[0] in zeros else i_in[0]}"
-            rhs = f"(({a} > 0.0) ? {a} : 0.0)"
         elif op in ops:
             a = f"{prefix}{i_in[0]}"
             b = f"{prefix}{i_in[1]}" if len(i_in) > 1 else ""
@@ -125,9 +117,6 @@ def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w"
             if src == w:
                 signs[held] = None  # the argument is overwritten: compare the sign value
         signs.pop(w, None)
-        zeros.discard(w)
-        if op == ca.OP_CONST and f.instruction_constant(k) == 0.0:
-            zeros.add(w)
         if op == ca.OP_SIGN:
             signs[w] = i_in[0] if i_in[0] != w else None
     return lines, n_work
