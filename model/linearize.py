@@ -8,6 +8,12 @@ y = [F_g, θ_g] (N, rad).
 What the linearisation shows (design page §2): F_s1 + F_s2 ∝ θ_m1 + θ_m2, so the grasp
 force is set by the common mode of the motor angles, and the jaw by the differential
 mode; :func:`modal_split` gives that change of coordinates.
+
+With friction nodes (``ModelOptions.tendon_friction``) the operating point has each node in
+its stick band (T_p = T_d, :mod:`model.equilibrium`), where q̇ is zero on a neighbourhood:
+the nodes' rows of A are zero (two zero poles) and each tendon acts as two springs, k_p to
+the motor and k_d to the jaw, anchored at a fixed node. With μΦ = 0 the operating point
+sits on the band's edge, where the clip has no derivative (CasADi takes one side).
 """
 
 from __future__ import annotations
