@@ -263,7 +263,8 @@ class GraspForceEnv(gym.Env):
         if render_mode is not None:
             raise ValueError(f"GraspForce-v0 has no render modes, got render_mode={render_mode!r}")
         self.config = replace(EnvConfig(), **settings)
-        nominal, structure = preset(self.config.plant_preset)
+        nominal_plant = preset(self.config.plant_preset)
+        nominal, structure = nominal_plant.params, nominal_plant.options
         self.params = _as_params(params, "params") if params is not None else nominal
         self.options = replace(structure, friction=self.config.friction, current_filter=self.config.current_filter)
         self.plants = self._distribution(params is not None)

@@ -1,28 +1,45 @@
 """Named plants: a preset is a parameter record and the structural options that go with it.
 
-``paper`` is the paper's model (the defaults of :class:`GraspParams` and
-:class:`ModelOptions`). The transmission-realism work adds ``realistic``; the randomised
-plants (:mod:`model.randomize`), the env and the command line read the names from
-:data:`PRESETS`, so a preset added here is available everywhere without other changes.
+* ``paper`` (the default): the paper's model as the design page writes it — linear
+  tendons, symmetric sides, the gearbox dividing by η in both directions. Every figure
+  of the project before the sensorless work is of this plant.
+* ``realistic``: every transmission option on (realism.md §2–3): a friction node per
+  tendon with slack, per-side asymmetry of a few %, the directional gearbox. The
+  capstan exponent is μΦ = 0.016·π ≈ 0.050: the low end of the notes' range, which the
+  published grip-torque estimation error (4.42 mN·m RMSE, O'Neill et al., RA-L 3(4):3027,
+  2018) suggests, the sliding-contact figures (μ 0.04–0.3 over Φ = π–2π) being far above
+  what such an estimate could reach. At the holding tension T ≈ 78.6 N that is a stick
+  band ΔT = 2·T·sinh(μΦ) ≈ 7.9 N, i.e. ≈ 1.3 rad of motor travel and a jaw-referred
+  backlash ΔT/(k_p·r_p) ≈ 0.14 rad ≈ 8° (realism.md §2 table; ``grasp hysteresis``
+  measures it). The asymmetry is a fixed draw of +3 % stiffness, −2 % spool radius,
+  +2 % motor constant and −3 % resistance on side 1 (the opposite on side 2); randomised
+  plants around a preset are drawn by :mod:`model.randomize`.
+
+The randomised plants, the env and the command line read the names from :data:`PRESETS`,
+so a preset added here is available everywhere without other changes.
 """
 
 from __future__ import annotations
 
 from .dynamics import ModelOptions
 from .params import GraspParams
+from .plant import Plant
 
 PRESETS: dict[str, tuple[GraspParams, ModelOptions]] = {
     "paper": (GraspParams(), ModelOptions()),
+    "realistic": (GraspParams(asym_k_w=0.03, asym_r_s=-0.02, asym_k_v=0.02, asym_R=-0.03),
+                  ModelOptions(tendon_slack=True, tendon_friction=True, asymmetry=True, gearbox="directional")),
 }
 """Preset name → (parameters, structural options)."""
 
 
-def preset(name: str) -> tuple[GraspParams, ModelOptions]:
-    """The parameters and options of a preset, or a ValueError naming the known ones."""
+def preset(name: str) -> Plant:
+    """The plant of a named preset; ValueError naming the presets for an unknown name."""
     try:
-        return PRESETS[name]
+        params, options = PRESETS[name]
     except (KeyError, TypeError):
-        raise ValueError(f"unknown plant preset {name!r}; known: {', '.join(PRESETS)}") from None
+        raise ValueError(f"unknown plant preset {name!r}; choose one of {', '.join(PRESETS)}") from None
+    return Plant(params, options)
 
 
 __all__ = ["PRESETS", "preset"]

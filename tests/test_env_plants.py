@@ -55,7 +55,7 @@ def test_the_distribution_is_recorded_in_settings_and_bad_values_are_refused():
     assert "plant_distribution" not in GraspForceEnv().settings()
     with pytest.raises(SettingError, match=r"EnvConfig.plant_spread must be ≥ 0 \[–\], got -1.0"):
         GraspForceEnv(plant_spread=-1.0)
-    with pytest.raises(ValueError, match=r"unknown plant preset 'nope'; known: paper"):
+    with pytest.raises(ValueError, match=r"unknown plant preset 'nope'; choose one of paper, realistic"):
         GraspForceEnv(plant_preset="nope")
     with pytest.raises(ValueError, match="give either params or plant_spread"):
         GraspForceEnv(params=GraspParams(), plant_spread=1.0)

@@ -58,8 +58,11 @@ def test_every_field_stays_in_its_bounds_and_the_spread_matches_the_stated_one()
         lo, hi = bounds[name]
         assert lo <= v.min() and v.max() <= hi, name
         x = getattr(nominal, name)
-        if name == "eta":  # truncated at eta ≤ 1: 0.8·1.25 = 1.0 is exactly the limit
-            assert hi == pytest.approx(1.0) and lo == pytest.approx(0.8 / 1.25)
+        if x == 0.0:  # a relative spread keeps a zero nominal at zero (e.g. no pre-tension, no asymmetry)
+            assert np.all(v == 0.0), name
+            continue
+        if hi < x * (1 + s) * (1 - 1e-12):  # truncated at its upper limit (eta, eta_b ≤ 1)
+            assert hi == pytest.approx(GraspParams.__dataclass_fields__[name].metadata["max"]), name
             continue
         assert (lo, hi) == (pytest.approx(x / (1 + s)), pytest.approx(x * (1 + s)))
         # ln f is uniform on [−ln(1+s), ln(1+s)]: std ln(1+s)/√3, median 1 (3000 draws: ±4 %)
@@ -116,7 +119,7 @@ def test_a_new_field_with_a_stated_confidence_is_randomised_without_a_change(mon
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"preset": "nope"}, r"unknown plant preset 'nope'; known: paper"),
+    ({"preset": "nope"}, r"unknown plant preset 'nope'; choose one of paper, realistic"),
     ({"spread_scale": -1.0}, r"spread_scale must be ≥ 0"),
     ({"spread_scale": float("nan")}, r"spread_scale must be finite"),
     ({"max_tries": 0}, r"max_tries must be ≥ 1"),
