@@ -1,6 +1,6 @@
 """Episodes as files and figures: trajectory CSVs, metrics files, plots, benchmarks."""
 
 from .files import read_voltages_csv, write_episode
-from .plots import plot_episode, plot_evaluation, plot_front
+from .plots import plot_episode, plot_evaluation, plot_friction_sweep, plot_front
 
-__all__ = ["read_voltages_csv", "write_episode", "plot_episode", "plot_evaluation", "plot_front"]
+__all__ = ["read_voltages_csv", "write_episode", "plot_episode", "plot_evaluation", "plot_front", "plot_friction_sweep"]

@@ -96,3 +96,23 @@ def _save(fig, path: str | Path) -> Path:
         fig.savefig(tmp, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_friction_sweep(res: dict, path: str | Path) -> Path:
+    """Force and angle error of each controller against the plant's tendon-path friction μΦ."""
+    fig, (ax_f, ax_a) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for name in dict.fromkeys(r["controller"] for r in res["rows"]):
+        rows = [r for r in res["rows"] if r["controller"] == name]
+        mu = [r["mu_phi"] for r in rows]
+        ax_f.plot(mu, [r["force_err_mean_pct"] for r in rows], "o-", label=name)
+        ax_a.plot(mu, [r["angle_err_pct"] for r in rows], "o-", label=name)
+    for ax, ylabel in ((ax_f, "force error, mean [% of F_ref]"), (ax_a, "angle error [% of stroke]")):
+        ax.set_xlabel("tendon-path friction μΦ [–]")
+        ax.set_ylabel(ylabel)
+        ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+    ax_a.legend()
+    fig.suptitle(f"{res['preset']} plant, {res['observation']} observation, {len(res['seeds'])} references × "
+                 f"{res['steps']} steps; controllers designed on the paper's model")
+    fig.tight_layout()
+    return _save(fig, path)

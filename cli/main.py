@@ -486,6 +486,58 @@ def sweep_horizon(
     console.print(f"wrote {out / 'horizon.json'}, {out / 'horizon.png'}")
 
 
+@sweep_app.command("friction")
+def sweep_friction(
+    controllers: Annotated[str, typer.Option(help="Comma-separated controllers, e.g. pid,lqr,mpc.")] = "pid,lqr,mpc",
+    mu_phi: Annotated[str, typer.Option("--mu-phi", help="μΦ values ≥ 0 [–], increasing, comma-separated.")] = (
+        ",".join(f"{m:g}" for m in (0.0, 0.025, 0.05, 0.1, 0.2, 0.4, 0.9))),
+    observation: Annotated[str, typer.Option(help="full (ideal sensors of every channel) | proximal (realistic "
+                                                  "proximal sensors through the EKF).")] = "full",
+    seeds: Annotated[str, typer.Option(help="References: A:B or a,b,c.")] = "1000:1005",
+    steps: Annotated[int, typer.Option(callback=EVAL_STEPS_CHECK, help=EVAL_STEPS_HELP)] = 3000,
+    out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/sweep/friction"),
+    workers: WorkersOpt = None,
+    ray_address: RayOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Every controller against the plant's tendon-path friction μΦ (realistic preset, designed on the paper's model)."""
+    from grasp_twin.analysis import plot_friction_sweep
+    from grasp_twin.oracle import sweeps
+    from grasp_twin.oracle.registry import CONTROLLERS, ENTRY_POINTS
+
+    names = [c.strip() for c in controllers.split(",") if c.strip()]
+    unknown = [c for c in names if c not in CONTROLLERS and c not in ENTRY_POINTS]
+    if not names or unknown or len(set(names)) != len(names):
+        fail(f"need distinct known controllers ({', '.join([*CONTROLLERS, *ENTRY_POINTS])}), got {controllers!r}",
+             "--controllers")
+    try:
+        grid = [float(v) for v in mu_phi.split(",")]
+    except ValueError:
+        fail(f"must be comma-separated numbers μΦ [–], got {mu_phi!r}", "--mu-phi")
+    if len(grid) < 2 or not all(np.isfinite(g) and g >= 0 for g in grid) or any(b <= a for a, b in zip(grid, grid[1:])):
+        fail(f"needs ≥ 2 finite values μΦ ≥ 0 [–] in increasing order, got {mu_phi!r}", "--mu-phi")
+    if observation not in ("full", "proximal"):
+        fail(f"must be 'full' or 'proximal', got {observation!r}", "--observation")
+    seed_list = _seeds(seeds)
+    check_out_dir(out)
+    with plant_errors():
+        res = _progress_run(len(names) * len(grid) * len(seed_list), "friction sweep", lambda tick: sweeps.friction(
+            names, grid, seed_list, steps, observation, workers=workers, ray_address=ray_address, progress=tick))
+    write_json(out / "friction.json", res)
+    plot_friction_sweep(res, out / "friction.png")
+    if as_json:
+        emit_json(res)
+        return
+    table = unit_table(f"Controllers against tendon-path friction ({res['observation']} observation)",
+                       [("μΦ", "–"), ("force err mean", "% of F_ref"), ("force err max", "N"),
+                        ("angle err", "% of stroke"), ("survived", "share")], label="controller")
+    for r in res["rows"]:
+        table.add_row(r["controller"], f"{r['mu_phi']:g}", f"{r['force_err_mean_pct']:.3g}",
+                      f"{r['force_err_max_N']:.3g}", f"{r['angle_err_pct']:.3g}", f"{r['survived']:.2f}")
+    console.print(table)
+    console.print(f"wrote {out / 'friction.json'}, {out / 'friction.png'}")
+
+
 # --- codegen ----------------------------------------------------------------------------
 @commands.command()
 def codegen(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/codegen"),

@@ -34,6 +34,7 @@ from grasp_twin.model.parallel import parallel_map
 from .friction import SimulableFriction
 from .registry import ControllerSpec, make_controller
 
+ESTIMATOR_KEYS = ("est_theta_g_err_mean_rad", "est_theta_g_err_max_rad", "est_F_g_err_mean_N", "est_F_g_err_max_N")
 ERROR_KEYS = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_err_mean_rad")
 
 #: Fewest control steps an evaluation runs: the angle error is normalised by the reference's
@@ -107,6 +108,11 @@ def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
         # angle_err_pct is None for an episode whose reference did not move (no stroke)
         table[key] = ({"mean": float(vals.mean()), "worst": float(vals.max())} if vals.size
                       else {"mean": None, "worst": None})
+    # a model-based estimator's errors against the true plant (jaw angle, distal force), where it ran
+    for key in ESTIMATOR_KEYS:
+        vals = np.array([r[key] for r in results if r.get(key) is not None], dtype=float)
+        if vals.size:
+            table[key] = {"mean": float(vals.mean()), "worst": float(vals.max())}
     table["survived"] = {"count": int(sum(r["survived"] for r in results)), "of": len(results)}
     times = np.concatenate([np.asarray(r["compute_s"]) for r in results])
     table["compute_median_s"] = float(np.median(times))

@@ -91,3 +91,61 @@ def horizon(horizons: Sequence[int], seeds: Sequence[int], steps: int, params: G
              "compute_median_s": float(np.median([r["compute_median_s"] for r in rs]))}
             for h, rs in zip(horizons, runs)]
     return {"seeds": list(seeds), "steps": steps, "rows": rows}
+
+
+#: μΦ grid of the friction sweep: none, the realistic preset's 0.05, and up to the top of the
+#: notes' range (sliding contact, realism.md §2: μ 0.15–0.3 over Φ = π gives 0.5–0.9).
+FRICTION_GRID = (0.0, 0.025, 0.05, 0.1, 0.2, 0.4, 0.9)
+
+
+def friction(controllers: Sequence[str], mu_phis: Sequence[float], seeds: Sequence[int], steps: int,
+             observation: str = "full", preset_name: str = "realistic", workers: int | None = None,
+             ray_address: str | None = None, progress: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Every controller against the tendon-path friction μΦ of the plant.
+
+    The plant is the ``preset_name`` preset with μ set so that μ·Φ takes each value of
+    ``mu_phis`` (Φ, the wrap angle, fixed); the controllers are designed on the paper's
+    nominal parameters. ``observation`` "full" gives them ideal sensors of every channel
+    (the measured-state estimator), "proximal" the realistic proximal sensors through the
+    EKF. One row per (controller, μΦ): the mean over the references of the force and angle
+    errors, the worst force peak and the share of episodes that kept the grasp.
+    """
+    from dataclasses import asdict
+
+    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.presets import preset
+    from grasp_twin.model.sensors import SensorSpec
+
+    mp = np.asarray(mu_phis, dtype=float)
+    if mp.size < 2 or not (np.all(np.isfinite(mp)) and np.all(mp >= 0) and np.all(np.diff(mp) > 0)):
+        raise ValueError(f"the friction sweep needs ≥ 2 finite values μΦ ≥ 0 [–] in increasing order, "
+                         f"got {list(mu_phis)!r}")
+    if observation not in ("full", "proximal"):
+        raise ValueError(f"observation must be 'full' or 'proximal', got {observation!r}")
+    if not controllers or len(set(controllers)) != len(controllers):
+        raise ValueError(f"the friction sweep needs distinct controllers, got {list(controllers)!r}")
+    check_seeds(seeds)
+    base = preset(preset_name)
+    if not base.options.tendon_friction:
+        raise ValueError(f"preset {preset_name!r} has no tendon-path friction to sweep")
+    sensors, estimator = ((SensorSpec(), None) if observation == "full"
+                          else (SensorSpec("realistic", "proximal"), EstimatorSpec("ekf")))
+    opts = {k: v for k, v in asdict(base.options).items() if k != "friction"}
+    design = GraspParams().to_dict()
+    specs = [ControllerSpec(c) for c in controllers]  # refused here, before any episode, if unknown
+    tasks = [EpisodeTask(spec, int(s), steps, design, base.options.friction,
+                         plant_params=base.params.replace(mu_t=float(m) / base.params.wrap_angle).to_dict(),
+                         sensors=sensors, plant_options=opts, estimator=estimator)
+             for spec in specs for m in mp for s in seeds]
+    flat = run_tasks(tasks, workers, ray_address, progress)
+    n = len(seeds)
+    rows = []
+    for i, (spec, m) in enumerate((spec, m) for spec in specs for m in mp):
+        rs = flat[i * n:(i + 1) * n]
+        rows.append({"controller": spec.name, "mu_phi": float(m),
+                     "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rs])),
+                     "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs])),
+                     "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
+                     "survived": float(np.mean([r["survived"] for r in rs]))})
+    return {"preset": preset_name, "observation": observation, "seeds": list(seeds), "steps": steps,
+            "design": "paper (nominal parameters)", "rows": rows}

@@ -189,3 +189,15 @@ def test_bad_plant_options_are_refused(no_work, extra, message):
 
 def test_a_plant_parameter_file_without_equilibrium_is_refused(no_work, files):
     _refused(EVAL + ["--controller", "lqr", "--plant-params", str(files / "high_force.toml")], "--plant-params")
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--controllers", "pid,ppo"], "need distinct known controllers"),
+    (["--controllers", "pid,pid"], "need distinct known controllers"),
+    (["--mu-phi", "0.4,0.1"], "in increasing order"),
+    (["--mu-phi", "0,abc"], "must be comma-separated numbers μΦ [–]"),
+    (["--mu-phi", "-0.1,0.2"], "μΦ ≥ 0"),
+    (["--observation", "distal"], "must be 'full' or 'proximal'"),
+])
+def test_bad_friction_sweeps_are_refused(no_work, extra, message):
+    _refused(["sweep", "friction", "--steps", "5", "--seeds", "0:1"] + extra, message)

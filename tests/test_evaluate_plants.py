@@ -67,3 +67,14 @@ def test_the_estimator_travels_with_the_task_and_proximal_sensing_needs_a_model_
         evaluate(SPEC, [3], 10, workers=1, sensors=SensorSpec(channels="proximal"), estimator=EstimatorSpec())
     with pytest.raises(ValueError, match="EstimatorSpec.name must be one of 'measured', 'ekf', got 'kalman'"):
         EstimatorSpec("kalman")
+
+
+def test_the_table_carries_the_estimators_errors_against_the_true_plant():
+    from grasp_twin.oracle.evaluate import aggregate
+
+    rows = [{"force_err_mean_pct": 0.1, "force_err_max_N": 0.01, "angle_err_pct": 1.0, "angle_err_mean_rad": 1e-3,
+             "survived": True, "compute_s": [1e-4], "est_theta_g_err_mean_rad": e, "est_theta_g_err_max_rad": 2 * e,
+             "est_F_g_err_mean_N": 0.0, "est_F_g_err_max_N": 0.0} for e in (1e-3, 3e-3)]
+    t = aggregate(rows)
+    assert t["est_theta_g_err_mean_rad"] == {"mean": pytest.approx(2e-3), "worst": pytest.approx(3e-3)}
+    assert "est_theta_g_err_mean_rad" not in aggregate([{k: v for k, v in rows[0].items() if not k.startswith("est")}])
