@@ -500,7 +500,8 @@ def sweep_friction(
     ray_address: RayOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Every controller against the plant's tendon-path friction μΦ (realistic preset, designed on the paper's model)."""
+    """Every controller against the plant's tendon-path friction μΦ (the realistic preset; the
+    controllers designed on the paper's model)."""
     from grasp_twin.analysis import plot_friction_sweep
     from grasp_twin.oracle import sweeps
     from grasp_twin.oracle.registry import CONTROLLERS, ENTRY_POINTS

@@ -575,5 +575,18 @@ def coulomb_quanta(params: GraspParams, states: tuple[str, ...] = tuple(s.name f
     return np.array([per_name.get(n, 0.0) for n in states])
 
 
-__all__ = ["GraspModel", "ModelOptions", "FrictionLaw", "FRICTION_LAWS", "GearboxLaw", "GEARBOX_LAWS", "node_rate", "node_drive", "DT_SUBSTEP", "SUBSTEPS",
-           "T_CONTROL", "coulomb_quanta", "OUTPUTS"]
+__all__ = [
+    "GraspModel",
+    "ModelOptions",
+    "FrictionLaw",
+    "FRICTION_LAWS",
+    "GearboxLaw",
+    "GEARBOX_LAWS",
+    "node_rate",
+    "node_drive",
+    "DT_SUBSTEP",
+    "SUBSTEPS",
+    "T_CONTROL",
+    "coulomb_quanta",
+    "OUTPUTS",
+]

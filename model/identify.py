@@ -173,7 +173,7 @@ def read_log(path: str | Path, min_rows: int = 20) -> ProximalLog:
         k = int(bad[0])
         raise LogError(f"{path}, line {k + 3}: t steps by {dt[k]:.6g} s from the line before; the model's "
                        f"control period is T_c = {T_CONTROL:g} s")
-    get = lambda *names: data[:, [LOG_COLUMNS.index(n) for n in names]]
+    get = lambda *names: data[:, [LOG_COLUMNS.index(n) for n in names]]  # noqa: E731
     return ProximalLog(t=t, theta=get("theta_m1", "theta_m2"), omega=get("omega_m1", "omega_m2"),
                        current=get("I_1", "I_2"), V=get(*INPUT_NAMES)[:-1], source=str(path))
 
@@ -383,7 +383,7 @@ class Identification:
         return next(e for e in self.estimates if e.name == name)
 
     def to_dict(self) -> dict[str, Any]:
-        finite = lambda m: [[float(v) if np.isfinite(v) else None for v in row] for row in m]
+        finite = lambda m: [[float(v) if np.isfinite(v) else None for v in row] for row in m]  # noqa: E731
         sd = np.sqrt(np.abs(np.diag(self.covariance)))
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = self.covariance / np.outer(sd, sd)

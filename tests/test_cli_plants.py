@@ -11,7 +11,6 @@ from grasp_twin.cli.app import app
 from grasp_twin.cli.common import estimator_choices, sensor_choices
 from grasp_twin.model import estimator as estimator_mod
 from grasp_twin.model import presets
-from grasp_twin.model import sensors as sensors_mod
 from grasp_twin.model.dynamics import ModelOptions
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.randomize import PlantDistribution

@@ -41,7 +41,7 @@ def test_jacobians_match_finite_differences_of_the_smoothed_model():
     x, u = _moving_state(), np.array([3.5, 2.0])
     f, A, B = (np.asarray(m) for m in ekf._f(x, u))
     np.testing.assert_allclose(f.ravel(), np.asarray(smooth.ode(x, u)).ravel(), rtol=1e-12, atol=1e-9)
-    ode = lambda xx, uu: np.asarray(smooth.ode(xx, uu), dtype=float).ravel()
+    ode = lambda xx, uu: np.asarray(smooth.ode(xx, uu), dtype=float).ravel()  # noqa: E731
     scale = np.maximum(np.abs(x), 1.0)
     for j in range(MODEL.nx):
         h = 1e-6 * scale[j]

@@ -240,13 +240,13 @@ def lqr_before_after(design: GraspParams, plant: GraspParams, seeds=(0, 1), step
         return run_closed_loop(LQRIntegral(p), reference_from_seed(seed), steps, plant=Plant(plant)).episode.metrics()
 
     ep = run_closed_loop(Chirped(LQRIntegral(design)), reference_from_seed(3), log_steps, plant=Plant(plant)).episode
-    col = lambda *names: np.stack([ep.state(n) for n in names], axis=1)
+    col = lambda *names: np.stack([ep.state(n) for n in names], axis=1)  # noqa: E731
     log = ProximalLog(t=ep.t, theta=col("theta_m1", "theta_m2"), omega=col("omega_m1", "omega_m2"),
                       current=col("I_1", "I_2"), V=ep.U, source="lqr+chirp")
     result = identify(log if noise_seed is None else _noisy(log, noise_seed), design, fit)
     before = [run(design, s) for s in seeds]
     after = [run(result.params, s) for s in seeds]
-    mean = lambda ms, k: float(np.mean([getattr(m, k) for m in ms]))
+    mean = lambda ms, k: float(np.mean([getattr(m, k) for m in ms]))  # noqa: E731
     return {"identified": result, **{f"{w}_{k}": mean(ms, k) for w, ms in (("before", before), ("after", after))
                                   for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_mean_rad")}}
 

@@ -161,7 +161,7 @@ def test_friction_nodes_only_dissipate_and_the_energy_balance_closes():
     assert (qd != 0).mean() > 0.05 and (qd == 0).mean() > 0.05  # and the run has both slip and stick
     # energy balance, left-point sums of the Euler substeps: supplied = Δ stored + dissipated
     ix = {n: m.index(n) for n in m.state_names}
-    w, I = X[[ix["omega_m1"], ix["omega_m2"]]], X[[ix["I_1"], ix["I_2"]]]
+    w, cur = X[[ix["omega_m1"], ix["omega_m2"]]], X[[ix["I_1"], ix["I_2"]]]
     wg = X[ix["omega_g"]]
     R = np.array([p.R * (1 + p.asym_R), p.R * (1 - p.asym_R)])[:, None]
     rs = np.array([p.r_s * (1 + p.asym_r_s), p.r_s * (1 - p.asym_r_s)])[:, None]
@@ -170,9 +170,9 @@ def test_friction_nodes_only_dissipate_and_the_energy_balance_closes():
     a, b = 0.5 * (1 / p.eta + p.eta_b), 0.5 * (1 / p.eta - p.eta_b)
     gear_loss = (rs / p.gear_ratio * w * (a * T[:2] + b * np.sign(w) * np.abs(T[:2]) - T[:2]))
     assert gear_loss.min() >= -1e-12  # the directional gearbox is passive too
-    loss = ((R * I**2).sum(0) + (p.b_m * w**2 + p.tau_c_m * np.abs(w)).sum(0) + p.b_g * wg**2
+    loss = ((R * cur**2).sum(0) + (p.b_m * w**2 + p.tau_c_m * np.abs(w)).sum(0) + p.b_g * wg**2
             + p.tau_c_g * np.abs(wg) + gear_loss.sum(0) + node_power.sum(0))
-    supplied = (V * I).sum(0)
+    supplied = (V * cur).sum(0)
 
     def stored(x):
         t = np.asarray(m.tensions(x)).ravel()
