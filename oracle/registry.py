@@ -19,6 +19,7 @@ from .harness import Controller, HoldController
 from .lqr import LQRIntegral, LQRSettings
 from .mpc import GradientMPC, MPCSettings
 from .pid import DecoupledPID, PIDSettings
+from .qp_mpc import QPMPC, QPMPCSettings
 
 CONTROLLERS: dict[str, tuple[type | None, type]] = {
     "hold": (None, HoldController),
@@ -26,6 +27,7 @@ CONTROLLERS: dict[str, tuple[type | None, type]] = {
     "lqr": (LQRSettings, LQRIntegral),
     "cmaes": (CMAESSettings, CMAESOracle),
     "mpc": (MPCSettings, GradientMPC),
+    "mpc-qp": (QPMPCSettings, QPMPC),
 }
 ENTRY_POINTS: dict[str, tuple[str, str]] = {
     "policy": ("grasp_twin.learning.policy:PolicySettings", "grasp_twin.learning.policy:PolicyController"),

@@ -1,0 +1,228 @@
+"""Constrained gradient MPC: SQP/Gauss-Newton iterations, each a box-constrained QP solved by CasADi's conic.
+
+The horizon problem is that of :mod:`oracle.mpc` (the squares of the weighted errors at
+the end of each control step, plus a small penalty on voltage changes),
+
+    J(V) = Σ_{h=1}^{H} (w_θ·(θ_g,h − θ_ref,h))² + (w_F·(F_g,h − F_ref))² + ρ·Σ_h ‖V_h − V_{h−1}‖²,
+    subject to −V_max ≤ V_h,i ≤ V_max,
+
+condensed over the 2H voltages. Each iteration linearises the errors around the plan U,
+r(U + ΔU) ≈ r + S·ΔU, and solves the QP
+
+    min_ΔU ½·ΔUᵀ(SᵀS + ρDᵀD)ΔU + (Sᵀr + ρDᵀ(DU − e))ᵀΔU,   −V_max − U ≤ ΔU ≤ V_max − U
+
+(D the first differences, e the last applied voltage in the first block) with
+``ca.conic`` (daqp, qpOASES, OSQP or qrqp; sparsity fixed, so the solver is built once,
+and warm-started from the previous step's multipliers). Where a voltage saturates this is
+the constrained optimum of the model, not the unconstrained step clipped to the box.
+
+The nominal errors r always come from the exact plant (the generated C kernel, with the
+plant's friction law). The sensitivities S, by ``sensitivity``:
+
+* ``"fd"``: forward differences of the same exact plant, all 2H + 1 trajectories (the plan
+  and one perturbed voltage each) advanced together, one ``step_batch`` per control step:
+  the plant's own stick-slip behaviour, for either friction law;
+* ``"tanh"``: the model linearised at the current state with its Coulomb terms smoothed
+  (τ_c·tanh(ω/ε)), discretised exactly over 1 ms, as :mod:`oracle.mpc` does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+
+from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.names import STATE_NAMES
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import Reference
+from grasp_twin.model.settings import SettingError, setting, validate
+from grasp_twin.model.simulate import make_simulator
+
+from .friction import SimulableFriction
+from .harness import NotReset, check_state
+
+QPSolver = Literal["daqp", "qpoases", "osqp", "qrqp"]
+Sensitivity = Literal["fd", "tanh", "fd-tanh"]
+_SOLVER_OPTS: dict[str, dict] = {
+    "daqp": {},
+    "qpoases": {"printLevel": "none", "sparse": False},
+    "osqp": {"warm_start_primal": True, "warm_start_dual": True,
+             "osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 10000, "polish": True}},
+    "qrqp": {"print_iter": False, "print_header": False},
+}
+
+
+@dataclass(frozen=True)
+class QPMPCSettings:
+    horizon: int = setting(10, "control steps", min=1, min_inclusive=True)
+    """H, control steps planned ahead [control steps]."""
+    w_theta: float = setting(1.0, "1/rad", min=0.0, min_inclusive=True)
+    """Angle weight [1/rad] (squared in the objective)."""
+    w_F: float = setting(0.01, "1/N", min=0.0, min_inclusive=True)
+    """Force weight [1/N] (squared in the objective)."""
+    rate_weight: float = setting(1e-8, "1/V²", min=0.0, min_inclusive=True)
+    """ρ, weight of voltage changes between steps [1/V²]: regularises the QP's Hessian."""
+    iterations: int = setting(2, "iterations", min=1, min_inclusive=True)
+    """SQP (Gauss-Newton) iterations per control step, each one QP [iterations]."""
+    sensitivity: Sensitivity = "fd-tanh"
+    """How ∂r/∂V is obtained: "fd" (finite differences of the exact plant) or "tanh"
+    (the smoothed linearised model), or "fd-tanh" (finite differences, and the smoothed
+    model where no push moves the jaw within the horizon: the jaw stuck, ∂θ_g/∂V = 0)."""
+    fd_step: float | None = setting(None, "V", min=0.0)
+    """Voltage perturbation of the finite differences [V] (taken towards 0 V, so inside the
+    bounds); None: 4 V with the sign law, 16 V with stick-slip (chosen on training
+    references 0–2: a push must wind the tendons past the jaw's stiction to be seen)."""
+    fd_basis: Literal["pulse", "step"] = "step"
+    """Directions of the "fd" perturbations: "pulse" (one voltage at one step) or "step"
+    (one voltage from a step to the end of the horizon, then mapped back by the first
+    differences D), a held push that can wind the tendons past the jaw's stiction."""
+    smoothing: float = setting(1e-3, "rad/s", min=0.0)
+    """ε of the tanh friction of the "tanh" sensitivities [rad/s]."""
+    solver: QPSolver = "daqp"
+    """CasADi conic plugin that solves each QP."""
+    friction: SimulableFriction = "sign"
+    """Friction law of the plant model that predicts (and, for "fd", differentiates) the
+    trajectory: "sign", "stick-slip" or "viscous"."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.w_theta == 0 and self.w_F == 0:
+            raise SettingError("QPMPCSettings: w_theta [1/rad] and w_F [1/N] are both 0: the objective has no target")
+        if self.rate_weight == 0:
+            raise SettingError("QPMPCSettings.rate_weight must be > 0 [1/V²]: it keeps the QP's Hessian "
+                               "positive definite where the plant does not respond to a voltage (stiction), got 0")
+
+
+class QPMPC:
+    """Receding-horizon SQP with box-constrained QPs; see the module docstring."""
+
+    name = "mpc-qp"
+
+    def __init__(self, params: GraspParams, settings: QPMPCSettings | None = None) -> None:
+        self.params = params
+        self.settings = s = settings or QPMPCSettings()
+        self.sim = make_simulator("c", params, ModelOptions(friction=s.friction))  # type: ignore[arg-type]
+        model = self.sim.model
+        y = ca.vertcat(model.named_outputs["F_g"], model.named["theta_g"])  # F_g, θ_g: linear in x
+        self._C = np.array(ca.evalf(ca.jacobian(y, model.x)))
+        self.nx, self.nu = model.nx, model.nu
+        self._W = np.array([s.w_F, s.w_theta])
+        if s.sensitivity in ("tanh", "fd-tanh"):
+            smooth = GraspModel(params, ModelOptions(friction="tanh", smoothing=s.smoothing))
+            self._jac = ca.Function("AB", [smooth.x, smooth.u],
+                                    [ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)])
+        self.fd_step = s.fd_step if s.fd_step is not None else (16.0 if s.friction == "stick-slip" else 4.0)
+        """The finite differences' voltage perturbation in use [V]."""
+        H, nu = s.horizon, self.nu
+        n = H * nu
+        self._D = np.eye(n) - np.eye(n, k=-nu)  # V_h − V_{h−1}; V_{−1} is the last applied voltage
+        self._reg = s.rate_weight * self._D.T @ self._D
+        self._qp = ca.conic("qp", s.solver, {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity(0, n)},
+                            _SOLVER_OPTS[s.solver])
+        self.qp_failures = 0
+        """QPs the solver did not solve in this episode (the clipped unconstrained step was taken instead)."""
+        self.reference: Reference | None = None
+        self.plan = np.zeros((H, nu))
+        self._last = np.zeros(nu)
+        self._lam = np.zeros(n)
+
+    def reset(self, reference: Reference, x0: np.ndarray) -> None:
+        x0 = check_state(self.name, x0)
+        self.reference = reference
+        u0 = equilibrium(self.params, theta_g=float(x0[STATE_NAMES.index("theta_g")])).u
+        self.plan = np.tile(u0, (self.settings.horizon, 1))
+        self._last = u0.copy()
+        self._lam = np.zeros(self.settings.horizon * self.nu)
+        self.qp_failures = 0
+
+    # --- sensitivities ------------------------------------------------------------------
+    def _errors(self, X: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Weighted errors at the step ends, X (H, nx) -> (2H,) in (h, [F_g, θ_g]) order."""
+        return ((X @ self._C.T - target) * self._W).ravel()
+
+    def _fd(self, x: np.ndarray, U: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """r(U) and S = ∂r/∂U by forward differences of the exact plant: 2H + 1 trajectories in lock step."""
+        H, nu, d = self.settings.horizon, self.nu, self.fd_step
+        n = H * nu
+        dirs = np.where(U.ravel() > 0, -d, d)  # towards 0 V: a saturated voltage still moves the plant
+        basis = np.eye(n) if self.settings.fd_basis == "pulse" else np.linalg.inv(self._D)
+        Us = np.repeat(U.reshape(1, n), n + 1, axis=0)
+        Us[1:] += (basis * dirs[None, :]).T
+        Us = np.clip(Us, -self.params.V_max, self.params.V_max).reshape(n + 1, H, nu)
+        Xs = np.repeat(x[None], n + 1, axis=0)
+        Y = np.empty((n + 1, H, self.nx))
+        for h in range(H):
+            Xs = self.sim.step_batch(Xs, Us[:, h])
+            Y[:, h] = Xs
+        r = self._errors(Y[0], target)
+        S = np.stack([(self._errors(Y[j + 1], target) - r) / dirs[j] for j in range(n)], axis=1)
+        return r, (S if self.settings.fd_basis == "pulse" else S @ self._D)
+
+    def _tanh_S(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """S of the smoothed model linearised at (x, u), discretised exactly (as :mod:`oracle.mpc`)."""
+        H, nu, n_x = self.settings.horizon, self.nu, self.nx
+        A, B = (np.asarray(m) for m in self._jac(x, u))
+        aug = np.zeros((n_x + nu, n_x + nu))
+        aug[:n_x, :n_x], aug[:n_x, n_x:] = A, B
+        E = scipy.linalg.expm(aug * T_CONTROL)
+        Phi, Gam = E[:n_x, :n_x], E[:n_x, n_x:]
+        CPhi = [self._C]
+        for _ in range(H - 1):
+            CPhi.append(CPhi[-1] @ Phi)
+        S = np.zeros((H, 2, H, nu))
+        for h in range(H):
+            for j in range(h + 1):
+                S[h, :, j, :] = CPhi[h - j] @ Gam
+        return (S * self._W[None, :, None, None]).reshape(2 * H, H * nu)
+
+    # --- one QP -------------------------------------------------------------------------
+    def qp_terms(self, U: np.ndarray, r: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Hessian and gradient of the Gauss-Newton model ½·ΔUᵀ·Hq·ΔU + gᵀ·ΔU of J/2 around U."""
+        e = np.concatenate([self._last, np.zeros(U.size - self.nu)])
+        Hq = S.T @ S + self._reg
+        g = S.T @ r + self.settings.rate_weight * self._D.T @ (self._D @ U.ravel() - e)
+        return Hq, g
+
+    def solve_qp(self, U: np.ndarray, Hq: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """The step ΔU of the box-constrained QP around the plan U (H, nu); the clipped
+        unconstrained step where the solver fails (counted in ``qp_failures``)."""
+        vmax = self.params.V_max
+        lb, ub = -vmax - U.ravel(), vmax - U.ravel()
+        Hs = 0.5 * (Hq + Hq.T)
+        sol = self._qp(h=Hs, g=g, lbx=lb, ubx=ub, x0=np.zeros_like(g), lam_x0=self._lam,
+                       a=ca.DM(0, g.size), lba=ca.DM(0, 1), uba=ca.DM(0, 1))
+        if not self._qp.stats().get("success", True):
+            self.qp_failures += 1
+            return np.clip(np.linalg.solve(Hs, -g), lb, ub)
+        self._lam = np.asarray(sol["lam_x"]).ravel()
+        return np.clip(np.asarray(sol["x"]).ravel(), lb, ub)  # round-off of the solver's feasibility
+
+    def act(self, x: np.ndarray, k: int) -> np.ndarray:
+        if self.reference is None:
+            raise NotReset(self.name)
+        s, H, nu = self.settings, self.settings.horizon, self.nu
+        x = np.asarray(x, dtype=float)
+        t = (k + np.arange(1, H + 1)) * T_CONTROL
+        target = np.stack([np.full(H, self.params.F_ref), self.reference(t)], axis=1)  # (H, 2): F_g, θ_g
+        U = self.plan.copy()
+        S_tanh = self._tanh_S(x, U[0]) if s.sensitivity == "tanh" else None
+        for _ in range(s.iterations):
+            if S_tanh is None:
+                r, S = self._fd(x, U, target)
+                if s.sensitivity == "fd-tanh" and not np.any(S[1::2]):  # the jaw stuck under every push
+                    S = self._tanh_S(x, U[0])
+            else:
+                r, S = self._errors(self.sim.rollout(x, U)[1:], target), S_tanh
+            Hq, g = self.qp_terms(U, r, S)
+            U = U + self.solve_qp(U, Hq, g).reshape(H, nu)
+        vmax = self.params.V_max
+        U = np.clip(U, -vmax, vmax)
+        self.plan = np.vstack([U[1:], U[-1:]])
+        self._last = U[0].copy()
+        self._lam = np.concatenate([self._lam[nu:], self._lam[-nu:]])  # shifted with the plan
+        return U[0].copy()
