@@ -52,7 +52,7 @@ _SOLVER_OPTS: dict[str, dict] = {
     "daqp": {},
     "qpoases": {"printLevel": "none", "sparse": False},
     "osqp": {"warm_start_primal": True, "warm_start_dual": True,
-             "osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 10000, "polish": True}},
+             "osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 4000, "polish": False}},
     "qrqp": {"print_iter": False, "print_header": False},
 }
 
@@ -122,8 +122,9 @@ class QPMPC:
         n = H * nu
         self._D = np.eye(n) - np.eye(n, k=-nu)  # V_h − V_{h−1}; V_{−1} is the last applied voltage
         self._reg = s.rate_weight * self._D.T @ self._D
+        self._basis = np.eye(n) if s.fd_basis == "pulse" else np.linalg.inv(self._D)  # step: D⁻¹, held pushes
         self._qp = ca.conic("qp", s.solver, {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity(0, n)},
-                            _SOLVER_OPTS[s.solver])
+                            {"error_on_fail": False, **_SOLVER_OPTS[s.solver]})
         self.qp_failures = 0
         """QPs the solver did not solve in this episode (the clipped unconstrained step was taken instead)."""
         self.reference: Reference | None = None
@@ -150,18 +151,25 @@ class QPMPC:
         H, nu, d = self.settings.horizon, self.nu, self.fd_step
         n = H * nu
         dirs = np.where(U.ravel() > 0, -d, d)  # towards 0 V: a saturated voltage still moves the plant
-        basis = np.eye(n) if self.settings.fd_basis == "pulse" else np.linalg.inv(self._D)
         Us = np.repeat(U.reshape(1, n), n + 1, axis=0)
-        Us[1:] += (basis * dirs[None, :]).T
+        Us[1:] += (self._basis * dirs[None, :]).T
         Us = np.clip(Us, -self.params.V_max, self.params.V_max).reshape(n + 1, H, nu)
         Xs = np.repeat(x[None], n + 1, axis=0)
         Y = np.empty((n + 1, H, self.nx))
+        plant = self.sim._current  # the held plant; states checked below, once, not per call
         for h in range(H):
-            Xs = self.sim.step_batch(Xs, Us[:, h])
+            # a perturbation of block j leaves steps < j as planned: only rows 0 … (h + 1)·nu differ yet
+            m = (h + 1) * nu + 1
+            Xs[:m] = self.sim._step_batch(np.ascontiguousarray(Xs[:m]), np.ascontiguousarray(Us[:m, h]), plant)
+            Xs[m:] = Xs[0]
             Y[:, h] = Xs
-        r = self._errors(Y[0], target)
-        S = np.stack([(self._errors(Y[j + 1], target) - r) / dirs[j] for j in range(n)], axis=1)
-        return r, (S if self.settings.fd_basis == "pulse" else S @ self._D)
+        if not np.all(np.abs(Y) <= self.sim._bounds):
+            for h in range(H):  # the checked call, which raises SimulationDiverged naming the state
+                x_h = Y[:, h - 1] if h else np.repeat(x[None], n + 1, axis=0)
+                self.sim.step_batch(x_h, Us[:, h])
+        R = ((Y @ self._C.T - target) * self._W).reshape(n + 1, 2 * H)
+        S = ((R[1:] - R[0]) / dirs[:, None]).T
+        return R[0], (S if self.settings.fd_basis == "pulse" else S @ self._D)
 
     def _tanh_S(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """S of the smoothed model linearised at (x, u), discretised exactly (as :mod:`oracle.mpc`)."""
@@ -194,8 +202,7 @@ class QPMPC:
         vmax = self.params.V_max
         lb, ub = -vmax - U.ravel(), vmax - U.ravel()
         Hs = 0.5 * (Hq + Hq.T)
-        sol = self._qp(h=Hs, g=g, lbx=lb, ubx=ub, x0=np.zeros_like(g), lam_x0=self._lam,
-                       a=ca.DM(0, g.size), lba=ca.DM(0, 1), uba=ca.DM(0, 1))
+        sol = self._qp(h=Hs, g=g, lbx=lb, ubx=ub, x0=np.zeros_like(g), lam_x0=self._lam)
         if not self._qp.stats().get("success", True):
             self.qp_failures += 1
             return np.clip(np.linalg.solve(Hs, -g), lb, ub)
