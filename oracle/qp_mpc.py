@@ -20,10 +20,15 @@ The nominal errors r always come from the exact plant (the generated C kernel, w
 plant's friction law). The sensitivities S, by ``sensitivity``:
 
 * ``"fd"``: forward differences of the same exact plant, all 2H + 1 trajectories (the plan
-  and one perturbed voltage each) advanced together, one ``step_batch`` per control step:
-  the plant's own stick-slip behaviour, for either friction law;
+  and one perturbed voltage each) advanced together, one batched kernel call per control
+  step: the plant's own stick-slip behaviour, for either friction law. A perturbation is a
+  pulse (one voltage at one step) or, by default, a push held from one step to the end of
+  the horizon, ΔU = D⁻¹·δ·e_j, mapped back to pulses by S = S_step·D: a pulse never winds
+  the tendons far enough to unstick the jaw, so it sees ∂θ_g/∂V = 0 there;
 * ``"tanh"``: the model linearised at the current state with its Coulomb terms smoothed
-  (τ_c·tanh(ω/ε)), discretised exactly over 1 ms, as :mod:`oracle.mpc` does.
+  (τ_c·tanh(ω/ε)), discretised exactly over 1 ms, as :mod:`oracle.mpc` does;
+* ``"fd-tanh"`` (default): "fd", and "tanh" for an iteration where no push moves the jaw
+  within the horizon.
 """
 
 from __future__ import annotations
