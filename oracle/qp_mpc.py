@@ -80,7 +80,7 @@ class QPMPCSettings:
     model where no push moves the jaw within the horizon: the jaw stuck, ∂θ_g/∂V = 0)."""
     fd_step: float | None = setting(None, "V", min=0.0)
     """Voltage perturbation of the finite differences [V] (taken towards 0 V, so inside the
-    bounds); None: 4 V with the sign law, 16 V with stick-slip (chosen on training
+    bounds); None: 4 V with the sign law, 12 V with stick-slip (chosen on training
     references 0–2: a push must wind the tendons past the jaw's stiction to be seen)."""
     fd_basis: Literal["pulse", "step"] = "step"
     """Directions of the "fd" perturbations: "pulse" (one voltage at one step) or "step"
@@ -121,7 +121,7 @@ class QPMPC:
             smooth = GraspModel(params, ModelOptions(friction="tanh", smoothing=s.smoothing))
             self._jac = ca.Function("AB", [smooth.x, smooth.u],
                                     [ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)])
-        self.fd_step = s.fd_step if s.fd_step is not None else (16.0 if s.friction == "stick-slip" else 4.0)
+        self.fd_step = s.fd_step if s.fd_step is not None else (12.0 if s.friction == "stick-slip" else 4.0)
         """The finite differences' voltage perturbation in use [V]."""
         H, nu = s.horizon, self.nu
         n = H * nu
