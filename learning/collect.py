@@ -29,14 +29,18 @@ from typing import Any
 
 import numpy as np
 
+from grasp_twin.model.dynamics import T_CONTROL, ModelOptions
 from grasp_twin.model.estimator import MeasuredState
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.atomic import atomic_path
 from grasp_twin.model.env import ENV_ID, EnvConfig, GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
-from grasp_twin.model.parallel import parallel_map
+from grasp_twin.model.parallel import default_workers, parallel_map
 from grasp_twin.model.settings import setting, validate
+from grasp_twin.model.simulate import make_simulator
+from grasp_twin.oracle.cmaes import CMAESSettings
+from grasp_twin.oracle.fast_cmaes import BatchedCMAES, FastCMAESSettings, start_plan, substep_offsets
 from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, make_controller
 
 from .datasets import (ENTRY_POINT, DatasetError, check_identity, collection_lock, dataset_exists,  # noqa: F401
@@ -48,8 +52,9 @@ INFO_KEYS = ("F_g", "theta_ref", "force_err", "angle_err", "t")
 @dataclass(frozen=True)
 class CollectConfig:
     oracle: str = "mpc"
-    """Expert: "mpc" (real time) or "cmaes" (the paper's oracle, ~30 ms a step), or any other
-    controller of the registry."""
+    """Expert: "mpc" (real time) or "cmaes" (the paper's oracle's objective and settings,
+    searched by the batched NumPy CMA-ES over episodes in lock step), or any other controller
+    of the registry."""
     oracle_settings: dict[str, Any] = field(default_factory=dict)
     """Overrides of the oracle's settings (checked against its settings record)."""
     episodes: int = setting(10, "episodes", min=1, min_inclusive=True)
@@ -132,11 +137,7 @@ def record_episode(cfg: CollectConfig, seed: int) -> dict[str, np.ndarray]:
             infos[key].append(info[key])
         if term or trunc:
             break
-    out = {"observations": np.array(O, np.float32), "actions": np.array(A, np.float32),
-           "rewards": np.array(R, np.float64), "terminations": np.array(TE, bool),
-           "truncations": np.array(TR, bool), "seed": np.array(seed)}
-    out |= {f"info_{k}": np.array(v, np.float64) for k, v in infos.items()}
-    return out
+    return _arrays(O, A, R, TE, TR, infos, seed)
 
 
 def _episode_path(work: Path, seed: int) -> Path:
@@ -155,11 +156,107 @@ def _collect_one(args: tuple[CollectConfig, int, str]) -> tuple[int, float]:
     return seed, time.perf_counter() - t0
 
 
+LOCKSTEP_ORACLES = ("cmaes", "cmaes-fast")
+"""Oracles whose episodes are recorded many at once, in lock step, by the batched NumPy CMA-ES."""
+LOCKSTEP_EPISODES = 16
+"""Most episodes one worker records in lock step [episodes]."""
+
+
+def fast_cmaes_settings(cfg: CollectConfig) -> FastCMAESSettings:
+    """The batched oracle's settings for ``cfg``: the pycma oracle's (shared fields) for "cmaes"."""
+    overrides = dict(cfg.oracle_settings)
+    if cfg.oracle == "cmaes":
+        base = asdict(CMAESSettings(**overrides))
+        shared = {f.name for f in dataclasses.fields(FastCMAESSettings)}
+        overrides = {k: v for k, v in base.items() if k in shared}
+    return FastCMAESSettings(**overrides)
+
+
+@lru_cache(maxsize=4)
+def _envs(key: str, n: int) -> list[GraspForceEnv]:
+    cfg = json.loads(key)
+    params = GraspParams(**cfg["params"])
+    return [GraspForceEnv(params, max_steps=cfg["max_steps"]) for _ in range(n)]
+
+
+def record_lockstep(cfg: CollectConfig, seeds: Sequence[int],
+                    done: Callable[[int, dict[str, np.ndarray]], None] | None = None) -> list[dict[str, np.ndarray]]:
+    """Episodes of ``seeds`` as :func:`record_episode` records them, but all advancing in lock
+    step with one batched CMA-ES search per control step; ``done(seed, arrays)`` is called
+    as each episode ends (to write it at once)."""
+    key = json.dumps({k: v for k, v in asdict(cfg).items() if k not in ("episodes", "first_seed")}, sort_keys=True)
+    E = len(seeds)
+    envs = _envs(key, E)
+    s = fast_cmaes_settings(cfg)
+    params = GraspParams(**cfg.params)
+    oracle_sim = make_simulator("c", params, ModelOptions(friction=s.friction))  # type: ignore[arg-type]
+    search = BatchedCMAES(oracle_sim, params, s, E)
+    refs, ests, x_hat, rec = [], [], [], []
+    for env, seed in zip(envs, seeds):
+        ref = reference_from_seed(seed)
+        obs, info = env.reset(seed=seed, options={"reference": ref})
+        assert env.measurement is not None
+        est = MeasuredState(STATE_NAMES, env.measurement.names)
+        x_hat.append(est.reset(env.measurement))
+        refs.append(ref)
+        ests.append(est)
+        rec.append(([obs], [], [], [], [], {k: [info[k]] for k in INFO_KEYS}))
+    X_hat = np.stack(x_hat)
+    search.reset(np.stack([start_plan(params, x, s.horizon) for x in X_hat]), [s.seed] * E)
+    offsets = substep_offsets(s.horizon)
+    alive = np.ones(E, bool)
+    out: list[dict[str, np.ndarray] | None] = [None] * E
+    for k in range(cfg.max_steps):
+        plans = search.solve(X_hat, np.stack([r(k * T_CONTROL + offsets) for r in refs]), alive)
+        for e in np.flatnonzero(alive):
+            O, A, R, TE, TR, infos = rec[e]
+            a = np.asarray(plans[e, 0], dtype=np.float32)
+            obs, r, term, trunc, info = envs[e].step(a)
+            X_hat[e] = ests[e].update(envs[e].measurement, a.astype(float))
+            O.append(obs)
+            A.append(a)
+            R.append(r)
+            TE.append(term)
+            TR.append(trunc)
+            for name in INFO_KEYS:
+                infos[name].append(info[name])
+            if term or trunc or k == cfg.max_steps - 1:
+                alive[e] = False
+                out[e] = _arrays(O, A, R, TE, TR, infos, seeds[e])
+                if done:
+                    done(seeds[e], out[e])
+        if not alive.any():
+            break
+    return [o for o in out if o is not None]
+
+
+def _arrays(O, A, R, TE, TR, infos, seed) -> dict[str, np.ndarray]:
+    out = {"observations": np.array(O, np.float32), "actions": np.array(A, np.float32),
+           "rewards": np.array(R, np.float64), "terminations": np.array(TE, bool),
+           "truncations": np.array(TR, bool), "seed": np.array(seed)}
+    return out | {f"info_{k}": np.array(v, np.float64) for k, v in infos.items()}
+
+
+def _collect_chunk(args: tuple[CollectConfig, list[int], str]) -> list[tuple[int, float]]:
+    cfg, seeds, work = args
+    t0 = time.perf_counter()
+    record_lockstep(cfg, seeds, lambda seed, arrays: _save_atomic(_episode_path(Path(work), seed), arrays))
+    return [(s, time.perf_counter() - t0) for s in seeds]
+
+
 def _record_missing(cfg: CollectConfig, work: Path, workers: int | None, ray_address: str | None,
                     progress: Callable[[], None] | None) -> dict[str, Any]:
     todo = [s for s in cfg.seeds if not _episode_path(work, s).exists()]
     t0 = time.perf_counter()
-    parallel_map(_collect_one, [(cfg, s, str(work)) for s in todo], workers, ray_address, progress)
+    if cfg.oracle in LOCKSTEP_ORACLES and todo:
+        lanes = max(1, workers or default_workers())
+        size = min(LOCKSTEP_EPISODES, -(-len(todo) // lanes))
+        chunks = [todo[i:i + size] for i in range(0, len(todo), size)]
+        ticks = iter([len(c) for c in chunks])  # the bar counts episodes; a job is a chunk (sizes equal but the last)
+        tick = (lambda: [progress() for _ in range(next(ticks, size))]) if progress else None
+        parallel_map(_collect_chunk, [(cfg, c, str(work)) for c in chunks], workers, ray_address, tick)
+    else:
+        parallel_map(_collect_one, [(cfg, s, str(work)) for s in todo], workers, ray_address, progress)
     wall = time.perf_counter() - t0
     steps = sum(int(np.load(_episode_path(work, s))["actions"].shape[0]) for s in todo)
     return {"recorded": len(todo), "skipped": len(cfg.seeds) - len(todo), "transitions": steps,

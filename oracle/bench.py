@@ -15,7 +15,7 @@ from .harness import run_closed_loop
 from .registry import ControllerSpec, make_controller
 
 
-def bench_controllers(steps: int = 200, seed: int = 1000, names: tuple[str, ...] = ("cmaes", "mpc", "lqr", "pid"),
+def bench_controllers(steps: int = 200, seed: int = 1000, names: tuple[str, ...] = ("cmaes", "cmaes-fast", "mpc", "lqr", "pid"),
                       progress: Callable[[str], None] | None = None) -> dict:
     """Compute per control step of each controller on the same reference, in this one process.
 

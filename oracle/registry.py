@@ -15,6 +15,7 @@ from typing import Any
 from grasp_twin.model.params import GraspParams
 
 from .cmaes import CMAESOracle, CMAESSettings
+from .fast_cmaes import FastCMAESOracle, FastCMAESSettings
 from .harness import Controller, HoldController
 from .lqr import LQRIntegral, LQRSettings
 from .mpc import GradientMPC, MPCSettings
@@ -25,6 +26,7 @@ CONTROLLERS: dict[str, tuple[type | None, type]] = {
     "pid": (PIDSettings, DecoupledPID),
     "lqr": (LQRSettings, LQRIntegral),
     "cmaes": (CMAESSettings, CMAESOracle),
+    "cmaes-fast": (FastCMAESSettings, FastCMAESOracle),
     "mpc": (MPCSettings, GradientMPC),
 }
 ENTRY_POINTS: dict[str, tuple[str, str]] = {

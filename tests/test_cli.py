@@ -125,7 +125,7 @@ def test_sweeps_write_json_and_png(tmp_path):
 
 def test_bench_controllers_reports_ratios_to_cmaes():
     out = json.loads(_ok(["bench", "controllers", "--steps", "5", "--json"]))
-    assert set(out["controllers"]) == {"cmaes", "mpc", "lqr", "pid"} and out["cmaes_over"]["cmaes"] == 1.0
+    assert set(out["controllers"]) == {"cmaes", "cmaes-fast", "mpc", "lqr", "pid"} and out["cmaes_over"]["cmaes"] == 1.0
     assert all(np.isfinite(v) and v > 0 for v in out["cmaes_over"].values())
 
 

@@ -17,7 +17,8 @@ from grasp_twin.model import GraspParams, equilibrium, reference_from_seed
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.oracle.registry import CONTROLLERS, ENTRY_POINTS, ControllerSpec, make_controller
 
-SMALL = {"cmaes": {"generations": 3, "horizon": 2}, "mpc": {"horizon": 3}}
+SMALL = {"cmaes": {"generations": 3, "horizon": 2}, "cmaes-fast": {"generations": 3, "horizon": 2},
+         "mpc": {"horizon": 3}}
 NAMES = sorted([*CONTROLLERS, *ENTRY_POINTS])
 
 
@@ -36,7 +37,7 @@ def _run(controller, ref, x0, xs):
 
 
 def test_every_registered_controller_is_under_contract():
-    assert set(NAMES) == {"hold", "pid", "lqr", "cmaes", "mpc", "policy"}
+    assert set(NAMES) == {"hold", "pid", "lqr", "cmaes", "cmaes-fast", "mpc", "policy"}
 
 
 @pytest.mark.parametrize("name", NAMES)

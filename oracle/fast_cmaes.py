@@ -1,0 +1,276 @@
+"""A receding-horizon CMA-ES oracle in NumPy, batched over episodes that advance in lock step.
+
+The objective is that of the pycma oracle (:mod:`oracle.cmaes`): the horizon cost
+``sim.horizon_cost`` of the 2H voltages V over H control steps,
+
+    J(V) = Σ_h Σ_j  w_θ·|θ_g(t_hj) − θ_ref(t_hj)| + w_F·|F_g(t_hj) − F_ref|,   |V_i| ≤ V_max,
+
+warm-started by the previous plan shifted one step. The search is the standard
+(μ/μ_w, λ)-CMA-ES with the constants of Hansen's tutorial (arXiv:1604.00772, table 1):
+μ = ⌊λ/2⌋, w_i ∝ ln(μ + ½) − ln i, cumulative step-size adaptation, rank-one and rank-μ
+covariance updates. Box handling by *repair*: each candidate is clipped to ±V_max, and the
+clipped candidate is both what is evaluated and what the update learns from (its step
+y = (clip(x) − m)/σ), so the directions the clipping makes flat cannot inflate σ; the mean
+stays in the box (a weighted mean of points in it).
+
+Batching: ``BatchedCMAES`` holds E independent strategies (arrays with a leading episode
+axis; one ``np.linalg.eigh`` on the stack of E covariances). One generation samples every
+active episode's population and evaluates it with one ``horizon_cost`` call per episode
+(each episode has its own start state and reference; the kernel takes one x0 per call).
+
+What cuts generations: ``carry`` keeps σ and C across control steps (C shifted with the
+plan, its scale moved into σ, the new last pair given unit variance; σ raised to at least
+``sigma_min_carry``),
+instead of a restart at σ0; each episode stops on its own ``tolfun`` (the spread of its
+best cost over the last ``tolfun_window`` generations and of the current population both
+below ``tolfun``) or after ``generations``.
+
+Each episode has its own ``numpy.random.Generator`` seeded by ``seed`` (never NumPy's
+global one), so an episode's voltages do not depend on which others run beside it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from grasp_twin.model.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
+from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.names import STATE_NAMES
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import Reference
+from grasp_twin.model.settings import SettingError, setting, validate
+from grasp_twin.model.simulate import Simulator, make_simulator
+
+from .friction import SimulableFriction
+from .harness import NotReset, check_state
+
+
+@dataclass(frozen=True)
+class FastCMAESSettings:
+    horizon: int = setting(5, "control steps", min=1, min_inclusive=True)
+    """H, control steps planned ahead [control steps]."""
+    w_theta: float = setting(1.0, "1/rad", min=0.0, min_inclusive=True)
+    """Angle weight per substep [1/rad]."""
+    w_F: float = setting(0.01, "1/N", min=0.0, min_inclusive=True)
+    """Force weight per substep [1/N]."""
+    popsize: int = setting(10, "candidates", min=2, min_inclusive=True)
+    """λ, candidates per generation (μ = ⌊λ/2⌋ parents) [candidates]."""
+    generations: int = setting(40, "generations", min=1, min_inclusive=True)
+    """Most generations per control step [generations]."""
+    sigma0: float = setting(1.0, "V", min=0.0)
+    """Step size at the episode's start (and of every step without ``carry``) [V]."""
+    tolfun: float = setting(1e-6, "cost units", min=0.0, min_inclusive=True)
+    """Stop an episode's search when its best cost over the last ``tolfun_window``
+    generations and its current population's costs each spread less than this; 0 runs
+    every generation [cost units]."""
+    tolfun_window: int = setting(3, "generations", min=1, min_inclusive=True)
+    """Generations over which the best cost must have settled [generations]."""
+    carry: bool = True
+    """Keep the search distribution (σ, C, evolution paths) across control steps instead of
+    restarting at σ0 each step."""
+    sigma_min_carry: float = setting(1.0, "V", min=0.0, min_inclusive=True)
+    """With ``carry``: the step size each control step starts from is at least this [V]
+    (carrying a collapsed σ lost accuracy on references 1000–1001: the search must
+    re-explore, so by default only C's shape and the paths carry over)."""
+    seed: int = setting(0, "–", min=0, min_inclusive=True)
+    """Seed of each episode's own random generator [–]."""
+    friction: SimulableFriction = "sign"
+    """Friction law of the model the oracle plans on: "sign", "stick-slip" or "viscous"."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.w_theta == 0 and self.w_F == 0:
+            raise SettingError("FastCMAESSettings: w_theta [1/rad] and w_F [1/N] are both 0: the cost is constant")
+
+
+class BatchedCMAES:
+    """E receding-horizon CMA-ES searches in lock step (one per episode)."""
+
+    def __init__(self, sim: Simulator, params: GraspParams, settings: FastCMAESSettings, episodes: int) -> None:
+        s = self.settings = settings
+        self.sim, self.params, self.E = sim, params, episodes
+        self.n = n = 2 * s.horizon
+        lam = self.lam = s.popsize
+        mu = self.mu = lam // 2
+        w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+        self.w = w / w.sum()
+        self.mueff = mueff = 1.0 / np.sum(self.w ** 2)
+        self.cs = (mueff + 2) / (n + mueff + 5)
+        self.ds = 1 + 2 * max(0.0, np.sqrt((mueff - 1) / (n + 1)) - 1) + self.cs
+        self.cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
+        self.c1 = 2 / ((n + 1.3) ** 2 + mueff)
+        self.cmu = min(1 - self.c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff))
+        # lazy eigendecomposition every λ/((c1 + cμ)·n·10) generations (Hansen's tutorial, B.2)
+        self.eigen_every = max(1, int(lam / ((self.c1 + self.cmu) * n * 10)))
+        self.chiN = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n ** 2))
+        self._plant = sim._single(None) if hasattr(sim, "_ext") else None  # the C kernel's plant handle
+        self.evaluations = np.zeros(episodes, dtype=np.int64)
+        self.generations_run = np.zeros(episodes, dtype=np.int64)
+        self.reset(np.zeros((episodes, n)), [s.seed] * episodes)
+
+    def reset(self, plans: np.ndarray, seeds: Sequence[int]) -> None:
+        """Start every episode's search afresh from the plans (E, 2H) [V] with its own seed."""
+        E, n = self.E, self.n
+        self.plan = np.array(plans, dtype=float).reshape(E, n)
+        self.rngs = [np.random.default_rng(int(sd)) for sd in seeds]
+        self.sigma = np.full(E, self.settings.sigma0)
+        self.C = np.tile(np.eye(n), (E, 1, 1))
+        self.ps = np.zeros((E, n))
+        self.pc = np.zeros((E, n))
+        self.evaluations[:] = 0
+        self.generations_run[:] = 0
+
+    def _shift(self) -> None:
+        """Warm start: the plan and (with ``carry``) the covariance shifted one control step."""
+        self.plan = np.concatenate([self.plan[:, 2:], self.plan[:, -2:]], axis=1)
+        s = self.settings
+        if not s.carry:
+            self.sigma[:] = s.sigma0
+            self.C[:] = np.eye(self.n)
+            self.ps[:] = 0
+            self.pc[:] = 0
+            return
+        # C's overall scale moves into σ (mean variance 1), so that σ alone says how wide the search is
+        scale = np.maximum(np.trace(self.C, axis1=1, axis2=2) / self.n, 1e-300)
+        C = np.zeros_like(self.C)
+        C[:, :-2, :-2] = self.C[:, 2:, 2:] / scale[:, None, None]
+        C[:, -2, -2] = C[:, -1, -1] = 1.0
+        self.C = C
+        self.ps = np.concatenate([self.ps[:, 2:], np.zeros((self.E, 2))], axis=1)
+        self.pc = np.concatenate([self.pc[:, 2:], np.zeros((self.E, 2))], axis=1)
+        self.sigma = np.clip(self.sigma * np.sqrt(scale), s.sigma_min_carry, self.params.V_max)
+
+    def _cost(self, x0: np.ndarray, U: np.ndarray, ref: np.ndarray, params: GraspParams | None) -> np.ndarray:
+        """``sim.horizon_cost``; on the C backend its kernel is called directly, because the
+        wrapper's checks (~25 µs) cost more than the ten rollouts of a population (~40 µs)."""
+        ext = getattr(self.sim, "_ext", None)
+        if ext is None or params is not None:
+            return self.sim.horizon_cost(x0, U, ref, self.settings.w_theta, self.settings.w_F, params=params)
+        cost = np.empty(U.shape[0])
+        ext.cost_batch(self._plant, np.ascontiguousarray(x0, dtype=np.float64), np.ascontiguousarray(U), ref,
+                       float(self.settings.w_theta), float(self.settings.w_F), cost)
+        if not np.all(np.isfinite(cost)):  # let the checked path name what diverged
+            return self.sim.horizon_cost(x0, U, ref, self.settings.w_theta, self.settings.w_F)
+        return cost
+
+    def solve(self, X0: np.ndarray, refs: np.ndarray, active: np.ndarray | None = None,
+              params: Sequence[GraspParams] | None = None) -> np.ndarray:
+        """One control step of every active episode: the best plans (E, H, 2) [V].
+
+        ``X0`` (E, nx) start states, ``refs`` (E, H·SUBSTEPS) references at each substep
+        [rad]; ``params`` a design plant per episode (default: the oracle's). Inactive
+        episodes keep their plan and distribution untouched.
+        """
+        s, E, n, lam, mu = self.settings, self.E, self.n, self.lam, self.mu
+        H, vmax = s.horizon, self.params.V_max
+        refs = np.ascontiguousarray(refs, dtype=np.float64)
+        act = np.ones(E, bool) if active is None else np.asarray(active, bool).copy()
+        m = np.clip(self.plan, -vmax, vmax)
+        best_x = m.copy()
+        best_f = np.full(E, np.inf)
+        hist = np.full((E, s.tolfun_window), np.inf)
+        C = self.C
+        for e in np.flatnonzero(act):  # the warm start itself is a candidate (pycma's xbest may be it too)
+            best_f[e] = self._cost(X0[e], m[e].reshape(1, H, 2), refs[e], None if params is None else params[e])[0]
+            self.evaluations[e] += 1
+        D2, B = np.linalg.eigh(C)
+        D = np.sqrt(np.maximum(D2, 1e-20))
+        running = act.copy()
+        for g in range(s.generations):
+            idx = np.flatnonzero(running)
+            if idx.size == 0:
+                break
+            z = np.stack([self.rngs[e].standard_normal((lam, n)) for e in idx])  # (k, λ, n)
+            BD = B[idx] * D[idx][:, None, :]
+            y = z @ BD.transpose(0, 2, 1)
+            x = m[idx][:, None, :] + self.sigma[idx][:, None, None] * y
+            xc = np.clip(x, -vmax, vmax)
+            f = np.empty((idx.size, lam))
+            for i, e in enumerate(idx):
+                f[i] = self._cost(X0[e], xc[i].reshape(lam, H, 2), refs[e], None if params is None else params[e])
+            self.evaluations[idx] += lam
+            self.generations_run[idx] += 1
+            order = np.argsort(f, axis=1, kind="stable")
+            fb = np.take_along_axis(f, order[:, :1], 1)[:, 0]
+            better = fb < best_f[idx]
+            bi = idx[better]
+            best_f[bi] = fb[better]
+            best_x[bi] = xc[better, order[better, 0]]
+            # repair: the update learns from the clipped candidates it evaluated, so the clipped
+            # (flat) directions do not inflate σ through the evolution path
+            y = (xc - m[idx][:, None, :]) / self.sigma[idx][:, None, None]
+            z = np.einsum("knj,kln->klj", B[idx], y) / D[idx][:, None, :]
+            sel = order[:, :mu]
+            y_sel = np.take_along_axis(y, sel[:, :, None], 1)  # (k, μ, n)
+            z_sel = np.take_along_axis(z, sel[:, :, None], 1)
+            y_w = np.einsum("i,kin->kn", self.w, y_sel)
+            z_w = np.einsum("i,kin->kn", self.w, z_sel)
+            m[idx] = np.clip(m[idx] + self.sigma[idx][:, None] * y_w, -vmax, vmax)  # clip: rounding only
+            ps = (1 - self.cs) * self.ps[idx] + np.sqrt(self.cs * (2 - self.cs) * self.mueff) * np.einsum(
+                "knj,kj->kn", B[idx], z_w)
+            ps_norm = np.linalg.norm(ps, axis=1)
+            hs = ps_norm / np.sqrt(1 - (1 - self.cs) ** (2 * (self.generations_run[idx]))) / self.chiN \
+                < 1.4 + 2 / (n + 1)
+            pc = (1 - self.cc) * self.pc[idx] + hs[:, None] * np.sqrt(self.cc * (2 - self.cc) * self.mueff) * y_w
+            rank_mu = np.einsum("i,kin,kim->knm", self.w, y_sel, y_sel)
+            decay = 1 - self.c1 - self.cmu + (~hs) * self.c1 * self.cc * (2 - self.cc)
+            Ck = decay[:, None, None] * C[idx] + self.c1 * pc[:, :, None] * pc[:, None, :] + self.cmu * rank_mu
+            Ck = 0.5 * (Ck + Ck.transpose(0, 2, 1))
+            C[idx] = Ck
+            self.ps[idx], self.pc[idx] = ps, pc
+            self.sigma[idx] *= np.exp((self.cs / self.ds) * (ps_norm / self.chiN - 1))
+            if (g + 1) % self.eigen_every == 0:  # the tutorial's lazy eigendecomposition
+                D2k, Bk = np.linalg.eigh(Ck)
+                B[idx], D[idx] = Bk, np.sqrt(np.maximum(D2k, 1e-20))
+            hist[idx] = np.concatenate([hist[idx, 1:], best_f[idx, None]], axis=1)
+            if s.tolfun > 0:
+                settled = (np.ptp(hist[idx], axis=1) < s.tolfun) & (np.ptp(f, axis=1) < s.tolfun)
+                running[idx[settled]] = False
+        self.C = C
+        out = np.where(act[:, None], best_x, self.plan).reshape(E, H, 2)
+        self.plan = np.where(act[:, None], best_x, self.plan)
+        self._shift()
+        return out
+
+
+class FastCMAESOracle:
+    """One episode of :class:`BatchedCMAES` (E = 1), as a controller of the harness."""
+
+    name = "cmaes-fast"
+
+    def __init__(self, params: GraspParams, settings: FastCMAESSettings | None = None,
+                 sim: Simulator | None = None) -> None:
+        self.params = params
+        self.settings = s = settings or FastCMAESSettings()
+        self.sim = sim or make_simulator("c", params, ModelOptions(friction=s.friction))  # type: ignore[arg-type]
+        self.search = BatchedCMAES(self.sim, params, s, 1)
+        self.reference: Reference | None = None
+        self._offsets = substep_offsets(s.horizon)
+
+    @property
+    def evaluations(self) -> int:
+        return int(self.search.evaluations[0])
+
+    def reset(self, reference: Reference, x0: np.ndarray) -> None:
+        x0 = check_state(self.name, x0)
+        self.reference = reference
+        self.search.reset(start_plan(self.params, x0, self.settings.horizon)[None], [self.settings.seed])
+
+    def act(self, x: np.ndarray, k: int) -> np.ndarray:
+        if self.reference is None:
+            raise NotReset(self.name)
+        ref = self.reference(k * T_CONTROL + self._offsets)
+        return self.search.solve(np.asarray(x, float)[None], ref[None])[0, 0]
+
+
+def substep_offsets(horizon: int) -> np.ndarray:
+    """Times of every substep's end over the horizon, from the control instant [s]."""
+    return np.arange(1, horizon * SUBSTEPS + 1) * DT_SUBSTEP
+
+
+def start_plan(params: GraspParams, x0: np.ndarray, horizon: int) -> np.ndarray:
+    """The holding voltages of the equilibrium at x0's jaw angle, over the horizon, flat (2H,) [V]."""
+    theta_g = float(x0[STATE_NAMES.index("theta_g")])
+    return np.tile(equilibrium(params, theta_g=theta_g).u, horizon)
