@@ -5,6 +5,9 @@ the oracle acting on the env's state every step, and the whole episode (observat
 actions, rewards, terminations, truncations, infos) written atomically to
 ``<work>/episode_<s>.npz``. A restart with the same command skips the episodes already on
 disk, so a kill loses at most the episodes in flight and never leaves a partial file.
+The CMA-ES oracles' episodes are recorded up to ``LOCKSTEP_EPISODES`` at a time per worker,
+in lock step (:func:`record_lockstep`: one batched search per control step), each written
+as it ends; an episode's arrays are those :func:`record_episode` gives for "cmaes-fast".
 When every episode is there, the Minari dataset is built from them in seed order, so it
 is the same whether the collection ran at once or in pieces, serially, on local cores or
 on Ray.
