@@ -64,8 +64,9 @@ def test_tracking_is_within_a_factor_of_pycma_on_the_same_references():
     assert angle < FACTOR and force < FACTOR, (angle, force)
 
 
-FACTOR = 3.0
-"""Most the fast oracle's mean angle and force errors may exceed pycma's on those runs [–]."""
+FACTOR = 2.0
+"""Most the fast oracle's mean angle and force errors may exceed pycma's on those runs [–]
+(measured: 1.22 and 1.14)."""
 
 
 def test_same_seed_same_voltages_other_seed_other_voltages():
