@@ -596,10 +596,13 @@ def bench_controllers_cmd(
     as_json: JsonOpt = False,
 ) -> None:
     """Each controller's compute per step on one reference, all in this process; ratios to CMA-ES."""
+    import inspect
+
     from grasp_twin.oracle.bench import bench_controllers
 
+    total = len(inspect.signature(bench_controllers).parameters["names"].default)
     with Progress(console=console, transient=True, disable=as_json) as bar:
-        task = bar.add_task("benchmarking", total=4)
+        task = bar.add_task("benchmarking", total=total)
         res = bench_controllers(steps, seed, progress=lambda n: bar.update(task, advance=1,
                                                                            description=f"running {n}"))
     if as_json:

@@ -16,7 +16,7 @@ from .registry import ControllerSpec, make_controller
 
 
 def bench_controllers(steps: int = 200, seed: int = 1000,
-                      names: tuple[str, ...] = ("cmaes", "mpc", "mpc-qp", "lqr", "pid"),
+                      names: tuple[str, ...] = ("cmaes", "cmaes-fast", "mpc", "mpc-qp", "lqr", "pid"),
                       progress: Callable[[str], None] | None = None) -> dict:
     """Compute per control step of each controller on the same reference, in this one process.
 

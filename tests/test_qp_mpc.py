@@ -1,4 +1,5 @@
-"""The constrained MPC: its QP against an independent solve, its sensitivities against the linearised model, tracking."""
+"""The constrained MPC: its QP against an independent solve, its sensitivities against the linearised
+model, tracking."""
 
 from __future__ import annotations
 
