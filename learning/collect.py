@@ -171,10 +171,8 @@ LOCKSTEP_EPISODES = 16
 def fast_cmaes_settings(cfg: CollectConfig) -> FastCMAESSettings:
     """The batched oracle's settings for ``cfg``: the pycma oracle's (shared fields) for "cmaes"."""
     overrides = dict(cfg.oracle_settings)
-    if cfg.oracle == "cmaes":
-        base = asdict(CMAESSettings(**overrides))
-        shared = {f.name for f in dataclasses.fields(FastCMAESSettings)}
-        overrides = {k: v for k, v in base.items() if k in shared}
+    if cfg.oracle == "cmaes":  # FastCMAESSettings extends CMAESSettings: every pycma field carries over
+        overrides = asdict(CMAESSettings(**overrides))
     return FastCMAESSettings(**overrides)
 
 

@@ -59,7 +59,7 @@ class CMAESSettings:
     def __post_init__(self) -> None:
         validate(self)
         if self.w_theta == 0 and self.w_F == 0:
-            raise SettingError("CMAESSettings: w_theta [1/rad] and w_F [1/N] are both 0: the cost is constant")
+            raise SettingError(f"{type(self).__name__}: w_theta [1/rad] and w_F [1/N] are both 0: the cost is constant")
 
 
 class CMAESOracle:

@@ -40,33 +40,24 @@ from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
-from grasp_twin.model.settings import SettingError, setting, validate
+from grasp_twin.model.settings import setting
 from grasp_twin.model.simulate import Simulator, make_simulator
 
-from .friction import SimulableFriction
+from .cmaes import CMAESSettings
 from .harness import NotReset, check_state
 
 
 @dataclass(frozen=True)
-class FastCMAESSettings:
-    horizon: int = setting(5, "control steps", min=1, min_inclusive=True)
-    """H, control steps planned ahead [control steps]."""
-    w_theta: float = setting(1.0, "1/rad", min=0.0, min_inclusive=True)
-    """Angle weight per substep [1/rad]."""
-    w_F: float = setting(0.01, "1/N", min=0.0, min_inclusive=True)
-    """Force weight per substep [1/N]."""
-    popsize: int = setting(10, "candidates", min=2, min_inclusive=True)
-    """λ, candidates per generation (μ = ⌊λ/2⌋ parents) [candidates]."""
-    generations: int = setting(40, "generations", min=1, min_inclusive=True)
-    """Most generations per control step [generations]."""
-    sigma0: float = setting(1.0, "V", min=0.0)
-    """Step size at the episode's start (and of every step without ``carry``) [V]."""
-    tolfun: float = setting(1e-6, "cost units", min=0.0, min_inclusive=True)
-    """Stop an episode's search when its best cost over the last ``tolfun_window``
-    generations and its current population's costs each spread less than this; 0 runs
-    every generation [cost units]."""
+class FastCMAESSettings(CMAESSettings):
+    """The pycma oracle's settings (the same objective, horizon, budget and seed), and what the
+    batched search adds. Read ``popsize`` as λ (μ = ⌊λ/2⌋ parents), ``sigma0`` as the step size at
+    the episode's start (and of every step without ``carry``), and ``seed`` as the seed of each
+    episode's own generator."""
+
     tolfun_window: int = setting(3, "generations", min=1, min_inclusive=True)
-    """Generations over which the best cost must have settled [generations]."""
+    """Generations over which the best cost must have settled: an episode's search stops when its
+    best cost over them and its current population's costs each spread less than ``tolfun``
+    [generations]."""
     carry: bool = True
     """Keep the search distribution (σ, C, evolution paths) across control steps instead of
     restarting at σ0 each step."""
@@ -74,15 +65,6 @@ class FastCMAESSettings:
     """With ``carry``: the step size each control step starts from is at least this [V]
     (carrying a collapsed σ lost accuracy on references 1000–1001: the search must
     re-explore, so by default only C's shape and the paths carry over)."""
-    seed: int = setting(0, "–", min=0, min_inclusive=True)
-    """Seed of each episode's own random generator [–]."""
-    friction: SimulableFriction = "sign"
-    """Friction law of the model the oracle plans on: "sign", "stick-slip" or "viscous"."""
-
-    def __post_init__(self) -> None:
-        validate(self)
-        if self.w_theta == 0 and self.w_F == 0:
-            raise SettingError("FastCMAESSettings: w_theta [1/rad] and w_F [1/N] are both 0: the cost is constant")
 
 
 class BatchedCMAES:
