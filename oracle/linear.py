@@ -3,6 +3,10 @@
 * :func:`control_step_matrices` — the exact linear part of the reference plant's 1 ms step
   (500 Euler substeps, Coulomb excluded): x_{k+1} = A_d·x_k + B_d·u_k + c, from the
   Jacobians of the model's substep, A_d = M⁵⁰⁰, B_d = Σ_j Mʲ·N.
+* :class:`SmoothedStep` — the model with its Coulomb terms smoothed (τ_c·tanh(ω/ε)), linearised
+  at (x, u) and discretised exactly over one control step (zero-order hold, a matrix
+  exponential), and :func:`condensed_sensitivity`, the weighted output sensitivities of a
+  horizon of such steps: what the gradient MPCs plan with.
 * :func:`motor_modes` — the reduced second-order model of each motor mode with the current
   at its quasi-static value I = (V − k_v·ω)/R (the electrical pole, ≈ 9.4e3 1/s, is far
   above any loop here):  θ̈ = a·θ + b·θ̇ + g·V  for the common mode (θ_m1 + θ_m2)/2, which
@@ -16,8 +20,9 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+import scipy.linalg
 
-from grasp_twin.model.dynamics import SUBSTEPS, GraspModel, ModelOptions
+from grasp_twin.model.dynamics import SUBSTEPS, T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.linearize import linearize
 from grasp_twin.model.params import GraspParams
 
@@ -80,3 +85,40 @@ class _named:
 
     def __getitem__(self, key: tuple[str, str]) -> float:
         return float(self.M[self.rows.index(key[0]), self.cols.index(key[1])])
+
+
+class SmoothedStep:
+    """(Φ, Γ) of the tanh-smoothed model linearised at (x, u), held over one control step.
+
+    sign() has no derivative: a sign-law linear model believes a jaw at rest moves freely,
+    the smoothed one sees stiction as a stiff damper (ε [rad/s] sets how stiff).
+    """
+
+    def __init__(self, params: GraspParams, smoothing: float) -> None:
+        smooth = GraspModel(params, ModelOptions(friction="tanh", smoothing=smoothing))
+        self._jac = ca.Function("AB", [smooth.x, smooth.u],
+                                [ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)])
+        self.nx, self.nu = smooth.nx, smooth.nu
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        A, B = (np.asarray(m) for m in self._jac(x, u))
+        n, m = self.nx, self.nu
+        aug = np.zeros((n + m, n + m))
+        aug[:n, :n], aug[:n, n:] = A, B
+        E = scipy.linalg.expm(aug * T_CONTROL)
+        return E[:n, :n], E[:n, n:]
+
+
+def condensed_sensitivity(C: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, horizon: int,
+                          weights: np.ndarray) -> np.ndarray:
+    """S[h, j] = W·C·Φ^(h−j)·Γ for j ≤ h: the weighted outputs at the ends of the H steps against
+    the H voltage pairs, rows (h, output), columns (j, input), shape (ny·H, nu·H)."""
+    ny, nu = C.shape[0], Gam.shape[1]
+    CPhi = [C]
+    for _ in range(horizon - 1):
+        CPhi.append(CPhi[-1] @ Phi)
+    S = np.zeros((horizon, ny, horizon, nu))
+    for h in range(horizon):
+        for j in range(h + 1):
+            S[h, :, j, :] = CPhi[h - j] @ Gam
+    return (S * weights[None, :, None, None]).reshape(ny * horizon, nu * horizon)

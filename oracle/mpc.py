@@ -26,9 +26,8 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 
-from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.dynamics import T_CONTROL, ModelOptions
 from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
@@ -37,6 +36,7 @@ from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.simulate import make_simulator
 
 from .harness import NotReset, check_state
+from .linear import SmoothedStep, condensed_sensitivity
 from .friction import SimulableFriction
 
 
@@ -73,12 +73,11 @@ class GradientMPC:
         self.params = params
         self.settings = s = settings or MPCSettings()
         self.sim = make_simulator("c", params, ModelOptions(friction=s.friction))  # type: ignore[arg-type]
-        smooth = GraspModel(params, ModelOptions(friction="tanh", smoothing=s.smoothing))
-        self._jac = ca.Function("AB", [smooth.x, smooth.u],
-                                [ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)])
-        self.nx, self.nu = smooth.nx, smooth.nu
-        y = ca.vertcat(smooth.named_outputs["F_g"], smooth.named["theta_g"])  # F_g, θ_g: linear in x
-        self._C = np.array(ca.evalf(ca.jacobian(y, smooth.x)))
+        self._discrete = SmoothedStep(params, s.smoothing)
+        self.nx, self.nu = self._discrete.nx, self._discrete.nu
+        model = self.sim.model
+        y = ca.vertcat(model.named_outputs["F_g"], model.named["theta_g"])  # F_g, θ_g: linear in x
+        self._C = np.array(ca.evalf(ca.jacobian(y, model.x)))
         self._W = np.array([s.w_F, s.w_theta])
         H, nu = s.horizon, self.nu
         # first differences of the plan, V_h − V_{h−1} (V_{−1} is the last applied voltage)
@@ -96,30 +95,13 @@ class GradientMPC:
         self.plan = np.tile(u0, (self.settings.horizon, 1))
         self._last = u0.copy()
 
-    def _discrete(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        A, B = (np.asarray(m) for m in self._jac(x, u))
-        n, m = self.nx, self.nu
-        aug = np.zeros((n + m, n + m))
-        aug[:n, :n], aug[:n, n:] = A, B
-        E = scipy.linalg.expm(aug * T_CONTROL)
-        return E[:n, :n], E[:n, n:]
-
     def act(self, x: np.ndarray, k: int) -> np.ndarray:
         if self.reference is None:
             raise NotReset(self.name)
         s, H, nu, vmax = self.settings, self.settings.horizon, self.nu, self.params.V_max
         t = (k + np.arange(1, H + 1)) * T_CONTROL
         target = np.stack([np.full(H, self.params.F_ref), self.reference(t)], axis=1)  # (H, 2): F_g, θ_g
-        Phi, Gam = self._discrete(x, self.plan[0])
-        # condensed sensitivity S[h, j] = C·Φ^(h−j)·Γ, weighted: rows (h, output), columns (j, input)
-        CPhi = [self._C]
-        for _ in range(H - 1):
-            CPhi.append(CPhi[-1] @ Phi)
-        S = np.zeros((H, 2, H, nu))
-        for h in range(H):
-            for j in range(h + 1):
-                S[h, :, j, :] = CPhi[h - j] @ Gam
-        S = (S * self._W[None, :, None, None]).reshape(2 * H, H * nu)
+        S = condensed_sensitivity(self._C, *self._discrete(x, self.plan[0]), H, self._W)
         lhs = S.T @ S + self._reg
         U = self.plan.copy()
         for _ in range(s.iterations):

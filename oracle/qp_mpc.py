@@ -38,9 +38,8 @@ from typing import Literal
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 
-from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.dynamics import T_CONTROL, ModelOptions
 from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
@@ -50,6 +49,7 @@ from grasp_twin.model.simulate import make_simulator
 
 from .friction import SimulableFriction
 from .harness import NotReset, check_state
+from .linear import SmoothedStep, condensed_sensitivity
 
 QPSolver = Literal["daqp", "qpoases", "osqp", "qrqp"]
 Sensitivity = Literal["fd", "tanh", "fd-tanh"]
@@ -118,9 +118,7 @@ class QPMPC:
         self.nx, self.nu = model.nx, model.nu
         self._W = np.array([s.w_F, s.w_theta])
         if s.sensitivity in ("tanh", "fd-tanh"):
-            smooth = GraspModel(params, ModelOptions(friction="tanh", smoothing=s.smoothing))
-            self._jac = ca.Function("AB", [smooth.x, smooth.u],
-                                    [ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)])
+            self._discrete = SmoothedStep(params, s.smoothing)
         self.fd_step = s.fd_step if s.fd_step is not None else (12.0 if s.friction == "stick-slip" else 4.0)
         """The finite differences' voltage perturbation in use [V]."""
         H, nu = s.horizon, self.nu
@@ -178,20 +176,7 @@ class QPMPC:
 
     def _tanh_S(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """S of the smoothed model linearised at (x, u), discretised exactly (as :mod:`oracle.mpc`)."""
-        H, nu, n_x = self.settings.horizon, self.nu, self.nx
-        A, B = (np.asarray(m) for m in self._jac(x, u))
-        aug = np.zeros((n_x + nu, n_x + nu))
-        aug[:n_x, :n_x], aug[:n_x, n_x:] = A, B
-        E = scipy.linalg.expm(aug * T_CONTROL)
-        Phi, Gam = E[:n_x, :n_x], E[:n_x, n_x:]
-        CPhi = [self._C]
-        for _ in range(H - 1):
-            CPhi.append(CPhi[-1] @ Phi)
-        S = np.zeros((H, 2, H, nu))
-        for h in range(H):
-            for j in range(h + 1):
-                S[h, :, j, :] = CPhi[h - j] @ Gam
-        return (S * self._W[None, :, None, None]).reshape(2 * H, H * nu)
+        return condensed_sensitivity(self._C, *self._discrete(x, u), self.settings.horizon, self._W)
 
     # --- one QP -------------------------------------------------------------------------
     def qp_terms(self, U: np.ndarray, r: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
