@@ -117,33 +117,55 @@ def _env_and_oracle(key: str):
     return env, make_controller(ControllerSpec(cfg["oracle"], cfg["oracle_settings"]), params)
 
 
+def _key(cfg: CollectConfig) -> str:
+    """What builds the env and the oracle (all but the episode count and seeds), as a cache key."""
+    return json.dumps({k: v for k, v in asdict(cfg).items() if k not in ("episodes", "first_seed")}, sort_keys=True)
+
+
+class _Recorder:
+    """One episode of an env being recorded: reset on the seed's reference; the oracle sees what
+    the env's sensors measure, through the full-state estimator (``x_hat``), never ``env.x``."""
+
+    def __init__(self, env: GraspForceEnv, seed: int) -> None:
+        self.env, self.seed = env, seed
+        self.reference = reference_from_seed(seed)
+        obs, info = env.reset(seed=seed, options={"reference": self.reference})
+        assert env.measurement is not None
+        self._est = MeasuredState(STATE_NAMES, env.measurement.names)
+        self.x_hat = self._est.reset(env.measurement)
+        self._obs, self._act, self._rew, self._term, self._trunc = [obs], [], [], [], []
+        self._infos = {k: [info[k]] for k in INFO_KEYS}
+
+    def step(self, a: np.ndarray) -> bool:
+        """Apply the action [V]; True when the episode has ended."""
+        obs, r, term, trunc, info = self.env.step(a)
+        self.x_hat = self._est.update(self.env.measurement, a.astype(float))
+        self._obs.append(obs)
+        self._act.append(a)
+        self._rew.append(r)
+        self._term.append(term)
+        self._trunc.append(trunc)
+        for key in INFO_KEYS:
+            self._infos[key].append(info[key])
+        return term or trunc
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The episode as arrays (observations have one more row than actions)."""
+        return {"observations": np.array(self._obs, np.float32), "actions": np.array(self._act, np.float32),
+                "rewards": np.array(self._rew, np.float64), "terminations": np.array(self._term, bool),
+                "truncations": np.array(self._trunc, bool), "seed": np.array(self.seed)} | {
+                    f"info_{k}": np.array(v, np.float64) for k, v in self._infos.items()}
+
+
 def record_episode(cfg: CollectConfig, seed: int) -> dict[str, np.ndarray]:
     """One oracle episode in the env, as arrays (observations have one more row than actions)."""
-    key = json.dumps({k: v for k, v in asdict(cfg).items() if k not in ("episodes", "first_seed")}, sort_keys=True)
-    env, oracle = _env_and_oracle(key)  # both are reset below: nothing carries over between episodes
-    ref = reference_from_seed(seed)
-    obs, info = env.reset(seed=seed, options={"reference": ref})
-    # the oracle sees what the env's sensors measure, through the full-state estimator, never env.x
-    assert env.measurement is not None
-    est = MeasuredState(STATE_NAMES, env.measurement.names)
-    x_hat = est.reset(env.measurement)
-    oracle.reset(ref, x_hat.copy())
-    O, A, R, TE, TR = [obs], [], [], [], []  # noqa: E741 (observations, actions, rewards, flags)
-    infos = {k: [info[k]] for k in INFO_KEYS}
+    env, oracle = _env_and_oracle(_key(cfg))  # both are reset below: nothing carries over between episodes
+    rec = _Recorder(env, seed)
+    oracle.reset(rec.reference, rec.x_hat.copy())
     for k in range(cfg.max_steps):
-        a = np.asarray(oracle.act(x_hat, k), dtype=np.float32)
-        obs, r, term, trunc, info = env.step(a)
-        x_hat = est.update(env.measurement, a.astype(float))
-        O.append(obs)
-        A.append(a)
-        R.append(r)
-        TE.append(term)
-        TR.append(trunc)
-        for key in INFO_KEYS:
-            infos[key].append(info[key])
-        if term or trunc:
+        if rec.step(np.asarray(oracle.act(rec.x_hat, k), dtype=np.float32)):
             break
-    return _arrays(O, A, R, TE, TR, infos, seed)
+    return rec.arrays()
 
 
 def _episode_path(work: Path, seed: int) -> Path:
@@ -188,24 +210,15 @@ def record_lockstep(cfg: CollectConfig, seeds: Sequence[int],
     """Episodes of ``seeds`` as :func:`record_episode` records them, but all advancing in lock
     step with one batched CMA-ES search per control step; ``done(seed, arrays)`` is called
     as each episode ends (to write it at once)."""
-    key = json.dumps({k: v for k, v in asdict(cfg).items() if k not in ("episodes", "first_seed")}, sort_keys=True)
     E = len(seeds)
-    envs = _envs(key, E)
+    envs = _envs(_key(cfg), E)
     s = fast_cmaes_settings(cfg)
     params = GraspParams(**cfg.params)
     oracle_sim = make_simulator("c", params, ModelOptions(friction=s.friction))  # type: ignore[arg-type]
     search = BatchedCMAES(oracle_sim, params, s, E)
-    refs, ests, x_hat, rec = [], [], [], []
-    for env, seed in zip(envs, seeds):
-        ref = reference_from_seed(seed)
-        obs, info = env.reset(seed=seed, options={"reference": ref})
-        assert env.measurement is not None
-        est = MeasuredState(STATE_NAMES, env.measurement.names)
-        x_hat.append(est.reset(env.measurement))
-        refs.append(ref)
-        ests.append(est)
-        rec.append(([obs], [], [], [], [], {k: [info[k]] for k in INFO_KEYS}))
-    X_hat = np.stack(x_hat)
+    recs = [_Recorder(env, seed) for env, seed in zip(envs, seeds)]
+    refs = [r.reference for r in recs]
+    X_hat = np.stack([r.x_hat for r in recs])
     search.reset(np.stack([start_plan(params, x, s.horizon) for x in X_hat]), [s.seed] * E)
     offsets = substep_offsets(s.horizon)
     alive = np.ones(E, bool)
@@ -213,32 +226,16 @@ def record_lockstep(cfg: CollectConfig, seeds: Sequence[int],
     for k in range(cfg.max_steps):
         plans = search.solve(X_hat, np.stack([r(k * T_CONTROL + offsets) for r in refs]), alive)
         for e in np.flatnonzero(alive):
-            O, A, R, TE, TR, infos = rec[e]  # noqa: E741 (observations, actions, rewards, flags)
-            a = np.asarray(plans[e, 0], dtype=np.float32)
-            obs, r, term, trunc, info = envs[e].step(a)
-            X_hat[e] = ests[e].update(envs[e].measurement, a.astype(float))
-            O.append(obs)
-            A.append(a)
-            R.append(r)
-            TE.append(term)
-            TR.append(trunc)
-            for name in INFO_KEYS:
-                infos[name].append(info[name])
-            if term or trunc or k == cfg.max_steps - 1:
+            ended = recs[e].step(np.asarray(plans[e, 0], dtype=np.float32))
+            X_hat[e] = recs[e].x_hat
+            if ended or k == cfg.max_steps - 1:
                 alive[e] = False
-                out[e] = _arrays(O, A, R, TE, TR, infos, seeds[e])
+                out[e] = recs[e].arrays()
                 if done:
                     done(seeds[e], out[e])
         if not alive.any():
             break
     return [o for o in out if o is not None]
-
-
-def _arrays(O, A, R, TE, TR, infos, seed) -> dict[str, np.ndarray]:  # noqa: E741
-    out = {"observations": np.array(O, np.float32), "actions": np.array(A, np.float32),
-           "rewards": np.array(R, np.float64), "terminations": np.array(TE, bool),
-           "truncations": np.array(TR, bool), "seed": np.array(seed)}
-    return out | {f"info_{k}": np.array(v, np.float64) for k, v in infos.items()}
 
 
 def _collect_chunk(args: tuple[CollectConfig, list[int], str]) -> list[tuple[int, float]]:
