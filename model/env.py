@@ -111,7 +111,7 @@ from gymnasium import spaces
 
 from .dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw
 from .equilibrium import equilibrium
-from .names import OUTPUTS, STATES
+from .names import MEASUREMENT_NAMES, OUTPUTS, STATES
 from .params import GraspParams
 from .presets import preset
 from .randomize import PlantDistribution
@@ -270,8 +270,7 @@ class GraspForceEnv(gym.Env):
         self.plants = self._distribution(params is not None)
         self.sim = make_simulator(self.config.backend, self.params, self.options)
         self.plant_params = self.params  # of the current episode: options={"params": …} at reset
-        self._sensors = self.config.sensors.build(self.sim.model)
-        self._truth = IdealSensors(self.sim.model)  # h(x) exactly: info and reward
+        self._build_sensors()
         self._theta_g = self.sim.model.index("theta_g")
         self.measurement: Measurement | None = None
         self._ended = False
@@ -289,7 +288,7 @@ class GraspForceEnv(gym.Env):
         assert self.reference is not None
         self.measurement = self._sensors.measure(self.x)
         obs, _ = observe(self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep)
-        truth = self._truth.measure(self.x)
+        truth = self.measurement if self._truth is self._sensors else self._truth.measure(self.x)
         t = self.steps * T_CONTROL
         ref = float(self.reference(t))
         F_g = truth["F_g"]
@@ -309,10 +308,15 @@ class GraspForceEnv(gym.Env):
     def _use_plant(self, params: GraspParams) -> None:
         if params != self.plant_params:
             self.sim.set_params(params)  # runtime coefficients: no compile
-            # h(x) depends on the parameters (F_g)
-            self._sensors = self.config.sensors.build(self.sim.model)
-            self._truth = IdealSensors(self.sim.model)
+            self._build_sensors()  # h(x) depends on the parameters (F_g)
         self.plant_params = params
+
+    def _build_sensors(self) -> None:
+        """The sensors of the held plant, and h(x) exactly for info and reward (the same object when
+        the sensors are ideal and measure every channel: then the measurement is the truth)."""
+        self._sensors = self.config.sensors.build(self.sim.model)
+        ideal_all = type(self._sensors) is IdealSensors and self._sensors.channels == MEASUREMENT_NAMES
+        self._truth = self._sensors if ideal_all else IdealSensors(self.sim.model)
 
     # --- Gymnasium API --------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
