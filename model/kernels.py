@@ -13,7 +13,8 @@ The plant is data: every function takes the runtime coefficient vector ``c``
 * ``grasp_step_batch(c, c_stride, n, X, U, X_next, status)`` — n independent trajectories,
   laid out as struct-of-arrays in blocks of ``GRASP_BLOCK`` so the compiler vectorises
   across them; one plant (c_stride 0) or one per trajectory (c_stride GRASP_NC);
-* ``grasp_cost_batch(c, ...)`` — the receding-horizon cost of n voltage sequences;
+* ``grasp_cost_batch(c, ...)`` — the receding-horizon cost of n voltage sequences (in groups
+  that share a start state and a reference: many episodes' populations in one call);
 * ``grasp_outputs(c, x, y)`` — tendon tensions and grasp force.
 
 Each step returns 0, or ``1 + step·GRASP_NX + i`` for the first state i that left its
@@ -112,9 +113,12 @@ def c_source(forms: KernelForms) -> str:
     for (int j0 = 0; j0 < n; j0 += GRASP_BLOCK) {{
         double s[GRASP_NX][GRASP_BLOCK], v[GRASP_NU][GRASP_BLOCK], t[GRASP_NX][GRASP_BLOCK], acc[GRASP_BLOCK];
         {kk}
+        const double *rp[GRASP_BLOCK];
         for (int b = 0; b < GRASP_BLOCK; ++b) {{
             {load}
-            for (int i = 0; i < GRASP_NX; ++i) s[i][b] = x0[i];
+            const int g = ((j0 + b < n) ? j0 + b : n - 1) / group;
+            for (int i = 0; i < GRASP_NX; ++i) s[i][b] = x0[g * GRASP_NX + i];
+            rp[b] = ref + (long)g * H * GRASP_SUBSTEPS;
             acc[b] = 0.0;
         }}
         for (int h = 0; h < H; ++h) {{
@@ -124,14 +128,14 @@ def c_source(forms: KernelForms) -> str:
 {_indent(sat_, 16)}
             }}
             for (int k = 0; k < GRASP_SUBSTEPS; ++k) {{
-                const double r = ref[h * GRASP_SUBSTEPS + k];
+                const int hk = h * GRASP_SUBSTEPS + k;
                 for (int b = 0; b < GRASP_BLOCK; ++b) {{
                     {decl(nwb)}
                     {decl(nwf, "f")}
                     double fg;
 {_indent(sub_, 20)}
 {_indent(fg_, 20)}
-                    acc[b] += w_theta * fabs(t[{_theta_g(forms)}][b] - r) + w_F * fabs(fg - {f_ref});
+                    acc[b] += w_theta * fabs(t[{_theta_g(forms)}][b] - rp[b][hk]) + w_F * fabs(fg - {f_ref});
                 }}
                 for (int i = 0; i < GRASP_NX; ++i)
                     for (int b = 0; b < GRASP_BLOCK; ++b) s[i][b] = t[i][b];
@@ -249,26 +253,29 @@ int grasp_step_batch(const double *c, int c_stride, int n, const double *X0, con
     return bad_count;
 }}
 
-/* Cost of n voltage sequences U[n][H][GRASP_NU] from the same x0: the sum over every substep of
+/* Cost of n voltage sequences U[n][H][GRASP_NU]: the sum over every substep of
  * w_theta·|theta_g − ref| + w_F·|F_g − F_ref|, ref[H·GRASP_SUBSTEPS] the reference at each
- * substep's end, F_ref = c[GRASP_C_F_REF] of the plant. Non-finite final states give cost = +inf and
+ * substep's end, F_ref = c[GRASP_C_F_REF] of the plant. Sequences come in groups of `group`
+ * consecutive ones that share a start state x0[g][GRASP_NX] and a reference ref[g][...], g = j / group
+ * (group = n, or < 1: one x0 and one ref for all), so many episodes' populations take one call. Non-finite final states give cost = +inf and
  * are counted in the return value. */
-static int grasp_cost_one_plant(const double *c, int n, int H, const double *x0, const double *U,
+static int grasp_cost_one_plant(const double *c, int n, int H, const double *x0, int group, const double *U,
                                 const double *ref, double w_theta, double w_F, double *cost) {{
     {_loads(cost_used, "c")}
     const double F_ref = c[GRASP_C_F_REF];
     {cost_loop(satb, subb, fgl, "F_ref", False)}
 }}
 
-static int grasp_cost_plants(const double *c, int c_stride, int n, int H, const double *x0, const double *U,
-                             const double *ref, double w_theta, double w_F, double *cost) {{
+static int grasp_cost_plants(const double *c, int c_stride, int n, int H, const double *x0, int group,
+                             const double *U, const double *ref, double w_theta, double w_F, double *cost) {{
     {cost_loop(satp, subp, fgp, "kk[GRASP_C_F_REF][b]", True)}
 }}
 
-int grasp_cost_batch(const double *c, int c_stride, int n, int H, const double *x0, const double *U,
+int grasp_cost_batch(const double *c, int c_stride, int n, int H, const double *x0, int group, const double *U,
                      const double *ref, double w_theta, double w_F, double *cost) {{
-    return c_stride == 0 ? grasp_cost_one_plant(c, n, H, x0, U, ref, w_theta, w_F, cost)
-                         : grasp_cost_plants(c, c_stride, n, H, x0, U, ref, w_theta, w_F, cost);
+    if (group < 1) group = n > 0 ? n : 1;
+    return c_stride == 0 ? grasp_cost_one_plant(c, n, H, x0, group, U, ref, w_theta, w_F, cost)
+                         : grasp_cost_plants(c, c_stride, n, H, x0, group, U, ref, w_theta, w_F, cost);
 }}
 
 void grasp_outputs(const double *c, const double *x, double *y) {{
@@ -311,8 +318,9 @@ int grasp_rollout(const double *c, const double *x0, const double *U, int n, dou
 int grasp_step_batch(const double *c, int c_stride, int n, const double *X, const double *U, double *X_next,
                      int *status);
 /* Cost of n voltage sequences over H control steps (see grasp_twin.c), c and c_stride as in
- * grasp_step_batch. Returns how many diverged. */
-int grasp_cost_batch(const double *c, int c_stride, int n, int H, const double *x0, const double *U,
+ * grasp_step_batch; sequence j starts from x0[j / group] with reference ref[j / group] (group < 1: one
+ * for all). Returns how many diverged. */
+int grasp_cost_batch(const double *c, int c_stride, int n, int H, const double *x0, int group, const double *U,
                      const double *ref, double w_theta, double w_F, double *cost);
 /* y = [F_s1, F_s2, F_g] at x. */
 void grasp_outputs(const double *c, const double *x, double *y);
@@ -396,15 +404,18 @@ def cost_one(c, x0, U, ref, w_theta, w_F):
 
 
 @njit(fastmath=True, cache=True)
-def cost_batch(c, x0, U, ref, w_theta, w_F, cost):
+def cost_batch(c, X0, U, REF, w_theta, w_F, cost):
+    # X0 (G, nx), REF (G, H*SUBSTEPS): sequence j starts from group j // (n // G)
+    group = U.shape[0] // X0.shape[0]
     for j in range(U.shape[0]):
-        cost[j] = cost_one(c, x0, U[j], ref, w_theta, w_F)
+        cost[j] = cost_one(c, X0[j // group], U[j], REF[j // group], w_theta, w_F)
 
 
 @njit(fastmath=True, cache=True)
-def cost_batch_plants(C, x0, U, ref, w_theta, w_F, cost):
+def cost_batch_plants(C, X0, U, REF, w_theta, w_F, cost):
+    group = U.shape[0] // X0.shape[0]
     for j in range(U.shape[0]):
-        cost[j] = cost_one(C[j], x0, U[j], ref, w_theta, w_F)
+        cost[j] = cost_one(C[j], X0[j // group], U[j], REF[j // group], w_theta, w_F)
 
 
 @njit(fastmath=True, cache=True)
@@ -511,6 +522,14 @@ static PyObject *py_cost_batch(PyObject *self, PyObject *const *a, Py_ssize_t n)
     if (arg(a[1], &x, GRASP_NX, 0, "x0") < 0) { PyBuffer_Release(&k); return NULL; }
     if (arg(a[6], &c, 0, 1, "cost") < 0) { PyBuffer_Release(&k); PyBuffer_Release(&x); return NULL; }
     Py_ssize_t m = c.len / 8;
+    /* G start states (and G references): sequences in G equal groups */
+    Py_ssize_t G = x.len / (8 * GRASP_NX);
+    if (x.len != 8 * GRASP_NX * G || (m > 0 && m % G != 0)) {
+        PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&c);
+        PyErr_Format(PyExc_ValueError, "x0: need G rows of %d states with len(cost) = %zd a multiple of G",
+                     GRASP_NX, m);
+        return NULL;
+    }
     int stride = k.len == 8 * GRASP_NC ? 0 : GRASP_NC;
     if (stride && k.len != 8 * GRASP_NC * m) {
         PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&c);
@@ -524,10 +543,10 @@ static PyObject *py_cost_batch(PyObject *self, PyObject *const *a, Py_ssize_t n)
         PyErr_SetString(PyExc_ValueError, "U must hold len(cost) x H x GRASP_NU values");
         PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
     }
-    if (arg(a[3], &r, H * GRASP_SUBSTEPS, 0, "ref") < 0) {
+    if (arg(a[3], &r, G * H * GRASP_SUBSTEPS, 0, "ref") < 0) {
         PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&c); PyBuffer_Release(&u); return NULL;
     }
-    int bad = grasp_cost_batch((const double *)k.buf, stride, (int)m, (int)H, (const double *)x.buf,
+    int bad = grasp_cost_batch((const double *)k.buf, stride, (int)m, (int)H, (const double *)x.buf, (int)(m / G),
                                (const double *)u.buf, (const double *)r.buf, w_theta, w_F, (double *)c.buf);
     PyBuffer_Release(&k); PyBuffer_Release(&x); PyBuffer_Release(&u); PyBuffer_Release(&r); PyBuffer_Release(&c);
     return PyLong_FromLong(bad);

@@ -254,19 +254,41 @@ class Simulator:
         with ref [rad] the reference at each substep's end, shape (H·SUBSTEPS,), and F_ref
         that of the plant. This is the receding-horizon oracle's objective (the paper's eq.
         for J(V)). ``params`` as in :meth:`step_batch` (a plant per sequence allowed).
+
+        Many problems in one call: x0 (G, nx) and ref (G, H·SUBSTEPS) with n a multiple of G;
+        sequence j starts from x0[j // (n/G)] and follows ref[j // (n/G)] (G episodes'
+        populations, each of n/G candidates, stacked in order).
         """
         x0 = self._check_state(x0, "x0")
         U = self._check_u(U, "U")
         if U.ndim != 3:
             raise ValueError(f"U must have shape (n, H, {self.nu}), got {U.shape}")
+        X0 = np.atleast_2d(x0)
+        G, n, m = X0.shape[0], U.shape[0], U.shape[1] * SUBSTEPS
+        if x0.ndim > 2 or n % G:
+            raise ValueError(f"x0 must be one state or G rows with n = {n} sequences a multiple of G, "
+                             f"got shape {x0.shape}")
         ref = np.ascontiguousarray(ref, dtype=np.float64)
-        if ref.shape != (U.shape[1] * SUBSTEPS,) or not np.all(np.isfinite(ref)):
-            raise ValueError(f"ref must hold {U.shape[1] * SUBSTEPS} finite angles [rad], got shape {ref.shape}")
-        cost = np.empty(U.shape[0])
-        self._horizon_cost(x0, U, ref, float(w_theta), float(w_F), cost, self._batch(params, U.shape[0]))
+        if ref.shape != ((m,) if x0.ndim == 1 else (G, m)) or not np.all(np.isfinite(ref)):
+            want = f"{m}" if x0.ndim == 1 else f"({G}, {m})"
+            raise ValueError(f"ref must hold {want} finite angles [rad] (one row per start state), "
+                             f"got shape {ref.shape}")
+        cost = np.empty(n)
+        self._horizon_cost(X0, U, ref.reshape(G, m), float(w_theta), float(w_F), cost, self._batch(params, n))
         if not np.all(np.isfinite(cost)):
             j = int(np.argmin(np.isfinite(cost)))
-            raise self._diverged(x0, U[j, 0], 0, trajectory=j, params=self._params_at(params, j, self.params))
+            raise self._diverged(X0[j // (n // G)], U[j, 0], 0, trajectory=j,
+                                 params=self._params_at(params, j, self.params))
+        return cost
+
+    def horizon_cost_unchecked(self, X0: np.ndarray, U: np.ndarray, REF: np.ndarray, w_theta: float,
+                               w_F: float) -> np.ndarray:
+        """:meth:`horizon_cost` of G problems on the held plant without the input checks, for
+        inner loops whose inputs are known good (an optimiser's clipped candidates): X0 (G, nx),
+        U (n, H, nu) with n a multiple of G, REF (G, H·SUBSTEPS), all C-contiguous float64. A
+        sequence that diverges has a non-finite cost (call :meth:`horizon_cost` to have it named)."""
+        cost = np.empty(U.shape[0])
+        self._horizon_cost(X0, U, REF, float(w_theta), float(w_F), cost, self._current)
         return cost
 
     def outputs(self, x: np.ndarray, params: GraspParams | None = None) -> np.ndarray:
@@ -294,11 +316,13 @@ class Simulator:
         plants = plant if isinstance(plant, list) else [plant] * X.shape[0]
         return np.stack([self._step(x, u, p) for x, u, p in zip(X, U, plants)])
 
-    def _horizon_cost(self, x0, U, ref, w_theta, w_F, cost, plant) -> None:
+    def _horizon_cost(self, X0, U, REF, w_theta, w_F, cost, plant) -> None:
+        """X0 (G, nx), REF (G, H·SUBSTEPS): sequence j from row j // (n/G)."""
+        group = U.shape[0] // X0.shape[0]
         for j in range(U.shape[0]):
             model: GraspModel = plant[j] if isinstance(plant, list) else plant
             F_ref, th = model.params.F_ref, model.index("theta_g")
-            x, acc = x0, 0.0
+            x, acc, ref = X0[j // group], 0.0, REF[j // group]
             for h in range(U.shape[1]):
                 for k in range(SUBSTEPS):
                     x = np.asarray(model.substep(x, U[j, h]), dtype=float).ravel()

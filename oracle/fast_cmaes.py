@@ -15,8 +15,9 @@ stays in the box (a weighted mean of points in it).
 
 Batching: ``BatchedCMAES`` holds E independent strategies (arrays with a leading episode
 axis; one ``np.linalg.eigh`` on the stack of E covariances). One generation samples every
-active episode's population and evaluates it with one ``horizon_cost`` call per episode
-(each episode has its own start state and reference; the kernel takes one x0 per call).
+active episode's population and evaluates all of them in one ``horizon_cost`` call (each
+episode's candidates with its own start state and reference: the kernel takes one x0 and one
+reference per group of sequences).
 
 What cuts generations: ``carry`` keeps σ and C across control steps (C shifted with the
 plan, its scale moved into σ, the new last pair given unit variance; σ raised to at least
@@ -87,7 +88,6 @@ class BatchedCMAES:
         # lazy eigendecomposition every λ/((c1 + cμ)·n·10) generations (Hansen's tutorial, B.2)
         self.eigen_every = max(1, int(lam / ((self.c1 + self.cmu) * n * 10)))
         self.chiN = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n ** 2))
-        self._plant = sim._single(None) if hasattr(sim, "_ext") else None  # the C kernel's plant handle
         self.evaluations = np.zeros(episodes, dtype=np.int64)
         self.generations_run = np.zeros(episodes, dtype=np.int64)
         self.reset(np.zeros((episodes, n)), [s.seed] * episodes)
@@ -124,18 +124,21 @@ class BatchedCMAES:
         self.pc = np.concatenate([self.pc[:, 2:], np.zeros((self.E, 2))], axis=1)
         self.sigma = np.clip(self.sigma * np.sqrt(scale), s.sigma_min_carry, self.params.V_max)
 
-    def _cost(self, x0: np.ndarray, U: np.ndarray, ref: np.ndarray, params: GraspParams | None) -> np.ndarray:
-        """``sim.horizon_cost``; on the C backend its kernel is called directly, because the
-        wrapper's checks (~25 µs) cost more than the ten rollouts of a population (~40 µs)."""
-        ext = getattr(self.sim, "_ext", None)
-        if ext is None or params is not None:
-            return self.sim.horizon_cost(x0, U, ref, self.settings.w_theta, self.settings.w_F, params=params)
-        cost = np.empty(U.shape[0])
-        ext.cost_batch(self._plant, np.ascontiguousarray(x0, dtype=np.float64), np.ascontiguousarray(U), ref,
-                       float(self.settings.w_theta), float(self.settings.w_F), cost)
-        if not np.all(np.isfinite(cost)):  # let the checked path name what diverged
-            return self.sim.horizon_cost(x0, U, ref, self.settings.w_theta, self.settings.w_F)
-        return cost
+    def _costs(self, X0: np.ndarray, cand: np.ndarray, refs: np.ndarray,
+               params: Sequence[GraspParams] | None) -> np.ndarray:
+        """Costs of k episodes' candidates cand (k, c, 2H) from X0 (k, nx) along refs (k, m): one
+        batched call for all of them. A non-finite cost goes through the checked path, which names
+        what diverged."""
+        k, c = cand.shape[:2]
+        U = np.ascontiguousarray(cand.reshape(k * c, self.settings.horizon, 2))
+        X0, refs = np.ascontiguousarray(X0), np.ascontiguousarray(refs)
+        s = self.settings
+        if params is None:
+            cost = self.sim.horizon_cost_unchecked(X0, U, refs, s.w_theta, s.w_F)
+            if np.all(np.isfinite(cost)):
+                return cost.reshape(k, c)
+        per = None if params is None else [p for p in params for _ in range(c)]
+        return self.sim.horizon_cost(X0, U, refs, s.w_theta, s.w_F, params=per).reshape(k, c)
 
     def solve(self, X0: np.ndarray, refs: np.ndarray, active: np.ndarray | None = None,
               params: Sequence[GraspParams] | None = None) -> np.ndarray:
@@ -154,9 +157,11 @@ class BatchedCMAES:
         best_f = np.full(E, np.inf)
         hist = np.full((E, s.tolfun_window), np.inf)
         C = self.C
-        for e in np.flatnonzero(act):  # the warm start itself is a candidate (pycma's xbest may be it too)
-            best_f[e] = self._cost(X0[e], m[e].reshape(1, H, 2), refs[e], None if params is None else params[e])[0]
-            self.evaluations[e] += 1
+        X0 = np.ascontiguousarray(X0, dtype=np.float64)
+        ia = np.flatnonzero(act)
+        if ia.size:  # the warm start itself is a candidate (pycma's xbest may be it too)
+            best_f[ia] = self._costs(X0[ia], m[ia, None, :], refs[ia], _pick(params, ia))[:, 0]
+            self.evaluations[ia] += 1
         D2, B = np.linalg.eigh(C)
         D = np.sqrt(np.maximum(D2, 1e-20))
         running = act.copy()
@@ -169,9 +174,7 @@ class BatchedCMAES:
             y = z @ BD.transpose(0, 2, 1)
             x = m[idx][:, None, :] + self.sigma[idx][:, None, None] * y
             xc = np.clip(x, -vmax, vmax)
-            f = np.empty((idx.size, lam))
-            for i, e in enumerate(idx):
-                f[i] = self._cost(X0[e], xc[i].reshape(lam, H, 2), refs[e], None if params is None else params[e])
+            f = self._costs(X0[idx], xc, refs[idx], _pick(params, idx))
             self.evaluations[idx] += lam
             self.generations_run[idx] += 1
             order = np.argsort(f, axis=1, kind="stable")
@@ -245,6 +248,10 @@ class FastCMAESOracle:
             raise NotReset(self.name)
         ref = self.reference(k * T_CONTROL + self._offsets)
         return self.search.solve(np.asarray(x, float)[None], ref[None])[0, 0]
+
+
+def _pick(params: Sequence[GraspParams] | None, idx: np.ndarray) -> list[GraspParams] | None:
+    return None if params is None else [params[e] for e in idx]
 
 
 def substep_offsets(horizon: int) -> np.ndarray:

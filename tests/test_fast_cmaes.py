@@ -22,8 +22,13 @@ class Ellipsoid:
         self.target = target
 
     def horizon_cost(self, x0, U, ref, w_theta, w_F, params=None):
-        d = U.reshape(len(U), -1) - self.target[int(x0[0])]
+        # x0 (G, 1): its value picks the episode's target; sequences in G equal groups, as the simulator's
+        X0 = np.atleast_2d(x0)
+        rows = X0[np.arange(len(U)) // (len(U) // len(X0)), 0].astype(int)
+        d = U.reshape(len(U), -1) - self.target[rows]
         return np.sum(d ** 2 * np.logspace(0, 2, d.shape[1]), axis=1)
+
+    horizon_cost_unchecked = horizon_cost
 
 
 def test_the_search_converges_on_an_ill_conditioned_quadratic_and_respects_the_box():

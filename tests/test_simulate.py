@@ -173,3 +173,23 @@ def test_horizon_cost_agrees_across_backends_and_with_its_definition(sims, movin
     assert costs["c"][0] == pytest.approx(total, rel=1e-9)
     with pytest.raises(ValueError, match="ref must hold 1500"):
         sims["c"].horizon_cost(x0, cand, ref[:10], 1.0, 0.01)
+
+
+def test_horizon_cost_of_many_start_states_in_one_call_equals_one_call_each(sims, moving_case):
+    # G episodes' populations stacked: sequence j starts from x0[j // (n/G)] along ref[j // (n/G)]
+    x0, U = moving_case
+    rng = np.random.default_rng(5)
+    X0 = np.stack([x0, x0 + 1e-3 * rng.normal(size=x0.shape), x0 - 2e-3 * rng.normal(size=x0.shape)])
+    REF = 0.5 + 0.01 * rng.normal(size=(3, 1000))
+    cand = U[:2][None] + rng.normal(0, 0.2, (9, 2, 2))  # G = 3 groups of 3 candidates, H = 2
+    for b in ("c", "numba"):
+        sim = sims[b]
+        want = np.concatenate([sim.horizon_cost(X0[g], cand[3 * g:3 * g + 3], REF[g], 1.0, 0.01) for g in range(3)])
+        assert np.array_equal(sim.horizon_cost(X0, cand, REF, 1.0, 0.01), want)  # 17 sequences pad two blocks too
+        assert np.array_equal(sim.horizon_cost_unchecked(X0, cand, REF, 1.0, 0.01), want)
+    casadi = sims["casadi"].horizon_cost(X0[1:], cand[[3, 6]], REF[1:], 1.0, 0.01)
+    assert casadi == pytest.approx(np.r_[want[3], want[6]], rel=1e-9)  # groups of one on the reference backend
+    with pytest.raises(ValueError, match="multiple of G"):
+        sims["c"].horizon_cost(X0[:2], cand, REF[:2], 1.0, 0.01)
+    with pytest.raises(ValueError, match=r"ref must hold \(3, 1000\)"):
+        sims["c"].horizon_cost(X0, cand, REF[0], 1.0, 0.01)
