@@ -30,9 +30,13 @@ from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import validate
 
 from .harness import ClosedLoopResult, run_closed_loop
-from grasp_twin.model.parallel import parallel_map
+from .lockstep import run_lockstep
+from grasp_twin.model.parallel import default_workers, parallel_map
 from .friction import SimulableFriction
 from .registry import ControllerSpec, make_controller
+
+#: Controllers whose episodes run together in lock step (one batched search per control step).
+LOCKSTEP = frozenset({"cmaes-fast"})
 
 ESTIMATOR_KEYS = ("est_theta_g_err_mean_rad", "est_theta_g_err_max_rad", "est_F_g_err_mean_N", "est_F_g_err_max_N")
 ERROR_KEYS = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_err_mean_rad")
@@ -92,10 +96,46 @@ def _summarise(task: EpisodeTask, res: ClosedLoopResult) -> dict[str, Any]:
     return {**plant, "seed": task.seed, **res.summary(), "compute_s": res.compute_s.tolist()}
 
 
+def run_lockstep_tasks(tasks: Sequence[EpisodeTask]) -> list[dict[str, Any]]:
+    """Tasks of the batched CMA-ES oracle (one controller, design model, sensors and estimator;
+    any plants and references) run together in lock step (:func:`oracle.lockstep.run_lockstep`):
+    one batched search per control step. Each episode is what :func:`run_task` would give."""
+    first = tasks[0]
+    shared = ("spec", "params", "friction", "steps", "sensors", "estimator")
+    odd = [k for k in shared for t in tasks if getattr(t, k) != getattr(first, k)]
+    if odd:
+        raise ValueError(f"tasks run in lock step must share their {odd[0]}")
+    design = GraspParams(**first.params)
+    oracle = make_controller(first.spec, design, first.friction)
+    plants = [Plant(GraspParams(**t.plant_params) if t.plant_params is not None else design,
+                    ModelOptions(friction=t.friction, **t.plant_options)) for t in tasks]  # type: ignore[arg-type]
+    results = run_lockstep(oracle.settings, [reference_from_seed(t.seed) for t in tasks], first.steps, params=design,
+                           plants=plants, sensors=first.sensors, estimator=first.estimator,
+                           sensor_seeds=[t.seed for t in tasks])
+    return [_summarise(t, r) for t, r in zip(tasks, results)]
+
+
 def run_tasks(tasks: Sequence[EpisodeTask], workers: int | None = None, ray_address: str | None = None,
               progress: Callable[[], None] | None = None) -> list[dict[str, Any]]:
-    """Run the tasks serially, on a local process pool, or on Ray; results in task order."""
-    return parallel_map(run_task, tasks, workers, ray_address, progress)
+    """Run the tasks serially, on a local process pool, or on Ray; results in task order.
+
+    A controller that runs in lock step (``LOCKSTEP``) gets the tasks in one group per worker,
+    each group one batched run (``progress`` ticks for a group's episodes when it ends)."""
+    if not tasks or tasks[0].spec.name not in LOCKSTEP:
+        return parallel_map(run_task, tasks, workers, ray_address, progress)
+    n = workers if workers is not None else default_workers()
+    size = -(-len(tasks) // max(1, min(n, len(tasks))))
+    groups = [list(tasks[i:i + size]) for i in range(0, len(tasks), size)]
+    done = [0]
+
+    def tick() -> None:  # a group's episodes, counted when the group ends (a full one or the short last one)
+        k = min(size, len(tasks) - done[0])
+        done[0] += k
+        for _ in range(k):
+            progress()  # type: ignore[misc]
+
+    results = parallel_map(run_lockstep_tasks, groups, workers, ray_address, tick if progress else None)
+    return [r for group in results for r in group]
 
 
 def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:

@@ -98,6 +98,83 @@ def describe_controller(controller: Controller) -> dict:
     return out
 
 
+class EpisodeRun:
+    """One closed-loop episode advanced a control step at a time: the plant, its sensors and the
+    estimator, from the plant's equilibrium at the reference's start. :func:`run_closed_loop`
+    drives one with one controller; lock-step runs (:mod:`oracle.lockstep`) drive many with one
+    batched search, so an episode is the same mechanics either way.
+
+    ``design`` is the controller's model (its parameters and ``state_names``): what an
+    :class:`EstimatorSpec` is built for.
+    """
+
+    def __init__(self, reference: Reference, plant: Plant, design: GraspParams | None = None,
+                 state_names: tuple[str, ...] = STATE_NAMES, force_band: float = 2.5, sim: Simulator | None = None,
+                 sensors: SensorSpec | SensorFactory | None = None, estimator: Estimator | EstimatorSpec | None = None,
+                 sensor_seed: int = 0) -> None:
+        self.reference, self.plant, self.force_band = reference, plant, force_band
+        plant_model = self._plant_model = plant.model()
+        if sim is None:
+            sim = make_simulator("c", model=plant_model)
+        elif sim.model.key() != plant_model.key():
+            raise ValueError("the simulator given is not of the plant given")
+        self.sim = sim
+        sens = self.sensors = (sensors or SensorSpec()).build(plant_model)
+        sens.reset(np.random.default_rng(sensor_seed))
+        if isinstance(estimator, EstimatorSpec):
+            model = Plant(design or GraspParams()).model()
+            if model.state_names != tuple(state_names):
+                raise ValueError(f"the controller has the states {tuple(state_names)}; the estimator's model "
+                                 f"has {model.state_names}")
+            estimator = estimator.build(model, sens)
+        self.estimator = est = estimator if estimator is not None else MeasuredState(tuple(state_names), sens.channels)
+        self._state_names = tuple(state_names)
+        x = equilibrium(plant.params, theta_g=float(reference(0.0)), options=plant.options).x
+        self.x_hat = est.reset(sens.measure(x))
+        self.X, self.U, self.X_hat, self.dts = [x], [], [self.x_hat.copy()], []
+        self.F = [float(sim.outputs(x)[OUTPUT["F_g"]])]
+        self.survived, self.done = True, False
+
+    def advance(self, u: np.ndarray, compute_s: float, who: str = "controller") -> None:
+        """Apply the controller's voltages u [V] (saturated at ±V_max by the plant) for one
+        control step; ``compute_s`` is what the controller took to choose them [s]."""
+        if self.done:
+            raise RuntimeError("the episode has ended: the grasp was lost")
+        u = np.asarray(u, dtype=float)
+        k = len(self.U)
+        if u.shape != (2,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"{who} returned {u!r} at step {k}; need 2 finite voltages [V]")
+        p = self.plant.params
+        applied = np.clip(u, -p.V_max, p.V_max)  # logged as applied; the model saturates the same way
+        x = self.sim.step(self.X[-1], u)
+        self.X.append(x)
+        self.U.append(applied)
+        self.dts.append(compute_s)
+        self.F.append(float(self.sim.outputs(x)[OUTPUT["F_g"]]))
+        self.x_hat = self.estimator.update(self.sensors.measure(x), applied)
+        self.X_hat.append(self.x_hat.copy())
+        if abs(self.F[-1] - p.F_ref) > self.force_band:
+            self.survived = False
+            self.done = True
+
+    def result(self, controller: dict) -> ClosedLoopResult:
+        """The episode so far, with ``controller`` (its description) in the setup."""
+        est, p = self.estimator, self.plant.params
+        t = np.arange(len(self.X)) * T_CONTROL
+        setup = {"plant": self.plant.describe(), "sensors": self.sensors.describe(),
+                 "estimator": est.describe() if hasattr(est, "describe") else {"name": est.name},
+                 "controller": controller}
+        ep = Episode(t=t, X=np.array(self.X), U=np.array(self.U).reshape(-1, 2), F_g=np.array(self.F),
+                     theta_ref=self.reference(t), F_ref=p.F_ref, survived=self.survived,
+                     state_names=self._plant_model.state_names, setup=setup)
+        est_model = getattr(est, "model", None)
+        X_hat = np.array(self.X_hat)
+        F_hat = (np.asarray(est_model.outputs.map(len(X_hat))(X_hat.T), dtype=float)[OUTPUT["F_g"]]
+                 if isinstance(est_model, GraspModel) else None)
+        return ClosedLoopResult(ep, np.array(self.dts), X_hat, tuple(getattr(est, "state_names", self._state_names)),
+                                F_hat)
+
+
 def run_closed_loop(controller: Controller, reference: Reference, steps: int, params: GraspParams | None = None,
                     friction: str = "sign", force_band: float = 2.5, sim: Simulator | None = None, *,
                     plant: Plant | None = None, sensors: SensorSpec | SensorFactory | None = None,
@@ -114,56 +191,19 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
     if plant is None:
         plant = Plant(params if params is not None else GraspParams(),
                       ModelOptions(friction=friction))  # type: ignore[arg-type]
-    p = plant.params
-    plant_model = plant.model()
-    if sim is None:
-        sim = make_simulator("c", model=plant_model)
-    elif sim.model.key() != plant_model.key():
-        raise ValueError("the simulator given is not of the plant given")
-    sens = (sensors or SensorSpec()).build(plant_model)
-    sens.reset(np.random.default_rng(sensor_seed))
-    state_names = tuple(getattr(controller, "state_names", STATE_NAMES))
-    if isinstance(estimator, EstimatorSpec):
-        design = Plant(getattr(controller, "params", None) or GraspParams()).model()
-        if design.state_names != state_names:
-            raise ValueError(f"controller {controller.name!r} has the states {state_names}; the estimator's model "
-                             f"has {design.state_names}")
-        estimator = estimator.build(design, sens)
-    est = estimator if estimator is not None else MeasuredState(state_names, sens.channels)
-    x = equilibrium(p, theta_g=float(reference(0.0)), options=plant.options).x
-    x_hat = est.reset(sens.measure(x))
-    X_hat = [x_hat.copy()]
-    controller.reset(reference, x_hat.copy())
-    F_G = OUTPUT["F_g"]
-    X, U, F, dts = [x], [], [float(sim.outputs(x)[F_G])], []
-    survived = True
+    design = getattr(controller, "params", None)
+    run = EpisodeRun(reference, plant, design if isinstance(design, GraspParams) else None,
+                     tuple(getattr(controller, "state_names", STATE_NAMES)), force_band, sim, sensors, estimator,
+                     sensor_seed)
+    controller.reset(reference, run.x_hat.copy())
     for k in range(steps):
         t0 = time.perf_counter()
-        u = np.asarray(controller.act(x_hat, k), dtype=float)
-        dts.append(time.perf_counter() - t0)
-        if u.shape != (2,) or not np.all(np.isfinite(u)):
-            raise ValueError(f"controller {controller.name!r} returned {u!r} at step {k}; need 2 finite voltages [V]")
-        applied = np.clip(u, -p.V_max, p.V_max)  # logged as applied; the model saturates the same way
-        x = sim.step(x, u)
-        X.append(x)
-        U.append(applied)
-        F.append(float(sim.outputs(x)[F_G]))
-        x_hat = est.update(sens.measure(x), applied)
-        X_hat.append(x_hat.copy())
-        if abs(F[-1] - p.F_ref) > force_band:
-            survived = False
+        u = controller.act(run.x_hat, k)
+        dt = time.perf_counter() - t0
+        run.advance(u, dt, f"controller {controller.name!r}")
+        if run.done:
             break
-    t = np.arange(len(X)) * T_CONTROL
-    setup = {"plant": plant.describe(), "sensors": sens.describe(),
-             "estimator": est.describe() if hasattr(est, "describe") else {"name": est.name},
-             "controller": describe_controller(controller)}
-    ep = Episode(t=t, X=np.array(X), U=np.array(U), F_g=np.array(F), theta_ref=reference(t), F_ref=p.F_ref,
-                 survived=survived, state_names=plant_model.state_names, setup=setup)
-    est_model = getattr(est, "model", None)
-    X_hat_arr = np.array(X_hat)
-    F_hat = (np.asarray(est_model.outputs.map(len(X_hat))(X_hat_arr.T), dtype=float)[OUTPUT["F_g"]]
-             if isinstance(est_model, GraspModel) else None)
-    return ClosedLoopResult(ep, np.array(dts), X_hat_arr, tuple(getattr(est, "state_names", state_names)), F_hat)
+    return run.result(describe_controller(controller))
 
 
 class NotReset(RuntimeError):

@@ -85,7 +85,7 @@ def test_same_seed_same_voltages_other_seed_other_voltages():
 def test_lock_step_equals_one_episode_at_a_time():
     s = FastCMAESSettings(generations=4, tolfun=1e-3)  # tolfun: episodes stop at different generations
     refs = [reference_from_seed(sd) for sd in (1000, 1001, 1002)]
-    together = run_lockstep(s, refs, 20, params=P)
+    together = [res.episode for res in run_lockstep(s, refs, 20, params=P)]
     for r, ep in zip(refs, together):
         alone = run_closed_loop(FastCMAESOracle(P, s), r, 20, P).episode
         np.testing.assert_array_equal(ep.U, alone.U)
@@ -110,3 +110,34 @@ def test_registry_builds_it_and_refuses_bad_settings():
         FastCMAESSettings(popsize=1)
     with pytest.raises(SettingError, match="w_theta"):
         FastCMAESSettings(w_theta=0, w_F=0)
+
+
+def test_lock_step_on_randomised_plants_through_the_ekf_equals_one_episode_at_a_time():
+    # the sensorless setting: each episode its own drawn plant, realistic proximal sensors, the EKF on the
+    # nominal model; the search starts from the estimate, and each episode is the harness's episode exactly
+    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.randomize import PlantDistribution
+    from grasp_twin.model.sensors import SensorSpec
+    from grasp_twin.oracle.evaluate import EpisodeTask, run_lockstep_tasks, run_task
+    s = FastCMAESSettings(generations=3, tolfun=1e-3)
+    plants = PlantDistribution("realistic", spread_scale=0.25).samples(0, 2)
+    sens, est = SensorSpec("realistic", "proximal"), EstimatorSpec("ekf")
+    refs = [reference_from_seed(sd) for sd in (1000, 1001)]
+    together = run_lockstep(s, refs, 8, params=P, plants=plants, sensors=sens, estimator=est, sensor_seeds=[5, 6])
+    for r, pl, sd, res in zip(refs, plants, (5, 6), together):
+        alone = run_closed_loop(FastCMAESOracle(P, s), r, 8, plant=pl, sensors=sens, estimator=est, sensor_seed=sd)
+        np.testing.assert_array_equal(res.episode.U, alone.episode.U)
+        np.testing.assert_array_equal(res.X_hat, alone.X_hat)
+        assert res.summary().keys() == alone.summary().keys()
+        assert res.episode.setup["estimator"] == alone.episode.setup["estimator"]
+    # and through evaluate's tasks: the group gives each task what it alone gives (but the compute)
+    tasks = [EpisodeTask(ControllerSpec("cmaes-fast", {"generations": 3}), sd, 6, P.to_dict(),
+                         plant_params=pl.params.to_dict(), sensors=sens, estimator=est,
+                         plant_options={k: v for k, v in pl.options.__dict__.items() if k != "friction"}, plant=i)
+             for i, (pl, sd) in enumerate(zip(plants, (1000, 1001)))]
+    for got, task in zip(run_lockstep_tasks(tasks), tasks):
+        want = run_task(task)
+        assert {k: v for k, v in got.items() if not k.startswith("compute")} == \
+            {k: v for k, v in want.items() if not k.startswith("compute")}
+    with pytest.raises(ValueError, match="share their steps"):
+        run_lockstep_tasks([tasks[0], EpisodeTask(**{**tasks[1].__dict__, "steps": 5})])
