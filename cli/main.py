@@ -593,6 +593,8 @@ def bench_controllers_cmd(
     steps: Annotated[int, typer.Option(callback=at_least(5, "control steps"),
                                        help="Control steps on the reference.")] = 200,
     seed: SeedOpt = 1000,
+    lockstep: Annotated[int, typer.Option(callback=at_least(1, "episodes"),
+                                          help="Episodes of the lock-step cmaes-fast row (1: no such row).")] = 16,
     as_json: JsonOpt = False,
 ) -> None:
     """Each controller's compute per step on one reference, all in this process; ratios to CMA-ES."""
@@ -600,11 +602,12 @@ def bench_controllers_cmd(
 
     from grasp_twin.oracle.bench import bench_controllers
 
-    total = len(inspect.signature(bench_controllers).parameters["names"].default)
+    total = len(inspect.signature(bench_controllers).parameters["names"].default) + (lockstep > 1)
     with Progress(console=console, transient=True, disable=as_json) as bar:
         task = bar.add_task("benchmarking", total=total)
         res = bench_controllers(steps, seed, progress=lambda n: bar.update(task, advance=1,
-                                                                           description=f"running {n}"))
+                                                                           description=f"running {n}"),
+                                lockstep=lockstep)
     if as_json:
         emit_json(res)
         return

@@ -62,6 +62,9 @@ class FastCMAESSettings(CMAESSettings):
     carry: bool = True
     """Keep the search distribution (σ, C, evolution paths) across control steps instead of
     restarting at σ0 each step."""
+    try_mean: bool = False
+    """After the last generation, evaluate the distribution's mean too and keep it if it beats the
+    best candidate (one more rollout per step)."""
     sigma_min_carry: float = setting(1.0, "V", min=0.0, min_inclusive=True)
     """With ``carry``: the step size each control step starts from is at least this [V]
     (carrying a collapsed σ lost accuracy on references 1000–1001: the search must
@@ -213,6 +216,11 @@ class BatchedCMAES:
             if s.tolfun > 0:
                 settled = (np.ptp(hist[idx], axis=1) < s.tolfun) & (np.ptp(f, axis=1) < s.tolfun)
                 running[idx[settled]] = False
+        if s.try_mean and ia.size:  # the final mean is often nearer the optimum than any sample
+            fm = self._costs(X0[ia], m[ia, None, :], refs[ia], _pick(params, ia))[:, 0]
+            self.evaluations[ia] += 1
+            better = fm < best_f[ia]
+            best_x[ia[better]] = m[ia[better]]
         self.C = C
         out = np.where(act[:, None], best_x, self.plan).reshape(E, H, 2)
         self.plan = np.where(act[:, None], best_x, self.plan)
