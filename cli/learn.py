@@ -219,28 +219,54 @@ def export_cmd(
                   f"export check {card['export_check']}")
 
 
+@app.command("export-c")
+def export_c_cmd(
+    policy: Annotated[Path | None, typer.Option("--policy", help="Policy folder (default: the shipped one).")] = None,
+) -> None:
+    """(Re)write a policy folder's C export (policy.c, policy.h) from its policy.pt, checked
+    equal to it, and record it in the card (files, export_check)."""
+    from grasp_twin.learning.cexport import export_c
+    from grasp_twin.learning.policy import SHIPPED, PolicyError
+
+    folder = policy or SHIPPED
+    try:
+        card = export_c(folder)
+    except PolicyError as exc:
+        _fail(str(exc), "--policy")
+    check = card["export_check"]
+    console.print(f"wrote {folder / 'policy.c'} and policy.h; C against TorchScript: max difference "
+                  f"{check['c_max_diff_V']:.2g} V over {check['c_checked_observations']} observations")
+
+
 @bench_app.command("policy")
 def bench_policy_cmd(
-    path: Annotated[Path | None, typer.Option(help="Policy folder (default: the shipped one).")] = None,
+    path: Annotated[Path | None, typer.Option("--policy", "--path",
+                                              help="Policy folder (default: the shipped one).")] = None,
     calls: Annotated[int, typer.Option(min=100)] = 5000,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
-    """Inference latency per step (p50, p99), batch 1, one thread, for each runtime."""
+    """Inference latency per call (p50, p99), batch 1, one thread: TorchScript, ONNX Runtime, C."""
     from grasp_twin.learning.bench import bench_policy
     from grasp_twin.learning.policy import SHIPPED, PolicyError
 
     try:
         res = bench_policy(path or SHIPPED, calls)
     except PolicyError as exc:
-        _fail(str(exc), "--path")
+        _fail(str(exc), "--policy")
     if as_json:
         _emit_json(res)
         return
-    # escaped: rich reads "[ms]" as a style tag and drops it, which hid the units before
-    table = Table(title=escape(f"policy inference latency per call [ms], batch 1, one thread, {calls} calls; "
-                               f"{res['parameters']} parameters ({res['fp32_bytes'] / 1024:.0f} KiB in FP32)"))
-    for col in ("runtime", "p50 [ms]", "p99 [ms]"):
+    # escaped: rich reads "[µs]" as a style tag and drops it, which hid the units before
+    table = Table(title=escape(f"policy inference latency per call [µs], batch 1, one thread, {calls} calls; "
+                               f"{res['parameters']} parameters ({res['fp32_bytes'] / 1024:.0f} KiB in FP32), "
+                               f"{res['flops']['total'] / 1e3:.1f} kFLOP"))
+    for col in ("runtime", "p50 [µs]", "p99 [µs]", "× torchscript (p50)"):
         table.add_column(escape(col), justify="right")
+    labels = {"torchscript": "torchscript (base)", "onnxruntime": "onnxruntime", "c_ctypes": "C via ctypes",
+              "c_inside": "C, timed inside C"}
     for name, r in res["runtimes"].items():
-        table.add_row(name, f"{r['p50_ms']:.4f}", f"{r['p99_ms']:.4f}")
+        ratio = res["ratio_vs_torchscript"].get(name, 1.0)
+        table.add_row(labels.get(name, name), f"{r['p50_us']:.2f}", f"{r['p99_us']:.2f}", f"{ratio:.2f}")
     console.print(table)
+    console.print(f"C source: {res['c_check']['source']}; equal to TorchScript within "
+                  f"{res['c_check']['max_diff_V']:.2g} V on {res['c_check']['checked_observations']} observations")

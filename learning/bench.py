@@ -1,4 +1,15 @@
-"""Inference latency of an exported policy: batch 1, one thread, per runtime."""
+"""Inference latency of an exported policy: one observation (batch 1), one thread, per runtime.
+
+Runtimes: TorchScript (torch on one thread, under ``no_grad``), ONNX Runtime (one intra-
+and one inter-op thread, CPUExecutionProvider), and the C export (:mod:`learning.cexport`)
+twice: called from Python through ctypes with the buffers' addresses prepared once (what
+a Python loop pays, the ctypes call included), and timed inside C with
+``clock_gettime`` around each call (the function alone, as a C controller would see it).
+Each figure is the p50 and p99 of ``calls`` single calls after 100 warm-up calls, all in
+one run, with ratios against TorchScript's p50 (higher is faster). The C is the folder's
+``policy.c`` when the card lists it (else generated from ``policy.pt`` for the run) and is
+checked against the TorchScript file before it is timed.
+"""
 
 from __future__ import annotations
 
@@ -8,22 +19,63 @@ from pathlib import Path
 import numpy as np
 
 
-def _latency(fn, x, calls: int) -> dict[str, float]:
+def _percentiles(t: np.ndarray) -> dict[str, float]:
+    return {"p50_us": float(np.median(t) * 1e6), "p99_us": float(np.percentile(t, 99) * 1e6)}
+
+
+def _latency(fn, calls: int) -> dict[str, float]:
     for _ in range(100):
-        fn(x)
+        fn()
     t = np.empty(calls)
     for i in range(calls):
         t0 = time.perf_counter()
-        fn(x)
+        fn()
         t[i] = time.perf_counter() - t0
-    return {"p50_ms": float(np.median(t) * 1e3), "p99_ms": float(np.percentile(t, 99) * 1e3)}
+    return _percentiles(t)
+
+
+def _c_policy(folder: Path, policy):
+    """The compiled C policy of the folder and where its source came from; checked against TorchScript."""
+    from .cexport import C_NAME, H_NAME, CExportError, build_library, c_sources, check_c, check_observations, \
+        actor_net
+    from .policy import PolicyError
+
+    source, header = Path(folder) / C_NAME, Path(folder) / H_NAME
+    listed = C_NAME in policy.card.get("files", {}).values()
+    try:
+        net = actor_net(policy.net)
+        if listed:
+            for f in (source, header):
+                if not f.is_file():
+                    raise PolicyError(f"the card lists the C export, but there is no {f}")
+            try:
+                texts = source.read_text(), header.read_text()
+            except (OSError, UnicodeDecodeError) as exc:
+                raise PolicyError(f"{source} cannot be read ({exc})") from None
+            origin, where = C_NAME, str(source)
+        else:
+            texts, origin, where = c_sources(net), "generated from policy.pt", "the C generated from policy.pt"
+        c = build_library(*texts, where=where)
+    except CExportError as exc:
+        raise PolicyError(str(exc)) from None
+    if (c.observations, c.actions) != (policy.observations, 2):
+        raise PolicyError(f"{where} takes {c.observations} observations to {c.actions} actions, "
+                          f"the TorchScript policy {policy.observations} to 2")
+    diff = check_c(c, policy.net, check_observations(net, 256))
+    if not diff <= 1e-4:
+        raise PolicyError(f"{where} does not compute the policy in policy.pt (max difference {diff:.3g} V)")
+    return c, net, {"source": origin, "max_diff_V": diff, "checked_observations": 256}
 
 
 def bench_policy(folder: Path, calls: int = 5000) -> dict:
-    """p50 and p99 latency [ms] of one call per runtime; the parameter count is the network's own.
+    """p50 and p99 latency [µs] of one call per runtime, ratios to TorchScript, the network's
+    parameter count and FLOPs.
 
-    Raises :class:`learning.policy.PolicyError` for a folder without a valid policy, or without its ONNX file.
+    Raises :class:`learning.policy.PolicyError` for a folder without a valid policy, without
+    its ONNX file, or whose C export does not compile or compute the policy.
     """
+    import ctypes
+
     import onnxruntime as ort
     import torch
 
@@ -34,8 +86,6 @@ def bench_policy(folder: Path, calls: int = 5000) -> dict:
     if not onnx.is_file():
         raise PolicyError(f"no ONNX policy at {onnx}")
     ts, n_obs = policy.net, policy.observations
-    x = np.zeros((1, n_obs), np.float32)
-    xt = torch.from_numpy(x)
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
@@ -43,12 +93,26 @@ def bench_policy(folder: Path, calls: int = 5000) -> dict:
         sess = ort.InferenceSession(str(onnx), opts, providers=["CPUExecutionProvider"])
     except Exception as exc:  # noqa: BLE001 (onnxruntime raises its own error types for a bad file)
         raise PolicyError(f"{onnx} is not an ONNX policy ({type(exc).__name__})") from None
+    c, net, c_check = _c_policy(Path(folder), policy)
+    torch.set_num_threads(1)
+    # one typical observation: the scaler's mean (the zero observation saturates some policies)
+    x = net.mean.reshape(1, n_obs).astype(np.float32)
+    xt = torch.from_numpy(x)
+    v = np.empty(2)
+    fn, px, pv = c.lib.grasp_policy, ctypes.c_void_p(x.ctypes.data), ctypes.c_void_p(v.ctypes.data)
 
-    def torchscript(_):
+    def torchscript():
         with torch.no_grad():
             return ts(xt)
 
-    runtimes = {"torchscript": _latency(torchscript, x, calls),
-                "onnxruntime": _latency(lambda v: sess.run(None, {"observation": v}), x, calls)}
-    return {"parameters": policy.parameters, "fp32_bytes": 4 * policy.parameters, "calls": calls, "threads": 1,
-            "runtimes": runtimes}
+    runtimes = {"torchscript": _latency(torchscript, calls),
+                "onnxruntime": _latency(lambda: sess.run(None, {"observation": x}), calls),
+                "c_ctypes": _latency(lambda: fn(px, pv), calls)}
+    c.time_inside(x, 100)  # warm-up
+    runtimes["c_inside"] = _percentiles(c.time_inside(x, calls))
+    base = runtimes["torchscript"]["p50_us"]
+    return {"parameters": policy.parameters, "fp32_bytes": 4 * policy.parameters, "flops": net.flops(),
+            "calls": calls, "threads": 1, "baseline": "torchscript", "statistic": "p50 and p99 of single calls",
+            "runtimes": runtimes, "ratio_vs_torchscript": {k: base / r["p50_us"] for k, r in runtimes.items()
+                                                            if k != "torchscript"},
+            "c_check": c_check}

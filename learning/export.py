@@ -1,4 +1,4 @@
-"""The final actor as a standalone artifact: TorchScript and ONNX, checked equal to the model.
+"""The final actor as a standalone artifact: TorchScript, ONNX and C, checked equal to the model.
 
 The exported function maps an observation batch (float32, physical units, the env's
 order) to voltages: standardise as d3rlpy does, (x − mean)/(std + eps), the actor's MLP, tanh,
@@ -6,7 +6,8 @@ and the min-max unscaling to [−V_max, V_max]. It is built here from the actor'
 layers, so both formats hold exactly the trained weights and scalers; TorchScript by
 tracing, ONNX with torch's legacy (TorchScript-based) exporter, since d3rlpy's
 ``save_policy("x.onnx")`` fails on torch 2.13. :func:`export_policy` checks both against
-``algo.predict`` on a batch of observations and writes a JSON card beside them;
+``algo.predict`` on a batch of observations, generates the C export (:mod:`learning.cexport`)
+and checks it against the TorchScript file, and writes a JSON card beside them;
 :func:`export_with_card` does it for a run folder and adds the held-out evaluation to the
 card. Every file is written atomically (a failed check replaces nothing), and the card's
 parameter count is counted on the exported network.
@@ -20,6 +21,8 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.atomic import atomic_path, write_json_atomic
+
+from .cexport import C_NAME, H_NAME, write_c_export
 
 
 def _actor_module(algo):
@@ -54,7 +57,8 @@ def parameter_count(module) -> int:
 
 
 def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any]) -> dict[str, Any]:
-    """Write ``policy.pt`` (TorchScript), ``policy.onnx`` and ``card.json`` into ``out``."""
+    """Write ``policy.pt`` (TorchScript), ``policy.onnx``, ``policy.c`` and ``policy.h``
+    (:mod:`learning.cexport`, checked against the TorchScript file) and ``card.json`` into ``out``."""
     import onnxruntime as ort
     import torch
 
@@ -78,8 +82,12 @@ def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any
         if max(checks["torchscript_max_diff_V"], checks["onnx_max_diff_V"]) > 1e-4:
             raise AssertionError(f"exported policy differs from the trained model: {checks}")
         n = parameter_count(loaded)
+        # last: the C files are checked against the TorchScript file just written, and written
+        # only if that check passes; a failure leaves the old policy.pt and policy.onnx in place
+        checks |= write_c_export(loaded, out, obs, card.get("observation", "full"), note=str(card.get("stage", "")))
     card = card | {"parameters": n, "fp32_bytes": 4 * n, "observation_size": int(obs.shape[1]),
-                   "export_check": checks, "files": {"torchscript": "policy.pt", "onnx": "policy.onnx"}}
+                   "export_check": checks, "files": {"torchscript": "policy.pt", "onnx": "policy.onnx",
+                                                     "c_source": C_NAME, "c_header": H_NAME}}
     write_json_atomic(out / "card.json", card, default=str)
     return card
 

@@ -73,7 +73,8 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
                          "--workers", "1", "--out", str(tmp_path / "ev"), "--json"]))
     assert ev["per_reference"][0]["steps"] <= 20
     bench = json.loads(_ok(["bench", "policy", "--path", str(pol), "--calls", "200", "--json"]))
-    assert set(bench["runtimes"]) == {"torchscript", "onnxruntime"} and bench["parameters"] == 69634
+    assert set(bench["runtimes"]) == {"torchscript", "onnxruntime", "c_ctypes", "c_inside"}
+    assert bench["parameters"] == 69634 and bench["c_check"]["source"] == "policy.c"  # the exported C file
 
 
 def test_conversion_is_aligned_on_episodes_of_different_lengths(tmp_path):

@@ -91,7 +91,7 @@ def test_export_refuses_a_run_that_is_not_there(tmp_path):
 
 
 def test_bench_policy_refuses_a_path_that_is_not_there(tmp_path):
-    _one_line(_refused(["bench", "policy", "--path", str(tmp_path / "nowhere")], "--path", "no TorchScript policy"))
+    _one_line(_refused(["bench", "policy", "--path", str(tmp_path / "nowhere")], "--policy", "no TorchScript policy"))
 
 
 @pytest.fixture
@@ -230,5 +230,5 @@ def test_the_bench_policy_table_names_its_units():
     res = runner.invoke(app, ["bench", "policy", "--calls", "100"])
     assert res.exit_code == 0, res.output
     flat = " ".join(res.stdout.split())
-    assert "p50 [ms]" in flat and "p99 [ms]" in flat and "latency per call [ms]" in flat
+    assert "p50 [µs]" in flat and "p99 [µs]" in flat and "latency per call [µs]" in flat
     assert "69634 parameters" in flat

@@ -1,0 +1,378 @@
+"""The exported actor as plain C: one function, the weights as constant arrays, no runtime.
+
+``void grasp_policy(const float *obs, double *voltage)`` computes what the TorchScript
+policy (:mod:`learning.export`) computes, in the same order and in float32 as it does:
+
+    z₀ = (obs − mean) / std                      std already holds d3rlpy's + eps
+    zₖ = act(Wₖ zₖ₋₁ + bₖ)                         the encoder's Linear/ReLU/Tanh layers
+    a  = tanh(W_h z + b_h)                        the head
+    V  = low + (a + 1) · 0.5 · (high − low)       [V], written as double
+
+The generator reads the layers from the TorchScript module itself (``encoder._layers``,
+``head``, the buffers ``mean``, ``std``, ``low``, ``high``), so the C holds exactly the
+shipped weights; a layer kind it does not know is refused, never skipped.
+
+Form: fixed-size loops over ``static const float`` arrays, not a fully unrolled
+expression. Unrolled, the 69k multiply-adds would be ~3 MB of C that gcc takes minutes
+over and cannot vectorise better; with constant trip counts gcc -O3 unrolls and
+vectorises the loops itself. A wide layer is stored transposed (``W[in][out]``) and
+computed as a sum of columns, so every output is an independent lane and the loop
+vectorises without reassociating any sum (no -ffast-math needed); a narrow layer (the
+two-volt head) is a row dot product accumulated in 16 fixed partial sums, combined in a
+fixed order. The code is C99 with ``<math.h>`` (``tanhf``) only, warning-free under
+-Wall -Wextra -pedantic.
+
+:func:`build_library` compiles the sources with a small harness (a batch loop and a
+timer loop, for checks and for :mod:`learning.bench`) into a cached shared library,
+loaded with ctypes and checked to be this build before use (the pattern of
+:mod:`model.build`). :func:`check_c` compares it with the TorchScript module.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from grasp_twin.model.atomic import atomic_path, write_text_atomic
+from grasp_twin.model.build import _cpu_tag, _digest, cache_root
+
+C_NAME, H_NAME = "policy.c", "policy.h"
+#: -ffp-contract=fast lets gcc fuse multiply-adds (as MKL does for torch); nothing is reassociated.
+#: 512-bit vectors: 1.9 µs a call against 3.9 µs with gcc's default 256 on this AVX-512 machine.
+C_FLAGS = ("-std=c99", "-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=fast",
+           "-fno-math-errno", "-fPIC", "-shared", "-Wall", "-Wextra", "-pedantic", "-Werror")
+LANES = 16
+"""Partial sums of a narrow layer's dot products [–] (one AVX-512 vector of floats)."""
+NARROW = 16
+"""Layers with fewer outputs than this are computed as dot products [–]."""
+TOLERANCE_V = 1e-4
+"""Largest accepted difference between the C function and TorchScript [V] (float32 rounding: ~1e-6 V)."""
+
+
+class CExportError(ValueError):
+    """A network the C export cannot represent, or C that does not compile or compute the policy."""
+
+
+@dataclass(frozen=True)
+class Layer:
+    kind: str
+    """``linear``, ``relu`` or ``tanh``."""
+    weight: np.ndarray | None = None
+    """Linear weight [out, in] (float32), None for an activation."""
+    bias: np.ndarray | None = None
+    """Linear bias [out] (float32)."""
+
+
+@dataclass(frozen=True)
+class ActorNet:
+    """The exported actor's numbers, read from its module."""
+
+    mean: np.ndarray
+    """Observation mean [physical units] (float32)."""
+    std: np.ndarray
+    """Observation divisor, d3rlpy's std + eps [physical units] (float32)."""
+    low: np.ndarray
+    """Action minimum [V]."""
+    high: np.ndarray
+    """Action maximum [V]."""
+    layers: tuple[Layer, ...]
+    """Encoder layers then the head (a linear layer; tanh follows it)."""
+
+    @property
+    def observations(self) -> int:
+        return int(self.mean.shape[0])
+
+    @property
+    def actions(self) -> int:
+        return int(self.low.shape[0])
+
+    @property
+    def parameters(self) -> int:
+        """Weights and biases [–] (the count :func:`learning.export.parameter_count` gives)."""
+        return sum(lay.weight.size + lay.bias.size for lay in self.layers if lay.weight is not None)
+
+    def flops(self) -> dict[str, int]:
+        """Floating-point operations of one inference [FLOP]: a linear layer 2·in·out
+        (a multiply and an add per weight, the bias as the last add), the standardisation
+        2 per observation, an activation 1 per entry, tanh and the rescale 4 per action."""
+        linear = sum(2 * lay.weight.size for lay in self.layers if lay.weight is not None)
+        width = self.observations
+        act = 0
+        for lay in self.layers:
+            if lay.weight is not None:
+                width = lay.weight.shape[0]
+            else:
+                act += width
+        other = 2 * self.observations + act + 4 * self.actions
+        return {"linear": linear, "other": other, "total": linear + other}
+
+
+def _kind(module) -> str:
+    return str(getattr(module, "original_name", type(module).__name__))
+
+
+def actor_net(module) -> ActorNet:
+    """The layers and scalers of an exported actor (TorchScript, or :func:`learning.export._actor_module`'s)."""
+
+    def arr(t) -> np.ndarray:
+        return t.detach().cpu().numpy().astype(np.float32).copy()
+
+    try:
+        seq, head = module.encoder._layers, module.head
+        mean, std, low, high = (arr(getattr(module, n)) for n in ("mean", "std", "low", "high"))
+    except AttributeError as exc:
+        raise CExportError(f"not an exported actor (encoder._layers, head and the scaler buffers): {exc}") from None
+    layers = []
+    for name, m in list(seq.named_children()) + [("head", head)]:
+        kind = _kind(m)
+        if kind == "Linear":
+            layers.append(Layer("linear", arr(m.weight), arr(m.bias)))
+        elif kind in ("ReLU", "Tanh"):
+            layers.append(Layer(kind.lower()))
+        elif kind == "Dropout":  # the identity in evaluation
+            continue
+        else:
+            raise CExportError(f"layer {name!r} is a {kind}, which the C export does not implement "
+                               "(Linear, ReLU, Tanh, Dropout)")
+    if not layers or layers[-1].kind != "linear":
+        raise CExportError("the actor's head is not a linear layer")
+    for i, lay in enumerate(layers):
+        for what, a in (("weight", lay.weight), ("bias", lay.bias)):
+            if a is not None and not np.isfinite(a).all():
+                raise CExportError(f"layer {i} has a non-finite {what}")
+    return ActorNet(mean, std, low, high, tuple(layers))
+
+
+def _floats(a: np.ndarray, indent: str = "    ", per_line: int = 8) -> str:
+    # the shortest text that reads back as the same float32 (numpy's dragon4)
+    items = [min(np.format_float_positional(np.float32(v), unique=True, trim="0"),
+                 np.format_float_scientific(np.float32(v), unique=True, trim="0"), key=len) + "f"
+             for v in np.ravel(a)]
+    return ",\n".join(indent + ", ".join(items[i:i + per_line]) for i in range(0, len(items), per_line))
+
+
+def c_sources(net: ActorNet, labels: list[tuple[str, str]] | None = None, note: str = "") -> tuple[str, str]:
+    """``policy.c`` and ``policy.h`` of the network; ``labels`` (name, unit) document the inputs."""
+    n_obs, n_act = net.observations, net.actions
+    flops = net.flops()
+    head = [f"/* {line} */" for line in (
+        f"Generated by grasp_twin.learning.cexport from the exported actor{': ' + note if note else ''}.",
+        f"{net.parameters} parameters, {flops['total']} FLOP per call; C99, <math.h> only.")]
+    inputs = "\n".join(f" *   obs[{i:2d}]  {n} [{u}]" for i, (n, u) in enumerate(labels or []))
+    h = "\n".join([*head, "#ifndef GRASP_POLICY_H", "#define GRASP_POLICY_H", "",
+                   f"#define GRASP_POLICY_OBSERVATIONS {n_obs}", f"#define GRASP_POLICY_ACTIONS {n_act}", "",
+                   "/* The policy: one observation (physical units, the env's order) to the motor voltages [V].",
+                   *([" * Observation entries:", inputs] if labels else []),
+                   " * voltage[0], voltage[1]: V_1, V_2 [V], within [low, high] of the action scaler. */",
+                   "void grasp_policy(const float *obs, double *voltage);", "", "#endif", ""])
+    out = [*head, "#include <math.h>", f'#include "{H_NAME}"', ""]
+    out += [f"static const float MEAN[{n_obs}] = {{\n{_floats(net.mean)}\n}};",
+            f"static const float STD[{n_obs}] = {{\n{_floats(net.std)}\n}};",
+            f"static const float LOW[{n_act}] = {{\n{_floats(net.low)}\n}};",
+            f"static const float HIGH[{n_act}] = {{\n{_floats(net.high)}\n}};", ""]
+    body = [f"    float z0[{n_obs}];", f"    for (int i = 0; i < {n_obs}; ++i) z0[i] = (obs[i] - MEAN[i]) / STD[i];"]
+    k, width = 0, n_obs
+    for lay in net.layers:
+        src = f"z{k}"
+        if lay.kind == "linear":
+            k += 1
+            n_out, n_in = lay.weight.shape
+            dst = f"z{k}"
+            out.append(f"static const float B{k}[{n_out}] = {{\n{_floats(lay.bias)}\n}};")
+            if n_out >= NARROW:  # transposed: the sum of columns W[i] · x[i], every output its own lane
+                out.append(f"static const float W{k}[{n_in} * {n_out}] = {{\n{_floats(lay.weight.T)}\n}};")
+                body += [f"    /* Linear {n_in} -> {n_out} */", f"    float {dst}[{n_out}];",
+                         f"    for (int j = 0; j < {n_out}; ++j) {dst}[j] = B{k}[j];",
+                         f"    for (int i = 0; i < {n_in}; ++i) {{",
+                         f"        const float x = {src}[i];",
+                         f"        for (int j = 0; j < {n_out}; ++j) {dst}[j] += W{k}[i * {n_out} + j] * x;", "    }"]
+            else:  # rows: dot products in LANES fixed partial sums, added pairwise
+                full, row = n_in - n_in % LANES, f"W{k}[j * {n_in} + "
+                out.append(f"static const float W{k}[{n_out} * {n_in}] = {{\n{_floats(lay.weight)}\n}};")
+                body += [f"    /* Linear {n_in} -> {n_out} */", f"    float {dst}[{n_out}];",
+                         f"    for (int j = 0; j < {n_out}; ++j) {{",
+                         f"        float s[{LANES}] = {{0}};",
+                         f"        for (int i = 0; i < {full}; i += {LANES})",
+                         f"            for (int l = 0; l < {LANES}; ++l) s[l] += {row}i + l] * {src}[i + l];"]
+                if full < n_in:
+                    body.append(f"        for (int i = {full}; i < {n_in}; ++i) s[i - {full}] += {row}i] * {src}[i];")
+                body += [f"        for (int w = {LANES // 2}; w > 0; w /= 2)",
+                         "            for (int l = 0; l < w; ++l) s[l] += s[l + w];",
+                         f"        {dst}[j] = B{k}[j] + s[0];", "    }"]
+            width = n_out
+        elif lay.kind == "relu":  # NaN stays NaN, as in torch
+            body.append(f"    for (int j = 0; j < {width}; ++j) if ({src}[j] < 0.0f) {src}[j] = 0.0f;")
+        else:
+            body.append(f"    for (int j = 0; j < {width}; ++j) {src}[j] = tanhf({src}[j]);")
+    body += [f"    for (int j = 0; j < {n_act}; ++j) {{",
+             f"        const float a = tanhf(z{k}[j]);",
+             "        voltage[j] = (double)(LOW[j] + (a + 1.0f) * 0.5f * (HIGH[j] - LOW[j]));", "    }"]
+    out += ["", "void grasp_policy(const float *obs, double *voltage)", "{", *body, "}", ""]
+    return "\n".join(out), h
+
+
+HARNESS = r"""/* Checks and timing around grasp_policy (not part of the exported files). */
+#define _POSIX_C_SOURCE 199309L
+#include <time.h>
+#include "policy.h"
+
+const char grasp_policy_build_key[] = "@KEY@";
+
+void grasp_policy_batch(const float *obs, double *voltage, long n)
+{
+    for (long k = 0; k < n; ++k)
+        grasp_policy(obs + k * GRASP_POLICY_OBSERVATIONS, voltage + k * GRASP_POLICY_ACTIONS);
+}
+
+/* ns[k]: the k-th of n calls on the same observation, timed by CLOCK_MONOTONIC inside C [ns]. */
+void grasp_policy_time(const float *obs, double *voltage, long n, double *ns)
+{
+    struct timespec a, b;
+    for (long k = 0; k < n; ++k) {
+        clock_gettime(CLOCK_MONOTONIC, &a);
+        grasp_policy(obs, voltage);
+        clock_gettime(CLOCK_MONOTONIC, &b);
+        ns[k] = (double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec);
+    }
+}
+"""
+
+
+@dataclass(frozen=True)
+class CPolicy:
+    """A compiled C policy, loaded with ctypes."""
+
+    lib: ctypes.CDLL
+    observations: int
+    actions: int
+    path: Path
+    """The shared library [file]."""
+
+    def batch(self, obs: np.ndarray) -> np.ndarray:
+        """Volts [n, actions] for observations [n, observations], one C call per row."""
+        x = np.ascontiguousarray(obs, dtype=np.float32)
+        if x.ndim != 2 or x.shape[1] != self.observations:
+            raise ValueError(f"observations of shape {x.shape}, the policy takes (n, {self.observations})")
+        v = np.empty((len(x), self.actions))
+        self.lib.grasp_policy_batch(x.ctypes.data, v.ctypes.data, len(x))
+        return v
+
+    def time_inside(self, obs: np.ndarray, calls: int) -> np.ndarray:
+        """Times of ``calls`` calls on one observation, measured inside C [s]."""
+        x = np.ascontiguousarray(obs, dtype=np.float32).reshape(self.observations)
+        v, ns = np.empty(self.actions), np.empty(calls)
+        self.lib.grasp_policy_time(x.ctypes.data, v.ctypes.data, calls, ns.ctypes.data)
+        return ns * 1e-9
+
+
+def _header_sizes(header: str) -> tuple[int, int]:
+    sizes = {}
+    for line in header.splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == "#define" and parts[1].startswith("GRASP_POLICY_") and parts[2].isdigit():
+            sizes[parts[1]] = int(parts[2])
+    try:
+        return sizes["GRASP_POLICY_OBSERVATIONS"], sizes["GRASP_POLICY_ACTIONS"]
+    except KeyError as exc:
+        raise CExportError(f"the header defines no {exc.args[0]}") from None
+
+
+def build_library(source: str, header: str, where: str = "the generated policy") -> CPolicy:
+    """Compile ``source`` (a ``policy.c``) with ``header`` and the harness into a cached
+    library, or reuse the cached one that holds this build's key; ``where`` names the
+    source in errors. Raises :class:`CExportError` if gcc refuses it."""
+    n_obs, n_act = _header_sizes(header)
+    key = _digest(source, header, HARNESS, " ".join(C_FLAGS), _cpu_tag())
+    folder = cache_root() / f"policy-{key}"
+    lib = folder / "libgrasp_policy.so"
+    try:
+        held = key.encode() in lib.read_bytes()
+    except OSError:
+        held = False
+    if not held:
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, text in ((C_NAME, source), (H_NAME, header), ("harness.c", HARNESS.replace("@KEY@", key))):
+            write_text_atomic(folder / name, text)
+        with atomic_path(lib, suffix=".so") as tmp:
+            cmd = ["gcc", *C_FLAGS, str(folder / C_NAME), str(folder / "harness.c"), "-o", str(tmp), "-lm"]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode != 0:
+                first = next((ln for ln in proc.stderr.splitlines() if "error" in ln), proc.stderr.strip()[:200])
+                raise CExportError(f"{where} does not compile: {first.replace(str(folder) + '/', '')}")
+    handle = ctypes.CDLL(str(lib))
+    got = ctypes.c_char_p(ctypes.addressof(ctypes.c_char.in_dll(handle, "grasp_policy_build_key"))).value
+    if got != key.encode():
+        raise CExportError(f"{lib} holds build {got!r}, not {key!r}; remove it")
+    handle.grasp_policy_batch.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
+    handle.grasp_policy_time.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p]
+    handle.grasp_policy.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+    for f in (handle.grasp_policy_batch, handle.grasp_policy_time, handle.grasp_policy):
+        f.restype = None
+    return CPolicy(handle, n_obs, n_act, lib)
+
+
+def check_observations(net: ActorNet, n: int = 4096, seed: int = 0) -> np.ndarray:
+    """Observations around the scaler: N(mean, (3·std)²) per entry, so some saturate the tanh [physical units]."""
+    rng = np.random.default_rng(seed)
+    return rng.normal(net.mean, 3.0 * net.std, (n, net.observations)).astype(np.float32)
+
+
+def check_c(policy: CPolicy, torchscript, observations: np.ndarray) -> float:
+    """Largest |C − TorchScript| over the observations [V]."""
+    import torch
+
+    x = np.ascontiguousarray(observations, dtype=np.float32)
+    with torch.no_grad():
+        want = torchscript(torch.from_numpy(x)).numpy().astype(np.float64)
+    return float(np.abs(policy.batch(x) - want).max())
+
+
+def write_c_export(module, out: Path, observations: np.ndarray, variant: str = "full",
+                   note: str = "") -> dict[str, float | int]:
+    """Generate, compile and check the C export of ``module`` (the loaded TorchScript actor)
+    against it on ``observations`` plus :func:`check_observations`; then write
+    ``policy.c`` and ``policy.h`` into ``out`` (atomically; nothing is written if the check
+    fails). Returns the check's figures for the card's ``export_check``."""
+    from grasp_twin.model.env import observation_labels
+
+    net = actor_net(module)
+    source, header = c_sources(net, observation_labels(variant), note)  # type: ignore[arg-type]
+    obs = np.concatenate([np.asarray(observations, np.float32).reshape(-1, net.observations),
+                          check_observations(net)])
+    diff = check_c(build_library(source, header), module, obs)
+    if not diff <= TOLERANCE_V:
+        raise CExportError(f"the C export differs from the TorchScript policy by {diff:.3g} V "
+                           f"(tolerance {TOLERANCE_V:g} V)")
+    write_text_atomic(out / H_NAME, header)
+    write_text_atomic(out / C_NAME, source)
+    return {"c_max_diff_V": diff, "c_checked_observations": len(obs), "c_against": "policy.pt (TorchScript)"}
+
+
+def export_c(folder: str | Path) -> dict:
+    """(Re)write the C export of the policy in ``folder`` (``policy.pt``, ``card.json``)
+    and record it in the card: ``files`` and ``export_check`` gain the C entries.
+    Raises :class:`learning.policy.PolicyError` for a folder without a valid policy."""
+    import json
+
+    from grasp_twin.model.atomic import write_json_atomic
+
+    from .policy import PolicyError, load_policy
+
+    folder = Path(folder)
+    policy = load_policy(folder)
+    if not folder.is_dir():
+        raise PolicyError(f"{folder} is not a policy folder (policy.pt and card.json)")
+    card = policy.card
+    try:
+        checks = write_c_export(policy.net, folder, np.empty((0, policy.observations), np.float32),
+                                card.get("observation", "full"), note=str(card.get("stage", "")))
+    except CExportError as exc:
+        raise PolicyError(f"{folder / 'policy.pt'}: {exc}") from None
+    card = card | {"files": card.get("files", {}) | {"c_source": C_NAME, "c_header": H_NAME},
+                   "export_check": card.get("export_check", {}) | checks}
+    write_json_atomic(folder / "card.json", card, default=str)
+    return json.loads((folder / "card.json").read_text())

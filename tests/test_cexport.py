@@ -1,0 +1,147 @@
+"""The C export of the policy: equal to TorchScript, standalone, listed in the card, refused when bad."""
+
+import json
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("d3rlpy")
+torch = pytest.importorskip("torch")
+
+from grasp_twin.cli.main import app  # noqa: E402
+from grasp_twin.learning.cexport import (C_NAME, H_NAME, CExportError, actor_net, build_library,  # noqa: E402
+                                         c_sources, check_c, check_observations)
+from grasp_twin.learning.policy import SHIPPED  # noqa: E402
+from grasp_twin.model.env import observation_labels  # noqa: E402
+
+runner = CliRunner()
+POLICIES = sorted(p for p in SHIPPED.parent.glob("*") if (p / "policy.pt").is_file())
+
+
+def _refused(args, *needles):
+    res = runner.invoke(app, args)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith("Error: "), res.output
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A freshly built IQL actor, exported: widths 5 and 17 and the 2-volt head take every
+    loop form of the generator (narrow rows with and without a remainder, wide columns)."""
+    from grasp_twin.learning.export import export_policy
+    from grasp_twin.learning.offline import IQLSettings, make_iql, quiet_d3rlpy
+
+    quiet_d3rlpy()
+    torch.manual_seed(0)
+    obs = np.random.default_rng(0).normal(0.0, [1.0, 50.0, 0.1, 1e-3] * 3, (300, 12)).astype(np.float32)
+    algo = make_iql(IQLSettings(hidden=(5, 17)), obs, 24.0)
+    algo.create_impl((12,), 2)
+    out = tmp_path_factory.mktemp("tiny")
+    card = export_policy(algo, out, obs[:64], {"stage": "iql", "observation": "full"})
+    return out, card, obs
+
+
+def test_a_fresh_actor_exports_c_equal_to_torchscript_and_lists_it_in_the_card(tiny):
+    out, card, obs = tiny
+    assert card["files"]["c_source"] == C_NAME and card["files"]["c_header"] == H_NAME
+    assert (out / C_NAME).is_file() and (out / H_NAME).is_file()
+    assert json.loads((out / "card.json").read_text())["files"] == card["files"]
+    net = torch.jit.load(str(out / "policy.pt"))
+    # 12·5+5 + 5·17+17 + 17·2+2 weights and biases
+    assert actor_net(net).parameters == card["parameters"] == 203
+    c = build_library((out / C_NAME).read_text(), (out / H_NAME).read_text())  # the written files, not a copy
+    x = np.concatenate([obs, check_observations(actor_net(net), 4096, seed=7)])
+    assert check_c(c, net, x) < 1e-5  # float32 rounding of a 17-wide sum (≈ 1e-7 relative of 24 V)
+    assert card["export_check"]["c_max_diff_V"] < 1e-5 and card["export_check"]["c_checked_observations"] == 64 + 4096
+
+
+def test_the_exported_c_runs_alone_with_libm_only(tiny, tmp_path):
+    """policy.c and policy.h, a main and gcc: no Python, no runtime; same volts as TorchScript."""
+    out, _, obs = tiny
+    x = obs[:3]
+    rows = ",\n".join("{" + ", ".join(f"{v!r}f" for v in map(float, r)) + "}" for r in x)
+    (tmp_path / "main.c").write_text(f"""#include <stdio.h>
+#include "policy.h"
+static const float OBS[3][GRASP_POLICY_OBSERVATIONS] = {{{rows}}};
+int main(void) {{
+    double v[GRASP_POLICY_ACTIONS];
+    for (int k = 0; k < 3; ++k) {{ grasp_policy(OBS[k], v); printf("%.17g %.17g\\n", v[0], v[1]); }}
+    return 0;
+}}
+""")
+    exe = tmp_path / "policy_main"
+    subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror", f"-I{out}",
+                    str(tmp_path / "main.c"), str(out / C_NAME), "-o", str(exe), "-lm"], check=True)
+    got = np.loadtxt(subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.splitlines())
+    want = torch.jit.load(str(out / "policy.pt"))(torch.from_numpy(x)).detach().numpy()
+    assert np.abs(got - want).max() < 1e-5
+
+
+@pytest.mark.parametrize("folder", POLICIES, ids=[p.name for p in POLICIES])
+def test_each_shipped_policy_carries_its_current_c_export_equal_to_torchscript(folder):
+    card = json.loads((folder / "card.json").read_text())
+    assert card["files"]["c_source"] == C_NAME and card["files"]["c_header"] == H_NAME
+    net = torch.jit.load(str(folder / "policy.pt"))
+    # the committed files are what the generator writes from the committed weights (not stale)
+    src, hdr = c_sources(actor_net(net), observation_labels(card.get("observation", "full")), card.get("stage", ""))
+    assert (folder / C_NAME).read_text() == src and (folder / H_NAME).read_text() == hdr
+    c = build_library(src, hdr)
+    diff = check_c(c, net, check_observations(actor_net(net), 8192, seed=3))
+    assert diff < 1e-4 and card["export_check"]["c_max_diff_V"] < 1e-4
+
+
+def test_bench_policy_json_has_every_runtime_and_the_mlps_size():
+    if not (SHIPPED / "policy.pt").exists():
+        pytest.skip("no shipped policy in this checkout")
+    res = runner.invoke(app, ["bench", "policy", "--policy", str(SHIPPED), "--calls", "100", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert set(out["runtimes"]) == {"torchscript", "onnxruntime", "c_ctypes", "c_inside"}
+    assert all(set(r) == {"p50_us", "p99_us"} and 0 < r["p50_us"] <= r["p99_us"] for r in out["runtimes"].values())
+    assert set(out["ratio_vs_torchscript"]) == {"onnxruntime", "c_ctypes", "c_inside"}
+    assert out["baseline"] == "torchscript"
+    # (256, 256) on 12 inputs and 2 outputs: 2·(12·256 + 256·256 + 256·2) = 138240 FLOP, the issue's "~140 kFLOP"
+    assert out["parameters"] == 69634 and out["flops"]["linear"] == 138240
+    assert out["c_check"]["source"] == C_NAME and out["c_check"]["max_diff_V"] < 1e-4
+
+
+def test_bad_policy_files_are_refused_with_their_path(tmp_path):
+    if not (SHIPPED / "policy.pt").exists():
+        pytest.skip("no shipped policy in this checkout")
+    _refused(["export-c", "--policy", str(tmp_path / "nowhere")], "--policy", f"no TorchScript policy at {tmp_path}")
+    _refused(["bench", "policy", "--policy", str(tmp_path / "nowhere")], "--policy", "no TorchScript policy")
+    pol = tmp_path / "p"
+    shutil.copytree(SHIPPED, pol)
+    (pol / C_NAME).write_text("this is not C\n")
+    _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"], f"{pol / C_NAME} does not compile")
+    # valid C of another policy: one bias changed in its last digits
+    src = c_sources(actor_net(torch.jit.load(str(pol / "policy.pt"))))[0]
+    i = src.index("static const float B3[2] = {\n    ") + len("static const float B3[2] = {\n    ")
+    (pol / C_NAME).write_text(src[:i] + "1.0f + " + src[i:])
+    _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"], f"{pol / C_NAME} does not compute the policy")
+    (pol / C_NAME).unlink()
+    _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"], "the card lists the C export",
+             f"no {pol / C_NAME}")
+    (pol / "policy.pt").write_bytes(b"\x00garbage")
+    _refused(["export-c", "--policy", str(pol)], f"{pol / 'policy.pt'} is not a TorchScript policy")
+
+
+def test_a_layer_the_generator_does_not_know_is_refused_by_name():
+    from torch import nn
+
+    class Actor(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.encoder = nn.Module()
+            self.encoder._layers = nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4), nn.ReLU())
+            self.head = nn.Linear(4, 2)
+            for name, v in (("mean", 0.0), ("std", 1.0), ("low", -1.0), ("high", 1.0)):
+                self.register_buffer(name, torch.full((3 if name in ("mean", "std") else 2,), v))
+
+    with pytest.raises(CExportError, match="layer '1' is a LayerNorm"):
+        actor_net(Actor())
