@@ -1,8 +1,9 @@
 """Learned controllers: the oracle dataset (Minari), offline IQL and online TD3 (d3rlpy),
-the exported policy (TorchScript, ONNX) and its controller for the harness.
+the exported policy (TorchScript, ONNX, C) and its controller for the harness.
 
-``collect`` → ``offline`` (IQL) → ``online`` (TD3) → ``export`` → ``policy``; ``bench``
-times an exported policy. ``datasets`` checks dataset ids, records and locks collections
-and loads datasets with their identity; ``runs`` saves and loads trained runs (learner
-files without pickles, ``run.json`` records, :func:`runs.load_run`).
+``collect`` → ``offline`` (IQL) → ``online`` (TD3) → ``export`` (with ``cexport``, the C
+function) → ``policy``; ``bench`` times an exported policy. ``datasets`` checks dataset
+ids, records and locks collections and loads datasets with their identity; ``runs`` saves
+and loads trained runs (learner files without pickles, ``run.json`` records,
+:func:`runs.load_run`).
 """

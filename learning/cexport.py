@@ -281,19 +281,21 @@ def _header_sizes(header: str) -> tuple[int, int]:
         raise CExportError(f"the header defines no {exc.args[0]}") from None
 
 
+def library_path(source: str, header: str) -> tuple[str, Path]:
+    """The build key of these sources (with the harness, flags and CPU) and its library in the cache."""
+    key = _digest(source, header, HARNESS, " ".join(C_FLAGS), _cpu_tag())
+    return key, cache_root() / f"policy-{key}" / "libgrasp_policy.so"
+
+
 def build_library(source: str, header: str, where: str = "the generated policy") -> CPolicy:
     """Compile ``source`` (a ``policy.c``) with ``header`` and the harness into a cached
     library, or reuse the cached one that holds this build's key; ``where`` names the
     source in errors. Raises :class:`CExportError` if gcc refuses it."""
     n_obs, n_act = _header_sizes(header)
-    key = _digest(source, header, HARNESS, " ".join(C_FLAGS), _cpu_tag())
-    folder = cache_root() / f"policy-{key}"
-    lib = folder / "libgrasp_policy.so"
-    try:
-        held = key.encode() in lib.read_bytes()
-    except OSError:
-        held = False
-    if not held:
+    key, lib = library_path(source, header)
+    folder = lib.parent
+
+    def compile_() -> None:
         folder.mkdir(parents=True, exist_ok=True)
         for name, text in ((C_NAME, source), (H_NAME, header), ("harness.c", HARNESS.replace("@KEY@", key))):
             write_text_atomic(folder / name, text)
@@ -303,7 +305,18 @@ def build_library(source: str, header: str, where: str = "the generated policy")
             if proc.returncode != 0:
                 first = next((ln for ln in proc.stderr.splitlines() if "error" in ln), proc.stderr.strip()[:200])
                 raise CExportError(f"{where} does not compile: {first.replace(str(folder) + '/', '')}")
-    handle = ctypes.CDLL(str(lib))
+
+    try:
+        held = key.encode() in lib.read_bytes()
+    except OSError:
+        held = False
+    if not held:  # missing, stale, foreign or garbage: (re)build it
+        compile_()
+    try:
+        handle = ctypes.CDLL(str(lib))
+    except OSError:  # holds the key but does not load (a damaged file): rebuild once
+        compile_()
+        handle = ctypes.CDLL(str(lib))
     got = ctypes.c_char_p(ctypes.addressof(ctypes.c_char.in_dll(handle, "grasp_policy_build_key"))).value
     if got != key.encode():
         raise CExportError(f"{lib} holds build {got!r}, not {key!r}; remove it")

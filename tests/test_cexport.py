@@ -145,3 +145,18 @@ def test_a_layer_the_generator_does_not_know_is_refused_by_name():
 
     with pytest.raises(CExportError, match="layer '1' is a LayerNorm"):
         actor_net(Actor())
+
+
+def test_a_damaged_cached_library_is_rebuilt_not_loaded(tiny, tmp_path, monkeypatch):
+    from grasp_twin.learning.cexport import library_path
+
+    out, _, obs = tiny
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path))
+    texts = (out / C_NAME).read_text(), (out / H_NAME).read_text()
+    key, lib = library_path(*texts)
+    lib.parent.mkdir(parents=True)
+    # holds the key, so only loading it can tell (written before this process maps the path)
+    lib.write_bytes(b"not a library " + key.encode())
+    c = build_library(*texts)
+    net = torch.jit.load(str(out / "policy.pt"))
+    assert c.path == lib and check_c(c, net, obs) < 1e-5 and lib.read_bytes().startswith(b"\x7fELF")
