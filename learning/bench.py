@@ -36,8 +36,8 @@ def _latency(fn, calls: int) -> dict[str, float]:
 
 def _c_policy(folder: Path, policy):
     """The compiled C policy of the folder and where its source came from; checked against TorchScript."""
-    from .cexport import C_NAME, H_NAME, CExportError, build_library, c_sources, check_c, check_observations, \
-        actor_net
+    from .cexport import (C_NAME, H_NAME, CExportError, actor_net, build_library, c_sources, check_c,
+                          check_observations)
     from .policy import PolicyError
 
     source, header = Path(folder) / C_NAME, Path(folder) / H_NAME
