@@ -65,10 +65,11 @@ class FastCMAESSettings(CMAESSettings):
     try_mean: bool = False
     """After the last generation, evaluate the distribution's mean too and keep it if it beats the
     best candidate (one more rollout per step)."""
-    sigma_min_carry: float = setting(1.0, "V", min=0.0, min_inclusive=True)
-    """With ``carry``: the step size each control step starts from is at least this [V]
-    (carrying a collapsed σ lost accuracy on references 1000–1001: the search must
-    re-explore, so by default only C's shape and the paths carry over)."""
+    sigma_min_carry: float = setting(2.0, "V", min=0.0, min_inclusive=True)
+    """With ``carry``: the step size each control step starts from is at least this [V]. The
+    search must re-explore each step (the horizon moves on): a carried, collapsed σ tracks
+    worse, so by default only C's shape and the paths carry over; the value was chosen on
+    training references (README, "The batched CMA-ES oracle")."""
 
 
 class BatchedCMAES:
