@@ -1,4 +1,6 @@
-"""``GraspForce-v0``: hold a grasp force while the jaw tracks a multi-harmonic reference.
+"""``GraspForce-v1``: hold a grasp force while the jaw tracks a multi-harmonic reference.
+
+(``GraspForce-v0``, the paper's task, stays registered: see the version history.)
 
 ## Description
 
@@ -7,6 +9,11 @@ Two DC motors pull an antagonistic pair of elastic tendons over the pulley of on
 millisecond; the plant integrates 500 explicit-Euler substeps of 2 µs with the voltages
 held. The grasp force F_g must stay at F_ref while the jaw angle θ_g follows θ_ref(t), a
 reference drawn from the paper's multi-harmonic family (:mod:`model.reference`).
+
+``EnvConfig(action_repeat=k)`` holds each action for k control steps (the agent's step is
+Δt = k·1 ms; the sensors still sample every millisecond and the observation is the last
+sample); the reward sums the k steps' costs, and the episode ends at the first control step
+that terminates. Use it to give a learner a coarser time step (see Discount below).
 
 ## Action space
 
@@ -68,9 +75,50 @@ It runs on sensors of any channel set; ``"full"`` needs the distal channels
 
 ## Reward
 
-    r_t = −(λ_F·|F_g − F_ref| + λ_θ·|θ_g − θ_ref|)
+The cost of control step j (after the action, at t_j = j·1 ms):
 
-evaluated after the action, at t + 1 ms; λ_F = 0.005 /N and λ_θ = 1 /rad by default.
+    c_j = λ_F·|F_g − F_ref| + λ_θ·|θ_g − θ_ref|      λ_F = 0.005 /N, λ_θ = 1 /rad by default
+
+and the reward of an agent step of k = ``action_repeat`` control steps j = 1..k:
+
+    r = −Σ_j c_j − P·[terminated]
+
+``EnvConfig(reward="penalised")`` (v1, default): P is the terminal penalty
+(``EnvConfig.terminal_penalty``). ``reward="paper"`` (v0): P = 0, the paper's reward.
+
+Why a penalty: every c_j ≥ 0, so with P = 0 losing the grasp ENDS the cost: driving both
+motors to −24 V releases the grasp within some 15 ms at a small cost, and scores better
+than holding it for 3 s with any controller that does not track the jaw almost perfectly
+(the README's environment section has the figures). The paper's reward tells an agent
+that cannot track to drop the grasp.
+
+The bound. While the episode runs (|F_g − F_ref| ≤ force_band, |θ_g| ≤ jaw_limit and the
+reference within ±Θ_ref = 0.441 rad, the family's largest |θ_ref|), a control step costs
+at most
+
+    c_max = λ_F·force_band + λ_θ·(jaw_limit + Θ_ref)       (1.954 by default)
+
+(``EnvConfig.max_step_cost``; the bound clips nothing: the cost is the physics', the
+terminating step's included, and only makes ending worse). From a state with R control
+steps left from which the grasp can be held, holding returns at least −c_max·R
+undiscounted, and at least −k·c_max·(1 − γ^(R/k))/(1 − γ) discounted by γ per agent step;
+ending at once returns at most −P. Both are at least −c_max·N (N = max_steps), so
+
+    P ≥ c_max·N                     (undiscounted; ≥ k·c_max/(1 − γ) suffices for γ)
+
+makes ending early never better than holding to the end, from any such state, for the
+discounted and the undiscounted return alike (Bellman's principle carries the one-step
+comparison to every later one). ``EnvConfig.terminal_penalty_bound(gamma)`` computes it.
+The default, ``terminal_penalty=None``, is twice that, P = 2·c_max·N (11 721 at N = 3000),
+so it scales with the episode length: the factor 2 keeps a drop worse than holding even
+for a critic whose estimate of holding is off by as much as the whole worst-case cost of
+holding (learned values are approximate, and the worst case is rarely reached). A
+reference given at reset beyond ±Θ_ref is refused under the derived default (the bound
+would not hold); give ``terminal_penalty`` explicitly for such references.
+
+Discount. The env has none; a learner's γ per agent step follows from a horizon in
+seconds, γ = exp(−Δt/τ_γ) with Δt = k·1 ms (:func:`discount`): the same τ_γ is the same
+task at any ``action_repeat``.
 
 ## Starting state
 
@@ -86,8 +134,10 @@ env's: a plant with another V_max saturates at its own.
 ## Episode end
 
 Terminated when |F_g − F_ref| > 2.5 N (grasp lost) or |θ_g| > 1.5 rad (the jaw at its
-mechanical stop, an addition to the paper: see ``EnvConfig.jaw_limit``); truncated after
-3000 steps (3 s). ``step`` after the episode ended raises ``RuntimeError`` (reset first).
+mechanical stop, an addition to the paper: see ``EnvConfig.jaw_limit``), checked at every
+control step, with the penalty P in v1; truncated (no penalty) after ``max_steps`` = 3000
+control steps (3 s), i.e. 3000/k agent steps (``max_steps`` must be a multiple of k).
+``step`` after the episode ended raises ``RuntimeError`` (reset first).
 
 ## Info
 
@@ -97,11 +147,17 @@ mechanical stop, an addition to the paper: see ``EnvConfig.jaw_limit``); truncat
 
 ## Version history
 
-* v0: first release.
+* v1: the terminal penalty P (``reward="penalised"``, default P = 2·c_max·max_steps) and
+  ``action_repeat``; everything else as v0. An episode that never terminates has the same
+  rewards in both, so v0 datasets whose episodes all hold the grasp are also v1 data.
+* v0: first release; the paper's reward (no penalty: dropping the grasp scored better than
+  holding it). Still registered, ``gymnasium.make("GraspForce-v0")`` is ``reward="paper"``,
+  for the datasets and policies made with it.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, replace
 from typing import Any, Literal
 
@@ -121,16 +177,33 @@ from .settings import SettingError, setting, validate
 from .simulate import BACKENDS, make_simulator
 
 ObservationVariant = Literal["full", "proximal"]
+RewardVariant = Literal["penalised", "paper"]
+#: Θ_ref: the largest |θ_ref| of the reference family (model.reference): |θ_0| + Σ|A_k| ≤ 2·Σ max|A_k|
+#: = 2·0.15·(1 + 0.35 + 0.12) rad.
+REFERENCE_ANGLE_BOUND = 0.441  # rad
+PENALTY_MARGIN = 2.0
+"""The derived terminal penalty is this many times the bound c_max·max_steps (see the Reward section)."""
 
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Settings of ``GraspForce-v0`` (the parameters of the plant are a separate record)."""
+    """Settings of ``GraspForce-v1`` (the parameters of the plant are a separate record);
+    ``reward="paper"`` is ``GraspForce-v0``."""
 
     lambda_F: float = 0.005
     """Force weight of the reward [1/N]."""
     lambda_theta: float = 1.0
     """Angle weight of the reward [1/rad]."""
+    reward: RewardVariant = "penalised"
+    """Reward variant: "penalised" (v1: the costs and the terminal penalty) or "paper" (v0: the
+    costs only, so that dropping the grasp ends them; see the Reward section)."""
+    terminal_penalty: float | None = setting(None, "reward units", min=0.0, min_inclusive=True)
+    """P, subtracted from the reward of the step that terminates [the reward's unit: cost
+    per control step, dimensionless]; None: 2·c_max·max_steps, twice the bound that makes
+    ending early never better than holding (the Reward section). Only with "penalised"."""
+    action_repeat: int = setting(1, "control steps", min=1, min_inclusive=True, max=1000)
+    """k: each action is held for k control steps of 1 ms, the reward sums their costs; the
+    agent's step is k ms [control steps]. ``max_steps`` must be a multiple of it."""
     observation: ObservationVariant = "full"
     """Observation variant: "full" or "proximal" (motor side and reference only: no jaw angle,
     jaw velocity, force or force error)."""
@@ -170,6 +243,12 @@ class EnvConfig:
                 raise SettingError(f"EnvConfig.{name} must be ≥ 0 [{unit}], got {getattr(self, name)!r}")
         if not self.max_steps >= 1:
             raise SettingError(f"EnvConfig.max_steps must be ≥ 1 [control steps], got {self.max_steps!r}")
+        if self.max_steps % self.action_repeat:
+            raise SettingError(f"EnvConfig.max_steps ({self.max_steps} control steps) must be a multiple of "
+                               f"action_repeat ({self.action_repeat} control steps)")
+        if self.reward == "paper" and self.terminal_penalty is not None:
+            raise SettingError(f"EnvConfig.terminal_penalty ({self.terminal_penalty!r} reward units) needs "
+                               "reward='penalised': the paper's reward has no terminal penalty")
         if not self.force_band > 0:
             raise SettingError(f"EnvConfig.force_band must be > 0 [N], got {self.force_band!r}")
         if not 0 < self.jaw_limit < _THETA_G_BOUND:
@@ -186,6 +265,51 @@ class EnvConfig:
         if self.backend not in BACKENDS:
             raise SettingError(f"EnvConfig.backend must be one of {', '.join(map(repr, BACKENDS))}, "
                                f"got {self.backend!r}")
+
+
+    # --- the reward's scale (see the Reward section of the module docstring) ---------------
+    @property
+    def max_step_cost(self) -> float:
+        """c_max = λ_F·force_band + λ_θ·(jaw_limit + Θ_ref): the largest cost of a control step
+        before the episode ends [reward units per control step]."""
+        return self.lambda_F * self.force_band + self.lambda_theta * (self.jaw_limit + REFERENCE_ANGLE_BOUND)
+
+    @property
+    def agent_step(self) -> float:
+        """Δt = action_repeat·1 ms, the time between two actions [s]."""
+        return self.action_repeat * T_CONTROL
+
+    def terminal_penalty_bound(self, gamma: float | None = None) -> float:
+        """The least P for which ending early never beats holding to the end [reward units]:
+        c_max·max_steps undiscounted (``gamma=None``), k·c_max·(1 − γ^(N/k))/(1 − γ) with γ per
+        agent step. The undiscounted bound is the larger for every γ in [0, 1)."""
+        if gamma is None:
+            return self.max_step_cost * self.max_steps
+        if not 0.0 <= gamma < 1.0:
+            raise SettingError(f"gamma must be in [0, 1) [per agent step], got {gamma!r}")
+        k, n = self.action_repeat, self.max_steps // self.action_repeat
+        return k * self.max_step_cost * (1.0 - gamma**n) / (1.0 - gamma)
+
+    @property
+    def penalty(self) -> float:
+        """P as applied [reward units]: 0 for the paper's reward, else ``terminal_penalty`` or
+        its derived default 2·c_max·max_steps."""
+        if self.reward == "paper":
+            return 0.0
+        if self.terminal_penalty is not None:
+            return self.terminal_penalty
+        return PENALTY_MARGIN * self.terminal_penalty_bound()
+
+
+def discount(horizon: float, step: float = T_CONTROL) -> float:
+    """γ per step of ``step`` seconds for a discount horizon τ_γ = ``horizon`` [s]: γ = exp(−Δt/τ_γ).
+
+    A reward Δ seconds ahead weighs exp(−Δ/τ_γ), whatever the step; 1/(1 − γ) ≈ τ_γ/Δt steps.
+    """
+    for name, value in (("horizon", horizon), ("step", step)):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise SettingError(f"discount: {name} must be a finite time > 0 [s], got {value!r}")
+    return math.exp(-step / horizon)
 
 
 _STATE_ENTRIES = tuple(s.name for s in STATES)  # the first entries of the full observation, measured by name
@@ -261,7 +385,7 @@ class GraspForceEnv(gym.Env):
     def __init__(self, params: GraspParams | dict | None = None, render_mode: str | None = None,
                  **settings: Any) -> None:
         if render_mode is not None:
-            raise ValueError(f"GraspForce-v0 has no render modes, got render_mode={render_mode!r}")
+            raise ValueError(f"GraspForce has no render modes, got render_mode={render_mode!r}")
         self.config = replace(EnvConfig(), **settings)
         nominal_plant = preset(self.config.plant_preset)
         nominal, structure = nominal_plant.params, nominal_plant.options
@@ -279,6 +403,7 @@ class GraspForceEnv(gym.Env):
         high = _bounds(self.config.observation).astype(np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self._keep = observation_mask(self.config.observation)
+        self._penalty = self.config.penalty
         self.reference: Reference | None = None
         self.x = np.zeros(self.sim.nx)
         self.steps = 0
@@ -335,6 +460,12 @@ class GraspForceEnv(gym.Env):
             self._use_plant(self.plants.sample(self.np_random).params)
         else:
             self._use_plant(self.params)
+        if ref is not None and self.config.reward == "penalised" and self.config.terminal_penalty is None:
+            reach = abs(ref.offset) + sum(abs(a) for a in ref.amplitudes)
+            if reach > REFERENCE_ANGLE_BOUND:
+                raise ValueError(f"options['reference'] reaches |θ_ref| = {reach:.4g} rad, beyond the "
+                                 f"{REFERENCE_ANGLE_BOUND} rad the derived terminal penalty is bounded for; "
+                                 "give EnvConfig.terminal_penalty explicitly [reward units]")
         self.reference = ref if ref is not None else sample_reference(self.np_random)
         self.x = equilibrium(self.plant_params, theta_g=float(self.reference(0.0)), options=self.options).x
         if self.config.sensors.name != "ideal":  # after the reference: an ideal env's draws are as before
@@ -353,13 +484,17 @@ class GraspForceEnv(gym.Env):
             raise ValueError(f"action must be [V_1, V_2] in volts, shape (2,), got shape {u.shape}")
         if not np.all(np.isfinite(u)):
             raise ValueError(f"action must be finite voltages [V], got {u.tolist()}")
-        self.x = self.sim.step(self.x, u)  # saturation at ±V_max happens in the model
-        self.steps += 1
-        obs, info = self._signals()
-        reward = -(self.config.lambda_F * abs(info["force_err"]) + self.config.lambda_theta * abs(info["angle_err"]))
-        terminated = (abs(info["force_err"]) > self.config.force_band
-                      or abs(self.x[self._theta_g]) > self.config.jaw_limit)
-        truncated = (not terminated) and self.steps >= self.config.max_steps
+        cfg, cost, terminated = self.config, 0.0, False
+        for _ in range(cfg.action_repeat):  # the action held; the sensors sample every control step
+            self.x = self.sim.step(self.x, u)  # saturation at ±V_max happens in the model
+            self.steps += 1
+            obs, info = self._signals()
+            cost += cfg.lambda_F * abs(info["force_err"]) + cfg.lambda_theta * abs(info["angle_err"])
+            terminated = abs(info["force_err"]) > cfg.force_band or abs(self.x[self._theta_g]) > cfg.jaw_limit
+            if terminated:
+                break
+        reward = -cost - (self._penalty if terminated else 0.0)
+        truncated = (not terminated) and self.steps >= cfg.max_steps
         self._ended = terminated or truncated
         return obs, float(reward), bool(terminated), bool(truncated), info
 
@@ -379,14 +514,20 @@ def _as_params(p: Any, what: str) -> GraspParams:
     raise TypeError(f"{what} must be a GraspParams or a dict of its fields, got {type(p).__name__}")
 
 
-ENV_ID = "GraspForce-v0"
+ENV_V0 = "GraspForce-v0"
+"""The paper's task (``reward="paper"``): for the datasets and policies made with it."""
+ENV_ID = "GraspForce-v1"
+"""The current task: what new collections and training use."""
+ENV_VERSIONS: dict[str, dict[str, Any]] = {ENV_V0: {"reward": "paper"}, ENV_ID: {"reward": "penalised"}}
+"""Each registered id and the settings that make it (the rest are ``EnvConfig``'s defaults)."""
 
 
 def register_envs() -> None:
-    """Register ``GraspForce-v0`` (idempotent). Importing ``model`` does it; so does
-    ``gymnasium.make("grasp_twin.model.env:GraspForce-v0")``, which imports this module first."""
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="grasp_twin.model.env:GraspForceEnv")
+    """Register ``GraspForce-v0`` and ``GraspForce-v1`` (idempotent). Importing ``model`` does it;
+    so does ``gymnasium.make("grasp_twin.model.env:GraspForce-v1")``, which imports this module first."""
+    for env_id, kwargs in ENV_VERSIONS.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point="grasp_twin.model.env:GraspForceEnv", kwargs=dict(kwargs))
 
 
 register_envs()

@@ -1,0 +1,198 @@
+"""GraspForce-v1's terminal penalty on the drop manoeuvre, the paper's reward (v0), action repeat."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from grasp_twin.model.env import (ENV_ID, ENV_V0, REFERENCE_ANGLE_BOUND, EnvConfig, GraspForceEnv, discount)
+from grasp_twin.model.estimator import MeasuredState
+from grasp_twin.model.names import STATE_NAMES
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import Reference, reference_from_seed, sample_reference
+from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.settings import SettingError
+from grasp_twin.oracle.registry import ControllerSpec, make_controller
+
+SEED = 0
+RELEASE = np.array([-24.0, -24.0], np.float32)
+
+
+def _gamma() -> float:
+    """The learning default's discount per 1 ms step (IQLSettings' horizon of 0.1 s)."""
+    from grasp_twin.learning.offline import IQLSettings
+
+    return IQLSettings().gamma
+
+
+def _returns(rewards, gamma):
+    r = np.asarray(rewards)
+    return float(r.sum()), float((gamma ** np.arange(len(r)) * r).sum())
+
+
+def _open_loop(env, action, steps):
+    env.reset(seed=SEED, options={"reference": reference_from_seed(SEED)})
+    rewards = []
+    for _ in range(steps):
+        _, r, term, trunc, _ = env.step(action)
+        rewards.append(r)
+        if term or trunc:
+            break
+    return rewards, term
+
+
+def _closed_loop(env, name):
+    ref = reference_from_seed(SEED)
+    env.reset(seed=SEED, options={"reference": ref})
+    est = MeasuredState(STATE_NAMES, env.measurement.names)
+    x_hat = est.reset(env.measurement)
+    ctrl = make_controller(ControllerSpec(name, {}), GraspParams())
+    ctrl.reset(ref, x_hat.copy())
+    rewards, term, trunc, k = [], False, False, 0
+    while not (term or trunc):
+        a = np.asarray(ctrl.act(x_hat, k), np.float32)
+        _, r, term, trunc, _ = env.step(a)
+        x_hat = est.update(env.measurement, a.astype(float))
+        rewards.append(r)
+        k += 1
+    return rewards, term
+
+
+def test_release_is_the_fastest_drop_and_v1_scores_it_below_holding_where_v0_scores_it_above():
+    gamma = _gamma()
+    paper = GraspForceEnv(reward="paper")
+    # the four ±24 V corners: squeezing (+,+) and releasing (−,−) leave the force band, the
+    # differential ones spin the jaw into its stop; releasing is the fastest (measured: 14 ms)
+    ends = {}
+    for a in ([24, 24], [-24, -24], [24, -24], [-24, 24]):
+        rewards, term = _open_loop(paper, np.array(a, np.float32), 200)
+        assert term
+        ends[tuple(a)] = len(rewards)
+    assert min(ends, key=ends.get) == (-24, -24) and 10 <= ends[(-24, -24)] <= 20
+    drop_v0, _ = _open_loop(paper, RELEASE, 200)
+    drop_v1, _ = _open_loop(GraspForceEnv(), RELEASE, 200)
+    P = EnvConfig().penalty
+    # the same physics; only the terminating step's reward differs, by exactly P
+    assert drop_v1[:-1] == drop_v0[:-1] and drop_v1[-1] == pytest.approx(drop_v0[-1] - P, rel=1e-12)
+    for name in ("hold", "lqr"):
+        v1, term = _closed_loop(GraspForceEnv(), name)
+        v0, _ = _closed_loop(GraspForceEnv(reward="paper"), name)
+        assert not term and len(v1) == 3000 and v1 == v0  # held to the end: the same rewards in both
+        for i in range(2):  # undiscounted, discounted with the learning default γ
+            hold_ret = _returns(v1, gamma)[i]
+            assert _returns(drop_v1, gamma)[i] < hold_ret  # v1: dropping is worse than holding
+            if name == "hold" or i == 0:
+                # v0 (the bug): the drop's −0.16 beats the hold's −280 / −4.8 (discounted) and the
+                # LQR's −1.7 undiscounted (discounted, the LQR's −0.012 already beats it)
+                assert _returns(drop_v0, gamma)[i] > hold_ret
+
+
+def test_the_derived_penalty_scales_with_the_episode_and_bounds_every_finishing_return():
+    gamma = _gamma()
+    c_max = 0.005 * 2.5 + 1.0 * (1.5 + 0.441)  # λ_F·band + λ_θ·(jaw limit + Θ_ref), the defaults
+    for n in (300, 3000):
+        cfg = EnvConfig(max_steps=n)
+        assert cfg.max_step_cost == pytest.approx(c_max, rel=1e-12)
+        assert cfg.terminal_penalty_bound() == pytest.approx(c_max * n) and cfg.penalty == pytest.approx(2 * c_max * n)
+        for g in (0.9, gamma, 0.999, 0.99999):  # the discounted bound never exceeds the undiscounted one
+            assert cfg.terminal_penalty_bound(g) <= cfg.terminal_penalty_bound()
+        assert cfg.terminal_penalty_bound(0.9) == pytest.approx(c_max / 0.1, rel=1e-9)  # → c_max/(1 − γ)
+    # a short episode: dropping scores below the WORST return of any episode that finishes
+    short = GraspForceEnv(max_steps=300)
+    drop, _ = _open_loop(short, RELEASE, 300)
+    worst_finish = -short.config.max_step_cost * 300
+    assert _returns(drop, gamma)[0] < _returns(drop, gamma)[1] < worst_finish
+    held, term = _closed_loop(GraspForceEnv(max_steps=300), "hold")  # the poorest holder: no tracking
+    assert not term and len(held) == 300 and max(-np.array(held)) < short.config.max_step_cost
+    assert _returns(held, gamma)[0] > worst_finish
+
+
+def test_the_reference_family_stays_inside_the_bound_and_a_wider_reference_is_refused():
+    rng = np.random.default_rng(0)
+    reach = [abs(r.offset) + sum(map(abs, r.amplitudes)) for r in (sample_reference(rng) for _ in range(3000))]
+    assert 0.35 < max(reach) <= REFERENCE_ANGLE_BOUND
+    wide = Reference("sin", (0.4, 0.1, 0.02), (0.5, 1.0, 1.5), 0.0, -0.52)
+    with pytest.raises(ValueError, match=r"reaches \|θ_ref\| = 1.04 rad.*terminal_penalty explicitly"):
+        GraspForceEnv().reset(options={"reference": wide})
+    GraspForceEnv(terminal_penalty=1e4).reset(options={"reference": wide})  # stated: accepted
+    GraspForceEnv(reward="paper").reset(options={"reference": wide})
+
+
+def test_an_explicit_penalty_is_what_the_terminating_step_loses():
+    drop_v0, _ = _open_loop(GraspForceEnv(reward="paper"), RELEASE, 200)
+    drop, _ = _open_loop(GraspForceEnv(terminal_penalty=50.0), RELEASE, 200)
+    assert drop[:-1] == drop_v0[:-1] and drop[-1] == pytest.approx(drop_v0[-1] - 50.0, rel=1e-12)
+    none, _ = _open_loop(GraspForceEnv(terminal_penalty=0.0), RELEASE, 200)
+    assert none == drop_v0
+    assert EnvConfig(max_steps=3).penalty == pytest.approx(2 * 1.9535 * 3)
+
+
+def test_both_versions_are_registered_and_v1_passes_check_env():
+    assert ENV_ID == "GraspForce-v1" and ENV_V0 == "GraspForce-v0"
+    v0, v1 = gym.make(ENV_V0).unwrapped, gym.make(ENV_ID).unwrapped
+    assert v0.config.reward == "paper" and v0.config.penalty == 0.0 and v0.config.action_repeat == 1
+    assert v1.config == EnvConfig() and v1.config.penalty > 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.filterwarnings("ignore", message=".*recommend using a symmetric and normalized space.*")
+        check_env(v1)
+        check_env(gym.make(ENV_ID, action_repeat=3, max_steps=30).unwrapped)
+
+
+@pytest.mark.parametrize("sensors", [SensorSpec(), SensorSpec("realistic", "proximal")])
+def test_action_repeat_holds_the_action_and_sums_the_costs(sensors):
+    k, obs_kind = 4, "full" if sensors.channels == "all" else "proximal"
+    fine = GraspForceEnv(max_steps=40, sensors=sensors, observation=obs_kind)
+    coarse = GraspForceEnv(max_steps=40, action_repeat=k, sensors=sensors, observation=obs_kind)
+    assert coarse.config.agent_step == pytest.approx(4e-3)
+    o1, _ = fine.reset(seed=7)
+    o2, _ = coarse.reset(seed=7)
+    assert np.array_equal(o1, o2)
+    rng = np.random.default_rng(1)
+    for j in range(10):
+        a = (rng.uniform(-3, 3, 2) + 3.0).astype(np.float32)
+        outs = [fine.step(a) for _ in range(k)]
+        obs, r, term, trunc, info = coarse.step(a)
+        # the sensors sampled every ms (noise and delay line alike): the same last observation
+        assert np.array_equal(obs, outs[-1][0]) and np.array_equal(coarse.x, fine.x)
+        assert r == pytest.approx(sum(o[1] for o in outs), rel=1e-12) and info == outs[-1][4]
+        assert trunc == (j == 9) and not term
+    assert coarse.steps == 40
+
+
+def test_action_repeat_ends_at_the_control_step_that_terminates():
+    fine, _ = _open_loop(GraspForceEnv(), RELEASE, 200)
+    env = GraspForceEnv(action_repeat=5)
+    coarse, term = _open_loop(env, RELEASE, 200)
+    assert term and env.steps == len(fine) == 14 and len(coarse) == 3  # 5 + 5 + 4 control steps
+    assert sum(coarse) == pytest.approx(sum(fine), rel=1e-12)  # the penalty once, at the end
+
+
+def test_discount_per_unit_time():
+    assert discount(0.1) == pytest.approx(np.exp(-0.01)) and discount(0.1, 5e-3) == pytest.approx(np.exp(-0.05))
+    assert discount(0.1, 5e-3) == pytest.approx(discount(0.1) ** 5)  # the same horizon at any step
+    assert _gamma() == pytest.approx(0.99005, abs=1e-5)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"action_repeat": 0}, r"EnvConfig.action_repeat must be ≥ 1 \[control steps\], got 0"),
+    ({"action_repeat": 7}, r"max_steps \(3000 control steps\) must be a multiple of action_repeat \(7 control"),
+    ({"terminal_penalty": -1.0}, r"EnvConfig.terminal_penalty must be ≥ 0 \[reward units\], got -1.0"),
+    ({"terminal_penalty": float("inf")}, r"EnvConfig.terminal_penalty must be finite \[reward units\]"),
+    ({"reward": "paper", "terminal_penalty": 5.0}, r"terminal_penalty \(5.0 reward units\) needs reward='penalised'"),
+    ({"reward": "sparse"}, r"EnvConfig.reward must be one of 'penalised', 'paper', got 'sparse'"),
+])
+def test_bad_reward_settings_are_refused(kwargs, match):
+    with pytest.raises(SettingError, match=match):
+        EnvConfig(**kwargs)
+
+
+def test_bad_discounts_are_refused():
+    with pytest.raises(SettingError, match=r"horizon must be a finite time > 0 \[s\], got 0"):
+        discount(0)
+    with pytest.raises(SettingError, match=r"step must be a finite time > 0 \[s\], got -0.001"):
+        discount(0.1, -1e-3)
+    with pytest.raises(SettingError, match=r"gamma must be in \[0, 1\) \[per agent step\], got 1.0"):
+        EnvConfig().terminal_penalty_bound(1.0)
