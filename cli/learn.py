@@ -68,7 +68,7 @@ def collect(
     settings: SetOpt = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
-    """Record oracle episodes in GraspForce-v0 into a Minari dataset; rerun the same command to resume.
+    """Record oracle episodes in GraspForce-v1 into a Minari dataset; rerun the same command to resume.
 
     Refused (exit 2) for a malformed id, an id being collected by another process, or an id
     whose episodes were recorded with other settings."""

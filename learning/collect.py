@@ -1,4 +1,4 @@
-"""Oracle episodes in ``GraspForce-v0``, recorded into a Minari dataset, resumably.
+"""Oracle episodes in ``GraspForce-v1`` (``model.env.ENV_ID``), recorded into a Minari dataset, resumably.
 
 Each episode is one unit of work: reference seed s → the env reset with that reference,
 the oracle acting on the env's state every step, and the whole episode (observations,

@@ -9,11 +9,21 @@ also terminated (d3rlpy refuses a step that is both); :func:`check_alignment` ve
 Scalers: observations standardised with mean and std computed by NumPy (d3rlpy's own fit
 loops in Python per transition); actions min-max scaled with the actuator bounds ±V_max.
 
-Discount γ = 0.99: at 1 kHz an effective horizon of 1/(1 − γ) = 100 steps is 0.1 s — long
-against the plant's fast dynamics (electrical 0.1 ms, motors 5 ms, the jaw's ring-down
-4 ms) and the oracles' 5 ms look-ahead, short against the 3 s episode, and the reward is
-dense (every step), so nothing delayed needs a longer horizon. γ = 0.999 (1 s) would make
-the targets ten times larger and slower to learn for no signal the task needs.
+Discount by time, not by step: ``IQLSettings.discount_horizon`` τ_γ [s] gives γ = exp(−Δt/τ_γ) per
+transition of Δt (:func:`grasp_twin.model.env.discount`); the datasets record every control
+step, so Δt = 1 ms. τ_γ = 0.1 s (γ = 0.99005, the paper's 0.99 to 5·10⁻⁵): long against the
+plant's fast dynamics (electrical 0.1 ms, motors 5 ms, the jaw's ring-down 4 ms) and the
+oracles' 5 ms look-ahead, short against the 3 s episode; the reward is dense (every step),
+so nothing delayed needs a longer horizon, and τ_γ = 1 s would make the targets ten times
+larger. Stating it in seconds keeps the task the same when the agent's step changes
+(``EnvConfig.action_repeat``): γ per step would silently shorten or lengthen the horizon.
+
+n-step returns (``IQLSettings.n_steps`` = n, d3rlpy's ``MultiStepTransitionPicker``): the
+critic's target is Σ_{i<n} γ^i·r_{t+i} + γ^n·V(s_{t+n}) (the episode's end cuts it short),
+so one update carries the value n ms back instead of 1 ms (Q-learning slows as the time
+step shrinks: Tallec et al., arXiv 1901.09732). The n − 1 later actions are the data's (the
+oracle's), which suits IQL, whose critics evaluate the data's policy anyway.
+Measured in the README (Learning: the time scale); the default stays n = 1.
 
 Resuming: every ``checkpoint_every`` updates the model (weights and optimiser states,
 with its configuration and scalers: :mod:`learning.runs`), the update count and the random
@@ -34,6 +44,8 @@ from typing import Any
 
 import numpy as np
 
+from grasp_twin.model.dynamics import T_CONTROL
+from grasp_twin.model.env import discount
 from grasp_twin.model.settings import SettingError, setting, validate
 
 from .datasets import episodes_digest
@@ -63,14 +75,22 @@ class IQLSettings:
     """IQL expectile τ, in (0, 1) (the paper: 0.7) [–]."""
     temperature: float = setting(3.0, "–", min=0.0)
     """IQL advantage temperature β (the paper: 3.0) [–]."""
-    gamma: float = setting(0.99, "–", min=0.0, max=1.0, max_inclusive=False)
-    """Discount per 1 ms step, in (0, 1) (see the module docstring) [–]."""
+    discount_horizon: float = setting(0.1, "s", min=0.0, max=1000.0)
+    """Discount horizon τ_γ [s]: γ = exp(−Δt/τ_γ) per transition of Δt = 1 ms (see the module
+    docstring); the paper's γ = 0.99 is τ_γ ≈ 0.0995 s."""
+    n_steps: int = setting(1, "transitions", min=1, min_inclusive=True, max=100)
+    """Transitions summed into one critic target, the n of n-step returns [transitions of 1 ms]."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layers of actor and critics: ≈ 70k actor parameters, as the paper's 71k."""
     checkpoint_every: int = setting(5000, "updates", min=1, min_inclusive=True)
     """Updates between checkpoints [–]."""
     seed: int = setting(0, "–", min=0, min_inclusive=True)
     """Seed of NumPy's, torch's and Python's generators for this run."""
+
+    @property
+    def gamma(self) -> float:
+        """γ per transition of the datasets (1 ms), from ``discount_horizon`` [–]."""
+        return discount(self.discount_horizon, T_CONTROL)
 
     def __post_init__(self) -> None:
         validate(self)
@@ -111,11 +131,17 @@ def to_mdp_arrays(episodes: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray
             "terminals": np.concatenate(term), "timeouts": np.concatenate(tout)}
 
 
-def make_mdp(arrays: dict[str, np.ndarray]):
-    from d3rlpy.dataset import MDPDataset
+def make_mdp(arrays: dict[str, np.ndarray], n_steps: int = 1, gamma: float | None = None):
+    """The d3rlpy dataset; ``n_steps`` > 1 samples n-step transitions (rewards summed with ``gamma``)."""
+    from d3rlpy.dataset import MDPDataset, MultiStepTransitionPicker
 
+    picker = None
+    if n_steps > 1:
+        if gamma is None:
+            raise ValueError("n-step transitions need the discount gamma [per transition]")
+        picker = MultiStepTransitionPicker(n_steps=n_steps, gamma=gamma)
     return MDPDataset(arrays["observations"], arrays["actions"], arrays["rewards"], arrays["terminals"],
-                      timeouts=arrays["timeouts"])
+                      timeouts=arrays["timeouts"], transition_picker=picker)
 
 
 def check_alignment(episodes: list[dict[str, np.ndarray]], mdp) -> None:
@@ -205,7 +231,7 @@ def train_iql(episodes: list[dict[str, np.ndarray]], settings: IQLSettings, out:
 
     quiet_d3rlpy()
     arrays = to_mdp_arrays(episodes)
-    mdp = make_mdp(arrays)
+    mdp = make_mdp(arrays, settings.n_steps, settings.gamma)
     check_alignment(episodes, mdp)
     ckpt = out / "checkpoint.pt"
     record = {"kind": "iql", "settings": asdict(settings), "v_max": v_max,

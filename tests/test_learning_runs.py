@@ -52,8 +52,12 @@ def test_settings_records_refuse_wrong_types_and_ranges():
         IQLSettings(updates=0)
     with pytest.raises(SettingError, match="IQLSettings.hidden"):
         IQLSettings(hidden=(256, -1))
-    with pytest.raises(SettingError, match="IQLSettings.gamma"):
-        IQLSettings(gamma=1.0)
+    with pytest.raises(SettingError, match=r"IQLSettings.discount_horizon must be > 0 \[s\], got 0.0"):
+        IQLSettings(discount_horizon=0.0)
+    with pytest.raises(SettingError, match=r"IQLSettings.n_steps must be ≥ 1 \[transitions\], got 0"):
+        IQLSettings(n_steps=0)
+    with pytest.raises(TypeError, match="gamma"):  # the discount is set by its horizon in seconds
+        IQLSettings(gamma=0.99)
     with pytest.raises(SettingError, match=r"TD3Settings.steps must be ≥ 1 \[env steps\], got -1"):
         TD3Settings(steps=-1)
     with pytest.raises(SettingError, match="TD3Settings.batch_size must be an integer"):
