@@ -500,7 +500,8 @@ class GraspForceEnv(gym.Env):
 
     def settings(self) -> dict[str, Any]:
         """Everything that defines this env, for dataset metadata and model cards."""
-        out = {"params": self.params.to_dict(), "config": asdict(self.config)}
+        out = {"params": self.params.to_dict(), "config": asdict(self.config),
+               "terminal_penalty": self.config.penalty}  # P as applied (the config may say None: derived)
         if self.plants is not None:  # the episodes' plants are drawn: record the law they come from
             out["plant_distribution"] = self.plants.describe()
         return out

@@ -127,6 +127,9 @@ def test_an_explicit_penalty_is_what_the_terminating_step_loses():
     none, _ = _open_loop(GraspForceEnv(terminal_penalty=0.0), RELEASE, 200)
     assert none == drop_v0
     assert EnvConfig(max_steps=3).penalty == pytest.approx(2 * 1.9535 * 3)
+    # recorded as applied, for dataset metadata and cards
+    assert GraspForceEnv(max_steps=3).settings()["terminal_penalty"] == pytest.approx(2 * 1.9535 * 3)
+    assert GraspForceEnv(reward="paper").settings()["terminal_penalty"] == 0.0
 
 
 def test_both_versions_are_registered_and_v1_passes_check_env():
