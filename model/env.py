@@ -307,7 +307,7 @@ def discount(horizon: float, step: float = T_CONTROL) -> float:
     A reward Δ seconds ahead weighs exp(−Δ/τ_γ), whatever the step; 1/(1 − γ) ≈ τ_γ/Δt steps.
     """
     for name, value in (("horizon", horizon), ("step", step)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
             raise SettingError(f"discount: {name} must be a finite time > 0 [s], got {value!r}")
     return math.exp(-step / horizon)
 

@@ -195,6 +195,8 @@ def test_bad_reward_settings_are_refused(kwargs, match):
 def test_bad_discounts_are_refused():
     with pytest.raises(SettingError, match=r"horizon must be a finite time > 0 \[s\], got 0"):
         discount(0)
+    with pytest.raises(SettingError, match=r"horizon must be a finite time > 0 \[s\], got True"):
+        discount(True)
     with pytest.raises(SettingError, match=r"step must be a finite time > 0 \[s\], got -0.001"):
         discount(0.1, -1e-3)
     with pytest.raises(SettingError, match=r"gamma must be in \[0, 1\) \[per agent step\], got 1.0"):
