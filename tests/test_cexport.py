@@ -13,7 +13,7 @@ torch = pytest.importorskip("torch")
 
 from grasp_twin.cli.main import app  # noqa: E402
 from grasp_twin.learning.cexport import (C_NAME, H_NAME, CExportError, actor_net, build_library,  # noqa: E402
-                                         c_sources, check_c, check_observations)
+                                         c_sources, check_c, check_observations, export_c)
 from grasp_twin.learning.policy import SHIPPED  # noqa: E402
 from grasp_twin.model.env import observation_labels  # noqa: E402
 
@@ -83,16 +83,22 @@ int main(void) {{
 
 
 @pytest.mark.parametrize("folder", POLICIES, ids=[p.name for p in POLICIES])
-def test_each_shipped_policy_carries_its_current_c_export_equal_to_torchscript(folder):
+def test_each_shipped_policy_exports_to_c_equal_to_torchscript(folder, tmp_path):
+    # the C of a shipped policy is generated, not committed (1 MB of source): export-c on a copy writes it,
+    # lists it in the card, and it computes what the committed weights compute
     card = json.loads((folder / "card.json").read_text())
-    assert card["files"]["c_source"] == C_NAME and card["files"]["c_header"] == H_NAME
-    net = torch.jit.load(str(folder / "policy.pt"))
-    # the committed files are what the generator writes from the committed weights (not stale)
+    assert "c_source" not in card["files"] and "export-c" in card["c_export"]
+    pol = tmp_path / folder.name
+    shutil.copytree(folder, pol)
+    new = export_c(pol)
+    assert new["files"]["c_source"] == C_NAME and new["files"]["c_header"] == H_NAME
+    net = torch.jit.load(str(pol / "policy.pt"))
     src, hdr = c_sources(actor_net(net), observation_labels(card.get("observation", "full")), card.get("stage", ""))
-    assert (folder / C_NAME).read_text() == src and (folder / H_NAME).read_text() == hdr
-    c = build_library(src, hdr)
-    diff = check_c(c, net, check_observations(actor_net(net), 8192, seed=3))
-    assert diff < 1e-4 and card["export_check"]["c_max_diff_V"] < 1e-4
+    assert (pol / C_NAME).read_text() == src and (pol / H_NAME).read_text() == hdr
+    diff = check_c(build_library(src, hdr), net, check_observations(actor_net(net), 8192, seed=3))
+    assert diff < 1e-4 and new["export_check"]["c_max_diff_V"] < 1e-4
+    # the card's committed figure is what this export measures (same generator, same checks)
+    assert new["export_check"]["c_max_diff_V"] == card["export_check"]["c_max_diff_V"]
 
 
 def test_bench_policy_json_has_every_runtime_and_the_mlps_size():
@@ -107,7 +113,8 @@ def test_bench_policy_json_has_every_runtime_and_the_mlps_size():
     assert out["baseline"] == "torchscript"
     # (256, 256) on 12 inputs and 2 outputs: 2·(12·256 + 256·256 + 256·2) = 138240 FLOP, the "~140 kFLOP"
     assert out["parameters"] == 69634 and out["flops"]["linear"] == 138240
-    assert out["c_check"]["source"] == C_NAME and out["c_check"]["max_diff_V"] < 1e-4
+    # the shipped folder carries no C (generated on demand): the bench generates it from policy.pt
+    assert out["c_check"]["source"] == "generated from policy.pt" and out["c_check"]["max_diff_V"] < 1e-4
 
 
 def test_bad_policy_files_are_refused_with_their_path(tmp_path):
@@ -117,6 +124,7 @@ def test_bad_policy_files_are_refused_with_their_path(tmp_path):
     _refused(["bench", "policy", "--policy", str(tmp_path / "nowhere")], "--policy", "no TorchScript policy")
     pol = tmp_path / "p"
     shutil.copytree(SHIPPED, pol)
+    export_c(pol)  # the card now lists the C export, which the bench then compiles and checks
     (pol / C_NAME).write_text("this is not C\n")
     _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"], f"{pol / C_NAME} does not compile")
     # valid C of another policy: one bias changed in its last digits
