@@ -38,7 +38,7 @@ from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import setting, validate
 
 from .offline import _rng_state, _set_rng_state, dataset_record, quiet_d3rlpy
-from .runs import check_record, load_learner, save_learner
+from .runs import check_record, generator_state, load_learner, save_learner, set_generator_state
 
 ONLINE_SEED_BASE = 10_000  # online episodes' references; collection uses 0…, evaluation 1000…
 SELECTION_SEEDS = (900, 901, 902)  # model selection during fine-tuning, held out from both
@@ -239,12 +239,8 @@ def _save_td3(td3, buffer, n_offline: int, path: Path, state: dict[str, Any], rn
     online = [{"observations": torch.from_numpy(np.asarray(e.observations)),
                "actions": torch.from_numpy(np.asarray(e.actions)), "rewards": torch.from_numpy(np.asarray(e.rewards)),
                "terminated": bool(e.terminated)} for e in buffer.episodes[n_offline:]]
-    bits = rng.bit_generator.state
-    explore = {"bit_generator": bits["bit_generator"], "state": str(bits["state"]["state"]),
-               "inc": str(bits["state"]["inc"]), "has_uint32": int(bits["has_uint32"]),
-               "uinteger": int(bits["uinteger"])}  # 128-bit integers as text
-    save_learner(td3, path, grad_step=int(td3.grad_step), online=online, rng=_rng_state(), explore_rng=explore,
-                 state=state)
+    save_learner(td3, path, grad_step=int(td3.grad_step), online=online, rng=_rng_state(),
+                 explore_rng=generator_state(rng), state=state)
 
 
 def _load_td3(path: Path, offline_buffer, rng: np.random.Generator):
@@ -258,8 +254,5 @@ def _load_td3(path: Path, offline_buffer, rng: np.random.Generator):
                       rewards=e["rewards"].numpy(), terminated=e["terminated"]) for e in payload["online"]]
     buffer = ReplayBuffer(InfiniteBuffer(), episodes=list(offline_buffer.episodes) + online)
     _set_rng_state(payload["rng"])
-    ex = payload["explore_rng"]
-    rng.bit_generator.state = {"bit_generator": ex["bit_generator"],
-                               "state": {"state": int(ex["state"]), "inc": int(ex["inc"])},
-                               "has_uint32": ex["has_uint32"], "uinteger": ex["uinteger"]}
+    set_generator_state(rng, payload["explore_rng"])
     return td3, buffer, payload["state"]

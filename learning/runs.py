@@ -79,6 +79,22 @@ def load_learner(path: Path) -> tuple[Any, dict[str, Any]]:
     return algo, {k: v for k, v in payload.items() if k not in ("format", "config", "modules")}
 
 
+def generator_state(rng) -> dict[str, Any]:
+    """A NumPy PCG64 generator's state as plain values for a weights-only file (its
+    128-bit integers as text)."""
+    bits = rng.bit_generator.state
+    return {"bit_generator": bits["bit_generator"], "state": str(bits["state"]["state"]),
+            "inc": str(bits["state"]["inc"]), "has_uint32": int(bits["has_uint32"]),
+            "uinteger": int(bits["uinteger"])}
+
+
+def set_generator_state(rng, saved: dict[str, Any]) -> None:
+    """Restore a state from :func:`generator_state` into ``rng``."""
+    rng.bit_generator.state = {"bit_generator": saved["bit_generator"],
+                               "state": {"state": int(saved["state"]), "inc": int(saved["inc"])},
+                               "has_uint32": saved["has_uint32"], "uinteger": saved["uinteger"]}
+
+
 # --- run records ------------------------------------------------------------------------
 def check_record(folder: Path, record: dict[str, Any], resuming: bool) -> None:
     """Write ``folder/run.json``, or, when ``resuming``, refuse a record that differs from the stored one."""
