@@ -161,12 +161,17 @@ def train_td3_cmd(
     steps: Annotated[int | None, typer.Option(help="Environment steps (default: the paper's 2·10⁵).")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/td3/<IQL folder name>).")] = None,
     settings: SetOpt = None,
+    library: Annotated[str, typer.Option(help="d3rlpy | sb3 (stable-baselines3): the TD3 implementation.")] = "d3rlpy",
 ) -> None:
     """Online TD3 from the IQL model (actor, critics, targets, scalers); rerun to resume (same settings)."""
     from grasp_twin.learning.online import TD3Settings, train_td3
     from grasp_twin.learning.runs import RunError, load_run
     from grasp_twin.model.atomic import write_json_atomic
 
+    if library not in ("d3rlpy", "sb3"):
+        _fail(f"unknown library {library!r}; choose d3rlpy or sb3", "--library")
+    if library == "sb3":
+        from grasp_twin.learning.sb3 import train_sb3 as train_td3  # same arguments, files and result keys
     s = _make(TD3Settings, _overrides(TD3Settings, settings) | ({"steps": steps} if steps is not None else {}),
               "--steps/--set")
     try:
@@ -185,7 +190,7 @@ def train_td3_cmd(
         _fail(str(exc), "--out")
     res.pop("algo")
     write_json_atomic(folder / "result.json", res, default=str)
-    console.print(f"TD3: {res['steps']} env steps ({res['env_steps_per_s'] or 0:.0f}/s); transfer check "
+    console.print(f"TD3 ({library}): {res['steps']} env steps ({res['env_steps_per_s'] or 0:.0f}/s); transfer check "
                   f"{res['transfer']}; best {res['best']} → {folder}")
 
 
@@ -243,4 +248,49 @@ def bench_policy_cmd(
         table.add_column(escape(col), justify="right")
     for name, r in res["runtimes"].items():
         table.add_row(name, f"{r['p50_ms']:.4f}", f"{r['p99_ms']:.4f}")
+    console.print(table)
+
+
+@bench_app.command("online")
+def bench_online_cmd(
+    init: Annotated[Path, typer.Option(help="IQL run folder (its checkpoint.pt).")],
+    steps: Annotated[int, typer.Option(help="Environment steps of each library's run.")] = 2000,
+    out: Annotated[Path, typer.Option(help="Folder of the two runs (d3rlpy/, sb3/); rerun to resume.")] = Path(
+        "runs/bench-online"),
+    updates: Annotated[int, typer.Option(min=1, help="Updates timed per library.")] = 200,
+    settings: SetOpt = None,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """TD3 on d3rlpy against TD3 on stable-baselines3 from the same IQL start and budget:
+    updates/s, env steps/s, and the best model on the selection references."""
+    from grasp_twin.learning.bench import bench_online
+    from grasp_twin.learning.online import TD3Settings
+    from grasp_twin.learning.runs import RunError, load_run
+    from grasp_twin.model.atomic import write_json_atomic
+
+    s = _make(TD3Settings, _overrides(TD3Settings, settings) | {"steps": steps}, "--steps/--set")
+    try:
+        iql = load_run(init, kind="iql")
+    except RunError as exc:
+        _fail(str(exc), "--init")
+    eps, ident = _dataset(iql.dataset["id"], "--init (its dataset)")
+    _writable(out, "--out")
+    try:
+        res = bench_online(iql.algo, eps, s, out, updates, dataset_id=ident["id"],
+                           init={"iql_run": str(init.resolve()), "iql_record": iql.record})
+    except RunError as exc:
+        _fail(str(exc), "--out")
+    write_json_atomic(out / "bench.json", res)
+    if as_json:
+        _emit_json(res)
+        return
+    table = Table(title=escape(f"TD3 online, {s.steps} env steps, batch {s.batch_size}, one thread; best model on "
+                               f"the selection references {res['selection_seeds']}, {s.eval_steps} steps"))
+    for col in ("library", "updates/s", "env steps/s", "best step", "return", "angle err [%]",
+                "force err mean [%]", "force err max [N]", "grasp kept"):
+        table.add_column(escape(col), justify="right")
+    for name, r in res["libraries"].items():
+        table.add_row(name, f"{r['updates_per_s']:.1f}", f"{r['env_steps_per_s'] or 0:.1f}", str(r["best_step"]),
+                      f"{r['selection_return']:.4f}", f"{r['angle_err_pct']:.3f}", f"{r['force_err_mean_pct']:.4f}",
+                      f"{r['force_err_max_N']:.4f}", "yes" if r["all_survived"] else "no")
     console.print(table)
