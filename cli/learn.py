@@ -161,19 +161,26 @@ def train_td3_cmd(
     steps: Annotated[int | None, typer.Option(help="Environment steps (default: the paper's 2·10⁵).")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/td3/<IQL folder name>).")] = None,
     settings: SetOpt = None,
-    library: Annotated[str, typer.Option(help="d3rlpy | sb3 (stable-baselines3): the TD3 implementation.")] = "d3rlpy",
+    # sb3 by default: 1.6-2.3x the updates/s of d3rlpy at batch 1024, same selected model (README, Learning)
+    library: Annotated[str, typer.Option(help="sb3 (stable-baselines3) | d3rlpy: the TD3 implementation.")] = "sb3",
 ) -> None:
     """Online TD3 from the IQL model (actor, critics, targets, scalers); rerun to resume (same settings)."""
     from grasp_twin.learning.online import TD3Settings, train_td3
     from grasp_twin.learning.runs import RunError, load_run
     from grasp_twin.model.atomic import write_json_atomic
 
-    if library not in ("d3rlpy", "sb3"):
-        _fail(f"unknown library {library!r}; choose d3rlpy or sb3", "--library")
-    if library == "sb3":
-        from grasp_twin.learning.sb3 import train_sb3 as train_td3  # same arguments, files and result keys
+    if library not in ("sb3", "d3rlpy"):
+        _fail(f"unknown library {library!r}; choose sb3 or d3rlpy", "--library")
     s = _make(TD3Settings, _overrides(TD3Settings, settings) | ({"steps": steps} if steps is not None else {}),
               "--steps/--set")
+    if library == "sb3":
+        from grasp_twin.learning.sb3 import check_implemented
+        from grasp_twin.learning.sb3 import train_sb3 as train_td3  # same arguments, files and result keys
+
+        try:
+            check_implemented(s)
+        except ValueError as exc:
+            _fail(str(exc), "--set")
     try:
         iql = load_run(init, kind="iql")
     except RunError as exc:
@@ -269,6 +276,12 @@ def bench_online_cmd(
     from grasp_twin.model.atomic import write_json_atomic
 
     s = _make(TD3Settings, _overrides(TD3Settings, settings) | {"steps": steps}, "--steps/--set")
+    from grasp_twin.learning.sb3 import check_implemented
+
+    try:
+        check_implemented(s)
+    except ValueError as exc:
+        _fail(str(exc), "--set")
     try:
         iql = load_run(init, kind="iql")
     except RunError as exc:

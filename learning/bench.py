@@ -1,4 +1,5 @@
-"""Inference latency of an exported policy: batch 1, one thread, per runtime."""
+"""Benchmarks of the learning stage: inference latency of an exported policy (batch 1, one thread, per
+runtime), and the online stage on each TD3 library from the same start."""
 
 from __future__ import annotations
 

@@ -55,7 +55,10 @@ from .offline import _rng_state, _set_rng_state, dataset_record, quiet_d3rlpy
 from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, TD3Settings, _better, make_td3, rollout_policy
 from .runs import check_record, generator_state, save_learner, set_generator_state
 
-LIBRARIES = ("d3rlpy", "sb3")
+LIBRARIES = ("sb3", "d3rlpy")
+# the TD3Settings fields this loop implements; a field added for a d3rlpy-only remedy is refused when set
+IMPLEMENTED = frozenset({"steps", "batch_size", "learning_rate", "target_noise", "target_clip", "exploration_std",
+                         "episode_steps", "warmup", "eval_every", "eval_steps", "seed"})
 CHECKPOINT_FORMAT = 1
 _BUFFER = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
@@ -109,6 +112,22 @@ class ScaledEnv(gym.Wrapper):
     def step(self, action):
         obs, r, term, trunc, info = self.env.step(self.action(action))
         return self.observation(obs), r, term, trunc, info
+
+
+def check_implemented(settings: TD3Settings) -> None:
+    """Refuse settings this loop would ignore: any field outside :data:`IMPLEMENTED` that is
+    not at its default (a remedy implemented for d3rlpy only)."""
+    from dataclasses import MISSING, fields
+
+    from grasp_twin.model.settings import SettingError
+
+    for f in fields(settings):
+        default = f.default if f.default is not MISSING else (
+            f.default_factory() if f.default_factory is not MISSING else MISSING)
+        value = getattr(settings, f.name)
+        if f.name not in IMPLEMENTED and value != default:
+            raise SettingError(f"{type(settings).__name__}.{f.name} = {value!r} is not implemented on "
+                               "stable-baselines3 (the sb3 library runs plain TD3); use the d3rlpy library")
 
 
 # --- architecture and transfer ---------------------------------------------------------
@@ -322,6 +341,7 @@ def train_sb3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
     learner), same result keys; ``"algo"`` is the SB3 model at the end of this call."""
     import torch
 
+    check_implemented(settings)
     quiet_d3rlpy()
     torch.set_num_threads(1)
     p = params if params is not None else GraspParams()

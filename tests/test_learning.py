@@ -45,8 +45,10 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
     _ok(["train", "td3", "--init", str(iql_dir), "--steps", "60", "--out", str(td3_dir), "--set", "batch_size=64",
          "--set", "episode_steps=30", "--set", "eval_every=30", "--set", "eval_steps=20"])
     res = json.loads((td3_dir / "result.json").read_text())
-    assert res["steps"] == 60 and res["transfer"] == {"max_action_diff_V": 0.0, "max_q_diff": 0.0,
-                                                      "max_target_action_diff": 0.0, "max_target_q_diff": 0.0}
+    assert json.loads((td3_dir / "run.json").read_text())["library"] == "sb3"  # the default
+    assert res["steps"] == 60 and res["transfer"] == {"max_observation_diff": 0.0, "max_action_diff_V": 0.0,
+                                                      "max_q_diff": 0.0, "max_target_action_diff": 0.0,
+                                                      "max_target_q_diff": 0.0}
     assert [e["step"] for e in res["evals"]] == [0, 30, 60]  # the transferred policy is evaluated first
     assert res["best"] in res["evals"]
     _ok(["export", "--run", str(td3_dir), "--out", str(pol), "--eval-seeds", "1000:1001", "--eval-steps", "20"])

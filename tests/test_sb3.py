@@ -158,5 +158,45 @@ def test_an_interrupted_sb3_run_ends_equal_and_its_folder_reads_as_a_td3_run(tmp
 def test_train_td3_refuses_an_unknown_library():
     res = CliRunner().invoke(app, ["train", "td3", "--init", "nowhere", "--library", "jax"])
     assert res.exit_code == 2
-    assert "--library: unknown library 'jax'; choose d3rlpy or sb3" in res.output
+    assert "--library: unknown library 'jax'; choose sb3 or d3rlpy" in res.output
     assert len(res.output.strip().splitlines()) == 1
+
+
+def test_sb3_refuses_a_setting_its_loop_does_not_implement():
+    from dataclasses import dataclass
+
+    from grasp_twin.learning.sb3 import check_implemented
+    from grasp_twin.model.settings import SettingError
+
+    @dataclass(frozen=True)
+    class WithRemedy(TD3Settings):  # a field another method adds to the d3rlpy loop
+        bc_weight: float = 0.0
+
+    check_implemented(WithRemedy(steps=5, exploration_std=0.2))  # every field it has, and the new one at its default
+    with pytest.raises(SettingError, match=r"WithRemedy.bc_weight = 2.5 is not implemented on stable-baselines3"):
+        check_implemented(WithRemedy(bc_weight=2.5))
+
+
+def test_bench_online_runs_both_libraries_from_the_same_start(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    runner = CliRunner()
+
+    def ok(args):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 0, res.output + repr(res.exception)
+        return res.stdout
+
+    ok(["collect", "--oracle", "pid", "--episodes", "2", "--steps", "30", "--out", "grasp/b-v0", "--workers", "1"])
+    ok(["train", "iql", "--dataset", "grasp/b-v0", "--updates", "10", "--out", str(tmp_path / "iql"),
+        "--set", "batch_size=16", "--set", "checkpoint_every=5"])
+    res = json.loads(ok(["bench", "online", "--init", str(tmp_path / "iql"), "--steps", "20", "--updates", "3",
+                         "--out", str(tmp_path / "b"), "--json", "--set", "batch_size=16", "--set", "episode_steps=10",
+                         "--set", "eval_every=10", "--set", "eval_steps=5"]))
+    d3, sb = res["libraries"]["d3rlpy"], res["libraries"]["sb3"]
+    assert [e["step"] for e in d3["evals"]] == [e["step"] for e in sb["evals"]] == [0, 10, 20]
+    # the transferred start acts the same on both libraries, through whole selection episodes
+    assert d3["evals"][0] == sb["evals"][0]
+    assert d3["updates_per_s"] > 0 and sb["updates_per_s"] > 0
+    assert json.loads((tmp_path / "b" / "sb3" / "run.json").read_text())["library"] == "sb3"
+    refused = runner.invoke(app, ["bench", "online", "--init", str(tmp_path / "nowhere")])
+    assert refused.exit_code == 2 and "--init: no run folder at" in refused.output
