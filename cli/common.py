@@ -218,17 +218,14 @@ def check_plant(params, thetas: Sequence[float], where: str = "--params") -> Non
       eigenvalue λ of A needs |1 + λ·Δt| ≤ 1, or the simulation diverges within a few
       substeps (an inductance or inertia too small for the fixed step).
     """
-    from grasp_twin.model.dynamics import DT_SUBSTEP
-    from grasp_twin.model.linearize import linearize
+    from grasp_twin.model.linearize import UnstableSubstep, check_substep_stable
 
-    eq = check_equilibria(params, thetas or [0.0], where)
-    lam = np.linalg.eigvals(np.asarray(linearize(params, eq.x, eq.u).A))
-    gain = np.abs(1.0 + lam * DT_SUBSTEP)
-    i = int(np.argmax(gain))
-    if gain[i] > 1.0 + 1e-9:
-        fail(f"the {DT_SUBSTEP * 1e6:g} µs explicit-Euler plant is unstable with these parameters: the linearised "
-             f"mode λ = {lam[i].real:.4g}{lam[i].imag:+.4g}j 1/s gives |1 + λ·Δt| = {gain[i]:.3g} > 1 "
-             "(an inductance L [H] or inertia [kg·m²] too small for the step?)", where)
+    starts = list(thetas) or [0.0]
+    check_equilibria(params, starts, where)
+    try:
+        check_substep_stable(params, theta_g=float(starts[-1]))
+    except UnstableSubstep as exc:
+        fail(str(exc), where)
 
 
 @contextmanager

@@ -60,6 +60,39 @@ def linearize(params: GraspParams | None = None, x: np.ndarray | None = None, u:
                       outputs=[n for n, _ in LINEAR_OUTPUTS], name="grasp_twin")
 
 
+class UnstableSubstep(ValueError):
+    """The fixed 2 µs explicit-Euler substep of the simulators is unstable for a parameter set."""
+
+
+def substep_stability(params: GraspParams | None = None, theta_g: float = 0.0,
+                      options: ModelOptions | None = None) -> tuple[float, complex]:
+    """max |1 + λ·Δt| over the linearised modes λ [1/s] at the equilibrium holding F_ref at
+    ``theta_g`` [rad], with Δt the simulators' substep, and the λ that attains it.
+
+    Explicit Euler is stable on a mode only if |1 + λ·Δt| ≤ 1: above it the simulation
+    diverges within a few substeps (an inductance or inertia too small for the fixed step).
+    """
+    from .dynamics import DT_SUBSTEP
+
+    lam = np.linalg.eigvals(np.asarray(linearize(params, theta_g=theta_g, options=options).A))
+    gain = np.abs(1.0 + lam * DT_SUBSTEP)
+    i = int(np.argmax(gain))
+    return float(gain[i]), complex(lam[i])
+
+
+def check_substep_stable(params: GraspParams | None = None, theta_g: float = 0.0,
+                         options: ModelOptions | None = None) -> None:
+    """Raise :class:`UnstableSubstep`, naming the mode, if :func:`substep_stability` exceeds 1."""
+    from .dynamics import DT_SUBSTEP
+
+    gain, lam = substep_stability(params, theta_g, options)
+    if gain > 1.0 + 1e-9:
+        raise UnstableSubstep(
+            f"the {DT_SUBSTEP * 1e6:g} µs explicit-Euler plant is unstable with these parameters: the linearised "
+            f"mode λ = {lam.real:.4g}{lam.imag:+.4g}j 1/s gives |1 + λ·Δt| = {gain:.3g} > 1 "
+            "(an inductance L [H] or inertia [kg·m²] too small for the step?)")
+
+
 @dataclass(frozen=True)
 class Mode:
     eigenvalue: complex

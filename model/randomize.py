@@ -41,6 +41,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .equilibrium import NoEquilibrium, equilibrium
+from .linearize import UnstableSubstep, check_substep_stable
 from .params import GraspParams
 from .plant import Plant
 from .presets import PRESETS, preset
@@ -152,7 +153,9 @@ class PlantDistribution:
         return p.replace(**values)
 
     def sample(self, rng: np.random.Generator) -> Plant:
-        """One plant with a holding equilibrium at every ``check_angles``, drawn from ``rng``."""
+        """One plant with a holding equilibrium at every ``check_angles`` and a stable 2 µs Euler
+        substep there (:func:`model.linearize.check_substep_stable`), drawn from ``rng``; a draw
+        that fails either is drawn again."""
         options = self.nominal.options
         why = ""
         for _ in range(self.max_tries):
@@ -160,12 +163,13 @@ class PlantDistribution:
             try:
                 for theta in self.check_angles:
                     equilibrium(params, theta_g=theta, options=options)
-            except NoEquilibrium as exc:
+                check_substep_stable(params, theta_g=self.check_angles[0], options=options)
+            except (NoEquilibrium, UnstableSubstep) as exc:
                 why = str(exc)
                 continue
             return Plant(params, options)
         raise NoPlant(f"no plant drawn around preset {self.preset!r} at spread scale {self.spread_scale:g} holds "
-                      f"F_ref in {self.max_tries} draws (the last: {why}); lower the spread scale")
+                      f"F_ref on a stable simulation in {self.max_tries} draws (the last: {why}); lower the spread scale")
 
     def plant(self, seed: int, index: int) -> Plant:
         """Plant ``index`` of seed ``seed``: drawn from its own generator ``default_rng((seed, index))``,

@@ -137,3 +137,17 @@ def test_bad_seeds_and_counts_are_refused():
         d.samples(0, 0)
     with pytest.raises(ValueError, match="plant seed must be an integer ≥ 0, got -1"):
         d.plant(-1, 0)
+
+
+def test_draws_whose_euler_substep_is_unstable_are_drawn_again(monkeypatch):
+    # explicit Euler on the electrical pole −R/L needs R·Δt/L ≤ 2: L = R·Δt/2 is the edge, so about
+    # half the draws (L lower or R higher) are unstable, and none of them may be kept
+    from grasp_twin.model.dynamics import DT_SUBSTEP
+    from grasp_twin.model.linearize import substep_stability
+    p0 = GraspParams()
+    monkeypatch.setitem(presets.PRESETS, "edge", (p0.replace(L=p0.R * DT_SUBSTEP / 2), ModelOptions()))
+    kept = PlantDistribution("edge").samples(0, 4)
+    assert all(substep_stability(p.params)[0] <= 1 + 1e-9 for p in kept)
+    monkeypatch.setitem(presets.PRESETS, "stiff", (p0.replace(L=1e-6), ModelOptions()))
+    with pytest.raises(NoPlant, match=r"preset 'stiff'.*in 3 draws.*explicit-Euler plant is unstable"):
+        PlantDistribution("stiff", max_tries=3).plant(0, 0)
