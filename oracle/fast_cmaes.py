@@ -62,14 +62,19 @@ class FastCMAESSettings(CMAESSettings):
     carry: bool = True
     """Keep the search distribution (σ, C, evolution paths) across control steps instead of
     restarting at σ0 each step."""
+    tail_sigma: float | None = setting(24.0, "V", min=0.0)
+    """With ``carry``: the standard deviation of the plan's new last pair of voltages at each
+    step's start [V] (the default spans the ±24 V box: that pair is unknown, and the wider it
+    is searched the better the plan tracked on training references); None: that of the
+    carried search (σ)."""
     try_mean: bool = False
     """After the last generation, evaluate the distribution's mean too and keep it if it beats the
     best candidate (one more rollout per step)."""
-    sigma_min_carry: float = setting(2.0, "V", min=0.0, min_inclusive=True)
+    sigma_min_carry: float = setting(1.0, "V", min=0.0, min_inclusive=True)
     """With ``carry``: the step size each control step starts from is at least this [V]. The
     search must re-explore each step (the horizon moves on): a carried, collapsed σ tracks
-    worse, so by default only C's shape and the paths carry over; the value was chosen on
-    training references (README, "The batched CMA-ES oracle")."""
+    worse, so by default only C's shape and the paths carry over (chosen with ``tail_sigma``
+    on training references: README, "The batched CMA-ES oracle")."""
 
 
 class BatchedCMAES:
@@ -122,11 +127,13 @@ class BatchedCMAES:
         scale = np.maximum(np.trace(self.C, axis1=1, axis2=2) / self.n, 1e-300)
         C = np.zeros_like(self.C)
         C[:, :-2, :-2] = self.C[:, 2:, 2:] / scale[:, None, None]
-        C[:, -2, -2] = C[:, -1, -1] = 1.0
+        self.sigma = np.clip(self.sigma * np.sqrt(scale), s.sigma_min_carry, self.params.V_max)
+        # the new last pair of voltages is unknown: std ``tail_sigma`` [V] (in C's units: / σ)
+        tail = 1.0 if s.tail_sigma is None else (s.tail_sigma / self.sigma) ** 2
+        C[:, -2, -2] = C[:, -1, -1] = tail
         self.C = C
         self.ps = np.concatenate([self.ps[:, 2:], np.zeros((self.E, 2))], axis=1)
         self.pc = np.concatenate([self.pc[:, 2:], np.zeros((self.E, 2))], axis=1)
-        self.sigma = np.clip(self.sigma * np.sqrt(scale), s.sigma_min_carry, self.params.V_max)
 
     def _costs(self, X0: np.ndarray, cand: np.ndarray, refs: np.ndarray,
                params: Sequence[GraspParams] | None) -> np.ndarray:

@@ -68,8 +68,11 @@ class QPMPCSettings:
     """H, control steps planned ahead [control steps]."""
     w_theta: float = setting(1.0, "1/rad", min=0.0, min_inclusive=True)
     """Angle weight [1/rad] (squared in the objective)."""
-    w_F: float = setting(0.01, "1/N", min=0.0, min_inclusive=True)
-    """Force weight [1/N] (squared in the objective)."""
+    w_F: float | None = setting(None, "1/N", min=0.0, min_inclusive=True)
+    """Force weight [1/N] (squared in the objective); None: 0.01 with the sign law, 0.3 with
+    stick-slip (chosen on training references 0–3 × 1000 steps: on stick-slip 0.01 left the
+    force 0.017 % off, 0.3 holds it to 0.0008 % at about the same jaw tracking; on the sign
+    law 0.3 would cost 3.5× the angle error)."""
     rate_weight: float = setting(1e-8, "1/V²", min=0.0, min_inclusive=True)
     """ρ, weight of voltage changes between steps [1/V²]: regularises the QP's Hessian."""
     iterations: int = setting(2, "iterations", min=1, min_inclusive=True)
@@ -96,7 +99,7 @@ class QPMPCSettings:
 
     def __post_init__(self) -> None:
         validate(self)
-        if self.w_theta == 0 and self.w_F == 0:
+        if self.w_theta == 0 and self.w_F == 0:  # None is a positive default
             raise SettingError("QPMPCSettings: w_theta [1/rad] and w_F [1/N] are both 0: the objective has no target")
         if self.rate_weight == 0:
             raise SettingError("QPMPCSettings.rate_weight must be > 0 [1/V²]: it keeps the QP's Hessian "
@@ -116,7 +119,8 @@ class QPMPC:
         y = ca.vertcat(model.named_outputs["F_g"], model.named["theta_g"])  # F_g, θ_g: linear in x
         self._C = np.array(ca.evalf(ca.jacobian(y, model.x)))
         self.nx, self.nu = model.nx, model.nu
-        self._W = np.array([s.w_F, s.w_theta])
+        self.w_F = s.w_F if s.w_F is not None else (0.3 if s.friction == "stick-slip" else 0.01)
+        self._W = np.array([self.w_F, s.w_theta])
         if s.sensitivity in ("tanh", "fd-tanh"):
             self._discrete = SmoothedStep(params, s.smoothing)
         self.fd_step = s.fd_step if s.fd_step is not None else (12.0 if s.friction == "stick-slip" else 4.0)

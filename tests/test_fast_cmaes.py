@@ -54,6 +54,19 @@ def test_tolfun_stops_a_settled_episode_early():
     assert 20 < search.generations_run[0] < 400
 
 
+def test_carry_shifts_the_plan_and_covariance_and_opens_the_new_tail():
+    # after a step: plan and C shifted one control step (two voltages), C's scale moved into σ (≥ the
+    # floor), and the new last pair's standard deviation σ·sqrt(C_ii) is tail_sigma [V]
+    target = np.array([np.linspace(-5, 5, 10)])
+    s = FastCMAESSettings(generations=30, tolfun=0, sigma_min_carry=0.5, tail_sigma=7.0)
+    search = BatchedCMAES(Ellipsoid(target), P, s, 1)
+    search.reset(np.zeros((1, 10)), [0])
+    best = search.solve(np.zeros((1, 1)), np.zeros((1, 2500))).reshape(10)
+    np.testing.assert_array_equal(search.plan[0], np.r_[best[2:], best[-2:]])
+    assert search.sigma[0] >= 0.5
+    np.testing.assert_allclose(search.sigma[0] * np.sqrt(np.diag(search.C[0])[-2:]), 7.0)
+
+
 def test_tracking_is_within_a_factor_of_pycma_on_the_same_references():
     # 2 references × 150 steps, 20 generations each for both (pycma's reference run is the slow part)
     steps, gens = 150, 20
