@@ -1,4 +1,4 @@
-"""``grasp collect``, ``grasp train iql|td3``, ``grasp export`` and ``grasp bench policy``."""
+"""``grasp collect``, ``grasp train iql|td3``, ``grasp study scaling``, ``grasp export`` and ``grasp bench policy``."""
 
 from __future__ import annotations
 
@@ -11,13 +11,15 @@ from rich.markup import escape
 from rich.progress import Progress
 from rich.table import Table
 
-from .common import RayOpt, bench_app, console
+from .common import RayOpt, WorkersOpt, at_least, bench_app, console
 from .common import emit_json as _emit_json
 
 app = typer.Typer()  # this module's commands; grasp_twin.cli.app merges them into `grasp`
 
 train_app = typer.Typer(no_args_is_help=True, help="Offline IQL, then online TD3 (resumable from checkpoints).")
 app.add_typer(train_app, name="train")
+study_app = typer.Typer(no_args_is_help=True, help="Studies of the learning pipeline (resumable; JSON, table, PNG).")
+app.add_typer(study_app, name="study")
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Setting NAME=VALUE (repeatable).")]
 
 
@@ -153,6 +155,82 @@ def train_iql_cmd(
     write_json_atomic(folder / "result.json", res)
     console.print(f"IQL: {res['updates']} updates ({res['updates_this_run']} now, "
                   f"{res['updates_per_s'] or 0:.0f} updates/s) on {res['transitions']} transitions → {folder}")
+
+
+@study_app.command("scaling")
+def study_scaling_cmd(
+    dataset: Annotated[str, typer.Option(help="Minari dataset id; its first N episodes (seed order) train each run.")],
+    episodes: Annotated[str, typer.Option(help="Episode counts N, increasing: a,b,c.")] = "10,30,100",
+    updates: Annotated[str, typer.Option(help="IQL update counts U, increasing: each run's checkpoints.")] = (
+        "5000,20000,50000"),
+    eval_seeds: Annotated[str, typer.Option(help="Held-out references: A:B (seeds A … B−1) or a,b,c.")] = "1000:1020",
+    eval_steps: Annotated[int, typer.Option(callback=at_least(2, "control steps", " (the angle error is a share of "
+                                                              "the reference's stroke)"))] = 3000,
+    out: Annotated[Path | None, typer.Option(help="Study folder (default runs/scaling/DATASET).")] = None,
+    workers: WorkersOpt = None,
+    settings: SetOpt = None,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Held-out quality of offline IQL against the episodes it learns from and its updates: one
+    run per N, evaluated at each U (return, angle and force errors, survival). Writes
+    scaling.json, scaling.md and scaling.png; rerun the same command to resume. The held-out
+    figures are reported only: nothing is chosen by them."""
+    from grasp_twin.analysis.scaling import COLUMNS, scaling_rows, write_scaling_report
+    from grasp_twin.learning.datasets import DatasetError, check_dataset_id
+    from grasp_twin.learning.offline import IQLSettings
+    from grasp_twin.learning.scaling import ScalingSpec, StudyError, load_study_data, parse_grid, run_study
+    from grasp_twin.oracle.evaluate import parse_seeds
+
+    try:
+        grid_n = parse_grid(episodes, "episode counts", "episodes")
+    except StudyError as exc:
+        _fail(str(exc), "--episodes")
+    try:
+        grid_u = parse_grid(updates, "update counts", "updates")
+    except StudyError as exc:
+        _fail(str(exc), "--updates")
+    try:
+        seeds = parse_seeds(eval_seeds)
+    except ValueError as exc:
+        _fail(str(exc), "--eval-seeds")
+    overrides = _overrides(IQLSettings, settings)
+    if "updates" in overrides:
+        _fail("the update counts are given by --updates, not --set updates=…", "--set")
+    iql = _make(IQLSettings, overrides | {"updates": grid_u[-1]})
+    spec = _make(ScalingSpec, {"dataset": dataset, "episodes": grid_n, "updates": grid_u, "eval_seeds": tuple(seeds),
+                               "eval_steps": eval_steps, "iql": iql}, "--episodes/--updates/--eval-seeds")
+    try:
+        check_dataset_id(dataset)
+        data = load_study_data(dataset)
+    except DatasetError as exc:
+        _fail(str(exc), "--dataset")
+    folder = out or Path("runs/scaling") / dataset.replace("/", "__")
+    _writable(folder, "--out")
+
+    def shown(cell: dict[str, Any]) -> None:
+        angle = cell["angle_err_pct"]["mean"]
+        console.print(f"N={cell['episodes']} U={cell['updates']}: held-out angle err "
+                      f"{'–' if angle is None else f'{angle:.4g}'} % of stroke, return {cell['return_mean']:.4g}, "
+                      f"survived {cell['survived']['count']}/{cell['survived']['of']}")
+
+    try:
+        res = run_study(spec, folder, workers, data=data,
+                        on_cell=None if as_json else shown)
+    except StudyError as exc:
+        _fail(str(exc), {"episodes": "--episodes", "eval_seeds": "--eval-seeds"}.get(exc.about, "--out"))
+    files = write_scaling_report(res, folder)
+    if as_json:
+        _emit_json(res)
+        return
+    table = Table(title=escape(f"scaling study on {dataset}: held-out references {eval_seeds}, {eval_steps} steps "
+                               "(reported, not used to choose)"))
+    for name, unit in COLUMNS:
+        table.add_column(escape(f"{name} [{unit}]" if unit != "–" else name), justify="right")
+    for row in scaling_rows(res["cells"]):
+        table.add_row(*row)
+    console.print(table)
+    console.print(f"{len(res['computed_now'])} of {len(res['cells'])} cells computed now; "
+                  f"{folder / 'scaling.json'}, {files['table']}, {files['figure']}")
 
 
 @train_app.command("td3")
