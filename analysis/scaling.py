@@ -51,27 +51,44 @@ def scaling_markdown(result: dict[str, Any]) -> str:
 
 
 def plot_scaling(result: dict[str, Any], path: str | Path) -> Path:
-    """Held-out angle error [% of stroke] and mean return against updates (log x), one line per episode count."""
+    """Held-out angle error [% of stroke] and mean return (as −return on a log axis when every return is
+    negative) against updates (log x), one line per episode count; a red cross marks a cell that
+    lost the grasp on some reference."""
     cells = result["cells"]
+    # every reward is negative: −return on a log axis shows held grasps (≈ 1) beside lost ones (the 10⁴ penalty)
+    cost = all(c["return_mean"] < 0 for c in cells)
     fig, (ax_a, ax_r) = plt.subplots(1, 2, figsize=(11, 4.2))
+    lost_any = False
     for n in dict.fromkeys(c["episodes"] for c in cells):
         rows = sorted((c for c in cells if c["episodes"] == n), key=lambda c: c["updates"])
         u = [c["updates"] for c in rows]
-        lost = sum(c["survived"]["of"] - c["survived"]["count"] for c in rows)
-        label = f"N = {n} episodes" + (f" ({lost} grasps lost)" if lost else "")
-        angle = [c["angle_err_pct"]["mean"] for c in rows]
-        ax_a.plot(u, [float("nan") if a is None else a for a in angle], "o-", label=label)
-        ax_r.plot(u, [c["return_mean"] for c in rows], "o-", label=label)
-    for ax, ylabel in ((ax_a, "angle error, mean [% of stroke]"), (ax_r, "return, mean [–]")):
+        angle = [float("nan") if c["angle_err_pct"]["mean"] is None else c["angle_err_pct"]["mean"] for c in rows]
+        ret = [-c["return_mean"] if cost else c["return_mean"] for c in rows]
+        label = f"N = {n} episodes ({rows[0]['transitions']} transitions)"
+        ax_a.plot(u, angle, "o-", label=label)
+        ax_r.plot(u, ret, "o-", label=label)
+        lost = [i for i, c in enumerate(rows) if c["survived"]["count"] < c["survived"]["of"]]
+        lost_any |= bool(lost)
+        ax_a.plot([u[i] for i in lost], [angle[i] for i in lost], "rx", ms=10, mew=2)
+        ax_r.plot([u[i] for i in lost], [ret[i] for i in lost], "rx", ms=10, mew=2)
+    if lost_any:
+        ax_a.plot([], [], "rx", ms=10, mew=2, label="grasp lost on a reference")
+    grid = sorted({c["updates"] for c in cells})
+    for ax, ylabel in ((ax_a, "angle error, mean [% of stroke]"),
+                       (ax_r, "−return, mean [–] (lower is better)" if cost else "return, mean [–]")):
         ax.set_xscale("log")
+        ax.set_xticks(grid, [f"{g:g}" for g in grid])
+        ax.minorticks_off()
         ax.set_xlabel("IQL updates [–]")
         ax.set_ylabel(ylabel)
         ax.grid(True, which="both", alpha=0.3)
     ax_a.set_yscale("log")
+    if cost:
+        ax_r.set_yscale("log")
     ax_a.legend(fontsize=8)
     study = result["study"]
     fig.suptitle(f"{study['dataset']}: held-out references {study['eval_seeds'][0]}…{study['eval_seeds'][-1]}, "
-                 f"{study['eval_steps']} steps", fontsize=10)
+                 f"{study['eval_steps']} steps (reported, not used to choose)", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
