@@ -175,3 +175,25 @@ def test_bad_input_is_refused_in_one_line_before_any_training(home, no_training,
     assert res.exit_code == 2, res.output + repr(res.exception)
     assert len(lines) == 1 and lines[0].startswith(f"Error: {where}: "), res.stderr
     assert needle in lines[0], lines[0]
+
+
+def test_a_run_killed_between_checkpoints_resumes_from_its_checkpoint_to_the_same_cells(home, monkeypatch):
+    out = home / "killed-mid-run"
+    real = offline.train_iql
+    calls = []
+
+    def killed_at_4(episodes, settings, folder, **kw):  # updates 1…4 of the first segment, then a kill
+        calls.append(kw["stop_after"])
+        real(episodes, settings, folder, **kw | {"stop_after": 4})
+        raise KeyboardInterrupt("killed at update 4 (the checkpoint is at 3)")
+
+    monkeypatch.setattr(offline, "train_iql", killed_at_4)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(_spec(), out, workers=1)
+    assert calls == [5] and not cell_path(out, 1, 5).exists()
+    monkeypatch.setattr(offline, "train_iql", lambda *a, **kw: calls.append(kw["stop_after"]) or real(*a, **kw))
+    res = run_study(_spec(), out, workers=1)
+    assert calls[1] == 2  # continued from the checkpoint at 3 to 5, not from 0
+    assert res["cells"][0]["train"]["updates_this_run"] == 2
+    full = json.loads((home / "full" / "scaling.json").read_text())
+    assert _figures(res["cells"]) == _figures(full["cells"])
