@@ -164,12 +164,14 @@ def study_scaling_cmd(
     updates: Annotated[str, typer.Option(help="IQL update counts U, increasing: each run's checkpoints.")] = (
         "5000,20000,50000"),
     eval_seeds: Annotated[str, typer.Option(help="Held-out references: A:B (seeds A … B−1) or a,b,c.")] = "1000:1020",
-    eval_steps: Annotated[int, typer.Option(callback=at_least(2, "control steps", " (the angle error is a share of "
-                                                              "the reference's stroke)"))] = 3000,
+    eval_steps: Annotated[int, typer.Option(
+        callback=at_least(2, "control steps", " (the angle error is a share of the reference's stroke)"),
+        help="Control steps of 1 ms per held-out reference.")] = 3000,
     out: Annotated[Path | None, typer.Option(help="Study folder (default runs/scaling/DATASET).")] = None,
     workers: WorkersOpt = None,
-    settings: SetOpt = None,
-    as_json: Annotated[bool, typer.Option("--json")] = False,
+    settings: Annotated[list[str] | None, typer.Option(
+        "--set", help="IQL setting NAME=VALUE (repeatable; the update counts come from --updates).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print scaling.json instead of the table.")] = False,
 ) -> None:
     """Held-out quality of offline IQL against the episodes it learns from and its updates: one
     run per N, evaluated at each U (return, angle and force errors, survival). Writes
