@@ -20,9 +20,9 @@ episode's candidates with its own start state and reference: the kernel takes on
 reference per group of sequences).
 
 What cuts generations: ``carry`` keeps σ and C across control steps (C shifted with the
-plan, its scale moved into σ, the new last pair given unit variance; σ raised to at least
-``sigma_min_carry``),
-instead of a restart at σ0; each episode stops on its own ``tolfun`` (the spread of its
+plan, its scale moved into σ, σ raised to at least ``sigma_min_carry``, and the new last
+pair of voltages, which no earlier step planned, searched with standard deviation
+``tail_sigma``) instead of a restart at σ0; each episode stops on its own ``tolfun`` (the spread of its
 best cost over the last ``tolfun_window`` generations and of the current population both
 below ``tolfun``) or after ``generations``.
 
@@ -67,9 +67,6 @@ class FastCMAESSettings(CMAESSettings):
     step's start [V] (the default spans the ±24 V box: that pair is unknown, and the wider it
     is searched the better the plan tracked on training references); None: that of the
     carried search (σ)."""
-    try_mean: bool = False
-    """After the last generation, evaluate the distribution's mean too and keep it if it beats the
-    best candidate (one more rollout per step)."""
     sigma_min_carry: float = setting(1.0, "V", min=0.0, min_inclusive=True)
     """With ``carry``: the step size each control step starts from is at least this [V]. The
     search must re-explore each step (the horizon moves on): a carried, collapsed σ tracks
@@ -224,11 +221,6 @@ class BatchedCMAES:
             if s.tolfun > 0:
                 settled = (np.ptp(hist[idx], axis=1) < s.tolfun) & (np.ptp(f, axis=1) < s.tolfun)
                 running[idx[settled]] = False
-        if s.try_mean and ia.size:  # the final mean is often nearer the optimum than any sample
-            fm = self._costs(X0[ia], m[ia, None, :], refs[ia], _pick(params, ia))[:, 0]
-            self.evaluations[ia] += 1
-            better = fm < best_f[ia]
-            best_x[ia[better]] = m[ia[better]]
         self.C = C
         out = np.where(act[:, None], best_x, self.plan).reshape(E, H, 2)
         self.plan = np.where(act[:, None], best_x, self.plan)
