@@ -281,6 +281,18 @@ class Simulator:
                                  params=self._params_at(params, j, self.params))
         return cost
 
+    def step_batch_unchecked(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """:meth:`step_batch` on the held plant without the input and divergence checks, for
+        inner loops whose inputs are known good: X (n, nx), U (n, nu), C-contiguous float64.
+        Check the results with :meth:`within_bounds` (or call :meth:`step_batch` to have a
+        divergence named)."""
+        return self._step_batch(X, U, self._current)
+
+    def within_bounds(self, X: np.ndarray) -> np.ndarray:
+        """Whether each state (rows of X, last axis the states) is finite and inside every
+        state's physical bound."""
+        return np.all(np.abs(X) <= self._bounds, axis=-1)
+
     def horizon_cost_unchecked(self, X0: np.ndarray, U: np.ndarray, REF: np.ndarray, w_theta: float,
                                w_F: float) -> np.ndarray:
         """:meth:`horizon_cost` of G problems on the held plant without the input checks, for

@@ -163,14 +163,13 @@ class QPMPC:
         Us = np.clip(Us, -self.params.V_max, self.params.V_max).reshape(n + 1, H, nu)
         Xs = np.repeat(x[None], n + 1, axis=0)
         Y = np.empty((n + 1, H, self.nx))
-        plant = self.sim._current  # the held plant; states checked below, once, not per call
-        for h in range(H):
+        for h in range(H):  # the held plant; states checked below, once, not per call
             # a perturbation of block j leaves steps < j as planned: only rows 0 … (h + 1)·nu differ yet
             m = (h + 1) * nu + 1
-            Xs[:m] = self.sim._step_batch(np.ascontiguousarray(Xs[:m]), np.ascontiguousarray(Us[:m, h]), plant)
+            Xs[:m] = self.sim.step_batch_unchecked(np.ascontiguousarray(Xs[:m]), np.ascontiguousarray(Us[:m, h]))
             Xs[m:] = Xs[0]
             Y[:, h] = Xs
-        if not np.all(np.abs(Y) <= self.sim._bounds):
+        if not self.sim.within_bounds(Y).all():
             for h in range(H):  # the checked call, which raises SimulationDiverged naming the state
                 x_h = Y[:, h - 1] if h else np.repeat(x[None], n + 1, axis=0)
                 self.sim.step_batch(x_h, Us[:, h])

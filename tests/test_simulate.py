@@ -193,3 +193,14 @@ def test_horizon_cost_of_many_start_states_in_one_call_equals_one_call_each(sims
         sims["c"].horizon_cost(X0[:2], cand, REF[:2], 1.0, 0.01)
     with pytest.raises(ValueError, match=r"ref must hold \(3, 1000\)"):
         sims["c"].horizon_cost(X0, cand, REF[0], 1.0, 0.01)
+
+
+def test_unchecked_batch_step_equals_the_checked_one_and_bounds_flag_divergence(sims, moving_case):
+    x0, U = moving_case
+    X = np.stack([x0, x0 * 1.001])
+    for b in ("c", "numba"):
+        sim = sims[b]
+        np.testing.assert_array_equal(sim.step_batch_unchecked(X, U[:2]), sim.step_batch(X, U[:2]))
+    bad = X.copy()
+    bad[1, 0] = np.inf
+    assert sims["c"].within_bounds(bad).tolist() == [True, False]
