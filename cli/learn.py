@@ -201,6 +201,75 @@ def train_td3_cmd(
                   f"{res['transfer']}; best {res['best']} → {folder}")
 
 
+@train_app.command("compare")
+def train_compare_cmd(
+    init: Annotated[Path, typer.Option(help="IQL run folder (its checkpoint.pt): the start of every arm.")],
+    arms: Annotated[str, typer.Option(help="Comma-separated arms: paper, warmup, bc, iql, mixed.")] = (
+        "paper,warmup,bc,iql,mixed"),
+    steps: Annotated[int | None, typer.Option(help="Env steps of each arm (default: the paper's 2·10⁵).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Folder of the arms' runs (default runs/compare/<IQL folder "
+                                                  "name>); rerun to resume.")] = None,
+    settings: Annotated[list[str] | None, typer.Option(
+        "--set", help="TD3 setting NAME=VALUE, or an arm's ARM.FIELD=VALUE (repeatable).")] = None,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Fine-tuning remedies against each other from the same IQL start, on the selection
+    references: each arm its own resumable run folder; a JSON and Markdown table."""
+    from grasp_twin.learning.finetune import ArmSettings, arm_overrides, compare, markdown, parse_arms
+    from grasp_twin.learning.online import TD3Settings
+    from grasp_twin.learning.offline import load_checkpoint
+    from grasp_twin.learning.runs import RunError, load_run
+    from grasp_twin.learning.sb3 import check_implemented
+    from grasp_twin.model.settings import parse_value
+
+    try:
+        names = parse_arms(arms)
+    except ValueError as exc:
+        _fail(str(exc), "--arms")
+    td3_pairs = [p for p in settings or [] if "." not in p.partition("=")[0]]
+    arm_pairs: dict[str, Any] = {}
+    for pair in settings or []:
+        key, sep, value = pair.partition("=")
+        if "." in key and sep:
+            try:
+                arm_pairs[key] = parse_value(ArmSettings, key.partition(".")[2], value)
+            except ValueError as exc:
+                _fail(str(exc), "--set")
+    s = _make(TD3Settings, _overrides(TD3Settings, td3_pairs) | ({"steps": steps} if steps is not None else {}),
+              "--steps/--set")
+    try:
+        check_implemented(s)
+        chosen = arm_overrides(arm_pairs, names)
+    except (ValueError, TypeError) as exc:
+        _fail(str(exc), "--set")
+    try:
+        iql = load_run(init, kind="iql")
+    except RunError as exc:
+        _fail(str(exc), "--init")
+    folder = out or Path("runs/compare") / init.name
+    eps, ident = _dataset(iql.dataset["id"], "--init (its dataset)")
+    _writable(folder, "--out")
+    bar, task = _bar(s.steps * len(chosen), "fine-tuning arms, env steps")
+    done: dict[str, int] = {}
+
+    def progress(name: str, n: int) -> None:
+        done[name] = n
+        bar.update(task, completed=sum(done.values()))
+
+    try:
+        with bar:
+            table = compare(lambda: load_checkpoint(init / "checkpoint.pt", restore_rng=False)[0], eps, s, chosen,
+                            folder, dataset_id=ident["id"], n_steps=iql.record["settings"].get("n_steps", 1),
+                            init={"iql_run": str(init.resolve()), "iql_record": iql.record}, progress=progress)
+    except RunError as exc:
+        _fail(str(exc), "--out")
+    if as_json:
+        _emit_json(table)
+        return
+    console.print(escape(markdown(table)))
+    console.print(f"→ {folder / 'compare.json'}, {folder / 'compare.md'}")
+
+
 @app.command("export")
 def export_cmd(
     run: Annotated[Path, typer.Option(help="TD3 run folder (best.pt) or IQL run folder (checkpoint.pt).")],

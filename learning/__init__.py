@@ -2,7 +2,8 @@
 the exported policy (TorchScript, ONNX, C) and its controller for the harness.
 
 ``collect`` → ``offline`` (IQL) → ``online`` (TD3) → ``export`` (with ``cexport``, the C
-function) → ``policy``; ``bench`` times an exported policy. ``datasets`` checks dataset
+function) → ``policy``; ``bench`` times an exported policy; ``finetune`` holds the
+fine-tuning remedies as arms of one comparison (``grasp train compare``). ``datasets`` checks dataset
 ids, records and locks collections and loads datasets with their identity; ``runs`` saves
 and loads trained runs (learner files without pickles, ``run.json`` records,
 :func:`runs.load_run`).

@@ -227,8 +227,11 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
 
 
 def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    """Keeping the grasp on every selection reference comes first, then the return."""
-    return (a["all_survived"], a["mean_return"]) > (b["all_survived"], b["mean_return"])
+    """Whether candidate ``a`` replaces the best ``b``: only if it keeps the grasp on every
+    selection reference (the guard: a policy that loses one is never kept, whatever its
+    return), and then if ``b`` lost one or ``a``'s return is higher. The start is saved
+    first, so the best is the start or a policy that kept every grasp."""
+    return bool(a["all_survived"]) and (not b["all_survived"] or a["mean_return"] > b["mean_return"])
 
 
 def _save_td3(td3, buffer, n_offline: int, path: Path, state: dict[str, Any], rng: np.random.Generator) -> None:

@@ -31,6 +31,7 @@ from grasp_twin.model.atomic import atomic_path, write_json_atomic
 from .datasets import describe_difference
 
 FORMAT = 2  # learner files of format 1 were whole pickles
+KINDS = ("iql", "td3", "iql-online")  # iql-online: IQL fine-tuned online (learning.finetune), read as its best.pt
 
 
 class RunError(ValueError):
@@ -125,7 +126,7 @@ def read_record(folder: Path) -> dict[str, Any]:
         record = json.loads(file.read_text())
     except json.JSONDecodeError as exc:
         raise RunError(f"{file} is not JSON ({exc.msg} at line {exc.lineno})") from None
-    if record.get("kind") not in ("iql", "td3"):
+    if record.get("kind") not in KINDS:
         raise RunError(f"{file}: unknown run kind {record.get('kind')!r}")
     return record
 
@@ -150,7 +151,7 @@ class Run:
 def load_run(folder: str | Path, kind: str | None = None) -> Run:
     """The learner of a run folder, from its own files only (:class:`RunError` if there is none).
 
-    IQL runs give the model of ``checkpoint.pt``; TD3 runs the best model, ``best.pt``.
+    IQL runs give the model of ``checkpoint.pt``; TD3 and IQL-online runs the best model, ``best.pt``.
     ``kind`` ("iql" or "td3") refuses a run of the other kind. Reads no pickle (see the
     module docstring).
     """

@@ -1,0 +1,486 @@
+"""Online fine-tuning remedies as arms of one comparison, each a resumable run from the same IQL start.
+
+Why plain TD3 from IQL degrades (``shared/notes/learning.md``): its actor ascends critics that
+were fitted on the oracle's actions only, and outside that support they are unconstrained.
+The arms (:data:`ARMS`, each an :class:`ArmSettings`) are the known remedies, kept apart so
+that each one's effect can be measured on its own, on the same selection references
+(:data:`learning.online.SELECTION_SEEDS`, apart from the training and evaluation references):
+
+``paper``   the paper's TD3 settings, nothing added (bit-equal to :func:`learning.sb3.train_sb3`, tested).
+``warmup``  WSRL (Zhou et al., arXiv 2412.07762): the first ``rollout_steps`` env steps roll the
+            frozen start policy out into a buffer *without* the offline data (WSRL keeps none), the
+            next ``critic_only_updates`` updates move the critics only (the actor and its target
+            stay bit-equal to the start), then the actor is released at ``actor_lr_release``.
+``bc``      TD3+BC with a decaying weight (Fujimoto & Gu, arXiv 2106.06860; Beeson & Montana,
+            arXiv 2211.11802): the actor minimises
+
+                L_π = −λ · mean Q₁(s, π(s)) / mean|Q₁(s, π(s))|  +  α(t) · mean_offline ‖π(s) − a‖²
+
+            over a batch, the second mean over its offline rows only (the oracle's normalised
+            actions a), λ = ``bc_lambda`` (TD3+BC's 2.5) and α(t) = α₀ · max(0, 1 − t/K) at env
+            step t, α₀ = ``bc_alpha0``, K = ``bc_anneal_steps``.
+``iql``     IQL fine-tuned online (Kostrikov et al., arXiv 2110.06169) on the same d3rlpy object:
+            its weights, optimiser moments, update count and scalers go on as they are; our loop
+            (d3rlpy's ``fit_online`` cannot resume), the offline data in the buffer, the batch size
+            of the TD3 settings, the same Gaussian exploration in volts on its greedy action.
+``mixed``   RLPD's symmetric sampling (Ball et al., arXiv 2302.02948): a share ``offline_share``
+            (½) of every batch is drawn from the offline transitions, the rest from the online ones
+            (all offline until the first online step exists).
+
+LayerNorm critics (RLPD, ReBRAC) are not an arm here: a LayerNorm layer inserted into IQL's
+critics changes the function they compute (it normalises each hidden activation vector), so
+no copy of IQL's weights makes them equal; such an arm would start from fresh critics, which
+is a different experiment (it discards the offline value estimate that every other arm starts
+from), and the SB3 transfer refuses such layers (:func:`learning.sb3._linears`).
+
+The TD3 arms run on stable-baselines3's networks and replay buffer with our own update step
+(:func:`td3_update`: SB3's ``TD3.train`` for one gradient step, same operations in the same
+order, plus the arm's changes) and sampler (:func:`sample_rows`: SB3's own draw for a uniform
+batch). Their checkpoints and ``best.pt`` are :mod:`learning.sb3`'s; ``run.json`` records the
+arm. The IQL arm's checkpoint is :mod:`learning.online`'s (a d3rlpy learner with the online
+episodes). Selection (the guard): a candidate that loses the grasp on any selection reference
+never replaces the best model (:func:`learning.online._better`); the start is evaluated and
+saved first, so ``best.pt`` is either the start or a policy that kept every grasp.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from grasp_twin.model.env import GraspForceEnv
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.settings import SettingError, setting, validate
+
+from .offline import _set_rng_state, dataset_record, quiet_d3rlpy
+from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, TD3Settings, _better, _save_td3, make_td3, rollout_policy
+from .runs import check_record, load_learner, save_learner, set_generator_state
+
+METHODS = ("td3", "iql")
+
+
+@dataclass(frozen=True)
+class ArmSettings:
+    """One remedy's settings on top of :class:`learning.online.TD3Settings` (defaults: nothing added)."""
+
+    method: str = "td3"
+    """"td3" (stable-baselines3 TD3 from the IQL actor and critics) or "iql" (IQL itself, online)."""
+    keep_offline: bool = True
+    """Whether the offline transitions stay in the replay buffer."""
+    offline_share: float | None = setting(None, "share of a batch", min=0.0, max=1.0, min_inclusive=True)
+    """Share of each batch drawn from the offline transitions (RLPD: 0.5); None: uniform over the buffer [–]."""
+    rollout_steps: int = setting(0, "env steps", min=0, min_inclusive=True)
+    """Env steps of the frozen start policy into the buffer before any update (counted in the budget) [–]."""
+    critic_only_updates: int = setting(0, "updates", min=0, min_inclusive=True)
+    """First updates that move the critics only (actor and target actor frozen) [–]."""
+    actor_lr_release: float | None = setting(None, "–", min=0.0)
+    """Actor learning rate once released; None: the TD3 settings' learning_rate [–]."""
+    bc_alpha0: float = setting(0.0, "–", min=0.0, min_inclusive=True)
+    """Behaviour-cloning weight α₀ at env step 0 (0: no BC term, SB3's actor loss −mean Q₁) [–]."""
+    bc_anneal_steps: int = setting(0, "env steps", min=0, min_inclusive=True)
+    """Env steps K over which α falls linearly from α₀ to 0 (needs ≥ 1 when α₀ > 0) [–]."""
+    bc_lambda: float = setting(2.5, "–", min=0.0)
+    """Weight λ of the normalised Q term of the BC actor loss (TD3+BC's α = 2.5) [–]."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.method not in METHODS:
+            raise SettingError(f"ArmSettings.method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.bc_alpha0 > 0 and self.bc_anneal_steps < 1:
+            raise SettingError(f"ArmSettings.bc_anneal_steps must be ≥ 1 env step when bc_alpha0 > 0, "
+                               f"got {self.bc_anneal_steps}")
+        if (self.offline_share is not None or self.bc_alpha0 > 0) and not self.keep_offline:
+            raise SettingError("ArmSettings.offline_share and bc_alpha0 need the offline data in the buffer "
+                               "(keep_offline = true)")
+        if self.method == "iql" and (self.offline_share is not None or self.bc_alpha0 > 0 or self.critic_only_updates
+                                     or self.actor_lr_release is not None or not self.keep_offline):
+            raise SettingError("ArmSettings: the iql method takes rollout_steps only (IQL keeps its own losses, "
+                               "learning rates and the offline data)")
+
+    def alpha(self, step: int) -> float:
+        """α(t) = α₀ · max(0, 1 − t/K) at env step t [–]."""
+        if self.bc_alpha0 == 0:
+            return 0.0
+        return self.bc_alpha0 * max(0.0, 1.0 - step / self.bc_anneal_steps)
+
+
+# Defaults for the paper's budget of 2·10⁵ env steps; override with ARM.FIELD=VALUE (grasp train compare --set)
+ARMS: dict[str, ArmSettings] = {
+    "paper": ArmSettings(),
+    "warmup": ArmSettings(keep_offline=False, rollout_steps=5000, critic_only_updates=5000, actor_lr_release=3e-5),
+    "bc": ArmSettings(bc_alpha0=1.0, bc_anneal_steps=50_000),
+    "iql": ArmSettings(method="iql"),
+    "mixed": ArmSettings(offline_share=0.5),
+}
+
+
+def parse_arms(text: str) -> list[str]:
+    """Arm names from "a,b,c"; ValueError naming an unknown or repeated one."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise ValueError(f"no arm named; choose from {', '.join(ARMS)}")
+    for n in names:
+        if n not in ARMS:
+            raise ValueError(f"unknown arm {n!r}; choose from {', '.join(ARMS)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"an arm is named twice in {text!r}")
+    return names
+
+
+# --- the TD3 step and sampler (stable-baselines3) --------------------------------------
+def sample_rows(buffer, n_offline: int, batch_size: int, share: float | None) -> np.ndarray:
+    """Rows of SB3's buffer for one batch. ``share`` None: SB3's own uniform draw over the
+    filled rows (``ReplayBuffer.sample``); else round(share·B) rows from the offline ones
+    [0, n_offline) and the rest from the online ones, all offline while there are none."""
+    upper = buffer.buffer_size if buffer.full else buffer.pos
+    if share is None:
+        return np.random.randint(0, upper, size=batch_size)
+    k = round(share * batch_size) if upper > n_offline else batch_size
+    parts = [np.random.randint(0, n_offline, size=k)] if k else []
+    if batch_size - k:
+        parts.append(np.random.randint(n_offline, upper, size=batch_size - k))
+    return np.concatenate(parts)
+
+
+def td3_update(model, rows: np.ndarray, n_offline: int, critic_lr: float, actor_lr: float, critic_only: bool,
+               alpha: float | None, bc_lambda: float) -> None:
+    """One gradient step of SB3's ``TD3.train`` on the buffer rows ``rows``, with the arm's
+    changes: ``critic_only`` leaves the actor and target actor alone (the critics and their
+    targets go on), ``alpha`` not None uses the TD3+BC actor loss (module docstring) with the
+    BC term on the rows below ``n_offline``. None and False: SB3's step exactly."""
+    import torch as th
+    from stable_baselines3.common.utils import polyak_update
+    from torch.nn import functional as F
+
+    model.policy.set_training_mode(True)
+    for opt, lr in ((model.actor.optimizer, actor_lr), (model.critic.optimizer, critic_lr)):
+        for group in opt.param_groups:
+            group["lr"] = lr
+    model._n_updates += 1
+    data = model.replay_buffer._get_samples(rows)
+    with th.no_grad():
+        noise = data.actions.clone().data.normal_(0, model.target_policy_noise)
+        noise = noise.clamp(-model.target_noise_clip, model.target_noise_clip)
+        next_actions = (model.actor_target(data.next_observations) + noise).clamp(-1, 1)
+        next_q = th.cat(model.critic_target(data.next_observations, next_actions), dim=1)
+        next_q, _ = th.min(next_q, dim=1, keepdim=True)
+        target_q = data.rewards + (1 - data.dones) * model.gamma * next_q
+    current_q = model.critic(data.observations, data.actions)
+    critic_loss = sum(F.mse_loss(q, target_q) for q in current_q)
+    model.critic.optimizer.zero_grad()
+    critic_loss.backward()
+    model.critic.optimizer.step()
+    if model._n_updates % model.policy_delay != 0:
+        return
+    if not critic_only:
+        pi = model.actor(data.observations)
+        q1 = model.critic.q1_forward(data.observations, pi)
+        if alpha is None:
+            actor_loss = -q1.mean()
+        else:
+            actor_loss = -bc_lambda / q1.abs().mean().detach() * q1.mean()
+            offline = th.from_numpy(rows < n_offline)
+            if alpha > 0 and bool(offline.any()):
+                actor_loss = actor_loss + alpha * F.mse_loss(pi[offline], data.actions[offline])
+        model.actor.optimizer.zero_grad()
+        actor_loss.backward()
+        model.actor.optimizer.step()
+    polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
+    if not critic_only:
+        polyak_update(model.actor.parameters(), model.actor_target.parameters(), model.tau)
+
+
+# --- the shared loop -------------------------------------------------------------------
+@dataclass
+class _Learner:
+    """What the loop needs of an arm's learner: greedy volts, one update, saving."""
+
+    act: Callable[[np.ndarray], np.ndarray]  # raw observation (one) -> volts, with exploration
+    record_step: Callable[[np.ndarray, np.ndarray, float, bool, bool, np.ndarray], None]  # into the buffer
+    update: Callable[[int], None]  # env step -> one update
+    save_best: Callable[[dict], None]
+    save_checkpoint: Callable[[dict], None]
+    predict: Callable[[np.ndarray], np.ndarray]  # greedy, raw observations (batch) -> volts
+
+
+def _evaluation(predict, params: GraspParams, steps: int, at: int) -> dict[str, Any]:
+    ev = rollout_policy(predict, params, SELECTION_SEEDS, steps)
+    rows = ev["episodes"]
+    angles = [r["angle_err_pct"] for r in rows if r["angle_err_pct"] is not None]
+    return {"step": at, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"],
+            "angle_err_pct": float(np.mean(angles)) if angles else None,
+            "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rows])),
+            "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rows])),
+            "grasps_lost": int(sum(not r["survived"] for r in rows))}
+
+
+def _run_loop(learner: _Learner, env, params: GraspParams, settings: TD3Settings, arm: ArmSettings,
+              state: dict[str, Any], stop_after_episodes: int | None, progress) -> dict[str, Any]:
+    def evaluate() -> None:
+        ev = _evaluation(learner.predict, params, settings.eval_steps, state["step"])
+        state["evals"].append(ev)
+        if state["best"] is None or _better(ev, state["best"]):  # the guard: see _better
+            state["best"] = ev
+            learner.save_best(ev)
+
+    t_last, episodes_here, steps_here = time.perf_counter(), 0, 0
+    if state["step"] == 0 and not state["evals"]:  # the start is the first candidate for "best"
+        evaluate()
+    start_updates = settings.warmup + arm.rollout_steps
+    while state["step"] < settings.steps:
+        seed = ONLINE_SEED_BASE + state["episode"]
+        obs, _ = env.reset(seed=seed, options={"reference": reference_from_seed(seed)})
+        while True:
+            a = learner.act(obs)
+            nxt, r, term, trunc, _ = env.step(a)
+            learner.record_step(obs, a, r, term, trunc, nxt)
+            obs = nxt
+            state["step"] += 1
+            steps_here += 1
+            if state["step"] > start_updates:
+                tu = time.perf_counter()
+                learner.update(state["step"])
+                state["update_s"] += time.perf_counter() - tu
+                state["updates"] += 1
+            if state["step"] % settings.eval_every == 0:
+                evaluate()
+            if term or trunc or state["step"] >= settings.steps:
+                break
+        state["episode"] += 1
+        episodes_here += 1
+        now = time.perf_counter()
+        state["wall_s"] += now - t_last
+        t_last = now
+        learner.save_checkpoint(state)
+        if progress:
+            progress(state["step"])
+        if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
+            break
+    return {"steps": state["step"], "steps_this_run": steps_here, "evals": state["evals"], "best": state["best"],
+            "wall_s": state["wall_s"], "updates": state["updates"],
+            "updates_per_s": state["updates"] / state["update_s"] if state["update_s"] > 0 else None}
+
+
+def _new_state() -> dict[str, Any]:
+    return {"step": 0, "episode": 0, "evals": [], "best": None, "updates": 0, "update_s": 0.0, "wall_s": 0.0}
+
+
+def _record(settings: TD3Settings, arm: ArmSettings, p: GraspParams, episodes, dataset_id, init, **extra):
+    return {"kind": "td3" if arm.method == "td3" else "iql-online", **extra, "arm": asdict(arm),
+            "settings": asdict(settings), "params": p.to_dict(), "dataset": dataset_record(episodes, dataset_id),
+            "init": init}
+
+
+def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, arm: ArmSettings,
+                  out: Path, params: GraspParams | None = None, stop_after_episodes: int | None = None,
+                  progress: Callable[[int], None] | None = None, dataset_id: str | None = None,
+                  init: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A TD3 arm on stable-baselines3 into ``out`` (resuming from ``out/checkpoint.pt``);
+    files as :func:`learning.sb3.train_sb3`'s, ``run.json`` with the arm. ``"algo"``: the SB3 model."""
+    import torch
+
+    from .sb3 import (ScaledEnv, _load, _save, check_implemented, fill_offline, make_sb3_td3, sb3_predict,
+                      transfer_to_d3rlpy, transfer_to_sb3, verify_transfer_sb3)
+
+    if arm.method != "td3":
+        raise ValueError(f"train_td3_arm runs the td3 method, not {arm.method!r}")
+    check_implemented(settings)
+    quiet_d3rlpy()
+    torch.set_num_threads(1)
+    p = params if params is not None else GraspParams()
+    base = GraspForceEnv(p, max_steps=settings.episode_steps)
+    env = ScaledEnv(base, iql.observation_scaler, iql.action_scaler)
+    n_offline = int(sum(len(e["actions"]) for e in offline_episodes)) if arm.keep_offline else 0
+    model = make_sb3_td3(iql, settings, env, buffer_size=n_offline + settings.steps + 1)  # + 1: never wraps
+    transfer_to_sb3(iql, model)
+    obs_check = np.concatenate([e["observations"][:-1] for e in offline_episodes])[:256]
+    transfer_check = verify_transfer_sb3(iql, model, env, obs_check)
+    best_learner = make_td3(iql, settings, base)
+    ckpt = out / "checkpoint.pt"
+    check_record(out, _record(settings, arm, p, offline_episodes, dataset_id, init, library="sb3"),
+                 resuming=ckpt.exists())
+    if arm.keep_offline:
+        fill_offline(model.replay_buffer, offline_episodes, env)
+    rng = np.random.default_rng(settings.seed)
+    state = _load(ckpt, model, n_offline, rng) if ckpt.exists() else _new_state()
+    actor, rb = model.policy.actor, model.replay_buffer
+    half = (env.maximum - env.minimum) / 2  # exploration noise in volts → normalised units
+
+    def act(obs):
+        with torch.no_grad():
+            a = actor(torch.from_numpy(obs[None])).numpy()[0]
+        return np.clip(a + rng.normal(0.0, settings.exploration_std, 2) / half, -1.0, 1.0).astype(np.float32)
+
+    def record_step(obs, a, r, term, trunc, nxt):
+        rb.add(obs[None], nxt[None], a[None], np.array([r], np.float32), np.array([term or trunc]),
+               [{"TimeLimit.truncated": bool(trunc and not term)}])
+
+    def update(step):
+        done = model._n_updates  # updates before this one
+        critic_only = done < arm.critic_only_updates
+        released = not critic_only and arm.actor_lr_release is not None
+        rows = sample_rows(rb, n_offline, settings.batch_size, arm.offline_share)
+        td3_update(model, rows, n_offline, settings.learning_rate,
+                   arm.actor_lr_release if released else settings.learning_rate, critic_only,
+                   arm.alpha(step) if arm.bc_alpha0 > 0 else None, arm.bc_lambda)
+
+    def save_best(ev):
+        transfer_to_d3rlpy(model, best_learner)
+        save_learner(best_learner, out / "best.pt", evaluation=ev, library="sb3")
+
+    learner = _Learner(act, record_step, update, save_best, lambda st: _save(model, n_offline, ckpt, st, rng),
+                       sb3_predict(model, env))
+    res = _run_loop(learner, env, p, settings, arm, state, stop_after_episodes, progress)
+    return res | {"library": "sb3", "transfer": transfer_check, "algo": model}
+
+
+def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, arm: ArmSettings,
+                  out: Path, params: GraspParams | None = None, stop_after_episodes: int | None = None,
+                  progress: Callable[[int], None] | None = None, dataset_id: str | None = None,
+                  init: dict[str, Any] | None = None, n_steps: int = 1) -> dict[str, Any]:
+    """IQL online on the object ``iql`` itself (trained in place; a resume loads the
+    checkpoint's modules into it), into ``out``. ``n_steps``: the IQL run's n-step targets,
+    kept for the online transitions. ``"algo"``: ``iql``."""
+    import d3rlpy
+    import torch
+    from d3rlpy.dataset import Episode, InfiniteBuffer, ReplayBuffer
+
+    from .offline import make_mdp, to_mdp_arrays
+    from .runs import RunError
+
+    if arm.method != "iql":
+        raise ValueError(f"train_iql_arm runs the iql method, not {arm.method!r}")
+    quiet_d3rlpy()
+    torch.set_num_threads(1)
+    p = params if params is not None else GraspParams()
+    env = GraspForceEnv(p, max_steps=settings.episode_steps)
+    ckpt = out / "checkpoint.pt"
+    check_record(out, _record(settings, arm, p, offline_episodes, dataset_id, init, library="d3rlpy",
+                              n_steps=n_steps), resuming=ckpt.exists())
+    d3rlpy.seed(settings.seed)
+    mdp = make_mdp(to_mdp_arrays(offline_episodes), n_steps, iql.config.gamma)
+    episodes = list(mdp.episodes)
+    n_offline = len(episodes)
+    rng = np.random.default_rng(settings.seed)
+    state = _new_state()
+    if ckpt.exists():
+        _, payload = load_learner(ckpt)  # checks the file; its modules go into the same object
+        buf = io.BytesIO()
+        torch.save(torch.load(ckpt, weights_only=True)["modules"], buf)
+        buf.seek(0)
+        iql.impl.load_model(buf)
+        iql.set_grad_step(payload["grad_step"])
+        episodes += [Episode(observations=e["observations"].numpy(), actions=e["actions"].numpy(),
+                             rewards=e["rewards"].numpy(), terminated=e["terminated"]) for e in payload["online"]]
+    # built before the random states are restored: building it draws from NumPy's generator
+    buffer = ReplayBuffer(InfiniteBuffer(), episodes=episodes, transition_picker=mdp.transition_picker)
+    if ckpt.exists():
+        _set_rng_state(payload["rng"])
+        set_generator_state(rng, payload["explore_rng"])
+        state = payload["state"]
+        if not isinstance(state, dict) or "updates" not in state:
+            raise RunError(f"{ckpt} is not a checkpoint of an IQL arm")
+    def act(obs):
+        return iql.predict(obs[None])[0] + rng.normal(0.0, settings.exploration_std, 2).astype(np.float32)
+
+    def record_step(obs, a, r, term, trunc, nxt):
+        buffer.append(obs, a, np.array([r], np.float32))
+        if term or trunc or state["step"] + 1 >= settings.steps:  # the loop ends the episode after this step
+            buffer.clip_episode(bool(term))
+
+    def update(step):
+        iql.update(buffer.sample_transition_batch(settings.batch_size))
+
+    learner = _Learner(act, record_step, update,
+                       lambda ev: save_learner(iql, out / "best.pt", evaluation=ev, library="d3rlpy"),
+                       lambda st: _save_td3(iql, buffer, n_offline, ckpt, st, rng), iql.predict)
+    res = _run_loop(learner, env, p, settings, arm, state, stop_after_episodes, progress)
+    return res | {"library": "d3rlpy", "algo": iql}
+
+
+def train_arm(iql, offline_episodes, settings: TD3Settings, arm: ArmSettings, out: Path, **kwargs) -> dict[str, Any]:
+    """The arm's loop (:func:`train_td3_arm` or :func:`train_iql_arm`)."""
+    if arm.method == "iql":
+        return train_iql_arm(iql, offline_episodes, settings, arm, out, **kwargs)
+    kwargs.pop("n_steps", None)
+    return train_td3_arm(iql, offline_episodes, settings, arm, out, **kwargs)
+
+
+# --- the comparison --------------------------------------------------------------------
+ROW_KEYS = ("selection_return", "angle_err_pct", "force_err_mean_pct", "force_err_max_N", "grasps_lost",
+            "grasp_kept", "best_step", "updates_per_s", "wall_s")
+
+
+def arm_overrides(pairs: dict[str, Any], names: list[str]) -> dict[str, ArmSettings]:
+    """The named arms with ``{"ARM.FIELD": value}`` overrides applied (SettingError if invalid)."""
+    arms = {n: ARMS[n] for n in names}
+    for key, value in pairs.items():
+        name, _, field = key.partition(".")
+        if name not in arms:
+            raise SettingError(f"{key}: arm {name!r} is not compared here ({', '.join(names)})")
+        arms[name] = replace(arms[name], **{field: value})
+    return arms
+
+
+def _row(res: dict[str, Any]) -> dict[str, Any]:
+    b = res["best"]
+    return {"selection_return": b["mean_return"], "angle_err_pct": b["angle_err_pct"],
+            "force_err_mean_pct": b["force_err_mean_pct"], "force_err_max_N": b["force_err_max_N"],
+            "grasps_lost": b["grasps_lost"], "grasp_kept": b["all_survived"], "best_step": b["step"],
+            "updates_per_s": res["updates_per_s"], "wall_s": res["wall_s"]}
+
+
+def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settings, arms: dict[str, ArmSettings],
+            out: Path, dataset_id: str | None = None, init: dict[str, Any] | None = None, n_steps: int = 1,
+            progress: Callable[[str, int], None] | None = None) -> dict[str, Any]:
+    """Each arm from the same IQL start (``iql_loader()`` gives a fresh copy per arm: the
+    IQL arm trains its copy in place) into ``out/ARM`` (resumable), then the table: the
+    IQL start's figures on the selection references (``baseline``) and each arm's best
+    model's; written to ``out/compare.json`` and ``out/compare.md``."""
+    from grasp_twin.model.atomic import write_json_atomic, write_text_atomic
+
+    start = iql_loader()
+    p = GraspParams()
+    base = _evaluation(start.predict, p, settings.eval_steps, 0)
+    rows: dict[str, dict[str, Any]] = {"baseline": {
+        "selection_return": base["mean_return"], "angle_err_pct": base["angle_err_pct"],
+        "force_err_mean_pct": base["force_err_mean_pct"], "force_err_max_N": base["force_err_max_N"],
+        "grasps_lost": base["grasps_lost"], "grasp_kept": base["all_survived"], "best_step": None,
+        "updates_per_s": None, "wall_s": None}}
+    for name, arm in arms.items():
+        res = train_arm(iql_loader(), offline_episodes, settings, arm, out / name, dataset_id=dataset_id, init=init,
+                        n_steps=n_steps, progress=(lambda n, name=name: progress(name, n)) if progress else None)
+        res.pop("algo")
+        row = _row(res)
+        write_json_atomic(out / name / "summary.json", {"arm": name, "settings": asdict(arm), **row,
+                                                        "evals": res["evals"]})
+        rows[name] = row
+    table = {"steps": settings.steps, "batch_size": settings.batch_size, "eval_steps": settings.eval_steps,
+             "selection_seeds": list(SELECTION_SEEDS), "arms": {n: asdict(a) for n, a in arms.items()}, "rows": rows}
+    write_json_atomic(out / "compare.json", table)
+    write_text_atomic(out / "compare.md", markdown(table))
+    return table
+
+
+def markdown(table: dict[str, Any]) -> str:
+    """The comparison as a Markdown table (means over the selection references; force max: the worst one)."""
+    def f(v, fmt):
+        return "–" if v is None else (("yes" if v else "no") if isinstance(v, bool) else format(v, fmt))
+
+    head = (f"Fine-tuning arms from the same IQL start: {table['steps']} env steps, batch {table['batch_size']}; "
+            f"best model on the selection references {table['selection_seeds']}, {table['eval_steps']} steps "
+            "(means; force max: the worst reference)\n\n"
+            "| arm | return | angle err [%] | force err mean [%] | force err max [N] | grasps lost | best step "
+            "| updates/s | wall [s] |\n|---|---|---|---|---|---|---|---|---|\n")
+    lines = [f"| {n} | {f(r['selection_return'], '.4f')} | {f(r['angle_err_pct'], '.3f')} | "
+             f"{f(r['force_err_mean_pct'], '.4f')} | {f(r['force_err_max_N'], '.4f')} | {r['grasps_lost']} | "
+             f"{f(r['best_step'], 'd')} | {f(r['updates_per_s'], '.1f')} | {f(r['wall_s'], '.1f')} |"
+             for n, r in table["rows"].items()]
+    return head + "\n".join(lines) + "\n"

@@ -1,0 +1,242 @@
+"""Fine-tuning arms (learning/finetune.py): each remedy's defining property, the selection guard, resume, the driver."""
+
+import json
+from dataclasses import replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("d3rlpy")
+pytest.importorskip("stable_baselines3")
+
+import torch  # noqa: E402
+
+from grasp_twin.cli.main import app  # noqa: E402
+from grasp_twin.learning import finetune  # noqa: E402
+from grasp_twin.learning.finetune import ARMS, ArmSettings, sample_rows, train_iql_arm, train_td3_arm  # noqa: E402
+from grasp_twin.learning.offline import IQLSettings, load_checkpoint, train_iql  # noqa: E402
+from grasp_twin.learning.online import TD3Settings, _better  # noqa: E402
+from grasp_twin.learning.sb3 import ScaledEnv, make_sb3_td3, transfer_to_sb3  # noqa: E402
+from grasp_twin.model.env import GraspForceEnv  # noqa: E402
+from grasp_twin.model.settings import SettingError  # noqa: E402
+
+TINY = IQLSettings(hidden=(32, 32), updates=10, batch_size=16, checkpoint_every=5)
+T = TD3Settings(steps=30, batch_size=16, episode_steps=10, eval_every=10, eval_steps=8)
+
+
+@pytest.fixture(scope="module")
+def start(tmp_path_factory):
+    """A tiny dataset (PID episodes) and a tiny IQL run on it; ``load()`` gives a fresh copy of the IQL learner."""
+    from grasp_twin.learning.collect import CollectConfig, collect_episodes, load_episodes
+
+    root = tmp_path_factory.mktemp("start")
+    cfg = CollectConfig(oracle="pid", episodes=2, max_steps=30)
+    collect_episodes(cfg, root / "w")
+    eps = load_episodes(root / "w", cfg.seeds)
+    train_iql(eps, TINY, root / "iql")
+    return SimpleNamespace(eps=eps, load=lambda: load_checkpoint(root / "iql" / "checkpoint.pt", restore_rng=False)[0])
+
+
+def _equal(a, b) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def _start_model(iql, settings):
+    """SB3's TD3 as the arms start it: the IQL networks transferred."""
+    env = ScaledEnv(GraspForceEnv(max_steps=5), iql.observation_scaler, iql.action_scaler)
+    model = make_sb3_td3(iql, settings, env, buffer_size=10)
+    transfer_to_sb3(iql, model)
+    return model, env
+
+
+def test_the_paper_arm_is_train_sb3_bit_for_bit(start, tmp_path):
+    from grasp_twin.learning.sb3 import train_sb3
+
+    iql = start.load()
+    a = train_sb3(iql, start.eps, T, tmp_path / "sb3")
+    b = train_td3_arm(iql, start.eps, T, ARMS["paper"], tmp_path / "paper")
+    assert _equal(a["algo"].policy, b["algo"].policy)  # actors, critics, targets: our step is SB3's own
+    assert a["algo"]._n_updates == b["algo"]._n_updates == 30
+    assert [(e["step"], e["mean_return"]) for e in a["evals"]] == [(e["step"], e["mean_return"]) for e in b["evals"]]
+
+
+def test_warmup_freezes_the_actor_then_releases_it_at_the_lower_rate_and_resumes_exactly(start, tmp_path):
+    iql = start.load()
+    arm = replace(ARMS["warmup"], rollout_steps=10, critic_only_updates=10, actor_lr_release=1e-5)
+    fresh, _ = _start_model(iql, T)
+    # 10 rollout steps (no update), 10 critic-only updates: stopped after the second 10-step episode
+    part = train_td3_arm(iql, start.eps, T, arm, tmp_path / "b", stop_after_episodes=2)["algo"]
+    assert part._n_updates == 10 and part.replay_buffer.pos == 20  # WSRL: no offline data in the buffer
+    assert _equal(part.policy.actor, fresh.policy.actor) and _equal(part.policy.actor_target, fresh.policy.actor_target)
+    assert not _equal(part.policy.critic, fresh.policy.critic)  # the critics did learn
+    resumed = train_td3_arm(iql, start.eps, T, arm, tmp_path / "b")["algo"]
+    assert not _equal(resumed.policy.actor, fresh.policy.actor)  # released
+    assert [g["lr"] for g in resumed.actor.optimizer.param_groups] == [1e-5]
+    assert [g["lr"] for g in resumed.critic.optimizer.param_groups] == [T.learning_rate]
+    whole = train_td3_arm(iql, start.eps, T, arm, tmp_path / "a")["algo"]
+    assert _equal(whole.policy, resumed.policy) and whole._n_updates == resumed._n_updates == 20
+
+
+def test_the_bc_weight_falls_linearly_to_zero():
+    arm = ArmSettings(bc_alpha0=2.0, bc_anneal_steps=100)
+    assert [arm.alpha(t) for t in (0, 25, 50, 100, 150)] == [2.0, 1.5, 1.0, 0.0, 0.0]
+    assert ArmSettings().alpha(0) == 0.0  # no BC term
+    with pytest.raises(SettingError, match="bc_anneal_steps must be ≥ 1 env step when bc_alpha0 > 0"):
+        ArmSettings(bc_alpha0=1.0)
+
+
+def test_a_huge_bc_weight_holds_the_actor_at_the_datas_actions(start, tmp_path):
+    iql = start.load()
+    t = replace(T, learning_rate=1e-2, eval_every=10**6)
+    obs = np.concatenate([e["observations"][:-1] for e in start.eps])
+    model, env = _start_model(iql, t)
+    data = env.normalise(np.concatenate([e["actions"] for e in start.eps]))
+
+    def gap(m):  # mean squared distance of the actor from the data's actions, normalised units
+        with torch.no_grad():
+            return float(((m.policy.actor(torch.from_numpy(env.observation(obs))).numpy() - data) ** 2).mean())
+
+    bc = train_td3_arm(iql, start.eps, t, ArmSettings(bc_alpha0=1e6, bc_anneal_steps=10**6), tmp_path / "bc")["algo"]
+    paper = train_td3_arm(iql, start.eps, t, ARMS["paper"], tmp_path / "paper")["algo"]
+    # measured: start 0.092, BC 0.057, paper 0.48 (a large learning rate, so that the paper's actor drifts)
+    assert gap(bc) < gap(model) and gap(bc) < 0.25 * gap(paper)
+
+
+def test_mixed_batches_draw_their_share_from_the_offline_rows():
+    buf = SimpleNamespace(buffer_size=1000, full=False, pos=300)
+    rows = sample_rows(buf, 200, 64, 0.5)
+    assert (rows[:32] < 200).all() and ((rows[32:] >= 200) & (rows[32:] < 300)).all()
+    assert (sample_rows(buf, 200, 64, 0.25) < 200).sum() == 16
+    assert (sample_rows(SimpleNamespace(buffer_size=1000, full=False, pos=200), 200, 64, 0.5) < 200).all()  # no online
+    np.random.seed(3)
+    want = np.random.randint(0, 300, size=64)
+    np.random.seed(3)
+    assert np.array_equal(sample_rows(buf, 200, 64, None), want)  # uniform: SB3's own draw
+
+
+def test_iql_online_trains_the_same_object_with_its_scalers_and_resumes_exactly(start, tmp_path):
+    iql = start.load()
+    before = {k: v.clone() for k, v in iql.impl.modules.policy.state_dict().items()}
+    scalers = (iql.observation_scaler, iql.action_scaler)
+    arrays = [np.array(a) for a in (scalers[0].mean, scalers[0].std, scalers[1].minimum, scalers[1].maximum)]
+    step0 = iql.grad_step
+    # only rollouts: the object is untouched, and the start is what was evaluated first
+    res = train_iql_arm(iql, start.eps, T, replace(ARMS["iql"], rollout_steps=30), tmp_path / "frozen")
+    assert res["algo"] is iql and iql.grad_step == step0
+    assert all(torch.equal(before[k], v) for k, v in iql.impl.modules.policy.state_dict().items())
+    res = train_iql_arm(iql, start.eps, T, ARMS["iql"], tmp_path / "a")
+    assert res["algo"] is iql and iql.grad_step == step0 + 30 and res["updates"] == 30
+    assert not all(torch.equal(before[k], v) for k, v in iql.impl.modules.policy.state_dict().items())
+    assert (iql.observation_scaler, iql.action_scaler) == scalers  # the same scaler objects, and unchanged
+    assert all(np.array_equal(a, np.array(b)) for a, b in zip(arrays, (scalers[0].mean, scalers[0].std,
+                                                                     scalers[1].minimum, scalers[1].maximum)))
+    b_algo = start.load()
+    train_iql_arm(b_algo, start.eps, T, ARMS["iql"], tmp_path / "b", stop_after_episodes=1)
+    b = train_iql_arm(b_algo, start.eps, T, ARMS["iql"], tmp_path / "b")
+    assert b["steps_this_run"] == 20 and b["algo"] is b_algo and b_algo.grad_step == iql.grad_step
+    for part in ("policy", "q_funcs", "targ_q_funcs", "value_func"):
+        assert _equal(getattr(iql.impl.modules, part), getattr(b_algo.impl.modules, part)), part
+    assert [e["mean_return"] for e in res["evals"]] == [e["mean_return"] for e in b["evals"]]
+    from grasp_twin.learning.runs import load_run
+
+    run = load_run(tmp_path / "a")
+    assert run.kind == "iql-online" and run.record["arm"]["method"] == "iql"
+
+
+def test_selection_never_keeps_a_policy_that_loses_a_grasp():
+    held = {"mean_return": -1.5, "all_survived": True}
+    lost = {"mean_return": -0.1, "all_survived": False}
+    lost_less = {"mean_return": -0.05, "all_survived": False}
+    assert not _better(lost, held) and _better(held, lost)
+    assert not _better(lost_less, lost)  # a start that loses a grasp is not replaced by another that does
+    assert _better({"mean_return": -1.0, "all_survived": True}, held)
+    assert not _better({"mean_return": -2.0, "all_survived": True}, held)
+
+
+@pytest.mark.parametrize("arm", ["paper", "warmup", "bc", "iql", "mixed"])
+def test_every_arm_keeps_the_start_when_later_policies_lose_a_grasp(start, tmp_path, monkeypatch, arm):
+    # scripted selection episodes: the start keeps every grasp; every later policy loses one with a better return
+    calls = []
+
+    def scripted(predict, params, seeds, steps):
+        kept = not calls
+        calls.append(kept)
+        row = {"angle_err_pct": 1.0, "force_err_mean_pct": 1.0, "force_err_max_N": 0.1, "survived": kept}
+        return {"mean_return": -1.0 if kept else -0.01, "all_survived": kept, "episodes": [row] * len(seeds)}
+
+    monkeypatch.setattr(finetune, "rollout_policy", scripted)
+    a = replace(ARMS[arm], rollout_steps=0, critic_only_updates=min(ARMS[arm].critic_only_updates, 5),
+                bc_anneal_steps=min(ARMS[arm].bc_anneal_steps, 20))
+    res = finetune.train_arm(start.load(), start.eps, T, a, tmp_path / arm)
+    assert calls == [True, False, False, False]  # steps 0, 10, 20, 30
+    assert res["best"]["step"] == 0 and res["best"]["all_survived"]
+    from grasp_twin.learning.runs import load_learner
+
+    _, saved = load_learner(tmp_path / arm / "best.pt")
+    assert saved["evaluation"]["step"] == 0
+
+
+def test_arm_settings_refuse_contradictions():
+    with pytest.raises(SettingError, match="need the offline data in the buffer"):
+        ArmSettings(keep_offline=False, offline_share=0.5)
+    with pytest.raises(SettingError, match="the iql method takes rollout_steps only"):
+        ArmSettings(method="iql", offline_share=0.5)
+    with pytest.raises(SettingError, match="method must be one of td3, iql"):
+        ArmSettings(method="cql")
+    with pytest.raises(SettingError, match="offline_share"):
+        ArmSettings(offline_share=1.5)
+
+
+runner = CliRunner()
+
+
+def _one_line_refusal(args, text):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2, res.output
+    assert text in res.output and len(res.output.strip().splitlines()) == 1, res.output
+
+
+def test_compare_refuses_bad_arms_and_settings_before_work(tmp_path):
+    _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper,cql"],
+                      "--arms: unknown arm 'cql'; choose from paper, warmup, bc, iql, mixed")
+    _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper,paper"], "--arms: an arm is named twice")
+    _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper", "--set", "bc.bc_alpha0=2"],
+                      "--set: bc.bc_alpha0: arm 'bc' is not compared here (paper)")
+    _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "bc", "--set", "bc.alpha=2"],
+                      "--set: ArmSettings: unknown setting 'alpha'")
+    _one_line_refusal(["train", "compare", "--init", str(tmp_path / "nowhere"), "--arms", "bc"],
+                      "--init: no run folder at")
+
+
+def test_compare_writes_the_table_and_a_rerun_resumes(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+
+    def ok(args):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 0, res.output + repr(res.exception)
+        return res.stdout
+
+    ok(["collect", "--oracle", "pid", "--episodes", "2", "--steps", "30", "--out", "grasp/f-v0", "--workers", "1"])
+    ok(["train", "iql", "--dataset", "grasp/f-v0", "--updates", "10", "--out", str(tmp_path / "iql"),
+        "--set", "batch_size=16", "--set", "checkpoint_every=5", "--set", "hidden=[32, 32]"])
+    args = ["train", "compare", "--init", str(tmp_path / "iql"), "--steps", "20", "--out", str(tmp_path / "cmp"),
+            "--json", "--set", "batch_size=16", "--set", "episode_steps=10", "--set", "eval_every=10",
+            "--set", "eval_steps=5", "--set", "warmup.rollout_steps=5", "--set", "warmup.critic_only_updates=5",
+            "--set", "bc.bc_anneal_steps=10"]
+    table = json.loads(ok(args))
+    assert list(table["rows"]) == ["baseline", "paper", "warmup", "bc", "iql", "mixed"]
+    base, paper = table["rows"]["baseline"], table["rows"]["paper"]
+    assert base["best_step"] is None and set(base) == set(finetune.ROW_KEYS)
+    assert table["arms"]["warmup"]["rollout_steps"] == 5 and table["arms"]["bc"]["bc_anneal_steps"] == 10
+    # the IQL start's greedy policy, evaluated by the baseline and as every arm's step 0, is the same
+    for name in ("paper", "iql"):
+        ev0 = json.loads((tmp_path / "cmp" / name / "summary.json").read_text())["evals"][0]
+        assert ev0["step"] == 0 and ev0["mean_return"] == base["selection_return"], name
+    assert paper["updates_per_s"] > 0 and paper["wall_s"] > 0
+    again = json.loads(ok(args))  # every arm finished: nothing is trained, the same table
+    for name, row in table["rows"].items():
+        assert again["rows"][name] == row, name
+    assert "| baseline |" in (tmp_path / "cmp" / "compare.md").read_text()
