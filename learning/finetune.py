@@ -22,7 +22,8 @@ that each one's effect can be measured on its own, on the same selection referen
 ``iql``     IQL fine-tuned online (Kostrikov et al., arXiv 2110.06169) on the same d3rlpy object:
             its weights, optimiser moments, update count and scalers go on as they are; our loop
             (d3rlpy's ``fit_online`` cannot resume), the offline data in the buffer, the batch size
-            of the TD3 settings, the same Gaussian exploration in volts on its greedy action.
+            of the TD3 settings, the same Gaussian exploration in volts on its greedy action;
+            batches from :class:`FlatReplay` (NumPy; d3rlpy's buffer for n-step targets).
 ``mixed``   RLPD's symmetric sampling (Ball et al., arXiv 2302.02948): a share ``offline_share``
             (½) of every batch is drawn from the offline transitions, the rest from the online ones
             (all offline until the first online step exists).
@@ -341,19 +342,78 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     return res | {"library": "sb3", "transfer": transfer_check, "algo": model}
 
 
+class FlatReplay:
+    """One-step transitions as flat NumPy arrays, sampled uniformly for IQL's update:
+    d3rlpy's ``sample_transition_batch`` picks and stacks transitions one at a time in
+    Python (9–21 ms for a batch of 1024 here, README), this is one fancy-index per array.
+
+    Every recorded step is a transition with its true next observation (the data's N + 1
+    observations), terminal where the episode terminated there; d3rlpy's own buffer drops
+    the last step of an episode that did not terminate (it keeps N observations). Next
+    actions are zeros: IQL reads none. Rows [0, n_offline) are the offline data."""
+
+    _KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
+
+    def __init__(self, episodes: list[dict[str, np.ndarray]], extra: int) -> None:
+        obs = [np.asarray(e["observations"], np.float32) for e in episodes]
+        parts = {"observations": [o[:-1] for o in obs], "next_observations": [o[1:] for o in obs],
+                 "actions": [np.asarray(e["actions"], np.float32) for e in episodes],
+                 "rewards": [np.asarray(e["rewards"], np.float32).reshape(-1, 1) for e in episodes],
+                 "terminals": [np.asarray(e["terminations"], np.float32).reshape(-1, 1) for e in episodes]}
+        self.n_offline = int(sum(len(e["actions"]) for e in episodes))
+        self.size = self.n_offline
+        for k, v in parts.items():
+            rows = np.concatenate(v)
+            arr = np.zeros((self.n_offline + extra,) + rows.shape[1:], np.float32)
+            arr[:self.n_offline] = rows
+            setattr(self, k, arr)
+
+    def add(self, obs, action, reward: float, terminated: bool, next_obs) -> None:
+        i = self.size
+        if i >= len(self.rewards):
+            raise ValueError(f"the replay of {len(self.rewards)} transitions is full")
+        self.observations[i], self.actions[i], self.next_observations[i] = obs, action, next_obs
+        self.rewards[i, 0], self.terminals[i, 0] = reward, float(terminated)
+        self.size = i + 1
+
+    def rows(self, idx: np.ndarray):
+        from d3rlpy.dataset import TransitionMiniBatch
+
+        a = self.actions[idx]
+        return TransitionMiniBatch(observations=self.observations[idx], actions=a, rewards=self.rewards[idx],
+                                   next_observations=self.next_observations[idx], next_actions=np.zeros_like(a),
+                                   terminals=self.terminals[idx], intervals=np.ones((len(idx), 1), np.float32),
+                                   transitions=[])
+
+    def sample(self, batch_size: int):
+        return self.rows(np.random.randint(0, self.size, size=batch_size))
+
+    def online(self) -> dict[str, Any]:
+        import torch
+
+        return {k: torch.from_numpy(getattr(self, k)[self.n_offline:self.size].copy()) for k in self._KEYS}
+
+    def load_online(self, saved: dict[str, Any]) -> None:
+        n = len(saved["rewards"])
+        for k in self._KEYS:
+            getattr(self, k)[self.n_offline:self.n_offline + n] = saved[k].numpy()
+        self.size = self.n_offline + n
+
+
 def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, arm: ArmSettings,
                   out: Path, params: GraspParams | None = None, stop_after_episodes: int | None = None,
                   progress: Callable[[int], None] | None = None, dataset_id: str | None = None,
                   init: dict[str, Any] | None = None, n_steps: int = 1) -> dict[str, Any]:
     """IQL online on the object ``iql`` itself (trained in place; a resume loads the
     checkpoint's modules into it), into ``out``. ``n_steps``: the IQL run's n-step targets,
-    kept for the online transitions. ``"algo"``: ``iql``."""
+    kept for the online transitions (d3rlpy's buffer and picker; one-step targets sample
+    :class:`FlatReplay`). ``"algo"``: ``iql``."""
     import d3rlpy
     import torch
     from d3rlpy.dataset import Episode, InfiniteBuffer, ReplayBuffer
 
-    from .offline import make_mdp, to_mdp_arrays
-    from .runs import RunError
+    from .offline import _rng_state, make_mdp, to_mdp_arrays
+    from .runs import RunError, generator_state
 
     if arm.method != "iql":
         raise ValueError(f"train_iql_arm runs the iql method, not {arm.method!r}")
@@ -362,14 +422,12 @@ def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     p = params if params is not None else GraspParams()
     env = GraspForceEnv(p, max_steps=settings.episode_steps)
     ckpt = out / "checkpoint.pt"
+    sampler = "numpy" if n_steps == 1 else "d3rlpy"
     check_record(out, _record(settings, arm, p, offline_episodes, dataset_id, init, library="d3rlpy",
-                              n_steps=n_steps), resuming=ckpt.exists())
+                              n_steps=n_steps, sampler=sampler), resuming=ckpt.exists())
     d3rlpy.seed(settings.seed)
-    mdp = make_mdp(to_mdp_arrays(offline_episodes), n_steps, iql.config.gamma)
-    episodes = list(mdp.episodes)
-    n_offline = len(episodes)
     rng = np.random.default_rng(settings.seed)
-    state = _new_state()
+    state, payload = _new_state(), None
     if ckpt.exists():
         _, payload = load_learner(ckpt)  # checks the file; its modules go into the same object
         buf = io.BytesIO()
@@ -377,32 +435,53 @@ def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
         buf.seek(0)
         iql.impl.load_model(buf)
         iql.set_grad_step(payload["grad_step"])
-        episodes += [Episode(observations=e["observations"].numpy(), actions=e["actions"].numpy(),
-                             rewards=e["rewards"].numpy(), terminated=e["terminated"]) for e in payload["online"]]
-    # built before the random states are restored: building it draws from NumPy's generator
-    buffer = ReplayBuffer(InfiniteBuffer(), episodes=episodes, transition_picker=mdp.transition_picker)
-    if ckpt.exists():
+        state = payload["state"]
+        if not isinstance(state, dict) or "updates" not in state or payload.get("sampler", "d3rlpy") != sampler:
+            raise RunError(f"{ckpt} is not a checkpoint of an IQL arm with the {sampler} sampler")
+    # the replay is built before the random states are restored: d3rlpy's draws from NumPy's generator
+    if sampler == "numpy":
+        flat = FlatReplay(offline_episodes, settings.steps)
+        if payload is not None:
+            flat.load_online(payload["online"])
+    else:
+        mdp = make_mdp(to_mdp_arrays(offline_episodes), n_steps, iql.config.gamma)
+        n_offline = len(mdp.episodes)
+        online = [Episode(observations=e["observations"].numpy(), actions=e["actions"].numpy(),
+                          rewards=e["rewards"].numpy(), terminated=e["terminated"])
+                  for e in (payload["online"] if payload is not None else [])]
+        buffer = ReplayBuffer(InfiniteBuffer(), episodes=list(mdp.episodes) + online,
+                              transition_picker=mdp.transition_picker)
+    if payload is not None:
         _set_rng_state(payload["rng"])
         set_generator_state(rng, payload["explore_rng"])
-        state = payload["state"]
-        if not isinstance(state, dict) or "updates" not in state:
-            raise RunError(f"{ckpt} is not a checkpoint of an IQL arm")
+
     def act(obs):
         return iql.predict(obs[None])[0] + rng.normal(0.0, settings.exploration_std, 2).astype(np.float32)
 
     def record_step(obs, a, r, term, trunc, nxt):
+        if sampler == "numpy":
+            flat.add(obs, a, r, term, nxt)
+            return
         buffer.append(obs, a, np.array([r], np.float32))
         if term or trunc or state["step"] + 1 >= settings.steps:  # the loop ends the episode after this step
             buffer.clip_episode(bool(term))
 
     def update(step):
-        iql.update(buffer.sample_transition_batch(settings.batch_size))
+        iql.update(flat.sample(settings.batch_size) if sampler == "numpy"
+                   else buffer.sample_transition_batch(settings.batch_size))
+
+    def save_checkpoint(st):
+        if sampler == "d3rlpy":
+            _save_td3(iql, buffer, n_offline, ckpt, st, rng)
+            return
+        save_learner(iql, ckpt, grad_step=int(iql.grad_step), online=flat.online(), rng=_rng_state(),
+                     explore_rng=generator_state(rng), state=st, sampler=sampler)
 
     learner = _Learner(act, record_step, update,
                        lambda ev: save_learner(iql, out / "best.pt", evaluation=ev, library="d3rlpy"),
-                       lambda st: _save_td3(iql, buffer, n_offline, ckpt, st, rng), iql.predict)
+                       save_checkpoint, iql.predict)
     res = _run_loop(learner, env, p, settings, arm, state, stop_after_episodes, progress)
-    return res | {"library": "d3rlpy", "algo": iql}
+    return res | {"library": "d3rlpy", "sampler": sampler, "algo": iql}
 
 
 def train_arm(iql, offline_episodes, settings: TD3Settings, arm: ArmSettings, out: Path, **kwargs) -> dict[str, Any]:

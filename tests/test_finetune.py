@@ -143,7 +143,57 @@ def test_iql_online_trains_the_same_object_with_its_scalers_and_resumes_exactly(
     from grasp_twin.learning.runs import load_run
 
     run = load_run(tmp_path / "a")
-    assert run.kind == "iql-online" and run.record["arm"]["method"] == "iql"
+    assert run.kind == "iql-online" and run.record["arm"]["method"] == "iql" and run.record["sampler"] == "numpy"
+
+
+def test_iql_online_with_n_step_targets_resumes_exactly_on_d3rlpys_buffer(start, tmp_path):
+    a, b = start.load(), start.load()
+    ra = train_iql_arm(a, start.eps, T, ARMS["iql"], tmp_path / "a", n_steps=3)
+    train_iql_arm(b, start.eps, T, ARMS["iql"], tmp_path / "b", n_steps=3, stop_after_episodes=1)
+    rb = train_iql_arm(b, start.eps, T, ARMS["iql"], tmp_path / "b", n_steps=3)
+    assert ra["sampler"] == rb["sampler"] == "d3rlpy" and ra["evals"] == rb["evals"]
+    for part in ("policy", "q_funcs", "targ_q_funcs", "value_func"):
+        assert _equal(getattr(a.impl.modules, part), getattr(b.impl.modules, part)), part
+
+
+def test_the_numpy_replay_holds_d3rlpys_transitions(start):
+    from d3rlpy.dataset import BasicTransitionPicker
+
+    from grasp_twin.learning.finetune import FlatReplay
+    from grasp_twin.learning.offline import make_mdp, to_mdp_arrays
+
+    eps = [dict(e) for e in start.eps]
+    eps[1] = {k: eps[1][k][:13] if k == "observations" else eps[1][k][:12] for k in ("observations", "actions",
+                                                                                       "rewards")}
+    eps[1]["terminations"] = np.r_[np.zeros(11, bool), True]  # the second episode ends in a lost grasp
+    eps[1]["truncations"] = np.zeros(12, bool)
+    mdp, flat, pick = make_mdp(to_mdp_arrays(eps)), FlatReplay(eps, 5), BasicTransitionPicker()
+    assert flat.size == flat.n_offline == 30 + 12
+    row = 0
+    for ep, d3 in zip(eps, mdp.episodes):
+        for j in range(d3.transition_count):  # d3rlpy keeps 29 of the first episode's 30 (no last next obs)
+            t, got = pick(d3, j), flat.rows(np.array([row + j]))
+            assert np.array_equal(got.observations[0], t.observation) and np.array_equal(got.actions[0], t.action)
+            assert got.rewards[0, 0] == np.float32(t.reward[0]) and got.terminals[0, 0] == t.terminal  # d3rlpy: float32
+            if not t.terminal:  # d3rlpy zeroes the next observation of a terminal step; ours is the true one
+                assert np.array_equal(got.next_observations[0], t.next_observation)
+        row += len(ep["actions"])
+    # one IQL update on either batch of the same transitions (a terminal one included): the same losses and weights
+    from d3rlpy.dataset import TransitionMiniBatch
+
+    pairs = [(0, 3), (0, 17), (1, 4), (1, 11), (0, 28), (1, 0)] * 3
+    x, y = start.load(), start.load()
+    lx = x.update(TransitionMiniBatch.from_transitions([pick(mdp.episodes[e], j) for e, j in pairs]))
+    ly = y.update(flat.rows(np.array([30 * e + j for e, j in pairs])))
+    assert lx == ly and _equal(x.impl.modules.policy, y.impl.modules.policy)
+    assert _equal(x.impl.modules.value_func, y.impl.modules.value_func)
+    assert flat.terminals[:, 0].tolist() == [0.0] * 41 + [1.0] + [0.0] * 5
+    assert np.array_equal(flat.next_observations[29], eps[0]["observations"][30])  # the step d3rlpy drops
+    flat.add(eps[0]["observations"][0], np.ones(2), -1.0, True, eps[0]["observations"][1])
+    saved = flat.online()
+    again = FlatReplay(eps, 5)
+    again.load_online(saved)
+    assert again.size == 43 and np.array_equal(again.actions[42], [1, 1]) and again.terminals[42, 0] == 1.0
 
 
 def test_selection_never_keeps_a_policy_that_loses_a_grasp():
