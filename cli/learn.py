@@ -204,8 +204,8 @@ def train_td3_cmd(
 @train_app.command("compare")
 def train_compare_cmd(
     init: Annotated[Path, typer.Option(help="IQL run folder (its checkpoint.pt): the start of every arm.")],
-    arms: Annotated[str, typer.Option(help="Comma-separated arms: paper, warmup, bc, iql, mixed.")] = (
-        "paper,warmup,bc,iql,mixed"),
+    arms: Annotated[str, typer.Option(help="Comma-separated arms: paper, warmup, bc, iql, mixed, layernorm "
+                                           "(learning/finetune.py ARMS).")] = "paper,warmup,bc,iql,mixed",
     steps: Annotated[int | None, typer.Option(help="Env steps of each arm (default: the paper's 2·10⁵).")] = None,
     out: Annotated[Path | None, typer.Option(help="Folder of the arms' runs (default runs/compare/<IQL folder "
                                                   "name>); rerun to resume.")] = None,

@@ -28,11 +28,14 @@ that each one's effect can be measured on its own, on the same selection referen
             (½) of every batch is drawn from the offline transitions, the rest from the online ones
             (all offline until the first online step exists).
 
-LayerNorm critics (RLPD, ReBRAC) are not an arm here: a LayerNorm layer inserted into IQL's
-critics changes the function they compute (it normalises each hidden activation vector), so
-no copy of IQL's weights makes them equal; such an arm would start from fresh critics, which
-is a different experiment (it discards the offline value estimate that every other arm starts
-from), and the SB3 transfer refuses such layers (:func:`learning.sb3._linears`).
+``layernorm`` LayerNorm critics (RLPD, ReBRAC), a fresh-critic arm, not in the default comparison:
+            a LayerNorm inserted into IQL's critics changes the function they compute (it
+            normalises each hidden activation vector), so no copy of IQL's weights makes them
+            equal, and the SB3 transfer refuses such layers (:func:`learning.sb3._linears`). The
+            arm keeps IQL's actor and starts from freshly initialised critics
+            [Linear, ReLU, LayerNorm]×k, Linear (d3rlpy's ``use_layer_norm`` order, so that
+            ``best.pt`` is a d3rlpy TD3 learner with the same critics): it discards the offline
+            value estimate that every other arm starts from, a different experiment.
 
 The TD3 arms run on stable-baselines3's networks and replay buffer with our own update step
 (:func:`td3_update`: SB3's ``TD3.train`` for one gradient step, same operations in the same
@@ -89,6 +92,9 @@ class ArmSettings:
     """Env steps K over which α falls linearly from α₀ to 0 (needs ≥ 1 when α₀ > 0) [–]."""
     bc_lambda: float = setting(2.5, "–", min=0.0)
     """Weight λ of the normalised Q term of the BC actor loss (TD3+BC's α = 2.5) [–]."""
+    layer_norm: bool = False
+    """Fresh critics with a LayerNorm after each hidden ReLU (RLPD, ReBRAC) instead of IQL's
+    critics; the actor is still IQL's (see the module docstring: no exact transfer exists)."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -101,7 +107,8 @@ class ArmSettings:
             raise SettingError("ArmSettings.offline_share and bc_alpha0 need the offline data in the buffer "
                                "(keep_offline = true)")
         if self.method == "iql" and (self.offline_share is not None or self.bc_alpha0 > 0 or self.critic_only_updates
-                                     or self.actor_lr_release is not None or not self.keep_offline):
+                                     or self.actor_lr_release is not None or not self.keep_offline
+                                     or self.layer_norm):
             raise SettingError("ArmSettings: the iql method takes rollout_steps only (IQL keeps its own losses, "
                                "learning rates and the offline data)")
 
@@ -119,7 +126,9 @@ ARMS: dict[str, ArmSettings] = {
     "bc": ArmSettings(bc_alpha0=1.0, bc_anneal_steps=50_000),
     "iql": ArmSettings(method="iql"),
     "mixed": ArmSettings(offline_share=0.5),
+    "layernorm": ArmSettings(layer_norm=True),  # not in the default comparison: fresh critics (module docstring)
 }
+DEFAULT_ARMS = ("paper", "warmup", "bc", "iql", "mixed")
 
 
 def parse_arms(text: str) -> list[str]:
@@ -196,6 +205,52 @@ def td3_update(model, rows: np.ndarray, n_offline: int, critic_lr: float, actor_
     polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
     if not critic_only:
         polyak_update(model.actor.parameters(), model.actor_target.parameters(), model.tau)
+
+
+def layer_norm_critics(model) -> None:
+    """Replace SB3's critics (and their targets, equal to them) by fresh ones of the same
+    widths with a LayerNorm after each hidden ReLU, and rebuild the critic optimiser."""
+    from torch import nn
+
+    pol = model.policy
+    for critic in (pol.critic, pol.critic_target):
+        for i, old in enumerate(critic.q_networks):
+            widths = [m.out_features for m in old if isinstance(m, nn.Linear)]
+            layers, n_in = [], next(m for m in old if isinstance(m, nn.Linear)).in_features
+            for w in widths[:-1]:
+                layers += [nn.Linear(n_in, w), nn.ReLU(), nn.LayerNorm(w)]
+                n_in = w
+            seq = nn.Sequential(*layers, nn.Linear(n_in, widths[-1]))
+            if critic is pol.critic_target:
+                seq.load_state_dict(pol.critic.q_networks[i].state_dict())
+            critic.q_networks[i] = seq
+            critic.add_module(f"qf{i}", seq)
+    pol.critic_target.set_training_mode(False)
+    lr = pol.critic.optimizer.param_groups[0]["lr"]
+    pol.critic.optimizer = pol.optimizer_class(pol.critic.parameters(), lr=lr, **pol.optimizer_kwargs)
+    model.critic, model.critic_target = pol.critic, pol.critic_target
+
+
+def copy_to_d3rlpy(model, td3) -> None:
+    """:func:`learning.sb3.transfer_to_d3rlpy` for any critics, LayerNorm ones included:
+    the modules with parameters, position by position, after checking their kinds and shapes."""
+    import torch
+
+    from .sb3 import _copy, _d3_actor, _sb3_actor
+
+    pol, dst = model.policy, td3.impl.modules
+    for actor, d3 in ((pol.actor, dst.policy), (pol.actor_target, dst.targ_policy)):
+        _copy(_sb3_actor(actor), _d3_actor(d3), "actor")
+    for critic, d3_qs in ((pol.critic, dst.q_funcs), (pol.critic_target, dst.targ_q_funcs)):
+        for i, (seq, q) in enumerate(zip(critic.q_networks, d3_qs, strict=True)):
+            src = [m for m in seq if any(True for _ in m.parameters())]
+            to = [m for m in q._encoder._layers if any(True for _ in m.parameters())] + [q._fc]
+            if [(type(m), tuple(m.weight.shape)) for m in src] != [(type(m), tuple(m.weight.shape)) for m in to]:
+                raise ValueError(f"critic {i}: the SB3 and d3rlpy layers differ ({src} against {to})")
+            with torch.no_grad():
+                for s, d in zip(src, to):
+                    d.weight.copy_(s.weight)
+                    d.bias.copy_(s.bias)
 
 
 # --- the shared loop -------------------------------------------------------------------
@@ -288,7 +343,7 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     import torch
 
     from .sb3 import (ScaledEnv, _load, _save, check_implemented, fill_offline, make_sb3_td3, sb3_predict,
-                      transfer_to_d3rlpy, transfer_to_sb3, verify_transfer_sb3)
+                      transfer_to_sb3, verify_transfer_sb3)
 
     if arm.method != "td3":
         raise ValueError(f"train_td3_arm runs the td3 method, not {arm.method!r}")
@@ -303,7 +358,10 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     transfer_to_sb3(iql, model)
     obs_check = np.concatenate([e["observations"][:-1] for e in offline_episodes])[:256]
     transfer_check = verify_transfer_sb3(iql, model, env, obs_check)
-    best_learner = make_td3(iql, settings, base)
+    if arm.layer_norm:  # after the check: the actor (and, until here, the critics) were IQL's exactly
+        layer_norm_critics(model)
+        transfer_check = transfer_check | {"critics": "fresh, LayerNorm (not transferred)"}
+    best_learner = make_td3(iql, settings, base, critic_layer_norm=arm.layer_norm)
     ckpt = out / "checkpoint.pt"
     check_record(out, _record(settings, arm, p, offline_episodes, dataset_id, init, library="sb3"),
                  resuming=ckpt.exists())
@@ -333,7 +391,7 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
                    arm.alpha(step) if arm.bc_alpha0 > 0 else None, arm.bc_lambda)
 
     def save_best(ev):
-        transfer_to_d3rlpy(model, best_learner)
+        copy_to_d3rlpy(model, best_learner)
         save_learner(best_learner, out / "best.pt", evaluation=ev, library="sb3")
 
     learner = _Learner(act, record_step, update, save_best, lambda st: _save(model, n_offline, ckpt, st, rng),

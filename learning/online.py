@@ -73,17 +73,20 @@ class TD3Settings:
         validate(self)
 
 
-def make_td3(iql, settings: TD3Settings, env: GraspForceEnv):
+def make_td3(iql, settings: TD3Settings, env: GraspForceEnv, critic_layer_norm: bool = False):
+    """d3rlpy's TD3 with the IQL networks' widths and scalers; ``critic_layer_norm`` puts a
+    LayerNorm after each hidden activation of the critics (d3rlpy's ``use_layer_norm``)."""
     import d3rlpy
     from d3rlpy.models.encoders import VectorEncoderFactory
 
     hidden = [m.out_features for m in iql.impl.modules.policy._encoder._layers if hasattr(m, "out_features")]
     enc = VectorEncoderFactory(hidden_units=hidden)
+    critic_enc = VectorEncoderFactory(hidden_units=hidden, use_layer_norm=True) if critic_layer_norm else enc
     td3 = d3rlpy.algos.TD3Config(
         batch_size=settings.batch_size, gamma=iql.config.gamma, actor_learning_rate=settings.learning_rate,
         critic_learning_rate=settings.learning_rate, target_smoothing_sigma=settings.target_noise,
         target_smoothing_clip=settings.target_clip, observation_scaler=iql.observation_scaler,
-        action_scaler=iql.action_scaler, actor_encoder_factory=enc, critic_encoder_factory=enc,
+        action_scaler=iql.action_scaler, actor_encoder_factory=enc, critic_encoder_factory=critic_enc,
     ).create(device="cpu:0")
     td3.build_with_env(env)
     return td3

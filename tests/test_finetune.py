@@ -105,6 +105,37 @@ def test_a_huge_bc_weight_holds_the_actor_at_the_datas_actions(start, tmp_path):
     assert gap(bc) < gap(model) and gap(bc) < 0.25 * gap(paper)
 
 
+def test_the_layernorm_arm_keeps_iqls_actor_with_fresh_layernorm_critics_and_saves_them_exactly(start, tmp_path):
+    from grasp_twin.learning.finetune import copy_to_d3rlpy, layer_norm_critics
+    from grasp_twin.learning.online import make_td3
+    from grasp_twin.learning.runs import load_learner
+    from grasp_twin.learning.sb3 import verify_transfer_sb3
+
+    iql = start.load()
+    model, env = _start_model(iql, T)
+    actor = {k: v.clone() for k, v in model.policy.actor.state_dict().items()}
+    layer_norm_critics(model)
+    kinds = [type(m).__name__ for m in model.policy.critic.q_networks[0]]
+    assert kinds == ["Linear", "ReLU", "LayerNorm", "Linear", "ReLU", "LayerNorm", "Linear"]
+    assert _equal(model.policy.critic, model.policy.critic_target) and model.critic is model.policy.critic
+    assert {id(p) for g in model.critic.optimizer.param_groups for p in g["params"]} == {
+        id(p) for p in model.policy.critic.parameters()}  # the optimiser moves the new critics
+    assert all(torch.equal(actor[k], v) for k, v in model.policy.actor.state_dict().items())
+    obs = np.concatenate([e["observations"][:-1] for e in start.eps])
+    td3 = make_td3(iql, T, env.env, critic_layer_norm=True)
+    copy_to_d3rlpy(model, td3)
+    assert verify_transfer_sb3(td3, model, env, obs) == dict.fromkeys(verify_transfer_sb3(td3, model, env, obs), 0.0)
+    res = train_td3_arm(iql, start.eps, T, ARMS["layernorm"], tmp_path / "ln")
+    paper = train_td3_arm(iql, start.eps, T, ARMS["paper"], tmp_path / "paper")
+    assert res["evals"][0] == paper["evals"][0]  # the same start policy
+    assert res["transfer"]["critics"] == "fresh, LayerNorm (not transferred)"
+    train_td3_arm(iql, start.eps, T, ARMS["layernorm"], tmp_path / "ln2", stop_after_episodes=1)
+    again = train_td3_arm(iql, start.eps, T, ARMS["layernorm"], tmp_path / "ln2")  # resumed: LayerNorm critics too
+    assert _equal(again["algo"].policy, res["algo"].policy) and again["evals"] == res["evals"]
+    best, _ = load_learner(tmp_path / "ln" / "best.pt")
+    assert any(type(m).__name__ == "LayerNorm" for m in best.impl.modules.q_funcs[0]._encoder._layers)
+
+
 def test_mixed_batches_draw_their_share_from_the_offline_rows():
     buf = SimpleNamespace(buffer_size=1000, full=False, pos=300)
     rows = sample_rows(buf, 200, 64, 0.5)
@@ -206,7 +237,7 @@ def test_selection_never_keeps_a_policy_that_loses_a_grasp():
     assert not _better({"mean_return": -2.0, "all_survived": True}, held)
 
 
-@pytest.mark.parametrize("arm", ["paper", "warmup", "bc", "iql", "mixed"])
+@pytest.mark.parametrize("arm", list(ARMS))
 def test_every_arm_keeps_the_start_when_later_policies_lose_a_grasp(start, tmp_path, monkeypatch, arm):
     # scripted selection episodes: the start keeps every grasp; every later policy loses one with a better return
     calls = []
@@ -251,7 +282,7 @@ def _one_line_refusal(args, text):
 
 def test_compare_refuses_bad_arms_and_settings_before_work(tmp_path):
     _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper,cql"],
-                      "--arms: unknown arm 'cql'; choose from paper, warmup, bc, iql, mixed")
+                      "--arms: unknown arm 'cql'; choose from paper, warmup, bc, iql, mixed, layernorm")
     _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper,paper"], "--arms: an arm is named twice")
     _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper", "--set", "bc.bc_alpha0=2"],
                       "--set: bc.bc_alpha0: arm 'bc' is not compared here (paper)")
