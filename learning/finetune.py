@@ -128,7 +128,6 @@ ARMS: dict[str, ArmSettings] = {
     "mixed": ArmSettings(offline_share=0.5),
     "layernorm": ArmSettings(layer_norm=True),  # not in the default comparison: fresh critics (module docstring)
 }
-DEFAULT_ARMS = ("paper", "warmup", "bc", "iql", "mixed")
 
 
 def parse_arms(text: str) -> list[str]:
