@@ -116,6 +116,20 @@ def _dataset(dataset_id: str, option: str):
         _fail(str(exc), option)
 
 
+def _iql_start(init: Path, folder: Path):
+    """The IQL run an online stage starts from, its dataset with identity, and ``folder`` checked
+    writable: each a one-line refusal naming its option."""
+    from grasp_twin.learning.runs import RunError, load_run
+
+    try:
+        iql = load_run(init, kind="iql")
+    except RunError as exc:
+        _fail(str(exc), "--init")
+    eps, ident = _dataset(iql.dataset["id"], "--init (its dataset)")
+    _writable(folder, "--out")
+    return iql, eps, ident
+
+
 def _writable(folder: Path, option: str) -> None:
     """An output folder that can be written, or a refusal before the work starts."""
     if folder.exists() and not folder.is_dir():
@@ -246,7 +260,7 @@ def train_td3_cmd(
 ) -> None:
     """Online TD3 from the IQL model (actor, critics, targets, scalers); rerun to resume (same settings)."""
     from grasp_twin.learning.online import TD3Settings, train_td3
-    from grasp_twin.learning.runs import RunError, load_run
+    from grasp_twin.learning.runs import RunError
     from grasp_twin.model.atomic import write_json_atomic
 
     if library not in ("sb3", "d3rlpy"):
@@ -261,13 +275,8 @@ def train_td3_cmd(
             check_implemented(s)
         except ValueError as exc:
             _fail(str(exc), "--set")
-    try:
-        iql = load_run(init, kind="iql")
-    except RunError as exc:
-        _fail(str(exc), "--init")
     folder = out or Path("runs/td3") / init.name
-    eps, ident = _dataset(iql.dataset["id"], "--init (its dataset)")
-    _writable(folder, "--out")
+    iql, eps, ident = _iql_start(init, folder)
     bar, task = _bar(s.steps, "TD3 env steps")
     try:
         with bar:
@@ -298,7 +307,7 @@ def train_compare_cmd(
     from grasp_twin.learning.finetune import ArmSettings, arm_overrides, compare, markdown, parse_arms
     from grasp_twin.learning.online import TD3Settings
     from grasp_twin.learning.offline import load_checkpoint
-    from grasp_twin.learning.runs import RunError, load_run
+    from grasp_twin.learning.runs import RunError
     from grasp_twin.learning.sb3 import check_implemented
     from grasp_twin.model.settings import parse_value
 
@@ -322,13 +331,8 @@ def train_compare_cmd(
         chosen = arm_overrides(arm_pairs, names)
     except (ValueError, TypeError) as exc:
         _fail(str(exc), "--set")
-    try:
-        iql = load_run(init, kind="iql")
-    except RunError as exc:
-        _fail(str(exc), "--init")
     folder = out or Path("runs/compare") / init.name
-    eps, ident = _dataset(iql.dataset["id"], "--init (its dataset)")
-    _writable(folder, "--out")
+    iql, eps, ident = _iql_start(init, folder)
     bar, task = _bar(s.steps * len(chosen), "fine-tuning arms, env steps")
     done: dict[str, int] = {}
 
@@ -447,7 +451,7 @@ def bench_online_cmd(
     updates/s, env steps/s, and the best model on the selection references."""
     from grasp_twin.learning.bench import bench_online
     from grasp_twin.learning.online import TD3Settings
-    from grasp_twin.learning.runs import RunError, load_run
+    from grasp_twin.learning.runs import RunError
     from grasp_twin.model.atomic import write_json_atomic
 
     s = _make(TD3Settings, _overrides(TD3Settings, settings) | {"steps": steps}, "--steps/--set")
@@ -457,12 +461,7 @@ def bench_online_cmd(
         check_implemented(s)
     except ValueError as exc:
         _fail(str(exc), "--set")
-    try:
-        iql = load_run(init, kind="iql")
-    except RunError as exc:
-        _fail(str(exc), "--init")
-    eps, ident = _dataset(iql.dataset["id"], "--init (its dataset)")
-    _writable(out, "--out")
+    iql, eps, ident = _iql_start(init, out)
     try:
         res = bench_online(iql.algo, eps, s, out, updates, dataset_id=ident["id"],
                            init={"iql_run": str(init.resolve()), "iql_record": iql.record})

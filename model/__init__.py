@@ -19,7 +19,8 @@ from .simulate import BACKENDS, SimulationDiverged, Simulator, make_simulator
 
 __all__ = [
     "DT_SUBSTEP", "FRICTION_LAWS", "SUBSTEPS", "T_CONTROL", "GraspModel", "ModelOptions", "coulomb_quanta",
-    "Episode", "run_open_loop", "ENV_ID", "ENV_V0", "discount", "EnvConfig", "GraspForceEnv", "register_envs", "Equilibrium",
+    "Episode", "run_open_loop", "ENV_ID", "ENV_V0", "discount", "EnvConfig", "GraspForceEnv", "register_envs",
+    "Equilibrium",
     "equilibrium", "steady_motion", "linearize", "modes", "EpisodeMetrics", "episode_metrics", "INPUTS",
     "OUTPUTS", "STATE_NAMES", "STATES", "TRAJECTORY_COLUMNS", "GraspParams", "ParameterError", "Reference",
     "reference_from_seed", "sample_reference", "BACKENDS", "SimulationDiverged", "Simulator",

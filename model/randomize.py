@@ -169,7 +169,8 @@ class PlantDistribution:
                 continue
             return Plant(params, options)
         raise NoPlant(f"no plant drawn around preset {self.preset!r} at spread scale {self.spread_scale:g} holds "
-                      f"F_ref on a stable simulation in {self.max_tries} draws (the last: {why}); lower the spread scale")
+                      f"F_ref on a stable simulation in {self.max_tries} draws (the last: {why}); "
+                      "lower the spread scale")
 
     def plant(self, seed: int, index: int) -> Plant:
         """Plant ``index`` of seed ``seed``: drawn from its own generator ``default_rng((seed, index))``,

@@ -46,9 +46,10 @@ def bench_controllers(steps: int = 200, seed: int = 1000,
         res = run_lockstep(oracle.settings, [reference_from_seed(seed + e) for e in range(lockstep)], steps,
                            params=p, timings=timings)[0]
         per = np.asarray(timings) / lockstep
+        m = res.episode.metrics()
         rows[f"cmaes-fast ×{lockstep} lock step"] = {
             "compute_median_s": float(np.median(per)), "compute_p99_s": float(np.percentile(per, 99)),
-            "angle_err_pct": res.episode.metrics().angle_err_pct, "force_err_max_N": res.episode.metrics().force_err_max_N}
+            "angle_err_pct": m.angle_err_pct, "force_err_max_N": m.force_err_max_N}
     base = rows["cmaes"]["compute_median_s"] if "cmaes" in rows else None
     return {"steps": steps, "seed": seed, "controllers": rows,
             "cmaes_over": {n: base / r["compute_median_s"] for n, r in rows.items()} if base else {}}

@@ -127,7 +127,8 @@ def test_bench_controllers_reports_ratios_to_cmaes():
     out = json.loads(_ok(["bench", "controllers", "--steps", "5", "--lockstep", "2", "--json"]))
     assert set(out["controllers"]) == {"cmaes", "cmaes-fast", "mpc", "mpc-qp", "lqr", "pid", "cmaes-fast ×2 lock step"}
     # the lock-step row's episode 0 is the single-episode row's reference and seed: the same voltages
-    assert out["controllers"]["cmaes-fast ×2 lock step"]["angle_err_pct"] == out["controllers"]["cmaes-fast"]["angle_err_pct"]
+    rows = out["controllers"]
+    assert rows["cmaes-fast ×2 lock step"]["angle_err_pct"] == rows["cmaes-fast"]["angle_err_pct"]
     assert out["cmaes_over"]["cmaes"] == 1.0
     assert all(np.isfinite(v) and v > 0 for v in out["cmaes_over"].values())
 

@@ -283,7 +283,8 @@ def _one_line_refusal(args, text):
 def test_compare_refuses_bad_arms_and_settings_before_work(tmp_path):
     _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper,cql"],
                       "--arms: unknown arm 'cql'; choose from paper, warmup, bc, iql, mixed, layernorm")
-    _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper,paper"], "--arms: an arm is named twice")
+    _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper,paper"],
+                      "--arms: an arm is named twice")
     _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper", "--set", "bc.bc_alpha0=2"],
                       "--set: bc.bc_alpha0: arm 'bc' is not compared here (paper)")
     _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "bc", "--set", "bc.alpha=2"],
