@@ -150,3 +150,43 @@ class PolicyController:
         obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask)
         with self._torch.no_grad():
             return self._net(self._torch.from_numpy(obs[None])).numpy()[0].astype(float)
+
+    def observation_jacobian(self) -> tuple[np.ndarray, list[str]]:
+        """∂obs/∂x̂, shape (n_obs, n_states), and the entries' names, by the observation's definition
+        (:func:`model.env.observe`): a channel is its row of the design model's measurement
+        matrix, F_g − F_ref the row of F_g, θ_g − θ_ref that of θ_g; the reference entries do not
+        depend on the state. Exact while h is linear (``GraspModel.measure_matrix``)."""
+        from grasp_twin.model.dynamics import GraspModel
+        from grasp_twin.model.env import observation_labels
+
+        model = GraspModel(self.params)
+        if model.measure_matrix is None:
+            raise ValueError("the design model's measurement h(x) is not linear; its Jacobian depends on x")
+        H = model.measure_matrix
+        names = [n for n, _ in observation_labels(self.card.get("observation", "full"))]
+        rows = []
+        for name in names:
+            channel = {"force_err": "F_g", "angle_err": "theta_g"}.get(name, name)
+            rows.append(np.zeros(model.nx) if name in ("theta_ref", "theta_ref_rate")
+                        else H[model.measurement_index(channel)])
+        return np.array(rows, dtype=float), names
+
+    def jacobian(self, x: np.ndarray, k: int) -> np.ndarray:
+        """∂u/∂x̂ at the estimate x [V per state unit], shape (2, n_states): the network's Jacobian
+        with respect to its observation (autograd, float64 on a copy of the network) times
+        :meth:`observation_jacobian`. Call :meth:`reset` first (the reference sets the observation)."""
+        if self.reference is None or self._sensors is None:
+            raise RuntimeError(f"controller {self.name!r}: call reset(reference, x0) before jacobian(x, k)")
+        torch = self._torch
+        obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask)
+        if getattr(self, "_net64", None) is None:  # the network's slopes change within ~1e-5 of an input: float64
+            import copy
+            import warnings
+
+            with warnings.catch_warnings():  # .double() reads each parameter's .grad, which TorchScript warns of
+                warnings.simplefilter("ignore", UserWarning)
+                self._net64 = copy.deepcopy(self._net).double()
+        o = torch.from_numpy(obs.astype(np.float64)[None])
+        J = torch.autograd.functional.jacobian(lambda v: self._net64(v)[0], o)[:, 0, :].numpy()
+        O, _ = self.observation_jacobian()
+        return np.asarray(J, dtype=float) @ O

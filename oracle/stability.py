@@ -1,0 +1,508 @@
+"""Closed-loop analysis: a controller, its estimator, the sensors and the plant linearised together.
+
+At an operating point — the plant's equilibrium holding F_ref with the jaw at rest at θ_op,
+the reference held at θ_ref = θ_op — every part of the loop of :mod:`oracle.harness` is a
+linear discrete-time system at the control period T_c = 1 ms (deviations from the point):
+
+* plant: x⁺ = Φ·x + Γ·u, the zero-order-hold discretisation Φ = e^{A·T_c}, Γ = ∫₀^T e^{Aτ}dτ·B
+  of :func:`model.linearize.linearize` (Coulomb excluded, as it excludes it). The simulated
+  plant is 500 explicit-Euler substeps of 2 µs, whose own linear part differs from this by
+  O(λ·2 µs) on each mode (≈ 2 % on the electrical pole, ≈ 9.4e3 1/s, far less on the rest);
+* sensors: y_k = H·x_{k−d}, H = ∂h/∂x (``GraspModel.measure``) with the difference velocity
+  (θ_k − θ_{k−1})/T_c where the sensors compute it, and a delay line of d samples; the
+  encoder's rounding and the current noise are not linear and are left out;
+* estimator: none (x̂ = the channels named like the controller model's states), or the EKF's
+  steady-state form: the filter a step behind d samples, x̄⁻⁺ = Φ_m·x̄ + Γ_m·u_{k−d},
+  x̄ = x̄⁻ + K·(y − H·x̄⁻), x̂ = Φ_m^d·x̄ + Σ Φ_m^{d−1−i}·Γ_m·u_{k−d+i}, with the mean's
+  prediction (Φ_m, Γ_m) the one the EKF uses (``"plant"``: the design model's step, Coulomb
+  excluded, ZOH as the plant's; ``"linear"``: the tanh-smoothed step) and K the steady-state
+  Kalman gain of its covariance recursion at the point (the discrete Riccati equation with the
+  smoothed Φ, its W, V and R), i.e. what its gain converges to while the estimate stays there;
+* controller: LQR and PID by their exact linear laws, integrators included (unsaturated,
+  conditional integration running); any other controller with a ``jacobian(x, k)`` method
+  (the exported policy: autograd through its observation map) as the memoryless law
+  u = J·x̂.
+
+The loops that matter are broken at the plant input in modal coordinates,
+[V_c, V_d] = T·[V_1, V_2] with T = :func:`model.linearize.modal_split`: the common mode sets
+the grasp force, the differential mode turns the jaw. Each loop is broken one at a time,
+the other closed, on the controller's side of the estimator (the estimator is given the
+voltage the controller commands, as in the harness): L_i(z) is minus the transfer from the
+injection at mode i of the plant input to mode i of the controller's output, so the loop
+closes as 1 + L_i = 0 and ``control.stability_margins`` reads its margins.
+
+States whose rows of Φ − I and Γ are zero (a friction node in its stick band, realistic
+preset) keep an eigenvalue at exactly 1 that no controller moves; they are reported as
+frozen and left out of the spectral radius.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import casadi as ca
+import control
+import numpy as np
+import scipy.linalg
+
+from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.linearize import linearize, modal_split
+from grasp_twin.model.names import STATE_NAMES
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.plant import Plant
+from grasp_twin.model.reference import Reference, reference_from_seed
+from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.settings import setting, validate
+
+from .lqr import LQRIntegral
+from .pid import DecoupledPID
+
+MODES = ("common", "differential")
+"""The modal loops, in the order of the rows of ``modal_split()``."""
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """What a loop must keep to pass: margins below these are flagged."""
+
+    gain_margin: float = setting(6.0, "dB", min=0.0, min_inclusive=True)
+    """Smallest gain margin of each modal loop [dB]."""
+    phase_margin: float = setting(30.0, "deg", min=0.0, min_inclusive=True, max=180.0)
+    """Smallest phase margin of each modal loop [deg]."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+@dataclass(frozen=True)
+class Linear:
+    """x⁺ = A·x + B·u, y = C·x + D·u (deviations), as plain matrices."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+
+    @staticmethod
+    def static(D: np.ndarray) -> "Linear":
+        D = np.atleast_2d(np.asarray(D, dtype=float))
+        return Linear(np.zeros((0, 0)), np.zeros((0, D.shape[1])), np.zeros((D.shape[0], 0)), D)
+
+
+def constant_reference(theta: float) -> Reference:
+    """θ_ref(t) = θ [rad] for all t (the reference held at an operating point)."""
+    return Reference("sin", (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), 0.0, float(theta))
+
+
+def zoh(A: np.ndarray, B: np.ndarray, dt: float = T_CONTROL) -> tuple[np.ndarray, np.ndarray]:
+    """(Φ, Γ) of ẋ = A·x + B·u with u held over dt [s] (one matrix exponential)."""
+    n, m = B.shape
+    aug = np.zeros((n + m, n + m))
+    aug[:n, :n], aug[:n, n:] = A, B
+    E = scipy.linalg.expm(aug * dt)
+    return E[:n, :n], E[:n, n:]
+
+
+def _measure_jacobian(model: GraspModel, x: np.ndarray) -> np.ndarray:
+    return np.asarray(ca.Function("H", [model.x], [ca.jacobian(model.measure(model.x), model.x)])(x), dtype=float)
+
+
+# --- the parts ----------------------------------------------------------------------------
+def sensor_law(model: GraspModel, spec: SensorSpec, x_op: np.ndarray) -> tuple[Linear, tuple[str, ...]]:
+    """The sensors as a linear system from the plant's state to the channels (and their names)."""
+    sensors = spec.build(model)
+    channels = sensors.channels
+    H_all = _measure_jacobian(model, x_op)
+    H = H_all[[model.measurement_index(c) for c in channels]]
+    ny, nx = H.shape
+    diff = [] if spec.name == "ideal" or spec.velocity != "difference" else [
+        (channels.index(w), model.measurement_index(a)) for a, w in (("theta_m1", "omega_m1"), ("theta_m2", "omega_m2"))
+        if w in channels]
+    # sample s_k = H_s·x_k + G_s·θ_prev,  θ_prev⁺ = H_θ·x_k
+    na = len(diff)
+    Hs, Gs, Ht = H.copy(), np.zeros((ny, na)), np.zeros((na, nx))
+    for j, (iw, ia) in enumerate(diff):
+        Hs[iw] = H_all[ia] / T_CONTROL
+        Gs[iw, j] = -1.0 / T_CONTROL
+        Ht[j] = H_all[ia]
+    d = int(spec.delay or 0)
+    ns = na + d * ny
+    A, B, C, D = np.zeros((ns, ns)), np.zeros((ns, nx)), np.zeros((ny, ns)), np.zeros((ny, nx))
+    B[:na] = Ht
+    if d == 0:
+        C[:, :na], D = Gs, Hs
+    else:  # line slots: newest (ŝ_{k−1}) first, oldest (ŝ_{k−d}) read out
+        s0 = na
+        A[s0:s0 + ny, :na], B[s0:s0 + ny] = Gs, Hs
+        for i in range(1, d):
+            A[s0 + i * ny:s0 + (i + 1) * ny, s0 + (i - 1) * ny:s0 + i * ny] = np.eye(ny)
+        C[:, s0 + (d - 1) * ny:] = np.eye(ny)
+    return Linear(A, B, C, D), channels
+
+
+def ekf_law(design: GraspModel, spec: EstimatorSpec, sensors_spec: SensorSpec, plant_model: GraspModel,
+            x_op: np.ndarray, u_op: np.ndarray, channels: tuple[str, ...]) -> tuple[Linear, np.ndarray]:
+    """The EKF's steady-state linear update at (x_op, u_op) of the design model: inputs [y; u]
+    (the channels, the commanded voltages), output x̂; and its gain K (states × used channels)."""
+    ekf = spec.build(design, sensors_spec.build(plant_model))
+    # the EKF's own pieces (model/ekf.py): its smoothed discretisation, noise and measurement rows
+    Phi_s, Gam_s, Gw, _ = ekf.discretise(x_op, u_op)
+    Q = Gw @ ekf._W @ Gw.T + Gam_s @ ekf._V @ Gam_s.T
+    _, H = (np.asarray(m, dtype=float) for m in ekf._h(x_op))
+    R = ekf._R
+    P = scipy.linalg.solve_discrete_are(Phi_s.T, H.T, Q, R)  # the prior's steady state
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    if ekf.prediction == "plant":
+        sys = linearize(design.params, x_op, u_op, options=design.options)
+        Phi, Gam = zoh(np.asarray(sys.A), np.asarray(sys.B))
+    else:
+        Phi, Gam = Phi_s, Gam_s
+    n, m, d = design.nx, design.nu, ekf.delay
+    ny = len(channels)
+    S = np.zeros((len(ekf.used), ny))  # the used channels out of y
+    S[np.arange(len(ekf.used)), ekf._pos] = 1.0
+    IKH = np.eye(n) - K @ H
+    # states: the prior x̄⁻ (n), then the pending voltages u_{k−d} … u_{k−1} (m each)
+    ne = n + d * m
+    A, B, C, D = np.zeros((ne, ne)), np.zeros((ne, ny + m)), np.zeros((n, ne)), np.zeros((n, ny + m))
+    post_e, post_y = IKH, K @ S  # x̄ = IKH·x̄⁻ + K·S·y
+    A[:n, :n], B[:n, :ny] = Phi @ post_e, Phi @ post_y
+    if d == 0:
+        B[:n, ny:] = Gam
+        C[:, :n], D[:, :ny] = post_e, post_y
+        return Linear(A, B, C, D), K
+    A[:n, n:n + m] = Gam  # the oldest pending voltage drives the filter's prediction
+    for i in range(d - 1):  # shift the pending voltages, the newest enters last
+        A[n + i * m:n + (i + 1) * m, n + (i + 1) * m:n + (i + 2) * m] = np.eye(m)
+    B[n + (d - 1) * m:, ny:] = np.eye(m)
+    Phid = np.linalg.matrix_power(Phi, d)
+    C[:, :n], D[:, :ny] = Phid @ post_e, Phid @ post_y
+    for i in range(d):
+        C[:, n + i * m:n + (i + 1) * m] = np.linalg.matrix_power(Phi, d - 1 - i) @ Gam
+    return Linear(A, B, C, D), K
+
+
+def measured_law(state_names: tuple[str, ...], channels: tuple[str, ...]) -> Linear:
+    """x̂ = the channels named like the states (inputs [y; u], u unused)."""
+    D = np.zeros((len(state_names), len(channels) + 2))
+    for i, name in enumerate(state_names):
+        D[i, channels.index(name)] = 1.0
+    return Linear.static(D)
+
+
+def controller_law(controller, theta: float, x_op: np.ndarray) -> Linear:
+    """The controller's linear law at the operating point: inputs x̂ (the design model's states),
+    outputs [V_1, V_2], states its integrators. Unsaturated: conditional integration running."""
+    T = T_CONTROL
+    n = len(x_op)
+    if isinstance(controller, LQRIntegral):
+        # u = u_ff − K_x·(x̂ − x_ff) − K_z·z,   z⁺ = z + T·(C·x̂ − [F_ref, θ_ref])
+        Kx, Kz = controller.K[:, :n], controller.K[:, n:]
+        return Linear(np.eye(2), T * controller.C, -Kz, -Kx)
+    if isinstance(controller, DecoupledPID):
+        return _pid_law(controller, theta, n)
+    jac = getattr(controller, "jacobian", None)
+    if jac is None:
+        raise TypeError(f"controller {controller.name!r} has no linear law (lqr, pid, or a controller with "
+                        "jacobian(x, k), the exported policy)")
+    controller.reset(constant_reference(theta), x_op)
+    return Linear.static(np.asarray(jac(x_op, 0), dtype=float))
+
+
+def _pid_law(pid: DecoupledPID, theta: float, n: int) -> Linear:
+    """z = [∫e_c, ∫e_d, ∫(θ_ref − θ_g)]; e = x_ff(θ_ref + K_o·z_3) − x̂ (rate 0), so
+    δe = a_x·K_o·z_3 − δx̂ with a_x, a_u the feedforward's slopes in θ (it is affine in θ)."""
+    T, h = T_CONTROL, 1e-3
+    (xp, up), (xm, um) = pid.ff.at(theta + h, 0.0), pid.ff.at(theta - h, 0.0)
+    ax, au = (xp - xm) / (2 * h), (up - um) / (2 * h)
+    i1, w1, i2, w2, ig = (STATE_NAMES.index(s) for s in ("theta_m1", "omega_m1", "theta_m2", "omega_m2", "theta_g"))
+    Pc, Pd, Qc, Qd = (np.zeros(n) for _ in range(4))
+    Pc[[i1, i2]], Pd[[i1, i2]] = (0.5, 0.5), (0.5, -0.5)
+    Qc[[w1, w2]], Qd[[w1, w2]] = (0.5, 0.5), (0.5, -0.5)
+    ko = pid.k_outer
+    Ez = np.zeros((n, 3))
+    Ez[:, 2] = ax * ko  # δe = Ez·z − δx̂
+    (kpc, kic, kdc), (kpd, kid, kdd) = pid.gains_c, pid.gains_d
+    Wc, Wd = kpc * Pc + kdc * Qc, kpd * Pd + kdd * Qd
+    # v = [v_c; v_d] = Vz·z + Vx·δx̂
+    Vz = np.vstack([Wc @ Ez + np.array([kic, 0.0, 0.5 * (au[0] + au[1]) * ko]),
+                    Wd @ Ez + np.array([0.0, kid, 0.5 * (au[0] - au[1]) * ko])])
+    Vx = -np.vstack([Wc, Wd])
+    to_u = np.array([[1.0, 1.0], [1.0, -1.0]])  # V_1 = v_c + v_d, V_2 = v_c − v_d
+    ejaw = np.zeros(n)
+    ejaw[ig] = -1.0
+    A = np.eye(3) + T * np.vstack([Pc @ Ez, Pd @ Ez, np.zeros(3)])
+    B = T * np.vstack([-Pc, -Pd, ejaw])
+    return Linear(A, B, to_u @ Vz, to_u @ Vx)
+
+
+# --- the loop -----------------------------------------------------------------------------
+def _assemble(Phi: np.ndarray, Gam: np.ndarray, sens: Linear, est: Linear, ctl: Linear
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C) of the loop broken at the plant input: input the plant's voltages w [V],
+    output the controller's voltages r [V]; state [plant, sensors, estimator, controller]."""
+    nx, ns, ne, nz = Phi.shape[0], sens.A.shape[0], est.A.shape[0], ctl.A.shape[0]
+    ny = sens.C.shape[0]
+    if np.any(est.D[:, ny:]):
+        raise ValueError("an estimator whose estimate feeds the commanded voltage straight through has an "
+                         "algebraic loop")
+    N = nx + ns + ne + nz
+    sx, ss_, se, sz = slice(0, nx), slice(nx, nx + ns), slice(nx + ns, nx + ns + ne), slice(nx + ns + ne, N)
+    Y = np.zeros((ny, N))
+    Y[:, sx], Y[:, ss_] = sens.D, sens.C
+    Xh = est.D[:, :ny] @ Y
+    Xh[:, se] += est.C
+    R = ctl.D @ Xh
+    R[:, sz] += ctl.C
+    A, B = np.zeros((N, N)), np.zeros((N, Gam.shape[1]))
+    A[sx, sx], B[sx] = Phi, Gam
+    A[ss_, sx], A[ss_, ss_] = sens.B, sens.A
+    A[se] = est.B[:, :ny] @ Y + est.B[:, ny:] @ R
+    A[se, se] += est.A
+    A[sz] = ctl.B @ Xh
+    A[sz, sz] += ctl.A
+    return A, B, R
+
+
+@dataclass(frozen=True)
+class Pole:
+    z: complex
+    """Closed-loop eigenvalue of the 1 ms step [–]."""
+    frequency: float
+    """Natural frequency |s| of its continuous equivalent s = ln(z)/T_c [rad/s] (inf for z = 0)."""
+    damping: float
+    """Damping ratio −Re(s)/|s| [–] (1 for z = 0, a pure delay; NaN for z = 1)."""
+
+
+def pole(z: complex) -> Pole:
+    """z with its continuous-equivalent frequency and damping, s = ln(z)/T_c (principal branch)."""
+    z = complex(z)
+    if abs(z) < 1e-300:
+        return Pole(z, math.inf, 1.0)
+    s = np.log(z) / T_CONTROL
+    wn = abs(s)
+    return Pole(z, float(wn), float(-s.real / wn) if wn > 0 else math.nan)
+
+
+@dataclass(frozen=True)
+class Margins:
+    gain_db: float
+    """Upper gain margin: the smallest gain increase that destabilises, 20·log10(GM) at the phase
+    crossovers where |L| < 1 [dB]; inf where there is none."""
+    gain_lower_db: float
+    """Lower gain margin: the smallest gain decrease that destabilises (a conditionally stable
+    loop, e.g. two integrators), at the phase crossovers where |L| > 1 [dB, ≤ 0]; −inf where none."""
+    phase_deg: float
+    """Phase margin, the smallest over the gain crossovers [deg]; inf where |L| never crosses 1."""
+    phase_crossover: float
+    """Frequency of the upper gain margin [rad/s] (NaN if none)."""
+    gain_crossover: float
+    """Frequency of the phase margin [rad/s] (NaN if none)."""
+    stability_margin: float
+    """min |1 + L(e^{jωT})|, the distance of the Nyquist curve from −1 [–]."""
+
+
+def frequency_response(L: control.StateSpace, w: np.ndarray) -> np.ndarray:
+    """L(e^{jωT}) of a SISO discrete state space at the frequencies w [rad/s]: one batched solve
+    of (zI − A)·v = B (what ``control.frequency_response`` computes, some 50× faster here)."""
+    A, B, C, D = (np.asarray(M, dtype=float) for M in (L.A, L.B, L.C, L.D))
+    z = np.exp(1j * w * L.dt)
+    n = A.shape[0]
+    v = np.linalg.solve(z[:, None, None] * np.eye(n) - A, np.broadcast_to(B, (len(w), n, 1)))
+    return (C @ v)[:, 0, 0] + D[0, 0]
+
+
+def loop_margins(L: control.StateSpace, points: int = 6000) -> Margins:
+    """The margins of the SISO loop L (closed as 1 + L = 0), from ``control.stability_margins``
+    on L's exact frequency response at ``points`` frequencies, log-spaced from 1e-2 rad/s to the
+    Nyquist frequency π/T_c (every crossover, so the upper and lower gain margins are told apart).
+
+    Its default ``"poly"`` method goes through a transfer function, which for the ~20 states of
+    these loops finds crossovers that the frequency response does not have (seen on PID: a
+    phase margin of 21° where the response's is 58°); the response is computed from the state
+    space (:func:`frequency_response`).
+    """
+    dt = L.dt if L.dt not in (None, True) else T_CONTROL
+    w = np.logspace(-2, np.log10(np.pi / dt), points)
+    H = frequency_response(L, w)
+    mag, phase = np.abs(H), np.degrees(np.unwrap(np.angle(H)))
+    gm, pm, sm, wpc, wgc, _ = (np.atleast_1d(np.asarray(v, dtype=float))
+                               for v in control.stability_margins((mag, phase, w), returnall=True))
+    db = 20 * np.log10(np.where(gm > 0, gm, np.nan))
+    up, low = np.isfinite(db) & (db > 0), np.isfinite(db) & (db < 0)
+    i_up = int(np.argmin(np.where(up, db, np.inf))) if up.any() else None
+    i_pm = int(np.argmin(pm)) if pm.size else None
+    return Margins(float(db[i_up]) if i_up is not None else math.inf,
+                   float(db[low].max()) if low.any() else -math.inf,
+                   float(pm[i_pm]) if i_pm is not None else math.inf,
+                   float(wpc[i_up]) if i_up is not None else math.nan,
+                   float(wgc[i_pm]) if i_pm is not None else math.nan,
+                   float(np.abs(1 + H).min()))
+
+
+@dataclass
+class PointAnalysis:
+    theta: float
+    """Operating point: the reference held at θ_ref = θ [rad]."""
+    theta_g: float
+    """The jaw's angle at the loop's rest there [rad] (θ for integral action; a policy's may differ)."""
+    force: float
+    """The grasp force at the loop's rest [N] (F_ref for integral action)."""
+    u_op: np.ndarray
+    """The plant's holding voltages there [V]."""
+    closed_loop: control.StateSpace
+    """The whole loop (plant, sensors, estimator, controller), input the plant's voltages added to
+    the controller's [V], output the controller's voltages [V]; dt = T_c."""
+    open_loop: control.StateSpace
+    """The loop broken at the plant input: from the plant's voltages to the controller's [V]."""
+    loops: dict[str, control.StateSpace]
+    """L_i of each modal loop (the other closed), closed as 1 + L_i = 0."""
+    margins: dict[str, Margins]
+    """The margins of each L_i."""
+    poles: list[Pole]
+    """Closed-loop eigenvalues, the frozen states' left out, largest |z| first."""
+    frozen: list[str]
+    """Plant states that no input or state moves (a stuck friction node), their eigenvalue 1 left out."""
+    spectral_radius: float
+    """max |z| of ``poles`` [–]."""
+    flags: list[str] = field(default_factory=list)
+    """What fails: instability, a margin below its threshold, saturation at the point."""
+
+    def summary(self) -> dict:
+        def num(v: float) -> float | None:
+            return None if v is None or (isinstance(v, float) and math.isnan(v)) else v
+        least = min(self.poles, key=lambda p: p.damping if np.isfinite(p.damping) else math.inf)
+        return {"theta_rad": self.theta, "theta_g_rad": self.theta_g, "F_g_N": self.force, "u_op_V": self.u_op.tolist(), "spectral_radius": self.spectral_radius,
+                "least_damped": {"z": [least.z.real, least.z.imag], "frequency_rad_s": num(least.frequency),
+                                 "damping": num(least.damping)},
+                "poles": [{"z": [p.z.real, p.z.imag], "frequency_rad_s": num(p.frequency), "damping": num(p.damping)}
+                          for p in self.poles],
+                "frozen_states": self.frozen,
+                "margins": {m: {"gain_dB": g.gain_db, "gain_lower_dB": g.gain_lower_db, "phase_deg": g.phase_deg,
+                                "phase_crossover_rad_s": num(g.phase_crossover),
+                                "gain_crossover_rad_s": num(g.gain_crossover), "stability_margin": g.stability_margin}
+                            for m, g in self.margins.items()},
+                "flags": self.flags}
+
+
+class NoRestPoint(ValueError):
+    """A memoryless controller whose loop has no rest near the reference within V_max."""
+
+
+def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int = 30):
+    """(θ_g [rad], F_g [N], Equilibrium) where a memoryless controller holds the plant at rest with
+    the reference held at θ: u(x̂) = the holding voltage of the plant's rest at (θ_g, F_g); Newton
+    from (θ, F_ref) with the slopes by central differences (the equilibria are smooth)."""
+    controller.reset(constant_reference(theta), estimate(equilibrium(plant.params, theta_g=theta,
+                                                                      options=plant.options), theta, plant.params.F_ref))
+
+    def residual(v: np.ndarray):
+        eq = equilibrium(plant.params, theta_g=float(v[0]), force=float(v[1]), options=plant.options)
+        return np.asarray(controller.act(estimate(eq, float(v[0]), float(v[1])), 0), dtype=float) - eq.u, eq
+
+    v = np.array([theta, plant.params.F_ref])
+    steps = np.array([1e-4, 1e-3])
+    for _ in range(iterations):
+        r, eq = residual(v)
+        if np.max(np.abs(r)) < 1e-5:
+            return float(v[0]), float(v[1]), eq
+        J = np.column_stack([(residual(v + e)[0] - residual(v - e)[0]) / (2 * e.max()) for e in np.diag(steps)])
+        v = v - np.linalg.solve(J, r)
+    raise NoRestPoint(f"controller {controller.name!r}: no rest of the loop found near θ_ref = {theta:.4g} rad "
+                      f"(the voltages still {np.abs(r).max():.3g} V from holding after {iterations} Newton steps)")
+
+
+def operating_points(seed: int, points: int, duration: float = 3.0) -> list[float]:
+    """θ_ref [rad] of the reference of ``seed`` at ``points`` instants evenly over [0, duration) [s]."""
+    ref = reference_from_seed(seed)
+    return [float(ref(t)) for t in np.arange(points) * (duration / points)]
+
+
+def analyze_point(controller, theta: float, plant: Plant | None = None, design: GraspParams | None = None,
+                  sensors: SensorSpec | None = None, estimator: EstimatorSpec | None = None,
+                  thresholds: Thresholds | None = None) -> PointAnalysis:
+    """The loop of ``controller`` (built on ``design``) on ``plant`` through ``sensors`` and
+    ``estimator`` (None: the measured state), linearised at the rest holding F_ref at θ [rad]."""
+    plant = plant or Plant()
+    design = design or getattr(controller, "params", None) or GraspParams()
+    sensors = sensors or SensorSpec()
+    th = thresholds or Thresholds()
+    pm = plant.model()
+    design_model = Plant(design, ModelOptions()).model()
+    names = design_model.state_names
+    measured = estimator is None or estimator.name == "measured"
+    channels = sensors.build(pm).channels
+    H_op = _measure_jacobian(pm, equilibrium(plant.params, theta_g=theta, options=plant.options).x)
+    readout = measured_law(names, channels).D[:, :len(channels)] @ H_op[[pm.measurement_index(c) for c in channels]]
+
+    def estimate(eq_plant, th: float, force: float) -> np.ndarray:
+        # at rest: the measured channels of the plant (h linear), or the design model's rest there (EKF)
+        return readout @ eq_plant.x if measured else equilibrium(design, theta_g=th, force=force).x
+
+    if isinstance(controller, (LQRIntegral, DecoupledPID)):  # integral action: rest at (θ_ref, F_ref)
+        eq = equilibrium(plant.params, theta_g=theta, options=plant.options)
+        theta_g, force = theta, plant.params.F_ref
+    else:
+        theta_g, force, eq = rest_point(controller, theta, plant, estimate)
+    lin = linearize(plant.params, eq.x, eq.u, options=plant.options)
+    Phi, Gam = zoh(np.asarray(lin.A), np.asarray(lin.B))
+    sens, _ = sensor_law(pm, sensors, eq.x)
+    x_hat = estimate(eq, theta_g, force)
+    if measured:
+        est = measured_law(names, channels)
+    else:
+        est, _ = ekf_law(design_model, estimator, sensors, pm, x_hat, eq.u, channels)
+    ctl = controller_law(controller, theta, x_hat)
+    A, B, C = _assemble(Phi, Gam, sens, est, ctl)
+    dt = T_CONTROL
+    labels = ([f"plant.{n}" for n in pm.state_names] + [f"sensors.{i}" for i in range(sens.A.shape[0])]
+              + [f"estimator.{i}" for i in range(est.A.shape[0])] + [f"controller.{i}" for i in range(ctl.A.shape[0])])
+    inputs, outputs = ["V_1", "V_2"], ["V_1 (controller)", "V_2 (controller)"]
+    Acl = A + B @ C
+    open_loop = control.ss(A, B, C, np.zeros((2, 2)), dt, states=labels, inputs=inputs, outputs=outputs)
+    closed = control.ss(Acl, B, C, np.zeros((2, 2)), dt, states=labels, inputs=inputs, outputs=outputs)
+    M = modal_split()
+    Bm, Cm = B @ np.linalg.inv(M), M @ C
+    loops, margins = {}, {}
+    for i, mode in enumerate(MODES):
+        j = 1 - i
+        Ai = A + np.outer(Bm[:, j], Cm[j])
+        loops[mode] = control.ss(Ai, Bm[:, [i]], -Cm[[i]], 0.0, dt, states=labels, inputs=[f"V_{mode[0]}"],
+                                 outputs=[f"-V_{mode[0]} (controller)"], name=f"L_{mode}")
+        margins[mode] = loop_margins(loops[mode])
+    nx = Phi.shape[0]
+    frozen_idx = [i for i in range(nx) if np.allclose(Phi[i], np.eye(nx)[i], atol=1e-12, rtol=0)
+                  and np.allclose(Gam[i], 0.0, atol=1e-12, rtol=0)]
+    keep = [i for i in range(Acl.shape[0]) if i not in frozen_idx]
+    z = np.linalg.eigvals(Acl[np.ix_(keep, keep)])
+    poles = sorted((pole(v) for v in z), key=lambda p: -abs(p.z))
+    rho = float(max(abs(p.z) for p in poles))
+    flags = []
+    if rho >= 1.0:
+        flags.append(f"unstable: spectral radius {rho:.6g} ≥ 1")
+    for mode, g in margins.items():
+        if g.gain_db < th.gain_margin:
+            flags.append(f"{mode} gain margin {g.gain_db:.3g} dB < {th.gain_margin:g} dB")
+        if g.gain_lower_db > -th.gain_margin:
+            flags.append(f"{mode} lower gain margin {g.gain_lower_db:.3g} dB > −{th.gain_margin:g} dB")
+        if g.phase_deg < th.phase_margin:
+            flags.append(f"{mode} phase margin {g.phase_deg:.3g}° < {th.phase_margin:g}°")
+    if np.any(np.abs(eq.u) >= plant.params.V_max):
+        flags.append(f"saturated at the point: u = {eq.u.round(3).tolist()} V, V_max = {plant.params.V_max:g} V")
+    return PointAnalysis(theta, theta_g, force, np.asarray(eq.u, dtype=float), closed, open_loop, loops, margins, poles,
+                         [pm.state_names[i] for i in frozen_idx], rho, flags)
+
+
+def analyze(controller, thetas: list[float], plant: Plant | None = None, design: GraspParams | None = None,
+            sensors: SensorSpec | None = None, estimator: EstimatorSpec | None = None,
+            thresholds: Thresholds | None = None) -> list[PointAnalysis]:
+    """:func:`analyze_point` at each operating point θ in ``thetas`` [rad]."""
+    return [analyze_point(controller, float(t), plant, design, sensors, estimator, thresholds) for t in thetas]
+
+
+__all__ = ["MODES", "NoRestPoint", "Thresholds", "Linear", "Pole", "Margins", "PointAnalysis", "analyze", "analyze_point",
+           "controller_law", "ekf_law", "loop_margins", "operating_points", "pole", "rest_point", "sensor_law", "zoh",
+           "constant_reference"]
