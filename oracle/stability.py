@@ -315,10 +315,11 @@ def frequency_response(L: control.StateSpace, w: np.ndarray) -> np.ndarray:
     return (C @ v)[:, 0, 0] + D[0, 0]
 
 
-def loop_margins(L: control.StateSpace, points: int = 6000) -> Margins:
+def loop_margins(L: control.StateSpace, points: int = 2000) -> Margins:
     """The margins of the SISO loop L (closed as 1 + L = 0), from ``control.stability_margins``
     on L's exact frequency response at ``points`` frequencies, log-spaced from 1e-2 rad/s to the
-    Nyquist frequency π/T_c (every crossover, so the upper and lower gain margins are told apart).
+    Nyquist frequency π/T_c (every crossover, so the upper and lower gain margins are told apart;
+    a negative L(−1) is the crossover at π/T_c, where the grid ends).
 
     Its default ``"poly"`` method goes through a transfer function, which for the ~20 states of
     these loops finds crossovers that the frequency response does not have (seen on PID: a
@@ -331,6 +332,10 @@ def loop_margins(L: control.StateSpace, points: int = 6000) -> Margins:
     mag, phase = np.abs(H), np.degrees(np.unwrap(np.angle(H)))
     gm, pm, sm, wpc, wgc, _ = (np.atleast_1d(np.asarray(v, dtype=float))
                                for v in control.stability_margins((mag, phase, w), returnall=True))
+    # at the Nyquist frequency L is real: negative there, it is a phase crossover the grid ends on
+    nyq = float(np.real(H[-1]))
+    if nyq < 0 and not np.any(np.isclose(wpc, w[-1], rtol=1e-6)):
+        gm, wpc = np.append(gm, -1.0 / nyq), np.append(wpc, w[-1])
     db = 20 * np.log10(np.where(gm > 0, gm, np.nan))
     up, low = np.isfinite(db) & (db > 0), np.isfinite(db) & (db < 0)
     i_up = int(np.argmin(np.where(up, db, np.inf))) if up.any() else None
@@ -369,7 +374,9 @@ class PointAnalysis:
     spectral_radius: float
     """max |z| of ``poles`` [–]."""
     flags: list[str] = field(default_factory=list)
-    """What fails: instability, a margin below its threshold, saturation at the point."""
+    """What fails: instability, a margin below its threshold, saturation at the point (sentences)."""
+    codes: list[str] = field(default_factory=list)
+    """The same as short tags: "unstable", "GM common", "GM↓ differential", "PM common", "saturated"."""
 
     def summary(self) -> dict:
         def num(v: float) -> float | None:
@@ -385,7 +392,7 @@ class PointAnalysis:
                                 "phase_crossover_rad_s": num(g.phase_crossover),
                                 "gain_crossover_rad_s": num(g.gain_crossover), "stability_margin": g.stability_margin}
                             for m, g in self.margins.items()},
-                "flags": self.flags}
+                "flags": self.flags, "codes": self.codes}
 
 
 class NoRestPoint(ValueError):
@@ -435,8 +442,10 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
     names = design_model.state_names
     measured = estimator is None or estimator.name == "measured"
     channels = sensors.build(pm).channels
-    H_op = _measure_jacobian(pm, equilibrium(plant.params, theta_g=theta, options=plant.options).x)
-    readout = measured_law(names, channels).D[:, :len(channels)] @ H_op[[pm.measurement_index(c) for c in channels]]
+    if measured:
+        H_op = _measure_jacobian(pm, equilibrium(plant.params, theta_g=theta, options=plant.options).x)
+        readout = (measured_law(names, channels).D[:, :len(channels)]
+                   @ H_op[[pm.measurement_index(c) for c in channels]])
 
     def estimate(eq_plant, th: float, force: float) -> np.ndarray:
         # at rest: the measured channels of the plant (h linear), or the design model's rest there (EKF)
@@ -480,20 +489,25 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
     z = np.linalg.eigvals(Acl[np.ix_(keep, keep)])
     poles = sorted((pole(v) for v in z), key=lambda p: -abs(p.z))
     rho = float(max(abs(p.z) for p in poles))
-    flags = []
+    flags, codes = [], []
     if rho >= 1.0:
         flags.append(f"unstable: spectral radius {rho:.6g} ≥ 1")
+        codes.append("unstable")
     for mode, g in margins.items():
         if g.gain_db < th.gain_margin:
             flags.append(f"{mode} gain margin {g.gain_db:.3g} dB < {th.gain_margin:g} dB")
+            codes.append(f"GM {mode}")
         if g.gain_lower_db > -th.gain_margin:
             flags.append(f"{mode} lower gain margin {g.gain_lower_db:.3g} dB > −{th.gain_margin:g} dB")
+            codes.append(f"GM↓ {mode}")
         if g.phase_deg < th.phase_margin:
             flags.append(f"{mode} phase margin {g.phase_deg:.3g}° < {th.phase_margin:g}°")
+            codes.append(f"PM {mode}")
     if np.any(np.abs(eq.u) >= plant.params.V_max):
         flags.append(f"saturated at the point: u = {eq.u.round(3).tolist()} V, V_max = {plant.params.V_max:g} V")
+        codes.append("saturated")
     return PointAnalysis(theta, theta_g, force, np.asarray(eq.u, dtype=float), closed, open_loop, loops, margins, poles,
-                         [pm.state_names[i] for i in frozen_idx], rho, flags)
+                         [pm.state_names[i] for i in frozen_idx], rho, flags, codes)
 
 
 def analyze(controller, thetas: list[float], plant: Plant | None = None, design: GraspParams | None = None,
