@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -33,10 +32,13 @@ def _spec(name: str, pairs: list[str] | None):
     return ControllerSpec(base, {k: v for k, v in fixed.items()} | settings)
 
 
-def _cell(v: float, fmt: str = ".3g") -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "–"
-    return "∞" if v == math.inf else ("−∞" if v == -math.inf else format(v, fmt))
+def _cell(v: float | None, fmt: str = ".3g") -> str:
+    """A margin or frequency of the JSON record; null there is no crossover (∞)."""
+    return "∞" if v is None else format(v, fmt)
+
+
+def _num(v: float | None, fmt: str = ".3g") -> str:
+    return "–" if v is None else format(v, fmt)
 
 
 @commands.command()
@@ -107,12 +109,12 @@ def analyze(
         for r in rows:
             m = r["margins"]
             table.add_row(name, f"{r['theta_rad']:+.3f}", f"{r['spectral_radius']:.4f}",
-                          _cell(r["least_damped"]["damping"]), _cell(r["least_damped"]["frequency_rad_s"], ".4g"),
+                          _num(r["least_damped"]["damping"]), _num(r["least_damped"]["frequency_rad_s"], ".4g"),
                           _cell(m["common"]["gain_dB"]), _cell(m["common"]["phase_deg"]),
                           _cell(m["differential"]["gain_dB"]), _cell(m["differential"]["phase_deg"]),
                           ", ".join(r["codes"]) or "ok")
     console.print(table)
-    console.print("flags: unstable (ρ ≥ 1), GM/PM MODE (gain/phase margin below the threshold), GM↓ MODE (a gain "
+    console.print("flags: unstable (ρ > 1), marginal (ρ = 1: an integrator the plant cannot reach), GM/PM MODE (gain/phase margin below the threshold), GM↓ MODE (a gain "
                   "decrease within the gain threshold destabilises); the sentences are in --json")
     if out is not None:
         console.print(f"wrote {out / 'analysis.json'}")

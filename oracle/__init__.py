@@ -3,7 +3,8 @@
 ``harness`` (closed loop, timing) → controllers: ``cmaes`` (the paper's receding-horizon
 CMA-ES oracle), ``mpc`` (gradient MPC), ``pid`` (decoupled common/differential PID) and
 ``lqr`` (LQR with integral action) → ``registry`` (by name) → ``evaluate`` (many
-references, local cores or Ray) → ``sweeps`` (Pareto front, horizon).
+references, local cores or Ray) → ``sweeps`` (Pareto front, horizon); ``stability`` (the
+closed loop linearised: eigenvalues and the modal loops' margins).
 """
 
 from .cmaes import CMAESOracle, CMAESSettings

@@ -33,7 +33,9 @@ closes as 1 + L_i = 0 and ``control.stability_margins`` reads its margins.
 
 States whose rows of Φ − I and Γ are zero (a friction node in its stick band, realistic
 preset) keep an eigenvalue at exactly 1 that no controller moves; they are reported as
-frozen and left out of the spectral radius.
+frozen and left out of the spectral radius. With the nodes stuck the jaw hangs between fixed
+springs, out of the motors' reach: a controller's integral of the jaw error then keeps an
+eigenvalue at 1 (flagged "marginal"), the linear picture of the backlash.
 """
 
 from __future__ import annotations
@@ -60,6 +62,8 @@ from grasp_twin.model.settings import setting, validate
 from .lqr import LQRIntegral
 from .pid import DecoupledPID
 
+MARGINAL = 1e-9
+"""|ρ − 1| within which a spectral radius is marginal (an eigenvalue at 1 to rounding) [–]."""
 MODES = ("common", "differential")
 """The modal loops, in the order of the rows of ``modal_split()``."""
 
@@ -282,6 +286,8 @@ def pole(z: complex) -> Pole:
     z = complex(z)
     if abs(z) < 1e-300:
         return Pole(z, math.inf, 1.0)
+    if abs(z - 1.0) < 1e-12:  # an integrator, to rounding
+        return Pole(z, 0.0, math.nan)
     s = np.log(z) / T_CONTROL
     wn = abs(s)
     return Pole(z, float(wn), float(-s.real / wn) if wn > 0 else math.nan)
@@ -379,8 +385,9 @@ class PointAnalysis:
     """The same as short tags: "unstable", "GM common", "GM↓ differential", "PM common", "saturated"."""
 
     def summary(self) -> dict:
-        def num(v: float) -> float | None:
-            return None if v is None or (isinstance(v, float) and math.isnan(v)) else v
+        """Plain data; a margin or frequency is null where the loop has none (no crossover; z = 0 or 1)."""
+        def num(v: float) -> float | None:  # JSON has no NaN or ∞: null (no such crossover, or z = 1)
+            return None if v is None or not math.isfinite(v) else v
         least = min(self.poles, key=lambda p: p.damping if np.isfinite(p.damping) else math.inf)
         return {"theta_rad": self.theta, "theta_g_rad": self.theta_g, "F_g_N": self.force, "u_op_V": self.u_op.tolist(), "spectral_radius": self.spectral_radius,
                 "least_damped": {"z": [least.z.real, least.z.imag], "frequency_rad_s": num(least.frequency),
@@ -388,7 +395,8 @@ class PointAnalysis:
                 "poles": [{"z": [p.z.real, p.z.imag], "frequency_rad_s": num(p.frequency), "damping": num(p.damping)}
                           for p in self.poles],
                 "frozen_states": self.frozen,
-                "margins": {m: {"gain_dB": g.gain_db, "gain_lower_dB": g.gain_lower_db, "phase_deg": g.phase_deg,
+                "margins": {m: {"gain_dB": num(g.gain_db), "gain_lower_dB": num(g.gain_lower_db),
+                                "phase_deg": num(g.phase_deg),
                                 "phase_crossover_rad_s": num(g.phase_crossover),
                                 "gain_crossover_rad_s": num(g.gain_crossover), "stability_margin": g.stability_margin}
                             for m, g in self.margins.items()},
@@ -490,9 +498,13 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
     poles = sorted((pole(v) for v in z), key=lambda p: -abs(p.z))
     rho = float(max(abs(p.z) for p in poles))
     flags, codes = [], []
-    if rho >= 1.0:
-        flags.append(f"unstable: spectral radius {rho:.6g} ≥ 1")
+    if rho > 1.0 + MARGINAL:
+        flags.append(f"unstable: spectral radius {rho:.6g} > 1")
         codes.append("unstable")
+    elif rho >= 1.0 - MARGINAL:
+        flags.append(f"marginal: spectral radius 1 within {MARGINAL:g} (an eigenvalue at z = 1 no input moves: "
+                     "an integrator the plant cannot reach)")
+        codes.append("marginal")
     for mode, g in margins.items():
         if g.gain_db < th.gain_margin:
             flags.append(f"{mode} gain margin {g.gain_db:.3g} dB < {th.gain_margin:g} dB")

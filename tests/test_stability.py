@@ -193,12 +193,26 @@ def test_ekf_steady_state_gain_is_where_its_covariance_recursion_converges():
     assert K == pytest.approx(Kk, rel=1e-4, abs=1e-6 * np.abs(Kk).max())
 
 
-def test_proximal_ekf_loop_with_a_delay_is_analysed():
-    res = analyze_point(LQRIntegral(P), THETA, sensors=SensorSpec("realistic", channels="proximal"),
-                        estimator=EstimatorSpec("ekf"))
-    # plant 8 + previous encoder angles 2 + a delay line of 6 channels + EKF prior 8 + a pending voltage pair 2 + 2
+def test_proximal_ekf_loop_separates_into_the_lqr_and_the_filter_poles(lqr, lqr_point):
+    # design = plant and the EKF's prediction the plant's step: the separation principle gives
+    # eig(loop) = eig(A − B·K) ∪ eig(Φ·(I − K_f·H)) ∪ {0: the delay line, the previous encoder
+    # angles, the pending voltages}
+    sensors, spec = SensorSpec("realistic", channels="proximal"), EstimatorSpec("ekf")
+    res = analyze_point(lqr, THETA, sensors=sensors, estimator=spec)
+    # plant 8 + previous encoder angles 2 + a delay line of 6 channels + EKF prior 8 + a pending pair 2 + LQR 2
     assert res.closed_loop.nstates == 8 + 2 + 6 + 8 + 2 + 2
-    assert np.isfinite(res.spectral_radius)
+    eq, Phi, _ = _zoh(THETA)
+    design = GraspModel(P)
+    _, channels = sensor_law(design, sensors, eq.x)
+    _, Kf = ekf_law(design, spec, sensors, design, eq.x, eq.u, channels)
+    H = np.asarray(spec.build(design, sensors.build(design))._h(eq.x)[1])
+    want = np.concatenate([[p.z for p in lqr_point.poles], np.linalg.eigvals(Phi @ (np.eye(8) - Kf @ H))])
+    got = np.array([p.z for p in res.poles])
+    for w in want:  # each expected pole is there (a double one may split by ~√rounding)
+        assert np.min(np.abs(got - w)) < 1e-6, w
+    rest = sorted(np.abs(got))[:len(got) - len(want)]
+    assert np.max(rest) < 1e-6
+    assert res.spectral_radius == pytest.approx(lqr_point.spectral_radius, abs=1e-9)
 
 
 runner = CliRunner()
@@ -236,3 +250,13 @@ def test_bad_input_is_one_line_and_exit_2(args, where):
     assert r.exit_code == 2
     lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and where in lines[0], r.output
+
+
+def test_continuous_equivalent_of_a_discrete_pole():
+    from grasp_twin.oracle.stability import pole
+
+    s = complex(-300.0, 2000.0)  # rad/s: ω_n = |s|, ζ = 300/|s|
+    p = pole(np.exp(s * T_CONTROL))
+    assert p.frequency == pytest.approx(abs(s), rel=1e-12)
+    assert p.damping == pytest.approx(300.0 / abs(s), rel=1e-12)
+    assert pole(0.0).frequency == math.inf and math.isnan(pole(1.0).damping)
