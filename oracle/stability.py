@@ -19,9 +19,11 @@ linear discrete-time system at the control period T_c = 1 ms (deviations from th
   Kalman gain of its covariance recursion at the point (the discrete Riccati equation with the
   smoothed Φ, its W, V and R), i.e. what its gain converges to while the estimate stays there;
 * controller: LQR and PID by their exact linear laws, integrators included (unsaturated,
-  conditional integration running); any other controller with a ``jacobian(x, k)`` method
-  (the exported policy: autograd through its observation map) as the memoryless law
-  u = J·x̂.
+  conditional integration running); a controller with a ``linear_law(θ, x̂_op) -> Linear``
+  method by that (inputs x̂, outputs the voltages, its own states: the hook for a controller
+  with a memory, linearised at (θ_ref, F_ref) as integral action rests); any other controller
+  with a ``jacobian(x, k)`` method (the exported policy: autograd through its observation map)
+  as the memoryless law u = J·x̂, at the rest its loop settles to (:func:`rest_point`).
 
 The loops that matter are broken at the plant input in modal coordinates,
 [V_c, V_d] = T·[V_1, V_2] with T = :func:`model.linearize.modal_split`: the common mode sets
@@ -208,6 +210,9 @@ def controller_law(controller, theta: float, x_op: np.ndarray) -> Linear:
         return Linear(np.eye(2), T * controller.C, -Kz, -Kx)
     if isinstance(controller, DecoupledPID):
         return _pid_law(controller, theta, n)
+    own = getattr(controller, "linear_law", None)
+    if own is not None:  # a controller with a state of its own (a history, a residual on an integrator)
+        return own(theta, x_op)
     jac = getattr(controller, "jacobian", None)
     if jac is None:
         raise TypeError(f"controller {controller.name!r} has no linear law (lqr, pid, or a controller with "
@@ -459,7 +464,8 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
         # at rest: the measured channels of the plant (h linear), or the design model's rest there (EKF)
         return readout @ eq_plant.x if measured else equilibrium(design, theta_g=th, force=force).x
 
-    if isinstance(controller, (LQRIntegral, DecoupledPID)):  # integral action: rest at (θ_ref, F_ref)
+    if isinstance(controller, (LQRIntegral, DecoupledPID)) or hasattr(controller, "linear_law"):
+        # integral action (and a controller's own law, which is taken to have it): rest at (θ_ref, F_ref)
         eq = equilibrium(plant.params, theta_g=theta, options=plant.options)
         theta_g, force = theta, plant.params.F_ref
     else:

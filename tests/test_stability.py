@@ -260,3 +260,15 @@ def test_continuous_equivalent_of_a_discrete_pole():
     assert p.frequency == pytest.approx(abs(s), rel=1e-12)
     assert p.damping == pytest.approx(300.0 / abs(s), rel=1e-12)
     assert pole(0.0).frequency == math.inf and math.isnan(pole(1.0).damping)
+
+
+def test_a_controller_s_own_linear_law_is_used(lqr, lqr_point):
+    # the hook for controllers with a memory: here the LQR's law handed over by another object
+    class Own:
+        name, params = "own", P
+
+        def linear_law(self, theta, x_op):
+            return controller_law(lqr, theta, x_op)
+
+    got = np.sort_complex(np.array([p.z for p in analyze_point(Own(), THETA).poles]))
+    assert got == pytest.approx(np.sort_complex(np.array([p.z for p in lqr_point.poles])), abs=1e-12)
