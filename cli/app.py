@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import typer
 
-from . import identify, learn, main, realism
+from . import identify, learn, main, realism, report
 from .common import bench_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
@@ -19,6 +19,7 @@ app.add_typer(main.commands)
 app.add_typer(learn.app)
 app.add_typer(identify.app)
 app.add_typer(realism.commands)
+app.add_typer(report.commands)
 app.add_typer(bench_app, name="bench")
 
 if __name__ == "__main__":

@@ -82,10 +82,87 @@ def emit_json(obj: Any) -> None:
 
 
 def write_json(path: Path, obj: Any) -> None:
+    """``obj`` as JSON in ``path``; inside a ``grasp`` command, the command line and the commit are
+    recorded for it in the folder's ``provenance.json`` (what ``grasp report`` names)."""
     from grasp_twin.model.atomic import write_text_atomic
 
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(obj, indent=2, default=jsonable) + "\n")
+    record_provenance(path)
+
+
+def invocation() -> str | None:
+    """The running ``grasp`` command as a command line: its subcommands and the options and arguments
+    given on the command line (defaults left out), or None outside a command."""
+    import importlib
+    import shlex
+
+    # the click that runs the commands: typer's vendored copy (typer ≥ 0.20), or click itself
+    pkg = typer.Context.__mro__[1].__module__.rpartition(".")[0]
+    core, ctx = importlib.import_module(f"{pkg}.core"), importlib.import_module(f"{pkg}.globals").get_current_context(
+        silent=True)
+    chain = []
+    while ctx is not None:
+        chain.append(ctx)
+        ctx = ctx.parent
+    if not chain:
+        return None
+    words = ["grasp"]
+    for c in reversed(chain[:-1]):  # the root's name is the program's, whatever it was called
+        words.append(c.info_name or "")
+        for p in c.command.params:
+            if c.get_parameter_source(p.name) is not core.ParameterSource.COMMANDLINE:
+                continue
+            value = c.params.get(p.name)
+            values = list(value) if isinstance(value, (list, tuple)) else [value]
+            if getattr(p, "param_type_name", "option") == "argument":
+                words += [str(v) for v in values]
+            elif getattr(p, "is_flag", False):
+                words.append(max(p.opts if value else (p.secondary_opts or p.opts), key=len))
+            else:
+                words += [w for v in values for w in (max(p.opts, key=len), str(v))]
+    return shlex.join(words)
+
+
+_COMMIT: list[str | None] = []
+_AS_COMMAND: list[str] = []
+
+
+@contextmanager
+def provenance_as(command: str) -> Iterator[None]:
+    """Record the files written inside as made by ``command`` (the equivalent command line of a run
+    that another command, such as ``grasp demo``, makes), and the running command as ``run_by``."""
+    _AS_COMMAND.append(command)
+    try:
+        yield
+    finally:
+        _AS_COMMAND.pop()
+
+
+def record_provenance(path: Path) -> None:
+    """Add ``path``'s command line, commit and time to ``provenance.json`` beside it (nothing outside a command)."""
+    import time
+
+    from grasp_twin.analysis.report import PROVENANCE, git_commit
+    from grasp_twin.model.atomic import write_text_atomic
+
+    try:
+        command = invocation()
+    except Exception:  # noqa: BLE001 (the record is an extra: it never costs the run its result)
+        command = None
+    if command is None:
+        return
+    if not _COMMIT:
+        _COMMIT.append(git_commit())
+    file = path.parent / PROVENANCE
+    try:
+        data = json.loads(file.read_text())
+    except (OSError, ValueError):
+        data = {}
+    data = data if isinstance(data, dict) else {}
+    entry = {"command": _AS_COMMAND[-1], "run_by": command} if _AS_COMMAND else {"command": command}
+    data[path.name] = entry | {"commit": _COMMIT[0], "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    write_text_atomic(file, json.dumps(data, indent=2) + "\n")
 
 
 def read_json(path: Path, where: str, what: str = "a JSON file") -> Any:
