@@ -23,8 +23,8 @@ from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt,
                      PlantPresetOpt, PlantSeedOpt, PlantsOpt, PlantSpreadOpt, RayOpt, SeedOpt, SensorsOpt, SetOpt,
                      WorkersOpt, at_least, bench_app, check_equilibria, check_out_dir, check_plant, console, emit_json,
-                     fail, load_params, loop_parts, plant_errors, read_json, reference_starts, typed_settings,
-                     unit_table, write_json)
+                     fail, load_params, loop_parts, plant_errors, provenance_as, read_json, reference_starts,
+                     typed_settings, unit_table, write_json)
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
@@ -622,13 +622,78 @@ def bench_controllers_cmd(
 
 
 # --- demo -------------------------------------------------------------------------------
+DEMO_SEEDS = "1000:1002"
+"""Held-out references of the demo's small evaluations (the full protocol is 1000:1020 × 3000 steps)."""
+DEMO_CMAES = ["popsize=6", "generations=5"]
+"""A small CMA-ES budget for the demo's Pareto and horizon sweeps (the studies' defaults: 10 × 40)."""
+
+
+def _demo_studies(out: Path, steps: int, policy: bool) -> list[str]:
+    """Small runs of every study the report shows, each as its own command would write it (its
+    table printed nowhere: a line per run instead). Returns the folders written."""
+    from grasp_twin.analysis.plots import plot_hysteresis
+    from grasp_twin.model.hysteresis import clamped_sweep
+    from grasp_twin.model.presets import preset
+
+    done = []
+
+    def quietly(label: str, command: str, fn, **kw) -> None:
+        with console.status(f"running {label}"), console.capture(), provenance_as(command):
+            fn(**kw)
+        done.append(label)
+        console.print(f"  {label}: {command}", highlight=False, markup=False)
+
+    for name in ("pid", "lqr", "mpc") + (("policy",) if policy else ()):
+        folder = out / "evaluate" / "paper" / name
+        quietly(f"evaluate {name}, paper model",
+                f"grasp evaluate --controller {name} --seeds {DEMO_SEEDS} --steps {steps} --workers 1 --out {folder}",
+                evaluate, controller=name, seeds=DEMO_SEEDS, steps=steps, out=folder, workers=1)
+    proximal = {"sensors": "realistic", "observation": "proximal", "estimator": "ekf"}
+    for obs, extra in (("full", {}), ("proximal", proximal)):
+        for name in ("pid", "lqr"):
+            folder = out / "evaluate" / f"realistic-{obs}" / name
+            flags = "".join(f" --{k} {v}" for k, v in extra.items())
+            quietly(f"evaluate {name}, realistic preset × 2 plants (a quarter of the spread), {obs} observation",
+                    f"grasp evaluate --controller {name} --seeds {DEMO_SEEDS} --steps {steps} --plant realistic "
+                    f"--plants 2 --plant-spread 0.25{flags} --workers 1 --out {folder}",
+                    evaluate, controller=name, seeds=DEMO_SEEDS, steps=steps, out=folder, workers=1,
+                    plant_preset="realistic", plants=2, plant_spread=0.25, **extra)
+    folder = out / "hysteresis"
+    with console.status("running the hysteresis sweep"), provenance_as(f"grasp hysteresis --plant realistic --out "
+                                                                        f"{folder}"):
+        sweep = clamped_sweep(preset("realistic"), amplitude=4.0, period=1.0)
+        plot_hysteresis(sweep, folder / "hysteresis.png", title="realistic plant, jaw clamped")
+        write_json(folder / "hysteresis.json", {"plant": "realistic", "amplitude_rad": 4.0, "period_s": 1.0}
+                   | sweep.summary())
+    console.print(f"  hysteresis, realistic preset: grasp hysteresis --plant realistic --out {folder}",
+                  highlight=False, markup=False)
+    small = " ".join(f"--set {s}" for s in DEMO_CMAES)
+    folder = out / "sweep" / "pareto"
+    quietly("sweep pareto (small CMA-ES budget)", f"grasp sweep pareto --weights 1e-3:1e-1:3 --seeds 0:1 --steps "
+            f"{steps} {small} --workers 1 --out {folder}", sweep_pareto, weights="1e-3:1e-1:3", seeds="0:1",
+            steps=steps, out=folder, settings=DEMO_CMAES, workers=1)
+    folder = out / "sweep" / "horizon"
+    quietly("sweep horizon (small CMA-ES budget)", f"grasp sweep horizon --horizons 1,3,5 --seeds 0:1 --steps {steps} "
+            f"{small} --workers 1 --out {folder}", sweep_horizon, horizons="1,3,5", seeds="0:1", steps=steps,
+            out=folder, settings=DEMO_CMAES, workers=1)
+    folder = out / "sweep" / "friction"
+    quietly("sweep friction", f"grasp sweep friction --controllers pid,lqr --mu-phi 0,0.05,0.2 --seeds 1000:1001 "
+            f"--steps {steps} --workers 1 --out {folder}", sweep_friction, controllers="pid,lqr",
+            mu_phi="0,0.05,0.2", seeds="1000:1001", steps=steps, out=folder, workers=1)
+    return done
+
+
 @commands.command()
 def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
-         steps: Annotated[int, typer.Option(callback=at_least(1, "control steps"),
-                                             help="Control steps of the controller comparison.")] = 300,
+         steps: Annotated[int, typer.Option(callback=at_least(MIN_EVAL_STEPS, "control steps"),
+                                             help="Control steps of the controller comparison and of each "
+                                                  "study's episodes.")] = 300,
          seed: SeedOpt = 0) -> None:
-    """Parameters, the linearisation, and every controller on one short reference, plotted together."""
+    """Parameters, the linearisation, every controller on one short reference, small runs of each
+    study (evaluations on the paper's model and the realistic preset, hysteresis, the sweeps), and
+    the report of them all in OUT/report/index.html."""
     from grasp_twin.analysis import plot_episode
+    from grasp_twin.analysis.report import build_report
     from grasp_twin.learning.policy import SHIPPED
     from grasp_twin.model.reference import reference_from_seed
     from grasp_twin.oracle.harness import run_closed_loop
@@ -640,7 +705,8 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
     _print_modes(_linear_summary(p, 0.0))
     ref = reference_from_seed(seed)
     episodes, rows = {}, {}
-    names = ("hold", "pid", "lqr", "mpc", "cmaes") + (("policy",) if (SHIPPED / "policy.pt").exists() else ())
+    policy = (SHIPPED / "policy.pt").exists()
+    names = ("hold", "pid", "lqr", "mpc", "cmaes") + (("policy",) if policy else ())
     for name in names:
         with console.status(f"running {name} for {steps} ms"):
             res = run_closed_loop(make_controller(ControllerSpec(name), p), ref, steps, p)
@@ -649,6 +715,12 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
     path = plot_episode(episodes, out / "controllers.png", title=f"reference {seed}")
     write_json(out / "controllers.json", rows)
     console.print(f"wrote {path}, {out / 'controllers.json'}")
+    console.print(f"small runs of each study ({steps} steps per episode) under {out}:")
+    _demo_studies(out, steps, policy)
+    with console.status("writing the report"):
+        rep = build_report(out, out / "report")
+    console.print(f"wrote the report: {rep['html']} and {rep['markdown']}; open it with\n"
+                  f"  xdg-open {rep['html']}\nor file://{Path(rep['html']).resolve()}", highlight=False, markup=False)
 
 
 def __getattr__(name: str):

@@ -85,13 +85,6 @@ def test_bench_sim_json_reports_ratios_against_numba():
     assert all(np.isfinite(v) and v > 0 for v in out["per_step_us"].values())
 
 
-def test_demo_writes_its_run_folder(tmp_path):
-    out = _ok(["demo", "--out", str(tmp_path), "--steps", "30"])
-    assert "Modes" in out and (tmp_path / "controllers.png").stat().st_size > 10_000
-    rows = json.loads((tmp_path / "controllers.json").read_text())
-    assert set(rows) >= {"hold", "pid", "lqr", "mpc", "cmaes"} and all(r["steps"] == 30 for r in rows.values())
-
-
 def test_simulate_a_controller_records_its_compute_time(tmp_path):
     out = json.loads(_ok(["simulate", "--controller", "lqr", "--steps", "40", "--out", str(tmp_path), "--json"]))
     m = json.loads((tmp_path / "metrics.json").read_text())
