@@ -105,7 +105,7 @@ def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equili
 
 # --- simulate ---------------------------------------------------------------------------
 ControllerOpt = Annotated[str, typer.Option(
-    help="hold | open-loop:FILE.csv (header V_1,V_2, one row per step) | pid | lqr | cmaes | mpc | policy[:PATH]")]
+    help="hold | open-loop:FILE.csv (header V_1,V_2, one row per step) | pid | lqr | cmaes | mpc | policy[:PATH] | residual:PATH")]
 
 
 def controller_spec(controller: str, pairs: list[str] | None, friction: str = "sign"):
@@ -114,11 +114,15 @@ def controller_spec(controller: str, pairs: list[str] | None, friction: str = "s
     from grasp_twin.oracle.registry import CONTROLLERS, ENTRY_POINTS, ControllerSpec, _classes
 
     name, fixed = controller, {}
-    if controller.startswith("policy:"):  # policy:PATH, an exported policy folder; plain "policy" is the shipped one
-        name, path = "policy", controller.split(":", 1)[1]
-        if not path:
-            fail("policy:PATH needs a path", "--controller")
-        fixed["path"] = path
+    # policy:PATH, an exported policy folder (plain "policy" is the shipped one); residual:PATH, a trained residual
+    for prefix in ("policy", "residual"):
+        if controller.startswith(prefix + ":"):
+            name, path = prefix, controller.split(":", 1)[1]
+            if not path:
+                fail(f"{prefix}:PATH needs a path", "--controller")
+            fixed["path"] = path
+    if controller == "residual":
+        fail("residual needs a trained correction: residual:PATH (grasp train residual writes one)", "--controller")
     if name not in CONTROLLERS and name not in ENTRY_POINTS:
         fail(f"unknown controller {name!r}; choose one of {', '.join([*CONTROLLERS, *ENTRY_POINTS])}, "
              "or open-loop:FILE.csv for simulate", "--controller")

@@ -3,7 +3,11 @@
 A controller is anything with ``reset(reference, x0)`` and ``act(x, k) -> [V_1, V_2]``,
 where ``x`` is the *estimator's* state of the controller's own model (its
 ``state_names``, the nominal states by default) at t_k = k·T_c; the voltages are held
-from t_k to t_{k+1}. The harness never hands a controller the plant's state: each step it
+from t_k to t_{k+1}. A controller that also reads the raw measurement declares
+``wants_measurement = True`` and is called ``act(x, k, y)`` with the sensors'
+:class:`model.sensors.Measurement` y at t_k (the sample the estimator has just used; a
+residual policy's observation is built from it). The harness never hands a controller the
+plant's state: each step it
 integrates the true plant (:class:`model.plant.Plant`, the C backend: 500 Euler substeps of
 2 µs per 1 ms step), samples the sensors (:mod:`model.sensors`), and passes the
 measurement through the estimator (:mod:`model.estimator`; by default the measured-state
@@ -54,6 +58,12 @@ class Controller(Protocol):
     def reset(self, reference: Reference, x0: np.ndarray) -> None: ...
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray: ...
+
+
+def wants_measurement(controller: object) -> bool:
+    """Whether ``controller`` is called ``act(x, k, y)`` with the measurement y (its
+    ``wants_measurement`` attribute; False when absent)."""
+    return getattr(controller, "wants_measurement", False) is True
 
 
 @dataclass(frozen=True)
@@ -130,7 +140,8 @@ class EpisodeRun:
         self.estimator = est = estimator if estimator is not None else MeasuredState(tuple(state_names), sens.channels)
         self._state_names = tuple(state_names)
         x = equilibrium(plant.params, theta_g=float(reference(0.0)), options=plant.options).x
-        self.x_hat = est.reset(sens.measure(x))
+        self.y = sens.measure(x)  # the latest sample: what a controller that wants the measurement gets
+        self.x_hat = est.reset(self.y)
         self.X, self.U, self.X_hat, self.dts = [x], [], [self.x_hat.copy()], []
         self.F = [float(sim.outputs(x)[OUTPUT["F_g"]])]
         self.survived, self.done = True, False
@@ -151,7 +162,8 @@ class EpisodeRun:
         self.U.append(applied)
         self.dts.append(compute_s)
         self.F.append(float(self.sim.outputs(x)[OUTPUT["F_g"]]))
-        self.x_hat = self.estimator.update(self.sensors.measure(x), applied)
+        self.y = self.sensors.measure(x)
+        self.x_hat = self.estimator.update(self.y, applied)
         self.X_hat.append(self.x_hat.copy())
         if abs(self.F[-1] - p.F_ref) > self.force_band:
             self.survived = False
@@ -196,9 +208,10 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
                      tuple(getattr(controller, "state_names", STATE_NAMES)), force_band, sim, sensors, estimator,
                      sensor_seed)
     controller.reset(reference, run.x_hat.copy())
+    measured = wants_measurement(controller)
     for k in range(steps):
         t0 = time.perf_counter()
-        u = controller.act(run.x_hat, k)
+        u = controller.act(run.x_hat, k, run.y) if measured else controller.act(run.x_hat, k)
         dt = time.perf_counter() - t0
         run.advance(u, dt, f"controller {controller.name!r}")
         if run.done:

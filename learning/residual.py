@@ -1,0 +1,378 @@
+"""Residual policies: a bounded learned correction on a classical controller running on the estimator.
+
+The voltages at control step k are
+
+    u_k = sat( u_base(x̂_k, k) + ΔV_max·clip(π(o_j), −1, 1) ),     j = ⌊k/r⌋ (the agent step)
+
+with u_base the LQR (or PID) designed on the nominal model, x̂_k the estimator's state
+(an EKF on proximal-only sensors), sat the saturation at ±V_max, ΔV_max the bound of the
+correction [V] and r the residual's action repeat (the correction held for r control
+steps while the base controller runs every step). π is an MLP ending in tanh whose last
+layer is zero at the start, so the correction is exactly 0 V and u_k IS the classical
+controller's voltage, bit for bit (tested on the realistic plant with proximal sensors and
+the EKF). The correction is bounded by ΔV_max whatever π outputs (the clip).
+
+The observation o_j (:func:`residual_labels`, names and units as data) is the env's
+observation (:func:`model.env.observe`: the proximal variant reads the motor side and the
+reference only), then optionally the estimator's state x̂ and the base controller's
+output u_base at that step: one definition for the env and for the controller.
+
+* :class:`ResidualEnv` is the Gymnasium env of the learner: its action is the normalised
+  correction a ∈ [−1, 1]² (volts = ΔV_max·a), the base controller and the estimator run
+  inside it, and the reward is the wrapped ``GraspForce-v1`` env's, summed over the r
+  control steps. ``info`` adds ``u_base``, ``correction`` and ``u`` [V].
+* :class:`ResidualController` (registered as ``residual``, ``--controller residual:PATH``)
+  is the same loop in the harness: the base controller, the harness's estimator (its x̂)
+  and the sensors' measurement (it declares ``wants_measurement``; never the plant's state),
+  and the correction network from a TorchScript file with its card.
+
+A residual file (``policy.pt`` + ``card.json``): the TorchScript network maps o [physical
+units] to π(o) ∈ [−1, 1]², standardising its inputs with its own ``mean`` and ``std``
+buffers; the card names the base controller, ΔV_max, the action repeat, the observation
+variant, which extras are in o, and the input labels. :func:`load_residual` checks them
+against each other before anything runs.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Literal, get_args
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from grasp_twin.model.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask, observe
+from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.names import STATES
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.plant import Plant
+from grasp_twin.model.reference import Reference
+from grasp_twin.model.sensors import Measurement, SensorSpec
+from grasp_twin.model.settings import SettingError, setting, validate
+from grasp_twin.oracle.harness import NotReset, check_state
+from grasp_twin.oracle.registry import ControllerSpec, make_controller
+
+BaseController = Literal["lqr", "pid"]
+BASES: tuple[str, ...] = get_args(BaseController)
+CARD_KIND = "residual"
+
+
+@dataclass(frozen=True)
+class ResidualConfig:
+    """What the residual adds to its base controller, and what it observes."""
+
+    base: BaseController = "lqr"
+    """The classical controller under the correction, designed on the nominal model."""
+    delta_v_max: float = setting(2.0, "V", min=0.0)
+    """ΔV_max, the bound of each motor's correction [V]."""
+    action_repeat: int = setting(1, "control steps", min=1, min_inclusive=True, max=1000)
+    """r: the correction is held for r control steps; the base controller runs every step [control steps]."""
+    include_estimate: bool = True
+    """Whether o carries the estimator's state x̂ (the design model's states)."""
+    include_base: bool = True
+    """Whether o carries the base controller's voltages u_base."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+def residual_labels(variant: ObservationVariant, include_estimate: bool, include_base: bool) -> list[tuple[str, str]]:
+    """(name, unit) of each entry of o: the env's observation, then x̂ (``<state>_hat``), then u_base.
+
+    x̂ is in the harness's design-model state order (the paper structure, ``model.names.STATES``)."""
+    labels = list(observation_labels(variant))
+    if include_estimate:
+        labels += [(f"{s.name}_hat", s.unit) for s in STATES]
+    if include_base:
+        labels += [("u_base_1", "V"), ("u_base_2", "V")]
+    return labels
+
+
+def residual_observation(obs: np.ndarray, x_hat: np.ndarray, u_base: np.ndarray, include_estimate: bool,
+                         include_base: bool) -> np.ndarray:
+    """o = [obs, x̂ (optional), u_base (optional)] as float32 (see :func:`residual_labels`)."""
+    parts = [np.asarray(obs, np.float32)]
+    if include_estimate:
+        parts.append(np.asarray(x_hat, np.float32))
+    if include_base:
+        parts.append(np.asarray(u_base, np.float32))
+    return np.concatenate(parts)
+
+
+class ResidualEnv(gym.Env):
+    """The residual learner's env (see the module docstring): action a ∈ [−1, 1]², the
+    correction ΔV_max·a [V] on the base controller, which runs on the estimator inside."""
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, env: GraspForceEnv, config: ResidualConfig | None = None,
+                 estimator: EstimatorSpec | None = None) -> None:
+        if not isinstance(env, GraspForceEnv):
+            raise TypeError(f"ResidualEnv wraps a GraspForceEnv, got {type(env).__name__}")
+        if env.config.action_repeat != 1:
+            raise SettingError(f"ResidualEnv: the wrapped env holds each action for {env.config.action_repeat} "
+                               "control steps, but the base controller must run every step; give "
+                               "ResidualConfig.action_repeat instead [control steps]")
+        self.env = env
+        self.config = c = config or ResidualConfig()
+        self.estimator_spec = estimator or EstimatorSpec("ekf")
+        self.design = env.params  # the nominal plant: what the base controller and the estimator's model are
+        self.base = make_controller(ControllerSpec(c.base), self.design)
+        self._estimator = self.estimator_spec.build(Plant(self.design).model(), env._sensors)
+        self._mask = observation_mask(env.config.observation)
+        self.labels = residual_labels(env.config.observation, c.include_estimate, c.include_base)
+        """(name, unit) of each observation entry."""
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(len(self.labels),), dtype=np.float32)
+        self.x_hat: np.ndarray | None = None
+        self._u_base = np.zeros(2)
+        self._obs = np.zeros(0, np.float32)
+
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        """o at the current control step; runs the base controller there (its u_base is the next step's)."""
+        assert self.x_hat is not None
+        self._u_base = np.asarray(self.base.act(self.x_hat, self.env.steps), dtype=float)
+        c = self.config
+        return residual_observation(obs, self.x_hat, self._u_base, c.include_estimate, c.include_base)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.x_hat = self._estimator.reset(self.env.measurement)
+        self.base.reset(self.env.reference, self.x_hat.copy())
+        return self._observe(obs), info
+
+    def step(self, action):
+        if self.x_hat is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"the residual's action must be 2 finite values in [-1, 1] (the correction / ΔV_max), "
+                             f"got {a.tolist() if a.size < 10 else a.shape}")
+        correction = self.config.delta_v_max * np.clip(a, -1.0, 1.0)
+        vmax, plant_vmax = self.design.V_max, self.env.plant_params.V_max
+        total = 0.0
+        for i in range(self.config.action_repeat):
+            if i:
+                self._u_base = np.asarray(self.base.act(self.x_hat, self.env.steps), dtype=float)
+            u = np.clip(self._u_base + correction, -vmax, vmax)
+            obs, reward, terminated, truncated, info = self.env.step(u)
+            total += reward
+            self.x_hat = self._estimator.update(self.env.measurement, np.clip(u, -plant_vmax, plant_vmax))
+            info |= {"u_base": self._u_base.copy(), "correction": correction.copy(), "u": u}
+            if terminated or truncated:
+                break
+        return self._observe(obs), float(total), terminated, truncated, info
+
+    def settings(self) -> dict[str, Any]:
+        return {"env": self.env.settings(), "residual": asdict(self.config),
+                "estimator": asdict(self.estimator_spec), "inputs": [list(lab) for lab in self.labels]}
+
+
+def make_residual_env(config: ResidualConfig | None = None, estimator: EstimatorSpec | None = None,
+                      **env_settings: Any) -> ResidualEnv:
+    """A :class:`ResidualEnv` on ``GraspForce-v1`` with the issue's setting by default: the realistic
+    preset, randomised plants (spread 1), realistic proximal sensors, the proximal observation."""
+    settings = {"plant_preset": "realistic", "plant_spread": 1.0, "observation": "proximal",
+                "sensors": SensorSpec("realistic", "proximal")} | env_settings
+    return ResidualEnv(GraspForceEnv(**settings), config, estimator)
+
+
+# --- the network and its file -------------------------------------------------------------
+def residual_network(mean: np.ndarray, std: np.ndarray, hidden: tuple[int, ...] = (128, 128), mu=None):
+    """The correction network: o ↦ tanh(MLP((o − mean)/std)), ReLU hidden layers. ``mu`` (an SB3
+    TD3 actor's ``mu``: [Linear, ReLU]×k, Linear, Tanh) gives its layers; else a fresh MLP whose
+    last layer is zero (π ≡ 0: the base controller exactly)."""
+    import torch
+    from torch import nn
+
+    class ResidualNet(nn.Module):
+        def __init__(self, body: nn.Module, mean: torch.Tensor, std: torch.Tensor) -> None:
+            super().__init__()
+            self.body = body
+            self.register_buffer("mean", mean)
+            self.register_buffer("std", std)
+
+        def forward(self, o: torch.Tensor) -> torch.Tensor:
+            return self.body((o - self.mean) / self.std)
+
+    mean_t = torch.as_tensor(np.asarray(mean, np.float32))
+    std_t = torch.as_tensor(np.asarray(std, np.float32))
+    if mean_t.ndim != 1 or std_t.shape != mean_t.shape or not bool((std_t > 0).all()):
+        raise ValueError(f"the input standardisation needs a mean and a positive std of one size, got shapes "
+                         f"{tuple(mean_t.shape)} and {tuple(std_t.shape)}")
+    if mu is None:
+        layers: list[nn.Module] = []
+        width = mean_t.shape[0]
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        last = nn.Linear(width, 2)
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.zero_()
+        mu = nn.Sequential(*layers, last, nn.Tanh())
+    else:
+        import copy
+
+        mu = copy.deepcopy(mu)
+    return ResidualNet(mu, mean_t, std_t).eval()
+
+
+def save_residual(folder: str | Path, net, config: ResidualConfig, variant: ObservationVariant,
+                  extra: dict[str, Any] | None = None) -> Path:
+    """Write ``policy.pt`` (TorchScript) and ``card.json`` into ``folder``; returns the folder."""
+    import torch
+
+    from grasp_twin.model.atomic import atomic_path, write_json_atomic
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    labels = residual_labels(variant, config.include_estimate, config.include_base)
+    scripted = torch.jit.script(net)
+    with atomic_path(folder / "policy.pt") as tmp:
+        scripted.save(str(tmp))
+    card = {"kind": CARD_KIND, **asdict(config), "observation": variant, "inputs": [list(lab) for lab in labels],
+            "observation_size": len(labels), "parameters": sum(int(p.numel()) for p in net.parameters()),
+            **(extra or {})}
+    write_json_atomic(folder / "card.json", card)
+    return folder
+
+
+@dataclass(frozen=True)
+class LoadedResidual:
+    net: Any
+    """The TorchScript network: o [physical units] → π(o) ∈ [−1, 1]²."""
+    card: dict[str, Any]
+    config: ResidualConfig
+    variant: ObservationVariant
+    labels: list[tuple[str, str]]
+
+
+class ResidualError(ValueError):
+    """A residual file or card that is missing, unreadable, or does not match the network."""
+
+
+def load_residual(path: str | Path) -> LoadedResidual:
+    """The residual at ``path`` (a folder with ``policy.pt`` and ``card.json``), checked: the card is
+    a residual's, its inputs are what its settings make, and the network takes that many inputs and
+    gives two finite outputs."""
+    import torch
+
+    folder = Path(path)
+    pt, card_file = folder / "policy.pt", folder / "card.json"
+    if not pt.is_file() or not card_file.is_file():
+        raise ResidualError(f"a residual is a folder with policy.pt and card.json; {folder} has "
+                            f"{'no policy.pt' if not pt.is_file() else 'no card.json'}")
+    try:
+        card = json.loads(card_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ResidualError(f"{card_file} is not a JSON card ({exc})") from None
+    if not isinstance(card, dict) or card.get("kind") != CARD_KIND:
+        raise ResidualError(f"{card_file} is not a residual's card (kind {card.get('kind') if isinstance(card, dict) else None!r}, "
+                            f"need {CARD_KIND!r})")
+    fields = {k: card[k] for k in ("base", "delta_v_max", "action_repeat", "include_estimate", "include_base")
+              if k in card}
+    try:
+        config = ResidualConfig(**fields)
+    except (ValueError, TypeError) as exc:
+        raise ResidualError(f"{card_file}: {exc}") from None
+    variant = card.get("observation", "proximal")
+    if variant not in get_args(ObservationVariant):
+        raise ResidualError(f"{card_file}: unknown observation variant {variant!r}; known: "
+                            f"{', '.join(get_args(ObservationVariant))}")
+    labels = residual_labels(variant, config.include_estimate, config.include_base)
+    if "inputs" in card and [tuple(x) for x in card["inputs"]] != labels:
+        raise ResidualError(f"{card_file} lists the inputs {[x[0] for x in card['inputs']]}, but its settings make "
+                            f"{[n for n, _ in labels]}")
+    torch.set_num_threads(1)
+    try:
+        net = torch.jit.load(str(pt)).eval()
+    except Exception as exc:  # noqa: BLE001 (torch raises RuntimeError, ValueError, … for a bad file)
+        raise ResidualError(f"{pt} is not a TorchScript network ({type(exc).__name__})") from None
+    n_in = int(net.mean.shape[0]) if hasattr(net, "mean") else None
+    if n_in != len(labels):
+        raise ResidualError(f"{pt} takes {n_in} inputs, but the card's observation ({variant!r}"
+                            f"{', x̂' if config.include_estimate else ''}{', u_base' if config.include_base else ''}) "
+                            f"has {len(labels)}")
+    with torch.no_grad():
+        out = net(torch.zeros(1, n_in))
+    if tuple(out.shape) != (1, 2) or not bool(torch.isfinite(out).all()):
+        raise ResidualError(f"{pt} maps one observation to {tuple(out.shape)} outputs, not two finite values")
+    return LoadedResidual(net, card, config, variant, labels)
+
+
+@lru_cache(maxsize=8)
+def _checked(path: str, stamp: tuple) -> None:
+    load_residual(path)
+
+
+@dataclass(frozen=True)
+class ResidualSettings:
+    path: str = ""
+    """Folder with the residual's ``policy.pt`` and ``card.json`` (``--controller residual:PATH``)."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if not self.path:
+            raise ResidualError("the residual controller needs a trained correction: residual:PATH, a folder with "
+                                "policy.pt and card.json (grasp train residual writes one)")
+        folder = Path(self.path)
+        stamp = tuple((f.stat().st_mtime_ns, f.stat().st_size) if f.exists() else None
+                      for f in (folder / "policy.pt", folder / "card.json"))
+        _checked(self.path, stamp)  # once per file version: settings are built in every worker
+
+
+class ResidualController:
+    """The base controller on the harness's estimate plus the bounded correction (module docstring)."""
+
+    name = "residual"
+    wants_measurement = True
+
+    def __init__(self, params: GraspParams, settings: ResidualSettings | None = None) -> None:
+        import torch
+
+        if settings is None:
+            raise ResidualError("the residual controller needs ResidualSettings(path=…)")
+        self.params = params
+        self.settings = settings
+        loaded = load_residual(settings.path)
+        self.card, self.config = loaded.card, loaded.config
+        self.base = make_controller(ControllerSpec(loaded.config.base), params)
+        self._net, self._torch = loaded.net, torch
+        self._mask = observation_mask(loaded.variant)
+        self.reference: Reference | None = None
+        self.last_correction = np.zeros(2)
+        """The correction of the latest step [V]."""
+
+    def reset(self, reference: Reference, x0: np.ndarray) -> None:
+        x0 = check_state(self.name, x0)
+        self.base.reset(reference, x0)
+        self.reference = reference
+        self.last_correction = np.zeros(2)
+
+    def act(self, x: np.ndarray, k: int, y: Measurement | None = None) -> np.ndarray:
+        if self.reference is None:
+            raise NotReset(self.name)
+        if not isinstance(y, Measurement):
+            raise TypeError(f"controller {self.name!r} reads the measurement: call act(x, k, y) with the sensors' "
+                            f"Measurement y (it has wants_measurement = True), got {type(y).__name__}")
+        u_base = np.asarray(self.base.act(x, k), dtype=float)
+        c = self.config
+        if k % c.action_repeat == 0:  # a new correction at each agent step, held in between (as in ResidualEnv)
+            obs, _ = observe(y, k, self.reference, self.params.F_ref, self._mask)
+            o = residual_observation(obs, x, u_base, c.include_estimate, c.include_base)
+            with self._torch.no_grad():
+                pi = self._net(self._torch.from_numpy(o[None])).numpy()[0].astype(float)
+            self.last_correction = c.delta_v_max * np.clip(pi, -1.0, 1.0)
+        vmax = self.params.V_max
+        return np.clip(u_base + self.last_correction, -vmax, vmax)
+
+
+__all__ = ["BASES", "LoadedResidual", "ResidualConfig", "ResidualController", "ResidualEnv", "ResidualError",
+           "ResidualSettings", "load_residual", "make_residual_env", "residual_labels", "residual_network",
+           "residual_observation", "save_residual"]

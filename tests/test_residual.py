@@ -1,0 +1,201 @@
+"""The residual policy: zero at its start (the classical controller bit for bit), bounded, its
+env and controller one loop, and its files checked before anything runs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from grasp_twin.learning.residual import (ResidualConfig, ResidualController, ResidualEnv, ResidualError,
+                                          ResidualSettings, load_residual, make_residual_env, residual_labels,
+                                          residual_network, save_residual)
+from grasp_twin.model.env import GraspForceEnv
+from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.presets import preset
+from grasp_twin.model.randomize import PlantDistribution
+from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.oracle.harness import run_closed_loop
+from grasp_twin.oracle.registry import ControllerSpec, make_controller
+
+PROXIMAL = SensorSpec("realistic", "proximal")
+N_IN = len(residual_labels("proximal", True, True))  # 8 proximal + 8 x̂ + 2 u_base
+
+
+def _stats(n: int = N_IN):
+    return np.zeros(n), np.ones(n)
+
+
+def _save(folder, net=None, config: ResidualConfig | None = None):
+    config = config or ResidualConfig()
+    n = len(residual_labels("proximal", config.include_estimate, config.include_base))
+    return save_residual(folder, net if net is not None else residual_network(*_stats(n), hidden=(16,)), config,
+                         "proximal")
+
+
+def _loud(n: int = N_IN, scale: float = 50.0, seed: int = 0):
+    """A network whose last layer is far from zero: its tanh saturates, the correction sits at ±ΔV_max."""
+    import torch
+
+    net = residual_network(*_stats(n), hidden=(16,))
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in net.body:
+            if isinstance(m, torch.nn.Linear):
+                m.weight.copy_(scale * torch.randn(m.weight.shape, generator=g))
+                m.bias.copy_(torch.randn(m.bias.shape, generator=g))
+    return net
+
+
+@pytest.fixture(scope="module")
+def realistic():
+    """A randomised realistic plant (the nominal realistic design), a reference and the EKF on proximal sensors."""
+    nominal = preset("realistic")
+    plant = PlantDistribution("realistic", spread_scale=1.0).plant(7, 0)
+    return nominal.params, plant, reference_from_seed(1003), EstimatorSpec("ekf")
+
+
+def test_zero_residual_is_the_lqr_bit_for_bit_in_the_harness(tmp_path, realistic):
+    design, plant, ref, ekf = realistic
+    folder = _save(tmp_path / "zero")
+    lqr = make_controller(ControllerSpec("lqr"), design)
+    res = make_controller(ControllerSpec("residual", {"path": str(folder)}), design)
+    kw = dict(plant=plant, sensors=PROXIMAL, estimator=ekf, sensor_seed=3)
+    a = run_closed_loop(lqr, ref, 300, **kw)
+    b = run_closed_loop(res, ref, 300, **kw)
+    assert a.episode.survived and len(a.episode.U) == 300
+    assert np.abs(np.diff(a.episode.U, axis=0)).max() > 0.1  # the voltages move: a real closed loop, not a hold
+    np.testing.assert_array_equal(b.episode.U, a.episode.U)
+    np.testing.assert_array_equal(b.X_hat, a.X_hat)
+    assert b.episode.setup["controller"]["name"] == "residual"
+
+
+def test_residual_env_with_zero_correction_is_the_lqr_on_the_ekf(realistic):
+    """The env's inner loop is the harness's: the same voltages as the LQR driven by hand on the same env."""
+    env = make_residual_env(max_steps=150)
+    obs, _ = env.reset(seed=12)  # (on seed 11's plant the LQR loses the grasp in 14 ms)
+    inner = env.env
+    us = []
+    for _ in range(150):
+        obs, r, term, trunc, info = env.step(np.zeros(2, np.float32))
+        np.testing.assert_array_equal(info["correction"], 0.0)
+        us.append(info["u"])
+        if term or trunc:
+            break
+    assert trunc and not term
+    # by hand: a fresh env on the same seed, the LQR on an EKF built the same way
+    ref_env = GraspForceEnv(plant_preset="realistic", plant_spread=1.0, observation="proximal", sensors=PROXIMAL,
+                            max_steps=150)
+    ref_env.reset(seed=12)
+    from grasp_twin.model.plant import Plant
+
+    est = EstimatorSpec("ekf").build(Plant(ref_env.params).model(), ref_env._sensors)
+    lqr = make_controller(ControllerSpec("lqr"), ref_env.params)
+    x_hat = est.reset(ref_env.measurement)
+    lqr.reset(ref_env.reference, x_hat.copy())
+    vmax = ref_env.plant_params.V_max
+    for k, u_env in enumerate(us):
+        u = lqr.act(x_hat, k)
+        np.testing.assert_array_equal(u_env, u)
+        ref_env.step(u)
+        x_hat = est.update(ref_env.measurement, np.clip(u, -vmax, vmax))
+    assert env.env.plant_params == ref_env.plant_params != ref_env.params  # a drawn plant, not the nominal one
+
+
+def test_correction_is_bounded_in_the_env_and_the_controller(tmp_path, realistic):
+    cfg = ResidualConfig(delta_v_max=1.5)
+    env = make_residual_env(cfg, max_steps=40)
+    env.reset(seed=2)
+    rng = np.random.default_rng(0)
+    for _ in range(40):  # actions far outside [-1, 1]: the correction is clipped at ±ΔV_max
+        _, _, term, trunc, info = env.step(rng.uniform(-20, 20, 2).astype(np.float32))
+        assert np.all(np.abs(info["correction"]) <= 1.5)
+        assert np.all(np.abs(info["u"]) <= env.design.V_max)
+        if term or trunc:
+            break
+    with pytest.raises(ValueError, match="2 finite values"):
+        env.step(np.array([np.nan, 0.0]))
+    design, plant, ref, ekf = realistic
+    res = ResidualController(design, ResidualSettings(str(_save(tmp_path / "loud", _loud(), cfg))))
+    out = run_closed_loop(res, ref, 30, plant=plant, sensors=PROXIMAL, estimator=ekf, sensor_seed=3)
+    assert np.abs(res.last_correction).max() == pytest.approx(1.5, rel=1e-3)  # saturated: the bound is reached
+    lqr = make_controller(ControllerSpec("lqr"), design)
+    base = run_closed_loop(lqr, ref, 30, plant=plant, sensors=PROXIMAL, estimator=ekf, sensor_seed=3)
+    assert np.abs(out.episode.U[0] - base.episode.U[0]).max() <= 1.5 + 1e-12  # same start: u differs by ≤ ΔV_max
+
+
+def test_action_repeat_holds_the_correction(tmp_path, realistic):
+    cfg = ResidualConfig(action_repeat=3)
+    design, plant, ref, ekf = realistic
+    res = ResidualController(design, ResidualSettings(str(_save(tmp_path / "r3", _loud(scale=0.3, seed=1), cfg))))
+    seen, act = [], res.act
+
+    def recording(x, k, y):
+        u = act(x, k, y)
+        seen.append(res.last_correction.copy())
+        return u
+
+    res.act = recording
+    run_closed_loop(res, ref, 9, plant=plant, sensors=PROXIMAL, estimator=ekf, sensor_seed=3)
+    groups = np.array(seen).reshape(3, 3, 2)
+    assert np.all(groups == groups[:, :1])  # held within an agent step
+    assert np.any(groups[1:, 0] != groups[:-1, 0])  # and chosen anew at the next
+    env = make_residual_env(cfg, max_steps=30)
+    env.reset(seed=4)
+    _, _, _, _, info = env.step(np.array([0.3, -0.2], np.float32))
+    assert env.env.steps == 3  # one agent step = 3 control steps
+    np.testing.assert_allclose(info["correction"], [0.6, -0.4], rtol=1e-6)
+
+
+def test_residual_env_passes_check_env():
+    env = make_residual_env(max_steps=30)
+    check_env(env, skip_render_check=True)
+    assert env.observation_space.shape == (N_IN,)
+    names = [n for n, _ in env.labels]
+    assert names[:8] == ["theta_m1", "omega_m1", "theta_m2", "omega_m2", "I_1", "I_2", "theta_ref", "theta_ref_rate"]
+    assert names[8].endswith("_hat") and names[-2:] == ["u_base_1", "u_base_2"]
+
+
+def test_wrong_input_size_and_bad_files_are_refused_naming_the_sizes(tmp_path):
+    bad = save_residual(tmp_path / "bad", residual_network(*_stats(12), hidden=(8,)), ResidualConfig(), "proximal")
+    with pytest.raises(ResidualError, match=rf"takes 12 inputs, but the card's observation .* has {N_IN}"):
+        load_residual(bad)
+    with pytest.raises(ResidualError, match="takes 12 inputs"):
+        ControllerSpec("residual", {"path": str(bad)})  # refused when the spec is built, before any episode
+    with pytest.raises(ResidualError, match="needs a trained correction"):
+        ControllerSpec("residual")
+    with pytest.raises(ResidualError, match="no policy.pt"):
+        load_residual(tmp_path / "missing")
+    good = _save(tmp_path / "good")
+    card = json.loads((good / "card.json").read_text())
+    (good / "card.json").write_text(json.dumps(card | {"kind": "policy"}))
+    with pytest.raises(ResidualError, match="not a residual's card"):
+        load_residual(good)
+    (good / "card.json").write_text(json.dumps(card | {"delta_v_max": -1.0}))
+    with pytest.raises(ResidualError, match="delta_v_max"):
+        load_residual(good)
+    (good / "card.json").write_text(json.dumps(card | {"include_base": False}))
+    with pytest.raises(ResidualError, match="lists the inputs"):
+        load_residual(good)
+    (good / "card.json").write_text(json.dumps(card))
+    (good / "policy.pt").write_bytes(b"not torchscript")
+    with pytest.raises(ResidualError, match="not a TorchScript network"):
+        load_residual(good)
+
+
+def test_the_controller_refuses_a_call_without_the_measurement(tmp_path, realistic):
+    design, _, ref, _ = realistic
+    res = ResidualController(design, ResidualSettings(str(_save(tmp_path / "z"))))
+    from grasp_twin.model.equilibrium import equilibrium
+
+    res.reset(ref, equilibrium(design, theta_g=float(ref(0.0))).x)
+    with pytest.raises(TypeError, match="reads the measurement"):
+        res.act(np.zeros(8), 0)
+
+
+def test_residual_env_refuses_an_inner_action_repeat():
+    with pytest.raises(ValueError, match="ResidualConfig.action_repeat"):
+        ResidualEnv(GraspForceEnv(action_repeat=2, max_steps=10))
