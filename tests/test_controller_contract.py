@@ -9,6 +9,8 @@ voltages); and be rebuilt identically from a pickled spec (what parallel workers
 from __future__ import annotations
 
 import pickle
+import tempfile
+from functools import lru_cache
 
 import numpy as np
 import pytest
@@ -22,6 +24,20 @@ SMALL = {"cmaes": {"generations": 3, "horizon": 2}, "cmaes-fast": {"generations"
 NAMES = sorted([*CONTROLLERS, *ENTRY_POINTS])
 
 
+@lru_cache(maxsize=1)
+def _zero_residual() -> str:
+    """A residual at its start (zero correction), written once for the module."""
+    from grasp_twin.learning.residual import ResidualConfig, residual_labels, residual_network, save_residual
+
+    n = len(residual_labels("proximal", True, True))
+    return str(save_residual(tempfile.mkdtemp(prefix="residual-"), residual_network(np.zeros(n), np.ones(n), (8,)),
+                             ResidualConfig(), "proximal"))
+
+
+def _spec(name: str) -> ControllerSpec:
+    return ControllerSpec(name, {"path": _zero_residual()} if name == "residual" else SMALL.get(name, {}))
+
+
 def _inputs(steps: int = 6):
     """A start state and states near it (a slightly perturbed equilibrium, as an estimator gives)."""
     ref = reference_from_seed(5)
@@ -32,17 +48,26 @@ def _inputs(steps: int = 6):
 
 
 def _run(controller, ref, x0, xs):
+    """The voltages for the states xs; a controller that wants the measurement gets ideal sensors' reading of x."""
+    from grasp_twin.model import GraspModel
+    from grasp_twin.model.sensors import IdealSensors
+    from grasp_twin.oracle.harness import wants_measurement
+
     controller.reset(ref, x0.copy())
-    return np.array([controller.act(x.copy(), k) for k, x in enumerate(xs)])
+    if not wants_measurement(controller):
+        return np.array([controller.act(x.copy(), k) for k, x in enumerate(xs)])
+    sensors = IdealSensors(GraspModel())
+    return np.array([controller.act(x.copy(), k, sensors.measure(x)) for k, x in enumerate(xs)])
 
 
 def test_every_registered_controller_is_under_contract():
-    assert set(NAMES) == {"hold", "pid", "lqr", "cmaes", "cmaes-fast", "mpc", "mpc-qp", "policy"}
+    assert set(NAMES) == {"hold", "pid", "lqr", "cmaes", "cmaes-fast", "mpc", "mpc-qp", "policy",
+                          "residual"}
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_act_before_reset_is_refused(name):
-    c = make_controller(ControllerSpec(name, SMALL.get(name, {})), GraspParams())
+    c = make_controller(_spec(name), GraspParams())
     with pytest.raises(RuntimeError, match=rf"controller '{name}': call reset\(reference, x0\) before act"):
         c.act(np.zeros(len(STATE_NAMES)), 0)
 
@@ -50,14 +75,14 @@ def test_act_before_reset_is_refused(name):
 @pytest.mark.parametrize("name", NAMES)
 @pytest.mark.parametrize("bad", [np.zeros(3), np.full(len(STATE_NAMES), np.nan)])
 def test_a_malformed_start_state_is_refused(name, bad):
-    c = make_controller(ControllerSpec(name, SMALL.get(name, {})), GraspParams())
+    c = make_controller(_spec(name), GraspParams())
     with pytest.raises(ValueError, match=name):
         c.reset(reference_from_seed(0), bad)
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_voltages_finite_bounded_deterministic_and_rebuilt_from_a_pickled_spec(name):
-    spec = ControllerSpec(name, SMALL.get(name, {}))
+    spec = _spec(name)
     p = GraspParams()
     ref, x0, xs = _inputs()
     first = _run(make_controller(spec, p), ref, x0, xs)
