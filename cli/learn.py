@@ -1,4 +1,4 @@
-"""``grasp collect``, ``grasp train iql|td3``, ``grasp study scaling``, ``grasp export`` and ``grasp bench policy``."""
+"""``grasp collect``, ``grasp train iql|td3|residual``, ``grasp study scaling``, ``grasp export`` and ``grasp bench policy``."""
 
 from __future__ import annotations
 
@@ -279,6 +279,41 @@ def train_td3_cmd(
     write_json_atomic(folder / "result.json", res, default=str)
     console.print(f"TD3 ({library}): {res['steps']} env steps ({res['env_steps_per_s'] or 0:.0f}/s); transfer check "
                   f"{res['transfer']}; best {res['best']} → {folder}")
+
+
+@train_app.command("residual")
+def train_residual_cmd(
+    base: Annotated[str, typer.Option(help="Classical controller under the correction: lqr | pid.")] = "lqr",
+    steps: Annotated[int | None, typer.Option(help="Agent steps of the run (default 10⁵).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Run folder (default runs/residual/<base>).")] = None,
+    settings: SetOpt = None,
+) -> None:
+    """Online TD3 (stable-baselines3) of a bounded residual on the LQR/PID running on the EKF, proximal sensors,
+    randomised realistic plants; starts at the base controller exactly; rerun to resume (same settings).
+    Writes RUN/best and RUN/last, run with --controller residual:RUN/best."""
+    from grasp_twin.learning.residual import BASES
+    from grasp_twin.learning.residual_train import ResidualTrainSettings, train_residual
+    from grasp_twin.learning.runs import RunError
+    from grasp_twin.model.atomic import write_json_atomic
+
+    if base not in BASES:
+        _fail(f"unknown base controller {base!r}; choose {' or '.join(BASES)}", "--base")
+    pairs = _overrides(ResidualTrainSettings, settings)
+    if "base" in pairs:
+        _fail("give the base controller with --base", "--set base")
+    s = _make(ResidualTrainSettings, pairs | {"base": base} | ({"steps": steps} if steps is not None else {}),
+              "--steps/--set")
+    folder = out or Path("runs/residual") / base
+    _writable(folder, "--out")
+    bar, task = _bar(s.steps, "residual TD3 agent steps")
+    try:
+        with bar:
+            res = train_residual(s, folder, progress=lambda n: bar.update(task, completed=n))
+    except RunError as exc:
+        _fail(str(exc), "--out")
+    write_json_atomic(folder / "result.json", res)
+    console.print(f"residual on {base} (sb3 TD3): {res['steps']} agent steps ({res['env_steps_per_s'] or 0:.0f}/s); "
+                  f"best {res['best']} → {folder / 'best'} (--controller residual:{folder / 'best'})")
 
 
 @app.command("export")

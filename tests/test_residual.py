@@ -199,3 +199,30 @@ def test_the_controller_refuses_a_call_without_the_measurement(tmp_path, realist
 def test_residual_env_refuses_an_inner_action_repeat():
     with pytest.raises(ValueError, match="ResidualConfig.action_repeat"):
         ResidualEnv(GraspForceEnv(action_repeat=2, max_steps=10))
+
+
+def test_env_and_controller_are_one_loop_with_a_nonzero_correction(tmp_path, realistic):
+    """The greedy correction in ResidualEnv and the controller in the harness give the same voltages
+    (noise-free proximal sensors, so both measure the same; the EKF, a drawn realistic plant)."""
+    import torch
+
+    design, plant, ref, ekf = realistic
+    cfg = ResidualConfig(delta_v_max=1.0, action_repeat=2)
+    net = _loud(scale=0.05, seed=3)
+    folder = _save(tmp_path / "n", net, cfg)
+    sensors = SensorSpec("ideal", "proximal")
+    res = make_controller(ControllerSpec("residual", {"path": str(folder)}), design)
+    out = run_closed_loop(res, ref, 60, plant=plant, sensors=sensors, estimator=ekf)
+    env = ResidualEnv(GraspForceEnv(plant_preset="realistic", observation="proximal", sensors=sensors, max_steps=60),
+                      cfg, ekf)
+    scripted = load_residual(folder).net
+    obs, _ = env.reset(seed=0, options={"reference": ref, "params": plant.params})
+    us, corrections = [], set()
+    for _ in range(30):
+        with torch.no_grad():
+            a = scripted(torch.from_numpy(obs[None])).numpy()[0]
+        obs, _, term, trunc, info = env.step(a)
+        us.append(info["u"])
+        corrections.add(tuple(info["correction"]))
+    assert len(corrections) > 1 and max(abs(c) for cs in corrections for c in cs) > 0.05  # not zero, not constant
+    np.testing.assert_array_equal(np.array(us), out.episode.U[1::2])  # info["u"] is the last of the 2 steps

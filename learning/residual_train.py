@@ -1,0 +1,278 @@
+"""Training a residual policy online with stable-baselines3's TD3, resumable.
+
+The learner is :class:`learning.residual.ResidualEnv` on the realistic randomised plants
+(``GraspForce-v1``'s reward, a new plant drawn per episode) behind a fixed
+standardisation of its observation; SB3's TD3 actor ends in tanh, so its output is the
+normalised correction a ∈ [−1, 1]² directly. Its last Linear layer (and the target
+actor's) is zeroed before the first step, so the run starts AT the base controller: the
+first evaluation is the LQR's (or PID's) own.
+
+Standardisation: the mean and standard deviation of each observation entry over
+``stats_steps`` control steps of the base controller alone (zero correction) on the
+references :data:`STATS_SEEDS`, std floored at 10⁻⁶·(1 + |mean|) for an entry that does
+not move; fixed for the run and written into the exported network (``mean``/``std``).
+
+Discount: γ = exp(−Δt/τ_γ) per agent step Δt = r·1 ms (:func:`model.env.discount`).
+
+The loop is :mod:`learning.sb3`'s (exploration from the run's own generator, one SB3
+``TD3.train`` update per agent step after ``warmup``, evaluation on
+:data:`learning.online.SELECTION_SEEDS` every ``eval_every`` steps, the best kept by
+survival then return), with its checkpoint format: after each episode the policy,
+optimisers, update count, the transitions, the random states and the run's state go to
+``checkpoint.pt`` atomically; rerunning the same command resumes from it, and other
+settings are refused (``run.json``). The best and the last networks are written as
+residual folders ``best/`` and ``last/`` (``policy.pt`` + ``card.json``) that
+``--controller residual:RUN/best`` runs.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+
+from grasp_twin.model.dynamics import T_CONTROL
+from grasp_twin.model.env import discount
+from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.settings import setting, validate
+
+from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, _better
+from .residual import BaseController, ResidualConfig, ResidualEnv, make_residual_env, residual_network, save_residual
+from .runs import check_record
+
+STATS_SEEDS = (800, 801)
+"""References of the base-only rollouts that fix the standardisation (held out from training and selection)."""
+
+
+@dataclass(frozen=True)
+class ResidualTrainSettings:
+    base: BaseController = "lqr"
+    """The classical controller under the correction."""
+    delta_v_max: float = setting(2.0, "V", min=0.0)
+    """ΔV_max, the bound of each motor's correction [V]."""
+    action_repeat: int = setting(1, "control steps", min=1, min_inclusive=True, max=1000)
+    """r: the correction is held for r control steps (the base runs every step) [control steps]."""
+    include_estimate: bool = True
+    """The observation carries the estimator's state x̂."""
+    include_base: bool = True
+    """The observation carries the base controller's voltages."""
+    plant_preset: str = "realistic"
+    """Nominal plant (``model.presets``): the base controller's and the estimator's model."""
+    plant_spread: float = setting(1.0, "–", min=0.0, min_inclusive=True)
+    """Randomised plants around the preset, this many times each parameter's stated uncertainty [–]."""
+    sensors: Literal["realistic", "ideal"] = "realistic"
+    """Sensor preset, proximal channels only; the estimator is the EKF."""
+    steps: int = setting(100_000, "agent steps", min=1, min_inclusive=True)
+    """Agent steps of the whole run (r control steps each) [–]."""
+    batch_size: int = setting(256, "transitions", min=1, min_inclusive=True)
+    """Transitions per update [–]."""
+    learning_rate: float = setting(3e-4, "–", min=0.0)
+    """Actor and critic learning rate (Adam) [–]."""
+    horizon: float = setting(0.1, "s", min=0.0)
+    """τ_γ, the discount horizon: γ = exp(−r·1 ms/τ_γ) per agent step [s]."""
+    exploration_std: float = setting(0.1, "normalised action", min=0.0, min_inclusive=True)
+    """Gaussian exploration on a ∈ [−1, 1] (σ·ΔV_max volts) [–]."""
+    target_noise: float = setting(0.2, "normalised action", min=0.0, min_inclusive=True)
+    """Target-policy smoothing σ [–]."""
+    target_clip: float = setting(0.5, "normalised action", min=0.0, min_inclusive=True)
+    """Clip of the target smoothing noise [–]."""
+    hidden: int = setting(128, "units", min=1, min_inclusive=True)
+    """Width of each hidden layer of the actor and the critics [–]."""
+    layers: int = setting(2, "layers", min=1, min_inclusive=True, max=8)
+    """Hidden layers of the actor and the critics [–]."""
+    episode_steps: int = setting(3000, "control steps", min=1, min_inclusive=True)
+    """Length of a training episode [control steps]; a multiple of ``action_repeat``."""
+    warmup: int = setting(1000, "agent steps", min=0, min_inclusive=True)
+    """Agent steps before the updates start [–]."""
+    eval_every: int = setting(10_000, "agent steps", min=1, min_inclusive=True)
+    """Agent steps between evaluations on the selection references [–]."""
+    eval_steps: int = setting(1000, "control steps", min=1, min_inclusive=True)
+    """Length of an evaluation episode [control steps]; a multiple of ``action_repeat``."""
+    stats_steps: int = setting(1000, "control steps", min=1, min_inclusive=True)
+    """Length of each base-only rollout that fixes the standardisation [control steps]."""
+    seed: int = setting(0, "–", min=0, min_inclusive=True)
+    """Seed of the run's generators."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+        from grasp_twin.model.presets import preset
+        from grasp_twin.model.settings import SettingError
+
+        preset(self.plant_preset)
+        for name in ("episode_steps", "eval_steps", "stats_steps"):
+            if getattr(self, name) % self.action_repeat:
+                raise SettingError(f"ResidualTrainSettings.{name} ({getattr(self, name)} control steps) must be a "
+                                   f"multiple of action_repeat ({self.action_repeat} control steps)")
+
+    @property
+    def residual(self) -> ResidualConfig:
+        return ResidualConfig(self.base, self.delta_v_max, self.action_repeat, self.include_estimate,
+                              self.include_base)
+
+    def env(self, max_steps: int) -> ResidualEnv:
+        return make_residual_env(self.residual, plant_preset=self.plant_preset, plant_spread=self.plant_spread,
+                                 sensors=SensorSpec(self.sensors, "proximal"), max_steps=max_steps)
+
+
+class StandardisedObservation(gym.ObservationWrapper):
+    """o ↦ (o − mean)/std in float32, the map the exported network applies to its own input."""
+
+    def __init__(self, env: gym.Env, mean: np.ndarray, std: np.ndarray) -> None:
+        super().__init__(env)
+        self.mean, self.std = np.asarray(mean, np.float32), np.asarray(std, np.float32)
+        n = env.observation_space.shape[0]
+        if self.mean.shape != (n,) or self.std.shape != (n,) or not np.all(self.std > 0):
+            raise ValueError(f"the standardisation needs a mean and a positive std of {n} entries")
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n,), np.float32)
+
+    def observation(self, obs):
+        return (np.asarray(obs, np.float32) - self.mean) / self.std
+
+
+def observation_stats(env: ResidualEnv, seeds, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and floored std of each observation entry over base-only rollouts (see the module docstring)."""
+    rows = []
+    for s in seeds:
+        obs, _ = env.reset(seed=s, options={"reference": reference_from_seed(s)})
+        rows.append(obs)
+        for _ in range(steps // env.config.action_repeat):
+            obs, _, term, trunc, _ = env.step(np.zeros(2, np.float32))
+            rows.append(obs)
+            if term or trunc:
+                break
+    o = np.asarray(rows, np.float64)
+    mean, std = o.mean(axis=0), o.std(axis=0)
+    return mean, np.maximum(std, 1e-6 * (1.0 + np.abs(mean)))
+
+
+def _greedy(model, norm: StandardisedObservation) -> Callable[[np.ndarray], np.ndarray]:
+    import torch
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return model.policy.actor(torch.from_numpy(norm.observation(obs)[None])).numpy()[0]
+
+    return act
+
+
+def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray], seeds, steps: int) -> dict[str, Any]:
+    """Greedy episodes on the references ``seeds`` (the plant of each drawn from its seed): mean return, survival."""
+    returns, alive = [], []
+    for s in seeds:
+        obs, _ = env.reset(seed=s, options={"reference": reference_from_seed(s)})
+        ret, term = 0.0, False
+        for _ in range(steps // env.config.action_repeat):
+            obs, r, term, trunc, _ = env.step(act(obs))
+            ret += r
+            if term or trunc:
+                break
+        returns.append(ret)
+        alive.append(not term)
+    return {"mean_return": float(np.mean(returns)), "all_survived": all(alive), "returns": returns}
+
+
+def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callable[[int], None] | None = None,
+                   stop_after_episodes: int | None = None) -> dict[str, Any]:
+    """Train (or resume) the run in ``out``; returns the steps, rates, evaluations and the best."""
+    import torch
+    from torch import nn
+
+    from .sb3 import _import_sb3, _load, _save
+
+    torch.set_num_threads(1)
+    s = settings
+    out = Path(out)
+    sb3 = _import_sb3()
+    from stable_baselines3.common.logger import Logger
+
+    env = s.env(s.episode_steps)
+    eval_env = s.env(s.eval_steps)
+    mean, std = observation_stats(s.env(s.stats_steps), STATS_SEEDS, s.stats_steps)
+    norm = StandardisedObservation(env, mean, std)
+    gamma = discount(s.horizon, s.action_repeat * T_CONTROL)
+    model = sb3.TD3("MlpPolicy", norm, learning_rate=s.learning_rate, buffer_size=s.steps + 1,
+                    learning_starts=s.warmup, batch_size=s.batch_size, tau=0.005, gamma=gamma, train_freq=1,
+                    gradient_steps=1, policy_delay=2, target_policy_noise=s.target_noise,
+                    target_noise_clip=s.target_clip, seed=s.seed, device="cpu",
+                    policy_kwargs={"net_arch": [s.hidden] * s.layers, "activation_fn": nn.ReLU})
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    with torch.no_grad():  # zero correction at the start: the base controller exactly
+        last = model.policy.actor.mu[-2]
+        last.weight.zero_()
+        last.bias.zero_()
+    model.policy.actor_target.load_state_dict(model.policy.actor.state_dict())
+    ckpt = out / "checkpoint.pt"
+    record = {"kind": "residual", "library": "sb3", "settings": asdict(s), "gamma": gamma,
+              "inputs": [list(lab) for lab in env.labels], "mean": mean.tolist(), "std": std.tolist()}
+    check_record(out, record, resuming=ckpt.exists())
+    rng = np.random.default_rng(s.seed)
+    state: dict[str, Any] = {"step": 0, "episode": 0, "evals": [], "best": None}
+    if ckpt.exists():
+        state = _load(ckpt, model, 0, rng)
+    act = _greedy(model, norm)
+    card_extra = {"training": {"run": str(out.resolve()), "settings": asdict(s), "gamma": gamma,
+                               "env": env.settings()["env"]["config"],
+                               "estimator": asdict(env.estimator_spec)}}
+
+    def export(name: str, evaluation: dict[str, Any] | None) -> None:
+        net = residual_network(mean, std, mu=model.policy.actor.mu)
+        save_residual(out / name, net, s.residual, env.env.config.observation,
+                      card_extra | {"evaluation": evaluation, "step": state["step"]})
+
+    def evaluate() -> None:
+        ev = evaluate_residual(eval_env, act, SELECTION_SEEDS, s.eval_steps)
+        state["evals"].append({"step": state["step"], "mean_return": ev["mean_return"],
+                               "all_survived": ev["all_survived"]})
+        if state["best"] is None or _better(state["evals"][-1], state["best"]):
+            state["best"] = state["evals"][-1]
+            export("best", state["best"])
+
+    t0, steps_here, episodes_here, updates_here, update_s = time.perf_counter(), 0, 0, 0, 0.0
+    if state["step"] == 0:
+        evaluate()  # the base controller itself is the first candidate
+    actor, rb = model.policy.actor, model.replay_buffer
+    while state["step"] < s.steps:
+        seed = ONLINE_SEED_BASE + state["episode"]
+        obs, _ = norm.reset(seed=seed, options={"reference": reference_from_seed(seed)})
+        while True:
+            with torch.no_grad():
+                a = actor(torch.from_numpy(obs[None])).numpy()[0]
+            a = np.clip(a + rng.normal(0.0, s.exploration_std, 2), -1.0, 1.0).astype(np.float32)
+            nxt, r, term, trunc, _ = norm.step(a)
+            rb.add(obs[None], nxt[None], a[None], np.array([r], np.float32), np.array([term or trunc]),
+                   [{"TimeLimit.truncated": bool(trunc and not term)}])
+            obs = nxt
+            state["step"] += 1
+            steps_here += 1
+            if state["step"] > s.warmup and rb.size() >= s.batch_size:
+                tu = time.perf_counter()
+                model.train(gradient_steps=1, batch_size=s.batch_size)
+                update_s += time.perf_counter() - tu
+                updates_here += 1
+            if state["step"] % s.eval_every == 0:
+                evaluate()
+            if term or trunc or state["step"] >= s.steps:
+                break
+        state["episode"] += 1
+        episodes_here += 1
+        _save(model, 0, ckpt, state, rng)
+        if progress:
+            progress(state["step"])
+        if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
+            break
+    export("last", state["evals"][-1] if state["evals"] else None)
+    wall = time.perf_counter() - t0
+    return {"library": "sb3", "steps": state["step"], "steps_this_run": steps_here, "wall_s": wall,
+            "env_steps_per_s": steps_here / wall if wall > 0 else None,
+            "updates_per_s": updates_here / update_s if update_s > 0 else None, "evals": state["evals"],
+            "best": state["best"], "gamma": gamma}
+
+
+__all__ = ["STATS_SEEDS", "ResidualTrainSettings", "StandardisedObservation", "evaluate_residual",
+           "observation_stats", "train_residual"]

@@ -1,0 +1,83 @@
+"""The residual's training pipeline end to end (a smoke run, no claims): it starts at the base
+controller, resumes bit for bit, exports folders the harness runs; the command refuses bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from grasp_twin.cli.app import app
+from grasp_twin.learning import residual_train
+from grasp_twin.learning.online import SELECTION_SEEDS
+from grasp_twin.learning.residual import load_residual
+from grasp_twin.learning.residual_train import ResidualTrainSettings, evaluate_residual, train_residual
+
+TINY = ResidualTrainSettings(steps=80, warmup=30, batch_size=32, episode_steps=40, eval_steps=20, eval_every=40,
+                             stats_steps=20, hidden=16)
+
+
+@pytest.fixture(scope="module")
+def run_a(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("residual-run") / "a"
+    return folder, train_residual(TINY, folder)
+
+
+def _params(folder):
+    return {k: v.numpy().copy() for k, v in load_residual(folder).net.state_dict().items()}
+
+
+def test_smoke_run_starts_at_the_base_resumes_bit_for_bit_and_exports(tmp_path, run_a):
+    a, full = run_a
+    assert full["steps"] == 80 and [e["step"] for e in full["evals"]] == [0, 40, 80]
+    # the first candidate is the base controller itself: its return with zero correction
+    base = evaluate_residual(TINY.env(TINY.eval_steps), lambda o: np.zeros(2, np.float32), SELECTION_SEEDS,
+                             TINY.eval_steps)
+    assert full["evals"][0]["mean_return"] == base["mean_return"]
+    last = _params(a / "last")
+    w = [v for k, v in last.items() if k.endswith("weight")]
+    assert np.abs(w[-1]).max() > 0  # the last layer, zero at the start, has learned something
+    # stopped after one episode, then resumed: the same network and evaluations
+    train_residual(TINY, tmp_path / "b", stop_after_episodes=1)
+    resumed = train_residual(TINY, tmp_path / "b")
+    assert resumed["evals"] == full["evals"] and resumed["steps_this_run"] < 80
+    for k, v in _params(tmp_path / "b" / "last").items():
+        np.testing.assert_array_equal(v, last[k])
+    card = json.loads((a / "last" / "card.json").read_text())
+    assert card["kind"] == "residual" and card["base"] == "lqr" and card["observation"] == "proximal"
+    assert card["training"]["estimator"]["name"] == "ekf"
+    assert card["parameters"] == sum(v.size for k, v in last.items() if k not in ("mean", "std"))
+    # other settings in the same folder are refused
+    with pytest.raises(ValueError, match="other settings"):
+        train_residual(ResidualTrainSettings(**{**TINY.__dict__, "delta_v_max": 1.0}), a)
+
+
+def test_the_exported_residual_runs_in_evaluate(run_a):
+    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.randomize import PlantDistribution
+    from grasp_twin.model.sensors import SensorSpec
+    from grasp_twin.oracle.evaluate import evaluate
+    from grasp_twin.oracle.registry import ControllerSpec
+
+    spec = ControllerSpec("residual", {"path": str(run_a[0] / "last")})
+    res = evaluate(spec, [1000], 20, PlantDistribution("realistic").nominal.params, workers=1,
+                   sensors=SensorSpec("realistic", "proximal"), estimator=EstimatorSpec("ekf"),
+                   plants=PlantDistribution("realistic"), plant_seed=0, n_plants=2)
+    assert len(res["per_reference"]) == 2
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--base", "mpc"], "--base: unknown base controller 'mpc'; choose lqr or pid"),
+    (["--steps", "0"], "steps"),
+    (["--set", "base=pid"], "give the base controller with --base"),
+    (["--set", "nosuch=1"], "nosuch"),
+    (["--set", "episode_steps=100", "--set", "action_repeat=3"], "multiple of action_repeat"),
+])
+def test_train_residual_refuses_bad_input(tmp_path, monkeypatch, args, message):
+    monkeypatch.setattr(residual_train, "train_residual", lambda *a, **k: pytest.fail("the run started"))
+    out = CliRunner().invoke(app, ["train", "residual", "--out", str(tmp_path / "run"), *args])
+    assert out.exit_code == 2, out.output
+    lines = [ln for ln in out.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and message in lines[0]
