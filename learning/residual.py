@@ -176,8 +176,9 @@ class ResidualEnv(gym.Env):
 def make_residual_env(config: ResidualConfig | None = None, estimator: EstimatorSpec | None = None,
                       **env_settings: Any) -> ResidualEnv:
     """A :class:`ResidualEnv` on ``GraspForce-v1`` with the issue's setting by default: the realistic
-    preset, randomised plants (spread 1), realistic proximal sensors, the proximal observation."""
-    settings = {"plant_preset": "realistic", "plant_spread": 1.0, "observation": "proximal",
+    preset, randomised plants (a quarter of the stated spreads, as the README's sensorless table), realistic
+    proximal sensors, the proximal observation."""
+    settings = {"plant_preset": "realistic", "plant_spread": 0.25, "observation": "proximal",
                 "sensors": SensorSpec("realistic", "proximal")} | env_settings
     return ResidualEnv(GraspForceEnv(**settings), config, estimator)
 

@@ -64,8 +64,9 @@ class ResidualTrainSettings:
     """The observation carries the base controller's voltages."""
     plant_preset: str = "realistic"
     """Nominal plant (``model.presets``): the base controller's and the estimator's model."""
-    plant_spread: float = setting(1.0, "–", min=0.0, min_inclusive=True)
-    """Randomised plants around the preset, this many times each parameter's stated uncertainty [–]."""
+    plant_spread: float = setting(0.25, "–", min=0.0, min_inclusive=True)
+    """Randomised plants around the preset, this many times each parameter's stated uncertainty [–]; 0.25 is
+    the README's sensorless table (at 1 the LQR and PID on the EKF lose the grasp within ~25 ms)."""
     sensors: Literal["realistic", "ideal"] = "realistic"
     """Sensor preset, proximal channels only; the estimator is the EKF."""
     steps: int = setting(100_000, "agent steps", min=1, min_inclusive=True)

@@ -76,7 +76,7 @@ def test_zero_residual_is_the_lqr_bit_for_bit_in_the_harness(tmp_path, realistic
 def test_residual_env_with_zero_correction_is_the_lqr_on_the_ekf(realistic):
     """The env's inner loop is the harness's: the same voltages as the LQR driven by hand on the same env."""
     env = make_residual_env(max_steps=150)
-    obs, _ = env.reset(seed=12)  # (on seed 11's plant the LQR loses the grasp in 14 ms)
+    obs, _ = env.reset(seed=12)
     inner = env.env
     us = []
     for _ in range(150):
@@ -87,7 +87,7 @@ def test_residual_env_with_zero_correction_is_the_lqr_on_the_ekf(realistic):
             break
     assert trunc and not term
     # by hand: a fresh env on the same seed, the LQR on an EKF built the same way
-    ref_env = GraspForceEnv(plant_preset="realistic", plant_spread=1.0, observation="proximal", sensors=PROXIMAL,
+    ref_env = GraspForceEnv(plant_preset="realistic", plant_spread=0.25, observation="proximal", sensors=PROXIMAL,
                             max_steps=150)
     ref_env.reset(seed=12)
     from grasp_twin.model.plant import Plant
