@@ -226,3 +226,40 @@ def test_env_and_controller_are_one_loop_with_a_nonzero_correction(tmp_path, rea
         corrections.add(tuple(info["correction"]))
     assert len(corrections) > 1 and max(abs(c) for cs in corrections for c in cs) > 0.05  # not zero, not constant
     np.testing.assert_array_equal(np.array(us), out.episode.U[1::2])  # info["u"] is the last of the 2 steps
+
+
+def test_the_harness_hands_the_measurement_only_to_controllers_that_want_it():
+    """wants_measurement = True: act(x̂, k, y) with y the sensors' sample at t_k (here ideal proximal: h(x_k)'s
+    motor-side rows, no distal channel); without it the controller is called act(x̂, k)."""
+    from grasp_twin.model import GraspModel, GraspParams
+    from grasp_twin.model.equilibrium import equilibrium
+    from grasp_twin.model.sensors import IdealSensors
+
+    p = GraspParams()
+    u_hold = equilibrium(p, theta_g=0.0).u
+
+    class Probe:
+        name, wants_measurement = "probe", True
+
+        def __init__(self):
+            self.seen = []
+
+        def reset(self, reference, x0):
+            pass
+
+        def act(self, x, k, *y):
+            self.seen.append(y)
+            return u_hold + 0.5 * np.sin(k / 3)
+
+    probe, plain = Probe(), Probe()
+    plain.wants_measurement = False
+    sensors = SensorSpec("ideal", "proximal")
+    ref = reference_from_seed(0)
+    out = run_closed_loop(probe, ref, 12, params=p, sensors=sensors, estimator=EstimatorSpec("ekf"))
+    run_closed_loop(plain, ref, 3, params=p, sensors=sensors, estimator=EstimatorSpec("ekf"))
+    assert all(y == () for y in plain.seen) and all(len(y) == 1 for y in probe.seen)
+    truth = IdealSensors(GraspModel(p)).measure
+    for k, (y,) in enumerate(probe.seen):
+        assert "theta_g" not in y.names and "F_g" not in y.names
+        full = truth(out.episode.X[k])
+        np.testing.assert_array_equal(y.values, [full[n] for n in y.names])

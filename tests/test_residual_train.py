@@ -81,3 +81,15 @@ def test_train_residual_refuses_bad_input(tmp_path, monkeypatch, args, message):
     assert out.exit_code == 2, out.output
     lines = [ln for ln in out.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and message in lines[0]
+
+
+@pytest.mark.parametrize("controller, message", [
+    ("residual", "residual needs a trained correction"),
+    ("residual:", "residual:PATH needs a path"),
+    ("residual:/no/such/folder", "has no policy.pt"),
+])
+def test_evaluate_refuses_a_residual_without_a_valid_folder(controller, message):
+    out = CliRunner().invoke(app, ["evaluate", "--controller", controller, "--seeds", "0", "--steps", "5"])
+    assert out.exit_code == 2, out.output
+    lines = [ln for ln in out.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and message in lines[0]
