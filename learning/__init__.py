@@ -3,7 +3,9 @@ the exported policy (TorchScript, ONNX, C) and its controller for the harness.
 
 ``collect`` → ``offline`` (IQL) → ``online`` (TD3) → ``export`` (with ``cexport``, the C
 function) → ``policy``; ``bench`` times an exported policy; ``scaling`` measures held-out quality
-against the episodes and updates IQL gets. ``datasets`` checks dataset
+against the episodes and updates IQL gets; ``residual`` is the bounded correction on the LQR/PID
+running on the estimator (its env, its controller ``residual:PATH``) and ``residual_train`` trains
+it online (SB3 TD3). ``datasets`` checks dataset
 ids, records and locks collections and loads datasets with their identity; ``runs`` saves
 and loads trained runs (learner files without pickles, ``run.json`` records,
 :func:`runs.load_run`).

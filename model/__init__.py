@@ -2,7 +2,7 @@
 
 Layout, as the data flows: ``params`` → ``dynamics`` (the one symbolic definition) →
 ``equilibrium``, ``linearize``, ``kernels``/``build`` (generated code) → ``simulate``
-(backends) → ``env`` (Gymnasium). ``names``, ``reference`` and ``metrics`` are shared by
+(backends) → ``env`` (Gymnasium; ``history`` stacks its last observations and actions). ``names``, ``reference`` and ``metrics`` are shared by
 every higher package.
 """
 
