@@ -1,4 +1,5 @@
-"""``grasp collect``, ``grasp train iql|td3|residual``, ``grasp study scaling``, ``grasp export`` and ``grasp bench policy``."""
+"""``grasp collect``, ``grasp train iql|td3|residual``, ``grasp study scaling``, ``grasp export`` and
+``grasp bench policy``."""
 
 from __future__ import annotations
 

@@ -105,7 +105,8 @@ def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equili
 
 # --- simulate ---------------------------------------------------------------------------
 ControllerOpt = Annotated[str, typer.Option(
-    help="hold | open-loop:FILE.csv (header V_1,V_2, one row per step) | pid | lqr | cmaes | mpc | policy[:PATH] | residual:PATH")]
+    help="hold | open-loop:FILE.csv (header V_1,V_2, one row per step) | pid | lqr | cmaes | mpc | policy[:PATH] "
+         "| residual:PATH")]
 
 
 def controller_spec(controller: str, pairs: list[str] | None, friction: str = "sign"):

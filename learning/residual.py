@@ -43,8 +43,6 @@ from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
-
 from grasp_twin.model.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask, observe
 from grasp_twin.model.estimator import EstimatorSpec
 from grasp_twin.model.names import STATES
@@ -55,6 +53,7 @@ from grasp_twin.model.sensors import Measurement, SensorSpec
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.oracle.harness import NotReset, check_state
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
+from gymnasium import spaces
 
 BaseController = Literal["lqr", "pid"]
 BASES: tuple[str, ...] = get_args(BaseController)
@@ -228,7 +227,6 @@ def save_residual(folder: str | Path, net, config: ResidualConfig, variant: Obse
                   extra: dict[str, Any] | None = None) -> Path:
     """Write ``policy.pt`` (TorchScript) and ``card.json`` into ``folder``; returns the folder."""
     import torch
-
     from grasp_twin.model.atomic import atomic_path, write_json_atomic
 
     folder = Path(folder)
@@ -273,9 +271,9 @@ def load_residual(path: str | Path) -> LoadedResidual:
         card = json.loads(card_file.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ResidualError(f"{card_file} is not a JSON card ({exc})") from None
-    if not isinstance(card, dict) or card.get("kind") != CARD_KIND:
-        raise ResidualError(f"{card_file} is not a residual's card (kind {card.get('kind') if isinstance(card, dict) else None!r}, "
-                            f"need {CARD_KIND!r})")
+    kind = card.get("kind") if isinstance(card, dict) else None
+    if kind != CARD_KIND:
+        raise ResidualError(f"{card_file} is not a residual's card (kind {kind!r}, need {CARD_KIND!r})")
     fields = {k: card[k] for k in ("base", "delta_v_max", "action_repeat", "include_estimate", "include_base")
               if k in card}
     try:

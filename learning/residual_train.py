@@ -35,7 +35,6 @@ from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
-
 from grasp_twin.model.dynamics import T_CONTROL
 from grasp_twin.model.env import discount
 from grasp_twin.model.reference import reference_from_seed

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-
 from grasp_twin.model.env import GraspForceEnv, observation_labels
 from grasp_twin.model.history import HistoryObservation
 from grasp_twin.model.sensors import SensorSpec
+from gymnasium.utils.env_checker import check_env
 
 
 def _env(**kw):

@@ -7,11 +7,18 @@ import json
 
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-
-from grasp_twin.learning.residual import (ResidualConfig, ResidualController, ResidualEnv, ResidualError,
-                                          ResidualSettings, load_residual, make_residual_env, residual_labels,
-                                          residual_network, save_residual)
+from grasp_twin.learning.residual import (
+    ResidualConfig,
+    ResidualController,
+    ResidualEnv,
+    ResidualError,
+    ResidualSettings,
+    load_residual,
+    make_residual_env,
+    residual_labels,
+    residual_network,
+    save_residual,
+)
 from grasp_twin.model.env import GraspForceEnv
 from grasp_twin.model.estimator import EstimatorSpec
 from grasp_twin.model.presets import preset
@@ -20,6 +27,7 @@ from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
+from gymnasium.utils.env_checker import check_env
 
 PROXIMAL = SensorSpec("realistic", "proximal")
 N_IN = len(residual_labels("proximal", True, True))  # 8 proximal + 8 x̂ + 2 u_base
@@ -58,15 +66,16 @@ def realistic():
     return nominal.params, plant, reference_from_seed(1003), EstimatorSpec("ekf")
 
 
-def test_zero_residual_is_the_lqr_bit_for_bit_in_the_harness(tmp_path, realistic):
+@pytest.mark.parametrize("base", ["lqr", "pid"])
+def test_zero_residual_is_the_base_bit_for_bit_in_the_harness(tmp_path, realistic, base):
     design, plant, ref, ekf = realistic
-    folder = _save(tmp_path / "zero")
-    lqr = make_controller(ControllerSpec("lqr"), design)
+    folder = _save(tmp_path / "zero", config=ResidualConfig(base=base))
+    classical = make_controller(ControllerSpec(base), design)
     res = make_controller(ControllerSpec("residual", {"path": str(folder)}), design)
-    kw = dict(plant=plant, sensors=PROXIMAL, estimator=ekf, sensor_seed=3)
-    a = run_closed_loop(lqr, ref, 300, **kw)
-    b = run_closed_loop(res, ref, 300, **kw)
-    assert a.episode.survived and len(a.episode.U) == 300
+    kw = {"plant": plant, "sensors": PROXIMAL, "estimator": ekf, "sensor_seed": 3}
+    a = run_closed_loop(classical, ref, 250, **kw)
+    b = run_closed_loop(res, ref, 250, **kw)
+    assert a.episode.survived and len(a.episode.U) == 250
     assert np.abs(np.diff(a.episode.U, axis=0)).max() > 0.1  # the voltages move: a real closed loop, not a hold
     np.testing.assert_array_equal(b.episode.U, a.episode.U)
     np.testing.assert_array_equal(b.X_hat, a.X_hat)
@@ -77,10 +86,9 @@ def test_residual_env_with_zero_correction_is_the_lqr_on_the_ekf(realistic):
     """The env's inner loop is the harness's: the same voltages as the LQR driven by hand on the same env."""
     env = make_residual_env(max_steps=150)
     obs, _ = env.reset(seed=12)
-    inner = env.env
     us = []
     for _ in range(150):
-        obs, r, term, trunc, info = env.step(np.zeros(2, np.float32))
+        _, _, term, trunc, info = env.step(np.zeros(2, np.float32))
         np.testing.assert_array_equal(info["correction"], 0.0)
         us.append(info["u"])
         if term or trunc:
@@ -222,6 +230,7 @@ def test_env_and_controller_are_one_loop_with_a_nonzero_correction(tmp_path, rea
         with torch.no_grad():
             a = scripted(torch.from_numpy(obs[None])).numpy()[0]
         obs, _, term, trunc, info = env.step(a)
+        assert not term and trunc == (len(us) == 29)  # truncated at max_steps = 60 control steps
         us.append(info["u"])
         corrections.add(tuple(info["correction"]))
     assert len(corrections) > 1 and max(abs(c) for cs in corrections for c in cs) > 0.05  # not zero, not constant

@@ -7,13 +7,12 @@ import json
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from grasp_twin.cli.app import app
 from grasp_twin.learning import residual_train
 from grasp_twin.learning.online import SELECTION_SEEDS
 from grasp_twin.learning.residual import load_residual
 from grasp_twin.learning.residual_train import ResidualTrainSettings, evaluate_residual, train_residual
+from typer.testing import CliRunner
 
 TINY = ResidualTrainSettings(steps=80, warmup=30, batch_size=32, episode_steps=40, eval_steps=20, eval_every=40,
                              stats_steps=20, hidden=16)
