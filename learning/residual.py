@@ -15,7 +15,10 @@ the EKF). The correction is bounded by ΔV_max whatever π outputs (the clip).
 The observation o_j (:func:`residual_labels`, names and units as data) is the env's
 observation (:func:`model.env.observe`: the proximal variant reads the motor side and the
 reference only), then optionally the estimator's state x̂ and the base controller's
-output u_base at that step: one definition for the env and for the controller.
+output u_base at that step: one definition for the env and for the controller. With
+``ResidualConfig(history=k)`` the policy sees instead the window of the last k (o, previous
+normalised correction) pairs (:class:`model.history.Window`, the mechanics of
+``HistoryObservation``), kept the same way by the env and the controller.
 
 * :class:`ResidualEnv` is the Gymnasium env of the learner: its action is the normalised
   correction a ∈ [−1, 1]² (volts = ΔV_max·a), the base controller and the estimator run
@@ -45,6 +48,7 @@ import gymnasium as gym
 import numpy as np
 from grasp_twin.model.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask, observe
 from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.history import Window, window_labels
 from grasp_twin.model.names import STATES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.plant import Plant
@@ -74,9 +78,19 @@ class ResidualConfig:
     """Whether o carries the estimator's state x̂ (the design model's states)."""
     include_base: bool = True
     """Whether o carries the base controller's voltages u_base."""
+    history: int = setting(0, "agent steps", min=0, min_inclusive=True, max=1000)
+    """0: the policy sees o_j; k ≥ 1: the window of the last k (o, previous normalised correction a) pairs,
+    oldest first (``model.history.Window``: at reset every slot o_0 and a = 0) [agent steps]."""
 
     def __post_init__(self) -> None:
         validate(self)
+
+    def labels(self, variant: ObservationVariant) -> list[tuple[str, str]]:
+        """(name, unit) of each input of the policy: o's entries, or the window's."""
+        labels = residual_labels(variant, self.include_estimate, self.include_base)
+        if not self.history:
+            return labels
+        return window_labels([*labels, ("a_1", "–"), ("a_2", "–")], self.history)
 
 
 def residual_labels(variant: ObservationVariant, include_estimate: bool, include_base: bool) -> list[tuple[str, str]]:
@@ -123,27 +137,33 @@ class ResidualEnv(gym.Env):
         self.base = make_controller(ControllerSpec(c.base), self.design)
         self._estimator = self.estimator_spec.build(Plant(self.design).model(), env._sensors)
         self._mask = observation_mask(env.config.observation)
-        self.labels = residual_labels(env.config.observation, c.include_estimate, c.include_base)
+        self.labels = c.labels(env.config.observation)
         """(name, unit) of each observation entry."""
+        n_o = len(residual_labels(env.config.observation, c.include_estimate, c.include_base))
+        self._window = Window(c.history, n_o, 2) if c.history else None
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(len(self.labels),), dtype=np.float32)
         self.x_hat: np.ndarray | None = None
         self._u_base = np.zeros(2)
         self._obs = np.zeros(0, np.float32)
 
-    def _observe(self, obs: np.ndarray) -> np.ndarray:
-        """o at the current control step; runs the base controller there (its u_base is the next step's)."""
+    def _observe(self, obs: np.ndarray, a: np.ndarray | None) -> np.ndarray:
+        """o at the current control step (or the window ending in it, after the normalised action a; None at
+        reset); runs the base controller there (its u_base is the next step's)."""
         assert self.x_hat is not None
         self._u_base = np.asarray(self.base.act(self.x_hat, self.env.steps), dtype=float)
         c = self.config
-        return residual_observation(obs, self.x_hat, self._u_base, c.include_estimate, c.include_base)
+        o = residual_observation(obs, self.x_hat, self._u_base, c.include_estimate, c.include_base)
+        if self._window is None:
+            return o
+        return self._window.reset(o) if a is None else self._window.push(o, a)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         obs, info = self.env.reset(seed=seed, options=options)
         self.x_hat = self._estimator.reset(self.env.measurement)
         self.base.reset(self.env.reference, self.x_hat.copy())
-        return self._observe(obs), info
+        return self._observe(obs, None), info
 
     def step(self, action):
         if self.x_hat is None:
@@ -152,7 +172,8 @@ class ResidualEnv(gym.Env):
         if a.shape != (2,) or not np.all(np.isfinite(a)):
             raise ValueError(f"the residual's action must be 2 finite values in [-1, 1] (the correction / ΔV_max), "
                              f"got {a.tolist() if a.size < 10 else a.shape}")
-        correction = self.config.delta_v_max * np.clip(a, -1.0, 1.0)
+        a = np.clip(a, -1.0, 1.0)
+        correction = self.config.delta_v_max * a
         vmax, plant_vmax = self.design.V_max, self.env.plant_params.V_max
         total = 0.0
         for i in range(self.config.action_repeat):
@@ -165,7 +186,7 @@ class ResidualEnv(gym.Env):
             info |= {"u_base": self._u_base.copy(), "correction": correction.copy(), "u": u}
             if terminated or truncated:
                 break
-        return self._observe(obs), float(total), terminated, truncated, info
+        return self._observe(obs, a), float(total), terminated, truncated, info
 
     def settings(self) -> dict[str, Any]:
         return {"env": self.env.settings(), "residual": asdict(self.config),
@@ -231,7 +252,7 @@ def save_residual(folder: str | Path, net, config: ResidualConfig, variant: Obse
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    labels = residual_labels(variant, config.include_estimate, config.include_base)
+    labels = config.labels(variant)
     scripted = torch.jit.script(net)
     with atomic_path(folder / "policy.pt") as tmp:
         scripted.save(str(tmp))
@@ -274,8 +295,8 @@ def load_residual(path: str | Path) -> LoadedResidual:
     kind = card.get("kind") if isinstance(card, dict) else None
     if kind != CARD_KIND:
         raise ResidualError(f"{card_file} is not a residual's card (kind {kind!r}, need {CARD_KIND!r})")
-    fields = {k: card[k] for k in ("base", "delta_v_max", "action_repeat", "include_estimate", "include_base")
-              if k in card}
+    fields = {k: card[k] for k in ("base", "delta_v_max", "action_repeat", "include_estimate", "include_base",
+                                   "history") if k in card}
     try:
         config = ResidualConfig(**fields)
     except (ValueError, TypeError) as exc:
@@ -284,7 +305,7 @@ def load_residual(path: str | Path) -> LoadedResidual:
     if variant not in get_args(ObservationVariant):
         raise ResidualError(f"{card_file}: unknown observation variant {variant!r}; known: "
                             f"{', '.join(get_args(ObservationVariant))}")
-    labels = residual_labels(variant, config.include_estimate, config.include_base)
+    labels = config.labels(variant)
     if "inputs" in card and [tuple(x) for x in card["inputs"]] != labels:
         raise ResidualError(f"{card_file} lists the inputs {[x[0] for x in card['inputs']]}, but its settings make "
                             f"{[n for n, _ in labels]}")
@@ -296,8 +317,8 @@ def load_residual(path: str | Path) -> LoadedResidual:
     n_in = int(net.mean.shape[0]) if hasattr(net, "mean") else None
     if n_in != len(labels):
         raise ResidualError(f"{pt} takes {n_in} inputs, but the card's observation ({variant!r}"
-                            f"{', x̂' if config.include_estimate else ''}{', u_base' if config.include_base else ''}) "
-                            f"has {len(labels)}")
+                            f"{', x̂' if config.include_estimate else ''}{', u_base' if config.include_base else ''}"
+                            f"{f', a window of {config.history}' if config.history else ''}) has {len(labels)}")
     with torch.no_grad():
         out = net(torch.zeros(1, n_in))
     if tuple(out.shape) != (1, 2) or not bool(torch.isfinite(out).all()):
@@ -344,15 +365,21 @@ class ResidualController:
         self.base = make_controller(ControllerSpec(loaded.config.base), params)
         self._net, self._torch = loaded.net, torch
         self._mask = observation_mask(loaded.variant)
+        n_o = len(residual_labels(loaded.variant, self.config.include_estimate, self.config.include_base))
+        self._window = Window(self.config.history, n_o, 2) if self.config.history else None
         self.reference: Reference | None = None
         self.last_correction = np.zeros(2)
         """The correction of the latest step [V]."""
+        self._a = np.zeros(2)  # the latest normalised correction, the window's action entry
+        self._started = False
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None:
         x0 = check_state(self.name, x0)
         self.base.reset(reference, x0)
         self.reference = reference
         self.last_correction = np.zeros(2)
+        self._a = np.zeros(2)
+        self._started = False
 
     def act(self, x: np.ndarray, k: int, y: Measurement | None = None) -> np.ndarray:
         if self.reference is None:
@@ -365,9 +392,13 @@ class ResidualController:
         if k % c.action_repeat == 0:  # a new correction at each agent step, held in between (as in ResidualEnv)
             obs, _ = observe(y, k, self.reference, self.params.F_ref, self._mask)
             o = residual_observation(obs, x, u_base, c.include_estimate, c.include_base)
+            if self._window is not None:
+                o = self._window.push(o, self._a) if self._started else self._window.reset(o)
+            self._started = True
             with self._torch.no_grad():
                 pi = self._net(self._torch.from_numpy(o[None])).numpy()[0].astype(float)
-            self.last_correction = c.delta_v_max * np.clip(pi, -1.0, 1.0)
+            self._a = np.clip(pi, -1.0, 1.0)
+            self.last_correction = c.delta_v_max * self._a
         vmax = self.params.V_max
         return np.clip(u_base + self.last_correction, -vmax, vmax)
 

@@ -61,6 +61,8 @@ class ResidualTrainSettings:
     """The observation carries the estimator's state x̂."""
     include_base: bool = True
     """The observation carries the base controller's voltages."""
+    history: int = setting(0, "agent steps", min=0, min_inclusive=True, max=1000)
+    """0: the policy sees the current observation; k: the window of the last k (observation, correction) pairs."""
     plant_preset: str = "realistic"
     """Nominal plant (``model.presets``): the base controller's and the estimator's model."""
     plant_spread: float = setting(0.25, "–", min=0.0, min_inclusive=True)
@@ -113,7 +115,7 @@ class ResidualTrainSettings:
     @property
     def residual(self) -> ResidualConfig:
         return ResidualConfig(self.base, self.delta_v_max, self.action_repeat, self.include_estimate,
-                              self.include_base)
+                              self.include_base, self.history)
 
     def env(self, max_steps: int) -> ResidualEnv:
         return make_residual_env(self.residual, plant_preset=self.plant_preset, plant_spread=self.plant_spread,

@@ -31,6 +31,38 @@ def _slot_name(name: str, lag: int) -> str:
     return f"{name}[t]" if lag == 0 else f"{name}[t-{lag}]"
 
 
+def window_labels(slot_labels: list[tuple[str, str]], k: int) -> list[tuple[str, str]]:
+    """(name, unit) of each entry of a window of k slots, oldest first: ``"I_1[t-2]"``, ``"V_1[t]"``."""
+    return [(_slot_name(n, lag), u) for lag in range(k - 1, -1, -1) for n, u in slot_labels]
+
+
+class Window:
+    """The last k slots [observation, previous action], oldest first, as one float32 vector: the
+    mechanics of :class:`HistoryObservation`, shared with controllers that run a windowed policy."""
+
+    def __init__(self, k: int, n_obs: int, n_act: int) -> None:
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"the history window length k must be an integer ≥ 1 [agent steps], got {k!r}")
+        self.k, self.n_obs, self.n_act = int(k), n_obs, n_act
+        self._w = np.zeros((self.k, n_obs + n_act), np.float32)
+
+    def reset(self, obs: np.ndarray, initial_action: np.ndarray | None = None) -> np.ndarray:
+        """Every slot o_0 and the action before the first (zeros by default); returns the window."""
+        a = np.zeros(self.n_act, np.float32) if initial_action is None else np.asarray(initial_action, np.float32)
+        self._w[:] = np.concatenate([np.asarray(obs, np.float32).reshape(self.n_obs), a])
+        return self.flat()
+
+    def push(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """Drop the oldest slot, append (obs, the action that led to it); returns the window."""
+        self._w[:-1] = self._w[1:]
+        self._w[-1] = np.concatenate([np.asarray(obs, np.float32).reshape(self.n_obs),
+                                      np.asarray(action, np.float32).reshape(self.n_act)])
+        return self.flat()
+
+    def flat(self) -> np.ndarray:
+        return self._w.reshape(-1).copy()
+
+
 class HistoryObservation(gym.Wrapper):
     """The env's observation replaced by the window of the last ``k`` (observation,
     previous action) pairs; see the module docstring for the layout."""
@@ -57,7 +89,7 @@ class HistoryObservation(gym.Wrapper):
             raise ValueError(f"HistoryObservation: {len(labels)} observation and {len(action_labels)} action labels "
                              f"for an env with {n_obs} observations and {n_act} actions")
         self.slot_labels = [*map(tuple, labels), *map(tuple, action_labels)]
-        self.labels = [(_slot_name(n, lag), u) for lag in range(self.k - 1, -1, -1) for n, u in self.slot_labels]
+        self.labels = window_labels(self.slot_labels, self.k)
         """(name, unit) of each entry of the window, oldest slot first."""
         self._n_obs, self._n_act = n_obs, n_act
         low = np.concatenate([obs_space.low, act_space.low]).astype(np.float32)
@@ -66,23 +98,16 @@ class HistoryObservation(gym.Wrapper):
         self._low_a, self._high_a = act_space.low.astype(np.float32), act_space.high.astype(np.float32)
         self.initial_action = np.zeros(n_act, np.float32)
         """The action slots' value at reset (no action applied yet) [the action's units]."""
-        self._window = np.zeros((self.k, n_obs + n_act), np.float32)
-
-    def _flat(self) -> np.ndarray:
-        return self._window.reshape(-1).copy()
+        self._window = Window(self.k, n_obs, n_act)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        slot = np.concatenate([np.asarray(obs, np.float32), self.initial_action])
-        self._window[:] = slot
-        return self._flat(), info
+        return self._window.reset(obs, self.initial_action), info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         applied = np.clip(np.asarray(action, np.float32).reshape(self._n_act), self._low_a, self._high_a)
-        self._window[:-1] = self._window[1:]
-        self._window[-1] = np.concatenate([np.asarray(obs, np.float32), applied])
-        return self._flat(), reward, terminated, truncated, info
+        return self._window.push(obs, applied), reward, terminated, truncated, info
 
 
-__all__ = ["ACTION_LABELS", "HistoryObservation"]
+__all__ = ["ACTION_LABELS", "HistoryObservation", "Window", "window_labels"]

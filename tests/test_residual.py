@@ -39,7 +39,7 @@ def _stats(n: int = N_IN):
 
 def _save(folder, net=None, config: ResidualConfig | None = None):
     config = config or ResidualConfig()
-    n = len(residual_labels("proximal", config.include_estimate, config.include_base))
+    n = len(config.labels("proximal"))
     return save_residual(folder, net if net is not None else residual_network(*_stats(n), hidden=(16,)), config,
                          "proximal")
 
@@ -209,14 +209,15 @@ def test_residual_env_refuses_an_inner_action_repeat():
         ResidualEnv(GraspForceEnv(action_repeat=2, max_steps=10))
 
 
-def test_env_and_controller_are_one_loop_with_a_nonzero_correction(tmp_path, realistic):
+@pytest.mark.parametrize("history", [0, 3])
+def test_env_and_controller_are_one_loop_with_a_nonzero_correction(tmp_path, realistic, history):
     """The greedy correction in ResidualEnv and the controller in the harness give the same voltages
     (noise-free proximal sensors, so both measure the same; the EKF, a drawn realistic plant)."""
     import torch
 
     design, plant, ref, ekf = realistic
-    cfg = ResidualConfig(delta_v_max=1.0, action_repeat=2)
-    net = _loud(scale=0.05, seed=3)
+    cfg = ResidualConfig(delta_v_max=1.0, action_repeat=2, history=history)
+    net = _loud(len(cfg.labels("proximal")), scale=0.05, seed=3)
     folder = _save(tmp_path / "n", net, cfg)
     sensors = SensorSpec("ideal", "proximal")
     res = make_controller(ControllerSpec("residual", {"path": str(folder)}), design)
@@ -234,6 +235,7 @@ def test_env_and_controller_are_one_loop_with_a_nonzero_correction(tmp_path, rea
         us.append(info["u"])
         corrections.add(tuple(info["correction"]))
     assert len(corrections) > 1 and max(abs(c) for cs in corrections for c in cs) > 0.05  # not zero, not constant
+    assert env.observation_space.shape == (len(cfg.labels("proximal")),) == (max(history, 1) * N_IN + 2 * history,)
     np.testing.assert_array_equal(np.array(us), out.episode.U[1::2])  # info["u"] is the last of the 2 steps
 
 
@@ -272,3 +274,22 @@ def test_the_harness_hands_the_measurement_only_to_controllers_that_want_it():
         assert "theta_g" not in y.names and "F_g" not in y.names
         full = truth(out.episode.X[k])
         np.testing.assert_array_equal(y.values, [full[n] for n in y.names])
+
+
+def test_history_window_labels_and_refusal():
+    cfg = ResidualConfig(history=2)
+    names = [n for n, _ in cfg.labels("proximal")]
+    assert len(names) == 2 * (N_IN + 2) and names[0] == "theta_m1[t-1]" and names[-2:] == ["a_1[t]", "a_2[t]"]
+    env = make_residual_env(cfg, max_steps=10)
+    w, _ = env.reset(seed=0)
+    slots = w.reshape(2, -1)
+    assert np.all(slots[0] == slots[1]) and np.all(slots[:, -2:] == 0.0)  # reset: o_0 twice, no correction yet
+    w, *_ = env.step(np.array([0.5, 3.0], np.float32))
+    np.testing.assert_array_equal(w.reshape(2, -1)[1, -2:], [0.5, 1.0])  # the newest slot's a: the clipped action
+
+
+def test_a_window_network_for_a_card_without_one_is_refused(tmp_path):
+    n = len(ResidualConfig(history=2).labels("proximal"))
+    bad = save_residual(tmp_path / "w", residual_network(*_stats(n), hidden=(8,)), ResidualConfig(), "proximal")
+    with pytest.raises(ResidualError, match=rf"takes {n} inputs, but .* has {N_IN}"):
+        load_residual(bad)
