@@ -75,8 +75,10 @@ class QPMPCSettings:
     law 0.3 would cost 3.5× the angle error)."""
     rate_weight: float = setting(1e-8, "1/V²", min=0.0, min_inclusive=True)
     """ρ, weight of voltage changes between steps [1/V²]: regularises the QP's Hessian."""
-    iterations: int = setting(2, "iterations", min=1, min_inclusive=True)
-    """SQP (Gauss-Newton) iterations per control step, each one QP [iterations]."""
+    iterations: int | None = setting(None, "iterations", min=1, min_inclusive=True)
+    """SQP (Gauss-Newton) iterations per control step, each one QP [iterations]; None: 2 with the
+    sign law, 3 with stick-slip (chosen with ``w_F`` on training references 0–3 × 1000 steps: at
+    w_F = 0.3 a third iteration halved the jaw error on stick-slip, 0.099 → 0.046 % of stroke)."""
     sensitivity: Sensitivity = "fd-tanh"
     """How ∂r/∂V is obtained: "fd" (finite differences of the exact plant) or "tanh"
     (the smoothed linearised model), or "fd-tanh" (finite differences, and the smoothed
@@ -119,7 +121,9 @@ class QPMPC:
         y = ca.vertcat(model.named_outputs["F_g"], model.named["theta_g"])  # F_g, θ_g: linear in x
         self._C = np.array(ca.evalf(ca.jacobian(y, model.x)))
         self.nx, self.nu = model.nx, model.nu
-        self.w_F = s.w_F if s.w_F is not None else (0.3 if s.friction == "stick-slip" else 0.01)
+        stick = s.friction == "stick-slip"
+        self.w_F = s.w_F if s.w_F is not None else (0.3 if stick else 0.01)
+        self.iterations = s.iterations if s.iterations is not None else (3 if stick else 2)
         self._W = np.array([self.w_F, s.w_theta])
         if s.sensitivity in ("tanh", "fd-tanh"):
             self._discrete = SmoothedStep(params, s.smoothing)
@@ -211,7 +215,7 @@ class QPMPC:
         target = np.stack([np.full(H, self.params.F_ref), self.reference(t)], axis=1)  # (H, 2): F_g, θ_g
         U = self.plan.copy()
         S_tanh = self._tanh_S(x, U[0]) if s.sensitivity == "tanh" else None
-        for _ in range(s.iterations):
+        for _ in range(self.iterations):
             if S_tanh is None:
                 r, S = self._fd(x, U, target)
                 if s.sensitivity == "fd-tanh" and not np.any(S[1::2]):  # the jaw stuck under every push
