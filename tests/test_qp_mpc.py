@@ -96,7 +96,7 @@ def test_tracks_a_training_reference_with_either_friction_law(friction):
     m = res.episode.metrics()
     assert res.episode.survived and c.qp_failures == 0
     # measured 2026-12-14 with the defaults (reference 0, 300 steps): angle 0.043 % (sign) and
-    # 0.33 % (stick-slip, w_F = 0.3; 0.14 % with w_F = 0.01), force 0.003 / 0.0022 %; the mpc there:
+    # 0.18 % (stick-slip: w_F = 0.3, three iterations), force 0.003 / 0.0016 %; the mpc there:
     # 0.56 % and 22 %
     assert m.angle_err_pct < BOUND[friction]
     assert m.force_err_mean_pct < 0.03
