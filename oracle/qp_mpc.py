@@ -78,7 +78,12 @@ class QPMPCSettings:
     iterations: int | None = setting(None, "iterations", min=1, min_inclusive=True)
     """SQP (Gauss-Newton) iterations per control step, each one QP [iterations]; None: 2 with the
     sign law, 3 with stick-slip (chosen with ``w_F`` on training references 0–3 × 1000 steps: at
-    w_F = 0.3 a third iteration halved the jaw error on stick-slip, 0.099 → 0.046 % of stroke)."""
+    w_F = 0.3 a third iteration on the second's sensitivities cut the jaw error on stick-slip
+    from 0.099 to 0.028 % of stroke; with fresh ones 0.046 %)."""
+    sensitivity_updates: int = setting(2, "iterations", min=1, min_inclusive=True)
+    """How many of the iterations recompute the finite-difference sensitivities (2H + 1
+    rollouts); a later iteration reuses the last ones with the residual of one rollout of its
+    plan (a Gauss–Newton step with a frozen Jacobian) [iterations]."""
     sensitivity: Sensitivity = "fd-tanh"
     """How ∂r/∂V is obtained: "fd" (finite differences of the exact plant) or "tanh"
     (the smoothed linearised model), or "fd-tanh" (finite differences, and the smoothed
@@ -215,8 +220,11 @@ class QPMPC:
         target = np.stack([np.full(H, self.params.F_ref), self.reference(t)], axis=1)  # (H, 2): F_g, θ_g
         U = self.plan.copy()
         S_tanh = self._tanh_S(x, U[0]) if s.sensitivity == "tanh" else None
-        for _ in range(self.iterations):
-            if S_tanh is None:
+        S = None
+        for it in range(self.iterations):
+            if S_tanh is None and S is not None and it >= s.sensitivity_updates:  # type: ignore[operator]
+                r = self._errors(self.sim.rollout(x, U)[1:], target)  # fresh residual, last S
+            elif S_tanh is None:
                 r, S = self._fd(x, U, target)
                 if s.sensitivity == "fd-tanh" and not np.any(S[1::2]):  # the jaw stuck under every push
                     S = self._tanh_S(x, U[0])

@@ -103,3 +103,21 @@ def test_tracks_a_training_reference_with_either_friction_law(friction):
 
 
 BOUND = {"sign": 0.1, "stick-slip": 0.5}
+
+
+def test_later_iterations_reuse_the_sensitivities_with_a_fresh_residual(monkeypatch):
+    # iterations 3, sensitivity_updates 2: two finite-difference passes (2H + 1 rollouts each) and one
+    # rollout of the plan for the third residual, per control step
+    c = make_controller(ControllerSpec("mpc-qp", {"iterations": 3, "sensitivity_updates": 2}), P)
+    ref = reference_from_seed(0)
+    x0 = equilibrium(P, theta_g=float(ref(0.0))).x
+    c.reset(ref, x0)
+    calls = {"fd": 0, "rollout": 0}
+    fd, rollout = c._fd, c.sim.rollout
+    monkeypatch.setattr(c, "_fd", lambda *a: (calls.__setitem__("fd", calls["fd"] + 1), fd(*a))[1])
+    monkeypatch.setattr(c.sim, "rollout",
+                        lambda *a: (calls.__setitem__("rollout", calls["rollout"] + 1), rollout(*a))[1])
+    c.act(x0, 0)
+    assert calls == {"fd": 2, "rollout": 1}
+    assert make_controller(ControllerSpec("mpc-qp"), P, friction="stick-slip").iterations == 3
+    assert make_controller(ControllerSpec("mpc-qp"), P).iterations == 2
