@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
@@ -42,7 +42,7 @@ from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.settings import setting, validate
 
 from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, _better
-from .residual import BaseController, ResidualConfig, ResidualEnv, make_residual_env, residual_network, save_residual
+from .residual import ResidualConfig, ResidualEnv, make_residual_env, residual_network, save_residual
 from .runs import check_record
 
 STATS_SEEDS = (800, 801)
@@ -50,19 +50,10 @@ STATS_SEEDS = (800, 801)
 
 
 @dataclass(frozen=True)
-class ResidualTrainSettings:
-    base: BaseController = "lqr"
-    """The classical controller under the correction."""
-    delta_v_max: float = setting(2.0, "V", min=0.0)
-    """ΔV_max, the bound of each motor's correction [V]."""
-    action_repeat: int = setting(1, "control steps", min=1, min_inclusive=True, max=1000)
-    """r: the correction is held for r control steps (the base runs every step) [control steps]."""
-    include_estimate: bool = True
-    """The observation carries the estimator's state x̂."""
-    include_base: bool = True
-    """The observation carries the base controller's voltages."""
-    history: int = setting(0, "agent steps", min=0, min_inclusive=True, max=1000)
-    """0: the policy sees the current observation; k: the window of the last k (observation, correction) pairs."""
+class ResidualTrainSettings(ResidualConfig):
+    """The residual (:class:`learning.residual.ResidualConfig`: base controller, ΔV_max, action
+    repeat, what it observes) and how it is trained."""
+
     plant_preset: str = "realistic"
     """Nominal plant (``model.presets``): the base controller's and the estimator's model."""
     plant_spread: float = setting(0.25, "–", min=0.0, min_inclusive=True)
@@ -114,8 +105,7 @@ class ResidualTrainSettings:
 
     @property
     def residual(self) -> ResidualConfig:
-        return ResidualConfig(self.base, self.delta_v_max, self.action_repeat, self.include_estimate,
-                              self.include_base, self.history)
+        return ResidualConfig(**{f.name: getattr(self, f.name) for f in fields(ResidualConfig)})
 
     def env(self, max_steps: int) -> ResidualEnv:
         return make_residual_env(self.residual, plant_preset=self.plant_preset, plant_spread=self.plant_spread,
