@@ -301,10 +301,14 @@ def train_compare_cmd(
                                                   "name>); rerun to resume.")] = None,
     settings: Annotated[list[str] | None, typer.Option(
         "--set", help="TD3 setting NAME=VALUE, or an arm's ARM.FIELD=VALUE (repeatable).")] = None,
+    heldout: Annotated[str, typer.Option(help="Held-out references A:B or a,b,c on which the start and each "
+                                              "arm's kept model run once at the end ('none': skip).")] = "1000:1020",
+    heldout_steps: Annotated[int, typer.Option(min=1, help="Control steps per held-out reference.")] = 3000,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Fine-tuning remedies against each other from the same IQL start, on the selection
-    references: each arm its own resumable run folder; a JSON and Markdown table."""
+    references: each arm its own resumable run folder; a JSON and Markdown table, with each
+    kept model's figures on held-out references (reported, not used to choose)."""
     from grasp_twin.learning.finetune import ArmSettings, arm_overrides, compare, markdown, parse_arms
     from grasp_twin.learning.online import TD3Settings
     from grasp_twin.learning.offline import load_checkpoint
@@ -312,10 +316,19 @@ def train_compare_cmd(
     from grasp_twin.learning.sb3 import check_implemented
     from grasp_twin.model.settings import parse_value
 
+    from grasp_twin.learning.online import SELECTION_SEEDS
+    from grasp_twin.oracle.evaluate import parse_seeds
+
     try:
         names = parse_arms(arms)
     except ValueError as exc:
         _fail(str(exc), "--arms")
+    try:
+        heldout_seeds = [] if heldout == "none" else parse_seeds(heldout)
+    except ValueError as exc:
+        _fail(str(exc), "--heldout")
+    if clash := sorted(set(heldout_seeds) & set(SELECTION_SEEDS)):
+        _fail(f"held-out references {clash} are selection references (seeds {list(SELECTION_SEEDS)})", "--heldout")
     td3_pairs = [p for p in settings or [] if "." not in p.partition("=")[0]]
     arm_pairs: dict[str, Any] = {}
     for pair in settings or []:
@@ -345,7 +358,8 @@ def train_compare_cmd(
         with bar:
             table = compare(lambda: load_checkpoint(init / "checkpoint.pt", restore_rng=False)[0], eps, s, chosen,
                             folder, dataset_id=ident["id"], n_steps=iql.record["settings"].get("n_steps", 1),
-                            init={"iql_run": str(init.resolve()), "iql_record": iql.record}, progress=progress)
+                            init={"iql_run": str(init.resolve()), "iql_record": iql.record}, progress=progress,
+                            heldout_seeds=heldout_seeds, heldout_steps=heldout_steps)
     except RunError as exc:
         _fail(str(exc), "--out")
     if as_json:

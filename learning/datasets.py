@@ -195,6 +195,21 @@ def episodes_digest(episodes: list[dict[str, np.ndarray]]) -> str:
     return h.hexdigest()
 
 
+def dataset_description(dataset_id: str) -> dict[str, Any]:
+    """What `grasp collect` recorded of a dataset (Minari's ``description``, JSON): the env's
+    id and settings (``env_config``: observation, sensors, reward, …), the plant, the oracle;
+    :class:`DatasetError` if the dataset records none (not collected by `grasp collect`)."""
+    raw = load_minari(dataset_id).storage.metadata.get("description")
+    try:
+        described = json.loads(raw) if raw else None
+    except json.JSONDecodeError:
+        described = None
+    if not isinstance(described, dict) or not isinstance(described.get("env_config"), dict):
+        raise DatasetError(f"dataset {dataset_id!r} records no env settings (description); collect it with "
+                           "`grasp collect`")
+    return described
+
+
 def load_episodes_of(dataset_id: str) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
     """The episodes of a dataset, and its identity for run records: id, episode and step counts, digest."""
     from .offline import episodes_from_minari

@@ -92,6 +92,21 @@ def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any
     return card
 
 
+def best_record(run) -> dict[str, Any]:
+    """What the exported weights are: an IQL run's final checkpoint (its update count; nothing
+    selected), or a fine-tuned run's kept model (the env step it was kept at and the selection
+    figures that kept it; step 0 is the untouched offline start)."""
+    from .online import SELECTION_SEEDS
+
+    if run.kind == "iql":
+        return {"what": "final offline checkpoint (no selection)", "updates": run.meta.get("step")}
+    ev = run.meta.get("evaluation") or {}
+    step = ev.get("step")
+    return {"what": "the offline start, unchanged" if step == 0 else "fine-tuned model kept by selection",
+            "step": step, "selection_return": ev.get("mean_return"), "selection_angle_err_pct": ev.get("angle_err_pct"),
+            "selection_grasps_lost": ev.get("grasps_lost"), "selection_seeds": list(SELECTION_SEEDS)}
+
+
 def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:1020", eval_steps: int = 3000,
                      workers: int | None = None, progress=None) -> dict[str, Any]:
     """Export a run's policy (a TD3 run's best model, an IQL run's checkpoint) into ``out``,
@@ -107,7 +122,7 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
     from grasp_twin.oracle.registry import ControllerSpec
 
     from .collect import code_version
-    from .datasets import load_episodes_of
+    from .datasets import dataset_description, load_episodes_of
     from .offline import to_mdp_arrays
     from .runs import load_run
 
@@ -119,13 +134,24 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
     obs = to_mdp_arrays(episodes)["observations"]
     idx = np.random.default_rng(0).choice(len(obs), size=min(1024, len(obs)), replace=False)
     result = run.folder / "result.json"
-    card = {"stage": run.kind, "run": str(run.folder), "dataset": run.dataset["id"],
+    env = dataset_description(run.dataset["id"])  # the env the data and the policy's inputs come from
+    card = {"stage": run.kind, "best": best_record(run), "run": str(run.folder), "dataset": run.dataset["id"],
             "dataset_at_export": dataset, "training": run.record,
             "result": json.loads(result.read_text()) if result.exists() else None, "commit": code_version(),
-            "observation": "full", "action": "volts [V_1, V_2], saturated at ±V_max"}
+            "env": {"id": env.get("env_id"), "config": env["env_config"]},
+            "observation": env["env_config"].get("observation", "full"),
+            "action": "volts [V_1, V_2], saturated at ±V_max"}
     card = export_policy(run.algo, out, obs[np.sort(idx)], card)
     ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers,
                   progress=progress)
-    card["evaluation"] = {"seeds": eval_seeds, "steps": eval_steps, "table": ev["table"]}
+    from grasp_twin.model.params import GraspParams
+
+    from .online import rollout_policy
+
+    # the env's return on the same references (GraspForce-v1's reward, its terminal penalty included)
+    ret = rollout_policy(run.algo.predict, GraspParams(**env["params"]) if "params" in env else GraspParams(),
+                         seeds, eval_steps)
+    card["evaluation"] = {"seeds": eval_seeds, "steps": eval_steps, "table": ev["table"],
+                          "mean_return": ret["mean_return"], "env": env.get("env_id")}
     write_json_atomic(out / "card.json", card, default=str)
     return card

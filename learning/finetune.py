@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import io
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -265,8 +265,9 @@ class _Learner:
     predict: Callable[[np.ndarray], np.ndarray]  # greedy, raw observations (batch) -> volts
 
 
-def _evaluation(predict, params: GraspParams, steps: int, at: int) -> dict[str, Any]:
-    ev = rollout_policy(predict, params, SELECTION_SEEDS, steps)
+def _evaluation(predict, params: GraspParams, steps: int, at: int,
+                seeds: Sequence[int] = SELECTION_SEEDS) -> dict[str, Any]:
+    ev = rollout_policy(predict, params, seeds, steps)
     rows = ev["episodes"]
     angles = [r["angle_err_pct"] for r in rows if r["angle_err_pct"] is not None]
     return {"step": at, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"],
@@ -575,11 +576,16 @@ def _row(res: dict[str, Any]) -> dict[str, Any]:
 
 def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settings, arms: dict[str, ArmSettings],
             out: Path, dataset_id: str | None = None, init: dict[str, Any] | None = None, n_steps: int = 1,
-            progress: Callable[[str, int], None] | None = None) -> dict[str, Any]:
+            progress: Callable[[str, int], None] | None = None, heldout_seeds: Sequence[int] = (),
+            heldout_steps: int = 3000) -> dict[str, Any]:
     """Each arm from the same IQL start (``iql_loader()`` gives a fresh copy per arm: the
     IQL arm trains its copy in place) into ``out/ARM`` (resumable), then the table: the
     IQL start's figures on the selection references (``baseline``) and each arm's best
-    model's; written to ``out/compare.json`` and ``out/compare.md``."""
+    model's; written to ``out/compare.json`` and ``out/compare.md``.
+
+    With ``heldout_seeds``, the start and each arm's kept model (``out/ARM/best.pt``, chosen
+    on the selection references alone) then run once on those references for
+    ``heldout_steps`` steps: the figures to report, never used to choose (``row["heldout"]``)."""
     from grasp_twin.model.atomic import write_json_atomic, write_text_atomic
 
     start = iql_loader()
@@ -598,8 +604,18 @@ def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settin
         write_json_atomic(out / name / "summary.json", {"arm": name, "settings": asdict(arm), **row,
                                                         "evals": res["evals"]})
         rows[name] = row
+    if heldout_seeds:
+        overlap = sorted(set(heldout_seeds) & set(SELECTION_SEEDS))
+        if overlap:
+            raise ValueError(f"held-out references {overlap} are selection references")
+        rows["baseline"]["heldout"] = _evaluation(start.predict, p, heldout_steps, 0, heldout_seeds)
+        for name in arms:
+            best, _ = load_learner(out / name / "best.pt")
+            rows[name]["heldout"] = _evaluation(best.predict, p, heldout_steps, rows[name]["best_step"], heldout_seeds)
     table = {"steps": settings.steps, "batch_size": settings.batch_size, "eval_steps": settings.eval_steps,
-             "selection_seeds": list(SELECTION_SEEDS), "arms": {n: asdict(a) for n, a in arms.items()}, "rows": rows}
+             "selection_seeds": list(SELECTION_SEEDS), "heldout_seeds": list(heldout_seeds),
+             "heldout_steps": heldout_steps if heldout_seeds else None,
+             "arms": {n: asdict(a) for n, a in arms.items()}, "rows": rows}
     write_json_atomic(out / "compare.json", table)
     write_text_atomic(out / "compare.md", markdown(table))
     return table
@@ -619,4 +635,14 @@ def markdown(table: dict[str, Any]) -> str:
              f"{f(r['force_err_mean_pct'], '.4f')} | {f(r['force_err_max_N'], '.4f')} | {r['grasps_lost']} | "
              f"{f(r['best_step'], 'd')} | {f(r['updates_per_s'], '.1f')} | {f(r['wall_s'], '.1f')} |"
              for n, r in table["rows"].items()]
-    return head + "\n".join(lines) + "\n"
+    text = head + "\n".join(lines) + "\n"
+    if table.get("heldout_seeds"):
+        seeds = table["heldout_seeds"]
+        text += (f"\nThe same models once on the held-out references {seeds[0]}–{seeds[-1]} "
+                 f"({len(seeds)} × {table['heldout_steps']} steps; reported, not used to choose)\n\n"
+                 "| arm | return | angle err [%] | force err mean [%] | force err max [N] | grasps lost |\n"
+                 "|---|---|---|---|---|---|\n")
+        text += "\n".join(f"| {n} | {f(h['mean_return'], '.4f')} | {f(h['angle_err_pct'], '.3f')} | "
+                           f"{f(h['force_err_mean_pct'], '.4f')} | {f(h['force_err_max_N'], '.4f')} | "
+                           f"{h['grasps_lost']} |" for n, r in table["rows"].items() if (h := r.get("heldout"))) + "\n"
+    return text

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import io
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -142,6 +142,9 @@ class Run:
     """The d3rlpy learner, scalers included."""
     record: dict[str, Any]
     """``run.json``: settings and the dataset's identity (and, for TD3, the IQL run it started from)."""
+    meta: dict[str, Any] = field(default_factory=dict)
+    """The learner file's other entries: an IQL checkpoint's ``step`` (updates), a best model's
+    ``evaluation`` (the selection figures that kept it)."""
 
     @property
     def dataset(self) -> dict[str, Any]:
@@ -162,5 +165,5 @@ def load_run(folder: str | Path, kind: str | None = None) -> Run:
     file = folder / ("checkpoint.pt" if record["kind"] == "iql" else "best.pt")
     if not file.exists():
         raise RunError(f"{folder}: the run has no {file.name} yet (stopped before its first checkpoint?)")
-    algo, _ = load_learner(file)
-    return Run(folder, record["kind"], algo, record)
+    algo, meta = load_learner(file)
+    return Run(folder, record["kind"], algo, record, meta)

@@ -289,6 +289,8 @@ def test_compare_refuses_bad_arms_and_settings_before_work(tmp_path):
                       "--set: bc.bc_alpha0: arm 'bc' is not compared here (paper)")
     _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "bc", "--set", "bc.alpha=2"],
                       "--set: ArmSettings: unknown setting 'alpha'")
+    _one_line_refusal(["train", "compare", "--init", "nowhere", "--heldout", "899:905"],
+                      "--heldout: held-out references [900, 901, 902] are selection references")
     _one_line_refusal(["train", "compare", "--init", str(tmp_path / "nowhere"), "--arms", "bc"],
                       "--init: no run folder at")
 
@@ -307,11 +309,20 @@ def test_compare_writes_the_table_and_a_rerun_resumes(tmp_path, monkeypatch):
     args = ["train", "compare", "--init", str(tmp_path / "iql"), "--steps", "20", "--out", str(tmp_path / "cmp"),
             "--json", "--set", "batch_size=16", "--set", "episode_steps=10", "--set", "eval_every=10",
             "--set", "eval_steps=5", "--set", "warmup.rollout_steps=5", "--set", "warmup.critic_only_updates=5",
-            "--set", "bc.bc_anneal_steps=10"]
+            "--set", "bc.bc_anneal_steps=10", "--heldout", "1000,1001", "--heldout-steps", "6"]
     table = json.loads(ok(args))
     assert list(table["rows"]) == ["baseline", "paper", "warmup", "bc", "iql", "mixed"]
     base, paper = table["rows"]["baseline"], table["rows"]["paper"]
-    assert base["best_step"] is None and set(base) == set(finetune.ROW_KEYS)
+    assert base["best_step"] is None and set(base) == set(finetune.ROW_KEYS) | {"heldout"}
+    # held-out figures: each kept model (best.pt) rolled out once on the held-out references, no other model
+    from grasp_twin.learning.runs import load_learner
+    from grasp_twin.model.params import GraspParams
+
+    for name in ("paper", "iql"):
+        best, _ = load_learner(tmp_path / "cmp" / name / "best.pt")
+        again_ev = finetune.rollout_policy(best.predict, GraspParams(), [1000, 1001], 6)
+        assert table["rows"][name]["heldout"]["mean_return"] == again_ev["mean_return"], name
+    assert table["heldout_seeds"] == [1000, 1001] and table["heldout_steps"] == 6
     assert table["arms"]["warmup"]["rollout_steps"] == 5 and table["arms"]["bc"]["bc_anneal_steps"] == 10
     # the IQL start's greedy policy, evaluated by the baseline and as every arm's step 0, is the same
     for name in ("paper", "iql"):

@@ -71,6 +71,18 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
     got_onnx = ort.InferenceSession(str(pol / "policy.onnx")).run(None, {"observation": obs})[0]
     assert np.abs(got_ts - want).max() < 1e-5 and np.abs(got_onnx - want).max() < 1e-4
     assert card["evaluation"]["table"]["references"] == 1 and card["stage"] == "td3"
+    # the card says what the weights are (the kept step) and takes its observation from the data's env
+    assert card["best"]["step"] == res["best"]["step"] and card["best"]["selection_return"] == res["best"]["mean_return"]
+    assert card["env"]["id"] == "GraspForce-v1" and card["observation"] == card["env"]["config"]["observation"] == "full"
+    from grasp_twin.learning.online import rollout_policy
+    from grasp_twin.model.params import GraspParams
+
+    kept = load_run(td3_dir).algo
+    assert card["evaluation"]["mean_return"] == rollout_policy(kept.predict, GraspParams(), [1000], 20)["mean_return"]
+    _ok(["export", "--run", str(iql_dir), "--out", str(tmp_path / "pol-iql"), "--eval-seeds", "1000:1001",
+         "--eval-steps", "20"])
+    iql_card = json.loads((tmp_path / "pol-iql" / "card.json").read_text())
+    assert iql_card["stage"] == "iql" and iql_card["best"]["updates"] == 40  # the final checkpoint, nothing selected
     ev = json.loads(_ok(["evaluate", "--controller", f"policy:{pol}", "--seeds", "1000:1001", "--steps", "20",
                          "--workers", "1", "--out", str(tmp_path / "ev"), "--json"]))
     assert ev["per_reference"][0]["steps"] <= 20
