@@ -437,19 +437,22 @@ def export_cmd(
 @app.command("export-c")
 def export_c_cmd(
     policy: Annotated[Path | None, typer.Option("--policy", help="Policy folder (default: the shipped one).")] = None,
+    for_commit: Annotated[bool, typer.Option("--for-commit", help="Check the C, keep its figures in the card, "
+                                                                  "remove the generated files (to commit).")] = False,
 ) -> None:
     """(Re)write a policy folder's C export (policy.c, policy.h) from its policy.pt, checked
-    equal to it, and record it in the card (files, export_check)."""
+    equal to it within float32 rounding, and record it in the card (files, export_check)."""
     from grasp_twin.learning.cexport import export_c
     from grasp_twin.learning.policy import SHIPPED, PolicyError
 
     folder = policy or SHIPPED
     try:
-        card = export_c(folder)
+        card = export_c(folder, for_commit=for_commit)
     except PolicyError as exc:
         _fail(str(exc), "--policy")
     check = card["export_check"]
-    console.print(f"wrote {folder / 'policy.c'} and policy.h; C against TorchScript: max difference "
+    done = "checked (files removed: --for-commit)" if for_commit else "wrote"
+    console.print(f"{done} {folder / 'policy.c'} and policy.h; C against TorchScript: max difference "
                   f"{check['c_max_diff_V']:.2g} V over {check['c_checked_observations']} observations")
 
 

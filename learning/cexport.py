@@ -49,8 +49,8 @@ LANES = 16
 """Partial sums of a narrow layer's dot products [–] (one AVX-512 vector of floats)."""
 NARROW = 16
 """Layers with fewer outputs than this are computed as dot products [–]."""
-TOLERANCE_V = 1e-4
-"""Largest accepted difference between the C function and TorchScript [V] (float32 rounding: ~1e-6 V)."""
+UNIT_ROUNDOFF = 2.0 ** -24
+"""float32's unit roundoff u [–]: the relative error of one rounded operation."""
 
 
 class CExportError(ValueError):
@@ -334,14 +334,60 @@ def check_observations(net: ActorNet, n: int = 4096, seed: int = 0) -> np.ndarra
     return rng.normal(net.mean, 3.0 * net.std, (n, net.observations)).astype(np.float32)
 
 
+def exact_and_bound(net: ActorNet, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The network in float64 on float32 inputs (its weights are float32 numbers, so this is
+    the exact policy up to 1e-16) and a bound on how far any float32 evaluation in any
+    summation order can be from it, per action [V].
+
+    The standard forward-error bound of a rounded dot product, propagated layer by layer:
+    a linear layer of fan-in n gives e_out = |W|·e_in + (n + 1)·u·(|W|·|z| + |b|) (u = 2⁻²⁴,
+    one rounding per multiply-add and the bias), ReLU is 1-Lipschitz, the head's tanh scales
+    the error by its largest slope within it (sech², the mean value theorem) and adds 4u,
+    the standardisation adds 2u·|z| and the rescale (high − low)/2 and 2u of the volts. It is a
+    worst case (a real sum errs ~√n·u), so it accepts every correct summation order and still
+    refuses a wrong weight, index or activation, which errs by volts."""
+    u = UNIT_ROUNDOFF
+    z = (np.asarray(observations, np.float64) - net.mean.astype(np.float64)) / net.std.astype(np.float64)
+    e = 2.0 * u * np.abs(z)
+    for lay in net.layers:
+        if lay.kind == "linear":
+            w, b = lay.weight.astype(np.float64), lay.bias.astype(np.float64)
+            mag = np.abs(z) @ np.abs(w).T + np.abs(b)
+            z = z @ w.T + b
+            e = e @ np.abs(w).T + (w.shape[1] + 1) * u * mag
+        elif lay.kind == "relu":
+            z = np.maximum(z, 0.0)
+        else:
+            z, e = np.tanh(z), e + 4.0 * u  # 1-Lipschitz, one rounding
+    y = np.tanh(z)
+    # mean value theorem: |tanh(a) − tanh(b)| ≤ |a − b|·sech²(c) at the c of [a − e, a + e] nearest 0
+    e = e / np.cosh(np.maximum(np.abs(z) - e, 0.0)) ** 2 + 4.0 * u
+    half = (net.high.astype(np.float64) - net.low.astype(np.float64)) / 2.0
+    v = net.low.astype(np.float64) + (y + 1.0) * half
+    return v, e * half + 2.0 * u * np.abs(v)
+
+
 def check_c(policy: CPolicy, torchscript, observations: np.ndarray) -> float:
     """Largest |C − TorchScript| over the observations [V]."""
+    return check_c_bounded(policy, torchscript, observations)["c_max_diff_V"]
+
+
+def check_c_bounded(policy: CPolicy, torchscript, observations: np.ndarray) -> dict[str, float]:
+    """C and TorchScript against the exact policy and its float32 rounding bound
+    (:func:`exact_and_bound`): the largest |C − TorchScript| [V], each runtime's largest
+    error [V], and the largest error as a share of the bound at that observation [–]
+    (≤ 1 for a correct float32 evaluation)."""
     import torch
 
     x = np.ascontiguousarray(observations, dtype=np.float32)
     with torch.no_grad():
-        want = torchscript(torch.from_numpy(x)).numpy().astype(np.float64)
-    return float(np.abs(policy.batch(x) - want).max())
+        ts = torchscript(torch.from_numpy(x)).numpy().astype(np.float64)
+    c = policy.batch(x)
+    exact, bound = exact_and_bound(actor_net(torchscript), x)
+    return {"c_max_diff_V": float(np.abs(c - ts).max()), "c_max_err_V": float(np.abs(c - exact).max()),
+            "torchscript_max_err_V": float(np.abs(ts - exact).max()), "max_bound_V": float(bound.max()),
+            "c_err_over_bound": float((np.abs(c - exact) / bound).max()),
+            "torchscript_err_over_bound": float((np.abs(ts - exact) / bound).max())}
 
 
 def write_c_export(module, out: Path, observations: np.ndarray, variant: str = "full",
@@ -356,18 +402,22 @@ def write_c_export(module, out: Path, observations: np.ndarray, variant: str = "
     source, header = c_sources(net, observation_labels(variant), note)  # type: ignore[arg-type]
     obs = np.concatenate([np.asarray(observations, np.float32).reshape(-1, net.observations),
                           check_observations(net)])
-    diff = check_c(build_library(source, header), module, obs)
-    if not diff <= TOLERANCE_V:
-        raise CExportError(f"the C export differs from the TorchScript policy by {diff:.3g} V "
-                           f"(tolerance {TOLERANCE_V:g} V)")
+    check = check_c_bounded(build_library(source, header), module, obs)
+    for who in ("c", "torchscript"):  # each within float32 rounding of the exact policy
+        if not check[f"{who}_err_over_bound"] <= 1.0:
+            raise CExportError(f"the {'C export' if who == 'c' else 'TorchScript policy'} is "
+                               f"{check[f'{who}_max_err_V']:.3g} V from the exact (float64) policy, beyond "
+                               f"float32 rounding ({check[f'{who}_err_over_bound']:.3g} × the bound)")
     write_text_atomic(out / H_NAME, header)
     write_text_atomic(out / C_NAME, source)
-    return {"c_max_diff_V": diff, "c_checked_observations": len(obs), "c_against": "policy.pt (TorchScript)"}
+    return check | {"c_checked_observations": len(obs), "c_against": "policy.pt (TorchScript)"}
 
 
-def export_c(folder: str | Path) -> dict:
+def export_c(folder: str | Path, for_commit: bool = False) -> dict:
     """(Re)write the C export of the policy in ``folder`` (``policy.pt``, ``card.json``)
     and record it in the card: ``files`` and ``export_check`` gain the C entries.
+    ``for_commit``: a policy to be committed keeps the check's figures but not the 1 MB of
+    generated source (the C files are removed, the card's ``c_export`` says how to make them).
     Raises :class:`learning.policy.PolicyError` for a folder without a valid policy."""
     import json
 
@@ -387,5 +437,13 @@ def export_c(folder: str | Path) -> dict:
         raise PolicyError(f"{folder / 'policy.pt'}: {exc}") from None
     card = card | {"files": card.get("files", {}) | {"c_source": C_NAME, "c_header": H_NAME},
                    "export_check": card.get("export_check", {}) | checks}
+    if for_commit:
+        (folder / C_NAME).unlink()
+        (folder / H_NAME).unlink()
+        card["files"] = {k: v for k, v in card["files"].items() if k not in ("c_source", "c_header")}
+        card["c_export"] = (f"generated, not committed (1 MB of C): grasp export-c --policy {folder} writes "
+                            f"{C_NAME} and {H_NAME}")
+    else:
+        card.pop("c_export", None)
     write_json_atomic(folder / "card.json", card, default=str)
     return json.loads((folder / "card.json").read_text())

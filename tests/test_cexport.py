@@ -13,7 +13,8 @@ torch = pytest.importorskip("torch")
 
 from grasp_twin.cli.main import app  # noqa: E402
 from grasp_twin.learning.cexport import (C_NAME, H_NAME, CExportError, actor_net, build_library,  # noqa: E402
-                                         c_sources, check_c, check_observations, export_c)
+                                         c_sources, check_c, check_c_bounded, check_observations,
+                                         exact_and_bound, export_c)
 from grasp_twin.learning.policy import SHIPPED  # noqa: E402
 from grasp_twin.model.env import observation_labels  # noqa: E402
 
@@ -60,6 +61,28 @@ def test_a_fresh_actor_exports_c_equal_to_torchscript_and_lists_it_in_the_card(t
     assert card["export_check"]["c_max_diff_V"] < 1e-5 and card["export_check"]["c_checked_observations"] == 64 + 4096
 
 
+def test_the_rounding_bound_holds_both_runtimes_and_refuses_a_wrong_weight(tiny):
+    """The tolerance is float32's forward-error bound, not a fixed number of volts: C and
+    TorchScript each lie within it of the float64 policy; one weight off by 1e-4 relative
+    (an error no rounding makes) lies outside it."""
+    out, _, obs = tiny
+    net = torch.jit.load(str(out / "policy.pt"))
+    x = np.concatenate([obs, check_observations(actor_net(net), 4096, seed=7)])
+    exact, bound = exact_and_bound(actor_net(net), x)
+    with torch.no_grad():  # torch in float64 on the same float32 weights: the exact policy
+        want = net.double()(torch.from_numpy(x.astype(np.float64))).numpy()
+    net = torch.jit.load(str(out / "policy.pt"))
+    assert np.abs(exact - want).max() < 1e-12 and (bound > 0).all()
+    check = check_c_bounded(build_library((out / C_NAME).read_text(), (out / H_NAME).read_text()), net, x)
+    assert check["c_err_over_bound"] <= 1.0 and check["torchscript_err_over_bound"] <= 1.0
+    bad = actor_net(net)
+    w = bad.layers[0].weight.copy()
+    w[0, 1] *= 1 + 1e-4
+    src, hdr = c_sources(type(bad)(bad.mean, bad.std, bad.low, bad.high,
+                                   (type(bad.layers[0])("linear", w, bad.layers[0].bias),) + bad.layers[1:]))
+    assert check_c_bounded(build_library(src, hdr), net, x)["c_err_over_bound"] > 1.0
+
+
 def test_the_exported_c_runs_alone_with_libm_only(tiny, tmp_path):
     """policy.c and policy.h, a main and gcc: no Python, no runtime; same volts as TorchScript."""
     out, _, obs = tiny
@@ -95,8 +118,8 @@ def test_each_shipped_policy_exports_to_c_equal_to_torchscript(folder, tmp_path)
     net = torch.jit.load(str(pol / "policy.pt"))
     src, hdr = c_sources(actor_net(net), observation_labels(card.get("observation", "full")), card.get("stage", ""))
     assert (pol / C_NAME).read_text() == src and (pol / H_NAME).read_text() == hdr
-    diff = check_c(build_library(src, hdr), net, check_observations(actor_net(net), 8192, seed=3))
-    assert diff < 1e-4 and new["export_check"]["c_max_diff_V"] < 1e-4
+    check = check_c_bounded(build_library(src, hdr), net, check_observations(actor_net(net), 8192, seed=3))
+    assert check["c_err_over_bound"] <= 1.0 and new["export_check"]["c_err_over_bound"] <= 1.0
     # the card's committed figure is what this export measures (same generator, same checks)
     assert new["export_check"]["c_max_diff_V"] == card["export_check"]["c_max_diff_V"]
 
