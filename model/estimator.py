@@ -68,9 +68,11 @@ class EstimatorSpec:
     """Which estimator, with its settings: a picklable description, built per run
     (``build(design_model, sensors)``) for the controller's model and the sensors' channels."""
 
-    name: Literal["measured", "ekf"] = "measured"
+    name: Literal["measured", "ekf", "ekf-adaptive"] = "measured"
     """"measured": the measured channels named like the states (full-state sensing);
-    "ekf": the extended Kalman filter of :mod:`model.ekf` (any channels, proximal-only included)."""
+    "ekf": the extended Kalman filter of :mod:`model.ekf` (any channels, proximal-only included);
+    "ekf-adaptive": that filter augmented with the tendon-stiffness scale ln s, giving the
+    controller the state of its model that has the estimated tensions (:mod:`model.ekf_adaptive`)."""
     prediction: Literal["plant", "linear"] = "plant"
     """EKF: the mean's prediction, "plant" (the exact C step of the design model) or
     "linear" (the step of the smoothed model linearised at the estimate)."""
@@ -90,8 +92,49 @@ class EstimatorSpec:
     """EKF: standard deviation of the starting jaw angle [rad]; the jaw's Coulomb friction
     lets it rest anywhere in a band of ±τ_c,g/(2·k_w·r_p²) ≈ ±0.033 rad at the defaults."""
 
+    stiffness_noise: float = setting(0.05, "1/√s", min=0.0, min_inclusive=True)
+    """ekf-adaptive: standard deviation σ_λ of the random walk of λ = ln s per √second
+    [1/√s] (E[Δλ²] = σ_λ²·T_c a step); 0 holds s constant once learnt."""
+    initial_stiffness_std: float = setting(0.01, "–", min=0.0)
+    """ekf-adaptive: standard deviation of ln s at the start [–]. Small, so that ŝ moves at the
+    random walk's pace: chosen on LQR runs (realistic preset, 5 plants of plant seed 1 at a
+    quarter spread, references 0–4, 1 s, proximal realistic sensors): with 0.08 or 0.2 the
+    start's transient, which the filter's model (no friction node) gets wrong, swung ŝ by
+    ~20 % in 10 ms and 5 of 25 grasps were lost; with 0.01 none. On the paper's plant with
+    k_w × 0.85 it still converges in ~30 ms."""
+    scale_weight: float = setting(1.0, "–", min=0.0, min_inclusive=True, max=1.0)
+    """ekf-adaptive: the controller is given the tensions at ŝ^w [–]: 1 the filter's estimate;
+    below 1 its Bayesian combination with the nominal model, for plants whose current-to-
+    tension gain is as uncertain as their stiffness (:mod:`model.ekf_adaptive`)."""
+    structure: str = "design"
+    """ekf-adaptive: the structure the filter runs on: "design" (the controller's model) or a
+    plant preset's name (:data:`model.presets.PRESETS`): the design parameters with the
+    preset's realism parameters and its structural options, friction nodes left out (their
+    states cannot be mapped to the controller's model)."""
+
     def __post_init__(self) -> None:
         validate(self)
+        if self.structure != "design":
+            from .presets import PRESETS
+
+            if self.structure not in PRESETS:
+                raise ValueError(f"EstimatorSpec.structure must be 'design' or a plant preset "
+                                 f"({', '.join(PRESETS)}), got {self.structure!r}")
+
+    def filter_model(self, design_model: GraspModel) -> GraspModel:
+        """The model the adaptive filter runs on, by ``structure`` (the friction nodes left out)."""
+        if self.structure == "design":
+            return design_model
+        from dataclasses import replace
+
+        from .params import GraspParams
+        from .presets import PRESETS
+
+        params, options = PRESETS[self.structure]
+        paper = GraspParams()  # the preset's realism parameters: where it departs from the paper's record
+        realism = {f: getattr(params, f) for f in paper.to_dict() if getattr(params, f) != getattr(paper, f)}
+        return GraspModel(design_model.params.replace(**realism),
+                          replace(options, tendon_friction=False, friction=design_model.options.friction))
 
     def build(self, design_model: GraspModel, sensors: IdealSensors) -> "Estimator":
         """The estimator for a controller designed on ``design_model`` reading ``sensors``
@@ -103,9 +146,16 @@ class EstimatorSpec:
 
         noise = sensors.noise_model() if hasattr(sensors, "noise_model") else NoiseModel(
             {c: 0.0 for c in sensors.channels}, 0, ())
-        return EKF(design_model, sensors.channels, noise, smoothing=self.smoothing, prediction=self.prediction,
-                   torque_noise_jaw=self.torque_noise_jaw, torque_noise_motor=self.torque_noise_motor,
-                   voltage_noise=self.voltage_noise, initial_theta_g_std=self.initial_theta_g_std)
+        common = dict(smoothing=self.smoothing, torque_noise_jaw=self.torque_noise_jaw,
+                      torque_noise_motor=self.torque_noise_motor, voltage_noise=self.voltage_noise,
+                      initial_theta_g_std=self.initial_theta_g_std)
+        if self.name == "ekf-adaptive":
+            from .ekf_adaptive import AdaptiveEKF
+
+            return AdaptiveEKF(self.filter_model(design_model), design_model, sensors.channels, noise,
+                               stiffness_noise=self.stiffness_noise, scale_weight=self.scale_weight,
+                               initial_stiffness_std=self.initial_stiffness_std, **common)  # type: ignore[arg-type]
+        return EKF(design_model, sensors.channels, noise, prediction=self.prediction, **common)  # type: ignore[arg-type]
 
 
 #: Estimator names, the command line's ``--estimator`` choices (besides "none": the harness default).
