@@ -376,7 +376,8 @@ ObservationOpt = Annotated[str, typer.Option(
     "--observation", help="full | proximal (the sensors measure only the motor-side channels).")]
 EstimatorOpt = Annotated[str, typer.Option(
     "--estimator", help="none (the controller reads the measured channels named like its states) or an estimator "
-                        "of model.estimator (measured, …).")]
+                        "of model.estimator (measured, ekf, ekf-adaptive), optionally with settings: "
+                        "NAME:key=value,key=value (e.g. ekf-adaptive:scale_weight=0.74).")]
 
 OBSERVATION_CHANNELS = {"full": "all", "proximal": "proximal"}
 """``--observation`` → the sensors' channel set (``model.sensors.channels_of``)."""
@@ -428,6 +429,26 @@ class LoopParts:
                       "params": [p.params.to_dict() for p in self.plants]}
 
 
+def _estimator_settings(name: str, text: str, preset: str | None) -> dict[str, Any]:
+    """``key=value,…`` of ``--estimator NAME:…`` as ``EstimatorSpec`` fields, refused in one line if
+    wrong. The adaptive EKF runs on the ``--plant`` preset's structure unless told otherwise."""
+    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.settings import SettingError, parse_value
+
+    out: dict[str, Any] = {"structure": preset} if name == "ekf-adaptive" and preset is not None else {}
+    if text and name == "none":
+        fail("--estimator none takes no settings", "--estimator")
+    for item in filter(None, text.split(",")):
+        key, eq, value = item.partition("=")
+        if not eq or key.strip() == "name":
+            fail(f"estimator settings are key=value pairs (not the name), got {item!r}", "--estimator")
+        try:
+            out[key.strip()] = parse_value(EstimatorSpec, key.strip(), value)
+        except SettingError as exc:
+            fail(str(exc), "--estimator")
+    return out
+
+
 def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file: Path | None, preset: str | None,
                n_plants: int | None, plant_seed: int, spread: float | None, sensors: str, observation: str,
                estimator: str, thetas: Sequence[float]) -> LoopParts:
@@ -459,8 +480,10 @@ def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file
         fail(f"unknown sensor model {sensors!r}; choose one of {', '.join(sensor_choices())}", "--sensors")
     if observation not in OBSERVATION_CHANNELS:
         fail(f"unknown observation {observation!r}; choose one of {', '.join(OBSERVATION_CHANNELS)}", "--observation")
+    estimator, _, est_text = estimator.partition(":")
     if estimator not in estimator_choices():
         fail(f"unknown estimator {estimator!r}; choose one of {', '.join(estimator_choices())}", "--estimator")
+    est_settings = _estimator_settings(estimator, est_text, preset)
     try:
         sensor_spec = SensorSpec(name=sensors, channels=OBSERVATION_CHANNELS[observation])  # type: ignore[arg-type]
     except ValueError as exc:
@@ -485,7 +508,10 @@ def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file
             where = "--plant-params" if plant_params_file else (f"--plants (plant {k})" if distribution else "--plant")
             check_plant(plant.params, thetas, where)
     # the estimator against the controller's model and the channels the sensors measure
-    est_spec = None if estimator == "none" else EstimatorSpec(estimator)
+    try:
+        est_spec = None if estimator == "none" else EstimatorSpec(estimator, **est_settings)  # type: ignore[arg-type]
+    except ValueError as exc:
+        fail(str(exc), "--estimator")
     built_sensors = sensor_spec.build(plants[0].model())
     design_model = Plant(design, ModelOptions(friction=friction)).model()  # type: ignore[arg-type]
     try:

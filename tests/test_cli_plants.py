@@ -47,6 +47,10 @@ def no_work(monkeypatch):
     (["--observation", "proximal"], ("Error: --observation proximal --estimator none: the controller's model has "
                                      "the state(s) theta_g, omega_g, which the sensors do not measure")),
     (["--observation", "proximal", "--estimator", "measured"], "a model-based estimator is needed"),
+    (["--estimator", "ekf-adaptive:bogus=1"], "Error: --estimator: EstimatorSpec: unknown setting 'bogus'"),
+    (["--estimator", "ekf-adaptive:scale_weight=2"], "Error: --estimator: EstimatorSpec.scale_weight"),
+    (["--estimator", "ekf:smoothing"], "Error: --estimator: estimator settings are key=value pairs"),
+    (["--estimator", "none:smoothing=1"], "Error: --estimator: --estimator none takes no settings"),
 ])
 @pytest.mark.parametrize("command", [SIM, EVAL], ids=["simulate", "evaluate"])
 def test_bad_plant_sensor_and_estimator_values_are_refused_in_one_line(no_work, tmp_path, command, extra, message):
@@ -68,7 +72,7 @@ def test_the_choices_are_read_from_the_library():
     from typing import get_args, get_type_hints
 
     assert sensor_choices() == get_args(get_type_hints(SensorSpec)["name"]) == ("ideal", "realistic")
-    assert estimator_choices() == ("none", *estimator_mod.ESTIMATORS) == ("none", "measured", "ekf")
+    assert estimator_choices() == ("none", *estimator_mod.ESTIMATORS) == ("none", "measured", "ekf", "ekf-adaptive")
 
 
 def test_evaluate_over_two_plants_names_the_preset_the_distribution_the_seeds_and_each_plant(tmp_path):
@@ -94,6 +98,16 @@ def test_a_preset_added_to_the_registry_is_a_plant_of_the_command_line(tmp_path,
     assert out["plant_preset"] == "mine" and out["plant_params"] == mine.to_dict() and out["plants"] is None
     assert out["design_params"] == GraspParams().to_dict()
     assert out["estimator"]["name"] == "measured"
+
+
+def test_the_adaptive_ekf_takes_its_settings_and_the_plant_presets_structure(tmp_path):
+    res = runner.invoke(app, ["evaluate", "--controller", "lqr", "--seeds", "3", "--steps", "5", "--workers", "1",
+                              "--plant", "realistic", "--observation", "proximal", "--sensors", "realistic",
+                              "--estimator", "ekf-adaptive:scale_weight=0.5,stiffness_noise=0", "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    out = json.loads((tmp_path / "evaluation.json").read_text())
+    assert out["estimator"]["name"] == "ekf-adaptive" and out["estimator"]["structure"] == "realistic"
+    assert (out["estimator"]["scale_weight"], out["estimator"]["stiffness_noise"]) == (0.5, 0.0)
 
 
 def test_simulate_over_two_plants_runs_one_episode_on_each(tmp_path):
