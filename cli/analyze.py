@@ -78,6 +78,9 @@ def analyze(
     thetas = operating_points(seed, points)
     parts = loop_parts(design, "sign", None, None, plant_preset, None, 0, None, sensors, observation, estimator,
                        thetas)
+    if parts.estimator is not None and parts.estimator.name == "ekf-adaptive":  # no linear law of it yet
+        fail("the closed-loop analysis has no linear law of ekf-adaptive (its ln s is a random walk, a pole at 1); "
+             "analyse through ekf", "--estimator")
     if out is not None:
         check_out_dir(out)
     results: dict[str, Any] = {}
