@@ -16,6 +16,7 @@ from grasp_twin.model.plant import Plant
 from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.lqr import LQRIntegral
+from grasp_twin.oracle.pid import DecoupledPID
 
 MODEL = Plant().model()
 PROXIMAL = SensorSpec("realistic", "proximal")
@@ -68,20 +69,22 @@ def test_the_tension_equivalent_state_carries_the_scaled_tensions():
                                atol=1e-15)  # its own model at s = 1: the identity
 
 
-def _run(plant: Plant, estimator: EstimatorSpec, steps: int):
-    ctrl = LQRIntegral(GraspParams())
+def _run(plant: Plant, estimator: EstimatorSpec, steps: int, controller: str = "lqr"):
+    ctrl = LQRIntegral(GraspParams()) if controller == "lqr" else DecoupledPID(GraspParams())
     return run_closed_loop(ctrl, reference_from_seed(0), steps, plant=plant, sensors=PROXIMAL, estimator=estimator)
 
 
-def test_the_scale_converges_on_a_softer_tendon_and_the_lqr_then_holds_the_true_force():
+@pytest.mark.parametrize("controller", ["lqr", "pid"])
+def test_the_scale_converges_on_a_softer_tendon_and_the_controller_then_holds_the_true_force(controller):
     p = GraspParams()
     soft = Plant(p.replace(E=0.85 * p.E))  # k_w × 0.85
-    plain = _run(soft, EstimatorSpec("ekf"), 600)
-    adaptive = _run(soft, EstimatorSpec("ekf-adaptive"), 600)
+    plain = _run(soft, EstimatorSpec("ekf"), 600, controller)
+    adaptive = _run(soft, EstimatorSpec("ekf-adaptive"), 600, controller)
     # measured 2026-12-15: ŝ within 1 % of 0.85 from 32 ms on, 0.849 at 0.6 s; tolerance ±1.5 %
     assert adaptive.episode.setup["estimator"]["scale"] == pytest.approx(0.85, rel=0.015)
     err = lambda r: np.mean(np.abs(r.episode.F_g[300:] - F_REF))  # noqa: E731  second half: after convergence
-    # measured: plain 1.87 N (the 15 % the nominal k_w hides), adaptive ~0.008 N
+    # measured: plain 1.88 N (the 15 % the nominal k_w hides), adaptive 0.007 N (LQR) and 0.006 N (PID);
+    # estimate F̂_g error over the whole run 1.89 N against 0.042 N
     assert err(plain) > 0.1 * F_REF
     assert err(adaptive) < 0.01 * err(plain)
     assert adaptive.estimator_stats()["est_F_g_err_mean_N"] < 0.05 * plain.estimator_stats()["est_F_g_err_mean_N"]
