@@ -94,7 +94,9 @@ class EstimatorSpec:
 
     stiffness_noise: float = setting(0.05, "1/√s", min=0.0, min_inclusive=True)
     """ekf-adaptive: standard deviation σ_λ of the random walk of λ = ln s per √second
-    [1/√s] (E[Δλ²] = σ_λ²·T_c a step); 0 holds s constant once learnt."""
+    [1/√s] (E[Δλ²] = σ_λ²·T_c a step); 0 holds s constant once learnt. On the runs of
+    ``initial_stiffness_std`` (start σ 0.01) 0.02, 0.05 and 0.1 gave 6.7, 6.5 and 7.3 % mean
+    force error, the last losing 5 of 25 grasps."""
     initial_stiffness_std: float = setting(0.01, "–", min=0.0)
     """ekf-adaptive: standard deviation of ln s at the start [–]. Small, so that ŝ moves at the
     random walk's pace: chosen on LQR runs (realistic preset, 5 plants of plant seed 1 at a

@@ -117,3 +117,24 @@ def test_the_scale_weight_gives_the_controller_a_power_of_the_scale():
 def test_estimator_spec_refuses_an_unknown_structure():
     with pytest.raises(ValueError, match="structure must be 'design' or a plant preset"):
         EstimatorSpec("ekf-adaptive", structure="nope")
+
+
+def test_the_goal_plants_force_floor_from_proximal_signals():
+    """F_g = r_p/(2·r_tip)·(T_d1 + T_d2): r_tip is in no equation of motion and r_p only in the jaw's
+    (seen as J_G/r_p², b_g/r_p², τ_c,g/r_p, all randomised), so an exact tension still misses the force
+    by the plant's r_p/r_tip factor; and the currents read the tension through η, η_b, r_s, k_t. The
+    figures the README's stiffness paragraph quotes for the goal plants (realistic, quarter spread, seed 0)."""
+    from grasp_twin.model.presets import PRESETS
+    from grasp_twin.model.randomize import PlantDistribution
+
+    nominal, options = PRESETS["realistic"]
+    def currents(p: GraspParams) -> float:  # I_1 + I_2 holding F_ref at rest [A]
+        e = equilibrium(p, theta_g=0.0, options=options)
+        return e.I_1 + e.I_2
+
+    plants = [pl.params for pl in PlantDistribution("realistic", 0.25).samples(0, 5)]
+    geometry = np.array([(p.r_p / p.r_tip) / (nominal.r_p / nominal.r_tip) - 1 for p in plants])
+    current_path = np.array([currents(nominal) / currents(p) - 1 for p in plants])
+    np.testing.assert_allclose(geometry, [-0.036, -0.039, 0.054, -0.003, 0.047], atol=6e-4)
+    np.testing.assert_allclose(current_path, [-0.033, -0.102, 0.025, 0.070, 0.022], atol=6e-4)
+    assert np.mean(np.abs(geometry)) > 0.02 and np.max(np.abs(geometry)) * F_REF > 0.5  # the goal: 2 %, 0.5 N
