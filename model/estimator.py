@@ -102,7 +102,7 @@ class EstimatorSpec:
     random walk's pace: chosen on LQR runs (realistic preset, 5 plants of plant seed 1 at a
     quarter spread, references 0–4, 1 s, proximal realistic sensors): with 0.08 or 0.2 the
     start's transient, which the filter's model (no friction node) gets wrong, swung ŝ by
-    ~20 % in 10 ms and 5 of 25 grasps were lost; with 0.01 none. On the paper's plant with
+    ~20 % in 10 ms and grasps were lost on one plant; with 0.01 none of the 25. On the paper's plant with
     k_w × 0.85 it still converges in ~30 ms."""
     scale_weight: float = setting(1.0, "–", min=0.0, min_inclusive=True, max=1.0)
     """ekf-adaptive: the controller is given the tensions at ŝ^w [–]: 1 the filter's estimate;
