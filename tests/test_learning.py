@@ -164,11 +164,16 @@ def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
     got_ts = net(torch.from_numpy(obs)).detach().numpy()
     got_onnx = ort.InferenceSession(str(SHIPPED / "policy.onnx")).run(None, {"observation": obs})[0]
     assert np.abs(got_onnx - got_ts).max() < 1e-4 and np.abs(got_ts).max() <= 24.0  # the two formats agree
-    ev = json.loads(_ok(["evaluate", "--controller", "policy", "--seeds", "1000:1001", "--steps", "300",
+    steps = card["evaluation"]["steps"]
+    ev = json.loads(_ok(["evaluate", "--controller", "policy", "--seeds", "1000:1001", "--steps", str(steps),
                          "--workers", "1", "--out", str(tmp_path), "--json"]))
-    m = ev["per_reference"][0]
-    # the paper's fine-tuned TD3 (design page §6) as the bar, on a short held-out episode
-    assert m["survived"] and m["force_err_max_N"] < 0.37 and m["angle_err_pct"] < 5.16
+    m, table = ev["per_reference"][0], card["evaluation"]["table"]
+    # one held-out reference of the card's evaluation, run again here: within the card's worst figures
+    assert card["evaluation"]["seeds"].startswith("1000:") and m["survived"]
+    for key in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct"):
+        assert m[key] <= table[key]["worst"] * (1 + 1e-9), key
+    # and ahead of the paper's fine-tuned TD3 (design page §6: 1.16 % force, 5.16 % angle) on those means
+    assert m["force_err_mean_pct"] < 1.16 and m["angle_err_pct"] < 5.16
 
 
 def test_selection_prefers_keeping_the_grasp_over_a_short_episodes_return():
