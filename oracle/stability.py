@@ -425,12 +425,20 @@ def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int
 
     v = np.array([theta, plant.params.F_ref])
     steps = np.array([1e-4, 1e-3])
+    r, eq = residual(v)
     for _ in range(iterations):
-        r, eq = residual(v)
         if np.max(np.abs(r)) < 1e-5:
             return float(v[0]), float(v[1]), eq
         J = np.column_stack([(residual(v + e)[0] - residual(v - e)[0]) / (2 * e.max()) for e in np.diag(steps)])
-        v = v - np.linalg.solve(J, r)
+        dv = np.linalg.solve(J, r)
+        # backtracking: a network's ReLU kinks make the slopes piecewise, and a full step can overshoot one
+        for _half in range(12):
+            r_new, eq_new = residual(v - dv)
+            if np.max(np.abs(r_new)) < np.max(np.abs(r)):
+                break
+            dv = dv / 2
+        v, r, eq = v - dv, r_new, eq_new
+        steps = np.minimum(steps, np.maximum(np.abs(dv), [1e-7, 1e-6]))  # slopes on the scale of the step
     raise NoRestPoint(f"controller {controller.name!r}: no rest of the loop found near θ_ref = {theta:.4g} rad "
                       f"(the voltages still {np.abs(r).max():.3g} V from holding after {iterations} Newton steps)")
 
