@@ -41,6 +41,21 @@ _FLOOR = {"rad": 1e-7, "rad/s": 1e-5, "A": 1e-7, "N": 1e-6}
 _BODIES = ("omega_g", "omega_m1", "omega_m2")  # the velocities of GraspModel.inertias, in its order
 
 
+def delayed_update(filt, y: Measurement, u_applied: np.ndarray) -> np.ndarray:
+    """One control step of a filter whose sensors lag by ``filt.delay`` samples: the voltages
+    queue, and a measurement of x_{k−d} makes one predict–correct step; the posterior is then
+    rolled forward through the queued voltages (``filt._rolled``). Shared by the EKFs."""
+    u = np.asarray(u_applied, dtype=float).reshape(filt.nu)
+    filt._pending.append(u.copy())
+    filt._k += 1
+    if filt._k - filt.delay > filt._j:  # the measurement is of x_{k−d}: one filter step
+        filt._predict(filt._pending.pop(0))
+        filt._j += 1
+        filt._correct(y)
+    # else: a delayed copy of the first sample, which the filter has used already
+    return filt._rolled()
+
+
 class EKF:
     """Extended Kalman filter; ``reset(y0) -> x̂``, ``update(y, u_applied) -> x̂`` in ``model.state_names`` order."""
 
@@ -154,15 +169,7 @@ class EKF:
 
     def update(self, y: Measurement, u_applied: np.ndarray) -> np.ndarray:
         """x̂_{k+1} from the measurement read at t_{k+1} and the voltages applied from t_k [V]."""
-        u = np.asarray(u_applied, dtype=float).reshape(self.nu)
-        self._pending.append(u.copy())
-        self._k += 1
-        if self._k - self.delay > self._j:  # the measurement is of x_{k−d}: one filter step
-            self._predict(self._pending.pop(0))
-            self._j += 1
-            self._correct(y)
-        # else: a delayed copy of the first sample, which the filter has used already
-        return self._rolled()
+        return delayed_update(self, y, u_applied)
 
     def describe(self) -> dict:
         return {"name": self.name, "states": list(self.state_names), "channels_used": list(self.used),

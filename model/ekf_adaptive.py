@@ -53,7 +53,7 @@ import numpy as np
 import scipy.linalg
 
 from .dynamics import T_CONTROL, GraspModel
-from .ekf import EKF
+from .ekf import EKF, delayed_update
 from .sensors import Measurement, NoiseModel
 from .simulate import make_simulator
 
@@ -220,14 +220,7 @@ class AdaptiveEKF:
 
     def update(self, y: Measurement, u_applied: np.ndarray) -> np.ndarray:
         """x̃_{k+1} from the measurement read at t_{k+1} and the voltages applied from t_k [V]."""
-        u = np.asarray(u_applied, dtype=float).reshape(self.nu)
-        self._pending.append(u.copy())
-        self._k += 1
-        if self._k - self.delay > self._j:
-            self._predict(self._pending.pop(0))
-            self._j += 1
-            self._correct(y)
-        return self._rolled()
+        return delayed_update(self, y, u_applied)
 
     def describe(self) -> dict:
         return {"name": self.name, "states": list(self.state_names), "channels_used": list(self.used),
