@@ -69,15 +69,30 @@ def collect(
     workers: Annotated[int | None, typer.Option(min=1, help="Local worker processes (default: all cores).")] = None,
     ray_address: RayOpt = None,
     settings: SetOpt = None,
+    plant: Annotated[str, typer.Option("--plant", help="Plant preset the episodes run on (model.presets); the "
+                                                       "oracle is designed on the paper's parameters.")] = "paper",
+    plant_spread: Annotated[float | None, typer.Option(
+        "--plant-spread", help="Randomised plants: a new plant per episode within each parameter's stated "
+                               "uncertainty × this scale (drawn from the episode's seed).")] = None,
+    sensors: Annotated[str, typer.Option("--sensors", help="Sensor model (ideal, realistic).")] = "ideal",
+    observation: Annotated[str, typer.Option("--observation", help="full | proximal (motor side only).")] = "full",
+    estimator: Annotated[str, typer.Option(
+        "--estimator", help="What the oracle reads: measured (every channel) or ekf, ekf-adaptive, with settings "
+                            "as NAME:key=value,….")] = "measured",
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Record oracle episodes in GraspForce-v1 into a Minari dataset; rerun the same command to resume.
+    With --plant/--plant-spread/--sensors/--observation/--estimator the episodes are the
+    sensorless problem's: drawn plants, the observation the env gives, the oracle reading its
+    estimate (what it would have on the instrument).
 
     Refused (exit 2) for a malformed id, an id being collected by another process, or an id
     whose episodes were recorded with other settings."""
     from grasp_twin.learning.collect import CollectConfig, collect_dataset
     from grasp_twin.learning.datasets import DatasetError, check_dataset_id, datasets_root
     from grasp_twin.oracle.registry import CONTROLLERS
+
+    from .common import _estimator_settings, estimator_choices, sensor_choices
 
     try:
         check_dataset_id(out)
@@ -89,8 +104,19 @@ def collect(
     if settings and not settings_cls:
         _fail(f"the {oracle} oracle has no settings", "--set")
     oracle_settings = _overrides(settings_cls, settings) if settings_cls else {}
+    if sensors not in sensor_choices():
+        _fail(f"unknown sensor model {sensors!r}; choose one of {', '.join(sensor_choices())}", "--sensors")
+    est_name, _, est_text = estimator.partition(":")
+    if est_name not in estimator_choices() or est_name == "none":
+        _fail(f"unknown estimator {est_name!r}; choose one of "
+              f"{', '.join(c for c in estimator_choices() if c != 'none')}", "--estimator")
+    est = {} if est_name == "measured" and not est_text else (
+        {"name": est_name} | _estimator_settings(est_name, est_text, plant))
     cfg = _make(CollectConfig, {"oracle": oracle, "oracle_settings": oracle_settings, "episodes": episodes,
-                                "first_seed": first_seed, "max_steps": steps}, "--episodes/--steps/--first-seed/--set")
+                                "first_seed": first_seed, "max_steps": steps, "observation": observation,
+                                "sensors": sensors, "plant_preset": plant, "plant_spread": plant_spread,
+                                "estimator": est},
+                "--episodes/--steps/--first-seed/--set/--plant/--plant-spread/--sensors/--observation/--estimator")
     bar, task = _bar(episodes, f"collecting {oracle} episodes")
     try:
         with bar:

@@ -33,13 +33,15 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.dynamics import T_CONTROL, ModelOptions
-from grasp_twin.model.estimator import MeasuredState
+from grasp_twin.model.dynamics import GraspModel
+from grasp_twin.model.estimator import EstimatorSpec, MeasuredState
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.atomic import atomic_path
 from grasp_twin.model.env import ENV_ID, EnvConfig, GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.parallel import default_workers, parallel_map
+from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.settings import setting, validate
 from grasp_twin.model.simulate import make_simulator
 from grasp_twin.oracle.cmaes import CMAESSettings
@@ -67,7 +69,19 @@ class CollectConfig:
     max_steps: int = setting(3000, "control steps", min=1, min_inclusive=True)
     """Episode length [control steps of 1 ms]."""
     params: dict[str, float] = field(default_factory=lambda: GraspParams().to_dict())
-    """Plant parameters (SI)."""
+    """The oracle's design parameters (SI), and the plant's unless ``plant_spread`` draws plants."""
+    observation: str = "full"
+    """The env's observation: "full" or "proximal" (motor-side channels only; ``model.env``)."""
+    sensors: str = "ideal"
+    """Sensor preset of ``model.sensors`` ("ideal", "realistic") on the observation's channels."""
+    plant_preset: str = "paper"
+    """Nominal plant the episodes are drawn around (``model.presets``)."""
+    plant_spread: float | None = setting(None, "–", min=0.0, min_inclusive=True)
+    """Randomised plants: a new plant each episode within each parameter's stated uncertainty ×
+    this scale (the env's ``plant_spread``, drawn from the episode's seed); None: one plant."""
+    estimator: dict[str, Any] = field(default_factory=dict)
+    """``EstimatorSpec`` fields of what the oracle reads (``{}``: the measured state, which needs
+    the distal channels); e.g. ``{"name": "ekf-adaptive", "structure": "realistic"}``."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -78,6 +92,26 @@ class CollectConfig:
         if settings_cls is not None:
             settings_cls(**self.oracle_settings)  # types and ranges
         GraspParams(**self.params)
+        EnvConfig(**self.env_settings())  # observation, sensors, preset and spread, each checked there
+        spec = EstimatorSpec(**self.estimator)
+        if spec.name == "measured" and self.observation != "full":
+            raise DatasetError(f"the oracle cannot read the state from the {self.observation} channels through the "
+                               "measured state: give an estimator (ekf, ekf-adaptive)")
+        if self.oracle in LOCKSTEP_ORACLES and not self.is_nominal_setting():
+            raise DatasetError(f"the {self.oracle} oracle collects in lock step on the nominal, fully measured "
+                               "plant only; choose another oracle for sensors, estimators or randomised plants")
+
+    def is_nominal_setting(self) -> bool:
+        """The paper's setting: one plant, every channel measured exactly, the measured state."""
+        return (self.observation, self.sensors, self.plant_preset, self.plant_spread, self.estimator) == (
+            "full", "ideal", "paper", None, {})
+
+    def env_settings(self) -> dict[str, Any]:
+        """The env's settings (``EnvConfig`` fields) of the collection."""
+        channels = "all" if self.observation == "full" else self.observation
+        return {"max_steps": self.max_steps, "observation": self.observation,
+                "sensors": SensorSpec(name=self.sensors, channels=channels),  # type: ignore[arg-type]
+                "plant_preset": self.plant_preset, "plant_spread": self.plant_spread}
 
     @property
     def seeds(self) -> list[int]:
@@ -100,21 +134,23 @@ class CollectConfig:
     def identity(self) -> dict[str, Any]:
         """What makes two collections' episodes the same kind of data (all but the episode count)."""
         ident = {"env_id": ENV_ID, "entry_point": ENTRY_POINT,
-                 "env_config": json.loads(json.dumps(asdict(EnvConfig(max_steps=self.max_steps)))),
+                 "env_config": json.loads(json.dumps(asdict(EnvConfig(**self.env_settings())))),
                  "params": GraspParams(**self.params).to_dict(), "oracle": self.oracle,
                  "oracle_settings": self.resolved_oracle_settings(), "first_seed": self.first_seed}
         if self.oracle in LOCKSTEP_ORACLES:  # the batched NumPy search, not pycma's: its episodes never mix with those
             ident["search"] = "cmaes-fast, lock step"
+        if self.estimator:  # only where given, so that the paper's setting keeps the identity it had
+            ident["estimator"] = asdict(EstimatorSpec(**self.estimator))
         return ident
 
 
 @lru_cache(maxsize=4)
 def _env_and_oracle(key: str):
     """The env and the oracle of a configuration, built once per process (a build takes seconds)."""
-    cfg = json.loads(key)
-    params = GraspParams(**cfg["params"])
-    env = GraspForceEnv(params, max_steps=cfg["max_steps"])
-    return env, make_controller(ControllerSpec(cfg["oracle"], cfg["oracle_settings"]), params)
+    cfg = CollectConfig(**json.loads(key))
+    params = GraspParams(**cfg.params)
+    env = GraspForceEnv(None if cfg.plant_spread is not None else params, **cfg.env_settings())
+    return env, make_controller(ControllerSpec(cfg.oracle, cfg.oracle_settings), params)
 
 
 def _key(cfg: CollectConfig) -> str:
@@ -123,15 +159,20 @@ def _key(cfg: CollectConfig) -> str:
 
 
 class _Recorder:
-    """One episode of an env being recorded: reset on the seed's reference; the oracle sees what
-    the env's sensors measure, through the full-state estimator (``x_hat``), never ``env.x``."""
+    """One episode of an env being recorded: reset on the seed's reference (and, with randomised
+    plants, the seed's plant); the oracle sees what the env's sensors measure, through the
+    estimator (``x_hat``: the measured state by default), never ``env.x``."""
 
-    def __init__(self, env: GraspForceEnv, seed: int) -> None:
+    def __init__(self, env: GraspForceEnv, seed: int, estimator: EstimatorSpec | None = None,
+                 design: GraspParams | None = None) -> None:
         self.env, self.seed = env, seed
         self.reference = reference_from_seed(seed)
         obs, info = env.reset(seed=seed, options={"reference": self.reference})
         assert env.measurement is not None
-        self._est = MeasuredState(STATE_NAMES, env.measurement.names)
+        if estimator is None or estimator.name == "measured":
+            self._est = MeasuredState(STATE_NAMES, env.measurement.names)
+        else:  # for the oracle's design model, reading the env's sensors (their channels and noise model)
+            self._est = estimator.build(GraspModel(design or GraspParams()), env.sensor_model)
         self.x_hat = self._est.reset(env.measurement)
         self._obs, self._act, self._rew, self._term, self._trunc = [obs], [], [], [], []
         self._infos = {k: [info[k]] for k in INFO_KEYS}
@@ -160,7 +201,7 @@ class _Recorder:
 def record_episode(cfg: CollectConfig, seed: int) -> dict[str, np.ndarray]:
     """One oracle episode in the env, as arrays (observations have one more row than actions)."""
     env, oracle = _env_and_oracle(_key(cfg))  # both are reset below: nothing carries over between episodes
-    rec = _Recorder(env, seed)
+    rec = _Recorder(env, seed, EstimatorSpec(**cfg.estimator), GraspParams(**cfg.params))
     oracle.reset(rec.reference, rec.x_hat.copy())
     for k in range(cfg.max_steps):
         if rec.step(np.asarray(oracle.act(rec.x_hat, k), dtype=np.float32)):

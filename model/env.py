@@ -443,6 +443,12 @@ class GraspForceEnv(gym.Env):
         ideal_all = type(self._sensors) is IdealSensors and self._sensors.channels == MEASUREMENT_NAMES
         self._truth = self._sensors if ideal_all else IdealSensors(self.sim.model)
 
+    @property
+    def sensor_model(self):
+        """The sensors of the current episode's plant (their channels and noise model: what an
+        estimator of this env's measurements is built for)."""
+        return self._sensors
+
     # --- Gymnasium API --------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)

@@ -1,0 +1,78 @@
+"""Collection on the sensorless problem: drawn plants, proximal sensors, the oracle reading its estimate."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("minari")
+
+from grasp_twin.cli.main import app  # noqa: E402
+from grasp_twin.learning.collect import CollectConfig, record_episode  # noqa: E402
+from grasp_twin.learning.datasets import DatasetError, dataset_description  # noqa: E402
+from grasp_twin.model.dynamics import GraspModel  # noqa: E402
+from grasp_twin.model.env import GraspForceEnv  # noqa: E402
+from grasp_twin.model.estimator import EstimatorSpec  # noqa: E402
+from grasp_twin.model.params import GraspParams  # noqa: E402
+from grasp_twin.model.reference import reference_from_seed  # noqa: E402
+from grasp_twin.oracle.registry import ControllerSpec, make_controller  # noqa: E402
+
+runner = CliRunner()
+SETTING = dict(oracle="lqr", max_steps=40, observation="proximal", sensors="realistic", plant_preset="realistic",
+               plant_spread=0.25, estimator={"name": "ekf"})
+
+
+def test_an_episode_is_the_oracle_acting_on_its_estimate_of_the_seeds_drawn_plant():
+    cfg = CollectConfig(**SETTING)
+    got = record_episode(cfg, 7)
+    # the same episode by hand: the env draws the plant from the seed, the EKF reads its sensors
+    env = GraspForceEnv(None, **cfg.env_settings())
+    ref = reference_from_seed(7)
+    obs, _ = env.reset(seed=7, options={"reference": ref})
+    est = EstimatorSpec(name="ekf").build(GraspModel(GraspParams()), env.sensor_model)
+    lqr = make_controller(ControllerSpec("lqr", {}), GraspParams())
+    x_hat = est.reset(env.measurement)
+    lqr.reset(ref, x_hat.copy())
+    actions = []
+    for k in range(40):
+        a = np.asarray(lqr.act(x_hat, k), dtype=np.float32)
+        actions.append(a)
+        obs, *_ = env.step(a)
+        x_hat = est.update(env.measurement, a.astype(float))
+    np.testing.assert_array_equal(got["actions"], np.array(actions))
+    assert got["observations"].shape == (41, env.observation_space.shape[0])
+    drawn = env.plant_params
+    assert drawn != GraspParams()  # a drawn plant, not the design model
+    env.reset(seed=8, options={"reference": reference_from_seed(8)})
+    assert env.plant_params != drawn  # another seed, another plant
+
+
+def test_the_dataset_records_the_setting_and_the_card_takes_its_observation(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    res = runner.invoke(app, ["collect", "--oracle", "lqr", "--episodes", "2", "--steps", "20", "--out", "grasp/sl-v0",
+                              "--workers", "1", "--plant", "realistic", "--plant-spread", "0.25", "--sensors",
+                              "realistic", "--observation", "proximal", "--estimator", "ekf-adaptive", "--json"])
+    assert res.exit_code == 0, res.output
+    desc = dataset_description("grasp/sl-v0")
+    cfg = desc["env_config"]
+    assert cfg["observation"] == "proximal" and cfg["plant_spread"] == 0.25 and cfg["plant_preset"] == "realistic"
+    assert cfg["sensors"]["name"] == "realistic" and cfg["sensors"]["channels"] == "proximal"
+    # the adaptive EKF runs on the plant preset's structure, as `grasp evaluate --estimator ekf-adaptive` does
+    assert desc["estimator"]["name"] == "ekf-adaptive" and desc["estimator"]["structure"] == "realistic"
+    assert json.loads(res.stdout)["total_steps"] == 40
+
+
+def test_settings_the_oracle_cannot_run_on_are_refused():
+    with pytest.raises(DatasetError, match="through the measured state: give an estimator"):
+        CollectConfig(**(SETTING | {"estimator": {}}))
+    with pytest.raises(DatasetError, match="lock step on the nominal, fully measured plant only"):
+        CollectConfig(**(SETTING | {"oracle": "cmaes"}))
+    with pytest.raises(ValueError, match="plant_spread"):
+        CollectConfig(**(SETTING | {"plant_spread": -1.0}))
+    res = runner.invoke(app, ["collect", "--oracle", "lqr", "--episodes", "1", "--out", "grasp/x-v0",
+                              "--observation", "proximal", "--sensors", "realistic"])
+    assert res.exit_code == 2 and "give an estimator" in res.output
+    res = runner.invoke(app, ["collect", "--oracle", "lqr", "--episodes", "1", "--out", "grasp/x-v0",
+                              "--estimator", "kalman"])
+    assert res.exit_code == 2 and "unknown estimator 'kalman'" in res.output
