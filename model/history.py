@@ -110,4 +110,22 @@ class HistoryObservation(gym.Wrapper):
         return self._window.push(obs, applied), reward, terminated, truncated, info
 
 
-__all__ = ["ACTION_LABELS", "HistoryObservation", "Window", "window_labels"]
+def windowed_episode(observations: np.ndarray, actions: np.ndarray, k: int, low: np.ndarray | None = None,
+                     high: np.ndarray | None = None) -> np.ndarray:
+    """The windows :class:`HistoryObservation` would have given along a recorded episode, from
+    its N + 1 observations and N actions: row t is the window at agent step t (float32, shape
+    (N + 1, k·(n_obs + n_act))). The actions enter as applied: clipped to [low, high] when the
+    bounds are given, as the wrapper clips them; a dataset's actions already are."""
+    obs = np.asarray(observations, np.float32)
+    act = np.asarray(actions, np.float32)
+    if obs.ndim != 2 or act.ndim != 2 or len(obs) != len(act) + 1:
+        raise ValueError(f"an episode has one more observation than actions, got {obs.shape} and {act.shape}")
+    if low is not None or high is not None:
+        act = np.clip(act, low, high).astype(np.float32)
+    window = Window(k, obs.shape[1], act.shape[1])
+    rows = [window.reset(obs[0])]
+    rows += [window.push(o, a) for o, a in zip(obs[1:], act)]
+    return np.stack(rows)
+
+
+__all__ = ["ACTION_LABELS", "HistoryObservation", "Window", "window_labels", "windowed_episode"]

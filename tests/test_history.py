@@ -75,3 +75,40 @@ def test_bad_window_length_is_refused(k):
 def test_labels_of_the_wrong_size_are_refused():
     with pytest.raises(ValueError, match="3 observation and 2 action labels for an env with 8 observations"):
         HistoryObservation(_env(), 2, labels=[("a", ""), ("b", ""), ("c", "")])
+
+
+def test_a_recorded_episode_windows_as_the_wrapper_gave_it():
+    """Offline data and the online env see the same windows: an episode replayed through the
+    wrapper equals ``windowed_episode`` of its recorded observations and actions (actions beyond
+    ±V_max clipped as the wrapper clips them)."""
+    from grasp_twin.model.history import windowed_episode
+
+    import gymnasium as gym
+
+    obs: list[np.ndarray] = []
+
+    class Record(gym.Wrapper):  # what the env returned, beneath the window
+        def reset(self, **kw):
+            o, info = self.env.reset(**kw)
+            obs.append(o)
+            return o, info
+
+        def step(self, a):
+            o, *rest = self.env.step(a)
+            obs.append(o)
+            return (o, *rest)
+
+    env = GraspForceEnv(observation="proximal", sensors=SensorSpec("realistic", channels="proximal"))
+    wrapped = HistoryObservation(Record(env), 3)
+    rng = np.random.default_rng(4)
+    w, _ = wrapped.reset(seed=2)
+    acts, windows = [], [w]
+    for _ in range(12):
+        a = rng.uniform(-30.0, 30.0, 2).astype(np.float32)  # some beyond the ±24 V the actuator saturates at
+        w, *_ = wrapped.step(a)
+        acts.append(a)
+        windows.append(w)
+    got = windowed_episode(np.array(obs), np.array(acts), 3, env.action_space.low, env.action_space.high)
+    np.testing.assert_array_equal(got, np.array(windows))
+    with pytest.raises(ValueError, match="one more observation than actions"):
+        windowed_episode(np.array(obs), np.array(acts[:-2]), 3)
