@@ -13,20 +13,24 @@ from .common import (EstimatorOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantPres
 
 commands = typer.Typer()
 
-LINEAR_LAWS = ("lqr", "pid", "policy")
+LINEAR_LAWS = ("lqr", "pid", "policy", "residual")
 
 
 def _spec(name: str, pairs: list[str] | None):
     from grasp_twin.oracle.registry import ControllerSpec, _classes
 
     base, fixed = name, {}
-    if name.startswith("policy:"):
-        base, path = "policy", name.split(":", 1)[1]
-        if not path:
-            fail("policy:PATH needs a path", "CONTROLLER")
-        fixed["path"] = path
+    for prefix in ("policy", "residual"):
+        if name.startswith(prefix + ":"):
+            base, path = prefix, name.split(":", 1)[1]
+            if not path:
+                fail(f"{prefix}:PATH needs a path", "CONTROLLER")
+            fixed["path"] = path
+    if base == "residual" and "path" not in fixed:
+        fail("the residual needs its folder: residual:PATH", "CONTROLLER")
     if base not in LINEAR_LAWS:
-        fail(f"{name!r} has no linear law to analyse; choose {', '.join(LINEAR_LAWS)} or policy:PATH", "CONTROLLER")
+        fail(f"{name!r} has no linear law to analyse; choose {', '.join(LINEAR_LAWS)}, policy:PATH or "
+             "residual:PATH", "CONTROLLER")
     cls = _classes(base)[0]
     settings = typed_settings(cls, pairs, fixed, where="--set" if pairs else "CONTROLLER")
     return ControllerSpec(base, {k: v for k, v in fixed.items()} | settings)
@@ -43,7 +47,7 @@ def _num(v: float | None, fmt: str = ".3g") -> str:
 
 @commands.command()
 def analyze(
-    controllers: Annotated[list[str], typer.Argument(help="lqr | pid | policy | policy:PATH (one or more).")],
+    controllers: Annotated[list[str], typer.Argument(help="lqr | pid | policy | policy:PATH | residual:PATH (one or more).")],
     seed: SeedOpt = 0,
     points: Annotated[int, typer.Option(callback=at_least(1, "points"),
                                         help="Operating points: θ_ref of the seed's reference at K instants "

@@ -402,6 +402,54 @@ class ResidualController:
         vmax = self.params.V_max
         return np.clip(u_base + self.last_correction, -vmax, vmax)
 
+    def linear_law(self, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray,
+                   channels: tuple[str, ...]):
+        """The linear law at a rest of the loop (``oracle.stability``): the base's law plus the
+        correction's slopes, u = u_b + ΔV·π(o), o = [obs(y), x̂, u_b], so with J = ∂π/∂o =
+        [J_y | J_x | J_u] (autograd, float64) and u_b = C·z + D·x̂ the loop sees
+        C' = C + ΔV·J_u·C, D' = D + ΔV·(J_x + J_u·D) and the measurement through Dy = ΔV·J_y·∂obs/∂y.
+        At the rest the base's integrator holds u_op: u_b solves u_b + ΔV·π(o(u_b)) = u_op.
+        A window (``history``) or a held correction (``action_repeat`` > 1) has no such law yet."""
+        import copy
+        import warnings
+
+        from grasp_twin.oracle.stability import Linear, constant_reference, controller_law
+
+        c = self.config
+        if c.history or c.action_repeat != 1:
+            raise TypeError(f"controller {self.name!r}: no linear law for a residual with a window (history "
+                            f"{c.history}) or a held correction (action_repeat {c.action_repeat})")
+        base = controller_law(self.base, theta, x_op)
+        ref = constant_reference(theta)
+        y_op = np.asarray(y_op, dtype=float)
+
+        def obs_of(y: np.ndarray) -> np.ndarray:
+            return observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, self.params.F_ref,
+                           self._mask)[0].astype(np.float64)
+
+        O_y = np.column_stack([(obs_of(y_op + e) - obs_of(y_op - e)) / 2.0 for e in np.eye(len(y_op))])
+        with warnings.catch_warnings():  # .double() reads each parameter's .grad, which TorchScript warns of
+            warnings.simplefilter("ignore", UserWarning)
+            net64 = copy.deepcopy(self._net).double()
+        torch = self._torch
+
+        def o_of(u_b: np.ndarray) -> np.ndarray:
+            return np.asarray(residual_observation(obs_of(y_op), x_op, u_b, c.include_estimate, c.include_base),
+                              dtype=np.float64)
+
+        u_b = np.asarray(u_op, dtype=float).copy()
+        for _ in range(50):  # the correction at the rest: a contraction while ΔV·|∂π/∂u_b| < 1
+            with torch.no_grad():
+                pi = net64(torch.from_numpy(o_of(u_b)[None])).numpy()[0]
+            u_b = np.asarray(u_op, dtype=float) - c.delta_v_max * np.clip(pi, -1.0, 1.0)
+        J = torch.autograd.functional.jacobian(lambda v: net64(v)[0], torch.from_numpy(o_of(u_b)[None]))[:, 0, :]
+        J = c.delta_v_max * J.numpy()
+        n_obs, n_x = O_y.shape[0], len(x_op) if c.include_estimate else 0
+        J_y, J_x = J[:, :n_obs], J[:, n_obs:n_obs + n_x]
+        J_u = J[:, n_obs + n_x:] if c.include_base else np.zeros((2, 2))
+        D = base.D + (J_x if n_x else 0.0) + J_u @ base.D
+        return Linear(base.A, base.B, base.C + J_u @ base.C, D, Dy=J_y @ O_y)
+
 
 __all__ = ["BASES", "LoadedResidual", "ResidualConfig", "ResidualController", "ResidualEnv", "ResidualError",
            "ResidualSettings", "load_residual", "make_residual_env", "residual_labels", "residual_network",

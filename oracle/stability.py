@@ -91,6 +91,9 @@ class Linear:
     B: np.ndarray
     C: np.ndarray
     D: np.ndarray
+    Dy: np.ndarray | None = None
+    """A controller's feedthrough of the sensors' measurement besides its estimate (a
+    controller that reads both, ``wants_measurement``): y_out += Dy·y_meas. None: none."""
 
     @staticmethod
     def static(D: np.ndarray) -> "Linear":
@@ -199,9 +202,12 @@ def measured_law(state_names: tuple[str, ...], channels: tuple[str, ...]) -> Lin
     return Linear.static(D)
 
 
-def controller_law(controller, theta: float, x_op: np.ndarray) -> Linear:
+def controller_law(controller, theta: float, x_op: np.ndarray, y_op: np.ndarray | None = None,
+                   u_op: np.ndarray | None = None, channels: tuple[str, ...] = ()) -> Linear:
     """The controller's linear law at the operating point: inputs x̂ (the design model's states),
-    outputs [V_1, V_2], states its integrators. Unsaturated: conditional integration running."""
+    outputs [V_1, V_2], states its integrators. Unsaturated: conditional integration running.
+    A controller that reads the measurement too (``wants_measurement``) is given the rest's
+    measurement ``y_op`` (of ``channels``) and voltages ``u_op`` and returns ``Dy`` as well."""
     T = T_CONTROL
     n = len(x_op)
     if isinstance(controller, LQRIntegral):
@@ -212,6 +218,8 @@ def controller_law(controller, theta: float, x_op: np.ndarray) -> Linear:
         return _pid_law(controller, theta, n)
     own = getattr(controller, "linear_law", None)
     if own is not None:  # a controller with a state of its own (a history, a residual on an integrator)
+        if getattr(controller, "wants_measurement", False) is True:
+            return own(theta, x_op, y_op, u_op, channels)
         return own(theta, x_op)
     jac = getattr(controller, "jacobian", None)
     if jac is None:
@@ -265,6 +273,8 @@ def _assemble(Phi: np.ndarray, Gam: np.ndarray, sens: Linear, est: Linear, ctl: 
     Xh = est.D[:, :ny] @ Y
     Xh[:, se] += est.C
     R = ctl.D @ Xh
+    if ctl.Dy is not None:  # a controller reading the measurement as well as the estimate
+        R += ctl.Dy @ Y
     R[:, sz] += ctl.C
     A, B = np.zeros((N, N)), np.zeros((N, Gam.shape[1]))
     A[sx, sx], B[sx] = Phi, Gam
@@ -486,7 +496,9 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
         est = measured_law(names, channels)
     else:
         est, _ = ekf_law(design_model, estimator, sensors, pm, x_hat, eq.u, channels)
-    ctl = controller_law(controller, theta, x_hat)
+    y_op = (np.asarray(pm.measure(eq.x), dtype=float).ravel()[[pm.measurement_index(c) for c in channels]]
+            if getattr(controller, "wants_measurement", False) is True else None)
+    ctl = controller_law(controller, theta, x_hat, y_op, np.asarray(eq.u, dtype=float), channels)
     A, B, C = _assemble(Phi, Gam, sens, est, ctl)
     dt = T_CONTROL
     labels = ([f"plant.{n}" for n in pm.state_names] + [f"sensors.{i}" for i in range(sens.A.shape[0])]

@@ -293,3 +293,55 @@ def test_a_window_network_for_a_card_without_one_is_refused(tmp_path):
     bad = save_residual(tmp_path / "w", residual_network(*_stats(n), hidden=(8,)), ResidualConfig(), "proximal")
     with pytest.raises(ResidualError, match=rf"takes {n} inputs, but .* has {N_IN}"):
         load_residual(bad)
+
+
+def test_the_residuals_linear_law_is_its_bases_at_zero_and_the_slopes_of_act_otherwise(tmp_path):
+    """`grasp analyze residual:PATH`: an untrained residual's loop is the LQR's (same poles and
+    margins); a non-zero one's law (the base's plus ΔV·∂π/∂o through [obs(y), x̂, u_b]) has the
+    feedthroughs of x̂ and y that finite differences of ``act`` give."""
+    from grasp_twin.model.dynamics import GraspModel
+    from grasp_twin.model.equilibrium import equilibrium
+    from grasp_twin.model.params import GraspParams
+    from grasp_twin.model.sensors import Measurement
+    from grasp_twin.oracle.stability import analyze_point, constant_reference
+
+    p, theta, ekf = GraspParams(), -0.1, EstimatorSpec("ekf")
+    zero = make_controller(ControllerSpec("residual", {"path": str(_save(tmp_path / "z"))}), p)
+    lqr = make_controller(ControllerSpec("lqr"), p)
+    a = analyze_point(zero, theta, sensors=PROXIMAL, estimator=ekf)
+    b = analyze_point(lqr, theta, sensors=PROXIMAL, estimator=ekf)
+    np.testing.assert_allclose(a.spectral_radius, b.spectral_radius, rtol=1e-12)
+    for mode in a.margins:
+        np.testing.assert_allclose(a.margins[mode].gain_db, b.margins[mode].gain_db, rtol=1e-9)
+
+    import torch
+
+    net = _loud(scale=0.02)
+    with torch.no_grad():  # every hidden unit active near the point: no ReLU kink within the differences
+        for lay in [m for m in net.body if isinstance(m, torch.nn.Linear)][:-1]:
+            lay.bias.fill_(10.0)
+    ctl = make_controller(ControllerSpec("residual", {"path": str(_save(tmp_path / "n", net))}), p)
+    m = GraspModel(p)
+    x_op = equilibrium(p, theta_g=theta).x
+    channels = PROXIMAL.build(m).channels
+    y_op = np.asarray(m.measure(x_op), dtype=float).ravel()[[m.measurement_index(c) for c in channels]]
+    ref = constant_reference(theta)
+
+    def u(x, y):
+        ctl.reset(ref, x_op)
+        return ctl.act(x, 0, Measurement(np.asarray(y, dtype=float), channels))
+
+    u_op = u(x_op, y_op)
+    law = ctl.linear_law(theta, x_op, y_op, u_op, channels)
+    assert np.abs(ctl.last_correction).max() > 1e-3  # the correction is not zero here
+    for arg, n, D in ((0, len(x_op), law.D), (1, len(y_op), law.Dy)):
+        op = (x_op, y_op)[arg]
+        for i in range(n):
+            # x̂ moves the LQR's volts by ~160 V/rad: small steps, clear of the ±24 V saturation; y only the
+            # network's ~1e-3 V per unit, in float32 (~1e-7 V of rounding): steps large enough to see it
+            h = (1e-4 if arg == 0 else 1e-2) * max(1.0, abs(op[i]))
+            hi, lo = op.copy(), op.copy()
+            hi[i] += h
+            lo[i] -= h
+            fd = (u(*((hi, y_op) if arg == 0 else (x_op, hi))) - u(*((lo, y_op) if arg == 0 else (x_op, lo)))) / (2 * h)
+            np.testing.assert_allclose(D[:, i], fd, rtol=1e-2, atol=1e-2 * np.abs(D).max() + 5e-5)
