@@ -92,6 +92,21 @@ def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any
     return card
 
 
+def env_settings(config: dict[str, Any]) -> dict[str, Any]:
+    """``GraspForceEnv`` settings from a dataset's recorded ``env_config`` (JSON: the sensors as a
+    dict), less ``max_steps``, which an evaluation sets."""
+    from dataclasses import fields
+
+    from grasp_twin.model.env import EnvConfig
+    from grasp_twin.model.sensors import SensorSpec
+
+    known = {f.name for f in fields(EnvConfig)} - {"max_steps"}
+    out = {k: v for k, v in config.items() if k in known}
+    if isinstance(out.get("sensors"), dict):
+        out["sensors"] = SensorSpec(**out["sensors"])
+    return out
+
+
 def best_record(run) -> dict[str, Any]:
     """What the exported weights are: an IQL run's final checkpoint (its update count; nothing
     selected), or a fine-tuned run's kept model (the env step it was kept at and the selection
@@ -148,9 +163,12 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
 
     from .online import rollout_policy
 
-    # the env's return on the same references (GraspForce-v1's reward, its terminal penalty included)
-    ret = rollout_policy(run.algo.predict, GraspParams(**env["params"]) if "params" in env else GraspParams(),
-                         seeds, eval_steps)
+    # the env's return on the same references, in the data's env (its observation, sensors and plants;
+    # GraspForce-v1's reward, its terminal penalty included)
+    settings = env_settings(env["env_config"])
+    plant = None if settings.get("plant_spread") is not None else (
+        GraspParams(**env["params"]) if "params" in env else GraspParams())
+    ret = rollout_policy(run.algo.predict, plant, seeds, eval_steps, **settings)
     card["evaluation"] = {"seeds": eval_seeds, "steps": eval_steps, "table": ev["table"],
                           "mean_return": ret["mean_return"], "env": env.get("env_id")}
     write_json_atomic(out / "card.json", card, default=str)

@@ -126,16 +126,18 @@ def verify_transfer(iql, td3, observations: np.ndarray) -> dict[str, float]:
     return diffs
 
 
-def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspParams, seeds: Sequence[int],
-                   steps: int) -> dict[str, Any]:
-    """Greedy episodes on the given references: mean return and the design page's metrics."""
+def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspParams | None, seeds: Sequence[int],
+                   steps: int, **env_settings: Any) -> dict[str, Any]:
+    """Greedy episodes on the given references: mean return and the design page's metrics.
+    ``env_settings`` are the env's (``EnvConfig`` fields, e.g. the data's observation and
+    sensors); ``params`` None with ``plant_spread`` draws each episode's plant from its seed."""
     from grasp_twin.model.metrics import episode_metrics
 
     returns, rows = [], []
     # a lost grasp ends an episode early, and a shorter episode has a smaller (negative) return:
     # "survived" travels with the return so that selection can rule such a policy out
     for s in seeds:
-        env = GraspForceEnv(params, max_steps=steps)
+        env = GraspForceEnv(params, **(env_settings | {"max_steps": steps}))
         obs, _ = env.reset(seed=s, options={"reference": reference_from_seed(s)})
         F, th, ref, ret, alive = [], [], [], 0.0, True
         for _ in range(steps):
@@ -148,7 +150,7 @@ def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspPar
                 alive = not term
                 break
         returns.append(ret)
-        rows.append(episode_metrics(F, th, ref, params.F_ref, alive).to_dict())
+        rows.append(episode_metrics(F, th, ref, env.plant_params.F_ref, alive).to_dict())
     return {"mean_return": float(np.mean(returns)), "all_survived": all(r["survived"] for r in rows),
             "episodes": rows}
 

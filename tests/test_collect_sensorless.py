@@ -61,6 +61,22 @@ def test_the_dataset_records_the_setting_and_the_card_takes_its_observation(tmp_
     # the adaptive EKF runs on the plant preset's structure, as `grasp evaluate --estimator ekf-adaptive` does
     assert desc["estimator"]["name"] == "ekf-adaptive" and desc["estimator"]["structure"] == "realistic"
     assert json.loads(res.stdout)["total_steps"] == 40
+    # a policy learnt from it is exported with the data's observation, and its return is the data's env's
+    res = runner.invoke(app, ["train", "iql", "--dataset", "grasp/sl-v0", "--updates", "4", "--out",
+                              str(tmp_path / "iql"), "--set", "batch_size=8", "--set", "checkpoint_every=2",
+                              "--set", "hidden=[8, 8]"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["export", "--run", str(tmp_path / "iql"), "--out", str(tmp_path / "pol"),
+                              "--eval-seeds", "1000", "--eval-steps", "15"])
+    assert res.exit_code == 0, res.output
+    card = json.loads((tmp_path / "pol" / "card.json").read_text())
+    assert card["observation"] == "proximal" and card["observation_size"] == 8
+    from grasp_twin.learning.export import env_settings
+    from grasp_twin.learning.online import rollout_policy
+    from grasp_twin.learning.runs import load_run
+
+    again = rollout_policy(load_run(tmp_path / "iql").algo.predict, None, [1000], 15, **env_settings(cfg))
+    assert card["evaluation"]["mean_return"] == again["mean_return"]
 
 
 def test_settings_the_oracle_cannot_run_on_are_refused():
