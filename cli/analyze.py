@@ -8,8 +8,8 @@ from typing import Annotated, Any
 import typer
 
 from .common import (EstimatorOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantPresetOpt, SeedOpt, SensorsOpt, SetOpt,
-                     at_least, check_out_dir, console, emit_json, fail, load_params, loop_parts, plant_errors,
-                     typed_settings, unit_table, write_json)
+                     at_least, check_out_dir, console, emit_json, fail, load_params, loop_parts, path_controller,
+                     plant_errors, typed_settings, unit_table, write_json)
 
 commands = typer.Typer()
 
@@ -19,13 +19,7 @@ LINEAR_LAWS = ("lqr", "pid", "policy", "residual")
 def _spec(name: str, pairs: list[str] | None):
     from grasp_twin.oracle.registry import ControllerSpec, _classes
 
-    base, fixed = name, {}
-    for prefix in ("policy", "residual"):
-        if name.startswith(prefix + ":"):
-            base, path = prefix, name.split(":", 1)[1]
-            if not path:
-                fail(f"{prefix}:PATH needs a path", "CONTROLLER")
-            fixed["path"] = path
+    base, fixed = path_controller(name, "CONTROLLER")
     if base == "residual" and "path" not in fixed:
         fail("the residual needs its folder: residual:PATH", "CONTROLLER")
     if base not in LINEAR_LAWS:

@@ -360,6 +360,18 @@ FrictionOpt = Annotated[str, typer.Option(callback=friction_choice, help="Plant 
 
 
 
+def path_controller(text: str, option: str) -> tuple[str, dict[str, str]]:
+    """``policy:PATH`` / ``residual:PATH`` → (the controller's name, {"path": PATH}); any other
+    name as it is. An empty PATH is refused in one line naming ``option``."""
+    for prefix in ("policy", "residual"):
+        if text.startswith(prefix + ":"):
+            path = text.split(":", 1)[1]
+            if not path:
+                fail(f"{prefix}:PATH needs a path", option)
+            return prefix, {"path": path}
+    return text, {}
+
+
 # --- the closed loop's parts: plant preset, randomised plants, sensors, estimator ----------
 PlantPresetOpt = Annotated[str | None, typer.Option(
     "--plant", help="Plant preset of model.presets (default 'paper', the paper's model): the true plant's "

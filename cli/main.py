@@ -23,7 +23,8 @@ from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt,
                      PlantPresetOpt, PlantSeedOpt, PlantsOpt, PlantSpreadOpt, RayOpt, SeedOpt, SensorsOpt, SetOpt,
                      WorkersOpt, at_least, bench_app, check_equilibria, check_out_dir, check_plant, console, emit_json,
-                     fail, load_params, loop_parts, plant_errors, provenance_as, read_json, reference_starts,
+                     fail, load_params, loop_parts, path_controller, plant_errors, provenance_as, read_json,
+                     reference_starts,
                      typed_settings, unit_table, write_json)
 
 commands = typer.Typer()
@@ -114,14 +115,8 @@ def controller_spec(controller: str, pairs: list[str] | None, friction: str = "s
     of its settings record and checked by building that record (nothing runs yet)."""
     from grasp_twin.oracle.registry import CONTROLLERS, ENTRY_POINTS, ControllerSpec, _classes
 
-    name, fixed = controller, {}
     # policy:PATH, an exported policy folder (plain "policy" is the shipped one); residual:PATH, a trained residual
-    for prefix in ("policy", "residual"):
-        if controller.startswith(prefix + ":"):
-            name, path = prefix, controller.split(":", 1)[1]
-            if not path:
-                fail(f"{prefix}:PATH needs a path", "--controller")
-            fixed["path"] = path
+    name, fixed = path_controller(controller, "--controller")
     if controller == "residual":
         fail("residual needs a trained correction: residual:PATH (grasp train residual writes one)", "--controller")
     if name not in CONTROLLERS and name not in ENTRY_POINTS:
