@@ -33,6 +33,25 @@ from grasp_twin.model.settings import validate
 SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-td3"
 
 
+def float64_copy(net):
+    """A float64 copy of a TorchScript network, for exact slopes: a ReLU network's slopes change
+    within ~1e-5 of an input, below float32's resolution there."""
+    import copy
+    import warnings
+
+    with warnings.catch_warnings():  # .double() reads each parameter's .grad, which TorchScript warns of
+        warnings.simplefilter("ignore", UserWarning)
+        return copy.deepcopy(net).double()
+
+
+def network_jacobian(net64, o: np.ndarray) -> np.ndarray:
+    """∂net/∂o of a float64 network (:func:`float64_copy`) at one input o, shape (outputs, inputs)."""
+    import torch
+
+    v = torch.from_numpy(np.asarray(o, dtype=np.float64)[None])
+    return torch.autograd.functional.jacobian(lambda w: net64(w)[0], v)[:, 0, :].numpy()
+
+
 class PolicyError(ValueError):
     """A policy file or card that is missing, unreadable, or does not match the network."""
 
@@ -177,16 +196,9 @@ class PolicyController:
         :meth:`observation_jacobian`. Call :meth:`reset` first (the reference sets the observation)."""
         if self.reference is None or self._sensors is None:
             raise RuntimeError(f"controller {self.name!r}: call reset(reference, x0) before jacobian(x, k)")
-        torch = self._torch
         obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask)
-        if getattr(self, "_net64", None) is None:  # the network's slopes change within ~1e-5 of an input: float64
-            import copy
-            import warnings
-
-            with warnings.catch_warnings():  # .double() reads each parameter's .grad, which TorchScript warns of
-                warnings.simplefilter("ignore", UserWarning)
-                self._net64 = copy.deepcopy(self._net).double()
-        o = torch.from_numpy(obs.astype(np.float64)[None])
-        J = torch.autograd.functional.jacobian(lambda v: self._net64(v)[0], o)[:, 0, :].numpy()
+        if getattr(self, "_net64", None) is None:
+            self._net64 = float64_copy(self._net)
+        J = network_jacobian(self._net64, obs)
         O, _ = self.observation_jacobian()
         return np.asarray(J, dtype=float) @ O

@@ -410,10 +410,9 @@ class ResidualController:
         C' = C + ΔV·J_u·C, D' = D + ΔV·(J_x + J_u·D) and the measurement through Dy = ΔV·J_y·∂obs/∂y.
         At the rest the base's integrator holds u_op: u_b solves u_b + ΔV·π(o(u_b)) = u_op.
         A window (``history``) or a held correction (``action_repeat`` > 1) has no such law yet."""
-        import copy
-        import warnings
-
         from grasp_twin.oracle.stability import Linear, constant_reference, controller_law
+
+        from .policy import float64_copy, network_jacobian
 
         c = self.config
         if c.history or c.action_repeat != 1:
@@ -428,13 +427,12 @@ class ResidualController:
                            self._mask)[0].astype(np.float64)
 
         O_y = np.column_stack([(obs_of(y_op + e) - obs_of(y_op - e)) / 2.0 for e in np.eye(len(y_op))])
-        with warnings.catch_warnings():  # .double() reads each parameter's .grad, which TorchScript warns of
-            warnings.simplefilter("ignore", UserWarning)
-            net64 = copy.deepcopy(self._net).double()
-        torch = self._torch
+        if getattr(self, "_net64", None) is None:
+            self._net64 = float64_copy(self._net)
+        net64, torch, obs_op = self._net64, self._torch, obs_of(y_op)
 
         def o_of(u_b: np.ndarray) -> np.ndarray:
-            return np.asarray(residual_observation(obs_of(y_op), x_op, u_b, c.include_estimate, c.include_base),
+            return np.asarray(residual_observation(obs_op, x_op, u_b, c.include_estimate, c.include_base),
                               dtype=np.float64)
 
         u_b = np.asarray(u_op, dtype=float).copy()
@@ -442,8 +440,7 @@ class ResidualController:
             with torch.no_grad():
                 pi = net64(torch.from_numpy(o_of(u_b)[None])).numpy()[0]
             u_b = np.asarray(u_op, dtype=float) - c.delta_v_max * np.clip(pi, -1.0, 1.0)
-        J = torch.autograd.functional.jacobian(lambda v: net64(v)[0], torch.from_numpy(o_of(u_b)[None]))[:, 0, :]
-        J = c.delta_v_max * J.numpy()
+        J = c.delta_v_max * network_jacobian(net64, o_of(u_b))
         n_obs, n_x = O_y.shape[0], len(x_op) if c.include_estimate else 0
         J_y, J_x = J[:, :n_obs], J[:, n_obs:n_obs + n_x]
         J_u = J[:, n_obs + n_x:] if c.include_base else np.zeros((2, 2))
