@@ -391,8 +391,6 @@ EstimatorOpt = Annotated[str, typer.Option(
                         "of model.estimator (measured, ekf, ekf-adaptive), optionally with settings: "
                         "NAME:key=value,key=value (e.g. ekf-adaptive:scale_weight=0.74).")]
 
-OBSERVATION_CHANNELS = {"full": "all", "proximal": "proximal"}
-"""``--observation`` → the sensors' channel set (``model.sensors.channels_of``)."""
 
 
 def sensor_choices() -> tuple[str, ...]:
@@ -441,6 +439,22 @@ class LoopParts:
                       "params": [p.params.to_dict() for p in self.plants]}
 
 
+def check_sensors(sensors: str) -> None:
+    """``--sensors``: a sensor model of the library, or a one-line refusal."""
+    if sensors not in sensor_choices():
+        fail(f"unknown sensor model {sensors!r}; choose one of {', '.join(sensor_choices())}", "--sensors")
+
+
+def estimator_option(text: str, preset: str | None, allow_none: bool = True) -> tuple[str, dict[str, Any]]:
+    """``--estimator NAME[:key=value,…]`` → (NAME, its ``EstimatorSpec`` settings), each refused in one
+    line if wrong; ``allow_none`` False where something must estimate (the controller needs a state)."""
+    name, _, settings = text.partition(":")
+    choices = [c for c in estimator_choices() if allow_none or c != "none"]
+    if name not in choices:
+        fail(f"unknown estimator {name!r}; choose one of {', '.join(choices)}", "--estimator")
+    return name, _estimator_settings(name, settings, preset)
+
+
 def _estimator_settings(name: str, text: str, preset: str | None) -> dict[str, Any]:
     """``key=value,…`` of ``--estimator NAME:…`` as ``EstimatorSpec`` fields, refused in one line if
     wrong. The adaptive EKF runs on the ``--plant`` preset's structure unless told otherwise."""
@@ -473,6 +487,7 @@ def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file
     from dataclasses import replace
 
     from grasp_twin.model.dynamics import ModelOptions
+    from grasp_twin.model.env import OBSERVATION_CHANNELS  # --observation → the sensors' channel set
     from grasp_twin.model.estimator import ESTIMATORS, EstimatorSpec, MeasuredState
     from grasp_twin.model.plant import Plant
     from grasp_twin.model.presets import PRESETS
@@ -488,14 +503,10 @@ def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file
         fail("scales the spreads of --plants K; give --plants too", "--plant-spread")
     if spread is not None and not (np.isfinite(spread) and spread >= 0):
         fail(f"must be a finite scale ≥ 0 [–], got {spread}", "--plant-spread")
-    if sensors not in sensor_choices():
-        fail(f"unknown sensor model {sensors!r}; choose one of {', '.join(sensor_choices())}", "--sensors")
+    check_sensors(sensors)
     if observation not in OBSERVATION_CHANNELS:
         fail(f"unknown observation {observation!r}; choose one of {', '.join(OBSERVATION_CHANNELS)}", "--observation")
-    estimator, _, est_text = estimator.partition(":")
-    if estimator not in estimator_choices():
-        fail(f"unknown estimator {estimator!r}; choose one of {', '.join(estimator_choices())}", "--estimator")
-    est_settings = _estimator_settings(estimator, est_text, preset)
+    estimator, est_settings = estimator_option(estimator, preset)
     try:
         sensor_spec = SensorSpec(name=sensors, channels=OBSERVATION_CHANNELS[observation])  # type: ignore[arg-type]
     except ValueError as exc:

@@ -92,7 +92,7 @@ def collect(
     from grasp_twin.learning.datasets import DatasetError, check_dataset_id, datasets_root
     from grasp_twin.oracle.registry import CONTROLLERS
 
-    from .common import _estimator_settings, estimator_choices, sensor_choices
+    from .common import check_sensors, estimator_option
 
     try:
         check_dataset_id(out)
@@ -104,14 +104,9 @@ def collect(
     if settings and not settings_cls:
         _fail(f"the {oracle} oracle has no settings", "--set")
     oracle_settings = _overrides(settings_cls, settings) if settings_cls else {}
-    if sensors not in sensor_choices():
-        _fail(f"unknown sensor model {sensors!r}; choose one of {', '.join(sensor_choices())}", "--sensors")
-    est_name, _, est_text = estimator.partition(":")
-    if est_name not in estimator_choices() or est_name == "none":
-        _fail(f"unknown estimator {est_name!r}; choose one of "
-              f"{', '.join(c for c in estimator_choices() if c != 'none')}", "--estimator")
-    est = {} if est_name == "measured" and not est_text else (
-        {"name": est_name} | _estimator_settings(est_name, est_text, plant))
+    check_sensors(sensors)
+    est_name, est_settings = estimator_option(estimator, plant, allow_none=False)
+    est = {} if est_name == "measured" and not est_settings else {"name": est_name} | est_settings
     cfg = _make(CollectConfig, {"oracle": oracle, "oracle_settings": oracle_settings, "episodes": episodes,
                                 "first_seed": first_seed, "max_steps": steps, "observation": observation,
                                 "sensors": sensors, "plant_preset": plant, "plant_spread": plant_spread,

@@ -32,12 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.dynamics import T_CONTROL, ModelOptions
-from grasp_twin.model.dynamics import GraspModel
+from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.estimator import EstimatorSpec, MeasuredState
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.atomic import atomic_path
-from grasp_twin.model.env import ENV_ID, EnvConfig, GraspForceEnv
+from grasp_twin.model.env import ENV_ID, OBSERVATION_CHANNELS, EnvConfig, GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.parallel import default_workers, parallel_map
@@ -108,7 +107,7 @@ class CollectConfig:
 
     def env_settings(self) -> dict[str, Any]:
         """The env's settings (``EnvConfig`` fields) of the collection."""
-        channels = "all" if self.observation == "full" else self.observation
+        channels = OBSERVATION_CHANNELS.get(self.observation, self.observation)  # an unknown one: refused below
         return {"max_steps": self.max_steps, "observation": self.observation,
                 "sensors": SensorSpec(name=self.sensors, channels=channels),  # type: ignore[arg-type]
                 "plant_preset": self.plant_preset, "plant_spread": self.plant_spread}

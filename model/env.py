@@ -177,6 +177,8 @@ from .settings import SettingError, setting, validate
 from .simulate import BACKENDS, make_simulator
 
 ObservationVariant = Literal["full", "proximal"]
+OBSERVATION_CHANNELS: dict[str, str] = {"full": "all", "proximal": "proximal"}
+"""Observation variant → the channel set its sensors measure (``SensorSpec.channels``)."""
 RewardVariant = Literal["penalised", "paper"]
 #: Θ_ref: the largest |θ_ref| of the reference family (model.reference): |θ_0| + Σ|A_k| ≤ 2·Σ max|A_k|
 #: = 2·0.15·(1 + 0.35 + 0.12) rad.
