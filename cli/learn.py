@@ -330,14 +330,12 @@ def train_compare_cmd(
     """Fine-tuning remedies against each other from the same IQL start, on the selection
     references: each arm its own resumable run folder; a JSON and Markdown table, with each
     kept model's figures on held-out references (reported, not used to choose)."""
-    from grasp_twin.learning.finetune import ArmSettings, arm_overrides, compare, markdown, parse_arms
+    from grasp_twin.learning.finetune import ArmSettings, arm_overrides, check_heldout, compare, markdown, parse_arms
     from grasp_twin.learning.online import TD3Settings
     from grasp_twin.learning.offline import load_checkpoint
     from grasp_twin.learning.runs import RunError
     from grasp_twin.learning.sb3 import check_implemented
     from grasp_twin.model.settings import parse_value
-
-    from grasp_twin.learning.online import SELECTION_SEEDS
     from grasp_twin.oracle.evaluate import parse_seeds
 
     try:
@@ -346,10 +344,9 @@ def train_compare_cmd(
         _fail(str(exc), "--arms")
     try:
         heldout_seeds = [] if heldout == "none" else parse_seeds(heldout)
+        check_heldout(heldout_seeds)
     except ValueError as exc:
         _fail(str(exc), "--heldout")
-    if clash := sorted(set(heldout_seeds) & set(SELECTION_SEEDS)):
-        _fail(f"held-out references {clash} are selection references (seeds {list(SELECTION_SEEDS)})", "--heldout")
     td3_pairs = [p for p in settings or [] if "." not in p.partition("=")[0]]
     arm_pairs: dict[str, Any] = {}
     for pair in settings or []:

@@ -133,12 +133,14 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
     """
     import json
 
+    from grasp_twin.model.params import GraspParams
     from grasp_twin.oracle.evaluate import evaluate, parse_seeds
     from grasp_twin.oracle.registry import ControllerSpec
 
     from .collect import code_version
     from .datasets import dataset_description, load_episodes_of
     from .offline import to_mdp_arrays
+    from .online import rollout_policy
     from .runs import load_run
 
     seeds = parse_seeds(eval_seeds)
@@ -159,10 +161,6 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
     card = export_policy(run.algo, out, obs[np.sort(idx)], card)
     ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers,
                   progress=progress)
-    from grasp_twin.model.params import GraspParams
-
-    from .online import rollout_policy
-
     # the env's return on the same references, in the data's env (its observation, sensors and plants;
     # GraspForce-v1's reward, its terminal penalty included)
     settings = env_settings(env["env_config"])

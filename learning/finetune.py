@@ -574,6 +574,12 @@ def _row(res: dict[str, Any]) -> dict[str, Any]:
             "updates_per_s": res["updates_per_s"], "wall_s": res["wall_s"]}
 
 
+def check_heldout(seeds: Sequence[int]) -> None:
+    """Held-out references must not be selection references (``ValueError`` naming them)."""
+    if overlap := sorted(set(seeds) & set(SELECTION_SEEDS)):
+        raise ValueError(f"held-out references {overlap} are selection references (seeds {list(SELECTION_SEEDS)})")
+
+
 def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settings, arms: dict[str, ArmSettings],
             out: Path, dataset_id: str | None = None, init: dict[str, Any] | None = None, n_steps: int = 1,
             progress: Callable[[str, int], None] | None = None, heldout_seeds: Sequence[int] = (),
@@ -588,6 +594,7 @@ def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settin
     ``heldout_steps`` steps: the figures to report, never used to choose (``row["heldout"]``)."""
     from grasp_twin.model.atomic import write_json_atomic, write_text_atomic
 
+    check_heldout(heldout_seeds)  # before any training
     start = iql_loader()
     p = GraspParams()
     base = _evaluation(start.predict, p, settings.eval_steps, 0)
@@ -605,9 +612,6 @@ def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settin
                                                         "evals": res["evals"]})
         rows[name] = row
     if heldout_seeds:
-        overlap = sorted(set(heldout_seeds) & set(SELECTION_SEEDS))
-        if overlap:
-            raise ValueError(f"held-out references {overlap} are selection references")
         rows["baseline"]["heldout"] = _evaluation(start.predict, p, heldout_steps, 0, heldout_seeds)
         for name in arms:
             best, _ = load_learner(out / name / "best.pt")
