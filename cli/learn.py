@@ -152,6 +152,22 @@ def _iql_start(init: Path, folder: Path):
     return iql, eps, ident
 
 
+def _task_env(iql, ident: dict[str, Any]):
+    """The env an online stage from ``iql`` acts in: its dataset's, with the run's window (learning.taskenv);
+    the paper's for a dataset that records no env (collected before datasets described theirs)."""
+    from grasp_twin.learning.datasets import DatasetError, dataset_description
+    from grasp_twin.learning.taskenv import TaskEnv
+
+    history = int(iql.record["settings"].get("history", 0))
+    try:
+        description = dataset_description(ident["id"])
+    except DatasetError as exc:
+        if history:
+            _fail(f"{exc}; a windowed run's online stage needs its data's env", "--init (its dataset)")
+        return TaskEnv.paper()
+    return TaskEnv.of_dataset(description, history)
+
+
 def _writable(folder: Path, option: str) -> None:
     """An output folder that can be written, or a refusal before the work starts."""
     if folder.exists() and not folder.is_dir():
@@ -255,7 +271,7 @@ def study_scaling_cmd(
         res = run_study(spec, folder, workers, data=data,
                         on_cell=None if as_json else shown)
     except StudyError as exc:
-        _fail(str(exc), {"episodes": "--episodes", "eval_seeds": "--eval-seeds"}.get(exc.about, "--out"))
+        _fail(str(exc), {"episodes": "--episodes", "eval_seeds": "--eval-seeds", "iql": "--set"}.get(exc.about, "--out"))
     files = write_scaling_report(res, folder)
     if as_json:
         _emit_json(res)
@@ -332,7 +348,7 @@ def train_compare_cmd(
     kept model's figures on held-out references (reported, not used to choose)."""
     from grasp_twin.learning.finetune import ArmSettings, arm_overrides, check_heldout, compare, markdown, parse_arms
     from grasp_twin.learning.online import TD3Settings
-    from grasp_twin.learning.offline import load_checkpoint
+    from grasp_twin.learning.offline import load_checkpoint, windowed_episodes
     from grasp_twin.learning.runs import RunError
     from grasp_twin.learning.sb3 import check_implemented
     from grasp_twin.model.settings import parse_value
@@ -365,6 +381,8 @@ def train_compare_cmd(
         _fail(str(exc), "--set")
     folder = out or Path("runs/compare") / init.name
     iql, eps, ident = _iql_start(init, folder)
+    task_env = _task_env(iql, ident)
+    eps = windowed_episodes(eps, task_env.history)
     bar, task = _bar(s.steps * len(chosen), "fine-tuning arms, env steps")
     done: dict[str, int] = {}
 
@@ -377,7 +395,7 @@ def train_compare_cmd(
             table = compare(lambda: load_checkpoint(init / "checkpoint.pt", restore_rng=False)[0], eps, s, chosen,
                             folder, dataset_id=ident["id"], n_steps=iql.record["settings"].get("n_steps", 1),
                             init={"iql_run": str(init.resolve()), "iql_record": iql.record}, progress=progress,
-                            heldout_seeds=heldout_seeds, heldout_steps=heldout_steps)
+                            heldout_seeds=heldout_seeds, heldout_steps=heldout_steps, task=task_env)
     except RunError as exc:
         _fail(str(exc), "--out")
     if as_json:

@@ -391,15 +391,16 @@ def check_c_bounded(policy: CPolicy, torchscript, observations: np.ndarray) -> d
 
 
 def write_c_export(module, out: Path, observations: np.ndarray, variant: str = "full",
-                   note: str = "") -> dict[str, float | int]:
+                   note: str = "", history: int = 0) -> dict[str, float | int]:
     """Generate, compile and check the C export of ``module`` (the loaded TorchScript actor)
     against it on ``observations`` plus :func:`check_observations`; then write
     ``policy.c`` and ``policy.h`` into ``out`` (atomically; nothing is written if the check
-    fails). Returns the check's figures for the card's ``export_check``."""
-    from grasp_twin.model.env import observation_labels
+    fails). ``history``: the inputs are a window of that many slots (their names in the header).
+    Returns the check's figures for the card's ``export_check``."""
+    from grasp_twin.model.history import input_labels
 
     net = actor_net(module)
-    source, header = c_sources(net, observation_labels(variant), note)  # type: ignore[arg-type]
+    source, header = c_sources(net, input_labels(variant, history), note)
     obs = np.concatenate([np.asarray(observations, np.float32).reshape(-1, net.observations),
                           check_observations(net)])
     check = check_c_bounded(build_library(source, header), module, obs)
@@ -432,7 +433,8 @@ def export_c(folder: str | Path, for_commit: bool = False) -> dict:
     card = policy.card
     try:
         checks = write_c_export(policy.net, folder, np.empty((0, policy.observations), np.float32),
-                                card.get("observation", "full"), note=str(card.get("stage", "")))
+                                card.get("observation", "full"), note=str(card.get("stage", "")),
+                                history=int(card.get("history", 0)))
     except CExportError as exc:
         raise PolicyError(f"{folder / 'policy.pt'}: {exc}") from None
     card = card | {"files": card.get("files", {}) | {"c_source": C_NAME, "c_header": H_NAME},

@@ -21,8 +21,10 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.atomic import atomic_path, write_json_atomic
+from grasp_twin.model.history import input_labels
 
 from .cexport import C_NAME, H_NAME, write_c_export
+from .taskenv import TaskEnv, env_settings  # noqa: F401 (env_settings: re-exported, its old home)
 
 
 def _actor_module(algo):
@@ -84,27 +86,15 @@ def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any
         n = parameter_count(loaded)
         # last: the C files are checked against the TorchScript file just written, and written
         # only if that check passes; a failure leaves the old policy.pt and policy.onnx in place
-        checks |= write_c_export(loaded, out, obs, card.get("observation", "full"), note=str(card.get("stage", "")))
+        checks |= write_c_export(loaded, out, obs, card.get("observation", "full"), note=str(card.get("stage", "")),
+                                 history=int(card.get("history", 0)))
     card = card | {"parameters": n, "fp32_bytes": 4 * n, "observation_size": int(obs.shape[1]),
+                   "inputs": [list(lab) for lab in input_labels(card.get("observation", "full"),
+                                                                 int(card.get("history", 0)))],
                    "export_check": checks, "files": {"torchscript": "policy.pt", "onnx": "policy.onnx",
                                                      "c_source": C_NAME, "c_header": H_NAME}}
     write_json_atomic(out / "card.json", card, default=str)
     return card
-
-
-def env_settings(config: dict[str, Any]) -> dict[str, Any]:
-    """``GraspForceEnv`` settings from a dataset's recorded ``env_config`` (JSON: the sensors as a
-    dict), less ``max_steps``, which an evaluation sets."""
-    from dataclasses import fields
-
-    from grasp_twin.model.env import EnvConfig
-    from grasp_twin.model.sensors import SensorSpec
-
-    known = {f.name for f in fields(EnvConfig)} - {"max_steps"}
-    out = {k: v for k, v in config.items() if k in known}
-    if isinstance(out.get("sensors"), dict):
-        out["sensors"] = SensorSpec(**out["sensors"])
-    return out
 
 
 def best_record(run) -> dict[str, Any]:
@@ -122,6 +112,16 @@ def best_record(run) -> dict[str, Any]:
             "selection_grasps_lost": ev.get("grasps_lost"), "selection_seeds": list(SELECTION_SEEDS)}
 
 
+def summarise_episodes(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean and worst of each episode's errors (:func:`model.metrics.episode_metrics` rows) and survival."""
+    out: dict[str, Any] = {}
+    for key in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct"):
+        vals = [r[key] for r in rows if r.get(key) is not None]
+        out[key] = {"mean": float(np.mean(vals)), "worst": float(np.max(vals))} if vals else {"mean": None, "worst": None}
+    out["survived"] = {"count": int(sum(bool(r["survived"]) for r in rows)), "of": len(rows)}
+    return out
+
+
 def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:1020", eval_steps: int = 3000,
                      workers: int | None = None, progress=None) -> dict[str, Any]:
     """Export a run's policy (a TD3 run's best model, an IQL run's checkpoint) into ``out``,
@@ -133,14 +133,12 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
     """
     import json
 
-    from grasp_twin.model.params import GraspParams
     from grasp_twin.oracle.evaluate import evaluate, parse_seeds
     from grasp_twin.oracle.registry import ControllerSpec
 
     from .collect import code_version
     from .datasets import dataset_description, load_episodes_of
-    from .offline import to_mdp_arrays
-    from .online import rollout_policy
+    from .offline import to_mdp_arrays, windowed_episodes
     from .runs import load_run
 
     seeds = parse_seeds(eval_seeds)
@@ -148,7 +146,10 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
     episodes, dataset = load_episodes_of(run.dataset["id"]) if run.dataset.get("id") else (None, None)
     if episodes is None:
         raise ValueError(f"{run.folder}: the run names no dataset to check the export on")
-    obs = to_mdp_arrays(episodes)["observations"]
+    history = int(run.record.get("settings", {}).get("history", 0))  # an IQL run's window, kept by fine-tuning
+    if run.kind != "iql":
+        history = int(run.record.get("init", {}).get("iql_record", {}).get("settings", {}).get("history", 0))
+    obs = to_mdp_arrays(windowed_episodes(episodes, history))["observations"]
     idx = np.random.default_rng(0).choice(len(obs), size=min(1024, len(obs)), replace=False)
     result = run.folder / "result.json"
     env = dataset_description(run.dataset["id"])  # the env the data and the policy's inputs come from
@@ -157,17 +158,16 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
             "result": json.loads(result.read_text()) if result.exists() else None, "commit": code_version(),
             "env": {"id": env.get("env_id"), "config": env["env_config"]},
             "observation": env["env_config"].get("observation", "full"),
-            "action": "volts [V_1, V_2], saturated at ±V_max"}
+            "action": "volts [V_1, V_2], saturated at ±V_max"} | ({"history": history} if history else {})
     card = export_policy(run.algo, out, obs[np.sort(idx)], card)
     ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers,
                   progress=progress)
     # the env's return on the same references, in the data's env (its observation, sensors and plants;
     # GraspForce-v1's reward, its terminal penalty included)
-    settings = env_settings(env["env_config"])
-    plant = None if settings.get("plant_spread") is not None else (
-        GraspParams(**env["params"]) if "params" in env else GraspParams())
-    ret = rollout_policy(run.algo.predict, plant, seeds, eval_steps, **settings)
+    ret = TaskEnv.of_dataset(env, history).rollout(run.algo.predict, seeds, eval_steps)
     card["evaluation"] = {"seeds": eval_seeds, "steps": eval_steps, "table": ev["table"],
-                          "mean_return": ret["mean_return"], "env": env.get("env_id")}
+                          "table_setting": "the harness: the paper plant, ideal sensors",
+                          "mean_return": ret["mean_return"], "env": env.get("env_id"),
+                          "env_metrics": summarise_episodes(ret["episodes"])}
     write_json_atomic(out / "card.json", card, default=str)
     return card

@@ -58,14 +58,14 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.env import GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError, setting, validate
 
 from .offline import _set_rng_state, dataset_record, quiet_d3rlpy
-from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, TD3Settings, _better, _save_td3, make_td3, rollout_policy
+from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, TD3Settings, _better, _save_td3, make_td3
 from .runs import check_record, load_learner, save_learner, set_generator_state
+from .taskenv import TaskEnv
 
 METHODS = ("td3", "iql")
 
@@ -265,9 +265,9 @@ class _Learner:
     predict: Callable[[np.ndarray], np.ndarray]  # greedy, raw observations (batch) -> volts
 
 
-def _evaluation(predict, params: GraspParams, steps: int, at: int,
+def _evaluation(predict, task: TaskEnv, steps: int, at: int,
                 seeds: Sequence[int] = SELECTION_SEEDS) -> dict[str, Any]:
-    ev = rollout_policy(predict, params, seeds, steps)
+    ev = task.rollout(predict, seeds, steps)
     rows = ev["episodes"]
     angles = [r["angle_err_pct"] for r in rows if r["angle_err_pct"] is not None]
     return {"step": at, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"],
@@ -277,10 +277,10 @@ def _evaluation(predict, params: GraspParams, steps: int, at: int,
             "grasps_lost": int(sum(not r["survived"] for r in rows))}
 
 
-def _run_loop(learner: _Learner, env, params: GraspParams, settings: TD3Settings, arm: ArmSettings,
+def _run_loop(learner: _Learner, env, task: TaskEnv, settings: TD3Settings, arm: ArmSettings,
               state: dict[str, Any], stop_after_episodes: int | None, progress) -> dict[str, Any]:
     def evaluate() -> None:
-        ev = _evaluation(learner.predict, params, settings.eval_steps, state["step"])
+        ev = _evaluation(learner.predict, task, settings.eval_steps, state["step"])
         state["evals"].append(ev)
         if state["best"] is None or _better(ev, state["best"]):  # the guard: see _better
             state["best"] = ev
@@ -328,18 +328,22 @@ def _new_state() -> dict[str, Any]:
     return {"step": 0, "episode": 0, "evals": [], "best": None, "updates": 0, "update_s": 0.0, "wall_s": 0.0}
 
 
-def _record(settings: TD3Settings, arm: ArmSettings, p: GraspParams, episodes, dataset_id, init, **extra):
+def _record(settings: TD3Settings, arm: ArmSettings, task: TaskEnv, episodes, dataset_id, init, **extra):
+    env = task.record()  # only where it is not the paper task: older runs' records stay as they were
     return {"kind": "td3" if arm.method == "td3" else "iql-online", **extra, "arm": asdict(arm),
-            "settings": asdict(settings), "params": p.to_dict(), "dataset": dataset_record(episodes, dataset_id),
+            "settings": asdict(settings), "params": task.params.to_dict() if task.params is not None else None,
+            **({"env": env} if env is not None else {}), "dataset": dataset_record(episodes, dataset_id),
             "init": init}
 
 
 def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, arm: ArmSettings,
                   out: Path, params: GraspParams | None = None, stop_after_episodes: int | None = None,
                   progress: Callable[[int], None] | None = None, dataset_id: str | None = None,
-                  init: dict[str, Any] | None = None) -> dict[str, Any]:
+                  init: dict[str, Any] | None = None, task: TaskEnv | None = None) -> dict[str, Any]:
     """A TD3 arm on stable-baselines3 into ``out`` (resuming from ``out/checkpoint.pt``);
-    files as :func:`learning.sb3.train_sb3`'s, ``run.json`` with the arm. ``"algo"``: the SB3 model."""
+    files as :func:`learning.sb3.train_sb3`'s, ``run.json`` with the arm. ``"algo"``: the SB3 model.
+    ``task``: the env (default: the paper's on ``params``); the offline episodes' observations must
+    be its (windowed where it has a history)."""
     import torch
 
     from .sb3 import (ScaledEnv, _load, _save, check_implemented, fill_offline, make_sb3_td3, sb3_predict,
@@ -350,8 +354,8 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     check_implemented(settings)
     quiet_d3rlpy()
     torch.set_num_threads(1)
-    p = params if params is not None else GraspParams()
-    base = GraspForceEnv(p, max_steps=settings.episode_steps)
+    task = task if task is not None else TaskEnv.paper(params)
+    base = task.make(settings.episode_steps)
     env = ScaledEnv(base, iql.observation_scaler, iql.action_scaler)
     n_offline = int(sum(len(e["actions"]) for e in offline_episodes)) if arm.keep_offline else 0
     model = make_sb3_td3(iql, settings, env, buffer_size=n_offline + settings.steps + 1)  # + 1: never wraps
@@ -363,7 +367,7 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
         transfer_check = transfer_check | {"critics": "fresh, LayerNorm (not transferred)"}
     best_learner = make_td3(iql, settings, base, critic_layer_norm=arm.layer_norm)
     ckpt = out / "checkpoint.pt"
-    check_record(out, _record(settings, arm, p, offline_episodes, dataset_id, init, library="sb3"),
+    check_record(out, _record(settings, arm, task, offline_episodes, dataset_id, init, library="sb3"),
                  resuming=ckpt.exists())
     if arm.keep_offline:
         fill_offline(model.replay_buffer, offline_episodes, env)
@@ -396,7 +400,7 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
 
     learner = _Learner(act, record_step, update, save_best, lambda st: _save(model, n_offline, ckpt, st, rng),
                        sb3_predict(model, env))
-    res = _run_loop(learner, env, p, settings, arm, state, stop_after_episodes, progress)
+    res = _run_loop(learner, env, task, settings, arm, state, stop_after_episodes, progress)
     return res | {"library": "sb3", "transfer": transfer_check, "algo": model}
 
 
@@ -461,7 +465,8 @@ class FlatReplay:
 def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, arm: ArmSettings,
                   out: Path, params: GraspParams | None = None, stop_after_episodes: int | None = None,
                   progress: Callable[[int], None] | None = None, dataset_id: str | None = None,
-                  init: dict[str, Any] | None = None, n_steps: int = 1) -> dict[str, Any]:
+                  init: dict[str, Any] | None = None, n_steps: int = 1, task: TaskEnv | None = None
+                  ) -> dict[str, Any]:
     """IQL online on the object ``iql`` itself (trained in place; a resume loads the
     checkpoint's modules into it), into ``out``. ``n_steps``: the IQL run's n-step targets,
     kept for the online transitions (d3rlpy's buffer and picker; one-step targets sample
@@ -477,11 +482,11 @@ def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
         raise ValueError(f"train_iql_arm runs the iql method, not {arm.method!r}")
     quiet_d3rlpy()
     torch.set_num_threads(1)
-    p = params if params is not None else GraspParams()
-    env = GraspForceEnv(p, max_steps=settings.episode_steps)
+    task = task if task is not None else TaskEnv.paper(params)
+    env = task.make(settings.episode_steps)
     ckpt = out / "checkpoint.pt"
     sampler = "numpy" if n_steps == 1 else "d3rlpy"
-    check_record(out, _record(settings, arm, p, offline_episodes, dataset_id, init, library="d3rlpy",
+    check_record(out, _record(settings, arm, task, offline_episodes, dataset_id, init, library="d3rlpy",
                               n_steps=n_steps, sampler=sampler), resuming=ckpt.exists())
     d3rlpy.seed(settings.seed)
     rng = np.random.default_rng(settings.seed)
@@ -538,7 +543,7 @@ def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     learner = _Learner(act, record_step, update,
                        lambda ev: save_learner(iql, out / "best.pt", evaluation=ev, library="d3rlpy"),
                        save_checkpoint, iql.predict)
-    res = _run_loop(learner, env, p, settings, arm, state, stop_after_episodes, progress)
+    res = _run_loop(learner, env, task, settings, arm, state, stop_after_episodes, progress)
     return res | {"library": "d3rlpy", "sampler": sampler, "algo": iql}
 
 
@@ -583,7 +588,7 @@ def check_heldout(seeds: Sequence[int]) -> None:
 def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settings, arms: dict[str, ArmSettings],
             out: Path, dataset_id: str | None = None, init: dict[str, Any] | None = None, n_steps: int = 1,
             progress: Callable[[str, int], None] | None = None, heldout_seeds: Sequence[int] = (),
-            heldout_steps: int = 3000) -> dict[str, Any]:
+            heldout_steps: int = 3000, task: TaskEnv | None = None) -> dict[str, Any]:
     """Each arm from the same IQL start (``iql_loader()`` gives a fresh copy per arm: the
     IQL arm trains its copy in place) into ``out/ARM`` (resumable), then the table: the
     IQL start's figures on the selection references (``baseline``) and each arm's best
@@ -591,13 +596,14 @@ def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settin
 
     With ``heldout_seeds``, the start and each arm's kept model (``out/ARM/best.pt``, chosen
     on the selection references alone) then run once on those references for
-    ``heldout_steps`` steps: the figures to report, never used to choose (``row["heldout"]``)."""
+    ``heldout_steps`` steps: the figures to report, never used to choose (``row["heldout"]``).
+    ``task``: the env of every arm, its selection and held-out runs (default: the paper's)."""
     from grasp_twin.model.atomic import write_json_atomic, write_text_atomic
 
     check_heldout(heldout_seeds)  # before any training
     start = iql_loader()
-    p = GraspParams()
-    base = _evaluation(start.predict, p, settings.eval_steps, 0)
+    task = task if task is not None else TaskEnv.paper()
+    base = _evaluation(start.predict, task, settings.eval_steps, 0)
     rows: dict[str, dict[str, Any]] = {"baseline": {
         "selection_return": base["mean_return"], "angle_err_pct": base["angle_err_pct"],
         "force_err_mean_pct": base["force_err_mean_pct"], "force_err_max_N": base["force_err_max_N"],
@@ -605,21 +611,23 @@ def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settin
         "updates_per_s": None, "wall_s": None}}
     for name, arm in arms.items():
         res = train_arm(iql_loader(), offline_episodes, settings, arm, out / name, dataset_id=dataset_id, init=init,
-                        n_steps=n_steps, progress=(lambda n, name=name: progress(name, n)) if progress else None)
+                        n_steps=n_steps, progress=(lambda n, name=name: progress(name, n)) if progress else None,
+                        task=task)
         res.pop("algo")
         row = _row(res)
         write_json_atomic(out / name / "summary.json", {"arm": name, "settings": asdict(arm), **row,
                                                         "evals": res["evals"]})
         rows[name] = row
     if heldout_seeds:
-        rows["baseline"]["heldout"] = _evaluation(start.predict, p, heldout_steps, 0, heldout_seeds)
+        rows["baseline"]["heldout"] = _evaluation(start.predict, task, heldout_steps, 0, heldout_seeds)
         for name in arms:
             best, _ = load_learner(out / name / "best.pt")
-            rows[name]["heldout"] = _evaluation(best.predict, p, heldout_steps, rows[name]["best_step"], heldout_seeds)
+            rows[name]["heldout"] = _evaluation(best.predict, task, heldout_steps, rows[name]["best_step"],
+                                                heldout_seeds)
     table = {"steps": settings.steps, "batch_size": settings.batch_size, "eval_steps": settings.eval_steps,
              "selection_seeds": list(SELECTION_SEEDS), "heldout_seeds": list(heldout_seeds),
              "heldout_steps": heldout_steps if heldout_seeds else None,
-             "arms": {n: asdict(a) for n, a in arms.items()}, "rows": rows}
+             "arms": {n: asdict(a) for n, a in arms.items()}, "env": task.record(), "rows": rows}
     write_json_atomic(out / "compare.json", table)
     write_text_atomic(out / "compare.md", markdown(table))
     return table

@@ -82,6 +82,10 @@ class IQLSettings:
     """Transitions summed into one critic target, the n of n-step returns [transitions of 1 ms]."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layers of actor and critics: ≈ 70k actor parameters, as the paper's 71k."""
+    history: int = setting(0, "agent steps", min=0, min_inclusive=True, max=1000)
+    """0: the policy sees the env's observation; k ≥ 1: the window of the last k (observation,
+    previous action) pairs, oldest first (:class:`model.history.HistoryObservation`), built
+    from each recorded episode by :func:`windowed_episodes` [agent steps]."""
     checkpoint_every: int = setting(5000, "updates", min=1, min_inclusive=True)
     """Updates between checkpoints [–]."""
     seed: int = setting(0, "–", min=0, min_inclusive=True)
@@ -109,6 +113,16 @@ def episodes_from_minari(dataset) -> list[dict[str, np.ndarray]]:
                     "actions": np.asarray(ep.actions, np.float32), "rewards": np.asarray(ep.rewards, np.float32),
                     "terminations": np.asarray(ep.terminations, bool), "truncations": np.asarray(ep.truncations, bool)})
     return out
+
+
+def windowed_episodes(episodes: list[dict[str, np.ndarray]], history: int) -> list[dict[str, np.ndarray]]:
+    """The episodes with each observation replaced by the window :class:`model.history.HistoryObservation`
+    gives at that step (:func:`model.history.windowed_episode`); ``history`` 0 returns them unchanged."""
+    from grasp_twin.model.history import windowed_episode
+
+    if not history:
+        return episodes
+    return [ep | {"observations": windowed_episode(ep["observations"], ep["actions"], history)} for ep in episodes]
 
 
 def to_mdp_arrays(episodes: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -211,6 +225,15 @@ def load_checkpoint(path: Path, restore_rng: bool = True) -> tuple[Any, int, dic
     return algo, payload["step"], payload["extra"]
 
 
+def settings_record(settings: IQLSettings) -> dict[str, Any]:
+    """The settings as ``run.json`` keeps them; ``history`` only when set, so that the records of
+    runs made before it existed still match (and resume)."""
+    record = asdict(settings)
+    if not record["history"]:
+        record.pop("history")
+    return record
+
+
 def dataset_record(episodes: list[dict[str, np.ndarray]], dataset_id: str | None) -> dict[str, Any]:
     """The identity of a dataset as run records keep it (see :func:`learning.datasets.load_episodes_of`)."""
     return {"id": dataset_id, "episodes": len(episodes), "transitions": int(sum(len(e["actions"]) for e in episodes)),
@@ -230,11 +253,12 @@ def train_iql(episodes: list[dict[str, np.ndarray]], settings: IQLSettings, out:
     import torch
 
     quiet_d3rlpy()
-    arrays = to_mdp_arrays(episodes)
+    inputs = windowed_episodes(episodes, settings.history)
+    arrays = to_mdp_arrays(inputs)
     mdp = make_mdp(arrays, settings.n_steps, settings.gamma)
-    check_alignment(episodes, mdp)
+    check_alignment(inputs, mdp)
     ckpt = out / "checkpoint.pt"
-    record = {"kind": "iql", "settings": asdict(settings), "v_max": v_max,
+    record = {"kind": "iql", "settings": settings_record(settings), "v_max": v_max,
               "dataset": dataset_record(episodes, dataset_id)}
     check_record(out, record, resuming=ckpt.exists())
     d3rlpy.seed(settings.seed)

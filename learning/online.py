@@ -127,30 +127,33 @@ def verify_transfer(iql, td3, observations: np.ndarray) -> dict[str, float]:
 
 
 def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspParams | None, seeds: Sequence[int],
-                   steps: int, **env_settings: Any) -> dict[str, Any]:
+                   steps: int, history: int = 0, **env_settings: Any) -> dict[str, Any]:
     """Greedy episodes on the given references: mean return and the design page's metrics.
     ``env_settings`` are the env's (``EnvConfig`` fields, e.g. the data's observation and
-    sensors); ``params`` None with ``plant_spread`` draws each episode's plant from its seed."""
+    sensors); ``params`` None with ``plant_spread`` draws each episode's plant from its seed;
+    ``history`` k ≥ 1 gives the policy the window of :class:`model.history.HistoryObservation`."""
+    from grasp_twin.model.history import HistoryObservation
     from grasp_twin.model.metrics import episode_metrics
 
     returns, rows = [], []
     # a lost grasp ends an episode early, and a shorter episode has a smaller (negative) return:
     # "survived" travels with the return so that selection can rule such a policy out
     for s in seeds:
-        env = GraspForceEnv(params, **(env_settings | {"max_steps": steps}))
+        base = GraspForceEnv(params, **(env_settings | {"max_steps": steps}))
+        env = HistoryObservation(base, history) if history else base
         obs, _ = env.reset(seed=s, options={"reference": reference_from_seed(s)})
         F, th, ref, ret, alive = [], [], [], 0.0, True
         for _ in range(steps):
             obs, r, term, trunc, info = env.step(predict(obs[None])[0])
             ret += r
             F.append(info["F_g"])
-            th.append(env.x[env.sim.model.index("theta_g")])  # the truth, for the metrics
+            th.append(base.x[base.sim.model.index("theta_g")])  # the truth, for the metrics
             ref.append(info["theta_ref"])
             if term or trunc:
                 alive = not term
                 break
         returns.append(ret)
-        rows.append(episode_metrics(F, th, ref, env.plant_params.F_ref, alive).to_dict())
+        rows.append(episode_metrics(F, th, ref, base.plant_params.F_ref, alive).to_dict())
     return {"mean_return": float(np.mean(returns)), "all_survived": all(r["survived"] for r in rows),
             "episodes": rows}
 

@@ -8,9 +8,17 @@ with the repository, used when ``--controller policy`` has no path.
 
 :func:`load_policy` checks a policy before anything runs: the file is TorchScript, the
 card (``card.json``, optional) is JSON, and the network matches the card: its input size
-is the observation variant's, its parameter count (counted on the loaded network) the
+is the observation variant's (or, with a ``history`` of k, the window's: k·(observations + 2)),
+its parameter count (counted on the loaded network) the
 card's, and it maps one observation to two finite voltages. ``PolicySettings`` runs the
 check when it is built, so ``--controller policy:PATH`` is refused before an episode starts.
+
+A windowed policy (card ``history`` k ≥ 1, trained on :class:`model.history.HistoryObservation`'s
+windows) reads what the env gave it: the sensors' measurement, not the estimate. Its controller
+declares ``wants_measurement``, builds the observation from the measurement y_k with
+:func:`model.env.observe` and keeps the window with :class:`model.history.Window`: each slot the
+observation and the voltage that led to it, saturated at ±V_max as the env's action space clips
+it; at reset every slot holds the first observation and 0 V, as the wrapper's.
 """
 
 from __future__ import annotations
@@ -24,10 +32,11 @@ from typing import Any, get_args
 import numpy as np
 
 from grasp_twin.model.env import ObservationVariant, observation_labels, observation_mask, observe
+from grasp_twin.model.history import Window
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
-from grasp_twin.model.sensors import IdealSensors
-from grasp_twin.oracle.harness import check_state
+from grasp_twin.model.sensors import IdealSensors, Measurement
+from grasp_twin.oracle.harness import NotReset, check_state
 from grasp_twin.model.settings import validate
 
 SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-td3"
@@ -99,11 +108,16 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     if variant not in get_args(ObservationVariant):
         raise PolicyError(f"{card_file}: unknown observation variant {variant!r}; "
                           f"known: {', '.join(get_args(ObservationVariant))}")
-    expected = int(observation_mask(variant).sum())
+    history = card.get("history", 0)
+    if isinstance(history, bool) or not isinstance(history, int) or history < 0:
+        raise PolicyError(f"{card_file}: history must be a window length ≥ 0 [agent steps], got {history!r}")
+    n_slot = int(observation_mask(variant).sum())
+    expected = n_slot * (history or 1) + 2 * history
     n_obs = int(net.mean.shape[0]) if hasattr(net, "mean") else None
     if n_obs != expected:
-        raise PolicyError(f"{pt} takes {n_obs} observations, but the card's variant {variant!r} has {expected} "
-                          f"({', '.join(n for n, _ in observation_labels(variant))})")
+        window = f" in a window of {history} (each + 2 voltages)" if history else ""
+        raise PolicyError(f"{pt} takes {n_obs} observations, but the card's variant {variant!r} has {n_slot}"
+                          f"{window}: {expected} ({', '.join(n for n, _ in observation_labels(variant))})")
     if "observation_size" in card and card["observation_size"] != n_obs:
         raise PolicyError(f"{card_file} gives {card['observation_size']} observations, the network in {pt} "
                           f"takes {n_obs}")
@@ -141,6 +155,8 @@ class PolicySettings:
 
 class PolicyController:
     name = "policy"
+    wants_measurement = False
+    """True (set per instance) for a windowed policy: it reads the sensors' measurement (module docstring)."""
 
     def __init__(self, params: GraspParams, settings: PolicySettings | None = None) -> None:
         import torch
@@ -152,6 +168,12 @@ class PolicyController:
         self._net = policy.net
         self._torch = torch
         self._mask = observation_mask(self.card.get("observation", "full"))
+        self.history = int(self.card.get("history", 0))
+        """Window length k of a windowed policy [agent steps]; 0: it reads the estimate."""
+        self.wants_measurement = self.history > 0
+        self._window = Window(self.history, int(self._mask.sum()), 2) if self.history else None
+        self._u = np.zeros(2)  # the latest voltage, saturated: the next slot's action entry
+        self._started = False
         self.reference: Reference | None = None
         self._sensors: IdealSensors | None = None
 
@@ -162,13 +184,26 @@ class PolicyController:
             self._sensors = IdealSensors(GraspModel(self.params))
         check_state(self.name, x0)
         self.reference = reference
+        self._u = np.zeros(2)
+        self._started = False
 
-    def act(self, x: np.ndarray, k: int) -> np.ndarray:
+    def act(self, x: np.ndarray, k: int, y: Measurement | None = None) -> np.ndarray:
         if self.reference is None or self._sensors is None:
-            raise RuntimeError(f"controller {self.name!r}: call reset(reference, x0) before act(x, k)")
-        obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask)
+            raise NotReset(self.name)
+        if self._window is None:
+            obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask)
+        else:
+            if not isinstance(y, Measurement):
+                raise TypeError(f"controller {self.name!r} (a window of {self.history}) reads the measurement: call "
+                                f"act(x, k, y) with the sensors' Measurement y, got {type(y).__name__}")
+            o, _ = observe(y, k, self.reference, self.params.F_ref, self._mask)
+            obs = self._window.push(o, self._u) if self._started else self._window.reset(o)
+            self._started = True
         with self._torch.no_grad():
-            return self._net(self._torch.from_numpy(obs[None])).numpy()[0].astype(float)
+            u = self._net(self._torch.from_numpy(obs[None])).numpy()[0].astype(float)
+        vmax = self.params.V_max
+        self._u = np.clip(u, -vmax, vmax)
+        return u
 
     def observation_jacobian(self) -> tuple[np.ndarray, list[str]]:
         """∂obs/∂x̂, shape (n_obs, n_states), and the entries' names, by the observation's definition
@@ -202,3 +237,72 @@ class PolicyController:
         J = network_jacobian(self._net64, obs)
         O, _ = self.observation_jacobian()
         return np.asarray(J, dtype=float) @ O
+
+    # --- a windowed policy's linear law (oracle.stability) ----------------------------------
+    def _window_at(self, o: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.tile(np.concatenate([np.asarray(o, np.float64), np.asarray(u, np.float64)]), self.history)
+
+    def _obs_of(self, theta: float, channels: tuple[str, ...]):
+        from grasp_twin.oracle.stability import constant_reference
+
+        ref = constant_reference(theta)
+        return lambda y: observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, self.params.F_ref,
+                                 self._mask)[0].astype(np.float64)
+
+    @property
+    def rest_output(self):
+        """For a windowed policy, :meth:`_rest_output` (``oracle.stability.rest_point`` finds its rest
+        with it); None for a memoryless one, whose rest is found through act()."""
+        return self._rest_output if self._window is not None else None
+
+    @property
+    def linear_law(self):
+        """For a windowed policy, :meth:`_window_law` (``oracle.stability.controller_law``); None for a
+        memoryless one, whose law is :meth:`jacobian`."""
+        return self._window_law if self._window is not None else None
+
+    def _rest_output(self, theta: float, y: np.ndarray, u: np.ndarray, channels: tuple[str, ...]) -> np.ndarray:
+        """The voltages of a windowed policy whose every slot holds (o(y), u) with the reference held
+        at θ [rad]: at a rest of its loop they equal u."""
+        if getattr(self, "_net64", None) is None:
+            self._net64 = float64_copy(self._net)
+        w = self._window_at(self._obs_of(theta, channels)(y), u)
+        with self._torch.no_grad():
+            return self._net64(self._torch.from_numpy(w[None])).numpy()[0]
+
+    def _window_law(self, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray,
+                    channels: tuple[str, ...]):
+        """A windowed policy's linear law at a rest (every slot (o_op, u_op)): its state is the
+        window's past, z = [o_{t−k+1}, …, o_{t−1}, a_{t−k}, …, a_{t−1}], and with J = ∂π/∂w
+        split by slot (J_o,i, J_a,i; oldest first; autograd, float64) and O_y = ∂o/∂y,
+
+            u_t = Σ_{i<k−1} J_o,i·o_{t−k+1+i} + Σ_{i<k} J_a,i·a_{t−k+i} + J_o,k−1·O_y·y_t,
+            z⁺ = shift(z) with o_t = O_y·y_t and a_t = u_t appended.
+
+        It reads the measurement only (D = 0 on x̂); unsaturated (the window keeps the saturated
+        voltage)."""
+        from grasp_twin.oracle.stability import Linear
+
+        obs_of = self._obs_of(theta, channels)
+        y_op = np.asarray(y_op, dtype=float)
+        O_y = np.column_stack([(obs_of(y_op + e) - obs_of(y_op - e)) / 2.0 for e in np.eye(len(y_op))])
+        if getattr(self, "_net64", None) is None:
+            self._net64 = float64_copy(self._net)
+        J = network_jacobian(self._net64, self._window_at(obs_of(y_op), u_op))
+        k, n_o, m = self.history, O_y.shape[0], 2
+        slot = n_o + m
+        Jo = [J[:, i * slot:i * slot + n_o] for i in range(k)]
+        Ja = [J[:, i * slot + n_o:(i + 1) * slot] for i in range(k)]
+        no, na = n_o * (k - 1), m * k  # states: the k − 1 older observations, then the k past voltages
+        C = np.hstack([*Jo[:-1], *Ja]) if k > 1 else np.hstack(Ja)
+        Dy = Jo[-1] @ O_y
+        A, By = np.zeros((no + na, no + na)), np.zeros((no + na, len(y_op)))
+        for i in range(k - 2):  # the observations move one slot older
+            A[i * n_o:(i + 1) * n_o, (i + 1) * n_o:(i + 2) * n_o] = np.eye(n_o)
+        if k > 1:
+            By[no - n_o:no] = O_y  # o_t enters the newest observation slot
+        for i in range(k - 1):  # the voltages move one slot older
+            A[no + i * m:no + (i + 1) * m, no + (i + 1) * m:no + (i + 2) * m] = np.eye(m)
+        A[no + na - m:] = C  # a_t = u_t
+        By[no + na - m:] = Dy
+        return Linear(A, np.zeros((no + na, len(x_op))), C, np.zeros((2, len(x_op))), Dy=Dy, By=By)

@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +49,8 @@ from grasp_twin.model.settings import validate
 from grasp_twin.oracle.evaluate import check_seeds
 
 from .datasets import DatasetBusy, DatasetError, collection_lock, describe_difference, load_minari
-from .offline import V_MAX_DEFAULT, IQLSettings, dataset_record, episodes_from_minari, load_checkpoint, save_checkpoint
+from .offline import (V_MAX_DEFAULT, IQLSettings, dataset_record, episodes_from_minari, load_checkpoint, save_checkpoint,
+                      settings_record)
 from .runs import RunError, check_record
 
 ERROR_KEYS = ("angle_err_pct", "force_err_mean_pct", "force_err_max_N")
@@ -58,7 +59,7 @@ ERROR_KEYS = ("angle_err_pct", "force_err_mean_pct", "force_err_max_N")
 
 class StudyError(ValueError):
     """A study that cannot run or resume as asked; the message says why, ``about`` which input
-    ("episodes", "updates", "eval_seeds" or "out")."""
+    ("episodes", "updates", "eval_seeds", "iql" or "out")."""
 
     def __init__(self, message: str, about: str = "out") -> None:
         super().__init__(message)
@@ -119,12 +120,15 @@ class ScalingSpec:
         object.__setattr__(self, "updates", tuple(int(v) for v in self.updates))
         object.__setattr__(self, "eval_seeds", tuple(int(v) for v in self.eval_seeds))
         object.__setattr__(self, "iql", replace(self.iql, updates=self.updates[-1]))
+        if self.iql.history:  # its cells evaluate through the harness on the env's own observation
+            raise StudyError(f"the scaling study trains without a history window; got iql.history = "
+                             f"{self.iql.history} [agent steps]", "iql")
 
     def identity(self) -> dict[str, Any]:
         """What a resumed study must share with the stored one (all but the episode grid)."""
         return json.loads(json.dumps({"dataset": self.dataset, "updates": list(self.updates),
                                       "eval_seeds": list(self.eval_seeds), "eval_steps": self.eval_steps,
-                                      "iql": asdict(self.iql), "v_max": self.v_max, "env_id": ENV_ID}))
+                                      "iql": settings_record(self.iql), "v_max": self.v_max, "env_id": ENV_ID}))
 
 
 # --- the dataset and its sub-datasets ----------------------------------------------------
@@ -179,7 +183,7 @@ def snapshot_path(out: Path, n: int, u: int) -> Path:
 
 def _run_record(spec: ScalingSpec, data_record: dict[str, Any]) -> dict[str, Any]:
     """``run.json`` of an N's run, as :func:`learning.offline.train_iql` writes it."""
-    return {"kind": "iql", "settings": asdict(spec.iql), "v_max": spec.v_max, "dataset": data_record}
+    return {"kind": "iql", "settings": settings_record(spec.iql), "v_max": spec.v_max, "dataset": data_record}
 
 
 def check_study(spec: ScalingSpec, data: StudyData, out: Path) -> None:

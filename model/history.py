@@ -36,6 +36,13 @@ def window_labels(slot_labels: list[tuple[str, str]], k: int) -> list[tuple[str,
     return [(_slot_name(n, lag), u) for lag in range(k - 1, -1, -1) for n, u in slot_labels]
 
 
+def input_labels(variant: str, history: int = 0) -> list[tuple[str, str]]:
+    """(name, unit) of a policy's inputs: the observation variant's entries, or with ``history``
+    k ≥ 1 the window of k (observation, previous action) slots that :class:`HistoryObservation` gives."""
+    labels = list(observation_labels(variant))  # type: ignore[arg-type]
+    return window_labels([*labels, *ACTION_LABELS], history) if history else labels
+
+
 class Window:
     """The last k slots [observation, previous action], oldest first, as one float32 vector: the
     mechanics of :class:`HistoryObservation`, shared with controllers that run a windowed policy."""
@@ -128,4 +135,4 @@ def windowed_episode(observations: np.ndarray, actions: np.ndarray, k: int, low:
     return np.stack(rows)
 
 
-__all__ = ["ACTION_LABELS", "HistoryObservation", "Window", "window_labels", "windowed_episode"]
+__all__ = ["ACTION_LABELS", "HistoryObservation", "Window", "input_labels", "window_labels", "windowed_episode"]

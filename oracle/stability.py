@@ -94,6 +94,9 @@ class Linear:
     Dy: np.ndarray | None = None
     """A controller's feedthrough of the sensors' measurement besides its estimate (a
     controller that reads both, ``wants_measurement``): y_out += Dy·y_meas. None: none."""
+    By: np.ndarray | None = None
+    """The measurement into a controller's own state (a window of past measurements):
+    x⁺ += By·y_meas. None: none."""
 
     @staticmethod
     def static(D: np.ndarray) -> "Linear":
@@ -282,6 +285,8 @@ def _assemble(Phi: np.ndarray, Gam: np.ndarray, sens: Linear, est: Linear, ctl: 
     A[se] = est.B[:, :ny] @ Y + est.B[:, ny:] @ R
     A[se, se] += est.A
     A[sz] = ctl.B @ Xh
+    if ctl.By is not None:
+        A[sz] += ctl.By @ Y
     A[sz, sz] += ctl.A
     return A, B, R
 
@@ -422,15 +427,21 @@ class NoRestPoint(ValueError):
     """A memoryless controller whose loop has no rest near the reference within V_max."""
 
 
-def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int = 30):
-    """(θ_g [rad], F_g [N], Equilibrium) where a memoryless controller holds the plant at rest with
-    the reference held at θ: u(x̂) = the holding voltage of the plant's rest at (θ_g, F_g); Newton
-    from (θ, F_ref) with the slopes by central differences (the equilibria are smooth)."""
+def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int = 30, measure=None):
+    """(θ_g [rad], F_g [N], Equilibrium) where a controller without integral action holds the plant at
+    rest with the reference held at θ: u(x̂) = the holding voltage of the plant's rest at (θ_g, F_g);
+    Newton from (θ, F_ref) with the slopes by central differences (the equilibria are smooth). A
+    controller with a window (``rest_output(θ, y, u, channels)``: its output with every slot at
+    (y, u)) is given ``measure(eq) -> (y, channels)`` and its rest is rest_output = u."""
     controller.reset(constant_reference(theta), estimate(equilibrium(plant.params, theta_g=theta,
                                                                       options=plant.options), theta, plant.params.F_ref))
+    windowed = getattr(controller, "rest_output", None)
 
     def residual(v: np.ndarray):
         eq = equilibrium(plant.params, theta_g=float(v[0]), force=float(v[1]), options=plant.options)
+        if windowed is not None:
+            y, channels = measure(eq)
+            return np.asarray(windowed(theta, y, eq.u, channels), dtype=float) - eq.u, eq
         return np.asarray(controller.act(estimate(eq, float(v[0]), float(v[1])), 0), dtype=float) - eq.u, eq
 
     v = np.array([theta, plant.params.F_ref])
@@ -482,12 +493,18 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
         # at rest: the measured channels of the plant (h linear), or the design model's rest there (EKF)
         return readout @ eq_plant.x if measured else equilibrium(design, theta_g=th, force=force).x
 
-    if isinstance(controller, (LQRIntegral, DecoupledPID)) or hasattr(controller, "linear_law"):
+    def measure(eq_plant) -> tuple[np.ndarray, tuple[str, ...]]:
+        y = np.asarray(pm.measure(eq_plant.x), dtype=float).ravel()
+        return y[[pm.measurement_index(c) for c in channels]], channels
+
+    windowed = getattr(controller, "rest_output", None) is not None
+    if not windowed and (isinstance(controller, (LQRIntegral, DecoupledPID))
+                         or getattr(controller, "linear_law", None) is not None):
         # integral action (and a controller's own law, which is taken to have it): rest at (θ_ref, F_ref)
         eq = equilibrium(plant.params, theta_g=theta, options=plant.options)
         theta_g, force = theta, plant.params.F_ref
     else:
-        theta_g, force, eq = rest_point(controller, theta, plant, estimate)
+        theta_g, force, eq = rest_point(controller, theta, plant, estimate, measure=measure)
     lin = linearize(plant.params, eq.x, eq.u, options=plant.options)
     Phi, Gam = zoh(np.asarray(lin.A), np.asarray(lin.B))
     sens, _ = sensor_law(pm, sensors, eq.x)
@@ -496,8 +513,7 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
         est = measured_law(names, channels)
     else:
         est, _ = ekf_law(design_model, estimator, sensors, pm, x_hat, eq.u, channels)
-    y_op = (np.asarray(pm.measure(eq.x), dtype=float).ravel()[[pm.measurement_index(c) for c in channels]]
-            if getattr(controller, "wants_measurement", False) is True else None)
+    y_op = measure(eq)[0] if getattr(controller, "wants_measurement", False) is True else None
     ctl = controller_law(controller, theta, x_hat, y_op, np.asarray(eq.u, dtype=float), channels)
     A, B, C = _assemble(Phi, Gam, sens, est, ctl)
     dt = T_CONTROL

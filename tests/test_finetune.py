@@ -17,7 +17,7 @@ from grasp_twin.cli.main import app  # noqa: E402
 from grasp_twin.learning import finetune  # noqa: E402
 from grasp_twin.learning.finetune import ARMS, ArmSettings, sample_rows, train_iql_arm, train_td3_arm  # noqa: E402
 from grasp_twin.learning.offline import IQLSettings, load_checkpoint, train_iql  # noqa: E402
-from grasp_twin.learning.online import TD3Settings, _better  # noqa: E402
+from grasp_twin.learning.online import TD3Settings, _better, rollout_policy  # noqa: E402
 from grasp_twin.learning.sb3 import ScaledEnv, make_sb3_td3, transfer_to_sb3  # noqa: E402
 from grasp_twin.model.env import GraspForceEnv  # noqa: E402
 from grasp_twin.model.settings import SettingError  # noqa: E402
@@ -248,7 +248,8 @@ def test_every_arm_keeps_the_start_when_later_policies_lose_a_grasp(start, tmp_p
         row = {"angle_err_pct": 1.0, "force_err_mean_pct": 1.0, "force_err_max_N": 0.1, "survived": kept}
         return {"mean_return": -1.0 if kept else -0.01, "all_survived": kept, "episodes": [row] * len(seeds)}
 
-    monkeypatch.setattr(finetune, "rollout_policy", scripted)
+    monkeypatch.setattr(finetune.TaskEnv, "rollout", lambda task, predict, seeds, steps:
+                        scripted(predict, task.params, seeds, steps))
     a = replace(ARMS[arm], rollout_steps=0, critic_only_updates=min(ARMS[arm].critic_only_updates, 5),
                 bc_anneal_steps=min(ARMS[arm].bc_anneal_steps, 20))
     res = finetune.train_arm(start.load(), start.eps, T, a, tmp_path / arm)
@@ -320,7 +321,7 @@ def test_compare_writes_the_table_and_a_rerun_resumes(tmp_path, monkeypatch):
 
     for name in ("paper", "iql"):
         best, _ = load_learner(tmp_path / "cmp" / name / "best.pt")
-        again_ev = finetune.rollout_policy(best.predict, GraspParams(), [1000, 1001], 6)
+        again_ev = rollout_policy(best.predict, GraspParams(), [1000, 1001], 6)
         assert table["rows"][name]["heldout"]["mean_return"] == again_ev["mean_return"], name
     assert table["heldout_seeds"] == [1000, 1001] and table["heldout_steps"] == 6
     assert table["arms"]["warmup"]["rollout_steps"] == 5 and table["arms"]["bc"]["bc_anneal_steps"] == 10
