@@ -62,7 +62,8 @@ def analyze(
     reference; closed-loop eigenvalues, spectral radius, and the gain and phase margins of the force
     (common-mode) and jaw (differential-mode) loops broken at the plant input. Flags instability and
     margins below the thresholds. Coulomb friction is excluded, as `grasp linearize` excludes it."""
-    from grasp_twin.oracle.stability import NoRestPoint, Thresholds, analyze as run_analysis, operating_points
+    from grasp_twin.oracle.stability import (NoRestPoint, Thresholds, Undetectable, analyze as run_analysis,
+                                             operating_points)
     from grasp_twin.oracle.registry import make_controller
 
     if settings and len(controllers) > 1:
@@ -76,9 +77,6 @@ def analyze(
     thetas = operating_points(seed, points)
     parts = loop_parts(design, "sign", None, None, plant_preset, None, 0, None, sensors, observation, estimator,
                        thetas)
-    if parts.estimator is not None and parts.estimator.name == "ekf-adaptive":  # no linear law of it yet
-        fail("the closed-loop analysis has no linear law of ekf-adaptive (its ln s is a random walk, a pole at 1); "
-             "analyse through ekf", "--estimator")
     if out is not None:
         check_out_dir(out)
     results: dict[str, Any] = {}
@@ -89,6 +87,8 @@ def analyze(
                 res = run_analysis(ctrl, thetas, parts.plants[0], design, parts.sensors, parts.estimator, thresholds)
             except NoRestPoint as exc:
                 fail(str(exc), name)
+            except Undetectable as exc:
+                fail(str(exc), "--estimator")
             results[name] = [r.summary() for r in res]
     record = {"seed": seed, "thetas_rad": thetas, "thresholds": {"gain_margin_dB": gain_margin,
                                                                  "phase_margin_deg": phase_margin},

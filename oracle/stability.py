@@ -18,6 +18,9 @@ linear discrete-time system at the control period T_c = 1 ms (deviations from th
   excluded, ZOH as the plant's; ``"linear"``: the tanh-smoothed step) and K the steady-state
   Kalman gain of its covariance recursion at the point (the discrete Riccati equation with the
   smoothed Φ, its W, V and R), i.e. what its gain converges to while the estimate stays there;
+  or the stiffness-adaptive EKF's the same way on its state [x; ln s], its output the tension-
+  equivalent state it gives the controller, linearised in x and ln s (:mod:`oracle.filter_law`),
+  at the rest of its model that fits the plant's rest readings (its ŝ there);
 * controller: LQR and PID by their exact linear laws, integrators included (unsaturated,
   conditional integration running); a controller with a ``linear_law(θ, x̂_op) -> Linear``
   method by that (inputs x̂, outputs the voltages, its own states: the hook for a controller
@@ -48,7 +51,6 @@ from dataclasses import dataclass, field
 import casadi as ca
 import control
 import numpy as np
-import scipy.linalg
 
 from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.equilibrium import equilibrium
@@ -61,6 +63,7 @@ from grasp_twin.model.reference import Reference, reference_from_seed
 from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.settings import setting, validate
 
+from .filter_law import Linear, Undetectable, adaptive_rest, delayed_filter_law, ekf_adaptive_law, steady_gain, zoh
 from .lqr import LQRIntegral
 from .pid import DecoupledPID
 
@@ -83,36 +86,9 @@ class Thresholds:
         validate(self)
 
 
-@dataclass(frozen=True)
-class Linear:
-    """x⁺ = A·x + B·u, y = C·x + D·u (deviations), as plain matrices."""
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: np.ndarray
-    Dy: np.ndarray | None = None
-    """A controller's feedthrough of the sensors' measurement besides its estimate (a
-    controller that reads both, ``wants_measurement``): y_out += Dy·y_meas. None: none."""
-
-    @staticmethod
-    def static(D: np.ndarray) -> "Linear":
-        D = np.atleast_2d(np.asarray(D, dtype=float))
-        return Linear(np.zeros((0, 0)), np.zeros((0, D.shape[1])), np.zeros((D.shape[0], 0)), D)
-
-
 def constant_reference(theta: float) -> Reference:
     """θ_ref(t) = θ [rad] for all t (the reference held at an operating point)."""
     return Reference("sin", (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), 0.0, float(theta))
-
-
-def zoh(A: np.ndarray, B: np.ndarray, dt: float = T_CONTROL) -> tuple[np.ndarray, np.ndarray]:
-    """(Φ, Γ) of ẋ = A·x + B·u with u held over dt [s] (one matrix exponential)."""
-    n, m = B.shape
-    aug = np.zeros((n + m, n + m))
-    aug[:n, :n], aug[:n, n:] = A, B
-    E = scipy.linalg.expm(aug * dt)
-    return E[:n, :n], E[:n, n:]
 
 
 def _measure_jacobian(model: GraspModel, x: np.ndarray) -> np.ndarray:
@@ -160,38 +136,14 @@ def ekf_law(design: GraspModel, spec: EstimatorSpec, sensors_spec: SensorSpec, p
     # the EKF's own pieces (model/ekf.py): its smoothed discretisation, noise and measurement rows
     Phi_s, Gam_s, Gw, _ = ekf.discretise(x_op, u_op)
     Q = Gw @ ekf._W @ Gw.T + Gam_s @ ekf._V @ Gam_s.T
-    _, H = (np.asarray(m, dtype=float) for m in ekf._h(x_op))
-    R = ekf._R
-    P = scipy.linalg.solve_discrete_are(Phi_s.T, H.T, Q, R)  # the prior's steady state
-    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    H = np.asarray(ekf._h(x_op)[1], dtype=float)
+    K, _ = steady_gain(Phi_s, H, Q, ekf._R)
     if ekf.prediction == "plant":
         sys = linearize(design.params, x_op, u_op, options=design.options)
         Phi, Gam = zoh(np.asarray(sys.A), np.asarray(sys.B))
     else:
         Phi, Gam = Phi_s, Gam_s
-    n, m, d = design.nx, design.nu, ekf.delay
-    ny = len(channels)
-    S = np.zeros((len(ekf.used), ny))  # the used channels out of y
-    S[np.arange(len(ekf.used)), ekf._pos] = 1.0
-    IKH = np.eye(n) - K @ H
-    # states: the prior x̄⁻ (n), then the pending voltages u_{k−d} … u_{k−1} (m each)
-    ne = n + d * m
-    A, B, C, D = np.zeros((ne, ne)), np.zeros((ne, ny + m)), np.zeros((n, ne)), np.zeros((n, ny + m))
-    post_e, post_y = IKH, K @ S  # x̄ = IKH·x̄⁻ + K·S·y
-    A[:n, :n], B[:n, :ny] = Phi @ post_e, Phi @ post_y
-    if d == 0:
-        B[:n, ny:] = Gam
-        C[:, :n], D[:, :ny] = post_e, post_y
-        return Linear(A, B, C, D), K
-    A[:n, n:n + m] = Gam  # the oldest pending voltage drives the filter's prediction
-    for i in range(d - 1):  # shift the pending voltages, the newest enters last
-        A[n + i * m:n + (i + 1) * m, n + (i + 1) * m:n + (i + 2) * m] = np.eye(m)
-    B[n + (d - 1) * m:, ny:] = np.eye(m)
-    Phid = np.linalg.matrix_power(Phi, d)
-    C[:, :n], D[:, :ny] = Phid @ post_e, Phid @ post_y
-    for i in range(d):
-        C[:, n + i * m:n + (i + 1) * m] = np.linalg.matrix_power(Phi, d - 1 - i) @ Gam
-    return Linear(A, B, C, D), K
+    return delayed_filter_law(Phi, Gam, K, H, ekf._pos, len(channels), ekf.delay), K
 
 
 def measured_law(state_names: tuple[str, ...], channels: tuple[str, ...]) -> Linear:
@@ -398,6 +350,9 @@ class PointAnalysis:
     """What fails: instability, a margin below its threshold, saturation at the point (sentences)."""
     codes: list[str] = field(default_factory=list)
     """The same as short tags: "unstable", "GM common", "GM↓ differential", "PM common", "saturated"."""
+    estimator: dict = field(default_factory=dict)
+    """The adaptive filter's point (ekf-adaptive; empty otherwise): its ŝ there, the eigenvalue and
+    time constant of its stiffness mode, σ of ln s, its spectral radius (``AdaptiveLaw.describe``)."""
 
     def summary(self) -> dict:
         """Plain data; a margin or frequency is null where the loop has none (no crossover; z = 0 or 1)."""
@@ -415,7 +370,7 @@ class PointAnalysis:
                                 "phase_crossover_rad_s": num(g.phase_crossover),
                                 "gain_crossover_rad_s": num(g.gain_crossover), "stability_margin": g.stability_margin}
                             for m, g in self.margins.items()},
-                "flags": self.flags, "codes": self.codes}
+                "flags": self.flags, "codes": self.codes} | ({"estimator": self.estimator} if self.estimator else {})
 
 
 class NoRestPoint(ValueError):
@@ -478,9 +433,25 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
         readout = (measured_law(names, channels).D[:, :len(channels)]
                    @ H_op[[pm.measurement_index(c) for c in channels]])
 
+    adaptive = estimator is not None and estimator.name == "ekf-adaptive"
+    filt = estimator.build(design_model, sensors.build(pm)) if adaptive else None
+    rests: dict[tuple[float, float], tuple[np.ndarray, float]] = {}
+
+    def filter_rest(eq_plant, th: float, force: float) -> tuple[np.ndarray, float]:
+        key = (th, force)
+        if key not in rests:
+            rests[key] = adaptive_rest(filt, pm, eq_plant.x, th, force)
+        return rests[key]
+
     def estimate(eq_plant, th: float, force: float) -> np.ndarray:
-        # at rest: the measured channels of the plant (h linear), or the design model's rest there (EKF)
-        return readout @ eq_plant.x if measured else equilibrium(design, theta_g=th, force=force).x
+        # at rest: the measured channels of the plant (h linear), the design model's rest there (EKF),
+        # or the tension-equivalent state of the adaptive filter's rest (ekf-adaptive)
+        if measured:
+            return readout @ eq_plant.x
+        if adaptive:
+            x_f, lam = filter_rest(eq_plant, th, force)
+            return filt.equivalent(x_f, math.exp(filt._w * lam))
+        return equilibrium(design, theta_g=th, force=force).x
 
     if isinstance(controller, (LQRIntegral, DecoupledPID)) or hasattr(controller, "linear_law"):
         # integral action (and a controller's own law, which is taken to have it): rest at (θ_ref, F_ref)
@@ -492,8 +463,13 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
     Phi, Gam = zoh(np.asarray(lin.A), np.asarray(lin.B))
     sens, _ = sensor_law(pm, sensors, eq.x)
     x_hat = estimate(eq, theta_g, force)
+    estimator_info: dict = {}
     if measured:
         est = measured_law(names, channels)
+    elif adaptive:
+        x_f, lam = filter_rest(eq, theta_g, force)
+        adapt = ekf_adaptive_law(filt, x_f, lam, np.asarray(eq.u, dtype=float), channels)
+        est, estimator_info = adapt.law, adapt.describe()
     else:
         est, _ = ekf_law(design_model, estimator, sensors, pm, x_hat, eq.u, channels)
     y_op = (np.asarray(pm.measure(eq.x), dtype=float).ravel()[[pm.measurement_index(c) for c in channels]]
@@ -545,7 +521,7 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
         flags.append(f"saturated at the point: u = {eq.u.round(3).tolist()} V, V_max = {plant.params.V_max:g} V")
         codes.append("saturated")
     return PointAnalysis(theta, theta_g, force, np.asarray(eq.u, dtype=float), closed, open_loop, loops, margins, poles,
-                         [pm.state_names[i] for i in frozen_idx], rho, flags, codes)
+                         [pm.state_names[i] for i in frozen_idx], rho, flags, codes, estimator_info)
 
 
 def analyze(controller, thetas: list[float], plant: Plant | None = None, design: GraspParams | None = None,
@@ -555,6 +531,6 @@ def analyze(controller, thetas: list[float], plant: Plant | None = None, design:
     return [analyze_point(controller, float(t), plant, design, sensors, estimator, thresholds) for t in thetas]
 
 
-__all__ = ["MODES", "NoRestPoint", "Thresholds", "Linear", "Pole", "Margins", "PointAnalysis", "analyze", "analyze_point",
+__all__ = ["MODES", "NoRestPoint", "Thresholds", "Undetectable", "Linear", "Pole", "Margins", "PointAnalysis", "analyze", "analyze_point",
            "controller_law", "ekf_law", "loop_margins", "operating_points", "pole", "rest_point", "sensor_law", "zoh",
            "constant_reference"]

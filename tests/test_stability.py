@@ -243,7 +243,6 @@ def test_a_margin_threshold_flags_what_it_should():
     (["lqr", "--gain-margin", "-1"], "--gain-margin"),
     (["lqr", "--plant", "nowhere"], "--plant"),
     (["lqr", "--observation", "proximal"], "--observation"),
-    (["lqr", "--observation", "proximal", "--sensors", "realistic", "--estimator", "ekf-adaptive"], "--estimator"),
     (["policy:/nonexistent"], "CONTROLLER"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, where):
