@@ -361,6 +361,10 @@ def _analyze_blocks(f: Path, res: dict[str, Any]) -> list[Table | str] | None:
     try:
         for name, points in ctrls.items():
             for r in points:
+                if "no rest" in (r.get("codes") or []):  # nothing to linearise at: no figures, the flag
+                    rows.append([name, num(r.get("theta_rad")), *["–"] * 7, "no rest"])
+                    flagged += [f"{name} at θ_ref = {num(r.get('theta_rad'))} rad: {s}" for s in r.get("flags") or []]
+                    continue
                 m, least = r.get("margins") or {}, r.get("least_damped") or {}
                 com, dif = m.get("common") or {}, m.get("differential") or {}
                 rows.append([name, num(r.get("theta_rad")), num(r.get("spectral_radius"), digits=5),

@@ -83,13 +83,18 @@ def analyze(
     with plant_errors():
         for name, spec in zip(controllers, specs):
             ctrl = make_controller(spec, design)
-            try:
-                res = run_analysis(ctrl, thetas, parts.plants[0], design, parts.sensors, parts.estimator, thresholds)
-            except NoRestPoint as exc:
-                fail(str(exc), name)
-            except Undetectable as exc:
-                fail(str(exc), "--estimator")
-            results[name] = [r.summary() for r in res]
+            rows = []
+            for theta in thetas:  # a point where the loop has no rest is flagged, the others still analysed
+                try:
+                    res = run_analysis(ctrl, [theta], parts.plants[0], design, parts.sensors, parts.estimator,
+                                       thresholds)
+                except NoRestPoint as exc:
+                    rows.append(_no_rest(theta, str(exc)))
+                    continue
+                except Undetectable as exc:
+                    fail(str(exc), "--estimator")
+                rows.append(res[0].summary())
+            results[name] = rows
     record = {"seed": seed, "thetas_rad": thetas, "thresholds": {"gain_margin_dB": gain_margin,
                                                                  "phase_margin_deg": phase_margin},
               "loop": parts.describe(), "coulomb": "excluded (viscous friction only)", "controllers": results,
@@ -108,6 +113,9 @@ def analyze(
     table.add_column("flags")
     for name, rows in results.items():
         for r in rows:
+            if "no rest" in r["codes"]:
+                table.add_row(name, f"{r['theta_rad']:+.3f}", *["–"] * 7, "no rest")
+                continue
             m = r["margins"]
             table.add_row(name, f"{r['theta_rad']:+.3f}", f"{r['spectral_radius']:.4f}",
                           _num(r["least_damped"]["damping"]), _num(r["least_damped"]["frequency_rad_s"], ".4g"),
@@ -115,7 +123,13 @@ def analyze(
                           _cell(m["differential"]["gain_dB"]), _cell(m["differential"]["phase_deg"]),
                           ", ".join(r["codes"]) or "ok")
     console.print(table)
-    console.print("flags: unstable (ρ > 1), marginal (ρ = 1: an integrator the plant cannot reach), GM/PM MODE (gain/phase margin below the threshold), GM↓ MODE (a gain "
+    console.print("flags: no rest (the loop holds no rest near the point: a limit cycle or a drift), unstable (ρ > 1), marginal (ρ = 1: an integrator the plant cannot reach), GM/PM MODE (gain/phase margin below the threshold), GM↓ MODE (a gain "
                   "decrease within the gain threshold destabilises); the sentences are in --json")
     if out is not None:
         console.print(f"wrote {out / 'analysis.json'}")
+
+
+def _no_rest(theta: float, why: str) -> dict[str, Any]:
+    """A point's record where the loop has no rest to linearise at (its figures null, the reason flagged)."""
+    return {"theta_rad": theta, "spectral_radius": None, "least_damped": None, "margins": None, "poles": [],
+            "flags": [f"no rest: {why}"], "codes": ["no rest"]}

@@ -379,7 +379,7 @@ class NoRestPoint(ValueError):
     """A memoryless controller whose loop has no rest near the reference within V_max."""
 
 
-def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int = 30, measure=None):
+def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int = 100, measure=None):
     """(θ_g [rad], F_g [N], Equilibrium) where a controller without integral action holds the plant at
     rest with the reference held at θ: u(x̂) = the holding voltage of the plant's rest at (θ_g, F_g);
     Newton from (θ, F_ref) with the slopes by central differences (the equilibria are smooth). A
@@ -405,11 +405,19 @@ def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int
         J = np.column_stack([(residual(v + e)[0] - residual(v - e)[0]) / (2 * e.max()) for e in np.diag(steps)])
         dv = np.linalg.solve(J, r)
         # backtracking: a network's ReLU kinks make the slopes piecewise, and a full step can overshoot one
+        r_new, eq_new = r, eq
         for _half in range(12):
-            r_new, eq_new = residual(v - dv)
+            try:
+                r_new, eq_new = residual(v - dv)
+            except ValueError:  # a step to where the plant holds no rest (e.g. a negative force): shorter
+                dv = dv / 2
+                continue
             if np.max(np.abs(r_new)) < np.max(np.abs(r)):
                 break
             dv = dv / 2
+        else:
+            raise NoRestPoint(f"controller {controller.name!r}: no rest of the loop found near θ_ref = {theta:.4g} "
+                              f"rad (Newton stalled {np.abs(r).max():.3g} V from holding)")
         v, r, eq = v - dv, r_new, eq_new
         steps = np.minimum(steps, np.maximum(np.abs(dv), [1e-7, 1e-6]))  # slopes on the scale of the step
     raise NoRestPoint(f"controller {controller.name!r}: no rest of the loop found near θ_ref = {theta:.4g} rad "

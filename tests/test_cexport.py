@@ -16,7 +16,7 @@ from grasp_twin.learning.cexport import (C_NAME, H_NAME, CExportError, actor_net
                                          c_sources, check_c, check_c_bounded, check_observations,
                                          exact_and_bound, export_c)
 from grasp_twin.learning.policy import SHIPPED  # noqa: E402
-from grasp_twin.model.env import observation_labels  # noqa: E402
+from grasp_twin.model.history import input_labels  # noqa: E402
 
 runner = CliRunner()
 POLICIES = sorted(p for p in SHIPPED.parent.glob("*") if (p / "policy.pt").is_file())
@@ -116,7 +116,8 @@ def test_each_shipped_policy_exports_to_c_equal_to_torchscript(folder, tmp_path)
     new = export_c(pol)
     assert new["files"]["c_source"] == C_NAME and new["files"]["c_header"] == H_NAME
     net = torch.jit.load(str(pol / "policy.pt"))
-    src, hdr = c_sources(actor_net(net), observation_labels(card.get("observation", "full")), card.get("stage", ""))
+    labels = input_labels(card.get("observation", "full"), card.get("history", 0))  # a window's entries, if any
+    src, hdr = c_sources(actor_net(net), labels, card.get("stage", ""))
     assert (pol / C_NAME).read_text() == src and (pol / H_NAME).read_text() == hdr
     check = check_c_bounded(build_library(src, hdr), net, check_observations(actor_net(net), 8192, seed=3))
     assert check["c_err_over_bound"] <= 1.0 and new["export_check"]["c_err_over_bound"] <= 1.0

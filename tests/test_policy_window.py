@@ -168,3 +168,30 @@ def test_the_windowed_law_is_the_controllers_own_step_linearised(windowed):
         sizes.append(np.abs(lin).max())
     assert max(sizes) > 1e-4  # the deviations do move the output
     assert max(errs) < 1e-3 * max(sizes) + 2e-5  # first order, up to float32 rounding of the network
+
+
+def test_analyze_linearises_a_windowed_policy_or_flags_the_point_without_a_rest(windowed):
+    """`grasp analyze policy:PATH` on a windowed policy: each point is linearised at the window's rest (every slot
+    the plant's rest reading and its holding voltage: the policy's own output there) or, where its loop holds no
+    rest, flagged "no rest" with null figures — never a whole command refused for one point."""
+    from grasp_twin.model.equilibrium import equilibrium
+    from grasp_twin.model.plant import Plant
+    from grasp_twin.model.presets import preset
+
+    out = json.loads(_ok(["analyze", f"policy:{windowed / 'pol'}", "--points", "3", "--plant", "realistic",
+                          "--sensors", "realistic", "--observation", "proximal", "--estimator", "ekf", "--json"]))
+    rows = next(iter(out["controllers"].values()))
+    assert len(rows) == 3
+    ctl = PolicyController(GraspParams(), PolicySettings(str(windowed / "pol")))
+    nominal = preset("realistic")
+    pm = Plant(nominal.params, nominal.options).model()
+    channels = SensorSpec("realistic", "proximal").build(pm).channels
+    for r in rows:
+        if "no rest" in r["codes"]:
+            assert r["spectral_radius"] is None and r["flags"][0].startswith("no rest: ")
+            continue
+        assert np.isfinite(r["spectral_radius"]) and r["margins"]["common"] is not None
+        eq = equilibrium(nominal.params, theta_g=r["theta_g_rad"], force=r["F_g_N"], options=nominal.options)
+        y = np.asarray(pm.measure(eq.x), dtype=float).ravel()[[pm.measurement_index(c) for c in channels]]
+        # at the rest the window's output is the holding voltage
+        np.testing.assert_allclose(ctl.rest_output(r["theta_rad"], y, eq.u, channels), eq.u, atol=1e-4)
