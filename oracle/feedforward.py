@@ -3,7 +3,9 @@
 For the jaw at θ_g moving at ω_g with F_g = F_ref, :func:`model.equilibrium.steady_motion`
 gives the state and voltages with zero accelerations, viscous and Coulomb friction
 included. Those are affine in (θ_g, ω_g) on each side of ω_g = 0, with a Coulomb step at
-zero:  x_ff = x_0 + a·θ_g + b·ω_g + c·sign(ω_g)  (and the same for u_ff). The four
+zero:  x_ff = x_0 + a·θ_g + b·ω_g + c·sign(ω_g)  (and the same for u_ff). They are affine
+in the held force too, x_ff(F) = x_ff + s·(F − F_ref), with s independent of (θ_g, ω_g)
+(linear tendons); :meth:`force_slope` reads s off one more solve, on first use. The four
 vectors are read off five solves of the model at construction; :meth:`at` then costs a
 few multiply-adds per control step.
 
@@ -41,6 +43,16 @@ class Feedforward:
         self._b = xu(0.0, 2.0) - xu(0.0, 1.0)
         self._c = xu(0.0, 1.0) - base - self._b
         self.nx = len(base) - 2
+        self._params = params
+        self._force_slope: tuple[np.ndarray, np.ndarray] | None = None
+
+    def force_slope(self) -> tuple[np.ndarray, np.ndarray]:
+        """(∂x_ff/∂F, ∂u_ff/∂F) [per N]: the feedforward of a setpoint F is x_ff + ∂x_ff/∂F·(F − F_ref)."""
+        if self._force_slope is None:
+            p = self._params
+            e0, e1 = steady_motion(p, 0.0, 0.0), steady_motion(p, 0.0, 0.0, force=p.F_ref + 1.0)
+            self._force_slope = (np.asarray(e1.x - e0.x, dtype=float), np.asarray(e1.u - e0.u, dtype=float))
+        return self._force_slope
 
     def at(self, theta_g: float, omega_g: float) -> tuple[np.ndarray, np.ndarray]:
         """(x_ff, u_ff) for the jaw at ``theta_g`` [rad] sliding at ``omega_g`` [rad/s]."""

@@ -207,6 +207,9 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
     run = EpisodeRun(reference, plant, design if isinstance(design, GraspParams) else None,
                      tuple(getattr(controller, "state_names", STATE_NAMES)), force_band, sim, sensors, estimator,
                      sensor_seed)
+    check = getattr(controller, "check_estimator", None)
+    if callable(check):  # a controller bound to the estimator it was trained on refuses another, before any step
+        check(run.estimator)
     controller.reset(reference, run.x_hat.copy())
     measured = wants_measurement(controller)
     for k in range(steps):

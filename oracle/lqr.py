@@ -73,17 +73,26 @@ class LQRIntegral:
         self.reference = reference
         self._z = np.zeros(2)
 
-    def act(self, x: np.ndarray, k: int) -> np.ndarray:
+    def act(self, x: np.ndarray, k: int, force_target: float | None = None, advance: bool = True) -> np.ndarray:
+        """The voltages [V] at step k from the estimate x. ``force_target`` [N]: the force setpoint F* of
+        this step instead of F_ref (the feedforward moved to hold it, x_ff + ∂x_ff/∂F·(F* − F_ref), and
+        the force integral on F_g − F*; None: F_ref, the law above exactly). ``advance`` False: the voltage
+        the law commands now, the integrals left as they are."""
         if self.reference is None:
             raise NotReset(self.name)
         t = k * T_CONTROL
         ref = float(self.reference(t))
         x_ff, u_ff = self.ff.at(ref, float(self.reference.rate(t)))
+        f_set = self.params.F_ref
+        if force_target is not None:
+            f_set = float(force_target)
+            sx, su = self.ff.force_slope()
+            x_ff, u_ff = x_ff + sx * (f_set - self.params.F_ref), u_ff + su * (f_set - self.params.F_ref)
         xi = np.concatenate([x - x_ff, self._z])
         u = u_ff - self.K @ xi
         y = self.C @ x
-        err = np.array([y[0] - self.params.F_ref, y[1] - ref])
+        err = np.array([y[0] - f_set, y[1] - ref])
         vmax = self.params.V_max
-        if np.all(np.abs(u) < vmax):  # conditional integration: hold the integrals while saturated
+        if advance and np.all(np.abs(u) < vmax):  # conditional integration: hold the integrals while saturated
             self._z += T_CONTROL * err
         return np.clip(u, -vmax, vmax)

@@ -81,7 +81,12 @@ class DecoupledPID:
         self.reference = reference
         self._z = np.zeros(3)
 
-    def act(self, x: np.ndarray, k: int) -> np.ndarray:
+    def act(self, x: np.ndarray, k: int, force_target: float | None = None, advance: bool = True) -> np.ndarray:
+        """The voltages [V] at step k from the estimate x. ``force_target`` [N]: the force setpoint F* of
+        this step instead of F_ref: the feedforward's state and voltages moved to hold it,
+        x_ff + ∂x_ff/∂F·(F* − F_ref) (the common-mode angle that holds F* on the model; None: F_ref, the
+        law above exactly). ``advance`` False: the voltage the law commands now, the integrators left as
+        they are."""
         if self.reference is None:
             raise NotReset(self.name)
         t = k * T_CONTROL
@@ -89,6 +94,10 @@ class DecoupledPID:
         e_jaw = ref - x[_THG]
         target = ref + self.k_outer * self._z[2]
         x_ff, u_ff = self.ff.at(target, rate)
+        if force_target is not None:
+            sx, su = self.ff.force_slope()
+            df = float(force_target) - self.params.F_ref
+            x_ff, u_ff = x_ff + sx * df, u_ff + su * df
         # modal coordinates: c = (1 + 2)/2, d = (1 − 2)/2
         e = x_ff - x
         e_c = 0.5 * (e[_TH1] + e[_TH2])
@@ -105,6 +114,8 @@ class DecoupledPID:
         # conditional integration: freeze an integrator whose error pushes a saturated voltage further
         push_c = np.any(sat & (np.sign(u) == np.sign(e_c)))
         push_d = np.any(sat & (np.sign(u) * np.array([1, -1]) == np.sign(e_d)))
+        if not advance:
+            return np.clip(u, -vmax, vmax)
         if not push_c:
             self._z[0] += T_CONTROL * e_c
         if not push_d:

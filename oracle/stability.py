@@ -94,6 +94,8 @@ class Linear:
     Dy: np.ndarray | None = None
     """A controller's feedthrough of the sensors' measurement besides its estimate (a
     controller that reads both, ``wants_measurement``): y_out += Dy·y_meas. None: none."""
+    By: np.ndarray | None = None
+    """The same into its state: x⁺ += By·y_meas (a residual moving an integrator's setpoint). None: none."""
 
     @staticmethod
     def static(D: np.ndarray) -> "Linear":
@@ -282,6 +284,8 @@ def _assemble(Phi: np.ndarray, Gam: np.ndarray, sens: Linear, est: Linear, ctl: 
     A[se] = est.B[:, :ny] @ Y + est.B[:, ny:] @ R
     A[se, se] += est.A
     A[sz] = ctl.B @ Xh
+    if ctl.By is not None:
+        A[sz] += ctl.By @ Y
     A[sz, sz] += ctl.A
     return A, B, R
 
