@@ -475,6 +475,23 @@ def _estimator_settings(name: str, text: str, preset: str | None) -> dict[str, A
     return out
 
 
+def check_trained_estimator(spec, design, plant, sensors, estimator) -> None:
+    """A controller bound to the estimator it was trained on (one with ``check_estimator``: the residual)
+    refused in one line, before any work, when the command gives it another (``EstimatorSpec`` or None)."""
+    from grasp_twin.oracle.registry import _classes, make_controller
+
+    if not hasattr(_classes(spec.name)[1], "check_estimator"):
+        return
+    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.plant import Plant
+
+    built = (estimator or EstimatorSpec()).build(Plant(design).model(), sensors.build(plant.model()))
+    try:
+        make_controller(spec, design).check_estimator(built)
+    except ValueError as exc:
+        fail(str(exc), "--estimator")
+
+
 def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file: Path | None, preset: str | None,
                n_plants: int | None, plant_seed: int, spread: float | None, sensors: str, observation: str,
                estimator: str, thetas: Sequence[float]) -> LoopParts:

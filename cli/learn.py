@@ -392,23 +392,36 @@ def train_residual_cmd(
     base: Annotated[str, typer.Option(help="Classical controller under the correction: lqr | pid.")] = "lqr",
     steps: Annotated[int | None, typer.Option(help="Agent steps of the run (default 10⁵).")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/residual/<base>).")] = None,
+    estimator: Annotated[str, typer.Option(
+        help="What the base controller reads: ekf or ekf-adaptive, with settings as NAME:key=value,… "
+             "(the adaptive filter on the --set plant_preset structure).")] = "ekf",
     settings: SetOpt = None,
 ) -> None:
-    """Online TD3 (stable-baselines3) of a bounded residual on the LQR/PID running on the EKF, proximal sensors,
-    randomised realistic plants; starts at the base controller exactly; rerun to resume (same settings).
-    Writes RUN/best and RUN/last, run with --controller residual:RUN/best."""
+    """Online TD3 (stable-baselines3) of a bounded residual on the LQR/PID running on the estimator, proximal
+    sensors, randomised realistic plants; --set target=force corrects the base's force setpoint instead of its
+    voltages; starts at the base controller exactly; rerun to resume (same settings).
+    Writes RUN/best and RUN/last, run with --controller residual:RUN/best and the same --estimator."""
     from grasp_twin.learning.residual import BASES
     from grasp_twin.learning.residual_train import ResidualTrainSettings, train_residual
     from grasp_twin.learning.runs import RunError
     from grasp_twin.model.atomic import write_json_atomic
+    from grasp_twin.model.estimator import EstimatorSpec
+
+    from .common import estimator_option
 
     if base not in BASES:
         _fail(f"unknown base controller {base!r}; choose {' or '.join(BASES)}", "--base")
     pairs = _overrides(ResidualTrainSettings, settings)
     if "base" in pairs:
         _fail("give the base controller with --base", "--set base")
-    s = _make(ResidualTrainSettings, pairs | {"base": base} | ({"steps": steps} if steps is not None else {}),
-              "--steps/--set")
+    if "estimator" in pairs:
+        _fail("give the estimator with --estimator", "--set estimator")
+    est_name, est_settings = estimator_option(estimator, pairs.get("plant_preset", "realistic"), allow_none=False)
+    if est_name == "measured":
+        _fail("the residual's sensors are proximal: the estimator must estimate (ekf or ekf-adaptive)", "--estimator")
+    est = _make(EstimatorSpec, {"name": est_name} | est_settings, "--estimator")
+    s = _make(ResidualTrainSettings, pairs | {"base": base, "estimator": est}
+              | ({"steps": steps} if steps is not None else {}), "--steps/--set")
     folder = out or Path("runs/residual") / base
     _writable(folder, "--out")
     bar, task = _bar(s.steps, "residual TD3 agent steps")

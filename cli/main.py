@@ -22,7 +22,8 @@ from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
 from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt,
                      PlantPresetOpt, PlantSeedOpt, PlantsOpt, PlantSpreadOpt, RayOpt, SeedOpt, SensorsOpt, SetOpt,
-                     WorkersOpt, at_least, bench_app, check_equilibria, check_out_dir, check_plant, console, emit_json,
+                     WorkersOpt, at_least, bench_app, check_equilibria, check_out_dir, check_plant,
+                     check_trained_estimator, console, emit_json,
                      fail, load_params, loop_parts, path_controller, plant_errors, provenance_as, read_json,
                      reference_starts,
                      typed_settings, unit_table, write_json)
@@ -165,6 +166,10 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
         spec = controller_spec(controller, settings, friction)
     if plant is None:
         plant = Plant(p, ModelOptions(friction=friction))  # type: ignore[arg-type]
+    if spec is not None:
+        from grasp_twin.model.sensors import SensorSpec
+
+        check_trained_estimator(spec, p, plant, sensors or SensorSpec(), estimator)
     check_plant(p, [float(ref(0.0))])
     if plant.params != p:
         check_plant(plant.params, [float(ref(0.0))], "--plant-params")
@@ -330,6 +335,7 @@ def evaluate(
     check_plant(p, starts)
     parts = loop_parts(p, friction, plant_option, plant_params_file, plant_preset, plants, plant_seed, plant_spread,
                        sensors, observation, estimator, starts)
+    check_trained_estimator(spec, p, parts.plants[0], parts.sensors, parts.estimator)
     folder = check_out_dir(out or Path("runs/evaluate") / spec.name)
     plant, dist = parts.plants[0], parts.distribution
     with plant_errors():

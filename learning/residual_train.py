@@ -3,7 +3,7 @@
 The learner is :class:`learning.residual.ResidualEnv` on the realistic randomised plants
 (``GraspForce-v1``'s reward, a new plant drawn per episode) behind a fixed
 standardisation of its observation; SB3's TD3 actor ends in tanh, so its output is the
-normalised correction a ∈ [−1, 1]² directly. Its last Linear layer (and the target
+normalised correction a ∈ [−1, 1]² (one entry for the force target) directly. Its last Linear layer (and the target
 actor's) is zeroed before the first step, so the run starts AT the base controller: the
 first evaluation is the LQR's (or PID's) own.
 
@@ -37,6 +37,7 @@ import gymnasium as gym
 import numpy as np
 from grasp_twin.model.dynamics import T_CONTROL
 from grasp_twin.model.env import discount
+from grasp_twin.model.estimator import EstimatorSpec
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.settings import setting, validate
@@ -60,17 +61,27 @@ class ResidualTrainSettings(ResidualConfig):
     """Randomised plants around the preset, this many times each parameter's stated uncertainty [–]; 0.25 is
     the README's sensorless table (at 1 the LQR and PID on the EKF lose the grasp within ~25 ms)."""
     sensors: Literal["realistic", "ideal"] = "realistic"
-    """Sensor preset, proximal channels only; the estimator is the EKF."""
+    """Sensor preset, proximal channels only."""
+    estimator: EstimatorSpec = EstimatorSpec("ekf")
+    """The estimator the base controller and the observation's x̂ run on (``--estimator``), built for the
+    nominal plant; the residual is run on it alone (``ResidualController.check_estimator``)."""
     steps: int = setting(100_000, "agent steps", min=1, min_inclusive=True)
     """Agent steps of the whole run (r control steps each) [–]."""
     batch_size: int = setting(256, "transitions", min=1, min_inclusive=True)
     """Transitions per update [–]."""
     learning_rate: float = setting(3e-4, "–", min=0.0)
     """Actor and critic learning rate (Adam) [–]."""
+    actor_learning_rate: float | None = setting(None, "–", min=0.0)
+    """The actor's own learning rate (Adam); None: ``learning_rate``. Adam moves every last-layer weight by
+    about the rate per update, in one direction while ∂Q/∂a keeps its sign, so with 128 units at 3e-4 a
+    one-entry correction ran into its tanh bound within ~10³ updates and stayed there (the force target) [–]."""
+    critic_warmup: int = setting(0, "agent steps", min=0, min_inclusive=True)
+    """Updates after ``warmup`` in which only the critics learn (the actor's rate 0): the actor then follows
+    a critic fitted to the base controller's data, not a random one [–]."""
     horizon: float = setting(0.1, "s", min=0.0)
     """τ_γ, the discount horizon: γ = exp(−r·1 ms/τ_γ) per agent step [s]."""
     exploration_std: float = setting(0.1, "normalised action", min=0.0, min_inclusive=True)
-    """Gaussian exploration on a ∈ [−1, 1] (σ·ΔV_max volts) [–]."""
+    """Gaussian exploration on a ∈ [−1, 1] (σ·ΔV_max volts, or σ·ΔF_max newtons) [–]."""
     target_noise: float = setting(0.2, "normalised action", min=0.0, min_inclusive=True)
     """Target-policy smoothing σ [–]."""
     target_clip: float = setting(0.5, "normalised action", min=0.0, min_inclusive=True)
@@ -98,6 +109,9 @@ class ResidualTrainSettings(ResidualConfig):
         from grasp_twin.model.settings import SettingError
 
         preset(self.plant_preset)
+        if not isinstance(self.estimator, EstimatorSpec) or self.estimator.name == "measured":
+            raise SettingError(f"ResidualTrainSettings.estimator must be an EstimatorSpec that estimates from the "
+                               f"proximal sensors (ekf or ekf-adaptive), got {self.estimator!r}")
         for name in ("episode_steps", "eval_steps", "stats_steps"):
             if getattr(self, name) % self.action_repeat:
                 raise SettingError(f"ResidualTrainSettings.{name} ({getattr(self, name)} control steps) must be a "
@@ -108,8 +122,23 @@ class ResidualTrainSettings(ResidualConfig):
         return ResidualConfig(**{f.name: getattr(self, f.name) for f in fields(ResidualConfig)})
 
     def env(self, max_steps: int) -> ResidualEnv:
-        return make_residual_env(self.residual, plant_preset=self.plant_preset, plant_spread=self.plant_spread,
-                                 sensors=SensorSpec(self.sensors, "proximal"), max_steps=max_steps)
+        return make_residual_env(self.residual, self.estimator, plant_preset=self.plant_preset,
+                                 plant_spread=self.plant_spread, sensors=SensorSpec(self.sensors, "proximal"),
+                                 max_steps=max_steps)
+
+    def record(self) -> dict[str, Any]:
+        """The settings as plain data (run.json, the card): without the force target's fields for a voltage
+        residual and without the estimator when it is the EKF's default, the record of a run from before them."""
+        out = asdict(self)
+        if self.target == "voltage":
+            for name in ("target", "delta_f_max"):
+                out.pop(name)
+        if self.estimator == EstimatorSpec("ekf"):
+            out.pop("estimator")
+        for name, default in (("actor_learning_rate", None), ("critic_warmup", 0)):
+            if out[name] == default:
+                out.pop(name)
+        return out
 
 
 class StandardisedObservation(gym.ObservationWrapper):
@@ -134,7 +163,7 @@ def observation_stats(env: ResidualEnv, seeds, steps: int) -> tuple[np.ndarray, 
         obs, _ = env.reset(seed=s, options={"reference": reference_from_seed(s)})
         rows.append(obs)
         for _ in range(steps // env.config.action_repeat):
-            obs, _, term, trunc, _ = env.step(np.zeros(2, np.float32))
+            obs, _, term, trunc, _ = env.step(np.zeros(env.config.action_size, np.float32))
             rows.append(obs)
             if term or trunc:
                 break
@@ -194,13 +223,23 @@ def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callabl
                     target_noise_clip=s.target_clip, seed=s.seed, device="cpu",
                     policy_kwargs={"net_arch": [s.hidden] * s.layers, "activation_fn": nn.ReLU})
     model.set_logger(Logger(folder=None, output_formats=[]))
+    if s.actor_learning_rate is not None or s.critic_warmup:  # else SB3's one constant rate, as before these
+
+        def rates(_optimizers) -> None:
+            actor = s.learning_rate if s.actor_learning_rate is None else s.actor_learning_rate
+            for g in model.actor.optimizer.param_groups:
+                g["lr"] = 0.0 if state["step"] <= s.warmup + s.critic_warmup else actor
+            for g in model.critic.optimizer.param_groups:
+                g["lr"] = s.learning_rate
+
+        model._update_learning_rate = rates
     with torch.no_grad():  # zero correction at the start: the base controller exactly
         last = model.policy.actor.mu[-2]
         last.weight.zero_()
         last.bias.zero_()
     model.policy.actor_target.load_state_dict(model.policy.actor.state_dict())
     ckpt = out / "checkpoint.pt"
-    record = {"kind": "residual", "library": "sb3", "settings": asdict(s), "gamma": gamma,
+    record = {"kind": "residual", "library": "sb3", "settings": s.record(), "gamma": gamma,
               "inputs": [list(lab) for lab in env.labels], "mean": mean.tolist(), "std": std.tolist()}
     check_record(out, record, resuming=ckpt.exists())
     rng = np.random.default_rng(s.seed)
@@ -208,12 +247,12 @@ def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callabl
     if ckpt.exists():
         state = _load(ckpt, model, 0, rng)
     act = _greedy(model, norm)
-    card_extra = {"training": {"run": str(out.resolve()), "settings": asdict(s), "gamma": gamma,
+    card_extra = {"training": {"run": str(out.resolve()), "settings": s.record(), "gamma": gamma,
                                "env": env.settings()["env"]["config"],
                                "estimator": asdict(env.estimator_spec)}}
 
     def export(name: str, evaluation: dict[str, Any] | None) -> None:
-        net = residual_network(mean, std, mu=model.policy.actor.mu)
+        net = residual_network(mean, std, mu=model.policy.actor.mu, outputs=s.action_size)
         save_residual(out / name, net, s.residual, env.env.config.observation,
                       card_extra | {"evaluation": evaluation, "step": state["step"]})
 
@@ -235,7 +274,7 @@ def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callabl
         while True:
             with torch.no_grad():
                 a = actor(torch.from_numpy(obs[None])).numpy()[0]
-            a = np.clip(a + rng.normal(0.0, s.exploration_std, 2), -1.0, 1.0).astype(np.float32)
+            a = np.clip(a + rng.normal(0.0, s.exploration_std, s.action_size), -1.0, 1.0).astype(np.float32)
             nxt, r, term, trunc, _ = norm.step(a)
             rb.add(obs[None], nxt[None], a[None], np.array([r], np.float32), np.array([term or trunc]),
                    [{"TimeLimit.truncated": bool(trunc and not term)}])

@@ -73,6 +73,11 @@ def test_the_exported_residual_runs_in_evaluate(run_a):
     (["--set", "base=pid"], "give the base controller with --base"),
     (["--set", "nosuch=1"], "nosuch"),
     (["--set", "episode_steps=100", "--set", "action_repeat=3"], "multiple of action_repeat"),
+    (["--estimator", "nosuch"], "--estimator: unknown estimator 'nosuch'"),
+    (["--estimator", "measured"], "the estimator must estimate"),
+    (["--estimator", "ekf:smoothing=-1"], "smoothing must be > 0"),
+    (["--set", "estimator=ekf"], "give the estimator with --estimator"),
+    (["--set", "target=current"], "target"),
 ])
 def test_train_residual_refuses_bad_input(tmp_path, monkeypatch, args, message):
     monkeypatch.setattr(residual_train, "train_residual", lambda *a, **k: pytest.fail("the run started"))
@@ -92,3 +97,49 @@ def test_evaluate_refuses_a_residual_without_a_valid_folder(controller, message)
     assert out.exit_code == 2, out.output
     lines = [ln for ln in out.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and message in lines[0]
+
+
+def test_the_estimator_and_target_reach_the_run_and_old_records_are_unchanged(tmp_path, monkeypatch):
+    """--estimator (parsed as the loop commands parse it: the adaptive filter on the plant preset's structure)
+    and --set target=force reach the settings; a voltage residual on the EKF records what it did before."""
+    from grasp_twin.model.estimator import EstimatorSpec
+
+    seen = {}
+
+    def fake(settings, folder, progress=None):
+        seen["s"] = settings
+        return {"steps": 0, "env_steps_per_s": None, "best": None}
+
+    monkeypatch.setattr(residual_train, "train_residual", fake)
+    out = CliRunner().invoke(app, ["train", "residual", "--base", "pid", "--out", str(tmp_path / "r"), "--estimator",
+                                   "ekf-adaptive:scale_weight=0.74", "--set", "target=force", "--set",
+                                   "delta_f_max=0.5"])
+    assert out.exit_code == 0, out.output
+    s = seen["s"]
+    assert s.estimator == EstimatorSpec("ekf-adaptive", scale_weight=0.74, structure="realistic")
+    assert s.target == "force" and s.action_size == 1 and s.env(10).action_space.shape == (1,)
+    rec = s.record()
+    assert rec["estimator"]["scale_weight"] == 0.74 and rec["target"] == "force" and rec["delta_f_max"] == 0.5
+    old = ["base", "delta_v_max", "action_repeat", "include_estimate", "include_base", "history", "plant_preset",
+           "plant_spread", "sensors", "steps", "batch_size", "learning_rate", "horizon", "exploration_std",
+           "target_noise", "target_clip", "hidden", "layers", "episode_steps", "warmup", "eval_every", "eval_steps",
+           "stats_steps", "seed"]  # ResidualTrainSettings' fields before the force target and the estimator
+    assert list(TINY.record()) == old
+
+
+def test_a_force_residual_trains_on_the_adaptive_ekf_and_its_card_names_it(tmp_path):
+    from grasp_twin.model.estimator import EstimatorSpec
+
+    est = EstimatorSpec("ekf-adaptive", scale_weight=0.74, structure="realistic")
+    s = ResidualTrainSettings(**{**TINY.__dict__, "steps": 40, "eval_every": 40, "base": "pid", "target": "force",
+                                 "estimator": est})
+    res = train_residual(s, tmp_path / "f")
+    assert res["evals"][0]["all_survived"]
+    loaded = load_residual(tmp_path / "f" / "last")
+    assert loaded.config.target == "force" and loaded.card["training"]["estimator"]["name"] == "ekf-adaptive"
+    run = json.loads((tmp_path / "f" / "run.json").read_text())
+    assert run["settings"]["estimator"]["scale_weight"] == 0.74
+    from grasp_twin.learning.residual import ResidualController, ResidualSettings
+
+    ctl = ResidualController(s.env(10).design, ResidualSettings(str(tmp_path / "f" / "last")))
+    assert ctl.trained_estimator == est
