@@ -65,6 +65,10 @@ class ResidualTrainSettings(ResidualConfig):
     estimator: EstimatorSpec = EstimatorSpec("ekf")
     """The estimator the base controller and the observation's x̂ run on (``--estimator``), built for the
     nominal plant; the residual is run on it alone (``ResidualController.check_estimator``)."""
+    lambda_force: float = setting(0.005, "1/N", min=0.0, min_inclusive=True)
+    """λ_F, the force weight of the reward (``EnvConfig.lambda_F``; λ_θ stays 1/rad) [1/N]. At the env's
+    0.005 /N the PID's mean force error (≈ 0.65 N) weighs a tenth of its angle error (≈ 0.037 rad): a
+    force-setpoint residual trained on it lowered the angle error and not the force's."""
     steps: int = setting(100_000, "agent steps", min=1, min_inclusive=True)
     """Agent steps of the whole run (r control steps each) [–]."""
     batch_size: int = setting(256, "transitions", min=1, min_inclusive=True)
@@ -124,7 +128,8 @@ class ResidualTrainSettings(ResidualConfig):
     def env(self, max_steps: int) -> ResidualEnv:
         return make_residual_env(self.residual, self.estimator, plant_preset=self.plant_preset,
                                  plant_spread=self.plant_spread, sensors=SensorSpec(self.sensors, "proximal"),
-                                 max_steps=max_steps)
+                                 max_steps=max_steps, **({} if self.lambda_force == 0.005 else
+                                                         {"lambda_F": self.lambda_force}))
 
     def record(self) -> dict[str, Any]:
         """The settings as plain data (run.json, the card): without the force target's fields for a voltage
@@ -135,7 +140,7 @@ class ResidualTrainSettings(ResidualConfig):
                 out.pop(name)
         if self.estimator == EstimatorSpec("ekf"):
             out.pop("estimator")
-        for name, default in (("actor_learning_rate", None), ("critic_warmup", 0)):
+        for name, default in (("actor_learning_rate", None), ("critic_warmup", 0), ("lambda_force", 0.005)):
             if out[name] == default:
                 out.pop(name)
         return out

@@ -143,3 +143,16 @@ def test_a_force_residual_trains_on_the_adaptive_ekf_and_its_card_names_it(tmp_p
 
     ctl = ResidualController(s.env(10).design, ResidualSettings(str(tmp_path / "f" / "last")))
     assert ctl.trained_estimator == est
+
+
+def test_critic_warmup_holds_the_actor_and_lambda_force_reaches_the_reward(tmp_path):
+    """critic_warmup: the actor's rate is 0 until warmup + critic_warmup agent steps, so a run that ends
+    inside it exports the zero correction (the base) while a run without it has moved; lambda_force is
+    the env's λ_F."""
+    held = ResidualTrainSettings(**{**TINY.__dict__, "critic_warmup": 60, "actor_learning_rate": 1e-3})
+    train_residual(held, tmp_path / "h")
+    w = [v for k, v in _params(tmp_path / "h" / "last").items() if k.endswith("weight")]
+    assert np.abs(w[-1]).max() == 0.0  # the zero-initialised last layer never moved
+    assert held.record()["critic_warmup"] == 60
+    env = ResidualTrainSettings(lambda_force=0.1).env(10)
+    assert env.env.config.lambda_F == 0.1 and TINY.env(10).env.config.lambda_F == 0.005
