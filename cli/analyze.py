@@ -93,6 +93,8 @@ def analyze(
                     continue
                 except Undetectable as exc:
                     fail(str(exc), "--estimator")
+                except TypeError as exc:  # a controller without a linear law (e.g. a residual holding its correction)
+                    fail(str(exc), name)
                 rows.append(res[0].summary())
             results[name] = rows
     record = {"seed": seed, "thetas_rad": thetas, "thresholds": {"gain_margin_dB": gain_margin,

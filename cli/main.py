@@ -183,7 +183,7 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
             est = None
             if estimator is not None:  # of the controller's model, from the channels the sensors measure
                 model = Plant(p, ModelOptions(friction=friction)).model()  # type: ignore[arg-type]
-                est = estimator.build(model, sensors.build(plant.model()).channels)
+                est = estimator.build(model, (sensors or SensorSpec()).build(plant.model()))
             res = run_closed_loop(make_controller(spec, p, friction), ref, steps, plant=plant, sensors=sensors,
                                   estimator=est)
             ep = res.episode

@@ -162,3 +162,24 @@ def test_simulate_on_a_plant_with_an_extra_state(tmp_path):
     assert header[1:11] == ["theta_m1", "omega_m1", "theta_m2", "omega_m2", "theta_g", "omega_g", "I_1", "I_2",
                             "I_f1", "I_f2"]
     assert out["metrics"]["survived"]
+
+
+def test_simulate_through_an_estimator_is_the_harness_episode(tmp_path):
+    # `simulate --estimator` used to hand the estimator the channel names instead of the sensors (a crash)
+    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.params import GraspParams
+    from grasp_twin.model.plant import Plant
+    from grasp_twin.model.reference import reference_from_seed
+    from grasp_twin.model.sensors import SensorSpec
+    from grasp_twin.oracle.harness import run_closed_loop
+    from grasp_twin.oracle.registry import ControllerSpec, make_controller
+
+    _ok(["simulate", "--controller", "lqr", "--seed", "2", "--steps", "30", "--sensors", "realistic",
+         "--observation", "proximal", "--estimator", "ekf", "--out", str(tmp_path), "--json"])
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    spec = SensorSpec("realistic", "proximal")
+    plant = Plant()
+    est = EstimatorSpec("ekf").build(plant.model(), spec.build(plant.model()))
+    res = run_closed_loop(make_controller(ControllerSpec("lqr"), GraspParams()), reference_from_seed(2), 30,
+                          plant=plant, sensors=spec, estimator=est)
+    assert m["force_err_mean_pct"] == pytest.approx(res.episode.metrics().force_err_mean_pct, rel=1e-12)
