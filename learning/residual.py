@@ -26,7 +26,7 @@ then the base's voltage at F_ref with its integrators held (``advance=False``), 
 
 The correction was learnt on one estimator's errors (x̂ and u_base are inputs; a setpoint offset
 makes up for that estimate's force bias), so the controller refuses another estimator than its
-card's (:meth:`ResidualController.check_estimator`, called by the harness before the first step;
+card's (:meth:`learning.residual_controller.ResidualController.check_estimator`, called by the harness before the first step;
 ``any_estimator=true`` runs it anyway, for a robustness study).
 
 The observation o_j (:func:`residual_labels`, names and units as data) is the env's
@@ -42,7 +42,7 @@ normalised correction) pairs (:class:`model.history.Window`, the mechanics of
   target), the base controller and the estimator run inside it, and the reward is the wrapped
   ``GraspForce-v1`` env's, summed over the r control steps. ``info`` adds ``u_base`` [V],
   ``correction`` [V or N] and ``u`` [V].
-* :class:`ResidualController` (registered as ``residual``, ``--controller residual:PATH``)
+* :class:`learning.residual_controller.ResidualController` (registered as ``residual``, ``--controller residual:PATH``)
   is the same loop in the harness: the base controller, the harness's estimator (its x̂)
   and the sensors' measurement (it declares ``wants_measurement``; never the plant's state),
   and the correction network from a TorchScript file with its card.
@@ -59,22 +59,18 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, fields
-from functools import lru_cache
 from pathlib import Path
 from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
-from grasp_twin.model.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask, observe
+from grasp_twin.model.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask
 from grasp_twin.model.estimator import EstimatorSpec
 from grasp_twin.model.history import Window, window_labels
 from grasp_twin.model.names import STATES
-from grasp_twin.model.params import GraspParams
 from grasp_twin.model.plant import Plant
-from grasp_twin.model.reference import Reference
-from grasp_twin.model.sensors import Measurement, SensorSpec
+from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.settings import SettingError, setting, validate
-from grasp_twin.oracle.harness import NotReset, check_state
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 from gymnasium import spaces
 
@@ -385,250 +381,6 @@ def load_residual(path: str | Path) -> LoadedResidual:
     return LoadedResidual(net, card, config, variant, labels)
 
 
-def estimator_text(spec: EstimatorSpec) -> str:
-    """``spec`` as ``--estimator NAME[:key=value,…]`` (the settings that differ from the defaults)."""
-    default = EstimatorSpec(spec.name)
-    pairs = [f"{f.name}={getattr(spec, f.name)}" for f in fields(EstimatorSpec)
-             if f.name != "name" and getattr(spec, f.name) != getattr(default, f.name)]
-    return spec.name + (":" + ",".join(pairs) if pairs else "")
-
-
-def estimator_difference(spec: EstimatorSpec, estimator, design_model) -> list[str]:
-    """How the built ``estimator`` (``EstimatorSpec.build``'s, for ``design_model``) differs from ``spec``:
-    its name, then each of spec's settings that the estimator uses (empty: the same estimator)."""
-    want = "measured-state" if spec.name == "measured" else spec.name
-    name = getattr(estimator, "name", type(estimator).__name__)
-    if name != want:
-        return [f"name {name!r}, trained {want!r}"]
-    settings = getattr(estimator, "settings", {})
-    skip = {"name", "structure"} | ({"prediction"} if spec.name == "ekf-adaptive" else set())
-    out = [f"{f.name} {settings[f.name]!r}, trained {getattr(spec, f.name)!r}" for f in fields(EstimatorSpec)
-           if f.name not in skip and f.name in settings and settings[f.name] != getattr(spec, f.name)]
-    if spec.name == "ekf-adaptive" and "filter_options" in settings:
-        trained = spec.filter_model(design_model).options.key()
-        if json.loads(json.dumps(settings["filter_options"])) != json.loads(json.dumps(trained)):
-            out.append(f"the filter's structure {settings['filter_options']!r}, trained {trained!r} "
-                       f"(structure {spec.structure!r})")
-    return out
-
-
-@lru_cache(maxsize=8)
-def _checked(path: str, stamp: tuple) -> None:
-    load_residual(path)
-
-
-@dataclass(frozen=True)
-class ResidualSettings:
-    path: str = ""
-    """Folder with the residual's ``policy.pt`` and ``card.json`` (``--controller residual:PATH``)."""
-    any_estimator: bool = False
-    """Run on an estimator other than the one the card was trained with (a robustness study); by default the
-    harness refuses it (:meth:`ResidualController.check_estimator`)."""
-
-    def __post_init__(self) -> None:
-        validate(self)
-        if not self.path:
-            raise ResidualError("the residual controller needs a trained correction: residual:PATH, a folder with "
-                                "policy.pt and card.json (grasp train residual writes one)")
-        folder = Path(self.path)
-        stamp = tuple((f.stat().st_mtime_ns, f.stat().st_size) if f.exists() else None
-                      for f in (folder / "policy.pt", folder / "card.json"))
-        _checked(self.path, stamp)  # once per file version: settings are built in every worker
-
-
-class ResidualController:
-    """The base controller on the harness's estimate plus the bounded correction (module docstring)."""
-
-    name = "residual"
-    wants_measurement = True
-
-    def __init__(self, params: GraspParams, settings: ResidualSettings | None = None) -> None:
-        import torch
-
-        if settings is None:
-            raise ResidualError("the residual controller needs ResidualSettings(path=…)")
-        self.params = params
-        self.settings = settings
-        loaded = load_residual(settings.path)
-        self.card, self.config = loaded.card, loaded.config
-        self.base = make_controller(ControllerSpec(loaded.config.base), params)
-        self._net, self._torch = loaded.net, torch
-        self._mask = observation_mask(loaded.variant)
-        n_o = len(residual_labels(loaded.variant, self.config.include_estimate, self.config.include_base))
-        n_a = self.config.action_size
-        self._window = Window(self.config.history, n_o, n_a) if self.config.history else None
-        self.reference: Reference | None = None
-        self.last_correction = np.zeros(n_a)
-        """The correction of the latest step: volts per motor [V], or the force setpoint's [N]."""
-        self._a = np.zeros(n_a)  # the latest normalised correction, the window's action entry
-        self._started = False
-
-    def reset(self, reference: Reference, x0: np.ndarray) -> None:
-        x0 = check_state(self.name, x0)
-        self.base.reset(reference, x0)
-        self.reference = reference
-        self.last_correction = np.zeros(self.config.action_size)
-        self._a = np.zeros(self.config.action_size)
-        self._started = False
-
-    @property
-    def trained_estimator(self) -> EstimatorSpec | None:
-        """The estimator of the card's training (``training.estimator``); None for a card without one."""
-        spec = self.card.get("training", {}).get("estimator") if isinstance(self.card.get("training"), dict) else None
-        return EstimatorSpec(**spec) if isinstance(spec, dict) else None
-
-    def check_estimator(self, estimator) -> None:
-        """Refuse (:class:`ResidualError`) a built estimator other than the card's, unless ``any_estimator``:
-        the correction was learnt on that estimate's own errors (x̂ and u_base are its inputs; a force
-        setpoint offset makes up for that estimate's force bias), so on another it is another, untested
-        controller. The harness calls it before the first step."""
-        trained = self.trained_estimator
-        if trained is None or self.settings.any_estimator:
-            return
-        diff = estimator_difference(trained, estimator, Plant(self.params).model())
-        if diff:
-            raise ResidualError(f"the residual {self.settings.path} was trained on the estimator {trained.name!r} "
-                                f"and is run on another ({'; '.join(diff)}); give the card's estimator "
-                                f"(--estimator {estimator_text(trained)}), or any_estimator=true to run it anyway")
-
-    def act(self, x: np.ndarray, k: int, y: Measurement | None = None) -> np.ndarray:
-        if self.reference is None:
-            raise NotReset(self.name)
-        if not isinstance(y, Measurement):
-            raise TypeError(f"controller {self.name!r} reads the measurement: call act(x, k, y) with the sensors' "
-                            f"Measurement y (it has wants_measurement = True), got {type(y).__name__}")
-        c = self.config
-        force = c.target == "force"
-        if force and k % c.action_repeat:  # the held setpoint (as in ResidualEnv)
-            return np.clip(self.base.act(x, k, force_target=self.params.F_ref + self.last_correction[0]),
-                           -self.params.V_max, self.params.V_max)
-        u_base = np.asarray(self.base.act(x, k, advance=not force), dtype=float)
-        if k % c.action_repeat == 0:  # a new correction at each agent step, held in between (as in ResidualEnv)
-            obs, _ = observe(y, k, self.reference, self.params.F_ref, self._mask)
-            o = residual_observation(obs, x, u_base, c.include_estimate, c.include_base)
-            if self._window is not None:
-                o = self._window.push(o, self._a) if self._started else self._window.reset(o)
-            self._started = True
-            with self._torch.no_grad():
-                pi = self._net(self._torch.from_numpy(o[None])).numpy()[0].astype(float)
-            self._a = np.clip(pi, -1.0, 1.0)
-            self.last_correction = c.bound * self._a
-        vmax = self.params.V_max
-        if force:
-            return np.clip(self.base.act(x, k, force_target=self.params.F_ref + self.last_correction[0]), -vmax, vmax)
-        return np.clip(u_base + self.last_correction, -vmax, vmax)
-
-    def linear_law(self, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray,
-                   channels: tuple[str, ...]):
-        """The linear law at a rest of the loop (``oracle.stability``): the base's law plus the
-        correction's slopes, u = u_b + ΔV·π(o), o = [obs(y), x̂, u_b], so with J = ∂π/∂o =
-        [J_y | J_x | J_u] (autograd, float64) and u_b = C·z + D·x̂ the loop sees
-        C' = C + ΔV·J_u·C, D' = D + ΔV·(J_x + J_u·D) and the measurement through Dy = ΔV·J_y·∂obs/∂y.
-        At the rest the base's integrator holds u_op: u_b solves u_b + ΔV·π(o(u_b)) = u_op.
-        A window (``history``) or a held correction (``action_repeat`` > 1) has no such law yet.
-
-        The force target (:meth:`_force_law`) enters through the base's setpoint instead."""
-        from grasp_twin.oracle.stability import controller_law
-
-        c = self.config
-        if c.history or c.action_repeat != 1:
-            raise TypeError(f"controller {self.name!r}: no linear law for a residual with a window (history "
-                            f"{c.history}) or a held correction (action_repeat {c.action_repeat})")
-        base = controller_law(self.base, theta, x_op)
-        if c.target == "force":
-            return self._force_law(base, theta, x_op, y_op, u_op, channels)
-        from grasp_twin.oracle.stability import Linear
-
-        J_y, O_y, J_x, J_u = self._slopes(theta, x_op, y_op, channels, lambda pi: np.asarray(u_op, dtype=float)
-                                          - c.delta_v_max * pi)
-        D = base.D + (J_x if J_x is not None else 0.0) + J_u @ base.D
-        return Linear(base.A, base.B, base.C + J_u @ base.C, D, Dy=J_y @ O_y)
-
-    def _slopes(self, theta: float, x_op: np.ndarray, y_op: np.ndarray, channels: tuple[str, ...], u_b_of):
-        """The correction's slopes ∂(bound·π)/∂o at the rest, split as [J_y | J_x | J_u] (J_x None without x̂,
-        J_u zero without u_b), and ∂obs/∂y; ``u_b_of(π)`` is the base's voltage in o at the rest given π there
-        (iterated to its fixed point: a contraction while bound·|∂π/∂u_b| is small)."""
-        from grasp_twin.oracle.stability import constant_reference
-
-        from .policy import float64_copy, network_jacobian
-
-        c = self.config
-        ref = constant_reference(theta)
-        y_op = np.asarray(y_op, dtype=float)
-
-        def obs_of(y: np.ndarray) -> np.ndarray:
-            return observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, self.params.F_ref,
-                           self._mask)[0].astype(np.float64)
-
-        O_y = np.column_stack([(obs_of(y_op + e) - obs_of(y_op - e)) / 2.0 for e in np.eye(len(y_op))])
-        if getattr(self, "_net64", None) is None:
-            self._net64 = float64_copy(self._net)
-        net64, torch, obs_op = self._net64, self._torch, obs_of(y_op)
-
-        def o_of(u_b: np.ndarray) -> np.ndarray:
-            return np.asarray(residual_observation(obs_op, x_op, u_b, c.include_estimate, c.include_base),
-                              dtype=np.float64)
-
-        u_b = u_b_of(np.zeros(c.action_size))
-        for _ in range(50):  # the correction at the rest
-            with torch.no_grad():
-                pi = net64(torch.from_numpy(o_of(u_b)[None])).numpy()[0]
-            u_b = u_b_of(np.clip(pi, -1.0, 1.0))
-        J = c.bound * network_jacobian(net64, o_of(u_b))
-        n_obs, n_x = O_y.shape[0], len(x_op) if c.include_estimate else 0
-        J_y, J_x = J[:, :n_obs], (J[:, n_obs:n_obs + n_x] if n_x else None)
-        J_u = J[:, n_obs + n_x:] if c.include_base else np.zeros((c.action_size, 2))
-        return J_y, O_y, J_x, J_u
-
-    def _force_law(self, base, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray,
-                   channels: tuple[str, ...]):
-        """The force target's law. The base with its setpoint as an input (:func:`setpoint_gains`): z⁺ = A·z +
-        B·x̂ + g_z·δF, u = C·z + D·x̂ + g_u·δF. The residual's δF = j·δo, j = ΔF_max·∂π/∂o = [j_y | j_x | j_u],
-        o = [obs(y), x̂, u_n] with u_n = C·z + D·x̂ the base's voltage at F_ref (integrators held), so
-        δF = j_y·O_y·δy + (j_x + j_u·D)·δx̂ + j_u·C·z and the loop sees A' = A + g_z·j_u·C,
-        B' = B + g_z·(j_x + j_u·D), C' = C + g_u·j_u·C, D' = D + g_u·(j_x + j_u·D), the measurement through
-        By = g_z·j_y·O_y and Dy = g_u·j_y·O_y. At the rest u_n = u_op − g_u·ΔF (the law is affine in F)."""
-        from grasp_twin.oracle.stability import Linear
-
-        g_z, g_u = setpoint_gains(self.base, theta, len(x_op))
-        u_op = np.asarray(u_op, dtype=float)
-        J_y, O_y, J_x, J_u = self._slopes(theta, x_op, y_op, channels,
-                                          lambda pi: u_op - g_u * self.config.delta_f_max * pi[0])
-        jx = (J_x if J_x is not None else 0.0) + J_u @ base.D  # (1, n): δF per δx̂
-        jz = J_u @ base.C  # (1, n_z): δF per controller state
-        jy = J_y @ O_y  # (1, n_y): δF per δy
-        gz, gu = g_z[:, None], g_u[:, None]
-        return Linear(base.A + gz @ jz, base.B + gz @ jx, base.C + gu @ jz, base.D + gu @ jx, Dy=gu @ jy,
-                      By=gz @ jy)
-
-
-def setpoint_gains(base, theta: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(g_z, g_u): how the base's integrators and voltages move per newton of force setpoint F* − F_ref
-    [1/N·(state units), V/N], from its law with the feedforward x_ff + s_x·δF, u_ff + s_u·δF
-    (``Feedforward.force_slope``). LQR: u = u_ff − K_x·(x̂ − x_ff) − K_z·z, z⁺ = z + T·(C·x̂ − [F*, θ_ref]), so
-    g_u = s_u + K_x·s_x, g_z = −T·e_1. PID: e = x_ff − x̂, v_c = ½(u_ff,1 + u_ff,2) + W_c·e + …,
-    z⁺ = z + T·[P_c·e, P_d·e, e_jaw], so g_v = [½(s_u,1 + s_u,2) + W_c·s_x, ½(s_u,1 − s_u,2) + W_d·s_x],
-    g_u = [[1, 1], [1, −1]]·g_v, g_z = T·[P_c·s_x, P_d·s_x, 0] (θ-independent: the feedforward is affine)."""
-    from grasp_twin.model.dynamics import T_CONTROL
-    from grasp_twin.model.names import STATE_NAMES
-    from grasp_twin.oracle.lqr import LQRIntegral
-    from grasp_twin.oracle.pid import DecoupledPID
-
-    sx, su = base.ff.force_slope()
-    if isinstance(base, LQRIntegral):
-        return np.array([-T_CONTROL, 0.0]), su + base.K[:, :n] @ sx
-    if isinstance(base, DecoupledPID):
-        i1, w1, i2, w2 = (STATE_NAMES.index(s) for s in ("theta_m1", "omega_m1", "theta_m2", "omega_m2"))
-        Pc, Pd, Qc, Qd = (np.zeros(n) for _ in range(4))
-        Pc[[i1, i2]], Pd[[i1, i2]] = (0.5, 0.5), (0.5, -0.5)
-        Qc[[w1, w2]], Qd[[w1, w2]] = (0.5, 0.5), (0.5, -0.5)
-        (kpc, _, kdc), (kpd, _, kdd) = base.gains_c, base.gains_d
-        g_v = np.array([0.5 * (su[0] + su[1]) + (kpc * Pc + kdc * Qc) @ sx,
-                        0.5 * (su[0] - su[1]) + (kpd * Pd + kdd * Qd) @ sx])
-        return T_CONTROL * np.array([Pc @ sx, Pd @ sx, 0.0]), np.array([[1.0, 1.0], [1.0, -1.0]]) @ g_v
-    raise TypeError(f"no force setpoint for the base controller {getattr(base, 'name', base)!r} (lqr or pid)")
-
-
-__all__ = ["BASES", "TARGETS", "setpoint_gains", "estimator_difference", "estimator_text", "LoadedResidual", "ResidualConfig", "ResidualController", "ResidualEnv", "ResidualError",
-           "ResidualSettings", "load_residual", "make_residual_env", "residual_labels", "residual_network",
-           "residual_observation", "save_residual"]
+__all__ = ["BASES", "TARGETS", "LoadedResidual", "ResidualConfig", "ResidualEnv", "ResidualError",
+           "load_residual", "make_residual_env", "residual_labels", "residual_network", "residual_observation",
+           "save_residual"]

@@ -33,7 +33,8 @@ CONTROLLERS: dict[str, tuple[type | None, type]] = {
 }
 ENTRY_POINTS: dict[str, tuple[str, str]] = {
     "policy": ("grasp_twin.learning.policy:PolicySettings", "grasp_twin.learning.policy:PolicyController"),
-    "residual": ("grasp_twin.learning.residual:ResidualSettings", "grasp_twin.learning.residual:ResidualController"),
+    "residual": ("grasp_twin.learning.residual_controller:ResidualSettings",
+                 "grasp_twin.learning.residual_controller:ResidualController"),
 }
 
 

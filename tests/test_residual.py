@@ -9,16 +9,15 @@ import numpy as np
 import pytest
 from grasp_twin.learning.residual import (
     ResidualConfig,
-    ResidualController,
     ResidualEnv,
     ResidualError,
-    ResidualSettings,
     load_residual,
     make_residual_env,
     residual_labels,
     residual_network,
     save_residual,
 )
+from grasp_twin.learning.residual_controller import ResidualController, ResidualSettings
 from grasp_twin.model.env import GraspForceEnv
 from grasp_twin.model.estimator import EstimatorSpec
 from grasp_twin.model.presets import preset

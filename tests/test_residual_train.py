@@ -139,7 +139,7 @@ def test_a_force_residual_trains_on_the_adaptive_ekf_and_its_card_names_it(tmp_p
     assert loaded.config.target == "force" and loaded.card["training"]["estimator"]["name"] == "ekf-adaptive"
     run = json.loads((tmp_path / "f" / "run.json").read_text())
     assert run["settings"]["estimator"]["scale_weight"] == 0.74
-    from grasp_twin.learning.residual import ResidualController, ResidualSettings
+    from grasp_twin.learning.residual_controller import ResidualController, ResidualSettings
 
     ctl = ResidualController(s.env(10).design, ResidualSettings(str(tmp_path / "f" / "last")))
     assert ctl.trained_estimator == est
