@@ -24,7 +24,7 @@ from grasp_twin.model.atomic import atomic_path, write_json_atomic
 from grasp_twin.model.history import input_labels
 
 from .cexport import C_NAME, H_NAME, write_c_export
-from .taskenv import TaskEnv, env_settings  # noqa: F401 (env_settings: re-exported, its old home)
+from .taskenv import TaskEnv
 
 
 def _actor_module(algo):

@@ -71,7 +71,7 @@ def test_the_dataset_records_the_setting_and_the_card_takes_its_observation(tmp_
     assert res.exit_code == 0, res.output
     card = json.loads((tmp_path / "pol" / "card.json").read_text())
     assert card["observation"] == "proximal" and card["observation_size"] == 8
-    from grasp_twin.learning.export import env_settings
+    from grasp_twin.learning.taskenv import env_settings
     from grasp_twin.learning.online import rollout_policy
     from grasp_twin.learning.runs import load_run
 
