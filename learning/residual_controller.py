@@ -257,7 +257,6 @@ def setpoint_gains(base, theta: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     z⁺ = z + T·[P_c·e, P_d·e, e_jaw], so g_v = [½(s_u,1 + s_u,2) + W_c·s_x, ½(s_u,1 − s_u,2) + W_d·s_x],
     g_u = [[1, 1], [1, −1]]·g_v, g_z = T·[P_c·s_x, P_d·s_x, 0] (θ-independent: the feedforward is affine)."""
     from grasp_twin.model.dynamics import T_CONTROL
-    from grasp_twin.model.names import STATE_NAMES
     from grasp_twin.oracle.lqr import LQRIntegral
     from grasp_twin.oracle.pid import DecoupledPID
 
@@ -265,13 +264,8 @@ def setpoint_gains(base, theta: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(base, LQRIntegral):
         return np.array([-T_CONTROL, 0.0]), su + base.K[:, :n] @ sx
     if isinstance(base, DecoupledPID):
-        i1, w1, i2, w2 = (STATE_NAMES.index(s) for s in ("theta_m1", "omega_m1", "theta_m2", "omega_m2"))
-        Pc, Pd, Qc, Qd = (np.zeros(n) for _ in range(4))
-        Pc[[i1, i2]], Pd[[i1, i2]] = (0.5, 0.5), (0.5, -0.5)
-        Qc[[w1, w2]], Qd[[w1, w2]] = (0.5, 0.5), (0.5, -0.5)
-        (kpc, _, kdc), (kpd, _, kdd) = base.gains_c, base.gains_d
-        g_v = np.array([0.5 * (su[0] + su[1]) + (kpc * Pc + kdc * Qc) @ sx,
-                        0.5 * (su[0] - su[1]) + (kpd * Pd + kdd * Qd) @ sx])
+        Pc, Pd, Wc, Wd = base.modal_rows(n)
+        g_v = np.array([0.5 * (su[0] + su[1]) + Wc @ sx, 0.5 * (su[0] - su[1]) + Wd @ sx])
         return T_CONTROL * np.array([Pc @ sx, Pd @ sx, 0.0]), np.array([[1.0, 1.0], [1.0, -1.0]]) @ g_v
     raise TypeError(f"no force setpoint for the base controller {getattr(base, 'name', base)!r} (lqr or pid)")
 

@@ -81,6 +81,16 @@ class DecoupledPID:
         self.reference = reference
         self._z = np.zeros(3)
 
+    def modal_rows(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(P_c, P_d, W_c, W_d), rows over the n states of the error e = x_ff − x̂: the modal position errors
+        e_c = P_c·e, e_d = P_d·e (what the integrators sum) and the proportional–derivative terms W_c·e =
+        k_p,c·e_c + k_d,c·ė_c, W_d·e likewise, as :meth:`act` computes them (for the linear laws)."""
+        Pc, Pd, Qc, Qd = (np.zeros(n) for _ in range(4))
+        Pc[[_TH1, _TH2]], Pd[[_TH1, _TH2]] = (0.5, 0.5), (0.5, -0.5)
+        Qc[[_W1, _W2]], Qd[[_W1, _W2]] = (0.5, 0.5), (0.5, -0.5)
+        (kpc, _, kdc), (kpd, _, kdd) = self.gains_c, self.gains_d
+        return Pc, Pd, kpc * Pc + kdc * Qc, kpd * Pd + kdd * Qd
+
     def act(self, x: np.ndarray, k: int, force_target: float | None = None, advance: bool = True) -> np.ndarray:
         """The voltages [V] at step k from the estimate x. ``force_target`` [N]: the force setpoint F* of
         this step instead of F_ref: the feedforward's state and voltages moved to hold it,

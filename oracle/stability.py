@@ -187,15 +187,12 @@ def _pid_law(pid: DecoupledPID, theta: float, n: int) -> Linear:
     T, h = T_CONTROL, 1e-3
     (xp, up), (xm, um) = pid.ff.at(theta + h, 0.0), pid.ff.at(theta - h, 0.0)
     ax, au = (xp - xm) / (2 * h), (up - um) / (2 * h)
-    i1, w1, i2, w2, ig = (STATE_NAMES.index(s) for s in ("theta_m1", "omega_m1", "theta_m2", "omega_m2", "theta_g"))
-    Pc, Pd, Qc, Qd = (np.zeros(n) for _ in range(4))
-    Pc[[i1, i2]], Pd[[i1, i2]] = (0.5, 0.5), (0.5, -0.5)
-    Qc[[w1, w2]], Qd[[w1, w2]] = (0.5, 0.5), (0.5, -0.5)
+    ig = STATE_NAMES.index("theta_g")
+    Pc, Pd, Wc, Wd = pid.modal_rows(n)
     ko = pid.k_outer
     Ez = np.zeros((n, 3))
     Ez[:, 2] = ax * ko  # δe = Ez·z − δx̂
-    (kpc, kic, kdc), (kpd, kid, kdd) = pid.gains_c, pid.gains_d
-    Wc, Wd = kpc * Pc + kdc * Qc, kpd * Pd + kdd * Qd
+    kic, kid = pid.gains_c[1], pid.gains_d[1]
     # v = [v_c; v_d] = Vz·z + Vx·δx̂
     Vz = np.vstack([Wc @ Ez + np.array([kic, 0.0, 0.5 * (au[0] + au[1]) * ko]),
                     Wd @ Ez + np.array([0.0, kid, 0.5 * (au[0] - au[1]) * ko])])
