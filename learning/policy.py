@@ -61,6 +61,23 @@ def network_jacobian(net64, o: np.ndarray) -> np.ndarray:
     return torch.autograd.functional.jacobian(lambda w: net64(w)[0], v)[:, 0, :].numpy()
 
 
+def rest_observation(mask: np.ndarray, F_ref: float, theta: float, channels: tuple[str, ...]):
+    """y ↦ the env's observation (:func:`model.env.observe`, float64) of a measurement of ``channels``
+    with the reference held at θ [rad]: what a controller reads at a rest of its loop (the linear laws)."""
+    from grasp_twin.oracle.stability import constant_reference
+
+    ref = constant_reference(theta)
+    return lambda y: observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, F_ref,
+                             mask)[0].astype(np.float64)
+
+
+def observation_slopes(obs_of, y_op: np.ndarray) -> np.ndarray:
+    """∂o/∂y of :func:`rest_observation`'s map at y_op, by central differences of unit steps (exact:
+    the observation is affine in the measurement)."""
+    y_op = np.asarray(y_op, dtype=float)
+    return np.column_stack([(obs_of(y_op + e) - obs_of(y_op - e)) / 2.0 for e in np.eye(len(y_op))])
+
+
 class PolicyError(ValueError):
     """A policy file or card that is missing, unreadable, or does not match the network."""
 
@@ -243,11 +260,7 @@ class PolicyController:
         return np.tile(np.concatenate([np.asarray(o, np.float64), np.asarray(u, np.float64)]), self.history)
 
     def _obs_of(self, theta: float, channels: tuple[str, ...]):
-        from grasp_twin.oracle.stability import constant_reference
-
-        ref = constant_reference(theta)
-        return lambda y: observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, self.params.F_ref,
-                                 self._mask)[0].astype(np.float64)
+        return rest_observation(self._mask, self.params.F_ref, theta, channels)
 
     @property
     def rest_output(self):
@@ -285,7 +298,7 @@ class PolicyController:
 
         obs_of = self._obs_of(theta, channels)
         y_op = np.asarray(y_op, dtype=float)
-        O_y = np.column_stack([(obs_of(y_op + e) - obs_of(y_op - e)) / 2.0 for e in np.eye(len(y_op))])
+        O_y = observation_slopes(obs_of, y_op)
         if getattr(self, "_net64", None) is None:
             self._net64 = float64_copy(self._net)
         J = network_jacobian(self._net64, self._window_at(obs_of(y_op), u_op))

@@ -195,19 +195,12 @@ class ResidualController:
         """The correction's slopes ∂(bound·π)/∂o at the rest, split as [J_y | J_x | J_u] (J_x None without x̂,
         J_u zero without u_b), and ∂obs/∂y; ``u_b_of(π)`` is the base's voltage in o at the rest given π there
         (iterated to its fixed point: a contraction while bound·|∂π/∂u_b| is small)."""
-        from grasp_twin.oracle.stability import constant_reference
-
-        from .policy import float64_copy, network_jacobian
+        from .policy import float64_copy, network_jacobian, observation_slopes, rest_observation
 
         c = self.config
-        ref = constant_reference(theta)
         y_op = np.asarray(y_op, dtype=float)
-
-        def obs_of(y: np.ndarray) -> np.ndarray:
-            return observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, self.params.F_ref,
-                           self._mask)[0].astype(np.float64)
-
-        O_y = np.column_stack([(obs_of(y_op + e) - obs_of(y_op - e)) / 2.0 for e in np.eye(len(y_op))])
+        obs_of = rest_observation(self._mask, self.params.F_ref, theta, channels)
+        O_y = observation_slopes(obs_of, y_op)
         if getattr(self, "_net64", None) is None:
             self._net64 = float64_copy(self._net)
         net64, torch, obs_op = self._net64, self._torch, obs_of(y_op)
