@@ -145,12 +145,11 @@ class ResidualController:
             raise TypeError(f"controller {self.name!r} reads the measurement: call act(x, k, y) with the sensors' "
                             f"Measurement y (it has wants_measurement = True), got {type(y).__name__}")
         c = self.config
-        force = c.target == "force"
-        if force and k % c.action_repeat:  # the held setpoint (as in ResidualEnv)
-            return np.clip(self.base.act(x, k, force_target=self.params.F_ref + self.last_correction[0]),
-                           -self.params.V_max, self.params.V_max)
-        u_base = np.asarray(self.base.act(x, k, advance=not force), dtype=float)
-        if k % c.action_repeat == 0:  # a new correction at each agent step, held in between (as in ResidualEnv)
+        force, new = c.target == "force", k % c.action_repeat == 0
+        # the base's voltage: what the correction adds to, or (force target) the observation's u_base at F_ref with
+        # the integrators held, needed only when a new setpoint is chosen
+        u_base = np.asarray(self.base.act(x, k, advance=not force), dtype=float) if new or not force else None
+        if new:  # a new correction at each agent step, held in between (as in ResidualEnv)
             obs, _ = observe(y, k, self.reference, self.params.F_ref, self._mask)
             o = residual_observation(obs, x, u_base, c.include_estimate, c.include_base)
             if self._window is not None:
