@@ -15,8 +15,9 @@ no window), so that the runs made before this existed still match their records 
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 import gymnasium as gym
@@ -81,9 +82,6 @@ class TaskEnv:
         """What a run's record keeps (JSON); None for the paper task."""
         if self.is_paper():
             return None
-        import json
-        from dataclasses import asdict
-
         config = asdict(replace(EnvConfig(), **self.settings))
         config.pop("max_steps")
         return json.loads(json.dumps({"config": config, "params": None if self.params is None
