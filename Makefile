@@ -4,7 +4,7 @@ PY ?= python3
 VENV := .venv
 PIP := $(VENV)/bin/pip install -q -c constraints.txt
 
-.PHONY: demo test chromium
+.PHONY: demo test test-portable docs chromium
 $(VENV)/bin/python:
 	$(PY) -m venv $(VENV)
 
@@ -15,6 +15,19 @@ demo: $(VENV)/bin/python
 test: $(VENV)/bin/python chromium
 	$(PIP) -e ".[test]"
 	$(VENV)/bin/python -m pytest -n 2 -q
+
+# The C-equality tests (simulator backends, generated C, the policies' C against TorchScript)
+# once more with the portable build (-march=x86-64-v2, no contraction): what a user on
+# another x86-64 CPU, or one who sets GRASP_PORTABLE=1, runs.
+test-portable: $(VENV)/bin/python
+	$(PIP) -e ".[test]"
+	GRASP_PORTABLE=1 $(VENV)/bin/python -m pytest -n 2 -q tests/test_toolchain.py tests/test_build.py \
+	  tests/test_simulate.py tests/test_codegen.py tests/test_cexport.py
+
+# The documentation site, built strict (a broken link, anchor or missing page fails) into build/site.
+docs: $(VENV)/bin/python
+	$(PIP) -e ".[docs]"
+	NO_MKDOCS_2_WARNING=1 DISABLE_MKDOCS_2_WARNING=true $(VENV)/bin/mkdocs build --strict
 
 # The report's test opens it in headless Chromium (Debian's package): installed here when it is
 # missing and apt-get can be run (root); otherwise that test skips and says why.

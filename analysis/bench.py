@@ -18,7 +18,9 @@ import numpy as np
 
 from grasp_twin.model.dynamics import SUBSTEPS, GraspModel, ModelOptions
 from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.build import c_flags
 from grasp_twin.model.simulate import make_simulator
+from grasp_twin.model.toolchain import describe
 
 
 def _median_time(fn: Callable[[], object], per: int, repeats: int) -> float:
@@ -76,4 +78,5 @@ def bench_sim(steps: int = 1000, batch: int = 64, repeats: int = 15, friction: s
         "ns_per_substep": {k: v * 1e3 / SUBSTEPS for k, v in us.items()},
         "settings": {"steps": steps, "batch": batch, "repeats": repeats, "friction": friction,
                      "statistic": "median"},
+        "c_build": describe(c_flags()),
     }

@@ -422,7 +422,7 @@ def hysteresis(runs: Path, skip: Path) -> Section:
                      num(h.get("mu_phi")), num(h.get("tension_N"))])
         lines += [f"{h['plant']}: {ls[0]}"]
     if rows:
-        s.blocks.append(Table("loop width against the notes' 2·T·sinh(μΦ)",
+        s.blocks.append(Table("loop width against the realism reference's 2·T·sinh(μΦ)",
                               ["plant", "loop width [N]", "2·T·sinh(μΦ) [N]", "backlash at the motor [rad]",
                                "backlash at the jaw [rad]", "force loop [N]", "μΦ [–]", "holding tension T [N]"],
                               rows, lines))

@@ -537,6 +537,7 @@ def bench_policy_cmd(
     console.print(table)
     console.print(f"C source: {res['c_check']['source']}; equal to TorchScript within "
                   f"{res['c_check']['max_diff_V']:.2g} V on {res['c_check']['checked_observations']} observations")
+    console.print(f"C {res['c_build']}", highlight=False, markup=False)
 
 
 @bench_app.command("online")

@@ -29,7 +29,7 @@ def hysteresis(
     as_json: JsonOpt = False,
 ) -> None:
     """Slow sinusoidal sweep of both motors with the jaw clamped: distal force against motor
-    angle (PNG) and the loop width [N] against the notes' 2·T·sinh(μΦ) (JSON)."""
+    angle (PNG) and the loop width [N] against the realism reference's 2·T·sinh(μΦ) (JSON)."""
     from grasp_twin.analysis.plots import plot_hysteresis
     from grasp_twin.model.hysteresis import clamped_sweep
     from grasp_twin.model.presets import preset

@@ -21,6 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from grasp_twin.model.toolchain import describe
+
+from .cexport import c_flags
+
 
 def _percentiles(t: np.ndarray) -> dict[str, float]:
     return {"p50_us": float(np.median(t) * 1e6), "p99_us": float(np.percentile(t, 99) * 1e6)}
@@ -118,7 +122,7 @@ def bench_policy(folder: Path, calls: int = 5000) -> dict:
             "calls": calls, "threads": 1, "baseline": "torchscript", "statistic": "p50 and p99 of single calls",
             "runtimes": runtimes, "ratio_vs_torchscript": {k: base / r["p50_us"] for k, r in runtimes.items()
                                                             if k != "torchscript"},
-            "c_check": c_check}
+            "c_check": c_check, "c_build": describe(c_flags())}
 
 
 def _update_rate(update, updates: int) -> float:

@@ -38,13 +38,24 @@ from pathlib import Path
 import numpy as np
 
 from grasp_twin.model.atomic import atomic_path, write_text_atomic
-from grasp_twin.model.build import _cpu_tag, _digest, cache_root
+from grasp_twin.model.build import _digest, cache_root
+from grasp_twin.model.toolchain import CC, arch_flags, build_parts, describe
 
 C_NAME, H_NAME = "policy.c", "policy.h"
-#: -ffp-contract=fast lets gcc fuse multiply-adds (as MKL does for torch); nothing is reassociated.
-#: 512-bit vectors: 1.9 µs a call against 3.9 µs with gcc's default 256 on this AVX-512 machine.
-C_FLAGS = ("-std=c99", "-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=fast",
-           "-fno-math-errno", "-fPIC", "-shared", "-Wall", "-Wextra", "-pedantic", "-Werror")
+
+
+def c_flags(portable_build: bool | None = None) -> tuple[str, ...]:
+    """gcc's flags for a policy's library (``None``: the build ``GRASP_PORTABLE`` names).
+    The native build adds -ffp-contract=fast, so gcc fuses multiply-adds (as MKL does for
+    torch); neither build reassociates a sum, and both stay within the float32 bound of
+    :func:`exact_and_bound`. 512-bit vectors: about half the time a call of gcc's default
+    256 on an AVX-512 machine (``grasp bench policy`` measures it)."""
+    arch = arch_flags(portable_build)
+    fuse = () if "-ffp-contract=off" in arch else ("-ffp-contract=fast",)
+    return ("-std=c99", *arch, *fuse, "-fno-math-errno", "-fPIC", "-shared", "-Wall", "-Wextra", "-pedantic",
+            "-Werror")
+
+
 LANES = 16
 """Partial sums of a narrow layer's dot products [–] (one AVX-512 vector of floats)."""
 NARROW = 16
@@ -282,8 +293,8 @@ def _header_sizes(header: str) -> tuple[int, int]:
 
 
 def library_path(source: str, header: str) -> tuple[str, Path]:
-    """The build key of these sources (with the harness, flags and CPU) and its library in the cache."""
-    key = _digest(source, header, HARNESS, " ".join(C_FLAGS), _cpu_tag())
+    """The build key of these sources (with the harness, compiler, flags and CPU) and its library in the cache."""
+    key = _digest(source, header, HARNESS, *build_parts(c_flags()))
     return key, cache_root() / f"policy-{key}" / "libgrasp_policy.so"
 
 
@@ -300,7 +311,7 @@ def build_library(source: str, header: str, where: str = "the generated policy")
         for name, text in ((C_NAME, source), (H_NAME, header), ("harness.c", HARNESS.replace("@KEY@", key))):
             write_text_atomic(folder / name, text)
         with atomic_path(lib, suffix=".so") as tmp:
-            cmd = ["gcc", *C_FLAGS, str(folder / C_NAME), str(folder / "harness.c"), "-o", str(tmp), "-lm"]
+            cmd = [CC, *c_flags(), str(folder / C_NAME), str(folder / "harness.c"), "-o", str(tmp), "-lm"]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 first = next((ln for ln in proc.stderr.splitlines() if "error" in ln), proc.stderr.strip()[:200])
@@ -411,7 +422,8 @@ def write_c_export(module, out: Path, observations: np.ndarray, variant: str = "
                                f"float32 rounding ({check[f'{who}_err_over_bound']:.3g} × the bound)")
     write_text_atomic(out / H_NAME, header)
     write_text_atomic(out / C_NAME, source)
-    return check | {"c_checked_observations": len(obs), "c_against": "policy.pt (TorchScript)"}
+    return check | {"c_checked_observations": len(obs), "c_against": "policy.pt (TorchScript)",
+                    "c_build": describe(c_flags())}
 
 
 def export_c(folder: str | Path, for_commit: bool = False) -> dict:

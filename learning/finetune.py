@@ -1,6 +1,6 @@
 """Online fine-tuning remedies as arms of one comparison, each a resumable run from the same IQL start.
 
-Why plain TD3 from IQL degrades (``shared/notes/learning.md``): its actor ascends critics that
+Why plain TD3 from IQL degrades (Luo et al., arXiv 2303.17396, "policy collapse"): its actor ascends critics that
 were fitted on the oracle's actions only, and outside that support they are unconstrained.
 The arms (:data:`ARMS`, each an :class:`ArmSettings`) are the known remedies, kept apart so
 that each one's effect can be measured on its own, on the same selection references

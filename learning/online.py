@@ -1,6 +1,6 @@
 """Online TD3 fine-tuning (d3rlpy), initialised from the offline IQL model, resumable.
 
-Transfer (``shared/notes/ecosystem.md``): d3rlpy refuses ``copy_policy_from`` between
+Transfer (checked in d3rlpy 2.8.1's sources): d3rlpy refuses ``copy_policy_from`` between
 IQL's ``NormalPolicy`` and TD3's ``DeterministicPolicy``, but the modules match by name:
 IQL ``policy._encoder`` ↔ TD3 ``policy._encoder``, IQL ``policy._mu`` ↔ TD3 ``policy._fc``
 (both squash with tanh, so the greedy actions are equal); the twin Q functions have equal
@@ -128,7 +128,7 @@ def verify_transfer(iql, td3, observations: np.ndarray) -> dict[str, float]:
 
 def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspParams | None, seeds: Sequence[int],
                    steps: int, history: int = 0, **env_settings: Any) -> dict[str, Any]:
-    """Greedy episodes on the given references: mean return and the design page's metrics.
+    """Greedy episodes on the given references: mean return and the model reference's metrics.
     ``env_settings`` are the env's (``EnvConfig`` fields, e.g. the data's observation and
     sensors); ``params`` None with ``plant_spread`` draws each episode's plant from its seed;
     ``history`` k ≥ 1 gives the policy the window of :class:`model.history.HistoryObservation`."""

@@ -4,7 +4,8 @@ The generated code takes the plant as data (:mod:`model.coefficients`), so a bui
 on the model's structure (:class:`ModelOptions`) alone: every parameter set of one
 structure shares one library. Each build lives in its own folder under the cache root
 (``$GRASP_CACHE_DIR``, default ``~/.cache/grasp-twin``), named by the options and a build
-key, a hash of the generated source, the compiler flags and the CPU. The key is embedded
+key, a hash of the generated source, the compiler's identity, its flags and the CPU's
+feature set (:mod:`model.toolchain`; ``GRASP_PORTABLE=1`` selects the portable build). The key is embedded
 in what is built (``BUILD_KEY`` in the C extension and in the generated Numba module) and
 checked before a cached file is used: a stale, foreign, edited or garbage file is
 rebuilt, never loaded. Files are written to a temporary name and renamed
@@ -17,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -30,29 +30,28 @@ from .atomic import atomic_path, write_text_atomic
 from .coefficients import kernel_forms
 from .dynamics import GraspModel, ModelOptions
 from .kernels import c_extension_source, c_header, c_source, numba_source
+from .toolchain import CC, arch_flags, build_parts, cpu_features
 
 # The kernel itself is C99 and warning-free under -Wall -Wextra -Werror (tests compile it
-# so); the binding around it needs Python.h, which is C11. -freciprocal-math turns
-# divisions by constants into multiplications and -ffp-contract=fast allows FMAs, as
-# Numba's fastmath does; finite-math is not assumed, so the NaN checks stay valid, and
-# neither signed zeros nor traps matter to sign() (comparisons treat −0 as 0).
-# 512-bit vectors with blocks of 16 trajectories measured fastest on this machine's AVX-512.
-C_FLAGS = ("-std=c11", "-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno",
-           "-freciprocal-math", "-ffp-contract=fast", "-fno-trapping-math", "-fno-signed-zeros",
-           "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror")
+# so); the binding around it needs Python.h, which is C11. In the native build,
+# -freciprocal-math turns divisions by constants into multiplications and
+# -ffp-contract=fast allows FMAs, as Numba's fastmath does; finite-math is not assumed, so
+# the NaN checks stay valid, and neither signed zeros nor traps matter to sign()
+# (comparisons treat −0 as 0). The portable build keeps IEEE arithmetic in source order.
+NATIVE_MATH = ("-freciprocal-math", "-ffp-contract=fast", "-fno-trapping-math", "-fno-signed-zeros")
 BLOCK = 16
+"""Trajectories a block of the batched kernel [–] (16 measured fastest with AVX-512)."""
+
+
+def c_flags(portable_build: bool | None = None) -> tuple[str, ...]:
+    """gcc's flags for the simulator's extension (``None``: the build ``GRASP_PORTABLE`` names)."""
+    arch = arch_flags(portable_build)
+    math = () if "-ffp-contract=off" in arch else NATIVE_MATH
+    return ("-std=c11", *arch, "-fno-math-errno", *math, "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror")
 
 
 def cache_root() -> Path:
     return Path(os.environ.get("GRASP_CACHE_DIR", Path.home() / ".cache" / "grasp-twin"))
-
-
-def _cpu_tag() -> str:
-    try:
-        flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
-    except OSError:
-        flags = ""
-    return platform.machine() + flags
 
 
 def _digest(*parts: str) -> str:
@@ -91,11 +90,12 @@ def _holds_key(path: Path, key: str) -> bool:
         return False
 
 
-def _compile(options: ModelOptions, folder: Path, lib: Path, key: str, include: str) -> None:
+def _compile(options: ModelOptions, folder: Path, lib: Path, key: str, include: str,
+             flags: tuple[str, ...]) -> None:
     write_c_sources(options, folder)
     write_text_atomic(folder / "grasp_twin_ext.c", c_extension_source(key))
     with atomic_path(lib) as tmp:
-        cmd = ["gcc", *C_FLAGS, f"-I{include}", str(folder / "grasp_twin_ext.c"), "-o", str(tmp), "-lm"]
+        cmd = [CC, *flags, f"-I{include}", str(folder / "grasp_twin_ext.c"), "-o", str(tmp), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise RuntimeError(f"compiling the generated simulator failed ({' '.join(cmd)}):\n{proc.stderr}")
@@ -117,17 +117,18 @@ def build_c(of: GraspModel | ModelOptions | None = None) -> ModuleType:
     forms = kernel_forms(options)
     src, hdr = c_source(forms), c_header(forms, BLOCK)
     include = sysconfig.get_paths()["include"]
-    key = _digest(src, hdr, c_extension_source(""), " ".join(C_FLAGS), include, _cpu_tag())
+    flags = c_flags()
+    key = _digest(src, hdr, c_extension_source(""), include, *build_parts(flags))
     folder = cache_root() / f"c-{options.key()}-{key}"
     lib = folder / ("grasp_twin_ext" + sysconfig.get_config_var("EXT_SUFFIX"))
     if not _holds_key(lib, key):  # missing, stale, foreign or garbage: (re)build it
-        _compile(options, folder, lib, key, include)
+        _compile(options, folder, lib, key, include, flags)
     module = _LOADED.get(str(lib))
     if module is None:
         try:
             module = _load_extension(lib)
         except ImportError:  # holds the key but does not load (a damaged file): rebuild once
-            _compile(options, folder, lib, key, include)
+            _compile(options, folder, lib, key, include, flags)
             module = _load_extension(lib)
     if getattr(module, "BUILD_KEY", None) != key:
         raise RuntimeError(f"{lib} holds build {getattr(module, 'BUILD_KEY', None)!r}, not {key!r}; remove it")
@@ -139,7 +140,7 @@ def load_numba(of: GraspModel | ModelOptions | None = None) -> ModuleType:
     """The generated Numba module of a structure (source cached on disk so njit can cache
     too); a cached file that is not exactly this build's source is rewritten first."""
     forms = kernel_forms(_options(of))
-    key = _digest(numba_source(forms, ""), _cpu_tag())
+    key = _digest(numba_source(forms, ""), cpu_features())
     src = numba_source(forms, key)
     folder = cache_root() / f"numba-{_options(of).key()}-{key}"
     folder.mkdir(parents=True, exist_ok=True)

@@ -29,7 +29,7 @@ Friction laws (:class:`ModelOptions.friction`), for each Coulomb torque τ_f:
   resists a start from rest; used for the gradient MPC's sensitivities, too stiff to
   simulate with the 2 µs explicit step (see ``ModelOptions.smoothing``).
 
-Transmission realism (realism.md §2–3), structural options that are all off by default
+Transmission realism (realism reference §2–3), structural options that are all off by default
 (the paper's model, as above): ``tendon_slack`` (F_si = max(0, T0 + k_w·Δℓ_i)),
 ``tendon_friction`` (a massless capstan friction node per tendon, states q_1, q_2 [m]:
 T_p,i = max(0, T0 + k_p·(u_i − q_i)) loads motor i, T_d,i = max(0, T0 + k_d·(q_i − y_i))
@@ -85,7 +85,7 @@ class ModelOptions:
     """Tendons cannot push: F_si = max(0, T0 + k_w·Δℓ_i), T0 the pre-tension
     (``GraspParams.T0``). Off: the paper's linear springs F_si = k_w·Δℓ_i (T0 unused)."""
     tendon_friction: bool = False
-    """Tendon-path friction, one massless friction node per tendon (realism.md §2): adds the
+    """Tendon-path friction, one massless friction node per tendon (realism reference §2): adds the
     states q_1, q_2 [m]; tendon i is a proximal segment k_p = k_w/s to the motor and a
     distal one k_d = k_w/(1 − s) to the jaw, with the capstan stick band e^(±μΦ) on
     T_p/T_d. Includes slack and the pre-tension T0 (both tensions are max(0, ·))."""
@@ -345,7 +345,7 @@ class _Extra(NamedTuple):
 
 
 def node_drive(T_p, T_d, E):
-    """Friction node drive D = (T_p − E·T_d)⁺ − (T_d − E·T_p)⁺ [N] (realism.md §2): zero while
+    """Friction node drive D = (T_p − E·T_d)⁺ − (T_d − E·T_p)⁺ [N] (realism reference §2): zero while
     e^(−μΦ) ≤ T_d/T_p ≤ e^(μΦ) (stick); its sign is that of T_p − T_d, so (T_p − T_d)·D ≥ 0."""
     return ca.fmax(0, T_p - E * T_d) - ca.fmax(0, T_d - E * T_p)
 
@@ -375,7 +375,7 @@ def _equations(p: Any, x: ca.SX, v: ca.SX, tau: ca.SX, state_names: tuple[str, .
     addressed by ``state_names`` (options may add states: the current sensors' filter, the
     friction nodes). ``extra`` holds the symbols (T, g, q̇) of :func:`_extra_symbols`.
 
-    With the transmission options the tendon rows change (realism.md §2–3): tension i is
+    With the transmission options the tendon rows change (realism reference §2–3): tension i is
     T_i = max(0, T0 + k_w,i·Δℓ_i) (slack), or with a friction node at q_i the proximal
     T_p,i = max(0, T0 + k_p,i·(u_i − q_i)) loads motor i and the distal
     T_d,i = max(0, T0 + k_d,i·(q_i − y_i)) acts on the jaw and sets F_g, u_i = r_s,i·θ_mi/τ,
@@ -568,7 +568,7 @@ def coulomb_quanta(params: GraspParams, states: tuple[str, ...] = tuple(s.name f
     """Velocity jump of one Euler substep of Coulomb friction, τ_c·Δt/J, per state of ``states`` [rad/s].
 
     Zero for positions and currents; the unit two backends may legitimately differ by
-    where a velocity chatters around zero (design page §3).
+    where a velocity chatters around zero (model reference §3).
     """
     motor, jaw = params.tau_c_m * DT_SUBSTEP / params.J_m, params.tau_c_g * DT_SUBSTEP / params.J_G
     per_name = {"omega_m1": motor, "omega_m2": motor, "omega_g": jaw}

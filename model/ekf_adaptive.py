@@ -2,7 +2,7 @@
 
 The controllers read the force through the nominal tendon stiffness k_w; on a plant whose
 k_w is off by s (k_w,true = s·k_w,nominal) the regulated motor angles hold s·F_ref. The
-tension is also seen, independently of k_w, in the motor torque balance (design page §2),
+tension is also seen, independently of k_w, in the motor torque balance (model reference §2),
 k_t·I_i = r_s/(τ·η)·F_si + b_m·ω_mi + τ_f: a filter that fits both the angles and the
 currents can tell s. State of the filter z = [x; λ], λ = ln s (s > 0 at any λ):
 

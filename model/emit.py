@@ -1,7 +1,8 @@
 """Straight-line code from a CasADi SX Function, in C or in Python (for Numba).
 
 CasADi's own code generator wraps each Function in work arrays and calls; inside a loop
-of 500 substeps those calls dominate (``shared/notes/ecosystem.md``). This module walks
+of 500 substeps those calls dominate (a generated ``fold`` of the substep ran a control step
+some five times slower than Numba; ``docs/reference/builds.md``). This module walks
 the SX algorithm instruction by instruction and writes it as plain assignments to local
 scalars, so the caller can inline the substep into a tight loop over substeps and over a
 batch. Both the C and the Numba backend are written from the same walk of the same

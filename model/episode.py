@@ -2,7 +2,7 @@
 
 Control instants t_k = k·T_c, k = 0 … N. ``X[k]`` is the state at t_k, ``U[k]`` the
 voltages applied from t_k to t_{k+1} (k < N), ``F_g[k]`` and ``theta_ref[k]`` at t_k.
-Metrics are over k = 1 … N, the states the actions produced (design page §6).
+Metrics are over k = 1 … N, the states the actions produced (model reference §6).
 """
 
 from __future__ import annotations

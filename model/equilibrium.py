@@ -137,7 +137,7 @@ def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega
                          f"got {theta_g!r}, {omega_g!r}, {F!r}")
     solver, unknown = _solver(p, opts)
     model = _model(p, opts)
-    # Initial guess from the design page's closed form; Newton refines it on the model.
+    # Initial guess from the model reference's closed form; Newton refines it on the model.
     Fs = F * p.r_tip / p.r_p
     stretch = (Fs - (p.T0 if opts.nonlinear_tensions else 0.0)) / p.k_w  # T0 only with slack / nodes
     th = p.gear_ratio / p.r_s * stretch

@@ -4,9 +4,9 @@ The jaw is held by the simulation (θ_g = 0, ω_g = 0), both motor angles are pr
 θ_mi(t) = θ_mi,eq + A·sin(2πt/P) around the rest state that holds F_ref, and what is left
 of the model's dynamics are its friction nodes (``ModelOptions.tendon_friction``), whose
 rates q̇_i come from the symbolic model's own ODE (the tensions are functions of the
-positions alone). Explicit Euler at ``dt``: stable for dt < 2·node_time (realism.md §2).
+positions alone). Explicit Euler at ``dt``: stable for dt < 2·node_time (realism reference §2).
 
-What it measures (realism.md §2): reversing a tendon's motion moves its proximal tension
+What it measures (realism reference §2): reversing a tendon's motion moves its proximal tension
 across the whole stick band, ΔT = 2·T·sinh(μΦ), before the distal side moves. The loop's
 horizontal width Δθ_m at F_g = F_ref, in proximal tension k_p·(r_s/τ)·Δθ_m, is that ΔT;
 referred to the jaw it is a backlash ΔT/(k_p·r_p). The paper's plant has no node: its
@@ -43,7 +43,7 @@ class Sweep:
     force_width_N: float
     """Vertical width of the loop, F_g falling − rising, at the centre angle [N]."""
     expected_loop_width_N: float
-    """The notes' back-of-envelope 2·T·sinh(μΦ) at the holding tension T (0 without nodes) [N]."""
+    """The realism reference's back-of-envelope 2·T·sinh(μΦ) at the holding tension T (0 without nodes) [N]."""
     tension_N: float
     """Holding tension T = F_ref·r_tip/r_p [N]."""
     mu_phi: float

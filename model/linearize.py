@@ -5,7 +5,7 @@ ODE). The Coulomb terms are left out: sign() has no derivative at zero and a zer
 elsewhere, so the linear model is that of the ``"viscous"`` friction option. Outputs are
 y = [F_g, θ_g] (N, rad).
 
-What the linearisation shows (design page §2): F_s1 + F_s2 ∝ θ_m1 + θ_m2, so the grasp
+What the linearisation shows (model reference §2): F_s1 + F_s2 ∝ θ_m1 + θ_m2, so the grasp
 force is set by the common mode of the motor angles, and the jaw by the differential
 mode; :func:`modal_split` gives that change of coordinates.
 

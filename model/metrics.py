@@ -1,4 +1,4 @@
-"""The episode metrics (design page §6): one definition, used by every controller and study.
+"""The episode metrics (model reference §6): one definition, used by every controller and study.
 
 Over the control steps t = 1 … T of an episode (the states after each action):
 

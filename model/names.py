@@ -57,7 +57,7 @@ CURRENT_FILTER_STATES: tuple[Signal, ...] = (
 )
 
 #: States of the tendon-path friction option (``ModelOptions.tendon_friction``): the position
-#: of each tendon's massless friction node along the tendon (realism.md §2), appended after
+#: of each tendon's massless friction node along the tendon (realism reference §2), appended after
 #: any current-filter states.
 FRICTION_NODE_STATES: tuple[Signal, ...] = (
     Signal("q_1", "m", "tendon 1 friction node position (proximal displacement frame)", 0.5),

@@ -1,8 +1,9 @@
 """The grasper's physical parameters: one frozen record, SI units, validated once.
 
-Defaults and sources are those of the design page (``shared/design/model.md`` §4): the da
-Vinci Xi drive's constants are not public, so they come from the da Vinci Research Kit
-(Classic/Si instruments), datasheets, and engineering estimates marked "est.".
+Defaults and sources are the project's model reference (``docs/reference/model.md``,
+its parameter table): the da Vinci Xi drive's constants are not public, so they come from
+the da Vinci Research Kit (Classic/Si instruments), datasheets, and engineering estimates
+marked "est.".
 
 Derived quantities (tendon area, stiffness and mass, lumped inertias) are properties, so
 they can never disagree with the fields they come from.
@@ -88,36 +89,38 @@ class GraspParams:
     """Pre-tension: tendon tension at θ_m = 0, θ_g = 0 (slack and friction-node options) [N]."""
     mu_t: float = _param(0.016, "–", "effective value chosen so that μΦ = 0.05 at Φ = π, the low end that the "
                          "published grip-torque estimation error suggests (O'Neill et al., RA-L 3(4) 2018; "
-                         "realism.md §2; sliding contact alone would give 0.04–0.3) (low)", strict=False)
+                         "realism reference §2; sliding contact alone would give 0.04–0.3) (low)", strict=False)
     """Tendon-path friction coefficient μ of the capstan law (friction-node option) [–]."""
-    wrap_angle: float = _param(math.pi, "rad", "low end of π–2π for an EndoWrist-like path (realism.md §2) (low)",
+    wrap_angle: float = _param(math.pi, "rad", "low end of π–2π for an EndoWrist-like path "
+                               "(realism reference §2) (low)",
                                strict=False)
     """Total wrap angle Φ of each tendon's path; E = exp(μ·Φ) (friction-node option) [rad]."""
-    node_split: float = _param(0.5, "–", "the prototype's s = 0.5 (realism.md §2) (low)", max_=1.0,
+    node_split: float = _param(0.5, "–", "the prototype's s = 0.5 (realism reference §2) (low)", max_=1.0,
                                max_strict=True)
     """Fraction s of the tendon length before the friction node: k_p = k_w/s, k_d = k_w/(1 − s) [–]."""
-    node_time: float = _param(50e-6, "s", "inside the stable band 20–200 µs (realism.md §2); not physical (med)",
+    node_time: float = _param(50e-6, "s", "inside the stable band 20–200 µs (realism reference §2); "
+                              "not physical (med)",
                               min_=1e-6)
     """Friction node time constant b/(k_p + E·k_d) that sets its damping b; explicit Euler at
     Δt = 2 µs needs > Δt/2 = 1 µs, and above ~200 µs the node lags the plant [s]."""
-    asym_k_w: float = _param(0.0, "–", "manufacturing tolerance of a few % (realism.md §3) (low)",
+    asym_k_w: float = _param(0.0, "–", "manufacturing tolerance of a few % (realism reference §3) (low)",
                              min_=-0.5, max_=0.5, max_strict=True)
     """Per-side deviation δ of the tendon stiffness: k_w,1 = k_w·(1 + δ), k_w,2 = k_w·(1 − δ)
     (asymmetry option) [–]."""
-    asym_r_s: float = _param(0.0, "–", "manufacturing tolerance of a few % (realism.md §3) (low)",
+    asym_r_s: float = _param(0.0, "–", "manufacturing tolerance of a few % (realism reference §3) (low)",
                              min_=-0.5, max_=0.5, max_strict=True)
     """Per-side deviation δ of the spool radius: r_s,1 = r_s·(1 + δ), r_s,2 = r_s·(1 − δ)
     (asymmetry option) [–]."""
-    asym_k_v: float = _param(0.0, "–", "motor constant tolerance of a few % (realism.md §3) (low)",
+    asym_k_v: float = _param(0.0, "–", "motor constant tolerance of a few % (realism reference §3) (low)",
                              min_=-0.5, max_=0.5, max_strict=True)
     """Per-side deviation δ of the motor constant k_v = k_t: side 1 ×(1 + δ), side 2 ×(1 − δ)
     (asymmetry option) [–]."""
-    asym_R: float = _param(0.0, "–", "winding resistance tolerance of a few % (realism.md §3) (low)",
+    asym_R: float = _param(0.0, "–", "winding resistance tolerance of a few % (realism reference §3) (low)",
                            min_=-0.5, max_=0.5, max_strict=True)
     """Per-side deviation δ of the armature resistance: side 1 ×(1 + δ), side 2 ×(1 − δ)
     (asymmetry option) [–]."""
     eta_b: float = _param(0.60, "–", "est.: back-driven efficiency below the forward η, as for planetary "
-                          "gearheads (realism.md §3) (low)", max_=1.0)
+                          "gearheads (realism reference §3) (low)", max_=1.0)
     """Back-driven gearbox efficiency η_b, used when the tendon drives the motor (directional
     gearbox option); forward drive keeps η [–]."""
 

@@ -1,16 +1,16 @@
 """Named plants: a preset is a parameter record and the structural options that go with it.
 
-* ``paper`` (the default): the paper's model as the design page writes it — linear
+* ``paper`` (the default): the paper's model as the model reference writes it — linear
   tendons, symmetric sides, the gearbox dividing by η in both directions. Every figure
   of the project before the sensorless work is of this plant.
-* ``realistic``: every transmission option on (realism.md §2–3): a friction node per
+* ``realistic``: every transmission option on (realism reference §2–3): a friction node per
   tendon with slack, per-side asymmetry of a few %, the directional gearbox. The
-  capstan exponent is μΦ = 0.016·π ≈ 0.050: the low end of the notes' range, which the
+  capstan exponent is μΦ = 0.016·π ≈ 0.050: the low end of the realism reference's range, which the
   published grip-torque estimation error (4.42 mN·m RMSE, O'Neill et al., RA-L 3(4):3027,
   2018) suggests, the sliding-contact figures (μ 0.04–0.3 over Φ = π–2π) being far above
   what such an estimate could reach. At the holding tension T ≈ 78.6 N that is a stick
   band ΔT = 2·T·sinh(μΦ) ≈ 7.9 N, i.e. ≈ 1.3 rad of motor travel and a jaw-referred
-  backlash ΔT/(k_p·r_p) ≈ 0.14 rad ≈ 8° (realism.md §2 table; ``grasp hysteresis``
+  backlash ΔT/(k_p·r_p) ≈ 0.14 rad ≈ 8° (realism reference §2 table; ``grasp hysteresis``
   measures it). The asymmetry is a fixed draw of +3 % stiffness, −2 % spool radius,
   +2 % motor constant and −3 % resistance on side 1 (the opposite on side 2); randomised
   plants around a preset are drawn by :mod:`model.randomize`.

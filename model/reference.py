@@ -1,4 +1,4 @@
-"""The paper's multi-harmonic jaw references (design page §5), drawn from a seeded generator.
+"""The paper's multi-harmonic jaw references (model reference §5), drawn from a seeded generator.
 
     θ_ref(t) = θ_0 + Σ_{k=1..3} A_k·trig(2π·f_k·t + φ),   trig ∈ {sin, cos}
 

@@ -1,6 +1,6 @@
 """Decoupled PID: common mode → grasp force, differential mode → jaw angle.
 
-The design page shows F_g = r_p/(2·r_tip)·k_w·r_s·(θ_m1 + θ_m2)/τ: the force is set by the
+The model reference shows F_g = r_p/(2·r_tip)·k_w·r_s·(θ_m1 + θ_m2)/τ: the force is set by the
 motors' common mode θ_c = (θ_m1 + θ_m2)/2 alone, while the differential mode
 θ_d = (θ_m1 − θ_m2)/2 turns the jaw. So:
 

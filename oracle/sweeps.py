@@ -94,7 +94,7 @@ def horizon(horizons: Sequence[int], seeds: Sequence[int], steps: int, params: G
 
 
 #: μΦ grid of the friction sweep: none, the realistic preset's 0.05, and up to the top of the
-#: notes' range (sliding contact, realism.md §2: μ 0.15–0.3 over Φ = π gives 0.5–0.9).
+#: reference's range (sliding contact, realism reference §2: μ 0.15–0.3 over Φ = π gives 0.5–0.9).
 FRICTION_GRID = (0.0, 0.025, 0.05, 0.1, 0.2, 0.4, 0.9)
 
 

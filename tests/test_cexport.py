@@ -19,6 +19,8 @@ from grasp_twin.learning.policy import SHIPPED  # noqa: E402
 from grasp_twin.model.history import input_labels  # noqa: E402
 
 runner = CliRunner()
+C_TYPICAL_V = 2e-3
+"""Tolerance on |C − TorchScript| of a shipped ~70k-parameter policy [V] (reason at its use)."""
 POLICIES = sorted(p for p in SHIPPED.parent.glob("*") if (p / "policy.pt").is_file())
 
 
@@ -121,8 +123,14 @@ def test_each_shipped_policy_exports_to_c_equal_to_torchscript(folder, tmp_path)
     assert (pol / C_NAME).read_text() == src and (pol / H_NAME).read_text() == hdr
     check = check_c_bounded(build_library(src, hdr), net, check_observations(actor_net(net), 8192, seed=3))
     assert check["c_err_over_bound"] <= 1.0 and new["export_check"]["c_err_over_bound"] <= 1.0
-    # the card's committed figure is what this export measures (same generator, same checks)
-    assert new["export_check"]["c_max_diff_V"] == card["export_check"]["c_max_diff_V"]
+    # The card's figure was measured on the machine that exported it, this one here: C and
+    # TorchScript each round differently per CPU (vector width, FMA), so neither is compared
+    # for equality. Each must lie within float32's worst-case bound, and both within the
+    # typical error of a float32 evaluation: ~√n·u relative per layer over three 256-wide
+    # layers is ~1e-5 of the 24 V range (2e-4 V), and the tolerance gives a factor 10 for
+    # other summation orders. A wrong weight or activation errs by volts.
+    assert card["export_check"]["c_err_over_bound"] <= 1.0
+    assert card["export_check"]["c_max_diff_V"] < C_TYPICAL_V and new["export_check"]["c_max_diff_V"] < C_TYPICAL_V
 
 
 def test_bench_policy_json_has_every_runtime_and_the_mlps_size():

@@ -30,7 +30,7 @@ def test_standalone_c_compiles_with_werror_and_matches(tmp_path):
         eq = equilibrium(p)
         X = make_simulator("numba", model=model).rollout(eq.x, np.tile(eq.u, (1000, 1)))
         F = make_simulator("c", model=model).outputs(X[100::100])[:, 2]
-        # no velocity leaves zero by much here, so allow the chatter the design page describes
+        # no velocity leaves zero by much here, so allow the chatter the model reference describes
         assert rows[:, 1] == pytest.approx(F, abs=1e-6)
         assert rows[:, 2] == pytest.approx(X[100::100, model.index("theta_g")], abs=1e-6)
         assert abs(rows[-1, 1] - p.F_ref) < 0.05  # it holds this plant's F_ref

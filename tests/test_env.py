@@ -1,4 +1,4 @@
-"""GraspForce-v1 (ENV_ID) against Gymnasium's conformance suite and the design page §5."""
+"""GraspForce-v1 (ENV_ID) against Gymnasium's conformance suite and the model reference §5."""
 
 import pickle
 import warnings

@@ -5,7 +5,7 @@ from grasp_twin.model import GraspModel, GraspParams, equilibrium
 
 
 def test_holding_state_matches_design_page(eq):
-    # design page §4: F_s1 = F_s2 = 78.56 N, θ_m ≈ 26.219 rad, I ≈ 0.3734 A, V ≈ 3.024 V at θ_g = 0
+    # model reference §4: F_s1 = F_s2 = 78.56 N, θ_m ≈ 26.219 rad, I ≈ 0.3734 A, V ≈ 3.024 V at θ_g = 0
     assert eq.tensions == pytest.approx([78.5625, 78.5625], rel=1e-6)
     assert eq.theta_m1 == pytest.approx(26.219, abs=5e-4) and eq.theta_m2 == pytest.approx(26.219, abs=5e-4)
     assert eq.I_1 == pytest.approx(0.3734, abs=1e-4) and eq.I_2 == pytest.approx(0.3734, abs=1e-4)

@@ -172,7 +172,7 @@ def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
     assert card["evaluation"]["seeds"].startswith("1000:") and m["survived"]
     for key in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct"):
         assert m[key] <= table[key]["worst"] * (1 + 1e-9), key
-    # and ahead of the paper's fine-tuned TD3 (design page §6: 1.16 % force, 5.16 % angle) on those means
+    # and ahead of the paper's fine-tuned TD3 (model reference §6: 1.16 % force, 5.16 % angle) on those means
     assert m["force_err_mean_pct"] < 1.16 and m["angle_err_pct"] < 5.16
 
 

@@ -31,7 +31,7 @@ def test_jacobians_match_finite_differences_of_the_symbolic_model():
 
 
 def test_eigenvalues_match_design_page():
-    # design page §4: electrical ≈ −9.44e3 (×2); jaw ≈ −239 ± 2084j (2.10e3 rad/s, ζ ≈ 0.11);
+    # model reference §4: electrical ≈ −9.44e3 (×2); jaw ≈ −239 ± 2084j (2.10e3 rad/s, ζ ≈ 0.11);
     # motors ≈ −200 (×2); slow drive-train ≈ −2.7; one zero (family of equilibria)
     ms = modes(linearize())
     lam = np.array([m.eigenvalue for m in ms])

@@ -1,4 +1,4 @@
-"""The symbolic model against the design page's equations, and its derived forms against it."""
+"""The symbolic model against the model reference's equations, and its derived forms against it."""
 
 import casadi as ca
 import numpy as np
@@ -17,7 +17,7 @@ def _random_states(n, seed=0):
 
 
 def test_coupled_form_solves_the_design_page_equations(model):
-    # design page §2, row by row, written out independently of the model's A·z = b
+    # model reference §2, row by row, written out independently of the model's A·z = b
     p = GraspParams()
     X, U = _random_states(20)
     for x, u in zip(X, U):
@@ -40,7 +40,7 @@ def test_coupled_form_solves_the_design_page_equations(model):
 
 
 def test_grasp_force_depends_on_the_common_mode_only(model):
-    # design page §2: F_s1 + F_s2 = k_w·r_s·(θ_m1 + θ_m2)/τ, whatever θ_g is
+    # model reference §2: F_s1 + F_s2 = k_w·r_s·(θ_m1 + θ_m2)/τ, whatever θ_g is
     jac = np.asarray(ca.evalf(ca.jacobian(model.y[2], model.x))).ravel()
     assert jac[0] == pytest.approx(jac[2], rel=1e-14) and jac[0] > 0
     assert np.all(jac[[1, 3, 4, 5, 6, 7]] == 0)
@@ -62,7 +62,7 @@ def test_folded_substep_equals_euler_on_the_ode(friction):
 
 
 def test_stick_slip_holds_a_stuck_jaw_where_the_sign_law_chatters(stick_model, eq):
-    # design page §3: with sign() the jaw velocity flips every substep by a quantum
+    # model reference §3: with sign() the jaw velocity flips every substep by a quantum
     # τ_c·Δt/J_G ≈ 0.29 rad/s; the stick law stops it and keeps it at rest (to round-off).
     p = stick_model.params
     x = eq.x.copy()

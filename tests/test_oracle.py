@@ -161,7 +161,7 @@ def test_friction_sweep_sets_the_plants_mu_phi_and_more_friction_costs_force():
     res = friction(["pid"], [0.0, 0.4], [1000], 200, workers=1)
     assert [(r["controller"], r["mu_phi"]) for r in res["rows"]] == [("pid", 0.0), ("pid", 0.4)]
     low, high = res["rows"]
-    # a stick band of 2·T·sinh(μΦ) ≈ 65 N at μΦ = 0.4 (realism.md §2) separates the motor-side tension
+    # a stick band of 2·T·sinh(μΦ) ≈ 65 N at μΦ = 0.4 (realism reference §2) separates the motor-side tension
     # from the jaw's: the controller, designed on the frictionless model, misses the distal force by more
     assert high["force_err_mean_pct"] > 2 * low["force_err_mean_pct"]
     with pytest.raises(ValueError, match="increasing order"):

@@ -6,7 +6,7 @@ from grasp_twin.model.params import GraspParams, ParameterError
 
 
 def test_derived_quantities_match_design_page():
-    # design page §4, "Derived at these values": k_w ≈ 17 994 N/m, m_w ≈ 0.366 g, J_G ≈ 2.094e-8 kg·m²
+    # model reference §4, "Derived at these values": k_w ≈ 17 994 N/m, m_w ≈ 0.366 g, J_G ≈ 2.094e-8 kg·m²
     p = GraspParams()
     assert p.k_w == pytest.approx(17994, rel=1e-4)
     assert p.m_w == pytest.approx(0.366e-3, rel=2e-3)

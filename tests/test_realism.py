@@ -1,4 +1,4 @@
-"""Transmission realism (realism.md §2–3): the options' equations written out by hand, every
+"""Transmission realism (realism reference §2–3): the options' equations written out by hand, every
 backend against the CasADi reference, passivity at every substep and an energy balance,
 equilibrium and linearisation per option, and the clamped-jaw hysteresis loop."""
 
@@ -225,7 +225,7 @@ def test_paper_plant_has_no_hysteresis():
 
 @pytest.mark.parametrize("mu_t", [0.016, 0.1])
 def test_node_loop_width_is_the_notes_back_of_envelope(mu_t):
-    # realism.md §2: the proximal tension crosses the band ΔT = 2·T·sinh(μΦ) before the jaw side moves
+    # realism reference §2: the proximal tension crosses the band ΔT = 2·T·sinh(μΦ) before the jaw side moves
     p = GraspParams(mu_t=mu_t)
     s = clamped_sweep(Plant(p, ModelOptions(tendon_friction=True)), amplitude=12.0 if mu_t > 0.05 else 4.0,
                       period=1.0)

@@ -12,7 +12,7 @@ def test_reproducible_from_seed():
 
 
 def test_parameters_lie_in_the_papers_ranges():
-    # design page §5
+    # model reference §5
     rng = np.random.default_rng(0)
     refs = [sample_reference(rng) for _ in range(2000)]
     f = np.array([r.frequencies for r in refs])

@@ -46,7 +46,7 @@ def test_every_backend_matches_the_reference_on_random_plants_without_recompilin
     lib, ext, mod = c.library_path, c._ext, nb._mod
     for p in plants:
         x0, U = _moving_case(p)
-        # the premise of the 1e-6 agreement (design page §3): no velocity crosses zero
+        # the premise of the 1e-6 agreement (model reference §3): no velocity crosses zero
         assert not _crosses_zero(GraspModel(p), x0, U), p
         ref = make_simulator("casadi", params=p).rollout(x0, U)
         c.set_params(p)

@@ -38,7 +38,7 @@ def test_backends_agree_exactly_where_no_velocity_crosses_zero(sims, moving_case
 
 
 def test_backends_agree_within_coulomb_quanta_where_velocities_chatter(sims, chatter_case):
-    # design page §3: where a velocity crosses zero, backends that round differently flip
+    # model reference §3: where a velocity crosses zero, backends that round differently flip
     # differently; the difference is a few quanta τ_c·Δt/J in velocity, what those quanta
     # integrate to in position over the run, and their back-EMF current k_v·q/R.
     x0, U = chatter_case

@@ -1,0 +1,69 @@
+# The documentation site: `make docs` builds it strict (a broken link or a missing page fails),
+# as CI does. Reference pages marked "generated" are written at build time from the code
+# (docs/gen/reference.py), so they cannot drift from it.
+site_name: grasp-twin
+site_description: Digital twin, oracles and learned controllers for sensorless grasp-force control of a tendon-driven surgical grasper
+repo_url: ""
+docs_dir: docs
+site_dir: build/site
+strict: true
+exclude_docs: |
+  gen/
+  experiments/
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+  palette:
+    - scheme: default
+
+plugins:
+  - search
+  - gen-files:
+      scripts:
+        - docs/gen/reference.py
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - def_list
+  - footnotes
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.details
+  - pymdownx.superfences
+
+validation:
+  nav:
+    omitted_files: warn
+    not_found: warn
+  links:
+    not_found: warn
+    anchors: warn
+    unrecognized_links: warn
+
+nav:
+  - Home: index.md
+  - Guides:
+      - Simulate and linearise: guides/simulate.md
+      - Generate C: guides/codegen.md
+      - Run the oracles and controllers: guides/controllers.md
+      - Collect and train: guides/learning.md
+      - The sensorless problem: guides/sensorless.md
+      - Analyse and report: guides/analysis.md
+  - Reference:
+      - The model and its equations: reference/model.md
+      - Transmission realism and sensors: reference/realism.md
+      - Parameters (generated): reference/parameters.md
+      - The environment (generated): reference/environment.md
+      - Command line (generated): reference/cli.md
+      - Builds, caches and portability: reference/builds.md
+  - Results:
+      - Overview: results/index.md
+  - Changelog: changelog.md

@@ -1,0 +1,85 @@
+"""The C compiler, its flags, and the key of what it builds on this machine.
+
+Two builds of the generated C exist, chosen by ``GRASP_PORTABLE``:
+
+- **native** (default): ``-O3 -march=native -mprefer-vector-width=512`` and the contractions
+  each module allows (fused multiply-adds; for the simulator, reciprocal divisions). Fastest
+  here, and its floating-point results depend on the CPU: on a machine with other vector
+  units the same source rounds differently (within float rounding, never more).
+- **portable** (``GRASP_PORTABLE=1``): ``-O2 -march=x86-64-v2`` on x86-64 (gcc's default
+  target elsewhere) with ``-ffp-contract=off`` and no reciprocal or fast-math flag: IEEE
+  arithmetic in source order, the same results on every CPU that runs it.
+
+Every compiled artifact (the simulator's extension, a policy's library) is keyed by
+:func:`build_parts`: the compiler's identity (``gcc --version`` and its target), the flags,
+and the CPU's architecture and feature flags. A cache or folder copied from a machine that
+differs in any of them holds another key and is rebuilt here, never run.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import platform
+import shutil
+import subprocess
+from pathlib import Path
+
+CC = "gcc"
+PORTABLE_ENV = "GRASP_PORTABLE"
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("", "0", "false", "no", "off")
+
+
+class ToolchainError(RuntimeError):
+    """No usable C compiler, or a build setting that cannot be read."""
+
+
+def portable() -> bool:
+    """Whether ``GRASP_PORTABLE`` asks for the portable build (1/true/yes/on; unset, 0/false/no/off: native)."""
+    value = os.environ.get(PORTABLE_ENV, "").strip().lower()
+    if value in _TRUE:
+        return True
+    if value in _FALSE:
+        return False
+    raise ToolchainError(f"{PORTABLE_ENV}={os.environ[PORTABLE_ENV]!r} is not a switch: use 1 (portable build) "
+                         f"or 0 (native build)")
+
+
+def arch_flags(portable_build: bool | None = None) -> tuple[str, ...]:
+    """Target and optimisation flags of the chosen build (``None``: read ``GRASP_PORTABLE``)."""
+    if portable() if portable_build is None else portable_build:
+        # x86-64-v2 (SSE4.2, POPCNT) runs on every x86-64 CPU of the last fifteen years
+        target = ("-march=x86-64-v2",) if platform.machine() in ("x86_64", "AMD64") else ()
+        return ("-O2", *target, "-ffp-contract=off")
+    # 512-bit vectors measured fastest on an AVX-512 machine; gcc ignores the preference elsewhere
+    return ("-O3", "-march=native", "-mprefer-vector-width=512")
+
+
+@functools.lru_cache(maxsize=None)
+def compiler_id(cc: str = CC) -> str:
+    """The compiler's identity: the first line of ``cc --version`` and its target triple."""
+    if shutil.which(cc) is None:
+        raise ToolchainError(f"no C compiler: {cc!r} is not on PATH (the generated simulator and policies need gcc)")
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()[:1]
+    target = subprocess.run([cc, "-dumpmachine"], capture_output=True, text=True).stdout.strip()
+    return f"{version[0] if version else cc} | {target}"
+
+
+def cpu_features() -> str:
+    """This CPU's architecture and its sorted feature flags (``/proc/cpuinfo``; the
+    architecture alone where that file is missing)."""
+    try:
+        line = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
+    except OSError:
+        line = ""
+    return platform.machine() + ":" + " ".join(sorted(line.partition(":")[2].split()))
+
+
+def build_parts(flags: tuple[str, ...]) -> tuple[str, ...]:
+    """What a build's key must hold besides its sources: compiler, flags, CPU."""
+    return (compiler_id(), " ".join(flags), cpu_features())
+
+
+def describe(flags: tuple[str, ...]) -> str:
+    """One line naming the build (for benchmarks and cards)."""
+    return f"{'portable' if portable() else 'native'} build: {CC} {' '.join(flags)}"
