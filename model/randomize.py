@@ -13,7 +13,7 @@ Each parameter's spread comes from the confidence its source states in the param
 
 (a two-word confidence takes the mean of its two spreads). ``spread_scale`` multiplies
 every s. A field may instead carry its own relative spread as metadata ``"spread"``
-(a realism parameter whose range the notes give directly). New fields of the parameter
+(a realism parameter whose range the realism reference gives directly). New fields of the parameter
 record are picked up from that metadata with no change here.
 
 Distribution: each randomised value is ``nominal · f`` with ``ln f`` uniform on

@@ -7,7 +7,7 @@ it what the sensors measure, y = h(x) (:attr:`GraspModel.measure`, channels by n
 Gymnasium's functional envs keep ``observation(state, rng, params)`` apart from
 ``transition``.
 
-Two presets (:class:`SensorSpec`), figures of the dVRK Classic controller (realism notes §4):
+Two presets (:class:`SensorSpec`), figures of the dVRK Classic controller (realism reference §4):
 
 | effect | ``ideal`` | ``realistic`` |
 |---|---|---|
@@ -216,7 +216,7 @@ class SampledSensors(IdealSensors):
         return asdict(self.spec) | {"channels": list(self.channels)}
 
 
-#: Figures of the ``realistic`` preset (realism notes §4: dVRK Classic controller).
+#: Figures of the ``realistic`` preset (realism reference §4: dVRK Classic controller).
 REALISTIC = {
     "encoder_counts": 4000,  # counts per motor turn (dVRK Classic PSM; Raven II alike)
     "current_lsb": 12.5 / 2**16,  # A; 16-bit ADC over ±6.25 A: 0.19 mA

@@ -67,7 +67,7 @@ def logged(tmp_path_factory):
 
 def _noisy(log, seed: int):
     """The log with white sensor noise: 1e-4 rad on the angles, 1e-2 rad/s on the velocities, 1 mA
-    on the currents (the dVRK's current noise is 1.0–1.3 mA, realism notes §4)."""
+    on the currents (the dVRK's current noise is 1.0–1.3 mA, realism reference §4)."""
     rng = np.random.default_rng(seed)
     return dataclasses.replace(log, theta=log.theta + rng.normal(0, 1e-4, log.theta.shape),
                                omega=log.omega + rng.normal(0, 1e-2, log.omega.shape),
@@ -125,7 +125,7 @@ def test_a_noisy_log_gives_them_within_the_stated_intervals(logged):
 
 
 def test_a_log_of_encoder_counts_with_differenced_velocities(logged):
-    # realism notes §4: 4000 counts per motor turn, current noise σ ≈ 1.2 mA with a 0.19 mA LSB;
+    # realism reference §4: 4000 counts per motor turn, current noise σ ≈ 1.2 mA with a 0.19 mA LSB;
     # the velocity is the encoder difference over the interval before t_k (not the state ω(t_k)),
     # so it gives the friction signs only (fit_velocity off) and a band above its 1.57 rad/s quantum
     log = read_log(logged)

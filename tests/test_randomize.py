@@ -103,7 +103,7 @@ def test_draws_without_equilibrium_are_drawn_again_and_refused_after_max_tries(m
 def test_a_new_field_with_a_stated_confidence_is_randomised_without_a_change(monkeypatch):
     @dataclass(frozen=True)
     class MoreParams(GraspParams):
-        mu_phi: float = field(default=0.3, metadata={"unit": "–", "source": "notes §2 (low)", "min": 0.0,
+        mu_phi: float = field(default=0.3, metadata={"unit": "–", "source": "realism reference §2 (low)", "min": 0.0,
                                                      "strict": False, "max": None})
         k_ratio: float = field(default=1.0, metadata={"unit": "–", "source": "asymmetry", "spread": 0.05,
                                                       "min": 0.0, "strict": True, "max": None})

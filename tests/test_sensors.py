@@ -16,7 +16,7 @@ from grasp_twin.model.plant import Plant
 from grasp_twin.model.sensors import REALISTIC, IdealSensors, SampledSensors, SensorSpec
 from grasp_twin.model.settings import SettingError
 
-COUNT = 2 * np.pi / 4000  # rad per count of a 4000-count encoder (dVRK Classic, realism notes §4)
+COUNT = 2 * np.pi / 4000  # rad per count of a 4000-count encoder (dVRK Classic, realism reference §4)
 MODEL = Plant().model()
 X0 = equilibrium().x
 TH1 = MODEL.index("theta_m1")
