@@ -592,7 +592,9 @@ def bench_sim_cmd(
         ratio = 1.0 if name == "numba" else res["ratio_vs_numba"][name]
         table.add_row(label, f"{us:.3f}", f"{res['ns_per_substep'][name]:.2f}", f"{ratio:.2f}")
     console.print(table)
-    console.print(f"C {res['c_build']} (GRASP_PORTABLE=1: the portable build)", highlight=False, markup=False)
+    other = "GRASP_PORTABLE=0: the native build" if res["c_build"].startswith("portable") else \
+        "GRASP_PORTABLE=1: the portable build"
+    console.print(f"C {res['c_build']} ({other})", highlight=False, markup=False)
 
 
 @bench_app.command("controllers")

@@ -46,7 +46,9 @@ BLOCK = 16
 def c_flags(portable_build: bool | None = None) -> tuple[str, ...]:
     """gcc's flags for the simulator's extension (``None``: the build ``GRASP_PORTABLE`` names)."""
     arch = arch_flags(portable_build)
-    math = () if "-ffp-contract=off" in arch else NATIVE_MATH
+    # -fno-trapping-math changes no result (nothing here reads the FP exception flags), and
+    # without it gcc does not vectorise the batch's selects: the portable build keeps it
+    math = ("-fno-trapping-math",) if "-ffp-contract=off" in arch else NATIVE_MATH
     return ("-std=c11", *arch, "-fno-math-errno", *math, "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror")
 
 

@@ -6,9 +6,10 @@ Two builds of the generated C exist, chosen by ``GRASP_PORTABLE``:
   each module allows (fused multiply-adds; for the simulator, reciprocal divisions). Fastest
   here, and its floating-point results depend on the CPU: on a machine with other vector
   units the same source rounds differently (within float rounding, never more).
-- **portable** (``GRASP_PORTABLE=1``): ``-O2 -march=x86-64-v2`` on x86-64 (gcc's default
+- **portable** (``GRASP_PORTABLE=1``): ``-O3 -march=x86-64-v2`` on x86-64 (gcc's default
   target elsewhere) with ``-ffp-contract=off`` and no reciprocal or fast-math flag: IEEE
-  arithmetic in source order, the same results on every CPU that runs it.
+  arithmetic in source order, the same on every CPU that runs it, libm's functions (the
+  machine's glibc) aside. Slower where wide vectors and FMAs paid (``grasp bench sim``).
 
 Every compiled artifact (the simulator's extension, a policy's library) is keyed by
 :func:`build_parts`: the compiler's identity (``gcc --version`` and its target), the flags,
@@ -50,7 +51,7 @@ def arch_flags(portable_build: bool | None = None) -> tuple[str, ...]:
     if portable() if portable_build is None else portable_build:
         # x86-64-v2 (SSE4.2, POPCNT) runs on every x86-64 CPU of the last fifteen years
         target = ("-march=x86-64-v2",) if platform.machine() in ("x86_64", "AMD64") else ()
-        return ("-O2", *target, "-ffp-contract=off")
+        return ("-O3", *target, "-ffp-contract=off")
     # 512-bit vectors measured fastest on an AVX-512 machine; gcc ignores the preference elsewhere
     return ("-O3", "-march=native", "-mprefer-vector-width=512")
 
