@@ -66,4 +66,9 @@ nav:
       - Builds, caches and portability: reference/builds.md
   - Results:
       - Overview: results/index.md
+      - The paper's model: results/paper-model.md
+      - Sensorless: results/sensorless.md
+      - Learning: results/learning.md
+      - Stability: results/stability.md
+      - Speed: results/speed.md
   - Changelog: changelog.md
