@@ -1,10 +1,10 @@
-# The two commands of the README. Both create .venv if needed and install into it with
-# the pinned constraints (torch: CPU build).
+# The README's two commands (demo, test), and what CI adds (test-portable, docs). Each creates
+# .venv if needed and installs into it with the pinned constraints (torch: CPU build).
 PY ?= python3
 VENV := .venv
 PIP := $(VENV)/bin/pip install -q -c constraints.txt
 
-.PHONY: demo test test-portable docs chromium
+.PHONY: demo test test-portable docs docs-reference chromium
 $(VENV)/bin/python:
 	$(PY) -m venv $(VENV)
 
@@ -23,6 +23,11 @@ test-portable: $(VENV)/bin/python
 	$(PIP) -e ".[test]"
 	GRASP_PORTABLE=1 $(VENV)/bin/python -m pytest -n 2 -q tests/test_toolchain.py tests/test_build.py \
 	  tests/test_simulate.py tests/test_codegen.py tests/test_cexport.py
+
+# The reference pages generated from the code (CLI, environment, parameters), rewritten in docs/reference/.
+docs-reference: $(VENV)/bin/python
+	$(PIP) -e .
+	$(VENV)/bin/python docs/gen/reference.py docs
 
 # The documentation site, built strict (a broken link, anchor or missing page fails) into build/site.
 docs: $(VENV)/bin/python

@@ -1,6 +1,6 @@
 # The documentation site: `make docs` builds it strict (a broken link or a missing page fails),
-# as CI does. Reference pages marked "generated" are written at build time from the code
-# (docs/gen/reference.py), so they cannot drift from it.
+# as CI does. Reference pages marked "generated" are written from the code by
+# `make docs-reference` (docs/gen/reference.py); a test fails when a committed one is stale.
 site_name: grasp-twin
 site_description: Digital twin, oracles and learned controllers for sensorless grasp-force control of a tendon-driven surgical grasper
 repo_url: ""
@@ -22,9 +22,6 @@ theme:
 
 plugins:
   - search
-  - gen-files:
-      scripts:
-        - docs/gen/reference.py
 
 markdown_extensions:
   - admonition

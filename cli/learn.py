@@ -293,7 +293,8 @@ def train_td3_cmd(
     steps: Annotated[int | None, typer.Option(help="Environment steps (default: the paper's 2·10⁵).")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/td3/<IQL folder name>).")] = None,
     settings: SetOpt = None,
-    # sb3 by default: 1.6-2.3x the updates/s of d3rlpy at batch 1024, same selected model (README, Learning)
+    # sb3 by default: 1.6-2.3x the updates/s of d3rlpy at batch 1024, same selected model
+    # (docs/results/learning.md, "TD3 on stable-baselines3 or on d3rlpy")
     library: Annotated[str, typer.Option(help="sb3 (stable-baselines3) | d3rlpy: the TD3 implementation.")] = "sb3",
 ) -> None:
     """Online TD3 from the IQL model (actor, critics, targets, scalers); rerun to resume (same settings)."""

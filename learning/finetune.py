@@ -407,7 +407,7 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
 class FlatReplay:
     """One-step transitions as flat NumPy arrays, sampled uniformly for IQL's update:
     d3rlpy's ``sample_transition_batch`` picks and stacks transitions one at a time in
-    Python (9–21 ms for a batch of 1024 here, README), this is one fancy-index per array.
+    Python (9–21 ms for a batch of 1024 here, docs/results/speed.md), this is one fancy-index per array.
 
     Every recorded step is a transition with its true next observation (the data's N + 1
     observations), terminal where the episode terminated there; d3rlpy's own buffer drops

@@ -23,7 +23,7 @@ critic's target is Σ_{i<n} γ^i·r_{t+i} + γ^n·V(s_{t+n}) (the episode's end 
 so one update carries the value n ms back instead of 1 ms (Q-learning slows as the time
 step shrinks: Tallec et al., arXiv 1901.09732). The n − 1 later actions are the data's (the
 oracle's), which suits IQL, whose critics evaluate the data's policy anyway.
-Measured in the README (Learning: the time scale); the default stays n = 1.
+Measured in docs/results/learning.md ("How fast IQL's critic learns at each time scale"); the default stays n = 1.
 
 Resuming: every ``checkpoint_every`` updates the model (weights and optimiser states,
 with its configuration and scalers: :mod:`learning.runs`), the update count and the random

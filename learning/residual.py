@@ -247,9 +247,9 @@ class ResidualEnv(gym.Env):
 
 def make_residual_env(config: ResidualConfig | None = None, estimator: EstimatorSpec | None = None,
                       **env_settings: Any) -> ResidualEnv:
-    """A :class:`ResidualEnv` on ``GraspForce-v1`` with the issue's setting by default: the realistic
-    preset, randomised plants (a quarter of the stated spreads, as the README's sensorless table), realistic
-    proximal sensors, the proximal observation."""
+    """A :class:`ResidualEnv` on ``GraspForce-v1`` with the goal setting by default: the realistic
+    preset, randomised plants (a quarter of the stated spreads, as the goal setting of
+    docs/results/sensorless.md), realistic proximal sensors, the proximal observation."""
     settings = {"plant_preset": "realistic", "plant_spread": 0.25, "observation": "proximal",
                 "sensors": SensorSpec("realistic", "proximal")} | env_settings
     return ResidualEnv(GraspForceEnv(**settings), config, estimator)

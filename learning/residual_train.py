@@ -59,7 +59,7 @@ class ResidualTrainSettings(ResidualConfig):
     """Nominal plant (``model.presets``): the base controller's and the estimator's model."""
     plant_spread: float = setting(0.25, "–", min=0.0, min_inclusive=True)
     """Randomised plants around the preset, this many times each parameter's stated uncertainty [–]; 0.25 is
-    the README's sensorless table (at 1 the LQR and PID on the EKF lose the grasp within ~25 ms)."""
+    the goal setting of docs/results/sensorless.md (at 1 the LQR and PID on the EKF lose the grasp within ~25 ms)."""
     sensors: Literal["realistic", "ideal"] = "realistic"
     """Sensor preset, proximal channels only."""
     estimator: EstimatorSpec = EstimatorSpec("ekf")

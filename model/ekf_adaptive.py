@@ -36,7 +36,7 @@ estimator's model the controller's and ŝ = 1 the map is the identity.
 the gearbox's efficiencies, the spool radius and the motor constant, which a randomised plant
 also changes, so ln ŝ carries an error of its own (σ_c) beside the prior spread of the nominal
 model's force gain (σ_a); w = σ_a²/(σ_a² + σ_c²) is their Bayesian combination in the logarithm
-(the README's stiffness section gives both for the realistic preset).
+(docs/results/sensorless.md, "The stiffness-adaptive EKF", gives both for the realistic preset).
 
 The estimator's model may have another structure than the controller's (the plant
 preset's transmission, e.g. the directional gearbox, whose back-driven efficiency changes

@@ -89,8 +89,8 @@ and the reward of an agent step of k = ``action_repeat`` control steps j = 1..k:
 Why a penalty: every c_j ≥ 0, so with P = 0 losing the grasp ENDS the cost: driving both
 motors to −24 V releases the grasp within some 15 ms at a small cost, and scores better
 than holding it for 3 s with any controller that does not track the jaw almost perfectly
-(the README's environment section has the figures). The paper's reward tells an agent
-that cannot track to drop the grasp.
+(docs/results/learning.md, "Why GraspForce-v1 has a terminal penalty", has the figures).
+The paper's reward tells an agent that cannot track to drop the grasp.
 
 The bound. While the episode runs (|F_g − F_ref| ≤ force_band, |θ_g| ≤ jaw_limit and the
 reference within ±Θ_ref = 0.441 rad, the family's largest |θ_ref|), a control step costs

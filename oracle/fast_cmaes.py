@@ -71,7 +71,7 @@ class FastCMAESSettings(CMAESSettings):
     """With ``carry``: the step size each control step starts from is at least this [V]. The
     search must re-explore each step (the horizon moves on): a carried, collapsed σ tracks
     worse, so by default only C's shape and the paths carry over (chosen with ``tail_sigma``
-    on training references: README, "The batched CMA-ES oracle")."""
+    on training references: docs/results/paper-model.md, "The batched CMA-ES oracle")."""
 
 
 class BatchedCMAES:

@@ -98,6 +98,12 @@ def test_the_parameter_reference_lists_every_field_with_its_unit_and_source():
         assert f"| {f.metadata['unit']} |" in row and f.metadata["source"].split()[0] in row
 
 
+@pytest.mark.parametrize("page", sorted(GEN["PAGES"]))
+def test_each_committed_reference_page_is_what_the_code_generates_now(page):
+    committed = (ROOT / "docs" / page).read_text()
+    assert committed == GEN["PAGES"][page](), f"docs/{page} is stale: run `make docs-reference`"
+
+
 def test_field_docs_reads_the_docstring_under_each_field():
     docs = GEN["field_docs"](GraspParams)
     assert docs["R"] == "Armature resistance [Ω]." and set(docs) == {f.name for f in fields(GraspParams)}

@@ -123,7 +123,7 @@ def test_the_goal_plants_force_floor_from_proximal_signals():
     """F_g = r_p/(2·r_tip)·(T_d1 + T_d2): r_tip is in no equation of motion and r_p only in the jaw's
     (seen as J_G/r_p², b_g/r_p², τ_c,g/r_p, all randomised), so an exact tension still misses the force
     by the plant's r_p/r_tip factor; and the currents read the tension through η, η_b, r_s, k_t. The
-    figures the README's stiffness paragraph quotes for the goal plants (realistic, quarter spread, seed 0)."""
+    figures docs/results/sensorless.md quotes for the goal plants (realistic, quarter spread, seed 0)."""
     from grasp_twin.model.presets import PRESETS
     from grasp_twin.model.randomize import PlantDistribution
 

@@ -258,7 +258,7 @@ def test_presets_and_the_new_parameters_refuse_what_they_cannot_be():
     real = preset("realistic")
     o = real.options
     assert o.tendon_friction and o.tendon_slack and o.asymmetry and o.gearbox == "directional"
-    assert real.params.mu_phi == pytest.approx(0.05, rel=0.01)  # the README's μΦ and its backlash
+    assert real.params.mu_phi == pytest.approx(0.05, rel=0.01)  # docs/reference/realism.md's μΦ and its backlash
     with pytest.raises(ValueError, match="paper, realistic"):
         preset("lab")
     for bad, what in (({"node_split": 1.0}, "< 1"), ({"node_time": 1e-6}, "> 1e-06"), ({"asym_R": -0.5}, "> -0.5"),

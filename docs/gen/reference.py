@@ -1,8 +1,9 @@
-"""The reference pages written from the code at build time: the CLI, the environment, the parameters.
+"""The reference pages written from the code: the CLI, the environment, the parameters.
 
-Run by mkdocs-gen-files (``mkdocs.yml``: ``plugins: gen-files``) on every ``mkdocs build``, so
-a command, an option, an observation entry or a parameter cannot be documented other than
-the code has it. ``python docs/gen/reference.py OUT`` writes the same pages into OUT.
+``python docs/gen/reference.py docs`` (``make docs-reference``) writes them under
+``docs/reference/``. They are committed, so they read on GitHub too, and a test holds each
+committed page equal to what this script writes from the code now: a command, an option,
+an observation entry or a parameter cannot be documented other than the code has it.
 Each page is built by a function that returns its Markdown (the tests call them).
 """
 
@@ -17,7 +18,8 @@ from pathlib import Path
 
 import typer
 
-GENERATED = "*Generated from the code at build time (`docs/gen/reference.py`); do not edit.*\n"
+GENERATED = ("*Generated from the code by `make docs-reference` (`docs/gen/reference.py`); do not edit: "
+             "a test fails when this page and the code disagree.*\n")
 
 
 def _cell(text: object) -> str:
@@ -196,16 +198,5 @@ def write(out: Path) -> None:
         (out / page).write_text(make())
 
 
-def generate() -> None:
-    """Hand every page to mkdocs-gen-files (run by ``mkdocs build``)."""
-    import mkdocs_gen_files
-
-    for page, make in PAGES.items():
-        with mkdocs_gen_files.open(page, "w") as fh:
-            fh.write(make())
-
-
 if __name__ == "__main__":
-    write(Path(sys.argv[1] if len(sys.argv) > 1 else "build/reference"))
-elif __name__ == "<run_path>":  # mkdocs-gen-files runs the script with runpy.run_path
-    generate()
+    write(Path(sys.argv[1] if len(sys.argv) > 1 else "docs"))
