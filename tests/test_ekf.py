@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from grasp_twin.model import GraspParams, equilibrium, reference_from_seed
+from grasp_twin.model import GraspParams, coulomb_quanta, equilibrium, reference_from_seed
 from grasp_twin.model.dynamics import T_CONTROL, GraspModel
 from grasp_twin.model.ekf import EKF
 from grasp_twin.model.estimator import EstimatorSpec, MeasuredState
@@ -123,10 +123,18 @@ def test_the_delay_is_undone_by_rolling_the_filter_forward():
                           estimator=EstimatorSpec("ekf"))
     X, X_hat = res.episode.X, res.X_hat
     i = MODEL.index("theta_m1")
-    err_now = np.abs(X_hat[1:, i] - X[1:, i]).max()  # measured 7e-13 rad
+    err_now = np.abs(X_hat[1:, i] - X[1:, i]).max()
     err_late = np.abs(X[:-1, i] - X[1:, i]).max()  # reading the late sample as the state: 0.12 rad
-    assert err_now < 1e-8 and err_late > 0.1
-    assert res.summary()["est_theta_g_err_max_rad"] < 1e-8  # exact sensors, the exact model: the jaw too
+    # Exact up to the Coulomb chatter (model reference §3): the filter's update rounds
+    # differently from the plant's step, and where a motor or the jaw sticks one flip of the
+    # sign law moves its velocity by a quantum τ_c·Δt/J, which then integrates for a control
+    # step. Measured 7e-13 rad (motor) and 7e-12 rad (jaw) with the native build here, 3.2e-6
+    # and 6.3e-4 rad with the portable one; a few quanta·T_c allow any build, and stay far
+    # below what reading the late sample costs.
+    q = coulomb_quanta(p)
+    assert err_now < 20 * q[MODEL.index("omega_m1")] * T_CONTROL and err_late > 0.1
+    jaw = res.summary()["est_theta_g_err_max_rad"]  # exact sensors, the exact model: the jaw too
+    assert jaw < 5 * q[MODEL.index("omega_g")] * T_CONTROL
 
 
 def test_estimator_errors_are_mean_and_max_of_the_absolute_differences():

@@ -100,9 +100,13 @@ def test_the_paper_structure_is_unchanged():
 
 
 def _moving(p, o, steps):
+    """A start where every body moves (the jaw at 5–9 rad/s, well past the nodes' stick band) and
+    keeps moving for ``steps``: no velocity near zero, so no Coulomb chatter (model reference §3),
+    and the backends can be held to round-off. At 1.5 V for 100 steps the jaw of some plants
+    was still inside the band, stuck at a torque balance that each build rounds its own way."""
     eq = equilibrium(p, options=o)
-    dv = 1.5
-    x0 = make_simulator("c", params=p, options=o).rollout(eq.x, np.tile(eq.u + [dv, -dv], (100, 1)))[-1]
+    dv = 4.0
+    x0 = make_simulator("c", params=p, options=o).rollout(eq.x, np.tile(eq.u + [dv, -dv], (150, 1)))[-1]
     k = np.arange(steps)
     U = eq.u + np.stack([dv + 0.3 * np.sin(2 * np.pi * 5 * k / 1000), -dv + 0.3 * np.cos(2 * np.pi * 7 * k / 1000)], 1)
     return x0, U
