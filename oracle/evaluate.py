@@ -96,13 +96,16 @@ def _summarise(task: EpisodeTask, res: ClosedLoopResult) -> dict[str, Any]:
     return {**plant, "seed": task.seed, **res.summary(), "compute_s": res.compute_s.tolist()}
 
 
+#: What tasks run together in one lock-step group must share (one batched search serves them).
+LOCKSTEP_SHARED = ("spec", "params", "friction", "steps", "sensors", "estimator")
+
+
 def run_lockstep_tasks(tasks: Sequence[EpisodeTask]) -> list[dict[str, Any]]:
     """Tasks of the batched CMA-ES oracle (one controller, design model, sensors and estimator;
     any plants and references) run together in lock step (:func:`oracle.lockstep.run_lockstep`):
     one batched search per control step. Each episode is what :func:`run_task` would give."""
     first = tasks[0]
-    shared = ("spec", "params", "friction", "steps", "sensors", "estimator")
-    odd = [k for k in shared for t in tasks if getattr(t, k) != getattr(first, k)]
+    odd = [k for k in LOCKSTEP_SHARED for t in tasks if getattr(t, k) != getattr(first, k)]
     if odd:
         raise ValueError(f"tasks run in lock step must share their {odd[0]}")
     design = GraspParams(**first.params)
@@ -119,23 +122,31 @@ def run_tasks(tasks: Sequence[EpisodeTask], workers: int | None = None, ray_addr
               progress: Callable[[], None] | None = None) -> list[dict[str, Any]]:
     """Run the tasks serially, on a local process pool, or on Ray; results in task order.
 
-    A controller that runs in lock step (``LOCKSTEP``) gets the tasks in one group per worker,
-    each group one batched run (``progress`` ticks for a group's episodes when it ends)."""
+    A controller that runs in lock step (``LOCKSTEP``) gets its tasks in groups that share what
+    one batched search needs (``LOCKSTEP_SHARED``: a sweep's grid points are separate groups),
+    each split into one group per worker and run as one batched run (``progress`` ticks for a
+    group's episodes when it ends)."""
     if not tasks or tasks[0].spec.name not in LOCKSTEP:
         return parallel_map(run_task, tasks, workers, ray_address, progress)
     n = workers if workers is not None else default_workers()
-    size = -(-len(tasks) // max(1, min(n, len(tasks))))
-    groups = [list(tasks[i:i + size]) for i in range(0, len(tasks), size)]
-    done = [0]
+    kinds: dict[tuple, list[int]] = {}
+    for i, t in enumerate(tasks):
+        kinds.setdefault(tuple(repr(getattr(t, k)) for k in LOCKSTEP_SHARED), []).append(i)
+    per = -(-len(tasks) // max(1, min(n, len(tasks))))  # episodes per group: one group per worker at most
+    groups = [idx[i:i + per] for idx in kinds.values() for i in range(0, len(idx), per)]
+    sizes = iter([len(g) for g in groups])
 
-    def tick() -> None:  # a group's episodes, counted when the group ends (a full one or the short last one)
-        k = min(size, len(tasks) - done[0])
-        done[0] += k
-        for _ in range(k):
+    def tick() -> None:  # a group's episodes, counted when the group ends (results come in group order)
+        for _ in range(next(sizes)):
             progress()  # type: ignore[misc]
 
-    results = parallel_map(run_lockstep_tasks, groups, workers, ray_address, tick if progress else None)
-    return [r for group in results for r in group]
+    results = parallel_map(run_lockstep_tasks, [[tasks[i] for i in g] for g in groups], workers, ray_address,
+                           tick if progress else None)
+    out: list[dict[str, Any] | None] = [None] * len(tasks)
+    for g, rs in zip(groups, results):
+        for i, r in zip(g, rs):
+            out[i] = r
+    return out  # type: ignore[return-value]
 
 
 def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:

@@ -154,3 +154,16 @@ def test_lock_step_on_randomised_plants_through_the_ekf_equals_one_episode_at_a_
             {k: v for k, v in want.items() if not k.startswith("compute")}
     with pytest.raises(ValueError, match="share their steps"):
         run_lockstep_tasks([tasks[0], EpisodeTask(**{**tasks[1].__dict__, "steps": 5})])
+
+
+def test_run_tasks_groups_lock_step_tasks_by_what_they_share_and_keeps_their_order():
+    # a sweep's grid points differ in their settings: each its own group, every task's result in its place
+    from grasp_twin.oracle.evaluate import EpisodeTask, run_task, run_tasks
+    specs = [ControllerSpec("cmaes-fast", {"generations": 2, "w_F": w}) for w in (1e-3, 1e-1)]
+    tasks = [EpisodeTask(spec, sd, 4, P.to_dict()) for sd in (0, 1) for spec in specs]  # specs interleaved
+    ticks = []
+    for got, task in zip(run_tasks(tasks, workers=1, progress=lambda: ticks.append(1)), tasks):
+        want = run_task(task)
+        assert got["seed"] == task.seed and got["force_err_mean_pct"] == want["force_err_mean_pct"]
+        assert got["angle_err_mean_rad"] == want["angle_err_mean_rad"]
+    assert len(ticks) == len(tasks)
