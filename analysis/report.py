@@ -28,7 +28,11 @@ from typing import Any
 from grasp_twin.model.atomic import write_text_atomic
 
 PROVENANCE = "provenance.json"
-"""Per run folder: ``{file name: {"command", "commit", "written_utc"}}``, kept by ``grasp``'s JSON writer."""
+"""Per run folder: ``{file name: {"command", "commit", "written_utc"}}``, kept by ``grasp``'s JSON writer
+(and ``"smoke"``, why, for a file of a smoke run)."""
+SMOKE = "smoke run: figures not representative"
+"""The label of a run made only to show that a command works (e.g. ``grasp demo --steps N`` with
+episodes shorter than a study's): its figures are no result, and every title of them says so."""
 
 
 # --- the report's content -----------------------------------------------------------------
@@ -92,11 +96,19 @@ def recorded(path: Path) -> dict[str, Any]:
     return entry if isinstance(entry, dict) else {}
 
 
+def smoke(path: Path) -> str:
+    """`` — smoke run: figures not representative (why)`` for a file its run recorded as a smoke
+    run (the suffix of every title of its figures and tables), else ""."""
+    why = recorded(path).get("smoke")
+    return f" — {SMOKE} ({why})" if why else ""
+
+
 def made_by(path: Path, rebuilt: str | None, commit: str | None = None) -> list[str]:
     """Lines naming the command and commit of a file: the recorded command, else ``rebuilt`` from
-    its settings; the recorded commit (or ``commit``, e.g. a card's), else "not recorded"."""
+    its settings; the recorded commit (or ``commit``, e.g. a card's), else "not recorded"; first,
+    the smoke-run label where the run recorded one."""
     rec = recorded(path)
-    lines = []
+    lines = [f"{SMOKE} ({rec['smoke']})"] if rec.get("smoke") else []
     if rec.get("command"):
         lines.append(f"made by `{rec['command']}`" + (f" (run by `{rec['run_by']}`)" if rec.get("run_by") else ""))
         if rebuilt and rebuilt.split()[:2] != rec["command"].split()[:2]:  # made by another command (e.g. a script)

@@ -13,7 +13,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from .report import Figure, Section, Table, count, git_commit, made_by, num, seeds_text
+from .report import Figure, Section, Table, count, git_commit, made_by, num, seeds_text, smoke
 
 MAX_JSON_BYTES = 5_000_000
 """Larger JSON files are not opened while looking for benchmark results."""
@@ -75,9 +75,9 @@ def trajectories(runs: Path, skip: Path) -> Section:
             continue
         steps = {r.get("steps") for r in rows.values()}
         rebuilt = f"grasp demo --out {f.parent}" + (f" --steps {steps.pop()}" if len(steps) == 1 else "")
-        lines = made_by(f, rebuilt)
-        _figure(s, f.parent / "controllers.png", f"every controller on one reference ({f.parent})", lines)
-        s.blocks.append(Table(f"every controller on one reference ({f.parent}); a single episode each",
+        lines, label = made_by(f, rebuilt), smoke(f)
+        _figure(s, f.parent / "controllers.png", f"every controller on one reference ({f.parent}){label}", lines)
+        s.blocks.append(Table(f"every controller on one reference ({f.parent}); a single episode each{label}",
                               ["controller"] + METRICS, [[n] + _metric_cells(r) for n, r in rows.items()], lines))
     episodes = []
     for f in _find(runs, "metrics.json", skip):  # other tools write metrics.json too: only simulate's are read
@@ -103,6 +103,25 @@ def trajectories(runs: Path, skip: Path) -> Section:
 
 
 # --- the CMA-ES studies ---------------------------------------------------------------------
+# the full sweeps' grids: minutes of the oracle at its budget (10-20 ms a step an episode), which
+# is why `grasp demo` runs a smaller grid or none
+PARETO_COST = "its defaults: 9 weights × 2 references × 1000 steps"
+HORIZON_COST = "its defaults: H = 1 … 10 × 2 references × 1000 steps"
+
+
+def budget_text(res: dict[str, Any]) -> str:
+    """The oracle and search budget a sweep's figures are of, as its JSON records them."""
+    st = res.get("settings")
+    if not isinstance(st, dict):
+        return "oracle and budget not recorded"
+    return (f"{res.get('oracle', 'cmaes')}, λ = {num(st.get('popsize'))}, ≤ {num(st.get('generations'))} generations"
+            + (f", H = {num(st['horizon'])}" if "horizon" in st else ""))
+
+
+def _oracle_option(res: dict[str, Any]) -> str:
+    return f" --oracle {res['oracle']}" if res.get("oracle", "cmaes") != "cmaes" else ""
+
+
 def pareto(runs: Path, skip: Path) -> Section:
     s = Section("pareto", "The Pareto curve of the CMA-ES oracle and its knee")
     for f in _find(runs, "pareto.json", skip):
@@ -111,21 +130,21 @@ def pareto(runs: Path, skip: Path) -> Section:
             continue
         w = [r["w_F"] for r in res["front"]]
         rebuilt = (f"grasp sweep pareto --weights {w[0]:g}:{w[-1]:g}:{len(w)} --seeds {seeds_text(res['seeds'])} "
-                   f"--steps {res['steps']} --out {f.parent}")
-        lines = made_by(f, rebuilt)
+                   f"--steps {res['steps']}{_oracle_option(res)} --out {f.parent}")
+        lines, label = made_by(f, rebuilt), smoke(f)
         knee = res["knee"].get("w_F")
         _figure(s, f.parent / "pareto.png", f"Pareto front over w_F (w_θ = {res.get('w_theta', 1.0)}), knee ★ at "
-                f"w_F = {num(knee)} 1/N", lines)
+                f"w_F = {num(knee)} 1/N{label}", lines)
         refs = count(len(res["seeds"]), "reference")
-        s.blocks.append(Table(f"Pareto front ({refs} × {res['steps']} steps); knee at "
-                              f"w_F = {num(knee)} 1/N",
+        s.blocks.append(Table(f"Pareto front ({budget_text(res)}; {refs} × {res['steps']} steps); knee at "
+                              f"w_F = {num(knee)} 1/N{label}",
                               ["w_F [1/N]", "Σ angle err [rad·steps]", "Σ force err [N·steps]",
                                "angle err [% of stroke]", "force err max [N]", "survived [share]", "knee"],
                               [[num(r["w_F"]), num(r["angle_err_sum_rad"]), num(r["force_err_sum_N"]),
                                 num(r["angle_err_pct"]), num(r["force_err_max_N"]), num(r["survived"]),
                                 "★" if r["w_F"] == knee else "–"] for r in res["front"]], lines))
     if not any(isinstance(b, Table) for b in s.blocks):
-        s.missing.append("grasp sweep pareto --out runs/sweep/pareto")
+        s.missing.append(f"grasp sweep pareto --oracle cmaes-fast --out runs/sweep/pareto  ({PARETO_COST})")
     return s
 
 
@@ -137,17 +156,19 @@ def horizon(runs: Path, skip: Path) -> Section:
             continue
         hs = ",".join(str(r["horizon"]) for r in res["rows"])
         lines = made_by(f, f"grasp sweep horizon --horizons {hs} --seeds {seeds_text(res['seeds'])} "
-                           f"--steps {res['steps']} --out {f.parent}")
-        _figure(s, f.parent / "horizon.png", "angle error against the horizon H (labels: compute per step)", lines)
+                           f"--steps {res['steps']}{_oracle_option(res)} --out {f.parent}")
+        label = smoke(f)
+        _figure(s, f.parent / "horizon.png", f"angle error against the horizon H (labels: compute per step){label}",
+                lines)
         refs = count(len(res["seeds"]), "reference")
-        s.blocks.append(Table(f"CMA-ES against the horizon ({refs} × {res['steps']} steps)",
+        s.blocks.append(Table(f"CMA-ES against the horizon ({budget_text(res)}; {refs} × {res['steps']} steps){label}",
                               ["H [control steps]", "angle err [% of stroke]", "force err mean [% of F_ref]",
                                "force err max [N]", "compute median [ms]"],
                               [[str(r["horizon"]), num(r["angle_err_pct"]), num(r["force_err_mean_pct"]),
                                 num(r["force_err_max_N"]), num(r["compute_median_s"], 1e3)] for r in res["rows"]],
                               lines))
     if not any(isinstance(b, Table) for b in s.blocks):
-        s.missing.append("grasp sweep horizon --out runs/sweep/horizon")
+        s.missing.append(f"grasp sweep horizon --oracle cmaes-fast --out runs/sweep/horizon  ({HORIZON_COST})")
     return s
 
 
@@ -211,12 +232,18 @@ def read_evaluations(runs: Path, skip: Path, notes: Section) -> dict[tuple, list
     return groups
 
 
+def _smoke_of(members: list[tuple[Path, dict[str, Any]]]) -> str:
+    """The smoke-run label of a table of evaluations: that of its first smoke member, else ""."""
+    return next((smoke(f) for f, _ in members if smoke(f)), "")
+
+
 def _eval_table(key: tuple, members: list[tuple[Path, dict[str, Any]]]) -> list[Table | Figure]:
     labels = [_label(r) for _, r in members]
-    rows = [[lab + (f" [{f.parent.name}]" if labels.count(lab) > 1 else "")] + _metric_cells(r["table"])
-            for lab, (f, r) in zip(labels, members)]
+    rows = [[lab + (f" [{f.parent.name}]" if labels.count(lab) > 1 else "") + (" (smoke run)" if smoke(f) else "")]
+            + _metric_cells(r["table"]) for lab, (f, r) in zip(labels, members)]
     lines = [f"{lab}: " + made_by(f, evaluate_command(r, f.parent))[0] for lab, (f, r) in zip(labels, members)]
-    return [Table(setup_text(key) + " — mean / worst over the references", ["controller"] + METRICS, rows, lines)]
+    return [Table(setup_text(key) + " — mean / worst over the references" + _smoke_of(members),
+                  ["controller"] + METRICS, rows, lines)]
 
 
 def comparisons(groups: dict[tuple, list], notes: Section) -> tuple[Section, Section]:
@@ -227,7 +254,8 @@ def comparisons(groups: dict[tuple, list], notes: Section) -> tuple[Section, Sec
         target = paper if key[0] == "paper" else real
         target.blocks += _eval_table(key, members)
         for f, res in members:
-            _figure(target, f.parent / "evaluation.png", f"{_label(res)}: each reference's errors ({f.parent})",
+            _figure(target, f.parent / "evaluation.png",
+                    f"{_label(res)}: each reference's errors ({f.parent}){smoke(f)}",
                     made_by(f, evaluate_command(res, f.parent)), small=True)
     paper.blocks[:0] = notes.blocks
     if not any(k[0] == "paper" for k in groups):
@@ -251,7 +279,7 @@ def estimator_errors(groups: dict[tuple, list]) -> Section:
         have = [(f, r) for f, r in members if all(k in r["table"] for k in EST_KEYS)]
         if not have:
             continue
-        s.blocks.append(Table(setup_text(key) + " — mean / worst over the references",
+        s.blocks.append(Table(setup_text(key) + " — mean / worst over the references" + _smoke_of(have),
                               ["controller", "θ̂_g err mean [mrad]", "θ̂_g err max [mrad]", "F̂_g err mean [N]",
                                "F̂_g err max [N]"],
                               [[_label(r), _pair(r["table"][EST_KEYS[0]], 1e3), _pair(r["table"][EST_KEYS[1]], 1e3),
@@ -416,7 +444,7 @@ def hysteresis(runs: Path, skip: Path) -> Section:
         rebuilt = (f"grasp hysteresis --plant {h['plant']} --amplitude {h.get('amplitude_rad', 4.0):g} "
                    f"--period {h.get('period_s', 1.0):g} --out {f.parent}")
         ls = made_by(f, rebuilt)
-        _figure(s, f.parent / "hysteresis.png", f"grasp force against motor angle, {h['plant']} plant", ls)
+        _figure(s, f.parent / "hysteresis.png", f"grasp force against motor angle, {h['plant']} plant{smoke(f)}", ls)
         rows.append([h["plant"], num(h["loop_width_N"]), num(h["expected_loop_width_N"]),
                      num(h.get("backlash_motor_rad")), num(h.get("backlash_jaw_rad")), num(h.get("force_width_N")),
                      num(h.get("mu_phi")), num(h.get("tension_N"))])
@@ -443,7 +471,7 @@ def friction_sweep(runs: Path, skip: Path) -> Section:
                            f"{res['observation']} --seeds {seeds_text(res['seeds'])} --steps {res['steps']} "
                            f"--out {f.parent}")
         title = (f"{res.get('preset', 'realistic')} plant, {res['observation']} observation, "
-                 f"{count(len(res['seeds']), 'reference')} × {res['steps']} steps")
+                 f"{count(len(res['seeds']), 'reference')} × {res['steps']} steps{smoke(f)}")
         _figure(s, f.parent / "friction.png", title, lines)
         s.blocks.append(Table(title, ["controller", "μΦ [–]", "force err mean [% of F_ref]", "force err max [N]",
                                       "angle err [% of stroke]", "survived [share]"],

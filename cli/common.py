@@ -125,14 +125,16 @@ def invocation() -> str | None:
 
 
 _COMMIT: list[str | None] = []
-_AS_COMMAND: list[str] = []
+_AS_COMMAND: list[tuple[str | None, str | None]] = []
 
 
 @contextmanager
-def provenance_as(command: str) -> Iterator[None]:
+def provenance_as(command: str | None, smoke: str | None = None) -> Iterator[None]:
     """Record the files written inside as made by ``command`` (the equivalent command line of a run
-    that another command, such as ``grasp demo``, makes), and the running command as ``run_by``."""
-    _AS_COMMAND.append(command)
+    that another command, such as ``grasp demo``, makes), and the running command as ``run_by``
+    (None: the running command's own); ``smoke``: why the run is a smoke run (its figures not
+    representative), recorded with them."""
+    _AS_COMMAND.append((command, smoke))
     try:
         yield
     finally:
@@ -160,7 +162,9 @@ def record_provenance(path: Path) -> None:
     except (OSError, ValueError):
         data = {}
     data = data if isinstance(data, dict) else {}
-    entry = {"command": _AS_COMMAND[-1], "run_by": command} if _AS_COMMAND else {"command": command}
+    as_command, smoke = _AS_COMMAND[-1] if _AS_COMMAND else (None, None)
+    entry = ({"command": as_command, "run_by": command} if as_command else {"command": command}) | (
+        {"smoke": smoke} if smoke else {})
     data[path.name] = entry | {"commit": _COMMIT[0], "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     write_text_atomic(file, json.dumps(data, indent=2) + "\n")
 
