@@ -414,13 +414,28 @@ def _log_range(text: str) -> list[float]:
     return [float(v) for v in np.logspace(np.log10(lo), np.log10(hi), n)]
 
 
-def _sweep_base(pairs: list[str] | None, swept: str) -> dict[str, Any]:
-    from grasp_twin.oracle.cmaes import CMAESSettings
+def _sweep_base(pairs: list[str] | None, swept: str, oracle: str) -> dict[str, Any]:
+    from grasp_twin.oracle.registry import _classes
+    from grasp_twin.oracle.sweeps import SWEEP_ORACLES
 
-    base = typed_settings(CMAESSettings, pairs)
+    if oracle not in SWEEP_ORACLES:
+        fail(f"must be one of {', '.join(SWEEP_ORACLES)}, got {oracle!r}", "--oracle")
+    base = typed_settings(_classes(oracle)[0], pairs)
     if swept in base:
         fail(f"{swept} is what this sweep varies; it cannot also be set", "--set")
     return base
+
+
+SweepOracleOpt = Annotated[str, typer.Option(
+    "--oracle", help="cmaes (pycma, the paper's oracle) | cmaes-fast (the batched one: the same objective and budget, "
+                     "each grid point's episodes in lock step; faster).")]
+
+
+def _budget(res: dict[str, Any]) -> str:
+    """The oracle and its search budget that a sweep's figures are of."""
+    st = res["settings"]
+    return (f"{res['oracle']}, λ = {st['popsize']}, ≤ {st['generations']} generations"
+            + (f", H = {st['horizon']}" if "horizon" in st else ""))
 
 
 @sweep_app.command("pareto")
@@ -430,6 +445,7 @@ def sweep_pareto(
     seeds: Annotated[str, typer.Option(help="References: A:B or a,b,c.")] = "0:2",
     steps: Annotated[int, typer.Option(callback=EVAL_STEPS_CHECK, help=EVAL_STEPS_HELP)] = 1000,
     out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/sweep/pareto"),
+    oracle: SweepOracleOpt = "cmaes",
     settings: SetOpt = None,
     workers: WorkersOpt = None,
     ray_address: RayOpt = None,
@@ -438,17 +454,18 @@ def sweep_pareto(
     from grasp_twin.analysis import plot_front
     from grasp_twin.oracle import sweeps
 
-    ws, seed_list, base = _log_range(weights), _seeds(seeds), _sweep_base(settings, "w_F")
+    ws, seed_list, base = _log_range(weights), _seeds(seeds), _sweep_base(settings, "w_F", oracle)
     check_out_dir(out)
     res = _progress_run(len(ws) * len(seed_list), "pareto sweep", lambda tick: sweeps.pareto(
-        ws, seed_list, steps, None, base, workers, ray_address, progress=tick))
+        ws, seed_list, steps, None, base, workers, ray_address, progress=tick, oracle=oracle))
     write_json(out / "pareto.json", res)
     front = res["front"]
     plot_front([r["angle_err_sum_rad"] for r in front], [r["force_err_sum_N"] for r in front],
                [f"{r['w_F']:.0e}" for r in front], "cumulative |θ_g − θ_ref| [rad·steps]",
                "cumulative |F_g − F_ref| [N·steps]", out / "pareto.png",
                highlight=[r["w_F"] for r in front].index(res["knee"]["w_F"]))
-    table = unit_table(f"Pareto front (w_θ = {res['w_theta']} 1/rad); knee at w_F = {res['knee']['w_F']:.3g} 1/N",
+    table = unit_table(f"Pareto front ({_budget(res)}; w_θ = {res['w_theta']} 1/rad); knee at w_F = "
+                       f"{res['knee']['w_F']:.3g} 1/N",
                        [("Σ angle err", "rad·steps"), ("Σ force err", "N·steps"), ("angle err", "% of stroke"),
                         ("force err max", "N"), ("survived", "share")], label="w_F [1/N]")
     for r in front:
@@ -464,6 +481,7 @@ def sweep_horizon(
     seeds: Annotated[str, typer.Option(help="References: A:B or a,b,c.")] = "0:2",
     steps: Annotated[int, typer.Option(callback=EVAL_STEPS_CHECK, help=EVAL_STEPS_HELP)] = 1000,
     out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/sweep/horizon"),
+    oracle: SweepOracleOpt = "cmaes",
     settings: SetOpt = None,
     workers: WorkersOpt = None,
     ray_address: RayOpt = None,
@@ -473,18 +491,18 @@ def sweep_horizon(
     from grasp_twin.oracle import sweeps
 
     hs = _ints(horizons, "--horizons", "horizons", 1)
-    seed_list, base = _seeds(seeds), _sweep_base(settings, "horizon")
+    seed_list, base = _seeds(seeds), _sweep_base(settings, "horizon", oracle)
     check_out_dir(out)
     res = _progress_run(len(hs) * len(seed_list), "horizon sweep", lambda tick: sweeps.horizon(
-        hs, seed_list, steps, None, base, workers, ray_address, progress=tick))
+        hs, seed_list, steps, None, base, workers, ray_address, progress=tick, oracle=oracle))
     write_json(out / "horizon.json", res)
     rows = res["rows"]
     labels = [f"{1e3 * r['compute_median_s']:.1f} ms" for r in rows]
     plot_front([r["horizon"] for r in rows], [r["angle_err_pct"] for r in rows], labels, "horizon H [control steps]",
                "angle error [% of stroke]", out / "horizon.png", logx=False)
-    table = unit_table("CMA-ES against the horizon", [("angle err", "% of stroke"), ("force err mean", "% of F_ref"),
-                                                      ("force err max", "N"), ("compute median", "ms")],
-                       label="H [control steps]")
+    table = unit_table(f"CMA-ES against the horizon ({_budget(res)})",
+                       [("angle err", "% of stroke"), ("force err mean", "% of F_ref"), ("force err max", "N"),
+                        ("compute median", "ms")], label="H [control steps]")
     for r in rows:
         table.add_row(str(r["horizon"]), f"{r['angle_err_pct']:.3g}", f"{r['force_err_mean_pct']:.3g}",
                       f"{r['force_err_max_N']:.3g}", f"{1e3 * r['compute_median_s']:.3g}")

@@ -6,6 +6,10 @@
   (the "kneedle" criterion), i.e. where a further cut in one error starts to cost the
   other disproportionately.
 * :func:`horizon` runs H = 1 … 10 and records errors and compute per step against H.
+
+Either runs the pycma oracle (``"cmaes"``) or the batched one (``"cmaes-fast"``, the same
+objective and budget; each grid point's episodes in lock step). Each result records the
+oracle and its whole settings record at the base point (the budget its figures are of).
 """
 
 from __future__ import annotations
@@ -17,12 +21,22 @@ import numpy as np
 
 from grasp_twin.model.params import GraspParams
 
-from .cmaes import CMAESSettings
 from .evaluate import MIN_EVAL_STEPS, EpisodeTask, check_seeds, run_tasks
-from .registry import ControllerSpec
+from .registry import ControllerSpec, _classes
 
 #: A knee is an interior point of the front: it needs both ends and one between.
 MIN_FRONT_POINTS = 3
+#: The oracles a sweep can run: the pycma one and the batched one (its settings extend the former's).
+SWEEP_ORACLES = ("cmaes", "cmaes-fast")
+
+
+def oracle_settings(oracle: str, base: dict[str, Any]) -> dict[str, Any]:
+    """The whole settings record of ``oracle`` with ``base`` overriding its defaults (checked)."""
+    from dataclasses import asdict
+
+    if oracle not in SWEEP_ORACLES:
+        raise ValueError(f"a sweep runs one of the CMA-ES oracles {', '.join(SWEEP_ORACLES)}, got {oracle!r}")
+    return asdict(_classes(oracle)[0](**base))
 
 
 def knee(x: np.ndarray, y: np.ndarray) -> int:
@@ -38,13 +52,13 @@ def knee(x: np.ndarray, y: np.ndarray) -> int:
 
 def _grid(name: str, values: Sequence[Any], base: dict[str, Any], seeds: Sequence[int], steps: int,
           params: GraspParams, workers: int | None, ray_address: str | None,
-          progress: Callable[[], None] | None) -> list[list[dict[str, Any]]]:
+          progress: Callable[[], None] | None, oracle: str) -> list[list[dict[str, Any]]]:
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < MIN_EVAL_STEPS:
         raise ValueError(f"a sweep needs steps ≥ {MIN_EVAL_STEPS} [control steps], got {steps!r}")
     check_seeds(seeds)
     for v in values:  # every grid point's settings, checked before any episode runs
-        CMAESSettings(**{**base, name: v})
-    tasks = [EpisodeTask(ControllerSpec("cmaes", {**base, name: v}), s, steps, params.to_dict())
+        oracle_settings(oracle, {**base, name: v})
+    tasks = [EpisodeTask(ControllerSpec(oracle, {**base, name: v}), s, steps, params.to_dict())
              for v in values for s in seeds]
     flat = run_tasks(tasks, workers, ray_address, progress)
     return [flat[i * len(seeds):(i + 1) * len(seeds)] for i in range(len(values))]
@@ -52,13 +66,14 @@ def _grid(name: str, values: Sequence[Any], base: dict[str, Any], seeds: Sequenc
 
 def pareto(weights: Sequence[float], seeds: Sequence[int], steps: int, params: GraspParams | None = None,
            base: dict[str, Any] | None = None, workers: int | None = None, ray_address: str | None = None,
-           progress: Callable[[], None] | None = None) -> dict[str, Any]:
+           progress: Callable[[], None] | None = None, oracle: str = "cmaes") -> dict[str, Any]:
     w = np.asarray(weights, dtype=float)
     if w.size < MIN_FRONT_POINTS or not (np.all(np.isfinite(w)) and np.all(w > 0) and np.all(np.diff(w) > 0)):
         raise ValueError(f"pareto needs ≥ {MIN_FRONT_POINTS} finite weights w_F > 0 [1/N] in increasing order, "
                          f"got {list(weights)!r}")
     p = params if params is not None else GraspParams()
-    runs = _grid("w_F", [float(w) for w in weights], base or {}, seeds, steps, p, workers, ray_address, progress)
+    runs = _grid("w_F", [float(w) for w in weights], base or {}, seeds, steps, p, workers, ray_address, progress,
+                 oracle)
     rows = []
     for w, rs in zip(weights, runs):
         rows.append({"w_F": float(w),
@@ -72,25 +87,29 @@ def pareto(weights: Sequence[float], seeds: Sequence[int], steps: int, params: G
     # the knee is sought among the weights whose episodes all ran to the end
     alive = [r for r in rows if r["survived"] == 1.0] or rows
     i = knee(np.array([r["angle_err_sum_rad"] for r in alive]), np.array([r["force_err_sum_N"] for r in alive]))
-    return {"w_theta": (base or {}).get("w_theta", 1.0), "seeds": list(seeds), "steps": steps, "front": rows,
-            "knee": alive[i]}
+    settings = oracle_settings(oracle, base or {})
+    settings.pop("w_F")
+    return {"oracle": oracle, "settings": settings, "w_theta": settings["w_theta"], "seeds": list(seeds),
+            "steps": steps, "front": rows, "knee": alive[i]}
 
 
 def horizon(horizons: Sequence[int], seeds: Sequence[int], steps: int, params: GraspParams | None = None,
             base: dict[str, Any] | None = None, workers: int | None = None, ray_address: str | None = None,
-            progress: Callable[[], None] | None = None) -> dict[str, Any]:
+            progress: Callable[[], None] | None = None, oracle: str = "cmaes") -> dict[str, Any]:
     hs = list(horizons)
     if not hs or len(set(hs)) != len(hs):
         raise ValueError(f"horizon needs distinct horizons H ≥ 1 [control steps], got {hs!r}")
     p = params if params is not None else GraspParams()
-    runs = _grid("horizon", hs, base or {}, seeds, steps, p, workers, ray_address, progress)
+    runs = _grid("horizon", hs, base or {}, seeds, steps, p, workers, ray_address, progress, oracle)
     rows = [{"horizon": int(h),
              "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
              "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rs])),
              "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs])),
              "compute_median_s": float(np.median([r["compute_median_s"] for r in rs]))}
             for h, rs in zip(horizons, runs)]
-    return {"seeds": list(seeds), "steps": steps, "rows": rows}
+    settings = oracle_settings(oracle, base or {})
+    settings.pop("horizon")
+    return {"oracle": oracle, "settings": settings, "seeds": list(seeds), "steps": steps, "rows": rows}
 
 
 #: μΦ grid of the friction sweep: none, the realistic preset's 0.05, and up to the top of the

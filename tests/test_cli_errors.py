@@ -99,6 +99,8 @@ CASES = [
     (["sweep", "horizon", "--horizons", "0:3"], "horizons must be ≥ 1, got 0 (in '0:3')"),
     (["sweep", "horizon", "--horizons", "2,2"], "horizons must not repeat"),
     (["sweep", "horizon", "--set", "popsize=1"], "CMAESSettings.popsize must be ≥ 2 [candidates], got 1"),
+    (["sweep", "pareto", "--oracle", "pid"], "--oracle: must be one of cmaes, cmaes-fast, got 'pid'"),
+    (["sweep", "horizon", "--oracle", "cmaes-fast", "--set", "tolfun_window=0"], "tolfun_window must be ≥ 1"),
     # the jaw's mechanical stop
     (["linearize", "--theta", "2"], "--theta: θ_g = 2 rad is beyond the jaw's mechanical stop (|θ_g| ≤ 1.5 rad)"),
     (["linearize", "--theta", "-1.6"], "beyond the jaw's mechanical stop"),
