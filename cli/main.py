@@ -11,6 +11,7 @@ command simulates anything.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -18,6 +19,8 @@ import numpy as np
 import typer
 from rich.progress import Progress
 
+from grasp_twin.analysis.report import SMOKE
+from grasp_twin.model.settings import setting, validate
 from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
 from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt,
@@ -646,76 +649,156 @@ def bench_controllers_cmd(
 
 
 # --- demo -------------------------------------------------------------------------------
-DEMO_SEEDS = "1000:1002"
-"""Held-out references of the demo's small evaluations (the full protocol is 1000:1020 × 3000 steps)."""
-DEMO_CMAES = ["popsize=6", "generations=5"]
-"""A small CMA-ES budget for the demo's Pareto and horizon sweeps (the studies' defaults: 10 × 40)."""
+@dataclass(frozen=True)
+class DemoPlan:
+    """What ``grasp demo`` runs. Every study runs at a length and an oracle budget whose figures are
+    results: fewer references, plants and grid points than its full command, never shorter episodes
+    or a smaller CMA-ES budget. ``grasp demo --steps N`` shortens every episode to N steps; a run
+    whose episodes are then shorter than here is a smoke run, labelled so where the demo prints it
+    and in the report."""
+
+    trajectory_steps: int = setting(1000, "control steps", min=MIN_EVAL_STEPS, min_inclusive=True)
+    """Length of the one-reference run of every controller (its figure: the trajectories) [control steps]."""
+    eval_seeds: str = "1000:1002"
+    """Held-out references of the evaluations on the paper's model (the protocol's: 1000:1020) [seeds A:B]."""
+    eval_steps: int = setting(3000, "control steps", min=MIN_EVAL_STEPS, min_inclusive=True)
+    """Episode length of the evaluations and the friction sweep: the protocol's [control steps]."""
+    realistic_seeds: str = "1000:1001"
+    """References of the realistic preset's evaluations, each on every drawn plant [seeds A:B]."""
+    realistic_plants: int = setting(2, "plants", min=1, min_inclusive=True)
+    """Plants drawn around the realistic preset, a quarter of each parameter's spread (the protocol's: 5) [plants]."""
+    friction_mu_phi: str = "0,0.05,0.2"
+    """μΦ of the friction sweep: none, the realistic preset's, and four times it [–]."""
+    friction_seeds: str = "1000:1001"
+    """References of the friction sweep (its default: 1000:1005) [seeds A:B]."""
+    sweep_oracle: str = "cmaes-fast"
+    """The CMA-ES oracle of the Pareto and horizon sweeps, at its default budget (λ = 10, 40 generations,
+    and H = 5 on the Pareto front): the batched one, ~2× faster an episode than pycma's."""
+    pareto_weights: str = "1e-3:1:4"
+    """w_F of the Pareto front, LO:HI:N log-spaced (its default: 1e-4:1:9; a knee needs an interior
+    point, so with 3 it is always the middle one) [1/N]."""
+    horizons: str = "1,5"
+    """H of the horizon sweep: one step ahead, and the paper's 5 (its default: 1 … 10) [control steps]."""
+    sweep_seeds: str = "0:1"
+    """References of the Pareto and horizon sweeps (their default: 0:2) [seeds A:B]."""
+    sweep_steps: int = setting(1000, "control steps", min=MIN_EVAL_STEPS, min_inclusive=True)
+    """Episode length of the Pareto and horizon sweeps: theirs [control steps]."""
+    sweep_workers: int = setting(2, "processes", min=1, min_inclusive=True)
+    """Processes of the sweeps' grid points (each one episode of the oracle, ~20 ms a step) [processes]."""
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
-def _demo_studies(out: Path, steps: int, policy: bool) -> list[str]:
-    """Small runs of every study the report shows, each as its own command would write it (its
-    table printed nowhere: a line per run instead). Returns the folders written."""
+DEMO = DemoPlan()
+"""The demo's plan (the command runs this one; its tests read it)."""
+DEMO_SMOKE = SMOKE
+"""How a run shortened by ``--steps`` is labelled where the demo prints it: the report's label."""
+
+
+@dataclass(frozen=True)
+class DemoRun:
+    """One study run of the demo: the command it stands for and the function that does it."""
+
+    label: str
+    """What it is, as printed."""
+    command: str
+    """The ``grasp`` command line that repeats it on its own (recorded as its provenance)."""
+    fn: Any
+    """The command's function, called with ``kwargs``."""
+    kwargs: dict[str, Any]
+    """The command's options."""
+    smoke: str | None = None
+    """Why it is a smoke run (episodes shorter than the plan's), or None: its figures are results."""
+
+
+def _demo_studies(out: Path, plan: DemoPlan, steps: int | None, policy: bool) -> list[DemoRun]:
+    """The study runs of the demo, each as its own command would write it (nothing runs here).
+    ``steps``: every episode's length instead of the plan's (shorter ones make smoke runs)."""
+    runs = []
+
+    def add(label: str, command: str, fn, length: int, **kw) -> None:
+        n = length if steps is None else steps
+        short = f"{n} steps an episode, not {length}" if n < length else None
+        flags = "".join(f" --{k.replace('_', '-')} {v}" for k, v in kw.items() if k in ("sensors", "observation",
+                                                                                       "estimator"))
+        runs.append(DemoRun(label, command.format(steps=n, flags=flags), fn, kw | {"steps": n}, short))
+
+    seeds = plan.eval_seeds
+    for name in ("pid", "lqr", "mpc") + (("policy",) if policy else ()):
+        folder = out / "evaluate" / "paper" / name
+        add(f"evaluate {name}, paper model",
+            f"grasp evaluate --controller {name} --seeds {seeds} --steps {{steps}} --workers 1 --out {folder}",
+            evaluate, plan.eval_steps, controller=name, seeds=seeds, out=folder, workers=1)
+    proximal = {"sensors": "realistic", "observation": "proximal", "estimator": "ekf"}
+    spread = f"--plant realistic --plants {plan.realistic_plants} --plant-spread 0.25"
+    for obs, extra in (("full", {}), ("proximal", proximal)):
+        folder = out / "evaluate" / f"realistic-{obs}" / "lqr"
+        add(f"evaluate lqr, realistic preset × {plan.realistic_plants} plants (a quarter of the spread), "
+            f"{obs} observation",
+            f"grasp evaluate --controller lqr --seeds {plan.realistic_seeds} --steps {{steps}} {spread}{{flags}} "
+            f"--workers 1 --out {folder}",
+            evaluate, plan.eval_steps, controller="lqr", seeds=plan.realistic_seeds, out=folder, workers=1,
+            plant_preset="realistic", plants=plan.realistic_plants, plant_spread=0.25, **extra)
+    folder = out / "sweep" / "friction"
+    add("sweep friction, pid and lqr",
+        f"grasp sweep friction --controllers pid,lqr --mu-phi {plan.friction_mu_phi} --seeds {plan.friction_seeds} "
+        f"--steps {{steps}} --workers 1 --out {folder}", sweep_friction, plan.eval_steps, controllers="pid,lqr",
+        mu_phi=plan.friction_mu_phi, seeds=plan.friction_seeds, out=folder, workers=1)
+    # a smoke run's episodes are too short to be worth a process pool
+    workers = plan.sweep_workers if steps is None or steps >= plan.sweep_steps else 1
+    oracle = f"--oracle {plan.sweep_oracle}"
+    folder = out / "sweep" / "pareto"
+    add(f"sweep pareto, {plan.sweep_oracle} at its default budget",
+        f"grasp sweep pareto --weights {plan.pareto_weights} --seeds {plan.sweep_seeds} --steps {{steps}} {oracle} "
+        f"--workers {workers} --out {folder}", sweep_pareto, plan.sweep_steps, weights=plan.pareto_weights,
+        seeds=plan.sweep_seeds, out=folder, oracle=plan.sweep_oracle, workers=workers)
+    folder = out / "sweep" / "horizon"
+    add(f"sweep horizon, {plan.sweep_oracle} at its default budget",
+        f"grasp sweep horizon --horizons {plan.horizons} --seeds {plan.sweep_seeds} --steps {{steps}} {oracle} "
+        f"--workers {workers} --out {folder}", sweep_horizon, plan.sweep_steps, horizons=plan.horizons,
+        seeds=plan.sweep_seeds, out=folder, oracle=plan.sweep_oracle, workers=workers)
+    return runs
+
+
+def _run_quietly(run: DemoRun) -> None:
+    """A study run with its own table captured (a line per run is printed instead)."""
+    with console.status(f"running {run.label}"), console.capture(), provenance_as(run.command, run.smoke):
+        run.fn(**run.kwargs)
+    tag = f" [{DEMO_SMOKE}: {run.smoke}]" if run.smoke else ""
+    console.print(f"  {run.label}{tag}: {run.command}", highlight=False, markup=False)
+
+
+def _demo_hysteresis(out: Path) -> None:
     from grasp_twin.analysis.plots import plot_hysteresis
     from grasp_twin.model.hysteresis import clamped_sweep
     from grasp_twin.model.presets import preset
 
-    done = []
-
-    def quietly(label: str, command: str, fn, **kw) -> None:
-        with console.status(f"running {label}"), console.capture(), provenance_as(command):
-            fn(**kw)
-        done.append(label)
-        console.print(f"  {label}: {command}", highlight=False, markup=False)
-
-    for name in ("pid", "lqr", "mpc") + (("policy",) if policy else ()):
-        folder = out / "evaluate" / "paper" / name
-        quietly(f"evaluate {name}, paper model",
-                f"grasp evaluate --controller {name} --seeds {DEMO_SEEDS} --steps {steps} --workers 1 --out {folder}",
-                evaluate, controller=name, seeds=DEMO_SEEDS, steps=steps, out=folder, workers=1)
-    proximal = {"sensors": "realistic", "observation": "proximal", "estimator": "ekf"}
-    for obs, extra in (("full", {}), ("proximal", proximal)):
-        for name in ("pid", "lqr"):
-            folder = out / "evaluate" / f"realistic-{obs}" / name
-            flags = "".join(f" --{k} {v}" for k, v in extra.items())
-            quietly(f"evaluate {name}, realistic preset × 2 plants (a quarter of the spread), {obs} observation",
-                    f"grasp evaluate --controller {name} --seeds {DEMO_SEEDS} --steps {steps} --plant realistic "
-                    f"--plants 2 --plant-spread 0.25{flags} --workers 1 --out {folder}",
-                    evaluate, controller=name, seeds=DEMO_SEEDS, steps=steps, out=folder, workers=1,
-                    plant_preset="realistic", plants=2, plant_spread=0.25, **extra)
     folder = out / "hysteresis"
-    with console.status("running the hysteresis sweep"), provenance_as(f"grasp hysteresis --plant realistic --out "
-                                                                        f"{folder}"):
+    command = f"grasp hysteresis --plant realistic --out {folder}"
+    with console.status("running the hysteresis sweep"), provenance_as(command):
         sweep = clamped_sweep(preset("realistic"), amplitude=4.0, period=1.0)
         plot_hysteresis(sweep, folder / "hysteresis.png", title="realistic plant, jaw clamped")
         write_json(folder / "hysteresis.json", {"plant": "realistic", "amplitude_rad": 4.0, "period_s": 1.0}
                    | sweep.summary())
-    console.print(f"  hysteresis, realistic preset: grasp hysteresis --plant realistic --out {folder}",
-                  highlight=False, markup=False)
-    small = " ".join(f"--set {s}" for s in DEMO_CMAES)
-    folder = out / "sweep" / "pareto"
-    quietly("sweep pareto (small CMA-ES budget)", f"grasp sweep pareto --weights 1e-3:1e-1:3 --seeds 0:1 --steps "
-            f"{steps} {small} --workers 1 --out {folder}", sweep_pareto, weights="1e-3:1e-1:3", seeds="0:1",
-            steps=steps, out=folder, settings=DEMO_CMAES, workers=1)
-    folder = out / "sweep" / "horizon"
-    quietly("sweep horizon (small CMA-ES budget)", f"grasp sweep horizon --horizons 1,3,5 --seeds 0:1 --steps {steps} "
-            f"{small} --workers 1 --out {folder}", sweep_horizon, horizons="1,3,5", seeds="0:1", steps=steps,
-            out=folder, settings=DEMO_CMAES, workers=1)
-    folder = out / "sweep" / "friction"
-    quietly("sweep friction", f"grasp sweep friction --controllers pid,lqr --mu-phi 0,0.05,0.2 --seeds 1000:1001 "
-            f"--steps {steps} --workers 1 --out {folder}", sweep_friction, controllers="pid,lqr",
-            mu_phi="0,0.05,0.2", seeds="1000:1001", steps=steps, out=folder, workers=1)
-    return done
+    console.print(f"  hysteresis, realistic preset: {command}", highlight=False, markup=False)
 
 
 @commands.command()
 def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
-         steps: Annotated[int, typer.Option(callback=at_least(MIN_EVAL_STEPS, "control steps"),
-                                             help="Control steps of the controller comparison and of each "
-                                                  "study's episodes.")] = 300,
+         steps: Annotated[int | None, typer.Option(
+             callback=at_least(MIN_EVAL_STEPS, "control steps"),
+             help=f"Control steps of every episode instead of each study's own ({DEMO.trajectory_steps} for the "
+                  f"controllers, {DEMO.eval_steps} for the evaluations and the friction sweep, {DEMO.sweep_steps} "
+                  f"for the CMA-ES sweeps); a study whose episodes this shortens is a smoke run, labelled so "
+                  f"(\"{SMOKE}\").")] = None,
          seed: SeedOpt = 0) -> None:
-    """Parameters, the linearisation, every controller on one short reference, small runs of each
-    study (evaluations on the paper's model and the realistic preset, hysteresis, the sweeps), and
-    the report of them all in OUT/report/index.html."""
+    """Parameters, the linearisation, every controller on one reference (CMA-ES: the batched oracle at
+    its default budget), then each study at its own episode length and the oracle's default budget,
+    on fewer references, plants and grid points than its full command: evaluations on the paper's
+    model (PID, LQR, MPC, the policy) and on the realistic preset (LQR, full and proximal-only
+    observation), hysteresis, the friction sweep, the Pareto and horizon sweeps; and the report of
+    them all in OUT/report/index.html. ~2-3 min on 2 cores."""
     from grasp_twin.analysis import plot_episode
     from grasp_twin.analysis.report import build_report
     from grasp_twin.learning.policy import SHIPPED
@@ -728,19 +811,24 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
     params(None, False)
     _print_modes(_linear_summary(p, 0.0))
     ref = reference_from_seed(seed)
+    n = DEMO.trajectory_steps if steps is None else steps
+    short = f"{n} steps an episode, not {DEMO.trajectory_steps}" if n < DEMO.trajectory_steps else None
     episodes, rows = {}, {}
     policy = (SHIPPED / "policy.pt").exists()
-    names = ("hold", "pid", "lqr", "mpc", "cmaes") + (("policy",) if policy else ())
+    names = ("hold", "pid", "lqr", "mpc", "cmaes-fast") + (("policy",) if policy else ())
     for name in names:
-        with console.status(f"running {name} for {steps} ms"):
-            res = run_closed_loop(make_controller(ControllerSpec(name), p), ref, steps, p)
+        with console.status(f"running {name} for {n} ms"):
+            res = run_closed_loop(make_controller(ControllerSpec(name), p), ref, n, p)
         episodes[name], rows[name] = res.episode, res.summary()
-    _print_table(rows, f"every controller on reference {seed}, {steps} ms")
+    _print_table(rows, f"every controller on reference {seed}, {n} ms" + (f" [{DEMO_SMOKE}]" if short else ""))
     path = plot_episode(episodes, out / "controllers.png", title=f"reference {seed}")
-    write_json(out / "controllers.json", rows)
+    with provenance_as(None, short):
+        write_json(out / "controllers.json", rows)
     console.print(f"wrote {path}, {out / 'controllers.json'}")
-    console.print(f"small runs of each study ({steps} steps per episode) under {out}:")
-    _demo_studies(out, steps, policy)
+    console.print(f"each study, on fewer references and grid points than its full command, under {out}:")
+    for run in _demo_studies(out, DEMO, steps, policy):
+        _run_quietly(run)
+    _demo_hysteresis(out)
     with console.status("writing the report"):
         rep = build_report(out, out / "report")
     console.print(f"wrote the report: {rep['html']} and {rep['markdown']}; open it with\n"

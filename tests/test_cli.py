@@ -183,3 +183,44 @@ def test_simulate_through_an_estimator_is_the_harness_episode(tmp_path):
     res = run_closed_loop(make_controller(ControllerSpec("lqr"), GraspParams()), reference_from_seed(2), 30,
                           plant=plant, sensors=spec, estimator=est)
     assert m["force_err_mean_pct"] == pytest.approx(res.episode.metrics().force_err_mean_pct, rel=1e-12)
+
+
+
+def _own_default(fn, name):
+    import inspect
+
+    return inspect.signature(fn).parameters[name].default
+
+
+def test_the_demo_runs_each_study_at_its_own_length_and_the_oracles_default_budget(tmp_path):
+    # what `grasp demo` shows is a result: no study shorter than its own command's default episodes,
+    # no CMA-ES budget below the oracle's defaults, no knee forced by a three-point front, no smoke run
+    from grasp_twin.cli import main
+    from grasp_twin.oracle.cmaes import CMAESSettings
+    from grasp_twin.oracle.sweeps import MIN_FRONT_POINTS, oracle_settings
+
+    runs = main._demo_studies(tmp_path, main.DEMO, None, policy=True)
+    assert {r.fn for r in runs} >= {main.evaluate, main.sweep_friction, main.sweep_pareto, main.sweep_horizon}
+    defaults = CMAESSettings()
+    for r in runs:
+        assert r.smoke is None, r.label
+        assert r.kwargs["steps"] >= _own_default(r.fn, "steps") and f"--steps {r.kwargs['steps']}" in r.command
+        if r.fn in (main.sweep_pareto, main.sweep_horizon):
+            assert not r.kwargs.get("settings") and "--set" not in r.command, r.label  # the oracle's defaults
+            st = oracle_settings(r.kwargs["oracle"], {})
+            assert st["popsize"] >= defaults.popsize and st["generations"] >= defaults.generations, r.label
+            assert st["horizon"] == 5 and f"--oracle {r.kwargs['oracle']}" in r.command, r.label
+    pareto, horizon = (next(r for r in runs if r.fn is fn) for fn in (main.sweep_pareto, main.sweep_horizon))
+    assert len(main._log_range(pareto.kwargs["weights"])) > MIN_FRONT_POINTS
+    assert 5 in main._ints(horizon.kwargs["horizons"], "--horizons", "horizons", 1)
+
+
+def test_a_shortened_demo_labels_every_shortened_run_a_smoke_run(tmp_path):
+    from grasp_twin.cli import main
+
+    runs = main._demo_studies(tmp_path, main.DEMO, 5, policy=False)
+    assert runs and all(r.smoke and r.smoke.startswith("5 steps an episode, not ") for r in runs)
+    assert all(r.kwargs["steps"] == 5 and "--steps 5" in r.command for r in runs)
+    # at a study's own length or longer a run is no smoke run: here the sweeps, not the evaluations
+    runs = main._demo_studies(tmp_path, main.DEMO, main.DEMO.sweep_steps, policy=False)
+    assert {r.fn for r in runs if not r.smoke} == {main.sweep_pareto, main.sweep_horizon}

@@ -14,7 +14,7 @@ from html.parser import HTMLParser
 from pathlib import Path
 
 import pytest
-from grasp_twin.analysis.report import Figure, Section, Table, build_report, render_html
+from grasp_twin.analysis.report import SMOKE, Figure, Section, Table, build_report, render_html
 from grasp_twin.cli.app import app
 from typer.testing import CliRunner
 
@@ -31,7 +31,7 @@ def _ok(args):
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    """``grasp demo`` at 5 steps an episode: every study's small run, and the report of them."""
+    """``grasp demo`` at 5 steps an episode: every study's run as a smoke run, and the report of them."""
     out = tmp_path_factory.mktemp("demo")
     text = _ok(["demo", "--out", str(out), "--steps", "5"])
     return out, text
@@ -68,13 +68,23 @@ def test_demo_writes_its_runs_and_the_report(demo):
     out, text = demo
     assert "Modes" in text and (out / "controllers.png").stat().st_size > 10_000
     rows = json.loads((out / "controllers.json").read_text())
-    assert set(rows) >= {"hold", "pid", "lqr", "mpc", "cmaes"} and all(r["steps"] == 5 for r in rows.values())
+    assert set(rows) >= {"hold", "pid", "lqr", "mpc", "cmaes-fast"} and all(r["steps"] == 5 for r in rows.values())
     assert (out / "report" / "index.html").is_file() and "xdg-open" in text
     # the runs record the command that would repeat each one on its own, run by the demo
     prov = json.loads((out / "evaluate" / "realistic-proximal" / "lqr" / "provenance.json").read_text())
     cmd = prov["evaluation.json"]["command"]
     assert cmd.startswith("grasp evaluate --controller lqr") and "--observation proximal --estimator ekf" in cmd
     assert prov["evaluation.json"]["run_by"].startswith("grasp demo")
+    # shortened by --steps, every study run is printed and recorded as a smoke run
+    studies = [line for line in text.splitlines() if line.startswith("  ") and ": grasp " in line]
+    assert len(studies) >= 8 and all(SMOKE in line for line in studies if "hysteresis" not in line), studies
+    assert prov["evaluation.json"]["smoke"] == "5 steps an episode, not 3000"
+    # the CMA-ES sweeps ran the oracle at its default budget (the JSON records it), never a shrunk one
+    from grasp_twin.oracle.cmaes import CMAESSettings
+    for name in ("pareto", "horizon"):
+        res = json.loads((out / "sweep" / name / f"{name}.json").read_text())
+        st, d = res["settings"], CMAESSettings()
+        assert res["oracle"] == "cmaes-fast" and (st["popsize"], st["generations"]) == (d.popsize, d.generations)
 
 
 class _Tables(HTMLParser):
@@ -141,8 +151,43 @@ def test_the_report_has_every_section_and_its_markdown_twin_the_same_tables(full
     assert "not run yet: <code>grasp study scaling" in page and "scaling" in text
     assert "not run yet: <code>grasp analyze" not in page
     # each table and figure names its command and commit
-    assert page.count("made by <code>grasp evaluate --controller") >= 2 * 7  # a table line and a figure each
+    assert page.count("made by <code>grasp evaluate --controller") >= 2 * 6  # a table line and a figure each
     assert "commit <code>" in page and len(list((folder / "figures").glob("*.png"))) == page.count("<img ")
+
+
+def _titles(md: str) -> dict[str, list[str]]:
+    """Per ``## section`` of the Markdown, its table headings and figure captions."""
+    out: dict[str, list[str]] = {}
+    key = ""
+    for line in md.splitlines():
+        if line.startswith("## "):
+            key = line[3:]
+            out[key] = []
+        elif line.startswith("### ") or (line.startswith("**") and line.rstrip().endswith("**")):
+            out[key].append(line)
+    return out
+
+
+def test_the_report_labels_each_smoke_run_and_nothing_else(demo, tmp_path):
+    out, _ = demo
+    titles = _titles((out / "report" / "index.md").read_text())
+    made = [k for k in titles if k.startswith(("Trajectory", "The Pareto", "The horizon", "Comparison", "The estimator",
+                                               "Every controller against"))]
+    assert len(made) == 7 and all(titles[k] for k in made)
+    bad = [t for k in made for t in titles[k] if SMOKE not in t]
+    assert not bad, bad
+    unlabelled = [t for k in titles if k not in made for t in titles[k] if SMOKE in t]
+    assert not unlabelled and any(titles[k] for k in titles if k not in made)  # the hysteresis, the modes
+    # the same files without the smoke record: a run at its own length, reported without the label
+    runs = tmp_path / "runs"
+    shutil.copytree(out / "sweep" / "pareto", runs / "pareto")
+    prov = json.loads((runs / "pareto" / "provenance.json").read_text())
+    (runs / "pareto" / "provenance.json").write_text(json.dumps({k: {n: v for n, v in e.items() if n != "smoke"}
+                                                                 for k, e in prov.items()}))
+    build_report(runs, tmp_path / "report", policies=tmp_path / "none")
+    md = (tmp_path / "report" / "index.md").read_text()
+    assert "### Pareto front (cmaes-fast, λ = 10, ≤ 40 generations, H = 5; 1 reference × 5 steps)" in md
+    assert SMOKE not in md
 
 
 def _chromium() -> str | None:
