@@ -103,6 +103,13 @@ def smoke(path: Path) -> str:
     return f" — {SMOKE} ({why})" if why else ""
 
 
+def shipped(path: Path) -> str:
+    """`` — shipped result (where)`` for a file copied from the runs shipped with the checkout
+    (``grasp demo`` copies them; its provenance records ``shipped_from``), else ""."""
+    where = recorded(path).get("shipped_from")
+    return f" — shipped result (`{where}` in the checkout)" if where else ""
+
+
 def made_by(path: Path, rebuilt: str | None, commit: str | None = None) -> list[str]:
     """Lines naming the command and commit of a file: the recorded command, else ``rebuilt`` from
     its settings; the recorded commit (or ``commit``, e.g. a card's), else "not recorded"; first,

@@ -13,7 +13,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from .report import Figure, Section, Table, count, git_commit, made_by, num, seeds_text, smoke
+from .report import Figure, Section, Table, count, git_commit, made_by, num, seeds_text, shipped, smoke
 
 MAX_JSON_BYTES = 5_000_000
 """Larger JSON files are not opened while looking for benchmark results."""
@@ -103,10 +103,10 @@ def trajectories(runs: Path, skip: Path) -> Section:
 
 
 # --- the CMA-ES studies ---------------------------------------------------------------------
-# the full sweeps' grids: minutes of the oracle at its budget (10-20 ms a step an episode), which
-# is why `grasp demo` runs a smaller grid or none
-PARETO_COST = "its defaults: 9 weights × 2 references × 1000 steps"
-HORIZON_COST = "its defaults: H = 1 … 10 × 2 references × 1000 steps"
+# the full sweeps: minutes of the oracle at its budget (10-20 ms a step an episode), which is why
+# `grasp demo` shows shipped full runs of them (measured with --workers 2 on 2 cores also busy with others)
+PARETO_COST = "its defaults: 9 weights × 2 references × 1000 steps, ~4 min"
+HORIZON_COST = "its defaults: H = 1 … 10 × 2 references × 1000 steps, ~2 min"
 
 
 def budget_text(res: dict[str, Any]) -> str:
@@ -131,7 +131,7 @@ def pareto(runs: Path, skip: Path) -> Section:
         w = [r["w_F"] for r in res["front"]]
         rebuilt = (f"grasp sweep pareto --weights {w[0]:g}:{w[-1]:g}:{len(w)} --seeds {seeds_text(res['seeds'])} "
                    f"--steps {res['steps']}{_oracle_option(res)} --out {f.parent}")
-        lines, label = made_by(f, rebuilt), smoke(f)
+        lines, label = made_by(f, rebuilt), smoke(f) + shipped(f)
         knee = res["knee"].get("w_F")
         _figure(s, f.parent / "pareto.png", f"Pareto front over w_F (w_θ = {res.get('w_theta', 1.0)}), knee ★ at "
                 f"w_F = {num(knee)} 1/N{label}", lines)
@@ -157,7 +157,7 @@ def horizon(runs: Path, skip: Path) -> Section:
         hs = ",".join(str(r["horizon"]) for r in res["rows"])
         lines = made_by(f, f"grasp sweep horizon --horizons {hs} --seeds {seeds_text(res['seeds'])} "
                            f"--steps {res['steps']}{_oracle_option(res)} --out {f.parent}")
-        label = smoke(f)
+        label = smoke(f) + shipped(f)
         _figure(s, f.parent / "horizon.png", f"angle error against the horizon H (labels: compute per step){label}",
                 lines)
         refs = count(len(res["seeds"]), "reference")
