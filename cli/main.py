@@ -10,6 +10,7 @@ command simulates anything.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -649,13 +650,21 @@ def bench_controllers_cmd(
 
 
 # --- demo -------------------------------------------------------------------------------
+SHIPPED_RESULTS = Path(__file__).resolve().parent.parent / "results"
+"""Full runs of the studies too long for the demo, shipped with the checkout (their provenance.json
+names the command and commit of each)."""
+SHIPPED_SWEEPS = ("sweep/pareto", "sweep/horizon")
+"""The CMA-ES sweeps under :data:`SHIPPED_RESULTS` (each minutes of the oracle at its budget)."""
+
+
 @dataclass(frozen=True)
 class DemoPlan:
-    """What ``grasp demo`` runs. Every study runs at a length and an oracle budget whose figures are
-    results: fewer references, plants and grid points than its full command, never shorter episodes
-    or a smaller CMA-ES budget. ``grasp demo --steps N`` shortens every episode to N steps; a run
-    whose episodes are then shorter than here is a smoke run, labelled so where the demo prints it
-    and in the report."""
+    """What ``grasp demo`` runs. Every study it shows as a result runs at its own episode length and
+    the oracle's default budget, on fewer references, plants and grid points than its full command.
+    The CMA-ES sweeps cost minutes at that budget: the demo shows their shipped full runs beside a
+    smoke run of each (the command working, at the oracle's budget, on short episodes). ``grasp demo
+    --steps N`` shortens every episode to N steps; a run whose episodes are then shorter than its
+    study's is a smoke run too. A smoke run is labelled so where the demo prints it and in the report."""
 
     trajectory_steps: int = setting(1000, "control steps", min=MIN_EVAL_STEPS, min_inclusive=True)
     """Length of the one-reference run of every controller (its figure: the trajectories) [control steps]."""
@@ -672,19 +681,19 @@ class DemoPlan:
     friction_seeds: str = "1000:1001"
     """References of the friction sweep (its default: 1000:1005) [seeds A:B]."""
     sweep_oracle: str = "cmaes-fast"
-    """The CMA-ES oracle of the Pareto and horizon sweeps, at its default budget (λ = 10, 40 generations,
-    and H = 5 on the Pareto front): the batched one, ~2× faster an episode than pycma's."""
+    """The CMA-ES oracle of the Pareto and horizon smoke runs, at its default budget (λ = 10, 40
+    generations, H = 5 on the Pareto front): the batched one, that of the shipped full runs."""
     pareto_weights: str = "1e-3:1:4"
-    """w_F of the Pareto front, LO:HI:N log-spaced (its default: 1e-4:1:9; a knee needs an interior
-    point, so with 3 it is always the middle one) [1/N]."""
+    """w_F of the Pareto smoke run, LO:HI:N log-spaced (the full run's: 1e-4:1:9) [1/N]."""
     horizons: str = "1,5"
-    """H of the horizon sweep: one step ahead, and the paper's 5 (its default: 1 … 10) [control steps]."""
+    """H of the horizon smoke run (the full run's: 1 … 10) [control steps]."""
     sweep_seeds: str = "0:1"
-    """References of the Pareto and horizon sweeps (their default: 0:2) [seeds A:B]."""
+    """References of the Pareto and horizon smoke runs (the full runs': 0:2) [seeds A:B]."""
     sweep_steps: int = setting(1000, "control steps", min=MIN_EVAL_STEPS, min_inclusive=True)
-    """Episode length of the Pareto and horizon sweeps: theirs [control steps]."""
-    sweep_workers: int = setting(2, "processes", min=1, min_inclusive=True)
-    """Processes of the sweeps' grid points (each one episode of the oracle, ~20 ms a step) [processes]."""
+    """Episode length that gives the Pareto and horizon sweeps' figures: theirs [control steps]."""
+    sweep_smoke_steps: int = setting(20, "control steps", min=MIN_EVAL_STEPS, min_inclusive=True)
+    """Episode length of the Pareto and horizon smoke runs (~20 ms a step an episode at the oracle's
+    budget: 1000-step episodes would take minutes) [control steps]."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -717,8 +726,9 @@ def _demo_studies(out: Path, plan: DemoPlan, steps: int | None, policy: bool) ->
     ``steps``: every episode's length instead of the plan's (shorter ones make smoke runs)."""
     runs = []
 
-    def add(label: str, command: str, fn, length: int, **kw) -> None:
-        n = length if steps is None else steps
+    def add(label: str, command: str, fn, length: int, run: int | None = None, **kw) -> None:
+        # length: what gives the study's figures; run: what the demo runs unless --steps says otherwise
+        n = (length if run is None else run) if steps is None else steps
         short = f"{n} steps an episode, not {length}" if n < length else None
         flags = "".join(f" --{k.replace('_', '-')} {v}" for k, v in kw.items() if k in ("sensors", "observation",
                                                                                        "estimator"))
@@ -745,20 +755,43 @@ def _demo_studies(out: Path, plan: DemoPlan, steps: int | None, policy: bool) ->
         f"grasp sweep friction --controllers pid,lqr --mu-phi {plan.friction_mu_phi} --seeds {plan.friction_seeds} "
         f"--steps {{steps}} --workers 1 --out {folder}", sweep_friction, plan.eval_steps, controllers="pid,lqr",
         mu_phi=plan.friction_mu_phi, seeds=plan.friction_seeds, out=folder, workers=1)
-    # a smoke run's episodes are too short to be worth a process pool
-    workers = plan.sweep_workers if steps is None or steps >= plan.sweep_steps else 1
-    oracle = f"--oracle {plan.sweep_oracle}"
+    oracle, smoke_steps = f"--oracle {plan.sweep_oracle}", plan.sweep_smoke_steps
     folder = out / "sweep" / "pareto"
     add(f"sweep pareto, {plan.sweep_oracle} at its default budget",
         f"grasp sweep pareto --weights {plan.pareto_weights} --seeds {plan.sweep_seeds} --steps {{steps}} {oracle} "
-        f"--workers {workers} --out {folder}", sweep_pareto, plan.sweep_steps, weights=plan.pareto_weights,
-        seeds=plan.sweep_seeds, out=folder, oracle=plan.sweep_oracle, workers=workers)
+        f"--workers 1 --out {folder}", sweep_pareto, plan.sweep_steps, smoke_steps, weights=plan.pareto_weights,
+        seeds=plan.sweep_seeds, out=folder, oracle=plan.sweep_oracle, workers=1)
     folder = out / "sweep" / "horizon"
     add(f"sweep horizon, {plan.sweep_oracle} at its default budget",
         f"grasp sweep horizon --horizons {plan.horizons} --seeds {plan.sweep_seeds} --steps {{steps}} {oracle} "
-        f"--workers {workers} --out {folder}", sweep_horizon, plan.sweep_steps, horizons=plan.horizons,
-        seeds=plan.sweep_seeds, out=folder, oracle=plan.sweep_oracle, workers=workers)
+        f"--workers 1 --out {folder}", sweep_horizon, plan.sweep_steps, smoke_steps, horizons=plan.horizons,
+        seeds=plan.sweep_seeds, out=folder, oracle=plan.sweep_oracle, workers=1)
     return runs
+
+
+def _demo_shipped(out: Path, shipped: Path = SHIPPED_RESULTS) -> None:
+    """Copy the shipped full runs of the CMA-ES sweeps into OUT/shipped, each file's provenance marked
+    with where it was shipped (the report labels its figures a shipped result)."""
+    import shutil
+
+    from grasp_twin.analysis.report import PROVENANCE
+    from grasp_twin.model.atomic import write_text_atomic
+
+    for rel in SHIPPED_SWEEPS:
+        src, dst = shipped / rel, out / "shipped" / rel
+        prov = src / PROVENANCE
+        if not prov.is_file():
+            console.print(f"  no shipped full run of {rel} ({src} missing): `grasp {rel.replace('/', ' ')} --oracle "
+                          f"cmaes-fast` makes one", highlight=False, markup=False)
+            continue
+        shutil.copytree(src, dst)
+        records = read_json(prov, "shipped results")
+        for entry in records.values():
+            entry["shipped_from"] = f"{shipped.name}/{rel}"
+        write_text_atomic(dst / PROVENANCE, json.dumps(records, indent=2) + "\n")
+        command = next(iter(records.values()), {}).get("command", "?")
+        console.print(f"  shipped full run, {rel.replace('/', ' ')}: {command} (copied to {dst})",
+                      highlight=False, markup=False)
 
 
 def _run_quietly(run: DemoRun) -> None:
@@ -789,16 +822,16 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
          steps: Annotated[int | None, typer.Option(
              callback=at_least(MIN_EVAL_STEPS, "control steps"),
              help=f"Control steps of every episode instead of each study's own ({DEMO.trajectory_steps} for the "
-                  f"controllers, {DEMO.eval_steps} for the evaluations and the friction sweep, {DEMO.sweep_steps} "
-                  f"for the CMA-ES sweeps); a study whose episodes this shortens is a smoke run, labelled so "
-                  f"(\"{SMOKE}\").")] = None,
+                  f"controllers, {DEMO.eval_steps} for the evaluations and the friction sweep; the CMA-ES sweeps "
+                  f"are smoke runs of {DEMO.sweep_smoke_steps}); a study whose episodes this shortens is a smoke "
+                  f"run, labelled so (\"{SMOKE}\").")] = None,
          seed: SeedOpt = 0) -> None:
     """Parameters, the linearisation, every controller on one reference (CMA-ES: the batched oracle at
-    its default budget), then each study at its own episode length and the oracle's default budget,
-    on fewer references, plants and grid points than its full command: evaluations on the paper's
-    model (PID, LQR, MPC, the policy) and on the realistic preset (LQR, full and proximal-only
-    observation), hysteresis, the friction sweep, the Pareto and horizon sweeps; and the report of
-    them all in OUT/report/index.html. ~2-3 min on 2 cores."""
+    its default budget), then each study at its own episode length on fewer references and plants
+    than its full command: evaluations on the paper's model (PID, LQR, MPC, the policy) and on the
+    realistic preset (LQR, full and proximal-only observation), hysteresis, the friction sweep. The
+    Pareto and horizon sweeps of the CMA-ES oracle take minutes: their shipped full runs (results/),
+    beside a smoke run of each. The report of them all: OUT/report/index.html."""
     from grasp_twin.analysis import plot_episode
     from grasp_twin.analysis.report import build_report
     from grasp_twin.learning.policy import SHIPPED
@@ -820,7 +853,7 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
         with console.status(f"running {name} for {n} ms"):
             res = run_closed_loop(make_controller(ControllerSpec(name), p), ref, n, p)
         episodes[name], rows[name] = res.episode, res.summary()
-    _print_table(rows, f"every controller on reference {seed}, {n} ms" + (f" [{DEMO_SMOKE}]" if short else ""))
+    _print_table(rows, f"every controller on reference {seed}, {n} ms" + (f" ({DEMO_SMOKE}: {short})" if short else ""))
     path = plot_episode(episodes, out / "controllers.png", title=f"reference {seed}")
     with provenance_as(None, short):
         write_json(out / "controllers.json", rows)
@@ -829,6 +862,7 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
     for run in _demo_studies(out, DEMO, steps, policy):
         _run_quietly(run)
     _demo_hysteresis(out)
+    _demo_shipped(out)
     with console.status("writing the report"):
         rep = build_report(out, out / "report")
     console.print(f"wrote the report: {rep['html']} and {rep['markdown']}; open it with\n"

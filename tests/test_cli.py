@@ -192,27 +192,50 @@ def _own_default(fn, name):
     return inspect.signature(fn).parameters[name].default
 
 
+
 def test_the_demo_runs_each_study_at_its_own_length_and_the_oracles_default_budget(tmp_path):
-    # what `grasp demo` shows is a result: no study shorter than its own command's default episodes,
-    # no CMA-ES budget below the oracle's defaults, no knee forced by a three-point front, no smoke run
+    # what `grasp demo` shows as a result is one: no study shorter than its own command's default
+    # episodes; the CMA-ES sweeps (minutes at the oracle's budget) are smoke runs at that budget
     from grasp_twin.cli import main
     from grasp_twin.oracle.cmaes import CMAESSettings
-    from grasp_twin.oracle.sweeps import MIN_FRONT_POINTS, oracle_settings
+    from grasp_twin.oracle.sweeps import oracle_settings
 
     runs = main._demo_studies(tmp_path, main.DEMO, None, policy=True)
-    assert {r.fn for r in runs} >= {main.evaluate, main.sweep_friction, main.sweep_pareto, main.sweep_horizon}
+    sweeps = {main.sweep_pareto, main.sweep_horizon}
+    assert {r.fn for r in runs} >= {main.evaluate, main.sweep_friction} | sweeps
     defaults = CMAESSettings()
     for r in runs:
-        assert r.smoke is None, r.label
-        assert r.kwargs["steps"] >= _own_default(r.fn, "steps") and f"--steps {r.kwargs['steps']}" in r.command
-        if r.fn in (main.sweep_pareto, main.sweep_horizon):
+        assert f"--steps {r.kwargs['steps']}" in r.command, r.label
+        if r.fn in sweeps:
+            assert r.smoke == f"{r.kwargs['steps']} steps an episode, not {_own_default(r.fn, 'steps')}", r.label
             assert not r.kwargs.get("settings") and "--set" not in r.command, r.label  # the oracle's defaults
             st = oracle_settings(r.kwargs["oracle"], {})
             assert st["popsize"] >= defaults.popsize and st["generations"] >= defaults.generations, r.label
             assert st["horizon"] == 5 and f"--oracle {r.kwargs['oracle']}" in r.command, r.label
-    pareto, horizon = (next(r for r in runs if r.fn is fn) for fn in (main.sweep_pareto, main.sweep_horizon))
-    assert len(main._log_range(pareto.kwargs["weights"])) > MIN_FRONT_POINTS
-    assert 5 in main._ints(horizon.kwargs["horizons"], "--horizons", "horizons", 1)
+        else:
+            assert r.smoke is None and r.kwargs["steps"] >= _own_default(r.fn, "steps"), r.label
+
+
+@pytest.mark.parametrize("rel", ["sweep/pareto", "sweep/horizon"])
+def test_the_shipped_sweeps_are_full_runs_at_the_oracles_default_budget(rel):
+    from grasp_twin.cli import main
+    from grasp_twin.oracle.cmaes import CMAESSettings
+
+    assert rel in main.SHIPPED_SWEEPS
+    folder = main.SHIPPED_RESULTS / rel
+    name = rel.split("/")[1]
+    res = json.loads((folder / f"{name}.json").read_text())
+    fn = {"pareto": main.sweep_pareto, "horizon": main.sweep_horizon}[name]
+    st, d = res["settings"], CMAESSettings()
+    assert (st["popsize"], st["generations"]) == (d.popsize, d.generations) and st.get("horizon", 5) == d.horizon
+    assert res["steps"] >= _own_default(fn, "steps") and len(res["seeds"]) >= 2
+    grid = res["front"] if name == "pareto" else res["rows"]
+    assert len(grid) == len(main._log_range(_own_default(fn, "weights")) if name == "pareto"
+                            else main._ints(_own_default(fn, "horizons"), "--horizons", "horizons", 1))
+    prov = json.loads((folder / "provenance.json").read_text())[f"{name}.json"]
+    assert prov["command"].startswith(f"grasp sweep {name} ") and f"--oracle {res['oracle']}" in prov["command"]
+    assert "smoke" not in prov
+    assert (folder / f"{name}.png").stat().st_size > 10_000
 
 
 def test_a_shortened_demo_labels_every_shortened_run_a_smoke_run(tmp_path):
@@ -221,6 +244,6 @@ def test_a_shortened_demo_labels_every_shortened_run_a_smoke_run(tmp_path):
     runs = main._demo_studies(tmp_path, main.DEMO, 5, policy=False)
     assert runs and all(r.smoke and r.smoke.startswith("5 steps an episode, not ") for r in runs)
     assert all(r.kwargs["steps"] == 5 and "--steps 5" in r.command for r in runs)
-    # at a study's own length or longer a run is no smoke run: here the sweeps, not the evaluations
-    runs = main._demo_studies(tmp_path, main.DEMO, main.DEMO.sweep_steps, policy=False)
-    assert {r.fn for r in runs if not r.smoke} == {main.sweep_pareto, main.sweep_horizon}
+    # at a study's own length or longer a run is no smoke run
+    runs = main._demo_studies(tmp_path, main.DEMO, main.DEMO.eval_steps, policy=False)
+    assert runs and not any(r.smoke for r in runs)

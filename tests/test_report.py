@@ -76,15 +76,21 @@ def test_demo_writes_its_runs_and_the_report(demo):
     assert cmd.startswith("grasp evaluate --controller lqr") and "--observation proximal --estimator ekf" in cmd
     assert prov["evaluation.json"]["run_by"].startswith("grasp demo")
     # shortened by --steps, every study run is printed and recorded as a smoke run
-    studies = [line for line in text.splitlines() if line.startswith("  ") and ": grasp " in line]
-    assert len(studies) >= 8 and all(SMOKE in line for line in studies if "hysteresis" not in line), studies
+    flat = " ".join(text.split())  # the terminal's line wraps undone
+    runs = len(list(out.glob("**/evaluation.json"))) + 3  # and the friction, Pareto and horizon sweeps
+    assert flat.count(f"[{SMOKE}: 5 steps an episode, not ") == runs
+    assert f"reference 0, 5 ms ({SMOKE}: 5 steps an episode, not 1000)" in flat and f"hysteresis, realistic preset: grasp" in flat
     assert prov["evaluation.json"]["smoke"] == "5 steps an episode, not 3000"
-    # the CMA-ES sweeps ran the oracle at its default budget (the JSON records it), never a shrunk one
+    # the CMA-ES sweeps' smoke runs ran the oracle at its default budget (the JSON records it), never a
+    # shrunk one; their shipped full runs are copied beside them, marked where they were shipped
     from grasp_twin.oracle.cmaes import CMAESSettings
     for name in ("pareto", "horizon"):
         res = json.loads((out / "sweep" / name / f"{name}.json").read_text())
         st, d = res["settings"], CMAESSettings()
         assert res["oracle"] == "cmaes-fast" and (st["popsize"], st["generations"]) == (d.popsize, d.generations)
+        prov = json.loads((out / "shipped" / "sweep" / name / "provenance.json").read_text())[f"{name}.json"]
+        assert prov["shipped_from"] == f"results/sweep/{name}" and "smoke" not in prov
+        assert f"shipped full run, sweep {name}: grasp sweep {name}" in text
 
 
 class _Tables(HTMLParser):
@@ -174,13 +180,15 @@ def test_the_report_labels_each_smoke_run_and_nothing_else(demo, tmp_path):
     made = [k for k in titles if k.startswith(("Trajectory", "The Pareto", "The horizon", "Comparison", "The estimator",
                                                "Every controller against"))]
     assert len(made) == 7 and all(titles[k] for k in made)
-    bad = [t for k in made for t in titles[k] if SMOKE not in t]
+    bad = [t for k in made for t in titles[k] if (SMOKE in t) == ("shipped result" in t)]  # one label each
     assert not bad, bad
+    for k in made[1:3]:  # the Pareto front and the horizon study: the shipped full run and the smoke run
+        assert sum("shipped result" in t for t in titles[k]) == 2 and sum(SMOKE in t for t in titles[k]) == 2
     unlabelled = [t for k in titles if k not in made for t in titles[k] if SMOKE in t]
     assert not unlabelled and any(titles[k] for k in titles if k not in made)  # the hysteresis, the modes
     # the same files without the smoke record: a run at its own length, reported without the label
     runs = tmp_path / "runs"
-    shutil.copytree(out / "sweep" / "pareto", runs / "pareto")
+    shutil.copytree(out / "sweep" / "pareto", runs / "pareto")  # the smoke run
     prov = json.loads((runs / "pareto" / "provenance.json").read_text())
     (runs / "pareto" / "provenance.json").write_text(json.dumps({k: {n: v for n, v in e.items() if n != "smoke"}
                                                                  for k, e in prov.items()}))
