@@ -79,7 +79,8 @@ def test_demo_writes_its_runs_and_the_report(demo):
     flat = " ".join(text.split())  # the terminal's line wraps undone
     runs = len(list(out.glob("**/evaluation.json"))) + 3  # and the friction, Pareto and horizon sweeps
     assert flat.count(f"[{SMOKE}: 5 steps an episode, not ") == runs
-    assert f"reference 0, 5 ms ({SMOKE}: 5 steps an episode, not 1000)" in flat and f"hysteresis, realistic preset: grasp" in flat
+    assert f"reference 0, 5 ms ({SMOKE}: 5 steps an episode, not 1000)" in flat
+    assert "hysteresis, realistic preset: grasp" in flat  # no episodes: never a smoke run
     assert prov["evaluation.json"]["smoke"] == "5 steps an episode, not 3000"
     # the CMA-ES sweeps' smoke runs ran the oracle at its default budget (the JSON records it), never a
     # shrunk one; their shipped full runs are copied beside them, marked where they were shipped
