@@ -2,20 +2,22 @@
 
 ``main`` (the twin, oracles, baselines, studies, benchmarks) and ``learn`` (datasets,
 training, export, policy benchmark) each register their commands on their own Typer and
-import only :mod:`grasp_twin.cli.common`; this module merges them, so no command module
-imports another.
+import only :mod:`grasp_twin.cli.common`; this module merges them, so neither imports the
+other. ``demo`` is the one composite: it runs ``main``'s commands, so it imports ``main``
+(and nothing imports it but this module).
 """
 
 from __future__ import annotations
 
 import typer
 
-from . import analyze, identify, learn, main, realism, report
+from . import analyze, demo, identify, learn, main, realism, report
 from .common import bench_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Digital twin of a tendon-driven surgical grasper: simulate, linearise, generate code.")
 app.add_typer(main.commands)
+app.add_typer(demo.commands)
 app.add_typer(learn.app)
 app.add_typer(identify.app)
 app.add_typer(realism.commands)

@@ -7,7 +7,7 @@ voltage held):
 * ``"numba"`` — the substep emitted as Python and compiled with ``@njit(fastmath=True)``,
   the paper's approach; the baseline every speed figure is measured against.
 * ``"c"`` — the substep emitted as C, inlined into loops over substeps and over a batch,
-  compiled with ``-O3 -march=native`` into the build cache (:mod:`model.build`).
+  compiled natively (or with ``GRASP_PORTABLE=1`` portably) into the build cache (:mod:`model.build`).
 
 The plant is data, not code: a simulator is built for a structure (the model's
 :class:`ModelOptions`, which the generated code is compiled for) and holds one parameter

@@ -56,7 +56,7 @@ def arch_flags(portable_build: bool | None = None) -> tuple[str, ...]:
     return ("-O3", "-march=native", "-mprefer-vector-width=512")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def compiler_id(cc: str = CC) -> str:
     """The compiler's identity: the first line of ``cc --version`` and its target triple."""
     if shutil.which(cc) is None:

@@ -196,11 +196,11 @@ def _own_default(fn, name):
 def test_the_demo_runs_each_study_at_its_own_length_and_the_oracles_default_budget(tmp_path):
     # what `grasp demo` shows as a result is one: no study shorter than its own command's default
     # episodes; the CMA-ES sweeps (minutes at the oracle's budget) are smoke runs at that budget
-    from grasp_twin.cli import main
+    from grasp_twin.cli import demo, main
     from grasp_twin.oracle.cmaes import CMAESSettings
     from grasp_twin.oracle.sweeps import oracle_settings
 
-    runs = main._demo_studies(tmp_path, main.DEMO, None, policy=True)
+    runs = demo._demo_studies(tmp_path, demo.DEMO, None, policy=True)
     sweeps = {main.sweep_pareto, main.sweep_horizon}
     assert {r.fn for r in runs} >= {main.evaluate, main.sweep_friction} | sweeps
     defaults = CMAESSettings()
@@ -218,11 +218,11 @@ def test_the_demo_runs_each_study_at_its_own_length_and_the_oracles_default_budg
 
 @pytest.mark.parametrize("rel", ["sweep/pareto", "sweep/horizon"])
 def test_the_shipped_sweeps_are_full_runs_at_the_oracles_default_budget(rel):
-    from grasp_twin.cli import main
+    from grasp_twin.cli import demo, main
     from grasp_twin.oracle.cmaes import CMAESSettings
 
-    assert rel in main.SHIPPED_SWEEPS
-    folder = main.SHIPPED_RESULTS / rel
+    assert rel in demo.SHIPPED_SWEEPS
+    folder = demo.SHIPPED_RESULTS / rel
     name = rel.split("/")[1]
     res = json.loads((folder / f"{name}.json").read_text())
     fn = {"pareto": main.sweep_pareto, "horizon": main.sweep_horizon}[name]
@@ -239,11 +239,11 @@ def test_the_shipped_sweeps_are_full_runs_at_the_oracles_default_budget(rel):
 
 
 def test_a_shortened_demo_labels_every_shortened_run_a_smoke_run(tmp_path):
-    from grasp_twin.cli import main
+    from grasp_twin.cli import demo
 
-    runs = main._demo_studies(tmp_path, main.DEMO, 5, policy=False)
+    runs = demo._demo_studies(tmp_path, demo.DEMO, 5, policy=False)
     assert runs and all(r.smoke and r.smoke.startswith("5 steps an episode, not ") for r in runs)
     assert all(r.kwargs["steps"] == 5 and "--steps 5" in r.command for r in runs)
     # at a study's own length or longer a run is no smoke run
-    runs = main._demo_studies(tmp_path, main.DEMO, main.DEMO.eval_steps, policy=False)
+    runs = demo._demo_studies(tmp_path, demo.DEMO, demo.DEMO.eval_steps, policy=False)
     assert runs and not any(r.smoke for r in runs)

@@ -41,7 +41,10 @@ def test_the_command_modules_import_only_common_and_the_app_imports_both():
     main, learn, app = (_imports(ROOT / "cli" / f"{m}.py") for m in ("main", "learn", "app"))
     assert "grasp_twin.cli.learn" not in main and "grasp_twin.cli.main" not in learn
     assert "grasp_twin.cli.common" in main and "grasp_twin.cli.common" in learn
-    assert {"grasp_twin.cli.main", "grasp_twin.cli.learn"} <= app
+    assert {"grasp_twin.cli.main", "grasp_twin.cli.learn", "grasp_twin.cli.demo"} <= app
+    # the demo composes main's commands; no command module imports it back
+    for m in ("main", "learn", "common"):
+        assert "grasp_twin.cli.demo" not in _imports(ROOT / "cli" / f"{m}.py"), m
 
 
 def test_the_parallel_map_lives_in_model():
