@@ -142,18 +142,23 @@ def test_horizon_cost_and_outputs_follow_the_plant(sims, moving_case):
     assert _rel(sims["casadi"].outputs(x0, params=p), np.asarray(y).ravel()) < 1e-13
 
 
-def test_set_params_is_cheap_enough_for_a_reset():
-    # the env sets a plant per episode: no compile, no symbolic model built
-    import time
+def test_set_params_is_cheap_enough_for_a_reset(monkeypatch):
+    # The env sets a plant per episode: no compile and no symbolic model built, only the
+    # coefficients evaluated (what it costs is a benchmark's to say, not a timed assertion's).
+    from grasp_twin.model import build
 
     sim = make_simulator("c")
     plants = random_plants(20, seed=3)
-    t0 = time.perf_counter()
+
+    def no_compile(*args, **kwargs):
+        raise AssertionError("set_params compiled a kernel")
+
+    monkeypatch.setattr(build, "_compile", no_compile)
+    monkeypatch.setattr(build, "load_numba", no_compile)
     for p in plants:
         sim.set_params(p)
-    per = (time.perf_counter() - t0) / len(plants)
-    assert per < 2e-3, f"set_params took {per * 1e3:.2f} ms"
-    assert sim.params == plants[-1] and not sim._models.get(plants[-1])
+        assert sim.params == p
+    assert not sim._models.get(plants[-1])
 
 
 def test_horizon_cost_with_a_plant_per_sequence_equals_one_plant_calls(sims, moving_case, plants):
