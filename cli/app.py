@@ -14,7 +14,8 @@ import typer
 from . import analyze, demo, identify, learn, main, realism, report
 from .common import bench_app
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+# Help as plain text: rich markup would read a unit written "[dB]" in a help text as a tag and drop it.
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="Digital twin of a tendon-driven surgical grasper: simulate, linearise, generate code.")
 app.add_typer(main.commands)
 app.add_typer(demo.commands)

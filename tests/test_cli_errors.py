@@ -203,3 +203,28 @@ def test_a_plant_parameter_file_without_equilibrium_is_refused(no_work, files):
 ])
 def test_bad_friction_sweeps_are_refused(no_work, extra, message):
     _refused(["sweep", "friction", "--steps", "5", "--seeds", "0:1"] + extra, message)
+
+
+def _commands(cmd, path=()):
+    yield path, cmd
+    for name, sub in getattr(cmd, "commands", {}).items():
+        yield from _commands(sub, (*path, name))
+
+
+def test_help_keeps_every_unit_in_square_brackets():
+    # a unit written "[dB]" in an option's help must reach the user: help is rendered as plain
+    # text (rich markup would read "[dB]" as a tag and drop it)
+    import re
+
+    import typer
+
+    checked = 0
+    for path, cmd in _commands(typer.main.get_command(app)):
+        if not path or hasattr(cmd, "commands"):
+            continue
+        out = " ".join(runner.invoke(app, [*path, "--help"], terminal_width=200).output.split())
+        for p in cmd.params:
+            for unit in re.findall(r"\[[^\]]{1,20}\]", p.help or ""):
+                assert unit in out, (" ".join(path), p.name, unit)
+                checked += 1
+    assert checked >= 10  # the units of many options are checked, not none
