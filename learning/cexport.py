@@ -24,8 +24,9 @@ fixed order. The code is C99 with ``<math.h>`` (``tanhf``) only, warning-free un
 
 :func:`build_library` compiles the sources with a small harness (a batch loop and a
 timer loop, for checks and for :mod:`learning.bench`) into a cached shared library,
-loaded with ctypes and checked to be this build before use (the pattern of
-:mod:`model.build`). :func:`check_c` compares it with the TorchScript module.
+loaded with ctypes only once its manifest's key and digest say it is this build
+(:func:`model.toolchain.verified`, the pattern of :mod:`model.build`). :func:`check_c`
+compares it with the TorchScript module.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ import numpy as np
 
 from grasp_twin.model.atomic import atomic_path, write_text_atomic
 from grasp_twin.model.build import _digest, cache_root
-from grasp_twin.model.toolchain import CC, arch_flags, build_parts, describe
+from grasp_twin.model.toolchain import CC, arch_flags, build_parts, describe, verified, write_manifest
 
 C_NAME, H_NAME = "policy.c", "policy.h"
 
@@ -312,22 +313,15 @@ def build_library(source: str, header: str, where: str = "the generated policy")
             write_text_atomic(folder / name, text)
         with atomic_path(lib, suffix=".so") as tmp:
             cmd = [CC, *c_flags(), str(folder / C_NAME), str(folder / "harness.c"), "-o", str(tmp), "-lm"]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
             if proc.returncode != 0:
                 first = next((ln for ln in proc.stderr.splitlines() if "error" in ln), proc.stderr.strip()[:200])
                 raise CExportError(f"{where} does not compile: {first.replace(str(folder) + '/', '')}")
+        write_manifest(lib, key)  # after the library is in place: what verified() checks before CDLL
 
-    try:
-        held = key.encode() in lib.read_bytes()
-    except OSError:
-        held = False
-    if not held:  # missing, stale, foreign or garbage: (re)build it
+    if not verified(lib, key, "the policy's library"):  # missing, stale, foreign, edited or truncated
         compile_()
-    try:
-        handle = ctypes.CDLL(str(lib))
-    except OSError:  # holds the key but does not load (a damaged file): rebuild once
-        compile_()
-        handle = ctypes.CDLL(str(lib))
+    handle = ctypes.CDLL(str(lib))
     got = ctypes.c_char_p(ctypes.addressof(ctypes.c_char.in_dll(handle, "grasp_policy_build_key"))).value
     if got != key.encode():
         raise CExportError(f"{lib} holds build {got!r}, not {key!r}; remove it")

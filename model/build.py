@@ -6,9 +6,10 @@ structure shares one library. Each build lives in its own folder under the cache
 (``$GRASP_CACHE_DIR``, default ``~/.cache/grasp-twin``), named by the options and a build
 key, a hash of the generated source, the compiler's identity, its flags and the CPU's
 feature set (:mod:`model.toolchain`; ``GRASP_PORTABLE=1`` selects the portable build). The key is embedded
-in what is built (``BUILD_KEY`` in the C extension and in the generated Numba module) and
-checked before a cached file is used: a stale, foreign, edited or garbage file is
-rebuilt, never loaded. Files are written to a temporary name and renamed
+in what is built (``BUILD_KEY`` in the C extension and in the generated Numba module); a
+library is loaded only if the manifest written after its build names this key and its
+SHA-256 (:func:`model.toolchain.verified`): a stale, foreign, edited, truncated or garbage
+file is rebuilt, never loaded. Files are written to a temporary name and renamed
 (:mod:`model.atomic`), so a crash or a concurrent build never leaves a half-written
 library behind.
 """
@@ -30,7 +31,7 @@ from .atomic import atomic_path, write_text_atomic
 from .coefficients import kernel_forms
 from .dynamics import GraspModel, ModelOptions
 from .kernels import c_extension_source, c_header, c_source, numba_source
-from .toolchain import CC, arch_flags, build_parts, cpu_features
+from .toolchain import CC, arch_flags, build_parts, cpu_features, verified, write_manifest
 
 # The kernel itself is C99 and warning-free under -Wall -Wextra -Werror (tests compile it
 # so); the binding around it needs Python.h, which is C11. In the native build,
@@ -84,23 +85,16 @@ def write_c_sources(of: GraspModel | ModelOptions | None, out: Path) -> list[Pat
 _LOADED: dict[str, ModuleType] = {}
 
 
-def _holds_key(path: Path, key: str) -> bool:
-    """Whether the file at ``path`` is the build with this key (checked without loading it)."""
-    try:
-        return key.encode() in path.read_bytes()
-    except OSError:
-        return False
-
-
 def _compile(options: ModelOptions, folder: Path, lib: Path, key: str, include: str,
              flags: tuple[str, ...]) -> None:
     write_c_sources(options, folder)
     write_text_atomic(folder / "grasp_twin_ext.c", c_extension_source(key))
     with atomic_path(lib) as tmp:
         cmd = [CC, *flags, f"-I{include}", str(folder / "grasp_twin_ext.c"), "-o", str(tmp), "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             raise RuntimeError(f"compiling the generated simulator failed ({' '.join(cmd)}):\n{proc.stderr}")
+    write_manifest(lib, key)  # after the library is in place: what verified() checks before a load
 
 
 def _load_extension(lib: Path) -> ModuleType:
@@ -123,15 +117,11 @@ def build_c(of: GraspModel | ModelOptions | None = None) -> ModuleType:
     key = _digest(src, hdr, c_extension_source(""), include, *build_parts(flags))
     folder = cache_root() / f"c-{options.key()}-{key}"
     lib = folder / ("grasp_twin_ext" + sysconfig.get_config_var("EXT_SUFFIX"))
-    if not _holds_key(lib, key):  # missing, stale, foreign or garbage: (re)build it
+    if not verified(lib, key, "the simulator's library"):  # missing, stale, foreign, edited or truncated
         _compile(options, folder, lib, key, include, flags)
     module = _LOADED.get(str(lib))
     if module is None:
-        try:
-            module = _load_extension(lib)
-        except ImportError:  # holds the key but does not load (a damaged file): rebuild once
-            _compile(options, folder, lib, key, include, flags)
-            module = _load_extension(lib)
+        module = _load_extension(lib)
     if getattr(module, "BUILD_KEY", None) != key:
         raise RuntimeError(f"{lib} holds build {getattr(module, 'BUILD_KEY', None)!r}, not {key!r}; remove it")
     _LOADED[str(lib)] = module

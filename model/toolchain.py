@@ -15,16 +15,26 @@ Every compiled artifact (the simulator's extension, a policy's library) is keyed
 :func:`build_parts`: the compiler's identity (``gcc --version`` and its target), the flags,
 and the CPU's architecture and feature flags. A cache or folder copied from a machine that
 differs in any of them holds another key and is rebuilt here, never run.
+
+A library is loaded only if it is byte for byte what a build here wrote: after a successful
+build, :func:`write_manifest` records the key and the file's SHA-256 beside it, and
+:func:`verified` checks both before anything maps the file. An edited, truncated, foreign
+or unrecorded library is rebuilt (with a warning where a file was there), never loaded.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
 import os
 import platform
 import shutil
 import subprocess
+import warnings
 from pathlib import Path
+
+from .atomic import write_json_atomic
 
 CC = "gcc"
 PORTABLE_ENV = "GRASP_PORTABLE"
@@ -84,3 +94,44 @@ def build_parts(flags: tuple[str, ...]) -> tuple[str, ...]:
 def describe(flags: tuple[str, ...]) -> str:
     """One line naming the build (for benchmarks and cards)."""
     return f"{'portable' if portable() else 'native'} build: {CC} {' '.join(flags)}"
+
+
+def _manifest(lib: Path) -> Path:
+    return lib.with_name(lib.name + ".manifest.json")
+
+
+def file_digest(path: Path) -> str | None:
+    """SHA-256 of a file's bytes, or None if it cannot be read."""
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def write_manifest(lib: Path, key: str) -> None:
+    """Record a library just built: its key, its SHA-256 and its size (written after the library)."""
+    write_json_atomic(_manifest(lib), {"key": key, "sha256": file_digest(lib), "bytes": lib.stat().st_size})
+
+
+def verified(lib: Path, key: str, what: str = "library") -> bool:
+    """Whether ``lib`` is the build with this key exactly as it was written here (its manifest's
+    key and digest), checked without loading it. A file that is there but fails the check
+    gets a warning naming why; it is to be rebuilt, never loaded."""
+    lib = Path(lib)
+    if not lib.exists():
+        return False
+    try:
+        record = json.loads(_manifest(lib).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        record = None
+    if not isinstance(record, dict):
+        why = "has no readable manifest"
+    elif record.get("key") != key:
+        why = f"is recorded as build {record.get('key')!r}, not {key!r}"
+    elif record.get("sha256") != file_digest(lib):
+        why = f"is not the file its build wrote ({lib.stat().st_size} bytes, {record.get('bytes')} recorded)"
+    else:
+        return True
+    warnings.warn(f"{what} {lib} {why}: rebuilding it", RuntimeWarning, stacklevel=3)
+    return False
+

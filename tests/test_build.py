@@ -9,7 +9,17 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import ModelOptions, make_simulator
-from grasp_twin.model.build import _holds_key, build_c, load_numba
+from grasp_twin.model.build import build_c, load_numba
+from grasp_twin.model.toolchain import verified
+
+
+def _holds_key(path: Path, key: str) -> bool:
+    """Whether the file is the build with this key as its manifest records it (warnings kept quiet)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return verified(path, key)
 
 
 def test_a_foreign_or_garbage_library_is_rebuilt_not_loaded(tmp_path, monkeypatch, sims, moving_case):
@@ -32,12 +42,13 @@ def test_a_foreign_or_garbage_library_is_rebuilt_not_loaded(tmp_path, monkeypatc
     Path(fresh).write_bytes(b"\x7fELF not really a library")
     built = build_c(ModelOptions())
     assert built.__file__ == fresh and built.BUILD_KEY == key and _holds_key(Path(fresh), key)
-    # a damaged file that still holds the key (it passes the byte check, fails to load): rebuilt
+    # a damaged file that holds the key in its bytes (what the old check looked for): no manifest, rebuilt
     monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "c"))
     damaged = Path(lib.replace(str(tmp_path / "a"), str(tmp_path / "c")))
     damaged.parent.mkdir(parents=True)
     damaged.write_bytes(b"\x7fELF truncated " + key.encode())
-    assert build_c(ModelOptions()).BUILD_KEY == key and damaged.stat().st_size > 10_000
+    with pytest.warns(RuntimeWarning, match="no readable manifest"):
+        assert build_c(ModelOptions()).BUILD_KEY == key and damaged.stat().st_size > 10_000
     monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "b"))
     sim = make_simulator("c")
     assert sim.library_path == fresh
@@ -45,6 +56,26 @@ def test_a_foreign_or_garbage_library_is_rebuilt_not_loaded(tmp_path, monkeypatc
     X, ref = sim.rollout(x0, U[:5]), sims["casadi"].rollout(x0, U[:5])
     assert np.max(np.abs(X - ref) / np.abs(ref)) < 1e-6
     assert not list(tmp_path.rglob("*.tmp"))
+
+
+@pytest.mark.parametrize("damage", ["truncated", "edited"])
+def test_a_library_that_is_not_what_its_build_wrote_is_rebuilt_before_it_is_mapped(tmp_path, monkeypatch, damage):
+    """A library cut short (which used to die with SIGBUS when mapped) or edited in place (which
+    used to load and change the physics) with its manifest intact: the digest refuses it, it is
+    rebuilt with a warning, and the rebuilt one computes the model."""
+    import shutil as sh
+
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "a"))
+    built = Path(build_c(ModelOptions()).__file__)
+    # a copy in a cache this process never mapped (damaging a mapped file would hit this process)
+    sh.copytree(built.parent, tmp_path / "b" / built.parent.name)
+    lib = tmp_path / "b" / built.parent.name / built.name
+    data = lib.read_bytes()
+    lib.write_bytes(data[:24_800] if damage == "truncated" else data[:-64] + bytes(64))
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "b"))
+    with pytest.warns(RuntimeWarning, match="is not the file its build wrote"):
+        again = build_c(ModelOptions())
+    assert again.__file__ == str(lib) and lib.read_bytes() != data[:24_800] and len(lib.read_bytes()) > 24_800
 
 
 def test_an_edited_numba_module_is_rewritten_before_it_is_imported(tmp_path, monkeypatch):

@@ -200,3 +200,24 @@ def test_a_damaged_cached_library_is_rebuilt_not_loaded(tiny, tmp_path, monkeypa
     c = build_library(*texts)
     net = torch.jit.load(str(out / "policy.pt"))
     assert c.path == lib and check_c(c, net, obs) < 1e-5 and lib.read_bytes().startswith(b"\x7fELF")
+
+
+def test_an_edited_cached_library_with_its_manifest_is_rebuilt_before_ctypes_maps_it(tiny, tmp_path, monkeypatch):
+    # the digest is checked before CDLL (a library's constructors run when it is mapped)
+    from grasp_twin.learning.cexport import library_path
+
+    out, _, obs = tiny
+    texts = (out / C_NAME).read_text(), (out / H_NAME).read_text()
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "a"))
+    built = build_library(*texts).path
+    shutil.copytree(built.parent, tmp_path / "b" / built.parent.name)
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "b"))
+    from grasp_twin.model.toolchain import verified
+
+    key, lib = library_path(*texts)
+    data = lib.read_bytes()
+    lib.write_bytes(data[: len(data) // 2])  # its manifest still names the key
+    with pytest.warns(RuntimeWarning, match="is not the file its build wrote"):
+        c = build_library(*texts)
+    assert c.path == lib and len(lib.read_bytes()) > len(data) // 2 and verified(lib, key)  # built anew
+    assert check_c(c, torch.jit.load(str(out / "policy.pt")), obs) < 1e-5
