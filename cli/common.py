@@ -172,9 +172,11 @@ def record_provenance(path: Path) -> None:
 def read_json(path: Path, where: str, what: str = "a JSON file") -> Any:
     """The JSON in ``path``, or a one-line error naming the file and what is wrong with it."""
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
     except OSError as exc:
         fail(f"cannot read {path}: {exc.strerror or exc}", where)
+    except UnicodeDecodeError as exc:
+        fail(f"{path} is not {what}: not UTF-8 text (byte {exc.start})", where)
     try:
         return json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

@@ -212,7 +212,10 @@ class GraspParams:
     def from_toml(cls, path: str | Path) -> "GraspParams":
         """Read a flat TOML table ``name = value`` (SI units); missing keys keep their default."""
         path = Path(path)
-        text = path.read_text()
+        try:
+            text = path.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as exc:  # TOML is UTF-8 by definition
+            raise ParameterError(f"{path}: not a UTF-8 text file (byte {exc.start}), so not TOML") from None
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:

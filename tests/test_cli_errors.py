@@ -37,6 +37,8 @@ def files(tmp_path):
     (tmp_path / "stiff.toml").write_text("L = 1e-6\n")  # electrical pole −R/L = −8.1e6 1/s: Euler at 2 µs blows up
     (tmp_path / "not_json.json").write_text("pid was good\n")
     (tmp_path / "not_eval.json").write_text(json.dumps({"controller": "pid", "steps": 30}))
+    (tmp_path / "latin1.toml").write_bytes("# résistance\nR = 8.1\n".encode("latin-1"))  # not UTF-8
+    (tmp_path / "latin1.json").write_bytes('{"note": "résumé"}'.encode("latin-1"))
     (tmp_path / "a_file").write_text("")
     return tmp_path
 
@@ -123,6 +125,8 @@ FILE_CASES = [
     (SIM + ["--params", "{d}/stiff.toml"], "the 2 µs explicit-Euler plant is unstable with these parameters"),
     (EVAL + ["--params", "{d}/stiff.toml"], "|1 + λ·Δt| = 15.2 > 1"),
     (SIM + ["--params", "{d}/missing.toml"], "--params: cannot read"),
+    (SIM + ["--params", "{d}/latin1.toml"], "latin1.toml: not a UTF-8 text file (byte 3), so not TOML"),
+    (["compare", "{d}/latin1.json"], "latin1.json is not an evaluation.json of `grasp evaluate`: not UTF-8 text"),
     # compare: missing, not JSON, not an evaluation
     (["compare", "{d}/missing.json"], "cannot read {d}/missing.json: No such file or directory"),
     (["compare", "{d}/not_json.json"], "{d}/not_json.json is not an evaluation.json of `grasp evaluate`: not valid "
