@@ -9,6 +9,9 @@ import typer
 
 from .common import JsonOpt, check_out_dir, console, emit_json, fail, write_json
 
+SWEEP_DT = 10e-6
+"""Euler step of the friction nodes in the sweep [s] (the model's default for it)."""
+
 commands = typer.Typer()
 
 
@@ -25,22 +28,24 @@ def hysteresis(
     out: Annotated[Path, typer.Option(help="Output folder (hysteresis.png, hysteresis.json).")],
     plant: Annotated[str, typer.Option(callback=_plant_choice, help="Plant preset: paper | realistic")] = "paper",
     amplitude: Annotated[float, typer.Option(help="Motor sweep amplitude around the rest angle [rad].")] = 4.0,
-    period: Annotated[float, typer.Option(help="Sweep period [s].")] = 1.0,
+    period: Annotated[float, typer.Option(help="Sweep period, 0.01 to 100 [s] (memory stays bounded; a 100 s "
+                                                    "sweep takes about half a minute).")] = 1.0,
     as_json: JsonOpt = False,
 ) -> None:
     """Slow sinusoidal sweep of both motors with the jaw clamped: distal force against motor
     angle (PNG) and the loop width [N] against the realism reference's 2·T·sinh(μΦ) (JSON)."""
     from grasp_twin.analysis.plots import plot_hysteresis
-    from grasp_twin.model.hysteresis import clamped_sweep
+    from grasp_twin.model.hysteresis import MIN_STEPS_PER_PERIOD, clamped_sweep
     from grasp_twin.model.presets import preset
 
     if not (amplitude > 0 and amplitude < 100):
         fail(f"must be in (0, 100) [rad], got {amplitude!r}", "--amplitude")
-    if not (period > 0 and period <= 100):
-        fail(f"must be in (0, 100] [s], got {period!r}", "--period")
+    shortest = MIN_STEPS_PER_PERIOD * SWEEP_DT
+    if not (shortest <= period <= 100):  # the loop needs its steps; memory is bounded, time is ~period/10 s
+        fail(f"must be in [{shortest:g}, 100] [s], got {period!r}", "--period")
     check_out_dir(out)
     try:
-        sweep = clamped_sweep(preset(plant), amplitude=amplitude, period=period)
+        sweep = clamped_sweep(preset(plant), amplitude=amplitude, period=period, dt=SWEEP_DT)
     except ValueError as exc:
         fail(str(exc), "--amplitude")
     summary = {"plant": plant, "amplitude_rad": amplitude, "period_s": period} | sweep.summary()

@@ -65,13 +65,28 @@ def _crossing(theta: np.ndarray, force: np.ndarray, level: float) -> float:
     return float(th[i] + (level - f[i]) * (th[i + 1] - th[i]) / (f[i + 1] - f[i]))
 
 
+MIN_STEPS_PER_PERIOD = 1000
+"""Euler steps a period needs at the least, so that the loop is resolved [–]."""
+MAX_SAMPLES_PER_PERIOD = 200_000
+"""Samples of the last period kept for the loop (every k-th step beyond this): memory stays
+bounded whatever the period [–]."""
+CHUNK = 20_000
+"""Euler steps integrated per call: the work arrays' size, independent of the period [–]."""
+
+
 def clamped_sweep(plant: Plant, amplitude: float = 4.0, period: float = 1.0, periods: int = 2,
                   dt: float = 10e-6) -> Sweep:
     """Sweep ``periods`` periods [s] of amplitude [rad] on the motors with the jaw clamped; the
-    loop is read off the last one. ``dt`` [s] is the Euler step of the friction nodes."""
+    loop is read off the last one. ``dt`` [s] is the Euler step of the friction nodes.
+
+    Integrated in chunks of :data:`CHUNK` steps, keeping at most :data:`MAX_SAMPLES_PER_PERIOD`
+    samples of the last period, so memory does not grow with the period (the time does)."""
     if not (amplitude > 0 and period > 0 and periods >= 1 and dt > 0):
         raise ValueError(f"sweep needs amplitude > 0 [rad], period > 0 [s], periods ≥ 1 and dt > 0 [s], got "
                          f"{amplitude!r}, {period!r}, {periods!r}, {dt!r}")
+    if period < MIN_STEPS_PER_PERIOD * dt:
+        raise ValueError(f"period = {period:g} s is under {MIN_STEPS_PER_PERIOD} Euler steps of {dt:g} s: "
+                         f"the loop needs a period of at least {MIN_STEPS_PER_PERIOD * dt:g} s")
     p, model = plant.params, plant.model()
     if plant.options.tendon_friction and not dt < 2.0 * p.node_time:
         raise ValueError(f"dt = {dt:g} s: the node's explicit Euler needs dt < 2·node_time = {2 * p.node_time:g} s")
@@ -79,7 +94,11 @@ def clamped_sweep(plant: Plant, amplitude: float = 4.0, period: float = 1.0, per
     names = model.state_names
     i1, i2 = model.index("theta_m1"), model.index("theta_m2")
     n = int(round(periods * period / dt))
-    t = dt * np.arange(1, n + 1)
+    per_period = int(round(period / dt))
+    stride = max(1, -(-per_period // MAX_SAMPLES_PER_PERIOD))  # ceil: at most that many samples
+    first = n - per_period  # the last period's first step (0-based)
+    keep = np.arange(first + (-first) % stride, n, stride)  # the steps whose samples are kept
+    t = dt * (keep + 1)
     offset = amplitude * np.sin(2.0 * np.pi * t / period)
     # the clamped state: rest values, motor angles prescribed, jaw held at θ_g = 0
     x0 = np.array(eq.x, dtype=float)
@@ -96,14 +115,22 @@ def clamped_sweep(plant: Plant, amplitude: float = 4.0, period: float = 1.0, per
                                                        for k in range(model.nx))))
         step = ca.Function("node_step", [q, th, xs], [q + dt * ca.vertcat(*(xdot_q[k] for k in nodes))])
         F = ca.Function("force", [q, th, xs], [model.outputs(x_q)[2]])
-        Q = np.asarray(step.mapaccum(n)(x0[nodes], offset, x0), dtype=float)
-        force = np.asarray(F.map(n)(Q, offset, x0), dtype=float).ravel()
+        chunks = {m: step.mapaccum(m) for m in {min(CHUNK, n), n % CHUNK} if m}
+        qk, kept = np.asarray(x0[nodes], dtype=float), []
+        for start in range(0, n, CHUNK):
+            m = min(CHUNK, n - start)
+            drive = amplitude * np.sin(2.0 * np.pi * dt * np.arange(start + 1, start + m + 1) / period)
+            Q = np.asarray(chunks[m](qk, drive, x0), dtype=float).reshape(len(nodes), m)
+            qk = Q[:, -1]
+            mine = keep[(keep >= start) & (keep < start + m)] - start
+            kept.append(Q[:, mine])
+        Qk = np.concatenate(kept, axis=1)
+        force = np.asarray(F.map(len(keep))(Qk, offset, x0), dtype=float).ravel()
     else:
         F = ca.Function("force", [th, xs], [model.outputs(x_at)[2]])
-        force = np.asarray(F.map(n)(offset, x0), dtype=float).ravel()
-    last = t > (periods - 1) * period
-    theta, force = offset[last], force[last]
-    rising = np.cos(2.0 * np.pi * t[last] / period) > 0
+        force = np.asarray(F.map(len(keep))(offset, x0), dtype=float).ravel()
+    theta = offset
+    rising = np.cos(2.0 * np.pi * t / period) > 0
     up = _crossing(theta[rising], force[rising], p.F_ref)
     down = _crossing(theta[~rising], force[~rising], p.F_ref)
     width_th = abs(up - down)

@@ -241,6 +241,24 @@ def test_node_loop_width_is_the_notes_back_of_envelope(mu_t):
     assert (lo + s.force_width_N) / lo == pytest.approx(np.exp(p.mu_phi), rel=0.01)
 
 
+def test_a_long_sweep_runs_in_chunks_and_keeps_a_bounded_number_of_samples(monkeypatch):
+    # memory must not grow with the period (a 100 s sweep held 2·10⁷ samples, 23 GB): chunks of
+    # CHUNK steps, and at most MAX_SAMPLES_PER_PERIOD samples of the last period
+    from grasp_twin.model import hysteresis
+
+    plant = preset("realistic")
+    whole = clamped_sweep(plant, amplitude=4.0, period=0.2)
+    monkeypatch.setattr(hysteresis, "CHUNK", 3000)  # 40 000 steps: 13 chunks and a tail of 1000
+    chunked = clamped_sweep(plant, amplitude=4.0, period=0.2)
+    np.testing.assert_allclose(chunked.force, whole.force, rtol=1e-12)
+    monkeypatch.setattr(hysteresis, "MAX_SAMPLES_PER_PERIOD", 500)
+    few = clamped_sweep(plant, amplitude=4.0, period=0.2)
+    assert len(few.force) <= 500 < len(whole.force) == 20_000
+    assert few.loop_width_N == pytest.approx(whole.loop_width_N, rel=0.02)  # 0.4 ms apart still resolves it
+    with pytest.raises(ValueError, match="at least 0.01 s"):
+        clamped_sweep(plant, period=1e-3)
+
+
 def test_hysteresis_command_writes_the_loop_and_refuses_bad_input(tmp_path):
     runner = CliRunner()
     res = runner.invoke(app, ["hysteresis", "--plant", "realistic", "--out", str(tmp_path), "--json",
@@ -251,7 +269,8 @@ def test_hysteresis_command_writes_the_loop_and_refuses_bad_input(tmp_path):
     assert data["plant"] == "realistic" and data["loop_width_N"] == pytest.approx(data["expected_loop_width_N"],
                                                                                     rel=0.02)
     for args, where in ((["--plant", "bogus"], "--plant"), (["--amplitude", "-1"], "--amplitude"),
-                        (["--period", "0"], "--period")):
+                        (["--period", "0"], "--period"), (["--period", "1e-9"], "[0.01, 100] [s]"),
+                        (["--period", "101"], "--period")):
         res = runner.invoke(app, ["hysteresis", "--out", str(tmp_path), *args])
         assert res.exit_code == 2 and where in res.output and len(res.output.strip().splitlines()) == 1
 
