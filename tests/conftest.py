@@ -3,13 +3,16 @@ suite exercises the build (and never reuses a developer's cache)."""
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import numpy as np
 import pytest
 
 os.environ["GRASP_CACHE_DIR"] = tempfile.mkdtemp(prefix="grasp-cache-")
+atexit.register(shutil.rmtree, os.environ["GRASP_CACHE_DIR"], ignore_errors=True)  # each process removes its own
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI does: small matrices, parallel episodes
 os.environ.setdefault("MPLBACKEND", "Agg")
 
