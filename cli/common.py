@@ -514,7 +514,7 @@ def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file
     from grasp_twin.model.estimator import ESTIMATORS, EstimatorSpec, MeasuredState
     from grasp_twin.model.plant import Plant
     from grasp_twin.model.presets import PRESETS
-    from grasp_twin.model.randomize import NoPlant, PlantDistribution
+    from grasp_twin.model.randomize import MAX_SPREAD_SCALE, NoPlant, PlantDistribution
     from grasp_twin.model.sensors import SensorSpec
 
     if preset is not None and preset not in PRESETS:
@@ -524,8 +524,9 @@ def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file
              "--plant-params")
     if spread is not None and n_plants is None:
         fail("scales the spreads of --plants K; give --plants too", "--plant-spread")
-    if spread is not None and not (np.isfinite(spread) and spread >= 0):
-        fail(f"must be a finite scale ≥ 0 [–], got {spread}", "--plant-spread")
+    if spread is not None and not (np.isfinite(spread) and 0 <= spread <= MAX_SPREAD_SCALE):
+        fail(f"must be a scale in [0, {MAX_SPREAD_SCALE:g}] [–] (× each parameter's stated uncertainty), "
+             f"got {spread}", "--plant-spread")
     check_sensors(sensors)
     if observation not in OBSERVATION_CHANNELS:
         fail(f"unknown observation {observation!r}; choose one of {', '.join(OBSERVATION_CHANNELS)}", "--observation")

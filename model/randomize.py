@@ -42,7 +42,7 @@ import numpy as np
 
 from .equilibrium import NoEquilibrium, equilibrium
 from .linearize import UnstableSubstep, check_substep_stable
-from .params import GraspParams
+from .params import GraspParams, ParameterError
 from .plant import Plant
 from .presets import PRESETS, preset
 from .settings import SettingError, setting, validate
@@ -76,14 +76,20 @@ class NoPlant(NoEquilibrium):
     """No draw of the distribution within ``max_tries`` has a holding equilibrium."""
 
 
+MAX_SPREAD_SCALE = 4.0
+"""Largest spread scale: four times the stated uncertainty, a low-confidence factor in [0.5, 2]
+(beyond it the draws stop being instruments of one kind) [–]."""
+
+
 @dataclass(frozen=True)
 class PlantDistribution:
     """Plants drawn around a preset, each parameter within its stated uncertainty."""
 
     preset: str = "paper"
     """Name of the nominal plant in :data:`model.presets.PRESETS`."""
-    spread_scale: float = setting(1.0, "–", min=0.0, min_inclusive=True)
-    """Multiplies every relative spread (0: every draw is the nominal plant) [–]."""
+    spread_scale: float = setting(1.0, "–", min=0.0, min_inclusive=True, max=MAX_SPREAD_SCALE)
+    """Multiplies every relative spread (0: every draw is the nominal plant), at most
+    :data:`MAX_SPREAD_SCALE` [–]."""
     max_tries: int = setting(100, "draws", min=1, min_inclusive=True)
     """Draws per plant before refusing a distribution whose draws hold no equilibrium [draws]."""
     check_angles: tuple[float, ...] = (0.0,)
@@ -159,12 +165,12 @@ class PlantDistribution:
         options = self.nominal.options
         why = ""
         for _ in range(self.max_tries):
-            params = self._draw(rng)
-            try:
+            try:  # a wide spread can draw a value outside a field's range (asym_r_s ≤ −0.5): drawn again
+                params = self._draw(rng)
                 for theta in self.check_angles:
                     equilibrium(params, theta_g=theta, options=options)
                 check_substep_stable(params, theta_g=self.check_angles[0], options=options)
-            except (NoEquilibrium, UnstableSubstep) as exc:
+            except (NoEquilibrium, UnstableSubstep, ParameterError) as exc:
                 why = str(exc)
                 continue
             return Plant(params, options)

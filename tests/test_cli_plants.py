@@ -37,8 +37,11 @@ def no_work(monkeypatch):
     (["--plants", "0"], "Error: --plants: must be ≥ 1 [plants], got 0"),
     (["--plants", "2", "--plant-seed", "-1"], "Error: --plant-seed: must be ≥ 0 [–]"),
     (["--plant-spread", "2"], "Error: --plant-spread: scales the spreads of --plants K; give --plants too"),
-    (["--plants", "2", "--plant-spread", "-1"], "Error: --plant-spread: must be a finite scale ≥ 0 [–], got -1.0"),
-    (["--plants", "2", "--plant-spread", "nan"], "Error: --plant-spread: must be a finite scale ≥ 0 [–], got nan"),
+    (["--plants", "2", "--plant-spread", "-1"], "Error: --plant-spread: must be a scale in [0, 4] [–]"),
+    (["--plants", "2", "--plant-spread", "nan"], "Error: --plant-spread: must be a scale in [0, 4] [–] (× each "
+                                                 "parameter's stated uncertainty), got nan"),
+    # a spread that drew values outside a field's range was a traceback
+    (["--plants", "1", "--plant-spread", "1e6"], "Error: --plant-spread: must be a scale in [0, 4] [–]"),
     (["--plant-params", "x.toml", "--plants", "2"], "Error: --plant-params: give either --plant-params"),
     (["--plant-params", "x.toml", "--plant", "paper"], "Error: --plant-params: give either --plant-params"),
     (["--sensors", "noisy"], "Error: --sensors: unknown sensor model 'noisy'; choose one of ideal"),
