@@ -68,4 +68,5 @@ nav:
       - Learning: results/learning.md
       - Stability: results/stability.md
       - Speed: results/speed.md
+  - Design record: design-record.md
   - Changelog: changelog.md
