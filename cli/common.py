@@ -34,11 +34,15 @@ def fail(message: str, where: str | None = None) -> NoReturn:
     raise typer.Exit(2)
 
 
-def at_least(minimum: int, unit: str, why: str = "") -> Callable[[click.Context, click.Parameter, Any], Any]:
-    """Typer callback of an integer option: ``value ≥ minimum`` or a one-line error with unit and value."""
+def at_least(minimum: int, unit: str, why: str = "",
+             maximum: int | None = None) -> Callable[[click.Context, click.Parameter, Any], Any]:
+    """Typer callback of an integer option: ``minimum ≤ value`` (``≤ maximum`` where given) or a
+    one-line error with unit and value."""
     def check(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
         if value is not None and value < minimum:
             fail(f"must be ≥ {minimum} [{unit}]{why}, got {value}", "/".join(param.opts))
+        if value is not None and maximum is not None and value > maximum:
+            fail(f"must be ≤ {maximum} [{unit}]{why}, got {value}", "/".join(param.opts))
         return value
     return check
 

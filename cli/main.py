@@ -490,6 +490,10 @@ def sweep_horizon(
     from grasp_twin.oracle import sweeps
 
     hs = _ints(horizons, "--horizons", "horizons", 1)
+    from grasp_twin.oracle.harness import MAX_HORIZON
+
+    if max(hs) > MAX_HORIZON:
+        fail(f"H = {max(hs)} is beyond the planners' {MAX_HORIZON} [control steps]", "--horizons")
     seed_list, base = _seeds(seeds), _sweep_base(settings, "horizon", oracle)
     check_out_dir(out)
     res = _progress_run(len(hs) * len(seed_list), "horizon sweep", lambda tick: sweeps.horizon(
@@ -582,8 +586,8 @@ def codegen(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("ru
 def bench_sim_cmd(
     steps: Annotated[int, typer.Option(callback=at_least(10, "control steps"),
                                        help="Control steps per timed run.")] = 1000,
-    batch: Annotated[int, typer.Option(callback=at_least(1, "trajectories"),
-                                       help="Trajectories per batched call.")] = 64,
+    batch: Annotated[int, typer.Option(callback=at_least(1, "trajectories", maximum=65536),
+                                       help="Trajectories per batched call, at most 65536.")] = 64,
     repeats: Annotated[int, typer.Option(callback=at_least(3, "runs"), help="Timed runs; medians are reported.")] = 15,
     as_json: JsonOpt = False,
 ) -> None:

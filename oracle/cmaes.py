@@ -29,21 +29,21 @@ from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.simulate import make_simulator
 
-from .harness import NotReset, check_state
+from .harness import MAX_HORIZON, NotReset, check_state
 from .friction import SimulableFriction
 
 
 @dataclass(frozen=True)
 class CMAESSettings:
-    horizon: int = setting(5, "control steps", min=1, min_inclusive=True)
+    horizon: int = setting(5, "control steps", min=1, min_inclusive=True, max=MAX_HORIZON)
     """H, control steps planned ahead (the paper found no gain beyond 5) [control steps]."""
     w_theta: float = setting(1.0, "1/rad", min=0.0, min_inclusive=True)
     """Angle weight per substep [1/rad]."""
     w_F: float = setting(0.01, "1/N", min=0.0, min_inclusive=True)
     """Force weight per substep [1/N]."""
-    popsize: int = setting(10, "candidates", min=2, min_inclusive=True)
+    popsize: int = setting(10, "candidates", min=2, min_inclusive=True, max=10_000)
     """Candidates per generation (pycma's default for 2H = 10 is 10; a covariance needs ≥ 2) [candidates]."""
-    generations: int = setting(40, "generations", min=1, min_inclusive=True)
+    generations: int = setting(40, "generations", min=1, min_inclusive=True, max=100_000)
     """Most generations per control step [generations]."""
     sigma0: float = setting(1.0, "V", min=0.0)
     """Initial step size of the search [V]."""

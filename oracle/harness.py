@@ -222,6 +222,12 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
     return run.result(describe_controller(controller))
 
 
+MAX_HORIZON = 200
+"""Longest prediction horizon of a planning controller (CMA-ES, MPC, QP-MPC) [control steps]:
+0.2 s ahead, 40 times the paper's H = 5; the plans grow with H (a QP of 2H voltages, a search
+in 2H dimensions), and H = 10⁵ asked for hundreds of GiB."""
+
+
 class NotReset(RuntimeError):
     """``act`` called before ``reset``."""
 

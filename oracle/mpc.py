@@ -35,14 +35,14 @@ from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.simulate import make_simulator
 
-from .harness import NotReset, check_state
+from .harness import MAX_HORIZON, NotReset, check_state
 from .linear import SmoothedStep, condensed_sensitivity
 from .friction import SimulableFriction
 
 
 @dataclass(frozen=True)
 class MPCSettings:
-    horizon: int = setting(5, "control steps", min=1, min_inclusive=True)
+    horizon: int = setting(5, "control steps", min=1, min_inclusive=True, max=MAX_HORIZON)
     """H, control steps planned ahead [control steps]."""
     w_theta: float = setting(1.0, "1/rad", min=0.0, min_inclusive=True)
     """Angle weight [1/rad] (squared in the objective)."""

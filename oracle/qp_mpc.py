@@ -48,7 +48,7 @@ from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.simulate import make_simulator
 
 from .friction import SimulableFriction
-from .harness import NotReset, check_state
+from .harness import MAX_HORIZON, NotReset, check_state
 from .linear import SmoothedStep, condensed_sensitivity
 
 QPSolver = Literal["daqp", "qpoases", "osqp", "qrqp"]
@@ -64,7 +64,7 @@ _SOLVER_OPTS: dict[str, dict] = {
 
 @dataclass(frozen=True)
 class QPMPCSettings:
-    horizon: int = setting(10, "control steps", min=1, min_inclusive=True)
+    horizon: int = setting(10, "control steps", min=1, min_inclusive=True, max=MAX_HORIZON)
     """H, control steps planned ahead [control steps]."""
     w_theta: float = setting(1.0, "1/rad", min=0.0, min_inclusive=True)
     """Angle weight [1/rad] (squared in the objective)."""

@@ -103,6 +103,15 @@ CASES = [
     (["sweep", "horizon", "--set", "popsize=1"], "CMAESSettings.popsize must be ≥ 2 [candidates], got 1"),
     (["sweep", "pareto", "--oracle", "pid"], "--oracle: must be one of cmaes, cmaes-fast, got 'pid'"),
     (["sweep", "horizon", "--oracle", "cmaes-fast", "--set", "tolfun_window=0"], "tolfun_window must be ≥ 1"),
+    # sizes with an upper bound (each asked for hundreds of GiB or hours without a word)
+    (SIM + ["--controller", "cmaes", "--set", "horizon=100000"], "CMAESSettings.horizon must be ≤ 200 [control "
+                                                                 "steps], got 100000"),
+    (SIM + ["--controller", "mpc-qp", "--set", "horizon=5000"], "QPMPCSettings.horizon must be ≤ 200"),
+    (SIM + ["--controller", "mpc", "--set", "horizon=201"], "MPCSettings.horizon must be ≤ 200"),
+    (["sweep", "horizon", "--horizons", "1,100000"], "--horizons: H = 100000 is beyond the planners' 200 [control "
+                                                     "steps]"),
+    (["sweep", "horizon", "--set", "popsize=100000000"], "CMAESSettings.popsize must be ≤ 10000 [candidates]"),
+    (["bench", "sim", "--batch", "100000000"], "--batch: must be ≤ 65536 [trajectories], got 100000000"),
     # the jaw's mechanical stop
     (["linearize", "--theta", "2"], "--theta: θ_g = 2 rad is beyond the jaw's mechanical stop (|θ_g| ≤ 1.5 rad)"),
     (["linearize", "--theta", "-1.6"], "beyond the jaw's mechanical stop"),
