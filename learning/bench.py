@@ -23,6 +23,7 @@ import numpy as np
 
 from grasp_twin.model.toolchain import describe
 
+from .cards import digest_mismatch
 from .cexport import c_flags
 
 
@@ -92,6 +93,8 @@ def bench_policy(folder: Path, calls: int = 5000) -> dict:
     onnx = Path(folder) / "policy.onnx"
     if not onnx.is_file():
         raise PolicyError(f"no ONNX policy at {onnx}")
+    if (why := digest_mismatch(onnx, policy.card)) is not None:
+        raise PolicyError(why)
     ts, n_obs = policy.net, policy.observations
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1

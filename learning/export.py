@@ -23,6 +23,7 @@ import numpy as np
 from grasp_twin.model.atomic import atomic_path, write_json_atomic
 from grasp_twin.model.history import input_labels
 
+from .cards import digests
 from .cexport import C_NAME, H_NAME, write_c_export
 from .taskenv import TaskEnv
 
@@ -92,7 +93,8 @@ def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any
                    "inputs": [list(lab) for lab in input_labels(card.get("observation", "full"),
                                                                  int(card.get("history", 0)))],
                    "export_check": checks, "files": {"torchscript": "policy.pt", "onnx": "policy.onnx",
-                                                     "c_source": C_NAME, "c_header": H_NAME}}
+                                                     "c_source": C_NAME, "c_header": H_NAME},
+                   "digests": digests(out)}
     write_json_atomic(out / "card.json", card, default=str)
     return card
 

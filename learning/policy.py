@@ -39,6 +39,8 @@ from grasp_twin.model.sensors import IdealSensors, Measurement
 from grasp_twin.oracle.harness import NotReset, check_state
 from grasp_twin.model.settings import validate
 
+from .cards import digest_mismatch
+
 SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-td3"
 
 
@@ -116,6 +118,8 @@ def load_policy(path: str | Path) -> LoadedPolicy:
             raise PolicyError(f"{card_file} is not a JSON card ({exc})") from None
         if not isinstance(card, dict):
             raise PolicyError(f"{card_file} is not a JSON object")
+    if (why := digest_mismatch(pt, card)) is not None:
+        raise PolicyError(why)
     torch.set_num_threads(1)
     try:
         net = torch.jit.load(str(pt)).eval()

@@ -74,6 +74,8 @@ from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 from gymnasium import spaces
 
+from .cards import digest_mismatch, digests
+
 BaseController = Literal["lqr", "pid"]
 BASES: tuple[str, ...] = get_args(BaseController)
 Target = Literal["voltage", "force"]
@@ -311,7 +313,7 @@ def save_residual(folder: str | Path, net, config: ResidualConfig, variant: Obse
         scripted.save(str(tmp))
     card = {"kind": CARD_KIND, **config.record(), "observation": variant, "inputs": [list(lab) for lab in labels],
             "observation_size": len(labels), "parameters": sum(int(p.numel()) for p in net.parameters()),
-            **(extra or {})}
+            **(extra or {}), "digests": digests(folder, ("policy.pt",))}
     write_json_atomic(folder / "card.json", card)
     return folder
 
@@ -362,6 +364,8 @@ def load_residual(path: str | Path) -> LoadedResidual:
     if "inputs" in card and [tuple(x) for x in card["inputs"]] != labels:
         raise ResidualError(f"{card_file} lists the inputs {[x[0] for x in card['inputs']]}, but its settings make "
                             f"{[n for n, _ in labels]}")
+    if (why := digest_mismatch(pt, card)) is not None:
+        raise ResidualError(why)
     torch.set_num_threads(1)
     try:
         net = torch.jit.load(str(pt)).eval()

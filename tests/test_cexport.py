@@ -168,6 +168,9 @@ def test_bad_policy_files_are_refused_with_their_path(tmp_path):
     _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"], "the card lists the C export",
              f"no {pol / C_NAME}")
     (pol / "policy.pt").write_bytes(b"\x00garbage")
+    _refused(["export-c", "--policy", str(pol)], f"{pol / 'policy.pt'} is not the file its card describes")
+    card = json.loads((pol / "card.json").read_text())
+    (pol / "card.json").write_text(json.dumps({k: v for k, v in card.items() if k != "digests"}))
     _refused(["export-c", "--policy", str(pol)], f"{pol / 'policy.pt'} is not a TorchScript policy")
 
 

@@ -108,6 +108,21 @@ def _card(folder, **changes):
     (folder / "card.json").write_text(json.dumps(card))
 
 
+def test_a_network_swapped_into_a_policy_folder_is_refused_before_it_is_loaded(tmp_path, policy_copy):
+    # another network of the same shape (the offline policy's) under the fine-tuned one's card: its
+    # figures would be claimed for weights they are not of; the card's digest tells them apart
+    from grasp_twin.learning.cards import digests
+    from grasp_twin.learning.policy import PolicyError, load_policy
+
+    assert json.loads((policy_copy / "card.json").read_text())["digests"] == digests(policy_copy)
+    load_policy(policy_copy)  # the shipped pair as it is
+    shutil.copyfile(SHIPPED.parent / "grasp-iql" / "policy.pt", policy_copy / "policy.pt")
+    with pytest.raises(PolicyError, match="is not the file its card describes"):
+        load_policy(policy_copy)
+    ev = ["evaluate", "--seeds", "1000", "--steps", "5", "--workers", "1", "--out", str(tmp_path / "ev")]
+    _refused([*ev, "--controller", f"policy:{policy_copy}"], "is not the file its card describes")
+
+
 def test_policy_controller_refuses_missing_corrupt_and_mismatched_policies(tmp_path, policy_copy):
     ev = ["evaluate", "--seeds", "1000", "--steps", "5", "--workers", "1", "--out", str(tmp_path / "ev")]
     _refused([*ev, "--controller", f"policy:{tmp_path / 'nowhere'}"], "no TorchScript policy")

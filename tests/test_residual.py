@@ -189,6 +189,9 @@ def test_wrong_input_size_and_bad_files_are_refused_naming_the_sizes(tmp_path):
         load_residual(good)
     (good / "card.json").write_text(json.dumps(card))
     (good / "policy.pt").write_bytes(b"not torchscript")
+    with pytest.raises(ResidualError, match="is not the file its card describes"):  # its digest, first
+        load_residual(good)
+    (good / "card.json").write_text(json.dumps({k: v for k, v in card.items() if k != "digests"}))
     with pytest.raises(ResidualError, match="not a TorchScript network"):
         load_residual(good)
 
