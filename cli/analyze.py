@@ -66,6 +66,8 @@ def analyze(
                                              operating_points)
     from grasp_twin.oracle.registry import make_controller
 
+    if len(set(controllers)) != len(controllers):
+        fail(f"each controller once: {' '.join(controllers)} names one twice", "CONTROLLERS")
     if settings and len(controllers) > 1:
         fail("--set applies to one controller; give one CONTROLLER with it", "--set")
     try:

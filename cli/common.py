@@ -56,11 +56,26 @@ PlantOptionOpt = Annotated[list[str] | None, typer.Option(
                            "(the current sensors' low-pass time constant [s]); the friction law is --friction.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Setting NAME=VALUE (repeatable).")]
-WorkersOpt = Annotated[int | None, typer.Option(callback=at_least(1, "processes"),
+_BOTH = "--workers counts local processes and --ray runs the episodes on a cluster's workers: give one of them"
+
+
+def _workers(ctx: typer.Context, value: int | None) -> int | None:
+    if value is not None and value < 1:
+        fail(f"must be ≥ 1 [processes], got {value}", "--workers")
+    if value is not None and ctx.params.get("ray_address") is not None:  # --ray came first on the line
+        fail(_BOTH, "--workers")
+    return value
+
+
+WorkersOpt = Annotated[int | None, typer.Option(callback=_workers,
                                                 help="Local worker processes (default: all cores).")]
-def _ray_address(value: str | None) -> str | None:
+
+
+def _ray_address(ctx: typer.Context, value: str | None) -> str | None:
     if value is not None and not value.strip():
         fail("give 'local' or a cluster address, got an empty string", "--ray")
+    if value is not None and ctx.params.get("workers") is not None:  # --workers came first on the line
+        fail(_BOTH, "--ray")
     return value
 
 

@@ -29,6 +29,8 @@ from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsO
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
+MAX_MU_PHI = 2.0
+"""Largest capstan exponent of the friction sweep [–]: μ = 0.3 (steel on steel) over Φ = 2π is 1.9."""
 
 
 # --- params -----------------------------------------------------------------------------
@@ -544,6 +546,9 @@ def sweep_friction(
         fail(f"must be comma-separated numbers μΦ [–], got {mu_phi!r}", "--mu-phi")
     if len(grid) < 2 or not all(np.isfinite(g) and g >= 0 for g in grid) or any(b <= a for a, b in zip(grid, grid[1:])):
         fail(f"needs ≥ 2 finite values μΦ ≥ 0 [–] in increasing order, got {mu_phi!r}", "--mu-phi")
+    if grid[-1] > MAX_MU_PHI:  # steel on steel (μ 0.3) over 2π of wrap is 1.9
+        fail(f"μΦ = {grid[-1]:g} is beyond {MAX_MU_PHI:g} [–], the top of a tendon path's range "
+             f"(μ ≤ 0.3 over Φ ≤ 2π)", "--mu-phi")
     if observation not in ("full", "proximal"):
         fail(f"must be 'full' or 'proximal', got {observation!r}", "--observation")
     seed_list = _seeds(seeds)

@@ -93,11 +93,13 @@ class ResidualConfig:
     target: Target = "voltage"
     """What the correction moves: "voltage", ΔV_max·a added to the base's voltages (a ∈ [−1, 1]²);
     "force", the base's force setpoint F* = F_ref + ΔF_max·a (a ∈ [−1, 1], one entry: the common mode)."""
-    delta_v_max: float = setting(2.0, "V", min=0.0)
-    """ΔV_max, the bound of each motor's correction [V] (target "voltage")."""
-    delta_f_max: float = setting(1.0, "N", min=0.0)
+    delta_v_max: float = setting(2.0, "V", min=0.0, max=48.0)
+    """ΔV_max, the bound of each motor's correction [V] (target "voltage"); at most 48 V, the whole
+    actuator range 2·V_max (a larger bound only saturates)."""
+    delta_f_max: float = setting(1.0, "N", min=0.0, max=2.5)
     """ΔF_max, the bound of the force setpoint's correction [N] (target "force"): about the mean force error of
-    the PID on the adaptive EKF on the training plants (0.65 N)."""
+    the PID on the adaptive EKF on the training plants (0.65 N); at most 2.5 N, the env's force band
+    (a correction beyond it moves the setpoint out of the grasp)."""
     action_repeat: int = setting(1, "control steps", min=1, min_inclusive=True, max=1000)
     """r: the correction is held for r control steps; the base controller runs every step [control steps]."""
     include_estimate: bool = True

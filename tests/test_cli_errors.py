@@ -112,6 +112,11 @@ CASES = [
                                                      "steps]"),
     (["sweep", "horizon", "--set", "popsize=100000000"], "CMAESSettings.popsize must be ≤ 10000 [candidates]"),
     (["bench", "sim", "--batch", "100000000"], "--batch: must be ≤ 65536 [trajectories], got 100000000"),
+    (["sweep", "friction", "--mu-phi", "0,1e6"], "--mu-phi: μΦ = 1e+06 is beyond 2 [–]"),
+    # options that contradict each other, or repeat
+    (EVAL[:-2] + ["--workers", "2", "--ray", "local"], "--ray: --workers counts local processes and --ray runs"),
+    (EVAL[:-2] + ["--ray", "local", "--workers", "2"], "--workers: --workers counts local processes"),
+    (["analyze", "lqr", "lqr"], "CONTROLLERS: each controller once: lqr lqr names one twice"),
     # the jaw's mechanical stop
     (["linearize", "--theta", "2"], "--theta: θ_g = 2 rad is beyond the jaw's mechanical stop (|θ_g| ≤ 1.5 rad)"),
     (["linearize", "--theta", "-1.6"], "beyond the jaw's mechanical stop"),

@@ -347,3 +347,10 @@ def test_the_residuals_linear_law_is_its_bases_at_zero_and_the_slopes_of_act_oth
             lo[i] -= h
             fd = (u(*((hi, y_op) if arg == 0 else (x_op, hi))) - u(*((lo, y_op) if arg == 0 else (x_op, lo)))) / (2 * h)
             np.testing.assert_allclose(D[:, i], fd, rtol=1e-2, atol=1e-2 * np.abs(D).max() + 5e-5)
+
+
+@pytest.mark.parametrize("field, value, bound", [("delta_v_max", 1e9, "≤ 48"), ("delta_f_max", 1e6, "≤ 2.5")])
+def test_a_residual_bound_beyond_what_the_plant_can_use_is_refused(field, value, bound):
+    # 1e9 V only saturates at ±V_max; a 1e6 N setpoint correction leaves the grasp's force band
+    with pytest.raises(ValueError, match=f"ResidualConfig.{field} must be {bound}"):
+        ResidualConfig(**{field: value})
