@@ -58,9 +58,13 @@ class Episode:
 
 def run_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.ndarray,
                   force_band: float = 2.5) -> Episode:
-    """Apply the voltage sequence ``U`` (N, 2) [V] from ``x0``; stop early if the grasp is lost."""
+    """Apply the voltage sequence ``U`` (N, 2) [V] from ``x0``; stop early if the grasp is lost.
+    The episode records the voltages the plant received, saturated at ±V_max (the actuator's clip),
+    not the ones asked for."""
     U = np.atleast_2d(np.asarray(U, dtype=float))
     X = sim.rollout(x0, U)
+    vmax = sim.model.params.V_max
+    U = np.clip(U, -vmax, vmax)  # what the actuator applied: the same clip as the plant's
     F_g = sim.outputs(X)[:, OUTPUT["F_g"]]
     F_ref = sim.model.params.F_ref
     lost = np.flatnonzero(np.abs(F_g[1:] - F_ref) > force_band)

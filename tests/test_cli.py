@@ -59,6 +59,12 @@ def test_simulate_open_loop_replays_the_csv(tmp_path):
     rows = np.array([[float(v) for v in r[:9]] for r in table])
     x0 = equilibrium(theta_g=float(reference_from_seed(1)(0.0))).x
     assert np.array_equal(rows[:, 1:9], make_simulator("c").rollout(x0, U))
+    # a voltage beyond the supply is applied saturated, and the file says what was applied
+    f.write_text("V_1,V_2\n1e9,-1e9\n3.0,3.0\n")
+    _ok(["simulate", "--controller", f"open-loop:{f}", "--steps", "2", "--out", str(tmp_path / "s")])
+    table = list(csv.reader((tmp_path / "s" / "trajectory.csv").open()))
+    cols = table[0].index("V_1"), table[0].index("V_2")
+    assert [float(table[1][c]) for c in cols] == [24.0, -24.0]
     f.write_text("V_1,V_2\n3.0,abc\n")
     res = runner.invoke(app, ["simulate", "--controller", f"open-loop:{f}", "--steps", "1", "--out", str(tmp_path)])
     assert res.exit_code == 2 and "V_2 = 'abc' is not a number" in res.output
