@@ -216,29 +216,37 @@ def render_html(title: str, meta: list[str], sections: list[Section]) -> str:
     return "\n".join(out) + "\n"
 
 
+def _md_text(text: str) -> str:
+    """Text of the runs as Markdown that renders as text: no HTML (``&``, ``<``, ``>`` as entities;
+    a Markdown viewer renders raw HTML) and no link (``](`` broken), whatever a run's files hold."""
+    return html.escape(str(text), quote=False).replace("](", "]\\(")
+
+
 def _md_cell(text: str) -> str:
-    return text.replace("|", "\\|")
+    return " ".join(_md_text(text).replace("|", "\\|").split())
 
 
 def render_markdown(title: str, meta: list[str], sections: list[Section], figure_names: dict[Path, str]) -> str:
-    out = [f"# {title}", ""] + [f"{m}  " for m in meta] + [""]
+    t = _md_text
+    out = [f"# {t(title)}", ""] + [f"{t(m)}  " for m in meta] + [""]
     todo = [(s, m) for s in sections for m in s.missing]
     if todo:
-        out += ["## Not run yet", ""] + [f"- {s.title}: not run yet: `{m}`" for s, m in todo] + [""]
+        out += ["## Not run yet", ""] + [f"- {t(s.title)}: not run yet: `{t(m)}`" for s, m in todo] + [""]
     for s in sections:
-        out += [f"## {s.title}", ""]
+        out += [f"## {t(s.title)}", ""]
         for b in s.blocks:
             if isinstance(b, Table):
-                out += [f"### {b.title}", "", "| " + " | ".join(_md_cell(c) for c in b.columns) + " |",
+                out += [f"### {t(b.title)}", "", "| " + " | ".join(_md_cell(c) for c in b.columns) + " |",
                         "|" + "---|" * len(b.columns)]
                 out += ["| " + " | ".join(_md_cell(c) for c in r) + " |" for r in b.rows]
-                out += [""] + [f"- {m}" for m in b.made_by] + [""]
+                out += [""] + [f"- {t(m)}" for m in b.made_by] + [""]
             elif isinstance(b, Figure):
-                out += [f"![{b.title}](figures/{figure_names[b.path]})", "", f"**{b.title}**  "]
-                out += [f"- {m}" for m in b.made_by] + [""]
+                name = _md_cell(b.title).replace("[", "\\[").replace("]", "\\]")
+                out += [f"![{name}](figures/{figure_names[b.path]})", "", f"**{t(b.title)}**  "]
+                out += [f"- {t(m)}" for m in b.made_by] + [""]
             else:
-                out += [b, ""]
-        out += [f"not run yet: `{m}`  " for m in s.missing] + ([""] if s.missing else [])
+                out += [t(b), ""]
+        out += [f"not run yet: `{t(m)}`  " for m in s.missing] + ([""] if s.missing else [])
     return "\n".join(out).rstrip() + "\n"
 
 

@@ -125,7 +125,8 @@ def _markdown_tables(text: str) -> list[list[list[str]]]:
     tables, cur = [], None
     for line in text.splitlines():
         if line.startswith("|"):
-            cells = [c.strip().replace("\\|", "|") for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]]
+            cells = [html.unescape(c.strip().replace("\\|", "|").replace("]\\(", "]("))
+                     for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]]
             if all(set(c) <= {"-"} and c for c in cells):
                 continue  # the header's rule
             if cur is None:
@@ -135,6 +136,18 @@ def _markdown_tables(text: str) -> list[list[list[str]]]:
         else:
             cur = None
     return tables
+
+
+def test_the_markdown_twin_renders_what_a_run_holds_as_text():
+    # a run's files are not trusted: a controller or command named with HTML or a link must not
+    # become markup in the Markdown twin (a viewer renders raw HTML and links)
+    from grasp_twin.analysis.report import Section, Table, render_markdown
+
+    bad = '<img src=x onerror="alert(1)"> [click](javascript:alert(1)) a|b'
+    md = render_markdown(bad, [bad], [Section("s", bad, [Table(bad, [bad], [[bad]], [bad]), bad], [bad])], {})
+    assert "<img" not in md and "](javascript" not in md and "&lt;img" in md
+    table = _markdown_tables(md)
+    assert table == [[[bad], [bad]]]  # the cell reads back as the text it was
 
 
 def test_the_report_has_every_section_and_its_markdown_twin_the_same_tables(full):
