@@ -43,9 +43,9 @@ def _num(v: float | None, fmt: str = ".3g") -> str:
 def analyze(
     controllers: Annotated[list[str], typer.Argument(help="lqr | pid | policy | policy:PATH | residual:PATH (one or more).")],
     seed: SeedOpt = 0,
-    points: Annotated[int, typer.Option(callback=at_least(1, "points"),
+    points: Annotated[int, typer.Option(callback=at_least(1, "points", maximum=100),
                                         help="Operating points: θ_ref of the seed's reference at K instants "
-                                             "evenly over 3 s, the reference held there.")] = 5,
+                                             "evenly over 3 s, the reference held there (at most 100).")] = 5,
     gain_margin: Annotated[float, typer.Option(help="Flag a modal loop whose gain margin is below this [dB].")] = 6.0,
     phase_margin: Annotated[float, typer.Option(help="Flag a modal loop whose phase margin is below this "
                                                      "[deg].")] = 30.0,

@@ -29,6 +29,8 @@ from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsO
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
+MAX_FRONT_POINTS = 100
+"""Most weights of a Pareto sweep [–] (each a CMA-ES episode per reference, minutes each)."""
 MAX_MU_PHI = 2.0
 """Largest capstan exponent of the friction sweep [–]: μ = 0.3 (steel on steel) over Φ = 2π is 1.9."""
 
@@ -412,6 +414,8 @@ def _log_range(text: str) -> list[float]:
         fail(f"the range is reversed or empty: LO = {lo:g} must be below HI = {hi:g} [1/N]", where)
     if n < MIN_FRONT_POINTS:
         fail(f"N must be ≥ {MIN_FRONT_POINTS} (the knee is a point between the ends), got {n}", where)
+    if n > MAX_FRONT_POINTS:  # each point is a CMA-ES episode per reference: minutes each
+        fail(f"N must be ≤ {MAX_FRONT_POINTS} (each weight costs a CMA-ES episode per reference), got {n}", where)
     return [float(v) for v in np.logspace(np.log10(lo), np.log10(hi), n)]
 
 

@@ -69,8 +69,9 @@ class IQLSettings:
     """Gradient updates (the paper: 10⁶) [–]."""
     batch_size: int = setting(256, "transitions", min=1, min_inclusive=True)
     """Transitions per update (the paper: 256) [–]."""
-    learning_rate: float = setting(3e-4, "–", min=0.0)
-    """Actor and critic learning rate (the paper: 3·10⁻⁴)."""
+    learning_rate: float = setting(3e-4, "–", min=0.0, max=0.1)
+    """Actor and critic learning rate (the paper: 3·10⁻⁴), at most 0.1 (Adam at 1e9 turns the weights
+    into NaN within an update) [–]."""
     expectile: float = setting(0.7, "–", min=0.0, max=1.0, max_inclusive=False)
     """IQL expectile τ, in (0, 1) (the paper: 0.7) [–]."""
     temperature: float = setting(3.0, "–", min=0.0)

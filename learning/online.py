@@ -50,8 +50,9 @@ class TD3Settings:
     """Environment steps (the paper: 2·10⁵) [–]."""
     batch_size: int = setting(1024, "transitions", min=1, min_inclusive=True)
     """Transitions per update (the paper: 1024) [–]."""
-    learning_rate: float = setting(3e-4, "–", min=0.0)
-    """Actor and critic learning rate (the paper: 3·10⁻⁴)."""
+    learning_rate: float = setting(3e-4, "–", min=0.0, max=0.1)
+    """Actor and critic learning rate (the paper: 3·10⁻⁴), at most 0.1 (Adam at 1e9 turns the weights
+    into NaN within an update) [–]."""
     target_noise: float = setting(0.2, "normalised action", min=0.0, min_inclusive=True)
     """Target-policy smoothing σ, in the normalised action space [–]."""
     target_clip: float = setting(0.5, "normalised action", min=0.0, min_inclusive=True)

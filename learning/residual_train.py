@@ -73,9 +73,9 @@ class ResidualTrainSettings(ResidualConfig):
     """Agent steps of the whole run (r control steps each) [–]."""
     batch_size: int = setting(256, "transitions", min=1, min_inclusive=True)
     """Transitions per update [–]."""
-    learning_rate: float = setting(3e-4, "–", min=0.0)
-    """Actor and critic learning rate (Adam) [–]."""
-    actor_learning_rate: float | None = setting(None, "–", min=0.0)
+    learning_rate: float = setting(3e-4, "–", min=0.0, max=0.1)
+    """Actor and critic learning rate (Adam), at most 0.1 (beyond, the weights turn NaN) [–]."""
+    actor_learning_rate: float | None = setting(None, "–", min=0.0, max=0.1)
     """The actor's own learning rate (Adam); None: ``learning_rate``. Adam moves every last-layer weight by
     about the rate per update, in one direction while ∂Q/∂a keeps its sign, so with 128 units at 3e-4 a
     one-entry correction ran into its tanh bound within ~10³ updates and stayed there (the force target) [–]."""

@@ -113,6 +113,10 @@ CASES = [
     (["sweep", "horizon", "--set", "popsize=100000000"], "CMAESSettings.popsize must be ≤ 10000 [candidates]"),
     (["bench", "sim", "--batch", "100000000"], "--batch: must be ≤ 65536 [trajectories], got 100000000"),
     (["sweep", "friction", "--mu-phi", "0,1e6"], "--mu-phi: μΦ = 1e+06 is beyond 2 [–]"),
+    (["sweep", "pareto", "--weights", "1e-3:1:100000000"], "N must be ≤ 100 (each weight costs a CMA-ES episode"),
+    (["analyze", "lqr", "--points", "1000000"], "--points: must be ≤ 100 [points], got 1000000"),
+    (["train", "iql", "--dataset", "grasp/none", "--set", "learning_rate=1e9"], "IQLSettings.learning_rate must be "
+                                                                                  "≤ 0.1"),
     # options that contradict each other, or repeat
     (EVAL[:-2] + ["--workers", "2", "--ray", "local"], "--ray: --workers counts local processes and --ray runs"),
     (EVAL[:-2] + ["--ray", "local", "--workers", "2"], "--workers: --workers counts local processes"),
