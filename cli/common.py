@@ -76,6 +76,13 @@ def _ray_address(ctx: typer.Context, value: str | None) -> str | None:
         fail("give 'local' or a cluster address, got an empty string", "--ray")
     if value is not None and ctx.params.get("workers") is not None:  # --workers came first on the line
         fail(_BOTH, "--ray")
+    if value is not None:
+        from grasp_twin.model.parallel import ClusterUnreachable, check_reachable
+
+        try:
+            check_reachable(value)
+        except ClusterUnreachable as exc:
+            fail(str(exc), "--ray")
     return value
 
 

@@ -9,12 +9,38 @@ both use it without either importing the other.
 from __future__ import annotations
 
 import os
+import socket
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from typing import Any, TypeVar
 
 T = TypeVar("T")
+
+CONNECT_TIMEOUT = 5.0
+"""How long to wait for a Ray cluster's address to answer before refusing it [s] (ray.init itself
+retries for minutes against an address where nothing listens)."""
+
+
+class ClusterUnreachable(ConnectionError):
+    """A Ray address where nothing answers."""
+
+
+def check_reachable(ray_address: str, timeout: float = CONNECT_TIMEOUT) -> None:
+    """Refuse a ``host:port`` (or ``ray://host:port``) Ray address that does not accept a TCP
+    connection within ``timeout`` [s]; ``"local"`` and ``"auto"`` are Ray's to resolve."""
+    if ray_address in ("local", "auto"):
+        return
+    hostport = ray_address.split("://", 1)[-1].rstrip("/")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ClusterUnreachable(f"Ray address {ray_address!r} is not HOST:PORT (or 'local', 'auto')")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise ClusterUnreachable(f"nothing answers at {ray_address} within {timeout:g} s "
+                                 f"({exc.strerror or type(exc).__name__}): is the Ray head running there?") from None
 
 
 def default_workers() -> int:
@@ -41,6 +67,7 @@ def parallel_map(fn: Callable[[T], Any], jobs: Sequence[T], workers: int | None 
 
         started = not ray.is_initialized()
         if started:
+            check_reachable(ray_address)
             ray.init(address=None if ray_address == "local" else ray_address, include_dashboard=False,
                      log_to_driver=False)
         try:

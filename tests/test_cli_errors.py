@@ -71,6 +71,9 @@ CASES = [
     (SIM + ["--controller", "lqg"], "unknown controller 'lqg'"),
     (EVAL + ["--controller", "policy:/nonexistent/policy"], "no TorchScript policy at /nonexistent/policy"),
     (EVAL + ["--ray", ""], "--ray: give 'local' or a cluster address"),
+    # an address where nothing listens: ray.init retried for minutes
+    (EVAL[:-2] + ["--ray", "127.0.0.1:1"], "--ray: nothing answers at 127.0.0.1:1 within 5 s"),
+    (EVAL[:-2] + ["--ray", "headnode"], "--ray: Ray address 'headnode' is not HOST:PORT"),
     (EVAL + ["--controller", "cmaes", "--set", "friction=tanh"], "CMAESSettings.friction must be one of 'sign', "
                                                                  "'stick-slip', 'viscous', got 'tanh'"),
     # friction laws: only those the plant can be simulated with
