@@ -9,10 +9,12 @@ system. The file gets the permissions an ordinary ``open(path, "w")`` would give
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import tempfile
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -29,10 +31,30 @@ def _umask() -> int:
     return mask
 
 
+STALE_AFTER = 3600.0
+"""Age beyond which a temporary of a write that never finished is removed [s] (a process killed
+with SIGKILL cleans up nothing; no write here takes an hour)."""
+
+
+def _remove_stale(path: Path, suffix: str) -> None:
+    """Temporaries of earlier writes of ``path`` that were killed before their rename."""
+    now = time.time()
+    for old in path.parent.glob(f"{glob.escape(path.name)}.*{glob.escape(suffix)}"):
+        middle = old.name[len(path.name) + 1: len(old.name) - len(suffix)]
+        try:  # mkstemp's names only: name + "." + 8 random characters + suffix
+            if len(middle) == 8 and "." not in middle and now - old.stat().st_mtime > STALE_AFTER:
+                old.unlink()
+        except OSError:
+            pass
+
+
 @contextmanager
 def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
-    """A temporary path beside ``path``: renamed onto it if the block succeeds, removed if not."""
+    """A temporary path beside ``path``: renamed onto it if the block succeeds, removed if not.
+    Temporaries that earlier killed writes of ``path`` left behind (older than
+    :data:`STALE_AFTER`) are removed first."""
     path = Path(path)
+    _remove_stale(path, suffix)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=suffix)
     os.close(fd)
     try:

@@ -205,3 +205,24 @@ def test_a_collection_of_an_older_version_resumes_with_its_settings_and_refuses_
         collect_episodes(CollectConfig(oracle="pid", episodes=2, max_steps=11), work)
     assert collect_episodes(cfg, work)["recorded"] == 1
     assert json.loads((work / "collection.json").read_text()) == cfg.identity()
+
+
+def test_a_write_removes_what_killed_writes_of_the_same_file_left_behind(tmp_path):
+    # SIGKILL runs no cleanup: export's policy.pt.XXXXXXXX.pt temporaries stayed for good
+    import time
+
+    from grasp_twin.model.atomic import STALE_AFTER, atomic_path
+
+    target = tmp_path / "policy.pt"
+    stale, fresh, other = (tmp_path / "policy.pt.abcd1234.pt", tmp_path / "policy.pt.efgh5678.pt",
+                           tmp_path / "policy.pt.keep.me.pt")
+    for f in (stale, fresh, other):
+        f.write_bytes(b"half a file")
+    old = time.time() - 2 * STALE_AFTER
+    os.utime(stale, (old, old))
+    os.utime(other, (old, old))
+    with atomic_path(target, suffix=".pt") as tmp:
+        tmp.write_bytes(b"the whole file")
+    assert target.read_bytes() == b"the whole file"
+    # the old temporary is gone; one that may be a concurrent write, and a file not of mkstemp's form, stay
+    assert not stale.exists() and fresh.exists() and other.exists()
