@@ -24,6 +24,8 @@ import dataclasses
 import json
 import subprocess
 import time
+import warnings
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
@@ -212,6 +214,26 @@ def _episode_path(work: Path, seed: int) -> Path:
     return work / f"episode_{seed:06d}.npz"
 
 
+_UNREADABLE = (OSError, ValueError, EOFError, zipfile.BadZipFile)
+"""What ``np.load`` raises for an episode file cut short or overwritten (pickles are never loaded)."""
+
+
+def _recorded(path: Path) -> bool:
+    """Whether the episode file is there and whole; one that is cut short or unreadable (a crash,
+    a full disk, an edit) is removed with a warning, so the collection records it again."""
+    if not path.exists():
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            whole = "actions" in data.files and all(data[k].size >= 0 for k in data.files)  # reads every array
+    except _UNREADABLE:
+        whole = False
+    if not whole:
+        warnings.warn(f"{path} is not a whole episode file: recording it again", RuntimeWarning, stacklevel=2)
+        path.unlink(missing_ok=True)
+    return whole
+
+
 def _save_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
     with atomic_path(path, suffix=".tmp.npz") as tmp:  # np.savez keeps a name ending in .npz
         np.savez(tmp, **arrays)
@@ -287,7 +309,7 @@ def _collect_chunk(args: tuple[CollectConfig, list[int], str]) -> list[tuple[int
 
 def _record_missing(cfg: CollectConfig, work: Path, workers: int | None, ray_address: str | None,
                     progress: Callable[[], None] | None) -> dict[str, Any]:
-    todo = [s for s in cfg.seeds if not _episode_path(work, s).exists()]
+    todo = [s for s in cfg.seeds if not _recorded(_episode_path(work, s))]
     t0 = time.perf_counter()
     if cfg.oracle in LOCKSTEP_ORACLES and todo:
         lanes = max(1, workers or default_workers())
@@ -333,7 +355,15 @@ def load_episodes(work: Path, seeds: Sequence[int]) -> list[dict[str, np.ndarray
     if missing:
         raise FileNotFoundError(f"{work}: episodes of seeds {missing[:5]}{'…' if len(missing) > 5 else ''} "
                                 "are not recorded yet; run the collection again to finish it")
-    return [dict(np.load(_episode_path(work, s))) for s in seeds]
+    episodes = []
+    for s in seeds:
+        try:
+            with np.load(_episode_path(work, s), allow_pickle=False) as data:
+                episodes.append({k: data[k] for k in data.files})
+        except _UNREADABLE as exc:
+            raise DatasetError(f"{_episode_path(work, s)} is not a whole episode file ({type(exc).__name__}): "
+                               "run the collection again, which records it anew") from None
+    return episodes
 
 
 def code_version() -> str:

@@ -95,7 +95,11 @@ def check_identity(work: Path, identity: dict[str, Any], legacy: dict[str, Any] 
                                f"({describe_difference(recorded, legacy)}); use a new dataset id")
         write_json_atomic(file, identity)
     if file.exists():
-        stored = json.loads(file.read_text())
+        try:
+            stored = json.loads(file.read_text())
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise DatasetError(f"{file} is not readable JSON ({exc}): it records what the episodes beside it were "
+                               "collected with, so they cannot be resumed; use a new dataset id") from None
         if stored != identity:
             detail = describe_difference(stored, identity)
             raise DatasetError(f"{work.name} was collected with other settings ({detail}); use a new dataset id, "

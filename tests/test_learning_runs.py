@@ -226,3 +226,25 @@ def test_a_write_removes_what_killed_writes_of_the_same_file_left_behind(tmp_pat
     assert target.read_bytes() == b"the whole file"
     # the old temporary is gone; one that may be a concurrent write, and a file not of mkstemp's form, stay
     assert not stale.exists() and fresh.exists() and other.exists()
+
+
+def test_a_resumed_collection_records_a_cut_short_episode_again_and_refuses_an_unreadable_record(tmp_path):
+    # both were tracebacks on resume: np.load of a truncated .npz, json.loads of a cut collection.json
+    from grasp_twin.learning.collect import collect_episodes, load_episodes
+    from grasp_twin.learning.datasets import DatasetError
+
+    cfg = CollectConfig(oracle="pid", episodes=3, max_steps=10)
+    work = tmp_path / "w"
+    collect_episodes(cfg, work)
+    whole = load_episodes(work, cfg.seeds)
+    victim = sorted(work.glob("episode_*.npz"))[1]
+    victim.write_bytes(victim.read_bytes()[:100])
+    with pytest.raises(DatasetError, match="is not a whole episode file"):
+        load_episodes(work, cfg.seeds)
+    with pytest.warns(RuntimeWarning, match="is not a whole episode file: recording it again"):
+        assert collect_episodes(cfg, work)["recorded"] == 1
+    again = load_episodes(work, cfg.seeds)
+    assert all(np.array_equal(a[k], b[k]) for a, b in zip(again, whole) for k in a)  # the same episode, anew
+    (work / "collection.json").write_text('{"env": ')
+    with pytest.raises(DatasetError, match="collection.json is not readable JSON"):
+        collect_episodes(cfg, work)
