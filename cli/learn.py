@@ -138,9 +138,10 @@ def _dataset(dataset_id: str, option: str):
         _fail(str(exc), option)
 
 
-def _iql_start(init: Path, folder: Path):
+def _iql_start(init: Path, folder: Path, marker: str | None = "run.json"):
     """The IQL run an online stage starts from, its dataset with identity, and ``folder`` checked
-    writable: each a one-line refusal naming its option."""
+    writable (``marker``: the file its own folders hold, see ``_writable``): each a one-line
+    refusal naming its option."""
     from grasp_twin.learning.runs import RunError, load_run
 
     try:
@@ -148,7 +149,7 @@ def _iql_start(init: Path, folder: Path):
     except RunError as exc:
         _fail(str(exc), "--init")
     eps, ident = _dataset(iql.dataset["id"], "--init (its dataset)")
-    _writable(folder, "--out")
+    _writable(folder, "--out", marker)
     return iql, eps, ident
 
 
@@ -168,10 +169,17 @@ def _task_env(iql, ident: dict[str, Any]):
     return TaskEnv.of_dataset(description, history)
 
 
-def _writable(folder: Path, option: str) -> None:
-    """An output folder that can be written, or a refusal before the work starts."""
+def _writable(folder: Path, option: str, marker: str | None = None) -> None:
+    """An output folder that can be written, or a refusal before the work starts. ``marker``: the
+    file this command's own folders hold (``run.json`` of a run); a folder with files but
+    without it is another command's, and is refused rather than written into."""
     if folder.exists() and not folder.is_dir():
         _fail(f"{folder} is a file, not a folder", option)
+    if marker and folder.is_dir() and not (folder / marker).exists():
+        other = sorted(p.name for p in folder.iterdir())
+        if other:
+            _fail(f"{folder} holds {', '.join(other[:3])}{'…' if len(other) > 3 else ''} and no {marker}: another "
+                  f"command's folder, not written into; give a new folder", option)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -196,7 +204,7 @@ def train_iql_cmd(
     s = _make(IQLSettings, overrides, "--updates/--set")
     folder = out or Path("runs/iql") / dataset.replace("/", "__")
     eps, ident = _dataset(dataset, "--dataset")
-    _writable(folder, "--out")
+    _writable(folder, "--out", "run.json")
     bar, task = _bar(s.updates, "IQL updates")
     try:
         with bar:
@@ -381,7 +389,7 @@ def train_compare_cmd(
     except (ValueError, TypeError) as exc:
         _fail(str(exc), "--set")
     folder = out or Path("runs/compare") / init.name
-    iql, eps, ident = _iql_start(init, folder)
+    iql, eps, ident = _iql_start(init, folder, marker=None)  # a comparison holds arms, not one run
     task_env = _task_env(iql, ident)
     eps = windowed_episodes(eps, task_env.history)
     bar, task = _bar(s.steps * len(chosen), "fine-tuning arms, env steps")
@@ -442,7 +450,7 @@ def train_residual_cmd(
     s = _make(ResidualTrainSettings, pairs | {"base": base, "estimator": est}
               | ({"steps": steps} if steps is not None else {}), "--steps/--set")
     folder = out or Path("runs/residual") / base
-    _writable(folder, "--out")
+    _writable(folder, "--out", "run.json")
     bar, task = _bar(s.steps, "residual TD3 agent steps")
     try:
         with bar:
@@ -475,7 +483,7 @@ def export_cmd(
         read_record(run)
     except RunError as exc:
         _fail(str(exc), "--run")
-    _writable(out, "--out")
+    _writable(out, "--out", "card.json")
     try:
         card = export_with_card(run, out, eval_seeds, eval_steps)
     except (RunError, DatasetError) as exc:
@@ -565,7 +573,7 @@ def bench_online_cmd(
         check_implemented(s)
     except ValueError as exc:
         _fail(str(exc), "--set")
-    iql, eps, ident = _iql_start(init, out)
+    iql, eps, ident = _iql_start(init, out, marker=None)  # a benchmark folder holds a run per library
     try:
         res = bench_online(iql.algo, eps, s, out, updates, dataset_id=ident["id"],
                            init={"iql_run": str(init.resolve()), "iql_record": iql.record})

@@ -108,6 +108,15 @@ def _card(folder, **changes):
     (folder / "card.json").write_text(json.dumps(card))
 
 
+def test_training_and_export_refuse_to_write_into_another_commands_folder(tmp_path):
+    other = tmp_path / "evaluate"
+    other.mkdir()
+    (other / "evaluation.json").write_text("{}")
+    _refused(["train", "residual", "--steps", "10", "--out", str(other)], "--out", "holds evaluation.json and no "
+             "run.json: another command's folder")
+    assert sorted(p.name for p in other.iterdir()) == ["evaluation.json"]
+
+
 def test_a_network_swapped_into_a_policy_folder_is_refused_before_it_is_loaded(tmp_path, policy_copy):
     # another network of the same shape (the offline policy's) under the fine-tuned one's card: its
     # figures would be claimed for weights they are not of; the card's digest tells them apart
