@@ -468,11 +468,13 @@ def export_cmd(
     out: Annotated[Path, typer.Option(help="Policy folder.")] = Path("policies/grasp-td3"),
     eval_seeds: Annotated[str, typer.Option(help="Held-out references for the card's metrics.")] = "1000:1020",
     eval_steps: Annotated[int, typer.Option(min=1)] = 3000,
+    allow_partial: Annotated[bool, typer.Option("--allow-partial", help="Export a run that stopped before its "
+                                                "planned updates or steps (the card records how far it got).")] = False,
 ) -> None:
     """TorchScript + ONNX of the actor with its scalers, checked equal to the model, and a card."""
     from grasp_twin.learning.datasets import DatasetError
     from grasp_twin.learning.export import export_with_card
-    from grasp_twin.learning.runs import RunError, read_record
+    from grasp_twin.learning.runs import RunError, read_record, run_progress
     from grasp_twin.oracle.evaluate import parse_seeds
 
     try:
@@ -481,11 +483,19 @@ def export_cmd(
         _fail(str(exc), "--eval-seeds")
     try:
         read_record(run)
+        progress = run_progress(run)
     except RunError as exc:
         _fail(str(exc), "--run")
+    partial = None
+    if progress is not None and progress[0] < progress[1]:
+        done, planned, unit = progress
+        if not allow_partial:
+            _fail(f"the run stopped at {done} of its {planned} {unit}: rerun its command to finish it, or export it "
+                  f"as it is with --allow-partial (the card then says so)", "--run")
+        partial = {"done": done, "planned": planned, "unit": unit}
     _writable(out, "--out", "card.json")
     try:
-        card = export_with_card(run, out, eval_seeds, eval_steps)
+        card = export_with_card(run, out, eval_seeds, eval_steps, partial=partial)
     except (RunError, DatasetError) as exc:
         _fail(str(exc), "--run")
     console.print(f"exported {card['parameters']} parameters ({card['fp32_bytes'] / 1024:.0f} KiB FP32) to {out}; "

@@ -125,10 +125,12 @@ def summarise_episodes(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:1020", eval_steps: int = 3000,
-                     workers: int | None = None, progress=None) -> dict[str, Any]:
+                     workers: int | None = None, progress=None,
+                     partial: dict[str, Any] | None = None) -> dict[str, Any]:
     """Export a run's policy (a TD3 run's best model, an IQL run's checkpoint) into ``out``,
     checked on up to 1024 of its dataset's observations, with a card that names the run,
     its dataset and settings, and the policy's metrics on the held-out references ``eval_seeds``.
+    ``partial``: how far a run that stopped early got (``done``, ``planned``, ``unit``), recorded.
 
     Raises :class:`learning.runs.RunError` / :class:`learning.datasets.DatasetError` for a
     run or dataset that cannot be used, ``ValueError`` for bad seeds, before anything is written.
@@ -160,7 +162,8 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
             "result": json.loads(result.read_text()) if result.exists() else None, "commit": code_version(),
             "env": {"id": env.get("env_id"), "config": env["env_config"]},
             "observation": env["env_config"].get("observation", "full"),
-            "action": "volts [V_1, V_2], saturated at ±V_max"} | ({"history": history} if history else {})
+            "action": "volts [V_1, V_2], saturated at ±V_max"} | ({"history": history} if history else {}) | (
+                {"partial": partial} if partial else {})  # a run exported before its planned end says so
     card = export_policy(run.algo, out, obs[np.sort(idx)], card)
     ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers,
                   progress=progress)

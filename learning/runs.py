@@ -131,6 +131,31 @@ def read_record(folder: Path) -> dict[str, Any]:
     return record
 
 
+def run_progress(folder: str | Path) -> tuple[int, int, str] | None:
+    """How far a run got: (done, planned, unit) from its ``checkpoint.pt`` and ``run.json``
+    (IQL: gradient updates; the online stages: env steps), or None where they record neither.
+    The checkpoint is read weights-only and memory-mapped (its buffer is not loaded)."""
+    import torch
+
+    folder = Path(folder)
+    record = read_record(folder)
+    ckpt = folder / "checkpoint.pt"
+    if not ckpt.is_file():
+        return None
+    try:
+        meta = torch.load(ckpt, weights_only=True, map_location="cpu", mmap=True)
+    except Exception:  # noqa: BLE001 (a damaged checkpoint says nothing of progress; load_run refuses it)
+        return None
+    settings = record.get("settings", {})
+    if record["kind"] == "iql":
+        done, planned, unit = meta.get("step"), settings.get("updates"), "updates"
+    else:
+        done, planned, unit = (meta.get("state") or {}).get("step"), settings.get("steps"), "env steps"
+    if not (isinstance(done, int) and isinstance(planned, int)):
+        return None
+    return done, planned, unit
+
+
 @dataclass(frozen=True)
 class Run:
     """A trained run loaded from its folder."""

@@ -53,6 +53,21 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
     assert res["best"] in res["evals"]
     _ok(["export", "--run", str(td3_dir), "--out", str(pol), "--eval-seeds", "1000:1001", "--eval-steps", "20"])
     card = json.loads((pol / "card.json").read_text())
+    assert "partial" not in card  # a finished run
+    # a run that stopped early (as if killed at 40 of 100 000 updates) exports only when asked, and says so
+    record = json.loads((iql_dir / "run.json").read_text())
+    record["settings"]["updates"] = 100_000
+    (iql_dir / "run.json").write_text(json.dumps(record))
+    early_res = runner.invoke(app, ["export", "--run", str(iql_dir), "--out", str(tmp_path / "early"), "--eval-seeds",
+                                    "1000", "--eval-steps", "5"])
+    assert early_res.exit_code == 2 and "the run stopped at 40 of its 100000 updates" in early_res.output
+    assert not (tmp_path / "early").exists()
+    _ok(["export", "--run", str(iql_dir), "--out", str(tmp_path / "early"), "--eval-seeds", "1000", "--eval-steps",
+         "5", "--allow-partial"])
+    early = json.loads((tmp_path / "early" / "card.json").read_text())["partial"]
+    assert early == {"done": 40, "planned": 100_000, "unit": "updates"}
+    record["settings"]["updates"] = 40
+    (iql_dir / "run.json").write_text(json.dumps(record))
     import torch
 
     assert sum(p.numel() for p in torch.jit.load(str(pol / "policy.pt")).parameters()) == card["parameters"]
