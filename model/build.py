@@ -128,12 +128,30 @@ def build_c(of: GraspModel | ModelOptions | None = None) -> ModuleType:
     return module
 
 
+NUMBA_CACHE_ENV = "GRASP_NUMBA_CACHE"
+
+
+def numba_cache() -> bool:
+    """Whether ``GRASP_NUMBA_CACHE=1`` asks Numba to keep the baseline's machine code on disk.
+    Off by default: Numba's cache index files are pickles, loaded as code, so a cache folder
+    anyone else can write to could run theirs; on, the first call of a process skips a few
+    seconds of compiling."""
+    value = os.environ.get(NUMBA_CACHE_ENV, "").strip().lower()
+    if value in ("", "0", "false", "no", "off"):
+        return False
+    if value in ("1", "true", "yes", "on"):
+        return True
+    raise RuntimeError(f"{NUMBA_CACHE_ENV}={os.environ[NUMBA_CACHE_ENV]!r} is not a switch: use 1 or 0")
+
+
 def load_numba(of: GraspModel | ModelOptions | None = None) -> ModuleType:
-    """The generated Numba module of a structure (source cached on disk so njit can cache
-    too); a cached file that is not exactly this build's source is rewritten first."""
+    """The generated Numba module of a structure. Its source is written to the cache folder
+    (Numba's own cache, when :func:`numba_cache` is on, sits beside it) but executed from the
+    source generated here, so neither an edited file nor a planted bytecode file runs."""
     forms = kernel_forms(_options(of))
-    key = _digest(numba_source(forms, ""), cpu_features())
-    src = numba_source(forms, key)
+    cache = numba_cache()
+    key = _digest(numba_source(forms, "", cache), cpu_features())
+    src = numba_source(forms, key, cache)
     folder = cache_root() / f"numba-{_options(of).key()}-{key}"
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"grasp_numba_{key}.py"
@@ -149,11 +167,14 @@ def load_numba(of: GraspModel | ModelOptions | None = None) -> ModuleType:
         write_text_atomic(path, src)
     module = sys.modules.get(name)
     if module is None:
-        spec = importlib.util.spec_from_file_location(name, path)
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
+        module = ModuleType(name)
+        module.__file__ = str(path)  # Numba's cache locator finds the source (and its cache) by it
         sys.modules[name] = module
+        try:
+            exec(compile(src, str(path), "exec"), module.__dict__)  # the generated text, no .pyc read
+        except BaseException:
+            del sys.modules[name]
+            raise
     if getattr(module, "BUILD_KEY", None) != key:
         raise RuntimeError(f"{path} holds build {getattr(module, 'BUILD_KEY', None)!r}, not {key!r}")
     return module

@@ -329,7 +329,9 @@ void grasp_outputs(const double *c, const double *x, double *y);
 """
 
 
-def numba_source(forms: KernelForms, build_key: str) -> str:
+def numba_source(forms: KernelForms, build_key: str, cache: bool = False) -> str:
+    """The Numba module of the kernels; ``cache``: Numba keeps their machine code on disk
+    (``njit(cache=True)``, pickled index files beside the module, which it loads as code)."""
     nx = forms.nx
     r_sat = _Refs("u[{i}]", "k{i}")
     sat, _ = emit(forms.saturate, "py", r_sat, lambda a, i: f"v{i}", prefix="q")
@@ -355,9 +357,10 @@ from numba import njit
 BUILD_KEY = "{build_key}"
 NC = {forms.nc}
 SUBSTEPS = {SUBSTEPS}
+CACHE = {bool(cache)}
 
 
-@njit(fastmath=True, cache=True)
+@njit(fastmath=True, cache=CACHE)
 def control_step(c, x, u, out):
     {_loads(r_sat.used | r_sub.used, "c", "py")}
 {load}
@@ -368,26 +371,26 @@ def control_step(c, x, u, out):
 {store}
 
 
-@njit(fastmath=True, cache=True)
+@njit(fastmath=True, cache=CACHE)
 def rollout(c, x0, U, X):
     X[0, :] = x0
     for k in range(U.shape[0]):
         control_step(c, X[k], U[k], X[k + 1])
 
 
-@njit(fastmath=True, cache=True)
+@njit(fastmath=True, cache=CACHE)
 def step_batch(c, X, U, out):
     for j in range(X.shape[0]):
         control_step(c, X[j], U[j], out[j])
 
 
-@njit(fastmath=True, cache=True)
+@njit(fastmath=True, cache=CACHE)
 def step_batch_plants(C, X, U, out):
     for j in range(X.shape[0]):
         control_step(C[j], X[j], U[j], out[j])
 
 
-@njit(fastmath=True, cache=True)
+@njit(fastmath=True, cache=CACHE)
 def cost_one(c, x0, U, ref, w_theta, w_F):
     {_loads(r_satj.used | r_sub.used | r_fg.used, "c", "py")}
     F_ref = c[{forms.f_ref}]
@@ -403,7 +406,7 @@ def cost_one(c, x0, U, ref, w_theta, w_F):
     return acc
 
 
-@njit(fastmath=True, cache=True)
+@njit(fastmath=True, cache=CACHE)
 def cost_batch(c, X0, U, REF, w_theta, w_F, cost):
     # X0 (G, nx), REF (G, H*SUBSTEPS): sequence j starts from group j // (n // G)
     group = U.shape[0] // X0.shape[0]
@@ -411,14 +414,14 @@ def cost_batch(c, X0, U, REF, w_theta, w_F, cost):
         cost[j] = cost_one(c, X0[j // group], U[j], REF[j // group], w_theta, w_F)
 
 
-@njit(fastmath=True, cache=True)
+@njit(fastmath=True, cache=CACHE)
 def cost_batch_plants(C, X0, U, REF, w_theta, w_F, cost):
     group = U.shape[0] // X0.shape[0]
     for j in range(U.shape[0]):
         cost[j] = cost_one(C[j], X0[j // group], U[j], REF[j // group], w_theta, w_F)
 
 
-@njit(fastmath=True, cache=True)
+@njit(fastmath=True, cache=CACHE)
 def outputs(c, x, y):
     {_loads(r_out.used, "c", "py")}
 {_indent(outl, 4)}

@@ -111,3 +111,37 @@ def test_a_new_plant_builds_nothing(tmp_path, monkeypatch, what):
     sim = make_simulator(what, params=GraspParams(R=7.0, b_m=0.0))
     sim.set_params(GraspParams(k_v=0.04))
     assert sorted(p.name for p in tmp_path.iterdir()) == before and len(before) == 1
+
+
+def test_the_numba_baseline_reads_no_cache_or_bytecode_it_did_not_make(tmp_path, monkeypatch):
+    """Numba's cache index files are pickles, loaded as code: off unless GRASP_NUMBA_CACHE=1; and
+    the module runs from the source generated in this process, so a planted .pyc is never read."""
+    import shutil as sh
+
+    from grasp_twin.model.build import numba_cache
+
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "a"))
+    monkeypatch.delenv("GRASP_NUMBA_CACHE", raising=False)
+    assert not numba_cache()
+    mod = load_numba(ModelOptions(friction="viscous"))
+    assert mod.CACHE is False and "cache=CACHE" in Path(mod.__file__).read_text()
+    # the same build's folder elsewhere, with bytecode and a Numba index planted beside the source
+    there = tmp_path / "b" / Path(mod.__file__).parent.name
+    sh.copytree(Path(mod.__file__).parent, there)
+    (there / "__pycache__").mkdir(exist_ok=True)
+    for name in (Path(mod.__file__).stem + ".cpython-311.pyc", "control_step-1.py311.nbi"):
+        (there / "__pycache__" / name).write_bytes(b"planted: this raises if it is ever read")
+    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "b"))
+    again = load_numba(ModelOptions(friction="viscous"))
+    assert again.__file__ == str(there / Path(mod.__file__).name) and again.BUILD_KEY == mod.BUILD_KEY
+    from grasp_twin.model import equilibrium
+
+    eq = equilibrium()
+    X = make_simulator("numba", options=ModelOptions(friction="viscous")).rollout(eq.x, np.tile(eq.u, (2, 1)))
+    assert np.allclose(X[-1], eq.x, rtol=1e-9)  # the kernels run and hold the rest: nothing planted was read
+    monkeypatch.setenv("GRASP_NUMBA_CACHE", "1")
+    cached = load_numba(ModelOptions(friction="viscous"))  # another build: its source says CACHE = True
+    assert cached.CACHE is True and cached.BUILD_KEY != mod.BUILD_KEY
+    monkeypatch.setenv("GRASP_NUMBA_CACHE", "maybe")
+    with pytest.raises(RuntimeError, match="GRASP_NUMBA_CACHE='maybe' is not a switch"):
+        numba_cache()
