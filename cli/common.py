@@ -34,17 +34,23 @@ def fail(message: str, where: str | None = None) -> NoReturn:
     raise typer.Exit(2)
 
 
-def at_least(minimum: int, unit: str, why: str = "",
-             maximum: int | None = None) -> Callable[[click.Context, click.Parameter, Any], Any]:
+def at_least(minimum: int, unit: str, why: str = "", maximum: int | None = None,
+             max_why: str = "") -> Callable[[click.Context, click.Parameter, Any], Any]:
     """Typer callback of an integer option: ``minimum ≤ value`` (``≤ maximum`` where given) or a
-    one-line error with unit and value."""
+    one-line error with unit, value and why the bound is there."""
     def check(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
         if value is not None and value < minimum:
             fail(f"must be ≥ {minimum} [{unit}]{why}, got {value}", "/".join(param.opts))
         if value is not None and maximum is not None and value > maximum:
-            fail(f"must be ≤ {maximum} [{unit}]{why}, got {value}", "/".join(param.opts))
+            fail(f"must be ≤ {maximum} [{unit}]{max_why}, got {value}", "/".join(param.opts))
         return value
     return check
+
+
+MAX_STEPS = 1_000_000
+"""Longest episode a command runs [control steps]: 1000 s, whose trajectory (held in memory
+until it is written) is about 100 MB."""
+MAX_STEPS_WHY = " (1000 s; an episode's trajectory is held in memory until it is written)"
 
 
 ParamsOpt = Annotated[Path | None, typer.Option("--params", help="TOML file of parameters (SI units).")]

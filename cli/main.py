@@ -23,8 +23,9 @@ from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
 from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt,
                      PlantPresetOpt, PlantSeedOpt, PlantsOpt, PlantSpreadOpt, RayOpt, SeedOpt, SensorsOpt, SetOpt,
-                     WorkersOpt, at_least, bench_app, check_equilibria, check_out_dir, check_plant,
-                     check_trained_estimator, console, emit_json, fail, load_params, loop_parts, path_controller,
+                     WorkersOpt, MAX_STEPS, MAX_STEPS_WHY, at_least, bench_app, check_equilibria, check_out_dir,
+                     check_plant, check_trained_estimator, console, emit_json, fail, load_params, loop_parts,
+                     path_controller,
                      plant_errors, read_json, reference_starts, typed_settings, unit_table, write_json)
 
 commands = typer.Typer()
@@ -201,7 +202,9 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
 def simulate(
     controller: ControllerOpt = "hold",
     seed: SeedOpt = 0,
-    steps: Annotated[int, typer.Option(callback=at_least(1, "control steps"), help="Control steps of 1 ms.")] = 3000,
+    steps: Annotated[int, typer.Option(callback=at_least(1, "control steps", maximum=MAX_STEPS,
+                                                         max_why=MAX_STEPS_WHY),
+                                       help=f"Control steps of 1 ms, at most {MAX_STEPS}.")] = 3000,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/simulate"),
     friction: FrictionOpt = "sign",
     settings: SetOpt = None,
@@ -280,7 +283,7 @@ commands.add_typer(sweep_app, name="sweep")
 EVAL_STEPS_HELP = (f"Control steps of 1 ms per reference (≥ {MIN_EVAL_STEPS}: the angle error is a share of the "
                    "stroke).")
 EVAL_STEPS_CHECK = at_least(MIN_EVAL_STEPS, "control steps", " (the angle error is a share of the reference's stroke "
-                            "over the steps, and one step has no stroke)")
+                            "over the steps, and one step has no stroke)", maximum=MAX_STEPS, max_why=MAX_STEPS_WHY)
 
 
 def _progress_run(total: int, label: str, fn):

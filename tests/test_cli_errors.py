@@ -115,6 +115,9 @@ CASES = [
                                                      "steps]"),
     (["sweep", "horizon", "--set", "popsize=100000000"], "CMAESSettings.popsize must be ≤ 10000 [candidates]"),
     (["bench", "sim", "--batch", "100000000"], "--batch: must be ≤ 65536 [trajectories], got 100000000"),
+    (SIM[:1] + ["--steps", "100000000"], "--steps: must be ≤ 1000000 [control steps] (1000 s; an episode's "
+                                         "trajectory is held in memory"),
+    (EVAL[:-4] + ["--seeds", "0", "--steps", "100000000"], "--steps: must be ≤ 1000000 [control steps]"),
     (["sweep", "friction", "--mu-phi", "0,1e6"], "--mu-phi: μΦ = 1e+06 is beyond 2 [–]"),
     (["sweep", "pareto", "--weights", "1e-3:1:100000000"], "N must be ≤ 100 (each weight costs a CMA-ES episode"),
     (["analyze", "lqr", "--points", "1000000"], "--points: must be ≤ 100 [points], got 1000000"),
