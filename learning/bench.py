@@ -60,6 +60,17 @@ def _c_policy(folder: Path, policy):
                 texts = source.read_text(), header.read_text()
             except (OSError, UnicodeDecodeError) as exc:
                 raise PolicyError(f"{source} cannot be read ({exc})") from None
+            # compiled only if it is the C that the verified weights generate: a received folder's
+            # own C never reaches gcc or the loader (a constructor in it would run when mapped)
+            from grasp_twin.model.history import input_labels
+
+            card = policy.card
+            want = c_sources(net, input_labels(card.get("observation", "full"), int(card.get("history", 0))),
+                             str(card.get("stage", "")))
+            if texts != want:
+                which = " and ".join(f.name for f, t, w in zip((source, header), texts, want) if t != w)
+                raise PolicyError(f"{which} in {folder} is not the C that policy.pt generates (edited, or another "
+                                  f"policy's): refused before compiling; `grasp export-c --policy {folder}` writes it")
             origin, where = C_NAME, str(source)
         else:
             texts, origin, where = c_sources(net), "generated from policy.pt", "the C generated from policy.pt"

@@ -157,13 +157,16 @@ def test_bad_policy_files_are_refused_with_their_path(tmp_path):
     pol = tmp_path / "p"
     shutil.copytree(SHIPPED, pol)
     export_c(pol)  # the card now lists the C export, which the bench then compiles and checks
-    (pol / C_NAME).write_text("this is not C\n")
-    _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"], f"{pol / C_NAME} does not compile")
-    # valid C of another policy: one bias changed in its last digits
-    src = c_sources(actor_net(torch.jit.load(str(pol / "policy.pt"))))[0]
-    i = src.index("static const float B3[2] = {\n    ") + len("static const float B3[2] = {\n    ")
-    (pol / C_NAME).write_text(src[:i] + "1.0f + " + src[i:])
-    _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"], f"{pol / C_NAME} does not compute the policy")
+    good = (pol / C_NAME).read_text()
+    # the folder's own C is compiled only if it is what the weights generate: not C at all, valid C
+    # of another policy (one bias changed), or a constructor appended, never reach gcc
+    i = good.index("static const float B3[2] = {\n    ") + len("static const float B3[2] = {\n    ")
+    for bad in ("this is not C\n", good[:i] + "1.0f + " + good[i:],
+                good + '\n__attribute__((constructor)) static void pwn(void) { }\n'):
+        (pol / C_NAME).write_text(bad)
+        _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"],
+                 f"{C_NAME} in {pol} is not the C that policy.pt generates", "refused before compiling")
+    (pol / C_NAME).write_text(good)
     (pol / C_NAME).unlink()
     _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"], "the card lists the C export",
              f"no {pol / C_NAME}")
