@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from grasp_twin.model.atomic import write_text_atomic
+from grasp_twin.model.atomic import atomic_path, write_text_atomic
 
 PROVENANCE = "provenance.json"
 """Per run folder: ``{file name: {"command", "commit", "written_utc"}}``, kept by ``grasp``'s JSON writer
@@ -287,9 +287,14 @@ def build_report(runs: str | Path, out: str | Path, policies: str | Path | None 
         names[f.path] = name
     (out / "figures").mkdir(parents=True, exist_ok=True)
     for src, name in names.items():
-        shutil.copyfile(src, out / "figures" / name)
-    write_text_atomic(out / "index.html", render_html(title, meta, sections))
+        with atomic_path(out / "figures" / name, suffix=".png") as tmp:
+            shutil.copyfile(src, tmp)
+    for old in (out / "figures").glob("*.png"):  # figures of runs no longer there are not left behind
+        if old.name not in names.values():
+            old.unlink()
+    # the Markdown twin first: the page, which readers open, is replaced last
     write_text_atomic(out / "index.md", render_markdown(title, meta, sections, names))
+    write_text_atomic(out / "index.html", render_html(title, meta, sections))
     return {"html": out / "index.html", "markdown": out / "index.md", "figures": len(figs), "commit": commit,
             "sections": {s.key: {"title": s.title, "tables": sum(isinstance(b, Table) for b in s.blocks),
                                  "figures": sum(isinstance(b, Figure) for b in s.blocks), "missing": s.missing}

@@ -274,7 +274,11 @@ def test_the_browser_check_sees_a_broken_image_an_empty_table_and_an_external_lo
 
 
 def test_an_empty_runs_folder_lists_every_study_as_not_run(tmp_path):
+    stale = tmp_path / "report" / "figures" / "evaluate-paper-pid-evaluation.png"  # a figure of a run since removed
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"\x89PNG old")
     res = build_report(tmp_path, tmp_path / "report", policies=tmp_path / "none")
+    assert not stale.exists() and not list((tmp_path / "report").rglob("*.tmp"))
     missing = {k for k, s in res["sections"].items() if s["missing"]}
     assert missing == set(SECTIONS) - {"modes"} and res["sections"]["modes"]["tables"] == 2
     md = (tmp_path / "report" / "index.md").read_text()
