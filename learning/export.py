@@ -164,6 +164,8 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
             "observation": env["env_config"].get("observation", "full"),
             "action": "volts [V_1, V_2], saturated at ±V_max"} | ({"history": history} if history else {}) | (
                 {"partial": partial} if partial else {})  # a run exported before its planned end says so
+    # the card is written twice (the evaluation loads the policy through it): until the second, it says so
+    card["evaluation"] = {"pending": "the export stopped before its held-out evaluation; run `grasp export` again"}
     card = export_policy(run.algo, out, obs[np.sort(idx)], card)
     ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers,
                   progress=progress)
