@@ -44,6 +44,18 @@ def at_least(minimum: int, unit: str, why: str = "", maximum: int | None = None,
         if value is not None and maximum is not None and value > maximum:
             fail(f"must be ≤ {maximum} [{unit}]{max_why}, got {value}", "/".join(param.opts))
         return value
+    check.maximum = maximum  # type: ignore[attr-defined]  # read by the test that every size is bounded
+    return check
+
+
+def at_most(maximum: int, unit: str, why: str = "") -> Callable[[click.Context, click.Parameter, Any], Any]:
+    """Typer callback of an integer option whose lower bound its settings record checks: ``value ≤
+    maximum`` or a one-line error with unit and value."""
+    def check(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
+        if value is not None and value > maximum:
+            fail(f"must be ≤ {maximum} [{unit}]{why}, got {value}", "/".join(param.opts))
+        return value
+    check.maximum = maximum  # type: ignore[attr-defined]
     return check
 
 
@@ -415,8 +427,9 @@ PlantPresetOpt = Annotated[str | None, typer.Option(
     "--plant", help="Plant preset of model.presets (default 'paper', the paper's model): the true plant's "
                     "parameters and structural options; the controller is still designed on --params.")]
 PlantsOpt = Annotated[int | None, typer.Option(
-    "--plants", callback=at_least(1, "plants"),
-    help="K randomised plants around --plant, each parameter within its stated uncertainty (model.randomize).")]
+    "--plants", callback=at_least(1, "plants", maximum=1000),
+    help="K randomised plants around --plant, each parameter within its stated uncertainty (model.randomize); "
+         "at most 1000.")]
 PlantSeedOpt = Annotated[int, typer.Option("--plant-seed", callback=at_least(0, "–", " (NumPy takes seeds ≥ 0)"),
                                            help="Seed of the randomised plants (plant k: default_rng((S, k))).")]
 PlantSpreadOpt = Annotated[float | None, typer.Option(

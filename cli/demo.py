@@ -18,7 +18,8 @@ from grasp_twin.analysis.report import SMOKE
 from grasp_twin.model.settings import setting, validate
 from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
-from .common import SeedOpt, at_least, check_out_dir, console, load_params, provenance_as, read_json, write_json
+from .common import (MAX_STEPS, MAX_STEPS_WHY, SeedOpt, at_least, check_out_dir, console, load_params, provenance_as,
+                     read_json, write_json)
 from .main import (_linear_summary, _print_modes, _print_table, evaluate, params, sweep_friction, sweep_horizon,
                    sweep_pareto)
 
@@ -195,7 +196,7 @@ def _demo_hysteresis(out: Path) -> None:
 @commands.command()
 def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
          steps: Annotated[int | None, typer.Option(
-             callback=at_least(MIN_EVAL_STEPS, "control steps"),
+             callback=at_least(MIN_EVAL_STEPS, "control steps", maximum=MAX_STEPS, max_why=MAX_STEPS_WHY),
              help=f"Control steps of every episode instead of each study's own ({DEMO.trajectory_steps} for the "
                   f"controllers, {DEMO.eval_steps} for the evaluations and the friction sweep; the CMA-ES sweeps "
                   f"are smoke runs of {DEMO.sweep_smoke_steps}); a study whose episodes this shortens is a smoke "

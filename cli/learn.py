@@ -12,10 +12,12 @@ from rich.markup import escape
 from rich.progress import Progress
 from rich.table import Table
 
-from .common import RayOpt, WorkersOpt, at_least, bench_app, console
+from .common import MAX_STEPS, MAX_STEPS_WHY, RayOpt, WorkersOpt, at_least, at_most, bench_app, console
 from .common import emit_json as _emit_json
 
 app = typer.Typer()  # this module's commands; grasp_twin.cli.app merges them into `grasp`
+MAX_UPDATES = 100_000_000
+"""Most gradient updates or env steps of a training run [–]: 100 times the paper's 10⁶ updates."""
 
 train_app = typer.Typer(no_args_is_help=True, help="Offline IQL, then online TD3 (resumable from checkpoints).")
 app.add_typer(train_app, name="train")
@@ -62,9 +64,11 @@ def _make(cls: type, overrides: dict[str, Any], option: str = "--set"):
 @app.command()
 def collect(
     oracle: Annotated[str, typer.Option(help="mpc | cmaes")] = "mpc",
-    episodes: Annotated[int, typer.Option(help="Episodes, one reference each.")] = 10,
+    episodes: Annotated[int, typer.Option(callback=at_most(1_000_000, "episodes"),
+                                          help="Episodes, one reference each (at most 10⁶).")] = 10,
     out: Annotated[str, typer.Option(help="Minari dataset id, e.g. grasp/mpc-v0.")] = "grasp/mpc-v0",
-    steps: Annotated[int, typer.Option(help="Steps per episode.")] = 3000,
+    steps: Annotated[int, typer.Option(callback=at_most(MAX_STEPS, "control steps", MAX_STEPS_WHY),
+                                       help=f"Steps per episode (at most {MAX_STEPS}).")] = 3000,
     first_seed: Annotated[int, typer.Option(help="Reference seeds start here (evaluation uses 1000+).")] = 0,
     workers: Annotated[int | None, typer.Option(min=1, help="Local worker processes (default: all cores).")] = None,
     ray_address: RayOpt = None,
@@ -191,7 +195,9 @@ def _writable(folder: Path, option: str, marker: str | None = None) -> None:
 @train_app.command("iql")
 def train_iql_cmd(
     dataset: Annotated[str, typer.Option(help="Minari dataset id.")],
-    updates: Annotated[int | None, typer.Option(help="Gradient updates (default: the paper's 10⁶).")] = None,
+    updates: Annotated[int | None, typer.Option(callback=at_most(MAX_UPDATES, "updates"),
+                                                help="Gradient updates (default: the paper's 10⁶; at most "
+                                                     "10⁸).")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/iql/DATASET).")] = None,
     settings: SetOpt = None,
 ) -> None:
@@ -225,7 +231,8 @@ def study_scaling_cmd(
         "5000,20000,50000"),
     eval_seeds: Annotated[str, typer.Option(help="Held-out references: A:B (seeds A … B−1) or a,b,c.")] = "1000:1020",
     eval_steps: Annotated[int, typer.Option(
-        callback=at_least(2, "control steps", " (the angle error is a share of the reference's stroke)"),
+        callback=at_least(2, "control steps", " (the angle error is a share of the reference's stroke)",
+                          maximum=MAX_STEPS, max_why=MAX_STEPS_WHY),
         help="Control steps of 1 ms per held-out reference.")] = 3000,
     out: Annotated[Path | None, typer.Option(help="Study folder (default runs/scaling/DATASET).")] = None,
     workers: WorkersOpt = None,
@@ -298,7 +305,9 @@ def study_scaling_cmd(
 @train_app.command("td3")
 def train_td3_cmd(
     init: Annotated[Path, typer.Option(help="IQL run folder (its checkpoint.pt).")],
-    steps: Annotated[int | None, typer.Option(help="Environment steps (default: the paper's 2·10⁵).")] = None,
+    steps: Annotated[int | None, typer.Option(callback=at_most(MAX_UPDATES, "env steps"),
+                                              help="Environment steps (default: the paper's 2·10⁵; at most "
+                                                   "10⁸).")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/td3/<IQL folder name>).")] = None,
     settings: SetOpt = None,
     # sb3 by default: 1.6-2.3x the updates/s of d3rlpy at batch 1024, same selected model
@@ -342,14 +351,18 @@ def train_compare_cmd(
     init: Annotated[Path, typer.Option(help="IQL run folder (its checkpoint.pt): the start of every arm.")],
     arms: Annotated[str, typer.Option(help="Comma-separated arms: paper, warmup, bc, iql, mixed, layernorm "
                                            "(learning/finetune.py ARMS).")] = "paper,warmup,bc,iql,mixed",
-    steps: Annotated[int | None, typer.Option(help="Env steps of each arm (default: the paper's 2·10⁵).")] = None,
+    steps: Annotated[int | None, typer.Option(callback=at_most(MAX_UPDATES, "env steps"),
+                                              help="Env steps of each arm (default: the paper's 2·10⁵; at most "
+                                                   "10⁸).")] = None,
     out: Annotated[Path | None, typer.Option(help="Folder of the arms' runs (default runs/compare/<IQL folder "
                                                   "name>); rerun to resume.")] = None,
     settings: Annotated[list[str] | None, typer.Option(
         "--set", help="TD3 setting NAME=VALUE, or an arm's ARM.FIELD=VALUE (repeatable).")] = None,
     heldout: Annotated[str, typer.Option(help="Held-out references A:B or a,b,c on which the start and each "
                                               "arm's kept model run once at the end ('none': skip).")] = "1000:1020",
-    heldout_steps: Annotated[int, typer.Option(min=1, help="Control steps per held-out reference.")] = 3000,
+    heldout_steps: Annotated[int, typer.Option(callback=at_least(1, "control steps", maximum=MAX_STEPS,
+                                                                 max_why=MAX_STEPS_WHY),
+                                               help="Control steps per held-out reference.")] = 3000,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Fine-tuning remedies against each other from the same IQL start, on the selection
@@ -417,7 +430,8 @@ def train_compare_cmd(
 @train_app.command("residual")
 def train_residual_cmd(
     base: Annotated[str, typer.Option(help="Classical controller under the correction: lqr | pid.")] = "lqr",
-    steps: Annotated[int | None, typer.Option(help="Agent steps of the run (default 10⁵).")] = None,
+    steps: Annotated[int | None, typer.Option(callback=at_most(MAX_UPDATES, "agent steps"),
+                                              help="Agent steps of the run (default 10⁵; at most 10⁸).")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/residual/<base>).")] = None,
     estimator: Annotated[str, typer.Option(
         help="What the base controller reads: ekf or ekf-adaptive, with settings as NAME:key=value,… "
@@ -467,7 +481,8 @@ def export_cmd(
     run: Annotated[Path, typer.Option(help="TD3 run folder (best.pt) or IQL run folder (checkpoint.pt).")],
     out: Annotated[Path, typer.Option(help="Policy folder.")] = Path("policies/grasp-td3"),
     eval_seeds: Annotated[str, typer.Option(help="Held-out references for the card's metrics.")] = "1000:1020",
-    eval_steps: Annotated[int, typer.Option(min=1)] = 3000,
+    eval_steps: Annotated[int, typer.Option(callback=at_least(1, "control steps", maximum=MAX_STEPS,
+                                                              max_why=MAX_STEPS_WHY))] = 3000,
     allow_partial: Annotated[bool, typer.Option("--allow-partial", help="Export a run that stopped before its "
                                                 "planned updates or steps (the card records how far it got).")] = False,
 ) -> None:
@@ -528,7 +543,7 @@ def export_c_cmd(
 def bench_policy_cmd(
     path: Annotated[Path | None, typer.Option("--policy", "--path",
                                               help="Policy folder (default: the shipped one).")] = None,
-    calls: Annotated[int, typer.Option(min=100)] = 5000,
+    calls: Annotated[int, typer.Option(callback=at_least(100, "calls", maximum=10_000_000))] = 5000,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Inference latency per call (p50, p99), batch 1, one thread: TorchScript, ONNX Runtime, C."""
@@ -562,10 +577,12 @@ def bench_policy_cmd(
 @bench_app.command("online")
 def bench_online_cmd(
     init: Annotated[Path, typer.Option(help="IQL run folder (its checkpoint.pt).")],
-    steps: Annotated[int, typer.Option(help="Environment steps of each library's run.")] = 2000,
+    steps: Annotated[int, typer.Option(callback=at_least(1, "env steps", maximum=1_000_000),
+                                       help="Environment steps of each library's run.")] = 2000,
     out: Annotated[Path, typer.Option(help="Folder of the two runs (d3rlpy/, sb3/); rerun to resume.")] = Path(
         "runs/bench-online"),
-    updates: Annotated[int, typer.Option(min=1, help="Updates timed per library.")] = 200,
+    updates: Annotated[int, typer.Option(callback=at_least(1, "updates", maximum=1_000_000),
+                                         help="Updates timed per library.")] = 200,
     settings: SetOpt = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:

@@ -596,11 +596,12 @@ def codegen(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("ru
 # --- bench ------------------------------------------------------------------------------
 @bench_app.command("sim")
 def bench_sim_cmd(
-    steps: Annotated[int, typer.Option(callback=at_least(10, "control steps"),
+    steps: Annotated[int, typer.Option(callback=at_least(10, "control steps", maximum=1_000_000),
                                        help="Control steps per timed run.")] = 1000,
     batch: Annotated[int, typer.Option(callback=at_least(1, "trajectories", maximum=65536),
                                        help="Trajectories per batched call, at most 65536.")] = 64,
-    repeats: Annotated[int, typer.Option(callback=at_least(3, "runs"), help="Timed runs; medians are reported.")] = 15,
+    repeats: Annotated[int, typer.Option(callback=at_least(3, "runs", maximum=1000),
+                                         help="Timed runs; medians are reported.")] = 15,
     as_json: JsonOpt = False,
 ) -> None:
     """Each backend's time per control step and its speed ratio to Numba, from one run."""
@@ -632,10 +633,10 @@ def bench_sim_cmd(
 
 @bench_app.command("controllers")
 def bench_controllers_cmd(
-    steps: Annotated[int, typer.Option(callback=at_least(5, "control steps"),
+    steps: Annotated[int, typer.Option(callback=at_least(5, "control steps", maximum=100_000),
                                        help="Control steps on the reference.")] = 200,
     seed: SeedOpt = 1000,
-    lockstep: Annotated[int, typer.Option(callback=at_least(1, "episodes"),
+    lockstep: Annotated[int, typer.Option(callback=at_least(1, "episodes", maximum=256),
                                           help="Episodes of the lock-step cmaes-fast row (1: no such row).")] = 16,
     as_json: JsonOpt = False,
 ) -> None:

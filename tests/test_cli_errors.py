@@ -118,6 +118,10 @@ CASES = [
     (SIM[:1] + ["--steps", "100000000"], "--steps: must be ≤ 1000000 [control steps] (1000 s; an episode's "
                                          "trajectory is held in memory"),
     (EVAL[:-4] + ["--seeds", "0", "--steps", "100000000"], "--steps: must be ≤ 1000000 [control steps]"),
+    (["collect", "--episodes", "10000000"], "--episodes: must be ≤ 1000000 [episodes]"),
+    (["collect", "--steps", "100000000"], "--steps: must be ≤ 1000000 [control steps]"),
+    (["train", "iql", "--dataset", "grasp/none", "--updates", "1000000000"], "--updates: must be ≤ 100000000"),
+    (["bench", "policy", "--calls", "1000000000"], "--calls: must be ≤ 10000000 [calls]"),
     (["sweep", "friction", "--mu-phi", "0,1e6"], "--mu-phi: μΦ = 1e+06 is beyond 2 [–]"),
     (["sweep", "pareto", "--weights", "1e-3:1:100000000"], "N must be ≤ 100 (each weight costs a CMA-ES episode"),
     (["analyze", "lqr", "--points", "1000000"], "--points: must be ≤ 100 [points], got 1000000"),
@@ -256,3 +260,28 @@ def test_help_keeps_every_unit_in_square_brackets():
                 assert unit in out, (" ".join(path), p.name, unit)
                 checked += 1
     assert checked >= 10  # the units of many options are checked, not none
+
+
+# Integer options that do not size work or memory: any seed is as cheap as another; worker
+# processes are capped by the jobs there are.
+UNBOUNDED_BY_NATURE = {"--seed", "--plant-seed", "--first-seed", "--workers"}
+
+
+def test_every_size_option_has_an_upper_bound():
+    """Each integer option that sets how much is computed or held (steps, episodes, updates,
+    plants, points, calls, …) refuses a value beyond a bound stated in its check, so no accepted
+    input runs for days or exhausts memory."""
+    import typer
+
+    unbounded = []
+    for path, cmd in _commands(typer.main.get_command(app)):
+        if not path or hasattr(cmd, "commands"):
+            continue
+        ctx = cmd.context_class(cmd, info_name=" ".join(path))
+        for p in cmd.params:
+            record = p.get_help_record(ctx) if p.param_type_name == "option" else None
+            if record is None or "<int" not in record[0] or set(p.opts) & UNBOUNDED_BY_NATURE:
+                continue
+            if getattr(p.callback, "maximum", None) is None and getattr(p, "max", None) is None:
+                unbounded.append(f"grasp {' '.join(path)} {p.opts[0]}")
+    assert not unbounded, unbounded
