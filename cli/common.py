@@ -34,12 +34,12 @@ def fail(message: str, where: str | None = None) -> NoReturn:
     raise typer.Exit(2)
 
 
-def at_least(minimum: int, unit: str, why: str = "", maximum: int | None = None,
+def at_least(minimum: int | None, unit: str, why: str = "", maximum: int | None = None,
              max_why: str = "") -> Callable[[click.Context, click.Parameter, Any], Any]:
-    """Typer callback of an integer option: ``minimum ≤ value`` (``≤ maximum`` where given) or a
-    one-line error with unit, value and why the bound is there."""
+    """Typer callback of an integer option: ``minimum ≤ value`` (``≤ maximum`` where given; no
+    lower bound for ``minimum=None``) or a one-line error with unit, value and why the bound is there."""
     def check(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
-        if value is not None and value < minimum:
+        if value is not None and minimum is not None and value < minimum:
             fail(f"must be ≥ {minimum} [{unit}]{why}, got {value}", "/".join(param.opts))
         if value is not None and maximum is not None and value > maximum:
             fail(f"must be ≤ {maximum} [{unit}]{max_why}, got {value}", "/".join(param.opts))
@@ -51,12 +51,7 @@ def at_least(minimum: int, unit: str, why: str = "", maximum: int | None = None,
 def at_most(maximum: int, unit: str, why: str = "") -> Callable[[click.Context, click.Parameter, Any], Any]:
     """Typer callback of an integer option whose lower bound its settings record checks: ``value ≤
     maximum`` or a one-line error with unit and value."""
-    def check(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
-        if value is not None and value > maximum:
-            fail(f"must be ≤ {maximum} [{unit}]{why}, got {value}", "/".join(param.opts))
-        return value
-    check.maximum = maximum  # type: ignore[attr-defined]
-    return check
+    return at_least(None, unit, maximum=maximum, max_why=why)
 
 
 MAX_STEPS = 1_000_000

@@ -25,8 +25,8 @@ from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsO
                      PlantPresetOpt, PlantSeedOpt, PlantsOpt, PlantSpreadOpt, RayOpt, SeedOpt, SensorsOpt, SetOpt,
                      WorkersOpt, MAX_STEPS, MAX_STEPS_WHY, at_least, bench_app, check_equilibria, check_out_dir,
                      check_plant, check_trained_estimator, console, emit_json, fail, load_params, loop_parts,
-                     path_controller,
-                     plant_errors, read_json, reference_starts, typed_settings, unit_table, write_json)
+                     path_controller, plant_errors, read_json, reference_starts, typed_settings, unit_table,
+                     write_json)
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""

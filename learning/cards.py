@@ -26,7 +26,8 @@ def digests(folder: str | Path, names: tuple[str, ...] = DIGESTED) -> dict[str, 
 
 def digest_mismatch(file: Path, card: dict[str, Any]) -> str | None:
     """Why ``file`` is not the file its card was written for, or None (it is, or the card records no digest)."""
-    want = (card.get("digests") or {}).get(file.name) if isinstance(card.get("digests"), dict) else None
+    recorded = card.get("digests")
+    want = recorded.get(file.name) if isinstance(recorded, dict) else None
     if want is None:
         return None
     got = file_digest(file)

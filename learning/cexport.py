@@ -40,7 +40,7 @@ import numpy as np
 
 from grasp_twin.model.atomic import atomic_path, write_text_atomic
 from grasp_twin.model.build import _digest, cache_root
-from grasp_twin.model.toolchain import CC, arch_flags, build_parts, describe, verified, write_manifest
+from grasp_twin.model.toolchain import CC, arch_flags, build_parts, describe, portable, verified, write_manifest
 
 C_NAME, H_NAME = "policy.c", "policy.h"
 
@@ -51,10 +51,10 @@ def c_flags(portable_build: bool | None = None) -> tuple[str, ...]:
     torch); neither build reassociates a sum, and both stay within the float32 bound of
     :func:`exact_and_bound`. 512-bit vectors: about half the time a call of gcc's default
     256 on an AVX-512 machine (``grasp bench policy`` measures it)."""
-    arch = arch_flags(portable_build)
-    fuse = () if "-ffp-contract=off" in arch else ("-ffp-contract=fast",)
-    return ("-std=c99", *arch, *fuse, "-fno-math-errno", "-fPIC", "-shared", "-Wall", "-Wextra", "-pedantic",
-            "-Werror")
+    portable_build = portable() if portable_build is None else portable_build
+    fuse = () if portable_build else ("-ffp-contract=fast",)
+    return ("-std=c99", *arch_flags(portable_build), *fuse, "-fno-math-errno", "-fPIC", "-shared", "-Wall", "-Wextra",
+            "-pedantic", "-Werror")
 
 
 LANES = 16

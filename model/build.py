@@ -31,7 +31,7 @@ from .atomic import atomic_path, write_text_atomic
 from .coefficients import kernel_forms
 from .dynamics import GraspModel, ModelOptions
 from .kernels import c_extension_source, c_header, c_source, numba_source
-from .toolchain import CC, arch_flags, build_parts, cpu_features, verified, write_manifest
+from .toolchain import CC, arch_flags, build_parts, cpu_features, env_switch, portable, verified, write_manifest
 
 # The kernel itself is C99 and warning-free under -Wall -Wextra -Werror (tests compile it
 # so); the binding around it needs Python.h, which is C11. In the native build,
@@ -46,11 +46,12 @@ BLOCK = 16
 
 def c_flags(portable_build: bool | None = None) -> tuple[str, ...]:
     """gcc's flags for the simulator's extension (``None``: the build ``GRASP_PORTABLE`` names)."""
-    arch = arch_flags(portable_build)
+    portable_build = portable() if portable_build is None else portable_build
     # -fno-trapping-math changes no result (nothing here reads the FP exception flags), and
     # without it gcc does not vectorise the batch's selects: the portable build keeps it
-    math = ("-fno-trapping-math",) if "-ffp-contract=off" in arch else NATIVE_MATH
-    return ("-std=c11", *arch, "-fno-math-errno", *math, "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror")
+    math = ("-fno-trapping-math",) if portable_build else NATIVE_MATH
+    return ("-std=c11", *arch_flags(portable_build), "-fno-math-errno", *math, "-fPIC", "-shared", "-Wall", "-Wextra",
+            "-Werror")
 
 
 def cache_root() -> Path:
@@ -136,12 +137,7 @@ def numba_cache() -> bool:
     Off by default: Numba's cache index files are pickles, loaded as code, so a cache folder
     anyone else can write to could run theirs; on, the first call of a process skips a few
     seconds of compiling."""
-    value = os.environ.get(NUMBA_CACHE_ENV, "").strip().lower()
-    if value in ("", "0", "false", "no", "off"):
-        return False
-    if value in ("1", "true", "yes", "on"):
-        return True
-    raise RuntimeError(f"{NUMBA_CACHE_ENV}={os.environ[NUMBA_CACHE_ENV]!r} is not a switch: use 1 or 0")
+    return env_switch(NUMBA_CACHE_ENV, "Numba's cache on disk", "compiled in memory")
 
 
 def load_numba(of: GraspModel | ModelOptions | None = None) -> ModuleType:

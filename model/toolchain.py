@@ -45,15 +45,20 @@ class ToolchainError(RuntimeError):
     """No usable C compiler, or a build setting that cannot be read."""
 
 
-def portable() -> bool:
-    """Whether ``GRASP_PORTABLE`` asks for the portable build (1/true/yes/on; unset, 0/false/no/off: native)."""
-    value = os.environ.get(PORTABLE_ENV, "").strip().lower()
+def env_switch(name: str, on: str, off: str) -> bool:
+    """An on/off environment variable (1/true/yes/on; unset, 0/false/no/off), or a
+    :class:`ToolchainError` naming the variable, its value and what 1 and 0 mean."""
+    value = os.environ.get(name, "").strip().lower()
     if value in _TRUE:
         return True
     if value in _FALSE:
         return False
-    raise ToolchainError(f"{PORTABLE_ENV}={os.environ[PORTABLE_ENV]!r} is not a switch: use 1 (portable build) "
-                         f"or 0 (native build)")
+    raise ToolchainError(f"{name}={os.environ[name]!r} is not a switch: use 1 ({on}) or 0 ({off})")
+
+
+def portable() -> bool:
+    """Whether ``GRASP_PORTABLE`` asks for the portable build."""
+    return env_switch(PORTABLE_ENV, "portable build", "native build")
 
 
 def arch_flags(portable_build: bool | None = None) -> tuple[str, ...]:
