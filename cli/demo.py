@@ -223,7 +223,7 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
     n = DEMO.trajectory_steps if steps is None else steps
     short = f"{n} steps an episode, not {DEMO.trajectory_steps}" if n < DEMO.trajectory_steps else None
     episodes, rows = {}, {}
-    policy = (SHIPPED / "policy.pt").exists()
+    policy = (SHIPPED / "policy.safetensors").exists()
     names = ("hold", "pid", "lqr", "mpc", "cmaes-fast") + (("policy",) if policy else ())
     for name in names:
         with console.status(f"running {name} for {n} ms"):

@@ -486,7 +486,8 @@ def export_cmd(
     allow_partial: Annotated[bool, typer.Option("--allow-partial", help="Export a run that stopped before its "
                                                 "planned updates or steps (the card records how far it got).")] = False,
 ) -> None:
-    """TorchScript + ONNX of the actor with its scalers, checked equal to the model, and a card."""
+    """The actor's weights (safetensors, what the toolkit loads) and its TorchScript, ONNX and C exports, each
+    checked equal to the model, and a card with the architecture, every file's digest and a held-out evaluation."""
     from grasp_twin.learning.datasets import DatasetError
     from grasp_twin.learning.export import export_with_card
     from grasp_twin.learning.runs import RunError, read_record, run_progress
@@ -523,7 +524,7 @@ def export_c_cmd(
     for_commit: Annotated[bool, typer.Option("--for-commit", help="Check the C, keep its figures in the card, "
                                                                   "remove the generated files (to commit).")] = False,
 ) -> None:
-    """(Re)write a policy folder's C export (policy.c, policy.h) from its policy.pt, checked
+    """(Re)write a policy folder's C export (policy.c, policy.h) from its weights, checked
     equal to it within float32 rounding, and record it in the card (files, export_check)."""
     from grasp_twin.learning.cexport import export_c
     from grasp_twin.learning.policy import SHIPPED, PolicyError
@@ -535,7 +536,7 @@ def export_c_cmd(
         _fail(str(exc), "--policy")
     check = card["export_check"]
     done = "checked (files removed: --for-commit)" if for_commit else "wrote"
-    console.print(f"{done} {folder / 'policy.c'} and policy.h; C against TorchScript: max difference "
+    console.print(f"{done} {folder / 'policy.c'} and policy.h; C against the weights: max difference "
                   f"{check['c_max_diff_V']:.2g} V over {check['c_checked_observations']} observations")
 
 
@@ -546,7 +547,8 @@ def bench_policy_cmd(
     calls: Annotated[int, typer.Option(callback=at_least(100, "calls", maximum=10_000_000))] = 5000,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
-    """Inference latency per call (p50, p99), batch 1, one thread: TorchScript, ONNX Runtime, C."""
+    """Inference latency per call (p50, p99), batch 1, one thread: TorchScript, ONNX Runtime (both made in memory
+    from the folder's verified weights), C."""
     from grasp_twin.learning.bench import bench_policy
     from grasp_twin.learning.policy import SHIPPED, PolicyError
 
@@ -569,7 +571,7 @@ def bench_policy_cmd(
         ratio = res["ratio_vs_torchscript"].get(name, 1.0)
         table.add_row(labels.get(name, name), f"{r['p50_us']:.2f}", f"{r['p99_us']:.2f}", f"{ratio:.2f}")
     console.print(table)
-    console.print(f"C source: {res['c_check']['source']}; equal to TorchScript within "
+    console.print(f"C source: {res['c_check']['source']}; equal to the weights within "
                   f"{res['c_check']['max_diff_V']:.2g} V on {res['c_check']['checked_observations']} observations")
     console.print(f"C {res['c_build']}", highlight=False, markup=False)
 

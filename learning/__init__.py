@@ -1,5 +1,5 @@
 """Learned controllers: the oracle dataset (Minari), offline IQL and online TD3 (d3rlpy),
-the exported policy (TorchScript, ONNX, C) and its controller for the harness.
+the exported policy (weights as data; TorchScript, ONNX and C exports) and its controller for the harness.
 
 ``collect`` → ``offline`` (IQL) → ``online`` (TD3) → ``export`` (with ``cexport``, the C
 function) → ``policy``; ``bench`` times an exported policy; ``finetune`` holds the

@@ -4,14 +4,16 @@ each TD3 library from the same start.
 Latency: one observation (batch 1), one thread, per runtime.
 
 Runtimes: TorchScript (torch on one thread, under ``no_grad``), ONNX Runtime (one intra-
-and one inter-op thread, CPUExecutionProvider), and the C export (:mod:`learning.cexport`)
+and one inter-op thread, CPUExecutionProvider), both made in memory from the folder's verified
+weights (:mod:`learning.weights`; the folder's own ``policy.pt`` and ``policy.onnx`` are exports
+for deployment and are not read), and the C export (:mod:`learning.cexport`)
 twice: called from Python through ctypes with the buffers' addresses prepared once (what
 a Python loop pays, the ctypes call included), and timed inside C with
 ``clock_gettime`` around each call (the function alone, as a C controller would see it).
 Each figure is the p50 and p99 of ``calls`` single calls after 100 warm-up calls, all in
 one run, with ratios against TorchScript's p50 (higher is faster). The C is the folder's
-``policy.c`` when the card lists it (else generated from ``policy.pt`` for the run) and is
-checked against the TorchScript file before it is timed.
+``policy.c`` when the card lists it and it is the C the weights generate (else generated for
+the run), checked against the weights before it is timed.
 """
 
 from __future__ import annotations
@@ -23,7 +25,6 @@ import numpy as np
 
 from grasp_twin.model.toolchain import describe
 
-from .cards import digest_mismatch
 from .cexport import c_flags
 
 
@@ -43,7 +44,7 @@ def _latency(fn, calls: int) -> dict[str, float]:
 
 
 def _c_policy(folder: Path, policy):
-    """The compiled C policy of the folder and where its source came from; checked against TorchScript."""
+    """The compiled C policy of the folder and where its source came from; checked against the weights."""
     from .cexport import (C_NAME, H_NAME, CExportError, actor_net, build_library, c_sources, check_c,
                           check_observations)
     from .policy import PolicyError
@@ -69,20 +70,20 @@ def _c_policy(folder: Path, policy):
                              str(card.get("stage", "")))
             if texts != want:
                 which = " and ".join(f.name for f, t, w in zip((source, header), texts, want) if t != w)
-                raise PolicyError(f"{which} in {folder} is not the C that policy.pt generates (edited, or another "
+                raise PolicyError(f"{which} in {folder} is not the C that its weights generate (edited, or another "
                                   f"policy's): refused before compiling; `grasp export-c --policy {folder}` writes it")
             origin, where = C_NAME, str(source)
         else:
-            texts, origin, where = c_sources(net), "generated from policy.pt", "the C generated from policy.pt"
+            texts, origin, where = c_sources(net), "generated from the weights", "the C generated from the weights"
         c = build_library(*texts, where=where)
     except CExportError as exc:
         raise PolicyError(str(exc)) from None
     if (c.observations, c.actions) != (policy.observations, 2):
         raise PolicyError(f"{where} takes {c.observations} observations to {c.actions} actions, "
-                          f"the TorchScript policy {policy.observations} to 2")
+                          f"the policy {policy.observations} to 2")
     diff = check_c(c, policy.net, check_observations(net, 256))
     if not diff <= 1e-4:
-        raise PolicyError(f"{where} does not compute the policy in policy.pt (max difference {diff:.3g} V)")
+        raise PolicyError(f"{where} does not compute the policy of the weights (max difference {diff:.3g} V)")
     return c, net, {"source": origin, "max_diff_V": diff, "checked_observations": 256}
 
 
@@ -90,32 +91,31 @@ def bench_policy(folder: Path, calls: int = 5000) -> dict:
     """p50 and p99 latency [µs] of one call per runtime, ratios to TorchScript, the network's
     parameter count and FLOPs.
 
-    Raises :class:`learning.policy.PolicyError` for a folder without a valid policy, without
-    its ONNX file, or whose C export does not compile or compute the policy.
+    Raises :class:`learning.policy.PolicyError` for a folder without a valid policy, or whose C
+    export does not compile or compute the policy.
     """
     import ctypes
+    import io
 
     import onnxruntime as ort
     import torch
 
-    from .policy import PolicyError, load_policy
+    from .policy import load_policy
 
     policy = load_policy(folder)
-    onnx = Path(folder) / "policy.onnx"
-    if not onnx.is_file():
-        raise PolicyError(f"no ONNX policy at {onnx}")
-    if (why := digest_mismatch(onnx, policy.card)) is not None:
-        raise PolicyError(why)
-    ts, n_obs = policy.net, policy.observations
+    n_obs = policy.observations
+    torch.set_num_threads(1)
+    example = torch.zeros(8, n_obs)
+    with torch.no_grad():
+        ts = torch.jit.trace(policy.net, example)
+    buf = io.BytesIO()
+    torch.onnx.export(policy.net, (example,), buf, input_names=["observation"], output_names=["voltage"],
+                      dynamic_axes={"observation": {0: "batch"}, "voltage": {0: "batch"}}, dynamo=False)
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
-    try:
-        sess = ort.InferenceSession(str(onnx), opts, providers=["CPUExecutionProvider"])
-    except Exception as exc:  # noqa: BLE001 (onnxruntime raises its own error types for a bad file)
-        raise PolicyError(f"{onnx} is not an ONNX policy ({type(exc).__name__})") from None
+    sess = ort.InferenceSession(buf.getvalue(), opts, providers=["CPUExecutionProvider"])
     c, net, c_check = _c_policy(Path(folder), policy)
-    torch.set_num_threads(1)
     # one typical observation: the scaler's mean (the zero observation saturates some policies)
     x = net.mean.reshape(1, n_obs).astype(np.float32)
     xt = torch.from_numpy(x)

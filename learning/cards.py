@@ -14,7 +14,7 @@ from typing import Any
 
 from grasp_twin.model.toolchain import file_digest
 
-DIGESTED = ("policy.pt", "policy.onnx")
+DIGESTED = ("policy.safetensors", "policy.pt", "policy.onnx")
 """The files of a policy folder whose digests a card records (those present)."""
 
 

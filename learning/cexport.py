@@ -1,14 +1,14 @@
 """The exported actor as plain C: one function, the weights as constant arrays, no runtime.
 
-``void grasp_policy(const float *obs, double *voltage)`` computes what the TorchScript
-policy (:mod:`learning.export`) computes, in the same order and in float32 as it does:
+``void grasp_policy(const float *obs, double *voltage)`` computes what the policy's
+weights (:mod:`learning.weights`) compute in torch, in the same order and in float32 as it does:
 
     z₀ = (obs − mean) / std                      std already holds d3rlpy's + eps
     zₖ = act(Wₖ zₖ₋₁ + bₖ)                         the encoder's Linear/ReLU/Tanh layers
     a  = tanh(W_h z + b_h)                        the head
     V  = low + (a + 1) · 0.5 · (high − low)       [V], written as double
 
-The generator reads the layers from the TorchScript module itself (``encoder._layers``,
+The generator reads the layers from the torch module itself (``encoder._layers``,
 ``head``, the buffers ``mean``, ``std``, ``low``, ``high``), so the C holds exactly the
 shipped weights; a layer kind it does not know is refused, never skipped.
 
@@ -26,7 +26,7 @@ fixed order. The code is C99 with ``<math.h>`` (``tanhf``) only, warning-free un
 timer loop, for checks and for :mod:`learning.bench`) into a cached shared library,
 loaded with ctypes only once its manifest's key and digest say it is this build
 (:func:`model.toolchain.verified`, the pattern of :mod:`model.build`). :func:`check_c`
-compares it with the TorchScript module.
+compares it with the torch module.
 """
 
 from __future__ import annotations
@@ -128,7 +128,7 @@ def _kind(module) -> str:
 
 
 def actor_net(module) -> ActorNet:
-    """The layers and scalers of an exported actor (TorchScript, or :func:`learning.export._actor_module`'s)."""
+    """The layers and scalers of an actor laid out as :func:`learning.weights.network`'s."""
 
     def arr(t) -> np.ndarray:
         return t.detach().cpu().numpy().astype(np.float32).copy()
@@ -372,32 +372,32 @@ def exact_and_bound(net: ActorNet, observations: np.ndarray) -> tuple[np.ndarray
     return v, e * half + 2.0 * u * np.abs(v)
 
 
-def check_c(policy: CPolicy, torchscript, observations: np.ndarray) -> float:
-    """Largest |C − TorchScript| over the observations [V]."""
-    return check_c_bounded(policy, torchscript, observations)["c_max_diff_V"]
+def check_c(policy: CPolicy, module, observations: np.ndarray) -> float:
+    """Largest |C − torch| over the observations [V] (``module``: the actor in torch)."""
+    return check_c_bounded(policy, module, observations)["c_max_diff_V"]
 
 
-def check_c_bounded(policy: CPolicy, torchscript, observations: np.ndarray) -> dict[str, float]:
-    """C and TorchScript against the exact policy and its float32 rounding bound
-    (:func:`exact_and_bound`): the largest |C − TorchScript| [V], each runtime's largest
+def check_c_bounded(policy: CPolicy, module, observations: np.ndarray) -> dict[str, float]:
+    """C and torch (``module``, the actor) against the exact policy and its float32 rounding bound
+    (:func:`exact_and_bound`): the largest |C − torch| [V], each runtime's largest
     error [V], and the largest error as a share of the bound at that observation [–]
     (≤ 1 for a correct float32 evaluation)."""
     import torch
 
     x = np.ascontiguousarray(observations, dtype=np.float32)
     with torch.no_grad():
-        ts = torchscript(torch.from_numpy(x)).numpy().astype(np.float64)
+        ts = module(torch.from_numpy(x)).numpy().astype(np.float64)
     c = policy.batch(x)
-    exact, bound = exact_and_bound(actor_net(torchscript), x)
+    exact, bound = exact_and_bound(actor_net(module), x)
     return {"c_max_diff_V": float(np.abs(c - ts).max()), "c_max_err_V": float(np.abs(c - exact).max()),
-            "torchscript_max_err_V": float(np.abs(ts - exact).max()), "max_bound_V": float(bound.max()),
+            "torch_max_err_V": float(np.abs(ts - exact).max()), "max_bound_V": float(bound.max()),
             "c_err_over_bound": float((np.abs(c - exact) / bound).max()),
-            "torchscript_err_over_bound": float((np.abs(ts - exact) / bound).max())}
+            "torch_err_over_bound": float((np.abs(ts - exact) / bound).max())}
 
 
 def write_c_export(module, out: Path, observations: np.ndarray, variant: str = "full",
                    note: str = "", history: int = 0) -> dict[str, float | int]:
-    """Generate, compile and check the C export of ``module`` (the loaded TorchScript actor)
+    """Generate, compile and check the C export of ``module`` (the actor read from its weights file)
     against it on ``observations`` plus :func:`check_observations`; then write
     ``policy.c`` and ``policy.h`` into ``out`` (atomically; nothing is written if the check
     fails). ``history``: the inputs are a window of that many slots (their names in the header).
@@ -409,19 +409,19 @@ def write_c_export(module, out: Path, observations: np.ndarray, variant: str = "
     obs = np.concatenate([np.asarray(observations, np.float32).reshape(-1, net.observations),
                           check_observations(net)])
     check = check_c_bounded(build_library(source, header), module, obs)
-    for who in ("c", "torchscript"):  # each within float32 rounding of the exact policy
+    for who in ("c", "torch"):  # each within float32 rounding of the exact policy
         if not check[f"{who}_err_over_bound"] <= 1.0:
-            raise CExportError(f"the {'C export' if who == 'c' else 'TorchScript policy'} is "
+            raise CExportError(f"the {'C export' if who == 'c' else 'torch policy'} is "
                                f"{check[f'{who}_max_err_V']:.3g} V from the exact (float64) policy, beyond "
                                f"float32 rounding ({check[f'{who}_err_over_bound']:.3g} × the bound)")
     write_text_atomic(out / H_NAME, header)
     write_text_atomic(out / C_NAME, source)
-    return check | {"c_checked_observations": len(obs), "c_against": "policy.pt (TorchScript)",
+    return check | {"c_checked_observations": len(obs), "c_against": "policy.safetensors (in torch)",
                     "c_build": describe(c_flags())}
 
 
 def export_c(folder: str | Path, for_commit: bool = False) -> dict:
-    """(Re)write the C export of the policy in ``folder`` (``policy.pt``, ``card.json``)
+    """(Re)write the C export of the policy in ``folder`` (``policy.safetensors``, ``card.json``)
     and record it in the card: ``files`` and ``export_check`` gain the C entries.
     ``for_commit``: a policy to be committed keeps the check's figures but not the 1 MB of
     generated source (the C files are removed, the card's ``c_export`` says how to make them).
@@ -435,14 +435,14 @@ def export_c(folder: str | Path, for_commit: bool = False) -> dict:
     folder = Path(folder)
     policy = load_policy(folder)
     if not folder.is_dir():
-        raise PolicyError(f"{folder} is not a policy folder (policy.pt and card.json)")
+        raise PolicyError(f"{folder} is not a policy folder (policy.safetensors and card.json)")
     card = policy.card
     try:
         checks = write_c_export(policy.net, folder, np.empty((0, policy.observations), np.float32),
                                 card.get("observation", "full"), note=str(card.get("stage", "")),
                                 history=int(card.get("history", 0)))
     except CExportError as exc:
-        raise PolicyError(f"{folder / 'policy.pt'}: {exc}") from None
+        raise PolicyError(f"{folder / 'policy.safetensors'}: {exc}") from None
     card = card | {"files": card.get("files", {}) | {"c_source": C_NAME, "c_header": H_NAME},
                    "export_check": card.get("export_check", {}) | checks}
     if for_commit:

@@ -1,16 +1,21 @@
-"""The final actor as a standalone artifact: TorchScript, ONNX and C, checked equal to the model.
+"""The final actor as a policy folder: its weights as data, and TorchScript, ONNX and C as exports.
 
-The exported function maps an observation batch (float32, physical units, the env's
-order) to voltages: standardise as d3rlpy does, (x − mean)/(std + eps), the actor's MLP, tanh,
-and the min-max unscaling to [−V_max, V_max]. It is built here from the actor's own
-layers, so both formats hold exactly the trained weights and scalers; TorchScript by
-tracing, ONNX with torch's legacy (TorchScript-based) exporter, since d3rlpy's
-``save_policy("x.onnx")`` fails on torch 2.13. :func:`export_policy` checks both against
-``algo.predict`` on a batch of observations, generates the C export (:mod:`learning.cexport`)
-and checks it against the TorchScript file, and writes a JSON card beside them;
-:func:`export_with_card` does it for a run folder and adds the held-out evaluation to the
-card. Every file is written atomically (a failed check replaces nothing), and the card's
-parameter count is counted on the exported network.
+The policy maps an observation batch (float32, physical units, the env's order) to
+voltages: standardise as d3rlpy does, (x − mean)/(std + eps), the actor's MLP, tanh, and the
+min-max unscaling to [−V_max, V_max]. :func:`export_policy` copies the trained actor's layers
+and scalers into :func:`learning.weights.network` and writes
+
+* ``policy.safetensors``: the weights, which the toolkit loads (no code runs at load), with
+  the architecture in the card;
+* ``policy.pt`` (TorchScript, by tracing) and ``policy.onnx`` (torch's legacy
+  TorchScript-based exporter, since d3rlpy's ``save_policy("x.onnx")`` fails on torch 2.13):
+  exports for deployment, which the toolkit never loads from a folder;
+* ``policy.c`` / ``policy.h`` (:mod:`learning.cexport`), checked against the weights.
+
+Each is checked against ``algo.predict`` on a batch of observations, and the card records every
+file's SHA-256. :func:`export_with_card` does it for a run folder and adds the held-out evaluation
+to the card. Every file is written atomically (a failed check replaces nothing), and the card's
+parameter count is counted on the network read back from the weights file.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from grasp_twin.model.history import input_labels
 from .cards import digests
 from .cexport import C_NAME, H_NAME, write_c_export
 from .taskenv import TaskEnv
+from .weights import WEIGHTS, from_module, read_weights, write_weights
 
 
 def _actor_module(algo):
@@ -60,40 +66,48 @@ def parameter_count(module) -> int:
 
 
 def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any]) -> dict[str, Any]:
-    """Write ``policy.pt`` (TorchScript), ``policy.onnx``, ``policy.c`` and ``policy.h``
-    (:mod:`learning.cexport`, checked against the TorchScript file) and ``card.json`` into ``out``."""
+    """Write ``policy.safetensors`` (the weights the toolkit loads, :mod:`learning.weights`) and the
+    exports ``policy.pt`` (TorchScript), ``policy.onnx``, ``policy.c`` and ``policy.h``
+    (:mod:`learning.cexport`) into ``out``, each checked against ``algo.predict``, then ``card.json``
+    with the architecture and every file's digest."""
     import onnxruntime as ort
     import torch
 
     out.mkdir(parents=True, exist_ok=True)
-    actor = _actor_module(algo)
+    actor, arch = from_module(_actor_module(algo))
     example = torch.as_tensor(observations[:8], dtype=torch.float32)
     obs = np.asarray(observations, np.float32)
     want = algo.predict(obs)
-    with atomic_path(out / "policy.pt", suffix=".pt") as pt, atomic_path(out / "policy.onnx", suffix=".onnx") as onnx:
+    with (atomic_path(out / WEIGHTS, suffix=".safetensors") as st, atomic_path(out / "policy.pt", suffix=".pt") as pt,
+          atomic_path(out / "policy.onnx", suffix=".onnx") as onnx):
+        write_weights(st, actor)
+        # what the toolkit will load: the weights file read back through the card's architecture
+        loaded = read_weights(st, arch, None, "the export")
         with torch.no_grad():
             scripted = torch.jit.trace(actor, example)
+            got_w = loaded(torch.as_tensor(obs)).numpy()
         scripted.save(str(pt))
         torch.onnx.export(actor, (example,), str(onnx), input_names=["observation"], output_names=["voltage"],
                           dynamic_axes={"observation": {0: "batch"}, "voltage": {0: "batch"}}, dynamo=False)
-        loaded = torch.jit.load(str(pt))
-        got_ts = loaded(torch.as_tensor(obs)).detach().numpy()
+        got_ts = torch.jit.load(str(pt))(torch.as_tensor(obs)).detach().numpy()  # our own file, just written
         sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
         got_onnx = sess.run(None, {"observation": obs})[0]
-        checks = {"torchscript_max_diff_V": float(np.abs(got_ts - want).max()),
+        checks = {"weights_max_diff_V": float(np.abs(got_w - want).max()),
+                  "torchscript_max_diff_V": float(np.abs(got_ts - want).max()),
                   "onnx_max_diff_V": float(np.abs(got_onnx - want).max()), "checked_observations": len(obs)}
-        if max(checks["torchscript_max_diff_V"], checks["onnx_max_diff_V"]) > 1e-4:
+        if max(checks["weights_max_diff_V"], checks["torchscript_max_diff_V"], checks["onnx_max_diff_V"]) > 1e-4:
             raise AssertionError(f"exported policy differs from the trained model: {checks}")
         n = parameter_count(loaded)
-        # last: the C files are checked against the TorchScript file just written, and written
-        # only if that check passes; a failure leaves the old policy.pt and policy.onnx in place
+        # last: the C files are checked against the weights just read back, and written only if that
+        # check passes; a failure leaves the old weights and exports in place
         checks |= write_c_export(loaded, out, obs, card.get("observation", "full"), note=str(card.get("stage", "")),
                                  history=int(card.get("history", 0)))
     card = card | {"parameters": n, "fp32_bytes": 4 * n, "observation_size": int(obs.shape[1]),
+                   "architecture": arch.record(),
                    "inputs": [list(lab) for lab in input_labels(card.get("observation", "full"),
                                                                  int(card.get("history", 0)))],
-                   "export_check": checks, "files": {"torchscript": "policy.pt", "onnx": "policy.onnx",
-                                                     "c_source": C_NAME, "c_header": H_NAME},
+                   "export_check": checks, "files": {"weights": WEIGHTS, "torchscript": "policy.pt",
+                                                     "onnx": "policy.onnx", "c_source": C_NAME, "c_header": H_NAME},
                    "digests": digests(out)}
     write_json_atomic(out / "card.json", card, default=str)
     return card

@@ -3,15 +3,16 @@
 It is given the harness's state estimate (never the plant's state), maps it through its
 design model's measurement function to the channels the env observes, builds the env's
 observation from them with :func:`model.env.observe` (one definition), runs the
-TorchScript actor on one thread, and returns volts. ``SHIPPED`` is the policy committed
-with the repository, used when ``--controller policy`` has no path.
+actor on one thread, and returns volts. ``SHIPPED`` is the policy committed with the
+repository, used when ``--controller policy`` has no path.
 
-:func:`load_policy` checks a policy before anything runs: the file is TorchScript, the
-card (``card.json``, optional) is JSON, and the network matches the card: its input size
-is the observation variant's (or, with a ``history`` of k, the window's: k·(observations + 2)),
-its parameter count (counted on the loaded network) the
-card's, and it maps one observation to two finite voltages. ``PolicySettings`` runs the
-check when it is built, so ``--controller policy:PATH`` is refused before an episode starts.
+:func:`load_policy` checks a policy before anything runs, and runs nothing from its folder:
+the card (``card.json``) is a JSON object; the network is built from the card's
+``architecture`` and filled from ``policy.safetensors`` once the file's SHA-256 is the card's
+(:mod:`learning.weights`); it maps observations to two voltages; its input size is the
+observation variant's (or, with a ``history`` of k, the window's: k·(observations + 2)) and its
+parameter count the card's. ``PolicySettings`` runs the check when it is built, so
+``--controller policy:PATH`` is refused before an episode starts.
 
 A windowed policy (card ``history`` k ≥ 1, trained on :class:`model.history.HistoryObservation`'s
 windows) reads what the env gave it: the sensors' measurement, not the estimate. Its controller
@@ -39,20 +40,17 @@ from grasp_twin.model.sensors import IdealSensors, Measurement
 from grasp_twin.oracle.harness import NotReset, check_state
 from grasp_twin.model.settings import validate
 
-from .cards import digest_mismatch
+from .weights import WEIGHTS, WeightsError, load_weights
 
 SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-td3"
 
 
 def float64_copy(net):
-    """A float64 copy of a TorchScript network, for exact slopes: a ReLU network's slopes change
+    """A float64 copy of a network, for exact slopes: a ReLU network's slopes change
     within ~1e-5 of an input, below float32's resolution there."""
     import copy
-    import warnings
 
-    with warnings.catch_warnings():  # .double() reads each parameter's .grad, which TorchScript warns of
-        warnings.simplefilter("ignore", UserWarning)
-        return copy.deepcopy(net).double()
+    return copy.deepcopy(net).double()
 
 
 def network_jacobian(net64, o: np.ndarray) -> np.ndarray:
@@ -87,7 +85,7 @@ class PolicyError(ValueError):
 @dataclass(frozen=True)
 class LoadedPolicy:
     net: Any
-    """The TorchScript actor: observations [physical units] → volts."""
+    """The actor (:func:`learning.weights.network`): observations [physical units] → volts."""
     card: dict[str, Any]
     """The card (empty when the folder has none)."""
     observations: int
@@ -97,34 +95,49 @@ class LoadedPolicy:
 
 
 def _files(path: Path) -> tuple[Path, Path]:
-    if path.is_dir():
-        return path / "policy.pt", path / "card.json"
-    return path, path.parent / "card.json"
+    """The folder's weights file and card (``path``: the folder, or a file in it)."""
+    folder = path if path.is_dir() else path.parent
+    return folder / WEIGHTS, folder / "card.json"
+
+
+def read_card(card_file: Path, error: type[ValueError] = ValueError) -> dict[str, Any]:
+    """A policy folder's card: a JSON object of at most 16 MiB, else ``error`` naming what is wrong."""
+    if not card_file.is_file():
+        raise error(f"no card at {card_file} (a policy folder holds {WEIGHTS} and card.json)")
+    if card_file.stat().st_size > 16 * 2**20:
+        raise error(f"{card_file} is {card_file.stat().st_size} bytes, beyond the 16 MiB bound of a card")
+    try:
+        card = json.loads(card_file.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise error(f"{card_file} is not a JSON card ({exc})") from None
+    if not isinstance(card, dict):
+        raise error(f"{card_file} is not a JSON object")
+    return card
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:
-    """The policy at ``path`` (a folder with ``policy.pt`` and ``card.json``, or the ``.pt`` itself), checked."""
+    """The policy at ``path`` (a folder with ``policy.safetensors`` and ``card.json``, or a file in it),
+    checked. Nothing in the folder is executed: TorchScript and ONNX files there are exports, not read."""
     import torch
 
     path = Path(path)
-    pt, card_file = _files(path)
-    if not pt.is_file():
-        raise PolicyError(f"no TorchScript policy at {pt}" + ("" if path.exists() else f" ({path} does not exist)"))
-    card: dict[str, Any] = {}
-    if card_file.exists():
-        try:
-            card = json.loads(card_file.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise PolicyError(f"{card_file} is not a JSON card ({exc})") from None
-        if not isinstance(card, dict):
-            raise PolicyError(f"{card_file} is not a JSON object")
-    if (why := digest_mismatch(pt, card)) is not None:
-        raise PolicyError(why)
+    weights, card_file = _files(path)
+    if not path.exists():
+        raise PolicyError(f"no policy at {path} (it does not exist)")
+    if not weights.is_file():
+        legacy = weights.with_name("policy.pt").is_file()
+        raise PolicyError(f"no {WEIGHTS} in {weights.parent}" + (
+            ": its policy.pt is TorchScript, a program the toolkit does not load from a folder (it can run code); "
+            "`grasp export --run RUN` writes the weights from the run's checkpoint" if legacy else ""))
+    card = read_card(card_file, PolicyError)
     torch.set_num_threads(1)
     try:
-        net = torch.jit.load(str(pt)).eval()
-    except Exception as exc:  # noqa: BLE001 (torch raises RuntimeError, ValueError, … for a bad file)
-        raise PolicyError(f"{pt} is not a TorchScript policy ({type(exc).__name__})") from None
+        net, arch = load_weights(weights.parent, card, str(card_file))
+    except WeightsError as exc:
+        raise PolicyError(str(exc)) from None
+    if arch.output != "box" or arch.outputs != 2:
+        raise PolicyError(f"{card_file}: a policy maps observations to two voltages in [low, high] (output \"box\", "
+                          f"outputs 2); the architecture gives {arch.outputs} {arch.output!r} outputs")
     variant = card.get("observation", "full")
     if variant not in get_args(ObservationVariant):
         raise PolicyError(f"{card_file}: unknown observation variant {variant!r}; "
@@ -134,21 +147,19 @@ def load_policy(path: str | Path) -> LoadedPolicy:
         raise PolicyError(f"{card_file}: history must be a window length ≥ 0 [agent steps], got {history!r}")
     n_slot = int(observation_mask(variant).sum())
     expected = n_slot * (history or 1) + 2 * history
-    n_obs = int(net.mean.shape[0]) if hasattr(net, "mean") else None
+    n_obs = arch.inputs
     if n_obs != expected:
         window = f" in a window of {history} (each + 2 voltages)" if history else ""
-        raise PolicyError(f"{pt} takes {n_obs} observations, but the card's variant {variant!r} has {n_slot}"
+        raise PolicyError(f"{weights} takes {n_obs} observations, but the card's variant {variant!r} has {n_slot}"
                           f"{window}: {expected} ({', '.join(n for n, _ in observation_labels(variant))})")
     if "observation_size" in card and card["observation_size"] != n_obs:
-        raise PolicyError(f"{card_file} gives {card['observation_size']} observations, the network in {pt} "
+        raise PolicyError(f"{card_file} gives {card['observation_size']} observations, the network in {weights} "
                           f"takes {n_obs}")
     n_par = sum(int(p.numel()) for p in net.parameters())
     if "parameters" in card and card["parameters"] != n_par:
-        raise PolicyError(f"{card_file} gives {card['parameters']} parameters, the network in {pt} has {n_par}")
-    with torch.no_grad():
-        out = net(torch.zeros(1, n_obs))
-    if tuple(out.shape) != (1, 2) or not torch.isfinite(out).all():
-        raise PolicyError(f"{pt} maps one observation to {tuple(out.shape)} outputs, not two finite voltages")
+        raise PolicyError(f"{card_file} gives {card['parameters']} parameters, the network in {weights} has {n_par}")
+    if not bool((net.std > 0).all()) or not bool((net.high > net.low).all()):
+        raise PolicyError(f"{weights}: the input divisor std must be positive and high > low [V]")
     return LoadedPolicy(net, card, n_obs, n_par)
 
 
@@ -167,7 +178,7 @@ def check_policy(path: str | Path) -> None:
 @dataclass(frozen=True)
 class PolicySettings:
     path: str = str(SHIPPED)
-    """Folder with ``policy.pt`` and ``card.json`` (or the ``policy.pt`` file itself)."""
+    """Folder with ``policy.safetensors`` and ``card.json`` (or a file in it)."""
 
     def __post_init__(self) -> None:
         validate(self)

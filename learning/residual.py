@@ -45,9 +45,10 @@ normalised correction) pairs (:class:`model.history.Window`, the mechanics of
 * :class:`learning.residual_controller.ResidualController` (registered as ``residual``, ``--controller residual:PATH``)
   is the same loop in the harness: the base controller, the harness's estimator (its x̂)
   and the sensors' measurement (it declares ``wants_measurement``; never the plant's state),
-  and the correction network from a TorchScript file with its card.
+  and the correction network from its weights file with its card.
 
-A residual file (``policy.pt`` + ``card.json``): the TorchScript network maps o [physical
+A residual folder (``policy.safetensors`` + ``card.json``, :mod:`learning.weights`; ``policy.pt``
+beside them is a TorchScript export, never loaded): the network maps o [physical
 units] to π(o) ∈ [−1, 1]² (or [−1, 1] for the force target), standardising its inputs with its own
 ``mean`` and ``std`` buffers; the card names the base controller, the target and its bound
 (a voltage card without ``target``: as before it), ΔV_max, the action repeat, the observation
@@ -57,7 +58,6 @@ against each other before anything runs.
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -74,7 +74,8 @@ from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 from gymnasium import spaces
 
-from .cards import digest_mismatch, digests
+from .cards import digests
+from .weights import WEIGHTS, WeightsError, from_layers, load_weights, save_weights
 
 BaseController = Literal["lqr", "pid"]
 BASES: tuple[str, ...] = get_args(BaseController)
@@ -303,19 +304,26 @@ def residual_network(mean: np.ndarray, std: np.ndarray, hidden: tuple[int, ...] 
 
 def save_residual(folder: str | Path, net, config: ResidualConfig, variant: ObservationVariant,
                   extra: dict[str, Any] | None = None) -> Path:
-    """Write ``policy.pt`` (TorchScript) and ``card.json`` into ``folder``; returns the folder."""
+    """Write ``policy.safetensors`` (the weights, :mod:`learning.weights`), ``policy.pt``
+    (TorchScript, an export for deployment) and ``card.json`` into ``folder``; returns the folder."""
     import torch
     from grasp_twin.model.atomic import atomic_path, write_json_atomic
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     labels = config.labels(variant)
-    scripted = torch.jit.script(net)
-    with atomic_path(folder / "policy.pt") as tmp:
-        scripted.save(str(tmp))
+    body = list(net.body)  # [Linear, act]×k, Linear, Tanh (residual_network's)
+    if len(body) < 2 or not isinstance(body[-1], torch.nn.Tanh):
+        raise ValueError("a residual network ends in a Linear layer and tanh")
+    flat, arch = from_layers(body[:-2], body[-2], net.mean, net.std)
+    save_weights(folder, flat)
+    with atomic_path(folder / "policy.pt", suffix=".pt") as tmp:
+        torch.jit.script(net).save(str(tmp))
     card = {"kind": CARD_KIND, **config.record(), "observation": variant, "inputs": [list(lab) for lab in labels],
             "observation_size": len(labels), "parameters": sum(int(p.numel()) for p in net.parameters()),
-            **(extra or {}), "digests": digests(folder, ("policy.pt",))}
+            "architecture": arch.record(), **(extra or {}),
+            "files": {"weights": WEIGHTS, "torchscript": "policy.pt"},
+            "digests": digests(folder, (WEIGHTS, "policy.pt"))}
     write_json_atomic(folder / "card.json", card)
     return folder
 
@@ -323,7 +331,8 @@ def save_residual(folder: str | Path, net, config: ResidualConfig, variant: Obse
 @dataclass(frozen=True)
 class LoadedResidual:
     net: Any
-    """The TorchScript network: o [physical units] → π(o) ∈ [−1, 1]^n (n = ``config.action_size``)."""
+    """The network (:func:`learning.weights.network`, output ``unit``): o [physical units] → π(o) ∈ [−1, 1]^n
+    (n = ``config.action_size``)."""
     card: dict[str, Any]
     config: ResidualConfig
     variant: ObservationVariant
@@ -335,21 +344,23 @@ class ResidualError(ValueError):
 
 
 def load_residual(path: str | Path) -> LoadedResidual:
-    """The residual at ``path`` (a folder with ``policy.pt`` and ``card.json``), checked: the card is
-    a residual's, its inputs are what its settings make, and the network takes that many inputs and
-    gives the correction's number of finite outputs (two voltages, or one force setpoint)."""
+    """The residual at ``path`` (a folder with ``policy.safetensors`` and ``card.json``), checked: the
+    card is a residual's, its inputs are what its settings make, and the network its architecture
+    builds from the verified weights takes that many inputs and gives the correction's number of
+    outputs (two voltages, or one force setpoint). Nothing in the folder is executed."""
     import torch
 
+    from .policy import read_card
+
     folder = Path(path)
-    pt, card_file = folder / "policy.pt", folder / "card.json"
-    if not pt.is_file() or not card_file.is_file():
-        raise ResidualError(f"a residual is a folder with policy.pt and card.json; {folder} has "
-                            f"{'no policy.pt' if not pt.is_file() else 'no card.json'}")
-    try:
-        card = json.loads(card_file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ResidualError(f"{card_file} is not a JSON card ({exc})") from None
-    kind = card.get("kind") if isinstance(card, dict) else None
+    weights, card_file = folder / WEIGHTS, folder / "card.json"
+    if not weights.is_file() or not card_file.is_file():
+        legacy = " (its policy.pt is TorchScript, which the toolkit does not load: it can run code)" if (
+            folder / "policy.pt").is_file() and not weights.is_file() else ""
+        raise ResidualError(f"a residual is a folder with {WEIGHTS} and card.json; {folder} has "
+                            f"{'no ' + WEIGHTS if not weights.is_file() else 'no card.json'}{legacy}")
+    card = read_card(card_file, ResidualError)
+    kind = card.get("kind")
     if kind != CARD_KIND:
         raise ResidualError(f"{card_file} is not a residual's card (kind {kind!r}, need {CARD_KIND!r})")
     given = {k: card[k] for k in ("base", "target", "delta_v_max", "delta_f_max", "action_repeat",
@@ -366,24 +377,21 @@ def load_residual(path: str | Path) -> LoadedResidual:
     if "inputs" in card and [tuple(x) for x in card["inputs"]] != labels:
         raise ResidualError(f"{card_file} lists the inputs {[x[0] for x in card['inputs']]}, but its settings make "
                             f"{[n for n, _ in labels]}")
-    if (why := digest_mismatch(pt, card)) is not None:
-        raise ResidualError(why)
     torch.set_num_threads(1)
     try:
-        net = torch.jit.load(str(pt)).eval()
-    except Exception as exc:  # noqa: BLE001 (torch raises RuntimeError, ValueError, … for a bad file)
-        raise ResidualError(f"{pt} is not a TorchScript network ({type(exc).__name__})") from None
-    n_in = int(net.mean.shape[0]) if hasattr(net, "mean") else None
-    if n_in != len(labels):
-        raise ResidualError(f"{pt} takes {n_in} inputs, but the card's observation ({variant!r}"
+        net, arch = load_weights(folder, card, str(card_file))
+    except WeightsError as exc:
+        raise ResidualError(str(exc)) from None
+    if arch.inputs != len(labels):
+        raise ResidualError(f"{weights} takes {arch.inputs} inputs, but the card's observation ({variant!r}"
                             f"{', x̂' if config.include_estimate else ''}{', u_base' if config.include_base else ''}"
                             f"{f', a window of {config.history}' if config.history else ''}) has {len(labels)}")
-    with torch.no_grad():
-        out = net(torch.zeros(1, n_in))
     n_a = config.action_size
-    if tuple(out.shape) != (1, n_a) or not bool(torch.isfinite(out).all()):
-        raise ResidualError(f"{pt} maps one observation to {tuple(out.shape)} outputs, not {n_a} finite value(s) "
-                            f"(the {config.target} target's correction)")
+    if arch.output != "unit" or arch.outputs != n_a:
+        raise ResidualError(f"{card_file}: the architecture gives {arch.outputs} {arch.output!r} outputs, not {n_a} "
+                            f"in [−1, 1] (the {config.target} target's correction)")
+    if not bool((net.std > 0).all()):
+        raise ResidualError(f"{weights}: the input divisor std must be positive")
     return LoadedResidual(net, card, config, variant, labels)
 
 

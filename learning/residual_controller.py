@@ -67,7 +67,7 @@ def _checked(path: str, stamp: tuple) -> None:
 @dataclass(frozen=True)
 class ResidualSettings:
     path: str = ""
-    """Folder with the residual's ``policy.pt`` and ``card.json`` (``--controller residual:PATH``)."""
+    """Folder with the residual's ``policy.safetensors`` and ``card.json`` (``--controller residual:PATH``)."""
     any_estimator: bool = False
     """Run on an estimator other than the one the card was trained with (a robustness study); by default the
     harness refuses it (:meth:`ResidualController.check_estimator`)."""
@@ -76,10 +76,10 @@ class ResidualSettings:
         validate(self)
         if not self.path:
             raise ResidualError("the residual controller needs a trained correction: residual:PATH, a folder with "
-                                "policy.pt and card.json (grasp train residual writes one)")
+                                "policy.safetensors and card.json (grasp train residual writes one)")
         folder = Path(self.path)
         stamp = tuple((f.stat().st_mtime_ns, f.stat().st_size) if f.exists() else None
-                      for f in (folder / "policy.pt", folder / "card.json"))
+                      for f in (folder / "policy.safetensors", folder / "card.json"))
         _checked(self.path, stamp)  # once per file version: settings are built in every worker
 
 

@@ -1,4 +1,4 @@
-"""The C export of the policy: equal to TorchScript, standalone, listed in the card, refused when bad."""
+"""The C export of the policy: equal to its weights in torch, standalone, listed in the card, refused when bad."""
 
 import json
 import shutil
@@ -15,13 +15,13 @@ from grasp_twin.cli.main import app  # noqa: E402
 from grasp_twin.learning.cexport import (C_NAME, H_NAME, CExportError, actor_net, build_library,  # noqa: E402
                                          c_sources, check_c, check_c_bounded, check_observations,
                                          exact_and_bound, export_c)
-from grasp_twin.learning.policy import SHIPPED  # noqa: E402
+from grasp_twin.learning.policy import SHIPPED, load_policy  # noqa: E402
 from grasp_twin.model.history import input_labels  # noqa: E402
 
 runner = CliRunner()
 C_TYPICAL_V = 2e-3
 """Tolerance on |C − TorchScript| of a shipped ~70k-parameter policy [V] (reason at its use)."""
-POLICIES = sorted(p for p in SHIPPED.parent.glob("*") if (p / "policy.pt").is_file())
+POLICIES = sorted(p for p in SHIPPED.parent.glob("*") if (p / "policy.safetensors").is_file())
 
 
 def _refused(args, *needles):
@@ -54,7 +54,7 @@ def test_a_fresh_actor_exports_c_equal_to_torchscript_and_lists_it_in_the_card(t
     assert card["files"]["c_source"] == C_NAME and card["files"]["c_header"] == H_NAME
     assert (out / C_NAME).is_file() and (out / H_NAME).is_file()
     assert json.loads((out / "card.json").read_text())["files"] == card["files"]
-    net = torch.jit.load(str(out / "policy.pt"))
+    net = load_policy(out).net
     # 12·5+5 + 5·17+17 + 17·2+2 weights and biases
     assert actor_net(net).parameters == card["parameters"] == 203
     c = build_library((out / C_NAME).read_text(), (out / H_NAME).read_text())  # the written files, not a copy
@@ -68,15 +68,15 @@ def test_the_rounding_bound_holds_both_runtimes_and_refuses_a_wrong_weight(tiny)
     TorchScript each lie within it of the float64 policy; one weight off by 1e-4 relative
     (an error no rounding makes) lies outside it."""
     out, _, obs = tiny
-    net = torch.jit.load(str(out / "policy.pt"))
+    net = load_policy(out).net
     x = np.concatenate([obs, check_observations(actor_net(net), 4096, seed=7)])
     exact, bound = exact_and_bound(actor_net(net), x)
     with torch.no_grad():  # torch in float64 on the same float32 weights: the exact policy
         want = net.double()(torch.from_numpy(x.astype(np.float64))).numpy()
-    net = torch.jit.load(str(out / "policy.pt"))
+    net = load_policy(out).net
     assert np.abs(exact - want).max() < 1e-12 and (bound > 0).all()
     check = check_c_bounded(build_library((out / C_NAME).read_text(), (out / H_NAME).read_text()), net, x)
-    assert check["c_err_over_bound"] <= 1.0 and check["torchscript_err_over_bound"] <= 1.0
+    assert check["c_err_over_bound"] <= 1.0 and check["torch_err_over_bound"] <= 1.0
     bad = actor_net(net)
     w = bad.layers[0].weight.copy()
     w[0, 1] *= 1 + 1e-4
@@ -103,7 +103,7 @@ int main(void) {{
     subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror", f"-I{out}",
                     str(tmp_path / "main.c"), str(out / C_NAME), "-o", str(exe), "-lm"], check=True)
     got = np.loadtxt(subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.splitlines())
-    want = torch.jit.load(str(out / "policy.pt"))(torch.from_numpy(x)).detach().numpy()
+    want = load_policy(out).net(torch.from_numpy(x)).detach().numpy()
     assert np.abs(got - want).max() < 1e-5
 
 
@@ -117,7 +117,7 @@ def test_each_shipped_policy_exports_to_c_equal_to_torchscript(folder, tmp_path)
     shutil.copytree(folder, pol)
     new = export_c(pol)
     assert new["files"]["c_source"] == C_NAME and new["files"]["c_header"] == H_NAME
-    net = torch.jit.load(str(pol / "policy.pt"))
+    net = load_policy(pol).net
     labels = input_labels(card.get("observation", "full"), card.get("history", 0))  # a window's entries, if any
     src, hdr = c_sources(actor_net(net), labels, card.get("stage", ""))
     assert (pol / C_NAME).read_text() == src and (pol / H_NAME).read_text() == hdr
@@ -134,8 +134,6 @@ def test_each_shipped_policy_exports_to_c_equal_to_torchscript(folder, tmp_path)
 
 
 def test_bench_policy_json_has_every_runtime_and_the_mlps_size():
-    if not (SHIPPED / "policy.pt").exists():
-        pytest.skip("no shipped policy in this checkout")
     res = runner.invoke(app, ["bench", "policy", "--policy", str(SHIPPED), "--calls", "100", "--json"])
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
@@ -145,15 +143,13 @@ def test_bench_policy_json_has_every_runtime_and_the_mlps_size():
     assert out["baseline"] == "torchscript"
     # (256, 256) on 12 inputs and 2 outputs: 2·(12·256 + 256·256 + 256·2) = 138240 FLOP, the issue's "~140 kFLOP"
     assert out["parameters"] == 69634 and out["flops"]["linear"] == 138240
-    # the shipped folder carries no C (generated on demand): the bench generates it from policy.pt
-    assert out["c_check"]["source"] == "generated from policy.pt" and out["c_check"]["max_diff_V"] < 1e-4
+    # the shipped folder carries no C (generated on demand): the bench generates it from the weights
+    assert out["c_check"]["source"] == "generated from the weights" and out["c_check"]["max_diff_V"] < 1e-4
 
 
 def test_bad_policy_files_are_refused_with_their_path(tmp_path):
-    if not (SHIPPED / "policy.pt").exists():
-        pytest.skip("no shipped policy in this checkout")
-    _refused(["export-c", "--policy", str(tmp_path / "nowhere")], "--policy", f"no TorchScript policy at {tmp_path}")
-    _refused(["bench", "policy", "--policy", str(tmp_path / "nowhere")], "--policy", "no TorchScript policy")
+    _refused(["export-c", "--policy", str(tmp_path / "nowhere")], "--policy", f"no policy at {tmp_path}")
+    _refused(["bench", "policy", "--policy", str(tmp_path / "nowhere")], "--policy", "no policy at")
     pol = tmp_path / "p"
     shutil.copytree(SHIPPED, pol)
     export_c(pol)  # the card now lists the C export, which the bench then compiles and checks
@@ -165,16 +161,19 @@ def test_bad_policy_files_are_refused_with_their_path(tmp_path):
                 good + '\n__attribute__((constructor)) static void pwn(void) { }\n'):
         (pol / C_NAME).write_text(bad)
         _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"],
-                 f"{C_NAME} in {pol} is not the C that policy.pt generates", "refused before compiling")
+                 f"{C_NAME} in {pol} is not the C that its weights generate", "refused before compiling")
     (pol / C_NAME).write_text(good)
     (pol / C_NAME).unlink()
     _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"], "the card lists the C export",
              f"no {pol / C_NAME}")
-    (pol / "policy.pt").write_bytes(b"\x00garbage")
-    _refused(["export-c", "--policy", str(pol)], f"{pol / 'policy.pt'} is not the file its card describes")
+    weights = pol / "policy.safetensors"
+    weights.write_bytes(b"\x00garbage")
+    _refused(["export-c", "--policy", str(pol)], f"{weights} is not the file", "refused before reading it")
     card = json.loads((pol / "card.json").read_text())
+    (pol / "card.json").write_text(json.dumps(card | {"digests": {"policy.safetensors": card["digests"]["policy.pt"]}}))
+    _refused(["export-c", "--policy", str(pol)], f"{weights} is not the file")
     (pol / "card.json").write_text(json.dumps({k: v for k, v in card.items() if k != "digests"}))
-    _refused(["export-c", "--policy", str(pol)], f"{pol / 'policy.pt'} is not a TorchScript policy")
+    _refused(["export-c", "--policy", str(pol)], "records no SHA-256 of policy.safetensors")
 
 
 def test_a_layer_the_generator_does_not_know_is_refused_by_name():
@@ -204,7 +203,7 @@ def test_a_damaged_cached_library_is_rebuilt_not_loaded(tiny, tmp_path, monkeypa
     # holds the key, so only loading it can tell (written before this process maps the path)
     lib.write_bytes(b"not a library " + key.encode())
     c = build_library(*texts)
-    net = torch.jit.load(str(out / "policy.pt"))
+    net = load_policy(out).net
     assert c.path == lib and check_c(c, net, obs) < 1e-5 and lib.read_bytes().startswith(b"\x7fELF")
 
 
@@ -226,4 +225,4 @@ def test_an_edited_cached_library_with_its_manifest_is_rebuilt_before_ctypes_map
     with pytest.warns(RuntimeWarning, match="is not the file its build wrote"):
         c = build_library(*texts)
     assert c.path == lib and len(lib.read_bytes()) > len(data) // 2 and verified(lib, key)  # built anew
-    assert check_c(c, torch.jit.load(str(out / "policy.pt")), obs) < 1e-5
+    assert check_c(c, load_policy(out).net, obs) < 1e-5

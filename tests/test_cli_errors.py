@@ -69,7 +69,7 @@ CASES = [
     (SIM + ["--controller", "pid", "--set", "damping"], "expected NAME=VALUE, got 'damping'"),
     (SIM + ["--controller", "hold", "--set", "horizon=3"], "hold has no settings"),
     (SIM + ["--controller", "lqg"], "unknown controller 'lqg'"),
-    (EVAL + ["--controller", "policy:/nonexistent/policy"], "no TorchScript policy at /nonexistent/policy"),
+    (EVAL + ["--controller", "policy:/nonexistent/policy"], "no policy at /nonexistent/policy"),
     (EVAL + ["--ray", ""], "--ray: give 'local' or a cluster address"),
     # an address where nothing listens: ray.init retried for minutes
     (EVAL[:-2] + ["--ray", "127.0.0.1:1"], "--ray: nothing answers at 127.0.0.1:1 within 5 s"),

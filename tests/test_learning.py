@@ -70,7 +70,9 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
     (iql_dir / "run.json").write_text(json.dumps(record))
     import torch
 
-    assert sum(p.numel() for p in torch.jit.load(str(pol / "policy.pt")).parameters()) == card["parameters"]
+    from grasp_twin.learning.policy import load_policy
+
+    assert sum(p.numel() for p in load_policy(pol).net.parameters()) == card["parameters"]
     # the paper's policy: ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
     assert card["parameters"] == 12 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 == 69634
     assert card["fp32_bytes"] == 4 * 69634
@@ -82,9 +84,11 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
 
     obs = np.concatenate([e["observations"] for e in load_episodes_of("grasp/t-v0")[0]])
     want = load_run(td3_dir).algo.predict(obs)
-    got_ts = torch.jit.load(str(pol / "policy.pt"))(torch.from_numpy(obs)).detach().numpy()
+    with torch.no_grad():
+        got_w = load_policy(pol).net(torch.from_numpy(obs)).numpy()  # what the toolkit loads
+    got_ts = torch.jit.load(str(pol / "policy.pt"))(torch.from_numpy(obs)).detach().numpy()  # the exports
     got_onnx = ort.InferenceSession(str(pol / "policy.onnx")).run(None, {"observation": obs})[0]
-    assert np.abs(got_ts - want).max() < 1e-5 and np.abs(got_onnx - want).max() < 1e-4
+    assert max(np.abs(got_w - want).max(), np.abs(got_ts - want).max()) < 1e-5 and np.abs(got_onnx - want).max() < 1e-4
     assert card["evaluation"]["table"]["references"] == 1 and card["stage"] == "td3"
     # the card says what the weights are (the kept step) and takes its observation from the data's env
     assert card["best"]["step"] == res["best"]["step"] and card["best"]["selection_return"] == res["best"]["mean_return"]
@@ -164,21 +168,24 @@ def test_interrupted_training_ends_equal_to_an_uninterrupted_run(tmp_path):
 def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
     from grasp_twin.learning.policy import SHIPPED
 
-    if not (SHIPPED / "policy.pt").exists():
-        pytest.skip("no shipped policy in this checkout")
     import torch
 
+    from grasp_twin.learning.policy import load_policy
+
     card = json.loads((SHIPPED / "card.json").read_text())
-    net = torch.jit.load(str(SHIPPED / "policy.pt"))
+    net = load_policy(SHIPPED).net
     counted = sum(p.numel() for p in net.parameters())  # on the network, not the card's own claim
     # the paper's policy has ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
     assert counted == card["parameters"] == 12 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 <= 71_000
     import onnxruntime as ort
 
     obs = np.random.default_rng(0).normal(net.mean.numpy(), net.std.numpy(), (256, 12)).astype(np.float32)
-    got_ts = net(torch.from_numpy(obs)).detach().numpy()
+    with torch.no_grad():
+        got_w = net(torch.from_numpy(obs)).numpy()
+    got_ts = torch.jit.load(str(SHIPPED / "policy.pt"))(torch.from_numpy(obs)).detach().numpy()  # our own export
     got_onnx = ort.InferenceSession(str(SHIPPED / "policy.onnx")).run(None, {"observation": obs})[0]
-    assert np.abs(got_onnx - got_ts).max() < 1e-4 and np.abs(got_ts).max() <= 24.0  # the two formats agree
+    # the weights and both export formats agree
+    assert max(np.abs(got_onnx - got_w).max(), np.abs(got_ts - got_w).max()) < 1e-4 and np.abs(got_w).max() <= 24.0
     steps = card["evaluation"]["steps"]
     ev = json.loads(_ok(["evaluate", "--controller", "policy", "--seeds", "1000:1001", "--steps", str(steps),
                          "--workers", "1", "--out", str(tmp_path), "--json"]))

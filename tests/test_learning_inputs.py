@@ -91,13 +91,11 @@ def test_export_refuses_a_run_that_is_not_there(tmp_path):
 
 
 def test_bench_policy_refuses_a_path_that_is_not_there(tmp_path):
-    _one_line(_refused(["bench", "policy", "--path", str(tmp_path / "nowhere")], "--policy", "no TorchScript policy"))
+    _one_line(_refused(["bench", "policy", "--path", str(tmp_path / "nowhere")], "--policy", "no policy at"))
 
 
 @pytest.fixture
 def policy_copy(tmp_path):
-    if not (SHIPPED / "policy.pt").exists():
-        pytest.skip("no shipped policy in this checkout")
     folder = tmp_path / "pol"
     shutil.copytree(SHIPPED, folder)
     return folder
@@ -125,7 +123,7 @@ def test_a_network_swapped_into_a_policy_folder_is_refused_before_it_is_loaded(t
 
     assert json.loads((policy_copy / "card.json").read_text())["digests"] == digests(policy_copy)
     load_policy(policy_copy)  # the shipped pair as it is
-    shutil.copyfile(SHIPPED.parent / "grasp-iql" / "policy.pt", policy_copy / "policy.pt")
+    shutil.copyfile(SHIPPED.parent / "grasp-iql" / "policy.safetensors", policy_copy / "policy.safetensors")
     with pytest.raises(PolicyError, match="is not the file its card describes"):
         load_policy(policy_copy)
     ev = ["evaluate", "--seeds", "1000", "--steps", "5", "--workers", "1", "--out", str(tmp_path / "ev")]
@@ -134,7 +132,7 @@ def test_a_network_swapped_into_a_policy_folder_is_refused_before_it_is_loaded(t
 
 def test_policy_controller_refuses_missing_corrupt_and_mismatched_policies(tmp_path, policy_copy):
     ev = ["evaluate", "--seeds", "1000", "--steps", "5", "--workers", "1", "--out", str(tmp_path / "ev")]
-    _refused([*ev, "--controller", f"policy:{tmp_path / 'nowhere'}"], "no TorchScript policy")
+    _refused([*ev, "--controller", f"policy:{tmp_path / 'nowhere'}"], "no policy at")
     _card(policy_copy, parameters=123)  # a card that claims another network than the file holds
     _refused([*ev, "--controller", f"policy:{policy_copy}"], "gives 123 parameters", "has 69634")
     _card(policy_copy, parameters=69634, observation="proximal")
@@ -142,8 +140,9 @@ def test_policy_controller_refuses_missing_corrupt_and_mismatched_policies(tmp_p
     (policy_copy / "card.json").write_text("{not json")
     _refused([*ev, "--controller", f"policy:{policy_copy}"], "is not a JSON card")
     (policy_copy / "card.json").unlink()
-    (policy_copy / "policy.pt").write_bytes(b"\x00garbage")
-    _refused([*ev, "--controller", f"policy:{policy_copy}"], "is not a TorchScript policy")
+    _refused([*ev, "--controller", f"policy:{policy_copy}"], "no card at")
+    (policy_copy / "policy.safetensors").unlink()
+    _refused([*ev, "--controller", f"policy:{policy_copy}"], "no policy.safetensors in", "TorchScript, a program")
     assert not (tmp_path / "ev").exists()  # refused before the evaluation ran
 
 
@@ -249,8 +248,6 @@ def test_two_collections_started_together_end_with_one_intact_dataset(tmp_path):
 
 
 def test_the_bench_policy_table_names_its_units():
-    if not (SHIPPED / "policy.pt").exists():
-        pytest.skip("no shipped policy in this checkout")
     res = runner.invoke(app, ["bench", "policy", "--calls", "100"])
     assert res.exit_code == 0, res.output
     flat = " ".join(res.stdout.split())

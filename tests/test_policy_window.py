@@ -72,7 +72,7 @@ def test_the_card_names_the_window_and_the_loader_holds_the_network_to_it(window
     # the same network under a card with another window is refused, naming both sizes
     bad = windowed / "bad"
     bad.mkdir()
-    (bad / "policy.pt").write_bytes((windowed / "pol" / "policy.pt").read_bytes())
+    (bad / "policy.safetensors").write_bytes((windowed / "pol" / "policy.safetensors").read_bytes())
     (bad / "card.json").write_text(json.dumps(card | {"history": K + 1}))
     with pytest.raises(PolicyError, match=f"takes {K * 10} observations.*window of {K + 1}.*{(K + 1) * 10}"):
         load_policy(bad)

@@ -174,7 +174,7 @@ def test_wrong_input_size_and_bad_files_are_refused_naming_the_sizes(tmp_path):
         ControllerSpec("residual", {"path": str(bad)})  # refused when the spec is built, before any episode
     with pytest.raises(ResidualError, match="needs a trained correction"):
         ControllerSpec("residual")
-    with pytest.raises(ResidualError, match="no policy.pt"):
+    with pytest.raises(ResidualError, match="no policy.safetensors"):
         load_residual(tmp_path / "missing")
     good = _save(tmp_path / "good")
     card = json.loads((good / "card.json").read_text())
@@ -188,11 +188,11 @@ def test_wrong_input_size_and_bad_files_are_refused_naming_the_sizes(tmp_path):
     with pytest.raises(ResidualError, match="lists the inputs"):
         load_residual(good)
     (good / "card.json").write_text(json.dumps(card))
-    (good / "policy.pt").write_bytes(b"not torchscript")
+    (good / "policy.safetensors").write_bytes(b"not weights")
     with pytest.raises(ResidualError, match="is not the file its card describes"):  # its digest, first
         load_residual(good)
     (good / "card.json").write_text(json.dumps({k: v for k, v in card.items() if k != "digests"}))
-    with pytest.raises(ResidualError, match="not a TorchScript network"):
+    with pytest.raises(ResidualError, match="records no SHA-256 of policy.safetensors"):
         load_residual(good)
 
 

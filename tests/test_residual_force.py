@@ -154,7 +154,7 @@ def test_cards_voltage_unchanged_and_old_cards_load_as_voltage(tmp_path):
     assert load_residual(tmp_path / "f").config == FORCE
     bad = save_residual(tmp_path / "b", residual_network(np.zeros(N_IN), np.ones(N_IN), hidden=(8,)), FORCE,
                         "proximal")  # two outputs for a one-entry correction
-    with pytest.raises(ResidualError, match=r"\(1, 2\) outputs, not 1 finite value"):
+    with pytest.raises(ResidualError, match=r"the architecture gives 2 .unit. outputs, not 1 in \[−1, 1\]"):
         load_residual(bad)
 
 

@@ -90,7 +90,7 @@ def test_train_residual_refuses_bad_input(tmp_path, monkeypatch, args, message):
 @pytest.mark.parametrize("controller, message", [
     ("residual", "residual needs a trained correction"),
     ("residual:", "residual:PATH needs a path"),
-    ("residual:/no/such/folder", "has no policy.pt"),
+    ("residual:/no/such/folder", "has no policy.safetensors"),
 ])
 def test_evaluate_refuses_a_residual_without_a_valid_folder(controller, message):
     out = CliRunner().invoke(app, ["evaluate", "--controller", controller, "--seeds", "0", "--steps", "5"])
