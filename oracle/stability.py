@@ -206,35 +206,42 @@ def _pid_law(pid: DecoupledPID, theta: float, n: int) -> Linear:
 
 
 # --- the loop -----------------------------------------------------------------------------
+def _system(law: Linear, inputs: list[str], outputs: list[str], name: str, extra: list[str] | None = None
+            ) -> control.StateSpace:
+    """One part of the loop as a named discrete system; ``extra`` names the measurement inputs of a
+    controller that reads it besides its estimate (``Linear.By``, ``Linear.Dy``)."""
+    B, D = law.B, law.D
+    if extra:
+        n_y = len(extra)
+        B = np.hstack([B, law.By if law.By is not None else np.zeros((law.A.shape[0], n_y))])
+        D = np.hstack([D, law.Dy if law.Dy is not None else np.zeros((law.C.shape[0], n_y))])
+        inputs = inputs + extra
+    return control.ss(law.A, B, law.C, D, T_CONTROL, inputs=inputs, outputs=outputs,
+                      states=[f"{name}.{i}" for i in range(law.A.shape[0])], name=name)
+
+
 def _assemble(Phi: np.ndarray, Gam: np.ndarray, sens: Linear, est: Linear, ctl: Linear
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(A, B, C) of the loop broken at the plant input: input the plant's voltages w [V],
-    output the controller's voltages r [V]; state [plant, sensors, estimator, controller]."""
-    nx, ns, ne, nz = Phi.shape[0], sens.A.shape[0], est.A.shape[0], ctl.A.shape[0]
-    ny = sens.C.shape[0]
+    output the controller's voltages r [V]; state [plant, sensors, estimator, controller].
+    The parts are joined by their signal names with ``control.interconnect``: the plant's state
+    x into the sensors, their measurement y into the estimator (and into a controller that reads
+    it), the estimate x̂ into the controller, and its voltages r back into the estimator."""
+    nx, ny, nu = Phi.shape[0], sens.C.shape[0], Gam.shape[1]
     if np.any(est.D[:, ny:]):
         raise ValueError("an estimator whose estimate feeds the commanded voltage straight through has an "
                          "algebraic loop")
-    N = nx + ns + ne + nz
-    sx, ss_, se, sz = slice(0, nx), slice(nx, nx + ns), slice(nx + ns, nx + ns + ne), slice(nx + ns + ne, N)
-    Y = np.zeros((ny, N))
-    Y[:, sx], Y[:, ss_] = sens.D, sens.C
-    Xh = est.D[:, :ny] @ Y
-    Xh[:, se] += est.C
-    R = ctl.D @ Xh
-    if ctl.Dy is not None:  # a controller reading the measurement as well as the estimate
-        R += ctl.Dy @ Y
-    R[:, sz] += ctl.C
-    A, B = np.zeros((N, N)), np.zeros((N, Gam.shape[1]))
-    A[sx, sx], B[sx] = Phi, Gam
-    A[ss_, sx], A[ss_, ss_] = sens.B, sens.A
-    A[se] = est.B[:, :ny] @ Y + est.B[:, ny:] @ R
-    A[se, se] += est.A
-    A[sz] = ctl.B @ Xh
-    if ctl.By is not None:
-        A[sz] += ctl.By @ Y
-    A[sz, sz] += ctl.A
-    return A, B, R
+    x, y = [f"x[{i}]" for i in range(nx)], [f"y[{i}]" for i in range(ny)]
+    xh, w, r = [f"xh[{i}]" for i in range(est.C.shape[0])], [f"w[{i}]" for i in range(nu)], [
+        f"r[{i}]" for i in range(nu)]
+    reads_y = ctl.Dy is not None or ctl.By is not None
+    parts = [_system(Linear(Phi, Gam, np.eye(nx), np.zeros((nx, nu))), w, x, "plant"),
+             _system(sens, x, y, "sensors"), _system(est, y + r, xh, "estimator"),
+             _system(ctl, xh, r, "controller", y if reads_y else None)]
+    loop = control.interconnect(parts, inplist=w, outlist=r, inputs=w, outputs=r, check_unused=False)
+    if np.any(loop.D):
+        raise ValueError("the loop broken at the plant input has a feedthrough: an algebraic loop")
+    return np.asarray(loop.A), np.asarray(loop.B), np.asarray(loop.C)
 
 
 @dataclass(frozen=True)

@@ -211,7 +211,9 @@ def test_proximal_ekf_loop_separates_into_the_lqr_and_the_filter_poles(lqr, lqr_
     for w in want:  # each expected pole is there (a double one may split by ~√rounding)
         assert np.min(np.abs(got - w)) < 1e-6, w
     rest = sorted(np.abs(got))[:len(got) - len(want)]
-    assert np.max(rest) < 1e-6
+    # zeros of a delay line: a defective block, which rounding moves by ~(rounding·‖A‖)^(1/k); the
+    # interconnected loop rounds otherwise than a hand assembly and puts them ~1.4·10⁻⁶ from 0
+    assert np.max(rest) < 1e-5
     assert res.spectral_radius == pytest.approx(lqr_point.spectral_radius, abs=1e-9)
 
 

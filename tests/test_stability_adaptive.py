@@ -153,9 +153,12 @@ def test_lqr_through_the_adaptive_filter_separates_and_is_stable():
     filt = adapt.law.A[:9, :9]  # the law's prior block: Φ_m·(I − K·H) on [x; λ]
     want = np.concatenate([[p.z for p in full.poles], np.linalg.eigvals(filt)])
     got = np.array([p.z for p in res.poles])
-    for w in want:  # each expected pole is there (the cluster near 0 splits by ~√rounding)
-        assert np.min(np.abs(got - w)) < 1e-5, w
-    assert np.max(sorted(np.abs(got))[:len(got) - len(want)]) < 3e-5
+    # each expected pole is there. The cluster near 0 (delay line, pending voltages) is defective: a
+    # Jordan block of size k moves by ~(rounding·‖A‖)^(1/k), so two correct assemblies that round
+    # differently (by hand, or control.interconnect) place it up to ~10⁻⁵ apart; 10⁻⁴ there, 10⁻⁵ elsewhere
+    for w in want:
+        assert np.min(np.abs(got - w)) < (1e-4 if abs(w) < 1e-3 else 1e-5), w
+    assert np.max(sorted(np.abs(got))[:len(got) - len(want)]) < 1e-4
     assert np.max(np.abs(np.linalg.eigvals(filt))) < 1
     for m in res.margins.values():
         assert np.isfinite(m.gain_db) and np.isfinite(m.phase_deg) and m.stability_margin > 0
