@@ -1,6 +1,6 @@
 """Episodes as files and figures: trajectory CSVs, metrics files, plots, benchmarks."""
 
-from .files import read_voltages_csv, write_episode
+from .files import read_voltages_csv, write_episode, write_metrics
 from .plots import plot_episode, plot_evaluation, plot_friction_sweep, plot_front
 
-__all__ = ["read_voltages_csv", "write_episode", "plot_episode", "plot_evaluation", "plot_front", "plot_friction_sweep"]
+__all__ = ["read_voltages_csv", "write_episode", "write_metrics", "plot_episode", "plot_evaluation", "plot_front", "plot_friction_sweep"]

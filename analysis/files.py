@@ -4,7 +4,8 @@
 plant states (``TRAJECTORY_COLUMNS`` for the paper's eight) and one row per control
 instant t_k, k = 0 … N: the state, F_g and θ_ref at t_k and the voltages applied from t_k
 to t_k + 1 ms. The last row (k = N) has no voltages after it: its V_1 and V_2
-cells are empty.
+cells are empty. ``grasp simulate`` writes the same rows as the episode runs
+(:mod:`model.trajectory`, one formatter for both).
 """
 
 from __future__ import annotations
@@ -12,24 +13,23 @@ from __future__ import annotations
 import csv
 import io
 import json
+from array import array
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.names import INPUT_NAMES, OPTION_STATES, STATES, trajectory_columns
-
 from grasp_twin.model.atomic import write_text_atomic
 from grasp_twin.model.episode import Episode
+from grasp_twin.model.metrics import EpisodeMetrics
+from grasp_twin.model.names import INPUT_NAMES
+from grasp_twin.model.trajectory import format_rows, trajectory_header
 
 
 def trajectory_rows(ep: Episode) -> list[list[str]]:
-    rows = []
-    for k in range(ep.steps + 1):
-        u = [repr(float(v)) for v in ep.U[k]] if k < ep.steps else ["", ""]
-        rows.append([repr(float(ep.t[k]))] + [repr(float(v)) for v in ep.X[k]] + u
-                    + [repr(float(ep.F_g[k])), repr(float(ep.theta_ref[k]))])
-    return rows
+    n = ep.steps
+    return (format_rows(ep.t[:n], ep.X[:n], ep.U, ep.F_g[:n], ep.theta_ref[:n])
+            + format_rows(ep.t[n:n + 1], ep.X[n:n + 1], None, ep.F_g[n:n + 1], ep.theta_ref[n:n + 1]))
 
 
 def write_episode(ep: Episode, out: str | Path, extra: dict[str, Any] | None = None) -> dict[str, Path]:
@@ -38,17 +38,19 @@ def write_episode(ep: Episode, out: str | Path, extra: dict[str, Any] | None = N
     out.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow([name for name, _ in trajectory_columns(_signals(ep.state_names))])
+    w.writerow(trajectory_header(ep.state_names))
     w.writerows(trajectory_rows(ep))
     write_text_atomic(out / "trajectory.csv", buf.getvalue())
-    metrics = ep.metrics().to_dict() | (extra or {}) | ({"setup": ep.setup} if ep.setup else {})
-    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
-    return {"trajectory": out / "trajectory.csv", "metrics": out / "metrics.json"}
+    return {"trajectory": out / "trajectory.csv", "metrics": write_metrics(out, ep.metrics(), extra, ep.setup)}
 
 
-def _signals(names: tuple[str, ...]):
-    known = {s.name: s for s in STATES + OPTION_STATES}
-    return tuple(known[n] for n in names)
+def write_metrics(out: str | Path, metrics: EpisodeMetrics, extra: dict[str, Any] | None = None,
+                  setup: dict | None = None) -> Path:
+    """Write ``metrics.json`` into ``out``: the episode's metrics, then ``extra``, then ``setup``."""
+    path = Path(out) / "metrics.json"
+    record = metrics.to_dict() | (extra or {}) | ({"setup": setup} if setup else {})
+    write_text_atomic(path, json.dumps(record, indent=2) + "\n")
+    return path
 
 
 def read_voltages_csv(path: str | Path) -> np.ndarray:
@@ -63,7 +65,7 @@ def read_voltages_csv(path: str | Path) -> np.ndarray:
         header = next(reader, None)
         if header is None or [h.strip() for h in header] != list(INPUT_NAMES):
             raise ValueError(f"{path}: header must be {','.join(INPUT_NAMES)}, got {header!r}")
-        rows = []
+        rows = array("d")  # 16 bytes a row, not a list of lists: a long replay's file is read whole
         for lineno, row in enumerate(reader, start=2):
             if not row:
                 continue
@@ -78,7 +80,7 @@ def read_voltages_csv(path: str | Path) -> np.ndarray:
                 if not np.isfinite(v):
                     raise ValueError(f"{path}, line {lineno}: {name} = {cell!r} is not finite [V]")
                 vals.append(v)
-            rows.append(vals)
+            rows.extend(vals)
     if not rows:
         raise ValueError(f"{path}: no voltage rows after the header")
-    return np.array(rows)
+    return np.frombuffer(rows, dtype=float).reshape(-1, 2).copy()

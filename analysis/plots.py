@@ -12,11 +12,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from grasp_twin.model.atomic import atomic_path  # noqa: E402
 from grasp_twin.model.episode import Episode  # noqa: E402
+from grasp_twin.model.trajectory import PlotTrace  # noqa: E402
 
 
-def plot_episode(episodes: Episode | Mapping[str, Episode], path: str | Path, title: str = "") -> Path:
-    """Two panels, θ_g vs θ_ref [rad] and F_g vs F_ref [N], for one or several labelled episodes."""
-    eps = {"": episodes} if isinstance(episodes, Episode) else dict(episodes)
+def plot_episode(episodes: Episode | PlotTrace | Mapping[str, Episode | PlotTrace], path: str | Path,
+                 title: str = "") -> Path:
+    """Two panels, θ_g vs θ_ref [rad] and F_g vs F_ref [N], for one or several labelled episodes
+    (or their :class:`model.trajectory.PlotTrace`: a streamed episode's, every stride-th step)."""
+    eps = {"": episodes} if isinstance(episodes, (Episode, PlotTrace)) else dict(episodes)
     fig, (ax_a, ax_f) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     first = next(iter(eps.values()))
     ax_a.plot(first.t, first.theta_ref, "k--", lw=1.2, label="θ_ref")

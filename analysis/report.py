@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from grasp_twin.model.atomic import atomic_path, write_text_atomic
+from grasp_twin.model.atomic import atomic_path
 
 PROVENANCE = "provenance.json"
 """Per run folder: ``{file name: {"command", "commit", "written_utc"}}``, kept by ``grasp``'s JSON writer
@@ -285,6 +285,8 @@ def build_report(runs: str | Path, out: str | Path, policies: str | Path | None 
             i += 1
             name = f"{stem}-{i}.png"
         names[f.path] = name
+    # both pages rendered before anything is written: a failure in either replaces nothing
+    markdown, page = render_markdown(title, meta, sections, names), render_html(title, meta, sections)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     for src, name in names.items():
         with atomic_path(out / "figures" / name, suffix=".png") as tmp:
@@ -292,9 +294,11 @@ def build_report(runs: str | Path, out: str | Path, policies: str | Path | None 
     for old in (out / "figures").glob("*.png"):  # figures of runs no longer there are not left behind
         if old.name not in names.values():
             old.unlink()
-    # the Markdown twin first: the page, which readers open, is replaced last
-    write_text_atomic(out / "index.md", render_markdown(title, meta, sections, names))
-    write_text_atomic(out / "index.html", render_html(title, meta, sections))
+    # both written to temporaries, then renamed: the Markdown twin first, the page readers open last;
+    # a failed write removes both temporaries and replaces neither file (the pair stays a pair)
+    with atomic_path(out / "index.html") as html_tmp, atomic_path(out / "index.md") as md_tmp:
+        md_tmp.write_text(markdown, newline="")
+        html_tmp.write_text(page, newline="")
     return {"html": out / "index.html", "markdown": out / "index.md", "figures": len(figs), "commit": commit,
             "sections": {s.key: {"title": s.title, "tables": sum(isinstance(b, Table) for b in s.blocks),
                                  "figures": sum(isinstance(b, Figure) for b in s.blocks), "missing": s.missing}

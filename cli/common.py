@@ -56,7 +56,8 @@ def at_most(maximum: int, unit: str, why: str = "") -> Callable[[click.Context, 
 
 MAX_STEPS = 1_000_000
 """Longest episode a command runs [control steps]: 1000 s, whose trajectory (held in memory
-until it is written) is about 100 MB."""
+until it is written) is about 100 MB. ``simulate`` streams its trajectory to disk and has a
+bound of its own (``cli.main.SIMULATE_MAX_STEPS``)."""
 MAX_STEPS_WHY = " (1000 s; an episode's trajectory is held in memory until it is written)"
 
 

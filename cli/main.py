@@ -140,17 +140,21 @@ def controller_spec(controller: str, pairs: list[str] | None, friction: str = "s
 
 def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: str,
               settings: list[str] | None = None, plant=None, sensors=None, estimator=None,
-              plant_info: dict[str, Any] | None = None) -> dict[str, Any]:
+              plant_info: dict[str, Any] | None = None, progress=None) -> dict[str, Any]:
     """``p``: the parameters the controller is designed on; ``plant``: the true plant (default: p);
-    ``sensors``/``estimator``: ``SensorSpec``/``EstimatorSpec`` (default: ideal, the measured state)."""
-    from grasp_twin.analysis import plot_episode, read_voltages_csv, write_episode
+    ``sensors``/``estimator``: ``SensorSpec``/``EstimatorSpec`` (default: ideal, the measured state).
+    The trajectory is written as the episode runs (:mod:`model.trajectory`); ``progress(n)`` is
+    told of every n steps done."""
+    from grasp_twin.analysis import plot_episode, read_voltages_csv, write_metrics
     from grasp_twin.model.dynamics import ModelOptions
-    from grasp_twin.model.episode import run_open_loop
+    from grasp_twin.model.episode import stream_open_loop
     from grasp_twin.model.equilibrium import equilibrium
     from grasp_twin.model.plant import Plant
     from grasp_twin.model.reference import reference_from_seed
+    from grasp_twin.model.sensors import SensorSpec
     from grasp_twin.model.simulate import make_simulator
-    from grasp_twin.oracle.harness import run_closed_loop
+    from grasp_twin.model.trajectory import stream_trajectory
+    from grasp_twin.oracle.harness import stream_closed_loop
     from grasp_twin.oracle.registry import make_controller
 
     ref = reference_from_seed(seed)
@@ -171,40 +175,53 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
     if plant is None:
         plant = Plant(p, ModelOptions(friction=friction))  # type: ignore[arg-type]
     if spec is not None:
-        from grasp_twin.model.sensors import SensorSpec
-
         check_trained_estimator(spec, p, plant, sensors or SensorSpec(), estimator)
     check_plant(p, [float(ref(0.0))])
     if plant.params != p:
         check_plant(plant.params, [float(ref(0.0))], "--plant-params")
     check_out_dir(out)
-    with plant_errors():
+    files = {"trajectory": out / "trajectory.csv"}
+    # the rows go to a temporary beside trajectory.csv as they come, renamed onto it once the episode has ended
+    with plant_errors(), stream_trajectory(files["trajectory"], plant.model().state_names,
+                                           plant.params.F_ref) as trajectory:
         if spec is None:
             sim = make_simulator("c", model=plant.model())
             x0 = equilibrium(plant.params, theta_g=float(ref(0.0)), options=plant.options).x
-            ep = run_open_loop(sim, ref, x0, U[:steps])
+            survived, _, setup = stream_open_loop(sim, ref, x0, U[:steps], trajectory, progress=progress)
         else:
             est = None
             if estimator is not None:  # of the controller's model, from the channels the sensors measure
                 model = Plant(p, ModelOptions(friction=friction)).model()  # type: ignore[arg-type]
                 est = estimator.build(model, (sensors or SensorSpec()).build(plant.model()))
-            res = run_closed_loop(make_controller(spec, p, friction), ref, steps, plant=plant, sensors=sensors,
-                                  estimator=est)
-            ep = res.episode
-            extra |= res.compute_stats() | {"settings": spec.settings}
-    files = write_episode(ep, out, extra)
-    files["plot"] = plot_episode(ep, out / "episode.png", title=f"{controller}, seed {seed}")
-    return {"metrics": ep.metrics().to_dict() | {k: v for k, v in extra.items() if k.startswith("compute")},
+            run = stream_closed_loop(make_controller(spec, p, friction), ref, steps, trajectory, plant=plant,
+                                     sensors=sensors, estimator=est, progress=progress)
+            survived, setup = run.survived, run.setup
+            extra |= trajectory.compute_stats() | {"settings": spec.settings}
+    metrics = trajectory.metrics(survived)
+    files["metrics"] = write_metrics(out, metrics, extra, setup)
+    # every step of an episode up to PLOT_POINTS long is drawn, every 2nd, 4th, … of a longer one
+    files["plot"] = plot_episode(trajectory.trace(), out / "episode.png", title=f"{controller}, seed {seed}")
+    return {"metrics": metrics.to_dict() | {k: v for k, v in extra.items() if k.startswith("compute")},
             "files": {k: str(v) for k, v in files.items()}}
+
+
+SIMULATE_MAX_STEPS = 10_000_000
+"""Longest episode ``simulate`` runs [control steps]: 10⁴ s. Its trajectory streams to disk, so
+time and disk bound it, not memory: ~60 µs a step for the cheapest controller (hold; a planner
+takes longer), about 10 min, and ~250 bytes a CSV row, about 2.5 GB. Memory grows by the
+controller's compute time of each step only (8 bytes a step, 80 MB at the bound)."""
+SIMULATE_MAX_STEPS_WHY = (" (10⁴ s; the trajectory streams to disk: ~2.5 GB of CSV and ~10 min for the cheapest "
+                          "controller at the bound)")
 
 
 @commands.command()
 def simulate(
     controller: ControllerOpt = "hold",
     seed: SeedOpt = 0,
-    steps: Annotated[int, typer.Option(callback=at_least(1, "control steps", maximum=MAX_STEPS,
-                                                         max_why=MAX_STEPS_WHY),
-                                       help=f"Control steps of 1 ms, at most {MAX_STEPS}.")] = 3000,
+    steps: Annotated[int, typer.Option(callback=at_least(1, "control steps", maximum=SIMULATE_MAX_STEPS,
+                                                         max_why=SIMULATE_MAX_STEPS_WHY),
+                                       help=f"Control steps of 1 ms, at most {SIMULATE_MAX_STEPS} (the trajectory "
+                                            "is written to disk as it runs).")] = 3000,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/simulate"),
     friction: FrictionOpt = "sign",
     settings: SetOpt = None,
@@ -231,14 +248,21 @@ def simulate(
     parts = loop_parts(p, friction, plant_option, plant_params_file, plant_preset, plants, plant_seed, plant_spread,
                        sensors, observation, estimator, [float(reference_from_seed(seed)(0.0))])
     info = parts.describe()
-    runs = {}
-    for k, plant in enumerate(parts.plants):
-        # the metrics name the plant when it is not the default (--params): a preset or a drawn one
-        here = (info | {"params": plant.params.to_dict()} | ({"index": k} if parts.distribution else {})
-                if plant_preset is not None or plants is not None else None)
-        folder = out / f"plant-{k}" if parts.distribution else out
-        runs[f"plant {k}" if parts.distribution else controller] = _simulate(
-            controller, seed, steps, folder, p, friction, settings, plant, parts.sensors, parts.estimator, here)
+
+    def run_all(tick) -> dict[str, Any]:
+        runs = {}
+        for k, plant in enumerate(parts.plants):
+            # the metrics name the plant when it is not the default (--params): a preset or a drawn one
+            here = (info | {"params": plant.params.to_dict()} | ({"index": k} if parts.distribution else {})
+                    if plant_preset is not None or plants is not None else None)
+            folder = out / f"plant-{k}" if parts.distribution else out
+            runs[f"plant {k}" if parts.distribution else controller] = _simulate(
+                controller, seed, steps, folder, p, friction, settings, plant, parts.sensors, parts.estimator, here,
+                tick)
+        return runs
+
+    # a bar of the control steps on the console, none among the lines of --json
+    runs = run_all(None) if as_json else _progress_run(len(parts.plants) * steps, f"simulating {controller}", run_all)
     if parts.distribution is None:
         res = runs[controller] | ({"plant": info} if plant_preset is not None else {})
     else:
@@ -287,9 +311,10 @@ EVAL_STEPS_CHECK = at_least(MIN_EVAL_STEPS, "control steps", " (the angle error 
 
 
 def _progress_run(total: int, label: str, fn):
+    """``fn(tick)`` under a transient bar of ``total``; ``tick(n)`` advances it by n (1 by default)."""
     with Progress(console=console, transient=True) as bar:
         task = bar.add_task(label, total=total)
-        return fn(lambda: bar.update(task, advance=1))
+        return fn(lambda n=1: bar.update(task, advance=n))
 
 
 def _ints(text: str, where: str, what: str, minimum: int) -> list[int]:

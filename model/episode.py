@@ -7,6 +7,7 @@ Metrics are over k = 1 … N, the states the actions produced (model reference �
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -16,6 +17,7 @@ from .names import OUTPUT, STATE_NAMES
 from .metrics import EpisodeMetrics, episode_metrics
 from .reference import Reference
 from .simulate import Simulator
+from .trajectory import CHUNK_STEPS, TrajectoryStream
 
 
 @dataclass(frozen=True)
@@ -74,3 +76,37 @@ def run_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.nd
                    survived=lost.size == 0, state_names=sim.model.state_names,
                    setup={"plant": {"params": sim.model.params.to_dict(), "options": asdict(sim.model.options)},
                           "controller": {"name": "open-loop"}})
+
+
+def stream_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.ndarray, into: TrajectoryStream,
+                     force_band: float = 2.5, chunk: int = CHUNK_STEPS,
+                     progress: Callable[[int], None] | None = None) -> tuple[bool, int, dict]:
+    """:func:`run_open_loop`'s episode (the same states, bit for bit: a rollout continued from its
+    last state is the same steps), rolled out and handed to ``into`` ``chunk`` steps at a time;
+    ``progress(n)`` is told of every n steps done. Returns (survived, steps run, setup)."""
+    if chunk < 1:
+        raise ValueError(f"chunk must be ≥ 1 [control steps], got {chunk}")
+    U = np.atleast_2d(np.asarray(U, dtype=float))
+    vmax, F_ref = sim.model.params.V_max, sim.model.params.F_ref
+    x, k0, survived = np.asarray(x0, dtype=float), 0, True
+    F_last = float(sim.outputs(np.atleast_2d(x))[0, OUTPUT["F_g"]])
+    while k0 < U.shape[0]:
+        Uc = U[k0: k0 + chunk]
+        X = sim.rollout(x, Uc)  # X[0] = x, the chunk's first instant
+        F_g = sim.outputs(X)[:, OUTPUT["F_g"]]
+        lost = np.flatnonzero(np.abs(F_g[1:] - F_ref) > force_band)
+        n = Uc.shape[0] if lost.size == 0 else int(lost[0]) + 1
+        t = (k0 + np.arange(n + 1)) * T_CONTROL
+        into.rows(t[:n], X[:n], np.clip(Uc[:n], -vmax, vmax), F_g[:n], reference(t[:n]))
+        if progress is not None:
+            progress(n)
+        x, k0, F_last = X[n], k0 + n, float(F_g[n])
+        if lost.size:
+            survived = False
+            break
+    t_end = k0 * T_CONTROL
+    into.last(t_end, x, F_last, float(reference(np.array([t_end]))[0]))
+    if progress is not None and k0 < U.shape[0]:
+        progress(U.shape[0] - k0)
+    return survived, k0, {"plant": {"params": sim.model.params.to_dict(), "options": asdict(sim.model.options)},
+                          "controller": {"name": "open-loop"}}

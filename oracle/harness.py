@@ -22,11 +22,17 @@ The estimate x̂_k is recorded beside the true x_k; where the estimator is model
 (it has a ``model``, as the EKF), the summary carries its errors against the true plant
 over k = 1 … N (:func:`model.metrics.estimator_errors`): the jaw angle and the distal
 force, F̂_g being F_g of the estimator's model at x̂.
+
+:func:`run_closed_loop` returns the whole episode; :func:`stream_closed_loop` runs the same
+steps and hands them to a :class:`model.trajectory.TrajectoryStream` a chunk at a time, so a
+long episode (``grasp simulate``) is written as it runs, in memory that does not grow with it.
 """
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Protocol
 
@@ -43,6 +49,7 @@ from grasp_twin.model.plant import Plant
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.sensors import Sensors, SensorSpec
 from grasp_twin.model.simulate import Simulator, make_simulator
+from grasp_twin.model.trajectory import CHUNK_STEPS, TrajectoryStream
 
 
 class SensorFactory(Protocol):
@@ -145,6 +152,8 @@ class EpisodeRun:
         self.X, self.U, self.X_hat, self.dts = [x], [], [self.x_hat.copy()], []
         self.F = [float(sim.outputs(x)[OUTPUT["F_g"]])]
         self.survived, self.done = True, False
+        self.k0 = 0
+        """Index of the first instant the lists hold (0 until :meth:`drain` hands rows over) [steps]."""
 
     def advance(self, u: np.ndarray, compute_s: float, who: str = "controller") -> None:
         """Apply the controller's voltages u [V] (saturated at ±V_max by the plant) for one
@@ -152,7 +161,7 @@ class EpisodeRun:
         if self.done:
             raise RuntimeError("the episode has ended: the grasp was lost")
         u = np.asarray(u, dtype=float)
-        k = len(self.U)
+        k = self.k0 + len(self.U)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             raise ValueError(f"{who} returned {u!r} at step {k}; need 2 finite voltages [V]")
         p = self.plant.params
@@ -169,13 +178,31 @@ class EpisodeRun:
             self.survived = False
             self.done = True
 
+    def setup(self, controller: dict) -> dict:
+        """What ran, as plain data: the plant, the sensors, the estimator and ``controller`` (its description)."""
+        est = self.estimator
+        return {"plant": self.plant.describe(), "sensors": self.sensors.describe(),
+                "estimator": est.describe() if hasattr(est, "describe") else {"name": est.name},
+                "controller": controller}
+
+    def drain(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Hand over the rows complete so far and keep only the latest instant: (t, X, U, F_g,
+        compute_s) of instants k0 … k − 1, each with the voltages applied after it. What
+        :meth:`result` then returns starts at the latest instant; a streamed episode is written
+        chunk by chunk (:func:`stream_closed_loop`), not returned."""
+        n = len(self.U)
+        t = (self.k0 + np.arange(n)) * T_CONTROL
+        out = (t, np.array(self.X[:n], dtype=float).reshape(n, len(self.X[-1])), np.array(self.U).reshape(-1, 2),
+               np.array(self.F[:n]), np.array(self.dts))
+        self.X, self.F, self.X_hat = self.X[n:], self.F[n:], self.X_hat[n:]
+        self.U, self.dts, self.k0 = [], [], self.k0 + n
+        return out
+
     def result(self, controller: dict) -> ClosedLoopResult:
         """The episode so far, with ``controller`` (its description) in the setup."""
         est, p = self.estimator, self.plant.params
-        t = np.arange(len(self.X)) * T_CONTROL
-        setup = {"plant": self.plant.describe(), "sensors": self.sensors.describe(),
-                 "estimator": est.describe() if hasattr(est, "describe") else {"name": est.name},
-                 "controller": controller}
+        t = (self.k0 + np.arange(len(self.X))) * T_CONTROL
+        setup = self.setup(controller)
         ep = Episode(t=t, X=np.array(self.X), U=np.array(self.U).reshape(-1, 2), F_g=np.array(self.F),
                      theta_ref=self.reference(t), F_ref=p.F_ref, survived=self.survived,
                      state_names=self._plant_model.state_names, setup=setup)
@@ -185,6 +212,41 @@ class EpisodeRun:
                  if isinstance(est_model, GraspModel) else None)
         return ClosedLoopResult(ep, np.array(self.dts), X_hat, tuple(getattr(est, "state_names", self._state_names)),
                                 F_hat)
+
+
+def _start(controller: Controller, reference: Reference, params: GraspParams | None, friction: str,
+           force_band: float, sim: Simulator | None, plant: Plant | None, sensors, estimator,
+           sensor_seed: int) -> EpisodeRun:
+    """The episode of ``controller`` at its first instant, the controller reset on it."""
+    if plant is None:
+        plant = Plant(params if params is not None else GraspParams(),
+                      ModelOptions(friction=friction))  # type: ignore[arg-type]
+    design = getattr(controller, "params", None)
+    run = EpisodeRun(reference, plant, design if isinstance(design, GraspParams) else None,
+                     tuple(getattr(controller, "state_names", STATE_NAMES)), force_band, sim, sensors, estimator,
+                     sensor_seed)
+    check = getattr(controller, "check_estimator", None)
+    if callable(check):  # a controller bound to the estimator it was trained on refuses another, before any step
+        check(run.estimator)
+    controller.reset(reference, run.x_hat.copy())
+    return run
+
+
+def _drive(controller: Controller, run: EpisodeRun, steps: int, every: int = 0,
+           each: Callable[[], None] | None = None) -> None:
+    """Up to ``steps`` control steps of ``controller`` on ``run``, timing each ``act``; ``each``
+    is called after every ``every`` steps (not after the last, nor once the grasp is lost)."""
+    measured = wants_measurement(controller)
+    who = f"controller {controller.name!r}"
+    for k in range(steps):
+        t0 = time.perf_counter()
+        u = controller.act(run.x_hat, k, run.y) if measured else controller.act(run.x_hat, k)
+        dt = time.perf_counter() - t0
+        run.advance(u, dt, who)
+        if run.done:
+            break
+        if each is not None and (k + 1) % every == 0 and k + 1 < steps:
+            each()
 
 
 def run_closed_loop(controller: Controller, reference: Reference, steps: int, params: GraspParams | None = None,
@@ -200,26 +262,66 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
     (its ``params``, the paper's structure) and the sensors. The sensors' generator is
     seeded with ``sensor_seed``.
     """
-    if plant is None:
-        plant = Plant(params if params is not None else GraspParams(),
-                      ModelOptions(friction=friction))  # type: ignore[arg-type]
-    design = getattr(controller, "params", None)
-    run = EpisodeRun(reference, plant, design if isinstance(design, GraspParams) else None,
-                     tuple(getattr(controller, "state_names", STATE_NAMES)), force_band, sim, sensors, estimator,
-                     sensor_seed)
-    check = getattr(controller, "check_estimator", None)
-    if callable(check):  # a controller bound to the estimator it was trained on refuses another, before any step
-        check(run.estimator)
-    controller.reset(reference, run.x_hat.copy())
-    measured = wants_measurement(controller)
-    for k in range(steps):
-        t0 = time.perf_counter()
-        u = controller.act(run.x_hat, k, run.y) if measured else controller.act(run.x_hat, k)
-        dt = time.perf_counter() - t0
-        run.advance(u, dt, f"controller {controller.name!r}")
-        if run.done:
-            break
+    run = _start(controller, reference, params, friction, force_band, sim, plant, sensors, estimator, sensor_seed)
+    _drive(controller, run, steps)
     return run.result(describe_controller(controller))
+
+
+PROGRESS_STEPS = 1_000
+"""Control steps between two reports of a streamed episode's progress [steps]: 1 s of the
+episode, a fraction of a second to some seconds of computing."""
+
+
+@dataclass(frozen=True)
+class StreamedRun:
+    """A closed-loop episode written as it ran (:func:`stream_closed_loop`): what is not in its rows."""
+
+    survived: bool
+    """True if the episode ran to its end without leaving the force band."""
+    steps: int
+    """Control steps run N [steps] (fewer than asked where the grasp was lost)."""
+    setup: dict
+    """What ran: the plant, the sensors, the estimator and the controller (plain data)."""
+
+
+def stream_closed_loop(controller: Controller, reference: Reference, steps: int, into: TrajectoryStream, *,
+                       plant: Plant | None = None, sensors: SensorSpec | SensorFactory | None = None,
+                       estimator: Estimator | EstimatorSpec | None = None, sensor_seed: int = 0,
+                       force_band: float = 2.5, chunk: int = CHUNK_STEPS,
+                       progress: Callable[[int], None] | None = None) -> StreamedRun:
+    """:func:`run_closed_loop`'s episode (the same steps, bit for bit), its rows and compute times
+    handed to ``into`` every ``chunk`` control steps instead of held: memory does not grow with
+    ``steps`` beyond ``into``'s 8 bytes a step. ``progress(n)`` is told of every n steps done.
+    The estimator's errors (``ClosedLoopResult.estimator_stats``) are not kept."""
+    if chunk < 1:
+        raise ValueError(f"chunk must be ≥ 1 [control steps], got {chunk}")
+    run = _start(controller, reference, None, "sign", force_band, None, plant, sensors, estimator, sensor_seed)
+    told = 0  # steps progress has been told of
+
+    def tell() -> None:
+        nonlocal told
+        if progress is not None:
+            progress(run.k0 + len(run.U) - told)
+        told = run.k0 + len(run.U)
+
+    def hand_over() -> None:
+        t, X, U, F, dts = run.drain()
+        into.rows(t, X, U, F, reference(t), dts)
+
+    def each() -> None:
+        if len(run.U) >= chunk:
+            hand_over()
+        tell()
+
+    # a slow controller's bar moves every PROGRESS_STEPS steps, not only every chunk (a divisor of both)
+    _drive(controller, run, steps, chunk if chunk <= PROGRESS_STEPS else math.gcd(chunk, PROGRESS_STEPS), each)
+    hand_over()
+    tell()
+    t_end = run.k0 * T_CONTROL
+    into.last(t_end, run.X[-1], run.F[-1], float(reference(np.array([t_end]))[0]))
+    if progress is not None and run.k0 < steps:  # a lost grasp ends the episode early: the bar still completes
+        progress(steps - run.k0)
+    return StreamedRun(run.survived, run.k0, run.setup(describe_controller(controller)))
 
 
 MAX_HORIZON = 200

@@ -115,8 +115,8 @@ CASES = [
                                                      "steps]"),
     (["sweep", "horizon", "--set", "popsize=100000000"], "CMAESSettings.popsize must be ≤ 10000 [candidates]"),
     (["bench", "sim", "--batch", "100000000"], "--batch: must be ≤ 65536 [trajectories], got 100000000"),
-    (SIM[:1] + ["--steps", "100000000"], "--steps: must be ≤ 1000000 [control steps] (1000 s; an episode's "
-                                         "trajectory is held in memory"),
+    (SIM[:1] + ["--steps", "100000000"], "--steps: must be ≤ 10000000 [control steps] (10⁴ s; the trajectory "
+                                         "streams to disk"),
     (EVAL[:-4] + ["--seeds", "0", "--steps", "100000000"], "--steps: must be ≤ 1000000 [control steps]"),
     (["collect", "--episodes", "10000000"], "--episodes: must be ≤ 1000000 [episodes]"),
     (["collect", "--steps", "100000000"], "--steps: must be ≤ 1000000 [control steps]"),
@@ -184,9 +184,10 @@ def test_a_simulation_that_diverges_is_one_line_naming_state_step_and_bound(monk
     def diverges(*args, **kwargs):
         raise SimulationDiverged("I_1", 59.85, 3, 8)
 
-    monkeypatch.setattr(harness, "run_closed_loop", diverges)
+    monkeypatch.setattr(harness, "stream_closed_loop", diverges)
     _refused(["simulate", "--controller", "pid", "--steps", "5", "--out", str(tmp_path)],
              "--params: the simulation diverged: I_1 = 59.85 at control step 3, substep 8 (|I_1| bound 20 A)")
+    assert not [f for f in tmp_path.iterdir() if f.name.startswith("trajectory.csv")]  # no file, no temporary
 
 
 def test_every_table_column_of_numbers_names_its_unit():

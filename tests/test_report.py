@@ -293,3 +293,33 @@ def test_bad_input_is_one_line_exit_2(tmp_path):
                         (["--runs", str(tmp_path), "--out", str(f)], "--out")):
         res = runner.invoke(app, ["report", *args])
         assert res.exit_code == 2 and where in res.output and len(res.output.strip().splitlines()) == 1, res.output
+
+
+@pytest.mark.parametrize("fails", ["render markdown", "render html", "write html"])
+def test_a_failure_in_either_page_replaces_neither(tmp_path, monkeypatch, fails):
+    """index.md and index.html are rendered, then written to temporaries, then renamed: a
+    failure in rendering or writing the second leaves the old pair as it was, and no temporary."""
+    from grasp_twin.analysis import report
+
+    runs, out = tmp_path / "runs", tmp_path / "report"
+    runs.mkdir()
+    out.mkdir()
+    (out / "index.md").write_text("old twin\n")
+    (out / "index.html").write_text("<p>old page</p>\n")
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("injected")
+
+    if fails.startswith("render"):
+        monkeypatch.setattr(report, "render_markdown" if fails == "render markdown" else "render_html", boom)
+    else:  # the page's temporary is written after the twin's: its write fails
+        write_text = Path.write_text
+        monkeypatch.setattr(Path, "write_text", lambda self, *a, **k: boom() if self.name.startswith("index.html.")
+                            else write_text(self, *a, **k))
+    with pytest.raises(RuntimeError, match="injected"):
+        build_report(runs, out, policies=tmp_path / "none")
+    assert (out / "index.md").read_text() == "old twin\n" and (out / "index.html").read_text() == "<p>old page</p>\n"
+    assert sorted(p.name for p in out.iterdir() if p.is_file()) == ["index.html", "index.md"]  # no temporary left
+    monkeypatch.undo()
+    build_report(runs, out, policies=tmp_path / "none")  # and a build that succeeds replaces both
+    assert "not run yet" in (out / "index.md").read_text() and "<html" in (out / "index.html").read_text().lower()
