@@ -203,6 +203,27 @@ def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray],
     return {"mean_return": float(np.mean(returns)), "all_survived": all(alive), "returns": returns}
 
 
+def _split_rate_td3(base):
+    """SB3's TD3 with the actor's and the critic's learning rates apart, the actor's held at 0 through
+    the critic's warm-up. SB3 has one schedule (``learning_rate``) for both optimisers, applied by
+    ``_update_learning_rate`` at every ``train`` call; this subclass overrides that method, the place
+    SB3 sets rates, with the two rates (``actor_rate()``, read each update, and ``critic_rate``)."""
+
+    class SplitRateTD3(base):
+        actor_rate: Any = None
+        """Callable giving the actor's learning rate for the next update [–]."""
+        critic_rate: float = 0.0
+        """The critics' learning rate [–]."""
+
+        def _update_learning_rate(self, optimizers) -> None:
+            for g in self.actor.optimizer.param_groups:
+                g["lr"] = float(self.actor_rate())
+            for g in self.critic.optimizer.param_groups:
+                g["lr"] = self.critic_rate
+
+    return SplitRateTD3
+
+
 def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callable[[int], None] | None = None,
                    stop_after_episodes: int | None = None) -> dict[str, Any]:
     """Train (or resume) the run in ``out``; returns the steps, rates, evaluations and the best."""
@@ -222,22 +243,17 @@ def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callabl
     mean, std = observation_stats(s.env(s.stats_steps), STATS_SEEDS, s.stats_steps)
     norm = StandardisedObservation(env, mean, std)
     gamma = discount(s.horizon, s.action_repeat * T_CONTROL)
-    model = sb3.TD3("MlpPolicy", norm, learning_rate=s.learning_rate, buffer_size=s.steps + 1,
-                    learning_starts=s.warmup, batch_size=s.batch_size, tau=0.005, gamma=gamma, train_freq=1,
-                    gradient_steps=1, policy_delay=2, target_policy_noise=s.target_noise,
-                    target_noise_clip=s.target_clip, seed=s.seed, device="cpu",
-                    policy_kwargs={"net_arch": [s.hidden] * s.layers, "activation_fn": nn.ReLU})
+    split = s.actor_learning_rate is not None or s.critic_warmup  # else SB3's one constant rate, as before these
+    model = (_split_rate_td3(sb3.TD3) if split else sb3.TD3)(
+        "MlpPolicy", norm, learning_rate=s.learning_rate, buffer_size=s.steps + 1, learning_starts=s.warmup,
+        batch_size=s.batch_size, tau=0.005, gamma=gamma, train_freq=1, gradient_steps=1, policy_delay=2,
+        target_policy_noise=s.target_noise, target_noise_clip=s.target_clip, seed=s.seed, device="cpu",
+        policy_kwargs={"net_arch": [s.hidden] * s.layers, "activation_fn": nn.ReLU})
     model.set_logger(Logger(folder=None, output_formats=[]))
-    if s.actor_learning_rate is not None or s.critic_warmup:  # else SB3's one constant rate, as before these
-
-        def rates(_optimizers) -> None:
-            actor = s.learning_rate if s.actor_learning_rate is None else s.actor_learning_rate
-            for g in model.actor.optimizer.param_groups:
-                g["lr"] = 0.0 if state["step"] <= s.warmup + s.critic_warmup else actor
-            for g in model.critic.optimizer.param_groups:
-                g["lr"] = s.learning_rate
-
-        model._update_learning_rate = rates
+    if split:
+        actor = s.learning_rate if s.actor_learning_rate is None else s.actor_learning_rate
+        model.critic_rate = s.learning_rate
+        model.actor_rate = lambda: 0.0 if state["step"] <= s.warmup + s.critic_warmup else actor
     with torch.no_grad():  # zero correction at the start: the base controller exactly
         last = model.policy.actor.mu[-2]
         last.weight.zero_()
