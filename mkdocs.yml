@@ -54,6 +54,7 @@ nav:
       - Collect and train: guides/learning.md
       - The sensorless problem: guides/sensorless.md
       - Analyse and report: guides/analysis.md
+      - The Python API: guides/python-api.md
   - Reference:
       - The model and its equations: reference/model.md
       - Transmission realism and sensors: reference/realism.md
