@@ -89,10 +89,14 @@ def label(name: str, x: np.ndarray, ref: Reference, k: int, *, params: GraspPara
     """The voltages [V] (unsaturated, as the controller returns them) that controller ``name`` gives at
     plant state ``x`` and control step ``k`` of reference ``ref``: a label for imitation.
 
-    Pure: the controller is built and reset at (ref, x) for each call, so nothing of an earlier call
-    carries over (no plan, no warm start, an integrator at zero). That costs its setup each call."""
+    Pure: nothing of an earlier call carries over. The controller is built for the call; one with a
+    ``label`` method of its own (the QP MPC: from its cold start at x) is asked through it, any other
+    is reset at (ref, x) and asked once (an integrator at zero). For many labels, build the controller
+    once (:func:`controller`) and call its ``label`` yourself: the setup is then paid once."""
     x = np.asarray(x, dtype=float)
     ctrl = controller(name, params, **settings)
+    if callable(getattr(ctrl, "label", None)):
+        return np.asarray(ctrl.label(x, k, ref)[0], dtype=float)
     ctrl.reset(ref, x)
     return np.asarray(ctrl.act(x, k), dtype=float)
 

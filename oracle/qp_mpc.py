@@ -63,6 +63,18 @@ _SOLVER_OPTS: dict[str, dict] = {
 
 
 @dataclass(frozen=True)
+class WarmStart:
+    """What one step of the QP MPC hands the next: all of its memory."""
+
+    plan: np.ndarray
+    """Voltages of the horizon the iterations start from, shape (H, 2) [V]."""
+    last: np.ndarray
+    """The voltage applied in the step before, shape (2,) [V] (the rate penalty's V_{−1})."""
+    lam: np.ndarray
+    """The QP's bound multipliers, shape (2H,), its warm start [–]."""
+
+
+@dataclass(frozen=True)
 class QPMPCSettings:
     horizon: int = setting(10, "control steps", min=1, min_inclusive=True, max=MAX_HORIZON)
     """H, control steps planned ahead [control steps]."""
@@ -144,18 +156,24 @@ class QPMPC:
         self.qp_failures = 0
         """QPs the solver did not solve in this episode (the clipped unconstrained step was taken instead)."""
         self.reference: Reference | None = None
-        self.plan = np.zeros((H, nu))
-        self._last = np.zeros(nu)
-        self._lam = np.zeros(n)
+        self._warm = WarmStart(np.zeros((H, nu)), np.zeros(nu), np.zeros(n))
+
+    def cold_start(self, x: np.ndarray) -> WarmStart:
+        """The start of an episode at x: the plan holds the equilibrium voltages at x's jaw angle, and
+        the last voltage too (what :meth:`reset` starts from)."""
+        u0 = equilibrium(self.params, theta_g=float(np.asarray(x)[STATE_NAMES.index("theta_g")])).u
+        return WarmStart(np.tile(u0, (self.settings.horizon, 1)), u0.copy(), np.zeros(self.settings.horizon * self.nu))
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None:
         x0 = check_state(self.name, x0)
         self.reference = reference
-        u0 = equilibrium(self.params, theta_g=float(x0[STATE_NAMES.index("theta_g")])).u
-        self.plan = np.tile(u0, (self.settings.horizon, 1))
-        self._last = u0.copy()
-        self._lam = np.zeros(self.settings.horizon * self.nu)
+        self._warm = self.cold_start(x0)
         self.qp_failures = 0
+
+    @property
+    def plan(self) -> np.ndarray:
+        """The plan the next :meth:`act` starts from, shape (H, 2) [V]."""
+        return self._warm.plan
 
     # --- sensitivities ------------------------------------------------------------------
     def _errors(self, X: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -191,34 +209,49 @@ class QPMPC:
         return condensed_sensitivity(self._C, *self._discrete(x, u), self.settings.horizon, self._W)
 
     # --- one QP -------------------------------------------------------------------------
-    def qp_terms(self, U: np.ndarray, r: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Hessian and gradient of the Gauss-Newton model ½·ΔUᵀ·Hq·ΔU + gᵀ·ΔU of J/2 around U."""
-        e = np.concatenate([self._last, np.zeros(U.size - self.nu)])
+    def qp_terms(self, U: np.ndarray, r: np.ndarray, S: np.ndarray, last: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Hessian and gradient of the Gauss-Newton model ½·ΔUᵀ·Hq·ΔU + gᵀ·ΔU of J/2 around U, with
+        ``last`` the voltage applied before the plan's first [V]."""
+        e = np.concatenate([last, np.zeros(U.size - self.nu)])
         Hq = S.T @ S + self._reg
         g = S.T @ r + self.settings.rate_weight * self._D.T @ (self._D @ U.ravel() - e)
         return Hq, g
 
-    def solve_qp(self, U: np.ndarray, Hq: np.ndarray, g: np.ndarray) -> np.ndarray:
-        """The step ΔU of the box-constrained QP around the plan U (H, nu); the clipped
-        unconstrained step where the solver fails (counted in ``qp_failures``)."""
+    def solve_qp(self, U: np.ndarray, Hq: np.ndarray, g: np.ndarray, lam: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """The step ΔU of the box-constrained QP around the plan U (H, nu), warm-started from the
+        multipliers ``lam``, and the solution's multipliers; the clipped unconstrained step (and
+        ``lam`` unchanged) where the solver fails (counted in ``qp_failures``)."""
         vmax = self.params.V_max
         lb, ub = -vmax - U.ravel(), vmax - U.ravel()
         Hs = 0.5 * (Hq + Hq.T)
-        sol = self._qp(h=Hs, g=g, lbx=lb, ubx=ub, x0=np.zeros_like(g), lam_x0=self._lam)
+        sol = self._qp(h=Hs, g=g, lbx=lb, ubx=ub, x0=np.zeros_like(g), lam_x0=lam)
         if not self._qp.stats().get("success", True):
             self.qp_failures += 1
-            return np.clip(np.linalg.solve(Hs, -g), lb, ub)
-        self._lam = np.asarray(sol["lam_x"]).ravel()
-        return np.clip(np.asarray(sol["x"]).ravel(), lb, ub)  # round-off of the solver's feasibility
+            return np.clip(np.linalg.solve(Hs, -g), lb, ub), lam
+        # clipped: round-off of the solver's feasibility
+        return np.clip(np.asarray(sol["x"]).ravel(), lb, ub), np.asarray(sol["lam_x"]).ravel()
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray:
         if self.reference is None:
             raise NotReset(self.name)
+        u, self._warm = self.label(x, k, self.reference, self._warm)
+        return u
+
+    def label(self, x: np.ndarray, k: int, reference: Reference, warm: WarmStart | None = None
+              ) -> tuple[np.ndarray, WarmStart]:
+        """The voltages [V] at state x and control step k of ``reference``, from the warm start ``warm``
+        (None: :meth:`cold_start` at x), and the warm start of the next step (the plan shifted by one,
+        this step's voltage as the last, the multipliers shifted with the plan). Pure: it reads and
+        changes nothing of the controller (``qp_failures`` apart), so the same arguments give the same
+        voltages in any order; :meth:`act` is this call with the warm start it keeps."""
         s, H, nu = self.settings, self.settings.horizon, self.nu
         x = np.asarray(x, dtype=float)
+        warm = self.cold_start(x) if warm is None else warm
         t = (k + np.arange(1, H + 1)) * T_CONTROL
-        target = np.stack([np.full(H, self.params.F_ref), self.reference(t)], axis=1)  # (H, 2): F_g, θ_g
-        U = self.plan.copy()
+        target = np.stack([np.full(H, self.params.F_ref), reference(t)], axis=1)  # (H, 2): F_g, θ_g
+        U, lam = warm.plan.copy(), warm.lam
         S_tanh = self._tanh_S(x, U[0]) if s.sensitivity == "tanh" else None
         S = None
         for it in range(self.iterations):
@@ -230,11 +263,10 @@ class QPMPC:
                     S = self._tanh_S(x, U[0])
             else:
                 r, S = self._errors(self.sim.rollout(x, U)[1:], target), S_tanh
-            Hq, g = self.qp_terms(U, r, S)
-            U = U + self.solve_qp(U, Hq, g).reshape(H, nu)
+            Hq, g = self.qp_terms(U, r, S, warm.last)
+            step, lam = self.solve_qp(U, Hq, g, lam)
+            U = U + step.reshape(H, nu)
         vmax = self.params.V_max
         U = np.clip(U, -vmax, vmax)
-        self.plan = np.vstack([U[1:], U[-1:]])
-        self._last = U[0].copy()
-        self._lam = np.concatenate([self._lam[nu:], self._lam[-nu:]])  # shifted with the plan
-        return U[0].copy()
+        nxt = WarmStart(np.vstack([U[1:], U[-1:]]), U[0].copy(), np.concatenate([lam[nu:], lam[-nu:]]))
+        return U[0].copy(), nxt

@@ -25,7 +25,7 @@ def _problem(offset: float, rate_weight: float, solver: str = "daqp", H: int = 4
     t = np.arange(1, H + 1) * T_CONTROL
     target = np.stack([np.full(H, P.F_ref), ref(t) + offset], axis=1)
     r, S = c._fd(x0, c.plan, target)
-    Hq, g = c.qp_terms(c.plan, r, S)
+    Hq, g = c.qp_terms(c.plan, r, S, c._warm.last)
     return c, Hq, g
 
 
@@ -37,7 +37,7 @@ def test_without_an_active_bound_the_qp_step_is_the_unconstrained_gauss_newton_s
     c, Hq, g = _problem(offset=1e-3, rate_weight=1e-4)
     free = np.linalg.solve(Hq, -g)  # independent: the normal equations in NumPy
     assert np.all(np.abs(c.plan.ravel() + free) < P.V_max - 1.0)  # no bound near: the case this test is about
-    np.testing.assert_allclose(c.solve_qp(c.plan, Hq, g), free, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(c.solve_qp(c.plan, Hq, g, c._warm.lam)[0], free, rtol=1e-6, atol=1e-9)
 
 
 @pytest.mark.parametrize("solver", ["daqp", "qpoases", "osqp"])
@@ -45,7 +45,7 @@ def test_a_saturating_step_is_the_constrained_optimum_not_the_clipped_one(solver
     c, Hq, g = _problem(offset=0.3, rate_weight=1e-8, solver=solver)
     U = c.plan.ravel()
     lb, ub = -P.V_max - U, P.V_max - U
-    d = c.solve_qp(c.plan, Hq, g)
+    d = c.solve_qp(c.plan, Hq, g, c._warm.lam)[0]
     assert np.all(d >= lb - 1e-9) and np.all(d <= ub + 1e-9)
     clipped = np.clip(np.linalg.solve(Hq, -g), lb, ub)
     assert np.any(np.isclose(d, lb) | np.isclose(d, ub))  # a voltage saturates
@@ -121,3 +121,26 @@ def test_later_iterations_reuse_the_sensitivities_with_a_fresh_residual(monkeypa
     assert calls == {"fd": 2, "rollout": 1}
     assert make_controller(ControllerSpec("mpc-qp"), P, friction="stick-slip").iterations == 3
     assert make_controller(ControllerSpec("mpc-qp"), P).iterations == 2
+
+
+def test_label_is_pure_and_act_is_label_with_its_own_warm_start():
+    # repeating act at one state drifts (its plan moves on); label with the same warm start does not
+    from grasp_twin.model.equilibrium import equilibrium
+    from grasp_twin.model.reference import reference_from_seed
+
+    p = GraspParams()
+    ref = reference_from_seed(0)
+    x = equilibrium(p, theta_g=float(ref(0.0))).x
+    mpc = QPMPC(p)
+    first, warm = mpc.label(x, 0, ref)
+    for _ in range(3):
+        again, warm_again = mpc.label(x, 0, ref)
+        np.testing.assert_array_equal(again, first)
+        for a, b in zip((warm.plan, warm.last, warm.lam), (warm_again.plan, warm_again.last, warm_again.lam)):
+            np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(warm.last, first)
+    # act from reset is label from the cold start, then label from the warm start it returned
+    mpc.reset(ref, x)
+    np.testing.assert_array_equal(mpc.act(x, 0), first)
+    x1 = x + 1e-4
+    np.testing.assert_array_equal(mpc.act(x1, 1), mpc.label(x1, 1, ref, warm)[0])
