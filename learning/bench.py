@@ -45,7 +45,7 @@ def _latency(fn, calls: int) -> dict[str, float]:
 
 def _c_policy(folder: Path, policy):
     """The compiled C policy of the folder and where its source came from; checked against the weights."""
-    from .cexport import (C_NAME, H_NAME, CExportError, actor_net, build_library, c_sources, check_c,
+    from .cexport import (C_NAME, H_NAME, CExportError, actor_net, build_library, c_sources, card_sources, check_c,
                           check_observations)
     from .policy import PolicyError
 
@@ -63,11 +63,7 @@ def _c_policy(folder: Path, policy):
                 raise PolicyError(f"{source} cannot be read ({exc})") from None
             # compiled only if it is the C that the verified weights generate: a received folder's
             # own C never reaches gcc or the loader (a constructor in it would run when mapped)
-            from grasp_twin.model.history import input_labels
-
-            card = policy.card
-            want = c_sources(net, input_labels(card.get("observation", "full"), int(card.get("history", 0))),
-                             str(card.get("stage", "")))
+            want = card_sources(net, policy.card)
             if texts != want:
                 which = " and ".join(f.name for f, t, w in zip((source, header), texts, want) if t != w)
                 raise PolicyError(f"{which} in {folder} is not the C that its weights generate (edited, or another "

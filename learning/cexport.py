@@ -395,6 +395,16 @@ def check_c_bounded(policy: CPolicy, module, observations: np.ndarray) -> dict[s
             "torch_err_over_bound": float((np.abs(ts - exact) / bound).max())}
 
 
+def card_sources(net: ActorNet, card: dict) -> tuple[str, str]:
+    """The C source and header that a policy card's network generates: the inputs named from the
+    card's observation variant and window, the card's stage as the note (what :func:`export_c`
+    writes, and what a folder's own ``policy.c`` must equal to be compiled)."""
+    from grasp_twin.model.history import input_labels
+
+    return c_sources(net, input_labels(card.get("observation", "full"), int(card.get("history", 0))),
+                     str(card.get("stage", "")))
+
+
 def write_c_export(module, out: Path, observations: np.ndarray, variant: str = "full",
                    note: str = "", history: int = 0) -> dict[str, float | int]:
     """Generate, compile and check the C export of ``module`` (the actor read from its weights file)
