@@ -222,6 +222,30 @@ def read_json(path: Path, where: str, what: str = "a JSON file") -> Any:
         fail(f"{path} is not {what}: not valid JSON ({exc})", where)
 
 
+MAX_SEEDS = 1_000_000
+"""Most references one option names [references]: collect's most episodes; ``A:B`` is a list of B − A
+integers, so a range beyond it is refused before it is built (0:10⁹ held gigabytes before any work)."""
+
+
+def parse_int_list(text: str, where: str, what: str = "seeds", minimum: int = 0, maximum: int = MAX_SEEDS,
+                   unit: str = "references") -> list[int]:
+    """``A:B`` or ``a,b,c`` as integers (``oracle.evaluate.parse_ints``), at most ``maximum`` of them, or a
+    one-line error naming ``where``."""
+    from grasp_twin.oracle.evaluate import parse_ints
+
+    lo, sep, hi = text.partition(":")
+    try:
+        count = int(hi) - int(lo) if sep else text.count(",") + 1
+    except ValueError:
+        count = 0  # malformed: parse_ints names what is wrong
+    if count > maximum:
+        fail(f"{what} {text!r} names {count} values; at most {maximum} [{unit}]", where)
+    try:
+        return parse_ints(text, what, minimum)
+    except ValueError as exc:
+        fail(str(exc), where)
+
+
 # --- tables -----------------------------------------------------------------------------
 def unit_table(title: str, columns: Sequence[tuple[str, str]], label: str | None = None) -> Table:
     """A table whose every column of numbers names its unit, ``name [unit]``; ``label`` heads a

@@ -12,7 +12,7 @@ from rich.markup import escape
 from rich.progress import Progress
 from rich.table import Table
 
-from .common import MAX_STEPS, MAX_STEPS_WHY, RayOpt, WorkersOpt, at_least, at_most, bench_app, console
+from .common import MAX_STEPS, MAX_STEPS_WHY, RayOpt, WorkersOpt, at_least, at_most, bench_app, console, parse_int_list
 from .common import emit_json as _emit_json
 
 app = typer.Typer()  # this module's commands; grasp_twin.cli.app merges them into `grasp`
@@ -248,7 +248,6 @@ def study_scaling_cmd(
     from grasp_twin.learning.datasets import DatasetError, check_dataset_id
     from grasp_twin.learning.offline import IQLSettings
     from grasp_twin.learning.scaling import ScalingSpec, StudyError, load_study_data, parse_grid, run_study
-    from grasp_twin.oracle.evaluate import parse_seeds
 
     try:
         grid_n = parse_grid(episodes, "episode counts", "episodes")
@@ -258,10 +257,7 @@ def study_scaling_cmd(
         grid_u = parse_grid(updates, "update counts", "updates")
     except StudyError as exc:
         _fail(str(exc), "--updates")
-    try:
-        seeds = parse_seeds(eval_seeds)
-    except ValueError as exc:
-        _fail(str(exc), "--eval-seeds")
+    seeds = parse_int_list(eval_seeds, "--eval-seeds")
     overrides = _overrides(IQLSettings, settings)
     if "updates" in overrides:
         _fail("the update counts are given by --updates, not --set updates=…", "--set")
@@ -374,14 +370,13 @@ def train_compare_cmd(
     from grasp_twin.learning.runs import RunError
     from grasp_twin.learning.sb3 import check_implemented
     from grasp_twin.model.settings import parse_value
-    from grasp_twin.oracle.evaluate import parse_seeds
 
     try:
         names = parse_arms(arms)
     except ValueError as exc:
         _fail(str(exc), "--arms")
+    heldout_seeds = [] if heldout == "none" else parse_int_list(heldout, "--heldout")
     try:
-        heldout_seeds = [] if heldout == "none" else parse_seeds(heldout)
         check_heldout(heldout_seeds)
     except ValueError as exc:
         _fail(str(exc), "--heldout")
@@ -490,12 +485,8 @@ def export_cmd(
     from grasp_twin.learning.datasets import DatasetError
     from grasp_twin.learning.export import export_with_card
     from grasp_twin.learning.runs import RunError, read_record, run_progress
-    from grasp_twin.oracle.evaluate import parse_seeds
 
-    try:
-        parse_seeds(eval_seeds)
-    except ValueError as exc:
-        _fail(str(exc), "--eval-seeds")
+    parse_int_list(eval_seeds, "--eval-seeds")
     try:
         read_record(run)
         progress = run_progress(run)

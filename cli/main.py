@@ -25,8 +25,8 @@ from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsO
                      PlantPresetOpt, PlantSeedOpt, PlantsOpt, PlantSpreadOpt, RayOpt, SeedOpt, SensorsOpt, SetOpt,
                      WorkersOpt, MAX_STEPS, MAX_STEPS_WHY, at_least, bench_app, check_equilibria, check_out_dir,
                      check_plant, check_trained_estimator, console, emit_json, fail, load_params, loop_parts,
-                     path_controller, plant_errors, read_json, reference_starts, typed_settings, unit_table,
-                     write_json)
+                     parse_int_list, path_controller, plant_errors, read_json, reference_starts, typed_settings,
+                     unit_table, write_json)
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
@@ -292,17 +292,8 @@ def _progress_run(total: int, label: str, fn):
         return fn(lambda: bar.update(task, advance=1))
 
 
-def _ints(text: str, where: str, what: str, minimum: int) -> list[int]:
-    from grasp_twin.oracle.evaluate import parse_ints
-
-    try:
-        return parse_ints(text, what, minimum)
-    except ValueError as exc:
-        fail(str(exc), where)
-
-
 def _seeds(text: str) -> list[int]:
-    return _ints(text, "--seeds", "seeds", 0)
+    return parse_int_list(text, "--seeds")
 
 
 @commands.command()
@@ -498,8 +489,9 @@ def sweep_horizon(
     from grasp_twin.analysis import plot_front
     from grasp_twin.oracle import sweeps
 
-    hs = _ints(horizons, "--horizons", "horizons", 1)
     from grasp_twin.oracle.harness import MAX_HORIZON
+
+    hs = parse_int_list(horizons, "--horizons", "horizons", 1, MAX_HORIZON, "horizons")
 
     if max(hs) > MAX_HORIZON:
         fail(f"H = {max(hs)} is beyond the planners' {MAX_HORIZON} [control steps]", "--horizons")

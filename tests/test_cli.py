@@ -237,7 +237,7 @@ def test_the_shipped_sweeps_are_full_runs_at_the_oracles_default_budget(rel):
     assert res["steps"] >= _own_default(fn, "steps") and len(res["seeds"]) >= 2
     grid = res["front"] if name == "pareto" else res["rows"]
     assert len(grid) == len(main._log_range(_own_default(fn, "weights")) if name == "pareto"
-                            else main._ints(_own_default(fn, "horizons"), "--horizons", "horizons", 1))
+                            else main.parse_int_list(_own_default(fn, "horizons"), "--horizons", "horizons", 1))
     prov = json.loads((folder / "provenance.json").read_text())[f"{name}.json"]
     assert prov["command"].startswith(f"grasp sweep {name} ") and f"--oracle {res['oracle']}" in prov["command"]
     assert "smoke" not in prov
