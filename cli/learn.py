@@ -70,7 +70,7 @@ def collect(
     steps: Annotated[int, typer.Option(callback=at_most(MAX_STEPS, "control steps", MAX_STEPS_WHY),
                                        help=f"Steps per episode (at most {MAX_STEPS}).")] = 3000,
     first_seed: Annotated[int, typer.Option(help="Reference seeds start here (evaluation uses 1000+).")] = 0,
-    workers: Annotated[int | None, typer.Option(min=1, help="Local worker processes (default: all cores).")] = None,
+    workers: WorkersOpt = None,  # refused beside --ray in either order (a bare min=1 let --ray … --workers N run)
     ray_address: RayOpt = None,
     settings: SetOpt = None,
     plant: Annotated[str, typer.Option("--plant", help="Plant preset the episodes run on (model.presets); the "
