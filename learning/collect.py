@@ -40,6 +40,7 @@ from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.atomic import atomic_path
 from grasp_twin.model.env import ENV_ID, OBSERVATION_CHANNELS, EnvConfig, GraspForceEnv
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.randomize import MAX_SPREAD_SCALE
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.parallel import default_workers, parallel_map
 from grasp_twin.model.sensors import SensorSpec
@@ -77,7 +78,7 @@ class CollectConfig:
     """Sensor preset of ``model.sensors`` ("ideal", "realistic") on the observation's channels."""
     plant_preset: str = "paper"
     """Nominal plant the episodes are drawn around (``model.presets``)."""
-    plant_spread: float | None = setting(None, "–", min=0.0, min_inclusive=True)
+    plant_spread: float | None = setting(None, "–", min=0.0, min_inclusive=True, max=MAX_SPREAD_SCALE)
     """Randomised plants: a new plant each episode within each parameter's stated uncertainty ×
     this scale (the env's ``plant_spread``, drawn from the episode's seed); None: one plant."""
     estimator: dict[str, Any] = field(default_factory=dict)

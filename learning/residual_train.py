@@ -39,6 +39,7 @@ from grasp_twin.model.dynamics import T_CONTROL
 from grasp_twin.model.env import discount
 from grasp_twin.model.estimator import EstimatorSpec
 from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.randomize import MAX_SPREAD_SCALE
 from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.settings import setting, validate
 
@@ -57,7 +58,7 @@ class ResidualTrainSettings(ResidualConfig):
 
     plant_preset: str = "realistic"
     """Nominal plant (``model.presets``): the base controller's and the estimator's model."""
-    plant_spread: float = setting(0.25, "–", min=0.0, min_inclusive=True)
+    plant_spread: float = setting(0.25, "–", min=0.0, min_inclusive=True, max=MAX_SPREAD_SCALE)
     """Randomised plants around the preset, this many times each parameter's stated uncertainty [–]; 0.25 is
     the goal setting of docs/results/sensorless.md (at 1 the LQR and PID on the EKF lose the grasp within ~25 ms)."""
     sensors: Literal["realistic", "ideal"] = "realistic"

@@ -170,7 +170,7 @@ from .equilibrium import equilibrium
 from .names import MEASUREMENT_NAMES, OUTPUTS, STATES
 from .params import GraspParams
 from .presets import preset
-from .randomize import PlantDistribution
+from .randomize import MAX_SPREAD_SCALE, PlantDistribution
 from .reference import Reference, sample_reference
 from .sensors import IdealSensors, Measurement, SensorSpec
 from .settings import SettingError, setting, validate
@@ -232,7 +232,7 @@ class EnvConfig:
     plant_preset: str = "paper"
     """Nominal plant (``model.presets.PRESETS``): its parameters, unless the env is given
     ``params``, and its structural options besides ``friction`` and ``current_filter``."""
-    plant_spread: float | None = setting(None, "–", min=0.0, min_inclusive=True)
+    plant_spread: float | None = setting(None, "–", min=0.0, min_inclusive=True, max=MAX_SPREAD_SCALE)
     """Randomised plants: each reset draws a plant from ``np_random`` out of
     ``PlantDistribution(plant_preset, spread_scale=plant_spread)`` (``model.randomize``: every
     parameter within its stated uncertainty × this scale), with no compile; None: the nominal
