@@ -123,9 +123,13 @@ def read_record(folder: Path) -> dict[str, Any]:
         raise RunError(f"{folder} is not a training run (no run.json); give a folder written by "
                        "`grasp train iql` or `grasp train td3`")
     try:
-        record = json.loads(file.read_text())
+        record = json.loads(file.read_bytes().decode("utf-8"))
     except json.JSONDecodeError as exc:
         raise RunError(f"{file} is not JSON ({exc.msg} at line {exc.lineno})") from None
+    except UnicodeDecodeError as exc:  # read_text() let it through as a traceback
+        raise RunError(f"{file} is not JSON: not UTF-8 text (byte {exc.start})") from None
+    if not isinstance(record, dict):
+        raise RunError(f"{file} is not a run record (a JSON object), got {type(record).__name__}")
     if record.get("kind") not in KINDS:
         raise RunError(f"{file}: unknown run kind {record.get('kind')!r}")
     return record
