@@ -58,7 +58,11 @@ def read_voltages_csv(path: str | Path) -> np.ndarray:
     values beyond ±v_max are legal and saturate in the actuator model.
     """
     path = Path(path)
-    with path.open(newline="") as fh:
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:  # a ValueError, but one that did not name the file
+        raise ValueError(f"{path}: not a UTF-8 text file (byte {exc.start}), so not a CSV of voltages") from None
+    with io.StringIO(text, newline="") as fh:
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None or [h.strip() for h in header] != list(INPUT_NAMES):
