@@ -11,3 +11,18 @@ ids, records and locks collections and loads datasets with their identity; ``run
 and loads trained runs (learner files without pickles, ``run.json`` records,
 :func:`runs.load_run`).
 """
+
+
+def _import_gym_quietly() -> None:
+    """d3rlpy imports gym 0.26 (unused here: the env is Gymnasium's), which prints a four-line
+    deprecation banner on stderr when first imported; a command's answer on stderr is one line, so
+    gym is imported here once with its banner held back (about 50 ms)."""
+    import contextlib
+    import importlib
+    import io
+
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.suppress(ImportError):
+        importlib.import_module("gym")
+
+
+_import_gym_quietly()

@@ -124,6 +124,8 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     weights, card_file = _files(path)
     if not path.exists():
         raise PolicyError(f"no policy at {path} (it does not exist)")
+    if path.is_file() and path.name != WEIGHTS:
+        raise PolicyError(f"{path} is a file: a policy is a folder with {WEIGHTS} and card.json (or its {WEIGHTS})")
     if not weights.is_file():
         legacy = weights.with_name("policy.pt").is_file()
         raise PolicyError(f"no {WEIGHTS} in {weights.parent}" + (

@@ -13,6 +13,8 @@ from __future__ import annotations
 import importlib
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -63,7 +65,7 @@ CASES = [
     case("train residual --out {d}/other", "other holds evaluation.json and no run.json: another command's folder"),
     case("export --run {d}/finished --out {d}/other", "other holds evaluation.json and no card.json"),
     case("analyze lqr lqr", "CONTROLLERS: each controller once: lqr lqr names one twice"),
-    case("simulate --steps 100000000", "--steps: must be ≤ 1000000 [control steps]"),
+    case("simulate --steps 100000000", "--steps: must be ≤ 10000000 [control steps]"),
     case("export --run {d}/partial --out {d}/exp", "the run stopped at 400 of its 100000 updates"),
     case("collect --oracle pid --episodes 1 --steps 10 --out grasp/cut-v0",
          "grasp__cut-v0/collection.json is not readable JSON"),
@@ -84,11 +86,11 @@ CASES = [
     case(["simulate", "--controller", EMPTY], "--controller: unknown controller ''"),
     case("simulate --controller nosuch", "--controller: unknown controller 'nosuch'"),
     case("simulate --controller policy:", "policy:PATH needs a path"),
-    case("simulate --controller policy:{d}/missing", "no TorchScript policy at"),
-    case("simulate --controller policy:{d}/a_file", "a_file is not a TorchScript policy"),
+    case("simulate --controller policy:{d}/missing", "no policy at"),
+    case("simulate --controller policy:{d}/a_file", "a_file is a file: a policy is a folder"),
     case("simulate --controller policy:{d}/listcard", "listcard/card.json is not a JSON object"),
     case("simulate --controller residual", "residual needs a trained correction: residual:PATH"),
-    case("simulate --controller residual:{d}/missing", "missing has no policy.pt"),
+    case("simulate --controller residual:{d}/missing", "missing has no policy.safetensors"),
     case("simulate --controller open-loop:{d}/missing.csv", "No such file or directory"),
     case("simulate --controller open-loop:{d}", "Is a directory"),
     case("simulate --controller open-loop:{d}/latin1.toml", "latin1.toml: not a UTF-8 text file (byte 3)"),
@@ -156,7 +158,7 @@ CASES = [
     case("export --run {d}/partial --eval-seeds 0:1000000000000", "--eval-seeds: seeds '0:1000000000000' names"),
     case("export --run {d}/partial --eval-steps 0", "--eval-steps: must be ≥ 1 [control steps], got 0"),
     case("export", "Missing option '--run'", usage=True),
-    case("export-c --policy {d}/missing", "--policy: no TorchScript policy at"),
+    case("export-c --policy {d}/missing", "--policy: no policy at"),
     case("export-c --policy {d}/latin1card", "latin1card/card.json is not a JSON card"),
     # --- train ------------------------------------------------------------------------------
     case("train iql --dataset grasp/none-v0 --set learning_rate=nan", "IQLSettings.learning_rate must be a real"),
@@ -203,8 +205,8 @@ CASES = [
     case("bench controllers --steps 100000000", "--steps: must be ≤ 100000 [control steps]"),
     case("bench controllers --lockstep -1", "--lockstep: must be ≥ 1 [episodes], got -1"),
     case("bench controllers --lockstep 100000000", "--lockstep: must be ≤ 256 [episodes]"),
-    case("bench policy --policy {d}/missing", "--policy: no TorchScript policy at"),
-    case("bench policy --policy {d}/a_file", "--policy: {d}/a_file is not a TorchScript policy"),
+    case("bench policy --policy {d}/missing", "--policy: no policy at"),
+    case("bench policy --policy {d}/a_file", "--policy: {d}/a_file is a file: a policy is a folder"),
     case("bench policy --policy {d}/latin1card", "latin1card/card.json is not a JSON card"),
     case("bench policy --policy {d}/listcard", "listcard/card.json is not a JSON object"),
     case("bench online --init {d}/missing --out {d}/bo", "--init: no run folder at"),
@@ -272,15 +274,10 @@ def no_work(monkeypatch, bad, tmp_path):
     monkeypatch.chdir(tmp_path)  # default output folders (runs/…, policies/grasp-td3) are not the checkout's
 
 
-@pytest.fixture(scope="module", autouse=True)
-def quiet_gym():
-    # gym prints a deprecation banner on stderr when first imported (through d3rlpy): third-party
-    # noise once per process, not the command's answer, and it would make the first such case flaky
-    import contextlib
-    import io
-
-    with contextlib.redirect_stderr(io.StringIO()), contextlib.suppress(ImportError):
-        importlib.import_module("gym")
+def test_importing_the_learning_stage_prints_nothing():
+    # d3rlpy's gym prints a banner at import; grasp_twin.learning holds it back (its __init__)
+    out = subprocess.run([sys.executable, "-c", "import grasp_twin.learning, d3rlpy"], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stderr == "" and out.stdout == "", out.stderr
 
 
 @pytest.mark.parametrize("args, message, usage", CASES)
