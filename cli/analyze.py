@@ -8,8 +8,9 @@ from typing import Annotated, Any
 import typer
 
 from .common import (EstimatorOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantPresetOpt, SeedOpt, SensorsOpt, SetOpt,
-                     at_least, check_out_dir, console, emit_json, fail, load_params, loop_parts, path_controller,
-                     plant_errors, typed_settings, unit_table, write_json)
+                     at_least, check_out_dir, console, controllers as registered_controllers, emit_json, fail,
+                     listing, load_params, loop_parts, path_controller, plant_errors, typed_settings, unit_table,
+                     write_json)
 
 commands = typer.Typer()
 
@@ -41,7 +42,8 @@ def _num(v: float | None, fmt: str = ".3g") -> str:
 
 @commands.command()
 def analyze(
-    controllers: Annotated[list[str], typer.Argument(help="lqr | pid | policy | policy:PATH | residual:PATH (one or more).")],
+    controllers: Annotated[list[str], listing(typer.Argument(), lambda: (
+        f"One or more of the controllers with a linear law: {registered_controllers().listing(LINEAR_LAWS)}."))],
     seed: SeedOpt = 0,
     points: Annotated[int, typer.Option(callback=at_least(1, "points", maximum=100),
                                         help="Operating points: θ_ref of the seed's reference at K instants "

@@ -20,6 +20,7 @@ from typing import Annotated, Any, NoReturn
 import click
 import numpy as np
 import typer
+from typer.models import ArgumentInfo, OptionInfo
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
@@ -418,10 +419,69 @@ def path_controller(text: str, option: str) -> tuple[str, dict[str, str]]:
     return text, {}
 
 
+# --- help texts written from the registries -------------------------------------------------
+class _Listing:
+    """A parameter whose help is written when Typer reads it, building the click command (every run,
+    every ``--help``), not at import: the names it lists from the registries include an entry
+    registered after the CLI was imported (a plugin, a test)."""
+
+    _text: Callable[[], str]
+    help = property(lambda self: self._text(), lambda self, value: None)  # Typer's __init__ sets help=None
+
+
+class _ListingOption(_Listing, OptionInfo):
+    pass
+
+
+class _ListingArgument(_Listing, ArgumentInfo):
+    pass
+
+
+def listing(info: Any, text: Callable[[], str]) -> Any:
+    """``typer.Option(…)`` or ``typer.Argument(…)`` with the help ``text()``, written when the command is built."""
+    info.__class__ = _ListingOption if isinstance(info, OptionInfo) else _ListingArgument
+    info._text = text
+    return info
+
+
+def controllers():
+    from grasp_twin.oracle.registry import CONTROLLERS
+
+    return CONTROLLERS
+
+
+def estimators():
+    from grasp_twin.model.estimator import ESTIMATORS
+
+    return ESTIMATORS
+
+
+def sensor_models():
+    from grasp_twin.model.sensors import SENSOR_MODELS
+
+    return SENSOR_MODELS
+
+
+def plant_presets():
+    from grasp_twin.model.presets import PRESETS
+
+    return PRESETS
+
+
+def check_preset(value: str | None, where: str = "--plant") -> None:
+    """A plant preset's name, or a one-line refusal naming the presets (None: none given)."""
+    if value is not None and value not in plant_presets():
+        fail(plant_presets().unknown(value), where)
+
+
+def preset_help(lead: str) -> Callable[[], str]:
+    return lambda: f"{lead} {plant_presets().listing()}."
+
+
 # --- the closed loop's parts: plant preset, randomised plants, sensors, estimator ----------
-PlantPresetOpt = Annotated[str | None, typer.Option(
-    "--plant", help="Plant preset of model.presets (default 'paper', the paper's model): the true plant's "
-                    "parameters and structural options; the controller is still designed on --params.")]
+PlantPresetOpt = Annotated[str | None, listing(typer.Option("--plant"), preset_help(
+    "Plant preset (default 'paper'): the true plant's parameters and structural options; the controller is "
+    "still designed on --params. One of"))]
 PlantsOpt = Annotated[int | None, typer.Option(
     "--plants", callback=at_least(1, "plants", maximum=1000),
     help="K randomised plants around --plant, each parameter within its stated uncertainty (model.randomize); "
@@ -430,32 +490,23 @@ PlantSeedOpt = Annotated[int, typer.Option("--plant-seed", callback=at_least(0, 
                                            help="Seed of the randomised plants (plant k: default_rng((S, k))).")]
 PlantSpreadOpt = Annotated[float | None, typer.Option(
     "--plant-spread", help="Scale of every parameter's spread for --plants (default 1: the stated uncertainty).")]
-SensorsOpt = Annotated[str, typer.Option("--sensors", help="Sensor model of model.sensors (ideal, …).")]
+SensorsOpt = Annotated[str, listing(typer.Option("--sensors"), lambda: f"Sensor model: {sensor_models().listing()}.")]
 ObservationOpt = Annotated[str, typer.Option(
     "--observation", help="full | proximal (the sensors measure only the motor-side channels).")]
-EstimatorOpt = Annotated[str, typer.Option(
-    "--estimator", help="none (the controller reads the measured channels named like its states) or an estimator "
-                        "of model.estimator (measured, ekf, ekf-adaptive), optionally with settings: "
-                        "NAME:key=value,key=value (e.g. ekf-adaptive:scale_weight=0.74).")]
-
+EstimatorOpt = Annotated[str, listing(typer.Option("--estimator"), lambda: (
+    f"none (the controller reads the measured channels named like its states) or an estimator: "
+    f"{estimators().listing()}; optionally with settings: NAME:key=value,key=value "
+    "(e.g. ekf-adaptive:scale_weight=0.74)."))]
 
 
 def sensor_choices() -> tuple[str, ...]:
-    """The sensor models the library has: its ``SENSOR_MODELS`` registry, else the choices of ``SensorSpec.name``."""
-    import typing
-
-    from grasp_twin.model import sensors
-
-    registry = getattr(sensors, "SENSOR_MODELS", None)
-    if registry:
-        return tuple(registry)
-    return tuple(typing.get_args(typing.get_type_hints(sensors.SensorSpec)["name"]))
+    """The sensor models of :data:`model.sensors.SENSOR_MODELS`."""
+    return sensor_models().names()
 
 
 def estimator_choices() -> tuple[str, ...]:
-    from grasp_twin.model.estimator import ESTIMATORS
-
-    return ("none", *ESTIMATORS)
+    """"none" and the estimators of :data:`model.estimator.ESTIMATORS`."""
+    return ("none", *estimators().names())
 
 
 @dataclass(frozen=True)
@@ -488,17 +539,16 @@ class LoopParts:
 
 def check_sensors(sensors: str) -> None:
     """``--sensors``: a sensor model of the library, or a one-line refusal."""
-    if sensors not in sensor_choices():
-        fail(f"unknown sensor model {sensors!r}; choose one of {', '.join(sensor_choices())}", "--sensors")
+    if sensors not in sensor_models():
+        fail(sensor_models().unknown(sensors), "--sensors")
 
 
 def estimator_option(text: str, preset: str | None, allow_none: bool = True) -> tuple[str, dict[str, Any]]:
     """``--estimator NAME[:key=value,…]`` → (NAME, its ``EstimatorSpec`` settings), each refused in one
     line if wrong; ``allow_none`` False where something must estimate (the controller needs a state)."""
     name, _, settings = text.partition(":")
-    choices = [c for c in estimator_choices() if allow_none or c != "none"]
-    if name not in choices:
-        fail(f"unknown estimator {name!r}; choose one of {', '.join(choices)}", "--estimator")
+    if name not in estimators() and not (allow_none and name == "none"):
+        fail(estimators().unknown(name, also=("none",) if allow_none else ()), "--estimator")
     return name, _estimator_settings(name, settings, preset)
 
 
@@ -554,12 +604,11 @@ def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file
     from grasp_twin.model.env import OBSERVATION_CHANNELS  # --observation → the sensors' channel set
     from grasp_twin.model.estimator import ESTIMATORS, EstimatorSpec, MeasuredState
     from grasp_twin.model.plant import Plant
-    from grasp_twin.model.presets import PRESETS
+    from grasp_twin.model.presets import records
     from grasp_twin.model.randomize import MAX_SPREAD_SCALE, NoPlant, PlantDistribution
     from grasp_twin.model.sensors import SensorSpec
 
-    if preset is not None and preset not in PRESETS:
-        fail(f"unknown plant preset {preset!r}; choose one of {', '.join(PRESETS)}", "--plant")
+    check_preset(preset)
     if plant_params_file is not None and (preset is not None or n_plants is not None):
         fail("give either --plant-params (one plant of your own) or --plant/--plants (presets), not both",
              "--plant-params")
@@ -581,7 +630,7 @@ def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file
     if plant_params_file is not None or preset is None:
         base = load_plant(design, plant_params_file, friction, pairs)  # the design parameters unless given
     else:
-        params, structure = PRESETS[name]
+        params, structure = records(name)
         base = Plant(params, replace(structure, friction=friction, **extra))  # type: ignore[arg-type]
     distribution = None
     plants = [base]

@@ -12,7 +12,8 @@ from rich.markup import escape
 from rich.progress import Progress
 from rich.table import Table
 
-from .common import MAX_STEPS, MAX_STEPS_WHY, RayOpt, WorkersOpt, at_least, at_most, bench_app, console
+from .common import (MAX_STEPS, MAX_STEPS_WHY, RayOpt, WorkersOpt, at_least, at_most, bench_app, console,
+                     controllers, estimators, listing, preset_help, sensor_models)
 from .common import emit_json as _emit_json
 
 app = typer.Typer()  # this module's commands; grasp_twin.cli.app merges them into `grasp`
@@ -29,6 +30,13 @@ SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Setting NAME=VA
 def _bar(total: int, label: str):
     bar = Progress(console=console, transient=True)
     return bar, bar.add_task(label, total=total)
+
+
+def _oracles() -> tuple[str, ...]:
+    """The controllers that can label data (``learning.collect``): this package's, not the learned ones."""
+    from grasp_twin.oracle.registry import oracle_names
+
+    return oracle_names()
 
 
 def _fail(message: str, option: str | None = None) -> NoReturn:
@@ -63,7 +71,8 @@ def _make(cls: type, overrides: dict[str, Any], option: str = "--set"):
 
 @app.command()
 def collect(
-    oracle: Annotated[str, typer.Option(help="mpc | cmaes")] = "mpc",
+    oracle: Annotated[str, listing(typer.Option(), lambda: (
+        f"The oracle: {controllers().listing(_oracles())}."))] = "mpc",
     episodes: Annotated[int, typer.Option(callback=at_most(1_000_000, "episodes"),
                                           help="Episodes, one reference each (at most 10⁶).")] = 10,
     out: Annotated[str, typer.Option(help="Minari dataset id, e.g. grasp/mpc-v0.")] = "grasp/mpc-v0",
@@ -73,16 +82,16 @@ def collect(
     workers: Annotated[int | None, typer.Option(min=1, help="Local worker processes (default: all cores).")] = None,
     ray_address: RayOpt = None,
     settings: SetOpt = None,
-    plant: Annotated[str, typer.Option("--plant", help="Plant preset the episodes run on (model.presets); the "
-                                                       "oracle is designed on the paper's parameters.")] = "paper",
+    plant: Annotated[str, listing(typer.Option("--plant"), preset_help(
+        "Plant preset the episodes run on (the oracle is designed on the paper's parameters):"))] = "paper",
     plant_spread: Annotated[float | None, typer.Option(
         "--plant-spread", help="Randomised plants: a new plant per episode within each parameter's stated "
                                "uncertainty × this scale (drawn from the episode's seed).")] = None,
-    sensors: Annotated[str, typer.Option("--sensors", help="Sensor model (ideal, realistic).")] = "ideal",
+    sensors: Annotated[str, listing(typer.Option("--sensors"), lambda: (
+        f"Sensor model: {sensor_models().listing()}."))] = "ideal",
     observation: Annotated[str, typer.Option("--observation", help="full | proximal (motor side only).")] = "full",
-    estimator: Annotated[str, typer.Option(
-        "--estimator", help="What the oracle reads: measured (every channel) or ekf, ekf-adaptive, with settings "
-                            "as NAME:key=value,….")] = "measured",
+    estimator: Annotated[str, listing(typer.Option("--estimator"), lambda: (
+        f"What the oracle reads: {estimators().listing()}; with settings as NAME:key=value,…."))] = "measured",
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Record oracle episodes in GraspForce-v1 into a Minari dataset; rerun the same command to resume.
@@ -94,7 +103,7 @@ def collect(
     whose episodes were recorded with other settings."""
     from grasp_twin.learning.collect import CollectConfig, collect_dataset
     from grasp_twin.learning.datasets import DatasetError, check_dataset_id, datasets_root
-    from grasp_twin.oracle.registry import CONTROLLERS
+    from grasp_twin.oracle.registry import CONTROLLERS, _classes
 
     from .common import check_sensors, estimator_option
 
@@ -102,9 +111,9 @@ def collect(
         check_dataset_id(out)
     except DatasetError as exc:
         _fail(str(exc), "--out")
-    if oracle not in CONTROLLERS:
-        _fail(f"unknown oracle {oracle!r}; choose one of {', '.join(CONTROLLERS)}", "--oracle")
-    settings_cls = CONTROLLERS[oracle][0]
+    if oracle not in _oracles():
+        _fail(CONTROLLERS.unknown(oracle, names=_oracles(), kind="oracle"), "--oracle")
+    settings_cls = _classes(oracle)[0]
     if settings and not settings_cls:
         _fail(f"the {oracle} oracle has no settings", "--set")
     oracle_settings = _overrides(settings_cls, settings) if settings_cls else {}
@@ -433,9 +442,9 @@ def train_residual_cmd(
     steps: Annotated[int | None, typer.Option(callback=at_most(MAX_UPDATES, "agent steps"),
                                               help="Agent steps of the run (default 10⁵; at most 10⁸).")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/residual/<base>).")] = None,
-    estimator: Annotated[str, typer.Option(
-        help="What the base controller reads: ekf or ekf-adaptive, with settings as NAME:key=value,… "
-             "(the adaptive filter on the --set plant_preset structure).")] = "ekf",
+    estimator: Annotated[str, listing(typer.Option(), lambda: (
+        f"What the base controller reads: {estimators().listing()}; with settings as NAME:key=value,… "
+        "(the adaptive filter on the --set plant_preset structure)."))] = "ekf",
     settings: SetOpt = None,
 ) -> None:
     """Online TD3 (stable-baselines3) of a bounded residual on the LQR/PID running on the estimator, proximal

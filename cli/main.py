@@ -24,9 +24,9 @@ from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt,
                      PlantPresetOpt, PlantSeedOpt, PlantsOpt, PlantSpreadOpt, RayOpt, SeedOpt, SensorsOpt, SetOpt,
                      WorkersOpt, MAX_STEPS, MAX_STEPS_WHY, at_least, bench_app, check_equilibria, check_out_dir,
-                     check_plant, check_trained_estimator, console, emit_json, fail, load_params, loop_parts,
-                     path_controller, plant_errors, read_json, reference_starts, typed_settings, unit_table,
-                     write_json)
+                     check_plant, check_trained_estimator, console, controllers as registered_controllers, emit_json,
+                     fail, listing, load_params, loop_parts, path_controller, plant_errors, read_json,
+                     reference_starts, typed_settings, unit_table, write_json)
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
@@ -110,23 +110,21 @@ def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equili
 
 
 # --- simulate ---------------------------------------------------------------------------
-ControllerOpt = Annotated[str, typer.Option(
-    help="hold | open-loop:FILE.csv (header V_1,V_2, one row per step) | pid | lqr | cmaes | mpc | policy[:PATH] "
-         "| residual:PATH")]
+ControllerOpt = Annotated[str, listing(typer.Option(), lambda: (
+    f"open-loop:FILE.csv (header V_1,V_2, one row per step) or a controller: {registered_controllers().listing()}."))]
 
 
 def controller_spec(controller: str, pairs: list[str] | None, friction: str = "sign"):
     """The controller named on the command line with its ``--set`` values, parsed by the type
     of its settings record and checked by building that record (nothing runs yet)."""
-    from grasp_twin.oracle.registry import CONTROLLERS, ENTRY_POINTS, ControllerSpec, _classes
+    from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, _classes
 
     # policy:PATH, an exported policy folder (plain "policy" is the shipped one); residual:PATH, a trained residual
     name, fixed = path_controller(controller, "--controller")
     if controller == "residual":
         fail("residual needs a trained correction: residual:PATH (grasp train residual writes one)", "--controller")
-    if name not in CONTROLLERS and name not in ENTRY_POINTS:
-        fail(f"unknown controller {name!r}; choose one of {', '.join([*CONTROLLERS, *ENTRY_POINTS])}, "
-             "or open-loop:FILE.csv for simulate", "--controller")
+    if name not in CONTROLLERS:
+        fail(f"{CONTROLLERS.unknown(name)}, or open-loop:FILE.csv for simulate", "--controller")
     cls = _classes(name)[0]
     if cls is None:
         if pairs:
@@ -332,7 +330,8 @@ def _seeds(text: str) -> list[int]:
 
 @commands.command()
 def evaluate(
-    controller: Annotated[str, typer.Option(help="pid | lqr | cmaes | mpc | hold | policy[:PATH]")] = "pid",
+    controller: Annotated[str, listing(typer.Option(), lambda: f"A controller: {registered_controllers().listing()}.")
+                          ] = "pid",
     seeds: Annotated[str, typer.Option(help="References: A:B (seeds A … B−1) or a,b,c; the default set is held out "
                                             "from data collection, which draws seeds from 0.")] = "1000:1020",
     steps: Annotated[int, typer.Option(callback=EVAL_STEPS_CHECK, help=EVAL_STEPS_HELP)] = 3000,
@@ -549,7 +548,8 @@ def sweep_horizon(
 
 @sweep_app.command("friction")
 def sweep_friction(
-    controllers: Annotated[str, typer.Option(help="Comma-separated controllers, e.g. pid,lqr,mpc.")] = "pid,lqr,mpc",
+    controllers: Annotated[str, listing(typer.Option(), lambda: (
+        f"Comma-separated controllers of {', '.join(registered_controllers())}."))] = "pid,lqr,mpc",
     mu_phi: Annotated[str, typer.Option("--mu-phi", help="μΦ values ≥ 0 [–], increasing, comma-separated.")] = (
         ",".join(f"{m:g}" for m in (0.0, 0.025, 0.05, 0.1, 0.2, 0.4, 0.9))),
     observation: Annotated[str, typer.Option(help="full (ideal sensors of every channel) | proximal (realistic "
@@ -565,13 +565,14 @@ def sweep_friction(
     controllers designed on the paper's model)."""
     from grasp_twin.analysis import plot_friction_sweep
     from grasp_twin.oracle import sweeps
-    from grasp_twin.oracle.registry import CONTROLLERS, ENTRY_POINTS
+    from grasp_twin.oracle.registry import CONTROLLERS
 
     names = [c.strip() for c in controllers.split(",") if c.strip()]
-    unknown = [c for c in names if c not in CONTROLLERS and c not in ENTRY_POINTS]
-    if not names or unknown or len(set(names)) != len(names):
-        fail(f"need distinct known controllers ({', '.join([*CONTROLLERS, *ENTRY_POINTS])}), got {controllers!r}",
-             "--controllers")
+    unknown = [c for c in names if c not in CONTROLLERS]
+    if unknown:
+        fail(CONTROLLERS.unknown(unknown[0]), "--controllers")
+    if not names or len(set(names)) != len(names):
+        fail(f"need distinct known controllers ({', '.join(CONTROLLERS)}), got {controllers!r}", "--controllers")
     try:
         grid = [float(v) for v in mu_phi.split(",")]
     except ValueError:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import JsonOpt, check_out_dir, console, emit_json, fail, write_json
+from .common import JsonOpt, check_out_dir, check_preset, console, emit_json, fail, listing, preset_help, write_json
 
 SWEEP_DT = 10e-6
 """Euler step of the friction nodes in the sweep [s] (the model's default for it)."""
@@ -16,17 +16,14 @@ commands = typer.Typer()
 
 
 def _plant_choice(value: str) -> str:
-    from grasp_twin.model.presets import PRESETS
-
-    if value not in PRESETS:
-        fail(f"unknown plant preset {value!r}; choose one of {', '.join(PRESETS)}", "--plant")
+    check_preset(value)
     return value
 
 
 @commands.command()
 def hysteresis(
     out: Annotated[Path, typer.Option(help="Output folder (hysteresis.png, hysteresis.json).")],
-    plant: Annotated[str, typer.Option(callback=_plant_choice, help="Plant preset: paper | realistic")] = "paper",
+    plant: Annotated[str, listing(typer.Option(callback=_plant_choice), preset_help("Plant preset:"))] = "paper",
     amplitude: Annotated[float, typer.Option(help="Motor sweep amplitude around the rest angle [rad].")] = 4.0,
     period: Annotated[float, typer.Option(help="Sweep period, 0.01 to 100 [s] (memory stays bounded; a 100 s "
                                                     "sweep takes about half a minute).")] = 1.0,

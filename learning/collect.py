@@ -47,7 +47,7 @@ from grasp_twin.model.settings import setting, validate
 from grasp_twin.model.simulate import make_simulator
 from grasp_twin.oracle.cmaes import CMAESSettings
 from grasp_twin.oracle.fast_cmaes import BatchedCMAES, FastCMAESSettings, start_plan, substep_offsets
-from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, make_controller
+from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, _classes, make_controller, oracle_names
 
 from .datasets import (ENTRY_POINT, DatasetError, check_identity, collection_lock, dataset_exists,  # noqa: F401
                        datasets_root, episodes_folder, load_minari, publish_dataset)
@@ -86,10 +86,10 @@ class CollectConfig:
 
     def __post_init__(self) -> None:
         validate(self)
-        if self.oracle not in CONTROLLERS:
-            raise DatasetError(f"unknown oracle {self.oracle!r}; choose one of {', '.join(CONTROLLERS)}")
+        if self.oracle not in oracle_names():
+            raise DatasetError(CONTROLLERS.unknown(self.oracle, names=oracle_names(), kind="oracle"))
         ControllerSpec(self.oracle, self.oracle_settings)  # unknown setting names
-        settings_cls = CONTROLLERS[self.oracle][0]
+        settings_cls = _classes(self.oracle)[0]
         if settings_cls is not None:
             settings_cls(**self.oracle_settings)  # types and ranges
         GraspParams(**self.params)
@@ -120,7 +120,7 @@ class CollectConfig:
 
     def resolved_oracle_settings(self) -> dict[str, Any]:
         """Every setting of the oracle as it runs: the defaults with the overrides (and the plant's friction law)."""
-        settings_cls = CONTROLLERS[self.oracle][0]
+        settings_cls = _classes(self.oracle)[0]
         if settings_cls is None:
             return {}
         overrides = dict(self.oracle_settings)

@@ -9,19 +9,20 @@ controller's model is read from the measured channel of the same name. It refuse
 sensors that do not measure them (proximal-only sensing needs a model-based estimator).
 :class:`model.ekf.EKF` is that estimator: an extended Kalman filter on the controller's
 model. :class:`EstimatorSpec` is the picklable description of either, built per run for
-the controller's model and the sensors.
+the controller's model and the sensors, by its entry in :data:`ESTIMATORS`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Protocol, get_args, get_type_hints
+from typing import Literal, Protocol
 
 import numpy as np
 
 from .dynamics import GraspModel
+from .registry import Entry, Registry
 from .sensors import IdealSensors, Measurement, NoiseModel
-from .settings import setting, validate
+from .settings import SettingError, setting, validate
 
 
 class Estimator(Protocol):
@@ -68,11 +69,12 @@ class EstimatorSpec:
     """Which estimator, with its settings: a picklable description, built per run
     (``build(design_model, sensors)``) for the controller's model and the sensors' channels."""
 
-    name: Literal["measured", "ekf", "ekf-adaptive"] = "measured"
-    """"measured": the measured channels named like the states (full-state sensing);
-    "ekf": the extended Kalman filter of :mod:`model.ekf` (any channels, proximal-only included);
-    "ekf-adaptive": that filter augmented with the tendon-stiffness scale ln s, giving the
-    controller the state of its model that has the estimated tensions (:mod:`model.ekf_adaptive`)."""
+    name: str = "measured"
+    """An entry of :data:`ESTIMATORS`: "measured", the measured channels named like the states
+    (full-state sensing); "ekf", the extended Kalman filter of :mod:`model.ekf` (any channels,
+    proximal-only included); "ekf-adaptive", that filter augmented with the tendon-stiffness scale
+    ln s, giving the controller the state of its model that has the estimated tensions
+    (:mod:`model.ekf_adaptive`)."""
     prediction: Literal["plant", "linear"] = "plant"
     """EKF: the mean's prediction, "plant" (the exact C step of the design model) or
     "linear" (the step of the smoothed model linearised at the estimate)."""
@@ -116,8 +118,10 @@ class EstimatorSpec:
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.name not in ESTIMATORS:
+            raise SettingError(f"EstimatorSpec.name: {ESTIMATORS.unknown(self.name)}")
         if self.structure != "design":
-            from .presets import PRESETS
+            from .presets import PRESETS  # presets → plant → the C kernels: loaded where a preset is named
 
             if self.structure not in PRESETS:
                 raise ValueError(f"EstimatorSpec.structure must be 'design' or a plant preset "
@@ -130,9 +134,9 @@ class EstimatorSpec:
         from dataclasses import replace
 
         from .params import GraspParams
-        from .presets import PRESETS
+        from .presets import records
 
-        params, options = PRESETS[self.structure]
+        params, options = records(self.structure)
         paper = GraspParams()  # the preset's realism parameters: where it departs from the paper's record
         realism = {f: getattr(params, f) for f in paper.to_dict() if getattr(params, f) != getattr(paper, f)}
         return GraspModel(design_model.params.replace(**realism),
@@ -141,27 +145,50 @@ class EstimatorSpec:
     def build(self, design_model: GraspModel, sensors: IdealSensors) -> "Estimator":
         """The estimator for a controller designed on ``design_model`` reading ``sensors``
         (a built sensor model: its channels and, for the EKF, its noise model)."""
-        state_names = design_model.state_names
-        if self.name == "measured":
-            return MeasuredState(state_names, sensors.channels)
-        from .ekf import EKF
+        return ESTIMATORS.entry(self.name).load_factory()(self, design_model, sensors)
 
-        noise = sensors.noise_model() if hasattr(sensors, "noise_model") else NoiseModel(
-            {c: 0.0 for c in sensors.channels}, 0, ())
-        common = dict(smoothing=self.smoothing, torque_noise_jaw=self.torque_noise_jaw,
-                      torque_noise_motor=self.torque_noise_motor, voltage_noise=self.voltage_noise,
-                      initial_theta_g_std=self.initial_theta_g_std)
-        if self.name == "ekf-adaptive":
-            from .ekf_adaptive import AdaptiveEKF
-
-            return AdaptiveEKF(self.filter_model(design_model), design_model, sensors.channels, noise,
-                               stiffness_noise=self.stiffness_noise, scale_weight=self.scale_weight,
-                               initial_stiffness_std=self.initial_stiffness_std, **common)  # type: ignore[arg-type]
-        return EKF(design_model, sensors.channels, noise, prediction=self.prediction, **common)  # type: ignore[arg-type]
+    def filter_settings(self) -> dict:
+        """The settings both Kalman filters take."""
+        return dict(smoothing=self.smoothing, torque_noise_jaw=self.torque_noise_jaw,
+                    torque_noise_motor=self.torque_noise_motor, voltage_noise=self.voltage_noise,
+                    initial_theta_g_std=self.initial_theta_g_std)
 
 
-#: Estimator names, the command line's ``--estimator`` choices (besides "none": the harness default).
-ESTIMATORS: tuple[str, ...] = get_args(get_type_hints(EstimatorSpec)["name"])
+def _noise(sensors: IdealSensors) -> NoiseModel:
+    return sensors.noise_model() if hasattr(sensors, "noise_model") else NoiseModel(
+        {c: 0.0 for c in sensors.channels}, 0, ())
+
+
+def _measured(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealSensors) -> Estimator:
+    return MeasuredState(design_model.state_names, sensors.channels)
+
+
+def _ekf(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealSensors) -> Estimator:
+    from .ekf import EKF  # the filters load the simulators: only where one is built
+
+    return EKF(design_model, sensors.channels, _noise(sensors), prediction=spec.prediction,
+               **spec.filter_settings())  # type: ignore[arg-type]
+
+
+def _ekf_adaptive(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealSensors) -> Estimator:
+    from .ekf_adaptive import AdaptiveEKF
+
+    return AdaptiveEKF(spec.filter_model(design_model), design_model, sensors.channels, _noise(sensors),
+                       stiffness_noise=spec.stiffness_noise, scale_weight=spec.scale_weight,
+                       initial_stiffness_std=spec.initial_stiffness_std,
+                       **spec.filter_settings())  # type: ignore[arg-type]
+
+
+ESTIMATORS = Registry("estimator", [
+    Entry("measured", _measured, "the measured channels named like the controller's states (full-state sensing)",
+          EstimatorSpec),
+    Entry("ekf", _ekf, "extended Kalman filter on the controller's model (any channels, proximal-only included)",
+          EstimatorSpec),
+    Entry("ekf-adaptive", _ekf_adaptive, "the EKF with the tendon-stiffness scale ln s, giving estimated tensions",
+          EstimatorSpec),
+])
+"""Estimator name → entry, whose factory is called ``(spec, design_model, sensors)``: the command
+line's ``--estimator`` choices (besides "none": the harness default)."""
 
 
 __all__ = ["ESTIMATORS", "Estimator", "MeasuredState", "EstimatorSpec"]

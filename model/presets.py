@@ -16,7 +16,7 @@
   plants around a preset are drawn by :mod:`model.randomize`.
 
 The randomised plants, the env and the command line read the names from :data:`PRESETS`,
-so a preset added here is available everywhere without other changes.
+so a preset registered there is available everywhere without other changes.
 """
 
 from __future__ import annotations
@@ -24,22 +24,33 @@ from __future__ import annotations
 from .dynamics import ModelOptions
 from .params import GraspParams
 from .plant import Plant
+from .registry import Entry, Registry
 
-PRESETS: dict[str, tuple[GraspParams, ModelOptions]] = {
-    "paper": (GraspParams(), ModelOptions()),
-    "realistic": (GraspParams(asym_k_w=0.03, asym_r_s=-0.02, asym_k_v=0.02, asym_R=-0.03),
-                  ModelOptions(tendon_slack=True, tendon_friction=True, asymmetry=True, gearbox="directional")),
-}
-"""Preset name → (parameters, structural options)."""
+
+def preset_entry(name: str, description: str, params: GraspParams, options: ModelOptions) -> Entry:
+    """The entry of a preset (``PRESETS.register(preset_entry(…))`` adds one)."""
+    return Entry(name, Plant, description, defaults={"params": params, "options": options})
+
+
+PRESETS = Registry("plant preset", [
+    preset_entry("paper", "the paper's model: linear tendons, symmetric sides", GraspParams(), ModelOptions()),
+    preset_entry("realistic", "every transmission option: tendon friction and slack, asymmetry, directional gearbox",
+           GraspParams(asym_k_w=0.03, asym_r_s=-0.02, asym_k_v=0.02, asym_R=-0.03),
+           ModelOptions(tendon_slack=True, tendon_friction=True, asymmetry=True, gearbox="directional")),
+])
+"""Preset name → entry: the factory ``Plant`` and its ``defaults`` ``params`` and ``options`` (:func:`records`)."""
+
+
+def records(name: str) -> tuple[GraspParams, ModelOptions]:
+    """The (parameters, structural options) of a named preset; ValueError naming the presets for an unknown name."""
+    d = PRESETS.entry(name).defaults
+    return d["params"], d["options"]
 
 
 def preset(name: str) -> Plant:
     """The plant of a named preset; ValueError naming the presets for an unknown name."""
-    try:
-        params, options = PRESETS[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"unknown plant preset {name!r}; choose one of {', '.join(PRESETS)}") from None
-    return Plant(params, options)
+    e = PRESETS.entry(name)
+    return e.load_factory()(**e.defaults)
 
 
-__all__ = ["PRESETS", "preset"]
+__all__ = ["PRESETS", "preset", "preset_entry", "records"]

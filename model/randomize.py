@@ -44,7 +44,7 @@ from .equilibrium import NoEquilibrium, equilibrium
 from .linearize import UnstableSubstep, check_substep_stable
 from .params import GraspParams, ParameterError
 from .plant import Plant
-from .presets import PRESETS, preset
+from .presets import preset, records
 from .settings import SettingError, setting, validate
 
 CONFIDENCE_SPREAD: dict[str, float] = {"high": 0.02, "med": 0.10, "low": 0.25}
@@ -111,7 +111,7 @@ class PlantDistribution:
     @property
     def nominal(self) -> Plant:
         """The preset's plant: the median of every randomised parameter."""
-        params, options = PRESETS[self.preset]
+        params, options = records(self.preset)
         return Plant(params, options)
 
     def spreads(self) -> dict[str, float]:

@@ -7,7 +7,8 @@ it what the sensors measure, y = h(x) (:attr:`GraspModel.measure`, channels by n
 Gymnasium's functional envs keep ``observation(state, rng, params)`` apart from
 ``transition``.
 
-Two presets (:class:`SensorSpec`), figures of the dVRK Classic controller (realism reference §4):
+Two sensor models (:data:`SENSOR_MODELS`, described by :class:`SensorSpec`), figures of the
+dVRK Classic controller (realism reference §4):
 
 | effect | ``ideal`` | ``realistic`` |
 |---|---|---|
@@ -42,10 +43,10 @@ import numpy as np
 
 from .dynamics import T_CONTROL, GraspModel
 from .names import MEASUREMENT_NAMES, PROXIMAL_MEASUREMENTS
+from .registry import Entry, Registry
 from .settings import SettingError, setting, validate
 
 ChannelSet = Literal["all", "proximal"]
-SensorPreset = Literal["ideal", "realistic"]
 VelocitySource = Literal["difference", "ideal"]
 
 _ENCODERS = (("theta_m1", "omega_m1"), ("theta_m2", "omega_m2"))  # angle channel, its velocity channel
@@ -231,13 +232,14 @@ IDEAL = {"encoder_counts": 0, "current_lsb": 0.0, "current_noise": 0.0, "delay":
 class SensorSpec:
     """Which sensor model and which channels: a picklable description, built per plant.
 
-    ``name`` is the preset; a figure left None takes the preset's value (the module table),
-    one given overrides it (``SensorSpec("realistic", current_noise=0.0)``). The ``ideal``
-    preset measures exactly and refuses figures that say otherwise.
+    ``name`` is the sensor model, an entry of :data:`SENSOR_MODELS`; a figure left None takes
+    the entry's value (its ``defaults``, the module table), one given overrides it
+    (``SensorSpec("realistic", current_noise=0.0)``). The ``ideal`` model measures exactly and
+    refuses figures that say otherwise.
     """
 
-    name: SensorPreset = "ideal"
-    """Preset: "ideal" (y = h(x) exactly) or "realistic" (dVRK Classic figures)."""
+    name: str = "ideal"
+    """Sensor model: "ideal" (y = h(x) exactly) or "realistic" (dVRK Classic figures)."""
     channels: ChannelSet = "all"
     """Measured channels: "all" (proximal and distal) or "proximal" (motor side only)."""
     encoder_counts: int | None = setting(None, "counts/turn", min=0, min_inclusive=True)
@@ -253,9 +255,10 @@ class SensorSpec:
     as a drive computes it) or "ideal" (the exact ω)."""
 
     def __post_init__(self) -> None:
-        validate(self)  # the name, the channel set, each figure's type and range
-        preset = REALISTIC if self.name == "realistic" else IDEAL
-        for key, value in preset.items():
+        validate(self)  # the channel set, each figure's type and range
+        if self.name not in SENSOR_MODELS:
+            raise SettingError(f"SensorSpec.name: {SENSOR_MODELS.unknown(self.name)}")
+        for key, value in SENSOR_MODELS[self.name].defaults.items():
             if getattr(self, key) is None:
                 object.__setattr__(self, key, value)
             elif self.name == "ideal" and getattr(self, key) != value:
@@ -264,10 +267,21 @@ class SensorSpec:
         validate(self)
 
     def build(self, plant_model: GraspModel) -> IdealSensors:
-        if self.name == "ideal":
-            return IdealSensors(plant_model, self.channels)
-        return SampledSensors(plant_model, self)
+        return SENSOR_MODELS.entry(self.name).load_factory()(plant_model, self)
 
 
-__all__ = ["Measurement", "NoiseModel", "Sensors", "IdealSensors", "SampledSensors", "SensorSpec", "channels_of",
-           "REALISTIC", "IDEAL"]
+def _ideal(plant_model: GraspModel, spec: SensorSpec) -> IdealSensors:
+    return IdealSensors(plant_model, spec.channels)
+
+
+SENSOR_MODELS = Registry("sensor model", [
+    Entry("ideal", _ideal, "y = h(x) exactly, at the control instant", SensorSpec, IDEAL),
+    Entry("realistic", SampledSensors,
+          "encoder counts, noisy quantised currents, one sample of delay, as the dVRK Classic", SensorSpec, REALISTIC),
+])
+"""Sensor model name → entry, whose factory is called ``(plant_model, spec)`` and whose ``defaults``
+are the figures a ``SensorSpec`` of that name starts from: the command line's ``--sensors`` choices."""
+
+
+__all__ = ["Measurement", "NoiseModel", "Sensors", "IdealSensors", "SampledSensors", "SensorSpec", "SENSOR_MODELS",
+           "channels_of", "REALISTIC", "IDEAL"]

@@ -1,18 +1,20 @@
 """Controllers by name, built from a picklable spec (what parallel workers receive).
 
-The oracles and baselines live here; a controller from a higher package (the learned
-policy) is named by a ``"module:Class"`` entry point, imported only when it is built, so
-this package never imports the higher one (as Gymnasium's registry does for envs).
+:data:`CONTROLLERS` is the one registry of controllers (:mod:`model.registry`): the oracles
+and baselines live here; a controller from a higher package (the learned policy, the
+residual) is named by ``"module:Class"`` entries, imported only when it is built, so this
+package never imports the higher one (as Gymnasium's registry does for envs). An entry's
+factory is called ``(params, settings)`` (``(params)`` where it has no settings).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.registry import Entry, Registry
 
 from .cmaes import CMAESOracle, CMAESSettings
 from .fast_cmaes import FastCMAESOracle, FastCMAESSettings
@@ -22,45 +24,45 @@ from .mpc import GradientMPC, MPCSettings
 from .pid import DecoupledPID, PIDSettings
 from .qp_mpc import QPMPC, QPMPCSettings
 
-CONTROLLERS: dict[str, tuple[type | None, type]] = {
-    "hold": (None, HoldController),
-    "pid": (PIDSettings, DecoupledPID),
-    "lqr": (LQRSettings, LQRIntegral),
-    "cmaes": (CMAESSettings, CMAESOracle),
-    "cmaes-fast": (FastCMAESSettings, FastCMAESOracle),
-    "mpc": (MPCSettings, GradientMPC),
-    "mpc-qp": (QPMPCSettings, QPMPC),
-}
-ENTRY_POINTS: dict[str, tuple[str, str]] = {
-    "policy": ("grasp_twin.learning.policy:PolicySettings", "grasp_twin.learning.policy:PolicyController"),
-    "residual": ("grasp_twin.learning.residual_controller:ResidualSettings",
-                 "grasp_twin.learning.residual_controller:ResidualController"),
-}
+CONTROLLERS = Registry("controller", [
+    Entry("hold", HoldController, "open loop: the starting equilibrium's holding voltages"),
+    Entry("pid", DecoupledPID, "decoupled PID, common mode on the force, differential on the jaw", PIDSettings),
+    Entry("lqr", LQRIntegral, "LQR with integral action on the linearised step", LQRSettings),
+    Entry("cmaes", CMAESOracle, "the paper's receding-horizon CMA-ES oracle, pycma", CMAESSettings),
+    Entry("cmaes-fast", FastCMAESOracle, "the CMA-ES oracle in NumPy, batched over episodes", FastCMAESSettings),
+    Entry("mpc", GradientMPC, "gradient MPC, Gauss-Newton on the exact plant", MPCSettings),
+    Entry("mpc-qp", QPMPC, "constrained gradient MPC, a box-constrained QP per iteration", QPMPCSettings),
+    Entry("policy", "grasp_twin.learning.policy:PolicyController",
+          "a learned policy: the shipped one, or policy:PATH an exported folder",
+          "grasp_twin.learning.policy:PolicySettings"),
+    Entry("residual", "grasp_twin.learning.residual_controller:ResidualController",
+          "residual:PATH, a trained correction on a classical base controller",
+          "grasp_twin.learning.residual_controller:ResidualSettings"),
+])
+"""Controller name → entry."""
 
 
-def _load(ref: str) -> type:
-    module, _, name = ref.partition(":")
-    return getattr(importlib.import_module(module), name)
+def oracle_names() -> tuple[str, ...]:
+    """The controllers of this package (not learned): what can label data."""
+    return CONTROLLERS.names(lambda e: not e.deferred)
 
 
 def _classes(name: str) -> tuple[type | None, type]:
-    if name in CONTROLLERS:
-        return CONTROLLERS[name]
-    settings_ref, cls_ref = ENTRY_POINTS[name]
-    return _load(settings_ref), _load(cls_ref)
+    """(settings dataclass or None, controller class) of a registered controller, imported if deferred."""
+    entry = CONTROLLERS.entry(name)
+    return entry.load_settings(), entry.load_factory()  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
 class ControllerSpec:
     name: str
-    """One of CONTROLLERS."""
+    """An entry of :data:`CONTROLLERS`."""
     settings: dict[str, Any] = field(default_factory=dict)
     """Overrides of the controller's settings dataclass fields."""
 
     def __post_init__(self) -> None:
-        if self.name not in CONTROLLERS and self.name not in ENTRY_POINTS:
-            raise ValueError(f"unknown controller {self.name!r}; choose one of "
-                             f"{', '.join([*CONTROLLERS, *ENTRY_POINTS])}")
+        if self.name not in CONTROLLERS:
+            raise ValueError(CONTROLLERS.unknown(self.name))
         cls = _classes(self.name)[0]
         known = {f.name for f in dataclasses.fields(cls)} if cls else set()
         unknown = set(self.settings) - known

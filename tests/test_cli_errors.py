@@ -227,7 +227,7 @@ def test_a_plant_parameter_file_without_equilibrium_is_refused(no_work, files):
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--controllers", "pid,ppo"], "need distinct known controllers"),
+    (["--controllers", "pid,ppo"], "unknown controller 'ppo'; choose one of hold, pid"),
     (["--controllers", "pid,pid"], "need distinct known controllers"),
     (["--mu-phi", "0.4,0.1"], "in increasing order"),
     (["--mu-phi", "0,abc"], "must be comma-separated numbers μΦ [–]"),

@@ -17,6 +17,12 @@ from grasp_twin.model.randomize import PlantDistribution
 from grasp_twin.model.sensors import SensorSpec
 from typer.testing import CliRunner
 
+
+def _add_preset(monkeypatch, name, params):
+    """A preset of the paper's options registered for the test's duration."""
+    monkeypatch.setitem(presets.PRESETS, name, presets.preset_entry(name, "a test's preset", params, ModelOptions()))
+
+
 runner = CliRunner()
 harness, evaluate_mod = (importlib.import_module(f"grasp_twin.oracle.{m}") for m in ("harness", "evaluate"))
 SIM = ["simulate", "--controller", "pid", "--steps", "2"]
@@ -65,16 +71,16 @@ def test_bad_plant_sensor_and_estimator_values_are_refused_in_one_line(no_work, 
 
 
 def test_a_preset_whose_draws_hold_no_force_is_refused_in_one_line(no_work, tmp_path, monkeypatch):
-    monkeypatch.setitem(presets.PRESETS, "weak", (GraspParams(V_max=1.0), ModelOptions()))
+    _add_preset(monkeypatch, "weak", GraspParams(V_max=1.0))
     res = runner.invoke(app, EVAL + ["--out", str(tmp_path), "--plant", "weak", "--plants", "2"])
     assert res.exit_code == 2 and "Error: --plants: no plant drawn around preset 'weak'" in res.output
 
 
 def test_the_choices_are_read_from_the_library():
     # the command line offers what the library defines: the sensor presets and the estimators
-    from typing import get_args, get_type_hints
+    from grasp_twin.model.sensors import SENSOR_MODELS
 
-    assert sensor_choices() == get_args(get_type_hints(SensorSpec)["name"]) == ("ideal", "realistic")
+    assert sensor_choices() == tuple(SENSOR_MODELS) == ("ideal", "realistic")
     assert estimator_choices() == ("none", *estimator_mod.ESTIMATORS) == ("none", "measured", "ekf", "ekf-adaptive")
 
 
@@ -93,7 +99,7 @@ def test_evaluate_over_two_plants_names_the_preset_the_distribution_the_seeds_an
 
 def test_a_preset_added_to_the_registry_is_a_plant_of_the_command_line(tmp_path, monkeypatch):
     mine = GraspParams(R=9.0)
-    monkeypatch.setitem(presets.PRESETS, "mine", (mine, ModelOptions()))
+    _add_preset(monkeypatch, "mine", mine)
     res = runner.invoke(app, ["evaluate", "--controller", "hold", "--seeds", "3", "--steps", "20", "--workers", "1",
                               "--plant", "mine", "--estimator", "measured", "--out", str(tmp_path), "--json"])
     assert res.exit_code == 0, res.output

@@ -17,11 +17,11 @@ import pytest
 
 from grasp_twin.model import GraspParams, equilibrium, reference_from_seed
 from grasp_twin.model.names import STATE_NAMES
-from grasp_twin.oracle.registry import CONTROLLERS, ENTRY_POINTS, ControllerSpec, make_controller
+from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, make_controller
 
 SMALL = {"cmaes": {"generations": 3, "horizon": 2}, "cmaes-fast": {"generations": 3, "horizon": 2},
          "mpc": {"horizon": 3}, "mpc-qp": {"horizon": 3}}
-NAMES = sorted([*CONTROLLERS, *ENTRY_POINTS])
+NAMES = sorted(CONTROLLERS)
 
 
 @lru_cache(maxsize=1)

@@ -124,10 +124,10 @@ def test_the_goal_plants_force_floor_from_proximal_signals():
     (seen as J_G/r_p², b_g/r_p², τ_c,g/r_p, all randomised), so an exact tension still misses the force
     by the plant's r_p/r_tip factor; and the currents read the tension through η, η_b, r_s, k_t. The
     figures docs/results/sensorless.md quotes for the goal plants (realistic, quarter spread, seed 0)."""
-    from grasp_twin.model.presets import PRESETS
+    from grasp_twin.model.presets import records
     from grasp_twin.model.randomize import PlantDistribution
 
-    nominal, options = PRESETS["realistic"]
+    nominal, options = records("realistic")
     def currents(p: GraspParams) -> float:  # I_1 + I_2 holding F_ref at rest [A]
         e = equilibrium(p, theta_g=0.0, options=options)
         return e.I_1 + e.I_2

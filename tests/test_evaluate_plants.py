@@ -65,7 +65,7 @@ def test_the_estimator_travels_with_the_task_and_proximal_sensing_needs_a_model_
     assert res["estimator"]["name"] == "measured"
     with pytest.raises(ValueError, match="a model-based estimator is needed"):
         evaluate(SPEC, [3], 10, workers=1, sensors=SensorSpec(channels="proximal"), estimator=EstimatorSpec())
-    with pytest.raises(ValueError, match="EstimatorSpec.name must be one of 'measured', 'ekf', 'ekf-adaptive', got 'kalman'"):
+    with pytest.raises(ValueError, match="EstimatorSpec.name: unknown estimator 'kalman'; choose one of measured, ekf, ekf-adaptive"):
         EstimatorSpec("kalman")
 
 

@@ -15,6 +15,11 @@ from grasp_twin.model.randomize import NoPlant, PlantDistribution, confidence_sp
 from grasp_twin.model.settings import SettingError
 
 
+def _add_preset(monkeypatch, name, params):
+    """A preset of the paper's options registered for the test's duration."""
+    monkeypatch.setitem(presets.PRESETS, name, presets.preset_entry(name, "a test's preset", params, ModelOptions()))
+
+
 @pytest.mark.parametrize("source, spread", [
     ("est. from a Maxon RE 25 winding scaled to k_t (low–med)", 0.175),  # R
     ("dVRK io-config generator, Classic instrument axes (high)", 0.02),  # k_v
@@ -91,11 +96,11 @@ def test_every_sampled_plant_holds_the_force_in_equilibrium_at_the_check_angles(
 
 def test_draws_without_equilibrium_are_drawn_again_and_refused_after_max_tries(monkeypatch):
     # a preset whose supply cannot hold F_ref: the holding voltage is ≈ 3.0 V at the defaults
-    monkeypatch.setitem(presets.PRESETS, "weak", (GraspParams(V_max=1.0), ModelOptions()))
+    _add_preset(monkeypatch, "weak", GraspParams(V_max=1.0))
     with pytest.raises(NoPlant, match=r"preset 'weak'.*in 4 draws.*V_max = 1 V"):
         PlantDistribution("weak", max_tries=4).plant(0, 0)
     # at V_max = 3.05 V only the draws that need less than it are kept
-    monkeypatch.setitem(presets.PRESETS, "tight", (GraspParams(V_max=3.05), ModelOptions()))
+    _add_preset(monkeypatch, "tight", GraspParams(V_max=3.05))
     for p in PlantDistribution("tight").samples(0, 4):
         assert np.abs(equilibrium(p.params).u).max() <= 3.05
 
@@ -110,7 +115,7 @@ def test_a_new_field_with_a_stated_confidence_is_randomised_without_a_change(mon
         guess: float = field(default=2.0, metadata={"unit": "–", "source": "nobody says", "min": 0.0,
                                                     "strict": True, "max": None})
 
-    monkeypatch.setitem(presets.PRESETS, "more", (MoreParams(), ModelOptions()))
+    _add_preset(monkeypatch, "more", MoreParams())
     d = PlantDistribution("more")
     assert d.spreads()["mu_phi"] == 0.25 and d.spreads()["k_ratio"] == 0.05
     assert "guess" in d.fixed() and "guess" in d.describe()["fixed"]
@@ -145,9 +150,9 @@ def test_draws_whose_euler_substep_is_unstable_are_drawn_again(monkeypatch):
     from grasp_twin.model.dynamics import DT_SUBSTEP
     from grasp_twin.model.linearize import substep_stability
     p0 = GraspParams()
-    monkeypatch.setitem(presets.PRESETS, "edge", (p0.replace(L=p0.R * DT_SUBSTEP / 2), ModelOptions()))
+    _add_preset(monkeypatch, "edge", p0.replace(L=p0.R * DT_SUBSTEP / 2))
     kept = PlantDistribution("edge").samples(0, 4)
     assert all(substep_stability(p.params)[0] <= 1 + 1e-9 for p in kept)
-    monkeypatch.setitem(presets.PRESETS, "stiff", (p0.replace(L=1e-6), ModelOptions()))
+    _add_preset(monkeypatch, "stiff", p0.replace(L=1e-6))
     with pytest.raises(NoPlant, match=r"preset 'stiff'.*in 3 draws.*explicit-Euler plant is unstable"):
         PlantDistribution("stiff", max_tries=3).plant(0, 0)

@@ -39,7 +39,7 @@ def test_realistic_preset_has_the_dvrk_figures_and_ideal_measures_exactly():
         SensorSpec("ideal", encoder_counts=4000)
     with pytest.raises(SettingError, match=r"SensorSpec.current_noise must be ≥ 0 \[A\], got -0.001"):
         SensorSpec("realistic", current_noise=-1e-3)
-    with pytest.raises(SettingError, match="SensorSpec.name must be one of 'ideal', 'realistic'"):
+    with pytest.raises(SettingError, match="SensorSpec.name: unknown sensor model 'noisy'; choose one of ideal, realistic"):
         SensorSpec("noisy")
     spec = SensorSpec("realistic", "proximal")
     assert pickle.loads(pickle.dumps(spec)) == spec == SensorSpec(**asdict(spec))  # the resolved figures round-trip

@@ -183,7 +183,7 @@ def parameters_reference() -> str:
         lines.append(f"| `{name}` | {getattr(p, name):.6g} | {GraspParams.unit(name)} |")
     lines += ["", "## Presets", "", "`--plant NAME` picks one (`grasp_twin.model.presets`):", ""]
     for name in sorted(PRESETS):
-        lines.append(f"- `{name}`")
+        lines.append(f"- `{name}`: {PRESETS[name].description}")
     return "\n".join(lines) + "\n"
 
 
