@@ -163,7 +163,9 @@ def bench_online(iql, episodes: list[dict[str, np.ndarray]], settings, out: Path
     from .offline import make_mdp, to_mdp_arrays
     from .online import SELECTION_SEEDS, make_td3, rollout_policy, train_td3, transfer
     from .runs import load_learner
-    from .sb3 import ScaledEnv, fill_offline, make_sb3_td3, train_sb3, transfer_to_sb3
+    from grasp_twin.model.wrappers import ScaledEnv
+
+    from .sb3 import fill_offline, make_sb3_td3, train_sb3, transfer_to_sb3
 
     torch.set_num_threads(1)
     base = GraspForceEnv(max_steps=settings.episode_steps)

@@ -346,7 +346,9 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     be its (windowed where it has a history)."""
     import torch
 
-    from .sb3 import (ScaledEnv, _load, _save, check_implemented, fill_offline, make_sb3_td3, sb3_predict,
+    from grasp_twin.model.wrappers import ScaledEnv
+
+    from .sb3 import (_load, _save, check_implemented, fill_offline, make_sb3_td3, sb3_predict,
                       transfer_to_sb3, verify_transfer_sb3)
 
     if arm.method != "td3":

@@ -85,7 +85,7 @@ class IQLSettings:
     """Hidden layers of actor and critics: ≈ 70k actor parameters, as the paper's 71k."""
     history: int = setting(0, "agent steps", min=0, min_inclusive=True, max=1000)
     """0: the policy sees the env's observation; k ≥ 1: the window of the last k (observation,
-    previous action) pairs, oldest first (:class:`model.history.HistoryObservation`), built
+    previous action) pairs, oldest first (:class:`model.wrappers.HistoryObservation`), built
     from each recorded episode by :func:`windowed_episodes` [agent steps]."""
     checkpoint_every: int = setting(5000, "updates", min=1, min_inclusive=True)
     """Updates between checkpoints [–]."""
@@ -117,7 +117,7 @@ def episodes_from_minari(dataset) -> list[dict[str, np.ndarray]]:
 
 
 def windowed_episodes(episodes: list[dict[str, np.ndarray]], history: int) -> list[dict[str, np.ndarray]]:
-    """The episodes with each observation replaced by the window :class:`model.history.HistoryObservation`
+    """The episodes with each observation replaced by the window :class:`model.wrappers.HistoryObservation`
     gives at that step (:func:`model.history.windowed_episode`); ``history`` 0 returns them unchanged."""
     from grasp_twin.model.history import windowed_episode
 

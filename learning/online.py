@@ -132,8 +132,8 @@ def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspPar
     """Greedy episodes on the given references: mean return and the model reference's metrics.
     ``env_settings`` are the env's (``EnvConfig`` fields, e.g. the data's observation and
     sensors); ``params`` None with ``plant_spread`` draws each episode's plant from its seed;
-    ``history`` k ≥ 1 gives the policy the window of :class:`model.history.HistoryObservation`."""
-    from grasp_twin.model.history import HistoryObservation
+    ``history`` k ≥ 1 gives the policy the window of :class:`model.wrappers.HistoryObservation`."""
+    from grasp_twin.model.wrappers import HistoryObservation
     from grasp_twin.model.metrics import episode_metrics
 
     returns, rows = [], []

@@ -14,7 +14,7 @@ observation variant's (or, with a ``history`` of k, the window's: k·(observatio
 parameter count the card's. ``PolicySettings`` runs the check when it is built, so
 ``--controller policy:PATH`` is refused before an episode starts.
 
-A windowed policy (card ``history`` k ≥ 1, trained on :class:`model.history.HistoryObservation`'s
+A windowed policy (card ``history`` k ≥ 1, trained on :class:`model.wrappers.HistoryObservation`'s
 windows) reads what the env gave it: the sensors' measurement, not the estimate. Its controller
 declares ``wants_measurement``, builds the observation from the measurement y_k with
 :func:`model.env.observe` and keeps the window with :class:`model.history.Window`: each slot the

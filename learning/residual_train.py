@@ -33,7 +33,6 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
-import gymnasium as gym
 import numpy as np
 from grasp_twin.model.dynamics import T_CONTROL
 from grasp_twin.model.env import discount
@@ -41,6 +40,7 @@ from grasp_twin.model.estimator import EstimatorSpec
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.settings import setting, validate
+from grasp_twin.model.wrappers import StandardisedObservation
 
 from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, _better
 from .residual import ResidualConfig, ResidualEnv, make_residual_env, residual_network, save_residual
@@ -144,21 +144,6 @@ class ResidualTrainSettings(ResidualConfig):
             if out[name] == default:
                 out.pop(name)
         return out
-
-
-class StandardisedObservation(gym.ObservationWrapper):
-    """o ↦ (o − mean)/std in float32, the map the exported network applies to its own input."""
-
-    def __init__(self, env: gym.Env, mean: np.ndarray, std: np.ndarray) -> None:
-        super().__init__(env)
-        self.mean, self.std = np.asarray(mean, np.float32), np.asarray(std, np.float32)
-        n = env.observation_space.shape[0]
-        if self.mean.shape != (n,) or self.std.shape != (n,) or not np.all(self.std > 0):
-            raise ValueError(f"the standardisation needs a mean and a positive std of {n} entries")
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n,), np.float32)
-
-    def observation(self, obs):
-        return (np.asarray(obs, np.float32) - self.mean) / self.std
 
 
 def observation_stats(env: ResidualEnv, seeds, steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -310,5 +295,5 @@ def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callabl
             "best": state["best"], "gamma": gamma}
 
 
-__all__ = ["STATS_SEEDS", "ResidualTrainSettings", "StandardisedObservation", "evaluate_residual",
+__all__ = ["STATS_SEEDS", "ResidualTrainSettings", "evaluate_residual",
            "observation_stats", "train_residual"]

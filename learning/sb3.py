@@ -1,7 +1,7 @@
 """Online TD3 on stable-baselines3, initialised from the offline IQL model, resumable.
 
 The second library of the online stage (:mod:`learning.online` is d3rlpy's). SB3 has no
-scalers, so :class:`ScaledEnv` gives its TD3 what the IQL networks saw, with d3rlpy's
+scalers, so :class:`model.wrappers.ScaledEnv` gives its TD3 what the IQL networks saw, with d3rlpy's
 own formulas (d3rlpy 2.8.1 ``StandardObservationScaler`` and ``MinMaxActionScaler``)::
 
     x̃ = (x − μ) / (σ + ε)                       observations, ε = the scaler's eps (10⁻³)
@@ -43,13 +43,13 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from grasp_twin.model.atomic import atomic_path
 from grasp_twin.model.env import GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.wrappers import ScaledEnv
 
 from .offline import _rng_state, _set_rng_state, dataset_record, quiet_d3rlpy
 from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, TD3Settings, _better, make_td3, rollout_policy
@@ -69,49 +69,6 @@ def _import_sb3():
     with contextlib.redirect_stderr(io.StringIO()):
         import stable_baselines3
     return stable_baselines3
-
-
-class ScaledEnv(gym.Wrapper):
-    """The env as the IQL networks saw it: standardised observations, actions in [−1, 1]
-    (see the module docstring for the formulas). ``observation`` and ``action`` are the
-    maps themselves, for batches as well."""
-
-    def __init__(self, env: gym.Env, observation_scaler, action_scaler) -> None:
-        super().__init__(env)
-        if observation_scaler is None or action_scaler is None:
-            raise ValueError("ScaledEnv needs the model's observation and action scalers; got "
-                             f"{type(observation_scaler).__name__} and {type(action_scaler).__name__}")
-        self.mean = np.asarray(observation_scaler.mean, np.float32)
-        self.denominator = np.asarray(observation_scaler.std, np.float32) + np.float32(observation_scaler.eps)
-        self.minimum = np.asarray(action_scaler.minimum, np.float32)
-        self.maximum = np.asarray(action_scaler.maximum, np.float32)
-        n_obs, n_act = env.observation_space.shape[0], env.action_space.shape[0]
-        if self.mean.shape != (n_obs,) or self.minimum.shape != (n_act,):
-            raise ValueError(f"the scalers are for {self.mean.shape[0]} observations and {self.minimum.shape[0]} "
-                             f"actions; the env has {n_obs} and {n_act}")
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n_obs,), np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), np.float32)
-
-    def observation(self, obs: np.ndarray) -> np.ndarray:
-        return (np.asarray(obs, np.float32) - self.mean) / self.denominator
-
-    def action(self, a: np.ndarray) -> np.ndarray:
-        """Normalised action → volts."""
-        return (self.maximum - self.minimum) * ((np.asarray(a, np.float32) + np.float32(1.0)) / np.float32(2.0)) \
-            + self.minimum
-
-    def normalise(self, volts: np.ndarray) -> np.ndarray:
-        """Volts → the normalised action (d3rlpy's ``MinMaxActionScaler.transform``)."""
-        return (np.asarray(volts, np.float32) - self.minimum) / (self.maximum - self.minimum) * np.float32(2.0) \
-            - np.float32(1.0)
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        return self.observation(obs), info
-
-    def step(self, action):
-        obs, r, term, trunc, info = self.env.step(self.action(action))
-        return self.observation(obs), r, term, trunc, info
 
 
 def check_implemented(settings: TD3Settings) -> None:

@@ -6,7 +6,7 @@ the paper plant's full observation. :class:`TaskEnv` is that env as data — the
 ``GraspForceEnv`` settings (observation, sensors, plant preset and spread, reward: the
 dataset's ``env_config``), the plant (fixed, or None: drawn from each episode's seed when the
 settings spread it) and the history window k of the IQL run (0: none; k ≥ 1 wraps the env in
-:class:`model.history.HistoryObservation`, as the run's windows were built from the data).
+:class:`model.wrappers.HistoryObservation`, as the run's windows were built from the data).
 The online loops, their selection and their held-out figures all build their envs from it.
 
 ``record()`` is what a run's ``run.json`` keeps of it: None for the paper task (the defaults,
@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 
 from grasp_twin.model.env import EnvConfig, GraspForceEnv
-from grasp_twin.model.history import HistoryObservation
+from grasp_twin.model.wrappers import HistoryObservation
 from grasp_twin.model.params import GraspParams
 
 

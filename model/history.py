@@ -2,7 +2,7 @@
 
 With the ``"proximal"`` observation a policy sees the motor side only; the jaw angle, the
 distal force and which plant it is on (a randomised one) show only in how the motor-side
-signals answer the voltages. :class:`HistoryObservation` gives the policy that answer: at
+signals answer the voltages. :class:`model.wrappers.HistoryObservation` gives the policy that answer: at
 agent step t its observation is the window, oldest first,
 
     [o_{t−k+1}, a_{t−k}, o_{t−k+2}, a_{t−k+1}, …, o_t, a_{t−1}]
@@ -17,11 +17,9 @@ observation labels (:func:`model.env.observation_labels`) and its action (V_1, V
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 
-from .env import GraspForceEnv, observation_labels
+from .env import observation_labels
 
 ACTION_LABELS = (("V_1", "V"), ("V_2", "V"))
 """(name, unit) of the env's action entries."""
@@ -70,53 +68,6 @@ class Window:
         return self._w.reshape(-1).copy()
 
 
-class HistoryObservation(gym.Wrapper):
-    """The env's observation replaced by the window of the last ``k`` (observation,
-    previous action) pairs; see the module docstring for the layout."""
-
-    def __init__(self, env: gym.Env, k: int, labels: list[tuple[str, str]] | None = None,
-                 action_labels: list[tuple[str, str]] | None = None) -> None:
-        super().__init__(env)
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-            raise ValueError(f"HistoryObservation: k must be an integer ≥ 1 [agent steps], got {k!r}")
-        obs_space, act_space = env.observation_space, env.action_space
-        if not (isinstance(obs_space, spaces.Box) and isinstance(act_space, spaces.Box)
-                and len(obs_space.shape) == 1 and len(act_space.shape) == 1):
-            raise ValueError("HistoryObservation needs flat Box observation and action spaces, got "
-                             f"{obs_space} and {act_space}")
-        self.k = int(k)
-        n_obs, n_act = obs_space.shape[0], act_space.shape[0]
-        base = env.unwrapped
-        if labels is None:
-            labels = (observation_labels(base.config.observation) if isinstance(base, GraspForceEnv)
-                      else [(f"obs_{i}", "") for i in range(n_obs)])
-        if action_labels is None:
-            action_labels = list(ACTION_LABELS) if n_act == 2 else [(f"action_{i}", "") for i in range(n_act)]
-        if len(labels) != n_obs or len(action_labels) != n_act:
-            raise ValueError(f"HistoryObservation: {len(labels)} observation and {len(action_labels)} action labels "
-                             f"for an env with {n_obs} observations and {n_act} actions")
-        self.slot_labels = [*map(tuple, labels), *map(tuple, action_labels)]
-        self.labels = window_labels(self.slot_labels, self.k)
-        """(name, unit) of each entry of the window, oldest slot first."""
-        self._n_obs, self._n_act = n_obs, n_act
-        low = np.concatenate([obs_space.low, act_space.low]).astype(np.float32)
-        high = np.concatenate([obs_space.high, act_space.high]).astype(np.float32)
-        self.observation_space = spaces.Box(np.tile(low, self.k), np.tile(high, self.k), dtype=np.float32)
-        self._low_a, self._high_a = act_space.low.astype(np.float32), act_space.high.astype(np.float32)
-        self.initial_action = np.zeros(n_act, np.float32)
-        """The action slots' value at reset (no action applied yet) [the action's units]."""
-        self._window = Window(self.k, n_obs, n_act)
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        return self._window.reset(obs, self.initial_action), info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        applied = np.clip(np.asarray(action, np.float32).reshape(self._n_act), self._low_a, self._high_a)
-        return self._window.push(obs, applied), reward, terminated, truncated, info
-
-
 def windowed_episode(observations: np.ndarray, actions: np.ndarray, k: int, low: np.ndarray | None = None,
                      high: np.ndarray | None = None) -> np.ndarray:
     """The windows :class:`HistoryObservation` would have given along a recorded episode, from
@@ -135,4 +86,4 @@ def windowed_episode(observations: np.ndarray, actions: np.ndarray, k: int, low:
     return np.stack(rows)
 
 
-__all__ = ["ACTION_LABELS", "HistoryObservation", "Window", "input_labels", "window_labels", "windowed_episode"]
+__all__ = ["ACTION_LABELS", "Window", "input_labels", "window_labels", "windowed_episode"]

@@ -18,7 +18,8 @@ from grasp_twin.learning import finetune  # noqa: E402
 from grasp_twin.learning.finetune import ARMS, ArmSettings, sample_rows, train_iql_arm, train_td3_arm  # noqa: E402
 from grasp_twin.learning.offline import IQLSettings, load_checkpoint, train_iql  # noqa: E402
 from grasp_twin.learning.online import TD3Settings, _better, rollout_policy  # noqa: E402
-from grasp_twin.learning.sb3 import ScaledEnv, make_sb3_td3, transfer_to_sb3  # noqa: E402
+from grasp_twin.learning.sb3 import make_sb3_td3, transfer_to_sb3  # noqa: E402
+from grasp_twin.model.wrappers import ScaledEnv  # noqa: E402
 from grasp_twin.model.env import GraspForceEnv  # noqa: E402
 from grasp_twin.model.settings import SettingError  # noqa: E402
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from grasp_twin.model.env import GraspForceEnv, observation_labels
-from grasp_twin.model.history import HistoryObservation
+from grasp_twin.model.wrappers import HistoryObservation
 from grasp_twin.model.sensors import SensorSpec
 from gymnasium.utils.env_checker import check_env
 
@@ -112,3 +112,17 @@ def test_a_recorded_episode_windows_as_the_wrapper_gave_it():
     np.testing.assert_array_equal(got, np.array(windows))
     with pytest.raises(ValueError, match="one more observation than actions"):
         windowed_episode(np.array(obs), np.array(acts[:-2]), 3)
+
+
+def test_the_gymnasium_wrappers_live_in_one_module():
+    import inspect
+
+    from grasp_twin.learning import residual_train, sb3
+    from grasp_twin.model import history, wrappers
+
+    def defined(module):
+        return {n for n, c in vars(module).items()
+                if inspect.isclass(c) and issubclass(c, gym.Wrapper) and c.__module__ == module.__name__}
+
+    assert defined(wrappers) == {"HistoryObservation", "ScaledEnv", "StandardisedObservation"}
+    assert not any(defined(m) for m in (history, sb3, residual_train))
