@@ -117,6 +117,8 @@ def test_a_recorded_episode_windows_as_the_wrapper_gave_it():
 def test_the_gymnasium_wrappers_live_in_one_module():
     import inspect
 
+    import gymnasium as gym
+
     from grasp_twin.learning import residual_train, sb3
     from grasp_twin.model import history, wrappers
 
