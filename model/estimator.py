@@ -180,9 +180,9 @@ def _ekf_adaptive(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealS
 
 
 ESTIMATORS = Registry("estimator", [
-    Entry("measured", _measured, "the measured channels named like the controller's states (full-state sensing)",
+    Entry("measured", _measured, "the measured channels named like the controller's states, for full-state sensing",
           EstimatorSpec),
-    Entry("ekf", _ekf, "extended Kalman filter on the controller's model (any channels, proximal-only included)",
+    Entry("ekf", _ekf, "extended Kalman filter on the controller's model, any channels, proximal-only included",
           EstimatorSpec),
     Entry("ekf-adaptive", _ekf_adaptive, "the EKF with the tendon-stiffness scale ln s, giving estimated tensions",
           EstimatorSpec),
