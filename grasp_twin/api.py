@@ -30,10 +30,10 @@ from grasp_twin.model.reference import Reference, reference_from_seed
 from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.oracle.evaluate import evaluate as _evaluate
 from grasp_twin.oracle.harness import ClosedLoopResult, Controller, run_closed_loop
-from grasp_twin.oracle.registry import CONTROLLERS, ENTRY_POINTS, ControllerSpec, make_controller
+from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, make_controller
 from grasp_twin.oracle.stability import PointAnalysis, analyze_point
 
-NAMES: tuple[str, ...] = (*CONTROLLERS, *ENTRY_POINTS)
+NAMES: tuple[str, ...] = tuple(CONTROLLERS)
 """Every controller name (the command line's ``--controller``)."""
 
 
