@@ -275,8 +275,8 @@ def simulate(
 
 
 METRIC_COLUMNS = (("force err mean", "% of F_ref"), ("force err max", "N"), ("angle err", "% of stroke"),
-                  ("angle err mean", "rad"), ("survived", "episodes"), ("compute median", "ms"),
-                  ("compute p99", "ms"))
+                  ("angle err mean", "rad"), ("survived", "episodes"), ("|ΔV| mean", "V"), ("|ΔV| p95", "V"),
+                  ("saturated", "% of steps"), ("compute median", "ms"), ("compute p99", "ms"))
 
 
 def _print_table(rows: dict[str, dict[str, Any]], title: str) -> None:
@@ -296,7 +296,8 @@ def _print_table(rows: dict[str, dict[str, Any]], title: str) -> None:
 
     for name, m in rows.items():
         table.add_row(name, *(cell(m.get(k)) for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct",
-                                                       "angle_err_mean_rad", "survived")),
+                                                       "angle_err_mean_rad", "survived", "dv_mean_V", "dv_p95_V")),
+                      cell(m.get("saturated_share"), 100.0),
                       *(cell(m.get(k), 1e3) for k in ("compute_median_s", "compute_p99_s")))
     console.print(table)
 

@@ -167,6 +167,7 @@ from gymnasium import spaces
 
 from .dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw
 from .equilibrium import equilibrium
+from .loop import FORCE_BAND, JAW_LIMIT, Loop
 from .names import MEASUREMENT_NAMES, OUTPUTS, STATES
 from .params import GraspParams
 from .presets import preset
@@ -214,9 +215,9 @@ class EnvConfig:
     channels "all" or "proximal"); the reward and ``info`` use the true plant."""
     max_steps: int = 3000
     """Episode length before truncation [control steps of 1 ms]."""
-    force_band: float = 2.5
+    force_band: float = FORCE_BAND
     """Termination when |F_g − F_ref| exceeds it [N]."""
-    jaw_limit: float = 1.5
+    jaw_limit: float = JAW_LIMIT
     """Termination when |θ_g| exceeds it: the jaw's mechanical stop [rad]. Not in the paper,
     whose only end is the force band; but the differential mode leaves the force alone, so
     an exploring policy can spin the jaw with the grasp "held" until the state leaves its
@@ -397,8 +398,10 @@ class GraspForceEnv(gym.Env):
         self.sim = make_simulator(self.config.backend, self.params, self.options)
         self.plant_params = self.params  # of the current episode: options={"params": …} at reset
         self._build_sensors()
-        self._theta_g = self.sim.model.index("theta_g")
         self.measurement: Measurement | None = None
+        self._loop: Loop | None = None  # the episode's stepping core (model.loop), made at reset
+        self.sensor_seed: int | None = None
+        """Seed of the episode's sensor generator, drawn at reset (None: ideal sensors draw nothing) [–]."""
         self._ended = False
         vmax = np.float32(self.params.V_max)
         self.action_space = spaces.Box(-vmax, vmax, shape=(2,), dtype=np.float32)
@@ -413,7 +416,8 @@ class GraspForceEnv(gym.Env):
     # --- helpers --------------------------------------------------------------------------
     def _signals(self) -> tuple[np.ndarray, dict[str, float]]:
         assert self.reference is not None
-        self.measurement = self._sensors.measure(self.x)
+        assert self._loop is not None
+        self.measurement = self._loop.y  # sampled by the loop, once per control step
         obs, _ = observe(self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep)
         truth = self.measurement if self._truth is self._sensors else self._truth.measure(self.x)
         t = self.steps * T_CONTROL
@@ -476,8 +480,12 @@ class GraspForceEnv(gym.Env):
                                  "give EnvConfig.terminal_penalty explicitly [reward units]")
         self.reference = ref if ref is not None else sample_reference(self.np_random)
         self.x = equilibrium(self.plant_params, theta_g=float(self.reference(0.0)), options=self.options).x
+        self.sensor_seed = None
         if self.config.sensors.name != "ideal":  # after the reference: an ideal env's draws are as before
-            self._sensors.reset(np.random.default_rng(self.np_random.integers(2**63)))
+            self.sensor_seed = int(self.np_random.integers(2**63))
+            self._sensors.reset(np.random.default_rng(self.sensor_seed))
+        p, cfg = self.plant_params, self.config
+        self._loop = Loop(self.sim, self._sensors, self.x, p.F_ref, p.V_max, None, cfg.force_band, cfg.jaw_limit)
         self.steps = 0
         self._ended = False
         return self._signals()
@@ -493,12 +501,16 @@ class GraspForceEnv(gym.Env):
         if not np.all(np.isfinite(u)):
             raise ValueError(f"action must be finite voltages [V], got {u.tolist()}")
         cfg, cost, terminated = self.config, 0.0, False
+        assert self._loop is not None
         for _ in range(cfg.action_repeat):  # the action held; the sensors sample every control step
-            self.x = self.sim.step(self.x, u)  # saturation at ±V_max happens in the model
+            step = self._loop.step(u)  # the harness's step too (model.loop): saturation, plant, end checks, sensors
+            if step.diverged is not None:
+                raise step.diverged
+            self.x = step.x
             self.steps += 1
             obs, info = self._signals()
             cost += cfg.lambda_F * abs(info["force_err"]) + cfg.lambda_theta * abs(info["angle_err"])
-            terminated = abs(info["force_err"]) > cfg.force_band or abs(self.x[self._theta_g]) > cfg.jaw_limit
+            terminated = step.end is not None
             if terminated:
                 break
         reward = -cost - (self._penalty if terminated else 0.0)

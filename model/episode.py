@@ -41,6 +41,8 @@ class Episode:
     setup: dict = field(default_factory=dict)
     """What ran: the true plant, the sensors, the estimator, the controller and the model it was
     designed on (plain data, written into the metrics file)."""
+    V_max: float | None = None
+    """The plant's actuator limit, for the metrics' saturated share [V]; None: no share."""
 
     def state(self, name: str) -> np.ndarray:
         """One state's trajectory by name, shape (N + 1,)."""
@@ -55,7 +57,7 @@ class Episode:
 
     def metrics(self) -> EpisodeMetrics:
         return episode_metrics(self.F_g[1:], self.state("theta_g")[1:], self.theta_ref[1:], self.F_ref,
-                               self.survived)
+                               self.survived, self.U, self.V_max)
 
 
 def run_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.ndarray,
@@ -75,7 +77,7 @@ def run_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.nd
     return Episode(t=t, X=X[: n + 1], U=U[:n], F_g=F_g[: n + 1], theta_ref=reference(t), F_ref=F_ref,
                    survived=lost.size == 0, state_names=sim.model.state_names,
                    setup={"plant": {"params": sim.model.params.to_dict(), "options": asdict(sim.model.options)},
-                          "controller": {"name": "open-loop"}})
+                          "controller": {"name": "open-loop"}}, V_max=vmax)
 
 
 def stream_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.ndarray, into: TrajectoryStream,
@@ -89,6 +91,7 @@ def stream_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np
     U = np.atleast_2d(np.asarray(U, dtype=float))
     vmax, F_ref = sim.model.params.V_max, sim.model.params.F_ref
     x, k0, survived = np.asarray(x0, dtype=float), 0, True
+    into.voltage_limit(vmax)
     F_last = float(sim.outputs(np.atleast_2d(x))[0, OUTPUT["F_g"]])
     while k0 < U.shape[0]:
         Uc = U[k0: k0 + chunk]

@@ -7,11 +7,16 @@ Over the control steps t = 1 … T of an episode (the states after each action):
 * angle_err_mean_rad = mean |θ_g − θ_ref|
 * angle_err_pct      = 100 · angle_err_mean_rad / (max θ_ref − min θ_ref)   (share of the stroke)
 * survived           = the episode was not terminated early
+* dv_mean_V, dv_p95_V = mean and 95th percentile over k = 1 … N − 1 of the voltage change per step,
+                        |ΔV|_k = max_i |V_i,k − V_i,k−1| (the larger of the two motors' changes)
+* saturated_share    = share of the N steps with any |V_i,k| ≥ V_max (a voltage at the actuator's limit)
+
+The voltage figures need the applied voltages (and V_max); without them they are None.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -28,17 +33,48 @@ class EpisodeMetrics:
     """Mean absolute jaw-angle error as a share of the reference's stroke [%]; None if the
     reference did not move over the episode (no stroke to normalise by)."""
     survived: bool
-    """True if the episode ran to its end without leaving the force band."""
+    """True if the episode ran to its end (the grasp held, the jaw off its stop)."""
     steps: int
     """Number of control steps T the means are over [–]."""
+    dv_mean_V: float | None = None
+    """Mean voltage change per step, the larger motor's |ΔV| [V]; None without voltages or with one step."""
+    dv_p95_V: float | None = None
+    """95th percentile of the voltage change per step [V]; None as ``dv_mean_V``."""
+    saturated_share: float | None = None
+    """Share of the steps with a voltage at ±V_max [–]; None without voltages or V_max."""
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields as plain data, the voltage figures only where they were computed (older
+        records, and metrics without voltages, have none)."""
+        return {k: v for k, v in asdict(self).items() if v is not None or k not in _VOLTAGE_FIELDS}
+
+
+_VOLTAGE_FIELDS = ("dv_mean_V", "dv_p95_V", "saturated_share")
+
+
+def voltage_changes(U: np.ndarray, before: np.ndarray | None = None) -> np.ndarray:
+    """|ΔV|_k = max_i |V_i,k − V_i,k−1| of the rows of U (N, 2) [V], after the row ``before`` if given."""
+    U = np.asarray(U, dtype=float).reshape(-1, 2)
+    if before is not None:
+        U = np.vstack([np.asarray(before, dtype=float).reshape(1, 2), U])
+    return np.abs(np.diff(U, axis=0)).max(axis=1) if len(U) > 1 else np.zeros(0)
+
+
+def saturated_steps(U: np.ndarray, V_max: float) -> int:
+    """Rows of U (N, 2) [V] with any |V_i| ≥ V_max [steps]."""
+    return int(np.any(np.abs(np.asarray(U, dtype=float).reshape(-1, 2)) >= V_max, axis=1).sum())
+
+
+def _voltage_figures(dv: np.ndarray, saturated: int, steps: int, V_max: float | None) -> dict[str, float | None]:
+    return {"dv_mean_V": float(dv.mean()) if dv.size else None,
+            "dv_p95_V": float(np.percentile(dv, 95)) if dv.size else None,
+            "saturated_share": saturated / steps if V_max is not None and steps else None}
 
 
 def episode_metrics(F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray, F_ref: float,
-                    survived: bool) -> EpisodeMetrics:
-    """Metrics from per-step arrays over t = 1 … T (F_g [N], θ_g [rad], θ_ref [rad])."""
+                    survived: bool, U: np.ndarray | None = None, V_max: float | None = None) -> EpisodeMetrics:
+    """Metrics from per-step arrays over t = 1 … T (F_g [N], θ_g [rad], θ_ref [rad]) and, for the
+    voltage figures, the voltages applied over the steps, U (T, 2) [V], with the actuator's V_max [V]."""
     F_g, theta_g, theta_ref = (np.asarray(a, dtype=float).ravel() for a in (F_g, theta_g, theta_ref))
     if not (F_g.size == theta_g.size == theta_ref.size) or F_g.size == 0:
         raise ValueError(f"metrics need equal, non-empty arrays; got sizes {F_g.size}, {theta_g.size}, "
@@ -48,6 +84,9 @@ def episode_metrics(F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray,
     df = np.abs(F_g - F_ref)
     da = np.abs(theta_g - theta_ref)
     stroke = float(theta_ref.max() - theta_ref.min())
+    volts = ({} if U is None else
+             _voltage_figures(voltage_changes(U), saturated_steps(U, V_max) if V_max is not None else 0,
+                              len(np.asarray(U).reshape(-1, 2)), V_max))
     return EpisodeMetrics(
         force_err_mean_pct=float(100.0 * df.mean() / F_ref),
         force_err_max_N=float(df.max()),
@@ -55,6 +94,7 @@ def episode_metrics(F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray,
         angle_err_pct=float(100.0 * da.mean() / stroke) if stroke > 0 else None,
         survived=bool(survived),
         steps=int(F_g.size),
+        **volts,
     )
 
 
@@ -99,23 +139,45 @@ class MetricSums:
     """Smallest θ_ref over the steps added [rad]."""
     theta_ref_max_rad: float = float("-inf")
     """Largest θ_ref over the steps added [rad]."""
+    V_max: float | None = None
+    """The actuator's limit, for the saturated share [V]; None: no share."""
+    voltage_steps: int = 0
+    """Voltage rows added so far [steps]."""
+    saturated_steps: int = 0
+    """Of them, rows with a voltage at ±V_max [steps]."""
+    dv_V: tuple[np.ndarray, ...] = ()
+    """The voltage changes per step so far, a chunk an array (8 bytes a step: the p95 is exact) [V]."""
+    u_last: tuple[float, float] | None = None
+    """The latest voltage row, the next chunk's ΔV starts from it [V]."""
 
-    def add(self, F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray) -> MetricSums:
-        """These sums with the steps of per-step arrays (F_g [N], θ_g [rad], θ_ref [rad]) added."""
+    def add(self, F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray,
+            U: np.ndarray | None = None) -> MetricSums:
+        """These sums with the steps of per-step arrays (F_g [N], θ_g [rad], θ_ref [rad]) added, and
+        the voltage rows ``U`` (n, 2) [V] applied over those steps (in order; any count per call)."""
         F_g, theta_g, theta_ref = (np.asarray(a, dtype=float).ravel() for a in (F_g, theta_g, theta_ref))
         if not (F_g.size == theta_g.size == theta_ref.size):
             raise ValueError(f"metrics need equal arrays; got sizes {F_g.size}, {theta_g.size}, {theta_ref.size}")
+        out = self if U is None or np.asarray(U).size == 0 else self._add_voltages(np.asarray(U, dtype=float))
         if F_g.size == 0:
-            return self
+            return out
+        return out._add_errors(F_g, theta_g, theta_ref)
+
+    def _add_voltages(self, U: np.ndarray) -> MetricSums:
+        U = U.reshape(-1, 2)
+        sat = saturated_steps(U, self.V_max) if self.V_max is not None else 0
+        return replace(self, voltage_steps=self.voltage_steps + len(U), saturated_steps=self.saturated_steps + sat,
+                       dv_V=self.dv_V + (voltage_changes(U, self.u_last),), u_last=(float(U[-1, 0]), float(U[-1, 1])))
+
+    def _add_errors(self, F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray) -> MetricSums:
         df = np.abs(F_g - self.F_ref)
         da = np.abs(theta_g - theta_ref)
         first = self.steps == 0  # the first chunk's sums are taken as they are: one chunk is episode_metrics exactly
-        return MetricSums(self.F_ref, self.steps + int(F_g.size),
-                          float(df.sum()) if first else self.force_err_sum_N + float(df.sum()),
-                          max(self.force_err_max_N, float(df.max())),
-                          float(da.sum()) if first else self.angle_err_sum_rad + float(da.sum()),
-                          min(self.theta_ref_min_rad, float(theta_ref.min())),
-                          max(self.theta_ref_max_rad, float(theta_ref.max())))
+        return replace(self, steps=self.steps + int(F_g.size),
+                       force_err_sum_N=float(df.sum()) if first else self.force_err_sum_N + float(df.sum()),
+                       force_err_max_N=max(self.force_err_max_N, float(df.max())),
+                       angle_err_sum_rad=float(da.sum()) if first else self.angle_err_sum_rad + float(da.sum()),
+                       theta_ref_min_rad=min(self.theta_ref_min_rad, float(theta_ref.min())),
+                       theta_ref_max_rad=max(self.theta_ref_max_rad, float(theta_ref.max())))
 
     def metrics(self, survived: bool) -> EpisodeMetrics:
         """The episode's metrics over the steps added (the definitions of :func:`episode_metrics`)."""
@@ -125,6 +187,8 @@ class MetricSums:
             raise ValueError(f"F_ref must be > 0 [N], got {self.F_ref!r}")
         force_mean, angle_mean = self.force_err_sum_N / self.steps, self.angle_err_sum_rad / self.steps
         stroke = self.theta_ref_max_rad - self.theta_ref_min_rad
+        volts = {} if not self.voltage_steps else _voltage_figures(
+            np.concatenate(self.dv_V), self.saturated_steps, self.voltage_steps, self.V_max)
         return EpisodeMetrics(
             force_err_mean_pct=float(100.0 * force_mean / self.F_ref),
             force_err_max_N=self.force_err_max_N,
@@ -132,4 +196,5 @@ class MetricSums:
             angle_err_pct=float(100.0 * angle_mean / stroke) if stroke > 0 else None,
             survived=bool(survived),
             steps=self.steps,
+            **volts,
         )

@@ -23,7 +23,7 @@ import csv
 from array import array
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO
 
@@ -111,6 +111,11 @@ class TrajectoryStream:
         self._end: tuple[int, list[float]] | None = None  # the last row, drawn whatever the stride
         self._closed = False
 
+    def voltage_limit(self, V_max: float) -> None:
+        """The plant's actuator limit [V], for the metrics' saturated share: the runner that knows the
+        plant tells it before the first rows."""
+        self._sums = replace(self._sums, V_max=V_max)
+
     def rows(self, t: np.ndarray, X: np.ndarray, U: np.ndarray, F_g: np.ndarray, theta_ref: np.ndarray,
              compute_s: np.ndarray | None = None) -> None:
         """Complete rows k0 … k1 − 1 (each with the voltages applied after it) and, for a closed
@@ -139,7 +144,8 @@ class TrajectoryStream:
         # metrics over k = 1 … N: every row but the first of the episode
         lo = 1 if first == 0 else 0
         X, F_g, theta_ref = np.asarray(X, float), np.asarray(F_g, float), np.asarray(theta_ref, float)
-        self._waiting.append((F_g[lo:], X[lo:, self._theta], theta_ref[lo:]))
+        self._waiting.append((F_g[lo:], X[lo:, self._theta], theta_ref[lo:],
+                              np.zeros((0, 2)) if U is None else np.asarray(U, float).reshape(-1, 2)))
         self._n_waiting += n - lo
         if self._n_waiting >= self._block:
             self._add_waiting()
@@ -158,7 +164,8 @@ class TrajectoryStream:
 
     def _add_waiting(self) -> None:
         if self._waiting:
-            self._sums = self._sums.add(*(np.concatenate(a) for a in zip(*self._waiting)))
+            F, th, ref, U = (np.concatenate(a) for a in zip(*self._waiting))
+            self._sums = self._sums.add(F, th, ref, U)
         self._waiting, self._n_waiting = [], 0
 
     @property

@@ -40,6 +40,8 @@ LOCKSTEP = frozenset({"cmaes-fast"})
 
 ESTIMATOR_KEYS = ("est_theta_g_err_mean_rad", "est_theta_g_err_max_rad", "est_F_g_err_mean_N", "est_F_g_err_max_N")
 ERROR_KEYS = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_err_mean_rad")
+#: The voltage figures (model.metrics): mean and worst over the references, where the rows have them.
+VOLTAGE_KEYS = ("dv_mean_V", "dv_p95_V", "saturated_share")
 
 #: Fewest control steps an evaluation runs: the angle error is normalised by the reference's
 #: stroke over the episode's steps (model.metrics), and one step has no stroke.
@@ -159,8 +161,9 @@ def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
         # angle_err_pct is None for an episode whose reference did not move (no stroke)
         table[key] = ({"mean": float(vals.mean()), "worst": float(vals.max())} if vals.size
                       else {"mean": None, "worst": None})
-    # a model-based estimator's errors against the true plant (jaw angle, distal force), where it ran
-    for key in ESTIMATOR_KEYS:
+    # the voltage figures, and a model-based estimator's errors against the true plant (jaw angle, distal
+    # force) where it ran: absent from rows that lack them (an evaluation file from before them)
+    for key in VOLTAGE_KEYS + ESTIMATOR_KEYS:
         vals = np.array([r[key] for r in results if r.get(key) is not None], dtype=float)
         if vals.size:
             table[key] = {"mean": float(vals.mean()), "worst": float(vals.max())}

@@ -12,8 +12,14 @@ integrates the true plant (:class:`model.plant.Plant`, the C backend: 500 Euler 
 2 µs per 1 ms step), samples the sensors (:mod:`model.sensors`), and passes the
 measurement through the estimator (:mod:`model.estimator`; by default the measured-state
 estimator of full-state sensing). Episodes start from the plant's equilibrium at the
-reference's start, stop when the grasp is lost (|F_g − F_ref| > band), and the
+reference's start and stop as the env's do (:mod:`model.loop`, the one stepping core of both):
+when the grasp is lost (|F_g − F_ref| > band), the jaw reaches its stop (|θ_g| > 1.5 rad) or the
+plant's state leaves its bounds (a runaway controller is a lost grasp, not an error); the
 controller's own compute is timed for each step.
+
+:class:`Mixture` is a controller made of two, a teacher and a learner, both called every step
+and one of them applied (with probability β, or as a per-step chooser says): DAgger's
+rollouts, evaluated like any controller.
 
 "Designed on one model, run on another" is the controller built with its parameters
 (``make_controller(spec, design_params)``) and the harness given another ``plant``.
@@ -42,12 +48,13 @@ from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.episode import Episode
 from grasp_twin.model.equilibrium import equilibrium
 from grasp_twin.model.estimator import Estimator, EstimatorSpec, MeasuredState
+from grasp_twin.model.loop import FORCE_BAND, JAW_LIMIT, End, Loop
 from grasp_twin.model.metrics import estimator_errors
 from grasp_twin.model.names import OUTPUT, STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.plant import Plant
 from grasp_twin.model.reference import Reference
-from grasp_twin.model.sensors import Sensors, SensorSpec
+from grasp_twin.model.sensors import Measurement, Sensors, SensorSpec
 from grasp_twin.model.simulate import Simulator, make_simulator
 from grasp_twin.model.trajectory import CHUNK_STEPS, TrajectoryStream
 
@@ -105,6 +112,8 @@ class ClosedLoopResult:
 
 def describe_controller(controller: Controller) -> dict:
     """The controller's name, settings and the model it was designed on, as plain data."""
+    if isinstance(controller, Mixture):
+        return controller.describe()
     out: dict = {"name": controller.name}
     settings = getattr(controller, "settings", None)
     if settings is not None:
@@ -113,6 +122,71 @@ def describe_controller(controller: Controller) -> dict:
     if isinstance(params, GraspParams):
         out["design_params"] = params.to_dict()
     return out
+
+
+class Mixture:
+    """A teacher and a learner as one controller: both act at every step (each keeps its own state,
+    integrators and windows, as if it ran alone), and the step applies the teacher's voltages
+    with probability ``beta`` (a draw per step from a generator seeded with ``seed`` at every
+    reset), or where ``choose(k)`` says so, and the learner's otherwise::
+
+        mix = Mixture(teacher, learner, beta=0.3, seed=0)         # DAgger's β-mixture
+        mix = Mixture(teacher, learner, choose=lambda k: k < 500)  # or any per-step chooser
+        res = run_closed_loop(mix, reference, steps, plant=plant, sensors=..., estimator=...)
+        mix.teacher_U, mix.chosen  # the teacher's voltages at every step [V] (DAgger's labels), and where applied
+
+    Both read the harness's one estimate, built for the teacher's model (their ``state_names``
+    must be equal); a controller that wants the measurement gets it. The compute time of a step
+    is both controllers' together.
+    """
+
+    name = "mix"
+    wants_measurement = True
+
+    def __init__(self, teacher: Controller, learner: Controller, beta: float | None = None, seed: int = 0,
+                 choose: Callable[[int], bool] | None = None) -> None:
+        if (beta is None) == (choose is None):
+            raise ValueError("Mixture: give either beta (the teacher's probability per step) or choose(k)")
+        if beta is not None and not 0.0 <= beta <= 1.0:
+            raise ValueError(f"Mixture: beta must be in [0, 1] [–], got {beta!r}")
+        names = [tuple(getattr(c, "state_names", STATE_NAMES)) for c in (teacher, learner)]
+        if names[0] != names[1]:
+            raise ValueError(f"Mixture: the teacher's states {names[0]} differ from the learner's {names[1]}")
+        self.teacher, self.learner, self.beta, self.seed, self.choose = teacher, learner, beta, seed, choose
+        self.state_names = names[0]
+        design = getattr(teacher, "params", None)
+        if design is not None:
+            self.params = design  # the estimator is built for the teacher's model
+        self.teacher_U: list[np.ndarray] = []
+        """The teacher's voltages at every step of the latest episode [V]."""
+        self.chosen: list[bool] = []
+        """Whether the teacher's voltages were applied, at every step of the latest episode."""
+        self._rng = np.random.default_rng(seed)
+
+    def check_estimator(self, estimator: object) -> None:
+        for c in (self.teacher, self.learner):
+            check = getattr(c, "check_estimator", None)
+            if callable(check):
+                check(estimator)
+
+    def reset(self, reference: Reference, x0: np.ndarray) -> None:
+        self.teacher.reset(reference, x0)
+        self.learner.reset(reference, x0)
+        self._rng = np.random.default_rng(self.seed)
+        self.teacher_U, self.chosen = [], []
+
+    def act(self, x: np.ndarray, k: int, y: Measurement | None = None) -> np.ndarray:
+        u_t, u_l = (np.asarray(c.act(x, k, y) if wants_measurement(c) else c.act(x, k), dtype=float)
+                    for c in (self.teacher, self.learner))
+        teacher = bool(self.choose(k)) if self.choose is not None else bool(self._rng.random() < self.beta)
+        self.teacher_U.append(u_t)
+        self.chosen.append(teacher)
+        return u_t if teacher else u_l
+
+    def describe(self) -> dict:
+        return {"name": self.name, "teacher": describe_controller(self.teacher),
+                "learner": describe_controller(self.learner),
+                "beta": self.beta, "seed": self.seed, "chooser": self.choose is not None}
 
 
 class EpisodeRun:
@@ -126,9 +200,9 @@ class EpisodeRun:
     """
 
     def __init__(self, reference: Reference, plant: Plant, design: GraspParams | None = None,
-                 state_names: tuple[str, ...] = STATE_NAMES, force_band: float = 2.5, sim: Simulator | None = None,
+                 state_names: tuple[str, ...] = STATE_NAMES, force_band: float = FORCE_BAND, sim: Simulator | None = None,
                  sensors: SensorSpec | SensorFactory | None = None, estimator: Estimator | EstimatorSpec | None = None,
-                 sensor_seed: int = 0) -> None:
+                 sensor_seed: int = 0, jaw_limit: float = JAW_LIMIT) -> None:
         self.reference, self.plant, self.force_band = reference, plant, force_band
         plant_model = self._plant_model = plant.model()
         if sim is None:
@@ -146,37 +220,48 @@ class EpisodeRun:
             estimator = estimator.build(model, sens)
         self.estimator = est = estimator if estimator is not None else MeasuredState(tuple(state_names), sens.channels)
         self._state_names = tuple(state_names)
-        x = equilibrium(plant.params, theta_g=float(reference(0.0)), options=plant.options).x
-        self.y = sens.measure(x)  # the latest sample: what a controller that wants the measurement gets
-        self.x_hat = est.reset(self.y)
+        p = plant.params
+        x = equilibrium(p, theta_g=float(reference(0.0)), options=plant.options).x
+        # the env's stepping core (model.loop): one definition of a control step for training and evaluation
+        self.loop = Loop(sim, sens, x, p.F_ref, p.V_max, est, force_band, jaw_limit)
         self.X, self.U, self.X_hat, self.dts = [x], [], [self.x_hat.copy()], []
-        self.F = [float(sim.outputs(x)[OUTPUT["F_g"]])]
+        self.F = [self.loop.F_g]
         self.survived, self.done = True, False
+        self.end: End | None = None
+        """Why the episode ended: "force" (the grasp lost), "jaw" (the jaw at its stop), "diverged"; None if it ran on."""
         self.k0 = 0
         """Index of the first instant the lists hold (0 until :meth:`drain` hands rows over) [steps]."""
 
+    @property
+    def y(self) -> Measurement:
+        """The latest sample: what a controller that wants the measurement gets."""
+        return self.loop.y
+
+    @property
+    def x_hat(self) -> np.ndarray:
+        """The estimator's latest state."""
+        return self.loop.x_hat  # type: ignore[return-value]  # the harness always has an estimator
+
     def advance(self, u: np.ndarray, compute_s: float, who: str = "controller") -> None:
         """Apply the controller's voltages u [V] (saturated at ±V_max by the plant) for one
-        control step; ``compute_s`` is what the controller took to choose them [s]."""
+        control step; ``compute_s`` is what the controller took to choose them [s]. The episode
+        ends where the grasp is lost, the jaw reaches its stop or the plant diverges (a lost grasp)."""
         if self.done:
-            raise RuntimeError("the episode has ended: the grasp was lost")
+            raise RuntimeError(f"the episode has ended ({self.end})")
         u = np.asarray(u, dtype=float)
         k = self.k0 + len(self.U)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             raise ValueError(f"{who} returned {u!r} at step {k}; need 2 finite voltages [V]")
-        p = self.plant.params
-        applied = np.clip(u, -p.V_max, p.V_max)  # logged as applied; the model saturates the same way
-        x = self.sim.step(self.X[-1], u)
-        self.X.append(x)
-        self.U.append(applied)
+        step = self.loop.step(u)
+        if step.end is not None:
+            self.survived, self.done, self.end = False, True, step.end
+        if step.diverged is not None:  # no state to record: the episode ends at the last finite one
+            return
+        self.X.append(step.x)
+        self.U.append(step.u)
         self.dts.append(compute_s)
-        self.F.append(float(self.sim.outputs(x)[OUTPUT["F_g"]]))
-        self.y = self.sensors.measure(x)
-        self.x_hat = self.estimator.update(self.y, applied)
+        self.F.append(step.F_g)
         self.X_hat.append(self.x_hat.copy())
-        if abs(self.F[-1] - p.F_ref) > self.force_band:
-            self.survived = False
-            self.done = True
 
     def setup(self, controller: dict) -> dict:
         """What ran, as plain data: the plant, the sensors, the estimator and ``controller`` (its description)."""
@@ -205,7 +290,7 @@ class EpisodeRun:
         setup = self.setup(controller)
         ep = Episode(t=t, X=np.array(self.X), U=np.array(self.U).reshape(-1, 2), F_g=np.array(self.F),
                      theta_ref=self.reference(t), F_ref=p.F_ref, survived=self.survived,
-                     state_names=self._plant_model.state_names, setup=setup)
+                     state_names=self._plant_model.state_names, setup=setup, V_max=p.V_max)
         est_model = getattr(est, "model", None)
         X_hat = np.array(self.X_hat)
         F_hat = (np.asarray(est_model.outputs.map(len(X_hat))(X_hat.T), dtype=float)[OUTPUT["F_g"]]
@@ -250,7 +335,7 @@ def _drive(controller: Controller, run: EpisodeRun, steps: int, every: int = 0,
 
 
 def run_closed_loop(controller: Controller, reference: Reference, steps: int, params: GraspParams | None = None,
-                    friction: str = "sign", force_band: float = 2.5, sim: Simulator | None = None, *,
+                    friction: str = "sign", force_band: float = FORCE_BAND, sim: Simulator | None = None, *,
                     plant: Plant | None = None, sensors: SensorSpec | SensorFactory | None = None,
                     estimator: Estimator | EstimatorSpec | None = None, sensor_seed: int = 0) -> ClosedLoopResult:
     """Run ``controller`` for ``steps`` control steps on the plant.
@@ -277,9 +362,9 @@ class StreamedRun:
     """A closed-loop episode written as it ran (:func:`stream_closed_loop`): what is not in its rows."""
 
     survived: bool
-    """True if the episode ran to its end without leaving the force band."""
+    """True if the episode ran to its end (the grasp held, the jaw off its stop)."""
     steps: int
-    """Control steps run N [steps] (fewer than asked where the grasp was lost)."""
+    """Control steps run N [steps] (fewer than asked where the episode ended early)."""
     setup: dict
     """What ran: the plant, the sensors, the estimator and the controller (plain data)."""
 
@@ -287,7 +372,7 @@ class StreamedRun:
 def stream_closed_loop(controller: Controller, reference: Reference, steps: int, into: TrajectoryStream, *,
                        plant: Plant | None = None, sensors: SensorSpec | SensorFactory | None = None,
                        estimator: Estimator | EstimatorSpec | None = None, sensor_seed: int = 0,
-                       force_band: float = 2.5, chunk: int = CHUNK_STEPS,
+                       force_band: float = FORCE_BAND, chunk: int = CHUNK_STEPS,
                        progress: Callable[[int], None] | None = None) -> StreamedRun:
     """:func:`run_closed_loop`'s episode (the same steps, bit for bit), its rows and compute times
     handed to ``into`` every ``chunk`` control steps instead of held: memory does not grow with
@@ -296,6 +381,7 @@ def stream_closed_loop(controller: Controller, reference: Reference, steps: int,
     if chunk < 1:
         raise ValueError(f"chunk must be ≥ 1 [control steps], got {chunk}")
     run = _start(controller, reference, None, "sign", force_band, None, plant, sensors, estimator, sensor_seed)
+    into.voltage_limit(run.plant.params.V_max)
     told = 0  # steps progress has been told of
 
     def tell() -> None:
