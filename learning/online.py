@@ -16,7 +16,8 @@ history are checkpointed atomically in a weights-only file, and a restart rebuil
 buffer (offline episodes, then the online ones in order) and continues from the next
 episode, bit for bit (tested; the update count matters: TD3 updates its actor every
 second update). Every ``eval_every`` steps
-the greedy policy runs on held-out references and the best model is kept in ``best.pt``
+the greedy policy runs on held-out references (:func:`oracle.rollout.rollout_policy`, the episode
+``grasp evaluate`` runs) and the best model is kept in ``best.pt``
 (a weights-only learner file, what :func:`learning.runs.load_run` and export read).
 ``run.json`` records the settings, the offline dataset's identity and the IQL run; a
 restart with other settings or data is refused.
@@ -25,7 +26,7 @@ restart with other settings or data is refused.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,8 @@ from grasp_twin.model.env import GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import setting, validate
+from grasp_twin.oracle.rollout import rollout_policy  # the evaluation rollout: grasp evaluate's episode
+
 
 from .offline import _rng_state, _set_rng_state, dataset_record, quiet_d3rlpy
 from .runs import check_record, generator_state, load_learner, save_learner, set_generator_state
@@ -125,38 +128,6 @@ def verify_transfer(iql, td3, observations: np.ndarray) -> dict[str, float]:
             diffs["max_q_diff"], diffs["max_target_q_diff"]) > 1e-4:
         raise AssertionError(f"transfer changed the model: {diffs} (action in V, target action normalised)")
     return diffs
-
-
-def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspParams | None, seeds: Sequence[int],
-                   steps: int, history: int = 0, **env_settings: Any) -> dict[str, Any]:
-    """Greedy episodes on the given references: mean return and the model reference's metrics.
-    ``env_settings`` are the env's (``EnvConfig`` fields, e.g. the data's observation and
-    sensors); ``params`` None with ``plant_spread`` draws each episode's plant from its seed;
-    ``history`` k ≥ 1 gives the policy the window of :class:`model.history.HistoryObservation`."""
-    from grasp_twin.model.history import HistoryObservation
-    from grasp_twin.model.metrics import episode_metrics
-
-    returns, rows = [], []
-    # a lost grasp ends an episode early, and a shorter episode has a smaller (negative) return:
-    # "survived" travels with the return so that selection can rule such a policy out
-    for s in seeds:
-        base = GraspForceEnv(params, **(env_settings | {"max_steps": steps}))
-        env = HistoryObservation(base, history) if history else base
-        obs, _ = env.reset(seed=s, options={"reference": reference_from_seed(s)})
-        F, th, ref, ret, alive = [], [], [], 0.0, True
-        for _ in range(steps):
-            obs, r, term, trunc, info = env.step(predict(obs[None])[0])
-            ret += r
-            F.append(info["F_g"])
-            th.append(base.x[base.sim.model.index("theta_g")])  # the truth, for the metrics
-            ref.append(info["theta_ref"])
-            if term or trunc:
-                alive = not term
-                break
-        returns.append(ret)
-        rows.append(episode_metrics(F, th, ref, base.plant_params.F_ref, alive).to_dict())
-    return {"mean_return": float(np.mean(returns)), "all_survived": all(r["survived"] for r in rows),
-            "episodes": rows}
 
 
 def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, out: Path,

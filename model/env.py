@@ -277,6 +277,11 @@ class EnvConfig:
         before the episode ends [reward units per control step]."""
         return self.lambda_F * self.force_band + self.lambda_theta * (self.jaw_limit + REFERENCE_ANGLE_BOUND)
 
+    def step_cost(self, force_err: float, angle_err: float) -> float:
+        """c_j = λ_F·|F_g − F_ref| + λ_θ·|θ_g − θ_ref| of a control step, from its errors [N, rad]
+        [reward units]: the env's reward and the evaluation rollout's return (oracle.rollout) alike."""
+        return self.lambda_F * abs(force_err) + self.lambda_theta * abs(angle_err)
+
     @property
     def agent_step(self) -> float:
         """Δt = action_repeat·1 ms, the time between two actions [s]."""
@@ -509,7 +514,7 @@ class GraspForceEnv(gym.Env):
             self.x = step.x
             self.steps += 1
             obs, info = self._signals()
-            cost += cfg.lambda_F * abs(info["force_err"]) + cfg.lambda_theta * abs(info["angle_err"])
+            cost += cfg.step_cost(info["force_err"], info["angle_err"])
             terminated = step.end is not None
             if terminated:
                 break

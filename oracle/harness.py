@@ -218,7 +218,11 @@ class EpisodeRun:
                 raise ValueError(f"the controller has the states {tuple(state_names)}; the estimator's model "
                                  f"has {model.state_names}")
             estimator = estimator.build(model, sens)
-        self.estimator = est = estimator if estimator is not None else MeasuredState(tuple(state_names), sens.channels)
+        if estimator is None and state_names:
+            estimator = MeasuredState(tuple(state_names), sens.channels)
+        # a controller of no states (one that reads the measurement only, as a policy on the env's
+        # observations) runs without an estimator
+        self.estimator = est = estimator
         self._state_names = tuple(state_names)
         p = plant.params
         x = equilibrium(p, theta_g=float(reference(0.0)), options=plant.options).x
@@ -239,8 +243,8 @@ class EpisodeRun:
 
     @property
     def x_hat(self) -> np.ndarray:
-        """The estimator's latest state."""
-        return self.loop.x_hat  # type: ignore[return-value]  # the harness always has an estimator
+        """The estimator's latest state (no entries without an estimator)."""
+        return self.loop.x_hat if self.loop.x_hat is not None else np.zeros(0)
 
     def advance(self, u: np.ndarray, compute_s: float, who: str = "controller") -> None:
         """Apply the controller's voltages u [V] (saturated at ±V_max by the plant) for one
@@ -267,7 +271,8 @@ class EpisodeRun:
         """What ran, as plain data: the plant, the sensors, the estimator and ``controller`` (its description)."""
         est = self.estimator
         return {"plant": self.plant.describe(), "sensors": self.sensors.describe(),
-                "estimator": est.describe() if hasattr(est, "describe") else {"name": est.name},
+                "estimator": (None if est is None else est.describe() if hasattr(est, "describe")
+                              else {"name": est.name}),
                 "controller": controller}
 
     def drain(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -301,7 +306,7 @@ class EpisodeRun:
 
 def _start(controller: Controller, reference: Reference, params: GraspParams | None, friction: str,
            force_band: float, sim: Simulator | None, plant: Plant | None, sensors, estimator,
-           sensor_seed: int) -> EpisodeRun:
+           sensor_seed: int, jaw_limit: float = JAW_LIMIT) -> EpisodeRun:
     """The episode of ``controller`` at its first instant, the controller reset on it."""
     if plant is None:
         plant = Plant(params if params is not None else GraspParams(),
@@ -309,7 +314,7 @@ def _start(controller: Controller, reference: Reference, params: GraspParams | N
     design = getattr(controller, "params", None)
     run = EpisodeRun(reference, plant, design if isinstance(design, GraspParams) else None,
                      tuple(getattr(controller, "state_names", STATE_NAMES)), force_band, sim, sensors, estimator,
-                     sensor_seed)
+                     sensor_seed, jaw_limit)
     check = getattr(controller, "check_estimator", None)
     if callable(check):  # a controller bound to the estimator it was trained on refuses another, before any step
         check(run.estimator)
@@ -337,7 +342,8 @@ def _drive(controller: Controller, run: EpisodeRun, steps: int, every: int = 0,
 def run_closed_loop(controller: Controller, reference: Reference, steps: int, params: GraspParams | None = None,
                     friction: str = "sign", force_band: float = FORCE_BAND, sim: Simulator | None = None, *,
                     plant: Plant | None = None, sensors: SensorSpec | SensorFactory | None = None,
-                    estimator: Estimator | EstimatorSpec | None = None, sensor_seed: int = 0) -> ClosedLoopResult:
+                    estimator: Estimator | EstimatorSpec | None = None, sensor_seed: int = 0,
+                    jaw_limit: float = JAW_LIMIT) -> ClosedLoopResult:
     """Run ``controller`` for ``steps`` control steps on the plant.
 
     The plant is ``plant``, or else the parameters ``params`` with the friction law
@@ -345,9 +351,11 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
     ideal full-state sensing and the estimator to :class:`MeasuredState` of the
     controller's model; an :class:`EstimatorSpec` is built for the controller's model
     (its ``params``, the paper's structure) and the sensors. The sensors' generator is
-    seeded with ``sensor_seed``.
+    seeded with ``sensor_seed``. The episode ends early where |F_g − F_ref| > ``force_band`` [N] or
+    |θ_g| > ``jaw_limit`` [rad] (the env's ends), or the plant diverges.
     """
-    run = _start(controller, reference, params, friction, force_band, sim, plant, sensors, estimator, sensor_seed)
+    run = _start(controller, reference, params, friction, force_band, sim, plant, sensors, estimator, sensor_seed,
+                 jaw_limit)
     _drive(controller, run, steps)
     return run.result(describe_controller(controller))
 

@@ -106,3 +106,57 @@ def test_a_mixture_applies_the_teacher_or_the_learner_and_keeps_the_teachers_lab
     assert switch.chosen == [k < 50 for k in range(100)]
     with pytest.raises(ValueError, match="either beta"):
         Mixture(HoldController(p), HoldController(p))
+
+
+def _env_rollout(predict, params, seeds, steps, history=0, **settings):
+    """The selection rollout as it was, through the env and its wrapper: the figures rollout_policy must keep."""
+    from grasp_twin.model.history import HistoryObservation
+    from grasp_twin.model.metrics import episode_metrics
+
+    returns, rows = [], []
+    for s in seeds:
+        base = GraspForceEnv(params, **(settings | {"max_steps": steps}))
+        env = HistoryObservation(base, history) if history else base
+        obs, _ = env.reset(seed=s, options={"reference": reference_from_seed(s)})
+        F, th, ref, ret, alive = [], [], [], 0.0, True
+        for _ in range(steps):
+            obs, r, term, trunc, info = env.step(predict(obs[None])[0])
+            ret += r
+            F.append(info["F_g"])
+            th.append(base.x[base.sim.model.index("theta_g")])
+            ref.append(info["theta_ref"])
+            if term or trunc:
+                alive = not term
+                break
+        returns.append(ret)
+        rows.append(episode_metrics(F, th, ref, base.plant_params.F_ref, alive).to_dict())
+    return float(np.mean(returns)), rows
+
+
+def _linear_policy(n, gain):
+    """A fixed linear map of the observation to volts around the holding voltage (float32 like a network's)."""
+    w = np.random.default_rng(n).normal(0.0, gain, (n, 2))
+
+    def predict(obs):
+        return (3.0 + np.tanh(obs.astype(np.float64) @ w) * 20.0).astype(np.float32)
+
+    return predict
+
+
+@pytest.mark.parametrize("settings, history, n_obs, gain", [
+    ({}, 0, 12, 0.001),
+    ({"observation": "proximal", "sensors": SensorSpec("realistic", "proximal"), "action_repeat": 2}, 2, 2 * 10, 0.001),
+    ({"plant_spread": 0.5}, 0, 12, 0.001),
+    ({}, 0, 12, 0.5),  # a runaway policy: the grasp lost early, the penalty in the return
+])
+def test_the_selection_rollout_keeps_the_envs_return_and_metrics(settings, history, n_obs, gain):
+    from grasp_twin.learning.online import rollout_policy
+
+    predict = _linear_policy(n_obs, gain)
+    params = None if "plant_spread" in settings else GraspParams()
+    ret, rows = _env_rollout(predict, params, [1000, 1001], 60, history, **settings)
+    new = rollout_policy(predict, params, [1000, 1001], 60, history, **settings)
+    assert new["mean_return"] == ret
+    if settings.get("action_repeat", 1) == 1:  # the env path sampled the metrics once per agent step; now every step
+        assert [{k: r[k] for k in old} for r, old in zip(new["episodes"], rows)] == rows
+    assert new["all_survived"] == (gain < 0.1)
