@@ -9,7 +9,6 @@ run before a command simulates anything, so a bad option costs no waiting.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
 import sys
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
@@ -359,20 +358,15 @@ def check_equilibria(params, thetas: Sequence[float], where: str = "--params"):
 
 
 def check_plant(params, thetas: Sequence[float], where: str = "--params") -> None:
-    """Refuse a parameter set whose episodes cannot start or whose plant cannot be simulated.
+    """Refuse a parameter set whose episodes cannot start or whose plant cannot be simulated
+    (:func:`oracle.scenario.check_plant`: a holding equilibrium at each start θ_g in ``thetas``
+    [rad], a stable 2 µs Euler substep), in one line at ``where``."""
+    from grasp_twin.oracle.scenario import ScenarioError
+    from grasp_twin.oracle.scenario import check_plant as check
 
-    * every start θ_g in ``thetas`` [rad] must have a holding equilibrium within V_max;
-    * the 2 µs explicit-Euler substep must be stable on the linearised model: every
-      eigenvalue λ of A needs |1 + λ·Δt| ≤ 1, or the simulation diverges within a few
-      substeps (an inductance or inertia too small for the fixed step).
-    """
-    from grasp_twin.model.linearize import UnstableSubstep, check_substep_stable
-
-    starts = list(thetas) or [0.0]
-    check_equilibria(params, starts, where)
     try:
-        check_substep_stable(params, theta_g=float(starts[-1]))
-    except UnstableSubstep as exc:
+        check(params, thetas)
+    except ScenarioError as exc:
         fail(str(exc), where)
 
 
@@ -533,34 +527,6 @@ def estimator_choices() -> tuple[str, ...]:
     return ("none", *estimators().names())
 
 
-@dataclass(frozen=True)
-class LoopParts:
-    """What a closed-loop command runs on, every part checked: the plants, the sensors, the estimator."""
-
-    preset: str
-    """The plant preset's name."""
-    plants: list
-    """The true plants (one, or the K randomised ones), ``model.plant.Plant``."""
-    distribution: Any
-    """The ``PlantDistribution`` of ``--plants``, or None."""
-    plant_seed: int | None
-    """``--plant-seed`` with ``--plants``, else None."""
-    sensors: Any
-    """``model.sensors.SensorSpec``."""
-    estimator: Any
-    """``model.estimator.EstimatorSpec``, or None for ``--estimator none``."""
-
-    def describe(self) -> dict[str, Any]:
-        """The preset, the distribution, the plant seeds and each plant's parameters, as plain data."""
-        out: dict[str, Any] = {"preset": self.preset, "sensors": asdict(self.sensors),
-                               "estimator": asdict(self.estimator) if self.estimator is not None else None}
-        if self.distribution is None:
-            return out | {"distribution": None, "params": self.plants[0].params.to_dict()}
-        return out | {"distribution": self.distribution.describe(), "seed": self.plant_seed,
-                      "generators": [[self.plant_seed, k] for k in range(len(self.plants))],
-                      "params": [p.params.to_dict() for p in self.plants]}
-
-
 def check_sensors(sensors: str) -> None:
     """``--sensors``: a sensor model of the library, or a one-line refusal."""
     if sensors not in sensor_models():
@@ -613,75 +579,72 @@ def check_trained_estimator(spec, design, plant, sensors, estimator) -> None:
         fail(str(exc), "--estimator")
 
 
+SCENARIO_OPTIONS = {"design": "--params", "friction": "--friction", "plant_params": "--plant-params",
+                    "plant_options": "--plant-option", "plant": "--plant", "plants": "--plants",
+                    "plant_seed": "--plant-seed", "plant_spread": "--plant-spread", "sensors": "--sensors",
+                    "observation": "--observation", "estimator": "--estimator"}
+"""The command-line option of each :class:`oracle.scenario.Scenario` field (where its errors point)."""
+
+
+def scenario_parts(scenario, thetas: Sequence[float], options: dict[str, str] | None = None):
+    """``scenario.parts(thetas)`` (:class:`oracle.scenario.LoopParts`), or its error in one line at the
+    option of the field it names (``options``: field → where; default the command line's), with the
+    values where several fields fail together (``--observation proximal --estimator none``)."""
+    from grasp_twin.oracle.scenario import ScenarioError
+
+    options = options or SCENARIO_OPTIONS
+    try:
+        return scenario.parts(thetas)
+    except ScenarioError as exc:
+        names = exc.fields or ("design",)
+        if len(names) == 1:
+            fail(str(exc), options.get(names[0], names[0]))
+        fail(str(exc), " ".join(f"{options.get(n, n)} {getattr(scenario, n)}" for n in names))
+
+
 def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file: Path | None, preset: str | None,
                n_plants: int | None, plant_seed: int, spread: float | None, sensors: str, observation: str,
-               estimator: str, thetas: Sequence[float]) -> LoopParts:
-    """The plants, sensors and estimator of the command line, each refused in one line if wrong (no work yet).
+               estimator: str, thetas: Sequence[float]):
+    """The parts of the command line's scenario (:func:`scenario_of_options`), checked before any work."""
+    return scenario_parts(scenario_of_options(design, friction, pairs, plant_params_file, preset, n_plants,
+                                              plant_seed, spread, sensors, observation, estimator), thetas)
 
-    The true plant is ``--plant-params`` or the ``--plant`` preset (default: the design parameters
-    ``design`` with the paper's options); ``--plants K`` draws K plants around the preset. Every
-    plant must hold F_ref at each start θ_g in ``thetas`` and be stable at the Euler substep.
-    """
-    from dataclasses import replace
 
-    from grasp_twin.model.dynamics import ModelOptions
-    from grasp_twin.model.env import OBSERVATION_CHANNELS  # --observation → the sensors' channel set
-    from grasp_twin.model.estimator import ESTIMATORS, EstimatorSpec, MeasuredState
-    from grasp_twin.model.plant import Plant
-    from grasp_twin.model.presets import records
-    from grasp_twin.model.randomize import MAX_SPREAD_SCALE, NoPlant, PlantDistribution
-    from grasp_twin.model.sensors import SensorSpec
+def scenario_of_options(design, friction: str, pairs: list[str] | None, plant_params_file: Path | None,
+                        preset: str | None, n_plants: int | None, plant_seed: int, spread: float | None, sensors: str,
+                        observation: str, estimator: str):
+    """The command line's :class:`oracle.scenario.Scenario`. The options' own syntax (``NAME:key=value``
+    of ``--estimator``, ``key=value`` of ``--plant-option``, the parameter files) is read here, each
+    refused in one line; what they mean is the scenario's to check (:func:`scenario_parts`)."""
+    from grasp_twin.oracle.scenario import Scenario
 
     check_preset(preset)
     if plant_params_file is not None and (preset is not None or n_plants is not None):
         fail("give either --plant-params (one plant of your own) or --plant/--plants (presets), not both",
              "--plant-params")
-    if spread is not None and n_plants is None:
-        fail("scales the spreads of --plants K; give --plants too", "--plant-spread")
-    if spread is not None and not (np.isfinite(spread) and 0 <= spread <= MAX_SPREAD_SCALE):
-        fail(f"must be a scale in [0, {MAX_SPREAD_SCALE:g}] [–] (× each parameter's stated uncertainty), "
-             f"got {spread}", "--plant-spread")
-    check_sensors(sensors)
-    if observation not in OBSERVATION_CHANNELS:
-        fail(f"unknown observation {observation!r}; choose one of {', '.join(OBSERVATION_CHANNELS)}", "--observation")
-    estimator, est_settings = estimator_option(estimator, preset)
+    name, est_settings = estimator_option(estimator, None)
+    own = None if plant_params_file is None else load_params(plant_params_file, "--plant-params")
+    return Scenario(design=design, friction=friction, plant_params=own, plant_options=plant_options(friction, pairs),
+                    plant=preset, plants=n_plants, plant_seed=plant_seed, plant_spread=spread, sensors=sensors,
+                    observation=observation, estimator=name, estimator_settings=est_settings)
+
+
+SCENARIO_FLAGS = ("params_file", "friction", "plant_params_file", "plant_option", "plant_preset", "plants",
+                  "plant_seed", "plant_spread", "sensors", "observation", "estimator")
+"""The parameters of a closed-loop command that a ``--scenario`` file replaces."""
+
+
+def scenario_file(ctx: typer.Context, path: Path):
+    """``--scenario FILE``: its :class:`oracle.scenario.Scenario`, refused in one line if the file is not
+    one, or if an option it replaces was given too."""
+    from grasp_twin.oracle.scenario import Scenario, ScenarioError
+
+    # by name: Typer's context may carry its own copy of click's ParameterSource enum
+    given = [p.opts[0] for p in ctx.command.params if p.name in SCENARIO_FLAGS
+             and getattr(ctx.get_parameter_source(p.name), "name", "DEFAULT") != "DEFAULT"]
+    if given:
+        fail(f"the scenario file sets the plant, sensors and estimator; drop {', '.join(given)}", "--scenario")
     try:
-        sensor_spec = SensorSpec(name=sensors, channels=OBSERVATION_CHANNELS[observation])  # type: ignore[arg-type]
-    except ValueError as exc:
-        fail(str(exc), f"--sensors {sensors} --observation {observation}")
-    name = preset or "paper"
-    extra = plant_options(friction, pairs)
-    if plant_params_file is not None or preset is None:
-        base = load_plant(design, plant_params_file, friction, pairs)  # the design parameters unless given
-    else:
-        params, structure = records(name)
-        base = Plant(params, replace(structure, friction=friction, **extra))  # type: ignore[arg-type]
-    distribution = None
-    plants = [base]
-    if n_plants is not None:
-        try:
-            distribution = PlantDistribution(name, spread_scale=1.0 if spread is None else spread)
-            plants = [Plant(p.params, base.options) for p in distribution.samples(plant_seed, n_plants)]
-        except NoPlant as exc:
-            fail(str(exc), "--plants")
-    for k, plant in enumerate(plants):
-        if plant.params != design:
-            where = "--plant-params" if plant_params_file else (f"--plants (plant {k})" if distribution else "--plant")
-            check_plant(plant.params, thetas, where)
-    # the estimator against the controller's model and the channels the sensors measure
-    try:
-        est_spec = None if estimator == "none" else EstimatorSpec(estimator, **est_settings)  # type: ignore[arg-type]
-    except ValueError as exc:
-        fail(str(exc), "--estimator")
-    built_sensors = sensor_spec.build(plants[0].model())
-    design_model = Plant(design, ModelOptions(friction=friction)).model()  # type: ignore[arg-type]
-    try:
-        if est_spec is None:
-            MeasuredState(design_model.state_names, built_sensors.channels)
-        else:
-            est_spec.build(design_model, built_sensors)
-    except ValueError as exc:
-        model_based = [e for e in ESTIMATORS if e != "measured"]
-        hint = f"; choose a model-based one ({', '.join(model_based)})" if model_based else " (none exists yet)"
-        fail(f"{exc}{hint}", f"--observation {observation} --estimator {estimator}")
-    return LoopParts(name, plants, distribution, plant_seed if distribution else None, sensor_spec, est_spec)
+        return Scenario.from_toml(path)
+    except ScenarioError as exc:
+        fail(str(exc), "--scenario")

@@ -11,6 +11,7 @@ command simulates anything.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Annotated, Any
@@ -26,7 +27,8 @@ from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsO
                      WorkersOpt, MAX_STEPS, MAX_STEPS_WHY, at_least, bench_app, check_equilibria, check_out_dir,
                      check_plant, check_trained_estimator, console, controllers as registered_controllers, emit_json,
                      fail, listing, load_params, loop_parts, parse_int_list, path_controller, plant_errors, read_json,
-                     reference_starts, typed_settings, unit_table, write_json)
+                     reference_starts, scenario_file, scenario_of_options, scenario_parts, typed_settings, unit_table,
+                     write_json)
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
@@ -342,21 +344,38 @@ def evaluate(
     sensors: SensorsOpt = "ideal",
     observation: ObservationOpt = "full",
     estimator: EstimatorOpt = "none",
+    scenario_path: Annotated[Path | None, typer.Option(
+        "--scenario", help="A TOML scenario (design parameters, plant or plants, sensors, observation, estimator) "
+                           "in place of those options.")] = None,
     as_json: JsonOpt = False,
+    ctx: typer.Context = None,  # type: ignore[assignment]  # Typer's; None where a command calls it (the demo)
 ) -> None:
     """The metrics over many references (mean and worst) and the controller's compute per step.
 
     The controller is designed on --params; the plant is --plant-params or the --plant preset
     (default: the same as --params); --plants K runs every reference on K randomised plants.
+    A --scenario file gives all of these at once.
     """
     from grasp_twin.analysis import plot_evaluation
     from grasp_twin.oracle.evaluate import evaluate as run_evaluation
 
-    spec, seed_list, p = controller_spec(controller, settings, friction), _seeds(seeds), load_params(params_file)
+    seed_list = _seeds(seeds)
     starts = reference_starts(seed_list)
-    check_plant(p, starts)
-    parts = loop_parts(p, friction, plant_option, plant_params_file, plant_preset, plants, plant_seed, plant_spread,
-                       sensors, observation, estimator, starts)
+    if scenario_path is None:
+        p = load_params(params_file)
+        check_plant(p, starts)
+        scenario = scenario_of_options(p, friction, plant_option, plant_params_file, plant_preset, plants, plant_seed,
+                                       plant_spread, sensors, observation, estimator)
+        parts = scenario_parts(scenario, starts)
+    else:
+        if ctx is None:
+            raise ValueError("--scenario is read from the command line (its context says which options it replaces)")
+        scenario = scenario_file(ctx, scenario_path)
+        p, friction, plant_seed = scenario.design, scenario.friction, scenario.plant_seed
+        check_plant(p, starts, f"--scenario {scenario_path}: design")
+        parts = scenario_parts(scenario, starts, {f.name: f"--scenario {scenario_path}: {f.name}"
+                                                  for f in dataclasses.fields(scenario)})
+    spec = controller_spec(controller, settings, friction)
     check_trained_estimator(spec, p, parts.plants[0], parts.sensors, parts.estimator)
     folder = check_out_dir(out or Path("runs/evaluate") / spec.name)
     plant, dist = parts.plants[0], parts.distribution
@@ -367,6 +386,7 @@ def evaluate(
             sensors=parts.sensors, estimator=parts.estimator, plants=dist, plant_seed=plant_seed,
             n_plants=len(parts.plants)))
     res["plant_preset"] = parts.preset
+    res["scenario"] = scenario.record()
     write_json(folder / "evaluation.json", res)
     plot_evaluation(res, folder / "evaluation.png")
     if as_json:

@@ -42,7 +42,7 @@ def no_work(monkeypatch):
     (["--plant", "nope"], "Error: --plant: unknown plant preset 'nope'; choose one of paper"),
     (["--plants", "0"], "Error: --plants: must be ≥ 1 [plants], got 0"),
     (["--plants", "2", "--plant-seed", "-1"], "Error: --plant-seed: must be ≥ 0 [–]"),
-    (["--plant-spread", "2"], "Error: --plant-spread: scales the spreads of --plants K; give --plants too"),
+    (["--plant-spread", "2"], "Error: --plant-spread: scales the spreads of K drawn plants; give the plants too"),
     (["--plants", "2", "--plant-spread", "-1"], "Error: --plant-spread: must be a scale in [0, 4] [–]"),
     (["--plants", "2", "--plant-spread", "nan"], "Error: --plant-spread: must be a scale in [0, 4] [–] (× each "
                                                  "parameter's stated uncertainty), got nan"),
