@@ -1,10 +1,10 @@
-# The README's two commands (demo, test), and what CI adds (test-portable, docs). Each creates
+# The README's two commands (demo, test), and what CI adds (lint, test-portable, docs). Each creates
 # .venv if needed and installs into it with the pinned constraints (torch: CPU build).
 PY ?= python3
 VENV := .venv
 PIP := $(VENV)/bin/pip install -q -c constraints.txt
 
-.PHONY: demo test test-portable docs docs-reference chromium
+.PHONY: demo test test-portable lint lint-types docs docs-reference chromium
 $(VENV)/bin/python:
 	$(PY) -m venv $(VENV)
 
@@ -23,6 +23,30 @@ test-portable: $(VENV)/bin/python
 	$(PIP) -e ".[test]"
 	GRASP_PORTABLE=1 $(VENV)/bin/python -m pytest -n 2 -q tests/test_toolchain.py tests/test_build.py \
 	  tests/test_simulate.py tests/test_codegen.py tests/test_cexport.py
+
+# Lint, format check and types (pyproject.toml's [tool.ruff] and [tool.mypy]). mypy reads the
+# installed layout: build/typing/grasp_twin with the package's folders linked in as package-dir maps them.
+# FORMATTED=0 until the tree has had its one-time `ruff check --fix .` and `ruff format .`: until
+# then only the likely-bug rules are enforced (Pyflakes, bugbear, blind except; what their fixes do
+# is left to that pass) and the format is not checked. Set it to 1 here after that pass.
+FORMATTED ?= 0
+PACKAGE_DIRS := model oracle learning analysis cli
+lint: $(VENV)/bin/python
+	$(PIP) -e ".[lint]"
+ifeq ($(FORMATTED),1)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+else
+	$(VENV)/bin/ruff check --select F,E9,B,BLE --ignore F401,B007,B905 .
+endif
+	$(MAKE) -s lint-types
+
+# mypy alone (the pre-commit hook): the package's folders linked into build/typing/grasp_twin
+lint-types:
+	rm -rf build/typing && mkdir -p build/typing/grasp_twin
+	ln -s $(CURDIR)/grasp_twin/*.py build/typing/grasp_twin/
+	for d in $(PACKAGE_DIRS); do ln -s $(CURDIR)/$$d build/typing/grasp_twin/$$d; done
+	$(VENV)/bin/mypy
 
 # The reference pages generated from the code (CLI, environment, parameters), rewritten in docs/reference/.
 docs-reference: $(VENV)/bin/python

@@ -129,8 +129,10 @@ def analyze(
                           _cell(m["differential"]["gain_dB"]), _cell(m["differential"]["phase_deg"]),
                           ", ".join(r["codes"]) or "ok")
     console.print(table)
-    console.print("flags: no rest (the loop holds no rest near the point: a limit cycle or a drift), unstable (ρ > 1), marginal (ρ = 1: an integrator the plant cannot reach), GM/PM MODE (gain/phase margin below the threshold), GM↓ MODE (a gain "
-                  "decrease within the gain threshold destabilises); the sentences are in --json")
+    console.print("flags: no rest (the loop holds no rest near the point: a limit cycle or a drift), unstable (ρ > 1), "
+                  "marginal (ρ = 1: an integrator the plant cannot reach), GM/PM MODE (gain/phase margin below the "
+                  "threshold), GM↓ MODE (a gain decrease within the gain threshold destabilises); the sentences are in "
+                  "--json")
     if out is not None:
         console.print(f"wrote {out / 'analysis.json'}")
 

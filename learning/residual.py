@@ -26,8 +26,8 @@ then the base's voltage at F_ref with its integrators held (``advance=False``), 
 
 The correction was learnt on one estimator's errors (x̂ and u_base are inputs; a setpoint offset
 makes up for that estimate's force bias), so the controller refuses another estimator than its
-card's (:meth:`learning.residual_controller.ResidualController.check_estimator`, called by the harness before the first step;
-``any_estimator=true`` runs it anyway, for a robustness study).
+card's (:meth:`learning.residual_controller.ResidualController.check_estimator`, called by the harness
+before the first step; ``any_estimator=true`` runs it anyway, for a robustness study).
 
 The observation o_j (:func:`residual_labels`, names and units as data) is the env's
 observation (:func:`model.env.observe`: the proximal variant reads the motor side and the
@@ -222,8 +222,8 @@ class ResidualEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (c.action_size,) or not np.all(np.isfinite(a)):
             bound = "ΔF_max" if c.target == "force" else "ΔV_max"
-            raise ValueError(f"the residual's action must be {c.action_size} finite value{'s' * (c.action_size > 1)} in [-1, 1] (the "
-                             f"correction / {bound}), got {a.tolist() if a.size < 10 else a.shape}")
+            raise ValueError(f"the residual's action must be {c.action_size} finite value{'s' * (c.action_size > 1)} "
+                             f"in [-1, 1] (the correction / {bound}), got {a.tolist() if a.size < 10 else a.shape}")
         a = np.clip(a, -1.0, 1.0)
         correction = c.bound * a
         vmax, plant_vmax = self.design.V_max, self.env.plant_params.V_max

@@ -21,11 +21,16 @@ architecture's (names, shapes, float32, finite); anything else is refused with a
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from grasp_twin.model.atomic import atomic_path
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
 
 WEIGHTS = "policy.safetensors"
 """The weights file of a policy folder."""
@@ -87,18 +92,20 @@ class Architecture:
         hidden = record["hidden"]
         if not isinstance(hidden, list):
             raise WeightsError(f"{where}: architecture hidden must be a list of widths [units], got {hidden!r}")
+        values: dict[str, Any] = record | {"hidden": tuple(hidden)}
         try:
-            return cls(**(record | {"hidden": tuple(hidden)}))
+            return cls(**values)
         except WeightsError as exc:
             raise WeightsError(f"{where}: {exc}") from None
 
 
-def network(arch: Architecture):
+def network(arch: Architecture) -> nn.Module:
     """The torch module of ``arch``, in evaluation mode, with zero weights and unit scalers.
     Its layout (``encoder._layers``, ``head``, buffers ``mean``, ``std``, ``low``, ``high``) is the
     exported actor's, which :mod:`learning.cexport` reads."""
-    import torch
-    from torch import nn
+    # torch on first use (seconds to import): the architecture checks and card readers run without it
+    import torch  # noqa: PLC0415
+    from torch import nn  # noqa: PLC0415
 
     act = {"relu": nn.ReLU, "tanh": nn.Tanh}[arch.activation]
     layers: list[nn.Module] = []
@@ -113,9 +120,15 @@ def network(arch: Architecture):
             self._layers = nn.Sequential(*layers)
 
         def forward(self, z: torch.Tensor) -> torch.Tensor:
-            return self._layers(z)
+            out: torch.Tensor = self._layers(z)
+            return out
 
     class Actor(nn.Module):
+        mean: torch.Tensor
+        std: torch.Tensor
+        low: torch.Tensor
+        high: torch.Tensor
+
         def __init__(self) -> None:
             super().__init__()
             self.encoder = Encoder()
@@ -138,19 +151,22 @@ def network(arch: Architecture):
     return net.eval()
 
 
-def from_layers(layers, head, mean, std, low=None, high=None):
+def from_layers(layers: Iterable[nn.Module], head: nn.Module, mean: torch.Tensor, std: torch.Tensor,
+                low: torch.Tensor | None = None, high: torch.Tensor | None = None) -> tuple[nn.Module, Architecture]:
     """A :func:`network` holding a trained actor's numbers, and its architecture: ``layers`` the
     hidden Linear/activation pairs, ``head`` the last Linear layer (tanh follows it), ``mean`` and
     ``std`` the input scalers, ``low`` and ``high`` [V] the action box (None: output ``unit``).
     A layer it cannot describe is refused."""
-    from torch import nn
+    from torch import nn  # noqa: PLC0415 (torch on first use, as in network())
 
     layers = list(layers)
-    kinds = {nn.ReLU: "relu", nn.Tanh: "tanh"}
-    state, hidden, acts = {}, [], set()
+    kinds: dict[type[nn.Module], Activation] = {nn.ReLU: "relu", nn.Tanh: "tanh"}
+    state: dict[str, torch.Tensor] = {}
+    hidden: list[int] = []
+    acts: set[Activation] = set()
     for i in range(0, len(layers), 2):
         lin, act = layers[i], layers[i + 1] if i + 1 < len(layers) else None
-        if not isinstance(lin, nn.Linear) or type(act) not in kinds:
+        if not isinstance(lin, nn.Linear) or act is None or type(act) not in kinds:
             raise WeightsError(f"layers {i}, {i + 1} are {type(lin).__name__}, {type(act).__name__}: a policy file "
                                "holds Linear layers each followed by ReLU or Tanh")
         hidden.append(lin.out_features)
@@ -161,7 +177,9 @@ def from_layers(layers, head, mean, std, low=None, high=None):
     if not isinstance(head, nn.Linear):
         raise WeightsError(f"the last layer is a {type(head).__name__}, not a Linear layer")
     state |= {"head.weight": head.weight, "head.bias": head.bias, "mean": mean, "std": std}
-    if low is not None:
+    if (low is None) != (high is None):
+        raise WeightsError("the action box needs both low and high [V], or neither (output unit)")
+    if low is not None and high is not None:
         state |= {"low": low, "high": high}
     arch = Architecture(int(mean.shape[0]), tuple(hidden), int(head.out_features), acts.pop() if acts else "relu",
                         "box" if low is not None else "unit")
@@ -170,16 +188,16 @@ def from_layers(layers, head, mean, std, low=None, high=None):
     return net, arch
 
 
-def from_module(module):
+def from_module(module: Any) -> tuple[nn.Module, Architecture]:
     """:func:`from_layers` of a module laid out as :func:`network`'s (``encoder._layers``, ``head``,
     buffers ``mean``, ``std`` and, for the box output, ``low``, ``high``)."""
     return from_layers(module.encoder._layers, module.head, module.mean, module.std, getattr(module, "low", None),
                        getattr(module, "high", None))
 
 
-def load_state(net, tensors: dict[str, Any], where: str) -> None:
+def load_state(net: nn.Module, tensors: dict[str, Any], where: str) -> None:
     """Put ``tensors`` into ``net``: exactly its entries, shapes and float32, every value finite."""
-    import torch
+    import torch  # noqa: PLC0415 (torch on first use, as in network())
 
     want = net.state_dict()
     missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))
@@ -196,16 +214,16 @@ def load_state(net, tensors: dict[str, Any], where: str) -> None:
     net.load_state_dict(tensors, strict=True)
 
 
-def write_weights(path: str | Path, net) -> None:
+def write_weights(path: str | Path, net: nn.Module) -> None:
     """Write ``net``'s state to ``path`` in the safetensors format (not atomic: :func:`save_weights` is)."""
-    from safetensors.torch import save
+    from safetensors.torch import save  # noqa: PLC0415 (imports torch: on first use, as in network())
 
     # the bytes, written by Python: the file keeps the permissions atomic_path gave it
     Path(path).write_bytes(save({k: v.contiguous() for k, v in net.state_dict().items()},
                                 metadata={"format": "grasp_twin policy weights; architecture in card.json"}))
 
 
-def save_weights(folder: str | Path, net) -> Path:
+def save_weights(folder: str | Path, net: nn.Module) -> Path:
     """Write ``net``'s state as ``folder/policy.safetensors`` (atomically); returns the path."""
     path = Path(folder) / WEIGHTS
     with atomic_path(path, suffix=".safetensors") as tmp:
@@ -213,11 +231,11 @@ def save_weights(folder: str | Path, net) -> Path:
     return path
 
 
-def read_weights(path: Path, arch: Architecture, digest: str | None, where: str):
+def read_weights(path: Path, arch: Architecture, digest: str | None, where: str) -> nn.Module:
     """The network of ``arch`` filled from the safetensors file ``path``, whose bytes must have the
     SHA-256 ``digest`` (None: not checked, for a file this process just wrote)."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load
+    from safetensors import SafetensorError  # noqa: PLC0415 (beside its torch reader, below)
+    from safetensors.torch import load  # noqa: PLC0415 (imports torch: on first use, as in network())
 
     if not path.is_file():
         raise WeightsError(f"no {path.name} in {path.parent}")
@@ -236,7 +254,7 @@ def read_weights(path: Path, arch: Architecture, digest: str | None, where: str)
     return net
 
 
-def load_weights(folder: str | Path, card: dict[str, Any], where: str):
+def load_weights(folder: str | Path, card: dict[str, Any], where: str) -> tuple[nn.Module, Architecture]:
     """The network of a policy folder and its architecture: ``card["architecture"]`` built by
     :func:`network`, filled from ``policy.safetensors`` once its bytes match the card's digest (a
     card must record one). ``where`` names the card in errors."""

@@ -2,8 +2,8 @@
 
 Layout, as the data flows: ``params`` → ``dynamics`` (the one symbolic definition) →
 ``equilibrium``, ``linearize``, ``kernels``/``build`` (generated code) → ``simulate``
-(backends) → ``env`` (Gymnasium; ``history`` stacks its last observations and actions). ``names``, ``reference`` and ``metrics`` are shared by
-every higher package.
+(backends) → ``env`` (Gymnasium; ``history`` stacks its last observations and actions).
+``names``, ``reference`` and ``metrics`` are shared by every higher package.
 """
 
 from .dynamics import DT_SUBSTEP, FRICTION_LAWS, SUBSTEPS, T_CONTROL, GraspModel, ModelOptions, coulomb_quanta

@@ -394,7 +394,7 @@ class Identification:
 
 def _gauss_newton(win, c0, q, f, sigma, s: IdentifySettings):
     cost = None
-    for it in range(s.max_iter):
+    for it in range(s.max_iter):  # noqa: B007 (the count is returned after the loop)
         r, Jr, rr, (Q, R, Jq) = _reduced(win, c0, q, f, sigma)
         cost = float(r.ravel() @ r.ravel())
         U_, S, Vt = np.linalg.svd(Jr, full_matrices=False)

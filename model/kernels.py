@@ -257,8 +257,8 @@ int grasp_step_batch(const double *c, int c_stride, int n, const double *X0, con
  * w_theta·|theta_g − ref| + w_F·|F_g − F_ref|, ref[H·GRASP_SUBSTEPS] the reference at each
  * substep's end, F_ref = c[GRASP_C_F_REF] of the plant. Sequences come in groups of `group`
  * consecutive ones that share a start state x0[g][GRASP_NX] and a reference ref[g][...], g = j / group
- * (group = n, or < 1: one x0 and one ref for all), so many episodes' populations take one call. Non-finite final states give cost = +inf and
- * are counted in the return value. */
+ * (group = n, or < 1: one x0 and one ref for all), so many episodes' populations take one call.
+ * Non-finite final states give cost = +inf and are counted in the return value. */
 static int grasp_cost_one_plant(const double *c, int n, int H, const double *x0, int group, const double *U,
                                 const double *ref, double w_theta, double w_F, double *cost) {{
     {_loads(cost_used, "c")}

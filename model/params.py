@@ -22,6 +22,8 @@ from typing import Any
 
 import tomli_w
 
+from .atomic import write_text_atomic
+
 
 def _param(default: float, unit: str, source: str, *, min_: float = 0.0, strict: bool = True,
            max_: float | None = None, max_strict: bool = False) -> Any:
@@ -201,7 +203,8 @@ class GraspParams:
     def unit(cls, name: str) -> str:
         if name in cls.DERIVED_UNITS:
             return cls.DERIVED_UNITS[name]
-        return {f.name: f.metadata["unit"] for f in fields(cls)}[name]
+        unit: str = {f.name: f.metadata["unit"] for f in fields(cls)}[name]
+        return unit
 
     @classmethod
     def table(cls) -> list[tuple[str, str, str]]:
@@ -233,8 +236,6 @@ class GraspParams:
             raise ParameterError(f"{exc} ({where})") from None
 
     def to_toml(self, path: str | Path) -> None:
-        from .atomic import write_text_atomic
-
         write_text_atomic(path, tomli_w.dumps(self.to_dict()))
 
 

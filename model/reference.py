@@ -11,7 +11,7 @@ A_3 = ρ_3·A_1 with ρ_3 ~ U[0.03, 0.12]; each A_k's sign flipped with probabil
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -63,21 +63,21 @@ class Reference:
             out = out + (a * w * np.cos(arg) if self.family == "sin" else -a * w * np.sin(arg))
         return out
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"family": self.family, "amplitudes": list(self.amplitudes),
                 "frequencies": list(self.frequencies), "phase": self.phase, "offset": self.offset}
 
 
 def sample_reference(rng: np.random.Generator) -> Reference:
     """Draw one reference from the paper's family with the generator ``rng``."""
-    family = "sin" if rng.random() < 0.5 else "cos"
+    family: Literal["sin", "cos"] = "sin" if rng.random() < 0.5 else "cos"
     f1 = rng.uniform(0.4, 1.0)
     freqs = (f1, rng.uniform(1.5, 2.5) * f1, rng.uniform(2.5, 3.5) * f1)
     a1 = rng.uniform(0.05, 0.15)
     amps = np.array([a1, rng.uniform(0.15, 0.35) * a1, rng.uniform(0.03, 0.12) * a1])
     amps *= np.where(rng.random(3) < 0.5, -1.0, 1.0)
     phase = rng.uniform(0.0, 2 * np.pi)
-    return Reference(family, tuple(float(a) for a in amps), tuple(float(f) for f in freqs), float(phase),
+    return Reference(family, (float(amps[0]), float(amps[1]), float(amps[2])), freqs, float(phase),
                      float(-amps.sum()))
 
 

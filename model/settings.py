@@ -38,8 +38,9 @@ def setting(default: Any, unit: str = "–", *, min: float | None = None, max: f
                                                         "max_inclusive": max_inclusive})
 
 
-def _unit(f: dataclasses.Field) -> str:
-    return f.metadata.get("unit", "–")
+def _unit(f: dataclasses.Field[Any]) -> str:
+    unit: str = f.metadata.get("unit", "–")
+    return unit
 
 
 def _split_optional(tp: Any) -> tuple[Any, bool]:
@@ -50,7 +51,7 @@ def _split_optional(tp: Any) -> tuple[Any, bool]:
     return tp, False
 
 
-def _check_type(owner: str, f: dataclasses.Field, tp: Any, value: Any) -> Any:
+def _check_type(owner: str, f: dataclasses.Field[Any], tp: Any, value: Any) -> Any:
     base, optional = _split_optional(tp)
     where = f"{owner}.{f.name}"
     if value is None:

@@ -182,7 +182,7 @@ class AdaptiveLaw:
 def equivalent_jacobian(est, x: np.ndarray, lam: float, h: float = 1e-6) -> np.ndarray:
     """∂x̃/∂[x; λ] of x̃ = est.equivalent(x, e^{w·λ}), central differences (nd × (nx + 1))."""
     w = est._w
-    f = lambda xx, ll: est.equivalent(xx, math.exp(w * ll))
+    f = lambda xx, ll: est.equivalent(xx, math.exp(w * ll))  # noqa: E731
     cols = []
     for i in range(len(x)):
         e = np.zeros(len(x))

@@ -38,7 +38,7 @@ def test_an_episode_is_the_oracle_acting_on_its_estimate_of_the_seeds_drawn_plan
     for k in range(40):
         a = np.asarray(lqr.act(x_hat, k), dtype=np.float32)
         actions.append(a)
-        obs, *_ = env.step(a)
+        env.step(a)
         x_hat = est.update(env.measurement, a.astype(float))
     np.testing.assert_array_equal(got["actions"], np.array(actions))
     assert got["observations"].shape == (41, env.observation_space.shape[0])

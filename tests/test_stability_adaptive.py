@@ -175,5 +175,5 @@ def test_analyze_takes_the_adaptive_estimator_and_its_settings():
     # eigenvalues (separation holds at any weight), but another loop at the plant input
     assert one["estimator"]["stiffness_pole"] == pytest.approx(half["estimator"]["stiffness_pole"])
     assert one["spectral_radius"] == pytest.approx(half["spectral_radius"], abs=1e-9)
-    gm = lambda r: r["margins"]["common"]["gain_dB"]
+    gm = lambda r: r["margins"]["common"]["gain_dB"]  # noqa: E731
     assert abs(gm(one) - gm(half)) > 0.05, (gm(one), gm(half))

@@ -10,8 +10,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from grasp_twin.learning.policy import SHIPPED, PolicyError, load_policy  # noqa: E402
-from grasp_twin.learning.weights import (WEIGHTS, Architecture, network, read_weights,  # noqa: E402
-                                         save_weights)
+from grasp_twin.learning.weights import (WEIGHTS, Architecture, WeightsError, from_layers, network,  # noqa: E402
+                                         read_weights, save_weights)
 
 
 def _random(arch: Architecture, seed: int = 0):
@@ -156,3 +156,11 @@ def test_a_residual_round_trips_through_its_weights_file(tmp_path):
 
     with pytest.raises(ResidualError, match="no policy.safetensors .* TorchScript, which the toolkit does not load"):
         load_residual(folder)
+
+
+def test_an_action_box_needs_both_bounds():
+    layers, head = [torch.nn.Linear(3, 4), torch.nn.ReLU()], torch.nn.Linear(4, 2)
+    with pytest.raises(WeightsError, match="needs both low and high"):
+        from_layers(layers, head, torch.zeros(3), torch.ones(3), low=-torch.ones(2))
+    _, arch = from_layers(layers, head, torch.zeros(3), torch.ones(3), low=-torch.ones(2), high=torch.ones(2))
+    assert arch.output == "box" and arch.hidden == (4,)
