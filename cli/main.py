@@ -111,7 +111,8 @@ def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equili
 
 # --- simulate ---------------------------------------------------------------------------
 ControllerOpt = Annotated[str, listing(typer.Option(), lambda: (
-    f"open-loop:FILE.csv (header V_1,V_2, one row per step) or a controller: {registered_controllers().listing()}."))]
+    "open-loop:FILE.csv (header V_1,V_2, one row per step) or a controller: "
+    f"{registered_controllers().listing()}."))]
 
 
 def controller_spec(controller: str, pairs: list[str] | None, friction: str = "sign"):
