@@ -205,7 +205,8 @@ def load_state(net: nn.Module, tensors: dict[str, Any], where: str) -> None:
         raise WeightsError(f"{where} does not hold the card's architecture: "
                            + "; ".join(s for s in (f"missing {', '.join(missing)}" if missing else "",
                                                    f"unexpected {', '.join(extra)}" if extra else "") if s))
-    for name, t in tensors.items():
+    for name in want:  # the network's order, not the file's: the first mismatch named is the same every run
+        t = tensors[name]
         if tuple(t.shape) != tuple(want[name].shape) or t.dtype != torch.float32:
             raise WeightsError(f"{where}: {name} is {t.dtype} {tuple(t.shape)}, the architecture needs float32 "
                                f"{tuple(want[name].shape)}")

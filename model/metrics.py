@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,7 @@ class EpisodeMetrics:
 _VOLTAGE_FIELDS = ("dv_mean_V", "dv_p95_V", "saturated_share")
 
 
-def voltage_changes(U: np.ndarray, before: np.ndarray | None = None) -> np.ndarray:
+def voltage_changes(U: np.ndarray, before: ArrayLike | None = None) -> np.ndarray:
     """|ΔV|_k = max_i |V_i,k − V_i,k−1| of the rows of U (N, 2) [V], after the row ``before`` if given."""
     U = np.asarray(U, dtype=float).reshape(-1, 2)
     if before is not None:

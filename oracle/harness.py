@@ -232,7 +232,8 @@ class EpisodeRun:
         self.F = [self.loop.F_g]
         self.survived, self.done = True, False
         self.end: End | None = None
-        """Why the episode ended: "force" (the grasp lost), "jaw" (the jaw at its stop), "diverged"; None if it ran on."""
+        """Why the episode ended: "force" (the grasp lost), "jaw" (the jaw at its stop), "diverged"; None if it
+        ran on."""
         self.k0 = 0
         """Index of the first instant the lists hold (0 until :meth:`drain` hands rows over) [steps]."""
 
