@@ -173,12 +173,12 @@ from .params import GraspParams
 from .presets import preset
 from .randomize import MAX_SPREAD_SCALE, PlantDistribution
 from .reference import Reference, sample_reference
-from .sensors import IdealSensors, Measurement, SensorSpec
+from .sensors import ChannelSet, IdealSensors, Measurement, SensorSpec
 from .settings import SettingError, setting, validate
 from .simulate import BACKENDS, make_simulator
 
 ObservationVariant = Literal["full", "proximal"]
-OBSERVATION_CHANNELS: dict[str, str] = {"full": "all", "proximal": "proximal"}
+OBSERVATION_CHANNELS: dict[str, ChannelSet] = {"full": "all", "proximal": "proximal"}
 """Observation variant → the channel set its sensors measure (``SensorSpec.channels``)."""
 RewardVariant = Literal["penalised", "paper"]
 #: Θ_ref: the largest |θ_ref| of the reference family (model.reference): |θ_0| + Σ|A_k| ≤ 2·Σ max|A_k|

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.dynamics import ModelOptions
+from grasp_twin.model.dynamics import FrictionLaw, ModelOptions
 from grasp_twin.model.env import OBSERVATION_CHANNELS
 from grasp_twin.model.equilibrium import NoEquilibrium, equilibrium
 from grasp_twin.model.estimator import ESTIMATORS, EstimatorSpec, MeasuredState
@@ -96,7 +96,7 @@ class Scenario:
 
     design: GraspParams = field(default_factory=GraspParams)
     """The design model's parameters: what controllers and estimators are built on."""
-    friction: str = "sign"
+    friction: FrictionLaw = "sign"
     """The friction law of the plant and of the planners' models (``ModelOptions.friction``)."""
     plant_params: GraspParams | None = None
     """One true plant of one's own; None: the preset's, or the design's without a preset."""
