@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
 import time
 import warnings
 import zipfile
@@ -37,6 +36,7 @@ import numpy as np
 from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.estimator import EstimatorSpec, MeasuredState
 from grasp_twin.model.names import STATE_NAMES
+from grasp_twin.model import manifest
 from grasp_twin.model.atomic import atomic_path
 from grasp_twin.model.env import ENV_ID, OBSERVATION_CHANNELS, EnvConfig, GraspForceEnv
 from grasp_twin.model.params import GraspParams
@@ -368,11 +368,8 @@ def load_episodes(work: Path, seeds: Sequence[int]) -> list[dict[str, np.ndarray
 
 
 def code_version() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    """The code's commit as datasets and cards record it ("unknown" outside a checkout)."""
+    return manifest.code_version() or "unknown"
 
 
 def build_dataset(dataset_id: str, cfg: CollectConfig, work: Path):
