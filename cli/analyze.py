@@ -10,7 +10,7 @@ import typer
 from .common import (EstimatorOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantPresetOpt, SeedOpt, SensorsOpt, SetOpt,
                      at_least, check_out_dir, console, controllers as registered_controllers, emit_json, fail,
                      listing, load_params, loop_parts, path_controller, plant_errors, typed_settings, unit_table,
-                     write_json)
+                     record_run, write_json)
 
 commands = typer.Typer()
 
@@ -107,6 +107,7 @@ def analyze(
               "flagged": {n: sum(bool(r["flags"]) for r in rs) for n, rs in results.items()}}
     if out is not None:
         write_json(out / "analysis.json", record)
+        record_run(out, "analyze", [out / "analysis.json"])
     if as_json:
         emit_json(record)
         return

@@ -123,13 +123,12 @@ def emit_json(obj: Any) -> None:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    """``obj`` as JSON in ``path``; inside a ``grasp`` command, the command line and the commit are
-    recorded for it in the folder's ``provenance.json`` (what ``grasp report`` names)."""
+    """``obj`` as JSON in ``path`` (atomically); the folder's manifest, written by :func:`record_run`
+    once the command's files are all written, records what made it."""
     from grasp_twin.model.atomic import write_text_atomic
 
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(obj, indent=2, default=jsonable) + "\n")
-    record_provenance(path)
 
 
 def invocation() -> str | None:
@@ -166,48 +165,62 @@ def invocation() -> str | None:
 
 
 _COMMIT: list[str | None] = []
-_AS_COMMAND: list[tuple[str | None, str | None]] = []
+_AS_COMMAND: list[tuple[str | None, str | None, dict[str, Any] | None]] = []
 
 
 @contextmanager
-def provenance_as(command: str | None, smoke: str | None = None) -> Iterator[None]:
-    """Record the files written inside as made by ``command`` (the equivalent command line of a run
-    that another command, such as ``grasp demo``, makes), and the running command as ``run_by``
-    (None: the running command's own); ``smoke``: why the run is a smoke run (its figures not
-    representative), recorded with them."""
-    _AS_COMMAND.append((command, smoke))
+def provenance_as(command: str | None, smoke: str | None = None,
+                  settings: dict[str, Any] | None = None) -> Iterator[None]:
+    """Record the runs written inside as made by ``command`` (the equivalent command line of a run
+    that another command, such as ``grasp demo``, makes) with ``settings`` (its options), and the
+    running command as ``run_by`` (None: the running command's own); ``smoke``: why the run is a
+    smoke run (its figures not representative), recorded in its manifest."""
+    _AS_COMMAND.append((command, smoke, settings))
     try:
         yield
     finally:
         _AS_COMMAND.pop()
 
 
-def record_provenance(path: Path) -> None:
-    """Add ``path``'s command line, commit and time to ``provenance.json`` beside it (nothing outside a command)."""
-    import time
+def _command_settings() -> dict[str, Any]:
+    """The running command's options, defaults included, as plain data ({} outside a command)."""
+    import importlib
 
-    from grasp_twin.analysis.report import PROVENANCE, git_commit
-    from grasp_twin.model.atomic import write_text_atomic
+    pkg = typer.Context.__mro__[1].__module__.rpartition(".")[0]  # typer's vendored click, or click itself
+    ctx = importlib.import_module(f"{pkg}.globals").get_current_context(silent=True)
+    return dict(ctx.params) if ctx is not None else {}
+
+
+def _plain(o: Any) -> Any:
+    """An option's value as JSON data: arrays and numbers as :func:`jsonable` makes them, anything else as text."""
+    try:
+        return jsonable(o)
+    except TypeError:
+        return str(o)
+
+
+def record_run(folder: Path, kind: str, files: Sequence[Path | str] | None = None,
+               settings: dict[str, Any] | None = None) -> Path:
+    """Write ``folder/manifest.json`` (:mod:`model.manifest`): ``kind``, the command line that repeats
+    the run, the commit, the options, and the SHA-256 of ``files`` (paths in ``folder``; default
+    every file there). Called once, after a command's last file is written."""
+    from grasp_twin.model.manifest import code_version, write_manifest
 
     try:
         command = invocation()
-    except Exception:  # noqa: BLE001 (the record is an extra: it never costs the run its result)
+    except Exception:  # noqa: BLE001 (a command line not recovered is recorded as unknown, never fatal)
         command = None
-    if command is None:
-        return
     if not _COMMIT:
-        _COMMIT.append(git_commit())
-    file = path.parent / PROVENANCE
-    try:
-        data = json.loads(file.read_text())
-    except (OSError, ValueError):
-        data = {}
-    data = data if isinstance(data, dict) else {}
-    as_command, smoke = _AS_COMMAND[-1] if _AS_COMMAND else (None, None)
-    entry = ({"command": as_command, "run_by": command} if as_command else {"command": command}) | (
-        {"smoke": smoke} if smoke else {})
-    data[path.name] = entry | {"commit": _COMMIT[0], "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    write_text_atomic(file, json.dumps(data, indent=2) + "\n")
+        _COMMIT.append(code_version())
+    as_command, smoke, as_settings = _AS_COMMAND[-1] if _AS_COMMAND else (None, None, None)
+    if settings is None:
+        settings = as_settings if as_settings is not None else _command_settings()
+    names = None if files is None else [(Path(f).relative_to(folder) if Path(f).is_relative_to(folder) else Path(f))
+                                        .as_posix() for f in files]
+    write_manifest(folder, kind, command=as_command or command, run_by=command if as_command else None,
+                   smoke=smoke, settings=json.loads(json.dumps(settings, default=_plain)), files=names,
+                   commit=_COMMIT[0])
+    return folder / "manifest.json"
 
 
 def read_json(path: Path, where: str, what: str = "a JSON file") -> Any:

@@ -7,7 +7,6 @@ module but :mod:`grasp_twin.cli.app`.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -19,7 +18,7 @@ from grasp_twin.model.settings import setting, validate
 from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
 from .common import (MAX_STEPS, MAX_STEPS_WHY, SeedOpt, at_least, check_out_dir, console, load_params, provenance_as,
-                     read_json, write_json)
+                     record_run, write_json)
 from .main import (_linear_summary, _print_modes, _print_table, evaluate, params, sweep_friction, sweep_horizon,
                    sweep_pareto)
 
@@ -27,7 +26,7 @@ commands = typer.Typer()
 """This module's command (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
 
 SHIPPED_RESULTS = Path(__file__).resolve().parent.parent / "results"
-"""Full runs of the studies too long for the demo, shipped with the checkout (their provenance.json
+"""Full runs of the studies too long for the demo, shipped with the checkout (their manifest.json
 names the command and commit of each)."""
 SHIPPED_SWEEPS = ("sweep/pareto", "sweep/horizon")
 """The CMA-ES sweeps under :data:`SHIPPED_RESULTS` (each minutes of the oracle at its budget)."""
@@ -146,33 +145,33 @@ def _demo_studies(out: Path, plan: DemoPlan, steps: int | None, policy: bool) ->
 
 
 def _demo_shipped(out: Path, shipped: Path = SHIPPED_RESULTS) -> None:
-    """Copy the shipped full runs of the CMA-ES sweeps into OUT/shipped, each file's provenance marked
+    """Copy the shipped full runs of the CMA-ES sweeps into OUT/shipped, each one's manifest marked
     with where it was shipped (the report labels its figures a shipped result)."""
     import shutil
+    from dataclasses import replace
 
-    from grasp_twin.analysis.report import PROVENANCE
-    from grasp_twin.model.atomic import write_text_atomic
+    from grasp_twin.model.atomic import write_json_atomic
+    from grasp_twin.model.manifest import MANIFEST, ManifestError, read_manifest
 
     for rel in SHIPPED_SWEEPS:
         src, dst = shipped / rel, out / "shipped" / rel
-        prov = src / PROVENANCE
-        if not prov.is_file():
-            console.print(f"  no shipped full run of {rel} ({src} missing): `grasp {rel.replace('/', ' ')} --oracle "
+        try:
+            m = read_manifest(src, f"sweep-{rel.split('/')[1]}")
+        except ManifestError as exc:
+            console.print(f"  no shipped full run of {rel} ({exc}): `grasp {rel.replace('/', ' ')} --oracle "
                           f"cmaes-fast` makes one", highlight=False, markup=False)
             continue
         shutil.copytree(src, dst)
-        records = read_json(prov, "shipped results")
-        for entry in records.values():
-            entry["shipped_from"] = f"{shipped.name}/{rel}"
-        write_text_atomic(dst / PROVENANCE, json.dumps(records, indent=2) + "\n")
-        command = next(iter(records.values()), {}).get("command", "?")
+        write_json_atomic(dst / MANIFEST, replace(m, shipped_from=f"{shipped.name}/{rel}").to_dict())
+        command = m.command or "?"
         console.print(f"  shipped full run, {rel.replace('/', ' ')}: {command} (copied to {dst})",
                       highlight=False, markup=False)
 
 
 def _run_quietly(run: DemoRun) -> None:
     """A study run with its own table captured (a line per run is printed instead)."""
-    with console.status(f"running {run.label}"), console.capture(), provenance_as(run.command, run.smoke):
+    with (console.status(f"running {run.label}"), console.capture(),
+          provenance_as(run.command, run.smoke, run.kwargs)):
         run.fn(**run.kwargs)
     tag = f" [{DEMO_SMOKE}: {run.smoke}]" if run.smoke else ""
     console.print(f"  {run.label}{tag}: {run.command}", highlight=False, markup=False)
@@ -185,11 +184,13 @@ def _demo_hysteresis(out: Path) -> None:
 
     folder = out / "hysteresis"
     command = f"grasp hysteresis --plant realistic --out {folder}"
-    with console.status("running the hysteresis sweep"), provenance_as(command):
+    settings = {"plant": "realistic", "amplitude": 4.0, "period": 1.0}
+    with console.status("running the hysteresis sweep"), provenance_as(command, settings=settings):
         sweep = clamped_sweep(preset("realistic"), amplitude=4.0, period=1.0)
         plot_hysteresis(sweep, folder / "hysteresis.png", title="realistic plant, jaw clamped")
         write_json(folder / "hysteresis.json", {"plant": "realistic", "amplitude_rad": 4.0, "period_s": 1.0}
                    | sweep.summary())
+        record_run(folder, "hysteresis", [folder / "hysteresis.json", folder / "hysteresis.png"])
     console.print(f"  hysteresis, realistic preset: {command}", highlight=False, markup=False)
 
 
@@ -233,6 +234,7 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
     path = plot_episode(episodes, out / "controllers.png", title=f"reference {seed}")
     with provenance_as(None, short):
         write_json(out / "controllers.json", rows)
+        record_run(out, "demo", [out / "controllers.json", path])
     console.print(f"wrote {path}, {out / 'controllers.json'}")
     console.print(f"each study, on fewer references and grid points than its full command, under {out}:")
     for run in _demo_studies(out, DEMO, steps, policy):

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from .common import JsonOpt, ParamsOpt, SetOpt, check_out_dir, console, emit_json, fail, load_params, \
-    typed_settings, unit_table, write_json
+    record_run, typed_settings, unit_table, write_json
 
 app = typer.Typer()  # grasp_twin.cli.app merges it into `grasp`
 
@@ -66,6 +66,7 @@ def identify(
     write_json(out / "identify.json", res.to_dict())
     write_text_atomic(out / "identify.md", table(res))
     res.params.to_toml(out / "params.toml")
+    record_run(out, "identify", [out / "identify.json", out / "identify.md", out / "params.toml"])
     if as_json:
         emit_json(res.to_dict())
         return

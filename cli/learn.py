@@ -13,7 +13,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from .common import (MAX_STEPS, MAX_STEPS_WHY, RayOpt, WorkersOpt, at_least, at_most, bench_app, console,
-                     controllers, estimators, listing, parse_int_list, preset_help, sensor_models)
+                     controllers, estimators, listing, parse_int_list, preset_help, record_run, sensor_models)
 from .common import emit_json as _emit_json
 
 app = typer.Typer()  # this module's commands; grasp_twin.cli.app merges them into `grasp`
@@ -228,6 +228,7 @@ def train_iql_cmd(
         _fail(str(exc), "--out")
     res.pop("algo")
     write_json_atomic(folder / "result.json", res)
+    record_run(folder, "train-iql")
     console.print(f"IQL: {res['updates']} updates ({res['updates_this_run']} now, "
                   f"{res['updates_per_s'] or 0:.0f} updates/s) on {res['transitions']} transitions → {folder}")
 
@@ -293,6 +294,7 @@ def study_scaling_cmd(
     except StudyError as exc:
         _fail(str(exc), {"episodes": "--episodes", "eval_seeds": "--eval-seeds", "iql": "--set"}.get(exc.about, "--out"))
     files = write_scaling_report(res, folder)
+    record_run(folder, "study-scaling")
     if as_json:
         _emit_json(res)
         return
@@ -347,6 +349,7 @@ def train_td3_cmd(
         _fail(str(exc), "--out")
     res.pop("algo")
     write_json_atomic(folder / "result.json", res, default=str)
+    record_run(folder, "train-td3")
     console.print(f"TD3 ({library}): {res['steps']} env steps ({res['env_steps_per_s'] or 0:.0f}/s); transfer check "
                   f"{res['transfer']}; best {res['best']} → {folder}")
 
@@ -424,6 +427,7 @@ def train_compare_cmd(
                             heldout_seeds=heldout_seeds, heldout_steps=heldout_steps, task=task_env)
     except RunError as exc:
         _fail(str(exc), "--out")
+    record_run(folder, "train-compare")
     if as_json:
         _emit_json(table)
         return
@@ -476,6 +480,7 @@ def train_residual_cmd(
     except RunError as exc:
         _fail(str(exc), "--out")
     write_json_atomic(folder / "result.json", res)
+    record_run(folder, "train-residual")
     console.print(f"residual on {base} (sb3 TD3): {res['steps']} agent steps ({res['env_steps_per_s'] or 0:.0f}/s); "
                   f"best {res['best']} → {folder / 'best'} (--controller residual:{folder / 'best'})")
 
@@ -514,6 +519,7 @@ def export_cmd(
         card = export_with_card(run, out, eval_seeds, eval_steps, partial=partial)
     except (RunError, DatasetError) as exc:
         _fail(str(exc), "--run")
+    record_run(out, "policy")
     console.print(f"exported {card['parameters']} parameters ({card['fp32_bytes'] / 1024:.0f} KiB FP32) to {out}; "
                   f"export check {card['export_check']}")
 
@@ -534,6 +540,7 @@ def export_c_cmd(
         card = export_c(folder, for_commit=for_commit)
     except PolicyError as exc:
         _fail(str(exc), "--policy")
+    record_run(folder, "policy")  # the folder's files changed: its manifest names them as they are now
     check = card["export_check"]
     done = "checked (files removed: --for-commit)" if for_commit else "wrote"
     console.print(f"{done} {folder / 'policy.c'} and policy.h; C against the weights: max difference "
@@ -609,6 +616,7 @@ def bench_online_cmd(
     except RunError as exc:
         _fail(str(exc), "--out")
     write_json_atomic(out / "bench.json", res)
+    record_run(out, "bench-online", [out / "bench.json"])
     if as_json:
         _emit_json(res)
         return

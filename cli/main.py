@@ -26,7 +26,7 @@ from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsO
                      WorkersOpt, MAX_STEPS, MAX_STEPS_WHY, at_least, bench_app, check_equilibria, check_out_dir,
                      check_plant, check_trained_estimator, console, controllers as registered_controllers, emit_json,
                      fail, listing, load_params, loop_parts, parse_int_list, path_controller, plant_errors, read_json,
-                     reference_starts, typed_settings, unit_table, write_json)
+                     record_run, reference_starts, typed_settings, unit_table, write_json)
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
@@ -261,6 +261,7 @@ def simulate(
 
     # a bar of the control steps on the console, none among the lines of --json
     runs = run_all(None) if as_json else _progress_run(len(parts.plants) * steps, f"simulating {controller}", run_all)
+    record_run(out, "simulate", [f for r in runs.values() for f in r["files"].values()])
     if parts.distribution is None:
         res = runs[controller] | ({"plant": info} if plant_preset is not None else {})
     else:
@@ -368,6 +369,7 @@ def evaluate(
     res["plant_preset"] = parts.preset
     write_json(folder / "evaluation.json", res)
     plot_evaluation(res, folder / "evaluation.png")
+    record_run(folder, "evaluate", [folder / "evaluation.json", folder / "evaluation.png"])
     if as_json:
         emit_json(res)
         return
@@ -487,6 +489,7 @@ def sweep_pareto(
                [f"{r['w_F']:.0e}" for r in front], "cumulative |θ_g − θ_ref| [rad·steps]",
                "cumulative |F_g − F_ref| [N·steps]", out / "pareto.png",
                highlight=[r["w_F"] for r in front].index(res["knee"]["w_F"]))
+    record_run(out, "sweep-pareto", [out / "pareto.json", out / "pareto.png"])
     table = unit_table(f"Pareto front ({_budget(res)}; w_θ = {res['w_theta']} 1/rad); knee at w_F = "
                        f"{res['knee']['w_F']:.3g} 1/N",
                        [("Σ angle err", "rad·steps"), ("Σ force err", "N·steps"), ("angle err", "% of stroke"),
@@ -528,6 +531,7 @@ def sweep_horizon(
     labels = [f"{1e3 * r['compute_median_s']:.1f} ms" for r in rows]
     plot_front([r["horizon"] for r in rows], [r["angle_err_pct"] for r in rows], labels, "horizon H [control steps]",
                "angle error [% of stroke]", out / "horizon.png", logx=False)
+    record_run(out, "sweep-horizon", [out / "horizon.json", out / "horizon.png"])
     table = unit_table(f"CMA-ES against the horizon ({_budget(res)})",
                        [("angle err", "% of stroke"), ("force err mean", "% of F_ref"), ("force err max", "N"),
                         ("compute median", "ms")], label="H [control steps]")
@@ -583,6 +587,7 @@ def sweep_friction(
             names, grid, seed_list, steps, observation, workers=workers, ray_address=ray_address, progress=tick))
     write_json(out / "friction.json", res)
     plot_friction_sweep(res, out / "friction.png")
+    record_run(out, "sweep-friction", [out / "friction.json", out / "friction.png"])
     if as_json:
         emit_json(res)
         return
@@ -608,6 +613,7 @@ def codegen(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("ru
     p = load_params(params_file)
     check_out_dir(out)
     files = export_standalone(GraspModel(p, ModelOptions(friction=friction)), out)  # type: ignore[arg-type]
+    record_run(out, "codegen", files)
     console.print("wrote " + ", ".join(str(f) for f in files) + f"\nbuild with: make -C {out}")
 
 

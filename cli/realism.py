@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import JsonOpt, check_out_dir, check_preset, console, emit_json, fail, listing, preset_help, write_json
+from .common import JsonOpt, check_out_dir, check_preset, console, emit_json, fail, listing, preset_help, record_run, write_json
 
 SWEEP_DT = 10e-6
 """Euler step of the friction nodes in the sweep [s] (the model's default for it)."""
@@ -48,6 +48,7 @@ def hysteresis(
     summary = {"plant": plant, "amplitude_rad": amplitude, "period_s": period} | sweep.summary()
     png = plot_hysteresis(sweep, out / "hysteresis.png", title=f"{plant} plant, jaw clamped")
     write_json(out / "hysteresis.json", summary)
+    record_run(out, "hysteresis", [out / "hysteresis.json", png])
     if as_json:
         emit_json(summary)
         return

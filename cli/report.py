@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import check_out_dir, console, fail
+from .common import check_out_dir, console, fail, record_run
 
 commands = typer.Typer()
 
@@ -35,6 +35,7 @@ def report(
         res = build_report(runs, folder, policies)
     except ReportError as exc:
         fail(str(exc), "--runs")
+    record_run(folder, "report", [res["html"], res["markdown"], *sorted((folder / "figures").glob("*.png"))])
     missing = [(s["title"], m) for s in res["sections"].values() for m in s["missing"]]
     for title, cmd in missing:
         console.print(f"not run yet: {title}: {cmd}", highlight=False, markup=False)
