@@ -1,13 +1,13 @@
 """The report: one self-contained HTML page and its Markdown twin, built from run folders.
 
-:func:`build_report` finds the files the ``grasp`` commands write under a runs folder
-(``evaluation.json``, ``pareto.json``, ``hysteresis.json``, …; the readers are in
-:mod:`analysis.report_sections`) and writes ``index.html`` — every figure embedded as a
+:func:`build_report` finds the runs of the ``grasp`` commands under a runs folder (the
+readers are in :mod:`analysis.report_sections`) and writes ``index.html`` — every figure embedded as a
 ``data:`` URI, the CSS inline, no script and no external resource (a Content-Security-Policy
 forbids them) — and ``index.md``, the same tables with the figures copied to ``figures/``.
-Each figure and table names the command that made it (recorded in the folder's
-``provenance.json`` when the command wrote one, else rebuilt from the settings the JSON
-records) and the commit it was made at. A section whose files are missing is listed as
+Runs are found by their ``manifest.json`` (:mod:`model.manifest`): its kind says what the folder
+is, and a folder whose manifest is missing or does not verify is left out with a line saying why.
+Each figure and table names the command that made it (recorded in the manifest, else rebuilt
+from the settings the JSON records) and the commit it was made at. A section with no run is listed as
 "not run yet" with the command that makes it. This module reads files only: it imports
 neither the oracles nor the learning code.
 """
@@ -16,20 +16,16 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 import re
 import shutil
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from grasp_twin.model.atomic import atomic_path
+from grasp_twin.model.manifest import MANIFEST, ManifestError, code_version, read_manifest
 
-PROVENANCE = "provenance.json"
-"""Per run folder: ``{file name: {"command", "commit", "written_utc"}}``, kept by ``grasp``'s JSON writer
-(and ``"smoke"``, why, for a file of a smoke run)."""
 SMOKE = "smoke run: figures not representative"
 """The label of a run made only to show that a command works (e.g. ``grasp demo --steps N`` with
 episodes shorter than a study's): its figures are no result, and every title of them says so."""
@@ -72,28 +68,24 @@ class ReportError(ValueError):
 
 
 # --- provenance ---------------------------------------------------------------------------
-def git_commit(where: Path | None = None) -> str | None:
-    """``git rev-parse HEAD`` of the checkout holding ``where`` (default: this package), with
-    ``-dirty`` when tracked files differ from it; None outside a git checkout."""
-    cwd = Path(where) if where is not None else Path(__file__).resolve().parent
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True,
-                              timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=cwd,
-                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return head + ("-dirty" if dirty else "") if head else None
+git_commit = code_version
+"""The commit of the code (:func:`model.manifest.code_version`), as the report names it."""
 
 
 def recorded(path: Path) -> dict[str, Any]:
-    """The provenance record of ``path`` in its folder's ``provenance.json`` ({} if none)."""
-    try:
-        data = json.loads((path.parent / PROVENANCE).read_text())
-    except (OSError, ValueError):
-        return {}
-    entry = data.get(path.name) if isinstance(data, dict) else None
-    return entry if isinstance(entry, dict) else {}
+    """What the manifest that names ``path`` records of its run (``command``, ``run_by``, ``commit``,
+    ``smoke``, ``shipped_from``): that of its folder, or of a folder above it ({} if none names it).
+    The report checked the manifest when it found the run; this reads it again, unverified."""
+    for folder in list(path.parents)[:3]:  # a run's files lie in its folder or in subfolders of it (plant-k/)
+        if not (folder / MANIFEST).is_file():
+            continue
+        try:
+            m = read_manifest(folder, verify=False)
+        except ManifestError:
+            continue
+        if path.relative_to(folder).as_posix() in m.files:
+            return m.to_dict()
+    return {}
 
 
 def smoke(path: Path) -> str:

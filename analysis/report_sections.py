@@ -1,27 +1,89 @@
-"""The report's sections, each read from the files one ``grasp`` command writes.
+"""The report's sections, each read from the runs of the ``grasp`` commands it shows.
 
-Every reader takes the runs folder and returns a :class:`~analysis.report.Section`; what it
-cannot find becomes a "not run yet" line with the command that makes it. A file that is
-not valid JSON, or not of the expected shape, is named in a line of the section, never
-fatal. Plain data only: nothing here imports the oracles or the learning code.
+:func:`find_runs` finds the runs under the runs folder by their manifests (:mod:`model.manifest`),
+each checked against its files, and groups them by kind; every reader takes that index and
+returns a :class:`~analysis.report.Section` of the runs of its kinds. What it cannot find
+becomes a "not run yet" line with the command that makes it. A folder whose manifest is missing
+(a run from before manifests) or does not verify, and a file that is not valid JSON or not of
+the expected shape, is named in a line of the section, never fatal. Plain data only: nothing
+here imports the oracles or the learning code.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from grasp_twin.model.manifest import MANIFEST, REMADE, Manifest, ManifestError, read_manifest
 
 from .report import Figure, Section, Table, count, git_commit, made_by, num, seeds_text, shipped, smoke
 
 MAX_JSON_BYTES = 5_000_000
 """Larger JSON files are not opened while looking for benchmark results."""
 
+RESULTS = {"demo": "controllers.json", "simulate": "metrics.json", "sweep-pareto": "pareto.json",
+           "sweep-horizon": "horizon.json", "evaluate": "evaluation.json", "analyze": "analysis.json",
+           "hysteresis": "hysteresis.json", "sweep-friction": "friction.json", "study-scaling": "scaling.json"}
+"""The file of each kind of run the report reads. Only to read a run its manifest names, and to say
+which folders hold such a file without a manifest (runs from before manifests); never to find runs."""
 
-def _find(runs: Path, name: str, skip: Path) -> list[Path]:
-    skip = skip.resolve()
-    return sorted(p for p in runs.rglob(name) if p.is_file() and skip not in p.resolve().parents)
+
+@dataclass
+class RunIndex:
+    """The runs under a runs folder, found by their manifests and verified."""
+
+    runs: dict[str, list[tuple[Path, Manifest]]] = field(default_factory=dict)
+    """``{kind: [(folder, manifest)]}``, folders in path order."""
+    refused: dict[str | None, list[str]] = field(default_factory=dict)
+    """``{kind (None: not known): [why the folder was left out]}``."""
+    covered: set[Path] = field(default_factory=set)
+    """Every file a verified manifest names (resolved), and the manifests themselves."""
+
+    def files(self, kind: str, name: str | None = None) -> list[Path]:
+        """The files named ``name`` (default: the kind's :data:`RESULTS` file) of the runs of ``kind``,
+        as their manifests name them (in subfolders too: ``plant-k/metrics.json``)."""
+        name = name or RESULTS[kind]
+        return [folder / rel for folder, m in self.runs.get(kind, []) for rel in sorted(m.files)
+                if Path(rel).name == name]
+
+    def left_out(self, *kinds: str | None) -> list[str]:
+        """The lines of the folders of these kinds left out, for their section."""
+        return [f"left out {line}" for k in kinds for line in self.refused.get(k, [])]
+
+
+def find_runs(runs: Path, skip: Path) -> RunIndex:
+    """Every folder under ``runs`` (``skip`` excepted: the report's own) with a manifest that
+    verifies; the others, and folders holding a run's file without a manifest, as refused lines."""
+    skip, index = skip.resolve(), RunIndex()
+    for path in sorted(runs.rglob(MANIFEST)):
+        if skip in path.resolve().parents or not path.is_file():
+            continue
+        try:
+            m = read_manifest(path.parent)
+        except ManifestError as exc:
+            try:  # the kind of a manifest that does not verify, to say so in its section
+                kind = json.loads(path.read_text()).get("kind")
+            except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+                kind = None
+            index.refused.setdefault(kind if kind in RESULTS else None, []).append(f"`{path.parent}`: {exc}")
+            continue
+        index.runs.setdefault(m.kind, []).append((path.parent, m))
+        index.covered |= {(path.parent / rel).resolve() for rel in m.files} | {path.resolve()}
+    refused_folders = {Path(line.split("`")[1]).resolve() for lines in index.refused.values() for line in lines}
+    verified = {folder.resolve(): m.kind for runs_of in index.runs.values() for folder, m in runs_of}
+    for kind, name in RESULTS.items():
+        for f in sorted(runs.rglob(name)):
+            r = f.resolve()
+            if not f.is_file() or skip in r.parents or r in index.covered or refused_folders & set(r.parents):
+                continue
+            owner = next((verified[p] for p in r.parents if p in verified), None)
+            index.refused.setdefault(kind, []).append(
+                f"`{f}`: not named by the manifest of its {owner!r} run, so not read" if owner else
+                f"`{f.parent}`: no {MANIFEST}: {REMADE}")
+    return index
 
 
 def _load(path: Path, section: Section, keys: Iterable[str] = ()) -> Any:
@@ -67,9 +129,10 @@ def _metric_cells(m: dict[str, Any]) -> list[str]:
 
 
 # --- trajectory following -------------------------------------------------------------------
-def trajectories(runs: Path, skip: Path) -> Section:
+def trajectories(index: RunIndex) -> Section:
     s = Section("trajectories", "Trajectory following: oracles, baselines and the learned policy")
-    for f in _find(runs, "controllers.json", skip):
+    s.blocks += index.left_out("demo", "simulate")
+    for f in index.files("demo"):
         rows = _load(f, s)
         if not isinstance(rows, dict) or not rows or not all(isinstance(r, dict) for r in rows.values()):
             continue
@@ -80,7 +143,7 @@ def trajectories(runs: Path, skip: Path) -> Section:
         s.blocks.append(Table(f"every controller on one reference ({f.parent}); a single episode each{label}",
                               ["controller"] + METRICS, [[n] + _metric_cells(r) for n, r in rows.items()], lines))
     episodes = []
-    for f in _find(runs, "metrics.json", skip):  # other tools write metrics.json too: only simulate's are read
+    for f in index.files("simulate"):
         try:
             m = json.loads(f.read_text())
         except (OSError, UnicodeDecodeError, ValueError):
@@ -122,9 +185,10 @@ def _oracle_option(res: dict[str, Any]) -> str:
     return f" --oracle {res['oracle']}" if res.get("oracle", "cmaes") != "cmaes" else ""
 
 
-def pareto(runs: Path, skip: Path) -> Section:
+def pareto(index: RunIndex) -> Section:
     s = Section("pareto", "The Pareto curve of the CMA-ES oracle and its knee")
-    for f in _find(runs, "pareto.json", skip):
+    s.blocks += index.left_out("sweep-pareto")
+    for f in index.files("sweep-pareto"):
         res = _load(f, s, ("front", "knee", "seeds", "steps"))
         if res is None or not res["front"]:
             continue
@@ -148,9 +212,10 @@ def pareto(runs: Path, skip: Path) -> Section:
     return s
 
 
-def horizon(runs: Path, skip: Path) -> Section:
+def horizon(index: RunIndex) -> Section:
     s = Section("horizon", "The horizon study of the CMA-ES oracle")
-    for f in _find(runs, "horizon.json", skip):
+    s.blocks += index.left_out("sweep-horizon")
+    for f in index.files("sweep-horizon"):
         res = _load(f, s, ("rows", "seeds", "steps"))
         if res is None or not res["rows"]:
             continue
@@ -222,9 +287,10 @@ def _label(res: dict[str, Any]) -> str:
     return res["controller"] + (f" ({', '.join(extra)})" if extra else "")
 
 
-def read_evaluations(runs: Path, skip: Path, notes: Section) -> dict[tuple, list[tuple[Path, dict[str, Any]]]]:
+def read_evaluations(index: RunIndex, notes: Section) -> dict[tuple, list[tuple[Path, dict[str, Any]]]]:
     groups: dict[tuple, list[tuple[Path, dict[str, Any]]]] = {}
-    for f in _find(runs, "evaluation.json", skip):
+    notes.blocks += index.left_out("evaluate")
+    for f in index.files("evaluate"):
         res = _load(f, notes, EVAL_KEYS)
         if res is None or not res["per_reference"]:
             continue
@@ -414,10 +480,11 @@ def _analyze_blocks(f: Path, res: dict[str, Any]) -> list[Table | str] | None:
     return blocks
 
 
-def closed_loop(runs: Path, skip: Path) -> Section:
+def closed_loop(index: RunIndex) -> Section:
     s = Section("analysis", "Closed-loop analysis: eigenvalues, damping, gain and phase margins")
+    s.blocks += index.left_out("analyze")
     for name in ANALYZE_FILES:
-        for f in _find(runs, name, skip):
+        for f in index.files("analyze", name):
             res = _load(f, s)
             if res is None:
                 continue
@@ -428,16 +495,17 @@ def closed_loop(runs: Path, skip: Path) -> Section:
             s.blocks += blocks
             for png in sorted(f.parent.glob("*.png")):
                 _figure(s, png, f"{png.stem} ({f.parent})", made_by(f, None))
-    if not s.blocks:
+    if not any(isinstance(b, (Table, Figure)) for b in s.blocks):
         s.missing.append("grasp analyze lqr pid policy --out runs/analyze  (writes analysis.json)")
     return s
 
 
 # --- the transmission: hysteresis and the friction sweep ----------------------------------------
-def hysteresis(runs: Path, skip: Path) -> Section:
+def hysteresis(index: RunIndex) -> Section:
     s = Section("hysteresis", "The transmission's hysteresis loop (jaw clamped)")
+    s.blocks += index.left_out("hysteresis")
     rows, lines = [], []
-    for f in _find(runs, "hysteresis.json", skip):
+    for f in index.files("hysteresis"):
         h = _load(f, s, ("plant", "loop_width_N", "expected_loop_width_N"))
         if h is None:
             continue
@@ -459,9 +527,10 @@ def hysteresis(runs: Path, skip: Path) -> Section:
     return s
 
 
-def friction_sweep(runs: Path, skip: Path) -> Section:
+def friction_sweep(index: RunIndex) -> Section:
     s = Section("friction", "Every controller against the tendon-path friction μΦ")
-    for f in _find(runs, "friction.json", skip):
+    s.blocks += index.left_out("sweep-friction")
+    for f in index.files("sweep-friction"):
         res = _load(f, s, ("rows", "seeds", "steps", "observation"))
         if res is None or not res["rows"]:
             continue
@@ -484,11 +553,12 @@ def friction_sweep(runs: Path, skip: Path) -> Section:
 
 
 # --- learning: the scaling study, the policies' size and latency ----------------------------------
-def scaling(runs: Path, skip: Path) -> Section:
+def scaling(index: RunIndex) -> Section:
     from .scaling import COLUMNS, scaling_rows
 
     s = Section("scaling", "The scaling study: IQL against data and updates")
-    for f in _find(runs, "scaling.json", skip):
+    s.blocks += index.left_out("study-scaling")
+    for f in index.files("study-scaling"):
         res = _load(f, s, ("study", "cells"))
         if res is None or not res["cells"]:
             continue
@@ -512,11 +582,14 @@ def scaling(runs: Path, skip: Path) -> Section:
     return s
 
 
-def _bench_files(runs: Path, skip: Path) -> dict[str, list[tuple[Path, dict[str, Any]]]]:
-    """Saved ``grasp bench … --json`` outputs, recognised by their keys wherever they are."""
+def _bench_files(runs: Path, skip: Path, index: RunIndex) -> dict[str, list[tuple[Path, dict[str, Any]]]]:
+    """Saved ``grasp bench … --json`` outputs (printed, so of no run folder), recognised by their keys
+    wherever they are; the files of runs (those their manifests name) are not bench outputs."""
     kinds: dict[str, list[tuple[Path, dict[str, Any]]]] = {"policy": [], "sim": [], "controllers": []}
-    for f in _find(runs, "*.json", skip):
-        if f.name in ("evaluation.json", "provenance.json", "metrics.json") or f.stat().st_size > MAX_JSON_BYTES:
+    skip = skip.resolve()
+    for f in sorted(runs.rglob("*.json")):
+        r = f.resolve()
+        if not f.is_file() or skip in r.parents or r in index.covered or f.stat().st_size > MAX_JSON_BYTES:
             continue
         try:
             data = json.loads(f.read_text())
@@ -533,10 +606,15 @@ def _bench_files(runs: Path, skip: Path) -> dict[str, list[tuple[Path, dict[str,
     return kinds
 
 
-def policies(runs: Path, skip: Path, folder: Path) -> Section:
+def policies(runs: Path, skip: Path, folder: Path, index: RunIndex) -> Section:
     s = Section("policies", "The policies: size, latency and compute")
     cards = []
     for card_path in sorted(folder.glob("*/card.json")) if folder.is_dir() else []:
+        try:  # a policy folder is a run of kind "policy": its card among the files its manifest checks
+            read_manifest(card_path.parent, "policy")
+        except ManifestError as exc:
+            s.blocks.append(f"left out `{card_path.parent}`: {exc}")
+            continue
         card = _load(card_path, s)
         if isinstance(card, dict):
             cards.append((card_path, card))
@@ -557,7 +635,7 @@ def policies(runs: Path, skip: Path, folder: Path) -> Section:
                               rows, lines))
     else:
         s.missing.append("grasp export --run RUN --out policies/NAME")
-    bench = _bench_files(runs, skip)
+    bench = _bench_files(runs, skip, index)
     for f, b in bench["policy"]:
         base = b["runtimes"].get("torchscript", {}).get("p50_us")
         s.blocks.append(Table(f"inference latency per call, batch 1, {b.get('threads', 1)} thread, {b.get('calls')} "
@@ -590,9 +668,11 @@ def policies(runs: Path, skip: Path, folder: Path) -> Section:
 
 def collect(runs: Path, policy_folder: Path, skip: Path) -> list[Section]:
     """Every section of the report, in the page's order."""
+    index = find_runs(runs, skip)
     notes = Section("notes", "")
-    groups = read_evaluations(runs, skip, notes)
+    notes.blocks += index.left_out(None)  # folders whose kind is not known
+    groups = read_evaluations(index, notes)
     paper, real = comparisons(groups, notes)
-    return [trajectories(runs, skip), pareto(runs, skip), horizon(runs, skip), paper, real, estimator_errors(groups),
-            linear_modes(), closed_loop(runs, skip), hysteresis(runs, skip), friction_sweep(runs, skip),
-            scaling(runs, skip), policies(runs, skip, policy_folder)]
+    return [trajectories(index), pareto(index), horizon(index), paper, real, estimator_errors(groups),
+            linear_modes(), closed_loop(index), hysteresis(index), friction_sweep(index),
+            scaling(index), policies(runs, skip, policy_folder, index)]

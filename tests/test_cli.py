@@ -225,6 +225,7 @@ def test_the_demo_runs_each_study_at_its_own_length_and_the_oracles_default_budg
 @pytest.mark.parametrize("rel", ["sweep/pareto", "sweep/horizon"])
 def test_the_shipped_sweeps_are_full_runs_at_the_oracles_default_budget(rel):
     from grasp_twin.cli import demo, main
+    from grasp_twin.model.manifest import read_manifest
     from grasp_twin.oracle.cmaes import CMAESSettings
 
     assert rel in demo.SHIPPED_SWEEPS
@@ -238,9 +239,9 @@ def test_the_shipped_sweeps_are_full_runs_at_the_oracles_default_budget(rel):
     grid = res["front"] if name == "pareto" else res["rows"]
     assert len(grid) == len(main._log_range(_own_default(fn, "weights")) if name == "pareto"
                             else main.parse_int_list(_own_default(fn, "horizons"), "--horizons", "horizons", 1))
-    prov = json.loads((folder / "provenance.json").read_text())[f"{name}.json"]
-    assert prov["command"].startswith(f"grasp sweep {name} ") and f"--oracle {res['oracle']}" in prov["command"]
-    assert "smoke" not in prov
+    prov = read_manifest(folder, f"sweep-{name}")  # made before manifests: its manifest written after, verified
+    assert prov.command.startswith(f"grasp sweep {name} ") and f"--oracle {res['oracle']}" in prov.command
+    assert prov.smoke is None and set(prov.files) == {f"{name}.json", f"{name}.png"}
     assert (folder / f"{name}.png").stat().st_size > 10_000
 
 

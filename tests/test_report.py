@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 from grasp_twin.analysis.report import SMOKE, Figure, Section, Table, build_report, render_html
 from grasp_twin.cli.app import app
+from grasp_twin.model.manifest import MANIFEST, read_manifest, write_manifest
 from typer.testing import CliRunner
 
 runner = CliRunner()
@@ -54,6 +55,8 @@ def full(demo):
     (out / "analyze-other").mkdir()  # a layout the report does not know: its tables as they are
     (out / "analyze-other" / "analyze.json").write_text(json.dumps({"points": [
         {"controller": "pid", "gain_margin_dB": 9.0, "slowest_eigenvalue": [-1.5, 3.0]}]}))
+    for folder in ("analyze", "analyze-other"):  # each a run of `grasp analyze`, found by its manifest
+        write_manifest(out / folder, "analyze", command=None, settings={})
     (out / "bench").mkdir()
     (out / "bench" / "policy.json").write_text(json.dumps({  # the shape of learning.bench.bench_policy's result
         "parameters": 69634, "fp32_bytes": 278536, "flops": {"total": 139000}, "calls": 200, "threads": 1,
@@ -71,17 +74,18 @@ def test_demo_writes_its_runs_and_the_report(demo):
     assert set(rows) >= {"hold", "pid", "lqr", "mpc", "cmaes-fast"} and all(r["steps"] == 5 for r in rows.values())
     assert (out / "report" / "index.html").is_file() and "xdg-open" in text
     # the runs record the command that would repeat each one on its own, run by the demo
-    prov = json.loads((out / "evaluate" / "realistic-proximal" / "lqr" / "provenance.json").read_text())
-    cmd = prov["evaluation.json"]["command"]
+    prov = read_manifest(out / "evaluate" / "realistic-proximal" / "lqr", "evaluate")
+    cmd = prov.command
     assert cmd.startswith("grasp evaluate --controller lqr") and "--observation proximal --estimator ekf" in cmd
-    assert prov["evaluation.json"]["run_by"].startswith("grasp demo")
+    assert prov.run_by.startswith("grasp demo") and set(prov.files) == {"evaluation.json", "evaluation.png"}
+    assert prov.settings["controller"] == "lqr" and prov.settings["estimator"] == "ekf"
     # shortened by --steps, every study run is printed and recorded as a smoke run
     flat = " ".join(text.split())  # the terminal's line wraps undone
     runs = len(list(out.glob("**/evaluation.json"))) + 3  # and the friction, Pareto and horizon sweeps
     assert flat.count(f"[{SMOKE}: 5 steps an episode, not ") == runs
     assert f"reference 0, 5 ms ({SMOKE}: 5 steps an episode, not 1000)" in flat
     assert "hysteresis, realistic preset: grasp" in flat  # no episodes: never a smoke run
-    assert prov["evaluation.json"]["smoke"] == "5 steps an episode, not 3000"
+    assert prov.smoke == "5 steps an episode, not 3000"
     # the CMA-ES sweeps' smoke runs ran the oracle at its default budget (the JSON records it), never a
     # shrunk one; their shipped full runs are copied beside them, marked where they were shipped
     from grasp_twin.oracle.cmaes import CMAESSettings
@@ -89,8 +93,8 @@ def test_demo_writes_its_runs_and_the_report(demo):
         res = json.loads((out / "sweep" / name / f"{name}.json").read_text())
         st, d = res["settings"], CMAESSettings()
         assert res["oracle"] == "cmaes-fast" and (st["popsize"], st["generations"]) == (d.popsize, d.generations)
-        prov = json.loads((out / "shipped" / "sweep" / name / "provenance.json").read_text())[f"{name}.json"]
-        assert prov["shipped_from"] == f"results/sweep/{name}" and "smoke" not in prov
+        prov = read_manifest(out / "shipped" / "sweep" / name, f"sweep-{name}")
+        assert prov.shipped_from == f"results/sweep/{name}" and prov.smoke is None
         assert f"shipped full run, sweep {name}: grasp sweep {name}" in text
 
 
@@ -203,9 +207,8 @@ def test_the_report_labels_each_smoke_run_and_nothing_else(demo, tmp_path):
     # the same files without the smoke record: a run at its own length, reported without the label
     runs = tmp_path / "runs"
     shutil.copytree(out / "sweep" / "pareto", runs / "pareto")  # the smoke run
-    prov = json.loads((runs / "pareto" / "provenance.json").read_text())
-    (runs / "pareto" / "provenance.json").write_text(json.dumps({k: {n: v for n, v in e.items() if n != "smoke"}
-                                                                 for k, e in prov.items()}))
+    prov = json.loads((runs / "pareto" / MANIFEST).read_text())
+    (runs / "pareto" / MANIFEST).write_text(json.dumps(prov | {"smoke": None}))
     build_report(runs, tmp_path / "report", policies=tmp_path / "none")
     md = (tmp_path / "report" / "index.md").read_text()
     assert "### Pareto front (cmaes-fast, λ = 10, ≤ 40 generations, H = 5; 1 reference × 5 steps)" in md
