@@ -68,7 +68,8 @@ def find_runs(runs: Path, skip: Path) -> RunIndex:
                 kind = json.loads(path.read_text()).get("kind")
             except (OSError, UnicodeDecodeError, ValueError, AttributeError):
                 kind = None
-            index.refused.setdefault(kind if kind in RESULTS else None, []).append(f"`{path.parent}`: {exc}")
+            why = str(exc).removeprefix(f"{path.parent}: ")  # the line names the folder once
+            index.refused.setdefault(kind if kind in RESULTS else None, []).append(f"`{path.parent}`: {why}")
             continue
         index.runs.setdefault(m.kind, []).append((path.parent, m))
         index.covered |= {(path.parent / rel).resolve() for rel in m.files} | {path.resolve()}
@@ -613,7 +614,7 @@ def policies(runs: Path, skip: Path, folder: Path, index: RunIndex) -> Section:
         try:  # a policy folder is a run of kind "policy": its card among the files its manifest checks
             read_manifest(card_path.parent, "policy")
         except ManifestError as exc:
-            s.blocks.append(f"left out `{card_path.parent}`: {exc}")
+            s.blocks.append(f"left out `{card_path.parent}`: {str(exc).removeprefix(f'{card_path.parent}: ')}")
             continue
         card = _load(card_path, s)
         if isinstance(card, dict):

@@ -71,6 +71,11 @@ def test_the_dataset_records_the_setting_and_the_card_takes_its_observation(tmp_
     assert res.exit_code == 0, res.output
     card = json.loads((tmp_path / "pol" / "card.json").read_text())
     assert card["observation"] == "proximal" and card["observation_size"] == 8
+    # the run folder and the policy folder each carry a manifest of their files (model/manifest.py)
+    from grasp_twin.model.manifest import read_manifest
+    assert {"run.json", "checkpoint.pt", "result.json"} <= set(read_manifest(tmp_path / "iql", "train-iql").files)
+    pol = read_manifest(tmp_path / "pol", "policy")
+    assert {"card.json", "policy.safetensors", "policy.onnx"} <= set(pol.files) and pol.command.startswith("grasp export")
     from grasp_twin.learning.taskenv import env_settings
     from grasp_twin.learning.online import rollout_policy
     from grasp_twin.learning.runs import load_run
