@@ -80,7 +80,10 @@ def test_linearize_json_has_the_modes():
 
 def test_codegen_writes_sources(tmp_path):
     _ok(["codegen", "--out", str(tmp_path)])
-    assert {p.name for p in tmp_path.iterdir()} == {"grasp_twin.c", "grasp_twin.h", "example.c", "Makefile"}
+    sources = {"grasp_twin.c", "grasp_twin.h", "example.c", "Makefile"}
+    assert {p.name for p in tmp_path.iterdir()} == sources | {"manifest.json"}
+    from grasp_twin.model.manifest import read_manifest
+    assert set(read_manifest(tmp_path, "codegen").files) == sources
 
 
 def test_bench_sim_json_reports_ratios_against_numba():
