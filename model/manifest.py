@@ -87,7 +87,8 @@ class Manifest:
         outside = [k for k in files if Path(k).is_absolute() or ".." in Path(k).parts]
         if outside:  # a digest is of a file of the folder, never of one elsewhere
             raise ManifestError(f"{where}: names a file outside its folder ({outside[0]})")
-        return cls(**{"command": None, "commit": None, "settings": {}, "created_utc": ""} | data)
+        defaults: dict[str, Any] = {"command": None, "commit": None, "settings": {}, "created_utc": ""}
+        return cls(**(defaults | data))
 
 
 def code_version(where: str | Path | None = None) -> str | None:
