@@ -161,7 +161,8 @@ def bench_online(iql, episodes: list[dict[str, np.ndarray]], settings, out: Path
     from .runs import load_learner
     from grasp_twin.model.wrappers import ScaledEnv
 
-    from .sb3 import fill_offline, make_sb3_td3, train_sb3, transfer_to_sb3
+    from .backends.sb3 import fill_offline
+    from .sb3 import make_sb3_td3, train_sb3, transfer_to_sb3
 
     torch.set_num_threads(1)
     base = GraspForceEnv(max_steps=settings.episode_steps)

@@ -23,7 +23,8 @@ that each one's effect can be measured on its own, on the same selection referen
             its weights, optimiser moments, update count and scalers go on as they are; our loop
             (d3rlpy's ``fit_online`` cannot resume), the offline data in the buffer, the batch size
             of the TD3 settings, the same Gaussian exploration in volts on its greedy action;
-            batches from :class:`FlatReplay` (NumPy; d3rlpy's buffer for n-step targets).
+            batches from :class:`learning.backends.d3rlpy.FlatReplay` (NumPy; d3rlpy's buffer for n-step
+            targets).
 ``mixed``   RLPD's symmetric sampling (Ball et al., arXiv 2302.02948): a share ``offline_share``
             (½) of every batch is drawn from the offline transitions, the rest from the online ones
             (all offline until the first online step exists).
@@ -37,20 +38,21 @@ that each one's effect can be measured on its own, on the same selection referen
             ``best.pt`` is a d3rlpy TD3 learner with the same critics): it discards the offline
             value estimate that every other arm starts from, a different experiment.
 
-The TD3 arms run on stable-baselines3's networks and replay buffer with our own update step
-(:func:`td3_update`: SB3's ``TD3.train`` for one gradient step, same operations in the same
-order, plus the arm's changes) and sampler (:func:`sample_rows`: SB3's own draw for a uniform
-batch). Their checkpoints and ``best.pt`` are :mod:`learning.sb3`'s; ``run.json`` records the
-arm. The IQL arm's checkpoint is :mod:`learning.online`'s (a d3rlpy learner with the online
-episodes). Selection (the guard): a candidate that loses the grasp on any selection reference
-never replaces the best model (:func:`learning.online._better`); the start is evaluated and
+Every arm is the one online trainer (:func:`learning.trainer.train_online`) with its learner. The
+TD3 arms run on stable-baselines3's networks and replay buffer with our own update step
+(:func:`learning.backends.sb3.td3_update`: SB3's ``TD3.train`` for one gradient step, same
+operations in the same order, plus the arm's changes; its rates are the arm's
+:class:`learning.trainer.Rates`) and sampler (:func:`learning.backends.sb3.sample_rows`: SB3's own
+draw for a uniform batch). Their checkpoints and ``best.pt`` are :mod:`learning.sb3`'s (the SB3
+backend's checkpoint); ``run.json`` records the arm. The IQL arm's checkpoint is the d3rlpy
+backend's (a d3rlpy learner with the online transitions). Selection (the guard): a candidate
+that loses the grasp on any selection reference never replaces the best model (:func:`learning.trainer.better`); the start is evaluated and
 saved first, so ``best.pt`` is either the start or a policy that kept every grasp.
 """
 
 from __future__ import annotations
 
 import io
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -59,13 +61,13 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError, setting, validate
 
-from .offline import _set_rng_state, dataset_record, quiet_d3rlpy
-from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, TD3Settings, _better, _save_td3, make_td3
-from .runs import check_record, load_learner, save_learner, set_generator_state
+from .offline import dataset_record, quiet_d3rlpy
+from .online import TD3Settings, make_td3
+from .runs import check_record, load_learner, save_learner
 from .taskenv import TaskEnv
+from .trainer import SELECTION_SEEDS, Learner, Rates, Schedule, new_state, rates_per_s, resumed_state, train_online
 
 METHODS = ("td3", "iql")
 
@@ -143,69 +145,7 @@ def parse_arms(text: str) -> list[str]:
     return names
 
 
-# --- the TD3 step and sampler (stable-baselines3) --------------------------------------
-def sample_rows(buffer, n_offline: int, batch_size: int, share: float | None) -> np.ndarray:
-    """Rows of SB3's buffer for one batch. ``share`` None: SB3's own uniform draw over the
-    filled rows (``ReplayBuffer.sample``); else round(share·B) rows from the offline ones
-    [0, n_offline) and the rest from the online ones, all offline while there are none."""
-    upper = buffer.buffer_size if buffer.full else buffer.pos
-    if share is None:
-        return np.random.randint(0, upper, size=batch_size)
-    k = round(share * batch_size) if upper > n_offline else batch_size
-    parts = [np.random.randint(0, n_offline, size=k)] if k else []
-    if batch_size - k:
-        parts.append(np.random.randint(n_offline, upper, size=batch_size - k))
-    return np.concatenate(parts)
-
-
-def td3_update(model, rows: np.ndarray, n_offline: int, critic_lr: float, actor_lr: float, critic_only: bool,
-               alpha: float | None, bc_lambda: float) -> None:
-    """One gradient step of SB3's ``TD3.train`` on the buffer rows ``rows``, with the arm's
-    changes: ``critic_only`` leaves the actor and target actor alone (the critics and their
-    targets go on), ``alpha`` not None uses the TD3+BC actor loss (module docstring) with the
-    BC term on the rows below ``n_offline``. None and False: SB3's step exactly."""
-    import torch as th
-    from stable_baselines3.common.utils import polyak_update
-    from torch.nn import functional as F
-
-    model.policy.set_training_mode(True)
-    for opt, lr in ((model.actor.optimizer, actor_lr), (model.critic.optimizer, critic_lr)):
-        for group in opt.param_groups:
-            group["lr"] = lr
-    model._n_updates += 1
-    data = model.replay_buffer._get_samples(rows)
-    with th.no_grad():
-        noise = data.actions.clone().data.normal_(0, model.target_policy_noise)
-        noise = noise.clamp(-model.target_noise_clip, model.target_noise_clip)
-        next_actions = (model.actor_target(data.next_observations) + noise).clamp(-1, 1)
-        next_q = th.cat(model.critic_target(data.next_observations, next_actions), dim=1)
-        next_q, _ = th.min(next_q, dim=1, keepdim=True)
-        target_q = data.rewards + (1 - data.dones) * model.gamma * next_q
-    current_q = model.critic(data.observations, data.actions)
-    critic_loss = sum(F.mse_loss(q, target_q) for q in current_q)
-    model.critic.optimizer.zero_grad()
-    critic_loss.backward()
-    model.critic.optimizer.step()
-    if model._n_updates % model.policy_delay != 0:
-        return
-    if not critic_only:
-        pi = model.actor(data.observations)
-        q1 = model.critic.q1_forward(data.observations, pi)
-        if alpha is None:
-            actor_loss = -q1.mean()
-        else:
-            actor_loss = -bc_lambda / q1.abs().mean().detach() * q1.mean()
-            offline = th.from_numpy(rows < n_offline)
-            if alpha > 0 and bool(offline.any()):
-                actor_loss = actor_loss + alpha * F.mse_loss(pi[offline], data.actions[offline])
-        model.actor.optimizer.zero_grad()
-        actor_loss.backward()
-        model.actor.optimizer.step()
-    polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
-    if not critic_only:
-        polyak_update(model.actor.parameters(), model.actor_target.parameters(), model.tau)
-
-
+# --- LayerNorm critics (stable-baselines3) ---------------------------------------------
 def layer_norm_critics(model) -> None:
     """Replace SB3's critics (and their targets, equal to them) by fresh ones of the same
     widths with a LayerNorm after each hidden ReLU, and rebuild the critic optimiser."""
@@ -252,19 +192,7 @@ def copy_to_d3rlpy(model, td3) -> None:
                     d.bias.copy_(s.bias)
 
 
-# --- the shared loop -------------------------------------------------------------------
-@dataclass
-class _Learner:
-    """What the loop needs of an arm's learner: greedy volts, one update, saving."""
-
-    act: Callable[[np.ndarray], np.ndarray]  # raw observation (one) -> volts, with exploration
-    record_step: Callable[[np.ndarray, np.ndarray, float, bool, bool, np.ndarray], None]  # into the buffer
-    update: Callable[[int], None]  # env step -> one update
-    save_best: Callable[[dict], None]
-    save_checkpoint: Callable[[dict], None]
-    predict: Callable[[np.ndarray], np.ndarray]  # greedy, raw observations (batch) -> volts
-
-
+# --- the arms on the trainer ----------------------------------------------------------
 def _evaluation(predict, task: TaskEnv, steps: int, at: int,
                 seeds: Sequence[int] = SELECTION_SEEDS) -> dict[str, Any]:
     ev = task.rollout(predict, seeds, steps)
@@ -277,55 +205,16 @@ def _evaluation(predict, task: TaskEnv, steps: int, at: int,
             "grasps_lost": int(sum(not r["survived"] for r in rows))}
 
 
-def _run_loop(learner: _Learner, env, task: TaskEnv, settings: TD3Settings, arm: ArmSettings,
-              state: dict[str, Any], stop_after_episodes: int | None, progress) -> dict[str, Any]:
-    def evaluate() -> None:
-        ev = _evaluation(learner.predict, task, settings.eval_steps, state["step"])
-        state["evals"].append(ev)
-        if state["best"] is None or _better(ev, state["best"]):  # the guard: see _better
-            state["best"] = ev
-            learner.save_best(ev)
-
-    t_last, episodes_here, steps_here = time.perf_counter(), 0, 0
-    if state["step"] == 0 and not state["evals"]:  # the start is the first candidate for "best"
-        evaluate()
-    start_updates = settings.warmup + arm.rollout_steps
-    while state["step"] < settings.steps:
-        seed = ONLINE_SEED_BASE + state["episode"]
-        obs, _ = env.reset(seed=seed, options={"reference": reference_from_seed(seed)})
-        while True:
-            a = learner.act(obs)
-            nxt, r, term, trunc, _ = env.step(a)
-            learner.record_step(obs, a, r, term, trunc, nxt)
-            obs = nxt
-            state["step"] += 1
-            steps_here += 1
-            if state["step"] > start_updates:
-                tu = time.perf_counter()
-                learner.update(state["step"])
-                state["update_s"] += time.perf_counter() - tu
-                state["updates"] += 1
-            if state["step"] % settings.eval_every == 0:
-                evaluate()
-            if term or trunc or state["step"] >= settings.steps:
-                break
-        state["episode"] += 1
-        episodes_here += 1
-        now = time.perf_counter()
-        state["wall_s"] += now - t_last
-        t_last = now
-        learner.save_checkpoint(state)
-        if progress:
-            progress(state["step"])
-        if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
-            break
-    return {"steps": state["step"], "steps_this_run": steps_here, "evals": state["evals"], "best": state["best"],
-            "wall_s": state["wall_s"], "updates": state["updates"],
-            "updates_per_s": state["updates"] / state["update_s"] if state["update_s"] > 0 else None}
-
-
-def _new_state() -> dict[str, Any]:
-    return {"step": 0, "episode": 0, "evals": [], "best": None, "updates": 0, "update_s": 0.0, "wall_s": 0.0}
+def _run(learner: Learner, predict, env, task: TaskEnv, settings: TD3Settings, arm: ArmSettings,
+         state: dict[str, Any], stop_after_episodes: int | None, progress) -> dict[str, Any]:
+    """The trainer on an arm's learner; the arm's frozen rollout delays the first update. The
+    figures are the run's (over every resume): wall time, updates and their rate."""
+    schedule = Schedule(settings.steps, settings.warmup + arm.rollout_steps, settings.eval_every)
+    run = train_online(learner, env, schedule, state, lambda step: _evaluation(predict, task, settings.eval_steps,
+                                                                               step), stop_after_episodes, progress)
+    return {"steps": state["step"], "steps_this_run": run["steps_this_run"], "evals": state["evals"],
+            "best": state["best"], "wall_s": state["wall_s"], "updates": state["updates"],
+            "updates_per_s": rates_per_s(state["updates"], state["update_s"])}
 
 
 def _record(settings: TD3Settings, arm: ArmSettings, task: TaskEnv, episodes, dataset_id, init, **extra):
@@ -348,8 +237,8 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
 
     from grasp_twin.model.wrappers import ScaledEnv
 
-    from .sb3 import (_load, _save, check_implemented, fill_offline, make_sb3_td3, sb3_predict,
-                      transfer_to_sb3, verify_transfer_sb3)
+    from .backends.sb3 import arm_update, fill_offline, load_checkpoint, sb3_learner
+    from .sb3 import check_implemented, make_sb3_td3, sb3_predict, transfer_to_sb3, verify_transfer_sb3
 
     if arm.method != "td3":
         raise ValueError(f"train_td3_arm runs the td3 method, not {arm.method!r}")
@@ -374,94 +263,20 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     if arm.keep_offline:
         fill_offline(model.replay_buffer, offline_episodes, env)
     rng = np.random.default_rng(settings.seed)
-    state = _load(ckpt, model, n_offline, rng) if ckpt.exists() else _new_state()
-    actor, rb = model.policy.actor, model.replay_buffer
+    state = resumed_state(load_checkpoint(ckpt, model, n_offline, rng)) if ckpt.exists() else new_state()
     half = (env.maximum - env.minimum) / 2  # exploration noise in volts → normalised units
-
-    def act(obs):
-        with torch.no_grad():
-            a = actor(torch.from_numpy(obs[None])).numpy()[0]
-        return np.clip(a + rng.normal(0.0, settings.exploration_std, 2) / half, -1.0, 1.0).astype(np.float32)
-
-    def record_step(obs, a, r, term, trunc, nxt):
-        rb.add(obs[None], nxt[None], a[None], np.array([r], np.float32), np.array([term or trunc]),
-               [{"TimeLimit.truncated": bool(trunc and not term)}])
-
-    def update(step):
-        done = model._n_updates  # updates before this one
-        critic_only = done < arm.critic_only_updates
-        released = not critic_only and arm.actor_lr_release is not None
-        rows = sample_rows(rb, n_offline, settings.batch_size, arm.offline_share)
-        td3_update(model, rows, n_offline, settings.learning_rate,
-                   arm.actor_lr_release if released else settings.learning_rate, critic_only,
-                   arm.alpha(step) if arm.bc_alpha0 > 0 else None, arm.bc_lambda)
+    rates = Rates(settings.learning_rate, arm.actor_lr_release, critic_only_updates=arm.critic_only_updates)
 
     def save_best(ev):
         copy_to_d3rlpy(model, best_learner)
         save_learner(best_learner, out / "best.pt", evaluation=ev, library="sb3")
 
-    learner = _Learner(act, record_step, update, save_best, lambda st: _save(model, n_offline, ckpt, st, rng),
-                       sb3_predict(model, env))
-    res = _run_loop(learner, env, task, settings, arm, state, stop_after_episodes, progress)
+    update = arm_update(model, rates, n_offline, settings.batch_size, arm.offline_share,
+                        arm.alpha if arm.bc_alpha0 > 0 else None, arm.bc_lambda)
+    learner = sb3_learner(model, rng, settings.exploration_std, half, n_offline, ckpt, save_best, settings.batch_size,
+                          update=update)
+    res = _run(learner, sb3_predict(model, env), env, task, settings, arm, state, stop_after_episodes, progress)
     return res | {"library": "sb3", "transfer": transfer_check, "algo": model}
-
-
-class FlatReplay:
-    """One-step transitions as flat NumPy arrays, sampled uniformly for IQL's update:
-    d3rlpy's ``sample_transition_batch`` picks and stacks transitions one at a time in
-    Python (9–21 ms for a batch of 1024 here, docs/results/speed.md), this is one fancy-index per array.
-
-    Every recorded step is a transition with its true next observation (the data's N + 1
-    observations), terminal where the episode terminated there; d3rlpy's own buffer drops
-    the last step of an episode that did not terminate (it keeps N observations). Next
-    actions are zeros: IQL reads none. Rows [0, n_offline) are the offline data."""
-
-    _KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
-
-    def __init__(self, episodes: list[dict[str, np.ndarray]], extra: int) -> None:
-        obs = [np.asarray(e["observations"], np.float32) for e in episodes]
-        parts = {"observations": [o[:-1] for o in obs], "next_observations": [o[1:] for o in obs],
-                 "actions": [np.asarray(e["actions"], np.float32) for e in episodes],
-                 "rewards": [np.asarray(e["rewards"], np.float32).reshape(-1, 1) for e in episodes],
-                 "terminals": [np.asarray(e["terminations"], np.float32).reshape(-1, 1) for e in episodes]}
-        self.n_offline = int(sum(len(e["actions"]) for e in episodes))
-        self.size = self.n_offline
-        for k, v in parts.items():
-            rows = np.concatenate(v)
-            arr = np.zeros((self.n_offline + extra,) + rows.shape[1:], np.float32)
-            arr[:self.n_offline] = rows
-            setattr(self, k, arr)
-
-    def add(self, obs, action, reward: float, terminated: bool, next_obs) -> None:
-        i = self.size
-        if i >= len(self.rewards):
-            raise ValueError(f"the replay of {len(self.rewards)} transitions is full")
-        self.observations[i], self.actions[i], self.next_observations[i] = obs, action, next_obs
-        self.rewards[i, 0], self.terminals[i, 0] = reward, float(terminated)
-        self.size = i + 1
-
-    def rows(self, idx: np.ndarray):
-        from d3rlpy.dataset import TransitionMiniBatch
-
-        a = self.actions[idx]
-        return TransitionMiniBatch(observations=self.observations[idx], actions=a, rewards=self.rewards[idx],
-                                   next_observations=self.next_observations[idx], next_actions=np.zeros_like(a),
-                                   terminals=self.terminals[idx], intervals=np.ones((len(idx), 1), np.float32),
-                                   transitions=[])
-
-    def sample(self, batch_size: int):
-        return self.rows(np.random.randint(0, self.size, size=batch_size))
-
-    def online(self) -> dict[str, Any]:
-        import torch
-
-        return {k: torch.from_numpy(getattr(self, k)[self.n_offline:self.size].copy()) for k in self._KEYS}
-
-    def load_online(self, saved: dict[str, Any]) -> None:
-        n = len(saved["rewards"])
-        for k in self._KEYS:
-            getattr(self, k)[self.n_offline:self.n_offline + n] = saved[k].numpy()
-        self.size = self.n_offline + n
 
 
 def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, arm: ArmSettings,
@@ -475,10 +290,10 @@ def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     :class:`FlatReplay`). ``"algo"``: ``iql``."""
     import d3rlpy
     import torch
-    from d3rlpy.dataset import Episode, InfiniteBuffer, ReplayBuffer
 
-    from .offline import _rng_state, make_mdp, to_mdp_arrays
-    from .runs import RunError, generator_state
+    from .backends.d3rlpy import EpisodeReplay, FlatReplay, d3rlpy_learner, restore_random
+    from .offline import make_mdp, to_mdp_arrays
+    from .runs import RunError
 
     if arm.method != "iql":
         raise ValueError(f"train_iql_arm runs the iql method, not {arm.method!r}")
@@ -492,7 +307,7 @@ def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
                               n_steps=n_steps, sampler=sampler), resuming=ckpt.exists())
     d3rlpy.seed(settings.seed)
     rng = np.random.default_rng(settings.seed)
-    state, payload = _new_state(), None
+    state, payload = new_state(), None
     if ckpt.exists():
         _, payload = load_learner(ckpt)  # checks the file; its modules go into the same object
         buf = io.BytesIO()
@@ -505,47 +320,18 @@ def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
             raise RunError(f"{ckpt} is not a checkpoint of an IQL arm with the {sampler} sampler")
     # the replay is built before the random states are restored: d3rlpy's draws from NumPy's generator
     if sampler == "numpy":
-        flat = FlatReplay(offline_episodes, settings.steps)
+        replay = FlatReplay(offline_episodes, settings.steps)
         if payload is not None:
-            flat.load_online(payload["online"])
+            replay.load_online(payload["online"])
     else:
         mdp = make_mdp(to_mdp_arrays(offline_episodes), n_steps, iql.config.gamma)
-        n_offline = len(mdp.episodes)
-        online = [Episode(observations=e["observations"].numpy(), actions=e["actions"].numpy(),
-                          rewards=e["rewards"].numpy(), terminated=e["terminated"])
-                  for e in (payload["online"] if payload is not None else [])]
-        buffer = ReplayBuffer(InfiniteBuffer(), episodes=list(mdp.episodes) + online,
-                              transition_picker=mdp.transition_picker)
+        replay = EpisodeReplay(mdp.episodes, payload["online"] if payload is not None else (), mdp.transition_picker,
+                               clip_on_record=True)
     if payload is not None:
-        _set_rng_state(payload["rng"])
-        set_generator_state(rng, payload["explore_rng"])
-
-    def act(obs):
-        return iql.predict(obs[None])[0] + rng.normal(0.0, settings.exploration_std, 2).astype(np.float32)
-
-    def record_step(obs, a, r, term, trunc, nxt):
-        if sampler == "numpy":
-            flat.add(obs, a, r, term, nxt)
-            return
-        buffer.append(obs, a, np.array([r], np.float32))
-        if term or trunc or state["step"] + 1 >= settings.steps:  # the loop ends the episode after this step
-            buffer.clip_episode(bool(term))
-
-    def update(step):
-        iql.update(flat.sample(settings.batch_size) if sampler == "numpy"
-                   else buffer.sample_transition_batch(settings.batch_size))
-
-    def save_checkpoint(st):
-        if sampler == "d3rlpy":
-            _save_td3(iql, buffer, n_offline, ckpt, st, rng)
-            return
-        save_learner(iql, ckpt, grad_step=int(iql.grad_step), online=flat.online(), rng=_rng_state(),
-                     explore_rng=generator_state(rng), state=st, sampler=sampler)
-
-    learner = _Learner(act, record_step, update,
-                       lambda ev: save_learner(iql, out / "best.pt", evaluation=ev, library="d3rlpy"),
-                       save_checkpoint, iql.predict)
-    res = _run_loop(learner, env, task, settings, arm, state, stop_after_episodes, progress)
+        restore_random(payload, rng)
+    learner = d3rlpy_learner(iql, replay, rng, settings.exploration_std, settings.batch_size,
+                             lambda ev: save_learner(iql, out / "best.pt", evaluation=ev, library="d3rlpy"), ckpt)
+    res = _run(learner, iql.predict, env, task, settings, arm, state, stop_after_episodes, progress)
     return res | {"library": "d3rlpy", "sampler": sampler, "algo": iql}
 
 

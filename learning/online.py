@@ -8,7 +8,8 @@ state dicts. The target policy and target Q functions are copied too (d3rlpy's
 ``copy_q_function_from`` leaves the targets alone), and the scalers are IQL's.
 :func:`verify_transfer` checks greedy actions and Q-values are equal after the copy.
 
-The online loop is ours, so that it can resume exactly: the replay buffer starts with the
+The online loop is the trainer's (:func:`learning.trainer.train_online`, the d3rlpy backend
+:mod:`learning.backends.d3rlpy`), so that it can resume exactly: the replay buffer starts with the
 offline dataset and grows by the online episodes; exploration is Gaussian noise in volts
 from the run's own generator; after each episode the learner (weights, optimiser moments,
 update count), the online episodes as arrays, the random states and the evaluation
@@ -25,7 +26,6 @@ restart with other settings or data is refused.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -35,16 +35,13 @@ import numpy as np
 
 from grasp_twin.model.env import GraspForceEnv
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import setting, validate
 from grasp_twin.oracle.rollout import rollout_policy  # the evaluation rollout: grasp evaluate's episode
 
-
-from .offline import _rng_state, _set_rng_state, dataset_record, quiet_d3rlpy
-from .runs import check_record, generator_state, load_learner, save_learner, set_generator_state
-
-ONLINE_SEED_BASE = 10_000  # online episodes' references; collection uses 0…, evaluation 1000…
-SELECTION_SEEDS = (900, 901, 902)  # model selection during fine-tuning, held out from both
+from .backends.d3rlpy import EpisodeReplay, d3rlpy_learner, load_checkpoint, restore_random
+from .offline import dataset_record, quiet_d3rlpy
+from .runs import check_record, save_learner
+from .trainer import ONLINE_SEED_BASE, SELECTION_SEEDS, Schedule, new_state, rates_per_s, resumed_state, train_online
 
 
 @dataclass(frozen=True)
@@ -141,7 +138,6 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
     """
     import d3rlpy
     import torch
-    from d3rlpy.dataset import InfiniteBuffer, ReplayBuffer
 
     from .offline import make_mdp, to_mdp_arrays
 
@@ -159,83 +155,26 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
     record = {"kind": "td3", "settings": asdict(settings), "params": p.to_dict(),
               "dataset": dataset_record(offline_episodes, dataset_id), "init": init}
     check_record(out, record, resuming=ckpt.exists())
-    state = {"step": 0, "episode": 0, "evals": [], "best": None}
-    buffer = ReplayBuffer(InfiniteBuffer(), episodes=make_mdp(to_mdp_arrays(offline_episodes)).episodes)
-    n_offline = len(buffer.episodes)
+    state, payload = new_state(), None
     if ckpt.exists():
-        td3, buffer, state = _load_td3(ckpt, buffer, rng)
-    t0, steps_here, episodes_here = time.perf_counter(), 0, 0
-    if state["step"] == 0:  # the transferred policy is the first candidate for "best"
+        td3, payload = load_checkpoint(ckpt)
+        state = resumed_state(payload["state"])
+    replay = EpisodeReplay(make_mdp(to_mdp_arrays(offline_episodes)).episodes,
+                           payload["online"] if payload is not None else ())
+    if payload is not None:
+        restore_random(payload, rng)
+    learner = d3rlpy_learner(td3, replay, rng, settings.exploration_std, settings.batch_size,
+                             lambda ev: save_learner(td3, out / "best.pt", evaluation=ev), ckpt)
+
+    def evaluate(step: int) -> dict[str, Any]:
         ev = rollout_policy(td3.predict, p, SELECTION_SEEDS, settings.eval_steps)
-        state["evals"].append({"step": 0, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]})
-        state["best"] = state["evals"][-1]
-        save_learner(td3, out / "best.pt", evaluation=state["best"])
-    while state["step"] < settings.steps:
-        seed = ONLINE_SEED_BASE + state["episode"]
-        obs, _ = env.reset(seed=seed, options={"reference": reference_from_seed(seed)})
-        prev = obs
-        while True:
-            a = td3.predict(obs[None])[0] + rng.normal(0.0, settings.exploration_std, 2).astype(np.float32)
-            obs, r, term, trunc, _ = env.step(a)
-            buffer.append(prev, a, np.array([r], np.float32))
-            prev = obs
-            state["step"] += 1
-            steps_here += 1
-            if state["step"] > settings.warmup:
-                td3.update(buffer.sample_transition_batch(settings.batch_size))
-            if state["step"] % settings.eval_every == 0:
-                ev = rollout_policy(td3.predict, p, SELECTION_SEEDS, settings.eval_steps)
-                state["evals"].append({"step": state["step"], "mean_return": ev["mean_return"],
-                                       "all_survived": ev["all_survived"]})
-                if _better(state["evals"][-1], state["best"]):
-                    state["best"] = state["evals"][-1]
-                    save_learner(td3, out / "best.pt", evaluation=state["best"])
-            if term or trunc or state["step"] >= settings.steps:
-                buffer.clip_episode(bool(term))
-                break
-        state["episode"] += 1
-        episodes_here += 1
-        _save_td3(td3, buffer, n_offline, ckpt, state, rng)
-        if progress:
-            progress(state["step"])
-        if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
-            break
-    wall = time.perf_counter() - t0
+        return {"step": step, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]}
+
+    schedule = Schedule(settings.steps, settings.warmup, settings.eval_every)
+    run = train_online(learner, env, schedule, state, evaluate, stop_after_episodes, progress)
+    wall, steps_here = run["wall_s_this_run"], run["steps_this_run"]
     return {"steps": state["step"], "steps_this_run": steps_here, "wall_s": wall,
-            "env_steps_per_s": steps_here / wall if wall > 0 else None, "evals": state["evals"], "best": state["best"],
+            "env_steps_per_s": rates_per_s(steps_here, wall), "evals": state["evals"], "best": state["best"],
             "transfer": transfer_check, "algo": td3}
 
 
-def _better(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    """Whether candidate ``a`` replaces the best ``b``: only if it keeps the grasp on every
-    selection reference (the guard: a policy that loses one is never kept, whatever its
-    return), and then if ``b`` lost one or ``a``'s return is higher. The start is saved
-    first, so the best is the start or a policy that kept every grasp."""
-    return bool(a["all_survived"]) and (not b["all_survived"] or a["mean_return"] > b["mean_return"])
-
-
-def _save_td3(td3, buffer, n_offline: int, path: Path, state: dict[str, Any], rng: np.random.Generator) -> None:
-    """The learner (weights, optimiser moments, update count), the online episodes of the
-    buffer as arrays, the random states and the run's state, atomically, in a weights-only file."""
-    import torch
-
-    online = [{"observations": torch.from_numpy(np.asarray(e.observations)),
-               "actions": torch.from_numpy(np.asarray(e.actions)), "rewards": torch.from_numpy(np.asarray(e.rewards)),
-               "terminated": bool(e.terminated)} for e in buffer.episodes[n_offline:]]
-    save_learner(td3, path, grad_step=int(td3.grad_step), online=online, rng=_rng_state(),
-                 explore_rng=generator_state(rng), state=state)
-
-
-def _load_td3(path: Path, offline_buffer, rng: np.random.Generator):
-    """The learner, the buffer (offline episodes, then the online ones in their order) and the
-    run's state of a checkpoint; restores every random state."""
-    from d3rlpy.dataset import Episode, InfiniteBuffer, ReplayBuffer
-
-    td3, payload = load_learner(path)
-    td3.set_grad_step(payload["grad_step"])
-    online = [Episode(observations=e["observations"].numpy(), actions=e["actions"].numpy(),
-                      rewards=e["rewards"].numpy(), terminated=e["terminated"]) for e in payload["online"]]
-    buffer = ReplayBuffer(InfiniteBuffer(), episodes=list(offline_buffer.episodes) + online)
-    _set_rng_state(payload["rng"])
-    set_generator_state(rng, payload["explore_rng"])
-    return td3, buffer, payload["state"]

@@ -14,10 +14,12 @@ not move; fixed for the run and written into the exported network (``mean``/``st
 
 Discount: γ = exp(−Δt/τ_γ) per agent step Δt = r·1 ms (:func:`model.env.discount`).
 
-The loop is :mod:`learning.sb3`'s (exploration from the run's own generator, one SB3
-``TD3.train`` update per agent step after ``warmup``, evaluation on
-:data:`learning.online.SELECTION_SEEDS` every ``eval_every`` steps, the best kept by
-survival then return), with its checkpoint format: after each episode the policy,
+The loop is the one online trainer (:func:`learning.trainer.train_online` on the SB3 backend,
+:mod:`learning.backends.sb3`: exploration from the run's own generator, one SB3 ``TD3.train``
+update per agent step after ``warmup`` once the buffer holds a batch, its rates through the
+documented subclass :func:`learning.backends.sb3.split_rate_td3` where the actor's differs,
+evaluation on :data:`learning.trainer.SELECTION_SEEDS` every ``eval_every`` steps, the best
+kept by survival then return), with the backend's checkpoint format: after each episode the policy,
 optimisers, update count, the transitions, the random states and the run's state go to
 ``checkpoint.pt`` atomically; rerunning the same command resumes from it, and other
 settings are refused (``run.json``). The best and the last networks are written as
@@ -27,7 +29,6 @@ residual folders ``best/`` and ``last/`` (``policy.pt`` + ``card.json``) that
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -43,9 +44,9 @@ from grasp_twin.model.sensors import SensorSpec
 from grasp_twin.model.settings import setting, validate
 from grasp_twin.model.wrappers import StandardisedObservation
 
-from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, _better
 from .residual import ResidualConfig, ResidualEnv, make_residual_env, residual_network, save_residual
 from .runs import check_record
+from .trainer import SELECTION_SEEDS, Rates, Schedule, new_state, rates_per_s, resumed_state, train_online
 
 STATS_SEEDS = (800, 801)
 """References of the base-only rollouts that fix the standardisation (held out from training and selection)."""
@@ -189,39 +190,18 @@ def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray],
     return {"mean_return": float(np.mean(returns)), "all_survived": all(alive), "returns": returns}
 
 
-def _split_rate_td3(base):
-    """SB3's TD3 with the actor's and the critic's learning rates apart, the actor's held at 0 through
-    the critic's warm-up. SB3 has one schedule (``learning_rate``) for both optimisers, applied by
-    ``_update_learning_rate`` at every ``train`` call; this subclass overrides that method, the place
-    SB3 sets rates, with the two rates (``actor_rate()``, read each update, and ``critic_rate``)."""
-
-    class SplitRateTD3(base):
-        actor_rate: Any = None
-        """Callable giving the actor's learning rate for the next update [–]."""
-        critic_rate: float = 0.0
-        """The critics' learning rate [–]."""
-
-        def _update_learning_rate(self, optimizers) -> None:
-            for g in self.actor.optimizer.param_groups:
-                g["lr"] = float(self.actor_rate())
-            for g in self.critic.optimizer.param_groups:
-                g["lr"] = self.critic_rate
-
-    return SplitRateTD3
-
-
 def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callable[[int], None] | None = None,
                    stop_after_episodes: int | None = None) -> dict[str, Any]:
     """Train (or resume) the run in ``out``; returns the steps, rates, evaluations and the best."""
     import torch
     from torch import nn
 
-    from .sb3 import _import_sb3, _load, _save
+    from .backends.sb3 import import_sb3, load_checkpoint, sb3_learner, split_rate_td3
 
     torch.set_num_threads(1)
     s = settings
     out = Path(out)
-    sb3 = _import_sb3()
+    sb3 = import_sb3()
     from stable_baselines3.common.logger import Logger
 
     env = s.env(s.episode_steps)
@@ -230,16 +210,14 @@ def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callabl
     norm = StandardisedObservation(env, mean, std)
     gamma = discount(s.horizon, s.action_repeat * T_CONTROL)
     split = s.actor_learning_rate is not None or s.critic_warmup  # else SB3's one constant rate, as before these
-    model = (_split_rate_td3(sb3.TD3) if split else sb3.TD3)(
+    model = (split_rate_td3(sb3.TD3) if split else sb3.TD3)(
         "MlpPolicy", norm, learning_rate=s.learning_rate, buffer_size=s.steps + 1, learning_starts=s.warmup,
         batch_size=s.batch_size, tau=0.005, gamma=gamma, train_freq=1, gradient_steps=1, policy_delay=2,
         target_policy_noise=s.target_noise, target_noise_clip=s.target_clip, seed=s.seed, device="cpu",
         policy_kwargs={"net_arch": [s.hidden] * s.layers, "activation_fn": nn.ReLU})
     model.set_logger(Logger(folder=None, output_formats=[]))
-    if split:
-        actor = s.learning_rate if s.actor_learning_rate is None else s.actor_learning_rate
-        model.critic_rate = s.learning_rate
-        model.actor_rate = lambda: 0.0 if state["step"] <= s.warmup + s.critic_warmup else actor
+    if split:  # the actor's rate 0 through the critics' warm-up, then its own
+        model.rates = Rates(s.learning_rate, s.actor_learning_rate, actor_hold_until=s.warmup + s.critic_warmup)
     with torch.no_grad():  # zero correction at the start: the base controller exactly
         last = model.policy.actor.mu[-2]
         last.weight.zero_()
@@ -250,9 +228,7 @@ def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callabl
               "inputs": [list(lab) for lab in env.labels], "mean": mean.tolist(), "std": std.tolist()}
     check_record(out, record, resuming=ckpt.exists())
     rng = np.random.default_rng(s.seed)
-    state: dict[str, Any] = {"step": 0, "episode": 0, "evals": [], "best": None}
-    if ckpt.exists():
-        state = _load(ckpt, model, 0, rng)
+    state = resumed_state(load_checkpoint(ckpt, model, 0, rng)) if ckpt.exists() else new_state()
     act = _greedy(model, norm)
     card_extra = {"training": {"run": str(out.resolve()), "settings": s.record(), "gamma": gamma,
                                "env": env.settings()["env"]["config"],
@@ -263,52 +239,19 @@ def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callabl
         save_residual(out / name, net, s.residual, env.env.config.observation,
                       card_extra | {"evaluation": evaluation, "step": state["step"]})
 
-    def evaluate() -> None:
+    def evaluate(step: int) -> dict[str, Any]:  # the base controller itself is the first candidate
         ev = evaluate_residual(eval_env, act, SELECTION_SEEDS, s.eval_steps)
-        state["evals"].append({"step": state["step"], "mean_return": ev["mean_return"],
-                               "all_survived": ev["all_survived"]})
-        if state["best"] is None or _better(state["evals"][-1], state["best"]):
-            state["best"] = state["evals"][-1]
-            export("best", state["best"])
+        return {"step": step, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]}
 
-    t0, steps_here, episodes_here, updates_here, update_s = time.perf_counter(), 0, 0, 0, 0.0
-    if state["step"] == 0:
-        evaluate()  # the base controller itself is the first candidate
-    actor, rb = model.policy.actor, model.replay_buffer
-    while state["step"] < s.steps:
-        seed = ONLINE_SEED_BASE + state["episode"]
-        obs, _ = norm.reset(seed=seed, options={"reference": reference_from_seed(seed)})
-        while True:
-            with torch.no_grad():
-                a = actor(torch.from_numpy(obs[None])).numpy()[0]
-            a = np.clip(a + rng.normal(0.0, s.exploration_std, s.action_size), -1.0, 1.0).astype(np.float32)
-            nxt, r, term, trunc, _ = norm.step(a)
-            rb.add(obs[None], nxt[None], a[None], np.array([r], np.float32), np.array([term or trunc]),
-                   [{"TimeLimit.truncated": bool(trunc and not term)}])
-            obs = nxt
-            state["step"] += 1
-            steps_here += 1
-            if state["step"] > s.warmup and rb.size() >= s.batch_size:
-                tu = time.perf_counter()
-                model.train(gradient_steps=1, batch_size=s.batch_size)
-                update_s += time.perf_counter() - tu
-                updates_here += 1
-            if state["step"] % s.eval_every == 0:
-                evaluate()
-            if term or trunc or state["step"] >= s.steps:
-                break
-        state["episode"] += 1
-        episodes_here += 1
-        _save(model, 0, ckpt, state, rng)
-        if progress:
-            progress(state["step"])
-        if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
-            break
+    learner = sb3_learner(model, rng, s.exploration_std, 1.0, 0, ckpt, lambda ev: export("best", ev), s.batch_size,
+                          need_batch=True)
+    run = train_online(learner, norm, Schedule(s.steps, s.warmup, s.eval_every), state, evaluate,
+                       stop_after_episodes, progress)
     export("last", state["evals"][-1] if state["evals"] else None)
-    wall = time.perf_counter() - t0
+    wall, steps_here = run["wall_s_this_run"], run["steps_this_run"]
     return {"library": "sb3", "steps": state["step"], "steps_this_run": steps_here, "wall_s": wall,
-            "env_steps_per_s": steps_here / wall if wall > 0 else None,
-            "updates_per_s": updates_here / update_s if update_s > 0 else None, "evals": state["evals"],
+            "env_steps_per_s": rates_per_s(steps_here, wall),
+            "updates_per_s": rates_per_s(run["updates_this_run"], run["update_s_this_run"]), "evals": state["evals"],
             "best": state["best"], "gamma": gamma}
 
 

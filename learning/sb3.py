@@ -19,8 +19,9 @@ MLP on the same concatenation. IQL's target critics go into ``critic_target``, i
 into ``actor_target`` (IQL has no target actor). :func:`verify_transfer_sb3` checks the
 greedy actions [V] and every Q-value, targets included.
 
-The loop is ours, as the d3rlpy path's is (same references, exploration generator,
-evaluation on the selection references and selection rule), and each update is SB3's
+The loop is the trainer's (:func:`learning.trainer.train_online`), as the d3rlpy path's is
+(same references, exploration generator, evaluation on the selection references and
+selection rule), on the SB3 backend (:mod:`learning.backends.sb3`); each update is SB3's
 own ``TD3.train``: the replay buffer starts with the offline dataset (scaled, with its
 true next observations) and grows by the online steps. After each episode the SB3
 policy (actors, critics, targets), both optimisers, the update count (the actor is
@@ -35,9 +36,6 @@ best model is copied back into a d3rlpy TD3 learner and saved as ``best.pt``, so
 
 from __future__ import annotations
 
-import contextlib
-import io
-import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -45,30 +43,20 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.atomic import atomic_path
 from grasp_twin.model.env import GraspForceEnv
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.wrappers import ScaledEnv
 
-from .offline import _rng_state, _set_rng_state, dataset_record, quiet_d3rlpy
-from .online import ONLINE_SEED_BASE, SELECTION_SEEDS, TD3Settings, _better, make_td3, rollout_policy
-from .runs import check_record, generator_state, save_learner, set_generator_state
+from .backends.sb3 import fill_offline, import_sb3, load_checkpoint, sb3_learner
+from .offline import dataset_record, quiet_d3rlpy
+from .online import SELECTION_SEEDS, TD3Settings, make_td3, rollout_policy
+from .runs import check_record, save_learner
+from .trainer import Schedule, new_state, rates_per_s, resumed_state, train_online
 
 LIBRARIES = ("sb3", "d3rlpy")
 # the TD3Settings fields this loop implements; a field added for a d3rlpy-only remedy is refused when set
 IMPLEMENTED = frozenset({"steps", "batch_size", "learning_rate", "target_noise", "target_clip", "exploration_std",
                          "episode_steps", "warmup", "eval_every", "eval_steps", "seed"})
-CHECKPOINT_FORMAT = 1
-_BUFFER = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
-
-
-def _import_sb3():
-    """stable_baselines3, imported without the notice that the legacy ``gym`` package (a
-    d3rlpy dependency, found by SB3's compatibility probe) prints on stderr."""
-    with contextlib.redirect_stderr(io.StringIO()):
-        import stable_baselines3
-    return stable_baselines3
 
 
 def check_implemented(settings: TD3Settings) -> None:
@@ -140,7 +128,7 @@ def make_sb3_td3(iql, settings: TD3Settings, env: ScaledEnv, buffer_size: int):
     import d3rlpy
     from torch import nn
 
-    sb3 = _import_sb3()
+    sb3 = import_sb3()
     from stable_baselines3.common.logger import Logger
 
     hidden = [m.out_features for m in _d3_actor(iql.impl.modules.policy)[:-1]]
@@ -219,75 +207,6 @@ def verify_transfer_sb3(d3, model, env: ScaledEnv, observations: np.ndarray) -> 
     return diffs
 
 
-# --- the replay buffer -----------------------------------------------------------------
-def fill_offline(buffer, episodes: list[dict[str, np.ndarray]], env: ScaledEnv) -> int:
-    """The offline transitions, scaled, at the start of SB3's buffer: each step's
-    observation and its true next one; a terminated episode's last step is terminal, a
-    truncated one's a timeout (bootstrapped). Returns their count."""
-    rows = {k: [] for k in _BUFFER}
-    for ep in episodes:
-        n = len(ep["actions"])
-        obs = env.observation(ep["observations"])
-        term = np.asarray(ep["terminations"], bool)
-        done = term | np.asarray(ep["truncations"], bool)
-        done[-1] = True  # an episode cut short by the recorder ends here too
-        rows["observations"].append(obs[:-1])
-        rows["next_observations"].append(obs[1:])
-        rows["actions"].append(env.normalise(ep["actions"]))
-        rows["rewards"].append(np.asarray(ep["rewards"], np.float32))
-        rows["dones"].append(done.astype(np.float32))
-        rows["timeouts"].append((done & ~term).astype(np.float32))
-        if obs.shape[0] != n + 1:
-            raise ValueError(f"an episode has {obs.shape[0]} observations for {n} actions; need N + 1")
-    arrays = {k: np.concatenate(v) for k, v in rows.items()}
-    _write(buffer, 0, arrays)
-    return len(arrays["rewards"])
-
-
-def _write(buffer, start: int, arrays: dict[str, np.ndarray]) -> None:
-    n = len(arrays["rewards"])
-    if start + n > buffer.buffer_size:
-        raise ValueError(f"{start + n} transitions do not fit the replay buffer of {buffer.buffer_size}")
-    for k in _BUFFER:
-        getattr(buffer, k)[start:start + n] = np.asarray(arrays[k]).reshape((n, 1) + getattr(buffer, k).shape[2:])
-    buffer.pos = start + n
-
-
-# --- checkpoints -----------------------------------------------------------------------
-def _save(model, n_offline: int, path: Path, state: dict[str, Any], rng: np.random.Generator) -> None:
-    import torch
-
-    rb = model.replay_buffer
-    online = {k: torch.from_numpy(getattr(rb, k)[n_offline:rb.pos].copy()) for k in _BUFFER}
-    payload = {"format": CHECKPOINT_FORMAT, "library": "sb3", "policy": model.policy.state_dict(),
-               "actor_optimizer": model.actor.optimizer.state_dict(),
-               "critic_optimizer": model.critic.optimizer.state_dict(), "n_updates": int(model._n_updates),
-               "online": online, "rng": _rng_state(), "explore_rng": generator_state(rng), "state": state}
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-
-
-def _load(path: Path, model, n_offline: int, rng: np.random.Generator) -> dict[str, Any]:
-    import torch
-
-    from .runs import RunError
-
-    try:
-        payload = torch.load(path, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 (corrupt, truncated, or another format)
-        raise RunError(f"{path} is not an SB3 checkpoint of this version ({type(exc).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT or payload.get("library") != "sb3":
-        raise RunError(f"{path} is not an SB3 checkpoint of format {CHECKPOINT_FORMAT}")
-    model.policy.load_state_dict(payload["policy"])
-    model.actor.optimizer.load_state_dict(payload["actor_optimizer"])
-    model.critic.optimizer.load_state_dict(payload["critic_optimizer"])
-    model._n_updates = payload["n_updates"]
-    _write(model.replay_buffer, n_offline, {k: v.numpy() for k, v in payload["online"].items()})
-    _set_rng_state(payload["rng"])
-    set_generator_state(rng, payload["explore_rng"])
-    return payload["state"]
-
-
 # --- the online loop -------------------------------------------------------------------
 def train_sb3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, out: Path,
               params: GraspParams | None = None, stop_after_episodes: int | None = None,
@@ -316,56 +235,23 @@ def train_sb3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
     check_record(out, record, resuming=ckpt.exists())
     fill_offline(model.replay_buffer, offline_episodes, env)
     rng = np.random.default_rng(settings.seed)
-    state: dict[str, Any] = {"step": 0, "episode": 0, "evals": [], "best": None}
-    if ckpt.exists():
-        state = _load(ckpt, model, n_offline, rng)
+    state = resumed_state(load_checkpoint(ckpt, model, n_offline, rng)) if ckpt.exists() else new_state()
     predict = sb3_predict(model, env)
     half = (env.maximum - env.minimum) / 2  # exploration noise in volts → normalised units
 
-    def evaluate() -> None:
-        ev = rollout_policy(predict, p, SELECTION_SEEDS, settings.eval_steps)
-        state["evals"].append({"step": state["step"], "mean_return": ev["mean_return"],
-                               "all_survived": ev["all_survived"]})
-        if state["best"] is None or _better(state["evals"][-1], state["best"]):
-            state["best"] = state["evals"][-1]
-            transfer_to_d3rlpy(model, best_learner)
-            save_learner(best_learner, out / "best.pt", evaluation=state["best"], library="sb3")
+    def save_best(ev: dict[str, Any]) -> None:
+        transfer_to_d3rlpy(model, best_learner)
+        save_learner(best_learner, out / "best.pt", evaluation=ev, library="sb3")
 
-    t0, steps_here, episodes_here, updates_here, update_s = time.perf_counter(), 0, 0, 0, 0.0
-    if state["step"] == 0:  # the transferred policy is the first candidate for "best"
-        evaluate()
-    actor, rb = model.policy.actor, model.replay_buffer
-    while state["step"] < settings.steps:
-        seed = ONLINE_SEED_BASE + state["episode"]
-        obs, _ = env.reset(seed=seed, options={"reference": reference_from_seed(seed)})
-        while True:
-            with torch.no_grad():
-                a = actor(torch.from_numpy(obs[None])).numpy()[0]
-            a = np.clip(a + rng.normal(0.0, settings.exploration_std, 2) / half, -1.0, 1.0).astype(np.float32)
-            nxt, r, term, trunc, _ = env.step(a)
-            rb.add(obs[None], nxt[None], a[None], np.array([r], np.float32), np.array([term or trunc]),
-                   [{"TimeLimit.truncated": bool(trunc and not term)}])
-            obs = nxt
-            state["step"] += 1
-            steps_here += 1
-            if state["step"] > settings.warmup:
-                tu = time.perf_counter()
-                model.train(gradient_steps=1, batch_size=settings.batch_size)
-                update_s += time.perf_counter() - tu
-                updates_here += 1
-            if state["step"] % settings.eval_every == 0:
-                evaluate()
-            if term or trunc or state["step"] >= settings.steps:
-                break
-        state["episode"] += 1
-        episodes_here += 1
-        _save(model, n_offline, ckpt, state, rng)
-        if progress:
-            progress(state["step"])
-        if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
-            break
-    wall = time.perf_counter() - t0
+    def evaluate(step: int) -> dict[str, Any]:
+        ev = rollout_policy(predict, p, SELECTION_SEEDS, settings.eval_steps)
+        return {"step": step, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]}
+
+    learner = sb3_learner(model, rng, settings.exploration_std, half, n_offline, ckpt, save_best, settings.batch_size)
+    run = train_online(learner, env, Schedule(settings.steps, settings.warmup, settings.eval_every), state, evaluate,
+                       stop_after_episodes, progress)
+    wall, steps_here = run["wall_s_this_run"], run["steps_this_run"]
     return {"library": "sb3", "steps": state["step"], "steps_this_run": steps_here, "wall_s": wall,
-            "env_steps_per_s": steps_here / wall if wall > 0 else None,
-            "updates_per_s": updates_here / update_s if update_s > 0 else None, "evals": state["evals"],
+            "env_steps_per_s": rates_per_s(steps_here, wall),
+            "updates_per_s": rates_per_s(run["updates_this_run"], run["update_s_this_run"]), "evals": state["evals"],
             "best": state["best"], "transfer": transfer_check, "algo": model}

@@ -15,9 +15,11 @@ import torch  # noqa: E402
 
 from grasp_twin.cli.main import app  # noqa: E402
 from grasp_twin.learning import finetune  # noqa: E402
-from grasp_twin.learning.finetune import ARMS, ArmSettings, sample_rows, train_iql_arm, train_td3_arm  # noqa: E402
+from grasp_twin.learning.backends.sb3 import sample_rows  # noqa: E402
+from grasp_twin.learning.finetune import ARMS, ArmSettings, train_iql_arm, train_td3_arm  # noqa: E402
 from grasp_twin.learning.offline import IQLSettings, load_checkpoint, train_iql  # noqa: E402
-from grasp_twin.learning.online import TD3Settings, _better, rollout_policy  # noqa: E402
+from grasp_twin.learning.online import TD3Settings, rollout_policy  # noqa: E402
+from grasp_twin.learning.trainer import better as _better  # noqa: E402
 from grasp_twin.learning.sb3 import make_sb3_td3, transfer_to_sb3  # noqa: E402
 from grasp_twin.model.wrappers import ScaledEnv  # noqa: E402
 from grasp_twin.model.env import GraspForceEnv  # noqa: E402
@@ -191,7 +193,7 @@ def test_iql_online_with_n_step_targets_resumes_exactly_on_d3rlpys_buffer(start,
 def test_the_numpy_replay_holds_d3rlpys_transitions(start):
     from d3rlpy.dataset import BasicTransitionPicker
 
-    from grasp_twin.learning.finetune import FlatReplay
+    from grasp_twin.learning.backends.d3rlpy import FlatReplay
     from grasp_twin.learning.offline import make_mdp, to_mdp_arrays
 
     eps = [dict(e) for e in start.eps]

@@ -202,7 +202,7 @@ def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
 
 
 def test_selection_prefers_keeping_the_grasp_over_a_short_episodes_return():
-    from grasp_twin.learning.online import _better
+    from grasp_twin.learning.trainer import better as _better
 
     lost_early = {"mean_return": -0.1, "all_survived": False}
     held = {"mean_return": -1.5, "all_survived": True}
