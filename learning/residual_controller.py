@@ -13,12 +13,13 @@ through the base's force setpoint (:func:`setpoint_gains`, the force target).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from grasp_twin.model.env import observation_mask, observe
+from grasp_twin.model.env import ObservationVariant, observation_mask, observe
 from grasp_twin.model.estimator import EstimatorSpec
 from grasp_twin.model.history import Window
 from grasp_twin.model.params import GraspParams
@@ -29,7 +30,7 @@ from grasp_twin.model.settings import validate
 from grasp_twin.oracle.harness import NotReset, check_state
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
-from .residual import ResidualError, load_residual, residual_labels, residual_observation
+from .residual import ResidualConfig, ResidualError, load_residual, residual_labels, residual_observation
 
 
 def estimator_text(spec: EstimatorSpec) -> str:
@@ -94,14 +95,36 @@ class ResidualController:
 
         if settings is None:
             raise ResidualError("the residual controller needs ResidualSettings(path=…)")
+        loaded = load_residual(settings.path)
+        net = loaded.net
+
+        def policy(o: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                return net(torch.from_numpy(o[None])).numpy()[0]
+
+        self._build(params, settings, loaded.card, loaded.config, loaded.variant, policy, net)
+
+    @classmethod
+    def of_policy(cls, params: GraspParams, policy: Callable[[np.ndarray], np.ndarray], config: ResidualConfig,
+                  variant: ObservationVariant) -> ResidualController:
+        """The residual of ``policy`` in memory (one residual observation o → π(o) ∈ [−1, 1]^n, the
+        learner's env's action), no folder or card: a training run's live actor, for its selection
+        episodes. It has no linear law (no network to differentiate)."""
+        self = cls.__new__(cls)
+        self._build(params, None, {}, config, variant, policy, None)
+        return self
+
+    def _build(self, params: GraspParams, settings: ResidualSettings | None, card: dict, config: ResidualConfig,
+               variant: ObservationVariant, policy: Callable[[np.ndarray], np.ndarray], net) -> None:
+        import torch
+
         self.params = params
         self.settings = settings
-        loaded = load_residual(settings.path)
-        self.card, self.config = loaded.card, loaded.config
-        self.base = make_controller(ControllerSpec(loaded.config.base), params)
-        self._net, self._torch = loaded.net, torch
-        self._mask = observation_mask(loaded.variant)
-        n_o = len(residual_labels(loaded.variant, self.config.include_estimate, self.config.include_base))
+        self.card, self.config = card, config
+        self.base = make_controller(ControllerSpec(config.base), params)
+        self._policy, self._net, self._torch = policy, net, torch
+        self._mask = observation_mask(variant)
+        n_o = len(residual_labels(variant, self.config.include_estimate, self.config.include_base))
         n_a = self.config.action_size
         self._window = Window(self.config.history, n_o, n_a) if self.config.history else None
         self.reference: Reference | None = None
@@ -130,7 +153,7 @@ class ResidualController:
         setpoint offset makes up for that estimate's force bias), so on another it is another, untested
         controller. The harness calls it before the first step."""
         trained = self.trained_estimator
-        if trained is None or self.settings.any_estimator:
+        if trained is None or self.settings is None or self.settings.any_estimator:
             return
         diff = estimator_difference(trained, estimator, Plant(self.params).model())
         if diff:
@@ -155,8 +178,7 @@ class ResidualController:
             if self._window is not None:
                 o = self._window.push(o, self._a) if self._started else self._window.reset(o)
             self._started = True
-            with self._torch.no_grad():
-                pi = self._net(self._torch.from_numpy(o[None])).numpy()[0].astype(float)
+            pi = np.asarray(self._policy(o), dtype=float)
             self._a = np.clip(pi, -1.0, 1.0)
             self.last_correction = c.bound * self._a
         vmax = self.params.V_max
@@ -177,6 +199,8 @@ class ResidualController:
         from grasp_twin.oracle.stability import controller_law
 
         c = self.config
+        if self._net is None:
+            raise TypeError(f"controller {self.name!r}: no linear law for a policy in memory (of_policy)")
         if c.history or c.action_repeat != 1:
             raise TypeError(f"controller {self.name!r}: no linear law for a residual with a window (history "
                             f"{c.history}) or a held correction (action_repeat {c.action_repeat})")

@@ -18,8 +18,9 @@ The loop is the one online trainer (:func:`learning.trainer.train_online` on the
 :mod:`learning.backends.sb3`: exploration from the run's own generator, one SB3 ``TD3.train``
 update per agent step after ``warmup`` once the buffer holds a batch, its rates through the
 documented subclass :func:`learning.backends.sb3.split_rate_td3` where the actor's differs,
-evaluation on :data:`learning.trainer.SELECTION_SEEDS` every ``eval_every`` steps, the best
-kept by survival then return), with the backend's checkpoint format: after each episode the policy,
+evaluation on :data:`learning.trainer.SELECTION_SEEDS` every ``eval_every`` steps — the live
+actor as a :class:`learning.residual_controller.ResidualController` in the one evaluation rollout,
+:func:`evaluate_residual` — the best kept by survival then return), with the backend's checkpoint format: after each episode the policy,
 optimisers, update count, the transitions, the random states and the run's state go to
 ``checkpoint.pt`` atomically; rerunning the same command resumes from it, and other
 settings are refused (``run.json``). The best and the last networks are written as
@@ -30,7 +31,7 @@ residual folders ``best/`` and ``last/`` (``policy.pt`` + ``card.json``) that
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -175,18 +176,32 @@ def _greedy(model, norm: StandardisedObservation) -> Callable[[np.ndarray], np.n
 
 
 def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray], seeds, steps: int) -> dict[str, Any]:
-    """Greedy episodes on the references ``seeds`` (the plant of each drawn from its seed): mean return, survival."""
+    """Greedy episodes on the references ``seeds``: mean return, survival. ``act`` is the correction of
+    one observation of ``env`` (a ∈ [−1, 1]^n); it runs as :class:`learning.residual_controller.ResidualController`
+    in the one evaluation rollout (:func:`oracle.harness.run_closed_loop`) on ``env``'s draws for each
+    seed (its plant, sensor seed and estimator), scored with the env's return
+    (:func:`oracle.rollout.episode_return`)."""
+    from grasp_twin.model.plant import Plant
+    from grasp_twin.model.sensors import IdealSensors
+    from grasp_twin.oracle.harness import run_closed_loop
+    from grasp_twin.oracle.rollout import episode_return
+
+    from .residual_controller import ResidualController
+
+    g = env.env
     returns, alive = [], []
     for s in seeds:
-        obs, _ = env.reset(seed=s, options={"reference": reference_from_seed(s)})
-        ret, term = 0.0, False
-        for _ in range(steps // env.config.action_repeat):
-            obs, r, term, trunc, _ = env.step(act(obs))
-            ret += r
-            if term or trunc:
-                break
-        returns.append(ret)
-        alive.append(not term)
+        ref = reference_from_seed(s)
+        g.reset(seed=s, options={"reference": ref})  # the episode's plant and sensor seed: the env's draws
+        cfg, p = g.config, g.plant_params
+        ctl = ResidualController.of_policy(env.design, act, env.config, cfg.observation)
+        ep = run_closed_loop(ctl, ref, steps, plant=Plant(p, g.options), sensors=cfg.sensors,
+                             estimator=env.estimator_spec, sensor_seed=g.sensor_seed or 0, force_band=cfg.force_band,
+                             jaw_limit=cfg.jaw_limit).episode
+        # summed per agent step of the residual (r control steps), as the env sums its return
+        scored = replace(cfg, action_repeat=env.config.action_repeat)
+        returns.append(episode_return(scored, IdealSensors(g.sim.model), ep.X, ref, p.F_ref, not ep.survived)[0])
+        alive.append(ep.survived)
     return {"mean_return": float(np.mean(returns)), "all_survived": all(alive), "returns": returns}
 
 

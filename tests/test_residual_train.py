@@ -156,3 +156,33 @@ def test_critic_warmup_holds_the_actor_and_lambda_force_reaches_the_reward(tmp_p
     assert held.record()["critic_warmup"] == 60
     env = ResidualTrainSettings(lambda_force=0.1).env(10)
     assert env.env.config.lambda_F == 0.1 and TINY.env(10).env.config.lambda_F == 0.005
+
+
+@pytest.mark.parametrize("kw", [{"action_repeat": 2}, {"base": "pid", "target": "force", "history": 2}])
+def test_the_selection_episodes_run_in_the_harness_with_the_envs_figures(kw):
+    """evaluate_residual runs the correction as a ResidualController in run_closed_loop: the returns and
+    survival of the same greedy policy stepped through ResidualEnv, bit for bit (a lost grasp included)."""
+    from dataclasses import replace
+
+    from grasp_twin.model.reference import reference_from_seed
+
+    s = replace(TINY, eval_steps=100, **kw)
+    env = s.env(s.eval_steps)
+    w = np.random.default_rng(1).normal(0.0, 0.3, (s.action_size, env.observation_space.shape[0])).astype(np.float32)
+    scale = np.abs(env.reset(seed=0)[0]) + 1
+
+    def act(o):
+        return np.tanh(w @ (o / scale)).astype(np.float32)
+
+    want = []
+    for seed in SELECTION_SEEDS:
+        obs, _ = env.reset(seed=seed, options={"reference": reference_from_seed(seed)})
+        ret, term = 0.0, False
+        for _ in range(s.eval_steps // s.action_repeat):
+            obs, r, term, trunc, _ = env.step(act(obs))
+            ret += r
+            if term or trunc:
+                break
+        want.append((ret, not term))
+    got = evaluate_residual(s.env(s.eval_steps), act, SELECTION_SEEDS, s.eval_steps)
+    assert got["returns"] == [r for r, _ in want] and got["all_survived"] == all(a for _, a in want)
