@@ -6,8 +6,9 @@ function) → ``policy``; ``bench`` times an exported policy; ``finetune`` holds
 fine-tuning remedies as arms of one comparison (``grasp train compare``); ``scaling``
 measures held-out quality against the episodes and updates IQL gets; ``residual`` is the
 bounded correction on the LQR/PID running on the estimator (its env, its controller
-``residual:PATH``) and ``residual_train`` trains it online (SB3 TD3). ``datasets`` checks dataset
-ids, records and locks collections and loads datasets with their identity; ``runs`` saves
+``residual:PATH``) and ``residual_train`` trains it online (SB3 TD3). Every online stage is
+one loop, ``trainer``, with the libraries as ``backends`` (``d3rlpy``, ``sb3``). ``datasets``
+checks dataset ids, records and locks collections and loads datasets with their identity; ``runs`` saves
 and loads trained runs (learner files without pickles, ``run.json`` records,
 :func:`runs.load_run`).
 """

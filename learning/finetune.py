@@ -46,8 +46,9 @@ operations in the same order, plus the arm's changes; its rates are the arm's
 draw for a uniform batch). Their checkpoints and ``best.pt`` are :mod:`learning.sb3`'s (the SB3
 backend's checkpoint); ``run.json`` records the arm. The IQL arm's checkpoint is the d3rlpy
 backend's (a d3rlpy learner with the online transitions). Selection (the guard): a candidate
-that loses the grasp on any selection reference never replaces the best model (:func:`learning.trainer.better`); the start is evaluated and
-saved first, so ``best.pt`` is either the start or a policy that kept every grasp.
+that loses the grasp on any selection reference never replaces the best model
+(:func:`learning.trainer.better`); the start is evaluated and saved first, so ``best.pt`` is
+either the start or a policy that kept every grasp.
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ from grasp_twin.oracle.rollout import rollout_policy  # the evaluation rollout: 
 from .backends.d3rlpy import EpisodeReplay, d3rlpy_learner, load_checkpoint, restore_random
 from .offline import dataset_record, quiet_d3rlpy
 from .runs import check_record, save_learner
-from .trainer import ONLINE_SEED_BASE, SELECTION_SEEDS, Schedule, new_state, rates_per_s, resumed_state, train_online
+from .trainer import SELECTION_SEEDS, Schedule, new_state, rates_per_s, resumed_state, train_online
 
 
 @dataclass(frozen=True)

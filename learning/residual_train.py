@@ -20,10 +20,10 @@ update per agent step after ``warmup`` once the buffer holds a batch, its rates 
 documented subclass :func:`learning.backends.sb3.split_rate_td3` where the actor's differs,
 evaluation on :data:`learning.trainer.SELECTION_SEEDS` every ``eval_every`` steps — the live
 actor as a :class:`learning.residual_controller.ResidualController` in the one evaluation rollout,
-:func:`evaluate_residual` — the best kept by survival then return), with the backend's checkpoint format: after each episode the policy,
-optimisers, update count, the transitions, the random states and the run's state go to
-``checkpoint.pt`` atomically; rerunning the same command resumes from it, and other
-settings are refused (``run.json``). The best and the last networks are written as
+:func:`evaluate_residual` — the best kept by survival then return), with the backend's
+checkpoint format: after each episode the policy, optimisers, update count, the transitions,
+the random states and the run's state go to ``checkpoint.pt`` atomically; rerunning the same
+command resumes from it, and other settings are refused (``run.json``). The best and the last networks are written as
 residual folders ``best/`` and ``last/`` (``policy.pt`` + ``card.json``) that
 ``--controller residual:RUN/best`` runs.
 """
