@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _imports(path: Path) -> set[str]:
     """Absolute module names imported by a file (relative imports resolved within its package)."""
-    package = f"grasp_twin.{path.parent.name}"
+    package = ".".join(("grasp_twin", *path.relative_to(ROOT).parent.parts))  # model/task/env.py: grasp_twin.model.task
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
@@ -33,7 +33,7 @@ def _imports(path: Path) -> set[str]:
     ("analysis", ("grasp_twin.oracle", "grasp_twin.learning", "grasp_twin.cli")),
 ])
 def test_a_lower_package_never_imports_a_higher_one(folder, forbidden):
-    bad = {f"{p.name}: {m}" for p in (ROOT / folder).glob("*.py") for m in _imports(p) if m.startswith(forbidden)}
+    bad = {f"{p.name}: {m}" for p in (ROOT / folder).rglob("*.py") for m in _imports(p) if m.startswith(forbidden)}
     assert not bad
 
 
