@@ -6,7 +6,7 @@ an environment steps); "rollout" is the kernel's own loop over control steps, wh
 shows the kernel without the call; "batch" is one call for many trajectories, reported
 per trajectory; "c_batch_plants" is the same batch with a plant per trajectory (64
 parameter sets, R and k_v spread by ±5 %). The kernels take the plant as data (its
-coefficient vector, :mod:`model.coefficients`), the Numba baseline too.
+coefficient vector, :mod:`model.symbolic.coefficients`), the Numba baseline too.
 """
 
 from __future__ import annotations
@@ -16,11 +16,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from grasp_twin.model.dynamics import SUBSTEPS, GraspModel, ModelOptions
-from grasp_twin.model.equilibrium import equilibrium
-from grasp_twin.model.build import c_flags
-from grasp_twin.model.simulate import make_simulator
-from grasp_twin.model.toolchain import describe
+from grasp_twin.model.symbolic.dynamics import SUBSTEPS, GraspModel, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.sim.build import c_flags
+from grasp_twin.model.sim.simulate import make_simulator
+from grasp_twin.model.sim.toolchain import describe
 
 
 def _median_time(fn: Callable[[], object], per: int, repeats: int) -> float:

@@ -5,7 +5,7 @@ plant states (``TRAJECTORY_COLUMNS`` for the paper's eight) and one row per cont
 instant t_k, k = 0 … N: the state, F_g and θ_ref at t_k and the voltages applied from t_k
 to t_k + 1 ms. The last row (k = N) has no voltages after it: its V_1 and V_2
 cells are empty. ``grasp simulate`` writes the same rows as the episode runs
-(:mod:`model.trajectory`, one formatter for both).
+(:mod:`model.sim.trajectory`, one formatter for both).
 """
 
 from __future__ import annotations
@@ -20,10 +20,10 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.atomic import write_text_atomic
-from grasp_twin.model.episode import Episode
-from grasp_twin.model.metrics import EpisodeMetrics
+from grasp_twin.model.sim.episode import Episode
+from grasp_twin.model.task.metrics import EpisodeMetrics
 from grasp_twin.model.names import INPUT_NAMES
-from grasp_twin.model.trajectory import format_rows, trajectory_header
+from grasp_twin.model.sim.trajectory import format_rows, trajectory_header
 
 
 def trajectory_rows(ep: Episode) -> list[list[str]]:

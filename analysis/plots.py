@@ -11,14 +11,14 @@ matplotlib.use("Agg")  # files only; no display on servers or in CI
 import matplotlib.pyplot as plt  # noqa: E402
 
 from grasp_twin.model.atomic import atomic_path  # noqa: E402
-from grasp_twin.model.episode import Episode  # noqa: E402
-from grasp_twin.model.trajectory import PlotTrace  # noqa: E402
+from grasp_twin.model.sim.episode import Episode  # noqa: E402
+from grasp_twin.model.sim.trajectory import PlotTrace  # noqa: E402
 
 
 def plot_episode(episodes: Episode | PlotTrace | Mapping[str, Episode | PlotTrace], path: str | Path,
                  title: str = "") -> Path:
     """Two panels, θ_g vs θ_ref [rad] and F_g vs F_ref [N], for one or several labelled episodes
-    (or their :class:`model.trajectory.PlotTrace`: a streamed episode's, every stride-th step)."""
+    (or their :class:`model.sim.trajectory.PlotTrace`: a streamed episode's, every stride-th step)."""
     eps = {"": episodes} if isinstance(episodes, (Episode, PlotTrace)) else dict(episodes)
     fig, (ax_a, ax_f) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     first = next(iter(eps.values()))
@@ -77,7 +77,7 @@ def plot_front(x: list[float], y: list[float], labels: list[str], xlabel: str, y
 
 def plot_hysteresis(sweep, path: str | Path, title: str = "") -> Path:
     """Distal grasp force [N] against motor angle [rad] of a clamped-jaw sweep
-    (:class:`grasp_twin.model.hysteresis.Sweep`), winding up and releasing in two colours."""
+    (:class:`grasp_twin.model.realism.hysteresis.Sweep`), winding up and releasing in two colours."""
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for mask, label, colour in ((sweep.rising, "winding up", "C0"), (~sweep.rising, "releasing", "C3")):
         ax.plot(sweep.motor_angle[mask], sweep.force[mask], ".", ms=1.5, color=colour, label=label)

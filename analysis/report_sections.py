@@ -362,8 +362,8 @@ def estimator_errors(groups: dict[tuple, list]) -> Section:
 def linear_modes() -> Section:
     s = Section("modes", "Linearised modes at the equilibrium holding F_ref (θ_g = 0; Coulomb terms excluded)")
     try:
-        from grasp_twin.model.linearize import linearize, modes
-        from grasp_twin.model.presets import PRESETS, preset
+        from grasp_twin.model.symbolic.linearize import linearize, modes
+        from grasp_twin.model.realism.presets import PRESETS, preset
     except ImportError as exc:  # pragma: no cover - the model is part of the package
         s.blocks.append(f"the model could not be loaded ({exc})")
         return s
@@ -376,14 +376,14 @@ def linear_modes() -> Section:
             s.blocks.append(f"{name}: not linearised ({type(exc).__name__}: {exc})")
             continue
         cmd = ("grasp linearize --theta 0 --json" if name == "paper" else
-               f"python -c \"from grasp_twin.model.presets import preset; from grasp_twin.model.linearize import "
+               f"python -c \"from grasp_twin.model.realism.presets import preset; from grasp_twin.model.symbolic.linearize import "
                f"linearize, modes; p = preset('{name}'); print(modes(linearize(p.params, options=p.options)))\"")
         rows = [[str(i + 1), (f"{m.eigenvalue.real:.4g} {'+' if m.eigenvalue.imag >= 0 else '−'} "
                              f"{abs(m.eigenvalue.imag):.4g}j"), num(m.frequency, digits=4),
                  "–" if m.damping != m.damping else num(m.damping)] for i, m in enumerate(ms)]
         s.blocks.append(Table(f"{name} preset ({len(ms)} states)", ["mode", "eigenvalue [1/s]", "ω_n [rad/s]",
                                                                      "ζ [–]"], rows,
-                              [(f"computed by model/linearize.py `modes` when the report was built: `{cmd}`; "
+                              [(f"computed by model/symbolic/linearize.py `modes` when the report was built: `{cmd}`; "
                                f"commit `{commit or 'unknown'}`")]))
     return s
 

@@ -326,7 +326,7 @@ def typed_settings(cls: type, pairs: list[str] | None, fixed: dict[str, Any] | N
 # --- the plant --------------------------------------------------------------------------
 def plant_options(friction: str, pairs: list[str] | None) -> dict[str, Any]:
     """``--plant-option`` pairs as ``ModelOptions`` fields (the friction law comes from ``--friction``)."""
-    from grasp_twin.model.dynamics import ModelOptions
+    from grasp_twin.model.symbolic.dynamics import ModelOptions
 
     if any(p.partition("=")[0].strip() == "friction" for p in pairs or []):
         fail("the plant's friction law is set with --friction, not --plant-option", "--plant-option")
@@ -335,8 +335,8 @@ def plant_options(friction: str, pairs: list[str] | None) -> dict[str, Any]:
 
 def load_plant(design, path: Path | None, friction: str, pairs: list[str] | None):
     """The true plant: ``--plant-params`` (else the design parameters) with the structural options."""
-    from grasp_twin.model.dynamics import ModelOptions
-    from grasp_twin.model.plant import Plant
+    from grasp_twin.model.symbolic.dynamics import ModelOptions
+    from grasp_twin.model.realism.plant import Plant
 
     params = design if path is None else load_params(path, "--plant-params")
     return Plant(params, ModelOptions(friction=friction, **plant_options(friction, pairs)))  # type: ignore[arg-type]
@@ -359,7 +359,7 @@ def load_params(path: Path | None, where: str = "--params"):
 def check_equilibria(params, thetas: Sequence[float], where: str = "--params"):
     """The holding equilibrium at each start θ_g in ``thetas`` [rad] (the last one returned),
     or a one-line error naming F_ref, V_max and the voltage it would need."""
-    from grasp_twin.model.equilibrium import NoEquilibrium, equilibrium
+    from grasp_twin.model.symbolic.equilibrium import NoEquilibrium, equilibrium
 
     eq = None
     for theta in dict.fromkeys(float(t) for t in thetas):
@@ -390,8 +390,8 @@ def plant_errors(where: str = "--params") -> Iterator[None]:
     Only two kinds: a simulation that diverged (the state, control step and bound are in
     its message) and a feedforward or start state that no voltage within V_max can hold.
     """
-    from grasp_twin.model.equilibrium import NoEquilibrium
-    from grasp_twin.model.simulate import SimulationDiverged
+    from grasp_twin.model.symbolic.equilibrium import NoEquilibrium
+    from grasp_twin.model.sim.simulate import SimulationDiverged
 
     try:
         yield
@@ -482,19 +482,19 @@ def controllers():
 
 
 def estimators():
-    from grasp_twin.model.estimator import ESTIMATORS
+    from grasp_twin.model.estimation.estimator import ESTIMATORS
 
     return ESTIMATORS
 
 
 def sensor_models():
-    from grasp_twin.model.sensors import SENSOR_MODELS
+    from grasp_twin.model.realism.sensors import SENSOR_MODELS
 
     return SENSOR_MODELS
 
 
 def plant_presets():
-    from grasp_twin.model.presets import PRESETS
+    from grasp_twin.model.realism.presets import PRESETS
 
     return PRESETS
 
@@ -515,7 +515,7 @@ PlantPresetOpt = Annotated[str | None, listing(typer.Option("--plant"), preset_h
     "still designed on --params. One of"))]
 PlantsOpt = Annotated[int | None, typer.Option(
     "--plants", callback=at_least(1, "plants", maximum=1000),
-    help="K randomised plants around --plant, each parameter within its stated uncertainty (model.randomize); "
+    help="K randomised plants around --plant, each parameter within its stated uncertainty (model.realism.randomize); "
          "at most 1000.")]
 PlantSeedOpt = Annotated[int, typer.Option("--plant-seed", callback=at_least(0, "–", " (NumPy takes seeds ≥ 0)"),
                                            help="Seed of the randomised plants (plant k: default_rng((S, k))).")]
@@ -531,12 +531,12 @@ EstimatorOpt = Annotated[str, listing(typer.Option("--estimator"), lambda: (
 
 
 def sensor_choices() -> tuple[str, ...]:
-    """The sensor models of :data:`model.sensors.SENSOR_MODELS`."""
+    """The sensor models of :data:`model.realism.sensors.SENSOR_MODELS`."""
     return sensor_models().names()
 
 
 def estimator_choices() -> tuple[str, ...]:
-    """"none" and the estimators of :data:`model.estimator.ESTIMATORS`."""
+    """"none" and the estimators of :data:`model.estimation.estimator.ESTIMATORS`."""
     return ("none", *estimators().names())
 
 
@@ -558,7 +558,7 @@ def estimator_option(text: str, preset: str | None, allow_none: bool = True) -> 
 def _estimator_settings(name: str, text: str, preset: str | None) -> dict[str, Any]:
     """``key=value,…`` of ``--estimator NAME:…`` as ``EstimatorSpec`` fields, refused in one line if
     wrong. The adaptive EKF runs on the ``--plant`` preset's structure unless told otherwise."""
-    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.estimation.estimator import EstimatorSpec
     from grasp_twin.model.settings import SettingError, parse_value
 
     out: dict[str, Any] = {"structure": preset} if name == "ekf-adaptive" and preset is not None else {}
@@ -582,8 +582,8 @@ def check_trained_estimator(spec, design, plant, sensors, estimator) -> None:
 
     if not hasattr(_classes(spec.name)[1], "check_estimator"):
         return
-    from grasp_twin.model.estimator import EstimatorSpec
-    from grasp_twin.model.plant import Plant
+    from grasp_twin.model.estimation.estimator import EstimatorSpec
+    from grasp_twin.model.realism.plant import Plant
 
     built = (estimator or EstimatorSpec()).build(Plant(design).model(), sensors.build(plant.model()))
     try:

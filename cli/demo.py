@@ -179,8 +179,8 @@ def _run_quietly(run: DemoRun) -> None:
 
 def _demo_hysteresis(out: Path) -> None:
     from grasp_twin.analysis.plots import plot_hysteresis
-    from grasp_twin.model.hysteresis import clamped_sweep
-    from grasp_twin.model.presets import preset
+    from grasp_twin.model.realism.hysteresis import clamped_sweep
+    from grasp_twin.model.realism.presets import preset
 
     folder = out / "hysteresis"
     command = f"grasp hysteresis --plant realistic --out {folder}"

@@ -14,7 +14,7 @@ app = typer.Typer()  # grasp_twin.cli.app merges it into `grasp`
 
 
 def _fit_names(text: str) -> tuple[str, ...]:
-    from grasp_twin.model.coefficients import PARAM_NAMES
+    from grasp_twin.model.symbolic.coefficients import PARAM_NAMES
 
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     if not names:
@@ -44,8 +44,8 @@ def identify(
     The nominal values are --params (default: the paper's); the fit estimates relative factors around them.
     """
     from grasp_twin.model.atomic import write_text_atomic
-    from grasp_twin.model.identify import IdentifySettings, LogError, read_log, table
-    from grasp_twin.model.identify import identify as run_identify
+    from grasp_twin.model.estimation.identify import IdentifySettings, LogError, read_log, table
+    from grasp_twin.model.estimation.identify import identify as run_identify
 
     names = _fit_names(fit)
     nominal = load_params(params_file)

@@ -454,7 +454,7 @@ def train_residual_cmd(
     from grasp_twin.learning.residual_train import ResidualTrainSettings, train_residual
     from grasp_twin.learning.runs import RunError
     from grasp_twin.model.atomic import write_json_atomic
-    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.estimation.estimator import EstimatorSpec
 
     from .common import estimator_option
 

@@ -61,13 +61,13 @@ def params(params_file: ParamsOpt = None, as_json: JsonOpt = False) -> None:
 # --- linearize --------------------------------------------------------------------------
 def _jaw_stop() -> float:
     """|θ_g| of the jaw's mechanical stop [rad] (``EnvConfig.jaw_limit``, where episodes end)."""
-    from grasp_twin.model.env import EnvConfig
+    from grasp_twin.model.task.env import EnvConfig
 
     return EnvConfig().jaw_limit
 
 
 def _linear_summary(p, theta: float) -> dict[str, Any]:
-    from grasp_twin.model.linearize import linearize, modes
+    from grasp_twin.model.symbolic.linearize import linearize, modes
 
     eq = check_equilibria(p, [theta])
     sys = linearize(p, eq.x, eq.u)
@@ -144,17 +144,17 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
               plant_info: dict[str, Any] | None = None, progress=None) -> dict[str, Any]:
     """``p``: the parameters the controller is designed on; ``plant``: the true plant (default: p);
     ``sensors``/``estimator``: ``SensorSpec``/``EstimatorSpec`` (default: ideal, the measured state).
-    The trajectory is written as the episode runs (:mod:`model.trajectory`); ``progress(n)`` is
+    The trajectory is written as the episode runs (:mod:`model.sim.trajectory`); ``progress(n)`` is
     told of every n steps done."""
     from grasp_twin.analysis import plot_episode, read_voltages_csv, write_metrics
-    from grasp_twin.model.dynamics import ModelOptions
-    from grasp_twin.model.episode import stream_open_loop
-    from grasp_twin.model.equilibrium import equilibrium
-    from grasp_twin.model.plant import Plant
+    from grasp_twin.model.symbolic.dynamics import ModelOptions
+    from grasp_twin.model.sim.episode import stream_open_loop
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
+    from grasp_twin.model.realism.plant import Plant
     from grasp_twin.model.reference import reference_from_seed
-    from grasp_twin.model.sensors import SensorSpec
-    from grasp_twin.model.simulate import make_simulator
-    from grasp_twin.model.trajectory import stream_trajectory
+    from grasp_twin.model.realism.sensors import SensorSpec
+    from grasp_twin.model.sim.simulate import make_simulator
+    from grasp_twin.model.sim.trajectory import stream_trajectory
     from grasp_twin.oracle.harness import stream_closed_loop
     from grasp_twin.oracle.registry import make_controller
 
@@ -629,8 +629,8 @@ def codegen(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("ru
             friction: FrictionOpt = "sign",
             params_file: ParamsOpt = None) -> None:
     """Standalone C (sources, header, example, Makefile) of the control step and the outputs."""
-    from grasp_twin.model.dynamics import GraspModel, ModelOptions
-    from grasp_twin.model.export import export_standalone
+    from grasp_twin.model.symbolic.dynamics import GraspModel, ModelOptions
+    from grasp_twin.model.symbolic.export import export_standalone
 
     p = load_params(params_file)
     check_out_dir(out)

@@ -32,8 +32,8 @@ def hysteresis(
     """Slow sinusoidal sweep of both motors with the jaw clamped: distal force against motor
     angle (PNG) and the loop width [N] against the realism reference's 2·T·sinh(μΦ) (JSON)."""
     from grasp_twin.analysis.plots import plot_hysteresis
-    from grasp_twin.model.hysteresis import MIN_STEPS_PER_PERIOD, clamped_sweep
-    from grasp_twin.model.presets import preset
+    from grasp_twin.model.realism.hysteresis import MIN_STEPS_PER_PERIOD, clamped_sweep
+    from grasp_twin.model.realism.presets import preset
 
     if not (amplitude > 0 and amplitude < 100):
         fail(f"must be in (0, 100) [rad], got {amplitude!r}", "--amplitude")

@@ -8,7 +8,7 @@ IQL, TD3, export), ``grasp_twin.analysis`` (files, figures, benchmarks) and
 Gymnasium environments.
 """
 
-from .model.env import register_envs
+from .model.task.env import register_envs
 
 register_envs()
 

@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.presets import PRESETS, preset
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.presets import PRESETS, preset
 from grasp_twin.model.reference import Reference, reference_from_seed
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.oracle.evaluate import evaluate as _evaluate
 from grasp_twin.oracle.harness import ClosedLoopResult, Controller, run_closed_loop
 from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, make_controller

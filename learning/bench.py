@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grasp_twin.model.toolchain import describe
+from grasp_twin.model.sim.toolchain import describe
 
 from .cexport import c_flags
 
@@ -154,12 +154,12 @@ def bench_online(iql, episodes: list[dict[str, np.ndarray]], settings, out: Path
     return and metrics on the selection references (mean over them)."""
     import torch
 
-    from grasp_twin.model.env import GraspForceEnv
+    from grasp_twin.model.task.env import GraspForceEnv
 
     from .offline import make_mdp, to_mdp_arrays
     from .online import SELECTION_SEEDS, make_td3, rollout_policy, train_td3, transfer
     from .runs import load_learner
-    from grasp_twin.model.wrappers import ScaledEnv
+    from grasp_twin.model.task.wrappers import ScaledEnv
 
     from .backends.sb3 import fill_offline
     from .sb3 import make_sb3_td3, train_sb3, transfer_to_sb3

@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from grasp_twin.model.toolchain import file_digest
+from grasp_twin.model.sim.toolchain import file_digest
 
 DIGESTED = ("policy.safetensors", "policy.pt", "policy.onnx")
 """The files of a policy folder whose digests a card records (those present)."""

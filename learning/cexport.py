@@ -25,7 +25,7 @@ fixed order. The code is C99 with ``<math.h>`` (``tanhf``) only, warning-free un
 :func:`build_library` compiles the sources with a small harness (a batch loop and a
 timer loop, for checks and for :mod:`learning.bench`) into a cached shared library,
 loaded with ctypes only once its manifest's key and digest say it is this build
-(:func:`model.toolchain.verified`, the pattern of :mod:`model.build`). :func:`check_c`
+(:func:`model.sim.toolchain.verified`, the pattern of :mod:`model.sim.build`). :func:`check_c`
 compares it with the torch module.
 """
 
@@ -39,8 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from grasp_twin.model.atomic import atomic_path, write_text_atomic
-from grasp_twin.model.build import _digest, cache_root
-from grasp_twin.model.toolchain import CC, arch_flags, build_parts, describe, portable, verified, write_manifest
+from grasp_twin.model.sim.build import _digest, cache_root
+from grasp_twin.model.sim.toolchain import CC, arch_flags, build_parts, describe, portable, verified, write_manifest
 
 C_NAME, H_NAME = "policy.c", "policy.h"
 
@@ -399,7 +399,7 @@ def card_sources(net: ActorNet, card: dict) -> tuple[str, str]:
     """The C source and header that a policy card's network generates: the inputs named from the
     card's observation variant and window, the card's stage as the note (what :func:`export_c`
     writes, and what a folder's own ``policy.c`` must equal to be compiled)."""
-    from grasp_twin.model.history import input_labels
+    from grasp_twin.model.task.history import input_labels
 
     return c_sources(net, input_labels(card.get("observation", "full"), int(card.get("history", 0))),
                      str(card.get("stage", "")))
@@ -412,7 +412,7 @@ def write_c_export(module, out: Path, observations: np.ndarray, variant: str = "
     ``policy.c`` and ``policy.h`` into ``out`` (atomically; nothing is written if the check
     fails). ``history``: the inputs are a window of that many slots (their names in the header).
     Returns the check's figures for the card's ``export_check``."""
-    from grasp_twin.model.history import input_labels
+    from grasp_twin.model.task.history import input_labels
 
     net = actor_net(module)
     source, header = c_sources(net, input_labels(variant, history), note)

@@ -1,4 +1,4 @@
-"""Oracle episodes in ``GraspForce-v1`` (``model.env.ENV_ID``), recorded into a Minari dataset, resumably.
+"""Oracle episodes in ``GraspForce-v1`` (``model.task.env.ENV_ID``), recorded into a Minari dataset, resumably.
 
 Each episode is one unit of work: reference seed s → the env reset with that reference,
 the oracle acting on the env's state every step, and the whole episode (observations,
@@ -33,19 +33,19 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
-from grasp_twin.model.estimator import EstimatorSpec, MeasuredState
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.estimation.estimator import EstimatorSpec, MeasuredState
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model import manifest
 from grasp_twin.model.atomic import atomic_path
-from grasp_twin.model.env import ENV_ID, OBSERVATION_CHANNELS, EnvConfig, GraspForceEnv
+from grasp_twin.model.task.env import ENV_ID, OBSERVATION_CHANNELS, EnvConfig, GraspForceEnv
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.randomize import MAX_SPREAD_SCALE
+from grasp_twin.model.realism.randomize import MAX_SPREAD_SCALE
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.parallel import default_workers, parallel_map
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.settings import setting, validate
-from grasp_twin.model.simulate import make_simulator
+from grasp_twin.model.sim.simulate import make_simulator
 from grasp_twin.oracle.cmaes import CMAESSettings
 from grasp_twin.oracle.fast_cmaes import BatchedCMAES, FastCMAESSettings, start_plan, substep_offsets
 from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, _classes, make_controller, oracle_names
@@ -73,11 +73,11 @@ class CollectConfig:
     params: dict[str, float] = field(default_factory=lambda: GraspParams().to_dict())
     """The oracle's design parameters (SI), and the plant's unless ``plant_spread`` draws plants."""
     observation: str = "full"
-    """The env's observation: "full" or "proximal" (motor-side channels only; ``model.env``)."""
+    """The env's observation: "full" or "proximal" (motor-side channels only; ``model.task.env``)."""
     sensors: str = "ideal"
-    """Sensor preset of ``model.sensors`` ("ideal", "realistic") on the observation's channels."""
+    """Sensor preset of ``model.realism.sensors`` ("ideal", "realistic") on the observation's channels."""
     plant_preset: str = "paper"
-    """Nominal plant the episodes are drawn around (``model.presets``)."""
+    """Nominal plant the episodes are drawn around (``model.realism.presets``)."""
     plant_spread: float | None = setting(None, "–", min=0.0, min_inclusive=True, max=MAX_SPREAD_SCALE)
     """Randomised plants: a new plant each episode within each parameter's stated uncertainty ×
     this scale (the env's ``plant_spread``, drawn from the episode's seed); None: one plant."""

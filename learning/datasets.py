@@ -36,7 +36,7 @@ import numpy as np
 
 from grasp_twin.model.atomic import write_json_atomic
 
-ENTRY_POINT = "grasp_twin.model.env:GraspForceEnv"
+ENTRY_POINT = "grasp_twin.model.task.env:GraspForceEnv"
 _PART = r"[A-Za-z0-9][A-Za-z0-9_.-]*"
 _ID = re.compile(rf"^(?:{_PART}/)*{_PART}-v\d+$")
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.atomic import atomic_path, write_json_atomic
-from grasp_twin.model.history import input_labels
+from grasp_twin.model.task.history import input_labels
 
 from .cards import digests
 from .cexport import C_NAME, H_NAME, write_c_export
@@ -129,7 +129,7 @@ def best_record(run) -> dict[str, Any]:
 
 
 def summarise_episodes(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Mean and worst of each episode's errors (:func:`model.metrics.episode_metrics` rows) and survival."""
+    """Mean and worst of each episode's errors (:func:`model.task.metrics.episode_metrics` rows) and survival."""
     out: dict[str, Any] = {}
     for key in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct"):
         vals = [r[key] for r in rows if r.get(key) is not None]

@@ -236,7 +236,7 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     be its (windowed where it has a history)."""
     import torch
 
-    from grasp_twin.model.wrappers import ScaledEnv
+    from grasp_twin.model.task.wrappers import ScaledEnv
 
     from .backends.sb3 import arm_update, fill_offline, load_checkpoint, sb3_learner
     from .sb3 import check_implemented, make_sb3_td3, sb3_predict, transfer_to_sb3, verify_transfer_sb3

@@ -10,7 +10,7 @@ Scalers: observations standardised with mean and std computed by NumPy (d3rlpy's
 loops in Python per transition); actions min-max scaled with the actuator bounds ±V_max.
 
 Discount by time, not by step: ``IQLSettings.discount_horizon`` τ_γ [s] gives γ = exp(−Δt/τ_γ) per
-transition of Δt (:func:`grasp_twin.model.env.discount`); the datasets record every control
+transition of Δt (:func:`grasp_twin.model.task.env.discount`); the datasets record every control
 step, so Δt = 1 ms. τ_γ = 0.1 s (γ = 0.99005, the paper's 0.99 to 5·10⁻⁵): long against the
 plant's fast dynamics (electrical 0.1 ms, motors 5 ms, the jaw's ring-down 4 ms) and the
 oracles' 5 ms look-ahead, short against the 3 s episode; the reward is dense (every step),
@@ -44,8 +44,8 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.dynamics import T_CONTROL
-from grasp_twin.model.env import discount
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.task.env import discount
 from grasp_twin.model.settings import SettingError, setting, validate
 
 from .datasets import episodes_digest
@@ -85,7 +85,7 @@ class IQLSettings:
     """Hidden layers of actor and critics: ≈ 70k actor parameters, as the paper's 71k."""
     history: int = setting(0, "agent steps", min=0, min_inclusive=True, max=1000)
     """0: the policy sees the env's observation; k ≥ 1: the window of the last k (observation,
-    previous action) pairs, oldest first (:class:`model.wrappers.HistoryObservation`), built
+    previous action) pairs, oldest first (:class:`model.task.wrappers.HistoryObservation`), built
     from each recorded episode by :func:`windowed_episodes` [agent steps]."""
     checkpoint_every: int = setting(5000, "updates", min=1, min_inclusive=True)
     """Updates between checkpoints [–]."""
@@ -117,9 +117,9 @@ def episodes_from_minari(dataset) -> list[dict[str, np.ndarray]]:
 
 
 def windowed_episodes(episodes: list[dict[str, np.ndarray]], history: int) -> list[dict[str, np.ndarray]]:
-    """The episodes with each observation replaced by the window :class:`model.wrappers.HistoryObservation`
-    gives at that step (:func:`model.history.windowed_episode`); ``history`` 0 returns them unchanged."""
-    from grasp_twin.model.history import windowed_episode
+    """The episodes with each observation replaced by the window :class:`model.task.wrappers.HistoryObservation`
+    gives at that step (:func:`model.task.history.windowed_episode`); ``history`` 0 returns them unchanged."""
+    from grasp_twin.model.task.history import windowed_episode
 
     if not history:
         return episodes

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.env import GraspForceEnv
+from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.settings import setting, validate
 from grasp_twin.oracle.rollout import rollout_policy  # the evaluation rollout: grasp evaluate's episode

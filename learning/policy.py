@@ -2,7 +2,7 @@
 
 It is given the harness's state estimate (never the plant's state), maps it through its
 design model's measurement function to the channels the env observes, builds the env's
-observation from them with :func:`model.env.observe` (one definition), runs the
+observation from them with :func:`model.task.env.observe` (one definition), runs the
 actor on one thread, and returns volts. ``SHIPPED`` is the policy committed with the
 repository, used when ``--controller policy`` has no path.
 
@@ -14,10 +14,10 @@ observation variant's (or, with a ``history`` of k, the window's: k·(observatio
 parameter count the card's. ``PolicySettings`` runs the check when it is built, so
 ``--controller policy:PATH`` is refused before an episode starts.
 
-A windowed policy (card ``history`` k ≥ 1, trained on :class:`model.wrappers.HistoryObservation`'s
+A windowed policy (card ``history`` k ≥ 1, trained on :class:`model.task.wrappers.HistoryObservation`'s
 windows) reads what the env gave it: the sensors' measurement, not the estimate. Its controller
 declares ``wants_measurement``, builds the observation from the measurement y_k with
-:func:`model.env.observe` and keeps the window with :class:`model.history.Window`: each slot the
+:func:`model.task.env.observe` and keeps the window with :class:`model.task.history.Window`: each slot the
 observation and the voltage that led to it, saturated at ±V_max as the env's action space clips
 it; at reset every slot holds the first observation and 0 V, as the wrapper's.
 """
@@ -32,11 +32,11 @@ from typing import Any, get_args
 
 import numpy as np
 
-from grasp_twin.model.env import ObservationVariant, observation_labels, observation_mask, observe
-from grasp_twin.model.history import Window
+from grasp_twin.model.task.env import ObservationVariant, observation_labels, observation_mask, observe
+from grasp_twin.model.task.history import Window
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
-from grasp_twin.model.sensors import IdealSensors, Measurement
+from grasp_twin.model.realism.sensors import IdealSensors, Measurement
 from grasp_twin.oracle.harness import NotReset, check_state
 from grasp_twin.model.settings import validate
 
@@ -62,7 +62,7 @@ def network_jacobian(net64, o: np.ndarray) -> np.ndarray:
 
 
 def rest_observation(mask: np.ndarray, F_ref: float, theta: float, channels: tuple[str, ...]):
-    """y ↦ the env's observation (:func:`model.env.observe`, float64) of a measurement of ``channels``
+    """y ↦ the env's observation (:func:`model.task.env.observe`, float64) of a measurement of ``channels``
     with the reference held at θ [rad]: what a controller reads at a rest of its loop (the linear laws)."""
     from grasp_twin.oracle.stability import constant_reference
 
@@ -212,7 +212,7 @@ class PolicyController:
         self._sensors: IdealSensors | None = None
 
     def reset(self, reference: Reference, x0: np.ndarray) -> None:
-        from grasp_twin.model.dynamics import GraspModel
+        from grasp_twin.model.symbolic.dynamics import GraspModel
 
         if self._sensors is None:
             self._sensors = IdealSensors(GraspModel(self.params))
@@ -241,11 +241,11 @@ class PolicyController:
 
     def observation_jacobian(self) -> tuple[np.ndarray, list[str]]:
         """∂obs/∂x̂, shape (n_obs, n_states), and the entries' names, by the observation's definition
-        (:func:`model.env.observe`): a channel is its row of the design model's measurement
+        (:func:`model.task.env.observe`): a channel is its row of the design model's measurement
         matrix, F_g − F_ref the row of F_g, θ_g − θ_ref that of θ_g; the reference entries do not
         depend on the state. Exact while h is linear (``GraspModel.measure_matrix``)."""
-        from grasp_twin.model.dynamics import GraspModel
-        from grasp_twin.model.env import observation_labels
+        from grasp_twin.model.symbolic.dynamics import GraspModel
+        from grasp_twin.model.task.env import observation_labels
 
         model = GraspModel(self.params)
         if model.measure_matrix is None:

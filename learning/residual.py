@@ -30,11 +30,11 @@ card's (:meth:`learning.residual_controller.ResidualController.check_estimator`,
 before the first step; ``any_estimator=true`` runs it anyway, for a robustness study).
 
 The observation o_j (:func:`residual_labels`, names and units as data) is the env's
-observation (:func:`model.env.observe`: the proximal variant reads the motor side and the
+observation (:func:`model.task.env.observe`: the proximal variant reads the motor side and the
 reference only), then optionally the estimator's state x̂ and the base controller's
 output u_base at that step: one definition for the env and for the controller. With
 ``ResidualConfig(history=k)`` the policy sees instead the window of the last k (o, previous
-normalised correction) pairs (:class:`model.history.Window`, the mechanics of
+normalised correction) pairs (:class:`model.task.history.Window`, the mechanics of
 ``HistoryObservation``), kept the same way by the env and the controller.
 
 * :class:`ResidualEnv` is the Gymnasium env of the learner: its action is the normalised
@@ -64,12 +64,12 @@ from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
-from grasp_twin.model.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask
-from grasp_twin.model.estimator import EstimatorSpec
-from grasp_twin.model.history import Window, window_labels
+from grasp_twin.model.task.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask
+from grasp_twin.model.estimation.estimator import EstimatorSpec
+from grasp_twin.model.task.history import Window, window_labels
 from grasp_twin.model.names import STATES
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 from gymnasium import spaces
@@ -109,7 +109,7 @@ class ResidualConfig:
     """Whether o carries the base controller's voltages u_base."""
     history: int = setting(0, "agent steps", min=0, min_inclusive=True, max=1000)
     """0: the policy sees o_j; k ≥ 1: the window of the last k (o, previous normalised correction a) pairs,
-    oldest first (``model.history.Window``: at reset every slot o_0 and a = 0) [agent steps]."""
+    oldest first (``model.task.history.Window``: at reset every slot o_0 and a = 0) [agent steps]."""
 
     def __post_init__(self) -> None:
         validate(self)

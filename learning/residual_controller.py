@@ -19,13 +19,13 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from grasp_twin.model.env import ObservationVariant, observation_mask, observe
-from grasp_twin.model.estimator import EstimatorSpec
-from grasp_twin.model.history import Window
+from grasp_twin.model.task.env import ObservationVariant, observation_mask, observe
+from grasp_twin.model.estimation.estimator import EstimatorSpec
+from grasp_twin.model.task.history import Window
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
+from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.reference import Reference
-from grasp_twin.model.sensors import Measurement
+from grasp_twin.model.realism.sensors import Measurement
 from grasp_twin.model.settings import validate
 from grasp_twin.oracle.harness import NotReset, check_state
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
@@ -272,7 +272,7 @@ def setpoint_gains(base, theta: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     g_u = s_u + K_x·s_x, g_z = −T·e_1. PID: e = x_ff − x̂, v_c = ½(u_ff,1 + u_ff,2) + W_c·e + …,
     z⁺ = z + T·[P_c·e, P_d·e, e_jaw], so g_v = [½(s_u,1 + s_u,2) + W_c·s_x, ½(s_u,1 − s_u,2) + W_d·s_x],
     g_u = [[1, 1], [1, −1]]·g_v, g_z = T·[P_c·s_x, P_d·s_x, 0] (θ-independent: the feedforward is affine)."""
-    from grasp_twin.model.dynamics import T_CONTROL
+    from grasp_twin.model.symbolic.dynamics import T_CONTROL
     from grasp_twin.oracle.lqr import LQRIntegral
     from grasp_twin.oracle.pid import DecoupledPID
 

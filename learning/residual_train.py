@@ -12,7 +12,7 @@ Standardisation: the mean and standard deviation of each observation entry over
 references :data:`STATS_SEEDS`, std floored at 10⁻⁶·(1 + |mean|) for an entry that does
 not move; fixed for the run and written into the exported network (``mean``/``std``).
 
-Discount: γ = exp(−Δt/τ_γ) per agent step Δt = r·1 ms (:func:`model.env.discount`).
+Discount: γ = exp(−Δt/τ_γ) per agent step Δt = r·1 ms (:func:`model.task.env.discount`).
 
 The loop is the one online trainer (:func:`learning.trainer.train_online` on the SB3 backend,
 :mod:`learning.backends.sb3`: exploration from the run's own generator, one SB3 ``TD3.train``
@@ -36,14 +36,14 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from grasp_twin.model.dynamics import T_CONTROL
-from grasp_twin.model.env import discount
-from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.task.env import discount
+from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.reference import reference_from_seed
-from grasp_twin.model.randomize import MAX_SPREAD_SCALE
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.randomize import MAX_SPREAD_SCALE
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.settings import setting, validate
-from grasp_twin.model.wrappers import StandardisedObservation
+from grasp_twin.model.task.wrappers import StandardisedObservation
 
 from .residual import ResidualConfig, ResidualEnv, make_residual_env, residual_network, save_residual
 from .runs import check_record
@@ -59,7 +59,7 @@ class ResidualTrainSettings(ResidualConfig):
     repeat, what it observes) and how it is trained."""
 
     plant_preset: str = "realistic"
-    """Nominal plant (``model.presets``): the base controller's and the estimator's model."""
+    """Nominal plant (``model.realism.presets``): the base controller's and the estimator's model."""
     plant_spread: float = setting(0.25, "–", min=0.0, min_inclusive=True, max=MAX_SPREAD_SCALE)
     """Randomised plants around the preset, this many times each parameter's stated uncertainty [–]; 0.25 is
     the goal setting of docs/results/sensorless.md (at 1 the LQR and PID on the EKF lose the grasp within ~25 ms)."""
@@ -112,7 +112,7 @@ class ResidualTrainSettings(ResidualConfig):
 
     def __post_init__(self) -> None:
         validate(self)
-        from grasp_twin.model.presets import preset
+        from grasp_twin.model.realism.presets import preset
         from grasp_twin.model.settings import SettingError
 
         preset(self.plant_preset)
@@ -181,8 +181,8 @@ def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray],
     in the one evaluation rollout (:func:`oracle.harness.run_closed_loop`) on ``env``'s draws for each
     seed (its plant, sensor seed and estimator), scored with the env's return
     (:func:`oracle.rollout.episode_return`)."""
-    from grasp_twin.model.plant import Plant
-    from grasp_twin.model.sensors import IdealSensors
+    from grasp_twin.model.realism.plant import Plant
+    from grasp_twin.model.realism.sensors import IdealSensors
     from grasp_twin.oracle.harness import run_closed_loop
     from grasp_twin.oracle.rollout import episode_return
 

@@ -1,7 +1,7 @@
 """Online TD3 on stable-baselines3, initialised from the offline IQL model, resumable.
 
 The second library of the online stage (:mod:`learning.online` is d3rlpy's). SB3 has no
-scalers, so :class:`model.wrappers.ScaledEnv` gives its TD3 what the IQL networks saw, with d3rlpy's
+scalers, so :class:`model.task.wrappers.ScaledEnv` gives its TD3 what the IQL networks saw, with d3rlpy's
 own formulas (d3rlpy 2.8.1 ``StandardObservationScaler`` and ``MinMaxActionScaler``)::
 
     x̃ = (x − μ) / (σ + ε)                       observations, ε = the scaler's eps (10⁻³)
@@ -43,9 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.env import GraspForceEnv
+from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.wrappers import ScaledEnv
+from grasp_twin.model.task.wrappers import ScaledEnv
 
 from .backends.sb3 import fill_offline, import_sb3, load_checkpoint, sb3_learner
 from .offline import dataset_record, quiet_d3rlpy

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 from grasp_twin.model.atomic import atomic_path, write_json_atomic
-from grasp_twin.model.env import ENV_ID
+from grasp_twin.model.task.env import ENV_ID
 from grasp_twin.model.parallel import parallel_map
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.settings import validate

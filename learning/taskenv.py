@@ -6,7 +6,7 @@ the paper plant's full observation. :class:`TaskEnv` is that env as data — the
 ``GraspForceEnv`` settings (observation, sensors, plant preset and spread, reward: the
 dataset's ``env_config``), the plant (fixed, or None: drawn from each episode's seed when the
 settings spread it) and the history window k of the IQL run (0: none; k ≥ 1 wraps the env in
-:class:`model.wrappers.HistoryObservation`, as the run's windows were built from the data).
+:class:`model.task.wrappers.HistoryObservation`, as the run's windows were built from the data).
 The online loops, their selection and their held-out figures all build their envs from it.
 
 ``record()`` is what a run's ``run.json`` keeps of it: None for the paper task (the defaults,
@@ -23,15 +23,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from grasp_twin.model.env import EnvConfig, GraspForceEnv
-from grasp_twin.model.wrappers import HistoryObservation
+from grasp_twin.model.task.env import EnvConfig, GraspForceEnv
+from grasp_twin.model.task.wrappers import HistoryObservation
 from grasp_twin.model.params import GraspParams
 
 
 def env_settings(config: dict[str, Any]) -> dict[str, Any]:
     """``GraspForceEnv`` settings from a dataset's recorded ``env_config`` (JSON: the sensors as a
     dict), less ``max_steps``, which an evaluation sets."""
-    from grasp_twin.model.sensors import SensorSpec
+    from grasp_twin.model.realism.sensors import SensorSpec
 
     known = {f.name for f in fields(EnvConfig)} - {"max_steps"}
     out = {k: v for k, v in config.items() if k in known}

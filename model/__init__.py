@@ -1,21 +1,30 @@
 """The grasp digital twin: parameters, the symbolic model, and everything derived from it.
 
-Layout, as the data flows: ``params`` → ``dynamics`` (the one symbolic definition) →
-``equilibrium``, ``linearize``, ``kernels``/``build`` (generated code) → ``simulate``
-(backends) → ``env`` (Gymnasium; ``history`` stacks its last observations and actions).
-``names``, ``reference`` and ``metrics`` are shared by every higher package.
+Subpackages, as the data flows:
+
+* ``symbolic``: the one symbolic definition (``dynamics``) and what is derived from it:
+  the plant's coefficient vector, equilibria, linearisation, the C emitter and standalone code;
+* ``sim``: the generated kernels and their verified builds, the simulator backends, open-loop
+  episodes and streamed trajectories;
+* ``realism``: the true plant (plants, presets, randomised plants, hysteresis) and its sensors;
+* ``estimation``: the EKF, the stiffness-adaptive EKF, identification;
+* ``task``: one control step of the closed loop (``loop``), the Gymnasium environment, its
+  wrappers and history windows, the episode metrics.
+
+At the root, what every layer shares: ``params``, ``names``, ``settings``, ``reference``,
+``registry``, ``atomic`` files, ``manifest`` (run folders) and the ``parallel`` map.
 """
 
-from .dynamics import DT_SUBSTEP, FRICTION_LAWS, SUBSTEPS, T_CONTROL, GraspModel, ModelOptions, coulomb_quanta
-from .env import ENV_ID, ENV_V0, EnvConfig, GraspForceEnv, discount, register_envs  # registers GraspForce-v0, -v1
-from .episode import Episode, run_open_loop
-from .equilibrium import Equilibrium, equilibrium, steady_motion
-from .linearize import linearize, modes
-from .metrics import EpisodeMetrics, episode_metrics
+from .symbolic.dynamics import DT_SUBSTEP, FRICTION_LAWS, SUBSTEPS, T_CONTROL, GraspModel, ModelOptions, coulomb_quanta
+from .task.env import ENV_ID, ENV_V0, EnvConfig, GraspForceEnv, discount, register_envs  # registers GraspForce-v0, -v1
+from .sim.episode import Episode, run_open_loop
+from .symbolic.equilibrium import Equilibrium, equilibrium, steady_motion
+from .symbolic.linearize import linearize, modes
+from .task.metrics import EpisodeMetrics, episode_metrics
 from .names import INPUTS, OUTPUTS, STATE_NAMES, STATES, TRAJECTORY_COLUMNS
 from .params import GraspParams, ParameterError
 from .reference import Reference, reference_from_seed, sample_reference
-from .simulate import BACKENDS, SimulationDiverged, Simulator, make_simulator
+from .sim.simulate import BACKENDS, SimulationDiverged, Simulator, make_simulator
 
 __all__ = [
     "DT_SUBSTEP", "FRICTION_LAWS", "SUBSTEPS", "T_CONTROL", "GraspModel", "ModelOptions", "coulomb_quanta",

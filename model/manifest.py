@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from .atomic import write_json_atomic
-from .toolchain import file_digest
+from .sim.toolchain import file_digest
 
 SCHEMA = 1
 """Schema version of ``manifest.json`` this code writes and reads [–]; raised when a field changes meaning."""

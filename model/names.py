@@ -3,7 +3,7 @@
 Everything that labels a signal (CSV headers, plot axes, ``info`` keys, python-control
 signal names, the observation table) reads these tuples, so a name is spelled once.
 The bounds are physical plausibility limits: a state outside them means the simulation
-has diverged (see :class:`model.simulate.SimulationDiverged`), and the observation
+has diverged (see :class:`model.sim.simulate.SimulationDiverged`), and the observation
 space of the environment is built from them.
 """
 

@@ -6,9 +6,9 @@ settings and one line saying what it is. There is one of each kind, beside what 
 | kind | registry |
 |---|---|
 | controller | :data:`oracle.registry.CONTROLLERS` |
-| estimator | :data:`model.estimator.ESTIMATORS` |
-| sensor model | :data:`model.sensors.SENSOR_MODELS` |
-| plant preset | :data:`model.presets.PRESETS` |
+| estimator | :data:`model.estimation.estimator.ESTIMATORS` |
+| sensor model | :data:`model.realism.sensors.SENSOR_MODELS` |
+| plant preset | :data:`model.realism.presets.PRESETS` |
 
 The specs check their names against it, and the command line writes its ``--help`` and its
 "unknown …" refusals from it, so an entry registered anywhere (a plugin module, a test) is

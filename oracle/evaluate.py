@@ -5,7 +5,7 @@ Episodes run on all local cores by default (a process pool), or on a Ray cluster
 Each episode depends only on its seed, the controller spec and the parameters, so the
 results are the same whichever way they run; they come back ordered by seed.
 
-With a plant distribution (:class:`model.randomize.PlantDistribution`), every reference runs
+With a plant distribution (:class:`model.realism.randomize.PlantDistribution`), every reference runs
 on each of K randomised plants, plant k being ``distribution.samples(plant_seed, K)[k]``;
 the controller is still designed on the nominal ``params``. The results hold a row per
 (plant, reference), the table over all of them, and a table per plant.
@@ -20,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.dynamics import ModelOptions
-from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.symbolic.dynamics import ModelOptions
+from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.randomize import PlantDistribution
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.randomize import PlantDistribution
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import validate
 
@@ -40,11 +40,11 @@ LOCKSTEP = frozenset({"cmaes-fast"})
 
 ESTIMATOR_KEYS = ("est_theta_g_err_mean_rad", "est_theta_g_err_max_rad", "est_F_g_err_mean_N", "est_F_g_err_max_N")
 ERROR_KEYS = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_err_mean_rad")
-#: The voltage figures (model.metrics): mean and worst over the references, where the rows have them.
+#: The voltage figures (model.task.metrics): mean and worst over the references, where the rows have them.
 VOLTAGE_KEYS = ("dv_mean_V", "dv_p95_V", "saturated_share")
 
 #: Fewest control steps an evaluation runs: the angle error is normalised by the reference's
-#: stroke over the episode's steps (model.metrics), and one step has no stroke.
+#: stroke over the episode's steps (model.task.metrics), and one step has no stroke.
 MIN_EVAL_STEPS = 2
 
 

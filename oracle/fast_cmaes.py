@@ -36,13 +36,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from grasp_twin.model.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
-from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import setting
-from grasp_twin.model.simulate import Simulator, make_simulator
+from grasp_twin.model.sim.simulate import Simulator, make_simulator
 
 from .cmaes import CMAESSettings
 from .harness import NotReset, check_state

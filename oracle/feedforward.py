@@ -1,6 +1,6 @@
 """Reference feedforward from the model: the quasi-steady state of a jaw sliding along θ_ref.
 
-For the jaw at θ_g moving at ω_g with F_g = F_ref, :func:`model.equilibrium.steady_motion`
+For the jaw at θ_g moving at ω_g with F_g = F_ref, :func:`model.symbolic.equilibrium.steady_motion`
 gives the state and voltages with zero accelerations, viscous and Coulomb friction
 included. Those are affine in (θ_g, ω_g) on each side of ω_g = 0, with a Coulomb step at
 zero:  x_ff = x_0 + a·θ_g + b·ω_g + c·sign(ω_g)  (and the same for u_ff). They are affine
@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from grasp_twin.model.dynamics import coulomb_quanta
-from grasp_twin.model.equilibrium import steady_motion
+from grasp_twin.model.symbolic.dynamics import coulomb_quanta
+from grasp_twin.model.symbolic.equilibrium import steady_motion
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 

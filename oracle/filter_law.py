@@ -1,7 +1,7 @@
 """Steady-state linear laws of the filters: the delayed Kalman update and the stiffness-adaptive EKF.
 
-Both filters of :mod:`model.ekf` run d samples behind the sensors and give out their posterior
-rolled forward through the d voltages applied since (:func:`model.ekf.delayed_update`). With a
+Both filters of :mod:`model.estimation.ekf` run d samples behind the sensors and give out their posterior
+rolled forward through the d voltages applied since (:func:`model.estimation.ekf.delayed_update`). With a
 mean step x⁺ = Φ_m·x + Γ_m·u and a constant gain K that is, in deviations from the point,
 
     x̄⁻_{k+1} = Φ_m·x̄_k + Γ_m·u_{k−d},   x̄_k = (I − K·H)·x̄⁻_k + K·S·y_k,
@@ -10,13 +10,13 @@ mean step x⁺ = Φ_m·x + Γ_m·u and a constant gain K that is, in deviations 
 (S picks the channels the filter uses out of y): :func:`delayed_filter_law`, states the prior
 x̄⁻ and the pending voltages u_{k−d} … u_{k−1}, inputs [y; u], output x̂.
 
-The adaptive filter (:class:`model.ekf_adaptive.AdaptiveEKF`) has the state z = [x; λ], λ = ln s,
+The adaptive filter (:class:`model.estimation.ekf_adaptive.AdaptiveEKF`) has the state z = [x; λ], λ = ln s,
 a random walk (λ⁺ = λ, variance σ_λ²·T_c a step), and gives out the tension-equivalent state
 x̃ = E(x, e^{w·λ}) of the controller's model (``equivalent``, w = ``scale_weight``). Its law
 (:func:`ekf_adaptive_law`) is the above on z, with
 
 * Φ_m, Γ_m: the zero-order hold at T_c of [A_v  a_λ; 0  0], [B_v; 0] — A_v, B_v the Jacobians of
-  the filter model at E·ŝ (:func:`model.linearize.linearize`, Coulomb excluded, the mean's C step
+  the filter model at E·ŝ (:func:`model.symbolic.linearize.linearize`, Coulomb excluded, the mean's C step
   being that model's) and a_λ = ∂f/∂λ = ŝ·(f(x, u; 2) − f(x, u; 1)) the filter's own column
   (``_fz``; only the tendon terms enter it, so smoothing the friction does not change it);
 * K from the discrete Riccati equation of the filter's covariance recursion at the point: its
@@ -40,9 +40,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-from grasp_twin.model.dynamics import T_CONTROL, GraspModel
-from grasp_twin.model.equilibrium import equilibrium
-from grasp_twin.model.linearize import linearize
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.linearize import linearize
 
 
 @dataclass(frozen=True)
@@ -194,7 +194,7 @@ def equivalent_jacobian(est, x: np.ndarray, lam: float, h: float = 1e-6) -> np.n
 
 def ekf_adaptive_law(est, x_op: np.ndarray, lam_op: float, u_op: np.ndarray, channels: tuple[str, ...]
                      ) -> AdaptiveLaw:
-    """The adaptive filter ``est`` (an :class:`model.ekf_adaptive.AdaptiveEKF`) at the point (x_op of
+    """The adaptive filter ``est`` (an :class:`model.estimation.ekf_adaptive.AdaptiveEKF`) at the point (x_op of
     its model, λ_op, the voltages u_op [V]) as a steady-state linear law (the module's equations);
     ``channels``: the sensors' channels, the law's y."""
     fm = est.filter_model

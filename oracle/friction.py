@@ -1,6 +1,6 @@
 """The friction laws a plant can be simulated with.
 
-``model.dynamics`` also defines ``"tanh"``, a smoothed Coulomb law for derivatives only
+``model.symbolic.dynamics`` also defines ``"tanh"``, a smoothed Coulomb law for derivatives only
 (the gradient MPC's sensitivity model): its stiffness τ_c/(ε·J) makes the 2 µs explicit
 Euler plant unstable, so the simulators refuse it and so does every setting that names the
 law of a simulated plant.

@@ -5,14 +5,14 @@ where ``x`` is the *estimator's* state of the controller's own model (its
 ``state_names``, the nominal states by default) at t_k = k·T_c; the voltages are held
 from t_k to t_{k+1}. A controller that also reads the raw measurement declares
 ``wants_measurement = True`` and is called ``act(x, k, y)`` with the sensors'
-:class:`model.sensors.Measurement` y at t_k (the sample the estimator has just used; a
+:class:`model.realism.sensors.Measurement` y at t_k (the sample the estimator has just used; a
 residual policy's observation is built from it). The harness never hands a controller the
 plant's state: each step it
-integrates the true plant (:class:`model.plant.Plant`, the C backend: 500 Euler substeps of
-2 µs per 1 ms step), samples the sensors (:mod:`model.sensors`), and passes the
-measurement through the estimator (:mod:`model.estimator`; by default the measured-state
+integrates the true plant (:class:`model.realism.plant.Plant`, the C backend: 500 Euler substeps of
+2 µs per 1 ms step), samples the sensors (:mod:`model.realism.sensors`), and passes the
+measurement through the estimator (:mod:`model.estimation.estimator`; by default the measured-state
 estimator of full-state sensing). Episodes start from the plant's equilibrium at the
-reference's start and stop as the env's do (:mod:`model.loop`, the one stepping core of both):
+reference's start and stop as the env's do (:mod:`model.task.loop`, the one stepping core of both):
 when the grasp is lost (|F_g − F_ref| > band), the jaw reaches its stop (|θ_g| > 1.5 rad) or the
 plant's state leaves its bounds (a runaway controller is a lost grasp, not an error); the
 controller's own compute is timed for each step.
@@ -26,11 +26,11 @@ rollouts, evaluated like any controller.
 
 The estimate x̂_k is recorded beside the true x_k; where the estimator is model-based
 (it has a ``model``, as the EKF), the summary carries its errors against the true plant
-over k = 1 … N (:func:`model.metrics.estimator_errors`): the jaw angle and the distal
+over k = 1 … N (:func:`model.task.metrics.estimator_errors`): the jaw angle and the distal
 force, F̂_g being F_g of the estimator's model at x̂.
 
 :func:`run_closed_loop` returns the whole episode; :func:`stream_closed_loop` runs the same
-steps and hands them to a :class:`model.trajectory.TrajectoryStream` a chunk at a time, so a
+steps and hands them to a :class:`model.sim.trajectory.TrajectoryStream` a chunk at a time, so a
 long episode (``grasp simulate``) is written as it runs, in memory that does not grow with it.
 """
 
@@ -44,19 +44,19 @@ from typing import Protocol
 
 import numpy as np
 
-from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
-from grasp_twin.model.episode import Episode
-from grasp_twin.model.equilibrium import equilibrium
-from grasp_twin.model.estimator import Estimator, EstimatorSpec, MeasuredState
-from grasp_twin.model.loop import FORCE_BAND, JAW_LIMIT, End, Loop
-from grasp_twin.model.metrics import estimator_errors
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.sim.episode import Episode
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.estimation.estimator import Estimator, EstimatorSpec, MeasuredState
+from grasp_twin.model.task.loop import FORCE_BAND, JAW_LIMIT, End, Loop
+from grasp_twin.model.task.metrics import estimator_errors
 from grasp_twin.model.names import OUTPUT, STATE_NAMES
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
+from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.reference import Reference
-from grasp_twin.model.sensors import Measurement, Sensors, SensorSpec
-from grasp_twin.model.simulate import Simulator, make_simulator
-from grasp_twin.model.trajectory import CHUNK_STEPS, TrajectoryStream
+from grasp_twin.model.realism.sensors import Measurement, Sensors, SensorSpec
+from grasp_twin.model.sim.simulate import Simulator, make_simulator
+from grasp_twin.model.sim.trajectory import CHUNK_STEPS, TrajectoryStream
 
 
 class SensorFactory(Protocol):
@@ -226,7 +226,7 @@ class EpisodeRun:
         self._state_names = tuple(state_names)
         p = plant.params
         x = equilibrium(p, theta_g=float(reference(0.0)), options=plant.options).x
-        # the env's stepping core (model.loop): one definition of a control step for training and evaluation
+        # the env's stepping core (model.task.loop): one definition of a control step for training and evaluation
         self.loop = Loop(sim, sens, x, p.F_ref, p.V_max, est, force_band, jaw_limit)
         self.X, self.U, self.X_hat, self.dts = [x], [], [self.x_hat.copy()], []
         self.F = [self.loop.F_g]

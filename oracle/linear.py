@@ -22,8 +22,8 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from grasp_twin.model.dynamics import SUBSTEPS, T_CONTROL, GraspModel, ModelOptions
-from grasp_twin.model.linearize import linearize
+from grasp_twin.model.symbolic.dynamics import SUBSTEPS, T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.symbolic.linearize import linearize
 from grasp_twin.model.params import GraspParams
 
 

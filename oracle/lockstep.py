@@ -15,14 +15,14 @@ from collections.abc import Sequence
 from dataclasses import asdict
 
 import numpy as np
-from grasp_twin.model.dynamics import T_CONTROL, ModelOptions
-from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, ModelOptions
+from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
+from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.reference import Reference
-from grasp_twin.model.sensors import SensorSpec
-from grasp_twin.model.simulate import Simulator, make_simulator
+from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.sim.simulate import Simulator, make_simulator
 
 from .harness import ClosedLoopResult, EpisodeRun
 from .fast_cmaes import BatchedCMAES, FastCMAESOracle, FastCMAESSettings, start_plan, substep_offsets

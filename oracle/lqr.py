@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
-from grasp_twin.model.dynamics import T_CONTROL
-from grasp_twin.model.linearize import linearize
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.symbolic.linearize import linearize
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import setting, validate

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grasp_twin.model.dynamics import T_CONTROL
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import setting, validate

@@ -5,18 +5,18 @@ Checkpoint selection during training (:mod:`learning.online`, :mod:`learning.sb3
 export and the scaling study score a greedy ``predict`` (a batch of ``GraspForce-v1``
 observations → volts) on seeded references. :func:`rollout_policy` runs it as a controller of
 :func:`oracle.harness.run_closed_loop` — the rollout that ``grasp evaluate`` runs, on the one
-stepping core of the env and the harness (:mod:`model.loop`) — and scores the episode with the
+stepping core of the env and the harness (:mod:`model.task.loop`) — and scores the episode with the
 env's reward:
 
 * :class:`ObservationPolicy` builds the env's observation from the sensors' measurement
-  (:func:`model.env.observe`), holds its action for ``action_repeat`` control steps and, with a
-  history k, keeps :class:`model.history.HistoryObservation`'s window (each slot the observation
+  (:func:`model.task.env.observe`), holds its action for ``action_repeat`` control steps and, with a
+  history k, keeps :class:`model.task.history.HistoryObservation`'s window (each slot the observation
   and the action before it, clipped to the env's action space);
 * the plant and the sensors' seed of an episode are the env's draws at a reset with that seed
   (``plant_spread``: a plant drawn from its seed), so the episode is the env's, bit for bit;
-* the return sums the env's rewards (:meth:`model.env.EnvConfig.step_cost` per control step on the
+* the return sums the env's rewards (:meth:`model.task.env.EnvConfig.step_cost` per control step on the
   true plant, summed over an agent step, the terminal penalty where the episode ended early);
-  the metrics are :func:`model.metrics.episode_metrics` of the same true values.
+  the metrics are :func:`model.task.metrics.episode_metrics` of the same true values.
 
 An episode that ends early (the grasp lost, the jaw at its stop, or the plant diverged under a
 runaway policy) is a lost grasp in the figures, never an error.
@@ -29,14 +29,14 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.dynamics import T_CONTROL
-from grasp_twin.model.env import EnvConfig, GraspForceEnv, observation_mask, observe
-from grasp_twin.model.history import Window
-from grasp_twin.model.metrics import episode_metrics
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.task.env import EnvConfig, GraspForceEnv, observation_mask, observe
+from grasp_twin.model.task.history import Window
+from grasp_twin.model.task.metrics import episode_metrics
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
+from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.reference import Reference, reference_from_seed
-from grasp_twin.model.sensors import IdealSensors, Measurement
+from grasp_twin.model.realism.sensors import IdealSensors, Measurement
 
 from .harness import run_closed_loop
 
@@ -105,7 +105,7 @@ def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspPar
     """Greedy episodes on the given references: mean return and the model reference's metrics.
     ``env_settings`` are the env's (``EnvConfig`` fields, e.g. the data's observation and
     sensors); ``params`` None with ``plant_spread`` draws each episode's plant from its seed;
-    ``history`` k ≥ 1 gives the policy the window of :class:`model.history.HistoryObservation`."""
+    ``history`` k ≥ 1 gives the policy the window of :class:`model.task.history.HistoryObservation`."""
     settings = env_settings | {"max_steps": steps}
     returns, rows = [], []
     # a lost grasp ends an episode early, and a shorter episode has a smaller (negative) return:

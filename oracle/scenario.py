@@ -38,16 +38,16 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.dynamics import FrictionLaw, ModelOptions
-from grasp_twin.model.env import OBSERVATION_CHANNELS
-from grasp_twin.model.equilibrium import NoEquilibrium, equilibrium
-from grasp_twin.model.estimator import ESTIMATORS, EstimatorSpec, MeasuredState
-from grasp_twin.model.linearize import UnstableSubstep, check_substep_stable
+from grasp_twin.model.symbolic.dynamics import FrictionLaw, ModelOptions
+from grasp_twin.model.task.env import OBSERVATION_CHANNELS
+from grasp_twin.model.symbolic.equilibrium import NoEquilibrium, equilibrium
+from grasp_twin.model.estimation.estimator import ESTIMATORS, EstimatorSpec, MeasuredState
+from grasp_twin.model.symbolic.linearize import UnstableSubstep, check_substep_stable
 from grasp_twin.model.params import GraspParams, ParameterError
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.presets import PRESETS, records
-from grasp_twin.model.randomize import MAX_SPREAD_SCALE, NoPlant, PlantDistribution
-from grasp_twin.model.sensors import SENSOR_MODELS, SensorSpec
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.presets import PRESETS, records
+from grasp_twin.model.realism.randomize import MAX_SPREAD_SCALE, NoPlant, PlantDistribution
+from grasp_twin.model.realism.sensors import SENSOR_MODELS, SensorSpec
 
 MAX_PLANTS = 1000
 """Most randomised plants a scenario draws [plants] (each is simulated on every reference)."""
@@ -103,7 +103,7 @@ class Scenario:
     plant_options: dict[str, Any] = field(default_factory=dict)
     """``ModelOptions`` fields of that plant besides its friction law (with ``plant_params`` or no preset)."""
     plant: str | None = None
-    """A plant preset (:data:`model.presets.PRESETS`); None: none."""
+    """A plant preset (:data:`model.realism.presets.PRESETS`); None: none."""
     plants: int | None = None
     """K plants drawn around the preset (``paper`` if none is named); None: the one plant [plants]."""
     plant_seed: int = 0
@@ -111,11 +111,11 @@ class Scenario:
     plant_spread: float | None = None
     """Scale of every parameter's stated uncertainty for the K plants (None: 1) [–]."""
     sensors: str = "ideal"
-    """The sensor model (:data:`model.sensors.SENSOR_MODELS`)."""
+    """The sensor model (:data:`model.realism.sensors.SENSOR_MODELS`)."""
     observation: str = "full"
     """What the sensors measure: ``full`` or ``proximal`` (the motor-side channels)."""
     estimator: str = "none"
-    """The estimator (:data:`model.estimator.ESTIMATORS`), or ``none``."""
+    """The estimator (:data:`model.estimation.estimator.ESTIMATORS`), or ``none``."""
     estimator_settings: dict[str, Any] = field(default_factory=dict)
     """``EstimatorSpec`` fields of the estimator besides its name."""
 

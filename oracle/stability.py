@@ -5,7 +5,7 @@ the reference held at θ_ref = θ_op — every part of the loop of :mod:`oracle.
 linear discrete-time system at the control period T_c = 1 ms (deviations from the point):
 
 * plant: x⁺ = Φ·x + Γ·u, the zero-order-hold discretisation Φ = e^{A·T_c}, Γ = ∫₀^T e^{Aτ}dτ·B
-  of :func:`model.linearize.linearize` (Coulomb excluded, as it excludes it). The simulated
+  of :func:`model.symbolic.linearize.linearize` (Coulomb excluded, as it excludes it). The simulated
   plant is 500 explicit-Euler substeps of 2 µs, whose own linear part differs from this by
   O(λ·2 µs) on each mode (≈ 2 % on the electrical pole, ≈ 9.4e3 1/s, far less on the rest);
 * sensors: y_k = H·x_{k−d}, H = ∂h/∂x (``GraspModel.measure``) with the difference velocity
@@ -29,7 +29,7 @@ linear discrete-time system at the control period T_c = 1 ms (deviations from th
   as the memoryless law u = J·x̂, at the rest its loop settles to (:func:`rest_point`).
 
 The loops that matter are broken at the plant input in modal coordinates,
-[V_c, V_d] = T·[V_1, V_2] with T = :func:`model.linearize.modal_split`: the common mode sets
+[V_c, V_d] = T·[V_1, V_2] with T = :func:`model.symbolic.linearize.modal_split`: the common mode sets
 the grasp force, the differential mode turns the jaw. Each loop is broken one at a time,
 the other closed, on the controller's side of the estimator (the estimator is given the
 voltage the controller commands, as in the harness): L_i(z) is minus the transfer from the
@@ -52,15 +52,15 @@ import casadi as ca
 import control
 import numpy as np
 
-from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
-from grasp_twin.model.equilibrium import equilibrium
-from grasp_twin.model.estimator import EstimatorSpec
-from grasp_twin.model.linearize import linearize, modal_split
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.estimation.estimator import EstimatorSpec
+from grasp_twin.model.symbolic.linearize import linearize, modal_split
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
+from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.reference import Reference, reference_from_seed
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.settings import setting, validate
 
 from .filter_law import Linear, Undetectable, adaptive_rest, delayed_filter_law, ekf_adaptive_law, steady_gain, zoh
@@ -133,7 +133,7 @@ def ekf_law(design: GraspModel, spec: EstimatorSpec, sensors_spec: SensorSpec, p
     """The EKF's steady-state linear update at (x_op, u_op) of the design model: inputs [y; u]
     (the channels, the commanded voltages), output x̂; and its gain K (states × used channels)."""
     ekf = spec.build(design, sensors_spec.build(plant_model))
-    # the EKF's own pieces (model/ekf.py): its smoothed discretisation, noise and measurement rows
+    # the EKF's own pieces (model/estimation/ekf.py): its smoothed discretisation, noise and measurement rows
     Phi_s, Gam_s, Gw, _ = ekf.discretise(x_op, u_op)
     Q = Gw @ ekf._W @ Gw.T + Gam_s @ ekf._V @ Gam_s.T
     H = np.asarray(ekf._h(x_op)[1], dtype=float)

@@ -131,9 +131,9 @@ def friction(controllers: Sequence[str], mu_phis: Sequence[float], seeds: Sequen
     """
     from dataclasses import asdict
 
-    from grasp_twin.model.estimator import EstimatorSpec
-    from grasp_twin.model.presets import preset
-    from grasp_twin.model.sensors import SensorSpec
+    from grasp_twin.model.estimation.estimator import EstimatorSpec
+    from grasp_twin.model.realism.presets import preset
+    from grasp_twin.model.realism.sensors import SensorSpec
 
     mp = np.asarray(mu_phis, dtype=float)
     if mp.size < 2 or not (np.all(np.isfinite(mp)) and np.all(mp >= 0) and np.all(np.diff(mp) > 0)):

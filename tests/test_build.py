@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import ModelOptions, make_simulator
-from grasp_twin.model.build import build_c, load_numba
-from grasp_twin.model.toolchain import verified
+from grasp_twin.model.sim.build import build_c, load_numba
+from grasp_twin.model.sim.toolchain import verified
 
 
 def _holds_key(path: Path, key: str) -> bool:
@@ -118,7 +118,7 @@ def test_the_numba_baseline_reads_no_cache_or_bytecode_it_did_not_make(tmp_path,
     the module runs from the source generated in this process, so a planted .pyc is never read."""
     import shutil as sh
 
-    from grasp_twin.model.build import numba_cache
+    from grasp_twin.model.sim.build import numba_cache
 
     monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "a"))
     monkeypatch.delenv("GRASP_NUMBA_CACHE", raising=False)
@@ -134,7 +134,7 @@ def test_the_numba_baseline_reads_no_cache_or_bytecode_it_did_not_make(tmp_path,
     monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "b"))
     again = load_numba(ModelOptions(friction="viscous"))
     assert again.__file__ == str(there / Path(mod.__file__).name) and again.BUILD_KEY == mod.BUILD_KEY
-    from grasp_twin.model import equilibrium
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
 
     eq = equilibrium()
     X = make_simulator("numba", options=ModelOptions(friction="viscous")).rollout(eq.x, np.tile(eq.u, (2, 1)))

@@ -16,7 +16,7 @@ from grasp_twin.learning.cexport import (C_NAME, H_NAME, CExportError, actor_net
                                          c_sources, check_c, check_c_bounded, check_observations,
                                          exact_and_bound, export_c)
 from grasp_twin.learning.policy import SHIPPED, load_policy  # noqa: E402
-from grasp_twin.model.history import input_labels  # noqa: E402
+from grasp_twin.model.task.history import input_labels  # noqa: E402
 
 runner = CliRunner()
 C_TYPICAL_V = 2e-3
@@ -217,7 +217,7 @@ def test_an_edited_cached_library_with_its_manifest_is_rebuilt_before_ctypes_map
     built = build_library(*texts).path
     shutil.copytree(built.parent, tmp_path / "b" / built.parent.name)
     monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path / "b"))
-    from grasp_twin.model.toolchain import verified
+    from grasp_twin.model.sim.toolchain import verified
 
     key, lib = library_path(*texts)
     data = lib.read_bytes()

@@ -8,7 +8,8 @@ import pytest
 from typer.testing import CliRunner
 
 from grasp_twin.cli.app import app
-from grasp_twin.model import TRAJECTORY_COLUMNS, GraspParams, equilibrium, make_simulator, reference_from_seed
+from grasp_twin.model import TRAJECTORY_COLUMNS, GraspParams, make_simulator, reference_from_seed
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 
 runner = CliRunner()
 
@@ -175,11 +176,11 @@ def test_simulate_on_a_plant_with_an_extra_state(tmp_path):
 
 def test_simulate_through_an_estimator_is_the_harness_episode(tmp_path):
     # `simulate --estimator` used to hand the estimator the channel names instead of the sensors (a crash)
-    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.estimation.estimator import EstimatorSpec
     from grasp_twin.model.params import GraspParams
-    from grasp_twin.model.plant import Plant
+    from grasp_twin.model.realism.plant import Plant
     from grasp_twin.model.reference import reference_from_seed
-    from grasp_twin.model.sensors import SensorSpec
+    from grasp_twin.model.realism.sensors import SensorSpec
     from grasp_twin.oracle.harness import run_closed_loop
     from grasp_twin.oracle.registry import ControllerSpec, make_controller
 

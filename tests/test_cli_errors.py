@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from grasp_twin.cli.app import app
 from grasp_twin.cli.common import unit_table
-from grasp_twin.model.simulate import SimulationDiverged
+from grasp_twin.model.sim.simulate import SimulationDiverged
 
 runner = CliRunner()
 # by module path: ``grasp_twin.oracle.evaluate`` as an attribute is the function the package re-exports

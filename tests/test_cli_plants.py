@@ -9,12 +9,12 @@ import json
 import pytest
 from grasp_twin.cli.app import app
 from grasp_twin.cli.common import estimator_choices, sensor_choices
-from grasp_twin.model import estimator as estimator_mod
-from grasp_twin.model import presets
-from grasp_twin.model.dynamics import ModelOptions
+from grasp_twin.model.estimation import estimator as estimator_mod
+from grasp_twin.model.realism import presets
+from grasp_twin.model.symbolic.dynamics import ModelOptions
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.randomize import PlantDistribution
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.randomize import PlantDistribution
+from grasp_twin.model.realism.sensors import SensorSpec
 from typer.testing import CliRunner
 
 
@@ -78,7 +78,7 @@ def test_a_preset_whose_draws_hold_no_force_is_refused_in_one_line(no_work, tmp_
 
 def test_the_choices_are_read_from_the_library():
     # the command line offers what the library defines: the sensor presets and the estimators
-    from grasp_twin.model.sensors import SENSOR_MODELS
+    from grasp_twin.model.realism.sensors import SENSOR_MODELS
 
     assert sensor_choices() == tuple(SENSOR_MODELS) == ("ideal", "realistic")
     assert estimator_choices() == ("none", *estimator_mod.ESTIMATORS) == ("none", "measured", "ekf", "ekf-adaptive")

@@ -6,9 +6,10 @@ import subprocess
 import numpy as np
 import pytest
 
-from grasp_twin.model import GraspModel, GraspParams, equilibrium, make_simulator
-from grasp_twin.model.coefficients import kernel_coefficients
-from grasp_twin.model.export import export_standalone
+from grasp_twin.model import GraspModel, GraspParams, make_simulator
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.coefficients import kernel_coefficients
+from grasp_twin.model.symbolic.export import export_standalone
 
 _PLANTS = [GraspParams(), GraspParams(R=8.6, k_v=0.0416, b_m=0.0, F_ref=11.0)]
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import GraspModel, GraspParams, ModelOptions
-from grasp_twin.model.coefficients import PARAM_NAMES, kernel_coefficients, kernel_forms, params_vector
-from grasp_twin.model.dynamics import DT_SUBSTEP
+from grasp_twin.model.symbolic.coefficients import PARAM_NAMES, kernel_coefficients, kernel_forms, params_vector
+from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP
 
 _AT_MOST_ONE = {"eta", "fill", "alpha"}  # GraspParams' fields bounded by 1
 

@@ -11,9 +11,9 @@ pytest.importorskip("minari")
 from grasp_twin.cli.main import app  # noqa: E402
 from grasp_twin.learning.collect import CollectConfig, record_episode  # noqa: E402
 from grasp_twin.learning.datasets import DatasetError, dataset_description  # noqa: E402
-from grasp_twin.model.dynamics import GraspModel  # noqa: E402
-from grasp_twin.model.env import GraspForceEnv  # noqa: E402
-from grasp_twin.model.estimator import EstimatorSpec  # noqa: E402
+from grasp_twin.model.symbolic.dynamics import GraspModel  # noqa: E402
+from grasp_twin.model.task.env import GraspForceEnv  # noqa: E402
+from grasp_twin.model.estimation.estimator import EstimatorSpec  # noqa: E402
 from grasp_twin.model.params import GraspParams  # noqa: E402
 from grasp_twin.model.reference import reference_from_seed  # noqa: E402
 from grasp_twin.oracle.registry import ControllerSpec, make_controller  # noqa: E402

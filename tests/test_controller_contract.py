@@ -15,7 +15,8 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from grasp_twin.model import GraspParams, equilibrium, reference_from_seed
+from grasp_twin.model import GraspParams, reference_from_seed
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, make_controller
 
@@ -50,7 +51,7 @@ def _inputs(steps: int = 6):
 def _run(controller, ref, x0, xs):
     """The voltages for the states xs; a controller that wants the measurement gets ideal sensors' reading of x."""
     from grasp_twin.model import GraspModel
-    from grasp_twin.model.sensors import IdealSensors
+    from grasp_twin.model.realism.sensors import IdealSensors
     from grasp_twin.oracle.harness import wants_measurement
 
     controller.reset(ref, x0.copy())

@@ -10,7 +10,7 @@ import pytest
 import typer
 
 from grasp_twin.cli.app import app
-from grasp_twin.model import env as envmod
+from grasp_twin.model.task import env as envmod
 from grasp_twin.model.params import GraspParams
 
 ROOT = Path(__file__).resolve().parents[1]

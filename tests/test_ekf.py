@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from grasp_twin.model import GraspParams, coulomb_quanta, equilibrium, reference_from_seed
-from grasp_twin.model.dynamics import T_CONTROL, GraspModel
-from grasp_twin.model.ekf import EKF
-from grasp_twin.model.estimator import EstimatorSpec, MeasuredState
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model import GraspParams, coulomb_quanta, reference_from_seed
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel
+from grasp_twin.model.estimation.ekf import EKF
+from grasp_twin.model.estimation.estimator import EstimatorSpec, MeasuredState
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
@@ -138,7 +139,7 @@ def test_the_delay_is_undone_by_rolling_the_filter_forward():
 
 
 def test_estimator_errors_are_mean_and_max_of_the_absolute_differences():
-    from grasp_twin.model.metrics import estimator_errors
+    from grasp_twin.model.task.metrics import estimator_errors
 
     e = estimator_errors([0.0, 0.1, 0.2], [0.0, 0.13, 0.19], [12.0, 12.5, 13.0], [12.2, 12.5, 12.6])
     assert e == pytest.approx({"est_theta_g_err_mean_rad": 0.04 / 3, "est_theta_g_err_max_rad": 0.03,

@@ -8,12 +8,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from grasp_twin.model import GraspParams, equilibrium, reference_from_seed
-from grasp_twin.model.dynamics import GraspModel
-from grasp_twin.model.ekf_adaptive import AdaptiveEKF, scaled_stiffness
-from grasp_twin.model.estimator import EstimatorSpec
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model import GraspParams, reference_from_seed
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.dynamics import GraspModel
+from grasp_twin.model.estimation.ekf_adaptive import AdaptiveEKF, scaled_stiffness
+from grasp_twin.model.estimation.estimator import EstimatorSpec
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.pid import DecoupledPID
@@ -124,8 +125,8 @@ def test_the_goal_plants_force_floor_from_proximal_signals():
     (seen as J_G/r_p², b_g/r_p², τ_c,g/r_p, all randomised), so an exact tension still misses the force
     by the plant's r_p/r_tip factor; and the currents read the tension through η, η_b, r_s, k_t. The
     figures docs/results/sensorless.md quotes for the goal plants (realistic, quarter spread, seed 0)."""
-    from grasp_twin.model.presets import records
-    from grasp_twin.model.randomize import PlantDistribution
+    from grasp_twin.model.realism.presets import records
+    from grasp_twin.model.realism.randomize import PlantDistribution
 
     nominal, options = records("realistic")
     def currents(p: GraspParams) -> float:  # I_1 + I_2 holding F_ref at rest [A]

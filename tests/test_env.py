@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from grasp_twin.model.env import ENV_ID, GraspForceEnv, observation_labels
-from grasp_twin.model.sensors import SensorSpec
-from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.task.env import ENV_ID, GraspForceEnv, observation_labels
+from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 
@@ -33,7 +33,7 @@ def test_check_env_with_warnings_as_errors_save_the_normalisation_advice():
 
 def test_registered_with_a_string_entry_point():
     spec = gym.spec(ENV_ID)
-    assert spec.entry_point == "grasp_twin.model.env:GraspForceEnv"
+    assert spec.entry_point == "grasp_twin.model.task.env:GraspForceEnv"
     e = gym.make(ENV_ID, lambda_F=0.01, max_steps=5)
     assert e.unwrapped.config.lambda_F == 0.01
 
@@ -143,7 +143,7 @@ def test_made_by_module_path_without_a_prior_import():
     import subprocess
     import sys
 
-    code = "import gymnasium as g; e = g.make('grasp_twin.model.env:GraspForce-v0'); print(type(e.unwrapped).__name__)"
+    code = "import gymnasium as g; e = g.make('grasp_twin.model.task.env:GraspForce-v0'); print(type(e.unwrapped).__name__)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "GraspForceEnv"
 

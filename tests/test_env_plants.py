@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from grasp_twin.model.env import GraspForceEnv
-from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.task.env import GraspForceEnv
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.randomize import PlantDistribution
+from grasp_twin.model.realism.randomize import PlantDistribution
 from grasp_twin.model.settings import SettingError
 
 

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from grasp_twin.model.env import (ENV_ID, ENV_V0, REFERENCE_ANGLE_BOUND, EnvConfig, GraspForceEnv, discount)
-from grasp_twin.model.estimator import MeasuredState
+from grasp_twin.model.task.env import (ENV_ID, ENV_V0, REFERENCE_ANGLE_BOUND, EnvConfig, GraspForceEnv, discount)
+from grasp_twin.model.estimation.estimator import MeasuredState
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference, reference_from_seed, sample_reference
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.settings import SettingError
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 

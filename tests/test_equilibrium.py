@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from grasp_twin.model import GraspModel, GraspParams, equilibrium
+from grasp_twin.model import GraspModel, GraspParams
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 
 
 def test_holding_state_matches_design_page(eq):

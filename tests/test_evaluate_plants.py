@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import pytest
-from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.randomize import PlantDistribution
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.randomize import PlantDistribution
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.oracle.evaluate import EpisodeTask, aggregate, evaluate, run_episode
 from grasp_twin.oracle.registry import ControllerSpec
 

@@ -128,9 +128,9 @@ def test_registry_builds_it_and_refuses_bad_settings():
 def test_lock_step_on_randomised_plants_through_the_ekf_equals_one_episode_at_a_time():
     # the sensorless setting: each episode its own drawn plant, realistic proximal sensors, the EKF on the
     # nominal model; the search starts from the estimate, and each episode is the harness's episode exactly
-    from grasp_twin.model.estimator import EstimatorSpec
-    from grasp_twin.model.randomize import PlantDistribution
-    from grasp_twin.model.sensors import SensorSpec
+    from grasp_twin.model.estimation.estimator import EstimatorSpec
+    from grasp_twin.model.realism.randomize import PlantDistribution
+    from grasp_twin.model.realism.sensors import SensorSpec
     from grasp_twin.oracle.evaluate import EpisodeTask, run_lockstep_tasks, run_task
     s = FastCMAESSettings(generations=3, tolfun=1e-3)
     plants = PlantDistribution("realistic", spread_scale=0.25).samples(0, 2)

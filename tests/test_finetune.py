@@ -21,8 +21,8 @@ from grasp_twin.learning.offline import IQLSettings, load_checkpoint, train_iql 
 from grasp_twin.learning.online import TD3Settings, rollout_policy  # noqa: E402
 from grasp_twin.learning.trainer import better as _better  # noqa: E402
 from grasp_twin.learning.sb3 import make_sb3_td3, transfer_to_sb3  # noqa: E402
-from grasp_twin.model.wrappers import ScaledEnv  # noqa: E402
-from grasp_twin.model.env import GraspForceEnv  # noqa: E402
+from grasp_twin.model.task.wrappers import ScaledEnv  # noqa: E402
+from grasp_twin.model.task.env import GraspForceEnv  # noqa: E402
 from grasp_twin.model.settings import SettingError  # noqa: E402
 
 TINY = IQLSettings(hidden=(32, 32), updates=10, batch_size=16, checkpoint_every=5)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from grasp_twin.model.env import GraspForceEnv, observation_labels
-from grasp_twin.model.wrappers import HistoryObservation
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.task.env import GraspForceEnv, observation_labels
+from grasp_twin.model.task.wrappers import HistoryObservation
+from grasp_twin.model.realism.sensors import SensorSpec
 from gymnasium.utils.env_checker import check_env
 
 
@@ -81,7 +81,7 @@ def test_a_recorded_episode_windows_as_the_wrapper_gave_it():
     """Offline data and the online env see the same windows: an episode replayed through the
     wrapper equals ``windowed_episode`` of its recorded observations and actions (actions beyond
     ±V_max clipped as the wrapper clips them)."""
-    from grasp_twin.model.history import windowed_episode
+    from grasp_twin.model.task.history import windowed_episode
 
     import gymnasium as gym
 
@@ -120,7 +120,7 @@ def test_the_gymnasium_wrappers_live_in_one_module():
     import gymnasium as gym
 
     from grasp_twin.learning import residual_train, sb3
-    from grasp_twin.model import history, wrappers
+    from grasp_twin.model.task import history, wrappers
 
     def defined(module):
         return {n for n, c in vars(module).items()

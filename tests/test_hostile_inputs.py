@@ -259,7 +259,7 @@ def bad(tmp_path_factory):
 WORK = [("oracle.harness", "run_closed_loop"), ("oracle.evaluate", "run_tasks"), ("oracle.sweeps", "run_tasks"),
         ("learning.collect", "_record_missing"), ("learning.offline", "train_iql"),
         ("learning.residual_train", "train_residual"), ("learning.export", "export_with_card"),
-        ("model.hysteresis", "clamped_sweep")]
+        ("model.realism.hysteresis", "clamped_sweep")]
 
 
 @pytest.fixture

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from grasp_twin.analysis.files import write_episode
 from grasp_twin.cli.app import app
-from grasp_twin.model.equilibrium import equilibrium
-from grasp_twin.model.identify import (
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.estimation.identify import (
     DEFAULT_FIT,
     IdentifySettings,
     LogError,
@@ -25,9 +25,9 @@ from grasp_twin.model.identify import (
 )
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
+from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.reference import reference_from_seed
-from grasp_twin.model.simulate import make_simulator
+from grasp_twin.model.sim.simulate import make_simulator
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.lqr import LQRIntegral
 from typer.testing import CliRunner

@@ -13,7 +13,7 @@ from grasp_twin.learning.collect import CollectConfig, collect_dataset  # noqa: 
 from grasp_twin.learning.datasets import (DatasetError, episodes_folder, load_episodes_of,  # noqa: E402
                                           load_minari, publish_dataset)
 from grasp_twin.learning.offline import IQLSettings, make_iql, make_mdp, to_mdp_arrays, train_iql  # noqa: E402
-from grasp_twin.model.env import ENV_ID, ENV_V0  # noqa: E402
+from grasp_twin.model.task.env import ENV_ID, ENV_V0  # noqa: E402
 
 TINY = IQLSettings(updates=4, checkpoint_every=2, batch_size=16, hidden=(16, 16))
 

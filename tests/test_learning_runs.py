@@ -71,9 +71,9 @@ def test_settings_records_refuse_wrong_types_and_ranges():
 
 def test_a_dataset_names_the_namespaced_entry_point_and_its_identity():
     _, ds = _collect("grasp/e-v0", 1, 10)
-    assert ds.spec.env_spec.entry_point == "grasp_twin.model.env:GraspForceEnv"
+    assert ds.spec.env_spec.entry_point == "grasp_twin.model.task.env:GraspForceEnv"
     meta = json.loads(ds.storage.metadata["description"])
-    assert meta["entry_point"] == "grasp_twin.model.env:GraspForceEnv" and meta["oracle"] == "pid"
+    assert meta["entry_point"] == "grasp_twin.model.task.env:GraspForceEnv" and meta["oracle"] == "pid"
     assert meta["env_config"]["max_steps"] == 10 and meta["seeds"] == [0, 1]
 
 
@@ -132,7 +132,7 @@ def test_verify_transfer_fails_when_any_target_network_differs(tmp_path):
     import torch
 
     from grasp_twin.learning.online import TD3Settings, make_td3, transfer, verify_transfer
-    from grasp_twin.model.env import GraspForceEnv
+    from grasp_twin.model.task.env import GraspForceEnv
 
     obs = np.random.default_rng(0).normal(size=(64, 12)).astype(np.float32)
     iql = make_iql(TINY, obs, 24.0)

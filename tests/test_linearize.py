@@ -1,7 +1,9 @@
 import numpy as np
 import pytest
 
-from grasp_twin.model import GraspModel, ModelOptions, equilibrium, linearize, modes
+from grasp_twin.model import GraspModel, ModelOptions, modes
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.linearize import linearize
 
 
 def test_jacobians_match_finite_differences_of_the_symbolic_model():

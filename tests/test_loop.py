@@ -1,15 +1,15 @@
-"""The one stepping core (model.loop): the env and the harness run the same control steps, bit for bit."""
+"""The one stepping core (model.task.loop): the env and the harness run the same control steps, bit for bit."""
 
 import numpy as np
 import pytest
 
-from grasp_twin.model.env import GraspForceEnv
-from grasp_twin.model.estimator import EstimatorSpec, MeasuredState
+from grasp_twin.model.task.env import GraspForceEnv
+from grasp_twin.model.estimation.estimator import EstimatorSpec, MeasuredState
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
+from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.reference import reference_from_seed
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.oracle.harness import HoldController, Mixture, run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
@@ -110,8 +110,8 @@ def test_a_mixture_applies_the_teacher_or_the_learner_and_keeps_the_teachers_lab
 
 def _env_rollout(predict, params, seeds, steps, history=0, **settings):
     """The selection rollout as it was, through the env and its wrapper: the figures rollout_policy must keep."""
-    from grasp_twin.model.wrappers import HistoryObservation
-    from grasp_twin.model.metrics import episode_metrics
+    from grasp_twin.model.task.wrappers import HistoryObservation
+    from grasp_twin.model.task.metrics import episode_metrics
 
     returns, rows = [], []
     for s in seeds:

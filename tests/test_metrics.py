@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from grasp_twin.model.metrics import episode_metrics
+from grasp_twin.model.task.metrics import episode_metrics
 
 
 def test_metrics_on_a_hand_computed_case():

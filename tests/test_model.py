@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import GraspModel, GraspParams, ModelOptions
-from grasp_twin.model.dynamics import DT_SUBSTEP
+from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP
 
 
 def _random_states(n, seed=0):

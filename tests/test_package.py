@@ -21,7 +21,7 @@ def test_a_users_model_py_does_not_shadow_the_toolkit(tmp_path):
     (tmp_path / "model.py").write_text("raise ImportError('the user module was imported')\n")
     proc = _run("import grasp_twin.oracle, gymnasium as g; print(g.make('GraspForce-v0').spec.entry_point)", tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == "grasp_twin.model.env:GraspForceEnv"
+    assert proc.stdout.strip() == "grasp_twin.model.task.env:GraspForceEnv"
 
 
 def test_import_grasp_twin_registers_the_env(tmp_path):

@@ -16,11 +16,11 @@ from grasp_twin.learning.datasets import dataset_description, load_episodes_of  
 from grasp_twin.learning.offline import IQLSettings, settings_record, windowed_episodes  # noqa: E402
 from grasp_twin.learning.policy import PolicyController, PolicyError, PolicySettings, load_policy  # noqa: E402
 from grasp_twin.learning.taskenv import TaskEnv  # noqa: E402
-from grasp_twin.model.env import EnvConfig, observation_labels  # noqa: E402
-from grasp_twin.model.history import input_labels, window_labels, windowed_episode  # noqa: E402
+from grasp_twin.model.task.env import EnvConfig, observation_labels  # noqa: E402
+from grasp_twin.model.task.history import input_labels, window_labels, windowed_episode  # noqa: E402
 from grasp_twin.model.params import GraspParams  # noqa: E402
 from grasp_twin.model.reference import reference_from_seed  # noqa: E402
-from grasp_twin.model.sensors import Measurement, SensorSpec  # noqa: E402
+from grasp_twin.model.realism.sensors import Measurement, SensorSpec  # noqa: E402
 
 runner = CliRunner()
 K = 3
@@ -174,9 +174,9 @@ def test_analyze_linearises_a_windowed_policy_or_flags_the_point_without_a_rest(
     """`grasp analyze policy:PATH` on a windowed policy: each point is linearised at the window's rest (every slot
     the plant's rest reading and its holding voltage: the policy's own output there) or, where its loop holds no
     rest, flagged "no rest" with null figures — never a whole command refused for one point."""
-    from grasp_twin.model.equilibrium import equilibrium
-    from grasp_twin.model.plant import Plant
-    from grasp_twin.model.presets import preset
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
+    from grasp_twin.model.realism.plant import Plant
+    from grasp_twin.model.realism.presets import preset
 
     out = json.loads(_ok(["analyze", f"policy:{windowed / 'pol'}", "--points", "3", "--plant", "realistic",
                           "--sensors", "realistic", "--observation", "proximal", "--estimator", "ekf", "--json"]))

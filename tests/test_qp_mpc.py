@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from grasp_twin.model import GraspParams, equilibrium, reference_from_seed
-from grasp_twin.model.dynamics import T_CONTROL
+from grasp_twin.model import GraspParams, reference_from_seed
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
 from grasp_twin.model.settings import SettingError
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.qp_mpc import QPMPC, QPMPCSettings
@@ -125,7 +126,7 @@ def test_later_iterations_reuse_the_sensitivities_with_a_fresh_residual(monkeypa
 
 def test_label_is_pure_and_act_is_label_with_its_own_warm_start():
     # repeating act at one state drifts (its plan moves on); label with the same warm start does not
-    from grasp_twin.model.equilibrium import equilibrium
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
     from grasp_twin.model.reference import reference_from_seed
 
     p = GraspParams()

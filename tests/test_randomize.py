@@ -7,11 +7,11 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 import pytest
-from grasp_twin.model import presets
-from grasp_twin.model.dynamics import ModelOptions
-from grasp_twin.model.equilibrium import equilibrium
+from grasp_twin.model.realism import presets
+from grasp_twin.model.symbolic.dynamics import ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.randomize import NoPlant, PlantDistribution, confidence_spread
+from grasp_twin.model.realism.randomize import NoPlant, PlantDistribution, confidence_spread
 from grasp_twin.model.settings import SettingError
 
 
@@ -147,8 +147,8 @@ def test_bad_seeds_and_counts_are_refused():
 def test_draws_whose_euler_substep_is_unstable_are_drawn_again(monkeypatch):
     # explicit Euler on the electrical pole −R/L needs R·Δt/L ≤ 2: L = R·Δt/2 is the edge, so about
     # half the draws (L lower or R higher) are unstable, and none of them may be kept
-    from grasp_twin.model.dynamics import DT_SUBSTEP
-    from grasp_twin.model.linearize import substep_stability
+    from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP
+    from grasp_twin.model.symbolic.linearize import substep_stability
     p0 = GraspParams()
     _add_preset(monkeypatch, "edge", p0.replace(L=p0.R * DT_SUBSTEP / 2))
     kept = PlantDistribution("edge").samples(0, 4)

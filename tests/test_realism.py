@@ -10,13 +10,14 @@ import pytest
 from typer.testing import CliRunner
 
 from grasp_twin.cli.app import app
-from grasp_twin.model import GraspModel, GraspParams, ModelOptions, equilibrium, make_simulator
-from grasp_twin.model.coefficients import kernel_forms
-from grasp_twin.model.dynamics import DT_SUBSTEP
-from grasp_twin.model.hysteresis import clamped_sweep
-from grasp_twin.model.linearize import linearize
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.presets import preset
+from grasp_twin.model import GraspModel, GraspParams, ModelOptions, make_simulator
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.coefficients import kernel_forms
+from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP
+from grasp_twin.model.realism.hysteresis import clamped_sweep
+from grasp_twin.model.symbolic.linearize import linearize
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.presets import preset
 
 ALL_ON = ModelOptions(tendon_slack=True, tendon_friction=True, asymmetry=True, gearbox="directional")
 SLACK = ModelOptions(tendon_slack=True)
@@ -244,7 +245,7 @@ def test_node_loop_width_is_the_notes_back_of_envelope(mu_t):
 def test_a_long_sweep_runs_in_chunks_and_keeps_a_bounded_number_of_samples(monkeypatch):
     # memory must not grow with the period (a 100 s sweep held 2·10⁷ samples, 23 GB): chunks of
     # CHUNK steps, and at most MAX_SAMPLES_PER_PERIOD samples of the last period
-    from grasp_twin.model import hysteresis
+    from grasp_twin.model.realism import hysteresis
 
     plant = preset("realistic")
     whole = clamped_sweep(plant, amplitude=4.0, period=0.2)

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import pytest
 from grasp_twin.cli.app import app
-from grasp_twin.model.dynamics import ModelOptions
-from grasp_twin.model.estimator import ESTIMATORS
+from grasp_twin.model.symbolic.dynamics import ModelOptions
+from grasp_twin.model.estimation.estimator import ESTIMATORS
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.presets import PRESETS, preset_entry
+from grasp_twin.model.realism.presets import PRESETS, preset_entry
 from grasp_twin.model.registry import Entry, Registry
-from grasp_twin.model.sensors import SENSOR_MODELS
+from grasp_twin.model.realism.sensors import SENSOR_MODELS
 from grasp_twin.oracle.harness import HoldController
 from grasp_twin.oracle.registry import CONTROLLERS, oracle_names
 from typer.testing import CliRunner

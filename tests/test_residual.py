@@ -18,12 +18,12 @@ from grasp_twin.learning.residual import (
     save_residual,
 )
 from grasp_twin.learning.residual_controller import ResidualController, ResidualSettings
-from grasp_twin.model.env import GraspForceEnv
-from grasp_twin.model.estimator import EstimatorSpec
-from grasp_twin.model.presets import preset
-from grasp_twin.model.randomize import PlantDistribution
+from grasp_twin.model.task.env import GraspForceEnv
+from grasp_twin.model.estimation.estimator import EstimatorSpec
+from grasp_twin.model.realism.presets import preset
+from grasp_twin.model.realism.randomize import PlantDistribution
 from grasp_twin.model.reference import reference_from_seed
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 from gymnasium.utils.env_checker import check_env
@@ -97,7 +97,7 @@ def test_residual_env_with_zero_correction_is_the_lqr_on_the_ekf(realistic):
     ref_env = GraspForceEnv(plant_preset="realistic", plant_spread=0.25, observation="proximal", sensors=PROXIMAL,
                             max_steps=150)
     ref_env.reset(seed=12)
-    from grasp_twin.model.plant import Plant
+    from grasp_twin.model.realism.plant import Plant
 
     est = EstimatorSpec("ekf").build(Plant(ref_env.params).model(), ref_env._sensors)
     lqr = make_controller(ControllerSpec("lqr"), ref_env.params)
@@ -199,7 +199,7 @@ def test_wrong_input_size_and_bad_files_are_refused_naming_the_sizes(tmp_path):
 def test_the_controller_refuses_a_call_without_the_measurement(tmp_path, realistic):
     design, _, ref, _ = realistic
     res = ResidualController(design, ResidualSettings(str(_save(tmp_path / "z"))))
-    from grasp_twin.model.equilibrium import equilibrium
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
 
     res.reset(ref, equilibrium(design, theta_g=float(ref(0.0))).x)
     with pytest.raises(TypeError, match="reads the measurement"):
@@ -245,8 +245,8 @@ def test_the_harness_hands_the_measurement_only_to_controllers_that_want_it():
     """wants_measurement = True: act(x̂, k, y) with y the sensors' sample at t_k (here ideal proximal: h(x_k)'s
     motor-side rows, no distal channel); without it the controller is called act(x̂, k)."""
     from grasp_twin.model import GraspModel, GraspParams
-    from grasp_twin.model.equilibrium import equilibrium
-    from grasp_twin.model.sensors import IdealSensors
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
+    from grasp_twin.model.realism.sensors import IdealSensors
 
     p = GraspParams()
     u_hold = equilibrium(p, theta_g=0.0).u
@@ -301,10 +301,10 @@ def test_the_residuals_linear_law_is_its_bases_at_zero_and_the_slopes_of_act_oth
     """`grasp analyze residual:PATH`: an untrained residual's loop is the LQR's (same poles and
     margins); a non-zero one's law (the base's plus ΔV·∂π/∂o through [obs(y), x̂, u_b]) has the
     feedthroughs of x̂ and y that finite differences of ``act`` give."""
-    from grasp_twin.model.dynamics import GraspModel
-    from grasp_twin.model.equilibrium import equilibrium
+    from grasp_twin.model.symbolic.dynamics import GraspModel
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
     from grasp_twin.model.params import GraspParams
-    from grasp_twin.model.sensors import Measurement
+    from grasp_twin.model.realism.sensors import Measurement
     from grasp_twin.oracle.stability import analyze_point, constant_reference
 
     p, theta, ekf = GraspParams(), -0.1, EstimatorSpec("ekf")

@@ -19,14 +19,14 @@ from grasp_twin.learning.residual import (
     save_residual,
 )
 from grasp_twin.learning.residual_controller import ResidualController, ResidualSettings, setpoint_gains
-from grasp_twin.model.env import GraspForceEnv
-from grasp_twin.model.equilibrium import equilibrium
-from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.task.env import GraspForceEnv
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.presets import preset
-from grasp_twin.model.randomize import PlantDistribution
+from grasp_twin.model.realism.presets import preset
+from grasp_twin.model.realism.randomize import PlantDistribution
 from grasp_twin.model.reference import reference_from_seed
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
@@ -183,8 +183,8 @@ def test_the_force_residuals_linear_law_is_the_slopes_of_act(tmp_path, base):
     (integrators zero): the voltages' feedthroughs D (x̂) and Dy (y), and the integrators' inputs B and By
     (their one-step increments); at zero output it is the base's law (same poles and margins)."""
     import torch
-    from grasp_twin.model.dynamics import GraspModel
-    from grasp_twin.model.sensors import Measurement
+    from grasp_twin.model.symbolic.dynamics import GraspModel
+    from grasp_twin.model.realism.sensors import Measurement
     from grasp_twin.oracle.stability import analyze_point, constant_reference, controller_law
 
     p, theta, ekf = GraspParams(), -0.1, EstimatorSpec("ekf")

@@ -54,9 +54,9 @@ def test_smoke_run_starts_at_the_base_resumes_bit_for_bit_and_exports(tmp_path, 
 
 
 def test_the_exported_residual_runs_in_evaluate(run_a):
-    from grasp_twin.model.estimator import EstimatorSpec
-    from grasp_twin.model.randomize import PlantDistribution
-    from grasp_twin.model.sensors import SensorSpec
+    from grasp_twin.model.estimation.estimator import EstimatorSpec
+    from grasp_twin.model.realism.randomize import PlantDistribution
+    from grasp_twin.model.realism.sensors import SensorSpec
     from grasp_twin.oracle.evaluate import evaluate
     from grasp_twin.oracle.registry import ControllerSpec
 
@@ -102,7 +102,7 @@ def test_evaluate_refuses_a_residual_without_a_valid_folder(controller, message)
 def test_the_estimator_and_target_reach_the_run_and_old_records_are_unchanged(tmp_path, monkeypatch):
     """--estimator (parsed as the loop commands parse it: the adaptive filter on the plant preset's structure)
     and --set target=force reach the settings; a voltage residual on the EKF records what it did before."""
-    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.estimation.estimator import EstimatorSpec
 
     seen = {}
 
@@ -128,7 +128,7 @@ def test_the_estimator_and_target_reach_the_run_and_old_records_are_unchanged(tm
 
 
 def test_a_force_residual_trains_on_the_adaptive_ekf_and_its_card_names_it(tmp_path):
-    from grasp_twin.model.estimator import EstimatorSpec
+    from grasp_twin.model.estimation.estimator import EstimatorSpec
 
     est = EstimatorSpec("ekf-adaptive", scale_weight=0.74, structure="realistic")
     s = ResidualTrainSettings(**{**TINY.__dict__, "steps": 40, "eval_every": 40, "base": "pid", "target": "force",

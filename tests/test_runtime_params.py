@@ -5,8 +5,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from grasp_twin.model import GraspModel, GraspParams, SimulationDiverged, coulomb_quanta, equilibrium, make_simulator
-from grasp_twin.model.simulate import Plants
+from grasp_twin.model import GraspModel, GraspParams, SimulationDiverged, coulomb_quanta, make_simulator
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.sim.simulate import Plants
 from test_coefficients import random_plants
 
 
@@ -92,7 +93,7 @@ def test_a_plant_per_trajectory_equals_separate_runs(sims, moving_case, plants, 
     for k, p in enumerate(plants):  # each plant's trajectories as a one-plant batch
         grouped[k::len(plants)] = sim.step_batch(X[k:n:len(plants)], U[k:n:len(plants)], params=p)
     assert _rel(batch, grouped) < 1e-14
-    # a single trajectory sums in another order (balanced tree, see model.dynamics)
+    # a single trajectory sums in another order (balanced tree, see model.symbolic.dynamics)
     single = np.stack([sim.step(X[j], U[j], params=per[j]) for j in range(n)])
     assert _rel(batch, single) < 1e-10
     table = sim.plants(per)
@@ -145,7 +146,7 @@ def test_horizon_cost_and_outputs_follow_the_plant(sims, moving_case):
 def test_set_params_is_cheap_enough_for_a_reset(monkeypatch):
     # The env sets a plant per episode: no compile and no symbolic model built, only the
     # coefficients evaluated (what it costs is a benchmark's to say, not a timed assertion's).
-    from grasp_twin.model import build
+    from grasp_twin.model.sim import build
 
     sim = make_simulator("c")
     plants = random_plants(20, seed=3)

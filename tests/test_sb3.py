@@ -16,9 +16,9 @@ from grasp_twin.learning.offline import IQLSettings, make_iql, scalers  # noqa: 
 from grasp_twin.learning.online import TD3Settings, make_td3  # noqa: E402
 from grasp_twin.learning.sb3 import (make_sb3_td3, transfer_to_d3rlpy, transfer_to_sb3,  # noqa: E402
                                      verify_transfer_sb3)
-from grasp_twin.model.env import GraspForceEnv  # noqa: E402
+from grasp_twin.model.task.env import GraspForceEnv  # noqa: E402
 from grasp_twin.model.reference import reference_from_seed  # noqa: E402
-from grasp_twin.model.wrappers import ScaledEnv  # noqa: E402
+from grasp_twin.model.task.wrappers import ScaledEnv  # noqa: E402
 
 TINY = IQLSettings(hidden=(32, 32), updates=10, batch_size=16, checkpoint_every=5)
 

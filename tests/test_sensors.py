@@ -8,12 +8,13 @@ from dataclasses import asdict
 import numpy as np
 import pytest
 
-from grasp_twin.model import GraspParams, equilibrium
-from grasp_twin.model.dynamics import T_CONTROL
-from grasp_twin.model.env import GraspForceEnv, observation_labels
+from grasp_twin.model import GraspParams
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.task.env import GraspForceEnv, observation_labels
 from grasp_twin.model.names import DISTAL
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.sensors import REALISTIC, IdealSensors, SampledSensors, SensorSpec
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.sensors import REALISTIC, IdealSensors, SampledSensors, SensorSpec
 from grasp_twin.model.settings import SettingError
 
 COUNT = 2 * np.pi / 4000  # rad per count of a 4000-count encoder (dVRK Classic, realism reference §4)

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from grasp_twin.model import GraspParams, ModelOptions, equilibrium, reference_from_seed
-from grasp_twin.model.estimator import MeasuredState
+from grasp_twin.model import GraspParams, ModelOptions, reference_from_seed
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.estimation.estimator import MeasuredState
 from grasp_twin.model.names import STATE_NAMES
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.sensors import IdealSensors, Measurement, SensorSpec
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.sensors import IdealSensors, Measurement, SensorSpec
 from grasp_twin.oracle.evaluate import evaluate
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
@@ -110,7 +111,7 @@ def test_an_extra_state_option_runs_through_model_harness_and_estimator():
 
 def test_filtered_current_channel_lags_the_current():
     # dI_f/dt = (I − I_f)/τ_f: after a voltage step the measured current trails the true one
-    from grasp_twin.model.simulate import make_simulator
+    from grasp_twin.model.sim.simulate import make_simulator
 
     options = ModelOptions(current_filter=2e-3)  # slow against the 1 ms step, so it visibly lags
     sim = make_simulator("casadi", options=options)

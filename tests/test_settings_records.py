@@ -7,7 +7,7 @@ import inspect
 
 import pytest
 
-from grasp_twin.model.env import EnvConfig
+from grasp_twin.model.task.env import EnvConfig
 from grasp_twin.model.settings import SettingError, parse_value
 from grasp_twin.oracle.cmaes import CMAESSettings
 from grasp_twin.oracle.evaluate import EpisodeTask
@@ -89,6 +89,6 @@ def test_command_line_strings_are_parsed_by_the_field_type():
 
 
 def test_the_simulable_friction_laws_are_the_model_laws_but_tanh():
-    from grasp_twin.model.dynamics import FRICTION_LAWS
+    from grasp_twin.model.symbolic.dynamics import FRICTION_LAWS
 
     assert set(SIMULABLE_FRICTION) == set(FRICTION_LAWS) - {"tanh"}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import GraspModel, GraspParams, ModelOptions, SimulationDiverged, coulomb_quanta, make_simulator
-from grasp_twin.model.build import build_c, cache_root
+from grasp_twin.model.sim.build import build_c, cache_root
 
 
 def _rel(a, b):

@@ -1,4 +1,4 @@
-"""`grasp simulate` writes its trajectory as the episode runs (model/trajectory.py): the same
+"""`grasp simulate` writes its trajectory as the episode runs (model/sim/trajectory.py): the same
 bytes as the in-memory episode's file, a chunk at a time, in memory that does not grow with
 the steps, and nothing under the final name until the episode has ended."""
 
@@ -12,11 +12,12 @@ from typer.testing import CliRunner
 
 from grasp_twin.analysis.files import write_episode
 from grasp_twin.cli.app import app
-from grasp_twin.model import GraspParams, equilibrium, make_simulator, reference_from_seed, run_open_loop
-from grasp_twin.model.episode import stream_open_loop
-from grasp_twin.model.metrics import MetricSums, episode_metrics
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.trajectory import stream_trajectory
+from grasp_twin.model import GraspParams, make_simulator, reference_from_seed, run_open_loop
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.sim.episode import stream_open_loop
+from grasp_twin.model.task.metrics import MetricSums, episode_metrics
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.sim.trajectory import stream_trajectory
 from grasp_twin.oracle import harness
 from grasp_twin.oracle.harness import run_closed_loop, stream_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller

@@ -14,13 +14,13 @@ import scipy.linalg
 from typer.testing import CliRunner
 
 from grasp_twin.cli.app import app
-from grasp_twin.model.dynamics import T_CONTROL, GraspModel, ModelOptions
-from grasp_twin.model.equilibrium import equilibrium
-from grasp_twin.model.estimator import EstimatorSpec
-from grasp_twin.model.linearize import linearize
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.estimation.estimator import EstimatorSpec
+from grasp_twin.model.symbolic.linearize import linearize
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.oracle.harness import EpisodeRun
 from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.pid import DecoupledPID
@@ -148,7 +148,7 @@ def test_policy_jacobian_matches_finite_differences():
     import torch
 
     from grasp_twin.learning.policy import PolicyController
-    from grasp_twin.model.env import observe
+    from grasp_twin.model.task.env import observe
 
     pol = PolicyController(P)
     eq = equilibrium(P, theta_g=THETA)

@@ -1,5 +1,5 @@
 """The stiffness-adaptive EKF's steady-state linear law (oracle/filter_law.py) against the filter itself
-(model/ekf_adaptive.py), against the plain EKF's law where the stiffness state is frozen, and in the loop."""
+(model/estimation/ekf_adaptive.py), against the plain EKF's law where the stiffness state is frozen, and in the loop."""
 
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ import json
 import numpy as np
 import pytest
 from grasp_twin.cli.app import app
-from grasp_twin.model.dynamics import GraspModel, ModelOptions
-from grasp_twin.model.equilibrium import equilibrium
-from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.symbolic.dynamics import GraspModel, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.plant import Plant
-from grasp_twin.model.sensors import Measurement, SensorSpec
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.sensors import Measurement, SensorSpec
 from grasp_twin.oracle.filter_law import Undetectable, adaptive_rest, ekf_adaptive_law
 from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.stability import analyze_point, ekf_law, sensor_law

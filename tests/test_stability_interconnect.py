@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from grasp_twin.learning.policy import SHIPPED, PolicyController, PolicySettings
-from grasp_twin.model.estimator import EstimatorSpec
+from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.presets import preset
-from grasp_twin.model.sensors import SensorSpec
+from grasp_twin.model.realism.presets import preset
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.oracle import stability
 from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.pid import DecoupledPID

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from grasp_twin.learning import cexport
-from grasp_twin.model import ModelOptions, make_simulator, toolchain
-from grasp_twin.model import build as simbuild
+from grasp_twin.model import ModelOptions, make_simulator
+from grasp_twin.model.sim import toolchain
+from grasp_twin.model.sim import build as simbuild
 
 
 @pytest.mark.parametrize("flags", [simbuild.c_flags, cexport.c_flags], ids=["simulator", "policy"])

@@ -117,9 +117,9 @@ def environment_reference() -> str:
     import gymnasium as gym
     import numpy as np
 
-    from grasp_twin.model import env as envmod
+    from grasp_twin.model.task import env as envmod
     from grasp_twin.model.names import MEASUREMENTS, STATES
-    from grasp_twin.model.sensors import SensorSpec
+    from grasp_twin.model.realism.sensors import SensorSpec
 
     meaning = {s.name: s.description for s in STATES} | {s.name: s.description for s in MEASUREMENTS}
     meaning |= {"force_err": "F_g − F_ref, grasp-force error", "theta_ref": "θ_ref(t), jaw reference",
@@ -155,7 +155,7 @@ def environment_reference() -> str:
               f"terminal penalty P = {cfg.penalty:.6g}, agent step {cfg.agent_step * 1e3:g} ms.", ""]
     lines += _settings_table(envmod.EnvConfig)
     lines += ["## The environment's own documentation", "",
-              "The module docstring of `grasp_twin.model.env`, as the code carries it:", ""]
+              "The module docstring of `grasp_twin.model.task.env`, as the code carries it:", ""]
     doc = _rst_to_md(inspect.cleandoc(envmod.__doc__ or ""))
     lines += [ln.replace("## ", "### ", 1) if ln.startswith("## ") else ln for ln in doc.splitlines()[1:]]
     del np
@@ -165,7 +165,7 @@ def environment_reference() -> str:
 # --- the parameters -----------------------------------------------------------------------------
 def parameters_reference() -> str:
     from grasp_twin.model.params import GraspParams
-    from grasp_twin.model.presets import PRESETS
+    from grasp_twin.model.realism.presets import PRESETS
 
     docs = field_docs(GraspParams)
     p = GraspParams()
@@ -181,7 +181,7 @@ def parameters_reference() -> str:
     lines += ["", "## Derived at the defaults", "", "| quantity | value | unit |", "|---|---|---|"]
     for name in ("k_t", "A_w", "k_w", "m_w", "J_m", "J_G", "mu_phi"):
         lines.append(f"| `{name}` | {getattr(p, name):.6g} | {GraspParams.unit(name)} |")
-    lines += ["", "## Presets", "", "`--plant NAME` picks one (`grasp_twin.model.presets`):", ""]
+    lines += ["", "## Presets", "", "`--plant NAME` picks one (`grasp_twin.model.realism.presets`):", ""]
     for name in sorted(PRESETS):
         lines.append(f"- `{name}`: {PRESETS[name].description}")
     return "\n".join(lines) + "\n"

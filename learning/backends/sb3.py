@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.atomic import atomic_path
-from grasp_twin.model.wrappers import ScaledEnv
+from grasp_twin.model.task.wrappers import ScaledEnv
 
 from ..offline import _rng_state, _set_rng_state
 from ..runs import generator_state, set_generator_state

@@ -5,7 +5,7 @@
 ## Description
 
 Two DC motors pull an antagonistic pair of elastic tendons over the pulley of one jaw
-(the digital twin of :mod:`model.dynamics`). The agent sets both motor voltages once per
+(the digital twin of :mod:`model.symbolic.dynamics`). The agent sets both motor voltages once per
 millisecond; the plant integrates 500 explicit-Euler substeps of 2 µs with the voltages
 held. The grasp force F_g must stay at F_ref while the jaw angle θ_g follows θ_ref(t), a
 reference drawn from the paper's multi-harmonic family (:mod:`model.reference`).
@@ -31,7 +31,7 @@ state untouched.
 
 ## Observation space
 
-Every entry is read by name from the sensors' measurement (:mod:`model.sensors`; ideal
+Every entry is read by name from the sensors' measurement (:mod:`model.realism.sensors`; ideal
 by default, ``sensors=SensorSpec("realistic", …)`` for encoder counts, current noise and
 a one-sample delay) and the reference; the env never builds an observation from the
 plant's state. The sensors' generator is drawn from ``np_random`` at each reset (after
@@ -127,7 +127,7 @@ velocities, holding currents), with a fresh reference drawn from ``np_random`` (
 as ``options={"reference": Reference}``). ``options={"params": GraspParams | dict}`` runs
 this episode on a plant with those parameters (domain randomisation, mismatch studies);
 a reset without it returns to the env's own parameters. ``EnvConfig(plant_spread=s)`` draws a new
-plant per reset instead, from ``np_random``, around ``plant_preset`` (``model.randomize``;
+plant per reset instead, from ``np_random``, around ``plant_preset`` (``model.realism.randomize``;
 the drawn parameters are ``env.plant_params``, the law is in ``settings()``). The action space stays the
 env's: a plant with another V_max saturates at its own.
 
@@ -165,17 +165,17 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw
-from .equilibrium import equilibrium
+from ..symbolic.dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw
+from ..symbolic.equilibrium import equilibrium
 from .loop import FORCE_BAND, JAW_LIMIT, Loop
-from .names import MEASUREMENT_NAMES, OUTPUTS, STATES
-from .params import GraspParams
-from .presets import preset
-from .randomize import MAX_SPREAD_SCALE, PlantDistribution
-from .reference import Reference, sample_reference
-from .sensors import ChannelSet, IdealSensors, Measurement, SensorSpec
-from .settings import SettingError, setting, validate
-from .simulate import BACKENDS, make_simulator
+from ..names import MEASUREMENT_NAMES, OUTPUTS, STATES
+from ..params import GraspParams
+from ..realism.presets import preset
+from ..realism.randomize import MAX_SPREAD_SCALE, PlantDistribution
+from ..reference import Reference, sample_reference
+from ..realism.sensors import ChannelSet, IdealSensors, Measurement, SensorSpec
+from ..settings import SettingError, setting, validate
+from ..sim.simulate import BACKENDS, make_simulator
 
 ObservationVariant = Literal["full", "proximal"]
 OBSERVATION_CHANNELS: dict[str, ChannelSet] = {"full": "all", "proximal": "proximal"}
@@ -223,7 +223,7 @@ class EnvConfig:
     an exploring policy can spin the jaw with the grasp "held" until the state leaves its
     physical bounds. The references stay within ±0.45 rad."""
     friction: FrictionLaw = "sign"
-    """Coulomb friction law of the plant (see model.dynamics)."""
+    """Coulomb friction law of the plant (see model.symbolic.dynamics)."""
     backend: str = "c"
     """Simulator backend: "c" (fast), "numba" or "casadi"."""
     current_filter: float | None = None
@@ -231,11 +231,11 @@ class EnvConfig:
     ``ModelOptions.current_filter``: two more plant states; the current entries of the
     observation then read the filtered currents)."""
     plant_preset: str = "paper"
-    """Nominal plant (``model.presets.PRESETS``): its parameters, unless the env is given
+    """Nominal plant (``model.realism.presets.PRESETS``): its parameters, unless the env is given
     ``params``, and its structural options besides ``friction`` and ``current_filter``."""
     plant_spread: float | None = setting(None, "–", min=0.0, min_inclusive=True, max=MAX_SPREAD_SCALE)
     """Randomised plants: each reset draws a plant from ``np_random`` out of
-    ``PlantDistribution(plant_preset, spread_scale=plant_spread)`` (``model.randomize``: every
+    ``PlantDistribution(plant_preset, spread_scale=plant_spread)`` (``model.realism.randomize``: every
     parameter within its stated uncertainty × this scale), with no compile; None: the nominal
     plant every episode. ``reset(options={"params": …})`` still overrides the draw [–]."""
 
@@ -404,7 +404,7 @@ class GraspForceEnv(gym.Env):
         self.plant_params = self.params  # of the current episode: options={"params": …} at reset
         self._build_sensors()
         self.measurement: Measurement | None = None
-        self._loop: Loop | None = None  # the episode's stepping core (model.loop), made at reset
+        self._loop: Loop | None = None  # the episode's stepping core (model.task.loop), made at reset
         self.sensor_seed: int | None = None
         """Seed of the episode's sensor generator, drawn at reset (None: ideal sensors draw nothing) [–]."""
         self._ended = False
@@ -508,7 +508,7 @@ class GraspForceEnv(gym.Env):
         cfg, cost, terminated = self.config, 0.0, False
         assert self._loop is not None
         for _ in range(cfg.action_repeat):  # the action held; the sensors sample every control step
-            step = self._loop.step(u)  # the harness's step too (model.loop): saturation, plant, end checks, sensors
+            step = self._loop.step(u)  # the harness's step too (model.task.loop): saturation, plant, end checks, sensors
             if step.diverged is not None:
                 raise step.diverged
             self.x = step.x
@@ -550,10 +550,10 @@ ENV_VERSIONS: dict[str, dict[str, Any]] = {ENV_V0: {"reward": "paper"}, ENV_ID: 
 
 def register_envs() -> None:
     """Register ``GraspForce-v0`` and ``GraspForce-v1`` (idempotent). Importing ``model`` does it;
-    so does ``gymnasium.make("grasp_twin.model.env:GraspForce-v1")``, which imports this module first."""
+    so does ``gymnasium.make("grasp_twin.model.task.env:GraspForce-v1")``, which imports this module first."""
     for env_id, kwargs in ENV_VERSIONS.items():
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="grasp_twin.model.env:GraspForceEnv", kwargs=dict(kwargs))
+            gym.register(id=env_id, entry_point="grasp_twin.model.task.env:GraspForceEnv", kwargs=dict(kwargs))
 
 
 register_envs()

@@ -37,7 +37,7 @@ acts on the jaw and sets F_g, q̇_i = [(T_p − E·T_d)⁺ − (T_d − E·T_p)�
 ``asymmetry`` (per-side k_w, r_s, k_v, R) and ``gearbox="directional"`` (η forward, η_b
 back-driven). The tensions they make nonlinear are symbols T of A·z = b, substituted
 afterwards, so the Euler substep stays affine in (x, v, φ) with φ extended by T, the
-gearbox's sign(ω)·|T| and the nodes' drives D = b·q̇ (:mod:`model.coefficients` folds the same form).
+gearbox's sign(ω)·|T| and the nodes' drives D = b·q̇ (:mod:`model.symbolic.coefficients` folds the same form).
 """
 
 from __future__ import annotations
@@ -49,9 +49,9 @@ from typing import Any, Literal, NamedTuple
 import casadi as ca
 import numpy as np
 
-from .names import (CURRENT_FILTER_STATES, DISTAL, FRICTION_NODE_STATES, INPUTS, MEASUREMENTS, OUTPUT, OUTPUTS,
+from ..names import (CURRENT_FILTER_STATES, DISTAL, FRICTION_NODE_STATES, INPUTS, MEASUREMENTS, OUTPUT, OUTPUTS,
                     STATES, Signal)
-from .params import GraspParams
+from ..params import GraspParams
 
 FrictionLaw = Literal["sign", "stick-slip", "viscous", "tanh"]
 FRICTION_LAWS: tuple[str, ...] = ("sign", "stick-slip", "viscous", "tanh")
@@ -197,7 +197,7 @@ class GraspModel:
         # Euler substep x + Δt·f, written as M·x + N·v + G·τ_f with the constant matrices
         # evaluated once (exact: the map is affine in x, v, τ_f); the tests hold it against
         # x + Δt·ode(x, u). The C and Numba kernels are emitted from the same form with the
-        # parameter-dependent entries as runtime data (model/coefficients.py).
+        # parameter-dependent entries as runtime data (model/symbolic/coefficients.py).
         # ``saturate`` runs once per control step, ``substep_saturated`` in the inner loop.
         shape_sym = ca.SX.sym("phi", 3)
         euler = ca.substitute(self.x + DT_SUBSTEP * xdot_of, tau_sym, scale * shape_sym)
@@ -274,7 +274,7 @@ class GraspModel:
 
     def kernel_coefficients(self) -> np.ndarray:
         """The plant as the generated kernels take it: the coefficient vector of these
-        parameters for this structure (:mod:`model.coefficients`; no compile)."""
+        parameters for this structure (:mod:`model.symbolic.coefficients`; no compile)."""
         from .coefficients import kernel_coefficients  # built on this module
 
         return kernel_coefficients(self.params, self.options)
@@ -313,7 +313,7 @@ class _Equations(NamedTuple):
 class _Extra(NamedTuple):
     """Symbols of the transmission's nonlinear terms (empty for the paper's model) and the
     expressions they stand for; the numeric model substitutes them, the kernels emit them
-    with their own runtime coefficients (:mod:`model.coefficients`)."""
+    with their own runtime coefficients (:mod:`model.symbolic.coefficients`)."""
 
     T: ca.SX
     """Tensions that are not linear in x (slack, friction node, directional gearbox) [N]."""
@@ -371,7 +371,7 @@ def _equations(p: Any, x: ca.SX, v: ca.SX, tau: ca.SX, state_names: tuple[str, .
 
     ``p`` is a :class:`GraspParams` (numbers: the model's constants are folded) or an object
     with the same attributes as CasADi symbols (the kernels' runtime coefficients,
-    :mod:`model.coefficients`); both take the same lines below. The states of ``x`` are
+    :mod:`model.symbolic.coefficients`); both take the same lines below. The states of ``x`` are
     addressed by ``state_names`` (options may add states: the current sensors' filter, the
     friction nodes). ``extra`` holds the symbols (T, g, q̇) of :func:`_extra_symbols`.
 

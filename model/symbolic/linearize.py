@@ -10,7 +10,7 @@ force is set by the common mode of the motor angles, and the jaw by the differen
 mode; :func:`modal_split` gives that change of coordinates.
 
 With friction nodes (``ModelOptions.tendon_friction``) the operating point has each node in
-its stick band (T_p = T_d, :mod:`model.equilibrium`), where q̇ is zero on a neighbourhood:
+its stick band (T_p = T_d, :mod:`model.symbolic.equilibrium`), where q̇ is zero on a neighbourhood:
 the nodes' rows of A are zero (two zero poles) and each tendon acts as two springs, k_p to
 the motor and k_d to the jaw, anchored at a fixed node. With μΦ = 0 the operating point
 sits on the band's edge, where the clip has no derivative (CasADi takes one side).
@@ -26,8 +26,8 @@ import numpy as np
 
 from .dynamics import GraspModel, ModelOptions
 from .equilibrium import equilibrium
-from .names import INPUTS
-from .params import GraspParams
+from ..names import INPUTS
+from ..params import GraspParams
 
 LINEAR_OUTPUTS = (("F_g", "N"), ("theta_g", "rad"))
 

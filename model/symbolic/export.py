@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .atomic import write_text_atomic
-from .build import write_c_sources
+from ..atomic import write_text_atomic
+from ..sim.build import write_c_sources
 from .coefficients import PARAM_NAMES, params_vector
 from .dynamics import GraspModel
 from .equilibrium import equilibrium

@@ -28,8 +28,8 @@ import casadi as ca
 import numpy as np
 
 from .dynamics import GraspModel, ModelOptions
-from .names import OUTPUT, STATE_NAMES
-from .params import GraspParams
+from ..names import OUTPUT, STATE_NAMES
+from ..params import GraspParams
 
 
 class NoEquilibrium(ValueError):

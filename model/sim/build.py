@@ -1,14 +1,14 @@
 """Compile-once cache for the generated simulators, checked on every load.
 
-The generated code takes the plant as data (:mod:`model.coefficients`), so a build depends
+The generated code takes the plant as data (:mod:`model.symbolic.coefficients`), so a build depends
 on the model's structure (:class:`ModelOptions`) alone: every parameter set of one
 structure shares one library. Each build lives in its own folder under the cache root
 (``$GRASP_CACHE_DIR``, default ``~/.cache/grasp-twin``), named by the options and a build
 key, a hash of the generated source, the compiler's identity, its flags and the CPU's
-feature set (:mod:`model.toolchain`; ``GRASP_PORTABLE=1`` selects the portable build). The key is embedded
+feature set (:mod:`model.sim.toolchain`; ``GRASP_PORTABLE=1`` selects the portable build). The key is embedded
 in what is built (``BUILD_KEY`` in the C extension and in the generated Numba module); a
 library is loaded only if the manifest written after its build names this key and its
-SHA-256 (:func:`model.toolchain.verified`): a stale, foreign, edited, truncated or garbage
+SHA-256 (:func:`model.sim.toolchain.verified`): a stale, foreign, edited, truncated or garbage
 file is rebuilt, never loaded. Files are written to a temporary name and renamed
 (:mod:`model.atomic`), so a crash or a concurrent build never leaves a half-written
 library behind.
@@ -27,9 +27,9 @@ from importlib.machinery import ExtensionFileLoader
 from pathlib import Path
 from types import ModuleType
 
-from .atomic import atomic_path, write_text_atomic
-from .coefficients import kernel_forms
-from .dynamics import GraspModel, ModelOptions
+from ..atomic import atomic_path, write_text_atomic
+from ..symbolic.coefficients import kernel_forms
+from ..symbolic.dynamics import GraspModel, ModelOptions
 from .kernels import c_extension_source, c_header, c_source, numba_source
 from .toolchain import CC, arch_flags, build_parts, cpu_features, env_switch, portable, verified, write_manifest
 

@@ -7,7 +7,7 @@ the *controller's* model, in that model's state order. The plant may have other 
 :class:`MeasuredState` is the estimator of full-state sensing: every state of the
 controller's model is read from the measured channel of the same name. It refuses
 sensors that do not measure them (proximal-only sensing needs a model-based estimator).
-:class:`model.ekf.EKF` is that estimator: an extended Kalman filter on the controller's
+:class:`model.estimation.ekf.EKF` is that estimator: an extended Kalman filter on the controller's
 model. :class:`EstimatorSpec` is the picklable description of either, built per run for
 the controller's model and the sensors, by its entry in :data:`ESTIMATORS`.
 """
@@ -19,10 +19,10 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from .dynamics import GraspModel
-from .registry import Entry, Registry
-from .sensors import IdealSensors, Measurement, NoiseModel
-from .settings import SettingError, setting, validate
+from ..symbolic.dynamics import GraspModel
+from ..registry import Entry, Registry
+from ..realism.sensors import IdealSensors, Measurement, NoiseModel
+from ..settings import SettingError, setting, validate
 
 
 class Estimator(Protocol):
@@ -71,10 +71,10 @@ class EstimatorSpec:
 
     name: str = "measured"
     """An entry of :data:`ESTIMATORS`: "measured", the measured channels named like the states
-    (full-state sensing); "ekf", the extended Kalman filter of :mod:`model.ekf` (any channels,
+    (full-state sensing); "ekf", the extended Kalman filter of :mod:`model.estimation.ekf` (any channels,
     proximal-only included); "ekf-adaptive", that filter augmented with the tendon-stiffness scale
     ln s, giving the controller the state of its model that has the estimated tensions
-    (:mod:`model.ekf_adaptive`)."""
+    (:mod:`model.estimation.ekf_adaptive`)."""
     prediction: Literal["plant", "linear"] = "plant"
     """EKF: the mean's prediction, "plant" (the exact C step of the design model) or
     "linear" (the step of the smoothed model linearised at the estimate)."""
@@ -109,10 +109,10 @@ class EstimatorSpec:
     scale_weight: float = setting(1.0, "–", min=0.0, min_inclusive=True, max=1.0)
     """ekf-adaptive: the controller is given the tensions at ŝ^w [–]: 1 the filter's estimate;
     below 1 its Bayesian combination with the nominal model, for plants whose current-to-
-    tension gain is as uncertain as their stiffness (:mod:`model.ekf_adaptive`)."""
+    tension gain is as uncertain as their stiffness (:mod:`model.estimation.ekf_adaptive`)."""
     structure: str = "design"
     """ekf-adaptive: the structure the filter runs on: "design" (the controller's model) or a
-    plant preset's name (:data:`model.presets.PRESETS`): the design parameters with the
+    plant preset's name (:data:`model.realism.presets.PRESETS`): the design parameters with the
     preset's realism parameters and its structural options, friction nodes left out (their
     states cannot be mapped to the controller's model)."""
 
@@ -121,7 +121,7 @@ class EstimatorSpec:
         if self.name not in ESTIMATORS:
             raise SettingError(f"EstimatorSpec.name: {ESTIMATORS.unknown(self.name)}")
         if self.structure != "design":
-            from .presets import PRESETS  # presets → plant → the C kernels: loaded where a preset is named
+            from ..realism.presets import PRESETS  # presets → plant → the C kernels: loaded where a preset is named
 
             if self.structure not in PRESETS:
                 raise ValueError(f"EstimatorSpec.structure must be 'design' or a plant preset "
@@ -133,8 +133,8 @@ class EstimatorSpec:
             return design_model
         from dataclasses import replace
 
-        from .params import GraspParams
-        from .presets import records
+        from ..params import GraspParams
+        from ..realism.presets import records
 
         params, options = records(self.structure)
         paper = GraspParams()  # the preset's realism parameters: where it departs from the paper's record

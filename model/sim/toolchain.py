@@ -34,7 +34,7 @@ import subprocess
 import warnings
 from pathlib import Path
 
-from .atomic import write_json_atomic
+from ..atomic import write_json_atomic
 
 CC = "gcc"
 PORTABLE_ENV = "GRASP_PORTABLE"

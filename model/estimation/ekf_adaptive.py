@@ -1,4 +1,4 @@
-"""Joint state–stiffness estimation: the EKF of :mod:`model.ekf` augmented with the tendon-stiffness scale.
+"""Joint state–stiffness estimation: the EKF of :mod:`model.estimation.ekf` augmented with the tendon-stiffness scale.
 
 The controllers read the force through the nominal tendon stiffness k_w; on a plant whose
 k_w is off by s (k_w,true = s·k_w,nominal) the regulated motor angles hold s·F_ref. The
@@ -19,7 +19,7 @@ which the constructor checks against a third instance (s = 0.85) and refuses oth
 pre-tension T0 keeps it affine while no tendon is slack; the tensions T(x; s) take the same form).
 The mean steps the generated C simulator of the estimator model at E·ŝ (parameters are
 runtime data, no compile); covariance, correction (y = h(x) does not depend on s: λ is seen
-through the dynamics) and the sensor delay are those of :class:`model.ekf.EKF`.
+through the dynamics) and the sensor delay are those of :class:`model.estimation.ekf.EKF`.
 
 What the controller is given: x̂ is mapped to the **tension-equivalent state** of the
 controller's model — its jaw angle, velocities and currents, and the motor angles (and
@@ -52,10 +52,10 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from .dynamics import T_CONTROL, GraspModel
+from ..symbolic.dynamics import T_CONTROL, GraspModel
 from .ekf import EKF, delayed_update
-from .sensors import Measurement, NoiseModel
-from .simulate import make_simulator
+from ..realism.sensors import Measurement, NoiseModel
+from ..sim.simulate import make_simulator
 
 _POSITIONS = ("theta_m1", "theta_m2", "theta_g")
 _RATES = ("omega_m1", "omega_m2", "omega_g")
@@ -80,7 +80,7 @@ class AdaptiveEKF:
         controller's, whose states x̃ are given out. ``stiffness_noise`` σ_λ [1/√s],
         ``initial_stiffness_std`` σ of ln s at the start [–], ``scale_weight`` w: the controller is
         given the tensions at ŝ^w [–], ``scale_bounds`` (s_min, s_max) [–]; the rest are
-        :class:`model.ekf.EKF`'s settings."""
+        :class:`model.estimation.ekf.EKF`'s settings."""
         if not 0.0 <= scale_weight <= 1.0:
             raise ValueError(f"scale_weight must be in [0, 1] [–], got {scale_weight!r}")
         if filter_model.state_names != design_model.state_names:
@@ -211,7 +211,7 @@ class AdaptiveEKF:
 
     # --- the estimator interface -----------------------------------------------------------------
     def reset(self, y0: Measurement) -> np.ndarray:
-        """At rest as :meth:`model.ekf.EKF.reset`, with ŝ = 1 and σ(ln s) = ``initial_stiffness_std``."""
+        """At rest as :meth:`model.estimation.ekf.EKF.reset`, with ŝ = 1 and σ(ln s) = ``initial_stiffness_std``."""
         x0 = self.base.reset(y0)
         self.z = np.append(x0, 0.0)
         self.P = scipy.linalg.block_diag(self.base.P, self._lam0_var)

@@ -32,9 +32,9 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from .dynamics import T_CONTROL, GraspModel
-from .sensors import Measurement, NoiseModel
-from .simulate import make_simulator
+from ..symbolic.dynamics import T_CONTROL, GraspModel
+from ..realism.sensors import Measurement, NoiseModel
+from ..sim.simulate import make_simulator
 
 # Smallest standard deviation given to a channel the sensors read exactly (a Kalman gain needs R > 0).
 _FLOOR = {"rad": 1e-7, "rad/s": 1e-5, "A": 1e-7, "N": 1e-6}

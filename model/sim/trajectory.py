@@ -9,7 +9,7 @@ ended, so an interrupted run never leaves a partial file under the final name.
 What stays in memory, whatever the number of steps N:
 
 * the rows of one chunk (:data:`CHUNK_STEPS`), handed over by the loop that runs the episode;
-* the metrics' sums (:class:`model.metrics.MetricSums`) and the per-step values of at most
+* the metrics' sums (:class:`model.task.metrics.MetricSums`) and the per-step values of at most
   two chunks not yet added to them;
 * the controller's compute time of every step, 8 bytes a step (a median and a 99th
   percentile need them all: no reservoir or histogram, the figures are exact);
@@ -29,9 +29,9 @@ from typing import IO
 
 import numpy as np
 
-from .atomic import atomic_path
-from .metrics import EpisodeMetrics, MetricSums
-from .names import OPTION_STATES, STATES, trajectory_columns
+from ..atomic import atomic_path
+from ..task.metrics import EpisodeMetrics, MetricSums
+from ..names import OPTION_STATES, STATES, trajectory_columns
 
 CHUNK_STEPS = 10_000
 """Control steps held in memory before they are written to the trajectory file [steps]: 10 s
@@ -175,7 +175,7 @@ class TrajectoryStream:
         return self._sums
 
     def metrics(self, survived: bool) -> EpisodeMetrics:
-        """The episode's metrics over k = 1 … N (:func:`model.metrics.episode_metrics`)."""
+        """The episode's metrics over k = 1 … N (:func:`model.task.metrics.episode_metrics`)."""
         return self.sums.metrics(survived)
 
     def compute_stats(self) -> dict[str, float]:

@@ -1,6 +1,6 @@
 """The plant as data: the fast kernels' runtime coefficients, derived from the symbolic model.
 
-The Euler substep is affine in (x, v, φ) (:mod:`model.dynamics`):
+The Euler substep is affine in (x, v, φ) (:mod:`model.symbolic.dynamics`):
 
     x⁺ = M(p)·x + N(p)·v + G(p)·φ(x) + c(p),   v = clip(u, ±V_max)
 
@@ -34,7 +34,7 @@ import numpy as np
 
 from .dynamics import (DT_SUBSTEP, GraspModel, ModelOptions, _closure, _equations, _extra_symbols, _friction,
                        _running_sum, _tree_sum)
-from .params import GraspParams
+from ..params import GraspParams
 
 #: The order of :func:`params_vector` (GraspParams' fields).
 PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in fields(GraspParams))

@@ -1,4 +1,4 @@
-"""Simulators of the 1 ms control step, all derived from :class:`model.dynamics.GraspModel`.
+"""Simulators of the 1 ms control step, all derived from :class:`model.symbolic.dynamics.GraspModel`.
 
 Three backends of the same step (``SUBSTEPS`` explicit-Euler substeps of ``DT_SUBSTEP``,
 voltage held):
@@ -7,7 +7,7 @@ voltage held):
 * ``"numba"`` — the substep emitted as Python and compiled with ``@njit(fastmath=True)``,
   the paper's approach; the baseline every speed figure is measured against.
 * ``"c"`` — the substep emitted as C, inlined into loops over substeps and over a batch,
-  compiled natively (or with ``GRASP_PORTABLE=1`` portably) into the build cache (:mod:`model.build`).
+  compiled natively (or with ``GRASP_PORTABLE=1`` portably) into the build cache (:mod:`model.sim.build`).
 
 The plant is data, not code: a simulator is built for a structure (the model's
 :class:`ModelOptions`, which the generated code is compiled for) and holds one parameter
@@ -34,10 +34,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from .build import build_c, load_numba
-from .coefficients import kernel_forms
-from .dynamics import SUBSTEPS, GraspModel, ModelOptions
-from .names import INPUTS, OPTION_STATES, STATES
-from .params import GraspParams
+from ..symbolic.coefficients import kernel_forms
+from ..symbolic.dynamics import SUBSTEPS, GraspModel, ModelOptions
+from ..names import INPUTS, OPTION_STATES, STATES
+from ..params import GraspParams
 
 
 class SimulationDiverged(RuntimeError):

@@ -26,7 +26,7 @@ class HistoryObservation(gym.Wrapper):
     """The observation replaced by the window of the last ``k`` (observation, previous action) slots.
 
     Observation: a flat Box of ``k·(n_obs + n_act)`` float32 entries, oldest slot first,
-    ``[o_{t−k+1}, a_{t−k}, …, o_t, a_{t−1}]`` (:mod:`model.history`), each in its own unit (the
+    ``[o_{t−k+1}, a_{t−k}, …, o_t, a_{t−1}]`` (:mod:`model.task.history`), each in its own unit (the
     env's observation units, the action's volts); ``labels`` names each entry with its unit,
     ``"I_1[t-2]"`` being I_1 two agent steps back. At reset every slot holds o_0 and the action
     slots ``initial_action`` (zeros). Action: unchanged; the window records it as applied,

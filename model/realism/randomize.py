@@ -40,12 +40,12 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .equilibrium import NoEquilibrium, equilibrium
-from .linearize import UnstableSubstep, check_substep_stable
-from .params import GraspParams, ParameterError
+from ..symbolic.equilibrium import NoEquilibrium, equilibrium
+from ..symbolic.linearize import UnstableSubstep, check_substep_stable
+from ..params import GraspParams, ParameterError
 from .plant import Plant
 from .presets import preset, records
-from .settings import SettingError, setting, validate
+from ..settings import SettingError, setting, validate
 
 CONFIDENCE_SPREAD: dict[str, float] = {"high": 0.02, "med": 0.10, "low": 0.25}
 """Relative spread s of each confidence word of the parameter table [–]."""
@@ -86,7 +86,7 @@ class PlantDistribution:
     """Plants drawn around a preset, each parameter within its stated uncertainty."""
 
     preset: str = "paper"
-    """Name of the nominal plant in :data:`model.presets.PRESETS`."""
+    """Name of the nominal plant in :data:`model.realism.presets.PRESETS`."""
     spread_scale: float = setting(1.0, "–", min=0.0, min_inclusive=True, max=MAX_SPREAD_SCALE)
     """Multiplies every relative spread (0: every draw is the nominal plant), at most
     :data:`MAX_SPREAD_SCALE` [–]."""
@@ -160,7 +160,7 @@ class PlantDistribution:
 
     def sample(self, rng: np.random.Generator) -> Plant:
         """One plant with a holding equilibrium at every ``check_angles`` and a stable 2 µs Euler
-        substep there (:func:`model.linearize.check_substep_stable`), drawn from ``rng``; a draw
+        substep there (:func:`model.symbolic.linearize.check_substep_stable`), drawn from ``rng``; a draw
         that fails either is drawn again."""
         options = self.nominal.options
         why = ""

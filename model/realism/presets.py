@@ -13,7 +13,7 @@
   backlash ΔT/(k_p·r_p) ≈ 0.14 rad ≈ 8° (realism reference §2 table; ``grasp hysteresis``
   measures it). The asymmetry is a fixed draw of +3 % stiffness, −2 % spool radius,
   +2 % motor constant and −3 % resistance on side 1 (the opposite on side 2); randomised
-  plants around a preset are drawn by :mod:`model.randomize`.
+  plants around a preset are drawn by :mod:`model.realism.randomize`.
 
 The randomised plants, the env and the command line read the names from :data:`PRESETS`,
 so a preset registered there is available everywhere without other changes.
@@ -21,10 +21,10 @@ so a preset registered there is available everywhere without other changes.
 
 from __future__ import annotations
 
-from .dynamics import ModelOptions
-from .params import GraspParams
+from ..symbolic.dynamics import ModelOptions
+from ..params import GraspParams
 from .plant import Plant
-from .registry import Entry, Registry
+from ..registry import Entry, Registry
 
 
 def preset_entry(name: str, description: str, params: GraspParams, options: ModelOptions) -> Entry:

@@ -2,7 +2,7 @@
 
 With the ``"proximal"`` observation a policy sees the motor side only; the jaw angle, the
 distal force and which plant it is on (a randomised one) show only in how the motor-side
-signals answer the voltages. :class:`model.wrappers.HistoryObservation` gives the policy that answer: at
+signals answer the voltages. :class:`model.task.wrappers.HistoryObservation` gives the policy that answer: at
 agent step t its observation is the window, oldest first,
 
     [o_{t−k+1}, a_{t−k}, o_{t−k+2}, a_{t−k+1}, …, o_t, a_{t−1}]
@@ -12,7 +12,7 @@ applied: clipped to the action space, which the env's actuator saturates at too)
 reset no action has been applied: every slot holds o_0 and the actions are zero
 (``initial_action``), so a window never mixes episodes. ``labels`` names each entry with
 its unit, ``"I_1[t-2]"`` being I_1 two agent steps back; the names come from the env's
-observation labels (:func:`model.env.observation_labels`) and its action (V_1, V_2 in V).
+observation labels (:func:`model.task.env.observation_labels`) and its action (V_1, V_2 in V).
 """
 
 from __future__ import annotations

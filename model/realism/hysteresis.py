@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .equilibrium import equilibrium
+from ..symbolic.equilibrium import equilibrium
 from .plant import Plant
 
 

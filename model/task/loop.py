@@ -7,13 +7,13 @@ chosen from them (by a controller, or the env's agent) over [t_k, t_{k+1}]:
 1. saturated at ±V_max, the actuator's clip (the model saturates the same way: the record
    holds what the plant received);
 2. the plant integrated over the step (the simulator's 500 substeps of 2 µs); a state beyond
-   its physical bound (:class:`model.simulate.SimulationDiverged`) ends the episode with the
+   its physical bound (:class:`model.sim.simulate.SimulationDiverged`) ends the episode with the
    state left at x_k;
 3. the end checks on the true plant at t_{k+1}: |F_g − F_ref| > ``force_band`` (the grasp
    lost) and |θ_g| > ``jaw_limit`` (the jaw at its mechanical stop);
 4. the sensors sampled, y_{k+1}, and the estimator updated with y_{k+1} and the applied voltages.
 
-:class:`model.env.GraspForceEnv` and :class:`oracle.harness.EpisodeRun` call it for every
+:class:`model.task.env.GraspForceEnv` and :class:`oracle.harness.EpisodeRun` call it for every
 control step, so what a learner trains on and what an evaluation measures are the same steps
 (``tests/test_loop.py`` holds their trajectories equal, bit for bit).
 """
@@ -25,9 +25,9 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from .names import OUTPUT
-from .sensors import Measurement, Sensors
-from .simulate import SimulationDiverged, Simulator
+from ..names import OUTPUT
+from ..realism.sensors import Measurement, Sensors
+from ..sim.simulate import SimulationDiverged, Simulator
 
 FORCE_BAND = 2.5
 """|F_g − F_ref| beyond which the grasp is lost and the episode ends [N]."""
@@ -40,7 +40,7 @@ End = Literal["force", "jaw", "diverged"]
 
 
 class StateEstimator(Protocol):
-    """What the loop needs of an estimator (:mod:`model.estimator`)."""
+    """What the loop needs of an estimator (:mod:`model.estimation.estimator`)."""
 
     def reset(self, y0: Measurement) -> np.ndarray: ...
 

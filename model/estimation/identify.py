@@ -4,7 +4,7 @@ The log is a ``trajectory.csv`` (``grasp simulate``): motor angles θ_mi [rad], 
 ω_mi [rad/s], currents I_i [A] at the control instants t_k = k·T_c and the voltages V_i [V]
 applied from t_k to t_{k+1}. Nothing distal (θ_g, ω_g, F_g) is read.
 
-Why the common mode. Summing the two motor rows of the model (:mod:`model.dynamics`)
+Why the common mode. Summing the two motor rows of the model (:mod:`model.symbolic.dynamics`)
 
     J_m·(ω̇_m1 + ω̇_m2) = k_t·(I_1 + I_2) − b_m·(ω_m1 + ω_m2) − τ_c,m·(φ_1 + φ_2)
                          − r_s²·k_w/(τ²·η)·(θ_m1 + θ_m2),     φ_i = sign(ω_mi)
@@ -57,11 +57,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .coefficients import PARAM_NAMES
-from .dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions, _equations
-from .names import INPUT_NAMES, STATE_NAMES
-from .params import GraspParams
-from .settings import setting, validate
+from ..symbolic.coefficients import PARAM_NAMES
+from ..symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions, _equations
+from ..names import INPUT_NAMES, STATE_NAMES
+from ..params import GraspParams
+from ..settings import setting, validate
 
 PROXIMAL_COLUMNS: tuple[str, ...] = ("theta_m1", "theta_m2", "omega_m1", "omega_m2", "I_1", "I_2")
 LOG_COLUMNS: tuple[str, ...] = ("t",) + PROXIMAL_COLUMNS + INPUT_NAMES

@@ -12,10 +12,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .dynamics import T_CONTROL
-from .names import OUTPUT, STATE_NAMES
-from .metrics import EpisodeMetrics, episode_metrics
-from .reference import Reference
+from ..symbolic.dynamics import T_CONTROL
+from ..names import OUTPUT, STATE_NAMES
+from ..task.metrics import EpisodeMetrics, episode_metrics
+from ..reference import Reference
 from .simulate import Simulator
 from .trajectory import CHUNK_STEPS, TrajectoryStream
 

@@ -3,7 +3,7 @@
 The plant's state is never handed to a controller; the harness and the environment give
 it what the sensors measure, y = h(x) (:attr:`GraspModel.measure`, channels by name in
 :data:`model.names.MEASUREMENTS`), through an estimator where the controller needs a state
-(:mod:`model.estimator`). A sensor model owns its random generator (seeded at reset), as
+(:mod:`model.estimation.estimator`). A sensor model owns its random generator (seeded at reset), as
 Gymnasium's functional envs keep ``observation(state, rng, params)`` apart from
 ``transition``.
 
@@ -41,10 +41,10 @@ from typing import Literal, NamedTuple, Protocol
 
 import numpy as np
 
-from .dynamics import T_CONTROL, GraspModel
-from .names import MEASUREMENT_NAMES, PROXIMAL_MEASUREMENTS
-from .registry import Entry, Registry
-from .settings import SettingError, setting, validate
+from ..symbolic.dynamics import T_CONTROL, GraspModel
+from ..names import MEASUREMENT_NAMES, PROXIMAL_MEASUREMENTS
+from ..registry import Entry, Registry
+from ..settings import SettingError, setting, validate
 
 ChannelSet = Literal["all", "proximal"]
 VelocitySource = Literal["difference", "ideal"]
