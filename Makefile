@@ -26,19 +26,11 @@ test-portable: $(VENV)/bin/python
 
 # Lint, format check and types (pyproject.toml's [tool.ruff] and [tool.mypy]). mypy reads the
 # installed layout: build/typing/grasp_twin with the package's folders linked in as package-dir maps them.
-# FORMATTED=0 until the tree has had its one-time `ruff check --fix .` and `ruff format .`: until
-# then only the likely-bug rules are enforced (Pyflakes, bugbear, blind except; what their fixes do
-# is left to that pass) and the format is not checked. Set it to 1 here after that pass.
-FORMATTED ?= 0
 PACKAGE_DIRS := model oracle learning analysis cli
 lint: $(VENV)/bin/python
 	$(PIP) -e ".[lint]"
-ifeq ($(FORMATTED),1)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-else
-	$(VENV)/bin/ruff check --select F,E9,B,BLE --ignore F401,B007,B905 .
-endif
 	$(MAKE) -s lint-types
 
 # mypy alone (the pre-commit hook): the package's folders linked into build/typing/grasp_twin

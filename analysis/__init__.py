@@ -3,4 +3,12 @@
 from .files import read_voltages_csv, write_episode, write_metrics
 from .plots import plot_episode, plot_evaluation, plot_friction_sweep, plot_front
 
-__all__ = ["read_voltages_csv", "write_episode", "write_metrics", "plot_episode", "plot_evaluation", "plot_front", "plot_friction_sweep"]
+__all__ = [
+    "plot_episode",
+    "plot_evaluation",
+    "plot_friction_sweep",
+    "plot_front",
+    "read_voltages_csv",
+    "write_episode",
+    "write_metrics",
+]

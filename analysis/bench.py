@@ -16,11 +16,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import SUBSTEPS, GraspModel, ModelOptions
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.sim.build import c_flags
 from grasp_twin.model.sim.simulate import make_simulator
 from grasp_twin.model.sim.toolchain import describe
+from grasp_twin.model.symbolic.dynamics import SUBSTEPS, GraspModel, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 
 
 def _median_time(fn: Callable[[], object], per: int, repeats: int) -> float:
@@ -33,8 +33,13 @@ def _median_time(fn: Callable[[], object], per: int, repeats: int) -> float:
     return float(np.median(times))
 
 
-def bench_sim(steps: int = 1000, batch: int = 64, repeats: int = 15, friction: str = "sign",
-              progress: Callable[[str], None] | None = None) -> dict:
+def bench_sim(
+    steps: int = 1000,
+    batch: int = 64,
+    repeats: int = 15,
+    friction: str = "sign",
+    progress: Callable[[str], None] | None = None,
+) -> dict:
     """Per-step times [µs] of each backend and their ratios to Numba (higher is faster)."""
     model = GraspModel(options=ModelOptions(friction=friction))  # type: ignore[arg-type]
     sims = {b: make_simulator(b, model=model) for b in ("numba", "c", "casadi")}
@@ -51,6 +56,7 @@ def bench_sim(steps: int = 1000, batch: int = 64, repeats: int = 15, friction: s
             x = eq.x
             for k in range(steps):
                 x = sim._step(x, U[k], c)
+
         return run
 
     for name in ("numba", "c"):
@@ -66,9 +72,14 @@ def bench_sim(steps: int = 1000, batch: int = 64, repeats: int = 15, friction: s
     sim = sims["casadi"]
     per["casadi"] = _median_time(lambda: sim._rollout(eq.x, U[:n_vm], sim._current), n_vm, max(repeats // 5, 3))
     per["c_batch"] = per.pop("c_batch")
-    plants = sims["c"].plants([model.params.replace(R=model.params.R * (0.95 + 0.1 * j / batch),
-                                                    k_v=model.params.k_v * (1.05 - 0.1 * j / batch))
-                               for j in range(batch)])
+    plants = sims["c"].plants(
+        [
+            model.params.replace(
+                R=model.params.R * (0.95 + 0.1 * j / batch), k_v=model.params.k_v * (1.05 - 0.1 * j / batch)
+            )
+            for j in range(batch)
+        ]
+    )
     per["c_batch_plants"] = _median_time(lambda: sims["c"]._step_batch(X0, UB, plants.coefficients), batch, repeats)
     us = {k: v * 1e6 for k, v in per.items()}
     base = us["numba"]
@@ -76,7 +87,6 @@ def bench_sim(steps: int = 1000, batch: int = 64, repeats: int = 15, friction: s
         "per_step_us": us,
         "ratio_vs_numba": {k: base / v for k, v in us.items() if k != "numba"},
         "ns_per_substep": {k: v * 1e3 / SUBSTEPS for k, v in us.items()},
-        "settings": {"steps": steps, "batch": batch, "repeats": repeats, "friction": friction,
-                     "statistic": "median"},
+        "settings": {"steps": steps, "batch": batch, "repeats": repeats, "friction": friction, "statistic": "median"},
         "c_build": describe(c_flags()),
     }

@@ -20,16 +20,17 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.atomic import write_text_atomic
-from grasp_twin.model.sim.episode import Episode
-from grasp_twin.model.task.metrics import EpisodeMetrics
 from grasp_twin.model.names import INPUT_NAMES
+from grasp_twin.model.sim.episode import Episode
 from grasp_twin.model.sim.trajectory import format_rows, trajectory_header
+from grasp_twin.model.task.metrics import EpisodeMetrics
 
 
 def trajectory_rows(ep: Episode) -> list[list[str]]:
     n = ep.steps
-    return (format_rows(ep.t[:n], ep.X[:n], ep.U, ep.F_g[:n], ep.theta_ref[:n])
-            + format_rows(ep.t[n:n + 1], ep.X[n:n + 1], None, ep.F_g[n:n + 1], ep.theta_ref[n:n + 1]))
+    return format_rows(ep.t[:n], ep.X[:n], ep.U, ep.F_g[:n], ep.theta_ref[:n]) + format_rows(
+        ep.t[n : n + 1], ep.X[n : n + 1], None, ep.F_g[n : n + 1], ep.theta_ref[n : n + 1]
+    )
 
 
 def write_episode(ep: Episode, out: str | Path, extra: dict[str, Any] | None = None) -> dict[str, Path]:
@@ -44,8 +45,9 @@ def write_episode(ep: Episode, out: str | Path, extra: dict[str, Any] | None = N
     return {"trajectory": out / "trajectory.csv", "metrics": write_metrics(out, ep.metrics(), extra, ep.setup)}
 
 
-def write_metrics(out: str | Path, metrics: EpisodeMetrics, extra: dict[str, Any] | None = None,
-                  setup: dict | None = None) -> Path:
+def write_metrics(
+    out: str | Path, metrics: EpisodeMetrics, extra: dict[str, Any] | None = None, setup: dict | None = None
+) -> Path:
     """Write ``metrics.json`` into ``out``: the episode's metrics, then ``extra``, then ``setup``."""
     path = Path(out) / "metrics.json"
     record = metrics.to_dict() | (extra or {}) | ({"setup": setup} if setup else {})

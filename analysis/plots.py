@@ -8,15 +8,16 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # files only; no display on servers or in CI
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
-from grasp_twin.model.atomic import atomic_path  # noqa: E402
-from grasp_twin.model.sim.episode import Episode  # noqa: E402
-from grasp_twin.model.sim.trajectory import PlotTrace  # noqa: E402
+from grasp_twin.model.atomic import atomic_path
+from grasp_twin.model.sim.episode import Episode
+from grasp_twin.model.sim.trajectory import PlotTrace
 
 
-def plot_episode(episodes: Episode | PlotTrace | Mapping[str, Episode | PlotTrace], path: str | Path,
-                 title: str = "") -> Path:
+def plot_episode(
+    episodes: Episode | PlotTrace | Mapping[str, Episode | PlotTrace], path: str | Path, title: str = ""
+) -> Path:
     """Two panels, θ_g vs θ_ref [rad] and F_g vs F_ref [N], for one or several labelled episodes
     (or their :class:`model.sim.trajectory.PlotTrace`: a streamed episode's, every stride-th step)."""
     eps = {"": episodes} if isinstance(episodes, (Episode, PlotTrace)) else dict(episodes)
@@ -56,8 +57,17 @@ def plot_evaluation(result: dict, path: str | Path) -> Path:
     return _save(fig, path)
 
 
-def plot_front(x: list[float], y: list[float], labels: list[str], xlabel: str, ylabel: str, path: str | Path,
-               highlight: int | None = None, logx: bool = True, logy: bool = True) -> Path:
+def plot_front(
+    x: list[float],
+    y: list[float],
+    labels: list[str],
+    xlabel: str,
+    ylabel: str,
+    path: str | Path,
+    highlight: int | None = None,
+    logx: bool = True,
+    logy: bool = True,
+) -> Path:
     """A labelled curve (a Pareto front or a sweep), one point highlighted."""
     fig, ax = plt.subplots(figsize=(6, 4.5))
     ax.plot(x, y, "o-")
@@ -83,9 +93,11 @@ def plot_hysteresis(sweep, path: str | Path, title: str = "") -> Path:
         ax.plot(sweep.motor_angle[mask], sweep.force[mask], ".", ms=1.5, color=colour, label=label)
     ax.set_xlabel("motor angle θ_m − θ_m,rest [rad]")
     ax.set_ylabel("grasp force F_g [N]")
-    ax.set_title((title + "\n" if title else "") + f"loop width {sweep.loop_width_N:.3g} N (2·T·sinh(μΦ) = "
-                 f"{sweep.expected_loop_width_N:.3g} N), backlash {sweep.backlash_jaw_rad:.3g} rad at the jaw",
-                 fontsize=9)
+    ax.set_title(
+        (title + "\n" if title else "") + f"loop width {sweep.loop_width_N:.3g} N (2·T·sinh(μΦ) = "
+        f"{sweep.expected_loop_width_N:.3g} N), backlash {sweep.backlash_jaw_rad:.3g} rad at the jaw",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8, markerscale=6)
     fig.tight_layout()
@@ -115,7 +127,9 @@ def plot_friction_sweep(res: dict, path: str | Path) -> Path:
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
     ax_a.legend()
-    fig.suptitle(f"{res['preset']} plant, {res['observation']} observation, {len(res['seeds'])} references × "
-                 f"{res['steps']} steps; controllers designed on the paper's model")
+    fig.suptitle(
+        f"{res['preset']} plant, {res['observation']} observation, {len(res['seeds'])} references × "
+        f"{res['steps']} steps; controllers designed on the paper's model"
+    )
     fig.tight_layout()
     return _save(fig, path)

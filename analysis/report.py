@@ -173,14 +173,20 @@ def _png_uri(path: Path) -> str:
 
 
 def render_html(title: str, meta: list[str], sections: list[Section]) -> str:
-    out = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-           f'<meta http-equiv="Content-Security-Policy" content="{CSP}">',
-           '<meta name="viewport" content="width=device-width, initial-scale=1">',
-           f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>",
-           f"<h1>{html.escape(title)}</h1>"]
+    out = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        f'<meta http-equiv="Content-Security-Policy" content="{CSP}">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>",
+        f"<h1>{html.escape(title)}</h1>",
+    ]
     out += [f'<p class="made">{_inline(m)}</p>' for m in meta]
-    out.append("<nav><ul>" + "".join(f'<li><a href="#{s.key}">{html.escape(s.title)}</a></li>' for s in sections)
-               + "</ul></nav>")
+    out.append(
+        "<nav><ul>"
+        + "".join(f'<li><a href="#{s.key}">{html.escape(s.title)}</a></li>' for s in sections)
+        + "</ul></nav>"
+    )
     todo = [(s, m) for s in sections for m in s.missing]
     if todo:
         out.append('<h2 id="not-run">Not run yet</h2><ul class="missing">')
@@ -190,16 +196,22 @@ def render_html(title: str, meta: list[str], sections: list[Section]) -> str:
         out.append(f'<section id="{s.key}"><h2>{html.escape(s.title)}</h2>')
         for b in s.blocks:
             if isinstance(b, Table):
-                out.append(f"<h3>{_inline(b.title)}</h3><table><thead><tr>"
-                           + "".join(f"<th>{html.escape(c)}</th>" for c in b.columns) + "</tr></thead><tbody>")
+                out.append(
+                    f"<h3>{_inline(b.title)}</h3><table><thead><tr>"
+                    + "".join(f"<th>{html.escape(c)}</th>" for c in b.columns)
+                    + "</tr></thead><tbody>"
+                )
                 out += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in b.rows]
                 out.append("</tbody></table>")
                 out += [f'<p class="made">{_inline(m)}</p>' for m in b.made_by]
             elif isinstance(b, Figure):
                 cls = ' class="small"' if b.small else ""
-                out.append(f'<figure{cls}><img src="{_png_uri(b.path)}" alt="{html.escape(b.title)}">'
-                           f"<figcaption><b>{_inline(b.title)}</b><br>"
-                           + "<br>".join(_inline(m) for m in b.made_by) + "</figcaption></figure>")
+                out.append(
+                    f'<figure{cls}><img src="{_png_uri(b.path)}" alt="{html.escape(b.title)}">'
+                    f"<figcaption><b>{_inline(b.title)}</b><br>"
+                    + "<br>".join(_inline(m) for m in b.made_by)
+                    + "</figcaption></figure>"
+                )
             else:
                 out.append(f"<p>{_inline(b)}</p>")
         out += [f'<p class="missing">not run yet: {_inline(f"`{m}`")}</p>' for m in s.missing]
@@ -228,8 +240,12 @@ def render_markdown(title: str, meta: list[str], sections: list[Section], figure
         out += [f"## {t(s.title)}", ""]
         for b in s.blocks:
             if isinstance(b, Table):
-                out += [f"### {t(b.title)}", "", "| " + " | ".join(_md_cell(c) for c in b.columns) + " |",
-                        "|" + "---|" * len(b.columns)]
+                out += [
+                    f"### {t(b.title)}",
+                    "",
+                    "| " + " | ".join(_md_cell(c) for c in b.columns) + " |",
+                    "|" + "---|" * len(b.columns),
+                ]
                 out += ["| " + " | ".join(_md_cell(c) for c in r) + " |" for r in b.rows]
                 out += [""] + [f"- {t(m)}" for m in b.made_by] + [""]
             elif isinstance(b, Figure):
@@ -260,10 +276,16 @@ def build_report(runs: str | Path, out: str | Path, policies: str | Path | None 
     sections = report_sections.collect(runs, Path(policies), skip=out)
     commit = git_commit()
     title = "grasp-twin report"
-    meta = [(f"Built {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `grasp report --runs {runs} --out {out}`"
-            f" at commit `{commit or 'unknown (not a git checkout)'}` from the runs under `{runs}`."),
-            ("Every figure and table names the command that made it and the commit of that run; rebuild the "
-            "page with the same command after adding runs.")]
+    meta = [
+        (
+            f"Built {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `grasp report --runs {runs} --out {out}`"
+            f" at commit `{commit or 'unknown (not a git checkout)'}` from the runs under `{runs}`."
+        ),
+        (
+            "Every figure and table names the command that made it and the commit of that run; rebuild the "
+            "page with the same command after adding runs."
+        ),
+    ]
     figs = [b for s in sections for b in s.blocks if isinstance(b, Figure)]
     names: dict[Path, str] = {}
     for f in figs:
@@ -291,7 +313,18 @@ def build_report(runs: str | Path, out: str | Path, policies: str | Path | None 
     with atomic_path(out / "index.html") as html_tmp, atomic_path(out / "index.md") as md_tmp:
         md_tmp.write_text(markdown, newline="")
         html_tmp.write_text(page, newline="")
-    return {"html": out / "index.html", "markdown": out / "index.md", "figures": len(figs), "commit": commit,
-            "sections": {s.key: {"title": s.title, "tables": sum(isinstance(b, Table) for b in s.blocks),
-                                 "figures": sum(isinstance(b, Figure) for b in s.blocks), "missing": s.missing}
-                         for s in sections}}
+    return {
+        "html": out / "index.html",
+        "markdown": out / "index.md",
+        "figures": len(figs),
+        "commit": commit,
+        "sections": {
+            s.key: {
+                "title": s.title,
+                "tables": sum(isinstance(b, Table) for b in s.blocks),
+                "figures": sum(isinstance(b, Figure) for b in s.blocks),
+                "missing": s.missing,
+            }
+            for s in sections
+        },
+    }

@@ -24,9 +24,17 @@ from .report import Figure, Section, Table, count, git_commit, made_by, num, see
 MAX_JSON_BYTES = 5_000_000
 """Larger JSON files are not opened while looking for benchmark results."""
 
-RESULTS = {"demo": "controllers.json", "simulate": "metrics.json", "sweep-pareto": "pareto.json",
-           "sweep-horizon": "horizon.json", "evaluate": "evaluation.json", "analyze": "analysis.json",
-           "hysteresis": "hysteresis.json", "sweep-friction": "friction.json", "study-scaling": "scaling.json"}
+RESULTS = {
+    "demo": "controllers.json",
+    "simulate": "metrics.json",
+    "sweep-pareto": "pareto.json",
+    "sweep-horizon": "horizon.json",
+    "evaluate": "evaluation.json",
+    "analyze": "analysis.json",
+    "hysteresis": "hysteresis.json",
+    "sweep-friction": "friction.json",
+    "study-scaling": "scaling.json",
+}
 """The file of each kind of run the report reads. Only to read a run its manifest names, and to say
 which folders hold such a file without a manifest (runs from before manifests); never to find runs."""
 
@@ -46,8 +54,9 @@ class RunIndex:
         """The files named ``name`` (default: the kind's :data:`RESULTS` file) of the runs of ``kind``,
         as their manifests name them (in subfolders too: ``plant-k/metrics.json``)."""
         name = name or RESULTS[kind]
-        return [folder / rel for folder, m in self.runs.get(kind, []) for rel in sorted(m.files)
-                if Path(rel).name == name]
+        return [
+            folder / rel for folder, m in self.runs.get(kind, []) for rel in sorted(m.files) if Path(rel).name == name
+        ]
 
     def left_out(self, *kinds: str | None) -> list[str]:
         """The lines of the folders of these kinds left out, for their section."""
@@ -82,8 +91,10 @@ def find_runs(runs: Path, skip: Path) -> RunIndex:
                 continue
             owner = next((verified[p] for p in r.parents if p in verified), None)
             index.refused.setdefault(kind, []).append(
-                f"`{f}`: not named by the manifest of its {owner!r} run, so not read" if owner else
-                f"`{f.parent}`: no {MANIFEST}: {REMADE}")
+                f"`{f}`: not named by the manifest of its {owner!r} run, so not read"
+                if owner
+                else f"`{f.parent}`: no {MANIFEST}: {REMADE}"
+            )
     return index
 
 
@@ -108,8 +119,15 @@ def _figure(section: Section, png: Path, title: str, lines: list[str], small: bo
         section.blocks.append(f"no figure `{png}` beside its JSON")
 
 
-METRICS = ["force err mean [% of F_ref]", "force err max [N]", "angle err [% of stroke]", "angle err mean [rad]",
-           "survived [episodes]", "compute median [ms]", "compute p99 [ms]"]
+METRICS = [
+    "force err mean [% of F_ref]",
+    "force err max [N]",
+    "angle err [% of stroke]",
+    "angle err mean [rad]",
+    "survived [episodes]",
+    "compute median [ms]",
+    "compute p99 [ms]",
+]
 
 
 def _pair(v: Any, scale: float = 1.0) -> str:
@@ -124,9 +142,10 @@ def _pair(v: Any, scale: float = 1.0) -> str:
 
 
 def _metric_cells(m: dict[str, Any]) -> list[str]:
-    return ([_pair(m.get(k)) for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct",
-                                        "angle_err_mean_rad", "survived")]
-            + [_pair(m.get(k), 1e3) for k in ("compute_median_s", "compute_p99_s")])
+    return [
+        _pair(m.get(k))
+        for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_err_mean_rad", "survived")
+    ] + [_pair(m.get(k), 1e3) for k in ("compute_median_s", "compute_p99_s")]
 
 
 # --- trajectory following -------------------------------------------------------------------
@@ -141,8 +160,14 @@ def trajectories(index: RunIndex) -> Section:
         rebuilt = f"grasp demo --out {f.parent}" + (f" --steps {steps.pop()}" if len(steps) == 1 else "")
         lines, label = made_by(f, rebuilt), smoke(f)
         _figure(s, f.parent / "controllers.png", f"every controller on one reference ({f.parent}){label}", lines)
-        s.blocks.append(Table(f"every controller on one reference ({f.parent}); a single episode each{label}",
-                              ["controller"] + METRICS, [[n] + _metric_cells(r) for n, r in rows.items()], lines))
+        s.blocks.append(
+            Table(
+                f"every controller on one reference ({f.parent}); a single episode each{label}",
+                ["controller"] + METRICS,
+                [[n] + _metric_cells(r) for n, r in rows.items()],
+                lines,
+            )
+        )
     episodes = []
     for f in index.files("simulate"):
         try:
@@ -151,16 +176,24 @@ def trajectories(index: RunIndex) -> Section:
             continue
         if not (isinstance(m, dict) and all(k in m for k in ("controller", "seed", "steps"))):
             continue
-        rebuilt = (f"grasp simulate --controller {m['controller']} --seed {m['seed']} --steps {m['steps']}"
-                   + (f" --friction {m['friction']}" if m.get("friction", "sign") != "sign" else "")
-                   + f" --out {f.parent}")
+        rebuilt = (
+            f"grasp simulate --controller {m['controller']} --seed {m['seed']} --steps {m['steps']}"
+            + (f" --friction {m['friction']}" if m.get("friction", "sign") != "sign" else "")
+            + f" --out {f.parent}"
+        )
         episodes.append((f, m, made_by(f, rebuilt)))
-        _figure(s, f.parent / "episode.png", f"{m['controller']}, reference {m['seed']} ({f.parent})",
-                made_by(f, rebuilt))
+        _figure(
+            s, f.parent / "episode.png", f"{m['controller']}, reference {m['seed']} ({f.parent})", made_by(f, rebuilt)
+        )
     if episodes:
-        s.blocks.append(Table("single episodes (`grasp simulate`)", ["run", "controller", "seed"] + METRICS,
-                              [[str(f.parent), m["controller"], str(m["seed"])] + _metric_cells(m)
-                               for f, m, _ in episodes], [line for *_, ls in episodes for line in ls]))
+        s.blocks.append(
+            Table(
+                "single episodes (`grasp simulate`)",
+                ["run", "controller", "seed"] + METRICS,
+                [[str(f.parent), m["controller"], str(m["seed"])] + _metric_cells(m) for f, m, _ in episodes],
+                [line for *_, ls in episodes for line in ls],
+            )
+        )
     if not any(isinstance(b, (Table, Figure)) for b in s.blocks):
         s.missing.append("grasp demo  (or: grasp simulate --controller cmaes --out runs/simulate/cmaes)")
     return s
@@ -178,8 +211,9 @@ def budget_text(res: dict[str, Any]) -> str:
     st = res.get("settings")
     if not isinstance(st, dict):
         return "oracle and budget not recorded"
-    return (f"{res.get('oracle', 'cmaes')}, λ = {num(st.get('popsize'))}, ≤ {num(st.get('generations'))} generations"
-            + (f", H = {num(st['horizon'])}" if "horizon" in st else ""))
+    return f"{res.get('oracle', 'cmaes')}, λ = {num(st.get('popsize'))}, ≤ {num(st.get('generations'))} generations" + (
+        f", H = {num(st['horizon'])}" if "horizon" in st else ""
+    )
 
 
 def _oracle_option(res: dict[str, Any]) -> str:
@@ -194,20 +228,47 @@ def pareto(index: RunIndex) -> Section:
         if res is None or not res["front"]:
             continue
         w = [r["w_F"] for r in res["front"]]
-        rebuilt = (f"grasp sweep pareto --weights {w[0]:g}:{w[-1]:g}:{len(w)} --seeds {seeds_text(res['seeds'])} "
-                   f"--steps {res['steps']}{_oracle_option(res)} --out {f.parent}")
+        rebuilt = (
+            f"grasp sweep pareto --weights {w[0]:g}:{w[-1]:g}:{len(w)} --seeds {seeds_text(res['seeds'])} "
+            f"--steps {res['steps']}{_oracle_option(res)} --out {f.parent}"
+        )
         lines, label = made_by(f, rebuilt), smoke(f) + shipped(f)
         knee = res["knee"].get("w_F")
-        _figure(s, f.parent / "pareto.png", f"Pareto front over w_F (w_θ = {res.get('w_theta', 1.0)}), knee ★ at "
-                f"w_F = {num(knee)} 1/N{label}", lines)
+        _figure(
+            s,
+            f.parent / "pareto.png",
+            f"Pareto front over w_F (w_θ = {res.get('w_theta', 1.0)}), knee ★ at w_F = {num(knee)} 1/N{label}",
+            lines,
+        )
         refs = count(len(res["seeds"]), "reference")
-        s.blocks.append(Table(f"Pareto front ({budget_text(res)}; {refs} × {res['steps']} steps); knee at "
-                              f"w_F = {num(knee)} 1/N{label}",
-                              ["w_F [1/N]", "Σ angle err [rad·steps]", "Σ force err [N·steps]",
-                               "angle err [% of stroke]", "force err max [N]", "survived [share]", "knee"],
-                              [[num(r["w_F"]), num(r["angle_err_sum_rad"]), num(r["force_err_sum_N"]),
-                                num(r["angle_err_pct"]), num(r["force_err_max_N"]), num(r["survived"]),
-                                "★" if r["w_F"] == knee else "–"] for r in res["front"]], lines))
+        s.blocks.append(
+            Table(
+                f"Pareto front ({budget_text(res)}; {refs} × {res['steps']} steps); knee at "
+                f"w_F = {num(knee)} 1/N{label}",
+                [
+                    "w_F [1/N]",
+                    "Σ angle err [rad·steps]",
+                    "Σ force err [N·steps]",
+                    "angle err [% of stroke]",
+                    "force err max [N]",
+                    "survived [share]",
+                    "knee",
+                ],
+                [
+                    [
+                        num(r["w_F"]),
+                        num(r["angle_err_sum_rad"]),
+                        num(r["force_err_sum_N"]),
+                        num(r["angle_err_pct"]),
+                        num(r["force_err_max_N"]),
+                        num(r["survived"]),
+                        "★" if r["w_F"] == knee else "–",
+                    ]
+                    for r in res["front"]
+                ],
+                lines,
+            )
+        )
     if not any(isinstance(b, Table) for b in s.blocks):
         s.missing.append(f"grasp sweep pareto --oracle cmaes-fast --out runs/sweep/pareto  ({PARETO_COST})")
     return s
@@ -221,18 +282,39 @@ def horizon(index: RunIndex) -> Section:
         if res is None or not res["rows"]:
             continue
         hs = ",".join(str(r["horizon"]) for r in res["rows"])
-        lines = made_by(f, f"grasp sweep horizon --horizons {hs} --seeds {seeds_text(res['seeds'])} "
-                           f"--steps {res['steps']}{_oracle_option(res)} --out {f.parent}")
+        lines = made_by(
+            f,
+            f"grasp sweep horizon --horizons {hs} --seeds {seeds_text(res['seeds'])} "
+            f"--steps {res['steps']}{_oracle_option(res)} --out {f.parent}",
+        )
         label = smoke(f) + shipped(f)
-        _figure(s, f.parent / "horizon.png", f"angle error against the horizon H (labels: compute per step){label}",
-                lines)
+        _figure(
+            s, f.parent / "horizon.png", f"angle error against the horizon H (labels: compute per step){label}", lines
+        )
         refs = count(len(res["seeds"]), "reference")
-        s.blocks.append(Table(f"CMA-ES against the horizon ({budget_text(res)}; {refs} × {res['steps']} steps){label}",
-                              ["H [control steps]", "angle err [% of stroke]", "force err mean [% of F_ref]",
-                               "force err max [N]", "compute median [ms]"],
-                              [[str(r["horizon"]), num(r["angle_err_pct"]), num(r["force_err_mean_pct"]),
-                                num(r["force_err_max_N"]), num(r["compute_median_s"], 1e3)] for r in res["rows"]],
-                              lines))
+        s.blocks.append(
+            Table(
+                f"CMA-ES against the horizon ({budget_text(res)}; {refs} × {res['steps']} steps){label}",
+                [
+                    "H [control steps]",
+                    "angle err [% of stroke]",
+                    "force err mean [% of F_ref]",
+                    "force err max [N]",
+                    "compute median [ms]",
+                ],
+                [
+                    [
+                        str(r["horizon"]),
+                        num(r["angle_err_pct"]),
+                        num(r["force_err_mean_pct"]),
+                        num(r["force_err_max_N"]),
+                        num(r["compute_median_s"], 1e3),
+                    ]
+                    for r in res["rows"]
+                ],
+                lines,
+            )
+        )
     if not any(isinstance(b, Table) for b in s.blocks):
         s.missing.append(f"grasp sweep horizon --oracle cmaes-fast --out runs/sweep/horizon  ({HORIZON_COST})")
     return s
@@ -250,18 +332,30 @@ def setup_of(res: dict[str, Any]) -> tuple:
     sensors = res.get("sensors") or {}
     est = (res.get("estimator") or {}).get("name")
     seeds = tuple(dict.fromkeys(r.get("seed") for r in res["per_reference"]))
-    return (res.get("plant_preset") or "paper", plants.get("count"), plants.get("seed"), dist.get("spread_scale"),
-            sensors.get("name", "ideal"), sensors.get("channels", "all"), est, res.get("friction", "sign"),
-            res["steps"], seeds)
+    return (
+        res.get("plant_preset") or "paper",
+        plants.get("count"),
+        plants.get("seed"),
+        dist.get("spread_scale"),
+        sensors.get("name", "ideal"),
+        sensors.get("channels", "all"),
+        est,
+        res.get("friction", "sign"),
+        res["steps"],
+        seeds,
+    )
 
 
 def setup_text(key: tuple) -> str:
     preset, n_plants, seed, spread, sensors, channels, est, friction, steps, seeds = key
-    plant = f"{preset} plant" + (f", {n_plants} randomised plants (plant seed {seed}, spread × {num(spread)})"
-                                 if n_plants else "")
+    plant = f"{preset} plant" + (
+        f", {n_plants} randomised plants (plant seed {seed}, spread × {num(spread)})" if n_plants else ""
+    )
     chan = "proximal channels only" if channels == "proximal" else f"{channels} channels"
-    return (f"{plant}; {sensors} sensors, {chan}; estimator {est or 'none (the measured state)'}; "
-            f"{count(len(seeds), 'reference')} ({seeds_text(list(seeds))}) × {steps} steps; {friction} friction")
+    return (
+        f"{plant}; {sensors} sensors, {chan}; estimator {est or 'none (the measured state)'}; "
+        f"{count(len(seeds), 'reference')} ({seeds_text(list(seeds))}) × {steps} steps; {friction} friction"
+    )
 
 
 def evaluate_command(res: dict[str, Any], folder: Path) -> str:
@@ -273,8 +367,12 @@ def evaluate_command(res: dict[str, Any], folder: Path) -> str:
     args += [f"--friction {friction}"] if friction != "sign" else []
     args += [f"--set {k}={v}" for k, v in settings.items()]
     args += [f"--plant {preset}"] if preset != "paper" or n_plants else []
-    args += [f"--plants {n_plants} --plant-seed {seed}"] + ([f"--plant-spread {spread:g}"]
-                                                             if spread not in (None, 1.0) else []) if n_plants else []
+    args += (
+        [f"--plants {n_plants} --plant-seed {seed}"]
+        + ([f"--plant-spread {spread:g}"] if spread not in (None, 1.0) else [])
+        if n_plants
+        else []
+    )
     args += [f"--sensors {sensors}"] if sensors != "ideal" else []
     args += ["--observation proximal"] if channels == "proximal" else []
     args += [f"--estimator {est}"] if est else []
@@ -306,11 +404,20 @@ def _smoke_of(members: list[tuple[Path, dict[str, Any]]]) -> str:
 
 def _eval_table(key: tuple, members: list[tuple[Path, dict[str, Any]]]) -> list[Table | Figure]:
     labels = [_label(r) for _, r in members]
-    rows = [[lab + (f" [{f.parent.name}]" if labels.count(lab) > 1 else "") + (" (smoke run)" if smoke(f) else "")]
-            + _metric_cells(r["table"]) for lab, (f, r) in zip(labels, members)]
+    rows = [
+        [lab + (f" [{f.parent.name}]" if labels.count(lab) > 1 else "") + (" (smoke run)" if smoke(f) else "")]
+        + _metric_cells(r["table"])
+        for lab, (f, r) in zip(labels, members)
+    ]
     lines = [f"{lab}: " + made_by(f, evaluate_command(r, f.parent))[0] for lab, (f, r) in zip(labels, members)]
-    return [Table(setup_text(key) + " — mean / worst over the references" + _smoke_of(members),
-                  ["controller"] + METRICS, rows, lines)]
+    return [
+        Table(
+            setup_text(key) + " — mean / worst over the references" + _smoke_of(members),
+            ["controller"] + METRICS,
+            rows,
+            lines,
+        )
+    ]
 
 
 def comparisons(groups: dict[tuple, list], notes: Section) -> tuple[Section, Section]:
@@ -321,9 +428,13 @@ def comparisons(groups: dict[tuple, list], notes: Section) -> tuple[Section, Sec
         target = paper if key[0] == "paper" else real
         target.blocks += _eval_table(key, members)
         for f, res in members:
-            _figure(target, f.parent / "evaluation.png",
-                    f"{_label(res)}: each reference's errors ({f.parent}){smoke(f)}",
-                    made_by(f, evaluate_command(res, f.parent)), small=True)
+            _figure(
+                target,
+                f.parent / "evaluation.png",
+                f"{_label(res)}: each reference's errors ({f.parent}){smoke(f)}",
+                made_by(f, evaluate_command(res, f.parent)),
+                small=True,
+            )
     paper.blocks[:0] = notes.blocks
     if not any(k[0] == "paper" for k in groups):
         paper.missing.append("grasp evaluate --controller lqr  (and pid, mpc, cmaes, policy: one folder each)")
@@ -332,8 +443,9 @@ def comparisons(groups: dict[tuple, list], notes: Section) -> tuple[Section, Sec
     if not any(k[5] != "proximal" for k in real_keys):
         real.missing.append(f"{base} --out runs/realistic/full/lqr")
     if not any(k[5] == "proximal" for k in real_keys):
-        real.missing.append(f"{base} --sensors realistic --observation proximal --estimator ekf "
-                            "--out runs/realistic/proximal/lqr")
+        real.missing.append(
+            f"{base} --sensors realistic --observation proximal --estimator ekf --out runs/realistic/proximal/lqr"
+        )
     return paper, real
 
 
@@ -346,15 +458,28 @@ def estimator_errors(groups: dict[tuple, list]) -> Section:
         have = [(f, r) for f, r in members if all(k in r["table"] for k in EST_KEYS)]
         if not have:
             continue
-        s.blocks.append(Table(setup_text(key) + " — mean / worst over the references" + _smoke_of(have),
-                              ["controller", "θ̂_g err mean [mrad]", "θ̂_g err max [mrad]", "F̂_g err mean [N]",
-                               "F̂_g err max [N]"],
-                              [[_label(r), _pair(r["table"][EST_KEYS[0]], 1e3), _pair(r["table"][EST_KEYS[1]], 1e3),
-                                _pair(r["table"][EST_KEYS[2]]), _pair(r["table"][EST_KEYS[3]])] for _, r in have],
-                              [f"{_label(r)}: " + made_by(f, evaluate_command(r, f.parent))[0] for f, r in have]))
+        s.blocks.append(
+            Table(
+                setup_text(key) + " — mean / worst over the references" + _smoke_of(have),
+                ["controller", "θ̂_g err mean [mrad]", "θ̂_g err max [mrad]", "F̂_g err mean [N]", "F̂_g err max [N]"],
+                [
+                    [
+                        _label(r),
+                        _pair(r["table"][EST_KEYS[0]], 1e3),
+                        _pair(r["table"][EST_KEYS[1]], 1e3),
+                        _pair(r["table"][EST_KEYS[2]]),
+                        _pair(r["table"][EST_KEYS[3]]),
+                    ]
+                    for _, r in have
+                ],
+                [f"{_label(r)}: " + made_by(f, evaluate_command(r, f.parent))[0] for f, r in have],
+            )
+        )
     if not s.blocks:
-        s.missing.append("grasp evaluate --controller lqr --plant realistic --sensors realistic --observation proximal "
-                         "--estimator ekf --out runs/realistic/proximal/lqr")
+        s.missing.append(
+            "grasp evaluate --controller lqr --plant realistic --sensors realistic --observation proximal "
+            "--estimator ekf --out runs/realistic/proximal/lqr"
+        )
     return s
 
 
@@ -362,8 +487,8 @@ def estimator_errors(groups: dict[tuple, list]) -> Section:
 def linear_modes() -> Section:
     s = Section("modes", "Linearised modes at the equilibrium holding F_ref (θ_g = 0; Coulomb terms excluded)")
     try:
-        from grasp_twin.model.symbolic.linearize import linearize, modes
         from grasp_twin.model.realism.presets import PRESETS, preset
+        from grasp_twin.model.symbolic.linearize import linearize, modes
     except ImportError as exc:  # pragma: no cover - the model is part of the package
         s.blocks.append(f"the model could not be loaded ({exc})")
         return s
@@ -375,16 +500,35 @@ def linear_modes() -> Section:
         except Exception as exc:  # noqa: BLE001 (a preset with no equilibrium is a line of the report, not a crash)
             s.blocks.append(f"{name}: not linearised ({type(exc).__name__}: {exc})")
             continue
-        cmd = ("grasp linearize --theta 0 --json" if name == "paper" else
-               f"python -c \"from grasp_twin.model.realism.presets import preset; from grasp_twin.model.symbolic.linearize import "
-               f"linearize, modes; p = preset('{name}'); print(modes(linearize(p.params, options=p.options)))\"")
-        rows = [[str(i + 1), (f"{m.eigenvalue.real:.4g} {'+' if m.eigenvalue.imag >= 0 else '−'} "
-                             f"{abs(m.eigenvalue.imag):.4g}j"), num(m.frequency, digits=4),
-                 "–" if m.damping != m.damping else num(m.damping)] for i, m in enumerate(ms)]
-        s.blocks.append(Table(f"{name} preset ({len(ms)} states)", ["mode", "eigenvalue [1/s]", "ω_n [rad/s]",
-                                                                     "ζ [–]"], rows,
-                              [(f"computed by model/symbolic/linearize.py `modes` when the report was built: `{cmd}`; "
-                               f"commit `{commit or 'unknown'}`")]))
+        cmd = (
+            "grasp linearize --theta 0 --json"
+            if name == "paper"
+            else 'python -c "from grasp_twin.model.realism.presets import preset; '
+            "from grasp_twin.model.symbolic.linearize import linearize, modes; "
+            f"p = preset('{name}'); print(modes(linearize(p.params, options=p.options)))\""
+        )
+        rows = [
+            [
+                str(i + 1),
+                (f"{m.eigenvalue.real:.4g} {'+' if m.eigenvalue.imag >= 0 else '−'} {abs(m.eigenvalue.imag):.4g}j"),
+                num(m.frequency, digits=4),
+                "–" if m.damping != m.damping else num(m.damping),
+            ]
+            for i, m in enumerate(ms)
+        ]
+        s.blocks.append(
+            Table(
+                f"{name} preset ({len(ms)} states)",
+                ["mode", "eigenvalue [1/s]", "ω_n [rad/s]", "ζ [–]"],
+                rows,
+                [
+                    (
+                        f"computed by model/symbolic/linearize.py `modes` when the report was built: `{cmd}`; "
+                        f"commit `{commit or 'unknown'}`"
+                    )
+                ],
+            )
+        )
     return s
 
 
@@ -413,8 +557,11 @@ def generic_tables(obj: Any, title: str, depth: int = 0) -> list[tuple[str, list
         return out
 
     def flat(r: Any) -> bool:
-        return isinstance(r, dict) and bool(r) and sum(_scalar(v) or isinstance(v, list) and len(v) <= 6
-                                                       for v in r.values()) >= max(1, len(r) // 2)
+        return (
+            isinstance(r, dict)
+            and bool(r)
+            and sum(_scalar(v) or (isinstance(v, list) and len(v) <= 6) for v in r.values()) >= max(1, len(r) // 2)
+        )
 
     def cols_of(records: Iterable[dict]) -> list[str]:
         return list(dict.fromkeys(k for r in records for k, v in r.items() if _scalar(v) or isinstance(v, list)))
@@ -445,8 +592,13 @@ def _analyze_blocks(f: Path, res: dict[str, Any]) -> list[Table | str] | None:
     th = res.get("thresholds") or {}
     loop = res.get("loop") or {}
     sensors, est = loop.get("sensors") or {}, (loop.get("estimator") or {}).get("name")
-    args = [*ctrls, f"--seed {res.get('seed', 0)}", f"--points {len(res.get('thetas_rad') or []) or 5}",
-            f"--gain-margin {th.get('gain_margin_dB', 6.0):g}", f"--phase-margin {th.get('phase_margin_deg', 30.0):g}"]
+    args = [
+        *ctrls,
+        f"--seed {res.get('seed', 0)}",
+        f"--points {len(res.get('thetas_rad') or []) or 5}",
+        f"--gain-margin {th.get('gain_margin_dB', 6.0):g}",
+        f"--phase-margin {th.get('phase_margin_deg', 30.0):g}",
+    ]
     args += [f"--plant {loop['preset']}"] if loop.get("preset", "paper") != "paper" else []
     args += [f"--sensors {sensors['name']}"] if sensors.get("name", "ideal") != "ideal" else []
     args += ["--observation proximal"] if sensors.get("channels") == "proximal" else []
@@ -462,20 +614,41 @@ def _analyze_blocks(f: Path, res: dict[str, Any]) -> list[Table | str] | None:
                     continue
                 m, least = r.get("margins") or {}, r.get("least_damped") or {}
                 com, dif = m.get("common") or {}, m.get("differential") or {}
-                rows.append([name, num(r.get("theta_rad")), num(r.get("spectral_radius"), digits=5),
-                             num(least.get("damping")), num(least.get("frequency_rad_s"), digits=4),
-                             _margin(com.get("gain_dB")), _margin(com.get("phase_deg")),
-                             _margin(dif.get("gain_dB")), _margin(dif.get("phase_deg")),
-                             ", ".join(r.get("codes") or []) or "ok"])
+                rows.append(
+                    [
+                        name,
+                        num(r.get("theta_rad")),
+                        num(r.get("spectral_radius"), digits=5),
+                        num(least.get("damping")),
+                        num(least.get("frequency_rad_s"), digits=4),
+                        _margin(com.get("gain_dB")),
+                        _margin(com.get("phase_deg")),
+                        _margin(dif.get("gain_dB")),
+                        _margin(dif.get("phase_deg")),
+                        ", ".join(r.get("codes") or []) or "ok",
+                    ]
+                )
                 flagged += [f"{name} at θ_ref = {num(r.get('theta_rad'))} rad: {s}" for s in r.get("flags") or []]
     except (AttributeError, TypeError):
         return None
-    title = (f"closed loop at rest points of reference {res.get('seed')} ({loop.get('preset', 'paper')} plant, "
-             f"{sensors.get('name', 'ideal')} sensors, {sensors.get('channels', 'all')} channels, estimator "
-             f"{est or 'none'}); flagged: GM < {num(th.get('gain_margin_dB'))} dB, PM < "
-             f"{num(th.get('phase_margin_deg'))}°, ρ ≥ 1")
-    cols = ["controller", "θ_ref [rad]", "ρ [–]", "ζ min [–]", "ω_n at ζ min [rad/s]", "GM common [dB]",
-            "PM common [deg]", "GM differential [dB]", "PM differential [deg]", "flags"]
+    title = (
+        f"closed loop at rest points of reference {res.get('seed')} ({loop.get('preset', 'paper')} plant, "
+        f"{sensors.get('name', 'ideal')} sensors, {sensors.get('channels', 'all')} channels, estimator "
+        f"{est or 'none'}); flagged: GM < {num(th.get('gain_margin_dB'))} dB, PM < "
+        f"{num(th.get('phase_margin_deg'))}°, ρ ≥ 1"
+    )
+    cols = [
+        "controller",
+        "θ_ref [rad]",
+        "ρ [–]",
+        "ζ min [–]",
+        "ω_n at ζ min [rad/s]",
+        "GM common [dB]",
+        "PM common [deg]",
+        "GM differential [dB]",
+        "PM differential [deg]",
+        "flags",
+    ]
     blocks: list[Table | str] = [Table(title, cols, rows, lines)] if rows else []
     blocks += [f"flagged: {line}" for line in flagged]
     return blocks
@@ -510,19 +683,43 @@ def hysteresis(index: RunIndex) -> Section:
         h = _load(f, s, ("plant", "loop_width_N", "expected_loop_width_N"))
         if h is None:
             continue
-        rebuilt = (f"grasp hysteresis --plant {h['plant']} --amplitude {h.get('amplitude_rad', 4.0):g} "
-                   f"--period {h.get('period_s', 1.0):g} --out {f.parent}")
+        rebuilt = (
+            f"grasp hysteresis --plant {h['plant']} --amplitude {h.get('amplitude_rad', 4.0):g} "
+            f"--period {h.get('period_s', 1.0):g} --out {f.parent}"
+        )
         ls = made_by(f, rebuilt)
         _figure(s, f.parent / "hysteresis.png", f"grasp force against motor angle, {h['plant']} plant{smoke(f)}", ls)
-        rows.append([h["plant"], num(h["loop_width_N"]), num(h["expected_loop_width_N"]),
-                     num(h.get("backlash_motor_rad")), num(h.get("backlash_jaw_rad")), num(h.get("force_width_N")),
-                     num(h.get("mu_phi")), num(h.get("tension_N"))])
+        rows.append(
+            [
+                h["plant"],
+                num(h["loop_width_N"]),
+                num(h["expected_loop_width_N"]),
+                num(h.get("backlash_motor_rad")),
+                num(h.get("backlash_jaw_rad")),
+                num(h.get("force_width_N")),
+                num(h.get("mu_phi")),
+                num(h.get("tension_N")),
+            ]
+        )
         lines += [f"{h['plant']}: {ls[0]}"]
     if rows:
-        s.blocks.append(Table("loop width against the realism reference's 2·T·sinh(μΦ)",
-                              ["plant", "loop width [N]", "2·T·sinh(μΦ) [N]", "backlash at the motor [rad]",
-                               "backlash at the jaw [rad]", "force loop [N]", "μΦ [–]", "holding tension T [N]"],
-                              rows, lines))
+        s.blocks.append(
+            Table(
+                "loop width against the realism reference's 2·T·sinh(μΦ)",
+                [
+                    "plant",
+                    "loop width [N]",
+                    "2·T·sinh(μΦ) [N]",
+                    "backlash at the motor [rad]",
+                    "backlash at the jaw [rad]",
+                    "force loop [N]",
+                    "μΦ [–]",
+                    "holding tension T [N]",
+                ],
+                rows,
+                lines,
+            )
+        )
     else:
         s.missing.append("grasp hysteresis --plant realistic --out runs/hysteresis")
     return s
@@ -537,17 +734,42 @@ def friction_sweep(index: RunIndex) -> Section:
             continue
         names = ",".join(dict.fromkeys(r["controller"] for r in res["rows"]))
         mus = ",".join(f"{m:g}" for m in dict.fromkeys(r["mu_phi"] for r in res["rows"]))
-        lines = made_by(f, f"grasp sweep friction --controllers {names} --mu-phi {mus} --observation "
-                           f"{res['observation']} --seeds {seeds_text(res['seeds'])} --steps {res['steps']} "
-                           f"--out {f.parent}")
-        title = (f"{res.get('preset', 'realistic')} plant, {res['observation']} observation, "
-                 f"{count(len(res['seeds']), 'reference')} × {res['steps']} steps{smoke(f)}")
+        lines = made_by(
+            f,
+            f"grasp sweep friction --controllers {names} --mu-phi {mus} --observation "
+            f"{res['observation']} --seeds {seeds_text(res['seeds'])} --steps {res['steps']} "
+            f"--out {f.parent}",
+        )
+        title = (
+            f"{res.get('preset', 'realistic')} plant, {res['observation']} observation, "
+            f"{count(len(res['seeds']), 'reference')} × {res['steps']} steps{smoke(f)}"
+        )
         _figure(s, f.parent / "friction.png", title, lines)
-        s.blocks.append(Table(title, ["controller", "μΦ [–]", "force err mean [% of F_ref]", "force err max [N]",
-                                      "angle err [% of stroke]", "survived [share]"],
-                              [[r["controller"], num(r["mu_phi"]), num(r["force_err_mean_pct"]),
-                                num(r["force_err_max_N"]), num(r["angle_err_pct"]), num(r["survived"])]
-                               for r in res["rows"]], lines))
+        s.blocks.append(
+            Table(
+                title,
+                [
+                    "controller",
+                    "μΦ [–]",
+                    "force err mean [% of F_ref]",
+                    "force err max [N]",
+                    "angle err [% of stroke]",
+                    "survived [share]",
+                ],
+                [
+                    [
+                        r["controller"],
+                        num(r["mu_phi"]),
+                        num(r["force_err_mean_pct"]),
+                        num(r["force_err_max_N"]),
+                        num(r["angle_err_pct"]),
+                        num(r["survived"]),
+                    ]
+                    for r in res["rows"]
+                ],
+                lines,
+            )
+        )
     if not any(isinstance(b, Table) for b in s.blocks):
         s.missing.append("grasp sweep friction --out runs/sweep/friction")
     return s
@@ -564,10 +786,12 @@ def scaling(index: RunIndex) -> Section:
         if res is None or not res["cells"]:
             continue
         st = res["study"]
-        rebuilt = (f"grasp study scaling --dataset {st.get('dataset')} --episodes "
-                   f"{','.join(str(e) for e in res.get('episodes', []))} --updates "
-                   f"{','.join(str(u) for u in res.get('updates', []))} --eval-seeds "
-                   f"{seeds_text(st.get('eval_seeds', []))} --eval-steps {st.get('eval_steps')} --out {f.parent}")
+        rebuilt = (
+            f"grasp study scaling --dataset {st.get('dataset')} --episodes "
+            f"{','.join(str(e) for e in res.get('episodes', []))} --updates "
+            f"{','.join(str(u) for u in res.get('updates', []))} --eval-seeds "
+            f"{seeds_text(st.get('eval_seeds', []))} --eval-steps {st.get('eval_steps')} --out {f.parent}"
+        )
         lines = made_by(f, rebuilt)
         _figure(s, f.parent / "scaling.png", f"held-out angle error and return against updates ({f.parent})", lines)
         try:
@@ -575,11 +799,18 @@ def scaling(index: RunIndex) -> Section:
         except (KeyError, TypeError) as exc:
             s.blocks.append(f"left out the cells of `{f}`: {type(exc).__name__} {exc}")
             continue
-        s.blocks.append(Table(f"`{st.get('dataset')}`: held-out references (reported, never used to choose)",
-                              [f"{n} [{u}]" if u != "–" else n for n, u in COLUMNS], rows, lines))
+        s.blocks.append(
+            Table(
+                f"`{st.get('dataset')}`: held-out references (reported, never used to choose)",
+                [f"{n} [{u}]" if u != "–" else n for n, u in COLUMNS],
+                rows,
+                lines,
+            )
+        )
     if not any(isinstance(b, Table) for b in s.blocks):
-        s.missing.append("grasp study scaling --dataset grasp/mpc-v0 --episodes 10,30,100 --updates 5000,20000 "
-                         "--out runs/scaling")
+        s.missing.append(
+            "grasp study scaling --dataset grasp/mpc-v0 --episodes 10,30,100 --updates 5000,20000 --out runs/scaling"
+        )
     return s
 
 
@@ -623,47 +854,108 @@ def policies(runs: Path, skip: Path, folder: Path, index: RunIndex) -> Section:
         rows, lines = [], []
         for p, c in cards:
             t = (c.get("evaluation") or {}).get("table") or {}
-            rows.append([p.parent.name, str(c.get("stage", "–")), str(c.get("observation", "–")),
-                         num(c.get("parameters")), num((c.get("fp32_bytes") or 0) / 1024),
-                         str(c.get("dataset", "–")), _pair(t.get("force_err_mean_pct")),
-                         _pair(t.get("angle_err_pct")),
-                         _pair(t.get("compute_median_s"), 1e3)])
-            lines.append(f"{p.parent.name}: " + made_by(p, f"grasp export --run RUN --out {p.parent}",
-                                                          c.get("commit"))[0])
-        s.blocks.append(Table("the exported policies (their cards; evaluation on the card's references)",
-                              ["policy", "stage", "observation", "parameters [–]", "FP32 size [KiB]", "dataset",
-                               "force err mean [% of F_ref]", "angle err [% of stroke]", "compute median [ms]"],
-                              rows, lines))
+            rows.append(
+                [
+                    p.parent.name,
+                    str(c.get("stage", "–")),
+                    str(c.get("observation", "–")),
+                    num(c.get("parameters")),
+                    num((c.get("fp32_bytes") or 0) / 1024),
+                    str(c.get("dataset", "–")),
+                    _pair(t.get("force_err_mean_pct")),
+                    _pair(t.get("angle_err_pct")),
+                    _pair(t.get("compute_median_s"), 1e3),
+                ]
+            )
+            lines.append(
+                f"{p.parent.name}: " + made_by(p, f"grasp export --run RUN --out {p.parent}", c.get("commit"))[0]
+            )
+        s.blocks.append(
+            Table(
+                "the exported policies (their cards; evaluation on the card's references)",
+                [
+                    "policy",
+                    "stage",
+                    "observation",
+                    "parameters [–]",
+                    "FP32 size [KiB]",
+                    "dataset",
+                    "force err mean [% of F_ref]",
+                    "angle err [% of stroke]",
+                    "compute median [ms]",
+                ],
+                rows,
+                lines,
+            )
+        )
     else:
         s.missing.append("grasp export --run RUN --out policies/NAME")
     bench = _bench_files(runs, skip, index)
     for f, b in bench["policy"]:
         base = b["runtimes"].get("torchscript", {}).get("p50_us")
-        s.blocks.append(Table(f"inference latency per call, batch 1, {b.get('threads', 1)} thread, {b.get('calls')} "
-                              f"calls; {b.get('parameters')} parameters, "
-                              f"{num((b.get('flops') or {}).get('total', 0) / 1e3)} kFLOP",
-                              ["runtime", "p50 [µs]", "p99 [µs]", "× TorchScript (p50) [–]"],
-                              [[k, num(r.get("p50_us")), num(r.get("p99_us")),
-                                num(base / r["p50_us"]) if base and r.get("p50_us") else "–"]
-                               for k, r in b["runtimes"].items()],
-                              made_by(f, f"grasp bench policy --json > {f}")))
+        s.blocks.append(
+            Table(
+                f"inference latency per call, batch 1, {b.get('threads', 1)} thread, {b.get('calls')} "
+                f"calls; {b.get('parameters')} parameters, "
+                f"{num((b.get('flops') or {}).get('total', 0) / 1e3)} kFLOP",
+                ["runtime", "p50 [µs]", "p99 [µs]", "× TorchScript (p50) [–]"],
+                [
+                    [
+                        k,
+                        num(r.get("p50_us")),
+                        num(r.get("p99_us")),
+                        num(base / r["p50_us"]) if base and r.get("p50_us") else "–",
+                    ]
+                    for k, r in b["runtimes"].items()
+                ],
+                made_by(f, f"grasp bench policy --json > {f}"),
+            )
+        )
     if not bench["policy"]:
         s.missing.append("grasp bench policy --json > runs/bench/policy.json")
     for f, b in bench["controllers"]:
-        s.blocks.append(Table("compute per control step, one process (`grasp bench controllers`)",
-                              ["controller", "median [ms]", "p99 [ms]", "CMA-ES median / this [–]",
-                               "angle err [% of stroke]", "force err max [N]"],
-                              [[n, num(r.get("compute_median_s"), 1e3), num(r.get("compute_p99_s"), 1e3),
-                                num(b["cmaes_over"].get(n)), num(r.get("angle_err_pct")), num(r.get("force_err_max_N"))]
-                               for n, r in b["controllers"].items()],
-                              made_by(f, f"grasp bench controllers --json > {f}")))
+        s.blocks.append(
+            Table(
+                "compute per control step, one process (`grasp bench controllers`)",
+                [
+                    "controller",
+                    "median [ms]",
+                    "p99 [ms]",
+                    "CMA-ES median / this [–]",
+                    "angle err [% of stroke]",
+                    "force err max [N]",
+                ],
+                [
+                    [
+                        n,
+                        num(r.get("compute_median_s"), 1e3),
+                        num(r.get("compute_p99_s"), 1e3),
+                        num(b["cmaes_over"].get(n)),
+                        num(r.get("angle_err_pct")),
+                        num(r.get("force_err_max_N")),
+                    ]
+                    for n, r in b["controllers"].items()
+                ],
+                made_by(f, f"grasp bench controllers --json > {f}"),
+            )
+        )
     for f, b in bench["sim"]:
-        s.blocks.append(Table("simulator backends, time per control step (`grasp bench sim`)",
-                              ["backend", "per control step [µs]", "per substep [ns]", "× Numba [–]"],
-                              [[k, num(v), num(b.get("ns_per_substep", {}).get(k)),
-                                "1" if k == "numba" else num(b["ratio_vs_numba"].get(k))]
-                               for k, v in b["per_step_us"].items()],
-                              made_by(f, f"grasp bench sim --json > {f}")))
+        s.blocks.append(
+            Table(
+                "simulator backends, time per control step (`grasp bench sim`)",
+                ["backend", "per control step [µs]", "per substep [ns]", "× Numba [–]"],
+                [
+                    [
+                        k,
+                        num(v),
+                        num(b.get("ns_per_substep", {}).get(k)),
+                        "1" if k == "numba" else num(b["ratio_vs_numba"].get(k)),
+                    ]
+                    for k, v in b["per_step_us"].items()
+                ],
+                made_by(f, f"grasp bench sim --json > {f}"),
+            )
+        )
     return s
 
 
@@ -674,6 +966,17 @@ def collect(runs: Path, policy_folder: Path, skip: Path) -> list[Section]:
     notes.blocks += index.left_out(None)  # folders whose kind is not known
     groups = read_evaluations(index, notes)
     paper, real = comparisons(groups, notes)
-    return [trajectories(index), pareto(index), horizon(index), paper, real, estimator_errors(groups),
-            linear_modes(), closed_loop(index), hysteresis(index), friction_sweep(index),
-            scaling(index), policies(runs, skip, policy_folder, index)]
+    return [
+        trajectories(index),
+        pareto(index),
+        horizon(index),
+        paper,
+        real,
+        estimator_errors(groups),
+        linear_modes(),
+        closed_loop(index),
+        hysteresis(index),
+        friction_sweep(index),
+        scaling(index),
+        policies(runs, skip, policy_folder, index),
+    ]

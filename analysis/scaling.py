@@ -16,9 +16,18 @@ from grasp_twin.model.atomic import write_text_atomic
 
 from .plots import _save, plt
 
-COLUMNS = (("episodes", "–"), ("transitions", "–"), ("updates", "–"), ("return", "–"),
-           ("angle err mean", "% stroke"), ("angle err worst", "% stroke"), ("force err mean", "% F_ref"),
-           ("force err max, worst", "N"), ("survived", "refs"), ("train rate", "updates/s"))
+COLUMNS = (
+    ("episodes", "–"),
+    ("transitions", "–"),
+    ("updates", "–"),
+    ("return", "–"),
+    ("angle err mean", "% stroke"),
+    ("angle err worst", "% stroke"),
+    ("force err mean", "% F_ref"),
+    ("force err max, worst", "N"),
+    ("survived", "refs"),
+    ("train rate", "updates/s"),
+)
 
 
 def _num(v: float | None, digits: int = 4) -> str:
@@ -30,10 +39,20 @@ def scaling_rows(cells: Sequence[dict[str, Any]]) -> list[list[str]]:
     rows = []
     for c in cells:
         rate = (c.get("train") or {}).get("updates_per_s")
-        rows.append([str(c["episodes"]), str(c["transitions"]), str(c["updates"]), _num(c["return_mean"]),
-                     _num(c["angle_err_pct"]["mean"]), _num(c["angle_err_pct"]["worst"]),
-                     _num(c["force_err_mean_pct"]["mean"]), _num(c["force_err_max_N"]["worst"]),
-                     f"{c['survived']['count']}/{c['survived']['of']}", _num(rate, 3)])
+        rows.append(
+            [
+                str(c["episodes"]),
+                str(c["transitions"]),
+                str(c["updates"]),
+                _num(c["return_mean"]),
+                _num(c["angle_err_pct"]["mean"]),
+                _num(c["angle_err_pct"]["worst"]),
+                _num(c["force_err_mean_pct"]["mean"]),
+                _num(c["force_err_max_N"]["worst"]),
+                f"{c['survived']['count']}/{c['survived']['of']}",
+                _num(rate, 3),
+            ]
+        )
     return rows
 
 
@@ -41,11 +60,12 @@ def scaling_markdown(result: dict[str, Any]) -> str:
     """A Markdown table of the cells, under a line naming the dataset and the references."""
     study = result["study"]
     seeds = study["eval_seeds"]
-    head = (f"Scaling study on `{study['dataset']}`: IQL on the first N episodes (seed order), evaluated on "
-            f"{len(seeds)} held-out references (seeds {seeds[0]}…{seeds[-1]}), {study['eval_steps']} steps each. "
-            "Held-out figures are reported, never used to choose anything.\n\n")
-    lines = ["| " + " | ".join(f"{n} [{u}]" if u != "–" else n for n, u in COLUMNS) + " |",
-             "|" + "---|" * len(COLUMNS)]
+    head = (
+        f"Scaling study on `{study['dataset']}`: IQL on the first N episodes (seed order), evaluated on "
+        f"{len(seeds)} held-out references (seeds {seeds[0]}…{seeds[-1]}), {study['eval_steps']} steps each. "
+        "Held-out figures are reported, never used to choose anything.\n\n"
+    )
+    lines = ["| " + " | ".join(f"{n} [{u}]" if u != "–" else n for n, u in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(r) + " |" for r in scaling_rows(result["cells"])]
     return head + "\n".join(lines) + "\n"
 
@@ -74,8 +94,10 @@ def plot_scaling(result: dict[str, Any], path: str | Path) -> Path:
     if lost_any:
         ax_a.plot([], [], "rx", ms=10, mew=2, label="grasp lost on a reference")
     grid = sorted({c["updates"] for c in cells})
-    for ax, ylabel in ((ax_a, "angle error, mean [% of stroke]"),
-                       (ax_r, "−return, mean [–] (lower is better)" if cost else "return, mean [–]")):
+    for ax, ylabel in (
+        (ax_a, "angle error, mean [% of stroke]"),
+        (ax_r, "−return, mean [–] (lower is better)" if cost else "return, mean [–]"),
+    ):
         ax.set_xscale("log")
         ax.set_xticks(grid, [f"{g:g}" for g in grid])
         ax.minorticks_off()
@@ -87,8 +109,11 @@ def plot_scaling(result: dict[str, Any], path: str | Path) -> Path:
         ax_r.set_yscale("log")
     ax_a.legend(fontsize=8)
     study = result["study"]
-    fig.suptitle(f"{study['dataset']}: held-out references {study['eval_seeds'][0]}…{study['eval_seeds'][-1]}, "
-                 f"{study['eval_steps']} steps (reported, not used to choose)", fontsize=10)
+    fig.suptitle(
+        f"{study['dataset']}: held-out references {study['eval_seeds'][0]}…{study['eval_seeds'][-1]}, "
+        f"{study['eval_steps']} steps (reported, not used to choose)",
+        fontsize=10,
+    )
     fig.tight_layout()
     return _save(fig, path)
 

@@ -15,8 +15,12 @@ from . import analyze, demo, identify, learn, main, realism, report
 from .common import bench_app
 
 # Help as plain text: rich markup would read a unit written "[dB]" in a help text as a tag and drop it.
-app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
-                  help="Digital twin of a tendon-driven surgical grasper: simulate, linearise, generate code.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    help="Digital twin of a tendon-driven surgical grasper: simulate, linearise, generate code.",
+)
 app.add_typer(main.commands)
 app.add_typer(demo.commands)
 app.add_typer(learn.app)

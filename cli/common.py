@@ -19,14 +19,15 @@ from typing import Annotated, Any, NoReturn
 import click
 import numpy as np
 import typer
-from typer.models import ArgumentInfo, OptionInfo
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
+from typer.models import ArgumentInfo, OptionInfo
 
 console = Console(width=None if sys.stdout.isatty() else 150)  # tables stay readable when piped to a file
 bench_app = typer.Typer(no_args_is_help=True, help="Speed benchmarks (ratios against a baseline in the same run).")
 """``grasp bench``: one group, filled by the command modules (simulators, controllers, policy)."""
+
 
 def fail(message: str, where: str | None = None) -> NoReturn:
     """Report a user error in one line on stderr and exit with status 2."""
@@ -34,16 +35,19 @@ def fail(message: str, where: str | None = None) -> NoReturn:
     raise typer.Exit(2)
 
 
-def at_least(minimum: int | None, unit: str, why: str = "", maximum: int | None = None,
-             max_why: str = "") -> Callable[[click.Context, click.Parameter, Any], Any]:
+def at_least(
+    minimum: int | None, unit: str, why: str = "", maximum: int | None = None, max_why: str = ""
+) -> Callable[[click.Context, click.Parameter, Any], Any]:
     """Typer callback of an integer option: ``minimum ≤ value`` (``≤ maximum`` where given; no
     lower bound for ``minimum=None``) or a one-line error with unit, value and why the bound is there."""
+
     def check(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
         if value is not None and minimum is not None and value < minimum:
             fail(f"must be ≥ {minimum} [{unit}]{why}, got {value}", "/".join(param.opts))
         if value is not None and maximum is not None and value > maximum:
             fail(f"must be ≤ {maximum} [{unit}]{max_why}, got {value}", "/".join(param.opts))
         return value
+
     check.maximum = maximum  # type: ignore[attr-defined]  # read by the test that every size is bounded
     return check
 
@@ -62,12 +66,22 @@ MAX_STEPS_WHY = " (1000 s; an episode's trajectory is held in memory until it is
 
 
 ParamsOpt = Annotated[Path | None, typer.Option("--params", help="TOML file of parameters (SI units).")]
-PlantParamsOpt = Annotated[Path | None, typer.Option(
-    "--plant-params", help="TOML file of the true plant's parameters (SI units) when they differ from the model "
-                           "the controller is designed on (--params, which is also the plant's by default).")]
-PlantOptionOpt = Annotated[list[str] | None, typer.Option(
-    "--plant-option", help="Structural option of the plant NAME=VALUE (repeatable), e.g. current_filter=2e-5 "
-                           "(the current sensors' low-pass time constant [s]); the friction law is --friction.")]
+PlantParamsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--plant-params",
+        help="TOML file of the true plant's parameters (SI units) when they differ from the model "
+        "the controller is designed on (--params, which is also the plant's by default).",
+    ),
+]
+PlantOptionOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--plant-option",
+        help="Structural option of the plant NAME=VALUE (repeatable), e.g. current_filter=2e-5 "
+        "(the current sensors' low-pass time constant [s]); the friction law is --friction.",
+    ),
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Setting NAME=VALUE (repeatable).")]
 _BOTH = "--workers counts local processes and --ray runs the episodes on a cluster's workers: give one of them"
@@ -81,8 +95,7 @@ def _workers(ctx: typer.Context, value: int | None) -> int | None:
     return value
 
 
-WorkersOpt = Annotated[int | None, typer.Option(callback=_workers,
-                                                help="Local worker processes (default: all cores).")]
+WorkersOpt = Annotated[int | None, typer.Option(callback=_workers, help="Local worker processes (default: all cores).")]
 
 
 def _ray_address(ctx: typer.Context, value: str | None) -> str | None:
@@ -100,10 +113,12 @@ def _ray_address(ctx: typer.Context, value: str | None) -> str | None:
     return value
 
 
-RayOpt = Annotated[str | None, typer.Option("--ray", callback=_ray_address,
-                                            help="Run on Ray: 'local' or a cluster address.")]
-SeedOpt = Annotated[int, typer.Option(callback=at_least(0, "–", " (NumPy takes seeds ≥ 0)"),
-                                      help="Seed of the reference (≥ 0).")]
+RayOpt = Annotated[
+    str | None, typer.Option("--ray", callback=_ray_address, help="Run on Ray: 'local' or a cluster address.")
+]
+SeedOpt = Annotated[
+    int, typer.Option(callback=at_least(0, "–", " (NumPy takes seeds ≥ 0)"), help="Seed of the reference (≥ 0).")
+]
 
 
 # --- JSON -------------------------------------------------------------------------------
@@ -138,8 +153,10 @@ def invocation() -> str | None:
 
     # the click that runs the commands: typer's vendored copy (typer ≥ 0.20), or click itself
     pkg = typer.Context.__mro__[1].__module__.rpartition(".")[0]
-    core, ctx = importlib.import_module(f"{pkg}.core"), importlib.import_module(f"{pkg}.globals").get_current_context(
-        silent=True)
+    core, ctx = (
+        importlib.import_module(f"{pkg}.core"),
+        importlib.import_module(f"{pkg}.globals").get_current_context(silent=True),
+    )
     chain = []
     while ctx is not None:
         chain.append(ctx)
@@ -168,8 +185,9 @@ _AS_COMMAND: list[tuple[str | None, str | None, dict[str, Any] | None]] = []
 
 
 @contextmanager
-def provenance_as(command: str | None, smoke: str | None = None,
-                  settings: dict[str, Any] | None = None) -> Iterator[None]:
+def provenance_as(
+    command: str | None, smoke: str | None = None, settings: dict[str, Any] | None = None
+) -> Iterator[None]:
     """Record the runs written inside as made by ``command`` (the equivalent command line of a run
     that another command, such as ``grasp demo``, makes) with ``settings`` (its options), and the
     running command as ``run_by`` (None: the running command's own); ``smoke``: why the run is a
@@ -198,8 +216,9 @@ def _plain(o: Any) -> Any:
         return str(o)
 
 
-def record_run(folder: Path, kind: str, files: Sequence[Path | str] | None = None,
-               settings: dict[str, Any] | None = None) -> Path:
+def record_run(
+    folder: Path, kind: str, files: Sequence[Path | str] | None = None, settings: dict[str, Any] | None = None
+) -> Path:
     """Write ``folder/manifest.json`` (:mod:`model.manifest`): ``kind``, the command line that repeats
     the run, the commit, the options, and the SHA-256 of ``files`` (paths in ``folder``; default
     every file there). Called once, after a command's last file is written."""
@@ -214,11 +233,21 @@ def record_run(folder: Path, kind: str, files: Sequence[Path | str] | None = Non
     as_command, smoke, as_settings = _AS_COMMAND[-1] if _AS_COMMAND else (None, None, None)
     if settings is None:
         settings = as_settings if as_settings is not None else _command_settings()
-    names = None if files is None else [(Path(f).relative_to(folder) if Path(f).is_relative_to(folder) else Path(f))
-                                        .as_posix() for f in files]
-    write_manifest(folder, kind, command=as_command or command, run_by=command if as_command else None,
-                   smoke=smoke, settings=json.loads(json.dumps(settings, default=_plain)), files=names,
-                   commit=_COMMIT[0])
+    names = (
+        None
+        if files is None
+        else [(Path(f).relative_to(folder) if Path(f).is_relative_to(folder) else Path(f)).as_posix() for f in files]
+    )
+    write_manifest(
+        folder,
+        kind,
+        command=as_command or command,
+        run_by=command if as_command else None,
+        smoke=smoke,
+        settings=json.loads(json.dumps(settings, default=_plain)),
+        files=names,
+        commit=_COMMIT[0],
+    )
     return folder / "manifest.json"
 
 
@@ -241,8 +270,9 @@ MAX_SEEDS = 1_000_000
 integers, so a range beyond it is refused before it is built (0:10⁹ held gigabytes before any work)."""
 
 
-def parse_int_list(text: str, where: str, what: str = "seeds", minimum: int = 0, maximum: int = MAX_SEEDS,
-                   unit: str = "references") -> list[int]:
+def parse_int_list(
+    text: str, where: str, what: str = "seeds", minimum: int = 0, maximum: int = MAX_SEEDS, unit: str = "references"
+) -> list[int]:
     """``A:B`` or ``a,b,c`` as integers (``oracle.evaluate.parse_ints``), at most ``maximum`` of them, or a
     one-line error naming ``where``."""
     from grasp_twin.oracle.evaluate import parse_ints
@@ -301,8 +331,9 @@ def raw_settings(pairs: list[str] | None) -> dict[str, Any]:
     return out
 
 
-def typed_settings(cls: type, pairs: list[str] | None, fixed: dict[str, Any] | None = None,
-                   where: str = "--set") -> dict[str, Any]:
+def typed_settings(
+    cls: type, pairs: list[str] | None, fixed: dict[str, Any] | None = None, where: str = "--set"
+) -> dict[str, Any]:
     """NAME=VALUE pairs parsed by the type of ``cls``'s fields, checked by building ``cls``.
 
     ``fixed`` are values the command supplies (e.g. the plant's friction law) that the pairs
@@ -335,12 +366,11 @@ def plant_options(friction: str, pairs: list[str] | None) -> dict[str, Any]:
 
 def load_plant(design, path: Path | None, friction: str, pairs: list[str] | None):
     """The true plant: ``--plant-params`` (else the design parameters) with the structural options."""
-    from grasp_twin.model.symbolic.dynamics import ModelOptions
     from grasp_twin.model.realism.plant import Plant
+    from grasp_twin.model.symbolic.dynamics import ModelOptions
 
     params = design if path is None else load_params(path, "--plant-params")
     return Plant(params, ModelOptions(friction=friction, **plant_options(friction, pairs)))  # type: ignore[arg-type]
-
 
 
 def load_params(path: Path | None, where: str = "--params"):
@@ -390,8 +420,8 @@ def plant_errors(where: str = "--params") -> Iterator[None]:
     Only two kinds: a simulation that diverged (the state, control step and bound are in
     its message) and a feedforward or start state that no voltage within V_max can hold.
     """
-    from grasp_twin.model.symbolic.equilibrium import NoEquilibrium
     from grasp_twin.model.sim.simulate import SimulationDiverged
+    from grasp_twin.model.symbolic.equilibrium import NoEquilibrium
 
     try:
         yield
@@ -429,13 +459,14 @@ def friction_choice(value: str) -> str:
 
     if value not in SIMULABLE_FRICTION:
         why = " (a smoothed law for derivatives only, not simulable)" if value == "tanh" else ""
-        fail(f"{value!r} is not a friction law of the plant{why}; choose one of {', '.join(SIMULABLE_FRICTION)}",
-             "--friction")
+        fail(
+            f"{value!r} is not a friction law of the plant{why}; choose one of {', '.join(SIMULABLE_FRICTION)}",
+            "--friction",
+        )
     return value
 
 
 FrictionOpt = Annotated[str, typer.Option(callback=friction_choice, help="Plant friction: sign | stick-slip | viscous")]
-
 
 
 def path_controller(text: str, option: str) -> tuple[str, dict[str, str]]:
@@ -510,24 +541,54 @@ def preset_help(lead: str) -> Callable[[], str]:
 
 
 # --- the closed loop's parts: plant preset, randomised plants, sensors, estimator ----------
-PlantPresetOpt = Annotated[str | None, listing(typer.Option("--plant"), preset_help(
-    "Plant preset (default 'paper'): the true plant's parameters and structural options; the controller is "
-    "still designed on --params. One of"))]
-PlantsOpt = Annotated[int | None, typer.Option(
-    "--plants", callback=at_least(1, "plants", maximum=1000),
-    help="K randomised plants around --plant, each parameter within its stated uncertainty (model.realism.randomize); "
-         "at most 1000.")]
-PlantSeedOpt = Annotated[int, typer.Option("--plant-seed", callback=at_least(0, "–", " (NumPy takes seeds ≥ 0)"),
-                                           help="Seed of the randomised plants (plant k: default_rng((S, k))).")]
-PlantSpreadOpt = Annotated[float | None, typer.Option(
-    "--plant-spread", help="Scale of every parameter's spread for --plants (default 1: the stated uncertainty).")]
+PlantPresetOpt = Annotated[
+    str | None,
+    listing(
+        typer.Option("--plant"),
+        preset_help(
+            "Plant preset (default 'paper'): the true plant's parameters and structural options; the controller is "
+            "still designed on --params. One of"
+        ),
+    ),
+]
+PlantsOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--plants",
+        callback=at_least(1, "plants", maximum=1000),
+        help="K randomised plants around --plant, each parameter within its stated uncertainty "
+        "(model.realism.randomize); at most 1000.",
+    ),
+]
+PlantSeedOpt = Annotated[
+    int,
+    typer.Option(
+        "--plant-seed",
+        callback=at_least(0, "–", " (NumPy takes seeds ≥ 0)"),
+        help="Seed of the randomised plants (plant k: default_rng((S, k))).",
+    ),
+]
+PlantSpreadOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--plant-spread", help="Scale of every parameter's spread for --plants (default 1: the stated uncertainty)."
+    ),
+]
 SensorsOpt = Annotated[str, listing(typer.Option("--sensors"), lambda: f"Sensor model: {sensor_models().listing()}.")]
-ObservationOpt = Annotated[str, typer.Option(
-    "--observation", help="full | proximal (the sensors measure only the motor-side channels).")]
-EstimatorOpt = Annotated[str, listing(typer.Option("--estimator"), lambda: (
-    f"none (the controller reads the measured channels named like its states) or an estimator: "
-    f"{estimators().listing()}; optionally with settings: NAME:key=value,key=value "
-    "(e.g. ekf-adaptive:scale_weight=0.74)."))]
+ObservationOpt = Annotated[
+    str, typer.Option("--observation", help="full | proximal (the sensors measure only the motor-side channels).")
+]
+EstimatorOpt = Annotated[
+    str,
+    listing(
+        typer.Option("--estimator"),
+        lambda: (
+            f"none (the controller reads the measured channels named like its states) or an estimator: "
+            f"{estimators().listing()}; optionally with settings: NAME:key=value,key=value "
+            "(e.g. ekf-adaptive:scale_weight=0.74)."
+        ),
+    ),
+]
 
 
 def sensor_choices() -> tuple[str, ...]:
@@ -536,7 +597,7 @@ def sensor_choices() -> tuple[str, ...]:
 
 
 def estimator_choices() -> tuple[str, ...]:
-    """"none" and the estimators of :data:`model.estimation.estimator.ESTIMATORS`."""
+    """ "none" and the estimators of :data:`model.estimation.estimator.ESTIMATORS`."""
     return ("none", *estimators().names())
 
 
@@ -592,10 +653,19 @@ def check_trained_estimator(spec, design, plant, sensors, estimator) -> None:
         fail(str(exc), "--estimator")
 
 
-SCENARIO_OPTIONS = {"design": "--params", "friction": "--friction", "plant_params": "--plant-params",
-                    "plant_options": "--plant-option", "plant": "--plant", "plants": "--plants",
-                    "plant_seed": "--plant-seed", "plant_spread": "--plant-spread", "sensors": "--sensors",
-                    "observation": "--observation", "estimator": "--estimator"}
+SCENARIO_OPTIONS = {
+    "design": "--params",
+    "friction": "--friction",
+    "plant_params": "--plant-params",
+    "plant_options": "--plant-option",
+    "plant": "--plant",
+    "plants": "--plants",
+    "plant_seed": "--plant-seed",
+    "plant_spread": "--plant-spread",
+    "sensors": "--sensors",
+    "observation": "--observation",
+    "estimator": "--estimator",
+}
 """The command-line option of each :class:`oracle.scenario.Scenario` field (where its errors point)."""
 
 
@@ -615,17 +685,52 @@ def scenario_parts(scenario, thetas: Sequence[float], options: dict[str, str] | 
         fail(str(exc), " ".join(f"{options.get(n, n)} {getattr(scenario, n)}" for n in names))
 
 
-def loop_parts(design, friction: str, pairs: list[str] | None, plant_params_file: Path | None, preset: str | None,
-               n_plants: int | None, plant_seed: int, spread: float | None, sensors: str, observation: str,
-               estimator: str, thetas: Sequence[float]):
+def loop_parts(
+    design,
+    friction: str,
+    pairs: list[str] | None,
+    plant_params_file: Path | None,
+    preset: str | None,
+    n_plants: int | None,
+    plant_seed: int,
+    spread: float | None,
+    sensors: str,
+    observation: str,
+    estimator: str,
+    thetas: Sequence[float],
+):
     """The parts of the command line's scenario (:func:`scenario_of_options`), checked before any work."""
-    return scenario_parts(scenario_of_options(design, friction, pairs, plant_params_file, preset, n_plants,
-                                              plant_seed, spread, sensors, observation, estimator), thetas)
+    return scenario_parts(
+        scenario_of_options(
+            design,
+            friction,
+            pairs,
+            plant_params_file,
+            preset,
+            n_plants,
+            plant_seed,
+            spread,
+            sensors,
+            observation,
+            estimator,
+        ),
+        thetas,
+    )
 
 
-def scenario_of_options(design, friction: str, pairs: list[str] | None, plant_params_file: Path | None,
-                        preset: str | None, n_plants: int | None, plant_seed: int, spread: float | None, sensors: str,
-                        observation: str, estimator: str):
+def scenario_of_options(
+    design,
+    friction: str,
+    pairs: list[str] | None,
+    plant_params_file: Path | None,
+    preset: str | None,
+    n_plants: int | None,
+    plant_seed: int,
+    spread: float | None,
+    sensors: str,
+    observation: str,
+    estimator: str,
+):
     """The command line's :class:`oracle.scenario.Scenario`. The options' own syntax (``NAME:key=value``
     of ``--estimator``, ``key=value`` of ``--plant-option``, the parameter files) is read here, each
     refused in one line; what they mean is the scenario's to check (:func:`scenario_parts`)."""
@@ -633,17 +738,41 @@ def scenario_of_options(design, friction: str, pairs: list[str] | None, plant_pa
 
     check_preset(preset)
     if plant_params_file is not None and (preset is not None or n_plants is not None):
-        fail("give either --plant-params (one plant of your own) or --plant/--plants (presets), not both",
-             "--plant-params")
+        fail(
+            "give either --plant-params (one plant of your own) or --plant/--plants (presets), not both",
+            "--plant-params",
+        )
     name, est_settings = estimator_option(estimator, None)
     own = None if plant_params_file is None else load_params(plant_params_file, "--plant-params")
-    return Scenario(design=design, friction=friction, plant_params=own, plant_options=plant_options(friction, pairs),
-                    plant=preset, plants=n_plants, plant_seed=plant_seed, plant_spread=spread, sensors=sensors,
-                    observation=observation, estimator=name, estimator_settings=est_settings)
+    return Scenario(
+        design=design,
+        friction=friction,
+        plant_params=own,
+        plant_options=plant_options(friction, pairs),
+        plant=preset,
+        plants=n_plants,
+        plant_seed=plant_seed,
+        plant_spread=spread,
+        sensors=sensors,
+        observation=observation,
+        estimator=name,
+        estimator_settings=est_settings,
+    )
 
 
-SCENARIO_FLAGS = ("params_file", "friction", "plant_params_file", "plant_option", "plant_preset", "plants",
-                  "plant_seed", "plant_spread", "sensors", "observation", "estimator")
+SCENARIO_FLAGS = (
+    "params_file",
+    "friction",
+    "plant_params_file",
+    "plant_option",
+    "plant_preset",
+    "plants",
+    "plant_seed",
+    "plant_spread",
+    "sensors",
+    "observation",
+    "estimator",
+)
 """The parameters of a closed-loop command that a ``--scenario`` file replaces."""
 
 
@@ -653,8 +782,11 @@ def scenario_file(ctx: typer.Context, path: Path):
     from grasp_twin.oracle.scenario import Scenario, ScenarioError
 
     # by name: Typer's context may carry its own copy of click's ParameterSource enum
-    given = [p.opts[0] for p in ctx.command.params if p.name in SCENARIO_FLAGS
-             and getattr(ctx.get_parameter_source(p.name), "name", "DEFAULT") != "DEFAULT"]
+    given = [
+        p.opts[0]
+        for p in ctx.command.params
+        if p.name in SCENARIO_FLAGS and getattr(ctx.get_parameter_source(p.name), "name", "DEFAULT") != "DEFAULT"
+    ]
     if given:
         fail(f"the scenario file sets the plant, sensors and estimator; drop {', '.join(given)}", "--scenario")
     try:

@@ -17,10 +17,28 @@ from grasp_twin.analysis.report import SMOKE
 from grasp_twin.model.settings import setting, validate
 from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
-from .common import (MAX_STEPS, MAX_STEPS_WHY, SeedOpt, at_least, check_out_dir, console, load_params, provenance_as,
-                     record_run, write_json)
-from .main import (_linear_summary, _print_modes, _print_table, evaluate, params, sweep_friction, sweep_horizon,
-                   sweep_pareto)
+from .common import (
+    MAX_STEPS,
+    MAX_STEPS_WHY,
+    SeedOpt,
+    at_least,
+    check_out_dir,
+    console,
+    load_params,
+    provenance_as,
+    record_run,
+    write_json,
+)
+from .main import (
+    _linear_summary,
+    _print_modes,
+    _print_table,
+    evaluate,
+    params,
+    sweep_friction,
+    sweep_horizon,
+    sweep_pareto,
+)
 
 commands = typer.Typer()
 """This module's command (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
@@ -105,42 +123,86 @@ def _demo_studies(out: Path, plan: DemoPlan, steps: int | None, policy: bool) ->
         # length: what gives the study's figures; run: what the demo runs unless --steps says otherwise
         n = (length if run is None else run) if steps is None else steps
         short = f"{n} steps an episode, not {length}" if n < length else None
-        flags = "".join(f" --{k.replace('_', '-')} {v}" for k, v in kw.items() if k in ("sensors", "observation",
-                                                                                       "estimator"))
+        flags = "".join(
+            f" --{k.replace('_', '-')} {v}" for k, v in kw.items() if k in ("sensors", "observation", "estimator")
+        )
         runs.append(DemoRun(label, command.format(steps=n, flags=flags), fn, kw | {"steps": n}, short))
 
     seeds = plan.eval_seeds
     for name in ("pid", "lqr", "mpc") + (("policy",) if policy else ()):
         folder = out / "evaluate" / "paper" / name
-        add(f"evaluate {name}, paper model",
+        add(
+            f"evaluate {name}, paper model",
             f"grasp evaluate --controller {name} --seeds {seeds} --steps {{steps}} --workers 1 --out {folder}",
-            evaluate, plan.eval_steps, controller=name, seeds=seeds, out=folder, workers=1)
+            evaluate,
+            plan.eval_steps,
+            controller=name,
+            seeds=seeds,
+            out=folder,
+            workers=1,
+        )
     proximal = {"sensors": "realistic", "observation": "proximal", "estimator": "ekf"}
     spread = f"--plant realistic --plants {plan.realistic_plants} --plant-spread 0.25"
     for obs, extra in (("full", {}), ("proximal", proximal)):
         folder = out / "evaluate" / f"realistic-{obs}" / "lqr"
-        add(f"evaluate lqr, realistic preset × {plan.realistic_plants} plants (a quarter of the spread), "
+        add(
+            f"evaluate lqr, realistic preset × {plan.realistic_plants} plants (a quarter of the spread), "
             f"{obs} observation",
             f"grasp evaluate --controller lqr --seeds {plan.realistic_seeds} --steps {{steps}} {spread}{{flags}} "
             f"--workers 1 --out {folder}",
-            evaluate, plan.eval_steps, controller="lqr", seeds=plan.realistic_seeds, out=folder, workers=1,
-            plant_preset="realistic", plants=plan.realistic_plants, plant_spread=0.25, **extra)
+            evaluate,
+            plan.eval_steps,
+            controller="lqr",
+            seeds=plan.realistic_seeds,
+            out=folder,
+            workers=1,
+            plant_preset="realistic",
+            plants=plan.realistic_plants,
+            plant_spread=0.25,
+            **extra,
+        )
     folder = out / "sweep" / "friction"
-    add("sweep friction, pid and lqr",
+    add(
+        "sweep friction, pid and lqr",
         f"grasp sweep friction --controllers pid,lqr --mu-phi {plan.friction_mu_phi} --seeds {plan.friction_seeds} "
-        f"--steps {{steps}} --workers 1 --out {folder}", sweep_friction, plan.eval_steps, controllers="pid,lqr",
-        mu_phi=plan.friction_mu_phi, seeds=plan.friction_seeds, out=folder, workers=1)
+        f"--steps {{steps}} --workers 1 --out {folder}",
+        sweep_friction,
+        plan.eval_steps,
+        controllers="pid,lqr",
+        mu_phi=plan.friction_mu_phi,
+        seeds=plan.friction_seeds,
+        out=folder,
+        workers=1,
+    )
     oracle, smoke_steps = f"--oracle {plan.sweep_oracle}", plan.sweep_smoke_steps
     folder = out / "sweep" / "pareto"
-    add(f"sweep pareto, {plan.sweep_oracle} at its default budget",
+    add(
+        f"sweep pareto, {plan.sweep_oracle} at its default budget",
         f"grasp sweep pareto --weights {plan.pareto_weights} --seeds {plan.sweep_seeds} --steps {{steps}} {oracle} "
-        f"--workers 1 --out {folder}", sweep_pareto, plan.sweep_steps, smoke_steps, weights=plan.pareto_weights,
-        seeds=plan.sweep_seeds, out=folder, oracle=plan.sweep_oracle, workers=1)
+        f"--workers 1 --out {folder}",
+        sweep_pareto,
+        plan.sweep_steps,
+        smoke_steps,
+        weights=plan.pareto_weights,
+        seeds=plan.sweep_seeds,
+        out=folder,
+        oracle=plan.sweep_oracle,
+        workers=1,
+    )
     folder = out / "sweep" / "horizon"
-    add(f"sweep horizon, {plan.sweep_oracle} at its default budget",
+    add(
+        f"sweep horizon, {plan.sweep_oracle} at its default budget",
         f"grasp sweep horizon --horizons {plan.horizons} --seeds {plan.sweep_seeds} --steps {{steps}} {oracle} "
-        f"--workers 1 --out {folder}", sweep_horizon, plan.sweep_steps, smoke_steps, horizons=plan.horizons,
-        seeds=plan.sweep_seeds, out=folder, oracle=plan.sweep_oracle, workers=1)
+        f"--workers 1 --out {folder}",
+        sweep_horizon,
+        plan.sweep_steps,
+        smoke_steps,
+        horizons=plan.horizons,
+        seeds=plan.sweep_seeds,
+        out=folder,
+        oracle=plan.sweep_oracle,
+        workers=1,
+    )
     return runs
 
 
@@ -158,20 +220,24 @@ def _demo_shipped(out: Path, shipped: Path = SHIPPED_RESULTS) -> None:
         try:
             m = read_manifest(src, f"sweep-{rel.split('/')[1]}")
         except ManifestError as exc:
-            console.print(f"  no shipped full run of {rel} ({exc}): `grasp {rel.replace('/', ' ')} --oracle "
-                          f"cmaes-fast` makes one", highlight=False, markup=False)
+            console.print(
+                f"  no shipped full run of {rel} ({exc}): `grasp {rel.replace('/', ' ')} --oracle "
+                f"cmaes-fast` makes one",
+                highlight=False,
+                markup=False,
+            )
             continue
         shutil.copytree(src, dst)
         write_json_atomic(dst / MANIFEST, replace(m, shipped_from=f"{shipped.name}/{rel}").to_dict())
         command = m.command or "?"
-        console.print(f"  shipped full run, {rel.replace('/', ' ')}: {command} (copied to {dst})",
-                      highlight=False, markup=False)
+        console.print(
+            f"  shipped full run, {rel.replace('/', ' ')}: {command} (copied to {dst})", highlight=False, markup=False
+        )
 
 
 def _run_quietly(run: DemoRun) -> None:
     """A study run with its own table captured (a line per run is printed instead)."""
-    with (console.status(f"running {run.label}"), console.capture(),
-          provenance_as(run.command, run.smoke, run.kwargs)):
+    with console.status(f"running {run.label}"), console.capture(), provenance_as(run.command, run.smoke, run.kwargs):
         run.fn(**run.kwargs)
     tag = f" [{DEMO_SMOKE}: {run.smoke}]" if run.smoke else ""
     console.print(f"  {run.label}{tag}: {run.command}", highlight=False, markup=False)
@@ -188,21 +254,28 @@ def _demo_hysteresis(out: Path) -> None:
     with console.status("running the hysteresis sweep"), provenance_as(command, settings=settings):
         sweep = clamped_sweep(preset("realistic"), amplitude=4.0, period=1.0)
         plot_hysteresis(sweep, folder / "hysteresis.png", title="realistic plant, jaw clamped")
-        write_json(folder / "hysteresis.json", {"plant": "realistic", "amplitude_rad": 4.0, "period_s": 1.0}
-                   | sweep.summary())
+        write_json(
+            folder / "hysteresis.json", {"plant": "realistic", "amplitude_rad": 4.0, "period_s": 1.0} | sweep.summary()
+        )
         record_run(folder, "hysteresis", [folder / "hysteresis.json", folder / "hysteresis.png"])
     console.print(f"  hysteresis, realistic preset: {command}", highlight=False, markup=False)
 
 
 @commands.command()
-def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
-         steps: Annotated[int | None, typer.Option(
-             callback=at_least(MIN_EVAL_STEPS, "control steps", maximum=MAX_STEPS, max_why=MAX_STEPS_WHY),
-             help=f"Control steps of every episode instead of each study's own ({DEMO.trajectory_steps} for the "
-                  f"controllers, {DEMO.eval_steps} for the evaluations and the friction sweep; the CMA-ES sweeps "
-                  f"are smoke runs of {DEMO.sweep_smoke_steps}); a study whose episodes this shortens is a smoke "
-                  f"run, labelled so (\"{SMOKE}\").")] = None,
-         seed: SeedOpt = 0) -> None:
+def demo(
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
+    steps: Annotated[
+        int | None,
+        typer.Option(
+            callback=at_least(MIN_EVAL_STEPS, "control steps", maximum=MAX_STEPS, max_why=MAX_STEPS_WHY),
+            help=f"Control steps of every episode instead of each study's own ({DEMO.trajectory_steps} for the "
+            f"controllers, {DEMO.eval_steps} for the evaluations and the friction sweep; the CMA-ES sweeps "
+            f"are smoke runs of {DEMO.sweep_smoke_steps}); a study whose episodes this shortens is a smoke "
+            f'run, labelled so ("{SMOKE}").',
+        ),
+    ] = None,
+    seed: SeedOpt = 0,
+) -> None:
     """Parameters, the linearisation, every controller on one reference (CMA-ES: the batched oracle at
     its default budget), then each study at its own episode length on fewer references and plants
     than its full command: evaluations on the paper's model (PID, LQR, MPC, the policy) and on the
@@ -243,5 +316,9 @@ def demo(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/
     _demo_shipped(out)
     with console.status("writing the report"):
         rep = build_report(out, out / "report")
-    console.print(f"wrote the report: {rep['html']} and {rep['markdown']}; open it with\n"
-                  f"  xdg-open {rep['html']}\nor file://{Path(rep['html']).resolve()}", highlight=False, markup=False)
+    console.print(
+        f"wrote the report: {rep['html']} and {rep['markdown']}; open it with\n"
+        f"  xdg-open {rep['html']}\nor file://{Path(rep['html']).resolve()}",
+        highlight=False,
+        markup=False,
+    )

@@ -7,8 +7,20 @@ from typing import Annotated
 
 import typer
 
-from .common import JsonOpt, ParamsOpt, SetOpt, check_out_dir, console, emit_json, fail, load_params, \
-    record_run, typed_settings, unit_table, write_json
+from .common import (
+    JsonOpt,
+    ParamsOpt,
+    SetOpt,
+    check_out_dir,
+    console,
+    emit_json,
+    fail,
+    load_params,
+    record_run,
+    typed_settings,
+    unit_table,
+    write_json,
+)
 
 app = typer.Typer()  # grasp_twin.cli.app merges it into `grasp`
 
@@ -29,11 +41,21 @@ def _fit_names(text: str) -> tuple[str, ...]:
 
 @app.command()
 def identify(
-    log: Annotated[Path, typer.Option("--log", help="trajectory.csv of a run (grasp simulate); only the motor "
-                                                    "angles, velocities, currents and voltages are read.")],
+    log: Annotated[
+        Path,
+        typer.Option(
+            "--log",
+            help="trajectory.csv of a run (grasp simulate); only the motor "
+            "angles, velocities, currents and voltages are read.",
+        ),
+    ],
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/identify"),
-    fit: Annotated[str, typer.Option(help="Fields of GraspParams to fit, comma-separated (E carries the tendon "
-                                          "stiffness k_w = E·A·α/L_w).")] = "tau_c_m,b_m,E",
+    fit: Annotated[
+        str,
+        typer.Option(
+            help="Fields of GraspParams to fit, comma-separated (E carries the tendon stiffness k_w = E·A·α/L_w)."
+        ),
+    ] = "tau_c_m,b_m,E",
     params_file: ParamsOpt = None,
     settings: SetOpt = None,
     as_json: JsonOpt = False,
@@ -51,8 +73,10 @@ def identify(
     nominal = load_params(params_file)
     zero = [n for n in names if getattr(nominal, n) == 0.0]
     if zero:
-        fail(f"{', '.join(zero)} = 0 in the nominal parameters: the fit scales nominal values; give a nonzero start",
-             "--fit")
+        fail(
+            f"{', '.join(zero)} = 0 in the nominal parameters: the fit scales nominal values; give a nonzero start",
+            "--fit",
+        )
     s = IdentifySettings(**typed_settings(IdentifySettings, settings))
     try:
         data = read_log(log, min_rows=2 * s.min_window + 1)
@@ -71,8 +95,11 @@ def identify(
         emit_json(res.to_dict())
         return
     level = int(round(100 * s.confidence))
-    t = unit_table(f"identified from {log}", [("nominal", "SI"), ("estimate", "SI"), (f"{level} % low", "SI"),
-                                              (f"{level} % high", "SI"), ("factor", "–")], label="parameter [unit]")
+    t = unit_table(
+        f"identified from {log}",
+        [("nominal", "SI"), ("estimate", "SI"), (f"{level} % low", "SI"), (f"{level} % high", "SI"), ("factor", "–")],
+        label="parameter [unit]",
+    )
     for e in res.estimates:
         cells = (f"{e.low:.4g}", f"{e.high:.4g}") if e.identifiable else ("not identifiable", "")
         t.add_row(f"{e.name} [{e.unit}]", f"{e.nominal:.4g}", f"{e.value:.4g}", *cells, f"{e.factor:.4f}")
@@ -84,5 +111,7 @@ def identify(
         console.print(f"correlated: {' and '.join(c['parameters'])} (ρ = {c['correlation']:.3f})")
     console.print(f"not seen by the proximal common mode: {', '.join(rep['sensitivity']['not_seen'])}")
     d = rep["data"]
-    console.print(f"{d['in_windows']} of {d['intervals']} intervals used in {d['windows']} windows; wrote "
-                  f"{out / 'identify.json'}, {out / 'identify.md'}, {out / 'params.toml'}")
+    console.print(
+        f"{d['in_windows']} of {d['intervals']} intervals used in {d['windows']} windows; wrote "
+        f"{out / 'identify.json'}, {out / 'identify.md'}, {out / 'params.toml'}"
+    )

@@ -12,8 +12,23 @@ from rich.markup import escape
 from rich.progress import Progress
 from rich.table import Table
 
-from .common import (MAX_STEPS, MAX_STEPS_WHY, RayOpt, WorkersOpt, at_least, at_most, bench_app, console,
-                     controllers, estimators, listing, parse_int_list, preset_help, record_run, sensor_models)
+from .common import (
+    MAX_STEPS,
+    MAX_STEPS_WHY,
+    RayOpt,
+    WorkersOpt,
+    at_least,
+    at_most,
+    bench_app,
+    console,
+    controllers,
+    estimators,
+    listing,
+    parse_int_list,
+    preset_help,
+    record_run,
+    sensor_models,
+)
 from .common import emit_json as _emit_json
 
 app = typer.Typer()  # this module's commands; grasp_twin.cli.app merges them into `grasp`
@@ -71,27 +86,50 @@ def _make(cls: type, overrides: dict[str, Any], option: str = "--set"):
 
 @app.command()
 def collect(
-    oracle: Annotated[str, listing(typer.Option(), lambda: (
-        f"The oracle: {controllers().listing(_oracles())}."))] = "mpc",
-    episodes: Annotated[int, typer.Option(callback=at_most(1_000_000, "episodes"),
-                                          help="Episodes, one reference each (at most 10⁶).")] = 10,
+    oracle: Annotated[
+        str, listing(typer.Option(), lambda: f"The oracle: {controllers().listing(_oracles())}.")
+    ] = "mpc",
+    episodes: Annotated[
+        int, typer.Option(callback=at_most(1_000_000, "episodes"), help="Episodes, one reference each (at most 10⁶).")
+    ] = 10,
     out: Annotated[str, typer.Option(help="Minari dataset id, e.g. grasp/mpc-v0.")] = "grasp/mpc-v0",
-    steps: Annotated[int, typer.Option(callback=at_most(MAX_STEPS, "control steps", MAX_STEPS_WHY),
-                                       help=f"Steps per episode (at most {MAX_STEPS}).")] = 3000,
+    steps: Annotated[
+        int,
+        typer.Option(
+            callback=at_most(MAX_STEPS, "control steps", MAX_STEPS_WHY),
+            help=f"Steps per episode (at most {MAX_STEPS}).",
+        ),
+    ] = 3000,
     first_seed: Annotated[int, typer.Option(help="Reference seeds start here (evaluation uses 1000+).")] = 0,
     workers: WorkersOpt = None,  # refused beside --ray in either order (a bare min=1 let --ray … --workers N run)
     ray_address: RayOpt = None,
     settings: SetOpt = None,
-    plant: Annotated[str, listing(typer.Option("--plant"), preset_help(
-        "Plant preset the episodes run on (the oracle is designed on the paper's parameters):"))] = "paper",
-    plant_spread: Annotated[float | None, typer.Option(
-        "--plant-spread", help="Randomised plants: a new plant per episode within each parameter's stated "
-                               "uncertainty × this scale (drawn from the episode's seed).")] = None,
-    sensors: Annotated[str, listing(typer.Option("--sensors"), lambda: (
-        f"Sensor model: {sensor_models().listing()}."))] = "ideal",
+    plant: Annotated[
+        str,
+        listing(
+            typer.Option("--plant"),
+            preset_help("Plant preset the episodes run on (the oracle is designed on the paper's parameters):"),
+        ),
+    ] = "paper",
+    plant_spread: Annotated[
+        float | None,
+        typer.Option(
+            "--plant-spread",
+            help="Randomised plants: a new plant per episode within each parameter's stated "
+            "uncertainty × this scale (drawn from the episode's seed).",
+        ),
+    ] = None,
+    sensors: Annotated[
+        str, listing(typer.Option("--sensors"), lambda: f"Sensor model: {sensor_models().listing()}.")
+    ] = "ideal",
     observation: Annotated[str, typer.Option("--observation", help="full | proximal (motor side only).")] = "full",
-    estimator: Annotated[str, listing(typer.Option("--estimator"), lambda: (
-        f"What the oracle reads: {estimators().listing()}; with settings as NAME:key=value,…."))] = "measured",
+    estimator: Annotated[
+        str,
+        listing(
+            typer.Option("--estimator"),
+            lambda: f"What the oracle reads: {estimators().listing()}; with settings as NAME:key=value,….",
+        ),
+    ] = "measured",
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Record oracle episodes in GraspForce-v1 into a Minari dataset; rerun the same command to resume.
@@ -120,25 +158,42 @@ def collect(
     check_sensors(sensors)
     est_name, est_settings = estimator_option(estimator, plant, allow_none=False)
     est = {} if est_name == "measured" and not est_settings else {"name": est_name} | est_settings
-    cfg = _make(CollectConfig, {"oracle": oracle, "oracle_settings": oracle_settings, "episodes": episodes,
-                                "first_seed": first_seed, "max_steps": steps, "observation": observation,
-                                "sensors": sensors, "plant_preset": plant, "plant_spread": plant_spread,
-                                "estimator": est},
-                "--episodes/--steps/--first-seed/--set/--plant/--plant-spread/--sensors/--observation/--estimator")
+    cfg = _make(
+        CollectConfig,
+        {
+            "oracle": oracle,
+            "oracle_settings": oracle_settings,
+            "episodes": episodes,
+            "first_seed": first_seed,
+            "max_steps": steps,
+            "observation": observation,
+            "sensors": sensors,
+            "plant_preset": plant,
+            "plant_spread": plant_spread,
+            "estimator": est,
+        },
+        "--episodes/--steps/--first-seed/--set/--plant/--plant-spread/--sensors/--observation/--estimator",
+    )
     bar, task = _bar(episodes, f"collecting {oracle} episodes")
     try:
         with bar:
             stats, ds = collect_dataset(out, cfg, workers, ray_address, progress=lambda: bar.update(task, advance=1))
     except DatasetError as exc:
         _fail(str(exc), "--out")
-    res = stats | {"dataset": out, "episodes": ds.total_episodes, "total_steps": ds.total_steps,
-                   "path": str(datasets_root() / out)}
+    res = stats | {
+        "dataset": out,
+        "episodes": ds.total_episodes,
+        "total_steps": ds.total_steps,
+        "path": str(datasets_root() / out),
+    }
     if as_json:
         _emit_json(res)
         return
-    console.print(f"dataset {out}: {ds.total_episodes} episodes, {ds.total_steps} transitions; recorded "
-                  f"{stats['recorded']} now ({stats['skipped']} already on disk) in {stats['wall_s']:.1f} s"
-                  + (f", {stats['transitions_per_s']:.0f} transitions/s" if stats["transitions_per_s"] else ""))
+    console.print(
+        f"dataset {out}: {ds.total_episodes} episodes, {ds.total_steps} transitions; recorded "
+        f"{stats['recorded']} now ({stats['skipped']} already on disk) in {stats['wall_s']:.1f} s"
+        + (f", {stats['transitions_per_s']:.0f} transitions/s" if stats["transitions_per_s"] else "")
+    )
 
 
 def _dataset(dataset_id: str, option: str):
@@ -191,8 +246,11 @@ def _writable(folder: Path, option: str, marker: str | None = None) -> None:
     if marker and folder.is_dir() and not (folder / marker).exists():
         other = sorted(p.name for p in folder.iterdir())
         if other:
-            _fail(f"{folder} holds {', '.join(other[:3])}{'…' if len(other) > 3 else ''} and no {marker}: another "
-                  f"command's folder, not written into; give a new folder", option)
+            _fail(
+                f"{folder} holds {', '.join(other[:3])}{'…' if len(other) > 3 else ''} and no {marker}: another "
+                f"command's folder, not written into; give a new folder",
+                option,
+            )
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -204,9 +262,12 @@ def _writable(folder: Path, option: str, marker: str | None = None) -> None:
 @train_app.command("iql")
 def train_iql_cmd(
     dataset: Annotated[str, typer.Option(help="Minari dataset id.")],
-    updates: Annotated[int | None, typer.Option(callback=at_most(MAX_UPDATES, "updates"),
-                                                help="Gradient updates (default: the paper's 10⁶; at most "
-                                                     "10⁸).")] = None,
+    updates: Annotated[
+        int | None,
+        typer.Option(
+            callback=at_most(MAX_UPDATES, "updates"), help="Gradient updates (default: the paper's 10⁶; at most 10⁸)."
+        ),
+    ] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/iql/DATASET).")] = None,
     settings: SetOpt = None,
 ) -> None:
@@ -229,8 +290,10 @@ def train_iql_cmd(
     res.pop("algo")
     write_json_atomic(folder / "result.json", res)
     record_run(folder, "train-iql")
-    console.print(f"IQL: {res['updates']} updates ({res['updates_this_run']} now, "
-                  f"{res['updates_per_s'] or 0:.0f} updates/s) on {res['transitions']} transitions → {folder}")
+    console.print(
+        f"IQL: {res['updates']} updates ({res['updates_this_run']} now, "
+        f"{res['updates_per_s'] or 0:.0f} updates/s) on {res['transitions']} transitions → {folder}"
+    )
 
 
 @study_app.command("scaling")
@@ -238,16 +301,28 @@ def study_scaling_cmd(
     dataset: Annotated[str, typer.Option(help="Minari dataset id; its first N episodes (seed order) train each run.")],
     episodes: Annotated[str, typer.Option(help="Episode counts N, increasing: a,b,c.")] = "10,30,100",
     updates: Annotated[str, typer.Option(help="IQL update counts U, increasing: each run's checkpoints.")] = (
-        "5000,20000,50000"),
+        "5000,20000,50000"
+    ),
     eval_seeds: Annotated[str, typer.Option(help="Held-out references: A:B (seeds A … B−1) or a,b,c.")] = "1000:1020",
-    eval_steps: Annotated[int, typer.Option(
-        callback=at_least(2, "control steps", " (the angle error is a share of the reference's stroke)",
-                          maximum=MAX_STEPS, max_why=MAX_STEPS_WHY),
-        help="Control steps of 1 ms per held-out reference.")] = 3000,
+    eval_steps: Annotated[
+        int,
+        typer.Option(
+            callback=at_least(
+                2,
+                "control steps",
+                " (the angle error is a share of the reference's stroke)",
+                maximum=MAX_STEPS,
+                max_why=MAX_STEPS_WHY,
+            ),
+            help="Control steps of 1 ms per held-out reference.",
+        ),
+    ] = 3000,
     out: Annotated[Path | None, typer.Option(help="Study folder (default runs/scaling/DATASET).")] = None,
     workers: WorkersOpt = None,
-    settings: Annotated[list[str] | None, typer.Option(
-        "--set", help="IQL setting NAME=VALUE (repeatable; the update counts come from --updates).")] = None,
+    settings: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="IQL setting NAME=VALUE (repeatable; the update counts come from --updates)."),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print scaling.json instead of the table.")] = False,
 ) -> None:
     """Held-out quality of offline IQL against the episodes it learns from and its updates: one
@@ -272,8 +347,18 @@ def study_scaling_cmd(
     if "updates" in overrides:
         _fail("the update counts are given by --updates, not --set updates=…", "--set")
     iql = _make(IQLSettings, overrides | {"updates": grid_u[-1]})
-    spec = _make(ScalingSpec, {"dataset": dataset, "episodes": grid_n, "updates": grid_u, "eval_seeds": tuple(seeds),
-                               "eval_steps": eval_steps, "iql": iql}, "--episodes/--updates/--eval-seeds")
+    spec = _make(
+        ScalingSpec,
+        {
+            "dataset": dataset,
+            "episodes": grid_n,
+            "updates": grid_u,
+            "eval_seeds": tuple(seeds),
+            "eval_steps": eval_steps,
+            "iql": iql,
+        },
+        "--episodes/--updates/--eval-seeds",
+    )
     try:
         check_dataset_id(dataset)
         data = load_study_data(dataset)
@@ -284,37 +369,50 @@ def study_scaling_cmd(
 
     def shown(cell: dict[str, Any]) -> None:
         angle = cell["angle_err_pct"]["mean"]
-        console.print(f"N={cell['episodes']} U={cell['updates']}: held-out angle err "
-                      f"{'–' if angle is None else f'{angle:.4g}'} % of stroke, return {cell['return_mean']:.4g}, "
-                      f"survived {cell['survived']['count']}/{cell['survived']['of']}")
+        console.print(
+            f"N={cell['episodes']} U={cell['updates']}: held-out angle err "
+            f"{'–' if angle is None else f'{angle:.4g}'} % of stroke, return {cell['return_mean']:.4g}, "
+            f"survived {cell['survived']['count']}/{cell['survived']['of']}"
+        )
 
     try:
-        res = run_study(spec, folder, workers, data=data,
-                        on_cell=None if as_json else shown)
+        res = run_study(spec, folder, workers, data=data, on_cell=None if as_json else shown)
     except StudyError as exc:
-        _fail(str(exc), {"episodes": "--episodes", "eval_seeds": "--eval-seeds", "iql": "--set"}.get(exc.about, "--out"))
+        _fail(
+            str(exc), {"episodes": "--episodes", "eval_seeds": "--eval-seeds", "iql": "--set"}.get(exc.about, "--out")
+        )
     files = write_scaling_report(res, folder)
     record_run(folder, "study-scaling")
     if as_json:
         _emit_json(res)
         return
-    table = Table(title=escape(f"scaling study on {dataset}: held-out references {eval_seeds}, {eval_steps} steps "
-                               "(reported, not used to choose)"))
+    table = Table(
+        title=escape(
+            f"scaling study on {dataset}: held-out references {eval_seeds}, {eval_steps} steps "
+            "(reported, not used to choose)"
+        )
+    )
     for name, unit in COLUMNS:
         table.add_column(escape(f"{name} [{unit}]" if unit != "–" else name), justify="right")
     for row in scaling_rows(res["cells"]):
         table.add_row(*row)
     console.print(table)
-    console.print(f"{len(res['computed_now'])} of {len(res['cells'])} cells computed now; "
-                  f"{folder / 'scaling.json'}, {files['table']}, {files['figure']}")
+    console.print(
+        f"{len(res['computed_now'])} of {len(res['cells'])} cells computed now; "
+        f"{folder / 'scaling.json'}, {files['table']}, {files['figure']}"
+    )
 
 
 @train_app.command("td3")
 def train_td3_cmd(
     init: Annotated[Path, typer.Option(help="IQL run folder (its checkpoint.pt).")],
-    steps: Annotated[int | None, typer.Option(callback=at_most(MAX_UPDATES, "env steps"),
-                                              help="Environment steps (default: the paper's 2·10⁵; at most "
-                                                   "10⁸).")] = None,
+    steps: Annotated[
+        int | None,
+        typer.Option(
+            callback=at_most(MAX_UPDATES, "env steps"),
+            help="Environment steps (default: the paper's 2·10⁵; at most 10⁸).",
+        ),
+    ] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/td3/<IQL folder name>).")] = None,
     settings: SetOpt = None,
     # sb3 by default: 1.6-2.3x the updates/s of d3rlpy at batch 1024, same selected model
@@ -328,8 +426,11 @@ def train_td3_cmd(
 
     if library not in ("sb3", "d3rlpy"):
         _fail(f"unknown library {library!r}; choose sb3 or d3rlpy", "--library")
-    s = _make(TD3Settings, _overrides(TD3Settings, settings) | ({"steps": steps} if steps is not None else {}),
-              "--steps/--set")
+    s = _make(
+        TD3Settings,
+        _overrides(TD3Settings, settings) | ({"steps": steps} if steps is not None else {}),
+        "--steps/--set",
+    )
     if library == "sb3":
         from grasp_twin.learning.sb3 import check_implemented
         from grasp_twin.learning.sb3 import train_sb3 as train_td3  # same arguments, files and result keys
@@ -343,42 +444,72 @@ def train_td3_cmd(
     bar, task = _bar(s.steps, "TD3 env steps")
     try:
         with bar:
-            res = train_td3(iql.algo, eps, s, folder, progress=lambda n: bar.update(task, completed=n),
-                            dataset_id=ident["id"], init={"iql_run": str(init.resolve()), "iql_record": iql.record})
+            res = train_td3(
+                iql.algo,
+                eps,
+                s,
+                folder,
+                progress=lambda n: bar.update(task, completed=n),
+                dataset_id=ident["id"],
+                init={"iql_run": str(init.resolve()), "iql_record": iql.record},
+            )
     except RunError as exc:
         _fail(str(exc), "--out")
     res.pop("algo")
     write_json_atomic(folder / "result.json", res, default=str)
     record_run(folder, "train-td3")
-    console.print(f"TD3 ({library}): {res['steps']} env steps ({res['env_steps_per_s'] or 0:.0f}/s); transfer check "
-                  f"{res['transfer']}; best {res['best']} → {folder}")
+    console.print(
+        f"TD3 ({library}): {res['steps']} env steps ({res['env_steps_per_s'] or 0:.0f}/s); transfer check "
+        f"{res['transfer']}; best {res['best']} → {folder}"
+    )
 
 
 @train_app.command("compare")
 def train_compare_cmd(
     init: Annotated[Path, typer.Option(help="IQL run folder (its checkpoint.pt): the start of every arm.")],
-    arms: Annotated[str, typer.Option(help="Comma-separated arms: paper, warmup, bc, iql, mixed, layernorm "
-                                           "(learning/finetune.py ARMS).")] = "paper,warmup,bc,iql,mixed",
-    steps: Annotated[int | None, typer.Option(callback=at_most(MAX_UPDATES, "env steps"),
-                                              help="Env steps of each arm (default: the paper's 2·10⁵; at most "
-                                                   "10⁸).")] = None,
-    out: Annotated[Path | None, typer.Option(help="Folder of the arms' runs (default runs/compare/<IQL folder "
-                                                  "name>); rerun to resume.")] = None,
-    settings: Annotated[list[str] | None, typer.Option(
-        "--set", help="TD3 setting NAME=VALUE, or an arm's ARM.FIELD=VALUE (repeatable).")] = None,
-    heldout: Annotated[str, typer.Option(help="Held-out references A:B or a,b,c on which the start and each "
-                                              "arm's kept model run once at the end ('none': skip).")] = "1000:1020",
-    heldout_steps: Annotated[int, typer.Option(callback=at_least(1, "control steps", maximum=MAX_STEPS,
-                                                                 max_why=MAX_STEPS_WHY),
-                                               help="Control steps per held-out reference.")] = 3000,
+    arms: Annotated[
+        str,
+        typer.Option(
+            help="Comma-separated arms: paper, warmup, bc, iql, mixed, layernorm (learning/finetune.py ARMS)."
+        ),
+    ] = "paper,warmup,bc,iql,mixed",
+    steps: Annotated[
+        int | None,
+        typer.Option(
+            callback=at_most(MAX_UPDATES, "env steps"),
+            help="Env steps of each arm (default: the paper's 2·10⁵; at most 10⁸).",
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="Folder of the arms' runs (default runs/compare/<IQL folder name>); rerun to resume."),
+    ] = None,
+    settings: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="TD3 setting NAME=VALUE, or an arm's ARM.FIELD=VALUE (repeatable)."),
+    ] = None,
+    heldout: Annotated[
+        str,
+        typer.Option(
+            help="Held-out references A:B or a,b,c on which the start and each "
+            "arm's kept model run once at the end ('none': skip)."
+        ),
+    ] = "1000:1020",
+    heldout_steps: Annotated[
+        int,
+        typer.Option(
+            callback=at_least(1, "control steps", maximum=MAX_STEPS, max_why=MAX_STEPS_WHY),
+            help="Control steps per held-out reference.",
+        ),
+    ] = 3000,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Fine-tuning remedies against each other from the same IQL start, on the selection
     references: each arm its own resumable run folder; a JSON and Markdown table, with each
     kept model's figures on held-out references (reported, not used to choose)."""
     from grasp_twin.learning.finetune import ArmSettings, arm_overrides, check_heldout, compare, markdown, parse_arms
-    from grasp_twin.learning.online import TD3Settings
     from grasp_twin.learning.offline import load_checkpoint, windowed_episodes
+    from grasp_twin.learning.online import TD3Settings
     from grasp_twin.learning.runs import RunError
     from grasp_twin.learning.sb3 import check_implemented
     from grasp_twin.model.settings import parse_value
@@ -401,8 +532,11 @@ def train_compare_cmd(
                 arm_pairs[key] = parse_value(ArmSettings, key.partition(".")[2], value)
             except ValueError as exc:
                 _fail(str(exc), "--set")
-    s = _make(TD3Settings, _overrides(TD3Settings, td3_pairs) | ({"steps": steps} if steps is not None else {}),
-              "--steps/--set")
+    s = _make(
+        TD3Settings,
+        _overrides(TD3Settings, td3_pairs) | ({"steps": steps} if steps is not None else {}),
+        "--steps/--set",
+    )
     try:
         check_implemented(s)
         chosen = arm_overrides(arm_pairs, names)
@@ -421,10 +555,20 @@ def train_compare_cmd(
 
     try:
         with bar:
-            table = compare(lambda: load_checkpoint(init / "checkpoint.pt", restore_rng=False)[0], eps, s, chosen,
-                            folder, dataset_id=ident["id"], n_steps=iql.record["settings"].get("n_steps", 1),
-                            init={"iql_run": str(init.resolve()), "iql_record": iql.record}, progress=progress,
-                            heldout_seeds=heldout_seeds, heldout_steps=heldout_steps, task=task_env)
+            table = compare(
+                lambda: load_checkpoint(init / "checkpoint.pt", restore_rng=False)[0],
+                eps,
+                s,
+                chosen,
+                folder,
+                dataset_id=ident["id"],
+                n_steps=iql.record["settings"].get("n_steps", 1),
+                init={"iql_run": str(init.resolve()), "iql_record": iql.record},
+                progress=progress,
+                heldout_seeds=heldout_seeds,
+                heldout_steps=heldout_steps,
+                task=task_env,
+            )
     except RunError as exc:
         _fail(str(exc), "--out")
     record_run(folder, "train-compare")
@@ -438,12 +582,23 @@ def train_compare_cmd(
 @train_app.command("residual")
 def train_residual_cmd(
     base: Annotated[str, typer.Option(help="Classical controller under the correction: lqr | pid.")] = "lqr",
-    steps: Annotated[int | None, typer.Option(callback=at_most(MAX_UPDATES, "agent steps"),
-                                              help="Agent steps of the run (default 10⁵; at most 10⁸).")] = None,
+    steps: Annotated[
+        int | None,
+        typer.Option(
+            callback=at_most(MAX_UPDATES, "agent steps"), help="Agent steps of the run (default 10⁵; at most 10⁸)."
+        ),
+    ] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/residual/<base>).")] = None,
-    estimator: Annotated[str, listing(typer.Option(), lambda: (
-        f"What the base controller reads: {estimators().listing()}; with settings as NAME:key=value,… "
-        "(the adaptive filter on the --set plant_preset structure)."))] = "ekf",
+    estimator: Annotated[
+        str,
+        listing(
+            typer.Option(),
+            lambda: (
+                f"What the base controller reads: {estimators().listing()}; with settings as NAME:key=value,… "
+                "(the adaptive filter on the --set plant_preset structure)."
+            ),
+        ),
+    ] = "ekf",
     settings: SetOpt = None,
 ) -> None:
     """Online TD3 (stable-baselines3) of a bounded residual on the LQR/PID running on the estimator, proximal
@@ -469,8 +624,11 @@ def train_residual_cmd(
     if est_name == "measured":
         _fail("the residual's sensors are proximal: the estimator must estimate (ekf or ekf-adaptive)", "--estimator")
     est = _make(EstimatorSpec, {"name": est_name} | est_settings, "--estimator")
-    s = _make(ResidualTrainSettings, pairs | {"base": base, "estimator": est}
-              | ({"steps": steps} if steps is not None else {}), "--steps/--set")
+    s = _make(
+        ResidualTrainSettings,
+        pairs | {"base": base, "estimator": est} | ({"steps": steps} if steps is not None else {}),
+        "--steps/--set",
+    )
     folder = out or Path("runs/residual") / base
     _writable(folder, "--out", "run.json")
     bar, task = _bar(s.steps, "residual TD3 agent steps")
@@ -481,8 +639,10 @@ def train_residual_cmd(
         _fail(str(exc), "--out")
     write_json_atomic(folder / "result.json", res)
     record_run(folder, "train-residual")
-    console.print(f"residual on {base} (sb3 TD3): {res['steps']} agent steps ({res['env_steps_per_s'] or 0:.0f}/s); "
-                  f"best {res['best']} → {folder / 'best'} (--controller residual:{folder / 'best'})")
+    console.print(
+        f"residual on {base} (sb3 TD3): {res['steps']} agent steps ({res['env_steps_per_s'] or 0:.0f}/s); "
+        f"best {res['best']} → {folder / 'best'} (--controller residual:{folder / 'best'})"
+    )
 
 
 @app.command("export")
@@ -490,10 +650,16 @@ def export_cmd(
     run: Annotated[Path, typer.Option(help="TD3 run folder (best.pt) or IQL run folder (checkpoint.pt).")],
     out: Annotated[Path, typer.Option(help="Policy folder.")] = Path("policies/grasp-td3"),
     eval_seeds: Annotated[str, typer.Option(help="Held-out references for the card's metrics.")] = "1000:1020",
-    eval_steps: Annotated[int, typer.Option(callback=at_least(1, "control steps", maximum=MAX_STEPS,
-                                                              max_why=MAX_STEPS_WHY))] = 3000,
-    allow_partial: Annotated[bool, typer.Option("--allow-partial", help="Export a run that stopped before its "
-                                                "planned updates or steps (the card records how far it got).")] = False,
+    eval_steps: Annotated[
+        int, typer.Option(callback=at_least(1, "control steps", maximum=MAX_STEPS, max_why=MAX_STEPS_WHY))
+    ] = 3000,
+    allow_partial: Annotated[
+        bool,
+        typer.Option(
+            "--allow-partial",
+            help="Export a run that stopped before its planned updates or steps (the card records how far it got).",
+        ),
+    ] = False,
 ) -> None:
     """The actor's weights (safetensors, what the toolkit loads) and its TorchScript, ONNX and C exports, each
     checked equal to the model, and a card with the architecture, every file's digest and a held-out evaluation."""
@@ -511,8 +677,11 @@ def export_cmd(
     if progress is not None and progress[0] < progress[1]:
         done, planned, unit = progress
         if not allow_partial:
-            _fail(f"the run stopped at {done} of its {planned} {unit}: rerun its command to finish it, or export it "
-                  f"as it is with --allow-partial (the card then says so)", "--run")
+            _fail(
+                f"the run stopped at {done} of its {planned} {unit}: rerun its command to finish it, or export it "
+                f"as it is with --allow-partial (the card then says so)",
+                "--run",
+            )
         partial = {"done": done, "planned": planned, "unit": unit}
     _writable(out, "--out", "card.json")
     try:
@@ -520,15 +689,21 @@ def export_cmd(
     except (RunError, DatasetError) as exc:
         _fail(str(exc), "--run")
     record_run(out, "policy")
-    console.print(f"exported {card['parameters']} parameters ({card['fp32_bytes'] / 1024:.0f} KiB FP32) to {out}; "
-                  f"export check {card['export_check']}")
+    console.print(
+        f"exported {card['parameters']} parameters ({card['fp32_bytes'] / 1024:.0f} KiB FP32) to {out}; "
+        f"export check {card['export_check']}"
+    )
 
 
 @app.command("export-c")
 def export_c_cmd(
     policy: Annotated[Path | None, typer.Option("--policy", help="Policy folder (default: the shipped one).")] = None,
-    for_commit: Annotated[bool, typer.Option("--for-commit", help="Check the C, keep its figures in the card, "
-                                                                  "remove the generated files (to commit).")] = False,
+    for_commit: Annotated[
+        bool,
+        typer.Option(
+            "--for-commit", help="Check the C, keep its figures in the card, remove the generated files (to commit)."
+        ),
+    ] = False,
 ) -> None:
     """(Re)write a policy folder's C export (policy.c, policy.h) from its weights, checked
     equal to it within float32 rounding, and record it in the card (files, export_check)."""
@@ -543,14 +718,17 @@ def export_c_cmd(
     record_run(folder, "policy")  # the folder's files changed: its manifest names them as they are now
     check = card["export_check"]
     done = "checked (files removed: --for-commit)" if for_commit else "wrote"
-    console.print(f"{done} {folder / 'policy.c'} and policy.h; C against the weights: max difference "
-                  f"{check['c_max_diff_V']:.2g} V over {check['c_checked_observations']} observations")
+    console.print(
+        f"{done} {folder / 'policy.c'} and policy.h; C against the weights: max difference "
+        f"{check['c_max_diff_V']:.2g} V over {check['c_checked_observations']} observations"
+    )
 
 
 @bench_app.command("policy")
 def bench_policy_cmd(
-    path: Annotated[Path | None, typer.Option("--policy", "--path",
-                                              help="Policy folder (default: the shipped one).")] = None,
+    path: Annotated[
+        Path | None, typer.Option("--policy", "--path", help="Policy folder (default: the shipped one).")
+    ] = None,
     calls: Annotated[int, typer.Option(callback=at_least(100, "calls", maximum=10_000_000))] = 5000,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
@@ -567,31 +745,47 @@ def bench_policy_cmd(
         _emit_json(res)
         return
     # escaped: rich reads "[µs]" as a style tag and drops it, which hid the units before
-    table = Table(title=escape(f"policy inference latency per call [µs], batch 1, one thread, {calls} calls; "
-                               f"{res['parameters']} parameters ({res['fp32_bytes'] / 1024:.0f} KiB in FP32), "
-                               f"{res['flops']['total'] / 1e3:.1f} kFLOP"))
+    table = Table(
+        title=escape(
+            f"policy inference latency per call [µs], batch 1, one thread, {calls} calls; "
+            f"{res['parameters']} parameters ({res['fp32_bytes'] / 1024:.0f} KiB in FP32), "
+            f"{res['flops']['total'] / 1e3:.1f} kFLOP"
+        )
+    )
     for col in ("runtime", "p50 [µs]", "p99 [µs]", "× torchscript (p50)"):
         table.add_column(escape(col), justify="right")
-    labels = {"torchscript": "torchscript (base)", "onnxruntime": "onnxruntime", "c_ctypes": "C via ctypes",
-              "c_inside": "C, timed inside C"}
+    labels = {
+        "torchscript": "torchscript (base)",
+        "onnxruntime": "onnxruntime",
+        "c_ctypes": "C via ctypes",
+        "c_inside": "C, timed inside C",
+    }
     for name, r in res["runtimes"].items():
         ratio = res["ratio_vs_torchscript"].get(name, 1.0)
         table.add_row(labels.get(name, name), f"{r['p50_us']:.2f}", f"{r['p99_us']:.2f}", f"{ratio:.2f}")
     console.print(table)
-    console.print(f"C source: {res['c_check']['source']}; equal to the weights within "
-                  f"{res['c_check']['max_diff_V']:.2g} V on {res['c_check']['checked_observations']} observations")
+    console.print(
+        f"C source: {res['c_check']['source']}; equal to the weights within "
+        f"{res['c_check']['max_diff_V']:.2g} V on {res['c_check']['checked_observations']} observations"
+    )
     console.print(f"C {res['c_build']}", highlight=False, markup=False)
 
 
 @bench_app.command("online")
 def bench_online_cmd(
     init: Annotated[Path, typer.Option(help="IQL run folder (its checkpoint.pt).")],
-    steps: Annotated[int, typer.Option(callback=at_least(1, "env steps", maximum=1_000_000),
-                                       help="Environment steps of each library's run.")] = 2000,
+    steps: Annotated[
+        int,
+        typer.Option(
+            callback=at_least(1, "env steps", maximum=1_000_000), help="Environment steps of each library's run."
+        ),
+    ] = 2000,
     out: Annotated[Path, typer.Option(help="Folder of the two runs (d3rlpy/, sb3/); rerun to resume.")] = Path(
-        "runs/bench-online"),
-    updates: Annotated[int, typer.Option(callback=at_least(1, "updates", maximum=1_000_000),
-                                         help="Updates timed per library.")] = 200,
+        "runs/bench-online"
+    ),
+    updates: Annotated[
+        int, typer.Option(callback=at_least(1, "updates", maximum=1_000_000), help="Updates timed per library.")
+    ] = 200,
     settings: SetOpt = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
@@ -611,8 +805,15 @@ def bench_online_cmd(
         _fail(str(exc), "--set")
     iql, eps, ident = _iql_start(init, out, marker=None)  # a benchmark folder holds a run per library
     try:
-        res = bench_online(iql.algo, eps, s, out, updates, dataset_id=ident["id"],
-                           init={"iql_run": str(init.resolve()), "iql_record": iql.record})
+        res = bench_online(
+            iql.algo,
+            eps,
+            s,
+            out,
+            updates,
+            dataset_id=ident["id"],
+            init={"iql_run": str(init.resolve()), "iql_record": iql.record},
+        )
     except RunError as exc:
         _fail(str(exc), "--out")
     write_json_atomic(out / "bench.json", res)
@@ -620,13 +821,34 @@ def bench_online_cmd(
     if as_json:
         _emit_json(res)
         return
-    table = Table(title=escape(f"TD3 online, {s.steps} env steps, batch {s.batch_size}, one thread; best model on "
-                               f"the selection references {res['selection_seeds']}, {s.eval_steps} steps"))
-    for col in ("library", "updates/s", "env steps/s", "best step", "return", "angle err [%]",
-                "force err mean [%]", "force err max [N]", "grasp kept"):
+    table = Table(
+        title=escape(
+            f"TD3 online, {s.steps} env steps, batch {s.batch_size}, one thread; best model on "
+            f"the selection references {res['selection_seeds']}, {s.eval_steps} steps"
+        )
+    )
+    for col in (
+        "library",
+        "updates/s",
+        "env steps/s",
+        "best step",
+        "return",
+        "angle err [%]",
+        "force err mean [%]",
+        "force err max [N]",
+        "grasp kept",
+    ):
         table.add_column(escape(col), justify="right")
     for name, r in res["libraries"].items():
-        table.add_row(name, f"{r['updates_per_s']:.1f}", f"{r['env_steps_per_s'] or 0:.1f}", str(r["best_step"]),
-                      f"{r['selection_return']:.4f}", f"{r['angle_err_pct']:.3f}", f"{r['force_err_mean_pct']:.4f}",
-                      f"{r['force_err_max_N']:.4f}", "yes" if r["all_survived"] else "no")
+        table.add_row(
+            name,
+            f"{r['updates_per_s']:.1f}",
+            f"{r['env_steps_per_s'] or 0:.1f}",
+            str(r["best_step"]),
+            f"{r['selection_return']:.4f}",
+            f"{r['angle_err_pct']:.3f}",
+            f"{r['force_err_mean_pct']:.4f}",
+            f"{r['force_err_max_N']:.4f}",
+            "yes" if r["all_survived"] else "no",
+        )
     console.print(table)

@@ -12,6 +12,7 @@ command simulates anything.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from pathlib import Path
 from typing import Annotated, Any
@@ -22,13 +23,51 @@ from rich.progress import Progress
 
 from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
-from .common import (EstimatorOpt, FrictionOpt, JsonOpt, ObservationOpt, ParamsOpt, PlantOptionOpt, PlantParamsOpt,
-                     PlantPresetOpt, PlantSeedOpt, PlantsOpt, PlantSpreadOpt, RayOpt, SeedOpt, SensorsOpt, SetOpt,
-                     WorkersOpt, MAX_STEPS, MAX_STEPS_WHY, at_least, bench_app, check_equilibria, check_out_dir,
-                     check_plant, check_trained_estimator, console, controllers as registered_controllers, emit_json,
-                     fail, listing, load_params, loop_parts, parse_int_list, path_controller, plant_errors, read_json,
-                     record_run, reference_starts, scenario_file, scenario_of_options, scenario_parts, typed_settings,
-                     unit_table, write_json)
+from .common import (
+    MAX_STEPS,
+    MAX_STEPS_WHY,
+    EstimatorOpt,
+    FrictionOpt,
+    JsonOpt,
+    ObservationOpt,
+    ParamsOpt,
+    PlantOptionOpt,
+    PlantParamsOpt,
+    PlantPresetOpt,
+    PlantSeedOpt,
+    PlantsOpt,
+    PlantSpreadOpt,
+    RayOpt,
+    SeedOpt,
+    SensorsOpt,
+    SetOpt,
+    WorkersOpt,
+    at_least,
+    bench_app,
+    check_equilibria,
+    check_out_dir,
+    check_plant,
+    check_trained_estimator,
+    console,
+    emit_json,
+    fail,
+    listing,
+    load_params,
+    loop_parts,
+    parse_int_list,
+    path_controller,
+    plant_errors,
+    read_json,
+    record_run,
+    reference_starts,
+    scenario_file,
+    scenario_of_options,
+    scenario_parts,
+    typed_settings,
+    unit_table,
+    write_json,
+)
+from .common import controllers as registered_controllers
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
@@ -73,28 +112,48 @@ def _linear_summary(p, theta: float) -> dict[str, Any]:
     sys = linearize(p, eq.x, eq.u)
     return {
         "theta_g": theta,
-        "x_eq": eq.x, "u_eq": eq.u,
-        "states": list(sys.state_labels), "inputs": list(sys.input_labels), "outputs": list(sys.output_labels),
-        "A": sys.A, "B": sys.B, "C": sys.C, "D": sys.D,
-        "modes": [{"eigenvalue": [m.eigenvalue.real, m.eigenvalue.imag], "frequency_rad_s": m.frequency,
-                   "damping": None if math.isnan(m.damping) else m.damping} for m in modes(sys)],
+        "x_eq": eq.x,
+        "u_eq": eq.u,
+        "states": list(sys.state_labels),
+        "inputs": list(sys.input_labels),
+        "outputs": list(sys.output_labels),
+        "A": sys.A,
+        "B": sys.B,
+        "C": sys.C,
+        "D": sys.D,
+        "modes": [
+            {
+                "eigenvalue": [m.eigenvalue.real, m.eigenvalue.imag],
+                "frequency_rad_s": m.frequency,
+                "damping": None if math.isnan(m.damping) else m.damping,
+            }
+            for m in modes(sys)
+        ],
         "coulomb": "excluded (viscous friction only; sign() has no derivative)",
     }
 
 
 def _print_modes(summary: dict[str, Any]) -> None:
-    table = unit_table(f"Modes at the equilibrium, θ_g = {summary['theta_g']:g} rad (Coulomb terms excluded)",
-                       [("eigenvalue", "1/s"), ("ω_n", "rad/s"), ("ζ", "–")])
+    table = unit_table(
+        f"Modes at the equilibrium, θ_g = {summary['theta_g']:g} rad (Coulomb terms excluded)",
+        [("eigenvalue", "1/s"), ("ω_n", "rad/s"), ("ζ", "–")],
+    )
     for m in summary["modes"]:
         re, im = m["eigenvalue"]
-        table.add_row(f"{re:.4g} {'+' if im >= 0 else '-'} {abs(im):.4g}j", f"{m['frequency_rad_s']:.4g}",
-                      "–" if m["damping"] is None else f"{m['damping']:.3f}")
+        table.add_row(
+            f"{re:.4g} {'+' if im >= 0 else '-'} {abs(im):.4g}j",
+            f"{m['frequency_rad_s']:.4g}",
+            "–" if m["damping"] is None else f"{m['damping']:.3f}",
+        )
     console.print(table)
 
 
 @commands.command()
-def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equilibrium [rad].")] = 0.0,
-              params_file: ParamsOpt = None, as_json: JsonOpt = False) -> None:
+def linearize(
+    theta: Annotated[float, typer.Option(help="Jaw angle of the equilibrium [rad].")] = 0.0,
+    params_file: ParamsOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
     """A, B, C, D and the eigenvalues (damping, frequency) at the equilibrium holding F_ref."""
     stop = _jaw_stop()
     if not abs(theta) <= stop:  # also NaN
@@ -106,15 +165,24 @@ def linearize(theta: Annotated[float, typer.Option(help="Jaw angle of the equili
     np.set_printoptions(precision=4, linewidth=140)
     for key in ("A", "B", "C", "D"):
         console.print(f"[bold]{key}[/bold] =\n{np.array2string(summary[key])}")
-    console.print(f"states: {', '.join(summary['states'])}; inputs: {', '.join(summary['inputs'])}; "
-                  f"outputs: {', '.join(summary['outputs'])}")
+    console.print(
+        f"states: {', '.join(summary['states'])}; inputs: {', '.join(summary['inputs'])}; "
+        f"outputs: {', '.join(summary['outputs'])}"
+    )
     _print_modes(summary)
 
 
 # --- simulate ---------------------------------------------------------------------------
-ControllerOpt = Annotated[str, listing(typer.Option(), lambda: (
-    "open-loop:FILE.csv (header V_1,V_2, one row per step) or a controller: "
-    f"{registered_controllers().listing()}."))]
+ControllerOpt = Annotated[
+    str,
+    listing(
+        typer.Option(),
+        lambda: (
+            "open-loop:FILE.csv (header V_1,V_2, one row per step) or a controller: "
+            f"{registered_controllers().listing()}."
+        ),
+    ),
+]
 
 
 def controller_spec(controller: str, pairs: list[str] | None, friction: str = "sign"):
@@ -139,22 +207,33 @@ def controller_spec(controller: str, pairs: list[str] | None, friction: str = "s
     return ControllerSpec(name, {k: v for k, v in fixed.items() if k == "path"} | settings)
 
 
-def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: str,
-              settings: list[str] | None = None, plant=None, sensors=None, estimator=None,
-              plant_info: dict[str, Any] | None = None, progress=None) -> dict[str, Any]:
+def _simulate(
+    controller: str,
+    seed: int,
+    steps: int,
+    out: Path,
+    p,
+    friction: str,
+    settings: list[str] | None = None,
+    plant=None,
+    sensors=None,
+    estimator=None,
+    plant_info: dict[str, Any] | None = None,
+    progress=None,
+) -> dict[str, Any]:
     """``p``: the parameters the controller is designed on; ``plant``: the true plant (default: p);
     ``sensors``/``estimator``: ``SensorSpec``/``EstimatorSpec`` (default: ideal, the measured state).
     The trajectory is written as the episode runs (:mod:`model.sim.trajectory`); ``progress(n)`` is
     told of every n steps done."""
     from grasp_twin.analysis import plot_episode, read_voltages_csv, write_metrics
-    from grasp_twin.model.symbolic.dynamics import ModelOptions
-    from grasp_twin.model.sim.episode import stream_open_loop
-    from grasp_twin.model.symbolic.equilibrium import equilibrium
     from grasp_twin.model.realism.plant import Plant
-    from grasp_twin.model.reference import reference_from_seed
     from grasp_twin.model.realism.sensors import SensorSpec
+    from grasp_twin.model.reference import reference_from_seed
+    from grasp_twin.model.sim.episode import stream_open_loop
     from grasp_twin.model.sim.simulate import make_simulator
     from grasp_twin.model.sim.trajectory import stream_trajectory
+    from grasp_twin.model.symbolic.dynamics import ModelOptions
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
     from grasp_twin.oracle.harness import stream_closed_loop
     from grasp_twin.oracle.registry import make_controller
 
@@ -183,8 +262,10 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
     check_out_dir(out)
     files = {"trajectory": out / "trajectory.csv"}
     # the rows go to a temporary beside trajectory.csv as they come, renamed onto it once the episode has ended
-    with plant_errors(), stream_trajectory(files["trajectory"], plant.model().state_names,
-                                           plant.params.F_ref) as trajectory:
+    with (
+        plant_errors(),
+        stream_trajectory(files["trajectory"], plant.model().state_names, plant.params.F_ref) as trajectory,
+    ):
         if spec is None:
             sim = make_simulator("c", model=plant.model())
             x0 = equilibrium(plant.params, theta_g=float(ref(0.0)), options=plant.options).x
@@ -194,16 +275,26 @@ def _simulate(controller: str, seed: int, steps: int, out: Path, p, friction: st
             if estimator is not None:  # of the controller's model, from the channels the sensors measure
                 model = Plant(p, ModelOptions(friction=friction)).model()  # type: ignore[arg-type]
                 est = estimator.build(model, (sensors or SensorSpec()).build(plant.model()))
-            run = stream_closed_loop(make_controller(spec, p, friction), ref, steps, trajectory, plant=plant,
-                                     sensors=sensors, estimator=est, progress=progress)
+            run = stream_closed_loop(
+                make_controller(spec, p, friction),
+                ref,
+                steps,
+                trajectory,
+                plant=plant,
+                sensors=sensors,
+                estimator=est,
+                progress=progress,
+            )
             survived, setup = run.survived, run.setup
             extra |= trajectory.compute_stats() | {"settings": spec.settings}
     metrics = trajectory.metrics(survived)
     files["metrics"] = write_metrics(out, metrics, extra, setup)
     # every step of an episode up to PLOT_POINTS long is drawn, every 2nd, 4th, … of a longer one
     files["plot"] = plot_episode(trajectory.trace(), out / "episode.png", title=f"{controller}, seed {seed}")
-    return {"metrics": metrics.to_dict() | {k: v for k, v in extra.items() if k.startswith("compute")},
-            "files": {k: str(v) for k, v in files.items()}}
+    return {
+        "metrics": metrics.to_dict() | {k: v for k, v in extra.items() if k.startswith("compute")},
+        "files": {k: str(v) for k, v in files.items()},
+    }
 
 
 SIMULATE_MAX_STEPS = 10_000_000
@@ -211,18 +302,22 @@ SIMULATE_MAX_STEPS = 10_000_000
 time and disk bound it, not memory: ~60 µs a step for the cheapest controller (hold; a planner
 takes longer), about 10 min, and ~250 bytes a CSV row, about 2.5 GB. Memory grows by the
 controller's compute time of each step only (8 bytes a step, 80 MB at the bound)."""
-SIMULATE_MAX_STEPS_WHY = (" (10⁴ s; the trajectory streams to disk: ~2.5 GB of CSV and ~10 min for the cheapest "
-                          "controller at the bound)")
+SIMULATE_MAX_STEPS_WHY = (
+    " (10⁴ s; the trajectory streams to disk: ~2.5 GB of CSV and ~10 min for the cheapest controller at the bound)"
+)
 
 
 @commands.command()
 def simulate(
     controller: ControllerOpt = "hold",
     seed: SeedOpt = 0,
-    steps: Annotated[int, typer.Option(callback=at_least(1, "control steps", maximum=SIMULATE_MAX_STEPS,
-                                                         max_why=SIMULATE_MAX_STEPS_WHY),
-                                       help=f"Control steps of 1 ms, at most {SIMULATE_MAX_STEPS} (the trajectory "
-                                            "is written to disk as it runs).")] = 3000,
+    steps: Annotated[
+        int,
+        typer.Option(
+            callback=at_least(1, "control steps", maximum=SIMULATE_MAX_STEPS, max_why=SIMULATE_MAX_STEPS_WHY),
+            help=f"Control steps of 1 ms, at most {SIMULATE_MAX_STEPS} (the trajectory is written to disk as it runs).",
+        ),
+    ] = 3000,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/simulate"),
     friction: FrictionOpt = "sign",
     settings: SetOpt = None,
@@ -246,20 +341,46 @@ def simulate(
     from grasp_twin.model.reference import reference_from_seed
 
     p = load_params(params_file)
-    parts = loop_parts(p, friction, plant_option, plant_params_file, plant_preset, plants, plant_seed, plant_spread,
-                       sensors, observation, estimator, [float(reference_from_seed(seed)(0.0))])
+    parts = loop_parts(
+        p,
+        friction,
+        plant_option,
+        plant_params_file,
+        plant_preset,
+        plants,
+        plant_seed,
+        plant_spread,
+        sensors,
+        observation,
+        estimator,
+        [float(reference_from_seed(seed)(0.0))],
+    )
     info = parts.describe()
 
     def run_all(tick) -> dict[str, Any]:
         runs = {}
         for k, plant in enumerate(parts.plants):
             # the metrics name the plant when it is not the default (--params): a preset or a drawn one
-            here = (info | {"params": plant.params.to_dict()} | ({"index": k} if parts.distribution else {})
-                    if plant_preset is not None or plants is not None else None)
+            here = (
+                info | {"params": plant.params.to_dict()} | ({"index": k} if parts.distribution else {})
+                if plant_preset is not None or plants is not None
+                else None
+            )
             folder = out / f"plant-{k}" if parts.distribution else out
             runs[f"plant {k}" if parts.distribution else controller] = _simulate(
-                controller, seed, steps, folder, p, friction, settings, plant, parts.sensors, parts.estimator, here,
-                tick)
+                controller,
+                seed,
+                steps,
+                folder,
+                p,
+                friction,
+                settings,
+                plant,
+                parts.sensors,
+                parts.estimator,
+                here,
+                tick,
+            )
         return runs
 
     # a bar of the control steps on the console, none among the lines of --json
@@ -276,9 +397,18 @@ def simulate(
     console.print("wrote " + ", ".join(v for r in runs.values() for v in r["files"].values()))
 
 
-METRIC_COLUMNS = (("force err mean", "% of F_ref"), ("force err max", "N"), ("angle err", "% of stroke"),
-                  ("angle err mean", "rad"), ("survived", "episodes"), ("|ΔV| mean", "V"), ("|ΔV| p95", "V"),
-                  ("saturated", "% of steps"), ("compute median", "ms"), ("compute p99", "ms"))
+METRIC_COLUMNS = (
+    ("force err mean", "% of F_ref"),
+    ("force err max", "N"),
+    ("angle err", "% of stroke"),
+    ("angle err mean", "rad"),
+    ("survived", "episodes"),
+    ("|ΔV| mean", "V"),
+    ("|ΔV| p95", "V"),
+    ("saturated", "% of steps"),
+    ("compute median", "ms"),
+    ("compute p99", "ms"),
+)
 
 
 def _print_table(rows: dict[str, dict[str, Any]], title: str) -> None:
@@ -297,20 +427,37 @@ def _print_table(rows: dict[str, dict[str, Any]], title: str) -> None:
         return f"{scale * v:.3g}" if isinstance(v, float) else str(v)
 
     for name, m in rows.items():
-        table.add_row(name, *(cell(m.get(k)) for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct",
-                                                       "angle_err_mean_rad", "survived", "dv_mean_V", "dv_p95_V")),
-                      cell(m.get("saturated_share"), 100.0),
-                      *(cell(m.get(k), 1e3) for k in ("compute_median_s", "compute_p99_s")))
+        table.add_row(
+            name,
+            *(
+                cell(m.get(k))
+                for k in (
+                    "force_err_mean_pct",
+                    "force_err_max_N",
+                    "angle_err_pct",
+                    "angle_err_mean_rad",
+                    "survived",
+                    "dv_mean_V",
+                    "dv_p95_V",
+                )
+            ),
+            cell(m.get("saturated_share"), 100.0),
+            *(cell(m.get(k), 1e3) for k in ("compute_median_s", "compute_p99_s")),
+        )
     console.print(table)
 
 
 # --- evaluate, compare and sweeps ---------------------------------------------------------
 sweep_app = typer.Typer(no_args_is_help=True, help="Studies of the CMA-ES oracle (JSON + PNG under a run folder).")
 commands.add_typer(sweep_app, name="sweep")
-EVAL_STEPS_HELP = (f"Control steps of 1 ms per reference (≥ {MIN_EVAL_STEPS}: the angle error is a share of the "
-                   "stroke).")
-EVAL_STEPS_CHECK = at_least(MIN_EVAL_STEPS, "control steps", " (the angle error is a share of the reference's stroke "
-                            "over the steps, and one step has no stroke)", maximum=MAX_STEPS, max_why=MAX_STEPS_WHY)
+EVAL_STEPS_HELP = f"Control steps of 1 ms per reference (≥ {MIN_EVAL_STEPS}: the angle error is a share of the stroke)."
+EVAL_STEPS_CHECK = at_least(
+    MIN_EVAL_STEPS,
+    "control steps",
+    " (the angle error is a share of the reference's stroke over the steps, and one step has no stroke)",
+    maximum=MAX_STEPS,
+    max_why=MAX_STEPS_WHY,
+)
 
 
 def _progress_run(total: int, label: str, fn):
@@ -326,10 +473,16 @@ def _seeds(text: str) -> list[int]:
 
 @commands.command()
 def evaluate(
-    controller: Annotated[str, listing(typer.Option(), lambda: f"A controller: {registered_controllers().listing()}.")
-                          ] = "pid",
-    seeds: Annotated[str, typer.Option(help="References: A:B (seeds A … B−1) or a,b,c; the default set is held out "
-                                            "from data collection, which draws seeds from 0.")] = "1000:1020",
+    controller: Annotated[
+        str, listing(typer.Option(), lambda: f"A controller: {registered_controllers().listing()}.")
+    ] = "pid",
+    seeds: Annotated[
+        str,
+        typer.Option(
+            help="References: A:B (seeds A … B−1) or a,b,c; the default set is held out "
+            "from data collection, which draws seeds from 0."
+        ),
+    ] = "1000:1020",
     steps: Annotated[int, typer.Option(callback=EVAL_STEPS_CHECK, help=EVAL_STEPS_HELP)] = 3000,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/evaluate/CONTROLLER).")] = None,
     friction: FrictionOpt = "sign",
@@ -346,9 +499,14 @@ def evaluate(
     sensors: SensorsOpt = "ideal",
     observation: ObservationOpt = "full",
     estimator: EstimatorOpt = "none",
-    scenario_path: Annotated[Path | None, typer.Option(
-        "--scenario", help="A TOML scenario (design parameters, plant or plants, sensors, observation, estimator) "
-                           "in place of those options.")] = None,
+    scenario_path: Annotated[
+        Path | None,
+        typer.Option(
+            "--scenario",
+            help="A TOML scenario (design parameters, plant or plants, sensors, observation, estimator) "
+            "in place of those options.",
+        ),
+    ] = None,
     as_json: JsonOpt = False,
     ctx: typer.Context = None,  # type: ignore[assignment]  # Typer's; None where a command calls it (the demo)
 ) -> None:
@@ -366,8 +524,19 @@ def evaluate(
     if scenario_path is None:
         p = load_params(params_file)
         check_plant(p, starts)
-        scenario = scenario_of_options(p, friction, plant_option, plant_params_file, plant_preset, plants, plant_seed,
-                                       plant_spread, sensors, observation, estimator)
+        scenario = scenario_of_options(
+            p,
+            friction,
+            plant_option,
+            plant_params_file,
+            plant_preset,
+            plants,
+            plant_seed,
+            plant_spread,
+            sensors,
+            observation,
+            estimator,
+        )
         parts = scenario_parts(scenario, starts)
     else:
         if ctx is None:
@@ -375,18 +544,35 @@ def evaluate(
         scenario = scenario_file(ctx, scenario_path)
         p, friction, plant_seed = scenario.design, scenario.friction, scenario.plant_seed
         check_plant(p, starts, f"--scenario {scenario_path}: design")
-        parts = scenario_parts(scenario, starts, {f.name: f"--scenario {scenario_path}: {f.name}"
-                                                  for f in dataclasses.fields(scenario)})
+        parts = scenario_parts(
+            scenario, starts, {f.name: f"--scenario {scenario_path}: {f.name}" for f in dataclasses.fields(scenario)}
+        )
     spec = controller_spec(controller, settings, friction)
     check_trained_estimator(spec, p, parts.plants[0], parts.sensors, parts.estimator)
     folder = check_out_dir(out or Path("runs/evaluate") / spec.name)
     plant, dist = parts.plants[0], parts.distribution
     with plant_errors():
-        res = _progress_run(len(seed_list) * len(parts.plants), f"evaluating {controller}", lambda tick: run_evaluation(
-            spec, seed_list, steps, p, friction, workers, ray_address, progress=tick,
-            plant_params=plant.params if dist is None and plant.params != p else None, plant_options=plant.options,
-            sensors=parts.sensors, estimator=parts.estimator, plants=dist, plant_seed=plant_seed,
-            n_plants=len(parts.plants)))
+        res = _progress_run(
+            len(seed_list) * len(parts.plants),
+            f"evaluating {controller}",
+            lambda tick: run_evaluation(
+                spec,
+                seed_list,
+                steps,
+                p,
+                friction,
+                workers,
+                ray_address,
+                progress=tick,
+                plant_params=plant.params if dist is None and plant.params != p else None,
+                plant_options=plant.options,
+                sensors=parts.sensors,
+                estimator=parts.estimator,
+                plants=dist,
+                plant_seed=plant_seed,
+                n_plants=len(parts.plants),
+            ),
+        )
     res["plant_preset"] = parts.preset
     res["scenario"] = scenario.record()
     write_json(folder / "evaluation.json", res)
@@ -421,8 +607,10 @@ def _read_evaluation(path: Path) -> dict[str, Any]:
 
 
 @commands.command()
-def compare(files: Annotated[list[Path], typer.Argument(help="evaluation.json files of `grasp evaluate`.")],
-            as_json: JsonOpt = False) -> None:
+def compare(
+    files: Annotated[list[Path], typer.Argument(help="evaluation.json files of `grasp evaluate`.")],
+    as_json: JsonOpt = False,
+) -> None:
     """One table of several evaluations (e.g. the policy next to the oracles and baselines)."""
     rows, meta = {}, set()
     for f in files:
@@ -436,8 +624,10 @@ def compare(files: Annotated[list[Path], typer.Argument(help="evaluation.json fi
     if as_json:
         emit_json(rows)
         return
-    _print_table(rows, f"{len(seeds)} references (seeds {seeds[0]}…{seeds[-1]}), {steps} steps, {friction} friction; "
-                       "mean / worst")
+    _print_table(
+        rows,
+        f"{len(seeds)} references (seeds {seeds[0]}…{seeds[-1]}), {steps} steps, {friction} friction; mean / worst",
+    )
 
 
 def _log_range(text: str) -> list[float]:
@@ -473,22 +663,27 @@ def _sweep_base(pairs: list[str] | None, swept: str, oracle: str) -> dict[str, A
     return base
 
 
-SweepOracleOpt = Annotated[str, typer.Option(
-    "--oracle", help="cmaes (pycma, the paper's oracle) | cmaes-fast (the batched one: the same objective and budget, "
-                     "each grid point's episodes in lock step; faster).")]
+SweepOracleOpt = Annotated[
+    str,
+    typer.Option(
+        "--oracle",
+        help="cmaes (pycma, the paper's oracle) | cmaes-fast (the batched one: the same objective and budget, "
+        "each grid point's episodes in lock step; faster).",
+    ),
+]
 
 
 def _budget(res: dict[str, Any]) -> str:
     """The oracle and its search budget that a sweep's figures are of."""
     st = res["settings"]
-    return (f"{res['oracle']}, λ = {st['popsize']}, ≤ {st['generations']} generations"
-            + (f", H = {st['horizon']}" if "horizon" in st else ""))
+    return f"{res['oracle']}, λ = {st['popsize']}, ≤ {st['generations']} generations" + (
+        f", H = {st['horizon']}" if "horizon" in st else ""
+    )
 
 
 @sweep_app.command("pareto")
 def sweep_pareto(
-    weights: Annotated[str, typer.Option(
-        help="w_F range LO:HI:N, log-spaced, 0 < LO < HI [1/N], N ≥ 3.")] = "1e-4:1:9",
+    weights: Annotated[str, typer.Option(help="w_F range LO:HI:N, log-spaced, 0 < LO < HI [1/N], N ≥ 3.")] = "1e-4:1:9",
     seeds: Annotated[str, typer.Option(help="References: A:B or a,b,c.")] = "0:2",
     steps: Annotated[int, typer.Option(callback=EVAL_STEPS_CHECK, help=EVAL_STEPS_HELP)] = 1000,
     out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/sweep/pareto"),
@@ -503,22 +698,43 @@ def sweep_pareto(
 
     ws, seed_list, base = _log_range(weights), _seeds(seeds), _sweep_base(settings, "w_F", oracle)
     check_out_dir(out)
-    res = _progress_run(len(ws) * len(seed_list), "pareto sweep", lambda tick: sweeps.pareto(
-        ws, seed_list, steps, None, base, workers, ray_address, progress=tick, oracle=oracle))
+    res = _progress_run(
+        len(ws) * len(seed_list),
+        "pareto sweep",
+        lambda tick: sweeps.pareto(
+            ws, seed_list, steps, None, base, workers, ray_address, progress=tick, oracle=oracle
+        ),
+    )
     write_json(out / "pareto.json", res)
     front = res["front"]
-    plot_front([r["angle_err_sum_rad"] for r in front], [r["force_err_sum_N"] for r in front],
-               [f"{r['w_F']:.0e}" for r in front], "cumulative |θ_g − θ_ref| [rad·steps]",
-               "cumulative |F_g − F_ref| [N·steps]", out / "pareto.png",
-               highlight=[r["w_F"] for r in front].index(res["knee"]["w_F"]))
+    plot_front(
+        [r["angle_err_sum_rad"] for r in front],
+        [r["force_err_sum_N"] for r in front],
+        [f"{r['w_F']:.0e}" for r in front],
+        "cumulative |θ_g − θ_ref| [rad·steps]",
+        "cumulative |F_g − F_ref| [N·steps]",
+        out / "pareto.png",
+        highlight=[r["w_F"] for r in front].index(res["knee"]["w_F"]),
+    )
     record_run(out, "sweep-pareto", [out / "pareto.json", out / "pareto.png"])
-    table = unit_table(f"Pareto front ({_budget(res)}; w_θ = {res['w_theta']} 1/rad); knee at w_F = "
-                       f"{res['knee']['w_F']:.3g} 1/N",
-                       [("Σ angle err", "rad·steps"), ("Σ force err", "N·steps"), ("angle err", "% of stroke"),
-                        ("force err max", "N"), ("survived", "share")], label="w_F [1/N]")
+    table = unit_table(
+        f"Pareto front ({_budget(res)}; w_θ = {res['w_theta']} 1/rad); knee at w_F = {res['knee']['w_F']:.3g} 1/N",
+        [
+            ("Σ angle err", "rad·steps"),
+            ("Σ force err", "N·steps"),
+            ("angle err", "% of stroke"),
+            ("force err max", "N"),
+            ("survived", "share"),
+        ],
+        label="w_F [1/N]",
+    )
     for r in front:
-        table.add_row(*(f"{r[k]:.3g}" for k in ("w_F", "angle_err_sum_rad", "force_err_sum_N", "angle_err_pct",
-                                                 "force_err_max_N", "survived")))
+        table.add_row(
+            *(
+                f"{r[k]:.3g}"
+                for k in ("w_F", "angle_err_sum_rad", "force_err_sum_N", "angle_err_pct", "force_err_max_N", "survived")
+            )
+        )
     console.print(table)
     console.print(f"wrote {out / 'pareto.json'}, {out / 'pareto.png'}")
 
@@ -537,7 +753,6 @@ def sweep_horizon(
     """CMA-ES error and compute per step against the horizon H."""
     from grasp_twin.analysis import plot_front
     from grasp_twin.oracle import sweeps
-
     from grasp_twin.oracle.harness import MAX_HORIZON
 
     hs = parse_int_list(horizons, "--horizons", "horizons", 1, MAX_HORIZON, "horizons")
@@ -546,32 +761,62 @@ def sweep_horizon(
         fail(f"H = {max(hs)} is beyond the planners' {MAX_HORIZON} [control steps]", "--horizons")
     seed_list, base = _seeds(seeds), _sweep_base(settings, "horizon", oracle)
     check_out_dir(out)
-    res = _progress_run(len(hs) * len(seed_list), "horizon sweep", lambda tick: sweeps.horizon(
-        hs, seed_list, steps, None, base, workers, ray_address, progress=tick, oracle=oracle))
+    res = _progress_run(
+        len(hs) * len(seed_list),
+        "horizon sweep",
+        lambda tick: sweeps.horizon(
+            hs, seed_list, steps, None, base, workers, ray_address, progress=tick, oracle=oracle
+        ),
+    )
     write_json(out / "horizon.json", res)
     rows = res["rows"]
     labels = [f"{1e3 * r['compute_median_s']:.1f} ms" for r in rows]
-    plot_front([r["horizon"] for r in rows], [r["angle_err_pct"] for r in rows], labels, "horizon H [control steps]",
-               "angle error [% of stroke]", out / "horizon.png", logx=False)
+    plot_front(
+        [r["horizon"] for r in rows],
+        [r["angle_err_pct"] for r in rows],
+        labels,
+        "horizon H [control steps]",
+        "angle error [% of stroke]",
+        out / "horizon.png",
+        logx=False,
+    )
     record_run(out, "sweep-horizon", [out / "horizon.json", out / "horizon.png"])
-    table = unit_table(f"CMA-ES against the horizon ({_budget(res)})",
-                       [("angle err", "% of stroke"), ("force err mean", "% of F_ref"), ("force err max", "N"),
-                        ("compute median", "ms")], label="H [control steps]")
+    table = unit_table(
+        f"CMA-ES against the horizon ({_budget(res)})",
+        [
+            ("angle err", "% of stroke"),
+            ("force err mean", "% of F_ref"),
+            ("force err max", "N"),
+            ("compute median", "ms"),
+        ],
+        label="H [control steps]",
+    )
     for r in rows:
-        table.add_row(str(r["horizon"]), f"{r['angle_err_pct']:.3g}", f"{r['force_err_mean_pct']:.3g}",
-                      f"{r['force_err_max_N']:.3g}", f"{1e3 * r['compute_median_s']:.3g}")
+        table.add_row(
+            str(r["horizon"]),
+            f"{r['angle_err_pct']:.3g}",
+            f"{r['force_err_mean_pct']:.3g}",
+            f"{r['force_err_max_N']:.3g}",
+            f"{1e3 * r['compute_median_s']:.3g}",
+        )
     console.print(table)
     console.print(f"wrote {out / 'horizon.json'}, {out / 'horizon.png'}")
 
 
 @sweep_app.command("friction")
 def sweep_friction(
-    controllers: Annotated[str, listing(typer.Option(), lambda: (
-        f"Comma-separated controllers of {', '.join(registered_controllers())}."))] = "pid,lqr,mpc",
+    controllers: Annotated[
+        str, listing(typer.Option(), lambda: f"Comma-separated controllers of {', '.join(registered_controllers())}.")
+    ] = "pid,lqr,mpc",
     mu_phi: Annotated[str, typer.Option("--mu-phi", help="μΦ values ≥ 0 [–], increasing, comma-separated.")] = (
-        ",".join(f"{m:g}" for m in (0.0, 0.025, 0.05, 0.1, 0.2, 0.4, 0.9))),
-    observation: Annotated[str, typer.Option(help="full (ideal sensors of every channel) | proximal (realistic "
-                                                  "proximal sensors through the EKF).")] = "full",
+        ",".join(f"{m:g}" for m in (0.0, 0.025, 0.05, 0.1, 0.2, 0.4, 0.9))
+    ),
+    observation: Annotated[
+        str,
+        typer.Option(
+            help="full (ideal sensors of every channel) | proximal (realistic proximal sensors through the EKF)."
+        ),
+    ] = "full",
     seeds: Annotated[str, typer.Option(help="References: A:B or a,b,c.")] = "1000:1005",
     steps: Annotated[int, typer.Option(callback=EVAL_STEPS_CHECK, help=EVAL_STEPS_HELP)] = 3000,
     out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/sweep/friction"),
@@ -595,39 +840,66 @@ def sweep_friction(
         grid = [float(v) for v in mu_phi.split(",")]
     except ValueError:
         fail(f"must be comma-separated numbers μΦ [–], got {mu_phi!r}", "--mu-phi")
-    if len(grid) < 2 or not all(np.isfinite(g) and g >= 0 for g in grid) or any(b <= a for a, b in zip(grid, grid[1:])):
+    if (
+        len(grid) < 2
+        or not all(np.isfinite(g) and g >= 0 for g in grid)
+        or any(b <= a for a, b in itertools.pairwise(grid))
+    ):
         fail(f"needs ≥ 2 finite values μΦ ≥ 0 [–] in increasing order, got {mu_phi!r}", "--mu-phi")
     if grid[-1] > MAX_MU_PHI:  # steel on steel (μ 0.3) over 2π of wrap is 1.9
-        fail(f"μΦ = {grid[-1]:g} is beyond {MAX_MU_PHI:g} [–], the top of a tendon path's range "
-             f"(μ ≤ 0.3 over Φ ≤ 2π)", "--mu-phi")
+        fail(
+            f"μΦ = {grid[-1]:g} is beyond {MAX_MU_PHI:g} [–], the top of a tendon path's range (μ ≤ 0.3 over Φ ≤ 2π)",
+            "--mu-phi",
+        )
     if observation not in ("full", "proximal"):
         fail(f"must be 'full' or 'proximal', got {observation!r}", "--observation")
     seed_list = _seeds(seeds)
     check_out_dir(out)
     with plant_errors():
-        res = _progress_run(len(names) * len(grid) * len(seed_list), "friction sweep", lambda tick: sweeps.friction(
-            names, grid, seed_list, steps, observation, workers=workers, ray_address=ray_address, progress=tick))
+        res = _progress_run(
+            len(names) * len(grid) * len(seed_list),
+            "friction sweep",
+            lambda tick: sweeps.friction(
+                names, grid, seed_list, steps, observation, workers=workers, ray_address=ray_address, progress=tick
+            ),
+        )
     write_json(out / "friction.json", res)
     plot_friction_sweep(res, out / "friction.png")
     record_run(out, "sweep-friction", [out / "friction.json", out / "friction.png"])
     if as_json:
         emit_json(res)
         return
-    table = unit_table(f"Controllers against tendon-path friction ({res['observation']} observation)",
-                       [("μΦ", "–"), ("force err mean", "% of F_ref"), ("force err max", "N"),
-                        ("angle err", "% of stroke"), ("survived", "share")], label="controller")
+    table = unit_table(
+        f"Controllers against tendon-path friction ({res['observation']} observation)",
+        [
+            ("μΦ", "–"),
+            ("force err mean", "% of F_ref"),
+            ("force err max", "N"),
+            ("angle err", "% of stroke"),
+            ("survived", "share"),
+        ],
+        label="controller",
+    )
     for r in res["rows"]:
-        table.add_row(r["controller"], f"{r['mu_phi']:g}", f"{r['force_err_mean_pct']:.3g}",
-                      f"{r['force_err_max_N']:.3g}", f"{r['angle_err_pct']:.3g}", f"{r['survived']:.2f}")
+        table.add_row(
+            r["controller"],
+            f"{r['mu_phi']:g}",
+            f"{r['force_err_mean_pct']:.3g}",
+            f"{r['force_err_max_N']:.3g}",
+            f"{r['angle_err_pct']:.3g}",
+            f"{r['survived']:.2f}",
+        )
     console.print(table)
     console.print(f"wrote {out / 'friction.json'}, {out / 'friction.png'}")
 
 
 # --- codegen ----------------------------------------------------------------------------
 @commands.command()
-def codegen(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/codegen"),
-            friction: FrictionOpt = "sign",
-            params_file: ParamsOpt = None) -> None:
+def codegen(
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/codegen"),
+    friction: FrictionOpt = "sign",
+    params_file: ParamsOpt = None,
+) -> None:
     """Standalone C (sources, header, example, Makefile) of the control step and the outputs."""
     from grasp_twin.model.symbolic.dynamics import GraspModel, ModelOptions
     from grasp_twin.model.symbolic.export import export_standalone
@@ -642,12 +914,19 @@ def codegen(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("ru
 # --- bench ------------------------------------------------------------------------------
 @bench_app.command("sim")
 def bench_sim_cmd(
-    steps: Annotated[int, typer.Option(callback=at_least(10, "control steps", maximum=1_000_000),
-                                       help="Control steps per timed run.")] = 1000,
-    batch: Annotated[int, typer.Option(callback=at_least(1, "trajectories", maximum=65536),
-                                       help="Trajectories per batched call, at most 65536.")] = 64,
-    repeats: Annotated[int, typer.Option(callback=at_least(3, "runs", maximum=1000),
-                                         help="Timed runs; medians are reported.")] = 15,
+    steps: Annotated[
+        int,
+        typer.Option(callback=at_least(10, "control steps", maximum=1_000_000), help="Control steps per timed run."),
+    ] = 1000,
+    batch: Annotated[
+        int,
+        typer.Option(
+            callback=at_least(1, "trajectories", maximum=65536), help="Trajectories per batched call, at most 65536."
+        ),
+    ] = 64,
+    repeats: Annotated[
+        int, typer.Option(callback=at_least(3, "runs", maximum=1000), help="Timed runs; medians are reported.")
+    ] = 15,
     as_json: JsonOpt = False,
 ) -> None:
     """Each backend's time per control step and its speed ratio to Numba, from one run."""
@@ -655,35 +934,56 @@ def bench_sim_cmd(
 
     with Progress(console=console, transient=True, disable=as_json) as bar:
         task = bar.add_task("benchmarking", total=3)
-        res = bench_sim(steps=steps, batch=batch, repeats=repeats,
-                        progress=lambda name: bar.update(task, advance=1, description=f"benchmarking {name}"))
+        res = bench_sim(
+            steps=steps,
+            batch=batch,
+            repeats=repeats,
+            progress=lambda name: bar.update(task, advance=1, description=f"benchmarking {name}"),
+        )
     if as_json:
         emit_json(res)
         return
-    table = unit_table(f"time per control step (500 substeps), median of {repeats}; speed ratio = Numba's time / this",
-                       [("per control step", "µs"), ("per substep", "ns"), ("speed ratio to Numba", "–")],
-                       label="backend")
+    table = unit_table(
+        f"time per control step (500 substeps), median of {repeats}; speed ratio = Numba's time / this",
+        [("per control step", "µs"), ("per substep", "ns"), ("speed ratio to Numba", "–")],
+        label="backend",
+    )
     for name, us in res["per_step_us"].items():
-        label = {"numba": "numba (baseline)", "c_batch": f"c, batch {batch} (per trajectory)",
-                 "numba_batch": f"numba, batch {batch} (per trajectory)",
-                 "c_batch_plants": f"c, batch {batch}, a plant per trajectory",
-                 "numba_rollout": "numba, kernel loop over steps", "c_rollout": "c, kernel loop over steps",
-                 "c": "c, one call per step", "casadi": "casadi VM"}.get(name, name)
+        label = {
+            "numba": "numba (baseline)",
+            "c_batch": f"c, batch {batch} (per trajectory)",
+            "numba_batch": f"numba, batch {batch} (per trajectory)",
+            "c_batch_plants": f"c, batch {batch}, a plant per trajectory",
+            "numba_rollout": "numba, kernel loop over steps",
+            "c_rollout": "c, kernel loop over steps",
+            "c": "c, one call per step",
+            "casadi": "casadi VM",
+        }.get(name, name)
         ratio = 1.0 if name == "numba" else res["ratio_vs_numba"][name]
         table.add_row(label, f"{us:.3f}", f"{res['ns_per_substep'][name]:.2f}", f"{ratio:.2f}")
     console.print(table)
-    other = "GRASP_PORTABLE=0: the native build" if res["c_build"].startswith("portable") else \
-        "GRASP_PORTABLE=1: the portable build"
+    other = (
+        "GRASP_PORTABLE=0: the native build"
+        if res["c_build"].startswith("portable")
+        else "GRASP_PORTABLE=1: the portable build"
+    )
     console.print(f"C {res['c_build']} ({other})", highlight=False, markup=False)
 
 
 @bench_app.command("controllers")
 def bench_controllers_cmd(
-    steps: Annotated[int, typer.Option(callback=at_least(5, "control steps", maximum=100_000),
-                                       help="Control steps on the reference.")] = 200,
+    steps: Annotated[
+        int,
+        typer.Option(callback=at_least(5, "control steps", maximum=100_000), help="Control steps on the reference."),
+    ] = 200,
     seed: SeedOpt = 1000,
-    lockstep: Annotated[int, typer.Option(callback=at_least(1, "episodes", maximum=256),
-                                          help="Episodes of the lock-step cmaes-fast row (1: no such row).")] = 16,
+    lockstep: Annotated[
+        int,
+        typer.Option(
+            callback=at_least(1, "episodes", maximum=256),
+            help="Episodes of the lock-step cmaes-fast row (1: no such row).",
+        ),
+    ] = 16,
     as_json: JsonOpt = False,
 ) -> None:
     """Each controller's compute per step on one reference, all in this process; ratios to CMA-ES."""
@@ -694,19 +994,33 @@ def bench_controllers_cmd(
     total = len(inspect.signature(bench_controllers).parameters["names"].default) + (lockstep > 1)
     with Progress(console=console, transient=True, disable=as_json) as bar:
         task = bar.add_task("benchmarking", total=total)
-        res = bench_controllers(steps, seed, progress=lambda n: bar.update(task, advance=1,
-                                                                           description=f"running {n}"),
-                                lockstep=lockstep)
+        res = bench_controllers(
+            steps, seed, progress=lambda n: bar.update(task, advance=1, description=f"running {n}"), lockstep=lockstep
+        )
     if as_json:
         emit_json(res)
         return
-    table = unit_table(f"compute per control step, {steps} steps of reference {seed}, one process",
-                       [("median", "ms"), ("p99", "ms"), ("CMA-ES median / this", "–"), ("angle err", "% of stroke"),
-                        ("force err max", "N")], label="controller")
+    table = unit_table(
+        f"compute per control step, {steps} steps of reference {seed}, one process",
+        [
+            ("median", "ms"),
+            ("p99", "ms"),
+            ("CMA-ES median / this", "–"),
+            ("angle err", "% of stroke"),
+            ("force err max", "N"),
+        ],
+        label="controller",
+    )
     for name, r in res["controllers"].items():
         angle = "–" if r["angle_err_pct"] is None else f"{r['angle_err_pct']:.3g}"
-        table.add_row(name, f"{1e3 * r['compute_median_s']:.3g}", f"{1e3 * r['compute_p99_s']:.3g}",
-                      f"{res['cmaes_over'][name]:.3g}", angle, f"{r['force_err_max_N']:.3g}")
+        table.add_row(
+            name,
+            f"{1e3 * r['compute_median_s']:.3g}",
+            f"{1e3 * r['compute_p99_s']:.3g}",
+            f"{res['cmaes_over'][name]:.3g}",
+            angle,
+            f"{r['force_err_max_N']:.3g}",
+        )
     console.print(table)
 
 

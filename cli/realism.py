@@ -7,7 +7,18 @@ from typing import Annotated
 
 import typer
 
-from .common import JsonOpt, check_out_dir, check_preset, console, emit_json, fail, listing, preset_help, record_run, write_json
+from .common import (
+    JsonOpt,
+    check_out_dir,
+    check_preset,
+    console,
+    emit_json,
+    fail,
+    listing,
+    preset_help,
+    record_run,
+    write_json,
+)
 
 SWEEP_DT = 10e-6
 """Euler step of the friction nodes in the sweep [s] (the model's default for it)."""
@@ -25,8 +36,12 @@ def hysteresis(
     out: Annotated[Path, typer.Option(help="Output folder (hysteresis.png, hysteresis.json).")],
     plant: Annotated[str, listing(typer.Option(callback=_plant_choice), preset_help("Plant preset:"))] = "paper",
     amplitude: Annotated[float, typer.Option(help="Motor sweep amplitude around the rest angle [rad].")] = 4.0,
-    period: Annotated[float, typer.Option(help="Sweep period, 0.01 to 100 [s] (memory stays bounded; a 100 s "
-                                                    "sweep takes about half a minute).")] = 1.0,
+    period: Annotated[
+        float,
+        typer.Option(
+            help="Sweep period, 0.01 to 100 [s] (memory stays bounded; a 100 s sweep takes about half a minute)."
+        ),
+    ] = 1.0,
     as_json: JsonOpt = False,
 ) -> None:
     """Slow sinusoidal sweep of both motors with the jaw clamped: distal force against motor
@@ -52,8 +67,10 @@ def hysteresis(
     if as_json:
         emit_json(summary)
         return
-    console.print(f"loop width {sweep.loop_width_N:.4g} N on the proximal tension "
-                  f"(2·T·sinh(μΦ) = {sweep.expected_loop_width_N:.4g} N at T = {sweep.tension_N:.4g} N, "
-                  f"μΦ = {sweep.mu_phi:.3g}); backlash {sweep.backlash_motor_rad:.3g} rad of motor, "
-                  f"{sweep.backlash_jaw_rad:.3g} rad of jaw; force loop {sweep.force_width_N:.3g} N wide")
+    console.print(
+        f"loop width {sweep.loop_width_N:.4g} N on the proximal tension "
+        f"(2·T·sinh(μΦ) = {sweep.expected_loop_width_N:.4g} N at T = {sweep.tension_N:.4g} N, "
+        f"μΦ = {sweep.mu_phi:.3g}); backlash {sweep.backlash_motor_rad:.3g} rad of motor, "
+        f"{sweep.backlash_jaw_rad:.3g} rad of jaw; force loop {sweep.force_width_N:.3g} N wide"
+    )
     console.print(f"wrote {png}, {out / 'hysteresis.json'}")

@@ -15,11 +15,15 @@ commands = typer.Typer()
 @commands.command()
 def report(
     runs: Annotated[Path, typer.Option(help="Folder searched (recursively) for the runs of grasp commands.")] = Path(
-        "runs"),
-    out: Annotated[Path | None, typer.Option(help="Output folder of index.html, index.md and figures/ "
-                                                  "(default RUNS/report).")] = None,
-    policies: Annotated[Path | None, typer.Option(help="Folder of exported policies (their card.json; default: "
-                                                       "the checkout's policies/).")] = None,
+        "runs"
+    ),
+    out: Annotated[
+        Path | None, typer.Option(help="Output folder of index.html, index.md and figures/ (default RUNS/report).")
+    ] = None,
+    policies: Annotated[
+        Path | None,
+        typer.Option(help="Folder of exported policies (their card.json; default: the checkout's policies/)."),
+    ] = None,
 ) -> None:
     """The report: the paper's figures, the comparison tables, the estimator's errors, the modes,
     the closed-loop analysis, hysteresis, friction sweep, scaling study and the policies, each with
@@ -39,5 +43,9 @@ def report(
     missing = [(s["title"], m) for s in res["sections"].values() for m in s["missing"]]
     for title, cmd in missing:
         console.print(f"not run yet: {title}: {cmd}", highlight=False, markup=False)
-    console.print(f"wrote {res['html']} ({res['figures']} figures) and {res['markdown']}; open it with: "
-                  f"xdg-open {res['html']}  (or file://{Path(res['html']).resolve()})", highlight=False, markup=False)
+    console.print(
+        f"wrote {res['html']} ({res['figures']} figures) and {res['markdown']}; open it with: "
+        f"xdg-open {res['html']}  (or file://{Path(res['html']).resolve()})",
+        highlight=False,
+        markup=False,
+    )

@@ -26,8 +26,8 @@ from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.presets import PRESETS, preset
-from grasp_twin.model.reference import Reference, reference_from_seed
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.reference import Reference, reference_from_seed
 from grasp_twin.oracle.evaluate import evaluate as _evaluate
 from grasp_twin.oracle.harness import ClosedLoopResult, Controller, run_closed_loop
 from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, make_controller
@@ -60,32 +60,65 @@ def controller(name: str | Controller, params: GraspParams | None = None, **sett
     return make_controller(ControllerSpec(name, settings), params or GraspParams())
 
 
-def simulate(ctrl: str | Controller, seed: int = 0, steps: int = 3000, *, params: GraspParams | None = None,
-             plant: Plant | None = None, sensors: SensorSpec | None = None, estimator: EstimatorSpec | None = None,
-             **settings: Any) -> ClosedLoopResult:
+def simulate(
+    ctrl: str | Controller,
+    seed: int = 0,
+    steps: int = 3000,
+    *,
+    params: GraspParams | None = None,
+    plant: Plant | None = None,
+    sensors: SensorSpec | None = None,
+    estimator: EstimatorSpec | None = None,
+    **settings: Any,
+) -> ClosedLoopResult:
     """One closed-loop episode of ``steps`` control steps of 1 ms on reference ``seed``, from the plant's
     equilibrium at the reference's start: states, voltages, grasp force and compute time per step
     (:func:`oracle.harness.run_closed_loop`)."""
     design = params or GraspParams()
-    return run_closed_loop(controller(ctrl, design, **settings), reference(seed), steps, design, plant=plant,
-                           sensors=sensors, estimator=estimator)
+    return run_closed_loop(
+        controller(ctrl, design, **settings),
+        reference(seed),
+        steps,
+        design,
+        plant=plant,
+        sensors=sensors,
+        estimator=estimator,
+    )
 
 
-def evaluate(name: str, seeds: Sequence[int] = range(1000, 1020), steps: int = 3000, *,
-             params: GraspParams | None = None, plant: Plant | None = None, sensors: SensorSpec | None = None,
-             estimator: EstimatorSpec | None = None, workers: int | None = 1, **settings: Any) -> dict[str, Any]:
+def evaluate(
+    name: str,
+    seeds: Sequence[int] = range(1000, 1020),
+    steps: int = 3000,
+    *,
+    params: GraspParams | None = None,
+    plant: Plant | None = None,
+    sensors: SensorSpec | None = None,
+    estimator: EstimatorSpec | None = None,
+    workers: int | None = 1,
+    **settings: Any,
+) -> dict[str, Any]:
     """A controller on several references: every reference's metrics and the table of their mean and
     worst (``"per_reference"``, ``"table"``; :func:`oracle.evaluate.evaluate`). The default seeds are the
     held-out references."""
     kwargs: dict[str, Any] = {}
     if plant is not None:
         kwargs = {"plant_params": plant.params, "plant_options": plant.options, "friction": plant.options.friction}
-    return _evaluate(ControllerSpec(name, settings), list(seeds), steps, params, workers=workers, sensors=sensors,
-                     estimator=estimator, **kwargs)
+    return _evaluate(
+        ControllerSpec(name, settings),
+        list(seeds),
+        steps,
+        params,
+        workers=workers,
+        sensors=sensors,
+        estimator=estimator,
+        **kwargs,
+    )
 
 
-def label(name: str, x: np.ndarray, ref: Reference, k: int, *, params: GraspParams | None = None,
-          **settings: Any) -> np.ndarray:
+def label(
+    name: str, x: np.ndarray, ref: Reference, k: int, *, params: GraspParams | None = None, **settings: Any
+) -> np.ndarray:
     """The voltages [V] (unsaturated, as the controller returns them) that controller ``name`` gives at
     plant state ``x`` and control step ``k`` of reference ``ref``: a label for imitation.
 
@@ -101,16 +134,36 @@ def label(name: str, x: np.ndarray, ref: Reference, k: int, *, params: GraspPara
     return np.asarray(ctrl.act(x, k), dtype=float)
 
 
-def linearise(ctrl: str | Controller, theta: float, *, params: GraspParams | None = None,
-              plant: Plant | None = None, sensors: SensorSpec | None = None, estimator: EstimatorSpec | None = None,
-              **settings: Any) -> PointAnalysis:
+def linearise(
+    ctrl: str | Controller,
+    theta: float,
+    *,
+    params: GraspParams | None = None,
+    plant: Plant | None = None,
+    sensors: SensorSpec | None = None,
+    estimator: EstimatorSpec | None = None,
+    **settings: Any,
+) -> PointAnalysis:
     """The closed loop (plant, sensors, estimator, controller) linearised at its rest with the reference
     held at θ [rad]: poles, spectral radius, the modal loops' margins, and flags
     (:func:`oracle.stability.analyze_point`)."""
     design = params or GraspParams()
-    return analyze_point(controller(ctrl, design, **settings), theta, plant=plant, design=design, sensors=sensors,
-                         estimator=estimator)
+    return analyze_point(
+        controller(ctrl, design, **settings), theta, plant=plant, design=design, sensors=sensors, estimator=estimator
+    )
 
 
-__all__ = ["NAMES", "PRESETS", "EstimatorSpec", "GraspParams", "SensorSpec", "controller", "evaluate", "label",
-           "linearise", "plant", "reference", "simulate"]
+__all__ = [
+    "NAMES",
+    "PRESETS",
+    "EstimatorSpec",
+    "GraspParams",
+    "SensorSpec",
+    "controller",
+    "evaluate",
+    "label",
+    "linearise",
+    "plant",
+    "reference",
+    "simulate",
+]

@@ -45,8 +45,17 @@ def _latency(fn, calls: int) -> dict[str, float]:
 
 def _c_policy(folder: Path, policy):
     """The compiled C policy of the folder and where its source came from; checked against the weights."""
-    from .cexport import (C_NAME, H_NAME, CExportError, actor_net, build_library, c_sources, card_sources, check_c,
-                          check_observations)
+    from .cexport import (
+        C_NAME,
+        H_NAME,
+        CExportError,
+        actor_net,
+        build_library,
+        c_sources,
+        card_sources,
+        check_c,
+        check_observations,
+    )
     from .policy import PolicyError
 
     source, header = Path(folder) / C_NAME, Path(folder) / H_NAME
@@ -66,8 +75,10 @@ def _c_policy(folder: Path, policy):
             want = card_sources(net, policy.card)
             if texts != want:
                 which = " and ".join(f.name for f, t, w in zip((source, header), texts, want) if t != w)
-                raise PolicyError(f"{which} in {folder} is not the C that its weights generate (edited, or another "
-                                  f"policy's): refused before compiling; `grasp export-c --policy {folder}` writes it")
+                raise PolicyError(
+                    f"{which} in {folder} is not the C that its weights generate (edited, or another "
+                    f"policy's): refused before compiling; `grasp export-c --policy {folder}` writes it"
+                )
             origin, where = C_NAME, str(source)
         else:
             texts, origin, where = c_sources(net), "generated from the weights", "the C generated from the weights"
@@ -75,8 +86,9 @@ def _c_policy(folder: Path, policy):
     except CExportError as exc:
         raise PolicyError(str(exc)) from None
     if (c.observations, c.actions) != (policy.observations, 2):
-        raise PolicyError(f"{where} takes {c.observations} observations to {c.actions} actions, "
-                          f"the policy {policy.observations} to 2")
+        raise PolicyError(
+            f"{where} takes {c.observations} observations to {c.actions} actions, the policy {policy.observations} to 2"
+        )
     diff = check_c(c, policy.net, check_observations(net, 256))
     if not diff <= 1e-4:
         raise PolicyError(f"{where} does not compute the policy of the weights (max difference {diff:.3g} V)")
@@ -105,8 +117,15 @@ def bench_policy(folder: Path, calls: int = 5000) -> dict:
     with torch.no_grad():
         ts = torch.jit.trace(policy.net, example)
     buf = io.BytesIO()
-    torch.onnx.export(policy.net, (example,), buf, input_names=["observation"], output_names=["voltage"],
-                      dynamic_axes={"observation": {0: "batch"}, "voltage": {0: "batch"}}, dynamo=False)
+    torch.onnx.export(
+        policy.net,
+        (example,),
+        buf,
+        input_names=["observation"],
+        output_names=["voltage"],
+        dynamic_axes={"observation": {0: "batch"}, "voltage": {0: "batch"}},
+        dynamo=False,
+    )
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
@@ -122,17 +141,27 @@ def bench_policy(folder: Path, calls: int = 5000) -> dict:
         with torch.no_grad():
             return ts(xt)
 
-    runtimes = {"torchscript": _latency(torchscript, calls),
-                "onnxruntime": _latency(lambda: sess.run(None, {"observation": x}), calls),
-                "c_ctypes": _latency(lambda: fn(px, pv), calls)}
+    runtimes = {
+        "torchscript": _latency(torchscript, calls),
+        "onnxruntime": _latency(lambda: sess.run(None, {"observation": x}), calls),
+        "c_ctypes": _latency(lambda: fn(px, pv), calls),
+    }
     c.time_inside(x, 100)  # warm-up
     runtimes["c_inside"] = _percentiles(c.time_inside(x, calls))
     base = runtimes["torchscript"]["p50_us"]
-    return {"parameters": policy.parameters, "fp32_bytes": 4 * policy.parameters, "flops": net.flops(),
-            "calls": calls, "threads": 1, "baseline": "torchscript", "statistic": "p50 and p99 of single calls",
-            "runtimes": runtimes, "ratio_vs_torchscript": {k: base / r["p50_us"] for k, r in runtimes.items()
-                                                            if k != "torchscript"},
-            "c_check": c_check, "c_build": describe(c_flags())}
+    return {
+        "parameters": policy.parameters,
+        "fp32_bytes": 4 * policy.parameters,
+        "flops": net.flops(),
+        "calls": calls,
+        "threads": 1,
+        "baseline": "torchscript",
+        "statistic": "p50 and p99 of single calls",
+        "runtimes": runtimes,
+        "ratio_vs_torchscript": {k: base / r["p50_us"] for k, r in runtimes.items() if k != "torchscript"},
+        "c_check": c_check,
+        "c_build": describe(c_flags()),
+    }
 
 
 def _update_rate(update, updates: int) -> float:
@@ -145,8 +174,15 @@ def _update_rate(update, updates: int) -> float:
     return updates / (time.perf_counter() - t0)
 
 
-def bench_online(iql, episodes: list[dict[str, np.ndarray]], settings, out: Path, updates: int = 200,
-                 dataset_id: str | None = None, init: dict | None = None) -> dict:
+def bench_online(
+    iql,
+    episodes: list[dict[str, np.ndarray]],
+    settings,
+    out: Path,
+    updates: int = 200,
+    dataset_id: str | None = None,
+    init: dict | None = None,
+) -> dict:
     """The online stage on each library (d3rlpy, stable-baselines3) with the same settings,
     start and references, into ``out/d3rlpy`` and ``out/sb3`` (resumable runs): TD3 updates
     per second at the run's batch size (``updates`` timed on the offline buffer, sampling
@@ -155,13 +191,12 @@ def bench_online(iql, episodes: list[dict[str, np.ndarray]], settings, out: Path
     import torch
 
     from grasp_twin.model.task.env import GraspForceEnv
-
-    from .offline import make_mdp, to_mdp_arrays
-    from .online import SELECTION_SEEDS, make_td3, rollout_policy, train_td3, transfer
-    from .runs import load_learner
     from grasp_twin.model.task.wrappers import ScaledEnv
 
     from .backends.sb3 import fill_offline
+    from .offline import make_mdp, to_mdp_arrays
+    from .online import SELECTION_SEEDS, make_td3, rollout_policy, train_td3, transfer
+    from .runs import load_learner
     from .sb3 import make_sb3_td3, train_sb3, transfer_to_sb3
 
     torch.set_num_threads(1)
@@ -173,18 +208,35 @@ def bench_online(iql, episodes: list[dict[str, np.ndarray]], settings, out: Path
     model = make_sb3_td3(iql, settings, env, buffer_size=sum(len(e["actions"]) for e in episodes))
     transfer_to_sb3(iql, model)
     fill_offline(model.replay_buffer, episodes, env)
-    rates = {"d3rlpy": _update_rate(lambda: td3.update(mdp.sample_transition_batch(settings.batch_size)), updates),
-             "sb3": _update_rate(lambda: model.train(1, settings.batch_size), updates)}
+    rates = {
+        "d3rlpy": _update_rate(lambda: td3.update(mdp.sample_transition_batch(settings.batch_size)), updates),
+        "sb3": _update_rate(lambda: model.train(1, settings.batch_size), updates),
+    }
     rows = {}
     for library, train in (("d3rlpy", train_td3), ("sb3", train_sb3)):
         res = train(iql, episodes, settings, out / library, dataset_id=dataset_id, init=init)
         best, _ = load_learner(out / library / "best.pt")
         ev = rollout_policy(best.predict, base.params, SELECTION_SEEDS, settings.eval_steps)
-        metrics = {k: float(np.mean([e[k] for e in ev["episodes"]]))
-                   for k in ("angle_err_pct", "force_err_mean_pct", "force_err_max_N")}
-        rows[library] = {"updates_per_s": rates[library], "env_steps_per_s": res["env_steps_per_s"],
-                         "wall_s": res["wall_s"], "best_step": res["best"]["step"],
-                         "selection_return": ev["mean_return"], "all_survived": ev["all_survived"], **metrics,
-                         "evals": res["evals"]}
-    return {"steps": settings.steps, "batch_size": settings.batch_size, "timed_updates": updates, "threads": 1,
-            "selection_seeds": list(SELECTION_SEEDS), "eval_steps": settings.eval_steps, "libraries": rows}
+        metrics = {
+            k: float(np.mean([e[k] for e in ev["episodes"]]))
+            for k in ("angle_err_pct", "force_err_mean_pct", "force_err_max_N")
+        }
+        rows[library] = {
+            "updates_per_s": rates[library],
+            "env_steps_per_s": res["env_steps_per_s"],
+            "wall_s": res["wall_s"],
+            "best_step": res["best"]["step"],
+            "selection_return": ev["mean_return"],
+            "all_survived": ev["all_survived"],
+            **metrics,
+            "evals": res["evals"],
+        }
+    return {
+        "steps": settings.steps,
+        "batch_size": settings.batch_size,
+        "timed_updates": updates,
+        "threads": 1,
+        "selection_seeds": list(SELECTION_SEEDS),
+        "eval_steps": settings.eval_steps,
+        "libraries": rows,
+    }

@@ -32,8 +32,10 @@ def digest_mismatch(file: Path, card: dict[str, Any]) -> str | None:
         return None
     got = file_digest(file)
     if got != want:
-        return (f"{file} is not the file its card describes (SHA-256 {str(got)[:12]}…, the card records "
-                f"{str(want)[:12]}…): refused before loading it")
+        return (
+            f"{file} is not the file its card describes (SHA-256 {str(got)[:12]}…, the card records "
+            f"{str(want)[:12]}…): refused before loading it"
+        )
     return None
 
 

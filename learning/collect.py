@@ -33,25 +33,34 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
-from grasp_twin.model.estimation.estimator import EstimatorSpec, MeasuredState
-from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model import manifest
 from grasp_twin.model.atomic import atomic_path
-from grasp_twin.model.task.env import ENV_ID, OBSERVATION_CHANNELS, EnvConfig, GraspForceEnv
+from grasp_twin.model.estimation.estimator import EstimatorSpec, MeasuredState
+from grasp_twin.model.names import STATE_NAMES
+from grasp_twin.model.parallel import default_workers, parallel_map
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.randomize import MAX_SPREAD_SCALE
-from grasp_twin.model.reference import reference_from_seed
-from grasp_twin.model.parallel import default_workers, parallel_map
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import setting, validate
 from grasp_twin.model.sim.simulate import make_simulator
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.task.env import ENV_ID, OBSERVATION_CHANNELS, EnvConfig, GraspForceEnv
 from grasp_twin.oracle.cmaes import CMAESSettings
 from grasp_twin.oracle.fast_cmaes import BatchedCMAES, FastCMAESSettings, start_plan, substep_offsets
 from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, _classes, make_controller, oracle_names
 
-from .datasets import (ENTRY_POINT, DatasetError, check_identity, collection_lock, dataset_exists,  # noqa: F401
-                       datasets_root, episodes_folder, load_minari, publish_dataset)
+from .datasets import (  # noqa: F401
+    ENTRY_POINT,
+    DatasetError,
+    check_identity,
+    collection_lock,
+    dataset_exists,
+    datasets_root,
+    episodes_folder,
+    load_minari,
+    publish_dataset,
+)
 
 INFO_KEYS = ("F_g", "theta_ref", "force_err", "angle_err", "t")
 
@@ -97,23 +106,36 @@ class CollectConfig:
         EnvConfig(**self.env_settings())  # observation, sensors, preset and spread, each checked there
         spec = EstimatorSpec(**self.estimator)
         if spec.name == "measured" and self.observation != "full":
-            raise DatasetError(f"the oracle cannot read the state from the {self.observation} channels through the "
-                               "measured state: give an estimator (ekf, ekf-adaptive)")
+            raise DatasetError(
+                f"the oracle cannot read the state from the {self.observation} channels through the "
+                "measured state: give an estimator (ekf, ekf-adaptive)"
+            )
         if self.oracle in LOCKSTEP_ORACLES and not self.is_nominal_setting():
-            raise DatasetError(f"the {self.oracle} oracle collects in lock step on the nominal, fully measured "
-                               "plant only; choose another oracle for sensors, estimators or randomised plants")
+            raise DatasetError(
+                f"the {self.oracle} oracle collects in lock step on the nominal, fully measured "
+                "plant only; choose another oracle for sensors, estimators or randomised plants"
+            )
 
     def is_nominal_setting(self) -> bool:
         """The paper's setting: one plant, every channel measured exactly, the measured state."""
         return (self.observation, self.sensors, self.plant_preset, self.plant_spread, self.estimator) == (
-            "full", "ideal", "paper", None, {})
+            "full",
+            "ideal",
+            "paper",
+            None,
+            {},
+        )
 
     def env_settings(self) -> dict[str, Any]:
         """The env's settings (``EnvConfig`` fields) of the collection."""
         channels = OBSERVATION_CHANNELS.get(self.observation, self.observation)  # an unknown one: refused below
-        return {"max_steps": self.max_steps, "observation": self.observation,
-                "sensors": SensorSpec(name=self.sensors, channels=channels),  # type: ignore[arg-type]
-                "plant_preset": self.plant_preset, "plant_spread": self.plant_spread}
+        return {
+            "max_steps": self.max_steps,
+            "observation": self.observation,
+            "sensors": SensorSpec(name=self.sensors, channels=channels),  # type: ignore[arg-type]
+            "plant_preset": self.plant_preset,
+            "plant_spread": self.plant_spread,
+        }
 
     @property
     def seeds(self) -> list[int]:
@@ -135,10 +157,15 @@ class CollectConfig:
 
     def identity(self) -> dict[str, Any]:
         """What makes two collections' episodes the same kind of data (all but the episode count)."""
-        ident = {"env_id": ENV_ID, "entry_point": ENTRY_POINT,
-                 "env_config": json.loads(json.dumps(asdict(EnvConfig(**self.env_settings())))),
-                 "params": GraspParams(**self.params).to_dict(), "oracle": self.oracle,
-                 "oracle_settings": self.resolved_oracle_settings(), "first_seed": self.first_seed}
+        ident = {
+            "env_id": ENV_ID,
+            "entry_point": ENTRY_POINT,
+            "env_config": json.loads(json.dumps(asdict(EnvConfig(**self.env_settings())))),
+            "params": GraspParams(**self.params).to_dict(),
+            "oracle": self.oracle,
+            "oracle_settings": self.resolved_oracle_settings(),
+            "first_seed": self.first_seed,
+        }
         if self.oracle in LOCKSTEP_ORACLES:  # the batched NumPy search, not pycma's: its episodes never mix with those
             ident["search"] = "cmaes-fast, lock step"
         if self.estimator:  # only where given, so that the paper's setting keeps the identity it had
@@ -165,8 +192,9 @@ class _Recorder:
     plants, the seed's plant); the oracle sees what the env's sensors measure, through the
     estimator (``x_hat``: the measured state by default), never ``env.x``."""
 
-    def __init__(self, env: GraspForceEnv, seed: int, estimator: EstimatorSpec | None = None,
-                 design: GraspParams | None = None) -> None:
+    def __init__(
+        self, env: GraspForceEnv, seed: int, estimator: EstimatorSpec | None = None, design: GraspParams | None = None
+    ) -> None:
         self.env, self.seed = env, seed
         self.reference = reference_from_seed(seed)
         obs, info = env.reset(seed=seed, options={"reference": self.reference})
@@ -194,10 +222,14 @@ class _Recorder:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The episode as arrays (observations have one more row than actions)."""
-        return {"observations": np.array(self._obs, np.float32), "actions": np.array(self._act, np.float32),
-                "rewards": np.array(self._rew, np.float64), "terminations": np.array(self._term, bool),
-                "truncations": np.array(self._trunc, bool), "seed": np.array(self.seed)} | {
-                    f"info_{k}": np.array(v, np.float64) for k, v in self._infos.items()}
+        return {
+            "observations": np.array(self._obs, np.float32),
+            "actions": np.array(self._act, np.float32),
+            "rewards": np.array(self._rew, np.float64),
+            "terminations": np.array(self._term, bool),
+            "truncations": np.array(self._trunc, bool),
+            "seed": np.array(self.seed),
+        } | {f"info_{k}": np.array(v, np.float64) for k, v in self._infos.items()}
 
 
 def record_episode(cfg: CollectConfig, seed: int) -> dict[str, np.ndarray]:
@@ -268,8 +300,9 @@ def _envs(key: str, n: int) -> list[GraspForceEnv]:
     return [GraspForceEnv(params, max_steps=cfg["max_steps"]) for _ in range(n)]
 
 
-def record_lockstep(cfg: CollectConfig, seeds: Sequence[int],
-                    done: Callable[[int, dict[str, np.ndarray]], None] | None = None) -> list[dict[str, np.ndarray]]:
+def record_lockstep(
+    cfg: CollectConfig, seeds: Sequence[int], done: Callable[[int, dict[str, np.ndarray]], None] | None = None
+) -> list[dict[str, np.ndarray]]:
     """Episodes of ``seeds`` as :func:`record_episode` records them, but all advancing in lock
     step with one batched CMA-ES search per control step; ``done(seed, arrays)`` is called
     as each episode ends (to write it at once)."""
@@ -308,14 +341,15 @@ def _collect_chunk(args: tuple[CollectConfig, list[int], str]) -> list[tuple[int
     return [(s, time.perf_counter() - t0) for s in seeds]
 
 
-def _record_missing(cfg: CollectConfig, work: Path, workers: int | None, ray_address: str | None,
-                    progress: Callable[[], None] | None) -> dict[str, Any]:
+def _record_missing(
+    cfg: CollectConfig, work: Path, workers: int | None, ray_address: str | None, progress: Callable[[], None] | None
+) -> dict[str, Any]:
     todo = [s for s in cfg.seeds if not _recorded(_episode_path(work, s))]
     t0 = time.perf_counter()
     if cfg.oracle in LOCKSTEP_ORACLES and todo:
         lanes = max(1, workers or default_workers())
         size = min(LOCKSTEP_EPISODES, -(-len(todo) // lanes))
-        chunks = [todo[i:i + size] for i in range(0, len(todo), size)]
+        chunks = [todo[i : i + size] for i in range(0, len(todo), size)]
         ticks = iter([len(c) for c in chunks])  # the bar counts episodes; a job is a chunk (sizes equal but the last)
         tick = (lambda: [progress() for _ in range(next(ticks, size))]) if progress else None
         parallel_map(_collect_chunk, [(cfg, c, str(work)) for c in chunks], workers, ray_address, tick)
@@ -323,12 +357,22 @@ def _record_missing(cfg: CollectConfig, work: Path, workers: int | None, ray_add
         parallel_map(_collect_one, [(cfg, s, str(work)) for s in todo], workers, ray_address, progress)
     wall = time.perf_counter() - t0
     steps = sum(int(np.load(_episode_path(work, s))["actions"].shape[0]) for s in todo)
-    return {"recorded": len(todo), "skipped": len(cfg.seeds) - len(todo), "transitions": steps,
-            "wall_s": wall, "transitions_per_s": steps / wall if wall > 0 and steps else None}
+    return {
+        "recorded": len(todo),
+        "skipped": len(cfg.seeds) - len(todo),
+        "transitions": steps,
+        "wall_s": wall,
+        "transitions_per_s": steps / wall if wall > 0 and steps else None,
+    }
 
 
-def collect_episodes(cfg: CollectConfig, work: Path, workers: int | None = 1, ray_address: str | None = None,
-                     progress: Callable[[], None] | None = None) -> dict[str, Any]:
+def collect_episodes(
+    cfg: CollectConfig,
+    work: Path,
+    workers: int | None = 1,
+    ray_address: str | None = None,
+    progress: Callable[[], None] | None = None,
+) -> dict[str, Any]:
     """Record the missing episodes into ``work``; returns counts and throughput.
 
     Refused (:class:`DatasetError`) if ``work`` holds episodes of another configuration
@@ -338,8 +382,13 @@ def collect_episodes(cfg: CollectConfig, work: Path, workers: int | None = 1, ra
         return _record_missing(cfg, work, workers, ray_address, progress)
 
 
-def collect_dataset(dataset_id: str, cfg: CollectConfig, workers: int | None = 1, ray_address: str | None = None,
-                    progress: Callable[[], None] | None = None) -> tuple[dict[str, Any], Any]:
+def collect_dataset(
+    dataset_id: str,
+    cfg: CollectConfig,
+    workers: int | None = 1,
+    ray_address: str | None = None,
+    progress: Callable[[], None] | None = None,
+) -> tuple[dict[str, Any], Any]:
     """Record the missing episodes of ``dataset_id`` and (re)build its Minari dataset, under one lock.
 
     Refused before any episode runs if the id is malformed, another process collects into
@@ -354,16 +403,20 @@ def collect_dataset(dataset_id: str, cfg: CollectConfig, workers: int | None = 1
 def load_episodes(work: Path, seeds: Sequence[int]) -> list[dict[str, np.ndarray]]:
     missing = [s for s in seeds if not _episode_path(work, s).exists()]
     if missing:
-        raise FileNotFoundError(f"{work}: episodes of seeds {missing[:5]}{'…' if len(missing) > 5 else ''} "
-                                "are not recorded yet; run the collection again to finish it")
+        raise FileNotFoundError(
+            f"{work}: episodes of seeds {missing[:5]}{'…' if len(missing) > 5 else ''} "
+            "are not recorded yet; run the collection again to finish it"
+        )
     episodes = []
     for s in seeds:
         try:
             with np.load(_episode_path(work, s), allow_pickle=False) as data:
                 episodes.append({k: data[k] for k in data.files})
         except _UNREADABLE as exc:
-            raise DatasetError(f"{_episode_path(work, s)} is not a whole episode file ({type(exc).__name__}): "
-                               "run the collection again, which records it anew") from None
+            raise DatasetError(
+                f"{_episode_path(work, s)} is not a whole episode file ({type(exc).__name__}): "
+                "run the collection again, which records it anew"
+            ) from None
     return episodes
 
 
@@ -387,15 +440,38 @@ def _build(dataset_id: str, cfg: CollectConfig, work: Path):
     episodes = load_episodes(work, cfg.seeds)
     buffers = []
     for i, ep in enumerate(episodes):
-        buffers.append(EpisodeBuffer(
-            id=i, seed=int(ep["seed"]), observations=ep["observations"], actions=ep["actions"],
-            rewards=ep["rewards"], terminations=ep["terminations"], truncations=ep["truncations"],
-            infos={k: ep[f"info_{k}"] for k in INFO_KEYS}))
+        buffers.append(
+            EpisodeBuffer(
+                id=i,
+                seed=int(ep["seed"]),
+                observations=ep["observations"],
+                actions=ep["actions"],
+                rewards=ep["rewards"],
+                terminations=ep["terminations"],
+                truncations=ep["truncations"],
+                infos={k: ep[f"info_{k}"] for k in INFO_KEYS},
+            )
+        )
     env = gym.make(ENV_ID, params=cfg.params, max_steps=cfg.max_steps)  # a spec that recovers this env
-    description = json.dumps(cfg.identity() | {"seeds": [cfg.first_seed, cfg.first_seed + cfg.episodes],
-                                               "max_steps": cfg.max_steps, "code_version": code_version()})
-    return publish_dataset(dataset_id, lambda: minari.create_dataset_from_buffers(
-        dataset_id=dataset_id, buffer=buffers, env=env,
-        algorithm_name=f"{cfg.oracle} oracle (grasp-twin)", author="grasp-twin",
-        code_permalink="https://example.invalid/grasp-twin", description=description,
-        action_space=env.action_space, observation_space=env.observation_space))
+    description = json.dumps(
+        cfg.identity()
+        | {
+            "seeds": [cfg.first_seed, cfg.first_seed + cfg.episodes],
+            "max_steps": cfg.max_steps,
+            "code_version": code_version(),
+        }
+    )
+    return publish_dataset(
+        dataset_id,
+        lambda: minari.create_dataset_from_buffers(
+            dataset_id=dataset_id,
+            buffer=buffers,
+            env=env,
+            algorithm_name=f"{cfg.oracle} oracle (grasp-twin)",
+            author="grasp-twin",
+            code_permalink="https://example.invalid/grasp-twin",
+            description=description,
+            action_space=env.action_space,
+            observation_space=env.observation_space,
+        ),
+    )

@@ -59,8 +59,10 @@ def datasets_root() -> Path:
 def check_dataset_id(dataset_id: str) -> str:
     """``dataset_id`` if it is a Minari id that stays inside the datasets root; :class:`DatasetError` if not."""
     if not isinstance(dataset_id, str) or not _ID.match(dataset_id) or ".." in dataset_id:
-        raise DatasetError(f"dataset id {dataset_id!r} is not of the form namespace/name-vN (e.g. grasp/mpc-v0): "
-                           "letters, digits, '_', '.', '-'; each part starting with a letter or digit")
+        raise DatasetError(
+            f"dataset id {dataset_id!r} is not of the form namespace/name-vN (e.g. grasp/mpc-v0): "
+            "letters, digits, '_', '.', '-'; each part starting with a letter or digit"
+        )
     root = datasets_root().resolve()
     if not (root / dataset_id).resolve().is_relative_to(root):
         raise DatasetError(f"dataset id {dataset_id!r} leads outside the datasets root {root}")
@@ -91,23 +93,30 @@ def check_identity(work: Path, identity: dict[str, Any], legacy: dict[str, Any] 
     if not file.exists() and old.exists() and legacy is not None:
         recorded = {k: v for k, v in json.loads(old.read_text()).items() if k != "episodes"}
         if recorded != json.loads(json.dumps(legacy)):
-            raise DatasetError(f"{work.name} was collected with other settings "
-                               f"({describe_difference(recorded, legacy)}); use a new dataset id")
+            raise DatasetError(
+                f"{work.name} was collected with other settings "
+                f"({describe_difference(recorded, legacy)}); use a new dataset id"
+            )
         write_json_atomic(file, identity)
     if file.exists():
         try:
             stored = json.loads(file.read_text())
         except (ValueError, UnicodeDecodeError) as exc:
-            raise DatasetError(f"{file} is not readable JSON ({exc}): it records what the episodes beside it were "
-                               "collected with, so they cannot be resumed; use a new dataset id") from None
+            raise DatasetError(
+                f"{file} is not readable JSON ({exc}): it records what the episodes beside it were "
+                "collected with, so they cannot be resumed; use a new dataset id"
+            ) from None
         if stored != identity:
             detail = describe_difference(stored, identity)
-            raise DatasetError(f"{work.name} was collected with other settings ({detail}); use a new dataset id, "
-                               f"or the recorded settings to resume")
+            raise DatasetError(
+                f"{work.name} was collected with other settings ({detail}); use a new dataset id, "
+                f"or the recorded settings to resume"
+            )
         return
     if any(work.glob("episode_*.npz")):
-        raise DatasetError(f"{work} holds episodes without a record of their settings (an older collection); "
-                           "use a new dataset id")
+        raise DatasetError(
+            f"{work} holds episodes without a record of their settings (an older collection); use a new dataset id"
+        )
     write_json_atomic(file, identity)
 
 
@@ -143,8 +152,10 @@ def collection_lock(work: Path) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
-            raise DatasetBusy(f"{work.name} is being collected by another process (pid {owner}); "
-                              "wait for it to finish, then rerun to resume") from None
+            raise DatasetBusy(
+                f"{work.name} is being collected by another process (pid {owner}); "
+                "wait for it to finish, then rerun to resume"
+            ) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         yield
@@ -183,8 +194,10 @@ def load_minari(dataset_id: str):
     import minari
 
     if not dataset_exists(dataset_id):
-        raise DatasetError(f"no dataset {dataset_id!r} in {datasets_root()} (set MINARI_DATASETS_PATH or run "
-                           f"`grasp collect --out {dataset_id}`)")
+        raise DatasetError(
+            f"no dataset {dataset_id!r} in {datasets_root()} (set MINARI_DATASETS_PATH or run "
+            f"`grasp collect --out {dataset_id}`)"
+        )
     return minari.load_dataset(dataset_id)
 
 
@@ -209,8 +222,9 @@ def dataset_description(dataset_id: str) -> dict[str, Any]:
     except json.JSONDecodeError:
         described = None
     if not isinstance(described, dict) or not isinstance(described.get("env_config"), dict):
-        raise DatasetError(f"dataset {dataset_id!r} records no env settings (description); collect it with "
-                           "`grasp collect`")
+        raise DatasetError(
+            f"dataset {dataset_id!r} records no env settings (description); collect it with `grasp collect`"
+        )
     return described
 
 
@@ -219,6 +233,9 @@ def load_episodes_of(dataset_id: str) -> tuple[list[dict[str, np.ndarray]], dict
     from .offline import episodes_from_minari
 
     episodes = episodes_from_minari(load_minari(dataset_id))
-    return episodes, {"id": dataset_id, "episodes": len(episodes),
-                      "transitions": int(sum(len(e["actions"]) for e in episodes)),
-                      "digest": episodes_digest(episodes)}
+    return episodes, {
+        "id": dataset_id,
+        "episodes": len(episodes),
+        "transitions": int(sum(len(e["actions"]) for e in episodes)),
+        "digest": episodes_digest(episodes),
+    }

@@ -78,8 +78,11 @@ def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any
     example = torch.as_tensor(observations[:8], dtype=torch.float32)
     obs = np.asarray(observations, np.float32)
     want = algo.predict(obs)
-    with (atomic_path(out / WEIGHTS, suffix=".safetensors") as st, atomic_path(out / "policy.pt", suffix=".pt") as pt,
-          atomic_path(out / "policy.onnx", suffix=".onnx") as onnx):
+    with (
+        atomic_path(out / WEIGHTS, suffix=".safetensors") as st,
+        atomic_path(out / "policy.pt", suffix=".pt") as pt,
+        atomic_path(out / "policy.onnx", suffix=".onnx") as onnx,
+    ):
         write_weights(st, actor)
         # what the toolkit will load: the weights file read back through the card's architecture
         loaded = read_weights(st, arch, None, "the export")
@@ -87,28 +90,53 @@ def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any
             scripted = torch.jit.trace(actor, example)
             got_w = loaded(torch.as_tensor(obs)).numpy()
         scripted.save(str(pt))
-        torch.onnx.export(actor, (example,), str(onnx), input_names=["observation"], output_names=["voltage"],
-                          dynamic_axes={"observation": {0: "batch"}, "voltage": {0: "batch"}}, dynamo=False)
+        torch.onnx.export(
+            actor,
+            (example,),
+            str(onnx),
+            input_names=["observation"],
+            output_names=["voltage"],
+            dynamic_axes={"observation": {0: "batch"}, "voltage": {0: "batch"}},
+            dynamo=False,
+        )
         got_ts = torch.jit.load(str(pt))(torch.as_tensor(obs)).detach().numpy()  # our own file, just written
         sess = ort.InferenceSession(str(onnx), providers=["CPUExecutionProvider"])
         got_onnx = sess.run(None, {"observation": obs})[0]
-        checks = {"weights_max_diff_V": float(np.abs(got_w - want).max()),
-                  "torchscript_max_diff_V": float(np.abs(got_ts - want).max()),
-                  "onnx_max_diff_V": float(np.abs(got_onnx - want).max()), "checked_observations": len(obs)}
+        checks = {
+            "weights_max_diff_V": float(np.abs(got_w - want).max()),
+            "torchscript_max_diff_V": float(np.abs(got_ts - want).max()),
+            "onnx_max_diff_V": float(np.abs(got_onnx - want).max()),
+            "checked_observations": len(obs),
+        }
         if max(checks["weights_max_diff_V"], checks["torchscript_max_diff_V"], checks["onnx_max_diff_V"]) > 1e-4:
             raise AssertionError(f"exported policy differs from the trained model: {checks}")
         n = parameter_count(loaded)
         # last: the C files are checked against the weights just read back, and written only if that
         # check passes; a failure leaves the old weights and exports in place
-        checks |= write_c_export(loaded, out, obs, card.get("observation", "full"), note=str(card.get("stage", "")),
-                                 history=int(card.get("history", 0)))
-    card = card | {"parameters": n, "fp32_bytes": 4 * n, "observation_size": int(obs.shape[1]),
-                   "architecture": arch.record(),
-                   "inputs": [list(lab) for lab in input_labels(card.get("observation", "full"),
-                                                                 int(card.get("history", 0)))],
-                   "export_check": checks, "files": {"weights": WEIGHTS, "torchscript": "policy.pt",
-                                                     "onnx": "policy.onnx", "c_source": C_NAME, "c_header": H_NAME},
-                   "digests": digests(out)}
+        checks |= write_c_export(
+            loaded,
+            out,
+            obs,
+            card.get("observation", "full"),
+            note=str(card.get("stage", "")),
+            history=int(card.get("history", 0)),
+        )
+    card = card | {
+        "parameters": n,
+        "fp32_bytes": 4 * n,
+        "observation_size": int(obs.shape[1]),
+        "architecture": arch.record(),
+        "inputs": [list(lab) for lab in input_labels(card.get("observation", "full"), int(card.get("history", 0)))],
+        "export_check": checks,
+        "files": {
+            "weights": WEIGHTS,
+            "torchscript": "policy.pt",
+            "onnx": "policy.onnx",
+            "c_source": C_NAME,
+            "c_header": H_NAME,
+        },
+        "digests": digests(out),
+    }
     write_json_atomic(out / "card.json", card, default=str)
     return card
 
@@ -123,9 +151,14 @@ def best_record(run) -> dict[str, Any]:
         return {"what": "final offline checkpoint (no selection)", "updates": run.meta.get("step")}
     ev = run.meta.get("evaluation") or {}
     step = ev.get("step")
-    return {"what": "the offline start, unchanged" if step == 0 else "fine-tuned model kept by selection",
-            "step": step, "selection_return": ev.get("mean_return"), "selection_angle_err_pct": ev.get("angle_err_pct"),
-            "selection_grasps_lost": ev.get("grasps_lost"), "selection_seeds": list(SELECTION_SEEDS)}
+    return {
+        "what": "the offline start, unchanged" if step == 0 else "fine-tuned model kept by selection",
+        "step": step,
+        "selection_return": ev.get("mean_return"),
+        "selection_angle_err_pct": ev.get("angle_err_pct"),
+        "selection_grasps_lost": ev.get("grasps_lost"),
+        "selection_seeds": list(SELECTION_SEEDS),
+    }
 
 
 def summarise_episodes(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -133,14 +166,22 @@ def summarise_episodes(rows: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct"):
         vals = [r[key] for r in rows if r.get(key) is not None]
-        out[key] = {"mean": float(np.mean(vals)), "worst": float(np.max(vals))} if vals else {"mean": None, "worst": None}
+        out[key] = (
+            {"mean": float(np.mean(vals)), "worst": float(np.max(vals))} if vals else {"mean": None, "worst": None}
+        )
     out["survived"] = {"count": int(sum(bool(r["survived"]) for r in rows)), "of": len(rows)}
     return out
 
 
-def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:1020", eval_steps: int = 3000,
-                     workers: int | None = None, progress=None,
-                     partial: dict[str, Any] | None = None) -> dict[str, Any]:
+def export_with_card(
+    run_folder: str | Path,
+    out: Path,
+    eval_seeds: str = "1000:1020",
+    eval_steps: int = 3000,
+    workers: int | None = None,
+    progress=None,
+    partial: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """Export a run's policy (a TD3 run's best model, an IQL run's checkpoint) into ``out``,
     checked on up to 1024 of its dataset's observations, with a card that names the run,
     its dataset and settings, and the policy's metrics on the held-out references ``eval_seeds``.
@@ -171,24 +212,38 @@ def export_with_card(run_folder: str | Path, out: Path, eval_seeds: str = "1000:
     idx = np.random.default_rng(0).choice(len(obs), size=min(1024, len(obs)), replace=False)
     result = run.folder / "result.json"
     env = dataset_description(run.dataset["id"])  # the env the data and the policy's inputs come from
-    card = {"stage": run.kind, "best": best_record(run), "run": str(run.folder), "dataset": run.dataset["id"],
-            "dataset_at_export": dataset, "training": run.record,
-            "result": json.loads(result.read_text()) if result.exists() else None, "commit": code_version(),
+    card = (
+        {
+            "stage": run.kind,
+            "best": best_record(run),
+            "run": str(run.folder),
+            "dataset": run.dataset["id"],
+            "dataset_at_export": dataset,
+            "training": run.record,
+            "result": json.loads(result.read_text()) if result.exists() else None,
+            "commit": code_version(),
             "env": {"id": env.get("env_id"), "config": env["env_config"]},
             "observation": env["env_config"].get("observation", "full"),
-            "action": "volts [V_1, V_2], saturated at ±V_max"} | ({"history": history} if history else {}) | (
-                {"partial": partial} if partial else {})  # a run exported before its planned end says so
+            "action": "volts [V_1, V_2], saturated at ±V_max",
+        }
+        | ({"history": history} if history else {})
+        | ({"partial": partial} if partial else {})
+    )  # a run exported before its planned end says so
     # the card is written twice (the evaluation loads the policy through it): until the second, it says so
     card["evaluation"] = {"pending": "the export stopped before its held-out evaluation; run `grasp export` again"}
     card = export_policy(run.algo, out, obs[np.sort(idx)], card)
-    ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers,
-                  progress=progress)
+    ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers, progress=progress)
     # the env's return on the same references, in the data's env (its observation, sensors and plants;
     # GraspForce-v1's reward, its terminal penalty included)
     ret = TaskEnv.of_dataset(env, history).rollout(run.algo.predict, seeds, eval_steps)
-    card["evaluation"] = {"seeds": eval_seeds, "steps": eval_steps, "table": ev["table"],
-                          "table_setting": "the harness: the paper plant, ideal sensors",
-                          "mean_return": ret["mean_return"], "env": env.get("env_id"),
-                          "env_metrics": summarise_episodes(ret["episodes"])}
+    card["evaluation"] = {
+        "seeds": eval_seeds,
+        "steps": eval_steps,
+        "table": ev["table"],
+        "table_setting": "the harness: the paper plant, ideal sensors",
+        "mean_return": ret["mean_return"],
+        "env": env.get("env_id"),
+        "env_metrics": summarise_episodes(ret["episodes"]),
+    }
     write_json_atomic(out / "card.json", card, default=str)
     return card

@@ -104,16 +104,25 @@ class ArmSettings:
         if self.method not in METHODS:
             raise SettingError(f"ArmSettings.method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.bc_alpha0 > 0 and self.bc_anneal_steps < 1:
-            raise SettingError(f"ArmSettings.bc_anneal_steps must be ≥ 1 env step when bc_alpha0 > 0, "
-                               f"got {self.bc_anneal_steps}")
+            raise SettingError(
+                f"ArmSettings.bc_anneal_steps must be ≥ 1 env step when bc_alpha0 > 0, got {self.bc_anneal_steps}"
+            )
         if (self.offline_share is not None or self.bc_alpha0 > 0) and not self.keep_offline:
-            raise SettingError("ArmSettings.offline_share and bc_alpha0 need the offline data in the buffer "
-                               "(keep_offline = true)")
-        if self.method == "iql" and (self.offline_share is not None or self.bc_alpha0 > 0 or self.critic_only_updates
-                                     or self.actor_lr_release is not None or not self.keep_offline
-                                     or self.layer_norm):
-            raise SettingError("ArmSettings: the iql method takes rollout_steps only (IQL keeps its own losses, "
-                               "learning rates and the offline data)")
+            raise SettingError(
+                "ArmSettings.offline_share and bc_alpha0 need the offline data in the buffer (keep_offline = true)"
+            )
+        if self.method == "iql" and (
+            self.offline_share is not None
+            or self.bc_alpha0 > 0
+            or self.critic_only_updates
+            or self.actor_lr_release is not None
+            or not self.keep_offline
+            or self.layer_norm
+        ):
+            raise SettingError(
+                "ArmSettings: the iql method takes rollout_steps only (IQL keeps its own losses, "
+                "learning rates and the offline data)"
+            )
 
     def alpha(self, step: int) -> float:
         """α(t) = α₀ · max(0, 1 − t/K) at env step t [–]."""
@@ -194,42 +203,82 @@ def copy_to_d3rlpy(model, td3) -> None:
 
 
 # --- the arms on the trainer ----------------------------------------------------------
-def _evaluation(predict, task: TaskEnv, steps: int, at: int,
-                seeds: Sequence[int] = SELECTION_SEEDS) -> dict[str, Any]:
+def _evaluation(predict, task: TaskEnv, steps: int, at: int, seeds: Sequence[int] = SELECTION_SEEDS) -> dict[str, Any]:
     ev = task.rollout(predict, seeds, steps)
     rows = ev["episodes"]
     angles = [r["angle_err_pct"] for r in rows if r["angle_err_pct"] is not None]
-    return {"step": at, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"],
-            "angle_err_pct": float(np.mean(angles)) if angles else None,
-            "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rows])),
-            "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rows])),
-            "grasps_lost": int(sum(not r["survived"] for r in rows))}
+    return {
+        "step": at,
+        "mean_return": ev["mean_return"],
+        "all_survived": ev["all_survived"],
+        "angle_err_pct": float(np.mean(angles)) if angles else None,
+        "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rows])),
+        "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rows])),
+        "grasps_lost": int(sum(not r["survived"] for r in rows)),
+    }
 
 
-def _run(learner: Learner, predict, env, task: TaskEnv, settings: TD3Settings, arm: ArmSettings,
-         state: dict[str, Any], stop_after_episodes: int | None, progress) -> dict[str, Any]:
+def _run(
+    learner: Learner,
+    predict,
+    env,
+    task: TaskEnv,
+    settings: TD3Settings,
+    arm: ArmSettings,
+    state: dict[str, Any],
+    stop_after_episodes: int | None,
+    progress,
+) -> dict[str, Any]:
     """The trainer on an arm's learner; the arm's frozen rollout delays the first update. The
     figures are the run's (over every resume): wall time, updates and their rate."""
     schedule = Schedule(settings.steps, settings.warmup + arm.rollout_steps, settings.eval_every)
-    run = train_online(learner, env, schedule, state, lambda step: _evaluation(predict, task, settings.eval_steps,
-                                                                               step), stop_after_episodes, progress)
-    return {"steps": state["step"], "steps_this_run": run["steps_this_run"], "evals": state["evals"],
-            "best": state["best"], "wall_s": state["wall_s"], "updates": state["updates"],
-            "updates_per_s": rates_per_s(state["updates"], state["update_s"])}
+    run = train_online(
+        learner,
+        env,
+        schedule,
+        state,
+        lambda step: _evaluation(predict, task, settings.eval_steps, step),
+        stop_after_episodes,
+        progress,
+    )
+    return {
+        "steps": state["step"],
+        "steps_this_run": run["steps_this_run"],
+        "evals": state["evals"],
+        "best": state["best"],
+        "wall_s": state["wall_s"],
+        "updates": state["updates"],
+        "updates_per_s": rates_per_s(state["updates"], state["update_s"]),
+    }
 
 
 def _record(settings: TD3Settings, arm: ArmSettings, task: TaskEnv, episodes, dataset_id, init, **extra):
     env = task.record()  # only where it is not the paper task: older runs' records stay as they were
-    return {"kind": "td3" if arm.method == "td3" else "iql-online", **extra, "arm": asdict(arm),
-            "settings": asdict(settings), "params": task.params.to_dict() if task.params is not None else None,
-            **({"env": env} if env is not None else {}), "dataset": dataset_record(episodes, dataset_id),
-            "init": init}
+    return {
+        "kind": "td3" if arm.method == "td3" else "iql-online",
+        **extra,
+        "arm": asdict(arm),
+        "settings": asdict(settings),
+        "params": task.params.to_dict() if task.params is not None else None,
+        **({"env": env} if env is not None else {}),
+        "dataset": dataset_record(episodes, dataset_id),
+        "init": init,
+    }
 
 
-def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, arm: ArmSettings,
-                  out: Path, params: GraspParams | None = None, stop_after_episodes: int | None = None,
-                  progress: Callable[[int], None] | None = None, dataset_id: str | None = None,
-                  init: dict[str, Any] | None = None, task: TaskEnv | None = None) -> dict[str, Any]:
+def train_td3_arm(
+    iql,
+    offline_episodes: list[dict[str, np.ndarray]],
+    settings: TD3Settings,
+    arm: ArmSettings,
+    out: Path,
+    params: GraspParams | None = None,
+    stop_after_episodes: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    dataset_id: str | None = None,
+    init: dict[str, Any] | None = None,
+    task: TaskEnv | None = None,
+) -> dict[str, Any]:
     """A TD3 arm on stable-baselines3 into ``out`` (resuming from ``out/checkpoint.pt``);
     files as :func:`learning.sb3.train_sb3`'s, ``run.json`` with the arm. ``"algo"``: the SB3 model.
     ``task``: the env (default: the paper's on ``params``); the offline episodes' observations must
@@ -259,8 +308,9 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
         transfer_check = transfer_check | {"critics": "fresh, LayerNorm (not transferred)"}
     best_learner = make_td3(iql, settings, base, critic_layer_norm=arm.layer_norm)
     ckpt = out / "checkpoint.pt"
-    check_record(out, _record(settings, arm, task, offline_episodes, dataset_id, init, library="sb3"),
-                 resuming=ckpt.exists())
+    check_record(
+        out, _record(settings, arm, task, offline_episodes, dataset_id, init, library="sb3"), resuming=ckpt.exists()
+    )
     if arm.keep_offline:
         fill_offline(model.replay_buffer, offline_episodes, env)
     rng = np.random.default_rng(settings.seed)
@@ -272,19 +322,36 @@ def train_td3_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
         copy_to_d3rlpy(model, best_learner)
         save_learner(best_learner, out / "best.pt", evaluation=ev, library="sb3")
 
-    update = arm_update(model, rates, n_offline, settings.batch_size, arm.offline_share,
-                        arm.alpha if arm.bc_alpha0 > 0 else None, arm.bc_lambda)
-    learner = sb3_learner(model, rng, settings.exploration_std, half, n_offline, ckpt, save_best, settings.batch_size,
-                          update=update)
+    update = arm_update(
+        model,
+        rates,
+        n_offline,
+        settings.batch_size,
+        arm.offline_share,
+        arm.alpha if arm.bc_alpha0 > 0 else None,
+        arm.bc_lambda,
+    )
+    learner = sb3_learner(
+        model, rng, settings.exploration_std, half, n_offline, ckpt, save_best, settings.batch_size, update=update
+    )
     res = _run(learner, sb3_predict(model, env), env, task, settings, arm, state, stop_after_episodes, progress)
     return res | {"library": "sb3", "transfer": transfer_check, "algo": model}
 
 
-def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, arm: ArmSettings,
-                  out: Path, params: GraspParams | None = None, stop_after_episodes: int | None = None,
-                  progress: Callable[[int], None] | None = None, dataset_id: str | None = None,
-                  init: dict[str, Any] | None = None, n_steps: int = 1, task: TaskEnv | None = None
-                  ) -> dict[str, Any]:
+def train_iql_arm(
+    iql,
+    offline_episodes: list[dict[str, np.ndarray]],
+    settings: TD3Settings,
+    arm: ArmSettings,
+    out: Path,
+    params: GraspParams | None = None,
+    stop_after_episodes: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    dataset_id: str | None = None,
+    init: dict[str, Any] | None = None,
+    n_steps: int = 1,
+    task: TaskEnv | None = None,
+) -> dict[str, Any]:
     """IQL online on the object ``iql`` itself (trained in place; a resume loads the
     checkpoint's modules into it), into ``out``. ``n_steps``: the IQL run's n-step targets,
     kept for the online transitions (d3rlpy's buffer and picker; one-step targets sample
@@ -304,8 +371,13 @@ def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
     env = task.make(settings.episode_steps)
     ckpt = out / "checkpoint.pt"
     sampler = "numpy" if n_steps == 1 else "d3rlpy"
-    check_record(out, _record(settings, arm, task, offline_episodes, dataset_id, init, library="d3rlpy",
-                              n_steps=n_steps, sampler=sampler), resuming=ckpt.exists())
+    check_record(
+        out,
+        _record(
+            settings, arm, task, offline_episodes, dataset_id, init, library="d3rlpy", n_steps=n_steps, sampler=sampler
+        ),
+        resuming=ckpt.exists(),
+    )
     d3rlpy.seed(settings.seed)
     rng = np.random.default_rng(settings.seed)
     state, payload = new_state(), None
@@ -326,12 +398,20 @@ def train_iql_arm(iql, offline_episodes: list[dict[str, np.ndarray]], settings: 
             replay.load_online(payload["online"])
     else:
         mdp = make_mdp(to_mdp_arrays(offline_episodes), n_steps, iql.config.gamma)
-        replay = EpisodeReplay(mdp.episodes, payload["online"] if payload is not None else (), mdp.transition_picker,
-                               clip_on_record=True)
+        replay = EpisodeReplay(
+            mdp.episodes, payload["online"] if payload is not None else (), mdp.transition_picker, clip_on_record=True
+        )
     if payload is not None:
         restore_random(payload, rng)
-    learner = d3rlpy_learner(iql, replay, rng, settings.exploration_std, settings.batch_size,
-                             lambda ev: save_learner(iql, out / "best.pt", evaluation=ev, library="d3rlpy"), ckpt)
+    learner = d3rlpy_learner(
+        iql,
+        replay,
+        rng,
+        settings.exploration_std,
+        settings.batch_size,
+        lambda ev: save_learner(iql, out / "best.pt", evaluation=ev, library="d3rlpy"),
+        ckpt,
+    )
     res = _run(learner, iql.predict, env, task, settings, arm, state, stop_after_episodes, progress)
     return res | {"library": "d3rlpy", "sampler": sampler, "algo": iql}
 
@@ -345,8 +425,17 @@ def train_arm(iql, offline_episodes, settings: TD3Settings, arm: ArmSettings, ou
 
 
 # --- the comparison --------------------------------------------------------------------
-ROW_KEYS = ("selection_return", "angle_err_pct", "force_err_mean_pct", "force_err_max_N", "grasps_lost",
-            "grasp_kept", "best_step", "updates_per_s", "wall_s")
+ROW_KEYS = (
+    "selection_return",
+    "angle_err_pct",
+    "force_err_mean_pct",
+    "force_err_max_N",
+    "grasps_lost",
+    "grasp_kept",
+    "best_step",
+    "updates_per_s",
+    "wall_s",
+)
 
 
 def arm_overrides(pairs: dict[str, Any], names: list[str]) -> dict[str, ArmSettings]:
@@ -362,10 +451,17 @@ def arm_overrides(pairs: dict[str, Any], names: list[str]) -> dict[str, ArmSetti
 
 def _row(res: dict[str, Any]) -> dict[str, Any]:
     b = res["best"]
-    return {"selection_return": b["mean_return"], "angle_err_pct": b["angle_err_pct"],
-            "force_err_mean_pct": b["force_err_mean_pct"], "force_err_max_N": b["force_err_max_N"],
-            "grasps_lost": b["grasps_lost"], "grasp_kept": b["all_survived"], "best_step": b["step"],
-            "updates_per_s": res["updates_per_s"], "wall_s": res["wall_s"]}
+    return {
+        "selection_return": b["mean_return"],
+        "angle_err_pct": b["angle_err_pct"],
+        "force_err_mean_pct": b["force_err_mean_pct"],
+        "force_err_max_N": b["force_err_max_N"],
+        "grasps_lost": b["grasps_lost"],
+        "grasp_kept": b["all_survived"],
+        "best_step": b["step"],
+        "updates_per_s": res["updates_per_s"],
+        "wall_s": res["wall_s"],
+    }
 
 
 def check_heldout(seeds: Sequence[int]) -> None:
@@ -374,10 +470,20 @@ def check_heldout(seeds: Sequence[int]) -> None:
         raise ValueError(f"held-out references {overlap} are selection references (seeds {list(SELECTION_SEEDS)})")
 
 
-def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settings, arms: dict[str, ArmSettings],
-            out: Path, dataset_id: str | None = None, init: dict[str, Any] | None = None, n_steps: int = 1,
-            progress: Callable[[str, int], None] | None = None, heldout_seeds: Sequence[int] = (),
-            heldout_steps: int = 3000, task: TaskEnv | None = None) -> dict[str, Any]:
+def compare(
+    iql_loader: Callable[[], Any],
+    offline_episodes,
+    settings: TD3Settings,
+    arms: dict[str, ArmSettings],
+    out: Path,
+    dataset_id: str | None = None,
+    init: dict[str, Any] | None = None,
+    n_steps: int = 1,
+    progress: Callable[[str, int], None] | None = None,
+    heldout_seeds: Sequence[int] = (),
+    heldout_steps: int = 3000,
+    task: TaskEnv | None = None,
+) -> dict[str, Any]:
     """Each arm from the same IQL start (``iql_loader()`` gives a fresh copy per arm: the
     IQL arm trains its copy in place) into ``out/ARM`` (resumable), then the table: the
     IQL start's figures on the selection references (``baseline``) and each arm's best
@@ -393,30 +499,56 @@ def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settin
     start = iql_loader()
     task = task if task is not None else TaskEnv.paper()
     base = _evaluation(start.predict, task, settings.eval_steps, 0)
-    rows: dict[str, dict[str, Any]] = {"baseline": {
-        "selection_return": base["mean_return"], "angle_err_pct": base["angle_err_pct"],
-        "force_err_mean_pct": base["force_err_mean_pct"], "force_err_max_N": base["force_err_max_N"],
-        "grasps_lost": base["grasps_lost"], "grasp_kept": base["all_survived"], "best_step": None,
-        "updates_per_s": None, "wall_s": None}}
+    rows: dict[str, dict[str, Any]] = {
+        "baseline": {
+            "selection_return": base["mean_return"],
+            "angle_err_pct": base["angle_err_pct"],
+            "force_err_mean_pct": base["force_err_mean_pct"],
+            "force_err_max_N": base["force_err_max_N"],
+            "grasps_lost": base["grasps_lost"],
+            "grasp_kept": base["all_survived"],
+            "best_step": None,
+            "updates_per_s": None,
+            "wall_s": None,
+        }
+    }
     for name, arm in arms.items():
-        res = train_arm(iql_loader(), offline_episodes, settings, arm, out / name, dataset_id=dataset_id, init=init,
-                        n_steps=n_steps, progress=(lambda n, name=name: progress(name, n)) if progress else None,
-                        task=task)
+        res = train_arm(
+            iql_loader(),
+            offline_episodes,
+            settings,
+            arm,
+            out / name,
+            dataset_id=dataset_id,
+            init=init,
+            n_steps=n_steps,
+            progress=(lambda n, name=name: progress(name, n)) if progress else None,
+            task=task,
+        )
         res.pop("algo")
         row = _row(res)
-        write_json_atomic(out / name / "summary.json", {"arm": name, "settings": asdict(arm), **row,
-                                                        "evals": res["evals"]})
+        write_json_atomic(
+            out / name / "summary.json", {"arm": name, "settings": asdict(arm), **row, "evals": res["evals"]}
+        )
         rows[name] = row
     if heldout_seeds:
         rows["baseline"]["heldout"] = _evaluation(start.predict, task, heldout_steps, 0, heldout_seeds)
         for name in arms:
             best, _ = load_learner(out / name / "best.pt")
-            rows[name]["heldout"] = _evaluation(best.predict, task, heldout_steps, rows[name]["best_step"],
-                                                heldout_seeds)
-    table = {"steps": settings.steps, "batch_size": settings.batch_size, "eval_steps": settings.eval_steps,
-             "selection_seeds": list(SELECTION_SEEDS), "heldout_seeds": list(heldout_seeds),
-             "heldout_steps": heldout_steps if heldout_seeds else None,
-             "arms": {n: asdict(a) for n, a in arms.items()}, "env": task.record(), "rows": rows}
+            rows[name]["heldout"] = _evaluation(
+                best.predict, task, heldout_steps, rows[name]["best_step"], heldout_seeds
+            )
+    table = {
+        "steps": settings.steps,
+        "batch_size": settings.batch_size,
+        "eval_steps": settings.eval_steps,
+        "selection_seeds": list(SELECTION_SEEDS),
+        "heldout_seeds": list(heldout_seeds),
+        "heldout_steps": heldout_steps if heldout_seeds else None,
+        "arms": {n: asdict(a) for n, a in arms.items()},
+        "env": task.record(),
+        "rows": rows,
+    }
     write_json_atomic(out / "compare.json", table)
     write_text_atomic(out / "compare.md", markdown(table))
     return table
@@ -424,26 +556,40 @@ def compare(iql_loader: Callable[[], Any], offline_episodes, settings: TD3Settin
 
 def markdown(table: dict[str, Any]) -> str:
     """The comparison as a Markdown table (means over the selection references; force max: the worst one)."""
+
     def f(v, fmt):
         return "–" if v is None else (("yes" if v else "no") if isinstance(v, bool) else format(v, fmt))
 
-    head = (f"Fine-tuning arms from the same IQL start: {table['steps']} env steps, batch {table['batch_size']}; "
-            f"best model on the selection references {table['selection_seeds']}, {table['eval_steps']} steps "
-            "(means; force max: the worst reference)\n\n"
-            "| arm | return | angle err [%] | force err mean [%] | force err max [N] | grasps lost | best step "
-            "| updates/s | wall [s] |\n|---|---|---|---|---|---|---|---|---|\n")
-    lines = [f"| {n} | {f(r['selection_return'], '.4f')} | {f(r['angle_err_pct'], '.3f')} | "
-             f"{f(r['force_err_mean_pct'], '.4f')} | {f(r['force_err_max_N'], '.4f')} | {r['grasps_lost']} | "
-             f"{f(r['best_step'], 'd')} | {f(r['updates_per_s'], '.1f')} | {f(r['wall_s'], '.1f')} |"
-             for n, r in table["rows"].items()]
+    head = (
+        f"Fine-tuning arms from the same IQL start: {table['steps']} env steps, batch {table['batch_size']}; "
+        f"best model on the selection references {table['selection_seeds']}, {table['eval_steps']} steps "
+        "(means; force max: the worst reference)\n\n"
+        "| arm | return | angle err [%] | force err mean [%] | force err max [N] | grasps lost | best step "
+        "| updates/s | wall [s] |\n|---|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = [
+        f"| {n} | {f(r['selection_return'], '.4f')} | {f(r['angle_err_pct'], '.3f')} | "
+        f"{f(r['force_err_mean_pct'], '.4f')} | {f(r['force_err_max_N'], '.4f')} | {r['grasps_lost']} | "
+        f"{f(r['best_step'], 'd')} | {f(r['updates_per_s'], '.1f')} | {f(r['wall_s'], '.1f')} |"
+        for n, r in table["rows"].items()
+    ]
     text = head + "\n".join(lines) + "\n"
     if table.get("heldout_seeds"):
         seeds = table["heldout_seeds"]
-        text += (f"\nThe same models once on the held-out references {seeds[0]}–{seeds[-1]} "
-                 f"({len(seeds)} × {table['heldout_steps']} steps; reported, not used to choose)\n\n"
-                 "| arm | return | angle err [%] | force err mean [%] | force err max [N] | grasps lost |\n"
-                 "|---|---|---|---|---|---|\n")
-        text += "\n".join(f"| {n} | {f(h['mean_return'], '.4f')} | {f(h['angle_err_pct'], '.3f')} | "
-                           f"{f(h['force_err_mean_pct'], '.4f')} | {f(h['force_err_max_N'], '.4f')} | "
-                           f"{h['grasps_lost']} |" for n, r in table["rows"].items() if (h := r.get("heldout"))) + "\n"
+        text += (
+            f"\nThe same models once on the held-out references {seeds[0]}–{seeds[-1]} "
+            f"({len(seeds)} × {table['heldout_steps']} steps; reported, not used to choose)\n\n"
+            "| arm | return | angle err [%] | force err mean [%] | force err max [N] | grasps lost |\n"
+            "|---|---|---|---|---|---|\n"
+        )
+        text += (
+            "\n".join(
+                f"| {n} | {f(h['mean_return'], '.4f')} | {f(h['angle_err_pct'], '.3f')} | "
+                f"{f(h['force_err_mean_pct'], '.4f')} | {f(h['force_err_max_N'], '.4f')} | "
+                f"{h['grasps_lost']} |"
+                for n, r in table["rows"].items()
+                if (h := r.get("heldout"))
+            )
+            + "\n"
+        )
     return text

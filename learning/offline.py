@@ -44,9 +44,9 @@ from typing import Any
 
 import numpy as np
 
+from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.symbolic.dynamics import T_CONTROL
 from grasp_twin.model.task.env import discount
-from grasp_twin.model.settings import SettingError, setting, validate
 
 from .datasets import episodes_digest
 from .runs import check_record, load_learner, save_learner
@@ -100,19 +100,29 @@ class IQLSettings:
     def __post_init__(self) -> None:
         validate(self)
         hidden = self.hidden
-        if not isinstance(hidden, (tuple, list)) or not hidden or not all(
-                isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):
-            raise SettingError(f"IQLSettings.hidden must be a non-empty list of layer widths ≥ 1 [units], "
-                               f"got {hidden!r}")
+        if (
+            not isinstance(hidden, (tuple, list))
+            or not hidden
+            or not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden)
+        ):
+            raise SettingError(
+                f"IQLSettings.hidden must be a non-empty list of layer widths ≥ 1 [units], got {hidden!r}"
+            )
         object.__setattr__(self, "hidden", tuple(hidden))
 
 
 def episodes_from_minari(dataset) -> list[dict[str, np.ndarray]]:
     out = []
     for ep in dataset.iterate_episodes():
-        out.append({"observations": np.asarray(ep.observations, np.float32),
-                    "actions": np.asarray(ep.actions, np.float32), "rewards": np.asarray(ep.rewards, np.float32),
-                    "terminations": np.asarray(ep.terminations, bool), "truncations": np.asarray(ep.truncations, bool)})
+        out.append(
+            {
+                "observations": np.asarray(ep.observations, np.float32),
+                "actions": np.asarray(ep.actions, np.float32),
+                "rewards": np.asarray(ep.rewards, np.float32),
+                "terminations": np.asarray(ep.terminations, bool),
+                "truncations": np.asarray(ep.truncations, bool),
+            }
+        )
     return out
 
 
@@ -142,8 +152,13 @@ def to_mdp_arrays(episodes: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray
         rew.append(ep["rewards"])
         term.append(t)
         tout.append(to)
-    return {"observations": np.concatenate(obs), "actions": np.concatenate(act), "rewards": np.concatenate(rew),
-            "terminals": np.concatenate(term), "timeouts": np.concatenate(tout)}
+    return {
+        "observations": np.concatenate(obs),
+        "actions": np.concatenate(act),
+        "rewards": np.concatenate(rew),
+        "terminals": np.concatenate(term),
+        "timeouts": np.concatenate(tout),
+    }
 
 
 def make_mdp(arrays: dict[str, np.ndarray], n_steps: int = 1, gamma: float | None = None):
@@ -155,8 +170,14 @@ def make_mdp(arrays: dict[str, np.ndarray], n_steps: int = 1, gamma: float | Non
         if gamma is None:
             raise ValueError("n-step transitions need the discount gamma [per transition]")
         picker = MultiStepTransitionPicker(n_steps=n_steps, gamma=gamma)
-    return MDPDataset(arrays["observations"], arrays["actions"], arrays["rewards"], arrays["terminals"],
-                      timeouts=arrays["timeouts"], transition_picker=picker)
+    return MDPDataset(
+        arrays["observations"],
+        arrays["actions"],
+        arrays["rewards"],
+        arrays["terminals"],
+        timeouts=arrays["timeouts"],
+        transition_picker=picker,
+    )
 
 
 def check_alignment(episodes: list[dict[str, np.ndarray]], mdp) -> None:
@@ -164,8 +185,11 @@ def check_alignment(episodes: list[dict[str, np.ndarray]], mdp) -> None:
     if len(mdp.episodes) != len(episodes):
         raise AssertionError(f"{len(mdp.episodes)} d3rlpy episodes for {len(episodes)} recorded")
     for i, (ep, d) in enumerate(zip(episodes, mdp.episodes)):
-        if not (np.array_equal(d.observations, ep["observations"][:-1]) and np.array_equal(d.actions, ep["actions"])
-                and np.allclose(d.rewards.ravel(), ep["rewards"])):
+        if not (
+            np.array_equal(d.observations, ep["observations"][:-1])
+            and np.array_equal(d.actions, ep["actions"])
+            and np.allclose(d.rewards.ravel(), ep["rewards"])
+        ):
             raise AssertionError(f"episode {i} is misaligned between Minari and d3rlpy")
 
 
@@ -175,8 +199,10 @@ def scalers(observations: np.ndarray, v_max: float):
     mean = observations.mean(axis=0)
     std = observations.std(axis=0)
     std = np.where(std > 1e-8, std, 1.0)  # a constant observation is left unscaled, not divided by 0
-    return (StandardObservationScaler(mean=mean, std=std),
-            MinMaxActionScaler(minimum=np.full(2, -v_max), maximum=np.full(2, v_max)))
+    return (
+        StandardObservationScaler(mean=mean, std=std),
+        MinMaxActionScaler(minimum=np.full(2, -v_max), maximum=np.full(2, v_max)),
+    )
 
 
 def make_iql(settings: IQLSettings, observations: np.ndarray, v_max: float):
@@ -186,10 +212,18 @@ def make_iql(settings: IQLSettings, observations: np.ndarray, v_max: float):
     obs_scaler, act_scaler = scalers(observations, v_max)
     enc = VectorEncoderFactory(hidden_units=list(settings.hidden))
     return d3rlpy.algos.IQLConfig(
-        batch_size=settings.batch_size, gamma=settings.gamma, actor_learning_rate=settings.learning_rate,
-        critic_learning_rate=settings.learning_rate, expectile=settings.expectile, weight_temp=settings.temperature,
-        observation_scaler=obs_scaler, action_scaler=act_scaler, actor_encoder_factory=enc,
-        critic_encoder_factory=enc, value_encoder_factory=enc).create(device="cpu:0")
+        batch_size=settings.batch_size,
+        gamma=settings.gamma,
+        actor_learning_rate=settings.learning_rate,
+        critic_learning_rate=settings.learning_rate,
+        expectile=settings.expectile,
+        weight_temp=settings.temperature,
+        observation_scaler=obs_scaler,
+        action_scaler=act_scaler,
+        actor_encoder_factory=enc,
+        critic_encoder_factory=enc,
+        value_encoder_factory=enc,
+    ).create(device="cpu:0")
 
 
 def _rng_state() -> dict[str, Any]:
@@ -197,8 +231,11 @@ def _rng_state() -> dict[str, Any]:
     import torch
 
     kind, keys, pos, has_gauss, cached = np.random.get_state()
-    return {"numpy": [kind, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)],
-            "torch": torch.get_rng_state(), "python": random.getstate()}
+    return {
+        "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)],
+        "torch": torch.get_rng_state(),
+        "python": random.getstate(),
+    }
 
 
 def _set_rng_state(state: dict[str, Any]) -> None:
@@ -237,13 +274,23 @@ def settings_record(settings: IQLSettings) -> dict[str, Any]:
 
 def dataset_record(episodes: list[dict[str, np.ndarray]], dataset_id: str | None) -> dict[str, Any]:
     """The identity of a dataset as run records keep it (see :func:`learning.datasets.load_episodes_of`)."""
-    return {"id": dataset_id, "episodes": len(episodes), "transitions": int(sum(len(e["actions"]) for e in episodes)),
-            "digest": episodes_digest(episodes)}
+    return {
+        "id": dataset_id,
+        "episodes": len(episodes),
+        "transitions": int(sum(len(e["actions"]) for e in episodes)),
+        "digest": episodes_digest(episodes),
+    }
 
 
-def train_iql(episodes: list[dict[str, np.ndarray]], settings: IQLSettings, out: Path, v_max: float = V_MAX_DEFAULT,
-              stop_after: int | None = None, progress: Callable[[int], None] | None = None,
-              dataset_id: str | None = None) -> dict[str, Any]:
+def train_iql(
+    episodes: list[dict[str, np.ndarray]],
+    settings: IQLSettings,
+    out: Path,
+    v_max: float = V_MAX_DEFAULT,
+    stop_after: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    dataset_id: str | None = None,
+) -> dict[str, Any]:
     """Train (or resume) IQL into ``out``; ``stop_after`` ends early after that many updates this
     call (to interrupt deliberately). Returns throughput and the final losses.
 
@@ -259,8 +306,12 @@ def train_iql(episodes: list[dict[str, np.ndarray]], settings: IQLSettings, out:
     mdp = make_mdp(arrays, settings.n_steps, settings.gamma)
     check_alignment(inputs, mdp)
     ckpt = out / "checkpoint.pt"
-    record = {"kind": "iql", "settings": settings_record(settings), "v_max": v_max,
-              "dataset": dataset_record(episodes, dataset_id)}
+    record = {
+        "kind": "iql",
+        "settings": settings_record(settings),
+        "v_max": v_max,
+        "dataset": dataset_record(episodes, dataset_id),
+    }
     check_record(out, record, resuming=ckpt.exists())
     d3rlpy.seed(settings.seed)
     torch.set_num_threads(1)  # bitwise-reproducible updates on the CPU
@@ -282,6 +333,12 @@ def train_iql(episodes: list[dict[str, np.ndarray]], settings: IQLSettings, out:
         if stop_after is not None and done_here >= stop_after:
             break
     wall = time.perf_counter() - t0
-    return {"updates": step, "updates_this_run": done_here, "wall_s": wall,
-            "updates_per_s": done_here / wall if wall > 0 else None, "losses": losses,
-            "transitions": int(arrays["actions"].shape[0]), "algo": algo}
+    return {
+        "updates": step,
+        "updates_this_run": done_here,
+        "wall_s": wall,
+        "updates_per_s": done_here / wall if wall > 0 else None,
+        "losses": losses,
+        "transitions": int(arrays["actions"].shape[0]),
+        "algo": algo,
+    }

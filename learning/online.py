@@ -33,9 +33,9 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.settings import setting, validate
+from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.oracle.rollout import rollout_policy  # the evaluation rollout: grasp evaluate's episode
 
 from .backends.d3rlpy import EpisodeReplay, d3rlpy_learner, load_checkpoint, restore_random
@@ -84,10 +84,16 @@ def make_td3(iql, settings: TD3Settings, env: GraspForceEnv, critic_layer_norm: 
     enc = VectorEncoderFactory(hidden_units=hidden)
     critic_enc = VectorEncoderFactory(hidden_units=hidden, use_layer_norm=True) if critic_layer_norm else enc
     td3 = d3rlpy.algos.TD3Config(
-        batch_size=settings.batch_size, gamma=iql.config.gamma, actor_learning_rate=settings.learning_rate,
-        critic_learning_rate=settings.learning_rate, target_smoothing_sigma=settings.target_noise,
-        target_smoothing_clip=settings.target_clip, observation_scaler=iql.observation_scaler,
-        action_scaler=iql.action_scaler, actor_encoder_factory=enc, critic_encoder_factory=critic_enc,
+        batch_size=settings.batch_size,
+        gamma=iql.config.gamma,
+        actor_learning_rate=settings.learning_rate,
+        critic_learning_rate=settings.learning_rate,
+        target_smoothing_sigma=settings.target_noise,
+        target_smoothing_clip=settings.target_clip,
+        observation_scaler=iql.observation_scaler,
+        action_scaler=iql.action_scaler,
+        actor_encoder_factory=enc,
+        critic_encoder_factory=critic_enc,
     ).create(device="cpu:0")
     td3.build_with_env(env)
     return td3
@@ -118,19 +124,32 @@ def verify_transfer(iql, td3, observations: np.ndarray) -> dict[str, float]:
         ta_iql, ta_td3 = src.policy(x).squashed_mu, dst.targ_policy(x).squashed_mu
         tq_iql = torch.stack([q(x, a).q_value for q in src.targ_q_funcs])
         tq_td3 = torch.stack([q(x, a).q_value for q in dst.targ_q_funcs])
-    diffs = {"max_action_diff_V": float(np.abs(a_iql - a_td3).max()), "max_q_diff": float(np.abs(q_iql - q_td3).max()),
-             "max_target_action_diff": float((ta_iql - ta_td3).abs().max()),
-             "max_target_q_diff": float((tq_iql - tq_td3).abs().max())}
-    if diffs["max_action_diff_V"] > 1e-5 or diffs["max_target_action_diff"] > 1e-6 or max(
-            diffs["max_q_diff"], diffs["max_target_q_diff"]) > 1e-4:
+    diffs = {
+        "max_action_diff_V": float(np.abs(a_iql - a_td3).max()),
+        "max_q_diff": float(np.abs(q_iql - q_td3).max()),
+        "max_target_action_diff": float((ta_iql - ta_td3).abs().max()),
+        "max_target_q_diff": float((tq_iql - tq_td3).abs().max()),
+    }
+    if (
+        diffs["max_action_diff_V"] > 1e-5
+        or diffs["max_target_action_diff"] > 1e-6
+        or max(diffs["max_q_diff"], diffs["max_target_q_diff"]) > 1e-4
+    ):
         raise AssertionError(f"transfer changed the model: {diffs} (action in V, target action normalised)")
     return diffs
 
 
-def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, out: Path,
-              params: GraspParams | None = None, stop_after_episodes: int | None = None,
-              progress: Callable[[int], None] | None = None, dataset_id: str | None = None,
-              init: dict[str, Any] | None = None) -> dict[str, Any]:
+def train_td3(
+    iql,
+    offline_episodes: list[dict[str, np.ndarray]],
+    settings: TD3Settings,
+    out: Path,
+    params: GraspParams | None = None,
+    stop_after_episodes: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    dataset_id: str | None = None,
+    init: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """Fine-tune online into ``out`` (resuming from ``out/checkpoint.pt`` if present).
 
     ``init`` describes the IQL run for the record (its folder and settings). A resume must
@@ -152,19 +171,32 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
     transfer_check = verify_transfer(iql, td3, obs_check)
     rng = np.random.default_rng(settings.seed)
     ckpt = out / "checkpoint.pt"
-    record = {"kind": "td3", "settings": asdict(settings), "params": p.to_dict(),
-              "dataset": dataset_record(offline_episodes, dataset_id), "init": init}
+    record = {
+        "kind": "td3",
+        "settings": asdict(settings),
+        "params": p.to_dict(),
+        "dataset": dataset_record(offline_episodes, dataset_id),
+        "init": init,
+    }
     check_record(out, record, resuming=ckpt.exists())
     state, payload = new_state(), None
     if ckpt.exists():
         td3, payload = load_checkpoint(ckpt)
         state = resumed_state(payload["state"])
-    replay = EpisodeReplay(make_mdp(to_mdp_arrays(offline_episodes)).episodes,
-                           payload["online"] if payload is not None else ())
+    replay = EpisodeReplay(
+        make_mdp(to_mdp_arrays(offline_episodes)).episodes, payload["online"] if payload is not None else ()
+    )
     if payload is not None:
         restore_random(payload, rng)
-    learner = d3rlpy_learner(td3, replay, rng, settings.exploration_std, settings.batch_size,
-                             lambda ev: save_learner(td3, out / "best.pt", evaluation=ev), ckpt)
+    learner = d3rlpy_learner(
+        td3,
+        replay,
+        rng,
+        settings.exploration_std,
+        settings.batch_size,
+        lambda ev: save_learner(td3, out / "best.pt", evaluation=ev),
+        ckpt,
+    )
 
     def evaluate(step: int) -> dict[str, Any]:
         ev = rollout_policy(td3.predict, p, SELECTION_SEEDS, settings.eval_steps)
@@ -173,8 +205,13 @@ def train_td3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
     schedule = Schedule(settings.steps, settings.warmup, settings.eval_every)
     run = train_online(learner, env, schedule, state, evaluate, stop_after_episodes, progress)
     wall, steps_here = run["wall_s_this_run"], run["steps_this_run"]
-    return {"steps": state["step"], "steps_this_run": steps_here, "wall_s": wall,
-            "env_steps_per_s": rates_per_s(steps_here, wall), "evals": state["evals"], "best": state["best"],
-            "transfer": transfer_check, "algo": td3}
-
-
+    return {
+        "steps": state["step"],
+        "steps_this_run": steps_here,
+        "wall_s": wall,
+        "env_steps_per_s": rates_per_s(steps_here, wall),
+        "evals": state["evals"],
+        "best": state["best"],
+        "transfer": transfer_check,
+        "algo": td3,
+    }

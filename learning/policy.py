@@ -32,13 +32,13 @@ from typing import Any, get_args
 
 import numpy as np
 
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.realism.sensors import IdealSensors, Measurement
+from grasp_twin.model.reference import Reference
+from grasp_twin.model.settings import validate
 from grasp_twin.model.task.env import ObservationVariant, observation_labels, observation_mask, observe
 from grasp_twin.model.task.history import Window
-from grasp_twin.model.params import GraspParams
-from grasp_twin.model.reference import Reference
-from grasp_twin.model.realism.sensors import IdealSensors, Measurement
 from grasp_twin.oracle.harness import NotReset, check_state
-from grasp_twin.model.settings import validate
 
 from .weights import WEIGHTS, WeightsError, load_weights
 
@@ -67,8 +67,9 @@ def rest_observation(mask: np.ndarray, F_ref: float, theta: float, channels: tup
     from grasp_twin.oracle.stability import constant_reference
 
     ref = constant_reference(theta)
-    return lambda y: observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, F_ref,
-                             mask)[0].astype(np.float64)
+    return lambda y: observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, F_ref, mask)[0].astype(
+        np.float64
+    )
 
 
 def observation_slopes(obs_of, y_op: np.ndarray) -> np.ndarray:
@@ -128,9 +129,15 @@ def load_policy(path: str | Path) -> LoadedPolicy:
         raise PolicyError(f"{path} is a file: a policy is a folder with {WEIGHTS} and card.json (or its {WEIGHTS})")
     if not weights.is_file():
         legacy = weights.with_name("policy.pt").is_file()
-        raise PolicyError(f"no {WEIGHTS} in {weights.parent}" + (
-            ": its policy.pt is TorchScript, a program the toolkit does not load from a folder (it can run code); "
-            "`grasp export --run RUN` writes the weights from the run's checkpoint" if legacy else ""))
+        raise PolicyError(
+            f"no {WEIGHTS} in {weights.parent}"
+            + (
+                ": its policy.pt is TorchScript, a program the toolkit does not load from a folder (it can run code); "
+                "`grasp export --run RUN` writes the weights from the run's checkpoint"
+                if legacy
+                else ""
+            )
+        )
     card = read_card(card_file, PolicyError)
     torch.set_num_threads(1)
     try:
@@ -138,12 +145,15 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     except WeightsError as exc:
         raise PolicyError(str(exc)) from None
     if arch.output != "box" or arch.outputs != 2:
-        raise PolicyError(f"{card_file}: a policy maps observations to two voltages in [low, high] (output \"box\", "
-                          f"outputs 2); the architecture gives {arch.outputs} {arch.output!r} outputs")
+        raise PolicyError(
+            f'{card_file}: a policy maps observations to two voltages in [low, high] (output "box", '
+            f"outputs 2); the architecture gives {arch.outputs} {arch.output!r} outputs"
+        )
     variant = card.get("observation", "full")
     if variant not in get_args(ObservationVariant):
-        raise PolicyError(f"{card_file}: unknown observation variant {variant!r}; "
-                          f"known: {', '.join(get_args(ObservationVariant))}")
+        raise PolicyError(
+            f"{card_file}: unknown observation variant {variant!r}; known: {', '.join(get_args(ObservationVariant))}"
+        )
     history = card.get("history", 0)
     if isinstance(history, bool) or not isinstance(history, int) or history < 0:
         raise PolicyError(f"{card_file}: history must be a window length ≥ 0 [agent steps], got {history!r}")
@@ -152,11 +162,14 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     n_obs = arch.inputs
     if n_obs != expected:
         window = f" in a window of {history} (each + 2 voltages)" if history else ""
-        raise PolicyError(f"{weights} takes {n_obs} observations, but the card's variant {variant!r} has {n_slot}"
-                          f"{window}: {expected} ({', '.join(n for n, _ in observation_labels(variant))})")
+        raise PolicyError(
+            f"{weights} takes {n_obs} observations, but the card's variant {variant!r} has {n_slot}"
+            f"{window}: {expected} ({', '.join(n for n, _ in observation_labels(variant))})"
+        )
     if "observation_size" in card and card["observation_size"] != n_obs:
-        raise PolicyError(f"{card_file} gives {card['observation_size']} observations, the network in {weights} "
-                          f"takes {n_obs}")
+        raise PolicyError(
+            f"{card_file} gives {card['observation_size']} observations, the network in {weights} takes {n_obs}"
+        )
     n_par = sum(int(p.numel()) for p in net.parameters())
     if "parameters" in card and card["parameters"] != n_par:
         raise PolicyError(f"{card_file} gives {card['parameters']} parameters, the network in {weights} has {n_par}")
@@ -228,8 +241,10 @@ class PolicyController:
             obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask)
         else:
             if not isinstance(y, Measurement):
-                raise TypeError(f"controller {self.name!r} (a window of {self.history}) reads the measurement: call "
-                                f"act(x, k, y) with the sensors' Measurement y, got {type(y).__name__}")
+                raise TypeError(
+                    f"controller {self.name!r} (a window of {self.history}) reads the measurement: call "
+                    f"act(x, k, y) with the sensors' Measurement y, got {type(y).__name__}"
+                )
             o, _ = observe(y, k, self.reference, self.params.F_ref, self._mask)
             obs = self._window.push(o, self._u) if self._started else self._window.reset(o)
             self._started = True
@@ -255,8 +270,9 @@ class PolicyController:
         rows = []
         for name in names:
             channel = {"force_err": "F_g", "angle_err": "theta_g"}.get(name, name)
-            rows.append(np.zeros(model.nx) if name in ("theta_ref", "theta_ref_rate")
-                        else H[model.measurement_index(channel)])
+            rows.append(
+                np.zeros(model.nx) if name in ("theta_ref", "theta_ref_rate") else H[model.measurement_index(channel)]
+            )
         return np.array(rows, dtype=float), names
 
     def jacobian(self, x: np.ndarray, k: int) -> np.ndarray:
@@ -300,8 +316,9 @@ class PolicyController:
         with self._torch.no_grad():
             return self._net64(self._torch.from_numpy(w[None])).numpy()[0]
 
-    def _window_law(self, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray,
-                    channels: tuple[str, ...]):
+    def _window_law(
+        self, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray, channels: tuple[str, ...]
+    ):
         """A windowed policy's linear law at a rest (every slot (o_op, u_op)): its state is the
         window's past, z = [o_{t−k+1}, …, o_{t−1}, a_{t−k}, …, a_{t−1}], and with J = ∂π/∂w
         split by slot (J_o,i, J_a,i; oldest first; autograd, float64) and O_y = ∂o/∂y,
@@ -321,18 +338,18 @@ class PolicyController:
         J = network_jacobian(self._net64, self._window_at(obs_of(y_op), u_op))
         k, n_o, m = self.history, O_y.shape[0], 2
         slot = n_o + m
-        Jo = [J[:, i * slot:i * slot + n_o] for i in range(k)]
-        Ja = [J[:, i * slot + n_o:(i + 1) * slot] for i in range(k)]
+        Jo = [J[:, i * slot : i * slot + n_o] for i in range(k)]
+        Ja = [J[:, i * slot + n_o : (i + 1) * slot] for i in range(k)]
         no, na = n_o * (k - 1), m * k  # states: the k − 1 older observations, then the k past voltages
         C = np.hstack([*Jo[:-1], *Ja]) if k > 1 else np.hstack(Ja)
         Dy = Jo[-1] @ O_y
         A, By = np.zeros((no + na, no + na)), np.zeros((no + na, len(y_op)))
         for i in range(k - 2):  # the observations move one slot older
-            A[i * n_o:(i + 1) * n_o, (i + 1) * n_o:(i + 2) * n_o] = np.eye(n_o)
+            A[i * n_o : (i + 1) * n_o, (i + 1) * n_o : (i + 2) * n_o] = np.eye(n_o)
         if k > 1:
-            By[no - n_o:no] = O_y  # o_t enters the newest observation slot
+            By[no - n_o : no] = O_y  # o_t enters the newest observation slot
         for i in range(k - 1):  # the voltages move one slot older
-            A[no + i * m:no + (i + 1) * m, no + (i + 1) * m:no + (i + 2) * m] = np.eye(m)
-        A[no + na - m:] = C  # a_t = u_t
-        By[no + na - m:] = Dy
+            A[no + i * m : no + (i + 1) * m, no + (i + 1) * m : no + (i + 2) * m] = np.eye(m)
+        A[no + na - m :] = C  # a_t = u_t
+        By[no + na - m :] = Dy
         return Linear(A, np.zeros((no + na, len(x_op))), C, np.zeros((2, len(x_op))), Dy=Dy, By=By)

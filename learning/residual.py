@@ -64,15 +64,16 @@ from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
-from grasp_twin.model.task.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask
+from gymnasium import spaces
+
 from grasp_twin.model.estimation.estimator import EstimatorSpec
-from grasp_twin.model.task.history import Window, window_labels
 from grasp_twin.model.names import STATES
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.settings import SettingError, setting, validate
+from grasp_twin.model.task.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask
+from grasp_twin.model.task.history import Window, window_labels
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
-from gymnasium import spaces
 
 from .cards import digests
 from .weights import WEIGHTS, WeightsError, from_layers, load_weights, save_weights
@@ -153,8 +154,9 @@ def residual_labels(variant: ObservationVariant, include_estimate: bool, include
     return labels
 
 
-def residual_observation(obs: np.ndarray, x_hat: np.ndarray, u_base: np.ndarray, include_estimate: bool,
-                         include_base: bool) -> np.ndarray:
+def residual_observation(
+    obs: np.ndarray, x_hat: np.ndarray, u_base: np.ndarray, include_estimate: bool, include_base: bool
+) -> np.ndarray:
     """o = [obs, x̂ (optional), u_base (optional)] as float32 (see :func:`residual_labels`)."""
     parts = [np.asarray(obs, np.float32)]
     if include_estimate:
@@ -170,14 +172,17 @@ class ResidualEnv(gym.Env):
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(self, env: GraspForceEnv, config: ResidualConfig | None = None,
-                 estimator: EstimatorSpec | None = None) -> None:
+    def __init__(
+        self, env: GraspForceEnv, config: ResidualConfig | None = None, estimator: EstimatorSpec | None = None
+    ) -> None:
         if not isinstance(env, GraspForceEnv):
             raise TypeError(f"ResidualEnv wraps a GraspForceEnv, got {type(env).__name__}")
         if env.config.action_repeat != 1:
-            raise SettingError(f"ResidualEnv: the wrapped env holds each action for {env.config.action_repeat} "
-                               "control steps, but the base controller must run every step; give "
-                               "ResidualConfig.action_repeat instead [control steps]")
+            raise SettingError(
+                f"ResidualEnv: the wrapped env holds each action for {env.config.action_repeat} "
+                "control steps, but the base controller must run every step; give "
+                "ResidualConfig.action_repeat instead [control steps]"
+            )
         self.env = env
         self.config = c = config or ResidualConfig()
         self.estimator_spec = estimator or EstimatorSpec("ekf")
@@ -201,8 +206,7 @@ class ResidualEnv(gym.Env):
         voltage at F_ref with its integrators held: the step itself runs it at the corrected setpoint)."""
         assert self.x_hat is not None
         c = self.config
-        self._u_base = np.asarray(self.base.act(self.x_hat, self.env.steps, advance=c.target != "force"),
-                                  dtype=float)
+        self._u_base = np.asarray(self.base.act(self.x_hat, self.env.steps, advance=c.target != "force"), dtype=float)
         o = residual_observation(obs, self.x_hat, self._u_base, c.include_estimate, c.include_base)
         if self._window is None:
             return o
@@ -222,16 +226,20 @@ class ResidualEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (c.action_size,) or not np.all(np.isfinite(a)):
             bound = "ΔF_max" if c.target == "force" else "ΔV_max"
-            raise ValueError(f"the residual's action must be {c.action_size} finite value{'s' * (c.action_size > 1)} "
-                             f"in [-1, 1] (the correction / {bound}), got {a.tolist() if a.size < 10 else a.shape}")
+            raise ValueError(
+                f"the residual's action must be {c.action_size} finite value{'s' * (c.action_size > 1)} "
+                f"in [-1, 1] (the correction / {bound}), got {a.tolist() if a.size < 10 else a.shape}"
+            )
         a = np.clip(a, -1.0, 1.0)
         correction = c.bound * a
         vmax, plant_vmax = self.design.V_max, self.env.plant_params.V_max
         total = 0.0
         for i in range(c.action_repeat):
             if c.target == "force":  # the base at the corrected setpoint, every control step
-                self._u_base = np.asarray(self.base.act(self.x_hat, self.env.steps,
-                                                        force_target=self.design.F_ref + correction[0]), dtype=float)
+                self._u_base = np.asarray(
+                    self.base.act(self.x_hat, self.env.steps, force_target=self.design.F_ref + correction[0]),
+                    dtype=float,
+                )
                 u = np.clip(self._u_base, -vmax, vmax)
             else:
                 if i:
@@ -246,23 +254,33 @@ class ResidualEnv(gym.Env):
         return self._observe(obs, a), float(total), terminated, truncated, info
 
     def settings(self) -> dict[str, Any]:
-        return {"env": self.env.settings(), "residual": self.config.record(),
-                "estimator": asdict(self.estimator_spec), "inputs": [list(lab) for lab in self.labels]}
+        return {
+            "env": self.env.settings(),
+            "residual": self.config.record(),
+            "estimator": asdict(self.estimator_spec),
+            "inputs": [list(lab) for lab in self.labels],
+        }
 
 
-def make_residual_env(config: ResidualConfig | None = None, estimator: EstimatorSpec | None = None,
-                      **env_settings: Any) -> ResidualEnv:
+def make_residual_env(
+    config: ResidualConfig | None = None, estimator: EstimatorSpec | None = None, **env_settings: Any
+) -> ResidualEnv:
     """A :class:`ResidualEnv` on ``GraspForce-v1`` with the goal setting by default: the realistic
     preset, randomised plants (a quarter of the stated spreads, as the goal setting of
     docs/results/sensorless.md), realistic proximal sensors, the proximal observation."""
-    settings = {"plant_preset": "realistic", "plant_spread": 0.25, "observation": "proximal",
-                "sensors": SensorSpec("realistic", "proximal")} | env_settings
+    settings = {
+        "plant_preset": "realistic",
+        "plant_spread": 0.25,
+        "observation": "proximal",
+        "sensors": SensorSpec("realistic", "proximal"),
+    } | env_settings
     return ResidualEnv(GraspForceEnv(**settings), config, estimator)
 
 
 # --- the network and its file -------------------------------------------------------------
-def residual_network(mean: np.ndarray, std: np.ndarray, hidden: tuple[int, ...] = (128, 128), mu=None,
-                     outputs: int = 2):
+def residual_network(
+    mean: np.ndarray, std: np.ndarray, hidden: tuple[int, ...] = (128, 128), mu=None, outputs: int = 2
+):
     """The correction network: o ↦ tanh(MLP((o − mean)/std)), ReLU hidden layers. ``mu`` (an SB3
     TD3 actor's ``mu``: [Linear, ReLU]×k, Linear, Tanh) gives its layers; else a fresh MLP whose
     last layer (``outputs`` wide: ``ResidualConfig.action_size``) is zero (π ≡ 0: the base controller exactly)."""
@@ -282,8 +300,10 @@ def residual_network(mean: np.ndarray, std: np.ndarray, hidden: tuple[int, ...] 
     mean_t = torch.as_tensor(np.asarray(mean, np.float32))
     std_t = torch.as_tensor(np.asarray(std, np.float32))
     if mean_t.ndim != 1 or std_t.shape != mean_t.shape or not bool((std_t > 0).all()):
-        raise ValueError(f"the input standardisation needs a mean and a positive std of one size, got shapes "
-                         f"{tuple(mean_t.shape)} and {tuple(std_t.shape)}")
+        raise ValueError(
+            f"the input standardisation needs a mean and a positive std of one size, got shapes "
+            f"{tuple(mean_t.shape)} and {tuple(std_t.shape)}"
+        )
     if mu is None:
         layers: list[nn.Module] = []
         width = mean_t.shape[0]
@@ -302,11 +322,13 @@ def residual_network(mean: np.ndarray, std: np.ndarray, hidden: tuple[int, ...] 
     return ResidualNet(mu, mean_t, std_t).eval()
 
 
-def save_residual(folder: str | Path, net, config: ResidualConfig, variant: ObservationVariant,
-                  extra: dict[str, Any] | None = None) -> Path:
+def save_residual(
+    folder: str | Path, net, config: ResidualConfig, variant: ObservationVariant, extra: dict[str, Any] | None = None
+) -> Path:
     """Write ``policy.safetensors`` (the weights, :mod:`learning.weights`), ``policy.pt``
     (TorchScript, an export for deployment) and ``card.json`` into ``folder``; returns the folder."""
     import torch
+
     from grasp_twin.model.atomic import atomic_path, write_json_atomic
 
     folder = Path(folder)
@@ -319,11 +341,18 @@ def save_residual(folder: str | Path, net, config: ResidualConfig, variant: Obse
     save_weights(folder, flat)
     with atomic_path(folder / "policy.pt", suffix=".pt") as tmp:
         torch.jit.script(net).save(str(tmp))
-    card = {"kind": CARD_KIND, **config.record(), "observation": variant, "inputs": [list(lab) for lab in labels],
-            "observation_size": len(labels), "parameters": sum(int(p.numel()) for p in net.parameters()),
-            "architecture": arch.record(), **(extra or {}),
-            "files": {"weights": WEIGHTS, "torchscript": "policy.pt"},
-            "digests": digests(folder, (WEIGHTS, "policy.pt"))}
+    card = {
+        "kind": CARD_KIND,
+        **config.record(),
+        "observation": variant,
+        "inputs": [list(lab) for lab in labels],
+        "observation_size": len(labels),
+        "parameters": sum(int(p.numel()) for p in net.parameters()),
+        "architecture": arch.record(),
+        **(extra or {}),
+        "files": {"weights": WEIGHTS, "torchscript": "policy.pt"},
+        "digests": digests(folder, (WEIGHTS, "policy.pt")),
+    }
     write_json_atomic(folder / "card.json", card)
     return folder
 
@@ -355,46 +384,81 @@ def load_residual(path: str | Path) -> LoadedResidual:
     folder = Path(path)
     weights, card_file = folder / WEIGHTS, folder / "card.json"
     if not weights.is_file() or not card_file.is_file():
-        legacy = " (its policy.pt is TorchScript, which the toolkit does not load: it can run code)" if (
-            folder / "policy.pt").is_file() and not weights.is_file() else ""
-        raise ResidualError(f"a residual is a folder with {WEIGHTS} and card.json; {folder} has "
-                            f"{'no ' + WEIGHTS if not weights.is_file() else 'no card.json'}{legacy}")
+        legacy = (
+            " (its policy.pt is TorchScript, which the toolkit does not load: it can run code)"
+            if (folder / "policy.pt").is_file() and not weights.is_file()
+            else ""
+        )
+        raise ResidualError(
+            f"a residual is a folder with {WEIGHTS} and card.json; {folder} has "
+            f"{'no ' + WEIGHTS if not weights.is_file() else 'no card.json'}{legacy}"
+        )
     card = read_card(card_file, ResidualError)
     kind = card.get("kind")
     if kind != CARD_KIND:
         raise ResidualError(f"{card_file} is not a residual's card (kind {kind!r}, need {CARD_KIND!r})")
-    given = {k: card[k] for k in ("base", "target", "delta_v_max", "delta_f_max", "action_repeat",
-                                  "include_estimate", "include_base", "history") if k in card}
+    given = {
+        k: card[k]
+        for k in (
+            "base",
+            "target",
+            "delta_v_max",
+            "delta_f_max",
+            "action_repeat",
+            "include_estimate",
+            "include_base",
+            "history",
+        )
+        if k in card
+    }
     try:
         config = ResidualConfig(**given)  # a card from before the force target has none: "voltage"
     except (ValueError, TypeError) as exc:
         raise ResidualError(f"{card_file}: {exc}") from None
     variant = card.get("observation", "proximal")
     if variant not in get_args(ObservationVariant):
-        raise ResidualError(f"{card_file}: unknown observation variant {variant!r}; known: "
-                            f"{', '.join(get_args(ObservationVariant))}")
+        raise ResidualError(
+            f"{card_file}: unknown observation variant {variant!r}; known: {', '.join(get_args(ObservationVariant))}"
+        )
     labels = config.labels(variant)
     if "inputs" in card and [tuple(x) for x in card["inputs"]] != labels:
-        raise ResidualError(f"{card_file} lists the inputs {[x[0] for x in card['inputs']]}, but its settings make "
-                            f"{[n for n, _ in labels]}")
+        raise ResidualError(
+            f"{card_file} lists the inputs {[x[0] for x in card['inputs']]}, but its settings make "
+            f"{[n for n, _ in labels]}"
+        )
     torch.set_num_threads(1)
     try:
         net, arch = load_weights(folder, card, str(card_file))
     except WeightsError as exc:
         raise ResidualError(str(exc)) from None
     if arch.inputs != len(labels):
-        raise ResidualError(f"{weights} takes {arch.inputs} inputs, but the card's observation ({variant!r}"
-                            f"{', x̂' if config.include_estimate else ''}{', u_base' if config.include_base else ''}"
-                            f"{f', a window of {config.history}' if config.history else ''}) has {len(labels)}")
+        raise ResidualError(
+            f"{weights} takes {arch.inputs} inputs, but the card's observation ({variant!r}"
+            f"{', x̂' if config.include_estimate else ''}{', u_base' if config.include_base else ''}"
+            f"{f', a window of {config.history}' if config.history else ''}) has {len(labels)}"
+        )
     n_a = config.action_size
     if arch.output != "unit" or arch.outputs != n_a:
-        raise ResidualError(f"{card_file}: the architecture gives {arch.outputs} {arch.output!r} outputs, not {n_a} "
-                            f"in [−1, 1] (the {config.target} target's correction)")
+        raise ResidualError(
+            f"{card_file}: the architecture gives {arch.outputs} {arch.output!r} outputs, not {n_a} "
+            f"in [−1, 1] (the {config.target} target's correction)"
+        )
     if not bool((net.std > 0).all()):
         raise ResidualError(f"{weights}: the input divisor std must be positive")
     return LoadedResidual(net, card, config, variant, labels)
 
 
-__all__ = ["BASES", "TARGETS", "LoadedResidual", "ResidualConfig", "ResidualEnv", "ResidualError",
-           "load_residual", "make_residual_env", "residual_labels", "residual_network", "residual_observation",
-           "save_residual"]
+__all__ = [
+    "BASES",
+    "TARGETS",
+    "LoadedResidual",
+    "ResidualConfig",
+    "ResidualEnv",
+    "ResidualError",
+    "load_residual",
+    "make_residual_env",
+    "residual_labels",
+    "residual_network",
+    "residual_observation",
+    "save_residual",
+]

@@ -19,14 +19,15 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from grasp_twin.model.task.env import ObservationVariant, observation_mask, observe
+
 from grasp_twin.model.estimation.estimator import EstimatorSpec
-from grasp_twin.model.task.history import Window
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
-from grasp_twin.model.reference import Reference
 from grasp_twin.model.realism.sensors import Measurement
+from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import validate
+from grasp_twin.model.task.env import ObservationVariant, observation_mask, observe
+from grasp_twin.model.task.history import Window
 from grasp_twin.oracle.harness import NotReset, check_state
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
@@ -36,8 +37,11 @@ from .residual import ResidualConfig, ResidualError, load_residual, residual_lab
 def estimator_text(spec: EstimatorSpec) -> str:
     """``spec`` as ``--estimator NAME[:key=value,…]`` (the settings that differ from the defaults)."""
     default = EstimatorSpec(spec.name)
-    pairs = [f"{f.name}={getattr(spec, f.name)}" for f in fields(EstimatorSpec)
-             if f.name != "name" and getattr(spec, f.name) != getattr(default, f.name)]
+    pairs = [
+        f"{f.name}={getattr(spec, f.name)}"
+        for f in fields(EstimatorSpec)
+        if f.name != "name" and getattr(spec, f.name) != getattr(default, f.name)
+    ]
     return spec.name + (":" + ",".join(pairs) if pairs else "")
 
 
@@ -50,13 +54,18 @@ def estimator_difference(spec: EstimatorSpec, estimator, design_model) -> list[s
         return [f"name {name!r}, trained {want!r}"]
     settings = getattr(estimator, "settings", {})
     skip = {"name", "structure"} | ({"prediction"} if spec.name == "ekf-adaptive" else set())
-    out = [f"{f.name} {settings[f.name]!r}, trained {getattr(spec, f.name)!r}" for f in fields(EstimatorSpec)
-           if f.name not in skip and f.name in settings and settings[f.name] != getattr(spec, f.name)]
+    out = [
+        f"{f.name} {settings[f.name]!r}, trained {getattr(spec, f.name)!r}"
+        for f in fields(EstimatorSpec)
+        if f.name not in skip and f.name in settings and settings[f.name] != getattr(spec, f.name)
+    ]
     if spec.name == "ekf-adaptive" and "filter_options" in settings:
         trained = spec.filter_model(design_model).options.key()
         if json.loads(json.dumps(settings["filter_options"])) != json.loads(json.dumps(trained)):
-            out.append(f"the filter's structure {settings['filter_options']!r}, trained {trained!r} "
-                       f"(structure {spec.structure!r})")
+            out.append(
+                f"the filter's structure {settings['filter_options']!r}, trained {trained!r} "
+                f"(structure {spec.structure!r})"
+            )
     return out
 
 
@@ -76,11 +85,15 @@ class ResidualSettings:
     def __post_init__(self) -> None:
         validate(self)
         if not self.path:
-            raise ResidualError("the residual controller needs a trained correction: residual:PATH, a folder with "
-                                "policy.safetensors and card.json (grasp train residual writes one)")
+            raise ResidualError(
+                "the residual controller needs a trained correction: residual:PATH, a folder with "
+                "policy.safetensors and card.json (grasp train residual writes one)"
+            )
         folder = Path(self.path)
-        stamp = tuple((f.stat().st_mtime_ns, f.stat().st_size) if f.exists() else None
-                      for f in (folder / "policy.safetensors", folder / "card.json"))
+        stamp = tuple(
+            (f.stat().st_mtime_ns, f.stat().st_size) if f.exists() else None
+            for f in (folder / "policy.safetensors", folder / "card.json")
+        )
         _checked(self.path, stamp)  # once per file version: settings are built in every worker
 
 
@@ -105,8 +118,13 @@ class ResidualController:
         self._build(params, settings, loaded.card, loaded.config, loaded.variant, policy, net)
 
     @classmethod
-    def of_policy(cls, params: GraspParams, policy: Callable[[np.ndarray], np.ndarray], config: ResidualConfig,
-                  variant: ObservationVariant) -> ResidualController:
+    def of_policy(
+        cls,
+        params: GraspParams,
+        policy: Callable[[np.ndarray], np.ndarray],
+        config: ResidualConfig,
+        variant: ObservationVariant,
+    ) -> ResidualController:
         """The residual of ``policy`` in memory (one residual observation o → π(o) ∈ [−1, 1]^n, the
         learner's env's action), no folder or card: a training run's live actor, for its selection
         episodes. It has no linear law (no network to differentiate)."""
@@ -114,8 +132,16 @@ class ResidualController:
         self._build(params, None, {}, config, variant, policy, None)
         return self
 
-    def _build(self, params: GraspParams, settings: ResidualSettings | None, card: dict, config: ResidualConfig,
-               variant: ObservationVariant, policy: Callable[[np.ndarray], np.ndarray], net) -> None:
+    def _build(
+        self,
+        params: GraspParams,
+        settings: ResidualSettings | None,
+        card: dict,
+        config: ResidualConfig,
+        variant: ObservationVariant,
+        policy: Callable[[np.ndarray], np.ndarray],
+        net,
+    ) -> None:
         import torch
 
         self.params = params
@@ -157,16 +183,20 @@ class ResidualController:
             return
         diff = estimator_difference(trained, estimator, Plant(self.params).model())
         if diff:
-            raise ResidualError(f"the residual {self.settings.path} was trained on the estimator {trained.name!r} "
-                                f"and is run on another ({'; '.join(diff)}); give the card's estimator "
-                                f"(--estimator {estimator_text(trained)}), or any_estimator=true to run it anyway")
+            raise ResidualError(
+                f"the residual {self.settings.path} was trained on the estimator {trained.name!r} "
+                f"and is run on another ({'; '.join(diff)}); give the card's estimator "
+                f"(--estimator {estimator_text(trained)}), or any_estimator=true to run it anyway"
+            )
 
     def act(self, x: np.ndarray, k: int, y: Measurement | None = None) -> np.ndarray:
         if self.reference is None:
             raise NotReset(self.name)
         if not isinstance(y, Measurement):
-            raise TypeError(f"controller {self.name!r} reads the measurement: call act(x, k, y) with the sensors' "
-                            f"Measurement y (it has wants_measurement = True), got {type(y).__name__}")
+            raise TypeError(
+                f"controller {self.name!r} reads the measurement: call act(x, k, y) with the sensors' "
+                f"Measurement y (it has wants_measurement = True), got {type(y).__name__}"
+            )
         c = self.config
         force, new = c.target == "force", k % c.action_repeat == 0
         # the base's voltage: what the correction adds to, or (force target) the observation's u_base at F_ref with
@@ -186,8 +216,7 @@ class ResidualController:
             return np.clip(self.base.act(x, k, force_target=self.params.F_ref + self.last_correction[0]), -vmax, vmax)
         return np.clip(u_base + self.last_correction, -vmax, vmax)
 
-    def linear_law(self, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray,
-                   channels: tuple[str, ...]):
+    def linear_law(self, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray, channels: tuple[str, ...]):
         """The linear law at a rest of the loop (``oracle.stability``): the base's law plus the
         correction's slopes, u = u_b + ΔV·π(o), o = [obs(y), x̂, u_b], so with J = ∂π/∂o =
         [J_y | J_x | J_u] (autograd, float64) and u_b = C·z + D·x̂ the loop sees
@@ -202,15 +231,18 @@ class ResidualController:
         if self._net is None:
             raise TypeError(f"controller {self.name!r}: no linear law for a policy in memory (of_policy)")
         if c.history or c.action_repeat != 1:
-            raise TypeError(f"controller {self.name!r}: no linear law for a residual with a window (history "
-                            f"{c.history}) or a held correction (action_repeat {c.action_repeat})")
+            raise TypeError(
+                f"controller {self.name!r}: no linear law for a residual with a window (history "
+                f"{c.history}) or a held correction (action_repeat {c.action_repeat})"
+            )
         base = controller_law(self.base, theta, x_op)
         if c.target == "force":
             return self._force_law(base, theta, x_op, y_op, u_op, channels)
         from grasp_twin.oracle.stability import Linear
 
-        J_y, O_y, J_x, J_u = self._slopes(theta, x_op, y_op, channels, lambda pi: np.asarray(u_op, dtype=float)
-                                          - c.delta_v_max * pi)
+        J_y, O_y, J_x, J_u = self._slopes(
+            theta, x_op, y_op, channels, lambda pi: np.asarray(u_op, dtype=float) - c.delta_v_max * pi
+        )
         D = base.D + (J_x if J_x is not None else 0.0) + J_u @ base.D
         return Linear(base.A, base.B, base.C + J_u @ base.C, D, Dy=J_y @ O_y)
 
@@ -229,8 +261,9 @@ class ResidualController:
         net64, torch, obs_op = self._net64, self._torch, obs_of(y_op)
 
         def o_of(u_b: np.ndarray) -> np.ndarray:
-            return np.asarray(residual_observation(obs_op, x_op, u_b, c.include_estimate, c.include_base),
-                              dtype=np.float64)
+            return np.asarray(
+                residual_observation(obs_op, x_op, u_b, c.include_estimate, c.include_base), dtype=np.float64
+            )
 
         u_b = u_b_of(np.zeros(c.action_size))
         for _ in range(50):  # the correction at the rest
@@ -239,12 +272,13 @@ class ResidualController:
             u_b = u_b_of(np.clip(pi, -1.0, 1.0))
         J = c.bound * network_jacobian(net64, o_of(u_b))
         n_obs, n_x = O_y.shape[0], len(x_op) if c.include_estimate else 0
-        J_y, J_x = J[:, :n_obs], (J[:, n_obs:n_obs + n_x] if n_x else None)
-        J_u = J[:, n_obs + n_x:] if c.include_base else np.zeros((c.action_size, 2))
+        J_y, J_x = J[:, :n_obs], (J[:, n_obs : n_obs + n_x] if n_x else None)
+        J_u = J[:, n_obs + n_x :] if c.include_base else np.zeros((c.action_size, 2))
         return J_y, O_y, J_x, J_u
 
-    def _force_law(self, base, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray,
-                   channels: tuple[str, ...]):
+    def _force_law(
+        self, base, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray, channels: tuple[str, ...]
+    ):
         """The force target's law. The base with its setpoint as an input (:func:`setpoint_gains`): z⁺ = A·z +
         B·x̂ + g_z·δF, u = C·z + D·x̂ + g_u·δF. The residual's δF = j·δo, j = ΔF_max·∂π/∂o = [j_y | j_x | j_u],
         o = [obs(y), x̂, u_n] with u_n = C·z + D·x̂ the base's voltage at F_ref (integrators held), so
@@ -255,14 +289,14 @@ class ResidualController:
 
         g_z, g_u = setpoint_gains(self.base, theta, len(x_op))
         u_op = np.asarray(u_op, dtype=float)
-        J_y, O_y, J_x, J_u = self._slopes(theta, x_op, y_op, channels,
-                                          lambda pi: u_op - g_u * self.config.delta_f_max * pi[0])
+        J_y, O_y, J_x, J_u = self._slopes(
+            theta, x_op, y_op, channels, lambda pi: u_op - g_u * self.config.delta_f_max * pi[0]
+        )
         jx = (J_x if J_x is not None else 0.0) + J_u @ base.D  # (1, n): δF per δx̂
         jz = J_u @ base.C  # (1, n_z): δF per controller state
         jy = J_y @ O_y  # (1, n_y): δF per δy
         gz, gu = g_z[:, None], g_u[:, None]
-        return Linear(base.A + gz @ jz, base.B + gz @ jx, base.C + gu @ jz, base.D + gu @ jx, Dy=gu @ jy,
-                      By=gz @ jy)
+        return Linear(base.A + gz @ jz, base.B + gz @ jx, base.C + gu @ jz, base.D + gu @ jx, Dy=gu @ jy, By=gz @ jy)
 
 
 def setpoint_gains(base, theta: float, n: int) -> tuple[np.ndarray, np.ndarray]:

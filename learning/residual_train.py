@@ -36,13 +36,14 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from grasp_twin.model.symbolic.dynamics import T_CONTROL
-from grasp_twin.model.task.env import discount
+
 from grasp_twin.model.estimation.estimator import EstimatorSpec
-from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.realism.randomize import MAX_SPREAD_SCALE
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import setting, validate
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.task.env import discount
 from grasp_twin.model.task.wrappers import StandardisedObservation
 
 from .residual import ResidualConfig, ResidualEnv, make_residual_env, residual_network, save_residual
@@ -117,22 +118,31 @@ class ResidualTrainSettings(ResidualConfig):
 
         preset(self.plant_preset)
         if not isinstance(self.estimator, EstimatorSpec) or self.estimator.name == "measured":
-            raise SettingError(f"ResidualTrainSettings.estimator must be an EstimatorSpec that estimates from the "
-                               f"proximal sensors (ekf or ekf-adaptive), got {self.estimator!r}")
+            raise SettingError(
+                f"ResidualTrainSettings.estimator must be an EstimatorSpec that estimates from the "
+                f"proximal sensors (ekf or ekf-adaptive), got {self.estimator!r}"
+            )
         for name in ("episode_steps", "eval_steps", "stats_steps"):
             if getattr(self, name) % self.action_repeat:
-                raise SettingError(f"ResidualTrainSettings.{name} ({getattr(self, name)} control steps) must be a "
-                                   f"multiple of action_repeat ({self.action_repeat} control steps)")
+                raise SettingError(
+                    f"ResidualTrainSettings.{name} ({getattr(self, name)} control steps) must be a "
+                    f"multiple of action_repeat ({self.action_repeat} control steps)"
+                )
 
     @property
     def residual(self) -> ResidualConfig:
         return ResidualConfig(**{f.name: getattr(self, f.name) for f in fields(ResidualConfig)})
 
     def env(self, max_steps: int) -> ResidualEnv:
-        return make_residual_env(self.residual, self.estimator, plant_preset=self.plant_preset,
-                                 plant_spread=self.plant_spread, sensors=SensorSpec(self.sensors, "proximal"),
-                                 max_steps=max_steps, **({} if self.lambda_force == 0.005 else
-                                                         {"lambda_F": self.lambda_force}))
+        return make_residual_env(
+            self.residual,
+            self.estimator,
+            plant_preset=self.plant_preset,
+            plant_spread=self.plant_spread,
+            sensors=SensorSpec(self.sensors, "proximal"),
+            max_steps=max_steps,
+            **({} if self.lambda_force == 0.005 else {"lambda_F": self.lambda_force}),
+        )
 
     def record(self) -> dict[str, Any]:
         """The settings as plain data (run.json, the card): without the force target's fields for a voltage
@@ -195,9 +205,17 @@ def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray],
         g.reset(seed=s, options={"reference": ref})  # the episode's plant and sensor seed: the env's draws
         cfg, p = g.config, g.plant_params
         ctl = ResidualController.of_policy(env.design, act, env.config, cfg.observation)
-        ep = run_closed_loop(ctl, ref, steps, plant=Plant(p, g.options), sensors=cfg.sensors,
-                             estimator=env.estimator_spec, sensor_seed=g.sensor_seed or 0, force_band=cfg.force_band,
-                             jaw_limit=cfg.jaw_limit).episode
+        ep = run_closed_loop(
+            ctl,
+            ref,
+            steps,
+            plant=Plant(p, g.options),
+            sensors=cfg.sensors,
+            estimator=env.estimator_spec,
+            sensor_seed=g.sensor_seed or 0,
+            force_band=cfg.force_band,
+            jaw_limit=cfg.jaw_limit,
+        ).episode
         # summed per agent step of the residual (r control steps), as the env sums its return
         scored = replace(cfg, action_repeat=env.config.action_repeat)
         returns.append(episode_return(scored, IdealSensors(g.sim.model), ep.X, ref, p.F_ref, not ep.survived)[0])
@@ -205,8 +223,12 @@ def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray],
     return {"mean_return": float(np.mean(returns)), "all_survived": all(alive), "returns": returns}
 
 
-def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callable[[int], None] | None = None,
-                   stop_after_episodes: int | None = None) -> dict[str, Any]:
+def train_residual(
+    settings: ResidualTrainSettings,
+    out: Path,
+    progress: Callable[[int], None] | None = None,
+    stop_after_episodes: int | None = None,
+) -> dict[str, Any]:
     """Train (or resume) the run in ``out``; returns the steps, rates, evaluations and the best."""
     import torch
     from torch import nn
@@ -226,10 +248,23 @@ def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callabl
     gamma = discount(s.horizon, s.action_repeat * T_CONTROL)
     split = s.actor_learning_rate is not None or s.critic_warmup  # else SB3's one constant rate, as before these
     model = (split_rate_td3(sb3.TD3) if split else sb3.TD3)(
-        "MlpPolicy", norm, learning_rate=s.learning_rate, buffer_size=s.steps + 1, learning_starts=s.warmup,
-        batch_size=s.batch_size, tau=0.005, gamma=gamma, train_freq=1, gradient_steps=1, policy_delay=2,
-        target_policy_noise=s.target_noise, target_noise_clip=s.target_clip, seed=s.seed, device="cpu",
-        policy_kwargs={"net_arch": [s.hidden] * s.layers, "activation_fn": nn.ReLU})
+        "MlpPolicy",
+        norm,
+        learning_rate=s.learning_rate,
+        buffer_size=s.steps + 1,
+        learning_starts=s.warmup,
+        batch_size=s.batch_size,
+        tau=0.005,
+        gamma=gamma,
+        train_freq=1,
+        gradient_steps=1,
+        policy_delay=2,
+        target_policy_noise=s.target_noise,
+        target_noise_clip=s.target_clip,
+        seed=s.seed,
+        device="cpu",
+        policy_kwargs={"net_arch": [s.hidden] * s.layers, "activation_fn": nn.ReLU},
+    )
     model.set_logger(Logger(folder=None, output_formats=[]))
     if split:  # the actor's rate 0 through the critics' warm-up, then its own
         model.rates = Rates(s.learning_rate, s.actor_learning_rate, actor_hold_until=s.warmup + s.critic_warmup)
@@ -239,36 +274,62 @@ def train_residual(settings: ResidualTrainSettings, out: Path, progress: Callabl
         last.bias.zero_()
     model.policy.actor_target.load_state_dict(model.policy.actor.state_dict())
     ckpt = out / "checkpoint.pt"
-    record = {"kind": "residual", "library": "sb3", "settings": s.record(), "gamma": gamma,
-              "inputs": [list(lab) for lab in env.labels], "mean": mean.tolist(), "std": std.tolist()}
+    record = {
+        "kind": "residual",
+        "library": "sb3",
+        "settings": s.record(),
+        "gamma": gamma,
+        "inputs": [list(lab) for lab in env.labels],
+        "mean": mean.tolist(),
+        "std": std.tolist(),
+    }
     check_record(out, record, resuming=ckpt.exists())
     rng = np.random.default_rng(s.seed)
     state = resumed_state(load_checkpoint(ckpt, model, 0, rng)) if ckpt.exists() else new_state()
     act = _greedy(model, norm)
-    card_extra = {"training": {"run": str(out.resolve()), "settings": s.record(), "gamma": gamma,
-                               "env": env.settings()["env"]["config"],
-                               "estimator": asdict(env.estimator_spec)}}
+    card_extra = {
+        "training": {
+            "run": str(out.resolve()),
+            "settings": s.record(),
+            "gamma": gamma,
+            "env": env.settings()["env"]["config"],
+            "estimator": asdict(env.estimator_spec),
+        }
+    }
 
     def export(name: str, evaluation: dict[str, Any] | None) -> None:
         net = residual_network(mean, std, mu=model.policy.actor.mu, outputs=s.action_size)
-        save_residual(out / name, net, s.residual, env.env.config.observation,
-                      card_extra | {"evaluation": evaluation, "step": state["step"]})
+        save_residual(
+            out / name,
+            net,
+            s.residual,
+            env.env.config.observation,
+            card_extra | {"evaluation": evaluation, "step": state["step"]},
+        )
 
     def evaluate(step: int) -> dict[str, Any]:  # the base controller itself is the first candidate
         ev = evaluate_residual(eval_env, act, SELECTION_SEEDS, s.eval_steps)
         return {"step": step, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]}
 
-    learner = sb3_learner(model, rng, s.exploration_std, 1.0, 0, ckpt, lambda ev: export("best", ev), s.batch_size,
-                          need_batch=True)
-    run = train_online(learner, norm, Schedule(s.steps, s.warmup, s.eval_every), state, evaluate,
-                       stop_after_episodes, progress)
+    learner = sb3_learner(
+        model, rng, s.exploration_std, 1.0, 0, ckpt, lambda ev: export("best", ev), s.batch_size, need_batch=True
+    )
+    run = train_online(
+        learner, norm, Schedule(s.steps, s.warmup, s.eval_every), state, evaluate, stop_after_episodes, progress
+    )
     export("last", state["evals"][-1] if state["evals"] else None)
     wall, steps_here = run["wall_s_this_run"], run["steps_this_run"]
-    return {"library": "sb3", "steps": state["step"], "steps_this_run": steps_here, "wall_s": wall,
-            "env_steps_per_s": rates_per_s(steps_here, wall),
-            "updates_per_s": rates_per_s(run["updates_this_run"], run["update_s_this_run"]), "evals": state["evals"],
-            "best": state["best"], "gamma": gamma}
+    return {
+        "library": "sb3",
+        "steps": state["step"],
+        "steps_this_run": steps_here,
+        "wall_s": wall,
+        "env_steps_per_s": rates_per_s(steps_here, wall),
+        "updates_per_s": rates_per_s(run["updates_this_run"], run["update_s_this_run"]),
+        "evals": state["evals"],
+        "best": state["best"],
+        "gamma": gamma,
+    }
 
 
-__all__ = ["STATS_SEEDS", "ResidualTrainSettings", "evaluate_residual",
-           "observation_stats", "train_residual"]
+__all__ = ["STATS_SEEDS", "ResidualTrainSettings", "evaluate_residual", "observation_stats", "train_residual"]

@@ -43,8 +43,9 @@ def save_learner(algo, path: Path, **extra: Any) -> Path:
     import torch
     from d3rlpy.base import LearnableConfigWithShape
 
-    config = LearnableConfigWithShape(observation_shape=algo.impl.observation_shape,
-                                      action_size=algo.impl.action_size, config=algo.config).serialize()
+    config = LearnableConfigWithShape(
+        observation_shape=algo.impl.observation_shape, action_size=algo.impl.action_size, config=algo.config
+    ).serialize()
     buf = io.BytesIO()
     algo.impl.save_model(buf)
     buf.seek(0)
@@ -68,8 +69,9 @@ def load_learner(path: Path) -> tuple[Any, dict[str, Any]]:
     try:
         payload = torch.load(path, weights_only=True)
     except Exception as exc:  # noqa: BLE001 (any unreadable file: corrupt, truncated, or an older pickle)
-        raise RunError(f"{path} is not a learner file of this version ({type(exc).__name__}); "
-                       "an older run must be trained again") from None
+        raise RunError(
+            f"{path} is not a learner file of this version ({type(exc).__name__}); an older run must be trained again"
+        ) from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise RunError(f"{path} is not a learner file of format {FORMAT}")
     algo = LearnableConfigWithShape.deserialize(payload["config"]).create(device="cpu:0")
@@ -84,16 +86,23 @@ def generator_state(rng) -> dict[str, Any]:
     """A NumPy PCG64 generator's state as plain values for a weights-only file (its
     128-bit integers as text)."""
     bits = rng.bit_generator.state
-    return {"bit_generator": bits["bit_generator"], "state": str(bits["state"]["state"]),
-            "inc": str(bits["state"]["inc"]), "has_uint32": int(bits["has_uint32"]),
-            "uinteger": int(bits["uinteger"])}
+    return {
+        "bit_generator": bits["bit_generator"],
+        "state": str(bits["state"]["state"]),
+        "inc": str(bits["state"]["inc"]),
+        "has_uint32": int(bits["has_uint32"]),
+        "uinteger": int(bits["uinteger"]),
+    }
 
 
 def set_generator_state(rng, saved: dict[str, Any]) -> None:
     """Restore a state from :func:`generator_state` into ``rng``."""
-    rng.bit_generator.state = {"bit_generator": saved["bit_generator"],
-                               "state": {"state": int(saved["state"]), "inc": int(saved["inc"])},
-                               "has_uint32": saved["has_uint32"], "uinteger": saved["uinteger"]}
+    rng.bit_generator.state = {
+        "bit_generator": saved["bit_generator"],
+        "state": {"state": int(saved["state"]), "inc": int(saved["inc"])},
+        "has_uint32": saved["has_uint32"],
+        "uinteger": saved["uinteger"],
+    }
 
 
 # --- run records ------------------------------------------------------------------------
@@ -105,9 +114,11 @@ def check_record(folder: Path, record: dict[str, Any], resuming: bool) -> None:
             raise RunError(f"{folder} holds a checkpoint without run.json (an older run); use a new run folder")
         stored, now = json.loads(file.read_text()), json.loads(json.dumps(record))  # tuples as JSON lists
         if stored != now:
-            raise RunError(f"{folder} was trained with other settings or data "
-                           f"({describe_difference(stored, now)}); use a new run folder, or the same "
-                           "settings and dataset to resume")
+            raise RunError(
+                f"{folder} was trained with other settings or data "
+                f"({describe_difference(stored, now)}); use a new run folder, or the same "
+                "settings and dataset to resume"
+            )
         return
     folder.mkdir(parents=True, exist_ok=True)
     write_json_atomic(file, record)
@@ -120,8 +131,10 @@ def read_record(folder: Path) -> dict[str, Any]:
         raise RunError(f"{folder} is a file, not a run folder")
     file = folder / "run.json"
     if not file.exists():
-        raise RunError(f"{folder} is not a training run (no run.json); give a folder written by "
-                       "`grasp train iql` or `grasp train td3`")
+        raise RunError(
+            f"{folder} is not a training run (no run.json); give a folder written by "
+            "`grasp train iql` or `grasp train td3`"
+        )
     try:
         record = json.loads(file.read_bytes().decode("utf-8"))
     except json.JSONDecodeError as exc:

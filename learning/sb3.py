@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.model.task.wrappers import ScaledEnv
 
 from .backends.sb3 import fill_offline, import_sb3, load_checkpoint, sb3_learner
@@ -55,8 +55,21 @@ from .trainer import Schedule, new_state, rates_per_s, resumed_state, train_onli
 
 LIBRARIES = ("sb3", "d3rlpy")
 # the TD3Settings fields this loop implements; a field added for a d3rlpy-only remedy is refused when set
-IMPLEMENTED = frozenset({"steps", "batch_size", "learning_rate", "target_noise", "target_clip", "exploration_std",
-                         "episode_steps", "warmup", "eval_every", "eval_steps", "seed"})
+IMPLEMENTED = frozenset(
+    {
+        "steps",
+        "batch_size",
+        "learning_rate",
+        "target_noise",
+        "target_clip",
+        "exploration_std",
+        "episode_steps",
+        "warmup",
+        "eval_every",
+        "eval_steps",
+        "seed",
+    }
+)
 
 
 def check_implemented(settings: TD3Settings) -> None:
@@ -67,12 +80,17 @@ def check_implemented(settings: TD3Settings) -> None:
     from grasp_twin.model.settings import SettingError
 
     for f in fields(settings):
-        default = f.default if f.default is not MISSING else (
-            f.default_factory() if f.default_factory is not MISSING else MISSING)
+        default = (
+            f.default
+            if f.default is not MISSING
+            else (f.default_factory() if f.default_factory is not MISSING else MISSING)
+        )
         value = getattr(settings, f.name)
         if f.name not in IMPLEMENTED and value != default:
-            raise SettingError(f"{type(settings).__name__}.{f.name} = {value!r} is not implemented on "
-                               "stable-baselines3 (the sb3 library runs plain TD3); use the d3rlpy library")
+            raise SettingError(
+                f"{type(settings).__name__}.{f.name} = {value!r} is not implemented on "
+                "stable-baselines3 (the sb3 library runs plain TD3); use the d3rlpy library"
+            )
 
 
 # --- architecture and transfer ---------------------------------------------------------
@@ -83,9 +101,11 @@ def _linears(seq, tail: tuple = ()) -> list:
     kinds = [type(m) for m in seq]
     want = [nn.Linear, nn.ReLU] * ((len(kinds) - len(tail)) // 2) + list(tail)
     if kinds != want:
-        raise ValueError(f"network layers {[t.__name__ for t in kinds]} are not the MLP the transfer maps "
-                         f"({[t.__name__ for t in want]}); LayerNorm, dropout or other activations have no "
-                         "counterpart on the other side")
+        raise ValueError(
+            f"network layers {[t.__name__ for t in kinds]} are not the MLP the transfer maps "
+            f"({[t.__name__ for t in want]}); LayerNorm, dropout or other activations have no "
+            "counterpart on the other side"
+        )
     return [m for m in seq if isinstance(m, nn.Linear)]
 
 
@@ -135,12 +155,27 @@ def make_sb3_td3(iql, settings: TD3Settings, env: ScaledEnv, buffer_size: int):
     critic_hidden = [m.out_features for m in _d3_critic(iql.impl.modules.q_funcs[0])[:-1]]
     defaults = d3rlpy.algos.TD3Config()
     model = sb3.TD3(
-        "MlpPolicy", env, learning_rate=settings.learning_rate, buffer_size=buffer_size,
-        learning_starts=settings.warmup, batch_size=settings.batch_size, tau=defaults.tau, gamma=iql.config.gamma,
-        train_freq=1, gradient_steps=1, policy_delay=defaults.update_actor_interval,
-        target_policy_noise=settings.target_noise, target_noise_clip=settings.target_clip, seed=settings.seed,
-        device="cpu", policy_kwargs={"net_arch": {"pi": hidden, "qf": critic_hidden}, "activation_fn": nn.ReLU,
-                                     "n_critics": len(iql.impl.modules.q_funcs)})
+        "MlpPolicy",
+        env,
+        learning_rate=settings.learning_rate,
+        buffer_size=buffer_size,
+        learning_starts=settings.warmup,
+        batch_size=settings.batch_size,
+        tau=defaults.tau,
+        gamma=iql.config.gamma,
+        train_freq=1,
+        gradient_steps=1,
+        policy_delay=defaults.update_actor_interval,
+        target_policy_noise=settings.target_noise,
+        target_noise_clip=settings.target_clip,
+        seed=settings.seed,
+        device="cpu",
+        policy_kwargs={
+            "net_arch": {"pi": hidden, "qf": critic_hidden},
+            "activation_fn": nn.ReLU,
+            "n_critics": len(iql.impl.modules.q_funcs),
+        },
+    )
     model.set_logger(Logger(folder=None, output_formats=[]))  # train() records its losses; nothing is written
     return model
 
@@ -193,25 +228,42 @@ def verify_transfer_sb3(d3, model, env: ScaledEnv, observations: np.ndarray) -> 
         a_n = d3.action_scaler.transform(torch.as_tensor(a_d3, dtype=torch.float32))
         ta_d3 = (src.targ_policy if hasattr(src, "targ_policy") else src.policy)(x_d3).squashed_mu
         ta_sb3 = pol.actor_target(x_sb3)
-        q = [(torch.stack([f(x_d3, a_n).q_value for f in qs]), torch.stack(list(c(x_sb3, a_n))))
-             for qs, c in ((src.q_funcs, pol.critic), (src.targ_q_funcs, pol.critic_target))]
-    diffs = {"max_observation_diff": float((x_d3 - x_sb3).abs().max()),
-             "max_action_diff_V": float(np.abs(a_d3 - sb3_predict(model, env)(observations)).max()),
-             "max_target_action_diff": float((ta_d3 - ta_sb3).abs().max()),
-             "max_q_diff": float((q[0][0] - q[0][1]).abs().max()),
-             "max_target_q_diff": float((q[1][0] - q[1][1]).abs().max())}
-    if diffs["max_action_diff_V"] > 1e-5 or diffs["max_target_action_diff"] > 1e-6 or max(
-            diffs["max_q_diff"], diffs["max_target_q_diff"]) > 1e-4 or diffs["max_observation_diff"] > 0:
-        raise AssertionError(f"the SB3 model differs from the d3rlpy one: {diffs} (action in V, observation and "
-                             "target action normalised)")
+        q = [
+            (torch.stack([f(x_d3, a_n).q_value for f in qs]), torch.stack(list(c(x_sb3, a_n))))
+            for qs, c in ((src.q_funcs, pol.critic), (src.targ_q_funcs, pol.critic_target))
+        ]
+    diffs = {
+        "max_observation_diff": float((x_d3 - x_sb3).abs().max()),
+        "max_action_diff_V": float(np.abs(a_d3 - sb3_predict(model, env)(observations)).max()),
+        "max_target_action_diff": float((ta_d3 - ta_sb3).abs().max()),
+        "max_q_diff": float((q[0][0] - q[0][1]).abs().max()),
+        "max_target_q_diff": float((q[1][0] - q[1][1]).abs().max()),
+    }
+    if (
+        diffs["max_action_diff_V"] > 1e-5
+        or diffs["max_target_action_diff"] > 1e-6
+        or max(diffs["max_q_diff"], diffs["max_target_q_diff"]) > 1e-4
+        or diffs["max_observation_diff"] > 0
+    ):
+        raise AssertionError(
+            f"the SB3 model differs from the d3rlpy one: {diffs} (action in V, observation and "
+            "target action normalised)"
+        )
     return diffs
 
 
 # --- the online loop -------------------------------------------------------------------
-def train_sb3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3Settings, out: Path,
-              params: GraspParams | None = None, stop_after_episodes: int | None = None,
-              progress: Callable[[int], None] | None = None, dataset_id: str | None = None,
-              init: dict[str, Any] | None = None) -> dict[str, Any]:
+def train_sb3(
+    iql,
+    offline_episodes: list[dict[str, np.ndarray]],
+    settings: TD3Settings,
+    out: Path,
+    params: GraspParams | None = None,
+    stop_after_episodes: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    dataset_id: str | None = None,
+    init: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """:func:`learning.online.train_td3` on stable-baselines3: same arguments, same files
     (``run.json`` with ``"library": "sb3"``, ``checkpoint.pt``, ``best.pt`` as a d3rlpy
     learner), same result keys; ``"algo"`` is the SB3 model at the end of this call."""
@@ -230,8 +282,14 @@ def train_sb3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
     transfer_check = verify_transfer_sb3(iql, model, env, obs_check)
     best_learner = make_td3(iql, settings, base)  # the file format of best.pt, read by load_run and export
     ckpt = out / "checkpoint.pt"
-    record = {"kind": "td3", "library": "sb3", "settings": asdict(settings), "params": p.to_dict(),
-              "dataset": dataset_record(offline_episodes, dataset_id), "init": init}
+    record = {
+        "kind": "td3",
+        "library": "sb3",
+        "settings": asdict(settings),
+        "params": p.to_dict(),
+        "dataset": dataset_record(offline_episodes, dataset_id),
+        "init": init,
+    }
     check_record(out, record, resuming=ckpt.exists())
     fill_offline(model.replay_buffer, offline_episodes, env)
     rng = np.random.default_rng(settings.seed)
@@ -248,10 +306,25 @@ def train_sb3(iql, offline_episodes: list[dict[str, np.ndarray]], settings: TD3S
         return {"step": step, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]}
 
     learner = sb3_learner(model, rng, settings.exploration_std, half, n_offline, ckpt, save_best, settings.batch_size)
-    run = train_online(learner, env, Schedule(settings.steps, settings.warmup, settings.eval_every), state, evaluate,
-                       stop_after_episodes, progress)
+    run = train_online(
+        learner,
+        env,
+        Schedule(settings.steps, settings.warmup, settings.eval_every),
+        state,
+        evaluate,
+        stop_after_episodes,
+        progress,
+    )
     wall, steps_here = run["wall_s_this_run"], run["steps_this_run"]
-    return {"library": "sb3", "steps": state["step"], "steps_this_run": steps_here, "wall_s": wall,
-            "env_steps_per_s": rates_per_s(steps_here, wall),
-            "updates_per_s": rates_per_s(run["updates_this_run"], run["update_s_this_run"]), "evals": state["evals"],
-            "best": state["best"], "transfer": transfer_check, "algo": model}
+    return {
+        "library": "sb3",
+        "steps": state["step"],
+        "steps_this_run": steps_here,
+        "wall_s": wall,
+        "env_steps_per_s": rates_per_s(steps_here, wall),
+        "updates_per_s": rates_per_s(run["updates_this_run"], run["update_s_this_run"]),
+        "evals": state["evals"],
+        "best": state["best"],
+        "transfer": transfer_check,
+        "algo": model,
+    }

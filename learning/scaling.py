@@ -41,16 +41,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from grasp_twin.model.atomic import atomic_path, write_json_atomic
-from grasp_twin.model.task.env import ENV_ID
 from grasp_twin.model.parallel import parallel_map
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.settings import validate
+from grasp_twin.model.task.env import ENV_ID
 from grasp_twin.oracle.evaluate import check_seeds
 
 from .datasets import DatasetBusy, DatasetError, collection_lock, describe_difference, load_minari
-from .offline import (V_MAX_DEFAULT, IQLSettings, dataset_record, episodes_from_minari, load_checkpoint, save_checkpoint,
-                      settings_record)
+from .offline import (
+    V_MAX_DEFAULT,
+    IQLSettings,
+    dataset_record,
+    episodes_from_minari,
+    load_checkpoint,
+    save_checkpoint,
+    settings_record,
+)
 from .runs import RunError, check_record
 
 ERROR_KEYS = ("angle_err_pct", "force_err_mean_pct", "force_err_max_N")
@@ -71,8 +79,9 @@ def parse_grid(text: str, what: str, unit: str) -> tuple[int, ...]:
     try:
         values = tuple(int(v) for v in str(text).split(","))
     except ValueError:
-        raise StudyError(f"{what} must be a comma-separated list of integers [{unit}], e.g. 10,30,100; "
-                         f"got {text!r}") from None
+        raise StudyError(
+            f"{what} must be a comma-separated list of integers [{unit}], e.g. 10,30,100; got {text!r}"
+        ) from None
     check_grid(values, what, unit)
     return values
 
@@ -87,8 +96,10 @@ def check_grid(values: Sequence[int], what: str, unit: str) -> None:
     if bad:
         i = bad[0]
         kind = "repeats" if values[i] == values[i - 1] else "decreases"
-        raise StudyError(f"{what} must be strictly increasing [{unit}]: {','.join(map(str, values))} {kind} at "
-                         f"{values[i - 1]}, {values[i]}")
+        raise StudyError(
+            f"{what} must be strictly increasing [{unit}]: {','.join(map(str, values))} {kind} at "
+            f"{values[i - 1]}, {values[i]}"
+        )
 
 
 @dataclass(frozen=True)
@@ -121,14 +132,27 @@ class ScalingSpec:
         object.__setattr__(self, "eval_seeds", tuple(int(v) for v in self.eval_seeds))
         object.__setattr__(self, "iql", replace(self.iql, updates=self.updates[-1]))
         if self.iql.history:  # its cells evaluate through the harness on the env's own observation
-            raise StudyError(f"the scaling study trains without a history window; got iql.history = "
-                             f"{self.iql.history} [agent steps]", "iql")
+            raise StudyError(
+                f"the scaling study trains without a history window; got iql.history = "
+                f"{self.iql.history} [agent steps]",
+                "iql",
+            )
 
     def identity(self) -> dict[str, Any]:
         """What a resumed study must share with the stored one (all but the episode grid)."""
-        return json.loads(json.dumps({"dataset": self.dataset, "updates": list(self.updates),
-                                      "eval_seeds": list(self.eval_seeds), "eval_steps": self.eval_steps,
-                                      "iql": settings_record(self.iql), "v_max": self.v_max, "env_id": ENV_ID}))
+        return json.loads(
+            json.dumps(
+                {
+                    "dataset": self.dataset,
+                    "updates": list(self.updates),
+                    "eval_seeds": list(self.eval_seeds),
+                    "eval_steps": self.eval_steps,
+                    "iql": settings_record(self.iql),
+                    "v_max": self.v_max,
+                    "env_id": ENV_ID,
+                }
+            )
+        )
 
 
 # --- the dataset and its sub-datasets ----------------------------------------------------
@@ -156,15 +180,17 @@ def load_study_data(dataset_id: str) -> StudyData:
     meta = list(ds.storage.get_episode_metadata(ds.episode_indices))
     seeds = [int(m["seed"]) if m.get("seed") is not None else None for m in meta]
     if any(s is None for s in seeds):
-        raise DatasetError(f"dataset {dataset_id!r} does not record each episode's reference seed; "
-                           "collect it with `grasp collect`")
+        raise DatasetError(
+            f"dataset {dataset_id!r} does not record each episode's reference seed; collect it with `grasp collect`"
+        )
     order = sorted(range(len(seeds)), key=lambda i: seeds[i])
     try:
         described = json.loads(ds.storage.metadata.get("description") or "{}")
     except json.JSONDecodeError:
         described = {}
-    params = GraspParams(**described["params"]) if isinstance(described, dict) and "params" in described \
-        else GraspParams()
+    params = (
+        GraspParams(**described["params"]) if isinstance(described, dict) and "params" in described else GraspParams()
+    )
     return StudyData([episodes[i] for i in order], [seeds[i] for i in order], params)  # type: ignore[misc]
 
 
@@ -191,20 +217,25 @@ def check_study(spec: ScalingSpec, data: StudyData, out: Path) -> None:
     or a folder holding another study (or another subset of data for an N)."""
     have = len(data.episodes)
     if spec.episodes[-1] > have:
-        raise StudyError(f"{spec.episodes[-1]} episodes asked, but dataset {spec.dataset!r} holds {have} "
-                         f"[episodes]", "episodes")
-    used = set(data.seeds[:spec.episodes[-1]])
+        raise StudyError(
+            f"{spec.episodes[-1]} episodes asked, but dataset {spec.dataset!r} holds {have} [episodes]", "episodes"
+        )
+    used = set(data.seeds[: spec.episodes[-1]])
     shared = sorted(used & set(spec.eval_seeds))
     if shared:
-        raise StudyError(f"eval seeds {', '.join(map(str, shared[:5]))}: references of the training episodes "
-                         f"(seeds {data.seeds[0]}…{data.seeds[spec.episodes[-1] - 1]}); choose held-out ones",
-                         "eval_seeds")
+        raise StudyError(
+            f"eval seeds {', '.join(map(str, shared[:5]))}: references of the training episodes "
+            f"(seeds {data.seeds[0]}…{data.seeds[spec.episodes[-1] - 1]}); choose held-out ones",
+            "eval_seeds",
+        )
     file = out / "study.json"
     if file.exists():
         stored = json.loads(file.read_text())
         if stored != spec.identity():
-            raise StudyError(f"{out} holds a study with other settings ({describe_difference(stored, spec.identity())}"
-                             "); use a new folder, or the same settings to resume")
+            raise StudyError(
+                f"{out} holds a study with other settings ({describe_difference(stored, spec.identity())}"
+                "); use a new folder, or the same settings to resume"
+            )
     for n in spec.episodes:
         folder = run_folder(out, n)
         if (folder / "run.json").exists():
@@ -227,8 +258,9 @@ def evaluate_learner(algo, params: GraspParams, seeds: Sequence[int], steps: int
     out: dict[str, Any] = {"return_mean": ev["mean_return"]}
     for key in ERROR_KEYS:
         vals = np.array([r[key] for r in rows if r[key] is not None], float)
-        out[key] = {"mean": float(vals.mean()), "worst": float(vals.max())} if vals.size else {"mean": None,
-                                                                                                 "worst": None}
+        out[key] = (
+            {"mean": float(vals.mean()), "worst": float(vals.max())} if vals.size else {"mean": None, "worst": None}
+        )
     out["survived"] = {"count": int(sum(r["survived"] for r in rows)), "of": len(rows)}
     out["per_reference"] = [{"seed": int(s)} | r for s, r in zip(seeds, rows)]
     return out
@@ -247,8 +279,9 @@ def _log(out: Path, line: str) -> None:
         fh.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {line}\n")
 
 
-def run_episode_count(spec: ScalingSpec, data: StudyData, out: Path, n: int,
-                      on_cell: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+def run_episode_count(
+    spec: ScalingSpec, data: StudyData, out: Path, n: int, on_cell: Callable[[dict[str, Any]], None] | None = None
+) -> list[dict[str, Any]]:
     """The cells (n, U) for every U of the grid, computing only those not on disk."""
     from .offline import train_iql
 
@@ -256,8 +289,12 @@ def run_episode_count(spec: ScalingSpec, data: StudyData, out: Path, n: int,
     (folder / "cells").mkdir(parents=True, exist_ok=True)
     episodes = data.subset(n)
     ident = data.record(spec.dataset, n)
-    subset = {"episodes": n, "seeds": [data.seeds[0], data.seeds[n - 1]], "transitions": ident["transitions"],
-              "digest": ident["digest"]}
+    subset = {
+        "episodes": n,
+        "seeds": [data.seeds[0], data.seeds[n - 1]],
+        "transitions": ident["transitions"],
+        "digest": ident["digest"],
+    }
     cells = []
     for u in spec.updates:
         file = cell_path(out, n, u)
@@ -269,11 +306,14 @@ def run_episode_count(spec: ScalingSpec, data: StudyData, out: Path, n: int,
         if not snap.exists():
             step = _checkpoint_step(folder)
             if step > u:
-                raise StudyError(f"{folder}: the run's checkpoint is at {step} updates, past {u}, and the snapshot "
-                                 f"{snap.name} is missing; delete {folder} to train this episode count again")
+                raise StudyError(
+                    f"{folder}: the run's checkpoint is at {step} updates, past {u}, and the snapshot "
+                    f"{snap.name} is missing; delete {folder} to train this episode count again"
+                )
             if step < u:
-                res = train_iql(episodes, spec.iql, folder, v_max=spec.v_max, stop_after=u - step,
-                                dataset_id=spec.dataset)
+                res = train_iql(
+                    episodes, spec.iql, folder, v_max=spec.v_max, stop_after=u - step, dataset_id=spec.dataset
+                )
                 if res["updates"] != u:
                     raise AssertionError(f"trained to {res['updates']} updates, not {u}")
                 # the checkpoint at exactly u (train_iql saves every checkpoint_every): the random states
@@ -286,16 +326,27 @@ def run_episode_count(spec: ScalingSpec, data: StudyData, out: Path, n: int,
         t0 = time.perf_counter()
         ev = evaluate_learner(algo, data.params, spec.eval_seeds, spec.eval_steps)
         eval_wall = time.perf_counter() - t0
-        cell = {"episodes": n, "updates": u, "transitions": ident["transitions"], "data": subset,
-                "learner": str(snap.relative_to(out)), "losses": extra.get("losses"), **ev,
-                "train": train, "eval_wall_s": eval_wall}
+        cell = {
+            "episodes": n,
+            "updates": u,
+            "transitions": ident["transitions"],
+            "data": subset,
+            "learner": str(snap.relative_to(out)),
+            "losses": extra.get("losses"),
+            **ev,
+            "train": train,
+            "eval_wall_s": eval_wall,
+        }
         write_json_atomic(file, cell)
         rate = f"{train['updates_per_s']:.1f} updates/s" if train and train["updates_per_s"] else "–"
-        _log(out, f"N={n} U={u}: trained {train['updates_this_run'] if train else 0} updates now "
-                  f"in {train['wall_s'] if train else 0.0:.1f} s ({rate}); evaluated {len(spec.eval_seeds)} "
-                  f"references × {spec.eval_steps} steps in {eval_wall:.1f} s; angle err "
-                  f"{_fmt(ev['angle_err_pct']['mean'])} %, return {ev['return_mean']:.4g}, "
-                  f"survived {ev['survived']['count']}/{ev['survived']['of']}")
+        _log(
+            out,
+            f"N={n} U={u}: trained {train['updates_this_run'] if train else 0} updates now "
+            f"in {train['wall_s'] if train else 0.0:.1f} s ({rate}); evaluated {len(spec.eval_seeds)} "
+            f"references × {spec.eval_steps} steps in {eval_wall:.1f} s; angle err "
+            f"{_fmt(ev['angle_err_pct']['mean'])} %, return {ev['return_mean']:.4g}, "
+            f"survived {ev['survived']['count']}/{ev['survived']['of']}",
+        )
         cells.append(cell | {"computed": True})
         if on_cell:
             on_cell(cell)
@@ -315,8 +366,13 @@ def _job(args: tuple[ScalingSpec, str, int]) -> list[dict[str, Any]]:
 
 
 # --- the study --------------------------------------------------------------------------------
-def run_study(spec: ScalingSpec, out: Path, workers: int | None = 1, data: StudyData | None = None,
-              on_cell: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+def run_study(
+    spec: ScalingSpec,
+    out: Path,
+    workers: int | None = 1,
+    data: StudyData | None = None,
+    on_cell: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
     """Compute the missing cells of the grid (the episode counts on ``workers`` processes, each
     PyTorch on one thread) and write ``scaling.json``; returns its content.
 
@@ -333,8 +389,9 @@ def run_study(spec: ScalingSpec, out: Path, workers: int | None = 1, data: Study
         raise StudyError(f"{out} is being computed by another process; wait for it, then rerun to resume") from None
 
 
-def _run_locked(spec: ScalingSpec, data: StudyData, out: Path, workers: int | None,
-                on_cell: Callable[[dict[str, Any]], None] | None) -> dict[str, Any]:
+def _run_locked(
+    spec: ScalingSpec, data: StudyData, out: Path, workers: int | None, on_cell: Callable[[dict[str, Any]], None] | None
+) -> dict[str, Any]:
     if not (out / "study.json").exists():
         write_json_atomic(out / "study.json", spec.identity())
     t0 = time.perf_counter()
@@ -348,11 +405,19 @@ def _run_locked(spec: ScalingSpec, data: StudyData, out: Path, workers: int | No
             results[n] = run_episode_count(spec, data, out, n, on_cell)
     cells = [c for n in spec.episodes for c in results[n]]
     computed = [[c["episodes"], c["updates"]] for c in cells if c.pop("computed")]
-    result = {"study": spec.identity(), "episodes": list(spec.episodes), "updates": list(spec.updates),
-              "dataset": {"id": spec.dataset, "episodes": len(data.episodes),
-                          "seeds": [data.seeds[0], data.seeds[-1]] if data.seeds else None},
-              "note": "held-out figures, reported only: nothing in the study is chosen by them",
-              "cells": [{k: v for k, v in c.items() if k != "per_reference"} for c in cells],
-              "computed_now": computed, "wall_s": time.perf_counter() - t0}
+    result = {
+        "study": spec.identity(),
+        "episodes": list(spec.episodes),
+        "updates": list(spec.updates),
+        "dataset": {
+            "id": spec.dataset,
+            "episodes": len(data.episodes),
+            "seeds": [data.seeds[0], data.seeds[-1]] if data.seeds else None,
+        },
+        "note": "held-out figures, reported only: nothing in the study is chosen by them",
+        "cells": [{k: v for k, v in c.items() if k != "per_reference"} for c in cells],
+        "computed_now": computed,
+        "wall_s": time.perf_counter() - t0,
+    }
     write_json_atomic(out / "scaling.json", result)
     return result

@@ -23,9 +23,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from grasp_twin.model.params import GraspParams
 from grasp_twin.model.task.env import EnvConfig, GraspForceEnv
 from grasp_twin.model.task.wrappers import HistoryObservation
-from grasp_twin.model.params import GraspParams
 
 
 def env_settings(config: dict[str, Any]) -> dict[str, Any]:
@@ -75,8 +75,9 @@ class TaskEnv:
 
     def is_paper(self) -> bool:
         """GraspForce-v1's defaults on the paper plant without a window (what the online stage always ran)."""
-        return (not self.history and self.params == GraspParams()
-                and replace(EnvConfig(), **self.settings) == EnvConfig())
+        return (
+            not self.history and self.params == GraspParams() and replace(EnvConfig(), **self.settings) == EnvConfig()
+        )
 
     def record(self) -> dict[str, Any] | None:
         """What a run's record keeps (JSON); None for the paper task."""
@@ -84,8 +85,15 @@ class TaskEnv:
             return None
         config = asdict(replace(EnvConfig(), **self.settings))
         config.pop("max_steps")
-        return json.loads(json.dumps({"config": config, "params": None if self.params is None
-                                      else self.params.to_dict(), "history": self.history}))
+        return json.loads(
+            json.dumps(
+                {
+                    "config": config,
+                    "params": None if self.params is None else self.params.to_dict(),
+                    "history": self.history,
+                }
+            )
+        )
 
     def make(self, max_steps: int) -> gym.Env:
         """A fresh env of ``max_steps`` control steps (windowed where ``history`` is set)."""

@@ -117,9 +117,15 @@ def resumed_state(saved: dict[str, Any]) -> dict[str, Any]:
     return new_state() | saved
 
 
-def train_online(learner: Learner, env, schedule: Schedule, state: dict[str, Any],
-                 evaluate: Callable[[int], dict[str, Any]], stop_after_episodes: int | None = None,
-                 progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+def train_online(
+    learner: Learner,
+    env,
+    schedule: Schedule,
+    state: dict[str, Any],
+    evaluate: Callable[[int], dict[str, Any]],
+    stop_after_episodes: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
     """Run (or continue, from ``state``) the loop of the module docstring on ``env``.
 
     ``evaluate(step)`` scores the learner's greedy policy on the selection references: a record
@@ -173,8 +179,12 @@ def train_online(learner: Learner, env, schedule: Schedule, state: dict[str, Any
             progress(state["step"])
         if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
             break
-    return {"steps_this_run": steps_here, "updates_this_run": updates_here, "update_s_this_run": update_s,
-            "wall_s_this_run": time.perf_counter() - t0}
+    return {
+        "steps_this_run": steps_here,
+        "updates_this_run": updates_here,
+        "update_s_this_run": update_s,
+        "wall_s_this_run": time.perf_counter() - t0,
+    }
 
 
 def rates_per_s(count: int, seconds: float) -> float | None:
@@ -182,5 +192,15 @@ def rates_per_s(count: int, seconds: float) -> float | None:
     return count / seconds if seconds > 0 else None
 
 
-__all__ = ["ONLINE_SEED_BASE", "SELECTION_SEEDS", "Learner", "Rates", "Schedule", "better", "new_state",
-           "rates_per_s", "resumed_state", "train_online"]
+__all__ = [
+    "ONLINE_SEED_BASE",
+    "SELECTION_SEEDS",
+    "Learner",
+    "Rates",
+    "Schedule",
+    "better",
+    "new_state",
+    "rates_per_s",
+    "resumed_state",
+    "train_online",
+]

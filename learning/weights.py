@@ -68,8 +68,10 @@ class Architecture:
     def __post_init__(self) -> None:
         sizes = (self.inputs, *self.hidden, self.outputs)
         if any(isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_WIDTH for n in sizes):
-            raise WeightsError(f"architecture: every size must be an integer in [1, {MAX_WIDTH}] [units], got "
-                               f"inputs {self.inputs!r}, hidden {list(self.hidden)!r}, outputs {self.outputs!r}")
+            raise WeightsError(
+                f"architecture: every size must be an integer in [1, {MAX_WIDTH}] [units], got "
+                f"inputs {self.inputs!r}, hidden {list(self.hidden)!r}, outputs {self.outputs!r}"
+            )
         if len(self.hidden) > MAX_LAYERS:
             raise WeightsError(f"architecture: at most {MAX_LAYERS} hidden layers, got {len(self.hidden)}")
         for name, value, allowed in (("activation", self.activation, Activation), ("output", self.output, Output)):
@@ -87,8 +89,10 @@ class Architecture:
             raise WeightsError(f"{where}: no architecture (an object with inputs, hidden, outputs)")
         unknown = set(record) - {"inputs", "hidden", "outputs", "activation", "output"}
         if unknown or not {"inputs", "hidden", "outputs"} <= set(record):
-            raise WeightsError(f"{where}: the architecture needs inputs, hidden and outputs (and may give activation "
-                               f"and output); got {sorted(record)}")
+            raise WeightsError(
+                f"{where}: the architecture needs inputs, hidden and outputs (and may give activation "
+                f"and output); got {sorted(record)}"
+            )
         hidden = record["hidden"]
         if not isinstance(hidden, list):
             raise WeightsError(f"{where}: architecture hidden must be a list of widths [units], got {hidden!r}")
@@ -151,8 +155,14 @@ def network(arch: Architecture) -> nn.Module:
     return net.eval()
 
 
-def from_layers(layers: Iterable[nn.Module], head: nn.Module, mean: torch.Tensor, std: torch.Tensor,
-                low: torch.Tensor | None = None, high: torch.Tensor | None = None) -> tuple[nn.Module, Architecture]:
+def from_layers(
+    layers: Iterable[nn.Module],
+    head: nn.Module,
+    mean: torch.Tensor,
+    std: torch.Tensor,
+    low: torch.Tensor | None = None,
+    high: torch.Tensor | None = None,
+) -> tuple[nn.Module, Architecture]:
     """A :func:`network` holding a trained actor's numbers, and its architecture: ``layers`` the
     hidden Linear/activation pairs, ``head`` the last Linear layer (tanh follows it), ``mean`` and
     ``std`` the input scalers, ``low`` and ``high`` [V] the action box (None: output ``unit``).
@@ -167,8 +177,10 @@ def from_layers(layers: Iterable[nn.Module], head: nn.Module, mean: torch.Tensor
     for i in range(0, len(layers), 2):
         lin, act = layers[i], layers[i + 1] if i + 1 < len(layers) else None
         if not isinstance(lin, nn.Linear) or act is None or type(act) not in kinds:
-            raise WeightsError(f"layers {i}, {i + 1} are {type(lin).__name__}, {type(act).__name__}: a policy file "
-                               "holds Linear layers each followed by ReLU or Tanh")
+            raise WeightsError(
+                f"layers {i}, {i + 1} are {type(lin).__name__}, {type(act).__name__}: a policy file "
+                "holds Linear layers each followed by ReLU or Tanh"
+            )
         hidden.append(lin.out_features)
         acts.add(kinds[type(act)])
         state |= {f"encoder._layers.{i}.weight": lin.weight, f"encoder._layers.{i}.bias": lin.bias}
@@ -181,8 +193,13 @@ def from_layers(layers: Iterable[nn.Module], head: nn.Module, mean: torch.Tensor
         raise WeightsError("the action box needs both low and high [V], or neither (output unit)")
     if low is not None and high is not None:
         state |= {"low": low, "high": high}
-    arch = Architecture(int(mean.shape[0]), tuple(hidden), int(head.out_features), acts.pop() if acts else "relu",
-                        "box" if low is not None else "unit")
+    arch = Architecture(
+        int(mean.shape[0]),
+        tuple(hidden),
+        int(head.out_features),
+        acts.pop() if acts else "relu",
+        "box" if low is not None else "unit",
+    )
     net = network(arch)
     load_state(net, {k: v.detach().to("cpu", copy=True).float() for k, v in state.items()}, "the trained actor")
     return net, arch
@@ -191,8 +208,14 @@ def from_layers(layers: Iterable[nn.Module], head: nn.Module, mean: torch.Tensor
 def from_module(module: Any) -> tuple[nn.Module, Architecture]:
     """:func:`from_layers` of a module laid out as :func:`network`'s (``encoder._layers``, ``head``,
     buffers ``mean``, ``std`` and, for the box output, ``low``, ``high``)."""
-    return from_layers(module.encoder._layers, module.head, module.mean, module.std, getattr(module, "low", None),
-                       getattr(module, "high", None))
+    return from_layers(
+        module.encoder._layers,
+        module.head,
+        module.mean,
+        module.std,
+        getattr(module, "low", None),
+        getattr(module, "high", None),
+    )
 
 
 def load_state(net: nn.Module, tensors: dict[str, Any], where: str) -> None:
@@ -202,14 +225,24 @@ def load_state(net: nn.Module, tensors: dict[str, Any], where: str) -> None:
     want = net.state_dict()
     missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))
     if missing or extra:
-        raise WeightsError(f"{where} does not hold the card's architecture: "
-                           + "; ".join(s for s in (f"missing {', '.join(missing)}" if missing else "",
-                                                   f"unexpected {', '.join(extra)}" if extra else "") if s))
+        raise WeightsError(
+            f"{where} does not hold the card's architecture: "
+            + "; ".join(
+                s
+                for s in (
+                    f"missing {', '.join(missing)}" if missing else "",
+                    f"unexpected {', '.join(extra)}" if extra else "",
+                )
+                if s
+            )
+        )
     for name in want:  # the network's order, not the file's: the first mismatch named is the same every run
         t = tensors[name]
         if tuple(t.shape) != tuple(want[name].shape) or t.dtype != torch.float32:
-            raise WeightsError(f"{where}: {name} is {t.dtype} {tuple(t.shape)}, the architecture needs float32 "
-                               f"{tuple(want[name].shape)}")
+            raise WeightsError(
+                f"{where}: {name} is {t.dtype} {tuple(t.shape)}, the architecture needs float32 "
+                f"{tuple(want[name].shape)}"
+            )
         if not bool(torch.isfinite(t).all()):
             raise WeightsError(f"{where}: {name} holds a non-finite value")
     net.load_state_dict(tensors, strict=True)
@@ -220,8 +253,12 @@ def write_weights(path: str | Path, net: nn.Module) -> None:
     from safetensors.torch import save  # noqa: PLC0415 (imports torch: on first use, as in network())
 
     # the bytes, written by Python: the file keeps the permissions atomic_path gave it
-    Path(path).write_bytes(save({k: v.contiguous() for k, v in net.state_dict().items()},
-                                metadata={"format": "grasp_twin policy weights; architecture in card.json"}))
+    Path(path).write_bytes(
+        save(
+            {k: v.contiguous() for k, v in net.state_dict().items()},
+            metadata={"format": "grasp_twin policy weights; architecture in card.json"},
+        )
+    )
 
 
 def save_weights(folder: str | Path, net: nn.Module) -> Path:
@@ -244,8 +281,10 @@ def read_weights(path: Path, arch: Architecture, digest: str | None, where: str)
         raise WeightsError(f"{path} is {path.stat().st_size} bytes, beyond the {MAX_BYTES}-byte bound of a policy")
     data = path.read_bytes()
     if digest is not None and (got := hashlib.sha256(data).hexdigest()) != digest:
-        raise WeightsError(f"{path} is not the file its card describes (SHA-256 {got[:12]}…, {where} records "
-                           f"{str(digest)[:12]}…): refused before reading it")
+        raise WeightsError(
+            f"{path} is not the file its card describes (SHA-256 {got[:12]}…, {where} records "
+            f"{str(digest)[:12]}…): refused before reading it"
+        )
     try:
         tensors = load(data)
     except (SafetensorError, ValueError, RuntimeError) as exc:
@@ -263,11 +302,23 @@ def load_weights(folder: str | Path, card: dict[str, Any], where: str) -> tuple[
     recorded = card.get("digests")
     digest = recorded.get(WEIGHTS) if isinstance(recorded, dict) else None
     if not isinstance(digest, str):
-        raise WeightsError(f"{where} records no SHA-256 of {WEIGHTS}: refused (a card names the weights it "
-                           "describes)")
+        raise WeightsError(f"{where} records no SHA-256 of {WEIGHTS}: refused (a card names the weights it describes)")
     return read_weights(Path(folder) / WEIGHTS, arch, digest, where), arch
 
 
-__all__ = ["Architecture", "MAX_BYTES", "MAX_LAYERS", "MAX_WIDTH", "WEIGHTS", "WeightsError",
-           "from_layers", "from_module", "load_state", "load_weights", "network", "read_weights", "save_weights",
-           "write_weights"]
+__all__ = [
+    "MAX_BYTES",
+    "MAX_LAYERS",
+    "MAX_WIDTH",
+    "WEIGHTS",
+    "Architecture",
+    "WeightsError",
+    "from_layers",
+    "from_module",
+    "load_state",
+    "load_weights",
+    "network",
+    "read_weights",
+    "save_weights",
+    "write_weights",
+]

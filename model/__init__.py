@@ -15,23 +15,52 @@ At the root, what every layer shares: ``params``, ``names``, ``settings``, ``ref
 ``registry``, ``atomic`` files, ``manifest`` (run folders) and the ``parallel`` map.
 """
 
-from .symbolic.dynamics import DT_SUBSTEP, FRICTION_LAWS, SUBSTEPS, T_CONTROL, GraspModel, ModelOptions, coulomb_quanta
-from .task.env import ENV_ID, ENV_V0, EnvConfig, GraspForceEnv, discount, register_envs  # registers GraspForce-v0, -v1
-from .sim.episode import Episode, run_open_loop
-from .symbolic.equilibrium import Equilibrium, equilibrium, steady_motion
-from .symbolic.linearize import linearize, modes
-from .task.metrics import EpisodeMetrics, episode_metrics
 from .names import INPUTS, OUTPUTS, STATE_NAMES, STATES, TRAJECTORY_COLUMNS
 from .params import GraspParams, ParameterError
 from .reference import Reference, reference_from_seed, sample_reference
+from .sim.episode import Episode, run_open_loop
 from .sim.simulate import BACKENDS, SimulationDiverged, Simulator, make_simulator
+from .symbolic.dynamics import DT_SUBSTEP, FRICTION_LAWS, SUBSTEPS, T_CONTROL, GraspModel, ModelOptions, coulomb_quanta
+from .symbolic.equilibrium import Equilibrium, equilibrium, steady_motion
+from .symbolic.linearize import linearize, modes
+from .task.env import ENV_ID, ENV_V0, EnvConfig, GraspForceEnv, discount, register_envs  # registers GraspForce-v0, -v1
+from .task.metrics import EpisodeMetrics, episode_metrics
 
 __all__ = [
-    "DT_SUBSTEP", "FRICTION_LAWS", "SUBSTEPS", "T_CONTROL", "GraspModel", "ModelOptions", "coulomb_quanta",
-    "Episode", "run_open_loop", "ENV_ID", "ENV_V0", "discount", "EnvConfig", "GraspForceEnv", "register_envs",
+    "BACKENDS",
+    "DT_SUBSTEP",
+    "ENV_ID",
+    "ENV_V0",
+    "FRICTION_LAWS",
+    "INPUTS",
+    "OUTPUTS",
+    "STATES",
+    "STATE_NAMES",
+    "SUBSTEPS",
+    "TRAJECTORY_COLUMNS",
+    "T_CONTROL",
+    "EnvConfig",
+    "Episode",
+    "EpisodeMetrics",
     "Equilibrium",
-    "equilibrium", "steady_motion", "linearize", "modes", "EpisodeMetrics", "episode_metrics", "INPUTS",
-    "OUTPUTS", "STATE_NAMES", "STATES", "TRAJECTORY_COLUMNS", "GraspParams", "ParameterError", "Reference",
-    "reference_from_seed", "sample_reference", "BACKENDS", "SimulationDiverged", "Simulator",
+    "GraspForceEnv",
+    "GraspModel",
+    "GraspParams",
+    "ModelOptions",
+    "ParameterError",
+    "Reference",
+    "SimulationDiverged",
+    "Simulator",
+    "coulomb_quanta",
+    "discount",
+    "episode_metrics",
+    "equilibrium",
+    "linearize",
     "make_simulator",
+    "modes",
+    "reference_from_seed",
+    "register_envs",
+    "run_open_loop",
+    "sample_reference",
+    "steady_motion",
 ]

@@ -40,7 +40,7 @@ def _remove_stale(path: Path, suffix: str) -> None:
     """Temporaries of earlier writes of ``path`` that were killed before their rename."""
     now = time.time()
     for old in path.parent.glob(f"{glob.escape(path.name)}.*{glob.escape(suffix)}"):
-        middle = old.name[len(path.name) + 1: len(old.name) - len(suffix)]
+        middle = old.name[len(path.name) + 1 : len(old.name) - len(suffix)]
         try:  # mkstemp's names only: name + "." + 8 random characters + suffix
             if len(middle) == 8 and "." not in middle and now - old.stat().st_mtime > STALE_AFTER:
                 old.unlink()

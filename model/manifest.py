@@ -73,14 +73,21 @@ class Manifest:
         if not isinstance(data, dict):
             raise ManifestError(f"{where}: not a manifest (a JSON object), got {type(data).__name__}")
         if data.get("schema") != SCHEMA:
-            raise ManifestError(f"{where}: manifest schema version {data.get('schema')!r}, this code reads "
-                                f"version {SCHEMA}; rerun the command that made the folder")
+            raise ManifestError(
+                f"{where}: manifest schema version {data.get('schema')!r}, this code reads "
+                f"version {SCHEMA}; rerun the command that made the folder"
+            )
         names = {f.name for f in fields(cls)}
         unknown, missing = sorted(set(data) - names), [n for n in ("kind", "files") if n not in data]
         if unknown or missing:
-            raise ManifestError(f"{where}: not a manifest of version {SCHEMA} ("
-                                + "; ".join(([f"unknown fields {', '.join(unknown)}"] if unknown else [])
-                                            + ([f"no {', '.join(missing)}"] if missing else [])) + ")")
+            raise ManifestError(
+                f"{where}: not a manifest of version {SCHEMA} ("
+                + "; ".join(
+                    ([f"unknown fields {', '.join(unknown)}"] if unknown else [])
+                    + ([f"no {', '.join(missing)}"] if missing else [])
+                )
+                + ")"
+            )
         files = data["files"]
         if not (isinstance(files, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in files.items())):
             raise ManifestError(f"{where}: files must map names to SHA-256 digests")
@@ -96,10 +103,17 @@ def code_version(where: str | Path | None = None) -> str | None:
     ``-dirty`` when tracked files differ from it; None outside a git checkout."""
     cwd = Path(where) if where is not None else Path(__file__).resolve().parent
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True,
-                              timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=cwd,
-                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
     return head + ("-dirty" if dirty else "") if head else None
@@ -118,16 +132,29 @@ def folder_files(folder: str | Path) -> list[str]:
     out = []
     for p in sorted(folder.rglob("*")):
         rel = p.relative_to(folder)
-        if (p.is_file() and rel.as_posix() != MANIFEST and not _is_temporary(rel)
-                and not any(o in p.parents for o in own)):
+        if (
+            p.is_file()
+            and rel.as_posix() != MANIFEST
+            and not _is_temporary(rel)
+            and not any(o in p.parents for o in own)
+        ):
             out.append(rel.as_posix())
     return out
 
 
-def write_manifest(folder: str | Path, kind: str, *, command: str | None, settings: dict[str, Any],
-                   files: list[str] | None = None, commit: str | None = None, run_by: str | None = None,
-                   smoke: str | None = None, shipped_from: str | None = None,
-                   extra: dict[str, Any] | None = None) -> Manifest:
+def write_manifest(
+    folder: str | Path,
+    kind: str,
+    *,
+    command: str | None,
+    settings: dict[str, Any],
+    files: list[str] | None = None,
+    commit: str | None = None,
+    run_by: str | None = None,
+    smoke: str | None = None,
+    shipped_from: str | None = None,
+    extra: dict[str, Any] | None = None,
+) -> Manifest:
     """Write ``folder/manifest.json`` (atomically), after the run's files: ``files`` (paths relative
     to ``folder``; default :func:`folder_files`) with their digests. ``commit``: default the code's."""
     folder = Path(folder)
@@ -137,9 +164,18 @@ def write_manifest(folder: str | Path, kind: str, *, command: str | None, settin
         if d is None:
             raise ManifestError(f"{folder}: cannot record {name} in the manifest: no such file")
         digests[Path(name).as_posix()] = d
-    m = Manifest(kind=kind, command=command, commit=commit if commit is not None else code_version(),
-                 settings=settings, created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), files=digests,
-                 run_by=run_by, smoke=smoke, shipped_from=shipped_from, extra=extra or {})
+    m = Manifest(
+        kind=kind,
+        command=command,
+        commit=commit if commit is not None else code_version(),
+        settings=settings,
+        created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        files=digests,
+        run_by=run_by,
+        smoke=smoke,
+        shipped_from=shipped_from,
+        extra=extra or {},
+    )
     write_json_atomic(folder / MANIFEST, m.to_dict(), default=str)
     return m
 
@@ -159,23 +195,37 @@ def read_manifest(folder: str | Path, kind: str | tuple[str, ...] | None = None,
     except FileNotFoundError:
         raise ManifestError(f"{folder}: no {MANIFEST}: {REMADE}") from None
     except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise ManifestError(f"{path}: not readable JSON ({type(exc).__name__}); rerun the command that made "
-                            "the folder") from None
+        raise ManifestError(
+            f"{path}: not readable JSON ({type(exc).__name__}); rerun the command that made the folder"
+        ) from None
     m = Manifest.from_dict(data, path)
     wanted = (kind,) if isinstance(kind, str) else kind
     if wanted is not None and m.kind not in wanted:
-        raise ManifestError(f"{folder}: a {m.kind!r} folder, not {' or '.join(repr(k) for k in wanted)}"
-                            + (f" (made by `{m.command}`)" if m.command else ""))
+        raise ManifestError(
+            f"{folder}: a {m.kind!r} folder, not {' or '.join(repr(k) for k in wanted)}"
+            + (f" (made by `{m.command}`)" if m.command else "")
+        )
     if verify:
         for name, want in m.files.items():
             got = file_digest(folder / name)
             if got is None:
                 raise ManifestError(f"{folder}: {name}, named in its manifest, is missing")
             if got != want:
-                raise ManifestError(f"{folder}: {name} is not the file its manifest records (SHA-256 {got[:12]}…, "
-                                    f"recorded {want[:12]}…): changed after the run")
+                raise ManifestError(
+                    f"{folder}: {name} is not the file its manifest records (SHA-256 {got[:12]}…, "
+                    f"recorded {want[:12]}…): changed after the run"
+                )
     return m
 
 
-__all__ = ["MANIFEST", "REMADE", "SCHEMA", "Manifest", "ManifestError", "code_version", "folder_files",
-           "read_manifest", "write_manifest"]
+__all__ = [
+    "MANIFEST",
+    "REMADE",
+    "SCHEMA",
+    "Manifest",
+    "ManifestError",
+    "code_version",
+    "folder_files",
+    "read_manifest",
+    "write_manifest",
+]

@@ -91,11 +91,16 @@ OUTPUT = {s.name: i for i, s in enumerate(OUTPUTS)}
 INPUT_NAMES: tuple[str, ...] = tuple(s.name for s in INPUTS)
 OUTPUT_NAMES: tuple[str, ...] = tuple(s.name for s in OUTPUTS)
 
+
 def trajectory_columns(states: tuple[Signal, ...] = STATES) -> tuple[tuple[str, str], ...]:
     """Columns of ``trajectory.csv``: time, state at t (the plant's states, in order), voltages
     applied from t to t + T_c, grasp force and jaw reference at t."""
-    return ((("t", "s"),) + tuple((s.name, s.unit) for s in states) + tuple((s.name, s.unit) for s in INPUTS)
-            + (("F_g", "N"), ("theta_ref", "rad")))
+    return (
+        (("t", "s"),)
+        + tuple((s.name, s.unit) for s in states)
+        + tuple((s.name, s.unit) for s in INPUTS)
+        + (("F_g", "N"), ("theta_ref", "rad"))
+    )
 
 
 #: The columns for the paper's eight states (a model with added states has more: see trajectory_columns).

@@ -39,16 +39,23 @@ def check_reachable(ray_address: str, timeout: float = CONNECT_TIMEOUT) -> None:
         with socket.create_connection((host, int(port)), timeout=timeout):
             pass
     except OSError as exc:
-        raise ClusterUnreachable(f"nothing answers at {ray_address} within {timeout:g} s "
-                                 f"({exc.strerror or type(exc).__name__}): is the Ray head running there?") from None
+        raise ClusterUnreachable(
+            f"nothing answers at {ray_address} within {timeout:g} s "
+            f"({exc.strerror or type(exc).__name__}): is the Ray head running there?"
+        ) from None
 
 
 def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def parallel_map(fn: Callable[[T], Any], jobs: Sequence[T], workers: int | None = None,
-                 ray_address: str | None = None, progress: Callable[[], None] | None = None) -> list[Any]:
+def parallel_map(
+    fn: Callable[[T], Any],
+    jobs: Sequence[T],
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[], None] | None = None,
+) -> list[Any]:
     """``[fn(j) for j in jobs]``; ``workers`` local processes (default: all cores), or Ray when
     ``ray_address`` is given (``"local"`` starts a local instance, else ``ray.init(address)``)."""
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
@@ -68,8 +75,9 @@ def parallel_map(fn: Callable[[T], Any], jobs: Sequence[T], workers: int | None 
         started = not ray.is_initialized()
         if started:
             check_reachable(ray_address)
-            ray.init(address=None if ray_address == "local" else ray_address, include_dashboard=False,
-                     log_to_driver=False)
+            ray.init(
+                address=None if ray_address == "local" else ray_address, include_dashboard=False, log_to_driver=False
+            )
         try:
             remote = ray.remote(fn)
             refs = [remote.remote(j) for j in jobs]

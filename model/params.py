@@ -25,10 +25,20 @@ import tomli_w
 from .atomic import write_text_atomic
 
 
-def _param(default: float, unit: str, source: str, *, min_: float = 0.0, strict: bool = True,
-           max_: float | None = None, max_strict: bool = False) -> Any:
-    return field(default=default, metadata={"unit": unit, "source": source, "min": min_,
-                                            "strict": strict, "max": max_, "max_strict": max_strict})
+def _param(
+    default: float,
+    unit: str,
+    source: str,
+    *,
+    min_: float = 0.0,
+    strict: bool = True,
+    max_: float | None = None,
+    max_strict: bool = False,
+) -> Any:
+    return field(
+        default=default,
+        metadata={"unit": unit, "source": source, "min": min_, "strict": strict, "max": max_, "max_strict": max_strict},
+    )
 
 
 class ParameterError(ValueError):
@@ -77,8 +87,9 @@ class GraspParams:
     """Jaw inertia about its axis [kg·m²]."""
     b_g: float = _param(1e-5, "N·m·s/rad", "est. (low)", strict=False)
     """Jaw viscous friction [N·m·s/rad]."""
-    tau_c_g: float = _param(3e-3, "N·m", "est. (low; tension-proportional friction is a known refinement)",
-                            strict=False)
+    tau_c_g: float = _param(
+        3e-3, "N·m", "est. (low; tension-proportional friction is a known refinement)", strict=False
+    )
     """Jaw Coulomb friction torque [N·m]."""
     r_tip: float = _param(10e-3, "m", "dVRK large needle driver, yaw axis to tip (med–high)")
     """Distance from the jaw axis to the tip [m]."""
@@ -86,43 +97,82 @@ class GraspParams:
     """Grasp force to hold [N]."""
 
     # --- transmission realism: read only where a ModelOptions switch turns the effect on ---
-    T0: float = _param(0.0, "N", "est.: the encoder zero is taken at the unloaded tendon; a pre-tension "
-                       "only moves that zero unless a tendon slackens (low)", strict=False)
+    T0: float = _param(
+        0.0,
+        "N",
+        "est.: the encoder zero is taken at the unloaded tendon; a pre-tension "
+        "only moves that zero unless a tendon slackens (low)",
+        strict=False,
+    )
     """Pre-tension: tendon tension at θ_m = 0, θ_g = 0 (slack and friction-node options) [N]."""
-    mu_t: float = _param(0.016, "–", "effective value chosen so that μΦ = 0.05 at Φ = π, the low end that the "
-                         "published grip-torque estimation error suggests (O'Neill et al., RA-L 3(4) 2018; "
-                         "realism reference §2; sliding contact alone would give 0.04–0.3) (low)", strict=False)
+    mu_t: float = _param(
+        0.016,
+        "–",
+        "effective value chosen so that μΦ = 0.05 at Φ = π, the low end that the "
+        "published grip-torque estimation error suggests (O'Neill et al., RA-L 3(4) 2018; "
+        "realism reference §2; sliding contact alone would give 0.04–0.3) (low)",
+        strict=False,
+    )
     """Tendon-path friction coefficient μ of the capstan law (friction-node option) [–]."""
-    wrap_angle: float = _param(math.pi, "rad", "low end of π–2π for an EndoWrist-like path "
-                               "(realism reference §2) (low)",
-                               strict=False)
+    wrap_angle: float = _param(
+        math.pi, "rad", "low end of π–2π for an EndoWrist-like path (realism reference §2) (low)", strict=False
+    )
     """Total wrap angle Φ of each tendon's path; E = exp(μ·Φ) (friction-node option) [rad]."""
-    node_split: float = _param(0.5, "–", "the prototype's s = 0.5 (realism reference §2) (low)", max_=1.0,
-                               max_strict=True)
+    node_split: float = _param(
+        0.5, "–", "the prototype's s = 0.5 (realism reference §2) (low)", max_=1.0, max_strict=True
+    )
     """Fraction s of the tendon length before the friction node: k_p = k_w/s, k_d = k_w/(1 − s) [–]."""
-    node_time: float = _param(50e-6, "s", "inside the stable band 20–200 µs (realism reference §2); "
-                              "not physical (med)",
-                              min_=1e-6)
+    node_time: float = _param(
+        50e-6, "s", "inside the stable band 20–200 µs (realism reference §2); not physical (med)", min_=1e-6
+    )
     """Friction node time constant b/(k_p + E·k_d) that sets its damping b; explicit Euler at
     Δt = 2 µs needs > Δt/2 = 1 µs, and above ~200 µs the node lags the plant [s]."""
-    asym_k_w: float = _param(0.0, "–", "manufacturing tolerance of a few % (realism reference §3) (low)",
-                             min_=-0.5, max_=0.5, max_strict=True)
+    asym_k_w: float = _param(
+        0.0,
+        "–",
+        "manufacturing tolerance of a few % (realism reference §3) (low)",
+        min_=-0.5,
+        max_=0.5,
+        max_strict=True,
+    )
     """Per-side deviation δ of the tendon stiffness: k_w,1 = k_w·(1 + δ), k_w,2 = k_w·(1 − δ)
     (asymmetry option) [–]."""
-    asym_r_s: float = _param(0.0, "–", "manufacturing tolerance of a few % (realism reference §3) (low)",
-                             min_=-0.5, max_=0.5, max_strict=True)
+    asym_r_s: float = _param(
+        0.0,
+        "–",
+        "manufacturing tolerance of a few % (realism reference §3) (low)",
+        min_=-0.5,
+        max_=0.5,
+        max_strict=True,
+    )
     """Per-side deviation δ of the spool radius: r_s,1 = r_s·(1 + δ), r_s,2 = r_s·(1 − δ)
     (asymmetry option) [–]."""
-    asym_k_v: float = _param(0.0, "–", "motor constant tolerance of a few % (realism reference §3) (low)",
-                             min_=-0.5, max_=0.5, max_strict=True)
+    asym_k_v: float = _param(
+        0.0,
+        "–",
+        "motor constant tolerance of a few % (realism reference §3) (low)",
+        min_=-0.5,
+        max_=0.5,
+        max_strict=True,
+    )
     """Per-side deviation δ of the motor constant k_v = k_t: side 1 ×(1 + δ), side 2 ×(1 − δ)
     (asymmetry option) [–]."""
-    asym_R: float = _param(0.0, "–", "winding resistance tolerance of a few % (realism reference §3) (low)",
-                           min_=-0.5, max_=0.5, max_strict=True)
+    asym_R: float = _param(
+        0.0,
+        "–",
+        "winding resistance tolerance of a few % (realism reference §3) (low)",
+        min_=-0.5,
+        max_=0.5,
+        max_strict=True,
+    )
     """Per-side deviation δ of the armature resistance: side 1 ×(1 + δ), side 2 ×(1 − δ)
     (asymmetry option) [–]."""
-    eta_b: float = _param(0.60, "–", "est.: back-driven efficiency below the forward η, as for planetary "
-                          "gearheads (realism reference §3) (low)", max_=1.0)
+    eta_b: float = _param(
+        0.60,
+        "–",
+        "est.: back-driven efficiency below the forward η, as for planetary gearheads (realism reference §3) (low)",
+        max_=1.0,
+    )
     """Back-driven gearbox efficiency η_b, used when the tendon drives the motor (directional
     gearbox option); forward drive keeps η [–]."""
 
@@ -132,7 +182,8 @@ class GraspParams:
             unit = f.metadata["unit"]
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ParameterError(
-                    f"parameter {f.name!r} must be a real number [{unit}], got {type(value).__name__} {value!r}")
+                    f"parameter {f.name!r} must be a real number [{unit}], got {type(value).__name__} {value!r}"
+                )
             if not math.isfinite(value):
                 raise ParameterError(f"parameter {f.name!r} must be finite [{unit}], got {value!r}")
             lo, strict, hi = f.metadata["min"], f.metadata["strict"], f.metadata["max"]
@@ -182,14 +233,21 @@ class GraspParams:
         return self.mu_t * self.wrap_angle
 
     DERIVED = ("k_t", "A_w", "k_w", "m_w", "J_m", "J_G", "mu_phi")
-    DERIVED_UNITS = {"k_t": "N·m/A", "A_w": "m²", "k_w": "N/m", "m_w": "kg", "J_m": "kg·m²", "J_G": "kg·m²",
-                     "mu_phi": "–"}
+    DERIVED_UNITS = {
+        "k_t": "N·m/A",
+        "A_w": "m²",
+        "k_w": "N/m",
+        "m_w": "kg",
+        "J_m": "kg·m²",
+        "J_G": "kg·m²",
+        "mu_phi": "–",
+    }
 
     # --- I/O ----------------------------------------------------------------------------
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
 
-    def replace(self, **changes: float) -> "GraspParams":
+    def replace(self, **changes: float) -> GraspParams:
         unknown = set(changes) - set(self.to_dict())
         if unknown:
             raise ParameterError(f"unknown parameter(s) {sorted(unknown)}; known: {', '.join(self.to_dict())}")
@@ -212,7 +270,7 @@ class GraspParams:
         return [(f.name, f.metadata["unit"], f.metadata["source"]) for f in fields(cls)]
 
     @classmethod
-    def from_toml(cls, path: str | Path) -> "GraspParams":
+    def from_toml(cls, path: str | Path) -> GraspParams:
         """Read a flat TOML table ``name = value`` (SI units); missing keys keep their default."""
         path = Path(path)
         try:
@@ -226,8 +284,9 @@ class GraspParams:
         known = {f.name for f in fields(cls)}
         for key in data:
             if key not in known:
-                raise ParameterError(f"unknown parameter {key!r} ({_where(path, text, key)}); "
-                                     f"known: {', '.join(sorted(known))}")
+                raise ParameterError(
+                    f"unknown parameter {key!r} ({_where(path, text, key)}); known: {', '.join(sorted(known))}"
+                )
         try:
             return cls(**data)
         except ParameterError as exc:

@@ -64,8 +64,13 @@ class Reference:
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        return {"family": self.family, "amplitudes": list(self.amplitudes),
-                "frequencies": list(self.frequencies), "phase": self.phase, "offset": self.offset}
+        return {
+            "family": self.family,
+            "amplitudes": list(self.amplitudes),
+            "frequencies": list(self.frequencies),
+            "phase": self.phase,
+            "offset": self.offset,
+        }
 
 
 def sample_reference(rng: np.random.Generator) -> Reference:
@@ -77,8 +82,7 @@ def sample_reference(rng: np.random.Generator) -> Reference:
     amps = np.array([a1, rng.uniform(0.15, 0.35) * a1, rng.uniform(0.03, 0.12) * a1])
     amps *= np.where(rng.random(3) < 0.5, -1.0, 1.0)
     phase = rng.uniform(0.0, 2 * np.pi)
-    return Reference(family, (float(amps[0]), float(amps[1]), float(amps[2])), freqs, float(phase),
-                     float(-amps.sum()))
+    return Reference(family, (float(amps[0]), float(amps[1]), float(amps[2])), freqs, float(phase), float(-amps.sum()))
 
 
 def reference_from_seed(seed: int) -> Reference:

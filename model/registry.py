@@ -100,8 +100,9 @@ class Registry(MutableMapping[str, Entry]):
         """The registered names, those of entries for which ``where`` holds if given."""
         return tuple(n for n, e in self._entries.items() if where is None or where(e))
 
-    def unknown(self, name: object, also: Iterable[str] = (), names: Iterable[str] | None = None,
-                kind: str | None = None) -> str:
+    def unknown(
+        self, name: object, also: Iterable[str] = (), names: Iterable[str] | None = None, kind: str | None = None
+    ) -> str:
         """The refusal of an unknown name: ``unknown KIND 'x'; choose one of a, b, c``, the choices being
         ``also`` (values the caller accepts besides, listed first) and ``names`` (default: every entry)."""
         choices = [*also, *(self.names() if names is None else names)]

@@ -30,12 +30,20 @@ class SettingError(ValueError):
     """A settings value of the wrong type or outside its range; the message names field, unit and value."""
 
 
-def setting(default: Any, unit: str = "–", *, min: float | None = None, max: float | None = None,
-            min_inclusive: bool = False, max_inclusive: bool = True) -> Any:
+def setting(
+    default: Any,
+    unit: str = "–",
+    *,
+    min: float | None = None,
+    max: float | None = None,
+    min_inclusive: bool = False,
+    max_inclusive: bool = True,
+) -> Any:
     """A dataclass field with its unit and range: ``min < value`` (``≤`` if ``min_inclusive``), ``value ≤ max``."""
-    return dataclasses.field(default=default, metadata={"unit": unit, "min": min, "max": max,
-                                                        "min_inclusive": min_inclusive,
-                                                        "max_inclusive": max_inclusive})
+    return dataclasses.field(
+        default=default,
+        metadata={"unit": unit, "min": min, "max": max, "min_inclusive": min_inclusive, "max_inclusive": max_inclusive},
+    )
 
 
 def _unit(f: dataclasses.Field[Any]) -> str:
@@ -124,7 +132,7 @@ def parse_value(cls: type, name: str, text: str) -> Any:
     unit = _unit(fields[name])
     if optional and text.strip().lower() in ("none", "null"):
         return None
-    if tp is str or get_origin(tp) is Literal and all(isinstance(c, str) for c in get_args(tp)):
+    if tp is str or (get_origin(tp) is Literal and all(isinstance(c, str) for c in get_args(tp))):
         return text
     if tp is bool:
         low = text.strip().lower()
@@ -145,4 +153,4 @@ def parse_value(cls: type, name: str, text: str) -> Any:
     return value
 
 
-__all__ = ["SettingError", "setting", "validate", "parse_value"]
+__all__ = ["SettingError", "parse_value", "setting", "validate"]

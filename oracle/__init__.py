@@ -15,6 +15,21 @@ from .mpc import GradientMPC, MPCSettings
 from .pid import DecoupledPID, PIDSettings
 from .registry import CONTROLLERS, ControllerSpec, make_controller
 
-__all__ = ["CMAESOracle", "CMAESSettings", "evaluate", "ClosedLoopResult", "Controller", "HoldController",
-           "run_closed_loop", "LQRIntegral", "LQRSettings", "GradientMPC", "MPCSettings", "DecoupledPID",
-           "PIDSettings", "CONTROLLERS", "ControllerSpec", "make_controller"]
+__all__ = [
+    "CONTROLLERS",
+    "CMAESOracle",
+    "CMAESSettings",
+    "ClosedLoopResult",
+    "Controller",
+    "ControllerSpec",
+    "DecoupledPID",
+    "GradientMPC",
+    "HoldController",
+    "LQRIntegral",
+    "LQRSettings",
+    "MPCSettings",
+    "PIDSettings",
+    "evaluate",
+    "make_controller",
+    "run_closed_loop",
+]

@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 
@@ -17,9 +18,13 @@ from .lockstep import run_lockstep
 from .registry import ControllerSpec, make_controller
 
 
-def bench_controllers(steps: int = 200, seed: int = 1000,
-                      names: tuple[str, ...] = ("cmaes", "cmaes-fast", "mpc", "mpc-qp", "lqr", "pid"),
-                      progress: Callable[[str], None] | None = None, lockstep: int = 16) -> dict:
+def bench_controllers(
+    steps: int = 200,
+    seed: int = 1000,
+    names: tuple[str, ...] = ("cmaes", "cmaes-fast", "mpc", "mpc-qp", "lqr", "pid"),
+    progress: Callable[[str], None] | None = None,
+    lockstep: int = 16,
+) -> dict:
     """Compute per control step of each controller on the same reference, in this one process.
 
     With ``cmaes-fast`` among ``names`` and ``lockstep`` > 1, a row for it run as collection
@@ -33,8 +38,10 @@ def bench_controllers(steps: int = 200, seed: int = 1000,
         if progress:
             progress(name)
         res = run_closed_loop(make_controller(ControllerSpec(name), p), ref, steps, p)
-        rows[name] = res.compute_stats() | {"angle_err_pct": res.episode.metrics().angle_err_pct,
-                                            "force_err_max_N": res.episode.metrics().force_err_max_N}
+        rows[name] = res.compute_stats() | {
+            "angle_err_pct": res.episode.metrics().angle_err_pct,
+            "force_err_max_N": res.episode.metrics().force_err_max_N,
+        }
     if lockstep > 1 and "cmaes-fast" in names:
         # the batched oracle as collection runs it: episodes seed … seed + E − 1 in lock step, its
         # compute per step per episode; the row's errors are episode 0's, on the same reference as above
@@ -43,13 +50,21 @@ def bench_controllers(steps: int = 200, seed: int = 1000,
         spec = ControllerSpec("cmaes-fast")
         oracle = make_controller(spec, p)
         timings: list[float] = []
-        res = run_lockstep(oracle.settings, [reference_from_seed(seed + e) for e in range(lockstep)], steps,
-                           params=p, timings=timings)[0]
+        res = run_lockstep(
+            oracle.settings, [reference_from_seed(seed + e) for e in range(lockstep)], steps, params=p, timings=timings
+        )[0]
         per = np.asarray(timings) / lockstep
         m = res.episode.metrics()
         rows[f"cmaes-fast ×{lockstep} lock step"] = {
-            "compute_median_s": float(np.median(per)), "compute_p99_s": float(np.percentile(per, 99)),
-            "angle_err_pct": m.angle_err_pct, "force_err_max_N": m.force_err_max_N}
+            "compute_median_s": float(np.median(per)),
+            "compute_p99_s": float(np.percentile(per, 99)),
+            "angle_err_pct": m.angle_err_pct,
+            "force_err_max_N": m.force_err_max_N,
+        }
     base = rows["cmaes"]["compute_median_s"] if "cmaes" in rows else None
-    return {"steps": steps, "seed": seed, "controllers": rows,
-            "cmaes_over": {n: base / r["compute_median_s"] for n, r in rows.items()} if base else {}}
+    return {
+        "steps": steps,
+        "seed": seed,
+        "controllers": rows,
+        "cmaes_over": {n: base / r["compute_median_s"] for n, r in rows.items()} if base else {},
+    }

@@ -21,16 +21,16 @@ from dataclasses import dataclass
 import cma
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.sim.simulate import make_simulator
+from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 
-from .harness import MAX_HORIZON, NotReset, check_state
 from .friction import SimulableFriction
+from .harness import MAX_HORIZON, NotReset, check_state
 
 
 @dataclass(frozen=True)
@@ -91,10 +91,22 @@ class CMAESOracle:
             raise NotReset(self.name)
         s, vmax, H = self.settings, self.params.V_max, self.settings.horizon
         ref = self.reference(k * T_CONTROL + self._offsets)
-        es = cma.CMAEvolutionStrategy(np.clip(self.plan.ravel(), -vmax, vmax), s.sigma0, {
-            "bounds": [-vmax, vmax], "popsize": s.popsize, "maxiter": s.generations, "tolfun": s.tolfun,
-            "tolfunhist": s.tolfun, "seed": float("nan"), "randn": self._randn, "verbose": -9,
-            "verb_log": 0, "verb_disp": 0})
+        es = cma.CMAEvolutionStrategy(
+            np.clip(self.plan.ravel(), -vmax, vmax),
+            s.sigma0,
+            {
+                "bounds": [-vmax, vmax],
+                "popsize": s.popsize,
+                "maxiter": s.generations,
+                "tolfun": s.tolfun,
+                "tolfunhist": s.tolfun,
+                "seed": float("nan"),
+                "randn": self._randn,
+                "verbose": -9,
+                "verb_log": 0,
+                "verb_disp": 0,
+            },
+        )
         while not es.stop():
             cand = es.ask()
             cost = self.sim.horizon_cost(x, np.asarray(cand).reshape(-1, H, 2), ref, s.w_theta, s.w_F)

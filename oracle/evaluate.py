@@ -20,19 +20,19 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import ModelOptions
 from grasp_twin.model.estimation.estimator import EstimatorSpec
+from grasp_twin.model.parallel import default_workers, parallel_map
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.randomize import PlantDistribution
 from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import validate
+from grasp_twin.model.symbolic.dynamics import ModelOptions
 
+from .friction import SimulableFriction
 from .harness import ClosedLoopResult, run_closed_loop
 from .lockstep import run_lockstep
-from grasp_twin.model.parallel import default_workers, parallel_map
-from .friction import SimulableFriction
 from .registry import ControllerSpec, make_controller
 
 #: Controllers whose episodes run together in lock step (one batched search per control step).
@@ -85,12 +85,21 @@ def run_task(task: EpisodeTask) -> dict[str, Any]:
 def run_episode(task: EpisodeTask) -> ClosedLoopResult:
     design = GraspParams(**task.params)
     controller = make_controller(task.spec, design, task.friction)
-    plant = Plant(GraspParams(**task.plant_params) if task.plant_params is not None else design,
-                  ModelOptions(friction=task.friction, **task.plant_options))  # type: ignore[arg-type]
+    plant = Plant(
+        GraspParams(**task.plant_params) if task.plant_params is not None else design,
+        ModelOptions(friction=task.friction, **task.plant_options),
+    )  # type: ignore[arg-type]
     # the estimator is built by the harness for the controller's model (the nominal parameters) and the
     # sensors; the sensors' noise is seeded by the reference, so every run of a task measures the same
-    return run_closed_loop(controller, reference_from_seed(task.seed), task.steps, plant=plant,
-                           sensors=task.sensors, estimator=task.estimator, sensor_seed=task.seed)
+    return run_closed_loop(
+        controller,
+        reference_from_seed(task.seed),
+        task.steps,
+        plant=plant,
+        sensors=task.sensors,
+        estimator=task.estimator,
+        sensor_seed=task.seed,
+    )
 
 
 def _summarise(task: EpisodeTask, res: ClosedLoopResult) -> dict[str, Any]:
@@ -112,16 +121,32 @@ def run_lockstep_tasks(tasks: Sequence[EpisodeTask]) -> list[dict[str, Any]]:
         raise ValueError(f"tasks run in lock step must share their {odd[0]}")
     design = GraspParams(**first.params)
     oracle = make_controller(first.spec, design, first.friction)
-    plants = [Plant(GraspParams(**t.plant_params) if t.plant_params is not None else design,
-                    ModelOptions(friction=t.friction, **t.plant_options)) for t in tasks]  # type: ignore[arg-type]
-    results = run_lockstep(oracle.settings, [reference_from_seed(t.seed) for t in tasks], first.steps, params=design,
-                           plants=plants, sensors=first.sensors, estimator=first.estimator,
-                           sensor_seeds=[t.seed for t in tasks])
+    plants = [
+        Plant(
+            GraspParams(**t.plant_params) if t.plant_params is not None else design,
+            ModelOptions(friction=t.friction, **t.plant_options),
+        )
+        for t in tasks
+    ]  # type: ignore[arg-type]
+    results = run_lockstep(
+        oracle.settings,
+        [reference_from_seed(t.seed) for t in tasks],
+        first.steps,
+        params=design,
+        plants=plants,
+        sensors=first.sensors,
+        estimator=first.estimator,
+        sensor_seeds=[t.seed for t in tasks],
+    )
     return [_summarise(t, r) for t, r in zip(tasks, results)]
 
 
-def run_tasks(tasks: Sequence[EpisodeTask], workers: int | None = None, ray_address: str | None = None,
-              progress: Callable[[], None] | None = None) -> list[dict[str, Any]]:
+def run_tasks(
+    tasks: Sequence[EpisodeTask],
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[], None] | None = None,
+) -> list[dict[str, Any]]:
     """Run the tasks serially, on a local process pool, or on Ray; results in task order.
 
     A controller that runs in lock step (``LOCKSTEP``) gets its tasks in groups that share what
@@ -135,15 +160,16 @@ def run_tasks(tasks: Sequence[EpisodeTask], workers: int | None = None, ray_addr
     for i, t in enumerate(tasks):
         kinds.setdefault(tuple(repr(getattr(t, k)) for k in LOCKSTEP_SHARED), []).append(i)
     per = -(-len(tasks) // max(1, min(n, len(tasks))))  # episodes per group: one group per worker at most
-    groups = [idx[i:i + per] for idx in kinds.values() for i in range(0, len(idx), per)]
+    groups = [idx[i : i + per] for idx in kinds.values() for i in range(0, len(idx), per)]
     sizes = iter([len(g) for g in groups])
 
     def tick() -> None:  # a group's episodes, counted when the group ends (results come in group order)
         for _ in range(next(sizes)):
             progress()  # type: ignore[misc]
 
-    results = parallel_map(run_lockstep_tasks, [[tasks[i] for i in g] for g in groups], workers, ray_address,
-                           tick if progress else None)
+    results = parallel_map(
+        run_lockstep_tasks, [[tasks[i] for i in g] for g in groups], workers, ray_address, tick if progress else None
+    )
     out: list[dict[str, Any] | None] = [None] * len(tasks)
     for g, rs in zip(groups, results):
         for i, r in zip(g, rs):
@@ -159,8 +185,9 @@ def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
     for key in ERROR_KEYS:
         vals = np.array([r[key] for r in results if r[key] is not None], dtype=float)
         # angle_err_pct is None for an episode whose reference did not move (no stroke)
-        table[key] = ({"mean": float(vals.mean()), "worst": float(vals.max())} if vals.size
-                      else {"mean": None, "worst": None})
+        table[key] = (
+            {"mean": float(vals.mean()), "worst": float(vals.max())} if vals.size else {"mean": None, "worst": None}
+        )
     # the voltage figures, and a model-based estimator's errors against the true plant (jaw angle, distal
     # force) where it ran: absent from rows that lack them (an evaluation file from before them)
     for key in VOLTAGE_KEYS + ESTIMATOR_KEYS:
@@ -174,12 +201,23 @@ def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return table
 
 
-def evaluate(spec: ControllerSpec, seeds: Sequence[int], steps: int, params: GraspParams | None = None,
-             friction: str = "sign", workers: int | None = None, ray_address: str | None = None,
-             progress: Callable[[], None] | None = None, plant_params: GraspParams | None = None,
-             sensors: SensorSpec | None = None, plant_options: ModelOptions | None = None,
-             plants: PlantDistribution | None = None, plant_seed: int = 0, n_plants: int = 1,
-             estimator: EstimatorSpec | None = None) -> dict[str, Any]:
+def evaluate(
+    spec: ControllerSpec,
+    seeds: Sequence[int],
+    steps: int,
+    params: GraspParams | None = None,
+    friction: str = "sign",
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[], None] | None = None,
+    plant_params: GraspParams | None = None,
+    sensors: SensorSpec | None = None,
+    plant_options: ModelOptions | None = None,
+    plants: PlantDistribution | None = None,
+    plant_seed: int = 0,
+    n_plants: int = 1,
+    estimator: EstimatorSpec | None = None,
+) -> dict[str, Any]:
     """``{"controller", "settings", "steps", "friction", "design_params", "plant_params", "plant_options",
     "sensors", "estimator", "plants", "per_reference": […], "table": {…}}`` (and ``"per_plant": […]``
     with ``plants``).
@@ -191,8 +229,10 @@ def evaluate(spec: ControllerSpec, seeds: Sequence[int], steps: int, params: Gra
     distribution's preset's, with ``friction``); ``per_reference`` rows then carry ``"plant": k``.
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < MIN_EVAL_STEPS:
-        raise ValueError(f"an evaluation needs steps ≥ {MIN_EVAL_STEPS} [control steps] (the angle error is a share "
-                         f"of the reference's stroke over the steps), got {steps!r}")
+        raise ValueError(
+            f"an evaluation needs steps ≥ {MIN_EVAL_STEPS} [control steps] (the angle error is a share "
+            f"of the reference's stroke over the steps), got {steps!r}"
+        )
     check_seeds(seeds)
     p = params if params is not None else GraspParams()
     sens = sensors if sensors is not None else SensorSpec()
@@ -210,23 +250,41 @@ def evaluate(spec: ControllerSpec, seeds: Sequence[int], steps: int, params: Gra
     else:
         drawn = [pl.params.to_dict() for pl in plants.samples(plant_seed, n_plants)]
         index = list(range(n_plants))
-    tasks = [EpisodeTask(spec, int(s), steps, p.to_dict(), friction, d, sens, opts, k, estimator)
-             for k, d in zip(index, drawn) for s in seeds]
+    tasks = [
+        EpisodeTask(spec, int(s), steps, p.to_dict(), friction, d, sens, opts, k, estimator)
+        for k, d in zip(index, drawn)
+        for s in seeds
+    ]
     results = run_tasks(tasks, workers, ray_address, progress)
     per_ref = [{k: v for k, v in r.items() if k != "compute_s"} for r in results]
-    out = {"controller": spec.name, "settings": spec.settings, "steps": steps, "friction": friction,
-           "design_params": p.to_dict(), "plant_options": {"friction": friction, **opts}, "sensors": asdict(sens),
-           "estimator": asdict(estimator) if estimator is not None else None}
+    out = {
+        "controller": spec.name,
+        "settings": spec.settings,
+        "steps": steps,
+        "friction": friction,
+        "design_params": p.to_dict(),
+        "plant_options": {"friction": friction, **opts},
+        "sensors": asdict(sens),
+        "estimator": asdict(estimator) if estimator is not None else None,
+    }
     if plants is None:
         out |= {"plant_params": drawn[0] if drawn[0] is not None else p.to_dict(), "plants": None}
     else:
         n = len(seeds)
-        out |= {"plant_params": None,
-                "plants": {"distribution": plants.describe(), "seed": plant_seed, "count": n_plants,
-                           "generators": [[plant_seed, k] for k in index],  # plant k: default_rng((seed, k))
-                           "params": drawn},
-                "per_plant": [{"plant": k, "params": drawn[k], "table": aggregate(results[k * n:(k + 1) * n])}
-                              for k in range(n_plants)]}
+        out |= {
+            "plant_params": None,
+            "plants": {
+                "distribution": plants.describe(),
+                "seed": plant_seed,
+                "count": n_plants,
+                "generators": [[plant_seed, k] for k in index],  # plant k: default_rng((seed, k))
+                "params": drawn,
+            },
+            "per_plant": [
+                {"plant": k, "params": drawn[k], "table": aggregate(results[k * n : (k + 1) * n])}
+                for k in range(n_plants)
+            ],
+        }
     return out | {"per_reference": per_ref, "table": aggregate(results)}
 
 

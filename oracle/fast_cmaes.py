@@ -36,13 +36,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
-from grasp_twin.model.symbolic.equilibrium import equilibrium
+
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import setting
 from grasp_twin.model.sim.simulate import Simulator, make_simulator
+from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 
 from .cmaes import CMAESSettings
 from .harness import NotReset, check_state
@@ -85,7 +86,7 @@ class BatchedCMAES:
         mu = self.mu = lam // 2
         w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
         self.w = w / w.sum()
-        self.mueff = mueff = 1.0 / np.sum(self.w ** 2)
+        self.mueff = mueff = 1.0 / np.sum(self.w**2)
         self.cs = (mueff + 2) / (n + mueff + 5)
         self.ds = 1 + 2 * max(0.0, np.sqrt((mueff - 1) / (n + 1)) - 1) + self.cs
         self.cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
@@ -93,7 +94,7 @@ class BatchedCMAES:
         self.cmu = min(1 - self.c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff))
         # lazy eigendecomposition every λ/((c1 + cμ)·n·10) generations (Hansen's tutorial, B.2)
         self.eigen_every = max(1, int(lam / ((self.c1 + self.cmu) * n * 10)))
-        self.chiN = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n ** 2))
+        self.chiN = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n**2))
         self.evaluations = np.zeros(episodes, dtype=np.int64)
         self.generations_run = np.zeros(episodes, dtype=np.int64)
         self.reset(np.zeros((episodes, n)), [s.seed] * episodes)
@@ -132,8 +133,9 @@ class BatchedCMAES:
         self.ps = np.concatenate([self.ps[:, 2:], np.zeros((self.E, 2))], axis=1)
         self.pc = np.concatenate([self.pc[:, 2:], np.zeros((self.E, 2))], axis=1)
 
-    def _costs(self, X0: np.ndarray, cand: np.ndarray, refs: np.ndarray,
-               params: Sequence[GraspParams] | None) -> np.ndarray:
+    def _costs(
+        self, X0: np.ndarray, cand: np.ndarray, refs: np.ndarray, params: Sequence[GraspParams] | None
+    ) -> np.ndarray:
         """Costs of k episodes' candidates cand (k, c, 2H) from X0 (k, nx) along refs (k, m): one
         batched call for all of them. A non-finite cost goes through the checked path, which names
         what diverged."""
@@ -148,8 +150,13 @@ class BatchedCMAES:
         per = None if params is None else [p for p in params for _ in range(c)]
         return self.sim.horizon_cost(X0, U, refs, s.w_theta, s.w_F, params=per).reshape(k, c)
 
-    def solve(self, X0: np.ndarray, refs: np.ndarray, active: np.ndarray | None = None,
-              params: Sequence[GraspParams] | None = None) -> np.ndarray:
+    def solve(
+        self,
+        X0: np.ndarray,
+        refs: np.ndarray,
+        active: np.ndarray | None = None,
+        params: Sequence[GraspParams] | None = None,
+    ) -> np.ndarray:
         """One control step of every active episode: the best plans (E, H, 2) [V].
 
         ``X0`` (E, nx) start states, ``refs`` (E, H·SUBSTEPS) references at each substep
@@ -202,10 +209,12 @@ class BatchedCMAES:
             z_w = np.einsum("i,kin->kn", self.w, z_sel)
             m[idx] = np.clip(m[idx] + self.sigma[idx][:, None] * y_w, -vmax, vmax)  # clip: rounding only
             ps = (1 - self.cs) * self.ps[idx] + np.sqrt(self.cs * (2 - self.cs) * self.mueff) * np.einsum(
-                "knj,kj->kn", B[idx], z_w)
+                "knj,kj->kn", B[idx], z_w
+            )
             ps_norm = np.linalg.norm(ps, axis=1)
-            hs = ps_norm / np.sqrt(1 - (1 - self.cs) ** (2 * (self.generations_run[idx]))) / self.chiN \
-                < 1.4 + 2 / (n + 1)
+            hs = ps_norm / np.sqrt(1 - (1 - self.cs) ** (2 * (self.generations_run[idx]))) / self.chiN < 1.4 + 2 / (
+                n + 1
+            )
             pc = (1 - self.cc) * self.pc[idx] + hs[:, None] * np.sqrt(self.cc * (2 - self.cc) * self.mueff) * y_w
             rank_mu = np.einsum("i,kin,kim->knm", self.w, y_sel, y_sel)
             decay = 1 - self.c1 - self.cmu + (~hs) * self.c1 * self.cc * (2 - self.cc)
@@ -233,8 +242,9 @@ class FastCMAESOracle:
 
     name = "cmaes-fast"
 
-    def __init__(self, params: GraspParams, settings: FastCMAESSettings | None = None,
-                 sim: Simulator | None = None) -> None:
+    def __init__(
+        self, params: GraspParams, settings: FastCMAESSettings | None = None, sim: Simulator | None = None
+    ) -> None:
         self.params = params
         self.settings = s = settings or FastCMAESSettings()
         self.sim = sim or make_simulator("c", params, ModelOptions(friction=s.friction))  # type: ignore[arg-type]

@@ -22,10 +22,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import coulomb_quanta
-from grasp_twin.model.symbolic.equilibrium import steady_motion
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
+from grasp_twin.model.symbolic.dynamics import coulomb_quanta
+from grasp_twin.model.symbolic.equilibrium import steady_motion
 
 
 class Feedforward:
@@ -33,6 +33,7 @@ class Feedforward:
         # friction_band [rad/s]: None → one Coulomb quantum of the jaw; 0 → a plain sign()
         jaw_quantum = float(coulomb_quanta(params, ("omega_g",))[0])
         self.friction_band = jaw_quantum if friction_band is None else friction_band
+
         def xu(theta: float, omega: float) -> np.ndarray:
             e = steady_motion(params, theta_g=theta, omega_g=omega)
             return np.concatenate([e.x, e.u])
@@ -59,7 +60,7 @@ class Feedforward:
         w = self.friction_band
         s = np.sign(omega_g) if w <= 0 else float(np.clip(omega_g / w, -1.0, 1.0))
         v = self._x0 + self._a * theta_g + self._b * omega_g + self._c * s
-        return v[: self.nx], v[self.nx:]
+        return v[: self.nx], v[self.nx :]
 
     def along(self, reference: Reference, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(x_ff, u_ff) on the reference at time t [s]."""

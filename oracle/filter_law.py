@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+
 from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel
 from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.symbolic.linearize import linearize
@@ -85,13 +86,16 @@ def steady_gain(Phi: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray) ->
     try:
         P = scipy.linalg.solve_discrete_are(Phi.T, H.T, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
-        raise Undetectable(f"the filter's Riccati equation has no stabilising solution at the point ({exc}): "
-                           "a state it cannot see there") from None
+        raise Undetectable(
+            f"the filter's Riccati equation has no stabilising solution at the point ({exc}): "
+            "a state it cannot see there"
+        ) from None
     return P @ H.T @ np.linalg.inv(H @ P @ H.T + R), P
 
 
-def delayed_filter_law(Phi: np.ndarray, Gam: np.ndarray, K: np.ndarray, H: np.ndarray, used: np.ndarray,
-                       ny: int, delay: int) -> Linear:
+def delayed_filter_law(
+    Phi: np.ndarray, Gam: np.ndarray, K: np.ndarray, H: np.ndarray, used: np.ndarray, ny: int, delay: int
+) -> Linear:
     """The constant-gain filter d = ``delay`` samples behind (the module's equations): inputs
     [y (ny channels); u], output its estimate rolled forward; ``used`` the filter's channels in y."""
     n, m, d = Phi.shape[0], Gam.shape[1], delay
@@ -106,20 +110,21 @@ def delayed_filter_law(Phi: np.ndarray, Gam: np.ndarray, K: np.ndarray, H: np.nd
         B[:n, ny:] = Gam
         C[:, :n], D[:, :ny] = post_e, post_y
         return Linear(A, B, C, D)
-    A[:n, n:n + m] = Gam  # the oldest pending voltage drives the filter's prediction
+    A[:n, n : n + m] = Gam  # the oldest pending voltage drives the filter's prediction
     for i in range(d - 1):  # shift the pending voltages, the newest enters last
-        A[n + i * m:n + (i + 1) * m, n + (i + 1) * m:n + (i + 2) * m] = np.eye(m)
-    B[n + (d - 1) * m:, ny:] = np.eye(m)
+        A[n + i * m : n + (i + 1) * m, n + (i + 1) * m : n + (i + 2) * m] = np.eye(m)
+    B[n + (d - 1) * m :, ny:] = np.eye(m)
     Phid = np.linalg.matrix_power(Phi, d)
     C[:, :n], D[:, :ny] = Phid @ post_e, Phid @ post_y
     for i in range(d):
-        C[:, n + i * m:n + (i + 1) * m] = np.linalg.matrix_power(Phi, d - 1 - i) @ Gam
+        C[:, n + i * m : n + (i + 1) * m] = np.linalg.matrix_power(Phi, d - 1 - i) @ Gam
     return Linear(A, B, C, D)
 
 
 # --- the adaptive filter --------------------------------------------------------------------
-def adaptive_rest(est, plant_model: GraspModel, x_plant: np.ndarray, theta_g: float, force: float,
-                  iterations: int = 20) -> tuple[np.ndarray, float]:
+def adaptive_rest(
+    est, plant_model: GraspModel, x_plant: np.ndarray, theta_g: float, force: float, iterations: int = 20
+) -> tuple[np.ndarray, float]:
     """(x*, λ*): the rest of the filter's model at stiffness e^λ nearest the plant's rest measurement
     h(x_plant) on the filter's channels, in its R⁻¹ metric (Gauss–Newton over θ_g [rad], F [N], λ,
     from the plant's θ_g, F and λ = 0). Where the filter's model is the plant's at the rest (the
@@ -133,8 +138,9 @@ def adaptive_rest(est, plant_model: GraspModel, x_plant: np.ndarray, theta_g: fl
     w = 1.0 / np.sqrt(np.diag(est.base._R))
 
     def rest(v: np.ndarray) -> np.ndarray:
-        return equilibrium(fm.params.replace(E=E0 * math.exp(v[2])), theta_g=float(v[0]), force=float(v[1]),
-                           options=fm.options).x
+        return equilibrium(
+            fm.params.replace(E=E0 * math.exp(v[2])), theta_g=float(v[0]), force=float(v[1]), options=fm.options
+        ).x
 
     def residual(v: np.ndarray) -> np.ndarray:
         return w * (np.asarray(est.base._h(rest(v))[0], dtype=float).ravel() - y)
@@ -173,10 +179,13 @@ class AdaptiveLaw:
     def describe(self) -> dict:
         z = self.stiffness_pole
         tau = -T_CONTROL / math.log(abs(z)) if 0 < abs(z) < 1 else math.inf
-        return {"scale": float(math.exp(self.z_op[-1])), "stiffness_pole": [z.real, z.imag],
-                "stiffness_time_constant_s": tau if math.isfinite(tau) else None,
-                "stiffness_std": float(math.sqrt(self.P[-1, -1])),
-                "filter_spectral_radius": float(np.abs(self.filter_poles).max())}
+        return {
+            "scale": float(math.exp(self.z_op[-1])),
+            "stiffness_pole": [z.real, z.imag],
+            "stiffness_time_constant_s": tau if math.isfinite(tau) else None,
+            "stiffness_std": float(math.sqrt(self.P[-1, -1])),
+            "filter_spectral_radius": float(np.abs(self.filter_poles).max()),
+        }
 
 
 def equivalent_jacobian(est, x: np.ndarray, lam: float, h: float = 1e-6) -> np.ndarray:
@@ -192,8 +201,7 @@ def equivalent_jacobian(est, x: np.ndarray, lam: float, h: float = 1e-6) -> np.n
     return np.column_stack(cols)
 
 
-def ekf_adaptive_law(est, x_op: np.ndarray, lam_op: float, u_op: np.ndarray, channels: tuple[str, ...]
-                     ) -> AdaptiveLaw:
+def ekf_adaptive_law(est, x_op: np.ndarray, lam_op: float, u_op: np.ndarray, channels: tuple[str, ...]) -> AdaptiveLaw:
     """The adaptive filter ``est`` (an :class:`model.estimation.ekf_adaptive.AdaptiveEKF`) at the point (x_op of
     its model, λ_op, the voltages u_op [V]) as a steady-state linear law (the module's equations);
     ``channels``: the sensors' channels, the law's y."""
@@ -210,9 +218,10 @@ def ekf_adaptive_law(est, x_op: np.ndarray, lam_op: float, u_op: np.ndarray, cha
         K, P = steady_gain(Phi_s, H, Q, est.base._R)
     except Undetectable as exc:
         T = np.asarray(est._T(x_op, lam_op)[0], dtype=float).ravel()
-        raise Undetectable(f"{exc}; the tendon tensions there are {np.round(T, 4).tolist()} N, and without a tension "
-                           "the stiffness scale ln s is in no reading (its random walk keeps its eigenvalue at 1)"
-                           ) from None
+        raise Undetectable(
+            f"{exc}; the tendon tensions there are {np.round(T, 4).tolist()} N, and without a tension "
+            "the stiffness scale ln s is in no reading (its random walk keeps its eigenvalue at 1)"
+        ) from None
     # the mean's step: the filter model at E·ŝ, Coulomb excluded, with the filter's own λ column
     sys = linearize(fm.params.replace(E=fm.params.E * s), x_op, u_op, options=fm.options)
     a_lam = np.asarray(est._fz(z_op, u_op)[1], dtype=float)[:nx, -1]
@@ -225,9 +234,25 @@ def ekf_adaptive_law(est, x_op: np.ndarray, lam_op: float, u_op: np.ndarray, cha
     law = Linear(base.A, base.B, Ez @ base.C, Ez @ base.D)
     evals, right = np.linalg.eig(Phi_s @ (np.eye(nx + 1) - K @ H))
     share = np.abs(np.linalg.inv(right)[:, -1] * right[-1])  # λ's participation factor in each mode
-    return AdaptiveLaw(law, K, P, z_op, est.equivalent(z_op[:nx], math.exp(est._w * lam_op)),
-                       complex(evals[int(np.argmax(share))]), evals)
+    return AdaptiveLaw(
+        law,
+        K,
+        P,
+        z_op,
+        est.equivalent(z_op[:nx], math.exp(est._w * lam_op)),
+        complex(evals[int(np.argmax(share))]),
+        evals,
+    )
 
 
-__all__ = ["AdaptiveLaw", "Linear", "Undetectable", "adaptive_rest", "delayed_filter_law", "ekf_adaptive_law",
-           "equivalent_jacobian", "steady_gain", "zoh"]
+__all__ = [
+    "AdaptiveLaw",
+    "Linear",
+    "Undetectable",
+    "adaptive_rest",
+    "delayed_filter_law",
+    "ekf_adaptive_law",
+    "equivalent_jacobian",
+    "steady_gain",
+    "zoh",
+]

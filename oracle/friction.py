@@ -13,4 +13,4 @@ from typing import Literal, get_args
 SimulableFriction = Literal["sign", "stick-slip", "viscous"]
 SIMULABLE_FRICTION: tuple[str, ...] = get_args(SimulableFriction)
 
-__all__ = ["SimulableFriction", "SIMULABLE_FRICTION"]
+__all__ = ["SIMULABLE_FRICTION", "SimulableFriction"]

@@ -44,19 +44,19 @@ from typing import Protocol
 
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
-from grasp_twin.model.sim.episode import Episode
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.estimation.estimator import Estimator, EstimatorSpec, MeasuredState
-from grasp_twin.model.task.loop import FORCE_BAND, JAW_LIMIT, End, Loop
-from grasp_twin.model.task.metrics import estimator_errors
 from grasp_twin.model.names import OUTPUT, STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
-from grasp_twin.model.reference import Reference
 from grasp_twin.model.realism.sensors import Measurement, Sensors, SensorSpec
+from grasp_twin.model.reference import Reference
+from grasp_twin.model.sim.episode import Episode
 from grasp_twin.model.sim.simulate import Simulator, make_simulator
 from grasp_twin.model.sim.trajectory import CHUNK_STEPS, TrajectoryStream
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.task.loop import FORCE_BAND, JAW_LIMIT, End, Loop
+from grasp_twin.model.task.metrics import estimator_errors
 
 
 class SensorFactory(Protocol):
@@ -96,8 +96,10 @@ class ClosedLoopResult:
 
     def compute_stats(self) -> dict[str, float]:
         """Median and 99th percentile of the controller's compute per step [s]."""
-        return {"compute_median_s": float(np.median(self.compute_s)),
-                "compute_p99_s": float(np.percentile(self.compute_s, 99))}
+        return {
+            "compute_median_s": float(np.median(self.compute_s)),
+            "compute_p99_s": float(np.percentile(self.compute_s, 99)),
+        }
 
     def estimator_stats(self) -> dict[str, float]:
         """The estimate's jaw-angle and distal-force errors over k = 1 … N (empty without a model-based estimator)."""
@@ -143,8 +145,14 @@ class Mixture:
     name = "mix"
     wants_measurement = True
 
-    def __init__(self, teacher: Controller, learner: Controller, beta: float | None = None, seed: int = 0,
-                 choose: Callable[[int], bool] | None = None) -> None:
+    def __init__(
+        self,
+        teacher: Controller,
+        learner: Controller,
+        beta: float | None = None,
+        seed: int = 0,
+        choose: Callable[[int], bool] | None = None,
+    ) -> None:
         if (beta is None) == (choose is None):
             raise ValueError("Mixture: give either beta (the teacher's probability per step) or choose(k)")
         if beta is not None and not 0.0 <= beta <= 1.0:
@@ -176,17 +184,24 @@ class Mixture:
         self.teacher_U, self.chosen = [], []
 
     def act(self, x: np.ndarray, k: int, y: Measurement | None = None) -> np.ndarray:
-        u_t, u_l = (np.asarray(c.act(x, k, y) if wants_measurement(c) else c.act(x, k), dtype=float)
-                    for c in (self.teacher, self.learner))
+        u_t, u_l = (
+            np.asarray(c.act(x, k, y) if wants_measurement(c) else c.act(x, k), dtype=float)
+            for c in (self.teacher, self.learner)
+        )
         teacher = bool(self.choose(k)) if self.choose is not None else bool(self._rng.random() < self.beta)
         self.teacher_U.append(u_t)
         self.chosen.append(teacher)
         return u_t if teacher else u_l
 
     def describe(self) -> dict:
-        return {"name": self.name, "teacher": describe_controller(self.teacher),
-                "learner": describe_controller(self.learner),
-                "beta": self.beta, "seed": self.seed, "chooser": self.choose is not None}
+        return {
+            "name": self.name,
+            "teacher": describe_controller(self.teacher),
+            "learner": describe_controller(self.learner),
+            "beta": self.beta,
+            "seed": self.seed,
+            "chooser": self.choose is not None,
+        }
 
 
 class EpisodeRun:
@@ -199,10 +214,19 @@ class EpisodeRun:
     :class:`EstimatorSpec` is built for.
     """
 
-    def __init__(self, reference: Reference, plant: Plant, design: GraspParams | None = None,
-                 state_names: tuple[str, ...] = STATE_NAMES, force_band: float = FORCE_BAND, sim: Simulator | None = None,
-                 sensors: SensorSpec | SensorFactory | None = None, estimator: Estimator | EstimatorSpec | None = None,
-                 sensor_seed: int = 0, jaw_limit: float = JAW_LIMIT) -> None:
+    def __init__(
+        self,
+        reference: Reference,
+        plant: Plant,
+        design: GraspParams | None = None,
+        state_names: tuple[str, ...] = STATE_NAMES,
+        force_band: float = FORCE_BAND,
+        sim: Simulator | None = None,
+        sensors: SensorSpec | SensorFactory | None = None,
+        estimator: Estimator | EstimatorSpec | None = None,
+        sensor_seed: int = 0,
+        jaw_limit: float = JAW_LIMIT,
+    ) -> None:
         self.reference, self.plant, self.force_band = reference, plant, force_band
         plant_model = self._plant_model = plant.model()
         if sim is None:
@@ -215,8 +239,9 @@ class EpisodeRun:
         if isinstance(estimator, EstimatorSpec):
             model = Plant(design or GraspParams()).model()
             if model.state_names != tuple(state_names):
-                raise ValueError(f"the controller has the states {tuple(state_names)}; the estimator's model "
-                                 f"has {model.state_names}")
+                raise ValueError(
+                    f"the controller has the states {tuple(state_names)}; the estimator's model has {model.state_names}"
+                )
             estimator = estimator.build(model, sens)
         if estimator is None and state_names:
             estimator = MeasuredState(tuple(state_names), sens.channels)
@@ -271,10 +296,12 @@ class EpisodeRun:
     def setup(self, controller: dict) -> dict:
         """What ran, as plain data: the plant, the sensors, the estimator and ``controller`` (its description)."""
         est = self.estimator
-        return {"plant": self.plant.describe(), "sensors": self.sensors.describe(),
-                "estimator": (None if est is None else est.describe() if hasattr(est, "describe")
-                              else {"name": est.name}),
-                "controller": controller}
+        return {
+            "plant": self.plant.describe(),
+            "sensors": self.sensors.describe(),
+            "estimator": (None if est is None else est.describe() if hasattr(est, "describe") else {"name": est.name}),
+            "controller": controller,
+        }
 
     def drain(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Hand over the rows complete so far and keep only the latest instant: (t, X, U, F_g,
@@ -283,8 +310,13 @@ class EpisodeRun:
         chunk by chunk (:func:`stream_closed_loop`), not returned."""
         n = len(self.U)
         t = (self.k0 + np.arange(n)) * T_CONTROL
-        out = (t, np.array(self.X[:n], dtype=float).reshape(n, len(self.X[-1])), np.array(self.U).reshape(-1, 2),
-               np.array(self.F[:n]), np.array(self.dts))
+        out = (
+            t,
+            np.array(self.X[:n], dtype=float).reshape(n, len(self.X[-1])),
+            np.array(self.U).reshape(-1, 2),
+            np.array(self.F[:n]),
+            np.array(self.dts),
+        )
         self.X, self.F, self.X_hat = self.X[n:], self.F[n:], self.X_hat[n:]
         self.U, self.dts, self.k0 = [], [], self.k0 + n
         return out
@@ -294,28 +326,59 @@ class EpisodeRun:
         est, p = self.estimator, self.plant.params
         t = (self.k0 + np.arange(len(self.X))) * T_CONTROL
         setup = self.setup(controller)
-        ep = Episode(t=t, X=np.array(self.X), U=np.array(self.U).reshape(-1, 2), F_g=np.array(self.F),
-                     theta_ref=self.reference(t), F_ref=p.F_ref, survived=self.survived,
-                     state_names=self._plant_model.state_names, setup=setup, V_max=p.V_max)
+        ep = Episode(
+            t=t,
+            X=np.array(self.X),
+            U=np.array(self.U).reshape(-1, 2),
+            F_g=np.array(self.F),
+            theta_ref=self.reference(t),
+            F_ref=p.F_ref,
+            survived=self.survived,
+            state_names=self._plant_model.state_names,
+            setup=setup,
+            V_max=p.V_max,
+        )
         est_model = getattr(est, "model", None)
         X_hat = np.array(self.X_hat)
-        F_hat = (np.asarray(est_model.outputs.map(len(X_hat))(X_hat.T), dtype=float)[OUTPUT["F_g"]]
-                 if isinstance(est_model, GraspModel) else None)
-        return ClosedLoopResult(ep, np.array(self.dts), X_hat, tuple(getattr(est, "state_names", self._state_names)),
-                                F_hat)
+        F_hat = (
+            np.asarray(est_model.outputs.map(len(X_hat))(X_hat.T), dtype=float)[OUTPUT["F_g"]]
+            if isinstance(est_model, GraspModel)
+            else None
+        )
+        return ClosedLoopResult(
+            ep, np.array(self.dts), X_hat, tuple(getattr(est, "state_names", self._state_names)), F_hat
+        )
 
 
-def _start(controller: Controller, reference: Reference, params: GraspParams | None, friction: str,
-           force_band: float, sim: Simulator | None, plant: Plant | None, sensors, estimator,
-           sensor_seed: int, jaw_limit: float = JAW_LIMIT) -> EpisodeRun:
+def _start(
+    controller: Controller,
+    reference: Reference,
+    params: GraspParams | None,
+    friction: str,
+    force_band: float,
+    sim: Simulator | None,
+    plant: Plant | None,
+    sensors,
+    estimator,
+    sensor_seed: int,
+    jaw_limit: float = JAW_LIMIT,
+) -> EpisodeRun:
     """The episode of ``controller`` at its first instant, the controller reset on it."""
     if plant is None:
-        plant = Plant(params if params is not None else GraspParams(),
-                      ModelOptions(friction=friction))  # type: ignore[arg-type]
+        plant = Plant(params if params is not None else GraspParams(), ModelOptions(friction=friction))  # type: ignore[arg-type]
     design = getattr(controller, "params", None)
-    run = EpisodeRun(reference, plant, design if isinstance(design, GraspParams) else None,
-                     tuple(getattr(controller, "state_names", STATE_NAMES)), force_band, sim, sensors, estimator,
-                     sensor_seed, jaw_limit)
+    run = EpisodeRun(
+        reference,
+        plant,
+        design if isinstance(design, GraspParams) else None,
+        tuple(getattr(controller, "state_names", STATE_NAMES)),
+        force_band,
+        sim,
+        sensors,
+        estimator,
+        sensor_seed,
+        jaw_limit,
+    )
     check = getattr(controller, "check_estimator", None)
     if callable(check):  # a controller bound to the estimator it was trained on refuses another, before any step
         check(run.estimator)
@@ -323,8 +386,9 @@ def _start(controller: Controller, reference: Reference, params: GraspParams | N
     return run
 
 
-def _drive(controller: Controller, run: EpisodeRun, steps: int, every: int = 0,
-           each: Callable[[], None] | None = None) -> None:
+def _drive(
+    controller: Controller, run: EpisodeRun, steps: int, every: int = 0, each: Callable[[], None] | None = None
+) -> None:
     """Up to ``steps`` control steps of ``controller`` on ``run``, timing each ``act``; ``each``
     is called after every ``every`` steps (not after the last, nor once the grasp is lost)."""
     measured = wants_measurement(controller)
@@ -340,11 +404,21 @@ def _drive(controller: Controller, run: EpisodeRun, steps: int, every: int = 0,
             each()
 
 
-def run_closed_loop(controller: Controller, reference: Reference, steps: int, params: GraspParams | None = None,
-                    friction: str = "sign", force_band: float = FORCE_BAND, sim: Simulator | None = None, *,
-                    plant: Plant | None = None, sensors: SensorSpec | SensorFactory | None = None,
-                    estimator: Estimator | EstimatorSpec | None = None, sensor_seed: int = 0,
-                    jaw_limit: float = JAW_LIMIT) -> ClosedLoopResult:
+def run_closed_loop(
+    controller: Controller,
+    reference: Reference,
+    steps: int,
+    params: GraspParams | None = None,
+    friction: str = "sign",
+    force_band: float = FORCE_BAND,
+    sim: Simulator | None = None,
+    *,
+    plant: Plant | None = None,
+    sensors: SensorSpec | SensorFactory | None = None,
+    estimator: Estimator | EstimatorSpec | None = None,
+    sensor_seed: int = 0,
+    jaw_limit: float = JAW_LIMIT,
+) -> ClosedLoopResult:
     """Run ``controller`` for ``steps`` control steps on the plant.
 
     The plant is ``plant``, or else the parameters ``params`` with the friction law
@@ -355,8 +429,9 @@ def run_closed_loop(controller: Controller, reference: Reference, steps: int, pa
     seeded with ``sensor_seed``. The episode ends early where |F_g − F_ref| > ``force_band`` [N] or
     |θ_g| > ``jaw_limit`` [rad] (the env's ends), or the plant diverges.
     """
-    run = _start(controller, reference, params, friction, force_band, sim, plant, sensors, estimator, sensor_seed,
-                 jaw_limit)
+    run = _start(
+        controller, reference, params, friction, force_band, sim, plant, sensors, estimator, sensor_seed, jaw_limit
+    )
     _drive(controller, run, steps)
     return run.result(describe_controller(controller))
 
@@ -378,11 +453,20 @@ class StreamedRun:
     """What ran: the plant, the sensors, the estimator and the controller (plain data)."""
 
 
-def stream_closed_loop(controller: Controller, reference: Reference, steps: int, into: TrajectoryStream, *,
-                       plant: Plant | None = None, sensors: SensorSpec | SensorFactory | None = None,
-                       estimator: Estimator | EstimatorSpec | None = None, sensor_seed: int = 0,
-                       force_band: float = FORCE_BAND, chunk: int = CHUNK_STEPS,
-                       progress: Callable[[int], None] | None = None) -> StreamedRun:
+def stream_closed_loop(
+    controller: Controller,
+    reference: Reference,
+    steps: int,
+    into: TrajectoryStream,
+    *,
+    plant: Plant | None = None,
+    sensors: SensorSpec | SensorFactory | None = None,
+    estimator: Estimator | EstimatorSpec | None = None,
+    sensor_seed: int = 0,
+    force_band: float = FORCE_BAND,
+    chunk: int = CHUNK_STEPS,
+    progress: Callable[[int], None] | None = None,
+) -> StreamedRun:
     """:func:`run_closed_loop`'s episode (the same steps, bit for bit), its rows and compute times
     handed to ``into`` every ``chunk`` control steps instead of held: memory does not grow with
     ``steps`` beyond ``into``'s 8 bytes a step. ``progress(n)`` is told of every n steps done.
@@ -436,8 +520,9 @@ def check_state(name: str, x0: np.ndarray, n: int = len(STATE_NAMES)) -> np.ndar
     """A controller's state argument as a float vector of its model's n states, or a clear error."""
     x = np.asarray(x0, dtype=float)
     if x.shape != (n,) or not np.all(np.isfinite(x)):
-        raise ValueError(f"controller {name!r}: the state must be {n} finite values "
-                         f"({', '.join(STATE_NAMES)}), got shape {x.shape}")
+        raise ValueError(
+            f"controller {name!r}: the state must be {n} finite values ({', '.join(STATE_NAMES)}), got shape {x.shape}"
+        )
     return x
 
 

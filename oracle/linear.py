@@ -22,9 +22,9 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
+from grasp_twin.model.params import GraspParams
 from grasp_twin.model.symbolic.dynamics import SUBSTEPS, T_CONTROL, GraspModel, ModelOptions
 from grasp_twin.model.symbolic.linearize import linearize
-from grasp_twin.model.params import GraspParams
 
 
 def control_step_matrices(params: GraspParams) -> tuple[np.ndarray, np.ndarray]:
@@ -36,7 +36,7 @@ def control_step_matrices(params: GraspParams) -> tuple[np.ndarray, np.ndarray]:
     N = np.array(ca.evalf(ca.jacobian(step, v)))
     aug = np.block([[M, N], [np.zeros((m.nu, m.nx)), np.eye(m.nu)]])
     P = np.linalg.matrix_power(aug, SUBSTEPS)
-    return P[: m.nx, : m.nx], P[: m.nx, m.nx:]
+    return P[: m.nx, : m.nx], P[: m.nx, m.nx :]
 
 
 @dataclass(frozen=True)
@@ -96,8 +96,9 @@ class SmoothedStep:
 
     def __init__(self, params: GraspParams, smoothing: float) -> None:
         smooth = GraspModel(params, ModelOptions(friction="tanh", smoothing=smoothing))
-        self._jac = ca.Function("AB", [smooth.x, smooth.u],
-                                [ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)])
+        self._jac = ca.Function(
+            "AB", [smooth.x, smooth.u], [ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)]
+        )
         self.nx, self.nu = smooth.nx, smooth.nu
 
     def __call__(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,8 +110,9 @@ class SmoothedStep:
         return E[:n, :n], E[:n, n:]
 
 
-def condensed_sensitivity(C: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, horizon: int,
-                          weights: np.ndarray) -> np.ndarray:
+def condensed_sensitivity(
+    C: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, horizon: int, weights: np.ndarray
+) -> np.ndarray:
     """S[h, j] = W·C·Φ^(h−j)·Γ for j ≤ h: the weighted outputs at the ends of the H steps against
     the H voltage pairs, rows (h, output), columns (j, input), shape (ny·H, nu·H)."""
     ny, nu = C.shape[0], Gam.shape[1]

@@ -15,25 +15,35 @@ from collections.abc import Sequence
 from dataclasses import asdict
 
 import numpy as np
-from grasp_twin.model.symbolic.dynamics import T_CONTROL, ModelOptions
+
 from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
-from grasp_twin.model.reference import Reference
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.reference import Reference
 from grasp_twin.model.sim.simulate import Simulator, make_simulator
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, ModelOptions
 
-from .harness import ClosedLoopResult, EpisodeRun
 from .fast_cmaes import BatchedCMAES, FastCMAESOracle, FastCMAESSettings, start_plan, substep_offsets
+from .harness import ClosedLoopResult, EpisodeRun
 
 
-def run_lockstep(settings: FastCMAESSettings, references: Sequence[Reference], steps: int,
-                 plant: Plant | None = None, params: GraspParams | None = None, seeds: Sequence[int] | None = None,
-                 force_band: float = 2.5, timings: list[float] | None = None, *,
-                 plants: Sequence[Plant] | None = None, sensors: SensorSpec | None = None,
-                 estimator: EstimatorSpec | None = None, sensor_seeds: Sequence[int] | None = None
-                 ) -> list[ClosedLoopResult]:
+def run_lockstep(
+    settings: FastCMAESSettings,
+    references: Sequence[Reference],
+    steps: int,
+    plant: Plant | None = None,
+    params: GraspParams | None = None,
+    seeds: Sequence[int] | None = None,
+    force_band: float = 2.5,
+    timings: list[float] | None = None,
+    *,
+    plants: Sequence[Plant] | None = None,
+    sensors: SensorSpec | None = None,
+    estimator: EstimatorSpec | None = None,
+    sensor_seeds: Sequence[int] | None = None,
+) -> list[ClosedLoopResult]:
     """Run one episode per reference for ``steps`` control steps, all in lock step.
 
     ``plant`` is the true system of every episode (default: ``params`` with the settings'
@@ -49,8 +59,7 @@ def run_lockstep(settings: FastCMAESSettings, references: Sequence[Reference], s
     if plants is not None and plant is not None:
         raise ValueError("run_lockstep: give plant or plants, not both")
     if plants is None:
-        base = plant if plant is not None else Plant(params or GraspParams(),
-                                                     ModelOptions(friction=settings.friction))  # type: ignore[arg-type]
+        base = plant if plant is not None else Plant(params or GraspParams(), ModelOptions(friction=settings.friction))  # type: ignore[arg-type]
         plants = [base] * E
     design = params if params is not None else plants[0].params
     seeds = [settings.seed] * E if seeds is None else list(seeds)

@@ -19,11 +19,11 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import T_CONTROL
-from grasp_twin.model.symbolic.linearize import linearize
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import setting, validate
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.symbolic.linearize import linearize
 
 from .feedforward import Feedforward
 from .harness import NotReset, check_state

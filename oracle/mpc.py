@@ -27,17 +27,17 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import T_CONTROL, ModelOptions
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.sim.simulate import make_simulator
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 
+from .friction import SimulableFriction
 from .harness import MAX_HORIZON, NotReset, check_state
 from .linear import SmoothedStep, condensed_sensitivity
-from .friction import SimulableFriction
 
 
 @dataclass(frozen=True)

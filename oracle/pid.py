@@ -26,19 +26,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import setting, validate
-
-from grasp_twin.model.names import STATE_NAMES
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
 
 from .feedforward import Feedforward
 from .harness import NotReset, check_state
 from .linear import motor_modes
 
-_TH1, _W1, _TH2, _W2, _THG = (STATE_NAMES.index(n) for n in ("theta_m1", "omega_m1", "theta_m2", "omega_m2",
-                                                              "theta_g"))
+_TH1, _W1, _TH2, _W2, _THG = (STATE_NAMES.index(n) for n in ("theta_m1", "omega_m1", "theta_m2", "omega_m2", "theta_g"))
 
 
 _NYQUIST = np.pi / T_CONTROL  # rad/s: a loop of the 1 kHz controller cannot be faster

@@ -39,13 +39,13 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import T_CONTROL, ModelOptions
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.sim.simulate import make_simulator
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 
 from .friction import SimulableFriction
 from .harness import MAX_HORIZON, NotReset, check_state
@@ -56,8 +56,11 @@ Sensitivity = Literal["fd", "tanh", "fd-tanh"]
 _SOLVER_OPTS: dict[str, dict] = {
     "daqp": {},
     "qpoases": {"printLevel": "none", "sparse": False},
-    "osqp": {"warm_start_primal": True, "warm_start_dual": True,
-             "osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 4000, "polish": False}},
+    "osqp": {
+        "warm_start_primal": True,
+        "warm_start_dual": True,
+        "osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 4000, "polish": False},
+    },
     "qrqp": {"print_iter": False, "print_header": False},
 }
 
@@ -121,8 +124,10 @@ class QPMPCSettings:
         if self.w_theta == 0 and self.w_F == 0:  # None is a positive default
             raise SettingError("QPMPCSettings: w_theta [1/rad] and w_F [1/N] are both 0: the objective has no target")
         if self.rate_weight == 0:
-            raise SettingError("QPMPCSettings.rate_weight must be > 0 [1/V²]: it keeps the QP's Hessian "
-                               "positive definite where the plant does not respond to a voltage (stiction), got 0")
+            raise SettingError(
+                "QPMPCSettings.rate_weight must be > 0 [1/V²]: it keeps the QP's Hessian "
+                "positive definite where the plant does not respond to a voltage (stiction), got 0"
+            )
 
 
 class QPMPC:
@@ -151,8 +156,12 @@ class QPMPC:
         self._D = np.eye(n) - np.eye(n, k=-nu)  # V_h − V_{h−1}; V_{−1} is the last applied voltage
         self._reg = s.rate_weight * self._D.T @ self._D
         self._basis = np.eye(n) if s.fd_basis == "pulse" else np.linalg.inv(self._D)  # step: D⁻¹, held pushes
-        self._qp = ca.conic("qp", s.solver, {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity(0, n)},
-                            {"error_on_fail": False, **_SOLVER_OPTS[s.solver]})
+        self._qp = ca.conic(
+            "qp",
+            s.solver,
+            {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity(0, n)},
+            {"error_on_fail": False, **_SOLVER_OPTS[s.solver]},
+        )
         self.qp_failures = 0
         """QPs the solver did not solve in this episode (the clipped unconstrained step was taken instead)."""
         self.reference: Reference | None = None
@@ -209,8 +218,7 @@ class QPMPC:
         return condensed_sensitivity(self._C, *self._discrete(x, u), self.settings.horizon, self._W)
 
     # --- one QP -------------------------------------------------------------------------
-    def qp_terms(self, U: np.ndarray, r: np.ndarray, S: np.ndarray, last: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
+    def qp_terms(self, U: np.ndarray, r: np.ndarray, S: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Hessian and gradient of the Gauss-Newton model ½·ΔUᵀ·Hq·ΔU + gᵀ·ΔU of J/2 around U, with
         ``last`` the voltage applied before the plan's first [V]."""
         e = np.concatenate([last, np.zeros(U.size - self.nu)])
@@ -218,8 +226,7 @@ class QPMPC:
         g = S.T @ r + self.settings.rate_weight * self._D.T @ (self._D @ U.ravel() - e)
         return Hq, g
 
-    def solve_qp(self, U: np.ndarray, Hq: np.ndarray, g: np.ndarray, lam: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
+    def solve_qp(self, U: np.ndarray, Hq: np.ndarray, g: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The step ΔU of the box-constrained QP around the plan U (H, nu), warm-started from the
         multipliers ``lam``, and the solution's multipliers; the clipped unconstrained step (and
         ``lam`` unchanged) where the solver fails (counted in ``qp_failures``)."""
@@ -239,8 +246,9 @@ class QPMPC:
         u, self._warm = self.label(x, k, self.reference, self._warm)
         return u
 
-    def label(self, x: np.ndarray, k: int, reference: Reference, warm: WarmStart | None = None
-              ) -> tuple[np.ndarray, WarmStart]:
+    def label(
+        self, x: np.ndarray, k: int, reference: Reference, warm: WarmStart | None = None
+    ) -> tuple[np.ndarray, WarmStart]:
         """The voltages [V] at state x and control step k of ``reference``, from the warm start ``warm``
         (None: :meth:`cold_start` at x), and the warm start of the next step (the plan shifted by one,
         this step's voltage as the last, the multipliers shifted with the plan). Pure: it reads and

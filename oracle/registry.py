@@ -24,21 +24,30 @@ from .mpc import GradientMPC, MPCSettings
 from .pid import DecoupledPID, PIDSettings
 from .qp_mpc import QPMPC, QPMPCSettings
 
-CONTROLLERS = Registry("controller", [
-    Entry("hold", HoldController, "open loop: the starting equilibrium's holding voltages"),
-    Entry("pid", DecoupledPID, "decoupled PID, common mode on the force, differential on the jaw", PIDSettings),
-    Entry("lqr", LQRIntegral, "LQR with integral action on the linearised step", LQRSettings),
-    Entry("cmaes", CMAESOracle, "the paper's receding-horizon CMA-ES oracle, pycma", CMAESSettings),
-    Entry("cmaes-fast", FastCMAESOracle, "the CMA-ES oracle in NumPy, batched over episodes", FastCMAESSettings),
-    Entry("mpc", GradientMPC, "gradient MPC, Gauss-Newton on the exact plant", MPCSettings),
-    Entry("mpc-qp", QPMPC, "constrained gradient MPC, a box-constrained QP per iteration", QPMPCSettings),
-    Entry("policy", "grasp_twin.learning.policy:PolicyController",
-          "a learned policy: the shipped one, or policy:PATH an exported folder",
-          "grasp_twin.learning.policy:PolicySettings"),
-    Entry("residual", "grasp_twin.learning.residual_controller:ResidualController",
-          "residual:PATH, a trained correction on a classical base controller",
-          "grasp_twin.learning.residual_controller:ResidualSettings"),
-])
+CONTROLLERS = Registry(
+    "controller",
+    [
+        Entry("hold", HoldController, "open loop: the starting equilibrium's holding voltages"),
+        Entry("pid", DecoupledPID, "decoupled PID, common mode on the force, differential on the jaw", PIDSettings),
+        Entry("lqr", LQRIntegral, "LQR with integral action on the linearised step", LQRSettings),
+        Entry("cmaes", CMAESOracle, "the paper's receding-horizon CMA-ES oracle, pycma", CMAESSettings),
+        Entry("cmaes-fast", FastCMAESOracle, "the CMA-ES oracle in NumPy, batched over episodes", FastCMAESSettings),
+        Entry("mpc", GradientMPC, "gradient MPC, Gauss-Newton on the exact plant", MPCSettings),
+        Entry("mpc-qp", QPMPC, "constrained gradient MPC, a box-constrained QP per iteration", QPMPCSettings),
+        Entry(
+            "policy",
+            "grasp_twin.learning.policy:PolicyController",
+            "a learned policy: the shipped one, or policy:PATH an exported folder",
+            "grasp_twin.learning.policy:PolicySettings",
+        ),
+        Entry(
+            "residual",
+            "grasp_twin.learning.residual_controller:ResidualController",
+            "residual:PATH, a trained correction on a classical base controller",
+            "grasp_twin.learning.residual_controller:ResidualSettings",
+        ),
+    ],
+)
 """Controller name → entry."""
 
 

@@ -29,14 +29,14 @@ from typing import Any
 
 import numpy as np
 
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.realism.sensors import IdealSensors, Measurement
+from grasp_twin.model.reference import Reference, reference_from_seed
 from grasp_twin.model.symbolic.dynamics import T_CONTROL
 from grasp_twin.model.task.env import EnvConfig, GraspForceEnv, observation_mask, observe
 from grasp_twin.model.task.history import Window
 from grasp_twin.model.task.metrics import episode_metrics
-from grasp_twin.model.params import GraspParams
-from grasp_twin.model.realism.plant import Plant
-from grasp_twin.model.reference import Reference, reference_from_seed
-from grasp_twin.model.realism.sensors import IdealSensors, Measurement
 
 from .harness import run_closed_loop
 
@@ -50,8 +50,14 @@ class ObservationPolicy:
     wants_measurement = True
     state_names: tuple[str, ...] = ()
 
-    def __init__(self, predict: Callable[[np.ndarray], np.ndarray], config: EnvConfig, F_ref: float,
-                 V_max: float, history: int = 0) -> None:
+    def __init__(
+        self,
+        predict: Callable[[np.ndarray], np.ndarray],
+        config: EnvConfig,
+        F_ref: float,
+        V_max: float,
+        history: int = 0,
+    ) -> None:
         """``config``: the env's settings (observation variant, action repeat); ``F_ref`` the episode's
         plant's [N]; ``V_max`` the bound of the env's action space [V]; ``history`` the window k [agent steps]."""
         self.predict, self.config, self.F_ref, self.history = predict, config, F_ref, history
@@ -83,8 +89,9 @@ def _env_draws(params: GraspParams | None, config: dict[str, Any], seed: int, re
     return env
 
 
-def episode_return(config: EnvConfig, truth: IdealSensors, X: np.ndarray, reference: Reference, F_ref: float,
-                   ended_early: bool) -> tuple[float, np.ndarray, np.ndarray]:
+def episode_return(
+    config: EnvConfig, truth: IdealSensors, X: np.ndarray, reference: Reference, F_ref: float, ended_early: bool
+) -> tuple[float, np.ndarray, np.ndarray]:
     """The env's return of the states X (N + 1, nx) and the true (F_g, θ_ref) of k = 1 … N [N, rad]."""
     ret, n, k_rep = 0.0, len(X) - 1, config.action_repeat
     F, ref = np.empty(n), np.empty(n)
@@ -100,8 +107,14 @@ def episode_return(config: EnvConfig, truth: IdealSensors, X: np.ndarray, refere
     return ret, F, ref
 
 
-def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspParams | None, seeds: Sequence[int],
-                   steps: int, history: int = 0, **env_settings: Any) -> dict[str, Any]:
+def rollout_policy(
+    predict: Callable[[np.ndarray], np.ndarray],
+    params: GraspParams | None,
+    seeds: Sequence[int],
+    steps: int,
+    history: int = 0,
+    **env_settings: Any,
+) -> dict[str, Any]:
     """Greedy episodes on the given references: mean return and the model reference's metrics.
     ``env_settings`` are the env's (``EnvConfig`` fields, e.g. the data's observation and
     sensors); ``params`` None with ``plant_spread`` draws each episode's plant from its seed;
@@ -114,15 +127,21 @@ def rollout_policy(predict: Callable[[np.ndarray], np.ndarray], params: GraspPar
         ref = reference_from_seed(s)
         env = _env_draws(params, settings, s, ref)
         cfg, p = env.config, env.plant_params
-        res = run_closed_loop(ObservationPolicy(predict, cfg, p.F_ref, env.params.V_max, history), ref, steps,
-                              plant=Plant(p, env.options), sensors=cfg.sensors, sensor_seed=env.sensor_seed or 0,
-                              force_band=cfg.force_band, jaw_limit=cfg.jaw_limit)
+        res = run_closed_loop(
+            ObservationPolicy(predict, cfg, p.F_ref, env.params.V_max, history),
+            ref,
+            steps,
+            plant=Plant(p, env.options),
+            sensors=cfg.sensors,
+            sensor_seed=env.sensor_seed or 0,
+            force_band=cfg.force_band,
+            jaw_limit=cfg.jaw_limit,
+        )
         ep = res.episode
         ret, F, th_ref = episode_return(cfg, IdealSensors(env.sim.model), ep.X, ref, p.F_ref, not ep.survived)
         returns.append(ret)
         rows.append(episode_metrics(F, ep.state("theta_g")[1:], th_ref, p.F_ref, ep.survived, ep.U, p.V_max).to_dict())
-    return {"mean_return": float(np.mean(returns)), "all_survived": all(r["survived"] for r in rows),
-            "episodes": rows}
+    return {"mean_return": float(np.mean(returns)), "all_survived": all(r["survived"] for r in rows), "episodes": rows}
 
 
 __all__ = ["ObservationPolicy", "episode_return", "rollout_policy"]

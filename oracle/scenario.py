@@ -38,16 +38,16 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import FrictionLaw, ModelOptions
-from grasp_twin.model.task.env import OBSERVATION_CHANNELS
-from grasp_twin.model.symbolic.equilibrium import NoEquilibrium, equilibrium
 from grasp_twin.model.estimation.estimator import ESTIMATORS, EstimatorSpec, MeasuredState
-from grasp_twin.model.symbolic.linearize import UnstableSubstep, check_substep_stable
 from grasp_twin.model.params import GraspParams, ParameterError
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.presets import PRESETS, records
 from grasp_twin.model.realism.randomize import MAX_SPREAD_SCALE, NoPlant, PlantDistribution
 from grasp_twin.model.realism.sensors import SENSOR_MODELS, SensorSpec
+from grasp_twin.model.symbolic.dynamics import FrictionLaw, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import NoEquilibrium, equilibrium
+from grasp_twin.model.symbolic.linearize import UnstableSubstep, check_substep_stable
+from grasp_twin.model.task.env import OBSERVATION_CHANNELS
 
 MAX_PLANTS = 1000
 """Most randomised plants a scenario draws [plants] (each is simulated on every reference)."""
@@ -81,13 +81,19 @@ class LoopParts:
 
     def describe(self) -> dict[str, Any]:
         """The preset, the distribution, the plant seeds and each plant's parameters, as plain data."""
-        out: dict[str, Any] = {"preset": self.preset, "sensors": asdict(self.sensors),
-                               "estimator": asdict(self.estimator) if self.estimator is not None else None}
+        out: dict[str, Any] = {
+            "preset": self.preset,
+            "sensors": asdict(self.sensors),
+            "estimator": asdict(self.estimator) if self.estimator is not None else None,
+        }
         if self.distribution is None:
             return out | {"distribution": None, "params": self.plants[0].params.to_dict()}
-        return out | {"distribution": self.distribution.describe(), "seed": self.plant_seed,
-                      "generators": [[self.plant_seed, k] for k in range(len(self.plants))],
-                      "params": [p.params.to_dict() for p in self.plants]}
+        return out | {
+            "distribution": self.distribution.describe(),
+            "seed": self.plant_seed,
+            "generators": [[self.plant_seed, k] for k in range(len(self.plants))],
+            "params": [p.params.to_dict() for p in self.plants],
+        }
 
 
 @dataclass(frozen=True)
@@ -130,8 +136,9 @@ class Scenario:
             raise ScenarioError(f"{path} is not a readable TOML scenario ({exc})", "file") from None
         known = {f.name for f in fields(cls)}
         if unknown := sorted(set(data) - known):
-            raise ScenarioError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}",
-                                "file")
+            raise ScenarioError(
+                f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}", "file"
+            )
         out: dict[str, Any] = dict(data)
         try:
             for key in ("design", "plant_params"):
@@ -149,12 +156,20 @@ class Scenario:
 
     def record(self) -> dict[str, Any]:
         """The scenario as plain data (what it was built from; :meth:`LoopParts.describe` has what was drawn)."""
-        return {"design": self.design.to_dict(), "friction": self.friction,
-                "plant_params": None if self.plant_params is None else self.plant_params.to_dict(),
-                "plant_options": dict(self.plant_options), "plant": self.plant, "plants": self.plants,
-                "plant_seed": self.plant_seed, "plant_spread": self.plant_spread, "sensors": self.sensors,
-                "observation": self.observation, "estimator": self.estimator,
-                "estimator_settings": dict(self.estimator_settings)}
+        return {
+            "design": self.design.to_dict(),
+            "friction": self.friction,
+            "plant_params": None if self.plant_params is None else self.plant_params.to_dict(),
+            "plant_options": dict(self.plant_options),
+            "plant": self.plant,
+            "plants": self.plants,
+            "plant_seed": self.plant_seed,
+            "plant_spread": self.plant_spread,
+            "sensors": self.sensors,
+            "observation": self.observation,
+            "estimator": self.estimator,
+            "estimator_settings": dict(self.estimator_settings),
+        }
 
     def parts(self, thetas: Sequence[float]) -> LoopParts:
         """The plants, sensors and estimator, each checked before any work: every plant must hold F_ref at
@@ -163,21 +178,27 @@ class Scenario:
         if self.plant is not None and self.plant not in PRESETS:
             raise ScenarioError(PRESETS.unknown(self.plant), "plant")
         if self.plant_params is not None and (self.plant is not None or self.plants is not None):
-            raise ScenarioError("give either plant_params (one plant of one's own) or a preset and plants, not both",
-                                "plant_params")
+            raise ScenarioError(
+                "give either plant_params (one plant of one's own) or a preset and plants, not both", "plant_params"
+            )
         if self.plants is not None and not (isinstance(self.plants, int) and 1 <= self.plants <= MAX_PLANTS):
             raise ScenarioError(f"must be a count of plants in [1, {MAX_PLANTS}], got {self.plants!r}", "plants")
         if self.plant_spread is not None and self.plants is None:
             raise ScenarioError("scales the spreads of K drawn plants; give the plants too", "plant_spread")
         spread = self.plant_spread
         if spread is not None and not (np.isfinite(spread) and 0 <= spread <= MAX_SPREAD_SCALE):
-            raise ScenarioError(f"must be a scale in [0, {MAX_SPREAD_SCALE:g}] [–] (× each parameter's stated "
-                                f"uncertainty), got {spread}", "plant_spread")
+            raise ScenarioError(
+                f"must be a scale in [0, {MAX_SPREAD_SCALE:g}] [–] (× each parameter's stated "
+                f"uncertainty), got {spread}",
+                "plant_spread",
+            )
         if self.sensors not in SENSOR_MODELS:
             raise ScenarioError(SENSOR_MODELS.unknown(self.sensors), "sensors")
         if self.observation not in OBSERVATION_CHANNELS:
-            raise ScenarioError(f"unknown observation {self.observation!r}; choose one of "
-                                f"{', '.join(OBSERVATION_CHANNELS)}", "observation")
+            raise ScenarioError(
+                f"unknown observation {self.observation!r}; choose one of {', '.join(OBSERVATION_CHANNELS)}",
+                "observation",
+            )
         if self.estimator != "none" and self.estimator not in ESTIMATORS:
             raise ScenarioError(ESTIMATORS.unknown(self.estimator, also=("none",)), "estimator")
         if self.estimator == "none" and self.estimator_settings:
@@ -187,8 +208,9 @@ class Scenario:
         except ValueError as exc:
             raise ScenarioError(str(exc), "sensors", "observation") from None
         if "friction" in self.plant_options:
-            raise ScenarioError("the plant's friction law is the scenario's friction, not a plant option",
-                                "plant_options")
+            raise ScenarioError(
+                "the plant's friction law is the scenario's friction, not a plant option", "plant_options"
+            )
         try:
             options = ModelOptions(friction=self.friction, **self.plant_options)  # type: ignore[arg-type]
         except (ValueError, TypeError) as exc:

@@ -52,16 +52,16 @@ import casadi as ca
 import control
 import numpy as np
 
-from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.estimation.estimator import EstimatorSpec
-from grasp_twin.model.symbolic.linearize import linearize, modal_split
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
-from grasp_twin.model.reference import Reference, reference_from_seed
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.reference import Reference, reference_from_seed
 from grasp_twin.model.settings import setting, validate
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.linearize import linearize, modal_split
 
 from .filter_law import Linear, Undetectable, adaptive_rest, delayed_filter_law, ekf_adaptive_law, steady_gain, zoh
 from .lqr import LQRIntegral
@@ -103,9 +103,15 @@ def sensor_law(model: GraspModel, spec: SensorSpec, x_op: np.ndarray) -> tuple[L
     H_all = _measure_jacobian(model, x_op)
     H = H_all[[model.measurement_index(c) for c in channels]]
     ny, nx = H.shape
-    diff = [] if spec.name == "ideal" or spec.velocity != "difference" else [
-        (channels.index(w), model.measurement_index(a)) for a, w in (("theta_m1", "omega_m1"), ("theta_m2", "omega_m2"))
-        if w in channels]
+    diff = (
+        []
+        if spec.name == "ideal" or spec.velocity != "difference"
+        else [
+            (channels.index(w), model.measurement_index(a))
+            for a, w in (("theta_m1", "omega_m1"), ("theta_m2", "omega_m2"))
+            if w in channels
+        ]
+    )
     # sample s_k = H_s·x_k + G_s·θ_prev,  θ_prev⁺ = H_θ·x_k
     na = len(diff)
     Hs, Gs, Ht = H.copy(), np.zeros((ny, na)), np.zeros((na, nx))
@@ -121,15 +127,22 @@ def sensor_law(model: GraspModel, spec: SensorSpec, x_op: np.ndarray) -> tuple[L
         C[:, :na], D = Gs, Hs
     else:  # line slots: newest (ŝ_{k−1}) first, oldest (ŝ_{k−d}) read out
         s0 = na
-        A[s0:s0 + ny, :na], B[s0:s0 + ny] = Gs, Hs
+        A[s0 : s0 + ny, :na], B[s0 : s0 + ny] = Gs, Hs
         for i in range(1, d):
-            A[s0 + i * ny:s0 + (i + 1) * ny, s0 + (i - 1) * ny:s0 + i * ny] = np.eye(ny)
-        C[:, s0 + (d - 1) * ny:] = np.eye(ny)
+            A[s0 + i * ny : s0 + (i + 1) * ny, s0 + (i - 1) * ny : s0 + i * ny] = np.eye(ny)
+        C[:, s0 + (d - 1) * ny :] = np.eye(ny)
     return Linear(A, B, C, D), channels
 
 
-def ekf_law(design: GraspModel, spec: EstimatorSpec, sensors_spec: SensorSpec, plant_model: GraspModel,
-            x_op: np.ndarray, u_op: np.ndarray, channels: tuple[str, ...]) -> tuple[Linear, np.ndarray]:
+def ekf_law(
+    design: GraspModel,
+    spec: EstimatorSpec,
+    sensors_spec: SensorSpec,
+    plant_model: GraspModel,
+    x_op: np.ndarray,
+    u_op: np.ndarray,
+    channels: tuple[str, ...],
+) -> tuple[Linear, np.ndarray]:
     """The EKF's steady-state linear update at (x_op, u_op) of the design model: inputs [y; u]
     (the channels, the commanded voltages), output x̂; and its gain K (states × used channels)."""
     ekf = spec.build(design, sensors_spec.build(plant_model))
@@ -154,8 +167,14 @@ def measured_law(state_names: tuple[str, ...], channels: tuple[str, ...]) -> Lin
     return Linear.static(D)
 
 
-def controller_law(controller, theta: float, x_op: np.ndarray, y_op: np.ndarray | None = None,
-                   u_op: np.ndarray | None = None, channels: tuple[str, ...] = ()) -> Linear:
+def controller_law(
+    controller,
+    theta: float,
+    x_op: np.ndarray,
+    y_op: np.ndarray | None = None,
+    u_op: np.ndarray | None = None,
+    channels: tuple[str, ...] = (),
+) -> Linear:
     """The controller's linear law at the operating point: inputs x̂ (the design model's states),
     outputs [V_1, V_2], states its integrators. Unsaturated: conditional integration running.
     A controller that reads the measurement too (``wants_measurement``) is given the rest's
@@ -175,8 +194,10 @@ def controller_law(controller, theta: float, x_op: np.ndarray, y_op: np.ndarray 
         return own(theta, x_op)
     jac = getattr(controller, "jacobian", None)
     if jac is None:
-        raise TypeError(f"controller {controller.name!r} has no linear law (lqr, pid, or a controller with "
-                        "jacobian(x, k), the exported policy)")
+        raise TypeError(
+            f"controller {controller.name!r} has no linear law (lqr, pid, or a controller with "
+            "jacobian(x, k), the exported policy)"
+        )
     controller.reset(constant_reference(theta), x_op)
     return Linear.static(np.asarray(jac(x_op, 0), dtype=float))
 
@@ -194,8 +215,12 @@ def _pid_law(pid: DecoupledPID, theta: float, n: int) -> Linear:
     Ez[:, 2] = ax * ko  # δe = Ez·z − δx̂
     kic, kid = pid.gains_c[1], pid.gains_d[1]
     # v = [v_c; v_d] = Vz·z + Vx·δx̂
-    Vz = np.vstack([Wc @ Ez + np.array([kic, 0.0, 0.5 * (au[0] + au[1]) * ko]),
-                    Wd @ Ez + np.array([0.0, kid, 0.5 * (au[0] - au[1]) * ko])])
+    Vz = np.vstack(
+        [
+            Wc @ Ez + np.array([kic, 0.0, 0.5 * (au[0] + au[1]) * ko]),
+            Wd @ Ez + np.array([0.0, kid, 0.5 * (au[0] - au[1]) * ko]),
+        ]
+    )
     Vx = -np.vstack([Wc, Wd])
     to_u = np.array([[1.0, 1.0], [1.0, -1.0]])  # V_1 = v_c + v_d, V_2 = v_c − v_d
     ejaw = np.zeros(n)
@@ -206,8 +231,9 @@ def _pid_law(pid: DecoupledPID, theta: float, n: int) -> Linear:
 
 
 # --- the loop -----------------------------------------------------------------------------
-def _system(law: Linear, inputs: list[str], outputs: list[str], name: str, extra: list[str] | None = None
-            ) -> control.StateSpace:
+def _system(
+    law: Linear, inputs: list[str], outputs: list[str], name: str, extra: list[str] | None = None
+) -> control.StateSpace:
     """One part of the loop as a named discrete system; ``extra`` names the measurement inputs of a
     controller that reads it besides its estimate (``Linear.By``, ``Linear.Dy``)."""
     B, D = law.B, law.D
@@ -216,12 +242,22 @@ def _system(law: Linear, inputs: list[str], outputs: list[str], name: str, extra
         B = np.hstack([B, law.By if law.By is not None else np.zeros((law.A.shape[0], n_y))])
         D = np.hstack([D, law.Dy if law.Dy is not None else np.zeros((law.C.shape[0], n_y))])
         inputs = inputs + extra
-    return control.ss(law.A, B, law.C, D, T_CONTROL, inputs=inputs, outputs=outputs,
-                      states=[f"{name}.{i}" for i in range(law.A.shape[0])], name=name)
+    return control.ss(
+        law.A,
+        B,
+        law.C,
+        D,
+        T_CONTROL,
+        inputs=inputs,
+        outputs=outputs,
+        states=[f"{name}.{i}" for i in range(law.A.shape[0])],
+        name=name,
+    )
 
 
-def _assemble(Phi: np.ndarray, Gam: np.ndarray, sens: Linear, est: Linear, ctl: Linear
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _assemble(
+    Phi: np.ndarray, Gam: np.ndarray, sens: Linear, est: Linear, ctl: Linear
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(A, B, C) of the loop broken at the plant input: input the plant's voltages w [V],
     output the controller's voltages r [V]; state [plant, sensors, estimator, controller].
     The parts are joined by their signal names with ``control.interconnect``: the plant's state
@@ -229,15 +265,22 @@ def _assemble(Phi: np.ndarray, Gam: np.ndarray, sens: Linear, est: Linear, ctl: 
     it), the estimate x̂ into the controller, and its voltages r back into the estimator."""
     nx, ny, nu = Phi.shape[0], sens.C.shape[0], Gam.shape[1]
     if np.any(est.D[:, ny:]):
-        raise ValueError("an estimator whose estimate feeds the commanded voltage straight through has an "
-                         "algebraic loop")
+        raise ValueError(
+            "an estimator whose estimate feeds the commanded voltage straight through has an algebraic loop"
+        )
     x, y = [f"x[{i}]" for i in range(nx)], [f"y[{i}]" for i in range(ny)]
-    xh, w, r = [f"xh[{i}]" for i in range(est.C.shape[0])], [f"w[{i}]" for i in range(nu)], [
-        f"r[{i}]" for i in range(nu)]
+    xh, w, r = (
+        [f"xh[{i}]" for i in range(est.C.shape[0])],
+        [f"w[{i}]" for i in range(nu)],
+        [f"r[{i}]" for i in range(nu)],
+    )
     reads_y = ctl.Dy is not None or ctl.By is not None
-    parts = [_system(Linear(Phi, Gam, np.eye(nx), np.zeros((nx, nu))), w, x, "plant"),
-             _system(sens, x, y, "sensors"), _system(est, y + r, xh, "estimator"),
-             _system(ctl, xh, r, "controller", y if reads_y else None)]
+    parts = [
+        _system(Linear(Phi, Gam, np.eye(nx), np.zeros((nx, nu))), w, x, "plant"),
+        _system(sens, x, y, "sensors"),
+        _system(est, y + r, xh, "estimator"),
+        _system(ctl, xh, r, "controller", y if reads_y else None),
+    ]
     loop = control.interconnect(parts, inplist=w, outlist=r, inputs=w, outputs=r, check_unused=False)
     if np.any(loop.D):
         raise ValueError("the loop broken at the plant input has a feedthrough: an algebraic loop")
@@ -309,8 +352,9 @@ def loop_margins(L: control.StateSpace, points: int = 2000) -> Margins:
     w = np.logspace(-2, np.log10(np.pi / dt), points)
     H = frequency_response(L, w)
     mag, phase = np.abs(H), np.degrees(np.unwrap(np.angle(H)))
-    gm, pm, sm, wpc, wgc, _ = (np.atleast_1d(np.asarray(v, dtype=float))
-                               for v in control.stability_margins((mag, phase, w), returnall=True))
+    gm, pm, _sm, wpc, wgc, _ = (
+        np.atleast_1d(np.asarray(v, dtype=float)) for v in control.stability_margins((mag, phase, w), returnall=True)
+    )
     # at the Nyquist frequency L is real: negative there, it is a phase crossover the grid ends on
     nyq = float(np.real(H[-1]))
     if nyq < 0 and not np.any(np.isclose(wpc, w[-1], rtol=1e-6)):
@@ -319,12 +363,14 @@ def loop_margins(L: control.StateSpace, points: int = 2000) -> Margins:
     up, low = np.isfinite(db) & (db > 0), np.isfinite(db) & (db < 0)
     i_up = int(np.argmin(np.where(up, db, np.inf))) if up.any() else None
     i_pm = int(np.argmin(pm)) if pm.size else None
-    return Margins(float(db[i_up]) if i_up is not None else math.inf,
-                   float(db[low].max()) if low.any() else -math.inf,
-                   float(pm[i_pm]) if i_pm is not None else math.inf,
-                   float(wpc[i_up]) if i_up is not None else math.nan,
-                   float(wgc[i_pm]) if i_pm is not None else math.nan,
-                   float(np.abs(1 + H).min()))
+    return Margins(
+        float(db[i_up]) if i_up is not None else math.inf,
+        float(db[low].max()) if low.any() else -math.inf,
+        float(pm[i_pm]) if i_pm is not None else math.inf,
+        float(wpc[i_up]) if i_up is not None else math.nan,
+        float(wgc[i_pm]) if i_pm is not None else math.nan,
+        float(np.abs(1 + H).min()),
+    )
 
 
 @dataclass
@@ -362,21 +408,41 @@ class PointAnalysis:
 
     def summary(self) -> dict:
         """Plain data; a margin or frequency is null where the loop has none (no crossover; z = 0 or 1)."""
+
         def num(v: float) -> float | None:  # JSON has no NaN or ∞: null (no such crossover, or z = 1)
             return None if v is None or not math.isfinite(v) else v
+
         least = min(self.poles, key=lambda p: p.damping if np.isfinite(p.damping) else math.inf)
-        return {"theta_rad": self.theta, "theta_g_rad": self.theta_g, "F_g_N": self.force, "u_op_V": self.u_op.tolist(), "spectral_radius": self.spectral_radius,
-                "least_damped": {"z": [least.z.real, least.z.imag], "frequency_rad_s": num(least.frequency),
-                                 "damping": num(least.damping)},
-                "poles": [{"z": [p.z.real, p.z.imag], "frequency_rad_s": num(p.frequency), "damping": num(p.damping)}
-                          for p in self.poles],
-                "frozen_states": self.frozen,
-                "margins": {m: {"gain_dB": num(g.gain_db), "gain_lower_dB": num(g.gain_lower_db),
-                                "phase_deg": num(g.phase_deg),
-                                "phase_crossover_rad_s": num(g.phase_crossover),
-                                "gain_crossover_rad_s": num(g.gain_crossover), "stability_margin": g.stability_margin}
-                            for m, g in self.margins.items()},
-                "flags": self.flags, "codes": self.codes} | ({"estimator": self.estimator} if self.estimator else {})
+        return {
+            "theta_rad": self.theta,
+            "theta_g_rad": self.theta_g,
+            "F_g_N": self.force,
+            "u_op_V": self.u_op.tolist(),
+            "spectral_radius": self.spectral_radius,
+            "least_damped": {
+                "z": [least.z.real, least.z.imag],
+                "frequency_rad_s": num(least.frequency),
+                "damping": num(least.damping),
+            },
+            "poles": [
+                {"z": [p.z.real, p.z.imag], "frequency_rad_s": num(p.frequency), "damping": num(p.damping)}
+                for p in self.poles
+            ],
+            "frozen_states": self.frozen,
+            "margins": {
+                m: {
+                    "gain_dB": num(g.gain_db),
+                    "gain_lower_dB": num(g.gain_lower_db),
+                    "phase_deg": num(g.phase_deg),
+                    "phase_crossover_rad_s": num(g.phase_crossover),
+                    "gain_crossover_rad_s": num(g.gain_crossover),
+                    "stability_margin": g.stability_margin,
+                }
+                for m, g in self.margins.items()
+            },
+            "flags": self.flags,
+            "codes": self.codes,
+        } | ({"estimator": self.estimator} if self.estimator else {})
 
 
 class NoRestPoint(ValueError):
@@ -389,8 +455,10 @@ def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int
     Newton from (θ, F_ref) with the slopes by central differences (the equilibria are smooth). A
     controller with a window (``rest_output(θ, y, u, channels)``: its output with every slot at
     (y, u)) is given ``measure(eq) -> (y, channels)`` and its rest is rest_output = u."""
-    controller.reset(constant_reference(theta), estimate(equilibrium(plant.params, theta_g=theta,
-                                                                      options=plant.options), theta, plant.params.F_ref))
+    controller.reset(
+        constant_reference(theta),
+        estimate(equilibrium(plant.params, theta_g=theta, options=plant.options), theta, plant.params.F_ref),
+    )
     windowed = getattr(controller, "rest_output", None)
 
     def residual(v: np.ndarray):
@@ -420,12 +488,16 @@ def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int
                 break
             dv = dv / 2
         else:
-            raise NoRestPoint(f"controller {controller.name!r}: no rest of the loop found near θ_ref = {theta:.4g} "
-                              f"rad (Newton stalled {np.abs(r).max():.3g} V from holding)")
+            raise NoRestPoint(
+                f"controller {controller.name!r}: no rest of the loop found near θ_ref = {theta:.4g} "
+                f"rad (Newton stalled {np.abs(r).max():.3g} V from holding)"
+            )
         v, r, eq = v - dv, r_new, eq_new
         steps = np.minimum(steps, np.maximum(np.abs(dv), [1e-7, 1e-6]))  # slopes on the scale of the step
-    raise NoRestPoint(f"controller {controller.name!r}: no rest of the loop found near θ_ref = {theta:.4g} rad "
-                      f"(the voltages still {np.abs(r).max():.3g} V from holding after {iterations} Newton steps)")
+    raise NoRestPoint(
+        f"controller {controller.name!r}: no rest of the loop found near θ_ref = {theta:.4g} rad "
+        f"(the voltages still {np.abs(r).max():.3g} V from holding after {iterations} Newton steps)"
+    )
 
 
 def operating_points(seed: int, points: int, duration: float = 3.0) -> list[float]:
@@ -434,9 +506,15 @@ def operating_points(seed: int, points: int, duration: float = 3.0) -> list[floa
     return [float(ref(t)) for t in np.arange(points) * (duration / points)]
 
 
-def analyze_point(controller, theta: float, plant: Plant | None = None, design: GraspParams | None = None,
-                  sensors: SensorSpec | None = None, estimator: EstimatorSpec | None = None,
-                  thresholds: Thresholds | None = None) -> PointAnalysis:
+def analyze_point(
+    controller,
+    theta: float,
+    plant: Plant | None = None,
+    design: GraspParams | None = None,
+    sensors: SensorSpec | None = None,
+    estimator: EstimatorSpec | None = None,
+    thresholds: Thresholds | None = None,
+) -> PointAnalysis:
     """The loop of ``controller`` (built on ``design``) on ``plant`` through ``sensors`` and
     ``estimator`` (None: the measured state), linearised at the rest holding F_ref at θ [rad]."""
     plant = plant or Plant()
@@ -450,8 +528,9 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
     channels = sensors.build(pm).channels
     if measured:
         H_op = _measure_jacobian(pm, equilibrium(plant.params, theta_g=theta, options=plant.options).x)
-        readout = (measured_law(names, channels).D[:, :len(channels)]
-                   @ H_op[[pm.measurement_index(c) for c in channels]])
+        readout = (
+            measured_law(names, channels).D[:, : len(channels)] @ H_op[[pm.measurement_index(c) for c in channels]]
+        )
 
     adaptive = estimator is not None and estimator.name == "ekf-adaptive"
     filt = estimator.build(design_model, sensors.build(pm)) if adaptive else None
@@ -478,8 +557,9 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
         return y[[pm.measurement_index(c) for c in channels]], channels
 
     windowed = getattr(controller, "rest_output", None) is not None
-    if not windowed and (isinstance(controller, (LQRIntegral, DecoupledPID))
-                         or getattr(controller, "linear_law", None) is not None):
+    if not windowed and (
+        isinstance(controller, (LQRIntegral, DecoupledPID)) or getattr(controller, "linear_law", None) is not None
+    ):
         # integral action (and a controller's own law, which is taken to have it): rest at (θ_ref, F_ref)
         eq = equilibrium(plant.params, theta_g=theta, options=plant.options)
         theta_g, force = theta, plant.params.F_ref
@@ -502,8 +582,12 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
     ctl = controller_law(controller, theta, x_hat, y_op, np.asarray(eq.u, dtype=float), channels)
     A, B, C = _assemble(Phi, Gam, sens, est, ctl)
     dt = T_CONTROL
-    labels = ([f"plant.{n}" for n in pm.state_names] + [f"sensors.{i}" for i in range(sens.A.shape[0])]
-              + [f"estimator.{i}" for i in range(est.A.shape[0])] + [f"controller.{i}" for i in range(ctl.A.shape[0])])
+    labels = (
+        [f"plant.{n}" for n in pm.state_names]
+        + [f"sensors.{i}" for i in range(sens.A.shape[0])]
+        + [f"estimator.{i}" for i in range(est.A.shape[0])]
+        + [f"controller.{i}" for i in range(ctl.A.shape[0])]
+    )
     inputs, outputs = ["V_1", "V_2"], ["V_1 (controller)", "V_2 (controller)"]
     Acl = A + B @ C
     open_loop = control.ss(A, B, C, np.zeros((2, 2)), dt, states=labels, inputs=inputs, outputs=outputs)
@@ -514,12 +598,24 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
     for i, mode in enumerate(MODES):
         j = 1 - i
         Ai = A + np.outer(Bm[:, j], Cm[j])
-        loops[mode] = control.ss(Ai, Bm[:, [i]], -Cm[[i]], 0.0, dt, states=labels, inputs=[f"V_{mode[0]}"],
-                                 outputs=[f"-V_{mode[0]} (controller)"], name=f"L_{mode}")
+        loops[mode] = control.ss(
+            Ai,
+            Bm[:, [i]],
+            -Cm[[i]],
+            0.0,
+            dt,
+            states=labels,
+            inputs=[f"V_{mode[0]}"],
+            outputs=[f"-V_{mode[0]} (controller)"],
+            name=f"L_{mode}",
+        )
         margins[mode] = loop_margins(loops[mode])
     nx = Phi.shape[0]
-    frozen_idx = [i for i in range(nx) if np.allclose(Phi[i], np.eye(nx)[i], atol=1e-12, rtol=0)
-                  and np.allclose(Gam[i], 0.0, atol=1e-12, rtol=0)]
+    frozen_idx = [
+        i
+        for i in range(nx)
+        if np.allclose(Phi[i], np.eye(nx)[i], atol=1e-12, rtol=0) and np.allclose(Gam[i], 0.0, atol=1e-12, rtol=0)
+    ]
     keep = [i for i in range(Acl.shape[0]) if i not in frozen_idx]
     z = np.linalg.eigvals(Acl[np.ix_(keep, keep)])
     poles = sorted((pole(v) for v in z), key=lambda p: -abs(p.z))
@@ -529,8 +625,10 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
         flags.append(f"unstable: spectral radius {rho:.6g} > 1")
         codes.append("unstable")
     elif rho >= 1.0 - MARGINAL:
-        flags.append(f"marginal: spectral radius 1 within {MARGINAL:g} (an eigenvalue at z = 1 no input moves: "
-                     "an integrator the plant cannot reach)")
+        flags.append(
+            f"marginal: spectral radius 1 within {MARGINAL:g} (an eigenvalue at z = 1 no input moves: "
+            "an integrator the plant cannot reach)"
+        )
         codes.append("marginal")
     for mode, g in margins.items():
         if g.gain_db < th.gain_margin:
@@ -545,17 +643,55 @@ def analyze_point(controller, theta: float, plant: Plant | None = None, design: 
     if np.any(np.abs(eq.u) >= plant.params.V_max):
         flags.append(f"saturated at the point: u = {eq.u.round(3).tolist()} V, V_max = {plant.params.V_max:g} V")
         codes.append("saturated")
-    return PointAnalysis(theta, theta_g, force, np.asarray(eq.u, dtype=float), closed, open_loop, loops, margins, poles,
-                         [pm.state_names[i] for i in frozen_idx], rho, flags, codes, estimator_info)
+    return PointAnalysis(
+        theta,
+        theta_g,
+        force,
+        np.asarray(eq.u, dtype=float),
+        closed,
+        open_loop,
+        loops,
+        margins,
+        poles,
+        [pm.state_names[i] for i in frozen_idx],
+        rho,
+        flags,
+        codes,
+        estimator_info,
+    )
 
 
-def analyze(controller, thetas: list[float], plant: Plant | None = None, design: GraspParams | None = None,
-            sensors: SensorSpec | None = None, estimator: EstimatorSpec | None = None,
-            thresholds: Thresholds | None = None) -> list[PointAnalysis]:
+def analyze(
+    controller,
+    thetas: list[float],
+    plant: Plant | None = None,
+    design: GraspParams | None = None,
+    sensors: SensorSpec | None = None,
+    estimator: EstimatorSpec | None = None,
+    thresholds: Thresholds | None = None,
+) -> list[PointAnalysis]:
     """:func:`analyze_point` at each operating point θ in ``thetas`` [rad]."""
     return [analyze_point(controller, float(t), plant, design, sensors, estimator, thresholds) for t in thetas]
 
 
-__all__ = ["MODES", "NoRestPoint", "Thresholds", "Undetectable", "Linear", "Pole", "Margins", "PointAnalysis", "analyze", "analyze_point",
-           "controller_law", "ekf_law", "loop_margins", "operating_points", "pole", "rest_point", "sensor_law", "zoh",
-           "constant_reference"]
+__all__ = [
+    "MODES",
+    "Linear",
+    "Margins",
+    "NoRestPoint",
+    "PointAnalysis",
+    "Pole",
+    "Thresholds",
+    "Undetectable",
+    "analyze",
+    "analyze_point",
+    "constant_reference",
+    "controller_law",
+    "ekf_law",
+    "loop_margins",
+    "operating_points",
+    "pole",
+    "rest_point",
+    "sensor_law",
+    "zoh",
+]

@@ -50,63 +50,107 @@ def knee(x: np.ndarray, y: np.ndarray) -> int:
     return int(np.argmax(dist))
 
 
-def _grid(name: str, values: Sequence[Any], base: dict[str, Any], seeds: Sequence[int], steps: int,
-          params: GraspParams, workers: int | None, ray_address: str | None,
-          progress: Callable[[], None] | None, oracle: str) -> list[list[dict[str, Any]]]:
+def _grid(
+    name: str,
+    values: Sequence[Any],
+    base: dict[str, Any],
+    seeds: Sequence[int],
+    steps: int,
+    params: GraspParams,
+    workers: int | None,
+    ray_address: str | None,
+    progress: Callable[[], None] | None,
+    oracle: str,
+) -> list[list[dict[str, Any]]]:
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < MIN_EVAL_STEPS:
         raise ValueError(f"a sweep needs steps ≥ {MIN_EVAL_STEPS} [control steps], got {steps!r}")
     check_seeds(seeds)
     for v in values:  # every grid point's settings, checked before any episode runs
         oracle_settings(oracle, {**base, name: v})
-    tasks = [EpisodeTask(ControllerSpec(oracle, {**base, name: v}), s, steps, params.to_dict())
-             for v in values for s in seeds]
+    tasks = [
+        EpisodeTask(ControllerSpec(oracle, {**base, name: v}), s, steps, params.to_dict())
+        for v in values
+        for s in seeds
+    ]
     flat = run_tasks(tasks, workers, ray_address, progress)
-    return [flat[i * len(seeds):(i + 1) * len(seeds)] for i in range(len(values))]
+    return [flat[i * len(seeds) : (i + 1) * len(seeds)] for i in range(len(values))]
 
 
-def pareto(weights: Sequence[float], seeds: Sequence[int], steps: int, params: GraspParams | None = None,
-           base: dict[str, Any] | None = None, workers: int | None = None, ray_address: str | None = None,
-           progress: Callable[[], None] | None = None, oracle: str = "cmaes") -> dict[str, Any]:
+def pareto(
+    weights: Sequence[float],
+    seeds: Sequence[int],
+    steps: int,
+    params: GraspParams | None = None,
+    base: dict[str, Any] | None = None,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[], None] | None = None,
+    oracle: str = "cmaes",
+) -> dict[str, Any]:
     w = np.asarray(weights, dtype=float)
     if w.size < MIN_FRONT_POINTS or not (np.all(np.isfinite(w)) and np.all(w > 0) and np.all(np.diff(w) > 0)):
-        raise ValueError(f"pareto needs ≥ {MIN_FRONT_POINTS} finite weights w_F > 0 [1/N] in increasing order, "
-                         f"got {list(weights)!r}")
+        raise ValueError(
+            f"pareto needs ≥ {MIN_FRONT_POINTS} finite weights w_F > 0 [1/N] in increasing order, got {list(weights)!r}"
+        )
     p = params if params is not None else GraspParams()
-    runs = _grid("w_F", [float(w) for w in weights], base or {}, seeds, steps, p, workers, ray_address, progress,
-                 oracle)
+    runs = _grid(
+        "w_F", [float(w) for w in weights], base or {}, seeds, steps, p, workers, ray_address, progress, oracle
+    )
     rows = []
     for w, rs in zip(weights, runs):
-        rows.append({"w_F": float(w),
-                     "angle_err_sum_rad": float(np.mean([r["angle_err_mean_rad"] * r["steps"] for r in rs])),
-                     "force_err_sum_N": float(np.mean([r["force_err_mean_pct"] * p.F_ref / 100 * r["steps"]
-                                                       for r in rs])),
-                     "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
-                     "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs])),
-                     "survived": float(np.mean([r["survived"] for r in rs]))})
+        rows.append(
+            {
+                "w_F": float(w),
+                "angle_err_sum_rad": float(np.mean([r["angle_err_mean_rad"] * r["steps"] for r in rs])),
+                "force_err_sum_N": float(np.mean([r["force_err_mean_pct"] * p.F_ref / 100 * r["steps"] for r in rs])),
+                "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
+                "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs])),
+                "survived": float(np.mean([r["survived"] for r in rs])),
+            }
+        )
     # a weight that loses the grasp ends its episodes early: its sums are over fewer steps, so
     # the knee is sought among the weights whose episodes all ran to the end
     alive = [r for r in rows if r["survived"] == 1.0] or rows
     i = knee(np.array([r["angle_err_sum_rad"] for r in alive]), np.array([r["force_err_sum_N"] for r in alive]))
     settings = oracle_settings(oracle, base or {})
     settings.pop("w_F")
-    return {"oracle": oracle, "settings": settings, "w_theta": settings["w_theta"], "seeds": list(seeds),
-            "steps": steps, "front": rows, "knee": alive[i]}
+    return {
+        "oracle": oracle,
+        "settings": settings,
+        "w_theta": settings["w_theta"],
+        "seeds": list(seeds),
+        "steps": steps,
+        "front": rows,
+        "knee": alive[i],
+    }
 
 
-def horizon(horizons: Sequence[int], seeds: Sequence[int], steps: int, params: GraspParams | None = None,
-            base: dict[str, Any] | None = None, workers: int | None = None, ray_address: str | None = None,
-            progress: Callable[[], None] | None = None, oracle: str = "cmaes") -> dict[str, Any]:
+def horizon(
+    horizons: Sequence[int],
+    seeds: Sequence[int],
+    steps: int,
+    params: GraspParams | None = None,
+    base: dict[str, Any] | None = None,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[], None] | None = None,
+    oracle: str = "cmaes",
+) -> dict[str, Any]:
     hs = list(horizons)
     if not hs or len(set(hs)) != len(hs):
         raise ValueError(f"horizon needs distinct horizons H ≥ 1 [control steps], got {hs!r}")
     p = params if params is not None else GraspParams()
     runs = _grid("horizon", hs, base or {}, seeds, steps, p, workers, ray_address, progress, oracle)
-    rows = [{"horizon": int(h),
-             "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
-             "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rs])),
-             "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs])),
-             "compute_median_s": float(np.median([r["compute_median_s"] for r in rs]))}
-            for h, rs in zip(horizons, runs)]
+    rows = [
+        {
+            "horizon": int(h),
+            "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
+            "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rs])),
+            "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs])),
+            "compute_median_s": float(np.median([r["compute_median_s"] for r in rs])),
+        }
+        for h, rs in zip(horizons, runs)
+    ]
     settings = oracle_settings(oracle, base or {})
     settings.pop("horizon")
     return {"oracle": oracle, "settings": settings, "seeds": list(seeds), "steps": steps, "rows": rows}
@@ -117,9 +161,17 @@ def horizon(horizons: Sequence[int], seeds: Sequence[int], steps: int, params: G
 FRICTION_GRID = (0.0, 0.025, 0.05, 0.1, 0.2, 0.4, 0.9)
 
 
-def friction(controllers: Sequence[str], mu_phis: Sequence[float], seeds: Sequence[int], steps: int,
-             observation: str = "full", preset_name: str = "realistic", workers: int | None = None,
-             ray_address: str | None = None, progress: Callable[[], None] | None = None) -> dict[str, Any]:
+def friction(
+    controllers: Sequence[str],
+    mu_phis: Sequence[float],
+    seeds: Sequence[int],
+    steps: int,
+    observation: str = "full",
+    preset_name: str = "realistic",
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[], None] | None = None,
+) -> dict[str, Any]:
     """Every controller against the tendon-path friction μΦ of the plant.
 
     The plant is the ``preset_name`` preset with μ set so that μ·Φ takes each value of
@@ -137,8 +189,9 @@ def friction(controllers: Sequence[str], mu_phis: Sequence[float], seeds: Sequen
 
     mp = np.asarray(mu_phis, dtype=float)
     if mp.size < 2 or not (np.all(np.isfinite(mp)) and np.all(mp >= 0) and np.all(np.diff(mp) > 0)):
-        raise ValueError(f"the friction sweep needs ≥ 2 finite values μΦ ≥ 0 [–] in increasing order, "
-                         f"got {list(mu_phis)!r}")
+        raise ValueError(
+            f"the friction sweep needs ≥ 2 finite values μΦ ≥ 0 [–] in increasing order, got {list(mu_phis)!r}"
+        )
     if observation not in ("full", "proximal"):
         raise ValueError(f"observation must be 'full' or 'proximal', got {observation!r}")
     if not controllers or len(set(controllers)) != len(controllers):
@@ -147,24 +200,48 @@ def friction(controllers: Sequence[str], mu_phis: Sequence[float], seeds: Sequen
     base = preset(preset_name)
     if not base.options.tendon_friction:
         raise ValueError(f"preset {preset_name!r} has no tendon-path friction to sweep")
-    sensors, estimator = ((SensorSpec(), None) if observation == "full"
-                          else (SensorSpec("realistic", "proximal"), EstimatorSpec("ekf")))
+    sensors, estimator = (
+        (SensorSpec(), None) if observation == "full" else (SensorSpec("realistic", "proximal"), EstimatorSpec("ekf"))
+    )
     opts = {k: v for k, v in asdict(base.options).items() if k != "friction"}
     design = GraspParams().to_dict()
     specs = [ControllerSpec(c) for c in controllers]  # refused here, before any episode, if unknown
-    tasks = [EpisodeTask(spec, int(s), steps, design, base.options.friction,
-                         plant_params=base.params.replace(mu_t=float(m) / base.params.wrap_angle).to_dict(),
-                         sensors=sensors, plant_options=opts, estimator=estimator)
-             for spec in specs for m in mp for s in seeds]
+    tasks = [
+        EpisodeTask(
+            spec,
+            int(s),
+            steps,
+            design,
+            base.options.friction,
+            plant_params=base.params.replace(mu_t=float(m) / base.params.wrap_angle).to_dict(),
+            sensors=sensors,
+            plant_options=opts,
+            estimator=estimator,
+        )
+        for spec in specs
+        for m in mp
+        for s in seeds
+    ]
     flat = run_tasks(tasks, workers, ray_address, progress)
     n = len(seeds)
     rows = []
     for i, (spec, m) in enumerate((spec, m) for spec in specs for m in mp):
-        rs = flat[i * n:(i + 1) * n]
-        rows.append({"controller": spec.name, "mu_phi": float(m),
-                     "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rs])),
-                     "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs])),
-                     "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
-                     "survived": float(np.mean([r["survived"] for r in rs]))})
-    return {"preset": preset_name, "observation": observation, "seeds": list(seeds), "steps": steps,
-            "design": "paper (nominal parameters)", "rows": rows}
+        rs = flat[i * n : (i + 1) * n]
+        rows.append(
+            {
+                "controller": spec.name,
+                "mu_phi": float(m),
+                "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rs])),
+                "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rs])),
+                "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rs])),
+                "survived": float(np.mean([r["survived"] for r in rs])),
+            }
+        )
+    return {
+        "preset": preset_name,
+        "observation": observation,
+        "seeds": list(seeds),
+        "steps": steps,
+        "design": "paper (nominal parameters)",
+        "rows": rows,
+    }

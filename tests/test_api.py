@@ -35,8 +35,10 @@ def test_evaluate_is_the_evaluation_and_takes_a_plant():
     same = {k: v for k, v in want["table"].items() if k not in timed}
     assert {k: v for k, v in got["table"].items() if k not in timed} == same
     real = api.evaluate("pid", seeds=[1000], steps=100, plant=api.plant("realistic"))
-    assert real["plant_options"]["tendon_friction"] is True and real["table"]["force_err_mean_pct"] != same[
-        "force_err_mean_pct"]
+    assert (
+        real["plant_options"]["tendon_friction"] is True
+        and real["table"]["force_err_mean_pct"] != same["force_err_mean_pct"]
+    )
 
 
 def test_a_label_is_pure_the_same_state_gives_the_same_voltages():
@@ -70,8 +72,13 @@ def test_bad_names_and_settings_are_refused_naming_the_choices():
 
 
 def test_the_example_script_runs_and_prints_each_step():
-    out = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart.py"), "--quick"], capture_output=True,
-                         text=True, timeout=600, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "quickstart.py"), "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+    )
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     assert [ln.split(",")[0].split(" ")[0] for ln in lines] == ["lqr", "pid", "mpc-qp", "lqr"], out.stdout

@@ -12,9 +12,19 @@ pytest.importorskip("d3rlpy")
 torch = pytest.importorskip("torch")
 
 from grasp_twin.cli.main import app  # noqa: E402
-from grasp_twin.learning.cexport import (C_NAME, H_NAME, CExportError, actor_net, build_library,  # noqa: E402
-                                         c_sources, check_c, check_c_bounded, check_observations,
-                                         exact_and_bound, export_c)
+from grasp_twin.learning.cexport import (  # noqa: E402
+    C_NAME,
+    H_NAME,
+    CExportError,
+    actor_net,
+    build_library,
+    c_sources,
+    check_c,
+    check_c_bounded,
+    check_observations,
+    exact_and_bound,
+    export_c,
+)
 from grasp_twin.learning.policy import SHIPPED, load_policy  # noqa: E402
 from grasp_twin.model.task.history import input_labels  # noqa: E402
 
@@ -80,8 +90,15 @@ def test_the_rounding_bound_holds_both_runtimes_and_refuses_a_wrong_weight(tiny)
     bad = actor_net(net)
     w = bad.layers[0].weight.copy()
     w[0, 1] *= 1 + 1e-4
-    src, hdr = c_sources(type(bad)(bad.mean, bad.std, bad.low, bad.high,
-                                   (type(bad.layers[0])("linear", w, bad.layers[0].bias),) + bad.layers[1:]))
+    src, hdr = c_sources(
+        type(bad)(
+            bad.mean,
+            bad.std,
+            bad.low,
+            bad.high,
+            (type(bad.layers[0])("linear", w, bad.layers[0].bias),) + bad.layers[1:],
+        )
+    )
     assert check_c_bounded(build_library(src, hdr), net, x)["c_err_over_bound"] > 1.0
 
 
@@ -100,8 +117,24 @@ int main(void) {{
 }}
 """)
     exe = tmp_path / "policy_main"
-    subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror", f"-I{out}",
-                    str(tmp_path / "main.c"), str(out / C_NAME), "-o", str(exe), "-lm"], check=True)
+    subprocess.run(
+        [
+            "gcc",
+            "-std=c99",
+            "-O2",
+            "-Wall",
+            "-Wextra",
+            "-pedantic",
+            "-Werror",
+            f"-I{out}",
+            str(tmp_path / "main.c"),
+            str(out / C_NAME),
+            "-o",
+            str(exe),
+            "-lm",
+        ],
+        check=True,
+    )
     got = np.loadtxt(subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.splitlines())
     want = load_policy(out).net(torch.from_numpy(x)).detach().numpy()
     assert np.abs(got - want).max() < 1e-5
@@ -157,15 +190,22 @@ def test_bad_policy_files_are_refused_with_their_path(tmp_path):
     # the folder's own C is compiled only if it is what the weights generate: not C at all, valid C
     # of another policy (one bias changed), or a constructor appended, never reach gcc
     i = good.index("static const float B3[2] = {\n    ") + len("static const float B3[2] = {\n    ")
-    for bad in ("this is not C\n", good[:i] + "1.0f + " + good[i:],
-                good + '\n__attribute__((constructor)) static void pwn(void) { }\n'):
+    for bad in (
+        "this is not C\n",
+        good[:i] + "1.0f + " + good[i:],
+        good + "\n__attribute__((constructor)) static void pwn(void) { }\n",
+    ):
         (pol / C_NAME).write_text(bad)
-        _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"],
-                 f"{C_NAME} in {pol} is not the C that its weights generate", "refused before compiling")
+        _refused(
+            ["bench", "policy", "--policy", str(pol), "--calls", "100"],
+            f"{C_NAME} in {pol} is not the C that its weights generate",
+            "refused before compiling",
+        )
     (pol / C_NAME).write_text(good)
     (pol / C_NAME).unlink()
-    _refused(["bench", "policy", "--policy", str(pol), "--calls", "100"], "the card lists the C export",
-             f"no {pol / C_NAME}")
+    _refused(
+        ["bench", "policy", "--policy", str(pol), "--calls", "100"], "the card lists the C export", f"no {pol / C_NAME}"
+    )
     weights = pol / "policy.safetensors"
     weights.write_bytes(b"\x00garbage")
     _refused(["export-c", "--policy", str(pol)], f"{weights} is not the file", "refused before reading it")

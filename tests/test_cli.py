@@ -34,16 +34,22 @@ def test_params_file_errors_are_reported(tmp_path):
 
 
 def test_simulate_hold_writes_csv_metrics_and_plot(tmp_path):
-    out = json.loads(_ok(["simulate", "--controller", "hold", "--seed", "3", "--steps", "50", "--out",
-                          str(tmp_path), "--json"]))
+    out = json.loads(
+        _ok(["simulate", "--controller", "hold", "--seed", "3", "--steps", "50", "--out", str(tmp_path), "--json"])
+    )
     rows = list(csv.reader((tmp_path / "trajectory.csv").open()))
     assert rows[0] == [n for n, _ in TRAJECTORY_COLUMNS]
     assert len(rows) == 52 and rows[-1][9:11] == ["", ""]  # N + 1 instants; no voltage after the last
     eq = equilibrium(theta_g=float(reference_from_seed(3)(0.0)))
     assert [float(v) for v in rows[1][1:9]] == pytest.approx(eq.x) and float(rows[1][9]) == pytest.approx(eq.u[0])
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert metrics["steps"] == 50 and metrics["survived"] and metrics == out["metrics"] | {
-        k: metrics[k] for k in ("controller", "seed", "friction", "reference", "settings", "setup")}
+    assert (
+        metrics["steps"] == 50
+        and metrics["survived"]
+        and metrics
+        == out["metrics"]
+        | {k: metrics[k] for k in ("controller", "seed", "friction", "reference", "settings", "setup")}
+    )
     setup = metrics["setup"]  # what ran: the plant, the sensors, the estimator, the controller
     assert setup["plant"]["params"] == GraspParams().to_dict() and setup["plant"]["options"]["friction"] == "sign"
     assert setup["sensors"]["name"] == "ideal" and setup["estimator"]["name"] == "measured-state"
@@ -84,6 +90,7 @@ def test_codegen_writes_sources(tmp_path):
     sources = {"grasp_twin.c", "grasp_twin.h", "example.c", "Makefile"}
     assert {p.name for p in tmp_path.iterdir()} == sources | {"manifest.json"}
     from grasp_twin.model.manifest import read_manifest
+
     assert set(read_manifest(tmp_path, "codegen").files) == sources
 
 
@@ -99,14 +106,31 @@ def test_simulate_a_controller_records_its_compute_time(tmp_path):
     out = json.loads(_ok(["simulate", "--controller", "lqr", "--steps", "40", "--out", str(tmp_path), "--json"]))
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert 0 < m["compute_median_s"] <= m["compute_p99_s"] and out["metrics"]["compute_p99_s"] == m["compute_p99_s"]
-    res = runner.invoke(app, ["simulate", "--controller", "cmaes", "--set", "horizn=3", "--steps", "2",
-                              "--out", str(tmp_path)])
+    res = runner.invoke(
+        app, ["simulate", "--controller", "cmaes", "--set", "horizn=3", "--steps", "2", "--out", str(tmp_path)]
+    )
     assert res.exit_code == 2 and "unknown setting" in res.output
 
 
 def test_evaluate_writes_the_table(tmp_path):
-    out = json.loads(_ok(["evaluate", "--controller", "pid", "--seeds", "0:2", "--steps", "30", "--workers", "1",
-                          "--out", str(tmp_path), "--json"]))
+    out = json.loads(
+        _ok(
+            [
+                "evaluate",
+                "--controller",
+                "pid",
+                "--seeds",
+                "0:2",
+                "--steps",
+                "30",
+                "--workers",
+                "1",
+                "--out",
+                str(tmp_path),
+                "--json",
+            ]
+        )
+    )
     assert [r["seed"] for r in out["per_reference"]] == [0, 1] and out["table"]["survived"] == {"count": 2, "of": 2}
     assert json.loads((tmp_path / "evaluation.json").read_text())["table"] == out["table"]
     assert (tmp_path / "evaluation.png").exists()
@@ -114,14 +138,47 @@ def test_evaluate_writes_the_table(tmp_path):
 
 def test_sweeps_write_json_and_png(tmp_path):
     small = ["--set", "popsize=6", "--set", "generations=3", "--set", "horizon=2"]
-    _ok(["sweep", "pareto", "--weights", "1e-3:1e-1:3", "--seeds", "0:1", "--steps", "5", "--workers", "1",
-         "--out", str(tmp_path / "p"), *small])
+    _ok(
+        [
+            "sweep",
+            "pareto",
+            "--weights",
+            "1e-3:1e-1:3",
+            "--seeds",
+            "0:1",
+            "--steps",
+            "5",
+            "--workers",
+            "1",
+            "--out",
+            str(tmp_path / "p"),
+            *small,
+        ]
+    )
     res = json.loads((tmp_path / "p" / "pareto.json").read_text())
     assert [r["w_F"] for r in res["front"]] == pytest.approx([1e-3, 1e-2, 1e-1])
     # the ends of a front lie on its chord (distance 0): with three weights the knee is the middle one
     assert res["knee"]["w_F"] == pytest.approx(1e-2)
-    _ok(["sweep", "horizon", "--horizons", "1,3", "--seeds", "0:1", "--steps", "5", "--workers", "1",
-         "--out", str(tmp_path / "h"), "--set", "popsize=6", "--set", "generations=3"])
+    _ok(
+        [
+            "sweep",
+            "horizon",
+            "--horizons",
+            "1,3",
+            "--seeds",
+            "0:1",
+            "--steps",
+            "5",
+            "--workers",
+            "1",
+            "--out",
+            str(tmp_path / "h"),
+            "--set",
+            "popsize=6",
+            "--set",
+            "generations=3",
+        ]
+    )
     rows = json.loads((tmp_path / "h" / "horizon.json").read_text())["rows"]
     assert [r["horizon"] for r in rows] == [1, 3] and (tmp_path / "h" / "horizon.png").exists()
 
@@ -138,23 +195,63 @@ def test_bench_controllers_reports_ratios_to_cmaes():
 
 def test_compare_puts_evaluations_in_one_table(tmp_path):
     for name in ("pid", "lqr"):
-        _ok(["evaluate", "--controller", name, "--seeds", "0:2", "--steps", "20", "--workers", "1",
-             "--out", str(tmp_path / name)])
-    rows = json.loads(_ok(["compare", str(tmp_path / "pid" / "evaluation.json"),
-                           str(tmp_path / "lqr" / "evaluation.json"), "--json"]))
+        _ok(
+            [
+                "evaluate",
+                "--controller",
+                name,
+                "--seeds",
+                "0:2",
+                "--steps",
+                "20",
+                "--workers",
+                "1",
+                "--out",
+                str(tmp_path / name),
+            ]
+        )
+    rows = json.loads(
+        _ok(["compare", str(tmp_path / "pid" / "evaluation.json"), str(tmp_path / "lqr" / "evaluation.json"), "--json"])
+    )
     assert set(rows) == {"pid", "lqr"} and rows["pid"]["references"] == 2
-    _ok(["evaluate", "--controller", "pid", "--seeds", "0:3", "--steps", "20", "--workers", "1",
-         "--out", str(tmp_path / "other")])
-    res = runner.invoke(app, ["compare", str(tmp_path / "pid" / "evaluation.json"),
-                              str(tmp_path / "other" / "evaluation.json")])
+    _ok(
+        [
+            "evaluate",
+            "--controller",
+            "pid",
+            "--seeds",
+            "0:3",
+            "--steps",
+            "20",
+            "--workers",
+            "1",
+            "--out",
+            str(tmp_path / "other"),
+        ]
+    )
+    res = runner.invoke(
+        app, ["compare", str(tmp_path / "pid" / "evaluation.json"), str(tmp_path / "other" / "evaluation.json")]
+    )
     assert res.exit_code == 2 and "different references" in res.output
 
 
 def test_lqr_designed_on_the_defaults_evaluated_on_a_plant_with_kv_5_percent_lower(tmp_path):
     # the issue's case: --params is the controller's model, --plant-params the true plant
     (tmp_path / "plant.toml").write_text(f"k_v = {0.95 * 0.0438!r}\n")
-    args = ["evaluate", "--controller", "lqr", "--seeds", "1000:1002", "--steps", "300", "--workers", "1",
-            "--out", str(tmp_path / "mismatch"), "--json"]
+    args = [
+        "evaluate",
+        "--controller",
+        "lqr",
+        "--seeds",
+        "1000:1002",
+        "--steps",
+        "300",
+        "--workers",
+        "1",
+        "--out",
+        str(tmp_path / "mismatch"),
+        "--json",
+    ]
     out = json.loads(_ok(args + ["--plant-params", str(tmp_path / "plant.toml")]))
     assert out["design_params"]["k_v"] == 0.0438
     assert out["plant_params"]["k_v"] == pytest.approx(0.95 * 0.0438, rel=1e-12)
@@ -166,11 +263,35 @@ def test_lqr_designed_on_the_defaults_evaluated_on_a_plant_with_kv_5_percent_low
 
 def test_simulate_on_a_plant_with_an_extra_state(tmp_path):
     # the current sensors' filter adds two states: the CSV, the harness and the estimator follow
-    out = json.loads(_ok(["simulate", "--controller", "pid", "--steps", "50", "--out", str(tmp_path),
-                          "--plant-option", "current_filter=2e-5", "--json"]))
+    out = json.loads(
+        _ok(
+            [
+                "simulate",
+                "--controller",
+                "pid",
+                "--steps",
+                "50",
+                "--out",
+                str(tmp_path),
+                "--plant-option",
+                "current_filter=2e-5",
+                "--json",
+            ]
+        )
+    )
     header = next(csv.reader((tmp_path / "trajectory.csv").open()))
-    assert header[1:11] == ["theta_m1", "omega_m1", "theta_m2", "omega_m2", "theta_g", "omega_g", "I_1", "I_2",
-                            "I_f1", "I_f2"]
+    assert header[1:11] == [
+        "theta_m1",
+        "omega_m1",
+        "theta_m2",
+        "omega_m2",
+        "theta_g",
+        "omega_g",
+        "I_1",
+        "I_2",
+        "I_f1",
+        "I_f2",
+    ]
     assert out["metrics"]["survived"]
 
 
@@ -179,28 +300,50 @@ def test_simulate_through_an_estimator_is_the_harness_episode(tmp_path):
     from grasp_twin.model.estimation.estimator import EstimatorSpec
     from grasp_twin.model.params import GraspParams
     from grasp_twin.model.realism.plant import Plant
-    from grasp_twin.model.reference import reference_from_seed
     from grasp_twin.model.realism.sensors import SensorSpec
+    from grasp_twin.model.reference import reference_from_seed
     from grasp_twin.oracle.harness import run_closed_loop
     from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
-    _ok(["simulate", "--controller", "lqr", "--seed", "2", "--steps", "30", "--sensors", "realistic",
-         "--observation", "proximal", "--estimator", "ekf", "--out", str(tmp_path), "--json"])
+    _ok(
+        [
+            "simulate",
+            "--controller",
+            "lqr",
+            "--seed",
+            "2",
+            "--steps",
+            "30",
+            "--sensors",
+            "realistic",
+            "--observation",
+            "proximal",
+            "--estimator",
+            "ekf",
+            "--out",
+            str(tmp_path),
+            "--json",
+        ]
+    )
     m = json.loads((tmp_path / "metrics.json").read_text())
     spec = SensorSpec("realistic", "proximal")
     plant = Plant()
     est = EstimatorSpec("ekf").build(plant.model(), spec.build(plant.model()))
-    res = run_closed_loop(make_controller(ControllerSpec("lqr"), GraspParams()), reference_from_seed(2), 30,
-                          plant=plant, sensors=spec, estimator=est)
+    res = run_closed_loop(
+        make_controller(ControllerSpec("lqr"), GraspParams()),
+        reference_from_seed(2),
+        30,
+        plant=plant,
+        sensors=spec,
+        estimator=est,
+    )
     assert m["force_err_mean_pct"] == pytest.approx(res.episode.metrics().force_err_mean_pct, rel=1e-12)
-
 
 
 def _own_default(fn, name):
     import inspect
 
     return inspect.signature(fn).parameters[name].default
-
 
 
 def test_the_demo_runs_each_study_at_its_own_length_and_the_oracles_default_budget(tmp_path):
@@ -241,8 +384,11 @@ def test_the_shipped_sweeps_are_full_runs_at_the_oracles_default_budget(rel):
     assert (st["popsize"], st["generations"]) == (d.popsize, d.generations) and st.get("horizon", 5) == d.horizon
     assert res["steps"] >= _own_default(fn, "steps") and len(res["seeds"]) >= 2
     grid = res["front"] if name == "pareto" else res["rows"]
-    assert len(grid) == len(main._log_range(_own_default(fn, "weights")) if name == "pareto"
-                            else main.parse_int_list(_own_default(fn, "horizons"), "--horizons", "horizons", 1))
+    assert len(grid) == len(
+        main._log_range(_own_default(fn, "weights"))
+        if name == "pareto"
+        else main.parse_int_list(_own_default(fn, "horizons"), "--horizons", "horizons", 1)
+    )
     prov = read_manifest(folder, f"sweep-{name}")  # made before manifests: its manifest written after, verified
     assert prov.command.startswith(f"grasp sweep {name} ") and f"--oracle {res['oracle']}" in prov.command
     assert prov.smoke is None and set(prov.files) == {f"{name}.json", f"{name}.png"}

@@ -15,13 +15,15 @@ from grasp_twin.model.sim.simulate import SimulationDiverged
 
 runner = CliRunner()
 # by module path: ``grasp_twin.oracle.evaluate`` as an attribute is the function the package re-exports
-harness, evaluate_mod, sweeps_mod = (importlib.import_module(f"grasp_twin.oracle.{m}")
-                                     for m in ("harness", "evaluate", "sweeps"))
+harness, evaluate_mod, sweeps_mod = (
+    importlib.import_module(f"grasp_twin.oracle.{m}") for m in ("harness", "evaluate", "sweeps")
+)
 
 
 @pytest.fixture
 def no_work(monkeypatch):
     """Any episode that starts fails the test: the error must come first."""
+
     def started(*args, **kwargs):
         raise AssertionError("the work started before the bad input was refused")
 
@@ -58,11 +60,15 @@ EVAL = ["evaluate", "--seeds", "0:2", "--steps", "5", "--workers", "1"]
 
 CASES = [
     # --set values parsed by the settings record's field type, then range-checked
-    (SIM + ["--controller", "mpc", "--set", "horizon=abc"], "MPCSettings.horizon must be an integer [control steps], "
-                                                            "got 'abc'"),
+    (
+        SIM + ["--controller", "mpc", "--set", "horizon=abc"],
+        "MPCSettings.horizon must be an integer [control steps], got 'abc'",
+    ),
     (SIM + ["--controller", "mpc", "--set", "horizon=0"], "MPCSettings.horizon must be ≥ 1 [control steps], got 0"),
-    (SIM + ["--controller", "cmaes", "--set", "horizon=2.5"], "CMAESSettings.horizon must be an integer [control "
-                                                              "steps], got float 2.5"),
+    (
+        SIM + ["--controller", "cmaes", "--set", "horizon=2.5"],
+        "CMAESSettings.horizon must be an integer [control steps], got float 2.5",
+    ),
     (SIM + ["--controller", "cmaes", "--set", "sigma0=NaN"], "CMAESSettings.sigma0 must be finite [V], got nan"),
     (SIM + ["--controller", "lqr", "--set", "voltage_tol=0"], "LQRSettings.voltage_tol must be > 0 [V], got 0.0"),
     (SIM + ["--controller", "pid", "--set", "bandwith_common=10"], "unknown setting 'bandwith_common'"),
@@ -74,8 +80,10 @@ CASES = [
     # an address where nothing listens: ray.init retried for minutes
     (EVAL[:-2] + ["--ray", "127.0.0.1:1"], "--ray: nothing answers at 127.0.0.1:1 within 5 s"),
     (EVAL[:-2] + ["--ray", "headnode"], "--ray: Ray address 'headnode' is not HOST:PORT"),
-    (EVAL + ["--controller", "cmaes", "--set", "friction=tanh"], "CMAESSettings.friction must be one of 'sign', "
-                                                                 "'stick-slip', 'viscous', got 'tanh'"),
+    (
+        EVAL + ["--controller", "cmaes", "--set", "friction=tanh"],
+        "CMAESSettings.friction must be one of 'sign', 'stick-slip', 'viscous', got 'tanh'",
+    ),
     # friction laws: only those the plant can be simulated with
     (SIM + ["--friction", "coulomb"], "'coulomb' is not a friction law of the plant; choose one of sign, stick-slip"),
     (SIM + ["--friction", "tanh"], "'tanh' is not a friction law of the plant (a smoothed law for derivatives only"),
@@ -89,13 +97,17 @@ CASES = [
     (EVAL[:-4] + ["--seeds", "5:2", "--steps", "5"], "seeds range '5:2' is empty or reversed"),
     (EVAL[:-4] + ["--seeds", "a,b", "--steps", "5"], "seeds must be 'A:B' (A … B−1) or a list"),
     (EVAL[:-2] + ["--workers", "0"], "--workers: must be ≥ 1 [processes], got 0"),
-    (["evaluate", "--seeds", "0:2", "--steps", "1"], "--steps: must be ≥ 2 [control steps] (the angle error is a "
-                                                     "share of the reference's stroke"),
+    (
+        ["evaluate", "--seeds", "0:2", "--steps", "1"],
+        "--steps: must be ≥ 2 [control steps] (the angle error is a share of the reference's stroke",
+    ),
     (["sweep", "horizon", "--steps", "1"], "--steps: must be ≥ 2 [control steps]"),
     (SIM[:1] + ["--steps", "0"], "--steps: must be ≥ 1 [control steps], got 0"),
     # sweep ranges
-    (["sweep", "pareto", "--weights", "1:1e-4:5"], "the range is reversed or empty: LO = 1 must be below "
-                                                   "HI = 0.0001 [1/N]"),
+    (
+        ["sweep", "pareto", "--weights", "1:1e-4:5"],
+        "the range is reversed or empty: LO = 1 must be below HI = 0.0001 [1/N]",
+    ),
     (["sweep", "pareto", "--weights", "0:1:3"], "LO and HI must be finite and > 0 [1/N], got 0 and 1"),
     (["sweep", "pareto", "--weights", "1e-3:1:2"], "N must be ≥ 3 (the knee is a point between the ends), got 2"),
     (["sweep", "pareto", "--weights", "1e-3:1"], "expected LO:HI:N"),
@@ -107,16 +119,22 @@ CASES = [
     (["sweep", "pareto", "--oracle", "pid"], "--oracle: must be one of cmaes, cmaes-fast, got 'pid'"),
     (["sweep", "horizon", "--oracle", "cmaes-fast", "--set", "tolfun_window=0"], "tolfun_window must be ≥ 1"),
     # sizes with an upper bound (each asked for hundreds of GiB or hours without a word)
-    (SIM + ["--controller", "cmaes", "--set", "horizon=100000"], "CMAESSettings.horizon must be ≤ 200 [control "
-                                                                 "steps], got 100000"),
+    (
+        SIM + ["--controller", "cmaes", "--set", "horizon=100000"],
+        "CMAESSettings.horizon must be ≤ 200 [control steps], got 100000",
+    ),
     (SIM + ["--controller", "mpc-qp", "--set", "horizon=5000"], "QPMPCSettings.horizon must be ≤ 200"),
     (SIM + ["--controller", "mpc", "--set", "horizon=201"], "MPCSettings.horizon must be ≤ 200"),
-    (["sweep", "horizon", "--horizons", "1,100000"], "--horizons: H = 100000 is beyond the planners' 200 [control "
-                                                     "steps]"),
+    (
+        ["sweep", "horizon", "--horizons", "1,100000"],
+        "--horizons: H = 100000 is beyond the planners' 200 [control steps]",
+    ),
     (["sweep", "horizon", "--set", "popsize=100000000"], "CMAESSettings.popsize must be ≤ 10000 [candidates]"),
     (["bench", "sim", "--batch", "100000000"], "--batch: must be ≤ 65536 [trajectories], got 100000000"),
-    (SIM[:1] + ["--steps", "100000000"], "--steps: must be ≤ 10000000 [control steps] (10⁴ s; the trajectory "
-                                         "streams to disk"),
+    (
+        SIM[:1] + ["--steps", "100000000"],
+        "--steps: must be ≤ 10000000 [control steps] (10⁴ s; the trajectory streams to disk",
+    ),
     (EVAL[:-4] + ["--seeds", "0", "--steps", "100000000"], "--steps: must be ≤ 1000000 [control steps]"),
     (["collect", "--episodes", "10000000"], "--episodes: must be ≤ 1000000 [episodes]"),
     (["collect", "--steps", "100000000"], "--steps: must be ≤ 1000000 [control steps]"),
@@ -125,8 +143,10 @@ CASES = [
     (["sweep", "friction", "--mu-phi", "0,1e6"], "--mu-phi: μΦ = 1e+06 is beyond 2 [–]"),
     (["sweep", "pareto", "--weights", "1e-3:1:100000000"], "N must be ≤ 100 (each weight costs a CMA-ES episode"),
     (["analyze", "lqr", "--points", "1000000"], "--points: must be ≤ 100 [points], got 1000000"),
-    (["train", "iql", "--dataset", "grasp/none", "--set", "learning_rate=1e9"], "IQLSettings.learning_rate must be "
-                                                                                  "≤ 0.1"),
+    (
+        ["train", "iql", "--dataset", "grasp/none", "--set", "learning_rate=1e9"],
+        "IQLSettings.learning_rate must be ≤ 0.1",
+    ),
     # options that contradict each other, or repeat
     (EVAL[:-2] + ["--workers", "2", "--ray", "local"], "--ray: --workers counts local processes and --ray runs"),
     (EVAL[:-2] + ["--ray", "local", "--workers", "2"], "--workers: --workers counts local processes"),
@@ -139,8 +159,7 @@ CASES = [
 
 @pytest.mark.parametrize("args, message", CASES, ids=[" ".join(a) for a, _ in CASES])
 def test_bad_input_is_refused_before_the_work(args, message, no_work, tmp_path):
-    _refused(args + (["--out", str(tmp_path / "out")] if args[0] in ("simulate", "evaluate", "sweep") else []),
-             message)
+    _refused(args + (["--out", str(tmp_path / "out")] if args[0] in ("simulate", "evaluate", "sweep") else []), message)
 
 
 FILE_CASES = [
@@ -157,10 +176,14 @@ FILE_CASES = [
     (["compare", "{d}/latin1.json"], "latin1.json is not an evaluation.json of `grasp evaluate`: not UTF-8 text"),
     # compare: missing, not JSON, not an evaluation
     (["compare", "{d}/missing.json"], "cannot read {d}/missing.json: No such file or directory"),
-    (["compare", "{d}/not_json.json"], "{d}/not_json.json is not an evaluation.json of `grasp evaluate`: not valid "
-                                       "JSON"),
-    (["compare", "{d}/not_eval.json"], "{d}/not_eval.json is not an evaluation of `grasp evaluate` (no friction, "
-                                       "per_reference, table)"),
+    (
+        ["compare", "{d}/not_json.json"],
+        "{d}/not_json.json is not an evaluation.json of `grasp evaluate`: not valid JSON",
+    ),
+    (
+        ["compare", "{d}/not_eval.json"],
+        "{d}/not_eval.json is not an evaluation of `grasp evaluate` (no friction, per_reference, table)",
+    ),
     # an output folder that cannot be written is found before the run
     (SIM + ["--out", "{d}/a_file/sub"], "--out: cannot write to {d}/a_file/sub"),
     (SIM + ["--out", "{d}/a_file"], "--out: {d}/a_file exists and is not a folder"),
@@ -185,8 +208,10 @@ def test_a_simulation_that_diverges_is_one_line_naming_state_step_and_bound(monk
         raise SimulationDiverged("I_1", 59.85, 3, 8)
 
     monkeypatch.setattr(harness, "stream_closed_loop", diverges)
-    _refused(["simulate", "--controller", "pid", "--steps", "5", "--out", str(tmp_path)],
-             "--params: the simulation diverged: I_1 = 59.85 at control step 3, substep 8 (|I_1| bound 20 A)")
+    _refused(
+        ["simulate", "--controller", "pid", "--steps", "5", "--out", str(tmp_path)],
+        "--params: the simulation diverged: I_1 = 59.85 at control step 3, substep 8 (|I_1| bound 20 A)",
+    )
     assert not [f for f in tmp_path.iterdir() if f.name.startswith("trajectory.csv")]  # no file, no temporary
 
 
@@ -211,12 +236,15 @@ def test_printed_tables_show_their_units(tmp_path, monkeypatch):
         assert header in res.output
 
 
-@pytest.mark.parametrize("extra, message", [
-    (["--plant-option", "friction=sign"], "the plant's friction law is set with --friction"),
-    (["--plant-option", "current_filter=1e-7"], "current_filter must be None or a time constant > 2e-06 s"),
-    (["--plant-option", "current_filter=abc"], "ModelOptions.current_filter must be a real number"),
-    (["--plant-option", "spring=1"], "ModelOptions: unknown setting 'spring'"),
-])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--plant-option", "friction=sign"], "the plant's friction law is set with --friction"),
+        (["--plant-option", "current_filter=1e-7"], "current_filter must be None or a time constant > 2e-06 s"),
+        (["--plant-option", "current_filter=abc"], "ModelOptions.current_filter must be a real number"),
+        (["--plant-option", "spring=1"], "ModelOptions: unknown setting 'spring'"),
+    ],
+)
 def test_bad_plant_options_are_refused(no_work, extra, message):
     _refused(SIM + ["--controller", "pid"] + extra, message)
     _refused(EVAL + ["--controller", "pid"] + extra, message)
@@ -226,14 +254,17 @@ def test_a_plant_parameter_file_without_equilibrium_is_refused(no_work, files):
     _refused(EVAL + ["--controller", "lqr", "--plant-params", str(files / "high_force.toml")], "--plant-params")
 
 
-@pytest.mark.parametrize("extra, message", [
-    (["--controllers", "pid,ppo"], "unknown controller 'ppo'; choose one of hold, pid"),
-    (["--controllers", "pid,pid"], "need distinct known controllers"),
-    (["--mu-phi", "0.4,0.1"], "in increasing order"),
-    (["--mu-phi", "0,abc"], "must be comma-separated numbers μΦ [–]"),
-    (["--mu-phi", "-0.1,0.2"], "μΦ ≥ 0"),
-    (["--observation", "distal"], "must be 'full' or 'proximal'"),
-])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--controllers", "pid,ppo"], "unknown controller 'ppo'; choose one of hold, pid"),
+        (["--controllers", "pid,pid"], "need distinct known controllers"),
+        (["--mu-phi", "0.4,0.1"], "in increasing order"),
+        (["--mu-phi", "0,abc"], "must be comma-separated numbers μΦ [–]"),
+        (["--mu-phi", "-0.1,0.2"], "μΦ ≥ 0"),
+        (["--observation", "distal"], "must be 'full' or 'proximal'"),
+    ],
+)
 def test_bad_friction_sweeps_are_refused(no_work, extra, message):
     _refused(["sweep", "friction", "--steps", "5", "--seeds", "0:1"] + extra, message)
 

@@ -7,15 +7,15 @@ import importlib
 import json
 
 import pytest
+from typer.testing import CliRunner
+
 from grasp_twin.cli.app import app
 from grasp_twin.cli.common import estimator_choices, sensor_choices
 from grasp_twin.model.estimation import estimator as estimator_mod
-from grasp_twin.model.realism import presets
-from grasp_twin.model.symbolic.dynamics import ModelOptions
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.realism import presets
 from grasp_twin.model.realism.randomize import PlantDistribution
-from grasp_twin.model.realism.sensors import SensorSpec
-from typer.testing import CliRunner
+from grasp_twin.model.symbolic.dynamics import ModelOptions
 
 
 def _add_preset(monkeypatch, name, params):
@@ -38,29 +38,42 @@ def no_work(monkeypatch):
     monkeypatch.setattr(evaluate_mod, "run_tasks", started)
 
 
-@pytest.mark.parametrize("extra, message", [
-    (["--plant", "nope"], "Error: --plant: unknown plant preset 'nope'; choose one of paper"),
-    (["--plants", "0"], "Error: --plants: must be ≥ 1 [plants], got 0"),
-    (["--plants", "2", "--plant-seed", "-1"], "Error: --plant-seed: must be ≥ 0 [–]"),
-    (["--plant-spread", "2"], "Error: --plant-spread: scales the spreads of K drawn plants; give the plants too"),
-    (["--plants", "2", "--plant-spread", "-1"], "Error: --plant-spread: must be a scale in [0, 4] [–]"),
-    (["--plants", "2", "--plant-spread", "nan"], "Error: --plant-spread: must be a scale in [0, 4] [–] (× each "
-                                                 "parameter's stated uncertainty), got nan"),
-    # a spread that drew values outside a field's range was a traceback
-    (["--plants", "1", "--plant-spread", "1e6"], "Error: --plant-spread: must be a scale in [0, 4] [–]"),
-    (["--plant-params", "x.toml", "--plants", "2"], "Error: --plant-params: give either --plant-params"),
-    (["--plant-params", "x.toml", "--plant", "paper"], "Error: --plant-params: give either --plant-params"),
-    (["--sensors", "noisy"], "Error: --sensors: unknown sensor model 'noisy'; choose one of ideal"),
-    (["--observation", "distal"], "Error: --observation: unknown observation 'distal'; choose one of full, proximal"),
-    (["--estimator", "kalman"], "Error: --estimator: unknown estimator 'kalman'; choose one of none, measured"),
-    (["--observation", "proximal"], ("Error: --observation proximal --estimator none: the controller's model has "
-                                     "the state(s) theta_g, omega_g, which the sensors do not measure")),
-    (["--observation", "proximal", "--estimator", "measured"], "a model-based estimator is needed"),
-    (["--estimator", "ekf-adaptive:bogus=1"], "Error: --estimator: EstimatorSpec: unknown setting 'bogus'"),
-    (["--estimator", "ekf-adaptive:scale_weight=2"], "Error: --estimator: EstimatorSpec.scale_weight"),
-    (["--estimator", "ekf:smoothing"], "Error: --estimator: estimator settings are key=value pairs"),
-    (["--estimator", "none:smoothing=1"], "Error: --estimator: --estimator none takes no settings"),
-])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--plant", "nope"], "Error: --plant: unknown plant preset 'nope'; choose one of paper"),
+        (["--plants", "0"], "Error: --plants: must be ≥ 1 [plants], got 0"),
+        (["--plants", "2", "--plant-seed", "-1"], "Error: --plant-seed: must be ≥ 0 [–]"),
+        (["--plant-spread", "2"], "Error: --plant-spread: scales the spreads of K drawn plants; give the plants too"),
+        (["--plants", "2", "--plant-spread", "-1"], "Error: --plant-spread: must be a scale in [0, 4] [–]"),
+        (
+            ["--plants", "2", "--plant-spread", "nan"],
+            "Error: --plant-spread: must be a scale in [0, 4] [–] (× each parameter's stated uncertainty), got nan",
+        ),
+        # a spread that drew values outside a field's range was a traceback
+        (["--plants", "1", "--plant-spread", "1e6"], "Error: --plant-spread: must be a scale in [0, 4] [–]"),
+        (["--plant-params", "x.toml", "--plants", "2"], "Error: --plant-params: give either --plant-params"),
+        (["--plant-params", "x.toml", "--plant", "paper"], "Error: --plant-params: give either --plant-params"),
+        (["--sensors", "noisy"], "Error: --sensors: unknown sensor model 'noisy'; choose one of ideal"),
+        (
+            ["--observation", "distal"],
+            "Error: --observation: unknown observation 'distal'; choose one of full, proximal",
+        ),
+        (["--estimator", "kalman"], "Error: --estimator: unknown estimator 'kalman'; choose one of none, measured"),
+        (
+            ["--observation", "proximal"],
+            (
+                "Error: --observation proximal --estimator none: the controller's model has "
+                "the state(s) theta_g, omega_g, which the sensors do not measure"
+            ),
+        ),
+        (["--observation", "proximal", "--estimator", "measured"], "a model-based estimator is needed"),
+        (["--estimator", "ekf-adaptive:bogus=1"], "Error: --estimator: EstimatorSpec: unknown setting 'bogus'"),
+        (["--estimator", "ekf-adaptive:scale_weight=2"], "Error: --estimator: EstimatorSpec.scale_weight"),
+        (["--estimator", "ekf:smoothing"], "Error: --estimator: estimator settings are key=value pairs"),
+        (["--estimator", "none:smoothing=1"], "Error: --estimator: --estimator none takes no settings"),
+    ],
+)
 @pytest.mark.parametrize("command", [SIM, EVAL], ids=["simulate", "evaluate"])
 def test_bad_plant_sensor_and_estimator_values_are_refused_in_one_line(no_work, tmp_path, command, extra, message):
     res = runner.invoke(app, command + ["--out", str(tmp_path / "o")] + extra)
@@ -85,8 +98,27 @@ def test_the_choices_are_read_from_the_library():
 
 
 def test_evaluate_over_two_plants_names_the_preset_the_distribution_the_seeds_and_each_plant(tmp_path):
-    res = runner.invoke(app, ["evaluate", "--controller", "hold", "--seeds", "3:5", "--steps", "20", "--workers", "1",
-                              "--plants", "2", "--plant-seed", "7", "--out", str(tmp_path), "--json"])
+    res = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--controller",
+            "hold",
+            "--seeds",
+            "3:5",
+            "--steps",
+            "20",
+            "--workers",
+            "1",
+            "--plants",
+            "2",
+            "--plant-seed",
+            "7",
+            "--out",
+            str(tmp_path),
+            "--json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     out = json.loads((tmp_path / "evaluation.json").read_text())
     expected = [p.params.to_dict() for p in PlantDistribution().samples(7, 2)]
@@ -100,8 +132,27 @@ def test_evaluate_over_two_plants_names_the_preset_the_distribution_the_seeds_an
 def test_a_preset_added_to_the_registry_is_a_plant_of_the_command_line(tmp_path, monkeypatch):
     mine = GraspParams(R=9.0)
     _add_preset(monkeypatch, "mine", mine)
-    res = runner.invoke(app, ["evaluate", "--controller", "hold", "--seeds", "3", "--steps", "20", "--workers", "1",
-                              "--plant", "mine", "--estimator", "measured", "--out", str(tmp_path), "--json"])
+    res = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--controller",
+            "hold",
+            "--seeds",
+            "3",
+            "--steps",
+            "20",
+            "--workers",
+            "1",
+            "--plant",
+            "mine",
+            "--estimator",
+            "measured",
+            "--out",
+            str(tmp_path),
+            "--json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     out = json.loads((tmp_path / "evaluation.json").read_text())
     assert out["plant_preset"] == "mine" and out["plant_params"] == mine.to_dict() and out["plants"] is None
@@ -110,9 +161,30 @@ def test_a_preset_added_to_the_registry_is_a_plant_of_the_command_line(tmp_path,
 
 
 def test_the_adaptive_ekf_takes_its_settings_and_the_plant_presets_structure(tmp_path):
-    res = runner.invoke(app, ["evaluate", "--controller", "lqr", "--seeds", "3", "--steps", "5", "--workers", "1",
-                              "--plant", "realistic", "--observation", "proximal", "--sensors", "realistic",
-                              "--estimator", "ekf-adaptive:scale_weight=0.5,stiffness_noise=0", "--out", str(tmp_path)])
+    res = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--controller",
+            "lqr",
+            "--seeds",
+            "3",
+            "--steps",
+            "5",
+            "--workers",
+            "1",
+            "--plant",
+            "realistic",
+            "--observation",
+            "proximal",
+            "--sensors",
+            "realistic",
+            "--estimator",
+            "ekf-adaptive:scale_weight=0.5,stiffness_noise=0",
+            "--out",
+            str(tmp_path),
+        ],
+    )
     assert res.exit_code == 0, res.output
     out = json.loads((tmp_path / "evaluation.json").read_text())
     assert out["estimator"]["name"] == "ekf-adaptive" and out["estimator"]["structure"] == "realistic"
@@ -120,8 +192,23 @@ def test_the_adaptive_ekf_takes_its_settings_and_the_plant_presets_structure(tmp
 
 
 def test_simulate_over_two_plants_runs_one_episode_on_each(tmp_path):
-    res = runner.invoke(app, ["simulate", "--controller", "hold", "--steps", "10", "--plants", "2", "--plant-seed", "4",
-                              "--out", str(tmp_path), "--json"])
+    res = runner.invoke(
+        app,
+        [
+            "simulate",
+            "--controller",
+            "hold",
+            "--steps",
+            "10",
+            "--plants",
+            "2",
+            "--plant-seed",
+            "4",
+            "--out",
+            str(tmp_path),
+            "--json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     expected = [p.params.to_dict() for p in PlantDistribution().samples(4, 2)]
     for k in range(2):

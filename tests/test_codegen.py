@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import GraspModel, GraspParams, make_simulator
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.symbolic.coefficients import kernel_coefficients
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.symbolic.export import export_standalone
 
 _PLANTS = [GraspParams(), GraspParams(R=8.6, k_v=0.0416, b_m=0.0, F_ref=11.0)]
@@ -55,7 +55,20 @@ int main(void) {{
     return 0;
 }}
 """)
-    subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", str(tmp_path / "coef.c"),
-                    str(tmp_path / "grasp_twin.c"), "-lm", "-o", str(tmp_path / "coef")], check=True)
+    subprocess.run(
+        [
+            "gcc",
+            "-std=c99",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            str(tmp_path / "coef.c"),
+            str(tmp_path / "grasp_twin.c"),
+            "-lm",
+            "-o",
+            str(tmp_path / "coef"),
+        ],
+        check=True,
+    )
     out = subprocess.run([str(tmp_path / "coef")], capture_output=True, text=True, check=True).stdout
     assert np.array([float(v) for v in out.split()]) == pytest.approx(kernel_coefficients(p), rel=1e-14)

@@ -16,12 +16,16 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import GraspParams, reference_from_seed
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.names import STATE_NAMES
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.oracle.registry import CONTROLLERS, ControllerSpec, make_controller
 
-SMALL = {"cmaes": {"generations": 3, "horizon": 2}, "cmaes-fast": {"generations": 3, "horizon": 2},
-         "mpc": {"horizon": 3}, "mpc-qp": {"horizon": 3}}
+SMALL = {
+    "cmaes": {"generations": 3, "horizon": 2},
+    "cmaes-fast": {"generations": 3, "horizon": 2},
+    "mpc": {"horizon": 3},
+    "mpc-qp": {"horizon": 3},
+}
 NAMES = sorted(CONTROLLERS)
 
 
@@ -31,8 +35,14 @@ def _zero_residual() -> str:
     from grasp_twin.learning.residual import ResidualConfig, residual_labels, residual_network, save_residual
 
     n = len(residual_labels("proximal", True, True))
-    return str(save_residual(tempfile.mkdtemp(prefix="residual-"), residual_network(np.zeros(n), np.ones(n), (8,)),
-                             ResidualConfig(), "proximal"))
+    return str(
+        save_residual(
+            tempfile.mkdtemp(prefix="residual-"),
+            residual_network(np.zeros(n), np.ones(n), (8,)),
+            ResidualConfig(),
+            "proximal",
+        )
+    )
 
 
 def _spec(name: str) -> ControllerSpec:
@@ -62,8 +72,7 @@ def _run(controller, ref, x0, xs):
 
 
 def test_every_registered_controller_is_under_contract():
-    assert set(NAMES) == {"hold", "pid", "lqr", "cmaes", "cmaes-fast", "mpc", "mpc-qp", "policy",
-                          "residual"}
+    assert set(NAMES) == {"hold", "pid", "lqr", "cmaes", "cmaes-fast", "mpc", "mpc-qp", "policy", "residual"}
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -10,8 +10,8 @@ import pytest
 import typer
 
 from grasp_twin.cli.app import app
-from grasp_twin.model.task import env as envmod
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.task import env as envmod
 
 ROOT = Path(__file__).resolve().parents[1]
 GEN = runpy.run_path(str(ROOT / "docs" / "gen" / "reference.py"), run_name="docs_gen")
@@ -29,8 +29,12 @@ def _tracked_text_files() -> list[Path]:
 def test_nothing_in_the_repository_points_outside_it_to_a_shared_folder():
     # the project's documents are its own: a user of the repository has no ../shared
     pattern = re.compile(r"\.\./shared\b|(?<![\w.-])shared/")
-    hits = [f"{p.relative_to(ROOT)}:{i}" for p in _tracked_text_files()
-            for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1) if pattern.search(line)]
+    hits = [
+        f"{p.relative_to(ROOT)}:{i}"
+        for p in _tracked_text_files()
+        for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1)
+        if pattern.search(line)
+    ]
     hits = [h for h in hits if not h.startswith("tests/test_docs.py")]
     assert not hits, hits
 
@@ -67,7 +71,10 @@ def test_the_environment_reference_lists_every_entry_of_both_observations_and_ev
         labels = envmod.observation_labels(variant)
         assert len(labels) == n and f"`{variant}`: `Box(({n},), float32)`" in page
         for i, (name, unit) in enumerate(labels):
-            assert re.search(rf"^\| {i} \| `{re.escape(name)}` \| .* \| {re.escape(unit)} \|", page, re.M), (variant, name)
+            assert re.search(rf"^\| {i} \| `{re.escape(name)}` \| .* \| {re.escape(unit)} \|", page, re.M), (
+                variant,
+                name,
+            )
     for f in fields(envmod.EnvConfig):
         assert f"| `{f.name}` |" in page
     assert "GraspForce-v0" in page and "GraspForce-v1" in page

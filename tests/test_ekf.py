@@ -10,12 +10,12 @@ import pytest
 import scipy.signal
 
 from grasp_twin.model import GraspParams, coulomb_quanta, reference_from_seed
-from grasp_twin.model.symbolic.equilibrium import equilibrium
-from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel
 from grasp_twin.model.estimation.ekf import EKF
 from grasp_twin.model.estimation.estimator import EstimatorSpec, MeasuredState
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
@@ -86,8 +86,15 @@ def test_the_start_is_the_rest_state_of_the_measured_motors():
 def test_lqr_and_pid_through_the_ekf_on_proximal_realistic_sensors_keep_the_grasp(controller):
     p = GraspParams()
     ref = reference_from_seed(1)
-    res = run_closed_loop(make_controller(ControllerSpec(controller), p), ref, 400, p, sensors=PROXIMAL,
-                          estimator=EstimatorSpec("ekf"), sensor_seed=1)
+    res = run_closed_loop(
+        make_controller(ControllerSpec(controller), p),
+        ref,
+        400,
+        p,
+        sensors=PROXIMAL,
+        estimator=EstimatorSpec("ekf"),
+        sensor_seed=1,
+    )
     m = res.summary()
     assert m["survived"]
     # measured (seed 1, 400 steps, nominal plant): mean jaw error 0.10 mrad (LQR) / 0.09 mrad (PID),
@@ -99,8 +106,15 @@ def test_lqr_and_pid_through_the_ekf_on_proximal_realistic_sensors_keep_the_gras
     assert res.episode.setup["estimator"]["name"] == "ekf"
     assert res.episode.setup["estimator"]["channels_used"] == ["theta_m1", "theta_m2", "I_1", "I_2"]
     # the same sensor seed, the same run
-    again = run_closed_loop(make_controller(ControllerSpec(controller), p), ref, 50, p, sensors=PROXIMAL,
-                            estimator=EstimatorSpec("ekf"), sensor_seed=1)
+    again = run_closed_loop(
+        make_controller(ControllerSpec(controller), p),
+        ref,
+        50,
+        p,
+        sensors=PROXIMAL,
+        estimator=EstimatorSpec("ekf"),
+        sensor_seed=1,
+    )
     np.testing.assert_array_equal(again.X_hat, res.X_hat[:51])
 
 
@@ -118,10 +132,15 @@ def test_estimator_spec_builds_either_and_only_a_model_based_one_reports_errors(
 def test_the_delay_is_undone_by_rolling_the_filter_forward():
     # exact sensors one sample late: the EKF's estimate is the state now, not the one measured
     p = GraspParams()
-    late = SensorSpec("realistic", "proximal", encoder_counts=0, current_noise=0.0, current_lsb=0.0,
-                      velocity="ideal")
-    res = run_closed_loop(make_controller(ControllerSpec("lqr"), p), reference_from_seed(2), 200, p, sensors=late,
-                          estimator=EstimatorSpec("ekf"))
+    late = SensorSpec("realistic", "proximal", encoder_counts=0, current_noise=0.0, current_lsb=0.0, velocity="ideal")
+    res = run_closed_loop(
+        make_controller(ControllerSpec("lqr"), p),
+        reference_from_seed(2),
+        200,
+        p,
+        sensors=late,
+        estimator=EstimatorSpec("ekf"),
+    )
     X, X_hat = res.episode.X, res.X_hat
     i = MODEL.index("theta_m1")
     err_now = np.abs(X_hat[1:, i] - X[1:, i]).max()
@@ -142,7 +161,13 @@ def test_estimator_errors_are_mean_and_max_of_the_absolute_differences():
     from grasp_twin.model.task.metrics import estimator_errors
 
     e = estimator_errors([0.0, 0.1, 0.2], [0.0, 0.13, 0.19], [12.0, 12.5, 13.0], [12.2, 12.5, 12.6])
-    assert e == pytest.approx({"est_theta_g_err_mean_rad": 0.04 / 3, "est_theta_g_err_max_rad": 0.03,
-                               "est_F_g_err_mean_N": 0.2, "est_F_g_err_max_N": 0.4})
+    assert e == pytest.approx(
+        {
+            "est_theta_g_err_mean_rad": 0.04 / 3,
+            "est_theta_g_err_max_rad": 0.03,
+            "est_F_g_err_mean_N": 0.2,
+            "est_F_g_err_max_N": 0.4,
+        }
+    )
     with pytest.raises(ValueError, match="equal, non-empty arrays"):
         estimator_errors([0.0], [0.0, 1.0], [1.0], [1.0])

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import GraspParams, reference_from_seed
-from grasp_twin.model.symbolic.equilibrium import equilibrium
-from grasp_twin.model.symbolic.dynamics import GraspModel
 from grasp_twin.model.estimation.ekf_adaptive import AdaptiveEKF, scaled_stiffness
 from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.symbolic.dynamics import GraspModel
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.pid import DecoupledPID
@@ -40,8 +40,9 @@ def _moving_state(model: GraspModel) -> np.ndarray:
 @pytest.mark.parametrize("structure", ["design", "realistic"])
 def test_the_augmented_model_is_the_model_with_the_stiffness_scaled(structure):
     est = _adaptive(structure)
-    smooth = GraspModel(est.filter_model.params, replace(est.filter_model.options, friction="tanh",
-                                                         smoothing=est.settings["smoothing"]))
+    smooth = GraspModel(
+        est.filter_model.params, replace(est.filter_model.options, friction="tanh", smoothing=est.settings["smoothing"])
+    )
     x, u = _moving_state(est.filter_model), np.array([3.5, 2.0])
     for s in (0.7, 1.3):
         f, A, _ = (np.asarray(m) for m in est._fz(np.append(x, np.log(s)), u))
@@ -49,8 +50,10 @@ def test_the_augmented_model_is_the_model_with_the_stiffness_scaled(structure):
         np.testing.assert_allclose(f.ravel()[:-1], want, rtol=1e-9, atol=1e-9 * np.max(np.abs(want)))
         # ∂f/∂λ against a central difference of the scaled model in ln s
         h = 1e-5
-        fd = (np.asarray(scaled_stiffness(smooth, s * np.exp(h)).ode(x, u)).ravel()
-              - np.asarray(scaled_stiffness(smooth, s * np.exp(-h)).ode(x, u)).ravel()) / (2 * h)
+        fd = (
+            np.asarray(scaled_stiffness(smooth, s * np.exp(h)).ode(x, u)).ravel()
+            - np.asarray(scaled_stiffness(smooth, s * np.exp(-h)).ode(x, u)).ravel()
+        ) / (2 * h)
         np.testing.assert_allclose(A[:-1, -1], fd, rtol=1e-6, atol=1e-7 * np.max(np.abs(fd)))
         assert np.all(A[-1] == 0)  # λ is a random walk
 
@@ -66,8 +69,9 @@ def test_the_tension_equivalent_state_carries_the_scaled_tensions():
         for name in ("theta_g", "omega_g", "I_1", "I_2"):
             assert xt[MODEL.index(name)] == x[est.filter_model.index(name)]
     same = _adaptive("design")
-    np.testing.assert_allclose(same.equivalent(_moving_state(MODEL), 1.0), _moving_state(MODEL), rtol=1e-12,
-                               atol=1e-15)  # its own model at s = 1: the identity
+    np.testing.assert_allclose(
+        same.equivalent(_moving_state(MODEL), 1.0), _moving_state(MODEL), rtol=1e-12, atol=1e-15
+    )  # its own model at s = 1: the identity
 
 
 def _run(plant: Plant, estimator: EstimatorSpec, steps: int, controller: str = "lqr"):
@@ -129,6 +133,7 @@ def test_the_goal_plants_force_floor_from_proximal_signals():
     from grasp_twin.model.realism.randomize import PlantDistribution
 
     nominal, options = records("realistic")
+
     def currents(p: GraspParams) -> float:  # I_1 + I_2 holding F_ref at rest [A]
         e = equilibrium(p, theta_g=0.0, options=options)
         return e.I_1 + e.I_2

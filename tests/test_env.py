@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from grasp_twin.model.task.env import ENV_ID, GraspForceEnv, observation_labels
-from grasp_twin.model.realism.sensors import SensorSpec
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.task.env import ENV_ID, GraspForceEnv, observation_labels
 
 
 @pytest.fixture
@@ -76,7 +76,7 @@ def test_reward_is_the_design_page_equation():
 def test_losing_the_grasp_terminates_and_the_clock_truncates():
     env = GraspForceEnv()
     env.reset(seed=2)
-    for k in range(200):
+    for _k in range(200):
         _, _, term, trunc, info = env.step(np.array([24.0, 24.0], np.float32))  # squeeze: force rises
         if term:
             break
@@ -131,9 +131,17 @@ def test_info_keys_are_the_same_at_reset_and_step(env):
     assert set(i0) == set(i1) == {"F_g", "theta_ref", "force_err", "angle_err", "t"}
 
 
-@pytest.mark.parametrize("kwargs, match", [({"lambda_F": -1.0}, "lambda_F"), ({"observation": "x"}, "observation"),
-                                           ({"max_steps": 0}, "max_steps"), ({"backend": "gpu"}, "backend"),
-                                           ({"friction": "coulomb"}, "friction"), ({"params": {"R": -1.0}}, "'R'")])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"lambda_F": -1.0}, "lambda_F"),
+        ({"observation": "x"}, "observation"),
+        ({"max_steps": 0}, "max_steps"),
+        ({"backend": "gpu"}, "backend"),
+        ({"friction": "coulomb"}, "friction"),
+        ({"params": {"R": -1.0}}, "'R'"),
+    ],
+)
 def test_bad_settings_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         GraspForceEnv(**kwargs)
@@ -143,7 +151,10 @@ def test_made_by_module_path_without_a_prior_import():
     import subprocess
     import sys
 
-    code = "import gymnasium as g; e = g.make('grasp_twin.model.task.env:GraspForce-v0'); print(type(e.unwrapped).__name__)"
+    code = (
+        "import gymnasium as g; e = g.make('grasp_twin.model.task.env:GraspForce-v0'); "
+        "print(type(e.unwrapped).__name__)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "GraspForceEnv"
 

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from grasp_twin.model.task.env import GraspForceEnv
-from grasp_twin.model.symbolic.equilibrium import equilibrium
+
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.randomize import PlantDistribution
 from grasp_twin.model.settings import SettingError
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.task.env import GraspForceEnv
 
 
 def test_each_reset_draws_a_new_plant_without_a_new_build():

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from grasp_twin.model.task.env import (ENV_ID, ENV_V0, REFERENCE_ANGLE_BOUND, EnvConfig, GraspForceEnv, discount)
 from grasp_twin.model.estimation.estimator import MeasuredState
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
-from grasp_twin.model.reference import Reference, reference_from_seed, sample_reference
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.reference import Reference, reference_from_seed, sample_reference
 from grasp_twin.model.settings import SettingError
+from grasp_twin.model.task.env import ENV_ID, ENV_V0, REFERENCE_ANGLE_BOUND, EnvConfig, GraspForceEnv, discount
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
 SEED = 0
@@ -179,14 +179,20 @@ def test_discount_per_unit_time():
     assert _gamma() == pytest.approx(0.99005, abs=1e-5)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"action_repeat": 0}, r"EnvConfig.action_repeat must be ≥ 1 \[control steps\], got 0"),
-    ({"action_repeat": 7}, r"max_steps \(3000 control steps\) must be a multiple of action_repeat \(7 control"),
-    ({"terminal_penalty": -1.0}, r"EnvConfig.terminal_penalty must be ≥ 0 \[reward units\], got -1.0"),
-    ({"terminal_penalty": float("inf")}, r"EnvConfig.terminal_penalty must be finite \[reward units\]"),
-    ({"reward": "paper", "terminal_penalty": 5.0}, r"terminal_penalty \(5.0 reward units\) needs reward='penalised'"),
-    ({"reward": "sparse"}, r"EnvConfig.reward must be one of 'penalised', 'paper', got 'sparse'"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"action_repeat": 0}, r"EnvConfig.action_repeat must be ≥ 1 \[control steps\], got 0"),
+        ({"action_repeat": 7}, r"max_steps \(3000 control steps\) must be a multiple of action_repeat \(7 control"),
+        ({"terminal_penalty": -1.0}, r"EnvConfig.terminal_penalty must be ≥ 0 \[reward units\], got -1.0"),
+        ({"terminal_penalty": float("inf")}, r"EnvConfig.terminal_penalty must be finite \[reward units\]"),
+        (
+            {"reward": "paper", "terminal_penalty": 5.0},
+            r"terminal_penalty \(5.0 reward units\) needs reward='penalised'",
+        ),
+        ({"reward": "sparse"}, r"EnvConfig.reward must be one of 'penalised', 'paper', got 'sparse'"),
+    ],
+)
 def test_bad_reward_settings_are_refused(kwargs, match):
     with pytest.raises(SettingError, match=match):
         EnvConfig(**kwargs)

@@ -21,9 +21,18 @@ def test_equilibrium_is_a_rest_point_of_the_model(theta_g, force):
     xdot = np.asarray(m.ode(e.x, e.u)).ravel()
     # each rate vanishes to round-off of its own terms (the tension torque alone gives ~1e7 rad/s² on the jaw)
     p_ = GraspParams()
-    scale = np.array([1, p_.r_s * e.tensions[0] / (p_.gear_ratio * p_.eta * p_.J_m), 1,
-                      p_.r_s * e.tensions[1] / (p_.gear_ratio * p_.eta * p_.J_m), 1,
-                      p_.r_p * e.tensions[0] / p_.J_G, e.u[0] / p_.L, e.u[1] / p_.L])
+    scale = np.array(
+        [
+            1,
+            p_.r_s * e.tensions[0] / (p_.gear_ratio * p_.eta * p_.J_m),
+            1,
+            p_.r_s * e.tensions[1] / (p_.gear_ratio * p_.eta * p_.J_m),
+            1,
+            p_.r_p * e.tensions[0] / p_.J_G,
+            e.u[0] / p_.L,
+            e.u[1] / p_.L,
+        ]
+    )
     assert np.all(np.abs(xdot) <= 1e-14 * scale)
     assert e.force == pytest.approx(force, rel=1e-12) and e.theta_g == theta_g
     # the antagonistic split: the motors differ by 2·τ·r_p·θ_g/r_s, tensions are equal

@@ -23,10 +23,24 @@ def test_parallel_and_ray_paths_equal_the_serial_one():
 
 
 def test_aggregate_is_mean_and_worst():
-    rows = [{"force_err_mean_pct": 1.0, "force_err_max_N": 0.1, "angle_err_pct": 2.0, "angle_err_mean_rad": 0.01,
-             "survived": True, "compute_s": [1e-3, 2e-3]},
-            {"force_err_mean_pct": 3.0, "force_err_max_N": 0.3, "angle_err_pct": 4.0, "angle_err_mean_rad": 0.03,
-             "survived": False, "compute_s": [3e-3]}]
+    rows = [
+        {
+            "force_err_mean_pct": 1.0,
+            "force_err_max_N": 0.1,
+            "angle_err_pct": 2.0,
+            "angle_err_mean_rad": 0.01,
+            "survived": True,
+            "compute_s": [1e-3, 2e-3],
+        },
+        {
+            "force_err_mean_pct": 3.0,
+            "force_err_max_N": 0.3,
+            "angle_err_pct": 4.0,
+            "angle_err_mean_rad": 0.03,
+            "survived": False,
+            "compute_s": [3e-3],
+        },
+    ]
     t = aggregate(rows)
     assert t["force_err_mean_pct"] == {"mean": 2.0, "worst": 3.0}
     assert t["angle_err_mean_rad"]["worst"] == 0.03 and t["survived"] == {"count": 1, "of": 2}
@@ -59,8 +73,16 @@ def test_an_evaluation_needs_two_steps_and_workers_at_least_one():
 
 
 def test_aggregate_reports_no_angle_error_rather_than_failing_when_no_reference_moved():
-    rows = [{"force_err_mean_pct": 1.0, "force_err_max_N": 0.1, "angle_err_pct": None, "angle_err_mean_rad": 0.01,
-             "survived": True, "compute_s": [1e-3]}]
+    rows = [
+        {
+            "force_err_mean_pct": 1.0,
+            "force_err_max_N": 0.1,
+            "angle_err_pct": None,
+            "angle_err_mean_rad": 0.01,
+            "survived": True,
+            "compute_s": [1e-3],
+        }
+    ]
     t = aggregate(rows)
     assert t["angle_err_pct"] == {"mean": None, "worst": None} and t["force_err_mean_pct"]["mean"] == 1.0
 

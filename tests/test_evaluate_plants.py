@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.randomize import PlantDistribution
@@ -15,8 +16,7 @@ SPEC = ControllerSpec("hold")
 
 @pytest.fixture(scope="module")
 def two_by_two():
-    return evaluate(SPEC, [3, 4], 40, workers=1, plants=PlantDistribution(spread_scale=2.0), plant_seed=9,
-                    n_plants=2)
+    return evaluate(SPEC, [3, 4], 40, workers=1, plants=PlantDistribution(spread_scale=2.0), plant_seed=9, n_plants=2)
 
 
 def test_two_plants_by_two_references_give_four_rows_on_the_right_plants(two_by_two):
@@ -29,7 +29,9 @@ def test_two_plants_by_two_references_give_four_rows_on_the_right_plants(two_by_
     assert [(r["plant"], r["seed"]) for r in res["per_reference"]] == [(0, 3), (0, 4), (1, 3), (1, 4)]
     assert res["table"]["references"] == 4
     assert [(pp["plant"], pp["params"], pp["table"]["references"]) for pp in res["per_plant"]] == [
-        (0, expected[0], 2), (1, expected[1], 2)]
+        (0, expected[0], 2),
+        (1, expected[1], 2),
+    ]
     # the controller is designed on the nominal model; each row ran on its own plant: the same
     # row again, run alone on that plant's parameters, gives the same metrics
     task = EpisodeTask(SPEC, 4, 40, GraspParams().to_dict(), plant_params=expected[1])
@@ -65,16 +67,30 @@ def test_the_estimator_travels_with_the_task_and_proximal_sensing_needs_a_model_
     assert res["estimator"]["name"] == "measured"
     with pytest.raises(ValueError, match="a model-based estimator is needed"):
         evaluate(SPEC, [3], 10, workers=1, sensors=SensorSpec(channels="proximal"), estimator=EstimatorSpec())
-    with pytest.raises(ValueError, match="EstimatorSpec.name: unknown estimator 'kalman'; choose one of measured, ekf, ekf-adaptive"):
+    with pytest.raises(
+        ValueError, match="EstimatorSpec.name: unknown estimator 'kalman'; choose one of measured, ekf, ekf-adaptive"
+    ):
         EstimatorSpec("kalman")
 
 
 def test_the_table_carries_the_estimators_errors_against_the_true_plant():
     from grasp_twin.oracle.evaluate import aggregate
 
-    rows = [{"force_err_mean_pct": 0.1, "force_err_max_N": 0.01, "angle_err_pct": 1.0, "angle_err_mean_rad": 1e-3,
-             "survived": True, "compute_s": [1e-4], "est_theta_g_err_mean_rad": e, "est_theta_g_err_max_rad": 2 * e,
-             "est_F_g_err_mean_N": 0.0, "est_F_g_err_max_N": 0.0} for e in (1e-3, 3e-3)]
+    rows = [
+        {
+            "force_err_mean_pct": 0.1,
+            "force_err_max_N": 0.01,
+            "angle_err_pct": 1.0,
+            "angle_err_mean_rad": 1e-3,
+            "survived": True,
+            "compute_s": [1e-4],
+            "est_theta_g_err_mean_rad": e,
+            "est_theta_g_err_max_rad": 2 * e,
+            "est_F_g_err_mean_N": 0.0,
+            "est_F_g_err_max_N": 0.0,
+        }
+        for e in (1e-3, 3e-3)
+    ]
     t = aggregate(rows)
     assert t["est_theta_g_err_mean_rad"] == {"mean": pytest.approx(2e-3), "worst": pytest.approx(3e-3)}
     assert "est_theta_g_err_mean_rad" not in aggregate([{k: v for k, v in rows[0].items() if not k.startswith("est")}])

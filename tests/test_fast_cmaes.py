@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from grasp_twin.learning.collect import CollectConfig, record_episode, record_lockstep
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
@@ -26,7 +27,7 @@ class Ellipsoid:
         X0 = np.atleast_2d(x0)
         rows = X0[np.arange(len(U)) // (len(U) // len(X0)), 0].astype(int)
         d = U.reshape(len(U), -1) - self.target[rows]
-        return np.sum(d ** 2 * np.logspace(0, 2, d.shape[1]), axis=1)
+        return np.sum(d**2 * np.logspace(0, 2, d.shape[1]), axis=1)
 
     horizon_cost_unchecked = horizon_cost
 
@@ -74,8 +75,9 @@ def test_tracking_is_within_a_factor_of_pycma_on_the_same_references():
     for seed in (1000, 1001):
         r = reference_from_seed(seed)
         ref.append(run_closed_loop(CMAESOracle(P, CMAESSettings(generations=gens)), r, steps, P).episode.metrics())
-        fast.append(run_closed_loop(FastCMAESOracle(P, FastCMAESSettings(generations=gens)), r, steps,
-                                    P).episode.metrics())
+        fast.append(
+            run_closed_loop(FastCMAESOracle(P, FastCMAESSettings(generations=gens)), r, steps, P).episode.metrics()
+        )
     assert all(m.survived for m in fast)
     angle = np.mean([m.angle_err_pct for m in fast]) / np.mean([m.angle_err_pct for m in ref])
     force = np.mean([m.force_err_mean_pct for m in fast]) / np.mean([m.force_err_mean_pct for m in ref])
@@ -89,8 +91,10 @@ FACTOR = 2.0
 
 def test_same_seed_same_voltages_other_seed_other_voltages():
     r = reference_from_seed(1002)
-    runs = [run_closed_loop(FastCMAESOracle(P, FastCMAESSettings(generations=4, seed=sd)), r, 15, P).episode.U
-            for sd in (3, 3, 4)]
+    runs = [
+        run_closed_loop(FastCMAESOracle(P, FastCMAESSettings(generations=4, seed=sd)), r, 15, P).episode.U
+        for sd in (3, 3, 4)
+    ]
     np.testing.assert_array_equal(runs[0], runs[1])
     assert not np.allclose(runs[0], runs[2])
 
@@ -132,6 +136,7 @@ def test_lock_step_on_randomised_plants_through_the_ekf_equals_one_episode_at_a_
     from grasp_twin.model.realism.randomize import PlantDistribution
     from grasp_twin.model.realism.sensors import SensorSpec
     from grasp_twin.oracle.evaluate import EpisodeTask, run_lockstep_tasks, run_task
+
     s = FastCMAESSettings(generations=3, tolfun=1e-3)
     plants = PlantDistribution("realistic", spread_scale=0.25).samples(0, 2)
     sens, est = SensorSpec("realistic", "proximal"), EstimatorSpec("ekf")
@@ -144,14 +149,25 @@ def test_lock_step_on_randomised_plants_through_the_ekf_equals_one_episode_at_a_
         assert res.summary().keys() == alone.summary().keys()
         assert res.episode.setup["estimator"] == alone.episode.setup["estimator"]
     # and through evaluate's tasks: the group gives each task what it alone gives (but the compute)
-    tasks = [EpisodeTask(ControllerSpec("cmaes-fast", {"generations": 3}), sd, 6, P.to_dict(),
-                         plant_params=pl.params.to_dict(), sensors=sens, estimator=est,
-                         plant_options={k: v for k, v in pl.options.__dict__.items() if k != "friction"}, plant=i)
-             for i, (pl, sd) in enumerate(zip(plants, (1000, 1001)))]
+    tasks = [
+        EpisodeTask(
+            ControllerSpec("cmaes-fast", {"generations": 3}),
+            sd,
+            6,
+            P.to_dict(),
+            plant_params=pl.params.to_dict(),
+            sensors=sens,
+            estimator=est,
+            plant_options={k: v for k, v in pl.options.__dict__.items() if k != "friction"},
+            plant=i,
+        )
+        for i, (pl, sd) in enumerate(zip(plants, (1000, 1001)))
+    ]
     for got, task in zip(run_lockstep_tasks(tasks), tasks):
         want = run_task(task)
-        assert {k: v for k, v in got.items() if not k.startswith("compute")} == \
-            {k: v for k, v in want.items() if not k.startswith("compute")}
+        assert {k: v for k, v in got.items() if not k.startswith("compute")} == {
+            k: v for k, v in want.items() if not k.startswith("compute")
+        }
     with pytest.raises(ValueError, match="share their steps"):
         run_lockstep_tasks([tasks[0], EpisodeTask(**{**tasks[1].__dict__, "steps": 5})])
 
@@ -159,6 +175,7 @@ def test_lock_step_on_randomised_plants_through_the_ekf_equals_one_episode_at_a_
 def test_run_tasks_groups_lock_step_tasks_by_what_they_share_and_keeps_their_order():
     # a sweep's grid points differ in their settings: each its own group, every task's result in its place
     from grasp_twin.oracle.evaluate import EpisodeTask, run_task, run_tasks
+
     specs = [ControllerSpec("cmaes-fast", {"generations": 2, "w_F": w}) for w in (1e-3, 1e-1)]
     tasks = [EpisodeTask(spec, sd, 4, P.to_dict()) for sd in (0, 1) for spec in specs]  # specs interleaved
     ticks = []

@@ -11,19 +11,19 @@ from typer.testing import CliRunner
 pytest.importorskip("d3rlpy")
 pytest.importorskip("stable_baselines3")
 
-import torch  # noqa: E402
+import torch
 
-from grasp_twin.cli.main import app  # noqa: E402
-from grasp_twin.learning import finetune  # noqa: E402
-from grasp_twin.learning.backends.sb3 import sample_rows  # noqa: E402
-from grasp_twin.learning.finetune import ARMS, ArmSettings, train_iql_arm, train_td3_arm  # noqa: E402
-from grasp_twin.learning.offline import IQLSettings, load_checkpoint, train_iql  # noqa: E402
-from grasp_twin.learning.online import TD3Settings, rollout_policy  # noqa: E402
-from grasp_twin.learning.trainer import better as _better  # noqa: E402
-from grasp_twin.learning.sb3 import make_sb3_td3, transfer_to_sb3  # noqa: E402
-from grasp_twin.model.task.wrappers import ScaledEnv  # noqa: E402
-from grasp_twin.model.task.env import GraspForceEnv  # noqa: E402
-from grasp_twin.model.settings import SettingError  # noqa: E402
+from grasp_twin.cli.main import app
+from grasp_twin.learning import finetune
+from grasp_twin.learning.backends.sb3 import sample_rows
+from grasp_twin.learning.finetune import ARMS, ArmSettings, train_iql_arm, train_td3_arm
+from grasp_twin.learning.offline import IQLSettings, load_checkpoint, train_iql
+from grasp_twin.learning.online import TD3Settings, rollout_policy
+from grasp_twin.learning.sb3 import make_sb3_td3, transfer_to_sb3
+from grasp_twin.learning.trainer import better as _better
+from grasp_twin.model.settings import SettingError
+from grasp_twin.model.task.env import GraspForceEnv
+from grasp_twin.model.task.wrappers import ScaledEnv
 
 TINY = IQLSettings(hidden=(32, 32), updates=10, batch_size=16, checkpoint_every=5)
 T = TD3Settings(steps=30, batch_size=16, episode_steps=10, eval_every=10, eval_steps=8)
@@ -122,7 +122,8 @@ def test_the_layernorm_arm_keeps_iqls_actor_with_fresh_layernorm_critics_and_sav
     assert kinds == ["Linear", "ReLU", "LayerNorm", "Linear", "ReLU", "LayerNorm", "Linear"]
     assert _equal(model.policy.critic, model.policy.critic_target) and model.critic is model.policy.critic
     assert {id(p) for g in model.critic.optimizer.param_groups for p in g["params"]} == {
-        id(p) for p in model.policy.critic.parameters()}  # the optimiser moves the new critics
+        id(p) for p in model.policy.critic.parameters()
+    }  # the optimiser moves the new critics
     assert all(torch.equal(actor[k], v) for k, v in model.policy.actor.state_dict().items())
     obs = np.concatenate([e["observations"][:-1] for e in start.eps])
     td3 = make_td3(iql, T, env.env, critic_layer_norm=True)
@@ -165,8 +166,10 @@ def test_iql_online_trains_the_same_object_with_its_scalers_and_resumes_exactly(
     assert res["algo"] is iql and iql.grad_step == step0 + 30 and res["updates"] == 30
     assert not all(torch.equal(before[k], v) for k, v in iql.impl.modules.policy.state_dict().items())
     assert (iql.observation_scaler, iql.action_scaler) == scalers  # the same scaler objects, and unchanged
-    assert all(np.array_equal(a, np.array(b)) for a, b in zip(arrays, (scalers[0].mean, scalers[0].std,
-                                                                     scalers[1].minimum, scalers[1].maximum)))
+    assert all(
+        np.array_equal(a, np.array(b))
+        for a, b in zip(arrays, (scalers[0].mean, scalers[0].std, scalers[1].minimum, scalers[1].maximum))
+    )
     b_algo = start.load()
     train_iql_arm(b_algo, start.eps, T, ARMS["iql"], tmp_path / "b", stop_after_episodes=1)
     b = train_iql_arm(b_algo, start.eps, T, ARMS["iql"], tmp_path / "b")
@@ -197,8 +200,9 @@ def test_the_numpy_replay_holds_d3rlpys_transitions(start):
     from grasp_twin.learning.offline import make_mdp, to_mdp_arrays
 
     eps = [dict(e) for e in start.eps]
-    eps[1] = {k: eps[1][k][:13] if k == "observations" else eps[1][k][:12] for k in ("observations", "actions",
-                                                                                       "rewards")}
+    eps[1] = {
+        k: eps[1][k][:13] if k == "observations" else eps[1][k][:12] for k in ("observations", "actions", "rewards")
+    }
     eps[1]["terminations"] = np.r_[np.zeros(11, bool), True]  # the second episode ends in a lost grasp
     eps[1]["truncations"] = np.zeros(12, bool)
     mdp, flat, pick = make_mdp(to_mdp_arrays(eps)), FlatReplay(eps, 5), BasicTransitionPicker()
@@ -251,10 +255,15 @@ def test_every_arm_keeps_the_start_when_later_policies_lose_a_grasp(start, tmp_p
         row = {"angle_err_pct": 1.0, "force_err_mean_pct": 1.0, "force_err_max_N": 0.1, "survived": kept}
         return {"mean_return": -1.0 if kept else -0.01, "all_survived": kept, "episodes": [row] * len(seeds)}
 
-    monkeypatch.setattr(finetune.TaskEnv, "rollout", lambda task, predict, seeds, steps:
-                        scripted(predict, task.params, seeds, steps))
-    a = replace(ARMS[arm], rollout_steps=0, critic_only_updates=min(ARMS[arm].critic_only_updates, 5),
-                bc_anneal_steps=min(ARMS[arm].bc_anneal_steps, 20))
+    monkeypatch.setattr(
+        finetune.TaskEnv, "rollout", lambda task, predict, seeds, steps: scripted(predict, task.params, seeds, steps)
+    )
+    a = replace(
+        ARMS[arm],
+        rollout_steps=0,
+        critic_only_updates=min(ARMS[arm].critic_only_updates, 5),
+        bc_anneal_steps=min(ARMS[arm].bc_anneal_steps, 20),
+    )
     res = finetune.train_arm(start.load(), start.eps, T, a, tmp_path / arm)
     assert calls == [True, False, False, False]  # steps 0, 10, 20, 30
     assert res["best"]["step"] == 0 and res["best"]["all_survived"]
@@ -285,18 +294,28 @@ def _one_line_refusal(args, text):
 
 
 def test_compare_refuses_bad_arms_and_settings_before_work(tmp_path):
-    _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper,cql"],
-                      "--arms: unknown arm 'cql'; choose from paper, warmup, bc, iql, mixed, layernorm")
-    _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper,paper"],
-                      "--arms: an arm is named twice")
-    _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "paper", "--set", "bc.bc_alpha0=2"],
-                      "--set: bc.bc_alpha0: arm 'bc' is not compared here (paper)")
-    _one_line_refusal(["train", "compare", "--init", "nowhere", "--arms", "bc", "--set", "bc.alpha=2"],
-                      "--set: ArmSettings: unknown setting 'alpha'")
-    _one_line_refusal(["train", "compare", "--init", "nowhere", "--heldout", "899:905"],
-                      "--heldout: held-out references [900, 901, 902] are selection references")
-    _one_line_refusal(["train", "compare", "--init", str(tmp_path / "nowhere"), "--arms", "bc"],
-                      "--init: no run folder at")
+    _one_line_refusal(
+        ["train", "compare", "--init", "nowhere", "--arms", "paper,cql"],
+        "--arms: unknown arm 'cql'; choose from paper, warmup, bc, iql, mixed, layernorm",
+    )
+    _one_line_refusal(
+        ["train", "compare", "--init", "nowhere", "--arms", "paper,paper"], "--arms: an arm is named twice"
+    )
+    _one_line_refusal(
+        ["train", "compare", "--init", "nowhere", "--arms", "paper", "--set", "bc.bc_alpha0=2"],
+        "--set: bc.bc_alpha0: arm 'bc' is not compared here (paper)",
+    )
+    _one_line_refusal(
+        ["train", "compare", "--init", "nowhere", "--arms", "bc", "--set", "bc.alpha=2"],
+        "--set: ArmSettings: unknown setting 'alpha'",
+    )
+    _one_line_refusal(
+        ["train", "compare", "--init", "nowhere", "--heldout", "899:905"],
+        "--heldout: held-out references [900, 901, 902] are selection references",
+    )
+    _one_line_refusal(
+        ["train", "compare", "--init", str(tmp_path / "nowhere"), "--arms", "bc"], "--init: no run folder at"
+    )
 
 
 def test_compare_writes_the_table_and_a_rerun_resumes(tmp_path, monkeypatch):
@@ -308,12 +327,53 @@ def test_compare_writes_the_table_and_a_rerun_resumes(tmp_path, monkeypatch):
         return res.stdout
 
     ok(["collect", "--oracle", "pid", "--episodes", "2", "--steps", "30", "--out", "grasp/f-v0", "--workers", "1"])
-    ok(["train", "iql", "--dataset", "grasp/f-v0", "--updates", "10", "--out", str(tmp_path / "iql"),
-        "--set", "batch_size=16", "--set", "checkpoint_every=5", "--set", "hidden=[32, 32]"])
-    args = ["train", "compare", "--init", str(tmp_path / "iql"), "--steps", "20", "--out", str(tmp_path / "cmp"),
-            "--json", "--set", "batch_size=16", "--set", "episode_steps=10", "--set", "eval_every=10",
-            "--set", "eval_steps=5", "--set", "warmup.rollout_steps=5", "--set", "warmup.critic_only_updates=5",
-            "--set", "bc.bc_anneal_steps=10", "--heldout", "1000,1001", "--heldout-steps", "6"]
+    ok(
+        [
+            "train",
+            "iql",
+            "--dataset",
+            "grasp/f-v0",
+            "--updates",
+            "10",
+            "--out",
+            str(tmp_path / "iql"),
+            "--set",
+            "batch_size=16",
+            "--set",
+            "checkpoint_every=5",
+            "--set",
+            "hidden=[32, 32]",
+        ]
+    )
+    args = [
+        "train",
+        "compare",
+        "--init",
+        str(tmp_path / "iql"),
+        "--steps",
+        "20",
+        "--out",
+        str(tmp_path / "cmp"),
+        "--json",
+        "--set",
+        "batch_size=16",
+        "--set",
+        "episode_steps=10",
+        "--set",
+        "eval_every=10",
+        "--set",
+        "eval_steps=5",
+        "--set",
+        "warmup.rollout_steps=5",
+        "--set",
+        "warmup.critic_only_updates=5",
+        "--set",
+        "bc.bc_anneal_steps=10",
+        "--heldout",
+        "1000,1001",
+        "--heldout-steps",
+        "6",
+    ]
     table = json.loads(ok(args))
     assert list(table["rows"]) == ["baseline", "paper", "warmup", "bc", "iql", "mixed"]
     base, paper = table["rows"]["baseline"], table["rows"]["paper"]

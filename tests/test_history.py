@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
+
+from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.task.env import GraspForceEnv, observation_labels
 from grasp_twin.model.task.wrappers import HistoryObservation
-from grasp_twin.model.realism.sensors import SensorSpec
-from gymnasium.utils.env_checker import check_env
 
 
 def _env(**kw):
@@ -30,7 +31,7 @@ def test_window_is_the_last_k_observations_and_actions_in_order():
     for t in range(7):
         a = rng.uniform(-3, 3, 2).astype(np.float32)
         a[1] = 40.0 if t == 2 else a[1]  # beyond V_max: the window holds the applied (saturated) 24 V
-        w, r, term, trunc, _ = wrapped.step(a)
+        w, r, _term, _trunc, _ = wrapped.step(a)
         o, r_raw, *_ = raw.step(a)
         assert r == r_raw
         obs.append(o)
@@ -81,9 +82,9 @@ def test_a_recorded_episode_windows_as_the_wrapper_gave_it():
     """Offline data and the online env see the same windows: an episode replayed through the
     wrapper equals ``windowed_episode`` of its recorded observations and actions (actions beyond
     ±V_max clipped as the wrapper clips them)."""
-    from grasp_twin.model.task.history import windowed_episode
-
     import gymnasium as gym
+
+    from grasp_twin.model.task.history import windowed_episode
 
     obs: list[np.ndarray] = []
 
@@ -123,8 +124,11 @@ def test_the_gymnasium_wrappers_live_in_one_module():
     from grasp_twin.model.task import history, wrappers
 
     def defined(module):
-        return {n for n, c in vars(module).items()
-                if inspect.isclass(c) and issubclass(c, gym.Wrapper) and c.__module__ == module.__name__}
+        return {
+            n
+            for n, c in vars(module).items()
+            if inspect.isclass(c) and issubclass(c, gym.Wrapper) and c.__module__ == module.__name__
+        }
 
     assert defined(wrappers) == {"HistoryObservation", "ScaledEnv", "StandardisedObservation"}
     assert not any(defined(m) for m in (history, sb3, residual_train))

@@ -67,8 +67,10 @@ CASES = [
     case("analyze lqr lqr", "CONTROLLERS: each controller once: lqr lqr names one twice"),
     case("simulate --steps 100000000", "--steps: must be ≤ 10000000 [control steps]"),
     case("export --run {d}/partial --out {d}/exp", "the run stopped at 400 of its 100000 updates"),
-    case("collect --oracle pid --episodes 1 --steps 10 --out grasp/cut-v0",
-         "grasp__cut-v0/collection.json is not readable JSON"),
+    case(
+        "collect --oracle pid --episodes 1 --steps 10 --out grasp/cut-v0",
+        "grasp__cut-v0/collection.json is not readable JSON",
+    ),
     # a policy folder whose first digested file was changed after its card was written
     case("evaluate --controller policy:{d}/tampered --seeds 1000 --steps 100", "is not the file its card describes"),
     case("simulate --controller policy:{d}/tampered", "is not the file its card describes"),
@@ -128,7 +130,9 @@ CASES = [
     case("sweep pareto --steps 1", "--steps: must be ≥ 2 [control steps]"),
     case("sweep pareto --ray 127.0.0.1:1", "--ray: nothing answers at 127.0.0.1:1"),
     case(["sweep", "horizon", "--horizons", EMPTY], "--horizons: horizons must be 'A:B'"),
-    case("sweep horizon --horizons 1:1000000000000", "horizons '1:1000000000000' names 999999999999 values; at most 200"),
+    case(
+        "sweep horizon --horizons 1:1000000000000", "horizons '1:1000000000000' names 999999999999 values; at most 200"
+    ),
     case("sweep horizon --workers 2 --ray local", "--ray: --workers counts local processes"),
     case("sweep friction --mu-phi 0,inf", "--mu-phi: needs ≥ 2 finite values μΦ ≥ 0 [–]"),
     case("sweep friction --mu-phi nan", "--mu-phi: needs ≥ 2 finite values"),
@@ -142,8 +146,10 @@ CASES = [
     case("collect --steps 0", "CollectConfig.max_steps must be ≥ 1 [control steps], got 0"),
     case("collect --first-seed -1", "CollectConfig.first_seed must be ≥ 0"),
     # accepted, then every worker died on the draw (a traceback after the pool started)
-    case("collect --oracle pid --episodes 1 --steps 10 --out grasp/sp-v0 --plant-spread 1e6",
-         "CollectConfig.plant_spread must be ≤ 4 [–], got 1000000.0"),
+    case(
+        "collect --oracle pid --episodes 1 --steps 10 --out grasp/sp-v0 --plant-spread 1e6",
+        "CollectConfig.plant_spread must be ≤ 4 [–], got 1000000.0",
+    ),
     # --workers after --ray ran a local Ray cluster, then failed with a traceback
     case("collect --ray local --workers 2", "--workers: --workers counts local processes and --ray runs"),
     case("collect --workers 2 --ray local", "--ray: --workers counts local processes"),
@@ -244,8 +250,11 @@ def bad(tmp_path_factory):
         (d / name).mkdir()
         (d / name / "run.json").write_text(json.dumps({"kind": "iql", "settings": {"updates": planned}}))
         torch.save({"step": 400}, d / name / "checkpoint.pt")
-    for name, text in (("latin1run", '{"kind": "iql", "n": "é"}'.encode("latin-1")), ("notjsonrun", b'{"kind": '),
-                       ("listrun", b"[1]")):
+    for name, text in (
+        ("latin1run", '{"kind": "iql", "n": "é"}'.encode("latin-1")),
+        ("notjsonrun", b'{"kind": '),
+        ("listrun", b"[1]"),
+    ):
         (d / name).mkdir()
         (d / name / "run.json").write_bytes(text)
     (d / "other").mkdir()
@@ -256,15 +265,22 @@ def bad(tmp_path_factory):
     return d
 
 
-WORK = [("oracle.harness", "run_closed_loop"), ("oracle.evaluate", "run_tasks"), ("oracle.sweeps", "run_tasks"),
-        ("learning.collect", "_record_missing"), ("learning.offline", "train_iql"),
-        ("learning.residual_train", "train_residual"), ("learning.export", "export_with_card"),
-        ("model.realism.hysteresis", "clamped_sweep")]
+WORK = [
+    ("oracle.harness", "run_closed_loop"),
+    ("oracle.evaluate", "run_tasks"),
+    ("oracle.sweeps", "run_tasks"),
+    ("learning.collect", "_record_missing"),
+    ("learning.offline", "train_iql"),
+    ("learning.residual_train", "train_residual"),
+    ("learning.export", "export_with_card"),
+    ("model.realism.hysteresis", "clamped_sweep"),
+]
 
 
 @pytest.fixture
 def no_work(monkeypatch, bad, tmp_path):
     """Any work that starts fails the case (the refusal must come first); defaults write under tmp_path."""
+
     def started(*args, **kwargs):
         raise AssertionError("the work started before the bad input was refused")
 

@@ -9,9 +9,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from grasp_twin.analysis.files import write_episode
 from grasp_twin.cli.app import app
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.estimation.identify import (
     DEFAULT_FIT,
     IdentifySettings,
@@ -28,9 +29,9 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.sim.simulate import make_simulator
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.lqr import LQRIntegral
-from typer.testing import CliRunner
 
 NOMINAL = GraspParams()
 # the mismatched plant of the brief: motor Coulomb +30 %, tendon stiffness −10 % (through E), motor viscous ×2
@@ -52,8 +53,11 @@ class Chirped:
     def act(self, x, k):
         t = k * 1e-3
         phase = 2 * np.pi * (self.f0 * t + 0.5 * (self.f1 - self.f0) * t * t / self.span)
-        return (self.base.act(x, k) + self.amp * np.sin(phase) * np.array([1.0, 1.0])
-                + 0.3 * self.amp * np.sin(1.7 * phase) * np.array([1.0, -1.0]))
+        return (
+            self.base.act(x, k)
+            + self.amp * np.sin(phase) * np.array([1.0, 1.0])
+            + 0.3 * self.amp * np.sin(1.7 * phase) * np.array([1.0, -1.0])
+        )
 
 
 @pytest.fixture(scope="module")
@@ -69,9 +73,12 @@ def _noisy(log, seed: int):
     """The log with white sensor noise: 1e-4 rad on the angles, 1e-2 rad/s on the velocities, 1 mA
     on the currents (the dVRK's current noise is 1.0–1.3 mA, realism reference §4)."""
     rng = np.random.default_rng(seed)
-    return dataclasses.replace(log, theta=log.theta + rng.normal(0, 1e-4, log.theta.shape),
-                               omega=log.omega + rng.normal(0, 1e-2, log.omega.shape),
-                               current=log.current + rng.normal(0, 1e-3, log.current.shape))
+    return dataclasses.replace(
+        log,
+        theta=log.theta + rng.normal(0, 1e-4, log.theta.shape),
+        omega=log.omega + rng.normal(0, 1e-2, log.omega.shape),
+        current=log.current + rng.normal(0, 1e-3, log.current.shape),
+    )
 
 
 def test_the_common_mode_step_is_the_reference_plant_and_its_derivative_is_right():
@@ -119,8 +126,11 @@ def test_a_noisy_log_gives_them_within_the_stated_intervals(logged):
         assert e.high - e.low < 0.05 * e.value  # and the interval says something: under ±2.5 %
     # the intervals are calibrated: errors in units of the standard error have RMS ≈ 1 over seeds
     # (8 seeds: the RMS of 24 standard normals lies in [0.6, 1.4] with probability > 0.99)
-    z = [(e.value - getattr(TRUE, e.name)) / e.std for seed in range(1, 9)
-         for e in identify(_noisy(log, seed), NOMINAL).estimates]
+    z = [
+        (e.value - getattr(TRUE, e.name)) / e.std
+        for seed in range(1, 9)
+        for e in identify(_noisy(log, seed), NOMINAL).estimates
+    ]
     assert 0.6 < float(np.sqrt(np.mean(np.square(z)))) < 1.4
 
 
@@ -188,8 +198,9 @@ def test_grasp_identify_writes_estimates_report_and_params(logged, tmp_path):
     assert data["correlation"][0][0] == pytest.approx(1.0)
     r = runner.invoke(app, ["identify", "--log", str(logged), "--out", str(tmp_path / "id2"), "--fit", "E,alpha"])
     assert r.exit_code == 0 and "only their product is identifiable" in r.output
-    strict = json.loads((tmp_path / "id2" / "identify.json").read_text(),
-                        parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))  # no NaN: null where undetermined
+    strict = json.loads(
+        (tmp_path / "id2" / "identify.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the JSON")
+    )  # no NaN: null where undetermined
     assert strict["estimates"]["E"]["low"] is None and strict["covariance_factors"][0][0] is None
     assert p.E == pytest.approx(TRUE.E, rel=1e-6) and p.b_m == pytest.approx(TRUE.b_m, rel=1e-6)
     assert p.alpha == NOMINAL.alpha  # not fitted: nominal kept
@@ -204,13 +215,16 @@ def _rewrite(src, dst, edit):
     return dst
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda rows: [r.pop(j) for j in [rows[0].index("I_2")] for r in rows], "missing column(s) I_2"),
-    (lambda rows: rows.__delitem__(slice(6, None)), "rows, need at least"),
-    (lambda rows: rows[5].__setitem__(rows[0].index("omega_m1"), "nan"), "line 6: omega_m1 = 'nan' is not finite"),
-    (lambda rows: rows[5].__setitem__(rows[0].index("V_1"), ""), "line 6: V_1 = '' is not a number"),
-    (lambda rows: rows[7].__setitem__(0, "1.0"), "t steps by"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda rows: [r.pop(j) for j in [rows[0].index("I_2")] for r in rows], "missing column(s) I_2"),
+        (lambda rows: rows.__delitem__(slice(6, None)), "rows, need at least"),
+        (lambda rows: rows[5].__setitem__(rows[0].index("omega_m1"), "nan"), "line 6: omega_m1 = 'nan' is not finite"),
+        (lambda rows: rows[5].__setitem__(rows[0].index("V_1"), ""), "line 6: V_1 = '' is not a number"),
+        (lambda rows: rows[7].__setitem__(0, "1.0"), "t steps by"),
+    ],
+)
 def test_a_bad_log_is_refused_in_one_line(logged, tmp_path, edit, message):
     bad = _rewrite(logged, tmp_path / "bad.csv", edit)
     r = runner.invoke(app, ["identify", "--log", str(bad), "--out", str(tmp_path / "o")])
@@ -219,36 +233,58 @@ def test_a_bad_log_is_refused_in_one_line(logged, tmp_path, edit, message):
     assert not (tmp_path / "o").exists()  # refused before any work or output
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--fit", "E,nope"], "unknown parameter(s) nope"),
-    (["--fit", ","], "name at least one parameter"),
-    (["--set", "window=1"], "window"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--fit", "E,nope"], "unknown parameter(s) nope"),
+        (["--fit", ","], "name at least one parameter"),
+        (["--set", "window=1"], "window"),
+    ],
+)
 def test_bad_options_are_refused_in_one_line(logged, tmp_path, args, message):
     r = runner.invoke(app, ["identify", "--log", str(logged), "--out", str(tmp_path / "o"), *args])
     assert r.exit_code == 2 and message in r.output and len(r.output.strip().splitlines()) == 1
 
 
 # --- the closing figure ---------------------------------------------------------------------
-def lqr_before_after(design: GraspParams, plant: GraspParams, seeds=(0, 1), steps: int = 1500,
-                     log_steps: int = 2000, noise_seed: int | None = None,
-                     fit: tuple[str, ...] = DEFAULT_FIT) -> dict:
+def lqr_before_after(
+    design: GraspParams,
+    plant: GraspParams,
+    seeds=(0, 1),
+    steps: int = 1500,
+    log_steps: int = 2000,
+    noise_seed: int | None = None,
+    fit: tuple[str, ...] = DEFAULT_FIT,
+) -> dict:
     """The LQR's force error on ``plant`` when designed on ``design``, then when re-designed on
     the parameters identified from a log (the design's LQR + chirp) of that plant; with
     ``noise_seed``, the log carries the sensor noise of :func:`_noisy`. Any GraspParams."""
+
     def run(p: GraspParams, seed: int):
         return run_closed_loop(LQRIntegral(p), reference_from_seed(seed), steps, plant=Plant(plant)).episode.metrics()
 
     ep = run_closed_loop(Chirped(LQRIntegral(design)), reference_from_seed(3), log_steps, plant=Plant(plant)).episode
     col = lambda *names: np.stack([ep.state(n) for n in names], axis=1)  # noqa: E731
-    log = ProximalLog(t=ep.t, theta=col("theta_m1", "theta_m2"), omega=col("omega_m1", "omega_m2"),
-                      current=col("I_1", "I_2"), V=ep.U, source="lqr+chirp")
+    log = ProximalLog(
+        t=ep.t,
+        theta=col("theta_m1", "theta_m2"),
+        omega=col("omega_m1", "omega_m2"),
+        current=col("I_1", "I_2"),
+        V=ep.U,
+        source="lqr+chirp",
+    )
     result = identify(log if noise_seed is None else _noisy(log, noise_seed), design, fit)
     before = [run(design, s) for s in seeds]
     after = [run(result.params, s) for s in seeds]
     mean = lambda ms, k: float(np.mean([getattr(m, k) for m in ms]))  # noqa: E731
-    return {"identified": result, **{f"{w}_{k}": mean(ms, k) for w, ms in (("before", before), ("after", after))
-                                  for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_mean_rad")}}
+    return {
+        "identified": result,
+        **{
+            f"{w}_{k}": mean(ms, k)
+            for w, ms in (("before", before), ("after", after))
+            for k in ("force_err_mean_pct", "force_err_max_N", "angle_err_mean_rad")
+        },
+    }
 
 
 def test_the_lqr_redesigned_on_identified_parameters_holds_the_force():

@@ -27,11 +27,14 @@ def _imports(path: Path) -> set[str]:
     return out
 
 
-@pytest.mark.parametrize("folder, forbidden", [
-    ("model", ("grasp_twin.oracle", "grasp_twin.learning", "grasp_twin.analysis", "grasp_twin.cli")),
-    ("oracle", ("grasp_twin.learning", "grasp_twin.analysis", "grasp_twin.cli")),
-    ("analysis", ("grasp_twin.oracle", "grasp_twin.learning", "grasp_twin.cli")),
-])
+@pytest.mark.parametrize(
+    "folder, forbidden",
+    [
+        ("model", ("grasp_twin.oracle", "grasp_twin.learning", "grasp_twin.analysis", "grasp_twin.cli")),
+        ("oracle", ("grasp_twin.learning", "grasp_twin.analysis", "grasp_twin.cli")),
+        ("analysis", ("grasp_twin.oracle", "grasp_twin.learning", "grasp_twin.cli")),
+    ],
+)
 def test_a_lower_package_never_imports_a_higher_one(folder, forbidden):
     bad = {f"{p.name}: {m}" for p in (ROOT / folder).rglob("*.py") for m in _imports(p) if m.startswith(forbidden)}
     assert not bad

@@ -10,11 +10,17 @@ from typer.testing import CliRunner
 pytest.importorskip("d3rlpy")
 pytest.importorskip("minari")
 
-from grasp_twin.cli.main import app  # noqa: E402
-from grasp_twin.learning.collect import CollectConfig, build_dataset, collect_episodes, load_episodes  # noqa: E402
-from grasp_twin.learning.offline import (IQLSettings, check_alignment, episodes_from_minari, make_mdp,  # noqa: E402
-                              to_mdp_arrays, train_iql)
-from grasp_twin.learning.online import TD3Settings, train_td3  # noqa: E402
+from grasp_twin.cli.main import app
+from grasp_twin.learning.collect import CollectConfig, build_dataset, collect_episodes, load_episodes
+from grasp_twin.learning.offline import (
+    IQLSettings,
+    check_alignment,
+    episodes_from_minari,
+    make_mdp,
+    to_mdp_arrays,
+    train_iql,
+)
+from grasp_twin.learning.online import TD3Settings, train_td3
 
 runner = CliRunner()
 
@@ -35,20 +41,72 @@ def _cfg(n=3, steps=40):
 
 
 def test_pipeline_end_to_end_from_the_cli(tmp_path):
-    out = json.loads(_ok(["collect", "--oracle", "mpc", "--episodes", "2", "--steps", "60", "--out", "grasp/t-v0",
-                          "--workers", "1", "--json"]))
+    out = json.loads(
+        _ok(
+            [
+                "collect",
+                "--oracle",
+                "mpc",
+                "--episodes",
+                "2",
+                "--steps",
+                "60",
+                "--out",
+                "grasp/t-v0",
+                "--workers",
+                "1",
+                "--json",
+            ]
+        )
+    )
     assert out["episodes"] == 2 and out["total_steps"] == 120 and out["transitions_per_s"] > 0
     iql_dir, td3_dir, pol = tmp_path / "iql", tmp_path / "td3", tmp_path / "policy"
-    _ok(["train", "iql", "--dataset", "grasp/t-v0", "--updates", "40", "--out", str(iql_dir),
-         "--set", "batch_size=32", "--set", "checkpoint_every=20"])
+    _ok(
+        [
+            "train",
+            "iql",
+            "--dataset",
+            "grasp/t-v0",
+            "--updates",
+            "40",
+            "--out",
+            str(iql_dir),
+            "--set",
+            "batch_size=32",
+            "--set",
+            "checkpoint_every=20",
+        ]
+    )
     assert json.loads((iql_dir / "result.json").read_text())["updates"] == 40
-    _ok(["train", "td3", "--init", str(iql_dir), "--steps", "60", "--out", str(td3_dir), "--set", "batch_size=64",
-         "--set", "episode_steps=30", "--set", "eval_every=30", "--set", "eval_steps=20"])
+    _ok(
+        [
+            "train",
+            "td3",
+            "--init",
+            str(iql_dir),
+            "--steps",
+            "60",
+            "--out",
+            str(td3_dir),
+            "--set",
+            "batch_size=64",
+            "--set",
+            "episode_steps=30",
+            "--set",
+            "eval_every=30",
+            "--set",
+            "eval_steps=20",
+        ]
+    )
     res = json.loads((td3_dir / "result.json").read_text())
     assert json.loads((td3_dir / "run.json").read_text())["library"] == "sb3"  # the default
-    assert res["steps"] == 60 and res["transfer"] == {"max_observation_diff": 0.0, "max_action_diff_V": 0.0,
-                                                      "max_q_diff": 0.0, "max_target_action_diff": 0.0,
-                                                      "max_target_q_diff": 0.0}
+    assert res["steps"] == 60 and res["transfer"] == {
+        "max_observation_diff": 0.0,
+        "max_action_diff_V": 0.0,
+        "max_q_diff": 0.0,
+        "max_target_action_diff": 0.0,
+        "max_target_q_diff": 0.0,
+    }
     assert [e["step"] for e in res["evals"]] == [0, 30, 60]  # the transferred policy is evaluated first
     assert res["best"] in res["evals"]
     _ok(["export", "--run", str(td3_dir), "--out", str(pol), "--eval-seeds", "1000:1001", "--eval-steps", "20"])
@@ -58,12 +116,36 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
     record = json.loads((iql_dir / "run.json").read_text())
     record["settings"]["updates"] = 100_000
     (iql_dir / "run.json").write_text(json.dumps(record))
-    early_res = runner.invoke(app, ["export", "--run", str(iql_dir), "--out", str(tmp_path / "early"), "--eval-seeds",
-                                    "1000", "--eval-steps", "5"])
+    early_res = runner.invoke(
+        app,
+        [
+            "export",
+            "--run",
+            str(iql_dir),
+            "--out",
+            str(tmp_path / "early"),
+            "--eval-seeds",
+            "1000",
+            "--eval-steps",
+            "5",
+        ],
+    )
     assert early_res.exit_code == 2 and "the run stopped at 40 of its 100000 updates" in early_res.output
     assert not (tmp_path / "early").exists()
-    _ok(["export", "--run", str(iql_dir), "--out", str(tmp_path / "early"), "--eval-seeds", "1000", "--eval-steps",
-         "5", "--allow-partial"])
+    _ok(
+        [
+            "export",
+            "--run",
+            str(iql_dir),
+            "--out",
+            str(tmp_path / "early"),
+            "--eval-seeds",
+            "1000",
+            "--eval-steps",
+            "5",
+            "--allow-partial",
+        ]
+    )
     early = json.loads((tmp_path / "early" / "card.json").read_text())["partial"]
     assert early == {"done": 40, "planned": 100_000, "unit": "updates"}
     record["settings"]["updates"] = 40
@@ -91,19 +173,50 @@ def test_pipeline_end_to_end_from_the_cli(tmp_path):
     assert max(np.abs(got_w - want).max(), np.abs(got_ts - want).max()) < 1e-5 and np.abs(got_onnx - want).max() < 1e-4
     assert card["evaluation"]["table"]["references"] == 1 and card["stage"] == "td3"
     # the card says what the weights are (the kept step) and takes its observation from the data's env
-    assert card["best"]["step"] == res["best"]["step"] and card["best"]["selection_return"] == res["best"]["mean_return"]
-    assert card["env"]["id"] == "GraspForce-v1" and card["observation"] == card["env"]["config"]["observation"] == "full"
+    assert (
+        card["best"]["step"] == res["best"]["step"] and card["best"]["selection_return"] == res["best"]["mean_return"]
+    )
+    assert (
+        card["env"]["id"] == "GraspForce-v1" and card["observation"] == card["env"]["config"]["observation"] == "full"
+    )
     from grasp_twin.learning.online import rollout_policy
     from grasp_twin.model.params import GraspParams
 
     kept = load_run(td3_dir).algo
     assert card["evaluation"]["mean_return"] == rollout_policy(kept.predict, GraspParams(), [1000], 20)["mean_return"]
-    _ok(["export", "--run", str(iql_dir), "--out", str(tmp_path / "pol-iql"), "--eval-seeds", "1000:1001",
-         "--eval-steps", "20"])
+    _ok(
+        [
+            "export",
+            "--run",
+            str(iql_dir),
+            "--out",
+            str(tmp_path / "pol-iql"),
+            "--eval-seeds",
+            "1000:1001",
+            "--eval-steps",
+            "20",
+        ]
+    )
     iql_card = json.loads((tmp_path / "pol-iql" / "card.json").read_text())
     assert iql_card["stage"] == "iql" and iql_card["best"]["updates"] == 40  # the final checkpoint, nothing selected
-    ev = json.loads(_ok(["evaluate", "--controller", f"policy:{pol}", "--seeds", "1000:1001", "--steps", "20",
-                         "--workers", "1", "--out", str(tmp_path / "ev"), "--json"]))
+    ev = json.loads(
+        _ok(
+            [
+                "evaluate",
+                "--controller",
+                f"policy:{pol}",
+                "--seeds",
+                "1000:1001",
+                "--steps",
+                "20",
+                "--workers",
+                "1",
+                "--out",
+                str(tmp_path / "ev"),
+                "--json",
+            ]
+        )
+    )
     assert ev["per_reference"][0]["steps"] <= 20
     bench = json.loads(_ok(["bench", "policy", "--path", str(pol), "--calls", "200", "--json"]))
     assert set(bench["runtimes"]) == {"torchscript", "onnxruntime", "c_ctypes", "c_inside"}
@@ -114,8 +227,12 @@ def test_conversion_is_aligned_on_episodes_of_different_lengths(tmp_path):
     cfg = _cfg(3, 40)
     collect_episodes(cfg, tmp_path / "w")
     eps = load_episodes(tmp_path / "w", cfg.seeds)
-    eps[1] = {k: (v[:11] if k == "observations" else v[:10]) if k in ("observations", "actions", "rewards",
-              "terminations", "truncations") else v for k, v in eps[1].items()}  # cut short: neither flag set
+    eps[1] = {
+        k: (v[:11] if k == "observations" else v[:10])
+        if k in ("observations", "actions", "rewards", "terminations", "truncations")
+        else v
+        for k, v in eps[1].items()
+    }  # cut short: neither flag set
     eps[1]["terminations"] = eps[1]["terminations"].copy()
     eps[1]["terminations"][-1] = True
     eps[1]["truncations"] = np.zeros(10, bool)
@@ -166,11 +283,9 @@ def test_interrupted_training_ends_equal_to_an_uninterrupted_run(tmp_path):
 
 
 def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
-    from grasp_twin.learning.policy import SHIPPED
-
     import torch
 
-    from grasp_twin.learning.policy import load_policy
+    from grasp_twin.learning.policy import SHIPPED, load_policy
 
     card = json.loads((SHIPPED / "card.json").read_text())
     net = load_policy(SHIPPED).net
@@ -187,8 +302,24 @@ def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
     # the weights and both export formats agree
     assert max(np.abs(got_onnx - got_w).max(), np.abs(got_ts - got_w).max()) < 1e-4 and np.abs(got_w).max() <= 24.0
     steps = card["evaluation"]["steps"]
-    ev = json.loads(_ok(["evaluate", "--controller", "policy", "--seeds", "1000:1001", "--steps", str(steps),
-                         "--workers", "1", "--out", str(tmp_path), "--json"]))
+    ev = json.loads(
+        _ok(
+            [
+                "evaluate",
+                "--controller",
+                "policy",
+                "--seeds",
+                "1000:1001",
+                "--steps",
+                str(steps),
+                "--workers",
+                "1",
+                "--out",
+                str(tmp_path),
+                "--json",
+            ]
+        )
+    )
     m, table = ev["per_reference"][0], card["evaluation"]["table"]
     # One held-out reference of the card's evaluation, run again here: near the card's worst figures.
     # The card was measured on the machine that trained the policy; torch's float32 kernels round

@@ -13,8 +13,8 @@ from typer.testing import CliRunner
 pytest.importorskip("d3rlpy")
 pytest.importorskip("minari")
 
-from grasp_twin.cli.main import app  # noqa: E402
-from grasp_twin.learning.policy import SHIPPED  # noqa: E402
+from grasp_twin.cli.main import app
+from grasp_twin.learning.policy import SHIPPED
 
 runner = CliRunner()
 
@@ -40,15 +40,37 @@ def _one_line(res):
 
 
 def _collect(out, *extra):
-    res = runner.invoke(app, ["collect", "--oracle", "pid", "--episodes", "2", "--steps", "20", "--workers", "1",
-                              "--out", out, "--json", *extra])
+    res = runner.invoke(
+        app,
+        [
+            "collect",
+            "--oracle",
+            "pid",
+            "--episodes",
+            "2",
+            "--steps",
+            "20",
+            "--workers",
+            "1",
+            "--out",
+            out,
+            "--json",
+            *extra,
+        ],
+    )
     return res
 
 
 def test_train_iql_refuses_zero_and_negative_updates_before_loading_anything():
     # --updates 0 used to run the full 10⁶ (a falsy zero); a negative count "succeeded" without a checkpoint
-    _one_line(_refused(["train", "iql", "--dataset", "grasp/none-v0", "--updates", "0"],
-                       "--updates", "IQLSettings.updates must be ≥ 1", "got 0"))
+    _one_line(
+        _refused(
+            ["train", "iql", "--dataset", "grasp/none-v0", "--updates", "0"],
+            "--updates",
+            "IQLSettings.updates must be ≥ 1",
+            "got 0",
+        )
+    )
     _refused(["train", "iql", "--dataset", "grasp/none-v0", "--updates", "-5"], "got -5")
     _refused(["train", "iql", "--dataset", "grasp/none-v0", "--set", "expectile=1.5"], "IQLSettings.expectile")
     _refused(["train", "iql", "--dataset", "grasp/none-v0", "--set", "hidden=[0]"], "IQLSettings.hidden")
@@ -62,8 +84,14 @@ def test_train_td3_refuses_zero_and_negative_steps():
 
 
 def test_train_iql_refuses_a_dataset_that_is_not_there(tmp_path):
-    _one_line(_refused(["train", "iql", "--dataset", "grasp/none-v0", "--updates", "5"],
-                       "--dataset", "no dataset 'grasp/none-v0'", str(tmp_path / "minari")))
+    _one_line(
+        _refused(
+            ["train", "iql", "--dataset", "grasp/none-v0", "--updates", "5"],
+            "--dataset",
+            "no dataset 'grasp/none-v0'",
+            str(tmp_path / "minari"),
+        )
+    )
     _refused(["train", "iql", "--dataset", "../up-v0"], "not of the form namespace/name-vN")
     assert not (tmp_path / "runs").exists()
 
@@ -83,8 +111,11 @@ def test_train_td3_refuses_an_init_that_is_no_iql_run(tmp_path):
 
 
 def test_export_refuses_a_run_that_is_not_there(tmp_path):
-    _one_line(_refused(["export", "--run", str(tmp_path / "nowhere"), "--out", str(tmp_path / "p")],
-                       "--run", "no run folder at"))
+    _one_line(
+        _refused(
+            ["export", "--run", str(tmp_path / "nowhere"), "--out", str(tmp_path / "p")], "--run", "no run folder at"
+        )
+    )
     _refused(["export", "--run", str(tmp_path), "--out", str(tmp_path / "p")], "is not a training run")
     _refused(["export", "--run", str(tmp_path), "--eval-seeds", "5:2"], "--eval-seeds")
     assert not (tmp_path / "p").exists()
@@ -110,8 +141,11 @@ def test_training_and_export_refuse_to_write_into_another_commands_folder(tmp_pa
     other = tmp_path / "evaluate"
     other.mkdir()
     (other / "evaluation.json").write_text("{}")
-    _refused(["train", "residual", "--steps", "10", "--out", str(other)], "--out", "holds evaluation.json and no "
-             "run.json: another command's folder")
+    _refused(
+        ["train", "residual", "--steps", "10", "--out", str(other)],
+        "--out",
+        "holds evaluation.json and no run.json: another command's folder",
+    )
     assert sorted(p.name for p in other.iterdir()) == ["evaluation.json"]
 
 
@@ -150,8 +184,13 @@ def test_collect_refuses_bad_ids_and_leaves_nothing_that_breaks_later_collection
     import minari
 
     for bad in ("bad id", "../escape-v0", "/abs/x-v0", "noversion", "grasp/../../x-v0", "_episodes/x-v0"):
-        _one_line(_refused(["collect", "--oracle", "pid", "--episodes", "1", "--steps", "5", "--out", bad],
-                           "--out", "is not of the form namespace/name-vN"))
+        _one_line(
+            _refused(
+                ["collect", "--oracle", "pid", "--episodes", "1", "--steps", "5", "--out", bad],
+                "--out",
+                "is not of the form namespace/name-vN",
+            )
+        )
     # a malformed id used to leave "<root>/bad id/data", on which Minari's listing (and every later build) failed
     assert not (tmp_path / "escape-v0").exists()
     root = tmp_path / "minari"
@@ -177,14 +216,37 @@ def test_collect_refuses_bad_counts():
 def test_collect_into_an_id_with_other_settings_is_refused_and_the_same_settings_resume(tmp_path):
     first = _collect("grasp/s-v0")
     assert first.exit_code == 0, first.output
-    _one_line(_refused(["collect", "--oracle", "pid", "--episodes", "2", "--steps", "21", "--workers", "1",
-                        "--out", "grasp/s-v0"], "other settings", "env_config.max_steps: recorded 20, now 21"))
-    _refused(["collect", "--oracle", "pid", "--episodes", "2", "--steps", "20", "--set", "damping=0.5",
-              "--out", "grasp/s-v0"], "oracle_settings.damping: recorded 0.9, now 0.5")
-    _refused(["collect", "--oracle", "pid", "--episodes", "2", "--steps", "20", "--first-seed", "7",
-              "--out", "grasp/s-v0"], "first_seed: recorded 0, now 7")
-    _refused(["collect", "--oracle", "lqr", "--episodes", "2", "--steps", "20", "--out", "grasp/s-v0"],
-             "oracle: recorded \"pid\", now \"lqr\"")
+    _one_line(
+        _refused(
+            ["collect", "--oracle", "pid", "--episodes", "2", "--steps", "21", "--workers", "1", "--out", "grasp/s-v0"],
+            "other settings",
+            "env_config.max_steps: recorded 20, now 21",
+        )
+    )
+    _refused(
+        [
+            "collect",
+            "--oracle",
+            "pid",
+            "--episodes",
+            "2",
+            "--steps",
+            "20",
+            "--set",
+            "damping=0.5",
+            "--out",
+            "grasp/s-v0",
+        ],
+        "oracle_settings.damping: recorded 0.9, now 0.5",
+    )
+    _refused(
+        ["collect", "--oracle", "pid", "--episodes", "2", "--steps", "20", "--first-seed", "7", "--out", "grasp/s-v0"],
+        "first_seed: recorded 0, now 7",
+    )
+    _refused(
+        ["collect", "--oracle", "lqr", "--episodes", "2", "--steps", "20", "--out", "grasp/s-v0"],
+        'oracle: recorded "pid", now "lqr"',
+    )
     again = _collect("grasp/s-v0")  # the same command resumes: nothing left to record
     assert again.exit_code == 0, again.output
     res = json.loads(again.stdout)
@@ -199,18 +261,44 @@ def test_a_second_collection_on_one_id_is_refused_while_the_first_runs(tmp_path)
     first = _collect("grasp/l-v0")
     assert first.exit_code == 0
     work = episodes_folder("grasp/l-v0")
-    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            textwrap.dedent(f"""
         import sys, time
         from pathlib import Path
         from grasp_twin.learning.datasets import collection_lock
         with collection_lock(Path({str(work)!r})):
             print("locked", flush=True)
             time.sleep(60)
-        """)], stdout=subprocess.PIPE, text=True, env=os.environ.copy())
+        """),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=os.environ.copy(),
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
-        _one_line(_refused(["collect", "--oracle", "pid", "--episodes", "3", "--steps", "20", "--workers", "1",
-                            "--out", "grasp/l-v0"], "being collected by another process", f"pid {holder.pid}"))
+        _one_line(
+            _refused(
+                [
+                    "collect",
+                    "--oracle",
+                    "pid",
+                    "--episodes",
+                    "3",
+                    "--steps",
+                    "20",
+                    "--workers",
+                    "1",
+                    "--out",
+                    "grasp/l-v0",
+                ],
+                "being collected by another process",
+                f"pid {holder.pid}",
+            )
+        )
     finally:
         holder.kill()
         holder.wait()
@@ -233,10 +321,27 @@ def test_an_output_folder_that_cannot_be_written_is_refused_before_training(tmp_
 def test_two_collections_started_together_end_with_one_intact_dataset(tmp_path):
     import minari
 
-    cmd = [sys.executable, "-c", "from grasp_twin.cli.main import app; app()", "collect", "--oracle", "pid",
-           "--episodes", "8", "--steps", "300", "--workers", "1", "--out", "grasp/race-v0", "--json"]
-    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
-             for _ in range(2)]
+    cmd = [
+        sys.executable,
+        "-c",
+        "from grasp_twin.cli.main import app; app()",
+        "collect",
+        "--oracle",
+        "pid",
+        "--episodes",
+        "8",
+        "--steps",
+        "300",
+        "--workers",
+        "1",
+        "--out",
+        "grasp/race-v0",
+        "--json",
+    ]
+    procs = [
+        subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+        for _ in range(2)
+    ]
     results = [(p.wait(timeout=120), *p.communicate()) for p in procs]
     codes = sorted(r[0] for r in results)
     assert codes in ([0, 0], [0, 2]), results  # both in turn, or one refused; neither crashed

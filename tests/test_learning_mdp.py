@@ -9,11 +9,10 @@ import pytest
 pytest.importorskip("d3rlpy")
 pytest.importorskip("minari")
 
-from grasp_twin.learning.collect import CollectConfig, collect_dataset  # noqa: E402
-from grasp_twin.learning.datasets import (DatasetError, episodes_folder, load_episodes_of,  # noqa: E402
-                                          load_minari, publish_dataset)
-from grasp_twin.learning.offline import IQLSettings, make_iql, make_mdp, to_mdp_arrays, train_iql  # noqa: E402
-from grasp_twin.model.task.env import ENV_ID, ENV_V0  # noqa: E402
+from grasp_twin.learning.collect import CollectConfig, collect_dataset
+from grasp_twin.learning.datasets import DatasetError, episodes_folder, load_episodes_of, load_minari, publish_dataset
+from grasp_twin.learning.offline import IQLSettings, make_iql, make_mdp, to_mdp_arrays, train_iql
+from grasp_twin.model.task.env import ENV_ID, ENV_V0
 
 TINY = IQLSettings(updates=4, checkpoint_every=2, batch_size=16, hidden=(16, 16))
 
@@ -46,15 +45,33 @@ def test_a_v0_dataset_still_loads_recovers_the_papers_reward_and_trains(tmp_path
     from minari.data_collector.episode_buffer import EpisodeBuffer
 
     _, v1 = collect_dataset("grasp/src-v0", _cfg())
-    buffers = [EpisodeBuffer(id=i, seed=i, observations=ep.observations, actions=ep.actions, rewards=ep.rewards,
-                             terminations=ep.terminations, truncations=ep.truncations)
-               for i, ep in enumerate(v1.iterate_episodes())]
+    buffers = [
+        EpisodeBuffer(
+            id=i,
+            seed=i,
+            observations=ep.observations,
+            actions=ep.actions,
+            rewards=ep.rewards,
+            terminations=ep.terminations,
+            truncations=ep.truncations,
+        )
+        for i, ep in enumerate(v1.iterate_episodes())
+    ]
     with pytest.warns(DeprecationWarning, match="out of date"):  # Gymnasium's note that v1 exists
         env = gym.make(ENV_V0, max_steps=20)
-    publish_dataset("grasp/old-v0", lambda: minari.create_dataset_from_buffers(
-        dataset_id="grasp/old-v0", buffer=buffers, env=env, algorithm_name="pid", author="test",
-        code_permalink="https://example.invalid", action_space=env.action_space,
-        observation_space=env.observation_space))
+    publish_dataset(
+        "grasp/old-v0",
+        lambda: minari.create_dataset_from_buffers(
+            dataset_id="grasp/old-v0",
+            buffer=buffers,
+            env=env,
+            algorithm_name="pid",
+            author="test",
+            code_permalink="https://example.invalid",
+            action_space=env.action_space,
+            observation_space=env.observation_space,
+        ),
+    )
     old = load_minari("grasp/old-v0")
     assert old.spec.env_spec.id == ENV_V0
     assert old.recover_environment().unwrapped.config.reward == "paper"
@@ -65,9 +82,13 @@ def test_a_v0_dataset_still_loads_recovers_the_papers_reward_and_trains(tmp_path
 
 def test_n_step_targets_sum_the_discounted_rewards_and_stop_at_the_end():
     n, gamma = 3, IQLSettings().gamma
-    ep = {"observations": np.arange(11, dtype=np.float32)[:, None].repeat(2, 1),
-          "actions": np.zeros((10, 2), np.float32), "rewards": -np.arange(1, 11, dtype=np.float32),
-          "terminations": np.eye(10, dtype=bool)[-1], "truncations": np.zeros(10, bool)}
+    ep = {
+        "observations": np.arange(11, dtype=np.float32)[:, None].repeat(2, 1),
+        "actions": np.zeros((10, 2), np.float32),
+        "rewards": -np.arange(1, 11, dtype=np.float32),
+        "terminations": np.eye(10, dtype=bool)[-1],
+        "truncations": np.zeros(10, bool),
+    }
     mdp = make_mdp(to_mdp_arrays([ep]), n, gamma)
     episode = mdp.episodes[0]
     t = mdp.transition_picker(episode, 2)

@@ -11,11 +11,11 @@ import pytest
 pytest.importorskip("d3rlpy")
 pytest.importorskip("minari")
 
-from grasp_twin.learning.collect import CollectConfig, collect_dataset  # noqa: E402
-from grasp_twin.learning.datasets import load_episodes_of  # noqa: E402
-from grasp_twin.learning.offline import IQLSettings, make_iql, train_iql  # noqa: E402
-from grasp_twin.learning.runs import RunError, load_run  # noqa: E402
-from grasp_twin.model.settings import SettingError  # noqa: E402
+from grasp_twin.learning.collect import CollectConfig, collect_dataset
+from grasp_twin.learning.datasets import load_episodes_of
+from grasp_twin.learning.offline import IQLSettings, make_iql, train_iql
+from grasp_twin.learning.runs import RunError, load_run
+from grasp_twin.model.settings import SettingError
 
 
 @pytest.fixture(autouse=True)
@@ -120,8 +120,9 @@ def test_resuming_td3_with_other_settings_is_refused(tmp_path):
     t = TD3Settings(steps=20, batch_size=16, episode_steps=10, eval_every=10**9, eval_steps=5)
     train_td3(iql, eps, t, tmp_path / "td3", stop_after_episodes=1, dataset_id=ident["id"])
     with pytest.raises(RunError, match="settings.exploration_std: recorded 0.05, now 0.1"):
-        train_td3(iql, eps, TD3Settings(**{**t.__dict__, "exploration_std": 0.1}), tmp_path / "td3",
-                  dataset_id=ident["id"])
+        train_td3(
+            iql, eps, TD3Settings(**{**t.__dict__, "exploration_std": 0.1}), tmp_path / "td3", dataset_id=ident["id"]
+        )
     res = train_td3(iql, eps, t, tmp_path / "td3", dataset_id=ident["id"])
     assert res["steps"] == 20
     best = load_run(tmp_path / "td3")
@@ -214,8 +215,11 @@ def test_a_write_removes_what_killed_writes_of_the_same_file_left_behind(tmp_pat
     from grasp_twin.model.atomic import STALE_AFTER, atomic_path
 
     target = tmp_path / "policy.pt"
-    stale, fresh, other = (tmp_path / "policy.pt.abcd1234.pt", tmp_path / "policy.pt.efgh5678.pt",
-                           tmp_path / "policy.pt.keep.me.pt")
+    stale, fresh, other = (
+        tmp_path / "policy.pt.abcd1234.pt",
+        tmp_path / "policy.pt.efgh5678.pt",
+        tmp_path / "policy.pt.keep.me.pt",
+    )
     for f in (stale, fresh, other):
         f.write_bytes(b"half a file")
     old = time.time() - 2 * STALE_AFTER

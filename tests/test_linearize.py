@@ -50,8 +50,16 @@ def test_eigenvalues_match_design_page():
 
 def test_statespace_is_named_and_shows_the_mode_split():
     sys = linearize()
-    assert list(sys.state_labels) == ["theta_m1", "omega_m1", "theta_m2", "omega_m2", "theta_g", "omega_g",
-                                      "I_1", "I_2"]
+    assert list(sys.state_labels) == [
+        "theta_m1",
+        "omega_m1",
+        "theta_m2",
+        "omega_m2",
+        "theta_g",
+        "omega_g",
+        "I_1",
+        "I_2",
+    ]
     assert list(sys.input_labels) == ["V_1", "V_2"] and list(sys.output_labels) == ["F_g", "theta_g"]
     # common mode → F_g: equal weights on both motor angles; differential mode → jaw torque
     assert sys.C[0, 0] == pytest.approx(sys.C[0, 2], rel=1e-14)

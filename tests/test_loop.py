@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.model.estimation.estimator import EstimatorSpec, MeasuredState
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
-from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.oracle.harness import HoldController, Mixture, run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
@@ -28,8 +28,11 @@ def _env_episode(settings, estimator, seed, controller):
     ref = reference_from_seed(seed)
     env.reset(seed=seed, options={"reference": ref})
     design = controller.params
-    est = (estimator.build(Plant(design).model(), env.sensor_model) if estimator is not None
-           else MeasuredState(getattr(controller, "state_names", STATE_NAMES), env.sensor_model.channels))
+    est = (
+        estimator.build(Plant(design).model(), env.sensor_model)
+        if estimator is not None
+        else MeasuredState(getattr(controller, "state_names", STATE_NAMES), env.sensor_model.channels)
+    )
     x_hat = est.reset(env.measurement)
     controller.reset(ref, x_hat.copy())
     X, U = [env.x.copy()], []
@@ -51,9 +54,15 @@ def test_env_and_harness_run_the_same_steps(case):
     seed, nominal = 1000, GraspParams()
     env, X, U, _ = _env_episode(settings, estimator, seed, make_controller(ControllerSpec("lqr"), nominal))
     sensors = settings.get("sensors", SensorSpec())
-    res = run_closed_loop(make_controller(ControllerSpec("lqr"), nominal), reference_from_seed(seed), STEPS,
-                          plant=Plant(env.plant_params, env.options), sensors=sensors, estimator=estimator,
-                          sensor_seed=env.sensor_seed or 0)
+    res = run_closed_loop(
+        make_controller(ControllerSpec("lqr"), nominal),
+        reference_from_seed(seed),
+        STEPS,
+        plant=Plant(env.plant_params, env.options),
+        sensors=sensors,
+        estimator=estimator,
+        sensor_seed=env.sensor_seed or 0,
+    )
     if case == "randomised-plant":
         assert env.plant_params != nominal
     assert res.episode.survived and len(U) == STEPS
@@ -110,8 +119,8 @@ def test_a_mixture_applies_the_teacher_or_the_learner_and_keeps_the_teachers_lab
 
 def _env_rollout(predict, params, seeds, steps, history=0, **settings):
     """The selection rollout as it was, through the env and its wrapper: the figures rollout_policy must keep."""
-    from grasp_twin.model.task.wrappers import HistoryObservation
     from grasp_twin.model.task.metrics import episode_metrics
+    from grasp_twin.model.task.wrappers import HistoryObservation
 
     returns, rows = [], []
     for s in seeds:
@@ -143,12 +152,20 @@ def _linear_policy(n, gain):
     return predict
 
 
-@pytest.mark.parametrize("settings, history, n_obs, gain", [
-    ({}, 0, 12, 0.001),
-    ({"observation": "proximal", "sensors": SensorSpec("realistic", "proximal"), "action_repeat": 2}, 2, 2 * 10, 0.001),
-    ({"plant_spread": 0.5}, 0, 12, 0.001),
-    ({}, 0, 12, 0.5),  # a runaway policy: the grasp lost early, the penalty in the return
-])
+@pytest.mark.parametrize(
+    "settings, history, n_obs, gain",
+    [
+        ({}, 0, 12, 0.001),
+        (
+            {"observation": "proximal", "sensors": SensorSpec("realistic", "proximal"), "action_repeat": 2},
+            2,
+            2 * 10,
+            0.001,
+        ),
+        ({"plant_spread": 0.5}, 0, 12, 0.001),
+        ({}, 0, 12, 0.5),  # a runaway policy: the grasp lost early, the penalty in the return
+    ],
+)
 def test_the_selection_rollout_keeps_the_envs_return_and_metrics(settings, history, n_obs, gain):
     from grasp_twin.learning.online import rollout_policy
 

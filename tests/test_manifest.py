@@ -9,10 +9,11 @@ import shutil
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
+
 from grasp_twin.analysis.report import build_report
 from grasp_twin.cli.app import app
 from grasp_twin.model.manifest import MANIFEST, SCHEMA, Manifest, ManifestError, read_manifest, write_manifest
-from typer.testing import CliRunner
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,8 +36,14 @@ def _run(tmp_path: Path) -> Path:
 
 def test_a_manifest_round_trips_and_names_every_file_of_the_run(tmp_path):
     folder = _run(tmp_path)
-    m = write_manifest(folder, "evaluate", command="grasp evaluate --out run", settings={"steps": 3, "out": "run"},
-                       commit="abc123", smoke="why")
+    m = write_manifest(
+        folder,
+        "evaluate",
+        command="grasp evaluate --out run",
+        settings={"steps": 3, "out": "run"},
+        commit="abc123",
+        smoke="why",
+    )
     assert set(m.files) == {"a.json", "sub/b.csv"} and all(len(d) == 64 for d in m.files.values())
     data = json.loads((folder / MANIFEST).read_text())
     assert next(iter(data)) == "schema" and data["schema"] == SCHEMA
@@ -67,10 +74,12 @@ def test_each_mismatch_is_refused_in_one_line(tmp_path):
     (folder / "sub" / "b.csv").unlink()
     refused("sub/b.csv, named in its manifest, is missing")
     data = json.loads((folder / MANIFEST).read_text())
-    for other, match in (({"schema": SCHEMA + 1}, f"schema version {SCHEMA + 1}, this code reads version {SCHEMA}"),
-                         ({"schema": None}, "schema version None"),
-                         ({"files": {"../a.json": "0" * 64}}, r"names a file outside its folder \(../a.json\)"),
-                         ({"color": "red"}, "unknown fields color")):
+    for other, match in (
+        ({"schema": SCHEMA + 1}, f"schema version {SCHEMA + 1}, this code reads version {SCHEMA}"),
+        ({"schema": None}, "schema version None"),
+        ({"files": {"../a.json": "0" * 64}}, r"names a file outside its folder \(../a.json\)"),
+        ({"color": "red"}, "unknown fields color"),
+    ):
         (folder / MANIFEST).write_text(json.dumps(data | other))
         refused(match)
     (folder / MANIFEST).write_text("{")
@@ -89,15 +98,57 @@ def test_every_command_that_writes_a_folder_writes_a_manifest_of_its_files(tmp_p
     m = _manifest(d / "sim", "simulate")
     assert set(m.files) == {"trajectory.csv", "metrics.json", "episode.png"} and m.settings["steps"] == 5
     assert m.command.startswith("grasp simulate") and "--steps 5" in m.command
-    _ok(["simulate", "--controller", "hold", "--steps", "3", "--plant", "realistic", "--plants", "2",
-         "--out", str(d / "sims")])
+    _ok(
+        [
+            "simulate",
+            "--controller",
+            "hold",
+            "--steps",
+            "3",
+            "--plant",
+            "realistic",
+            "--plants",
+            "2",
+            "--out",
+            str(d / "sims"),
+        ]
+    )
     assert {f.split("/")[0] for f in _manifest(d / "sims", "simulate").files} == {"plant-0", "plant-1"}
-    _ok(["evaluate", "--controller", "hold", "--seeds", "1000", "--steps", "4", "--workers", "1",
-         "--out", str(d / "ev")])
+    _ok(
+        [
+            "evaluate",
+            "--controller",
+            "hold",
+            "--seeds",
+            "1000",
+            "--steps",
+            "4",
+            "--workers",
+            "1",
+            "--out",
+            str(d / "ev"),
+        ]
+    )
     m = _manifest(d / "ev", "evaluate")
     assert set(m.files) == {"evaluation.json", "evaluation.png"} and m.settings["controller"] == "hold"
-    _ok(["sweep", "friction", "--controllers", "pid,lqr", "--mu-phi", "0,0.1", "--seeds", "1000", "--steps", "3",
-         "--workers", "1", "--out", str(d / "fr")])
+    _ok(
+        [
+            "sweep",
+            "friction",
+            "--controllers",
+            "pid,lqr",
+            "--mu-phi",
+            "0,0.1",
+            "--seeds",
+            "1000",
+            "--steps",
+            "3",
+            "--workers",
+            "1",
+            "--out",
+            str(d / "fr"),
+        ]
+    )
     assert set(_manifest(d / "fr", "sweep-friction").files) == {"friction.json", "friction.png"}
     _ok(["hysteresis", "--plant", "realistic", "--period", "0.5", "--out", str(d / "hy")])
     assert set(_manifest(d / "hy", "hysteresis").files) == {"hysteresis.json", "hysteresis.png"}

@@ -80,13 +80,15 @@ def test_stick_slip_equals_the_sign_law_away_from_zero_velocity(stick_model):
     x = np.array([26.2, 40.0, 26.2, -30.0, 0.0, 50.0, 0.37, 0.37])
     sign_model = GraspModel(stick_model.params, ModelOptions(friction="sign"))
     assert np.asarray(stick_model.substep(x, [3, 3])).ravel() == pytest.approx(
-        np.asarray(sign_model.substep(x, [3, 3])).ravel(), rel=1e-12)
+        np.asarray(sign_model.substep(x, [3, 3])).ravel(), rel=1e-12
+    )
 
 
 def test_saturation_is_in_the_model(model):
     x = np.array([26.2, 0, 26.2, 0, 0, 0, 0.37, 0.37])
     assert np.asarray(model.ode(x, [100.0, -100.0])).ravel() == pytest.approx(
-        np.asarray(model.ode(x, [24.0, -24.0])).ravel())
+        np.asarray(model.ode(x, [24.0, -24.0])).ravel()
+    )
 
 
 def test_model_key_and_size_come_from_the_model(model):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import GraspModel, GraspParams, ModelOptions, make_simulator, steady_motion
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.reference import Reference, reference_from_seed
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.oracle.cmaes import CMAESOracle, CMAESSettings
 from grasp_twin.oracle.feedforward import Feedforward
 from grasp_twin.oracle.harness import run_closed_loop

@@ -25,8 +25,11 @@ def test_a_users_model_py_does_not_shadow_the_toolkit(tmp_path):
 
 
 def test_import_grasp_twin_registers_the_env(tmp_path):
-    proc = _run("import gymnasium as g; before = 'GraspForce-v0' in g.registry; import grasp_twin; "
-                "print(before, 'GraspForce-v0' in g.registry)", tmp_path)
+    proc = _run(
+        "import gymnasium as g; before = 'GraspForce-v0' in g.registry; import grasp_twin; "
+        "print(before, 'GraspForce-v0' in g.registry)",
+        tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["False", "True"]
 
@@ -37,8 +40,10 @@ def test_the_command_line_runs_blas_single_threaded(tmp_path):
     import os
 
     env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
-    code = ("import grasp_twin.cli.app; from threadpoolctl import threadpool_info; "
-            "print(sorted({i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'}))")
+    code = (
+        "import grasp_twin.cli.app; from threadpoolctl import threadpool_info; "
+        "print(sorted({i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'}))"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, env=env)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[1]"

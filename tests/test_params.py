@@ -15,8 +15,17 @@ def test_derived_quantities_match_design_page():
     assert p.k_t == p.k_v
 
 
-@pytest.mark.parametrize("name, value, unit", [("R", -8.1, "Ω"), ("L", 0.0, "H"), ("J_g", -1e-8, "kg·m²"),
-                                               ("E", 0.0, "Pa"), ("rho", -1.0, "kg/m³"), ("eta", 1.2, "–")])
+@pytest.mark.parametrize(
+    "name, value, unit",
+    [
+        ("R", -8.1, "Ω"),
+        ("L", 0.0, "H"),
+        ("J_g", -1e-8, "kg·m²"),
+        ("E", 0.0, "Pa"),
+        ("rho", -1.0, "kg/m³"),
+        ("eta", 1.2, "–"),
+    ],
+)
 def test_invalid_values_are_refused_naming_field_and_unit(name, value, unit):
     with pytest.raises(ParameterError) as err:
         GraspParams(**{name: value})

@@ -16,11 +16,11 @@ from grasp_twin.learning.datasets import dataset_description, load_episodes_of  
 from grasp_twin.learning.offline import IQLSettings, settings_record, windowed_episodes  # noqa: E402
 from grasp_twin.learning.policy import PolicyController, PolicyError, PolicySettings, load_policy  # noqa: E402
 from grasp_twin.learning.taskenv import TaskEnv  # noqa: E402
+from grasp_twin.model.params import GraspParams  # noqa: E402
+from grasp_twin.model.realism.sensors import Measurement, SensorSpec  # noqa: E402
+from grasp_twin.model.reference import reference_from_seed  # noqa: E402
 from grasp_twin.model.task.env import EnvConfig, observation_labels  # noqa: E402
 from grasp_twin.model.task.history import input_labels, window_labels, windowed_episode  # noqa: E402
-from grasp_twin.model.params import GraspParams  # noqa: E402
-from grasp_twin.model.reference import reference_from_seed  # noqa: E402
-from grasp_twin.model.realism.sensors import Measurement, SensorSpec  # noqa: E402
 
 runner = CliRunner()
 K = 3
@@ -38,13 +38,54 @@ def windowed(tmp_path_factory):
     root = tmp_path_factory.mktemp("window")
     mp = pytest.MonkeyPatch()
     mp.setenv("MINARI_DATASETS_PATH", str(root / "minari"))
-    _ok(["collect", "--oracle", "lqr", "--episodes", "2", "--steps", "30", "--out", "grasp/slw-v0", "--workers", "1",
-         "--plant", "realistic", "--plant-spread", "0.25", "--sensors", "realistic", "--observation", "proximal",
-         "--estimator", "ekf"])
-    _ok(["train", "iql", "--dataset", "grasp/slw-v0", "--updates", "4", "--out", str(root / "iql"), "--set",
-         "batch_size=8", "--set", "checkpoint_every=2", "--set", "hidden=[8, 8]", "--set", f"history={K}"])
-    _ok(["export", "--run", str(root / "iql"), "--out", str(root / "pol"), "--eval-seeds", "1000", "--eval-steps",
-         "12"])
+    _ok(
+        [
+            "collect",
+            "--oracle",
+            "lqr",
+            "--episodes",
+            "2",
+            "--steps",
+            "30",
+            "--out",
+            "grasp/slw-v0",
+            "--workers",
+            "1",
+            "--plant",
+            "realistic",
+            "--plant-spread",
+            "0.25",
+            "--sensors",
+            "realistic",
+            "--observation",
+            "proximal",
+            "--estimator",
+            "ekf",
+        ]
+    )
+    _ok(
+        [
+            "train",
+            "iql",
+            "--dataset",
+            "grasp/slw-v0",
+            "--updates",
+            "4",
+            "--out",
+            str(root / "iql"),
+            "--set",
+            "batch_size=8",
+            "--set",
+            "checkpoint_every=2",
+            "--set",
+            "hidden=[8, 8]",
+            "--set",
+            f"history={K}",
+        ]
+    )
+    _ok(
+        ["export", "--run", str(root / "iql"), "--out", str(root / "pol"), "--eval-seeds", "1000", "--eval-steps", "12"]
+    )
     yield root
     mp.undo()
 
@@ -120,9 +161,33 @@ def test_the_task_env_is_the_datas_and_the_paper_task_keeps_the_old_records(wind
 def test_fine_tuning_runs_in_the_datas_env_with_the_window(windowed, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(windowed / "minari"))
     out = windowed / "cmp"
-    table = json.loads(_ok(["train", "compare", "--init", str(windowed / "iql"), "--arms", "iql", "--steps", "12",
-                            "--out", str(out), "--json", "--set", "batch_size=8", "--set", "episode_steps=6",
-                            "--set", "eval_every=6", "--set", "eval_steps=5", "--heldout", "none"]))
+    table = json.loads(
+        _ok(
+            [
+                "train",
+                "compare",
+                "--init",
+                str(windowed / "iql"),
+                "--arms",
+                "iql",
+                "--steps",
+                "12",
+                "--out",
+                str(out),
+                "--json",
+                "--set",
+                "batch_size=8",
+                "--set",
+                "episode_steps=6",
+                "--set",
+                "eval_every=6",
+                "--set",
+                "eval_steps=5",
+                "--heldout",
+                "none",
+            ]
+        )
+    )
     assert table["env"]["history"] == K and table["env"]["config"]["plant_spread"] == 0.25
     record = json.loads((out / "iql" / "run.json").read_text())
     assert record["env"] == table["env"] and record["params"] is None
@@ -146,8 +211,12 @@ def test_the_windowed_law_is_the_controllers_own_step_linearised(windowed):
     u = np.array([3.0, 2.5])
     for _ in range(20):  # Newton on u = π(window of (o(y_op), u)): the window's own rest
         g = ctl.rest_output(theta, y_op, u, channels) - u
-        G = np.column_stack([(ctl.rest_output(theta, y_op, u + e, channels)
-                              - ctl.rest_output(theta, y_op, u - e, channels)) / 2e-6 for e in np.eye(2) * 1e-6])
+        G = np.column_stack(
+            [
+                (ctl.rest_output(theta, y_op, u + e, channels) - ctl.rest_output(theta, y_op, u - e, channels)) / 2e-6
+                for e in np.eye(2) * 1e-6
+            ]
+        )
         u = u - np.linalg.solve(G - np.eye(2), g)
     assert np.abs(ctl.rest_output(theta, y_op, u, channels) - u).max() < 1e-9
     law = ctl.linear_law(theta, np.zeros(8), y_op, u, channels)
@@ -174,12 +243,29 @@ def test_analyze_linearises_a_windowed_policy_or_flags_the_point_without_a_rest(
     """`grasp analyze policy:PATH` on a windowed policy: each point is linearised at the window's rest (every slot
     the plant's rest reading and its holding voltage: the policy's own output there) or, where its loop holds no
     rest, flagged "no rest" with null figures — never a whole command refused for one point."""
-    from grasp_twin.model.symbolic.equilibrium import equilibrium
     from grasp_twin.model.realism.plant import Plant
     from grasp_twin.model.realism.presets import preset
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
 
-    out = json.loads(_ok(["analyze", f"policy:{windowed / 'pol'}", "--points", "3", "--plant", "realistic",
-                          "--sensors", "realistic", "--observation", "proximal", "--estimator", "ekf", "--json"]))
+    out = json.loads(
+        _ok(
+            [
+                "analyze",
+                f"policy:{windowed / 'pol'}",
+                "--points",
+                "3",
+                "--plant",
+                "realistic",
+                "--sensors",
+                "realistic",
+                "--observation",
+                "proximal",
+                "--estimator",
+                "ekf",
+                "--json",
+            ]
+        )
+    )
     rows = next(iter(out["controllers"].values()))
     assert len(rows) == 3
     ctl = PolicyController(GraspParams(), PolicySettings(str(windowed / "pol")))

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import GraspParams, reference_from_seed
-from grasp_twin.model.symbolic.equilibrium import equilibrium
-from grasp_twin.model.symbolic.dynamics import T_CONTROL
 from grasp_twin.model.settings import SettingError
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.qp_mpc import QPMPC, QPMPCSettings
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
@@ -116,8 +116,9 @@ def test_later_iterations_reuse_the_sensitivities_with_a_fresh_residual(monkeypa
     calls = {"fd": 0, "rollout": 0}
     fd, rollout = c._fd, c.sim.rollout
     monkeypatch.setattr(c, "_fd", lambda *a: (calls.__setitem__("fd", calls["fd"] + 1), fd(*a))[1])
-    monkeypatch.setattr(c.sim, "rollout",
-                        lambda *a: (calls.__setitem__("rollout", calls["rollout"] + 1), rollout(*a))[1])
+    monkeypatch.setattr(
+        c.sim, "rollout", lambda *a: (calls.__setitem__("rollout", calls["rollout"] + 1), rollout(*a))[1]
+    )
     c.act(x0, 0)
     assert calls == {"fd": 2, "rollout": 1}
     assert make_controller(ControllerSpec("mpc-qp"), P, friction="stick-slip").iterations == 3
@@ -126,8 +127,8 @@ def test_later_iterations_reuse_the_sensitivities_with_a_fresh_residual(monkeypa
 
 def test_label_is_pure_and_act_is_label_with_its_own_warm_start():
     # repeating act at one state drifts (its plan moves on); label with the same warm start does not
-    from grasp_twin.model.symbolic.equilibrium import equilibrium
     from grasp_twin.model.reference import reference_from_seed
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
 
     p = GraspParams()
     ref = reference_from_seed(0)

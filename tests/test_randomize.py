@@ -7,12 +7,13 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 import pytest
-from grasp_twin.model.realism import presets
-from grasp_twin.model.symbolic.dynamics import ModelOptions
-from grasp_twin.model.symbolic.equilibrium import equilibrium
+
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.realism import presets
 from grasp_twin.model.realism.randomize import NoPlant, PlantDistribution, confidence_spread
 from grasp_twin.model.settings import SettingError
+from grasp_twin.model.symbolic.dynamics import ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 
 
 def _add_preset(monkeypatch, name, params):
@@ -20,16 +21,19 @@ def _add_preset(monkeypatch, name, params):
     monkeypatch.setitem(presets.PRESETS, name, presets.preset_entry(name, "a test's preset", params, ModelOptions()))
 
 
-@pytest.mark.parametrize("source, spread", [
-    ("est. from a Maxon RE 25 winding scaled to k_t (low–med)", 0.175),  # R
-    ("dVRK io-config generator, Classic instrument axes (high)", 0.02),  # k_v
-    ("est. (low; tension-proportional friction is a known refinement)", 0.25),  # tau_c_g
-    ("instrument shaft length (low: real tendons are part hypotube)", 0.25),  # L_w
-    ("dVRK large needle driver, yaw axis to tip (med–high)", 0.06),  # r_tip
-    ("7×19 rope geometry (med)", 0.10),
-    ("the paper", None),  # F_ref
-    ("a (lowish) guess", None),
-])
+@pytest.mark.parametrize(
+    "source, spread",
+    [
+        ("est. from a Maxon RE 25 winding scaled to k_t (low–med)", 0.175),  # R
+        ("dVRK io-config generator, Classic instrument axes (high)", 0.02),  # k_v
+        ("est. (low; tension-proportional friction is a known refinement)", 0.25),  # tau_c_g
+        ("instrument shaft length (low: real tendons are part hypotube)", 0.25),  # L_w
+        ("dVRK large needle driver, yaw axis to tip (med–high)", 0.06),  # r_tip
+        ("7×19 rope geometry (med)", 0.10),
+        ("the paper", None),  # F_ref
+        ("a (lowish) guess", None),
+    ],
+)
 def test_the_confidence_word_of_each_source_gives_its_spread(source, spread):
     got = confidence_spread(source)
     assert got == (None if spread is None else pytest.approx(spread))
@@ -108,12 +112,17 @@ def test_draws_without_equilibrium_are_drawn_again_and_refused_after_max_tries(m
 def test_a_new_field_with_a_stated_confidence_is_randomised_without_a_change(monkeypatch):
     @dataclass(frozen=True)
     class MoreParams(GraspParams):
-        mu_phi: float = field(default=0.3, metadata={"unit": "–", "source": "realism reference §2 (low)", "min": 0.0,
-                                                     "strict": False, "max": None})
-        k_ratio: float = field(default=1.0, metadata={"unit": "–", "source": "asymmetry", "spread": 0.05,
-                                                      "min": 0.0, "strict": True, "max": None})
-        guess: float = field(default=2.0, metadata={"unit": "–", "source": "nobody says", "min": 0.0,
-                                                    "strict": True, "max": None})
+        mu_phi: float = field(
+            default=0.3,
+            metadata={"unit": "–", "source": "realism reference §2 (low)", "min": 0.0, "strict": False, "max": None},
+        )
+        k_ratio: float = field(
+            default=1.0,
+            metadata={"unit": "–", "source": "asymmetry", "spread": 0.05, "min": 0.0, "strict": True, "max": None},
+        )
+        guess: float = field(
+            default=2.0, metadata={"unit": "–", "source": "nobody says", "min": 0.0, "strict": True, "max": None}
+        )
 
     _add_preset(monkeypatch, "more", MoreParams())
     d = PlantDistribution("more")
@@ -123,14 +132,17 @@ def test_a_new_field_with_a_stated_confidence_is_randomised_without_a_change(mon
     assert isinstance(p, MoreParams) and p.mu_phi != 0.3 and p.guess == 2.0
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"preset": "nope"}, r"unknown plant preset 'nope'; choose one of paper, realistic"),
-    ({"spread_scale": -1.0}, r"spread_scale must be ≥ 0"),
-    ({"spread_scale": float("nan")}, r"spread_scale must be finite"),
-    ({"max_tries": 0}, r"max_tries must be ≥ 1"),
-    ({"check_angles": ()}, r"check_angles must be a non-empty tuple"),
-    ({"check_angles": (float("inf"),)}, r"check_angles"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"preset": "nope"}, r"unknown plant preset 'nope'; choose one of paper, realistic"),
+        ({"spread_scale": -1.0}, r"spread_scale must be ≥ 0"),
+        ({"spread_scale": float("nan")}, r"spread_scale must be finite"),
+        ({"max_tries": 0}, r"max_tries must be ≥ 1"),
+        ({"check_angles": ()}, r"check_angles must be a non-empty tuple"),
+        ({"check_angles": (float("inf"),)}, r"check_angles"),
+    ],
+)
 def test_bad_distributions_are_refused(kwargs, message):
     with pytest.raises((SettingError, ValueError), match=message):
         PlantDistribution(**kwargs)
@@ -149,6 +161,7 @@ def test_draws_whose_euler_substep_is_unstable_are_drawn_again(monkeypatch):
     # half the draws (L lower or R higher) are unstable, and none of them may be kept
     from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP
     from grasp_twin.model.symbolic.linearize import substep_stability
+
     p0 = GraspParams()
     _add_preset(monkeypatch, "edge", p0.replace(L=p0.R * DT_SUBSTEP / 2))
     kept = PlantDistribution("edge").samples(0, 4)

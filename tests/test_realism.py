@@ -11,13 +11,13 @@ from typer.testing import CliRunner
 
 from grasp_twin.cli.app import app
 from grasp_twin.model import GraspModel, GraspParams, ModelOptions, make_simulator
-from grasp_twin.model.symbolic.equilibrium import equilibrium
-from grasp_twin.model.symbolic.coefficients import kernel_forms
-from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP
 from grasp_twin.model.realism.hysteresis import clamped_sweep
-from grasp_twin.model.symbolic.linearize import linearize
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.presets import preset
+from grasp_twin.model.symbolic.coefficients import kernel_forms
+from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.linearize import linearize
 
 ALL_ON = ModelOptions(tendon_slack=True, tendon_friction=True, asymmetry=True, gearbox="directional")
 SLACK = ModelOptions(tendon_slack=True)
@@ -30,8 +30,10 @@ def _plants():
     base = GraspParams(T0=4.0, mu_t=0.05, **ASYM)
     out = []
     for _ in range(3):
-        change = {n: getattr(base, n) * rng.uniform(0.85, 1.0 if n in ("eta", "eta_b", "fill", "alpha") else 1.15)
-                  for n in base.to_dict()}
+        change = {
+            n: getattr(base, n) * rng.uniform(0.85, 1.0 if n in ("eta", "eta_b", "fill", "alpha") else 1.15)
+            for n in base.to_dict()
+        }
         out.append(base.replace(**change))
     return out
 
@@ -74,8 +76,9 @@ def _hand_ode(p, o, x, v):
     return np.array(out + (list(qdot) if o.tendon_friction else [])), Tp, Td
 
 
-@pytest.mark.parametrize("options", [ALL_ON, SLACK, ModelOptions(asymmetry=True),
-                                     ModelOptions(tendon_friction=True)], ids=lambda o: o.key())
+@pytest.mark.parametrize(
+    "options", [ALL_ON, SLACK, ModelOptions(asymmetry=True), ModelOptions(tendon_friction=True)], ids=lambda o: o.key()
+)
 def test_the_options_solve_the_equations_written_by_hand(options):
     rng = np.random.default_rng(1)
     for p in _plants():
@@ -84,9 +87,9 @@ def test_the_options_solve_the_equations_written_by_hand(options):
         for _ in range(5):
             x = eq.x + rng.normal(0, 1, m.nx) * np.array([2, 5, 2, 5, 0.05, 3, 0.2, 0.2] + [2e-4] * (m.nx - 8))
             v = rng.uniform(-10, 10, 2)
-            want, Tp, Td = _hand_ode(p, options, x, v)
+            want, _Tp, Td = _hand_ode(p, options, x, v)
             got = np.asarray(m.ode_applied(x, v)).ravel()
-            assert np.allclose(got, want, rtol=1e-10, atol=1e-9 * np.abs(want).max()), (got - want)
+            assert np.allclose(got, want, rtol=1e-10, atol=1e-9 * np.abs(want).max()), got - want
             F = np.asarray(m.outputs(x)).ravel()
             assert np.allclose(F, [Td[0], Td[1], p.r_p / (2 * p.r_tip) * Td.sum()], rtol=1e-12, atol=1e-12)
     # a tendon pushed below zero stretch carries nothing: slack
@@ -113,8 +116,9 @@ def _moving(p, o, steps):
     return x0, U
 
 
-@pytest.mark.parametrize("options", [ALL_ON, SLACK, ModelOptions(friction="stick-slip", tendon_friction=True)],
-                         ids=lambda o: o.key())
+@pytest.mark.parametrize(
+    "options", [ALL_ON, SLACK, ModelOptions(friction="stick-slip", tendon_friction=True)], ids=lambda o: o.key()
+)
 def test_every_backend_matches_the_reference_with_the_options(options):
     plants = _plants()
     c, ref = make_simulator("c", options=options), make_simulator("casadi", options=options)
@@ -131,12 +135,17 @@ def test_every_backend_matches_the_reference_with_the_options(options):
     U0 = np.stack([s[1][0] for s in starts])
     want = np.stack([ref.step(x, u, params=p) for x, u, p in zip(X, U0, plants)])
     Useq = np.stack([s[1][:1] for s in starts])
-    ref_cost = np.array([ref.horizon_cost(X[j], Useq[j:j + 1], np.zeros(500), 1.0, 0.005, params=p)[0]
-                         for j, p in enumerate(plants)])
+    ref_cost = np.array(
+        [ref.horizon_cost(X[j], Useq[j : j + 1], np.zeros(500), 1.0, 0.005, params=p)[0] for j, p in enumerate(plants)]
+    )
     for name, sim in backends.items():
         assert _rel(sim.step_batch(X, U0, params=plants), want) < 1e-6, name
-        cost = np.array([sim.horizon_cost(X[j], Useq[j:j + 1], np.zeros(500), 1.0, 0.005, params=p)[0]
-                         for j, p in enumerate(plants)])
+        cost = np.array(
+            [
+                sim.horizon_cost(X[j], Useq[j : j + 1], np.zeros(500), 1.0, 0.005, params=p)[0]
+                for j, p in enumerate(plants)
+            ]
+        )
         assert _rel(cost, ref_cost) < 1e-6, name
 
 
@@ -154,8 +163,9 @@ def test_friction_nodes_only_dissipate_and_the_energy_balance_closes():
     m = GraspModel(p, o)
     eq = equilibrium(p, options=o)
     k = np.arange(30)
-    U = eq.u + 12.0 * np.stack([np.sign(np.sin(2 * np.pi * 50 * k / 1000 + 0.1)),
-                               np.sign(np.sin(2 * np.pi * 35 * k / 1000 + 1))], 1)
+    U = eq.u + 12.0 * np.stack(
+        [np.sign(np.sin(2 * np.pi * 50 * k / 1000 + 0.1)), np.sign(np.sin(2 * np.pi * 35 * k / 1000 + 1))], 1
+    )
     X = _substeps(m, eq.x, U)[:, :-1]  # every substep's start state
     V = np.repeat(np.clip(U, -p.V_max, p.V_max), 500, axis=0).T
     T = np.asarray(m.tensions(X))  # T_p1, T_p2, T_d1, T_d2
@@ -173,17 +183,27 @@ def test_friction_nodes_only_dissipate_and_the_energy_balance_closes():
     kw = np.array([p.k_w * (1 + p.asym_k_w), p.k_w * (1 - p.asym_k_w)])[:, None]
     kp, kd = kw / p.node_split, kw / (1 - p.node_split)
     a, b = 0.5 * (1 / p.eta + p.eta_b), 0.5 * (1 / p.eta - p.eta_b)
-    gear_loss = (rs / p.gear_ratio * w * (a * T[:2] + b * np.sign(w) * np.abs(T[:2]) - T[:2]))
+    gear_loss = rs / p.gear_ratio * w * (a * T[:2] + b * np.sign(w) * np.abs(T[:2]) - T[:2])
     assert gear_loss.min() >= -1e-12  # the directional gearbox is passive too
-    loss = ((R * cur**2).sum(0) + (p.b_m * w**2 + p.tau_c_m * np.abs(w)).sum(0) + p.b_g * wg**2
-            + p.tau_c_g * np.abs(wg) + gear_loss.sum(0) + node_power.sum(0))
+    loss = (
+        (R * cur**2).sum(0)
+        + (p.b_m * w**2 + p.tau_c_m * np.abs(w)).sum(0)
+        + p.b_g * wg**2
+        + p.tau_c_g * np.abs(wg)
+        + gear_loss.sum(0)
+        + node_power.sum(0)
+    )
     supplied = (V * cur).sum(0)
 
     def stored(x):
         t = np.asarray(m.tensions(x)).ravel()
-        return (0.5 * p.L * (x[ix["I_1"]] ** 2 + x[ix["I_2"]] ** 2)
-                + 0.5 * p.J_m * (x[ix["omega_m1"]] ** 2 + x[ix["omega_m2"]] ** 2) + 0.5 * p.J_G * x[ix["omega_g"]] ** 2
-                + (t[:2] ** 2 / (2 * kp.ravel())).sum() + (t[2:] ** 2 / (2 * kd.ravel())).sum())
+        return (
+            0.5 * p.L * (x[ix["I_1"]] ** 2 + x[ix["I_2"]] ** 2)
+            + 0.5 * p.J_m * (x[ix["omega_m1"]] ** 2 + x[ix["omega_m2"]] ** 2)
+            + 0.5 * p.J_G * x[ix["omega_g"]] ** 2
+            + (t[:2] ** 2 / (2 * kp.ravel())).sum()
+            + (t[2:] ** 2 / (2 * kd.ravel())).sum()
+        )
 
     x_end = _substeps(m, eq.x, U)[:, -1]
     e_in, e_loss = supplied.sum() * DT_SUBSTEP, loss.sum() * DT_SUBSTEP
@@ -232,8 +252,7 @@ def test_paper_plant_has_no_hysteresis():
 def test_node_loop_width_is_the_notes_back_of_envelope(mu_t):
     # realism reference §2: the proximal tension crosses the band ΔT = 2·T·sinh(μΦ) before the jaw side moves
     p = GraspParams(mu_t=mu_t)
-    s = clamped_sweep(Plant(p, ModelOptions(tendon_friction=True)), amplitude=12.0 if mu_t > 0.05 else 4.0,
-                      period=1.0)
+    s = clamped_sweep(Plant(p, ModelOptions(tendon_friction=True)), amplitude=12.0 if mu_t > 0.05 else 4.0, period=1.0)
     T = p.F_ref * p.r_tip / p.r_p
     assert s.loop_width_N == pytest.approx(2 * T * np.sinh(p.mu_phi), rel=0.01)  # the rest is the node's lag
     assert s.backlash_jaw_rad == pytest.approx(s.loop_width_N / (p.k_w / p.node_split * p.r_p), rel=1e-12)
@@ -262,16 +281,22 @@ def test_a_long_sweep_runs_in_chunks_and_keeps_a_bounded_number_of_samples(monke
 
 def test_hysteresis_command_writes_the_loop_and_refuses_bad_input(tmp_path):
     runner = CliRunner()
-    res = runner.invoke(app, ["hysteresis", "--plant", "realistic", "--out", str(tmp_path), "--json",
-                              "--period", "0.5"])
+    res = runner.invoke(
+        app, ["hysteresis", "--plant", "realistic", "--out", str(tmp_path), "--json", "--period", "0.5"]
+    )
     assert res.exit_code == 0, res.output
     data = json.loads((tmp_path / "hysteresis.json").read_text())
     assert (tmp_path / "hysteresis.png").stat().st_size > 10_000
-    assert data["plant"] == "realistic" and data["loop_width_N"] == pytest.approx(data["expected_loop_width_N"],
-                                                                                    rel=0.02)
-    for args, where in ((["--plant", "bogus"], "--plant"), (["--amplitude", "-1"], "--amplitude"),
-                        (["--period", "0"], "--period"), (["--period", "1e-9"], "[0.01, 100] [s]"),
-                        (["--period", "101"], "--period")):
+    assert data["plant"] == "realistic" and data["loop_width_N"] == pytest.approx(
+        data["expected_loop_width_N"], rel=0.02
+    )
+    for args, where in (
+        (["--plant", "bogus"], "--plant"),
+        (["--amplitude", "-1"], "--amplitude"),
+        (["--period", "0"], "--period"),
+        (["--period", "1e-9"], "[0.01, 100] [s]"),
+        (["--period", "101"], "--period"),
+    ):
         res = runner.invoke(app, ["hysteresis", "--out", str(tmp_path), *args])
         assert res.exit_code == 2 and where in res.output and len(res.output.strip().splitlines()) == 1
 
@@ -285,8 +310,13 @@ def test_presets_and_the_new_parameters_refuse_what_they_cannot_be():
     assert real.params.mu_phi == pytest.approx(0.05, rel=0.01)  # docs/reference/realism.md's μΦ and its backlash
     with pytest.raises(ValueError, match="paper, realistic"):
         preset("lab")
-    for bad, what in (({"node_split": 1.0}, "< 1"), ({"node_time": 1e-6}, "> 1e-06"), ({"asym_R": -0.5}, "> -0.5"),
-                      ({"eta_b": 1.5}, "≤ 1"), ({"T0": -1.0}, "≥ 0")):
+    for bad, what in (
+        ({"node_split": 1.0}, "< 1"),
+        ({"node_time": 1e-6}, "> 1e-06"),
+        ({"asym_R": -0.5}, "> -0.5"),
+        ({"eta_b": 1.5}, "≤ 1"),
+        ({"T0": -1.0}, "≥ 0"),
+    ):
         with pytest.raises(ParameterError, match=what):
             GraspParams(**bad)
     with pytest.raises(ValueError, match="gearbox"):
@@ -303,8 +333,11 @@ def test_linearisation_with_slack_or_equal_sides_is_the_papers():
     # at rest both tendons are taut, so slack changes nothing to first order; asymmetry with
     # zero deviations and a directional gearbox with η_b = 1/η are the paper's model exactly
     paper = linearize()
-    for options, params in ((SLACK, GraspParams()), (ModelOptions(asymmetry=True), GraspParams()),
-                            (ModelOptions(gearbox="directional"), GraspParams(eta=1.0, eta_b=1.0))):
+    for options, params in (
+        (SLACK, GraspParams()),
+        (ModelOptions(asymmetry=True), GraspParams()),
+        (ModelOptions(gearbox="directional"), GraspParams(eta=1.0, eta_b=1.0)),
+    ):
         base = paper if params == GraspParams() else linearize(params)
         sys = linearize(params, options=options)
         assert np.allclose(sys.A, base.A, rtol=1e-12, atol=1e-9) and np.allclose(sys.B, base.B, rtol=1e-12)

@@ -4,36 +4,63 @@ unknown name, an entry registered later (here, by the test) included, with no ed
 from __future__ import annotations
 
 import pytest
+from typer.testing import CliRunner
+
 from grasp_twin.cli.app import app
-from grasp_twin.model.symbolic.dynamics import ModelOptions
 from grasp_twin.model.estimation.estimator import ESTIMATORS
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.presets import PRESETS, preset_entry
-from grasp_twin.model.registry import Entry, Registry
 from grasp_twin.model.realism.sensors import SENSOR_MODELS
+from grasp_twin.model.registry import Entry, Registry
+from grasp_twin.model.symbolic.dynamics import ModelOptions
 from grasp_twin.oracle.harness import HoldController
 from grasp_twin.oracle.registry import CONTROLLERS, oracle_names
-from typer.testing import CliRunner
 
 runner = CliRunner()
 WIDE = {"terminal_width": 10_000, "max_content_width": 10_000}  # one line per option: no name wrapped
 
 # (registry, command, option, an entry of that kind for the test to register)
 KINDS = {
-    "controller": (CONTROLLERS, ["simulate", "--steps", "2"], "--controller",
-                   Entry("test-hold", HoldController, "a test's controller")),
-    "estimator": (ESTIMATORS, ["simulate", "--steps", "2"], "--estimator",
-                  Entry("test-measured", ESTIMATORS["measured"].factory, "a test's estimator",
-                        ESTIMATORS["measured"].settings)),
-    "sensor model": (SENSOR_MODELS, ["simulate", "--steps", "2"], "--sensors",
-                     Entry("test-ideal", SENSOR_MODELS["ideal"].factory, "a test's sensors",
-                           SENSOR_MODELS["ideal"].settings, SENSOR_MODELS["ideal"].defaults)),
-    "plant preset": (PRESETS, ["simulate", "--steps", "2"], "--plant",
-                     preset_entry("test-paper", "a test's plant", GraspParams(), ModelOptions())),
+    "controller": (
+        CONTROLLERS,
+        ["simulate", "--steps", "2"],
+        "--controller",
+        Entry("test-hold", HoldController, "a test's controller"),
+    ),
+    "estimator": (
+        ESTIMATORS,
+        ["simulate", "--steps", "2"],
+        "--estimator",
+        Entry("test-measured", ESTIMATORS["measured"].factory, "a test's estimator", ESTIMATORS["measured"].settings),
+    ),
+    "sensor model": (
+        SENSOR_MODELS,
+        ["simulate", "--steps", "2"],
+        "--sensors",
+        Entry(
+            "test-ideal",
+            SENSOR_MODELS["ideal"].factory,
+            "a test's sensors",
+            SENSOR_MODELS["ideal"].settings,
+            SENSOR_MODELS["ideal"].defaults,
+        ),
+    ),
+    "plant preset": (
+        PRESETS,
+        ["simulate", "--steps", "2"],
+        "--plant",
+        preset_entry("test-paper", "a test's plant", GraspParams(), ModelOptions()),
+    ),
 }
 # other commands that list a kind in their help
-ALSO = [("plant preset", ["hysteresis"]), ("sensor model", ["collect"]), ("estimator", ["collect"]),
-        ("estimator", ["evaluate"]), ("controller", ["evaluate"]), ("plant preset", ["collect"])]
+ALSO = [
+    ("plant preset", ["hysteresis"]),
+    ("sensor model", ["collect"]),
+    ("estimator", ["collect"]),
+    ("estimator", ["evaluate"]),
+    ("controller", ["evaluate"]),
+    ("plant preset", ["collect"]),
+]
 
 
 def _help(command: list[str]) -> str:

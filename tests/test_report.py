@@ -14,14 +14,27 @@ from html.parser import HTMLParser
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
+
 from grasp_twin.analysis.report import SMOKE, Figure, Section, Table, build_report, render_html
 from grasp_twin.cli.app import app
 from grasp_twin.model.manifest import MANIFEST, read_manifest, write_manifest
-from typer.testing import CliRunner
 
 runner = CliRunner()
-SECTIONS = ("trajectories", "pareto", "horizon", "paper", "realistic", "estimator", "modes", "analysis",
-            "hysteresis", "friction", "scaling", "policies")
+SECTIONS = (
+    "trajectories",
+    "pareto",
+    "horizon",
+    "paper",
+    "realistic",
+    "estimator",
+    "modes",
+    "analysis",
+    "hysteresis",
+    "friction",
+    "scaling",
+    "policies",
+)
 
 
 def _ok(args):
@@ -43,26 +56,54 @@ def full(demo):
     """The demo's runs plus a closed-loop analysis and a saved policy benchmark (their files as the
     commands write them, made up here), reported again into ``report-full``."""
     out, _ = demo
-    point = {"theta_rad": 0.1, "spectral_radius": 0.9991, "least_damped": {"damping": 0.42, "frequency_rad_s": 310.0},
-             "margins": {"common": {"gain_dB": 12.0, "phase_deg": 55.0},
-                         "differential": {"gain_dB": None, "phase_deg": 21.0}},  # null: no crossover (∞)
-             "flags": ["PM differential 21° < 30°"], "codes": ["PM differential"]}
+    point = {
+        "theta_rad": 0.1,
+        "spectral_radius": 0.9991,
+        "least_damped": {"damping": 0.42, "frequency_rad_s": 310.0},
+        "margins": {
+            "common": {"gain_dB": 12.0, "phase_deg": 55.0},
+            "differential": {"gain_dB": None, "phase_deg": 21.0},
+        },  # null: no crossover (∞)
+        "flags": ["PM differential 21° < 30°"],
+        "codes": ["PM differential"],
+    }
     (out / "analyze").mkdir()  # the record `grasp analyze lqr --out DIR` writes (oracle/stability.py's summary)
-    (out / "analyze" / "analysis.json").write_text(json.dumps({
-        "seed": 0, "thetas_rad": [0.1], "thresholds": {"gain_margin_dB": 6.0, "phase_margin_deg": 30.0},
-        "loop": {"preset": "paper", "sensors": {"name": "ideal", "channels": "all"}, "estimator": None},
-        "controllers": {"lqr": [point]}, "flagged": {"lqr": 1}}))
+    (out / "analyze" / "analysis.json").write_text(
+        json.dumps(
+            {
+                "seed": 0,
+                "thetas_rad": [0.1],
+                "thresholds": {"gain_margin_dB": 6.0, "phase_margin_deg": 30.0},
+                "loop": {"preset": "paper", "sensors": {"name": "ideal", "channels": "all"}, "estimator": None},
+                "controllers": {"lqr": [point]},
+                "flagged": {"lqr": 1},
+            }
+        )
+    )
     (out / "analyze-other").mkdir()  # a layout the report does not know: its tables as they are
-    (out / "analyze-other" / "analyze.json").write_text(json.dumps({"points": [
-        {"controller": "pid", "gain_margin_dB": 9.0, "slowest_eigenvalue": [-1.5, 3.0]}]}))
+    (out / "analyze-other" / "analyze.json").write_text(
+        json.dumps({"points": [{"controller": "pid", "gain_margin_dB": 9.0, "slowest_eigenvalue": [-1.5, 3.0]}]})
+    )
     for folder in ("analyze", "analyze-other"):  # each a run of `grasp analyze`, found by its manifest
         write_manifest(out / folder, "analyze", command=None, settings={})
     (out / "bench").mkdir()
-    (out / "bench" / "policy.json").write_text(json.dumps({  # the shape of learning.bench.bench_policy's result
-        "parameters": 69634, "fp32_bytes": 278536, "flops": {"total": 139000}, "calls": 200, "threads": 1,
-        "runtimes": {"torchscript": {"p50_us": 40.0, "p99_us": 90.0}, "onnxruntime": {"p50_us": 20.0, "p99_us": 30.0},
-                     "c_inside": {"p50_us": 8.0, "p99_us": 9.0}},
-        "ratio_vs_torchscript": {"onnxruntime": 2.0, "c_inside": 5.0}}))
+    (out / "bench" / "policy.json").write_text(
+        json.dumps(
+            {  # the shape of learning.bench.bench_policy's result
+                "parameters": 69634,
+                "fp32_bytes": 278536,
+                "flops": {"total": 139000},
+                "calls": 200,
+                "threads": 1,
+                "runtimes": {
+                    "torchscript": {"p50_us": 40.0, "p99_us": 90.0},
+                    "onnxruntime": {"p50_us": 20.0, "p99_us": 30.0},
+                    "c_inside": {"p50_us": 8.0, "p99_us": 9.0},
+                },
+                "ratio_vs_torchscript": {"onnxruntime": 2.0, "c_inside": 5.0},
+            }
+        )
+    )
     text = _ok(["report", "--runs", str(out), "--out", str(out / "report-full")])
     return out / "report-full", text
 
@@ -89,6 +130,7 @@ def test_demo_writes_its_runs_and_the_report(demo):
     # the CMA-ES sweeps' smoke runs ran the oracle at its default budget (the JSON records it), never a
     # shrunk one; their shipped full runs are copied beside them, marked where they were shipped
     from grasp_twin.oracle.cmaes import CMAESSettings
+
     for name in ("pareto", "horizon"):
         res = json.loads((out / "sweep" / name / f"{name}.json").read_text())
         st, d = res["settings"], CMAESSettings()
@@ -129,8 +171,10 @@ def _markdown_tables(text: str) -> list[list[list[str]]]:
     tables, cur = [], None
     for line in text.splitlines():
         if line.startswith("|"):
-            cells = [html.unescape(c.strip().replace("\\|", "|").replace("]\\(", "]("))
-                     for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]]
+            cells = [
+                html.unescape(c.strip().replace("\\|", "|").replace("]\\(", "]("))
+                for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]
+            ]
             if all(set(c) <= {"-"} and c for c in cells):
                 continue  # the header's rule
             if cur is None:
@@ -167,10 +211,24 @@ def test_the_report_has_every_section_and_its_markdown_twin_the_same_tables(full
     assert all(len(t) >= 2 and all(c.strip() for r in t for c in r[:1]) for t in parsed.tables)  # header + rows
     assert _markdown_tables((folder / "index.md").read_text()) == parsed.tables
     # what the demo made is in; what it cannot make is named with the command that makes it
-    for what in ("Pareto front", "CMA-ES against the horizon", "realistic plant, 2 randomised plants",
-                 "proximal channels only", "θ̂_g err mean", "loop width", "μΦ", "paper preset (8 states)",
-                 "realistic preset (10 states)", "GM differential [dB]", "flagged: lqr at θ_ref = 0.1 rad: PM",
-                 "grasp analyze lqr --seed 0 --points 1", "gain_margin_dB", "-1.5 + 3j", "p50 [µs]", "grasp-td3"):
+    for what in (
+        "Pareto front",
+        "CMA-ES against the horizon",
+        "realistic plant, 2 randomised plants",
+        "proximal channels only",
+        "θ̂_g err mean",
+        "loop width",
+        "μΦ",
+        "paper preset (8 states)",
+        "realistic preset (10 states)",
+        "GM differential [dB]",
+        "flagged: lqr at θ_ref = 0.1 rad: PM",
+        "grasp analyze lqr --seed 0 --points 1",
+        "gain_margin_dB",
+        "-1.5 + 3j",
+        "p50 [µs]",
+        "grasp-td3",
+    ):
         assert html.escape(what) in page, what
     assert "not run yet: <code>grasp study scaling" in page and "scaling" in text
     assert "not run yet: <code>grasp analyze" not in page
@@ -195,8 +253,13 @@ def _titles(md: str) -> dict[str, list[str]]:
 def test_the_report_labels_each_smoke_run_and_nothing_else(demo, tmp_path):
     out, _ = demo
     titles = _titles((out / "report" / "index.md").read_text())
-    made = [k for k in titles if k.startswith(("Trajectory", "The Pareto", "The horizon", "Comparison", "The estimator",
-                                               "Every controller against"))]
+    made = [
+        k
+        for k in titles
+        if k.startswith(
+            ("Trajectory", "The Pareto", "The horizon", "Comparison", "The estimator", "Every controller against")
+        )
+    ]
     assert len(made) == 7 and all(titles[k] for k in made)
     bad = [t for k in made for t in titles[k] if (SMOKE in t) == ("shipped result" in t)]  # one label each
     assert not bad, bad
@@ -243,10 +306,25 @@ def browser_check(page: Path, tmp: Path) -> dict:
     text = text.replace("style-src 'unsafe-inline'", "style-src 'unsafe-inline'; script-src 'unsafe-inline'")
     harness = page.parent / f"check-{page.name}"
     harness.write_text(text.replace("</body>", CHECK + "</body>"))
-    res = subprocess.run([exe, "--headless", "--disable-gpu", "--no-sandbox", "--no-first-run", "--dump-dom",
-                          "--enable-logging=stderr", "--v=0", "--virtual-time-budget=10000",
-                          f"--user-data-dir={tmp / 'chromium-profile'}", harness.resolve().as_uri()],
-                         capture_output=True, text=True, timeout=120, check=False)
+    res = subprocess.run(
+        [
+            exe,
+            "--headless",
+            "--disable-gpu",
+            "--no-sandbox",
+            "--no-first-run",
+            "--dump-dom",
+            "--enable-logging=stderr",
+            "--v=0",
+            "--virtual-time-budget=10000",
+            f"--user-data-dir={tmp / 'chromium-profile'}",
+            harness.resolve().as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     m = re.search(r'<pre id="report-check">(.*?)</pre>', res.stdout, re.DOTALL)
     assert m, f"no check result from chromium (exit {res.returncode}): {res.stderr[-2000:]}"
     out = json.loads(html.unescape(m.group(1)))
@@ -269,8 +347,11 @@ def test_the_browser_check_sees_a_broken_image_an_empty_table_and_an_external_lo
     (tmp_path / "bad.png").write_bytes(b"\x89PNG not really")
     sections = [Section("s", "S", [Figure("broken", tmp_path / "bad.png"), Table("empty", ["a [–]"], [])])]
     page = tmp_path / "bad.html"
-    page.write_text(render_html("t", [], sections).replace("</body>", '<img alt="remote" '
-                                                                       'src="https://example.invalid/x.png"></body>'))
+    page.write_text(
+        render_html("t", [], sections).replace(
+            "</body>", '<img alt="remote" src="https://example.invalid/x.png"></body>'
+        )
+    )
     res = browser_check(page, tmp_path)
     assert [i["ok"] for i in res["images"]] == [False, False] and res["tables"] == [{"rows": 0, "empty": 0}]
     assert any("example.invalid" in line for line in res["console"])
@@ -291,9 +372,12 @@ def test_an_empty_runs_folder_lists_every_study_as_not_run(tmp_path):
 def test_bad_input_is_one_line_exit_2(tmp_path):
     f = tmp_path / "file"
     f.write_text("")
-    for args, where in ((["--runs", str(tmp_path / "nowhere")], "--runs"), (["--runs", str(f)], "--runs"),
-                        (["--runs", str(tmp_path), "--policies", str(f)], "--policies"),
-                        (["--runs", str(tmp_path), "--out", str(f)], "--out")):
+    for args, where in (
+        (["--runs", str(tmp_path / "nowhere")], "--runs"),
+        (["--runs", str(f)], "--runs"),
+        (["--runs", str(tmp_path), "--policies", str(f)], "--policies"),
+        (["--runs", str(tmp_path), "--out", str(f)], "--out"),
+    ):
         res = runner.invoke(app, ["report", *args])
         assert res.exit_code == 2 and where in res.output and len(res.output.strip().splitlines()) == 1, res.output
 
@@ -317,8 +401,11 @@ def test_a_failure_in_either_page_replaces_neither(tmp_path, monkeypatch, fails)
         monkeypatch.setattr(report, "render_markdown" if fails == "render markdown" else "render_html", boom)
     else:  # the page's temporary is written after the twin's: its write fails
         write_text = Path.write_text
-        monkeypatch.setattr(Path, "write_text", lambda self, *a, **k: boom() if self.name.startswith("index.html.")
-                            else write_text(self, *a, **k))
+        monkeypatch.setattr(
+            Path,
+            "write_text",
+            lambda self, *a, **k: boom() if self.name.startswith("index.html.") else write_text(self, *a, **k),
+        )
     with pytest.raises(RuntimeError, match="injected"):
         build_report(runs, out, policies=tmp_path / "none")
     assert (out / "index.md").read_text() == "old twin\n" and (out / "index.html").read_text() == "<p>old page</p>\n"

@@ -7,6 +7,8 @@ import json
 
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
+
 from grasp_twin.learning.residual import (
     ResidualConfig,
     ResidualEnv,
@@ -18,15 +20,14 @@ from grasp_twin.learning.residual import (
     save_residual,
 )
 from grasp_twin.learning.residual_controller import ResidualController, ResidualSettings
-from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.realism.presets import preset
 from grasp_twin.model.realism.randomize import PlantDistribution
-from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
-from gymnasium.utils.env_checker import check_env
 
 PROXIMAL = SensorSpec("realistic", "proximal")
 N_IN = len(residual_labels("proximal", True, True))  # 8 proximal + 8 x̂ + 2 u_base
@@ -39,8 +40,9 @@ def _stats(n: int = N_IN):
 def _save(folder, net=None, config: ResidualConfig | None = None):
     config = config or ResidualConfig()
     n = len(config.labels("proximal"))
-    return save_residual(folder, net if net is not None else residual_network(*_stats(n), hidden=(16,)), config,
-                         "proximal")
+    return save_residual(
+        folder, net if net is not None else residual_network(*_stats(n), hidden=(16,)), config, "proximal"
+    )
 
 
 def _loud(n: int = N_IN, scale: float = 50.0, seed: int = 0):
@@ -84,7 +86,7 @@ def test_zero_residual_is_the_base_bit_for_bit_in_the_harness(tmp_path, realisti
 def test_residual_env_with_zero_correction_is_the_lqr_on_the_ekf(realistic):
     """The env's inner loop is the harness's: the same voltages as the LQR driven by hand on the same env."""
     env = make_residual_env(max_steps=150)
-    obs, _ = env.reset(seed=12)
+    _obs, _ = env.reset(seed=12)
     us = []
     for _ in range(150):
         _, _, term, trunc, info = env.step(np.zeros(2, np.float32))
@@ -94,8 +96,9 @@ def test_residual_env_with_zero_correction_is_the_lqr_on_the_ekf(realistic):
             break
     assert trunc and not term
     # by hand: a fresh env on the same seed, the LQR on an EKF built the same way
-    ref_env = GraspForceEnv(plant_preset="realistic", plant_spread=0.25, observation="proximal", sensors=PROXIMAL,
-                            max_steps=150)
+    ref_env = GraspForceEnv(
+        plant_preset="realistic", plant_spread=0.25, observation="proximal", sensors=PROXIMAL, max_steps=150
+    )
     ref_env.reset(seed=12)
     from grasp_twin.model.realism.plant import Plant
 
@@ -224,8 +227,9 @@ def test_env_and_controller_are_one_loop_with_a_nonzero_correction(tmp_path, rea
     sensors = SensorSpec("ideal", "proximal")
     res = make_controller(ControllerSpec("residual", {"path": str(folder)}), design)
     out = run_closed_loop(res, ref, 60, plant=plant, sensors=sensors, estimator=ekf)
-    env = ResidualEnv(GraspForceEnv(plant_preset="realistic", observation="proximal", sensors=sensors, max_steps=60),
-                      cfg, ekf)
+    env = ResidualEnv(
+        GraspForceEnv(plant_preset="realistic", observation="proximal", sensors=sensors, max_steps=60), cfg, ekf
+    )
     scripted = load_residual(folder).net
     obs, _ = env.reset(seed=0, options={"reference": ref, "params": plant.params})
     us, corrections = [], set()
@@ -245,8 +249,8 @@ def test_the_harness_hands_the_measurement_only_to_controllers_that_want_it():
     """wants_measurement = True: act(x̂, k, y) with y the sensors' sample at t_k (here ideal proximal: h(x_k)'s
     motor-side rows, no distal channel); without it the controller is called act(x̂, k)."""
     from grasp_twin.model import GraspModel, GraspParams
-    from grasp_twin.model.symbolic.equilibrium import equilibrium
     from grasp_twin.model.realism.sensors import IdealSensors
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
 
     p = GraspParams()
     u_hold = equilibrium(p, theta_g=0.0).u
@@ -301,10 +305,10 @@ def test_the_residuals_linear_law_is_its_bases_at_zero_and_the_slopes_of_act_oth
     """`grasp analyze residual:PATH`: an untrained residual's loop is the LQR's (same poles and
     margins); a non-zero one's law (the base's plus ΔV·∂π/∂o through [obs(y), x̂, u_b]) has the
     feedthroughs of x̂ and y that finite differences of ``act`` give."""
-    from grasp_twin.model.symbolic.dynamics import GraspModel
-    from grasp_twin.model.symbolic.equilibrium import equilibrium
     from grasp_twin.model.params import GraspParams
     from grasp_twin.model.realism.sensors import Measurement
+    from grasp_twin.model.symbolic.dynamics import GraspModel
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
     from grasp_twin.oracle.stability import analyze_point, constant_reference
 
     p, theta, ekf = GraspParams(), -0.1, EstimatorSpec("ekf")

@@ -8,25 +8,25 @@ import json
 
 import numpy as np
 import pytest
+
 from grasp_twin.learning.residual import (
     ResidualConfig,
     ResidualEnv,
     ResidualError,
     load_residual,
-    make_residual_env,
     residual_labels,
     residual_network,
     save_residual,
 )
 from grasp_twin.learning.residual_controller import ResidualController, ResidualSettings, setpoint_gains
-from grasp_twin.model.task.env import GraspForceEnv
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.presets import preset
 from grasp_twin.model.realism.randomize import PlantDistribution
-from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
@@ -46,8 +46,9 @@ def _net(config: ResidualConfig, scale: float = 0.0, seed: int = 0, bias: float 
             for m in net.body:
                 if isinstance(m, torch.nn.Linear):
                     m.weight.copy_(scale * torch.randn(m.weight.shape, generator=g))
-                    m.bias.copy_(torch.full(m.bias.shape, bias) if bias is not None
-                                 else torch.randn(m.bias.shape, generator=g))
+                    m.bias.copy_(
+                        torch.full(m.bias.shape, bias) if bias is not None else torch.randn(m.bias.shape, generator=g)
+                    )
     return net
 
 
@@ -123,8 +124,9 @@ def test_force_env_is_one_loop_with_the_controller_and_bounded(tmp_path, realist
     sensors = SensorSpec("ideal", "proximal")
     res = make_controller(ControllerSpec("residual", {"path": str(folder)}), design)
     out = run_closed_loop(res, ref, 60, plant=plant, sensors=sensors, estimator=ekf)
-    env = ResidualEnv(GraspForceEnv(plant_preset="realistic", observation="proximal", sensors=sensors, max_steps=60),
-                      cfg, ekf)
+    env = ResidualEnv(
+        GraspForceEnv(plant_preset="realistic", observation="proximal", sensors=sensors, max_steps=60), cfg, ekf
+    )
     assert env.action_space.shape == (1,) and cfg.labels("proximal")[-1] == ("a_1[t]", "–")
     scripted = load_residual(folder).net
     obs, _ = env.reset(seed=0, options={"reference": ref, "params": plant.params})
@@ -132,7 +134,7 @@ def test_force_env_is_one_loop_with_the_controller_and_bounded(tmp_path, realist
     for _ in range(30):
         with torch.no_grad():
             a = scripted(torch.from_numpy(obs[None])).numpy()[0]
-        obs, _, term, trunc, info = env.step(a)
+        obs, _, _term, _trunc, info = env.step(a)
         us.append(info["u"])
         corrections.add(float(info["correction"][0]))
     assert len(corrections) > 1 and max(abs(c) for c in corrections) > 0.05
@@ -152,8 +154,9 @@ def test_cards_voltage_unchanged_and_old_cards_load_as_voltage(tmp_path):
     force = json.loads((_save(tmp_path / "f") / "card.json").read_text())
     assert force["target"] == "force" and force["delta_f_max"] == 0.8
     assert load_residual(tmp_path / "f").config == FORCE
-    bad = save_residual(tmp_path / "b", residual_network(np.zeros(N_IN), np.ones(N_IN), hidden=(8,)), FORCE,
-                        "proximal")  # two outputs for a one-entry correction
+    bad = save_residual(
+        tmp_path / "b", residual_network(np.zeros(N_IN), np.ones(N_IN), hidden=(8,)), FORCE, "proximal"
+    )  # two outputs for a one-entry correction
     with pytest.raises(ResidualError, match=r"the architecture gives 2 .unit. outputs, not 1 in \[−1, 1\]"):
         load_residual(bad)
 
@@ -166,10 +169,11 @@ def test_the_controller_refuses_another_estimator_than_its_cards(tmp_path, reali
     ctl = make_controller(ControllerSpec("residual", {"path": folder}), design)
     assert ctl.trained_estimator == adaptive
     run_closed_loop(ctl, ref, 3, estimator=adaptive, **kw)  # its own: runs
-    for other, what in ((ekf, "name 'ekf', trained 'ekf-adaptive'"),
-                        (EstimatorSpec("ekf-adaptive", scale_weight=1.0, structure="realistic"),
-                         "scale_weight 1.0, trained 0.74"),
-                        (EstimatorSpec("ekf-adaptive", scale_weight=0.74), "the filter's structure")):
+    for other, what in (
+        (ekf, "name 'ekf', trained 'ekf-adaptive'"),
+        (EstimatorSpec("ekf-adaptive", scale_weight=1.0, structure="realistic"), "scale_weight 1.0, trained 0.74"),
+        (EstimatorSpec("ekf-adaptive", scale_weight=0.74), "the filter's structure"),
+    ):
         with pytest.raises(ResidualError, match=what) as info:
             run_closed_loop(ctl, ref, 3, estimator=other, **kw)
         assert "--estimator ekf-adaptive:scale_weight=0.74,structure=realistic" in str(info.value)
@@ -183,8 +187,9 @@ def test_the_force_residuals_linear_law_is_the_slopes_of_act(tmp_path, base):
     (integrators zero): the voltages' feedthroughs D (x̂) and Dy (y), and the integrators' inputs B and By
     (their one-step increments); at zero output it is the base's law (same poles and margins)."""
     import torch
-    from grasp_twin.model.symbolic.dynamics import GraspModel
+
     from grasp_twin.model.realism.sensors import Measurement
+    from grasp_twin.model.symbolic.dynamics import GraspModel
     from grasp_twin.oracle.stability import analyze_point, constant_reference, controller_law
 
     p, theta, ekf = GraspParams(), -0.1, EstimatorSpec("ekf")
@@ -223,7 +228,7 @@ def test_the_force_residuals_linear_law_is_the_slopes_of_act(tmp_path, base):
     law = ctl.linear_law(theta, x_op, y_op, u_op, channels)
     assert 0.01 < ctl.last_correction[0] < 0.03
     base_law = controller_law(ctl.base, theta, x_op)
-    g_z, g_u = setpoint_gains(ctl.base, theta, len(x_op))
+    _g_z, g_u = setpoint_gains(ctl.base, theta, len(x_op))
     assert np.abs(g_u).max() > 10.0  # volts per newton of setpoint: the hook is not a no-op
     for arg, n, (D, B) in ((0, len(x_op), (law.D - base_law.D, law.B - base_law.B)), (1, len(y_op), (law.Dy, law.By))):
         op = (x_op, y_op)[arg]
@@ -235,20 +240,40 @@ def test_the_force_residuals_linear_law_is_the_slopes_of_act(tmp_path, base):
             hi, lo = op.copy(), op.copy()
             hi[i] += h
             lo[i] -= h
-            fd = (step(*((hi, y_op) if arg == 0 else (x_op, hi))) - step(*((lo, y_op) if arg == 0 else (x_op, lo))))
+            fd = step(*((hi, y_op) if arg == 0 else (x_op, hi))) - step(*((lo, y_op) if arg == 0 else (x_op, lo)))
             fd /= 2 * h
             np.testing.assert_allclose(D[:, i], fd[:2], rtol=2e-2, atol=2e-2 * np.abs(D).max())
             np.testing.assert_allclose(B[:, i], fd[2:], rtol=2e-2, atol=2e-2 * np.abs(B).max())
 
 
 def test_evaluate_refuses_another_estimator_in_one_line_before_work(tmp_path):
-    from grasp_twin.cli.app import app
     from typer.testing import CliRunner
 
+    from grasp_twin.cli.app import app
+
     folder = _save(tmp_path / "a", estimator=EstimatorSpec("ekf-adaptive", scale_weight=0.74, structure="realistic"))
-    out = CliRunner().invoke(app, ["evaluate", "--controller", f"residual:{folder}", "--seeds", "0", "--steps", "5",
-                                   "--plant", "realistic", "--sensors", "realistic", "--observation", "proximal",
-                                   "--estimator", "ekf", "--out", str(tmp_path / "ev")])
+    out = CliRunner().invoke(
+        app,
+        [
+            "evaluate",
+            "--controller",
+            f"residual:{folder}",
+            "--seeds",
+            "0",
+            "--steps",
+            "5",
+            "--plant",
+            "realistic",
+            "--sensors",
+            "realistic",
+            "--observation",
+            "proximal",
+            "--estimator",
+            "ekf",
+            "--out",
+            str(tmp_path / "ev"),
+        ],
+    )
     assert out.exit_code == 2, out.output
     lines = [ln for ln in out.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and "--estimator: the residual" in lines[0] and "trained 'ekf-adaptive'" in lines[0]

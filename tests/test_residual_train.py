@@ -7,15 +7,17 @@ import json
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from grasp_twin.cli.app import app
 from grasp_twin.learning import residual_train
 from grasp_twin.learning.online import SELECTION_SEEDS
 from grasp_twin.learning.residual import load_residual
 from grasp_twin.learning.residual_train import ResidualTrainSettings, evaluate_residual, train_residual
-from typer.testing import CliRunner
 
-TINY = ResidualTrainSettings(steps=80, warmup=30, batch_size=32, episode_steps=40, eval_steps=20, eval_every=40,
-                             stats_steps=20, hidden=16)
+TINY = ResidualTrainSettings(
+    steps=80, warmup=30, batch_size=32, episode_steps=40, eval_steps=20, eval_every=40, stats_steps=20, hidden=16
+)
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +34,9 @@ def test_smoke_run_starts_at_the_base_resumes_bit_for_bit_and_exports(tmp_path, 
     a, full = run_a
     assert full["steps"] == 80 and [e["step"] for e in full["evals"]] == [0, 40, 80]
     # the first candidate is the base controller itself: its return with zero correction
-    base = evaluate_residual(TINY.env(TINY.eval_steps), lambda o: np.zeros(2, np.float32), SELECTION_SEEDS,
-                             TINY.eval_steps)
+    base = evaluate_residual(
+        TINY.env(TINY.eval_steps), lambda o: np.zeros(2, np.float32), SELECTION_SEEDS, TINY.eval_steps
+    )
     assert full["evals"][0]["mean_return"] == base["mean_return"]
     last = _params(a / "last")
     w = [v for k, v in last.items() if k.endswith("weight")]
@@ -61,24 +64,36 @@ def test_the_exported_residual_runs_in_evaluate(run_a):
     from grasp_twin.oracle.registry import ControllerSpec
 
     spec = ControllerSpec("residual", {"path": str(run_a[0] / "last")})
-    res = evaluate(spec, [1000], 20, PlantDistribution("realistic").nominal.params, workers=1,
-                   sensors=SensorSpec("realistic", "proximal"), estimator=EstimatorSpec("ekf"),
-                   plants=PlantDistribution("realistic"), plant_seed=0, n_plants=2)
+    res = evaluate(
+        spec,
+        [1000],
+        20,
+        PlantDistribution("realistic").nominal.params,
+        workers=1,
+        sensors=SensorSpec("realistic", "proximal"),
+        estimator=EstimatorSpec("ekf"),
+        plants=PlantDistribution("realistic"),
+        plant_seed=0,
+        n_plants=2,
+    )
     assert len(res["per_reference"]) == 2
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--base", "mpc"], "--base: unknown base controller 'mpc'; choose lqr or pid"),
-    (["--steps", "0"], "steps"),
-    (["--set", "base=pid"], "give the base controller with --base"),
-    (["--set", "nosuch=1"], "nosuch"),
-    (["--set", "episode_steps=100", "--set", "action_repeat=3"], "multiple of action_repeat"),
-    (["--estimator", "nosuch"], "--estimator: unknown estimator 'nosuch'"),
-    (["--estimator", "measured"], "the estimator must estimate"),
-    (["--estimator", "ekf:smoothing=-1"], "smoothing must be > 0"),
-    (["--set", "estimator=ekf"], "give the estimator with --estimator"),
-    (["--set", "target=current"], "target"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--base", "mpc"], "--base: unknown base controller 'mpc'; choose lqr or pid"),
+        (["--steps", "0"], "steps"),
+        (["--set", "base=pid"], "give the base controller with --base"),
+        (["--set", "nosuch=1"], "nosuch"),
+        (["--set", "episode_steps=100", "--set", "action_repeat=3"], "multiple of action_repeat"),
+        (["--estimator", "nosuch"], "--estimator: unknown estimator 'nosuch'"),
+        (["--estimator", "measured"], "the estimator must estimate"),
+        (["--estimator", "ekf:smoothing=-1"], "smoothing must be > 0"),
+        (["--set", "estimator=ekf"], "give the estimator with --estimator"),
+        (["--set", "target=current"], "target"),
+    ],
+)
 def test_train_residual_refuses_bad_input(tmp_path, monkeypatch, args, message):
     monkeypatch.setattr(residual_train, "train_residual", lambda *a, **k: pytest.fail("the run started"))
     out = CliRunner().invoke(app, ["train", "residual", "--out", str(tmp_path / "run"), *args])
@@ -87,11 +102,14 @@ def test_train_residual_refuses_bad_input(tmp_path, monkeypatch, args, message):
     assert len(lines) == 1 and message in lines[0]
 
 
-@pytest.mark.parametrize("controller, message", [
-    ("residual", "residual needs a trained correction"),
-    ("residual:", "residual:PATH needs a path"),
-    ("residual:/no/such/folder", "has no policy.safetensors"),
-])
+@pytest.mark.parametrize(
+    "controller, message",
+    [
+        ("residual", "residual needs a trained correction"),
+        ("residual:", "residual:PATH needs a path"),
+        ("residual:/no/such/folder", "has no policy.safetensors"),
+    ],
+)
 def test_evaluate_refuses_a_residual_without_a_valid_folder(controller, message):
     out = CliRunner().invoke(app, ["evaluate", "--controller", controller, "--seeds", "0", "--steps", "5"])
     assert out.exit_code == 2, out.output
@@ -111,19 +129,55 @@ def test_the_estimator_and_target_reach_the_run_and_old_records_are_unchanged(tm
         return {"steps": 0, "env_steps_per_s": None, "best": None}
 
     monkeypatch.setattr(residual_train, "train_residual", fake)
-    out = CliRunner().invoke(app, ["train", "residual", "--base", "pid", "--out", str(tmp_path / "r"), "--estimator",
-                                   "ekf-adaptive:scale_weight=0.74", "--set", "target=force", "--set",
-                                   "delta_f_max=0.5"])
+    out = CliRunner().invoke(
+        app,
+        [
+            "train",
+            "residual",
+            "--base",
+            "pid",
+            "--out",
+            str(tmp_path / "r"),
+            "--estimator",
+            "ekf-adaptive:scale_weight=0.74",
+            "--set",
+            "target=force",
+            "--set",
+            "delta_f_max=0.5",
+        ],
+    )
     assert out.exit_code == 0, out.output
     s = seen["s"]
     assert s.estimator == EstimatorSpec("ekf-adaptive", scale_weight=0.74, structure="realistic")
     assert s.target == "force" and s.action_size == 1 and s.env(10).action_space.shape == (1,)
     rec = s.record()
     assert rec["estimator"]["scale_weight"] == 0.74 and rec["target"] == "force" and rec["delta_f_max"] == 0.5
-    old = ["base", "delta_v_max", "action_repeat", "include_estimate", "include_base", "history", "plant_preset",
-           "plant_spread", "sensors", "steps", "batch_size", "learning_rate", "horizon", "exploration_std",
-           "target_noise", "target_clip", "hidden", "layers", "episode_steps", "warmup", "eval_every", "eval_steps",
-           "stats_steps", "seed"]  # ResidualTrainSettings' fields before the force target and the estimator
+    old = [
+        "base",
+        "delta_v_max",
+        "action_repeat",
+        "include_estimate",
+        "include_base",
+        "history",
+        "plant_preset",
+        "plant_spread",
+        "sensors",
+        "steps",
+        "batch_size",
+        "learning_rate",
+        "horizon",
+        "exploration_std",
+        "target_noise",
+        "target_clip",
+        "hidden",
+        "layers",
+        "episode_steps",
+        "warmup",
+        "eval_every",
+        "eval_steps",
+        "stats_steps",
+        "seed",
+    ]  # ResidualTrainSettings' fields before the force target and the estimator
     assert list(TINY.record()) == old
 
 
@@ -131,8 +185,9 @@ def test_a_force_residual_trains_on_the_adaptive_ekf_and_its_card_names_it(tmp_p
     from grasp_twin.model.estimation.estimator import EstimatorSpec
 
     est = EstimatorSpec("ekf-adaptive", scale_weight=0.74, structure="realistic")
-    s = ResidualTrainSettings(**{**TINY.__dict__, "steps": 40, "eval_every": 40, "base": "pid", "target": "force",
-                                 "estimator": est})
+    s = ResidualTrainSettings(
+        **{**TINY.__dict__, "steps": 40, "eval_every": 40, "base": "pid", "target": "force", "estimator": est}
+    )
     res = train_residual(s, tmp_path / "f")
     assert res["evals"][0]["all_survived"]
     loaded = load_residual(tmp_path / "f" / "last")

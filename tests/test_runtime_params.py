@@ -4,11 +4,11 @@ reference on random plants without a recompile, and runs a plant per trajectory.
 import casadi as ca
 import numpy as np
 import pytest
+from test_coefficients import random_plants
 
 from grasp_twin.model import GraspModel, GraspParams, SimulationDiverged, coulomb_quanta, make_simulator
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.sim.simulate import Plants
-from test_coefficients import random_plants
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 
 
 def _rel(a, b):
@@ -52,8 +52,13 @@ def test_every_backend_matches_the_reference_on_random_plants_without_recompilin
         ref = make_simulator("casadi", params=p).rollout(x0, U)
         c.set_params(p)
         nb.set_params(p)
-        X = {"c": c.rollout(x0, U), "numba": nb.rollout(x0, U), "c per call": sims["c"].rollout(x0, U, params=p),
-             "numba per call": sims["numba"].rollout(x0, U, params=p), "casadi set": None}
+        X = {
+            "c": c.rollout(x0, U),
+            "numba": nb.rollout(x0, U),
+            "c per call": sims["c"].rollout(x0, U, params=p),
+            "numba per call": sims["numba"].rollout(x0, U, params=p),
+            "casadi set": None,
+        }
         sims["casadi"].set_params(p)
         X["casadi set"] = sims["casadi"].rollout(x0, U)
         for name, Xb in X.items():
@@ -91,7 +96,7 @@ def test_a_plant_per_trajectory_equals_separate_runs(sims, moving_case, plants, 
     batch = sim.step_batch(X[:n], U[:n], params=per)
     grouped = np.empty_like(batch)
     for k, p in enumerate(plants):  # each plant's trajectories as a one-plant batch
-        grouped[k::len(plants)] = sim.step_batch(X[k:n:len(plants)], U[k:n:len(plants)], params=p)
+        grouped[k :: len(plants)] = sim.step_batch(X[k : n : len(plants)], U[k : n : len(plants)], params=p)
     assert _rel(batch, grouped) < 1e-14
     # a single trajectory sums in another order (balanced tree, see model.symbolic.dynamics)
     single = np.stack([sim.step(X[j], U[j], params=per[j]) for j in range(n)])
@@ -99,8 +104,9 @@ def test_a_plant_per_trajectory_equals_separate_runs(sims, moving_case, plants, 
     table = sim.plants(per)
     assert isinstance(table, Plants) and np.array_equal(sim.step_batch(X[:n], U[:n], params=table), batch)
     # one plant for all, given per call, is the held-plant batch of that plant
-    assert np.array_equal(sim.step_batch(X[:n], U[:n], params=plants[0]),
-                          sim.step_batch(X[:n], U[:n], params=[plants[0]] * n))
+    assert np.array_equal(
+        sim.step_batch(X[:n], U[:n], params=plants[0]), sim.step_batch(X[:n], U[:n], params=[plants[0]] * n)
+    )
     if backend != "casadi":
         assert _rel(batch, sims["casadi"].step_batch(X[:n], U[:n], params=per)) < 1e-6
 
@@ -136,7 +142,7 @@ def test_horizon_cost_and_outputs_follow_the_plant(sims, moving_case):
     costs = {b: s.horizon_cost(x0, cand, ref, 1.0, 0.01, params=p) for b, s in sims.items()}
     assert costs["c"] == pytest.approx(costs["casadi"], rel=1e-9)
     assert costs["numba"] == pytest.approx(costs["casadi"], rel=1e-9)
-    assert not costs["c"] == pytest.approx(sims["c"].horizon_cost(x0, cand, ref, 1.0, 0.01), rel=1e-3)
+    assert costs["c"] != pytest.approx(sims["c"].horizon_cost(x0, cand, ref, 1.0, 0.01), rel=0.001)
     y = GraspModel(p).outputs(x0)
     assert _rel(sims["c"].outputs(x0, params=p), np.asarray(y).ravel()) < 1e-13
     assert _rel(sims["numba"].outputs(x0, params=p), np.asarray(y).ravel()) < 1e-13
@@ -172,7 +178,7 @@ def test_horizon_cost_with_a_plant_per_sequence_equals_one_plant_calls(sims, mov
     for backend in ("c", "numba"):
         sim = sims[backend]
         mixed = sim.horizon_cost(x0, cand, ref, 1.0, 0.01, params=per)
-        one = np.array([sim.horizon_cost(x0, cand[j:j + 1], ref, 1.0, 0.01, params=per[j])[0] for j in range(18)])
+        one = np.array([sim.horizon_cost(x0, cand[j : j + 1], ref, 1.0, 0.01, params=per[j])[0] for j in range(18)])
         assert mixed == pytest.approx(one, rel=1e-12), backend
         assert np.array_equal(sim.horizon_cost(x0, cand, ref, 1.0, 0.01, params=sim.plants(per)), mixed)
     ref_cost = sims["casadi"].horizon_cost(x0, cand[:4], ref, 1.0, 0.01, params=per[:4])

@@ -9,16 +9,15 @@ from typer.testing import CliRunner
 pytest.importorskip("d3rlpy")
 pytest.importorskip("stable_baselines3")
 
-import torch  # noqa: E402
+import torch
 
-from grasp_twin.cli.main import app  # noqa: E402
-from grasp_twin.learning.offline import IQLSettings, make_iql, scalers  # noqa: E402
-from grasp_twin.learning.online import TD3Settings, make_td3  # noqa: E402
-from grasp_twin.learning.sb3 import (make_sb3_td3, transfer_to_d3rlpy, transfer_to_sb3,  # noqa: E402
-                                     verify_transfer_sb3)
-from grasp_twin.model.task.env import GraspForceEnv  # noqa: E402
-from grasp_twin.model.reference import reference_from_seed  # noqa: E402
-from grasp_twin.model.task.wrappers import ScaledEnv  # noqa: E402
+from grasp_twin.cli.main import app
+from grasp_twin.learning.offline import IQLSettings, make_iql, scalers
+from grasp_twin.learning.online import TD3Settings, make_td3
+from grasp_twin.learning.sb3 import make_sb3_td3, transfer_to_d3rlpy, transfer_to_sb3, verify_transfer_sb3
+from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.task.env import GraspForceEnv
+from grasp_twin.model.task.wrappers import ScaledEnv
 
 TINY = IQLSettings(hidden=(32, 32), updates=10, batch_size=16, checkpoint_every=5)
 
@@ -86,8 +85,12 @@ def test_sb3_td3_acts_and_values_as_the_iql_model_after_the_transfer(iql):
     got = env.action(model.predict(env.observation(obs), deterministic=True)[0])
     assert np.abs(got - iql.predict(obs)).max() <= 1e-5  # [V]
     a = iql.predict(obs)
-    q_sb3 = torch.cat(model.critic(torch.from_numpy(env.observation(obs)),
-                                   torch.from_numpy(env.normalise(a))), dim=1).mean(dim=1).detach().numpy()
+    q_sb3 = (
+        torch.cat(model.critic(torch.from_numpy(env.observation(obs)), torch.from_numpy(env.normalise(a))), dim=1)
+        .mean(dim=1)
+        .detach()
+        .numpy()
+    )
     assert np.abs(q_sb3 - iql.predict_value(obs, a)).max() <= 1e-5  # d3rlpy's value is the critics' mean
     # and back into a d3rlpy TD3 learner (the file format of best.pt)
     td3 = make_td3(iql, TD3Settings(), env.env)
@@ -117,9 +120,12 @@ def test_the_transfer_refuses_layers_sb3_does_not_have():
 
     obs = _observations(64)
     obs_scaler, act_scaler = scalers(obs, 24.0)
-    ln = d3rlpy.algos.IQLConfig(observation_scaler=obs_scaler, action_scaler=act_scaler,
-                                critic_encoder_factory=VectorEncoderFactory([32, 32], use_layer_norm=True),
-                                actor_encoder_factory=VectorEncoderFactory([32, 32])).create(device="cpu:0")
+    ln = d3rlpy.algos.IQLConfig(
+        observation_scaler=obs_scaler,
+        action_scaler=act_scaler,
+        critic_encoder_factory=VectorEncoderFactory([32, 32], use_layer_norm=True),
+        actor_encoder_factory=VectorEncoderFactory([32, 32]),
+    ).create(device="cpu:0")
     ln.create_impl((12,), 2)
     env = ScaledEnv(GraspForceEnv(max_steps=5), obs_scaler, act_scaler)
     with pytest.raises(ValueError, match=r"\['Linear', 'ReLU', 'LayerNorm', .* are not the MLP"):
@@ -188,11 +194,47 @@ def test_bench_online_runs_both_libraries_from_the_same_start(tmp_path, monkeypa
         return res.stdout
 
     ok(["collect", "--oracle", "pid", "--episodes", "2", "--steps", "30", "--out", "grasp/b-v0", "--workers", "1"])
-    ok(["train", "iql", "--dataset", "grasp/b-v0", "--updates", "10", "--out", str(tmp_path / "iql"),
-        "--set", "batch_size=16", "--set", "checkpoint_every=5"])
-    res = json.loads(ok(["bench", "online", "--init", str(tmp_path / "iql"), "--steps", "20", "--updates", "3",
-                         "--out", str(tmp_path / "b"), "--json", "--set", "batch_size=16", "--set", "episode_steps=10",
-                         "--set", "eval_every=10", "--set", "eval_steps=5"]))
+    ok(
+        [
+            "train",
+            "iql",
+            "--dataset",
+            "grasp/b-v0",
+            "--updates",
+            "10",
+            "--out",
+            str(tmp_path / "iql"),
+            "--set",
+            "batch_size=16",
+            "--set",
+            "checkpoint_every=5",
+        ]
+    )
+    res = json.loads(
+        ok(
+            [
+                "bench",
+                "online",
+                "--init",
+                str(tmp_path / "iql"),
+                "--steps",
+                "20",
+                "--updates",
+                "3",
+                "--out",
+                str(tmp_path / "b"),
+                "--json",
+                "--set",
+                "batch_size=16",
+                "--set",
+                "episode_steps=10",
+                "--set",
+                "eval_every=10",
+                "--set",
+                "eval_steps=5",
+            ]
+        )
+    )
     d3, sb = res["libraries"]["d3rlpy"], res["libraries"]["sb3"]
     assert [e["step"] for e in d3["evals"]] == [e["step"] for e in sb["evals"]] == [0, 10, 20]
     # the transferred start acts the same on both libraries, through whole selection episodes

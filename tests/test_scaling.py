@@ -35,8 +35,10 @@ def home(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MINARI_DATASETS_PATH", str(root / "minari"))
         collect_dataset(DATASET, CollectConfig(oracle="pid", episodes=3, max_steps=20))
-        res = runner.invoke(app, ["study", "scaling", "--dataset", DATASET, *GRID, "--out", str(root / "full"),
-                                  "--workers", "1", *TINY_SET])
+        res = runner.invoke(
+            app,
+            ["study", "scaling", "--dataset", DATASET, *GRID, "--out", str(root / "full"), "--workers", "1", *TINY_SET],
+        )
         assert res.exit_code == 0, res.output + repr(res.exception)
     return root
 
@@ -47,8 +49,9 @@ def _minari(home, monkeypatch):
 
 
 def _spec() -> ScalingSpec:
-    return ScalingSpec(DATASET, (1, 2), (5, 10), (1000, 1001), 20,
-                       IQLSettings(batch_size=16, hidden=(16, 16), checkpoint_every=3))
+    return ScalingSpec(
+        DATASET, (1, 2), (5, 10), (1000, 1001), 20, IQLSettings(batch_size=16, hidden=(16, 16), checkpoint_every=3)
+    )
 
 
 def _figures(cells):
@@ -59,8 +62,18 @@ def test_the_study_writes_a_cell_per_episode_and_update_count_with_its_held_out_
     res = json.loads((home / "full" / "scaling.json").read_text())
     assert [(c["episodes"], c["updates"]) for c in res["cells"]] == [(1, 5), (1, 10), (2, 5), (2, 10)]
     for c in res["cells"]:
-        assert {"return_mean", "angle_err_pct", "force_err_mean_pct", "force_err_max_N", "survived", "transitions",
-                "train", "eval_wall_s", "learner", "data"} <= c.keys()
+        assert {
+            "return_mean",
+            "angle_err_pct",
+            "force_err_mean_pct",
+            "force_err_max_N",
+            "survived",
+            "transitions",
+            "train",
+            "eval_wall_s",
+            "learner",
+            "data",
+        } <= c.keys()
         for key in ("angle_err_pct", "force_err_mean_pct", "force_err_max_N"):
             assert c[key]["mean"] <= c[key]["worst"]
         assert c["survived"]["of"] == 2 and np.isfinite(c["return_mean"])
@@ -121,8 +134,17 @@ def test_an_interrupted_study_resumes_to_the_same_cells_without_recomputing_fini
 def test_a_study_is_not_resumed_with_other_settings_or_data(home, tmp_path):
     out = home / "full"
     with pytest.raises(StudyError, match=r"iql.batch_size: recorded 16, now 32"):
-        run_study(ScalingSpec(DATASET, (1, 2), (5, 10), (1000, 1001), 20,
-                              IQLSettings(batch_size=32, hidden=(16, 16), checkpoint_every=3)), out)
+        run_study(
+            ScalingSpec(
+                DATASET,
+                (1, 2),
+                (5, 10),
+                (1000, 1001),
+                20,
+                IQLSettings(batch_size=32, hidden=(16, 16), checkpoint_every=3),
+            ),
+            out,
+        )
     with pytest.raises(StudyError, match=r"eval_steps: recorded 20, now 30"):
         run_study(ScalingSpec(DATASET, (1, 2), (5, 10), (1000, 1001), 30, _spec().iql), out)
     # another dataset's first episode under the same folder: the subset's digest differs
@@ -145,29 +167,39 @@ def no_training(monkeypatch):
     monkeypatch.setattr(offline, "train_iql", started)
 
 
-@pytest.mark.parametrize("args, where, needle", [
-    (["--episodes", "1,5"], "--episodes", "5 episodes asked, but dataset 'grasp/scaling-v0' holds 3 [episodes]"),
-    (["--episodes", "2,1"], "--episodes", "strictly increasing [episodes]: 2,1 decreases"),
-    (["--episodes", "1,1"], "--episodes", "strictly increasing [episodes]: 1,1 repeats"),
-    (["--episodes", "0,1"], "--episodes", "integers ≥ 1 [episodes], got 0"),
-    (["--episodes", "a"], "--episodes", "list of integers [episodes]"),
-    (["--updates", "10,5"], "--updates", "strictly increasing [updates]"),
-    (["--updates", "5,5"], "--updates", "repeats"),
-    (["--dataset", "grasp/none-v0"], "--dataset", "no dataset 'grasp/none-v0'"),
-    (["--dataset", "../x"], "--dataset", "is not of the form"),
-    (["--eval-seeds", "1:3"], "--eval-seeds", "references of the training episodes"),
-    (["--eval-seeds", "5,5"], "--eval-seeds", "must not repeat"),
-    (["--eval-steps", "1"], "--eval-steps", "≥ 2 [control steps]"),
-    (["--set", "updates=4"], "--set", "given by --updates"),
-    (["--set", "expectile=2"], "--set", "IQLSettings.expectile"),
-    (["--set", "batch_size=32"], "--out", "iql.batch_size: recorded 16, now 32"),
-])
+@pytest.mark.parametrize(
+    "args, where, needle",
+    [
+        (["--episodes", "1,5"], "--episodes", "5 episodes asked, but dataset 'grasp/scaling-v0' holds 3 [episodes]"),
+        (["--episodes", "2,1"], "--episodes", "strictly increasing [episodes]: 2,1 decreases"),
+        (["--episodes", "1,1"], "--episodes", "strictly increasing [episodes]: 1,1 repeats"),
+        (["--episodes", "0,1"], "--episodes", "integers ≥ 1 [episodes], got 0"),
+        (["--episodes", "a"], "--episodes", "list of integers [episodes]"),
+        (["--updates", "10,5"], "--updates", "strictly increasing [updates]"),
+        (["--updates", "5,5"], "--updates", "repeats"),
+        (["--dataset", "grasp/none-v0"], "--dataset", "no dataset 'grasp/none-v0'"),
+        (["--dataset", "../x"], "--dataset", "is not of the form"),
+        (["--eval-seeds", "1:3"], "--eval-seeds", "references of the training episodes"),
+        (["--eval-seeds", "5,5"], "--eval-seeds", "must not repeat"),
+        (["--eval-steps", "1"], "--eval-steps", "≥ 2 [control steps]"),
+        (["--set", "updates=4"], "--set", "given by --updates"),
+        (["--set", "expectile=2"], "--set", "IQLSettings.expectile"),
+        (["--set", "batch_size=32"], "--out", "iql.batch_size: recorded 16, now 32"),
+    ],
+)
 def test_bad_input_is_refused_in_one_line_before_any_training(home, no_training, args, where, needle):
-    base = {"--dataset": DATASET, "--episodes": "1,2", "--updates": "5,10", "--eval-seeds": "1000,1001",
-            "--eval-steps": "20", "--out": str(home / "full")}
+    base = {
+        "--dataset": DATASET,
+        "--episodes": "1,2",
+        "--updates": "5,10",
+        "--eval-seeds": "1000,1001",
+        "--eval-steps": "20",
+        "--out": str(home / "full"),
+    }
     given = dict(zip(args[::2], args[1::2]))
     argv = [x for k, v in base.items() if k not in given for x in (k, v)] + [
-        x for k, v in given.items() if k != "--set" for x in (k, v)]
+        x for k, v in given.items() if k != "--set" for x in (k, v)
+    ]
     sets = [s for s in TINY_SET[1::2] if given.get("--set", "").split("=")[0] != s.split("=")[0]]
     argv += [x for s in sets + ([given["--set"]] if "--set" in given else []) for x in ("--set", s)]
     res = runner.invoke(app, ["study", "scaling", *argv])

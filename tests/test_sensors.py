@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import GraspParams
-from grasp_twin.model.symbolic.equilibrium import equilibrium
-from grasp_twin.model.symbolic.dynamics import T_CONTROL
-from grasp_twin.model.task.env import GraspForceEnv, observation_labels
 from grasp_twin.model.names import DISTAL
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import REALISTIC, IdealSensors, SampledSensors, SensorSpec
 from grasp_twin.model.settings import SettingError
+from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.task.env import GraspForceEnv, observation_labels
 
 COUNT = 2 * np.pi / 4000  # rad per count of a 4000-count encoder (dVRK Classic, realism reference §4)
 MODEL = Plant().model()
@@ -40,7 +40,9 @@ def test_realistic_preset_has_the_dvrk_figures_and_ideal_measures_exactly():
         SensorSpec("ideal", encoder_counts=4000)
     with pytest.raises(SettingError, match=r"SensorSpec.current_noise must be ≥ 0 \[A\], got -0.001"):
         SensorSpec("realistic", current_noise=-1e-3)
-    with pytest.raises(SettingError, match="SensorSpec.name: unknown sensor model 'noisy'; choose one of ideal, realistic"):
+    with pytest.raises(
+        SettingError, match="SensorSpec.name: unknown sensor model 'noisy'; choose one of ideal, realistic"
+    ):
         SensorSpec("noisy")
     spec = SensorSpec("realistic", "proximal")
     assert pickle.loads(pickle.dumps(spec)) == spec == SensorSpec(**asdict(spec))  # the resolved figures round-trip

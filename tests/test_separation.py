@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from grasp_twin.model import GraspParams, ModelOptions, reference_from_seed
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.estimation.estimator import MeasuredState
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import IdealSensors, Measurement, SensorSpec
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.oracle.evaluate import evaluate
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
@@ -67,8 +67,13 @@ def test_the_controller_gets_the_measurement_not_the_state():
 def test_a_state_controller_on_proximal_sensors_needs_an_estimator():
     p = GraspParams()
     with pytest.raises(ValueError, match="theta_g, omega_g, which the sensors do not measure"):
-        run_closed_loop(make_controller(ControllerSpec("lqr"), p), reference_from_seed(0), 5, p,
-                        sensors=SensorSpec(channels="proximal"))
+        run_closed_loop(
+            make_controller(ControllerSpec("lqr"), p),
+            reference_from_seed(0),
+            5,
+            p,
+            sensors=SensorSpec(channels="proximal"),
+        )
 
 
 def test_lqr_designed_on_the_default_model_runs_on_a_plant_with_lower_kv():
@@ -103,8 +108,9 @@ def test_an_extra_state_option_runs_through_model_harness_and_estimator():
     assert m.nx == 10 and m.state_names[-2:] == ("I_f1", "I_f2")
     eq = equilibrium(options=options)
     assert eq.I_f1 == pytest.approx(eq.I_1, rel=1e-12)  # the filter settles on the current at rest
-    res = run_closed_loop(make_controller(ControllerSpec("pid"), GraspParams()), reference_from_seed(0), 200,
-                          plant=plant)
+    res = run_closed_loop(
+        make_controller(ControllerSpec("pid"), GraspParams()), reference_from_seed(0), 200, plant=plant
+    )
     assert res.episode.X.shape[1] == 10 and res.episode.survived
     assert res.episode.metrics().angle_err_pct < 5.0
 

@@ -21,15 +21,18 @@ class Demo:
         validate(self)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"horizon": 0}, "Demo.horizon must be ≥ 1 [control steps], got 0"),
-    ({"horizon": 2.5}, "Demo.horizon must be an integer [control steps], got float 2.5"),
-    ({"horizon": True}, "Demo.horizon must be an integer"),
-    ({"sigma0": float("nan")}, "Demo.sigma0 must be finite [V], got nan"),
-    ({"sigma0": 0.0}, "Demo.sigma0 must be > 0 [V], got 0.0"),
-    ({"law": "coulomb"}, "Demo.law must be one of 'sign', 'stick-slip', got 'coulomb'"),
-    ({"limit": -1.0}, "Demo.limit must be > 0 [N], got -1.0"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"horizon": 0}, "Demo.horizon must be ≥ 1 [control steps], got 0"),
+        ({"horizon": 2.5}, "Demo.horizon must be an integer [control steps], got float 2.5"),
+        ({"horizon": True}, "Demo.horizon must be an integer"),
+        ({"sigma0": float("nan")}, "Demo.sigma0 must be finite [V], got nan"),
+        ({"sigma0": 0.0}, "Demo.sigma0 must be > 0 [V], got 0.0"),
+        ({"law": "coulomb"}, "Demo.law must be one of 'sign', 'stick-slip', got 'coulomb'"),
+        ({"limit": -1.0}, "Demo.limit must be > 0 [N], got -1.0"),
+    ],
+)
 def test_bad_values_are_refused_with_field_unit_and_value(kwargs, message):
     with pytest.raises(SettingError) as exc:
         Demo(**kwargs)
@@ -41,11 +44,14 @@ def test_good_values_pass_and_ints_become_floats():
     assert d.sigma0 == 1.0 and isinstance(d.sigma0, float)
 
 
-@pytest.mark.parametrize("name, text, message", [
-    ("horizon", "abc", "must be an integer [control steps], got 'abc'"),
-    ("sigma0", "x", "must be a real number [V], got 'x'"),
-    ("nope", "1", "unknown setting 'nope'"),
-])
+@pytest.mark.parametrize(
+    "name, text, message",
+    [
+        ("horizon", "abc", "must be an integer [control steps], got 'abc'"),
+        ("sigma0", "x", "must be a real number [V], got 'x'"),
+        ("nope", "1", "unknown setting 'nope'"),
+    ],
+)
 def test_strings_are_parsed_by_the_field_type(name, text, message):
     with pytest.raises(SettingError) as exc:
         parse_value(Demo, name, text)

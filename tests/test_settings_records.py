@@ -7,8 +7,8 @@ import inspect
 
 import pytest
 
-from grasp_twin.model.task.env import EnvConfig
 from grasp_twin.model.settings import SettingError, parse_value
+from grasp_twin.model.task.env import EnvConfig
 from grasp_twin.oracle.cmaes import CMAESSettings
 from grasp_twin.oracle.evaluate import EpisodeTask
 from grasp_twin.oracle.friction import SIMULABLE_FRICTION
@@ -35,8 +35,11 @@ CASES = [
     (MPCSettings, {"horizon": "5"}, "MPCSettings.horizon must be an integer [control steps], got str '5'"),
     (PIDSettings, {"bandwidth_common": 0.0}, "PIDSettings.bandwidth_common must be > 0 [rad/s], got 0.0"),
     # a loop of the 1 kHz controller cannot be faster than the Nyquist frequency π/T_c = 3141.6 rad/s
-    (PIDSettings, {"bandwidth_differential": 4000.0}, "PIDSettings.bandwidth_differential must be < 3141.59 "
-                                                      "[rad/s], got 4000.0"),
+    (
+        PIDSettings,
+        {"bandwidth_differential": 4000.0},
+        "PIDSettings.bandwidth_differential must be < 3141.59 [rad/s], got 4000.0",
+    ),
     (PIDSettings, {"damping": -0.5}, "PIDSettings.damping must be > 0 [–], got -0.5"),
     (PIDSettings, {"outer_ratio": 1.5}, "PIDSettings.outer_ratio must be ≤ 1 [–], got 1.5"),
     (LQRSettings, {"voltage_tol": 0.0}, "LQRSettings.voltage_tol must be > 0 [V], got 0.0"),
@@ -52,12 +55,21 @@ CASES = [
     (EnvConfig, {"friction": "coulomb"}, "EnvConfig.friction must be one of"),
     (EnvConfig, {"observation": "partial"}, "EnvConfig.observation must be one of 'full', 'proximal'"),
     (EnvConfig, {"backend": "fortran"}, "EnvConfig.backend must be one of 'casadi', 'numba', 'c', got 'fortran'"),
-    (EpisodeTask, {"spec": ControllerSpec("pid"), "seed": -1, "steps": 5, "params": {}},
-     "EpisodeTask.seed must be ≥ 0 [–], got -1"),
-    (EpisodeTask, {"spec": ControllerSpec("pid"), "seed": 0, "steps": 0, "params": {}},
-     "EpisodeTask.steps must be ≥ 1 [control steps], got 0"),
-    (EpisodeTask, {"spec": ControllerSpec("pid"), "seed": 0, "steps": 5, "params": {}, "friction": "tanh"},
-     "EpisodeTask.friction must be one of"),
+    (
+        EpisodeTask,
+        {"spec": ControllerSpec("pid"), "seed": -1, "steps": 5, "params": {}},
+        "EpisodeTask.seed must be ≥ 0 [–], got -1",
+    ),
+    (
+        EpisodeTask,
+        {"spec": ControllerSpec("pid"), "seed": 0, "steps": 0, "params": {}},
+        "EpisodeTask.steps must be ≥ 1 [control steps], got 0",
+    ),
+    (
+        EpisodeTask,
+        {"spec": ControllerSpec("pid"), "seed": 0, "steps": 5, "params": {}, "friction": "tanh"},
+        "EpisodeTask.friction must be one of",
+    ),
 ]
 
 
@@ -82,8 +94,9 @@ def test_defaults_are_valid_and_every_field_is_documented_with_a_unit(cls):
 
 def test_command_line_strings_are_parsed_by_the_field_type():
     assert parse_value(MPCSettings, "horizon", "7") == 7
-    assert parse_value(LQRSettings, "voltage_tol", "2") == 2.0 and isinstance(parse_value(LQRSettings, "voltage_tol",
-                                                                                          "2"), float)
+    assert parse_value(LQRSettings, "voltage_tol", "2") == 2.0 and isinstance(
+        parse_value(LQRSettings, "voltage_tol", "2"), float
+    )
     with pytest.raises(SettingError, match=r"must be an integer \[control steps\], got 'abc'"):
         parse_value(CMAESSettings, "horizon", "abc")
 

@@ -45,8 +45,9 @@ def test_backends_agree_within_coulomb_quanta_where_velocities_chatter(sims, cha
     p = GraspParams()
     q = coulomb_quanta(p)
     T = len(U) * 1e-3
-    tol = 5 * np.array([q[1] * T, q[1], q[3] * T, q[3], q[5] * T * p.J_G / p.J_m, q[5],
-                        p.k_v * q[1] / p.R, p.k_v * q[3] / p.R])
+    tol = 5 * np.array(
+        [q[1] * T, q[1], q[3] * T, q[3], q[5] * T * p.J_G / p.J_m, q[5], p.k_v * q[1] / p.R, p.k_v * q[3] / p.R]
+    )
     X = {b: s.rollout(x0, U) for b, s in sims.items()}
     for other in ("numba", "casadi"):
         assert np.all(np.abs(X["c"] - X[other]).max(axis=0) <= tol), other
@@ -168,7 +169,7 @@ def test_horizon_cost_agrees_across_backends_and_with_its_definition(sims, movin
     for h in range(3):
         traj = np.asarray(step(x, ca.repmat(ca.DM(cand[0, h]), 1, 500)))
         F = np.asarray(m.outputs(traj))[2]
-        total += np.sum(np.abs(traj[4] - ref[h * 500:(h + 1) * 500]) + 0.01 * np.abs(F - m.params.F_ref))
+        total += np.sum(np.abs(traj[4] - ref[h * 500 : (h + 1) * 500]) + 0.01 * np.abs(F - m.params.F_ref))
         x = traj[:, -1]
     assert costs["c"][0] == pytest.approx(total, rel=1e-9)
     with pytest.raises(ValueError, match="ref must hold 1500"):
@@ -184,7 +185,7 @@ def test_horizon_cost_of_many_start_states_in_one_call_equals_one_call_each(sims
     cand = U[:2][None] + rng.normal(0, 0.2, (9, 2, 2))  # G = 3 groups of 3 candidates, H = 2
     for b in ("c", "numba"):
         sim = sims[b]
-        want = np.concatenate([sim.horizon_cost(X0[g], cand[3 * g:3 * g + 3], REF[g], 1.0, 0.01) for g in range(3)])
+        want = np.concatenate([sim.horizon_cost(X0[g], cand[3 * g : 3 * g + 3], REF[g], 1.0, 0.01) for g in range(3)])
         assert np.array_equal(sim.horizon_cost(X0, cand, REF, 1.0, 0.01), want)  # 17 sequences pad two blocks too
         assert np.array_equal(sim.horizon_cost_unchecked(X0, cand, REF, 1.0, 0.01), want)
     casadi = sims["casadi"].horizon_cost(X0[1:], cand[[3, 6]], REF[1:], 1.0, 0.01)

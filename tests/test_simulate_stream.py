@@ -13,11 +13,11 @@ from typer.testing import CliRunner
 from grasp_twin.analysis.files import write_episode
 from grasp_twin.cli.app import app
 from grasp_twin.model import GraspParams, make_simulator, reference_from_seed, run_open_loop
-from grasp_twin.model.symbolic.equilibrium import equilibrium
-from grasp_twin.model.sim.episode import stream_open_loop
-from grasp_twin.model.task.metrics import MetricSums, episode_metrics
 from grasp_twin.model.realism.plant import Plant
+from grasp_twin.model.sim.episode import stream_open_loop
 from grasp_twin.model.sim.trajectory import stream_trajectory
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.task.metrics import MetricSums, episode_metrics
 from grasp_twin.oracle import harness
 from grasp_twin.oracle.harness import run_closed_loop, stream_closed_loop
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
@@ -68,8 +68,11 @@ def _streamed(tmp_path, controller, steps, chunk, seed=2, **kw):
 @pytest.mark.parametrize("controller, steps", [("lqr", 50), ("push", 100)], ids=["survives", "grasp lost"])
 def test_a_streamed_closed_loop_is_the_in_memory_episode_byte_for_byte(tmp_path, controller, steps):
     # 7 steps a chunk: several chunks and a short last one; the same file, metrics, compute statistics
-    make = (lambda: make_controller(ControllerSpec("lqr"), GraspParams())) if controller == "lqr" else (
-        lambda: Push(at=20))
+    make = (
+        (lambda: make_controller(ControllerSpec("lqr"), GraspParams()))
+        if controller == "lqr"
+        else (lambda: Push(at=20))
+    )
     res = run_closed_loop(make(), reference_from_seed(2), steps, plant=Plant())
     whole = write_episode(res.episode, tmp_path / "memory")["trajectory"].read_bytes()
     (tmp_path / "stream").mkdir()
@@ -109,8 +112,9 @@ def test_the_stream_holds_one_chunk_whatever_the_steps(tmp_path, monkeypatch):
         held.append(len(self.X) + len(self.X_hat) + len(self.F))
 
     monkeypatch.setattr(harness.EpisodeRun, "advance", spy)
-    run, ts = _streamed(tmp_path, make_controller(ControllerSpec("hold"), GraspParams()), 300, chunk=8,
-                        plot_points=16, metric_block=8)
+    run, ts = _streamed(
+        tmp_path, make_controller(ControllerSpec("hold"), GraspParams()), 300, chunk=8, plot_points=16, metric_block=8
+    )
     assert run.survived and ts.rows_written == 301 and max(held) <= 3 * (8 + 1) and ts.largest_chunk <= 8
     assert ts.compute_s.itemsize == 8 and len(ts.compute_s) == 300
     assert len(ts._waiting) <= 2  # the metrics' values not yet summed: at most two chunks'
@@ -119,8 +123,9 @@ def test_the_stream_holds_one_chunk_whatever_the_steps(tmp_path, monkeypatch):
     k = np.rint(trace.t[:-1] / 1e-3).astype(int)
     assert np.all(k % trace.stride == 0) and np.all(np.diff(k) == trace.stride)  # every stride-th instant
     # the metrics summed over blocks of 8 steps are the whole episode's to rounding
-    res = run_closed_loop(make_controller(ControllerSpec("hold"), GraspParams()), reference_from_seed(2), 300,
-                          plant=Plant())
+    res = run_closed_loop(
+        make_controller(ControllerSpec("hold"), GraspParams()), reference_from_seed(2), 300, plant=Plant()
+    )
     whole, streamed = res.episode.metrics().to_dict(), ts.metrics(run.survived).to_dict()
     assert streamed == pytest.approx(whole, rel=1e-12) and streamed["force_err_max_N"] == whole["force_err_max_N"]
 
@@ -132,7 +137,7 @@ def test_metric_sums_over_chunks_are_episode_metrics():
     assert MetricSums(F_REF).add(F, th, ref).metrics(True) == whole  # one chunk: the same reductions
     sums = MetricSums(F_REF)
     for lo in range(0, 1000, 77):
-        sums = sums.add(F[lo:lo + 77], th[lo:lo + 77], ref[lo:lo + 77])
+        sums = sums.add(F[lo : lo + 77], th[lo : lo + 77], ref[lo : lo + 77])
     assert sums.metrics(True).to_dict() == pytest.approx(whole.to_dict(), rel=1e-13) and sums.steps == 1000
     assert MetricSums(F_REF).add(F[:5], th[:5], np.zeros(5)).metrics(False).angle_err_pct is None  # no stroke
     with pytest.raises(ValueError, match="at least one step"):
@@ -148,10 +153,26 @@ def test_an_interrupted_run_leaves_the_old_file_and_no_temporary(tmp_path):
 
 
 def test_simulate_writes_what_the_in_memory_episode_would(tmp_path):
-    out = json.loads(runner.invoke(app, ["simulate", "--controller", "lqr", "--seed", "2", "--steps", "40",
-                                         "--out", str(tmp_path / "cli"), "--json"]).output)
-    res = run_closed_loop(make_controller(ControllerSpec("lqr"), GraspParams()), reference_from_seed(2), 40,
-                          plant=Plant())
+    out = json.loads(
+        runner.invoke(
+            app,
+            [
+                "simulate",
+                "--controller",
+                "lqr",
+                "--seed",
+                "2",
+                "--steps",
+                "40",
+                "--out",
+                str(tmp_path / "cli"),
+                "--json",
+            ],
+        ).output
+    )
+    res = run_closed_loop(
+        make_controller(ControllerSpec("lqr"), GraspParams()), reference_from_seed(2), 40, plant=Plant()
+    )
     files = write_episode(res.episode, tmp_path / "memory")
     assert (tmp_path / "cli" / "trajectory.csv").read_bytes() == files["trajectory"].read_bytes()
     written = json.loads((tmp_path / "cli" / "metrics.json").read_text())
@@ -177,6 +198,13 @@ def test_progress_is_told_of_every_step_once(tmp_path):
     assert sum(told) == 2500 and ts.largest_chunk <= 2000  # the grasp was lost early: the rest told at the end
     told.clear()
     with stream_trajectory(tmp_path / "b.csv", Plant().model().state_names, F_REF) as ts:
-        stream_closed_loop(make_controller(ControllerSpec("hold"), GraspParams()), ref, 2500, ts, plant=Plant(),
-                           chunk=2000, progress=told.append)
+        stream_closed_loop(
+            make_controller(ControllerSpec("hold"), GraspParams()),
+            ref,
+            2500,
+            ts,
+            plant=Plant(),
+            chunk=2000,
+            progress=told.append,
+        )
     assert told == [1000, 1000, 500] and ts.largest_chunk == 2000  # a bar that moves between chunks

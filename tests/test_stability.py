@@ -14,18 +14,24 @@ import scipy.linalg
 from typer.testing import CliRunner
 
 from grasp_twin.cli.app import app
-from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.estimation.estimator import EstimatorSpec
-from grasp_twin.model.symbolic.linearize import linearize
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import SensorSpec
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.linearize import linearize
 from grasp_twin.oracle.harness import EpisodeRun
 from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.pid import DecoupledPID
-from grasp_twin.oracle.stability import (analyze_point, constant_reference, controller_law, ekf_law, loop_margins,
-                                         sensor_law)
+from grasp_twin.oracle.stability import (
+    analyze_point,
+    constant_reference,
+    controller_law,
+    ekf_law,
+    loop_margins,
+    sensor_law,
+)
 
 P = GraspParams()
 THETA = 0.1
@@ -154,7 +160,7 @@ def test_policy_jacobian_matches_finite_differences():
     eq = equilibrium(P, theta_g=THETA)
     pol.reset(constant_reference(THETA), eq.x)
     J = pol.jacobian(eq.x, 0)
-    O, names = pol.observation_jacobian()
+    O, _names = pol.observation_jacobian()
     # the observation's map: finite differences of observe() itself (affine in x; float32 rounding)
     sens = pol._sensors
     obs = lambda x: observe(sens.measure(x), 0, pol.reference, P.F_ref, pol._mask)[0].astype(float)  # noqa: E731
@@ -210,7 +216,7 @@ def test_proximal_ekf_loop_separates_into_the_lqr_and_the_filter_poles(lqr, lqr_
     got = np.array([p.z for p in res.poles])
     for w in want:  # each expected pole is there (a double one may split by ~√rounding)
         assert np.min(np.abs(got - w)) < 1e-6, w
-    rest = sorted(np.abs(got))[:len(got) - len(want)]
+    rest = sorted(np.abs(got))[: len(got) - len(want)]
     # zeros of a delay line: a defective block, which rounding moves by ~(rounding·‖A‖)^(1/k); the
     # interconnected loop rounds otherwise than a hand assembly and puts them ~1.4·10⁻⁶ from 0
     assert np.max(rest) < 1e-5
@@ -237,16 +243,19 @@ def test_a_margin_threshold_flags_what_it_should():
     assert codes == ["PM common", "GM differential", "PM differential"]
 
 
-@pytest.mark.parametrize("args, where", [
-    (["hold"], "CONTROLLER"),
-    (["lqr", "pid", "--set", "force_tol=0.1"], "--set"),
-    (["pid", "--set", "bandwidth_common=-1"], "--set"),
-    (["lqr", "--points", "0"], "--points"),
-    (["lqr", "--gain-margin", "-1"], "--gain-margin"),
-    (["lqr", "--plant", "nowhere"], "--plant"),
-    (["lqr", "--observation", "proximal"], "--observation"),
-    (["policy:/nonexistent"], "CONTROLLER"),
-])
+@pytest.mark.parametrize(
+    "args, where",
+    [
+        (["hold"], "CONTROLLER"),
+        (["lqr", "pid", "--set", "force_tol=0.1"], "--set"),
+        (["pid", "--set", "bandwidth_common=-1"], "--set"),
+        (["lqr", "--points", "0"], "--points"),
+        (["lqr", "--gain-margin", "-1"], "--gain-margin"),
+        (["lqr", "--plant", "nowhere"], "--plant"),
+        (["lqr", "--observation", "proximal"], "--observation"),
+        (["policy:/nonexistent"], "CONTROLLER"),
+    ],
+)
 def test_bad_input_is_one_line_and_exit_2(args, where):
     r = runner.invoke(app, ["analyze", *args])
     assert r.exit_code == 2

@@ -7,17 +7,18 @@ import json
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from grasp_twin.cli.app import app
-from grasp_twin.model.symbolic.dynamics import GraspModel, ModelOptions
-from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import Measurement, SensorSpec
+from grasp_twin.model.symbolic.dynamics import GraspModel, ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.oracle.filter_law import Undetectable, adaptive_rest, ekf_adaptive_law
 from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.stability import analyze_point, ekf_law, sensor_law
-from typer.testing import CliRunner
 
 P = GraspParams()
 THETA = 0.1
@@ -66,8 +67,13 @@ def test_the_law_is_one_step_of_the_filter_at_its_converged_covariance():
     for j in range(ny + 2):
         resp = []
         for sign in (1.0, -1.0):
-            est.z, est.P, est._pending, est._k, est._j = (saved[0].copy(), saved[1].copy(),
-                                                          [u.copy() for u in saved[2]], saved[3], saved[4])
+            est.z, est.P, est._pending, est._k, est._j = (
+                saved[0].copy(),
+                saved[1].copy(),
+                [u.copy() for u in saved[2]],
+                saved[3],
+                saved[4],
+            )
             y, u_prev, got = y_op.copy(), eq.u.copy(), []
             for k in range(steps):  # the law's input at k is [y_k; u_k]; the filter's update(y_k, u_{k−1})
                 y = y_op + (sign * scale[j] * np.eye(ny + 2)[j, :ny] if k == 0 else 0.0)
@@ -92,10 +98,16 @@ def test_with_the_stiffness_frozen_it_is_the_plain_ekf():
     eq = equilibrium(P, theta_g=THETA)
     _, channels = sensor_law(model, PROXIMAL, eq.x)
     plain, _ = ekf_law(model, EstimatorSpec("ekf"), PROXIMAL, model, eq.x, eq.u, channels)
-    frozen = ekf_adaptive_law(EstimatorSpec("ekf-adaptive", stiffness_noise=1e-7).build(model, PROXIMAL.build(model)),
-                              eq.x, 0.0, eq.u, channels)
-    live = ekf_adaptive_law(EstimatorSpec("ekf-adaptive").build(model, PROXIMAL.build(model)), eq.x, 0.0, eq.u,
-                            channels)
+    frozen = ekf_adaptive_law(
+        EstimatorSpec("ekf-adaptive", stiffness_noise=1e-7).build(model, PROXIMAL.build(model)),
+        eq.x,
+        0.0,
+        eq.u,
+        channels,
+    )
+    live = ekf_adaptive_law(
+        EstimatorSpec("ekf-adaptive").build(model, PROXIMAL.build(model)), eq.x, 0.0, eq.u, channels
+    )
     a, b, c = (_markov(law, 300) for law in (plain, frozen.law, live.law))
     peak = np.abs(a).max()
     assert np.abs(b - a).max() < 1e-4 * peak
@@ -113,8 +125,9 @@ def test_on_a_softer_tendon_the_filter_rests_at_its_scale():
     x_f, lam = adaptive_rest(est, soft.model(), eq.x, THETA, P.F_ref)
     assert np.exp(lam) == pytest.approx(0.85, rel=1e-7)
     np.testing.assert_allclose(x_f, eq.x, rtol=1e-9, atol=1e-12)
-    res = analyze_point(LQRIntegral(P), THETA, plant=soft, design=P, sensors=PROXIMAL,
-                        estimator=EstimatorSpec("ekf-adaptive"))
+    res = analyze_point(
+        LQRIntegral(P), THETA, plant=soft, design=P, sensors=PROXIMAL, estimator=EstimatorSpec("ekf-adaptive")
+    )
     assert res.estimator["scale"] == pytest.approx(0.85, rel=1e-7) and res.spectral_radius < 1
 
 
@@ -158,7 +171,7 @@ def test_lqr_through_the_adaptive_filter_separates_and_is_stable():
     # differently (by hand, or control.interconnect) place it up to ~10⁻⁵ apart; 10⁻⁴ there, 10⁻⁵ elsewhere
     for w in want:
         assert np.min(np.abs(got - w)) < (1e-4 if abs(w) < 1e-3 else 1e-5), w
-    assert np.max(sorted(np.abs(got))[:len(got) - len(want)]) < 1e-4
+    assert np.max(sorted(np.abs(got))[: len(got) - len(want)]) < 1e-4
     assert np.max(np.abs(np.linalg.eigvals(filt))) < 1
     for m in res.margins.values():
         assert np.isfinite(m.gain_db) and np.isfinite(m.phase_deg) and m.stability_margin > 0
@@ -166,10 +179,22 @@ def test_lqr_through_the_adaptive_filter_separates_and_is_stable():
 
 def test_analyze_takes_the_adaptive_estimator_and_its_settings():
     runner = CliRunner()
-    args = ["analyze", "lqr", "--points", "1", "--sensors", "realistic", "--observation", "proximal", "--json",
-            "--estimator"]
-    one, half = (json.loads(runner.invoke(app, [*args, e]).output)["controllers"]["lqr"][0]
-                 for e in ("ekf-adaptive", "ekf-adaptive:scale_weight=0.5"))
+    args = [
+        "analyze",
+        "lqr",
+        "--points",
+        "1",
+        "--sensors",
+        "realistic",
+        "--observation",
+        "proximal",
+        "--json",
+        "--estimator",
+    ]
+    one, half = (
+        json.loads(runner.invoke(app, [*args, e]).output)["controllers"]["lqr"][0]
+        for e in ("ekf-adaptive", "ekf-adaptive:scale_weight=0.5")
+    )
     assert one["estimator"]["scale"] == pytest.approx(1.0) and 0 < one["spectral_radius"] < 1
     # the weight scales the controller's view of λ: the same filter and, the true λ being 0, the same
     # eigenvalues (separation holds at any weight), but another loop at the plant input

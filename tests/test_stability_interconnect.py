@@ -48,16 +48,25 @@ def _by_hand(Phi, Gam, sens, est, ctl):
 
 CASES = {
     "lqr": (lambda: LQRIntegral(P), {}),
-    "pid-ekf-proximal": (lambda: DecoupledPID(P), {"sensors": SensorSpec("realistic", channels="proximal"),
-                                                   "estimator": EstimatorSpec("ekf")}),
-    "lqr-ekf-adaptive": (lambda: LQRIntegral(P), {"sensors": SensorSpec("realistic", channels="proximal"),
-                                                  "estimator": EstimatorSpec("ekf-adaptive")}),
+    "pid-ekf-proximal": (
+        lambda: DecoupledPID(P),
+        {"sensors": SensorSpec("realistic", channels="proximal"), "estimator": EstimatorSpec("ekf")},
+    ),
+    "lqr-ekf-adaptive": (
+        lambda: LQRIntegral(P),
+        {"sensors": SensorSpec("realistic", channels="proximal"), "estimator": EstimatorSpec("ekf-adaptive")},
+    ),
     "policy": (lambda: PolicyController(P, PolicySettings(str(SHIPPED))), {}),
     # reads the measurement besides the estimate: the controller's By and Dy
     "windowed-policy-realistic": (
         lambda: PolicyController(REALISTIC.params, PolicySettings(str(SHIPPED.parent / "grasp-sensorless"))),
-        {"plant": REALISTIC, "design": REALISTIC.params, "sensors": SensorSpec("realistic", channels="proximal"),
-         "estimator": EstimatorSpec("ekf")}),
+        {
+            "plant": REALISTIC,
+            "design": REALISTIC.params,
+            "sensors": SensorSpec("realistic", channels="proximal"),
+            "estimator": EstimatorSpec("ekf"),
+        },
+    ),
 }
 
 

@@ -5,8 +5,8 @@ import pytest
 
 from grasp_twin.learning import cexport
 from grasp_twin.model import ModelOptions, make_simulator
-from grasp_twin.model.sim import toolchain
 from grasp_twin.model.sim import build as simbuild
+from grasp_twin.model.sim import toolchain
 
 
 @pytest.mark.parametrize("flags", [simbuild.c_flags, cexport.c_flags], ids=["simulator", "policy"])

@@ -20,11 +20,14 @@ class _Env:
 
 
 def _learner(log: list, saved: dict) -> Learner:
-    return Learner(act=lambda obs: np.zeros(1), record=lambda *a: log.append(("record", a[-1])),
-                   update=lambda step: log.append(("update", step)),
-                   save_best=lambda ev: log.append(("best", ev["step"])),
-                   save_checkpoint=lambda st: saved.update(state=resumed_state(dict(st, evals=list(st["evals"])))),
-                   end_episode=lambda term: log.append(("end", term)))
+    return Learner(
+        act=lambda obs: np.zeros(1),
+        record=lambda *a: log.append(("record", a[-1])),
+        update=lambda step: log.append(("update", step)),
+        save_best=lambda ev: log.append(("best", ev["step"])),
+        save_checkpoint=lambda st: saved.update(state=resumed_state(dict(st, evals=list(st["evals"])))),
+        end_episode=lambda term: log.append(("end", term)),
+    )
 
 
 def _evaluate(step: int) -> dict:

@@ -10,8 +10,15 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from grasp_twin.learning.policy import SHIPPED, PolicyError, load_policy  # noqa: E402
-from grasp_twin.learning.weights import (WEIGHTS, Architecture, WeightsError, from_layers, network,  # noqa: E402
-                                         read_weights, save_weights)
+from grasp_twin.learning.weights import (  # noqa: E402
+    WEIGHTS,
+    Architecture,
+    WeightsError,
+    from_layers,
+    network,
+    read_weights,
+    save_weights,
+)
 
 
 def _random(arch: Architecture, seed: int = 0):
@@ -39,16 +46,23 @@ def shipped_copy(tmp_path):
     return folder
 
 
-@pytest.mark.parametrize("arch", [Architecture(12, (256, 256), 2), Architecture(5, (7,), 1, "tanh", "unit"),
-                                  Architecture(3, (), 2)], ids=["paper", "tanh-unit", "linear"])
+@pytest.mark.parametrize(
+    "arch",
+    [Architecture(12, (256, 256), 2), Architecture(5, (7,), 1, "tanh", "unit"), Architecture(3, (), 2)],
+    ids=["paper", "tanh-unit", "linear"],
+)
 def test_weights_round_trip_bit_for_bit_and_write_the_same_bytes_twice(arch, tmp_path):
     net = _random(arch)
     path = save_weights(tmp_path, net)
     first = path.read_bytes()
     save_weights(tmp_path, net)
     assert path.read_bytes() == first  # a digest of the weights is a digest of the network
-    back = read_weights(path, Architecture.from_record(json.loads(json.dumps(arch.record())), "card"),
-                        hashlib.sha256(first).hexdigest(), "card")
+    back = read_weights(
+        path,
+        Architecture.from_record(json.loads(json.dumps(arch.record())), "card"),
+        hashlib.sha256(first).hexdigest(),
+        "card",
+    )
     x = torch.randn(64, arch.inputs, dtype=torch.float32)
     with torch.no_grad():
         assert torch.equal(back(x), net(x))
@@ -79,20 +93,43 @@ def test_loading_a_policy_unpickles_and_runs_nothing_from_its_folder(shipped_cop
     assert json.loads(res.stdout)["c_check"]["max_diff_V"] < 1e-4
 
 
-@pytest.mark.parametrize("damage, card_changes, needle", [
-    (lambda b: b[: len(b) // 2], {}, "is not a safetensors file"),
-    (lambda b: b"", {}, "is not a safetensors file"),
-    (lambda b: b, {"architecture": {"inputs": 12, "hidden": [256, 128], "outputs": 2}}, "the architecture needs float32 (128"),
-    (lambda b: b, {"architecture": {"inputs": 12, "hidden": [256], "outputs": 2}}, "unexpected encoder._layers.2"),
-    (lambda b: b, {"architecture": {"inputs": 12, "hidden": [256, 256, 8], "outputs": 2}}, "missing encoder"),
-    (lambda b: b, {"architecture": {"inputs": 12, "hidden": [10 ** 9], "outputs": 2}}, "an integer in [1, 4096]"),
-    (lambda b: b, {"architecture": {"inputs": 12, "hidden": [256, 256], "outputs": 2, "activation": "gelu"}},
-     "activation 'gelu' is not one of relu, tanh"),
-    (lambda b: b, {"architecture": {"inputs": 12, "hidden": [256, 256], "outputs": 2, "code": "x"}},
-     "the architecture needs inputs, hidden and outputs"),
-    (lambda b: b, {"architecture": None}, "no architecture"),
-], ids=["truncated", "empty", "narrower-layer", "fewer-layers", "more-layers", "huge-width", "unknown-activation",
-        "unknown-key", "no-architecture"])
+@pytest.mark.parametrize(
+    "damage, card_changes, needle",
+    [
+        (lambda b: b[: len(b) // 2], {}, "is not a safetensors file"),
+        (lambda b: b"", {}, "is not a safetensors file"),
+        (
+            lambda b: b,
+            {"architecture": {"inputs": 12, "hidden": [256, 128], "outputs": 2}},
+            "the architecture needs float32 (128",
+        ),
+        (lambda b: b, {"architecture": {"inputs": 12, "hidden": [256], "outputs": 2}}, "unexpected encoder._layers.2"),
+        (lambda b: b, {"architecture": {"inputs": 12, "hidden": [256, 256, 8], "outputs": 2}}, "missing encoder"),
+        (lambda b: b, {"architecture": {"inputs": 12, "hidden": [10**9], "outputs": 2}}, "an integer in [1, 4096]"),
+        (
+            lambda b: b,
+            {"architecture": {"inputs": 12, "hidden": [256, 256], "outputs": 2, "activation": "gelu"}},
+            "activation 'gelu' is not one of relu, tanh",
+        ),
+        (
+            lambda b: b,
+            {"architecture": {"inputs": 12, "hidden": [256, 256], "outputs": 2, "code": "x"}},
+            "the architecture needs inputs, hidden and outputs",
+        ),
+        (lambda b: b, {"architecture": None}, "no architecture"),
+    ],
+    ids=[
+        "truncated",
+        "empty",
+        "narrower-layer",
+        "fewer-layers",
+        "more-layers",
+        "huge-width",
+        "unknown-activation",
+        "unknown-key",
+        "no-architecture",
+    ],
+)
 def test_a_damaged_file_or_architecture_is_refused_with_the_entry_named(shipped_copy, damage, card_changes, needle):
     path = shipped_copy / WEIGHTS
     path.write_bytes(damage(path.read_bytes()))
@@ -102,11 +139,15 @@ def test_a_damaged_file_or_architecture_is_refused_with_the_entry_named(shipped_
     assert needle in str(err.value), str(err.value)
 
 
-@pytest.mark.parametrize("edit, needle", [
-    (lambda t: t | {"head.bias": torch.tensor([float("nan"), 0.0])}, "head.bias holds a non-finite value"),
-    (lambda t: t | {"head.bias": t["head.bias"].double()}, "head.bias is torch.float64"),
-    (lambda t: t | {"payload": torch.zeros(1)}, "unexpected payload"),
-], ids=["nan", "float64", "extra-tensor"])
+@pytest.mark.parametrize(
+    "edit, needle",
+    [
+        (lambda t: t | {"head.bias": torch.tensor([float("nan"), 0.0])}, "head.bias holds a non-finite value"),
+        (lambda t: t | {"head.bias": t["head.bias"].double()}, "head.bias is torch.float64"),
+        (lambda t: t | {"payload": torch.zeros(1)}, "unexpected payload"),
+    ],
+    ids=["nan", "float64", "extra-tensor"],
+)
 def test_tensors_that_are_not_the_architectures_are_refused(shipped_copy, edit, needle):
     from safetensors.torch import load, save
 
@@ -146,8 +187,7 @@ def test_a_residual_round_trips_through_its_weights_file(tmp_path):
     folder = save_residual(tmp_path / "r", net, cfg, "proximal")
     loaded = load_residual(folder)
     card = json.loads((folder / "card.json").read_text())
-    assert card["architecture"] == {"inputs": n, "hidden": [9, 6], "outputs": 2, "activation": "relu",
-                                    "output": "unit"}
+    assert card["architecture"] == {"inputs": n, "hidden": [9, 6], "outputs": 2, "activation": "relu", "output": "unit"}
     x = torch.from_numpy(rng.normal(size=(32, n)).astype(np.float32))
     with torch.no_grad():
         assert torch.equal(loaded.net(x), net(x))

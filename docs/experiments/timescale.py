@@ -47,6 +47,7 @@ def main() -> None:
     arrays = to_mdp_arrays(train)
     checkpoints = sorted({args.updates // 5, args.updates // 2, args.updates})
     rows = []
+
     def score(algo, eps, g, tau):
         q, G = [], []
         for ep in eps:
@@ -58,8 +59,10 @@ def main() -> None:
             q.append(algo.predict_value(ep["observations"][:keep], ep["actions"][:keep]))
             G.append(ret[:keep])
         q, G = np.concatenate(q), np.concatenate(G)
-        return {"rel_rmse": round(float(np.sqrt(np.mean((q - G) ** 2)) / G.std()), 3),
-                "corr": round(float(np.corrcoef(q, G)[0, 1]), 3)}
+        return {
+            "rel_rmse": round(float(np.sqrt(np.mean((q - G) ** 2)) / G.std()), 3),
+            "corr": round(float(np.corrcoef(q, G)[0, 1]), 3),
+        }
 
     for tau, n in ((0.1, 1), (0.1, 5), (0.5, 1)):
         s = IQLSettings(discount_horizon=tau, n_steps=n, updates=args.updates)

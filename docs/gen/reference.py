@@ -12,14 +12,17 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
+import itertools
 import sys
 import textwrap
 from pathlib import Path
 
 import typer
 
-GENERATED = ("*Generated from the code by `make docs-reference` (`docs/gen/reference.py`); do not edit: "
-             "a test fails when this page and the code disagree.*\n")
+GENERATED = (
+    "*Generated from the code by `make docs-reference` (`docs/gen/reference.py`); do not edit: "
+    "a test fails when this page and the code disagree.*\n"
+)
 
 
 def _cell(text: object) -> str:
@@ -31,9 +34,14 @@ def field_docs(cls: type) -> dict[str, str]:
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs = {}
-    for a, b in zip(body, body[1:]):
-        if (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr)
-                and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)):
+    for a, b in itertools.pairwise(body):
+        if (
+            isinstance(a, ast.AnnAssign)
+            and isinstance(a.target, ast.Name)
+            and isinstance(b, ast.Expr)
+            and isinstance(b.value, ast.Constant)
+            and isinstance(b.value.value, str)
+        ):
             docs[a.target.id] = inspect.cleandoc(b.value.value)
     return docs
 
@@ -88,9 +96,18 @@ def cli_reference() -> str:
     from grasp_twin.cli.app import app
 
     group = typer.main.get_command(app)
-    lines = ["# Command line", "", GENERATED, _cell(group.help), "",
-             "Every command refuses a bad value in one line (`Error: …`, exit status 2) naming the option, "
-             "its unit and the value given.", "", "| command | what it does |", "|---|---|"]
+    lines = [
+        "# Command line",
+        "",
+        GENERATED,
+        _cell(group.help),
+        "",
+        "Every command refuses a bad value in one line (`Error: …`, exit status 2) naming the option, "
+        "its unit and the value given.",
+        "",
+        "| command | what it does |",
+        "|---|---|",
+    ]
     for name in sorted(group.commands):
         sub = group.commands[name]
         lines.append(f"| [`grasp {name}`](#grasp-{name}) | {_cell((sub.help or '').split(chr(10) * 2)[0])} |")
@@ -108,7 +125,7 @@ def _settings_table(cls: type) -> list[str]:
         default = f.default if f.default is not dataclasses.MISSING else "(required)"
         # a field without a setting() unit names its unit at the end of its docstring, "[…]"
         tail = docs.get(f.name, "").rstrip(" .")
-        unit = f.metadata.get("unit") or (tail[tail.rindex("[") + 1:-1] if tail.endswith("]") else "")
+        unit = f.metadata.get("unit") or (tail[tail.rindex("[") + 1 : -1] if tail.endswith("]") else "")
         rows.append(f"| `{f.name}` | `{_cell(default)}` | {_cell(unit)} | {_cell(_rst_to_md(docs.get(f.name, '')))} |")
     return rows + [""]
 
@@ -117,13 +134,17 @@ def environment_reference() -> str:
     import gymnasium as gym
     import numpy as np
 
-    from grasp_twin.model.task import env as envmod
     from grasp_twin.model.names import MEASUREMENTS, STATES
     from grasp_twin.model.realism.sensors import SensorSpec
+    from grasp_twin.model.task import env as envmod
 
     meaning = {s.name: s.description for s in STATES} | {s.name: s.description for s in MEASUREMENTS}
-    meaning |= {"force_err": "F_g − F_ref, grasp-force error", "theta_ref": "θ_ref(t), jaw reference",
-                "angle_err": "θ_g − θ_ref, tracking error", "theta_ref_rate": "dθ_ref/dt, reference rate"}
+    meaning |= {
+        "force_err": "F_g − F_ref, grasp-force error",
+        "theta_ref": "θ_ref(t), jaw reference",
+        "angle_err": "θ_g − θ_ref, tracking error",
+        "theta_ref_rate": "dθ_ref/dt, reference rate",
+    }
     lines = ["# The environment", "", GENERATED]
     lines += ["| id | entry point | settings | max episode steps |", "|---|---|---|---|"]
     for env_id in envmod.ENV_VERSIONS:
@@ -136,26 +157,44 @@ def environment_reference() -> str:
         sensors = SensorSpec() if variant == "full" else SensorSpec(channels="proximal")
         env = envmod.GraspForceEnv(observation=variant, sensors=sensors)
         obs, act = env.observation_space, env.action_space
-        lines += [f"### Observation `{variant}`: `Box({obs.shape}, {obs.dtype})`", "",
-                  "| index | name | meaning | unit | bound ± |", "|---|---|---|---|---|"]
+        lines += [
+            f"### Observation `{variant}`: `Box({obs.shape}, {obs.dtype})`",
+            "",
+            "| index | name | meaning | unit | bound ± |",
+            "|---|---|---|---|---|",
+        ]
         for i, (name, unit) in enumerate(envmod.observation_labels(variant)):
             lines.append(f"| {i} | `{name}` | {_cell(meaning.get(name, ''))} | {unit} | {float(obs.high[i]):.4g} |")
         lines.append("")
         env.close()
-    lines += [f"### Action: `Box({act.shape}, {act.dtype})`", "", "| index | name | meaning | unit | low | high |",
-              "|---|---|---|---|---|---|"]
+    lines += [
+        f"### Action: `Box({act.shape}, {act.dtype})`",
+        "",
+        "| index | name | meaning | unit | low | high |",
+        "|---|---|---|---|---|---|",
+    ]
     from grasp_twin.model.names import INPUTS
 
     for i, s in enumerate(INPUTS):
-        lines.append(f"| {i} | `{s.name}` | {_cell(s.description)} | {s.unit} | {float(act.low[i]):g} | "
-                     f"{float(act.high[i]):g} |")
+        lines.append(
+            f"| {i} | `{s.name}` | {_cell(s.description)} | {s.unit} | {float(act.low[i]):g} | {float(act.high[i]):g} |"
+        )
     cfg = envmod.EnvConfig()
-    lines += ["", "## Settings (`EnvConfig`)", "",
-              f"Derived at the defaults: c_max = {cfg.max_step_cost:.4g} per control step, "
-              f"terminal penalty P = {cfg.penalty:.6g}, agent step {cfg.agent_step * 1e3:g} ms.", ""]
+    lines += [
+        "",
+        "## Settings (`EnvConfig`)",
+        "",
+        f"Derived at the defaults: c_max = {cfg.max_step_cost:.4g} per control step, "
+        f"terminal penalty P = {cfg.penalty:.6g}, agent step {cfg.agent_step * 1e3:g} ms.",
+        "",
+    ]
     lines += _settings_table(envmod.EnvConfig)
-    lines += ["## The environment's own documentation", "",
-              "The module docstring of `grasp_twin.model.task.env`, as the code carries it:", ""]
+    lines += [
+        "## The environment's own documentation",
+        "",
+        "The module docstring of `grasp_twin.model.task.env`, as the code carries it:",
+        "",
+    ]
     doc = _rst_to_md(inspect.cleandoc(envmod.__doc__ or ""))
     lines += [ln.replace("## ", "### ", 1) if ln.startswith("## ") else ln for ln in doc.splitlines()[1:]]
     del np
@@ -169,15 +208,23 @@ def parameters_reference() -> str:
 
     docs = field_docs(GraspParams)
     p = GraspParams()
-    lines = ["# Parameters", "", GENERATED,
-             "One frozen record, `grasp_twin.model.params.GraspParams`, SI units; `grasp params` prints it, "
-             "`--params FILE.toml` reads a flat TOML table `name = value` (missing keys keep their default). "
-             "The confidence in brackets is the source's: high (a datasheet or the dVRK's configuration), "
-             "med, or low (an engineering estimate, `est.`).", "",
-             "| name | default | unit | meaning | source |", "|---|---|---|---|---|"]
+    lines = [
+        "# Parameters",
+        "",
+        GENERATED,
+        "One frozen record, `grasp_twin.model.params.GraspParams`, SI units; `grasp params` prints it, "
+        "`--params FILE.toml` reads a flat TOML table `name = value` (missing keys keep their default). "
+        "The confidence in brackets is the source's: high (a datasheet or the dVRK's configuration), "
+        "med, or low (an engineering estimate, `est.`).",
+        "",
+        "| name | default | unit | meaning | source |",
+        "|---|---|---|---|---|",
+    ]
     for f in dataclasses.fields(GraspParams):
-        lines.append(f"| `{f.name}` | {getattr(p, f.name):.6g} | {f.metadata['unit']} | "
-                     f"{_cell(_rst_to_md(docs.get(f.name, '')))} | {_cell(f.metadata['source'])} |")
+        lines.append(
+            f"| `{f.name}` | {getattr(p, f.name):.6g} | {f.metadata['unit']} | "
+            f"{_cell(_rst_to_md(docs.get(f.name, '')))} | {_cell(f.metadata['source'])} |"
+        )
     lines += ["", "## Derived at the defaults", "", "| quantity | value | unit |", "|---|---|---|"]
     for name in ("k_t", "A_w", "k_w", "m_w", "J_m", "J_G", "mu_phi"):
         lines.append(f"| `{name}` | {getattr(p, name):.6g} | {GraspParams.unit(name)} |")
@@ -187,8 +234,11 @@ def parameters_reference() -> str:
     return "\n".join(lines) + "\n"
 
 
-PAGES = {"reference/cli.md": cli_reference, "reference/environment.md": environment_reference,
-         "reference/parameters.md": parameters_reference}
+PAGES = {
+    "reference/cli.md": cli_reference,
+    "reference/environment.md": environment_reference,
+    "reference/parameters.md": parameters_reference,
+}
 
 
 def write(out: Path) -> None:

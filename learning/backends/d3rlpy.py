@@ -30,15 +30,26 @@ class EpisodeReplay:
 
     extra: dict[str, Any] = {}  # the checkpoint of d3rlpy's buffer has no mark (its format since the start)
 
-    def __init__(self, offline_episodes: list, online: list[dict[str, Any]] = (), picker=None,
-                 clip_on_record: bool = False) -> None:
+    def __init__(
+        self, offline_episodes: list, online: list[dict[str, Any]] = (), picker=None, clip_on_record: bool = False
+    ) -> None:
         from d3rlpy.dataset import Episode, InfiniteBuffer, ReplayBuffer
 
         self.n_offline = len(offline_episodes)
-        saved = [Episode(observations=e["observations"].numpy(), actions=e["actions"].numpy(),
-                         rewards=e["rewards"].numpy(), terminated=e["terminated"]) for e in online]
-        self.buffer = ReplayBuffer(InfiniteBuffer(), episodes=list(offline_episodes) + saved,
-                                   **({"transition_picker": picker} if picker is not None else {}))
+        saved = [
+            Episode(
+                observations=e["observations"].numpy(),
+                actions=e["actions"].numpy(),
+                rewards=e["rewards"].numpy(),
+                terminated=e["terminated"],
+            )
+            for e in online
+        ]
+        self.buffer = ReplayBuffer(
+            InfiniteBuffer(),
+            episodes=list(offline_episodes) + saved,
+            **({"transition_picker": picker} if picker is not None else {}),
+        )
         self.clip_on_record = clip_on_record
 
     def record(self, obs, action, reward: float, terminated: bool, truncated: bool, next_obs, ends: bool) -> None:
@@ -57,9 +68,15 @@ class EpisodeReplay:
         """The online episodes as tensors, in their order."""
         import torch
 
-        return [{"observations": torch.from_numpy(np.asarray(e.observations)),
-                 "actions": torch.from_numpy(np.asarray(e.actions)), "rewards": torch.from_numpy(np.asarray(e.rewards)),
-                 "terminated": bool(e.terminated)} for e in self.buffer.episodes[self.n_offline:]]
+        return [
+            {
+                "observations": torch.from_numpy(np.asarray(e.observations)),
+                "actions": torch.from_numpy(np.asarray(e.actions)),
+                "rewards": torch.from_numpy(np.asarray(e.rewards)),
+                "terminated": bool(e.terminated),
+            }
+            for e in self.buffer.episodes[self.n_offline :]
+        ]
 
 
 class FlatReplay:
@@ -76,16 +93,19 @@ class FlatReplay:
 
     def __init__(self, episodes: list[dict[str, np.ndarray]], extra: int) -> None:
         obs = [np.asarray(e["observations"], np.float32) for e in episodes]
-        parts = {"observations": [o[:-1] for o in obs], "next_observations": [o[1:] for o in obs],
-                 "actions": [np.asarray(e["actions"], np.float32) for e in episodes],
-                 "rewards": [np.asarray(e["rewards"], np.float32).reshape(-1, 1) for e in episodes],
-                 "terminals": [np.asarray(e["terminations"], np.float32).reshape(-1, 1) for e in episodes]}
+        parts = {
+            "observations": [o[:-1] for o in obs],
+            "next_observations": [o[1:] for o in obs],
+            "actions": [np.asarray(e["actions"], np.float32) for e in episodes],
+            "rewards": [np.asarray(e["rewards"], np.float32).reshape(-1, 1) for e in episodes],
+            "terminals": [np.asarray(e["terminations"], np.float32).reshape(-1, 1) for e in episodes],
+        }
         self.n_offline = int(sum(len(e["actions"]) for e in episodes))
         self.size = self.n_offline
         for k, v in parts.items():
             rows = np.concatenate(v)
             arr = np.zeros((self.n_offline + extra,) + rows.shape[1:], np.float32)
-            arr[:self.n_offline] = rows
+            arr[: self.n_offline] = rows
             setattr(self, k, arr)
 
     def add(self, obs, action, reward: float, terminated: bool, next_obs) -> None:
@@ -106,10 +126,16 @@ class FlatReplay:
         from d3rlpy.dataset import TransitionMiniBatch
 
         a = self.actions[idx]
-        return TransitionMiniBatch(observations=self.observations[idx], actions=a, rewards=self.rewards[idx],
-                                   next_observations=self.next_observations[idx], next_actions=np.zeros_like(a),
-                                   terminals=self.terminals[idx], intervals=np.ones((len(idx), 1), np.float32),
-                                   transitions=[])
+        return TransitionMiniBatch(
+            observations=self.observations[idx],
+            actions=a,
+            rewards=self.rewards[idx],
+            next_observations=self.next_observations[idx],
+            next_actions=np.zeros_like(a),
+            terminals=self.terminals[idx],
+            intervals=np.ones((len(idx), 1), np.float32),
+            transitions=[],
+        )
 
     def sample(self, batch_size: int):
         return self.rows(np.random.randint(0, self.size, size=batch_size))
@@ -117,20 +143,28 @@ class FlatReplay:
     def online(self) -> dict[str, Any]:
         import torch
 
-        return {k: torch.from_numpy(getattr(self, k)[self.n_offline:self.size].copy()) for k in self._KEYS}
+        return {k: torch.from_numpy(getattr(self, k)[self.n_offline : self.size].copy()) for k in self._KEYS}
 
     def load_online(self, saved: dict[str, Any]) -> None:
         n = len(saved["rewards"])
         for k in self._KEYS:
-            getattr(self, k)[self.n_offline:self.n_offline + n] = saved[k].numpy()
+            getattr(self, k)[self.n_offline : self.n_offline + n] = saved[k].numpy()
         self.size = self.n_offline + n
 
 
 def save_checkpoint(algo, replay, path: Path, state: dict[str, Any], rng: np.random.Generator) -> None:
     """The learner (weights, optimiser moments, update count), the replay's online transitions,
     the random states and the run's state, atomically, in a weights-only file."""
-    save_learner(algo, path, grad_step=int(algo.grad_step), online=replay.online(), rng=_rng_state(),
-                 explore_rng=generator_state(rng), state=state, **replay.extra)
+    save_learner(
+        algo,
+        path,
+        grad_step=int(algo.grad_step),
+        online=replay.online(),
+        rng=_rng_state(),
+        explore_rng=generator_state(rng),
+        state=state,
+        **replay.extra,
+    )
 
 
 def load_checkpoint(path: Path) -> tuple[Any, dict[str, Any]]:
@@ -147,16 +181,28 @@ def restore_random(payload: dict[str, Any], rng: np.random.Generator) -> None:
     set_generator_state(rng, payload["explore_rng"])
 
 
-def d3rlpy_learner(algo, replay, rng: np.random.Generator, exploration_std: float, batch_size: int,
-                   save_best: Callable[[dict[str, Any]], None], checkpoint: Path) -> Learner:
+def d3rlpy_learner(
+    algo,
+    replay,
+    rng: np.random.Generator,
+    exploration_std: float,
+    batch_size: int,
+    save_best: Callable[[dict[str, Any]], None],
+    checkpoint: Path,
+) -> Learner:
     """``algo`` (a d3rlpy learner acting in volts) on ``replay`` as the trainer's learner."""
 
     def act(obs: np.ndarray) -> np.ndarray:
         return algo.predict(obs[None])[0] + rng.normal(0.0, exploration_std, 2).astype(np.float32)
 
-    return Learner(act=act, record=replay.record, update=lambda step: algo.update(replay.sample(batch_size)),
-                   save_best=save_best, save_checkpoint=lambda st: save_checkpoint(algo, replay, checkpoint, st, rng),
-                   end_episode=replay.end_episode)
+    return Learner(
+        act=act,
+        record=replay.record,
+        update=lambda step: algo.update(replay.sample(batch_size)),
+        save_best=save_best,
+        save_checkpoint=lambda st: save_checkpoint(algo, replay, checkpoint, st, rng),
+        end_episode=replay.end_episode,
+    )
 
 
 __all__ = ["EpisodeReplay", "FlatReplay", "d3rlpy_learner", "load_checkpoint", "restore_random", "save_checkpoint"]

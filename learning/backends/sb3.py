@@ -68,7 +68,7 @@ def _write(buffer, start: int, arrays: dict[str, np.ndarray]) -> None:
     if start + n > buffer.buffer_size:
         raise ValueError(f"{start + n} transitions do not fit the replay buffer of {buffer.buffer_size}")
     for k in _BUFFER:
-        getattr(buffer, k)[start:start + n] = np.asarray(arrays[k]).reshape((n, 1) + getattr(buffer, k).shape[2:])
+        getattr(buffer, k)[start : start + n] = np.asarray(arrays[k]).reshape((n, 1) + getattr(buffer, k).shape[2:])
     buffer.pos = start + n
 
 
@@ -79,11 +79,19 @@ def save_checkpoint(model, n_offline: int, path: Path, state: dict[str, Any], rn
     import torch
 
     rb = model.replay_buffer
-    online = {k: torch.from_numpy(getattr(rb, k)[n_offline:rb.pos].copy()) for k in _BUFFER}
-    payload = {"format": CHECKPOINT_FORMAT, "library": "sb3", "policy": model.policy.state_dict(),
-               "actor_optimizer": model.actor.optimizer.state_dict(),
-               "critic_optimizer": model.critic.optimizer.state_dict(), "n_updates": int(model._n_updates),
-               "online": online, "rng": _rng_state(), "explore_rng": generator_state(rng), "state": state}
+    online = {k: torch.from_numpy(getattr(rb, k)[n_offline : rb.pos].copy()) for k in _BUFFER}
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "library": "sb3",
+        "policy": model.policy.state_dict(),
+        "actor_optimizer": model.actor.optimizer.state_dict(),
+        "critic_optimizer": model.critic.optimizer.state_dict(),
+        "n_updates": int(model._n_updates),
+        "online": online,
+        "rng": _rng_state(),
+        "explore_rng": generator_state(rng),
+        "state": state,
+    }
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
 
@@ -125,8 +133,16 @@ def sample_rows(buffer, n_offline: int, batch_size: int, share: float | None) ->
     return np.concatenate(parts)
 
 
-def td3_update(model, rows: np.ndarray, n_offline: int, critic_lr: float, actor_lr: float, critic_only: bool,
-               alpha: float | None, bc_lambda: float) -> None:
+def td3_update(
+    model,
+    rows: np.ndarray,
+    n_offline: int,
+    critic_lr: float,
+    actor_lr: float,
+    critic_only: bool,
+    alpha: float | None,
+    bc_lambda: float,
+) -> None:
     """One gradient step of SB3's ``TD3.train`` on the buffer rows ``rows``, with the arm's
     changes: ``critic_only`` leaves the actor and target actor alone (the critics and their
     targets go on), ``alpha`` not None uses the TD3+BC actor loss (module docstring) with the
@@ -196,9 +212,18 @@ def split_rate_td3(base):
     return SplitRateTD3
 
 
-def sb3_learner(model, rng: np.random.Generator, exploration_std: float, noise_divisor, n_offline: int,
-                checkpoint: Path, save_best: Callable[[dict[str, Any]], None], batch_size: int,
-                update: Callable[[int], None] | None = None, need_batch: bool = False) -> Learner:
+def sb3_learner(
+    model,
+    rng: np.random.Generator,
+    exploration_std: float,
+    noise_divisor,
+    n_offline: int,
+    checkpoint: Path,
+    save_best: Callable[[dict[str, Any]], None],
+    batch_size: int,
+    update: Callable[[int], None] | None = None,
+    need_batch: bool = False,
+) -> Learner:
     """SB3's TD3 ``model`` as the trainer's learner. The exploration noise is drawn in the units
     of ``exploration_std`` and divided by ``noise_divisor`` into the normalised action (volts:
     half the action range; 1 where it is already normalised). ``update``: one update at an env
@@ -215,32 +240,68 @@ def sb3_learner(model, rng: np.random.Generator, exploration_std: float, noise_d
         return np.clip(a + rng.normal(0.0, exploration_std, n_a) / noise_divisor, -1.0, 1.0).astype(np.float32)
 
     def record(obs, a, r, term, trunc, nxt, ends) -> None:
-        rb.add(obs[None], nxt[None], a[None], np.array([r], np.float32), np.array([term or trunc]),
-               [{"TimeLimit.truncated": bool(trunc and not term)}])
+        rb.add(
+            obs[None],
+            nxt[None],
+            a[None],
+            np.array([r], np.float32),
+            np.array([term or trunc]),
+            [{"TimeLimit.truncated": bool(trunc and not term)}],
+        )
 
     def train(step: int) -> None:
         if hasattr(model, "rates"):
             model.step = step
         model.train(gradient_steps=1, batch_size=batch_size)
 
-    return Learner(act=act, record=record, update=update or train, save_best=save_best,
-                   save_checkpoint=lambda st: save_checkpoint(model, n_offline, checkpoint, st, rng),
-                   ready=(lambda: rb.size() >= batch_size) if need_batch else None)
+    return Learner(
+        act=act,
+        record=record,
+        update=update or train,
+        save_best=save_best,
+        save_checkpoint=lambda st: save_checkpoint(model, n_offline, checkpoint, st, rng),
+        ready=(lambda: rb.size() >= batch_size) if need_batch else None,
+    )
 
 
-def arm_update(model, rates: Rates, n_offline: int, batch_size: int, share: float | None,
-               alpha: Callable[[int], float] | None, bc_lambda: float) -> Callable[[int], None]:
+def arm_update(
+    model,
+    rates: Rates,
+    n_offline: int,
+    batch_size: int,
+    share: float | None,
+    alpha: Callable[[int], float] | None,
+    bc_lambda: float,
+) -> Callable[[int], None]:
     """One :func:`td3_update` per env step with the run's ``rates`` (critic-only updates first),
     batches from :func:`sample_rows` and the TD3+BC weight ``alpha(step)`` (None: SB3's actor loss)."""
 
     def update(step: int) -> None:
         done = model._n_updates  # updates before this one
         rows = sample_rows(model.replay_buffer, n_offline, batch_size, share)
-        td3_update(model, rows, n_offline, rates.learning_rate, rates.actor(step, done), rates.critic_only(done),
-                   alpha(step) if alpha is not None else None, bc_lambda)
+        td3_update(
+            model,
+            rows,
+            n_offline,
+            rates.learning_rate,
+            rates.actor(step, done),
+            rates.critic_only(done),
+            alpha(step) if alpha is not None else None,
+            bc_lambda,
+        )
 
     return update
 
 
-__all__ = ["CHECKPOINT_FORMAT", "arm_update", "fill_offline", "import_sb3", "load_checkpoint", "sample_rows",
-           "save_checkpoint", "sb3_learner", "split_rate_td3", "td3_update"]
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "arm_update",
+    "fill_offline",
+    "import_sb3",
+    "load_checkpoint",
+    "sample_rows",
+    "save_checkpoint",
+    "sb3_learner",
+    "split_rate_td3",
+    "td3_update",
+]

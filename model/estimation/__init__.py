@@ -1,1 +1,3 @@
-"""Estimation: estimators of the state from the measurement (the EKF and the stiffness-adaptive EKF) and identification of parameters from logs."""
+"""Estimation: estimators of the state from the measurement (the EKF and the stiffness-adaptive EKF)
+and identification of parameters from logs.
+"""

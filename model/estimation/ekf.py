@@ -32,9 +32,9 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from ..symbolic.dynamics import T_CONTROL, GraspModel
 from ..realism.sensors import Measurement, NoiseModel
 from ..sim.simulate import make_simulator
+from ..symbolic.dynamics import T_CONTROL, GraspModel
 
 # Smallest standard deviation given to a channel the sensors read exactly (a Kalman gain needs R > 0).
 _FLOOR = {"rad": 1e-7, "rad/s": 1e-5, "A": 1e-7, "N": 1e-6}
@@ -61,10 +61,19 @@ class EKF:
 
     name = "ekf"
 
-    def __init__(self, model: GraspModel, channels: tuple[str, ...], noise: NoiseModel, *,
-                 smoothing: float = 1.0, prediction: str = "plant", torque_noise_jaw: float = 3e-4,
-                 torque_noise_motor: float = 5e-4, voltage_noise: float = 0.05,
-                 initial_theta_g_std: float = 0.03) -> None:
+    def __init__(
+        self,
+        model: GraspModel,
+        channels: tuple[str, ...],
+        noise: NoiseModel,
+        *,
+        smoothing: float = 1.0,
+        prediction: str = "plant",
+        torque_noise_jaw: float = 3e-4,
+        torque_noise_motor: float = 5e-4,
+        voltage_noise: float = 0.05,
+        initial_theta_g_std: float = 0.03,
+    ) -> None:
         if prediction not in ("plant", "linear"):
             raise ValueError(f"prediction must be 'plant' or 'linear', got {prediction!r}")
         self.model = model
@@ -72,32 +81,41 @@ class EKF:
         self.channels = tuple(channels)
         self.noise = noise
         self.prediction = prediction
-        self.settings = {"smoothing": smoothing, "prediction": prediction, "torque_noise_jaw": torque_noise_jaw,
-                         "torque_noise_motor": torque_noise_motor, "voltage_noise": voltage_noise,
-                         "initial_theta_g_std": initial_theta_g_std}
+        self.settings = {
+            "smoothing": smoothing,
+            "prediction": prediction,
+            "torque_noise_jaw": torque_noise_jaw,
+            "torque_noise_motor": torque_noise_motor,
+            "voltage_noise": voltage_noise,
+            "initial_theta_g_std": initial_theta_g_std,
+        }
         nx, nu = model.nx, model.nu
         self.nx, self.nu = nx, nu
         smooth = GraspModel(model.params, replace(model.options, friction="tanh", smoothing=smoothing))
-        self._f = ca.Function("ekf_f", [smooth.x, smooth.u],
-                              [smooth.xdot, ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)])
+        self._f = ca.Function(
+            "ekf_f",
+            [smooth.x, smooth.u],
+            [smooth.xdot, ca.jacobian(smooth.xdot, smooth.x), ca.jacobian(smooth.xdot, smooth.u)],
+        )
         self.sim = make_simulator("c", model=model) if prediction == "plant" else None
         # process noise: torques on the jaw and both motors, each entering its velocity as 1/J
         inertias = np.array(model.inertias).ravel()
         self._G = np.zeros((nx, 3))
         for b, name in enumerate(_BODIES):
             self._G[model.index(name), b] = 1.0 / inertias[b]
-        self._W = np.diag([torque_noise_jaw ** 2, torque_noise_motor ** 2, torque_noise_motor ** 2])
-        self._V = voltage_noise ** 2 * np.eye(nu)
+        self._W = np.diag([torque_noise_jaw**2, torque_noise_motor**2, torque_noise_motor**2])
+        self._V = voltage_noise**2 * np.eye(nu)
         # measurement: the channels used, their rows of h and their noise
         units = {m.name: m.unit for m in model.measurements}
         self.used = tuple(c for c in self.channels if c not in noise.dependent)
         self._pos = np.array([self.channels.index(c) for c in self.used])
         rows = [model.measurement_index(c) for c in self.used]
-        jac_h = ca.Function("ekf_H", [model.x], [model.measure(model.x)[rows], ca.jacobian(model.measure(model.x)[rows],
-                                                                                          model.x)])
+        jac_h = ca.Function(
+            "ekf_H", [model.x], [model.measure(model.x)[rows], ca.jacobian(model.measure(model.x)[rows], model.x)]
+        )
         self._h = jac_h
         std = np.array([max(noise.std.get(c, 0.0), _FLOOR.get(units[c], 1e-7)) for c in self.used])
-        self._R = np.diag(std ** 2)
+        self._R = np.diag(std**2)
         self.delay = int(noise.delay)
         self._theta_g_std = initial_theta_g_std
         self.x = np.zeros(nx)
@@ -112,9 +130,9 @@ class EKF:
         f, A, B = (np.asarray(m, dtype=float) for m in self._f(x, u))
         n, m, w = self.nx, self.nu, self._G.shape[1]
         aug = np.zeros((n + m + w + 1, n + m + w + 1))
-        aug[:n, :n], aug[:n, n:n + m], aug[:n, n + m:n + m + w], aug[:n, -1] = A, B, self._G, f.ravel()
+        aug[:n, :n], aug[:n, n : n + m], aug[:n, n + m : n + m + w], aug[:n, -1] = A, B, self._G, f.ravel()
         E = scipy.linalg.expm(aug * T_CONTROL)
-        return E[:n, :n], E[:n, n:n + m], E[:n, n + m:n + m + w], E[:n, -1]
+        return E[:n, :n], E[:n, n : n + m], E[:n, n + m : n + m + w], E[:n, -1]
 
     def _predict(self, u: np.ndarray) -> None:
         Phi, Gam, Gw, dx = self.discretise(self.x, u)
@@ -123,8 +141,9 @@ class EKF:
 
     def _correct(self, y: Measurement) -> None:
         if y.names != self.channels:
-            raise ValueError(f"measurement channels {y.names} differ from the ones the estimator was built for "
-                             f"{self.channels}")
+            raise ValueError(
+                f"measurement channels {y.names} differ from the ones the estimator was built for {self.channels}"
+            )
         h, H = (np.asarray(m, dtype=float) for m in self._h(self.x))
         r = y.values[self._pos] - h.ravel()
         PHt = self.P @ H.T
@@ -145,8 +164,9 @@ class EKF:
     def reset(self, y0: Measurement) -> np.ndarray:
         """x̂_0: at rest, positions and currents from y0, the jaw angle that balances the jaw."""
         if y0.names != self.channels:
-            raise ValueError(f"measurement channels {y0.names} differ from the ones the estimator was built for "
-                             f"{self.channels}")
+            raise ValueError(
+                f"measurement channels {y0.names} differ from the ones the estimator was built for {self.channels}"
+            )
         m = self.model
         x = np.zeros(self.nx)
         for name in self.state_names:
@@ -163,7 +183,7 @@ class EKF:
         self.x = x
         std = np.array([max(self.noise.std.get(n, 0.0), 1e-6) for n in self.state_names])
         std[m.index("theta_g")] = self._theta_g_std if "theta_g" not in self.channels else std[m.index("theta_g")]
-        self.P = np.diag(std ** 2)
+        self.P = np.diag(std**2)
         self._pending, self._k, self._j = [], 0, 0
         return x.copy()
 
@@ -172,8 +192,13 @@ class EKF:
         return delayed_update(self, y, u_applied)
 
     def describe(self) -> dict:
-        return {"name": self.name, "states": list(self.state_names), "channels_used": list(self.used),
-                "delay": self.delay, **self.settings}
+        return {
+            "name": self.name,
+            "states": list(self.state_names),
+            "channels_used": list(self.used),
+            "delay": self.delay,
+            **self.settings,
+        }
 
 
 __all__ = ["EKF"]

@@ -52,10 +52,10 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from ..symbolic.dynamics import T_CONTROL, GraspModel
-from .ekf import EKF, delayed_update
 from ..realism.sensors import Measurement, NoiseModel
 from ..sim.simulate import make_simulator
+from ..symbolic.dynamics import T_CONTROL, GraspModel
+from .ekf import EKF, delayed_update
 
 _POSITIONS = ("theta_m1", "theta_m2", "theta_g")
 _RATES = ("omega_m1", "omega_m2", "omega_g")
@@ -72,10 +72,19 @@ class AdaptiveEKF:
 
     name = "ekf-adaptive"
 
-    def __init__(self, filter_model: GraspModel, design_model: GraspModel, channels: tuple[str, ...],
-                 noise: NoiseModel, *, stiffness_noise: float = 0.05, initial_stiffness_std: float = 0.01,
-                 scale_weight: float = 1.0, scale_bounds: tuple[float, float] = (0.5, 2.0),
-                 **ekf_settings) -> None:
+    def __init__(
+        self,
+        filter_model: GraspModel,
+        design_model: GraspModel,
+        channels: tuple[str, ...],
+        noise: NoiseModel,
+        *,
+        stiffness_noise: float = 0.05,
+        initial_stiffness_std: float = 0.01,
+        scale_weight: float = 1.0,
+        scale_bounds: tuple[float, float] = (0.5, 2.0),
+        **ekf_settings,
+    ) -> None:
         """``filter_model``: the model the filter runs on (nominal k_w); ``design_model``: the
         controller's, whose states x̃ are given out. ``stiffness_noise`` σ_λ [1/√s],
         ``initial_stiffness_std`` σ of ln s at the start [–], ``scale_weight`` w: the controller is
@@ -84,8 +93,10 @@ class AdaptiveEKF:
         if not 0.0 <= scale_weight <= 1.0:
             raise ValueError(f"scale_weight must be in [0, 1] [–], got {scale_weight!r}")
         if filter_model.state_names != design_model.state_names:
-            raise ValueError(f"the estimator's model has the states {filter_model.state_names}; the controller's "
-                             f"has {design_model.state_names} (friction nodes cannot be mapped: leave them out)")
+            raise ValueError(
+                f"the estimator's model has the states {filter_model.state_names}; the controller's "
+                f"has {design_model.state_names} (friction nodes cannot be mapped: leave them out)"
+            )
         lo, hi = scale_bounds
         if not 0 < lo < 1 < hi:
             raise ValueError(f"scale_bounds must be 0 < s_min < 1 < s_max [–], got {scale_bounds!r}")
@@ -93,13 +104,16 @@ class AdaptiveEKF:
         self.filter_model, self.model = filter_model, design_model  # ``model``: what x̃ (and F̂_g) is of
         self.state_names = design_model.state_names
         self.channels, self.used, self.delay = self.base.channels, self.base.used, self.base.delay
-        self.settings = self.base.settings | {"stiffness_noise": stiffness_noise,
-                                              "initial_stiffness_std": initial_stiffness_std,
-                                              "scale_weight": scale_weight, "scale_bounds": [lo, hi],
-                                              "filter_options": filter_model.options.key()}
+        self.settings = self.base.settings | {
+            "stiffness_noise": stiffness_noise,
+            "initial_stiffness_std": initial_stiffness_std,
+            "scale_weight": scale_weight,
+            "scale_bounds": [lo, hi],
+            "filter_options": filter_model.options.key(),
+        }
         self._w = scale_weight
-        self._q_lam = stiffness_noise ** 2 * T_CONTROL
-        self._lam0_var = initial_stiffness_std ** 2
+        self._q_lam = stiffness_noise**2 * T_CONTROL
+        self._lam0_var = initial_stiffness_std**2
         self._lam_bounds = (np.log(lo), np.log(hi))
         nx, nu = filter_model.nx, filter_model.nu
         self.nx, self.nu = nx, nu
@@ -144,8 +158,10 @@ class AdaptiveEKF:
             a = np.asarray(fs(x, u, np.log(_CHECK_SCALE))).ravel()
             b = np.asarray(ref.ode(x, u)).ravel()
             if not np.allclose(a, b, rtol=1e-9, atol=1e-9 * np.max(np.abs(b))):
-                raise ValueError("the estimator's model is not affine in the tendon stiffness k_w: "
-                                 "f(x, u; s) cannot be written from two instances")
+                raise ValueError(
+                    "the estimator's model is not affine in the tendon stiffness k_w: "
+                    "f(x, u; s) cannot be written from two instances"
+                )
 
     # --- the pieces ---------------------------------------------------------------------------
     @property
@@ -158,9 +174,9 @@ class AdaptiveEKF:
         f, A, B = (np.asarray(m, dtype=float) for m in self._fz(z, u))
         n, m, w = self.nx + 1, self.nu, 3
         aug = np.zeros((n + m + w + 1, n + m + w + 1))
-        aug[:n, :n], aug[:n, n:n + m], aug[:n, n + m:n + m + w], aug[:n, -1] = A, B, self._G, f.ravel()
+        aug[:n, :n], aug[:n, n : n + m], aug[:n, n + m : n + m + w], aug[:n, -1] = A, B, self._G, f.ravel()
         E = scipy.linalg.expm(aug * T_CONTROL)
-        return E[:n, :n], E[:n, n:n + m], E[:n, n + m:n + m + w], E[:n, -1]
+        return E[:n, :n], E[:n, n : n + m], E[:n, n + m : n + m + w], E[:n, -1]
 
     def _step_mean(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
         s = float(np.exp(z[-1]))
@@ -177,8 +193,9 @@ class AdaptiveEKF:
 
     def _correct(self, y: Measurement) -> None:
         if y.names != self.channels:
-            raise ValueError(f"measurement channels {y.names} differ from the ones the estimator was built for "
-                             f"{self.channels}")
+            raise ValueError(
+                f"measurement channels {y.names} differ from the ones the estimator was built for {self.channels}"
+            )
         h, H = (np.asarray(m, dtype=float) for m in self.base._h(self.z[:-1]))
         H = np.hstack([H, np.zeros((H.shape[0], 1))])  # y = h(x): no direct view of s
         r = y.values[self.base._pos] - h.ravel()
@@ -223,8 +240,15 @@ class AdaptiveEKF:
         return delayed_update(self, y, u_applied)
 
     def describe(self) -> dict:
-        return {"name": self.name, "states": list(self.state_names), "channels_used": list(self.used),
-                "delay": self.delay, "scale": self.scale, "scale_given": self.scale ** self._w, **self.settings}
+        return {
+            "name": self.name,
+            "states": list(self.state_names),
+            "channels_used": list(self.used),
+            "delay": self.delay,
+            "scale": self.scale,
+            "scale_given": self.scale**self._w,
+            **self.settings,
+        }
 
 
 __all__ = ["AdaptiveEKF", "scaled_stiffness"]

@@ -19,10 +19,10 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from ..symbolic.dynamics import GraspModel
-from ..registry import Entry, Registry
 from ..realism.sensors import IdealSensors, Measurement, NoiseModel
+from ..registry import Entry, Registry
 from ..settings import SettingError, setting, validate
+from ..symbolic.dynamics import GraspModel
 
 
 class Estimator(Protocol):
@@ -42,16 +42,19 @@ class MeasuredState:
         """``state_names``: the controller model's states (``GraspModel.state_names``)."""
         missing = [n for n in state_names if n not in channels]
         if missing:
-            raise ValueError(f"the controller's model has the state(s) {', '.join(missing)}, which the sensors do "
-                             f"not measure (measured: {', '.join(channels)}); a model-based estimator is needed")
+            raise ValueError(
+                f"the controller's model has the state(s) {', '.join(missing)}, which the sensors do "
+                f"not measure (measured: {', '.join(channels)}); a model-based estimator is needed"
+            )
         self.state_names = tuple(state_names)
         self.channels = tuple(channels)
         self._rows = np.array([self.channels.index(n) for n in self.state_names])
 
     def _read(self, y: Measurement) -> np.ndarray:
         if y.names != self.channels:
-            raise ValueError(f"measurement channels {y.names} differ from the ones the estimator was built for "
-                             f"{self.channels}")
+            raise ValueError(
+                f"measurement channels {y.names} differ from the ones the estimator was built for {self.channels}"
+            )
         return y.values[self._rows].copy()
 
     def reset(self, y0: Measurement) -> np.ndarray:
@@ -124,8 +127,10 @@ class EstimatorSpec:
             from ..realism.presets import PRESETS  # presets → plant → the C kernels: loaded where a preset is named
 
             if self.structure not in PRESETS:
-                raise ValueError(f"EstimatorSpec.structure must be 'design' or a plant preset "
-                                 f"({', '.join(PRESETS)}), got {self.structure!r}")
+                raise ValueError(
+                    f"EstimatorSpec.structure must be 'design' or a plant preset "
+                    f"({', '.join(PRESETS)}), got {self.structure!r}"
+                )
 
     def filter_model(self, design_model: GraspModel) -> GraspModel:
         """The model the adaptive filter runs on, by ``structure`` (the friction nodes left out)."""
@@ -139,24 +144,33 @@ class EstimatorSpec:
         params, options = records(self.structure)
         paper = GraspParams()  # the preset's realism parameters: where it departs from the paper's record
         realism = {f: getattr(params, f) for f in paper.to_dict() if getattr(params, f) != getattr(paper, f)}
-        return GraspModel(design_model.params.replace(**realism),
-                          replace(options, tendon_friction=False, friction=design_model.options.friction))
+        return GraspModel(
+            design_model.params.replace(**realism),
+            replace(options, tendon_friction=False, friction=design_model.options.friction),
+        )
 
-    def build(self, design_model: GraspModel, sensors: IdealSensors) -> "Estimator":
+    def build(self, design_model: GraspModel, sensors: IdealSensors) -> Estimator:
         """The estimator for a controller designed on ``design_model`` reading ``sensors``
         (a built sensor model: its channels and, for the EKF, its noise model)."""
         return ESTIMATORS.entry(self.name).load_factory()(self, design_model, sensors)
 
     def filter_settings(self) -> dict:
         """The settings both Kalman filters take."""
-        return dict(smoothing=self.smoothing, torque_noise_jaw=self.torque_noise_jaw,
-                    torque_noise_motor=self.torque_noise_motor, voltage_noise=self.voltage_noise,
-                    initial_theta_g_std=self.initial_theta_g_std)
+        return dict(
+            smoothing=self.smoothing,
+            torque_noise_jaw=self.torque_noise_jaw,
+            torque_noise_motor=self.torque_noise_motor,
+            voltage_noise=self.voltage_noise,
+            initial_theta_g_std=self.initial_theta_g_std,
+        )
 
 
 def _noise(sensors: IdealSensors) -> NoiseModel:
-    return sensors.noise_model() if hasattr(sensors, "noise_model") else NoiseModel(
-        {c: 0.0 for c in sensors.channels}, 0, ())
+    return (
+        sensors.noise_model()
+        if hasattr(sensors, "noise_model")
+        else NoiseModel(dict.fromkeys(sensors.channels, 0.0), 0, ())
+    )
 
 
 def _measured(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealSensors) -> Estimator:
@@ -166,29 +180,49 @@ def _measured(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealSenso
 def _ekf(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealSensors) -> Estimator:
     from .ekf import EKF  # the filters load the simulators: only where one is built
 
-    return EKF(design_model, sensors.channels, _noise(sensors), prediction=spec.prediction,
-               **spec.filter_settings())  # type: ignore[arg-type]
+    return EKF(design_model, sensors.channels, _noise(sensors), prediction=spec.prediction, **spec.filter_settings())  # type: ignore[arg-type]
 
 
 def _ekf_adaptive(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealSensors) -> Estimator:
     from .ekf_adaptive import AdaptiveEKF
 
-    return AdaptiveEKF(spec.filter_model(design_model), design_model, sensors.channels, _noise(sensors),
-                       stiffness_noise=spec.stiffness_noise, scale_weight=spec.scale_weight,
-                       initial_stiffness_std=spec.initial_stiffness_std,
-                       **spec.filter_settings())  # type: ignore[arg-type]
+    return AdaptiveEKF(
+        spec.filter_model(design_model),
+        design_model,
+        sensors.channels,
+        _noise(sensors),
+        stiffness_noise=spec.stiffness_noise,
+        scale_weight=spec.scale_weight,
+        initial_stiffness_std=spec.initial_stiffness_std,
+        **spec.filter_settings(),
+    )  # type: ignore[arg-type]
 
 
-ESTIMATORS = Registry("estimator", [
-    Entry("measured", _measured, "the measured channels named like the controller's states, for full-state sensing",
-          EstimatorSpec),
-    Entry("ekf", _ekf, "extended Kalman filter on the controller's model, any channels, proximal-only included",
-          EstimatorSpec),
-    Entry("ekf-adaptive", _ekf_adaptive, "the EKF with the tendon-stiffness scale ln s, giving estimated tensions",
-          EstimatorSpec),
-])
+ESTIMATORS = Registry(
+    "estimator",
+    [
+        Entry(
+            "measured",
+            _measured,
+            "the measured channels named like the controller's states, for full-state sensing",
+            EstimatorSpec,
+        ),
+        Entry(
+            "ekf",
+            _ekf,
+            "extended Kalman filter on the controller's model, any channels, proximal-only included",
+            EstimatorSpec,
+        ),
+        Entry(
+            "ekf-adaptive",
+            _ekf_adaptive,
+            "the EKF with the tendon-stiffness scale ln s, giving estimated tensions",
+            EstimatorSpec,
+        ),
+    ],
+)
 """Estimator name → entry, whose factory is called ``(spec, design_model, sensors)``: the command
 line's ``--estimator`` choices (besides "none": the harness default)."""
 
 
-__all__ = ["ESTIMATORS", "Estimator", "MeasuredState", "EstimatorSpec"]
+__all__ = ["ESTIMATORS", "Estimator", "EstimatorSpec", "MeasuredState"]

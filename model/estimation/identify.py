@@ -57,11 +57,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ..symbolic.coefficients import PARAM_NAMES
-from ..symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions, _equations
 from ..names import INPUT_NAMES, STATE_NAMES
 from ..params import GraspParams
 from ..settings import setting, validate
+from ..symbolic.coefficients import PARAM_NAMES
+from ..symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions, _equations
 
 PROXIMAL_COLUMNS: tuple[str, ...] = ("theta_m1", "theta_m2", "omega_m1", "omega_m2", "I_1", "I_2")
 LOG_COLUMNS: tuple[str, ...] = ("t",) + PROXIMAL_COLUMNS + INPUT_NAMES
@@ -171,11 +171,19 @@ def read_log(path: str | Path, min_rows: int = 20) -> ProximalLog:
     bad = np.flatnonzero(np.abs(dt - T_CONTROL) > 1e-6 * T_CONTROL)
     if bad.size:
         k = int(bad[0])
-        raise LogError(f"{path}, line {k + 3}: t steps by {dt[k]:.6g} s from the line before; the model's "
-                       f"control period is T_c = {T_CONTROL:g} s")
+        raise LogError(
+            f"{path}, line {k + 3}: t steps by {dt[k]:.6g} s from the line before; the model's "
+            f"control period is T_c = {T_CONTROL:g} s"
+        )
     get = lambda *names: data[:, [LOG_COLUMNS.index(n) for n in names]]  # noqa: E731
-    return ProximalLog(t=t, theta=get("theta_m1", "theta_m2"), omega=get("omega_m1", "omega_m2"),
-                       current=get("I_1", "I_2"), V=get(*INPUT_NAMES)[:-1], source=str(path))
+    return ProximalLog(
+        t=t,
+        theta=get("theta_m1", "theta_m2"),
+        omega=get("omega_m1", "omega_m2"),
+        current=get("I_1", "I_2"),
+        V=get(*INPUT_NAMES)[:-1],
+        source=str(path),
+    )
 
 
 # --- the symbolic common mode -----------------------------------------------------------
@@ -238,17 +246,26 @@ def common_mode_step(nominal: GraspParams, names: tuple[str, ...]) -> ca.Functio
     N = Jv[:, 0] + Jv[:, 1]  # c depends on v only through v_c = (V_1 + V_2)/2
     G = Jphi[:, 1] + Jphi[:, 2]  # ... and on the signs only through φ_c = (φ_1 + φ_2)/2
     off = ca.substitute(c_next, ca.vertcat(x, v, phi), ca.DM.zeros(len(STATE_NAMES) + 5))
-    coupling = ca.vertcat(ca.vec(Jx - ca.mtimes(M, ca.DM(T))), Jv[:, 0] - Jv[:, 1], Jphi[:, 1] - Jphi[:, 2],
-                          Jphi[:, 0], off)
+    coupling = ca.vertcat(
+        ca.vec(Jx - ca.mtimes(M, ca.DM(T))), Jv[:, 0] - Jv[:, 1], Jphi[:, 1] - Jphi[:, 2], Jphi[:, 0], off
+    )
     check = ca.Function("coupling", [q, x, v, phi], [coupling, ca.vec(Jx)])
     rng = np.random.default_rng(0)
     for _ in range(2):  # the split holds as a function of q, so at random factors too
-        gap, scale = (np.abs(np.asarray(a)).max() for a in check(rng.uniform(0.5, 2.0, len(names)),
-                                                                   rng.normal(size=len(STATE_NAMES)),
-                                                                   rng.normal(size=2), rng.normal(size=3)))
+        gap, scale = (
+            np.abs(np.asarray(a)).max()
+            for a in check(
+                rng.uniform(0.5, 2.0, len(names)),
+                rng.normal(size=len(STATE_NAMES)),
+                rng.normal(size=2),
+                rng.normal(size=3),
+            )
+        )
         if gap > 1e-12 * max(scale, 1.0):
-            raise AssertionError(f"the model's common mode couples to the differential/jaw states "
-                                 f"(gap {gap:.3g}); the proximal fit's formulation does not hold")
+            raise AssertionError(
+                f"the model's common mode couples to the differential/jaw states "
+                f"(gap {gap:.3g}); the proximal fit's formulation does not hold"
+            )
     aug = ca.SX.zeros(6, 6)
     aug[:3, :3] = M - ca.DM.eye(3)
     aug[:3, 3], aug[:3, 4], aug[:3, 5] = N, G, off
@@ -303,8 +320,8 @@ def _windows(log: ProximalLog, s: IdentifySettings) -> tuple[_Windows, dict[str,
     nw = len(starts)
     C, U, mask = np.zeros((nw, W + 1, 3)), np.zeros((nw, W, 3)), np.zeros((nw, W + 1))
     for i, (a, length) in enumerate(zip(starts, lengths)):
-        C[i, : length + 1] = c[a: a + length + 1]
-        U[i, :length] = u[a: a + length]
+        C[i, : length + 1] = c[a : a + length + 1]
+        U[i, :length] = u[a : a + length]
         mask[i, : length + 1] = 1.0
     counts = {"intervals": int(n), "usable": int(ok.sum()), "in_windows": int(sum(lengths)), "windows": nw}
     channel = np.array([1.0, 1.0 if s.fit_velocity else 0.0, 1.0])
@@ -324,8 +341,11 @@ def _propagate(win: _Windows, c0: np.ndarray, Phi: np.ndarray, dPhi: np.ndarray)
     for j in range(W1 - 1):
         Uj = win.U[:, j]
         C[:, j + 1] = C[:, j] @ P.T + Uj @ B.T
-        Sq[:, j + 1] = (np.einsum("ab,wbi->wai", P, Sq[:, j]) + np.einsum("iab,wb->wai", dPP, C[:, j])
-                        + np.einsum("iab,wb->wai", dB, Uj))
+        Sq[:, j + 1] = (
+            np.einsum("ab,wbi->wai", P, Sq[:, j])
+            + np.einsum("iab,wb->wai", dPP, C[:, j])
+            + np.einsum("iab,wb->wai", dB, Uj)
+        )
         Sc[:, j + 1] = np.einsum("ab,wbc->wac", P, Sc[:, j])
     return C, Sq, Sc
 
@@ -387,9 +407,13 @@ class Identification:
         sd = np.sqrt(np.abs(np.diag(self.covariance)))
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = self.covariance / np.outer(sd, sd)
-        return {"estimates": {e.name: asdict(e) | {"factor": e.factor} for e in self.estimates},
-                "params": self.params.to_dict(), "covariance_factors": finite(self.covariance),
-                "correlation": finite(corr), **self.report}
+        return {
+            "estimates": {e.name: asdict(e) | {"factor": e.factor} for e in self.estimates},
+            "params": self.params.to_dict(),
+            "covariance_factors": finite(self.covariance),
+            "correlation": finite(corr),
+            **self.report,
+        }
 
 
 def _gauss_newton(win, c0, q, f, sigma, s: IdentifySettings):
@@ -414,8 +438,12 @@ def _gauss_newton(win, c0, q, f, sigma, s: IdentifySettings):
     return q, c0, it + 1
 
 
-def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[str, ...] = DEFAULT_FIT,
-             settings: IdentifySettings | None = None) -> Identification:
+def identify(
+    log: ProximalLog,
+    nominal: GraspParams | None = None,
+    fit: tuple[str, ...] = DEFAULT_FIT,
+    settings: IdentifySettings | None = None,
+) -> Identification:
     """Fit the fields ``fit`` of ``nominal`` (default GraspParams()) to the proximal log."""
     nominal = nominal if nominal is not None else GraspParams()
     s = settings or IdentifySettings()
@@ -430,9 +458,11 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
     n_unknown = len(fit) + 3 * counts["windows"]
     n_data = int(win.channel.sum()) * (counts["in_windows"] + counts["windows"]) if counts["windows"] else 0
     if counts["windows"] == 0 or n_data < 2 * n_unknown + 10:
-        raise LogError(f"{log.source}: only {counts['usable']} of {counts['intervals']} intervals have both motors "
-                       f"moving faster than {s.omega_band:g} rad/s without reversing ({counts['windows']} windows "
-                       f"of ≥ {s.min_window}); excite the motors more or lower omega_band")
+        raise LogError(
+            f"{log.source}: only {counts['usable']} of {counts['intervals']} intervals have both motors "
+            f"moving faster than {s.omega_band:g} rad/s without reversing ({counts['windows']} windows "
+            f"of ≥ {s.min_window}); excite the motors more or lower omega_band"
+        )
     c0 = win.C[:, 0].copy()
     q = np.ones(len(fit))
     # channel weights: first each channel's spread, then (second pass) its own residual RMS
@@ -452,8 +482,11 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
     keep = S > s.null_tol * S[0]
     cov = (Vt[keep].T / S[keep] ** 2) @ Vt[keep] * s2
     null = Vt[~keep]
-    identifiable = np.array([np.all(np.abs(null[:, i]) < 1e-3) for i in range(len(fit))]) if null.size \
+    identifiable = (
+        np.array([np.all(np.abs(null[:, i]) < 1e-3) for i in range(len(fit))])
+        if null.size
         else np.ones(len(fit), dtype=bool)
+    )
     cov[~identifiable, :] = np.nan
     cov[:, ~identifiable] = np.nan
     z = NormalDist().inv_cdf(0.5 + s.confidence / 2)
@@ -463,8 +496,9 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
         value = nom * q[i]
         if identifiable[i]:
             std = abs(nom) * math.sqrt(max(cov[i, i], 0.0))
-            estimates.append(Estimate(name, GraspParams.unit(name), nom, value, std, value - z * std, value + z * std,
-                                      True))
+            estimates.append(
+                Estimate(name, GraspParams.unit(name), nom, value, std, value - z * std, value + z * std, True)
+            )
             changes[name] = value
         else:
             estimates.append(Estimate(name, GraspParams.unit(name), nom, value, None, None, None, False))
@@ -477,37 +511,52 @@ def identify(log: ProximalLog, nominal: GraspParams | None = None, fit: tuple[st
         raise LogError(f"{log.source}: the fit left the parameters' admissible range: {exc}") from None
     sens = _sensitivity(win, c0, params, sigma)
     report = {
-        "log": log.source, "rows": int(log.t.size), "data": counts, "iterations": iters,
-        "residual_rms": {name: {"value": float(sigma[k]) if win.channel[k] else None, "unit": unit}
-                         for k, (name, unit) in enumerate(CHANNELS)},
+        "log": log.source,
+        "rows": int(log.t.size),
+        "data": counts,
+        "iterations": iters,
+        "residual_rms": {
+            name: {"value": float(sigma[k]) if win.channel[k] else None, "unit": unit}
+            for k, (name, unit) in enumerate(CHANNELS)
+        },
         "residual_variance": s2,
         "identifiability": _identifiability(fit, S, Vt, keep, cov, s, sens["not_seen"]),
         "sensitivity": sens,
-        "settings": asdict(s), "fit": list(fit), "confidence": s.confidence,
+        "settings": asdict(s),
+        "fit": list(fit),
+        "confidence": s.confidence,
         "formulation": "output-error multiple shooting on the proximal common mode (motor sums), "
-                       "friction signs from the log; jaw parameters do not enter it",
+        "friction signs from the log; jaw parameters do not enter it",
     }
     return Identification(tuple(estimates), params, cov, report)
 
 
 def _identifiability(fit, S, Vt, keep, cov, s: IdentifySettings, not_seen: list[str]) -> dict[str, Any]:
     rel = S / S[0]
-    out: dict[str, Any] = {"singular_values": S.tolist(), "relative": rel.tolist(),
-                           "condition": float(S[0] / S[keep][-1]), "unidentifiable": [], "correlated": []}
+    out: dict[str, Any] = {
+        "singular_values": S.tolist(),
+        "relative": rel.tolist(),
+        "condition": float(S[0] / S[keep][-1]),
+        "unidentifiable": [],
+        "correlated": [],
+    }
     for k in np.flatnonzero(~keep):
         v = Vt[k]
         names = [fit[i] for i in np.flatnonzero(np.abs(v) > 0.05)]
         direction = {fit[i]: round(float(v[i]), 4) for i in np.flatnonzero(np.abs(v) > 0.05)}
         prod = set(names) <= set(STIFFNESS_FIELDS) and len(names) > 1
         if set(names) <= set(not_seen):
-            why = ("not in the proximal common mode: jaw-side terms act only through the unmeasured jaw state, "
-                   "which this formulation does not estimate")
+            why = (
+                "not in the proximal common mode: jaw-side terms act only through the unmeasured jaw state, "
+                "which this formulation does not estimate"
+            )
         elif prod:
             why = "they enter only through k_w = E·A·α/L_w: only their product is identifiable"
         else:
             why = "the log leaves this combination of relative changes undetermined"
-        out["unidentifiable"].append({"parameters": names, "direction": direction,
-                                      "relative_singular_value": float(rel[k]), "why": why})
+        out["unidentifiable"].append(
+            {"parameters": names, "direction": direction, "relative_singular_value": float(rel[k]), "why": why}
+        )
     sd = np.sqrt(np.diag(cov))
     for i in range(len(fit)):
         for j in range(i + 1, len(fit)):
@@ -535,8 +584,9 @@ def _sensitivity(win: _Windows, c0: np.ndarray, params: GraspParams, sigma: np.n
     for a in live:
         if a in used:
             continue
-        group = [a] + [b for b in live if b > a and b not in used
-                       and abs(Jr[:, a] @ Jr[:, b]) / (norm[a] * norm[b]) > 1 - 1e-8]
+        group = [a] + [
+            b for b in live if b > a and b not in used and abs(Jr[:, a] @ Jr[:, b]) / (norm[a] * norm[b]) > 1 - 1e-8
+        ]
         if len(group) > 1:
             used.update(group)
             groups.append([names[i] for i in group])

@@ -1,1 +1,3 @@
-"""The true plant and what is measured of it: plants and presets, randomised plants, transmission hysteresis, sensors."""
+"""The true plant and what is measured of it: plants and presets, randomised plants, transmission
+hysteresis, sensors.
+"""

@@ -50,8 +50,18 @@ class Sweep:
     """Capstan exponent μΦ of the plant (0 without friction nodes) [–]."""
 
     def summary(self) -> dict:
-        return {k: getattr(self, k) for k in ("loop_width_N", "backlash_motor_rad", "backlash_jaw_rad",
-                                              "force_width_N", "expected_loop_width_N", "tension_N", "mu_phi")}
+        return {
+            k: getattr(self, k)
+            for k in (
+                "loop_width_N",
+                "backlash_motor_rad",
+                "backlash_jaw_rad",
+                "force_width_N",
+                "expected_loop_width_N",
+                "tension_N",
+                "mu_phi",
+            )
+        }
 
 
 def _crossing(theta: np.ndarray, force: np.ndarray, level: float) -> float:
@@ -74,19 +84,24 @@ CHUNK = 20_000
 """Euler steps integrated per call: the work arrays' size, independent of the period [–]."""
 
 
-def clamped_sweep(plant: Plant, amplitude: float = 4.0, period: float = 1.0, periods: int = 2,
-                  dt: float = 10e-6) -> Sweep:
+def clamped_sweep(
+    plant: Plant, amplitude: float = 4.0, period: float = 1.0, periods: int = 2, dt: float = 10e-6
+) -> Sweep:
     """Sweep ``periods`` periods [s] of amplitude [rad] on the motors with the jaw clamped; the
     loop is read off the last one. ``dt`` [s] is the Euler step of the friction nodes.
 
     Integrated in chunks of :data:`CHUNK` steps, keeping at most :data:`MAX_SAMPLES_PER_PERIOD`
     samples of the last period, so memory does not grow with the period (the time does)."""
     if not (amplitude > 0 and period > 0 and periods >= 1 and dt > 0):
-        raise ValueError(f"sweep needs amplitude > 0 [rad], period > 0 [s], periods ≥ 1 and dt > 0 [s], got "
-                         f"{amplitude!r}, {period!r}, {periods!r}, {dt!r}")
+        raise ValueError(
+            f"sweep needs amplitude > 0 [rad], period > 0 [s], periods ≥ 1 and dt > 0 [s], got "
+            f"{amplitude!r}, {period!r}, {periods!r}, {dt!r}"
+        )
     if period < MIN_STEPS_PER_PERIOD * dt:
-        raise ValueError(f"period = {period:g} s is under {MIN_STEPS_PER_PERIOD} Euler steps of {dt:g} s: "
-                         f"the loop needs a period of at least {MIN_STEPS_PER_PERIOD * dt:g} s")
+        raise ValueError(
+            f"period = {period:g} s is under {MIN_STEPS_PER_PERIOD} Euler steps of {dt:g} s: "
+            f"the loop needs a period of at least {MIN_STEPS_PER_PERIOD * dt:g} s"
+        )
     p, model = plant.params, plant.model()
     if plant.options.tendon_friction and not dt < 2.0 * p.node_time:
         raise ValueError(f"dt = {dt:g} s: the node's explicit Euler needs dt < 2·node_time = {2 * p.node_time:g} s")
@@ -111,8 +126,9 @@ def clamped_sweep(plant: Plant, amplitude: float = 4.0, period: float = 1.0, per
         xdot = model.ode(x_at, eq.u)
         q = ca.SX.sym("q", len(nodes))
         x_q = ca.vertcat(*(q[nodes.index(k)] if k in nodes else x_at[k] for k in range(model.nx)))
-        xdot_q = ca.substitute(xdot, xs, ca.vertcat(*(q[nodes.index(k)] if k in nodes else xs[k]
-                                                       for k in range(model.nx))))
+        xdot_q = ca.substitute(
+            xdot, xs, ca.vertcat(*(q[nodes.index(k)] if k in nodes else xs[k] for k in range(model.nx)))
+        )
         step = ca.Function("node_step", [q, th, xs], [q + dt * ca.vertcat(*(xdot_q[k] for k in nodes))])
         F = ca.Function("force", [q, th, xs], [model.outputs(x_q)[2]])
         chunks = {m: step.mapaccum(m) for m in {min(CHUNK, n), n % CHUNK} if m}
@@ -140,10 +156,18 @@ def clamped_sweep(plant: Plant, amplitude: float = 4.0, period: float = 1.0, per
     centre_dn = float(np.interp(0.0, np.sort(theta[~rising]), force[~rising][np.argsort(theta[~rising])]))
     T = p.F_ref * p.r_tip / p.r_p
     mu_phi = p.mu_phi if plant.options.tendon_friction else 0.0
-    return Sweep(motor_angle=theta, force=force, rising=rising, loop_width_N=float(loop),
-                 backlash_motor_rad=float(width_th), backlash_jaw_rad=float(loop / (k_p * p.r_p)),
-                 force_width_N=centre_dn - centre_up, expected_loop_width_N=float(2 * T * np.sinh(mu_phi)),
-                 tension_N=float(T), mu_phi=float(mu_phi))
+    return Sweep(
+        motor_angle=theta,
+        force=force,
+        rising=rising,
+        loop_width_N=float(loop),
+        backlash_motor_rad=float(width_th),
+        backlash_jaw_rad=float(loop / (k_p * p.r_p)),
+        force_width_N=centre_dn - centre_up,
+        expected_loop_width_N=float(2 * T * np.sinh(mu_phi)),
+        tension_N=float(T),
+        mu_phi=float(mu_phi),
+    )
 
 
 __all__ = ["Sweep", "clamped_sweep"]

@@ -11,8 +11,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 
-from ..symbolic.dynamics import GraspModel, ModelOptions
 from ..params import GraspParams
+from ..symbolic.dynamics import GraspModel, ModelOptions
 
 
 @dataclass(frozen=True)

@@ -21,10 +21,10 @@ so a preset registered there is available everywhere without other changes.
 
 from __future__ import annotations
 
-from ..symbolic.dynamics import ModelOptions
 from ..params import GraspParams
-from .plant import Plant
 from ..registry import Entry, Registry
+from ..symbolic.dynamics import ModelOptions
+from .plant import Plant
 
 
 def preset_entry(name: str, description: str, params: GraspParams, options: ModelOptions) -> Entry:
@@ -32,12 +32,18 @@ def preset_entry(name: str, description: str, params: GraspParams, options: Mode
     return Entry(name, Plant, description, defaults={"params": params, "options": options})
 
 
-PRESETS = Registry("plant preset", [
-    preset_entry("paper", "the paper's model: linear tendons, symmetric sides", GraspParams(), ModelOptions()),
-    preset_entry("realistic", "every transmission option: tendon friction and slack, asymmetry, directional gearbox",
-           GraspParams(asym_k_w=0.03, asym_r_s=-0.02, asym_k_v=0.02, asym_R=-0.03),
-           ModelOptions(tendon_slack=True, tendon_friction=True, asymmetry=True, gearbox="directional")),
-])
+PRESETS = Registry(
+    "plant preset",
+    [
+        preset_entry("paper", "the paper's model: linear tendons, symmetric sides", GraspParams(), ModelOptions()),
+        preset_entry(
+            "realistic",
+            "every transmission option: tendon friction and slack, asymmetry, directional gearbox",
+            GraspParams(asym_k_w=0.03, asym_r_s=-0.02, asym_k_v=0.02, asym_R=-0.03),
+            ModelOptions(tendon_slack=True, tendon_friction=True, asymmetry=True, gearbox="directional"),
+        ),
+    ],
+)
 """Preset name → entry: the factory ``Plant`` and its ``defaults`` ``params`` and ``options`` (:func:`records`)."""
 
 

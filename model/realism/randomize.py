@@ -40,12 +40,12 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from ..params import GraspParams, ParameterError
+from ..settings import SettingError, setting, validate
 from ..symbolic.equilibrium import NoEquilibrium, equilibrium
 from ..symbolic.linearize import UnstableSubstep, check_substep_stable
-from ..params import GraspParams, ParameterError
 from .plant import Plant
 from .presets import preset, records
-from ..settings import SettingError, setting, validate
 
 CONFIDENCE_SPREAD: dict[str, float] = {"high": 0.02, "med": 0.10, "low": 0.25}
 """Relative spread s of each confidence word of the parameter table [–]."""
@@ -100,11 +100,14 @@ class PlantDistribution:
         validate(self)
         preset(self.preset)  # a ValueError naming the known presets
         angles = self.check_angles
-        if (not isinstance(angles, tuple) or not angles
-                or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a)
-                           for a in angles)):
-            raise SettingError(f"PlantDistribution.check_angles must be a non-empty tuple of finite jaw angles "
-                               f"[rad], got {angles!r}")
+        if (
+            not isinstance(angles, tuple)
+            or not angles
+            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in angles)
+        ):
+            raise SettingError(
+                f"PlantDistribution.check_angles must be a non-empty tuple of finite jaw angles [rad], got {angles!r}"
+            )
         object.__setattr__(self, "check_angles", tuple(float(a) for a in angles))
 
     # --- the law --------------------------------------------------------------------------
@@ -146,16 +149,20 @@ class PlantDistribution:
     def bounds(self) -> dict[str, tuple[float, float]]:
         """Support [low, high] of each randomised field, in its unit (after truncation at its limit)."""
         p = self.nominal.params
-        return {name: tuple(sorted((getattr(p, name) * lo, getattr(p, name) * hi)))  # type: ignore[misc]
-                for name, (lo, hi) in self._factors().items()}
+        return {
+            name: tuple(sorted((getattr(p, name) * lo, getattr(p, name) * hi)))  # type: ignore[misc]
+            for name, (lo, hi) in self._factors().items()
+        }
 
     # --- draws ----------------------------------------------------------------------------
     def _draw(self, rng: np.random.Generator) -> GraspParams:
         p = self.nominal.params
         factors = self._factors()
         u = rng.random(len(factors))  # one uniform per randomised field, in record order
-        values = {name: getattr(p, name) * math.exp(math.log(lo) + ui * (math.log(hi) - math.log(lo)))
-                  for (name, (lo, hi)), ui in zip(factors.items(), u)}
+        values = {
+            name: getattr(p, name) * math.exp(math.log(lo) + ui * (math.log(hi) - math.log(lo)))
+            for (name, (lo, hi)), ui in zip(factors.items(), u)
+        }
         return p.replace(**values)
 
     def sample(self, rng: np.random.Generator) -> Plant:
@@ -174,9 +181,11 @@ class PlantDistribution:
                 why = str(exc)
                 continue
             return Plant(params, options)
-        raise NoPlant(f"no plant drawn around preset {self.preset!r} at spread scale {self.spread_scale:g} holds "
-                      f"F_ref on a stable simulation in {self.max_tries} draws (the last: {why}); "
-                      "lower the spread scale")
+        raise NoPlant(
+            f"no plant drawn around preset {self.preset!r} at spread scale {self.spread_scale:g} holds "
+            f"F_ref on a stable simulation in {self.max_tries} draws (the last: {why}); "
+            "lower the spread scale"
+        )
 
     def plant(self, seed: int, index: int) -> Plant:
         """Plant ``index`` of seed ``seed``: drawn from its own generator ``default_rng((seed, index))``,
@@ -194,10 +203,17 @@ class PlantDistribution:
 
     def describe(self) -> dict:
         """The distribution as plain data: preset, law, spreads and support of each field, fixed fields."""
-        return {"preset": self.preset, "spread_scale": self.spread_scale, "law": "log-uniform",
-                "max_tries": self.max_tries, "check_angles": list(self.check_angles),
-                "spreads": self.spreads(), "bounds": {k: list(v) for k, v in self.bounds().items()},
-                "fixed": list(self.fixed()), "options": self.nominal.describe()["options"]}
+        return {
+            "preset": self.preset,
+            "spread_scale": self.spread_scale,
+            "law": "log-uniform",
+            "max_tries": self.max_tries,
+            "check_angles": list(self.check_angles),
+            "spreads": self.spreads(),
+            "bounds": {k: list(v) for k, v in self.bounds().items()},
+            "fixed": list(self.fixed()),
+            "options": self.nominal.describe()["options"],
+        }
 
 
 __all__ = ["CONFIDENCE_SPREAD", "NOT_RANDOMISED", "NoPlant", "PlantDistribution", "confidence_spread"]

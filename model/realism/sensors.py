@@ -41,10 +41,10 @@ from typing import Literal, NamedTuple, Protocol
 
 import numpy as np
 
-from ..symbolic.dynamics import T_CONTROL, GraspModel
 from ..names import MEASUREMENT_NAMES, PROXIMAL_MEASUREMENTS
 from ..registry import Entry, Registry
 from ..settings import SettingError, setting, validate
+from ..symbolic.dynamics import T_CONTROL, GraspModel
 
 ChannelSet = Literal["all", "proximal"]
 VelocitySource = Literal["difference", "ideal"]
@@ -136,7 +136,7 @@ class IdealSensors:
         return Measurement(self.exact(x), self.channels)
 
     def noise_model(self) -> NoiseModel:
-        return NoiseModel({c: 0.0 for c in self.channels}, 0, ())
+        return NoiseModel(dict.fromkeys(self.channels, 0.0), 0, ())
 
     def describe(self) -> dict:
         return {"name": self.name, "channels": list(self.channels)}
@@ -145,7 +145,7 @@ class IdealSensors:
 class SampledSensors(IdealSensors):
     """Encoders with counts, noisy quantised current sensors and a delay line (see the module table)."""
 
-    def __init__(self, model: GraspModel, spec: "SensorSpec") -> None:
+    def __init__(self, model: GraspModel, spec: SensorSpec) -> None:
         super().__init__(model, spec.channels)
         self.name = spec.name
         self.spec = spec
@@ -199,7 +199,7 @@ class SampledSensors(IdealSensors):
 
     def noise_model(self) -> NoiseModel:
         s = self.spec
-        std = {c: 0.0 for c in self.channels}
+        std = dict.fromkeys(self.channels, 0.0)
         for a, w in _ENCODERS:
             if a in std:
                 std[a] = self._count / np.sqrt(12.0)
@@ -262,8 +262,10 @@ class SensorSpec:
             if getattr(self, key) is None:
                 object.__setattr__(self, key, value)
             elif self.name == "ideal" and getattr(self, key) != value:
-                raise SettingError(f"SensorSpec 'ideal' measures exactly: {key} must be {value!r}, got "
-                                   f"{getattr(self, key)!r} (set sensor figures on name='realistic')")
+                raise SettingError(
+                    f"SensorSpec 'ideal' measures exactly: {key} must be {value!r}, got "
+                    f"{getattr(self, key)!r} (set sensor figures on name='realistic')"
+                )
         validate(self)
 
     def build(self, plant_model: GraspModel) -> IdealSensors:
@@ -274,14 +276,32 @@ def _ideal(plant_model: GraspModel, spec: SensorSpec) -> IdealSensors:
     return IdealSensors(plant_model, spec.channels)
 
 
-SENSOR_MODELS = Registry("sensor model", [
-    Entry("ideal", _ideal, "y = h(x) exactly, at the control instant", SensorSpec, IDEAL),
-    Entry("realistic", SampledSensors,
-          "encoder counts, noisy quantised currents, one sample of delay, as the dVRK Classic", SensorSpec, REALISTIC),
-])
+SENSOR_MODELS = Registry(
+    "sensor model",
+    [
+        Entry("ideal", _ideal, "y = h(x) exactly, at the control instant", SensorSpec, IDEAL),
+        Entry(
+            "realistic",
+            SampledSensors,
+            "encoder counts, noisy quantised currents, one sample of delay, as the dVRK Classic",
+            SensorSpec,
+            REALISTIC,
+        ),
+    ],
+)
 """Sensor model name → entry, whose factory is called ``(plant_model, spec)`` and whose ``defaults``
 are the figures a ``SensorSpec`` of that name starts from: the command line's ``--sensors`` choices."""
 
 
-__all__ = ["Measurement", "NoiseModel", "Sensors", "IdealSensors", "SampledSensors", "SensorSpec", "SENSOR_MODELS",
-           "channels_of", "REALISTIC", "IDEAL"]
+__all__ = [
+    "IDEAL",
+    "REALISTIC",
+    "SENSOR_MODELS",
+    "IdealSensors",
+    "Measurement",
+    "NoiseModel",
+    "SampledSensors",
+    "SensorSpec",
+    "Sensors",
+    "channels_of",
+]

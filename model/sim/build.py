@@ -50,8 +50,17 @@ def c_flags(portable_build: bool | None = None) -> tuple[str, ...]:
     # -fno-trapping-math changes no result (nothing here reads the FP exception flags), and
     # without it gcc does not vectorise the batch's selects: the portable build keeps it
     math = ("-fno-trapping-math",) if portable_build else NATIVE_MATH
-    return ("-std=c11", *arch_flags(portable_build), "-fno-math-errno", *math, "-fPIC", "-shared", "-Wall", "-Wextra",
-            "-Werror")
+    return (
+        "-std=c11",
+        *arch_flags(portable_build),
+        "-fno-math-errno",
+        *math,
+        "-fPIC",
+        "-shared",
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+    )
 
 
 def cache_root() -> Path:
@@ -86,8 +95,7 @@ def write_c_sources(of: GraspModel | ModelOptions | None, out: Path) -> list[Pat
 _LOADED: dict[str, ModuleType] = {}
 
 
-def _compile(options: ModelOptions, folder: Path, lib: Path, key: str, include: str,
-             flags: tuple[str, ...]) -> None:
+def _compile(options: ModelOptions, folder: Path, lib: Path, key: str, include: str, flags: tuple[str, ...]) -> None:
     write_c_sources(options, folder)
     write_text_atomic(folder / "grasp_twin_ext.c", c_extension_source(key))
     with atomic_path(lib) as tmp:

@@ -12,10 +12,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ..symbolic.dynamics import T_CONTROL
 from ..names import OUTPUT, STATE_NAMES
-from ..task.metrics import EpisodeMetrics, episode_metrics
 from ..reference import Reference
+from ..symbolic.dynamics import T_CONTROL
+from ..task.metrics import EpisodeMetrics, episode_metrics
 from .simulate import Simulator
 from .trajectory import CHUNK_STEPS, TrajectoryStream
 
@@ -56,12 +56,14 @@ class Episode:
         return self.U.shape[0]
 
     def metrics(self) -> EpisodeMetrics:
-        return episode_metrics(self.F_g[1:], self.state("theta_g")[1:], self.theta_ref[1:], self.F_ref,
-                               self.survived, self.U, self.V_max)
+        return episode_metrics(
+            self.F_g[1:], self.state("theta_g")[1:], self.theta_ref[1:], self.F_ref, self.survived, self.U, self.V_max
+        )
 
 
-def run_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.ndarray,
-                  force_band: float = 2.5) -> Episode:
+def run_open_loop(
+    sim: Simulator, reference: Reference, x0: np.ndarray, U: np.ndarray, force_band: float = 2.5
+) -> Episode:
     """Apply the voltage sequence ``U`` (N, 2) [V] from ``x0``; stop early if the grasp is lost.
     The episode records the voltages the plant received, saturated at ±V_max (the actuator's clip),
     not the ones asked for."""
@@ -74,15 +76,33 @@ def run_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.nd
     lost = np.flatnonzero(np.abs(F_g[1:] - F_ref) > force_band)
     n = U.shape[0] if lost.size == 0 else int(lost[0]) + 1
     t = np.arange(n + 1) * T_CONTROL
-    return Episode(t=t, X=X[: n + 1], U=U[:n], F_g=F_g[: n + 1], theta_ref=reference(t), F_ref=F_ref,
-                   survived=lost.size == 0, state_names=sim.model.state_names,
-                   setup={"plant": {"params": sim.model.params.to_dict(), "options": asdict(sim.model.options)},
-                          "controller": {"name": "open-loop"}}, V_max=vmax)
+    return Episode(
+        t=t,
+        X=X[: n + 1],
+        U=U[:n],
+        F_g=F_g[: n + 1],
+        theta_ref=reference(t),
+        F_ref=F_ref,
+        survived=lost.size == 0,
+        state_names=sim.model.state_names,
+        setup={
+            "plant": {"params": sim.model.params.to_dict(), "options": asdict(sim.model.options)},
+            "controller": {"name": "open-loop"},
+        },
+        V_max=vmax,
+    )
 
 
-def stream_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np.ndarray, into: TrajectoryStream,
-                     force_band: float = 2.5, chunk: int = CHUNK_STEPS,
-                     progress: Callable[[int], None] | None = None) -> tuple[bool, int, dict]:
+def stream_open_loop(
+    sim: Simulator,
+    reference: Reference,
+    x0: np.ndarray,
+    U: np.ndarray,
+    into: TrajectoryStream,
+    force_band: float = 2.5,
+    chunk: int = CHUNK_STEPS,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[bool, int, dict]:
     """:func:`run_open_loop`'s episode (the same states, bit for bit: a rollout continued from its
     last state is the same steps), rolled out and handed to ``into`` ``chunk`` steps at a time;
     ``progress(n)`` is told of every n steps done. Returns (survived, steps run, setup)."""
@@ -94,7 +114,7 @@ def stream_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np
     into.voltage_limit(vmax)
     F_last = float(sim.outputs(np.atleast_2d(x))[0, OUTPUT["F_g"]])
     while k0 < U.shape[0]:
-        Uc = U[k0: k0 + chunk]
+        Uc = U[k0 : k0 + chunk]
         X = sim.rollout(x, Uc)  # X[0] = x, the chunk's first instant
         F_g = sim.outputs(X)[:, OUTPUT["F_g"]]
         lost = np.flatnonzero(np.abs(F_g[1:] - F_ref) > force_band)
@@ -111,5 +131,11 @@ def stream_open_loop(sim: Simulator, reference: Reference, x0: np.ndarray, U: np
     into.last(t_end, x, F_last, float(reference(np.array([t_end]))[0]))
     if progress is not None and k0 < U.shape[0]:
         progress(U.shape[0] - k0)
-    return survived, k0, {"plant": {"params": sim.model.params.to_dict(), "options": asdict(sim.model.options)},
-                          "controller": {"name": "open-loop"}}
+    return (
+        survived,
+        k0,
+        {
+            "plant": {"params": sim.model.params.to_dict(), "options": asdict(sim.model.options)},
+            "controller": {"name": "open-loop"},
+        },
+    )

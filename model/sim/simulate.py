@@ -33,18 +33,26 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .build import build_c, load_numba
-from ..symbolic.coefficients import kernel_forms
-from ..symbolic.dynamics import SUBSTEPS, GraspModel, ModelOptions
 from ..names import INPUTS, OPTION_STATES, STATES
 from ..params import GraspParams
+from ..symbolic.coefficients import kernel_forms
+from ..symbolic.dynamics import SUBSTEPS, GraspModel, ModelOptions
+from .build import build_c, load_numba
 
 
 class SimulationDiverged(RuntimeError):
     """A state became non-finite or left its physical bound."""
 
-    def __init__(self, state: str, value: float, step: int, substep: int | None, trajectory: int | None = None,
-                 bound: float | None = None, unit: str | None = None):
+    def __init__(
+        self,
+        state: str,
+        value: float,
+        step: int,
+        substep: int | None,
+        trajectory: int | None = None,
+        bound: float | None = None,
+        unit: str | None = None,
+    ):
         self.state, self.value, self.step, self.substep, self.trajectory = state, value, step, substep, trajectory
         sig = next((s for s in STATES + OPTION_STATES if s.name == state), None)
         self.bound = bound if bound is not None else (sig.bound if sig else float("nan"))
@@ -55,8 +63,10 @@ class SimulationDiverged(RuntimeError):
         super().__init__(f"{state} = {value!r} at {where} (|{state}| bound {self.bound:g} {self.unit})")
 
     def __reduce__(self):  # a worker process's exception must unpickle in the parent
-        return (SimulationDiverged, (self.state, self.value, self.step, self.substep, self.trajectory, self.bound,
-                                     self.unit))
+        return (
+            SimulationDiverged,
+            (self.state, self.value, self.step, self.substep, self.trajectory, self.bound, self.unit),
+        )
 
 
 class Plants:
@@ -75,8 +85,10 @@ class Plants:
 def _simulable(model: GraspModel | None) -> ModelOptions:
     options = model.options if model is not None else ModelOptions()
     if options.friction == "tanh":
-        raise ValueError("the tanh friction law is for derivatives: its stiffness τ_c/(ε·J) makes the 2 µs "
-                         "explicit Euler plant unstable; simulate with 'sign' or 'stick-slip'")
+        raise ValueError(
+            "the tanh friction law is for derivatives: its stiffness τ_c/(ε·J) makes the 2 µs "
+            "explicit Euler plant unstable; simulate with 'sign' or 'stick-slip'"
+        )
     return options
 
 
@@ -168,8 +180,9 @@ class Simulator:
         ok = np.abs(x) <= self._bounds  # False for NaN
         return None if ok.all() else int(np.argmin(ok))
 
-    def _diverged_at(self, i: int, x: np.ndarray, step: int, substep: int | None,
-                     trajectory: int | None) -> SimulationDiverged:
+    def _diverged_at(
+        self, i: int, x: np.ndarray, step: int, substep: int | None, trajectory: int | None
+    ) -> SimulationDiverged:
         s = self.states[i]
         return SimulationDiverged(s.name, float(x[i]), step, substep, trajectory, s.bound, s.unit)
 
@@ -177,8 +190,10 @@ class Simulator:
     def _check_state(self, x: np.ndarray, what: str = "x") -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float64)
         if x.shape[-1] != self.nx:
-            raise ValueError(f"{what} must have {self.nx} states ({', '.join(s.name for s in self.states)}) "
-                             f"in its last axis, got shape {x.shape}")
+            raise ValueError(
+                f"{what} must have {self.nx} states ({', '.join(s.name for s in self.states)}) "
+                f"in its last axis, got shape {x.shape}"
+            )
         bad = ~np.isfinite(x)
         if bad.any():
             i = int(np.argwhere(bad)[0][-1])
@@ -195,8 +210,14 @@ class Simulator:
             raise ValueError(f"{what}: voltage {INPUTS[i].name} = {u[np.nonzero(bad)][0]!r} is not finite [V]")
         return u
 
-    def _diverged(self, x_prev: np.ndarray, u: np.ndarray, step: int, trajectory: int | None = None,
-                  params: GraspParams | None = None):
+    def _diverged(
+        self,
+        x_prev: np.ndarray,
+        u: np.ndarray,
+        step: int,
+        trajectory: int | None = None,
+        params: GraspParams | None = None,
+    ):
         """Replay the failing control step substep by substep to name where it went wrong."""
         model = self._model_of(params if params is not None else self.params)
         x = np.array(x_prev, dtype=float)
@@ -228,8 +249,9 @@ class Simulator:
             raise self._diverged(X[k - 1], U[k - 1], k - 1, params=params)
         return X
 
-    def step_batch(self, X: np.ndarray, U: np.ndarray,
-                   params: GraspParams | Sequence[GraspParams] | Plants | None = None) -> np.ndarray:
+    def step_batch(
+        self, X: np.ndarray, U: np.ndarray, params: GraspParams | Sequence[GraspParams] | Plants | None = None
+    ) -> np.ndarray:
         """One control step of many trajectories: X (n, nx), U (n, nu) -> (n, nx).
 
         ``params``: None (the held plant), one GraspParams for all, or one per trajectory
@@ -245,8 +267,15 @@ class Simulator:
             raise self._diverged(X[j], U[j], 0, trajectory=j, params=self._params_at(params, j, self.params))
         return out
 
-    def horizon_cost(self, x0: np.ndarray, U: np.ndarray, ref: np.ndarray, w_theta: float, w_F: float,
-                     params: GraspParams | Sequence[GraspParams] | Plants | None = None) -> np.ndarray:
+    def horizon_cost(
+        self,
+        x0: np.ndarray,
+        U: np.ndarray,
+        ref: np.ndarray,
+        w_theta: float,
+        w_F: float,
+        params: GraspParams | Sequence[GraspParams] | Plants | None = None,
+    ) -> np.ndarray:
         """Cost of n voltage sequences U (n, H, nu) [V] from x0, summed over every substep:
 
             J = Σ_h Σ_j  w_θ·|θ_g(t_hj) − ref[h·SUBSTEPS + j]| + w_F·|F_g(t_hj) − F_ref|
@@ -266,19 +295,22 @@ class Simulator:
         X0 = np.atleast_2d(x0)
         G, n, m = X0.shape[0], U.shape[0], U.shape[1] * SUBSTEPS
         if x0.ndim > 2 or n % G:
-            raise ValueError(f"x0 must be one state or G rows with n = {n} sequences a multiple of G, "
-                             f"got shape {x0.shape}")
+            raise ValueError(
+                f"x0 must be one state or G rows with n = {n} sequences a multiple of G, got shape {x0.shape}"
+            )
         ref = np.ascontiguousarray(ref, dtype=np.float64)
         if ref.shape != ((m,) if x0.ndim == 1 else (G, m)) or not np.all(np.isfinite(ref)):
             want = f"{m}" if x0.ndim == 1 else f"({G}, {m})"
-            raise ValueError(f"ref must hold {want} finite angles [rad] (one row per start state), "
-                             f"got shape {ref.shape}")
+            raise ValueError(
+                f"ref must hold {want} finite angles [rad] (one row per start state), got shape {ref.shape}"
+            )
         cost = np.empty(n)
         self._horizon_cost(X0, U, ref.reshape(G, m), float(w_theta), float(w_F), cost, self._batch(params, n))
         if not np.all(np.isfinite(cost)):
             j = int(np.argmin(np.isfinite(cost)))
-            raise self._diverged(X0[j // (n // G)], U[j, 0], 0, trajectory=j,
-                                 params=self._params_at(params, j, self.params))
+            raise self._diverged(
+                X0[j // (n // G)], U[j, 0], 0, trajectory=j, params=self._params_at(params, j, self.params)
+            )
         return cost
 
     def step_batch_unchecked(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
@@ -293,8 +325,9 @@ class Simulator:
         state's physical bound."""
         return np.all(np.abs(X) <= self._bounds, axis=-1)
 
-    def horizon_cost_unchecked(self, X0: np.ndarray, U: np.ndarray, REF: np.ndarray, w_theta: float,
-                               w_F: float) -> np.ndarray:
+    def horizon_cost_unchecked(
+        self, X0: np.ndarray, U: np.ndarray, REF: np.ndarray, w_theta: float, w_F: float
+    ) -> np.ndarray:
         """:meth:`horizon_cost` of G problems on the held plant without the input checks, for
         inner loops whose inputs are known good (an optimiser's clipped candidates): X0 (G, nx),
         U (n, H, nu) with n a multiple of G, REF (G, H·SUBSTEPS), all C-contiguous float64. A
@@ -320,7 +353,7 @@ class Simulator:
         for k in range(U.shape[0]):
             X[k + 1] = self._step(X[k], U[k], plant)
             if self._first_bad(X[k + 1]) is not None:
-                X[k + 2:] = np.nan
+                X[k + 2 :] = np.nan
                 break
         return X
 
@@ -442,12 +475,15 @@ class CSimulator(Simulator):
         return super().outputs(x, params)
 
 
-BACKENDS: dict[str, type[Simulator]] = {
-    "casadi": CasadiSimulator, "numba": NumbaSimulator, "c": CSimulator}
+BACKENDS: dict[str, type[Simulator]] = {"casadi": CasadiSimulator, "numba": NumbaSimulator, "c": CSimulator}
 
 
-def make_simulator(backend: str = "c", params: GraspParams | None = None,
-                   options: ModelOptions | None = None, model: GraspModel | None = None) -> Simulator:
+def make_simulator(
+    backend: str = "c",
+    params: GraspParams | None = None,
+    options: ModelOptions | None = None,
+    model: GraspModel | None = None,
+) -> Simulator:
     """A simulator of ``model`` (or of a model built from params and options); its plant
     changes later with ``set_params`` at no compile."""
     if backend not in BACKENDS:

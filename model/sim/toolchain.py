@@ -139,4 +139,3 @@ def verified(lib: Path, key: str, what: str = "library") -> bool:
         return True
     warnings.warn(f"{what} {lib} {why}: rebuilding it", RuntimeWarning, stacklevel=3)
     return False
-

@@ -30,8 +30,8 @@ from typing import IO
 import numpy as np
 
 from ..atomic import atomic_path
-from ..task.metrics import EpisodeMetrics, MetricSums
 from ..names import OPTION_STATES, STATES, trajectory_columns
+from ..task.metrics import EpisodeMetrics, MetricSums
 
 CHUNK_STEPS = 10_000
 """Control steps held in memory before they are written to the trajectory file [steps]: 10 s
@@ -48,15 +48,22 @@ def trajectory_header(state_names: tuple[str, ...]) -> list[str]:
     return [name for name, _ in trajectory_columns(tuple(known[n] for n in state_names))]
 
 
-def format_rows(t: np.ndarray, X: np.ndarray, U: np.ndarray | None, F_g: np.ndarray,
-                theta_ref: np.ndarray) -> list[list[str]]:
+def format_rows(
+    t: np.ndarray, X: np.ndarray, U: np.ndarray | None, F_g: np.ndarray, theta_ref: np.ndarray
+) -> list[list[str]]:
     """CSV rows of control instants: t [s], X (n, nx), U (n, 2) [V] (None: the last row, no
     voltages after it), F_g [N], θ_ref [rad]; every number as ``repr`` of its float (round-trips)."""
-    t_, X_, F_, r_ = np.asarray(t, float).tolist(), np.asarray(X, float).tolist(), \
-        np.asarray(F_g, float).tolist(), np.asarray(theta_ref, float).tolist()
+    t_, X_, F_, r_ = (
+        np.asarray(t, float).tolist(),
+        np.asarray(X, float).tolist(),
+        np.asarray(F_g, float).tolist(),
+        np.asarray(theta_ref, float).tolist(),
+    )
     U_ = np.asarray(U, float).tolist() if U is not None else [None] * len(t_)
-    return [[repr(tk), *map(repr, xk), *(map(repr, uk) if uk is not None else ("", "")), repr(fk), repr(rk)]
-            for tk, xk, uk, fk, rk in zip(t_, X_, U_, F_, r_)]
+    return [
+        [repr(tk), *map(repr, xk), *(map(repr, uk) if uk is not None else ("", "")), repr(fk), repr(rk)]
+        for tk, xk, uk, fk, rk in zip(t_, X_, U_, F_, r_)
+    ]
 
 
 @dataclass(frozen=True)
@@ -90,8 +97,14 @@ class TrajectoryStream:
     Call :meth:`rows` with the complete rows of each chunk in order (k = 0 first), then
     :meth:`last` with the final instant; ``F_ref`` [N] is the force to hold."""
 
-    def __init__(self, fh: IO[str], state_names: tuple[str, ...], F_ref: float,
-                 plot_points: int = PLOT_POINTS, metric_block: int = CHUNK_STEPS) -> None:
+    def __init__(
+        self,
+        fh: IO[str],
+        state_names: tuple[str, ...],
+        F_ref: float,
+        plot_points: int = PLOT_POINTS,
+        metric_block: int = CHUNK_STEPS,
+    ) -> None:
         self._fh, self._names = fh, tuple(state_names)
         self._csv = csv.writer(fh, lineterminator="\n")
         self._csv.writerow(trajectory_header(self._names))
@@ -116,8 +129,15 @@ class TrajectoryStream:
         plant tells it before the first rows."""
         self._sums = replace(self._sums, V_max=V_max)
 
-    def rows(self, t: np.ndarray, X: np.ndarray, U: np.ndarray, F_g: np.ndarray, theta_ref: np.ndarray,
-             compute_s: np.ndarray | None = None) -> None:
+    def rows(
+        self,
+        t: np.ndarray,
+        X: np.ndarray,
+        U: np.ndarray,
+        F_g: np.ndarray,
+        theta_ref: np.ndarray,
+        compute_s: np.ndarray | None = None,
+    ) -> None:
         """Complete rows k0 … k1 − 1 (each with the voltages applied after it) and, for a closed
         loop, the controller's compute time of each of their steps [s]."""
         if self._closed:
@@ -144,8 +164,14 @@ class TrajectoryStream:
         # metrics over k = 1 … N: every row but the first of the episode
         lo = 1 if first == 0 else 0
         X, F_g, theta_ref = np.asarray(X, float), np.asarray(F_g, float), np.asarray(theta_ref, float)
-        self._waiting.append((F_g[lo:], X[lo:, self._theta], theta_ref[lo:],
-                              np.zeros((0, 2)) if U is None else np.asarray(U, float).reshape(-1, 2)))
+        self._waiting.append(
+            (
+                F_g[lo:],
+                X[lo:, self._theta],
+                theta_ref[lo:],
+                np.zeros((0, 2)) if U is None else np.asarray(U, float).reshape(-1, 2),
+            )
+        )
         self._n_waiting += n - lo
         if self._n_waiting >= self._block:
             self._add_waiting()
@@ -193,8 +219,13 @@ class TrajectoryStream:
 
 
 @contextmanager
-def stream_trajectory(path: str | Path, state_names: tuple[str, ...], F_ref: float, plot_points: int = PLOT_POINTS,
-                      metric_block: int = CHUNK_STEPS) -> Iterator[TrajectoryStream]:
+def stream_trajectory(
+    path: str | Path,
+    state_names: tuple[str, ...],
+    F_ref: float,
+    plot_points: int = PLOT_POINTS,
+    metric_block: int = CHUNK_STEPS,
+) -> Iterator[TrajectoryStream]:
     """A :class:`TrajectoryStream` into a temporary file beside ``path``, renamed onto ``path``
     when the block ends having written the last row; removed if it raises or never did."""
     path = Path(path)

@@ -27,14 +27,23 @@ pattern or a different library.
 from __future__ import annotations
 
 from dataclasses import fields
-from functools import lru_cache
+from functools import cache
 
 import casadi as ca
 import numpy as np
 
-from .dynamics import (DT_SUBSTEP, GraspModel, ModelOptions, _closure, _equations, _extra_symbols, _friction,
-                       _running_sum, _tree_sum)
 from ..params import GraspParams
+from .dynamics import (
+    DT_SUBSTEP,
+    GraspModel,
+    ModelOptions,
+    _closure,
+    _equations,
+    _extra_symbols,
+    _friction,
+    _running_sum,
+    _tree_sum,
+)
 
 #: The order of :func:`params_vector` (GraspParams' fields).
 PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in fields(GraspParams))
@@ -173,9 +182,13 @@ class KernelForms:
         hi = ca.SX(reg.term(p.V_max, "V_max"))
         v = ca.fmin(ca.fmax(u, lo), hi)
         euler = ca.substitute(x + DT_SUBSTEP * eqs.xdot_of, tau_sym, scale * shape_sym)
-        tree, serial = reg.fold(euler, ca.vertcat(x, v_sym, shape_sym, ex.syms), [f"{n}+" for n in xn],
-                                xn + [s.name for s in model.inputs] + [f"phi {n}" for n in vel_names] + ex.names(),
-                                "Euler substep")
+        tree, serial = reg.fold(
+            euler,
+            ca.vertcat(x, v_sym, shape_sym, ex.syms),
+            [f"{n}+" for n in xn],
+            xn + [s.name for s in model.inputs] + [f"phi {n}" for n in vel_names] + ex.names(),
+            "Euler substep",
+        )
         y_of_x = ca.substitute(eqs.z_of[3:6], tau_sym, ca.SX.zeros(3))
         y, _ = reg.fold(y_of_x, xe, ["F_s1", "F_s2", "F_g"], xen, "outputs")
         y = close_tree(y)
@@ -187,8 +200,13 @@ class KernelForms:
         self.coefficients = ca.Function("grasp_coefficients", [p_sym], [ca.vertcat(*reg.exprs)], ["p"], ["c"])
         self.saturate = ca.Function("grasp_saturate", [u, c], [v], ["u", "c"], ["v"])
         for attr, folded, close in (("substep", tree, close_tree), ("substep_serial", serial, close_serial)):
-            setattr(self, attr, ca.Function(attr, [x, v_sym, c], [close(ca.substitute(folded, shape_sym, shape))],
-                                            ["x", "v", "c"], ["x_next"]))
+            setattr(
+                self,
+                attr,
+                ca.Function(
+                    attr, [x, v_sym, c], [close(ca.substitute(folded, shape_sym, shape))], ["x", "v", "c"], ["x_next"]
+                ),
+            )
         self.outputs = ca.Function("grasp_outputs", [x, c], [y], ["x", "c"], ["y"])
         self.grasp_force = ca.Function("grasp_force", [x, c], [y[2]], ["x", "c"], ["F_g"])
 
@@ -202,7 +220,7 @@ class KernelForms:
         return np.ascontiguousarray(np.asarray(self.coefficients(P), dtype=float).T)
 
 
-@lru_cache(maxsize=None)
+@cache
 def kernel_forms(options: ModelOptions | None = None) -> KernelForms:
     """The kernels' forms of one structure, built once per process."""
     return KernelForms(options if options is not None else ModelOptions())
@@ -213,4 +231,4 @@ def kernel_coefficients(params: GraspParams | None = None, options: ModelOptions
     return kernel_forms(options).of(params if params is not None else GraspParams())
 
 
-__all__ = ["KernelForms", "kernel_forms", "kernel_coefficients", "params_vector", "PARAM_NAMES"]
+__all__ = ["PARAM_NAMES", "KernelForms", "kernel_coefficients", "kernel_forms", "params_vector"]

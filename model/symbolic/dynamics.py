@@ -49,8 +49,17 @@ from typing import Any, Literal, NamedTuple
 import casadi as ca
 import numpy as np
 
-from ..names import (CURRENT_FILTER_STATES, DISTAL, FRICTION_NODE_STATES, INPUTS, MEASUREMENTS, OUTPUT, OUTPUTS,
-                    STATES, Signal)
+from ..names import (
+    CURRENT_FILTER_STATES,
+    DISTAL,
+    FRICTION_NODE_STATES,
+    INPUTS,
+    MEASUREMENTS,
+    OUTPUT,
+    OUTPUTS,
+    STATES,
+    Signal,
+)
 from ..params import GraspParams
 
 FrictionLaw = Literal["sign", "stick-slip", "viscous", "tanh"]
@@ -105,10 +114,13 @@ class ModelOptions:
             raise ValueError(f"stick_time must be > 0 [s], got {self.stick_time!r}")
         if not self.smoothing > 0:
             raise ValueError(f"smoothing must be > 0 [rad/s], got {self.smoothing!r}")
-        if self.current_filter is not None and not (np.isfinite(self.current_filter)
-                                                    and self.current_filter > DT_SUBSTEP):
-            raise ValueError(f"current_filter must be None or a time constant > {DT_SUBSTEP:g} s (the Euler "
-                             f"substep) [s], got {self.current_filter!r}")
+        if self.current_filter is not None and not (
+            np.isfinite(self.current_filter) and self.current_filter > DT_SUBSTEP
+        ):
+            raise ValueError(
+                f"current_filter must be None or a time constant > {DT_SUBSTEP:g} s (the Euler "
+                f"substep) [s], got {self.current_filter!r}"
+            )
         for name in ("tendon_slack", "tendon_friction", "asymmetry"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -124,9 +136,16 @@ class ModelOptions:
         base = f"{self.friction}-{self.stick_time!r}-{self.smoothing!r}"
         base = base if self.current_filter is None else f"{base}-if{self.current_filter!r}"
         # the realism options add to the key only when on: the paper's key (and cache) is unchanged
-        extra = "".join(tag for on, tag in ((self.tendon_slack, "-slack"), (self.tendon_friction, "-node"),
-                                            (self.asymmetry, "-asym"), (self.gearbox != "symmetric", "-gear"))
-                        if on)
+        extra = "".join(
+            tag
+            for on, tag in (
+                (self.tendon_slack, "-slack"),
+                (self.tendon_friction, "-node"),
+                (self.asymmetry, "-asym"),
+                (self.gearbox != "symmetric", "-gear"),
+            )
+            if on
+        )
         return base + extra
 
 
@@ -144,8 +163,11 @@ class GraspModel:
         p = self.params
         #: The model's states, inputs and outputs, in vector order (options may add states:
         #: address them by name through :meth:`index`, never by position).
-        self.states: tuple[Signal, ...] = (STATES + (CURRENT_FILTER_STATES if self.options.current_filter else ())
-                                           + (FRICTION_NODE_STATES if self.options.tendon_friction else ()))
+        self.states: tuple[Signal, ...] = (
+            STATES
+            + (CURRENT_FILTER_STATES if self.options.current_filter else ())
+            + (FRICTION_NODE_STATES if self.options.tendon_friction else ())
+        )
         self.inputs: tuple[Signal, ...] = INPUTS
         self.state_names: tuple[str, ...] = tuple(s.name for s in self.states)
         self.nx, self.nu = len(self.states), len(self.inputs)
@@ -166,9 +188,13 @@ class GraspModel:
         # The nonlinear tensions (slack, friction nodes) as functions of x; ``close`` puts them in.
         T_of_x = ca.fmax(0, ex.T_pre) if ex.clip else ex.T_pre
         close = _closure(ex, T_of_x, ex.node_E)
-        scale, shape, tau_f = _friction(self.options, eqs, tau_sym,
-                                        lambda e: _fold_affine(e, ca.vertcat(self.x, ex.syms), "stick-slip friction"),
-                                        lambda e: e)
+        scale, shape, tau_f = _friction(
+            self.options,
+            eqs,
+            tau_sym,
+            lambda e: _fold_affine(e, ca.vertcat(self.x, ex.syms), "stick-slip friction"),
+            lambda e: e,
+        )
         shape, tau_f = close(shape), close(tau_f)
         self.friction_torque = tau_f
         subs = lambda e: close(ca.substitute(ca.substitute(e, tau_sym, tau_f), v_sym, v))  # noqa: E731
@@ -180,8 +206,9 @@ class GraspModel:
         self.ode = ca.Function("grasp_ode", [self.x, self.u], [self.xdot], ["x", "u"], ["xdot"])
         # The same ODE with the voltage already applied (no saturation): what to solve for a
         # voltage, e.g. at equilibrium, where a saturated input would make the Jacobian singular.
-        self.ode_applied = ca.Function("grasp_ode_applied", [self.x, v_sym],
-                                       [close(ca.substitute(xdot_of, tau_sym, tau_f))], ["x", "v"], ["xdot"])
+        self.ode_applied = ca.Function(
+            "grasp_ode_applied", [self.x, v_sym], [close(ca.substitute(xdot_of, tau_sym, tau_f))], ["x", "v"], ["xdot"]
+        )
         # The tendon tensions by segment, (T_p1, T_p2, T_d1, T_d2) with friction nodes, else
         # (F_s1, F_s2) [N]: what loads the motors, the jaw and (with nodes) each node.
         self.tension_names: tuple[str, ...] = ex.T_names or ("F_s1", "F_s2")
@@ -192,8 +219,7 @@ class GraspModel:
             raise AssertionError("tendon forces must not depend on velocities")
         self.outputs = ca.Function("grasp_outputs", [self.x], [y_of_x], ["x"], ["y"])
         self.grasp_force_fn = ca.Function("grasp_force", [self.x], [y_of_x[OUTPUT["F_g"]]], ["x"], ["F_g"])
-        self.tensions = ca.Function("grasp_tensions", [self.x], [T_of_x if ex.T.numel() else y_of_x[:2]],
-                                    ["x"], ["T"])
+        self.tensions = ca.Function("grasp_tensions", [self.x], [T_of_x if ex.T.numel() else y_of_x[:2]], ["x"], ["T"])
         # Euler substep x + Δt·f, written as M·x + N·v + G·τ_f with the constant matrices
         # evaluated once (exact: the map is affine in x, v, τ_f); the tests hold it against
         # x + Δt·ode(x, u). The C and Numba kernels are emitted from the same form with the
@@ -210,21 +236,34 @@ class GraspModel:
         self.saturate = ca.Function("grasp_saturate", [self.u], [v], ["u"], ["v"])
         for attr, tree in (("substep_saturated", True), ("substep_saturated_serial", False)):
             folded = _fold_affine(euler, affine_in, "Euler substep", tree=tree)
-            setattr(self, attr, ca.Function(attr, [self.x, v_sym], [close(ca.substitute(folded, shape_sym, shape))],
-                                            ["x", "v"], ["x_next"]))
+            setattr(
+                self,
+                attr,
+                ca.Function(
+                    attr, [self.x, v_sym], [close(ca.substitute(folded, shape_sym, shape))], ["x", "v"], ["x_next"]
+                ),
+            )
         self.substep = ca.Function(
-            "grasp_substep", [self.x, self.u], [self.substep_saturated(self.x, v)], ["x", "u"], ["x_next"])
+            "grasp_substep", [self.x, self.u], [self.substep_saturated(self.x, v)], ["x", "u"], ["x_next"]
+        )
         self.substep_direct = ca.Function(
-            "grasp_substep_direct", [self.x, self.u], [self.x + DT_SUBSTEP * self.xdot], ["x", "u"], ["x_next"])
+            "grasp_substep_direct", [self.x, self.u], [self.x + DT_SUBSTEP * self.xdot], ["x", "u"], ["x_next"]
+        )
 
         # Measurement map y = h(x): the one place every consumer (sensors, estimators, the env's
         # observation) reads measurements from. The current channels read the sensor filter's
         # states when the model has them.
         filt = self.options.current_filter is not None
         channel = {
-            "theta_m1": th_m1, "theta_m2": th_m2, "omega_m1": w_m1, "omega_m2": w_m2,
-            "I_1": named["I_f1"] if filt else i1, "I_2": named["I_f2"] if filt else i2,
-            "theta_g": th_g, "omega_g": w_g, "F_g": y_of_x[OUTPUT["F_g"]],
+            "theta_m1": th_m1,
+            "theta_m2": th_m2,
+            "omega_m1": w_m1,
+            "omega_m2": w_m2,
+            "I_1": named["I_f1"] if filt else i1,
+            "I_2": named["I_f2"] if filt else i2,
+            "theta_g": th_g,
+            "omega_g": w_g,
+            "F_g": y_of_x[OUTPUT["F_g"]],
         }
         self.measurements: tuple[Signal, ...] = MEASUREMENTS
         self.measurement_names: tuple[str, ...] = tuple(m.name for m in MEASUREMENTS)
@@ -234,9 +273,10 @@ class GraspModel:
         # ~1 µs a step where a CasADi call costs ~10 µs. Refused (None) if an option makes it nonlinear.
         jac_h = ca.jacobian(h, self.x)
         self.measure_matrix: np.ndarray | None = (
-            None if ca.depends_on(jac_h, self.x) or ca.depends_on(ca.substitute(h, self.x, ca.SX.zeros(self.nx)),
-                                                                  self.x)
-            else np.array(ca.evalf(jac_h)))
+            None
+            if ca.depends_on(jac_h, self.x) or ca.depends_on(ca.substitute(h, self.x, ca.SX.zeros(self.nx)), self.x)
+            else np.array(ca.evalf(jac_h))
+        )
 
     def __reduce__(self):
         return (GraspModel, (self.params, self.options))
@@ -285,8 +325,7 @@ class GraspModel:
         folded = self.substep_direct.fold(SUBSTEPS)
         x = ca.MX.sym("x", self.nx)
         u = ca.MX.sym("u", self.nu)
-        return ca.Function("grasp_control_step", [x, u], [folded(x, ca.repmat(u, 1, SUBSTEPS))],
-                           ["x", "u"], ["x_next"])
+        return ca.Function("grasp_control_step", [x, u], [folded(x, ca.repmat(u, 1, SUBSTEPS))], ["x", "u"], ["x_next"])
 
     def grasp_force(self, x: np.ndarray) -> float:
         """F_g at state x [N]."""
@@ -306,7 +345,7 @@ class _Equations(NamedTuple):
     """z = A⁻¹·b(x, τ_f, T, g), τ_f, T and g symbols."""
     xdot_of: ca.SX
     """ẋ(x, v, τ_f, T, g, q̇), v the applied (saturated) voltage and the rest symbols."""
-    extra: "_Extra"
+    extra: _Extra
     """The nonlinear transmission terms: their symbols and what each stands for."""
 
 
@@ -340,8 +379,11 @@ class _Extra(NamedTuple):
         return ca.vertcat(self.T, self.g, self.qd)
 
     def names(self) -> list[str]:
-        return (list(self.T_names) + [f"g {i}" for i in (1, 2)][:self.g.numel()]
-                + [f"node drive {i}" for i in (1, 2)][:self.qd.numel()])
+        return (
+            list(self.T_names)
+            + [f"g {i}" for i in (1, 2)][: self.g.numel()]
+            + [f"node drive {i}" for i in (1, 2)][: self.qd.numel()]
+        )
 
 
 def node_drive(T_p, T_d, E):
@@ -365,8 +407,15 @@ def _extra_symbols(options: ModelOptions) -> tuple[ca.SX, ca.SX, ca.SX]:
     return ca.SX.sym("T", n_T), ca.SX.sym("g", n_g), ca.SX.sym("qd", n_q)
 
 
-def _equations(p: Any, x: ca.SX, v: ca.SX, tau: ca.SX, state_names: tuple[str, ...],
-               options: ModelOptions, extra: tuple[ca.SX, ca.SX, ca.SX] | None = None) -> _Equations:
+def _equations(
+    p: Any,
+    x: ca.SX,
+    v: ca.SX,
+    tau: ca.SX,
+    state_names: tuple[str, ...],
+    options: ModelOptions,
+    extra: tuple[ca.SX, ca.SX, ca.SX] | None = None,
+) -> _Equations:
     """The coupled form A·z = b(x, τ_f) and the electrical rows, written once.
 
     ``p`` is a :class:`GraspParams` (numbers: the model's constants are folded) or an object
@@ -427,8 +476,9 @@ def _equations(p: Any, x: ca.SX, v: ca.SX, tau: ca.SX, state_names: tuple[str, .
             u1, u2 = r_s1 * th_m1 / p.gear_ratio, r_s2 * th_m2 / p.gear_ratio
             y1, y2 = p.r_p * th_g, -p.r_p * th_g
             T_names = ("T_p1", "T_p2", "T_d1", "T_d2")
-            T_pre = ca.vertcat(T0 + k_p[0] * (u1 - q1), T0 + k_p[1] * (u2 - q2),
-                               T0 + k_d[0] * (q1 - y1), T0 + k_d[1] * (q2 - y2))
+            T_pre = ca.vertcat(
+                T0 + k_p[0] * (u1 - q1), T0 + k_p[1] * (u2 - q2), T0 + k_d[0] * (q1 - y1), T0 + k_d[1] * (q2 - y2)
+            )
             T_motor, T_jaw = (T[0], T[1]), (T[2], T[3])
             E = ca.exp(p.mu_t * p.wrap_angle)
             E_node = [E, E]
@@ -443,8 +493,10 @@ def _equations(p: Any, x: ca.SX, v: ca.SX, tau: ca.SX, state_names: tuple[str, .
         else:
             fwd, back = 1.0 / p.eta, p.eta_b
             a_, b_ = 0.5 * (fwd + back), 0.5 * (fwd - back)
-            load = [r_s1 / p.gear_ratio * (a_ * T_motor[0] + b_ * g[0]),
-                    r_s2 / p.gear_ratio * (a_ * T_motor[1] + b_ * g[1])]
+            load = [
+                r_s1 / p.gear_ratio * (a_ * T_motor[0] + b_ * g[0]),
+                r_s2 / p.gear_ratio * (a_ * T_motor[1] + b_ * g[1]),
+            ]
             g_of = ca.vertcat(ca.sign(w_m1) * ca.fabs(T_motor[0]), ca.sign(w_m2) * ca.fabs(T_motor[1]))
         A_rows = [
             [p.J_G, 0, 0, -p.r_p, p.r_p, 0],
@@ -470,8 +522,12 @@ def _equations(p: Any, x: ca.SX, v: ca.SX, tau: ca.SX, state_names: tuple[str, .
     # nonlinear terms as symbols, the friction law and the tensions are substituted afterwards.
     z_of = ca.simplify(ca.solve(A_sx, b))
     rates = {
-        "theta_m1": w_m1, "omega_m1": z_of[1], "theta_m2": w_m2, "omega_m2": z_of[2],
-        "theta_g": w_g, "omega_g": z_of[0],
+        "theta_m1": w_m1,
+        "omega_m1": z_of[1],
+        "theta_m2": w_m2,
+        "omega_m2": z_of[2],
+        "theta_g": w_g,
+        "omega_g": z_of[0],
         "I_1": (v[0] - k_v1 * w_m1 - R_1 * i1) / p.L,
         "I_2": (v[1] - k_v2 * w_m2 - R_2 * i2) / p.L,
     }
@@ -482,8 +538,15 @@ def _equations(p: Any, x: ca.SX, v: ca.SX, tau: ca.SX, state_names: tuple[str, .
         rates |= {"q_1": qd[0] * inv_b[0], "q_2": qd[1] * inv_b[1]}
     xdot_of = ca.vertcat(*(rates[n] for n in state_names))
     extra_ = _Extra(T, T_names, T_pre, options.nonlinear_tensions, g, g_of, qd, E_node, inv_b)
-    return _Equations(A_rows, [p.J_G, p.J_m, p.J_m], [p.tau_c_g, p.tau_c_m, p.tau_c_m],
-                      ca.vertcat(w_g, w_m1, w_m2), z_of, xdot_of, extra_)
+    return _Equations(
+        A_rows,
+        [p.J_G, p.J_m, p.J_m],
+        [p.tau_c_g, p.tau_c_m, p.tau_c_m],
+        ca.vertcat(w_g, w_m1, w_m2),
+        z_of,
+        xdot_of,
+        extra_,
+    )
 
 
 def _closure(extra: _Extra, T_value: ca.SX, E: list):
@@ -576,17 +639,17 @@ def coulomb_quanta(params: GraspParams, states: tuple[str, ...] = tuple(s.name f
 
 
 __all__ = [
-    "GraspModel",
-    "ModelOptions",
-    "FrictionLaw",
-    "FRICTION_LAWS",
-    "GearboxLaw",
-    "GEARBOX_LAWS",
-    "node_rate",
-    "node_drive",
     "DT_SUBSTEP",
+    "FRICTION_LAWS",
+    "GEARBOX_LAWS",
+    "OUTPUTS",
     "SUBSTEPS",
     "T_CONTROL",
+    "FrictionLaw",
+    "GearboxLaw",
+    "GraspModel",
+    "ModelOptions",
     "coulomb_quanta",
-    "OUTPUTS",
+    "node_drive",
+    "node_rate",
 ]

@@ -70,8 +70,9 @@ _SIGN_SCALE = {
 }
 
 
-def emit(f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w",
-         sign_select: bool = False) -> tuple[list[str], int]:
+def emit(
+    f: ca.Function, lang: str, in_ref: Ref, out_ref: Ref, prefix: str = "w", sign_select: bool = False
+) -> tuple[list[str], int]:
     """Statements evaluating ``f`` and the number of work scalars ``{prefix}0..`` they use.
 
     ``lang`` is "c" or "py". Inputs are read through ``in_ref`` and results written to

@@ -27,9 +27,9 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from .dynamics import GraspModel, ModelOptions
 from ..names import OUTPUT, STATE_NAMES
 from ..params import GraspParams
+from .dynamics import GraspModel, ModelOptions
 
 
 class NoEquilibrium(ValueError):
@@ -89,7 +89,7 @@ def _solver(params: GraspParams, options: ModelOptions) -> tuple[ca.Function, tu
     given = {"theta_g": theta_g, "omega_g": omega_g, "omega_m1": omega_m, "omega_m2": -omega_m}
     values = given | {n: w[k] for k, n in enumerate(unknown)}
     x = ca.vertcat(*(values[n] for n in names))
-    u = w[len(unknown):]
+    u = w[len(unknown) :]
     xdot = model.ode_applied(x, u)  # solve for the voltage itself; check V_max after
     # rows scaled to torques [N·m], voltages [V], currents [A] and force [N], so that one
     # absolute tolerance means the same everywhere (the jaw's acceleration row alone is ~1e7 rad/s²)
@@ -110,20 +110,31 @@ def _solver(params: GraspParams, options: ModelOptions) -> tuple[ca.Function, tu
     missing = set(rows) - set(scale)
     if missing:
         raise NotImplementedError(f"equilibrium: no residual scale for the state(s) {sorted(missing)}")
-    residual = ca.vertcat(*(node_row[n] if n in node_row else scale[n] * xdot[names.index(n)] for n in rows),
-                          model.outputs(x)[OUTPUT["F_g"]] - force)
+    residual = ca.vertcat(
+        *(node_row[n] if n in node_row else scale[n] * xdot[names.index(n)] for n in rows),
+        model.outputs(x)[OUTPUT["F_g"]] - force,
+    )
     g = ca.Function("g", [w, ca.vertcat(theta_g, force, omega_g)], [residual])
     return ca.rootfinder("equilibrium", "newton", g, {"abstol": 1e-12, "max_iter": 20}), unknown
 
 
-def equilibrium(params: GraspParams | None = None, theta_g: float = 0.0, force: float | None = None,
-                options: ModelOptions | None = None) -> Equilibrium:
+def equilibrium(
+    params: GraspParams | None = None,
+    theta_g: float = 0.0,
+    force: float | None = None,
+    options: ModelOptions | None = None,
+) -> Equilibrium:
     """The rest state holding ``force`` [N] (default F_ref) at jaw angle ``theta_g`` [rad]."""
     return steady_motion(params, theta_g, 0.0, force, options)
 
 
-def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega_g: float = 0.0,
-                  force: float | None = None, options: ModelOptions | None = None) -> Equilibrium:
+def steady_motion(
+    params: GraspParams | None = None,
+    theta_g: float = 0.0,
+    omega_g: float = 0.0,
+    force: float | None = None,
+    options: ModelOptions | None = None,
+) -> Equilibrium:
     """Quasi-steady state holding ``force`` [N] with the jaw at ``theta_g`` [rad] sliding at
     ``omega_g`` [rad/s]: zero accelerations, friction included (``omega_g = 0`` is rest).
 
@@ -133,8 +144,10 @@ def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega
     opts = _options(options)
     F = p.F_ref if force is None else float(force)
     if not (np.isfinite(theta_g) and np.isfinite(F) and np.isfinite(omega_g)):
-        raise ValueError(f"equilibrium needs finite theta_g [rad], omega_g [rad/s] and force [N], "
-                         f"got {theta_g!r}, {omega_g!r}, {F!r}")
+        raise ValueError(
+            f"equilibrium needs finite theta_g [rad], omega_g [rad/s] and force [N], "
+            f"got {theta_g!r}, {omega_g!r}, {F!r}"
+        )
     solver, unknown = _solver(p, opts)
     model = _model(p, opts)
     # Initial guess from the model reference's closed form; Newton refines it on the model.
@@ -153,19 +166,28 @@ def steady_motion(params: GraspParams | None = None, theta_g: float = 0.0, omega
     try:
         w = np.asarray(solver(guess, [theta_g, F, omega_g]), dtype=float).ravel()
     except RuntimeError as exc:  # CasADi's Newton did not converge: no usable holding state
-        raise NoEquilibrium(f"no equilibrium holds {force_name} = {F:g} N at {where} with these parameters "
-                            f"(the rootfinder failed: {str(exc).splitlines()[-1]})") from None
+        raise NoEquilibrium(
+            f"no equilibrium holds {force_name} = {F:g} N at {where} with these parameters "
+            f"(the rootfinder failed: {str(exc).splitlines()[-1]})"
+        ) from None
     if not np.all(np.isfinite(w)):
         raise NoEquilibrium(f"no equilibrium holds {force_name} = {F:g} N at {where}: the solve gave {w.tolist()}")
     omega_m = p.gear_ratio * p.r_p / p.r_s * omega_g
     values = {"theta_g": theta_g, "omega_g": omega_g, "omega_m1": omega_m, "omega_m2": -omega_m}
     values |= {n: w[k] for k, n in enumerate(unknown)}
     x = np.array([values[n] for n in model.state_names])
-    u = w[len(unknown):].copy()
+    u = w[len(unknown) :].copy()
     if np.any(np.abs(u) > p.V_max):
         hint = "" if omega_g else ": lower F_ref [N] or raise V_max [V]"
-        raise NoEquilibrium(f"no equilibrium holds {force_name} = {F:g} N at {where} within V_max = {p.V_max:g} V "
-                            f"(needs {np.abs(u).max():.4g} V){hint}")
+        raise NoEquilibrium(
+            f"no equilibrium holds {force_name} = {F:g} N at {where} within V_max = {p.V_max:g} V "
+            f"(needs {np.abs(u).max():.4g} V){hint}"
+        )
     y = np.asarray(model.outputs(x), dtype=float).ravel()
-    return Equilibrium(x=x, u=u, tensions=y[[OUTPUT["F_s1"], OUTPUT["F_s2"]]], force=float(y[OUTPUT["F_g"]]),
-                       state_names=model.state_names)
+    return Equilibrium(
+        x=x,
+        u=u,
+        tensions=y[[OUTPUT["F_s1"], OUTPUT["F_s2"]]],
+        force=float(y[OUTPUT["F_g"]]),
+        state_names=model.state_names,
+    )

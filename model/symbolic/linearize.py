@@ -24,10 +24,10 @@ import casadi as ca
 import control
 import numpy as np
 
-from .dynamics import GraspModel, ModelOptions
-from .equilibrium import equilibrium
 from ..names import INPUTS
 from ..params import GraspParams
+from .dynamics import GraspModel, ModelOptions
+from .equilibrium import equilibrium
 
 LINEAR_OUTPUTS = (("F_g", "N"), ("theta_g", "rad"))
 
@@ -42,8 +42,13 @@ def jacobians(model: GraspModel, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarr
     return tuple(np.array(F(x, u), dtype=float) for F in (A, B, C, D))
 
 
-def linearize(params: GraspParams | None = None, x: np.ndarray | None = None, u: np.ndarray | None = None,
-              theta_g: float = 0.0, options: ModelOptions | None = None) -> control.StateSpace:
+def linearize(
+    params: GraspParams | None = None,
+    x: np.ndarray | None = None,
+    u: np.ndarray | None = None,
+    theta_g: float = 0.0,
+    options: ModelOptions | None = None,
+) -> control.StateSpace:
     """Linear model at (x, u); by default at the equilibrium holding F_ref at ``theta_g`` [rad].
 
     Coulomb friction is excluded (the ``"viscous"`` model), so the result is the same on
@@ -56,16 +61,25 @@ def linearize(params: GraspParams | None = None, x: np.ndarray | None = None, u:
         u = eq.u if u is None else u
     model = GraspModel(p, replace(options or ModelOptions(), friction="viscous"))
     A, B, C, D = jacobians(model, np.asarray(x, float), np.asarray(u, float))
-    return control.ss(A, B, C, D, states=list(model.state_names), inputs=[s.name for s in INPUTS],
-                      outputs=[n for n, _ in LINEAR_OUTPUTS], name="grasp_twin")
+    return control.ss(
+        A,
+        B,
+        C,
+        D,
+        states=list(model.state_names),
+        inputs=[s.name for s in INPUTS],
+        outputs=[n for n, _ in LINEAR_OUTPUTS],
+        name="grasp_twin",
+    )
 
 
 class UnstableSubstep(ValueError):
     """The fixed 2 µs explicit-Euler substep of the simulators is unstable for a parameter set."""
 
 
-def substep_stability(params: GraspParams | None = None, theta_g: float = 0.0,
-                      options: ModelOptions | None = None) -> tuple[float, complex]:
+def substep_stability(
+    params: GraspParams | None = None, theta_g: float = 0.0, options: ModelOptions | None = None
+) -> tuple[float, complex]:
     """max |1 + λ·Δt| over the linearised modes λ [1/s] at the equilibrium holding F_ref at
     ``theta_g`` [rad], with Δt the simulators' substep, and the λ that attains it.
 
@@ -80,8 +94,9 @@ def substep_stability(params: GraspParams | None = None, theta_g: float = 0.0,
     return float(gain[i]), complex(lam[i])
 
 
-def check_substep_stable(params: GraspParams | None = None, theta_g: float = 0.0,
-                         options: ModelOptions | None = None) -> None:
+def check_substep_stable(
+    params: GraspParams | None = None, theta_g: float = 0.0, options: ModelOptions | None = None
+) -> None:
     """Raise :class:`UnstableSubstep`, naming the mode, if :func:`substep_stability` exceeds 1."""
     from .dynamics import DT_SUBSTEP
 
@@ -90,7 +105,8 @@ def check_substep_stable(params: GraspParams | None = None, theta_g: float = 0.0
         raise UnstableSubstep(
             f"the {DT_SUBSTEP * 1e6:g} µs explicit-Euler plant is unstable with these parameters: the linearised "
             f"mode λ = {lam.real:.4g}{lam.imag:+.4g}j 1/s gives |1 + λ·Δt| = {gain:.3g} > 1 "
-            "(an inductance L [H] or inertia [kg·m²] too small for the step?)")
+            "(an inductance L [H] or inertia [kg·m²] too small for the step?)"
+        )
 
 
 @dataclass(frozen=True)

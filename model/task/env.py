@@ -165,17 +165,17 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ..symbolic.dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw
-from ..symbolic.equilibrium import equilibrium
-from .loop import FORCE_BAND, JAW_LIMIT, Loop
 from ..names import MEASUREMENT_NAMES, OUTPUTS, STATES
 from ..params import GraspParams
 from ..realism.presets import preset
 from ..realism.randomize import MAX_SPREAD_SCALE, PlantDistribution
-from ..reference import Reference, sample_reference
 from ..realism.sensors import ChannelSet, IdealSensors, Measurement, SensorSpec
+from ..reference import Reference, sample_reference
 from ..settings import SettingError, setting, validate
 from ..sim.simulate import BACKENDS, make_simulator
+from ..symbolic.dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw
+from ..symbolic.equilibrium import equilibrium
+from .loop import FORCE_BAND, JAW_LIMIT, Loop
 
 ObservationVariant = Literal["full", "proximal"]
 OBSERVATION_CHANNELS: dict[str, ChannelSet] = {"full": "all", "proximal": "proximal"}
@@ -247,28 +247,36 @@ class EnvConfig:
         if not self.max_steps >= 1:
             raise SettingError(f"EnvConfig.max_steps must be ≥ 1 [control steps], got {self.max_steps!r}")
         if self.max_steps % self.action_repeat:
-            raise SettingError(f"EnvConfig.max_steps ({self.max_steps} control steps) must be a multiple of "
-                               f"action_repeat ({self.action_repeat} control steps)")
+            raise SettingError(
+                f"EnvConfig.max_steps ({self.max_steps} control steps) must be a multiple of "
+                f"action_repeat ({self.action_repeat} control steps)"
+            )
         if self.reward == "paper" and self.terminal_penalty is not None:
-            raise SettingError(f"EnvConfig.terminal_penalty ({self.terminal_penalty!r} reward units) needs "
-                               "reward='penalised': the paper's reward has no terminal penalty")
+            raise SettingError(
+                f"EnvConfig.terminal_penalty ({self.terminal_penalty!r} reward units) needs "
+                "reward='penalised': the paper's reward has no terminal penalty"
+            )
         if not self.force_band > 0:
             raise SettingError(f"EnvConfig.force_band must be > 0 [N], got {self.force_band!r}")
         if not 0 < self.jaw_limit < _THETA_G_BOUND:
             raise SettingError(f"EnvConfig.jaw_limit must be in (0, {_THETA_G_BOUND:g}) [rad], got {self.jaw_limit!r}")
         if self.friction == "tanh":  # in FrictionLaw for the MPC's derivatives; the plant cannot run it
-            raise SettingError("EnvConfig.friction 'tanh' is not simulable (a smoothed law for derivatives only); "
-                               f"choose one of {', '.join(repr(f) for f in FRICTION_LAWS if f != 'tanh')}")
+            raise SettingError(
+                "EnvConfig.friction 'tanh' is not simulable (a smoothed law for derivatives only); "
+                f"choose one of {', '.join(repr(f) for f in FRICTION_LAWS if f != 'tanh')}"
+            )
         preset(self.plant_preset)  # a ValueError naming the known presets
         if not isinstance(self.sensors, SensorSpec):
             raise SettingError(f"EnvConfig.sensors must be a SensorSpec, got {type(self.sensors).__name__}")
         if self.observation == "full" and self.sensors.channels != "all":
-            raise SettingError(f"EnvConfig: the 'full' observation reads the distal channels, which sensors with "
-                               f"channels={self.sensors.channels!r} do not measure; use observation='proximal'")
+            raise SettingError(
+                f"EnvConfig: the 'full' observation reads the distal channels, which sensors with "
+                f"channels={self.sensors.channels!r} do not measure; use observation='proximal'"
+            )
         if self.backend not in BACKENDS:
-            raise SettingError(f"EnvConfig.backend must be one of {', '.join(map(repr, BACKENDS))}, "
-                               f"got {self.backend!r}")
-
+            raise SettingError(
+                f"EnvConfig.backend must be one of {', '.join(map(repr, BACKENDS))}, got {self.backend!r}"
+            )
 
     # --- the reward's scale (see the Reward section of the module docstring) ---------------
     @property
@@ -332,7 +340,11 @@ _THETA_G_BOUND = next(s.bound for s in STATES if s.name == "theta_g")
 def observation_labels(variant: ObservationVariant) -> list[tuple[str, str]]:
     """(name, unit) of each observation entry."""
     full = [(s.name, s.unit) for s in STATES] + [
-        ("force_err", "N"), ("theta_ref", "rad"), ("angle_err", "rad"), ("theta_ref_rate", "rad/s")]
+        ("force_err", "N"),
+        ("theta_ref", "rad"),
+        ("angle_err", "rad"),
+        ("theta_ref_rate", "rad/s"),
+    ]
     if variant == "full":
         return full
     return [lab for lab in full if lab[0] in _PROXIMAL_ENTRIES]
@@ -347,8 +359,9 @@ def observation_mask(variant: ObservationVariant) -> np.ndarray:
 _FULL_NAMES = tuple(n for n, _ in observation_labels("full"))
 
 
-def observe(y: Measurement, k: int, reference: Reference, F_ref: float,
-            mask: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+def observe(
+    y: Measurement, k: int, reference: Reference, F_ref: float, mask: np.ndarray
+) -> tuple[np.ndarray, dict[str, float]]:
     """The observation at control step k (t = k·T_c) from the measurement y, and the
     signals it was made of (measured: ``F_g``, ``force_err``, ``angle_err`` where the
     variant reads them, and ``theta_ref``, ``t``).
@@ -381,8 +394,11 @@ def observe(y: Measurement, k: int, reference: Reference, F_ref: float,
 
 def _bounds(variant: ObservationVariant) -> np.ndarray:
     by_name = {s.name: s.bound for s in STATES} | {
-        "force_err": _F_BOUND, "theta_ref": _THETA_REF_BOUND,
-        "angle_err": _THETA_G_BOUND + _THETA_REF_BOUND, "theta_ref_rate": _RATE_BOUND}
+        "force_err": _F_BOUND,
+        "theta_ref": _THETA_REF_BOUND,
+        "angle_err": _THETA_G_BOUND + _THETA_REF_BOUND,
+        "theta_ref_rate": _RATE_BOUND,
+    }
     return np.array([by_name[n] for n, _ in observation_labels(variant)])
 
 
@@ -390,8 +406,9 @@ class GraspForceEnv(gym.Env):
     __doc__ = __doc__
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(self, params: GraspParams | dict | None = None, render_mode: str | None = None,
-                 **settings: Any) -> None:
+    def __init__(
+        self, params: GraspParams | dict | None = None, render_mode: str | None = None, **settings: Any
+    ) -> None:
         if render_mode is not None:
             raise ValueError(f"GraspForce has no render modes, got render_mode={render_mode!r}")
         self.config = replace(EnvConfig(), **settings)
@@ -428,8 +445,13 @@ class GraspForceEnv(gym.Env):
         t = self.steps * T_CONTROL
         ref = float(self.reference(t))
         F_g = truth["F_g"]
-        info = {"F_g": F_g, "theta_ref": ref, "force_err": F_g - self.plant_params.F_ref,
-                "angle_err": truth["theta_g"] - ref, "t": t}
+        info = {
+            "F_g": F_g,
+            "theta_ref": ref,
+            "force_err": F_g - self.plant_params.F_ref,
+            "angle_err": truth["theta_g"] - ref,
+            "t": t,
+        }
         return obs, info
 
     def _distribution(self, own_params: bool) -> PlantDistribution | None:
@@ -437,8 +459,10 @@ class GraspForceEnv(gym.Env):
         if self.config.plant_spread is None:
             return None
         if own_params:
-            raise ValueError("randomised plants are drawn around EnvConfig.plant_preset: give either params or "
-                             "plant_spread, not both")
+            raise ValueError(
+                "randomised plants are drawn around EnvConfig.plant_preset: give either params or "
+                "plant_spread, not both"
+            )
         return PlantDistribution(self.config.plant_preset, spread_scale=self.config.plant_spread)
 
     def _use_plant(self, params: GraspParams) -> None:
@@ -480,9 +504,11 @@ class GraspForceEnv(gym.Env):
         if ref is not None and self.config.reward == "penalised" and self.config.terminal_penalty is None:
             reach = abs(ref.offset) + sum(abs(a) for a in ref.amplitudes)
             if reach > REFERENCE_ANGLE_BOUND:
-                raise ValueError(f"options['reference'] reaches |θ_ref| = {reach:.4g} rad, beyond the "
-                                 f"{REFERENCE_ANGLE_BOUND} rad the derived terminal penalty is bounded for; "
-                                 "give EnvConfig.terminal_penalty explicitly [reward units]")
+                raise ValueError(
+                    f"options['reference'] reaches |θ_ref| = {reach:.4g} rad, beyond the "
+                    f"{REFERENCE_ANGLE_BOUND} rad the derived terminal penalty is bounded for; "
+                    "give EnvConfig.terminal_penalty explicitly [reward units]"
+                )
         self.reference = ref if ref is not None else sample_reference(self.np_random)
         self.x = equilibrium(self.plant_params, theta_g=float(self.reference(0.0)), options=self.options).x
         self.sensor_seed = None
@@ -508,7 +534,9 @@ class GraspForceEnv(gym.Env):
         cfg, cost, terminated = self.config, 0.0, False
         assert self._loop is not None
         for _ in range(cfg.action_repeat):  # the action held; the sensors sample every control step
-            step = self._loop.step(u)  # the harness's step too (model.task.loop): saturation, plant, end checks, sensors
+            step = self._loop.step(
+                u
+            )  # the harness's step too (model.task.loop): saturation, plant, end checks, sensors
             if step.diverged is not None:
                 raise step.diverged
             self.x = step.x
@@ -525,8 +553,11 @@ class GraspForceEnv(gym.Env):
 
     def settings(self) -> dict[str, Any]:
         """Everything that defines this env, for dataset metadata and model cards."""
-        out = {"params": self.params.to_dict(), "config": asdict(self.config),
-               "terminal_penalty": self.config.penalty}  # P as applied (the config may say None: derived)
+        out = {
+            "params": self.params.to_dict(),
+            "config": asdict(self.config),
+            "terminal_penalty": self.config.penalty,
+        }  # P as applied (the config may say None: derived)
         if self.plants is not None:  # the episodes' plants are drawn: record the law they come from
             out["plant_distribution"] = self.plants.describe()
         return out

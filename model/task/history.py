@@ -60,16 +60,18 @@ class Window:
     def push(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         """Drop the oldest slot, append (obs, the action that led to it); returns the window."""
         self._w[:-1] = self._w[1:]
-        self._w[-1] = np.concatenate([np.asarray(obs, np.float32).reshape(self.n_obs),
-                                      np.asarray(action, np.float32).reshape(self.n_act)])
+        self._w[-1] = np.concatenate(
+            [np.asarray(obs, np.float32).reshape(self.n_obs), np.asarray(action, np.float32).reshape(self.n_act)]
+        )
         return self.flat()
 
     def flat(self) -> np.ndarray:
         return self._w.reshape(-1).copy()
 
 
-def windowed_episode(observations: np.ndarray, actions: np.ndarray, k: int, low: np.ndarray | None = None,
-                     high: np.ndarray | None = None) -> np.ndarray:
+def windowed_episode(
+    observations: np.ndarray, actions: np.ndarray, k: int, low: np.ndarray | None = None, high: np.ndarray | None = None
+) -> np.ndarray:
     """The windows :class:`HistoryObservation` would have given along a recorded episode, from
     its N + 1 observations and N actions: row t is the window at agent step t (float32, shape
     (N + 1, k·(n_obs + n_act))). The actions enter as applied: clipped to [low, high] when the

@@ -74,9 +74,17 @@ class Loop:
     one control step at a time by :meth:`step` (module docstring). ``F_ref`` and ``V_max`` are the
     true plant's [N, V]; ``y`` and ``x_hat`` are the latest sample and estimate."""
 
-    def __init__(self, sim: Simulator, sensors: Sensors, x0: np.ndarray, F_ref: float, V_max: float,
-                 estimator: StateEstimator | None = None, force_band: float = FORCE_BAND,
-                 jaw_limit: float = JAW_LIMIT) -> None:
+    def __init__(
+        self,
+        sim: Simulator,
+        sensors: Sensors,
+        x0: np.ndarray,
+        F_ref: float,
+        V_max: float,
+        estimator: StateEstimator | None = None,
+        force_band: float = FORCE_BAND,
+        jaw_limit: float = JAW_LIMIT,
+    ) -> None:
         self.sim, self.sensors, self.estimator = sim, sensors, estimator
         self.F_ref, self.V_max, self.force_band, self.jaw_limit = F_ref, V_max, force_band, jaw_limit
         self._theta_g = sim.model.index("theta_g")

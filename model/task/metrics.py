@@ -67,27 +67,44 @@ def saturated_steps(U: np.ndarray, V_max: float) -> int:
 
 
 def _voltage_figures(dv: np.ndarray, saturated: int, steps: int, V_max: float | None) -> dict[str, float | None]:
-    return {"dv_mean_V": float(dv.mean()) if dv.size else None,
-            "dv_p95_V": float(np.percentile(dv, 95)) if dv.size else None,
-            "saturated_share": saturated / steps if V_max is not None and steps else None}
+    return {
+        "dv_mean_V": float(dv.mean()) if dv.size else None,
+        "dv_p95_V": float(np.percentile(dv, 95)) if dv.size else None,
+        "saturated_share": saturated / steps if V_max is not None and steps else None,
+    }
 
 
-def episode_metrics(F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray, F_ref: float,
-                    survived: bool, U: np.ndarray | None = None, V_max: float | None = None) -> EpisodeMetrics:
+def episode_metrics(
+    F_g: np.ndarray,
+    theta_g: np.ndarray,
+    theta_ref: np.ndarray,
+    F_ref: float,
+    survived: bool,
+    U: np.ndarray | None = None,
+    V_max: float | None = None,
+) -> EpisodeMetrics:
     """Metrics from per-step arrays over t = 1 … T (F_g [N], θ_g [rad], θ_ref [rad]) and, for the
     voltage figures, the voltages applied over the steps, U (T, 2) [V], with the actuator's V_max [V]."""
     F_g, theta_g, theta_ref = (np.asarray(a, dtype=float).ravel() for a in (F_g, theta_g, theta_ref))
     if not (F_g.size == theta_g.size == theta_ref.size) or F_g.size == 0:
-        raise ValueError(f"metrics need equal, non-empty arrays; got sizes {F_g.size}, {theta_g.size}, "
-                         f"{theta_ref.size}")
+        raise ValueError(
+            f"metrics need equal, non-empty arrays; got sizes {F_g.size}, {theta_g.size}, {theta_ref.size}"
+        )
     if not F_ref > 0:
         raise ValueError(f"F_ref must be > 0 [N], got {F_ref!r}")
     df = np.abs(F_g - F_ref)
     da = np.abs(theta_g - theta_ref)
     stroke = float(theta_ref.max() - theta_ref.min())
-    volts = ({} if U is None else
-             _voltage_figures(voltage_changes(U), saturated_steps(U, V_max) if V_max is not None else 0,
-                              len(np.asarray(U).reshape(-1, 2)), V_max))
+    volts = (
+        {}
+        if U is None
+        else _voltage_figures(
+            voltage_changes(U),
+            saturated_steps(U, V_max) if V_max is not None else 0,
+            len(np.asarray(U).reshape(-1, 2)),
+            V_max,
+        )
+    )
     return EpisodeMetrics(
         force_err_mean_pct=float(100.0 * df.mean() / F_ref),
         force_err_max_N=float(df.max()),
@@ -99,8 +116,9 @@ def episode_metrics(F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray,
     )
 
 
-def estimator_errors(theta_g: np.ndarray, theta_g_hat: np.ndarray, F_g: np.ndarray,
-                     F_g_hat: np.ndarray) -> dict[str, float]:
+def estimator_errors(
+    theta_g: np.ndarray, theta_g_hat: np.ndarray, F_g: np.ndarray, F_g_hat: np.ndarray
+) -> dict[str, float]:
     """An estimator's errors against the true plant over the same steps (t = 1 … T):
 
     * est_theta_g_err_mean_rad / _max_rad = mean / max |θ̂_g − θ_g|   [rad]
@@ -113,8 +131,12 @@ def estimator_errors(theta_g: np.ndarray, theta_g_hat: np.ndarray, F_g: np.ndarr
         raise ValueError(f"estimator errors need equal, non-empty arrays; got sizes {[a.size for a in arrays]}")
     da = np.abs(arrays[1] - arrays[0])
     df = np.abs(arrays[3] - arrays[2])
-    return {"est_theta_g_err_mean_rad": float(da.mean()), "est_theta_g_err_max_rad": float(da.max()),
-            "est_F_g_err_mean_N": float(df.mean()), "est_F_g_err_max_N": float(df.max())}
+    return {
+        "est_theta_g_err_mean_rad": float(da.mean()),
+        "est_theta_g_err_max_rad": float(da.max()),
+        "est_F_g_err_mean_N": float(df.mean()),
+        "est_F_g_err_max_N": float(df.max()),
+    }
 
 
 @dataclass(frozen=True)
@@ -151,8 +173,9 @@ class MetricSums:
     u_last: tuple[float, float] | None = None
     """The latest voltage row, the next chunk's ΔV starts from it [V]."""
 
-    def add(self, F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray,
-            U: np.ndarray | None = None) -> MetricSums:
+    def add(
+        self, F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray, U: np.ndarray | None = None
+    ) -> MetricSums:
         """These sums with the steps of per-step arrays (F_g [N], θ_g [rad], θ_ref [rad]) added, and
         the voltage rows ``U`` (n, 2) [V] applied over those steps (in order; any count per call)."""
         F_g, theta_g, theta_ref = (np.asarray(a, dtype=float).ravel() for a in (F_g, theta_g, theta_ref))
@@ -166,19 +189,27 @@ class MetricSums:
     def _add_voltages(self, U: np.ndarray) -> MetricSums:
         U = U.reshape(-1, 2)
         sat = saturated_steps(U, self.V_max) if self.V_max is not None else 0
-        return replace(self, voltage_steps=self.voltage_steps + len(U), saturated_steps=self.saturated_steps + sat,
-                       dv_V=self.dv_V + (voltage_changes(U, self.u_last),), u_last=(float(U[-1, 0]), float(U[-1, 1])))
+        return replace(
+            self,
+            voltage_steps=self.voltage_steps + len(U),
+            saturated_steps=self.saturated_steps + sat,
+            dv_V=self.dv_V + (voltage_changes(U, self.u_last),),
+            u_last=(float(U[-1, 0]), float(U[-1, 1])),
+        )
 
     def _add_errors(self, F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray) -> MetricSums:
         df = np.abs(F_g - self.F_ref)
         da = np.abs(theta_g - theta_ref)
         first = self.steps == 0  # the first chunk's sums are taken as they are: one chunk is episode_metrics exactly
-        return replace(self, steps=self.steps + int(F_g.size),
-                       force_err_sum_N=float(df.sum()) if first else self.force_err_sum_N + float(df.sum()),
-                       force_err_max_N=max(self.force_err_max_N, float(df.max())),
-                       angle_err_sum_rad=float(da.sum()) if first else self.angle_err_sum_rad + float(da.sum()),
-                       theta_ref_min_rad=min(self.theta_ref_min_rad, float(theta_ref.min())),
-                       theta_ref_max_rad=max(self.theta_ref_max_rad, float(theta_ref.max())))
+        return replace(
+            self,
+            steps=self.steps + int(F_g.size),
+            force_err_sum_N=float(df.sum()) if first else self.force_err_sum_N + float(df.sum()),
+            force_err_max_N=max(self.force_err_max_N, float(df.max())),
+            angle_err_sum_rad=float(da.sum()) if first else self.angle_err_sum_rad + float(da.sum()),
+            theta_ref_min_rad=min(self.theta_ref_min_rad, float(theta_ref.min())),
+            theta_ref_max_rad=max(self.theta_ref_max_rad, float(theta_ref.max())),
+        )
 
     def metrics(self, survived: bool) -> EpisodeMetrics:
         """The episode's metrics over the steps added (the definitions of :func:`episode_metrics`)."""
@@ -188,8 +219,11 @@ class MetricSums:
             raise ValueError(f"F_ref must be > 0 [N], got {self.F_ref!r}")
         force_mean, angle_mean = self.force_err_sum_N / self.steps, self.angle_err_sum_rad / self.steps
         stroke = self.theta_ref_max_rad - self.theta_ref_min_rad
-        volts = {} if not self.voltage_steps else _voltage_figures(
-            np.concatenate(self.dv_V), self.saturated_steps, self.voltage_steps, self.V_max)
+        volts = (
+            {}
+            if not self.voltage_steps
+            else _voltage_figures(np.concatenate(self.dv_V), self.saturated_steps, self.voltage_steps, self.V_max)
+        )
         return EpisodeMetrics(
             force_err_mean_pct=float(100.0 * force_mean / self.F_ref),
             force_err_max_N=self.force_err_max_N,

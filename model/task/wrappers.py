@@ -33,27 +33,42 @@ class HistoryObservation(gym.Wrapper):
     clipped to the action space. Reward, termination and info: unchanged.
     """
 
-    def __init__(self, env: gym.Env, k: int, labels: list[tuple[str, str]] | None = None,
-                 action_labels: list[tuple[str, str]] | None = None) -> None:
+    def __init__(
+        self,
+        env: gym.Env,
+        k: int,
+        labels: list[tuple[str, str]] | None = None,
+        action_labels: list[tuple[str, str]] | None = None,
+    ) -> None:
         super().__init__(env)
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise ValueError(f"HistoryObservation: k must be an integer ≥ 1 [agent steps], got {k!r}")
         obs_space, act_space = env.observation_space, env.action_space
-        if not (isinstance(obs_space, spaces.Box) and isinstance(act_space, spaces.Box)
-                and len(obs_space.shape) == 1 and len(act_space.shape) == 1):
-            raise ValueError("HistoryObservation needs flat Box observation and action spaces, got "
-                             f"{obs_space} and {act_space}")
+        if not (
+            isinstance(obs_space, spaces.Box)
+            and isinstance(act_space, spaces.Box)
+            and len(obs_space.shape) == 1
+            and len(act_space.shape) == 1
+        ):
+            raise ValueError(
+                f"HistoryObservation needs flat Box observation and action spaces, got {obs_space} and {act_space}"
+            )
         self.k = int(k)
         n_obs, n_act = obs_space.shape[0], act_space.shape[0]
         base = env.unwrapped
         if labels is None:
-            labels = (observation_labels(base.config.observation) if isinstance(base, GraspForceEnv)
-                      else [(f"obs_{i}", "") for i in range(n_obs)])
+            labels = (
+                observation_labels(base.config.observation)
+                if isinstance(base, GraspForceEnv)
+                else [(f"obs_{i}", "") for i in range(n_obs)]
+            )
         if action_labels is None:
             action_labels = list(ACTION_LABELS) if n_act == 2 else [(f"action_{i}", "") for i in range(n_act)]
         if len(labels) != n_obs or len(action_labels) != n_act:
-            raise ValueError(f"HistoryObservation: {len(labels)} observation and {len(action_labels)} action labels "
-                             f"for an env with {n_obs} observations and {n_act} actions")
+            raise ValueError(
+                f"HistoryObservation: {len(labels)} observation and {len(action_labels)} action labels "
+                f"for an env with {n_obs} observations and {n_act} actions"
+            )
         self.slot_labels = [*map(tuple, labels), *map(tuple, action_labels)]
         self.labels = window_labels(self.slot_labels, self.k)
         """(name, unit) of each entry of the window, oldest slot first."""
@@ -90,16 +105,20 @@ class ScaledEnv(gym.Wrapper):
     def __init__(self, env: gym.Env, observation_scaler, action_scaler) -> None:
         super().__init__(env)
         if observation_scaler is None or action_scaler is None:
-            raise ValueError("ScaledEnv needs the model's observation and action scalers; got "
-                             f"{type(observation_scaler).__name__} and {type(action_scaler).__name__}")
+            raise ValueError(
+                "ScaledEnv needs the model's observation and action scalers; got "
+                f"{type(observation_scaler).__name__} and {type(action_scaler).__name__}"
+            )
         self.mean = np.asarray(observation_scaler.mean, np.float32)
         self.denominator = np.asarray(observation_scaler.std, np.float32) + np.float32(observation_scaler.eps)
         self.minimum = np.asarray(action_scaler.minimum, np.float32)
         self.maximum = np.asarray(action_scaler.maximum, np.float32)
         n_obs, n_act = env.observation_space.shape[0], env.action_space.shape[0]
         if self.mean.shape != (n_obs,) or self.minimum.shape != (n_act,):
-            raise ValueError(f"the scalers are for {self.mean.shape[0]} observations and {self.minimum.shape[0]} "
-                             f"actions; the env has {n_obs} and {n_act}")
+            raise ValueError(
+                f"the scalers are for {self.mean.shape[0]} observations and {self.minimum.shape[0]} "
+                f"actions; the env has {n_obs} and {n_act}"
+            )
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n_obs,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), np.float32)
 
@@ -108,13 +127,15 @@ class ScaledEnv(gym.Wrapper):
 
     def action(self, a: np.ndarray) -> np.ndarray:
         """Normalised action → volts."""
-        return (self.maximum - self.minimum) * ((np.asarray(a, np.float32) + np.float32(1.0)) / np.float32(2.0)) \
-            + self.minimum
+        return (self.maximum - self.minimum) * (
+            (np.asarray(a, np.float32) + np.float32(1.0)) / np.float32(2.0)
+        ) + self.minimum
 
     def normalise(self, volts: np.ndarray) -> np.ndarray:
         """Volts → the normalised action (d3rlpy's ``MinMaxActionScaler.transform``)."""
-        return (np.asarray(volts, np.float32) - self.minimum) / (self.maximum - self.minimum) * np.float32(2.0) \
-            - np.float32(1.0)
+        return (np.asarray(volts, np.float32) - self.minimum) / (self.maximum - self.minimum) * np.float32(
+            2.0
+        ) - np.float32(1.0)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
