@@ -193,21 +193,23 @@ def bench_online(
     from grasp_twin.model.task.env import GraspForceEnv
     from grasp_twin.model.task.wrappers import ScaledEnv
 
-    from .backends.sb3 import fill_offline
+    from .backends import d3rlpy as d3rlpy_backend
+    from .backends import sb3 as sb3_backend
     from .offline import make_mdp, to_mdp_arrays
-    from .online import SELECTION_SEEDS, make_td3, rollout_policy, train_td3, transfer
+    from .online import SELECTION_SEEDS, check_observations, make_td3, rollout_policy, train_td3
     from .runs import load_learner
-    from .sb3 import make_sb3_td3, train_sb3, transfer_to_sb3
+    from .sb3 import make_sb3_td3, train_sb3
 
     torch.set_num_threads(1)
     base = GraspForceEnv(max_steps=settings.episode_steps)
+    obs_check = check_observations(episodes)
     td3 = make_td3(iql, settings, base)
-    transfer(iql, td3)
+    d3rlpy_backend.transfer_from_iql(iql, td3, obs_check)
     mdp = make_mdp(to_mdp_arrays(episodes))
     env = ScaledEnv(base, iql.observation_scaler, iql.action_scaler)
     model = make_sb3_td3(iql, settings, env, buffer_size=sum(len(e["actions"]) for e in episodes))
-    transfer_to_sb3(iql, model)
-    fill_offline(model.replay_buffer, episodes, env)
+    sb3_backend.transfer_from_iql(iql, model, env, obs_check)
+    sb3_backend.fill_offline(model.replay_buffer, episodes, env)
     rates = {
         "d3rlpy": _update_rate(lambda: td3.update(mdp.sample_transition_batch(settings.batch_size)), updates),
         "sb3": _update_rate(lambda: model.train(1, settings.batch_size), updates),

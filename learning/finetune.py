@@ -32,7 +32,7 @@ that each one's effect can be measured on its own, on the same selection referen
 ``layernorm`` LayerNorm critics (RLPD, ReBRAC), a fresh-critic arm, not in the default comparison:
             a LayerNorm inserted into IQL's critics changes the function they compute (it
             normalises each hidden activation vector), so no copy of IQL's weights makes them
-            equal, and the SB3 transfer refuses such layers (:func:`learning.sb3._linears`). The
+            equal, and the SB3 transfer refuses such layers (:func:`learning.backends.sb3.transfer_from_iql`). The
             arm keeps IQL's actor and starts from freshly initialised critics
             [Linear, ReLU, LayerNorm]×k, Linear (d3rlpy's ``use_layer_norm`` order, so that
             ``best.pt`` is a d3rlpy TD3 learner with the same critics): it discards the offline
@@ -65,7 +65,7 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.settings import SettingError, setting, validate
 
 from .offline import dataset_record, quiet_d3rlpy
-from .online import TD3Settings, make_td3
+from .online import TD3Settings, check_observations, make_td3
 from .runs import check_record, load_learner, save_learner
 from .taskenv import TaskEnv
 from .trainer import SELECTION_SEEDS, Learner, Rates, Schedule, new_state, rates_per_s, resumed_state, train_online
@@ -180,28 +180,6 @@ def layer_norm_critics(model) -> None:
     model.critic, model.critic_target = pol.critic, pol.critic_target
 
 
-def copy_to_d3rlpy(model, td3) -> None:
-    """:func:`learning.sb3.transfer_to_d3rlpy` for any critics, LayerNorm ones included:
-    the modules with parameters, position by position, after checking their kinds and shapes."""
-    import torch
-
-    from .sb3 import _copy, _d3_actor, _sb3_actor
-
-    pol, dst = model.policy, td3.impl.modules
-    for actor, d3 in ((pol.actor, dst.policy), (pol.actor_target, dst.targ_policy)):
-        _copy(_sb3_actor(actor), _d3_actor(d3), "actor")
-    for critic, d3_qs in ((pol.critic, dst.q_funcs), (pol.critic_target, dst.targ_q_funcs)):
-        for i, (seq, q) in enumerate(zip(critic.q_networks, d3_qs, strict=True)):
-            src = [m for m in seq if any(True for _ in m.parameters())]
-            to = [m for m in q._encoder._layers if any(True for _ in m.parameters())] + [q._fc]
-            if [(type(m), tuple(m.weight.shape)) for m in src] != [(type(m), tuple(m.weight.shape)) for m in to]:
-                raise ValueError(f"critic {i}: the SB3 and d3rlpy layers differ ({src} against {to})")
-            with torch.no_grad():
-                for s, d in zip(src, to):
-                    d.weight.copy_(s.weight)
-                    d.bias.copy_(s.bias)
-
-
 # --- the arms on the trainer ----------------------------------------------------------
 def _evaluation(predict, task: TaskEnv, steps: int, at: int, seeds: Sequence[int] = SELECTION_SEEDS) -> dict[str, Any]:
     ev = task.rollout(predict, seeds, steps)
@@ -287,8 +265,17 @@ def train_td3_arm(
 
     from grasp_twin.model.task.wrappers import ScaledEnv
 
-    from .backends.sb3 import arm_update, fill_offline, load_checkpoint, sb3_learner
-    from .sb3 import check_implemented, make_sb3_td3, sb3_predict, transfer_to_sb3, verify_transfer_sb3
+    from .backends.sb3 import (
+        arm_update,
+        check_implemented,
+        fill_offline,
+        load_checkpoint,
+        sb3_learner,
+        sb3_predict,
+        transfer_from_iql,
+        transfer_to_d3rlpy,
+    )
+    from .sb3 import make_sb3_td3
 
     if arm.method != "td3":
         raise ValueError(f"train_td3_arm runs the td3 method, not {arm.method!r}")
@@ -300,9 +287,7 @@ def train_td3_arm(
     env = ScaledEnv(base, iql.observation_scaler, iql.action_scaler)
     n_offline = int(sum(len(e["actions"]) for e in offline_episodes)) if arm.keep_offline else 0
     model = make_sb3_td3(iql, settings, env, buffer_size=n_offline + settings.steps + 1)  # + 1: never wraps
-    transfer_to_sb3(iql, model)
-    obs_check = np.concatenate([e["observations"][:-1] for e in offline_episodes])[:256]
-    transfer_check = verify_transfer_sb3(iql, model, env, obs_check)
+    transfer_check = transfer_from_iql(iql, model, env, check_observations(offline_episodes))
     if arm.layer_norm:  # after the check: the actor (and, until here, the critics) were IQL's exactly
         layer_norm_critics(model)
         transfer_check = transfer_check | {"critics": "fresh, LayerNorm (not transferred)"}
@@ -319,7 +304,7 @@ def train_td3_arm(
     rates = Rates(settings.learning_rate, arm.actor_lr_release, critic_only_updates=arm.critic_only_updates)
 
     def save_best(ev):
-        copy_to_d3rlpy(model, best_learner)
+        transfer_to_d3rlpy(model, best_learner)
         save_learner(best_learner, out / "best.pt", evaluation=ev, library="sb3")
 
     update = arm_update(

@@ -1,12 +1,8 @@
 """Online TD3 fine-tuning (d3rlpy), initialised from the offline IQL model, resumable.
 
-Transfer (checked in d3rlpy 2.8.1's sources): d3rlpy refuses ``copy_policy_from`` between
-IQL's ``NormalPolicy`` and TD3's ``DeterministicPolicy``, but the modules match by name:
-IQL ``policy._encoder`` ↔ TD3 ``policy._encoder``, IQL ``policy._mu`` ↔ TD3 ``policy._fc``
-(both squash with tanh, so the greedy actions are equal); the twin Q functions have equal
-state dicts. The target policy and target Q functions are copied too (d3rlpy's
-``copy_q_function_from`` leaves the targets alone), and the scalers are IQL's.
-:func:`verify_transfer` checks greedy actions and Q-values are equal after the copy.
+The start is IQL's actor and critics, targets included, copied into TD3 and checked
+(:func:`learning.backends.d3rlpy.transfer_from_iql`, which says why not by d3rlpy's
+``copy_policy_from``); the scalers are IQL's.
 
 The online loop is the trainer's (:func:`learning.trainer.train_online`, the d3rlpy backend
 :mod:`learning.backends.d3rlpy`), so that it can resume exactly: the replay buffer starts with the
@@ -38,7 +34,7 @@ from grasp_twin.model.settings import setting, validate
 from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.oracle.rollout import rollout_policy  # the evaluation rollout: grasp evaluate's episode
 
-from .backends.d3rlpy import EpisodeReplay, d3rlpy_learner, load_checkpoint, restore_random
+from .backends.d3rlpy import EpisodeReplay, d3rlpy_learner, load_checkpoint, restore_random, transfer_from_iql
 from .offline import dataset_record, quiet_d3rlpy
 from .runs import check_record, save_learner
 from .trainer import SELECTION_SEEDS, Schedule, new_state, rates_per_s, resumed_state, train_online
@@ -99,44 +95,11 @@ def make_td3(iql, settings: TD3Settings, env: GraspForceEnv, critic_layer_norm: 
     return td3
 
 
-def transfer(iql, td3) -> None:
-    """Copy IQL's actor and critics (and their targets) into TD3."""
-    src, dst = iql.impl.modules, td3.impl.modules
-    for pol in (dst.policy, dst.targ_policy):
-        pol._encoder.load_state_dict(src.policy._encoder.state_dict())
-        pol._fc.load_state_dict(src.policy._mu.state_dict())
-    dst.q_funcs.load_state_dict(src.q_funcs.state_dict())
-    dst.targ_q_funcs.load_state_dict(src.targ_q_funcs.state_dict())
+def check_observations(episodes: list[dict[str, np.ndarray]]) -> np.ndarray:
+    """The observations the transfer is checked on: the offline dataset's first 256 steps."""
+    from .offline import to_mdp_arrays
 
-
-def verify_transfer(iql, td3, observations: np.ndarray) -> dict[str, float]:
-    """Greedy actions and Q-values of both models on ``observations``, and the same for the
-    targets (TD3's target actor against IQL's actor, TD3's target critics against IQL's
-    target critics, each critic on its own); raises if any differ."""
-    import torch
-
-    a_iql, a_td3 = iql.predict(observations), td3.predict(observations)
-    q_iql, q_td3 = iql.predict_value(observations, a_iql), td3.predict_value(observations, a_iql)
-    src, dst = iql.impl.modules, td3.impl.modules
-    with torch.no_grad():
-        x = iql.observation_scaler.transform(torch.as_tensor(observations, dtype=torch.float32))
-        a = iql.action_scaler.transform(torch.as_tensor(a_iql, dtype=torch.float32))
-        ta_iql, ta_td3 = src.policy(x).squashed_mu, dst.targ_policy(x).squashed_mu
-        tq_iql = torch.stack([q(x, a).q_value for q in src.targ_q_funcs])
-        tq_td3 = torch.stack([q(x, a).q_value for q in dst.targ_q_funcs])
-    diffs = {
-        "max_action_diff_V": float(np.abs(a_iql - a_td3).max()),
-        "max_q_diff": float(np.abs(q_iql - q_td3).max()),
-        "max_target_action_diff": float((ta_iql - ta_td3).abs().max()),
-        "max_target_q_diff": float((tq_iql - tq_td3).abs().max()),
-    }
-    if (
-        diffs["max_action_diff_V"] > 1e-5
-        or diffs["max_target_action_diff"] > 1e-6
-        or max(diffs["max_q_diff"], diffs["max_target_q_diff"]) > 1e-4
-    ):
-        raise AssertionError(f"transfer changed the model: {diffs} (action in V, target action normalised)")
-    return diffs
+    return to_mdp_arrays(episodes)["observations"][:256]
 
 
 def train_td3(
@@ -166,9 +129,7 @@ def train_td3(
     d3rlpy.seed(settings.seed)
     torch.set_num_threads(1)
     td3 = make_td3(iql, settings, env)
-    transfer(iql, td3)
-    obs_check = to_mdp_arrays(offline_episodes)["observations"][:256]
-    transfer_check = verify_transfer(iql, td3, obs_check)
+    transfer_check = transfer_from_iql(iql, td3, check_observations(offline_episodes))
     rng = np.random.default_rng(settings.seed)
     ckpt = out / "checkpoint.pt"
     record = {

@@ -15,11 +15,11 @@ import torch
 
 from grasp_twin.cli.main import app
 from grasp_twin.learning import finetune
-from grasp_twin.learning.backends.sb3 import sample_rows
+from grasp_twin.learning.backends.sb3 import sample_rows, transfer_from_iql
 from grasp_twin.learning.finetune import ARMS, ArmSettings, train_iql_arm, train_td3_arm
 from grasp_twin.learning.offline import IQLSettings, load_checkpoint, train_iql
-from grasp_twin.learning.online import TD3Settings, rollout_policy
-from grasp_twin.learning.sb3 import make_sb3_td3, transfer_to_sb3
+from grasp_twin.learning.online import TD3Settings, check_observations, rollout_policy
+from grasp_twin.learning.sb3 import make_sb3_td3
 from grasp_twin.learning.trainer import better as _better
 from grasp_twin.model.settings import SettingError
 from grasp_twin.model.task.env import GraspForceEnv
@@ -47,11 +47,11 @@ def _equal(a, b) -> bool:
     return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
-def _start_model(iql, settings):
+def _start_model(iql, settings, eps):
     """SB3's TD3 as the arms start it: the IQL networks transferred."""
     env = ScaledEnv(GraspForceEnv(max_steps=5), iql.observation_scaler, iql.action_scaler)
     model = make_sb3_td3(iql, settings, env, buffer_size=10)
-    transfer_to_sb3(iql, model)
+    transfer_from_iql(iql, model, env, check_observations(eps))
     return model, env
 
 
@@ -69,7 +69,7 @@ def test_the_paper_arm_is_train_sb3_bit_for_bit(start, tmp_path):
 def test_warmup_freezes_the_actor_then_releases_it_at_the_lower_rate_and_resumes_exactly(start, tmp_path):
     iql = start.load()
     arm = replace(ARMS["warmup"], rollout_steps=10, critic_only_updates=10, actor_lr_release=1e-5)
-    fresh, _ = _start_model(iql, T)
+    fresh, _ = _start_model(iql, T, start.eps)
     # 10 rollout steps (no update), 10 critic-only updates: stopped after the second 10-step episode
     part = train_td3_arm(iql, start.eps, T, arm, tmp_path / "b", stop_after_episodes=2)["algo"]
     assert part._n_updates == 10 and part.replay_buffer.pos == 20  # WSRL: no offline data in the buffer
@@ -95,7 +95,7 @@ def test_a_huge_bc_weight_holds_the_actor_at_the_datas_actions(start, tmp_path):
     iql = start.load()
     t = replace(T, learning_rate=1e-2, eval_every=10**6)
     obs = np.concatenate([e["observations"][:-1] for e in start.eps])
-    model, env = _start_model(iql, t)
+    model, env = _start_model(iql, t, start.eps)
     data = env.normalise(np.concatenate([e["actions"] for e in start.eps]))
 
     def gap(m):  # mean squared distance of the actor from the data's actions, normalised units
@@ -109,13 +109,13 @@ def test_a_huge_bc_weight_holds_the_actor_at_the_datas_actions(start, tmp_path):
 
 
 def test_the_layernorm_arm_keeps_iqls_actor_with_fresh_layernorm_critics_and_saves_them_exactly(start, tmp_path):
-    from grasp_twin.learning.finetune import copy_to_d3rlpy, layer_norm_critics
+    from grasp_twin.learning.backends.sb3 import transfer_to_d3rlpy, verify_transfer
+    from grasp_twin.learning.finetune import layer_norm_critics
     from grasp_twin.learning.online import make_td3
     from grasp_twin.learning.runs import load_learner
-    from grasp_twin.learning.sb3 import verify_transfer_sb3
 
     iql = start.load()
-    model, env = _start_model(iql, T)
+    model, env = _start_model(iql, T, start.eps)
     actor = {k: v.clone() for k, v in model.policy.actor.state_dict().items()}
     layer_norm_critics(model)
     kinds = [type(m).__name__ for m in model.policy.critic.q_networks[0]]
@@ -127,8 +127,8 @@ def test_the_layernorm_arm_keeps_iqls_actor_with_fresh_layernorm_critics_and_sav
     assert all(torch.equal(actor[k], v) for k, v in model.policy.actor.state_dict().items())
     obs = np.concatenate([e["observations"][:-1] for e in start.eps])
     td3 = make_td3(iql, T, env.env, critic_layer_norm=True)
-    copy_to_d3rlpy(model, td3)
-    assert verify_transfer_sb3(td3, model, env, obs) == dict.fromkeys(verify_transfer_sb3(td3, model, env, obs), 0.0)
+    transfer_to_d3rlpy(model, td3)
+    assert verify_transfer(td3, model, env, obs) == dict.fromkeys(verify_transfer(td3, model, env, obs), 0.0)
     res = train_td3_arm(iql, start.eps, T, ARMS["layernorm"], tmp_path / "ln")
     paper = train_td3_arm(iql, start.eps, T, ARMS["paper"], tmp_path / "paper")
     assert res["evals"][0] == paper["evals"][0]  # the same start policy

@@ -132,7 +132,8 @@ def test_resuming_td3_with_other_settings_is_refused(tmp_path):
 def test_verify_transfer_fails_when_any_target_network_differs(tmp_path):
     import torch
 
-    from grasp_twin.learning.online import TD3Settings, make_td3, transfer, verify_transfer
+    from grasp_twin.learning.backends.d3rlpy import transfer_from_iql, verify_transfer
+    from grasp_twin.learning.online import TD3Settings, make_td3
     from grasp_twin.model.task.env import GraspForceEnv
 
     obs = np.random.default_rng(0).normal(size=(64, 12)).astype(np.float32)
@@ -142,7 +143,7 @@ def test_verify_transfer_fails_when_any_target_network_differs(tmp_path):
 
     def fresh():
         td3 = make_td3(iql, TD3Settings(), env)
-        transfer(iql, td3)
+        transfer_from_iql(iql, td3, obs)
         return td3
 
     assert verify_transfer(iql, fresh(), obs)["max_target_q_diff"] == 0.0

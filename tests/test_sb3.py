@@ -12,9 +12,10 @@ pytest.importorskip("stable_baselines3")
 import torch
 
 from grasp_twin.cli.main import app
+from grasp_twin.learning.backends.sb3 import transfer_from_iql, transfer_to_d3rlpy, verify_transfer
 from grasp_twin.learning.offline import IQLSettings, make_iql, scalers
 from grasp_twin.learning.online import TD3Settings, make_td3
-from grasp_twin.learning.sb3 import make_sb3_td3, transfer_to_d3rlpy, transfer_to_sb3, verify_transfer_sb3
+from grasp_twin.learning.sb3 import make_sb3_td3
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.task.env import GraspForceEnv
 from grasp_twin.model.task.wrappers import ScaledEnv
@@ -77,8 +78,8 @@ def test_sb3_td3_acts_and_values_as_the_iql_model_after_the_transfer(iql):
     model = make_sb3_td3(iql, TD3Settings(), env, buffer_size=10)
     # the transfer has something to change: SB3's own initialisation acts otherwise
     assert np.abs(env.action(model.predict(env.observation(obs), deterministic=True)[0]) - iql.predict(obs)).max() > 0.1
-    transfer_to_sb3(iql, model)
-    diffs = verify_transfer_sb3(iql, model, env, obs)
+    transfer_from_iql(iql, model, env, obs)
+    diffs = verify_transfer(iql, model, env, obs)
     # the same float32 operations on both sides: equal, not just within verify's 1e-5 V / 1e-4 bounds
     assert diffs == dict.fromkeys(diffs, 0.0)
     # through SB3's public predict (its own unscaling to the wrapper's [-1, 1] box), not ours
@@ -96,7 +97,7 @@ def test_sb3_td3_acts_and_values_as_the_iql_model_after_the_transfer(iql):
     td3 = make_td3(iql, TD3Settings(), env.env)
     transfer_to_d3rlpy(model, td3)
     assert np.array_equal(td3.predict(obs), iql.predict(obs))
-    assert verify_transfer_sb3(td3, model, env, obs)["max_target_q_diff"] == 0.0
+    assert verify_transfer(td3, model, env, obs)["max_target_q_diff"] == 0.0
 
 
 @pytest.mark.parametrize("part", ["actor", "actor_target", "critic", "critic_target"])
@@ -104,14 +105,14 @@ def test_the_transfer_check_fails_when_any_network_differs(iql, part):
     obs = _observations(64)
     env = ScaledEnv(GraspForceEnv(max_steps=5), iql.observation_scaler, iql.action_scaler)
     model = make_sb3_td3(iql, TD3Settings(), env, buffer_size=10)
-    transfer_to_sb3(iql, model)
+    transfer_from_iql(iql, model, env, obs)
     module = getattr(model.policy, part)
     if part.startswith("critic"):
         module = module.q_networks[1]  # the second critic alone
     with torch.no_grad():
         next(p for p in module.parameters() if p.dim() == 2).add_(0.05)
     with pytest.raises(AssertionError, match="the SB3 model differs from the d3rlpy one"):
-        verify_transfer_sb3(iql, model, env, obs)
+        verify_transfer(iql, model, env, obs)
 
 
 def test_the_transfer_refuses_layers_sb3_does_not_have():

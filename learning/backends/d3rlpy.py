@@ -6,7 +6,8 @@ generator; one update is the learner's own ``update`` on a batch of the replay. 
 their order; n-step targets through the offline dataset's transition picker), and
 :class:`FlatReplay`, one-step transitions as NumPy arrays. The checkpoint is a weights-only
 learner file (:func:`learning.runs.save_learner`) with the update count, the online transitions,
-every random state and the run's state; :func:`load_checkpoint` reads it back.
+every random state and the run's state; :func:`load_checkpoint` reads it back. The start of a TD3
+run is IQL's networks (:func:`transfer_from_iql`, checked by :func:`verify_transfer`).
 """
 
 from __future__ import annotations
@@ -205,4 +206,68 @@ def d3rlpy_learner(
     )
 
 
-__all__ = ["EpisodeReplay", "FlatReplay", "d3rlpy_learner", "load_checkpoint", "restore_random", "save_checkpoint"]
+def transfer_from_iql(iql, td3, observations: np.ndarray) -> dict[str, float]:
+    """Copy IQL's actor and critics (and their targets) into d3rlpy's TD3 ``td3``, then check the
+    copy on ``observations`` (:func:`verify_transfer`, whose figures it returns).
+
+    d3rlpy's ``copy_policy_from`` refuses IQL's ``NormalPolicy`` into TD3's ``DeterministicPolicy``,
+    but the modules match by name: ``_encoder`` ↔ ``_encoder``, IQL ``_mu`` ↔ TD3 ``_fc`` (both
+    squash with tanh, so the greedy actions are equal); the twin critics have equal state dicts.
+    The target actor and critics are copied too (``copy_q_function_from`` leaves the targets alone)."""
+    src, dst = iql.impl.modules, td3.impl.modules
+    for pol in (dst.policy, dst.targ_policy):
+        pol._encoder.load_state_dict(src.policy._encoder.state_dict())
+        pol._fc.load_state_dict(src.policy._mu.state_dict())
+    dst.q_funcs.load_state_dict(src.q_funcs.state_dict())
+    dst.targ_q_funcs.load_state_dict(src.targ_q_funcs.state_dict())
+    return verify_transfer(iql, td3, observations)
+
+
+def verify_transfer(iql, td3, observations: np.ndarray) -> dict[str, float]:
+    """Greedy actions and Q-values of both models on ``observations``, and the same for the
+    targets (TD3's target actor against IQL's actor, TD3's target critics against IQL's
+    target critics, each critic on its own); raises if any differ."""
+    import torch
+
+    a_iql, a_td3 = iql.predict(observations), td3.predict(observations)
+    q_iql, q_td3 = iql.predict_value(observations, a_iql), td3.predict_value(observations, a_iql)
+    src, dst = iql.impl.modules, td3.impl.modules
+    with torch.no_grad():
+        x = iql.observation_scaler.transform(torch.as_tensor(observations, dtype=torch.float32))
+        a = iql.action_scaler.transform(torch.as_tensor(a_iql, dtype=torch.float32))
+        ta_iql, ta_td3 = src.policy(x).squashed_mu, dst.targ_policy(x).squashed_mu
+        tq_iql = torch.stack([q(x, a).q_value for q in src.targ_q_funcs])
+        tq_td3 = torch.stack([q(x, a).q_value for q in dst.targ_q_funcs])
+    diffs = {
+        "max_action_diff_V": float(np.abs(a_iql - a_td3).max()),
+        "max_q_diff": float(np.abs(q_iql - q_td3).max()),
+        "max_target_action_diff": float((ta_iql - ta_td3).abs().max()),
+        "max_target_q_diff": float((tq_iql - tq_td3).abs().max()),
+    }
+    check_transfer(diffs, "transfer changed the model", "action in V, target action normalised")
+    return diffs
+
+
+def check_transfer(diffs: dict[str, float], what: str, units: str) -> None:
+    """The one tolerance of every transfer check (both backends): an action within 10⁻⁵ V, a target
+    action within 10⁻⁶ (normalised), a Q-value within 10⁻⁴, observations exactly equal."""
+    if (
+        diffs["max_action_diff_V"] > 1e-5
+        or diffs["max_target_action_diff"] > 1e-6
+        or max(diffs["max_q_diff"], diffs["max_target_q_diff"]) > 1e-4
+        or diffs.get("max_observation_diff", 0.0) > 0
+    ):
+        raise AssertionError(f"{what}: {diffs} ({units})")
+
+
+__all__ = [
+    "EpisodeReplay",
+    "FlatReplay",
+    "check_transfer",
+    "d3rlpy_learner",
+    "load_checkpoint",
+    "restore_random",
+    "save_checkpoint",
+    "transfer_from_iql",
+    "verify_transfer",
+]

@@ -8,6 +8,14 @@ same step with an arm's changes. The exploratory action is the actor's normalise
 Gaussian noise from the run's generator, clipped to [−1, 1]. The checkpoint
 (:func:`save_checkpoint`) is a weights-only file of the policy, both optimisers, the update count,
 the online transitions and every random state.
+
+The start is IQL's networks (:func:`transfer_from_iql`). d3rlpy's IQL actor is a ``NormalPolicy``:
+encoder [Linear, ReLU]×k, then a mean head ``_mu`` whose tanh is the greedy action (the log-std
+head only shapes IQL's advantage-weighted regression and has no counterpart); SB3's TD3 actor is
+``mu = [Linear, ReLU]×k, Linear, Tanh``, so the encoder's linear layers and ``_mu`` go into it one
+to one. Each d3rlpy critic is ``[Linear, ReLU]×k`` on ``cat(x̃, ã)`` then ``_fc``, SB3's ``qf{i}``
+the same MLP on the same concatenation. :func:`verify_transfer` checks greedy actions [V] and every
+Q-value, targets included; :func:`transfer_to_d3rlpy` copies a model back into a d3rlpy learner.
 """
 
 from __future__ import annotations
@@ -37,6 +45,181 @@ def import_sb3():
     with contextlib.redirect_stderr(io.StringIO()):
         import stable_baselines3
     return stable_baselines3
+
+
+# the TD3Settings fields SB3's loop implements; a field added for a d3rlpy-only remedy is refused when set
+IMPLEMENTED = frozenset(
+    {
+        "steps",
+        "batch_size",
+        "learning_rate",
+        "target_noise",
+        "target_clip",
+        "exploration_std",
+        "episode_steps",
+        "warmup",
+        "eval_every",
+        "eval_steps",
+        "seed",
+    }
+)
+
+
+def check_implemented(settings) -> None:
+    """Refuse settings SB3's loop would ignore: any field of the settings dataclass outside
+    :data:`IMPLEMENTED` that is not at its default (a remedy implemented for d3rlpy only)."""
+    from dataclasses import MISSING, fields
+
+    from grasp_twin.model.settings import SettingError
+
+    for f in fields(settings):
+        default = (
+            f.default
+            if f.default is not MISSING
+            else (f.default_factory() if f.default_factory is not MISSING else MISSING)
+        )
+        value = getattr(settings, f.name)
+        if f.name not in IMPLEMENTED and value != default:
+            raise SettingError(
+                f"{type(settings).__name__}.{f.name} = {value!r} is not implemented on "
+                "stable-baselines3 (the sb3 library runs plain TD3); use the d3rlpy library"
+            )
+
+
+# --- the transfer between d3rlpy's networks and SB3's -----------------------------------
+def _linears(seq, tail: tuple = ()) -> list:
+    """The Linear layers of ``seq`` after checking it is [Linear, ReLU]×k followed by ``tail``."""
+    from torch import nn
+
+    kinds = [type(m) for m in seq]
+    want = [nn.Linear, nn.ReLU] * ((len(kinds) - len(tail)) // 2) + list(tail)
+    if kinds != want:
+        raise ValueError(
+            f"network layers {[t.__name__ for t in kinds]} are not the MLP the transfer maps "
+            f"({[t.__name__ for t in want]}); LayerNorm, dropout or other activations have no "
+            "counterpart on the other side"
+        )
+    return [m for m in seq if isinstance(m, nn.Linear)]
+
+
+def _d3_actor(policy) -> list:
+    """Encoder layers, then the mean head (IQL's ``_mu``) or TD3's ``_fc``; tanh follows in both."""
+    return _linears(policy._encoder._layers) + [policy._mu if hasattr(policy, "_mu") else policy._fc]
+
+
+def _d3_critic(q) -> list:
+    return _linears(q._encoder._layers) + [q._fc]
+
+
+def _sb3_actor(actor) -> list:
+    from torch import nn
+
+    return _linears(actor.mu, (nn.Linear, nn.Tanh))
+
+
+def _sb3_critics(critic) -> list[list]:
+    from torch import nn
+
+    return [_linears(q, (nn.Linear,)) for q in critic.q_networks]
+
+
+def _copy(src: list, dst: list, what: str) -> None:
+    import torch
+
+    shapes = [tuple(m.weight.shape) for m in src], [tuple(m.weight.shape) for m in dst]
+    if shapes[0] != shapes[1]:
+        raise ValueError(f"{what}: layer shapes differ, {shapes[0]} against {shapes[1]}")
+    with torch.no_grad():
+        for s, d in zip(src, dst):
+            d.weight.copy_(s.weight)
+            d.bias.copy_(s.bias)
+
+
+def layer_widths(iql) -> tuple[list[int], list[int]]:
+    """The hidden widths of IQL's actor and critics (ValueError where they are not the MLP the transfer maps)."""
+    src = iql.impl.modules
+    actor = [m.out_features for m in _d3_actor(src.policy)[:-1]]
+    return actor, [m.out_features for m in _d3_critic(src.q_funcs[0])[:-1]]
+
+
+def transfer_from_iql(iql, model, env: ScaledEnv, observations: np.ndarray) -> dict[str, float]:
+    """Copy IQL's actor (encoder + mean head) into SB3's actor and target actor (IQL has no target
+    actor), IQL's critics and target critics into SB3's critic and target critic, then check the
+    copy on ``observations`` (:func:`verify_transfer`, whose figures it returns)."""
+    src, pol = iql.impl.modules, model.policy
+    for actor in (pol.actor, pol.actor_target):
+        _copy(_d3_actor(src.policy), _sb3_actor(actor), "actor")
+    for d3_qs, critic in ((src.q_funcs, pol.critic), (src.targ_q_funcs, pol.critic_target)):
+        for i, (q, lin) in enumerate(zip(d3_qs, _sb3_critics(critic), strict=True)):
+            _copy(_d3_critic(q), lin, f"critic {i}")
+    return verify_transfer(iql, model, env, observations)
+
+
+def transfer_to_d3rlpy(model, td3) -> None:
+    """SB3's networks into a d3rlpy TD3 learner (actor, target actor, critics, target critics; the
+    file format of ``best.pt``). The critics go over module by module, LayerNorm ones included (an
+    arm's fresh critics), after checking their kinds and shapes."""
+    import torch
+
+    pol, dst = model.policy, td3.impl.modules
+    for actor, d3 in ((pol.actor, dst.policy), (pol.actor_target, dst.targ_policy)):
+        _copy(_sb3_actor(actor), _d3_actor(d3), "actor")
+    for critic, d3_qs in ((pol.critic, dst.q_funcs), (pol.critic_target, dst.targ_q_funcs)):
+        for i, (seq, q) in enumerate(zip(critic.q_networks, d3_qs, strict=True)):
+            src = [m for m in seq if any(True for _ in m.parameters())]
+            to = [m for m in q._encoder._layers if any(True for _ in m.parameters())] + [q._fc]
+            if [(type(m), tuple(m.weight.shape)) for m in src] != [(type(m), tuple(m.weight.shape)) for m in to]:
+                raise ValueError(f"critic {i}: the SB3 and d3rlpy layers differ ({src} against {to})")
+            with torch.no_grad():
+                for s, d in zip(src, to):
+                    d.weight.copy_(s.weight)
+                    d.bias.copy_(s.bias)
+
+
+def sb3_predict(model, env: ScaledEnv) -> Callable[[np.ndarray], np.ndarray]:
+    """Greedy volts of the SB3 actor for raw observations (a batch)."""
+    import torch
+
+    def predict(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            a = model.policy.actor(torch.from_numpy(env.observation(obs))).numpy()
+        return env.action(a)
+
+    return predict
+
+
+def verify_transfer(d3, model, env: ScaledEnv, observations: np.ndarray) -> dict[str, float]:
+    """Greedy actions [V] and the Q-values of every critic (online and target) of the
+    d3rlpy model ``d3`` (IQL or TD3) and of SB3's TD3 on ``observations``; SB3's side sees
+    the observations through ``env`` (the wrapper), d3rlpy's through its own scaler.
+    Raises outside :func:`learning.backends.d3rlpy.check_transfer`'s tolerance."""
+    import torch
+
+    from .d3rlpy import check_transfer
+
+    src, pol = d3.impl.modules, model.policy
+    a_d3 = d3.predict(observations)
+    with torch.no_grad():
+        x_d3 = d3.observation_scaler.transform(torch.as_tensor(observations, dtype=torch.float32))
+        x_sb3 = torch.from_numpy(env.observation(observations))
+        a_n = d3.action_scaler.transform(torch.as_tensor(a_d3, dtype=torch.float32))
+        ta_d3 = (src.targ_policy if hasattr(src, "targ_policy") else src.policy)(x_d3).squashed_mu
+        ta_sb3 = pol.actor_target(x_sb3)
+        q = [
+            (torch.stack([f(x_d3, a_n).q_value for f in qs]), torch.stack(list(c(x_sb3, a_n))))
+            for qs, c in ((src.q_funcs, pol.critic), (src.targ_q_funcs, pol.critic_target))
+        ]
+    diffs = {
+        "max_observation_diff": float((x_d3 - x_sb3).abs().max()),
+        "max_action_diff_V": float(np.abs(a_d3 - sb3_predict(model, env)(observations)).max()),
+        "max_target_action_diff": float((ta_d3 - ta_sb3).abs().max()),
+        "max_q_diff": float((q[0][0] - q[0][1]).abs().max()),
+        "max_target_q_diff": float((q[1][0] - q[1][1]).abs().max()),
+    }
+    check_transfer(
+        diffs, "the SB3 model differs from the d3rlpy one", "action in V, observation and target action normalised"
+    )
+    return diffs
 
 
 def fill_offline(buffer, episodes: list[dict[str, np.ndarray]], env: ScaledEnv) -> int:
@@ -295,13 +478,20 @@ def arm_update(
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "IMPLEMENTED",
     "arm_update",
+    "check_implemented",
     "fill_offline",
     "import_sb3",
+    "layer_widths",
     "load_checkpoint",
     "sample_rows",
     "save_checkpoint",
     "sb3_learner",
+    "sb3_predict",
     "split_rate_td3",
     "td3_update",
+    "transfer_from_iql",
+    "transfer_to_d3rlpy",
+    "verify_transfer",
 ]
