@@ -12,8 +12,6 @@ command simulates anything.
 from __future__ import annotations
 
 import dataclasses
-import itertools
-import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -71,10 +69,6 @@ from .common import controllers as registered_controllers
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
-MAX_FRONT_POINTS = 100
-"""Most weights of a Pareto sweep [–] (each a CMA-ES episode per reference, minutes each)."""
-MAX_MU_PHI = 2.0
-"""Largest capstan exponent of the friction sweep [–]: μ = 0.3 (steel on steel) over Φ = 2π is 1.9."""
 
 
 # --- params -----------------------------------------------------------------------------
@@ -106,31 +100,10 @@ def _jaw_stop() -> float:
 
 
 def _linear_summary(p, theta: float) -> dict[str, Any]:
-    from grasp_twin.model.symbolic.linearize import linearize, modes
+    from grasp_twin.model.symbolic.linearize import linear_summary
 
     eq = check_equilibria(p, [theta])
-    sys = linearize(p, eq.x, eq.u)
-    return {
-        "theta_g": theta,
-        "x_eq": eq.x,
-        "u_eq": eq.u,
-        "states": list(sys.state_labels),
-        "inputs": list(sys.input_labels),
-        "outputs": list(sys.output_labels),
-        "A": sys.A,
-        "B": sys.B,
-        "C": sys.C,
-        "D": sys.D,
-        "modes": [
-            {
-                "eigenvalue": [m.eigenvalue.real, m.eigenvalue.imag],
-                "frequency_rad_s": m.frequency,
-                "damping": None if math.isnan(m.damping) else m.damping,
-            }
-            for m in modes(sys)
-        ],
-        "coulomb": "excluded (viscous friction only; sign() has no derivative)",
-    }
+    return linear_summary(p, theta, eq.x, eq.u)
 
 
 def _print_modes(summary: dict[str, Any]) -> None:
@@ -229,19 +202,15 @@ def _simulate(
     from grasp_twin.model.realism.plant import Plant
     from grasp_twin.model.realism.sensors import SensorSpec
     from grasp_twin.model.reference import reference_from_seed
-    from grasp_twin.model.sim.episode import stream_open_loop
-    from grasp_twin.model.sim.simulate import make_simulator
-    from grasp_twin.model.sim.trajectory import stream_trajectory
     from grasp_twin.model.symbolic.dynamics import ModelOptions
-    from grasp_twin.model.symbolic.equilibrium import equilibrium
-    from grasp_twin.oracle.harness import stream_closed_loop
-    from grasp_twin.oracle.registry import make_controller
+    from grasp_twin.oracle.simulation import simulate_episode
 
     ref = reference_from_seed(seed)
     extra: dict[str, Any] = {"controller": controller, "seed": seed, "friction": friction, "reference": ref.to_dict()}
     if plant_info is not None:
         extra["plant"] = plant_info
     # every input checked before the run: controller and settings, the plant, the output folder
+    U = None
     if controller.startswith("open-loop:"):
         try:
             U = read_voltages_csv(controller.split(":", 1)[1])
@@ -261,32 +230,12 @@ def _simulate(
         check_plant(plant.params, [float(ref(0.0))], "--plant-params")
     check_out_dir(out)
     files = {"trajectory": out / "trajectory.csv"}
-    # the rows go to a temporary beside trajectory.csv as they come, renamed onto it once the episode has ended
-    with (
-        plant_errors(),
-        stream_trajectory(files["trajectory"], plant.model().state_names, plant.params.F_ref) as trajectory,
-    ):
-        if spec is None:
-            sim = make_simulator("c", model=plant.model())
-            x0 = equilibrium(plant.params, theta_g=float(ref(0.0)), options=plant.options).x
-            survived, _, setup = stream_open_loop(sim, ref, x0, U[:steps], trajectory, progress=progress)
-        else:
-            est = None
-            if estimator is not None:  # of the controller's model, from the channels the sensors measure
-                model = Plant(p, ModelOptions(friction=friction)).model()  # type: ignore[arg-type]
-                est = estimator.build(model, (sensors or SensorSpec()).build(plant.model()))
-            run = stream_closed_loop(
-                make_controller(spec, p, friction),
-                ref,
-                steps,
-                trajectory,
-                plant=plant,
-                sensors=sensors,
-                estimator=est,
-                progress=progress,
-            )
-            survived, setup = run.survived, run.setup
-            extra |= trajectory.compute_stats() | {"settings": spec.settings}
+    with plant_errors():
+        run = simulate_episode(
+            spec, U, ref, steps, files["trajectory"], p, friction, plant, sensors, estimator, progress
+        )
+    extra |= run.stats
+    trajectory, survived, setup = run.trajectory, run.survived, run.setup
     metrics = trajectory.metrics(survived)
     files["metrics"] = write_metrics(out, metrics, extra, setup)
     # every step of an episode up to PLOT_POINTS long is drawn, every 2nd, 4th, … of a longer one
@@ -397,53 +346,13 @@ def simulate(
     console.print("wrote " + ", ".join(v for r in runs.values() for v in r["files"].values()))
 
 
-METRIC_COLUMNS = (
-    ("force err mean", "% of F_ref"),
-    ("force err max", "N"),
-    ("angle err", "% of stroke"),
-    ("angle err mean", "rad"),
-    ("survived", "episodes"),
-    ("|ΔV| mean", "V"),
-    ("|ΔV| p95", "V"),
-    ("saturated", "% of steps"),
-    ("compute median", "ms"),
-    ("compute p99", "ms"),
-)
-
-
 def _print_table(rows: dict[str, dict[str, Any]], title: str) -> None:
     """One row per controller: metrics of an episode, or mean / worst of an evaluation."""
+    from grasp_twin.analysis.tables import METRIC_COLUMNS, metric_cells
+
     table = unit_table(title, METRIC_COLUMNS, label="controller")
-
-    def cell(v: Any, scale: float = 1.0) -> str:
-        if v is None:
-            return "–"
-        if isinstance(v, bool):  # one episode
-            return f"{int(v)}/1"
-        if isinstance(v, dict) and "mean" in v:
-            return "–" if v["mean"] is None else f"{scale * v['mean']:.3g} / {scale * v['worst']:.3g}"
-        if isinstance(v, dict):
-            return f"{v['count']}/{v['of']}"
-        return f"{scale * v:.3g}" if isinstance(v, float) else str(v)
-
     for name, m in rows.items():
-        table.add_row(
-            name,
-            *(
-                cell(m.get(k))
-                for k in (
-                    "force_err_mean_pct",
-                    "force_err_max_N",
-                    "angle_err_pct",
-                    "angle_err_mean_rad",
-                    "survived",
-                    "dv_mean_V",
-                    "dv_p95_V",
-                )
-            ),
-            cell(m.get("saturated_share"), 100.0),
-            *(cell(m.get(k), 1e3) for k in ("compute_median_s", "compute_p99_s")),
-        )
+        table.add_row(name, *metric_cells(m))
     console.print(table)
 
 
@@ -587,20 +496,11 @@ def evaluate(
     console.print(f"wrote {folder / 'evaluation.json'}, {folder / 'evaluation.png'}")
 
 
-EVALUATION_KEYS = ("controller", "steps", "friction", "per_reference", "table")
-
-
 def _read_evaluation(path: Path) -> dict[str, Any]:
-    from grasp_twin.oracle.evaluate import ERROR_KEYS
+    from grasp_twin.oracle.evaluate import evaluation_gaps
 
     res = read_json(path, "FILES", "an evaluation.json of `grasp evaluate`")
-    missing = [k for k in EVALUATION_KEYS if not isinstance(res, dict) or k not in res]
-    if not missing:
-        per_ref, table = res["per_reference"], res["table"]
-        if not (isinstance(per_ref, list) and per_ref and all(isinstance(r, dict) and "seed" in r for r in per_ref)):
-            missing.append("per_reference[].seed")
-        if not isinstance(table, dict) or any(k not in table for k in ERROR_KEYS):
-            missing.append("table." + "/".join(ERROR_KEYS))
+    missing = evaluation_gaps(res)
     if missing:
         fail(f"{path} is not an evaluation of `grasp evaluate` (no {', '.join(missing)})", "FILES")
     return res
@@ -612,12 +512,9 @@ def compare(
     as_json: JsonOpt = False,
 ) -> None:
     """One table of several evaluations (e.g. the policy next to the oracles and baselines)."""
-    rows, meta = {}, set()
-    for f in files:
-        res = _read_evaluation(f)
-        label = res["controller"] + (f" {res['settings']}" if res.get("settings") else "")
-        rows[label] = res["table"]
-        meta.add((res["steps"], res["friction"], tuple(r["seed"] for r in res["per_reference"])))
+    from grasp_twin.oracle.evaluate import comparison
+
+    rows, meta = comparison([_read_evaluation(f) for f in files])
     if len(meta) != 1:
         fail("the evaluations ran on different references, lengths or friction laws", "FILES")
     steps, friction, seeds = meta.pop()
@@ -631,24 +528,13 @@ def compare(
 
 
 def _log_range(text: str) -> list[float]:
-    """``LO:HI:N`` → N log-spaced weights from LO to HI, with 0 < LO < HI and N ≥ 3 (a knee needs one inside)."""
-    from grasp_twin.oracle.sweeps import MIN_FRONT_POINTS
+    """``--weights LO:HI:N`` (:func:`oracle.sweeps.log_range`), or its error in one line."""
+    from grasp_twin.oracle.sweeps import log_range
 
-    where = f"--weights {text}"
     try:
-        lo_s, hi_s, n_s = text.split(":")
-        lo, hi, n = float(lo_s), float(hi_s), int(n_s)
-    except ValueError:
-        fail("expected LO:HI:N (two weights [1/N] and an integer count)", where)
-    if not (math.isfinite(lo) and math.isfinite(hi) and lo > 0 and hi > 0):
-        fail(f"w_F is log-spaced: LO and HI must be finite and > 0 [1/N], got {lo:g} and {hi:g}", where)
-    if not hi > lo:
-        fail(f"the range is reversed or empty: LO = {lo:g} must be below HI = {hi:g} [1/N]", where)
-    if n < MIN_FRONT_POINTS:
-        fail(f"N must be ≥ {MIN_FRONT_POINTS} (the knee is a point between the ends), got {n}", where)
-    if n > MAX_FRONT_POINTS:  # each point is a CMA-ES episode per reference: minutes each
-        fail(f"N must be ≤ {MAX_FRONT_POINTS} (each weight costs a CMA-ES episode per reference), got {n}", where)
-    return [float(v) for v in np.logspace(np.log10(lo), np.log10(hi), n)]
+        return log_range(text)
+    except ValueError as exc:
+        fail(str(exc), f"--weights {text}")
 
 
 def _sweep_base(pairs: list[str] | None, swept: str, oracle: str) -> dict[str, Any]:
@@ -673,14 +559,6 @@ SweepOracleOpt = Annotated[
 ]
 
 
-def _budget(res: dict[str, Any]) -> str:
-    """The oracle and its search budget that a sweep's figures are of."""
-    st = res["settings"]
-    return f"{res['oracle']}, λ = {st['popsize']}, ≤ {st['generations']} generations" + (
-        f", H = {st['horizon']}" if "horizon" in st else ""
-    )
-
-
 @sweep_app.command("pareto")
 def sweep_pareto(
     weights: Annotated[str, typer.Option(help="w_F range LO:HI:N, log-spaced, 0 < LO < HI [1/N], N ≥ 3.")] = "1e-4:1:9",
@@ -694,6 +572,7 @@ def sweep_pareto(
 ) -> None:
     """Episode-level Pareto analysis of the CMA-ES oracle: w_F swept with w_θ fixed; the knee."""
     from grasp_twin.analysis import plot_front
+    from grasp_twin.analysis.tables import PARETO_COLUMNS, pareto_rows, sweep_budget
     from grasp_twin.oracle import sweeps
 
     ws, seed_list, base = _log_range(weights), _seeds(seeds), _sweep_base(settings, "w_F", oracle)
@@ -718,23 +597,12 @@ def sweep_pareto(
     )
     record_run(out, "sweep-pareto", [out / "pareto.json", out / "pareto.png"])
     table = unit_table(
-        f"Pareto front ({_budget(res)}; w_θ = {res['w_theta']} 1/rad); knee at w_F = {res['knee']['w_F']:.3g} 1/N",
-        [
-            ("Σ angle err", "rad·steps"),
-            ("Σ force err", "N·steps"),
-            ("angle err", "% of stroke"),
-            ("force err max", "N"),
-            ("survived", "share"),
-        ],
+        f"Pareto front ({sweep_budget(res)}; w_θ = {res['w_theta']} 1/rad); knee at w_F = {res['knee']['w_F']:.3g} 1/N",
+        PARETO_COLUMNS,
         label="w_F [1/N]",
     )
-    for r in front:
-        table.add_row(
-            *(
-                f"{r[k]:.3g}"
-                for k in ("w_F", "angle_err_sum_rad", "force_err_sum_N", "angle_err_pct", "force_err_max_N", "survived")
-            )
-        )
+    for row in pareto_rows(res):
+        table.add_row(*row)
     console.print(table)
     console.print(f"wrote {out / 'pareto.json'}, {out / 'pareto.png'}")
 
@@ -752,6 +620,7 @@ def sweep_horizon(
 ) -> None:
     """CMA-ES error and compute per step against the horizon H."""
     from grasp_twin.analysis import plot_front
+    from grasp_twin.analysis.tables import HORIZON_COLUMNS, horizon_rows, sweep_budget
     from grasp_twin.oracle import sweeps
     from grasp_twin.oracle.harness import MAX_HORIZON
 
@@ -781,24 +650,9 @@ def sweep_horizon(
         logx=False,
     )
     record_run(out, "sweep-horizon", [out / "horizon.json", out / "horizon.png"])
-    table = unit_table(
-        f"CMA-ES against the horizon ({_budget(res)})",
-        [
-            ("angle err", "% of stroke"),
-            ("force err mean", "% of F_ref"),
-            ("force err max", "N"),
-            ("compute median", "ms"),
-        ],
-        label="H [control steps]",
-    )
-    for r in rows:
-        table.add_row(
-            str(r["horizon"]),
-            f"{r['angle_err_pct']:.3g}",
-            f"{r['force_err_mean_pct']:.3g}",
-            f"{r['force_err_max_N']:.3g}",
-            f"{1e3 * r['compute_median_s']:.3g}",
-        )
+    table = unit_table(f"CMA-ES against the horizon ({sweep_budget(res)})", HORIZON_COLUMNS, label="H [control steps]")
+    for row in horizon_rows(res):
+        table.add_row(*row)
     console.print(table)
     console.print(f"wrote {out / 'horizon.json'}, {out / 'horizon.png'}")
 
@@ -827,6 +681,7 @@ def sweep_friction(
     """Every controller against the plant's tendon-path friction μΦ (the realistic preset; the
     controllers designed on the paper's model)."""
     from grasp_twin.analysis import plot_friction_sweep
+    from grasp_twin.analysis.tables import FRICTION_COLUMNS, friction_rows
     from grasp_twin.oracle import sweeps
     from grasp_twin.oracle.registry import CONTROLLERS
 
@@ -837,20 +692,9 @@ def sweep_friction(
     if not names or len(set(names)) != len(names):
         fail(f"need distinct known controllers ({', '.join(CONTROLLERS)}), got {controllers!r}", "--controllers")
     try:
-        grid = [float(v) for v in mu_phi.split(",")]
-    except ValueError:
-        fail(f"must be comma-separated numbers μΦ [–], got {mu_phi!r}", "--mu-phi")
-    if (
-        len(grid) < 2
-        or not all(np.isfinite(g) and g >= 0 for g in grid)
-        or any(b <= a for a, b in itertools.pairwise(grid))
-    ):
-        fail(f"needs ≥ 2 finite values μΦ ≥ 0 [–] in increasing order, got {mu_phi!r}", "--mu-phi")
-    if grid[-1] > MAX_MU_PHI:  # steel on steel (μ 0.3) over 2π of wrap is 1.9
-        fail(
-            f"μΦ = {grid[-1]:g} is beyond {MAX_MU_PHI:g} [–], the top of a tendon path's range (μ ≤ 0.3 over Φ ≤ 2π)",
-            "--mu-phi",
-        )
+        grid = sweeps.mu_phi_grid(mu_phi)
+    except ValueError as exc:
+        fail(str(exc), "--mu-phi")
     if observation not in ("full", "proximal"):
         fail(f"must be 'full' or 'proximal', got {observation!r}", "--observation")
     seed_list = _seeds(seeds)
@@ -871,24 +715,11 @@ def sweep_friction(
         return
     table = unit_table(
         f"Controllers against tendon-path friction ({res['observation']} observation)",
-        [
-            ("μΦ", "–"),
-            ("force err mean", "% of F_ref"),
-            ("force err max", "N"),
-            ("angle err", "% of stroke"),
-            ("survived", "share"),
-        ],
+        FRICTION_COLUMNS,
         label="controller",
     )
-    for r in res["rows"]:
-        table.add_row(
-            r["controller"],
-            f"{r['mu_phi']:g}",
-            f"{r['force_err_mean_pct']:.3g}",
-            f"{r['force_err_max_N']:.3g}",
-            f"{r['angle_err_pct']:.3g}",
-            f"{r['survived']:.2f}",
-        )
+    for row in friction_rows(res):
+        table.add_row(*row)
     console.print(table)
     console.print(f"wrote {out / 'friction.json'}, {out / 'friction.png'}")
 
@@ -931,6 +762,7 @@ def bench_sim_cmd(
 ) -> None:
     """Each backend's time per control step and its speed ratio to Numba, from one run."""
     from grasp_twin.analysis.bench import bench_sim
+    from grasp_twin.analysis.tables import BENCH_SIM_COLUMNS, bench_sim_rows, c_build_note
 
     with Progress(console=console, transient=True, disable=as_json) as bar:
         task = bar.add_task("benchmarking", total=3)
@@ -945,29 +777,13 @@ def bench_sim_cmd(
         return
     table = unit_table(
         f"time per control step (500 substeps), median of {repeats}; speed ratio = Numba's time / this",
-        [("per control step", "µs"), ("per substep", "ns"), ("speed ratio to Numba", "–")],
+        BENCH_SIM_COLUMNS,
         label="backend",
     )
-    for name, us in res["per_step_us"].items():
-        label = {
-            "numba": "numba (baseline)",
-            "c_batch": f"c, batch {batch} (per trajectory)",
-            "numba_batch": f"numba, batch {batch} (per trajectory)",
-            "c_batch_plants": f"c, batch {batch}, a plant per trajectory",
-            "numba_rollout": "numba, kernel loop over steps",
-            "c_rollout": "c, kernel loop over steps",
-            "c": "c, one call per step",
-            "casadi": "casadi VM",
-        }.get(name, name)
-        ratio = 1.0 if name == "numba" else res["ratio_vs_numba"][name]
-        table.add_row(label, f"{us:.3f}", f"{res['ns_per_substep'][name]:.2f}", f"{ratio:.2f}")
+    for row in bench_sim_rows(res, batch):
+        table.add_row(*row)
     console.print(table)
-    other = (
-        "GRASP_PORTABLE=0: the native build"
-        if res["c_build"].startswith("portable")
-        else "GRASP_PORTABLE=1: the portable build"
-    )
-    console.print(f"C {res['c_build']} ({other})", highlight=False, markup=False)
+    console.print(c_build_note(res), highlight=False, markup=False)
 
 
 @bench_app.command("controllers")
@@ -989,6 +805,7 @@ def bench_controllers_cmd(
     """Each controller's compute per step on one reference, all in this process; ratios to CMA-ES."""
     import inspect
 
+    from grasp_twin.analysis.tables import BENCH_CONTROLLER_COLUMNS, bench_controller_rows
     from grasp_twin.oracle.bench import bench_controllers
 
     total = len(inspect.signature(bench_controllers).parameters["names"].default) + (lockstep > 1)
@@ -1002,25 +819,11 @@ def bench_controllers_cmd(
         return
     table = unit_table(
         f"compute per control step, {steps} steps of reference {seed}, one process",
-        [
-            ("median", "ms"),
-            ("p99", "ms"),
-            ("CMA-ES median / this", "–"),
-            ("angle err", "% of stroke"),
-            ("force err max", "N"),
-        ],
+        BENCH_CONTROLLER_COLUMNS,
         label="controller",
     )
-    for name, r in res["controllers"].items():
-        angle = "–" if r["angle_err_pct"] is None else f"{r['angle_err_pct']:.3g}"
-        table.add_row(
-            name,
-            f"{1e3 * r['compute_median_s']:.3g}",
-            f"{1e3 * r['compute_p99_s']:.3g}",
-            f"{res['cmaes_over'][name]:.3g}",
-            angle,
-            f"{r['force_err_max_N']:.3g}",
-        )
+    for row in bench_controller_rows(res):
+        table.add_row(*row)
     console.print(table)
 
 

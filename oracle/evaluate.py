@@ -288,6 +288,34 @@ def evaluate(
     return out | {"per_reference": per_ref, "table": aggregate(results)}
 
 
+EVALUATION_KEYS = ("controller", "steps", "friction", "per_reference", "table")
+"""The keys of an ``evaluation.json`` that ``grasp compare`` reads."""
+
+
+def evaluation_gaps(res: Any) -> list[str]:
+    """What an ``evaluation.json``'s data ``res`` lacks to be compared (its keys, each reference's
+    seed, the table's error figures); [] for a comparable one."""
+    missing = [k for k in EVALUATION_KEYS if not isinstance(res, dict) or k not in res]
+    if not missing:
+        per_ref, table = res["per_reference"], res["table"]
+        if not (isinstance(per_ref, list) and per_ref and all(isinstance(r, dict) and "seed" in r for r in per_ref)):
+            missing.append("per_reference[].seed")
+        if not isinstance(table, dict) or any(k not in table for k in ERROR_KEYS):
+            missing.append("table." + "/".join(ERROR_KEYS))
+    return missing
+
+
+def comparison(evaluations: Sequence[dict[str, Any]]) -> tuple[dict[str, dict[str, Any]], set[tuple[Any, ...]]]:
+    """The table row of each evaluation, labelled by its controller and settings, and the distinct
+    (steps, friction law, seeds) they ran on: one element where they are comparable."""
+    rows, meta = {}, set()
+    for res in evaluations:
+        label = res["controller"] + (f" {res['settings']}" if res.get("settings") else "")
+        rows[label] = res["table"]
+        meta.add((res["steps"], res["friction"], tuple(r["seed"] for r in res["per_reference"])))
+    return rows, meta
+
+
 def check_seeds(seeds: Sequence[int], what: str = "seeds") -> None:
     """Refuse an empty, negative or repeated seed list (a repeat would count one reference twice)."""
     seeds = list(seeds)

@@ -30,6 +30,54 @@ MIN_FRONT_POINTS = 3
 SWEEP_ORACLES = ("cmaes", "cmaes-fast")
 
 
+MAX_FRONT_POINTS = 100
+"""Most weights of a Pareto sweep [–] (each a CMA-ES episode per reference, minutes each)."""
+MAX_MU_PHI = 2.0
+"""Largest capstan exponent of the friction sweep [–]: μ = 0.3 (steel on steel) over Φ = 2π is 1.9."""
+
+
+def log_range(text: str) -> list[float]:
+    """``LO:HI:N`` → N log-spaced weights w_F [1/N] from LO to HI, with 0 < LO < HI and
+    ``MIN_FRONT_POINTS`` ≤ N ≤ ``MAX_FRONT_POINTS`` (a knee needs a point inside), else a ValueError."""
+    import math
+
+    try:
+        lo_s, hi_s, n_s = text.split(":")
+        lo, hi, n = float(lo_s), float(hi_s), int(n_s)
+    except ValueError:
+        raise ValueError("expected LO:HI:N (two weights [1/N] and an integer count)") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo > 0 and hi > 0):
+        raise ValueError(f"w_F is log-spaced: LO and HI must be finite and > 0 [1/N], got {lo:g} and {hi:g}")
+    if not hi > lo:
+        raise ValueError(f"the range is reversed or empty: LO = {lo:g} must be below HI = {hi:g} [1/N]")
+    if n < MIN_FRONT_POINTS:
+        raise ValueError(f"N must be ≥ {MIN_FRONT_POINTS} (the knee is a point between the ends), got {n}")
+    if n > MAX_FRONT_POINTS:  # each point is a CMA-ES episode per reference: minutes each
+        raise ValueError(f"N must be ≤ {MAX_FRONT_POINTS} (each weight costs a CMA-ES episode per reference), got {n}")
+    return [float(v) for v in np.logspace(np.log10(lo), np.log10(hi), n)]
+
+
+def mu_phi_grid(text: str) -> list[float]:
+    """Comma-separated μΦ [–]: at least two, finite, ≥ 0, increasing, at most ``MAX_MU_PHI``, else a ValueError."""
+    import itertools
+
+    try:
+        grid = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"must be comma-separated numbers μΦ [–], got {text!r}") from None
+    if (
+        len(grid) < 2
+        or not all(np.isfinite(g) and g >= 0 for g in grid)
+        or any(b <= a for a, b in itertools.pairwise(grid))
+    ):
+        raise ValueError(f"needs ≥ 2 finite values μΦ ≥ 0 [–] in increasing order, got {text!r}")
+    if grid[-1] > MAX_MU_PHI:  # steel on steel (μ 0.3) over 2π of wrap is 1.9
+        raise ValueError(
+            f"μΦ = {grid[-1]:g} is beyond {MAX_MU_PHI:g} [–], the top of a tendon path's range (μ ≤ 0.3 over Φ ≤ 2π)"
+        )
+    return grid
+
+
 def oracle_settings(oracle: str, base: dict[str, Any]) -> dict[str, Any]:
     """The whole settings record of ``oracle`` with ``base`` overriding its defaults (checked)."""
     from dataclasses import asdict

@@ -19,6 +19,7 @@ sits on the band's edge, where the clip has no derivative (CasADi takes one side
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import casadi as ca
 import control
@@ -130,6 +131,36 @@ def modes(sys: control.StateSpace) -> list[Mode]:
         wn = float(abs(z))
         out.append(Mode(complex(z), wn, float(-z.real / wn) if wn > 0 else float("nan")))
     return out
+
+
+def linear_summary(p: GraspParams, theta: float, x_eq: np.ndarray, u_eq: np.ndarray) -> dict[str, Any]:
+    """What ``grasp linearize`` reports at the holding equilibrium ``(x_eq, u_eq)`` of jaw angle
+    ``theta`` [rad]: the labelled A, B, C, D and each mode's eigenvalue [1/s], natural frequency
+    [rad/s] and damping [–] (None for a real mode's NaN, which JSON cannot hold)."""
+    import math
+
+    sys = linearize(p, x_eq, u_eq)
+    return {
+        "theta_g": theta,
+        "x_eq": x_eq,
+        "u_eq": u_eq,
+        "states": list(sys.state_labels),
+        "inputs": list(sys.input_labels),
+        "outputs": list(sys.output_labels),
+        "A": sys.A,
+        "B": sys.B,
+        "C": sys.C,
+        "D": sys.D,
+        "modes": [
+            {
+                "eigenvalue": [m.eigenvalue.real, m.eigenvalue.imag],
+                "frequency_rad_s": m.frequency,
+                "damping": None if math.isnan(m.damping) else m.damping,
+            }
+            for m in modes(sys)
+        ],
+        "coulomb": "excluded (viscous friction only; sign() has no derivative)",
+    }
 
 
 def modal_split() -> np.ndarray:
