@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -83,6 +84,34 @@ def plot_front(
     ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_pareto(res: dict[str, Any], path: str | Path) -> Path:
+    """``grasp sweep pareto``'s front (cumulative angle against force error), its knee highlighted."""
+    front = res["front"]
+    return plot_front(
+        [r["angle_err_sum_rad"] for r in front],
+        [r["force_err_sum_N"] for r in front],
+        [f"{r['w_F']:.0e}" for r in front],
+        "cumulative |θ_g − θ_ref| [rad·steps]",
+        "cumulative |F_g − F_ref| [N·steps]",
+        path,
+        highlight=[r["w_F"] for r in front].index(res["knee"]["w_F"]),
+    )
+
+
+def plot_horizon(res: dict[str, Any], path: str | Path) -> Path:
+    """``grasp sweep horizon``'s angle error against H, each point labelled with its median compute."""
+    rows = res["rows"]
+    return plot_front(
+        [r["horizon"] for r in rows],
+        [r["angle_err_pct"] for r in rows],
+        [f"{1e3 * r['compute_median_s']:.1f} ms" for r in rows],
+        "horizon H [control steps]",
+        "angle error [% of stroke]",
+        path,
+        logx=False,
+    )
 
 
 def plot_hysteresis(sweep, path: str | Path, title: str = "") -> Path:

@@ -26,12 +26,11 @@ from .common import (
     loop_parts,
     path_controller,
     plant_errors,
-    record_run,
     typed_settings,
     unit_table,
-    write_json,
 )
 from .common import controllers as registered_controllers
+from .provenance import record_run, write_json
 
 commands = typer.Typer()
 

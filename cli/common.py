@@ -136,121 +136,6 @@ def emit_json(obj: Any) -> None:
     typer.echo(json.dumps(obj, indent=2, default=jsonable))
 
 
-def write_json(path: Path, obj: Any) -> None:
-    """``obj`` as JSON in ``path`` (atomically); the folder's manifest, written by :func:`record_run`
-    once the command's files are all written, records what made it."""
-    from grasp_twin.model.atomic import write_text_atomic
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(path, json.dumps(obj, indent=2, default=jsonable) + "\n")
-
-
-def invocation() -> str | None:
-    """The running ``grasp`` command as a command line: its subcommands and the options and arguments
-    given on the command line (defaults left out), or None outside a command."""
-    import importlib
-    import shlex
-
-    # the click that runs the commands: typer's vendored copy (typer ≥ 0.20), or click itself
-    pkg = typer.Context.__mro__[1].__module__.rpartition(".")[0]
-    core, ctx = (
-        importlib.import_module(f"{pkg}.core"),
-        importlib.import_module(f"{pkg}.globals").get_current_context(silent=True),
-    )
-    chain = []
-    while ctx is not None:
-        chain.append(ctx)
-        ctx = ctx.parent
-    if not chain:
-        return None
-    words = ["grasp"]
-    for c in reversed(chain[:-1]):  # the root's name is the program's, whatever it was called
-        words.append(c.info_name or "")
-        for p in c.command.params:
-            if c.get_parameter_source(p.name) is not core.ParameterSource.COMMANDLINE:
-                continue
-            value = c.params.get(p.name)
-            values = list(value) if isinstance(value, (list, tuple)) else [value]
-            if getattr(p, "param_type_name", "option") == "argument":
-                words += [str(v) for v in values]
-            elif getattr(p, "is_flag", False):
-                words.append(max(p.opts if value else (p.secondary_opts or p.opts), key=len))
-            else:
-                words += [w for v in values for w in (max(p.opts, key=len), str(v))]
-    return shlex.join(words)
-
-
-_COMMIT: list[str | None] = []
-_AS_COMMAND: list[tuple[str | None, str | None, dict[str, Any] | None]] = []
-
-
-@contextmanager
-def provenance_as(
-    command: str | None, smoke: str | None = None, settings: dict[str, Any] | None = None
-) -> Iterator[None]:
-    """Record the runs written inside as made by ``command`` (the equivalent command line of a run
-    that another command, such as ``grasp demo``, makes) with ``settings`` (its options), and the
-    running command as ``run_by`` (None: the running command's own); ``smoke``: why the run is a
-    smoke run (its figures not representative), recorded in its manifest."""
-    _AS_COMMAND.append((command, smoke, settings))
-    try:
-        yield
-    finally:
-        _AS_COMMAND.pop()
-
-
-def _command_settings() -> dict[str, Any]:
-    """The running command's options, defaults included, as plain data ({} outside a command)."""
-    import importlib
-
-    pkg = typer.Context.__mro__[1].__module__.rpartition(".")[0]  # typer's vendored click, or click itself
-    ctx = importlib.import_module(f"{pkg}.globals").get_current_context(silent=True)
-    return dict(ctx.params) if ctx is not None else {}
-
-
-def _plain(o: Any) -> Any:
-    """An option's value as JSON data: arrays and numbers as :func:`jsonable` makes them, anything else as text."""
-    try:
-        return jsonable(o)
-    except TypeError:
-        return str(o)
-
-
-def record_run(
-    folder: Path, kind: str, files: Sequence[Path | str] | None = None, settings: dict[str, Any] | None = None
-) -> Path:
-    """Write ``folder/manifest.json`` (:mod:`model.manifest`): ``kind``, the command line that repeats
-    the run, the commit, the options, and the SHA-256 of ``files`` (paths in ``folder``; default
-    every file there). Called once, after a command's last file is written."""
-    from grasp_twin.model.manifest import code_version, write_manifest
-
-    try:
-        command = invocation()
-    except Exception:  # noqa: BLE001 (a command line not recovered is recorded as unknown, never fatal)
-        command = None
-    if not _COMMIT:
-        _COMMIT.append(code_version())
-    as_command, smoke, as_settings = _AS_COMMAND[-1] if _AS_COMMAND else (None, None, None)
-    if settings is None:
-        settings = as_settings if as_settings is not None else _command_settings()
-    names = (
-        None
-        if files is None
-        else [(Path(f).relative_to(folder) if Path(f).is_relative_to(folder) else Path(f)).as_posix() for f in files]
-    )
-    write_manifest(
-        folder,
-        kind,
-        command=as_command or command,
-        run_by=command if as_command else None,
-        smoke=smoke,
-        settings=json.loads(json.dumps(settings, default=_plain)),
-        files=names,
-        commit=_COMMIT[0],
-    )
-    return folder / "manifest.json"
-
-
 def read_json(path: Path, where: str, what: str = "a JSON file") -> Any:
     """The JSON in ``path``, or a one-line error naming the file and what is wrong with it."""
     try:
@@ -362,15 +247,6 @@ def plant_options(friction: str, pairs: list[str] | None) -> dict[str, Any]:
     if any(p.partition("=")[0].strip() == "friction" for p in pairs or []):
         fail("the plant's friction law is set with --friction, not --plant-option", "--plant-option")
     return typed_settings(ModelOptions, pairs, fixed={"friction": friction}, where="--plant-option")
-
-
-def load_plant(design, path: Path | None, friction: str, pairs: list[str] | None):
-    """The true plant: ``--plant-params`` (else the design parameters) with the structural options."""
-    from grasp_twin.model.realism.plant import Plant
-    from grasp_twin.model.symbolic.dynamics import ModelOptions
-
-    params = design if path is None else load_params(path, "--plant-params")
-    return Plant(params, ModelOptions(friction=friction, **plant_options(friction, pairs)))  # type: ignore[arg-type]
 
 
 def load_params(path: Path | None, where: str = "--params"):
@@ -637,18 +513,12 @@ def _estimator_settings(name: str, text: str, preset: str | None) -> dict[str, A
 
 
 def check_trained_estimator(spec, design, plant, sensors, estimator) -> None:
-    """A controller bound to the estimator it was trained on (one with ``check_estimator``: the residual)
-    refused in one line, before any work, when the command gives it another (``EstimatorSpec`` or None)."""
-    from grasp_twin.oracle.registry import _classes, make_controller
+    """:func:`oracle.scenario.check_trained_estimator` (the residual given another estimator than its
+    own) refused in one line, before any work."""
+    from grasp_twin.oracle.scenario import check_trained_estimator as check
 
-    if not hasattr(_classes(spec.name)[1], "check_estimator"):
-        return
-    from grasp_twin.model.estimation.estimator import EstimatorSpec
-    from grasp_twin.model.realism.plant import Plant
-
-    built = (estimator or EstimatorSpec()).build(Plant(design).model(), sensors.build(plant.model()))
     try:
-        make_controller(spec, design).check_estimator(built)
+        check(spec, design, plant, sensors, estimator)
     except ValueError as exc:
         fail(str(exc), "--estimator")
 

@@ -25,9 +25,6 @@ from .common import (
     check_out_dir,
     console,
     load_params,
-    provenance_as,
-    record_run,
-    write_json,
 )
 from .main import (
     _linear_summary,
@@ -39,6 +36,7 @@ from .main import (
     sweep_horizon,
     sweep_pareto,
 )
+from .provenance import provenance_as, record_run, write_json
 
 commands = typer.Typer()
 """This module's command (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""

@@ -16,11 +16,10 @@ from .common import (
     emit_json,
     fail,
     load_params,
-    record_run,
     typed_settings,
     unit_table,
-    write_json,
 )
+from .provenance import record_run, write_json
 
 app = typer.Typer()  # grasp_twin.cli.app merges it into `grasp`
 

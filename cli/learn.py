@@ -26,10 +26,10 @@ from .common import (
     listing,
     parse_int_list,
     preset_help,
-    record_run,
     sensor_models,
 )
 from .common import emit_json as _emit_json
+from .provenance import record_run
 
 app = typer.Typer()  # this module's commands; grasp_twin.cli.app merges them into `grasp`
 MAX_UPDATES = 100_000_000
@@ -734,6 +734,7 @@ def bench_policy_cmd(
 ) -> None:
     """Inference latency per call (p50, p99), batch 1, one thread: TorchScript, ONNX Runtime (both made in memory
     from the folder's verified weights), C."""
+    from grasp_twin.analysis.tables import BENCH_POLICY_COLUMNS, bench_policy_rows
     from grasp_twin.learning.bench import bench_policy
     from grasp_twin.learning.policy import SHIPPED, PolicyError
 
@@ -752,17 +753,10 @@ def bench_policy_cmd(
             f"{res['flops']['total'] / 1e3:.1f} kFLOP"
         )
     )
-    for col in ("runtime", "p50 [µs]", "p99 [µs]", "× torchscript (p50)"):
+    for col in BENCH_POLICY_COLUMNS:
         table.add_column(escape(col), justify="right")
-    labels = {
-        "torchscript": "torchscript (base)",
-        "onnxruntime": "onnxruntime",
-        "c_ctypes": "C via ctypes",
-        "c_inside": "C, timed inside C",
-    }
-    for name, r in res["runtimes"].items():
-        ratio = res["ratio_vs_torchscript"].get(name, 1.0)
-        table.add_row(labels.get(name, name), f"{r['p50_us']:.2f}", f"{r['p99_us']:.2f}", f"{ratio:.2f}")
+    for row in bench_policy_rows(res):
+        table.add_row(*row)
     console.print(table)
     console.print(
         f"C source: {res['c_check']['source']}; equal to the weights within "
@@ -791,6 +785,7 @@ def bench_online_cmd(
 ) -> None:
     """TD3 on d3rlpy against TD3 on stable-baselines3 from the same IQL start and budget:
     updates/s, env steps/s, and the best model on the selection references."""
+    from grasp_twin.analysis.tables import BENCH_ONLINE_COLUMNS, bench_online_rows
     from grasp_twin.learning.bench import bench_online
     from grasp_twin.learning.online import TD3Settings
     from grasp_twin.learning.runs import RunError
@@ -827,28 +822,8 @@ def bench_online_cmd(
             f"the selection references {res['selection_seeds']}, {s.eval_steps} steps"
         )
     )
-    for col in (
-        "library",
-        "updates/s",
-        "env steps/s",
-        "best step",
-        "return",
-        "angle err [%]",
-        "force err mean [%]",
-        "force err max [N]",
-        "grasp kept",
-    ):
+    for col in BENCH_ONLINE_COLUMNS:
         table.add_column(escape(col), justify="right")
-    for name, r in res["libraries"].items():
-        table.add_row(
-            name,
-            f"{r['updates_per_s']:.1f}",
-            f"{r['env_steps_per_s'] or 0:.1f}",
-            str(r["best_step"]),
-            f"{r['selection_return']:.4f}",
-            f"{r['angle_err_pct']:.3f}",
-            f"{r['force_err_mean_pct']:.4f}",
-            f"{r['force_err_max_N']:.4f}",
-            "yes" if r["all_survived"] else "no",
-        )
+    for row in bench_online_rows(res):
+        table.add_row(*row)
     console.print(table)

@@ -56,16 +56,15 @@ from .common import (
     path_controller,
     plant_errors,
     read_json,
-    record_run,
     reference_starts,
     scenario_file,
     scenario_of_options,
     scenario_parts,
     typed_settings,
     unit_table,
-    write_json,
 )
 from .common import controllers as registered_controllers
+from .provenance import record_run, write_json
 
 commands = typer.Typer()
 """This module's commands (merged into ``grasp`` by :mod:`grasp_twin.cli.app`)."""
@@ -426,7 +425,7 @@ def evaluate(
     A --scenario file gives all of these at once.
     """
     from grasp_twin.analysis import plot_evaluation
-    from grasp_twin.oracle.evaluate import evaluate as run_evaluation
+    from grasp_twin.oracle.evaluate import evaluate_scenario
 
     seed_list = _seeds(seeds)
     starts = reference_starts(seed_list)
@@ -459,31 +458,12 @@ def evaluate(
     spec = controller_spec(controller, settings, friction)
     check_trained_estimator(spec, p, parts.plants[0], parts.sensors, parts.estimator)
     folder = check_out_dir(out or Path("runs/evaluate") / spec.name)
-    plant, dist = parts.plants[0], parts.distribution
     with plant_errors():
         res = _progress_run(
             len(seed_list) * len(parts.plants),
             f"evaluating {controller}",
-            lambda tick: run_evaluation(
-                spec,
-                seed_list,
-                steps,
-                p,
-                friction,
-                workers,
-                ray_address,
-                progress=tick,
-                plant_params=plant.params if dist is None and plant.params != p else None,
-                plant_options=plant.options,
-                sensors=parts.sensors,
-                estimator=parts.estimator,
-                plants=dist,
-                plant_seed=plant_seed,
-                n_plants=len(parts.plants),
-            ),
+            lambda tick: evaluate_scenario(spec, seed_list, steps, scenario, parts, workers, ray_address, tick),
         )
-    res["plant_preset"] = parts.preset
-    res["scenario"] = scenario.record()
     write_json(folder / "evaluation.json", res)
     plot_evaluation(res, folder / "evaluation.png")
     record_run(folder, "evaluate", [folder / "evaluation.json", folder / "evaluation.png"])
@@ -491,7 +471,7 @@ def evaluate(
         emit_json(res)
         return
     rows = {controller: res["table"]} | {f"  plant {pp['plant']}": pp["table"] for pp in res.get("per_plant", [])}
-    on = f" × {len(parts.plants)} plants ({parts.preset}, seed {plant_seed})" if dist is not None else ""
+    on = f" × {len(parts.plants)} plants ({parts.preset}, seed {plant_seed})" if parts.distribution is not None else ""
     _print_table(rows, f"{controller} on {len(seed_list)} references{on} of {steps} steps (mean / worst)")
     console.print(f"wrote {folder / 'evaluation.json'}, {folder / 'evaluation.png'}")
 
@@ -571,7 +551,7 @@ def sweep_pareto(
     ray_address: RayOpt = None,
 ) -> None:
     """Episode-level Pareto analysis of the CMA-ES oracle: w_F swept with w_θ fixed; the knee."""
-    from grasp_twin.analysis import plot_front
+    from grasp_twin.analysis import plot_pareto
     from grasp_twin.analysis.tables import PARETO_COLUMNS, pareto_rows, sweep_budget
     from grasp_twin.oracle import sweeps
 
@@ -585,16 +565,7 @@ def sweep_pareto(
         ),
     )
     write_json(out / "pareto.json", res)
-    front = res["front"]
-    plot_front(
-        [r["angle_err_sum_rad"] for r in front],
-        [r["force_err_sum_N"] for r in front],
-        [f"{r['w_F']:.0e}" for r in front],
-        "cumulative |θ_g − θ_ref| [rad·steps]",
-        "cumulative |F_g − F_ref| [N·steps]",
-        out / "pareto.png",
-        highlight=[r["w_F"] for r in front].index(res["knee"]["w_F"]),
-    )
+    plot_pareto(res, out / "pareto.png")
     record_run(out, "sweep-pareto", [out / "pareto.json", out / "pareto.png"])
     table = unit_table(
         f"Pareto front ({sweep_budget(res)}; w_θ = {res['w_theta']} 1/rad); knee at w_F = {res['knee']['w_F']:.3g} 1/N",
@@ -619,7 +590,7 @@ def sweep_horizon(
     ray_address: RayOpt = None,
 ) -> None:
     """CMA-ES error and compute per step against the horizon H."""
-    from grasp_twin.analysis import plot_front
+    from grasp_twin.analysis import plot_horizon
     from grasp_twin.analysis.tables import HORIZON_COLUMNS, horizon_rows, sweep_budget
     from grasp_twin.oracle import sweeps
     from grasp_twin.oracle.harness import MAX_HORIZON
@@ -638,17 +609,7 @@ def sweep_horizon(
         ),
     )
     write_json(out / "horizon.json", res)
-    rows = res["rows"]
-    labels = [f"{1e3 * r['compute_median_s']:.1f} ms" for r in rows]
-    plot_front(
-        [r["horizon"] for r in rows],
-        [r["angle_err_pct"] for r in rows],
-        labels,
-        "horizon H [control steps]",
-        "angle error [% of stroke]",
-        out / "horizon.png",
-        logx=False,
-    )
+    plot_horizon(res, out / "horizon.png")
     record_run(out, "sweep-horizon", [out / "horizon.json", out / "horizon.png"])
     table = unit_table(f"CMA-ES against the horizon ({sweep_budget(res)})", HORIZON_COLUMNS, label="H [control steps]")
     for row in horizon_rows(res):

@@ -16,9 +16,8 @@ from .common import (
     fail,
     listing,
     preset_help,
-    record_run,
-    write_json,
 )
+from .provenance import record_run, write_json
 
 SWEEP_DT = 10e-6
 """Euler step of the friction nodes in the sweep [s] (the model's default for it)."""

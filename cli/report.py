@@ -7,7 +7,8 @@ from typing import Annotated
 
 import typer
 
-from .common import check_out_dir, console, fail, record_run
+from .common import check_out_dir, console, fail
+from .provenance import record_run
 
 commands = typer.Typer()
 

@@ -34,6 +34,7 @@ from .friction import SimulableFriction
 from .harness import ClosedLoopResult, run_closed_loop
 from .lockstep import run_lockstep
 from .registry import ControllerSpec, make_controller
+from .scenario import LoopParts, Scenario
 
 #: Controllers whose episodes run together in lock step (one batched search per control step).
 LOCKSTEP = frozenset({"cmaes-fast"})
@@ -286,6 +287,42 @@ def evaluate(
             ],
         }
     return out | {"per_reference": per_ref, "table": aggregate(results)}
+
+
+def evaluate_scenario(
+    spec: ControllerSpec,
+    seeds: Sequence[int],
+    steps: int,
+    scenario: Scenario,
+    parts: LoopParts,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[], None] | None = None,
+) -> dict[str, Any]:
+    """:func:`evaluate` of ``spec`` on a scenario's loop ``parts`` (``scenario.parts``): the
+    controller designed on its design parameters, every reference on each of its plants; the result
+    also records the plant preset and the scenario."""
+    plant, dist = parts.plants[0], parts.distribution
+    res = evaluate(
+        spec,
+        seeds,
+        steps,
+        scenario.design,
+        scenario.friction,
+        workers,
+        ray_address,
+        progress=progress,
+        plant_params=plant.params if dist is None and plant.params != scenario.design else None,
+        plant_options=plant.options,
+        sensors=parts.sensors,
+        estimator=parts.estimator,
+        plants=dist,
+        plant_seed=scenario.plant_seed,
+        n_plants=len(parts.plants),
+    )
+    res["plant_preset"] = parts.preset
+    res["scenario"] = scenario.record()
+    return res
 
 
 EVALUATION_KEYS = ("controller", "steps", "friction", "per_reference", "table")

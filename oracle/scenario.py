@@ -279,6 +279,18 @@ def check_plant(params: GraspParams, thetas: Sequence[float]) -> None:
         raise ScenarioError(str(exc), "plant") from None
 
 
+def check_trained_estimator(spec: Any, design: GraspParams, plant: Plant, sensors: SensorSpec, estimator) -> None:
+    """Refuse (ValueError) a controller ``spec`` bound to the estimator it was trained on (one with
+    ``check_estimator``: the residual) when the loop gives it another ``estimator`` (an
+    ``EstimatorSpec``, or None for the measured state) on ``plant`` through ``sensors``."""
+    from .registry import _classes, make_controller
+
+    if not hasattr(_classes(spec.name)[1], "check_estimator"):
+        return
+    built = (estimator or EstimatorSpec()).build(Plant(design).model(), sensors.build(plant.model()))
+    make_controller(spec, design).check_estimator(built)  # type: ignore[attr-defined]  # the class has it (above)
+
+
 def _refuse(path: Path, key: str) -> Any:
     raise ScenarioError(f"{path}: {key} must be a table of fields", "file")
 
