@@ -307,13 +307,6 @@ def plant_errors(where: str = "--params") -> Iterator[None]:
         fail(str(exc), where)
 
 
-def reference_starts(seeds: Sequence[int]) -> list[float]:
-    """θ_ref(0) [rad] of each seed's reference: where its episode starts."""
-    from grasp_twin.model.reference import reference_from_seed
-
-    return [float(reference_from_seed(s)(0.0)) for s in seeds]
-
-
 # --- files ------------------------------------------------------------------------------
 def check_out_dir(path: Path, where: str = "--out") -> Path:
     """Create the output folder and prove it writable now, before any work is done."""

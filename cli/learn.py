@@ -222,19 +222,14 @@ def _iql_start(init: Path, folder: Path, marker: str | None = "run.json"):
 
 
 def _task_env(iql, ident: dict[str, Any]):
-    """The env an online stage from ``iql`` acts in: its dataset's, with the run's window (learning.taskenv);
-    the paper's for a dataset that records no env (collected before datasets described theirs)."""
-    from grasp_twin.learning.datasets import DatasetError, dataset_description
-    from grasp_twin.learning.taskenv import TaskEnv
+    """The env an online stage from ``iql`` acts in (:func:`learning.taskenv.online_task_env`), or a refusal."""
+    from grasp_twin.learning.datasets import DatasetError
+    from grasp_twin.learning.taskenv import online_task_env
 
-    history = int(iql.record["settings"].get("history", 0))
     try:
-        description = dataset_description(ident["id"])
+        return online_task_env(ident["id"], int(iql.record["settings"].get("history", 0)))
     except DatasetError as exc:
-        if history:
-            _fail(f"{exc}; a windowed run's online stage needs its data's env", "--init (its dataset)")
-        return TaskEnv.paper()
-    return TaskEnv.of_dataset(description, history)
+        _fail(str(exc), "--init (its dataset)")
 
 
 def _writable(folder: Path, option: str, marker: str | None = None) -> None:
@@ -665,24 +660,20 @@ def export_cmd(
     checked equal to the model, and a card with the architecture, every file's digest and a held-out evaluation."""
     from grasp_twin.learning.datasets import DatasetError
     from grasp_twin.learning.export import export_with_card
-    from grasp_twin.learning.runs import RunError, read_record, run_progress
+    from grasp_twin.learning.runs import RunError, read_record, unfinished
 
     parse_int_list(eval_seeds, "--eval-seeds")
     try:
         read_record(run)
-        progress = run_progress(run)
+        partial = unfinished(run)
     except RunError as exc:
         _fail(str(exc), "--run")
-    partial = None
-    if progress is not None and progress[0] < progress[1]:
-        done, planned, unit = progress
-        if not allow_partial:
-            _fail(
-                f"the run stopped at {done} of its {planned} {unit}: rerun its command to finish it, or export it "
-                f"as it is with --allow-partial (the card then says so)",
-                "--run",
-            )
-        partial = {"done": done, "planned": planned, "unit": unit}
+    if partial is not None and not allow_partial:
+        _fail(
+            f"the run stopped at {partial['done']} of its {partial['planned']} {partial['unit']}: rerun its "
+            f"command to finish it, or export it as it is with --allow-partial (the card then says so)",
+            "--run",
+        )
     _writable(out, "--out", "card.json")
     try:
         card = export_with_card(run, out, eval_seeds, eval_steps, partial=partial)

@@ -56,7 +56,6 @@ from .common import (
     path_controller,
     plant_errors,
     read_json,
-    reference_starts,
     scenario_file,
     scenario_of_options,
     scenario_parts,
@@ -425,6 +424,7 @@ def evaluate(
     A --scenario file gives all of these at once.
     """
     from grasp_twin.analysis import plot_evaluation
+    from grasp_twin.model.reference import reference_starts
     from grasp_twin.oracle.evaluate import evaluate_scenario
 
     seed_list = _seeds(seeds)

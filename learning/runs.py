@@ -173,6 +173,16 @@ def run_progress(folder: str | Path) -> tuple[int, int, str] | None:
     return done, planned, unit
 
 
+def unfinished(folder: str | Path) -> dict[str, Any] | None:
+    """``{"done", "planned", "unit"}`` of a run that stopped before its planned updates or env steps
+    (:func:`run_progress`), or None for a finished one or one that records neither."""
+    progress = run_progress(folder)
+    if progress is None or progress[0] >= progress[1]:
+        return None
+    done, planned, unit = progress
+    return {"done": done, "planned": planned, "unit": unit}
+
+
 @dataclass(frozen=True)
 class Run:
     """A trained run loaded from its folder."""

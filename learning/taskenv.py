@@ -108,3 +108,18 @@ class TaskEnv:
 
 
 __all__ = ["TaskEnv", "env_settings"]
+
+
+def online_task_env(dataset_id: str, history: int = 0) -> TaskEnv:
+    """The env an online stage from an offline run acts in: its dataset's, with the run's window of
+    ``history`` steps; the paper's for a dataset that records no env (collected before datasets
+    described theirs), refused (DatasetError) for a windowed run, which needs its data's env."""
+    from .datasets import DatasetError, dataset_description
+
+    try:
+        description = dataset_description(dataset_id)
+    except DatasetError as exc:
+        if history:
+            raise DatasetError(f"{exc}; a windowed run's online stage needs its data's env") from None
+        return TaskEnv.paper()
+    return TaskEnv.of_dataset(description, history)

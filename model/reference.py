@@ -10,6 +10,7 @@ A_3 = ρ_3·A_1 with ρ_3 ~ U[0.03, 0.12]; each A_k's sign flipped with probabil
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -88,3 +89,8 @@ def sample_reference(rng: np.random.Generator) -> Reference:
 def reference_from_seed(seed: int) -> Reference:
     """The reference drawn by ``numpy.random.default_rng(seed)``."""
     return sample_reference(np.random.default_rng(seed))
+
+
+def reference_starts(seeds: Sequence[int]) -> list[float]:
+    """θ_ref(0) [rad] of each seed's reference: where its episode starts."""
+    return [float(reference_from_seed(s)(0.0)) for s in seeds]
