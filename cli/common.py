@@ -21,8 +21,11 @@ import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
+from rich.progress import Progress
 from rich.table import Table
 from typer.models import ArgumentInfo, OptionInfo
+
+from grasp_twin.oracle.evaluate import MIN_EVAL_STEPS
 
 console = Console(width=None if sys.stdout.isatty() else 150)  # tables stay readable when piped to a file
 bench_app = typer.Typer(no_args_is_help=True, help="Speed benchmarks (ratios against a baseline in the same run).")
@@ -119,6 +122,23 @@ RayOpt = Annotated[
 SeedOpt = Annotated[
     int, typer.Option(callback=at_least(0, "–", " (NumPy takes seeds ≥ 0)"), help="Seed of the reference (≥ 0).")
 ]
+
+
+EVAL_STEPS_HELP = f"Control steps of 1 ms per reference (≥ {MIN_EVAL_STEPS}: the angle error is a share of the stroke)."
+EVAL_STEPS_CHECK = at_least(
+    MIN_EVAL_STEPS,
+    "control steps",
+    " (the angle error is a share of the reference's stroke over the steps, and one step has no stroke)",
+    maximum=MAX_STEPS,
+    max_why=MAX_STEPS_WHY,
+)
+
+
+def progress_run(total: int, label: str, fn):
+    """``fn(tick)`` under a transient bar of ``total``; ``tick(n)`` advances it by n (1 by default)."""
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task(label, total=total)
+        return fn(lambda n=1: bar.update(task, advance=n))
 
 
 # --- JSON -------------------------------------------------------------------------------

@@ -1,15 +1,13 @@
-"""``grasp collect``, ``grasp train iql|td3|residual``, ``grasp study scaling``, ``grasp export`` and
-``grasp bench policy``."""
+"""``grasp collect``, ``grasp train iql|td3|compare|residual`` and ``grasp study scaling`` (the exported
+policy's commands are :mod:`grasp_twin.cli.policy`'s)."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any
 
 import typer
 from rich.markup import escape
-from rich.progress import Progress
 from rich.table import Table
 
 from .common import (
@@ -19,7 +17,6 @@ from .common import (
     WorkersOpt,
     at_least,
     at_most,
-    bench_app,
     console,
     controllers,
     estimators,
@@ -29,22 +26,23 @@ from .common import (
     sensor_models,
 )
 from .common import emit_json as _emit_json
+from .learnopts import MAX_UPDATES, SetOpt
+from .learnopts import dataset_episodes as _dataset
+from .learnopts import iql_start as _iql_start
+from .learnopts import make as _make
+from .learnopts import overrides as _overrides
+from .learnopts import progress_bar as _bar
+from .learnopts import refuse as _fail
+from .learnopts import task_env as _task_env
+from .learnopts import writable as _writable
 from .provenance import record_run
 
 app = typer.Typer()  # this module's commands; grasp_twin.cli.app merges them into `grasp`
-MAX_UPDATES = 100_000_000
-"""Most gradient updates or env steps of a training run [–]: 100 times the paper's 10⁶ updates."""
 
 train_app = typer.Typer(no_args_is_help=True, help="Offline IQL, then online TD3 (resumable from checkpoints).")
 app.add_typer(train_app, name="train")
 study_app = typer.Typer(no_args_is_help=True, help="Studies of the learning pipeline (resumable; JSON, table, PNG).")
 app.add_typer(study_app, name="study")
-SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Setting NAME=VALUE (repeatable).")]
-
-
-def _bar(total: int, label: str):
-    bar = Progress(console=console, transient=True)
-    return bar, bar.add_task(label, total=total)
 
 
 def _oracles() -> tuple[str, ...]:
@@ -52,36 +50,6 @@ def _oracles() -> tuple[str, ...]:
     from grasp_twin.oracle.registry import oracle_names
 
     return oracle_names()
-
-
-def _fail(message: str, option: str | None = None) -> NoReturn:
-    """A user error: one line naming the problem, exit status 2."""
-    text = " ".join(str(message).split())
-    typer.echo(f"Error: {option + ': ' if option else ''}{text}", err=True)
-    raise typer.Exit(2)
-
-
-def _overrides(cls: type, pairs: list[str] | None) -> dict[str, Any]:
-    """``--set NAME=VALUE`` pairs as the field types of the settings record ``cls``."""
-    from grasp_twin.model.settings import parse_value
-
-    out: dict[str, Any] = {}
-    for pair in pairs or []:
-        name, sep, value = pair.partition("=")
-        if not sep:
-            _fail(f"expected NAME=VALUE, got {pair!r}", "--set")
-        try:
-            out[name] = parse_value(cls, name, value)
-        except ValueError as exc:
-            _fail(str(exc), "--set")
-    return out
-
-
-def _make(cls: type, overrides: dict[str, Any], option: str = "--set"):
-    try:
-        return cls(**overrides)
-    except (ValueError, TypeError) as exc:
-        _fail(str(exc), option)
 
 
 @app.command()
@@ -194,64 +162,6 @@ def collect(
         f"{stats['recorded']} now ({stats['skipped']} already on disk) in {stats['wall_s']:.1f} s"
         + (f", {stats['transitions_per_s']:.0f} transitions/s" if stats["transitions_per_s"] else "")
     )
-
-
-def _dataset(dataset_id: str, option: str):
-    """The episodes and identity of a dataset, or a one-line refusal."""
-    from grasp_twin.learning.datasets import DatasetError, load_episodes_of
-
-    try:
-        return load_episodes_of(dataset_id)
-    except DatasetError as exc:
-        _fail(str(exc), option)
-
-
-def _iql_start(init: Path, folder: Path, marker: str | None = "run.json"):
-    """The IQL run an online stage starts from, its dataset with identity, and ``folder`` checked
-    writable (``marker``: the file its own folders hold, see ``_writable``): each a one-line
-    refusal naming its option."""
-    from grasp_twin.learning.runs import RunError, load_run
-
-    try:
-        iql = load_run(init, kind="iql")
-    except RunError as exc:
-        _fail(str(exc), "--init")
-    eps, ident = _dataset(iql.dataset["id"], "--init (its dataset)")
-    _writable(folder, "--out", marker)
-    return iql, eps, ident
-
-
-def _task_env(iql, ident: dict[str, Any]):
-    """The env an online stage from ``iql`` acts in (:func:`learning.taskenv.online_task_env`), or a refusal."""
-    from grasp_twin.learning.datasets import DatasetError
-    from grasp_twin.learning.taskenv import online_task_env
-
-    try:
-        return online_task_env(ident["id"], int(iql.record["settings"].get("history", 0)))
-    except DatasetError as exc:
-        _fail(str(exc), "--init (its dataset)")
-
-
-def _writable(folder: Path, option: str, marker: str | None = None) -> None:
-    """An output folder that can be written, or a refusal before the work starts. ``marker``: the
-    file this command's own folders hold (``run.json`` of a run); a folder with files but
-    without it is another command's, and is refused rather than written into."""
-    if folder.exists() and not folder.is_dir():
-        _fail(f"{folder} is a file, not a folder", option)
-    if marker and folder.is_dir() and not (folder / marker).exists():
-        other = sorted(p.name for p in folder.iterdir())
-        if other:
-            _fail(
-                f"{folder} holds {', '.join(other[:3])}{'…' if len(other) > 3 else ''} and no {marker}: another "
-                f"command's folder, not written into; give a new folder",
-                option,
-            )
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        _fail(f"cannot create {folder} ({exc.strerror})", option)
-    if not os.access(folder, os.W_OK | os.X_OK):
-        _fail(f"{folder} is not writable", option)
 
 
 @train_app.command("iql")
@@ -638,183 +548,3 @@ def train_residual_cmd(
         f"residual on {base} (sb3 TD3): {res['steps']} agent steps ({res['env_steps_per_s'] or 0:.0f}/s); "
         f"best {res['best']} → {folder / 'best'} (--controller residual:{folder / 'best'})"
     )
-
-
-@app.command("export")
-def export_cmd(
-    run: Annotated[Path, typer.Option(help="TD3 run folder (best.pt) or IQL run folder (checkpoint.pt).")],
-    out: Annotated[Path, typer.Option(help="Policy folder.")] = Path("policies/grasp-td3"),
-    eval_seeds: Annotated[str, typer.Option(help="Held-out references for the card's metrics.")] = "1000:1020",
-    eval_steps: Annotated[
-        int, typer.Option(callback=at_least(1, "control steps", maximum=MAX_STEPS, max_why=MAX_STEPS_WHY))
-    ] = 3000,
-    allow_partial: Annotated[
-        bool,
-        typer.Option(
-            "--allow-partial",
-            help="Export a run that stopped before its planned updates or steps (the card records how far it got).",
-        ),
-    ] = False,
-) -> None:
-    """The actor's weights (safetensors, what the toolkit loads) and its TorchScript, ONNX and C exports, each
-    checked equal to the model, and a card with the architecture, every file's digest and a held-out evaluation."""
-    from grasp_twin.learning.datasets import DatasetError
-    from grasp_twin.learning.export import export_with_card
-    from grasp_twin.learning.runs import RunError, read_record, unfinished
-
-    parse_int_list(eval_seeds, "--eval-seeds")
-    try:
-        read_record(run)
-        partial = unfinished(run)
-    except RunError as exc:
-        _fail(str(exc), "--run")
-    if partial is not None and not allow_partial:
-        _fail(
-            f"the run stopped at {partial['done']} of its {partial['planned']} {partial['unit']}: rerun its "
-            f"command to finish it, or export it as it is with --allow-partial (the card then says so)",
-            "--run",
-        )
-    _writable(out, "--out", "card.json")
-    try:
-        card = export_with_card(run, out, eval_seeds, eval_steps, partial=partial)
-    except (RunError, DatasetError) as exc:
-        _fail(str(exc), "--run")
-    record_run(out, "policy")
-    console.print(
-        f"exported {card['parameters']} parameters ({card['fp32_bytes'] / 1024:.0f} KiB FP32) to {out}; "
-        f"export check {card['export_check']}"
-    )
-
-
-@app.command("export-c")
-def export_c_cmd(
-    policy: Annotated[Path | None, typer.Option("--policy", help="Policy folder (default: the shipped one).")] = None,
-    for_commit: Annotated[
-        bool,
-        typer.Option(
-            "--for-commit", help="Check the C, keep its figures in the card, remove the generated files (to commit)."
-        ),
-    ] = False,
-) -> None:
-    """(Re)write a policy folder's C export (policy.c, policy.h) from its weights, checked
-    equal to it within float32 rounding, and record it in the card (files, export_check)."""
-    from grasp_twin.learning.cexport import export_c
-    from grasp_twin.learning.policy import SHIPPED, PolicyError
-
-    folder = policy or SHIPPED
-    try:
-        card = export_c(folder, for_commit=for_commit)
-    except PolicyError as exc:
-        _fail(str(exc), "--policy")
-    record_run(folder, "policy")  # the folder's files changed: its manifest names them as they are now
-    check = card["export_check"]
-    done = "checked (files removed: --for-commit)" if for_commit else "wrote"
-    console.print(
-        f"{done} {folder / 'policy.c'} and policy.h; C against the weights: max difference "
-        f"{check['c_max_diff_V']:.2g} V over {check['c_checked_observations']} observations"
-    )
-
-
-@bench_app.command("policy")
-def bench_policy_cmd(
-    path: Annotated[
-        Path | None, typer.Option("--policy", "--path", help="Policy folder (default: the shipped one).")
-    ] = None,
-    calls: Annotated[int, typer.Option(callback=at_least(100, "calls", maximum=10_000_000))] = 5000,
-    as_json: Annotated[bool, typer.Option("--json")] = False,
-) -> None:
-    """Inference latency per call (p50, p99), batch 1, one thread: TorchScript, ONNX Runtime (both made in memory
-    from the folder's verified weights), C."""
-    from grasp_twin.analysis.tables import BENCH_POLICY_COLUMNS, bench_policy_rows
-    from grasp_twin.learning.bench import bench_policy
-    from grasp_twin.learning.policy import SHIPPED, PolicyError
-
-    try:
-        res = bench_policy(path or SHIPPED, calls)
-    except PolicyError as exc:
-        _fail(str(exc), "--policy")
-    if as_json:
-        _emit_json(res)
-        return
-    # escaped: rich reads "[µs]" as a style tag and drops it, which hid the units before
-    table = Table(
-        title=escape(
-            f"policy inference latency per call [µs], batch 1, one thread, {calls} calls; "
-            f"{res['parameters']} parameters ({res['fp32_bytes'] / 1024:.0f} KiB in FP32), "
-            f"{res['flops']['total'] / 1e3:.1f} kFLOP"
-        )
-    )
-    for col in BENCH_POLICY_COLUMNS:
-        table.add_column(escape(col), justify="right")
-    for row in bench_policy_rows(res):
-        table.add_row(*row)
-    console.print(table)
-    console.print(
-        f"C source: {res['c_check']['source']}; equal to the weights within "
-        f"{res['c_check']['max_diff_V']:.2g} V on {res['c_check']['checked_observations']} observations"
-    )
-    console.print(f"C {res['c_build']}", highlight=False, markup=False)
-
-
-@bench_app.command("online")
-def bench_online_cmd(
-    init: Annotated[Path, typer.Option(help="IQL run folder (its checkpoint.pt).")],
-    steps: Annotated[
-        int,
-        typer.Option(
-            callback=at_least(1, "env steps", maximum=1_000_000), help="Environment steps of each library's run."
-        ),
-    ] = 2000,
-    out: Annotated[Path, typer.Option(help="Folder of the two runs (d3rlpy/, sb3/); rerun to resume.")] = Path(
-        "runs/bench-online"
-    ),
-    updates: Annotated[
-        int, typer.Option(callback=at_least(1, "updates", maximum=1_000_000), help="Updates timed per library.")
-    ] = 200,
-    settings: SetOpt = None,
-    as_json: Annotated[bool, typer.Option("--json")] = False,
-) -> None:
-    """TD3 on d3rlpy against TD3 on stable-baselines3 from the same IQL start and budget:
-    updates/s, env steps/s, and the best model on the selection references."""
-    from grasp_twin.analysis.tables import BENCH_ONLINE_COLUMNS, bench_online_rows
-    from grasp_twin.learning.bench import bench_online
-    from grasp_twin.learning.online import TD3Settings
-    from grasp_twin.learning.runs import RunError
-    from grasp_twin.model.atomic import write_json_atomic
-
-    s = _make(TD3Settings, _overrides(TD3Settings, settings) | {"steps": steps}, "--steps/--set")
-    from grasp_twin.learning.sb3 import check_implemented
-
-    try:
-        check_implemented(s)
-    except ValueError as exc:
-        _fail(str(exc), "--set")
-    iql, eps, ident = _iql_start(init, out, marker=None)  # a benchmark folder holds a run per library
-    try:
-        res = bench_online(
-            iql.algo,
-            eps,
-            s,
-            out,
-            updates,
-            dataset_id=ident["id"],
-            init={"iql_run": str(init.resolve()), "iql_record": iql.record},
-        )
-    except RunError as exc:
-        _fail(str(exc), "--out")
-    write_json_atomic(out / "bench.json", res)
-    record_run(out, "bench-online", [out / "bench.json"])
-    if as_json:
-        _emit_json(res)
-        return
-    table = Table(
-        title=escape(
-            f"TD3 online, {s.steps} env steps, batch {s.batch_size}, one thread; best model on "
-            f"the selection references {res['selection_seeds']}, {s.eval_steps} steps"
-        )
-    )
-    for col in BENCH_ONLINE_COLUMNS:
-        table.add_column(escape(col), justify="right")
-    for row in bench_online_rows(res):
-        table.add_row(*row)
-    console.print(table)
