@@ -14,6 +14,7 @@ from .common import (
     MAX_STEPS,
     MAX_STEPS_WHY,
     RayOpt,
+    SetOpt,
     WorkersOpt,
     at_least,
     at_most,
@@ -26,7 +27,7 @@ from .common import (
     sensor_models,
 )
 from .common import emit_json as _emit_json
-from .learnopts import MAX_UPDATES, SetOpt
+from .learnopts import MAX_UPDATES
 from .learnopts import dataset_episodes as _dataset
 from .learnopts import iql_start as _iql_start
 from .learnopts import make as _make

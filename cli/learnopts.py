@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import Any, NoReturn
 
 import typer
 from rich.progress import Progress
@@ -14,10 +14,10 @@ from .common import console
 
 MAX_UPDATES = 100_000_000
 """Most gradient updates or env steps of a training run [–]: 100 times the paper's 10⁶ updates."""
-SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Setting NAME=VALUE (repeatable).")]
 
 
 def progress_bar(total: int, label: str):
+    """A transient bar of ``total`` and its task, which the command advances as the work reports."""
     bar = Progress(console=console, transient=True)
     return bar, bar.add_task(label, total=total)
 

@@ -570,12 +570,10 @@ def bench_controllers_cmd(
     as_json: JsonOpt = False,
 ) -> None:
     """Each controller's compute per step on one reference, all in this process; ratios to CMA-ES."""
-    import inspect
-
     from grasp_twin.analysis.tables import BENCH_CONTROLLER_COLUMNS, bench_controller_rows
-    from grasp_twin.oracle.bench import bench_controllers
+    from grasp_twin.oracle.bench import bench_controllers, bench_rows
 
-    total = len(inspect.signature(bench_controllers).parameters["names"].default) + (lockstep > 1)
+    total = bench_rows(lockstep=lockstep)
     with Progress(console=console, transient=True, disable=as_json) as bar:
         task = bar.add_task("benchmarking", total=total)
         res = bench_controllers(

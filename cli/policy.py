@@ -10,9 +10,8 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from .common import MAX_STEPS, MAX_STEPS_WHY, at_least, bench_app, console, parse_int_list
+from .common import MAX_STEPS, MAX_STEPS_WHY, SetOpt, at_least, bench_app, console, parse_int_list
 from .common import emit_json as _emit_json
-from .learnopts import SetOpt
 from .learnopts import iql_start as _iql_start
 from .learnopts import make as _make
 from .learnopts import overrides as _overrides

@@ -17,11 +17,20 @@ from .harness import run_closed_loop
 from .lockstep import run_lockstep
 from .registry import ControllerSpec, make_controller
 
+BENCH_CONTROLLERS = ("cmaes", "cmaes-fast", "mpc", "mpc-qp", "lqr", "pid")
+"""The controllers :func:`bench_controllers` times by default."""
+
+
+def bench_rows(names: tuple[str, ...] = BENCH_CONTROLLERS, lockstep: int = 16) -> int:
+    """How many rows (each a ``progress`` call) :func:`bench_controllers` makes: one per controller,
+    and the lock-step ``cmaes-fast`` row where ``lockstep`` > 1 and it is among ``names``."""
+    return len(names) + (lockstep > 1 and "cmaes-fast" in names)
+
 
 def bench_controllers(
     steps: int = 200,
     seed: int = 1000,
-    names: tuple[str, ...] = ("cmaes", "cmaes-fast", "mpc", "mpc-qp", "lqr", "pid"),
+    names: tuple[str, ...] = BENCH_CONTROLLERS,
     progress: Callable[[str], None] | None = None,
     lockstep: int = 16,
 ) -> dict:
