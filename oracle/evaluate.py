@@ -34,6 +34,7 @@ from .friction import SimulableFriction
 from .harness import ClosedLoopResult, run_closed_loop
 from .lockstep import run_lockstep
 from .registry import ControllerSpec, make_controller
+from .scenario import LoopParts, Scenario
 
 #: Controllers whose episodes run together in lock step (one batched search per control step).
 LOCKSTEP = frozenset({"cmaes-fast"})
@@ -286,6 +287,70 @@ def evaluate(
             ],
         }
     return out | {"per_reference": per_ref, "table": aggregate(results)}
+
+
+def evaluate_scenario(
+    spec: ControllerSpec,
+    seeds: Sequence[int],
+    steps: int,
+    scenario: Scenario,
+    parts: LoopParts,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[], None] | None = None,
+) -> dict[str, Any]:
+    """:func:`evaluate` of ``spec`` on a scenario's loop ``parts`` (``scenario.parts``): the
+    controller designed on its design parameters, every reference on each of its plants; the result
+    also records the plant preset and the scenario."""
+    plant, dist = parts.plants[0], parts.distribution
+    res = evaluate(
+        spec,
+        seeds,
+        steps,
+        scenario.design,
+        scenario.friction,
+        workers,
+        ray_address,
+        progress=progress,
+        plant_params=plant.params if dist is None and plant.params != scenario.design else None,
+        plant_options=plant.options,
+        sensors=parts.sensors,
+        estimator=parts.estimator,
+        plants=dist,
+        plant_seed=scenario.plant_seed,
+        n_plants=len(parts.plants),
+    )
+    res["plant_preset"] = parts.preset
+    res["scenario"] = scenario.record()
+    return res
+
+
+EVALUATION_KEYS = ("controller", "steps", "friction", "per_reference", "table")
+"""The keys of an ``evaluation.json`` that ``grasp compare`` reads."""
+
+
+def evaluation_gaps(res: Any) -> list[str]:
+    """What an ``evaluation.json``'s data ``res`` lacks to be compared (its keys, each reference's
+    seed, the table's error figures); [] for a comparable one."""
+    missing = [k for k in EVALUATION_KEYS if not isinstance(res, dict) or k not in res]
+    if not missing:
+        per_ref, table = res["per_reference"], res["table"]
+        if not (isinstance(per_ref, list) and per_ref and all(isinstance(r, dict) and "seed" in r for r in per_ref)):
+            missing.append("per_reference[].seed")
+        if not isinstance(table, dict) or any(k not in table for k in ERROR_KEYS):
+            missing.append("table." + "/".join(ERROR_KEYS))
+    return missing
+
+
+def comparison(evaluations: Sequence[dict[str, Any]]) -> tuple[dict[str, dict[str, Any]], set[tuple[Any, ...]]]:
+    """The table row of each evaluation, labelled by its controller and settings, and the distinct
+    (steps, friction law, seeds) they ran on: one element where they are comparable."""
+    rows, meta = {}, set()
+    for res in evaluations:
+        label = res["controller"] + (f" {res['settings']}" if res.get("settings") else "")
+        rows[label] = res["table"]
+        meta.add((res["steps"], res["friction"], tuple(r["seed"] for r in res["per_reference"])))
+    return rows, meta
 
 
 def check_seeds(seeds: Sequence[int], what: str = "seeds") -> None:
