@@ -266,7 +266,7 @@ def build_report(runs: str | Path, out: str | Path, policies: str | Path | None 
     ``policies/``). Returns the paths written and, per section, what it holds and what is missing.
     Raises :class:`ReportError` if ``runs`` is not a folder.
     """
-    from . import report_sections
+    from . import report_sections  # noqa: PLC0415 (report_sections imports this module's types: a cycle)
 
     runs, out = Path(runs), Path(out)
     if not runs.is_dir():

@@ -20,6 +20,7 @@ from typing import Any
 from grasp_twin.model.manifest import MANIFEST, REMADE, Manifest, ManifestError, read_manifest
 
 from .report import Figure, Section, Table, count, git_commit, made_by, num, seeds_text, shipped, smoke
+from .scaling import COLUMNS, scaling_rows
 
 MAX_JSON_BYTES = 5_000_000
 """Larger JSON files are not opened while looking for benchmark results."""
@@ -486,12 +487,9 @@ def estimator_errors(groups: dict[tuple, list]) -> Section:
 # --- the linearised modes (computed, not read) ---------------------------------------------------
 def linear_modes() -> Section:
     s = Section("modes", "Linearised modes at the equilibrium holding F_ref (θ_g = 0; Coulomb terms excluded)")
-    try:
-        from grasp_twin.model.realism.presets import PRESETS, preset
-        from grasp_twin.model.symbolic.linearize import linearize, modes
-    except ImportError as exc:  # pragma: no cover - the model is part of the package
-        s.blocks.append(f"the model could not be loaded ({exc})")
-        return s
+    from grasp_twin.model.realism.presets import PRESETS, preset  # noqa: PLC0415 (the model and CasADi: only here)
+    from grasp_twin.model.symbolic.linearize import linearize, modes  # noqa: PLC0415 (as above)
+
     commit = git_commit()
     for name in PRESETS:
         try:
@@ -777,8 +775,6 @@ def friction_sweep(index: RunIndex) -> Section:
 
 # --- learning: the scaling study, the policies' size and latency ----------------------------------
 def scaling(index: RunIndex) -> Section:
-    from .scaling import COLUMNS, scaling_rows
-
     s = Section("scaling", "The scaling study: IQL against data and updates")
     s.blocks += index.left_out("study-scaling")
     for f in index.files("study-scaling"):

@@ -108,8 +108,8 @@ def network(arch: Architecture) -> nn.Module:
     Its layout (``encoder._layers``, ``head``, buffers ``mean``, ``std``, ``low``, ``high``) is the
     exported actor's, which :mod:`learning.cexport` reads."""
     # torch on first use (seconds to import): the architecture checks and card readers run without it
-    import torch  # noqa: PLC0415
-    from torch import nn  # noqa: PLC0415
+    import torch
+    from torch import nn
 
     act = {"relu": nn.ReLU, "tanh": nn.Tanh}[arch.activation]
     layers: list[nn.Module] = []
@@ -167,7 +167,7 @@ def from_layers(
     hidden Linear/activation pairs, ``head`` the last Linear layer (tanh follows it), ``mean`` and
     ``std`` the input scalers, ``low`` and ``high`` [V] the action box (None: output ``unit``).
     A layer it cannot describe is refused."""
-    from torch import nn  # noqa: PLC0415 (torch on first use, as in network())
+    from torch import nn
 
     layers = list(layers)
     kinds: dict[type[nn.Module], Activation] = {nn.ReLU: "relu", nn.Tanh: "tanh"}
@@ -220,7 +220,7 @@ def from_module(module: Any) -> tuple[nn.Module, Architecture]:
 
 def load_state(net: nn.Module, tensors: dict[str, Any], where: str) -> None:
     """Put ``tensors`` into ``net``: exactly its entries, shapes and float32, every value finite."""
-    import torch  # noqa: PLC0415 (torch on first use, as in network())
+    import torch
 
     want = net.state_dict()
     missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))
@@ -250,7 +250,7 @@ def load_state(net: nn.Module, tensors: dict[str, Any], where: str) -> None:
 
 def write_weights(path: str | Path, net: nn.Module) -> None:
     """Write ``net``'s state to ``path`` in the safetensors format (not atomic: :func:`save_weights` is)."""
-    from safetensors.torch import save  # noqa: PLC0415 (imports torch: on first use, as in network())
+    from safetensors.torch import save
 
     # the bytes, written by Python: the file keeps the permissions atomic_path gave it
     Path(path).write_bytes(
@@ -272,8 +272,8 @@ def save_weights(folder: str | Path, net: nn.Module) -> Path:
 def read_weights(path: Path, arch: Architecture, digest: str | None, where: str) -> nn.Module:
     """The network of ``arch`` filled from the safetensors file ``path``, whose bytes must have the
     SHA-256 ``digest`` (None: not checked, for a file this process just wrote)."""
-    from safetensors import SafetensorError  # noqa: PLC0415 (beside its torch reader, below)
-    from safetensors.torch import load  # noqa: PLC0415 (imports torch: on first use, as in network())
+    from safetensors import SafetensorError
+    from safetensors.torch import load
 
     if not path.is_file():
         raise WeightsError(f"no {path.name} in {path.parent}")

@@ -14,6 +14,7 @@ SHA-256 hex digests. Digests are of bytes, so a folder copied or moved elsewhere
 
 from __future__ import annotations
 
+import json
 import subprocess
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -184,8 +185,6 @@ def read_manifest(folder: str | Path, kind: str | tuple[str, ...] | None = None,
     """The manifest of ``folder``, checked: of schema :data:`SCHEMA`, of ``kind`` (one or several;
     None: any) and, with ``verify``, every file it names there with its recorded SHA-256.
     Raises :class:`ManifestError` with one line saying what does not match."""
-    import json
-
     folder = Path(folder)
     path = folder / MANIFEST
     if not folder.is_dir():

@@ -70,7 +70,7 @@ def parallel_map(
             yield r
 
     if ray_address is not None:
-        import ray
+        import ray  # noqa: PLC0415 (optional and heavy: only for a cluster)
 
         started = not ray.is_initialized()
         if started:

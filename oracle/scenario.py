@@ -283,7 +283,7 @@ def check_trained_estimator(spec: Any, design: GraspParams, plant: Plant, sensor
     """Refuse (ValueError) a controller ``spec`` bound to the estimator it was trained on (one with
     ``check_estimator``: the residual) when the loop gives it another ``estimator`` (an
     ``EstimatorSpec``, or None for the measured state) on ``plant`` through ``sensors``."""
-    from .registry import _classes, make_controller
+    from .registry import _classes, make_controller  # noqa: PLC0415 (the registry loads every oracle)
 
     if not hasattr(_classes(spec.name)[1], "check_estimator"):
         return

@@ -19,9 +19,14 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.reference import Reference
-from grasp_twin.model.sim.trajectory import TrajectoryStream
+from grasp_twin.model.sim.episode import stream_open_loop
+from grasp_twin.model.sim.simulate import make_simulator
+from grasp_twin.model.sim.trajectory import TrajectoryStream, stream_trajectory
+from grasp_twin.model.symbolic.dynamics import ModelOptions
+from grasp_twin.model.symbolic.equilibrium import equilibrium
 
-from .registry import ControllerSpec
+from .harness import stream_closed_loop
+from .registry import ControllerSpec, make_controller
 
 
 @dataclass(frozen=True)
@@ -55,15 +60,6 @@ def simulate_episode(
     None, of the recorded ``voltages`` [V], a row per step) on ``plant`` through ``sensors`` and
     ``estimator`` (default: ideal, the measured state), streamed into the CSV ``path``: to a
     temporary beside it as the rows come, renamed onto it once the episode has ended."""
-    from grasp_twin.model.sim.episode import stream_open_loop
-    from grasp_twin.model.sim.simulate import make_simulator
-    from grasp_twin.model.sim.trajectory import stream_trajectory
-    from grasp_twin.model.symbolic.dynamics import ModelOptions
-    from grasp_twin.model.symbolic.equilibrium import equilibrium
-
-    from .harness import stream_closed_loop
-    from .registry import make_controller
-
     stats: dict[str, Any] = {}
     with stream_trajectory(path, plant.model().state_names, plant.params.F_ref) as trajectory:
         if spec is None:

@@ -14,12 +14,18 @@ oracle and its whole settings record at the base point (the budget its figures a
 
 from __future__ import annotations
 
+import itertools
+import math
 from collections.abc import Callable, Sequence
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 
+from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.realism.presets import preset
+from grasp_twin.model.realism.sensors import SensorSpec
 
 from .evaluate import MIN_EVAL_STEPS, EpisodeTask, check_seeds, run_tasks
 from .registry import ControllerSpec, _classes
@@ -39,7 +45,6 @@ MAX_MU_PHI = 2.0
 def log_range(text: str) -> list[float]:
     """``LO:HI:N`` → N log-spaced weights w_F [1/N] from LO to HI, with 0 < LO < HI and
     ``MIN_FRONT_POINTS`` ≤ N ≤ ``MAX_FRONT_POINTS`` (a knee needs a point inside), else a ValueError."""
-    import math
 
     try:
         lo_s, hi_s, n_s = text.split(":")
@@ -59,7 +64,6 @@ def log_range(text: str) -> list[float]:
 
 def mu_phi_grid(text: str) -> list[float]:
     """Comma-separated μΦ [–]: at least two, finite, ≥ 0, increasing, at most ``MAX_MU_PHI``, else a ValueError."""
-    import itertools
 
     try:
         grid = [float(v) for v in text.split(",")]
@@ -80,7 +84,6 @@ def mu_phi_grid(text: str) -> list[float]:
 
 def oracle_settings(oracle: str, base: dict[str, Any]) -> dict[str, Any]:
     """The whole settings record of ``oracle`` with ``base`` overriding its defaults (checked)."""
-    from dataclasses import asdict
 
     if oracle not in SWEEP_ORACLES:
         raise ValueError(f"a sweep runs one of the CMA-ES oracles {', '.join(SWEEP_ORACLES)}, got {oracle!r}")
@@ -229,11 +232,6 @@ def friction(
     EKF. One row per (controller, μΦ): the mean over the references of the force and angle
     errors, the worst force peak and the share of episodes that kept the grasp.
     """
-    from dataclasses import asdict
-
-    from grasp_twin.model.estimation.estimator import EstimatorSpec
-    from grasp_twin.model.realism.presets import preset
-    from grasp_twin.model.realism.sensors import SensorSpec
 
     mp = np.asarray(mu_phis, dtype=float)
     if mp.size < 2 or not (np.all(np.isfinite(mp)) and np.all(mp >= 0) and np.all(np.diff(mp) > 0)):

@@ -15,8 +15,8 @@ from grasp_twin.model.sim.simulate import SimulationDiverged
 
 runner = CliRunner()
 # by module path: ``grasp_twin.oracle.evaluate`` as an attribute is the function the package re-exports
-harness, evaluate_mod, sweeps_mod = (
-    importlib.import_module(f"grasp_twin.oracle.{m}") for m in ("harness", "evaluate", "sweeps")
+harness, evaluate_mod, sweeps_mod, simulation_mod = (
+    importlib.import_module(f"grasp_twin.oracle.{m}") for m in ("harness", "evaluate", "sweeps", "simulation")
 )
 
 
@@ -28,6 +28,8 @@ def no_work(monkeypatch):
         raise AssertionError("the work started before the bad input was refused")
 
     monkeypatch.setattr(harness, "run_closed_loop", started)
+    monkeypatch.setattr(simulation_mod, "stream_closed_loop", started)  # simulate's episode
+    monkeypatch.setattr(simulation_mod, "stream_open_loop", started)
     monkeypatch.setattr(evaluate_mod, "run_tasks", started)
     monkeypatch.setattr(sweeps_mod, "run_tasks", started)
 
@@ -207,7 +209,7 @@ def test_a_simulation_that_diverges_is_one_line_naming_state_step_and_bound(monk
     def diverges(*args, **kwargs):
         raise SimulationDiverged("I_1", 59.85, 3, 8)
 
-    monkeypatch.setattr(harness, "stream_closed_loop", diverges)
+    monkeypatch.setattr(simulation_mod, "stream_closed_loop", diverges)
     _refused(
         ["simulate", "--controller", "pid", "--steps", "5", "--out", str(tmp_path)],
         "--params: the simulation diverged: I_1 = 59.85 at control step 3, substep 8 (|I_1| bound 20 A)",

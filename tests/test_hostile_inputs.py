@@ -267,6 +267,8 @@ def bad(tmp_path_factory):
 
 WORK = [
     ("oracle.harness", "run_closed_loop"),
+    ("oracle.simulation", "stream_closed_loop"),  # simulate's episode (bound at its import)
+    ("oracle.simulation", "stream_open_loop"),
     ("oracle.evaluate", "run_tasks"),
     ("oracle.sweeps", "run_tasks"),
     ("learning.collect", "_record_missing"),

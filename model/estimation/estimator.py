@@ -14,11 +14,12 @@ the controller's model and the sensors, by its entry in :data:`ESTIMATORS`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, Protocol
 
 import numpy as np
 
+from ..params import GraspParams
 from ..realism.sensors import IdealSensors, Measurement, NoiseModel
 from ..registry import Entry, Registry
 from ..settings import SettingError, setting, validate
@@ -124,7 +125,7 @@ class EstimatorSpec:
         if self.name not in ESTIMATORS:
             raise SettingError(f"EstimatorSpec.name: {ESTIMATORS.unknown(self.name)}")
         if self.structure != "design":
-            from ..realism.presets import PRESETS  # presets → plant → the C kernels: loaded where a preset is named
+            from ..realism.presets import PRESETS  # noqa: PLC0415 (presets → plant → the C kernels: where a preset is named)
 
             if self.structure not in PRESETS:
                 raise ValueError(
@@ -136,10 +137,8 @@ class EstimatorSpec:
         """The model the adaptive filter runs on, by ``structure`` (the friction nodes left out)."""
         if self.structure == "design":
             return design_model
-        from dataclasses import replace
 
-        from ..params import GraspParams
-        from ..realism.presets import records
+        from ..realism.presets import records  # noqa: PLC0415 (as above)
 
         params, options = records(self.structure)
         paper = GraspParams()  # the preset's realism parameters: where it departs from the paper's record
@@ -178,13 +177,13 @@ def _measured(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealSenso
 
 
 def _ekf(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealSensors) -> Estimator:
-    from .ekf import EKF  # the filters load the simulators: only where one is built
+    from .ekf import EKF  # noqa: PLC0415 (the filters load the simulators: only where one is built)
 
     return EKF(design_model, sensors.channels, _noise(sensors), prediction=spec.prediction, **spec.filter_settings())  # type: ignore[arg-type]
 
 
 def _ekf_adaptive(spec: EstimatorSpec, design_model: GraspModel, sensors: IdealSensors) -> Estimator:
-    from .ekf_adaptive import AdaptiveEKF
+    from .ekf_adaptive import AdaptiveEKF  # noqa: PLC0415 (as above)
 
     return AdaptiveEKF(
         spec.filter_model(design_model),

@@ -36,7 +36,7 @@ delay line and the previous encoder angle are filled with the first sample).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Literal, NamedTuple, Protocol
 
 import numpy as np
@@ -212,8 +212,6 @@ class SampledSensors(IdealSensors):
         return NoiseModel(std, s.delay, dependent)
 
     def describe(self) -> dict:
-        from dataclasses import asdict
-
         return asdict(self.spec) | {"channels": list(self.channels)}
 
 

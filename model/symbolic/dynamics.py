@@ -315,7 +315,7 @@ class GraspModel:
     def kernel_coefficients(self) -> np.ndarray:
         """The plant as the generated kernels take it: the coefficient vector of these
         parameters for this structure (:mod:`model.symbolic.coefficients`; no compile)."""
-        from .coefficients import kernel_coefficients  # built on this module
+        from .coefficients import kernel_coefficients  # noqa: PLC0415 (it imports this module: a cycle)
 
         return kernel_coefficients(self.params, self.options)
 

@@ -18,6 +18,7 @@ sits on the band's edge, where the clip has no derivative (CasADi takes one side
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -27,7 +28,7 @@ import numpy as np
 
 from ..names import INPUTS
 from ..params import GraspParams
-from .dynamics import GraspModel, ModelOptions
+from .dynamics import DT_SUBSTEP, GraspModel, ModelOptions
 from .equilibrium import equilibrium
 
 LINEAR_OUTPUTS = (("F_g", "N"), ("theta_g", "rad"))
@@ -87,8 +88,6 @@ def substep_stability(
     Explicit Euler is stable on a mode only if |1 + λ·Δt| ≤ 1: above it the simulation
     diverges within a few substeps (an inductance or inertia too small for the fixed step).
     """
-    from .dynamics import DT_SUBSTEP
-
     lam = np.linalg.eigvals(np.asarray(linearize(params, theta_g=theta_g, options=options).A))
     gain = np.abs(1.0 + lam * DT_SUBSTEP)
     i = int(np.argmax(gain))
@@ -99,8 +98,6 @@ def check_substep_stable(
     params: GraspParams | None = None, theta_g: float = 0.0, options: ModelOptions | None = None
 ) -> None:
     """Raise :class:`UnstableSubstep`, naming the mode, if :func:`substep_stability` exceeds 1."""
-    from .dynamics import DT_SUBSTEP
-
     gain, lam = substep_stability(params, theta_g, options)
     if gain > 1.0 + 1e-9:
         raise UnstableSubstep(
@@ -137,8 +134,6 @@ def linear_summary(p: GraspParams, theta: float, x_eq: np.ndarray, u_eq: np.ndar
     """What ``grasp linearize`` reports at the holding equilibrium ``(x_eq, u_eq)`` of jaw angle
     ``theta`` [rad]: the labelled A, B, C, D and each mode's eigenvalue [1/s], natural frequency
     [rad/s] and damping [–] (None for a real mode's NaN, which JSON cannot hold)."""
-    import math
-
     sys = linearize(p, x_eq, u_eq)
     return {
         "theta_g": theta,
