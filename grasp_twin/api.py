@@ -9,7 +9,7 @@
     u = api.label("mpc-qp", run.episode.X[500], ref, 500)    # an oracle's voltages at one state [V]
     point = api.linearise("lqr", theta=0.1)                  # the loop at a rest: poles, margins
 
-Controllers are named as on the command line (``api.CONTROLLERS``, with settings as keyword
+Controllers are named as on the command line (``api.NAMES``, with settings as keyword
 arguments of the controller's settings dataclass) or given built. A plant is the design's
 parameters unless ``plant`` (:func:`plant`, a preset or parameters) says otherwise; sensors and
 estimator default to ideal full-state sensing read directly.
