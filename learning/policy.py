@@ -36,7 +36,14 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.sensors import IdealSensors, Measurement
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import validate
-from grasp_twin.model.task.env import ObservationVariant, observation_labels, observation_mask, observe
+from grasp_twin.model.symbolic.equilibrium import RestLine, rest_line
+from grasp_twin.model.task.env import (
+    ObservationVariant,
+    entry_channel,
+    observation_labels,
+    observation_mask,
+    observe,
+)
 from grasp_twin.model.task.history import Window
 from grasp_twin.oracle.harness import NotReset, check_state
 
@@ -61,15 +68,18 @@ def network_jacobian(net64, o: np.ndarray) -> np.ndarray:
     return torch.autograd.functional.jacobian(lambda w: net64(w)[0], v)[:, 0, :].numpy()
 
 
-def rest_observation(mask: np.ndarray, F_ref: float, theta: float, channels: tuple[str, ...]):
+def rest_observation(
+    mask: np.ndarray, F_ref: float, theta: float, channels: tuple[str, ...], rest: RestLine | None = None
+):
     """y ↦ the env's observation (:func:`model.task.env.observe`, float64) of a measurement of ``channels``
-    with the reference held at θ [rad]: what a controller reads at a rest of its loop (the linear laws)."""
+    with the reference held at θ [rad]: what a controller reads at a rest of its loop (the linear laws);
+    ``rest`` the design model's rest line, for the "rest" variant."""
     from grasp_twin.oracle.stability import constant_reference
 
     ref = constant_reference(theta)
-    return lambda y: observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, F_ref, mask)[0].astype(
-        np.float64
-    )
+    return lambda y: observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, F_ref, mask, rest)[
+        0
+    ].astype(np.float64)
 
 
 def observation_slopes(obs_of, y_op: np.ndarray) -> np.ndarray:
@@ -214,7 +224,9 @@ class PolicyController:
         self.card = policy.card
         self._net = policy.net
         self._torch = torch
-        self._mask = observation_mask(self.card.get("observation", "full"))
+        variant = self.card.get("observation", "full")
+        self._mask = observation_mask(variant)
+        self._rest = rest_line(params) if variant == "rest" else None  # the design model's, as the env's
         self.history = int(self.card.get("history", 0))
         """Window length k of a windowed policy [agent steps]; 0: it reads the estimate."""
         self.wants_measurement = self.history > 0
@@ -238,14 +250,14 @@ class PolicyController:
         if self.reference is None or self._sensors is None:
             raise NotReset(self.name)
         if self._window is None:
-            obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask)
+            obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask, self._rest)
         else:
             if not isinstance(y, Measurement):
                 raise TypeError(
                     f"controller {self.name!r} (a window of {self.history}) reads the measurement: call "
                     f"act(x, k, y) with the sensors' Measurement y, got {type(y).__name__}"
                 )
-            o, _ = observe(y, k, self.reference, self.params.F_ref, self._mask)
+            o, _ = observe(y, k, self.reference, self.params.F_ref, self._mask, self._rest)
             obs = self._window.push(o, self._u) if self._started else self._window.reset(o)
             self._started = True
         with self._torch.no_grad():
@@ -257,8 +269,9 @@ class PolicyController:
     def observation_jacobian(self) -> tuple[np.ndarray, list[str]]:
         """∂obs/∂x̂, shape (n_obs, n_states), and the entries' names, by the observation's definition
         (:func:`model.task.env.observe`): a channel is its row of the design model's measurement
-        matrix, F_g − F_ref the row of F_g, θ_g − θ_ref that of θ_g; the reference entries do not
-        depend on the state. Exact while h is linear (``GraspModel.measure_matrix``)."""
+        matrix, F_g − F_ref the row of F_g, θ_g − θ_ref that of θ_g, a rest deviation that of its
+        channel (its rest moves with the reference only); the reference entries do not depend on
+        the state. Exact while h is linear (``GraspModel.measure_matrix``)."""
         from grasp_twin.model.symbolic.dynamics import GraspModel
         from grasp_twin.model.task.env import observation_labels
 
@@ -269,10 +282,8 @@ class PolicyController:
         names = [n for n, _ in observation_labels(self.card.get("observation", "full"))]
         rows = []
         for name in names:
-            channel = {"force_err": "F_g", "angle_err": "theta_g"}.get(name, name)
-            rows.append(
-                np.zeros(model.nx) if name in ("theta_ref", "theta_ref_rate") else H[model.measurement_index(channel)]
-            )
+            channel = entry_channel(name)
+            rows.append(np.zeros(model.nx) if channel is None else H[model.measurement_index(channel)])
         return np.array(rows, dtype=float), names
 
     def jacobian(self, x: np.ndarray, k: int) -> np.ndarray:
@@ -281,7 +292,7 @@ class PolicyController:
         :meth:`observation_jacobian`. Call :meth:`reset` first (the reference sets the observation)."""
         if self.reference is None or self._sensors is None:
             raise RuntimeError(f"controller {self.name!r}: call reset(reference, x0) before jacobian(x, k)")
-        obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask)
+        obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask, self._rest)
         if getattr(self, "_net64", None) is None:
             self._net64 = float64_copy(self._net)
         J = network_jacobian(self._net64, obs)
@@ -293,7 +304,7 @@ class PolicyController:
         return np.tile(np.concatenate([np.asarray(o, np.float64), np.asarray(u, np.float64)]), self.history)
 
     def _obs_of(self, theta: float, channels: tuple[str, ...]):
-        return rest_observation(self._mask, self.params.F_ref, theta, channels)
+        return rest_observation(self._mask, self.params.F_ref, theta, channels, self._rest)
 
     @property
     def rest_output(self):

@@ -13,7 +13,7 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.reference import Reference, reference_from_seed, sample_reference
 from grasp_twin.model.settings import SettingError
-from grasp_twin.model.task.env import ENV_ID, ENV_V0, REFERENCE_ANGLE_BOUND, EnvConfig, GraspForceEnv, discount
+from grasp_twin.model.task.env import ENV_ID, ENV_V0, ENV_V2, REFERENCE_ANGLE_BOUND, EnvConfig, GraspForceEnv, discount
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
 SEED = 0
@@ -132,7 +132,7 @@ def test_an_explicit_penalty_is_what_the_terminating_step_loses():
     assert GraspForceEnv(reward="paper").settings()["terminal_penalty"] == 0.0
 
 
-def test_both_versions_are_registered_and_v1_passes_check_env():
+def test_every_version_is_registered_and_v1_and_v2_pass_check_env():
     assert ENV_ID == "GraspForce-v1" and ENV_V0 == "GraspForce-v0"
     v0, v1 = gym.make(ENV_V0).unwrapped, gym.make(ENV_ID).unwrapped
     assert v0.config.reward == "paper" and v0.config.penalty == 0.0 and v0.config.action_repeat == 1
@@ -140,8 +140,13 @@ def test_both_versions_are_registered_and_v1_passes_check_env():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warnings.filterwarnings("ignore", message=".*recommend using a symmetric and normalized space.*")
+        # gymnasium calls every id below the newest (v2: the "rest" observation) out of date; v1 stays supported
+        warnings.filterwarnings("ignore", message=".*is out of date.*")
         check_env(v1)
         check_env(gym.make(ENV_ID, action_repeat=3, max_steps=30).unwrapped)
+        v2 = gym.make(ENV_V2).unwrapped
+        assert v2.config == EnvConfig(observation="rest") and v2.observation_space.shape == (11,)
+        check_env(v2)
 
 
 @pytest.mark.parametrize("sensors", [SensorSpec(), SensorSpec("realistic", "proximal")])

@@ -145,6 +145,7 @@ def environment_reference() -> str:
         "angle_err": "θ_g − θ_ref, tracking error",
         "theta_ref_rate": "dθ_ref/dt, reference rate",
     }
+    meaning |= {name: f"{channel} − its rest at θ_ref" for name, channel in envmod.REST_DEVIATIONS.items()}
     lines = ["# The environment", "", GENERATED]
     lines += ["| id | entry point | settings | max episode steps |", "|---|---|---|---|"]
     for env_id in envmod.ENV_VERSIONS:
@@ -153,8 +154,8 @@ def environment_reference() -> str:
         lines.append(f"| `{env_id}` | `{spec.entry_point}` | `{spec.kwargs}` | {limit} |")
     lines.append("")
     lines += ["## Spaces, read off an instance", ""]
-    for variant in ("full", "proximal"):
-        sensors = SensorSpec() if variant == "full" else SensorSpec(channels="proximal")
+    for variant in ("full", "proximal", "rest"):
+        sensors = SensorSpec(channels="proximal") if variant == "proximal" else SensorSpec()
         env = envmod.GraspForceEnv(observation=variant, sensors=sensors)
         obs, act = env.observation_space, env.action_space
         lines += [

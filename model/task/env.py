@@ -70,7 +70,29 @@ or error of either):
 | 6 | θ_ref(t), jaw reference | rad |
 | 7 | dθ_ref/dt, reference rate | rad/s |
 
-It runs on sensors of any channel set; ``"full"`` needs the distal channels
+Variant ``"rest"`` (n = 11, ``GraspForce-v2``'s default) holds what ``"full"`` holds, with
+the motor angles and currents relative to the design model's rest state at the reference,
+x_rest(θ_ref) = x_0 + s·θ_ref (:func:`model.symbolic.equilibrium.rest_line`: the state that
+holds F_ref with the jaw at rest at θ_ref; exact, the model is linear at rest). The
+differences are formed in float64 from the measurement, then rounded: float32 keeps
+~2·10⁻⁶ rad of a 26 rad motor angle but ~10⁻¹⁰ rad of its deviation, and at the rest of a
+good controller every entry but the reference's is near zero.
+
+| index | observation | unit |
+|---|---|---|
+| 0 | ω_m1, motor 1 velocity | rad/s |
+| 1 | ω_m2, motor 2 velocity | rad/s |
+| 2 | ω_g, jaw velocity | rad/s |
+| 3 | F_g − F_ref, grasp-force error | N |
+| 4 | θ_ref(t), jaw reference | rad |
+| 5 | θ_g − θ_ref, tracking error | rad |
+| 6 | dθ_ref/dt, reference rate | rad/s |
+| 7 | θ_m1 − θ_m1,rest(θ_ref), motor 1 angle from its rest | rad |
+| 8 | θ_m2 − θ_m2,rest(θ_ref), motor 2 angle from its rest | rad |
+| 9 | I_1 − I_1,rest, motor 1 current from its holding current | A |
+| 10 | I_2 − I_2,rest, motor 2 current from its holding current | A |
+
+It runs on sensors of any channel set; ``"full"`` and ``"rest"`` need the distal channels
 (``SensorSpec(channels="all")``).
 
 ## Reward
@@ -147,6 +169,8 @@ control steps (3 s), i.e. 3000/k agent steps (``max_steps`` must be a multiple o
 
 ## Version history
 
+* v2: v1 with the ``"rest"`` observation as its default (the rewards, dynamics and episode
+  end are v1's): the input of the distilled policies (``grasp train distil``).
 * v1: the terminal penalty P (``reward="penalised"``, default P = 2·c_max·max_steps) and
   ``action_repeat``; everything else as v0. An episode that never terminates has the same
   rewards in both, so v0 datasets whose episodes all hold the grasp are also v1 data.
@@ -174,11 +198,11 @@ from ..reference import Reference, sample_reference
 from ..settings import SettingError, setting, validate
 from ..sim.simulate import BACKENDS, make_simulator
 from ..symbolic.dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw
-from ..symbolic.equilibrium import equilibrium
+from ..symbolic.equilibrium import RestLine, equilibrium, rest_line
 from .loop import FORCE_BAND, JAW_LIMIT, Loop
 
-ObservationVariant = Literal["full", "proximal"]
-OBSERVATION_CHANNELS: dict[str, ChannelSet] = {"full": "all", "proximal": "proximal"}
+ObservationVariant = Literal["full", "proximal", "rest"]
+OBSERVATION_CHANNELS: dict[str, ChannelSet] = {"full": "all", "proximal": "proximal", "rest": "all"}
 """Observation variant → the channel set its sensors measure (``SensorSpec.channels``)."""
 RewardVariant = Literal["penalised", "paper"]
 #: Θ_ref: the largest |θ_ref| of the reference family (model.reference): |θ_0| + Σ|A_k| ≤ 2·Σ max|A_k|
@@ -208,8 +232,9 @@ class EnvConfig:
     """k: each action is held for k control steps of 1 ms, the reward sums their costs; the
     agent's step is k ms [control steps]. ``max_steps`` must be a multiple of it."""
     observation: ObservationVariant = "full"
-    """Observation variant: "full" or "proximal" (motor side and reference only: no jaw angle,
-    jaw velocity, force or force error)."""
+    """Observation variant: "full", "proximal" (motor side and reference only: no jaw angle,
+    jaw velocity, force or force error) or "rest" (``GraspForce-v2``'s: the full observation's
+    information with the motor angles and currents relative to the design model's rest at θ_ref)."""
     sensors: SensorSpec = SensorSpec()
     """The sensors the observation is read from (``SensorSpec``: preset "ideal" or "realistic",
     channels "all" or "proximal"); the reward and ``info`` use the true plant."""
@@ -268,9 +293,9 @@ class EnvConfig:
         preset(self.plant_preset)  # a ValueError naming the known presets
         if not isinstance(self.sensors, SensorSpec):
             raise SettingError(f"EnvConfig.sensors must be a SensorSpec, got {type(self.sensors).__name__}")
-        if self.observation == "full" and self.sensors.channels != "all":
+        if self.observation in ("full", "rest") and self.sensors.channels != "all":
             raise SettingError(
-                f"EnvConfig: the 'full' observation reads the distal channels, which sensors with "
+                f"EnvConfig: the {self.observation!r} observation reads the distal channels, which sensors with "
                 f"channels={self.sensors.channels!r} do not measure; use observation='proximal'"
             )
         if self.backend not in BACKENDS:
@@ -331,36 +356,66 @@ def discount(horizon: float, step: float = T_CONTROL) -> float:
 _STATE_ENTRIES = tuple(s.name for s in STATES)  # the first entries of the full observation, measured by name
 #: What the proximal variant keeps: the motor side's channels and the reference.
 _PROXIMAL_ENTRIES = ("theta_m1", "omega_m1", "theta_m2", "omega_m2", "I_1", "I_2", "theta_ref", "theta_ref_rate")
+#: The rest variant's deviations: entry → the channel it is read from, relative to its rest at θ_ref.
+REST_DEVIATIONS = {"theta_m1_dev": "theta_m1", "theta_m2_dev": "theta_m2", "I_1_dev": "I_1", "I_2_dev": "I_2"}
+#: What the rest variant keeps: the velocities, both errors, the reference and the deviations (θ_g is
+#: θ_ref + angle_err; the motor angles and currents are their deviations plus the rest line's).
+_REST_ENTRIES = ("omega_m1", "omega_m2", "omega_g", "force_err", "theta_ref", "angle_err", "theta_ref_rate")
+_REST_ENTRIES += tuple(REST_DEVIATIONS)
 _THETA_REF_BOUND = np.pi  # rad; the family reaches at most 2·Σ|A_k| ≈ 0.44 rad
 _RATE_BOUND = 50.0  # rad/s; the family reaches at most ≈ 2.2 rad/s
 _F_BOUND = next(s.bound for s in OUTPUTS if s.name == "F_g")
 _THETA_G_BOUND = next(s.bound for s in STATES if s.name == "theta_g")
 
 
-def observation_labels(variant: ObservationVariant) -> list[tuple[str, str]]:
-    """(name, unit) of each observation entry."""
+def _all_labels() -> list[tuple[str, str]]:
+    """Every entry an observation variant may hold, (name, unit), in the observations' order."""
+    units = {s.name: s.unit for s in STATES}
     full = [(s.name, s.unit) for s in STATES] + [
         ("force_err", "N"),
         ("theta_ref", "rad"),
         ("angle_err", "rad"),
         ("theta_ref_rate", "rad/s"),
     ]
+    return full + [(name, units[channel]) for name, channel in REST_DEVIATIONS.items()]
+
+
+_ALL_LABELS = _all_labels()
+_FULL_COUNT = len(STATES) + 4
+
+
+def observation_labels(variant: ObservationVariant) -> list[tuple[str, str]]:
+    """(name, unit) of each observation entry."""
     if variant == "full":
-        return full
-    return [lab for lab in full if lab[0] in _PROXIMAL_ENTRIES]
+        return _ALL_LABELS[:_FULL_COUNT]
+    keep = _PROXIMAL_ENTRIES if variant == "proximal" else _REST_ENTRIES
+    return [lab for lab in _ALL_LABELS if lab[0] in keep]
+
+
+def entry_channel(name: str) -> str | None:
+    """The measured channel an observation entry is a function of, with unit slope (``force_err``:
+    F_g; ``angle_err``: θ_g; a rest deviation: its channel); None for the reference's entries."""
+    if name in ("theta_ref", "theta_ref_rate"):
+        return None
+    return {"force_err": "F_g", "angle_err": "theta_g"}.get(name, REST_DEVIATIONS.get(name, name))
 
 
 def observation_mask(variant: ObservationVariant) -> np.ndarray:
-    """Which entries of the full observation a variant keeps."""
+    """Which of every possible entry (:func:`observation_labels` of all variants, in order) a variant keeps."""
     keep = dict(observation_labels(variant))
-    return np.array([n in keep for n, _ in observation_labels("full")])
+    return np.array([n in keep for n, _ in _ALL_LABELS])
 
 
-_FULL_NAMES = tuple(n for n, _ in observation_labels("full"))
+_ALL_NAMES = tuple(n for n, _ in _ALL_LABELS)
 
 
 def observe(
-    y: Measurement, k: int, reference: Reference, F_ref: float, mask: np.ndarray
+    y: Measurement,
+    k: int,
+    reference: Reference,
+    F_ref: float,
+    mask: np.ndarray,
+    rest: RestLine | None = None,
 ) -> tuple[np.ndarray, dict[str, float]]:
     """The observation at control step k (t = k·T_c) from the measurement y, and the
     signals it was made of (measured: ``F_g``, ``force_err``, ``angle_err`` where the
@@ -369,12 +424,14 @@ def observe(
     Every entry is read from a measured channel by name (the sensors' ``Measurement``), so
     the observation never touches the plant's state, and a variant reads only the
     channels it keeps (the proximal one runs on proximal sensors). One definition for the
-    env and for anything that runs a policy outside it.
+    env and for anything that runs a policy outside it. The rest variant's deviations
+    (e.g. θ_m1 − θ_m1,rest(θ_ref)) need the design model's ``rest`` line; they are formed in
+    float64 before the observation is rounded to float32.
     """
     t = k * T_CONTROL
     ref = float(reference(t))
     signals: dict[str, float] = {"theta_ref": ref, "t": t}
-    keep = [n for n, m in zip(_FULL_NAMES, mask) if m]
+    keep = [n for n, m in zip(_ALL_NAMES, mask) if m]
     values = []
     for name in keep:
         if name == "force_err":
@@ -386,6 +443,14 @@ def observe(
             value = ref
         elif name == "theta_ref_rate":
             value = float(reference.rate(t))
+        elif name in REST_DEVIATIONS:
+            if rest is None:
+                raise ValueError(
+                    f"observation entry {name!r} is relative to the design model's rest: pass its "
+                    "model.symbolic.equilibrium.rest_line as rest"
+                )
+            channel = REST_DEVIATIONS[name]
+            value = y[channel] - rest.state(channel, ref)
         else:
             value = y[name]
         values.append(value)
@@ -399,6 +464,8 @@ def _bounds(variant: ObservationVariant) -> np.ndarray:
         "angle_err": _THETA_G_BOUND + _THETA_REF_BOUND,
         "theta_ref_rate": _RATE_BOUND,
     }
+    # a deviation is a channel (within its bound) less its rest (within the same bound)
+    by_name |= {name: 2.0 * by_name[channel] for name, channel in REST_DEVIATIONS.items()}
     return np.array([by_name[n] for n, _ in observation_labels(variant)])
 
 
@@ -430,6 +497,8 @@ class GraspForceEnv(gym.Env):
         high = _bounds(self.config.observation).astype(np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self._keep = observation_mask(self.config.observation)
+        self.rest = rest_line(self.params, self.options) if self.config.observation == "rest" else None
+        """The design model's rest line the "rest" observation is relative to (None for the others)."""
         self._penalty = self.config.penalty
         self.reference: Reference | None = None
         self.x = np.zeros(self.sim.nx)
@@ -440,7 +509,7 @@ class GraspForceEnv(gym.Env):
         assert self.reference is not None
         assert self._loop is not None
         self.measurement = self._loop.y  # sampled by the loop, once per control step
-        obs, _ = observe(self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep)
+        obs, _ = observe(self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep, self.rest)
         truth = self.measurement if self._truth is self._sensors else self._truth.measure(self.x)
         t = self.steps * T_CONTROL
         ref = float(self.reference(t))
@@ -575,12 +644,18 @@ ENV_V0 = "GraspForce-v0"
 """The paper's task (``reward="paper"``): for the datasets and policies made with it."""
 ENV_ID = "GraspForce-v1"
 """The current task: what new collections and training use."""
-ENV_VERSIONS: dict[str, dict[str, Any]] = {ENV_V0: {"reward": "paper"}, ENV_ID: {"reward": "penalised"}}
+ENV_V2 = "GraspForce-v2"
+"""v1 with the "rest" observation: what distilled policies read."""
+ENV_VERSIONS: dict[str, dict[str, Any]] = {
+    ENV_V0: {"reward": "paper"},
+    ENV_ID: {"reward": "penalised"},
+    ENV_V2: {"reward": "penalised", "observation": "rest"},
+}
 """Each registered id and the settings that make it (the rest are ``EnvConfig``'s defaults)."""
 
 
 def register_envs() -> None:
-    """Register ``GraspForce-v0`` and ``GraspForce-v1`` (idempotent). Importing ``model`` does it;
+    """Register ``GraspForce-v0``, ``-v1`` and ``-v2`` (idempotent). Importing ``model`` does it;
     so does ``gymnasium.make("grasp_twin.model.task.env:GraspForce-v1")``, which imports this module first."""
     for env_id, kwargs in ENV_VERSIONS.items():
         if env_id not in gym.registry:
