@@ -1,4 +1,4 @@
-"""``grasp collect``, ``grasp train iql|td3|compare|residual`` and ``grasp study scaling`` (the exported
+"""``grasp collect``, ``grasp train iql|td3|compare|residual|distil`` and ``grasp study scaling`` (the exported
 policy's commands are :mod:`grasp_twin.cli.policy`'s)."""
 
 from __future__ import annotations
@@ -483,6 +483,31 @@ def train_compare_cmd(
         return
     console.print(escape(markdown(table)))
     console.print(f"→ {folder / 'compare.json'}, {folder / 'compare.md'}")
+
+
+@train_app.command("distil")
+def train_distil_cmd(
+    out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/distil"),
+    workers: WorkersOpt = None,
+    ray_address: RayOpt = None,
+    settings: SetOpt = None,
+) -> None:
+    """Distil the QP-MPC (mpc-qp) into a policy on GraspForce-v2's 'rest' observation: behaviour cloning on the
+    teacher's episodes, then DAgger rounds (the policy mixed with the teacher, every visited state labelled by
+    the teacher); each round selected on held-apart references with its closed loop linearised; rerun to resume
+    (same settings). --set NAME=VALUE sets DistilSettings (e.g. rounds=6, updates=6000, lambda_T=0.1).
+    Then `grasp export --run RUN --out FOLDER` writes the kept round as a policy."""
+    from grasp_twin.learning.distil import DistilSettings, train_distil
+    from grasp_twin.learning.runs import RunError
+
+    s = _make(DistilSettings, _overrides(DistilSettings, settings), "--set")
+    _writable(out, "--out", "run.json")
+    try:
+        res = train_distil(s, out, workers=workers, ray_address=ray_address, log=console.print)
+    except RunError as exc:
+        _fail(str(exc), "--out")
+    record_run(out, "train-distil")
+    console.print(f"kept round {res['best']} → {res['best_policy']} (grasp export --run {out} --out FOLDER)")
 
 
 @train_app.command("residual")

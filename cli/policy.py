@@ -25,7 +25,9 @@ commands = typer.Typer()
 
 @commands.command("export")
 def export_cmd(
-    run: Annotated[Path, typer.Option(help="TD3 run folder (best.pt) or IQL run folder (checkpoint.pt).")],
+    run: Annotated[
+        Path, typer.Option(help="TD3 run folder (best.pt), IQL run folder (checkpoint.pt) or distillation run folder.")
+    ],
     out: Annotated[Path, typer.Option(help="Policy folder.")] = Path("policies/grasp-td3"),
     eval_seeds: Annotated[str, typer.Option(help="Held-out references for the card's metrics.")] = "1000:1020",
     eval_steps: Annotated[
@@ -59,7 +61,12 @@ def export_cmd(
         )
     _writable(out, "--out", "card.json")
     try:
-        card = export_with_card(run, out, eval_seeds, eval_steps, partial=partial)
+        if read_record(run)["kind"] == "distil":
+            from grasp_twin.learning.distil_export import export_distilled
+
+            card = export_distilled(run, out, eval_seeds, eval_steps)
+        else:
+            card = export_with_card(run, out, eval_seeds, eval_steps, partial=partial)
     except (RunError, DatasetError) as exc:
         _fail(str(exc), "--run")
     record_run(out, "policy")

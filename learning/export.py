@@ -66,18 +66,25 @@ def parameter_count(module) -> int:
 
 
 def export_policy(algo, out: Path, observations: np.ndarray, card: dict[str, Any]) -> dict[str, Any]:
+    """:func:`export_actor` of a d3rlpy learner's actor, checked against ``algo.predict``."""
+    actor, arch = from_module(_actor_module(algo))
+    return export_actor(actor, arch, out, observations, card, algo.predict(np.asarray(observations, np.float32)))
+
+
+def export_actor(
+    actor, arch, out: Path, observations: np.ndarray, card: dict[str, Any], want: np.ndarray
+) -> dict[str, Any]:
     """Write ``policy.safetensors`` (the weights the toolkit loads, :mod:`learning.weights`) and the
     exports ``policy.pt`` (TorchScript), ``policy.onnx``, ``policy.c`` and ``policy.h``
-    (:mod:`learning.cexport`) into ``out``, each checked against ``algo.predict``, then ``card.json``
+    (:mod:`learning.cexport`) of ``actor`` (a :func:`learning.weights.network` of ``arch``) into ``out``,
+    each checked against ``want`` (the trained model's voltages at ``observations``), then ``card.json``
     with the architecture and every file's digest."""
     import onnxruntime as ort
     import torch
 
     out.mkdir(parents=True, exist_ok=True)
-    actor, arch = from_module(_actor_module(algo))
     example = torch.as_tensor(observations[:8], dtype=torch.float32)
     obs = np.asarray(observations, np.float32)
-    want = algo.predict(obs)
     with (
         atomic_path(out / WEIGHTS, suffix=".safetensors") as st,
         atomic_path(out / "policy.pt", suffix=".pt") as pt,

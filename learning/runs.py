@@ -31,7 +31,8 @@ from grasp_twin.model.atomic import atomic_path, write_json_atomic
 from .datasets import describe_difference
 
 FORMAT = 2  # learner files of format 1 were whole pickles
-KINDS = ("iql", "td3", "iql-online")  # iql-online: IQL fine-tuned online (learning.finetune), read as its best.pt
+KINDS = ("iql", "td3", "iql-online", "distil")
+"""iql-online: IQL fine-tuned online (learning.finetune), read as its best.pt; distil: learning.distil's rounds."""
 
 
 class RunError(ValueError):

@@ -1,0 +1,571 @@
+"""Distillation of the QP-MPC into a policy: behaviour cloning, then DAgger, on the one rollout.
+
+The teacher is ``mpc-qp`` (:class:`oracle.qp_mpc.QPMPC`): accurate, smooth, and ~1 ms a step. The
+student is a small network on ``GraspForce-v2``'s "rest" observation (:mod:`model.task.env`) with
+fixed input scales (:func:`input_scales`), that costs microseconds. A run is a sequence of rounds:
+
+* round 0 (behaviour cloning): the teacher's own closed-loop episodes on the training
+  references, each visited state labelled with the voltage the teacher applied there;
+* round r ≥ 1 (DAgger, Ross et al., AISTATS 2011): the policy of round r − 1 runs mixed with the
+  teacher (:class:`oracle.harness.Mixture`: the teacher's voltage applied with probability
+  β_r = β₀·decayʳ⁻¹ per step), and every visited state is labelled with the teacher's voltage
+  there (the teacher runs alongside, its warm start chained along the visited trajectory);
+* after each round's data, the student is trained on everything gathered so far (the data
+  are aggregated, never replaced) from the previous round's weights, then evaluated on the
+  selection references (``grasp evaluate``'s rollout, :func:`oracle.evaluate.evaluate`) and
+  linearised in closed loop at operating points (:func:`oracle.stability.analyze`); the kept
+  policy is the best selection round whose loop is stable at every point.
+
+The loss of a minibatch of (o, u*) pairs and their successors o′ in the same episode [V²]:
+
+    L = mean ‖π(o) − u*‖² + λ_T·mean ‖π(o) − π(o′)‖² + λ_S·mean ‖π(o) − π(o + σ_S·s⊙ε)‖²
+
+(the temporal and spatial smoothness terms of CAPS, Mysore et al., ICRA 2021; s the input
+scales, ε ~ N(0, I)). The network (:mod:`learning.weights`, ``skip`` and ``output="clip"``) is
+a linear law plus an MLP, u = clip(W_s·z + MLP(z), ±V_max) with z = o/s: the linear law starts as
+the least-squares fit of the round-0 labels, so the loop's gain at rest starts as the teacher's
+linear behaviour and the hidden layers learn what it leaves.
+
+Files (``out``): ``run.json`` (kind "distil", the settings), and per round ``rounds/rNN/``:
+``data.npz`` (observations, labels, episode index, control step; the round's data, written
+atomically when all its episodes are in), ``policy/`` (a policy folder: ``card.json`` and
+``policy.safetensors``, loadable by ``--controller policy:PATH``) and ``selection.json`` (its
+selection figures and spectral radii). ``curve.json`` gathers the rounds; ``best.json`` names the kept
+round. A rerun skips what is on disk and continues: a round's training is a function of the
+previous weights, the aggregated data and the seed, so an interrupted run ends with the same
+policy as an uninterrupted one. A rerun with other settings is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from grasp_twin.model.atomic import atomic_path, write_json_atomic
+from grasp_twin.model.parallel import parallel_map
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.realism.sensors import IdealSensors
+from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.settings import SettingError, setting, validate
+from grasp_twin.model.symbolic.dynamics import GraspModel
+from grasp_twin.model.symbolic.equilibrium import rest_line, steady_motion
+from grasp_twin.model.task.env import (
+    ENV_V2,
+    REFERENCE_ANGLE_BOUND,
+    observation_labels,
+    observation_mask,
+    observe,
+)
+from grasp_twin.oracle.qp_mpc import QPMPC, QPMPCSettings
+
+from .runs import RunError, check_record
+from .weights import WEIGHTS, Architecture
+
+KIND = "distil"
+VARIANT = "rest"
+REFERENCE_RATE_BOUND = 2.2
+"""The largest |dθ_ref/dt| of the reference family (:mod:`model.reference`) [rad/s]."""
+SELECTION_SEEDS = tuple(range(900, 912))
+"""References the kept round is chosen on: apart from the training ones (0 …) and the held-out ones (1000 …)."""
+
+
+@dataclass(frozen=True)
+class InputScale:
+    """One observation entry's fixed scale: the network reads o / scale."""
+
+    name: str
+    unit: str
+    scale: float
+    """[the entry's unit]"""
+    why: str
+    """What the scale is, physically."""
+
+
+def input_scales(params: GraspParams | None = None) -> list[InputScale]:
+    """The "rest" observation's scales, from the task's tolerances and the plant's steady motion at the
+    reference family's fastest rate (never from data: under a learner's control the entries must stay
+    in the range they had under the teacher's). The tolerances are the LQR's Bryson scales."""
+    p = params or GraspParams()
+    rest, moving = rest_line(p), steady_motion(p, 0.0, REFERENCE_RATE_BOUND)
+    names = rest.state_names
+
+    def motion(name: str) -> float:  # the deviation from rest that steady motion at the fastest rate needs
+        i = names.index(name)
+        return float(abs(moving.x[i] - rest.x0[i]))
+
+    why_motion = f"its deviation from rest in steady motion at the references' fastest {REFERENCE_RATE_BOUND} rad/s"
+    table = {
+        "omega_m1": (motion("omega_m1"), "the motor's speed at the references' fastest rate"),
+        "omega_m2": (motion("omega_m2"), "the motor's speed at the references' fastest rate"),
+        "omega_g": (REFERENCE_RATE_BOUND, "the references' fastest rate"),
+        "force_err": (0.01, "the force tolerance (0.08 % of F_ref)"),
+        "theta_ref": (REFERENCE_ANGLE_BOUND, "the references' largest |θ_ref|"),
+        "angle_err": (1e-3, "the angle tolerance"),
+        "theta_ref_rate": (REFERENCE_RATE_BOUND, "the references' fastest rate"),
+        "theta_m1_dev": (motion("theta_m1"), why_motion),
+        "theta_m2_dev": (motion("theta_m2"), why_motion),
+        "I_1_dev": (motion("I_1"), why_motion),
+        "I_2_dev": (motion("I_2"), why_motion),
+    }
+    return [InputScale(n, u, *table[n]) for n, u in observation_labels(VARIANT)]
+
+
+@dataclass(frozen=True)
+class DistilSettings:
+    """A distillation run (module docstring)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    """Widths of the MLP's hidden layers [units]."""
+    activation: str = "tanh"
+    """Hidden activation, "tanh" or "relu" (tanh: smooth, so the loop's linearisation is continuous)."""
+    skip: bool = True
+    """The linear law beside the MLP (module docstring); False: the MLP alone."""
+    teacher_episodes: int = setting(16, "episodes", min=1, min_inclusive=True, max=10_000)
+    """Round 0: the teacher's episodes, on training references 0 … n − 1 [episodes]."""
+    rounds: int = setting(6, "rounds", min=0, min_inclusive=True, max=1000)
+    """DAgger rounds after behaviour cloning [rounds]."""
+    rollouts: int = setting(8, "episodes", min=1, min_inclusive=True, max=10_000)
+    """Episodes of each DAgger round, on references not used before [episodes]."""
+    beta0: float = setting(0.5, "–", min=0.0, min_inclusive=True, max=1.0, max_inclusive=True)
+    """β₁, the teacher's share of the applied steps in round 1 [–]."""
+    beta_decay: float = setting(0.5, "–", min=0.0, min_inclusive=True, max=1.0, max_inclusive=True)
+    """β_r = β₁·decayʳ⁻¹ [–]."""
+    steps: int = setting(3000, "control steps", min=10, min_inclusive=True, max=1_000_000)
+    """Episode length [control steps of 1 ms]."""
+    updates: int = setting(6000, "updates", min=1, min_inclusive=True, max=10_000_000)
+    """Gradient steps of each round's training [updates]."""
+    batch: int = setting(512, "samples", min=1, min_inclusive=True, max=1_000_000)
+    """Minibatch size [samples]."""
+    learning_rate: float = setting(1e-3, "–", min=0.0, max=1.0)
+    """Adam's step size at the start of a round, cosine-decayed to 1 % by its end [–]."""
+    lambda_T: float = setting(0.1, "–", min=0.0, min_inclusive=True, max=1e6)
+    """λ_T, weight of the temporal smoothness term [–] (both terms are in V², as the action error)."""
+    lambda_S: float = setting(0.1, "–", min=0.0, min_inclusive=True, max=1e6)
+    """λ_S, weight of the spatial smoothness term [–]."""
+    sigma_S: float = setting(0.05, "–", min=0.0, min_inclusive=True, max=10.0)
+    """σ_S, the spatial term's perturbation in input scales [–]."""
+    ridge: float = setting(1e-6, "–", min=0.0, min_inclusive=True, max=1e6)
+    """Ridge weight of the linear law's least-squares start, per sample [V² per unit of z²]."""
+    selection_seeds: tuple[int, ...] = SELECTION_SEEDS
+    """References of the kept round's choice [seeds]."""
+    selection_steps: int = setting(3000, "control steps", min=100, min_inclusive=True, max=1_000_000)
+    """Length of the selection episodes [control steps]."""
+    operating_points: int = setting(5, "points", min=0, min_inclusive=True, max=100)
+    """Points of the closed-loop linearisation at each selection (θ_ref of reference 900 over 3 s) [points]."""
+    teacher: dict[str, Any] = field(default_factory=dict, hash=False)
+    """Settings of the teacher (``QPMPCSettings`` fields); empty: its defaults."""
+    seed: int = setting(0, "–", min=0, min_inclusive=True)
+    """Seed of the network's initialisation, the minibatches and the mixture's draws [–]."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.activation not in ("tanh", "relu"):
+            raise SettingError(f"DistilSettings.activation must be 'tanh' or 'relu', got {self.activation!r}")
+        QPMPCSettings(**self.teacher)  # a bad teacher setting is refused here, naming its unit
+
+    def record(self) -> dict[str, Any]:
+        return asdict(self) | {"hidden": list(self.hidden), "selection_seeds": list(self.selection_seeds)}
+
+    def beta(self, r: int) -> float:
+        """The teacher's share of round r's applied steps [–] (round 0: the teacher alone)."""
+        return 1.0 if r == 0 else self.beta0 * self.beta_decay ** (r - 1)
+
+    def seeds(self, r: int) -> list[int]:
+        """Round r's training references: 0 … teacher_episodes − 1, then rollouts new ones a round."""
+        if r == 0:
+            return list(range(self.teacher_episodes))
+        start = self.teacher_episodes + (r - 1) * self.rollouts
+        return list(range(start, start + self.rollouts))
+
+
+# --- data: the teacher's labels along an episode ---------------------------------------------
+_TEACHERS: dict[str, QPMPC] = {}
+
+
+def _teacher(params: GraspParams, teacher: dict[str, Any]) -> QPMPC:
+    """One teacher per worker process (its QP is built once)."""
+    key = json.dumps([params.to_dict(), teacher], sort_keys=True, default=str)
+    if key not in _TEACHERS:
+        _TEACHERS[key] = QPMPC(params, QPMPCSettings(**teacher))
+    return _TEACHERS[key]
+
+
+def _episode(job: tuple[dict[str, Any], int, float, str | None, int]) -> dict[str, np.ndarray]:
+    """One labelled episode: (settings record, reference seed, β, policy folder or None, mixture seed)."""
+    from grasp_twin.oracle.harness import Mixture, run_closed_loop
+
+    from .policy import PolicyController, PolicySettings
+
+    record, seed, beta, policy, mix_seed = job
+    params = GraspParams()
+    teacher = _teacher(params, record["teacher"])
+    ref = reference_from_seed(seed)
+    if policy is None:  # behaviour cloning: the teacher alone, its applied voltages the labels
+        res = run_closed_loop(teacher, ref, record["steps"])
+        X, labels = res.episode.X[:-1], res.episode.U
+    else:
+        mix = Mixture(teacher, PolicyController(params, PolicySettings(policy)), beta=beta, seed=mix_seed)
+        res = run_closed_loop(mix, ref, record["steps"])
+        X, labels = res.episode.X[: len(mix.teacher_U)], np.array(mix.teacher_U).reshape(-1, 2)
+    n = min(len(X), len(labels))
+    return {
+        "obs": observations(params, X[:n], seed),
+        "labels": labels[:n],
+        "states": X[:n],
+        "survived": res.episode.survived,
+    }
+
+
+def observations(params: GraspParams, X: np.ndarray, seed: int, k0: int = 0) -> np.ndarray:
+    """The "rest" observations of the states X (n, nx) at control steps k0 … on the reference of ``seed``."""
+    sensors, ref, mask, rest = (
+        IdealSensors(GraspModel(params)),
+        reference_from_seed(seed),
+        observation_mask(VARIANT),
+        rest_line(params),
+    )
+    return np.stack(
+        [observe(sensors.measure(x), k0 + i, ref, params.F_ref, mask, rest)[0] for i, x in enumerate(X)]
+    ).astype(np.float32)
+
+
+def gather(
+    settings: DistilSettings,
+    r: int,
+    policy: Path | None,
+    workers: int | None,
+    ray_address: str | None,
+    progress: Callable[[], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """Round r's labelled episodes, as arrays: obs (n, 11), labels (n, 2) [V], the visited plant states
+    (n, nx) [SI units] (for relabelling with another teacher), the episode's reference seed (n,), the
+    control step k (n,), and whether each episode held its grasp (episodes,)."""
+    seeds = settings.seeds(r)
+    jobs = [
+        (settings.record(), s, settings.beta(r), None if policy is None else str(policy), settings.seed * 100_003 + s)
+        for s in seeds
+    ]
+    eps = parallel_map(_episode, jobs, workers=workers, ray_address=ray_address, progress=progress)
+    obs = np.concatenate([e["obs"] for e in eps])
+    labels = np.concatenate([e["labels"] for e in eps]).astype(np.float64)
+    states = np.concatenate([e["states"] for e in eps])
+    episode = np.concatenate([np.full(len(e["obs"]), s) for s, e in zip(seeds, eps)])
+    k = np.concatenate([np.arange(len(e["obs"])) for e in eps])
+    return {
+        "obs": obs,
+        "labels": labels,
+        "states": states,
+        "episode": episode,
+        "k": k,
+        "survived": np.array([e["survived"] for e in eps]),
+    }
+
+
+# --- the network and its training -------------------------------------------------------------
+def architecture(settings: DistilSettings) -> Architecture:
+    return Architecture(
+        inputs=len(observation_labels(VARIANT)),
+        hidden=tuple(settings.hidden),
+        outputs=2,
+        activation=settings.activation,  # type: ignore[arg-type]
+        output="clip",
+        skip=settings.skip,
+    )
+
+
+def new_network(settings: DistilSettings, params: GraspParams, data: dict[str, np.ndarray]):
+    """The round-0 network: scales set, the linear law the ridge fit of the labels on z, the MLP's
+    output layer scaled down so that the network starts as that law."""
+    import torch
+
+    from .weights import network
+
+    torch.manual_seed(settings.seed)
+    net = network(architecture(settings))
+    fresh = _fresh_init(net)
+    scales = np.array([s.scale for s in input_scales(params)])
+    with torch.no_grad():
+        fresh.std.copy_(torch.as_tensor(scales, dtype=torch.float32))
+        fresh.mean.zero_()
+        fresh.low.fill_(-params.V_max)
+        fresh.high.fill_(params.V_max)
+        if settings.skip:
+            z = data["obs"].astype(np.float64) / scales
+            Z = np.hstack([z, np.ones((len(z), 1))])
+            reg = settings.ridge * len(z) * np.eye(Z.shape[1])
+            reg[-1, -1] = 0.0  # the bias is not shrunk
+            W = np.linalg.solve(Z.T @ Z + reg, Z.T @ data["labels"])
+            fresh.skip.weight.copy_(torch.as_tensor(W[:-1].T, dtype=torch.float32))
+            fresh.head.bias.copy_(torch.as_tensor(W[-1], dtype=torch.float32))
+            fresh.head.weight.mul_(0.01)
+    return fresh
+
+
+def _fresh_init(net):
+    """``weights.network`` gives zero weights for loading; training starts from torch's default init."""
+    import torch
+
+    for m in net.modules():
+        if isinstance(m, torch.nn.Linear):
+            m.reset_parameters()
+    for p in net.parameters():
+        p.requires_grad_(True)
+    return net.train()
+
+
+def _successor(episode: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Index of each sample's successor in its episode (itself at an episode's last step)."""
+    nxt = np.arange(len(k)) + 1
+    last = np.ones(len(k), bool)
+    last[:-1] = (episode[1:] != episode[:-1]) | (k[1:] != k[:-1] + 1)
+    return np.where(last, np.arange(len(k)), np.minimum(nxt, len(k) - 1))
+
+
+def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: int) -> dict[str, float]:
+    """``settings.updates`` Adam steps of the module docstring's loss on ``data`` (all rounds so far); the
+    minibatches and the spatial noise from a generator seeded by (seed, r): a round is reproducible."""
+    import torch
+
+    gen = torch.Generator().manual_seed(settings.seed * 1_000 + r)
+    obs = torch.as_tensor(data["obs"], dtype=torch.float32)
+    lab = torch.as_tensor(data["labels"], dtype=torch.float32)
+    succ = torch.as_tensor(_successor(data["episode"], data["k"]))
+    for p in net.parameters():
+        p.requires_grad_(True)
+    net.train()
+    opt = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, settings.updates, eta_min=0.01 * settings.learning_rate)
+    scale = net.std.detach()
+    sums = {"action": 0.0, "temporal": 0.0, "spatial": 0.0}
+    tail = max(1, settings.updates // 10)  # the figures of the round's last tenth
+    t0 = time.perf_counter()
+    for step in range(settings.updates):
+        idx = torch.randint(len(obs), (min(settings.batch, len(obs)),), generator=gen)
+        o = obs[idx]
+        u = net(o)
+        action = ((u - lab[idx]) ** 2).sum(1).mean()
+        loss = action
+        temporal = spatial = torch.zeros(())
+        if settings.lambda_T > 0:
+            temporal = ((u - net(obs[succ[idx]])) ** 2).sum(1).mean()
+            loss = loss + settings.lambda_T * temporal
+        if settings.lambda_S > 0:
+            noise = torch.randn(o.shape, generator=gen) * settings.sigma_S * scale
+            spatial = ((u - net(o + noise)) ** 2).sum(1).mean()
+            loss = loss + settings.lambda_S * spatial
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step >= settings.updates - tail:
+            sums["action"] += float(action) / tail
+            sums["temporal"] += float(temporal) / tail
+            sums["spatial"] += float(spatial) / tail
+    seconds = time.perf_counter() - t0
+    for p in net.parameters():
+        p.requires_grad_(False)
+    net.eval()
+    return {
+        "action_mse_V2": sums["action"],
+        "temporal_V2": sums["temporal"],
+        "spatial_V2": sums["spatial"],
+        "updates_per_s": settings.updates / seconds if seconds > 0 else float("nan"),
+        "samples": len(obs),
+    }
+
+
+# --- a round's policy folder, its selection ----------------------------------------------------
+def save_policy(folder: Path, net, settings: DistilSettings, params: GraspParams, extra: dict[str, Any]) -> Path:
+    """``folder`` as a policy (``card.json`` and ``policy.safetensors``), atomically, the card last."""
+    import hashlib
+
+    from .weights import save_weights
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = save_weights(folder, net)
+    arch = architecture(settings)
+    card = {
+        "stage": KIND,
+        "observation": VARIANT,
+        "env": {"id": ENV_V2},
+        "action": "volts [V_1, V_2], saturated at ±V_max",
+        "architecture": arch.record(),
+        "observation_size": arch.inputs,
+        "parameters": sum(int(p.numel()) for p in net.parameters()),
+        "input_scales": [asdict(s) for s in input_scales(params)],
+        "teacher": {"controller": "mpc-qp", "settings": settings.teacher},
+        "digests": {WEIGHTS: hashlib.sha256(path.read_bytes()).hexdigest()},
+    } | extra
+    write_json_atomic(folder / "card.json", card)
+    return folder
+
+
+def select(policy: Path, settings: DistilSettings, workers: int | None, ray_address: str | None) -> dict[str, Any]:
+    """The policy's figures on the selection references and its closed loop's spectral radius at
+    ``operating_points`` rests (the reference of seed 900 over 3 s)."""
+    from grasp_twin.oracle.evaluate import evaluate
+    from grasp_twin.oracle.registry import ControllerSpec
+    from grasp_twin.oracle.stability import NoRestPoint, analyze, operating_points
+
+    from .policy import PolicyController, PolicySettings
+
+    spec = ControllerSpec("policy", {"path": str(policy)})
+    ev = evaluate(
+        spec, list(settings.selection_seeds), settings.selection_steps, workers=workers, ray_address=ray_address
+    )
+    radii: list[float | None] = []
+    if settings.operating_points:
+        ctrl = PolicyController(GraspParams(), PolicySettings(str(policy)))
+        for theta in operating_points(settings.selection_seeds[0], settings.operating_points):
+            try:
+                radii.append(analyze(ctrl, [theta])[0].spectral_radius)
+            except NoRestPoint:
+                radii.append(None)  # no rest within V_max: as unstable as it gets
+    return {"table": ev["table"], "spectral_radius": radii}
+
+
+def score(sel: dict[str, Any]) -> tuple[int, float]:
+    """Order of selection (lower is better): a loop unstable at a point or a lost grasp first rules a
+    round out; then the sum of the mean force and angle errors and the mean |ΔV| in units of the
+    distilled policy's goals (0.005 % of F_ref, 0.02 % of stroke, 0.1 V a step)."""
+    t = sel["table"]
+    radii = sel["spectral_radius"]
+    bad = int(t["survived"]["count"] < t["survived"]["of"]) + int(any(r is None or r >= 1.0 for r in radii))
+    value = t["force_err_mean_pct"]["mean"] / 0.005 + t["angle_err_pct"]["mean"] / 0.02 + t["dv_mean_V"]["mean"] / 0.1
+    return bad, float(value)
+
+
+# --- the run --------------------------------------------------------------------------------
+def _round_dir(out: Path, r: int) -> Path:
+    return out / "rounds" / f"r{r:02d}"
+
+
+def _save_data(path: Path, data: dict[str, np.ndarray]) -> None:
+    with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **data)
+
+
+def _load_data(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+def _aggregate(parts: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    keys = ("obs", "labels", "episode", "k")
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
+
+
+def train_distil(
+    settings: DistilSettings,
+    out: str | Path,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run (or resume) the distillation into ``out``; returns the curve and the kept round."""
+    import torch
+
+    from .policy import load_policy
+
+    out = Path(out)
+    say = log or (lambda _line: None)
+    record = {"kind": KIND, "format": 1, "settings": settings.record()}
+    resuming = (out / "run.json").exists()
+    try:
+        check_record(out, record, resuming)
+    except RunError:
+        raise
+    out.mkdir(parents=True, exist_ok=True)
+    if not resuming:
+        write_json_atomic(out / "run.json", record)
+    torch.set_num_threads(1)
+    params = GraspParams()
+    parts: list[dict[str, np.ndarray]] = []
+    curve: list[dict[str, Any]] = []
+    net = None
+    for r in range(settings.rounds + 1):
+        folder = _round_dir(out, r)
+        folder.mkdir(parents=True, exist_ok=True)
+        data_file, policy_dir, sel_file = folder / "data.npz", folder / "policy", folder / "selection.json"
+        t0 = time.perf_counter()
+        if data_file.exists():
+            data = _load_data(data_file)
+        else:
+            prev = None if r == 0 else _round_dir(out, r - 1) / "policy"
+            data = gather(settings, r, prev, workers, ray_address)
+            _save_data(data_file, data)
+        gather_s = time.perf_counter() - t0
+        parts.append(data)
+        if sel_file.exists():  # trained and selected before: reload its weights for the next round
+            net = load_policy(policy_dir).net
+            entry = json.loads(sel_file.read_text())
+            curve.append(entry)
+            say(_line(entry))
+            continue
+        agg = _aggregate(parts)
+        net = new_network(settings, params, agg) if net is None else _fresh_copy(net)
+        fit = train_round(net, agg, settings, r)
+        save_policy(policy_dir, net, settings, params, {"round": r})
+        sel = select(policy_dir, settings, workers, ray_address)
+        entry = {
+            "round": r,
+            "beta": settings.beta(r),
+            "episodes": len(settings.seeds(r)),
+            "labels": int(len(data["obs"])),
+            "labels_total": int(len(agg["obs"])),
+            "rollouts_held": int(data["survived"].sum()),
+            "labels_per_s": len(data["obs"]) / gather_s if gather_s > 0 else None,
+            "fit": fit,
+            "selection": sel,
+            "score": list(score(sel)),
+        }
+        write_json_atomic(sel_file, entry)
+        curve.append(entry)
+        say(_line(entry))
+    best = min(curve, key=lambda e: tuple(e["score"]))
+    result = {"curve": curve, "best": best["round"], "best_policy": str(_round_dir(out, best["round"]) / "policy")}
+    write_json_atomic(out / "curve.json", curve)
+    write_json_atomic(
+        out / "best.json", {"round": best["round"], "policy": result["best_policy"], "score": best["score"]}
+    )
+    return result
+
+
+def _fresh_copy(net):
+    """A trainable copy of a loaded network (loaded ones are frozen and in evaluation mode)."""
+    import copy
+
+    twin = copy.deepcopy(net)
+    for p in twin.parameters():
+        p.requires_grad_(True)
+    return twin.train()
+
+
+def _line(e: dict[str, Any]) -> str:
+    t = e["selection"]["table"]
+    radii = [r for r in e["selection"]["spectral_radius"] if r is not None]
+    return (
+        f"round {e['round']} (β {e['beta']:.3g}, {e['labels_total']} labels): force "
+        f"{t['force_err_mean_pct']['mean']:.4g} % mean, {t['force_err_max_N']['worst']:.4g} N max; angle "
+        f"{t['angle_err_pct']['mean']:.4g} %; |ΔV| {t['dv_mean_V']['mean']:.3g} V; held "
+        f"{t['survived']['count']}/{t['survived']['of']}; ρ max {max(radii) if radii else float('nan'):.4g}; "
+        f"fit {e['fit']['action_mse_V2']:.3g} V²"
+    )
+
+
+__all__ = [
+    "KIND",
+    "SELECTION_SEEDS",
+    "DistilSettings",
+    "InputScale",
+    "input_scales",
+    "observations",
+    "score",
+    "train_distil",
+]

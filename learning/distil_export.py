@@ -1,0 +1,124 @@
+"""Export of a distillation run (:mod:`learning.distil`): its kept round as a policy folder with a card.
+
+The kept round is the one ``best.json`` names (chosen on the selection references, never on
+held-out ones). Its network is written with the TorchScript, ONNX and C exports, each checked
+against it on 1024 of the run's labelled observations (:func:`learning.export.export_actor`),
+and the card says how the policy was made (teacher, data, rounds, the loss, the input scales),
+carries the DAgger curve on the selection references and the held-out evaluation of ``grasp
+evaluate``'s rollout.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from grasp_twin.model.atomic import write_json_atomic
+
+from .distil import KIND, VARIANT, _load_data, _round_dir
+from .runs import RunError, read_record
+
+
+def how_made(record: dict[str, Any], best: int) -> str:
+    s = record["settings"]
+    return (
+        f"Distilled from the QP-MPC (mpc-qp) on GraspForce-v2's 'rest' observation: behaviour cloning on "
+        f"{s['teacher_episodes']} teacher episodes of {s['steps']} steps, then {s['rounds']} DAgger rounds of "
+        f"{s['rollouts']} rollouts (teacher share β = {s['beta0']}·{s['beta_decay']}^(r−1)), each round trained "
+        f"{s['updates']} Adam updates on all labels so far (action error + CAPS smoothness, λ_T = {s['lambda_T']}, "
+        f"λ_S = {s['lambda_S']}); round {best} kept on {len(s['selection_seeds'])} selection references "
+        "(stable loop at every operating point, then the errors and |ΔV| in units of the goals)."
+    )
+
+
+def curve_rows(curve: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The DAgger learning curve as plain rows: labels and the selection figures of each round."""
+    rows = []
+    for e in curve:
+        t = e["selection"]["table"]
+        radii = list(e["selection"]["spectral_radius"])
+        rows.append(
+            {
+                "round": e["round"],
+                "beta": e["beta"],
+                "labels_total": e["labels_total"],
+                "force_err_mean_pct": t["force_err_mean_pct"]["mean"],
+                "force_err_max_N": t["force_err_max_N"]["worst"],
+                "angle_err_pct": t["angle_err_pct"]["mean"],
+                "dv_mean_V": t["dv_mean_V"]["mean"],
+                "held": f"{t['survived']['count']}/{t['survived']['of']}",
+                "spectral_radius_max": None if any(r is None for r in radii) else max(radii, default=None),
+                "action_mse_V2": e["fit"]["action_mse_V2"],
+                "labels_per_s": e.get("labels_per_s"),
+                "updates_per_s": e["fit"].get("updates_per_s"),
+            }
+        )
+    return rows
+
+
+def export_distilled(
+    run_folder: str | Path,
+    out: Path,
+    eval_seeds: str = "1000:1020",
+    eval_steps: int = 3000,
+    workers: int | None = None,
+    progress=None,
+) -> dict[str, Any]:
+    """Export the kept round of the distillation run ``run_folder`` into ``out`` (module docstring)."""
+    import torch
+
+    from grasp_twin.oracle.evaluate import evaluate, parse_seeds
+    from grasp_twin.oracle.registry import ControllerSpec
+
+    from .collect import code_version
+    from .export import export_actor
+    from .policy import load_policy
+    from .weights import Architecture
+
+    seeds = parse_seeds(eval_seeds)
+    folder = Path(run_folder)
+    record = read_record(folder)
+    if record["kind"] != KIND:
+        raise RunError(f"{folder} is a {record['kind']} run, not a distillation run")
+    best_file = folder / "best.json"
+    if not best_file.is_file():
+        raise RunError(f"{folder}: the distillation has not finished (no best.json); rerun `grasp train distil`")
+    best = json.loads(best_file.read_text())
+    r = int(best["round"])
+    policy = load_policy(_round_dir(folder, r) / "policy")
+    data = [_load_data(_round_dir(folder, i) / "data.npz")["obs"] for i in range(r + 1)]
+    obs = np.concatenate(data)
+    idx = np.sort(np.random.default_rng(0).choice(len(obs), size=min(1024, len(obs)), replace=False))
+    obs = obs[idx]
+    with torch.no_grad():
+        want = policy.net(torch.as_tensor(obs)).numpy()
+    curve = json.loads((folder / "curve.json").read_text())
+    card = {k: v for k, v in policy.card.items() if k not in ("digests",)} | {
+        "stage": KIND,
+        "how_made": how_made(record, r),
+        "run": str(folder),
+        "training": record,
+        "kept_round": r,
+        "selection": curve[r]["selection"],
+        "dagger_curve": curve_rows(curve),
+        "commit": code_version(),
+        "observation": VARIANT,
+    }
+    card["evaluation"] = {"pending": "the export stopped before its held-out evaluation; run `grasp export` again"}
+    arch = Architecture.from_record(policy.card["architecture"], str(folder))
+    card = export_actor(policy.net, arch, out, obs, card, want)
+    ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers, progress=progress)
+    card["evaluation"] = {
+        "seeds": eval_seeds,
+        "steps": eval_steps,
+        "table": ev["table"],
+        "table_setting": "the harness: the paper plant, ideal sensors",
+    }
+    write_json_atomic(out / "card.json", card, default=str)
+    return card
+
+
+__all__ = ["curve_rows", "export_distilled", "how_made"]

@@ -1,0 +1,138 @@
+"""Distillation of the QP-MPC (learning.distil): data alignment, determinism, resume, export."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from grasp_twin.learning.distil import (
+    DistilSettings,
+    _load_data,
+    _round_dir,
+    _successor,
+    input_scales,
+    train_distil,
+)
+from grasp_twin.learning.runs import RunError
+from grasp_twin.model.params import GraspParams
+from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.settings import SettingError
+from grasp_twin.model.symbolic.equilibrium import steady_motion
+from grasp_twin.model.task.env import GraspForceEnv, observation_labels
+from grasp_twin.oracle.harness import run_closed_loop
+from grasp_twin.oracle.qp_mpc import QPMPC
+
+TINY = DistilSettings(
+    hidden=(16,),
+    teacher_episodes=2,
+    rounds=1,
+    rollouts=1,
+    steps=40,
+    updates=30,
+    batch=32,
+    selection_seeds=(900,),
+    selection_steps=100,
+    operating_points=1,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("distil") / "run"
+    return out, train_distil(TINY, out, workers=1)
+
+
+def test_every_input_has_a_physical_scale():
+    p = GraspParams()
+    scales = {s.name: s for s in input_scales(p)}
+    assert list(scales) == [n for n, _ in observation_labels("rest")]
+    assert all(s.scale > 0 and s.why for s in scales.values())
+    # the motors' speed scale is their speed when the jaw slides at the references' fastest rate
+    ratio = p.gear_ratio * p.r_p / p.r_s
+    assert scales["omega_m1"].scale == pytest.approx(ratio * 2.2, rel=1e-9)
+    moving = steady_motion(p, 0.0, 2.2)
+    assert scales["theta_m1_dev"].scale == pytest.approx(abs(moving.theta_m1 - steady_motion(p).theta_m1), rel=1e-9)
+
+
+def test_the_successor_of_a_sample_stays_in_its_episode():
+    episode = np.array([0, 0, 0, 5, 5, 7])
+    k = np.array([0, 1, 2, 0, 1, 0])
+    assert _successor(episode, k).tolist() == [1, 2, 2, 4, 4, 5]
+
+
+def test_behaviour_cloning_data_are_the_teachers_episode_and_the_envs_observations(tiny_run):
+    out, _ = tiny_run
+    data = _load_data(_round_dir(out, 0) / "data.npz")
+    first = data["episode"] == 0
+    ref = reference_from_seed(0)
+    res = run_closed_loop(QPMPC(GraspParams()), ref, TINY.steps)
+    assert np.array_equal(data["labels"][first], res.episode.U)  # the teacher's applied voltages
+    assert np.array_equal(data["states"][first], res.episode.X[:-1])
+    # the observation of GraspForce-v2 replaying the same voltages, step for step
+    env = GraspForceEnv(observation="rest", max_steps=TINY.steps)
+    obs, _ = env.reset(seed=0, options={"reference": ref})
+    seen = [obs]
+    for u in data["labels"][first][:-1]:
+        obs, *_ = env.step(u)
+        seen.append(obs)
+    assert np.allclose(np.array(seen), data["obs"][first], rtol=1e-6, atol=1e-9)
+    assert data["k"][first].tolist() == list(range(TINY.steps))
+
+
+def test_dagger_labels_every_visited_state_with_the_teachers_chained_warm_start(tiny_run):
+    out, _ = tiny_run
+    data = _load_data(_round_dir(out, 1) / "data.npz")
+    teacher, ref = QPMPC(GraspParams()), reference_from_seed(int(data["episode"][0]))
+    warm = None
+    for k, x in enumerate(data["states"]):
+        u, warm = teacher.label(x, k, ref, warm)
+        assert np.array_equal(u, data["labels"][k])
+
+
+def test_a_resumed_run_ends_with_the_same_policy_and_other_settings_are_refused(tiny_run, tmp_path):
+    out, res = tiny_run
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    last = _round_dir(copy, 1)
+    for name in ("selection.json",):
+        (last / name).unlink()
+    shutil.rmtree(last / "policy")
+    again = train_distil(TINY, copy, workers=1)
+    a = (_round_dir(out, 1) / "policy" / "policy.safetensors").read_bytes()
+    b = (last / "policy" / "policy.safetensors").read_bytes()
+    assert a == b and again["best"] == res["best"]
+    with pytest.raises(RunError, match="other settings"):
+        train_distil(DistilSettings(**{**TINY.__dict__, "updates": 31}), copy, workers=1)
+
+
+def test_the_curve_and_the_kept_round_are_recorded(tiny_run):
+    out, res = tiny_run
+    curve = json.loads((out / "curve.json").read_text())
+    assert [e["round"] for e in curve] == [0, 1] and curve[0]["beta"] == 1.0 and curve[1]["beta"] == TINY.beta0
+    assert curve[1]["labels_total"] == curve[0]["labels"] + curve[1]["labels"]
+    assert json.loads((out / "best.json").read_text())["round"] == res["best"]
+    for e in curve:
+        assert len(e["selection"]["spectral_radius"]) == TINY.operating_points
+
+
+def test_the_export_is_a_checked_policy_with_its_curve_and_held_out_figures(tiny_run, tmp_path):
+    from grasp_twin.learning.distil_export import export_distilled
+    from grasp_twin.learning.policy import load_policy
+
+    out, res = tiny_run
+    card = export_distilled(out, tmp_path / "pol", eval_seeds="1000:1001", eval_steps=50, workers=1)
+    assert card["kept_round"] == res["best"] and len(card["dagger_curve"]) == 2
+    assert card["evaluation"]["table"]["references"] == 1 and card["observation"] == "rest"
+    assert max(card["export_check"][k] for k in ("weights_max_diff_V", "onnx_max_diff_V")) < 1e-4
+    loaded = load_policy(tmp_path / "pol")
+    assert loaded.card["architecture"]["skip"] is True and loaded.card["architecture"]["output"] == "clip"
+
+
+def test_settings_are_checked_with_their_units():
+    with pytest.raises(SettingError, match="beta0"):
+        DistilSettings(beta0=1.5)
+    with pytest.raises(SettingError, match="activation"):
+        DistilSettings(activation="gelu")
+    with pytest.raises((SettingError, ValueError, TypeError)):
+        DistilSettings(teacher={"horizon": 0})
