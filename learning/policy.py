@@ -144,10 +144,10 @@ def load_policy(path: str | Path) -> LoadedPolicy:
         net, arch = load_weights(weights.parent, card, str(card_file))
     except WeightsError as exc:
         raise PolicyError(str(exc)) from None
-    if arch.output != "box" or arch.outputs != 2:
+    if not arch.bounded or arch.outputs != 2:  # box or clip: both hold low and high, checked below
         raise PolicyError(
-            f'{card_file}: a policy maps observations to two voltages in [low, high] (output "box", '
-            f"outputs 2); the architecture gives {arch.outputs} {arch.output!r} outputs"
+            f'{card_file}: a policy maps observations to two voltages in [low, high] (output "box" or '
+            f'"clip", outputs 2); the architecture gives {arch.outputs} {arch.output!r} outputs'
         )
     variant = card.get("observation", "full")
     if variant not in get_args(ObservationVariant):

@@ -9,8 +9,18 @@ card's ``architecture``:
 
     z₀ = (o − mean) / std                       [physical units → –]
     zₖ = act(Wₖ zₖ₋₁ + bₖ),  k = 1 … len(hidden)  act: ReLU or tanh
-    a  = tanh(W_h z + b_h)                      ∈ [−1, 1]^outputs
-    u  = low + (a + 1)·(high − low)/2           ``output = "box"`` only [V]
+    p  = W_h z + b_h  (+ W_s z₀ if ``skip``)      the head's pre-activation, z the last zₖ
+    u  = low + (tanh(p) + 1)·(high − low)/2     ``output = "box"``  [V]
+    u  = tanh(p)                                ``output = "unit"`` ∈ [−1, 1]^outputs
+    u  = clamp(p, low, high)                    ``output = "clip"`` [V]
+
+``skip`` (tensor ``skip.weight``, shape (outputs, inputs), no bias: b_h serves) is a linear path
+from the scaled input straight to the outputs: a distilled controller whose linear part is a
+least-squares fit of its teacher's law (or an LQR gain) W_s, and whose hidden layers learn only
+what that law leaves. ``clip`` is the actuator's own saturation at [low, high] (±V_max): near
+rest the output is linear in p, so the loop's gain at rest is W_s plus a small network term,
+where tanh would bend a linear law by a few tenths of a percent at a few volts. A card without
+``skip`` and ``output`` is the network it always was (``skip`` false, ``output`` box).
 
 The bytes are read once: their SHA-256 is compared with the card's before the same bytes
 are parsed, so what is checked is what is loaded. The parsed tensors must be exactly the
@@ -36,7 +46,7 @@ WEIGHTS = "policy.safetensors"
 """The weights file of a policy folder."""
 
 Activation = Literal["relu", "tanh"]
-Output = Literal["box", "unit"]
+Output = Literal["box", "unit", "clip"]
 
 MAX_WIDTH = 4096
 """Widest layer a card may name [units]: a 4096² float32 layer is 64 MiB, beyond any policy here."""
@@ -63,7 +73,10 @@ class Architecture:
     activation: Activation = "relu"
     """The hidden layers' activation."""
     output: Output = "box"
-    """``box``: tanh rescaled to [low, high] (buffers ``low``, ``high`` [V]); ``unit``: tanh in [−1, 1]."""
+    """``box``: tanh rescaled to [low, high] (buffers ``low``, ``high`` [V]); ``unit``: tanh in [−1, 1];
+    ``clip``: the pre-activation clamped to [low, high] [V] (the actuator's saturation)."""
+    skip: bool = False
+    """A linear path W_s z₀ from the scaled input to the head's pre-activation (``skip.weight``)."""
 
     def __post_init__(self) -> None:
         sizes = (self.inputs, *self.hidden, self.outputs)
@@ -77,21 +90,32 @@ class Architecture:
         for name, value, allowed in (("activation", self.activation, Activation), ("output", self.output, Output)):
             if value not in get_args(allowed):
                 raise WeightsError(f"architecture: {name} {value!r} is not one of {', '.join(get_args(allowed))}")
+        if not isinstance(self.skip, bool):  # JSON's 0/1 or "false" would silently mean a different network
+            raise WeightsError(f"architecture: skip must be true or false, got {self.skip!r}")
+
+    @property
+    def bounded(self) -> bool:
+        """Whether the network holds the action bounds ``low``, ``high`` [V] (box and clip)."""
+        return self.output in ("box", "clip")
 
     def record(self) -> dict[str, Any]:
-        """The card's ``architecture`` entry (JSON)."""
-        return asdict(self) | {"hidden": list(self.hidden)}
+        """The card's ``architecture`` entry (JSON); ``skip`` only when true, so a card without
+        the skip path reads as it always did."""
+        rec = asdict(self) | {"hidden": list(self.hidden)}
+        if not self.skip:
+            del rec["skip"]
+        return rec
 
     @classmethod
     def from_record(cls, record: Any, where: str) -> Architecture:
         """The architecture of a card's ``architecture`` entry; ``where`` names the card in errors."""
         if not isinstance(record, dict):
             raise WeightsError(f"{where}: no architecture (an object with inputs, hidden, outputs)")
-        unknown = set(record) - {"inputs", "hidden", "outputs", "activation", "output"}
+        unknown = set(record) - {"inputs", "hidden", "outputs", "activation", "output", "skip"}
         if unknown or not {"inputs", "hidden", "outputs"} <= set(record):
             raise WeightsError(
-                f"{where}: the architecture needs inputs, hidden and outputs (and may give activation "
-                f"and output); got {sorted(record)}"
+                f"{where}: the architecture needs inputs, hidden and outputs (and may give activation, "
+                f"output and skip); got {sorted(record)}"
             )
         hidden = record["hidden"]
         if not isinstance(hidden, list):
@@ -106,7 +130,8 @@ class Architecture:
 def network(arch: Architecture) -> nn.Module:
     """The torch module of ``arch``, in evaluation mode, with zero weights and unit scalers.
     Its layout (``encoder._layers``, ``head``, buffers ``mean``, ``std``, ``low``, ``high``) is the
-    exported actor's, which :mod:`learning.cexport` reads."""
+    exported actor's, which :mod:`learning.cexport` reads; with ``skip`` it has a bias-free Linear
+    ``skip`` as well, and ``output`` names the output kind."""
     # torch on first use (seconds to import): the architecture checks and card readers run without it
     import torch
     from torch import nn
@@ -139,14 +164,23 @@ def network(arch: Architecture) -> nn.Module:
             self.head = nn.Linear(width, arch.outputs)
             self.register_buffer("mean", torch.zeros(arch.inputs))
             self.register_buffer("std", torch.ones(arch.inputs))
-            self.box = arch.output == "box"
-            if self.box:
+            self.output = arch.output
+            """The output kind (plain Python: tracing and ONNX export take its branch as a constant)."""
+            self.skip = nn.Linear(arch.inputs, arch.outputs, bias=False) if arch.skip else None
+            if arch.bounded:
                 self.register_buffer("low", -torch.ones(arch.outputs))
                 self.register_buffer("high", torch.ones(arch.outputs))
 
         def forward(self, obs: torch.Tensor) -> torch.Tensor:
-            z = torch.tanh(self.head(self.encoder((obs - self.mean) / self.std)))
-            if self.box:
+            z0 = (obs - self.mean) / self.std
+            # a card without skip or clip: the same operations in the same order as ever, its volts bit-identical
+            pre = self.head(self.encoder(z0))
+            if self.skip is not None:
+                pre = pre + self.skip(z0)
+            if self.output == "clip":
+                return torch.clamp(pre, self.low, self.high)
+            z = torch.tanh(pre)
+            if self.output == "box":
                 return self.low + (z + 1.0) * 0.5 * (self.high - self.low)
             return z
 
@@ -162,10 +196,14 @@ def from_layers(
     std: torch.Tensor,
     low: torch.Tensor | None = None,
     high: torch.Tensor | None = None,
+    skip: nn.Module | None = None,
+    clip: bool = False,
 ) -> tuple[nn.Module, Architecture]:
     """A :func:`network` holding a trained actor's numbers, and its architecture: ``layers`` the
-    hidden Linear/activation pairs, ``head`` the last Linear layer (tanh follows it), ``mean`` and
-    ``std`` the input scalers, ``low`` and ``high`` [V] the action box (None: output ``unit``).
+    hidden Linear/activation pairs, ``head`` the last Linear layer, ``mean`` and ``std`` the input
+    scalers, ``low`` and ``high`` [V] the action bounds (None: output ``unit``), ``skip`` a bias-free
+    Linear layer from the scaled input to the outputs (None: no skip path), ``clip``: the output
+    clamps the head to [low, high] (output ``clip``) rather than rescaling its tanh (``box``).
     A layer it cannot describe is refused."""
     from torch import nn
 
@@ -191,14 +229,25 @@ def from_layers(
     state |= {"head.weight": head.weight, "head.bias": head.bias, "mean": mean, "std": std}
     if (low is None) != (high is None):
         raise WeightsError("the action box needs both low and high [V], or neither (output unit)")
+    if clip and low is None:
+        raise WeightsError("the clip output clamps to low and high [V]: it needs both")
     if low is not None and high is not None:
         state |= {"low": low, "high": high}
+    if skip is not None:
+        if not isinstance(skip, nn.Linear) or skip.bias is not None:
+            raise WeightsError(
+                f"the skip path is a {type(skip).__name__}"
+                f"{' with a bias' if isinstance(skip, nn.Linear) else ''}: a policy file holds a bias-free "
+                "Linear layer there (the head's bias serves)"
+            )
+        state |= {"skip.weight": skip.weight}
     arch = Architecture(
         int(mean.shape[0]),
         tuple(hidden),
         int(head.out_features),
         acts.pop() if acts else "relu",
-        "box" if low is not None else "unit",
+        "unit" if low is None else "clip" if clip else "box",
+        skip is not None,
     )
     net = network(arch)
     load_state(net, {k: v.detach().to("cpu", copy=True).float() for k, v in state.items()}, "the trained actor")
@@ -207,7 +256,8 @@ def from_layers(
 
 def from_module(module: Any) -> tuple[nn.Module, Architecture]:
     """:func:`from_layers` of a module laid out as :func:`network`'s (``encoder._layers``, ``head``,
-    buffers ``mean``, ``std`` and, for the box output, ``low``, ``high``)."""
+    buffers ``mean``, ``std`` and, for the box and clip outputs, ``low``, ``high``; optionally
+    ``skip`` and ``output``; a module without ``output`` is a box, or unit without bounds)."""
     return from_layers(
         module.encoder._layers,
         module.head,
@@ -215,6 +265,8 @@ def from_module(module: Any) -> tuple[nn.Module, Architecture]:
         module.std,
         getattr(module, "low", None),
         getattr(module, "high", None),
+        getattr(module, "skip", None),
+        getattr(module, "output", None) == "clip",
     )
 
 
