@@ -95,30 +95,22 @@ def _c_policy(folder: Path, policy):
     return c, net, {"source": origin, "max_diff_V": diff, "checked_observations": 256}
 
 
-def bench_policy(folder: Path, calls: int = 5000) -> dict:
-    """p50 and p99 latency [µs] of one call per runtime, ratios to TorchScript, the network's
-    parameter count and FLOPs.
-
-    Raises :class:`learning.policy.PolicyError` for a folder without a valid policy, or whose C
-    export does not compile or compute the policy.
-    """
-    import ctypes
+def in_memory_exports(net, observations: int):
+    """TorchScript (traced) and an ONNX Runtime session (one thread each) of the network ``net``
+    (:func:`learning.weights.network`) of ``observations`` inputs, made in memory: what the bench
+    times. The output kind and skip path are Python attributes of the module, so tracing and the
+    ONNX exporter take their branch as constants (the clip is one clamp between buffers)."""
     import io
 
     import onnxruntime as ort
     import torch
 
-    from .policy import load_policy
-
-    policy = load_policy(folder)
-    n_obs = policy.observations
-    torch.set_num_threads(1)
-    example = torch.zeros(8, n_obs)
+    example = torch.zeros(8, observations)
     with torch.no_grad():
-        ts = torch.jit.trace(policy.net, example)
+        ts = torch.jit.trace(net, example)
     buf = io.BytesIO()
     torch.onnx.export(
-        policy.net,
+        net,
         (example,),
         buf,
         input_names=["observation"],
@@ -129,7 +121,26 @@ def bench_policy(folder: Path, calls: int = 5000) -> dict:
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
-    sess = ort.InferenceSession(buf.getvalue(), opts, providers=["CPUExecutionProvider"])
+    return ts, ort.InferenceSession(buf.getvalue(), opts, providers=["CPUExecutionProvider"])
+
+
+def bench_policy(folder: Path, calls: int = 5000) -> dict:
+    """p50 and p99 latency [µs] of one call per runtime, ratios to TorchScript, the network's
+    parameter count and FLOPs.
+
+    Raises :class:`learning.policy.PolicyError` for a folder without a valid policy, or whose C
+    export does not compile or compute the policy.
+    """
+    import ctypes
+
+    import torch
+
+    from .policy import load_policy
+
+    policy = load_policy(folder)
+    n_obs = policy.observations
+    torch.set_num_threads(1)
+    ts, sess = in_memory_exports(policy.net, n_obs)
     c, net, c_check = _c_policy(Path(folder), policy)
     # one typical observation: the scaler's mean (the zero observation saturates some policies)
     x = net.mean.reshape(1, n_obs).astype(np.float32)

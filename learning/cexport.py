@@ -5,12 +5,14 @@ weights (:mod:`learning.weights`) compute in torch, in the same order and in flo
 
     z₀ = (obs − mean) / std                      std already holds d3rlpy's + eps
     zₖ = act(Wₖ zₖ₋₁ + bₖ)                         the encoder's Linear/ReLU/Tanh layers
-    a  = tanh(W_h z + b_h)                        the head
-    V  = low + (a + 1) · 0.5 · (high − low)       [V], written as double
+    p  = W_h z + b_h  (+ W_s z₀)                   the head (and the skip path, if any)
+    V  = low + (tanh(p) + 1) · 0.5 · (high − low)  output "box" [V], written as double
+    V  = clamp(p, low, high)                       output "clip" [V], written as double
 
 The generator reads the layers from the torch module itself (``encoder._layers``,
-``head``, the buffers ``mean``, ``std``, ``low``, ``high``), so the C holds exactly the
-shipped weights; a layer kind it does not know is refused, never skipped.
+``head``, the optional bias-free ``skip``, the buffers ``mean``, ``std``, ``low``, ``high``
+and the ``output`` kind), so the C holds exactly the shipped weights; a layer kind it does
+not know is refused, never skipped.
 
 Form: fixed-size loops over ``static const float`` arrays, not a fully unrolled
 expression. Unrolled, the 69k multiply-adds would be ~3 MB of C that gcc takes minutes
@@ -102,7 +104,11 @@ class ActorNet:
     high: np.ndarray
     """Action maximum [V]."""
     layers: tuple[Layer, ...]
-    """Encoder layers then the head (a linear layer; tanh follows it)."""
+    """Encoder layers then the head (a linear layer; the output follows it)."""
+    skip: np.ndarray | None = None
+    """The skip path's weight W_s [actions, observations] (float32), added to the head; None: none."""
+    output: str = "box"
+    """``box``: tanh rescaled to [low, high]; ``clip``: the head clamped to [low, high]."""
 
     @property
     def observations(self) -> int:
@@ -114,14 +120,17 @@ class ActorNet:
 
     @property
     def parameters(self) -> int:
-        """Weights and biases [–] (the count :func:`learning.export.parameter_count` gives)."""
-        return sum(lay.weight.size + lay.bias.size for lay in self.layers if lay.weight is not None)
+        """Weights and biases [–] (the count :func:`learning.export.parameter_count` gives), the skip's included."""
+        skip = 0 if self.skip is None else self.skip.size
+        return skip + sum(lay.weight.size + lay.bias.size for lay in self.layers if lay.weight is not None)
 
     def flops(self) -> dict[str, int]:
         """Floating-point operations of one inference [FLOP]: a linear layer 2·in·out
-        (a multiply and an add per weight, the bias as the last add), the standardisation
-        2 per observation, an activation 1 per entry, tanh and the rescale 4 per action."""
+        (a multiply and an add per weight, the bias as the last add; the skip path's last add
+        is the one into the head), the standardisation 2 per observation, an activation 1 per
+        entry, tanh and the rescale 4 per action (box), the clamp's two comparisons 2 (clip)."""
         linear = sum(2 * lay.weight.size for lay in self.layers if lay.weight is not None)
+        linear += 0 if self.skip is None else 2 * self.skip.size
         width = self.observations
         act = 0
         for lay in self.layers:
@@ -129,7 +138,7 @@ class ActorNet:
                 width = lay.weight.shape[0]
             else:
                 act += width
-        other = 2 * self.observations + act + 4 * self.actions
+        other = 2 * self.observations + act + (2 if self.output == "clip" else 4) * self.actions
         return {"linear": linear, "other": other, "total": linear + other}
 
 
@@ -167,7 +176,19 @@ def actor_net(module) -> ActorNet:
         for what, a in (("weight", lay.weight), ("bias", lay.bias)):
             if a is not None and not np.isfinite(a).all():
                 raise CExportError(f"layer {i} has a non-finite {what}")
-    return ActorNet(mean, std, low, high, tuple(layers))
+    output = getattr(module, "output", "box")  # d3rlpy's actor (learning.export) has no kind: a box
+    if output not in ("box", "clip"):
+        raise CExportError(f"the actor's output is {output!r}; the C export writes volts of a box or clip output")
+    skip = None
+    if (m := getattr(module, "skip", None)) is not None:
+        if _kind(m) != "Linear" or getattr(m, "bias", None) is not None:
+            raise CExportError(f"the skip path is a {_kind(m)} with a bias or not Linear: the C export wants W_s only")
+        skip = arr(m.weight)
+        if skip.shape != (len(low), len(mean)) or not np.isfinite(skip).all():
+            raise CExportError(
+                f"the skip weight is {skip.shape} or non-finite; it must be finite ({len(low)}, {len(mean)})"
+            )
+    return ActorNet(mean, std, low, high, tuple(layers), skip, output)
 
 
 def _floats(a: np.ndarray, indent: str = "    ", per_line: int = 8) -> str:
@@ -182,6 +203,45 @@ def _floats(a: np.ndarray, indent: str = "    ", per_line: int = 8) -> str:
         for v in np.ravel(a)
     ]
     return ",\n".join(indent + ", ".join(items[i : i + per_line]) for i in range(0, len(items), per_line))
+
+
+def _linear(name: str, weight: np.ndarray, bias: np.ndarray | None, src: str, dst: str) -> tuple[list[str], list[str]]:
+    """The arrays and the body lines of ``dst = W·src (+ b)``, weights ``W{name}`` and bias ``B{name}``
+    (None: no bias, the sum alone, as torch's bias-free Linear)."""
+    n_out, n_in = weight.shape
+    arrays = [] if bias is None else [f"static const float B{name}[{n_out}] = {{\n{_floats(bias)}\n}};"]
+    if n_out >= NARROW:  # transposed: the sum of columns W[i] · x[i], every output its own lane
+        arrays.append(f"static const float W{name}[{n_in} * {n_out}] = {{\n{_floats(weight.T)}\n}};")
+        start = "0.0f" if bias is None else f"B{name}[j]"
+        return arrays, [
+            f"    /* Linear {n_in} -> {n_out} */",
+            f"    float {dst}[{n_out}];",
+            f"    for (int j = 0; j < {n_out}; ++j) {dst}[j] = {start};",
+            f"    for (int i = 0; i < {n_in}; ++i) {{",
+            f"        const float x = {src}[i];",
+            f"        for (int j = 0; j < {n_out}; ++j) {dst}[j] += W{name}[i * {n_out} + j] * x;",
+            "    }",
+        ]
+    # rows: dot products in LANES fixed partial sums, added pairwise
+    full, row = n_in - n_in % LANES, f"W{name}[j * {n_in} + "
+    arrays.append(f"static const float W{name}[{n_out} * {n_in}] = {{\n{_floats(weight)}\n}};")
+    body = [
+        f"    /* Linear {n_in} -> {n_out} */",
+        f"    float {dst}[{n_out}];",
+        f"    for (int j = 0; j < {n_out}; ++j) {{",
+        f"        float s[{LANES}] = {{0}};",
+        f"        for (int i = 0; i < {full}; i += {LANES})",
+        f"            for (int l = 0; l < {LANES}; ++l) s[l] += {row}i + l] * {src}[i + l];",
+    ]
+    if full < n_in:
+        body.append(f"        for (int i = {full}; i < {n_in}; ++i) s[i - {full}] += {row}i] * {src}[i];")
+    body += [
+        f"        for (int w = {LANES // 2}; w > 0; w /= 2)",
+        "            for (int l = 0; l < w; ++l) s[l] += s[l + w];",
+        f"        {dst}[j] = {'' if bias is None else f'B{name}[j] + '}s[0];",
+        "    }",
+    ]
+    return arrays, body
 
 
 def c_sources(net: ActorNet, labels: list[tuple[str, str]] | None = None, note: str = "") -> tuple[str, str]:
@@ -223,55 +283,39 @@ def c_sources(net: ActorNet, labels: list[tuple[str, str]] | None = None, note: 
         "",
     ]
     body = [f"    float z0[{n_obs}];", f"    for (int i = 0; i < {n_obs}; ++i) z0[i] = (obs[i] - MEAN[i]) / STD[i];"]
+    if net.skip is not None:  # computed first: z0 is then untouched by any activation in place
+        arrays, lines = _linear("S", net.skip, None, "z0", "zs")
+        out += arrays
+        body += ["    /* the skip path W_s z0 */", *lines[1:]]
     k, width = 0, n_obs
     for lay in net.layers:
         src = f"z{k}"
         if lay.kind == "linear":
             k += 1
-            n_out, n_in = lay.weight.shape
-            dst = f"z{k}"
-            out.append(f"static const float B{k}[{n_out}] = {{\n{_floats(lay.bias)}\n}};")
-            if n_out >= NARROW:  # transposed: the sum of columns W[i] · x[i], every output its own lane
-                out.append(f"static const float W{k}[{n_in} * {n_out}] = {{\n{_floats(lay.weight.T)}\n}};")
-                body += [
-                    f"    /* Linear {n_in} -> {n_out} */",
-                    f"    float {dst}[{n_out}];",
-                    f"    for (int j = 0; j < {n_out}; ++j) {dst}[j] = B{k}[j];",
-                    f"    for (int i = 0; i < {n_in}; ++i) {{",
-                    f"        const float x = {src}[i];",
-                    f"        for (int j = 0; j < {n_out}; ++j) {dst}[j] += W{k}[i * {n_out} + j] * x;",
-                    "    }",
-                ]
-            else:  # rows: dot products in LANES fixed partial sums, added pairwise
-                full, row = n_in - n_in % LANES, f"W{k}[j * {n_in} + "
-                out.append(f"static const float W{k}[{n_out} * {n_in}] = {{\n{_floats(lay.weight)}\n}};")
-                body += [
-                    f"    /* Linear {n_in} -> {n_out} */",
-                    f"    float {dst}[{n_out}];",
-                    f"    for (int j = 0; j < {n_out}; ++j) {{",
-                    f"        float s[{LANES}] = {{0}};",
-                    f"        for (int i = 0; i < {full}; i += {LANES})",
-                    f"            for (int l = 0; l < {LANES}; ++l) s[l] += {row}i + l] * {src}[i + l];",
-                ]
-                if full < n_in:
-                    body.append(f"        for (int i = {full}; i < {n_in}; ++i) s[i - {full}] += {row}i] * {src}[i];")
-                body += [
-                    f"        for (int w = {LANES // 2}; w > 0; w /= 2)",
-                    "            for (int l = 0; l < w; ++l) s[l] += s[l + w];",
-                    f"        {dst}[j] = B{k}[j] + s[0];",
-                    "    }",
-                ]
-            width = n_out
+            arrays, lines = _linear(str(k), lay.weight, lay.bias, src, f"z{k}")
+            out += arrays
+            body += lines
+            width = lay.weight.shape[0]
         elif lay.kind == "relu":  # NaN stays NaN, as in torch
             body.append(f"    for (int j = 0; j < {width}; ++j) if ({src}[j] < 0.0f) {src}[j] = 0.0f;")
         else:
             body.append(f"    for (int j = 0; j < {width}; ++j) {src}[j] = tanhf({src}[j]);")
-    body += [
-        f"    for (int j = 0; j < {n_act}; ++j) {{",
-        f"        const float a = tanhf(z{k}[j]);",
-        "        voltage[j] = (double)(LOW[j] + (a + 1.0f) * 0.5f * (HIGH[j] - LOW[j]));",
-        "    }",
-    ]
+    if net.skip is not None:  # torch's head(z) + skip(z0): two rounded sums, then one add
+        body.append(f"    for (int j = 0; j < {n_act}; ++j) z{k}[j] += zs[j];")
+    if net.output == "clip":  # comparisons, not fminf/fmaxf: a NaN stays NaN, as in torch.clamp
+        body += [
+            f"    for (int j = 0; j < {n_act}; ++j) {{",
+            f"        const float p = z{k}[j];",
+            "        voltage[j] = (double)(p < LOW[j] ? LOW[j] : p > HIGH[j] ? HIGH[j] : p);",
+            "    }",
+        ]
+    else:
+        body += [
+            f"    for (int j = 0; j < {n_act}; ++j) {{",
+            f"        const float a = tanhf(z{k}[j]);",
+            "        voltage[j] = (double)(LOW[j] + (a + 1.0f) * 0.5f * (HIGH[j] - LOW[j]));",
+            "    }",
+        ]
     out += ["", "void grasp_policy(const float *obs, double *voltage)", "{", *body, "}", ""]
     return "\n".join(out), h
 
@@ -397,12 +441,17 @@ def exact_and_bound(net: ActorNet, observations: np.ndarray) -> tuple[np.ndarray
     a linear layer of fan-in n gives e_out = |W|·e_in + (n + 1)·u·(|W|·|z| + |b|) (u = 2⁻²⁴,
     one rounding per multiply-add and the bias), ReLU is 1-Lipschitz, the head's tanh scales
     the error by its largest slope within it (sech², the mean value theorem) and adds 4u,
-    the standardisation adds 2u·|z| and the rescale (high − low)/2 and 2u of the volts. It is a
+    the standardisation adds 2u·|z| and the rescale (high − low)/2 and 2u of the volts. The skip
+    path is a bias-free layer of fan-in n on z₀ (n·u·|W_s|·|z₀|), its add to the head one more
+    rounding; the clip output is exact and 1-Lipschitz, so the head's error is the volts'. It is a
     worst case (a real sum errs ~√n·u), so it accepts every correct summation order and still
     refuses a wrong weight, index or activation, which errs by volts."""
     u = UNIT_ROUNDOFF
     z = (np.asarray(observations, np.float64) - net.mean.astype(np.float64)) / net.std.astype(np.float64)
     e = 2.0 * u * np.abs(z)
+    if net.skip is not None:
+        ws = net.skip.astype(np.float64)
+        zs, es = z @ ws.T, e @ np.abs(ws).T + ws.shape[1] * u * (np.abs(z) @ np.abs(ws).T)
     for lay in net.layers:
         if lay.kind == "linear":
             w, b = lay.weight.astype(np.float64), lay.bias.astype(np.float64)
@@ -413,6 +462,10 @@ def exact_and_bound(net: ActorNet, observations: np.ndarray) -> tuple[np.ndarray
             z = np.maximum(z, 0.0)
         else:
             z, e = np.tanh(z), e + 4.0 * u  # 1-Lipschitz, one rounding
+    if net.skip is not None:
+        z, e = z + zs, e + es + u * (np.abs(z) + np.abs(zs))
+    if net.output == "clip":
+        return np.clip(z, net.low.astype(np.float64), net.high.astype(np.float64)), e
     y = np.tanh(z)
     # mean value theorem: |tanh(a) − tanh(b)| ≤ |a − b|·sech²(c) at the c of [a − e, a + e] nearest 0
     e = e / np.cosh(np.maximum(np.abs(z) - e, 0.0)) ** 2 + 4.0 * u

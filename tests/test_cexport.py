@@ -266,3 +266,144 @@ def test_an_edited_cached_library_with_its_manifest_is_rebuilt_before_ctypes_map
         c = build_library(*texts)
     assert c.path == lib and len(lib.read_bytes()) > len(data) // 2 and verified(lib, key)  # built anew
     assert check_c(c, load_policy(out).net, obs) < 1e-5
+
+
+def _skip_clip_net(arch, seed: int = 0):
+    """A random network of ``arch`` whose bounds ±V (the 60th percentile of |p| at the check
+    observations) put its outputs there both inside [−V, V] and beyond it: the C's line and its
+    clamp are both compared."""
+    from grasp_twin.learning.weights import network
+
+    net = network(arch)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in net.state_dict().values():
+            p.copy_(torch.randn(p.shape, generator=g) / max(1, p.shape[-1]) ** 0.5)
+        net.mean.copy_(torch.randn(arch.inputs, generator=g) * 10.0)
+        net.std.copy_(torch.rand(arch.inputs, generator=g) * 5.0 + 0.1)
+        net.low.fill_(-1e30), net.high.fill_(1e30)
+        if arch.output == "box":
+            net.low.fill_(-24.0), net.high.fill_(24.0)
+            return net
+        pre = net(torch.from_numpy(check_observations(actor_net(net), 4096, seed=7)))
+        volts = float(torch.quantile(pre.abs().flatten(), 0.6))
+        net.low.fill_(-volts), net.high.fill_(volts)
+    return net
+
+
+CLIP_CASES = [
+    ("tanh", "clip", True, 12),
+    ("relu", "clip", True, 20),  # 20 inputs: the skip's rows take the 16-lane loop and its remainder
+    ("tanh", "clip", False, 12),
+    ("relu", "clip", False, 12),
+    ("relu", "box", True, 12),
+]
+
+
+@pytest.mark.parametrize(
+    "activation, output, skip, inputs",
+    CLIP_CASES,
+    ids=[f"{a}-{o}{'-skip' if s else ''}-{n}" for a, o, s, n in CLIP_CASES],
+)
+def test_c_equals_torch_for_the_clip_output_and_the_skip_path(activation, output, skip, inputs):
+    from grasp_twin.learning.weights import Architecture
+
+    arch = Architecture(inputs, (5, 17), 2, activation, output, skip)
+    net = _skip_clip_net(arch)
+    cnet = actor_net(net)
+    assert cnet.output == output and (cnet.skip is not None) == skip
+    n_skip = 2 * inputs if skip else 0
+    assert (
+        cnet.parameters == sum(int(p.numel()) for p in net.parameters()) == inputs * 5 + 5 + 5 * 17 + 17 + 36 + n_skip
+    )
+    assert cnet.flops()["linear"] == 2 * (inputs * 5 + 5 * 17 + 17 * 2 + n_skip)
+    x = check_observations(cnet, 4096, seed=7)
+    with torch.no_grad():
+        ts = net(torch.from_numpy(x)).numpy()
+        want = net.double()(torch.from_numpy(x.astype(np.float64))).numpy()
+    net.float()
+    if output == "clip":  # both the line and the clamp are exercised
+        v = float(net.high[0])
+        assert (np.abs(ts) < v).mean() > 0.2 and (np.abs(ts) == v).mean() > 0.2
+    exact, bound = exact_and_bound(cnet, x)
+    assert np.abs(exact - want).max() < 1e-12 and (bound > 0).all()
+    src, hdr = c_sources(cnet)
+    assert ("zs[" in src) == skip and ("tanhf(z3" in src) == (output == "box")
+    lib = build_library(src, hdr)
+    check = check_c_bounded(lib, net, x)
+    assert check["c_err_over_bound"] <= 1.0 and check["torch_err_over_bound"] <= 1.0
+    assert check["c_max_diff_V"] < 1e-5 * float(net.high[0] - net.low[0])  # float32 rounding, ~1e-6 of the range
+    # a skip weight off by 1e-4 relative (an error no rounding makes) lies outside the bound
+    if skip:
+        w = cnet.skip.copy()
+        w[np.unravel_index(np.abs(w).argmax(), w.shape)] *= 1 + 1e-4
+        bad = type(cnet)(cnet.mean, cnet.std, cnet.low, cnet.high, cnet.layers, w, cnet.output)
+        assert check_c_bounded(build_library(*c_sources(bad)), net, x)["c_err_over_bound"] > 1.0
+
+
+def test_the_clip_propagates_nan_as_torch_does():
+    from grasp_twin.learning.weights import Architecture
+
+    net = _skip_clip_net(Architecture(12, (5,), 2, "relu", "clip", True))
+    x = check_observations(actor_net(net), 4, seed=1)
+    x[1, 3] = np.nan
+    lib = build_library(*c_sources(actor_net(net)))
+    with torch.no_grad():
+        ts = net(torch.from_numpy(x)).numpy()
+    c = lib.batch(x)
+    assert np.isnan(ts[1]).all() and np.isnan(c[1]).all() and np.isfinite(c[[0, 2, 3]]).all()
+
+
+def test_torchscript_and_onnx_of_a_skip_clip_network_equal_torch():
+    from grasp_twin.learning.bench import in_memory_exports
+    from grasp_twin.learning.weights import Architecture
+
+    net = _skip_clip_net(Architecture(12, (5, 17), 2, "tanh", "clip", True))
+    x = check_observations(actor_net(net), 1024, seed=4)
+    ts, sess = in_memory_exports(net, 12)
+    with torch.no_grad():
+        want = net(torch.from_numpy(x)).numpy()
+        got_ts = ts(torch.from_numpy(x)).numpy()
+    got_onnx = sess.run(None, {"observation": x})[0]
+    v = float(net.high[0])
+    assert (np.abs(want) == v).any() and (np.abs(want) < v).any()
+    assert np.abs(got_ts - want).max() < 1e-5 and np.abs(got_onnx - want).max() < 1e-5
+    assert np.array_equal(np.abs(got_onnx) == v, np.abs(want) == v)  # the same entries clamped
+
+
+def _clip_policy(folder):
+    """The shipped policy's copy made a skip + clip policy (head scaled by the half-range, so near rest
+    24·p ≈ the box's 24·tanh(p); a small linear skip path), its card resealed."""
+    import hashlib
+
+    from safetensors.torch import load, save
+
+    path = folder / "policy.safetensors"
+    t = load(path.read_bytes())
+    half = (t["high"] - t["low"]) / 2.0
+    t["head.weight"], t["head.bias"] = t["head.weight"] * half[:, None], t["head.bias"] * half
+    t["skip.weight"] = (torch.rand(2, t["mean"].shape[0], generator=torch.Generator().manual_seed(11)) - 0.5) * 0.2
+    path.write_bytes(save(t))
+    card = json.loads((folder / "card.json").read_text())
+    card["architecture"] |= {"output": "clip", "skip": True}
+    card["parameters"] += 2 * int(t["mean"].shape[0])
+    card["digests"]["policy.safetensors"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    (folder / "card.json").write_text(json.dumps(card))
+    return folder
+
+
+def test_a_skip_clip_policy_benches_exports_c_and_is_analysed(tmp_path):
+    # the whole command line on a clip policy: bench (TorchScript, ONNX, C from the weights, checked),
+    # export-c (the rounding bound) and analyze (autodiff of the float64 copy at each rest)
+    pol = _clip_policy(shutil.copytree(SHIPPED, tmp_path / "pol"))
+    res = runner.invoke(app, ["bench", "policy", "--policy", str(pol), "--calls", "100", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["parameters"] == 69634 + 24 and out["flops"]["linear"] == 138240 + 48
+    assert out["c_check"]["max_diff_V"] < 1e-4
+    card = export_c(pol)
+    assert card["export_check"]["c_err_over_bound"] <= 1.0 and card["export_check"]["torch_err_over_bound"] <= 1.0
+    res = runner.invoke(app, ["analyze", f"policy:{pol}", "--points", "2", "--json"])
+    assert res.exit_code == 0, res.output
+    rows = next(iter(json.loads(res.stdout)["controllers"].values()))
+    assert len(rows) == 2 and all(r["spectral_radius"] is None or np.isfinite(r["spectral_radius"]) for r in rows)
