@@ -176,18 +176,21 @@ def actor_net(module) -> ActorNet:
         for what, a in (("weight", lay.weight), ("bias", lay.bias)):
             if a is not None and not np.isfinite(a).all():
                 raise CExportError(f"layer {i} has a non-finite {what}")
-    output = getattr(module, "output", "box")  # d3rlpy's actor (learning.export) has no kind: a box
+    # d3rlpy's actor (learning.export) names no kind: a box. (A traced module loses the attribute too;
+    # a clip read as a box errs by volts, which check_c_bounded refuses.)
+    output = getattr(module, "output", "box")
     if output not in ("box", "clip"):
-        raise CExportError(f"the actor's output is {output!r}; the C export writes volts of a box or clip output")
+        raise CExportError(f"the actor's output is {output!r}; the C export writes the volts of a box or clip output")
     skip = None
     if (m := getattr(module, "skip", None)) is not None:
         if _kind(m) != "Linear" or getattr(m, "bias", None) is not None:
-            raise CExportError(f"the skip path is a {_kind(m)} with a bias or not Linear: the C export wants W_s only")
+            what = "a Linear layer with a bias" if _kind(m) == "Linear" else f"a {_kind(m)}"
+            raise CExportError(f"the skip path is {what}: the C export implements a bias-free Linear (W_s only)")
         skip = arr(m.weight)
-        if skip.shape != (len(low), len(mean)) or not np.isfinite(skip).all():
-            raise CExportError(
-                f"the skip weight is {skip.shape} or non-finite; it must be finite ({len(low)}, {len(mean)})"
-            )
+        if skip.shape != (len(low), len(mean)):
+            raise CExportError(f"the skip weight is {skip.shape}, the actor's needs ({len(low)}, {len(mean)})")
+        if not np.isfinite(skip).all():
+            raise CExportError("the skip weight has a non-finite entry")
     return ActorNet(mean, std, low, high, tuple(layers), skip, output)
 
 

@@ -230,6 +230,17 @@ def test_a_layer_the_generator_does_not_know_is_refused_by_name():
 
     with pytest.raises(CExportError, match="layer '1' is a LayerNorm"):
         actor_net(Actor())
+    ok = Actor()
+    ok.encoder._layers = nn.Sequential(nn.Linear(3, 4), nn.ReLU())
+    ok.skip = nn.Linear(3, 2)
+    with pytest.raises(CExportError, match="the skip path is a Linear layer with a bias"):
+        actor_net(ok)
+    ok.skip = nn.Linear(4, 2, bias=False)
+    with pytest.raises(CExportError, match=r"the skip weight is \(2, 4\), the actor's needs \(2, 3\)"):
+        actor_net(ok)
+    ok.skip, ok.output = None, "unit"
+    with pytest.raises(CExportError, match="the actor's output is 'unit'"):
+        actor_net(ok)
 
 
 def test_a_damaged_cached_library_is_rebuilt_not_loaded(tiny, tmp_path, monkeypatch):
