@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.atomic import atomic_path, write_json_atomic
-from grasp_twin.model.parallel import parallel_map
+from grasp_twin.model.parallel import default_workers, parallel_map
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.sensors import IdealSensors
 from grasp_twin.model.reference import reference_from_seed
@@ -58,6 +58,7 @@ from grasp_twin.model.symbolic.equilibrium import rest_line, steady_motion
 from grasp_twin.model.task.env import (
     ENV_V2,
     REFERENCE_ANGLE_BOUND,
+    REST_DEVIATIONS,
     observation_labels,
     observation_mask,
     observe,
@@ -150,6 +151,10 @@ class DistilSettings:
     """λ_S, weight of the spatial smoothness term [–]."""
     sigma_S: float = setting(0.05, "–", min=0.0, min_inclusive=True, max=10.0)
     """σ_S, the spatial term's perturbation in input scales [–]."""
+    linear_init: str = "lqr"
+    """Start of the linear law (with ``skip``): "lqr", the LQR's state feedback about the rest at θ_ref
+    with the feedforward's rate term (:func:`lqr_linear_law`: a stable loop to start from), or "ridge",
+    the least-squares fit of the round-0 labels on z."""
     ridge: float = setting(1e-6, "–", min=0.0, min_inclusive=True, max=1e6)
     """Ridge weight of the linear law's least-squares start, per sample [V² per unit of z²]."""
     selection_seeds: tuple[int, ...] = SELECTION_SEEDS
@@ -165,6 +170,8 @@ class DistilSettings:
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.linear_init not in ("lqr", "ridge"):
+            raise SettingError(f"DistilSettings.linear_init must be 'lqr' or 'ridge', got {self.linear_init!r}")
         if self.activation not in ("tanh", "relu"):
             raise SettingError(f"DistilSettings.activation must be 'tanh' or 'relu', got {self.activation!r}")
         QPMPCSettings(**self.teacher)  # a bad teacher setting is refused here, naming its unit
@@ -295,7 +302,12 @@ def new_network(settings: DistilSettings, params: GraspParams, data: dict[str, n
         fresh.mean.zero_()
         fresh.low.fill_(-params.V_max)
         fresh.high.fill_(params.V_max)
-        if settings.skip:
+        if settings.skip and settings.linear_init == "lqr":
+            W, b = lqr_linear_law(params)
+            fresh.skip.weight.copy_(torch.as_tensor(W * scales[None, :], dtype=torch.float32))
+            fresh.head.bias.copy_(torch.as_tensor(b, dtype=torch.float32))
+            fresh.head.weight.mul_(0.01)
+        elif settings.skip:
             z = data["obs"].astype(np.float64) / scales
             Z = np.hstack([z, np.ones((len(z), 1))])
             reg = settings.ridge * len(z) * np.eye(Z.shape[1])
@@ -305,6 +317,36 @@ def new_network(settings: DistilSettings, params: GraspParams, data: dict[str, n
             fresh.head.bias.copy_(torch.as_tensor(W[-1], dtype=torch.float32))
             fresh.head.weight.mul_(0.01)
     return fresh
+
+
+def lqr_linear_law(params: GraspParams) -> tuple[np.ndarray, np.ndarray]:
+    """The LQR's state feedback (:class:`oracle.lqr.LQRIntegral`, its integrators left out) about the
+    feedforward, as an affine law of the "rest" observation o [physical units]: u = W·o + b [V], with
+
+        u = u_rest(θ_ref) + b_u·θ̇_ref − K_x·(x − x_rest(θ_ref) − b_x·θ̇_ref)
+
+    where x − x_rest(θ_ref) is what the observation's deviations, velocities and angle error hold, and
+    (b_x, b_u) the feedforward's slope in the reference's rate (its Coulomb step is the network's to learn)."""
+    from grasp_twin.oracle.feedforward import Feedforward
+    from grasp_twin.oracle.lqr import LQRIntegral
+
+    lqr, ff, rest = LQRIntegral(params), Feedforward(params), rest_line(params)
+    names = rest.state_names
+    K = lqr.K[:, : len(names)]
+    (x1, u1), (x2, u2) = ff.at(0.0, 1.0), ff.at(0.0, 2.0)  # both past the Coulomb band: their difference is b
+    b_x, b_u = x2 - x1, u2 - u1
+    state_of = {"angle_err": "theta_g"} | dict(REST_DEVIATIONS.items())
+    labels = [n for n, _ in observation_labels(VARIANT)]
+    W = np.zeros((2, len(labels)))
+    for j, name in enumerate(labels):
+        state = state_of.get(name, name)
+        if state in names:
+            W[:, j] = -K[:, names.index(state)]
+        elif name == "theta_ref":
+            W[:, j] = rest.u_slope
+        elif name == "theta_ref_rate":
+            W[:, j] = b_u + K @ b_x
+    return W, rest.u0.copy()
 
 
 def _fresh_init(net):
@@ -364,9 +406,9 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
         opt.step()
         sched.step()
         if step >= settings.updates - tail:
-            sums["action"] += float(action) / tail
-            sums["temporal"] += float(temporal) / tail
-            sums["spatial"] += float(spatial) / tail
+            sums["action"] += float(action.detach()) / tail
+            sums["temporal"] += float(temporal.detach()) / tail
+            sums["spatial"] += float(spatial.detach()) / tail
     seconds = time.perf_counter() - t0
     for p in net.parameters():
         p.requires_grad_(False)
@@ -484,7 +526,6 @@ def train_distil(
     out.mkdir(parents=True, exist_ok=True)
     if not resuming:
         write_json_atomic(out / "run.json", record)
-    torch.set_num_threads(1)
     params = GraspParams()
     parts: list[dict[str, np.ndarray]] = []
     curve: list[dict[str, Any]] = []
@@ -510,7 +551,10 @@ def train_distil(
             continue
         agg = _aggregate(parts)
         net = new_network(settings, params, agg) if net is None else _fresh_copy(net)
+        # the round's training runs alone between the gathers: on every core the workers had
+        torch.set_num_threads(workers or default_workers())
         fit = train_round(net, agg, settings, r)
+        torch.set_num_threads(1)
         save_policy(policy_dir, net, settings, params, {"round": r})
         sel = select(policy_dir, settings, workers, ray_address)
         entry = {

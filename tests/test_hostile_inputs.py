@@ -180,6 +180,11 @@ CASES = [
     case("train compare --init {d}/partial --heldout x", "--heldout: seeds must be 'A:B'"),
     case("train compare --init {d}/partial --heldout 0:1000000000000", "--heldout: seeds '0:1000000000000' names"),
     case("train residual --base mpc", "--base: unknown base controller 'mpc'"),
+    case("train distil --out {d}/dis --set beta0=2", "DistilSettings.beta0 must be ≤ 1 [–]"),
+    case("train distil --out {d}/dis --set updates=1e12", "--set"),
+    case("train distil --out {d}/dis --set rounds=-1", "DistilSettings.rounds must be ≥ 0 [rounds]"),
+    case("train distil --out {d}/other", "other holds evaluation.json and no run.json: another command's folder"),
+    case("train distil --workers 0", "--workers: must be ≥ 1 [processes]"),
     case("train residual --estimator measured", "--estimator: the residual's sensors are proximal"),
     # accepted, then a traceback from the first plant drawn
     case("train residual --out {d}/res --set plant_spread=1e6", "ResidualTrainSettings.plant_spread must be ≤ 4"),
@@ -274,6 +279,8 @@ WORK = [
     ("learning.collect", "_record_missing"),
     ("learning.offline", "train_iql"),
     ("learning.residual_train", "train_residual"),
+    ("learning.distil", "train_distil"),
+    ("learning.distil_export", "export_distilled"),
     ("learning.export", "export_with_card"),
     ("model.realism.hysteresis", "clamped_sweep"),
 ]
