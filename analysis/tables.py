@@ -179,6 +179,19 @@ def bench_controller_rows(res: dict[str, Any]) -> list[list[str]]:
     ]
 
 
+BENCH_LABEL_COLUMNS: Columns = (("rate", "labels/s"), ("this / 1 process", "–"), ("first call", "s"))
+"""The columns of ``grasp bench labels`` after its first, where the labels ran."""
+
+
+def bench_label_rows(res: dict[str, Any]) -> list[list[str]]:
+    """The baseline row (one process) and the parallel row of ``oracle.bench.bench_labels``'s result."""
+    where = f"Ray at {res['ray_address']}" if res["ray_address"] is not None else f"{res['workers']} processes"
+    return [
+        ["1 process (baseline)", f"{res['serial_labels_per_s']:.4g}", "1", f"{res['serial_first_call_s']:.3g}"],
+        [where, f"{res['labels_per_s']:.4g}", f"{res['speedup']:.3g}", f"{res['first_call_s']:.3g}"],
+    ]
+
+
 BENCH_POLICY_COLUMNS = ("runtime", "p50 [µs]", "p99 [µs]", "× torchscript (p50)")
 """The columns of ``grasp bench policy`` (a latency table, its units in the names)."""
 

@@ -1,5 +1,5 @@
 """``grasp`` commands on the twin, the oracles and the baselines: params, linearize, simulate,
-evaluate, compare, codegen, bench sim / controllers, and ``sweep`` (:mod:`grasp_twin.cli.sweep`);
+evaluate, compare, codegen, bench sim / controllers / labels, and ``sweep`` (:mod:`grasp_twin.cli.sweep`);
 :mod:`grasp_twin.cli.demo` runs them as the demo.
 
 Every command that computes figures can print them as JSON (``--json``) for scripts;
@@ -590,6 +590,68 @@ def bench_controllers_cmd(
     for row in bench_controller_rows(res):
         table.add_row(*row)
     console.print(table)
+
+
+@bench_app.command("labels")
+def bench_labels_cmd(
+    references: Annotated[
+        int,
+        typer.Option(
+            callback=at_least(1, "references", maximum=1000), help="Trajectories to label, one per reference."
+        ),
+    ] = 4,
+    steps: Annotated[
+        int,
+        typer.Option(callback=at_least(1, "states", maximum=100_000), help="Visited states per trajectory."),
+    ] = 500,
+    repeats: Annotated[
+        int, typer.Option(callback=at_least(1, "runs", maximum=100), help="Timed calls of each; medians are reported.")
+    ] = 3,
+    chunk: Annotated[
+        int,
+        typer.Option(
+            callback=at_least(1, "states", maximum=100_000),
+            help="States per chunk, each labelled from the teacher's cold start.",
+        ),
+    ] = 250,
+    workers: WorkersOpt = None,
+    ray_address: RayOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """The mpc-qp teacher's labels per second for DAgger (oracle.labels), with --workers processes or
+    on --ray, and in one process as the baseline, measured in the same run.
+
+    The trajectories are the LQR's closed loop on references 1000 …. The rates follow a first,
+    untimed call that builds the teacher and starts the workers; its time is shown apart.
+    """
+    from grasp_twin.analysis.tables import BENCH_LABEL_COLUMNS, bench_label_rows
+    from grasp_twin.oracle.bench import bench_labels
+
+    with Progress(console=console, transient=True, disable=as_json) as bar:
+        task = bar.add_task("benchmarking", total=2 * (repeats + 1))
+        res = bench_labels(
+            references,
+            steps,
+            repeats,
+            chunk,
+            workers,
+            ray_address,
+            progress=lambda n: bar.update(task, advance=1, description=f"labelling: {n}"),
+        )
+    if as_json:
+        emit_json(res)
+        return
+    table = unit_table(
+        f"{res['labels']} labels ({references} × {steps} states, chunks of {chunk}), median of {repeats} calls "
+        "after the first",
+        BENCH_LABEL_COLUMNS,
+        label="where",
+    )
+    for row in bench_label_rows(res):
+        table.add_row(*row)
+    console.print(table)
+    if not res["identical"]:  # the labels depend only on the inputs and the chunk: a difference is a bug
+        fail("the parallel labels differ from the one-process labels", "bench labels")
 
 
 def __getattr__(name: str):

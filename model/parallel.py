@@ -8,10 +8,12 @@ both use it without either importing the other.
 
 from __future__ import annotations
 
+import atexit
 import os
 import socket
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 from typing import Any, TypeVar
 
@@ -49,15 +51,39 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+_KEPT: dict[int, ProcessPoolExecutor] = {}
+"""Local pools kept between calls (``parallel_map(..., keep=True)``), by their number of processes."""
+
+
+def close_pools() -> None:
+    """Shut down the local pools that ``keep=True`` left running (also done at exit)."""
+    while _KEPT:
+        _KEPT.popitem()[1].shutdown(cancel_futures=True)
+
+
+atexit.register(close_pools)
+
+
+def _kept_pool(workers: int) -> ProcessPoolExecutor:
+    if workers not in _KEPT:
+        _KEPT[workers] = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+    return _KEPT[workers]
+
+
 def parallel_map(
     fn: Callable[[T], Any],
     jobs: Sequence[T],
     workers: int | None = None,
     ray_address: str | None = None,
     progress: Callable[[], None] | None = None,
+    keep: bool = False,
 ) -> list[Any]:
     """``[fn(j) for j in jobs]``; ``workers`` local processes (default: all cores), or Ray when
-    ``ray_address`` is given (``"local"`` starts a local instance, else ``ray.init(address)``)."""
+    ``ray_address`` is given (``"local"`` starts a local instance, else ``ray.init(address)``).
+
+    ``keep``: the local pool outlives the call and serves the next ``keep`` call with as many
+    workers (a spawned process imports the package, seconds, which a caller that maps often
+    pays once; what its processes cached stays with them); :func:`close_pools` ends it."""
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ValueError(f"workers must be an integer ≥ 1 [processes], got {workers!r}")
     if ray_address is not None and not ray_address.strip():
@@ -88,5 +114,12 @@ def parallel_map(
     workers = default_workers() if workers is None else workers
     if workers <= 1 or len(jobs) <= 1:
         return list(tick(fn(j) for j in jobs))
+    if keep:
+        pool = _kept_pool(workers)
+        try:
+            return list(tick(pool.map(fn, jobs)))
+        except BrokenProcessPool:  # a worker died: the next call starts a fresh pool
+            _KEPT.pop(workers, None)
+            raise
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
         return list(tick(pool.map(fn, jobs)))

@@ -1,4 +1,5 @@
-"""Compute per control step of the controllers, as ratios to the CMA-ES oracle measured in the same run.
+"""Compute per control step of the controllers, as ratios to the CMA-ES oracle measured in the same run;
+the teacher's labelling rate for DAgger, as a ratio to one process measured in the same run.
 
 Here rather than in ``analysis`` (which reads files and draws figures and must not depend
 on the controllers): it runs them.
@@ -6,14 +7,17 @@ on the controllers): it runs them.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import numpy as np
 
+from grasp_twin.model.parallel import close_pools, default_workers
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 
 from .harness import run_closed_loop
+from .labels import LabelJob, label_trajectories
 from .lockstep import run_lockstep
 from .registry import ControllerSpec, make_controller
 
@@ -76,4 +80,69 @@ def bench_controllers(
         "seed": seed,
         "controllers": rows,
         "cmaes_over": {n: base / r["compute_median_s"] for n, r in rows.items()} if base else {},
+    }
+
+
+def label_bench_jobs(references: int = 4, steps: int = 500, seed: int = 1000) -> list[LabelJob]:
+    """The trajectories :func:`bench_labels` labels: the LQR's closed loop (a cheap stand-in for a
+    student) on references seed … seed + references − 1, ``steps`` visited states each."""
+    p = GraspParams()
+    lqr = make_controller(ControllerSpec("lqr"), p)
+    return [
+        LabelJob(s, 0, run_closed_loop(lqr, reference_from_seed(s), steps, p).episode.X[:steps])
+        for s in range(seed, seed + references)
+    ]
+
+
+def bench_labels(
+    references: int = 4,
+    steps: int = 500,
+    repeats: int = 3,
+    chunk: int = 250,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Teacher labels per second [labels/s] of :func:`~grasp_twin.oracle.labels.label_trajectories`
+    with ``workers`` processes (or Ray at ``ray_address``), and in this one process as the baseline,
+    each the median over ``repeats`` calls on the same trajectories (:func:`label_bench_jobs`).
+
+    Each is measured as a trainer that labels every iteration sees it: after a first, untimed call
+    that builds the teacher (and starts the kept worker pool, or connects to Ray). That first
+    call's time is reported apart [s]: it holds the workers' start, seconds, paid once per process.
+    """
+    p = GraspParams()
+    jobs = label_bench_jobs(references, steps)
+    n = sum(len(j.states) for j in jobs)
+
+    def rate(w: int | None, ray: str | None, name: str) -> tuple[float, float, list[np.ndarray]]:
+        times = []
+        for r in range(repeats + 1):
+            if progress:
+                progress(f"{name}, " + ("first call" if r == 0 else f"run {r} of {repeats}"))
+            t0 = time.perf_counter()
+            labels = label_trajectories(p, jobs, chunk=chunk, workers=w, ray_address=ray)
+            times.append(time.perf_counter() - t0)
+        return n / float(np.median(times[1:])), times[0], labels
+
+    serial, serial_first, base = rate(1, None, "1 process")
+    w = None if ray_address is not None else (default_workers() if workers is None else workers)
+    where = f"Ray at {ray_address}" if ray_address is not None else f"{w} processes"
+    try:
+        par, par_first, labels = rate(w, ray_address, where)
+    finally:
+        close_pools()  # the cores back to whoever runs next
+    return {
+        "labels": n,
+        "chunk": chunk,
+        "repeats": repeats,
+        "workers": w,
+        "ray_address": ray_address,
+        "labels_per_s": par,
+        "serial_labels_per_s": serial,
+        "speedup": par / serial,
+        "first_call_s": par_first,
+        "serial_first_call_s": serial_first,
+        "identical": all(np.array_equal(a, b) for a, b in zip(base, labels, strict=True)),
+        "statistic": "median",
     }

@@ -170,7 +170,8 @@ def label_trajectories(
     ]
     done = iter([len(t.states) for t in tasks])  # parallel_map ticks once per task, in the tasks' order
     tick = (lambda: progress(next(done))) if progress is not None else None
-    parts = parallel_map(_label_chunk, tasks, workers=workers, ray_address=ray_address, progress=tick)
+    # keep: a trainer labels every iteration, and a fresh pool would import the package (seconds) each time
+    parts = parallel_map(_label_chunk, tasks, workers=workers, ray_address=ray_address, progress=tick, keep=True)
     out: list[list[np.ndarray]] = [[] for _ in jobs]
     for task, labels in zip(tasks, parts, strict=True):
         out[task.job].append(labels)

@@ -211,6 +211,10 @@ CASES = [
     case("bench controllers --steps 100000000", "--steps: must be ≤ 100000 [control steps]"),
     case("bench controllers --lockstep -1", "--lockstep: must be ≥ 1 [episodes], got -1"),
     case("bench controllers --lockstep 100000000", "--lockstep: must be ≤ 256 [episodes]"),
+    case("bench labels --workers 0", "--workers: must be ≥ 1 [processes], got 0"),
+    case("bench labels --ray 127.0.0.1:1", "--ray: nothing answers at 127.0.0.1:1 within 5 s"),
+    case("bench labels --chunk 0", "--chunk: must be ≥ 1 [states], got 0"),
+    case("bench labels --steps 100000000", "--steps: must be ≤ 100000 [states]"),
     case("bench policy --policy {d}/missing", "--policy: no policy at"),
     case("bench policy --policy {d}/a_file", "--policy: {d}/a_file is a file: a policy is a folder"),
     case("bench policy --policy {d}/latin1card", "latin1card/card.json is not a JSON card"),
@@ -276,6 +280,7 @@ WORK = [
     ("learning.residual_train", "train_residual"),
     ("learning.export", "export_with_card"),
     ("model.realism.hysteresis", "clamped_sweep"),
+    ("oracle.bench", "bench_labels"),  # bench labels (read from its module at the call)
 ]
 
 

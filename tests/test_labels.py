@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from grasp_twin.model import GraspParams, reference_from_seed
+from grasp_twin.model import GraspParams, parallel, reference_from_seed
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.labels import LabelJob, label_trajectories
@@ -71,9 +71,13 @@ def test_workers_do_not_change_the_labels_and_jobs_come_back_in_order(visited):
     ticks: list[int] = []
     serial = label_trajectories(P, jobs, chunk=6, workers=1, progress=ticks.append)
     pooled = label_trajectories(P, jobs, chunk=6, workers=2)
+    assert 2 in parallel._KEPT  # the pool, with the teachers its processes built, serves the next call
+    again = label_trajectories(P, jobs, chunk=6, workers=2)
+    parallel.close_pools()
     assert [a.shape for a in serial] == [(13, 2), (2, 2), (0, 2), (20, 2)]
-    for a, b in zip(serial, pooled, strict=True):
+    for a, b, c in zip(serial, pooled, again, strict=True):
         np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
     assert ticks == [6, 6, 1, 2, 6, 6, 6, 2]  # one tick per chunk, with its labels
     # a job labelled alone gets the same labels as among others
     np.testing.assert_array_equal(label_trajectories(P, jobs[3:], chunk=6, workers=1)[0], serial[3])
