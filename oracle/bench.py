@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from grasp_twin.model.parallel import close_pools, default_workers
+from grasp_twin.model.parallel import check_reachable, close_pools, default_workers
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 
@@ -110,6 +110,7 @@ def bench_labels(
     Each is measured as a trainer that labels every iteration sees it: after a first, untimed call
     that builds the teacher (and starts the kept worker pool, or connects to Ray). That first
     call's time is reported apart [s]: it holds the workers' start, seconds, paid once per process.
+    With Ray, this process connects once, before the first call, and the workers are Ray's.
     """
     p = GraspParams()
     jobs = label_bench_jobs(references, steps)
@@ -128,10 +129,17 @@ def bench_labels(
     serial, serial_first, base = rate(1, None, "1 process")
     w = None if ray_address is not None else (default_workers() if workers is None else workers)
     where = f"Ray at {ray_address}" if ray_address is not None else f"{w} processes"
+    if ray_address is not None:  # connected once, as a trainer would: parallel_map then keeps the connection
+        import ray  # noqa: PLC0415 (optional and heavy: only for a cluster)
+
+        check_reachable(ray_address)
+        ray.init(address=None if ray_address == "local" else ray_address, include_dashboard=False, log_to_driver=False)
     try:
         par, par_first, labels = rate(w, ray_address, where)
     finally:
         close_pools()  # the cores back to whoever runs next
+        if ray_address is not None:
+            ray.shutdown()
     return {
         "labels": n,
         "chunk": chunk,

@@ -14,14 +14,16 @@ first state starts cold (:meth:`QPMPC.cold_start`, ``warm=None``), and the chain
 the chunk. The chunks are the parallel tasks. Their size is an argument fixed by the caller,
 never derived from the number of workers, so the labels depend only on (params, settings,
 jobs, chunk). Serial, a local process pool and Ray give the same arrays bit for bit (on one
-machine, or on nodes running the same C kernel build; ``-march=native`` builds on different
-CPUs may differ in the last bits). A cold start costs a chunk's first few labels some of
-the accuracy the chained warm start gives. That cost is why chunks are hundreds of states,
-not one.
+machine, or on Ray nodes with the same C kernel build: the native build is keyed by the CPU's
+features, and ``GRASP_PORTABLE=1`` selects one build for all). A chunk's first label is the one
+the MPC would apply had its episode started at that state, not what it would apply having run
+along the job's earlier states: the price of the parallelism, paid once every ``chunk`` states.
 
 The teacher is built once per worker process, not once per chunk: a module-level cache keyed
-by the (hashable, frozen) parameters and settings. The measured rate is in the learning guide
-(``grasp bench labels``).
+by the (hashable, frozen) parameters and settings. The local pool is kept between calls
+(``parallel_map(..., keep=True)``), teachers and all, since a spawned worker imports the
+package (seconds) and a trainer labels every iteration. Rates: ``grasp bench labels``, and the
+speed results in the docs.
 """
 
 from __future__ import annotations
