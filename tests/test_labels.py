@@ -117,3 +117,18 @@ def test_a_job_keeps_its_own_copy_of_the_states(visited):
     job = LabelJob(3, 0, X)
     X[:] = 0.0
     assert job.states.any() and not job.states.flags.writeable
+
+
+def test_bench_labels_reports_the_rate_against_one_process():
+    import json
+
+    from typer.testing import CliRunner
+
+    from grasp_twin.cli.app import app
+
+    argv = ["bench", "labels", "--workers", "1", "--references", "1", "--steps", "20", "--chunk", "10"]
+    res = CliRunner().invoke(app, [*argv, "--repeats", "1", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["labels"] == 20 and out["workers"] == 1 and out["identical"]
+    assert out["labels_per_s"] > 0 and out["serial_labels_per_s"] > 0 and out["speedup"] > 0
