@@ -150,7 +150,8 @@ def label_trajectories(
     labelled from a cold start with the warm start chained within it (module docstring). The
     chunks run through :func:`~grasp_twin.model.parallel.parallel_map`: ``workers`` local
     processes (default: all cores; 1: in this process), or Ray at ``ray_address``. The result
-    is the same whichever way they run. ``progress(m)``, where given, is called as each chunk
+    is the same whichever way they run. The local pool stays up for the next call
+    (:func:`~grasp_twin.model.parallel.close_pools` ends it). ``progress(m)``, where given, is called as each chunk
     is done, with the m labels it added (an increment, not a running total).
     """
     if not isinstance(params, GraspParams):
