@@ -258,7 +258,8 @@ def gather(
         (settings.record(), s, settings.beta(r), None if policy is None else str(policy), settings.seed * 100_003 + s)
         for s in seeds
     ]
-    eps = parallel_map(_episode, jobs, workers=workers, ray_address=ray_address, progress=progress)
+    # kept: the workers keep their teacher (its QP built once) from round to round
+    eps = parallel_map(_episode, jobs, workers=workers, ray_address=ray_address, progress=progress, keep=True)
     obs = np.concatenate([e["obs"] for e in eps])
     labels = np.concatenate([e["labels"] for e in eps]).astype(np.float64)
     states = np.concatenate([e["states"] for e in eps])
