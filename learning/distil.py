@@ -19,12 +19,19 @@ fixed input scales (:func:`input_scales`), that costs microseconds. A run is a s
 The loss of a minibatch of (o, u*) pairs and their successors o′ in the same episode [V²]:
 
     L = mean ‖π(o) − u*‖² + λ_T·mean ‖π(o) − π(o′)‖² + λ_S·mean ‖π(o) − π(o + σ_S·s⊙ε)‖²
+        + λ_J·mean ‖MLP(z + σ_J·e) − MLP(z)‖²/σ_J²
 
 (the temporal and spatial smoothness terms of CAPS, Mysore et al., ICRA 2021; s the input
-scales, ε ~ N(0, I)). The network (:mod:`learning.weights`, ``skip`` and ``output="clip"``) is
-a linear law plus an MLP, u = clip(W_s·z + MLP(z), ±V_max) with z = o/s: the linear law starts as
-the least-squares fit of the round-0 labels, so the loop's gain at rest starts as the teacher's
-linear behaviour and the hidden layers learn what it leaves.
+scales, ε ~ N(0, I); the last term the MLP's gain on the entries that move with the plant's state,
+e ~ N(0, I) there, so that where the teacher's data leave the gain free the linear law's stands).
+
+The network (:mod:`learning.weights`, ``skip`` and ``output="clip"``) is a linear law plus an MLP,
+u = clip(W_s·z + MLP(z), ±V_max) with z = o/s. The linear law starts as the LQR's state feedback
+about the rest at θ_ref (:func:`lqr_linear_law`; or the least-squares fit of the round-0 labels)
+and by default stays so: the teacher holds its errors near zero, so its data say little of the
+gain, and a gain fitted to them made the loop unstable. The hidden layers learn what the teacher
+does beyond the linear law (the feedforward of a moving reference, friction), their own gain kept
+small by the λ_J term.
 
 Files (``out``): ``run.json`` (kind "distil", the settings), and per round ``rounds/rNN/``:
 ``data.npz`` (observations, labels, episode index, control step; the round's data, written
@@ -155,6 +162,15 @@ class DistilSettings:
     """Start of the linear law (with ``skip``): "lqr", the LQR's state feedback about the rest at θ_ref
     with the feedforward's rate term (:func:`lqr_linear_law`: a stable loop to start from), or "ridge",
     the least-squares fit of the round-0 labels on z."""
+    linear_trainable: bool = False
+    """Train the linear law too; False: it stays as it started (the LQR's), so the loop's gain at
+    rest is the LQR's plus the MLP's, which ``lambda_J`` keeps small."""
+    lambda_J: float = setting(1.0, "–", min=0.0, min_inclusive=True, max=1e6)
+    """λ_J, weight of the MLP's gain term mean ‖MLP(z + σ_J·e) − MLP(z)‖²/σ_J² with e ~ N(0, I) on the
+    entries that move with the plant's state (not the reference's) [–]: where the teacher's data do not
+    pin the gain down (it holds the errors near zero), the linear law's gain stands."""
+    sigma_J: float = setting(0.1, "–", min=0.0, max=10.0)
+    """σ_J, the gain term's perturbation in input scales [–]."""
     ridge: float = setting(1e-6, "–", min=0.0, min_inclusive=True, max=1e6)
     """Ridge weight of the linear law's least-squares start, per sample [V² per unit of z²]."""
     selection_seeds: tuple[int, ...] = SELECTION_SEEDS
@@ -381,11 +397,21 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
     succ = torch.as_tensor(_successor(data["episode"], data["k"]))
     for p in net.parameters():
         p.requires_grad_(True)
+    if getattr(net, "skip", None) is not None and not settings.linear_trainable:
+        net.skip.weight.requires_grad_(False)
     net.train()
-    opt = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
+    trained = [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(trained, lr=settings.learning_rate)
+    state_entries = torch.as_tensor(
+        [n not in ("theta_ref", "theta_ref_rate") for n, _ in observation_labels(VARIANT)], dtype=torch.float32
+    )
+
+    def mlp(z):
+        return net.head(net.encoder(z))
+
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, settings.updates, eta_min=0.01 * settings.learning_rate)
     scale = net.std.detach()
-    sums = {"action": 0.0, "temporal": 0.0, "spatial": 0.0}
+    sums = {"action": 0.0, "temporal": 0.0, "spatial": 0.0, "gain": 0.0}
     tail = max(1, settings.updates // 10)  # the figures of the round's last tenth
     t0 = time.perf_counter()
     for step in range(settings.updates):
@@ -402,6 +428,12 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
             noise = torch.randn(o.shape, generator=gen) * settings.sigma_S * scale
             spatial = ((u - net(o + noise)) ** 2).sum(1).mean()
             loss = loss + settings.lambda_S * spatial
+        gain = torch.zeros(())
+        if settings.lambda_J > 0:
+            z = (o - net.mean) / net.std
+            e = torch.randn(o.shape, generator=gen) * state_entries
+            gain = ((mlp(z + settings.sigma_J * e) - mlp(z)) ** 2).sum(1).mean() / settings.sigma_J**2
+            loss = loss + settings.lambda_J * gain
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -410,6 +442,7 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
             sums["action"] += float(action.detach()) / tail
             sums["temporal"] += float(temporal.detach()) / tail
             sums["spatial"] += float(spatial.detach()) / tail
+            sums["gain"] += float(gain.detach()) / tail
     seconds = time.perf_counter() - t0
     for p in net.parameters():
         p.requires_grad_(False)
@@ -418,6 +451,7 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
         "action_mse_V2": sums["action"],
         "temporal_V2": sums["temporal"],
         "spatial_V2": sums["spatial"],
+        "mlp_gain_V2": sums["gain"],
         "updates_per_s": settings.updates / seconds if seconds > 0 else float("nan"),
         "samples": len(obs),
     }

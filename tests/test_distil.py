@@ -136,3 +136,44 @@ def test_settings_are_checked_with_their_units():
         DistilSettings(activation="gelu")
     with pytest.raises((SettingError, ValueError, TypeError)):
         DistilSettings(teacher={"horizon": 0})
+
+
+def test_the_lqr_start_is_the_lqrs_state_feedback_less_the_feedforwards_coulomb_step():
+    from grasp_twin.learning.distil import lqr_linear_law
+    from grasp_twin.model.realism.sensors import IdealSensors
+    from grasp_twin.model.symbolic.dynamics import GraspModel
+    from grasp_twin.model.symbolic.equilibrium import rest_line
+    from grasp_twin.model.task.env import observation_mask, observe
+    from grasp_twin.oracle.feedforward import Feedforward
+    from grasp_twin.oracle.lqr import LQRIntegral
+
+    p = GraspParams()
+    W, b = lqr_linear_law(p)
+    lqr, ff, ref = LQRIntegral(p), Feedforward(p), reference_from_seed(4)
+    lqr.reset(ref, steady_motion(p, float(ref(0.0))).x)
+    sensors, mask, rest = IdealSensors(GraspModel(p)), observation_mask("rest"), rest_line(p)
+    rng = np.random.default_rng(0)
+    for k in (100, 700, 1900):
+        t = k * 1e-3
+        x = ff.along(ref, t)[0] + rng.normal(0.0, 1e-3, ff.nx)
+        o = observe(sensors.measure(x), k, ref, p.F_ref, mask, rest)[0].astype(float)
+        mine = W @ o + b
+        theirs = lqr.act(x, k, advance=False)  # its integrators at zero, as the memoryless law has none
+        s = float(np.clip(ref.rate(t) / ff.friction_band, -1, 1))
+        # the Coulomb step c·s of the feedforward, in u and (through K) in x, is what the linear law leaves out
+        (x0, u0), (x1, u1), (x2, u2) = ff.at(0.0, 0.0), ff.at(0.0, 1.0), ff.at(0.0, 2.0)
+        c_x, c_u = (x1 - x0) - (x2 - x1), (u1 - u0) - (u2 - u1)
+        want = theirs - s * (c_u + lqr.K[:, : ff.nx] @ c_x)
+        assert np.allclose(mine, want, rtol=0, atol=1e-3), (k, mine, want)  # float32 observation: ~1e-4 V
+
+
+def test_the_linear_law_stays_the_lqrs_unless_it_is_trained(tiny_run):
+    from grasp_twin.learning.distil import lqr_linear_law
+    from grasp_twin.learning.policy import load_policy
+
+    out, _ = tiny_run
+    W, _ = lqr_linear_law(GraspParams())
+    scales = np.array([s.scale for s in input_scales(GraspParams())])
+    net = load_policy(_round_dir(out, 1) / "policy").net
+    assert np.array_equal(net.skip.weight.numpy(), (W * scales[None, :]).astype(np.float32))
+    assert np.array_equal(net.std.numpy(), scales.astype(np.float32))
