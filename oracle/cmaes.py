@@ -5,10 +5,16 @@ over a horizon of H control steps by rolling the twin forward H ms and accumulat
 every internal substep,
 
     J(V) = Σ_{h=0}^{H−1} Σ_{j=1}^{500}  w_θ·|θ_g(t_hj) − θ_ref(t_hj)| + w_F·|F_g(t_hj) − F_ref|
+           + w_dV · Σ_{h=0}^{H−1} ‖V^h − V^{h−1}‖²
 
-subject to |V_i| ≤ V_max (pycma's bound handling); warm-start from the previous solution
-shifted by one step (its last pair repeated); apply the first pair. Each generation's
-population is evaluated in one batched call of the generated C (``horizon_cost``).
+subject to |V_i| ≤ V_max (pycma's bound handling), with V^{−1} the pair applied at the
+previous control step (the start plan's first pair at an episode's start); warm-start from
+the previous solution shifted by one step (its last pair repeated); apply the first pair.
+The first sum is the paper's cost, evaluated for each generation's population in one
+batched call of the generated C (``horizon_cost``); the voltage-change term
+(:func:`voltage_change_cost`, not in the paper) needs only the candidates and V^{−1}, so it
+is added in NumPy outside the kernel, and with ``w_dV = 0`` it is not evaluated at all: the
+paper's oracle, bit for bit (``--set w_dV=0``).
 
 Randomness comes from one ``numpy.random.Generator`` seeded by ``seed`` and handed to
 pycma as its sampler, so NumPy's global generator is neither used nor reseeded.
@@ -33,6 +39,17 @@ from .friction import SimulableFriction
 from .harness import MAX_HORIZON, NotReset, check_state
 
 
+def voltage_change_cost(U: np.ndarray, u_prev: np.ndarray, w_dV: float) -> np.ndarray:
+    """The voltage-change term w_dV · Σ_{h=0}^{H−1} ‖V^h − V^{h−1}‖² of n sequences U (n, H, 2) [V],
+    V^{−1} = ``u_prev`` [V]: one pair (2,) for all, or one per group (G, 2) with the sequences in
+    G equal groups, as :meth:`Simulator.horizon_cost` groups them [cost units]."""
+    U = np.asarray(U, dtype=float)
+    prev = np.asarray(u_prev, dtype=float).reshape(-1, U.shape[-1])
+    prev = np.repeat(prev, U.shape[0] // prev.shape[0], axis=0)[:, None, :]
+    d = np.diff(np.concatenate([prev, U], axis=1), axis=1)
+    return w_dV * np.einsum("nhi,nhi->n", d, d)
+
+
 @dataclass(frozen=True)
 class CMAESSettings:
     horizon: int = setting(5, "control steps", min=1, min_inclusive=True, max=MAX_HORIZON)
@@ -41,6 +58,14 @@ class CMAESSettings:
     """Angle weight per substep [1/rad]."""
     w_F: float = setting(0.01, "1/N", min=0.0, min_inclusive=True)
     """Force weight per substep [1/N]."""
+    w_dV: float = setting(3e-5, "1/V²", min=0.0, min_inclusive=True)
+    """Weight of the squared voltage changes of the plan, Σ_h ‖V^h − V^{h−1}‖² from the pair
+    applied last [1/V²]; 0: the paper's cost, whose plans dither. Chosen on training references
+    (``grasp evaluate --controller cmaes-fast --set w_dV=W --seeds 0:4 --steps 1000``; W: mean
+    |ΔV| [V], force error [% of F_ref], angle error [% of stroke]): 0: 18.6, 0.0044, 0.026;
+    1e-6: 15.7, 0.0046, 0.026; 1e-5: 9.2, 0.0043, 0.030; 3e-5: 7.2, 0.0042, 0.038; 1e-4: 10.2,
+    0.011, 0.43; 1e-3: 6.5, 0.023, 1.05; 1e-2: 3.5, 5.6, 13 (no episode survived): 3e-5 cuts
+    |ΔV| to 0.38× for the same force error and 1.45× the angle error (docs/results/paper-model.md)."""
     popsize: int = setting(10, "candidates", min=2, min_inclusive=True, max=10_000)
     """Candidates per generation (pycma's default for 2H = 10 is 10; a covariance needs ≥ 2) [candidates]."""
     generations: int = setting(40, "generations", min=1, min_inclusive=True, max=100_000)
@@ -71,6 +96,8 @@ class CMAESOracle:
         self.sim = make_simulator("c", params, ModelOptions(friction=s.friction))  # type: ignore[arg-type]
         self.reference: Reference | None = None
         self.plan = np.zeros((s.horizon, 2))
+        self.u_prev = np.zeros(2)
+        """V^{−1} of the voltage-change term: the pair applied at the previous step [V]."""
         self.rng = np.random.default_rng(s.seed)
         self.evaluations = 0
         self._offsets = np.arange(1, s.horizon * SUBSTEPS + 1) * DT_SUBSTEP
@@ -80,11 +107,21 @@ class CMAESOracle:
         self.reference = reference
         theta_g = float(x0[STATE_NAMES.index("theta_g")])
         self.plan = np.tile(equilibrium(self.params, theta_g=theta_g).u, (self.settings.horizon, 1))
+        self.u_prev = self.plan[0].copy()
         self.rng = np.random.default_rng(self.settings.seed)
         self.evaluations = 0
 
     def _randn(self, *shape: int) -> np.ndarray:
         return self.rng.standard_normal(shape)
+
+    def cost(self, x: np.ndarray, U: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """J of n candidate sequences U (n, H, 2) [V] from x along ref (H·SUBSTEPS,) [rad], with
+        V^{−1} = ``u_prev`` [cost units]."""
+        s = self.settings
+        cost = self.sim.horizon_cost(x, U, ref, s.w_theta, s.w_F)
+        if s.w_dV:  # 0: the paper's cost, untouched
+            cost = cost + voltage_change_cost(U, self.u_prev, s.w_dV)
+        return cost
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray:
         if self.reference is None:
@@ -109,9 +146,10 @@ class CMAESOracle:
         )
         while not es.stop():
             cand = es.ask()
-            cost = self.sim.horizon_cost(x, np.asarray(cand).reshape(-1, H, 2), ref, s.w_theta, s.w_F)
+            cost = self.cost(x, np.asarray(cand).reshape(-1, H, 2), ref)
             es.tell(cand, cost.tolist())
             self.evaluations += len(cand)
         best = np.asarray(es.result.xbest).reshape(H, 2)
         self.plan = np.vstack([best[1:], best[-1:]])  # warm start: shift by one step
+        self.u_prev = best[0].copy()
         return best[0]

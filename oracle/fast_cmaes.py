@@ -3,9 +3,12 @@
 The objective is that of the pycma oracle (:mod:`oracle.cmaes`): the horizon cost
 ``sim.horizon_cost`` of the 2H voltages V over H control steps,
 
-    J(V) = Σ_h Σ_j  w_θ·|θ_g(t_hj) − θ_ref(t_hj)| + w_F·|F_g(t_hj) − F_ref|,   |V_i| ≤ V_max,
+    J(V) = Σ_h Σ_j  w_θ·|θ_g(t_hj) − θ_ref(t_hj)| + w_F·|F_g(t_hj) − F_ref|
+           + w_dV · Σ_h ‖V^h − V^{h−1}‖²,   |V_i| ≤ V_max,
 
-warm-started by the previous plan shifted one step. The search is the standard
+warm-started by the previous plan shifted one step, V^{−1} each episode's last applied pair
+(the same :func:`oracle.cmaes.voltage_change_cost`, added outside the kernel; skipped for
+``w_dV = 0``, the paper's cost). The search is the standard
 (μ/μ_w, λ)-CMA-ES with the constants of Hansen's tutorial (arXiv:1604.00772, table 1):
 μ = ⌊λ/2⌋, w_i ∝ ln(μ + ½) − ln i, cumulative step-size adaptation, rank-one and rank-μ
 covariance updates. Box handling by *repair*: each candidate is clipped to ±V_max, and the
@@ -45,7 +48,7 @@ from grasp_twin.model.sim.simulate import Simulator, make_simulator
 from grasp_twin.model.symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions
 from grasp_twin.model.symbolic.equilibrium import equilibrium
 
-from .cmaes import CMAESSettings
+from .cmaes import CMAESSettings, voltage_change_cost
 from .harness import NotReset, check_state
 
 
@@ -103,6 +106,9 @@ class BatchedCMAES:
         """Start every episode's search afresh from the plans (E, 2H) [V] with its own seed."""
         E, n = self.E, self.n
         self.plan = np.array(plans, dtype=float).reshape(E, n)
+        self.u_prev = self.plan[:, :2].copy()
+        """Each episode's V^{−1} of the voltage-change term: the pair applied last (at the start:
+        the start plan's first) [V]."""
         self.rngs = [np.random.default_rng(int(sd)) for sd in seeds]
         self.sigma = np.full(E, self.settings.sigma0)
         self.C = np.tile(np.eye(n), (E, 1, 1))
@@ -134,21 +140,31 @@ class BatchedCMAES:
         self.pc = np.concatenate([self.pc[:, 2:], np.zeros((self.E, 2))], axis=1)
 
     def _costs(
-        self, X0: np.ndarray, cand: np.ndarray, refs: np.ndarray, params: Sequence[GraspParams] | None
+        self,
+        X0: np.ndarray,
+        cand: np.ndarray,
+        refs: np.ndarray,
+        params: Sequence[GraspParams] | None,
+        idx: np.ndarray,
     ) -> np.ndarray:
-        """Costs of k episodes' candidates cand (k, c, 2H) from X0 (k, nx) along refs (k, m): one
-        batched call for all of them. A non-finite cost goes through the checked path, which names
-        what diverged."""
+        """Costs of the episodes idx's candidates cand (k, c, 2H) from X0 (k, nx) along refs (k, m):
+        one batched call for all of them. A non-finite cost goes through the checked path, which
+        names what diverged."""
         k, c = cand.shape[:2]
         U = np.ascontiguousarray(cand.reshape(k * c, self.settings.horizon, 2))
         X0, refs = np.ascontiguousarray(X0), np.ascontiguousarray(refs)
         s = self.settings
+        cost = None
         if params is None:
             cost = self.sim.horizon_cost_unchecked(X0, U, refs, s.w_theta, s.w_F)
-            if np.all(np.isfinite(cost)):
-                return cost.reshape(k, c)
-        per = None if params is None else [p for p in params for _ in range(c)]
-        return self.sim.horizon_cost(X0, U, refs, s.w_theta, s.w_F, params=per).reshape(k, c)
+            if not np.all(np.isfinite(cost)):
+                cost = None
+        if cost is None:
+            per = None if params is None else [p for p in params for _ in range(c)]
+            cost = self.sim.horizon_cost(X0, U, refs, s.w_theta, s.w_F, params=per)
+        if s.w_dV:  # 0: the paper's cost, untouched
+            cost = cost + voltage_change_cost(U, self.u_prev[idx], s.w_dV)
+        return cost.reshape(k, c)
 
     def solve(
         self,
@@ -175,7 +191,7 @@ class BatchedCMAES:
         X0 = np.ascontiguousarray(X0, dtype=np.float64)
         ia = np.flatnonzero(act)
         if ia.size:  # the warm start itself is a candidate (pycma's xbest may be it too)
-            best_f[ia] = self._costs(X0[ia], m[ia, None, :], refs[ia], _pick(params, ia))[:, 0]
+            best_f[ia] = self._costs(X0[ia], m[ia, None, :], refs[ia], _pick(params, ia), ia)[:, 0]
             self.evaluations[ia] += 1
         D2, B = np.linalg.eigh(C)
         D = np.sqrt(np.maximum(D2, 1e-20))
@@ -189,7 +205,7 @@ class BatchedCMAES:
             y = z @ BD.transpose(0, 2, 1)
             x = m[idx][:, None, :] + self.sigma[idx][:, None, None] * y
             xc = np.clip(x, -vmax, vmax)
-            f = self._costs(X0[idx], xc, refs[idx], _pick(params, idx))
+            f = self._costs(X0[idx], xc, refs[idx], _pick(params, idx), idx)
             self.evaluations[idx] += lam
             self.generations_run[idx] += 1
             order = np.argsort(f, axis=1, kind="stable")
@@ -233,6 +249,7 @@ class BatchedCMAES:
         self.C = C
         out = np.where(act[:, None], best_x, self.plan).reshape(E, H, 2)
         self.plan = np.where(act[:, None], best_x, self.plan)
+        self.u_prev[act] = best_x[act, :2]  # what the caller applies: each plan's first pair
         self._shift()
         return out
 
@@ -260,6 +277,13 @@ class FastCMAESOracle:
         x0 = check_state(self.name, x0)
         self.reference = reference
         self.search.reset(start_plan(self.params, x0, self.settings.horizon)[None], [self.settings.seed])
+
+    def cost(self, x: np.ndarray, U: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """J of n candidate sequences U (n, H, 2) [V] from x along ref (H·SUBSTEPS,) [rad], with
+        V^{−1} = the search's ``u_prev``: what the search ranks (:meth:`CMAESOracle.cost`'s J) [cost units]."""
+        cand = np.asarray(U, dtype=float).reshape(1, -1, self.search.n)
+        x0, r = np.asarray(x, dtype=float)[None], np.asarray(ref, dtype=float)[None]
+        return self.search._costs(x0, cand, r, None, np.array([0]))[0]
 
     def act(self, x: np.ndarray, k: int) -> np.ndarray:
         if self.reference is None:

@@ -30,7 +30,12 @@ CONTROLLERS = Registry(
         Entry("hold", HoldController, "open loop: the starting equilibrium's holding voltages"),
         Entry("pid", DecoupledPID, "decoupled PID, common mode on the force, differential on the jaw", PIDSettings),
         Entry("lqr", LQRIntegral, "LQR with integral action on the linearised step", LQRSettings),
-        Entry("cmaes", CMAESOracle, "the paper's receding-horizon CMA-ES oracle, pycma", CMAESSettings),
+        Entry(
+            "cmaes",
+            CMAESOracle,
+            "the paper's receding-horizon CMA-ES oracle, pycma (w_dV=0: the paper's cost)",
+            CMAESSettings,
+        ),
         Entry("cmaes-fast", FastCMAESOracle, "the CMA-ES oracle in NumPy, batched over episodes", FastCMAESSettings),
         Entry("mpc", GradientMPC, "gradient MPC, Gauss-Newton on the exact plant", MPCSettings),
         Entry("mpc-qp", QPMPC, "constrained gradient MPC, a box-constrained QP per iteration", QPMPCSettings),

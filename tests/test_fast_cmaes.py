@@ -17,7 +17,8 @@ P = GraspParams()
 
 
 class Ellipsoid:
-    """A stand-in for the simulator: J(V) = Σ_i 10^(2i/(n−1))·(V_i − target_i)², conditioning 100."""
+    """A stand-in for the simulator: J(V) = Σ_i 10^(2i/(n−1))·(V_i − target_i)², conditioning 100
+    (the tests on it set w_dV = 0, so that the target is the optimum)."""
 
     def __init__(self, target: np.ndarray) -> None:
         self.target = target
@@ -35,7 +36,7 @@ class Ellipsoid:
 def test_the_search_converges_on_an_ill_conditioned_quadratic_and_respects_the_box():
     # episode 0: optimum inside the box; episode 1: optimum beyond +V_max on the first half
     target = np.array([np.linspace(-5, 5, 10), np.r_[np.full(5, 2 * P.V_max), np.zeros(5)]])
-    s = FastCMAESSettings(generations=250, tolfun=0, carry=False)
+    s = FastCMAESSettings(generations=250, tolfun=0, carry=False, w_dV=0.0)
     search = BatchedCMAES(Ellipsoid(target), P, s, 2)
     search.reset(np.zeros((2, 10)), [0, 0])
     X0 = np.array([[0.0], [1.0]])
@@ -48,7 +49,7 @@ def test_the_search_converges_on_an_ill_conditioned_quadratic_and_respects_the_b
 
 def test_tolfun_stops_a_settled_episode_early():
     target = np.zeros((1, 10))
-    s = FastCMAESSettings(generations=400, tolfun=1e-8, carry=False)
+    s = FastCMAESSettings(generations=400, tolfun=1e-8, carry=False, w_dV=0.0)
     search = BatchedCMAES(Ellipsoid(target), P, s, 1)
     search.reset(np.ones((1, 10)), [0])
     search.solve(np.zeros((1, 1)), np.zeros((1, 2500)))
@@ -59,7 +60,7 @@ def test_carry_shifts_the_plan_and_covariance_and_opens_the_new_tail():
     # after a step: plan and C shifted one control step (two voltages), C's scale moved into σ (≥ the
     # floor), and the new last pair's standard deviation σ·sqrt(C_ii) is tail_sigma [V]
     target = np.array([np.linspace(-5, 5, 10)])
-    s = FastCMAESSettings(generations=30, tolfun=0, sigma_min_carry=0.5, tail_sigma=7.0)
+    s = FastCMAESSettings(generations=30, tolfun=0, sigma_min_carry=0.5, tail_sigma=7.0, w_dV=0.0)
     search = BatchedCMAES(Ellipsoid(target), P, s, 1)
     search.reset(np.zeros((1, 10)), [0])
     best = search.solve(np.zeros((1, 1)), np.zeros((1, 2500))).reshape(10)

@@ -117,7 +117,9 @@ def test_controllers_track_and_hold_on_a_short_episode(name):
 
 
 def _small_cmaes(seed=0):
-    return CMAESOracle(P, CMAESSettings(horizon=3, popsize=8, generations=12, seed=seed))
+    # the paper's cost (w_dV = 0), on which the thresholds below were set: a budget this small
+    # has a worst force error that varies with the seed (0.004–0.3 N over seeds 0–5, either cost)
+    return CMAESOracle(P, CMAESSettings(horizon=3, popsize=8, generations=12, seed=seed, w_dV=0.0))
 
 
 def test_cmaes_tracks_and_is_reproducible_from_its_seed():

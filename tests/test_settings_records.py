@@ -11,6 +11,7 @@ from grasp_twin.model.settings import SettingError, parse_value
 from grasp_twin.model.task.env import EnvConfig
 from grasp_twin.oracle.cmaes import CMAESSettings
 from grasp_twin.oracle.evaluate import EpisodeTask
+from grasp_twin.oracle.fast_cmaes import FastCMAESSettings
 from grasp_twin.oracle.friction import SIMULABLE_FRICTION
 from grasp_twin.oracle.lqr import LQRSettings
 from grasp_twin.oracle.mpc import MPCSettings
@@ -27,6 +28,9 @@ CASES = [
     (CMAESSettings, {"sigma0": 0.0}, "CMAESSettings.sigma0 must be > 0 [V], got 0.0"),
     (CMAESSettings, {"w_F": -0.1}, "CMAESSettings.w_F must be ≥ 0 [1/N], got -0.1"),
     (CMAESSettings, {"w_F": 0.0, "w_theta": 0.0}, "both 0"),
+    (CMAESSettings, {"w_dV": -1e-5}, "CMAESSettings.w_dV must be ≥ 0 [1/V²], got -1e-05"),
+    (CMAESSettings, {"w_dV": float("nan")}, "CMAESSettings.w_dV must be finite [1/V²], got nan"),
+    (FastCMAESSettings, {"w_dV": -1.0}, "FastCMAESSettings.w_dV must be ≥ 0 [1/V²], got -1.0"),
     (CMAESSettings, {"seed": -1}, "CMAESSettings.seed must be ≥ 0 [–], got -1"),
     (CMAESSettings, {"friction": "tanh"}, "CMAESSettings.friction must be one of 'sign', 'stick-slip', 'viscous'"),
     (MPCSettings, {"iterations": 0}, "MPCSettings.iterations must be ≥ 1 [iterations], got 0"),
