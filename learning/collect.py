@@ -166,6 +166,8 @@ class CollectConfig:
             "oracle_settings": self.resolved_oracle_settings(),
             "first_seed": self.first_seed,
         }
+        if ident["oracle_settings"].get("w_dV") == 0:  # the paper's cost: the identity it had before the setting
+            del ident["oracle_settings"]["w_dV"]
         if self.oracle in LOCKSTEP_ORACLES:  # the batched NumPy search, not pycma's: its episodes never mix with those
             ident["search"] = "cmaes-fast, lock step"
         if self.estimator:  # only where given, so that the paper's setting keeps the identity it had
@@ -281,8 +283,11 @@ def _collect_one(args: tuple[CollectConfig, int, str]) -> tuple[int, float]:
 
 LOCKSTEP_ORACLES = ("cmaes", "cmaes-fast")
 """Oracles whose episodes are recorded many at once, in lock step, by the batched NumPy CMA-ES."""
-LOCKSTEP_EPISODES = 16
-"""Most episodes one worker records in lock step [episodes]."""
+LOCKSTEP_EPISODES = 64
+"""Most episodes one worker records in lock step [episodes]. The search's NumPy work per
+generation is nearly the same for 16 episodes as for 64, so larger groups spread it thinner
+(one process, 200 steps: 176 transitions/s at 16, 258 at 64); an episode's voltages do not
+depend on its group."""
 
 
 def fast_cmaes_settings(cfg: CollectConfig) -> FastCMAESSettings:

@@ -45,8 +45,10 @@ def voltage_change_cost(U: np.ndarray, u_prev: np.ndarray, w_dV: float) -> np.nd
     G equal groups, as :meth:`Simulator.horizon_cost` groups them [cost units]."""
     U = np.asarray(U, dtype=float)
     prev = np.asarray(u_prev, dtype=float).reshape(-1, U.shape[-1])
-    prev = np.repeat(prev, U.shape[0] // prev.shape[0], axis=0)[:, None, :]
-    d = np.diff(np.concatenate([prev, U], axis=1), axis=1)
+    d = np.empty_like(U)
+    d[:, 1:] = U[:, 1:] - U[:, :-1]
+    # each group's first changes from its own last pair, without copying that pair n/G times
+    d[:, 0] = (U[:, 0].reshape(prev.shape[0], -1, U.shape[-1]) - prev[:, None, :]).reshape(-1, U.shape[-1])
     return w_dV * np.einsum("nhi,nhi->n", d, d)
 
 
@@ -65,7 +67,8 @@ class CMAESSettings:
     |ΔV| [V], force error [% of F_ref], angle error [% of stroke]): 0: 18.6, 0.0044, 0.026;
     1e-6: 15.7, 0.0046, 0.026; 1e-5: 9.2, 0.0043, 0.030; 3e-5: 7.2, 0.0042, 0.038; 1e-4: 10.2,
     0.011, 0.43; 1e-3: 6.5, 0.023, 1.05; 1e-2: 3.5, 5.6, 13 (no episode survived): 3e-5 cuts
-    |ΔV| to 0.38× for the same force error and 1.45× the angle error (docs/results/paper-model.md)."""
+    |ΔV| to 0.38× for the same force error and 1.45× the angle error, where 1e-4 costs 17× the
+    angle error (docs/results/paper-model.md)."""
     popsize: int = setting(10, "candidates", min=2, min_inclusive=True, max=10_000)
     """Candidates per generation (pycma's default for 2H = 10 is 10; a covariance needs ≥ 2) [candidates]."""
     generations: int = setting(40, "generations", min=1, min_inclusive=True, max=100_000)

@@ -209,7 +209,8 @@ class BatchedCMAES:
             self.evaluations[idx] += lam
             self.generations_run[idx] += 1
             order = np.argsort(f, axis=1, kind="stable")
-            fb = np.take_along_axis(f, order[:, :1], 1)[:, 0]
+            rows = np.arange(idx.size)[:, None]  # indexing by (rows, order): take_along_axis's values, cheaper
+            fb = f[rows[:, 0], order[:, 0]]
             better = fb < best_f[idx]
             bi = idx[better]
             best_f[bi] = fb[better]
@@ -219,8 +220,8 @@ class BatchedCMAES:
             y = (xc - m[idx][:, None, :]) / self.sigma[idx][:, None, None]
             z = np.einsum("knj,kln->klj", B[idx], y) / D[idx][:, None, :]
             sel = order[:, :mu]
-            y_sel = np.take_along_axis(y, sel[:, :, None], 1)  # (k, μ, n)
-            z_sel = np.take_along_axis(z, sel[:, :, None], 1)
+            y_sel = y[rows, sel]  # (k, μ, n)
+            z_sel = z[rows, sel]
             y_w = np.einsum("i,kin->kn", self.w, y_sel)
             z_w = np.einsum("i,kin->kn", self.w, z_sel)
             m[idx] = np.clip(m[idx] + self.sigma[idx][:, None] * y_w, -vmax, vmax)  # clip: rounding only

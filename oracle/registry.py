@@ -33,7 +33,7 @@ CONTROLLERS = Registry(
         Entry(
             "cmaes",
             CMAESOracle,
-            "the paper's receding-horizon CMA-ES oracle, pycma (w_dV=0: the paper's cost)",
+            "the paper's receding-horizon CMA-ES oracle, pycma; w_dV=0 is the paper's cost",
             CMAESSettings,
         ),
         Entry("cmaes-fast", FastCMAESOracle, "the CMA-ES oracle in NumPy, batched over episodes", FastCMAESSettings),

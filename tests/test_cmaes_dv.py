@@ -4,6 +4,7 @@ the dither, that both oracles rank by the same J, and that w_dV = 0 is the paper
 import numpy as np
 import pytest
 
+from grasp_twin.learning.collect import CollectConfig
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.symbolic.equilibrium import equilibrium
@@ -83,3 +84,10 @@ def test_zero_weight_is_the_papers_cost_on_the_unchanged_code_path(monkeypatch):
     run_lockstep(FastCMAESSettings(generations=3, w_dV=0.0), [ref, reference_from_seed(2)], 5)
     with pytest.raises(AssertionError, match="w_dV = 0"):  # and the patch does catch a call
         run_closed_loop(FastCMAESOracle(P, FastCMAESSettings(generations=3, w_dV=1e-3)), ref, 2, P)
+
+
+def test_a_collection_on_the_papers_cost_keeps_the_identity_it_had_before_the_setting():
+    # collections recorded before w_dV existed resume with --set w_dV=0; other weights are other data
+    paper = CollectConfig(oracle="cmaes-fast", oracle_settings={"w_dV": 0.0}).identity()
+    assert "w_dV" not in paper["oracle_settings"]
+    assert CollectConfig(oracle="cmaes-fast").identity()["oracle_settings"]["w_dV"] == FastCMAESSettings().w_dV
