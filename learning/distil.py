@@ -1,7 +1,7 @@
 """Distillation of the QP-MPC into a policy: behaviour cloning, then DAgger, on the one rollout.
 
 The teacher is ``mpc-qp`` (:class:`oracle.qp_mpc.QPMPC`): accurate, smooth, and ~1 ms a step. The
-student is a small network on ``GraspForce-v2``'s "rest" observation (:mod:`model.task.env`) with
+student is a small network on ``GraspForce-v2``'s "tracking" observation (:mod:`model.task.env`) with
 fixed input scales (:func:`input_scales`), that costs microseconds. A run is a sequence of rounds:
 
 * round 0 (behaviour cloning): the teacher's own closed-loop episodes on the training
@@ -27,7 +27,7 @@ e ~ N(0, I) there, so that where the teacher's data leave the gain free the line
 
 The network (:mod:`learning.weights`, ``skip`` and ``output="clip"``) is a linear law plus an MLP,
 u = clip(W_s·z + MLP(z), ±V_max) with z = o/s. The linear law starts as the LQR's state feedback
-about the rest at θ_ref (:func:`lqr_linear_law`; or the least-squares fit of the round-0 labels)
+about the steady motion along the reference (:func:`lqr_linear_law`; or the least-squares fit of the round-0 labels)
 and by default stays so: the teacher holds its errors near zero, so its data say little of the
 gain, and a gain fitted to them made the loop unstable. The hidden layers learn what the teacher
 does beyond the linear law (the feedforward of a moving reference, friction), their own gain kept
@@ -60,12 +60,13 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.sensors import IdealSensors
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError, setting, validate
-from grasp_twin.model.symbolic.dynamics import GraspModel
-from grasp_twin.model.symbolic.equilibrium import rest_line, steady_motion
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel
+from grasp_twin.model.symbolic.feedforward import Feedforward
 from grasp_twin.model.task.env import (
+    DEVIATIONS,
     ENV_V2,
     REFERENCE_ANGLE_BOUND,
-    REST_DEVIATIONS,
+    REFERENCE_ENTRIES,
     observation_labels,
     observation_mask,
     observe,
@@ -76,7 +77,7 @@ from .runs import RunError, check_record
 from .weights import WEIGHTS, Architecture
 
 KIND = "distil"
-VARIANT = "rest"
+VARIANT = "tracking"
 REFERENCE_RATE_BOUND = 2.2
 """The largest |dθ_ref/dt| of the reference family (:mod:`model.reference`) [rad/s]."""
 SELECTION_SEEDS = tuple(range(900, 912))
@@ -96,30 +97,41 @@ class InputScale:
 
 
 def input_scales(params: GraspParams | None = None) -> list[InputScale]:
-    """The "rest" observation's scales, from the task's tolerances and the plant's steady motion at the
-    reference family's fastest rate (never from data: under a learner's control the entries must stay
-    in the range they had under the teacher's). The tolerances are the LQR's Bryson scales."""
+    """The "tracking" observation's scales, from the task's tolerances through the plant's statics (never
+    from data: under a learner's control the entries must stay in the range they had under the
+    teacher's). The tolerances are the LQR's Bryson scales: 0.01 N and 10⁻³ rad."""
     p = params or GraspParams()
-    rest, moving = rest_line(p), steady_motion(p, 0.0, REFERENCE_RATE_BOUND)
-    names = rest.state_names
+    ff = Feedforward(p)
+    names = ff.state_names
+    _x0, a, _, _ = ff.affine()
+    force_tol, angle_tol = 0.01, 1e-3
+    per_force = ff.force_slope()[0]  # ∂x_ff/∂F_ref [per N]
+    moving = ff.at(0.0, REFERENCE_RATE_BOUND)[0] - ff.at(0.0, 0.0)[0]
 
-    def motion(name: str) -> float:  # the deviation from rest that steady motion at the fastest rate needs
-        i = names.index(name)
-        return float(abs(moving.x[i] - rest.x0[i]))
+    def of(name: str, v: np.ndarray) -> float:
+        return float(abs(v[names.index(name)]))
 
-    why_motion = f"its deviation from rest in steady motion at the references' fastest {REFERENCE_RATE_BOUND} rad/s"
+    theta_m = max(of("theta_m1", per_force) * force_tol, of("theta_m1", a) * angle_tol)
+    omega_m = of("theta_m1", a) * angle_tol / T_CONTROL
+    current = of("I_1", moving)
+    why_theta = "the motor angle that moves the force by its tolerance (the larger of that and the jaw's)"
+    why_omega = "the motor speed that moves the jaw by its tolerance in one control step"
+    why_current = (
+        f"the current beyond holding that steady motion at the references' fastest {REFERENCE_RATE_BOUND} rad/s needs"
+    )
     table = {
-        "omega_m1": (motion("omega_m1"), "the motor's speed at the references' fastest rate"),
-        "omega_m2": (motion("omega_m2"), "the motor's speed at the references' fastest rate"),
-        "omega_g": (REFERENCE_RATE_BOUND, "the references' fastest rate"),
-        "force_err": (0.01, "the force tolerance (0.08 % of F_ref)"),
+        "force_err": (force_tol, "the force tolerance (0.08 % of F_ref)"),
         "theta_ref": (REFERENCE_ANGLE_BOUND, "the references' largest |θ_ref|"),
-        "angle_err": (1e-3, "the angle tolerance"),
+        "angle_err": (angle_tol, "the angle tolerance"),
         "theta_ref_rate": (REFERENCE_RATE_BOUND, "the references' fastest rate"),
-        "theta_m1_dev": (motion("theta_m1"), why_motion),
-        "theta_m2_dev": (motion("theta_m2"), why_motion),
-        "I_1_dev": (motion("I_1"), why_motion),
-        "I_2_dev": (motion("I_2"), why_motion),
+        "theta_ref_dir": (1.0, "its range"),
+        "theta_m1_dev": (theta_m, why_theta),
+        "omega_m1_dev": (omega_m, why_omega),
+        "theta_m2_dev": (theta_m, why_theta),
+        "omega_m2_dev": (omega_m, why_omega),
+        "omega_g_dev": (angle_tol / T_CONTROL, "the jaw speed that covers the angle tolerance in one control step"),
+        "I_1_dev": (current, why_current),
+        "I_2_dev": (current, why_current),
     }
     return [InputScale(n, u, *table[n]) for n, u in observation_labels(VARIANT)]
 
@@ -159,7 +171,7 @@ class DistilSettings:
     sigma_S: float = setting(0.05, "–", min=0.0, min_inclusive=True, max=10.0)
     """σ_S, the spatial term's perturbation in input scales [–]."""
     linear_init: str = "lqr"
-    """Start of the linear law (with ``skip``): "lqr", the LQR's state feedback about the rest at θ_ref
+    """Start of the linear law (with ``skip``): "lqr", the LQR's state feedback about the feedforward
     with the feedforward's rate term (:func:`lqr_linear_law`: a stable loop to start from), or "ridge",
     the least-squares fit of the round-0 labels on z."""
     linear_trainable: bool = False
@@ -246,16 +258,14 @@ def _episode(job: tuple[dict[str, Any], int, float, str | None, int]) -> dict[st
 
 
 def observations(params: GraspParams, X: np.ndarray, seed: int, k0: int = 0) -> np.ndarray:
-    """The "rest" observations of the states X (n, nx) at control steps k0 … on the reference of ``seed``."""
-    sensors, ref, mask, rest = (
+    """The "tracking" observations of the states X (n, nx) at control steps k0 … on the reference of ``seed``."""
+    sensors, ref, mask, ff = (
         IdealSensors(GraspModel(params)),
         reference_from_seed(seed),
         observation_mask(VARIANT),
-        rest_line(params),
+        Feedforward(params),
     )
-    return np.stack(
-        [observe(sensors.measure(x), k0 + i, ref, params.F_ref, mask, rest)[0] for i, x in enumerate(X)]
-    ).astype(np.float32)
+    return np.stack([observe(sensors.measure(x), k0 + i, ref, params.F_ref, mask, ff)[0] for i, x in enumerate(X)])
 
 
 def gather(
@@ -338,32 +348,28 @@ def new_network(settings: DistilSettings, params: GraspParams, data: dict[str, n
 
 def lqr_linear_law(params: GraspParams) -> tuple[np.ndarray, np.ndarray]:
     """The LQR's state feedback (:class:`oracle.lqr.LQRIntegral`, its integrators left out) about the
-    feedforward, as an affine law of the "rest" observation o [physical units]: u = W·o + b [V], with
+    feedforward, as an affine law of the "tracking" observation o [physical units], u = W·o + b [V]:
 
-        u = u_rest(θ_ref) + b_u·θ̇_ref − K_x·(x − x_rest(θ_ref) − b_x·θ̇_ref)
+        u = u_ff(θ_ref, θ̇_ref) − K_x·(x − x_ff(θ_ref, θ̇_ref)),   u_ff = u_0 + a_u·θ_ref + b_u·θ̇_ref + c_u·s
 
-    where x − x_rest(θ_ref) is what the observation's deviations, velocities and angle error hold, and
-    (b_x, b_u) the feedforward's slope in the reference's rate (its Coulomb step is the network's to learn)."""
-    from grasp_twin.oracle.feedforward import Feedforward
+    exactly, since the observation holds x − x_ff (its deviations and angle error), θ_ref, θ̇_ref and s."""
     from grasp_twin.oracle.lqr import LQRIntegral
 
-    lqr, ff, rest = LQRIntegral(params), Feedforward(params), rest_line(params)
-    names = rest.state_names
-    K = lqr.K[:, : len(names)]
-    (x1, u1), (x2, u2) = ff.at(0.0, 1.0), ff.at(0.0, 2.0)  # both past the Coulomb band: their difference is b
-    b_x, b_u = x2 - x1, u2 - u1
-    state_of = {"angle_err": "theta_g"} | dict(REST_DEVIATIONS.items())
+    lqr, ff = LQRIntegral(params), Feedforward(params)
+    names = ff.state_names
+    nx = len(names)
+    K = lqr.K[:, :nx]
+    x0, a, b, c = ff.affine()
+    state_of = {"angle_err": "theta_g"} | DEVIATIONS
+    reference = {"theta_ref": a[nx:], "theta_ref_rate": b[nx:], "theta_ref_dir": c[nx:]}
     labels = [n for n, _ in observation_labels(VARIANT)]
     W = np.zeros((2, len(labels)))
     for j, name in enumerate(labels):
-        state = state_of.get(name, name)
-        if state in names:
-            W[:, j] = -K[:, names.index(state)]
-        elif name == "theta_ref":
-            W[:, j] = rest.u_slope
-        elif name == "theta_ref_rate":
-            W[:, j] = b_u + K @ b_x
-    return W, rest.u0.copy()
+        if name in state_of:
+            W[:, j] = -K[:, names.index(state_of[name])]
+        elif name in reference:
+            W[:, j] = reference[name]
+    return W, x0[nx:].copy()
 
 
 def _fresh_init(net):
@@ -403,7 +409,7 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
     trained = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(trained, lr=settings.learning_rate)
     state_entries = torch.as_tensor(
-        [n not in ("theta_ref", "theta_ref_rate") for n, _ in observation_labels(VARIANT)], dtype=torch.float32
+        [n not in REFERENCE_ENTRIES for n, _ in observation_labels(VARIANT)], dtype=torch.float32
     )
 
     def mlp(z):

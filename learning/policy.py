@@ -36,7 +36,7 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.sensors import IdealSensors, Measurement
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import validate
-from grasp_twin.model.symbolic.equilibrium import RestLine, rest_line
+from grasp_twin.model.symbolic.feedforward import Feedforward
 from grasp_twin.model.task.env import (
     ObservationVariant,
     entry_channel,
@@ -69,17 +69,17 @@ def network_jacobian(net64, o: np.ndarray) -> np.ndarray:
 
 
 def rest_observation(
-    mask: np.ndarray, F_ref: float, theta: float, channels: tuple[str, ...], rest: RestLine | None = None
+    mask: np.ndarray, F_ref: float, theta: float, channels: tuple[str, ...], feedforward: Feedforward | None = None
 ):
     """y ↦ the env's observation (:func:`model.task.env.observe`, float64) of a measurement of ``channels``
     with the reference held at θ [rad]: what a controller reads at a rest of its loop (the linear laws);
-    ``rest`` the design model's rest line, for the "rest" variant."""
+    ``feedforward`` the design model's steady motion, for the "tracking" variant."""
     from grasp_twin.oracle.stability import constant_reference
 
     ref = constant_reference(theta)
-    return lambda y: observe(Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, F_ref, mask, rest)[
-        0
-    ].astype(np.float64)
+    return lambda y: observe(
+        Measurement(np.asarray(y, dtype=float), tuple(channels)), 0, ref, F_ref, mask, feedforward
+    )[0].astype(np.float64)
 
 
 def observation_slopes(obs_of, y_op: np.ndarray) -> np.ndarray:
@@ -226,7 +226,7 @@ class PolicyController:
         self._torch = torch
         variant = self.card.get("observation", "full")
         self._mask = observation_mask(variant)
-        self._rest = rest_line(params) if variant == "rest" else None  # the design model's, as the env's
+        self._ff = Feedforward(params) if variant == "tracking" else None  # the design model's, as the env's
         self.history = int(self.card.get("history", 0))
         """Window length k of a windowed policy [agent steps]; 0: it reads the estimate."""
         self.wants_measurement = self.history > 0
@@ -250,14 +250,14 @@ class PolicyController:
         if self.reference is None or self._sensors is None:
             raise NotReset(self.name)
         if self._window is None:
-            obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask, self._rest)
+            obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask, self._ff)
         else:
             if not isinstance(y, Measurement):
                 raise TypeError(
                     f"controller {self.name!r} (a window of {self.history}) reads the measurement: call "
                     f"act(x, k, y) with the sensors' Measurement y, got {type(y).__name__}"
                 )
-            o, _ = observe(y, k, self.reference, self.params.F_ref, self._mask, self._rest)
+            o, _ = observe(y, k, self.reference, self.params.F_ref, self._mask, self._ff)
             obs = self._window.push(o, self._u) if self._started else self._window.reset(o)
             self._started = True
         with self._torch.no_grad():
@@ -269,8 +269,8 @@ class PolicyController:
     def observation_jacobian(self) -> tuple[np.ndarray, list[str]]:
         """∂obs/∂x̂, shape (n_obs, n_states), and the entries' names, by the observation's definition
         (:func:`model.task.env.observe`): a channel is its row of the design model's measurement
-        matrix, F_g − F_ref the row of F_g, θ_g − θ_ref that of θ_g, a rest deviation that of its
-        channel (its rest moves with the reference only); the reference entries do not depend on
+        matrix, F_g − F_ref the row of F_g, θ_g − θ_ref that of θ_g, a deviation that of its
+        channel (its steady-motion value moves with the reference only); the reference entries do not depend on
         the state. Exact while h is linear (``GraspModel.measure_matrix``)."""
         from grasp_twin.model.symbolic.dynamics import GraspModel
         from grasp_twin.model.task.env import observation_labels
@@ -292,7 +292,7 @@ class PolicyController:
         :meth:`observation_jacobian`. Call :meth:`reset` first (the reference sets the observation)."""
         if self.reference is None or self._sensors is None:
             raise RuntimeError(f"controller {self.name!r}: call reset(reference, x0) before jacobian(x, k)")
-        obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask, self._rest)
+        obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask, self._ff)
         if getattr(self, "_net64", None) is None:
             self._net64 = float64_copy(self._net)
         J = network_jacobian(self._net64, obs)

@@ -2,7 +2,7 @@
 
 Plant for the design: the exact linear part of the reference plant's 1 ms step (Coulomb
 excluded, :func:`oracle.linear.control_step_matrices`) around the reference feedforward
-(:class:`oracle.feedforward.Feedforward`), augmented with the integrals of the force and
+(:class:`model.symbolic.feedforward.Feedforward`), augmented with the integrals of the force and
 angle errors:
 
     ξ_{k+1} = [A_d 0; T·C I]·ξ_k + [B_d; 0]·δu_k,   ξ = [x − x_ff; ∫(F_g − F_ref); ∫(θ_g − θ_ref)]
@@ -23,9 +23,9 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import setting, validate
 from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.symbolic.feedforward import Feedforward
 from grasp_twin.model.symbolic.linearize import linearize
 
-from .feedforward import Feedforward
 from .harness import NotReset, check_state
 from .linear import control_step_matrices
 

@@ -10,7 +10,7 @@ motors' common mode θ_c = (θ_m1 + θ_m2)/2 alone, while the differential mode
   target θ_g*, and an outer integral loop on the jaw error that corrects θ_g*
   (θ_g* = θ_ref + K_o·∫(θ_ref − θ_g) dt);
 * feedforward: the model's quasi-steady state of the jaw sliding along the reference
-  (:class:`oracle.feedforward.Feedforward`) gives the target angles and velocities, the
+  (:class:`model.symbolic.feedforward.Feedforward`) gives the target angles and velocities, the
   holding, back-EMF and Coulomb-friction voltages;
 * V_1 = V_c + V_d, V_2 = V_c − V_d, saturated at ±V_max; anti-windup by conditional
   integration (an integrator stops while the voltage is saturated in its direction).
@@ -31,8 +31,8 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import Reference
 from grasp_twin.model.settings import setting, validate
 from grasp_twin.model.symbolic.dynamics import T_CONTROL
+from grasp_twin.model.symbolic.feedforward import Feedforward
 
-from .feedforward import Feedforward
 from .harness import NotReset, check_state
 from .linear import motor_modes
 

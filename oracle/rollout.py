@@ -34,7 +34,7 @@ from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import IdealSensors, Measurement
 from grasp_twin.model.reference import Reference, reference_from_seed
 from grasp_twin.model.symbolic.dynamics import T_CONTROL
-from grasp_twin.model.symbolic.equilibrium import RestLine
+from grasp_twin.model.symbolic.feedforward import Feedforward
 from grasp_twin.model.task.env import EnvConfig, GraspForceEnv, observation_mask, observe
 from grasp_twin.model.task.history import Window
 from grasp_twin.model.task.metrics import episode_metrics
@@ -58,12 +58,14 @@ class ObservationPolicy:
         F_ref: float,
         V_max: float,
         history: int = 0,
-        rest: RestLine | None = None,
+        feedforward: Feedforward | None = None,
     ) -> None:
         """``config``: the env's settings (observation variant, action repeat); ``F_ref`` the episode's
         plant's [N]; ``V_max`` the bound of the env's action space [V]; ``history`` the window k [agent steps];
-        ``rest`` the env's design rest line (``GraspForceEnv.rest``), which the "rest" observation needs."""
-        self.predict, self.config, self.F_ref, self.history, self.rest = predict, config, F_ref, history, rest
+        ``feedforward`` the env's design steady motion (``GraspForceEnv.feedforward``), which the "tracking"
+        observation needs."""
+        self.predict, self.config, self.F_ref, self.history = predict, config, F_ref, history
+        self.feedforward = feedforward
         self._mask = observation_mask(config.observation)
         self._high = np.float32(V_max)
         self._window = Window(history, int(self._mask.sum()), 2) if history else None
@@ -77,7 +79,7 @@ class ObservationPolicy:
         if k % self.config.action_repeat:  # the action held, as the env holds it
             return self._u
         assert self.reference is not None and y is not None
-        obs, _ = observe(y, k, self.reference, self.F_ref, self._mask, self.rest)
+        obs, _ = observe(y, k, self.reference, self.F_ref, self._mask, self.feedforward)
         if self._window is not None:
             applied = np.clip(np.asarray(self._u, np.float32), -self._high, self._high)
             obs = self._window.push(obs, applied) if k else self._window.reset(obs)
@@ -131,7 +133,7 @@ def rollout_policy(
         env = _env_draws(params, settings, s, ref)
         cfg, p = env.config, env.plant_params
         res = run_closed_loop(
-            ObservationPolicy(predict, cfg, p.F_ref, env.params.V_max, history, env.rest),
+            ObservationPolicy(predict, cfg, p.F_ref, env.params.V_max, history, env.feedforward),
             ref,
             steps,
             plant=Plant(p, env.options),

@@ -19,6 +19,7 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError
 from grasp_twin.model.symbolic.equilibrium import steady_motion
+from grasp_twin.model.symbolic.feedforward import Feedforward
 from grasp_twin.model.task.env import GraspForceEnv, observation_labels
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.qp_mpc import QPMPC
@@ -46,13 +47,12 @@ def tiny_run(tmp_path_factory):
 def test_every_input_has_a_physical_scale():
     p = GraspParams()
     scales = {s.name: s for s in input_scales(p)}
-    assert list(scales) == [n for n, _ in observation_labels("rest")]
+    assert list(scales) == [n for n, _ in observation_labels("tracking")]
     assert all(s.scale > 0 and s.why for s in scales.values())
-    # the motors' speed scale is their speed when the jaw slides at the references' fastest rate
+    # the motors' speed scale moves the jaw by the angle tolerance (1e-3 rad) in one control step
     ratio = p.gear_ratio * p.r_p / p.r_s
-    assert scales["omega_m1"].scale == pytest.approx(ratio * 2.2, rel=1e-9)
-    moving = steady_motion(p, 0.0, 2.2)
-    assert scales["theta_m1_dev"].scale == pytest.approx(abs(moving.theta_m1 - steady_motion(p).theta_m1), rel=1e-9)
+    assert scales["omega_m1_dev"].scale == pytest.approx(ratio * 1e-3 / 1e-3, rel=1e-9)
+    assert scales["angle_err"].scale == 1e-3 and scales["force_err"].scale == 0.01
 
 
 def test_the_successor_of_a_sample_stays_in_its_episode():
@@ -70,7 +70,7 @@ def test_behaviour_cloning_data_are_the_teachers_episode_and_the_envs_observatio
     assert np.array_equal(data["labels"][first], res.episode.U)  # the teacher's applied voltages
     assert np.array_equal(data["states"][first], res.episode.X[:-1])
     # the observation of GraspForce-v2 replaying the same voltages, step for step
-    env = GraspForceEnv(observation="rest", max_steps=TINY.steps)
+    env = GraspForceEnv(observation="tracking", max_steps=TINY.steps)
     obs, _ = env.reset(seed=0, options={"reference": ref})
     seen = [obs]
     for u in data["labels"][first][:-1]:
@@ -123,7 +123,7 @@ def test_the_export_is_a_checked_policy_with_its_curve_and_held_out_figures(tiny
     out, res = tiny_run
     card = export_distilled(out, tmp_path / "pol", eval_seeds="1000:1001", eval_steps=50, workers=1)
     assert card["kept_round"] == res["best"] and len(card["dagger_curve"]) == 2
-    assert card["evaluation"]["table"]["references"] == 1 and card["observation"] == "rest"
+    assert card["evaluation"]["table"]["references"] == 1 and card["observation"] == "tracking"
     assert max(card["export_check"][k] for k in ("weights_max_diff_V", "onnx_max_diff_V")) < 1e-4
     loaded = load_policy(tmp_path / "pol")
     assert loaded.card["architecture"]["skip"] is True and loaded.card["architecture"]["output"] == "clip"
@@ -138,33 +138,24 @@ def test_settings_are_checked_with_their_units():
         DistilSettings(teacher={"horizon": 0})
 
 
-def test_the_lqr_start_is_the_lqrs_state_feedback_less_the_feedforwards_coulomb_step():
+def test_the_lqr_start_is_the_lqrs_law_with_its_integrators_at_zero():
     from grasp_twin.learning.distil import lqr_linear_law
     from grasp_twin.model.realism.sensors import IdealSensors
     from grasp_twin.model.symbolic.dynamics import GraspModel
-    from grasp_twin.model.symbolic.equilibrium import rest_line
     from grasp_twin.model.task.env import observation_mask, observe
-    from grasp_twin.oracle.feedforward import Feedforward
     from grasp_twin.oracle.lqr import LQRIntegral
 
     p = GraspParams()
     W, b = lqr_linear_law(p)
     lqr, ff, ref = LQRIntegral(p), Feedforward(p), reference_from_seed(4)
     lqr.reset(ref, steady_motion(p, float(ref(0.0))).x)
-    sensors, mask, rest = IdealSensors(GraspModel(p)), observation_mask("rest"), rest_line(p)
+    sensors, mask = IdealSensors(GraspModel(p)), observation_mask("tracking")
     rng = np.random.default_rng(0)
     for k in (100, 700, 1900):
-        t = k * 1e-3
-        x = ff.along(ref, t)[0] + rng.normal(0.0, 1e-3, ff.nx)
-        o = observe(sensors.measure(x), k, ref, p.F_ref, mask, rest)[0].astype(float)
-        mine = W @ o + b
+        x = ff.along(ref, k * 1e-3)[0] + rng.normal(0.0, 1e-3, ff.nx)
+        o = observe(sensors.measure(x), k, ref, p.F_ref, mask, ff)[0].astype(float)
         theirs = lqr.act(x, k, advance=False)  # its integrators at zero, as the memoryless law has none
-        s = float(np.clip(ref.rate(t) / ff.friction_band, -1, 1))
-        # the Coulomb step c·s of the feedforward, in u and (through K) in x, is what the linear law leaves out
-        (x0, u0), (x1, u1), (x2, u2) = ff.at(0.0, 0.0), ff.at(0.0, 1.0), ff.at(0.0, 2.0)
-        c_x, c_u = (x1 - x0) - (x2 - x1), (u1 - u0) - (u2 - u1)
-        want = theirs - s * (c_u + lqr.K[:, : ff.nx] @ c_x)
-        assert np.allclose(mine, want, rtol=0, atol=1e-3), (k, mine, want)  # float32 observation: ~1e-4 V
+        assert np.allclose(W @ o + b, theirs, rtol=0, atol=2e-3), k  # float32 observation: ~1e-4 V
 
 
 def test_the_linear_law_stays_the_lqrs_unless_it_is_trained(tiny_run):

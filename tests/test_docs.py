@@ -82,7 +82,7 @@ def test_the_environment_reference_lists_every_entry_of_both_observations_and_ev
 
 
 def test_the_env_docstring_tables_agree_with_the_observation_labels():
-    """The module docstring's hand-written tables (action, full, proximal, rest) name the units the code uses."""
+    """The module docstring's hand-written tables (action, full, proximal, tracking) name the units the code uses."""
     tables, current = [], []
     for line in (envmod.__doc__ or "").splitlines():
         m = re.match(r"^\| (\d+) \| (.+?) \| (.+?) \|$", line.strip())
@@ -91,8 +91,8 @@ def test_the_env_docstring_tables_agree_with_the_observation_labels():
         elif current:
             tables.append(current)
             current = []
-    assert [len(t) for t in tables] == [2, 12, 8, 11]
-    for table, variant in zip(tables[1:], ("full", "proximal", "rest")):
+    assert [len(t) for t in tables] == [2, 12, 8, 12]
+    for table, variant in zip(tables[1:], ("full", "proximal", "tracking")):
         assert [u for _, u in table] == [u for _, u in envmod.observation_labels(variant)]
         assert [i for i, _ in table] == list(range(len(table)))
 

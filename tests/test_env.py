@@ -25,7 +25,7 @@ def test_check_env_with_warnings_as_errors_save_the_normalisation_advice():
         warnings.simplefilter("error")
         # The env keeps volts; RescaleAction gives learners [−1, 1] (see its docstring).
         warnings.filterwarnings("ignore", message=".*recommend using a symmetric and normalized space.*")
-        # gymnasium calls every id below the newest (v2: the "rest" observation) out of date; v1 stays supported
+        # gymnasium calls every id below the newest (v2: the "tracking" observation) out of date; v1 stays supported
         warnings.filterwarnings("ignore", message=".*is out of date.*")
         check_env(gym.make(ENV_ID).unwrapped)  # made, so that it has a spec
         check_env(gym.make(ENV_ID, observation="proximal").unwrapped)

@@ -140,12 +140,12 @@ def test_every_version_is_registered_and_v1_and_v2_pass_check_env():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warnings.filterwarnings("ignore", message=".*recommend using a symmetric and normalized space.*")
-        # gymnasium calls every id below the newest (v2: the "rest" observation) out of date; v1 stays supported
+        # gymnasium calls every id below the newest (v2: the "tracking" observation) out of date; v1 stays supported
         warnings.filterwarnings("ignore", message=".*is out of date.*")
         check_env(v1)
         check_env(gym.make(ENV_ID, action_repeat=3, max_steps=30).unwrapped)
         v2 = gym.make(ENV_V2).unwrapped
-        assert v2.config == EnvConfig(observation="rest") and v2.observation_space.shape == (11,)
+        assert v2.config == EnvConfig(observation="tracking") and v2.observation_space.shape == (12,)
         check_env(v2)
 
 

@@ -6,8 +6,8 @@ import pytest
 from grasp_twin.model import GraspModel, GraspParams, ModelOptions, make_simulator, steady_motion
 from grasp_twin.model.reference import Reference, reference_from_seed
 from grasp_twin.model.symbolic.equilibrium import equilibrium
+from grasp_twin.model.symbolic.feedforward import Feedforward
 from grasp_twin.oracle.cmaes import CMAESOracle, CMAESSettings
-from grasp_twin.oracle.feedforward import Feedforward
 from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.linear import control_step_matrices, motor_modes
 from grasp_twin.oracle.lqr import LQRIntegral

@@ -57,7 +57,7 @@ CASES = [
     (EnvConfig, {"jaw_limit": 3.5}, "EnvConfig.jaw_limit must be in (0, 3.2) [rad], got 3.5"),
     (EnvConfig, {"friction": "tanh"}, "EnvConfig.friction 'tanh' is not simulable"),
     (EnvConfig, {"friction": "coulomb"}, "EnvConfig.friction must be one of"),
-    (EnvConfig, {"observation": "partial"}, "EnvConfig.observation must be one of 'full', 'proximal', 'rest'"),
+    (EnvConfig, {"observation": "partial"}, "EnvConfig.observation must be one of 'full', 'proximal', 'tracking'"),
     (EnvConfig, {"backend": "fortran"}, "EnvConfig.backend must be one of 'casadi', 'numba', 'c', got 'fortran'"),
     (
         EpisodeTask,

@@ -145,7 +145,8 @@ def environment_reference() -> str:
         "angle_err": "θ_g − θ_ref, tracking error",
         "theta_ref_rate": "dθ_ref/dt, reference rate",
     }
-    meaning |= {name: f"{channel} − its rest at θ_ref" for name, channel in envmod.REST_DEVIATIONS.items()}
+    meaning |= {name: f"{channel} − its steady motion along θ_ref" for name, channel in envmod.DEVIATIONS.items()}
+    meaning["theta_ref_dir"] = "s = clip(dθ_ref/dt / w, −1, 1), the feedforward's friction direction"
     lines = ["# The environment", "", GENERATED]
     lines += ["| id | entry point | settings | max episode steps |", "|---|---|---|---|"]
     for env_id in envmod.ENV_VERSIONS:
@@ -154,7 +155,7 @@ def environment_reference() -> str:
         lines.append(f"| `{env_id}` | `{spec.entry_point}` | `{spec.kwargs}` | {limit} |")
     lines.append("")
     lines += ["## Spaces, read off an instance", ""]
-    for variant in ("full", "proximal", "rest"):
+    for variant in ("full", "proximal", "tracking"):
         sensors = SensorSpec(channels="proximal") if variant == "proximal" else SensorSpec()
         env = envmod.GraspForceEnv(observation=variant, sensors=sensors)
         obs, act = env.observation_space, env.action_space

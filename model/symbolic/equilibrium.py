@@ -191,36 +191,3 @@ def steady_motion(
         force=float(y[OUTPUT["F_g"]]),
         state_names=model.state_names,
     )
-
-
-@dataclass(frozen=True)
-class RestLine:
-    """The rest states holding F_ref along the jaw's stroke: x_rest(θ) = x_0 + s·θ [SI units].
-
-    At rest the model is linear (no friction torque, linear tendons), so the holding state is
-    affine in the jaw angle and two solves give it exactly. A controller's inputs relative to
-    it (θ_m − θ_m,rest(θ_ref), I − I_rest(θ_ref)) are small numbers near the task, where the
-    absolute motor angles (~26 rad) keep only ~2·10⁻⁶ rad in float32.
-    """
-
-    x0: np.ndarray
-    """The rest state at θ_g = 0, in ``state_names`` order [SI units]."""
-    slope: np.ndarray
-    """∂x_rest/∂θ_g [state unit per rad]."""
-    u0: np.ndarray
-    """The holding voltages at θ_g = 0 [V]."""
-    u_slope: np.ndarray
-    """∂u_rest/∂θ_g [V/rad]."""
-    state_names: tuple[str, ...] = STATE_NAMES
-
-    def state(self, name: str, theta: float) -> float:
-        """The rest value of state ``name`` at jaw angle θ [rad] [the state's unit]."""
-        i = self.state_names.index(name)
-        return float(self.x0[i] + self.slope[i] * theta)
-
-
-@lru_cache(maxsize=16)
-def rest_line(params: GraspParams | None = None, options: ModelOptions | None = None) -> RestLine:
-    """:class:`RestLine` of ``params`` (default: the paper's) holding F_ref, from the rests at 0 and 0.1 rad."""
-    e0, e1 = equilibrium(params, 0.0, options=options), equilibrium(params, 0.1, options=options)
-    return RestLine(e0.x, (e1.x - e0.x) / 0.1, e0.u, (e1.u - e0.u) / 0.1, e0.state_names)

@@ -70,29 +70,31 @@ or error of either):
 | 6 | θ_ref(t), jaw reference | rad |
 | 7 | dθ_ref/dt, reference rate | rad/s |
 
-Variant ``"rest"`` (n = 11, ``GraspForce-v2``'s default) holds what ``"full"`` holds, with
-the motor angles and currents relative to the design model's rest state at the reference,
-x_rest(θ_ref) = x_0 + s·θ_ref (:func:`model.symbolic.equilibrium.rest_line`: the state that
-holds F_ref with the jaw at rest at θ_ref; exact, the model is linear at rest). The
-differences are formed in float64 from the measurement, then rounded: float32 keeps
-~2·10⁻⁶ rad of a 26 rad motor angle but ~10⁻¹⁰ rad of its deviation, and at the rest of a
-good controller every entry but the reference's is near zero.
+Variant ``"tracking"`` (n = 12, ``GraspForce-v2``'s default) holds what ``"full"`` holds, as
+deviations from the design model's steady motion along the reference: x_ff(θ_ref, θ̇_ref), the
+state that slides the jaw at θ̇_ref through θ_ref holding F_ref, viscous and Coulomb friction
+balanced (:class:`model.symbolic.feedforward.Feedforward`: affine in θ_ref and θ̇_ref, plus the
+Coulomb step spread over one quantum, s = clip(θ̇_ref/w, −1, 1)). Under a controller that tracks,
+every entry but the reference's is near zero, and a linear law of these entries is the LQR's
+u_ff − K·(x − x_ff) exactly. The deviations are formed in float64 from the measurement, then
+rounded: float32 keeps ~2·10⁻⁶ rad of a 26 rad motor angle but ~10⁻¹⁰ rad of its deviation.
 
 | index | observation | unit |
 |---|---|---|
-| 0 | ω_m1, motor 1 velocity | rad/s |
-| 1 | ω_m2, motor 2 velocity | rad/s |
-| 2 | ω_g, jaw velocity | rad/s |
-| 3 | F_g − F_ref, grasp-force error | N |
-| 4 | θ_ref(t), jaw reference | rad |
-| 5 | θ_g − θ_ref, tracking error | rad |
-| 6 | dθ_ref/dt, reference rate | rad/s |
-| 7 | θ_m1 − θ_m1,rest(θ_ref), motor 1 angle from its rest | rad |
-| 8 | θ_m2 − θ_m2,rest(θ_ref), motor 2 angle from its rest | rad |
-| 9 | I_1 − I_1,rest, motor 1 current from its holding current | A |
-| 10 | I_2 − I_2,rest, motor 2 current from its holding current | A |
+| 0 | F_g − F_ref, grasp-force error | N |
+| 1 | θ_ref(t), jaw reference | rad |
+| 2 | θ_g − θ_ref, tracking error | rad |
+| 3 | dθ_ref/dt, reference rate | rad/s |
+| 4 | s, the feedforward's friction direction clip(θ̇_ref/w, −1, 1) | – |
+| 5 | θ_m1 − θ_m1,ff, motor 1 angle from its steady motion | rad |
+| 6 | ω_m1 − ω_m1,ff, motor 1 velocity from its steady motion | rad/s |
+| 7 | θ_m2 − θ_m2,ff, motor 2 angle from its steady motion | rad |
+| 8 | ω_m2 − ω_m2,ff, motor 2 velocity from its steady motion | rad/s |
+| 9 | ω_g − θ̇_ref, jaw velocity error | rad/s |
+| 10 | I_1 − I_1,ff, motor 1 current from its steady motion | A |
+| 11 | I_2 − I_2,ff, motor 2 current from its steady motion | A |
 
-It runs on sensors of any channel set; ``"full"`` and ``"rest"`` need the distal channels
+It runs on sensors of any channel set; ``"full"`` and ``"tracking"`` need the distal channels
 (``SensorSpec(channels="all")``).
 
 ## Reward
@@ -169,7 +171,7 @@ control steps (3 s), i.e. 3000/k agent steps (``max_steps`` must be a multiple o
 
 ## Version history
 
-* v2: v1 with the ``"rest"`` observation as its default (the rewards, dynamics and episode
+* v2: v1 with the ``"tracking"`` observation as its default (the rewards, dynamics and episode
   end are v1's): the input of the distilled policies (``grasp train distil``).
 * v1: the terminal penalty P (``reward="penalised"``, default P = 2·c_max·max_steps) and
   ``action_repeat``; everything else as v0. An episode that never terminates has the same
@@ -198,11 +200,12 @@ from ..reference import Reference, sample_reference
 from ..settings import SettingError, setting, validate
 from ..sim.simulate import BACKENDS, make_simulator
 from ..symbolic.dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw
-from ..symbolic.equilibrium import RestLine, equilibrium, rest_line
+from ..symbolic.equilibrium import equilibrium
+from ..symbolic.feedforward import Feedforward
 from .loop import FORCE_BAND, JAW_LIMIT, Loop
 
-ObservationVariant = Literal["full", "proximal", "rest"]
-OBSERVATION_CHANNELS: dict[str, ChannelSet] = {"full": "all", "proximal": "proximal", "rest": "all"}
+ObservationVariant = Literal["full", "proximal", "tracking"]
+OBSERVATION_CHANNELS: dict[str, ChannelSet] = {"full": "all", "proximal": "proximal", "tracking": "all"}
 """Observation variant → the channel set its sensors measure (``SensorSpec.channels``)."""
 RewardVariant = Literal["penalised", "paper"]
 #: Θ_ref: the largest |θ_ref| of the reference family (model.reference): |θ_0| + Σ|A_k| ≤ 2·Σ max|A_k|
@@ -233,8 +236,8 @@ class EnvConfig:
     agent's step is k ms [control steps]. ``max_steps`` must be a multiple of it."""
     observation: ObservationVariant = "full"
     """Observation variant: "full", "proximal" (motor side and reference only: no jaw angle,
-    jaw velocity, force or force error) or "rest" (``GraspForce-v2``'s: the full observation's
-    information with the motor angles and currents relative to the design model's rest at θ_ref)."""
+    jaw velocity, force or force error) or "tracking" (``GraspForce-v2``'s: the full observation's
+    information as deviations from the design model's steady motion along the reference)."""
     sensors: SensorSpec = SensorSpec()
     """The sensors the observation is read from (``SensorSpec``: preset "ideal" or "realistic",
     channels "all" or "proximal"); the reward and ``info`` use the true plant."""
@@ -293,7 +296,7 @@ class EnvConfig:
         preset(self.plant_preset)  # a ValueError naming the known presets
         if not isinstance(self.sensors, SensorSpec):
             raise SettingError(f"EnvConfig.sensors must be a SensorSpec, got {type(self.sensors).__name__}")
-        if self.observation in ("full", "rest") and self.sensors.channels != "all":
+        if self.observation in ("full", "tracking") and self.sensors.channels != "all":
             raise SettingError(
                 f"EnvConfig: the {self.observation!r} observation reads the distal channels, which sensors with "
                 f"channels={self.sensors.channels!r} do not measure; use observation='proximal'"
@@ -356,12 +359,20 @@ def discount(horizon: float, step: float = T_CONTROL) -> float:
 _STATE_ENTRIES = tuple(s.name for s in STATES)  # the first entries of the full observation, measured by name
 #: What the proximal variant keeps: the motor side's channels and the reference.
 _PROXIMAL_ENTRIES = ("theta_m1", "omega_m1", "theta_m2", "omega_m2", "I_1", "I_2", "theta_ref", "theta_ref_rate")
-#: The rest variant's deviations: entry → the channel it is read from, relative to its rest at θ_ref.
-REST_DEVIATIONS = {"theta_m1_dev": "theta_m1", "theta_m2_dev": "theta_m2", "I_1_dev": "I_1", "I_2_dev": "I_2"}
-#: What the rest variant keeps: the velocities, both errors, the reference and the deviations (θ_g is
-#: θ_ref + angle_err; the motor angles and currents are their deviations plus the rest line's).
-_REST_ENTRIES = ("omega_m1", "omega_m2", "omega_g", "force_err", "theta_ref", "angle_err", "theta_ref_rate")
-_REST_ENTRIES += tuple(REST_DEVIATIONS)
+#: The tracking variant's deviations: entry → the state channel it reads, less the channel's value in the
+#: design model's steady motion along the reference (θ_g's deviation is angle_err).
+DEVIATIONS = {
+    "theta_m1_dev": "theta_m1",
+    "omega_m1_dev": "omega_m1",
+    "theta_m2_dev": "theta_m2",
+    "omega_m2_dev": "omega_m2",
+    "omega_g_dev": "omega_g",
+    "I_1_dev": "I_1",
+    "I_2_dev": "I_2",
+}
+#: What the tracking variant keeps: both errors, the reference (angle, rate and the feedforward's
+#: friction direction) and the deviations.
+_TRACKING_ENTRIES = ("force_err", "theta_ref", "angle_err", "theta_ref_rate", "theta_ref_dir", *DEVIATIONS)
 _THETA_REF_BOUND = np.pi  # rad; the family reaches at most 2·Σ|A_k| ≈ 0.44 rad
 _RATE_BOUND = 50.0  # rad/s; the family reaches at most ≈ 2.2 rad/s
 _F_BOUND = next(s.bound for s in OUTPUTS if s.name == "F_g")
@@ -377,7 +388,7 @@ def _all_labels() -> list[tuple[str, str]]:
         ("angle_err", "rad"),
         ("theta_ref_rate", "rad/s"),
     ]
-    return full + [(name, units[channel]) for name, channel in REST_DEVIATIONS.items()]
+    return full + [("theta_ref_dir", "–")] + [(name, units[channel]) for name, channel in DEVIATIONS.items()]
 
 
 _ALL_LABELS = _all_labels()
@@ -388,16 +399,20 @@ def observation_labels(variant: ObservationVariant) -> list[tuple[str, str]]:
     """(name, unit) of each observation entry."""
     if variant == "full":
         return _ALL_LABELS[:_FULL_COUNT]
-    keep = _PROXIMAL_ENTRIES if variant == "proximal" else _REST_ENTRIES
+    keep = _PROXIMAL_ENTRIES if variant == "proximal" else _TRACKING_ENTRIES
     return [lab for lab in _ALL_LABELS if lab[0] in keep]
 
 
 def entry_channel(name: str) -> str | None:
     """The measured channel an observation entry is a function of, with unit slope (``force_err``:
-    F_g; ``angle_err``: θ_g; a rest deviation: its channel); None for the reference's entries."""
-    if name in ("theta_ref", "theta_ref_rate"):
+    F_g; ``angle_err``: θ_g; a deviation: its channel); None for the reference's entries."""
+    if name in REFERENCE_ENTRIES:
         return None
-    return {"force_err": "F_g", "angle_err": "theta_g"}.get(name, REST_DEVIATIONS.get(name, name))
+    return {"force_err": "F_g", "angle_err": "theta_g"}.get(name, DEVIATIONS.get(name, name))
+
+
+REFERENCE_ENTRIES = ("theta_ref", "theta_ref_rate", "theta_ref_dir")
+"""Entries that are functions of the reference alone, not of the plant's state."""
 
 
 def observation_mask(variant: ObservationVariant) -> np.ndarray:
@@ -415,7 +430,7 @@ def observe(
     reference: Reference,
     F_ref: float,
     mask: np.ndarray,
-    rest: RestLine | None = None,
+    feedforward: Feedforward | None = None,
 ) -> tuple[np.ndarray, dict[str, float]]:
     """The observation at control step k (t = k·T_c) from the measurement y, and the
     signals it was made of (measured: ``F_g``, ``force_err``, ``angle_err`` where the
@@ -424,14 +439,23 @@ def observe(
     Every entry is read from a measured channel by name (the sensors' ``Measurement``), so
     the observation never touches the plant's state, and a variant reads only the
     channels it keeps (the proximal one runs on proximal sensors). One definition for the
-    env and for anything that runs a policy outside it. The rest variant's deviations
-    (e.g. θ_m1 − θ_m1,rest(θ_ref)) need the design model's ``rest`` line; they are formed in
-    float64 before the observation is rounded to float32.
+    env and for anything that runs a policy outside it. The tracking variant's entries (e.g.
+    θ_m1 − θ_m1,ff(θ_ref, θ̇_ref), and the friction direction) need the design model's
+    ``feedforward``; the deviations are formed in float64 before the observation is rounded to float32.
     """
     t = k * T_CONTROL
     ref = float(reference(t))
     signals: dict[str, float] = {"theta_ref": ref, "t": t}
     keep = [n for n, m in zip(_ALL_NAMES, mask) if m]
+    x_ff = None
+    if any(n in DEVIATIONS or n == "theta_ref_dir" for n in keep):
+        if feedforward is None:
+            raise ValueError(
+                "the tracking observation's entries are relative to the design model's steady motion: pass its "
+                "model.symbolic.feedforward.Feedforward as feedforward"
+            )
+        rate = float(reference.rate(t))
+        x_ff = feedforward.at(ref, rate)[0]
     values = []
     for name in keep:
         if name == "force_err":
@@ -443,14 +467,13 @@ def observe(
             value = ref
         elif name == "theta_ref_rate":
             value = float(reference.rate(t))
-        elif name in REST_DEVIATIONS:
-            if rest is None:
-                raise ValueError(
-                    f"observation entry {name!r} is relative to the design model's rest: pass its "
-                    "model.symbolic.equilibrium.rest_line as rest"
-                )
-            channel = REST_DEVIATIONS[name]
-            value = y[channel] - rest.state(channel, ref)
+        elif name == "theta_ref_dir":
+            assert feedforward is not None
+            value = feedforward.direction(float(reference.rate(t)))
+        elif name in DEVIATIONS:
+            assert feedforward is not None and x_ff is not None
+            channel = DEVIATIONS[name]
+            value = y[channel] - x_ff[feedforward.state_names.index(channel)]
         else:
             value = y[name]
         values.append(value)
@@ -464,8 +487,8 @@ def _bounds(variant: ObservationVariant) -> np.ndarray:
         "angle_err": _THETA_G_BOUND + _THETA_REF_BOUND,
         "theta_ref_rate": _RATE_BOUND,
     }
-    # a deviation is a channel (within its bound) less its rest (within the same bound)
-    by_name |= {name: 2.0 * by_name[channel] for name, channel in REST_DEVIATIONS.items()}
+    # a deviation is a channel (within its bound) less its steady-motion value (within the same bound)
+    by_name |= {name: 2.0 * by_name[channel] for name, channel in DEVIATIONS.items()} | {"theta_ref_dir": 1.0}
     return np.array([by_name[n] for n, _ in observation_labels(variant)])
 
 
@@ -497,8 +520,8 @@ class GraspForceEnv(gym.Env):
         high = _bounds(self.config.observation).astype(np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self._keep = observation_mask(self.config.observation)
-        self.rest = rest_line(self.params, self.options) if self.config.observation == "rest" else None
-        """The design model's rest line the "rest" observation is relative to (None for the others)."""
+        self.feedforward = Feedforward(self.params) if self.config.observation == "tracking" else None
+        """The design model's steady motion the "tracking" observation is relative to (None for the others)."""
         self._penalty = self.config.penalty
         self.reference: Reference | None = None
         self.x = np.zeros(self.sim.nx)
@@ -509,7 +532,9 @@ class GraspForceEnv(gym.Env):
         assert self.reference is not None
         assert self._loop is not None
         self.measurement = self._loop.y  # sampled by the loop, once per control step
-        obs, _ = observe(self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep, self.rest)
+        obs, _ = observe(
+            self.measurement, self.steps, self.reference, self.plant_params.F_ref, self._keep, self.feedforward
+        )
         truth = self.measurement if self._truth is self._sensors else self._truth.measure(self.x)
         t = self.steps * T_CONTROL
         ref = float(self.reference(t))
@@ -645,11 +670,11 @@ ENV_V0 = "GraspForce-v0"
 ENV_ID = "GraspForce-v1"
 """The current task: what new collections and training use."""
 ENV_V2 = "GraspForce-v2"
-"""v1 with the "rest" observation: what distilled policies read."""
+"""v1 with the "tracking" observation: what distilled policies read."""
 ENV_VERSIONS: dict[str, dict[str, Any]] = {
     ENV_V0: {"reward": "paper"},
     ENV_ID: {"reward": "penalised"},
-    ENV_V2: {"reward": "penalised", "observation": "rest"},
+    ENV_V2: {"reward": "penalised", "observation": "tracking"},
 }
 """Each registered id and the settings that make it (the rest are ``EnvConfig``'s defaults)."""
 

@@ -39,6 +39,8 @@ class Feedforward:
             return np.concatenate([e.x, e.u])
 
         base = xu(0.0, 0.0)
+        self.state_names = steady_motion(params, 0.0, 0.0).state_names
+        """Names of the entries of x_ff (the model's states)."""
         self._x0 = base
         self._a = (xu(0.1, 0.0) - base) / 0.1
         self._b = xu(0.0, 2.0) - xu(0.0, 1.0)
@@ -55,11 +57,18 @@ class Feedforward:
             self._force_slope = (np.asarray(e1.x - e0.x, dtype=float), np.asarray(e1.u - e0.u, dtype=float))
         return self._force_slope
 
+    def direction(self, omega_g: float) -> float:
+        """s, the Coulomb step's share at jaw velocity ``omega_g`` [rad/s]: clip(ω_g/w, −1, 1) [–]."""
+        w = self.friction_band
+        return float(np.sign(omega_g)) if w <= 0 else float(np.clip(omega_g / w, -1.0, 1.0))
+
+    def affine(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(x_0, a, b, c) of [x_ff; u_ff] = x_0 + a·θ_g + b·ω_g + c·s, each (nx + 2,) [SI units]."""
+        return self._x0.copy(), self._a.copy(), self._b.copy(), self._c.copy()
+
     def at(self, theta_g: float, omega_g: float) -> tuple[np.ndarray, np.ndarray]:
         """(x_ff, u_ff) for the jaw at ``theta_g`` [rad] sliding at ``omega_g`` [rad/s]."""
-        w = self.friction_band
-        s = np.sign(omega_g) if w <= 0 else float(np.clip(omega_g / w, -1.0, 1.0))
-        v = self._x0 + self._a * theta_g + self._b * omega_g + self._c * s
+        v = self._x0 + self._a * theta_g + self._b * omega_g + self._c * self.direction(omega_g)
         return v[: self.nx], v[self.nx :]
 
     def along(self, reference: Reference, t: float) -> tuple[np.ndarray, np.ndarray]:
