@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.atomic import atomic_path, write_json_atomic
-from grasp_twin.model.parallel import default_workers, parallel_map
+from grasp_twin.model.parallel import parallel_map
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.sensors import IdealSensors
 from grasp_twin.model.reference import reference_from_seed
@@ -160,7 +160,7 @@ class DistilSettings:
     """Episode length [control steps of 1 ms]."""
     updates: int = setting(6000, "updates", min=1, min_inclusive=True, max=10_000_000)
     """Gradient steps of each round's training [updates]."""
-    batch: int = setting(512, "samples", min=1, min_inclusive=True, max=1_000_000)
+    batch: int = setting(256, "samples", min=1, min_inclusive=True, max=1_000_000)
     """Minibatch size [samples]."""
     learning_rate: float = setting(1e-3, "–", min=0.0, max=1.0)
     """Adam's step size at the start of a round, cosine-decayed to 1 % by its end [–]."""
@@ -408,14 +408,19 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
     net.train()
     trained = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(trained, lr=settings.learning_rate)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, settings.updates, eta_min=0.01 * settings.learning_rate)
     state_entries = torch.as_tensor(
         [n not in REFERENCE_ENTRIES for n, _ in observation_labels(VARIANT)], dtype=torch.float32
     )
 
-    def mlp(z):
-        return net.head(net.encoder(z))
+    has_skip = getattr(net, "skip", None) is not None
 
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, settings.updates, eta_min=0.01 * settings.learning_rate)
+    def forward(o):
+        """The MLP's part and the clipped voltages of a batch (the network's own equations, output "clip")."""
+        z = (o - net.mean) / net.std
+        m = net.head(net.encoder(z))
+        return m, torch.clamp(m + net.skip(z) if has_skip else m, net.low, net.high)
+
     scale = net.std.detach()
     sums = {"action": 0.0, "temporal": 0.0, "spatial": 0.0, "gain": 0.0}
     tail = max(1, settings.updates // 10)  # the figures of the round's last tenth
@@ -423,23 +428,18 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
     for step in range(settings.updates):
         idx = torch.randint(len(obs), (min(settings.batch, len(obs)),), generator=gen)
         o = obs[idx]
-        u = net(o)
+        n = len(o)
+        # one pass over the stacked inputs of every term: the sample, its successor, its spatial and its
+        # gain perturbation (the last on the state's entries only)
+        noise = torch.randn(o.shape, generator=gen) * settings.sigma_S * scale
+        e = torch.randn(o.shape, generator=gen) * state_entries
+        m_all, u_all = forward(torch.cat([o, obs[succ[idx]], o + noise, o + settings.sigma_J * e * scale]))
+        u = u_all[:n]
         action = ((u - lab[idx]) ** 2).sum(1).mean()
-        loss = action
-        temporal = spatial = torch.zeros(())
-        if settings.lambda_T > 0:
-            temporal = ((u - net(obs[succ[idx]])) ** 2).sum(1).mean()
-            loss = loss + settings.lambda_T * temporal
-        if settings.lambda_S > 0:
-            noise = torch.randn(o.shape, generator=gen) * settings.sigma_S * scale
-            spatial = ((u - net(o + noise)) ** 2).sum(1).mean()
-            loss = loss + settings.lambda_S * spatial
-        gain = torch.zeros(())
-        if settings.lambda_J > 0:
-            z = (o - net.mean) / net.std
-            e = torch.randn(o.shape, generator=gen) * state_entries
-            gain = ((mlp(z + settings.sigma_J * e) - mlp(z)) ** 2).sum(1).mean() / settings.sigma_J**2
-            loss = loss + settings.lambda_J * gain
+        temporal = ((u - u_all[n : 2 * n]) ** 2).sum(1).mean()
+        spatial = ((u - u_all[2 * n : 3 * n]) ** 2).sum(1).mean()
+        gain = ((m_all[3 * n :] - m_all[:n]) ** 2).sum(1).mean() / settings.sigma_J**2
+        loss = action + settings.lambda_T * temporal + settings.lambda_S * spatial + settings.lambda_J * gain
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -592,10 +592,9 @@ def train_distil(
             continue
         agg = _aggregate(parts)
         net = new_network(settings, params, agg) if net is None else _fresh_copy(net)
-        # the round's training runs alone between the gathers: on every core the workers had
-        torch.set_num_threads(workers or default_workers())
-        fit = train_round(net, agg, settings, r)
+        # one thread: a second one made the updates ten times slower on a shared, loaded machine
         torch.set_num_threads(1)
+        fit = train_round(net, agg, settings, r)
         save_policy(policy_dir, net, settings, params, {"round": r})
         sel = select(policy_dir, settings, workers, ray_address)
         entry = {
