@@ -60,7 +60,7 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.sensors import IdealSensors
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError, setting, validate
-from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel
+from grasp_twin.model.symbolic.dynamics import GraspModel
 from grasp_twin.model.symbolic.feedforward import Feedforward
 from grasp_twin.model.task.env import (
     DEVIATIONS,
@@ -71,6 +71,7 @@ from grasp_twin.model.task.env import (
     observation_mask,
     observe,
 )
+from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.qp_mpc import QPMPC, QPMPCSettings
 
 from .runs import RunError, check_record
@@ -80,6 +81,8 @@ KIND = "distil"
 VARIANT = "tracking"
 REFERENCE_RATE_BOUND = 2.2
 """The largest |dθ_ref/dt| of the reference family (:mod:`model.reference`) [rad/s]."""
+REFERENCE_ACCEL_BOUND = 20.0
+"""The largest |d²θ_ref/dt²| of the reference family [rad/s²] (19.8 over seeds 0–1999)."""
 SELECTION_SEEDS = tuple(range(900, 912))
 """References the kept round is chosen on: apart from the training ones (0 …) and the held-out ones (1000 …)."""
 
@@ -97,42 +100,31 @@ class InputScale:
 
 
 def input_scales(params: GraspParams | None = None) -> list[InputScale]:
-    """The "tracking" observation's scales, from the task's tolerances through the plant's statics (never
-    from data: under a learner's control the entries must stay in the range they had under the
-    teacher's). The tolerances are the LQR's Bryson scales: 0.01 N and 10⁻³ rad."""
+    """The "tracking" observation's scales, from the task's tolerances, the references' bounds and the LQR's
+    law (never from data: under a learner's control the entries must stay in the range they had under
+    the teacher's). The tolerances are the LQR's Bryson scales: 0.01 N and 10⁻³ rad."""
     p = params or GraspParams()
     ff = Feedforward(p)
     names = ff.state_names
-    _x0, a, _, _ = ff.affine()
     force_tol, angle_tol = 0.01, 1e-3
-    per_force = ff.force_slope()[0]  # ∂x_ff/∂F_ref [per N]
-    moving = ff.at(0.0, REFERENCE_RATE_BOUND)[0] - ff.at(0.0, 0.0)[0]
 
-    def of(name: str, v: np.ndarray) -> float:
-        return float(abs(v[names.index(name)]))
+    # a deviation of the plant's state: the one at which the LQR's law commands 1 V, so that a unit of
+    # every state input weighs alike in the loop (a unit of 0.016 A, the current of the fastest steady
+    # motion, let the network's gain on the currents reach 30× the LQR's and the loop go unstable)
+    K = LQRIntegral(p).K[:, : len(names)]
 
-    theta_m = max(of("theta_m1", per_force) * force_tol, of("theta_m1", a) * angle_tol)
-    omega_m = of("theta_m1", a) * angle_tol / T_CONTROL
-    current = of("I_1", moving)
-    why_theta = "the motor angle that moves the force by its tolerance (the larger of that and the jaw's)"
-    why_omega = "the motor speed that moves the jaw by its tolerance in one control step"
-    why_current = (
-        f"the current beyond holding that steady motion at the references' fastest {REFERENCE_RATE_BOUND} rad/s needs"
-    )
+    def one_volt(state: str) -> float:
+        return float(1.0 / np.abs(K[:, names.index(state)]).max())
+
+    why_dev = "the deviation at which the LQR's state feedback commands 1 V"
     table = {
         "force_err": (force_tol, "the force tolerance (0.08 % of F_ref)"),
         "theta_ref": (REFERENCE_ANGLE_BOUND, "the references' largest |θ_ref|"),
         "angle_err": (angle_tol, "the angle tolerance"),
         "theta_ref_rate": (REFERENCE_RATE_BOUND, "the references' fastest rate"),
+        "theta_ref_accel": (REFERENCE_ACCEL_BOUND, "the references' largest acceleration"),
         "theta_ref_dir": (1.0, "its range"),
-        "theta_m1_dev": (theta_m, why_theta),
-        "omega_m1_dev": (omega_m, why_omega),
-        "theta_m2_dev": (theta_m, why_theta),
-        "omega_m2_dev": (omega_m, why_omega),
-        "omega_g_dev": (angle_tol / T_CONTROL, "the jaw speed that covers the angle tolerance in one control step"),
-        "I_1_dev": (current, why_current),
-        "I_2_dev": (current, why_current),
-    }
+    } | {name: (one_volt(channel), why_dev) for name, channel in DEVIATIONS.items()}
     return [InputScale(n, u, *table[n]) for n, u in observation_labels(VARIANT)]
 
 
@@ -353,15 +345,13 @@ def lqr_linear_law(params: GraspParams) -> tuple[np.ndarray, np.ndarray]:
         u = u_ff(θ_ref, θ̇_ref) − K_x·(x − x_ff(θ_ref, θ̇_ref)),   u_ff = u_0 + a_u·θ_ref + b_u·θ̇_ref + c_u·s
 
     exactly, since the observation holds x − x_ff (its deviations and angle error), θ_ref, θ̇_ref and s."""
-    from grasp_twin.oracle.lqr import LQRIntegral
-
     lqr, ff = LQRIntegral(params), Feedforward(params)
     names = ff.state_names
     nx = len(names)
     K = lqr.K[:, :nx]
     x0, a, b, c = ff.affine()
     state_of = {"angle_err": "theta_g"} | DEVIATIONS
-    reference = {"theta_ref": a[nx:], "theta_ref_rate": b[nx:], "theta_ref_dir": c[nx:]}
+    reference = {"theta_ref": a[nx:], "theta_ref_rate": b[nx:], "theta_ref_dir": c[nx:]}  # the accel: none
     labels = [n for n, _ in observation_labels(VARIANT)]
     W = np.zeros((2, len(labels)))
     for j, name in enumerate(labels):

@@ -64,6 +64,16 @@ class Reference:
             out = out + (a * w * np.cos(arg) if self.family == "sin" else -a * w * np.sin(arg))
         return out
 
+    def acceleration(self, t: float | np.ndarray) -> np.ndarray:
+        """d²θ_ref/dt² at time(s) t [s] → [rad/s²]."""
+        t = np.asarray(t, dtype=float)
+        trig = np.sin if self.family == "sin" else np.cos
+        out = np.zeros(t.shape)
+        for a, f in zip(self.amplitudes, self.frequencies):
+            w = 2 * np.pi * f
+            out = out - a * w * w * trig(w * t + self.phase)
+        return out
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "family": self.family,

@@ -49,9 +49,11 @@ def test_every_input_has_a_physical_scale():
     scales = {s.name: s for s in input_scales(p)}
     assert list(scales) == [n for n, _ in observation_labels("tracking")]
     assert all(s.scale > 0 and s.why for s in scales.values())
-    # the motors' speed scale moves the jaw by the angle tolerance (1e-3 rad) in one control step
-    ratio = p.gear_ratio * p.r_p / p.r_s
-    assert scales["omega_m1_dev"].scale == pytest.approx(ratio * 1e-3 / 1e-3, rel=1e-9)
+    # a state deviation's scale is the one at which the LQR commands 1 V on the motor it moves most
+    from grasp_twin.oracle.lqr import LQRIntegral
+
+    K = LQRIntegral(p).K
+    assert np.abs(K[:, 6]).max() * scales["I_1_dev"].scale == pytest.approx(1.0, rel=1e-12)  # 6: I_1
     assert scales["angle_err"].scale == 1e-3 and scales["force_err"].scale == 0.01
 
 

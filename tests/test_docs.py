@@ -91,7 +91,7 @@ def test_the_env_docstring_tables_agree_with_the_observation_labels():
         elif current:
             tables.append(current)
             current = []
-    assert [len(t) for t in tables] == [2, 12, 8, 12]
+    assert [len(t) for t in tables] == [2, 12, 8, 13]
     for table, variant in zip(tables[1:], ("full", "proximal", "tracking")):
         assert [u for _, u in table] == [u for _, u in envmod.observation_labels(variant)]
         assert [i for i, _ in table] == list(range(len(table)))

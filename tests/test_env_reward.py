@@ -145,7 +145,7 @@ def test_every_version_is_registered_and_v1_and_v2_pass_check_env():
         check_env(v1)
         check_env(gym.make(ENV_ID, action_repeat=3, max_steps=30).unwrapped)
         v2 = gym.make(ENV_V2).unwrapped
-        assert v2.config == EnvConfig(observation="tracking") and v2.observation_space.shape == (12,)
+        assert v2.config == EnvConfig(observation="tracking") and v2.observation_space.shape == (13,)
         check_env(v2)
 
 

@@ -146,6 +146,7 @@ def environment_reference() -> str:
         "theta_ref_rate": "dθ_ref/dt, reference rate",
     }
     meaning |= {name: f"{channel} − its steady motion along θ_ref" for name, channel in envmod.DEVIATIONS.items()}
+    meaning["theta_ref_accel"] = "d²θ_ref/dt², reference acceleration"
     meaning["theta_ref_dir"] = "s = clip(dθ_ref/dt / w, −1, 1), the feedforward's friction direction"
     lines = ["# The environment", "", GENERATED]
     lines += ["| id | entry point | settings | max episode steps |", "|---|---|---|---|"]

@@ -70,14 +70,15 @@ or error of either):
 | 6 | θ_ref(t), jaw reference | rad |
 | 7 | dθ_ref/dt, reference rate | rad/s |
 
-Variant ``"tracking"`` (n = 12, ``GraspForce-v2``'s default) holds what ``"full"`` holds, as
+Variant ``"tracking"`` (n = 13, ``GraspForce-v2``'s default) holds what ``"full"`` holds, as
 deviations from the design model's steady motion along the reference: x_ff(θ_ref, θ̇_ref), the
 state that slides the jaw at θ̇_ref through θ_ref holding F_ref, viscous and Coulomb friction
 balanced (:class:`model.symbolic.feedforward.Feedforward`: affine in θ_ref and θ̇_ref, plus the
 Coulomb step spread over one quantum, s = clip(θ̇_ref/w, −1, 1)). Under a controller that tracks,
 every entry but the reference's is near zero, and a linear law of these entries is the LQR's
-u_ff − K·(x − x_ff) exactly. The deviations are formed in float64 from the measurement, then
-rounded: float32 keeps ~2·10⁻⁶ rad of a 26 rad motor angle but ~10⁻¹⁰ rad of its deviation.
+u_ff − K·(x − x_ff) exactly; the acceleration is what a planner's preview would add. The
+deviations are formed in float64 from the measurement, then rounded: float32 keeps ~2·10⁻⁶ rad
+of a 26 rad motor angle but ~10⁻¹⁰ rad of its deviation.
 
 | index | observation | unit |
 |---|---|---|
@@ -85,14 +86,15 @@ rounded: float32 keeps ~2·10⁻⁶ rad of a 26 rad motor angle but ~10⁻¹⁰ 
 | 1 | θ_ref(t), jaw reference | rad |
 | 2 | θ_g − θ_ref, tracking error | rad |
 | 3 | dθ_ref/dt, reference rate | rad/s |
-| 4 | s, the feedforward's friction direction clip(θ̇_ref/w, −1, 1) | – |
-| 5 | θ_m1 − θ_m1,ff, motor 1 angle from its steady motion | rad |
-| 6 | ω_m1 − ω_m1,ff, motor 1 velocity from its steady motion | rad/s |
-| 7 | θ_m2 − θ_m2,ff, motor 2 angle from its steady motion | rad |
-| 8 | ω_m2 − ω_m2,ff, motor 2 velocity from its steady motion | rad/s |
-| 9 | ω_g − θ̇_ref, jaw velocity error | rad/s |
-| 10 | I_1 − I_1,ff, motor 1 current from its steady motion | A |
-| 11 | I_2 − I_2,ff, motor 2 current from its steady motion | A |
+| 4 | d²θ_ref/dt², reference acceleration | rad/s² |
+| 5 | s, the feedforward's friction direction clip(θ̇_ref/w, −1, 1) | – |
+| 6 | θ_m1 − θ_m1,ff, motor 1 angle from its steady motion | rad |
+| 7 | ω_m1 − ω_m1,ff, motor 1 velocity from its steady motion | rad/s |
+| 8 | θ_m2 − θ_m2,ff, motor 2 angle from its steady motion | rad |
+| 9 | ω_m2 − ω_m2,ff, motor 2 velocity from its steady motion | rad/s |
+| 10 | ω_g − θ̇_ref, jaw velocity error | rad/s |
+| 11 | I_1 − I_1,ff, motor 1 current from its steady motion | A |
+| 12 | I_2 − I_2,ff, motor 2 current from its steady motion | A |
 
 It runs on sensors of any channel set; ``"full"`` and ``"tracking"`` need the distal channels
 (``SensorSpec(channels="all")``).
@@ -370,11 +372,20 @@ DEVIATIONS = {
     "I_1_dev": "I_1",
     "I_2_dev": "I_2",
 }
-#: What the tracking variant keeps: both errors, the reference (angle, rate and the feedforward's
-#: friction direction) and the deviations.
-_TRACKING_ENTRIES = ("force_err", "theta_ref", "angle_err", "theta_ref_rate", "theta_ref_dir", *DEVIATIONS)
+#: What the tracking variant keeps: both errors, the reference (angle, rate, acceleration and the
+#: feedforward's friction direction) and the deviations.
+_TRACKING_ENTRIES = (
+    "force_err",
+    "theta_ref",
+    "angle_err",
+    "theta_ref_rate",
+    "theta_ref_accel",
+    "theta_ref_dir",
+    *DEVIATIONS,
+)
 _THETA_REF_BOUND = np.pi  # rad; the family reaches at most 2·Σ|A_k| ≈ 0.44 rad
 _RATE_BOUND = 50.0  # rad/s; the family reaches at most ≈ 2.2 rad/s
+_ACCEL_BOUND = 2000.0  # rad/s²; the family reaches at most ≈ 20 rad/s²
 _F_BOUND = next(s.bound for s in OUTPUTS if s.name == "F_g")
 _THETA_G_BOUND = next(s.bound for s in STATES if s.name == "theta_g")
 
@@ -388,7 +399,11 @@ def _all_labels() -> list[tuple[str, str]]:
         ("angle_err", "rad"),
         ("theta_ref_rate", "rad/s"),
     ]
-    return full + [("theta_ref_dir", "–")] + [(name, units[channel]) for name, channel in DEVIATIONS.items()]
+    return (
+        full
+        + [("theta_ref_accel", "rad/s²"), ("theta_ref_dir", "–")]
+        + [(name, units[channel]) for name, channel in DEVIATIONS.items()]
+    )
 
 
 _ALL_LABELS = _all_labels()
@@ -411,7 +426,7 @@ def entry_channel(name: str) -> str | None:
     return {"force_err": "F_g", "angle_err": "theta_g"}.get(name, DEVIATIONS.get(name, name))
 
 
-REFERENCE_ENTRIES = ("theta_ref", "theta_ref_rate", "theta_ref_dir")
+REFERENCE_ENTRIES = ("theta_ref", "theta_ref_rate", "theta_ref_accel", "theta_ref_dir")
 """Entries that are functions of the reference alone, not of the plant's state."""
 
 
@@ -467,6 +482,8 @@ def observe(
             value = ref
         elif name == "theta_ref_rate":
             value = float(reference.rate(t))
+        elif name == "theta_ref_accel":
+            value = float(reference.acceleration(t))
         elif name == "theta_ref_dir":
             assert feedforward is not None
             value = feedforward.direction(float(reference.rate(t)))
@@ -488,7 +505,10 @@ def _bounds(variant: ObservationVariant) -> np.ndarray:
         "theta_ref_rate": _RATE_BOUND,
     }
     # a deviation is a channel (within its bound) less its steady-motion value (within the same bound)
-    by_name |= {name: 2.0 * by_name[channel] for name, channel in DEVIATIONS.items()} | {"theta_ref_dir": 1.0}
+    by_name |= {name: 2.0 * by_name[channel] for name, channel in DEVIATIONS.items()} | {
+        "theta_ref_dir": 1.0,
+        "theta_ref_accel": _ACCEL_BOUND,
+    }
     return np.array([by_name[n] for n, _ in observation_labels(variant)])
 
 
