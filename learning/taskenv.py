@@ -28,6 +28,10 @@ from grasp_twin.model.task.env import EnvConfig, GraspForceEnv
 from grasp_twin.model.task.wrappers import HistoryObservation
 
 
+OPT_IN_REWARD = ("reward_scale", "lambda_dV", "penalty_basis", "penalty_gamma")
+"""``EnvConfig``'s reward settings added after v1 (off by default): a record holds them only where set."""
+
+
 def env_settings(config: dict[str, Any]) -> dict[str, Any]:
     """``GraspForceEnv`` settings from a dataset's recorded ``env_config`` (JSON: the sensors as a
     dict), less ``max_steps``, which an evaluation sets."""
@@ -85,6 +89,9 @@ class TaskEnv:
             return None
         config = asdict(replace(EnvConfig(), **self.settings))
         config.pop("max_steps")
+        for name in OPT_IN_REWARD:  # at their defaults, left out: the records made before them still match
+            if config[name] == getattr(EnvConfig(), name):
+                config.pop(name)
         return json.loads(
             json.dumps(
                 {

@@ -15,7 +15,8 @@ env's reward:
 * the plant and the sensors' seed of an episode are the env's draws at a reset with that seed
   (``plant_spread``: a plant drawn from its seed), so the episode is the env's, bit for bit;
 * the return sums the env's rewards (:meth:`model.task.env.EnvConfig.step_cost` per control step on the
-  true plant, summed over an agent step, the terminal penalty where the episode ended early);
+  true plant, its ΔV term on the applied voltages, summed over an agent step, the terminal penalty where
+  the episode ended early, all times the reward's scale: :meth:`model.task.env.EnvConfig.reward_of`);
   the metrics are :func:`model.task.metrics.episode_metrics` of the same true values.
 
 An episode that ends early (the grasp lost, the jaw at its stop, or the plant diverged under a
@@ -93,10 +94,21 @@ def _env_draws(params: GraspParams | None, config: dict[str, Any], seed: int, re
 
 
 def episode_return(
-    config: EnvConfig, truth: IdealSensors, X: np.ndarray, reference: Reference, F_ref: float, ended_early: bool
+    config: EnvConfig,
+    truth: IdealSensors,
+    X: np.ndarray,
+    reference: Reference,
+    F_ref: float,
+    ended_early: bool,
+    U: np.ndarray | None = None,
+    u_start: np.ndarray | None = None,
 ) -> tuple[float, np.ndarray, np.ndarray]:
-    """The env's return of the states X (N + 1, nx) and the true (F_g, θ_ref) of k = 1 … N [N, rad]."""
+    """The env's return of the states X (N + 1, nx) and the true (F_g, θ_ref) of k = 1 … N [N, rad].
+    ``U`` (N, 2) the applied voltages and ``u_start`` the starting equilibrium's [V]: needed where the
+    cost has its ΔV term (``lambda_dV`` > 0)."""
     ret, n, k_rep = 0.0, len(X) - 1, config.action_repeat
+    if config.lambda_dV and (U is None or u_start is None):
+        raise ValueError("episode_return: a cost with a ΔV term (lambda_dV > 0 [1/V]) needs U and u_start [V]")
     F, ref = np.empty(n), np.empty(n)
     for j in range(0, n, k_rep):  # one agent step: its control steps' costs summed, as the env sums them
         cost = 0.0
@@ -104,9 +116,13 @@ def episode_return(
             y = truth.measure(X[i + 1])
             ref[i] = float(reference((i + 1) * T_CONTROL))
             F[i] = y["F_g"]
-            cost += config.step_cost(F[i] - F_ref, y["theta_g"] - ref[i])
+            dV = 0.0
+            if config.lambda_dV:
+                assert U is not None and u_start is not None
+                dV = config.voltage_change(U[i], U[i - 1] if i else u_start)
+            cost += config.step_cost(F[i] - F_ref, y["theta_g"] - ref[i], dV)
         last = j + k_rep >= n
-        ret += float(-cost - (config.penalty if ended_early and last else 0.0))
+        ret += config.reward_of(cost, ended_early and last)
     return ret, F, ref
 
 
@@ -141,7 +157,9 @@ def rollout_policy(
             jaw_limit=cfg.jaw_limit,
         )
         ep = res.episode
-        ret, F, th_ref = episode_return(cfg, IdealSensors(env.sim.model), ep.X, ref, p.F_ref, not ep.survived)
+        ret, F, th_ref = episode_return(
+            cfg, IdealSensors(env.sim.model), ep.X, ref, p.F_ref, not ep.survived, ep.U, env.u_start
+        )
         returns.append(ret)
         rows.append(episode_metrics(F, ep.state("theta_g")[1:], th_ref, p.F_ref, ep.survived, ep.U, p.V_max).to_dict())
     return {"mean_return": float(np.mean(returns)), "all_survived": all(r["survived"] for r in rows), "episodes": rows}

@@ -212,3 +212,73 @@ def test_bad_discounts_are_refused():
         discount(0.1, -1e-3)
     with pytest.raises(SettingError, match=r"gamma must be in \[0, 1\) \[per agent step\], got 1.0"):
         EnvConfig().terminal_penalty_bound(1.0)
+
+
+# --- the opt-in reward terms: scale, ΔV, the discounted penalty ---------------------------
+def test_the_scaled_reward_is_the_unscaled_times_the_scale_penalty_included():
+    plain, scaled = GraspForceEnv(max_steps=300), GraspForceEnv(max_steps=300, reward_scale=0.25)
+    r1, t1 = _open_loop(plain, RELEASE, 300)  # the drop: costs, then the penalty
+    r2, t2 = _open_loop(scaled, RELEASE, 300)
+    assert t1 and t2 and len(r1) == len(r2)
+    np.testing.assert_allclose(r2, 0.25 * np.asarray(r1), rtol=1e-12, atol=0)
+    assert EnvConfig().scale == 1.0 and EnvConfig(reward_scale=None).reward_of(2.0, False) == -2.0
+
+
+def test_unit_scale_makes_the_worst_discounted_cost_of_holding_one():
+    g = _gamma()
+    for cfg in (EnvConfig(), EnvConfig(action_repeat=5, lambda_dV=0.01)):
+        gk = g**cfg.action_repeat  # γ per agent step
+        assert cfg.unit_scale(gk) * cfg.terminal_penalty_bound(gk) == pytest.approx(1.0, rel=1e-12)
+    assert EnvConfig().unit_scale(g) == pytest.approx((1 - g) / (1.9535 * (1 - g**3000)), rel=1e-12)
+    assert EnvConfig().unit_scale() == pytest.approx(1 / 11721 * 2, rel=1e-12)  # undiscounted: 1/(c_max·N)
+
+
+def test_the_dv_term_on_a_hand_made_three_step_sequence():
+    env = GraspForceEnv(lambda_F=0.0, lambda_theta=0.0, lambda_dV=0.5, max_steps=3)
+    env.reset(seed=SEED, options={"reference": reference_from_seed(SEED)})
+    u0 = env.u_start.copy()  # V_−1: the starting equilibrium's holding voltages
+    actions = [u0 + [1.0, -2.0], u0 + [1.0, -2.0], np.array([30.0, u0[1]])]  # the last saturates at 24 V
+    rewards = [env.step(np.asarray(a, np.float32))[1] for a in actions]
+    a0 = np.asarray(actions[0], np.float32).astype(float)  # the action as the env receives it
+    want = [
+        0.5 * np.abs(a0 - u0).sum(),
+        0.0,  # the same voltages: no change
+        0.5 * (abs(24.0 - a0[0]) + abs(u0[1] - a0[1])),
+    ]
+    np.testing.assert_allclose(-np.asarray(rewards), want, rtol=1e-6)
+    assert EnvConfig(lambda_dV=0.5).max_step_cost == pytest.approx(1.9535 + 0.5 * 4 * 24.0)
+    assert EnvConfig(lambda_dV=0.0).max_step_cost == 1.9535  # off: v1's c_max
+
+
+def test_the_discounted_penalty_is_twice_the_discounted_bound():
+    g = _gamma()
+    cfg = EnvConfig(penalty_basis="discounted", penalty_gamma=g)
+    assert cfg.penalty == pytest.approx(2 * cfg.terminal_penalty_bound(g), rel=1e-12)
+    assert cfg.penalty == pytest.approx(2 * 196.33, rel=1e-4) and EnvConfig().penalty == pytest.approx(11721)
+    env = GraspForceEnv(max_steps=300, penalty_basis="discounted", penalty_gamma=g)
+    rewards, term = _open_loop(env, RELEASE, 300)
+    costs, _ = _open_loop(GraspForceEnv(max_steps=300, reward="paper"), RELEASE, 300)
+    assert term and rewards[-1] == pytest.approx(costs[-1] - EnvConfig(max_steps=300).terminal_penalty_bound(g) * 2)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"penalty_basis": "discounted"}, r"needs penalty_gamma, the learner's discount in \[0, 1\) \[per agent step\]"),
+        ({"penalty_basis": "discounted", "penalty_gamma": 0.99, "terminal_penalty": 5.0}, "not both"),
+        ({"penalty_gamma": 0.99}, r"penalty_gamma \(0.99 per agent step\) is for penalty_basis 'discounted'"),
+        ({"penalty_basis": "sum"}, r"EnvConfig.penalty_basis must be one of 'undiscounted', 'discounted'"),
+        ({"lambda_dV": -1.0}, r"EnvConfig.lambda_dV must be ≥ 0 \[1/V\], got -1.0"),
+        ({"reward_scale": 0.0}, r"EnvConfig.reward_scale must be > 0"),
+    ],
+)
+def test_bad_opt_in_reward_settings_are_refused(kwargs, match):
+    with pytest.raises(SettingError, match=match):
+        EnvConfig(**kwargs)
+
+
+def test_check_env_passes_with_the_opt_in_terms():
+    env = GraspForceEnv(max_steps=50, reward_scale=0.01, lambda_dV=0.01, penalty_basis="discounted", penalty_gamma=0.99)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env, skip_render_check=True)

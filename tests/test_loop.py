@@ -164,6 +164,10 @@ def _linear_policy(n, gain):
         ),
         ({"plant_spread": 0.5}, 0, 12, 0.001),
         ({}, 0, 12, 0.5),  # a runaway policy: the grasp lost early, the penalty in the return
+        # the opt-in terms: ΔV on the applied voltages (V_−1 the start's), the scale, the discounted penalty
+        ({"lambda_dV": 0.01, "reward_scale": 0.005}, 0, 12, 0.001),
+        ({"lambda_dV": 0.01, "action_repeat": 2}, 0, 12, 0.001),
+        ({"lambda_dV": 0.01, "reward_scale": 0.1, "penalty_basis": "discounted", "penalty_gamma": 0.99}, 0, 12, 0.5),
     ],
 )
 def test_the_selection_rollout_keeps_the_envs_return_and_metrics(settings, history, n_obs, gain):

@@ -99,14 +99,30 @@ It runs on sensors of any channel set; ``"full"`` and ``"rest"`` need the distal
 
 The cost of control step j (after the action, at t_j = j·1 ms):
 
-    c_j = λ_F·|F_g − F_ref| + λ_θ·|θ_g − θ_ref|      λ_F = 0.005 /N, λ_θ = 1 /rad by default
+    c_j = λ_F·|F_g − F_ref| + λ_θ·|θ_g − θ_ref| + λ_ΔV·Σ_i |V_i,j − V_i,j−1|
 
-and the reward of an agent step of k = ``action_repeat`` control steps j = 1..k:
+with λ_F = 0.005 /N, λ_θ = 1 /rad and λ_ΔV = 0 /V (``lambda_dV``; off: v1's cost) by default.
+V_i,j is motor i's voltage applied over step j (saturated at ±V_max), and V_i,−1 the starting
+equilibrium's holding voltage (``env.u_start``), so that an agent that starts by holding pays
+nothing; with ``action_repeat`` the held action changes only at an agent step's first control
+step. The reward of an agent step of k = ``action_repeat`` control steps j = 1..k:
 
-    r = −Σ_j c_j − P·[terminated]
+    r = −s·(Σ_j c_j + P·[terminated])
 
 ``EnvConfig(reward="penalised")`` (v1, default): P is the terminal penalty
 (``EnvConfig.terminal_penalty``). ``reward="paper"`` (v0): P = 0, the paper's reward.
+s = ``reward_scale`` (None: 1, v1's reward) scales costs and penalty alike, so that it changes
+the return's units and nothing of its order.
+
+Scale. At the defaults a good controller's step costs ~10⁻⁴ while a critic's outputs start at
+O(10⁻²) of noise: targets that small teach a critic nothing before its noise is gone, and an
+IQL trained on them acts like behaviour cloning. ``EnvConfig.unit_scale(gamma)`` returns
+
+    s = 1 / (k·c_max·(1 − γ^(N/k))/(1 − γ))        (γ per agent step; 1/(c_max·N) for γ = None)
+
+the s at which the worst-case discounted cost of holding a whole episode is 1 (the bound of
+the next paragraphs, scaled), so that every discounted return lies in [−1, 0] while the grasp
+is held.
 
 Why a penalty: every c_j ≥ 0, so with P = 0 losing the grasp ENDS the cost: driving both
 motors to −24 V releases the grasp within some 15 ms at a small cost, and scores better
@@ -118,8 +134,10 @@ The bound. While the episode runs (|F_g − F_ref| ≤ force_band, |θ_g| ≤ ja
 reference within ±Θ_ref = 0.441 rad, the family's largest |θ_ref|), a control step costs
 at most
 
-    c_max = λ_F·force_band + λ_θ·(jaw_limit + Θ_ref)       (1.954 by default)
+    c_max = λ_F·force_band + λ_θ·(jaw_limit + Θ_ref) + λ_ΔV·4·V̄       (1.954 by default)
 
+(V̄ = 24 V: two motors, each swinging at most 2·V̄ in a step; a plant with a larger V_max needs
+an explicit P when λ_ΔV > 0)
 (``EnvConfig.max_step_cost``; the bound clips nothing: the cost is the physics', the
 terminating step's included, and only makes ending worse). From a state with R control
 steps left from which the grasp can be held, holding returns at least −c_max·R
@@ -137,6 +155,14 @@ for a critic whose estimate of holding is off by as much as the whole worst-case
 holding (learned values are approximate, and the worst case is rarely reached). A
 reference given at reset beyond ±Θ_ref is refused under the derived default (the bound
 would not hold); give ``terminal_penalty`` explicitly for such references.
+
+For a learner that discounts, the undiscounted P is far beyond anything it can compare it
+with (11 721 against a largest discounted return of 196 at γ = 0.99005, 1 ms steps) and
+dominates its critic's targets. ``penalty_basis="discounted"`` with ``penalty_gamma`` = the
+learner's γ per agent step (``IQLSettings().gamma`` for the offline runs: exp(−Δt/τ_γ)) derives
+P = 2·``terminal_penalty_bound(penalty_gamma)``, the same factor 2 over the bound that
+suffices for that γ. It does not hold for an undiscounted return, so score such an env's
+episodes with that γ.
 
 Discount. The env has none; a learner's γ per agent step follows from a horizon in
 seconds, γ = exp(−Δt/τ_γ) with Δt = k·1 ms (:func:`discount`): the same τ_γ is the same
@@ -169,6 +195,8 @@ control steps (3 s), i.e. 3000/k agent steps (``max_steps`` must be a multiple o
 
 ## Version history
 
+* v1 (settings): ``reward_scale``, ``lambda_dV`` and ``penalty_basis``/``penalty_gamma`` were
+  added off by default: v1's rewards are unchanged, its datasets stay valid.
 * v2: v1 with the ``"rest"`` observation as its default (the rewards, dynamics and episode
   end are v1's): the input of the distilled policies (``grasp train distil``).
 * v1: the terminal penalty P (``reward="penalised"``, default P = 2·c_max·max_steps) and
@@ -189,7 +217,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ..names import MEASUREMENT_NAMES, OUTPUTS, STATES
+from ..names import INPUTS, MEASUREMENT_NAMES, OUTPUTS, STATES
 from ..params import GraspParams
 from ..realism.presets import preset
 from ..realism.randomize import MAX_SPREAD_SCALE, PlantDistribution
@@ -205,9 +233,12 @@ ObservationVariant = Literal["full", "proximal", "rest"]
 OBSERVATION_CHANNELS: dict[str, ChannelSet] = {"full": "all", "proximal": "proximal", "rest": "all"}
 """Observation variant → the channel set its sensors measure (``SensorSpec.channels``)."""
 RewardVariant = Literal["penalised", "paper"]
+PenaltyBasis = Literal["undiscounted", "discounted"]
 #: Θ_ref: the largest |θ_ref| of the reference family (model.reference): |θ_0| + Σ|A_k| ≤ 2·Σ max|A_k|
 #: = 2·0.15·(1 + 0.35 + 0.12) rad.
 REFERENCE_ANGLE_BOUND = 0.441  # rad
+#: V̄: the actuator's voltage bound (model.names), what the ΔV term of c_max is bounded with.
+VOLTAGE_BOUND = next(s.bound for s in INPUTS if s.name == "V_1")  # V
 PENALTY_MARGIN = 2.0
 """The derived terminal penalty is this many times the bound c_max·max_steps (see the Reward section)."""
 
@@ -228,6 +259,19 @@ class EnvConfig:
     """P, subtracted from the reward of the step that terminates [the reward's unit: cost
     per control step, dimensionless]; None: 2·c_max·max_steps, twice the bound that makes
     ending early never better than holding (the Reward section). Only with "penalised"."""
+    reward_scale: float | None = setting(None, "–", min=0.0)
+    """s, multiplying the whole reward, costs and penalty alike: r = −s·(Σ c_j + P·[terminated]);
+    None: 1, the v1 reward. ``EnvConfig.unit_scale(gamma)`` gives the s that makes the worst-case
+    discounted cost of holding an episode 1 (the Reward section) [–]."""
+    lambda_dV: float = 0.0
+    """Weight of the voltage change Σ_i |V_i,j − V_i,j−1| in the cost of control step j [1/V]
+    (the applied voltages, saturated; V_−1 the starting equilibrium's holding voltages); 0: v1's cost."""
+    penalty_basis: PenaltyBasis = "undiscounted"
+    """The bound the derived P is twice of: "undiscounted" (v1: c_max·max_steps) or "discounted"
+    (k·c_max·(1 − γ^(N/k))/(1 − γ) with γ = ``penalty_gamma``, the learner's discount per agent step;
+    far smaller, so that the penalty does not swamp a discounted critic's targets)."""
+    penalty_gamma: float | None = setting(None, "per agent step", min=0.0, min_inclusive=True, max=1.0)
+    """γ of the "discounted" penalty basis: the learner's discount per agent step [–]; None otherwise."""
     action_repeat: int = setting(1, "control steps", min=1, min_inclusive=True, max=1000)
     """k: each action is held for k control steps of 1 ms, the reward sums their costs; the
     agent's step is k ms [control steps]. ``max_steps`` must be a multiple of it."""
@@ -266,7 +310,7 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         validate(self)  # types from the annotations (finite floats, integers, the Literal choices)
-        for name, unit in (("lambda_F", "1/N"), ("lambda_theta", "1/rad")):
+        for name, unit in (("lambda_F", "1/N"), ("lambda_theta", "1/rad"), ("lambda_dV", "1/V")):
             if not getattr(self, name) >= 0:
                 raise SettingError(f"EnvConfig.{name} must be ≥ 0 [{unit}], got {getattr(self, name)!r}")
         if not self.max_steps >= 1:
@@ -290,6 +334,22 @@ class EnvConfig:
                 "EnvConfig.friction 'tanh' is not simulable (a smoothed law for derivatives only); "
                 f"choose one of {', '.join(repr(f) for f in FRICTION_LAWS if f != 'tanh')}"
             )
+        if self.penalty_basis == "discounted":
+            if self.penalty_gamma is None or not 0.0 <= self.penalty_gamma < 1.0:
+                raise SettingError(
+                    "EnvConfig.penalty_basis 'discounted' needs penalty_gamma, the learner's discount in [0, 1) "
+                    f"[per agent step], got {self.penalty_gamma!r}"
+                )
+            if self.terminal_penalty is not None:
+                raise SettingError(
+                    "EnvConfig.penalty_basis 'discounted' derives P; give either it or terminal_penalty "
+                    "[reward units], not both"
+                )
+        elif self.penalty_gamma is not None:
+            raise SettingError(
+                f"EnvConfig.penalty_gamma ({self.penalty_gamma!r} per agent step) is for penalty_basis "
+                "'discounted'; the basis is 'undiscounted'"
+            )
         preset(self.plant_preset)  # a ValueError naming the known presets
         if not isinstance(self.sensors, SensorSpec):
             raise SettingError(f"EnvConfig.sensors must be a SensorSpec, got {type(self.sensors).__name__}")
@@ -306,14 +366,44 @@ class EnvConfig:
     # --- the reward's scale (see the Reward section of the module docstring) ---------------
     @property
     def max_step_cost(self) -> float:
-        """c_max = λ_F·force_band + λ_θ·(jaw_limit + Θ_ref): the largest cost of a control step
-        before the episode ends [reward units per control step]."""
-        return self.lambda_F * self.force_band + self.lambda_theta * (self.jaw_limit + REFERENCE_ANGLE_BOUND)
+        """c_max = λ_F·force_band + λ_θ·(jaw_limit + Θ_ref) + λ_ΔV·4·V̄: the largest cost of a control
+        step before the episode ends (V̄ = 24 V, the actuator's bound: two motors, each swinging at most
+        2·V̄) [reward units per control step, before the scale s]."""
+        swing = 4.0 * VOLTAGE_BOUND if self.lambda_dV else 0.0  # no term: the v1 figure to the last bit
+        return (
+            self.lambda_F * self.force_band
+            + self.lambda_theta * (self.jaw_limit + REFERENCE_ANGLE_BOUND)
+            + self.lambda_dV * swing
+        )
 
-    def step_cost(self, force_err: float, angle_err: float) -> float:
-        """c_j = λ_F·|F_g − F_ref| + λ_θ·|θ_g − θ_ref| of a control step, from its errors [N, rad]
-        [reward units]: the env's reward and the evaluation rollout's return (oracle.rollout) alike."""
-        return self.lambda_F * abs(force_err) + self.lambda_theta * abs(angle_err)
+    def step_cost(self, force_err: float, angle_err: float, dV: float = 0.0) -> float:
+        """c_j = λ_F·|F_g − F_ref| + λ_θ·|θ_g − θ_ref| + λ_ΔV·ΔV of a control step, from its errors
+        [N, rad] and ΔV = Σ_i |V_i,j − V_i,j−1| [V] [reward units, before the scale s]: the env's reward
+        and the evaluation rollout's return (oracle.rollout) alike."""
+        cost = self.lambda_F * abs(force_err) + self.lambda_theta * abs(angle_err)
+        return cost + self.lambda_dV * dV if self.lambda_dV else cost
+
+    @staticmethod
+    def voltage_change(u: np.ndarray, u_before: np.ndarray) -> float:
+        """ΔV = Σ_i |V_i,j − V_i,j−1| of the applied voltages of two control steps [V]."""
+        return float(np.abs(np.asarray(u, float) - np.asarray(u_before, float)).sum())
+
+    @property
+    def scale(self) -> float:
+        """s as applied: ``reward_scale``, or 1 [–]."""
+        return 1.0 if self.reward_scale is None else self.reward_scale
+
+    def reward_of(self, cost: float, terminated: bool) -> float:
+        """r = −s·(Σ c_j + P·[terminated]) of an agent step whose control steps cost ``cost`` in all
+        [reward units]: the env's and the evaluation rollout's (one definition)."""
+        r = -cost - (self.penalty if terminated else 0.0)
+        return r * self.reward_scale if self.reward_scale is not None else r
+
+    def unit_scale(self, gamma: float | None = None) -> float:
+        """The s that makes the worst-case discounted cost of holding a whole episode 1:
+        s = 1 / (k·c_max·(1 − γ^(N/k))/(1 − γ)) with γ the learner's discount per agent step
+        (``gamma=None``: 1/(c_max·N), undiscounted) [–]. Give it as ``reward_scale``."""
+        return 1.0 / self.terminal_penalty_bound(gamma)
 
     @property
     def agent_step(self) -> float:
@@ -333,13 +423,15 @@ class EnvConfig:
 
     @property
     def penalty(self) -> float:
-        """P as applied [reward units]: 0 for the paper's reward, else ``terminal_penalty`` or
-        its derived default 2·c_max·max_steps."""
+        """P as applied, before the scale s [reward units]: 0 for the paper's reward, else
+        ``terminal_penalty`` or its derived default, twice the bound of ``penalty_basis``
+        (2·c_max·max_steps, or 2·``terminal_penalty_bound(penalty_gamma)``)."""
         if self.reward == "paper":
             return 0.0
         if self.terminal_penalty is not None:
             return self.terminal_penalty
-        return PENALTY_MARGIN * self.terminal_penalty_bound()
+        gamma = self.penalty_gamma if self.penalty_basis == "discounted" else None
+        return PENALTY_MARGIN * self.terminal_penalty_bound(gamma)
 
 
 def discount(horizon: float, step: float = T_CONTROL) -> float:
@@ -483,6 +575,12 @@ class GraspForceEnv(gym.Env):
         nominal, structure = nominal_plant.params, nominal_plant.options
         self.params = _as_params(params, "params") if params is not None else nominal
         self.options = replace(structure, friction=self.config.friction, current_filter=self.config.current_filter)
+        if self.config.lambda_dV and self.config.terminal_penalty is None and self.params.V_max > VOLTAGE_BOUND:
+            # c_max bounds the ΔV term with V̄: a wider supply would swing beyond it
+            raise ValueError(
+                f"the ΔV term's bound in c_max assumes V_max ≤ {VOLTAGE_BOUND:g} V, the plant has "
+                f"{self.params.V_max:g} V; give EnvConfig.terminal_penalty explicitly [reward units]"
+            )
         self.plants = self._distribution(params is not None)
         self.sim = make_simulator(self.config.backend, self.params, self.options)
         self.plant_params = self.params  # of the current episode: options={"params": …} at reset
@@ -499,9 +597,10 @@ class GraspForceEnv(gym.Env):
         self._keep = observation_mask(self.config.observation)
         self.rest = rest_line(self.params, self.options) if self.config.observation == "rest" else None
         """The design model's rest line the "rest" observation is relative to (None for the others)."""
-        self._penalty = self.config.penalty
         self.reference: Reference | None = None
         self.x = np.zeros(self.sim.nx)
+        self.u_start = np.zeros(2)
+        self._u_before = self.u_start
         self.steps = 0
 
     # --- helpers --------------------------------------------------------------------------
@@ -579,7 +678,11 @@ class GraspForceEnv(gym.Env):
                     "give EnvConfig.terminal_penalty explicitly [reward units]"
                 )
         self.reference = ref if ref is not None else sample_reference(self.np_random)
-        self.x = equilibrium(self.plant_params, theta_g=float(self.reference(0.0)), options=self.options).x
+        start = equilibrium(self.plant_params, theta_g=float(self.reference(0.0)), options=self.options)
+        self.x = start.x
+        self.u_start = np.asarray(start.u, dtype=float)
+        """The starting equilibrium's holding voltages, V_−1 of the ΔV term [V]."""
+        self._u_before = self.u_start
         self.sensor_seed = None
         if self.config.sensors.name != "ideal":  # after the reference: an ideal env's draws are as before
             self.sensor_seed = int(self.np_random.integers(2**63))
@@ -611,11 +714,13 @@ class GraspForceEnv(gym.Env):
             self.x = step.x
             self.steps += 1
             obs, info = self._signals()
-            cost += cfg.step_cost(info["force_err"], info["angle_err"])
+            dV = cfg.voltage_change(step.u, self._u_before) if cfg.lambda_dV else 0.0
+            self._u_before = step.u
+            cost += cfg.step_cost(info["force_err"], info["angle_err"], dV)
             terminated = step.end is not None
             if terminated:
                 break
-        reward = -cost - (self._penalty if terminated else 0.0)
+        reward = cfg.reward_of(cost, terminated)
         truncated = (not terminated) and self.steps >= cfg.max_steps
         self._ended = terminated or truncated
         return obs, float(reward), bool(terminated), bool(truncated), info
