@@ -53,8 +53,13 @@ class TD3Settings:
     """Target-policy smoothing σ, in the normalised action space [–]."""
     target_clip: float = setting(0.5, "normalised action", min=0.0, min_inclusive=True)
     """Clip of the target smoothing noise, normalised [–]."""
-    exploration_std: float = setting(0.05, "V", min=0.0, min_inclusive=True)
-    """Exploration noise on the actor's voltages [V]."""
+    exploration_std: float = setting(0.5, "V", min=0.0, min_inclusive=True)
+    """σ of the Gaussian exploration noise on the actor's voltages [V] (every TD3 arm and the IQL
+    arm). 0.5 V, not the 0.05 V it was: 0.05 V held 10 ms from rest on both motors moves the grasp
+    force by 2·10⁻⁶ N (the motors' friction takes it), against 0.025 N for 0.5 V, and the jaw by
+    6·10⁻⁷ rad differentially against 2.4·10⁻⁴ rad (paper plant, measured): at 0.05 V the online
+    transitions were the offline policy's own and taught the critic nothing about other actions.
+    0.5 V is ~2 % of V_max, so exploring does not by itself drop the grasp."""
     episode_steps: int = setting(3000, "control steps", min=1, min_inclusive=True)
     """Length of an online episode [control steps]."""
     warmup: int = setting(0, "env steps", min=0, min_inclusive=True)

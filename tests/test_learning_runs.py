@@ -119,7 +119,8 @@ def test_resuming_td3_with_other_settings_is_refused(tmp_path):
     iql = train_iql(eps, TINY, tmp_path / "iql", dataset_id=ident["id"])["algo"]
     t = TD3Settings(steps=20, batch_size=16, episode_steps=10, eval_every=10**9, eval_steps=5)
     train_td3(iql, eps, t, tmp_path / "td3", stop_after_episodes=1, dataset_id=ident["id"])
-    with pytest.raises(RunError, match="settings.exploration_std: recorded 0.05, now 0.1"):
+    # the default exploration is 0.5 V (it was 0.05 V: below the plant's response to matter)
+    with pytest.raises(RunError, match="settings.exploration_std: recorded 0.5, now 0.1"):
         train_td3(
             iql, eps, TD3Settings(**{**t.__dict__, "exploration_std": 0.1}), tmp_path / "td3", dataset_id=ident["id"]
         )
