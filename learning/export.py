@@ -60,6 +60,18 @@ def _actor_module(algo):
     return Actor().eval()
 
 
+def actor_module(algo):
+    """A copy of the d3rlpy learner's actor as :func:`_actor_module` builds it, for a learner in
+    training: its modules' training flags are put back (building the actor sets them to eval)."""
+    import copy
+
+    flags = [(m, m.training) for m in algo.impl.modules.policy.modules()]
+    actor = copy.deepcopy(_actor_module(algo))
+    for m, training in flags:
+        m.training = training
+    return actor
+
+
 def parameter_count(module) -> int:
     """Trainable parameters of a network (the exported actor: encoder and head) [–]."""
     return sum(int(p.numel()) for p in module.parameters())
@@ -153,13 +165,15 @@ def best_record(run) -> dict[str, Any]:
     selected), or a fine-tuned run's kept model (the env step it was kept at and the selection
     figures that kept it; step 0 is the untouched offline start)."""
     from .online import SELECTION_SEEDS
+    from .trainer import START_KEPT
 
     if run.kind == "iql":
         return {"what": "final offline checkpoint (no selection)", "updates": run.meta.get("step")}
     ev = run.meta.get("evaluation") or {}
     step = ev.get("step")
     return {
-        "what": "the offline start, unchanged" if step == 0 else "fine-tuned model kept by selection",
+        "what": START_KEPT if step == 0 else "fine-tuned model kept by selection",
+        "selection_spectral_radii": ev.get("spectral_radii"),
         "step": step,
         "selection_return": ev.get("mean_return"),
         "selection_angle_err_pct": ev.get("angle_err_pct"),

@@ -68,7 +68,18 @@ from .offline import dataset_record, quiet_d3rlpy
 from .online import TD3Settings, check_observations, make_td3
 from .runs import check_record, load_learner, save_learner
 from .taskenv import TaskEnv
-from .trainer import SELECTION_SEEDS, Learner, Rates, Schedule, new_state, rates_per_s, resumed_state, train_online
+from .selection import with_stability
+from .trainer import (
+    SELECTION_SEEDS,
+    START_KEPT,
+    Learner,
+    Rates,
+    Schedule,
+    new_state,
+    rates_per_s,
+    resumed_state,
+    train_online,
+)
 
 METHODS = ("td3", "iql")
 
@@ -206,16 +217,18 @@ def _run(
     state: dict[str, Any],
     stop_after_episodes: int | None,
     progress,
+    candidate: Callable[[], Any],
 ) -> dict[str, Any]:
     """The trainer on an arm's learner; the arm's frozen rollout delays the first update. The
-    figures are the run's (over every resume): wall time, updates and their rate."""
+    figures are the run's (over every resume): wall time, updates and their rate. ``candidate()``:
+    a d3rlpy learner holding the current actor, whose loop is linearised at each selection."""
     schedule = Schedule(settings.steps, settings.warmup + arm.rollout_steps, settings.eval_every)
     run = train_online(
         learner,
         env,
         schedule,
         state,
-        lambda step: _evaluation(predict, task, settings.eval_steps, step),
+        with_stability(lambda step: _evaluation(predict, task, settings.eval_steps, step), candidate, task),
         stop_after_episodes,
         progress,
     )
@@ -224,6 +237,8 @@ def _run(
         "steps_this_run": run["steps_this_run"],
         "evals": state["evals"],
         "best": state["best"],
+        "start_kept": run["start_kept"],
+        **({"note": START_KEPT} if run["start_kept"] else {}),
         "wall_s": state["wall_s"],
         "updates": state["updates"],
         "updates_per_s": rates_per_s(state["updates"], state["update_s"]),
@@ -319,7 +334,13 @@ def train_td3_arm(
     learner = sb3_learner(
         model, rng, settings.exploration_std, half, n_offline, ckpt, save_best, settings.batch_size, update=update
     )
-    res = _run(learner, sb3_predict(model, env), env, task, settings, arm, state, stop_after_episodes, progress)
+    def candidate():  # the SB3 actor in a d3rlpy learner, what the linearisation reads
+        transfer_to_d3rlpy(model, best_learner)
+        return best_learner
+
+    res = _run(
+        learner, sb3_predict(model, env), env, task, settings, arm, state, stop_after_episodes, progress, candidate
+    )
     return res | {"library": "sb3", "transfer": transfer_check, "algo": model}
 
 
@@ -397,7 +418,7 @@ def train_iql_arm(
         lambda ev: save_learner(iql, out / "best.pt", evaluation=ev, library="d3rlpy"),
         ckpt,
     )
-    res = _run(learner, iql.predict, env, task, settings, arm, state, stop_after_episodes, progress)
+    res = _run(learner, iql.predict, env, task, settings, arm, state, stop_after_episodes, progress, lambda: iql)
     return res | {"library": "d3rlpy", "sampler": sampler, "algo": iql}
 
 

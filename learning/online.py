@@ -37,7 +37,9 @@ from grasp_twin.oracle.rollout import rollout_policy  # the evaluation rollout: 
 from .backends.d3rlpy import EpisodeReplay, d3rlpy_learner, load_checkpoint, restore_random, transfer_from_iql
 from .offline import dataset_record, quiet_d3rlpy
 from .runs import check_record, save_learner
-from .trainer import SELECTION_SEEDS, Schedule, new_state, rates_per_s, resumed_state, train_online
+from .selection import with_stability
+from .taskenv import TaskEnv
+from .trainer import SELECTION_SEEDS, START_KEPT, Schedule, new_state, rates_per_s, resumed_state, train_online
 
 
 @dataclass(frozen=True)
@@ -169,6 +171,7 @@ def train_td3(
         return {"step": step, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]}
 
     schedule = Schedule(settings.steps, settings.warmup, settings.eval_every)
+    evaluate = with_stability(evaluate, lambda: td3, TaskEnv.paper(p))  # an unstable loop is never kept
     run = train_online(learner, env, schedule, state, evaluate, stop_after_episodes, progress)
     wall, steps_here = run["wall_s_this_run"], run["steps_this_run"]
     return {
@@ -178,6 +181,8 @@ def train_td3(
         "env_steps_per_s": rates_per_s(steps_here, wall),
         "evals": state["evals"],
         "best": state["best"],
+        "start_kept": run["start_kept"],
+        **({"note": START_KEPT} if run["start_kept"] else {}),
         "transfer": transfer_check,
         "algo": td3,
     }

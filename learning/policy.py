@@ -215,14 +215,19 @@ class PolicyController:
     wants_measurement = False
     """True (set per instance) for a windowed policy: it reads the sensors' measurement (module docstring)."""
 
-    def __init__(self, params: GraspParams, settings: PolicySettings | None = None) -> None:
+    def __init__(self, params: GraspParams, settings: PolicySettings | None = None, network=None) -> None:
+        """``network``: an actor (observations → volts, a torch module) with its card (``card``
+        the observation variant and history) instead of a folder's: a learner in training
+        (:mod:`learning.selection`); ``settings`` are then not read."""
         import torch
 
         self.params = params
-        self.settings = settings or PolicySettings()
-        policy = load_policy(self.settings.path)
-        self.card = policy.card
-        self._net = policy.net
+        if network is None:
+            self.settings = settings or PolicySettings()
+            policy = load_policy(self.settings.path)
+            self.card, self._net = policy.card, policy.net
+        else:
+            self._net, self.card = network
         self._torch = torch
         variant = self.card.get("observation", "full")
         self._mask = observation_mask(variant)

@@ -55,7 +55,9 @@ from .backends.sb3 import (
 from .offline import dataset_record, quiet_d3rlpy
 from .online import SELECTION_SEEDS, TD3Settings, check_observations, make_td3, rollout_policy
 from .runs import check_record, save_learner
-from .trainer import Schedule, new_state, rates_per_s, resumed_state, train_online
+from .selection import with_stability
+from .taskenv import TaskEnv
+from .trainer import START_KEPT, Schedule, new_state, rates_per_s, resumed_state, train_online
 
 LIBRARIES = ("sb3", "d3rlpy")
 
@@ -148,13 +150,17 @@ def train_sb3(
         ev = rollout_policy(predict, p, SELECTION_SEEDS, settings.eval_steps)
         return {"step": step, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]}
 
+    def candidate():  # the SB3 actor in a d3rlpy learner, what the linearisation reads
+        transfer_to_d3rlpy(model, best_learner)
+        return best_learner
+
     learner = sb3_learner(model, rng, settings.exploration_std, half, n_offline, ckpt, save_best, settings.batch_size)
     run = train_online(
         learner,
         env,
         Schedule(settings.steps, settings.warmup, settings.eval_every),
         state,
-        evaluate,
+        with_stability(evaluate, candidate, TaskEnv.paper(p)),
         stop_after_episodes,
         progress,
     )
@@ -168,6 +174,8 @@ def train_sb3(
         "updates_per_s": rates_per_s(run["updates_this_run"], run["update_s_this_run"]),
         "evals": state["evals"],
         "best": state["best"],
+        "start_kept": run["start_kept"],
+        **({"note": START_KEPT} if run["start_kept"] else {}),
         "transfer": transfer_check,
         "algo": model,
     }

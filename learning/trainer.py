@@ -15,8 +15,11 @@ update, and saving its state. The loop:
   of the run are its :class:`Rates`, which the backend applies through the library's own hook;
 * every ``eval_every`` steps (and at step 0: the start is the first candidate) scores the greedy
   policy with the one evaluation rollout (:func:`oracle.harness.run_closed_loop`, through the
-  caller's ``evaluate``) and keeps the best by :func:`better` — a candidate that loses a grasp on
-  any selection reference never replaces the best;
+  caller's ``evaluate``) on the 12 :data:`SELECTION_SEEDS` and keeps the best by :func:`better` — a
+  candidate that loses a grasp on any selection reference, or whose closed loop linearised at the
+  operating points has a spectral radius ≥ 1 (:func:`learning.selection.with_stability`), never
+  replaces the best; the start is evaluated before any update, so a run whose fine-tuned
+  checkpoints never beat it keeps it (``start_kept`` in the result, :data:`START_KEPT`);
 * after each episode has the learner write its checkpoint atomically (weights, optimiser
   moments, update count, the online transitions, every random state and :func:`new_state`'s
   run state), so that an interrupted run resumed ends equal to an uninterrupted one (tested for
@@ -35,7 +38,9 @@ import numpy as np
 from grasp_twin.model.reference import reference_from_seed
 
 ONLINE_SEED_BASE = 10_000  # online episodes' references; collection uses 0…, evaluation 1000…
-SELECTION_SEEDS = (900, 901, 902)  # model selection during fine-tuning, held out from both
+SELECTION_SEEDS = tuple(range(900, 912))
+"""References of model selection in every online run (12: three let one lucky reference choose),
+apart from the training (0…, 10 000…) and the evaluation (1000…) references."""
 
 
 @dataclass(frozen=True)
@@ -99,12 +104,28 @@ class Learner:
     """Whether the replay can give a batch yet (None: always, once past the warm-up)."""
 
 
+START_KEPT = "fine-tuning did not beat its start on selection; the start is kept"
+"""What a run's result and its export's card say when no fine-tuned checkpoint beat the start."""
+
+
+def selectable(ev: dict[str, Any]) -> bool:
+    """Whether an evaluation may be kept at all: it kept the grasp on every selection reference
+    and, where its loop was linearised (``stable`` in the record), every spectral radius is < 1."""
+    return bool(ev["all_survived"]) and ev.get("stable", True) is not False
+
+
 def better(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    """Whether candidate ``a`` replaces the best ``b``: only if it keeps the grasp on every
-    selection reference (the guard: a policy that loses one is never kept, whatever its
-    return), and then if ``b`` lost one or ``a``'s return is higher. The start is saved
-    first, so the best is the start or a policy that kept every grasp."""
-    return bool(a["all_survived"]) and (not b["all_survived"] or a["mean_return"] > b["mean_return"])
+    """Whether candidate ``a`` replaces the best ``b``: only if it is :func:`selectable` (the
+    guard: a policy that loses a grasp, or whose linearised loop is unstable, is never kept,
+    whatever its return), and then if ``b`` is not or ``a``'s return is higher. The start is
+    evaluated and saved first, before any update, so the best is the start unless a fine-tuned
+    policy beat it by this rule."""
+    return selectable(a) and (not selectable(b) or a["mean_return"] > b["mean_return"])
+
+
+def start_kept(state: dict[str, Any]) -> bool:
+    """Whether the run's best is still its start (the evaluation at step 0, before any update)."""
+    return bool(state["evals"]) and state["best"] == state["evals"][0]
 
 
 def new_state() -> dict[str, Any]:
@@ -180,6 +201,7 @@ def train_online(
         if stop_after_episodes is not None and episodes_here >= stop_after_episodes:
             break
     return {
+        "start_kept": start_kept(state),
         "steps_this_run": steps_here,
         "updates_this_run": updates_here,
         "update_s_this_run": update_s,
@@ -195,6 +217,7 @@ def rates_per_s(count: int, seconds: float) -> float | None:
 __all__ = [
     "ONLINE_SEED_BASE",
     "SELECTION_SEEDS",
+    "START_KEPT",
     "Learner",
     "Rates",
     "Schedule",
@@ -202,5 +225,7 @@ __all__ = [
     "new_state",
     "rates_per_s",
     "resumed_state",
+    "selectable",
+    "start_kept",
     "train_online",
 ]

@@ -271,6 +271,33 @@ def test_every_arm_keeps_the_start_when_later_policies_lose_a_grasp(start, tmp_p
 
     _, saved = load_learner(tmp_path / arm / "best.pt")
     assert saved["evaluation"]["step"] == 0
+    from grasp_twin.learning.selection import STABILITY_POINTS
+    from grasp_twin.learning.trainer import START_KEPT
+
+    assert res["start_kept"] and res["note"] == START_KEPT  # the run says so
+    assert len(saved["evaluation"]["spectral_radii"]) == STABILITY_POINTS  # the radii in the selection record
+    assert isinstance(saved["evaluation"]["stable"], bool)
+
+
+def test_the_linearisation_at_selection_is_grasp_analyze_of_the_exported_policy(start, tmp_path):
+    from grasp_twin.learning.export import export_policy
+    from grasp_twin.learning.policy import PolicyController, PolicySettings
+    from grasp_twin.learning.selection import actor_controller, spectral_radii
+    from grasp_twin.learning.taskenv import TaskEnv
+    from grasp_twin.model.params import GraspParams
+
+    iql, task = start.load(), TaskEnv.paper()
+    before = [m.training for m in iql.impl.modules.policy.modules()]
+    live = spectral_radii(actor_controller(iql, task), task)
+    assert [m.training for m in iql.impl.modules.policy.modules()] == before  # the learner left as it was
+    export_policy(iql, tmp_path / "p", check_observations(start.eps), {"observation": "full", "stage": "test"})
+    exported = spectral_radii(PolicyController(GraspParams(), PolicySettings(str(tmp_path / "p"))), task)
+    assert live["no_rest"] == exported["no_rest"] and live["stable"] == exported["stable"]
+    np.testing.assert_allclose(
+        [np.nan if r is None else r for r in live["spectral_radii"]],
+        [np.nan if r is None else r for r in exported["spectral_radii"]],
+        rtol=1e-6,
+    )
 
 
 def test_arm_settings_refuse_contradictions():
@@ -311,7 +338,7 @@ def test_compare_refuses_bad_arms_and_settings_before_work(tmp_path):
     )
     _one_line_refusal(
         ["train", "compare", "--init", "nowhere", "--heldout", "899:905"],
-        "--heldout: held-out references [900, 901, 902] are selection references",
+        "--heldout: held-out references [900, 901, 902, 903, 904] are selection references",  # 12 now: 900–911
     )
     _one_line_refusal(
         ["train", "compare", "--init", str(tmp_path / "nowhere"), "--arms", "bc"], "--init: no run folder at"

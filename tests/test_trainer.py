@@ -61,3 +61,44 @@ def test_rates_hold_the_actor_then_release_it():
     assert warmup.critic_only(9) and not warmup.critic_only(10)
     assert warmup.actor(5, 9) == 3e-4 and warmup.actor(5, 10) == 3e-5
     assert Rates(3e-4).actor(1, 0) == 3e-4
+
+
+def _scripted(returns: dict[int, float], unstable: tuple[int, ...] = ()):
+    """Selection records by step: the given returns, every grasp kept, ``stable`` false at ``unstable``."""
+    return lambda step: {"step": step, "mean_return": returns[step], "all_survived": True, "stable": step not in unstable}
+
+
+def test_a_fine_tune_keeps_its_start_unless_it_beats_it_on_selection():
+    from grasp_twin.learning.trainer import START_KEPT, start_kept
+
+    schedule = Schedule(steps=8, updates_after=0, eval_every=4)
+    log, saved = [], {}
+    state = new_state()
+    worse = train_online(_learner(log, saved), _Env(), schedule, state, _scripted({0: -1.0, 4: -2.0, 8: -1.0}))
+    assert state["evals"][0]["step"] == 0 and ("best", 0) == log[0]  # the start: evaluated and saved before any update
+    assert worse["start_kept"] and start_kept(state) and state["best"]["step"] == 0  # a tie does not beat it
+    assert "start is kept" in START_KEPT
+    state = new_state()
+    beat = train_online(_learner([], {}), _Env(), schedule, state, _scripted({0: -1.0, 4: -2.0, 8: -0.5}))
+    assert not beat["start_kept"] and state["best"]["step"] == 8
+
+
+def test_selection_never_keeps_an_unstable_loop_whatever_its_return():
+    from grasp_twin.learning.trainer import better, selectable
+
+    schedule = Schedule(steps=8, updates_after=0, eval_every=4)
+    state = new_state()
+    run = train_online(_learner([], {}), _Env(), schedule, state, _scripted({0: -1.0, 4: -0.1, 8: -0.5}, (4,)))
+    assert state["best"]["step"] == 8 and not run["start_kept"]  # step 4 returned more, but its ρ ≥ 1
+    unstable_start = {"mean_return": -1.0, "all_survived": True, "stable": False}
+    assert better({"mean_return": -9.0, "all_survived": True, "stable": True}, unstable_start)
+    assert not selectable(unstable_start) and selectable({"mean_return": 0.0, "all_survived": True})  # no record: kept
+
+
+def test_selection_runs_on_at_least_ten_references_apart_from_training_and_evaluation():
+    from grasp_twin.learning import finetune, online, sb3
+    from grasp_twin.learning.trainer import ONLINE_SEED_BASE, SELECTION_SEEDS
+
+    assert len(set(SELECTION_SEEDS)) == len(SELECTION_SEEDS) >= 10
+    assert not set(SELECTION_SEEDS) & (set(range(0, 900)) | set(range(1000, 1100)) | {ONLINE_SEED_BASE})
+    assert online.SELECTION_SEEDS is finetune.SELECTION_SEEDS is sb3.SELECTION_SEEDS is SELECTION_SEEDS  # one definition
