@@ -475,7 +475,14 @@ def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int
         if np.max(np.abs(r)) < 1e-5:
             return float(v[0]), float(v[1]), eq
         J = np.column_stack([(residual(v + e)[0] - residual(v - e)[0]) / (2 * e.max()) for e in np.diag(steps)])
-        dv = np.linalg.solve(J, r)
+        try:
+            dv = np.linalg.solve(J, r)
+        except np.linalg.LinAlgError:  # the voltages do not move with (θ_g, F_g) here (a saturated network)
+            raise NoRestPoint(
+                f"controller {controller.name!r}: no rest of the loop found near θ_ref = {theta:.4g} rad "
+                f"(its voltages do not depend on the rest's angle and force there: singular slopes, "
+                f"{np.abs(r).max():.3g} V from holding)"
+            ) from None
         # backtracking: a network's ReLU kinks make the slopes piecewise, and a full step can overshoot one
         r_new, eq_new = r, eq
         for _half in range(12):

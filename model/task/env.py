@@ -263,7 +263,7 @@ class EnvConfig:
     """s, multiplying the whole reward, costs and penalty alike: r = −s·(Σ c_j + P·[terminated]);
     None: 1, the v1 reward. ``EnvConfig.unit_scale(gamma)`` gives the s that makes the worst-case
     discounted cost of holding an episode 1 (the Reward section) [–]."""
-    lambda_dV: float = 0.0
+    lambda_dV: float = setting(0.0, "1/V", min=0.0, min_inclusive=True)
     """Weight of the voltage change Σ_i |V_i,j − V_i,j−1| in the cost of control step j [1/V]
     (the applied voltages, saturated; V_−1 the starting equilibrium's holding voltages); 0: v1's cost."""
     penalty_basis: PenaltyBasis = "undiscounted"
