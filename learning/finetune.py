@@ -67,8 +67,8 @@ from grasp_twin.model.settings import SettingError, setting, validate
 from .offline import dataset_record, quiet_d3rlpy
 from .online import TD3Settings, check_observations, make_td3
 from .runs import check_record, load_learner, save_learner
-from .taskenv import TaskEnv
 from .selection import with_stability
+from .taskenv import TaskEnv
 from .trainer import (
     SELECTION_SEEDS,
     START_KEPT,
@@ -334,6 +334,7 @@ def train_td3_arm(
     learner = sb3_learner(
         model, rng, settings.exploration_std, half, n_offline, ckpt, save_best, settings.batch_size, update=update
     )
+
     def candidate():  # the SB3 actor in a d3rlpy learner, what the linearisation reads
         transfer_to_d3rlpy(model, best_learner)
         return best_learner

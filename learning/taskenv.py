@@ -27,7 +27,6 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.task.env import EnvConfig, GraspForceEnv
 from grasp_twin.model.task.wrappers import HistoryObservation
 
-
 OPT_IN_REWARD = ("reward_scale", "lambda_dV", "penalty_basis", "penalty_gamma")
 """``EnvConfig``'s reward settings added after v1 (off by default): a record holds them only where set."""
 

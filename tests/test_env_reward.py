@@ -264,7 +264,10 @@ def test_the_discounted_penalty_is_twice_the_discounted_bound():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"penalty_basis": "discounted"}, r"needs penalty_gamma, the learner's discount in \[0, 1\) \[per agent step\]"),
+        (
+            {"penalty_basis": "discounted"},
+            r"needs penalty_gamma, the learner's discount in \[0, 1\) \[per agent step\]",
+        ),
         ({"penalty_basis": "discounted", "penalty_gamma": 0.99, "terminal_penalty": 5.0}, "not both"),
         ({"penalty_gamma": 0.99}, r"penalty_gamma \(0.99 per agent step\) is for penalty_basis 'discounted'"),
         ({"penalty_basis": "sum"}, r"EnvConfig.penalty_basis must be one of 'undiscounted', 'discounted'"),

@@ -65,7 +65,12 @@ def test_rates_hold_the_actor_then_release_it():
 
 def _scripted(returns: dict[int, float], unstable: tuple[int, ...] = ()):
     """Selection records by step: the given returns, every grasp kept, ``stable`` false at ``unstable``."""
-    return lambda step: {"step": step, "mean_return": returns[step], "all_survived": True, "stable": step not in unstable}
+    return lambda step: {
+        "step": step,
+        "mean_return": returns[step],
+        "all_survived": True,
+        "stable": step not in unstable,
+    }
 
 
 def test_a_fine_tune_keeps_its_start_unless_it_beats_it_on_selection():
@@ -100,5 +105,7 @@ def test_selection_runs_on_at_least_ten_references_apart_from_training_and_evalu
     from grasp_twin.learning.trainer import ONLINE_SEED_BASE, SELECTION_SEEDS
 
     assert len(set(SELECTION_SEEDS)) == len(SELECTION_SEEDS) >= 10
-    assert not set(SELECTION_SEEDS) & (set(range(0, 900)) | set(range(1000, 1100)) | {ONLINE_SEED_BASE})
-    assert online.SELECTION_SEEDS is finetune.SELECTION_SEEDS is sb3.SELECTION_SEEDS is SELECTION_SEEDS  # one definition
+    assert not set(SELECTION_SEEDS) & (set(range(900)) | set(range(1000, 1100)) | {ONLINE_SEED_BASE})
+    assert (
+        online.SELECTION_SEEDS is finetune.SELECTION_SEEDS is sb3.SELECTION_SEEDS is SELECTION_SEEDS
+    )  # one definition

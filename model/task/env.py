@@ -452,7 +452,15 @@ _PROXIMAL_ENTRIES = ("theta_m1", "omega_m1", "theta_m2", "omega_m2", "I_1", "I_2
 REST_DEVIATIONS = {"theta_m1_dev": "theta_m1", "theta_m2_dev": "theta_m2", "I_1_dev": "I_1", "I_2_dev": "I_2"}
 #: What the rest variant keeps: the velocities, both errors, the reference and the deviations (θ_g is
 #: θ_ref + angle_err; the motor angles and currents are their deviations plus the rest line's).
-_REST_ENTRIES = ("omega_m1", "omega_m2", "omega_g", "force_err", "theta_ref", "angle_err", "theta_ref_rate")
+_REST_ENTRIES: tuple[str, ...] = (
+    "omega_m1",
+    "omega_m2",
+    "omega_g",
+    "force_err",
+    "theta_ref",
+    "angle_err",
+    "theta_ref_rate",
+)
 _REST_ENTRIES += tuple(REST_DEVIATIONS)
 _THETA_REF_BOUND = np.pi  # rad; the family reaches at most 2·Σ|A_k| ≈ 0.44 rad
 _RATE_BOUND = 50.0  # rad/s; the family reaches at most ≈ 2.2 rad/s
