@@ -4,7 +4,8 @@ At every selection of an online run (:func:`learning.trainer.train_online`) the 
 learner as it is, not yet exported — is made a controller of the harness the way ``grasp analyze
 policy:PATH`` makes an exported policy one (:class:`learning.policy.PolicyController`, here on the
 learner's actor, :func:`learning.export.actor_module`), and its loop with the task's plant and
-sensors is linearised by :func:`oracle.stability.analyze_point` at :data:`STABILITY_POINTS`
+sensors (the EKF estimating the state where they are proximal) is linearised by
+:func:`oracle.stability.analyze_point` at :data:`STABILITY_POINTS`
 operating points along the first selection reference (:func:`oracle.stability.operating_points`).
 The record gains ``spectral_radii`` (one per point; None where the loop has no rest there, with
 the reason in ``no_rest``) and ``stable``: every radius found < 1. :func:`learning.trainer.better`
@@ -47,16 +48,21 @@ def spectral_radii(controller, task: TaskEnv, points: int = STABILITY_POINTS) ->
     """ρ of the closed loop of ``controller`` on the task's nominal plant and sensors at ``points``
     operating points of the first selection reference: ``spectral_radii`` [–] (None: no rest),
     ``no_rest`` (the reasons) and ``stable`` (every radius found < 1)."""
+    from grasp_twin.model.estimation.estimator import EstimatorSpec
     from grasp_twin.model.realism.plant import Plant
     from grasp_twin.oracle.stability import NoRestPoint, analyze_point, operating_points
 
     env = _env(task)
     plant = Plant(env.params, env.options)
+    sensors = env.config.sensors
+    # proximal sensors measure no full state: the EKF estimates it, as `grasp analyze --estimator ekf`
+    # (a windowed policy reads the measurement alone; the filter's own poles are then its error's)
+    estimator = None if sensors.channels == "all" else EstimatorSpec("ekf")
     radii: list[float | None] = []
     no_rest: list[str] = []
     for theta in operating_points(SELECTION_SEEDS[0], points):
         try:
-            radii.append(float(analyze_point(controller, theta, plant, env.params, env.config.sensors).spectral_radius))
+            radii.append(float(analyze_point(controller, theta, plant, env.params, sensors, estimator).spectral_radius))
         except NoRestPoint as exc:
             radii.append(None)
             no_rest.append(str(exc))

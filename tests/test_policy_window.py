@@ -193,9 +193,10 @@ def test_fine_tuning_runs_in_the_datas_env_with_the_window(windowed, monkeypatch
     assert record["env"] == table["env"] and record["params"] is None
     # the selection figures are the start's own rollout in that env (its window, drawn plants)
     from grasp_twin.learning.offline import load_checkpoint
+    from grasp_twin.learning.trainer import SELECTION_SEEDS  # 12 references (900–911)
 
     start, _, _ = load_checkpoint(windowed / "iql" / "checkpoint.pt", restore_rng=False)
-    again = TaskEnv.of_dataset(dataset_description("grasp/slw-v0"), K).rollout(start.predict, [900, 901, 902], 5)
+    again = TaskEnv.of_dataset(dataset_description("grasp/slw-v0"), K).rollout(start.predict, SELECTION_SEEDS, 5)
     assert table["rows"]["baseline"]["selection_return"] == pytest.approx(again["mean_return"], rel=1e-12)
 
 
