@@ -37,7 +37,9 @@ from grasp_twin.oracle.rollout import rollout_policy  # the evaluation rollout: 
 from .backends.d3rlpy import EpisodeReplay, d3rlpy_learner, load_checkpoint, restore_random, transfer_from_iql
 from .offline import dataset_record, quiet_d3rlpy
 from .runs import check_record, save_learner
-from .trainer import SELECTION_SEEDS, Schedule, new_state, rates_per_s, resumed_state, train_online
+from .selection import with_stability
+from .taskenv import TaskEnv
+from .trainer import SELECTION_SEEDS, START_KEPT, Schedule, new_state, rates_per_s, resumed_state, train_online
 
 
 @dataclass(frozen=True)
@@ -53,8 +55,13 @@ class TD3Settings:
     """Target-policy smoothing σ, in the normalised action space [–]."""
     target_clip: float = setting(0.5, "normalised action", min=0.0, min_inclusive=True)
     """Clip of the target smoothing noise, normalised [–]."""
-    exploration_std: float = setting(0.05, "V", min=0.0, min_inclusive=True)
-    """Exploration noise on the actor's voltages [V]."""
+    exploration_std: float = setting(0.5, "V", min=0.0, min_inclusive=True)
+    """σ of the Gaussian exploration noise on the actor's voltages [V] (every TD3 arm and the IQL
+    arm). 0.5 V, not the 0.05 V it was: 0.05 V held 10 ms from rest on both motors moves the grasp
+    force by 2·10⁻⁶ N (the motors' friction takes it), against 0.025 N for 0.5 V, and the jaw by
+    6·10⁻⁷ rad differentially against 2.4·10⁻⁴ rad (paper plant, measured): at 0.05 V the online
+    transitions were the offline policy's own and taught the critic nothing about other actions.
+    0.5 V is ~2 % of V_max, so exploring does not by itself drop the grasp."""
     episode_steps: int = setting(3000, "control steps", min=1, min_inclusive=True)
     """Length of an online episode [control steps]."""
     warmup: int = setting(0, "env steps", min=0, min_inclusive=True)
@@ -164,6 +171,7 @@ def train_td3(
         return {"step": step, "mean_return": ev["mean_return"], "all_survived": ev["all_survived"]}
 
     schedule = Schedule(settings.steps, settings.warmup, settings.eval_every)
+    evaluate = with_stability(evaluate, lambda: td3, TaskEnv.paper(p))  # an unstable loop is never kept
     run = train_online(learner, env, schedule, state, evaluate, stop_after_episodes, progress)
     wall, steps_here = run["wall_s_this_run"], run["steps_this_run"]
     return {
@@ -173,6 +181,8 @@ def train_td3(
         "env_steps_per_s": rates_per_s(steps_here, wall),
         "evals": state["evals"],
         "best": state["best"],
+        "start_kept": run["start_kept"],
+        **({"note": START_KEPT} if run["start_kept"] else {}),
         "transfer": transfer_check,
         "algo": td3,
     }
