@@ -66,7 +66,7 @@ from grasp_twin.model.task.env import (
     DEVIATIONS,
     ENV_V2,
     REFERENCE_ANGLE_BOUND,
-    REFERENCE_ENTRIES,
+    ObservationVariant,
     observation_labels,
     observation_mask,
     observe,
@@ -78,7 +78,7 @@ from .runs import RunError, check_record
 from .weights import WEIGHTS, Architecture
 
 KIND = "distil"
-VARIANT = "tracking"
+VARIANT: ObservationVariant = "tracking"
 REFERENCE_RATE_BOUND = 2.2
 """The largest |dθ_ref/dt| of the reference family (:mod:`model.reference`) [rad/s]."""
 REFERENCE_ACCEL_BOUND = 20.0
@@ -170,9 +170,13 @@ class DistilSettings:
     """Train the linear law too; False: it stays as it started (the LQR's), so the loop's gain at
     rest is the LQR's plus the MLP's, which ``lambda_J`` keeps small."""
     lambda_J: float = setting(1.0, "–", min=0.0, min_inclusive=True, max=1e6)
-    """λ_J, weight of the MLP's gain term mean ‖MLP(z + σ_J·e) − MLP(z)‖²/σ_J² with e ~ N(0, I) on the
-    entries that move with the plant's state (not the reference's) [–]: where the teacher's data do not
-    pin the gain down (it holds the errors near zero), the linear law's gain stands."""
+    """λ_J, weight of the MLP's gain term mean ‖MLP(z + σ_J·e) − MLP(z)‖²/σ_J² with e ~ N(0, I) on
+    ``gain_entries`` [–]: where the teacher's data do not pin the gain down (it holds the errors near
+    zero), the linear law's gain stands."""
+    gain_entries: tuple[str, ...] = ("omega_m1_dev", "omega_m2_dev", "I_1_dev", "I_2_dev")
+    """The inputs the λ_J term perturbs: by default the fast ones, the motors' speeds and currents (a
+    current is nearly the previous voltage over R: the gain a copycat learns, and the one that made
+    the loop unstable); the jaw's and the tendons' are left to the data."""
     sigma_J: float = setting(0.1, "–", min=0.0, max=10.0)
     """σ_J, the gain term's perturbation in input scales [–]."""
     ridge: float = setting(1e-6, "–", min=0.0, min_inclusive=True, max=1e6)
@@ -190,6 +194,9 @@ class DistilSettings:
 
     def __post_init__(self) -> None:
         validate(self)
+        unknown = set(self.gain_entries) - {n for n, _ in observation_labels(VARIANT)}
+        if unknown:
+            raise SettingError(f"DistilSettings.gain_entries: {sorted(unknown)} are not entries of the observation")
         if self.linear_init not in ("lqr", "ridge"):
             raise SettingError(f"DistilSettings.linear_init must be 'lqr' or 'ridge', got {self.linear_init!r}")
         if self.activation not in ("tanh", "relu"):
@@ -197,7 +204,11 @@ class DistilSettings:
         QPMPCSettings(**self.teacher)  # a bad teacher setting is refused here, naming its unit
 
     def record(self) -> dict[str, Any]:
-        return asdict(self) | {"hidden": list(self.hidden), "selection_seeds": list(self.selection_seeds)}
+        return asdict(self) | {
+            "hidden": list(self.hidden),
+            "selection_seeds": list(self.selection_seeds),
+            "gain_entries": list(self.gain_entries),
+        }
 
     def beta(self, r: int) -> float:
         """The teacher's share of round r's applied steps [–] (round 0: the teacher alone)."""
@@ -223,7 +234,7 @@ def _teacher(params: GraspParams, teacher: dict[str, Any]) -> QPMPC:
     return _TEACHERS[key]
 
 
-def _episode(job: tuple[dict[str, Any], int, float, str | None, int]) -> dict[str, np.ndarray]:
+def _episode(job: tuple[dict[str, Any], int, float, str | None, int]) -> dict[str, Any]:
     """One labelled episode: (settings record, reference seed, β, policy folder or None, mixture seed)."""
     from grasp_twin.oracle.harness import Mixture, run_closed_loop
 
@@ -400,7 +411,7 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
     opt = torch.optim.Adam(trained, lr=settings.learning_rate)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, settings.updates, eta_min=0.01 * settings.learning_rate)
     state_entries = torch.as_tensor(
-        [n not in REFERENCE_ENTRIES for n, _ in observation_labels(VARIANT)], dtype=torch.float32
+        [n in settings.gain_entries for n, _ in observation_labels(VARIANT)], dtype=torch.float32
     )
 
     has_skip = getattr(net, "skip", None) is not None
@@ -521,7 +532,7 @@ def _round_dir(out: Path, r: int) -> Path:
 
 def _save_data(path: Path, data: dict[str, np.ndarray]) -> None:
     with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **data)
+        np.savez(fh, **data)  # type: ignore[arg-type]  # numpy's stub types **kwds as its allow_pickle
 
 
 def _load_data(path: Path) -> dict[str, np.ndarray]:
