@@ -19,11 +19,13 @@ fixed input scales (:func:`input_scales`), that costs microseconds. A run is a s
 The loss of a minibatch of (o, u*) pairs and their successors o′ in the same episode [V²]:
 
     L = mean ‖π(o) − u*‖² + λ_T·mean ‖π(o) − π(o′)‖² + λ_S·mean ‖π(o) − π(o + σ_S·s⊙ε)‖²
-        + λ_J·mean ‖MLP(z + σ_J·e) − MLP(z)‖²/σ_J²
+        + λ_J·mean ‖MLP(z + σ_J·e) − MLP(z)‖²/σ_J² + λ_ρ·Σ_θ max(0, ρ(A_d + B_d·∂π/∂o·O) − ρ_max)²
 
 (the temporal and spatial smoothness terms of CAPS, Mysore et al., ICRA 2021; s the input
 scales, ε ~ N(0, I); the last term the MLP's gain on the entries that move with the plant's state,
-e ~ N(0, I) there, so that where the teacher's data leave the gain free the linear law's stands).
+e ~ N(0, I) there, so that where the teacher's data leave the gain free the linear law's stands; the
+last, the spectral radius of the loop linearised at rests along the stroke, so that the gains the
+teacher's data ask for are kept as far as the loop stays stable).
 
 The network (:mod:`learning.weights`, ``skip`` and ``output="clip"``) is a linear law plus an MLP,
 u = clip(W_s·z + MLP(z), ±V_max) with z = o/s. The linear law starts as the LQR's state feedback
@@ -67,6 +69,7 @@ from grasp_twin.model.task.env import (
     ENV_V2,
     REFERENCE_ANGLE_BOUND,
     ObservationVariant,
+    entry_channel,
     observation_labels,
     observation_mask,
     observe,
@@ -179,6 +182,17 @@ class DistilSettings:
     the loop unstable); the jaw's and the tendons' are left to the data."""
     sigma_J: float = setting(0.1, "–", min=0.0, max=10.0)
     """σ_J, the gain term's perturbation in input scales [–]."""
+    lambda_rho: float = setting(100.0, "–", min=0.0, min_inclusive=True, max=1e9)
+    """λ_ρ, weight of the loop's stability term λ_ρ·Σ_θ max(0, ρ(A_cl(θ)) − ρ_max)² [–], with A_cl = A_d +
+    B_d·(∂π/∂o)·O the linearised closed loop at the rest holding F_ref at θ (A_d, B_d the control step's
+    exact linear part, O the observation's slopes in the state): differentiable through the network's
+    Jacobian, so the gains the teacher's data ask for are kept only as far as the loop stays stable."""
+    rho_max: float = setting(0.95, "–", min=0.0, max=1.0)
+    """ρ_max, the spectral radius the stability term allows [–]."""
+    stability_thetas: tuple[float, ...] = (-0.3, 0.0, 0.3)
+    """Jaw angles of the stability term's rests [rad]."""
+    stability_every: int = setting(10, "updates", min=1, min_inclusive=True, max=1_000_000)
+    """The stability term is evaluated (and weighted by this) every so many updates [updates]."""
     ridge: float = setting(1e-6, "–", min=0.0, min_inclusive=True, max=1e6)
     """Ridge weight of the linear law's least-squares start, per sample [V² per unit of z²]."""
     selection_seeds: tuple[int, ...] = SELECTION_SEEDS
@@ -208,6 +222,7 @@ class DistilSettings:
             "hidden": list(self.hidden),
             "selection_seeds": list(self.selection_seeds),
             "gain_entries": list(self.gain_entries),
+            "stability_thetas": list(self.stability_thetas),
         }
 
     def beta(self, r: int) -> float:
@@ -385,6 +400,32 @@ def _fresh_init(net):
     return net.train()
 
 
+def loop_matrices(params: GraspParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A_d, B_d, O): the control step's exact linear part (Coulomb excluded, as :mod:`oracle.stability`
+    and the LQR take it) and the "tracking" observation's slopes in the state (each entry the row of its
+    channel in the measurement matrix; the reference's entries none)."""
+    from grasp_twin.oracle.linear import control_step_matrices
+
+    A, B = control_step_matrices(params)
+    model = GraspModel(params)
+    H = model.measure_matrix
+    assert H is not None  # ideal sensors of the paper's structure measure linearly
+    rows = []
+    for name, _ in observation_labels(VARIANT):
+        channel = entry_channel(name)
+        rows.append(np.zeros(model.nx) if channel is None else H[model.measurement_index(channel)])
+    return A, B, np.array(rows)
+
+
+def rest_observations(thetas: Sequence[float]) -> np.ndarray:
+    """The "tracking" observation at the rest holding F_ref with the reference held at each θ [rad]:
+    every entry zero but θ_ref (the rest is the steady motion at zero rate)."""
+    names = [n for n, _ in observation_labels(VARIANT)]
+    o = np.zeros((len(thetas), len(names)), dtype=np.float32)
+    o[:, names.index("theta_ref")] = thetas
+    return o
+
+
 def _successor(episode: np.ndarray, k: np.ndarray) -> np.ndarray:
     """Index of each sample's successor in its episode (itself at an episode's last step)."""
     nxt = np.arange(len(k)) + 1
@@ -422,8 +463,21 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
         m = net.head(net.encoder(z))
         return m, torch.clamp(m + net.skip(z) if has_skip else m, net.low, net.high)
 
+    A, B, O = (torch.as_tensor(m, dtype=torch.float64) for m in loop_matrices(GraspParams()))
+    rests = torch.as_tensor(rest_observations(settings.stability_thetas))
+
+    def radius() -> torch.Tensor:
+        """The stability term: Σ_θ max(0, ρ(A + B·J(θ)·O) − ρ_max)² (J = ∂u/∂o at the rest, autograd)."""
+        total = torch.zeros((), dtype=torch.float64)
+        for o_rest in rests:
+            J = torch.autograd.functional.jacobian(lambda o: forward(o[None])[1][0], o_rest, create_graph=True)
+            A_cl = A + B @ J.to(torch.float64) @ O
+            rho = torch.linalg.eigvals(A_cl).abs().max()
+            total = total + torch.relu(rho - settings.rho_max) ** 2
+        return total
+
     scale = net.std.detach()
-    sums = {"action": 0.0, "temporal": 0.0, "spatial": 0.0, "gain": 0.0}
+    sums = {"action": 0.0, "temporal": 0.0, "spatial": 0.0, "gain": 0.0, "stability": 0.0}
     tail = max(1, settings.updates // 10)  # the figures of the round's last tenth
     t0 = time.perf_counter()
     for step in range(settings.updates):
@@ -441,6 +495,10 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
         spatial = ((u - u_all[2 * n : 3 * n]) ** 2).sum(1).mean()
         gain = ((m_all[3 * n :] - m_all[:n]) ** 2).sum(1).mean() / settings.sigma_J**2
         loss = action + settings.lambda_T * temporal + settings.lambda_S * spatial + settings.lambda_J * gain
+        stability = torch.zeros(())
+        if settings.lambda_rho > 0 and step % settings.stability_every == 0:
+            stability = radius()
+            loss = loss + settings.lambda_rho * settings.stability_every * stability.to(loss.dtype)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -450,6 +508,7 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
             sums["temporal"] += float(temporal.detach()) / tail
             sums["spatial"] += float(spatial.detach()) / tail
             sums["gain"] += float(gain.detach()) / tail
+            sums["stability"] += float(stability.detach()) / max(1, tail // settings.stability_every)
     seconds = time.perf_counter() - t0
     for p in net.parameters():
         p.requires_grad_(False)
@@ -459,6 +518,7 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
         "temporal_V2": sums["temporal"],
         "spatial_V2": sums["spatial"],
         "mlp_gain_V2": sums["gain"],
+        "stability_term": sums["stability"],
         "updates_per_s": settings.updates / seconds if seconds > 0 else float("nan"),
         "samples": len(obs),
     }

@@ -170,3 +170,20 @@ def test_the_linear_law_stays_the_lqrs_unless_it_is_trained(tiny_run):
     net = load_policy(_round_dir(out, 1) / "policy").net
     assert np.array_equal(net.skip.weight.numpy(), (W * scales[None, :]).astype(np.float32))
     assert np.array_equal(net.std.numpy(), scales.astype(np.float32))
+
+
+def test_the_stability_terms_loop_is_the_closed_loop_analysis(tiny_run):
+    """The training's linearised loop (A_d + B_d·J·O) has the spectral radius `grasp analyze` finds."""
+    from grasp_twin.learning.distil import loop_matrices, rest_observations
+    from grasp_twin.learning.policy import PolicyController, PolicySettings, float64_copy, load_policy, network_jacobian
+    from grasp_twin.oracle.stability import analyze_point
+
+    out, _ = tiny_run
+    folder = _round_dir(out, 1) / "policy"
+    A, B, O = loop_matrices(GraspParams())
+    J = network_jacobian(float64_copy(load_policy(folder).net), rest_observations([0.1])[0])
+    mine = float(np.abs(np.linalg.eigvals(A + B @ J @ O)).max())
+    theirs = analyze_point(PolicyController(GraspParams(), PolicySettings(str(folder))), 0.1).spectral_radius
+    # the analysis linearises at the policy's own rest (a few µrad from the plant's) with the ZOH of the
+    # continuous model, the training at the plant's rest with the Euler step's linear part: ~1e-3 apart
+    assert mine == pytest.approx(theirs, rel=2e-2)
