@@ -143,7 +143,7 @@ class DistilSettings:
     """The linear law beside the MLP (module docstring); False: the MLP alone."""
     teacher_episodes: int = setting(16, "episodes", min=1, min_inclusive=True, max=10_000)
     """Round 0: the teacher's episodes, on training references 0 … n − 1 [episodes]."""
-    rounds: int = setting(6, "rounds", min=0, min_inclusive=True, max=1000)
+    rounds: int = setting(4, "rounds", min=0, min_inclusive=True, max=1000)
     """DAgger rounds after behaviour cloning [rounds]."""
     rollouts: int = setting(8, "episodes", min=1, min_inclusive=True, max=10_000)
     """Episodes of each DAgger round, on references not used before [episodes]."""
@@ -172,26 +172,30 @@ class DistilSettings:
     linear_trainable: bool = False
     """Train the linear law too; False: it stays as it started (the LQR's), so the loop's gain at
     rest is the LQR's plus the MLP's, which ``lambda_J`` keeps small."""
-    lambda_J: float = setting(1.0, "–", min=0.0, min_inclusive=True, max=1e6)
+    lambda_J: float = setting(10.0, "–", min=0.0, min_inclusive=True, max=1e6)
     """λ_J, weight of the MLP's gain term mean ‖MLP(z + σ_J·e) − MLP(z)‖²/σ_J² with e ~ N(0, I) on
     ``gain_entries`` [–]: where the teacher's data do not pin the gain down (it holds the errors near
-    zero), the linear law's gain stands."""
+    zero), the linear law's gain stands. 10: with 1 (and the currents' scale 0.016 A) the network's gain on
+    the currents reached 30× the LQR's; with 10 on every state input the angle stayed at 0.8 % of stroke
+    on the selection references."""
     gain_entries: tuple[str, ...] = ("omega_m1_dev", "omega_m2_dev", "I_1_dev", "I_2_dev")
     """The inputs the λ_J term perturbs: by default the fast ones, the motors' speeds and currents (a
     current is nearly the previous voltage over R: the gain a copycat learns, and the one that made
     the loop unstable); the jaw's and the tendons' are left to the data."""
     sigma_J: float = setting(0.1, "–", min=0.0, max=10.0)
     """σ_J, the gain term's perturbation in input scales [–]."""
-    lambda_rho: float = setting(100.0, "–", min=0.0, min_inclusive=True, max=1e9)
+    lambda_rho: float = setting(10.0, "–", min=0.0, min_inclusive=True, max=1e9)
     """λ_ρ, weight of the loop's stability term λ_ρ·Σ_θ max(0, ρ(A_cl(θ)) − ρ_max)² [–], with A_cl = A_d +
     B_d·(∂π/∂o)·O the linearised closed loop at the rest holding F_ref at θ (A_d, B_d the control step's
     exact linear part, O the observation's slopes in the state): differentiable through the network's
-    Jacobian, so the gains the teacher's data ask for are kept only as far as the loop stays stable."""
-    rho_max: float = setting(0.95, "–", min=0.0, max=1.0)
+    Jacobian, so the gains the teacher's data ask for are kept only as far as the loop stays stable.
+    Chosen on the selection references: without it (λ_ρ = 0) the rounds tracked to 0.018 % of stroke
+    with ρ ≈ 1.9; with 100 and ρ_max 0.95 the angle stayed above 0.3 %; 10 and 0.999 are the default."""
+    rho_max: float = setting(0.999, "–", min=0.0, max=1.0)
     """ρ_max, the spectral radius the stability term allows [–]."""
     stability_thetas: tuple[float, ...] = (-0.3, 0.0, 0.3)
     """Jaw angles of the stability term's rests [rad]."""
-    stability_every: int = setting(10, "updates", min=1, min_inclusive=True, max=1_000_000)
+    stability_every: int = setting(5, "updates", min=1, min_inclusive=True, max=1_000_000)
     """The stability term is evaluated (and weighted by this) every so many updates [updates]."""
     ridge: float = setting(1e-6, "–", min=0.0, min_inclusive=True, max=1e6)
     """Ridge weight of the linear law's least-squares start, per sample [V² per unit of z²]."""
