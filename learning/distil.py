@@ -641,7 +641,8 @@ def train_distil(
         folder.mkdir(parents=True, exist_ok=True)
         data_file, policy_dir, sel_file = folder / "data.npz", folder / "policy", folder / "selection.json"
         t0 = time.perf_counter()
-        if data_file.exists():
+        gathered = not data_file.exists()
+        if not gathered:
             data = _load_data(data_file)
         else:
             prev = None if r == 0 else _round_dir(out, r - 1) / "policy"
@@ -669,7 +670,8 @@ def train_distil(
             "labels": int(len(data["obs"])),
             "labels_total": int(len(agg["obs"])),
             "rollouts_held": int(data["survived"].sum()),
-            "labels_per_s": len(data["obs"]) / gather_s if gather_s > 0 else None,
+            # labels/s of this call's gather (its workers' start included); None for data read from disk
+            "labels_per_s": len(data["obs"]) / gather_s if gathered and gather_s > 0 else None,
             "fit": fit,
             "selection": sel,
             "score": list(score(sel)),

@@ -3,8 +3,8 @@
 It is given the harness's state estimate (never the plant's state), maps it through its
 design model's measurement function to the channels the env observes, builds the env's
 observation from them with :func:`model.task.env.observe` (one definition), runs the
-actor on one thread, and returns volts. ``SHIPPED`` is the policy committed with the
-repository, used when ``--controller policy`` has no path.
+actor on one thread, and returns volts. ``SHIPPED`` is the default policy committed with the
+repository, used when ``--controller policy`` has no path (``PAPER_POLICY`` the paper's pipeline's).
 
 :func:`load_policy` checks a policy before anything runs, and runs nothing from its folder:
 the card (``card.json``) is a JSON object; the network is built from the card's
@@ -49,7 +49,10 @@ from grasp_twin.oracle.harness import NotReset, check_state
 
 from .weights import WEIGHTS, WeightsError, load_weights
 
-SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-td3"
+SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-distil"
+"""The default ``policy``: the QP-MPC distilled by DAgger (``grasp train distil``)."""
+PAPER_POLICY = SHIPPED.parent / "grasp-td3"
+"""The paper's pipeline: CMA-ES data, offline IQL, then IQL online."""
 
 
 def float64_copy(net):
@@ -309,7 +312,7 @@ class PolicyController:
         return np.tile(np.concatenate([np.asarray(o, np.float64), np.asarray(u, np.float64)]), self.history)
 
     def _obs_of(self, theta: float, channels: tuple[str, ...]):
-        return rest_observation(self._mask, self.params.F_ref, theta, channels, self._rest)
+        return rest_observation(self._mask, self.params.F_ref, theta, channels, self._ff)
 
     @property
     def rest_output(self):

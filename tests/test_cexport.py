@@ -25,7 +25,7 @@ from grasp_twin.learning.cexport import (  # noqa: E402
     exact_and_bound,
     export_c,
 )
-from grasp_twin.learning.policy import SHIPPED, load_policy  # noqa: E402
+from grasp_twin.learning.policy import PAPER_POLICY, SHIPPED, load_policy  # noqa: E402
 from grasp_twin.model.task.history import input_labels  # noqa: E402
 
 runner = CliRunner()
@@ -167,7 +167,7 @@ def test_each_shipped_policy_exports_to_c_equal_to_torchscript(folder, tmp_path)
 
 
 def test_bench_policy_json_has_every_runtime_and_the_mlps_size():
-    res = runner.invoke(app, ["bench", "policy", "--policy", str(SHIPPED), "--calls", "100", "--json"])
+    res = runner.invoke(app, ["bench", "policy", "--policy", str(PAPER_POLICY), "--calls", "100", "--json"])
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
     assert set(out["runtimes"]) == {"torchscript", "onnxruntime", "c_ctypes", "c_inside"}
@@ -184,7 +184,7 @@ def test_bad_policy_files_are_refused_with_their_path(tmp_path):
     _refused(["export-c", "--policy", str(tmp_path / "nowhere")], "--policy", f"no policy at {tmp_path}")
     _refused(["bench", "policy", "--policy", str(tmp_path / "nowhere")], "--policy", "no policy at")
     pol = tmp_path / "p"
-    shutil.copytree(SHIPPED, pol)
+    shutil.copytree(PAPER_POLICY, pol)
     export_c(pol)  # the card now lists the C export, which the bench then compiles and checks
     good = (pol / C_NAME).read_text()
     # the folder's own C is compiled only if it is what the weights generate: not C at all, valid C
@@ -406,7 +406,7 @@ def _clip_policy(folder):
 def test_a_skip_clip_policy_benches_exports_c_and_is_analysed(tmp_path):
     # the whole command line on a clip policy: bench (TorchScript, ONNX, C from the weights, checked),
     # export-c (the rounding bound) and analyze (autodiff of the float64 copy at each rest)
-    pol = _clip_policy(shutil.copytree(SHIPPED, tmp_path / "pol"))
+    pol = _clip_policy(shutil.copytree(PAPER_POLICY, tmp_path / "pol"))
     res = runner.invoke(app, ["bench", "policy", "--policy", str(pol), "--calls", "100", "--json"])
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)

@@ -290,11 +290,12 @@ def test_the_shipped_policy_runs_from_a_fresh_clone(tmp_path):
     card = json.loads((SHIPPED / "card.json").read_text())
     net = load_policy(SHIPPED).net
     counted = sum(p.numel() for p in net.parameters())  # on the network, not the card's own claim
-    # the paper's policy has ≈ 71k parameters; (256, 256) hidden layers on 12 observations and 2 actions
-    assert counted == card["parameters"] == 12 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 <= 71_000
+    # the paper's policy has ≈ 71k parameters; (256, 256) hidden layers on the 13 tracking observations,
+    # 2 actions, and the linear path (2 × 13)
+    assert counted == card["parameters"] == 13 * 256 + 256 + 256 * 256 + 256 + 256 * 2 + 2 + 2 * 13 <= 71_000
     import onnxruntime as ort
 
-    obs = np.random.default_rng(0).normal(net.mean.numpy(), net.std.numpy(), (256, 12)).astype(np.float32)
+    obs = np.random.default_rng(0).normal(net.mean.numpy(), net.std.numpy(), (256, 13)).astype(np.float32)
     with torch.no_grad():
         got_w = net(torch.from_numpy(obs)).numpy()
     got_ts = torch.jit.load(str(SHIPPED / "policy.pt"))(torch.from_numpy(obs)).detach().numpy()  # our own export

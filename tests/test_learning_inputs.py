@@ -14,7 +14,7 @@ pytest.importorskip("d3rlpy")
 pytest.importorskip("minari")
 
 from grasp_twin.cli.main import app
-from grasp_twin.learning.policy import SHIPPED
+from grasp_twin.learning.policy import PAPER_POLICY
 
 runner = CliRunner()
 
@@ -128,7 +128,7 @@ def test_bench_policy_refuses_a_path_that_is_not_there(tmp_path):
 @pytest.fixture
 def policy_copy(tmp_path):
     folder = tmp_path / "pol"
-    shutil.copytree(SHIPPED, folder)
+    shutil.copytree(PAPER_POLICY, folder)
     return folder
 
 
@@ -157,7 +157,7 @@ def test_a_network_swapped_into_a_policy_folder_is_refused_before_it_is_loaded(t
 
     assert json.loads((policy_copy / "card.json").read_text())["digests"] == digests(policy_copy)
     load_policy(policy_copy)  # the shipped pair as it is
-    shutil.copyfile(SHIPPED.parent / "grasp-iql" / "policy.safetensors", policy_copy / "policy.safetensors")
+    shutil.copyfile(PAPER_POLICY.parent / "grasp-iql" / "policy.safetensors", policy_copy / "policy.safetensors")
     with pytest.raises(PolicyError, match="is not the file its card describes"):
         load_policy(policy_copy)
     ev = ["evaluate", "--seeds", "1000", "--steps", "5", "--workers", "1", "--out", str(tmp_path / "ev")]
@@ -357,4 +357,6 @@ def test_the_bench_policy_table_names_its_units():
     assert res.exit_code == 0, res.output
     flat = " ".join(res.stdout.split())
     assert "p50 [µs]" in flat and "p99 [µs]" in flat and "latency per call [µs]" in flat
-    assert "69634 parameters" in flat
+    from grasp_twin.learning.policy import SHIPPED, load_policy
+
+    assert f"{load_policy(SHIPPED).parameters} parameters" in flat  # the default policy's own count

@@ -163,7 +163,7 @@ def test_policy_jacobian_matches_finite_differences():
     O, _names = pol.observation_jacobian()
     # the observation's map: finite differences of observe() itself (affine in x; float32 rounding)
     sens = pol._sensors
-    obs = lambda x: observe(sens.measure(x), 0, pol.reference, P.F_ref, pol._mask)[0].astype(float)  # noqa: E731
+    obs = lambda x: observe(sens.measure(x), 0, pol.reference, P.F_ref, pol._mask, pol._ff)[0].astype(float)  # noqa: E731
     for i in range(len(eq.x)):
         e = np.zeros(len(eq.x))
         e[i] = 1e-2

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from grasp_twin.learning.policy import SHIPPED, PolicyError, load_policy  # noqa: E402
+from grasp_twin.learning.policy import PAPER_POLICY, PolicyError, load_policy  # noqa: E402
 from grasp_twin.learning.weights import (  # noqa: E402
     WEIGHTS,
     Architecture,
@@ -43,7 +43,7 @@ def _reseal(folder, **card_changes):
 @pytest.fixture
 def shipped_copy(tmp_path):
     folder = tmp_path / "pol"
-    shutil.copytree(SHIPPED, folder)
+    shutil.copytree(PAPER_POLICY, folder)
     return folder
 
 
@@ -170,7 +170,7 @@ def test_tensors_that_are_not_the_architectures_are_refused(shipped_copy, edit, 
 def test_a_weights_file_other_than_the_cards_is_refused_before_it_is_parsed(shipped_copy, monkeypatch):
     import safetensors.torch
 
-    shutil.copyfile(SHIPPED.parent / "grasp-iql" / WEIGHTS, shipped_copy / WEIGHTS)  # same shape, other weights
+    shutil.copyfile(PAPER_POLICY.parent / "grasp-iql" / WEIGHTS, shipped_copy / WEIGHTS)  # same shape, other weights
     monkeypatch.setattr(safetensors.torch, "load", lambda *a: (_ for _ in ()).throw(AssertionError("parsed")))
     with pytest.raises(PolicyError, match="is not the file its card describes .* refused before reading it"):
         load_policy(shipped_copy)
@@ -222,7 +222,12 @@ def _old_forward(net, obs):
     return z
 
 
-SHIPPED_ALL = sorted(p for p in SHIPPED.parent.glob("*") if (p / WEIGHTS).is_file())
+# the shipped policies from before the skip path and the clip output (the distilled one has both)
+SHIPPED_ALL = sorted(
+    p
+    for p in PAPER_POLICY.parent.glob("*")
+    if (p / WEIGHTS).is_file() and "skip" not in json.loads((p / "card.json").read_text())["architecture"]
+)
 
 
 @pytest.mark.parametrize("folder", SHIPPED_ALL, ids=[p.name for p in SHIPPED_ALL])
