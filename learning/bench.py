@@ -53,7 +53,7 @@ def _c_policy(folder: Path, policy):
         build_library,
         c_sources,
         card_sources,
-        check_c,
+        check_c_bounded,
         check_observations,
     )
     from .policy import PolicyError
@@ -89,10 +89,25 @@ def _c_policy(folder: Path, policy):
         raise PolicyError(
             f"{where} takes {c.observations} observations to {c.actions} actions, the policy {policy.observations} to 2"
         )
-    diff = check_c(c, policy.net, check_observations(net, 256))
-    if not diff <= 1e-4:
-        raise PolicyError(f"{where} does not compute the policy of the weights (max difference {diff:.3g} V)")
-    return c, net, {"source": origin, "max_diff_V": diff, "checked_observations": 256}
+    # within float32's rounding bound of the exact (float64) policy, not a fixed number of volts: a clip
+    # output passes the head's rounding through unsquashed, and builds round differently per CPU
+    check = check_c_bounded(c, policy.net, check_observations(net, 256))
+    diff = check["c_max_diff_V"]
+    if not check["c_err_over_bound"] <= 1.0:
+        raise PolicyError(
+            f"{where} does not compute the policy of the weights (max difference {diff:.3g} V, "
+            f"{check['c_err_over_bound']:.3g} × float32's rounding bound)"
+        )
+    return (
+        c,
+        net,
+        {
+            "source": origin,
+            "max_diff_V": diff,
+            "err_over_bound": check["c_err_over_bound"],
+            "checked_observations": 256,
+        },
+    )
 
 
 def in_memory_exports(net, observations: int):

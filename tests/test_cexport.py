@@ -411,7 +411,9 @@ def test_a_skip_clip_policy_benches_exports_c_and_is_analysed(tmp_path):
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
     assert out["parameters"] == 69634 + 24 and out["flops"]["linear"] == 138240 + 48
-    assert out["c_check"]["max_diff_V"] < 1e-4
+    # within float32's rounding bound of the exact policy (the portable build rounds otherwise than
+    # this machine's, and a clip output passes the head's rounding through: ~1e-4 V at 24 V)
+    assert out["c_check"]["err_over_bound"] <= 1.0
     card = export_c(pol)
     assert card["export_check"]["c_err_over_bound"] <= 1.0 and card["export_check"]["torch_err_over_bound"] <= 1.0
     res = runner.invoke(app, ["analyze", f"policy:{pol}", "--points", "2", "--json"])
