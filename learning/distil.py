@@ -488,16 +488,30 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
         idx = torch.randint(len(obs), (min(settings.batch, len(obs)),), generator=gen)
         o = obs[idx]
         n = len(o)
-        # one pass over the stacked inputs of every term: the sample, its successor, its spatial and its
-        # gain perturbation (the last on the state's entries only)
+        # one pass over the stacked inputs of the terms that weigh: the sample, its successor, its spatial
+        # and its gain perturbation (the last on ``gain_entries`` only); the draws are made for all, so
+        # a weight set to 0 changes no other term's noise
         noise = torch.randn(o.shape, generator=gen) * settings.sigma_S * scale
         e = torch.randn(o.shape, generator=gen) * state_entries
-        m_all, u_all = forward(torch.cat([o, obs[succ[idx]], o + noise, o + settings.sigma_J * e * scale]))
-        u = u_all[:n]
+        parts = {"action": o}
+        if settings.lambda_T > 0:
+            parts["temporal"] = obs[succ[idx]]
+        if settings.lambda_S > 0:
+            parts["spatial"] = o + noise
+        if settings.lambda_J > 0:
+            parts["gain"] = o + settings.sigma_J * e * scale
+        m_all, u_all = forward(torch.cat(list(parts.values())))
+        at = {name: slice(i * n, (i + 1) * n) for i, name in enumerate(parts)}
+        u = u_all[at["action"]]
         action = ((u - lab[idx]) ** 2).sum(1).mean()
-        temporal = ((u - u_all[n : 2 * n]) ** 2).sum(1).mean()
-        spatial = ((u - u_all[2 * n : 3 * n]) ** 2).sum(1).mean()
-        gain = ((m_all[3 * n :] - m_all[:n]) ** 2).sum(1).mean() / settings.sigma_J**2
+        zero = torch.zeros(())
+        temporal = ((u - u_all[at["temporal"]]) ** 2).sum(1).mean() if "temporal" in at else zero
+        spatial = ((u - u_all[at["spatial"]]) ** 2).sum(1).mean() if "spatial" in at else zero
+        gain = (
+            ((m_all[at["gain"]] - m_all[at["action"]]) ** 2).sum(1).mean() / settings.sigma_J**2
+            if "gain" in at
+            else zero
+        )
         loss = action + settings.lambda_T * temporal + settings.lambda_S * spatial + settings.lambda_J * gain
         stability = torch.zeros(())
         if settings.lambda_rho > 0 and step % settings.stability_every == 0:
