@@ -74,8 +74,9 @@ from grasp_twin.model.task.env import (
     observation_mask,
     observe,
 )
+from grasp_twin.oracle.labels import worker_teacher
 from grasp_twin.oracle.lqr import LQRIntegral
-from grasp_twin.oracle.qp_mpc import QPMPC, QPMPCSettings
+from grasp_twin.oracle.qp_mpc import QPMPCSettings
 
 from .runs import RunError, check_record
 from .weights import WEIGHTS, Architecture
@@ -242,17 +243,6 @@ class DistilSettings:
 
 
 # --- data: the teacher's labels along an episode ---------------------------------------------
-_TEACHERS: dict[str, QPMPC] = {}
-
-
-def _teacher(params: GraspParams, teacher: dict[str, Any]) -> QPMPC:
-    """One teacher per worker process (its QP is built once)."""
-    key = json.dumps([params.to_dict(), teacher], sort_keys=True, default=str)
-    if key not in _TEACHERS:
-        _TEACHERS[key] = QPMPC(params, QPMPCSettings(**teacher))
-    return _TEACHERS[key]
-
-
 def _episode(job: tuple[dict[str, Any], int, float, str | None, int]) -> dict[str, Any]:
     """One labelled episode: (settings record, reference seed, β, policy folder or None, mixture seed)."""
     from grasp_twin.oracle.harness import Mixture, run_closed_loop
@@ -261,7 +251,7 @@ def _episode(job: tuple[dict[str, Any], int, float, str | None, int]) -> dict[st
 
     record, seed, beta, policy, mix_seed = job
     params = GraspParams()
-    teacher = _teacher(params, record["teacher"])
+    teacher = worker_teacher(params, QPMPCSettings(**record["teacher"]))
     ref = reference_from_seed(seed)
     if policy is None:  # behaviour cloning: the teacher alone, its applied voltages the labels
         res = run_closed_loop(teacher, ref, record["steps"])

@@ -106,7 +106,9 @@ _TEACHERS: dict[tuple[GraspParams, QPMPCSettings], QPMPC] = {}
 """This process's teachers: one per (params, settings), built by the first chunk that needs it."""
 
 
-def _teacher(params: GraspParams, settings: QPMPCSettings) -> QPMPC:
+def worker_teacher(params: GraspParams, settings: QPMPCSettings) -> QPMPC:
+    """This process's teacher for (params, settings), built once (its QP too): for a worker that labels
+    chunk after chunk, or episode after episode (``learning.distil``)."""
     key = (params, settings)
     if key not in _TEACHERS:
         _TEACHERS[key] = QPMPC(params, settings)
@@ -120,7 +122,7 @@ def _reference(seed: int) -> Reference:
 
 def _label_chunk(task: _Chunk) -> np.ndarray:
     """Labels of one chunk, shape (m, 2) [V]: cold at its first state, then the chained warm start."""
-    teacher = _teacher(task.params, task.settings)
+    teacher = worker_teacher(task.params, task.settings)
     ref = _reference(task.reference_seed)
     out = np.empty((len(task.states), teacher.nu))
     warm = None
