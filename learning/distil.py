@@ -69,9 +69,9 @@ from grasp_twin.model.task.env import (
     ENV_V2,
     REFERENCE_ANGLE_BOUND,
     ObservationVariant,
-    entry_channel,
     observation_labels,
     observation_mask,
+    observation_matrix,
     observe,
 )
 from grasp_twin.oracle.labels import worker_teacher
@@ -401,14 +401,7 @@ def loop_matrices(params: GraspParams) -> tuple[np.ndarray, np.ndarray, np.ndarr
     from grasp_twin.oracle.linear import control_step_matrices
 
     A, B = control_step_matrices(params)
-    model = GraspModel(params)
-    H = model.measure_matrix
-    assert H is not None  # ideal sensors of the paper's structure measure linearly
-    rows = []
-    for name, _ in observation_labels(VARIANT):
-        channel = entry_channel(name)
-        rows.append(np.zeros(model.nx) if channel is None else H[model.measurement_index(channel)])
-    return A, B, np.array(rows)
+    return A, B, observation_matrix(GraspModel(params), VARIANT)
 
 
 def rest_observations(thetas: Sequence[float]) -> np.ndarray:

@@ -39,9 +39,9 @@ from grasp_twin.model.settings import validate
 from grasp_twin.model.symbolic.feedforward import Feedforward
 from grasp_twin.model.task.env import (
     ObservationVariant,
-    entry_channel,
     observation_labels,
     observation_mask,
+    observation_matrix,
     observe,
 )
 from grasp_twin.model.task.history import Window
@@ -281,18 +281,10 @@ class PolicyController:
         channel (its steady-motion value moves with the reference only); the reference entries do not depend on
         the state. Exact while h is linear (``GraspModel.measure_matrix``)."""
         from grasp_twin.model.symbolic.dynamics import GraspModel
-        from grasp_twin.model.task.env import observation_labels
 
-        model = GraspModel(self.params)
-        if model.measure_matrix is None:
-            raise ValueError("the design model's measurement h(x) is not linear; its Jacobian depends on x")
-        H = model.measure_matrix
-        names = [n for n, _ in observation_labels(self.card.get("observation", "full"))]
-        rows = []
-        for name in names:
-            channel = entry_channel(name)
-            rows.append(np.zeros(model.nx) if channel is None else H[model.measurement_index(channel)])
-        return np.array(rows, dtype=float), names
+        variant = self.card.get("observation", "full")
+        names = [n for n, _ in observation_labels(variant)]
+        return observation_matrix(GraspModel(self.params), variant), names
 
     def jacobian(self, x: np.ndarray, k: int) -> np.ndarray:
         """∂u/∂x̂ at the estimate x [V per state unit], shape (2, n_states): the network's Jacobian

@@ -229,7 +229,7 @@ from ..realism.sensors import ChannelSet, IdealSensors, Measurement, SensorSpec
 from ..reference import Reference, sample_reference
 from ..settings import SettingError, setting, validate
 from ..sim.simulate import BACKENDS, make_simulator
-from ..symbolic.dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw
+from ..symbolic.dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw, GraspModel
 from ..symbolic.equilibrium import equilibrium
 from ..symbolic.feedforward import Feedforward
 from .loop import FORCE_BAND, JAW_LIMIT, Loop
@@ -520,6 +520,20 @@ def entry_channel(name: str) -> str | None:
 
 REFERENCE_ENTRIES = ("theta_ref", "theta_ref_rate", "theta_ref_accel", "theta_ref_dir")
 """Entries that are functions of the reference alone, not of the plant's state."""
+
+
+def observation_matrix(model: GraspModel, variant: ObservationVariant) -> np.ndarray:
+    """∂o/∂x of a variant's observation, shape (n_obs, nx), by :func:`observe`'s definition: each entry
+    the row of its channel (:func:`entry_channel`) in the model's measurement matrix, the reference's
+    entries zero. Exact while h is linear (``GraspModel.measure_matrix``); ValueError otherwise."""
+    H = model.measure_matrix
+    if H is None:
+        raise ValueError("the design model's measurement h(x) is not linear; its Jacobian depends on x")
+    rows = []
+    for name, _ in observation_labels(variant):
+        channel = entry_channel(name)
+        rows.append(np.zeros(model.nx) if channel is None else H[model.measurement_index(channel)])
+    return np.array(rows, dtype=float)
 
 
 def observation_mask(variant: ObservationVariant) -> np.ndarray:
