@@ -78,7 +78,7 @@ from grasp_twin.oracle.labels import worker_teacher
 from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.qp_mpc import QPMPCSettings
 
-from .runs import RunError, check_record
+from .runs import check_record
 from .weights import WEIGHTS, Architecture
 
 KIND = "distil"
@@ -326,8 +326,8 @@ def architecture(settings: DistilSettings) -> Architecture:
 
 
 def new_network(settings: DistilSettings, params: GraspParams, data: dict[str, np.ndarray]):
-    """The round-0 network: scales set, the linear law the ridge fit of the labels on z, the MLP's
-    output layer scaled down so that the network starts as that law."""
+    """The round-0 network: scales set, the linear law (``linear_init``: the LQR's, or the ridge fit of
+    the labels on z), the MLP's output layer scaled down so that the network starts as that law."""
     import torch
 
     from .weights import network
@@ -341,19 +341,19 @@ def new_network(settings: DistilSettings, params: GraspParams, data: dict[str, n
         fresh.mean.zero_()
         fresh.low.fill_(-params.V_max)
         fresh.high.fill_(params.V_max)
-        if settings.skip and settings.linear_init == "lqr":
-            W, b = lqr_linear_law(params)
-            fresh.skip.weight.copy_(torch.as_tensor(W * scales[None, :], dtype=torch.float32))
+        if settings.skip:
+            if settings.linear_init == "lqr":
+                W, b = lqr_linear_law(params)
+                W_z = W * scales[None, :]  # per unit of z = o / scale
+            else:
+                z = data["obs"].astype(np.float64) / scales
+                Z = np.hstack([z, np.ones((len(z), 1))])
+                reg = settings.ridge * len(z) * np.eye(Z.shape[1])
+                reg[-1, -1] = 0.0  # the bias is not shrunk
+                fit = np.linalg.solve(Z.T @ Z + reg, Z.T @ data["labels"])
+                W_z, b = fit[:-1].T, fit[-1]
+            fresh.skip.weight.copy_(torch.as_tensor(W_z, dtype=torch.float32))
             fresh.head.bias.copy_(torch.as_tensor(b, dtype=torch.float32))
-            fresh.head.weight.mul_(0.01)
-        elif settings.skip:
-            z = data["obs"].astype(np.float64) / scales
-            Z = np.hstack([z, np.ones((len(z), 1))])
-            reg = settings.ridge * len(z) * np.eye(Z.shape[1])
-            reg[-1, -1] = 0.0  # the bias is not shrunk
-            W = np.linalg.solve(Z.T @ Z + reg, Z.T @ data["labels"])
-            fresh.skip.weight.copy_(torch.as_tensor(W[:-1].T, dtype=torch.float32))
-            fresh.head.bias.copy_(torch.as_tensor(W[-1], dtype=torch.float32))
             fresh.head.weight.mul_(0.01)
     return fresh
 
@@ -621,14 +621,7 @@ def train_distil(
     out = Path(out)
     say = log or (lambda _line: None)
     record = {"kind": KIND, "format": 1, "settings": settings.record()}
-    resuming = (out / "run.json").exists()
-    try:
-        check_record(out, record, resuming)
-    except RunError:
-        raise
-    out.mkdir(parents=True, exist_ok=True)
-    if not resuming:
-        write_json_atomic(out / "run.json", record)
+    check_record(out, record, resuming=(out / "run.json").exists())  # writes run.json, or refuses other settings
     params = GraspParams()
     parts: list[dict[str, np.ndarray]] = []
     curve: list[dict[str, Any]] = []
