@@ -569,13 +569,13 @@ def observe(
     signals: dict[str, float] = {"theta_ref": ref, "t": t}
     keep = [n for n, m in zip(_ALL_NAMES, mask) if m]
     x_ff = None
+    rate = float(reference.rate(t))  # every variant reads it; the tracking one's x_ff and s too
     if any(n in DEVIATIONS or n == "theta_ref_dir" for n in keep):
         if feedforward is None:
             raise ValueError(
                 "the tracking observation's entries are relative to the design model's steady motion: pass its "
                 "model.symbolic.feedforward.Feedforward as feedforward"
             )
-        rate = float(reference.rate(t))
         x_ff = feedforward.at(ref, rate)[0]
     values = []
     for name in keep:
@@ -587,12 +587,12 @@ def observe(
         elif name == "theta_ref":
             value = ref
         elif name == "theta_ref_rate":
-            value = float(reference.rate(t))
+            value = rate
         elif name == "theta_ref_accel":
             value = float(reference.acceleration(t))
         elif name == "theta_ref_dir":
             assert feedforward is not None
-            value = feedforward.direction(float(reference.rate(t)))
+            value = feedforward.direction(rate)
         elif name in DEVIATIONS:
             assert feedforward is not None and x_ff is not None
             channel = DEVIATIONS[name]
