@@ -510,6 +510,51 @@ def train_distil_cmd(
     console.print(f"kept round {res['best']} → {res['best_policy']} (grasp export --run {out} --out FOLDER)")
 
 
+@train_app.command("finetune")
+def train_finetune_cmd(
+    start: Annotated[Path, typer.Option(help="Distilled policy folder, the start.")] = Path("policies/grasp-distil"),
+    method: Annotated[
+        str,
+        typer.Option(
+            help="The arm: td3 (the paper's TD3), td3bc (TD3+BC toward the teacher's labels), iql (IQL online)."
+        ),
+    ] = "td3bc",
+    steps: Annotated[
+        int | None,
+        typer.Option(callback=at_most(MAX_UPDATES, "env steps"), help="Env steps (default 30 000; at most 10⁸)."),
+    ] = None,
+    out: Annotated[Path | None, typer.Option(help="Run folder (default runs/finetune/METHOD).")] = None,
+    settings: SetOpt = None,
+) -> None:
+    """Fine-tune a distilled policy online (new critics, the linear law frozen, the teacher labelling every
+    online state for td3bc), selected on the 12 selection references with its loop linearised; a fine-tune
+    that does not beat its start keeps it. Rerun to resume (same settings). --set NAME=VALUE sets
+    FinetuneSettings (e.g. actor_lr=1e-5, critic_warmup=5000). Then `grasp export --run RUN --out FOLDER`."""
+    from grasp_twin.learning.distil_finetune import FinetuneSettings, StartError, train_finetune
+    from grasp_twin.learning.policy import PolicyError
+    from grasp_twin.learning.runs import RunError
+
+    fixed = {"method": method} | ({"steps": steps} if steps is not None else {})
+    s = _make(FinetuneSettings, _overrides(FinetuneSettings, settings) | fixed, "--method/--steps/--set")
+    folder = out if out is not None else Path("runs/finetune") / method
+    _writable(folder, "--out", "run.json")
+    try:
+        res = train_finetune(start, s, folder)
+    except RunError as exc:
+        _fail(str(exc), "--out")
+    except (PolicyError, StartError) as exc:
+        _fail(str(exc), "--start")
+    record_run(folder, "train-finetune")
+    best = res["best"]
+    kept = "start kept" if res["start_kept"] else f"kept step {best['step']}"
+    console.print(
+        f"{kept}: "
+        f"selection return {best['mean_return']:.4g}, force {best['force_err_mean_pct']:.4g} %, angle "
+        f"{best['angle_err_pct']:.4g} %, |ΔV| {best['dv_mean_V']:.3g} V; {res['updates_per_s'] or 0:.0f} updates/s "
+        f"(grasp export --run {folder} --out FOLDER)"
+    )
+
+
 @train_app.command("residual")
 def train_residual_cmd(
     base: Annotated[str, typer.Option(help="Classical controller under the correction: lqr | pid.")] = "lqr",

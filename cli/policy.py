@@ -26,7 +26,10 @@ commands = typer.Typer()
 @commands.command("export")
 def export_cmd(
     run: Annotated[
-        Path, typer.Option(help="TD3 run folder (best.pt), IQL run folder (checkpoint.pt) or distillation run folder.")
+        Path,
+        typer.Option(
+            help="TD3 run folder (best.pt), IQL run folder (checkpoint.pt), distillation or fine-tuning run folder."
+        ),
     ],
     out: Annotated[Path, typer.Option(help="Policy folder.")] = Path("policies/grasp-td3"),
     eval_seeds: Annotated[str, typer.Option(help="Held-out references for the card's metrics.")] = "1000:1020",
@@ -61,10 +64,15 @@ def export_cmd(
         )
     _writable(out, "--out", "card.json")
     try:
-        if read_record(run)["kind"] == "distil":
+        kind = read_record(run)["kind"]
+        if kind == "distil":
             from grasp_twin.learning.distil_export import export_distilled
 
             card = export_distilled(run, out, eval_seeds, eval_steps)
+        elif kind == "distil-finetune":
+            from grasp_twin.learning.distil_export import export_finetuned
+
+            card = export_finetuned(run, out, eval_seeds, eval_steps)
         else:
             card = export_with_card(run, out, eval_seeds, eval_steps, partial=partial)
     except (RunError, DatasetError) as exc:

@@ -121,4 +121,72 @@ def export_distilled(
     return card
 
 
-__all__ = ["curve_rows", "export_distilled", "how_made"]
+def export_finetuned(
+    run_folder: str | Path,
+    out: Path,
+    eval_seeds: str = "1000:1020",
+    eval_steps: int = 3000,
+    workers: int | None = None,
+    progress=None,
+) -> dict[str, Any]:
+    """Export the kept policy of a fine-tuning run (:mod:`learning.distil_finetune`) into ``out``: its
+    ``best/`` folder with the exports checked on 1024 of the run's online observations, the card saying
+    whether the start was kept, and the held-out evaluation."""
+    import torch
+
+    from grasp_twin.oracle.evaluate import evaluate, parse_seeds
+    from grasp_twin.oracle.registry import ControllerSpec
+
+    from .collect import code_version
+    from .distil_finetune import KIND as FINETUNE
+    from .export import export_actor
+    from .policy import load_policy
+    from .trainer import SELECTION_SEEDS, START_KEPT
+    from .weights import Architecture
+
+    seeds = parse_seeds(eval_seeds)
+    folder = Path(run_folder)
+    record = read_record(folder)
+    if record["kind"] != FINETUNE:
+        raise RunError(f"{folder} is a {record['kind']} run, not a fine-tuning run")
+    if not (folder / "result.json").is_file():
+        raise RunError(f"{folder}: the fine-tuning has not finished (no result.json); rerun `grasp train finetune`")
+    result = json.loads((folder / "result.json").read_text())
+    policy = load_policy(folder / "best")
+    obs = torch.load(folder / "checkpoint.pt", weights_only=True)["replay"]["obs"].numpy()
+    idx = np.sort(np.random.default_rng(0).choice(len(obs), size=min(1024, len(obs)), replace=False))
+    obs = obs[idx]
+    with torch.no_grad():
+        want = policy.net(torch.as_tensor(obs)).numpy()
+    s = record["settings"]
+    kept = bool(result["start_kept"])
+    card = {k: v for k, v in policy.card.items() if k not in ("digests",)} | {
+        "stage": FINETUNE,
+        "how_made": (
+            f"Fine-tuned online from the distilled policy {record['start']['path']} by {s['method']} for "
+            f"{s['steps']} env steps (critics new, {s['critic_warmup']} critic-only updates first, the linear law "
+            f"frozen), checkpoints chosen on {len(SELECTION_SEEDS)} selection references by the "
+            "scaled return, a lost grasp or an unstable loop ruling one out. "
+            + (START_KEPT + "." if kept else f"Kept: step {result['best']['step']}.")
+        ),
+        "run": str(folder),
+        "training": record,
+        "start_kept": kept,
+        "selection_curve": result["evals"],
+        "commit": code_version(),
+    }
+    card["evaluation"] = {"pending": "the export stopped before its held-out evaluation; run `grasp export` again"}
+    arch = Architecture.from_record(policy.card["architecture"], str(folder))
+    card = export_actor(policy.net, arch, out, obs, card, want)
+    ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers, progress=progress)
+    card["evaluation"] = {
+        "seeds": eval_seeds,
+        "steps": eval_steps,
+        "table": ev["table"],
+        "table_setting": "the harness: the paper plant, ideal sensors",
+    }
+    write_json_atomic(out / "card.json", card, default=str)
+    return card
+
+
+__all__ = ["curve_rows", "export_distilled", "export_finetuned", "how_made"]

@@ -31,8 +31,9 @@ from grasp_twin.model.atomic import atomic_path, write_json_atomic
 from .datasets import describe_difference
 
 FORMAT = 2  # learner files of format 1 were whole pickles
-KINDS = ("iql", "td3", "iql-online", "distil")
-"""iql-online: IQL fine-tuned online (learning.finetune), read as its best.pt; distil: learning.distil's rounds."""
+KINDS = ("iql", "td3", "iql-online", "distil", "distil-finetune")
+"""iql-online: IQL fine-tuned online (learning.finetune), read as its best.pt; distil: learning.distil's rounds;
+distil-finetune: a distilled policy fine-tuned online (learning.distil_finetune), read as its best/ folder."""
 
 
 class RunError(ValueError):
