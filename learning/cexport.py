@@ -21,7 +21,10 @@ vectorises the loops itself. A wide layer is stored transposed (``W[in][out]``) 
 computed as a sum of columns, so every output is an independent lane and the loop
 vectorises without reassociating any sum (no -ffast-math needed); a narrow layer (the
 two-volt head) is a row dot product accumulated in 16 fixed partial sums, combined in a
-fixed order. The code is C99 with ``<math.h>`` (``tanhf``) only, warning-free under
+fixed order. A hidden Tanh layer is :data:`TANH_C`, a rational approximation within
+:data:`TANH_MAX_ERROR` of tanh that gcc vectorises (libm's ``tanhf`` is a scalar call per
+entry: 512 of them were ~70 % of a 2×256 tanh network's call); the box output's two
+tanh stay ``tanhf``. The code is C99 with ``<math.h>`` only, warning-free under
 -Wall -Wextra -pedantic.
 
 :func:`build_library` compiles the sources with a small harness (a batch loop and a
@@ -75,6 +78,34 @@ NARROW = 16
 """Layers with fewer outputs than this are computed as dot products [–]."""
 UNIT_ROUNDOFF = 2.0**-24
 """float32's unit roundoff u [–]: the relative error of one rounded operation."""
+TANH_MAX_ERROR = 6e-7
+"""Largest |grasp_tanh(x) − tanh(x)| of :data:`TANH_C` in float32, either build [–] (~10u).
+Measured ≤ 4e-7 over a dense grid of [−10, 10] (``tests/test_cexport.py`` checks it on the
+machine that builds), 1.5× over that for another compiler's contractions; it is the
+per-entry error :func:`exact_and_bound` adds for a hidden tanh, as 4u was for ``tanhf``."""
+
+TANH_C = """/* tanh(x) ~ y P(y^2) / Q(y^2), y = x clamped to +-7.905 (tanh is 1 there within 3e-7): the
+ * 13/6 rational minimax of Eigen's generic_fast_tanh_float, within 6e-7 of tanh, odd; a NaN
+ * stays NaN (the comparisons pass it on). Plain arithmetic, so a layer's loop vectorises,
+ * where libm's tanhf is a scalar call per entry. */
+static float grasp_tanh(float x)
+{
+    const float c = 7.90531110763549805f;
+    const float y = x < -c ? -c : x > c ? c : x;
+    const float y2 = y * y;
+    float p = -2.76076847742355e-16f, q = 1.19825839466702e-06f;
+    p = p * y2 + 2.00018790482477e-13f;
+    p = p * y2 + -8.60467152213735e-11f;
+    p = p * y2 + 5.12229709037114e-08f;
+    p = p * y2 + 1.48572235717979e-05f;
+    p = p * y2 + 6.37261928875436e-04f;
+    p = p * y2 + 4.89352455891786e-03f;
+    q = q * y2 + 1.18534705686654e-04f;
+    q = q * y2 + 2.26843463243900e-03f;
+    q = q * y2 + 4.89352518554385e-03f;
+    return y * p / q;
+}
+"""
 
 
 class CExportError(ValueError):
@@ -278,6 +309,8 @@ def c_sources(net: ActorNet, labels: list[tuple[str, str]] | None = None, note: 
         ]
     )
     out = [*head, "#include <math.h>", f'#include "{H_NAME}"', ""]
+    if any(lay.kind == "tanh" for lay in net.layers):  # only then: a ReLU network's C is as it was
+        out += [TANH_C]
     out += [
         f"static const float MEAN[{n_obs}] = {{\n{_floats(net.mean)}\n}};",
         f"static const float STD[{n_obs}] = {{\n{_floats(net.std)}\n}};",
@@ -302,7 +335,7 @@ def c_sources(net: ActorNet, labels: list[tuple[str, str]] | None = None, note: 
         elif lay.kind == "relu":  # NaN stays NaN, as in torch
             body.append(f"    for (int j = 0; j < {width}; ++j) if ({src}[j] < 0.0f) {src}[j] = 0.0f;")
         else:
-            body.append(f"    for (int j = 0; j < {width}; ++j) {src}[j] = tanhf({src}[j]);")
+            body.append(f"    for (int j = 0; j < {width}; ++j) {src}[j] = grasp_tanh({src}[j]);")
     if net.skip is not None:  # torch's head(z) + skip(z0): two rounded sums, then one add
         body.append(f"    for (int j = 0; j < {n_act}; ++j) z{k}[j] += zs[j];")
     if net.output == "clip":  # comparisons, not fminf/fmaxf: a NaN stays NaN, as in torch.clamp
@@ -442,7 +475,9 @@ def exact_and_bound(net: ActorNet, observations: np.ndarray) -> tuple[np.ndarray
 
     The standard forward-error bound of a rounded dot product, propagated layer by layer:
     a linear layer of fan-in n gives e_out = |W|·e_in + (n + 1)·u·(|W|·|z| + |b|) (u = 2⁻²⁴,
-    one rounding per multiply-add and the bias), ReLU is 1-Lipschitz, the head's tanh scales
+    one rounding per multiply-add and the bias), ReLU is 1-Lipschitz, a hidden tanh is
+    1-Lipschitz and adds its evaluation's error (:data:`TANH_MAX_ERROR`, which covers both
+    the C's approximation and torch's tanh, ≤ a few u), the head's tanh scales
     the error by its largest slope within it (sech², the mean value theorem) and adds 4u,
     the standardisation adds 2u·|z| and the rescale (high − low)/2 and 2u of the volts. The skip
     path is a bias-free layer of fan-in n on z₀ (n·u·|W_s|·|z₀|), its add to the head one more
@@ -464,7 +499,8 @@ def exact_and_bound(net: ActorNet, observations: np.ndarray) -> tuple[np.ndarray
         elif lay.kind == "relu":
             z = np.maximum(z, 0.0)
         else:
-            z, e = np.tanh(z), e + 4.0 * u  # 1-Lipschitz, one rounding
+            # |f(a) − tanh(b)| ≤ |f(a) − tanh(a)| + |a − b|: the approximation's error, then 1-Lipschitz
+            z, e = np.tanh(z), e + TANH_MAX_ERROR
     if net.skip is not None:
         z, e = z + zs, e + es + u * (np.abs(z) + np.abs(zs))
     if net.output == "clip":

@@ -1,5 +1,6 @@
 """The C export of the policy: equal to its weights in torch, standalone, listed in the card, refused when bad."""
 
+import ctypes
 import json
 import shutil
 import subprocess
@@ -15,9 +16,12 @@ from grasp_twin.cli.main import app  # noqa: E402
 from grasp_twin.learning.cexport import (  # noqa: E402
     C_NAME,
     H_NAME,
+    TANH_C,
+    TANH_MAX_ERROR,
     CExportError,
     actor_net,
     build_library,
+    c_flags,
     c_sources,
     check_c,
     check_c_bounded,
@@ -26,6 +30,7 @@ from grasp_twin.learning.cexport import (  # noqa: E402
     export_c,
 )
 from grasp_twin.learning.policy import PAPER_POLICY, SHIPPED, load_policy  # noqa: E402
+from grasp_twin.model.sim.toolchain import CC  # noqa: E402
 from grasp_twin.model.task.history import input_labels  # noqa: E402
 
 runner = CliRunner()
@@ -308,6 +313,7 @@ CLIP_CASES = [
     ("tanh", "clip", False, 12),
     ("relu", "clip", False, 12),
     ("relu", "box", True, 12),
+    ("tanh", "box", False, 12),  # hidden tanh approximated, the box's tanh still libm's
 ]
 
 
@@ -340,6 +346,7 @@ def test_c_equals_torch_for_the_clip_output_and_the_skip_path(activation, output
     assert np.abs(exact - want).max() < 1e-12 and (bound > 0).all()
     src, hdr = c_sources(cnet)
     assert ("zs[" in src) == skip and ("tanhf(z3" in src) == (output == "box")
+    assert ("grasp_tanh(z" in src) == (activation == "tanh") and "tanhf(z1" not in src and "tanhf(z2" not in src
     lib = build_library(src, hdr)
     check = check_c_bounded(lib, net, x)
     assert check["c_err_over_bound"] <= 1.0 and check["torch_err_over_bound"] <= 1.0
@@ -350,6 +357,35 @@ def test_c_equals_torch_for_the_clip_output_and_the_skip_path(activation, output
         w[np.unravel_index(np.abs(w).argmax(), w.shape)] *= 1 + 1e-4
         bad = type(cnet)(cnet.mean, cnet.std, cnet.low, cnet.high, cnet.layers, w, cnet.output)
         assert check_c_bounded(build_library(*c_sources(bad)), net, x)["c_err_over_bound"] > 1.0
+
+
+@pytest.mark.parametrize("portable_build", [False, True], ids=["native", "portable"])
+def test_the_tanh_approximation_is_within_its_stated_error(portable_build, tmp_path):
+    """The C's hidden-layer tanh, compiled as a policy is, against numpy's tanh (float64) over
+    a dense grid of [−10, 10] (steps of 5e-6, the clamp at ±7.9 and beyond it included) and
+    the smallest floats: within TANH_MAX_ERROR, the constant the rounding bound adds per entry;
+    odd, and NaN and ±inf as tanh has them."""
+    (tmp_path / "t.c").write_text(
+        TANH_C + "void probe(const float *x, float *y, long n)\n"
+        "{\n    for (long k = 0; k < n; ++k) y[k] = grasp_tanh(x[k]);\n}\n"
+    )
+    lib_path = tmp_path / "t.so"
+    proc = subprocess.run(
+        [CC, *c_flags(portable_build), str(tmp_path / "t.c"), "-o", str(lib_path)], capture_output=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    lib = ctypes.CDLL(str(lib_path))
+    lib.probe.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
+    half = np.linspace(0.0, 10.0, 2_000_001, dtype=np.float32)
+    tiny = np.arange(1, 4096, dtype=np.float32) * np.float32(1e-45)  # subnormals upward
+    pos = np.concatenate([half, tiny, np.float32(1e-30) * np.arange(1, 100, dtype=np.float32)])
+    x = np.concatenate([pos, -pos, np.array([np.inf, -np.inf, np.nan], np.float32)])
+    y = np.empty_like(x)
+    lib.probe(x.ctypes.data, y.ctypes.data, len(x))
+    err = np.abs(y[:-3].astype(np.float64) - np.tanh(x[:-3].astype(np.float64)))
+    assert err.max() <= TANH_MAX_ERROR
+    assert np.array_equal(y[len(pos) : 2 * len(pos)], -y[: len(pos)])  # odd, exactly
+    assert abs(y[-3] - 1.0) <= TANH_MAX_ERROR and abs(y[-2] + 1.0) <= TANH_MAX_ERROR and np.isnan(y[-1])
 
 
 def test_the_clip_propagates_nan_as_torch_does():
