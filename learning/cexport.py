@@ -80,9 +80,11 @@ UNIT_ROUNDOFF = 2.0**-24
 """float32's unit roundoff u [–]: the relative error of one rounded operation."""
 TANH_MAX_ERROR = 6e-7
 """Largest |grasp_tanh(x) − tanh(x)| of :data:`TANH_C` in float32, either build [–] (~10u).
-Measured ≤ 4e-7 over a dense grid of [−10, 10] (``tests/test_cexport.py`` checks it on the
-machine that builds), 1.5× over that for another compiler's contractions; it is the
-per-entry error :func:`exact_and_bound` adds for a hidden tanh, as 4u was for ``tanhf``."""
+Over every float32 of [0, 10] (the function is odd and constant past the clamp), gcc 12 on
+x86-64: 2.9e-7 native (fused multiply-adds), 4.1e-7 portable (none); the constant leaves
+~1.5× for another compiler's contractions. ``tests/test_cexport.py`` checks it over a dense
+grid on the machine that builds. It is the per-entry error :func:`exact_and_bound` adds for a
+hidden tanh, as 4u was for ``tanhf``."""
 
 TANH_C = """/* tanh(x) ~ y P(y^2) / Q(y^2), y = x clamped to +-7.905 (tanh is 1 there within 3e-7): the
  * 13/6 rational minimax of Eigen's generic_fast_tanh_float, within 6e-7 of tanh, odd; a NaN
