@@ -521,7 +521,7 @@ def train_finetune_cmd(
     ] = "td3bc",
     steps: Annotated[
         int | None,
-        typer.Option(callback=at_most(MAX_UPDATES, "env steps"), help="Env steps (default 30 000; at most 10⁸)."),
+        typer.Option(callback=at_most(MAX_UPDATES, "env steps"), help="Env steps (default 15 000; at most 10⁸)."),
     ] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/finetune/METHOD).")] = None,
     settings: SetOpt = None,

@@ -216,3 +216,35 @@ def bench_online_cmd(
     for row in bench_online_rows(res):
         table.add_row(*row)
     console.print(table)
+
+
+@bench_app.command("updates")
+def bench_updates_cmd(
+    learners: Annotated[
+        str, typer.Option(help="Comma-separated learners: bc, distil, iql, td3.")
+    ] = "bc,distil,iql,td3",
+    updates: Annotated[
+        int, typer.Option(callback=at_least(1, "updates", maximum=1_000_000), help="Updates per timed run.")
+    ] = 200,
+    repeats: Annotated[
+        int, typer.Option(callback=at_least(1, "runs", maximum=100), help="Timed runs of each; medians are reported.")
+    ] = 3,
+    batch: Annotated[int, typer.Option(callback=at_least(1, "samples", maximum=65_536), help="Minibatch size.")] = 256,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Gradient updates per second of each learner at --batch on one thread, in one process: behaviour
+    cloning and the distillation's loss on the distilled network, offline IQL (d3rlpy, the paper's 2×256),
+    and the fine-tuning TD3 step; medians of --repeats runs, ratios against bc."""
+    from grasp_twin.learning.bench import UPDATE_LEARNERS, bench_updates
+
+    names = tuple(n.strip() for n in learners.split(",") if n.strip())
+    bad = [n for n in names if n not in UPDATE_LEARNERS]
+    if bad or not names:
+        _fail(f"unknown learner(s) {bad or learners!r}; choose from {', '.join(UPDATE_LEARNERS)}", "--learners")
+    res = bench_updates(names, updates, repeats, batch)
+    if as_json:
+        _emit_json(res)
+        return
+    for name, rate in res["updates_per_s"].items():
+        ratio = res["ratio_to_bc"][name] if res["ratio_to_bc"] else float("nan")
+        console.print(f"{name}: {rate:.0f} updates/s (×{ratio:.2f} of bc), batch {batch}, one thread")

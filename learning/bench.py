@@ -1,5 +1,5 @@
-"""Benchmarks of the learning stage: the inference latency of an exported policy, and the online stage on
-each TD3 library from the same start.
+"""Benchmarks of the learning stage: the inference latency of an exported policy, the online stage on
+each TD3 library from the same start, and the gradient updates per second of each learner.
 
 Latency: one observation (batch 1), one thread, per runtime.
 
@@ -19,6 +19,7 @@ the run), checked against the weights before it is timed.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -268,3 +269,139 @@ def bench_online(
         "eval_steps": settings.eval_steps,
         "libraries": rows,
     }
+
+
+UPDATE_LEARNERS = ("bc", "distil", "iql", "td3")
+"""The learners :func:`bench_updates` times: behaviour cloning and the distillation's default loss on the
+distilled network (:func:`learning.distil.train_round`), offline IQL on d3rlpy with the paper's 2×256
+networks, and the fine-tuning TD3 step on the distilled actor (:func:`learning.distil_finetune.update_step`)."""
+
+
+def _update_data(n: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """``n`` "tracking" observations along references 900 … near the LQR's closed loop (the distilled
+    policy's inputs, a few input scales around its rest), with labels of the right size: what an update
+    reads, not a dataset."""
+    from .distil import input_scales, rest_observations
+
+    rng = np.random.default_rng(seed)
+    scales = np.array([s.scale for s in input_scales()])
+    rest = rest_observations((-0.3, 0.0, 0.3))
+    obs = rest[rng.integers(0, len(rest), n)] + rng.normal(0.0, 1.0, (n, rest.shape[1])) * scales
+    episode = np.repeat(np.arange(n // 100 + 1), 100)[:n]
+    return {
+        "obs": obs,
+        "labels": rng.normal(0.0, 1.0, (n, 2)),
+        "episode": episode,
+        "k": np.arange(n) % 100,
+    }
+
+
+def bench_updates(
+    learners: tuple[str, ...] = UPDATE_LEARNERS, updates: int = 200, repeats: int = 3, batch: int = 256
+) -> dict:
+    """Updates per second of each learner at ``batch`` on one thread, the median of ``repeats`` timed runs
+    of ``updates`` updates each (after 10 untimed ones; the updates' loop alone, batches drawn in it, its
+    setup not), all in this process on the same synthetic data
+    (:func:`_update_data`: rates depend on shapes, not values). Ratios against ``bc``, the baseline."""
+    import torch
+
+    from .distil import DistilSettings, train_round
+    from .distil_finetune import FinetuneSettings, Nets, Replay, update_step
+    from .offline import IQLSettings, make_iql
+    from .policy import SHIPPED, load_policy
+
+    unknown = set(learners) - set(UPDATE_LEARNERS)
+    if unknown:
+        raise ValueError(f"unknown learners {sorted(unknown)}; choose from {', '.join(UPDATE_LEARNERS)}")
+    torch.set_num_threads(1)
+    data = _update_data(20_000)
+    start = load_policy(SHIPPED).net
+
+    def distil_update(settings: DistilSettings):
+        net = _trainable(start)
+
+        def run(n: int) -> float:  # the round's own timing: its loop alone, not its setup (the loop's matrices)
+            return n / train_round(net, data, replace(settings, updates=n, batch=batch), 0)["updates_per_s"]
+
+        return run
+
+    def iql_update():
+        from d3rlpy.dataset import TransitionMiniBatch
+
+        obs = np.asarray(data["obs"][:, :12], np.float32)  # the paper's full observation has 12 entries
+        algo = make_iql(IQLSettings(batch_size=batch), obs, 24.0)
+        algo.create_impl((12,), 2)
+        rng = np.random.default_rng(0)
+        act = np.asarray(rng.uniform(-1, 1, (len(obs), 2)), np.float32) * 24.0
+        rew = np.asarray(rng.normal(size=(len(obs), 1)), np.float32)
+
+        def run(n: int) -> float:
+            t0 = time.perf_counter()
+            for _ in range(n):
+                i = rng.integers(0, len(obs) - 1, batch)
+                algo.update(
+                    TransitionMiniBatch(
+                        observations=obs[i],
+                        actions=act[i],
+                        rewards=rew[i],
+                        next_observations=obs[i + 1],
+                        next_actions=np.zeros_like(act[i]),
+                        terminals=np.zeros((batch, 1), np.float32),
+                        intervals=np.ones((batch, 1), np.float32),
+                        transitions=[],
+                    )
+                )
+            return time.perf_counter() - t0
+
+        return run
+
+    def td3_update():
+        settings = FinetuneSettings(method="td3", batch_size=batch, critic_warmup=0)
+        nets = Nets(start, settings, 24.0)
+        replay = Replay(len(data["obs"]), data["obs"].shape[1], 8)
+        replay.obs[:] = data["obs"]
+        replay.next_obs[:] = np.roll(data["obs"], -1, axis=0)
+        replay.act[:] = data["labels"]
+        replay.size = replay.labelled = len(data["obs"])
+        rng = np.random.default_rng(0)
+        done = [0]
+
+        def run(n: int) -> float:
+            t0 = time.perf_counter()
+            for _ in range(n):
+                update_step(nets, replay, settings, rng, done[0])
+                done[0] += 1
+            return time.perf_counter() - t0
+
+        return run
+
+    bc = replace(DistilSettings(), lambda_T=0.0, lambda_S=0.0, lambda_J=0.0, lambda_rho=0.0)
+    makers = {
+        "bc": lambda: distil_update(bc),
+        "distil": lambda: distil_update(DistilSettings()),
+        "iql": iql_update,
+        "td3": td3_update,
+    }
+    rates: dict[str, float] = {}
+    for name in learners:
+        run = makers[name]()
+        run(10)
+        rates[name] = updates / float(np.median([run(updates) for _ in range(repeats)]))
+    base = rates.get("bc")
+    return {
+        "batch": batch,
+        "updates": updates,
+        "repeats": repeats,
+        "threads": 1,
+        "updates_per_s": rates,
+        "ratio_to_bc": {k: v / base for k, v in rates.items()} if base else None,
+    }
+
+
+def _trainable(net):
+    import copy
+
+    twin = copy.deepcopy(net)
+    for p in twin.parameters():
+        p.requires_grad_(True)
+    return twin.train()

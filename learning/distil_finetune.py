@@ -9,11 +9,14 @@ references and selection):
            smoothing, delayed actor updates, actor loss −mean Q₁(s, π(s)).
 ``td3bc``  TD3+BC (Fujimoto & Gu, arXiv 2106.06860) with the teacher as the data: the actor minimises
 
-               L_π = −λ · mean Q₁(s, π(s)) / mean|Q₁(s, π(s))|  +  mean ‖(π(s) − a*(s)) / V_max‖²
+               L_π = −λ · mean Q₁(s, π(s)) / mean|Q₁(s, π(s))|  +  mean ‖(π(s) − a*(s)) / σ_BC‖²
 
            over a batch, a*(s) the QP-MPC's label at the visited state s (every online state is labelled
            after its episode, :func:`oracle.labels.label_trajectories`): the BC term pulls toward the
-           teacher where the policy goes now, not toward a fixed dataset.
+           teacher where the policy goes now, not toward a fixed dataset. σ_BC (``bc_scale``) is 1 V,
+           not TD3+BC's action range: this task's precision is hundredths of a volt, and with the
+           error in units of V_max the normalised Q term outweighed the BC term so far that the first
+           1000 actor updates took the start's angle error from 0.021 % to 0.82 % of stroke.
 ``iql``    IQL online (Kostrikov et al., arXiv 2110.06169) with a deterministic actor: V fitted as the
            τ-expectile of min(Q₁, Q₂)(s, a) over the replay's actions, Q to r + γ·V(s′), and the actor
            by advantage-weighted regression, mean w·‖(π(s) − a)/V_max‖² with w = min(exp(β·(Q − V)), 100)
@@ -86,7 +89,7 @@ class FinetuneSettings:
 
     method: str = "td3bc"
     """The arm: "td3" (the paper's TD3), "td3bc" (TD3+BC toward the teacher's labels) or "iql"."""
-    steps: int = setting(30_000, "env steps", min=1, min_inclusive=True, max=100_000_000)
+    steps: int = setting(15_000, "env steps", min=1, min_inclusive=True, max=100_000_000)
     """Environment steps of the run [control steps of 1 ms]."""
     episode_steps: int = setting(3000, "control steps", min=2, min_inclusive=True, max=1_000_000)
     """Length of an online episode [control steps]."""
@@ -116,6 +119,8 @@ class FinetuneSettings:
     """First updates that move the critics only (the actor and its target as they started) [–]."""
     bc_lambda: float = setting(2.5, "–", min=0.0, min_inclusive=True, max=1e6)
     """λ of the normalised Q term of td3bc's actor loss (TD3+BC's 2.5; 0: behaviour cloning alone) [–]."""
+    bc_scale: float = setting(1.0, "V", min=0.0, max=24.0)
+    """σ_BC, the unit of td3bc's label error ‖(π(s) − a*(s))/σ_BC‖² [V] (module docstring)."""
     expectile: float = setting(0.7, "–", min=0.5, min_inclusive=True, max=1.0)
     """τ of IQL's value expectile (IQL's 0.7 for locomotion) [–]."""
     temperature: float = setting(3.0, "–", min=0.0, min_inclusive=True, max=1e3)
@@ -331,7 +336,7 @@ def update_step(nets: Nets, replay: Replay, settings: FinetuneSettings, rng: np.
         loss = -nets.qs(nets.q, o, pi)[0].mean()
     elif settings.method == "td3bc":
         q = nets.qs(nets.q, o, pi)[0]
-        bc = (((pi - torch.as_tensor(replay.labels[idx], dtype=torch.float32)) / nets.v_max) ** 2).sum(1).mean()
+        bc = (((pi - torch.as_tensor(replay.labels[idx], dtype=torch.float32)) / settings.bc_scale) ** 2).sum(1).mean()
         loss = -settings.bc_lambda * q.mean() / q.abs().mean().detach() + bc
     else:
         with torch.no_grad():

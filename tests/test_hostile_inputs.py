@@ -185,6 +185,7 @@ CASES = [
     case("train distil --out {d}/dis --set rounds=-1", "DistilSettings.rounds must be ≥ 0 [rounds]"),
     case("train distil --out {d}/other", "other holds evaluation.json and no run.json: another command's folder"),
     case("train distil --workers 0", "--workers: must be ≥ 1 [processes]"),
+    case("bench updates --learners bc,sac", "--learners: unknown learner(s) ['sac']"),
     case("train finetune --method ppo --out {d}/ft", "FinetuneSettings.method must be one of td3, td3bc, iql"),
     case("train finetune --out {d}/ft --set exploration_std=-1", "FinetuneSettings.exploration_std must be ≥ 0 [V]"),
     case("train finetune --out {d}/ft --steps 0", "FinetuneSettings.steps must be ≥ 1 [env steps]"),
@@ -290,6 +291,7 @@ WORK = [
     ("learning.distil", "train_distil"),
     ("learning.distil_export", "export_distilled"),
     ("learning.distil_finetune", "train_finetune"),
+    ("learning.bench", "bench_updates"),
     ("learning.export", "export_with_card"),
     ("model.realism.hysteresis", "clamped_sweep"),
     ("oracle.bench", "bench_labels"),  # bench labels (read from its module at the call)
