@@ -62,7 +62,7 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.sensors import IdealSensors
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError, setting, validate
-from grasp_twin.model.symbolic.dynamics import GraspModel
+from grasp_twin.model.symbolic.dynamics import T_CONTROL, GraspModel
 from grasp_twin.model.symbolic.feedforward import Feedforward
 from grasp_twin.model.task.env import (
     DEVIATIONS,
@@ -78,6 +78,7 @@ from grasp_twin.oracle.labels import worker_teacher
 from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.qp_mpc import QPMPCSettings
 
+from .distil_inputs import ERRORS, INPUTS, along, check_inputs, input_labels, start_voltage
 from .runs import check_record
 from .weights import WEIGHTS, Architecture
 
@@ -103,10 +104,17 @@ class InputScale:
     """What the scale is, physically."""
 
 
-def input_scales(params: GraspParams | None = None) -> list[InputScale]:
-    """The "tracking" observation's scales, from the task's tolerances, the references' bounds and the LQR's
+def student_labels(inputs: Sequence[str] = ()) -> list[tuple[str, str]]:
+    """(name, unit) of the student's input: the "tracking" observation, then the entries of ``inputs``
+    (:mod:`learning.distil_inputs`)."""
+    return observation_labels(VARIANT) + input_labels(inputs)
+
+
+def input_scales(params: GraspParams | None = None, inputs: Sequence[str] = ()) -> list[InputScale]:
+    """The student's input scales, from the task's tolerances, the references' bounds and the LQR's
     law (never from data: under a learner's control the entries must stay in the range they had under
-    the teacher's). The tolerances are the LQR's Bryson scales: 0.01 N and 10⁻³ rad."""
+    the teacher's). The tolerances are the LQR's Bryson scales: 0.01 N and 10⁻³ rad. ``inputs``: the
+    optional inputs' entries follow the observation's."""
     p = params or GraspParams()
     ff = Feedforward(p)
     names = ff.state_names
@@ -121,6 +129,10 @@ def input_scales(params: GraspParams | None = None) -> list[InputScale]:
         return float(1.0 / np.abs(K[:, names.index(state)]).max())
 
     why_dev = "the deviation at which the LQR's state feedback commands 1 V"
+    # the integrals: the one at which the LQR's integral action commands 1 V (its K_z, the same rule as the
+    # deviations'); the previous voltage: 1 V, so that a unit of it weighs as a unit of the state inputs
+    K_z = np.abs(LQRIntegral(p).K[:, len(names) :]).max(axis=0)
+    why_int = "the integral at which the LQR's integral action commands 1 V"
     table = {
         "force_err": (force_tol, "the force tolerance (0.08 % of F_ref)"),
         "theta_ref": (REFERENCE_ANGLE_BOUND, "the references' largest |θ_ref|"),
@@ -129,7 +141,10 @@ def input_scales(params: GraspParams | None = None) -> list[InputScale]:
         "theta_ref_accel": (REFERENCE_ACCEL_BOUND, "the references' largest acceleration"),
         "theta_ref_dir": (1.0, "its range"),
     } | {name: (one_volt(channel), why_dev) for name, channel in DEVIATIONS.items()}
-    return [InputScale(n, u, *table[n]) for n, u in observation_labels(VARIANT)]
+    one = "1 V: a unit weighs as a unit of a state input does (1 V through the LQR's law)"
+    table |= {"V_1_prev": (1.0, one), "V_2_prev": (1.0, one)}
+    table |= {"force_err_int": (float(1.0 / K_z[0]), why_int), "angle_err_int": (float(1.0 / K_z[1]), why_int)}
+    return [InputScale(n, u, *table[n]) for n, u in student_labels(inputs)]
 
 
 @dataclass(frozen=True)
@@ -210,10 +225,18 @@ class DistilSettings:
     """Settings of the teacher (``QPMPCSettings`` fields); empty: its defaults."""
     seed: int = setting(0, "–", min=0, min_inclusive=True)
     """Seed of the network's initialisation, the minibatches and the mixture's draws [–]."""
+    inputs: tuple[str, ...] = ()
+    """Optional inputs after the observation, states of the controller (:mod:`learning.distil_inputs`):
+    "previous_action", the voltages applied at the previous step [V, 2 entries; at the start the
+    starting equilibrium's holding voltages], and "error_integrals", the integrals of the force and angle
+    errors [N·s, rad·s; zero at the start, frozen on a step whose voltage saturated]. Measured against
+    the memoryless input (() , the default) on the selection references (docs/results/learning.md,
+    "Optional inputs, measured"): both made the kept policy worse."""
 
     def __post_init__(self) -> None:
         validate(self)
-        unknown = set(self.gain_entries) - {n for n, _ in observation_labels(VARIANT)}
+        object.__setattr__(self, "inputs", check_inputs(self.inputs))
+        unknown = set(self.gain_entries) - {n for n, _ in student_labels(self.inputs)}
         if unknown:
             raise SettingError(f"DistilSettings.gain_entries: {sorted(unknown)} are not entries of the observation")
         if self.linear_init not in ("lqr", "ridge"):
@@ -228,6 +251,7 @@ class DistilSettings:
             "selection_seeds": list(self.selection_seeds),
             "gain_entries": list(self.gain_entries),
             "stability_thetas": list(self.stability_thetas),
+            "inputs": list(self.inputs),
         }
 
     def beta(self, r: int) -> float:
@@ -261,8 +285,16 @@ def _episode(job: tuple[dict[str, Any], int, float, str | None, int]) -> dict[st
         res = run_closed_loop(mix, ref, record["steps"])
         X, labels = res.episode.X[: len(mix.teacher_U)], np.array(mix.teacher_U).reshape(-1, 2)
     n = min(len(X), len(labels))
+    obs = observations(params, X[:n], seed)
+    if record.get("inputs"):
+        # the controller's states along the episode: its errors and the voltages applied (the teacher's or
+        # the mixture's), the labels those of the plant's states X
+        names = [m for m, _ in observation_labels(VARIANT)]
+        errors = obs[:, [names.index(e) for e in ERRORS]]
+        extra = along(errors, res.episode.U[:n], start_voltage(params, ref), record["inputs"], params.V_max)
+        obs = np.hstack([obs, extra.astype(np.float32)])
     return {
-        "obs": observations(params, X[:n], seed),
+        "obs": obs,
         "labels": labels[:n],
         "states": X[:n],
         "survived": res.episode.survived,
@@ -288,9 +320,9 @@ def gather(
     ray_address: str | None,
     progress: Callable[[], None] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Round r's labelled episodes, as arrays: obs (n, 11), labels (n, 2) [V], the visited plant states
-    (n, nx) [SI units] (for relabelling with another teacher), the episode's reference seed (n,), the
-    control step k (n,), and whether each episode held its grasp (episodes,)."""
+    """Round r's labelled episodes, as arrays: obs (n, the student's inputs), labels (n, 2) [V], the
+    visited plant states (n, nx) [SI units] (for relabelling with another teacher), the episode's
+    reference seed (n,), the control step k (n,), and whether each episode held its grasp (episodes,)."""
     seeds = settings.seeds(r)
     jobs = [
         (settings.record(), s, settings.beta(r), None if policy is None else str(policy), settings.seed * 100_003 + s)
@@ -316,7 +348,7 @@ def gather(
 # --- the network and its training -------------------------------------------------------------
 def architecture(settings: DistilSettings) -> Architecture:
     return Architecture(
-        inputs=len(observation_labels(VARIANT)),
+        inputs=len(student_labels(settings.inputs)),
         hidden=tuple(settings.hidden),
         outputs=2,
         activation=settings.activation,  # type: ignore[arg-type]
@@ -335,7 +367,7 @@ def new_network(settings: DistilSettings, params: GraspParams, data: dict[str, n
     torch.manual_seed(settings.seed)
     net = network(architecture(settings))
     fresh = _fresh_init(net)
-    scales = np.array([s.scale for s in input_scales(params)])
+    scales = np.array([s.scale for s in input_scales(params, settings.inputs)])
     with torch.no_grad():
         fresh.std.copy_(torch.as_tensor(scales, dtype=torch.float32))
         fresh.mean.zero_()
@@ -343,7 +375,7 @@ def new_network(settings: DistilSettings, params: GraspParams, data: dict[str, n
         fresh.high.fill_(params.V_max)
         if settings.skip:
             if settings.linear_init == "lqr":
-                W, b = lqr_linear_law(params)
+                W, b = lqr_linear_law(params, settings.inputs)
                 W_z = W * scales[None, :]  # per unit of z = o / scale
             else:
                 z = data["obs"].astype(np.float64) / scales
@@ -358,13 +390,15 @@ def new_network(settings: DistilSettings, params: GraspParams, data: dict[str, n
     return fresh
 
 
-def lqr_linear_law(params: GraspParams) -> tuple[np.ndarray, np.ndarray]:
+def lqr_linear_law(params: GraspParams, inputs: Sequence[str] = ()) -> tuple[np.ndarray, np.ndarray]:
     """The LQR's state feedback (:class:`oracle.lqr.LQRIntegral`, its integrators left out) about the
     feedforward, as an affine law of the "tracking" observation o [physical units], u = W·o + b [V]:
 
         u = u_ff(θ_ref, θ̇_ref) − K_x·(x − x_ff(θ_ref, θ̇_ref)),   u_ff = u_0 + a_u·θ_ref + b_u·θ̇_ref + c_u·s
 
-    exactly, since the observation holds x − x_ff (its deviations and angle error), θ_ref, θ̇_ref and s."""
+    exactly, since the observation holds x − x_ff (its deviations and angle error), θ_ref, θ̇_ref and s.
+    With ``inputs``: the integrals' columns are the LQR's −K_z (its integral action, with the same
+    conditional integration), the previous voltage's zero (the LQR reads none)."""
     lqr, ff = LQRIntegral(params), Feedforward(params)
     names = ff.state_names
     nx = len(names)
@@ -372,13 +406,16 @@ def lqr_linear_law(params: GraspParams) -> tuple[np.ndarray, np.ndarray]:
     x0, a, b, c = ff.affine()
     state_of = {"angle_err": "theta_g"} | DEVIATIONS
     reference = {"theta_ref": a[nx:], "theta_ref_rate": b[nx:], "theta_ref_dir": c[nx:]}  # the accel: none
-    labels = [n for n, _ in observation_labels(VARIANT)]
+    labels = [n for n, _ in student_labels(inputs)]
+    integral = {n: i for i, (n, _) in enumerate(INPUTS["error_integrals"])}
     W = np.zeros((2, len(labels)))
     for j, name in enumerate(labels):
         if name in state_of:
             W[:, j] = -K[:, names.index(state_of[name])]
         elif name in reference:
             W[:, j] = reference[name]
+        elif name in integral:
+            W[:, j] = -lqr.K[:, nx + integral[name]]
     return W, x0[nx:].copy()
 
 
@@ -394,22 +431,59 @@ def _fresh_init(net):
     return net.train()
 
 
-def loop_matrices(params: GraspParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(A_d, B_d, O): the control step's exact linear part (Coulomb excluded, as :mod:`oracle.stability`
-    and the LQR take it) and the "tracking" observation's slopes in the state (each entry the row of its
-    channel in the measurement matrix; the reference's entries none)."""
+def loop_matrices(params: GraspParams, inputs: Sequence[str] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, O) of the loop whose linearisation is A_cl = A + B·(∂π/∂o)·O. Memoryless (``inputs`` ()):
+    A_d, B_d, the control step's exact linear part (Coulomb excluded, as :mod:`oracle.stability` and the
+    LQR take it), and the "tracking" observation's slopes in the state (each entry the row of its channel
+    in the measurement matrix; the reference's entries none). With ``inputs``, the controller's states
+    join the plant's, s = [x; u_{k−1}; z] (those present, :mod:`learning.distil_inputs`): u_{k−1}⁺ = u,
+    z⁺ = z + Δt·E·x (E the errors' rows of the observation's slopes; unsaturated, integration running),
+    and each reads itself into the student's input::
+
+        A = [A_d 0 0; 0 0 0; Δt·E 0 I],   B = [B_d; I; 0],   O = [O_x 0 0; 0 I 0; 0 0 I]."""
     from grasp_twin.oracle.linear import control_step_matrices
 
-    A, B = control_step_matrices(params)
-    return A, B, observation_matrix(GraspModel(params), VARIANT)
-
-
-def rest_observations(thetas: Sequence[float]) -> np.ndarray:
-    """The "tracking" observation at the rest holding F_ref with the reference held at each θ [rad]:
-    every entry zero but θ_ref (the rest is the steady motion at zero rate)."""
+    A_d, B_d = control_step_matrices(params)
+    O_x = observation_matrix(GraspModel(params), VARIANT)
+    inputs = check_inputs(inputs)
+    if not inputs:
+        return A_d, B_d, O_x
+    nx, nu = B_d.shape
     names = [n for n, _ in observation_labels(VARIANT)]
+    E = O_x[[names.index(e) for e in ERRORS]]
+    n_c = 2 * len(inputs)  # two entries each
+    A = np.zeros((nx + n_c, nx + n_c))
+    B = np.zeros((nx + n_c, nu))
+    A[:nx, :nx], B[:nx] = A_d, B_d
+    at = nx
+    for name in inputs:
+        if name == "previous_action":
+            B[at : at + 2] = np.eye(2)
+        else:
+            A[at : at + 2, :nx] = T_CONTROL * E
+            A[at : at + 2, at : at + 2] = np.eye(2)
+        at += 2
+    O = np.zeros((len(names) + n_c, nx + n_c))
+    O[: len(names), :nx] = O_x
+    O[len(names) :, nx:] = np.eye(n_c)
+    return A, B, O
+
+
+def rest_observations(
+    thetas: Sequence[float], inputs: Sequence[str] = (), params: GraspParams | None = None
+) -> np.ndarray:
+    """The student's input at the rest holding F_ref with the reference held at each θ [rad]: every entry
+    of the "tracking" observation zero but θ_ref (the rest is the steady motion at zero rate); the
+    previous voltage the rest's holding one (the feedforward's), the integrals zero (where a loop that
+    tracks keeps them; the true rest's integrals are where the network holds, which the stability
+    term does not solve for)."""
+    names = [n for n, _ in student_labels(inputs)]
     o = np.zeros((len(thetas), len(names)), dtype=np.float32)
     o[:, names.index("theta_ref")] = thetas
+    if "previous_action" in inputs:
+        ff = Feedforward(params or GraspParams())
+        for i, th in enumerate(thetas):
+            o[i, [names.index("V_1_prev"), names.index("V_2_prev")]] = ff.at(float(th), 0.0)[1]
     return o
 
 
@@ -439,7 +513,7 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
     opt = torch.optim.Adam(trained, lr=settings.learning_rate)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, settings.updates, eta_min=0.01 * settings.learning_rate)
     state_entries = torch.as_tensor(
-        [n in settings.gain_entries for n, _ in observation_labels(VARIANT)], dtype=torch.float32
+        [n in settings.gain_entries for n, _ in student_labels(settings.inputs)], dtype=torch.float32
     )
 
     has_skip = getattr(net, "skip", None) is not None
@@ -450,8 +524,8 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
         m = net.head(net.encoder(z))
         return m, torch.clamp(m + net.skip(z) if has_skip else m, net.low, net.high)
 
-    A, B, O = (torch.as_tensor(m, dtype=torch.float64) for m in loop_matrices(GraspParams()))
-    rests = torch.as_tensor(rest_observations(settings.stability_thetas))
+    A, B, O = (torch.as_tensor(m, dtype=torch.float64) for m in loop_matrices(GraspParams(), settings.inputs))
+    rests = torch.as_tensor(rest_observations(settings.stability_thetas, settings.inputs))
 
     def radius() -> torch.Tensor:
         """The stability term: Σ_θ max(0, ρ(A + B·J(θ)·O) − ρ_max)² (J = ∂u/∂o at the rest, autograd)."""
@@ -535,18 +609,22 @@ def save_policy(folder: Path, net, settings: DistilSettings, params: GraspParams
     folder.mkdir(parents=True, exist_ok=True)
     path = save_weights(folder, net)
     arch = architecture(settings)
-    card = {
-        "stage": KIND,
-        "observation": VARIANT,
-        "env": {"id": ENV_V2},
-        "action": "volts [V_1, V_2], saturated at ±V_max",
-        "architecture": arch.record(),
-        "observation_size": arch.inputs,
-        "parameters": sum(int(p.numel()) for p in net.parameters()),
-        "input_scales": [asdict(s) for s in input_scales(params)],
-        "teacher": {"controller": "mpc-qp", "settings": settings.teacher},
-        "digests": {WEIGHTS: hashlib.sha256(path.read_bytes()).hexdigest()},
-    } | extra
+    card = (
+        {
+            "stage": KIND,
+            "observation": VARIANT,
+            "env": {"id": ENV_V2},
+            "action": "volts [V_1, V_2], saturated at ±V_max",
+            "architecture": arch.record(),
+            "observation_size": arch.inputs,
+            "parameters": sum(int(p.numel()) for p in net.parameters()),
+            "input_scales": [asdict(s) for s in input_scales(params, settings.inputs)],
+            "teacher": {"controller": "mpc-qp", "settings": settings.teacher},
+            "digests": {WEIGHTS: hashlib.sha256(path.read_bytes()).hexdigest()},
+        }
+        | ({"controller_inputs": list(settings.inputs)} if settings.inputs else {})
+        | extra
+    )
     write_json_atomic(folder / "card.json", card)
     return folder
 

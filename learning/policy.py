@@ -20,6 +20,13 @@ declares ``wants_measurement``, builds the observation from the measurement y_k 
 :func:`model.task.env.observe` and keeps the window with :class:`model.task.history.Window`: each slot the
 observation and the voltage that led to it, saturated at ±V_max as the env's action space clips
 it; at reset every slot holds the first observation and 0 V, as the wrapper's.
+
+A policy distilled with optional inputs (card ``controller_inputs``, :mod:`learning.distil_inputs`:
+the previous applied voltage, the integrals of the force and angle errors) reads the observation
+followed by those entries, which the controller keeps as its own states (:class:`ControllerState`),
+told the voltage applied where it does not choose it (:meth:`PolicyController.applied`, the DAgger
+mixture). Its linear law has them as states (:meth:`PolicyController.linear_law`), so ``grasp
+analyze`` linearises its loop with them.
 """
 
 from __future__ import annotations
@@ -47,6 +54,7 @@ from grasp_twin.model.task.env import (
 from grasp_twin.model.task.history import Window
 from grasp_twin.oracle.harness import NotReset, check_state
 
+from .distil_inputs import ERRORS, ControllerState, check_inputs, input_labels, start_voltage
 from .weights import WEIGHTS, WeightsError, load_weights
 
 SHIPPED = Path(__file__).resolve().parent.parent / "policies" / "grasp-distil"
@@ -171,13 +179,19 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     if isinstance(history, bool) or not isinstance(history, int) or history < 0:
         raise PolicyError(f"{card_file}: history must be a window length ≥ 0 [agent steps], got {history!r}")
     n_slot = int(observation_mask(variant).sum())
-    expected = n_slot * (history or 1) + 2 * history
+    extra = _controller_inputs(card, str(card_file))
+    if extra and (history or variant != "tracking"):
+        raise PolicyError(
+            f"{card_file}: controller_inputs {list(extra)} follow the memoryless 'tracking' observation; "
+            f"the card gives the variant {variant!r} with a history of {history}"
+        )
+    expected = n_slot * (history or 1) + 2 * history + len(input_labels(extra))
     n_obs = arch.inputs
     if n_obs != expected:
         window = f" in a window of {history} (each + 2 voltages)" if history else ""
         raise PolicyError(
             f"{weights} takes {n_obs} observations, but the card's variant {variant!r} has {n_slot}"
-            f"{window}: {expected} ({', '.join(n for n, _ in observation_labels(variant))})"
+            f"{window}: {expected} ({', '.join(n for n, _ in observation_labels(variant) + input_labels(extra))})"
         )
     if "observation_size" in card and card["observation_size"] != n_obs:
         raise PolicyError(
@@ -189,6 +203,19 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     if not bool((net.std > 0).all()) or not bool((net.high > net.low).all()):
         raise PolicyError(f"{weights}: the input divisor std must be positive and high > low [V]")
     return LoadedPolicy(net, card, n_obs, n_par)
+
+
+def _controller_inputs(card: dict[str, Any], where: str) -> tuple[str, ...]:
+    """The card's ``controller_inputs`` (none: ()), or PolicyError naming the bad value."""
+    from grasp_twin.model.settings import SettingError
+
+    raw = card.get("controller_inputs", [])
+    if not isinstance(raw, list) or not all(isinstance(n, str) for n in raw):
+        raise PolicyError(f"{where}: controller_inputs must be a list of input names, got {raw!r}")
+    try:
+        return check_inputs(raw, f"{where}: controller_inputs")
+    except SettingError as exc:
+        raise PolicyError(str(exc)) from None
 
 
 @lru_cache(maxsize=8)
@@ -241,6 +268,12 @@ class PolicyController:
         self._window = Window(self.history, int(self._mask.sum()), 2) if self.history else None
         self._u = np.zeros(2)  # the latest voltage, saturated: the next slot's action entry
         self._started = False
+        self.inputs = _controller_inputs(self.card, "the policy's card")
+        """The optional inputs after the observation (:mod:`learning.distil_inputs`); (): memoryless."""
+        self._state = ControllerState(self.inputs, params.V_max) if self.inputs else None
+        names = [n for n, _ in observation_labels(variant)]
+        self._error_at = [names.index(e) for e in ERRORS] if self.inputs else []
+        self._errors = np.zeros(2)  # e_k of the latest observation [N, rad]: the integrals' next increment
         self.reference: Reference | None = None
         self._sensors: IdealSensors | None = None
 
@@ -253,12 +286,21 @@ class PolicyController:
         self.reference = reference
         self._u = np.zeros(2)
         self._started = False
+        if self._state is not None:
+            self._state.reset(start_voltage(self.params, reference))
+            self._u = self._state.u_prev.copy()
 
     def act(self, x: np.ndarray, k: int, y: Measurement | None = None) -> np.ndarray:
         if self.reference is None or self._sensors is None:
             raise NotReset(self.name)
         if self._window is None:
             obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask, self._ff)
+            if self._state is not None:
+                if self._started:  # to this step: the previous step's errors and applied voltage
+                    self._state.advance(self._errors, self._u)
+                self._started = True
+                self._errors = obs[self._error_at].astype(float)
+                obs = np.concatenate([obs, self._state.entries().astype(np.float32)])
         else:
             if not isinstance(y, Measurement):
                 raise TypeError(
@@ -273,6 +315,12 @@ class PolicyController:
         vmax = self.params.V_max
         self._u = np.clip(u, -vmax, vmax)
         return u
+
+    def applied(self, u: np.ndarray) -> None:
+        """The voltages the loop applied this step where another controller chose them (the DAgger
+        mixture): the previous action and the integrals' anti-windup follow what the plant got."""
+        vmax = self.params.V_max
+        self._u = np.clip(np.asarray(u, dtype=float), -vmax, vmax)
 
     def observation_jacobian(self) -> tuple[np.ndarray, list[str]]:
         """∂obs/∂x̂, shape (n_obs, n_states), and the entries' names, by the observation's definition
@@ -292,6 +340,11 @@ class PolicyController:
         :meth:`observation_jacobian`. Call :meth:`reset` first (the reference sets the observation)."""
         if self.reference is None or self._sensors is None:
             raise RuntimeError(f"controller {self.name!r}: call reset(reference, x0) before jacobian(x, k)")
+        if self._state is not None:
+            raise TypeError(
+                f"controller {self.name!r} reads its own states {list(self.inputs)}: its law is linear_law, "
+                "not the memoryless jacobian(x, k)"
+            )
         obs, _ = observe(self._sensors.measure(x), k, self.reference, self.params.F_ref, self._mask, self._ff)
         if getattr(self, "_net64", None) is None:
             self._net64 = float64_copy(self._net)
@@ -314,9 +367,110 @@ class PolicyController:
 
     @property
     def linear_law(self):
-        """For a windowed policy, :meth:`_window_law` (``oracle.stability.controller_law``); None for a
-        memoryless one, whose law is :meth:`jacobian`."""
+        """For a windowed policy, :meth:`_window_law`, for one with controller inputs :meth:`_inputs_law`
+        (``oracle.stability.controller_law``); None for a memoryless one, whose law is :meth:`jacobian`."""
+        if self._state is not None:
+            return self._inputs_law
         return self._window_law if self._window is not None else None
+
+    @property
+    def law_reads_voltage(self) -> bool:
+        """Whether :attr:`linear_law` is given the rest's voltages too (a policy with controller inputs:
+        its previous action rests there, and its integrals where it holds them)."""
+        return self._state is not None
+
+    @property
+    def integral_action(self) -> bool:
+        """Whether its loop rests with the errors at zero (the integrals' rest), at (θ_ref, F_ref)."""
+        return "error_integrals" in self.inputs
+
+    @property
+    def held_output(self):
+        """For a policy whose previous action is its only state, :meth:`_held_output`
+        (``oracle.stability.rest_point`` finds its rest with it); None otherwise."""
+        return self._held_output if self.inputs == ("previous_action",) else None
+
+    def _input_at(self, theta: float, x: np.ndarray, u: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The student's input (float64) at the estimate x with the reference held at θ [rad], the previous
+        voltage u [V] and the integrals z [N·s, rad·s]."""
+        from grasp_twin.oracle.stability import constant_reference
+
+        assert self._sensors is not None
+        o = observe(self._sensors.measure(x), 0, constant_reference(theta), self.params.F_ref, self._mask, self._ff)[0]
+        parts = {"previous_action": np.asarray(u, float), "error_integrals": np.asarray(z, float)}
+        return np.concatenate([o.astype(np.float64), *(parts[n] for n in self.inputs)])
+
+    def _net_at(self, w: np.ndarray) -> np.ndarray:
+        if getattr(self, "_net64", None) is None:
+            self._net64 = float64_copy(self._net)
+        with self._torch.no_grad():
+            return self._net64(self._torch.from_numpy(w[None])).numpy()[0]
+
+    def _held_output(self, theta: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The voltages at the estimate x with the previous voltage u: at a rest of its loop they equal u."""
+        self._ensure_sensors()
+        return self._net_at(self._input_at(theta, x, u, np.zeros(2)))
+
+    def _ensure_sensors(self) -> None:
+        if self._sensors is None:
+            from grasp_twin.model.symbolic.dynamics import GraspModel
+
+            self._sensors = IdealSensors(GraspModel(self.params))
+
+    def rest_integrals(self, theta: float, x: np.ndarray, u: np.ndarray, iterations: int = 50) -> np.ndarray:
+        """The integrals z [N·s, rad·s] at which the network holds u at the rest x (errors zero there):
+        π(o(x), u, z) = u, by Newton from z = 0 (the network's slopes in z by autograd)."""
+        from grasp_twin.oracle.stability import NoRestPoint
+
+        self._ensure_sensors()
+        at = len(input_labels(self.inputs)) - 2 + int(self._mask.sum())  # the integrals are the last entries
+        z = np.zeros(2)
+        for _ in range(iterations):
+            w = self._input_at(theta, x, u, z)
+            r = self._net_at(w) - np.asarray(u, float)
+            if np.max(np.abs(r)) < 1e-9:
+                return z
+            Jz = network_jacobian(self._net64, w)[:, at : at + 2]
+            try:
+                z = z - np.linalg.solve(Jz, r)
+            except np.linalg.LinAlgError:
+                break
+        raise NoRestPoint(
+            f"controller {self.name!r}: no integrals found at which it holds the rest at θ_ref = {theta:.4g} rad "
+            f"(the voltages do not reach the holding ones {np.round(u, 4).tolist()} V)"
+        )
+
+    def _inputs_law(self, theta: float, x_op: np.ndarray, u_op: np.ndarray):
+        """The linear law of a policy with controller inputs at the rest (x_op, u_op), its states
+        s = [u_{k−1}; z] (those present): with J = ∂π/∂w split into J_o (the observation's entries), J_u,
+        J_z, and O = ∂o/∂x̂, E its errors' rows,
+
+            u = J_o·O·x̂ + J_u·u_{k−1} + J_z·z,   u_{k−1}⁺ = u,   z⁺ = z + Δt·E·x̂
+
+        (unsaturated: integration running; the previous voltage the unsaturated one)."""
+        from grasp_twin.model.symbolic.dynamics import T_CONTROL
+        from grasp_twin.oracle.stability import Linear
+
+        self._ensure_sensors()
+        z_op = self.rest_integrals(theta, x_op, u_op) if self.integral_action else np.zeros(2)
+        if getattr(self, "_net64", None) is None:
+            self._net64 = float64_copy(self._net)
+        J = network_jacobian(self._net64, self._input_at(theta, x_op, u_op, z_op))
+        O, names = self.observation_jacobian()
+        n_o, nx = O.shape
+        D = J[:, :n_o] @ O
+        C = J[:, n_o:]
+        n_c = C.shape[1]
+        A, B = np.zeros((n_c, n_c)), np.zeros((n_c, nx))
+        at = 0
+        for name in self.inputs:
+            if name == "previous_action":
+                A[at : at + 2], B[at : at + 2] = C, D
+            else:
+                A[at : at + 2, at : at + 2] = np.eye(2)
+                B[at : at + 2] = T_CONTROL * O[[names.index(e) for e in ERRORS]]
+            at += 2
+        return Linear(A, B, C, D)
 
     def _rest_output(self, theta: float, y: np.ndarray, u: np.ndarray, channels: tuple[str, ...]) -> np.ndarray:
         """The voltages of a windowed policy whose every slot holds (o(y), u) with the reference held

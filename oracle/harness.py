@@ -128,7 +128,8 @@ def describe_controller(controller: Controller) -> dict:
 
 class Mixture:
     """A teacher and a learner as one controller: both act at every step (each keeps its own state,
-    integrators and windows, as if it ran alone), and the step applies the teacher's voltages
+    integrators and windows, as if it ran alone; a learner with an ``applied(u)`` method is told the
+    voltages applied, whoever chose them), and the step applies the teacher's voltages
     with probability ``beta`` (a draw per step from a generator seeded with ``seed`` at every
     reset), or where ``choose(k)`` says so, and the learner's otherwise::
 
@@ -191,7 +192,11 @@ class Mixture:
         teacher = bool(self.choose(k)) if self.choose is not None else bool(self._rng.random() < self.beta)
         self.teacher_U.append(u_t)
         self.chosen.append(teacher)
-        return u_t if teacher else u_l
+        u = u_t if teacher else u_l
+        told = getattr(self.learner, "applied", None)
+        if callable(told):  # a learner whose states follow the applied voltage (its previous action, anti-windup)
+            told(u)
+        return u
 
     def describe(self) -> dict:
         return {

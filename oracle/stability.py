@@ -191,6 +191,8 @@ def controller_law(
     if own is not None:  # a controller with a state of its own (a history, a residual on an integrator)
         if getattr(controller, "wants_measurement", False) is True:
             return own(theta, x_op, y_op, u_op, channels)
+        if getattr(controller, "law_reads_voltage", False) is True:  # its states rest with the held voltage
+            return own(theta, x_op, u_op)
         return own(theta, x_op)
     jac = getattr(controller, "jacobian", None)
     if jac is None:
@@ -454,15 +456,21 @@ def rest_point(controller, theta: float, plant: Plant, estimate, iterations: int
     rest with the reference held at θ: u(x̂) = the holding voltage of the plant's rest at (θ_g, F_g);
     Newton from (θ, F_ref) with the slopes by central differences (the equilibria are smooth). A
     controller with a window (``rest_output(θ, y, u, channels)``: its output with every slot at
-    (y, u)) is given ``measure(eq) -> (y, channels)`` and its rest is rest_output = u."""
+    (y, u)) is given ``measure(eq) -> (y, channels)`` and its rest is rest_output = u; one whose state is
+    the previous voltage (``held_output(θ, x̂, u)``: its output with that state at u) rests where
+    held_output = u."""
     controller.reset(
         constant_reference(theta),
         estimate(equilibrium(plant.params, theta_g=theta, options=plant.options), theta, plant.params.F_ref),
     )
     windowed = getattr(controller, "rest_output", None)
+    held = getattr(controller, "held_output", None)
 
     def residual(v: np.ndarray):
         eq = equilibrium(plant.params, theta_g=float(v[0]), force=float(v[1]), options=plant.options)
+        if held is not None:
+            x_hat = estimate(eq, float(v[0]), float(v[1]))
+            return np.asarray(held(theta, x_hat, eq.u), dtype=float) - eq.u, eq
         if windowed is not None:
             y, channels = measure(eq)
             return np.asarray(windowed(theta, y, eq.u, channels), dtype=float) - eq.u, eq
@@ -565,9 +573,11 @@ def analyze_point(
 
     windowed = getattr(controller, "rest_output", None) is not None
     if not windowed and (
-        isinstance(controller, (LQRIntegral, DecoupledPID)) or getattr(controller, "linear_law", None) is not None
+        isinstance(controller, (LQRIntegral, DecoupledPID))
+        or (getattr(controller, "linear_law", None) is not None and getattr(controller, "integral_action", True))
     ):
-        # integral action (and a controller's own law, which is taken to have it): rest at (θ_ref, F_ref)
+        # integral action (and a controller's own law, which is taken to have it unless it says
+        # ``integral_action`` False): rest at (θ_ref, F_ref)
         eq = equilibrium(plant.params, theta_g=theta, options=plant.options)
         theta_g, force = theta, plant.params.F_ref
     else:
