@@ -31,6 +31,11 @@ def how_made(record: dict[str, Any], best: int) -> str:
         f"{s['updates']} Adam updates on all labels so far (action error + CAPS smoothness, λ_T = {s['lambda_T']}, "
         f"λ_S = {s['lambda_S']}); round {best} kept on {len(s['selection_seeds'])} selection references "
         "(stable loop at every operating point, then the errors and |ΔV| in units of the goals)."
+        + (
+            f" Inputs after the observation, states of the controller: {', '.join(s['inputs'])}."
+            if s.get("inputs")
+            else ""
+        )
     )
 
 

@@ -40,6 +40,8 @@ ERRORS = ("force_err", "angle_err")
 
 def check_inputs(inputs: Sequence[str], what: str = "DistilSettings.inputs") -> tuple[str, ...]:
     """``inputs`` as a tuple in the canonical order, or SettingError naming the bad name."""
+    if isinstance(inputs, str):  # a name alone would be read as its letters
+        raise SettingError(f'{what}: a list of input names, e.g. ["{inputs}"], got the string {inputs!r}')
     names = tuple(inputs)
     for n in names:
         if n not in INPUTS:

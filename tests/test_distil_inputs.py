@@ -232,3 +232,8 @@ def test_a_policy_on_its_previous_action_alone_rests_where_it_holds_its_voltage(
     np.testing.assert_allclose(ctrl.held_output(0.1, x, point.u_op), point.u_op, atol=1e-5)
     assert sum(lab.startswith("controller.") for lab in point.closed_loop.state_labels) == 2
     assert point.spectral_radius < 1.0  # the LQR's law with a small MLP beside it
+
+
+def test_a_name_alone_is_refused_as_not_a_list():
+    with pytest.raises(SettingError, match=r'\["previous_action"\]'):
+        DistilSettings(inputs="previous_action")  # type: ignore[arg-type]

@@ -183,6 +183,8 @@ CASES = [
     case("train distil --out {d}/dis --set beta0=2", "DistilSettings.beta0 must be ≤ 1 [–]"),
     case("train distil --out {d}/dis --set updates=1e12", "--set"),
     case("train distil --out {d}/dis --set rounds=-1", "DistilSettings.rounds must be ≥ 0 [rounds]"),
+    case('train distil --out {d}/dis --set inputs=["history"]', "DistilSettings.inputs: unknown input 'history'"),
+    case("train distil --out {d}/dis --set inputs=previous_action", 'e.g. ["previous_action"]'),
     case("train distil --out {d}/other", "other holds evaluation.json and no run.json: another command's folder"),
     case("train distil --workers 0", "--workers: must be ≥ 1 [processes]"),
     case("train residual --estimator measured", "--estimator: the residual's sensors are proximal"),
