@@ -318,9 +318,11 @@ class PolicyController:
 
     def applied(self, u: np.ndarray) -> None:
         """The voltages the loop applied this step where another controller chose them (the DAgger
-        mixture): the previous action and the integrals' anti-windup follow what the plant got."""
-        vmax = self.params.V_max
-        self._u = np.clip(np.asarray(u, dtype=float), -vmax, vmax)
+        mixture): the previous action and the integrals' anti-windup follow what the plant got. A
+        windowed policy keeps its own voltages in its window (as it ran alone)."""
+        if self._state is not None:
+            vmax = self.params.V_max
+            self._u = np.clip(np.asarray(u, dtype=float), -vmax, vmax)
 
     def observation_jacobian(self) -> tuple[np.ndarray, list[str]]:
         """∂obs/∂x̂, shape (n_obs, n_states), and the entries' names, by the observation's definition

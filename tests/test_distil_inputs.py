@@ -237,3 +237,20 @@ def test_a_policy_on_its_previous_action_alone_rests_where_it_holds_its_voltage(
 def test_a_name_alone_is_refused_as_not_a_list():
     with pytest.raises(SettingError, match=r'\["previous_action"\]'):
         DistilSettings(inputs="previous_action")  # type: ignore[arg-type]
+
+
+def test_in_the_dagger_mixture_the_learners_states_follow_the_applied_voltage():
+    from grasp_twin.oracle.harness import Mixture
+    from grasp_twin.oracle.lqr import LQRIntegral
+
+    params = GraspParams()
+    ref = reference_from_seed(6)
+    u_start = equilibrium(params, theta_g=float(ref(0.0))).u
+    fake = _Saturating(u_start + 0.5, {3})  # the learner's voltages far from the teacher's
+    ctrl = PolicyController(params, network=(fake, {"observation": "tracking", "controller_inputs": list(BOTH)}))
+    mix = Mixture(LQRIntegral(params), ctrl, beta=0.5, seed=1)
+    res = run_closed_loop(mix, ref, 12)
+    U, seen, n = res.episode.U, np.array(fake.seen), len(NAMES)
+    assert 0 < sum(mix.chosen) < len(mix.chosen)
+    obs = observations(params, res.episode.X[: len(U)], 6)
+    np.testing.assert_allclose(seen[: len(U), n:], _recomputed(obs, U, u_start, params.V_max), rtol=1e-6, atol=1e-15)
