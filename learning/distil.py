@@ -474,9 +474,8 @@ def rest_observations(
 ) -> np.ndarray:
     """The student's input at the rest holding F_ref with the reference held at each θ [rad]: every entry
     of the "tracking" observation zero but θ_ref (the rest is the steady motion at zero rate); the
-    previous voltage the rest's holding one (the feedforward's), the integrals zero (where a loop that
-    tracks keeps them; the true rest's integrals are where the network holds, which the stability
-    term does not solve for)."""
+    previous voltage the rest's holding one (the feedforward's), the integrals zero (the training's
+    stability term moves them to where the network holds that voltage, the loop's rest)."""
     names = [n for n, _ in student_labels(inputs)]
     o = np.zeros((len(thetas), len(names)), dtype=np.float32)
     o[:, names.index("theta_ref")] = thetas
@@ -526,11 +525,41 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
 
     A, B, O = (torch.as_tensor(m, dtype=torch.float64) for m in loop_matrices(GraspParams(), settings.inputs))
     rests = torch.as_tensor(rest_observations(settings.stability_thetas, settings.inputs))
+    # with the integrals the loop rests where the network holds the holding voltage, which sets their value
+    # there (of the order of their scale): the term follows that rest as the weights move
+    holding = torch.as_tensor(
+        np.array([Feedforward(GraspParams()).at(float(t), 0.0)[1] for t in settings.stability_thetas]),
+        dtype=torch.float32,
+    )
+    z_at = slice(rests.shape[1] - 2, rests.shape[1]) if "error_integrals" in settings.inputs else None
+
+    def settle(i: int) -> None:
+        """Newton steps on the rest's integrals z: π(o_rest, z) = the holding voltage (no gradient; kept
+        from the previous evaluation; back to z = 0 where the network cannot hold it)."""
+        assert z_at is not None
+        o = rests[i].clone()
+        for _ in range(4):
+            with torch.no_grad():
+                r = forward(o[None])[1][0] - holding[i]
+            if float(r.abs().max()) < 1e-6:
+                break
+            Jz = torch.autograd.functional.jacobian(lambda v: forward(v[None])[1][0], o)[:, z_at].detach()
+            try:
+                o[z_at] = o[z_at] - torch.linalg.solve(Jz.double(), r.double()).float()
+            except RuntimeError:  # singular: the network saturated there
+                o[z_at] = 0.0
+                break
+        if not bool(torch.isfinite(o).all()) or bool((o[z_at].abs() > 100 * net.std[z_at]).any()):
+            o[z_at] = 0.0
+        rests[i] = o.detach()
 
     def radius() -> torch.Tensor:
         """The stability term: Σ_θ max(0, ρ(A + B·J(θ)·O) − ρ_max)² (J = ∂u/∂o at the rest, autograd)."""
         total = torch.zeros((), dtype=torch.float64)
-        for o_rest in rests:
+        for i in range(len(rests)):
+            if z_at is not None:
+                settle(i)
+            o_rest = rests[i]
             J = torch.autograd.functional.jacobian(lambda o: forward(o[None])[1][0], o_rest, create_graph=True)
             A_cl = A + B @ J.to(torch.float64) @ O
             rho = torch.linalg.eigvals(A_cl).abs().max()
