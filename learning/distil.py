@@ -230,8 +230,9 @@ class DistilSettings:
     "previous_action", the voltages applied at the previous step [V, 2 entries; at the start the
     starting equilibrium's holding voltages], and "error_integrals", the integrals of the force and angle
     errors [N·s, rad·s; zero at the start, frozen on a step whose voltage saturated]. Measured against
-    the memoryless input (() , the default) on the selection references (docs/results/learning.md,
-    "Optional inputs, measured"): both made the kept policy worse."""
+    the memoryless input ((), the default) on the selection references (docs/results/learning.md,
+    "Optional inputs, measured"): each made the kept round worse on every figure (the previous action
+    by the copycat shortcut: the teacher's voltage is nearly its last one)."""
 
     def __post_init__(self) -> None:
         validate(self)
