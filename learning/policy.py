@@ -419,27 +419,39 @@ class PolicyController:
 
             self._sensors = IdealSensors(GraspModel(self.params))
 
-    def rest_integrals(self, theta: float, x: np.ndarray, u: np.ndarray, iterations: int = 50) -> np.ndarray:
+    def rest_integrals(self, theta: float, x: np.ndarray, u: np.ndarray, iterations: int = 100) -> np.ndarray:
         """The integrals z [N·s, rad·s] at which the network holds u at the rest x (errors zero there):
-        π(o(x), u, z) = u, by Newton from z = 0 (the network's slopes in z by autograd)."""
+        π(o(x), u, z) = u, by Newton from z = 0 (the network's slopes in z by autograd), each step halved
+        until it reduces the residual (a full step overshoots where the tanh layers bend). The network
+        may hold u at more than one z; this is the one Newton reaches from zero."""
         from grasp_twin.oracle.stability import NoRestPoint
 
         self._ensure_sensors()
         at = len(input_labels(self.inputs)) - 2 + int(self._mask.sum())  # the integrals are the last entries
+        u = np.asarray(u, float)
+
+        def residual(z: np.ndarray) -> np.ndarray:
+            return self._net_at(self._input_at(theta, x, u, z)) - u
+
         z = np.zeros(2)
+        r = residual(z)
         for _ in range(iterations):
-            w = self._input_at(theta, x, u, z)
-            r = self._net_at(w) - np.asarray(u, float)
             if np.max(np.abs(r)) < 1e-9:
                 return z
-            Jz = network_jacobian(self._net64, w)[:, at : at + 2]
+            Jz = network_jacobian(self._net64, self._input_at(theta, x, u, z))[:, at : at + 2]
             try:
-                z = z - np.linalg.solve(Jz, r)
+                dz = np.linalg.solve(Jz, r)
             except np.linalg.LinAlgError:
                 break
+            for _half in range(14):  # the shortest step is taken if none reduces it (out of a shallow dip)
+                r_new = residual(z - dz)
+                if np.linalg.norm(r_new) < np.linalg.norm(r):
+                    break
+                dz = dz / 2
+            z, r = z - dz, r_new
         raise NoRestPoint(
             f"controller {self.name!r}: no integrals found at which it holds the rest at θ_ref = {theta:.4g} rad "
-            f"(the voltages do not reach the holding ones {np.round(u, 4).tolist()} V)"
+            f"(the voltages {np.abs(r).max():.3g} V from the holding ones {np.round(u, 4).tolist()} V)"
         )
 
     def _inputs_law(self, theta: float, x_op: np.ndarray, u_op: np.ndarray):
