@@ -27,6 +27,10 @@ e ~ N(0, I) there, so that where the teacher's data leave the gain free the line
 last, the spectral radius of the loop linearised at rests along the stroke, so that the gains the
 teacher's data ask for are kept as far as the loop stays stable).
 
+With ``inputs`` (:mod:`learning.distil_inputs`), the previous applied voltage and/or the integrals of
+the errors follow the observation, states of the controller: the loop of the last term carries them
+(:func:`loop_matrices`), linearised with the integrals where the network holds the rest's voltage.
+
 The network (:mod:`learning.weights`, ``skip`` and ``output="clip"``) is a linear law plus an MLP,
 u = clip(W_s·z + MLP(z), ±V_max) with z = o/s. The linear law starts as the LQR's state feedback
 about the steady motion along the reference (:func:`lqr_linear_law`; or the least-squares fit of the round-0 labels)
