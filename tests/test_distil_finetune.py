@@ -164,3 +164,17 @@ def test_settings_name_the_bad_value():
         FinetuneSettings(target_noise=-0.1)
     with pytest.raises(SettingError, match="hidden must be widths"):
         FinetuneSettings(hidden=(0,))
+
+
+def test_the_export_of_a_run_is_its_kept_policy_with_a_card_that_says_so(whole_run, tmp_path):
+    from grasp_twin.learning.distil_export import export_finetuned
+
+    whole, res = whole_run
+    card = export_finetuned(whole, tmp_path / "exported", eval_seeds="1000", eval_steps=30, workers=1)
+    assert card["stage"] == "distil-finetune" and card["start_kept"] == res["start_kept"]
+    assert (START_KEPT in card["how_made"]) == res["start_kept"]
+    assert card["export_check"]["c_err_over_bound"] <= 1.0  # the C within its stated error bound
+    got = _tensors(tmp_path / "exported" / "policy.safetensors")
+    kept = _tensors(whole / "best" / "policy.safetensors")
+    assert all(torch.equal(got[k], kept[k]) for k in kept)
+    assert card["evaluation"]["table"]["references"] == 1
