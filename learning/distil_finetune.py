@@ -37,6 +37,8 @@ Common to every arm (:class:`FinetuneSettings`):
   references (900–911), by the scaled return, a lost grasp or a loop linearised at
   ``operating_points`` rests with ρ ≥ 1 (or without a rest) ruling a candidate out; the start is
   evaluated first, so a fine-tune that does not beat it keeps it (``start_kept``, :data:`START_KEPT`).
+  An actor unchanged since the last selection (the critic-only warm-up) keeps its figures: the
+  rollouts and the linearisation are deterministic, so they are not run again.
 
 Files in the run folder: ``run.json`` (settings, start, reward scale), ``checkpoint.pt`` (every
 network, optimiser, replay row, label and random state, written atomically after each episode, so
@@ -523,6 +525,18 @@ def train_finetune(
         with atomic_path(ckpt, suffix=".pt") as tmp:
             torch.save(payload, tmp)
 
+    last: dict[str, Any] = {}
+
+    def evaluate(step: int) -> dict[str, Any]:
+        # the rollouts and the linearisation are deterministic: an actor unchanged since the last
+        # selection (the critic-only warm-up) has that selection's figures, so they are not run again
+        digest = hashlib.sha256(b"".join(p.detach().numpy().tobytes() for p in nets.actor.parameters())).hexdigest()
+        if last.get("digest") == digest:
+            return last["record"] | {"step": step, "same_actor_as_step": last["record"]["step"]}
+        rec = evaluation(nets.actor, policy.card, task, settings, step)
+        last.update(digest=digest, record=rec)
+        return rec
+
     learner = Learner(act, record_step, update, save_best, save_checkpoint, ready=ready)
     schedule = Schedule(settings.steps, settings.learning_starts, settings.eval_every)
     run = train_online(
@@ -530,7 +544,7 @@ def train_finetune(
         env,
         schedule,
         state,
-        lambda step: evaluation(nets.actor, policy.card, task, settings, step),
+        evaluate,
         stop_after_episodes,
         progress,
     )

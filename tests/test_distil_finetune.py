@@ -113,6 +113,9 @@ def test_the_replay_lines_up_with_the_visited_states_and_their_labels(whole_run)
 def test_a_frozen_actor_keeps_its_start_and_says_so(tmp_path):
     res = train_finetune(SHIPPED, FinetuneSettings(method="td3", **(TINY | {"actor_lr": 0.0})), tmp_path / "frozen")
     assert res["start_kept"] and res["note"] == START_KEPT and res["best"]["step"] == 0
+    # an unchanged actor is not evaluated again: its later selections carry the start's figures
+    assert [e.get("same_actor_as_step") for e in res["evals"]] == [None, 0, 0, 0]
+    assert {e["mean_return"] for e in res["evals"]} == {res["evals"][0]["mean_return"]}
     got, start = _tensors(tmp_path / "frozen" / "best" / "policy.safetensors"), _tensors(SHIPPED / "policy.safetensors")
     assert got.keys() == start.keys() and all(torch.equal(got[k], start[k]) for k in got)
     card = load_policy(tmp_path / "frozen" / "best").card
