@@ -538,8 +538,10 @@ def train_finetune_cmd(
     s = _make(FinetuneSettings, _overrides(FinetuneSettings, settings) | fixed, "--method/--steps/--set")
     folder = out if out is not None else Path("runs/finetune") / method
     _writable(folder, "--out", "run.json")
+    bar, task = _bar(s.steps, f"fine-tuning ({s.method})")
     try:
-        res = train_finetune(start, s, folder)
+        with bar:
+            res = train_finetune(start, s, folder, progress=lambda n: bar.update(task, completed=n))
     except RunError as exc:
         _fail(str(exc), "--out")
     except (PolicyError, StartError) as exc:

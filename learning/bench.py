@@ -299,10 +299,11 @@ def _update_data(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 def bench_updates(
     learners: tuple[str, ...] = UPDATE_LEARNERS, updates: int = 200, repeats: int = 3, batch: int = 256
 ) -> dict:
-    """Updates per second of each learner at ``batch`` on one thread, the median of ``repeats`` timed runs
-    of ``updates`` updates each (after 10 untimed ones; the updates' loop alone, batches drawn in it, its
-    setup not), all in this process on the same synthetic data
-    (:func:`_update_data`: rates depend on shapes, not values). Ratios against ``bc``, the baseline."""
+    """Updates per second of each learner at ``batch`` on one thread: the median of ``repeats`` timed
+    runs of ``updates`` updates each, the learners' runs interleaved, after 10 untimed updates. A run
+    times the updates' loop alone (its batches drawn in it, its setup not). All in this process, on
+    the same synthetic data (:func:`_update_data`: rates depend on shapes, not values). Ratios are
+    against ``bc``, the baseline."""
     import torch
 
     from .distil import DistilSettings, train_round
@@ -382,11 +383,15 @@ def bench_updates(
         "iql": iql_update,
         "td3": td3_update,
     }
-    rates: dict[str, float] = {}
-    for name in learners:
-        run = makers[name]()
+    runs = {name: makers[name]() for name in learners}
+    for run in runs.values():
         run(10)
-        rates[name] = updates / float(np.median([run(updates) for _ in range(repeats)]))
+    # interleaved: each round times every learner once, so that a shared machine's drifts reach all alike
+    seconds: dict[str, list[float]] = {name: [] for name in learners}
+    for _ in range(repeats):
+        for name, run in runs.items():
+            seconds[name].append(run(updates))
+    rates = {name: updates / float(np.median(t)) for name, t in seconds.items()}
     base = rates.get("bc")
     return {
         "batch": batch,
