@@ -64,6 +64,41 @@ def curve_rows(curve: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+def _write_and_evaluate(
+    policy,
+    card: dict[str, Any],
+    folder: Path,
+    out: Path,
+    obs,
+    want,
+    eval_seeds: str,
+    eval_steps: int,
+    workers,
+    progress,
+) -> dict[str, Any]:
+    """The policy's exports into ``out`` (checked against ``want`` at ``obs``), then the card with the
+    held-out evaluation of ``grasp evaluate``'s rollout; a card without it says so until it is written."""
+    from grasp_twin.oracle.evaluate import evaluate, parse_seeds
+    from grasp_twin.oracle.registry import ControllerSpec
+
+    from .export import export_actor
+    from .weights import Architecture
+
+    seeds = parse_seeds(eval_seeds)
+    card["evaluation"] = {"pending": "the export stopped before its held-out evaluation; run `grasp export` again"}
+    arch = Architecture.from_record(policy.card["architecture"], str(folder))
+    card = export_actor(policy.net, arch, out, obs, card, want)
+    ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers, progress=progress)
+    card["evaluation"] = {
+        "seeds": eval_seeds,
+        "steps": eval_steps,
+        "table": ev["table"],
+        "table_setting": "the harness: the paper plant, ideal sensors",
+    }
+    write_json_atomic(out / "card.json", card, default=str)
+    return card
+
+
 def export_distilled(
     run_folder: str | Path,
     out: Path,
@@ -75,15 +110,12 @@ def export_distilled(
     """Export the kept round of the distillation run ``run_folder`` into ``out`` (module docstring)."""
     import torch
 
-    from grasp_twin.oracle.evaluate import evaluate, parse_seeds
-    from grasp_twin.oracle.registry import ControllerSpec
+    from grasp_twin.oracle.evaluate import parse_seeds
 
     from .collect import code_version
-    from .export import export_actor
     from .policy import load_policy
-    from .weights import Architecture
 
-    seeds = parse_seeds(eval_seeds)
+    parse_seeds(eval_seeds)  # bad seeds refused before any work
     folder = Path(run_folder)
     record = read_record(folder)
     if record["kind"] != KIND:
@@ -112,18 +144,7 @@ def export_distilled(
         "commit": code_version(),
         "observation": VARIANT,
     }
-    card["evaluation"] = {"pending": "the export stopped before its held-out evaluation; run `grasp export` again"}
-    arch = Architecture.from_record(policy.card["architecture"], str(folder))
-    card = export_actor(policy.net, arch, out, obs, card, want)
-    ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers, progress=progress)
-    card["evaluation"] = {
-        "seeds": eval_seeds,
-        "steps": eval_steps,
-        "table": ev["table"],
-        "table_setting": "the harness: the paper plant, ideal sensors",
-    }
-    write_json_atomic(out / "card.json", card, default=str)
-    return card
+    return _write_and_evaluate(policy, card, folder, out, obs, want, eval_seeds, eval_steps, workers, progress)
 
 
 def export_finetuned(
@@ -139,17 +160,14 @@ def export_finetuned(
     whether the start was kept, and the held-out evaluation."""
     import torch
 
-    from grasp_twin.oracle.evaluate import evaluate, parse_seeds
-    from grasp_twin.oracle.registry import ControllerSpec
+    from grasp_twin.oracle.evaluate import parse_seeds
 
     from .collect import code_version
     from .distil_finetune import KIND as FINETUNE
-    from .export import export_actor
     from .policy import load_policy
     from .trainer import SELECTION_SEEDS, START_KEPT
-    from .weights import Architecture
 
-    seeds = parse_seeds(eval_seeds)
+    parse_seeds(eval_seeds)  # bad seeds refused before any work
     folder = Path(run_folder)
     record = read_record(folder)
     if record["kind"] != FINETUNE:
@@ -180,18 +198,7 @@ def export_finetuned(
         "selection_curve": result["evals"],
         "commit": code_version(),
     }
-    card["evaluation"] = {"pending": "the export stopped before its held-out evaluation; run `grasp export` again"}
-    arch = Architecture.from_record(policy.card["architecture"], str(folder))
-    card = export_actor(policy.net, arch, out, obs, card, want)
-    ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers, progress=progress)
-    card["evaluation"] = {
-        "seeds": eval_seeds,
-        "steps": eval_steps,
-        "table": ev["table"],
-        "table_setting": "the harness: the paper plant, ideal sensors",
-    }
-    write_json_atomic(out / "card.json", card, default=str)
-    return card
+    return _write_and_evaluate(policy, card, folder, out, obs, want, eval_seeds, eval_steps, workers, progress)
 
 
 __all__ = ["curve_rows", "export_distilled", "export_finetuned", "how_made"]

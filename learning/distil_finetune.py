@@ -67,12 +67,11 @@ from .taskenv import TaskEnv
 from .trainer import (
     ONLINE_SEED_BASE,
     SELECTION_SEEDS,
-    START_KEPT,
     Learner,
     Schedule,
     new_state,
-    rates_per_s,
     resumed_state,
+    run_summary,
     train_online,
 )
 
@@ -548,18 +547,7 @@ def train_finetune(
         stop_after_episodes,
         progress,
     )
-    result = {
-        "kind": KIND,
-        "method": settings.method,
-        "steps": state["step"],
-        "evals": state["evals"],
-        "best": state["best"],
-        "start_kept": run["start_kept"],
-        **({"note": START_KEPT} if run["start_kept"] else {}),
-        "wall_s": state["wall_s"],
-        "updates": state["updates"],
-        "updates_per_s": rates_per_s(state["updates"], state["update_s"]),
-    }
+    result = {"kind": KIND, "method": settings.method} | run_summary(state, run)
     if state["step"] >= settings.steps:
         write_json_atomic(out / "result.json", result)
     return result

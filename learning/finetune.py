@@ -71,13 +71,12 @@ from .selection import with_stability
 from .taskenv import TaskEnv
 from .trainer import (
     SELECTION_SEEDS,
-    START_KEPT,
     Learner,
     Rates,
     Schedule,
     new_state,
-    rates_per_s,
     resumed_state,
+    run_summary,
     train_online,
 )
 
@@ -232,17 +231,7 @@ def _run(
         stop_after_episodes,
         progress,
     )
-    return {
-        "steps": state["step"],
-        "steps_this_run": run["steps_this_run"],
-        "evals": state["evals"],
-        "best": state["best"],
-        "start_kept": run["start_kept"],
-        **({"note": START_KEPT} if run["start_kept"] else {}),
-        "wall_s": state["wall_s"],
-        "updates": state["updates"],
-        "updates_per_s": rates_per_s(state["updates"], state["update_s"]),
-    }
+    return run_summary(state, run)
 
 
 def _record(settings: TD3Settings, arm: ArmSettings, task: TaskEnv, episodes, dataset_id, init, **extra):

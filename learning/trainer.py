@@ -209,6 +209,22 @@ def train_online(
     }
 
 
+def run_summary(state: dict[str, Any], run: dict[str, Any]) -> dict[str, Any]:
+    """What a run's result holds of the loop, over every resume: its steps, selections, best, whether
+    it kept its start (with :data:`START_KEPT`), wall time, updates and their rate."""
+    return {
+        "steps": state["step"],
+        "steps_this_run": run["steps_this_run"],
+        "evals": state["evals"],
+        "best": state["best"],
+        "start_kept": run["start_kept"],
+        **({"note": START_KEPT} if run["start_kept"] else {}),
+        "wall_s": state["wall_s"],
+        "updates": state["updates"],
+        "updates_per_s": rates_per_s(state["updates"], state["update_s"]),
+    }
+
+
 def rates_per_s(count: int, seconds: float) -> float | None:
     """``count`` per second, None where no time was spent."""
     return count / seconds if seconds > 0 else None
@@ -225,6 +241,7 @@ __all__ = [
     "new_state",
     "rates_per_s",
     "resumed_state",
+    "run_summary",
     "selectable",
     "start_kept",
     "train_online",
