@@ -306,7 +306,7 @@ def bench_updates(
     against ``bc``, the baseline."""
     import torch
 
-    from .distil import DistilSettings, train_round
+    from .distil import DistilSettings, train_round, trainable_copy
     from .distil_finetune import FinetuneSettings, Nets, Replay, update_step
     from .offline import IQLSettings, make_iql
     from .policy import SHIPPED, load_policy
@@ -319,7 +319,7 @@ def bench_updates(
     start = load_policy(SHIPPED).net
 
     def distil_update(settings: DistilSettings):
-        net = _trainable(start)
+        net = trainable_copy(start)
 
         def run(n: int) -> float:  # the round's own timing: its loop alone, not its setup (the loop's matrices)
             return n / train_round(net, data, replace(settings, updates=n, batch=batch), 0)["updates_per_s"]
@@ -401,12 +401,3 @@ def bench_updates(
         "updates_per_s": rates,
         "ratio_to_bc": {k: v / base for k, v in rates.items()} if base else None,
     }
-
-
-def _trainable(net):
-    import copy
-
-    twin = copy.deepcopy(net)
-    for p in twin.parameters():
-        p.requires_grad_(True)
-    return twin.train()

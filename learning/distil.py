@@ -759,7 +759,7 @@ def train_distil(
             say(_line(entry))
             continue
         agg = _aggregate(parts)
-        net = new_network(settings, params, agg) if net is None else _fresh_copy(net)
+        net = new_network(settings, params, agg) if net is None else trainable_copy(net)
         # one thread: a second one made the updates ten times slower on a shared, loaded machine
         torch.set_num_threads(1)
         fit = train_round(net, agg, settings, r)
@@ -790,7 +790,7 @@ def train_distil(
     return result
 
 
-def _fresh_copy(net):
+def trainable_copy(net):
     """A trainable copy of a loaded network (loaded ones are frozen and in evaluation mode)."""
     import copy
 
@@ -821,4 +821,5 @@ __all__ = [
     "observations",
     "score",
     "train_distil",
+    "trainable_copy",
 ]

@@ -69,15 +69,17 @@ def _write_and_evaluate(
     card: dict[str, Any],
     folder: Path,
     out: Path,
-    obs,
-    want,
+    observations: np.ndarray,
     eval_seeds: str,
     eval_steps: int,
     workers,
     progress,
 ) -> dict[str, Any]:
-    """The policy's exports into ``out`` (checked against ``want`` at ``obs``), then the card with the
-    held-out evaluation of ``grasp evaluate``'s rollout; a card without it says so until it is written."""
+    """The policy's exports into ``out``, each checked against the network on 1024 of the run's
+    ``observations`` (a fixed draw), then the card with the held-out evaluation of ``grasp evaluate``'s
+    rollout; a card without it says so until it is written."""
+    import torch
+
     from grasp_twin.oracle.evaluate import evaluate, parse_seeds
     from grasp_twin.oracle.registry import ControllerSpec
 
@@ -85,6 +87,10 @@ def _write_and_evaluate(
     from .weights import Architecture
 
     seeds = parse_seeds(eval_seeds)
+    idx = np.sort(np.random.default_rng(0).choice(len(observations), size=min(1024, len(observations)), replace=False))
+    obs = observations[idx]
+    with torch.no_grad():
+        want = policy.net(torch.as_tensor(obs)).numpy()
     card["evaluation"] = {"pending": "the export stopped before its held-out evaluation; run `grasp export` again"}
     arch = Architecture.from_record(policy.card["architecture"], str(folder))
     card = export_actor(policy.net, arch, out, obs, card, want)
@@ -108,7 +114,6 @@ def export_distilled(
     progress=None,
 ) -> dict[str, Any]:
     """Export the kept round of the distillation run ``run_folder`` into ``out`` (module docstring)."""
-    import torch
 
     from grasp_twin.oracle.evaluate import parse_seeds
 
@@ -128,10 +133,6 @@ def export_distilled(
     policy = load_policy(_round_dir(folder, r) / "policy")
     data = [_load_data(_round_dir(folder, i) / "data.npz")["obs"] for i in range(r + 1)]
     obs = np.concatenate(data)
-    idx = np.sort(np.random.default_rng(0).choice(len(obs), size=min(1024, len(obs)), replace=False))
-    obs = obs[idx]
-    with torch.no_grad():
-        want = policy.net(torch.as_tensor(obs)).numpy()
     curve = json.loads((folder / "curve.json").read_text())
     card = {k: v for k, v in policy.card.items() if k not in ("digests",)} | {
         "stage": KIND,
@@ -144,7 +145,7 @@ def export_distilled(
         "commit": code_version(),
         "observation": VARIANT,
     }
-    return _write_and_evaluate(policy, card, folder, out, obs, want, eval_seeds, eval_steps, workers, progress)
+    return _write_and_evaluate(policy, card, folder, out, obs, eval_seeds, eval_steps, workers, progress)
 
 
 def export_finetuned(
@@ -177,10 +178,6 @@ def export_finetuned(
     result = json.loads((folder / "result.json").read_text())
     policy = load_policy(folder / "best")
     obs = torch.load(folder / "checkpoint.pt", weights_only=True)["replay"]["obs"].numpy()
-    idx = np.sort(np.random.default_rng(0).choice(len(obs), size=min(1024, len(obs)), replace=False))
-    obs = obs[idx]
-    with torch.no_grad():
-        want = policy.net(torch.as_tensor(obs)).numpy()
     s = record["settings"]
     kept = bool(result["start_kept"])
     card = {k: v for k, v in policy.card.items() if k not in ("digests",)} | {
@@ -198,7 +195,7 @@ def export_finetuned(
         "selection_curve": result["evals"],
         "commit": code_version(),
     }
-    return _write_and_evaluate(policy, card, folder, out, obs, want, eval_seeds, eval_steps, workers, progress)
+    return _write_and_evaluate(policy, card, folder, out, obs, eval_seeds, eval_steps, workers, progress)
 
 
 __all__ = ["curve_rows", "export_distilled", "export_finetuned", "how_made"]

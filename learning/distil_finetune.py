@@ -62,6 +62,7 @@ from grasp_twin.model.params import GraspParams
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.task.env import GraspForceEnv
 
+from .distil import trainable_copy
 from .runs import RunError, check_record, generator_state, set_generator_state
 from .taskenv import TaskEnv
 from .trainer import (
@@ -197,10 +198,20 @@ def _mlp(n_in: int, hidden: tuple[int, ...], gen):
 
 def trainable_actor(net):
     """A trainable copy of a loaded distilled network: its MLP learns, its linear law stays frozen."""
-    actor = copy.deepcopy(net).train()
-    for name, p in actor.named_parameters():
-        p.requires_grad_(not name.startswith("skip."))
+    actor = trainable_copy(net)
+    actor.skip.weight.requires_grad_(False)
     return actor
+
+
+def predictor(net):
+    """One observation [physical units] → the network's voltages [V], float64 (no gradient)."""
+    import torch
+
+    def predict(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return net(torch.as_tensor(np.asarray(obs, np.float32)[None])).numpy()[0].astype(float)
+
+    return predict
 
 
 class Nets:
@@ -265,6 +276,9 @@ def _soft(target, source, tau: float) -> None:
 class Replay:
     """The online transitions, in arrays sized for the whole run, with the teacher's labels of their states."""
 
+    KEYS = ("obs", "act", "rew", "next_obs", "term", "states", "labels")
+    """The arrays a checkpoint keeps (their first ``size`` rows)."""
+
     def __init__(self, n: int, n_obs: int, nx: int) -> None:
         self.obs = np.zeros((n, n_obs), np.float32)
         self.act = np.zeros((n, 2))
@@ -280,11 +294,11 @@ class Replay:
         """Rows [0, labelled) have their labels."""
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {k: getattr(self, k)[: self.size] for k in ("obs", "act", "rew", "next_obs", "term", "states", "labels")}
+        return {k: getattr(self, k)[: self.size] for k in self.KEYS}
 
     def load(self, saved: dict[str, Any]) -> None:
         n = int(saved["size"])
-        for k in ("obs", "act", "rew", "next_obs", "term", "states", "labels"):
+        for k in self.KEYS:
             getattr(self, k)[:n] = np.asarray(saved[k])
         self.size, self.labelled = n, int(saved["labelled"])
 
@@ -357,29 +371,13 @@ def update_step(nets: Nets, replay: Replay, settings: FinetuneSettings, rng: np.
 def evaluation(actor, card: dict[str, Any], task: TaskEnv, settings: FinetuneSettings, step: int) -> dict[str, Any]:
     """The greedy actor on the selection references (the scaled return and the figures) and its loop's
     spectral radius at ``operating_points`` rests; ``stable`` only if every point has a rest and ρ < 1."""
-    import torch
 
     from .policy import PolicyController
-    from .selection import spectral_radii
+    from .selection import selection_figures, spectral_radii
 
     net = copy.deepcopy(actor).eval()
-
-    def predict(obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return net(torch.as_tensor(np.asarray(obs, np.float32)[None])).numpy()[0].astype(float)
-
-    ev = task.rollout(predict, SELECTION_SEEDS, settings.eval_steps)
-    rows = ev["episodes"]
-    rec: dict[str, Any] = {
-        "step": step,
-        "mean_return": ev["mean_return"],
-        "all_survived": ev["all_survived"],
-        "grasps_lost": int(sum(not r["survived"] for r in rows)),
-        "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rows])),
-        "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rows])),
-        "angle_err_pct": float(np.mean([r["angle_err_pct"] for r in rows if r["angle_err_pct"] is not None])),
-        "dv_mean_V": float(np.mean([r["dv_mean_V"] for r in rows])),
-    }
+    ev = task.rollout(predictor(net), SELECTION_SEEDS, settings.eval_steps)
+    rec = selection_figures(ev, step) | {"dv_mean_V": float(np.mean([r["dv_mean_V"] for r in ev["episodes"]]))}
     if settings.operating_points:
         ctrl = PolicyController(task.params or GraspParams(), network=(net, {"observation": card["observation"]}))
         radii = spectral_radii(ctrl, task, settings.operating_points)
@@ -432,15 +430,10 @@ def train_finetune(
     run_file = out / "run.json"
     ckpt = out / "checkpoint.pt"
     net0 = policy.net
-
-    def predict0(obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return net0(torch.as_tensor(np.asarray(obs, np.float32)[None])).numpy()[0].astype(float)
-
     if run_file.exists():  # the scale is the start's, measured once: read, not measured again
         scale = {k: json.loads(run_file.read_text()).get(k) for k in ("reward_scale", "start_cost_per_step")}
     else:
-        scale = start_reward_scale(predict0, settings)
+        scale = start_reward_scale(predictor(net0), settings)
     teacher = policy.card.get("teacher", {}).get("settings", {})
     record = {
         "kind": KIND,
@@ -471,12 +464,11 @@ def train_finetune(
     qp = QPMPCSettings(**teacher)
     episode_start = [replay.size]
     noise_std = settings.exploration_std
+    greedy = predictor(nets.actor)
 
     def act(obs: np.ndarray) -> np.ndarray:
         replay.states[replay.size] = base.x  # the state the teacher labels: before this step
-        with torch.no_grad():
-            u = nets.actor(torch.as_tensor(np.asarray(obs, np.float32)[None])).numpy()[0].astype(float)
-        return np.clip(u + rng.normal(0.0, noise_std, 2), -params.V_max, params.V_max)
+        return np.clip(greedy(obs) + rng.normal(0.0, noise_std, 2), -params.V_max, params.V_max)
 
     def record_step(obs, a, r, term, trunc, nxt, ends) -> None:
         i = replay.size

@@ -67,7 +67,7 @@ from grasp_twin.model.settings import SettingError, setting, validate
 from .offline import dataset_record, quiet_d3rlpy
 from .online import TD3Settings, check_observations, make_td3
 from .runs import check_record, load_learner, save_learner
-from .selection import with_stability
+from .selection import selection_figures, with_stability
 from .taskenv import TaskEnv
 from .trainer import (
     SELECTION_SEEDS,
@@ -192,18 +192,7 @@ def layer_norm_critics(model) -> None:
 
 # --- the arms on the trainer ----------------------------------------------------------
 def _evaluation(predict, task: TaskEnv, steps: int, at: int, seeds: Sequence[int] = SELECTION_SEEDS) -> dict[str, Any]:
-    ev = task.rollout(predict, seeds, steps)
-    rows = ev["episodes"]
-    angles = [r["angle_err_pct"] for r in rows if r["angle_err_pct"] is not None]
-    return {
-        "step": at,
-        "mean_return": ev["mean_return"],
-        "all_survived": ev["all_survived"],
-        "angle_err_pct": float(np.mean(angles)) if angles else None,
-        "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rows])),
-        "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rows])),
-        "grasps_lost": int(sum(not r["survived"] for r in rows)),
-    }
+    return selection_figures(task.rollout(predict, seeds, steps), at)
 
 
 def _run(

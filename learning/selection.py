@@ -20,6 +20,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from .taskenv import TaskEnv
 from .trainer import SELECTION_SEEDS
 
@@ -70,6 +72,23 @@ def spectral_radii(controller, task: TaskEnv, points: int = STABILITY_POINTS) ->
     return {"spectral_radii": radii, "no_rest": no_rest, "stable": all(r < 1.0 for r in found)}
 
 
+def selection_figures(ev: dict[str, Any], at: int) -> dict[str, Any]:
+    """A selection's record from a greedy rollout (:meth:`learning.taskenv.TaskEnv.rollout`) at env step
+    ``at``: the mean return, whether every grasp held, the mean angle and force errors over the
+    references, the worst force instant and the grasps lost."""
+    rows = ev["episodes"]
+    angles = [r["angle_err_pct"] for r in rows if r["angle_err_pct"] is not None]
+    return {
+        "step": at,
+        "mean_return": ev["mean_return"],
+        "all_survived": ev["all_survived"],
+        "angle_err_pct": float(np.mean(angles)) if angles else None,
+        "force_err_mean_pct": float(np.mean([r["force_err_mean_pct"] for r in rows])),
+        "force_err_max_N": float(np.max([r["force_err_max_N"] for r in rows])),
+        "grasps_lost": int(sum(not r["survived"] for r in rows)),
+    }
+
+
 def with_stability(
     evaluate: Callable[[int], dict[str, Any]], algo_of: Callable[[], Any], task: TaskEnv
 ) -> Callable[[int], dict[str, Any]]:
@@ -83,4 +102,4 @@ def with_stability(
     return evaluate_stable
 
 
-__all__ = ["STABILITY_POINTS", "actor_controller", "spectral_radii", "with_stability"]
+__all__ = ["STABILITY_POINTS", "actor_controller", "selection_figures", "spectral_radii", "with_stability"]
