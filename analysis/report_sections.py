@@ -451,6 +451,12 @@ def comparisons(groups: dict[tuple, list], notes: Section) -> tuple[Section, Sec
 
 
 EST_KEYS = ("est_theta_g_err_mean_rad", "est_theta_g_err_max_rad", "est_F_g_err_mean_N", "est_F_g_err_max_N")
+EST_GRIP_KEYS = (
+    "est_grip_torque_err_mean_mNm",
+    "est_grip_torque_err_rms_mNm",
+    "est_tension_err_mean_N",
+    "est_tension_err_max_N",
+)
 
 
 def estimator_errors(groups: dict[tuple, list]) -> Section:
@@ -462,7 +468,8 @@ def estimator_errors(groups: dict[tuple, list]) -> Section:
         s.blocks.append(
             Table(
                 setup_text(key) + " — mean / worst over the references" + _smoke_of(have),
-                ["controller", "θ̂_g err mean [mrad]", "θ̂_g err max [mrad]", "F̂_g err mean [N]", "F̂_g err max [N]"],
+                ["controller", "θ̂_g err mean [mrad]", "θ̂_g err max [mrad]", "F̂_g err mean [N]", "F̂_g err max [N]"]
+                + ["τ̂_grip err mean [mN·m]", "τ̂_grip err rms [mN·m]", "T̂ err mean [N]", "T̂ err max [N]"],
                 [
                     [
                         _label(r),
@@ -471,6 +478,8 @@ def estimator_errors(groups: dict[tuple, list]) -> Section:
                         _pair(r["table"][EST_KEYS[2]]),
                         _pair(r["table"][EST_KEYS[3]]),
                     ]
+                    # the grip-torque and tension errors: "–" in an evaluation from before them
+                    + [_pair(r["table"].get(k)) for k in EST_GRIP_KEYS]
                     for _, r in have
                 ],
                 [f"{_label(r)}: " + made_by(f, evaluate_command(r, f.parent))[0] for f, r in have],

@@ -14,6 +14,11 @@ Columns = tuple[tuple[str, str], ...]
 METRIC_COLUMNS: Columns = (
     ("force err mean", "% of F_ref"),
     ("force err max", "N"),
+    ("grip torque err mean", "mN·m"),
+    ("grip torque err max", "mN·m"),
+    ("grip torque err rms", "mN·m"),
+    ("tension err mean", "N"),
+    ("tension err max", "N"),
     ("angle err", "% of stroke"),
     ("angle err mean", "rad"),
     ("survived", "episodes"),
@@ -40,13 +45,60 @@ def _metric_cell(v: Any, scale: float = 1.0) -> str:
 
 def metric_cells(m: dict[str, Any]) -> list[str]:
     """The cells of :data:`METRIC_COLUMNS` of one controller's metrics ``m`` (an episode's or an
-    evaluation's table): the saturated share in %, compute times in ms."""
-    keys = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_err_mean_rad", "survived")
+    evaluation's table): the saturated share in %, compute times in ms; "–" for a figure ``m`` lacks
+    (the grip figures of an evaluation from before them)."""
+    keys = ("force_err_mean_pct", "force_err_max_N", *GRIP_KEYS, "angle_err_pct", "angle_err_mean_rad", "survived")
     return [
         *(_metric_cell(m.get(k)) for k in (*keys, "dv_mean_V", "dv_p95_V")),
         _metric_cell(m.get("saturated_share"), 100.0),
         *(_metric_cell(m.get(k), 1e3) for k in ("compute_median_s", "compute_p99_s")),
     ]
+
+
+GRIP_KEYS = (
+    "grip_torque_err_mean_mNm",
+    "grip_torque_err_max_mNm",
+    "grip_torque_err_rms_mNm",
+    "tension_err_mean_N",
+    "tension_err_max_N",
+)
+"""The grip figures' keys (``model.task.metrics.GRIP_FIELDS``; plain data here, as the tables' input)."""
+
+ESTIMATOR_COLUMNS: Columns = (
+    ("θ̂_g err mean", "mrad"),
+    ("θ̂_g err max", "mrad"),
+    ("F̂_g err mean", "N"),
+    ("F̂_g err max", "N"),
+    ("τ̂_grip err mean", "mN·m"),
+    ("τ̂_grip err max", "mN·m"),
+    ("τ̂_grip err rms", "mN·m"),
+    ("T̂ err mean", "N"),
+    ("T̂ err max", "N"),
+)
+"""The columns of a model-based estimator's errors against the true plant (an episode, or mean / worst)."""
+
+_ESTIMATOR_KEYS = (
+    ("est_theta_g_err_mean_rad", 1e3),
+    ("est_theta_g_err_max_rad", 1e3),
+    ("est_F_g_err_mean_N", 1.0),
+    ("est_F_g_err_max_N", 1.0),
+    ("est_grip_torque_err_mean_mNm", 1.0),
+    ("est_grip_torque_err_max_mNm", 1.0),
+    ("est_grip_torque_err_rms_mNm", 1.0),
+    ("est_tension_err_mean_N", 1.0),
+    ("est_tension_err_max_N", 1.0),
+)
+
+
+def has_estimator_errors(m: dict[str, Any]) -> bool:
+    """Whether the metrics ``m`` carry a model-based estimator's errors (the measured state has none)."""
+    return any(k in m for k, _ in _ESTIMATOR_KEYS)
+
+
+def estimator_cells(m: dict[str, Any]) -> list[str]:
+    """The cells of :data:`ESTIMATOR_COLUMNS` of one controller's metrics ``m``: angles in mrad, "–"
+    for a figure ``m`` lacks (the grip-torque and tension errors of an evaluation from before them)."""
+    return [_metric_cell(m.get(k), scale) for k, scale in _ESTIMATOR_KEYS]
 
 
 def sweep_budget(res: dict[str, Any]) -> str:

@@ -348,13 +348,26 @@ def simulate(
 
 
 def _print_table(rows: dict[str, dict[str, Any]], title: str) -> None:
-    """One row per controller: metrics of an episode, or mean / worst of an evaluation."""
-    from grasp_twin.analysis.tables import METRIC_COLUMNS, metric_cells
+    """One row per controller: metrics of an episode, or mean / worst of an evaluation; then, where
+    any ran with a model-based estimator, its errors against the true plant (a row per such controller)."""
+    from grasp_twin.analysis.tables import (
+        ESTIMATOR_COLUMNS,
+        METRIC_COLUMNS,
+        estimator_cells,
+        has_estimator_errors,
+        metric_cells,
+    )
 
     table = unit_table(title, METRIC_COLUMNS, label="controller")
     for name, m in rows.items():
         table.add_row(name, *metric_cells(m))
     console.print(table)
+    estimated = {name: m for name, m in rows.items() if has_estimator_errors(m)}
+    if estimated:
+        est = unit_table(f"{title}: the estimator against the true plant", ESTIMATOR_COLUMNS, label="controller")
+        for name, m in estimated.items():
+            est.add_row(name, *estimator_cells(m))
+        console.print(est)
 
 
 # --- evaluate and compare ----------------------------------------------------------------

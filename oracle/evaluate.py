@@ -29,6 +29,7 @@ from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import validate
 from grasp_twin.model.symbolic.dynamics import ModelOptions
+from grasp_twin.model.task.metrics import GRIP_FIELDS
 
 from .friction import SimulableFriction
 from .harness import ClosedLoopResult, run_closed_loop
@@ -39,10 +40,24 @@ from .scenario import LoopParts, Scenario
 #: Controllers whose episodes run together in lock step (one batched search per control step).
 LOCKSTEP = frozenset({"cmaes-fast"})
 
-ESTIMATOR_KEYS = ("est_theta_g_err_mean_rad", "est_theta_g_err_max_rad", "est_F_g_err_mean_N", "est_F_g_err_max_N")
+#: A model-based estimator's errors against the true plant (model.task.metrics.estimator_errors).
+ESTIMATOR_KEYS = (
+    "est_theta_g_err_mean_rad",
+    "est_theta_g_err_max_rad",
+    "est_F_g_err_mean_N",
+    "est_F_g_err_max_N",
+    "est_grip_torque_err_mean_mNm",
+    "est_grip_torque_err_max_mNm",
+    "est_grip_torque_err_rms_mNm",
+    "est_tension_err_mean_N",
+    "est_tension_err_max_N",
+)
+#: The errors every evaluation's table has (what ``grasp compare`` needs of a file).
 ERROR_KEYS = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "angle_err_mean_rad")
 #: The voltage figures (model.task.metrics): mean and worst over the references, where the rows have them.
 VOLTAGE_KEYS = ("dv_mean_V", "dv_p95_V", "saturated_share")
+#: The grip-torque [mN·m] and tendon-tension [N] errors (model.task.metrics): as the voltage figures.
+GRIP_KEYS = GRIP_FIELDS
 
 #: Fewest control steps an evaluation runs: the angle error is normalised by the reference's
 #: stroke over the episode's steps (model.task.metrics), and one step has no stroke.
@@ -189,9 +204,10 @@ def aggregate(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
         table[key] = (
             {"mean": float(vals.mean()), "worst": float(vals.max())} if vals.size else {"mean": None, "worst": None}
         )
-    # the voltage figures, and a model-based estimator's errors against the true plant (jaw angle, distal
-    # force) where it ran: absent from rows that lack them (an evaluation file from before them)
-    for key in VOLTAGE_KEYS + ESTIMATOR_KEYS:
+    # the voltage and grip figures, and a model-based estimator's errors against the true plant (jaw angle,
+    # distal force, grip torque, tensions) where it ran: absent from rows that lack them (an evaluation
+    # file from before them)
+    for key in VOLTAGE_KEYS + GRIP_KEYS + ESTIMATOR_KEYS:
         vals = np.array([r[key] for r in results if r.get(key) is not None], dtype=float)
         if vals.size:
             table[key] = {"mean": float(vals.mean()), "worst": float(vals.max())}

@@ -26,8 +26,9 @@ rollouts, evaluated like any controller.
 
 The estimate x̂_k is recorded beside the true x_k; where the estimator is model-based
 (it has a ``model``, as the EKF), the summary carries its errors against the true plant
-over k = 1 … N (:func:`model.task.metrics.estimator_errors`): the jaw angle and the distal
-force, F̂_g being F_g of the estimator's model at x̂.
+over k = 1 … N (:func:`model.task.metrics.estimator_errors`): the jaw angle, the distal
+force, the grip torque and the tendon tensions on the jaw, F̂_g and T̂ being those of the
+estimator's model at x̂ (τ̂_g = F̂_g·r_tip with its model's r_tip).
 
 :func:`run_closed_loop` returns the whole episode; :func:`stream_closed_loop` runs the same
 steps and hands them to a :class:`model.sim.trajectory.TrajectoryStream` a chunk at a time, so a
@@ -93,6 +94,14 @@ class ClosedLoopResult:
     """Names of the columns of ``X_hat``."""
     F_g_hat: np.ndarray | None = None
     """F_g of the estimator's model at x̂, shape (N + 1,) [N]; None where the estimator has no model."""
+    T_hat: np.ndarray | None = None
+    """The tensions on the jaw (F_s1, F_s2) of the estimator's model at x̂, shape (N + 1, 2) [N];
+    None where the estimator has no model."""
+    T: np.ndarray | None = None
+    """The plant's tensions on the jaw (F_s1, F_s2: T_d1, T_d2 with friction nodes) at every control
+    instant, shape (N + 1, 2) [N]; kept where ``T_hat`` is."""
+    r_tip_hat: float | None = None
+    """The tip radius of the estimator's model, for its grip torque τ̂_g = F̂_g·r_tip [m]."""
 
     def compute_stats(self) -> dict[str, float]:
         """Median and 99th percentile of the controller's compute per step [s]."""
@@ -102,11 +111,22 @@ class ClosedLoopResult:
         }
 
     def estimator_stats(self) -> dict[str, float]:
-        """The estimate's jaw-angle and distal-force errors over k = 1 … N (empty without a model-based estimator)."""
+        """The estimate's jaw-angle, distal-force, grip-torque and tension errors over k = 1 … N (empty
+        without a model-based estimator)."""
         if self.X_hat is None or self.F_g_hat is None:
             return {}
+        ep = self.episode
         th = self.X_hat[1:, self.estimate_names.index("theta_g")]
-        return estimator_errors(self.episode.state("theta_g")[1:], th, self.episode.F_g[1:], self.F_g_hat[1:])
+        return estimator_errors(
+            ep.state("theta_g")[1:],
+            th,
+            ep.F_g[1:],
+            self.F_g_hat[1:],
+            ep.r_tip,
+            self.r_tip_hat,
+            None if self.T is None else self.T[1:],
+            None if self.T_hat is None else self.T_hat[1:],
+        )
 
     def summary(self) -> dict:
         return self.episode.metrics().to_dict() | self.compute_stats() | self.estimator_stats()
@@ -342,16 +362,27 @@ class EpisodeRun:
             state_names=self._plant_model.state_names,
             setup=setup,
             V_max=p.V_max,
+            r_tip=p.r_tip,
+            r_p=p.r_p,
         )
         est_model = getattr(est, "model", None)
         X_hat = np.array(self.X_hat)
-        F_hat = (
-            np.asarray(est_model.outputs.map(len(X_hat))(X_hat.T), dtype=float)[OUTPUT["F_g"]]
-            if isinstance(est_model, GraspModel)
-            else None
-        )
+        names = tuple(getattr(est, "state_names", self._state_names))
+        if not isinstance(est_model, GraspModel):
+            return ClosedLoopResult(ep, np.array(self.dts), X_hat, names)
+        # the outputs [F_s1, F_s2, F_g] of both models: F_s,i are the tensions on the jaw (T_d,i with nodes)
+        Y_hat = np.asarray(est_model.outputs.map(len(X_hat))(X_hat.T), dtype=float)
+        Y = np.asarray(self._plant_model.outputs.map(len(ep.X))(ep.X.T), dtype=float)
+        jaw = [OUTPUT["F_s1"], OUTPUT["F_s2"]]
         return ClosedLoopResult(
-            ep, np.array(self.dts), X_hat, tuple(getattr(est, "state_names", self._state_names)), F_hat
+            ep,
+            np.array(self.dts),
+            X_hat,
+            names,
+            Y_hat[OUTPUT["F_g"]],
+            Y_hat[jaw].T,
+            Y[jaw].T,
+            est_model.params.r_tip,
         )
 
 
@@ -480,6 +511,7 @@ def stream_closed_loop(
         raise ValueError(f"chunk must be ≥ 1 [control steps], got {chunk}")
     run = _start(controller, reference, None, "sign", force_band, None, plant, sensors, estimator, sensor_seed)
     into.voltage_limit(run.plant.params.V_max)
+    into.geometry(run.plant.params.r_tip, run.plant.params.r_p)
     told = 0  # steps progress has been told of
 
     def tell() -> None:

@@ -163,7 +163,11 @@ def rollout_policy(
             cfg, IdealSensors(env.sim.model), ep.X, ref, p.F_ref, not ep.survived, ep.U, env.u_start
         )
         returns.append(ret)
-        rows.append(episode_metrics(F, ep.state("theta_g")[1:], th_ref, p.F_ref, ep.survived, ep.U, p.V_max).to_dict())
+        rows.append(
+            episode_metrics(
+                F, ep.state("theta_g")[1:], th_ref, p.F_ref, ep.survived, ep.U, p.V_max, p.r_tip, p.r_p
+            ).to_dict()
+        )
     return {"mean_return": float(np.mean(returns)), "all_survived": all(r["survived"] for r in rows), "episodes": rows}
 
 

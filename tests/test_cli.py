@@ -404,3 +404,36 @@ def test_a_shortened_demo_labels_every_shortened_run_a_smoke_run(tmp_path):
     # at a study's own length or longer a run is no smoke run
     runs = demo._demo_studies(tmp_path, demo.DEMO, demo.DEMO.eval_steps, policy=False)
     assert runs and not any(r.smoke for r in runs)
+
+
+def test_compare_reads_an_evaluation_from_before_the_grip_figures(tmp_path):
+    # an evaluation.json without the grip-torque and tension figures: their cells are "–", not a crash
+    old_table = {
+        "references": 1,
+        "force_err_mean_pct": {"mean": 0.1, "worst": 0.1},
+        "force_err_max_N": {"mean": 0.01, "worst": 0.01},
+        "angle_err_pct": {"mean": 1.0, "worst": 1.0},
+        "angle_err_mean_rad": {"mean": 1e-3, "worst": 1e-3},
+        "est_theta_g_err_mean_rad": {"mean": 1e-4, "worst": 1e-4},
+        "survived": {"count": 1, "of": 1},
+        "compute_median_s": 1e-4,
+        "compute_p99_s": 2e-4,
+    }
+    new_table = old_table | {
+        "grip_torque_err_mean_mNm": {"mean": 0.25, "worst": 0.5},
+        "est_grip_torque_err_rms_mNm": {"mean": 0.125, "worst": 0.375},
+    }
+    for name, table in (("old", old_table), ("new", new_table)):
+        res = {"controller": name, "steps": 20, "friction": "sign", "per_reference": [{"seed": 0}], "table": table}
+        (tmp_path / f"{name}.json").write_text(json.dumps(res))
+    from grasp_twin.analysis.tables import ESTIMATOR_COLUMNS, METRIC_COLUMNS, estimator_cells, metric_cells
+
+    grip = [i for i, (n, _) in enumerate(METRIC_COLUMNS) if n.startswith(("grip", "tension"))]
+    assert [METRIC_COLUMNS[i][1] for i in grip] == ["mN·m"] * 3 + ["N"] * 2
+    assert [metric_cells(old_table)[i] for i in grip] == ["–"] * 5
+    assert [metric_cells(new_table)[i] for i in grip] == ["0.25 / 0.5"] + ["–"] * 4
+    rms = [n for n, _ in ESTIMATOR_COLUMNS].index("τ̂_grip err rms")
+    assert estimator_cells(old_table)[rms] == "–" and estimator_cells(new_table)[rms] == "0.125 / 0.375"
+    assert estimator_cells(old_table)[0] == "0.1 / 0.1"  # θ̂_g in mrad
+    out = _ok(["compare", str(tmp_path / "old.json"), str(tmp_path / "new.json")])
+    assert "the estimator against the true plant" in out and "–" in out

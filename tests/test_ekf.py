@@ -102,6 +102,20 @@ def test_lqr_and_pid_through_the_ekf_on_proximal_realistic_sensors_keep_the_gras
     assert m["est_theta_g_err_mean_rad"] < 1e-3 and m["est_theta_g_err_max_rad"] < 0.02
     assert m["est_F_g_err_mean_N"] < 1e-3 and m["est_F_g_err_max_N"] < 5e-3
     assert m["force_err_max_N"] < 0.1 and m["angle_err_mean_rad"] < 5e-3  # ideal sensors: 0.07 mrad (LQR)
+    # the grip torque and tensions: the plant's F_g·r_tip against F_ref·r_tip, and the estimator's
+    # model (here the plant's parameters: the same r_tip) against the plant
+    assert m["grip_torque_err_mean_mNm"] == pytest.approx(m["force_err_mean_pct"] / 100 * p.F_ref * p.r_tip * 1e3)
+    assert m["tension_err_max_N"] == pytest.approx(m["force_err_max_N"] * p.r_tip / p.r_p)
+    assert m["grip_torque_err_rms_mNm"] >= m["grip_torque_err_mean_mNm"]
+    assert m["est_grip_torque_err_mean_mNm"] == pytest.approx(m["est_F_g_err_mean_N"] * p.r_tip * 1e3, rel=1e-9)
+    assert m["est_grip_torque_err_max_mNm"] >= m["est_grip_torque_err_rms_mNm"] >= m["est_grip_torque_err_mean_mNm"]
+    # the tensions on the jaw: their mean is F_g·r_tip/r_p for the plant and the filter's model alike,
+    # so the tensions' common error is that of F̂_g; their difference (the jaw's torque) errs on its own
+    T, T_hat = res.T[1:], res.T_hat[1:]
+    np.testing.assert_allclose(T.mean(axis=1), res.episode.F_g[1:] * p.r_tip / p.r_p, rtol=1e-12)
+    assert m["est_tension_err_mean_N"] == pytest.approx(np.abs(T_hat - T).mean(), rel=1e-12)
+    assert m["est_tension_err_mean_N"] >= m["est_F_g_err_mean_N"] * p.r_tip / p.r_p * (1 - 1e-9)
+    assert 0 < m["est_tension_err_mean_N"] < 0.05 and m["est_tension_err_max_N"] < 1.0
     assert res.X_hat.shape == res.episode.X.shape and res.estimate_names == MODEL.state_names
     assert res.episode.setup["estimator"]["name"] == "ekf"
     assert res.episode.setup["estimator"]["channels_used"] == ["theta_m1", "theta_m2", "I_1", "I_2"]
@@ -125,6 +139,7 @@ def test_estimator_spec_builds_either_and_only_a_model_based_one_reports_errors(
     p = GraspParams()
     plain = run_closed_loop(make_controller(ControllerSpec("lqr"), p), reference_from_seed(0), 5, p)
     assert not any(k.startswith("est_") for k in plain.summary())
+    assert plain.T is None and plain.T_hat is None and "grip_torque_err_mean_mNm" in plain.summary()
     with pytest.raises(ValueError, match="EstimatorSpec.smoothing must be > 0"):
         EstimatorSpec("ekf", smoothing=0.0)
 
@@ -171,3 +186,26 @@ def test_estimator_errors_are_mean_and_max_of_the_absolute_differences():
     )
     with pytest.raises(ValueError, match="equal, non-empty arrays"):
         estimator_errors([0.0], [0.0, 1.0], [1.0], [1.0])
+
+
+def test_estimator_grip_torque_and_tension_errors_on_hand_computed_values():
+    from grasp_twin.model.task.metrics import estimator_errors
+
+    z = [0.0, 0.0, 0.0]
+    F, F_hat = [12.0, 12.5, 13.0], [12.2, 12.5, 12.6]
+    T = np.full((3, 2), 40.0)
+    T_hat = T + [[0.1, -0.3], [0.0, 0.0], [0.2, 0.0]]
+    e = estimator_errors(z, z, F, F_hat, 0.01, 0.01, T, T_hat)
+    # |ΔF| = 0.2, 0, 0.4 N at r_tip 10 mm: 2, 0, 4 mN·m; RMS √(20/3) ≥ the mean 2
+    assert e["est_grip_torque_err_mean_mNm"] == pytest.approx(2.0)
+    assert e["est_grip_torque_err_max_mNm"] == pytest.approx(4.0)
+    assert e["est_grip_torque_err_rms_mNm"] == pytest.approx(np.sqrt(20 / 3))
+    # over the steps and both tendons: (0.1 + 0.3 + 0.2)/6, max 0.3
+    assert e["est_tension_err_mean_N"] == pytest.approx(0.1) and e["est_tension_err_max_N"] == pytest.approx(0.3)
+    # τ̂ is the estimator's model's: a tip 10 % longer errs by 10 % of the torque at the exact force
+    off = estimator_errors(z, z, F, F, 0.01, 0.011)
+    assert off["est_grip_torque_err_max_mNm"] == pytest.approx(13.0 * 0.001 * 1e3)
+    assert not any(k.startswith("est_tension") for k in off)
+    assert "est_grip_torque_err_mean_mNm" not in estimator_errors(z, z, F, F_hat)  # no radii: the old record
+    with pytest.raises(ValueError, match="tensions must be"):
+        estimator_errors(z, z, F, F_hat, T=T[:2], T_hat=T_hat[:2])

@@ -65,6 +65,11 @@ def test_plants_and_plant_params_together_are_refused():
 def test_the_estimator_travels_with_the_task_and_proximal_sensing_needs_a_model_based_one():
     res = evaluate(SPEC, [3], 10, workers=1, estimator=EstimatorSpec("measured"))
     assert res["estimator"]["name"] == "measured"
+    # the measured state has no model: no estimator errors; the controller's grip figures are there
+    row = res["per_reference"][0]
+    assert not any(k.startswith("est_") for k in row) and not any(k.startswith("est_") for k in res["table"])
+    assert row["grip_torque_err_max_mNm"] == pytest.approx(row["force_err_max_N"] * GraspParams().r_tip * 1e3)
+    assert res["table"]["tension_err_max_N"]["worst"] == pytest.approx(row["tension_err_max_N"])
     with pytest.raises(ValueError, match="a model-based estimator is needed"):
         evaluate(SPEC, [3], 10, workers=1, sensors=SensorSpec(channels="proximal"), estimator=EstimatorSpec())
     with pytest.raises(
@@ -88,9 +93,20 @@ def test_the_table_carries_the_estimators_errors_against_the_true_plant():
             "est_theta_g_err_max_rad": 2 * e,
             "est_F_g_err_mean_N": 0.0,
             "est_F_g_err_max_N": 0.0,
+            "grip_torque_err_rms_mNm": 10 * e,
+            "tension_err_mean_N": 100 * e,
+            "est_grip_torque_err_rms_mNm": e,
+            "est_tension_err_max_N": 5 * e,
         }
         for e in (1e-3, 3e-3)
     ]
     t = aggregate(rows)
     assert t["est_theta_g_err_mean_rad"] == {"mean": pytest.approx(2e-3), "worst": pytest.approx(3e-3)}
+    assert t["grip_torque_err_rms_mNm"] == {"mean": pytest.approx(0.02), "worst": pytest.approx(0.03)}
+    assert t["tension_err_mean_N"] == {"mean": pytest.approx(0.2), "worst": pytest.approx(0.3)}
+    assert t["est_grip_torque_err_rms_mNm"] == {"mean": pytest.approx(2e-3), "worst": pytest.approx(3e-3)}
+    assert t["est_tension_err_max_N"] == {"mean": pytest.approx(1e-2), "worst": pytest.approx(1.5e-2)}
+    # a row without the grip figures (an evaluation from before them): absent from the table, not None
+    old = aggregate([{k: v for k, v in rows[0].items() if "grip" not in k and "tension" not in k}])
+    assert not any("grip" in k or "tension" in k for k in old)
     assert "est_theta_g_err_mean_rad" not in aggregate([{k: v for k, v in rows[0].items() if not k.startswith("est")}])

@@ -208,3 +208,18 @@ def test_progress_is_told_of_every_step_once(tmp_path):
             progress=told.append,
         )
     assert told == [1000, 1000, 500] and ts.largest_chunk == 2000  # a bar that moves between chunks
+
+
+def test_metric_sums_carry_the_grip_figures_of_episode_metrics():
+    rng = np.random.default_rng(4)
+    F, th, ref = F_REF + rng.normal(0, 0.1, 600), rng.normal(0, 0.2, 600), np.sin(np.arange(600) / 90)
+    geo = {"r_tip": 0.01, "r_p": 0.0016}
+    whole = episode_metrics(F, th, ref, F_REF, True, **geo)
+    assert MetricSums(F_REF, **geo).add(F, th, ref).metrics(True) == whole  # one chunk: to the bit
+    sums = MetricSums(F_REF, **geo)
+    for i in range(0, 600, 70):
+        sums = sums.add(F[i : i + 70], th[i : i + 70], ref[i : i + 70])
+    chunked = sums.metrics(True)
+    assert chunked.to_dict() == pytest.approx(whole.to_dict(), rel=1e-12)
+    assert chunked.grip_torque_err_rms_mNm > chunked.grip_torque_err_mean_mNm > 0
+    assert MetricSums(F_REF).add(F, th, ref).metrics(True).tension_err_mean_N is None  # no geometry, no figures

@@ -43,6 +43,10 @@ class Episode:
     designed on (plain data, written into the metrics file)."""
     V_max: float | None = None
     """The plant's actuator limit, for the metrics' saturated share [V]; None: no share."""
+    r_tip: float | None = None
+    """The plant's tip radius, for the metrics' grip torque [m]; None: no grip figures."""
+    r_p: float | None = None
+    """The plant's pulley radius, for the metrics' tendon tension [m]; None as ``r_tip``."""
 
     def state(self, name: str) -> np.ndarray:
         """One state's trajectory by name, shape (N + 1,)."""
@@ -57,7 +61,15 @@ class Episode:
 
     def metrics(self) -> EpisodeMetrics:
         return episode_metrics(
-            self.F_g[1:], self.state("theta_g")[1:], self.theta_ref[1:], self.F_ref, self.survived, self.U, self.V_max
+            self.F_g[1:],
+            self.state("theta_g")[1:],
+            self.theta_ref[1:],
+            self.F_ref,
+            self.survived,
+            self.U,
+            self.V_max,
+            self.r_tip,
+            self.r_p,
         )
 
 
@@ -90,6 +102,8 @@ def run_open_loop(
             "controller": {"name": "open-loop"},
         },
         V_max=vmax,
+        r_tip=sim.model.params.r_tip,
+        r_p=sim.model.params.r_p,
     )
 
 
@@ -112,6 +126,7 @@ def stream_open_loop(
     vmax, F_ref = sim.model.params.V_max, sim.model.params.F_ref
     x, k0, survived = np.asarray(x0, dtype=float), 0, True
     into.voltage_limit(vmax)
+    into.geometry(sim.model.params.r_tip, sim.model.params.r_p)
     F_last = float(sim.outputs(np.atleast_2d(x))[0, OUTPUT["F_g"]])
     while k0 < U.shape[0]:
         Uc = U[k0 : k0 + chunk]

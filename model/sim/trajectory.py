@@ -129,6 +129,11 @@ class TrajectoryStream:
         plant tells it before the first rows."""
         self._sums = replace(self._sums, V_max=V_max)
 
+    def geometry(self, r_tip: float, r_p: float) -> None:
+        """The plant's tip and pulley radii [m], for the metrics' grip torque and tendon tension: the
+        runner that knows the plant tells them before the first rows."""
+        self._sums = replace(self._sums, r_tip=r_tip, r_p=r_p)
+
     def rows(
         self,
         t: np.ndarray,

@@ -10,8 +10,15 @@ Over the control steps t = 1 … T of an episode (the states after each action):
 * dv_mean_V, dv_p95_V = mean and 95th percentile over k = 1 … N − 1 of the voltage change per step,
                         |ΔV|_k = max_i |V_i,k − V_i,k−1| (the larger of the two motors' changes)
 * saturated_share    = share of the N steps with any |V_i,k| ≥ V_max (a voltage at the actuator's limit)
+* grip_torque_err_mean_mNm / _max_mNm / _rms_mNm = mean / max / RMS of |τ_g − τ_ref| [mN·m], the grip
+                        torque τ_g = F_g·r_tip against τ_ref = F_ref·r_tip (r_tip: the plant's tip radius)
+* tension_err_mean_N / _max_N = mean / max of |T̄ − T_ref| [N], the tendons' mean tension on the jaw
+                        T̄ = (T_1 + T_2)/2 against the tension that holds F_ref at rest, T_ref = F_ref·r_tip/r_p
 
-The voltage figures need the applied voltages (and V_max); without them they are None.
+The voltage figures need the applied voltages (and V_max), the grip figures the plant's r_tip and
+r_p; without them they are None. T_i are the tensions acting on the jaw (F_s,i; T_d,i, the distal
+segments, with friction nodes); the jaw's force balance F_g = r_p/(2·r_tip)·(T_1 + T_2) (model
+reference §2) makes T̄ = F_g·r_tip/r_p exactly, so the tension error is (r_tip/r_p)·|F_g − F_ref|.
 """
 
 from __future__ import annotations
@@ -43,14 +50,34 @@ class EpisodeMetrics:
     """95th percentile of the voltage change per step [V]; None as ``dv_mean_V``."""
     saturated_share: float | None = None
     """Share of the steps with a voltage at ±V_max [–]; None without voltages or V_max."""
+    grip_torque_err_mean_mNm: float | None = None
+    """Mean |F_g − F_ref|·r_tip, the grip-torque error [mN·m]; None without the plant's geometry."""
+    grip_torque_err_max_mNm: float | None = None
+    """Largest grip-torque error [mN·m]; None as ``grip_torque_err_mean_mNm``."""
+    grip_torque_err_rms_mNm: float | None = None
+    """RMS grip-torque error √mean((F_g − F_ref)²)·r_tip [mN·m] (≥ the mean); None as the mean."""
+    tension_err_mean_N: float | None = None
+    """Mean |(T_1 + T_2)/2 − T_ref| of the tensions on the jaw, T_ref = F_ref·r_tip/r_p [N]; None
+    without the plant's geometry."""
+    tension_err_max_N: float | None = None
+    """Largest tension error [N]; None as ``tension_err_mean_N``."""
 
     def to_dict(self) -> dict:
-        """The fields as plain data, the voltage figures only where they were computed (older
-        records, and metrics without voltages, have none)."""
-        return {k: v for k, v in asdict(self).items() if v is not None or k not in _VOLTAGE_FIELDS}
+        """The fields as plain data, the voltage and grip figures only where they were computed
+        (older records, and metrics without voltages or geometry, have none)."""
+        return {k: v for k, v in asdict(self).items() if v is not None or k not in _OPTIONAL_FIELDS}
 
 
 _VOLTAGE_FIELDS = ("dv_mean_V", "dv_p95_V", "saturated_share")
+GRIP_FIELDS = (
+    "grip_torque_err_mean_mNm",
+    "grip_torque_err_max_mNm",
+    "grip_torque_err_rms_mNm",
+    "tension_err_mean_N",
+    "tension_err_max_N",
+)
+"""The grip-torque and tension figures, in the order of the tables."""
+_OPTIONAL_FIELDS = _VOLTAGE_FIELDS + GRIP_FIELDS
 
 
 def voltage_changes(U: np.ndarray, before: ArrayLike | None = None) -> np.ndarray:
@@ -74,6 +101,25 @@ def _voltage_figures(dv: np.ndarray, saturated: int, steps: int, V_max: float | 
     }
 
 
+def _grip_figures(
+    force_mean: float, force_max: float, force_sq_mean: float, r_tip: float | None, r_p: float | None
+) -> dict[str, float]:
+    """The grip figures from the force error's mean [N], max [N] and mean square [N²] and the plant's
+    tip and pulley radii [m]: τ error = r_tip·|ΔF|·10³ [mN·m], tension error = (r_tip/r_p)·|ΔF| [N]."""
+    if r_tip is None or r_p is None:
+        return {}
+    if not (r_tip > 0 and r_p > 0):
+        raise ValueError(f"r_tip and r_p must be > 0 [m], got {r_tip!r}, {r_p!r}")
+    to_mNm, to_T = 1e3 * r_tip, r_tip / r_p
+    return {
+        "grip_torque_err_mean_mNm": to_mNm * force_mean,
+        "grip_torque_err_max_mNm": to_mNm * force_max,
+        "grip_torque_err_rms_mNm": to_mNm * float(np.sqrt(force_sq_mean)),
+        "tension_err_mean_N": to_T * force_mean,
+        "tension_err_max_N": to_T * force_max,
+    }
+
+
 def episode_metrics(
     F_g: np.ndarray,
     theta_g: np.ndarray,
@@ -82,9 +128,12 @@ def episode_metrics(
     survived: bool,
     U: np.ndarray | None = None,
     V_max: float | None = None,
+    r_tip: float | None = None,
+    r_p: float | None = None,
 ) -> EpisodeMetrics:
-    """Metrics from per-step arrays over t = 1 … T (F_g [N], θ_g [rad], θ_ref [rad]) and, for the
-    voltage figures, the voltages applied over the steps, U (T, 2) [V], with the actuator's V_max [V]."""
+    """Metrics from per-step arrays over t = 1 … T (F_g [N], θ_g [rad], θ_ref [rad]); for the
+    voltage figures, the voltages applied over the steps, U (T, 2) [V], with the actuator's V_max [V];
+    for the grip figures, the plant's tip radius r_tip and pulley radius r_p [m]."""
     F_g, theta_g, theta_ref = (np.asarray(a, dtype=float).ravel() for a in (F_g, theta_g, theta_ref))
     if not (F_g.size == theta_g.size == theta_ref.size) or F_g.size == 0:
         raise ValueError(
@@ -105,6 +154,7 @@ def episode_metrics(
             V_max,
         )
     )
+    grip = _grip_figures(float(df.mean()), float(df.max()), float(np.square(df).mean()), r_tip, r_p)
     return EpisodeMetrics(
         force_err_mean_pct=float(100.0 * df.mean() / F_ref),
         force_err_max_N=float(df.max()),
@@ -113,30 +163,58 @@ def episode_metrics(
         survived=bool(survived),
         steps=int(F_g.size),
         **volts,
+        **grip,
     )
 
 
 def estimator_errors(
-    theta_g: np.ndarray, theta_g_hat: np.ndarray, F_g: np.ndarray, F_g_hat: np.ndarray
+    theta_g: np.ndarray,
+    theta_g_hat: np.ndarray,
+    F_g: np.ndarray,
+    F_g_hat: np.ndarray,
+    r_tip: float | None = None,
+    r_tip_hat: float | None = None,
+    T: np.ndarray | None = None,
+    T_hat: np.ndarray | None = None,
 ) -> dict[str, float]:
     """An estimator's errors against the true plant over the same steps (t = 1 … T):
 
     * est_theta_g_err_mean_rad / _max_rad = mean / max |θ̂_g − θ_g|   [rad]
     * est_F_g_err_mean_N / _max_N         = mean / max |F̂_g − F_g|   [N]
+    * est_grip_torque_err_mean_mNm / _max_mNm / _rms_mNm = mean / max / RMS of |τ̂_g − τ_g| [mN·m],
+      τ̂_g = F̂_g·r̂_tip (the estimator's model), τ_g = F_g·r_tip (the plant's); with both radii [m]
+    * est_tension_err_mean_N / _max_N     = mean / max over the steps and both tendons of |T̂_i − T_i| [N];
+      with T and T_hat, shape (T, 2), the tensions on the jaw of the plant and of the estimator's model
 
-    F̂_g is the distal force of the estimator's model at its estimate, F_g the plant's.
+    F̂_g and T̂ are the distal force and tensions of the estimator's model at its estimate, F_g and T the plant's.
     """
     arrays = [np.asarray(a, dtype=float).ravel() for a in (theta_g, theta_g_hat, F_g, F_g_hat)]
     if len({a.size for a in arrays}) != 1 or arrays[0].size == 0:
         raise ValueError(f"estimator errors need equal, non-empty arrays; got sizes {[a.size for a in arrays]}")
     da = np.abs(arrays[1] - arrays[0])
     df = np.abs(arrays[3] - arrays[2])
-    return {
+    out = {
         "est_theta_g_err_mean_rad": float(da.mean()),
         "est_theta_g_err_max_rad": float(da.max()),
         "est_F_g_err_mean_N": float(df.mean()),
         "est_F_g_err_max_N": float(df.max()),
     }
+    if r_tip is not None and r_tip_hat is not None:
+        dtau = 1e3 * np.abs(r_tip_hat * arrays[3] - r_tip * arrays[2])
+        out |= {
+            "est_grip_torque_err_mean_mNm": float(dtau.mean()),
+            "est_grip_torque_err_max_mNm": float(dtau.max()),
+            "est_grip_torque_err_rms_mNm": float(np.sqrt(np.square(dtau).mean())),
+        }
+    if T is not None and T_hat is not None:
+        T, T_hat = (np.asarray(a, dtype=float) for a in (T, T_hat))
+        if T.shape != (arrays[0].size, 2) or T_hat.shape != T.shape:
+            raise ValueError(
+                f"tensions must be ({arrays[0].size}, 2) arrays [N], got shapes {T.shape} and {T_hat.shape}"
+            )
+        dT = np.abs(T_hat - T)
+        out |= {"est_tension_err_mean_N": float(dT.mean()), "est_tension_err_max_N": float(dT.max())}
+    return out
 
 
 @dataclass(frozen=True)
@@ -156,6 +234,8 @@ class MetricSums:
     """Σ |F_g − F_ref| over the steps added [N]."""
     force_err_max_N: float = 0.0
     """max |F_g − F_ref| over the steps added [N]."""
+    force_err_sq_sum_N2: float = 0.0
+    """Σ (F_g − F_ref)² over the steps added, for the grip torque's RMS [N²]."""
     angle_err_sum_rad: float = 0.0
     """Σ |θ_g − θ_ref| over the steps added [rad]."""
     theta_ref_min_rad: float = float("inf")
@@ -172,6 +252,10 @@ class MetricSums:
     """The voltage changes per step so far, a chunk an array (8 bytes a step: the p95 is exact) [V]."""
     u_last: tuple[float, float] | None = None
     """The latest voltage row, the next chunk's ΔV starts from it [V]."""
+    r_tip: float | None = None
+    """The plant's tip radius, for the grip figures [m]; None: no grip figures."""
+    r_p: float | None = None
+    """The plant's pulley radius, for the tension figures [m]; None as ``r_tip``."""
 
     def add(
         self, F_g: np.ndarray, theta_g: np.ndarray, theta_ref: np.ndarray, U: np.ndarray | None = None
@@ -201,11 +285,13 @@ class MetricSums:
         df = np.abs(F_g - self.F_ref)
         da = np.abs(theta_g - theta_ref)
         first = self.steps == 0  # the first chunk's sums are taken as they are: one chunk is episode_metrics exactly
+        sq = float(np.square(df).sum())
         return replace(
             self,
             steps=self.steps + int(F_g.size),
             force_err_sum_N=float(df.sum()) if first else self.force_err_sum_N + float(df.sum()),
             force_err_max_N=max(self.force_err_max_N, float(df.max())),
+            force_err_sq_sum_N2=sq if first else self.force_err_sq_sum_N2 + sq,
             angle_err_sum_rad=float(da.sum()) if first else self.angle_err_sum_rad + float(da.sum()),
             theta_ref_min_rad=min(self.theta_ref_min_rad, float(theta_ref.min())),
             theta_ref_max_rad=max(self.theta_ref_max_rad, float(theta_ref.max())),
@@ -232,4 +318,7 @@ class MetricSums:
             survived=bool(survived),
             steps=self.steps,
             **volts,
+            **_grip_figures(
+                force_mean, self.force_err_max_N, self.force_err_sq_sum_N2 / self.steps, self.r_tip, self.r_p
+            ),
         )
