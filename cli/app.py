@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import typer
 
-from . import analyze, demo, identify, learn, main, policy, realism, report
+from . import analyze, calibrate, demo, identify, learn, main, policy, realism, report
 from .common import bench_app
 
 # Help as plain text: rich markup would read a unit written "[dB]" in a help text as a tag and drop it.
@@ -27,6 +27,7 @@ app.add_typer(demo.commands)
 app.add_typer(learn.app)
 app.add_typer(policy.commands)
 app.add_typer(identify.app)
+app.add_typer(calibrate.app)
 app.add_typer(realism.commands)
 app.add_typer(analyze.commands)
 app.add_typer(report.commands)

@@ -548,6 +548,9 @@ SCENARIO_OPTIONS = {
     "sensors": "--sensors",
     "observation": "--observation",
     "estimator": "--estimator",
+    "calibrate": "--calibrate",
+    "bench": "--bench-set",
+    "calibration": "--calibrate-set",
 }
 """The command-line option of each :class:`oracle.scenario.Scenario` field (where its errors point)."""
 
@@ -655,8 +658,50 @@ SCENARIO_FLAGS = (
     "sensors",
     "observation",
     "estimator",
+    "calibrate",
+    "bench_set",
+    "calibrate_set",
 )
 """The parameters of a closed-loop command that a ``--scenario`` file replaces."""
+
+CalibrateOpt = Annotated[
+    bool,
+    typer.Option(
+        "--calibrate",
+        help="Calibrate each plant on the bench first (the scripted routine of `grasp bench-log`, then the fit of "
+        "`grasp calibrate` from --params): the controller and the estimator are designed on each plant's calibration.",
+    ),
+]
+BenchSetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--bench-set", help="With --calibrate: a field of the bench routine NAME=VALUE (repeatable), e.g. hold=0.1."
+    ),
+]
+CalibrateSetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--calibrate-set",
+        help="With --calibrate: a setting of the fit NAME=VALUE (repeatable), e.g. prior_scale=0.5.",
+    ),
+]
+
+
+def with_calibration(scenario, calibrate: bool, bench: list[str] | None, fit: list[str] | None):
+    """``scenario`` with the command line's calibration options (refused in one line where they are wrong)."""
+    import dataclasses
+
+    from grasp_twin.model.estimation.calibrate import CalibrateSettings
+    from grasp_twin.oracle.bench_routine import BenchRoutine
+
+    if (bench or fit) and not calibrate:
+        fail("--bench-set and --calibrate-set take --calibrate", "--calibrate")
+    return dataclasses.replace(
+        scenario,
+        calibrate=calibrate,
+        bench=typed_settings(BenchRoutine, bench, where="--bench-set"),
+        calibration=typed_settings(CalibrateSettings, fit, where="--calibrate-set"),
+    )
 
 
 def scenario_file(ctx: typer.Context, path: Path):

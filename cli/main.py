@@ -22,6 +22,9 @@ from rich.progress import Progress
 from .common import (
     EVAL_STEPS_CHECK,
     EVAL_STEPS_HELP,
+    BenchSetOpt,
+    CalibrateOpt,
+    CalibrateSetOpt,
     EstimatorOpt,
     FrictionOpt,
     JsonOpt,
@@ -60,6 +63,7 @@ from .common import (
     scenario_parts,
     typed_settings,
     unit_table,
+    with_calibration,
 )
 from .common import controllers as registered_controllers
 from .provenance import record_run, write_json
@@ -403,6 +407,9 @@ def evaluate(
     sensors: SensorsOpt = "ideal",
     observation: ObservationOpt = "full",
     estimator: EstimatorOpt = "none",
+    calibrate: CalibrateOpt = False,
+    bench_set: BenchSetOpt = None,
+    calibrate_set: CalibrateSetOpt = None,
     scenario_path: Annotated[
         Path | None,
         typer.Option(
@@ -442,6 +449,7 @@ def evaluate(
             observation,
             estimator,
         )
+        scenario = with_calibration(scenario, calibrate, bench_set, calibrate_set)
         parts = scenario_parts(scenario, starts)
     else:
         if ctx is None:

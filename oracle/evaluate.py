@@ -31,6 +31,7 @@ from grasp_twin.model.settings import validate
 from grasp_twin.model.symbolic.dynamics import ModelOptions
 from grasp_twin.model.task.metrics import GRIP_FIELDS
 
+from .bench_routine import calibrate_plants, calibration_record
 from .friction import SimulableFriction
 from .harness import ClosedLoopResult, run_closed_loop
 from .lockstep import run_lockstep
@@ -234,6 +235,7 @@ def evaluate(
     plant_seed: int = 0,
     n_plants: int = 1,
     estimator: EstimatorSpec | None = None,
+    designs: Sequence[GraspParams] | None = None,
 ) -> dict[str, Any]:
     """``{"controller", "settings", "steps", "friction", "design_params", "plant_params", "plant_options",
     "sensors", "estimator", "plants", "per_reference": […], "table": {…}}`` (and ``"per_plant": […]``
@@ -244,6 +246,8 @@ def evaluate(
     ``plants``, every reference runs on each of the ``n_plants`` plants drawn from it with
     ``plant_seed`` (then ``plant_params`` must be None; ``plant_options`` default to the
     distribution's preset's, with ``friction``); ``per_reference`` rows then carry ``"plant": k``.
+    ``designs``: one design per plant (the same order; a calibration's parameters) in place of ``params``
+    for that plant's episodes; ``params`` stays the nominal design they were calibrated from.
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < MIN_EVAL_STEPS:
         raise ValueError(
@@ -267,9 +271,12 @@ def evaluate(
     else:
         drawn = [pl.params.to_dict() for pl in plants.samples(plant_seed, n_plants)]
         index = list(range(n_plants))
+    if designs is not None and len(designs) != len(drawn):
+        raise ValueError(f"designs: one per plant, got {len(designs)} for {len(drawn)} plant(s)")
+    per_design = [d.to_dict() for d in designs] if designs is not None else [p.to_dict()] * len(drawn)
     tasks = [
-        EpisodeTask(spec, int(s), steps, p.to_dict(), friction, d, sens, opts, k, estimator)
-        for k, d in zip(index, drawn)
+        EpisodeTask(spec, int(s), steps, dp, friction, d, sens, opts, k, estimator)
+        for k, d, dp in zip(index, drawn, per_design)
         for s in seeds
     ]
     results = run_tasks(tasks, workers, ray_address, progress)
@@ -299,6 +306,7 @@ def evaluate(
             },
             "per_plant": [
                 {"plant": k, "params": drawn[k], "table": aggregate(results[k * n : (k + 1) * n])}
+                | ({"design_params": per_design[k]} if designs is not None else {})
                 for k in range(n_plants)
             ],
         }
@@ -317,8 +325,17 @@ def evaluate_scenario(
 ) -> dict[str, Any]:
     """:func:`evaluate` of ``spec`` on a scenario's loop ``parts`` (``scenario.parts``): the
     controller designed on its design parameters, every reference on each of its plants; the result
-    also records the plant preset and the scenario."""
+    also records the plant preset and the scenario. With ``scenario.calibrate`` each plant is first
+    calibrated on the bench (:func:`oracle.bench_routine.calibrate_plants`) and its episodes are designed
+    on its calibration; the result's ``calibration`` holds each fit."""
     plant, dist = parts.plants[0], parts.distribution
+    designs, calibration = None, None
+    if scenario.calibrate:
+        cals = calibrate_plants(
+            parts.plants, scenario.design, scenario.bench_routine(), scenario.calibration_settings()
+        )
+        designs = [c.params for c in cals]
+        calibration = calibration_record(parts.plants, cals, scenario)
     res = evaluate(
         spec,
         seeds,
@@ -335,7 +352,12 @@ def evaluate_scenario(
         plants=dist,
         plant_seed=scenario.plant_seed,
         n_plants=len(parts.plants),
+        designs=designs,
     )
+    if calibration is not None:
+        res["calibration"] = calibration
+        if dist is None:
+            res["design_params"] = designs[0].to_dict()  # type: ignore[index]
     res["plant_preset"] = parts.preset
     res["scenario"] = scenario.record()
     return res

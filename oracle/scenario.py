@@ -20,6 +20,7 @@ A TOML scenario (every key optional; units as :class:`model.params.GraspParams` 
     sensors = "realistic"
     observation = "proximal"
     estimator = "ekf-adaptive"
+    calibrate = true             # each plant calibrated on the bench first (oracle.bench_routine)
     [estimator_settings]         # EstimatorSpec fields
     scale_weight = 0.74
     [design]                     # GraspParams fields of the design model (default: the paper's)
@@ -38,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from grasp_twin.model.estimation.calibrate import CalibrateSettings
 from grasp_twin.model.estimation.estimator import ESTIMATORS, EstimatorSpec, MeasuredState
 from grasp_twin.model.params import GraspParams, ParameterError
 from grasp_twin.model.realism.plant import Plant
@@ -48,6 +50,8 @@ from grasp_twin.model.symbolic.dynamics import FrictionLaw, ModelOptions
 from grasp_twin.model.symbolic.equilibrium import NoEquilibrium, equilibrium
 from grasp_twin.model.symbolic.linearize import UnstableSubstep, check_substep_stable
 from grasp_twin.model.task.env import OBSERVATION_CHANNELS
+
+from .bench_routine import BenchRoutine
 
 MAX_PLANTS = 1000
 """Most randomised plants a scenario draws [plants] (each is simulated on every reference)."""
@@ -124,6 +128,21 @@ class Scenario:
     """The estimator (:data:`model.estimation.estimator.ESTIMATORS`), or ``none``."""
     estimator_settings: dict[str, Any] = field(default_factory=dict)
     """``EstimatorSpec`` fields of the estimator besides its name."""
+    calibrate: bool = False
+    """Calibrate each plant on the bench before its episodes (:mod:`oracle.bench_routine`): the controller
+    and the estimator are designed on the plant's calibrated parameters, fitted from ``design``."""
+    bench: dict[str, Any] = field(default_factory=dict)
+    """``BenchRoutine`` fields of the calibration's bench routine (with ``calibrate``)."""
+    calibration: dict[str, Any] = field(default_factory=dict)
+    """``CalibrateSettings`` fields of the fit (with ``calibrate``)."""
+
+    def bench_routine(self):
+        """The bench routine of ``bench`` (ScenarioError, field ``bench``, for a field it does not have)."""
+        return _built(BenchRoutine, self.bench, "bench")
+
+    def calibration_settings(self):
+        """The fit's settings of ``calibration`` (ScenarioError, field ``calibration``)."""
+        return _built(CalibrateSettings, self.calibration, "calibration")
 
     @classmethod
     def from_toml(cls, path: str | Path) -> Scenario:
@@ -146,7 +165,7 @@ class Scenario:
                     out[key] = GraspParams(**out[key]) if isinstance(out[key], dict) else _refuse(path, key)
         except (ParameterError, TypeError) as exc:
             raise ScenarioError(f"{path}: {exc}", "file") from None
-        for key in ("plant_options", "estimator_settings"):
+        for key in ("plant_options", "estimator_settings", "bench", "calibration"):
             if key in out and not isinstance(out[key], dict):
                 _refuse(path, key)
         try:
@@ -169,6 +188,9 @@ class Scenario:
             "observation": self.observation,
             "estimator": self.estimator,
             "estimator_settings": dict(self.estimator_settings),
+            "calibrate": self.calibrate,
+            "bench": dict(self.bench),
+            "calibration": dict(self.calibration),
         }
 
     def parts(self, thetas: Sequence[float]) -> LoopParts:
@@ -235,6 +257,11 @@ class Scenario:
                     check_plant(plant.params, thetas)
                 except ScenarioError as exc:
                     raise ScenarioError(f"{f'plant {k}: ' if distribution else ''}{exc}", where) from None
+        if not isinstance(self.calibrate, bool):
+            raise ScenarioError(f"must be true or false, got {self.calibrate!r}", "calibrate")
+        if (self.bench or self.calibration) and not self.calibrate:
+            raise ScenarioError("bench and calibration settings take calibrate = true", "calibrate")
+        self.bench_routine(), self.calibration_settings()  # refused here, before any work
         est = self._estimator(sensors, plants[0])
         return LoopParts(name, plants, distribution, self.plant_seed if distribution else None, sensors, est)
 
@@ -289,6 +316,13 @@ def check_trained_estimator(spec: Any, design: GraspParams, plant: Plant, sensor
         return
     built = (estimator or EstimatorSpec()).build(Plant(design).model(), sensors.build(plant.model()))
     make_controller(spec, design).check_estimator(built)  # type: ignore[attr-defined]  # the class has it (above)
+
+
+def _built(cls: type, values: dict[str, Any], key: str) -> Any:
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as exc:
+        raise ScenarioError(f"{cls.__name__}: {exc}", key) from None
 
 
 def _refuse(path: Path, key: str) -> Any:

@@ -187,7 +187,7 @@ def read_log(path: str | Path, min_rows: int = 20) -> ProximalLog:
 
 
 # --- the symbolic common mode -----------------------------------------------------------
-class _FitParams:
+class FitParams:
     """GraspParams' fields as numbers, the fitted ones as nominal·q_i (CasADi symbols); the
     derived quantities (k_w, J_m, ...) are GraspParams' own properties run on them."""
 
@@ -199,7 +199,7 @@ class _FitParams:
 
 
 for _name in GraspParams.DERIVED:
-    setattr(_FitParams, _name, getattr(GraspParams, _name))
+    setattr(FitParams, _name, getattr(GraspParams, _name))
 
 
 def _common_projection() -> np.ndarray:
@@ -235,7 +235,7 @@ def common_mode_step(nominal: GraspParams, names: tuple[str, ...]) -> ca.Functio
     if unknown:
         raise KeyError(f"unknown parameter(s) {', '.join(unknown)}; fields are {', '.join(PARAM_NAMES)}")
     q = ca.SX.sym("q", len(names))
-    p = _FitParams(nominal, names, q)
+    p = FitParams(nominal, names, q)
     x, v, phi, tau = ca.SX.sym("x", len(STATE_NAMES)), ca.SX.sym("v", 2), ca.SX.sym("phi", 3), ca.SX.sym("tau", 3)
     eqs = _equations(p, x, v, tau, STATE_NAMES, ModelOptions())
     xdot = ca.substitute(eqs.xdot_of, tau, ca.vertcat(*eqs.tau_c) * phi)  # sign law, the signs as data φ
