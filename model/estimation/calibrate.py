@@ -298,12 +298,22 @@ def calibrate(log: BenchLog, nominal: GraspParams, settings: CalibrateSettings |
     )
     f = rest_rows(nominal, names)
     # first pass: each row scaled by a natural size (the motor's and the jaw's Coulomb torques, 1 % of F_ref)
-    w = np.array([nominal.tau_c_g, nominal.tau_c_m, nominal.tau_c_m, 0.01 * nominal.F_ref])
-    lam = np.zeros(len(names))
+    natural = np.array([nominal.tau_c_g, nominal.tau_c_m, nominal.tau_c_m, 0.01 * nominal.F_ref])
+    w, lam = natural, np.zeros(len(names))
     for _ in range(2):
         lam, J, R = _solve(f, H, lam, sigma, w, upper)
-        w = np.maximum(np.sqrt(np.mean(R**2, axis=0)), 1e-12 * np.maximum(w, 1e-30))
+        # a row's weight is its RMS, floored at 10⁻⁴ of its natural size: below any sensor's resolution, and
+        # a noiseless log's exact rows must not outweigh the others by the round-off's ratio
+        w = np.maximum(np.sqrt(np.mean(R**2, axis=0)), 1e-4 * natural)
     lam, J, R = _solve(f, H, lam, sigma, w, upper)
+    if s.prior_scale == 0:  # no prior to hold what the log cannot see: refuse a direction it leaves free
+        _, sv, Vt = np.linalg.svd(J, full_matrices=False)
+        if sv[-1] < 1.0:  # the log leaves a direction's log-factor uncertain by more than e-fold
+            free = " + ".join(f"{c:+.2f}·ln {nm}" for c, nm in zip(Vt[-1], names) if abs(c) > 0.05)
+            raise CalibrationError(
+                f"without a prior the log cannot determine {free} (fitted {', '.join(names)}); fit fewer fields "
+                "or keep the prior (prior_scale > 0)"
+            )
     cov = np.linalg.pinv(J.T @ J)
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     z = NormalDist().inv_cdf(0.5 + s.confidence / 2)
