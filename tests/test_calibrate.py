@@ -234,3 +234,20 @@ def test_cli_bench_log_then_calibrate(tmp_path):
     ):
         r = runner.invoke(app, bad)
         assert r.exit_code == 2 and where in r.output, r.output
+
+
+def test_proximal_only_calibration_sees_the_tension_not_the_force_path(quiet_log, tmp_path):
+    # without the fixture's columns, the motors' summed row: k_w/η (the tension per motor angle, seen
+    # through the currents), with r_p/r_tip left at their prior
+    path = tmp_path / "prox.csv"
+    lines = quiet_log.write_csv(tmp_path / "full.csv").read_text().splitlines()
+    path.write_text("\n".join(",".join(r.split(",")[:-2]) for r in lines) + "\n")
+    log = read_bench_log(path)
+    assert "F_g" not in log.channels and log.holds == 10
+    with pytest.raises(CalibrationError, match="fixture=false"):
+        calibrate(log, NOMINAL)
+    cal = calibrate(log, NOMINAL, CalibrateSettings(fit=("E", "eta", "r_p", "r_tip"), fixture=False))
+    ratio = lambda p: p.k_w / p.eta  # noqa: E731
+    assert ratio(cal.params) / ratio(TRUE) == pytest.approx(1.0, abs=0.03)
+    assert not cal.estimate("r_tip").learned and not cal.estimate("r_p").learned
+    assert list(cal.residual_rms) == ["motor torques, summed"]

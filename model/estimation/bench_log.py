@@ -15,8 +15,9 @@ log holds one row per control instant t_k = k·T_c:
 | ``theta_g`` | rad | jaw angle, read by the fixture's encoder |
 | ``F_g`` | N | grip force at the tips, read by the fixture's load cell |
 
-A hold is a stretch the routine keeps its targets still; the calibration (:mod:`.calibrate`) reads
-only the settled part of each hold, so a log from another routine needs only to mark its holds.
+A proximal-only log (no fixture) lacks the last two columns. A hold is a stretch the routine keeps
+its targets still; the calibration (:mod:`.calibrate`) reads only the settled part of each hold, so
+a log from another routine needs only to mark its holds.
 :func:`read_bench_log` refuses a missing column, a cell that is not a finite number, instants that
 do not step by T_c and a log with too few holds, naming the file, line and column.
 """
@@ -83,7 +84,7 @@ class BenchLog:
         bad = [k for k, v in self.channels.items() if v.shape != (n,)]
         if self.segment.shape != (n,) or bad or self.V.shape != (n - 1, 2):
             raise ValueError(f"bench log arrays disagree in length (rows {n}; check {', '.join(bad) or 'segment, V'})")
-        missing = [c for c in PROXIMAL + FIXTURE if c not in self.channels]
+        missing = [c for c in PROXIMAL if c not in self.channels]
         if missing:
             raise ValueError(f"bench log lacks the channel(s) {', '.join(missing)}")
 
@@ -100,12 +101,12 @@ class BenchLog:
 
     def write_csv(self, path: str | Path) -> Path:
         """Write the log as CSV (header of :data:`BENCH_NAMES`), atomically."""
-        lines = [",".join(BENCH_NAMES)]
+        lines = [",".join(n for n in BENCH_NAMES if n not in FIXTURE or n in self.channels)]
         for k in range(self.t.shape[0]):
             cells = [f"{self.t[k]:.6f}", str(int(self.segment[k]))]
             cells += [repr(float(self.channels[c][k])) for c in PROXIMAL]
             cells += [repr(float(v)) for v in self.V[k]] if k < self.V.shape[0] else ["", ""]
-            cells += [repr(float(self.channels[c][k])) for c in FIXTURE]
+            cells += [repr(float(self.channels[c][k])) for c in FIXTURE if c in self.channels]
             lines.append(",".join(cells))
         path = Path(path)
         write_text_atomic(path, "\n".join(lines) + "\n")
@@ -123,18 +124,21 @@ def read_bench_log(path: str | Path) -> BenchLog:
     if not rows:
         raise BenchLogError(f"{path}: empty file; need a header of {', '.join(BENCH_NAMES)} and rows")
     header = [h.strip() for h in rows[0]]
-    missing = [c for c in BENCH_NAMES if c not in header]
+    # a fixture's log has both of its columns, a proximal-only log neither
+    fixture = any(c in header for c in FIXTURE)
+    present = [c for c in BENCH_NAMES if fixture or c not in FIXTURE]
+    missing = [c for c in present if c not in header]
     if missing:
         raise BenchLogError(f"{path}: missing column(s) {', '.join(missing)}; a bench log has {', '.join(BENCH_NAMES)}")
     body = [r for r in rows[1:] if r]
     if len(body) < 2:
         raise BenchLogError(f"{path}: {len(body)} rows; a bench log needs at least 2 control instants")
-    col = {c: header.index(c) for c in BENCH_NAMES}
+    col = {c: header.index(c) for c in present}
     units = dict(BENCH_COLUMNS)
-    data = np.full((len(body), len(BENCH_NAMES)), np.nan)
+    data = np.full((len(body), len(present)), np.nan)
     for i, row in enumerate(body):
         last = i == len(body) - 1
-        for j, name in enumerate(BENCH_NAMES):
+        for j, name in enumerate(present):
             cell = row[col[name]].strip() if col[name] < len(row) else ""
             if last and name in INPUT_NAMES and cell == "":
                 continue  # the last instant has no voltage after it
@@ -147,7 +151,7 @@ def read_bench_log(path: str | Path) -> BenchLog:
             if not math.isfinite(value):
                 raise BenchLogError(f"{path}, line {i + 2}: {name} = {cell!r} is not finite [{units[name]}]")
             data[i, j] = value
-    get = {n: data[:, j] for j, n in enumerate(BENCH_NAMES)}
+    get = {n: data[:, j] for j, n in enumerate(present)}
     dt = np.diff(get["t"])
     bad = np.flatnonzero(np.abs(dt - T_CONTROL) > 1e-6 * T_CONTROL)
     if bad.size:
@@ -163,7 +167,7 @@ def read_bench_log(path: str | Path) -> BenchLog:
     log = BenchLog(
         t=get["t"],
         segment=seg.astype(int),
-        channels={c: get[c] for c in PROXIMAL + FIXTURE},
+        channels={c: get[c] for c in PROXIMAL + FIXTURE if c in get},
         V=np.column_stack([get[n] for n in INPUT_NAMES])[:-1],
         source=str(path),
     )

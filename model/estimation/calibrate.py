@@ -37,7 +37,7 @@ Confidence intervals: the Gauss–Newton covariance (JᵀJ)⁻¹ in λ, data and
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from functools import lru_cache
 from statistics import NormalDist
 from typing import Any
@@ -94,9 +94,15 @@ class CalibrateSettings:
     its friction sign φ is 0 [rad]."""
     confidence: float = setting(0.95, "–", min=0.0, max=1.0, max_inclusive=False)
     """Level of the confidence intervals [–]."""
+    fixture: bool = True
+    """Whether the log's fixture columns are read. False: a proximal-only calibration, the instrument's
+    encoders and currents alone: the one row is the two motors' sum, where the jaw angle cancels, and it
+    sees the tension per motor angle, never r_p/r_tip (those stay at their prior)."""
 
     def __post_init__(self) -> None:
         validate(self)
+        if not isinstance(self.fixture, bool):
+            raise SettingError(f"CalibrateSettings.fixture must be true or false, got {self.fixture!r}")
         if isinstance(self.fit, list):  # a TOML array
             object.__setattr__(self, "fit", tuple(self.fit))
         if not isinstance(self.fit, tuple) or not self.fit:
@@ -138,6 +144,7 @@ def gains(p: Any) -> dict[str, Any]:
 
 # --- the holds ----------------------------------------------------------------------------
 _HOLD_CHANNELS = ("theta_m1", "I_1", "theta_m2", "I_2", "theta_g", "F_g")
+_NOT_JAW = np.array([0.0 if n == "theta_g" else 1.0 for n in STATE_NAMES])
 
 
 @dataclass(frozen=True)
@@ -162,10 +169,10 @@ def holds(log: BenchLog, settle: float = 0.5, min_move: float = 1e-3) -> Holds:
     for h in ids:
         rows = np.flatnonzero(log.segment == h)
         keep = rows[int(math.floor(settle * rows.size)) :]
-        means.append([float(np.mean(log.channels[c][keep])) for c in _HOLD_CHANNELS])
+        means.append([float(np.mean(log.channels[c][keep])) if c in log.channels else 0.0 for c in _HOLD_CHANNELS])
         counts.append(keep.size)
     m = np.asarray(means)
-    first = np.asarray([[log.channels[c][0] for c in _HOLD_CHANNELS]])
+    first = np.asarray([[log.channels[c][0] if c in log.channels else 0.0 for c in _HOLD_CHANNELS]])
     prev = np.vstack([first, m[:-1]])
     moved = lambda j: np.where(np.abs(m[:, j] - prev[:, j]) > min_move, np.sign(m[:, j] - prev[:, j]), 0.0)  # noqa: E731
     x = np.zeros((len(ids), len(STATE_NAMES)))
@@ -251,9 +258,12 @@ class Calibration:
         }
 
 
-def _solve(f: ca.Function, H: Holds, lam0: np.ndarray, sigma: np.ndarray, w: np.ndarray, upper: np.ndarray):
+def _solve(
+    f: ca.Function, H: Holds, lam0: np.ndarray, sigma: np.ndarray, w: np.ndarray, upper: np.ndarray, fixture: bool
+):
     n = H.x.shape[0]
     prior = sigma > 0
+    m = 4 if fixture else 1
 
     def parts(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         q = np.exp(lam)
@@ -262,6 +272,8 @@ def _solve(f: ca.Function, H: Holds, lam0: np.ndarray, sigma: np.ndarray, w: np.
             r, dr = f(q, H.x[h], H.phi[h])
             R[h], D[h] = np.asarray(r).ravel(), np.asarray(dr) * q  # d/dλ = d/dq · q
         R[:, 3] -= H.F_g
+        if not fixture:  # the motors' sum alone: θ_g (unmeasured, set to 0) cancels from it
+            return R[:, 1:2] + R[:, 2:3], D[:, 1:2] + D[:, 2:3]
         return R, D
 
     def res(lam):
@@ -272,7 +284,7 @@ def _solve(f: ca.Function, H: Holds, lam0: np.ndarray, sigma: np.ndarray, w: np.
         _, D = parts(lam)
         Jp = np.zeros((int(prior.sum()), lam.size))
         Jp[np.arange(int(prior.sum())), np.flatnonzero(prior)] = 1.0 / sigma[prior]
-        return np.vstack([(D / w[None, :, None]).reshape(4 * n, lam.size), Jp])
+        return np.vstack([(D / w[None, :, None]).reshape(m * n, lam.size), Jp])
 
     sol = least_squares(res, lam0, jac=jac, bounds=(-np.inf * np.ones_like(upper), upper), method="trf", x_scale=1.0)
     R, _ = parts(sol.x)
@@ -286,10 +298,16 @@ def calibrate(log: BenchLog, nominal: GraspParams, settings: CalibrateSettings |
     zero = [n for n in names if getattr(nominal, n) == 0.0]
     if zero:
         raise CalibrationError(f"{', '.join(zero)} = 0 in the nominal parameters: the fit scales nominal values")
+    if s.fixture and any(c not in log.channels for c in ("theta_g", "F_g")):
+        raise CalibrationError(
+            f"{log.source}: the log has no fixture columns (theta_g, F_g); calibrate with fixture=false"
+        )
     H = holds(log, s.settle, s.min_move)
-    n = H.x.shape[0]
-    if 4 * n + (len(names) if s.prior_scale > 0 else 0) <= len(names):
-        raise CalibrationError(f"{n} holds give {4 * n} equations for {len(names)} fields; the log needs more holds")
+    if not s.fixture:
+        H = replace(H, x=H.x * _NOT_JAW, F_g=np.zeros_like(H.F_g), phi=H.phi * np.array([0.0, 1.0, 1.0]))
+    n, m = H.x.shape[0], 4 if s.fixture else 1
+    if m * n + (len(names) if s.prior_scale > 0 else 0) <= len(names):
+        raise CalibrationError(f"{n} holds give {m * n} equations for {len(names)} fields; the log needs more holds")
     sigma = prior_std(names, s.prior_scale) if s.prior_scale > 0 else np.zeros(len(names))
     meta = {f.name: f.metadata for f in fields(GraspParams)}
     # a field bounded above (eta ≤ 1) keeps its factor at most bound/nominal
@@ -299,13 +317,15 @@ def calibrate(log: BenchLog, nominal: GraspParams, settings: CalibrateSettings |
     f = rest_rows(nominal, names)
     # first pass: each row scaled by a natural size (the motor's and the jaw's Coulomb torques, 1 % of F_ref)
     natural = np.array([nominal.tau_c_g, nominal.tau_c_m, nominal.tau_c_m, 0.01 * nominal.F_ref])
+    if not s.fixture:
+        natural = np.array([2 * nominal.tau_c_m])
     w, lam = natural, np.zeros(len(names))
     for _ in range(2):
-        lam, J, R = _solve(f, H, lam, sigma, w, upper)
+        lam, J, R = _solve(f, H, lam, sigma, w, upper, s.fixture)
         # a row's weight is its RMS, floored at 10⁻⁴ of its natural size: below any sensor's resolution, and
         # a noiseless log's exact rows must not outweigh the others by the round-off's ratio
         w = np.maximum(np.sqrt(np.mean(R**2, axis=0)), 1e-4 * natural)
-    lam, J, R = _solve(f, H, lam, sigma, w, upper)
+    lam, J, R = _solve(f, H, lam, sigma, w, upper, s.fixture)
     if s.prior_scale == 0:  # no prior to hold what the log cannot see: refuse a direction it leaves free
         _, sv, Vt = np.linalg.svd(J, full_matrices=False)
         if sv[-1] < 1.0:  # the log leaves a direction's log-factor uncertain by more than e-fold
@@ -347,7 +367,11 @@ def calibrate(log: BenchLog, nominal: GraspParams, settings: CalibrateSettings |
         params=params,
         fields=estimates,
         gains=out_gains,
-        residual_rms={row: float(np.sqrt(np.mean(R[:, j] ** 2))) for j, (row, _) in enumerate(ROWS)},
+        residual_rms=(
+            {row: float(np.sqrt(np.mean(R[:, j] ** 2))) for j, (row, _) in enumerate(ROWS)}
+            if s.fixture
+            else {"motor torques, summed": float(np.sqrt(np.mean(R[:, 0] ** 2)))}
+        ),
         holds=n,
         duration=log.duration,
         confidence=s.confidence,
@@ -377,7 +401,8 @@ def table(cal: Calibration) -> str:
         u, m = units[k]
         lines.append(f"| {k} | {u} | {m} | {g['nominal']:.5g} | {g['value']:.5g} | {100 * g['rel_std']:.3g} |")
     lines += ["", "| residual | RMS |", "|---|---|"]
-    lines += [f"| {row} | {cal.residual_rms[row]:.3g} {u} |" for row, u in ROWS]
+    units_of = dict(ROWS) | {"motor torques, summed": "N·m"}
+    lines += [f"| {row} | {v:.3g} {units_of[row]} |" for row, v in cal.residual_rms.items()]
     return "\n".join(lines) + "\n"
 
 
