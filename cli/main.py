@@ -285,14 +285,21 @@ def simulate(
     sensors: SensorsOpt = "ideal",
     observation: ObservationOpt = "full",
     estimator: EstimatorOpt = "none",
+    calibrate: CalibrateOpt = False,
+    bench_set: BenchSetOpt = None,
+    calibrate_set: CalibrateSetOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run a controller from the plant's equilibrium at the reference's start; write CSV, metrics and a plot.
 
     The controller is designed on --params; the plant is --plant-params or the --plant preset
     (default: the same as --params). With --plants K, one run per randomised plant, in OUT/plant-k.
+    With --calibrate, each plant is calibrated on the bench first and the run is designed on its
+    calibration (calibration.json beside the run).
     """
+    from grasp_twin.model.estimation.calibrate import CalibrateSettings
     from grasp_twin.model.reference import reference_from_seed
+    from grasp_twin.oracle.bench_routine import BenchRoutine, calibrate_plants
 
     p = load_params(params_file)
     parts = loop_parts(
@@ -310,6 +317,14 @@ def simulate(
         [float(reference_from_seed(seed)(0.0))],
     )
     info = parts.describe()
+    if (bench_set or calibrate_set) and not calibrate:
+        fail("--bench-set and --calibrate-set take --calibrate", "--calibrate")
+    designs = [p] * len(parts.plants)
+    if calibrate:
+        routine = BenchRoutine(**typed_settings(BenchRoutine, bench_set, where="--bench-set"))
+        fit = CalibrateSettings(**typed_settings(CalibrateSettings, calibrate_set, where="--calibrate-set"))
+        cals = calibrate_plants(parts.plants, p, routine, fit)
+        designs = [c.params for c in cals]
 
     def run_all(tick) -> dict[str, Any]:
         runs = {}
@@ -321,12 +336,13 @@ def simulate(
                 else None
             )
             folder = out / f"plant-{k}" if parts.distribution else out
-            runs[f"plant {k}" if parts.distribution else controller] = _simulate(
+            key = f"plant {k}" if parts.distribution else controller
+            runs[key] = _simulate(
                 controller,
                 seed,
                 steps,
                 folder,
-                p,
+                designs[k],
                 friction,
                 settings,
                 plant,
@@ -335,6 +351,9 @@ def simulate(
                 here,
                 tick,
             )
+            if calibrate:
+                write_json(folder / "calibration.json", cals[k].to_dict())
+                runs[key]["files"]["calibration"] = str(folder / "calibration.json")
         return runs
 
     # a bar of the control steps on the console, none among the lines of --json

@@ -251,3 +251,33 @@ def test_proximal_only_calibration_sees_the_tension_not_the_force_path(quiet_log
     assert ratio(cal.params) / ratio(TRUE) == pytest.approx(1.0, abs=0.03)
     assert not cal.estimate("r_tip").learned and not cal.estimate("r_p").learned
     assert list(cal.residual_rms) == ["motor torques, summed"]
+
+
+def test_cli_simulate_calibrated_runs_on_the_plants_calibration(tmp_path):
+    args = [
+        "simulate",
+        "--controller",
+        "pid",
+        "--steps",
+        "50",
+        "--plant",
+        "realistic",
+        "--plants",
+        "1",
+        "--plant-seed",
+        "1",
+        "--calibrate",
+        "--out",
+        str(tmp_path / "sim"),
+        "--json",
+    ]
+    sets = ["--bench-set", "hold=0.08", "--bench-set", "move=0.03", "--bench-set", "jaw_angles=[0.0,0.2]"]
+    r = runner.invoke(app, args + sets)
+    assert r.exit_code == 0, r.output
+    import json
+
+    cal = json.loads((tmp_path / "sim" / "plant-0" / "calibration.json").read_text())
+    metrics = json.loads((tmp_path / "sim" / "plant-0" / "metrics.json").read_text())
+    assert metrics["setup"]["controller"]["design_params"] == cal["params"] != NOMINAL.to_dict()
+    r = runner.invoke(app, args[:-1] + ["--calibrate-set", "fit=[nope]"])
+    assert r.exit_code == 2 and "--calibrate-set" in r.output and "nope" in r.output, r.output
