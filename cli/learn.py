@@ -13,6 +13,7 @@ from rich.table import Table
 from .common import (
     MAX_STEPS,
     MAX_STEPS_WHY,
+    ParamsOpt,
     RayOpt,
     SetOpt,
     WorkersOpt,
@@ -22,6 +23,7 @@ from .common import (
     controllers,
     estimators,
     listing,
+    load_params,
     parse_int_list,
     preset_help,
     sensor_models,
@@ -491,16 +493,19 @@ def train_distil_cmd(
     workers: WorkersOpt = None,
     ray_address: RayOpt = None,
     settings: SetOpt = None,
+    params_file: ParamsOpt = None,
 ) -> None:
     """Distil the QP-MPC (mpc-qp) into a policy on GraspForce-v2's 'rest' observation: behaviour cloning on the
     teacher's episodes, then DAgger rounds (the policy mixed with the teacher, every visited state labelled by
     the teacher); each round selected on held-apart references with its closed loop linearised; rerun to resume
     (same settings). --set NAME=VALUE sets DistilSettings (e.g. rounds=6, updates=6000, lambda_T=0.1).
-    Then `grasp export --run RUN --out FOLDER` writes the kept round as a policy."""
+    --params: the model the student learns on, the teacher's and the plant's (e.g. an instrument's
+    calibration). Then `grasp export --run RUN --out FOLDER` writes the kept round as a policy."""
     from grasp_twin.learning.distil import DistilSettings, train_distil
     from grasp_twin.learning.runs import RunError
 
-    s = _make(DistilSettings, _overrides(DistilSettings, settings), "--set")
+    model = {} if params_file is None else {"model": load_params(params_file).to_dict()}
+    s = _make(DistilSettings, _overrides(DistilSettings, settings) | model, "--set")
     _writable(out, "--out", "run.json")
     try:
         res = train_distil(s, out, workers=workers, ray_address=ray_address, log=console.print)

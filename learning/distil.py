@@ -63,6 +63,7 @@ import numpy as np
 from grasp_twin.model.atomic import atomic_path, write_json_atomic
 from grasp_twin.model.parallel import parallel_map
 from grasp_twin.model.params import GraspParams
+from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import IdealSensors
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError, setting, validate
@@ -227,6 +228,10 @@ class DistilSettings:
     """Points of the closed-loop linearisation at each selection (θ_ref of reference 900 over 3 s) [points]."""
     teacher: dict[str, Any] = field(default_factory=dict, hash=False)
     """Settings of the teacher (``QPMPCSettings`` fields); empty: its defaults."""
+    model: dict[str, float] = field(default_factory=dict, hash=False)
+    """``GraspParams`` fields of the model the student learns on: the teacher's design, the plant of its
+    episodes and the student's input scales (e.g. an instrument's calibration, ``grasp calibrate``'s
+    params.toml); empty: the paper's parameters."""
     seed: int = setting(0, "–", min=0, min_inclusive=True)
     """Seed of the network's initialisation, the minibatches and the mixture's draws [–]."""
     inputs: tuple[str, ...] = ()
@@ -249,6 +254,15 @@ class DistilSettings:
         if self.activation not in ("tanh", "relu"):
             raise SettingError(f"DistilSettings.activation must be 'tanh' or 'relu', got {self.activation!r}")
         QPMPCSettings(**self.teacher)  # a bad teacher setting is refused here, naming its unit
+        try:
+            GraspParams(**self.model)
+        except (ValueError, TypeError) as exc:
+            raise SettingError(f"DistilSettings.model: {exc}") from None
+
+    @property
+    def params(self) -> GraspParams:
+        """The model's parameters (:attr:`model` over the paper's)."""
+        return GraspParams(**self.model)
 
     def record(self) -> dict[str, Any]:
         return asdict(self) | {
@@ -279,15 +293,15 @@ def _episode(job: tuple[dict[str, Any], int, float, str | None, int]) -> dict[st
     from .policy import PolicyController, PolicySettings
 
     record, seed, beta, policy, mix_seed = job
-    params = GraspParams()
+    params = GraspParams(**record.get("model", {}))
     teacher = worker_teacher(params, QPMPCSettings(**record["teacher"]))
     ref = reference_from_seed(seed)
     if policy is None:  # behaviour cloning: the teacher alone, its applied voltages the labels
-        res = run_closed_loop(teacher, ref, record["steps"])
+        res = run_closed_loop(teacher, ref, record["steps"], params)
         X, labels = res.episode.X[:-1], res.episode.U
     else:
         mix = Mixture(teacher, PolicyController(params, PolicySettings(policy)), beta=beta, seed=mix_seed)
-        res = run_closed_loop(mix, ref, record["steps"])
+        res = run_closed_loop(mix, ref, record["steps"], params)
         X, labels = res.episode.X[: len(mix.teacher_U)], np.array(mix.teacher_U).reshape(-1, 2)
     n = min(len(X), len(labels))
     obs = observations(params, X[:n], seed)
@@ -528,12 +542,13 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
         m = net.head(net.encoder(z))
         return m, torch.clamp(m + net.skip(z) if has_skip else m, net.low, net.high)
 
-    A, B, O = (torch.as_tensor(m, dtype=torch.float64) for m in loop_matrices(GraspParams(), settings.inputs))
-    rests = torch.as_tensor(rest_observations(settings.stability_thetas, settings.inputs))
+    params = settings.params
+    A, B, O = (torch.as_tensor(m, dtype=torch.float64) for m in loop_matrices(params, settings.inputs))
+    rests = torch.as_tensor(rest_observations(settings.stability_thetas, settings.inputs, params))
     # with the integrals the loop rests where the network holds the holding voltage, which sets their value
     # there (of the order of their scale): the term follows that rest as the weights move
     holding = torch.as_tensor(
-        np.array([Feedforward(GraspParams()).at(float(t), 0.0)[1] for t in settings.stability_thetas]),
+        np.array([Feedforward(params).at(float(t), 0.0)[1] for t in settings.stability_thetas]),
         dtype=torch.float32,
     )
     z_at = slice(rests.shape[1] - 2, rests.shape[1]) if "error_integrals" in settings.inputs else None
@@ -674,14 +689,19 @@ def select(policy: Path, settings: DistilSettings, workers: int | None, ray_addr
 
     spec = ControllerSpec("policy", {"path": str(policy)})
     ev = evaluate(
-        spec, list(settings.selection_seeds), settings.selection_steps, workers=workers, ray_address=ray_address
+        spec,
+        list(settings.selection_seeds),
+        settings.selection_steps,
+        settings.params,
+        workers=workers,
+        ray_address=ray_address,
     )
     radii: list[float | None] = []
     if settings.operating_points:
-        ctrl = PolicyController(GraspParams(), PolicySettings(str(policy)))
+        ctrl = PolicyController(settings.params, PolicySettings(str(policy)))
         for theta in operating_points(settings.selection_seeds[0], settings.operating_points):
             try:
-                radii.append(analyze(ctrl, [theta])[0].spectral_radius)
+                radii.append(analyze(ctrl, [theta], Plant(settings.params), settings.params)[0].spectral_radius)
             except NoRestPoint:
                 radii.append(None)  # no rest within V_max: as unstable as it gets
     return {"table": ev["table"], "spectral_radius": radii}
@@ -734,7 +754,7 @@ def train_distil(
     say = log or (lambda _line: None)
     record = {"kind": KIND, "format": 1, "settings": settings.record()}
     check_record(out, record, resuming=(out / "run.json").exists())  # writes run.json, or refuses other settings
-    params = GraspParams()
+    params = settings.params
     parts: list[dict[str, np.ndarray]] = []
     curve: list[dict[str, Any]] = []
     net = None

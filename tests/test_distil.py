@@ -187,3 +187,19 @@ def test_the_stability_terms_loop_is_the_closed_loop_analysis(tiny_run):
     # the analysis linearises at the policy's own rest (a few µrad from the plant's) with the ZOH of the
     # continuous model, the training at the plant's rest with the Euler step's linear part: ~1e-3 apart
     assert mine == pytest.approx(theirs, rel=2e-2)
+
+
+def test_a_distillation_on_another_model_runs_its_teacher_and_plant_on_it(tmp_path):
+    # an instrument's calibration (params.toml of grasp calibrate) is the model the student learns on
+    model = GraspParams().replace(r_p=1.7e-3, E=2.1e11, eta=0.9)
+    s = DistilSettings(**{**TINY.record(), "rounds": 0, "teacher_episodes": 1, "model": model.to_dict()})
+    train_distil(s, tmp_path / "run", workers=1)
+    data = _load_data(_round_dir(tmp_path / "run", 0) / "data.npz")
+    res = run_closed_loop(QPMPC(model), reference_from_seed(0), s.steps, model)
+    assert np.array_equal(data["labels"], res.episode.U)
+    assert np.array_equal(data["states"], res.episode.X[:-1])
+    assert not np.array_equal(
+        res.episode.U, run_closed_loop(QPMPC(GraspParams()), reference_from_seed(0), s.steps).episode.U
+    )
+    with pytest.raises(SettingError, match="DistilSettings.model"):
+        DistilSettings(model={"r_p": -1.0})
