@@ -234,7 +234,8 @@ def bench_updates_cmd(
 ) -> None:
     """Gradient updates per second of each learner at --batch on one thread, in one process: behaviour
     cloning and the distillation's loss on the distilled network, offline IQL (d3rlpy, the paper's 2×256),
-    and the fine-tuning TD3 step; medians of --repeats runs, ratios against bc."""
+    and the fine-tuning TD3 step; medians of --repeats runs, ratios against bc. For bc and iql, the bound
+    their matrix products set at this machine's single-thread rate of the networks' largest product."""
     from grasp_twin.learning.bench import UPDATE_LEARNERS, bench_updates
 
     names = tuple(n.strip() for n in learners.split(",") if n.strip())
@@ -247,4 +248,8 @@ def bench_updates_cmd(
         return
     for name, rate in res["updates_per_s"].items():
         ratio = res["ratio_to_bc"][name] if res["ratio_to_bc"] else float("nan")
-        console.print(f"{name}: {rate:.0f} updates/s (×{ratio:.2f} of bc), batch {batch}, one thread")
+        bound = res["bound_updates_per_s"].get(name)
+        at_most = f"; its matrix products alone allow ≤ {bound:.0f}/s here" if bound is not None else ""
+        console.print(f"{name}: {rate:.0f} updates/s (×{ratio:.2f} of bc), batch {batch}, one thread{at_most}")
+    gflops = res["matmul_flop_per_s"] / 1e9
+    console.print(f"this machine's float32 product ({batch}×256)·(256×256), one thread: {gflops:.1f} GFLOP/s")

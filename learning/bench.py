@@ -18,7 +18,9 @@ the run), checked against the weights before it is timed.
 
 from __future__ import annotations
 
+import itertools
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -296,6 +298,45 @@ def _update_data(n: int, seed: int = 0) -> dict[str, np.ndarray]:
     }
 
 
+def mlp_flops(widths: Sequence[int], batch: int, backward: bool) -> float:
+    """Floating-point operations of a batch through an MLP of layer ``widths`` (inputs … outputs), counting
+    its matrix products alone (2 a multiply-add): 2·B·Σ n_i·n_{i+1} forward; a backward pass adds the
+    weights' gradients (the same again) and the inputs' gradients of every layer but the first [FLOP]."""
+    pairs = list(itertools.pairwise(widths))
+    fwd = 2.0 * batch * sum(a * b for a, b in pairs)
+    if not backward:
+        return fwd
+    return 3.0 * fwd - 2.0 * batch * pairs[0][0] * pairs[0][1]
+
+
+def iql_update_flops(batch: int, obs: int = 12, act: int = 2, hidden: Sequence[int] = (256, 256)) -> float:
+    """The matrix products of one IQL update on d3rlpy's networks [FLOP]: two critics Q(s, a) trained
+    and the value V(s′) of their target; the value V(s) trained on the two target critics; the actor
+    (mean and log-σ heads) trained by the advantage, the target critics and V evaluated again."""
+    q, v, a = [obs + act, *hidden, 1], [obs, *hidden, 1], [obs, *hidden, 2 * act]
+    critic = 2 * mlp_flops(q, batch, True) + mlp_flops(v, batch, False)
+    value = 2 * mlp_flops(q, batch, False) + mlp_flops(v, batch, True)
+    actor = 2 * mlp_flops(q, batch, False) + mlp_flops(v, batch, False) + mlp_flops(a, batch, True)
+    return critic + value + actor
+
+
+def matmul_rate(batch: int = 256, width: int = 256, repeats: int = 200) -> float:
+    """This machine's single-thread rate of a (batch × width)·(width × width) float32 product, the
+    networks' largest, median of ``repeats`` [FLOP/s]: what an update can reach at best."""
+    import torch
+
+    torch.set_num_threads(1)
+    a, w = torch.randn(batch, width), torch.randn(width, width)
+    for _ in range(20):
+        a @ w
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ w
+        times.append(time.perf_counter() - t0)
+    return 2.0 * batch * width * width / float(np.median(times))
+
+
 def bench_updates(
     learners: tuple[str, ...] = UPDATE_LEARNERS, updates: int = 200, repeats: int = 3, batch: int = 256
 ) -> dict:
@@ -393,6 +434,12 @@ def bench_updates(
             seconds[name].append(run(updates))
     rates = {name: updates / float(np.median(t)) for name, t in seconds.items()}
     base = rates.get("bc")
+    # the arithmetic bound: the updates' matrix products at this machine's best single-thread rate
+    peak = matmul_rate(batch)
+    layers = [m for m in start.encoder.modules() if isinstance(m, torch.nn.Linear)]
+    widths = [layers[0].in_features, *[m.out_features for m in layers], start.head.out_features]
+    skip = mlp_flops([widths[0], widths[-1]], batch, True)  # the linear law beside the MLP
+    flops = {"bc": mlp_flops(widths, batch, True) + skip, "iql": iql_update_flops(batch)}
     return {
         "batch": batch,
         "updates": updates,
@@ -400,4 +447,7 @@ def bench_updates(
         "threads": 1,
         "updates_per_s": rates,
         "ratio_to_bc": {k: v / base for k, v in rates.items()} if base else None,
+        "matmul_flop_per_s": peak,
+        "flops_per_update": {k: v for k, v in flops.items() if k in learners},
+        "bound_updates_per_s": {k: peak / v for k, v in flops.items() if k in learners},
     }

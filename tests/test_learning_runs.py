@@ -254,3 +254,23 @@ def test_a_resumed_collection_records_a_cut_short_episode_again_and_refuses_an_u
     (work / "collection.json").write_text('{"env": ')
     with pytest.raises(DatasetError, match="collection.json is not readable JSON"):
         collect_episodes(cfg, work)
+
+
+def test_the_update_flop_counts_are_the_layers_products():
+    from grasp_twin.learning.bench import iql_update_flops, mlp_flops
+
+    # one layer 3 → 2 at batch 5: 2·5·6 forward; backward adds the weights' gradients only (no input grad)
+    assert mlp_flops([3, 2], 5, False) == 60.0
+    assert mlp_flops([3, 2], 5, True) == 120.0
+    # two layers 3 → 4 → 2: forward 2·5·(12 + 8) = 200; backward 2·200 − 2·5·12 (the first input's grad)
+    assert mlp_flops([3, 4, 2], 5, True) == 200.0 + 400.0 - 120.0
+    # IQL: two trained critics, five critic and three value forwards besides the trained value and actor
+    q, v, a = [14, 256, 256, 1], [12, 256, 256, 1], [12, 256, 256, 4]
+    expected = (
+        2 * mlp_flops(q, 256, True)
+        + 4 * mlp_flops(q, 256, False)
+        + 2 * mlp_flops(v, 256, False)
+        + mlp_flops(v, 256, True)
+        + mlp_flops(a, 256, True)
+    )
+    assert iql_update_flops(256) == pytest.approx(expected)
