@@ -497,6 +497,12 @@ def evaluate(
     rows = {controller: res["table"]} | {f"  plant {pp['plant']}": pp["table"] for pp in res.get("per_plant", [])}
     on = f" × {len(parts.plants)} plants ({parts.preset}, seed {plant_seed})" if parts.distribution is not None else ""
     _print_table(rows, f"{controller} on {len(seed_list)} references{on} of {steps} steps (mean / worst)")
+    for c in res.get("calibration", {}).get("per_plant", []):
+        g, g0 = c["gain_errors"]["G_theta"], c["nominal_gain_errors"]["G_theta"]
+        console.print(
+            f"plant {c['plant']} calibrated on {c['holds']} holds ({c['duration_s']:.1f} s): force per motor angle "
+            f"G_θ {100 * g:+.2f} % against the plant (nominal {100 * g0:+.1f} %)"
+        )
     console.print(f"wrote {folder / 'evaluation.json'}, {folder / 'evaluation.png'}")
 
 
