@@ -3,7 +3,8 @@ a controller designed on it.
 
 Routines (``grasp_twin.oracle.bench_routine.BenchRoutine``), from the shortest: one jaw angle and three
 levels (5 holds), the default script (3 angles, 4 levels: 21 holds) with holds of 0.02 … 0.4 s, and the
-default twice over (42 holds). Plants: ``--plants`` drawn at the full stated spread from plant seed 2,
+default twice over (42 holds), and the levels near the operating force (0.7–1.3 × F_ref: at the three
+angles, 15 holds; at one, 5 holds of 0.1 s). Plants: ``--plants`` drawn at the full stated spread from plant seed 2,
 apart from the training side (seed 1) and the held-out goal plants (seed 0). For each routine and plant:
 the errors of the calibrated combinations G_θ (force per motor angle), G_I (force per current) and G_j
 (jaw per motor difference) against the plant's own, then, on the first ``--closed-loop`` plants, the
@@ -29,6 +30,7 @@ def main() -> None:
     ap.add_argument("--refs", type=int, default=2)
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--only", nargs="*", help="Routines whose name contains one of these.")
     args = ap.parse_args()
 
     from grasp_twin.model.estimation.calibrate import calibrate, gains
@@ -44,6 +46,11 @@ def main() -> None:
     routines = {"5 holds × 0.2 s": replace(base, jaw_angles=(0.0,), force_levels=(0.7, 1.0, 1.3))}
     routines |= {f"21 holds × {h:g} s": replace(base, hold=h) for h in (0.02, 0.05, 0.1, 0.2, 0.4)}
     routines["42 holds × 0.2 s"] = replace(base, cycles=2)
+    # the levels near the operating force: the default's three angles, and one angle with shorter holds
+    routines["15 holds × 0.2 s, levels 0.7–1.3"] = replace(base, force_levels=(0.7, 1.0, 1.3))
+    routines["5 holds × 0.1 s"] = replace(routines["5 holds × 0.2 s"], hold=0.1)
+    if args.only:
+        routines = {k: v for k, v in routines.items() if any(o in k for o in args.only)}
     plants = PlantDistribution("realistic").samples(2, args.plants)
     nominal = GraspParams()
     sens = SensorSpec("realistic", "proximal")
