@@ -39,7 +39,7 @@ def bench_log(
         int | None,
         typer.Option(
             "--plant-index",
-            callback=at_least(0, "–"),
+            callback=at_least(0, "–", maximum=999),
             help="Plant k of the randomised plants of --plant-seed around --plant (as `grasp evaluate --plants` "
             "draws them); without it the preset itself.",
         ),

@@ -54,11 +54,11 @@ class BenchRoutine:
     """Jaw angles the routine squeezes at, in order [rad] (the references reach ±0.45 rad)."""
     force_levels: tuple[float, ...] = (0.4, 0.7, 1.0, 1.3)
     """Force setpoints of each squeeze, ascending, as multiples of F_ref [–]; climbed and descended."""
-    hold: float = setting(0.2, "s", min=0.0)
+    hold: float = setting(0.2, "s", min=0.0, max=10.0)
     """Time each setpoint is held [s]."""
-    move: float = setting(0.06, "s", min=0.0)
+    move: float = setting(0.06, "s", min=0.0, max=10.0)
     """Time of each cosine ramp between setpoints [s]."""
-    cycles: int = setting(1, "cycles", min=1, min_inclusive=True)
+    cycles: int = setting(1, "cycles", min=1, min_inclusive=True, max=100)
     """Repetitions of the whole script [cycles] (a longer log for the same routine)."""
     bandwidth_common: float = setting(2 * np.pi * 10, "rad/s", min=0.0)
     """Bandwidth of the routine's force loop [rad/s] (the PID's ``bandwidth_common``): a quarter of the
