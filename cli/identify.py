@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 
 from .common import (
     JsonOpt,
@@ -101,7 +102,7 @@ def identify(
     )
     for e in res.estimates:
         cells = (f"{e.low:.4g}", f"{e.high:.4g}") if e.identifiable else ("not identifiable", "")
-        t.add_row(f"{e.name} [{e.unit}]", f"{e.nominal:.4g}", f"{e.value:.4g}", *cells, f"{e.factor:.4f}")
+        t.add_row(escape(f"{e.name} [{e.unit}]"), f"{e.nominal:.4g}", f"{e.value:.4g}", *cells, f"{e.factor:.4f}")
     console.print(t)
     rep = res.report
     for u in rep["identifiability"]["unidentifiable"]:
