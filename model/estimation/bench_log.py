@@ -24,8 +24,6 @@ do not step by T_c and a log with too few holds, naming the file, line and colum
 
 from __future__ import annotations
 
-import csv
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +31,7 @@ import numpy as np
 
 from ..atomic import write_text_atomic
 from ..names import INPUT_NAMES
-from ..symbolic.dynamics import T_CONTROL
+from .logfile import parse_columns, read_rows
 
 #: The log's columns in file order, with their units.
 BENCH_COLUMNS: tuple[tuple[str, str], ...] = (
@@ -116,50 +114,17 @@ class BenchLog:
 def read_bench_log(path: str | Path) -> BenchLog:
     """The bench log of a CSV file with the :data:`BENCH_COLUMNS` header (other columns are ignored)."""
     path = Path(path)
-    try:
-        with path.open(newline="") as fh:
-            rows = list(csv.reader(fh))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BenchLogError(f"{path}: cannot read the bench log: {getattr(exc, 'strerror', None) or exc}") from None
-    if not rows:
-        raise BenchLogError(f"{path}: empty file; need a header of {', '.join(BENCH_NAMES)} and rows")
-    header = [h.strip() for h in rows[0]]
+    header, body = read_rows(path, BenchLogError, "bench log")
     # a fixture's log has both of its columns, a proximal-only log neither
     fixture = any(c in header for c in FIXTURE)
     present = [c for c in BENCH_NAMES if fixture or c not in FIXTURE]
     missing = [c for c in present if c not in header]
     if missing:
         raise BenchLogError(f"{path}: missing column(s) {', '.join(missing)}; a bench log has {', '.join(BENCH_NAMES)}")
-    body = [r for r in rows[1:] if r]
     if len(body) < 2:
         raise BenchLogError(f"{path}: {len(body)} rows; a bench log needs at least 2 control instants")
-    col = {c: header.index(c) for c in present}
-    units = dict(BENCH_COLUMNS)
-    data = np.full((len(body), len(present)), np.nan)
-    for i, row in enumerate(body):
-        last = i == len(body) - 1
-        for j, name in enumerate(present):
-            cell = row[col[name]].strip() if col[name] < len(row) else ""
-            if last and name in INPUT_NAMES and cell == "":
-                continue  # the last instant has no voltage after it
-            try:
-                value = float(cell)
-            except ValueError:
-                raise BenchLogError(
-                    f"{path}, line {i + 2}: {name} = {cell!r} is not a number [{units[name]}]"
-                ) from None
-            if not math.isfinite(value):
-                raise BenchLogError(f"{path}, line {i + 2}: {name} = {cell!r} is not finite [{units[name]}]")
-            data[i, j] = value
+    data = parse_columns(path, header, body, present, BenchLogError, dict(BENCH_COLUMNS))
     get = {n: data[:, j] for j, n in enumerate(present)}
-    dt = np.diff(get["t"])
-    bad = np.flatnonzero(np.abs(dt - T_CONTROL) > 1e-6 * T_CONTROL)
-    if bad.size:
-        k = int(bad[0])
-        raise BenchLogError(
-            f"{path}, line {k + 3}: t steps by {dt[k]:.6g} s from the line before; the control period is "
-            f"T_c = {T_CONTROL:g} s"
-        )
     seg = get["segment"]
     if np.any(seg != np.round(seg)) or np.any(seg < -1):
         k = int(np.flatnonzero((seg != np.round(seg)) | (seg < -1))[0])

@@ -46,7 +46,6 @@ correlations of the estimates, and every GraspParams field's sensitivity.
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import asdict, dataclass
 from functools import lru_cache
@@ -61,7 +60,8 @@ from ..names import INPUT_NAMES, STATE_NAMES
 from ..params import GraspParams
 from ..settings import setting, validate
 from ..symbolic.coefficients import PARAM_NAMES
-from ..symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, T_CONTROL, ModelOptions, _equations
+from ..symbolic.dynamics import DT_SUBSTEP, SUBSTEPS, ModelOptions, _equations
+from .logfile import parse_columns, read_rows
 
 PROXIMAL_COLUMNS: tuple[str, ...] = ("theta_m1", "theta_m2", "omega_m1", "omega_m2", "I_1", "I_2")
 LOG_COLUMNS: tuple[str, ...] = ("t",) + PROXIMAL_COLUMNS + INPUT_NAMES
@@ -137,44 +137,14 @@ def read_log(path: str | Path, min_rows: int = 20) -> ProximalLog:
     instants that do not step by T_c = 1 ms.
     """
     path = Path(path)
-    try:
-        with path.open(newline="") as fh:
-            rows = list(csv.reader(fh))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise LogError(f"{path}: cannot read the log: {getattr(exc, 'strerror', None) or exc}") from None
-    if not rows:
-        raise LogError(f"{path}: empty file; need a trajectory.csv header and rows")
-    header = [h.strip() for h in rows[0]]
+    header, body = read_rows(path, LogError, "log")
     missing = [c for c in LOG_COLUMNS if c not in header]
     if missing:
         raise LogError(f"{path}: missing column(s) {', '.join(missing)}; the fit needs {', '.join(LOG_COLUMNS)}")
-    body = [r for r in rows[1:] if r]
     if len(body) < min_rows:
         raise LogError(f"{path}: {len(body)} rows, need at least {min_rows} control instants")
-    col = {c: header.index(c) for c in LOG_COLUMNS}
-    data = np.full((len(body), len(LOG_COLUMNS)), np.nan)
-    for i, row in enumerate(body):
-        last = i == len(body) - 1
-        for j, name in enumerate(LOG_COLUMNS):
-            cell = row[col[name]].strip() if col[name] < len(row) else ""
-            if last and name in INPUT_NAMES and cell == "":
-                continue  # the last instant has no voltage after it
-            try:
-                value = float(cell)
-            except ValueError:
-                raise LogError(f"{path}, line {i + 2}: {name} = {cell!r} is not a number") from None
-            if not math.isfinite(value):
-                raise LogError(f"{path}, line {i + 2}: {name} = {cell!r} is not finite")
-            data[i, j] = value
+    data = parse_columns(path, header, body, LOG_COLUMNS, LogError)
     t = data[:, 0]
-    dt = np.diff(t)
-    bad = np.flatnonzero(np.abs(dt - T_CONTROL) > 1e-6 * T_CONTROL)
-    if bad.size:
-        k = int(bad[0])
-        raise LogError(
-            f"{path}, line {k + 3}: t steps by {dt[k]:.6g} s from the line before; the model's "
-            f"control period is T_c = {T_CONTROL:g} s"
-        )
     get = lambda *names: data[:, [LOG_COLUMNS.index(n) for n in names]]  # noqa: E731
     return ProximalLog(
         t=t,
