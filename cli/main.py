@@ -52,7 +52,6 @@ from .common import (
     fail,
     listing,
     load_params,
-    loop_parts,
     parse_int_list,
     path_controller,
     plant_errors,
@@ -297,33 +296,33 @@ def simulate(
     With --calibrate, each plant is calibrated on the bench first and the run is designed on its
     calibration (calibration.json beside the run).
     """
-    from grasp_twin.model.estimation.calibrate import CalibrateSettings
     from grasp_twin.model.reference import reference_from_seed
-    from grasp_twin.oracle.bench_routine import BenchRoutine, calibrate_plants
+    from grasp_twin.oracle.bench_routine import calibrate_plants
 
     p = load_params(params_file)
-    parts = loop_parts(
-        p,
-        friction,
-        plant_option,
-        plant_params_file,
-        plant_preset,
-        plants,
-        plant_seed,
-        plant_spread,
-        sensors,
-        observation,
-        estimator,
-        [float(reference_from_seed(seed)(0.0))],
+    scenario = with_calibration(
+        scenario_of_options(
+            p,
+            friction,
+            plant_option,
+            plant_params_file,
+            plant_preset,
+            plants,
+            plant_seed,
+            plant_spread,
+            sensors,
+            observation,
+            estimator,
+        ),
+        calibrate,
+        bench_set,
+        calibrate_set,
     )
+    parts = scenario_parts(scenario, [float(reference_from_seed(seed)(0.0))])
     info = parts.describe()
-    if (bench_set or calibrate_set) and not calibrate:
-        fail("--bench-set and --calibrate-set take --calibrate", "--calibrate")
     designs = [p] * len(parts.plants)
     if calibrate:
-        routine = BenchRoutine(**typed_settings(BenchRoutine, bench_set, where="--bench-set"))
-        fit = CalibrateSettings(**typed_settings(CalibrateSettings, calibrate_set, where="--calibrate-set"))
-        cals = calibrate_plants(parts.plants, p, routine, fit)
+        cals = calibrate_plants(parts.plants, p, scenario.bench_routine(), scenario.calibration_settings())
         designs = [c.params for c in cals]
 
     def run_all(tick) -> dict[str, Any]:
