@@ -114,7 +114,7 @@ class BenchLog:
 def read_bench_log(path: str | Path) -> BenchLog:
     """The bench log of a CSV file with the :data:`BENCH_COLUMNS` header (other columns are ignored)."""
     path = Path(path)
-    header, body = read_rows(path, BenchLogError, "bench log")
+    header, body = read_rows(path, BenchLogError, "bench log", f"a header of {', '.join(BENCH_NAMES)} and rows")
     # a fixture's log has both of its columns, a proximal-only log neither
     fixture = any(c in header for c in FIXTURE)
     present = [c for c in BENCH_NAMES if fixture or c not in FIXTURE]

@@ -137,7 +137,7 @@ def read_log(path: str | Path, min_rows: int = 20) -> ProximalLog:
     instants that do not step by T_c = 1 ms.
     """
     path = Path(path)
-    header, body = read_rows(path, LogError, "log")
+    header, body = read_rows(path, LogError, "log", "a trajectory.csv header and rows")
     missing = [c for c in LOG_COLUMNS if c not in header]
     if missing:
         raise LogError(f"{path}: missing column(s) {', '.join(missing)}; the fit needs {', '.join(LOG_COLUMNS)}")

@@ -13,16 +13,16 @@ from ..names import INPUT_NAMES
 from ..symbolic.dynamics import T_CONTROL
 
 
-def read_rows(path: Path, error: type[Exception], what: str) -> tuple[list[str], list[list[str]]]:
+def read_rows(path: Path, error: type[Exception], what: str, needs: str) -> tuple[list[str], list[list[str]]]:
     """The header (stripped) and the non-empty rows of a CSV file; ``error`` names the file where it cannot
-    be read or is empty (``what``: the kind of log, for the message)."""
+    be read (``what``: the kind of log) or is empty (``needs``: what the file must hold)."""
     try:
         with path.open(newline="") as fh:
             rows = list(csv.reader(fh))
     except (OSError, UnicodeDecodeError) as exc:
         raise error(f"{path}: cannot read the {what}: {getattr(exc, 'strerror', None) or exc}") from None
     if not rows:
-        raise error(f"{path}: empty file; need a {what} header and rows")
+        raise error(f"{path}: empty file; need {needs}")
     return [h.strip() for h in rows[0]], [r for r in rows[1:] if r]
 
 
