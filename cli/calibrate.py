@@ -132,7 +132,7 @@ def calibrate(
     """
     from grasp_twin.model.atomic import write_text_atomic
     from grasp_twin.model.estimation.bench_log import BenchLogError, read_bench_log
-    from grasp_twin.model.estimation.calibrate import CalibrateSettings, CalibrationError, gains, table
+    from grasp_twin.model.estimation.calibrate import CalibrateSettings, CalibrationError, table
     from grasp_twin.model.estimation.calibrate import calibrate as run_calibrate
     from grasp_twin.model.settings import SettingError
 
@@ -156,8 +156,7 @@ def calibrate(
         fail(str(exc), "--log")
     res = cal.to_dict()
     if true is not None:
-        res["gain_errors"] = {g: cal.gains[g]["value"] / float(v) - 1.0 for g, v in gains(true).items()}
-        res["nominal_gain_errors"] = {g: cal.gains[g]["nominal"] / float(v) - 1.0 for g, v in gains(true).items()}
+        res |= cal.errors_against(true)
     write_json(out / "calibration.json", res)
     write_text_atomic(out / "calibration.md", table(cal))
     cal.params.to_toml(out / "params.toml")

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from grasp_twin.model.estimation.bench_log import FIXTURE, PROXIMAL, BenchLog
-from grasp_twin.model.estimation.calibrate import CalibrateSettings, Calibration, calibrate, gains
+from grasp_twin.model.estimation.calibrate import CalibrateSettings, Calibration, calibrate
 from grasp_twin.model.names import STATE_NAMES
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
@@ -206,19 +206,18 @@ def calibrate_plants(
     return [calibrate(run_bench(pl, routine, nominal, seed=k), nominal, settings) for k, pl in enumerate(plants)]
 
 
-def calibration_record(plants: Sequence[Plant], cals: Sequence[Calibration], scenario: Any) -> dict[str, Any]:
+def calibration_record(
+    plants: Sequence[Plant], cals: Sequence[Calibration], routine: BenchRoutine, settings: CalibrateSettings
+) -> dict[str, Any]:
     """The calibrations as plain data, each with the error of its combinations against the plant's own
-    (known on the simulator: what a bench cannot tell) [–]."""
-    per = []
-    for k, (pl, cal) in enumerate(zip(plants, cals)):
-        true = gains(pl.params)
-        err = {g: cal.gains[g]["value"] / float(true[g]) - 1.0 for g in cal.gains}
-        nominal_err = {g: cal.gains[g]["nominal"] / float(true[g]) - 1.0 for g in cal.gains}
-        per.append({"plant": k, **cal.to_dict(), "gain_errors": err, "nominal_gain_errors": nominal_err})
+    (:meth:`Calibration.errors_against`)."""
     return {
-        "routine": asdict(scenario.bench_routine()),
-        "settings": asdict(scenario.calibration_settings()),
-        "per_plant": per,
+        "routine": asdict(routine),
+        "settings": asdict(settings),
+        "per_plant": [
+            {"plant": k, **cal.to_dict(), **cal.errors_against(pl.params)}
+            for k, (pl, cal) in enumerate(zip(plants, cals))
+        ],
     }
 
 

@@ -331,11 +331,10 @@ def evaluate_scenario(
     plant, dist = parts.plants[0], parts.distribution
     designs, calibration = None, None
     if scenario.calibrate:
-        cals = calibrate_plants(
-            parts.plants, scenario.design, scenario.bench_routine(), scenario.calibration_settings()
-        )
+        routine, fit = scenario.bench_routine(), scenario.calibration_settings()
+        cals = calibrate_plants(parts.plants, scenario.design, routine, fit)
         designs = [c.params for c in cals]
-        calibration = calibration_record(parts.plants, cals, scenario)
+        calibration = calibration_record(parts.plants, cals, routine, fit)
     res = evaluate(
         spec,
         seeds,

@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", help="Routines whose name contains one of these.")
     args = ap.parse_args()
 
-    from grasp_twin.model.estimation.calibrate import calibrate, gains
+    from grasp_twin.model.estimation.calibrate import calibrate
     from grasp_twin.model.estimation.estimator import EstimatorSpec
     from grasp_twin.model.params import GraspParams
     from grasp_twin.model.realism.randomize import PlantDistribution
@@ -62,9 +62,8 @@ def main() -> None:
         for k, plant in enumerate(plants):
             log = run_bench(plant, routine, nominal, seed=k)
             cal = calibrate(log, nominal)
-            true = gains(plant.params)
-            for g in errs:
-                errs[g].append(abs(cal.gains[g]["value"] / float(true[g]) - 1.0))
+            for g, e in cal.errors_against(plant.params)["gain_errors"].items():
+                errs[g].append(abs(e))
             designs.append(cal.params)
         tasks = [
             EpisodeTask(

@@ -245,6 +245,15 @@ class Calibration:
     def estimate(self, name: str) -> FieldEstimate:
         return next(f for f in self.fields if f.name == name)
 
+    def errors_against(self, true: GraspParams) -> dict[str, dict[str, float]]:
+        """Each combination's relative error against a plant's own parameters (known on the simulator, what a
+        bench cannot tell): ``{"gain_errors": …, "nominal_gain_errors": …}``, calibrated and nominal [–]."""
+        g = {k: float(v) for k, v in gains(true).items()}
+        return {
+            "gain_errors": {k: self.gains[k]["value"] / g[k] - 1.0 for k in self.gains},
+            "nominal_gain_errors": {k: self.gains[k]["nominal"] / g[k] - 1.0 for k in self.gains},
+        }
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "params": self.params.to_dict(),
@@ -265,7 +274,17 @@ def _solve(
     prior = sigma > 0
     m = 4 if fixture else 1
 
+    last: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
     def parts(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # least_squares asks for the residuals and the Jacobian at the same λ: the rows are evaluated once
+        key = lam.tobytes()
+        if key not in last:
+            last.clear()
+            last[key] = rows(lam)
+        return last[key]
+
+    def rows(lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         q = np.exp(lam)
         R, D = np.empty((n, 4)), np.empty((n, 4, lam.size))
         for h in range(n):
