@@ -1,4 +1,4 @@
-"""``grasp collect``, ``grasp train iql|td3|compare|residual|distil`` and ``grasp study scaling`` (the exported
+"""``grasp collect``, ``grasp train iql|td3|compare|residual|distil|student`` and ``grasp study scaling`` (the exported
 policy's commands are :mod:`grasp_twin.cli.policy`'s)."""
 
 from __future__ import annotations
@@ -512,6 +512,34 @@ def train_distil_cmd(
     except RunError as exc:
         _fail(str(exc), "--out")
     record_run(out, "train-distil")
+    console.print(f"kept round {res['best']} → {res['best_policy']} (grasp export --run {out} --out FOLDER)")
+
+
+@train_app.command("student")
+def train_student_cmd(
+    out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/student"),
+    workers: WorkersOpt = None,
+    ray_address: RayOpt = None,
+    settings: SetOpt = None,
+) -> None:
+    """The sensorless task's learned controller: DAgger from a privileged teacher (the PID designed on each drawn
+    plant's own parameters, reading its true state) to a student reading a window of proximal measurements and
+    voltages, over the randomised realistic plants (a new plant each episode); each round selected on plants of
+    their own seed, a round that loses a grasp there never kept; rerun to resume (same settings). --set
+    NAME=VALUE sets StudentSettings (e.g. plant_spread=1, rounds=8, history=8). Then `grasp export --run RUN
+    --out FOLDER` writes the kept round as a policy, evaluated on the goal plants (plant seed 0)."""
+    from grasp_twin.learning.runs import RunError
+    from grasp_twin.learning.student import StudentSettings, train_student
+
+    s = _make(StudentSettings, _overrides(StudentSettings, settings), "--set")
+    _writable(out, "--out", "run.json")
+    try:
+        res = train_student(s, out, workers=workers, ray_address=ray_address, log=console.print)
+    except RunError as exc:
+        _fail(str(exc), "--out")
+    record_run(out, "train-student")
+    if res["curve"][res["best"]]["score"][0] != 0:
+        _fail(f"every round lost a grasp on the selection plants (see {out / 'curve.json'}); nothing to keep", "--set")
     console.print(f"kept round {res['best']} → {res['best_policy']} (grasp export --run {out} --out FOLDER)")
 
 

@@ -28,7 +28,7 @@ def export_cmd(
     run: Annotated[
         Path,
         typer.Option(
-            help="TD3 run folder (best.pt), IQL run folder (checkpoint.pt), distillation or fine-tuning run folder."
+            help="TD3 run folder (best.pt), IQL run folder (checkpoint.pt), distillation, student or fine-tuning run."
         ),
     ],
     out: Annotated[Path, typer.Option(help="Policy folder.")] = Path("policies/grasp-td3"),
@@ -69,6 +69,10 @@ def export_cmd(
             from grasp_twin.learning.distil_export import export_distilled
 
             card = export_distilled(run, out, eval_seeds, eval_steps)
+        elif kind == "student":
+            from grasp_twin.learning.student_export import export_student
+
+            card = export_student(run, out, eval_seeds, eval_steps)
         elif kind == "distil-finetune":
             from grasp_twin.learning.distil_export import export_finetuned
 

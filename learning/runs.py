@@ -31,8 +31,9 @@ from grasp_twin.model.atomic import atomic_path, write_json_atomic
 from .datasets import describe_difference
 
 FORMAT = 2  # learner files of format 1 were whole pickles
-KINDS = ("iql", "td3", "iql-online", "distil", "distil-finetune")
+KINDS = ("iql", "td3", "iql-online", "distil", "distil-finetune", "student")
 """iql-online: IQL fine-tuned online (learning.finetune), read as its best.pt; distil: learning.distil's rounds;
+student: learning.student's rounds (a privileged teacher, a sensing student);
 distil-finetune: a distilled policy fine-tuned online (learning.distil_finetune), read as its best/ folder."""
 
 
