@@ -463,6 +463,15 @@ PlantSpreadOpt = Annotated[
         "--plant-spread", help="Scale of every parameter's spread for --plants (default 1: the stated uncertainty)."
     ),
 ]
+StartSpreadOpt = Annotated[
+    float,
+    typer.Option(
+        "--start-spread",
+        help="Each episode's plant starts at rest holding F_ref·(1 + ε), ε ~ U(−S, S) drawn per reference and "
+        "plant, at most 0.15 (default 0: F_ref exactly, which tells a controller with memory where F_ref lies "
+        "on the plant).",
+    ),
+]
 SensorsOpt = Annotated[str, listing(typer.Option("--sensors"), lambda: f"Sensor model: {sensor_models().listing()}.")]
 ObservationOpt = Annotated[
     str, typer.Option("--observation", help="full | proximal (the sensors measure only the motor-side channels).")
@@ -551,6 +560,7 @@ SCENARIO_OPTIONS = {
     "calibrate": "--calibrate",
     "bench": "--bench-set",
     "calibration": "--calibrate-set",
+    "start_spread": "--start-spread",
 }
 """The command-line option of each :class:`oracle.scenario.Scenario` field (where its errors point)."""
 
@@ -661,6 +671,7 @@ SCENARIO_FLAGS = (
     "calibrate",
     "bench_set",
     "calibrate_set",
+    "start_spread",
 )
 """The parameters of a closed-loop command that a ``--scenario`` file replaces."""
 

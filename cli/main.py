@@ -40,6 +40,7 @@ from .common import (
     SeedOpt,
     SensorsOpt,
     SetOpt,
+    StartSpreadOpt,
     WorkersOpt,
     at_least,
     bench_app,
@@ -428,6 +429,7 @@ def evaluate(
     calibrate: CalibrateOpt = False,
     bench_set: BenchSetOpt = None,
     calibrate_set: CalibrateSetOpt = None,
+    start_spread: StartSpreadOpt = 0.0,
     scenario_path: Annotated[
         Path | None,
         typer.Option(
@@ -467,7 +469,9 @@ def evaluate(
             observation,
             estimator,
         )
-        scenario = with_calibration(scenario, calibrate, bench_set, calibrate_set)
+        scenario = dataclasses.replace(
+            with_calibration(scenario, calibrate, bench_set, calibrate_set), start_spread=start_spread
+        )
         parts = scenario_parts(scenario, starts)
     else:
         if ctx is None:
@@ -480,6 +484,10 @@ def evaluate(
         )
     spec = controller_spec(controller, settings, friction)
     check_trained_estimator(spec, p, parts.plants[0], parts.sensors, parts.estimator)
+    from grasp_twin.oracle.evaluate import LOCKSTEP
+
+    if scenario.start_spread and spec.name in LOCKSTEP:
+        fail(f"{spec.name} runs in lock step from the plants' own rests: it takes no start spread", "--start-spread")
     folder = check_out_dir(out or Path("runs/evaluate") / spec.name)
     with plant_errors():
         res = progress_run(

@@ -35,6 +35,14 @@ plant distribution, not of the data (:func:`student_scales`): each motor channel
 rest value over the distribution's plants and divided by its spread there (or by what the fastest
 reference asks, for the velocities), so that every drawn plant's rest lies within a few units.
 
+The start: an episode that starts at the drawn plant's rest holding F_ref exactly tells a student with
+a window where F_ref lies on that plant (its motor angles and currents at t = 0), and a student that holds
+what it starts with holds the force whatever the plant's force path: measured, a student trained so held
+the force to ~1 % on plants whose r_p/r_tip was 6–26 % off nominal, and followed a change of r_tip (which
+enters no equation of motion) by 0.1 % where 1.5 % was due. So each episode starts holding F_ref·(1 + ε),
+ε ~ U(−s, s) drawn apart from the plant (``start_spread``, :func:`oracle.harness.drawn_start_force`), and
+the evaluations of a student use the same start (``grasp evaluate --start-spread``).
+
 Plant seeds: the training episodes draw plant (``plant_seed``, i) for episode i of the run, the
 selection plants (``selection_plant_seed``, 0 … n − 1). The evaluations' goal plants are plant seed 0
 and the estimator's training side plant seed 1: both are refused as training or selection seeds.
@@ -72,6 +80,7 @@ from grasp_twin.model.task.env import ENV_V2, ObservationVariant, observation_la
 from grasp_twin.model.task.history import Window, windowed_episode
 from grasp_twin.model.task.loop import Loop
 from grasp_twin.model.task.metrics import episode_metrics
+from grasp_twin.oracle.harness import START_SPREAD_MAX, drawn_start_force
 
 from .distil import (
     REFERENCE_RATE_BOUND,
@@ -145,6 +154,10 @@ class StudentSettings:
     selection_seeds: tuple[int, ...] = (900, 901, 902)
     """References the kept round is chosen on, each on every selection plant: apart from the training
     ones (0 …) and the held-out ones (1000 …)."""
+    start_spread: float = setting(0.1, "–", min=0.0, min_inclusive=True, max=START_SPREAD_MAX, max_inclusive=True)
+    """s: each episode's plant starts at rest holding F_ref·(1 + ε), ε ~ U(−s, s)
+    (:func:`oracle.harness.drawn_start_force`, drawn per reference and plant) [–]; 0: F_ref exactly, a start
+    that tells the student where F_ref lies on the plant (module docstring)."""
     seed: int = setting(0, "–", min=0, min_inclusive=True, max=2**31 - 1)
     """Seed of the initial weights, the minibatches and the mixture's draws [–]."""
 
@@ -295,7 +308,8 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
     sim = make_simulator("c", model=model)
     sens = SensorSpec(name=settings.sensors, channels="proximal").build(model)
     sens.reset(np.random.default_rng(sensor_seed(job)))
-    x0 = np.asarray(equilibrium(p, theta_g=float(ref(0.0)), options=plant.options).x, dtype=float)
+    F0 = drawn_start_force(p.F_ref, settings.start_spread, job.reference_seed, job.plant_index)
+    x0 = np.asarray(equilibrium(p, theta_g=float(ref(0.0)), force=F0, options=plant.options).x, dtype=float)
     loop = Loop(sim, sens, x0, p.F_ref, p.V_max)
     ideal = SensorSpec().build(model)
     truth = MeasuredState(STATE_NAMES, ideal.channels)

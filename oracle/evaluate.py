@@ -33,7 +33,7 @@ from grasp_twin.model.task.metrics import GRIP_FIELDS
 
 from .bench_routine import calibrate_plants, calibration_record
 from .friction import SimulableFriction
-from .harness import ClosedLoopResult, run_closed_loop
+from .harness import ClosedLoopResult, drawn_start_force, run_closed_loop
 from .lockstep import run_lockstep
 from .registry import ControllerSpec, make_controller
 from .scenario import LoopParts, Scenario
@@ -89,6 +89,8 @@ class EpisodeTask:
     estimator: EstimatorSpec | None = None
     """The estimator between the sensors and the controller; None: the controller reads the
     measured channels named like its states (``MeasuredState``)."""
+    start_force: float | None = None
+    """The force the plant starts holding at rest [N]; None: its F_ref (:func:`oracle.harness.drawn_start_force`)."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -116,6 +118,7 @@ def run_episode(task: EpisodeTask) -> ClosedLoopResult:
         sensors=task.sensors,
         estimator=task.estimator,
         sensor_seed=task.seed,
+        start_force=task.start_force,
     )
 
 
@@ -133,6 +136,8 @@ def run_lockstep_tasks(tasks: Sequence[EpisodeTask]) -> list[dict[str, Any]]:
     any plants and references) run together in lock step (:func:`oracle.lockstep.run_lockstep`):
     one batched search per control step. Each episode is what :func:`run_task` would give."""
     first = tasks[0]
+    if any(t.start_force is not None for t in tasks):
+        raise ValueError(f"{first.spec.name} runs in lock step from the plants' own rests: it takes no start spread")
     odd = [k for k in LOCKSTEP_SHARED for t in tasks if getattr(t, k) != getattr(first, k)]
     if odd:
         raise ValueError(f"tasks run in lock step must share their {odd[0]}")
@@ -236,6 +241,7 @@ def evaluate(
     n_plants: int = 1,
     estimator: EstimatorSpec | None = None,
     designs: Sequence[GraspParams] | None = None,
+    start_spread: float = 0.0,
 ) -> dict[str, Any]:
     """``{"controller", "settings", "steps", "friction", "design_params", "plant_params", "plant_options",
     "sensors", "estimator", "plants", "per_reference": […], "table": {…}}`` (and ``"per_plant": […]``
@@ -248,6 +254,8 @@ def evaluate(
     distribution's preset's, with ``friction``); ``per_reference`` rows then carry ``"plant": k``.
     ``designs``: one design per plant (the same order; a calibration's parameters) in place of ``params``
     for that plant's episodes; ``params`` stays the nominal design they were calibrated from.
+    ``start_spread`` s: each episode's plant starts at rest holding F_ref·(1 + ε), ε ~ U(−s, s) drawn per
+    (reference, plant) (:func:`oracle.harness.drawn_start_force`); 0: F_ref exactly.
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < MIN_EVAL_STEPS:
         raise ValueError(
@@ -274,9 +282,14 @@ def evaluate(
     if designs is not None and len(designs) != len(drawn):
         raise ValueError(f"designs: one per plant, got {len(designs)} for {len(drawn)} plant(s)")
     per_design = [d.to_dict() for d in designs] if designs is not None else [p.to_dict()] * len(drawn)
+    if spec.name in LOCKSTEP and start_spread:
+        raise ValueError(f"{spec.name} runs in lock step from the plants' own rests: it takes no start spread")
+    F_refs = [(GraspParams(**d) if d is not None else p).F_ref for d in drawn]
     tasks = [
-        EpisodeTask(spec, int(s), steps, dp, friction, d, sens, opts, k, estimator)
-        for k, d, dp in zip(index, drawn, per_design)
+        EpisodeTask(
+            spec, int(s), steps, dp, friction, d, sens, opts, k, estimator, drawn_start_force(F, start_spread, s, k)
+        )
+        for k, d, dp, F in zip(index, drawn, per_design, F_refs)
         for s in seeds
     ]
     results = run_tasks(tasks, workers, ray_address, progress)
@@ -290,7 +303,7 @@ def evaluate(
         "plant_options": {"friction": friction, **opts},
         "sensors": asdict(sens),
         "estimator": asdict(estimator) if estimator is not None else None,
-    }
+    } | ({"start_spread": start_spread} if start_spread else {})
     if plants is None:
         out |= {"plant_params": drawn[0] if drawn[0] is not None else p.to_dict(), "plants": None}
     else:
@@ -352,6 +365,7 @@ def evaluate_scenario(
         plant_seed=scenario.plant_seed,
         n_plants=len(parts.plants),
         designs=designs,
+        start_spread=float(scenario.start_spread),
     )
     if calibration is not None:
         res["calibration"] = calibration

@@ -146,6 +146,28 @@ def describe_controller(controller: Controller) -> dict:
     return out
 
 
+START_SPREAD_MAX = 0.15
+"""The largest start spread s [–]: a start 15 % off F_ref stays inside the 2.5 N band of the paper's
+F_ref with room for the first transient."""
+
+
+def drawn_start_force(F_ref: float, spread: float, reference_seed: int, plant: int | None = None) -> float | None:
+    """The force an episode's plant starts holding at rest [N]: F_ref·(1 + ε), ε ~ U(−s, s) with s =
+    ``spread`` [–], drawn from ``default_rng([reference_seed, plant index (0 for none), 0x57A27])``, a
+    stream of its own; None for s = 0 (the plant's F_ref exactly, every episode's start before this).
+
+    Why: an episode that starts at the true plant's rest holding F_ref exactly tells a controller
+    with memory where F_ref lies on that plant (its motor angles and currents at t = 0); one that
+    holds what it starts with then holds the force whatever the plant's force path. A start drawn
+    apart from the plant takes that away: holding the start is then off by |ε| (s/2 on average)."""
+    if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not 0.0 <= spread <= START_SPREAD_MAX:
+        raise ValueError(f"the start spread must be in [0, {START_SPREAD_MAX}] [–], got {spread!r}")
+    if spread == 0.0:
+        return None
+    eps = np.random.default_rng([int(reference_seed), 0 if plant is None else int(plant), 0x57A27]).uniform(-1, 1)
+    return float(F_ref * (1.0 + spread * eps))
+
+
 class Mixture:
     """A teacher and a learner as one controller: both act at every step (each keeps its own state,
     integrators and windows, as if it ran alone; a learner with an ``applied(u)`` method is told the
@@ -236,7 +258,8 @@ class EpisodeRun:
     batched search, so an episode is the same mechanics either way.
 
     ``design`` is the controller's model (its parameters and ``state_names``): what an
-    :class:`EstimatorSpec` is built for.
+    :class:`EstimatorSpec` is built for. ``start_force``: the force the plant's starting rest holds
+    [N] (None: its F_ref; :func:`drawn_start_force`).
     """
 
     def __init__(
@@ -251,6 +274,7 @@ class EpisodeRun:
         estimator: Estimator | EstimatorSpec | None = None,
         sensor_seed: int = 0,
         jaw_limit: float = JAW_LIMIT,
+        start_force: float | None = None,
     ) -> None:
         self.reference, self.plant, self.force_band = reference, plant, force_band
         plant_model = self._plant_model = plant.model()
@@ -275,7 +299,7 @@ class EpisodeRun:
         self.estimator = est = estimator
         self._state_names = tuple(state_names)
         p = plant.params
-        x = equilibrium(p, theta_g=float(reference(0.0)), options=plant.options).x
+        x = equilibrium(p, theta_g=float(reference(0.0)), force=start_force, options=plant.options).x
         # the env's stepping core (model.task.loop): one definition of a control step for training and evaluation
         self.loop = Loop(sim, sens, x, p.F_ref, p.V_max, est, force_band, jaw_limit)
         self.X, self.U, self.X_hat, self.dts = [x], [], [self.x_hat.copy()], []
@@ -398,6 +422,7 @@ def _start(
     estimator,
     sensor_seed: int,
     jaw_limit: float = JAW_LIMIT,
+    start_force: float | None = None,
 ) -> EpisodeRun:
     """The episode of ``controller`` at its first instant, the controller reset on it."""
     if plant is None:
@@ -414,6 +439,7 @@ def _start(
         estimator,
         sensor_seed,
         jaw_limit,
+        start_force,
     )
     check = getattr(controller, "check_estimator", None)
     if callable(check):  # a controller bound to the estimator it was trained on refuses another, before any step
@@ -454,6 +480,7 @@ def run_closed_loop(
     estimator: Estimator | EstimatorSpec | None = None,
     sensor_seed: int = 0,
     jaw_limit: float = JAW_LIMIT,
+    start_force: float | None = None,
 ) -> ClosedLoopResult:
     """Run ``controller`` for ``steps`` control steps on the plant.
 
@@ -463,10 +490,22 @@ def run_closed_loop(
     controller's model; an :class:`EstimatorSpec` is built for the controller's model
     (its ``params``, the paper's structure) and the sensors. The sensors' generator is
     seeded with ``sensor_seed``. The episode ends early where |F_g − F_ref| > ``force_band`` [N] or
-    |θ_g| > ``jaw_limit`` [rad] (the env's ends), or the plant diverges.
+    |θ_g| > ``jaw_limit`` [rad] (the env's ends), or the plant diverges. The plant starts at rest at
+    θ_ref(0) holding ``start_force`` [N] (None: its F_ref, exactly; :func:`drawn_start_force`).
     """
     run = _start(
-        controller, reference, params, friction, force_band, sim, plant, sensors, estimator, sensor_seed, jaw_limit
+        controller,
+        reference,
+        params,
+        friction,
+        force_band,
+        sim,
+        plant,
+        sensors,
+        estimator,
+        sensor_seed,
+        jaw_limit,
+        start_force,
     )
     _drive(controller, run, steps)
     return run.result(describe_controller(controller))

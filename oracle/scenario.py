@@ -21,6 +21,7 @@ A TOML scenario (every key optional; units as :class:`model.params.GraspParams` 
     observation = "proximal"
     estimator = "ekf-adaptive"
     calibrate = true             # each plant calibrated on the bench first (oracle.bench_routine)
+    start_spread = 0.1           # each episode starts holding F_ref·(1 + ε), ε ~ U(−0.1, 0.1) [–]
     [estimator_settings]         # EstimatorSpec fields
     scale_weight = 0.74
     [design]                     # GraspParams fields of the design model (default: the paper's)
@@ -52,6 +53,7 @@ from grasp_twin.model.symbolic.linearize import UnstableSubstep, check_substep_s
 from grasp_twin.model.task.env import OBSERVATION_CHANNELS
 
 from .bench_routine import BenchRoutine
+from .harness import START_SPREAD_MAX
 
 MAX_PLANTS = 1000
 """Most randomised plants a scenario draws [plants] (each is simulated on every reference)."""
@@ -135,6 +137,9 @@ class Scenario:
     """``BenchRoutine`` fields of the calibration's bench routine (with ``calibrate``)."""
     calibration: dict[str, Any] = field(default_factory=dict)
     """``CalibrateSettings`` fields of the fit (with ``calibrate``)."""
+    start_spread: float = 0.0
+    """s: each episode's plant starts at rest holding F_ref·(1 + ε), ε ~ U(−s, s) drawn per reference and
+    plant (:func:`oracle.harness.drawn_start_force`); 0: F_ref exactly [–]."""
 
     def bench_routine(self):
         """The bench routine of ``bench`` (ScenarioError, field ``bench``, for a field it does not have)."""
@@ -191,7 +196,7 @@ class Scenario:
             "calibrate": self.calibrate,
             "bench": dict(self.bench),
             "calibration": dict(self.calibration),
-        }
+        } | ({"start_spread": self.start_spread} if self.start_spread else {})
 
     def parts(self, thetas: Sequence[float]) -> LoopParts:
         """The plants, sensors and estimator, each checked before any work: every plant must hold F_ref at
@@ -257,6 +262,12 @@ class Scenario:
                     check_plant(plant.params, thetas)
                 except ScenarioError as exc:
                     raise ScenarioError(f"{f'plant {k}: ' if distribution else ''}{exc}", where) from None
+        if (
+            isinstance(self.start_spread, bool)
+            or not isinstance(self.start_spread, (int, float))
+            or not (0.0 <= self.start_spread <= START_SPREAD_MAX)
+        ):
+            raise ScenarioError(f"must be in [0, {START_SPREAD_MAX}] [–], got {self.start_spread!r}", "start_spread")
         if not isinstance(self.calibrate, bool):
             raise ScenarioError(f"must be true or false, got {self.calibrate!r}", "calibrate")
         if (self.bench or self.calibration) and not self.calibrate:

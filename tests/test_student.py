@@ -25,7 +25,7 @@ from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError
 from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.task.env import observation_labels
-from grasp_twin.oracle.harness import run_closed_loop
+from grasp_twin.oracle.harness import drawn_start_force, run_closed_loop
 from grasp_twin.oracle.pid import DecoupledPID
 
 TINY = StudentSettings(
@@ -90,7 +90,9 @@ def test_the_teacher_is_the_pid_on_the_drawn_plants_own_parameters_and_true_stat
     job = EpisodeJob(TINY.record(), TINY.plant_seed, 3, 5, 1.0, None, 0)
     ep = run_episode(job)
     plant = TINY.distribution().plant(TINY.plant_seed, 3)
-    res = run_closed_loop(DecoupledPID(plant.params), reference_from_seed(5), TINY.steps, plant=plant)
+    F0 = drawn_start_force(plant.params.F_ref, TINY.start_spread, 5, 3)
+    res = run_closed_loop(DecoupledPID(plant.params), reference_from_seed(5), TINY.steps, plant=plant, start_force=F0)
+    assert F0 is not None and abs(res.episode.F_g[0] - F0) < 1e-6 and abs(F0 / plant.params.F_ref - 1) > 1e-3
     n = len(ep["labels"])
     assert n == TINY.steps and ep["survived"]
     np.testing.assert_allclose(ep["labels"], res.episode.U[:n], atol=1e-5)
@@ -131,6 +133,7 @@ def test_a_student_replays_in_the_harness_as_the_windowed_policy_it_is_exported_
         sensors=SensorSpec("realistic", channels="proximal"),
         estimator=EstimatorSpec("ekf"),
         sensor_seed=sensor_seed(job),
+        start_force=drawn_start_force(plant.params.F_ref, TINY.start_spread, 900, 0),
     )
     m = h.episode.metrics().to_dict()
     for key in ("force_err_mean_pct", "force_err_max_N", "angle_err_pct"):
