@@ -51,7 +51,6 @@ policy as an uninterrupted one. A rerun with other settings is refused.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -60,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.atomic import atomic_path, write_json_atomic
+from grasp_twin.model.atomic import write_json_atomic
 from grasp_twin.model.parallel import parallel_map
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
@@ -84,6 +83,7 @@ from grasp_twin.oracle.lqr import LQRIntegral
 from grasp_twin.oracle.qp_mpc import QPMPCSettings
 
 from .distil_inputs import ERRORS, INPUTS, along, check_inputs, input_labels, start_voltage
+from .rounds import Rounds, fresh_init, run_rounds, successor, trainable_copy
 from .runs import check_record
 from .weights import WEIGHTS, Architecture
 
@@ -385,7 +385,7 @@ def new_network(settings: DistilSettings, params: GraspParams, data: dict[str, n
 
     torch.manual_seed(settings.seed)
     net = network(architecture(settings))
-    fresh = _fresh_init(net)
+    fresh = fresh_init(net)
     scales = np.array([s.scale for s in input_scales(params, settings.inputs)])
     with torch.no_grad():
         fresh.std.copy_(torch.as_tensor(scales, dtype=torch.float32))
@@ -436,18 +436,6 @@ def lqr_linear_law(params: GraspParams, inputs: Sequence[str] = ()) -> tuple[np.
         elif name in integral:
             W[:, j] = -lqr.K[:, nx + integral[name]]
     return W, x0[nx:].copy()
-
-
-def _fresh_init(net):
-    """``weights.network`` gives zero weights for loading; training starts from torch's default init."""
-    import torch
-
-    for m in net.modules():
-        if isinstance(m, torch.nn.Linear):
-            m.reset_parameters()
-    for p in net.parameters():
-        p.requires_grad_(True)
-    return net.train()
 
 
 def loop_matrices(params: GraspParams, inputs: Sequence[str] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -505,14 +493,6 @@ def rest_observations(
     return o
 
 
-def _successor(episode: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """Index of each sample's successor in its episode (itself at an episode's last step)."""
-    nxt = np.arange(len(k)) + 1
-    last = np.ones(len(k), bool)
-    last[:-1] = (episode[1:] != episode[:-1]) | (k[1:] != k[:-1] + 1)
-    return np.where(last, np.arange(len(k)), np.minimum(nxt, len(k) - 1))
-
-
 def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: int) -> dict[str, float]:
     """``settings.updates`` Adam steps of the module docstring's loss on ``data`` (all rounds so far); the
     minibatches and the spatial noise from a generator seeded by (seed, r): a round is reproducible."""
@@ -521,7 +501,7 @@ def train_round(net, data: dict[str, np.ndarray], settings: DistilSettings, r: i
     gen = torch.Generator().manual_seed(settings.seed * 1_000 + r)
     obs = torch.as_tensor(data["obs"], dtype=torch.float32)
     lab = torch.as_tensor(data["labels"], dtype=torch.float32)
-    succ = torch.as_tensor(_successor(data["episode"], data["k"]))
+    succ = torch.as_tensor(successor(data["episode"], data["k"]))
     for p in net.parameters():
         p.requires_grad_(True)
     if getattr(net, "skip", None) is not None and not settings.linear_trainable:
@@ -719,25 +699,6 @@ def score(sel: dict[str, Any]) -> tuple[int, float]:
 
 
 # --- the run --------------------------------------------------------------------------------
-def _round_dir(out: Path, r: int) -> Path:
-    return out / "rounds" / f"r{r:02d}"
-
-
-def _save_data(path: Path, data: dict[str, np.ndarray]) -> None:
-    with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **data)  # type: ignore[arg-type]  # numpy's stub types **kwds as its allow_pickle
-
-
-def _load_data(path: Path) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
-
-
-def _aggregate(parts: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    keys = ("obs", "labels", "episode", "k")
-    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
-
-
 def train_distil(
     settings: DistilSettings,
     out: str | Path,
@@ -745,79 +706,25 @@ def train_distil(
     ray_address: str | None = None,
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) the distillation into ``out``; returns the curve and the kept round."""
-    import torch
-
-    from .policy import load_policy
-
+    """Run (or resume) the distillation into ``out`` (:func:`learning.rounds.run_rounds`); returns the curve
+    and the kept round."""
     out = Path(out)
-    say = log or (lambda _line: None)
     record = {"kind": KIND, "format": 1, "settings": settings.record()}
     check_record(out, record, resuming=(out / "run.json").exists())  # writes run.json, or refuses other settings
     params = settings.params
-    parts: list[dict[str, np.ndarray]] = []
-    curve: list[dict[str, Any]] = []
-    net = None
-    for r in range(settings.rounds + 1):
-        folder = _round_dir(out, r)
-        folder.mkdir(parents=True, exist_ok=True)
-        data_file, policy_dir, sel_file = folder / "data.npz", folder / "policy", folder / "selection.json"
-        t0 = time.perf_counter()
-        gathered = not data_file.exists()
-        if not gathered:
-            data = _load_data(data_file)
-        else:
-            prev = None if r == 0 else _round_dir(out, r - 1) / "policy"
-            data = gather(settings, r, prev, workers, ray_address)
-            _save_data(data_file, data)
-        gather_s = time.perf_counter() - t0
-        parts.append(data)
-        if sel_file.exists():  # trained and selected before: reload its weights for the next round
-            net = load_policy(policy_dir).net
-            entry = json.loads(sel_file.read_text())
-            curve.append(entry)
-            say(_line(entry))
-            continue
-        agg = _aggregate(parts)
-        net = new_network(settings, params, agg) if net is None else trainable_copy(net)
-        # one thread: a second one made the updates ten times slower on a shared, loaded machine
-        torch.set_num_threads(1)
-        fit = train_round(net, agg, settings, r)
-        save_policy(policy_dir, net, settings, params, {"round": r})
-        sel = select(policy_dir, settings, workers, ray_address)
-        entry = {
-            "round": r,
-            "beta": settings.beta(r),
-            "episodes": len(settings.seeds(r)),
-            "labels": int(len(data["obs"])),
-            "labels_total": int(len(agg["obs"])),
-            "rollouts_held": int(data["survived"].sum()),
-            # labels/s of this call's gather (its workers' start included); None for data read from disk
-            "labels_per_s": len(data["obs"]) / gather_s if gathered and gather_s > 0 else None,
-            "fit": fit,
-            "selection": sel,
-            "score": list(score(sel)),
-        }
-        write_json_atomic(sel_file, entry)
-        curve.append(entry)
-        say(_line(entry))
-    best = min(curve, key=lambda e: tuple(e["score"]))
-    result = {"curve": curve, "best": best["round"], "best_policy": str(_round_dir(out, best["round"]) / "policy")}
-    write_json_atomic(out / "curve.json", curve)
-    write_json_atomic(
-        out / "best.json", {"round": best["round"], "policy": result["best_policy"], "score": best["score"]}
+    rounds = Rounds(
+        count=settings.rounds + 1,
+        gather=lambda r, prev: gather(settings, r, prev, workers, ray_address),
+        new_network=lambda agg: new_network(settings, params, agg),
+        train=lambda net, agg, r: train_round(net, agg, settings, r),
+        save=lambda folder, net, r: save_policy(folder, net, settings, params, {"round": r}),
+        select=lambda folder: select(folder, settings, workers, ray_address),
+        score=score,
+        beta=settings.beta,
+        episodes=lambda r: len(settings.seeds(r)),
+        line=_line,
     )
-    return result
-
-
-def trainable_copy(net):
-    """A trainable copy of a loaded network (loaded ones are frozen and in evaluation mode)."""
-    import copy
-
-    twin = copy.deepcopy(net)
-    for p in twin.parameters():
-        p.requires_grad_(True)
-    return twin.train()
+    return run_rounds(out, rounds, log or (lambda _line: None))
 
 
 def _line(e: dict[str, Any]) -> str:

@@ -11,6 +11,7 @@ evaluate``'s rollout.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,8 @@ import numpy as np
 
 from grasp_twin.model.atomic import write_json_atomic
 
-from .distil import KIND, VARIANT, _load_data, _round_dir
+from .distil import KIND
+from .rounds import load_data, round_dir
 from .runs import RunError, read_record
 
 
@@ -64,29 +66,37 @@ def curve_rows(curve: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def _write_and_evaluate(
-    policy,
-    card: dict[str, Any],
-    folder: Path,
-    out: Path,
-    observations: np.ndarray,
-    eval_seeds: str,
-    eval_steps: int,
-    workers,
-    progress,
+def kept_round_card(
+    policy, folder: Path, record: dict[str, Any], r: int, how: str, rows: Callable[[list], list]
+) -> dict[str, Any]:
+    """The card of a round loop's kept round r (:mod:`learning.rounds`): the round's own card, how it was made,
+    the run's record, the selection that kept it and the curve (``rows`` of ``curve.json``)."""
+    from .collect import code_version
+
+    curve = json.loads((folder / "curve.json").read_text())
+    return {k: v for k, v in policy.card.items() if k != "digests"} | {
+        "stage": record["kind"],
+        "how_made": how,
+        "run": str(folder),
+        "training": record,
+        "kept_round": r,
+        "selection": curve[r]["selection"],
+        "dagger_curve": rows(curve),
+        "commit": code_version(),
+    }
+
+
+def write_and_evaluate(
+    policy, card: dict[str, Any], folder: Path, out: Path, observations: np.ndarray, evaluation: Callable[[Path], dict]
 ) -> dict[str, Any]:
     """The policy's exports into ``out``, each checked against the network on 1024 of the run's
-    ``observations`` (a fixed draw), then the card with the held-out evaluation of ``grasp evaluate``'s
-    rollout; a card without it says so until it is written."""
+    ``observations`` (a fixed draw), then the card with ``evaluation(out)``, the held-out evaluation of
+    the exported policy; a card without it says so until it is written."""
     import torch
-
-    from grasp_twin.oracle.evaluate import evaluate, parse_seeds
-    from grasp_twin.oracle.registry import ControllerSpec
 
     from .export import export_actor
     from .weights import Architecture
 
-    seeds = parse_seeds(eval_seeds)
     idx = np.sort(np.random.default_rng(0).choice(len(observations), size=min(1024, len(observations)), replace=False))
     obs = observations[idx]
     with torch.no_grad():
@@ -94,15 +104,31 @@ def _write_and_evaluate(
     card["evaluation"] = {"pending": "the export stopped before its held-out evaluation; run `grasp export` again"}
     arch = Architecture.from_record(policy.card["architecture"], str(folder))
     card = export_actor(policy.net, arch, out, obs, card, want)
-    ev = evaluate(ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers, progress=progress)
-    card["evaluation"] = {
-        "seeds": eval_seeds,
-        "steps": eval_steps,
-        "table": ev["table"],
-        "table_setting": "the harness: the paper plant, ideal sensors",
-    }
+    card["evaluation"] = evaluation(out)
     write_json_atomic(out / "card.json", card, default=str)
     return card
+
+
+def paper_evaluation(eval_seeds: str, eval_steps: int, workers, progress) -> Callable[[Path], dict]:
+    """The card's held-out evaluation of a policy of the paper's task: ``grasp evaluate``'s harness on the paper
+    plant with ideal sensors."""
+    from grasp_twin.oracle.evaluate import evaluate, parse_seeds
+    from grasp_twin.oracle.registry import ControllerSpec
+
+    seeds = parse_seeds(eval_seeds)
+
+    def run(out: Path) -> dict:
+        ev = evaluate(
+            ControllerSpec("policy", {"path": str(out)}), seeds, eval_steps, workers=workers, progress=progress
+        )
+        return {
+            "seeds": eval_seeds,
+            "steps": eval_steps,
+            "table": ev["table"],
+            "table_setting": "the harness: the paper plant, ideal sensors",
+        }
+
+    return run
 
 
 def export_distilled(
@@ -117,7 +143,6 @@ def export_distilled(
 
     from grasp_twin.oracle.evaluate import parse_seeds
 
-    from .collect import code_version
     from .policy import load_policy
 
     parse_seeds(eval_seeds)  # bad seeds refused before any work
@@ -130,22 +155,13 @@ def export_distilled(
         raise RunError(f"{folder}: the distillation has not finished (no best.json); rerun `grasp train distil`")
     best = json.loads(best_file.read_text())
     r = int(best["round"])
-    policy = load_policy(_round_dir(folder, r) / "policy")
-    data = [_load_data(_round_dir(folder, i) / "data.npz")["obs"] for i in range(r + 1)]
+    policy = load_policy(round_dir(folder, r) / "policy")
+    data = [load_data(round_dir(folder, i) / "data.npz")["obs"] for i in range(r + 1)]
     obs = np.concatenate(data)
-    curve = json.loads((folder / "curve.json").read_text())
-    card = {k: v for k, v in policy.card.items() if k not in ("digests",)} | {
-        "stage": KIND,
-        "how_made": how_made(record, r),
-        "run": str(folder),
-        "training": record,
-        "kept_round": r,
-        "selection": curve[r]["selection"],
-        "dagger_curve": curve_rows(curve),
-        "commit": code_version(),
-        "observation": VARIANT,
-    }
-    return _write_and_evaluate(policy, card, folder, out, obs, eval_seeds, eval_steps, workers, progress)
+    card = kept_round_card(policy, folder, record, r, how_made(record, r), curve_rows)
+    return write_and_evaluate(
+        policy, card, folder, out, obs, paper_evaluation(eval_seeds, eval_steps, workers, progress)
+    )
 
 
 def export_finetuned(
@@ -195,7 +211,17 @@ def export_finetuned(
         "selection_curve": result["evals"],
         "commit": code_version(),
     }
-    return _write_and_evaluate(policy, card, folder, out, obs, eval_seeds, eval_steps, workers, progress)
+    return write_and_evaluate(
+        policy, card, folder, out, obs, paper_evaluation(eval_seeds, eval_steps, workers, progress)
+    )
 
 
-__all__ = ["curve_rows", "export_distilled", "export_finetuned", "how_made"]
+__all__ = [
+    "curve_rows",
+    "export_distilled",
+    "export_finetuned",
+    "how_made",
+    "kept_round_card",
+    "paper_evaluation",
+    "write_and_evaluate",
+]

@@ -56,7 +56,6 @@ function of the previous weights, the aggregated data and the seed); other setti
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -82,17 +81,8 @@ from grasp_twin.model.task.loop import Loop
 from grasp_twin.model.task.metrics import episode_metrics
 from grasp_twin.oracle.harness import START_SPREAD_MAX, drawn_start_force
 
-from .distil import (
-    REFERENCE_RATE_BOUND,
-    InputScale,
-    _aggregate,
-    _fresh_init,
-    _load_data,
-    _round_dir,
-    _save_data,
-    _successor,
-    trainable_copy,
-)
+from .distil import REFERENCE_RATE_BOUND, InputScale
+from .rounds import Rounds, fresh_init, run_rounds, successor
 from .runs import check_record
 from .weights import WEIGHTS, Architecture
 
@@ -426,7 +416,7 @@ def new_network(settings: StudentSettings):
     from .weights import network
 
     torch.manual_seed(settings.seed)
-    net = _fresh_init(network(architecture(settings)))
+    net = fresh_init(network(architecture(settings)))
     scales = student_scales(settings)
     V_max = settings.distribution().nominal.params.V_max
     with torch.no_grad():
@@ -445,7 +435,7 @@ def train_round(net, data: dict[str, np.ndarray], settings: StudentSettings, r: 
     gen = torch.Generator().manual_seed(settings.seed * 1_000 + r)
     obs = torch.as_tensor(data["obs"], dtype=torch.float32)
     lab = torch.as_tensor(data["labels"], dtype=torch.float32)
-    succ = torch.as_tensor(_successor(data["episode"], data["k"]))
+    succ = torch.as_tensor(successor(data["episode"], data["k"]))
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, settings.updates, eta_min=0.01 * settings.learning_rate)
@@ -518,72 +508,25 @@ def train_student(
     ray_address: str | None = None,
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) the DAgger of the module docstring into ``out``; returns the curve and the kept round."""
-    import torch
-
-    from .policy import load_policy
-
+    """Run (or resume) the DAgger of the module docstring into ``out`` (:func:`learning.rounds.run_rounds`);
+    returns the curve and the kept round."""
     out = Path(out)
-    say = log or (lambda _line: None)
     record = {"kind": KIND, "format": 1, "settings": settings.record()}
     check_record(out, record, resuming=(out / "run.json").exists())
-    parts: list[dict[str, np.ndarray]] = []
-    curve: list[dict[str, Any]] = []
-    net = None
-    for r in range(settings.rounds + 1):
-        folder = _round_dir(out, r)
-        folder.mkdir(parents=True, exist_ok=True)
-        data_file, policy_dir, sel_file = folder / "data.npz", folder / "policy", folder / "selection.json"
-        t0 = time.perf_counter()
-        gathered = not data_file.exists()
-        if gathered:
-            prev = None if r == 0 else _round_dir(out, r - 1) / "policy"
-            data = gather(settings, r, prev, workers, ray_address)
-            _save_data(data_file, data)
-        else:
-            data = _load_data(data_file)
-        gather_s = time.perf_counter() - t0
-        parts.append(data)
-        if sel_file.exists():
-            net = load_policy(policy_dir).net
-            entry = json.loads(sel_file.read_text())
-            curve.append(entry)
-            say(_line(entry))
-            continue
-        agg = _aggregate(parts)
-        net = new_network(settings) if net is None else trainable_copy(net)
-        torch.set_num_threads(1)
-        fit = train_round(net, agg, settings, r)
-        save_policy(policy_dir, net, settings, {"round": r})
-        sel = select(policy_dir, settings, workers, ray_address)
-        entry = {
-            "round": r,
-            "beta": settings.beta(r),
-            "episodes": len(settings.episodes(r)),
-            "labels": int(len(data["obs"])),
-            "labels_total": int(len(agg["obs"])),
-            "rollouts_held": int(data["survived"].sum()),
-            "labels_per_s": len(data["obs"]) / gather_s if gathered and gather_s > 0 else None,
-            "fit": fit,
-            "selection": sel,
-            "score": list(score(sel)),
-        }
-        write_json_atomic(sel_file, entry)
-        curve.append(entry)
-        say(_line(entry))
-    best = min(curve, key=lambda e: tuple(e["score"]))
-    result = {"curve": curve, "best": best["round"], "best_policy": str(_round_dir(out, best["round"]) / "policy")}
-    write_json_atomic(out / "curve.json", curve)
-    write_json_atomic(
-        out / "best.json",
-        {
-            "round": best["round"],
-            "policy": result["best_policy"],
-            "score": best["score"],
-            "kept": best["score"][0] == 0,
-        },
+    rounds = Rounds(
+        count=settings.rounds + 1,
+        gather=lambda r, prev: gather(settings, r, prev, workers, ray_address),
+        new_network=lambda _agg: new_network(settings),
+        train=lambda net, agg, r: train_round(net, agg, settings, r),
+        save=lambda folder, net, r: save_policy(folder, net, settings, {"round": r}),
+        select=lambda folder: select(folder, settings, workers, ray_address),
+        score=score,
+        beta=settings.beta,
+        episodes=lambda r: len(settings.episodes(r)),
+        line=_line,
+        kept=lambda best: best["score"][0] == 0,
     )
-    return result
+    return run_rounds(out, rounds, log or (lambda _line: None))
 
 
 def _line(e: dict[str, Any]) -> str:

@@ -6,7 +6,8 @@ TorchScript, ONNX and C exports, each checked against it on 1024 of the run's wi
 (:func:`learning.export.export_actor`); the card says how the student was made and carries the DAgger
 curve on the selection plants and a held-out evaluation on the run's own setting: the preset's plants of
 plant seed 0 (the goal plants) at the run's spread, realistic proximal sensors, ``grasp evaluate``'s
-harness (which runs the EKF beside a windowed policy; the policy reads the measurement, not the estimate).
+harness (which runs the EKF beside a windowed policy; the policy reads the measurement, not the estimate),
+from the run's start (its ``start_spread``).
 """
 
 from __future__ import annotations
@@ -17,11 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from grasp_twin.model.atomic import write_json_atomic
-
-from .distil import _load_data, _round_dir
+from .rounds import load_data, round_dir
 from .runs import RunError, read_record
-from .student import KIND, VARIANT
+from .student import KIND
 
 HELDOUT_PLANTS = 5
 """Plants of seed 0 the card's held-out evaluation runs on [plants]."""
@@ -69,18 +68,14 @@ def export_student(
     progress=None,
 ) -> dict[str, Any]:
     """Export the kept round of the student run ``run_folder`` into ``out`` (module docstring)."""
-    import torch
-
     from grasp_twin.model.estimation.estimator import EstimatorSpec
     from grasp_twin.model.realism.randomize import PlantDistribution
     from grasp_twin.model.realism.sensors import SensorSpec
     from grasp_twin.oracle.evaluate import evaluate, parse_seeds
     from grasp_twin.oracle.registry import ControllerSpec
 
-    from .collect import code_version
-    from .export import export_actor
+    from .distil_export import kept_round_card, write_and_evaluate
     from .policy import load_policy
-    from .weights import Architecture
 
     seeds = parse_seeds(eval_seeds)  # bad seeds refused before any work
     folder = Path(run_folder)
@@ -94,51 +89,37 @@ def export_student(
     if not best.get("kept", False):
         raise RunError(f"{folder}: every round lost a grasp on the selection plants; there is no policy to export")
     r = int(best["round"])
-    policy = load_policy(_round_dir(folder, r) / "policy")
-    curve = json.loads((folder / "curve.json").read_text())
-    card = {k: v for k, v in policy.card.items() if k != "digests"} | {
-        "stage": KIND,
-        "how_made": how_made(record, r),
-        "run": str(folder),
-        "training": record,
-        "kept_round": r,
-        "selection": curve[r]["selection"],
-        "dagger_curve": curve_rows(curve),
-        "commit": code_version(),
-        "observation": VARIANT,
-    }
-    windows = np.concatenate([_load_data(_round_dir(folder, i) / "data.npz")["obs"] for i in range(r + 1)])
-    idx = np.sort(np.random.default_rng(0).choice(len(windows), size=min(1024, len(windows)), replace=False))
-    obs = windows[idx]
-    with torch.no_grad():
-        want = policy.net(torch.as_tensor(obs)).numpy()
-    card["evaluation"] = {"pending": "the export stopped before its held-out evaluation; run `grasp export` again"}
-    arch = Architecture.from_record(policy.card["architecture"], str(folder))
-    card = export_actor(policy.net, arch, out, obs, card, want)
+    policy = load_policy(round_dir(folder, r) / "policy")
+    card = kept_round_card(policy, folder, record, r, how_made(record, r), curve_rows)
+    windows = np.concatenate([load_data(round_dir(folder, i) / "data.npz")["obs"] for i in range(r + 1)])
     s = record["settings"]
-    ev = evaluate(
-        ControllerSpec("policy", {"path": str(out)}),
-        seeds,
-        eval_steps,
-        workers=workers,
-        progress=progress,
-        sensors=SensorSpec(name=s["sensors"], channels="proximal"),
-        plants=PlantDistribution(s["plant"], spread_scale=s["plant_spread"]),
-        plant_seed=0,
-        n_plants=HELDOUT_PLANTS,
-        estimator=EstimatorSpec("ekf"),
-    )
-    card["evaluation"] = {
-        "seeds": eval_seeds,
-        "steps": eval_steps,
-        "table": ev["table"],
-        "table_setting": (
-            f"the harness: {HELDOUT_PLANTS} {s['plant']} plants of plant seed 0 at {s['plant_spread']}× the stated "
-            f"spread, {s['sensors']} proximal sensors (the policy reads the measurement)"
-        ),
-    }
-    write_json_atomic(out / "card.json", card, default=str)
-    return card
+
+    def evaluation(exported: Path) -> dict:
+        ev = evaluate(
+            ControllerSpec("policy", {"path": str(exported)}),
+            seeds,
+            eval_steps,
+            workers=workers,
+            progress=progress,
+            sensors=SensorSpec(name=s["sensors"], channels="proximal"),
+            plants=PlantDistribution(s["plant"], spread_scale=s["plant_spread"]),
+            plant_seed=0,
+            n_plants=HELDOUT_PLANTS,
+            estimator=EstimatorSpec("ekf"),
+            start_spread=float(s.get("start_spread", 0.0)),
+        )
+        return {
+            "seeds": eval_seeds,
+            "steps": eval_steps,
+            "table": ev["table"],
+            "table_setting": (
+                f"the harness: {HELDOUT_PLANTS} {s['plant']} plants of plant seed 0 at {s['plant_spread']}× the "
+                f"stated spread, {s['sensors']} proximal sensors (the policy reads the measurement), episodes "
+                f"starting at F_ref·(1 + ε), ε ~ U(±{s.get('start_spread', 0.0)}) (the run's start)"
+            ),
+        }
+
+    return write_and_evaluate(policy, card, folder, out, windows, evaluation)
 
 
 __all__ = ["curve_rows", "export_student", "how_made"]

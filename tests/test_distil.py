@@ -6,14 +6,10 @@ import shutil
 import numpy as np
 import pytest
 
-from grasp_twin.learning.distil import (
-    DistilSettings,
-    _load_data,
-    _round_dir,
-    _successor,
-    input_scales,
-    train_distil,
-)
+from grasp_twin.learning.distil import DistilSettings, input_scales, train_distil
+from grasp_twin.learning.rounds import load_data as _load_data
+from grasp_twin.learning.rounds import round_dir as _round_dir
+from grasp_twin.learning.rounds import successor as _successor
 from grasp_twin.learning.runs import RunError
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed

@@ -8,7 +8,6 @@ import pytest
 from grasp_twin.learning.distil import (
     DistilSettings,
     _episode,
-    _round_dir,
     input_scales,
     loop_matrices,
     lqr_linear_law,
@@ -26,6 +25,7 @@ from grasp_twin.learning.policy import (
     load_policy,
     network_jacobian,
 )
+from grasp_twin.learning.rounds import round_dir as _round_dir
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError

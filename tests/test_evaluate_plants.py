@@ -110,3 +110,39 @@ def test_the_table_carries_the_estimators_errors_against_the_true_plant():
     old = aggregate([{k: v for k, v in rows[0].items() if "grip" not in k and "tension" not in k}])
     assert not any("grip" in k or "tension" in k for k in old)
     assert "est_theta_g_err_mean_rad" not in aggregate([{k: v for k, v in rows[0].items() if not k.startswith("est")}])
+
+
+def test_a_start_spread_starts_each_episode_off_f_ref_by_its_own_draw_and_zero_is_f_ref_exactly():
+    from grasp_twin.oracle.harness import START_SPREAD_MAX, drawn_start_force
+
+    F = GraspParams().F_ref
+    assert drawn_start_force(F, 0.0, 3, 1) is None  # every start before the spread existed
+    draws = [drawn_start_force(F, 0.1, s, k) for s in range(40) for k in (None, 0, 1)]
+    eps = [d / F - 1 for d in draws]
+    assert max(abs(e) for e in eps) <= 0.1 and max(eps) > 0.05 and min(eps) < -0.05
+    assert drawn_start_force(F, 0.1, 3, 1) == drawn_start_force(F, 0.1, 3, 1) != drawn_start_force(F, 0.1, 3, 2)
+    for bad in (-0.01, START_SPREAD_MAX + 0.01, True):
+        with pytest.raises(ValueError, match=r"start spread must be in \[0, 0.15\] \[–\]"):
+            drawn_start_force(F, bad, 0)
+    # the evaluation's episodes start there: the first instant holds the drawn force, the record says so
+    d = PlantDistribution(spread_scale=1.0)
+    res = evaluate(SPEC, [3, 4], 40, workers=1, plants=d, plant_seed=9, n_plants=2, start_spread=0.1)
+    plants = d.samples(9, 2)
+    ep = run_episode(
+        EpisodeTask(
+            SPEC,
+            4,
+            40,
+            GraspParams().to_dict(),
+            plant_params=plants[1].params.to_dict(),
+            plant_options={k: v for k, v in vars(plants[1].options).items() if k != "friction"},
+            plant=1,
+            start_force=drawn_start_force(plants[1].params.F_ref, 0.1, 4, 1),
+        )
+    )
+    assert ep.episode.F_g[0] == pytest.approx(drawn_start_force(plants[1].params.F_ref, 0.1, 4, 1), abs=1e-9)
+    assert res["start_spread"] == 0.1
+    row = next(r for r in res["per_reference"] if (r["plant"], r["seed"]) == (1, 4))
+    assert row["force_err_mean_pct"] == pytest.approx(ep.summary()["force_err_mean_pct"], rel=1e-12)
+    with pytest.raises(ValueError, match="lock step"):
+        evaluate(ControllerSpec("cmaes-fast"), [3], 40, workers=1, start_spread=0.1)

@@ -195,6 +195,8 @@ CASES = [
     case("train student --out {d}/stu --set history=0", "StudentSettings.history must be ≥ 1 [agent steps]"),
     case("train student --out {d}/stu --set selection_seeds=[3]", "StudentSettings.selection_seeds: references apart"),
     case("train student --out {d}/stu --set plant=nowhere", "StudentSettings.plant / plant_spread"),
+    case("evaluate --start-spread 0.3", "--start-spread: must be in [0, 0.15] [–]"),
+    case("evaluate --controller cmaes-fast --start-spread 0.1", "--start-spread: cmaes-fast runs in lock step"),
     case("train student --out {d}/other", "other holds evaluation.json and no run.json: another command's folder"),
     case("bench updates --learners bc,sac", "--learners: unknown learner(s) ['sac']"),
     case("train finetune --method ppo --out {d}/ft", "FinetuneSettings.method must be one of td3, td3bc, iql"),

@@ -86,6 +86,7 @@ def test_the_record_written_as_toml_reads_back_as_the_same_scenario(tmp_path):
         ({"observation": "proximal"}, ("observation", "estimator"), "choose a model-based one"),
         ({"plant_options": {"friction": "viscous"}}, ("plant_options",), "not a plant option"),
         ({"plant_params": GraspParams(V_max=1.0)}, ("plant_params",), "V_max"),
+        ({"start_spread": 0.5}, ("start_spread",), "must be in [0, 0.15] [–]"),
     ],
 )
 def test_each_part_is_refused_naming_its_field(kwargs, fields, needle):

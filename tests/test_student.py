@@ -6,8 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from grasp_twin.learning.distil import _load_data, _round_dir
 from grasp_twin.learning.policy import PolicyController, PolicySettings, load_policy
+from grasp_twin.learning.rounds import load_data as _load_data
+from grasp_twin.learning.rounds import round_dir as _round_dir
 from grasp_twin.learning.runs import RunError
 from grasp_twin.learning.student import (
     EpisodeJob,
