@@ -309,11 +309,14 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
         teacher = make_controller(ControllerSpec(settings.teacher), p)  # privileged: the plant's own parameters
         teacher.reset(ref, x_t)
     net = load_policy(job.policy).net if job.policy is not None else None
+    if net is not None:
+        import torch  # on first use (seconds to import), once an episode, not a step
     mask = observation_mask(VARIANT)
     window = Window(settings.history, int(mask.sum()), 2)
     rng = np.random.default_rng(job.mix_seed)
     obs, applied, labels = [], [], []
-    F, TH = [loop.F_g], [x0[model.index("theta_g")]]
+    jaw = model.index("theta_g")
+    F, TH = [loop.F_g], [x0[jaw]]
     o = observe(loop.y, 0, ref, p.F_ref, mask)[0]
     w = window.reset(o)
     obs.append(o)
@@ -322,8 +325,6 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
         u_t = np.asarray(teacher.act(x_t, k), dtype=float) if teacher is not None else None
         u = u_t
         if net is not None and (u_t is None or rng.random() >= job.beta):
-            import torch
-
             with torch.no_grad():
                 u = net(torch.from_numpy(w[None])).numpy()[0].astype(float)
         assert u is not None
@@ -335,7 +336,7 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
         if u_t is not None:
             labels.append(u_t)
         F.append(step.F_g)
-        TH.append(step.x[model.index("theta_g")])
+        TH.append(step.x[jaw])
         if step.end is not None:
             survived = False
             break
