@@ -1,5 +1,5 @@
-"""``grasp collect``, ``grasp train iql|td3|compare|residual|distil|student`` and ``grasp study scaling`` (the exported
-policy's commands are :mod:`grasp_twin.cli.policy`'s)."""
+"""``grasp collect``, ``grasp train iql|td3|compare|residual|residual-dagger|distil|student`` and ``grasp study
+scaling`` (the exported policy's commands are :mod:`grasp_twin.cli.policy`'s)."""
 
 from __future__ import annotations
 
@@ -513,6 +513,33 @@ def train_distil_cmd(
         _fail(str(exc), "--out")
     record_run(out, "train-distil")
     console.print(f"kept round {res['best']} → {res['best_policy']} (grasp export --run {out} --out FOLDER)")
+
+
+@train_app.command("residual-dagger")
+def train_residual_dagger_cmd(
+    out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/residual-dagger"),
+    workers: WorkersOpt = None,
+    ray_address: RayOpt = None,
+    settings: SetOpt = None,
+) -> None:
+    """A residual on the PID's force setpoint (on the adaptive EKF, proximal sensors), learned by DAgger from a
+    privileged label: the applied setpoint minus the surplus force it produced on the simulator, over the
+    randomised realistic plants; each round selected on plants of their own seed, one that loses a grasp there
+    never kept; rerun to resume (same settings). --set NAME=VALUE sets ResidualDaggerSettings (e.g.
+    plant_spread=1, rounds=4). The kept round is a residual folder: --controller residual:PATH."""
+    from grasp_twin.learning.residual_dagger import ResidualDaggerSettings, train_residual_dagger
+    from grasp_twin.learning.runs import RunError
+
+    s = _make(ResidualDaggerSettings, _overrides(ResidualDaggerSettings, settings), "--set")
+    _writable(out, "--out", "run.json")
+    try:
+        res = train_residual_dagger(s, out, workers=workers, ray_address=ray_address, log=console.print)
+    except RunError as exc:
+        _fail(str(exc), "--out")
+    record_run(out, "train-residual-dagger")
+    if res["curve"][res["best"]]["score"][0] != 0:
+        _fail(f"every round lost a grasp on the selection plants (see {out / 'curve.json'}); nothing to keep", "--set")
+    console.print(f"kept round {res['best']} → {res['best_policy']} (--controller residual:{res['best_policy']})")
 
 
 @train_app.command("student")

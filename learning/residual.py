@@ -76,7 +76,7 @@ from grasp_twin.model.task.history import Window, window_labels
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
 from .cards import digests
-from .weights import WEIGHTS, WeightsError, from_layers, load_weights, save_weights
+from .weights import WEIGHTS, WeightsError, from_layers, from_module, load_weights, save_weights
 
 BaseController = Literal["lqr", "pid"]
 BASES: tuple[str, ...] = get_args(BaseController)
@@ -334,13 +334,21 @@ def save_residual(
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     labels = config.labels(variant)
-    body = list(net.body)  # [Linear, act]×k, Linear, Tanh (residual_network's)
-    if len(body) < 2 or not isinstance(body[-1], torch.nn.Tanh):
-        raise ValueError("a residual network ends in a Linear layer and tanh")
-    flat, arch = from_layers(body[:-2], body[-2], net.mean, net.std)
+    if hasattr(net, "body"):
+        body = list(net.body)  # [Linear, act]×k, Linear, Tanh (residual_network's)
+        if len(body) < 2 or not isinstance(body[-1], torch.nn.Tanh):
+            raise ValueError("a residual network ends in a Linear layer and tanh")
+        flat, arch = from_layers(body[:-2], body[-2], net.mean, net.std)
+    else:  # a network of learning.weights (the DAgger residual's), its output in [−1, 1]
+        flat, arch = from_module(net)
+        if arch.output != "unit" or arch.outputs != config.action_size:
+            raise ValueError(f"a residual network gives {config.action_size} outputs in [−1, 1] (output 'unit')")
     save_weights(folder, flat)
     with atomic_path(folder / "policy.pt", suffix=".pt") as tmp:
-        torch.jit.script(net).save(str(tmp))
+        if hasattr(net, "body"):
+            torch.jit.script(net).save(str(tmp))
+        else:  # learning.weights' network: traced (its output kind is a Python constant)
+            torch.jit.trace(flat, torch.zeros(1, len(labels))).save(str(tmp))
     card = {
         "kind": CARD_KIND,
         **config.record(),

@@ -101,6 +101,9 @@ class Rounds:
     """A round's entry as a line of the log."""
     kept: Callable[[dict[str, Any]], bool] | None = None
     """Whether the best entry may be used at all (``best.json``'s ``kept``); None: not recorded."""
+    load: Callable[[Path], Any] | None = None
+    """A saved round's policy folder → its network, to train the next round from; None: a policy
+    folder's (:func:`learning.policy.load_policy`)."""
 
 
 def run_rounds(out: Path, rounds: Rounds, say: Callable[[str], None]) -> dict[str, Any]:
@@ -127,7 +130,7 @@ def run_rounds(out: Path, rounds: Rounds, say: Callable[[str], None]) -> dict[st
         gather_s = time.perf_counter() - t0
         parts.append(data)
         if sel_file.exists():  # trained and selected before: reload its weights for the next round
-            net = load_policy(policy_dir).net
+            net = load_policy(policy_dir).net if rounds.load is None else rounds.load(policy_dir)
             entry = json.loads(sel_file.read_text())
             curve.append(entry)
             say(rounds.line(entry))

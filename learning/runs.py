@@ -31,7 +31,7 @@ from grasp_twin.model.atomic import atomic_path, write_json_atomic
 from .datasets import describe_difference
 
 FORMAT = 2  # learner files of format 1 were whole pickles
-KINDS = ("iql", "td3", "iql-online", "distil", "distil-finetune", "student")
+KINDS = ("iql", "td3", "iql-online", "distil", "distil-finetune", "student", "residual-dagger")
 """iql-online: IQL fine-tuned online (learning.finetune), read as its best.pt; distil: learning.distil's rounds;
 student: learning.student's rounds (a privileged teacher, a sensing student);
 distil-finetune: a distilled policy fine-tuned online (learning.distil_finetune), read as its best/ folder."""

@@ -80,6 +80,7 @@ from grasp_twin.model.task.history import Window, windowed_episode
 from grasp_twin.model.task.loop import Loop
 from grasp_twin.model.task.metrics import episode_metrics
 from grasp_twin.oracle.harness import START_SPREAD_MAX, drawn_start_force
+from grasp_twin.oracle.registry import ControllerSpec, parse_controller
 
 from .distil import REFERENCE_RATE_BOUND, InputScale
 from .rounds import Rounds, fresh_init, run_rounds, successor
@@ -108,7 +109,8 @@ class StudentSettings:
     sensors: str = "realistic"
     """The student's sensor model (its channels are the proximal ones)."""
     teacher: str = "pid"
-    """The teacher, a registry controller designed on each drawn plant's own parameters, on the true state."""
+    """The teacher, ``NAME[:key=value,…]`` (:func:`oracle.registry.parse_controller`): an oracle of the
+    registry designed on each drawn plant's own parameters, reading the true state."""
     history: int = setting(8, "agent steps", min=1, min_inclusive=True, max=64)
     """k, the student's window of (proximal observation, voltage) slots [agent steps]."""
     hidden: tuple[int, ...] = (256, 256)
@@ -172,6 +174,13 @@ class StudentSettings:
         if not self.hidden or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden):
             raise SettingError(f"StudentSettings.hidden: widths ≥ 1 [units], got {list(self.hidden)}")
         self.distribution()  # the preset and the spread: refused here, before any work
+        self.teacher_spec()
+
+    def teacher_spec(self) -> ControllerSpec:
+        try:
+            return parse_controller(self.teacher)
+        except ValueError as exc:
+            raise SettingError(f"StudentSettings.teacher: {exc}") from None
 
     def distribution(self) -> PlantDistribution:
         try:
@@ -285,7 +294,7 @@ def sensor_seed(job: EpisodeJob) -> int:
 
 def run_episode(job: EpisodeJob) -> dict[str, Any]:
     """One episode (module docstring): the windows the student saw, the teacher's labels, the metrics."""
-    from grasp_twin.oracle.registry import ControllerSpec, make_controller
+    from grasp_twin.oracle.registry import make_controller
 
     from .policy import load_policy
 
@@ -306,7 +315,7 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
     x_t = truth.reset(ideal.measure(x0))
     teacher = None
     if job.label or job.policy is None:
-        teacher = make_controller(ControllerSpec(settings.teacher), p)  # privileged: the plant's own parameters
+        teacher = make_controller(settings.teacher_spec(), p)  # privileged: the plant's own parameters
         teacher.reset(ref, x_t)
     net = load_policy(job.policy).net if job.policy is not None else None
     if net is not None:

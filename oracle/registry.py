@@ -15,6 +15,7 @@ from typing import Any
 
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.registry import Entry, Registry
+from grasp_twin.model.settings import SettingError, parse_value
 
 from .cmaes import CMAESOracle, CMAESSettings
 from .fast_cmaes import FastCMAESOracle, FastCMAESSettings
@@ -95,3 +96,27 @@ def make_controller(spec: ControllerSpec, params: GraspParams, friction: str = "
     if "friction" in {f.name for f in dataclasses.fields(settings_cls)}:
         overrides.setdefault("friction", friction)
     return cls(params, settings_cls(**overrides))
+
+
+def parse_controller(text: str) -> ControllerSpec:
+    """``NAME[:key=value,…]`` → the spec of an oracle of this package with those settings, each value read
+    as its field's type (:func:`model.settings.parse_value`) and the record built once (ranges checked);
+    a one-line ``ValueError`` naming what was wrong otherwise. A learned controller is not named here:
+    its ``policy:PATH`` is a folder, not a setting."""
+    name, _, pairs = text.partition(":")
+    if name not in oracle_names():
+        raise ValueError(f"controller {text!r}: one of {', '.join(oracle_names())}, optionally NAME:key=value,…")
+    cls = _classes(name)[0]
+    settings: dict[str, Any] = {}
+    for item in filter(None, pairs.split(",")):
+        key, eq, value = (s.strip() for s in item.partition("="))
+        if not eq or cls is None:
+            raise ValueError(f"controller {text!r}: settings are key=value pairs of {name}'s settings, got {item!r}")
+        try:
+            settings[key] = parse_value(cls, key, value)
+        except SettingError as exc:
+            raise ValueError(f"controller {text!r}: {exc}") from None
+    try:
+        return ControllerSpec(name, settings)
+    except SettingError as exc:
+        raise ValueError(f"controller {text!r}: {exc}") from None

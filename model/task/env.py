@@ -178,7 +178,10 @@ The static equilibrium of the episode's plant that holds F_ref at θ_g = θ_ref(
 velocities, holding currents), with a fresh reference drawn from ``np_random`` (or given
 as ``options={"reference": Reference}``). ``options={"params": GraspParams | dict}`` runs
 this episode on a plant with those parameters (domain randomisation, mismatch studies);
-a reset without it returns to the env's own parameters. ``EnvConfig(plant_spread=s)`` draws a new
+a reset without it returns to the env's own parameters. ``options={"start_force": F₀}`` [N] starts
+at the rest holding F₀ instead of F_ref (an offset start: ``oracle.harness.drawn_start_force`` draws
+one per reference and plant, as ``grasp evaluate --start-spread`` does; a start at F_ref exactly
+tells a controller with memory where F_ref lies on the plant). ``EnvConfig(plant_spread=s)`` draws a new
 plant per reset instead, from ``np_random``, around ``plant_preset`` (``model.realism.randomize``;
 the drawn parameters are ``env.plant_params``, the law is in ``settings()``). The action space stays the
 env's: a plant with another V_max saturates at its own.
@@ -715,9 +718,16 @@ class GraspForceEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         options = options or {}
-        unknown = set(options) - {"reference", "params"}
+        unknown = set(options) - {"reference", "params", "start_force"}
         if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: 'reference', 'params'")
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: 'reference', 'params', 'start_force'")
+        start_force = options.get("start_force")
+        if start_force is not None and (
+            isinstance(start_force, bool)
+            or not isinstance(start_force, (int, float))
+            or not 0.0 < float(start_force) < float("inf")
+        ):
+            raise ValueError(f"options['start_force'] must be a finite force > 0 [N], got {start_force!r}")
         ref = options.get("reference")
         if ref is not None and not isinstance(ref, Reference):
             raise TypeError(f"options['reference'] must be a model.reference.Reference, got {type(ref).__name__}")
@@ -737,7 +747,12 @@ class GraspForceEnv(gym.Env):
                     "give EnvConfig.terminal_penalty explicitly [reward units]"
                 )
         self.reference = ref if ref is not None else sample_reference(self.np_random)
-        start = equilibrium(self.plant_params, theta_g=float(self.reference(0.0)), options=self.options)
+        start = equilibrium(
+            self.plant_params,
+            theta_g=float(self.reference(0.0)),
+            force=None if start_force is None else float(start_force),
+            options=self.options,
+        )
         self.x = start.x
         self.u_start = np.asarray(start.u, dtype=float)
         """The starting equilibrium's holding voltages, V_−1 of the ΔV term [V]."""
