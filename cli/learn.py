@@ -522,8 +522,8 @@ def train_residual_dagger_cmd(
     ray_address: RayOpt = None,
     settings: SetOpt = None,
 ) -> None:
-    """A residual on the PID's force setpoint (on the adaptive EKF, proximal sensors), learned by DAgger from a
-    privileged label: the applied setpoint minus the surplus force it produced on the simulator, over the
+    """A residual on the PID's setpoints, force and jaw (on the adaptive EKF, proximal sensors), learned by DAgger
+    from a privileged label: each applied setpoint less the error it left on the simulator's true plant, over the
     randomised realistic plants; each round selected on plants of their own seed, one that loses a grasp there
     never kept; rerun to resume (same settings). --set NAME=VALUE sets ResidualDaggerSettings (e.g.
     plant_spread=1, rounds=4). The kept round is a residual folder: --controller residual:PATH."""

@@ -18,7 +18,13 @@ one. ``ResidualConfig(target="force")`` corrects the base's force SETPOINT inste
     u_k = sat( u_base(x̂_k, k; F*_j) ),     F*_j = F_ref + ΔF_max·clip(π(o_j), −1, 1),
 
 one entry (the common mode, which alone sets the force; the jaw angle is left to the base's own
-loops, whose angle error is already what the goal asks to keep), ΔF_max [N] its bound. The base
+loops), ΔF_max [N] its bound. ``target="setpoints"`` (the PID base) moves the jaw's reference as well,
+
+    θ*_k = θ_ref(t_k) + Δθ_max·a_2,j        [rad]
+
+the reference of the PID's outer jaw loop and of its feedforward (``act(…, angle_offset=…)``), so that a
+correction can make up for the estimator's jaw error on the motor side (a lag that turns with the
+motion's direction on the realistic transmission), which the base's integrators, tracking θ̂_g, cannot. The base
 takes the setpoint through ``act(x, k, force_target=F*)``: its feedforward moved to hold F* on the
 nominal model (``Feedforward.force_slope``), the LQR's force integral on F̂_g − F*, so a constant
 correction shifts the force the loop holds by itself. The observation is the same; its u_base is
@@ -80,10 +86,11 @@ from .weights import WEIGHTS, WeightsError, from_layers, from_module, load_weigh
 
 BaseController = Literal["lqr", "pid"]
 BASES: tuple[str, ...] = get_args(BaseController)
-Target = Literal["voltage", "force"]
+Target = Literal["voltage", "force", "setpoints"]
 TARGETS: tuple[str, ...] = get_args(Target)
 CARD_KIND = "residual"
 _FORCE_FIELDS = ("target", "delta_f_max")  # absent from the card and record of a voltage residual (as before them)
+_ANGLE_FIELDS = ("delta_theta_max",)  # absent but for the setpoints target (force-target cards as before it)
 
 
 @dataclass(frozen=True)
@@ -94,7 +101,8 @@ class ResidualConfig:
     """The classical controller under the correction, designed on the nominal model."""
     target: Target = "voltage"
     """What the correction moves: "voltage", ΔV_max·a added to the base's voltages (a ∈ [−1, 1]²);
-    "force", the base's force setpoint F* = F_ref + ΔF_max·a (a ∈ [−1, 1], one entry: the common mode)."""
+    "force", the base's force setpoint F* = F_ref + ΔF_max·a (a ∈ [−1, 1], one entry: the common mode);
+    "setpoints", that and the jaw's reference θ_ref + Δθ_max·a_2 (the PID base only)."""
     delta_v_max: float = setting(2.0, "V", min=0.0, max=48.0)
     """ΔV_max, the bound of each motor's correction [V] (target "voltage"); at most 48 V, the whole
     actuator range 2·V_max (a larger bound only saturates)."""
@@ -102,6 +110,9 @@ class ResidualConfig:
     """ΔF_max, the bound of the force setpoint's correction [N] (target "force"): about the mean force error of
     the PID on the adaptive EKF on the training plants (0.65 N); at most 2.5 N, the env's force band
     (a correction beyond it moves the setpoint out of the grasp)."""
+    delta_theta_max: float = setting(0.1, "rad", min=0.0, max=0.5)
+    """Δθ_max, the bound of the jaw reference's correction [rad] (target "setpoints"): about twice the PID's
+    mean jaw error on the adaptive EKF on the realistic plants (0.03–0.05 rad)."""
     action_repeat: int = setting(1, "control steps", min=1, min_inclusive=True, max=1000)
     """r: the correction is held for r control steps; the base controller runs every step [control steps]."""
     include_estimate: bool = True
@@ -114,15 +125,27 @@ class ResidualConfig:
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.target == "setpoints" and self.base != "pid":
+            raise SettingError(
+                f"ResidualConfig.target 'setpoints' moves the PID's jaw reference; base {self.base!r} has none (pid)"
+            )
 
     @property
     def action_size(self) -> int:
-        """Entries of the normalised correction a: 2 (a voltage per motor) or 1 (the force setpoint)."""
+        """Entries of the normalised correction a: 2 (a voltage per motor, or force and jaw setpoints) or 1
+        (the force setpoint)."""
         return 1 if self.target == "force" else 2
 
     @property
-    def bound(self) -> float:
-        """The correction's bound: ΔV_max [V] or ΔF_max [N]."""
+    def setpoint(self) -> bool:
+        """Whether the correction moves the base's setpoints (force, or force and jaw), not its voltages."""
+        return self.target != "voltage"
+
+    @property
+    def bound(self) -> float | np.ndarray:
+        """The correction's bound: ΔV_max [V], ΔF_max [N], or [ΔF_max [N], Δθ_max [rad]]."""
+        if self.target == "setpoints":
+            return np.array([self.delta_f_max, self.delta_theta_max])
         return self.delta_f_max if self.target == "force" else self.delta_v_max
 
     def labels(self, variant: ObservationVariant) -> list[tuple[str, str]]:
@@ -139,7 +162,21 @@ class ResidualConfig:
         if self.target == "voltage":
             for name in _FORCE_FIELDS:
                 out.pop(name)
+        if self.target != "setpoints":
+            for name in _ANGLE_FIELDS:
+                out.pop(name)
         return out
+
+
+def base_at_setpoints(base, x_hat: np.ndarray, k: int, config: ResidualConfig, correction: np.ndarray, F_ref: float):
+    """The base's voltages at step k at the corrected setpoints (``config.setpoint``): F* = F_ref + ΔF [N] and,
+    for the setpoints target, the jaw reference moved by Δθ [rad]; the one definition of the env and the
+    controller."""
+    if config.target == "setpoints":
+        return np.asarray(
+            base.act(x_hat, k, force_target=F_ref + correction[0], angle_offset=correction[1]), dtype=float
+        )
+    return np.asarray(base.act(x_hat, k, force_target=F_ref + correction[0]), dtype=float)
 
 
 def residual_labels(variant: ObservationVariant, include_estimate: bool, include_base: bool) -> list[tuple[str, str]]:
@@ -206,7 +243,7 @@ class ResidualEnv(gym.Env):
         voltage at F_ref with its integrators held: the step itself runs it at the corrected setpoint)."""
         assert self.x_hat is not None
         c = self.config
-        self._u_base = np.asarray(self.base.act(self.x_hat, self.env.steps, advance=c.target != "force"), dtype=float)
+        self._u_base = np.asarray(self.base.act(self.x_hat, self.env.steps, advance=not c.setpoint), dtype=float)
         o = residual_observation(obs, self.x_hat, self._u_base, c.include_estimate, c.include_base)
         if self._window is None:
             return o
@@ -225,7 +262,7 @@ class ResidualEnv(gym.Env):
         c = self.config
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (c.action_size,) or not np.all(np.isfinite(a)):
-            bound = "ΔF_max" if c.target == "force" else "ΔV_max"
+            bound = {"force": "ΔF_max", "setpoints": "(ΔF_max, Δθ_max)"}.get(c.target, "ΔV_max")
             raise ValueError(
                 f"the residual's action must be {c.action_size} finite value{'s' * (c.action_size > 1)} "
                 f"in [-1, 1] (the correction / {bound}), got {a.tolist() if a.size < 10 else a.shape}"
@@ -235,11 +272,9 @@ class ResidualEnv(gym.Env):
         vmax, plant_vmax = self.design.V_max, self.env.plant_params.V_max
         total = 0.0
         for i in range(c.action_repeat):
-            if c.target == "force":  # the base at the corrected setpoint, every control step
-                self._u_base = np.asarray(
-                    self.base.act(self.x_hat, self.env.steps, force_target=self.design.F_ref + correction[0]),
-                    dtype=float,
-                )
+            if c.setpoint:  # the base at the corrected setpoints, every control step
+                k, F_ref = self.env.steps, self.design.F_ref
+                self._u_base = base_at_setpoints(self.base, self.x_hat, k, c, correction, F_ref)
                 u = np.clip(self._u_base, -vmax, vmax)
             else:
                 if i:
@@ -412,6 +447,7 @@ def load_residual(path: str | Path) -> LoadedResidual:
             "target",
             "delta_v_max",
             "delta_f_max",
+            "delta_theta_max",
             "action_repeat",
             "include_estimate",
             "include_base",
@@ -463,6 +499,7 @@ __all__ = [
     "ResidualConfig",
     "ResidualEnv",
     "ResidualError",
+    "base_at_setpoints",
     "load_residual",
     "make_residual_env",
     "residual_labels",

@@ -31,7 +31,14 @@ from grasp_twin.model.task.history import Window
 from grasp_twin.oracle.harness import NotReset, check_state
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
-from .residual import ResidualConfig, ResidualError, load_residual, residual_labels, residual_observation
+from .residual import (
+    ResidualConfig,
+    ResidualError,
+    base_at_setpoints,
+    load_residual,
+    residual_labels,
+    residual_observation,
+)
 
 
 def estimator_text(spec: EstimatorSpec) -> str:
@@ -198,7 +205,7 @@ class ResidualController:
                 f"Measurement y (it has wants_measurement = True), got {type(y).__name__}"
             )
         c = self.config
-        force, new = c.target == "force", k % c.action_repeat == 0
+        force, new = c.setpoint, k % c.action_repeat == 0
         # the base's voltage: what the correction adds to, or (force target) the observation's u_base at F_ref with
         # the integrators held, needed only when a new setpoint is chosen
         u_base = np.asarray(self.base.act(x, k, advance=not force), dtype=float) if new or not force else None
@@ -213,7 +220,7 @@ class ResidualController:
             self.last_correction = c.bound * self._a
         vmax = self.params.V_max
         if force:
-            return np.clip(self.base.act(x, k, force_target=self.params.F_ref + self.last_correction[0]), -vmax, vmax)
+            return np.clip(base_at_setpoints(self.base, x, k, c, self.last_correction, self.params.F_ref), -vmax, vmax)
         return np.clip(u_base + self.last_correction, -vmax, vmax)
 
     def linear_law(self, theta: float, x_op: np.ndarray, y_op: np.ndarray, u_op: np.ndarray, channels: tuple[str, ...]):
@@ -236,6 +243,8 @@ class ResidualController:
                 f"{c.history}) or a held correction (action_repeat {c.action_repeat})"
             )
         base = controller_law(self.base, theta, x_op)
+        if c.target == "setpoints":
+            raise TypeError(f"controller {self.name!r}: no linear law for the setpoints target yet (force only)")
         if c.target == "force":
             return self._force_law(base, theta, x_op, y_op, u_op, channels)
         from grasp_twin.oracle.stability import Linear

@@ -1,11 +1,12 @@
-"""A residual on the PID's force setpoint, learned by DAgger from a privileged label.
+"""A residual on the PID's setpoints (force and jaw), learned by DAgger from a privileged label.
 
-The sensorless task's second learned arm. The controller is :mod:`learning.residual`'s force-target
+The sensorless task's second learned arm. The controller is :mod:`learning.residual`'s setpoint
 residual, run as it is everywhere (``--controller residual:PATH``): the PID designed on the nominal
-model, on the adaptive EKF's estimate from proximal-only sensors, its force setpoint moved by a network
-reading a window of (o, previous correction) slots,
+model, on the adaptive EKF's estimate from proximal-only sensors, its force setpoint and (target
+"setpoints", the default) its jaw reference moved by a network reading a window of (o, previous
+correction) slots,
 
-    F*_k = F_ref + ΔF_max·a_k,   a_k = π(w_k) ∈ [−1, 1].
+    F*_k = F_ref + ΔF_max·a_1,k,   θ*_k = θ_ref(t_k) + Δθ_max·a_2,k,   a_k = π(w_k) ∈ [−1, 1]².
 
 What is new is how π is learnt: not by reinforcement (:mod:`learning.residual_train`) but by
 regression on a label that only the simulator knows. The base holds, at quasi-steady state, a force
@@ -15,7 +16,9 @@ F_ref is then F_ref − b/g; with g = 1 the label of step k is
 
     a*_k = clip( a_k − (F_k+1 − F_ref)/ΔF_max, −1, 1 )        [–]
 
-(F_k+1 the true force after the step): the applied setpoint minus the surplus it produced. It is a
+(F_k+1 the true force after the step): the applied setpoint minus the surplus it produced; and the
+jaw's likewise, a*_2,k = clip(a_2,k − (θ_g,k+1 − θ_ref,k+1)/Δθ_max, −1, 1), since the base holds its
+estimate θ̂_g on θ* and the true jaw sits off it by the estimate's error. Each is a
 function of what the loop visited and bounded, unlike a privileged controller's voltage, whose high
 gains on errors the student cannot see saturate its labels (``docs/results/sensorless.md``); and
 where g ≠ 1 the rounds' fixed point a = −b/(g·ΔF_max) is still the right one (each round moves a by
@@ -47,7 +50,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -83,8 +86,12 @@ class ResidualDaggerSettings:
     """The sensor model (proximal channels)."""
     scale_weight: float = setting(0.74, "–", min=0.0, min_inclusive=True, max=1.0)
     """The adaptive EKF's ``scale_weight`` (the base's estimator, ``ekf-adaptive``) [–]."""
+    target: Literal["force", "setpoints"] = "setpoints"
+    """What the correction moves: the force setpoint, or the force setpoint and the jaw's reference."""
     delta_f_max: float = setting(2.5, "N", min=0.0, max=2.5)
     """ΔF_max, the bound of the setpoint's correction [N]; at most 2.5 N, the env's force band."""
+    delta_theta_max: float = setting(0.1, "rad", min=0.0, max=0.5)
+    """Δθ_max, the bound of the jaw reference's correction [rad] (target "setpoints")."""
     history: int = setting(8, "agent steps", min=1, min_inclusive=True, max=64)
     """k, the window of (o, previous correction) slots [agent steps]."""
     hidden: tuple[int, ...] = (128, 128)
@@ -151,8 +158,14 @@ class ResidualDaggerSettings:
         return cls(**(record | tuples))
 
     def config(self) -> ResidualConfig:
-        """The residual it trains: the force target on the PID, x̂ and u_base in o, a window."""
-        return ResidualConfig(base="pid", target="force", delta_f_max=self.delta_f_max, history=self.history)
+        """The residual it trains: the PID's setpoints, x̂ and u_base in o, a window."""
+        return ResidualConfig(
+            base="pid",
+            target=self.target,
+            delta_f_max=self.delta_f_max,
+            delta_theta_max=self.delta_theta_max,
+            history=self.history,
+        )
 
     def estimator(self) -> EstimatorSpec:
         return EstimatorSpec("ekf-adaptive", scale_weight=self.scale_weight, structure=self.plant)
@@ -175,10 +188,11 @@ class ResidualDaggerSettings:
         return range(start, start + self.rollouts)
 
 
-def label(a: float, force_err: float, delta_f_max: float) -> float:
-    """a* = clip(a − (F − F_ref)/ΔF_max, −1, 1): the normalised setpoint that would have held F_ref
-    (module docstring), from the applied one a [–] and the true force error after the step [N]."""
-    return float(np.clip(a - force_err / delta_f_max, -1.0, 1.0))
+def label(a: float, error: float, bound: float) -> float:
+    """a* = clip(a − e/bound, −1, 1): the normalised setpoint that would have held the reference (module
+    docstring), from the applied one a [–] and the true error after the step (F − F_ref [N] with ΔF_max [N],
+    or θ_g − θ_ref [rad] with Δθ_max [rad])."""
+    return float(np.clip(a - error / bound, -1.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -209,13 +223,15 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
     survived = True
     for _k in range(s.steps):
         if net is None:
-            a = np.zeros(1)
+            a = np.zeros(s.config().action_size)
         else:
             with torch.no_grad():
                 a = net(torch.from_numpy(np.asarray(obs, np.float32)[None])).numpy()[0].astype(float)
         nxt, _r, terminated, truncated, info = env.step(a)
         W.append(obs)
-        labels.append(label(float(a[0]), float(info["force_err"]), s.delta_f_max))
+        errors = (info["force_err"], info["angle_err"])
+        bounds = (s.delta_f_max, s.delta_theta_max)
+        labels.append([label(float(a[i]), float(errors[i]), bounds[i]) for i in range(len(a))])
         F.append(info["F_g"])
         TH.append(info["theta_ref"] + info["angle_err"])
         U.append(info["u"])
@@ -232,7 +248,7 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
     if job.label:
         out |= {
             "obs": np.array(W, dtype=np.float32),
-            "labels": np.array(labels, dtype=np.float32).reshape(n, 1),
+            "labels": np.array(labels, dtype=np.float32).reshape(n, s.config().action_size),
             "k": np.arange(n),
         }
     return out
@@ -271,7 +287,8 @@ def score(sel: dict[str, Any]) -> tuple[int, float]:
 
 def architecture(s: ResidualDaggerSettings) -> Architecture:
     n = len(s.config().labels("proximal"))
-    return Architecture(inputs=n, hidden=tuple(s.hidden), outputs=1, activation="tanh", output="unit")
+    outputs = s.config().action_size
+    return Architecture(inputs=n, hidden=tuple(s.hidden), outputs=outputs, activation="tanh", output="unit")
 
 
 def new_network(s: ResidualDaggerSettings, data: dict[str, np.ndarray]):

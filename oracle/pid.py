@@ -89,16 +89,24 @@ class DecoupledPID:
         (kpc, _, kdc), (kpd, _, kdd) = self.gains_c, self.gains_d
         return Pc, Pd, kpc * Pc + kdc * Qc, kpd * Pd + kdd * Qd
 
-    def act(self, x: np.ndarray, k: int, force_target: float | None = None, advance: bool = True) -> np.ndarray:
+    def act(
+        self,
+        x: np.ndarray,
+        k: int,
+        force_target: float | None = None,
+        advance: bool = True,
+        angle_offset: float = 0.0,
+    ) -> np.ndarray:
         """The voltages [V] at step k from the estimate x. ``force_target`` [N]: the force setpoint F* of
         this step instead of F_ref: the feedforward's state and voltages moved to hold it,
         x_ff + ∂x_ff/∂F·(F* − F_ref) (the common-mode angle that holds F* on the model; None: F_ref, the
-        law above exactly). ``advance`` False: the voltage the law commands now, the integrators left as
-        they are."""
+        law above exactly). ``angle_offset`` [rad]: the jaw's reference of this step moved by it, θ_ref + Δθ
+        (the outer loop's error and the feedforward's target; its rate unchanged). ``advance`` False: the
+        voltage the law commands now, the integrators left as they are."""
         if self.reference is None:
             raise NotReset(self.name)
         t = k * T_CONTROL
-        ref, rate = float(self.reference(t)), float(self.reference.rate(t))
+        ref, rate = float(self.reference(t)) + float(angle_offset), float(self.reference.rate(t))
         e_jaw = ref - x[_THG]
         target = ref + self.k_outer * self._z[2]
         x_ff, u_ff = self.ff.at(target, rate)

@@ -113,13 +113,16 @@ def test_the_setpoint_hook_keeps_the_law_and_a_constant_offset_moves_the_held_fo
     assert out.episode.F_g[-1] - p.F_ref == pytest.approx(0.5, abs=5e-3)
 
 
-def test_force_env_is_one_loop_with_the_controller_and_bounded(tmp_path, realistic):
+@pytest.mark.parametrize("target", ["force", "setpoints"])
+def test_force_env_is_one_loop_with_the_controller_and_bounded(tmp_path, realistic, target):
     """A non-zero correction: the env's greedy steps and the harness's controller give the same voltages
-    (noise-free proximal sensors); every correction within ±ΔF_max, the action one entry."""
+    (noise-free proximal sensors); every correction within its bounds (±ΔF_max, and ±Δθ_max for the jaw),
+    the action one entry per setpoint."""
     import torch
 
     design, plant, ref, ekf = realistic
-    cfg = ResidualConfig(base="pid", target="force", delta_f_max=0.8, action_repeat=2, history=2)
+    cfg = ResidualConfig(base="pid", target=target, delta_f_max=0.8, delta_theta_max=0.05, action_repeat=2, history=2)
+    n_a = cfg.action_size
     folder = _save(tmp_path / "n", cfg, _net(cfg, scale=0.05, seed=3))
     sensors = SensorSpec("ideal", "proximal")
     res = make_controller(ControllerSpec("residual", {"path": str(folder)}), design)
@@ -127,7 +130,7 @@ def test_force_env_is_one_loop_with_the_controller_and_bounded(tmp_path, realist
     env = ResidualEnv(
         GraspForceEnv(plant_preset="realistic", observation="proximal", sensors=sensors, max_steps=60), cfg, ekf
     )
-    assert env.action_space.shape == (1,) and cfg.labels("proximal")[-1] == ("a_1[t]", "–")
+    assert env.action_space.shape == (n_a,) and cfg.labels("proximal")[-1] == (f"a_{n_a}[t]", "–")
     scripted = load_residual(folder).net
     obs, _ = env.reset(seed=0, options={"reference": ref, "params": plant.params})
     us, corrections = [], set()
@@ -141,10 +144,11 @@ def test_force_env_is_one_loop_with_the_controller_and_bounded(tmp_path, realist
     np.testing.assert_array_equal(np.array(us), out.episode.U[1::2])
     env.reset(seed=1)
     for a in (-30.0, 30.0):
-        _, _, _, _, info = env.step(np.array([a], np.float32))
+        _, _, _, _, info = env.step(np.full(n_a, a, np.float32))
         assert abs(info["correction"][0]) == pytest.approx(0.8)  # clipped at ±ΔF_max
-    with pytest.raises(ValueError, match="1 finite value in"):
-        env.step(np.zeros(2, np.float32))
+        assert n_a == 1 or abs(info["correction"][1]) == pytest.approx(0.05)  # and at ±Δθ_max
+    with pytest.raises(ValueError, match=f"{n_a} finite value"):
+        env.step(np.zeros(3, np.float32))
 
 
 def test_cards_voltage_unchanged_and_old_cards_load_as_voltage(tmp_path):
