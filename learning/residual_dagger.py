@@ -92,26 +92,30 @@ class ResidualDaggerSettings:
     """ΔF_max, the bound of the setpoint's correction [N]; at most 2.5 N, the env's force band."""
     delta_theta_max: float = setting(0.1, "rad", min=0.0, max=0.5)
     """Δθ_max, the bound of the jaw reference's correction [rad] (target "setpoints")."""
-    history: int = setting(8, "agent steps", min=1, min_inclusive=True, max=64)
+    history: int = setting(4, "agent steps", min=1, min_inclusive=True, max=64)
     """k, the window of (o, previous correction) slots [agent steps]."""
-    hidden: tuple[int, ...] = (128, 128)
+    hidden: tuple[int, ...] = (64, 64)
     """Widths of the hidden layers [units] (tanh)."""
-    base_episodes: int = setting(16, "episodes", min=1, min_inclusive=True, max=10_000)
+    base_episodes: int = setting(48, "episodes", min=1, min_inclusive=True, max=10_000)
     """Round 0: the base alone, on training references 0 … n − 1, one plant each [episodes]."""
-    rounds: int = setting(6, "rounds", min=0, min_inclusive=True, max=1000)
+    rounds: int = setting(3, "rounds", min=0, min_inclusive=True, max=1000)
     """DAgger rounds after round 0 [rounds]."""
-    rollouts: int = setting(16, "episodes", min=1, min_inclusive=True, max=10_000)
+    rollouts: int = setting(32, "episodes", min=1, min_inclusive=True, max=10_000)
     """Episodes of each DAgger round, each on a new plant and reference [episodes]."""
-    steps: int = setting(3000, "control steps", min=10, min_inclusive=True, max=1_000_000)
-    """Episode length [control steps of 1 ms]."""
+    steps: int = setting(1000, "control steps", min=10, min_inclusive=True, max=1_000_000)
+    """Length of a training episode [control steps of 1 ms]: shorter than the evaluations' so that the
+    same compute sees more plants (the label's relation does not depend on the time)."""
+    selection_steps: int = setting(3000, "control steps", min=10, min_inclusive=True, max=1_000_000)
+    """Length of a selection episode [control steps of 1 ms], the evaluations' 3 s."""
     updates: int = setting(4000, "updates", min=1, min_inclusive=True, max=10_000_000)
     """Gradient steps of each round's training [updates]."""
     batch: int = setting(256, "samples", min=1, min_inclusive=True, max=1_000_000)
     """Minibatch size [samples]."""
     learning_rate: float = setting(1e-3, "–", min=0.0, max=1.0)
     """Adam's step size at the start of a round, cosine-decayed to 1 % by its end [–]."""
-    lambda_T: float = setting(1.0, "–", min=0.0, min_inclusive=True, max=1e6)
-    """λ_T, weight of the temporal smoothness term [–]."""
+    lambda_T: float = setting(10.0, "–", min=0.0, min_inclusive=True, max=1e6)
+    """λ_T, weight of the temporal smoothness term [–]: high, so that the correction moves slowly (a bias
+    of the plant, not the label's step-to-step noise from the jaw's friction)."""
     plant_seed: int = setting(10, "–", min=0, min_inclusive=True, max=2**31 - 1)
     """Seed of the training plants [–]; not 0 or 1."""
     selection_plant_seed: int = setting(3, "–", min=0, min_inclusive=True, max=2**31 - 1)
@@ -154,7 +158,10 @@ class ResidualDaggerSettings:
 
     @classmethod
     def from_record(cls, record: dict[str, Any]) -> ResidualDaggerSettings:
-        tuples = {"hidden": tuple(record["hidden"]), "selection_seeds": tuple(record["selection_seeds"])}
+        tuples: dict[str, Any] = {
+            "hidden": tuple(record["hidden"]),
+            "selection_seeds": tuple(record["selection_seeds"]),
+        }
         return cls(**(record | tuples))
 
     def config(self) -> ResidualConfig:
@@ -170,14 +177,14 @@ class ResidualDaggerSettings:
     def estimator(self) -> EstimatorSpec:
         return EstimatorSpec("ekf-adaptive", scale_weight=self.scale_weight, structure=self.plant)
 
-    def env(self) -> ResidualEnv:
+    def env(self, steps: int) -> ResidualEnv:
         return make_residual_env(
             self.config(),
             self.estimator(),
             plant_preset=self.plant,
             plant_spread=None,  # each episode's plant is given at reset
             sensors=SensorSpec(self.sensors, "proximal"),
-            max_steps=self.steps,
+            max_steps=steps,
         )
 
     def episodes(self, r: int) -> range:
@@ -211,7 +218,8 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
     s = ResidualDaggerSettings.from_record(job.settings)
     plant = PlantDistribution(s.plant, spread_scale=s.plant_spread).plant(job.plant_seed, job.plant_index)
     p = plant.params
-    env = s.env()
+    steps = s.steps if job.label else s.selection_steps
+    env, n_a = s.env(steps), s.config().action_size
     ref = reference_from_seed(job.reference_seed)
     F0 = drawn_start_force(p.F_ref, s.start_spread, job.reference_seed, job.plant_index)
     seed = int(np.random.SeedSequence([job.plant_seed, job.plant_index, job.reference_seed]).generate_state(1)[0])
@@ -221,17 +229,17 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
         import torch  # on first use, once an episode
     W, labels, F, TH, U = [], [], [], [], []
     survived = True
-    for _k in range(s.steps):
+    bounds = (s.delta_f_max, s.delta_theta_max)
+    for _k in range(steps):
         if net is None:
-            a = np.zeros(s.config().action_size)
+            a = np.zeros(n_a)
         else:
             with torch.no_grad():
                 a = net(torch.from_numpy(np.asarray(obs, np.float32)[None])).numpy()[0].astype(float)
         nxt, _r, terminated, truncated, info = env.step(a)
         W.append(obs)
         errors = (info["force_err"], info["angle_err"])
-        bounds = (s.delta_f_max, s.delta_theta_max)
-        labels.append([label(float(a[i]), float(errors[i]), bounds[i]) for i in range(len(a))])
+        labels.append([label(float(a[i]), float(errors[i]), bounds[i]) for i in range(n_a)])
         F.append(info["F_g"])
         TH.append(info["theta_ref"] + info["angle_err"])
         U.append(info["u"])
@@ -248,7 +256,7 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
     if job.label:
         out |= {
             "obs": np.array(W, dtype=np.float32),
-            "labels": np.array(labels, dtype=np.float32).reshape(n, s.config().action_size),
+            "labels": np.array(labels, dtype=np.float32).reshape(n, n_a),
             "k": np.arange(n),
         }
     return out

@@ -35,6 +35,7 @@ TINY = ResidualDaggerSettings(
     rounds=1,
     rollouts=1,
     steps=40,
+    selection_steps=40,
     updates=30,
     batch=16,
     selection_plants=1,
@@ -60,7 +61,7 @@ def test_the_base_alones_mean_label_removes_a_biased_plants_force_error():
     # most of the base's force error (measured here: 8.1 % → 1.0 % on this plant over 3 s)
     s = ResidualDaggerSettings(steps=1500, history=1, plant_spread=0.25, target="force")
     plant = PlantDistribution("realistic", spread_scale=0.25).plant(10, 0)
-    env = s.env()
+    env = s.env(s.steps)
 
     def episode(a: float) -> tuple[np.ndarray, np.ndarray]:
         env.reset(seed=0, options={"params": plant.params, "reference": reference_from_seed(0)})
@@ -84,7 +85,7 @@ def test_the_jaw_correction_moves_the_reference_the_base_holds_its_estimate_on()
     from grasp_twin.model.names import STATE_NAMES
 
     s = ResidualDaggerSettings(steps=1200, history=1)
-    env, j = s.env(), STATE_NAMES.index("theta_g")
+    env, j = s.env(s.steps), STATE_NAMES.index("theta_g")
     offsets = {}
     for a2 in (0.0, 0.5):
         env.reset(seed=0, options={"reference": reference_from_seed(0)})
