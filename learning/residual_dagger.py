@@ -46,7 +46,6 @@ on) and ``selection.json``; ``curve.json``, ``best.json``. A rerun resumes; othe
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -64,7 +63,7 @@ from grasp_twin.model.task.metrics import episode_metrics
 from grasp_twin.oracle.harness import START_SPREAD_MAX, drawn_start_force
 
 from .residual import ResidualConfig, ResidualEnv, load_residual, make_residual_env, save_residual
-from .rounds import Rounds, fresh_init, run_rounds, successor
+from .rounds import Rounds, caps_fit, fresh_init, run_rounds
 from .runs import check_record
 from .student import RESERVED_PLANT_SEEDS
 from .weights import Architecture
@@ -318,36 +317,10 @@ def new_network(s: ResidualDaggerSettings, data: dict[str, np.ndarray]):
 
 
 def train_round(net, data: dict[str, np.ndarray], s: ResidualDaggerSettings, r: int) -> dict[str, float]:
-    """``updates`` Adam steps of the module docstring's loss; minibatches seeded by (seed, r)."""
-    import torch
-
-    gen = torch.Generator().manual_seed(s.seed * 1_000 + r)
-    obs = torch.as_tensor(data["obs"], dtype=torch.float32)
-    lab = torch.as_tensor(data["labels"], dtype=torch.float32)
-    succ = torch.as_tensor(successor(data["episode"], data["k"]))
-    net.train()
-    opt = torch.optim.Adam(net.parameters(), lr=s.learning_rate)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, s.updates, eta_min=0.01 * s.learning_rate)
-    sums = {"label_mse": 0.0, "temporal": 0.0}
-    tail = max(1, s.updates // 10)
-    t0 = time.perf_counter()
-    for i in range(s.updates):
-        idx = torch.randint(len(obs), (s.batch,), generator=gen)
-        both = net(torch.cat([obs[idx], obs[succ[idx]]]))
-        a, a_next = both[: s.batch], both[s.batch :]
-        fit = ((a - lab[idx]) ** 2).mean()
-        temporal = ((a - a_next) ** 2).mean()
-        loss = fit + s.lambda_T * temporal
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if i >= s.updates - tail:
-            sums["label_mse"] += float(fit.detach()) / tail
-            sums["temporal"] += float(temporal.detach()) / tail
-    seconds = time.perf_counter() - t0
-    net.eval()
-    return sums | {"updates_per_s": s.updates / seconds if seconds > 0 else float("nan"), "samples": len(obs)}
+    """``updates`` Adam steps of the module docstring's loss (the mean over both setpoints); minibatches seeded
+    by (seed, r)."""
+    fit = caps_fit(net, data, s.updates, s.batch, s.learning_rate, s.lambda_T, s.seed * 1_000 + r, sum_outputs=False)
+    return {"label_mse": fit.pop("fit")} | fit
 
 
 def save_round(folder: Path, net, s: ResidualDaggerSettings, r: int) -> Path:

@@ -74,6 +74,59 @@ def trainable_copy(net):
     return twin.train()
 
 
+def caps_fit(
+    net,
+    data: dict[str, np.ndarray],
+    updates: int,
+    batch: int,
+    learning_rate: float,
+    lambda_T: float,
+    seed: int,
+    sum_outputs: bool = True,
+) -> dict[str, float]:
+    """``updates`` Adam steps on ``data`` (``obs``, ``labels``, ``episode``, ``k``) of
+
+        L = mean ‖π(w) − u*‖² + λ_T·mean ‖π(w) − π(w′)‖²
+
+    (w′ the next window of the same episode: CAPS's temporal term), the step size cosine-decayed to 1 % of
+    ``learning_rate``, minibatches from a generator seeded by ``seed``; ``sum_outputs`` False takes the mean
+    over the outputs instead of their sum. Returns the two terms over the last tenth of the updates
+    (``fit``, ``temporal``), the rate and the samples; trains ``net`` in place."""
+    import torch
+
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.as_tensor(data["obs"], dtype=torch.float32)
+    lab = torch.as_tensor(data["labels"], dtype=torch.float32)
+    succ = torch.as_tensor(successor(data["episode"], data["k"]))
+    net.train()
+    opt = torch.optim.Adam(net.parameters(), lr=learning_rate)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, updates, eta_min=0.01 * learning_rate)
+    sums = {"fit": 0.0, "temporal": 0.0}
+    tail = max(1, updates // 10)
+    t0 = time.perf_counter()
+    for i in range(updates):
+        idx = torch.randint(len(obs), (batch,), generator=gen)
+        both = net(torch.cat([obs[idx], obs[succ[idx]]]))
+        u, u_next = both[:batch], both[batch:]
+        if sum_outputs:
+            fit = ((u - lab[idx]) ** 2).sum(1).mean()
+            temporal = ((u - u_next) ** 2).sum(1).mean()
+        else:
+            fit = ((u - lab[idx]) ** 2).mean()
+            temporal = ((u - u_next) ** 2).mean()
+        loss = fit + lambda_T * temporal
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if i >= updates - tail:  # the figures of the last tenth
+            sums["fit"] += float(fit.detach()) / tail
+            sums["temporal"] += float(temporal.detach()) / tail
+    seconds = time.perf_counter() - t0
+    net.eval()
+    return sums | {"updates_per_s": updates / seconds if seconds > 0 else float("nan"), "samples": len(obs)}
+
+
 @dataclass(frozen=True)
 class Rounds:
     """What the loop asks of its trainer, round by round."""
@@ -171,6 +224,7 @@ def run_rounds(out: Path, rounds: Rounds, say: Callable[[str], None]) -> dict[st
 __all__ = [
     "Rounds",
     "aggregate",
+    "caps_fit",
     "fresh_init",
     "load_data",
     "round_dir",

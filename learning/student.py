@@ -56,7 +56,6 @@ function of the previous weights, the aggregated data and the seed); other setti
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -83,7 +82,7 @@ from grasp_twin.oracle.harness import START_SPREAD_MAX, drawn_start_force
 from grasp_twin.oracle.registry import ControllerSpec, parse_controller
 
 from .distil import REFERENCE_RATE_BOUND, InputScale
-from .rounds import Rounds, fresh_init, run_rounds, successor
+from .rounds import Rounds, caps_fit, fresh_init, run_rounds
 from .runs import check_record
 from .weights import WEIGHTS, Architecture
 
@@ -440,40 +439,9 @@ def new_network(settings: StudentSettings):
 def train_round(net, data: dict[str, np.ndarray], settings: StudentSettings, r: int) -> dict[str, float]:
     """``settings.updates`` Adam steps of the module docstring's loss on ``data``; minibatches from a
     generator seeded by (seed, r)."""
-    import torch
-
-    gen = torch.Generator().manual_seed(settings.seed * 1_000 + r)
-    obs = torch.as_tensor(data["obs"], dtype=torch.float32)
-    lab = torch.as_tensor(data["labels"], dtype=torch.float32)
-    succ = torch.as_tensor(successor(data["episode"], data["k"]))
-    net.train()
-    opt = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, settings.updates, eta_min=0.01 * settings.learning_rate)
-    sums = {"action": 0.0, "temporal": 0.0}
-    tail = max(1, settings.updates // 10)
-    t0 = time.perf_counter()
-    for i in range(settings.updates):
-        idx = torch.randint(len(obs), (settings.batch,), generator=gen)
-        both = net(torch.cat([obs[idx], obs[succ[idx]]]))
-        u, u_next = both[: settings.batch], both[settings.batch :]
-        action = ((u - lab[idx]) ** 2).sum(1).mean()
-        temporal = ((u - u_next) ** 2).sum(1).mean()
-        loss = action + settings.lambda_T * temporal
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if i >= settings.updates - tail:  # the figures of the round's last tenth
-            sums["action"] += float(action.detach()) / tail
-            sums["temporal"] += float(temporal.detach()) / tail
-    seconds = time.perf_counter() - t0
-    net.eval()
-    return {
-        "action_mse_V2": sums["action"],
-        "temporal_V2": sums["temporal"],
-        "updates_per_s": settings.updates / seconds if seconds > 0 else float("nan"),
-        "samples": len(obs),
-    }
+    s = settings
+    fit = caps_fit(net, data, s.updates, s.batch, s.learning_rate, s.lambda_T, s.seed * 1_000 + r)
+    return {"action_mse_V2": fit.pop("fit"), "temporal_V2": fit.pop("temporal")} | fit
 
 
 def save_policy(folder: Path, net, settings: StudentSettings, extra: dict[str, Any]) -> Path:
