@@ -36,7 +36,7 @@ angle error (per cent) is.
 Plants, start and seeds as :mod:`learning.student`'s: a new plant per episode from the randomised
 preset (training plant seed ``plant_seed``, selection ``selection_plant_seed``; 0 and 1, the
 evaluations' plants, refused), each episode starting at rest holding F_ref·(1 + ε)
-(:func:`oracle.harness.drawn_start_force`), since a window that starts at F_ref exactly learns
+(:func:`model.task.start.drawn_start_force`), since a window that starts at F_ref exactly learns
 where F_ref lies. The inputs are standardised by the round-0 data (the base alone), fixed for the run.
 
 Files as the other DAgger runs' (:mod:`learning.rounds`): ``run.json`` (kind "residual-dagger");
@@ -60,7 +60,7 @@ from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.task.metrics import episode_metrics
-from grasp_twin.oracle.harness import START_SPREAD_MAX, drawn_start_force
+from grasp_twin.model.task.start import START_SPREAD_MAX, drawn_start_force
 
 from .residual import ResidualConfig, ResidualEnv, load_residual, make_residual_env, save_residual
 from .rounds import Rounds, caps_fit, fresh_init, run_rounds

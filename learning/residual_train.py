@@ -44,6 +44,7 @@ from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import setting, validate
 from grasp_twin.model.symbolic.dynamics import T_CONTROL
 from grasp_twin.model.task.env import discount
+from grasp_twin.model.task.start import START_SPREAD_MAX
 from grasp_twin.model.task.wrappers import StandardisedObservation
 
 from .residual import ResidualConfig, ResidualEnv, make_residual_env, residual_network, save_residual
@@ -64,6 +65,9 @@ class ResidualTrainSettings(ResidualConfig):
     plant_spread: float = setting(0.25, "–", min=0.0, min_inclusive=True, max=MAX_SPREAD_SCALE)
     """Randomised plants around the preset, this many times each parameter's stated uncertainty [–]; 0.25 is
     the goal setting of docs/results/sensorless.md (at 1 the LQR and PID on the EKF lose the grasp within ~25 ms)."""
+    start_spread: float = setting(0.0, "–", min=0.0, min_inclusive=True, max=START_SPREAD_MAX)
+    """s: each episode starts holding F_ref·(1 + ε), ε ~ U(−s, s) (``EnvConfig.start_spread``) [–]; 0: F_ref
+    exactly, which a residual with a window can learn to hold (``model.task.start``)."""
     sensors: Literal["realistic", "ideal"] = "realistic"
     """Sensor preset, proximal channels only."""
     estimator: EstimatorSpec = EstimatorSpec("ekf")
@@ -141,6 +145,7 @@ class ResidualTrainSettings(ResidualConfig):
             plant_spread=self.plant_spread,
             sensors=SensorSpec(self.sensors, "proximal"),
             max_steps=max_steps,
+            start_spread=self.start_spread,
             **({} if self.lambda_force == 0.005 else {"lambda_F": self.lambda_force}),
         )
 
@@ -151,9 +156,16 @@ class ResidualTrainSettings(ResidualConfig):
         if self.target == "voltage":
             for name in ("target", "delta_f_max"):
                 out.pop(name)
+        if self.target != "setpoints":
+            out.pop("delta_theta_max")
         if self.estimator == EstimatorSpec("ekf"):
             out.pop("estimator")
-        for name, default in (("actor_learning_rate", None), ("critic_warmup", 0), ("lambda_force", 0.005)):
+        for name, default in (
+            ("actor_learning_rate", None),
+            ("critic_warmup", 0),
+            ("lambda_force", 0.005),
+            ("start_spread", 0.0),
+        ):
             if out[name] == default:
                 out.pop(name)
         return out

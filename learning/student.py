@@ -40,7 +40,7 @@ a window where F_ref lies on that plant (its motor angles and currents at t = 0)
 what it starts with holds the force whatever the plant's force path: measured, a student trained so held
 the force to ~1 % on plants whose r_p/r_tip was 6–26 % off nominal, and followed a change of r_tip (which
 enters no equation of motion) by 0.1 % where 1.5 % was due. So each episode starts holding F_ref·(1 + ε),
-ε ~ U(−s, s) drawn apart from the plant (``start_spread``, :func:`oracle.harness.drawn_start_force`), and
+ε ~ U(−s, s) drawn apart from the plant (``start_spread``, :func:`model.task.start.drawn_start_force`), and
 the evaluations of a student use the same start (``grasp evaluate --start-spread``).
 
 Plant seeds: the training episodes draw plant (``plant_seed``, i) for episode i of the run, the
@@ -78,7 +78,7 @@ from grasp_twin.model.task.env import ENV_V2, ObservationVariant, observation_la
 from grasp_twin.model.task.history import Window, windowed_episode
 from grasp_twin.model.task.loop import Loop
 from grasp_twin.model.task.metrics import episode_metrics
-from grasp_twin.oracle.harness import START_SPREAD_MAX, drawn_start_force
+from grasp_twin.model.task.start import START_SPREAD_MAX, drawn_start_force
 from grasp_twin.oracle.registry import ControllerSpec, parse_controller
 
 from .distil import REFERENCE_RATE_BOUND, InputScale
@@ -147,7 +147,7 @@ class StudentSettings:
     ones (0 …) and the held-out ones (1000 …)."""
     start_spread: float = setting(0.1, "–", min=0.0, min_inclusive=True, max=START_SPREAD_MAX, max_inclusive=True)
     """s: each episode's plant starts at rest holding F_ref·(1 + ε), ε ~ U(−s, s)
-    (:func:`oracle.harness.drawn_start_force`, drawn per reference and plant) [–]; 0: F_ref exactly, a start
+    (:func:`model.task.start.drawn_start_force`, drawn per reference and plant) [–]; 0: F_ref exactly, a start
     that tells the student where F_ref lies on the plant (module docstring)."""
     seed: int = setting(0, "–", min=0, min_inclusive=True, max=2**31 - 1)
     """Seed of the initial weights, the minibatches and the mixture's draws [–]."""

@@ -30,10 +30,11 @@ from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import validate
 from grasp_twin.model.symbolic.dynamics import ModelOptions
 from grasp_twin.model.task.metrics import GRIP_FIELDS
+from grasp_twin.model.task.start import drawn_start_force
 
 from .bench_routine import calibrate_plants, calibration_record
 from .friction import SimulableFriction
-from .harness import ClosedLoopResult, drawn_start_force, run_closed_loop
+from .harness import ClosedLoopResult, run_closed_loop
 from .lockstep import run_lockstep
 from .registry import ControllerSpec, make_controller
 from .scenario import LoopParts, Scenario
@@ -90,7 +91,7 @@ class EpisodeTask:
     """The estimator between the sensors and the controller; None: the controller reads the
     measured channels named like its states (``MeasuredState``)."""
     start_force: float | None = None
-    """The force the plant starts holding at rest [N]; None: its F_ref (:func:`oracle.harness.drawn_start_force`)."""
+    """The force the plant starts holding at rest [N]; None: its F_ref (:func:`model.task.start.drawn_start_force`)."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -255,7 +256,7 @@ def evaluate(
     ``designs``: one design per plant (the same order; a calibration's parameters) in place of ``params``
     for that plant's episodes; ``params`` stays the nominal design they were calibrated from.
     ``start_spread`` s: each episode's plant starts at rest holding F_ref·(1 + ε), ε ~ U(−s, s) drawn per
-    (reference, plant) (:func:`oracle.harness.drawn_start_force`); 0: F_ref exactly.
+    (reference, plant) (:func:`model.task.start.drawn_start_force`); 0: F_ref exactly.
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < MIN_EVAL_STEPS:
         raise ValueError(

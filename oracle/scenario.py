@@ -51,9 +51,9 @@ from grasp_twin.model.symbolic.dynamics import FrictionLaw, ModelOptions
 from grasp_twin.model.symbolic.equilibrium import NoEquilibrium, equilibrium
 from grasp_twin.model.symbolic.linearize import UnstableSubstep, check_substep_stable
 from grasp_twin.model.task.env import OBSERVATION_CHANNELS
+from grasp_twin.model.task.start import START_SPREAD_MAX
 
 from .bench_routine import BenchRoutine
-from .harness import START_SPREAD_MAX
 
 MAX_PLANTS = 1000
 """Most randomised plants a scenario draws [plants] (each is simulated on every reference)."""
@@ -139,7 +139,7 @@ class Scenario:
     """``CalibrateSettings`` fields of the fit (with ``calibrate``)."""
     start_spread: float = 0.0
     """s: each episode's plant starts at rest holding F_ref·(1 + ε), ε ~ U(−s, s) drawn per reference and
-    plant (:func:`oracle.harness.drawn_start_force`); 0: F_ref exactly [–]."""
+    plant (:func:`model.task.start.drawn_start_force`); 0: F_ref exactly [–]."""
 
     def bench_routine(self):
         """The bench routine of ``bench`` (ScenarioError, field ``bench``, for a field it does not have)."""

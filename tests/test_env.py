@@ -11,6 +11,7 @@ from gymnasium.utils.env_checker import check_env
 from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.reference import reference_from_seed
+from grasp_twin.model.settings import SettingError
 from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.task.env import ENV_ID, GraspForceEnv, observation_labels
 
@@ -232,3 +233,20 @@ def test_a_plant_with_an_extra_state_option_runs_in_the_env():
     assert obs1[i1] != pytest.approx(env.x[env.sim.model.index("I_1")], rel=1e-3)
     with pytest.raises(ValueError, match="current_filter"):
         GraspForceEnv(current_filter=1e-9)
+
+
+def test_an_offset_start_draws_the_held_force_from_the_envs_generator():
+    # EnvConfig.start_spread s: each reset holds F_ref·(1 + ε), ε ~ U(−s, s), reproducibly from the seed;
+    # s = 0 draws nothing (the episodes of an env from before it, the same references after it)
+    env = GraspForceEnv(start_spread=0.1)
+    starts = [env.reset(seed=k)[1]["F_g"] / env.params.F_ref - 1 for k in range(40)]
+    assert max(abs(e) for e in starts) <= 0.1 + 1e-9 and np.std(starts) > 0.03  # U(−0.1, 0.1): std 0.058
+    assert env.reset(seed=3)[1]["F_g"] / env.params.F_ref - 1 == pytest.approx(starts[3], abs=1e-12)
+    plain, offset = GraspForceEnv(), GraspForceEnv(start_spread=0.1)
+    for k in range(3):
+        assert plain.reset(seed=k)[1]["F_g"] == pytest.approx(plain.params.F_ref, rel=1e-9)
+        offset.reset(seed=k)
+        assert plain.reference == offset.reference  # drawn before the start's ε
+    assert "start_spread" not in plain.settings()["config"] and offset.settings()["config"]["start_spread"] == 0.1
+    with pytest.raises(SettingError, match=r"start_spread must be ≤ 0.15"):
+        GraspForceEnv(start_spread=0.2)

@@ -113,7 +113,7 @@ def test_the_table_carries_the_estimators_errors_against_the_true_plant():
 
 
 def test_a_start_spread_starts_each_episode_off_f_ref_by_its_own_draw_and_zero_is_f_ref_exactly():
-    from grasp_twin.oracle.harness import START_SPREAD_MAX, drawn_start_force
+    from grasp_twin.model.task.start import START_SPREAD_MAX, drawn_start_force
 
     F = GraspParams().F_ref
     assert drawn_start_force(F, 0.0, 3, 1) is None  # every start before the spread existed

@@ -26,7 +26,8 @@ from grasp_twin.model.reference import reference_from_seed
 from grasp_twin.model.settings import SettingError
 from grasp_twin.model.symbolic.equilibrium import equilibrium
 from grasp_twin.model.task.env import observation_labels
-from grasp_twin.oracle.harness import drawn_start_force, run_closed_loop
+from grasp_twin.model.task.start import drawn_start_force
+from grasp_twin.oracle.harness import run_closed_loop
 from grasp_twin.oracle.pid import DecoupledPID
 
 TINY = StudentSettings(

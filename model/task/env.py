@@ -179,9 +179,10 @@ velocities, holding currents), with a fresh reference drawn from ``np_random`` (
 as ``options={"reference": Reference}``). ``options={"params": GraspParams | dict}`` runs
 this episode on a plant with those parameters (domain randomisation, mismatch studies);
 a reset without it returns to the env's own parameters. ``options={"start_force": F₀}`` [N] starts
-at the rest holding F₀ instead of F_ref (an offset start: ``oracle.harness.drawn_start_force`` draws
+at the rest holding F₀ instead of F_ref (an offset start: ``model.task.start.drawn_start_force`` draws
 one per reference and plant, as ``grasp evaluate --start-spread`` does; a start at F_ref exactly
-tells a controller with memory where F_ref lies on the plant). ``EnvConfig(plant_spread=s)`` draws a new
+tells a controller with memory where F_ref lies on the plant); ``EnvConfig(start_spread=s)`` draws
+F₀ = F_ref·(1 + ε), ε ~ U(−s, s), from ``np_random`` at each reset instead. ``EnvConfig(plant_spread=s)`` draws a new
 plant per reset instead, from ``np_random``, around ``plant_preset`` (``model.realism.randomize``;
 the drawn parameters are ``env.plant_params``, the law is in ``settings()``). The action space stays the
 env's: a plant with another V_max saturates at its own.
@@ -236,6 +237,7 @@ from ..symbolic.dynamics import FRICTION_LAWS, T_CONTROL, FrictionLaw, GraspMode
 from ..symbolic.equilibrium import equilibrium
 from ..symbolic.feedforward import Feedforward
 from .loop import FORCE_BAND, JAW_LIMIT, Loop
+from .start import START_SPREAD_MAX
 
 ObservationVariant = Literal["full", "proximal", "tracking"]
 OBSERVATION_CHANNELS: dict[str, ChannelSet] = {"full": "all", "proximal": "proximal", "tracking": "all"}
@@ -310,6 +312,9 @@ class EnvConfig:
     plant_preset: str = "paper"
     """Nominal plant (``model.realism.presets.PRESETS``): its parameters, unless the env is given
     ``params``, and its structural options besides ``friction`` and ``current_filter``."""
+    start_spread: float = setting(0.0, "–", min=0.0, min_inclusive=True, max=START_SPREAD_MAX)
+    """s: each reset starts the plant at rest holding F_ref·(1 + ε), ε ~ U(−s, s) from ``np_random``
+    (drawn after the reference; ``model.task.start``) [–]; 0: F_ref exactly, as before it (no draw)."""
     plant_spread: float | None = setting(None, "–", min=0.0, min_inclusive=True, max=MAX_SPREAD_SCALE)
     """Randomised plants: each reset draws a plant from ``np_random`` out of
     ``PlantDistribution(plant_preset, spread_scale=plant_spread)`` (``model.realism.randomize``: every
@@ -747,6 +752,9 @@ class GraspForceEnv(gym.Env):
                     "give EnvConfig.terminal_penalty explicitly [reward units]"
                 )
         self.reference = ref if ref is not None else sample_reference(self.np_random)
+        if start_force is None and self.config.start_spread > 0:
+            eps = float(self.np_random.uniform(-1.0, 1.0))
+            start_force = self.plant_params.F_ref * (1.0 + self.config.start_spread * eps)
         start = equilibrium(
             self.plant_params,
             theta_g=float(self.reference(0.0)),
@@ -801,9 +809,12 @@ class GraspForceEnv(gym.Env):
 
     def settings(self) -> dict[str, Any]:
         """Everything that defines this env, for dataset metadata and model cards."""
+        config = asdict(self.config)
+        if not config["start_spread"]:  # the record of an env from before the offset start
+            del config["start_spread"]
         out = {
             "params": self.params.to_dict(),
-            "config": asdict(self.config),
+            "config": config,
             "terminal_penalty": self.config.penalty,
         }  # P as applied (the config may say None: derived)
         if self.plants is not None:  # the episodes' plants are drawn: record the law they come from
