@@ -121,6 +121,7 @@ class ResidualTrainSettings(ResidualConfig):
         from grasp_twin.model.settings import SettingError
 
         preset(self.plant_preset)
+        _ = self.residual  # the residual's own checks (the setpoints target needs the PID), before any work
         if not isinstance(self.estimator, EstimatorSpec) or self.estimator.name == "measured":
             raise SettingError(
                 f"ResidualTrainSettings.estimator must be an EstimatorSpec that estimates from the "

@@ -180,6 +180,8 @@ CASES = [
     case("train compare --init {d}/partial --heldout x", "--heldout: seeds must be 'A:B'"),
     case("train compare --init {d}/partial --heldout 0:1000000000000", "--heldout: seeds '0:1000000000000' names"),
     case("train residual --base mpc", "--base: unknown base controller 'mpc'"),
+    case("train residual --out {d}/res --set start_spread=0.5", "ResidualTrainSettings.start_spread must be ≤ 0.15"),
+    case("train residual --out {d}/res --set target=setpoints", "'setpoints' moves the PID's jaw reference"),
     case("train distil --out {d}/dis --set beta0=2", "DistilSettings.beta0 must be ≤ 1 [–]"),
     case("train distil --out {d}/dis --set updates=1e12", "--set"),
     case("train distil --out {d}/dis --set rounds=-1", "DistilSettings.rounds must be ≥ 0 [rounds]"),
