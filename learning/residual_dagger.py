@@ -63,9 +63,8 @@ from grasp_twin.model.task.metrics import episode_metrics
 from grasp_twin.model.task.start import START_SPREAD_MAX, drawn_start_force
 
 from .residual import ResidualConfig, ResidualEnv, load_residual, make_residual_env, save_residual
-from .rounds import Rounds, caps_fit, fresh_init, run_rounds
+from .rounds import Rounds, caps_fit, check_plant_seeds, fresh_init, run_rounds
 from .runs import check_record
-from .student import RESERVED_PLANT_SEEDS
 from .weights import Architecture
 
 KIND = "residual-dagger"
@@ -131,20 +130,7 @@ class ResidualDaggerSettings:
 
     def __post_init__(self) -> None:
         validate(self)
-        for name in ("plant_seed", "selection_plant_seed"):
-            if getattr(self, name) in RESERVED_PLANT_SEEDS:
-                raise SettingError(
-                    f"ResidualDaggerSettings.{name}: plant seeds {RESERVED_PLANT_SEEDS} are the evaluations' "
-                    f"(0 the held-out goal plants, 1 the estimator's training side), got {getattr(self, name)}"
-                )
-        if self.plant_seed == self.selection_plant_seed:
-            raise SettingError("ResidualDaggerSettings: the selection plants need a seed apart from the training ones")
-        seen = range(self.base_episodes + self.rounds * self.rollouts)
-        if not self.selection_seeds or any(s in seen or s >= 1000 for s in self.selection_seeds):
-            raise SettingError(
-                "ResidualDaggerSettings.selection_seeds: references apart from the training ones "
-                f"(0 … {len(seen) - 1}) and the held-out ones (1000 …), got {list(self.selection_seeds)}"
-            )
+        check_plant_seeds("ResidualDaggerSettings", self, self.base_episodes + self.rounds * self.rollouts)
         if not self.hidden or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden):
             raise SettingError(f"ResidualDaggerSettings.hidden: widths ≥ 1 [units], got {list(self.hidden)}")
         try:
@@ -282,7 +268,7 @@ def select(policy: Path, s: ResidualDaggerSettings, workers: int | None, ray: st
         for ref in s.selection_seeds
     ]
     ms = [(e["metrics"], e["survived"]) for e in parallel_map(run_episode, jobs, workers, ray)]
-    names = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct")
+    names = ("force_err_mean_pct", "force_err_max_N", "angle_err_pct", "dv_mean_V")
     mean = {k: float(np.mean([m[k] for m, _ in ms])) for k in names}
     return mean | {"lost": int(sum(not ok for _, ok in ms)), "episodes": len(ms)}
 
@@ -375,7 +361,8 @@ def _line(e: dict[str, Any]) -> str:
     return (
         f"round {e['round']:2d}  labels {e['labels_total']:8d}  held {e['rollouts_held']}/{e['episodes']}  "
         f"fit {e['fit']['label_mse']:.3g}  selection: force {sel['force_err_mean_pct']:.3g} %  "
-        f"max {sel['force_err_max_N']:.3g} N  angle {sel['angle_err_pct']:.3g} %  lost {sel['lost']}/{sel['episodes']}"
+        f"max {sel['force_err_max_N']:.3g} N  angle {sel['angle_err_pct']:.3g} %  |ΔV| {sel['dv_mean_V']:.3g} V  "
+        f"lost {sel['lost']}/{sel['episodes']}"
     )
 
 

@@ -74,6 +74,32 @@ def trainable_copy(net):
     return twin.train()
 
 
+RESERVED_PLANT_SEEDS = (0, 1)
+"""Plant seeds the evaluations use (0: the goal plants, held out; 1: the estimator's training side)."""
+
+
+def check_plant_seeds(owner: str, settings: Any, training_references: int) -> None:
+    """Refuse (``SettingError``) the seeds of a DAgger run over randomised plants that would mix training,
+    selection and evaluation: its ``plant_seed`` and ``selection_plant_seed`` (neither reserved, not
+    equal) and its ``selection_seeds`` (none of the training references 0 … n − 1, none held out, ≥ 1000)."""
+    from grasp_twin.model.settings import SettingError
+
+    for name in ("plant_seed", "selection_plant_seed"):
+        if getattr(settings, name) in RESERVED_PLANT_SEEDS:
+            raise SettingError(
+                f"{owner}.{name}: plant seeds {RESERVED_PLANT_SEEDS} are the evaluations' "
+                f"(0 the held-out goal plants, 1 the estimator's training side), got {getattr(settings, name)}"
+            )
+    if settings.plant_seed == settings.selection_plant_seed:
+        raise SettingError(f"{owner}: the selection plants need a seed apart from the training plants'")
+    seeds = settings.selection_seeds
+    if not seeds or any(s < training_references or s >= 1000 for s in seeds):
+        raise SettingError(
+            f"{owner}.selection_seeds: references apart from the training ones "
+            f"(0 … {training_references - 1}) and the held-out ones (1000 …), got {list(seeds)}"
+        )
+
+
 def caps_fit(
     net,
     data: dict[str, np.ndarray],
@@ -222,9 +248,11 @@ def run_rounds(out: Path, rounds: Rounds, say: Callable[[str], None]) -> dict[st
 
 
 __all__ = [
+    "RESERVED_PLANT_SEEDS",
     "Rounds",
     "aggregate",
     "caps_fit",
+    "check_plant_seeds",
     "fresh_init",
     "load_data",
     "round_dir",

@@ -82,14 +82,12 @@ from grasp_twin.model.task.start import START_SPREAD_MAX, drawn_start_force
 from grasp_twin.oracle.registry import ControllerSpec, parse_controller
 
 from .distil import REFERENCE_RATE_BOUND, InputScale
-from .rounds import Rounds, caps_fit, fresh_init, run_rounds
+from .rounds import Rounds, caps_fit, check_plant_seeds, fresh_init, run_rounds
 from .runs import check_record
 from .weights import WEIGHTS, Architecture
 
 KIND = "student"
 VARIANT: ObservationVariant = "proximal"
-RESERVED_PLANT_SEEDS = (0, 1)
-"""Plant seeds the evaluations use (0: the goal plants, held out; 1: the estimator's training side)."""
 SCALE_PLANTS = 64
 """Plants of the distribution (its seed :data:`SCALE_SEED`) whose rests set the input scales [plants]."""
 SCALE_SEED = 99
@@ -156,20 +154,7 @@ class StudentSettings:
         validate(self)
         if self.activation not in ("tanh", "relu"):
             raise SettingError(f'StudentSettings.activation: "tanh" or "relu", got {self.activation!r}')
-        for name in ("plant_seed", "selection_plant_seed"):
-            if getattr(self, name) in RESERVED_PLANT_SEEDS:
-                raise SettingError(
-                    f"StudentSettings.{name}: plant seeds {RESERVED_PLANT_SEEDS} are the evaluations' "
-                    f"(0 the held-out goal plants, 1 the estimator's training side), got {getattr(self, name)}"
-                )
-        if self.plant_seed == self.selection_plant_seed:
-            raise SettingError("StudentSettings: the selection plants need a seed apart from the training plants'")
-        seen = set(range(self.teacher_episodes + self.rounds * self.rollouts))
-        if any(s in seen or s >= 1000 for s in self.selection_seeds) or not self.selection_seeds:
-            raise SettingError(
-                "StudentSettings.selection_seeds: references apart from the training ones "
-                f"(0 … {len(seen) - 1}) and the held-out ones (1000 …), got {list(self.selection_seeds)}"
-            )
+        check_plant_seeds("StudentSettings", self, self.teacher_episodes + self.rounds * self.rollouts)
         if not self.hidden or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden):
             raise SettingError(f"StudentSettings.hidden: widths ≥ 1 [units], got {list(self.hidden)}")
         self.distribution()  # the preset and the spread: refused here, before any work

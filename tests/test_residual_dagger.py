@@ -139,7 +139,7 @@ def test_a_rerun_resumes_to_the_same_curve_and_other_settings_are_refused(tiny_r
     "field, value, message",
     [
         ("plant_seed", 0, "plant seeds (0, 1)"),
-        ("selection_plant_seed", 10, "apart from the training ones"),
+        ("selection_plant_seed", 10, "apart from the training plants"),
         ("selection_seeds", (0,), "references apart"),
         ("delta_f_max", 3.0, "must be ≤ 2.5 [N]"),
     ],
