@@ -63,7 +63,7 @@ from grasp_twin.model.task.metrics import episode_metrics
 from grasp_twin.model.task.start import START_SPREAD_MAX, drawn_start_force
 
 from .residual import ResidualConfig, ResidualEnv, load_residual, make_residual_env, save_residual
-from .rounds import Rounds, caps_fit, check_plant_seeds, fresh_init, run_rounds
+from .rounds import Rounds, caps_fit, check_plant_seeds, episode_data, fresh_init, lost_then_errors, run_rounds
 from .runs import check_record
 from .weights import Architecture
 
@@ -251,13 +251,7 @@ def gather(s: ResidualDaggerSettings, r: int, policy: Path | None, workers: int 
     """Round r's labelled episodes, aggregated."""
     jobs = [EpisodeJob(s.record(), s.plant_seed, i, i, None if policy is None else str(policy)) for i in s.episodes(r)]
     eps = parallel_map(run_episode, jobs, workers, ray)
-    return {
-        "obs": np.concatenate([e["obs"] for e in eps]),
-        "labels": np.concatenate([e["labels"] for e in eps]),
-        "episode": np.concatenate([np.full(len(e["obs"]), i) for i, e in zip(s.episodes(r), eps)]),
-        "k": np.concatenate([e["k"] for e in eps]),
-        "survived": np.array([e["survived"] for e in eps]),
-    }
+    return episode_data(s.episodes(r), eps)
 
 
 def select(policy: Path, s: ResidualDaggerSettings, workers: int | None, ray: str | None) -> dict[str, Any]:
@@ -273,9 +267,7 @@ def select(policy: Path, s: ResidualDaggerSettings, workers: int | None, ray: st
     return mean | {"lost": int(sum(not ok for _, ok in ms)), "episodes": len(ms)}
 
 
-def score(sel: dict[str, Any]) -> tuple[int, float]:
-    """(lost, force % + angle %): a round that loses a grasp sorts after every one that does not."""
-    return (int(sel["lost"] > 0), float(sel["force_err_mean_pct"] + sel["angle_err_pct"]))
+score = lost_then_errors
 
 
 def architecture(s: ResidualDaggerSettings) -> Architecture:

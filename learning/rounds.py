@@ -100,6 +100,24 @@ def check_plant_seeds(owner: str, settings: Any, training_references: int) -> No
         )
 
 
+def episode_data(indices: Sequence[int], episodes: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """A round's labelled episodes (each with ``obs``, ``labels``, ``k``, ``survived``) as one round's data:
+    float32 inputs and labels, each sample's episode index (``indices``, in order) and step, survival per
+    episode."""
+    return {
+        "obs": np.concatenate([e["obs"] for e in episodes]).astype(np.float32),
+        "labels": np.concatenate([e["labels"] for e in episodes]).astype(np.float32),
+        "episode": np.concatenate([np.full(len(e["obs"]), i) for i, e in zip(indices, episodes)]),
+        "k": np.concatenate([e["k"] for e in episodes]),
+        "survived": np.array([e["survived"] for e in episodes]),
+    }
+
+
+def lost_then_errors(sel: dict[str, Any]) -> tuple[int, float]:
+    """(lost, force % + angle %): a round that loses a grasp sorts after every one that does not."""
+    return (int(sel["lost"] > 0), float(sel["force_err_mean_pct"] + sel["angle_err_pct"]))
+
+
 def caps_fit(
     net,
     data: dict[str, np.ndarray],
@@ -253,8 +271,10 @@ __all__ = [
     "aggregate",
     "caps_fit",
     "check_plant_seeds",
+    "episode_data",
     "fresh_init",
     "load_data",
+    "lost_then_errors",
     "round_dir",
     "run_rounds",
     "save_data",

@@ -82,7 +82,7 @@ from grasp_twin.model.task.start import START_SPREAD_MAX, drawn_start_force
 from grasp_twin.oracle.registry import ControllerSpec, parse_controller
 
 from .distil import REFERENCE_RATE_BOUND, InputScale
-from .rounds import Rounds, caps_fit, check_plant_seeds, fresh_init, run_rounds
+from .rounds import Rounds, caps_fit, check_plant_seeds, episode_data, fresh_init, lost_then_errors, run_rounds
 from .runs import check_record
 from .weights import WEIGHTS, Architecture
 
@@ -371,13 +371,7 @@ def gather(
         for i in settings.episodes(r)
     ]
     eps = parallel_map(run_episode, jobs, workers, ray_address)
-    return {
-        "obs": np.concatenate([e["obs"] for e in eps]).astype(np.float32),
-        "labels": np.concatenate([e["labels"] for e in eps]).astype(np.float32),
-        "episode": np.concatenate([np.full(len(e["obs"]), i) for i, e in zip(settings.episodes(r), eps)]),
-        "k": np.concatenate([e["k"] for e in eps]),
-        "survived": np.array([e["survived"] for e in eps]),
-    }
+    return episode_data(settings.episodes(r), eps)
 
 
 def select(policy: Path, settings: StudentSettings, workers: int | None, ray_address: str | None) -> dict[str, Any]:
@@ -399,9 +393,7 @@ def select(policy: Path, settings: StudentSettings, workers: int | None, ray_add
     }
 
 
-def score(sel: dict[str, Any]) -> tuple[int, float]:
-    """(lost, force % + angle %): a round that loses a grasp sorts after every one that does not."""
-    return (int(sel["lost"] > 0), float(sel["force_err_mean_pct"] + sel["angle_err_pct"]))
+score = lost_then_errors
 
 
 def new_network(settings: StudentSettings):
