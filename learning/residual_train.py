@@ -77,6 +77,10 @@ class ResidualTrainSettings(ResidualConfig):
     """λ_F, the force weight of the reward (``EnvConfig.lambda_F``; λ_θ stays 1/rad) [1/N]. At the env's
     0.005 /N the PID's mean force error (≈ 0.65 N) weighs a tenth of its angle error (≈ 0.037 rad): a
     force-setpoint residual trained on it lowered the angle error and not the force's."""
+    lambda_dv: float = setting(0.0, "1/V", min=0.0, min_inclusive=True, max=1.0)
+    """λ_ΔV, the weight of the applied voltages' change Σ_i |V_i,j − V_i,j−1| in the reward
+    (``EnvConfig.lambda_dV``) [1/V]; 0: none, the reward of the runs before it. A residual trained without
+    it may hold its errors by dithering (a force correction of 0.5 N that moved the voltages 7 V a step)."""
     steps: int = setting(100_000, "agent steps", min=1, min_inclusive=True)
     """Agent steps of the whole run (r control steps each) [–]."""
     batch_size: int = setting(256, "transitions", min=1, min_inclusive=True)
@@ -148,6 +152,7 @@ class ResidualTrainSettings(ResidualConfig):
             max_steps=max_steps,
             start_spread=self.start_spread,
             **({} if self.lambda_force == 0.005 else {"lambda_F": self.lambda_force}),
+            **({"lambda_dV": self.lambda_dv} if self.lambda_dv else {}),
         )
 
     def record(self) -> dict[str, Any]:
@@ -165,6 +170,7 @@ class ResidualTrainSettings(ResidualConfig):
             ("actor_learning_rate", None),
             ("critic_warmup", 0),
             ("lambda_force", 0.005),
+            ("lambda_dv", 0.0),
             ("start_spread", 0.0),
         ):
             if out[name] == default:
@@ -202,10 +208,11 @@ def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray],
     """Greedy episodes on the references ``seeds``: mean return, survival. ``act`` is the correction of
     one observation of ``env`` (a ∈ [−1, 1]^n); it runs as :class:`learning.residual_controller.ResidualController`
     in the one evaluation rollout (:func:`oracle.harness.run_closed_loop`) on ``env``'s draws for each
-    seed (its plant, sensor seed and estimator), scored with the env's return
-    (:func:`oracle.rollout.episode_return`)."""
+    seed (its plant, sensor seed and estimator) from the rest holding F_ref exactly, scored with the env's
+    return (:func:`oracle.rollout.episode_return`; its ΔV term from that rest's holding voltages)."""
     from grasp_twin.model.realism.plant import Plant
     from grasp_twin.model.realism.sensors import IdealSensors
+    from grasp_twin.model.symbolic.equilibrium import equilibrium
     from grasp_twin.oracle.harness import run_closed_loop
     from grasp_twin.oracle.rollout import episode_return
 
@@ -231,7 +238,9 @@ def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray],
         ).episode
         # summed per agent step of the residual (r control steps), as the env sums its return
         scored = replace(cfg, action_repeat=env.config.action_repeat)
-        returns.append(episode_return(scored, IdealSensors(g.sim.model), ep.X, ref, p.F_ref, not ep.survived)[0])
+        u_start = equilibrium(p, theta_g=float(ref(0.0)), options=g.options).u if cfg.lambda_dV else None
+        ret = episode_return(scored, IdealSensors(g.sim.model), ep.X, ref, p.F_ref, not ep.survived, ep.U, u_start)
+        returns.append(ret[0])
         alive.append(ep.survived)
     return {"mean_return": float(np.mean(returns)), "all_survived": all(alive), "returns": returns}
 

@@ -203,7 +203,7 @@ def test_a_force_residual_trains_on_the_adaptive_ekf_and_its_card_names_it(tmp_p
 def test_critic_warmup_holds_the_actor_and_lambda_force_reaches_the_reward(tmp_path):
     """critic_warmup: the actor's rate is 0 until warmup + critic_warmup agent steps, so a run that ends
     inside it exports the zero correction (the base) while a run without it has moved; lambda_force is
-    the env's λ_F."""
+    the env's λ_F, lambda_dv its λ_ΔV (recorded only where set)."""
     held = ResidualTrainSettings(**{**TINY.__dict__, "critic_warmup": 60, "actor_learning_rate": 1e-3})
     train_residual(held, tmp_path / "h")
     w = [v for k, v in _params(tmp_path / "h" / "last").items() if k.endswith("weight")]
@@ -211,9 +211,14 @@ def test_critic_warmup_holds_the_actor_and_lambda_force_reaches_the_reward(tmp_p
     assert held.record()["critic_warmup"] == 60
     env = ResidualTrainSettings(lambda_force=0.1).env(10)
     assert env.env.config.lambda_F == 0.1 and TINY.env(10).env.config.lambda_F == 0.005
+    assert ResidualTrainSettings(lambda_dv=2e-3).env(10).env.config.lambda_dV == 2e-3
+    assert TINY.env(10).env.config.lambda_dV == 0.0 and "lambda_dv" not in TINY.record()
 
 
-@pytest.mark.parametrize("kw", [{"action_repeat": 2}, {"base": "pid", "target": "force", "history": 2}])
+@pytest.mark.parametrize(
+    "kw",
+    [{"action_repeat": 2}, {"base": "pid", "target": "force", "history": 2}, {"lambda_dv": 0.01, "action_repeat": 2}],
+)
 def test_the_selection_episodes_run_in_the_harness_with_the_envs_figures(kw):
     """evaluate_residual runs the correction as a ResidualController in run_closed_loop: the returns and
     survival of the same greedy policy stepped through ResidualEnv, bit for bit (a lost grasp included)."""
