@@ -198,9 +198,11 @@ def _simulate(
     estimator=None,
     plant_info: dict[str, Any] | None = None,
     progress=None,
+    start_force: float | None = None,
 ) -> dict[str, Any]:
     """``p``: the parameters the controller is designed on; ``plant``: the true plant (default: p);
-    ``sensors``/``estimator``: ``SensorSpec``/``EstimatorSpec`` (default: ideal, the measured state).
+    ``sensors``/``estimator``: ``SensorSpec``/``EstimatorSpec`` (default: ideal, the measured state);
+    ``start_force``: the force the plant's starting rest holds [N] (None: its F_ref).
     The trajectory is written as the episode runs (:mod:`model.sim.trajectory`); ``progress(n)`` is
     told of every n steps done."""
     from grasp_twin.analysis import plot_episode, read_voltages_csv, write_metrics
@@ -214,6 +216,8 @@ def _simulate(
     extra: dict[str, Any] = {"controller": controller, "seed": seed, "friction": friction, "reference": ref.to_dict()}
     if plant_info is not None:
         extra["plant"] = plant_info
+    if start_force is not None:
+        extra["start_force"] = start_force
     # every input checked before the run: controller and settings, the plant, the output folder
     U = None
     if controller.startswith("open-loop:"):
@@ -237,7 +241,7 @@ def _simulate(
     files = {"trajectory": out / "trajectory.csv"}
     with plant_errors():
         run = simulate_episode(
-            spec, U, ref, steps, files["trajectory"], p, friction, plant, sensors, estimator, progress
+            spec, U, ref, steps, files["trajectory"], p, friction, plant, sensors, estimator, progress, start_force
         )
     extra |= run.stats
     trajectory, survived, setup = run.trajectory, run.survived, run.setup
@@ -288,6 +292,7 @@ def simulate(
     calibrate: CalibrateOpt = False,
     bench_set: BenchSetOpt = None,
     calibrate_set: CalibrateSetOpt = None,
+    start_spread: StartSpreadOpt = 0.0,
     as_json: JsonOpt = False,
 ) -> None:
     """Run a controller from the plant's equilibrium at the reference's start; write CSV, metrics and a plot.
@@ -295,10 +300,15 @@ def simulate(
     The controller is designed on --params; the plant is --plant-params or the --plant preset
     (default: the same as --params). With --plants K, one run per randomised plant, in OUT/plant-k.
     With --calibrate, each plant is calibrated on the bench first and the run is designed on its
-    calibration (calibration.json beside the run).
+    calibration (calibration.json beside the run). With --start-spread, each plant's rest holds the
+    force `grasp evaluate` starts the same reference and plant from.
     """
     from grasp_twin.model.reference import reference_from_seed
+    from grasp_twin.model.task.start import START_SPREAD_MAX, drawn_start_force
     from grasp_twin.oracle.bench_routine import calibrate_plants
+
+    if not 0.0 <= start_spread <= START_SPREAD_MAX:
+        fail(f"must be in [0, {START_SPREAD_MAX}] [–], got {start_spread!r}", "--start-spread")
 
     p = load_params(params_file)
     scenario = with_calibration(
@@ -350,6 +360,8 @@ def simulate(
                 parts.estimator,
                 here,
                 tick,
+                # plant index k of a distribution, none for one plant: evaluate's draw for (seed, plant)
+                drawn_start_force(plant.params.F_ref, start_spread, seed, k if parts.distribution else None),
             )
             if calibrate:
                 write_json(folder / "calibration.json", cals[k].to_dict())

@@ -519,14 +519,28 @@ def stream_closed_loop(
     force_band: float = FORCE_BAND,
     chunk: int = CHUNK_STEPS,
     progress: Callable[[int], None] | None = None,
+    start_force: float | None = None,
 ) -> StreamedRun:
-    """:func:`run_closed_loop`'s episode (the same steps, bit for bit), its rows and compute times
-    handed to ``into`` every ``chunk`` control steps instead of held: memory does not grow with
-    ``steps`` beyond ``into``'s 8 bytes a step. ``progress(n)`` is told of every n steps done.
-    The estimator's errors (``ClosedLoopResult.estimator_stats``) are not kept."""
+    """:func:`run_closed_loop`'s episode (the same steps, bit for bit, from the rest holding
+    ``start_force`` [N], None: F_ref), its rows and compute times handed to ``into`` every ``chunk``
+    control steps instead of held: memory does not grow with ``steps`` beyond ``into``'s 8 bytes a
+    step. ``progress(n)`` is told of every n steps done. The estimator's errors
+    (``ClosedLoopResult.estimator_stats``) are not kept."""
     if chunk < 1:
         raise ValueError(f"chunk must be ≥ 1 [control steps], got {chunk}")
-    run = _start(controller, reference, None, "sign", force_band, None, plant, sensors, estimator, sensor_seed)
+    run = _start(
+        controller,
+        reference,
+        None,
+        "sign",
+        force_band,
+        None,
+        plant,
+        sensors,
+        estimator,
+        sensor_seed,
+        start_force=start_force,
+    )
     into.voltage_limit(run.plant.params.V_max)
     into.geometry(run.plant.params.r_tip, run.plant.params.r_p)
     told = 0  # steps progress has been told of

@@ -55,18 +55,20 @@ def simulate_episode(
     sensors: SensorSpec | None = None,
     estimator: EstimatorSpec | None = None,
     progress: Callable[[int], None] | None = None,
+    start_force: float | None = None,
 ) -> SimulatedEpisode:
     """``steps`` control steps of the controller ``spec`` designed on ``design`` (or, with ``spec``
     None, of the recorded ``voltages`` [V], a row per step) on ``plant`` through ``sensors`` and
-    ``estimator`` (default: ideal, the measured state), streamed into the CSV ``path``: to a
-    temporary beside it as the rows come, renamed onto it once the episode has ended."""
+    ``estimator`` (default: ideal, the measured state), from the plant's rest at θ_ref(0) holding
+    ``start_force`` [N] (None: its F_ref; :func:`model.task.start.drawn_start_force`), streamed into the
+    CSV ``path``: to a temporary beside it as the rows come, renamed onto it once the episode has ended."""
     stats: dict[str, Any] = {}
     with stream_trajectory(path, plant.model().state_names, plant.params.F_ref) as trajectory:
         if spec is None:
             if voltages is None:
                 raise ValueError("give a controller or the voltages of every step")
             sim = make_simulator("c", model=plant.model())
-            x0 = equilibrium(plant.params, theta_g=float(reference(0.0)), options=plant.options).x
+            x0 = equilibrium(plant.params, theta_g=float(reference(0.0)), force=start_force, options=plant.options).x
             survived, _, setup = stream_open_loop(sim, reference, x0, voltages[:steps], trajectory, progress=progress)
         else:
             est = None
@@ -82,6 +84,7 @@ def simulate_episode(
                 sensors=sensors,
                 estimator=est,
                 progress=progress,
+                start_force=start_force,
             )
             survived, setup = run.survived, run.setup
             stats = trajectory.compute_stats() | {"settings": spec.settings}

@@ -215,3 +215,26 @@ def test_simulate_over_two_plants_runs_one_episode_on_each(tmp_path):
         metrics = json.loads((tmp_path / f"plant-{k}" / "metrics.json").read_text())
         assert metrics["plant"]["params"] == expected[k] and metrics["plant"]["index"] == k
         assert metrics["setup"]["plant"]["params"] == expected[k]  # what the harness actually ran
+
+
+def test_simulate_with_a_start_spread_starts_each_plant_where_evaluate_starts_it(tmp_path):
+    # the same reference on the same drawn plants: simulate's episodes are evaluate's, start included
+    from grasp_twin.model.task.start import drawn_start_force
+
+    common = ["--controller", "pid", "--steps", "30", "--plants", "2", "--plant-seed", "4", "--start-spread", "0.1"]
+    sim = runner.invoke(app, ["simulate", *common, "--seed", "5", "--out", str(tmp_path / "s"), "--json"])
+    ev = runner.invoke(
+        app, ["evaluate", *common, "--seeds", "5", "--workers", "1", "--out", str(tmp_path / "e"), "--json"]
+    )
+    assert sim.exit_code == 0 and ev.exit_code == 0, sim.output + ev.output
+    rows = json.loads((tmp_path / "e" / "evaluation.json").read_text())["per_reference"]
+    plants = PlantDistribution().samples(4, 2)
+    for k in range(2):
+        metrics = json.loads((tmp_path / "s" / f"plant-{k}" / "metrics.json").read_text())
+        F0 = drawn_start_force(plants[k].params.F_ref, 0.1, 5, k)
+        assert metrics["start_force"] == F0 and abs(F0 / plants[k].params.F_ref - 1) > 1e-3
+        first = (tmp_path / "s" / f"plant-{k}" / "trajectory.csv").read_text().splitlines()[:2]
+        F_g = float(first[1].split(",")[first[0].split(",").index("F_g")])
+        assert F_g == pytest.approx(F0, abs=1e-6)
+        for name in ("force_err_mean_pct", "angle_err_pct", "dv_mean_V"):
+            assert metrics[name] == pytest.approx(rows[k][name], rel=1e-9)

@@ -198,6 +198,7 @@ CASES = [
     case("train student --out {d}/stu --set selection_seeds=[3]", "StudentSettings.selection_seeds: references apart"),
     case("train student --out {d}/stu --set plant=nowhere", "StudentSettings.plant / plant_spread"),
     case("evaluate --start-spread 0.3", "--start-spread: must be in [0, 0.15] [–]"),
+    case("simulate --start-spread 0.3", "--start-spread: must be in [0, 0.15] [–]"),
     case("evaluate --controller cmaes-fast --start-spread 0.1", "--start-spread: cmaes-fast runs in lock step"),
     case("train student --out {d}/other", "other holds evaluation.json and no run.json: another command's folder"),
     case("train student --out {d}/stu --set teacher=pid:gain=1", "StudentSettings.teacher: controller 'pid:gain=1'"),
