@@ -304,11 +304,8 @@ def simulate(
     force `grasp evaluate` starts the same reference and plant from.
     """
     from grasp_twin.model.reference import reference_from_seed
-    from grasp_twin.model.task.start import START_SPREAD_MAX, drawn_start_force
+    from grasp_twin.model.task.start import drawn_start_force
     from grasp_twin.oracle.bench_routine import calibrate_plants
-
-    if not 0.0 <= start_spread <= START_SPREAD_MAX:
-        fail(f"must be in [0, {START_SPREAD_MAX}] [–], got {start_spread!r}", "--start-spread")
 
     p = load_params(params_file)
     scenario = with_calibration(
@@ -329,6 +326,7 @@ def simulate(
         bench_set,
         calibrate_set,
     )
+    scenario = dataclasses.replace(scenario, start_spread=start_spread)  # checked with the rest by scenario_parts
     parts = scenario_parts(scenario, [float(reference_from_seed(seed)(0.0))])
     info = parts.describe()
     designs = [p] * len(parts.plants)
@@ -361,7 +359,7 @@ def simulate(
                 here,
                 tick,
                 # plant index k of a distribution, none for one plant: evaluate's draw for (seed, plant)
-                drawn_start_force(plant.params.F_ref, start_spread, seed, k if parts.distribution else None),
+                drawn_start_force(plant.params.F_ref, scenario.start_spread, seed, k if parts.distribution else None),
             )
             if calibrate:
                 write_json(folder / "calibration.json", cals[k].to_dict())
