@@ -43,6 +43,11 @@ output u_base at that step: one definition for the env and for the controller. W
 normalised correction) pairs (:class:`model.task.history.Window`, the mechanics of
 ``HistoryObservation``), kept the same way by the env and the controller.
 
+A calibrated instrument (``ResidualEnv(calibrate=True)``): each episode's plant is first run through the
+bench routine and fitted (:func:`oracle.bench_routine.run_bench`, :func:`model.estimation.calibrate.calibrate`,
+the fixture's and sensors' noise seeded from the env's generator after its other draws), and the base and
+the estimator are designed on that fit, as ``grasp evaluate --calibrate`` designs them for each plant.
+
 * :class:`ResidualEnv` is the Gymnasium env of the learner: its action is the normalised
   correction a ∈ [−1, 1]² (volts = ΔV_max·a; a ∈ [−1, 1], newtons = ΔF_max·a for the force
   target), the base controller and the estimator run inside it, and the reward is the wrapped
@@ -72,13 +77,17 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from grasp_twin.model.estimation.calibrate import Calibration
+from grasp_twin.model.estimation.calibrate import calibrate as calibrate_log
 from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.names import STATES
+from grasp_twin.model.params import GraspParams
 from grasp_twin.model.realism.plant import Plant
 from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.task.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask
 from grasp_twin.model.task.history import Window, window_labels
+from grasp_twin.oracle.bench_routine import run_bench
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
 from .cards import digests
@@ -210,7 +219,11 @@ class ResidualEnv(gym.Env):
     metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(
-        self, env: GraspForceEnv, config: ResidualConfig | None = None, estimator: EstimatorSpec | None = None
+        self,
+        env: GraspForceEnv,
+        config: ResidualConfig | None = None,
+        estimator: EstimatorSpec | None = None,
+        calibrate: bool = False,
     ) -> None:
         if not isinstance(env, GraspForceEnv):
             raise TypeError(f"ResidualEnv wraps a GraspForceEnv, got {type(env).__name__}")
@@ -223,9 +236,12 @@ class ResidualEnv(gym.Env):
         self.env = env
         self.config = c = config or ResidualConfig()
         self.estimator_spec = estimator or EstimatorSpec("ekf")
-        self.design = env.params  # the nominal plant: what the base controller and the estimator's model are
-        self.base = make_controller(ControllerSpec(c.base), self.design)
-        self._estimator = self.estimator_spec.build(Plant(self.design).model(), env._sensors)
+        self.nominal = env.params  # the nominal plant: what an instrument is known as before its calibration
+        self.calibrate = calibrate
+        """Whether each episode's base and estimator are designed on the plant's bench calibration."""
+        self.calibration: Calibration | None = None
+        """The episode's calibration (``calibrate``), None before the first reset or without."""
+        self._design_on(self.nominal)
         self._mask = observation_mask(env.config.observation)
         self.labels = c.labels(env.config.observation)
         """(name, unit) of each observation entry."""
@@ -236,6 +252,12 @@ class ResidualEnv(gym.Env):
         self.x_hat: np.ndarray | None = None
         self._u_base = np.zeros(2)
         self._obs = np.zeros(0, np.float32)
+
+    def _design_on(self, design: GraspParams) -> None:
+        """The base controller and the estimator designed on ``design`` (the nominal plant, or a calibration)."""
+        self.design = design
+        self.base = make_controller(ControllerSpec(self.config.base), design)
+        self._estimator = self.estimator_spec.build(Plant(design).model(), self.env._sensors)
 
     def _observe(self, obs: np.ndarray, a: np.ndarray | None) -> np.ndarray:
         """o at the current control step (or the window ending in it, after the normalised action a; None at
@@ -252,6 +274,11 @@ class ResidualEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         obs, info = self.env.reset(seed=seed, options=options)
+        if self.calibrate:  # the bench's noise drawn after the episode's other draws, which stay as without it
+            g = self.env
+            log = run_bench(Plant(g.plant_params, g.options), None, self.nominal, seed=int(g.np_random.integers(2**31)))
+            self.calibration = calibrate_log(log, self.nominal)
+            self._design_on(self.calibration.params)
         self.x_hat = self._estimator.reset(self.env.measurement)
         self.base.reset(self.env.reference, self.x_hat.copy())
         return self._observe(obs, None), info
@@ -294,22 +321,26 @@ class ResidualEnv(gym.Env):
             "residual": self.config.record(),
             "estimator": asdict(self.estimator_spec),
             "inputs": [list(lab) for lab in self.labels],
-        }
+        } | ({"calibrate": True} if self.calibrate else {})
 
 
 def make_residual_env(
-    config: ResidualConfig | None = None, estimator: EstimatorSpec | None = None, **env_settings: Any
+    config: ResidualConfig | None = None,
+    estimator: EstimatorSpec | None = None,
+    calibrate: bool = False,
+    **env_settings: Any,
 ) -> ResidualEnv:
     """A :class:`ResidualEnv` on ``GraspForce-v1`` with the goal setting by default: the realistic
     preset, randomised plants (a quarter of the stated spreads, as the goal setting of
-    docs/results/sensorless.md), realistic proximal sensors, the proximal observation."""
+    docs/results/sensorless.md), realistic proximal sensors, the proximal observation; ``calibrate``:
+    each episode's plant calibrated on the bench first (the module docstring)."""
     settings = {
         "plant_preset": "realistic",
         "plant_spread": 0.25,
         "observation": "proximal",
         "sensors": SensorSpec("realistic", "proximal"),
     } | env_settings
-    return ResidualEnv(GraspForceEnv(**settings), config, estimator)
+    return ResidualEnv(GraspForceEnv(**settings), config, estimator, calibrate)
 
 
 # --- the network and its file -------------------------------------------------------------

@@ -70,6 +70,9 @@ class ResidualTrainSettings(ResidualConfig):
     exactly, which a residual with a window can learn to hold (``model.task.start``)."""
     sensors: Literal["realistic", "ideal"] = "realistic"
     """Sensor preset, proximal channels only."""
+    calibrate: bool = False
+    """Whether each episode's instrument is calibrated on the bench first and the base and the estimator
+    designed on the fit (``ResidualEnv(calibrate=True)``): the residual of ``grasp evaluate --calibrate``."""
     estimator: EstimatorSpec = EstimatorSpec("ekf")
     """The estimator the base controller and the observation's x̂ run on (``--estimator``), built for the
     nominal plant; the residual is run on it alone (``ResidualController.check_estimator``)."""
@@ -151,6 +154,7 @@ class ResidualTrainSettings(ResidualConfig):
             sensors=SensorSpec(self.sensors, "proximal"),
             max_steps=max_steps,
             start_spread=self.start_spread,
+            calibrate=self.calibrate,
             **({} if self.lambda_force == 0.005 else {"lambda_F": self.lambda_force}),
             **({"lambda_dV": self.lambda_dv} if self.lambda_dv else {}),
         )
@@ -171,6 +175,7 @@ class ResidualTrainSettings(ResidualConfig):
             ("critic_warmup", 0),
             ("lambda_force", 0.005),
             ("lambda_dv", 0.0),
+            ("calibrate", False),
             ("start_spread", 0.0),
         ):
             if out[name] == default:
@@ -208,7 +213,8 @@ def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray],
     """Greedy episodes on the references ``seeds``: mean return, survival. ``act`` is the correction of
     one observation of ``env`` (a ∈ [−1, 1]^n); it runs as :class:`learning.residual_controller.ResidualController`
     in the one evaluation rollout (:func:`oracle.harness.run_closed_loop`) on ``env``'s draws for each
-    seed (its plant, sensor seed and estimator) from the rest holding F_ref exactly, scored with the env's
+    seed (its plant, sensor seed, estimator and design, calibrated where the env calibrates) from the rest
+    holding F_ref exactly, scored with the env's
     return (:func:`oracle.rollout.episode_return`; its ΔV term from that rest's holding voltages)."""
     from grasp_twin.model.realism.plant import Plant
     from grasp_twin.model.realism.sensors import IdealSensors
@@ -222,7 +228,7 @@ def evaluate_residual(env: ResidualEnv, act: Callable[[np.ndarray], np.ndarray],
     returns, alive = [], []
     for s in seeds:
         ref = reference_from_seed(s)
-        g.reset(seed=s, options={"reference": ref})  # the episode's plant and sensor seed: the env's draws
+        env.reset(seed=s, options={"reference": ref})  # the episode's plant, sensor seed and design: the env's
         cfg, p = g.config, g.plant_params
         ctl = ResidualController.of_policy(env.design, act, env.config, cfg.observation)
         ep = run_closed_loop(

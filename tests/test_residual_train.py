@@ -246,3 +246,38 @@ def test_the_selection_episodes_run_in_the_harness_with_the_envs_figures(kw):
         want.append((ret, not term))
     got = evaluate_residual(s.env(s.eval_steps), act, SELECTION_SEEDS, s.eval_steps)
     assert got["returns"] == [r for r, _ in want] and got["all_survived"] == all(a for _, a in want)
+
+
+def test_a_calibrated_residual_designs_each_episode_on_its_bench_fit_and_selects_on_it():
+    """calibrate: each reset runs the episode's plant through the bench and designs the base and the
+    estimator on the fit (the env's other draws as without it); the selection episode in the harness is
+    the env's own, bit for bit, on that design."""
+    from dataclasses import replace
+
+    from grasp_twin.model.reference import reference_from_seed
+
+    s = replace(TINY, calibrate=True, eval_steps=60, base="pid", target="force")
+    assert s.record()["calibrate"] is True and "calibrate" not in TINY.record()
+    env, plain = s.env(s.eval_steps), replace(s, calibrate=False).env(s.eval_steps)
+    ref = reference_from_seed(900)
+    obs, _ = env.reset(seed=900, options={"reference": ref})
+    plain.reset(seed=900, options={"reference": ref})
+    assert env.env.plant_params == plain.env.plant_params and env.env.sensor_seed == plain.env.sensor_seed
+    assert env.calibration is not None and env.design == env.calibration.params != env.nominal
+    assert env.base.params == env.design and plain.design == plain.nominal
+    assert env.settings()["calibrate"] is True and "calibrate" not in plain.settings()
+
+    w = np.random.default_rng(2).normal(0.0, 0.3, (1, env.observation_space.shape[0])).astype(np.float32)
+    scale = np.abs(obs) + 1
+
+    def act(o):
+        return np.tanh(w @ (o / scale)).astype(np.float32)
+
+    ret, term = 0.0, False
+    for _ in range(s.eval_steps):
+        obs, r, term, trunc, _ = env.step(act(obs))
+        ret += r
+        if term or trunc:
+            break
+    got = evaluate_residual(s.env(s.eval_steps), act, [900], s.eval_steps)
+    assert got["returns"] == [ret] and got["all_survived"] == (not term)
