@@ -534,15 +534,15 @@ def _estimator_settings(name: str, text: str, preset: str | None) -> dict[str, A
     return out
 
 
-def check_trained_estimator(spec, design, plant, sensors, estimator) -> None:
+def check_trained_estimator(spec, design, plant, sensors, estimator, calibrated: bool = False) -> None:
     """:func:`oracle.scenario.check_trained_estimator` (the residual given another estimator than its
-    own) refused in one line, before any work."""
+    own, or another design: ``calibrated`` or not) refused in one line, before any work."""
     from grasp_twin.oracle.scenario import check_trained_estimator as check
 
     try:
-        check(spec, design, plant, sensors, estimator)
+        check(spec, design, plant, sensors, estimator, calibrated)
     except ValueError as exc:
-        fail(str(exc), "--estimator")
+        fail(str(exc), "--calibrate" if "--calibrate" in str(exc) else "--estimator")
 
 
 SCENARIO_OPTIONS = {

@@ -199,10 +199,12 @@ def _simulate(
     plant_info: dict[str, Any] | None = None,
     progress=None,
     start_force: float | None = None,
+    calibrated: bool = False,
 ) -> dict[str, Any]:
     """``p``: the parameters the controller is designed on; ``plant``: the true plant (default: p);
     ``sensors``/``estimator``: ``SensorSpec``/``EstimatorSpec`` (default: ideal, the measured state);
-    ``start_force``: the force the plant's starting rest holds [N] (None: its F_ref).
+    ``start_force``: the force the plant's starting rest holds [N] (None: its F_ref); ``calibrated``:
+    whether ``p`` is the plant's bench calibration.
     The trajectory is written as the episode runs (:mod:`model.sim.trajectory`); ``progress(n)`` is
     told of every n steps done."""
     from grasp_twin.analysis import plot_episode, read_voltages_csv, write_metrics
@@ -233,7 +235,7 @@ def _simulate(
     if plant is None:
         plant = Plant(p, ModelOptions(friction=friction))  # type: ignore[arg-type]
     if spec is not None:
-        check_trained_estimator(spec, p, plant, sensors or SensorSpec(), estimator)
+        check_trained_estimator(spec, p, plant, sensors or SensorSpec(), estimator, calibrated)
     check_plant(p, [float(ref(0.0))])
     if plant.params != p:
         check_plant(plant.params, [float(ref(0.0))], "--plant-params")
@@ -360,6 +362,7 @@ def simulate(
                 tick,
                 # plant index k of a distribution, none for one plant: evaluate's draw for (seed, plant)
                 drawn_start_force(plant.params.F_ref, scenario.start_spread, seed, k if parts.distribution else None),
+                calibrate,
             )
             if calibrate:
                 write_json(folder / "calibration.json", cals[k].to_dict())
@@ -493,7 +496,7 @@ def evaluate(
             scenario, starts, {f.name: f"--scenario {scenario_path}: {f.name}" for f in dataclasses.fields(scenario)}
         )
     spec = controller_spec(controller, settings, friction)
-    check_trained_estimator(spec, p, parts.plants[0], parts.sensors, parts.estimator)
+    check_trained_estimator(spec, p, parts.plants[0], parts.sensors, parts.estimator, scenario.calibrate)
     from grasp_twin.oracle.evaluate import LOCKSTEP
 
     if scenario.start_spread and spec.name in LOCKSTEP:

@@ -180,6 +180,27 @@ class ResidualController:
         spec = self.card.get("training", {}).get("estimator") if isinstance(self.card.get("training"), dict) else None
         return EstimatorSpec(**spec) if isinstance(spec, dict) else None
 
+    @property
+    def trained_calibrated(self) -> bool:
+        """Whether the card's training designed each episode's base on the plant's bench calibration
+        (``training.settings.calibrate``); False for a card without it."""
+        training = self.card.get("training")
+        settings = training.get("settings") if isinstance(training, dict) else None
+        return bool(settings.get("calibrate", False)) if isinstance(settings, dict) else False
+
+    def check_calibration(self, calibrated: bool) -> None:
+        """Refuse (:class:`ResidualError`) a design other than the training's, unless ``any_estimator``: a
+        residual trained on calibrated instruments run on the nominal design, or the reverse (the correction
+        was learnt on the errors of that design's estimate)."""
+        if self.settings is None or self.settings.any_estimator or calibrated == self.trained_calibrated:
+            return
+        how = "each instrument's bench calibration" if self.trained_calibrated else "the nominal design"
+        raise ResidualError(
+            f"the residual {self.settings.path} was trained with its base designed on {how}; "
+            f"{'give --calibrate' if self.trained_calibrated else 'drop --calibrate'}, or any_estimator=true to "
+            "run it anyway"
+        )
+
     def check_estimator(self, estimator) -> None:
         """Refuse (:class:`ResidualError`) a built estimator other than the card's, unless ``any_estimator``:
         the correction was learnt on that estimate's own errors (x̂ and u_base are its inputs; a force

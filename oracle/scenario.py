@@ -317,16 +317,21 @@ def check_plant(params: GraspParams, thetas: Sequence[float]) -> None:
         raise ScenarioError(str(exc), "plant") from None
 
 
-def check_trained_estimator(spec: Any, design: GraspParams, plant: Plant, sensors: SensorSpec, estimator) -> None:
+def check_trained_estimator(
+    spec: Any, design: GraspParams, plant: Plant, sensors: SensorSpec, estimator, calibrated: bool = False
+) -> None:
     """Refuse (ValueError) a controller ``spec`` bound to the estimator it was trained on (one with
     ``check_estimator``: the residual) when the loop gives it another ``estimator`` (an
-    ``EstimatorSpec``, or None for the measured state) on ``plant`` through ``sensors``."""
+    ``EstimatorSpec``, or None for the measured state) on ``plant`` through ``sensors``, or designs it
+    otherwise than its training did (``calibrated``: on each plant's bench calibration)."""
     from .registry import _classes, make_controller  # noqa: PLC0415 (the registry loads every oracle)
 
     if not hasattr(_classes(spec.name)[1], "check_estimator"):
         return
     built = (estimator or EstimatorSpec()).build(Plant(design).model(), sensors.build(plant.model()))
-    make_controller(spec, design).check_estimator(built)  # type: ignore[attr-defined]  # the class has it (above)
+    controller = make_controller(spec, design)
+    controller.check_calibration(calibrated)  # type: ignore[attr-defined]  # the residual's, with check_estimator
+    controller.check_estimator(built)  # type: ignore[attr-defined]  # the class has it (above)
 
 
 def _built(cls: type, values: dict[str, Any], key: str) -> Any:

@@ -282,3 +282,44 @@ def test_evaluate_refuses_another_estimator_in_one_line_before_work(tmp_path):
     lines = [ln for ln in out.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and "--estimator: the residual" in lines[0] and "trained 'ekf-adaptive'" in lines[0]
     assert not (tmp_path / "ev").exists()
+
+
+def test_a_residual_is_refused_on_another_design_than_its_trainings_calibrated_or_not(tmp_path, realistic):
+    # a correction learnt on calibrated bases runs only with --calibrate, and one learnt without, only without
+    from dataclasses import asdict
+
+    from typer.testing import CliRunner
+
+    from grasp_twin.cli.app import app
+
+    design, _plant, _ref, ekf = realistic
+    training = {"estimator": asdict(ekf)}
+    cal = str(
+        save_residual(
+            tmp_path / "c", _net(FORCE), FORCE, "proximal", {"training": training | {"settings": {"calibrate": True}}}
+        )
+    )
+    plain = str(_save(tmp_path / "p", estimator=ekf))
+    assert make_controller(ControllerSpec("residual", {"path": cal}), design).trained_calibrated
+    assert not make_controller(ControllerSpec("residual", {"path": plain}), design).trained_calibrated
+    common = ["evaluate", "--seeds", "1000", "--steps", "5", "--workers", "1", "--plant", "realistic", "--plants", "1"]
+    common += [
+        "--observation",
+        "proximal",
+        "--sensors",
+        "realistic",
+        "--estimator",
+        "ekf",
+        "--out",
+        str(tmp_path / "o"),
+    ]
+    for folder, extra, message in (
+        (cal, [], "trained with its base designed on each instrument's bench calibration; give --calibrate"),
+        (plain, ["--calibrate"], "trained with its base designed on the nominal design; drop --calibrate"),
+    ):
+        res = CliRunner().invoke(app, [*common, "--controller", f"residual:{folder}", *extra])
+        assert res.exit_code == 2 and f"Error: --calibrate: the residual {folder} was {message}" in res.output, (
+            res.output
+        )
+    anyway = ResidualController(design, ResidualSettings(cal, any_estimator=True))
+    anyway.check_calibration(False)  # a robustness study may run it anyway
