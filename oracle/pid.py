@@ -13,7 +13,11 @@ motors' common mode θ_c = (θ_m1 + θ_m2)/2 alone, while the differential mode
   (:class:`model.symbolic.feedforward.Feedforward`) gives the target angles and velocities, the
   holding, back-EMF and Coulomb-friction voltages;
 * V_1 = V_c + V_d, V_2 = V_c − V_d, saturated at ±V_max; anti-windup by conditional
-  integration (an integrator stops while the voltage is saturated in its direction).
+  integration (an integrator stops while the voltage is saturated in its direction);
+* optionally a dither on the force setpoint, a square wave F* ± A [N] of h control steps each way
+  (``dither_force`` A, ``dither_half_period`` h: 1/(2·h·T_c) Hz): the classical remedy for Coulomb
+  friction in a transmission, which keeps its nodes sliding so that the jaw follows the motors; off
+  by default.
 
 Gains are not tuned by hand: each inner loop places the poles of its reduced model
 (:func:`oracle.linear.motor_modes`) at (s + ω)(s² + 2ζω·s + ω²), and the outer loop's
@@ -55,9 +59,21 @@ class PIDSettings:
     outer_ratio: float = setting(0.2, "–", min=0.0, min_inclusive=True, max=1.0)
     """Outer jaw loop crossover as a fraction of the differential bandwidth, at most the
     inner loop's own; 0 turns the outer loop off [–]."""
+    dither_force: float = setting(0.0, "N", min=0.0, min_inclusive=True, max=2.5)
+    """A, the amplitude of the square-wave dither on the force setpoint [N]; at most 2.5 N, the env's force
+    band; 0: none, the law without it exactly."""
+    dither_half_period: int = setting(12, "control steps", min=1, min_inclusive=True, max=100_000)
+    """h, the steps the dither holds each sign (+A on steps 0 … h − 1, −A on h … 2h − 1, …): a period of 2·h
+    control steps, 1/(2·h·T_c) Hz (12: 41.7 Hz) [control steps]."""
 
     def __post_init__(self) -> None:
         validate(self)
+
+    def dither(self, k: int) -> float:
+        """The dither at control step k: +A where ⌊k/h⌋ is even, −A where it is odd [N] (exact in k)."""
+        if not self.dither_force:
+            return 0.0
+        return self.dither_force if (int(k) // self.dither_half_period) % 2 == 0 else -self.dither_force
 
 
 class DecoupledPID:
@@ -110,6 +126,10 @@ class DecoupledPID:
         e_jaw = ref - x[_THG]
         target = ref + self.k_outer * self._z[2]
         x_ff, u_ff = self.ff.at(target, rate)
+        if self.settings.dither_force:
+            force_target = (self.params.F_ref if force_target is None else float(force_target)) + self.settings.dither(
+                k
+            )
         if force_target is not None:
             sx, su = self.ff.force_slope()
             df = float(force_target) - self.params.F_ref

@@ -102,6 +102,26 @@ def test_pid_gains_place_the_poles():
     assert np.sort_complex(poles) == pytest.approx(np.sort_complex(want), rel=1e-9)
 
 
+def test_the_pids_dither_is_its_force_setpoint_moved_by_a_square_wave():
+    # A·sgn(sin 2π f t) on F*: each step's voltages are those of the plain PID told that setpoint
+    from grasp_twin.oracle.pid import DecoupledPID, PIDSettings
+
+    s = PIDSettings(dither_force=0.5, dither_half_period=12)
+    assert [s.dither(k) for k in (0, 11, 12, 23, 24, 47, 48)] == [0.5, 0.5, -0.5, -0.5, 0.5, -0.5, 0.5]
+    assert PIDSettings().dither(5) == 0.0
+    ref, x0 = reference_from_seed(2), equilibrium(P, theta_g=float(reference_from_seed(2)(0.0))).x
+    dithered, plain = DecoupledPID(P, s), DecoupledPID(P)
+    dithered.reset(ref, x0)
+    plain.reset(ref, x0)
+    rng = np.random.default_rng(0)
+    for k in range(40):
+        x = x0 + rng.normal(0.0, 1e-3, x0.shape)
+        u = dithered.act(x, k, force_target=P.F_ref + 0.1)
+        np.testing.assert_array_equal(u, plain.act(x, k, force_target=P.F_ref + 0.1 + s.dither(k)))
+    with pytest.raises(ValueError, match=r"dither_half_period must be ≥ 1 \[control steps\]"):
+        PIDSettings(dither_half_period=0)
+
+
 def test_lqr_closed_loop_is_stable():
     assert np.abs(LQRIntegral(P).closed_loop_poles).max() < 1.0
 
