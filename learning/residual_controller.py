@@ -86,8 +86,9 @@ class ResidualSettings:
     path: str = ""
     """Folder with the residual's ``policy.safetensors`` and ``card.json`` (``--controller residual:PATH``)."""
     any_estimator: bool = False
-    """Run on an estimator other than the one the card was trained with (a robustness study); by default the
-    harness refuses it (:meth:`ResidualController.check_estimator`)."""
+    """Run on an estimator other than the one the card was trained with, or on another design (calibrated or
+    not), for a robustness study; by default the harness refuses the first
+    (:meth:`ResidualController.check_estimator`) and the command line the second (``check_calibration``)."""
 
     def __post_init__(self) -> None:
         validate(self)
