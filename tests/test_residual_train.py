@@ -215,6 +215,23 @@ def test_critic_warmup_holds_the_actor_and_lambda_force_reaches_the_reward(tmp_p
     assert TINY.env(10).env.config.lambda_dV == 0.0 and "lambda_dv" not in TINY.record()
 
 
+def _greedy_episodes(env, act, seeds, steps):
+    """(return, held) of ``act`` stepped through the ResidualEnv on each reference seed, as the env scores it."""
+    from grasp_twin.model.reference import reference_from_seed
+
+    out = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed, options={"reference": reference_from_seed(seed)})
+        ret, term = 0.0, False
+        for _ in range(steps // env.config.action_repeat):
+            obs, r, term, trunc, _ = env.step(act(obs))
+            ret += r
+            if term or trunc:
+                break
+        out.append((ret, not term))
+    return out
+
+
 @pytest.mark.parametrize(
     "kw",
     [{"action_repeat": 2}, {"base": "pid", "target": "force", "history": 2}, {"lambda_dv": 0.01, "action_repeat": 2}],
@@ -224,7 +241,6 @@ def test_the_selection_episodes_run_in_the_harness_with_the_envs_figures(kw):
     survival of the same greedy policy stepped through ResidualEnv, bit for bit (a lost grasp included)."""
     from dataclasses import replace
 
-    from grasp_twin.model.reference import reference_from_seed
 
     s = replace(TINY, eval_steps=100, **kw)
     env = s.env(s.eval_steps)
@@ -234,16 +250,7 @@ def test_the_selection_episodes_run_in_the_harness_with_the_envs_figures(kw):
     def act(o):
         return np.tanh(w @ (o / scale)).astype(np.float32)
 
-    want = []
-    for seed in SELECTION_SEEDS:
-        obs, _ = env.reset(seed=seed, options={"reference": reference_from_seed(seed)})
-        ret, term = 0.0, False
-        for _ in range(s.eval_steps // s.action_repeat):
-            obs, r, term, trunc, _ = env.step(act(obs))
-            ret += r
-            if term or trunc:
-                break
-        want.append((ret, not term))
+    want = _greedy_episodes(env, act, SELECTION_SEEDS, s.eval_steps)
     got = evaluate_residual(s.env(s.eval_steps), act, SELECTION_SEEDS, s.eval_steps)
     assert got["returns"] == [r for r, _ in want] and got["all_survived"] == all(a for _, a in want)
 
@@ -259,25 +266,17 @@ def test_a_calibrated_residual_designs_each_episode_on_its_bench_fit_and_selects
     s = replace(TINY, calibrate=True, eval_steps=60, base="pid", target="force")
     assert s.record()["calibrate"] is True and "calibrate" not in TINY.record()
     env, plain = s.env(s.eval_steps), replace(s, calibrate=False).env(s.eval_steps)
-    ref = reference_from_seed(900)
-    obs, _ = env.reset(seed=900, options={"reference": ref})
-    plain.reset(seed=900, options={"reference": ref})
-    assert env.env.plant_params == plain.env.plant_params and env.env.sensor_seed == plain.env.sensor_seed
-    assert env.calibration is not None and env.design == env.calibration.params != env.nominal
-    assert env.base.params == env.design and plain.design == plain.nominal
-    assert env.settings()["calibrate"] is True and "calibrate" not in plain.settings()
-
+    obs, _ = plain.reset(seed=900, options={"reference": reference_from_seed(900)})
     w = np.random.default_rng(2).normal(0.0, 0.3, (1, env.observation_space.shape[0])).astype(np.float32)
     scale = np.abs(obs) + 1
 
     def act(o):
         return np.tanh(w @ (o / scale)).astype(np.float32)
 
-    ret, term = 0.0, False
-    for _ in range(s.eval_steps):
-        obs, r, term, trunc, _ = env.step(act(obs))
-        ret += r
-        if term or trunc:
-            break
+    want = _greedy_episodes(env, act, [900], s.eval_steps)  # one calibrated episode, its design kept after it
+    assert env.env.plant_params == plain.env.plant_params and env.env.sensor_seed == plain.env.sensor_seed
+    assert env.calibration is not None and env.design == env.calibration.params != env.nominal
+    assert env.base.params == env.design and plain.design == plain.nominal
+    assert env.settings()["calibrate"] is True and "calibrate" not in plain.settings()
     got = evaluate_residual(s.env(s.eval_steps), act, [900], s.eval_steps)
-    assert got["returns"] == [ret] and got["all_survived"] == (not term)
+    assert got["returns"] == [want[0][0]] and got["all_survived"] == want[0][1]
