@@ -542,7 +542,9 @@ def check_trained_estimator(spec, design, plant, sensors, estimator, calibrated:
     try:
         check(spec, design, plant, sensors, estimator, calibrated)
     except ValueError as exc:
-        fail(str(exc), "--calibrate" if "--calibrate" in str(exc) else "--estimator")
+        from grasp_twin.learning.residual_controller import ResidualDesignError
+
+        fail(str(exc), "--calibrate" if isinstance(exc, ResidualDesignError) else "--estimator")
 
 
 SCENARIO_OPTIONS = {

@@ -105,6 +105,10 @@ class ResidualSettings:
         _checked(self.path, stamp)  # once per file version: settings are built in every worker
 
 
+class ResidualDesignError(ResidualError):
+    """A residual run on another design than its training's (calibrated or not): ``check_calibration``."""
+
+
 class ResidualController:
     """The base controller on the harness's estimate plus the bounded correction (module docstring)."""
 
@@ -190,13 +194,13 @@ class ResidualController:
         return bool(settings.get("calibrate", False)) if isinstance(settings, dict) else False
 
     def check_calibration(self, calibrated: bool) -> None:
-        """Refuse (:class:`ResidualError`) a design other than the training's, unless ``any_estimator``: a
+        """Refuse (:class:`ResidualDesignError`) a design other than the training's, unless ``any_estimator``: a
         residual trained on calibrated instruments run on the nominal design, or the reverse (the correction
         was learnt on the errors of that design's estimate)."""
         if self.settings is None or self.settings.any_estimator or calibrated == self.trained_calibrated:
             return
         how = "each instrument's bench calibration" if self.trained_calibrated else "the nominal design"
-        raise ResidualError(
+        raise ResidualDesignError(
             f"the residual {self.settings.path} was trained with its base designed on {how}; "
             f"{'give --calibrate' if self.trained_calibrated else 'drop --calibrate'}, or any_estimator=true to "
             "run it anyway"
@@ -351,4 +355,11 @@ def setpoint_gains(base, theta: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     raise TypeError(f"no force setpoint for the base controller {getattr(base, 'name', base)!r} (lqr or pid)")
 
 
-__all__ = ["ResidualController", "ResidualSettings", "estimator_difference", "estimator_text", "setpoint_gains"]
+__all__ = [
+    "ResidualController",
+    "ResidualDesignError",
+    "ResidualSettings",
+    "estimator_difference",
+    "estimator_text",
+    "setpoint_gains",
+]
