@@ -44,9 +44,9 @@ normalised correction) pairs (:class:`model.task.history.Window`, the mechanics 
 ``HistoryObservation``), kept the same way by the env and the controller.
 
 A calibrated instrument (``ResidualEnv(calibrate=True)``): each episode's plant is first run through the
-bench routine and fitted (:func:`oracle.bench_routine.run_bench`, :func:`model.estimation.calibrate.calibrate`,
-the fixture's and sensors' noise seeded from the env's generator after its other draws), and the base and
-the estimator are designed on that fit, as ``grasp evaluate --calibrate`` designs them for each plant.
+bench routine and fitted (:func:`oracle.bench_routine.calibrate_plant`, the fixture's and sensors' noise
+seeded from the env's generator after its other draws), and the base and the estimator are designed on
+that fit, as ``grasp evaluate --calibrate`` designs them for each plant.
 
 * :class:`ResidualEnv` is the Gymnasium env of the learner: its action is the normalised
   correction a ∈ [−1, 1]² (volts = ΔV_max·a; a ∈ [−1, 1], newtons = ΔF_max·a for the force
@@ -78,7 +78,6 @@ import numpy as np
 from gymnasium import spaces
 
 from grasp_twin.model.estimation.calibrate import Calibration
-from grasp_twin.model.estimation.calibrate import calibrate as calibrate_log
 from grasp_twin.model.estimation.estimator import EstimatorSpec
 from grasp_twin.model.names import STATES
 from grasp_twin.model.params import GraspParams
@@ -87,7 +86,7 @@ from grasp_twin.model.realism.sensors import SensorSpec
 from grasp_twin.model.settings import SettingError, setting, validate
 from grasp_twin.model.task.env import GraspForceEnv, ObservationVariant, observation_labels, observation_mask
 from grasp_twin.model.task.history import Window, window_labels
-from grasp_twin.oracle.bench_routine import run_bench
+from grasp_twin.oracle.bench_routine import calibrate_plant
 from grasp_twin.oracle.registry import ControllerSpec, make_controller
 
 from .cards import digests
@@ -276,8 +275,8 @@ class ResidualEnv(gym.Env):
         obs, info = self.env.reset(seed=seed, options=options)
         if self.calibrate:  # the bench's noise drawn after the episode's other draws, which stay as without it
             g = self.env
-            log = run_bench(Plant(g.plant_params, g.options), None, self.nominal, seed=int(g.np_random.integers(2**31)))
-            self.calibration = calibrate_log(log, self.nominal)
+            plant = Plant(g.plant_params, g.options)
+            self.calibration = calibrate_plant(plant, self.nominal, seed=int(g.np_random.integers(2**31)))
             self._design_on(self.calibration.params)
         self.x_hat = self._estimator.reset(self.env.measurement)
         self.base.reset(self.env.reference, self.x_hat.copy())

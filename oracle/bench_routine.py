@@ -203,7 +203,19 @@ def calibrate_plants(
 ) -> list[Calibration]:
     """Each plant's calibration: the bench routine run on plant k (its sensors' and fixture's noise
     seeded by k), then the fit from ``nominal``."""
-    return [calibrate(run_bench(pl, routine, nominal, seed=k), nominal, settings) for k, pl in enumerate(plants)]
+    return [calibrate_plant(pl, nominal, routine, settings, seed=k) for k, pl in enumerate(plants)]
+
+
+def calibrate_plant(
+    plant: Plant,
+    nominal: GraspParams,
+    routine: BenchRoutine | None = None,
+    settings: CalibrateSettings | None = None,
+    seed: int = 0,
+) -> Calibration:
+    """One plant's calibration: the bench routine run on it (its sensors' and fixture's noise seeded by
+    ``seed``, :func:`run_bench`), then the fit from ``nominal``."""
+    return calibrate(run_bench(plant, routine, nominal, seed=seed), nominal, settings)
 
 
 def calibration_record(
@@ -221,4 +233,4 @@ def calibration_record(
     }
 
 
-__all__ = ["BenchRoutine", "calibrate_plants", "calibration_record", "run_bench"]
+__all__ = ["BenchRoutine", "calibrate_plant", "calibrate_plants", "calibration_record", "run_bench"]
