@@ -241,7 +241,6 @@ def test_the_selection_episodes_run_in_the_harness_with_the_envs_figures(kw):
     survival of the same greedy policy stepped through ResidualEnv, bit for bit (a lost grasp included)."""
     from dataclasses import replace
 
-
     s = replace(TINY, eval_steps=100, **kw)
     env = s.env(s.eval_steps)
     w = np.random.default_rng(1).normal(0.0, 0.3, (s.action_size, env.observation_space.shape[0])).astype(np.float32)
