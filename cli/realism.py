@@ -1,4 +1,5 @@
-"""``grasp hysteresis``: the transmission's motor-angle/force loop with the jaw clamped."""
+"""``grasp hysteresis``: the transmission's motor-angle/force loop with the jaw clamped; ``grasp force-floor``:
+what the force path's unseen geometry costs a controller blind to it."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import typer
 
 from .common import (
     JsonOpt,
+    PlantSeedOpt,
+    at_least,
     check_out_dir,
     check_preset,
     console,
@@ -73,3 +76,62 @@ def hysteresis(
         f"{sweep.backlash_jaw_rad:.3g} rad of jaw; force loop {sweep.force_width_N:.3g} N wide"
     )
     console.print(f"wrote {png}, {out / 'hysteresis.json'}")
+
+
+@commands.command("force-floor")
+def force_floor(
+    plant: Annotated[str, listing(typer.Option(callback=_plant_choice), preset_help("Plant preset:"))] = "realistic",
+    plant_spread: Annotated[
+        float, typer.Option("--plant-spread", help="Scale of every parameter's spread (1: the stated uncertainty).")
+    ] = 1.0,
+    plants: Annotated[
+        int,
+        typer.Option(
+            callback=at_least(0, "plants", maximum=1000),
+            help="Also list the geometry factor and holding window of plants 0 … K−1 of --plant-seed (at most 1000).",
+        ),
+    ] = 0,
+    plant_seed: PlantSeedOpt = 0,
+    as_json: JsonOpt = False,
+) -> None:
+    """What the force path's geometry r_p/r_tip, which no proximal signal tells, costs a controller blind to
+    it (model.realism.force_path): the least share of the distribution's plants it loses (|F_g − F_ref| beyond
+    the grasp's band at every believed force τ·F_ref), that share at τ = 1, and E|G − 1|, the expected floor
+    on the mean force error with exact tensions; with --plants, each plant's G and the window of τ that holds it."""
+    from grasp_twin.model.realism import force_path
+    from grasp_twin.model.realism.randomize import PlantDistribution
+    from grasp_twin.model.settings import SettingError
+    from grasp_twin.model.task.loop import FORCE_BAND
+
+    try:
+        dist = PlantDistribution(plant, plant_spread)
+        force_path.check_geometry_randomised(dist)
+    except (SettingError, ValueError) as exc:
+        fail(str(exc), "--plant-spread")
+    nominal = dist.nominal.params
+    floor = force_path.force_path_floor(dist, nominal.F_ref, FORCE_BAND)
+    best = floor.best_scale
+    drawn = dist.samples(plant_seed, plants) if plants else []
+    factors = [force_path.geometry_factor(p.params, nominal) for p in drawn]
+    windows = [force_path.holding_window(G, floor.band) for G in factors]
+    rows = [
+        {"plant": k, "G": G, "window": [lo, hi], "held_at_1": lo <= 1.0 <= hi, "held_at_best": lo <= best <= hi}
+        for k, (G, (lo, hi)) in enumerate(zip(factors, windows))
+    ]
+    summary = {"plant": plant, "plant_spread": plant_spread, "force_band_N": FORCE_BAND, "F_ref_N": nominal.F_ref}
+    summary |= floor.describe() | ({"plant_seed": plant_seed, "plants": rows} if plants else {})
+    if as_json:
+        emit_json(summary)
+        return
+    console.print(
+        f"{plant} at spread {plant_spread:g}: ln G in [{floor.log_support[0]:.4f}, {floor.log_support[1]:.4f}]; "
+        f"a controller blind to r_p/r_tip loses at least {100 * floor.lost_share:.2f} % of the plants "
+        f"(at τ* = {best:.4f}; {100 * floor.lost_share_nominal:.2f} % aiming at F_ref); "
+        f"E|G − 1| = {100 * floor.mean_error:.2f} % (the mean force error's floor with exact tensions)"
+    )
+    for k, (G, (lo, hi)) in enumerate(zip(factors, windows)):
+        at_1, at_best = ("held" if lo <= t <= hi else "lost" for t in (1.0, best))
+        console.print(
+            f"plant {k}: G − 1 = {100 * (G - 1):+.2f} %, holds for τ in [{lo:.4f}, {hi:.4f}] "
+            f"({at_1} at τ = 1, {at_best} at τ*)"
+        )

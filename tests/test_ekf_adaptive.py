@@ -129,6 +129,7 @@ def test_the_goal_plants_force_floor_from_proximal_signals():
     (seen as J_G/r_p², b_g/r_p², τ_c,g/r_p, all randomised), so an exact tension still misses the force
     by the plant's r_p/r_tip factor; and the currents read the tension through η, η_b, r_s, k_t. The
     figures docs/results/sensorless.md quotes for the goal plants (realistic, quarter spread, seed 0)."""
+    from grasp_twin.model.realism.force_path import geometry_factor
     from grasp_twin.model.realism.presets import records
     from grasp_twin.model.realism.randomize import PlantDistribution
 
@@ -139,7 +140,7 @@ def test_the_goal_plants_force_floor_from_proximal_signals():
         return e.I_1 + e.I_2
 
     plants = [pl.params for pl in PlantDistribution("realistic", 0.25).samples(0, 5)]
-    geometry = np.array([(p.r_p / p.r_tip) / (nominal.r_p / nominal.r_tip) - 1 for p in plants])
+    geometry = np.array([geometry_factor(p, nominal) - 1 for p in plants])
     current_path = np.array([currents(nominal) / currents(p) - 1 for p in plants])
     np.testing.assert_allclose(geometry, [-0.036, -0.039, 0.054, -0.003, 0.047], atol=6e-4)
     np.testing.assert_allclose(current_path, [-0.033, -0.102, 0.025, 0.070, 0.022], atol=6e-4)

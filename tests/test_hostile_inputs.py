@@ -250,6 +250,10 @@ CASES = [
     case("hysteresis --out {d}/hy --amplitude inf", "--amplitude: must be in (0, 100) [rad], got inf"),
     case("hysteresis --out {d}/a_file", "--out: {d}/a_file exists and is not a folder"),
     case("hysteresis --out {d}/hy --plant nosuch", "--plant: unknown plant preset 'nosuch'"),
+    case("force-floor --plant-spread -1", "--plant-spread: PlantDistribution.spread_scale must be ≥ 0 [–]"),
+    case("force-floor --plant paper --plant-spread 0", "--plant-spread: r_p and r_tip are not both randomised"),
+    case("force-floor --plants 100000", "--plants: must be ≤ 1000"),
+    case("force-floor --plant nosuch", "--plant: unknown plant preset 'nosuch'"),
     case("analyze mpc", "CONTROLLER: 'mpc' has no linear law to analyse"),
     case("analyze lqr --gain-margin nan", "Thresholds.gain_margin must be finite [dB], got nan"),
     case("analyze lqr --phase-margin inf", "Thresholds.phase_margin must be finite [deg], got inf"),
@@ -337,6 +341,7 @@ WORK = [
     ("learning.bench", "bench_updates"),
     ("learning.export", "export_with_card"),
     ("model.realism.hysteresis", "clamped_sweep"),
+    ("model.realism.force_path", "force_path_floor"),
     ("oracle.bench", "bench_labels"),  # bench labels (read from its module at the call)
 ]
 
