@@ -76,7 +76,7 @@ def test_the_goal_plants_factors_and_windows():
     windows = [holding_window(g, BETA) for g in G]
     best = force_path_floor(FULL, F_REF, FORCE_BAND).best_scale
     assert [lo <= 1.0 <= hi for lo, hi in windows] == [True, True, False, True, True]  # plant 2: +2.7 N at τ = 1
-    assert all(lo <= best <= hi for lo, hi in windows)  # at τ* = 0.980 every one holds, plant 2 by 0.09 N
+    assert all(lo <= best <= hi for lo, hi in windows)  # at τ* = 0.980 every one holds, plant 2 by 0.07 N
     assert max(lo for lo, _ in windows) > 0.92 and min(hi for _, hi in windows) < 0.99  # a window 6 % wide
 
 
@@ -115,7 +115,7 @@ def test_a_controller_blind_only_to_the_geometry_holds_g_tau_f_ref():
     held = ends[best]
     assert held.metrics().survived
     F_end = float(np.mean(held.F_g[-100:]))
-    assert F_end == pytest.approx(G * best * F_REF, rel=5e-3)  # 1.193·F_ref, within 0.09 N of the band
+    assert F_end == pytest.approx(G * best * F_REF, rel=5e-3)  # 1.193·F_ref, within 0.07 N of the band
 
 
 def test_the_command_prints_the_closed_form_and_each_plants_window():
