@@ -20,8 +20,9 @@ Under :class:`model.realism.randomize.PlantDistribution` ln G = X − Y, X = ln 
 Y = ln f_rtip ~ U[ln l_t, ln h_t] independent (log-uniform factors), so ln G has a trapezoidal density
 and every figure below is in closed form (:func:`force_path_floor`): the window (1) is the interval
 [ln(1 − β) − ln τ, ln(1 + β) − ln τ] of ln G, of width w = ln((1 + β)/(1 − β)) for every τ.
-The distribution's redraws of plants without a holding equilibrium are not in it (a test holds the
-closed form against drawn plants).
+The distribution's redraws of plants without a holding equilibrium are not in it; a closed-loop run over
+drawn plants (docs/experiments/blind_geometry.py, figures in docs/results/sensorless.md) checks the
+share it gives.
 """
 
 from __future__ import annotations
@@ -30,7 +31,6 @@ import itertools
 import math
 from dataclasses import asdict, dataclass
 
-import numpy as np
 from scipy.integrate import quad
 
 from ..params import GraspParams
@@ -176,8 +176,3 @@ def force_path_floor(distribution: PlantDistribution, F_ref: float, force_band: 
         lost_share_nominal=lost(0.0),
         mean_error=float(mean_error),
     )
-
-
-def factors_of(plants: list, nominal: GraspParams) -> np.ndarray:
-    """G of each plant (anything with ``.params``) against ``nominal`` [–]."""
-    return np.array([geometry_factor(p.params, nominal) for p in plants])
