@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from grasp_twin.model.realism.force_path import (
+    blind_design,
     check_geometry_randomised,
     force_path_floor,
     geometry_factor,
@@ -108,7 +109,8 @@ def test_a_controller_blind_only_to_the_geometry_holds_g_tau_f_ref():
     best = force_path_floor(FULL, F_REF, FORCE_BAND).best_scale
     ends = {}
     for tau in (1.0, best):
-        blind = p.replace(r_tip=tau * p.r_p * nominal.r_tip / nominal.r_p)
+        blind = blind_design(p, nominal, tau)
+        assert geometry_factor(blind, nominal) == pytest.approx(1 / tau, rel=1e-12)  # its r_p/r_tip: nominal/τ
         task = EpisodeTask(ControllerSpec("pid"), 1000, 600, blind.to_dict(), "sign", p.to_dict(), plant_options=opts)
         ends[tau] = run_episode(task).episode
     assert not ends[1.0].metrics().survived  # F_g crosses F_ref + 2.5 N on its way to 1.217·F_ref

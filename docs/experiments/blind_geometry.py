@@ -31,7 +31,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 
-    from grasp_twin.model.realism.force_path import force_path_floor, geometry_factor, holding_window
+    from grasp_twin.model.realism.force_path import blind_design, force_path_floor, geometry_factor, holding_window
     from grasp_twin.model.realism.randomize import PlantDistribution
     from grasp_twin.model.task.loop import FORCE_BAND
     from grasp_twin.oracle.evaluate import EpisodeTask, run_tasks
@@ -47,7 +47,7 @@ def main() -> None:
         out = []
         for k, plant in plants:
             p = plant.params
-            blind = p.replace(r_tip=tau * p.r_p * nominal.r_tip / nominal.r_p)  # r_p/r_tip = nominal's / τ
+            blind = blind_design(p, nominal, tau)  # r_p/r_tip = nominal's / τ
             for s in seeds:
                 out.append(
                     EpisodeTask(

@@ -46,6 +46,15 @@ def geometry_factor(params: GraspParams, nominal: GraspParams) -> float:
     return (params.r_p / params.r_tip) / (nominal.r_p / nominal.r_tip)
 
 
+def blind_design(params: GraspParams, nominal: GraspParams, tau: float) -> GraspParams:
+    """``params`` with r_tip set so that r_p/r_tip is the nominal ratio over τ [–]: a controller designed on it
+    knows the plant but its geometry, and holds the tensions that make τ·F_ref on the nominal geometry, so the
+    plant's force is G·τ·F_ref (r_tip enters no equation of motion, so nothing else of the design changes)."""
+    if not (tau > 0 and math.isfinite(tau)):
+        raise ValueError(f"believed force share τ must be finite and > 0 [–], got {tau!r}")
+    return params.replace(r_tip=tau * params.r_p * nominal.r_tip / nominal.r_p)
+
+
 def holding_window(factor: float, band: float) -> tuple[float, float]:
     """[τ_low, τ_high] = [(1 − β)/G, (1 + β)/G] of (1): the believed force share τ at which a plant of
     geometry factor G holds within the relative band β = ΔF/F_ref [–]."""
